@@ -41,6 +41,9 @@ class System:
     angle_indices: Tuple[int, ...] = ()
     default_u_lower: Tuple[float, ...] = ()
     default_u_upper: Tuple[float, ...] = ()
+    #: box of initial states for random data collection (positions in metres, angles in radians)
+    sample_lower: Tuple[float, ...] = ()
+    sample_upper: Tuple[float, ...] = ()
 
     def __init__(self, dt: float = 0.1, u_lower: Sequence[float] | None = None,
                  u_upper: Sequence[float] | None = None):
@@ -130,6 +133,8 @@ class Unicycle(System):
     angle_indices = (2,)
     default_u_lower = (-1.0, -2.0)
     default_u_upper = (1.0, 2.0)
+    sample_lower = (-3.0, -3.0, -np.pi)
+    sample_upper = (3.0, 3.0, np.pi)
 
     def _dynamics(self, x, u, m):
         px, py, th = x
@@ -152,6 +157,8 @@ class KinematicBicycle(System):
     angle_indices = (2,)
     default_u_lower = (-2.0, -0.6)
     default_u_upper = (2.0, 0.6)
+    sample_lower = (-3.0, -3.0, -np.pi, -1.0)
+    sample_upper = (3.0, 3.0, np.pi, 1.0)
 
     def __init__(self, dt: float = 0.1, wheelbase: float = 0.3, u_lower=None, u_upper=None):
         super().__init__(dt, u_lower, u_upper)

@@ -1,0 +1,358 @@
+"""Koopman lifts z = g(x) and lifted models z+ = A z + B u (+ sum_i u_i H_i z), fitted by EDMDc.
+
+* ``StateRBFLift``: the EDMD dictionary of the paper, g(x) = [x, cos/sin of the angles, RBFs]
+  with thin-plate or Gaussian radial basis functions centred by k-means (a scikit-learn transformer).
+* ``KoopmanModel``: ridge least squares for the linear model (EDMDc, Korda & Mezic 2018) or the
+  bilinear one (Bruder et al. 2021). The raw state is the first block of z, so the read-out
+  x_hat = C z is a selection and constraints on the position stay linear in z.
+
+Why the bilinear model: a control-affine linear lift cannot express that the unicycle's forward
+input moves it along its heading (x+ = x + dt v cos th); with cos th and sin th in z, the bilinear
+term v * cos th is exact. Both lifts and the models export CasADi ``Function``s for the MPC.
+"""
+from __future__ import annotations
+
+import json
+import types
+import zipfile
+from pathlib import Path
+from typing import Dict, Optional, Sequence
+
+import casadi as ca
+import numpy as np
+from sklearn.base import BaseEstimator, TransformerMixin, clone
+from sklearn.cluster import KMeans
+
+from .data import Trajectories, check_finite
+
+__all__ = ["StateRBFLift", "KoopmanModel", "make_model", "save_model", "load_model", "LIFT_NAMES"]
+
+_NP = types.SimpleNamespace(cos=np.cos, sin=np.sin, log=np.log, exp=np.exp, sqrt=np.sqrt)
+_CA = types.SimpleNamespace(cos=ca.cos, sin=ca.sin, log=ca.log, exp=ca.exp, sqrt=ca.sqrt)
+_TINY = 1e-300  # r^2 log r at r = 0: 0 * log(tiny) = 0 in numpy and CasADi alike
+
+
+class StateRBFLift(TransformerMixin, BaseEstimator):
+    """EDMD dictionary g(x) = [x, cos(x_a), sin(x_a), psi_1(x), ..., psi_k(x)].
+
+    ``x_a`` are the angle components; psi_j are radial basis functions of the embedded state
+    e(x) = [x without angles, cos x_a, sin x_a] around k-means centres c_j:
+    thin-plate psi = r^2 log r or Gaussian psi = exp(-(r / length_scale)^2), r = ||e(x) - c_j|| / s.
+
+    Parameters
+    ----------
+    n_features : total lift dimension p (the paper uses 11); must be at least the state part.
+    kernel : ``"thin_plate"`` or ``"gaussian"``.
+    angle_indices : state components that are angles.
+    length_scale : RBF scale s; ``None`` uses the median distance between centres.
+    random_state : seed for k-means.
+    """
+
+    KERNELS = ("thin_plate", "gaussian")
+
+    def __init__(self, n_features: int = 11, kernel: str = "thin_plate",
+                 angle_indices: Sequence[int] = (), length_scale: Optional[float] = None,
+                 random_state: int = 0):
+        self.n_features = n_features
+        self.kernel = kernel
+        self.angle_indices = angle_indices
+        self.length_scale = length_scale
+        self.random_state = random_state
+
+    # the dictionary, written once for numpy (rows) and CasADi (one column vector)
+    def _embed(self, cols: list, m) -> list:
+        angles = set(int(i) for i in self.angle_indices)
+        plain = [c for i, c in enumerate(cols) if i not in angles]
+        trig = [m.cos(cols[i]) for i in sorted(angles)] + [m.sin(cols[i]) for i in sorted(angles)]
+        return plain + trig
+
+    def _features(self, cols: list, m) -> list:
+        angles = sorted(int(i) for i in self.angle_indices)
+        out = list(cols) + [m.cos(cols[i]) for i in angles] + [m.sin(cols[i]) for i in angles]
+        e = self._embed(cols, m)
+        for c in self.centers_:
+            r2 = sum((ej - cj) ** 2 for ej, cj in zip(e, c)) / self.scale_ ** 2
+            out.append(0.5 * r2 * m.log(r2 + _TINY) if self.kernel == "thin_plate" else m.exp(-r2))
+        return out
+
+    def _check_params(self, n_x: int) -> int:
+        if self.kernel not in self.KERNELS:
+            raise ValueError(f"kernel must be one of {self.KERNELS}, got {self.kernel!r}")
+        bad = [i for i in self.angle_indices if not 0 <= int(i) < n_x]
+        if bad:
+            raise ValueError(f"angle_indices {bad} out of range for a state of dimension {n_x}")
+        n_state = n_x + 2 * len(self.angle_indices)
+        if isinstance(self.n_features, bool) or int(self.n_features) != self.n_features:
+            raise ValueError(f"n_features must be an integer, got {self.n_features!r}")
+        if self.n_features < n_state:
+            raise ValueError(f"lift dimension n_features={self.n_features} is smaller than the state "
+                             f"part of the lift ({n_state}: the state plus cos/sin of each angle)")
+        return int(self.n_features) - n_state
+
+    def fit(self, X, y=None) -> "StateRBFLift":
+        X = check_finite("X", X, ndim=2)
+        n_rbf = self._check_params(X.shape[1])
+        self.n_features_in_ = X.shape[1]
+        E = np.stack(self._embed([X[:, i] for i in range(X.shape[1])], _NP), axis=1)
+        if n_rbf == 0:
+            self.centers_ = np.zeros((0, E.shape[1]))
+        else:
+            if len(E) < n_rbf:
+                raise ValueError(f"need at least {n_rbf} samples for {n_rbf} RBF centres, got {len(E)}")
+            km = KMeans(n_clusters=n_rbf, n_init=4, random_state=self.random_state).fit(E)
+            self.centers_ = km.cluster_centers_
+        if self.length_scale is not None:
+            self.scale_ = float(self.length_scale)
+        elif n_rbf >= 2:
+            d = np.linalg.norm(self.centers_[:, None] - self.centers_[None], axis=-1)
+            self.scale_ = float(np.median(d[np.triu_indices(n_rbf, 1)]))
+        else:
+            self.scale_ = 1.0
+        self.n_features_out_ = int(self.n_features)
+        return self
+
+    def transform(self, X) -> np.ndarray:
+        X = check_finite("X", X)
+        if X.shape[-1] != self.n_features_in_:
+            raise ValueError(f"X must have {self.n_features_in_} columns, got shape {X.shape}")
+        return np.stack(self._features([X[..., i] for i in range(X.shape[-1])], _NP), axis=-1)
+
+    def casadi_function(self) -> ca.Function:
+        """g(x) -> z as a CasADi ``Function`` (SX, so it embeds cheaply in the optimiser)."""
+        x = ca.SX.sym("x", self.n_features_in_)
+        z = ca.vertcat(*self._features([x[i] for i in range(self.n_features_in_)], _CA))
+        return ca.Function("g", [x], [z], ["x"], ["z"])
+
+
+class KoopmanModel(BaseEstimator):
+    """Lifted model z+ = A z + B u [+ sum_i u_i H_i z], x_hat = C z, fitted by ridge least squares.
+
+    EDMDc (Korda & Mezic 2018) when ``bilinear=False``; the bilinear Koopman realisation of
+    Bruder et al. 2021 when ``bilinear=True``. ``ridge`` is the Tikhonov weight on the normalised
+    normal equations. ``lift`` is any fitted-or-unfitted transformer whose output starts with the
+    raw state (``StateRBFLift`` by default).
+    """
+
+    kind = "edmd"
+
+    def __init__(self, lift=None, bilinear: bool = False, ridge: float = 1e-12):
+        self.lift = lift
+        self.bilinear = bilinear
+        self.ridge = ridge
+
+    # -- fitting -------------------------------------------------------------------------
+    def _regressors(self, Z: np.ndarray, U: np.ndarray) -> np.ndarray:
+        blocks = [Z, U]
+        if self.bilinear:
+            blocks.append((U[:, :, None] * Z[:, None, :]).reshape(len(Z), -1))
+        return np.hstack(blocks)
+
+    def _check_xu(self, X, U, Xn=None):
+        X = check_finite("X", X, ndim=2)
+        U = check_finite("U", U, ndim=2)
+        if len(U) != len(X):
+            raise ValueError(f"X and U must have the same number of rows, got {len(X)} and {len(U)}")
+        if Xn is not None:
+            Xn = check_finite("X_next", Xn, ndim=2, width=X.shape[1])
+            if len(Xn) != len(X):
+                raise ValueError(f"X_next must have {len(X)} rows, got {len(Xn)}")
+        return X, U, Xn
+
+    def fit(self, X, U, X_next) -> "KoopmanModel":
+        """Fit on transitions (X, U, X_next); see ``fit_trajectories`` for recorded episodes."""
+        X, U, X_next = self._check_xu(X, U, X_next)
+        if self.ridge < 0:
+            raise ValueError(f"ridge must be >= 0, got {self.ridge}")
+        lift = StateRBFLift() if self.lift is None else clone(self.lift)
+        self.lift_ = lift.fit(np.vstack([X, X_next]))
+        self.n_x_, self.n_u_ = X.shape[1], U.shape[1]
+        Z, Zn = self.lift_.transform(X), self.lift_.transform(X_next)
+        self._fit_matrices(Z, U, Zn)
+        return self
+
+    def fit_trajectories(self, data: Trajectories) -> "KoopmanModel":
+        return self.fit(*data.pairs())
+
+    def _fit_matrices(self, Z, U, Zn):
+        p, m = Z.shape[1], U.shape[1]
+        Phi = self._regressors(Z, U)
+        # ridge as an augmented least-squares problem: better conditioned than normal equations
+        reg = np.sqrt(self.ridge * len(Phi)) * np.eye(Phi.shape[1])
+        W = np.linalg.lstsq(np.vstack([Phi, reg]), np.vstack([Zn, np.zeros((len(reg), p))]),
+                            rcond=None)[0].T
+        self.A_ = W[:, :p]
+        self.B_ = W[:, p:p + m]
+        self.H_ = W[:, p + m:].reshape(p, m, p).transpose(1, 0, 2) if self.bilinear else np.zeros((m, p, p))
+        self.C_ = np.eye(self.n_x_, p)
+        self.lift_dim_ = p
+        resid = Zn - self.step_lifted(Z, U)
+        self.train_rmse_ = float(np.sqrt(np.mean(resid[:, : self.n_x_] ** 2)))
+
+    # -- prediction ------------------------------------------------------------------------
+    def lift_state(self, X) -> np.ndarray:
+        return self.lift_.transform(X)
+
+    def step_lifted(self, Z: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """z+ = A z + B u + sum_i u_i H_i z, row-wise."""
+        Zn = Z @ self.A_.T + U @ self.B_.T
+        if self.bilinear:
+            Zn = Zn + np.einsum("ni,ipq,nq->np", U, self.H_, Z)
+        return Zn
+
+    def decode(self, Z: np.ndarray) -> np.ndarray:
+        return Z @ self.C_.T
+
+    def predict(self, X, U) -> np.ndarray:
+        """One-step prediction x_hat+ = C (A g(x) + B u + ...)."""
+        X, U, _ = self._check_xu(X, U)
+        return self.decode(self.step_lifted(self.lift_state(X), U))
+
+    def rollout(self, x0, U) -> np.ndarray:
+        """Open-loop N-step prediction in the lifted space (no re-lifting): (N + 1, n_x)."""
+        x0 = check_finite("x0", x0, ndim=1, width=self.n_x_)
+        U = check_finite("U", U, ndim=2, width=self.n_u_)
+        z = self.lift_state(x0[None])
+        out = [x0]
+        for u in U:
+            z = self.step_lifted(z, u[None])
+            out.append(self.decode(z)[0])
+        return np.array(out)
+
+    def rollout_batch(self, X0: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """Rollouts from many initial states at once: X0 (K, n_x), U (K, N, n_u) -> (K, N + 1, n_x)."""
+        z = self.lift_state(X0)
+        out = [X0]
+        for k in range(U.shape[1]):
+            z = self.step_lifted(z, U[:, k])
+            out.append(self.decode(z))
+        return np.stack(out, axis=1)
+
+    # -- CasADi exports ----------------------------------------------------------------------
+    def casadi_functions(self) -> Dict[str, ca.Function]:
+        """``lift`` g(x) -> z, ``step`` F(z, u) -> z+, ``readout`` C z -> x_hat, ``predict`` (x, u) -> x_hat+."""
+        p, m = self.lift_dim_, self.n_u_
+        z, u = ca.SX.sym("z", p), ca.SX.sym("u", m)
+        zn = ca.mtimes(ca.DM(self.A_), z) + ca.mtimes(ca.DM(self.B_), u)
+        if self.bilinear:
+            for i in range(m):
+                zn = zn + u[i] * ca.mtimes(ca.DM(self.H_[i]), z)
+        g = self.lift_.casadi_function()
+        step = ca.Function("F", [z, u], [zn], ["z", "u"], ["z_next"])
+        readout = ca.Function("C", [z], [ca.mtimes(ca.DM(self.C_), z)], ["z"], ["x"])
+        x = ca.SX.sym("x", self.n_x_)
+        predict = ca.Function("predict", [x, u], [readout(step(g(x), u))], ["x", "u"], ["x_next"])
+        return {"lift": g, "step": step, "readout": readout, "predict": predict}
+
+    # -- persistence -------------------------------------------------------------------------
+    def save(self, path: str | Path, extra: Optional[dict] = None) -> None:
+        save_model(self, path, extra)
+
+
+def _learned(obj) -> dict:
+    return {k: v for k, v in vars(obj).items() if k.endswith("_") and not k.startswith("_")}
+
+
+def _split_learned(obj, prefix: str, arrays: dict) -> dict:
+    """Learned attributes: arrays go to ``arrays`` under ``prefix``, scalars come back as JSON."""
+    plain = {}
+    for k, v in _learned(obj).items():
+        if isinstance(v, np.ndarray):
+            arrays[prefix + k] = v
+        elif isinstance(v, (int, float, str, bool, np.integer, np.floating)):
+            plain[k] = v.item() if isinstance(v, np.generic) else v
+    return plain
+
+
+LIFTS: Dict[str, type] = {"StateRBFLift": StateRBFLift}
+MODELS: Dict[str, type] = {"KoopmanModel": KoopmanModel}
+
+
+def register_model(cls: type, lift_cls: type | None = None) -> type:
+    MODELS[cls.__name__] = cls
+    if lift_cls is not None:
+        LIFTS[lift_cls.__name__] = lift_cls
+    return cls
+
+
+def save_model(model: KoopmanModel, path: str | Path, extra: Optional[dict] = None) -> None:
+    """One zip file: settings and scalars as JSON, learned arrays as .npy, CasADi functions serialised.
+
+    ``extra`` holds JSON-serialisable companions (the conformal calibration, training settings).
+    """
+    if not hasattr(model, "A_"):
+        raise ValueError("the model is not fitted; call fit first")
+    arrays: dict = {}
+    lift_params = {k: (list(v) if isinstance(v, tuple) else v) for k, v in model.lift_.get_params().items()}
+    meta = {
+        "format": "kcpmpc-model", "version": 1,
+        "model_class": type(model).__name__, "model_params": {
+            k: v for k, v in model.get_params(deep=False).items() if k != "lift"},
+        "model_learned": _split_learned(model, "model.", arrays),
+        "lift_class": type(model.lift_).__name__, "lift_params": lift_params,
+        "lift_learned": _split_learned(model.lift_, "lift.", arrays),
+        "extra": extra or {},
+    }
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("meta.json", json.dumps(meta, indent=1))
+        for name, a in arrays.items():
+            with zf.open(f"{name}.npy", "w") as f:
+                np.save(f, a, allow_pickle=False)
+        for name, fn in model.casadi_functions().items():
+            zf.writestr(f"casadi/{name}.txt", fn.serialize())
+
+
+def load_model(path: str | Path):
+    """Load a model written by ``save_model``; returns (model, extra). Predicts identically."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"model file {str(path)!r} does not exist")
+    try:
+        zf = zipfile.ZipFile(path)
+    except zipfile.BadZipFile:
+        raise ValueError(f"{str(path)!r} is not a kcpmpc model file") from None
+    with zf:
+        meta = json.loads(zf.read("meta.json"))
+        if meta.get("format") != "kcpmpc-model":
+            raise ValueError(f"{str(path)!r} is not a kcpmpc model file")
+        arrays = {n[:-4]: np.load(zf.open(n), allow_pickle=False)
+                  for n in zf.namelist() if n.endswith(".npy")}
+        functions = {n[len("casadi/"):-4]: ca.Function.deserialize(zf.read(n).decode())
+                     for n in zf.namelist() if n.startswith("casadi/")}
+    lift = LIFTS[meta["lift_class"]](**meta["lift_params"])
+    model = MODELS[meta["model_class"]](lift=lift, **meta["model_params"])
+    for obj, key, prefix in ((lift, "lift_learned", "lift."), (model, "model_learned", "model.")):
+        for k, v in meta[key].items():
+            setattr(obj, k, v)
+        for name, a in arrays.items():
+            if name.startswith(prefix):
+                setattr(obj, name[len(prefix):], a)
+    model.lift_ = lift
+    model.casadi_functions_ = functions
+    return model, meta["extra"]
+
+
+LIFT_NAMES = ("edmd", "bilinear", "mlp")
+
+
+def make_model(lift: str, system, dim: int = 11, seed: int = 0, **options) -> KoopmanModel:
+    """An unfitted model by name: ``edmd`` (linear EDMDc), ``bilinear`` or ``mlp`` (Lusch et al. 2018).
+
+    ``options`` go to the model (``ridge``; for ``mlp`` the training settings, see ``kcpmpc.encoder``).
+    """
+    if lift not in LIFT_NAMES:
+        raise ValueError(f"unknown lift {lift!r}; known lifts: {', '.join(LIFT_NAMES)}")
+    if isinstance(dim, bool) or not isinstance(dim, (int, np.integer)):
+        raise ValueError(f"dim must be an integer, got {dim!r}")
+    n_state = system.n_x + 2 * len(system.angle_indices)
+    if dim < n_state:
+        raise ValueError(f"lift dimension {dim} is smaller than the state part of the lift "
+                         f"({n_state} for {system.name}: the state plus cos/sin of each angle)")
+    if lift == "mlp":
+        from .encoder import MLPKoopman
+        return MLPKoopman(n_features=dim, angle_indices=tuple(system.angle_indices),
+                          random_state=seed, **options)
+    rbf = StateRBFLift(n_features=dim, kernel="thin_plate", angle_indices=tuple(system.angle_indices),
+                       random_state=seed)
+    model = KoopmanModel(lift=rbf, bilinear=(lift == "bilinear"), **options)
+    model.kind = lift
+    return model
