@@ -133,12 +133,15 @@ class KoopmanModel(BaseEstimator):
     raw state (``StateRBFLift`` by default).
     """
 
-    kind = "edmd"
-
     def __init__(self, lift=None, bilinear: bool = False, ridge: float = 1e-12):
         self.lift = lift
         self.bilinear = bilinear
         self.ridge = ridge
+
+    @property
+    def kind(self) -> str:
+        """The lift's name on the command line: ``edmd`` or ``bilinear``."""
+        return "bilinear" if self.bilinear else "edmd"
 
     # -- fitting -------------------------------------------------------------------------
     def _regressors(self, Z: np.ndarray, U: np.ndarray) -> np.ndarray:
@@ -353,6 +356,4 @@ def make_model(lift: str, system, dim: int = 11, seed: int = 0, **options) -> Ko
                           random_state=seed, **options)
     rbf = StateRBFLift(n_features=dim, kernel="thin_plate", angle_indices=tuple(system.angle_indices),
                        random_state=seed)
-    model = KoopmanModel(lift=rbf, bilinear=(lift == "bilinear"), **options)
-    model.kind = lift
-    return model
+    return KoopmanModel(lift=rbf, bilinear=(lift == "bilinear"), **options)
