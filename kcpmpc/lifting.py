@@ -33,7 +33,7 @@ _TINY = 1e-300  # r^2 log r at r = 0: 0 * log(tiny) = 0 in numpy and CasADi alik
 
 
 class StateRBFLift(TransformerMixin, BaseEstimator):
-    """EDMD dictionary g(x) = [x, cos(x_a), sin(x_a), psi_1(x), ..., psi_k(x)].
+    """EDMD dictionary g(x) = [x, cos(x_a), sin(x_a), x_s cos(x_a), x_s sin(x_a), psi_1(x), ..., psi_k(x)].
 
     ``x_a`` are the angle components; psi_j are radial basis functions of the embedded state
     e(x) = [x without angles, cos x_a, sin x_a] around k-means centres c_j:
@@ -44,6 +44,8 @@ class StateRBFLift(TransformerMixin, BaseEstimator):
     n_features : total lift dimension p (the paper uses 11); must be at least the state part.
     kernel : ``"thin_plate"`` or ``"gaussian"``.
     angle_indices : state components that are angles.
+    product_indices : components x_s (speeds) multiplied by cos/sin of each angle: the velocity
+        along the heading, which makes a kinematic vehicle's position update linear in z.
     length_scale : RBF scale s; ``None`` uses the median distance between centres.
     random_state : seed for k-means.
     """
@@ -51,11 +53,12 @@ class StateRBFLift(TransformerMixin, BaseEstimator):
     KERNELS = ("thin_plate", "gaussian")
 
     def __init__(self, n_features: int = 11, kernel: str = "thin_plate",
-                 angle_indices: Sequence[int] = (), length_scale: Optional[float] = None,
-                 random_state: int = 0):
+                 angle_indices: Sequence[int] = (), product_indices: Sequence[int] = (),
+                 length_scale: Optional[float] = None, random_state: int = 0):
         self.n_features = n_features
         self.kernel = kernel
         self.angle_indices = angle_indices
+        self.product_indices = product_indices
         self.length_scale = length_scale
         self.random_state = random_state
 
@@ -66,9 +69,15 @@ class StateRBFLift(TransformerMixin, BaseEstimator):
         trig = [m.cos(cols[i]) for i in sorted(angles)] + [m.sin(cols[i]) for i in sorted(angles)]
         return plain + trig
 
-    def _features(self, cols: list, m) -> list:
+    def _state_part(self, cols: list, m) -> list:
         angles = sorted(int(i) for i in self.angle_indices)
-        out = list(cols) + [m.cos(cols[i]) for i in angles] + [m.sin(cols[i]) for i in angles]
+        cos = [m.cos(cols[i]) for i in angles]
+        sin = [m.sin(cols[i]) for i in angles]
+        products = [cols[int(s)] * t for s in self.product_indices for t in cos + sin]
+        return list(cols) + cos + sin + products
+
+    def _features(self, cols: list, m) -> list:
+        out = self._state_part(cols, m)
         e = self._embed(cols, m)
         for c in self.centers_:
             r2 = sum((ej - cj) ** 2 for ej, cj in zip(e, c)) / self.scale_ ** 2
@@ -78,15 +87,17 @@ class StateRBFLift(TransformerMixin, BaseEstimator):
     def _check_params(self, n_x: int) -> int:
         if self.kernel not in self.KERNELS:
             raise ValueError(f"kernel must be one of {self.KERNELS}, got {self.kernel!r}")
-        bad = [i for i in self.angle_indices if not 0 <= int(i) < n_x]
-        if bad:
-            raise ValueError(f"angle_indices {bad} out of range for a state of dimension {n_x}")
-        n_state = n_x + 2 * len(self.angle_indices)
+        for label, idx in (("angle_indices", self.angle_indices), ("product_indices", self.product_indices)):
+            bad = [i for i in idx if not 0 <= int(i) < n_x]
+            if bad:
+                raise ValueError(f"{label} {bad} out of range for a state of dimension {n_x}")
+        n_state = n_x + 2 * len(self.angle_indices) * (1 + len(self.product_indices))
         if isinstance(self.n_features, bool) or int(self.n_features) != self.n_features:
             raise ValueError(f"n_features must be an integer, got {self.n_features!r}")
         if self.n_features < n_state:
             raise ValueError(f"lift dimension n_features={self.n_features} is smaller than the state "
-                             f"part of the lift ({n_state}: the state plus cos/sin of each angle)")
+                             f"part of the lift ({n_state}: the state, cos/sin of each angle and "
+                             f"their products)")
         return int(self.n_features) - n_state
 
     def fit(self, X, y=None) -> "StateRBFLift":
@@ -183,9 +194,10 @@ class KoopmanModel(BaseEstimator):
         reg = np.sqrt(self.ridge * len(Phi)) * np.eye(Phi.shape[1])
         W = np.linalg.lstsq(np.vstack([Phi, reg]), np.vstack([Zn, np.zeros((len(reg), p))]),
                             rcond=None)[0].T
-        self.A_ = W[:, :p]
-        self.B_ = W[:, p:p + m]
-        self.H_ = W[:, p + m:].reshape(p, m, p).transpose(1, 0, 2) if self.bilinear else np.zeros((m, p, p))
+        self.A_ = np.ascontiguousarray(W[:, :p])
+        self.B_ = np.ascontiguousarray(W[:, p:p + m])
+        self.H_ = (np.ascontiguousarray(W[:, p + m:].reshape(p, m, p).transpose(1, 0, 2))
+                   if self.bilinear else np.zeros((m, p, p)))
         self.C_ = np.eye(self.n_x_, p)
         self.lift_dim_ = p
         resid = Zn - self.step_lifted(Z, U)
@@ -346,14 +358,17 @@ def make_model(lift: str, system, dim: int = 11, seed: int = 0, **options) -> Ko
         raise ValueError(f"unknown lift {lift!r}; known lifts: {', '.join(LIFT_NAMES)}")
     if isinstance(dim, bool) or not isinstance(dim, (int, np.integer)):
         raise ValueError(f"dim must be an integer, got {dim!r}")
-    n_state = system.n_x + 2 * len(system.angle_indices)
+    speeds = tuple(i for i in range(system.n_x)
+                   if i not in system.position_indices and i not in system.angle_indices)
+    n_state = system.n_x + 2 * len(system.angle_indices) * (1 + len(speeds))
     if dim < n_state:
         raise ValueError(f"lift dimension {dim} is smaller than the state part of the lift "
-                         f"({n_state} for {system.name}: the state plus cos/sin of each angle)")
+                         f"({n_state} for {system.name}: the state, cos/sin of each angle and "
+                         f"their products with the speeds)")
     if lift == "mlp":
         from .encoder import MLPKoopman
         return MLPKoopman(n_features=dim, angle_indices=tuple(system.angle_indices),
                           random_state=seed, **options)
     rbf = StateRBFLift(n_features=dim, kernel="thin_plate", angle_indices=tuple(system.angle_indices),
-                       random_state=seed)
+                       product_indices=speeds, random_state=seed)
     return KoopmanModel(lift=rbf, bilinear=(lift == "bilinear"), **options)
