@@ -1,0 +1,527 @@
+"""Reference generators: the local waypoint handed to the MPC at every step (Algorithm 1, line 9).
+
+``ReferenceGenerator`` plans, for the single integrator ``p+ = p + dt * v``, a collision-free path
+from the current position to the current target through the free space *tightened* by the
+conformal margin Delta (plus the robot radius and a small grid ``margin``), and returns the point
+``lookahead`` metres ahead on that path. The MPC then only has to track a nearby waypoint that lies
+in tightened free space, so it keeps the clearance Delta proactively instead of reacting to it.
+
+Why a grid search (A*, 8-connected, octile heuristic) and not something else:
+
+* A short-horizon QP that pushes the reference away from obstacles with half-spaces is a local
+  method. It stalls in local minima: behind a wall, in front of a gap that is off the direct
+  line, and in the *symmetric deadlock* (obstacle exactly on the start-target line), where the
+  repulsions balance and the reference stops in front of the obstacle.
+* Sampling planners (RRT, PRM) escape those minima but are random: without fixed seeds and care
+  the waypoint changes from run to run and from step to step, which makes closed-loop results
+  irreproducible and the reference jittery.
+* A grid search is complete at its resolution (if a corridor at least one free cell wide exists,
+  it is found), deterministic (ties are broken by cell index, so the symmetric deadlock is broken
+  the same way every time), and cheap at the sizes involved (a 6 m x 6 m box at 0.05 m is
+  120 x 120 cells).
+
+Construction of a plan:
+
+1. Grid: cell centres over the workspace box (given, or else the bounding box of the position, the
+   target and any obstacle ``center``/``vertices`` attributes, padded by 1 m; enlarged once to 3 m
+   of padding when the target cannot be reached). The distance field ``min_i sd_i`` is evaluated
+   vectorised, one ``signed_distance`` call per obstacle on all cell centres. Obstacles whose
+   ``velocity_at(t)`` is zero are static: their field is cached and reused while the same
+   obstacle objects are static and the grid is unchanged. A cell is blocked if the field is below
+   ``Delta + radius + margin``. Walls of an explicit workspace block cells closer than
+   ``radius + margin`` (Delta is the margin of the obstacle predictions, not of the box).
+2. Moving obstacles are inflated by their predicted sweep: the union of the obstacle translated
+   by ``s * v`` for ``s`` in ``[0, prediction_horizon]`` with ``v = velocity_at(t)`` (constant
+   velocity extrapolation of the *measured* velocity). The sweep is sampled with a spacing of at
+   most one cell, computed in the same single vectorised call, and the sampled distance is lowered
+   by half a sample spacing so the sampled union contains the continuous sweep.
+3. A* (pure Python, ``heapq``) from the start cell to the goal cell, no corner cutting. The goal
+   is the target's cell if that cell is free and connected to the start (checked beforehand with
+   ``scipy.ndimage.label``, so A* never exhausts the grid); otherwise the free cell of the start's
+   component nearest to the target (a warning is logged once per target).
+4. The cell path is shortened by line-of-sight shortcutting against the blocked grid (segments
+   sampled every half cell). With ``margin >= ~0.96 * resolution`` a segment through free cells
+   keeps the true clearance ``Delta + radius`` (half a cell diagonal plus a quarter cell of
+   sampling, using that signed distances are 1-Lipschitz); the default margin equals the default
+   resolution.
+5. Waypoint: the point at ``lookahead`` of arc length beyond the projection of the position on
+   the path, pulled back (to 3/4, 1/2, 1/4 of the look-ahead) when the straight chord from the
+   position to it crosses a blocked cell, so that cutting corners does not cut into obstacles.
+   A good ``lookahead`` is about what the MPC can travel over its horizon, ``v_max * N * dt``
+   (0.5 m/s * 8 * 0.1 s = 0.4 m, the default).
+
+Replanning happens every ``replan_every`` calls, when the target changes, and when the rest of the
+current path becomes blocked: its points, checked every call against the swept field at the
+current time, come closer than ``Delta + radius`` (this also catches a Delta that grew).
+Between replans a call costs a projection on the path, a chord check and one small
+``signed_distance`` call per obstacle.
+
+Special cases, none of which raise in the control loop:
+
+* ``Delta = +inf`` (an infinite conformal margin: maximally conservative): return the position.
+* The position's cell is blocked (pushed in by noise, or Delta grew): the plan starts at an exit
+  point ``p + (Delta + radius + margin - d(p) + resolution) * grad d(p) / |grad d(p)|`` (``d`` is
+  the swept distance field, gradient by central differences), or at the nearest free cell when
+  that exit point is blocked too, and the waypoint is that exit point: straight out.
+* No free cell at all: return the position (stop), with a warning.
+
+``TargetOnlyReference`` returns the target itself: the soft-constraints-only baseline, which
+deadlocks in front of a symmetric obstacle.
+"""
+from __future__ import annotations
+
+import heapq
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Any, Optional, Sequence, Tuple
+
+import numpy as np
+from scipy import ndimage
+
+__all__ = ["ReferenceGenerator", "TargetOnlyReference"]
+
+logger = logging.getLogger(__name__)
+
+_AUTO_PAD = 1.0          # padding of the automatic workspace box [m]
+_AUTO_PAD_LARGE = 3.0    # padding used once when the target is unreachable in the automatic box
+_MAX_CELLS = 4_000_000   # larger grids are refused (explicit workspace) or coarsened (automatic)
+_MAX_SWEEP_SAMPLES = 41
+_SQRT2 = math.sqrt(2.0)
+
+
+def _check_number(name: str, value: Any, *, positive: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    if positive and value <= 0:
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+    if value < 0:
+        raise ValueError(f"{name} must be >= 0, got {value!r}")
+    return value
+
+
+def _as_point(name: str, value: Any) -> np.ndarray:
+    p = np.asarray(value, dtype=float).reshape(-1)
+    if p.shape != (2,):
+        raise ValueError(f"{name} must be a 2-vector, got shape {np.shape(value)}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"{name} must be finite, got {p.tolist()}")
+    return p
+
+
+def _workspace_bounds(workspace: Any) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    if workspace is None:
+        return None
+    if hasattr(workspace, "lower") and hasattr(workspace, "upper"):
+        lower, upper = workspace.lower, workspace.upper
+    else:
+        try:
+            lower, upper = workspace
+        except (TypeError, ValueError):
+            raise ValueError("workspace must be None, a (lower, upper) pair of 2-vectors or an "
+                             f"object with .lower and .upper, got {workspace!r}") from None
+    lower, upper = _as_point("workspace lower", lower), _as_point("workspace upper", upper)
+    if np.any(lower >= upper):
+        raise ValueError(f"workspace needs lower < upper, got {lower.tolist()} and {upper.tolist()}")
+    return lower, upper
+
+
+def _swept_distance(obstacle: Any, P: np.ndarray, t: float, horizon: float,
+                    spacing: float) -> np.ndarray:
+    """Signed distance (radius 0) from the points ``P`` (K, 2) to the obstacle swept over
+    ``[t, t + horizon]`` at its measured velocity, sampled every ``spacing`` metres at most."""
+    v = np.asarray(obstacle.velocity_at(t), dtype=float).reshape(2)
+    travel = float(np.hypot(v[0], v[1])) * horizon
+    if not travel > 1e-12 or not np.all(np.isfinite(v)):
+        return np.asarray(obstacle.signed_distance(P, t=t), dtype=float).reshape(len(P))
+    n = int(min(_MAX_SWEEP_SAMPLES, 1 + math.ceil(travel / spacing)))
+    s = np.linspace(0.0, horizon, n)
+    Q = (P[None, :, :] - s[:, None, None] * v[None, None, :]).reshape(-1, 2)
+    d = np.asarray(obstacle.signed_distance(Q, t=t), dtype=float).reshape(n, len(P)).min(axis=0)
+    return d - 0.5 * travel / (n - 1)
+
+
+def _is_static(obstacle: Any, t: float) -> bool:
+    v = np.asarray(obstacle.velocity_at(t), dtype=float).reshape(2)
+    return bool(np.all(v == 0.0))
+
+
+@dataclass
+class _Grid:
+    lower: np.ndarray
+    resolution: float
+    nx: int
+    ny: int
+    centres: np.ndarray      # (nx * ny, 2), flat index i * ny + j
+    free: np.ndarray         # (nx, ny) bool
+
+    def cell(self, p: np.ndarray) -> Tuple[int, int]:
+        ij = np.floor((p - self.lower) / self.resolution).astype(int)
+        return int(np.clip(ij[0], 0, self.nx - 1)), int(np.clip(ij[1], 0, self.ny - 1))
+
+    def free_at(self, P: np.ndarray) -> np.ndarray:
+        """Whether the cells holding the points ``P`` (..., 2) are free (outside the box: blocked)."""
+        ij = np.floor((P - self.lower) / self.resolution).astype(int)
+        inside = (ij[..., 0] >= 0) & (ij[..., 0] < self.nx) & (ij[..., 1] >= 0) & (ij[..., 1] < self.ny)
+        i = np.clip(ij[..., 0], 0, self.nx - 1)
+        j = np.clip(ij[..., 1], 0, self.ny - 1)
+        return inside & self.free[i, j]
+
+    def visible(self, a: np.ndarray, B: np.ndarray) -> np.ndarray:
+        """For each end point in ``B`` (J, 2), whether the segment from ``a`` only crosses free
+        cells (sampled every half cell)."""
+        if len(B) == 0:
+            return np.zeros(0, dtype=bool)
+        length = float(np.max(np.linalg.norm(B - a, axis=1)))
+        m = max(2, int(math.ceil(length / (0.5 * self.resolution))) + 1)
+        s = np.linspace(0.0, 1.0, m)
+        P = a[None, None, :] + s[None, :, None] * (B - a)[:, None, :]
+        return np.all(self.free_at(P), axis=1)
+
+
+def _astar(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int]) -> list:
+    """8-connected A* without corner cutting, octile heuristic, deterministic tie-breaking.
+    Returns the list of (i, j) cells from start to goal ([] if unreachable)."""
+    nx, ny = free.shape
+    fl = free.ravel().tolist()
+    s, g = start[0] * ny + start[1], goal[0] * ny + goal[1]
+    gi, gj = goal
+    cost = [math.inf] * (nx * ny)
+    parent = [-1] * (nx * ny)
+    closed = bytearray(nx * ny)
+    cost[s] = 0.0
+    heap = [(0.0, 0.0, s)]
+    straight = ((1, 0), (-1, 0), (0, 1), (0, -1))
+    diagonal = ((1, 1), (1, -1), (-1, 1), (-1, -1))
+    push, pop = heapq.heappush, heapq.heappop
+    while heap:
+        _, _, k = pop(heap)
+        if closed[k]:
+            continue
+        if k == g:
+            break
+        closed[k] = 1
+        i, j = divmod(k, ny)
+        ck = cost[k]
+        for di, dj in straight + diagonal:
+            ni, nj = i + di, j + dj
+            if ni < 0 or nj < 0 or ni >= nx or nj >= ny:
+                continue
+            nk = ni * ny + nj
+            if not fl[nk] or closed[nk]:
+                continue
+            if di and dj:
+                if not (fl[i * ny + nj] and fl[ni * ny + j]):
+                    continue
+                c = ck + _SQRT2
+            else:
+                c = ck + 1.0
+            if c < cost[nk]:
+                cost[nk] = c
+                parent[nk] = k
+                dx, dy = abs(ni - gi), abs(nj - gj)
+                h = dx + dy + (_SQRT2 - 2.0) * min(dx, dy)
+                push(heap, (c + h, h, nk))
+    if parent[g] < 0 and g != s:
+        return []
+    cells, k = [], g
+    while k >= 0:
+        cells.append(divmod(k, ny))
+        k = parent[k]
+    return cells[::-1]
+
+
+def _arc_lengths(path: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+
+
+def _point_at(path: np.ndarray, arc: np.ndarray, s: np.ndarray) -> np.ndarray:
+    s = np.clip(s, 0.0, arc[-1])
+    return np.stack([np.interp(s, arc, path[:, 0]), np.interp(s, arc, path[:, 1])], axis=-1)
+
+
+def _project(path: np.ndarray, arc: np.ndarray, p: np.ndarray) -> float:
+    """Arc length of the point of the polyline nearest to ``p`` (first one on ties)."""
+    if len(path) == 1:
+        return 0.0
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    den = np.einsum("ij,ij->i", ab, ab)
+    u = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.where(den > 0, den, 1.0), 0.0, 1.0)
+    d2 = np.sum((a + u[:, None] * ab - p) ** 2, axis=1)
+    k = int(np.argmin(d2))
+    return float(arc[k] + u[k] * math.sqrt(den[k]))
+
+
+@dataclass
+class ReferenceGenerator:
+    """Grid A* reference generator keeping the tightened clearance Delta (see module docstring).
+
+    Settings:
+        workspace: None (automatic box around position, target and obstacles, padded by 1 m), a
+            (lower, upper) pair of 2-vectors, or an object with ``.lower`` and ``.upper``.
+        resolution: grid cell size [m] (0.05).
+        margin: extra inflation beyond ``Delta + radius`` [m] (0.05); keep it >= ~0.96 *
+            resolution for the shortcut segments to keep the clearance exactly.
+        lookahead: arc length [m] of the waypoint ahead on the path (0.4, ~ v_max * N * dt).
+        replan_every: replan every this many calls at the latest (5).
+        prediction_horizon: time window [s] of the predicted sweep of moving obstacles (1.0).
+
+    After a call, ``path_`` (K, 2) is the last planned (smoothed) path, ``goal_`` the point it
+    leads to (the target, or the reachable point nearest it; None when stopped), ``n_replans_``
+    counts the plans.
+    """
+
+    workspace: Any = None
+    resolution: float = 0.05
+    margin: float = 0.05
+    lookahead: float = 0.4
+    replan_every: int = 5
+    prediction_horizon: float = 1.0
+
+    path_: np.ndarray = field(init=False, repr=False)
+    goal_: Optional[np.ndarray] = field(init=False, repr=False)
+    n_replans_: int = field(init=False, repr=False)
+
+    def __post_init__(self):
+        self.resolution = _check_number("resolution", self.resolution, positive=True)
+        self.margin = _check_number("margin", self.margin)
+        self.lookahead = _check_number("lookahead", self.lookahead, positive=True)
+        if (isinstance(self.replan_every, bool) or not isinstance(self.replan_every, (int, np.integer))
+                or self.replan_every < 1):
+            raise ValueError(f"replan_every must be an integer >= 1, got {self.replan_every!r}")
+        self.replan_every = int(self.replan_every)
+        self.prediction_horizon = _check_number("prediction_horizon", self.prediction_horizon)
+        self._bounds = _workspace_bounds(self.workspace)
+        if self._bounds is not None:
+            n = np.prod(np.ceil((self._bounds[1] - self._bounds[0]) / self.resolution))
+            if n > _MAX_CELLS:
+                raise ValueError(f"workspace / resolution gives {int(n)} grid cells, more than "
+                                 f"{_MAX_CELLS}: use a coarser resolution")
+        self.reset()
+
+    # -- state ------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the plan, the cached grid and the warnings (call between episodes)."""
+        self.path_ = np.zeros((0, 2))
+        self.goal_ = None
+        self.n_replans_ = 0
+        self._arc = np.zeros(0)
+        self._target = None
+        self._calls_since_plan = 0
+        self._grid: Optional[_Grid] = None
+        self._box = None            # (lower, upper) of the current grid
+        self._auto_pad = _AUTO_PAD
+        self._static_cache = None   # (box, static obstacle objects, field)
+        self._warned = set()
+
+    def _warn_once(self, kind: str, message: str) -> None:
+        if kind not in self._warned:
+            self._warned.add(kind)
+            logger.warning(message)
+
+    # -- distance field ---------------------------------------------------------------------
+    def _field(self, obstacles: Sequence[Any], P: np.ndarray, t: float) -> np.ndarray:
+        d = np.full(len(P), np.inf)
+        for o in obstacles:
+            np.minimum(d, _swept_distance(o, P, t, self.prediction_horizon, self.resolution), out=d)
+        return d
+
+    def _auto_box(self, position, target, obstacles) -> Tuple[np.ndarray, np.ndarray]:
+        pts = [position, target]
+        for o in obstacles:
+            vertices = getattr(o, "vertices", None)
+            center, rad = getattr(o, "center", None), getattr(o, "radius", None)
+            try:
+                if vertices is not None:
+                    pts.extend(np.asarray(vertices, dtype=float).reshape(-1, 2))
+                elif center is not None and rad is not None:
+                    c, r = np.asarray(center, dtype=float).reshape(2), float(rad)
+                    pts.extend([c - r, c + r])
+            except (TypeError, ValueError):
+                pass
+        pts = np.asarray(pts)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        res = self.resolution
+        lower = np.floor((pts.min(axis=0) - self._auto_pad) / res) * res
+        upper = np.ceil((pts.max(axis=0) + self._auto_pad) / res) * res
+        return lower, upper
+
+    def _build_grid(self, position, target, obstacles, t, delta, radius) -> _Grid:
+        if self._bounds is not None:
+            lower, upper = self._bounds
+        else:
+            lower, upper = self._box if self._box is not None else (None, None)
+            if (lower is None or np.any(position < lower) or np.any(position > upper)
+                    or np.any(target < lower) or np.any(target > upper)):
+                lower, upper = self._auto_box(position, target, obstacles)
+        self._box = (lower, upper)
+        res = self.resolution
+        if self._bounds is None and np.prod(np.ceil((upper - lower) / res)) > _MAX_CELLS:
+            res = float(math.sqrt(np.prod(upper - lower) / _MAX_CELLS)) * 1.01
+            self._warn_once("coarse", f"automatic workspace too large: resolution {res:.3f} m")
+        nx, ny = (int(n) for n in np.maximum(2, np.ceil((upper - lower) / res)))
+        xs, ys = lower[0] + (np.arange(nx) + 0.5) * res, lower[1] + (np.arange(ny) + 0.5) * res
+        centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+
+        static = tuple(o for o in obstacles if _is_static(o, t))
+        moving = [o for o in obstacles if not any(o is s for s in static)]
+        c = self._static_cache
+        if (c is not None and np.array_equal(c[0][0], lower) and np.array_equal(c[0][1], upper)
+                and c[1] == res and len(c[2]) == len(static) and all(a is b for a, b in zip(c[2], static))):
+            d_static = c[3]
+        else:
+            d_static = self._field(static, centres, t)
+            self._static_cache = ((lower, upper), res, static, d_static)
+        d = np.minimum(d_static, self._field(moving, centres, t)) if moving else d_static
+        free = d >= delta + radius + self.margin
+        if self._bounds is not None:
+            walls = np.minimum(np.min(centres - lower, axis=1), np.min(upper - centres, axis=1))
+            free &= walls >= radius + self.margin
+        return _Grid(lower, res, nx, ny, centres, free.reshape(nx, ny))
+
+    # -- planning ---------------------------------------------------------------------------
+    def _exit_point(self, grid: _Grid, p, obstacles, t, delta, radius) -> np.ndarray:
+        """A free point leading out of the blocked region: along the gradient of the distance
+        field, or else the nearest free cell."""
+        h = 0.5 * grid.resolution
+        P = p + np.array([[0.0, 0.0], [h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h]])
+        d = self._field(obstacles, P, t)
+        grad = np.array([d[1] - d[2], d[3] - d[4]]) / (2 * h)
+        norm = float(np.hypot(*grad)) if np.all(np.isfinite(grad)) else 0.0
+        if norm > 1e-6 and np.isfinite(d[0]):
+            step = max(delta + radius + self.margin - d[0], 0.0) + grid.resolution
+            e = p + step * grad / norm
+            if grid.free_at(e[None])[0]:
+                return e
+        _, idx = ndimage.distance_transform_edt(~grid.free, return_indices=True)
+        i, j = grid.cell(p)
+        return grid.centres[idx[0][i, j] * grid.ny + idx[1][i, j]].copy()
+
+    def _plan(self, position, target, obstacles, t, delta, radius) -> None:
+        self.n_replans_ += 1
+        self._calls_since_plan = 0
+        grid = self._grid = self._build_grid(position, target, obstacles, t, delta, radius)
+        if not grid.free.any():
+            self._warn_once("blocked", "reference: no free cell in the tightened workspace; stopping")
+            self._set_path(position[None], None)
+            return
+        head = [position]
+        start_pt = position
+        if not grid.free_at(position[None])[0]:
+            self._warn_once("start", "reference: position inside the inflated obstacles; "
+                                     "leading out first")
+            start_pt = self._exit_point(grid, position, obstacles, t, delta, radius)
+            head.append(start_pt)
+        start = grid.cell(start_pt)
+        labels, _ = ndimage.label(grid.free)
+        comp = labels[start]
+        tc = grid.cell(target)
+        if grid.free_at(target[None])[0] and labels[tc] == comp:
+            goal, goal_pt = tc, target
+        else:
+            if self._bounds is None and self._auto_pad < _AUTO_PAD_LARGE:
+                # maybe the way round is outside the automatic box: try once with a larger one
+                self._auto_pad, self._box = _AUTO_PAD_LARGE, None
+                self.n_replans_ -= 1
+                return self._plan(position, target, obstacles, t, delta, radius)
+            self._warn_once("goal", f"reference: target {target.tolist()} is blocked or unreachable; "
+                                    "heading for the nearest reachable free point")
+            idx = np.flatnonzero(labels.ravel() == comp)
+            k = idx[int(np.argmin(np.sum((grid.centres[idx] - target) ** 2, axis=1)))]
+            goal, goal_pt = divmod(int(k), grid.ny), grid.centres[k]
+        cells = _astar(grid.free, start, goal)   # never empty: goal is in the start's component
+        pts = grid.centres[[i * grid.ny + j for i, j in cells[1:-1]]].reshape(-1, 2)
+        pts = np.vstack([start_pt, pts, goal_pt])
+        smooth = self._shortcut(grid, pts)
+        self._set_path(np.vstack(head[:-1] + [smooth]), goal_pt)
+
+    @staticmethod
+    def _shortcut(grid: _Grid, pts: np.ndarray) -> np.ndarray:
+        out, i = [pts[0]], 0
+        while i < len(pts) - 1:
+            vis = grid.visible(pts[i], pts[i + 1:])
+            vis[0] = True
+            i = i + 1 + int(np.flatnonzero(vis)[-1])
+            out.append(pts[i])
+        return np.asarray(out)
+
+    def _set_path(self, path: np.ndarray, goal: Optional[np.ndarray]) -> None:
+        """Store the plan; ``goal`` None means stop (no plan)."""
+        keep = np.concatenate([[True], np.any(np.diff(path, axis=0) != 0, axis=1)])
+        self.path_ = np.asarray(path, dtype=float)[keep]
+        self._arc = _arc_lengths(self.path_)
+        self.goal_ = None if goal is None else np.asarray(goal, dtype=float).copy()
+
+    def _blocked(self, position, obstacles, t, delta, radius) -> bool:
+        """Whether the rest of the path (beyond the projection of the position and beyond its
+        first clear point) is now closer than ``delta + radius`` to the (swept) obstacles."""
+        if not len(obstacles) or len(self.path_) < 2:
+            return False
+        s0 = _project(self.path_, self._arc, position) + self.resolution
+        if s0 >= self._arc[-1]:
+            return False
+        n = int(math.ceil((self._arc[-1] - s0) / self.resolution)) + 1
+        P = _point_at(self.path_, self._arc, np.linspace(s0, self._arc[-1], n))
+        ok = self._field(obstacles, P, t) >= delta + radius
+        # a path leading out of a blocked region starts blocked: judge it from where it is clear
+        first = int(np.argmax(ok))
+        return bool(ok[first] and not np.all(ok[first:]))
+
+    # -- call -------------------------------------------------------------------------------
+    def __call__(self, position, target, obstacles, t, delta, radius=0.0) -> np.ndarray:
+        """Next local waypoint (2,) for the MPC. Raises ValueError only on malformed inputs."""
+        position, target = _as_point("position", position), _as_point("target", target)
+        t = float(t)
+        delta = float(delta)
+        if math.isnan(delta) or delta < 0:
+            raise ValueError(f"delta must be >= 0 (or +inf), got {delta!r}")
+        radius = _check_number("radius", radius)
+        # a list of obstacles, or an ObstacleSet (its .obstacles)
+        obstacles = list(getattr(obstacles, "obstacles", obstacles) if obstacles is not None else [])
+        if math.isinf(delta):
+            self._set_path(position[None], None)
+            self._grid = None   # plan afresh once Delta is finite again
+            return position.copy()
+
+        target_changed = self._target is None or not np.array_equal(target, self._target)
+        if target_changed:
+            self._target = target.copy()
+            self._auto_pad = _AUTO_PAD
+            self._warned.discard("goal")
+        self._calls_since_plan += 1
+        if (target_changed or self._grid is None
+                or self._calls_since_plan >= self.replan_every
+                or self._blocked(position, obstacles, t, delta, radius)):
+            self._plan(position, target, obstacles, t, delta, radius)
+        return self._waypoint(position, obstacles, t, delta, radius)
+
+    def _waypoint(self, position, obstacles, t, delta, radius) -> np.ndarray:
+        grid, path, arc = self._grid, self.path_, self._arc
+        if len(path) < 2:   # at the goal already, or stopped
+            return position.copy() if self.goal_ is None else self.goal_.copy()
+        if not grid.free_at(position[None])[0]:
+            if grid.free.any():
+                return self._exit_point(grid, position, obstacles, t, delta, radius)
+            return position.copy()
+        s = _project(path, arc, position)
+        fractions = np.array([1.0, 0.75, 0.5, 0.25])
+        candidates = _point_at(path, arc, s + self.lookahead * fractions)
+        vis = grid.visible(position, candidates)
+        k = int(np.flatnonzero(vis)[0]) if vis.any() else len(fractions) - 1
+        if s + self.lookahead * fractions[k] >= arc[-1]:
+            return path[-1].copy()
+        return candidates[k]
+
+
+class TargetOnlyReference:
+    """The soft-constraints-only baseline: the waypoint is the target itself."""
+
+    def reset(self) -> None:
+        """Nothing to forget (same interface as ``ReferenceGenerator``)."""
+
+    def __call__(self, position, target, obstacles, t, delta, radius=0.0) -> np.ndarray:
+        return _as_point("target", target).copy()

@@ -1,0 +1,293 @@
+import logging
+import math
+
+import numpy as np
+import pytest
+
+from kcpmpc.obstacles import Circle, ObstacleSet, Polygon, Workspace
+from kcpmpc.reference import ReferenceGenerator, TargetOnlyReference
+
+DT, STEP = 0.1, 0.05   # simulated single integrator: 0.5 m/s at most
+
+
+def clearance(obstacles, p, t, radius=0.0):
+    return min(float(o.signed_distance(p, t=t, radius=radius)) for o in obstacles)
+
+
+def follow(ref, start, target, obstacles, delta, radius=0.0, steps=300, safety_filter=False):
+    """Drive p += clip(waypoint - p, STEP) with the obstacles' true motion; returns (P, T).
+
+    With ``safety_filter`` the step is projected onto the tightened half-spaces of the obstacles
+    (a one-step MPC with linear constraints): it cannot enter, so a target-only reference stalls.
+    """
+    p, t = np.asarray(start, dtype=float), 0.0
+    target = np.asarray(target, dtype=float)
+    P, T = [p], [t]
+    for _ in range(steps):
+        w = ref(p, target, obstacles, t, delta, radius)
+        assert w.shape == (2,) and np.all(np.isfinite(w))
+        d = w - p
+        n = np.linalg.norm(d)
+        if n > STEP:
+            d *= STEP / n
+        if safety_filter:
+            for o in obstacles:
+                a, c = o.halfspace(p, t + DT, radius)
+                violation = a @ (p + d) + c - delta
+                if violation < 0:
+                    d = d - violation * a
+        p, t = p + d, t + DT
+        P.append(p)
+        T.append(t)
+        if np.linalg.norm(p - target) < 0.02:
+            break
+    return np.array(P), np.array(T)
+
+
+def min_clearance(obstacles, P, T, radius=0.0):
+    return min(clearance(obstacles, p, t, radius) for p, t in zip(P, T))
+
+
+def reached(P, target, tol=0.1):
+    return np.linalg.norm(P[-1] - np.asarray(target)) < tol
+
+
+# -- the point of the module: the symmetric deadlock ------------------------------------------
+def test_symmetric_deadlock_is_broken_and_target_only_stalls():
+    obstacles = [Circle((0.0, 0.0), 0.3)]
+    start, target, delta = (-1.0, 0.0), (1.0, 0.0), 0.1
+    P, T = follow(ReferenceGenerator(), start, target, obstacles, delta)
+    assert reached(P, target)
+    assert min_clearance(obstacles, P, T) >= delta
+    # with the same one-step safety filter the planner still gets there ...
+    P, _ = follow(ReferenceGenerator(), start, target, obstacles, delta, safety_filter=True)
+    assert reached(P, target)
+    # ... while the target-only reference stalls in front of the obstacle
+    P, T = follow(TargetOnlyReference(), start, target, obstacles, delta, safety_filter=True)
+    assert not reached(P, target)
+    assert abs(P[-1, 1]) < 1e-9 and P[-1, 0] < -0.3
+    assert min_clearance(obstacles, P, T) >= delta - 1e-9
+
+
+def test_gap_between_two_obstacles():
+    obstacles = [Circle((0.0, 0.5), 0.3), Circle((0.0, -0.5), 0.3)]
+    start, target, delta = (-1.5, 0.05), (1.5, 0.0), 0.05
+    ref = ReferenceGenerator()
+    P, T = follow(ref, start, target, obstacles, delta)
+    assert reached(P, target)
+    assert min_clearance(obstacles, P, T) >= delta
+    assert np.max(np.abs(P[:, 1])) < 0.3     # through the gap, not around
+
+
+def test_wall_with_off_axis_opening():
+    wall = [Polygon([(-0.1, -1.5), (0.1, -1.5), (0.1, 0.4), (-0.1, 0.4)]),
+            Polygon([(-0.1, 1.0), (0.1, 1.0), (0.1, 2.5), (-0.1, 2.5)])]
+    start, target, delta = (-1.0, 0.0), (1.0, 0.0), 0.05
+    P, T = follow(ReferenceGenerator(), start, target, wall, delta, steps=400)
+    assert reached(P, target)
+    assert min_clearance(wall, P, T) >= delta
+    crossing = P[np.argmin(np.abs(P[:, 0]))]
+    assert 0.4 < crossing[1] < 1.0
+
+
+def test_wall_wider_than_the_automatic_box():
+    # no obstacle attributes to size the box: the box grows once when the target is unreachable
+    class Band:
+        def __init__(self, lo, hi):
+            self.lo, self.hi = lo, hi
+
+        def signed_distance(self, p, t=0.0, radius=0.0):
+            p = np.asarray(p, dtype=float)
+            x, y = p[..., 0], p[..., 1]
+            dx = np.abs(x) - 0.1
+            dy = np.maximum(self.lo - y, y - self.hi)
+            out = np.hypot(np.maximum(dx, 0), np.maximum(dy, 0)) + np.minimum(np.maximum(dx, dy), 0)
+            return out - radius
+
+        def velocity_at(self, t):
+            return np.zeros(2)
+
+    wall = [Band(-5.0, 1.5), Band(2.2, 5.0)]
+    P, T = follow(ReferenceGenerator(), (-1.0, 0.0), (1.0, 0.0), wall, 0.05, steps=500)
+    assert reached(P, (1.0, 0.0))
+    assert min_clearance(wall, P, T) >= 0.05
+
+
+def test_larger_delta_gives_larger_clearance():
+    obstacles = [Circle((0.0, 0.0), 0.3)]
+    measured = []
+    for delta in (0.0, 0.1, 0.2, 0.35):
+        P, T = follow(ReferenceGenerator(), (-1.2, 0.0), (1.2, 0.0), obstacles, delta, radius=0.05)
+        assert reached(P, (1.2, 0.0))
+        c = min_clearance(obstacles, P, T, radius=0.05)
+        assert delta <= c <= delta + 0.12
+        measured.append(c)
+    assert np.all(np.diff(measured) > 0)
+
+
+# -- special cases -------------------------------------------------------------------------
+@pytest.mark.parametrize("position", [(0.4, 0.05), (0.05, 0.0), (0.0, 0.0), (-0.45, 0.3)])
+def test_start_inside_inflated_region_leads_out(position, caplog):
+    obstacles = [Circle((0.0, 0.0), 0.3)]
+    ref = ReferenceGenerator()
+    p = np.array(position)
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.reference"):
+        w = ref(p, (1.5, 1.0), obstacles, 0.0, 0.2)
+        ref(p, (1.5, 1.0), obstacles, 0.0, 0.2)
+    assert np.all(np.isfinite(w))
+    d = w - p
+    p_next = p + d * min(1.0, STEP / np.linalg.norm(d))
+    assert clearance(obstacles, p_next, 0.0) > clearance(obstacles, p, 0.0)
+    assert sum("inside" in r.message for r in caplog.records) == 1   # warned once
+    # and it then gets out and on to the target
+    P, T = follow(ref, p, (1.5, 1.0), obstacles, 0.2)
+    assert reached(P, (1.5, 1.0))
+
+
+def test_unreachable_target_heads_for_nearest_reachable_point(caplog):
+    angles = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    ring = [Circle((0.8 * math.cos(a), 0.8 * math.sin(a)), 0.2) for a in angles]
+    target = (0.0, 0.0)
+    ref = ReferenceGenerator()
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.reference"):
+        P, T = follow(ref, (-2.0, 0.2), target, ring, 0.05, steps=120)
+    assert sum("unreachable" in r.message for r in caplog.records) == 1
+    assert min_clearance(ring, P, T) >= 0.05
+    # it waits outside the ring, in a notch between two circles (nearest the target)
+    assert np.linalg.norm(P[-1] - ref.goal_) < 0.05
+    assert np.linalg.norm(ref.goal_) < 1.1 and clearance(ring, ref.goal_, 0.0) >= 0.05
+
+
+def test_target_inside_an_obstacle():
+    obstacles = [Circle((1.0, 0.0), 0.3)]
+    ref = ReferenceGenerator()
+    P, T = follow(ref, (-1.0, 0.0), (1.0, 0.0), obstacles, 0.1)
+    assert min_clearance(obstacles, P, T) >= 0.1
+    # it stops next to the obstacle, as near the target as the tightened clearance allows
+    assert np.linalg.norm(P[-1] - ref.goal_) < 0.05
+    assert 0.3 + 0.1 <= np.linalg.norm(ref.goal_ - np.array([1.0, 0.0])) < 0.3 + 0.1 + 0.05 + 0.04
+
+
+def test_infinite_delta_stops():
+    ref = ReferenceGenerator()
+    p = np.array([0.3, -0.2])
+    w = ref(p, (1.0, 1.0), [Circle((0.0, 0.0), 0.1)], 0.0, math.inf)
+    assert np.array_equal(w, p) and w is not p
+
+
+def test_moves_again_after_infinite_delta():
+    obstacles = [Circle((0.0, 0.0), 0.3)]
+    ref = ReferenceGenerator()
+    p = np.array([-1.0, 0.0])
+    ref(p, (1.0, 0.0), obstacles, 0.0, 0.1)
+    assert np.array_equal(ref(p, (1.0, 0.0), obstacles, 0.1, math.inf), p)
+    w = ref(p, (1.0, 0.0), obstacles, 0.2, 0.1)
+    assert np.linalg.norm(w - p) > 0.3
+
+
+def test_static_field_is_cached():
+    class Counting(Circle):
+        calls = 0
+
+        def signed_distance(self, p, t=0.0, radius=0.0):
+            if np.ndim(p) == 2 and len(p) > 1000:
+                Counting.calls += 1
+            return super().signed_distance(p, t, radius)
+
+    obstacles = [Counting((0.0, 0.0), 0.3)]
+    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), replan_every=1)
+    p = np.array([-1.0, 0.0])
+    for k in range(5):
+        ref(p, (1.0, 0.0), obstacles, 0.1 * k, 0.1 + 0.01 * k)
+    assert ref.n_replans_ == 5 and Counting.calls == 1
+
+
+def test_fully_blocked_workspace_stops(caplog):
+    ref = ReferenceGenerator(workspace=((-1, -1), (1, 1)))
+    p = np.array([0.9, 0.9])
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.reference"):
+        w = ref(p, (-0.9, -0.9), [Circle((0.0, 0.0), 0.3)], 0.0, 5.0)
+        assert np.array_equal(w, p)
+        q = np.array([0.8, 0.9])
+        assert np.array_equal(ref(q, (-0.9, -0.9), [Circle((0.0, 0.0), 0.3)], 0.1, 5.0), q)
+    assert sum("no free cell" in r.message for r in caplog.records) == 1
+
+
+# -- moving obstacles ----------------------------------------------------------------------
+@pytest.mark.parametrize("velocity, reverse_every", [((0.0, 0.4), None), ((0.0, 0.5), 2.5)])
+def test_moving_obstacle_crossing_the_path(velocity, reverse_every):
+    obstacles = [Circle((0.0, -1.0), 0.3, velocity=velocity, reverse_every=reverse_every)]
+    P, T = follow(ReferenceGenerator(), (-1.5, 0.0), (1.5, 0.0), obstacles, 0.05, steps=400)
+    assert reached(P, (1.5, 0.0))
+    assert min_clearance(obstacles, P, T) >= 0.0
+
+
+# -- interface -----------------------------------------------------------------------------
+def test_deterministic_and_reset():
+    obstacles = [Circle((0.0, 0.0), 0.3), Circle((0.6, 0.5), 0.2, velocity=(-0.1, 0.0))]
+    runs = []
+    for ref in (ReferenceGenerator(), ReferenceGenerator()):
+        runs.append(follow(ref, (-1.0, 0.0), (1.0, 0.0), obstacles, 0.1)[0])
+        ref.reset()
+        runs.append(follow(ref, (-1.0, 0.0), (1.0, 0.0), obstacles, 0.1)[0])
+    for other in runs[1:]:
+        assert np.array_equal(runs[0], other)
+
+
+def test_path_exposed_and_workspace_forms():
+    obstacles = [Circle((0.0, 0.0), 0.3)]
+    for ws in (None, ((-2, -2), (2, 2)), Workspace((-2, -2), (2, 2))):
+        ref = ReferenceGenerator(workspace=ws)
+        assert ref.path_.shape == (0, 2)
+        w = ref(np.array([-1.0, 0.0]), np.array([1.0, 0.0]), ObstacleSet(obstacles), 0.0, 0.1)
+        path = ref.path_
+        assert path.ndim == 2 and path.shape[1] == 2 and len(path) >= 3
+        assert np.allclose(path[0], [-1, 0]) and np.allclose(path[-1], [1, 0])
+        assert np.min([clearance(obstacles, q, 0.0) for q in path]) >= 0.1
+        assert np.isclose(np.linalg.norm(w - path[0]), ref.lookahead, atol=0.02)
+        ref.reset()
+        assert ref.path_.shape == (0, 2)
+
+
+def test_replans_every_few_steps_and_on_target_change():
+    ref = ReferenceGenerator(replan_every=5)
+    obstacles = [Circle((0.0, 0.0), 0.3)]
+    p = np.array([-1.0, 0.0])
+    for _ in range(10):
+        ref(p, (1.0, 0.0), obstacles, 0.0, 0.1)
+    assert ref.n_replans_ == 2
+    ref(p, (1.0, 0.5), obstacles, 0.0, 0.1)
+    assert ref.n_replans_ == 3
+    # a grown Delta that blocks the path triggers a replan at once
+    ref(p, (1.0, 0.5), obstacles, 0.0, 0.5)
+    assert ref.n_replans_ == 4
+
+
+def test_target_only_reference():
+    ref = TargetOnlyReference()
+    w = ref(np.zeros(2), [1.0, 2.0], [], 0.0, 0.1)
+    assert np.array_equal(w, [1.0, 2.0])
+    ref.reset()
+
+
+@pytest.mark.parametrize("kwargs", [
+    {"resolution": 0.0}, {"resolution": -0.1}, {"resolution": math.nan}, {"margin": -0.01},
+    {"lookahead": 0.0}, {"replan_every": 0}, {"replan_every": 2.5}, {"replan_every": True},
+    {"prediction_horizon": -1.0}, {"workspace": ((1, 1), (0, 0))}, {"workspace": (1, 2, 3)},
+    {"workspace": ((0, 0), (1e4, 1e4))}, {"resolution": "0.05"},
+])
+def test_invalid_settings(kwargs):
+    with pytest.raises(ValueError):
+        ReferenceGenerator(**kwargs)
+
+
+def test_invalid_call_inputs():
+    ref = ReferenceGenerator()
+    with pytest.raises(ValueError):
+        ref(np.array([np.nan, 0.0]), (1.0, 0.0), [], 0.0, 0.1)
+    with pytest.raises(ValueError):
+        ref(np.zeros(3), (1.0, 0.0), [], 0.0, 0.1)
+    with pytest.raises(ValueError):
+        ref(np.zeros(2), (1.0, 0.0), [], 0.0, -0.1)
+    with pytest.raises(ValueError):
+        ref(np.zeros(2), (1.0, 0.0), [], 0.0, math.nan)
