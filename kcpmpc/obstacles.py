@@ -51,10 +51,9 @@ def _check_number(name: str, value) -> float:
 
 
 def _check_positive(name: str, value) -> float:
-    value = _check_number(name, value)
-    if value <= 0:
+    if _check_number(name, value) <= 0:
         raise ValueError(f"{name}: must be > 0, got {_show(value)}")
-    return value
+    return float(value)
 
 
 def _check_vector(name: str, value, n: int, what: str = "") -> np.ndarray:
@@ -177,8 +176,10 @@ class Obstacle:
         return a[0], float(c[0] - a[0] @ d - radius)
 
     def to_dict(self) -> dict:
-        """The obstacle as a scenario-format object."""
-        out = {"shape": self.shape, **self._shape_dict(), "velocity": self.velocity.tolist()}
+        """The obstacle as a scenario-format object (``velocity`` only if moving)."""
+        out = {"shape": self.shape, **self._shape_dict()}
+        if self.moving:
+            out["velocity"] = self.velocity.tolist()
         if self.reverse_every is not None:
             out["reverse_every"] = self.reverse_every
         return out

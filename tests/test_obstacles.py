@@ -265,7 +265,7 @@ def test_to_dict_round_trip():
     for ob in _mixed():
         assert obstacle_from_dict(ob.to_dict()) == ob
     d = Circle([0, 0], 1.0).to_dict()
-    assert d == {"shape": "circle", "center": [0.0, 0.0], "radius": 1.0, "velocity": [0.0, 0.0]}
+    assert d == {"shape": "circle", "center": [0.0, 0.0], "radius": 1.0}
     d = Polygon(SQUARE, [1, 0], 2.0).to_dict()
     assert d["reverse_every"] == 2.0 and d["vertices"] == SQUARE
 

@@ -1,0 +1,430 @@
+"""Scenarios: the navigation task of one run, read from the JSON format of
+/work/shared/docs/scenario-format.md and checked against every rule there before anything runs.
+
+Decisions the format leaves open, made here:
+- ``max_steps`` must be a JSON integer: 400 is accepted, 400.0 and true are not.
+- The start must be strictly clear of every obstacle (signed distance of the robot disc > 0 at
+  t = 0; touching counts as a collision, since any tightening margin would make it infeasible),
+  and inside the workspace with its disc (workspace signed distance >= 0, the box is closed).
+- ``system`` keys other than ``name`` are the system constructor's parameters (``dt``,
+  ``wheelbase``, ...), each a finite number; the input bounds belong in ``input_bounds``.
+- A key repeated inside one JSON object is an error, like an unknown key.
+NaN and Infinity literals (which Python's json accepts) and numbers too large for a float are
+read as non-finite floats and rejected by the field that holds them, so the message names it.
+"""
+from __future__ import annotations
+
+import difflib
+import inspect
+import json
+import math
+import re
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import List, Sequence, Tuple
+
+import numpy as np
+
+from kcpmpc.obstacles import (Obstacle, ObstacleSet, Workspace, _check_number, _check_points,
+                              _check_vector, _show, obstacle_from_dict)
+from kcpmpc.systems import SYSTEMS, System, make_system, system_names
+
+__all__ = ["Scenario", "Disturbance", "ScenarioError", "parse_scenario", "load_scenario",
+           "example_path", "list_examples", "random_scenario"]
+
+EXAMPLES_DIR = Path(__file__).parent / "examples"
+
+_TOP_KEYS = ("name", "system", "start", "targets", "tolerance", "max_steps", "agent_radius",
+             "input_bounds", "workspace", "disturbance", "obstacles")
+_REQUIRED = ("system", "start", "targets")
+
+
+class ScenarioError(ValueError):
+    """A scenario that breaks a rule of the format: one line naming the field and the problem."""
+
+    def __init__(self, message: str, source: str | None = None):
+        self.message = " ".join(str(message).split())  # always one line
+        self.source = None if source is None else str(source)
+        super().__init__(self.message if self.source is None else f"{self.source}: {self.message}")
+
+
+@dataclass(frozen=True, eq=False)
+class Disturbance:
+    """Gaussian noise on the true system: std of the additive state noise (n_x,) and of the
+    noise on the applied input (n_u,). Zero means none."""
+
+    process_std: np.ndarray
+    input_std: np.ndarray
+
+    @property
+    def active(self) -> bool:
+        return bool(np.any(self.process_std > 0) or np.any(self.input_std > 0))
+
+    def to_dict(self) -> dict:
+        return {"process_std": self.process_std.tolist(), "input_std": self.input_std.tolist()}
+
+
+@dataclass(eq=False)
+class Scenario:
+    """One navigation task (scenario format): system, start state, ordered targets, obstacles.
+
+    ``system`` is built from ``system_spec`` with ``input_bounds`` applied as its u_lower/u_upper.
+    Two scenarios are equal when they write the same ``to_dict()``.
+    """
+
+    name: str
+    system: System
+    system_spec: dict
+    start: np.ndarray
+    targets: np.ndarray
+    tolerance: float = 0.1
+    max_steps: int = 1000
+    agent_radius: float = 0.0
+    input_bounds: Tuple[np.ndarray, np.ndarray] | None = None
+    workspace: Workspace | None = None
+    disturbance: Disturbance | None = None
+    obstacles: List[Obstacle] = field(default_factory=list)
+    source: str | None = None
+
+    def __post_init__(self):
+        if self.disturbance is None:
+            self.disturbance = Disturbance(np.zeros(self.system.n_x), np.zeros(self.system.n_u))
+
+    @property
+    def dt(self) -> float:
+        return self.system.dt
+
+    @property
+    def start_position(self) -> np.ndarray:
+        return self.system.position(self.start)
+
+    @cached_property
+    def obstacle_set(self) -> ObstacleSet:
+        """The obstacles stacked for vectorised queries (``kcpmpc.obstacles.ObstacleSet``)."""
+        return ObstacleSet(self.obstacles)
+
+    def to_dict(self) -> dict:
+        """The scenario in the file format; ``parse_scenario(s.to_dict()) == s``."""
+        out = {"name": self.name, "system": dict(self.system_spec), "start": self.start.tolist(),
+               "targets": self.targets.tolist(), "tolerance": self.tolerance,
+               "max_steps": self.max_steps, "agent_radius": self.agent_radius}
+        if self.input_bounds is not None:
+            out["input_bounds"] = {"lower": self.input_bounds[0].tolist(),
+                                   "upper": self.input_bounds[1].tolist()}
+        if self.workspace is not None:
+            out["workspace"] = self.workspace.to_dict()
+        if self.disturbance.active:
+            out["disturbance"] = self.disturbance.to_dict()
+        out["obstacles"] = [ob.to_dict() for ob in self.obstacles]
+        return out
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, Scenario) and self.to_dict() == other.to_dict()
+
+    __hash__ = None
+
+
+# -- validation helpers -------------------------------------------------------------------------
+_FIELD = re.compile(r"^[A-Za-z_]\w*(\[\d+\])*:")
+
+
+def _nested(path: str, exc: ValueError) -> ScenarioError:
+    """Re-raise a "key: problem" ValueError from a constructor as "path.key: problem"."""
+    msg = str(exc)
+    return ScenarioError(f"{path}.{msg}" if _FIELD.match(msg) else f"{path}: {msg}")
+
+
+def _check(fn, *args):
+    """Run a checker from kcpmpc.obstacles, turning its ValueError into a ScenarioError."""
+    try:
+        return fn(*args)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
+
+
+def _keys(path: str, obj, allowed: Sequence[str], required: Sequence[str] = ()) -> dict:
+    """``obj`` is an object whose keys are all in ``allowed`` and include ``required``."""
+    where = path or "scenario"
+    if not isinstance(obj, dict):
+        raise ScenarioError(f"{where}: must be an object, got {_show(obj)}")
+    for key in obj:
+        if key not in allowed:
+            close = difflib.get_close_matches(str(key), list(allowed), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            inside = f" in {path}" if path else ""
+            raise ScenarioError(f"unknown key {key!r}{inside}{hint}")
+    for key in required:
+        if key not in obj:
+            raise ScenarioError(f"{path + '.' if path else ''}{key}: required")
+    return obj
+
+
+def _bounds(path: str, obj, n: int, what: str) -> Tuple[np.ndarray, np.ndarray]:
+    _keys(path, obj, ("lower", "upper"), ("lower", "upper"))
+    lower = _check(_check_vector, f"{path}.lower", obj["lower"], n, what)
+    upper = _check(_check_vector, f"{path}.upper", obj["upper"], n, what)
+    bad = np.flatnonzero(lower >= upper)
+    if len(bad):
+        i = int(bad[0])
+        raise ScenarioError(f"{path}: needs lower < upper component by component, got "
+                            f"lower[{i}] = {lower[i]:g} >= upper[{i}] = {upper[i]:g}")
+    return lower, upper
+
+
+def _number(path: str, value, minimum: float, strict: bool) -> float:
+    number = _check(_check_number, path, value)
+    if number < minimum or (strict and number == minimum):
+        raise ScenarioError(f"{path}: must be {'>' if strict else '>='} {minimum:g}, got {_show(value)}")
+    return number
+
+
+def _build_system(spec, input_bounds) -> Tuple[System, dict]:
+    """system: an object with a registered ``name``; other keys are that system's parameters."""
+    if not isinstance(spec, dict):
+        raise ScenarioError(f"system: must be an object, got {_show(spec)}")
+    if "name" not in spec:
+        raise ScenarioError("system.name: required")
+    name = spec["name"]
+    if not isinstance(name, str) or name not in SYSTEMS:
+        raise ScenarioError(f"system.name: unknown system {_show(name)}; known systems: "
+                            f"{', '.join(system_names())}")
+    known = [p for p in inspect.signature(SYSTEMS[name]).parameters
+             if p not in ("self", "u_lower", "u_upper")]
+    params = {}
+    for key, value in spec.items():
+        if key == "name":
+            continue
+        if key not in known:
+            close = difflib.get_close_matches(str(key), known, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            extra = "; input bounds go in input_bounds" if key in ("u_lower", "u_upper") else ""
+            raise ScenarioError(f"system.{key}: unknown parameter of system {name!r}{hint}; "
+                                f"known: {', '.join(known)}{extra}")
+        params[key] = _check(_check_number, f"system.{key}", value)
+    if "dt" in params:
+        _number("system.dt", params["dt"], 0.0, strict=True)
+    bounds = {} if input_bounds is None else {"u_lower": input_bounds[0], "u_upper": input_bounds[1]}
+    try:
+        system = make_system(name, **params, **bounds)
+    except ValueError as exc:  # a parameter the system's own checks reject, e.g. wheelbase <= 0
+        msg = str(exc)
+        key = next((k for k in params if msg.startswith(k + " ")), None)
+        raise ScenarioError(f"system.{key}: {msg[len(key) + 1:]}" if key else f"system: {msg}") from None
+    return system, dict(spec)
+
+
+def parse_scenario(data: dict, source: str | Path | None = None) -> Scenario:
+    """Validate a scenario object against every rule of the format and build the ``Scenario``.
+
+    Raises ``ScenarioError`` (a ``ValueError``) with one line naming the offending field.
+    """
+    try:
+        return _parse(data, None if source is None else str(source))
+    except ScenarioError as exc:
+        if source is None or exc.source is not None:
+            raise
+        raise ScenarioError(exc.message, source) from None
+
+
+def _parse(data, source) -> Scenario:
+    if not isinstance(data, dict):
+        raise ScenarioError(f"scenario: must be one JSON object, got {_show(data)}")
+    _keys("", data, _TOP_KEYS, _REQUIRED)
+
+    name = data.get("name", Path(source).stem if source else "scenario")
+    if not isinstance(name, str):
+        raise ScenarioError(f"name: must be a string, got {_show(name)}")
+
+    # the input dimension comes from the system, so read the system's name first
+    sys_name = data["system"].get("name") if isinstance(data["system"], dict) else None
+    n_u = len(SYSTEMS[sys_name].input_names) if isinstance(sys_name, str) and sys_name in SYSTEMS else None
+    input_bounds = None
+    if "input_bounds" in data and n_u is not None:
+        input_bounds = _bounds("input_bounds", data["input_bounds"], n_u, f" ({sys_name} inputs)")
+    system, spec = _build_system(data["system"], input_bounds)
+    n_x, n_u = system.n_x, system.n_u
+
+    start = _check(_check_vector, "start", data["start"], n_x, f" ({system.name} state)")
+    targets = _check(_check_points, "targets", data["targets"], 1)
+    tolerance = _number("tolerance", data.get("tolerance", 0.1), 0.0, strict=True)
+    max_steps = data.get("max_steps", 1000)
+    if (isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer))
+            or max_steps <= 0):
+        raise ScenarioError(f"max_steps: must be a positive integer, got {_show(max_steps)}")
+    agent_radius = _number("agent_radius", data.get("agent_radius", 0.0), 0.0, strict=False)
+
+    workspace = None
+    if "workspace" in data:
+        workspace = Workspace(*_bounds("workspace", data["workspace"], 2, " (x, y)"))
+
+    disturbance = None
+    if "disturbance" in data:
+        d = _keys("disturbance", data["disturbance"], ("process_std", "input_std"))
+        stds = []
+        for key, n, what in (("process_std", n_x, "state"), ("input_std", n_u, "input")):
+            std = _check(_check_vector, f"disturbance.{key}", d.get(key, [0.0] * n), n,
+                         f" (one per {system.name} {what})")
+            if np.any(std < 0):
+                i = int(np.flatnonzero(std < 0)[0])
+                raise ScenarioError(f"disturbance.{key}[{i}]: must be >= 0, got {std[i]:g}")
+            stds.append(std)
+        disturbance = Disturbance(*stds)
+
+    raw = data.get("obstacles", [])
+    if not isinstance(raw, list):
+        raise ScenarioError(f"obstacles: must be a list, got {_show(raw)}")
+    obstacles = []
+    for i, item in enumerate(raw):
+        try:
+            obstacles.append(obstacle_from_dict(item))
+        except ValueError as exc:
+            raise _nested(f"obstacles[{i}]", exc) from None
+
+    position = system.position(start)
+    for i, ob in enumerate(obstacles):
+        clearance = ob.signed_distance(position, 0.0, agent_radius)
+        if clearance <= 0.0:
+            raise ScenarioError(f"start: position {position.tolist()} is not clear of obstacles[{i}] "
+                                f"by agent_radius {agent_radius:g} (signed distance {clearance:.4g})")
+    if workspace is not None and workspace.signed_distance(position, agent_radius) < 0.0:
+        raise ScenarioError(f"start: position {position.tolist()} is outside the workspace "
+                            f"(with agent_radius {agent_radius:g})")
+
+    return Scenario(name=name, system=system, system_spec=spec, start=start, targets=targets,
+                    tolerance=tolerance, max_steps=int(max_steps), agent_radius=agent_radius,
+                    input_bounds=input_bounds, workspace=workspace, disturbance=disturbance,
+                    obstacles=obstacles, source=source)
+
+
+# -- files ----------------------------------------------------------------------------------------
+def _no_duplicates(pairs):
+    out = {}
+    for key, value in pairs:
+        if key in out:
+            raise ScenarioError(f"duplicate key {key!r} in one JSON object")
+        out[key] = value
+    return out
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file; any problem is a one-line ``ScenarioError``."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ScenarioError("no such file", path) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"cannot read the file: {exc}", path) from None
+    try:
+        # NaN/Infinity become non-finite floats, rejected by the field that holds them
+        data = json.loads(text, parse_constant=float, object_pairs_hook=_no_duplicates)
+    except json.JSONDecodeError as exc:
+        raise ScenarioError(f"not valid JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})",
+                            path) from None
+    except ScenarioError as exc:
+        raise ScenarioError(exc.message, path) from None
+    return parse_scenario(data, source=path)
+
+
+def list_examples() -> List[str]:
+    """Names of the example scenarios shipped in kcpmpc/examples (without .json)."""
+    return sorted(p.stem for p in EXAMPLES_DIR.glob("*.json"))
+
+
+def example_path(name: str) -> Path:
+    """Path of a shipped example scenario by name (``"gap"`` or ``"gap.json"``)."""
+    stem = name[:-5] if name.endswith(".json") else name
+    path = EXAMPLES_DIR / f"{stem}.json"
+    if not path.is_file():
+        raise ValueError(f"unknown example {name!r}; examples: {', '.join(list_examples())}")
+    return path
+
+
+# -- random tasks ---------------------------------------------------------------------------------
+def _count(rng: np.random.Generator, n, label: str) -> int:
+    lo, hi = (n, n) if isinstance(n, (int, np.integer)) else n
+    if not 0 <= lo <= hi:
+        raise ValueError(f"{label}: needs 0 <= low <= high, got {n!r}")
+    return int(rng.integers(lo, hi + 1))
+
+
+def _random_shape(rng: np.random.Generator, center: np.ndarray) -> dict:
+    """A circle (radius 0.15-0.4 m) or a small convex polygon (3-6 vertices, 0.15-0.35 m)."""
+    if rng.random() < 0.6:
+        return {"shape": "circle", "center": center.tolist(), "radius": float(rng.uniform(0.15, 0.4))}
+    k = int(rng.integers(3, 7))
+    angles = 2 * np.pi * (np.arange(k) + rng.uniform(-0.3, 0.3, k)) / k  # spread: stays convex
+    ring = rng.uniform(0.15, 0.35) * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    tilt = rng.uniform(0, np.pi)
+    rot = np.array([[np.cos(tilt), -np.sin(tilt)], [np.sin(tilt), np.cos(tilt)]])
+    vertices = (ring * [1.0, rng.uniform(0.5, 1.0)]) @ rot.T + center  # affine: still convex
+    return {"shape": "polygon", "vertices": vertices.round(4).tolist()}
+
+
+def random_scenario(rng, system: str = "unicycle", n_obstacles=(2, 5), moving: bool = True,
+                    dt: float = 0.1, disturbance: dict | None = None,
+                    workspace=((-3.0, -3.0), (3.0, 3.0)), n_targets=(1, 3),
+                    agent_radius: float = 0.0, margin: float = 0.3) -> Scenario:
+    """A random valid task, for closed-loop conformal calibration and benchmarks.
+
+    Start (random heading) and ordered targets (>= 1 m apart) are drawn in the workspace (the
+    default box if None), then obstacles by rejection: circles and small convex polygons, half
+    of them moving back and forth (0.05-0.3 m/s, ``reverse_every`` 2-6 s) when ``moving``. Every
+    obstacle keeps ``margin`` + ``agent_radius`` from the start and every target over its whole
+    swept region; one that cannot be placed in 200 tries is left out. ``n_obstacles`` and
+    ``n_targets`` are counts or inclusive (low, high) ranges; ``disturbance`` is the format's
+    object. Deterministic for a given ``rng`` (a numpy Generator or a seed).
+    """
+    rng = np.random.default_rng(rng)
+    box = np.array(workspace if workspace is not None else ((-3.0, -3.0), (3.0, 3.0)), dtype=float)
+    lo, hi = box[0], box[1]
+    sys_cls = SYSTEMS.get(system)
+    if sys_cls is None:
+        raise ValueError(f"system: unknown system {system!r}; known systems: {', '.join(system_names())}")
+
+    def inner(m: float) -> np.ndarray:  # a uniform point at least m inside the box
+        return rng.uniform(lo + m, hi - m)
+
+    start_pos = inner(0.4 + agent_radius)
+    points = [start_pos]
+    for _ in range(_count(rng, n_targets, "n_targets")):
+        for _ in range(200):
+            p = inner(0.3 + agent_radius)
+            if np.linalg.norm(p - points[-1]) >= 1.0:
+                break
+        points.append(p)
+    points = np.array(points)
+
+    obstacles = []
+    for _ in range(_count(rng, n_obstacles, "n_obstacles")):
+        for _ in range(200):
+            d = _random_shape(rng, inner(0.2))
+            if moving and rng.random() < 0.5:
+                heading = rng.uniform(-np.pi, np.pi)
+                speed = rng.uniform(0.05, 0.3)
+                d["velocity"] = [speed * math.cos(heading), speed * math.sin(heading)]
+                d["reverse_every"] = float(rng.uniform(2.0, 6.0))
+            ob = obstacle_from_dict(d)
+            sweep = np.linspace(0.0, ob.reverse_every or 0.0, 41)  # the triangle wave's full range
+            clear = ob.signed_distance(points[:, None, :], sweep[None, :]).min()
+            step = float(np.linalg.norm(ob.velocity)) * (sweep[1] - sweep[0]) if ob.moving else 0.0
+            if clear - step / 2 >= margin + agent_radius:  # sampling the sweep misses <= step/2
+                obstacles.append(d)
+                break
+
+    sys_probe = sys_cls(dt=dt)
+    start = np.zeros(sys_probe.n_x)
+    start[list(sys_probe.position_indices)] = start_pos
+    if sys_probe.angle_indices:
+        start[sys_probe.angle_indices[0]] = rng.uniform(-np.pi, np.pi)
+    path = float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
+    data = {"name": f"random-{int(rng.integers(10**9))}", "system": {"name": system, "dt": dt},
+            "start": start.tolist(), "targets": points[1:].tolist(),
+            "max_steps": int(math.ceil((path / 0.25 + 10.0 * len(points)) / dt)),
+            "agent_radius": agent_radius, "obstacles": obstacles}
+    if workspace is not None:
+        data["workspace"] = {"lower": lo.tolist(), "upper": hi.tolist()}
+    if disturbance is not None:
+        data["disturbance"] = disturbance
+    return parse_scenario(data)
