@@ -1,0 +1,417 @@
+"""A learned Koopman lift: a small MLP encoder trained with the losses of Lusch et al. 2018.
+
+Lusch, Kutz & Brunton, "Deep learning for universal linear embeddings of nonlinear dynamics",
+Nature Communications 9, 4950 (2018), adapted to control and to this package's convention that the
+raw state is the first block of z:
+
+    z = g(x) = [x, cos(x_a), sin(x_a), phi_theta(e(x))],   z+ = A z + B u,   x_hat = C z,
+
+with ``x_a`` the angle components, e(x) = [x without angles, cos x_a, sin x_a] the embedded state
+and phi_theta a tanh MLP. Because the decoder is the fixed read-out C, Lusch's reconstruction loss
+||x - C g(x)|| vanishes by construction; its place is taken by the one-step state prediction error.
+The training loss, on windows of ``window`` steps (all errors of the state divided by the standard
+deviation of the one-step state increments, so that position and heading count alike):
+
+* ``reconstruction``: mean squared one-step state error x_{k+1} - C (A g(x_k) + B u_k), every k;
+* ``linear dynamics``: g(x_{k+1}) - (A g(x_k) + B u_k) in the lifted space, every k, each feature
+  divided by the batch variance of its own increments, so that shrinking phi does not lower it
+  (otherwise phi collapses to a constant);
+* ``prediction``: mean squared state error of the open-loop rollout in the lifted space from the
+  first state of each window, x_{k+i} - C (A^i g(x_k) + sum_j A^(i-1-j) B u_{k+j}), i = 1..window;
+* ``infinity``: the largest absolute one-step or rollout state error in the batch (Lusch's L_inf);
+* plus ``l2`` times the squared MLP weights (biases, A and B are not penalised).
+
+The loss is one CasADi MX graph in the parameter vector theta = [MLP weights, vec A, vec B] and a
+minibatch given as matrices (columns are samples), so the graph does not grow with the batch size;
+it and its exact reverse-mode gradient are built once per batch size and evaluated per minibatch.
+Adam updates theta; A and B start from the EDMDc least-squares solution for the initial random
+features; early stopping keeps the parameters of the best validation loss. Finally A and B are
+refitted by least squares on the learned features, and the refit is kept only if it does not raise
+the validation loss (``refit_`` says which). The result is an ordinary ``KoopmanModel``: predict,
+rollout, the CasADi exports and save/load work unchanged.
+"""
+from __future__ import annotations
+
+import time
+from typing import List, Sequence, Tuple
+
+import casadi as ca
+import numpy as np
+from sklearn.base import BaseEstimator, TransformerMixin
+from tqdm.auto import tqdm
+
+from .data import Trajectories, check_finite
+from .lifting import KoopmanModel, register_model
+
+__all__ = ["MLPLift", "MLPKoopman"]
+
+
+class MLPLift(TransformerMixin, BaseEstimator):
+    """Lift g(x) = [x, cos(x_a), sin(x_a), phi(e(x))] with phi a tanh MLP and a linear output layer.
+
+    Parameters
+    ----------
+    n_features : total lift dimension p; at least the state part n_x + 2 * (number of angles).
+    angle_indices : state components that are angles.
+    hidden : widths of the hidden layers (tanh).
+    random_state : seed of the Xavier initialisation done by ``fit``.
+
+    ``fit(X)`` only sets the input normalisation (mean and standard deviation of e(x)) and draws the
+    initial weights; the weights are trained by ``MLPKoopman``. Learned attributes, all numpy arrays
+    so that ``save_model`` stores them: ``W0_, b0_, ..., W{L}_, b{L}_`` (L = len(hidden)),
+    ``mean_``, ``std_``; plus ``n_features_in_`` and ``n_features_out_``.
+    """
+
+    def __init__(self, n_features: int = 11, angle_indices: Sequence[int] = (),
+                 hidden: Sequence[int] = (32, 32), random_state: int = 0):
+        self.n_features = n_features
+        self.angle_indices = angle_indices
+        self.hidden = hidden
+        self.random_state = random_state
+
+    # -- structure -------------------------------------------------------------------------
+    def _angles(self) -> List[int]:
+        return sorted(int(i) for i in self.angle_indices)
+
+    def _check_params(self, n_x: int) -> int:
+        """Validate the settings for a state of dimension ``n_x``; returns the MLP output size."""
+        bad = [i for i in self.angle_indices if not 0 <= int(i) < n_x]
+        if bad:
+            raise ValueError(f"angle_indices {bad} out of range for a state of dimension {n_x}")
+        if isinstance(self.n_features, bool) or int(self.n_features) != self.n_features:
+            raise ValueError(f"n_features must be an integer, got {self.n_features!r}")
+        n_state = n_x + 2 * len(self.angle_indices)
+        if self.n_features < n_state:
+            raise ValueError(f"lift dimension n_features={self.n_features} is smaller than the state "
+                             f"part of the lift ({n_state}: the state plus cos/sin of each angle)")
+        if (len(self.hidden) == 0 or
+                any(isinstance(h, bool) or int(h) != h or h < 1 for h in self.hidden)):
+            raise ValueError(f"hidden must be a non-empty sequence of positive integers, got {self.hidden!r}")
+        return int(self.n_features) - n_state
+
+    def _layer_sizes(self, n_x: int) -> List[int]:
+        return [n_x + len(self.angle_indices), *(int(h) for h in self.hidden), self._check_params(n_x)]
+
+    def _shapes(self) -> List[Tuple[str, Tuple[int, ...]]]:
+        sizes = self._layer_sizes(self.n_features_in_)
+        out = []
+        for i in range(len(sizes) - 1):
+            out += [(f"W{i}_", (sizes[i + 1], sizes[i])), (f"b{i}_", (sizes[i + 1],))]
+        return out
+
+    def _n_params(self) -> int:
+        return int(sum(np.prod(s) for _, s in self._shapes()))
+
+    def get_theta(self) -> np.ndarray:
+        """The weights as one vector (matrices column-major, as CasADi reshapes them)."""
+        return np.concatenate([getattr(self, k).ravel(order="F") for k, _ in self._shapes()])
+
+    def set_theta(self, theta: np.ndarray) -> "MLPLift":
+        theta = np.asarray(theta, dtype=float)
+        pos = 0
+        for k, shape in self._shapes():
+            n = int(np.prod(shape))
+            setattr(self, k, np.ascontiguousarray(theta[pos:pos + n].reshape(shape, order="F")))
+            pos += n
+        return self
+
+    # -- fitting and evaluation --------------------------------------------------------------
+    def _embed(self, cols: list, m) -> list:
+        angles = self._angles()
+        plain = [c for i, c in enumerate(cols) if i not in angles]
+        return plain + [m.cos(cols[i]) for i in angles] + [m.sin(cols[i]) for i in angles]
+
+    def fit(self, X, y=None) -> "MLPLift":
+        """Input normalisation from X and a seeded Xavier initialisation of the weights."""
+        X = check_finite("X", X, ndim=2)
+        self._check_params(X.shape[1])
+        self.n_features_in_ = int(X.shape[1])
+        self.n_features_out_ = int(self.n_features)
+        E = np.stack(self._embed([X[:, i] for i in range(X.shape[1])], np), axis=1)
+        std = E.std(axis=0)
+        self.mean_ = E.mean(axis=0)
+        self.std_ = np.where(std > 1e-12, std, 1.0)
+        rng = np.random.default_rng(self.random_state)
+        for k, shape in self._shapes():
+            if k.startswith("W"):
+                a = np.sqrt(6.0 / (shape[0] + shape[1]))
+                setattr(self, k, rng.uniform(-a, a, size=shape))
+            else:
+                setattr(self, k, np.zeros(shape))
+        return self
+
+    def _weights(self) -> List[Tuple[np.ndarray, np.ndarray]]:
+        n = len(self._shapes()) // 2
+        return [(getattr(self, f"W{i}_"), getattr(self, f"b{i}_")) for i in range(n)]
+
+    def transform(self, X) -> np.ndarray:
+        """g(x) for X of shape (..., n_x) -> (..., n_features)."""
+        X = check_finite("X", X)
+        if X.shape[-1] != self.n_features_in_:
+            raise ValueError(f"X must have {self.n_features_in_} columns, got shape {X.shape}")
+        cols = [X[..., i] for i in range(X.shape[-1])]
+        h = (np.stack(self._embed(cols, np), axis=-1) - self.mean_) / self.std_
+        layers = self._weights()
+        for W, b in layers[:-1]:
+            h = np.tanh(h @ W.T + b)
+        phi = h @ layers[-1][0].T + layers[-1][1]
+        angles = self._angles()
+        trig = [np.cos(X[..., angles]), np.sin(X[..., angles])]
+        return np.concatenate([X, *trig, phi], axis=-1)
+
+    def symbolic(self, X, layers=None):
+        """g applied to the columns of a CasADi matrix X (n_x, N); ``layers`` are the (W, b) pairs,
+        symbolic or numeric (default: the fitted weights)."""
+        layers = [(ca.DM(W), ca.DM(b)) for W, b in self._weights()] if layers is None else layers
+        n = X.shape[1]
+        rows = [X[i, :] for i in range(X.shape[0])]
+        E = ca.vertcat(*self._embed(rows, ca))
+        h = (E - ca.repmat(ca.DM(self.mean_), 1, n)) / ca.repmat(ca.DM(self.std_), 1, n)
+        for W, b in layers[:-1]:
+            h = ca.tanh(ca.mtimes(W, h) + ca.repmat(b, 1, n))
+        phi = ca.mtimes(layers[-1][0], h) + ca.repmat(layers[-1][1], 1, n)
+        angles = self._angles()
+        return ca.vertcat(X, *[ca.cos(rows[i]) for i in angles], *[ca.sin(rows[i]) for i in angles], phi)
+
+    def symbolic_layers(self, theta) -> list:
+        """Split a symbolic weight vector (layout of ``get_theta``) into (W, b) pairs."""
+        mats, pos = [], 0
+        for _, shape in self._shapes():
+            n = int(np.prod(shape))
+            mats.append(ca.reshape(theta[pos:pos + n], shape[0], shape[1] if len(shape) > 1 else 1))
+            pos += n
+        return list(zip(mats[0::2], mats[1::2]))
+
+    def casadi_function(self) -> ca.Function:
+        """g(x) -> z as a CasADi ``Function`` (SX), equal to ``transform``."""
+        x = ca.SX.sym("x", self.n_features_in_)
+        return ca.Function("g", [x], [self.symbolic(x)], ["x"], ["z"])
+
+
+def _batch_matrices(Xw: np.ndarray, Uw: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Windows (N, L + 1, n_x), (N, L, n_u) -> time-major column blocks (n_x, (L + 1) N), (n_u, L N)."""
+    return (np.ascontiguousarray(Xw.transpose(1, 0, 2).reshape(-1, Xw.shape[2]).T),
+            np.ascontiguousarray(Uw.transpose(1, 0, 2).reshape(-1, Uw.shape[2]).T))
+
+
+class MLPKoopman(KoopmanModel):
+    """Koopman model z+ = A z + B u with a learned MLP lift (``MLPLift``), trained end to end.
+
+    Parameters
+    ----------
+    n_features, angle_indices, hidden : the lift (see ``MLPLift``).
+    window : steps of the multi-step prediction loss (episodes shorter than this are not used).
+    epochs, batch_size, learning_rate : Adam over shuffled minibatches of windows.
+    weights : (reconstruction, linear dynamics, multi-step prediction, infinity norm) loss weights.
+    l2 : weight decay on the MLP weights.
+    patience : early stopping after this many epochs without a better validation loss.
+    validation_fraction : share of the episodes held out for validation (split by episode).
+    random_state : seed of the initialisation, the split and the shuffling (fits are deterministic
+        unless ``max_seconds`` cuts the training).
+    progress : show a tqdm bar with the train and validation losses.
+    max_seconds : wall-clock limit of the fit (checked after every minibatch).
+    lift, bilinear, ridge : as in ``KoopmanModel``; ``lift`` is only accepted so that ``load_model``
+        can rebuild the model (the fitted lift is always ``MLPLift(n_features, angle_indices,
+        hidden)``), ``bilinear`` must be False, ``ridge`` regularises the least-squares A, B.
+
+    Use ``fit_trajectories(data)``: the multi-step loss needs episodes. ``fit(X, U, X_next)`` raises.
+    After fitting: ``A_, B_, H_`` (zeros), ``C_``, ``lift_``, ``lift_dim_``, ``n_x_``, ``n_u_``,
+    ``train_rmse_`` (one-step state RMSE on the training transitions), ``train_loss_`` and
+    ``val_loss_`` (per epoch; index 0 is before training, evaluated on the whole sets; the training
+    loss of later epochs is the mean over the epoch's minibatches), ``best_epoch_``, ``n_epochs_``,
+    ``refit_``, ``fit_seconds_``.
+    """
+
+    def __init__(self, n_features: int = 11, angle_indices: Sequence[int] = (),
+                 hidden: Sequence[int] = (32, 32), window: int = 10, epochs: int = 200,
+                 batch_size: int = 256, learning_rate: float = 1e-3,
+                 weights: Sequence[float] = (1.0, 1.0, 0.3, 1e-3), l2: float = 1e-6,
+                 patience: int = 20, validation_fraction: float = 0.2, random_state: int = 0,
+                 progress: bool = True, max_seconds: float = 60.0, lift=None,
+                 bilinear: bool = False, ridge: float = 1e-12):
+        super().__init__(lift=lift, bilinear=bilinear, ridge=ridge)
+        self.n_features = n_features
+        self.angle_indices = angle_indices
+        self.hidden = hidden
+        self.window = window
+        self.epochs = epochs
+        self.batch_size = batch_size
+        self.learning_rate = learning_rate
+        self.weights = weights
+        self.l2 = l2
+        self.patience = patience
+        self.validation_fraction = validation_fraction
+        self.random_state = random_state
+        self.progress = progress
+        self.max_seconds = max_seconds
+
+    @property
+    def kind(self) -> str:
+        return "mlp"
+
+    # -- checks ------------------------------------------------------------------------------
+    def _check_settings(self) -> None:
+        def positive_int(name):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+
+        for name in ("window", "epochs", "batch_size", "patience"):
+            positive_int(name)
+        for name in ("learning_rate", "max_seconds"):
+            if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)!r}")
+        for name in ("l2", "ridge"):
+            if not np.isfinite(getattr(self, name)) or getattr(self, name) < 0:
+                raise ValueError(f"{name} must be a finite number >= 0, got {getattr(self, name)!r}")
+        w = np.asarray(self.weights, dtype=float)
+        if w.shape != (4,) or not np.all(np.isfinite(w)) or np.any(w < 0) or not np.any(w[[0, 2]] > 0):
+            raise ValueError("weights must be 4 finite numbers >= 0 (reconstruction, linear dynamics, "
+                             "prediction, infinity norm) with a positive reconstruction or prediction "
+                             f"weight, got {self.weights!r}")
+        if self.bilinear:
+            raise ValueError("MLPKoopman learns a linear (bilinear=False) model only")
+        if self.lift is not None:
+            own = self._new_lift().get_params()
+            other = self.lift.get_params() if isinstance(self.lift, MLPLift) else None
+            norm = lambda p: {k: (tuple(v) if isinstance(v, (list, tuple)) else v)
+                              for k, v in p.items() if k != "random_state"}
+            if other is None or norm(own) != norm(other):
+                raise ValueError("lift must be None or an MLPLift with the model's n_features, "
+                                 f"angle_indices and hidden, got {self.lift!r}")
+
+    def _new_lift(self) -> MLPLift:
+        return MLPLift(n_features=self.n_features, angle_indices=tuple(self.angle_indices),
+                       hidden=tuple(self.hidden), random_state=self.random_state)
+
+    # -- fitting -----------------------------------------------------------------------------
+    def fit(self, X, U, X_next):
+        raise ValueError("MLPKoopman is trained on whole episodes (its multi-step loss needs windows "
+                         "and the validation split is by episode): use fit_trajectories(data)")
+
+    def _loss_function(self, n: int) -> ca.Function:
+        """loss(theta, X, U) -> (loss, gradient, [reconstruction, linear, prediction, infinity])
+        for ``n`` windows given as time-major column blocks (see ``_batch_matrices``)."""
+        cache = self.__dict__.setdefault("_loss_cache", {})
+        if n in cache:
+            return cache[n]
+        lift, L = self._lift, int(self.window)
+        nx, nu, p, nw = self._nx, self._nu, int(self.n_features), lift._n_params()
+        theta = ca.MX.sym("theta", nw + p * p + p * nu)
+        X = ca.MX.sym("X", nx, (L + 1) * n)
+        U = ca.MX.sym("U", nu, L * n)
+        layers = lift.symbolic_layers(theta[:nw])
+        A = ca.reshape(theta[nw:nw + p * p], p, p)
+        B = ca.reshape(theta[nw + p * p:], p, nu)
+        scale = ca.repmat(ca.DM(1.0 / self._dx_scale), 1, L * n)
+        G = lift.symbolic(X, layers)
+        Z0, Z1 = G[:, :L * n], G[:, n:]
+        Zp = ca.mtimes(A, Z0) + ca.mtimes(B, U)
+        E1 = (X[:, n:] - Zp[:nx, :]) * scale
+        rec = ca.sumsqr(E1) / (nx * L * n)
+        inc = ca.sum2((Z1 - Z0) ** 2)
+        lin = ca.sum1(ca.sum2((Z1 - Zp) ** 2) / (inc + 1e-12 * (1 + ca.sum1(inc)))) / p
+        z, errs = G[:, :n], []
+        for i in range(L):
+            z = ca.mtimes(A, z) + ca.mtimes(B, U[:, i * n:(i + 1) * n])
+            errs.append(X[:, (i + 1) * n:(i + 2) * n] - z[:nx, :])
+        Ek = ca.horzcat(*errs) * scale
+        pred = ca.sumsqr(Ek) / (nx * L * n)
+        inf = ca.fmax(ca.mmax(ca.fabs(E1)), ca.mmax(ca.fabs(Ek)))
+        reg = sum(ca.sumsqr(W) for W, _ in layers)
+        w = [float(v) for v in self.weights]
+        loss = w[0] * rec + w[1] * lin + w[2] * pred + w[3] * inf + float(self.l2) * reg
+        fn = ca.Function("loss", [theta, X, U], [loss, ca.gradient(loss, theta), ca.vertcat(rec, lin, pred, inf)],
+                         ["theta", "X", "U"], ["loss", "grad", "parts"])
+        cache[n] = fn
+        return fn
+
+    def _loss(self, theta, batch, grad: bool = False):
+        Xb, Ub = batch
+        out = self._loss_function(Xb.shape[1] // (int(self.window) + 1))(theta, Xb, Ub)
+        return (float(out[0]), np.asarray(out[1]).ravel()) if grad else float(out[0])
+
+    def fit_trajectories(self, data: Trajectories) -> "MLPKoopman":
+        """Train on recorded episodes, split by episode into training and validation sets."""
+        if not isinstance(data, Trajectories):
+            raise ValueError(f"data must be Trajectories, got {type(data).__name__}")
+        self._check_settings()
+        for i, (x, u) in enumerate(zip(data.states, data.inputs)):
+            check_finite(f"states of episode {i}", x, ndim=2)
+            check_finite(f"inputs of episode {i}", u, ndim=2)
+        start = time.perf_counter()
+        train, val = data.split(self.validation_fraction, seed=self.random_state)
+        L = int(self.window)
+        tr_w, va_w = train.windows(L), val.windows(L)
+        X, U, Xn = train.pairs()
+        self._nx, self._nu = X.shape[1], U.shape[1]
+        self._lift = self._new_lift().fit(np.concatenate(train.states))
+        dx = (Xn - X).std(axis=0)
+        self._dx_scale = np.where(dx > 1e-12, dx, 1.0)
+        self.__dict__.pop("_loss_cache", None)
+
+        # A, B of EDMDc for the initial random features
+        self.n_x_, self.n_u_ = self._nx, self._nu
+        Z, Zn = self._lift.transform(X), self._lift.transform(Xn)
+        self._fit_matrices(Z, U, Zn)
+        theta = np.concatenate([self._lift.get_theta(), self.A_.ravel(order="F"), self.B_.ravel(order="F")])
+
+        val_batch = _batch_matrices(*va_w)
+        train_loss = [self._loss(theta, _batch_matrices(*tr_w))]
+        val_loss = [self._loss(theta, val_batch)]
+        best, best_epoch = theta.copy(), 0
+        rng = np.random.default_rng(self.random_state)
+        m, v, t = np.zeros_like(theta), np.zeros_like(theta), 0
+        b1, b2, eps, lr = 0.9, 0.999, 1e-8, float(self.learning_rate)
+        n_win, bs = len(tr_w[0]), int(self.batch_size)
+        out_of_time = False
+        bar = tqdm(range(1, int(self.epochs) + 1), disable=not self.progress, desc="MLP Koopman", leave=False)
+        for epoch in bar:
+            order = rng.permutation(n_win)
+            losses = []
+            for s in range(0, n_win, bs):
+                idx = order[s:s + bs]
+                value, g = self._loss(theta, _batch_matrices(tr_w[0][idx], tr_w[1][idx]), grad=True)
+                t += 1  # Adam (Kingma & Ba 2015)
+                m = b1 * m + (1 - b1) * g
+                v = b2 * v + (1 - b2) * g * g
+                theta = theta - lr * (m / (1 - b1 ** t)) / (np.sqrt(v / (1 - b2 ** t)) + eps)
+                losses.append(value)
+                if time.perf_counter() - start > self.max_seconds:
+                    out_of_time = True
+                    break
+            train_loss.append(float(np.mean(losses)))
+            val_loss.append(self._loss(theta, val_batch))
+            if not np.isfinite(val_loss[-1]):
+                break
+            if val_loss[-1] < val_loss[best_epoch]:
+                best, best_epoch = theta.copy(), epoch
+            bar.set_postfix(train=f"{train_loss[-1]:.4g}", val=f"{val_loss[-1]:.4g}", best=best_epoch)
+            if out_of_time or epoch - best_epoch >= self.patience:
+                break
+        bar.close()
+
+        # best parameters, then A, B refitted by least squares if that does not hurt validation
+        nw, p = self._lift._n_params(), int(self.n_features)
+        self._lift.set_theta(best[:nw])
+        Z, Zn = self._lift.transform(X), self._lift.transform(Xn)
+        self._fit_matrices(Z, U, Zn)
+        refit = np.concatenate([best[:nw], self.A_.ravel(order="F"), self.B_.ravel(order="F")])
+        self.refit_ = bool(self._loss(refit, val_batch) <= val_loss[best_epoch])
+        if not self.refit_:
+            self.A_ = best[nw:nw + p * p].reshape(p, p, order="F").copy()
+            self.B_ = best[nw + p * p:].reshape(p, self.n_u_, order="F").copy()
+            resid = Zn - self.step_lifted(Z, U)
+            self.train_rmse_ = float(np.sqrt(np.mean(resid[:, :self.n_x_] ** 2)))
+        self.lift_ = self._lift
+        self.train_loss_ = np.array(train_loss)
+        self.val_loss_ = np.array(val_loss)
+        self.best_epoch_ = int(best_epoch)
+        self.n_epochs_ = len(train_loss) - 1
+        self.fit_seconds_ = float(time.perf_counter() - start)
+        for k in ("_lift", "_loss_cache", "_nx", "_nu", "_dx_scale"):
+            self.__dict__.pop(k, None)
+        return self
+
+
+register_model(MLPKoopman, MLPLift)
