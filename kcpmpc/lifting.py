@@ -23,9 +23,10 @@ import numpy as np
 from sklearn.base import BaseEstimator, TransformerMixin, clone
 from sklearn.cluster import KMeans
 
-from .data import Trajectories, check_finite
+from .data import Trajectories, check_finite, collect_random
 
-__all__ = ["StateRBFLift", "KoopmanModel", "make_model", "save_model", "load_model", "LIFT_NAMES"]
+__all__ = ["StateRBFLift", "KoopmanModel", "make_model", "save_model", "load_model", "evaluate_model",
+           "LIFT_NAMES"]
 
 _NP = types.SimpleNamespace(cos=np.cos, sin=np.sin, log=np.log, exp=np.exp, sqrt=np.sqrt)
 _CA = types.SimpleNamespace(cos=ca.cos, sin=ca.sin, log=ca.log, exp=ca.exp, sqrt=ca.sqrt)
@@ -372,3 +373,20 @@ def make_model(lift: str, system, dim: int = 11, seed: int = 0, **options) -> Ko
     rbf = StateRBFLift(n_features=dim, kernel="thin_plate", angle_indices=tuple(system.angle_indices),
                        product_indices=speeds, random_state=seed)
     return KoopmanModel(lift=rbf, bilinear=(lift == "bilinear"), **options)
+
+
+def evaluate_model(model, system, seed: int = 1, n_episodes: int = 50, steps: int = 50,
+                   horizon: int = 10, process_std=None, input_std=None) -> dict:
+    """Held-out accuracy on fresh random-excitation data: one-step position error and the
+    ``horizon``-step open-loop position error (rolled out in the lifted space), median and q98."""
+    data = collect_random(system, n_episodes, steps, seed=seed, process_std=process_std,
+                          input_std=input_std)
+    pos = list(system.position_indices)
+    X, U, Xn = data.pairs()
+    one = np.linalg.norm(model.predict(X, U)[:, pos] - Xn[:, pos], axis=1)
+    xs, us = data.windows(horizon)
+    roll = model.rollout_batch(xs[:, 0], us)
+    multi = np.linalg.norm(roll[:, -1][:, pos] - xs[:, -1][:, pos], axis=1)
+    stats = lambda e: {"median": float(np.median(e)), "q98": float(np.quantile(e, 0.98))}
+    return {"one_step_position_error": stats(one), "horizon_position_error": stats(multi),
+            "horizon": horizon, "lift": model.kind, "dim": int(model.lift_dim_)}

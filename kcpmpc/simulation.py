@@ -1,0 +1,261 @@
+"""The closed loop of Algorithm 1 and its closed-loop conformal calibration (lines 3 to 5).
+
+Each control step: measure the true state, update the obstacles' measured positions and velocities,
+ask the reference generator for a local waypoint (line 9), solve the MPC (line 10), apply the first
+input (plus the scenario's input noise) to the true system (plus process noise), advance the
+obstacles. The noise acts on the true system only and is drawn from the run's seed.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import List, Optional
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from . import __version__
+from .conformal import ConformalCalibrator
+from .data import collect_random
+from .lifting import load_model, make_model, save_model
+from .mpc import MPC, MPCSettings
+from .reference import ReferenceGenerator, TargetOnlyReference
+from .scenario import Scenario, random_scenario
+
+__all__ = ["CONTROLLERS", "RunResult", "make_controller", "run_scenario", "calibrate",
+           "default_model", "margin_for", "cache_dir"]
+
+log = logging.getLogger(__name__)
+CONTROLLERS = ("rg", "soft", "nlp")
+
+
+@dataclass
+class RunResult:
+    """One closed-loop run. ``to_dict`` is the result file of the scenario format; the arrays
+    beside it (clearance, waypoints, slacks, obstacle positions, one-step predictions) feed the
+    figures and the calibration."""
+
+    scenario: str
+    controller: str
+    confidence: float
+    delta: float
+    dt: float
+    reached_all: bool
+    targets_reached: int
+    steps: int
+    collision_steps: int
+    min_clearance: float
+    slack_active_steps: int
+    solver_failures: int
+    solve_ms: List[float]
+    trajectory: np.ndarray               # (steps + 1, n_x), the start first
+    inputs: np.ndarray                   # (steps, n_u) commanded
+    predictions: np.ndarray              # (steps, n_x) one-step model prediction of trajectory[1:]
+    clearance: np.ndarray                # (steps + 1,) true signed distance to the nearest obstacle
+    workspace_clearance: np.ndarray      # (steps + 1,) to the workspace boundary (inf without one)
+    slack_active: np.ndarray             # (steps,) bool
+    waypoints: np.ndarray                # (steps, 2)
+    plans: np.ndarray                    # (steps, N + 1, 2) predicted positions
+    targets: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+
+    @property
+    def collisions(self) -> np.ndarray:
+        """Per step k = 1..steps: the true robot overlapped an obstacle or left the workspace."""
+        return (self.clearance[1:] < 0) | (self.workspace_clearance[1:] < 0)
+
+    def to_dict(self) -> dict:
+        ms = np.asarray(self.solve_ms) if len(self.solve_ms) else np.zeros(1)
+        return {
+            "scenario": self.scenario, "controller": self.controller,
+            "confidence": float(self.confidence), "delta": float(self.delta),
+            "reached_all": bool(self.reached_all), "targets_reached": int(self.targets_reached),
+            "steps": int(self.steps), "time_s": float(self.steps * self.dt),
+            "collision_steps": int(self.collision_steps),
+            "min_clearance": float(self.min_clearance),
+            "slack_active_steps": int(self.slack_active_steps),
+            "solver_failures": int(self.solver_failures),
+            "solve_ms": {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)),
+                         "max": float(ms.max())},
+            "trajectory": self.trajectory.tolist(),
+        }
+
+
+def make_controller(scenario: Scenario, model, controller: str = "rg", delta=0.0,
+                    settings: Optional[MPCSettings] = None, reference_options: Optional[dict] = None):
+    """The MPC and the reference of a controller name: ``rg`` (reference generator + QP),
+    ``soft`` (QP tracking the target directly: the paper's soft-constraints-only baseline) or
+    ``nlp`` (reference generator + the nonlinear-constraint NLP)."""
+    if controller not in CONTROLLERS:
+        raise ValueError(f"unknown controller {controller!r}; known: {', '.join(CONTROLLERS)}")
+    if model.n_x_ != scenario.system.n_x or model.n_u_ != scenario.system.n_u:
+        raise ValueError(f"the model is for a state of {model.n_x_} and an input of {model.n_u_}, "
+                         f"the scenario's {scenario.system.name} has {scenario.system.n_x} and "
+                         f"{scenario.system.n_u}")
+    settings = settings or MPCSettings()
+    settings = MPCSettings(**{**settings.__dict__,
+                              "constraint": "nonlinear" if controller == "nlp" else "halfspace",
+                              "formulation": None})
+    mpc = MPC(model, scenario.system, scenario.obstacles, scenario.workspace,
+              radius=scenario.agent_radius, delta=delta, settings=settings)
+    if controller == "soft":
+        reference = TargetOnlyReference()
+    else:
+        opts = {"workspace": scenario.workspace, "lookahead": 0.4, **(reference_options or {})}
+        reference = ReferenceGenerator(**opts)
+    return mpc, reference
+
+
+def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float = 0.0,
+                 confidence: float = 0.0, seed: int = 0, max_steps: Optional[int] = None,
+                 settings: Optional[MPCSettings] = None, progress: bool = False,
+                 controller_objects=None) -> RunResult:
+    """Run Algorithm 1 (lines 6 to 12) on ``scenario`` with tightening margin ``delta``."""
+    system = scenario.system
+    mpc, reference = controller_objects or make_controller(scenario, model, controller, delta, settings)
+    mpc.set_delta(delta)
+    mpc.reset()
+    if hasattr(reference, "reset"):
+        reference.reset()
+    rng = np.random.default_rng(seed)
+    dist = scenario.disturbance
+    obstacles = scenario.obstacle_set
+    pos = list(system.position_indices)
+    steps_max = scenario.max_steps if max_steps is None else int(max_steps)
+
+    def clearance(x, t):
+        return min(float(obstacles.min_signed_distance(x[pos], t, scenario.agent_radius)), np.inf)
+
+    def wall(x):
+        if scenario.workspace is None:
+            return np.inf
+        return float(scenario.workspace.signed_distance(x[pos], scenario.agent_radius))
+
+    x = scenario.start.astype(float).copy()
+    traj, inputs, preds, clear, wclear = [x], [], [], [clearance(x, 0.0)], [wall(x)]
+    slack, waypoints, plans, times = [], [], [], []
+    target_index = 0
+    n_targets = len(scenario.targets)
+    bar = tqdm(range(steps_max), disable=not progress, desc=f"{scenario.name}:{controller}", leave=False)
+    for k in bar:
+        t = k * system.dt
+        t0 = time.perf_counter()
+        target = scenario.targets[target_index]
+        waypoint = reference(x[pos], target, obstacles, t, float(np.max(mpc.delta)), scenario.agent_radius)
+        step = mpc.step(x, waypoint, t)
+        times.append(1e3 * (time.perf_counter() - t0))
+        u = step.u
+        preds.append(model.predict(x[None], u[None])[0])
+        applied = u + rng.normal(size=system.n_u) * dist.input_std
+        x = system.step(x, applied) + rng.normal(size=system.n_x) * dist.process_std
+        traj.append(x)
+        inputs.append(u)
+        clear.append(clearance(x, t + system.dt))
+        wclear.append(wall(x))
+        slack.append(step.slack_active)
+        waypoints.append(waypoint)
+        plans.append(step.plan)
+        if np.linalg.norm(x[pos] - target) <= scenario.tolerance:
+            target_index += 1
+            if target_index == n_targets:
+                break
+    clear_arr, wall_arr = np.array(clear), np.array(wclear)
+    collisions = (clear_arr[1:] < 0) | (wall_arr[1:] < 0)
+    return RunResult(
+        scenario=scenario.name, controller=controller, confidence=confidence,
+        delta=float(np.max(mpc.delta)), dt=system.dt,
+        reached_all=target_index == n_targets, targets_reached=target_index, steps=len(inputs),
+        collision_steps=int(collisions.sum()), min_clearance=float(clear_arr.min()),
+        slack_active_steps=int(np.sum(slack)), solver_failures=mpc.failures, solve_ms=times,
+        trajectory=np.array(traj), inputs=np.array(inputs).reshape(-1, system.n_u),
+        predictions=np.array(preds).reshape(-1, system.n_x), clearance=clear_arr,
+        workspace_clearance=wall_arr, slack_active=np.array(slack, dtype=bool),
+        waypoints=np.array(waypoints).reshape(-1, 2), plans=np.array(plans),
+        targets=np.asarray(scenario.targets))
+
+
+# -- closed-loop calibration (Algorithm 1, lines 3 to 5) --------------------------------------------
+def training_scenarios(like: Scenario, n: int, seed: int) -> List[Scenario]:
+    """Random tasks with the same system, dt, disturbance, radius and workspace as ``like``."""
+    ws = like.workspace
+    box = ((ws.lower.tolist(), ws.upper.tolist()) if ws is not None else ((-3.0, -3.0), (3.0, 3.0)))
+    dist = like.disturbance.to_dict() if like.disturbance.active else None
+    out = []
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        s = random_scenario(rng, system=like.system.name, dt=like.dt, disturbance=dist, workspace=box,
+                            agent_radius=like.agent_radius)
+        s.system = like.system  # same parameters and input bounds as the task
+        s.max_steps = 300
+        out.append(s)
+    return out
+
+
+def calibrate(model, like: Scenario, n_scenarios: int = 12, seed: int = 1000, controller: str = "rg",
+              delta: float = 0.05, max_steps: int = 300, progress: bool = True) -> ConformalCalibrator:
+    """Run the learned model under the deployment controller on random training scenarios (never
+    the evaluation ones), collect (x_true, x_pred) one-step pairs and fit a calibrator on the
+    position error. ``delta`` is the nominal margin the controller uses while collecting."""
+    x_true, x_pred = [], []
+    for i, s in enumerate(tqdm(training_scenarios(like, n_scenarios, seed), disable=not progress,
+                               desc="calibration runs")):
+        res = run_scenario(s, model, controller, delta=delta, seed=seed + i, max_steps=max_steps)
+        x_true.append(res.trajectory[1:])
+        x_pred.append(res.predictions)
+    pos = list(like.system.position_indices)
+    return ConformalCalibrator(norm_indices=pos).fit(np.vstack(x_true), np.vstack(x_pred))
+
+
+def margin_for(calibrator: ConformalCalibrator, confidence: float, lipschitz: float = 1.0) -> float:
+    """Delta = L * Q + eps (Theorem 1); 0 at confidence 0 (no tightening)."""
+    if not 0.0 <= confidence < 1.0:
+        raise ValueError(f"confidence must be in [0, 1), got {confidence}")
+    return float(calibrator.margin(confidence, lipschitz=lipschitz))
+
+
+# -- the default model, trained, calibrated and cached -----------------------------------------------
+def cache_dir() -> Path:
+    return Path(os.environ.get("KCPMPC_CACHE", Path.home() / ".cache" / "kcpmpc"))
+
+
+def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: int = 0,
+                  n_episodes: int = 100, steps: int = 50, n_calibration: int = 12,
+                  cache: bool = True, progress: bool = True):
+    """Train and calibrate the default model for a scenario's system, dt and disturbance.
+
+    Cached on disk under a key of every setting that changes the result (package version,
+    system and its parameters, disturbance, radius, workspace, lift, dimension, seed, data and
+    calibration sizes), so a changed setting never reuses a stale model. Returns
+    (model, calibrator).
+    """
+    key = {"version": __version__, "system": like.system.name, "params": like.system.params(),
+           "disturbance": like.disturbance.to_dict(), "radius": like.agent_radius,
+           "workspace": like.workspace.to_dict() if like.workspace is not None else None,
+           "lift": lift, "dim": dim, "seed": seed, "n_episodes": n_episodes, "steps": steps,
+           "n_calibration": n_calibration}
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    path = cache_dir() / f"{like.system.name}-{lift}-{digest}.kcp"
+    if cache and path.is_file():
+        try:
+            model, extra = load_model(path)
+            return model, ConformalCalibrator.from_dict(extra["calibration"])
+        except (ValueError, KeyError, OSError) as exc:  # a corrupt cache entry is rebuilt
+            log.warning("ignoring unreadable cached model %s (%s)", path, exc)
+    system = like.system
+    data = collect_random(system, n_episodes, steps, seed=seed,
+                          process_std=like.disturbance.process_std, input_std=like.disturbance.input_std)
+    model = make_model(lift, system, dim, seed=seed)
+    if lift == "mlp":
+        model.set_params(progress=progress)
+    model.fit_trajectories(data)
+    calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress)
+    if cache:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        save_model(model, tmp, extra={"calibration": calibrator.to_dict(), "key": key})
+        os.replace(tmp, path)
+    return model, calibrator
