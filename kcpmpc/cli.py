@@ -1,0 +1,303 @@
+"""The ``kcpmpc`` command line: train, evaluate, run, sweep, demo.
+
+Bad arguments and bad scenario files give one line on stderr and exit status 2, never a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import List, Optional
+
+import numpy as np
+
+__all__ = ["main"]
+
+SWEEP_CONFIDENCES = (0.98, 0.5, 0.1, 0.0)
+
+
+class UsageError(Exception):
+    """A problem with what the user asked for: reported in one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, not usage + error
+        raise UsageError(message)
+
+
+def _confidence(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"confidence must be a number in [0, 1), got {text!r}") from None
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"confidence must be in [0, 1), got {text}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return value
+
+
+def _build_parser() -> _Parser:
+    from .lifting import LIFT_NAMES
+    from .simulation import CONTROLLERS
+    from .systems import system_names
+
+    p = _Parser(prog="kcpmpc", description="Safe navigation with Koopman models, conformal "
+                "prediction and MPC.")
+    p.add_argument("--verbose", action="store_true", help="log solver warnings")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
+    sub.required = True
+
+    t = sub.add_parser("train", help="learn a lifted model from random excitation data")
+    t.add_argument("--system", default="unicycle", choices=system_names())
+    t.add_argument("--dt", type=float, default=0.1)
+    t.add_argument("--lift", default="bilinear", choices=LIFT_NAMES)
+    t.add_argument("--dim", type=_positive_int, default=11, help="lift dimension p (default 11)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--episodes", type=_positive_int, default=100)
+    t.add_argument("--steps", type=_positive_int, default=50)
+    t.add_argument("--out", required=True, help="model file to write")
+
+    e = sub.add_parser("evaluate", help="one-step and 10-step position errors on fresh data")
+    e.add_argument("model")
+    e.add_argument("--json", dest="json_out")
+    e.add_argument("--seed", type=int, default=1)
+
+    def run_args(q, scenario_help):
+        q.add_argument("scenario", help=scenario_help)
+        group = q.add_mutually_exclusive_group()
+        group.add_argument("--lift", default="bilinear", choices=LIFT_NAMES,
+                           help="lift of the default model (trained, calibrated and cached)")
+        group.add_argument("--model", help="a model file from `kcpmpc train`")
+        q.add_argument("--seed", type=int, default=0)
+        q.add_argument("--no-cache", action="store_true", help="retrain the default model")
+
+    r = sub.add_parser("run", help="run one scenario in closed loop")
+    run_args(r, "scenario JSON file, or the name of a shipped example")
+    r.add_argument("--controller", default="rg", choices=CONTROLLERS)
+    r.add_argument("--confidence", type=_confidence, default=0.98)
+    r.add_argument("--out", help="result JSON to write")
+    r.add_argument("--plot", help="trajectory figure to write (PNG, PDF, SVG)")
+    r.add_argument("--gif", help="animated GIF of the run to write")
+
+    s = sub.add_parser("sweep", help="the paper's comparisons on one scenario")
+    run_args(s, "scenario JSON file, or the name of a shipped example")
+    s.add_argument("--out", default="kcpmpc-sweep", help="directory for the JSON table and figures")
+
+    d = sub.add_parser("demo", help="the paper's Figure 2 task end to end")
+    d.add_argument("--out", default="kcpmpc-demo", help="directory for the figures and results")
+    d.add_argument("--seed", type=int, default=0)
+    return p
+
+
+# -- helpers --------------------------------------------------------------------------------------
+def _load_scenario(name: str):
+    from .scenario import example_path, list_examples, load_scenario
+
+    path = Path(name)
+    if not path.exists() and name in list_examples():
+        path = example_path(name)
+    return load_scenario(path)
+
+
+def _model_for(scenario, args):
+    """(model, calibrator) from --model (calibrated now when the file has no calibration) or the
+    cached default model."""
+    from .conformal import ConformalCalibrator
+    from .lifting import load_model
+    from .simulation import calibrate, default_model
+
+    if args.model:
+        model, extra = load_model(args.model)
+        if model.n_x_ != scenario.system.n_x or model.n_u_ != scenario.system.n_u:
+            raise UsageError(f"--model {args.model}: it is a model of a {model.n_x_}-state, "
+                             f"{model.n_u_}-input system, the scenario's {scenario.system.name} "
+                             f"has {scenario.system.n_x} and {scenario.system.n_u}")
+        if "calibration" in extra:
+            return model, ConformalCalibrator.from_dict(extra["calibration"])
+        print("calibrating the model in closed loop on random training scenarios ...", file=sys.stderr)
+        return model, calibrate(model, scenario)
+    return default_model(scenario, lift=args.lift, seed=args.seed, cache=not args.no_cache)
+
+
+def _summary_row(res) -> dict:
+    d = res.to_dict()
+    return {k: d[k] for k in ("controller", "confidence", "delta", "reached_all", "targets_reached",
+                              "steps", "time_s", "collision_steps", "min_clearance",
+                              "slack_active_steps", "solver_failures")} | {
+        "solve_ms_median": d["solve_ms"]["median"]}
+
+
+def _print_table(rows: List[dict]) -> None:
+    cols = ["controller", "confidence", "delta", "reached_all", "targets_reached", "time_s",
+            "collision_steps", "min_clearance", "slack_active_steps", "solver_failures", "solve_ms_median"]
+    heads = ["ctrl", "conf", "delta", "reached", "targets", "time_s", "collisions", "min_clear",
+             "slack_steps", "failures", "ms/step"]
+    fmt = lambda v: f"{v:.3f}" if isinstance(v, float) else str(v)
+    table = [heads] + [[fmt(r[c]) for c in cols] for r in rows]
+    widths = [max(len(row[i]) for row in table) for i in range(len(cols))]
+    for row in table:
+        print("  ".join(cell.rjust(w) for cell, w in zip(row, widths)))
+
+
+def _write_json(path, obj) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=1))
+
+
+# -- commands ---------------------------------------------------------------------------------------
+def cmd_train(args) -> int:
+    from .data import collect_random
+    from .lifting import evaluate_model, make_model, save_model
+    from .systems import make_system
+
+    try:
+        system = make_system(args.system, dt=args.dt)
+        model = make_model(args.lift, system, args.dim, seed=args.seed)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    data = collect_random(system, args.episodes, args.steps, seed=args.seed)
+    t0 = time.perf_counter()
+    model.fit_trajectories(data)
+    seconds = time.perf_counter() - t0
+    extra = {"system": {"name": system.name, **system.params()}, "n_train": data.n_samples,
+             "train_seconds": seconds, "seed": args.seed}
+    save_model(model, args.out, extra=extra)
+    ev = evaluate_model(model, system, seed=args.seed + 1, n_episodes=20)
+    print(f"trained {args.lift} lift, p = {model.lift_dim_}, on {data.n_samples} transitions "
+          f"in {seconds:.2f} s; held-out one-step position error median "
+          f"{ev['one_step_position_error']['median']:.3g} m; wrote {args.out}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from .lifting import evaluate_model, load_model
+    from .systems import make_system
+
+    try:
+        model, extra = load_model(args.model)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    spec = dict(extra.get("system") or {"name": "unicycle"})
+    name = spec.pop("name")
+    system = make_system(name, **spec)
+    out = evaluate_model(model, system, seed=args.seed)
+    out["n_train"] = int(extra.get("n_train", 0))
+    for key in ("one_step_position_error", "horizon_position_error"):
+        print(f"{key:>26}: median {out[key]['median']:.4g} m, q98 {out[key]['q98']:.4g} m")
+    print(f"{'lift':>26}: {out['lift']} (p = {out['dim']}, trained on {out['n_train']} transitions)")
+    if args.json_out:
+        _write_json(args.json_out, out)
+    return 0
+
+
+def cmd_run(args) -> int:
+    from .simulation import margin_for, run_scenario
+
+    scenario = _load_scenario(args.scenario)
+    model, calibrator = _model_for(scenario, args)
+    delta = margin_for(calibrator, args.confidence)
+    res = run_scenario(scenario, model, args.controller, delta=delta, confidence=args.confidence,
+                       seed=args.seed, progress=True)
+    _print_table([_summary_row(res)])
+    if args.out:
+        _write_json(args.out, res.to_dict())
+    if args.plot:
+        from .plotting import plot_trajectory
+        plot_trajectory(scenario, res).savefig(args.plot, dpi=120)
+    if args.gif:
+        from .plotting import animate_run
+        animate_run(scenario, res, args.gif)
+    return 0
+
+
+def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: str) -> List[dict]:
+    """The paper's comparisons: rg at several confidences, soft-only at the first."""
+    from .plotting import plot_clearance, plot_rg_vs_soft, plot_trajectory
+    from .simulation import margin_for, run_scenario
+
+    out.mkdir(parents=True, exist_ok=True)
+    runs = {}
+    for conf in SWEEP_CONFIDENCES:
+        runs[("rg", conf)] = run_scenario(scenario, model, "rg", margin_for(calibrator, conf), conf, seed)
+    conf0 = SWEEP_CONFIDENCES[0]
+    runs[("soft", conf0)] = run_scenario(scenario, model, "soft", margin_for(calibrator, conf0), conf0, seed)
+    rows = [_summary_row(r) for r in runs.values()]
+    _print_table(rows)
+    for (ctrl, conf), r in runs.items():
+        _write_json(out / f"result_{ctrl}_{conf:g}.json", r.to_dict())
+    _write_json(out / "summary.json", {"scenario": scenario.name, "runs": rows,
+                                       "calibration_samples": int(calibrator.n_samples_)})
+    rg = runs[("rg", conf0)]
+    figs = {
+        "trajectory": plot_trajectory(scenario, rg),
+        "clearance": plot_clearance([runs[("rg", c)] for c in SWEEP_CONFIDENCES],
+                                    labels=[f"confidence {c:g}" for c in SWEEP_CONFIDENCES]),
+        "rg_vs_soft": plot_rg_vs_soft(scenario, rg, runs[("soft", conf0)]),
+    }
+    for name, fig in figs.items():
+        fig.savefig(out / f"{figures_prefix}{name}.png", dpi=120)
+    print(f"wrote results and figures to {out}/")
+    return rows
+
+
+def cmd_sweep(args) -> int:
+    scenario = _load_scenario(args.scenario)
+    model, calibrator = _model_for(scenario, args)
+    _compare(scenario, model, calibrator, args.seed, Path(args.out), "")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .scenario import example_path, load_scenario
+    from .simulation import default_model
+
+    t0 = time.perf_counter()
+    scenario = load_scenario(example_path("dynamic_sequence"))
+    print("kcpmpc demo: the paper's Figure 2 task (dynamic_sequence), bilinear Koopman model, "
+          "closed-loop conformal calibration, reference generator + QP")
+    model, calibrator = default_model(scenario, lift="bilinear", seed=args.seed)
+    print(f"model: bilinear lift, p = {model.lift_dim_}; calibration on "
+          f"{calibrator.n_samples_} closed-loop steps of random training scenarios")
+    _compare(scenario, model, calibrator, args.seed, Path(args.out), "fig_")
+    print(f"done in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+COMMANDS = {"train": cmd_train, "evaluate": cmd_evaluate, "run": cmd_run, "sweep": cmd_sweep,
+            "demo": cmd_demo}
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    from .scenario import ScenarioError
+
+    try:
+        args = _build_parser().parse_args(argv)
+        logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR,
+                            format="%(levelname)s %(name)s: %(message)s")
+        return COMMANDS[args.command](args)
+    except (UsageError, ScenarioError) as exc:
+        print(f"kcpmpc: error: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:  # bad input found deeper (a model file, a parameter)
+        print(f"kcpmpc: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("kcpmpc: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
