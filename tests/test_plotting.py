@@ -1,0 +1,247 @@
+"""Figures (kcpmpc.plotting): artists drawn, PNG/GIF written, interval helper edge cases."""
+import matplotlib
+
+matplotlib.use("Agg")
+
+import numpy as np
+import pytest
+from matplotlib import patches
+from matplotlib.figure import Figure
+
+from kcpmpc import plotting
+from kcpmpc.data import collect_random
+from kcpmpc.lifting import make_model
+from kcpmpc.plotting import (_intervals, animate_run, plot_clearance, plot_rg_vs_soft,
+                             plot_timing, plot_trajectory)
+from kcpmpc.scenario import parse_scenario
+from kcpmpc.simulation import RunResult, run_scenario
+
+SCENARIO = {
+    "name": "plot-test",
+    "system": {"name": "unicycle", "dt": 0.1},
+    "start": [-1.5, -1.5, 0.0],
+    "targets": [[0.0, 1.0], [1.5, -1.0]],
+    "tolerance": 0.1,
+    "workspace": {"lower": [-2.0, -2.0], "upper": [2.0, 2.0]},
+    "obstacles": [
+        {"shape": "circle", "center": [-0.5, 0.0], "radius": 0.3, "velocity": [0.1, 0.0],
+         "reverse_every": 2.0},
+        {"shape": "polygon", "vertices": [[0.8, -0.3], [1.2, -0.3], [1.2, 0.1]],
+         "velocity": [0.0, 0.1]},
+        {"shape": "circle", "center": [0.5, 1.5], "radius": 0.2},
+    ],
+}
+
+
+@pytest.fixture
+def scenario():
+    return parse_scenario(SCENARIO)
+
+
+def fake_result(clearance, slack=None, controller="rg", confidence=0.9, delta=0.05, dt=0.1,
+                workspace_clearance=None):
+    """A RunResult with a straight path and the given clearance (steps + 1,)."""
+    clearance = np.asarray(clearance, dtype=float)
+    steps = len(clearance) - 1
+    s = np.linspace(0.0, 1.0, steps + 1)
+    traj = np.stack([-1.5 + 2.0 * s, -1.5 + 2.5 * s, np.zeros_like(s)], axis=1)
+    slack = np.zeros(steps, dtype=bool) if slack is None else np.asarray(slack, dtype=bool)
+    wall = (np.full(steps + 1, 0.5) if workspace_clearance is None
+            else np.asarray(workspace_clearance, dtype=float))
+    plans = np.repeat(traj[1:, None, :2], 4, axis=1) + 0.02 * np.arange(4)[None, :, None]
+    collisions = (clearance[1:] < 0) | (wall[1:] < 0)
+    return RunResult(
+        scenario="plot-test", controller=controller, confidence=confidence, delta=delta, dt=dt,
+        reached_all=False, targets_reached=0, steps=steps, collision_steps=int(collisions.sum()),
+        min_clearance=float(clearance.min()), slack_active_steps=int(slack.sum()),
+        solver_failures=0, solve_ms=list(np.linspace(1.0, 3.0, steps)), trajectory=traj,
+        inputs=np.zeros((steps, 2)), predictions=traj[1:], clearance=clearance,
+        workspace_clearance=wall, slack_active=slack, waypoints=traj[1:, :2] + 0.1,
+        plans=plans, targets=np.array(SCENARIO["targets"], dtype=float))
+
+
+def gids(ax, kind, gid):
+    return [a for a in getattr(ax, kind) if a.get_gid() == gid]
+
+
+def saves(fig, tmp_path, name="fig.png"):
+    path = tmp_path / name
+    fig.savefig(path, dpi=40)
+    return path.stat().st_size > 0
+
+
+# -- _intervals ----------------------------------------------------------------------------
+@pytest.mark.parametrize("mask, expected", [
+    ([], []),
+    ([False, False, False], []),
+    ([True, True, True], [(0, 3)]),
+    ([True, False, False], [(0, 1)]),
+    ([False, False, True], [(2, 3)]),
+    ([True, False, True, True, False, True], [(0, 1), (2, 4), (5, 6)]),
+    ([False, True, True, False], [(1, 3)]),
+])
+def test_intervals(mask, expected):
+    assert _intervals(np.array(mask, dtype=bool)) == expected
+
+
+def test_intervals_accepts_lists_and_ints():
+    assert _intervals([0, 1, 1, 0, 1]) == [(1, 3), (4, 5)]
+
+
+# -- Fig. 2 --------------------------------------------------------------------------------
+def test_trajectory_one_result(scenario, tmp_path):
+    res = fake_result(np.full(21, 0.4))
+    fig = plot_trajectory(scenario, res, n_snapshots=5, show_waypoints=True, title="run")
+    assert isinstance(fig, Figure)
+    ax = fig.axes[0]
+    assert len(gids(ax, "lines", "trajectory")) == 1
+    assert len(gids(ax, "lines", "waypoints")) == 1
+    assert len(gids(ax, "lines", "start")) == 1
+    # two moving obstacles at 5 times, one static obstacle once
+    obstacles = gids(ax, "patches", "obstacle")
+    assert len(obstacles) == 2 * 5 + 1
+    assert sum(isinstance(p, patches.Polygon) for p in obstacles) == 5
+    circle0 = [p for p in obstacles if isinstance(p, patches.Circle) and p.get_radius() == 0.3]
+    alphas = [p.get_alpha() for p in circle0]
+    assert alphas == sorted(alphas)
+    assert alphas[0] == pytest.approx(0.1) and alphas[-1] == pytest.approx(0.6)
+    # the circle is drawn where it is at each time (triangle wave, reverses at t = 2 s)
+    assert circle0[-1].center == pytest.approx(tuple(scenario.obstacles[0].center_at(2.0)))
+    # the polygon is translated by displacement(t)
+    poly = [p for p in obstacles if isinstance(p, patches.Polygon)][-1]
+    expected = scenario.obstacles[1].vertices + scenario.obstacles[1].displacement(2.0)
+    assert np.allclose(poly.get_xy()[:3], expected)
+    # targets with tolerance circles and the workspace box; one tightened ring per obstacle
+    assert len(gids(ax, "patches", "target")) == 2
+    assert len(gids(ax, "patches", "workspace")) == 1
+    assert len(gids(ax, "patches", "margin")) == 3
+    assert [t.get_text() for t in ax.texts if t.get_gid() == "target_label"] == ["1", "2"]
+    assert ax.get_aspect() == 1.0
+    assert ax.get_title() == "run"
+    assert saves(fig, tmp_path)
+
+
+def test_trajectory_several_results_colours_and_no_margin(scenario):
+    results = [fake_result(np.full(11, 0.4), confidence=c) for c in (0.98, 0.5, 0.0)]
+    fig = plot_trajectory(scenario, results, delta=0.0)
+    ax = fig.axes[0]
+    lines = gids(ax, "lines", "trajectory")
+    assert len(lines) == 3
+    assert len({ln.get_color() for ln in lines}) == 3
+    assert [ln.get_label() for ln in lines] == ["1-α = 0.98", "1-α = 0.5", "1-α = 0"]
+    assert not gids(ax, "patches", "margin")
+
+
+def test_trajectory_robot_disc_and_scenario_only(scenario):
+    scenario.agent_radius = 0.1
+    fig = plot_trajectory(scenario, fake_result(np.full(11, 0.4)), n_snapshots=4)
+    robots = gids(fig.axes[0], "patches", "robot")
+    assert len(robots) == 4 and all(r.get_radius() == 0.1 for r in robots)
+    fig = plot_trajectory(scenario)  # no run: the obstacles at t = 0 only
+    assert len(gids(fig.axes[0], "patches", "obstacle")) == 3
+
+
+def test_trajectory_draws_into_given_axes(scenario):
+    fig = Figure()
+    ax = fig.add_subplot()
+    assert plot_trajectory(scenario, fake_result(np.full(5, 0.4)), ax=ax) is fig
+
+
+def test_labels_must_match_results(scenario):
+    with pytest.raises(ValueError, match="labels"):
+        plot_trajectory(scenario, [fake_result(np.full(5, 0.4))], labels=["a", "b"])
+
+
+# -- Fig. 3 --------------------------------------------------------------------------------
+def test_clearance_shades_each_collision_interval(tmp_path):
+    d = np.full(31, 0.3)
+    d[5:8] = -0.05      # first collision interval
+    d[20:22] = -0.01    # second one
+    wall = np.full(31, 0.5)
+    wall[28] = -0.1     # third: left the workspace
+    collide = fake_result(d, confidence=0.0, delta=0.0, workspace_clearance=wall)
+    safe = fake_result(np.full(31, 0.2), confidence=0.98, delta=0.08)
+    fig = plot_clearance([safe, collide], labels=["98 %", "0 %"])
+    ax = fig.axes[0]
+    lines = gids(ax, "lines", "clearance")
+    assert len(lines) == 2
+    assert np.allclose(lines[1].get_xdata(), 0.1 * np.arange(31))
+    assert len(gids(ax, "lines", "zero")) == 1
+    deltas = gids(ax, "lines", "delta")
+    assert [ln.get_ydata()[0] for ln in deltas] == [0.08, 0.0]
+    assert [ln.get_color() for ln in deltas] == [ln.get_color() for ln in lines]
+    spans = gids(ax, "patches", "collision")
+    assert len(spans) == 3
+    lo, hi = spans[0].get_x(), spans[0].get_x() + spans[0].get_width()
+    assert (lo, hi) == pytest.approx((0.45, 0.75))  # samples 5..7 at t = 0.5..0.7, +- dt/2
+    assert all(matplotlib.colors.same_color(s.get_facecolor()[:3], lines[1].get_color())
+               for s in spans)
+    assert [t.get_text() for t in ax.get_legend().get_texts()][:2] == ["98 %", "0 %"]
+    assert saves(fig, tmp_path)
+
+
+def test_clearance_infinite_delta_and_no_obstacles():
+    res = fake_result(np.full(6, np.inf), delta=np.inf)
+    ax = plot_clearance(res).axes[0]
+    assert not gids(ax, "lines", "delta")
+    assert np.all(np.isnan(gids(ax, "lines", "clearance")[0].get_ydata()))
+
+
+def test_clearance_rejects_unknown_shading():
+    with pytest.raises(ValueError, match="shade"):
+        plot_clearance([fake_result(np.full(4, 0.2))], shade="everything")
+
+
+# -- Fig. 4 --------------------------------------------------------------------------------
+def test_rg_vs_soft(scenario, tmp_path):
+    rg = fake_result(np.full(21, 0.3), controller="rg")
+    slack = np.zeros(20, dtype=bool)
+    slack[[0, 1, 7, 19]] = True  # three slack-active intervals, one at each end
+    soft = fake_result(np.linspace(0.5, -0.1, 21), controller="soft", slack=slack)
+    fig = plot_rg_vs_soft(scenario, rg, soft)
+    left, right = fig.axes
+    assert len(gids(left, "lines", "trajectory")) == 2
+    assert len(gids(right, "lines", "clearance")) == 2
+    spans = gids(right, "patches", "slack")
+    assert len(spans) == 3
+    assert spans[-1].get_x() + spans[-1].get_width() == pytest.approx(2.0)  # step 19 until t=2
+    assert not gids(right, "patches", "collision")
+    assert saves(fig, tmp_path)
+
+
+# -- animation and timing ------------------------------------------------------------------
+def test_animate_run_writes_gif(scenario, tmp_path):
+    from PIL import Image
+    res = fake_result(np.full(9, 0.3))
+    out = animate_run(scenario, res, tmp_path / "run.gif", fps=5, stride=4)
+    assert out == tmp_path / "run.gif" and out.stat().st_size > 0
+    with Image.open(out) as im:
+        assert im.format == "GIF"
+        assert im.n_frames == 3  # steps 0, 4, 8
+
+
+def test_plot_timing(tmp_path):
+    fig = plot_timing([1.0, 1.5, 2.0, 3.0], [20.0, 35.0, 50.0])
+    ax = fig.axes[0]
+    assert ax.get_xscale() == "log"
+    assert len(ax.get_legend().get_texts()) == 2
+    assert saves(fig, tmp_path)
+    assert isinstance(plot_timing([]), Figure)
+
+
+# -- with a real closed-loop run -----------------------------------------------------------
+def test_real_run_result_plots(scenario, tmp_path):
+    """The figures accept what run_scenario returns (a quickly fitted model, a few steps)."""
+    data = collect_random(scenario.system, 20, 30, seed=0)
+    model = make_model("bilinear", scenario.system, 11).fit_trajectories(data)
+    res = run_scenario(scenario, model, "rg", delta=0.02, confidence=0.9, max_steps=12)
+    assert res.plans.shape[0] == res.steps
+    assert saves(plot_trajectory(scenario, res, show_waypoints=True), tmp_path, "a.png")
+    assert saves(plot_clearance([res]), tmp_path, "b.png")
+    assert saves(plot_rg_vs_soft(scenario, res, res), tmp_path, "c.png")
+    assert animate_run(scenario, res, tmp_path / "r.gif", stride=6).stat().st_size > 0
+
+
+def test_public_api():
+    assert set(plotting.__all__) == {"plot_trajectory", "plot_clearance", "plot_rg_vs_soft",
+                                     "animate_run", "plot_timing"}
