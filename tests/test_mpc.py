@@ -1,0 +1,404 @@
+"""Tests of kcpmpc.mpc: the half-space QP against an independent IPOPT solve of the same problem,
+the QP against the exact-distance NLP, the tightening margin, the slacks, the fallbacks, the
+models, the workspace, moving obstacles, settings validation and both formulations."""
+import logging
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from kcpmpc.data import collect_random
+from kcpmpc.lifting import make_model
+from kcpmpc.mpc import MPC, MPCSettings
+from kcpmpc.obstacles import Circle, ObstacleSet, Workspace
+from kcpmpc.systems import Unicycle
+
+# scaling on: without it OSQP does not reach 1e-9 on the EDMD model's QP in 1e5 iterations
+TIGHT_OSQP = dict(eps_abs=1e-9, eps_rel=1e-9, polishing=True, max_iter=100000, scaling=10)
+TIGHT_IPOPT = {"tol": 1e-10, "acceptable_tol": 1e-9, "max_iter": 500}
+
+
+@pytest.fixture(scope="module")
+def system():
+    return Unicycle()
+
+
+@pytest.fixture(scope="module")
+def models(system):
+    data = collect_random(system, 60, 40)
+    return {kind: make_model(kind, system, 11).fit_trajectories(data) for kind in ("edmd", "bilinear")}
+
+
+@pytest.fixture(scope="module")
+def bilinear(models):
+    return models["bilinear"]
+
+
+def make_mpc(model, system, obstacles=(), workspace=None, radius=0.0, delta=0.0, **settings):
+    if settings.get("constraint", "halfspace") == "halfspace":
+        settings.setdefault("osqp", dict(TIGHT_OSQP))
+    else:
+        settings.setdefault("ipopt", dict(TIGHT_IPOPT))
+    return MPC(model, system, obstacles, workspace, radius, delta, MPCSettings(**settings))
+
+
+# the "pressing" situation: heading straight at a circle, the reference behind it
+CIRCLE = Circle([0.0, 0.0], 0.3)
+X_PRESS = np.array([-0.45, 0.0, 0.0])  # close enough that even the EDMD plan gets there
+REF_BEHIND = np.array([1.0, 0.0])
+
+
+def independent_qp_solution(model, system, x, reference, obstacles, delta, settings):
+    """The first step's half-space problem written anew from the module docstring, solved by IPOPT.
+
+    First step: the previous plan is zero inputs, u_{-1} = 0, so the linearisation of
+    z+ = A z + B u + sum_i u_i H_i z along the zero-input rollout zbar_k is
+    z+ = A z + (B + [H_1 zbar_k, H_2 zbar_k]) u; the half-spaces are taken at the positions of
+    that rollout (exact for a linear model, where H = 0).
+    """
+    N, m, dt = settings.horizon, model.n_u_, system.dt
+    zbar = [model.lift_state(x[None])[0]]
+    for _ in range(N):
+        zbar.append(model.A_ @ zbar[-1])
+    zbar = np.array(zbar)
+    pbar = zbar[1:, :2]
+    Ah, ch = ObstacleSet(obstacles).horizon_halfspaces(0.0, pbar, dt, 0.0)
+
+    opti = ca.Opti()
+    U = opti.variable(m, N)
+    eps_s, eps = opti.variable(), opti.variable(N)
+    R = np.broadcast_to(np.asarray(settings.input_weight, float), (m,))
+    z, J = ca.DM(zbar[0]), 0
+    u_prev = ca.DM.zeros(m)
+    positions = []
+    for k in range(N):
+        Bk = model.B_ + np.stack([model.H_[i] @ zbar[k] for i in range(m)], axis=1)
+        z = ca.mtimes(ca.DM(model.A_), z) + ca.mtimes(ca.DM(Bk), U[:, k])
+        p = z[:2]
+        positions.append(p)
+        w = settings.terminal_weight if k == N - 1 else settings.position_weight
+        J += w * ca.sumsqr(p - reference) + ca.sumsqr(np.sqrt(R) * U[:, k])
+        J += settings.rate_weight * ca.sumsqr(U[:, k] - u_prev)
+        u_prev = U[:, k]
+        for j in range(len(obstacles)):
+            opti.subject_to(ca.dot(ca.DM(Ah[k, j]), p) + ch[k, j] + eps_s + eps[k] >= delta)
+    J += settings.slack_quadratic * (eps_s ** 2 + ca.sumsqr(eps)) + settings.slack_linear * (eps_s + ca.sum1(eps))
+    opti.minimize(J)
+    opti.subject_to(opti.bounded(np.tile(system.u_lower, (N, 1)).T, U, np.tile(system.u_upper, (N, 1)).T))
+    opti.subject_to(eps_s >= 0)
+    opti.subject_to(eps >= 0)
+    opti.subject_to(eps_s + eps <= settings.slack_max)
+    opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes", "tol": 1e-12,
+                                                  "max_iter": 1000})
+    sol = opti.solve()
+    inputs = np.asarray(sol.value(U)).reshape(m, N).T
+    plan = np.array([np.asarray(sol.value(p)).ravel() for p in positions])
+    return inputs, plan, pbar, Ah, ch
+
+
+def halfspace_distance(plan, Ah, ch):
+    """min over steps and obstacles of a_kj' p_k + c_kj for the plan's predicted positions."""
+    return float(np.min(np.einsum("kjd,kd->kj", Ah, plan) + ch))
+
+
+# -- the QP is the half-space problem it claims to be --------------------------------------------
+@pytest.mark.parametrize("kind", ["edmd", "bilinear"])
+def test_qp_matches_ipopt_on_the_same_halfspace_problem(models, system, kind):
+    model = models[kind]
+    mpc = make_mpc(model, system, [CIRCLE], delta=0.05)
+    step = mpc.step(X_PRESS, REF_BEHIND, 0.0)
+    assert step.status == "solved"
+    inputs, plan, pbar, Ah, ch = independent_qp_solution(model, system, X_PRESS, REF_BEHIND, [CIRCLE],
+                                                         0.05, mpc.settings)
+    # the situation really has an active half-space: the plan presses against it
+    assert halfspace_distance(plan, Ah, ch) == pytest.approx(0.05, abs=1e-6)
+    np.testing.assert_allclose(step.inputs, inputs, atol=1e-4)
+    np.testing.assert_allclose(step.u, inputs[0], atol=1e-4)
+    np.testing.assert_allclose(step.plan[1:], plan, atol=1e-4)
+    np.testing.assert_allclose(step.plan[0], X_PRESS[:2])
+
+
+def test_qp_data_solved_by_ipopt_gives_osqps_solution(bilinear, system):
+    """The numbers the MPC handed OSQP (P, q, A, l, u), solved again by IPOPT."""
+    mpc = make_mpc(bilinear, system, [CIRCLE], delta=0.05)
+    mpc.step(X_PRESS, REF_BEHIND, 0.0)
+    step = mpc.step(X_PRESS + [0.02, 0.0, 0.0], REF_BEHIND, 0.1)  # a warm-started, shifted step
+    q, Ax, minus_g0, Px = (np.array(o) for o in mpc._qp_outs)
+    A = ca.DM(mpc._qp_fn.sparsity_out("A"), Ax)
+    P = ca.DM(mpc._qp_fn.sparsity_out("P"), Px)
+    H = P + P.T - ca.diag(ca.diag(P))
+    w = ca.SX.sym("w", mpc.n_w)
+    nlp = {"x": w, "f": 0.5 * ca.dot(w, ca.mtimes(H, w)) + ca.dot(ca.DM(q), w), "g": ca.mtimes(A, w)}
+    solver = ca.nlpsol("check", "ipopt", nlp, {"print_time": False, "ipopt.print_level": 0,
+                                               "ipopt.sb": "yes", "ipopt.tol": 1e-12})
+    sol = solver(lbg=mpc._lo_const + minus_g0, ubg=mpc._hi_const + minus_g0)
+    assert solver.stats()["success"]
+    w_ipopt = np.asarray(sol["x"]).ravel()
+    np.testing.assert_allclose(step.inputs.ravel(), w_ipopt[:mpc.m * mpc.N], atol=1e-4)
+    (w_arg, _), (positions,), evaluate, _ = mpc._plan_fn  # theta of this step is still set
+    w_arg[:] = w_ipopt
+    evaluate()
+    np.testing.assert_allclose(step.plan[1:], positions.reshape(mpc.N, 2), atol=1e-4)
+
+
+def test_qp_and_nlp_agree_in_free_space(bilinear, system):
+    far = [Circle([3.0, 3.0], 0.3)]
+    x, ref = np.array([0.0, 0.0, 0.3]), np.array([0.6, 0.4])
+    qp = make_mpc(bilinear, system, far, delta=0.05)
+    nlp = make_mpc(bilinear, system, far, delta=0.05, constraint="nonlinear")
+    for k in range(3):
+        sq, sn = qp.step(x, ref, 0.1 * k), nlp.step(x, ref, 0.1 * k)
+        assert sq.status == sn.status == "solved"
+        np.testing.assert_allclose(sq.u, sn.u, atol=1e-3)
+        np.testing.assert_allclose(sq.plan, sn.plan, atol=1e-3)
+        x = system.step(x, sq.u)
+
+
+def test_qp_and_nlp_both_respect_the_obstacle_when_pressing(bilinear, system):
+    """Where the exact constraint is active the NLP may get closer than the conservative
+    half-space, but both keep the exact distance >= Delta (the half-space is a lower bound)."""
+    for constraint in ("halfspace", "nonlinear"):
+        mpc = make_mpc(bilinear, system, [CIRCLE], delta=0.05, constraint=constraint)
+        step = mpc.step(X_PRESS, REF_BEHIND, 0.0)
+        assert step.status == "solved"
+        assert CIRCLE.signed_distance(step.plan[1:]).min() >= 0.05 - 1e-4
+        assert step.slack_shared < 1e-4 and step.slacks.max() < 1e-4
+
+
+# -- the tightening margin ------------------------------------------------------------------------
+def test_larger_delta_increases_clearance_by_delta(bilinear, system):
+    dist_h, dist_exact = {}, {}
+    for delta in (0.0, 0.1):
+        mpc = make_mpc(bilinear, system, [CIRCLE], delta=delta)
+        step = mpc.step(X_PRESS, REF_BEHIND, 0.0)
+        assert step.status == "solved" and not step.slack_active
+        _, _, _, Ah, ch = independent_qp_solution(bilinear, system, X_PRESS, REF_BEHIND, [CIRCLE],
+                                                  delta, mpc.settings)
+        dist_h[delta] = halfspace_distance(step.plan[1:], Ah, ch)
+        dist_exact[delta] = float(CIRCLE.signed_distance(step.plan[1:]).min())
+    assert dist_h[0.0] == pytest.approx(0.0, abs=1e-4)  # pressed against the constraint
+    assert dist_h[0.1] - dist_h[0.0] == pytest.approx(0.1, abs=1e-3)
+    assert dist_exact[0.1] - dist_exact[0.0] >= 0.1 - 1e-3
+
+
+def test_set_delta_per_step_and_validation(bilinear, system):
+    mpc = make_mpc(bilinear, system, [CIRCLE])
+    mpc.set_delta(np.linspace(0.0, 0.1, mpc.N))
+    step = mpc.step(X_PRESS, REF_BEHIND, 0.0)
+    assert step.status == "solved"
+    for bad in (-0.1, np.nan, np.zeros(mpc.N + 1)):
+        with pytest.raises(ValueError, match="delta"):
+            mpc.set_delta(bad)
+
+
+# -- slacks --------------------------------------------------------------------------------------
+def test_slacks_zero_when_feasible(bilinear, system):
+    free = make_mpc(bilinear, system, [Circle([3.0, 3.0], 0.3)], delta=0.1)
+    press = make_mpc(bilinear, system, [CIRCLE], delta=0.1)
+    for mpc, x in ((free, np.array([0.0, 0.0, 0.0])), (press, X_PRESS)):
+        step = mpc.step(x, REF_BEHIND, 0.0)
+        assert step.status == "solved"
+        assert step.slack_shared < 1e-4 and step.slacks.max() < 1e-4
+        assert not step.slack_active
+
+
+@pytest.mark.parametrize("constraint", ["halfspace", "nonlinear"])
+def test_slacks_positive_when_tightened_set_unreachable(bilinear, system, constraint):
+    # 0.02 from the circle, heading along its tangent: one step (at most 0.1 m, no turn yet)
+    # cannot reach distance 0.1, so the first constraint must be softened
+    x = np.array([-0.32, 0.0, np.pi / 2])
+    # default solver settings (OSQP at 1e-9 does not converge once the slack is active)
+    mpc = MPC(bilinear, system, [CIRCLE], None, 0.0, 0.1, MPCSettings(constraint=constraint))
+    step = mpc.step(x, REF_BEHIND, 0.0)
+    assert step.status == "solved"
+    assert step.u.shape == (2,) and np.all(np.isfinite(step.u))
+    assert step.slack_active
+    # the softening needed at step 1 is at least Delta minus the best reachable distance
+    assert step.slack_shared + step.slacks[0] >= 0.1 - CIRCLE.signed_distance(step.plan[1]) - 1e-3
+    assert step.slack_shared + step.slacks[0] > 0.05
+    assert step.slack_shared + step.slacks.max() <= mpc.settings.slack_max + 1e-6
+
+
+@pytest.mark.parametrize("constraint", ["halfspace", "nonlinear"])
+@pytest.mark.parametrize("start", [[-0.32, 0.0, 0.0], [-0.25, 0.0, 0.0], [0.0, 0.0, 1.0]])
+def test_start_inside_tightened_set_or_obstacle_gives_an_input(bilinear, system, constraint, start):
+    mpc = make_mpc(bilinear, system, [CIRCLE], delta=0.1, constraint=constraint)
+    x = np.array(start)
+    for k in range(3):
+        step = mpc.step(x, REF_BEHIND, 0.1 * k)
+        assert step.status == "solved" or step.status.startswith("fallback")
+        assert np.all(np.isfinite(step.u))
+        assert np.all(step.u >= system.u_lower - 1e-9) and np.all(step.u <= system.u_upper + 1e-9)
+        x = system.step(x, step.u)
+
+
+# -- stop and fallback ---------------------------------------------------------------------------
+@pytest.mark.parametrize("constraint", ["halfspace", "nonlinear"])
+def test_infinite_delta_stops(bilinear, system, constraint):
+    mpc = make_mpc(bilinear, system, [CIRCLE], delta=np.inf, constraint=constraint)
+    x = np.array([-1.0, 0.0, 0.0])
+    step = mpc.step(x, REF_BEHIND, 0.0)
+    assert step.status == "stop:infinite_margin"
+    np.testing.assert_array_equal(step.u, system.stop_input(x))
+    assert mpc.failures == 0
+
+
+def test_fallback_without_previous_plan_is_the_stop_input(bilinear, system, caplog):
+    mpc = make_mpc(bilinear, system, [CIRCLE], delta=0.05,
+                   osqp=dict(max_iter=1, check_termination=1, warm_starting=False))
+    x = np.array([-1.0, 0.0, 0.0])
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.mpc"):
+        step = mpc.step(x, REF_BEHIND, 0.0)
+    assert step.failed and step.status.startswith("fallback:")
+    np.testing.assert_array_equal(step.u, system.stop_input(x))
+    assert mpc.failures == 1
+    assert any("stop input" in r.getMessage() for r in caplog.records)
+
+
+class _FailingSolver:
+    """Wraps the OSQP solver; ``solve`` returns a failed result (status and NaN solution)."""
+
+    def __init__(self, solver, n):
+        self._solver, self._n = solver, n
+
+    def __getattr__(self, name):
+        return getattr(self._solver, name)
+
+    def solve(self, raise_error=False):
+        from types import SimpleNamespace
+        info = SimpleNamespace(status="primal infeasible", status_val=-3, iter=7)
+        return SimpleNamespace(info=info, x=np.full(self._n, np.nan), y=np.full(self._n, np.nan))
+
+
+def test_fallback_applies_shifted_previous_plan(bilinear, system, caplog):
+    mpc = make_mpc(bilinear, system, [CIRCLE], delta=0.05)
+    x = np.array([-1.0, 0.0, 0.0])
+    first = mpc.step(x, REF_BEHIND, 0.0)
+    assert first.status == "solved"
+    mpc._solver = _FailingSolver(mpc._solver, mpc.n_w)
+    x1 = system.step(x, first.u)
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.mpc"):
+        second = mpc.step(x1, REF_BEHIND, 0.1)
+        third = mpc.step(system.step(x1, second.u), REF_BEHIND, 0.2)
+    assert second.status == "fallback:primal_infeasible" and second.failed
+    np.testing.assert_allclose(second.u, system.clip_input(first.inputs[1]))
+    np.testing.assert_allclose(second.inputs[:-1], first.inputs[1:])
+    np.testing.assert_allclose(second.plan[1:-1], first.plan[2:])
+    np.testing.assert_allclose(third.u, system.clip_input(first.inputs[2]))
+    assert mpc.failures == 2
+    assert sum("shifted previous plan" in r.getMessage() for r in caplog.records) == 2
+
+
+def test_nlp_fallback_counts_and_never_raises(bilinear, system, caplog):
+    mpc = make_mpc(bilinear, system, [CIRCLE], delta=0.05, constraint="nonlinear",
+                   ipopt={"max_iter": 1, "acceptable_iter": 0})
+    x = np.array([-1.0, 0.0, 0.0])
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.mpc"):
+        step = mpc.step(x, REF_BEHIND, 0.0)
+    assert step.failed
+    np.testing.assert_array_equal(step.u, system.stop_input(x))
+    assert mpc.failures == 1 and caplog.records
+
+
+def test_nan_state_falls_back(bilinear, system):
+    mpc = make_mpc(bilinear, system, [CIRCLE], delta=0.05)
+    step = mpc.step(np.array([np.nan, 0.0, 0.0]), REF_BEHIND, 0.0)
+    assert step.status == "fallback:nan_input" and mpc.failures == 1
+    assert np.all(np.isfinite(step.u))
+
+
+# -- models ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("kind", ["edmd", "bilinear"])
+def test_linear_and_bilinear_models_drive_toward_the_reference(models, system, kind):
+    mpc = make_mpc(models[kind], system, [Circle([3.0, 3.0], 0.3)], delta=0.05,
+                   osqp={})  # the default OSQP settings
+    x, ref = np.array([0.0, 0.0, 0.0]), np.array([0.8, 0.0])
+    for k in range(30):
+        step = mpc.step(x, ref, 0.1 * k)
+        assert step.status == "solved"
+        x = system.step(x, step.u)
+    assert np.linalg.norm(x[:2] - ref) < 0.1
+
+
+def test_bilinear_plan_predicts_the_true_trajectory(bilinear, system):
+    mpc = make_mpc(bilinear, system, [CIRCLE], delta=0.05)
+    x, ref = np.array([-1.0, -0.2, 0.5]), REF_BEHIND
+    for k in range(8):  # let the linearisation settle on the previous plan
+        step = mpc.step(x, ref, 0.1 * k)
+        assert step.status == "solved"
+        x = system.step(x, step.u)
+    step = mpc.step(x, ref, 0.8)
+    true = [x]
+    for u in step.inputs:
+        true.append(system.step(true[-1], u))
+    err = np.linalg.norm(np.array(true)[:, :2] - step.plan, axis=1)
+    assert err.max() < 0.05, err  # linearised lifted rollout vs the true unicycle
+    assert np.linalg.norm(step.plan[-1] - step.plan[0]) > 0.3  # a plan that actually moves
+
+
+# -- workspace and moving obstacles -----------------------------------------------------------
+def test_workspace_keeps_the_plan_inside(bilinear, system):
+    ws = Workspace([-1.0, -1.0], [1.0, 1.0])
+    radius = 0.1
+    mpc = make_mpc(bilinear, system, [Circle([-0.5, 0.6], 0.2)], workspace=ws, radius=radius,
+                   delta=0.05)
+    x, ref = np.array([0.0, 0.0, 0.2]), np.array([2.0, 0.5])  # outside the box
+    for k in range(30):
+        step = mpc.step(x, ref, 0.1 * k)
+        assert step.status == "solved" and not step.slack_active
+        assert np.all(ws.signed_distance(step.plan[1:], radius) >= 0.05 - 1e-3)
+        x = system.step(x, step.u)
+    assert x[0] == pytest.approx(1.0 - radius - 0.05, abs=0.02)  # pressed against the wall
+
+
+def test_moving_obstacle_halfspaces_move_with_the_measured_velocity(bilinear, system):
+    delta, t = 0.05, 0.0
+    ob = Circle([1.0, 0.0], 0.3, velocity=[-0.5, 0.0])
+    x = np.array([0.3, 0.0, 0.0])
+    mpc = make_mpc(bilinear, system, [ob], delta=delta)
+    for k in range(3):
+        step = mpc.step(x, x[:2], t)  # the reference is "stay here"
+        assert step.status == "solved" and not step.slack_active
+        for j, p in enumerate(step.plan[1:], start=1):
+            centre = ob.center_at(t) + j * system.dt * ob.velocity_at(t)
+            assert np.linalg.norm(p - centre) - ob.radius >= delta - 1e-4
+        x, t = system.step(x, step.u), t + system.dt
+    # the obstacle at its measured position alone would allow staying: the plan retreats
+    assert step.plan[-1][0] < 0.3 - 0.1
+    # and it retreats because of the prediction: the same start with a static obstacle stays put
+    static = make_mpc(bilinear, system, [Circle([1.0, 0.0], 0.3)], delta=delta)
+    s = static.step(np.array([0.3, 0.0, 0.0]), np.array([0.3, 0.0]), 0.0)
+    assert np.abs(s.plan[:, 0] - 0.3).max() < 1e-3
+
+
+# -- settings and formulations -------------------------------------------------------------------
+@pytest.mark.parametrize("field, value", [
+    ("horizon", 0), ("horizon", -3), ("horizon", 2.5), ("horizon", True),
+    ("constraint", "exact"), ("formulation", "dense"),
+    ("position_weight", -1.0), ("terminal_weight", np.inf), ("rate_weight", -0.1),
+    ("slack_quadratic", -1.0), ("slack_linear", float("nan")), ("slack_max", -0.5),
+    ("input_weight", -0.05), ("input_weight", [0.1, -1.0]),
+])
+def test_settings_validation_names_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        MPCSettings(**{field: value})
+
+
+def test_settings_defaults():
+    s = MPCSettings()
+    assert s.formulation == "sparse" and s.constraint == "halfspace" and s.horizon == 10
+
+
+@pytest.mark.parametrize("constraint", ["halfspace", "nonlinear"])
+def test_condensed_and_sparse_give_the_same_solution(bilinear, system, constraint):
+    ws = Workspace([-2.0, -2.0], [2.0, 2.0])
+    mpcs = [make_mpc(bilinear, system, [CIRCLE, Circle([0.4, 0.5], 0.2)], workspace=ws, delta=0.05,
+                     constraint=constraint, formulation=f) for f in ("condensed", "sparse")]
+    x = np.array([-0.8, 0.1, 0.1])
+    for k in range(3):
+        a, b = (m.step(x, REF_BEHIND, 0.1 * k) for m in mpcs)
+        assert a.status == b.status == "solved"
+        np.testing.assert_allclose(a.u, b.u, atol=1e-3)
+        np.testing.assert_allclose(a.plan, b.plan, atol=1e-3)
+        np.testing.assert_allclose(a.slacks, b.slacks, atol=1e-3)
+        x = system.step(x, a.u)
