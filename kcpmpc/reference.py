@@ -47,8 +47,10 @@ Construction of a plan:
 5. Waypoint: the point at ``lookahead`` of arc length beyond the projection of the position on
    the path, pulled back (to 3/4, 1/2, 1/4 of the look-ahead) when the straight chord from the
    position to it crosses a blocked cell, so that cutting corners does not cut into obstacles.
-   A good ``lookahead`` is about what the MPC can travel over its horizon, ``v_max * N * dt``
-   (0.5 m/s * 8 * 0.1 s = 0.4 m, the default).
+   A good ``lookahead`` is a large part of what the MPC can travel over its horizon,
+   ``v_max * N * dt`` (1 m/s * 10 * 0.1 s = 1 m for the unicycle): the default 0.8 m. Measured in
+   closed loop on the shipped examples (27 runs): 0.4 m made the robot crawl behind its own
+   waypoint (1752 steps in all), 0.8 m took 1477 with no collision.
 
 Replanning happens every ``replan_every`` calls, when the target changes, and when the rest of the
 current path becomes blocked: its points, checked every call against the swept field at the
@@ -266,9 +268,13 @@ class ReferenceGenerator:
         resolution: grid cell size [m] (0.05).
         margin: extra inflation beyond ``Delta + radius`` [m] (0.05); keep it >= ~0.96 *
             resolution for the shortcut segments to keep the clearance exactly.
-        lookahead: arc length [m] of the waypoint ahead on the path (0.4, ~ v_max * N * dt).
+        lookahead: arc length [m] of the waypoint ahead on the path (0.8, ~ 0.8 v_max * N * dt).
         replan_every: replan every this many calls at the latest (5).
-        prediction_horizon: time window [s] of the predicted sweep of moving obstacles (1.0).
+        prediction_horizon: time window [s] of the predicted sweep of moving obstacles (0.0: the
+            obstacles where they are now). The MPC already extrapolates each obstacle over its
+            own horizon with half-spaces; the reference only has to choose the way around. A
+            sweep narrows gaps and made the robot wait beside moving obstacles in closed loop
+            (1.0 s: 1758 steps over the 27 runs above, 0.0 s: 1477, both collision-free).
 
     After a call, ``path_`` (K, 2) is the last planned (smoothed) path, ``goal_`` the point it
     leads to (the target, or the reachable point nearest it; None when stopped), ``n_replans_``
@@ -278,9 +284,9 @@ class ReferenceGenerator:
     workspace: Any = None
     resolution: float = 0.05
     margin: float = 0.05
-    lookahead: float = 0.4
+    lookahead: float = 0.8
     replan_every: int = 5
-    prediction_horizon: float = 1.0
+    prediction_horizon: float = 0.0
 
     path_: np.ndarray = field(init=False, repr=False)
     goal_: Optional[np.ndarray] = field(init=False, repr=False)

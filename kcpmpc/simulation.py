@@ -105,7 +105,7 @@ def make_controller(scenario: Scenario, model, controller: str = "rg", delta=0.0
     if controller == "soft":
         reference = TargetOnlyReference()
     else:
-        opts = {"workspace": scenario.workspace, "lookahead": 0.4, **(reference_options or {})}
+        opts = {"workspace": scenario.workspace, **(reference_options or {})}
         reference = ReferenceGenerator(**opts)
     return mpc, reference
 
