@@ -1,0 +1,43 @@
+"""benchmarks/timing.py runs end to end in its quick mode and writes the documented JSON
+(keys and positive numbers only: wall-clock thresholds belong in the benchmark, not a test)."""
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "timing.py"
+
+
+def positive(v):
+    return isinstance(v, (int, float)) and math.isfinite(v) and v > 0
+
+
+def test_timing_quick_writes_the_json_and_figure(tmp_path):
+    out = tmp_path / "timing.json"
+    proc = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--steps", "10", "--json", str(out),
+                           "--scaling-obstacles", "1", "3", "--scaling-horizons", "10",
+                           "--scaling-steps", "5"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert str(out) in proc.stdout
+    data = json.loads(out.read_text())
+    for key in ("qp", "nlp"):
+        for stat in ("median_ms", "p95_ms", "max_ms"):
+            assert positive(data[key][stat]), (key, stat)
+        assert data[key]["median_ms"] <= data[key]["p95_ms"] <= data[key]["max_ms"]
+        assert positive(data[key]["total"]["median_ms"])
+    for key in ("speedup_median", "n_steps", "horizon", "lift_dim", "ipopt_iterations_median",
+                "osqp_iterations_median"):
+        assert positive(data[key]), key
+    assert data["horizon"] == 10 and data["lift_dim"] == 11
+    assert data["cpu"]["model"] and data["cpu"]["count"] >= 1
+    assert set(data["per_scenario"]) == {"single_obstacle", "dynamic_sequence"}
+    for per in data["per_scenario"].values():
+        assert 0 < per["qp"]["n_steps"] <= 10 and 0 < per["nlp"]["n_steps"] <= 10
+        assert positive(per["speedup_median"])
+    rows = data["scaling"]["rows"]
+    assert {(r["obstacles"], r["horizon"]) for r in rows} == {(1, 10), (3, 10)}
+    assert all(positive(r["median_ms"]) and positive(r["p95_ms"]) for r in rows)
+    figure = out.with_suffix(".png")
+    assert figure.is_file() and figure.stat().st_size > 1000
