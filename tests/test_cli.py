@@ -1,0 +1,68 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from kcpmpc.cli import main
+
+RUN = [sys.executable, "-m", "kcpmpc.cli"]
+
+
+def test_train_and_evaluate(tmp_path, capsys):
+    model = tmp_path / "m.kcp"
+    assert main(["train", "--system", "unicycle", "--lift", "bilinear", "--dim", "11",
+                 "--seed", "0", "--episodes", "30", "--out", str(model)]) == 0
+    assert "p = 11" in capsys.readouterr().out
+    out = tmp_path / "e.json"
+    assert main(["evaluate", str(model), "--json", str(out), "--seed", "1"]) == 0
+    ev = json.loads(out.read_text())
+    assert set(ev) >= {"one_step_position_error", "horizon_position_error", "lift", "dim", "n_train"}
+    assert ev["lift"] == "bilinear" and ev["dim"] == 11 and ev["n_train"] == 30 * 50
+    assert ev["one_step_position_error"]["median"] < 1e-6
+    assert 0 < ev["horizon_position_error"]["median"] <= ev["horizon_position_error"]["q98"]
+
+
+def test_run_writes_result_and_figure(tmp_path):
+    result, fig = tmp_path / "r.json", tmp_path / "r.png"
+    assert main(["run", "single_obstacle", "--confidence", "0.9", "--out", str(result),
+                 "--plot", str(fig)]) == 0
+    r = json.loads(result.read_text())
+    assert r["reached_all"] and r["collision_steps"] == 0 and r["confidence"] == 0.9
+    assert fig.stat().st_size > 1000
+
+
+def test_sweep_writes_table_and_figures(tmp_path):
+    assert main(["sweep", "symmetric", "--out", str(tmp_path)]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    rows = summary["runs"]
+    assert [(r["controller"], r["confidence"]) for r in rows] == [
+        ("rg", 0.98), ("rg", 0.5), ("rg", 0.1), ("rg", 0.0), ("soft", 0.98)]
+    for name in ("trajectory", "clearance", "rg_vs_soft"):
+        assert (tmp_path / f"{name}.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("args, message", [
+    (["run", "missing.json"], "missing.json"),
+    (["run", "single_obstacle", "--confidence", "2"], "confidence"),
+    (["run", "single_obstacle", "--controller", "pid"], "--controller"),
+    (["train", "--lift", "deep", "--out", "x.kcp"], "--lift"),
+    (["train", "--dim", "2", "--out", "x.kcp"], "smaller than the state"),
+    (["train", "--system", "segway", "--out", "x.kcp"], "--system"),
+    (["evaluate", "nothing.kcp"], "does not exist"),
+    (["frobnicate"], "frobnicate"),
+])
+def test_bad_arguments_one_line_exit_2(args, message):
+    proc = subprocess.run(RUN + args, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_bad_scenario_file_one_line_exit_2(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"system": {"name": "unicycle", "dt": true}, "start": [0, 0, 0], "targets": [[1, 1]]}')
+    proc = subprocess.run(RUN + ["run", str(bad)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1
+    assert "system.dt" in proc.stderr and "Traceback" not in proc.stderr

@@ -1,0 +1,150 @@
+import json
+import logging
+import time
+import types
+
+import numpy as np
+import pytest
+
+from kcpmpc.scenario import example_path, load_scenario, parse_scenario
+from kcpmpc.simulation import (calibrate, default_model, make_controller, margin_for, run_scenario,
+                               training_scenarios)
+
+RESULT_KEYS = {"scenario", "controller", "confidence", "delta", "reached_all", "targets_reached",
+               "steps", "time_s", "collision_steps", "min_clearance", "slack_active_steps",
+               "solver_failures", "solve_ms", "trajectory"}
+
+
+def small_scenario(**changes):
+    d = {"name": "small", "system": {"name": "unicycle", "dt": 0.1}, "start": [-1.0, 0.0, 0.0],
+         "targets": [[0.6, 0.3]], "max_steps": 150,
+         "workspace": {"lower": [-2.0, -2.0], "upper": [2.0, 2.0]},
+         "obstacles": [{"shape": "circle", "center": [-0.2, 0.1], "radius": 0.25}]}
+    d.update(changes)
+    return parse_scenario(d)
+
+
+@pytest.fixture(scope="module")
+def trained():
+    sc = load_scenario(example_path("single_obstacle"))
+    return default_model(sc, progress=False)
+
+
+def test_result_contract_and_end_to_end(trained):
+    model, calibrator = trained
+    sc = small_scenario()
+    delta = margin_for(calibrator, 0.98)
+    res = run_scenario(sc, model, "rg", delta=delta, confidence=0.98, seed=0)
+    d = res.to_dict()
+    assert set(d) == RESULT_KEYS
+    json.dumps(d)  # plain JSON types only
+    assert d["reached_all"] and d["targets_reached"] == 1 and d["collision_steps"] == 0
+    assert d["scenario"] == "small" and d["controller"] == "rg" and d["delta"] == pytest.approx(delta)
+    assert len(d["trajectory"]) == d["steps"] + 1 and d["trajectory"][0] == [-1.0, 0.0, 0.0]
+    assert d["time_s"] == pytest.approx(d["steps"] * 0.1)
+    assert np.linalg.norm(np.array(d["trajectory"][-1][:2]) - [0.6, 0.3]) <= sc.tolerance
+    # min_clearance is the true signed distance, recomputed here independently
+    traj = np.array(d["trajectory"])
+    t = 0.1 * np.arange(len(traj))
+    true = sc.obstacles[0].signed_distance(traj[:, :2], t)
+    assert d["min_clearance"] == pytest.approx(true.min())
+    assert d["solve_ms"]["median"] <= d["solve_ms"]["p95"] <= d["solve_ms"]["max"]
+
+
+def test_collision_steps_count_true_overlaps(trained):
+    model, _ = trained
+    # a robot with a radius that must squeeze by: count agrees with the recorded clearance
+    sc = small_scenario(agent_radius=0.1)
+    res = run_scenario(sc, model, "soft", delta=0.0, seed=0)
+    assert res.collision_steps == int(((res.clearance[1:] < 0) | (res.workspace_clearance[1:] < 0)).sum())
+    assert res.min_clearance == pytest.approx(res.clearance.min())
+
+
+def test_noise_acts_on_true_system_and_is_seeded(trained):
+    model, _ = trained
+    noisy = {"process_std": [0.01, 0.01, 0.01], "input_std": [0.05, 0.05]}
+    sc = small_scenario(disturbance=noisy, max_steps=30)
+    a = run_scenario(sc, model, "rg", delta=0.05, seed=3)
+    b = run_scenario(sc, model, "rg", delta=0.05, seed=3)
+    c = run_scenario(sc, model, "rg", delta=0.05, seed=4)
+    assert np.array_equal(a.trajectory, b.trajectory)
+    assert not np.allclose(a.trajectory[:len(c.trajectory)][-5:], c.trajectory[:len(a.trajectory)][-5:])
+    # the model is near exact: the one-step errors are the noise, not model error
+    errors = np.linalg.norm(a.trajectory[1:, :2] - a.predictions[:, :2], axis=1)
+    assert 0.003 < np.median(errors) < 0.05
+    clean = run_scenario(small_scenario(max_steps=30), model, "rg", delta=0.05, seed=3)
+    assert np.linalg.norm(clean.trajectory[1:, :2] - clean.predictions[:, :2], axis=1).max() < 1e-6
+
+
+def test_reference_generator_escapes_wall_where_soft_only_deadlocks(trained):
+    model, _ = trained
+    sc = load_scenario(example_path("wall_opening"))
+    rg = run_scenario(sc, model, "rg", delta=0.01, seed=0)
+    soft = run_scenario(sc, model, "soft", delta=0.01, seed=0, max_steps=300)
+    assert rg.reached_all and rg.collision_steps == 0
+    assert not soft.reached_all
+
+
+def test_solver_failure_falls_back_and_never_raises(trained, caplog):
+    model, _ = trained
+    sc = small_scenario(max_steps=40)
+    mpc, ref = make_controller(sc, model, "rg", delta=0.02)
+    real_solve = mpc._solver.solve
+    calls = {"n": 0}
+
+    def flaky(raise_error=False):
+        calls["n"] += 1
+        res = real_solve(raise_error=raise_error)
+        if calls["n"] % 3 == 0:  # every third solve fails
+            return types.SimpleNamespace(x=np.full_like(res.x, np.nan), y=res.y, info=res.info)
+        return res
+
+    mpc._solver.solve = flaky
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.mpc"):
+        res = run_scenario(sc, model, "rg", delta=0.02, seed=0, controller_objects=(mpc, ref))
+    assert res.solver_failures == calls["n"] // 3 > 0
+    assert res.to_dict()["solver_failures"] == res.solver_failures
+    assert any("fallback" in r.getMessage() or "failed" in r.getMessage() for r in caplog.records)
+    assert np.all(np.isfinite(res.trajectory))
+
+
+def test_calibration_uses_fresh_training_scenarios(trained):
+    model, _ = trained
+    like = load_scenario(example_path("noisy_crossing"))
+    tasks = training_scenarios(like, 3, seed=5)
+    assert len(tasks) == 3 and all(t.system is like.system for t in tasks)
+    assert all(np.allclose(t.disturbance.process_std, like.disturbance.process_std) for t in tasks)
+    assert all(t.to_dict()["obstacles"] != like.to_dict()["obstacles"] for t in tasks)
+    cal = calibrate(model, like, n_scenarios=3, seed=5, max_steps=60, progress=False)
+    assert cal.n_samples_ > 50
+    # noisy dynamics give positive scores: a real margin, growing with confidence
+    assert 0 < margin_for(cal, 0.5) < margin_for(cal, 0.9) < margin_for(cal, 0.98)
+    assert margin_for(cal, 0.0) == 0.0
+    with pytest.raises(ValueError, match="confidence"):
+        margin_for(cal, 1.0)
+
+
+def test_default_model_is_cached_and_keyed(model_cache):
+    sc = small_scenario(system={"name": "unicycle", "dt": 0.2})
+    t0 = time.perf_counter()
+    m1, c1 = default_model(sc, progress=False, n_calibration=2)
+    first = time.perf_counter() - t0
+    files = set(model_cache.glob("*.kcp"))
+    m2, c2 = default_model(sc, progress=False, n_calibration=2)
+    assert set(model_cache.glob("*.kcp")) == files  # reused, nothing new written
+    X = np.random.default_rng(0).normal(size=(5, 3))
+    U = np.random.default_rng(1).normal(size=(5, 2))
+    assert np.array_equal(m1.predict(X, U), m2.predict(X, U))
+    assert c1.quantile(0.9) == c2.quantile(0.9)
+    default_model(sc, progress=False, n_calibration=2, seed=1)  # a changed setting: a new entry
+    assert len(set(model_cache.glob("*.kcp"))) == len(files) + 1
+    assert first > 0
+
+
+def test_controller_and_model_mismatch_are_named(trained):
+    model, _ = trained
+    with pytest.raises(ValueError, match="unknown controller 'mpc'"):
+        make_controller(small_scenario(), model, "mpc")
+    bike = parse_scenario({"system": {"name": "bicycle"}, "start": [0, 0, 0, 0], "targets": [[1, 1]]})
+    with pytest.raises(ValueError, match="bicycle"):
+        make_controller(bike, model, "rg")
