@@ -229,14 +229,17 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
 
     Cached on disk under a key of every setting that changes the result (package version,
     system and its parameters, disturbance, radius, workspace, lift, dimension, seed, data and
-    calibration sizes), so a changed setting never reuses a stale model. Returns
+    calibration sizes, the controller's default settings), so a changed setting never reuses a
+    stale model. The cache is ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``. Returns
     (model, calibrator).
     """
     key = {"version": __version__, "system": like.system.name, "params": like.system.params(),
            "disturbance": like.disturbance.to_dict(), "radius": like.agent_radius,
            "workspace": like.workspace.to_dict() if like.workspace is not None else None,
            "lift": lift, "dim": dim, "seed": seed, "n_episodes": n_episodes, "steps": steps,
-           "n_calibration": n_calibration}
+           "n_calibration": n_calibration,
+           # the deployment controller the calibration runs under
+           "controller": repr(MPCSettings()) + repr(ReferenceGenerator())}
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
     path = cache_dir() / f"{like.system.name}-{lift}-{digest}.kcp"
     if cache and path.is_file():
