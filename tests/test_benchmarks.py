@@ -1,0 +1,123 @@
+"""The benchmark scripts run end to end with --quick and write well-formed results.
+
+Each script runs once (module-scoped fixture) in a subprocess, into tmp dirs, with a shared
+model cache (session-scoped) so the default models train once for the whole file.
+"""
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+@pytest.fixture(scope="session")
+def model_cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("kcpmpc_cache")
+
+
+def _run(name, out_dir, cache, *extra):
+    out = out_dir / f"{name}.json"
+    env = {**os.environ, "KCPMPC_CACHE": str(cache), "MPLBACKEND": "Agg"}
+    proc = subprocess.run([sys.executable, str(BENCH / f"{name}.py"), "--quick", "--json", str(out),
+                           *extra], env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert out.with_suffix(".png").stat().st_size > 1000
+    return json.loads(out.read_text()), proc.stdout
+
+
+def _finite(x):
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _prob(r):
+    """A rate() record: 0 <= k <= n, rate = k / n, the interval contains the rate."""
+    assert 0 <= r["k"] <= r["n"] and r["n"] > 0
+    assert r["rate"] == pytest.approx(r["k"] / r["n"])
+    lo, hi = r["ci95"]
+    assert 0.0 <= lo <= r["rate"] <= hi <= 1.0
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory, model_cache):
+    out = tmp_path_factory.mktemp("bench")
+    return {name: _run(name, out, model_cache)
+            for name in ("lifts", "confidence", "rg_vs_soft", "coverage")}
+
+
+def test_lifts(results):
+    data, stdout = results["lifts"]
+    assert data["benchmark"] == "lifts" and data["quick"] is True and data["dim"] == 11
+    assert [r["lift"] for r in data["lifts"]] == ["edmd", "bilinear", "mlp"]
+    for r in data["lifts"]:
+        for key in ("one_step_median", "one_step_q98", "horizon_median", "horizon_q98",
+                    "train_seconds", "min_clearance"):
+            assert _finite(r[key]) and (r[key] >= 0 or key == "min_clearance"), key
+        assert r["one_step_median"] <= r["one_step_q98"]
+        assert 0 <= r["success"] <= r["runs"] and r["runs"] >= 1
+        _prob(r["closed_loop"]["success"])
+    # the bilinear lift is exact on the unicycle: far better than EDMD one step ahead
+    errs = {r["lift"]: r["one_step_median"] for r in data["lifts"]}
+    assert errs["bilinear"] < 0.1 * errs["edmd"]
+    assert len(data["runs"]) == 3 and "bilinear" in stdout
+
+
+def test_confidence(results):
+    data, _ = results["confidence"]
+    assert data["confidences"] == [0.98, 0.5, 0.1, 0.0]
+    assert len(data["runs"]) == data["n_scenarios"] * data["n_seeds"] * 4
+    assert {r["group"] for r in data["summary"]} == {"all", "noisy", "noise-free"}
+    for r in data["summary"]:
+        assert r["alpha"] == pytest.approx(1 - r["confidence"])
+        for key in ("per_step_collision", "per_run_collision", "success"):
+            _prob(r[key])
+        assert _finite(r["min_clearance_worst"]) and _finite(r["delta_mean"]) and r["delta_mean"] >= 0
+    # the margin grows with the confidence, and is 0 without tightening
+    by = {r["confidence"]: r["delta_mean"] for r in data["summary"] if r["group"] == "noisy"}
+    assert by[0.0] == 0.0 and by[0.98] >= by[0.5] >= by[0.1] >= by[0.0]
+
+
+def test_rg_vs_soft(results):
+    data, stdout = results["rg_vs_soft"]
+    s = data["summary"]
+    assert len(data["runs"]) == 2 * data["n_scenarios"] * data["n_seeds"]
+    for ctrl in ("rg", "soft"):
+        _prob(s[ctrl]["success"])
+        for key in ("slack_active_steps", "velocity_reversals", "turn_reversals", "reversals"):
+            assert s[ctrl][key]["min"] >= 0 and _finite(s[ctrl][key]["mean"])
+    for r in data["runs"]:
+        assert r["path_length"] >= 0 and r["reversals"] == r["velocity_reversals"] + r["turn_reversals"]
+        assert 0 <= r["slack_active_steps"] <= r["steps"]
+    assert s["paired"]["pairs"] == data["n_scenarios"] * data["n_seeds"]
+    assert "paired:" in stdout
+
+
+def test_coverage(results):
+    data, _ = results["coverage"]
+    assert data["confidences"] == [0.5, 0.8, 0.9, 0.95, 0.98, 0.99]
+    classes = {r["class"] for r in data["summary"]}
+    assert classes == {"dynamic_sequence", "corridor"}
+    for r in data["summary"]:
+        _prob(r["pooled"])
+        _prob(r["one_step_per_episode"])
+        lo, hi = r["pooled"]["bootstrap_episodes_ci95"]
+        assert 0 <= lo <= hi <= 1
+        pe = r["per_episode"]
+        assert 0 <= pe["min"] <= pe["median"] <= 1 and 0 <= pe["share_at_or_above_target"] <= 1
+        assert r["delta"] >= r["quantile"] >= 0 and 0 <= r["covered_by_delta"] <= 1
+    noisy = [r for r in data["summary"] if r["class"] == "dynamic_sequence"]
+    assert all(r["quantile"] > 1e-4 for r in noisy)  # noise makes the scores non-trivial
+    assert data["calibration"]["corridor"]["score_max"] < 1e-6  # noise-free: the scores are ~0
+    # quantiles grow with the confidence
+    qs = [r["quantile"] for r in noisy]
+    assert qs == sorted(qs)
+
+
+def test_bad_argument_exits_2(tmp_path):
+    proc = subprocess.run([sys.executable, str(BENCH / "lifts.py"), "--jobs", "many"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "--jobs" in proc.stderr
