@@ -276,7 +276,29 @@ def _clean(obj):
     return obj
 
 
+def provenance() -> dict:
+    """What produced the numbers: package version, git commit, and the package files that
+    differed from it (other work in progress in the same tree changes the results)."""
+    import subprocess
+
+    import kcpmpc
+
+    root = Path(__file__).resolve().parents[1]
+    out = {"kcpmpc_version": kcpmpc.__version__, "git_head": None, "kcpmpc_uncommitted": None}
+    try:
+        git = lambda *a: subprocess.run(["git", "-C", str(root), *a], capture_output=True,
+                                        text=True, timeout=10).stdout.rstrip("\n")
+        out["git_head"] = git("rev-parse", "HEAD").strip() or None
+        status = git("status", "--porcelain", "--", "kcpmpc").splitlines()
+        out["kcpmpc_uncommitted"] = [ln[3:] for ln in status]
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return out
+
+
 def write_json(path, obj) -> None:
+    """Write ``obj`` (with its provenance) as JSON, numpy types converted, non-finite as null."""
+    obj = {**obj, "provenance": provenance()}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(_clean(obj), indent=1) + "\n")

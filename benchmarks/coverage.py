@@ -115,16 +115,17 @@ def figure(table: list, path) -> None:
         one = np.array([r["one_step_per_episode"]["rate"] for r in rows])
         olo = np.array([r["one_step_per_episode"]["ci95"][0] for r in rows])
         ohi = np.array([r["one_step_per_episode"]["ci95"][1] for r in rows])
-        ax.plot([0.45, 1.0], [0.45, 1.0], "k--", lw=1, label="1 - alpha")
-        ax.errorbar(confs - 0.004, pooled, yerr=[pooled - blo, bhi - pooled], fmt="o", capsize=3,
+        x = np.arange(len(confs))
+        ax.plot(x, confs, "k_", markersize=22, mew=2, label="1 - alpha")
+        ax.errorbar(x - 0.12, pooled, yerr=[pooled - blo, bhi - pooled], fmt="o", capsize=3,
                     label="pooled steps (episode bootstrap 95%)")
-        ax.errorbar(confs + 0.004, one, yerr=[one - olo, ohi - one], fmt="s", capsize=3, alpha=0.7,
+        ax.errorbar(x + 0.12, one, yerr=[one - olo, ohi - one], fmt="s", capsize=3, alpha=0.7,
                     label="one step per episode (CP 95%)")
+        ax.set_xticks(x, [f"{c:g}" for c in confs])
         ax.set_xlabel("confidence 1 - alpha")
         ax.set_ylabel("empirical coverage")
         noise = "noisy" if cls == "dynamic_sequence" else "noise-free"
         ax.set_title(f"{cls} class ({noise}), {rows[0]['episodes']} fresh episodes", fontsize=10)
-        ax.set_xlim(0.45, 1.01)
         ax.set_ylim(0.3, 1.02)
         ax.legend(fontsize=8, loc="lower right")
     ax = axes[2]

@@ -142,10 +142,10 @@ def figure(rows: list, path) -> None:
     for xi, r in zip(x, rows):
         ax.text(xi - 0.2, r["success_rate"] + 0.02, f"{r['success']}/{r['runs']}", ha="center",
                 fontsize=8)
-    ax.set_ylim(0, 1.15)
+    ax.set_ylim(0, 1.35)
     ax.set_xticks(x, names)
     ax.set_title(f"closed loop, rg at confidence {CONFIDENCE:g}")
-    ax.legend(fontsize=8, loc="upper left")
+    ax.legend(fontsize=8, loc="upper center", ncol=2)
     fig.tight_layout()
     C.save_figure(fig, path)
 
