@@ -82,6 +82,9 @@ def _build_parser() -> _Parser:
         group.add_argument("--model", help="a model file from `kcpmpc train`")
         q.add_argument("--seed", type=int, default=0)
         q.add_argument("--no-cache", action="store_true", help="retrain the default model")
+        q.add_argument("--horizon-wise", action="store_true",
+                       help="one margin per horizon step from the i-step-ahead errors (beyond the "
+                       "paper; joint coverage over the horizon) instead of the one-step margin")
 
     r = sub.add_parser("run", help="run one scenario in closed loop")
     run_args(r, "scenario JSON file, or the name of a shipped example")
@@ -114,9 +117,8 @@ def _load_scenario(name: str):
 def _model_for(scenario, args):
     """(model, calibrator) from --model (calibrated now when the file has no calibration) or the
     cached default model."""
-    from .conformal import ConformalCalibrator
     from .lifting import load_model
-    from .simulation import calibrate, default_model
+    from .simulation import Calibration, calibrate, default_model
 
     if args.model:
         model, extra = load_model(args.model)
@@ -125,7 +127,7 @@ def _model_for(scenario, args):
                              f"{model.n_u_}-input system, the scenario's {scenario.system.name} "
                              f"has {scenario.system.n_x} and {scenario.system.n_u}")
         if "calibration" in extra:
-            return model, ConformalCalibrator.from_dict(extra["calibration"])
+            return model, Calibration.from_dict(extra["calibration"])
         print("calibrating the model in closed loop on random training scenarios ...", file=sys.stderr)
         return model, calibrate(model, scenario)
     return default_model(scenario, lift=args.lift, seed=args.seed, cache=not args.no_cache)
@@ -208,7 +210,7 @@ def cmd_run(args) -> int:
 
     scenario = _load_scenario(args.scenario)
     model, calibrator = _model_for(scenario, args)
-    delta = margin_for(calibrator, args.confidence)
+    delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
     res = run_scenario(scenario, model, args.controller, delta=delta, confidence=args.confidence,
                        seed=args.seed, progress=True)
     _print_table([_summary_row(res)])
@@ -223,17 +225,19 @@ def cmd_run(args) -> int:
     return 0
 
 
-def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: str) -> List[dict]:
+def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: str,
+             horizon_wise: bool = False) -> List[dict]:
     """The paper's comparisons: rg at several confidences, soft-only at the first."""
     from .plotting import plot_clearance, plot_rg_vs_soft, plot_trajectory
     from .simulation import margin_for, run_scenario
 
     out.mkdir(parents=True, exist_ok=True)
     runs = {}
+    margin = lambda conf: margin_for(calibrator, conf, horizon_wise=horizon_wise)
     for conf in SWEEP_CONFIDENCES:
-        runs[("rg", conf)] = run_scenario(scenario, model, "rg", margin_for(calibrator, conf), conf, seed)
+        runs[("rg", conf)] = run_scenario(scenario, model, "rg", margin(conf), conf, seed)
     conf0 = SWEEP_CONFIDENCES[0]
-    runs[("soft", conf0)] = run_scenario(scenario, model, "soft", margin_for(calibrator, conf0), conf0, seed)
+    runs[("soft", conf0)] = run_scenario(scenario, model, "soft", margin(conf0), conf0, seed)
     rows = [_summary_row(r) for r in runs.values()]
     _print_table(rows)
     for (ctrl, conf), r in runs.items():
@@ -256,7 +260,7 @@ def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: 
 def cmd_sweep(args) -> int:
     scenario = _load_scenario(args.scenario)
     model, calibrator = _model_for(scenario, args)
-    _compare(scenario, model, calibrator, args.seed, Path(args.out), "")
+    _compare(scenario, model, calibrator, args.seed, Path(args.out), "", args.horizon_wise)
     return 0
 
 

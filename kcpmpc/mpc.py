@@ -11,10 +11,14 @@ One builder writes the problem once in CasADi:
 
 and the two controllers differ only in how the safety function h is written:
 
-* ``halfspace``: h_j(p) = a_kj' p + c_kj, the convex-feasible-set half-spaces of
-  ``kcpmpc.obstacles`` (a lower bound of the signed distance): a convex QP. Its sparse data
-  (P, q, A, l, u) are derived from the CasADi expressions once; each step evaluates their numbers
-  into preallocated buffers, hands them to OSQP with ``update`` and warm-starts it.
+* ``halfspace``: h_j(p) = sd_j(pbar_k) + grad sd_j(pbar_k)' (p - pbar_k), the first-order
+  expansion of the same signed distance at the previous plan's position pbar_k (shifted by one
+  step). The signed distance to a convex obstacle is convex, so this half-space a'p + c
+  (||a|| = 1) is a lower bound of it everywhere and tight at pbar_k: the convex feasible set of
+  Liu et al. 2018, the same half-space as ``Obstacle.halfspace``. The problem is a convex QP whose
+  sparse data (P, q, A, l, u) are derived from the CasADi expressions once; each step evaluates
+  their numbers (half-spaces included) into preallocated buffers, hands them to OSQP with
+  ``update`` and warm-starts it.
 * ``nonlinear``: h_j(p) = the exact signed distance to obstacle j: an NLP solved by IPOPT through
   ``nlpsol``, built in SX and warm-started from the shifted previous solution.
 
@@ -43,8 +47,7 @@ __all__ = ["MPCSettings", "MPCStep", "MPC", "CONSTRAINT_FORMS"]
 log = logging.getLogger(__name__)
 CONSTRAINT_FORMS = ("halfspace", "nonlinear")
 FORMULATIONS = ("condensed", "sparse")
-_INACTIVE = 1e6  # c of an unused half-space row: a'p + c >= Delta always holds
-_SLACK_ACTIVE = 1e-4  # metres: a slack above this counts as "needed"
+_SLACK_ACTIVE = 1e-3  # metres: a slack above this counts as "needed" (10x the QP tolerance)
 
 
 @dataclass
@@ -144,10 +147,11 @@ def _pattern(sparsity: ca.Sparsity, diagonal: bool = False) -> sp.csc_matrix:
 
 
 def _casadi_signed_distance(obstacle, p, offset):
-    """Exact signed distance from p to ``obstacle`` translated by ``offset``, in CasADi."""
+    """Exact signed distance from p to ``obstacle`` translated by ``offset``, in CasADi (the
+    square root is smoothed by 1e-16 m^2, i.e. at most 1e-8 m, so that it is differentiable)."""
     if isinstance(obstacle, Circle):
         d = p - (ca.DM(obstacle.center) + offset)
-        return ca.sqrt(ca.sumsqr(d) + 1e-12) - obstacle.radius
+        return ca.sqrt(ca.sumsqr(d) + 1e-16) - obstacle.radius
     if isinstance(obstacle, Polygon):
         v = obstacle.vertices
         faces, seg2 = [], []
@@ -159,7 +163,7 @@ def _casadi_signed_distance(obstacle, p, offset):
             faces.append(ca.dot(ca.DM(n), q))
             s = ca.fmin(ca.fmax(ca.dot(ca.DM(e), q) / float(e @ e), 0), 1)
             seg2.append(ca.sumsqr(q - s * ca.DM(e)))
-        outside = ca.sqrt(ca.mmin(ca.vertcat(*seg2)) + 1e-12)
+        outside = ca.sqrt(ca.mmin(ca.vertcat(*seg2)) + 1e-16)
         face = ca.mmax(ca.vertcat(*faces))
         return ca.if_else(face > 0, outside, face)
     raise ValueError(f"the nonlinear MPC supports circles and polygons, got {type(obstacle).__name__}")
@@ -231,12 +235,13 @@ class MPC:
         w = ca.vertcat(ca.vec(U), ca.vec(Z), eps_s, eps)
 
         z0 = ca.SX.sym("z0", p)
-        zbar = ca.SX.sym("zbar", p, N)   # linearisation points z_0..z_{N-1}
+        zbar = ca.SX.sym("zbar", p, N + 1)   # the shifted previous plan z_0..z_N, rolled out
         ubar = ca.SX.sym("ubar", m, N)
         ref = ca.SX.sym("ref", 2, N)
         u_prev = ca.SX.sym("u_prev", m)
         delta = ca.SX.sym("delta", N)
-        common = [z0, zbar, ubar, ref, u_prev, delta]
+        offsets = ca.SX.sym("offsets", 2 * len(self.obstacles), N)  # predicted obstacle motion
+        self._params = [z0, zbar, ubar, ref, u_prev, delta, offsets]
 
         Cp = ca.DM(model.C_[self._pos])
         R = np.broadcast_to(np.asarray(s.input_weight, dtype=float), (m,))
@@ -259,28 +264,32 @@ class MPC:
             J += s.rate_weight * ca.sumsqr(U[:, k] - (u_prev if k == 0 else U[:, k - 1]))
         J += s.slack_quadratic * (eps_s ** 2 + ca.sumsqr(eps)) + s.slack_linear * (eps_s + ca.sum1(eps))
 
-        if s.constraint == "halfspace":
-            a = ca.SX.sym("a", self.M * N, 2)
-            c = ca.SX.sym("c", self.M * N)
-            safety = [ca.mtimes(a[k * self.M:(k + 1) * self.M, :], pos[k]) + c[k * self.M:(k + 1) * self.M]
-                      for k in range(N)]
-            extra = [a, c]
-        else:
-            offsets = ca.SX.sym("offsets", 2 * len(self.obstacles), N)
-            safety = []
-            for k in range(N):
-                hk = [_casadi_signed_distance(ob, pos[k], offsets[2 * j:2 * j + 2, k]) - self.radius
-                      for j, ob in enumerate(self.obstacles)]
-                if self.workspace is not None:
-                    Aw, cw = self.workspace.halfspaces(self.radius)
-                    hk.append(ca.mtimes(ca.DM(Aw), pos[k]) + ca.DM(cw))
-                safety.append(ca.vertcat(*hk))
-            extra = [offsets]
+        # the safety function: exact (nonlinear) or its expansion at the shifted plan (half-space);
+        # the only place where the two forms differ
+        ps, os_ = ca.SX.sym("p", 2), ca.SX.sym("o", 2)
+        distances = []
+        for ob in self.obstacles:
+            h = _casadi_signed_distance(ob, ps, os_) - self.radius
+            distances.append(ca.Function("h", [ps, os_], [h, ca.gradient(h, ps)]))
+        safety = []
+        for k in range(N):
+            pbar = ca.mtimes(Cp, zbar[:, k + 1])
+            hk = []
+            for j, h in enumerate(distances):
+                off = offsets[2 * j:2 * j + 2, k]
+                if s.constraint == "nonlinear":
+                    hk.append(h(pos[k], off)[0])
+                else:
+                    h0, grad = h(pbar, off)
+                    hk.append(h0 + ca.dot(grad, pos[k] - pbar))
+            if self.workspace is not None:  # a box: exact and linear in both forms
+                Aw, cw = self.workspace.halfspaces(self.radius)
+                hk.append(ca.mtimes(ca.DM(Aw), pos[k]) + ca.DM(cw))
+            safety.append(ca.vertcat(*hk) if hk else ca.SX(0, 1))
         # every safety row: h + eps_s + eps_k - Delta_k >= 0
         g_safe = ca.vertcat(*[safety[k] + eps_s + eps[k] - delta[k] for k in range(N)])
         g_dyn = ca.vertcat(*dyn) if dyn else ca.SX(0, 1)
         g_slack = eps_s + eps  # <= eps_max
-        self._params = common + extra
         theta = ca.vertcat(*[ca.vec(q) for q in self._params])
         self._n_safe = int(g_safe.numel())
         self._plan_fn = _buffered(ca.Function("plan", [w, theta], [ca.horzcat(*pos)]))
@@ -307,21 +316,25 @@ class MPC:
         self._qp_fn = ca.Function("qp_data", [theta], [q, Ajac, -g0, P],
                                   ["theta"], ["q", "A", "minus_g0", "P"], {"cse": True})
         self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = _buffered(self._qp_fn)
+        self._p_varies = bool(ca.depends_on(P, theta))
         nd, ns = int(g_dyn.numel()), self._n_safe
         self._lo_const = np.concatenate([np.zeros(nd), np.zeros(ns), np.full(self.N, -np.inf), lbw[bounded]])
         self._hi_const = np.concatenate([np.zeros(nd), np.full(ns, np.inf),
                                          np.full(self.N, s.slack_max), ubw[bounded]])
         A0, P0 = _pattern(Ajac.sparsity()), _pattern(P.sparsity(), diagonal=True)
         self._m_rows = A0.shape[0]
-        # scaling=0: OSQP re-equilibrates on every matrix update otherwise (measured: 3x the
-        # update cost); the problem is already well scaled (metres, m/s, unit-norm half-spaces)
-        settings = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, check_termination=5, scaling=0,
+        # scaling=4: OSQP re-equilibrates on every matrix update, which costs (3x the update at
+        # scaling=10), but without it the iteration count has a heavy tail (p95 of the step
+        # 10 ms against 1.3 ms on dynamic_sequence); 4 was the best median and tail measured
+        settings = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, check_termination=5, scaling=4,
                         polishing=False, warm_starting=True, verbose=False, adaptive_rho=True)
         settings.update(s.osqp)
         self._osqp_settings = settings
         self._solver = osqp.OSQP()
         self._solver.setup(P=P0, q=np.zeros(n), A=A0, l=np.full(self._m_rows, -np.inf),
                            u=np.full(self._m_rows, np.inf), **settings)
+        if not self._p_varies:  # the constant Hessian's numbers, once
+            self._solver.update(Px=np.asarray(ca.Function("P", [], [P])()["o0"].nonzeros(), float))
 
     def _build_nlp(self, w, theta, J, g_dyn, g_safe, g_slack, lbw, ubw) -> None:
         g = ca.vertcat(g_dyn, g_safe, g_slack)
@@ -351,10 +364,12 @@ class MPC:
         Z = w[m * N:-(N + 1)].reshape(-1, self.p)
         return U, Z, float(w[-(N + 1)]), w[-N:]
 
-    def _theta(self, z0, zbar, ubar, ref, extra) -> np.ndarray:
+    def _theta(self, z0, zbar, ubar, ref, t) -> np.ndarray:
         """Stack the parameters as CasADi's column-major ``vec``: a row-major (N, n) array
-        ravelled equals vec of its (n, N) transpose."""
-        parts = [z0, zbar[:-1].ravel(), ubar.ravel(), ref.ravel(), self._u_prev, self.delta] + extra
+        ravelled equals vec of its (n, N) transpose. Obstacles move with their measured
+        velocity over the horizon."""
+        offsets = self.obstacle_set.predicted_offsets(t, self.dt * np.arange(1, self.N + 1))
+        parts = [z0, zbar.ravel(), ubar.ravel(), ref.ravel(), self._u_prev, self.delta, offsets.ravel()]
         return np.concatenate([np.ravel(q) for q in parts])
 
     def step(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0) -> MPCStep:
@@ -374,32 +389,21 @@ class MPC:
         evaluate()
         z0 = z0.copy()
         zbar = np.vstack([z0, zroll.reshape(N, self.p)])  # z_0..z_N along the shifted plan
-        pbar = zbar[1:][:, self._pos]
+        theta = self._theta(z0, zbar, ubar, ref, t)
         if self.settings.constraint == "halfspace":
-            return self._step_qp(x, z0, zbar, ubar, ref, pbar, t, t_start)
-        return self._step_nlp(x, z0, zbar, ubar, ref, t, t_start)
+            return self._step_qp(x, theta, t_start)
+        return self._step_nlp(x, zbar, ubar, theta, t_start)
 
-    def _halfspaces(self, pbar, t):
-        N = self.N
-        A = np.zeros((N, self.M, 2))
-        c = np.full((N, self.M), _INACTIVE)
-        if self.obstacles:
-            Ao, co = self.obstacle_set.horizon_halfspaces(t, pbar, self.dt, self.radius)
-            A[:, :len(self.obstacles)], c[:, :len(self.obstacles)] = Ao, co
-        if self.workspace is not None:
-            Aw, cw = self.workspace.halfspaces(self.radius)
-            A[:, len(self.obstacles):], c[:, len(self.obstacles):] = Aw, cw
-        # CasADi stores a (M N x 2) matrix column-major
-        return [A.reshape(N * self.M, 2).T.ravel(), c.ravel()]
-
-    def _step_qp(self, x, z0, zbar, ubar, ref, pbar, t, t_start) -> MPCStep:
-        theta = self._theta(z0, zbar, ubar, ref, self._halfspaces(pbar, t))
+    def _step_qp(self, x, theta, t_start) -> MPCStep:
         self._qp_args[0][:] = theta
         self._qp_eval()
         q, Ax, minus_g0, Px = self._qp_outs
         lo, hi = self._lo_const + minus_g0, self._hi_const + minus_g0
         solver = self._solver
-        solver.update(q=q, l=lo, u=hi, Ax=Ax, Px=Px)
+        if self._p_varies:
+            solver.update(q=q, l=lo, u=hi, Ax=Ax, Px=Px)
+        else:
+            solver.update(q=q, l=lo, u=hi, Ax=Ax)
         if self._w is not None:
             solver.warm_start(x=self._shift_w(self._w), y=self._y)
         t_setup = time.perf_counter()
@@ -412,11 +416,7 @@ class MPC:
         self._w, self._y = np.array(res.x), np.array(res.y)
         return self._result(x, theta, "solved", int(res.info.iter), t_start, t_setup, t_solve)
 
-    def _step_nlp(self, x, z0, zbar, ubar, ref, t, t_start) -> MPCStep:
-        offsets = np.array([[ob.displacement(t) + k * self.dt * ob.velocity_at(t)
-                             for ob in self.obstacles] for k in range(1, self.N + 1)])
-        offsets = offsets.reshape(self.N, -1).T  # (2M, N)
-        theta = self._theta(z0, zbar, ubar, ref, [offsets.T.ravel()])
+    def _step_nlp(self, x, zbar, ubar, theta, t_start) -> MPCStep:
         args = dict(p=theta, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
         if self._w is None:
             zb = np.zeros(0) if self.condensed else zbar[1:].ravel()

@@ -452,6 +452,8 @@ class ObstacleSet:
         self._circle_idx, self._polygon_idx = (np.array(kinds[k], dtype=int) for k in (Circle, Polygon))
         circles = [self.obstacles[i] for i in self._circle_idx]
         polygons = [self.obstacles[i] for i in self._polygon_idx]
+        self._velocity_all = np.array([o.velocity for o in self.obstacles], dtype=float).reshape(-1, 2)
+        self._period_all = np.array([o._period for o in self.obstacles], dtype=float)
         self._centers = np.array([c.center for c in circles]).reshape(-1, 2)
         self._radii = np.array([c.radius for c in circles], dtype=float)
         self._motion = {kind: (np.array([o.velocity for o in group]).reshape(-1, 2),
@@ -465,6 +467,14 @@ class ObstacleSet:
 
     def __len__(self) -> int:
         return len(self.obstacles)
+
+    def predicted_offsets(self, t: float, lead) -> np.ndarray:
+        """Displacements (K, M, 2) from the initial positions, in obstacle order, predicted
+        ``lead`` (K,) seconds ahead of time t with the velocity measured at t (constant over the
+        horizon, as the controller sees it): displacement(t) + lead * velocity_at(t)."""
+        s, sign = _travel(float(t), self._period_all)
+        now = s[:, None] * self._velocity_all
+        return now + np.asarray(lead, dtype=float)[:, None, None] * (sign[:, None] * self._velocity_all)
 
     def _offsets(self, kind, t, lead):
         """Displacements (..., M_kind, 2): at time t, plus ``lead`` seconds of measured velocity."""

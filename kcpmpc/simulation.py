@@ -20,15 +20,16 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from . import __version__
-from .conformal import ConformalCalibrator
+from .conformal import ConformalCalibrator, HorizonCalibrator
 from .data import collect_random
 from .lifting import load_model, make_model, save_model
 from .mpc import MPC, MPCSettings
 from .reference import ReferenceGenerator, TargetOnlyReference
 from .scenario import Scenario, random_scenario
 
-__all__ = ["CONTROLLERS", "RunResult", "make_controller", "run_scenario", "calibrate",
-           "default_model", "margin_for", "cache_dir"]
+__all__ = ["CONTROLLERS", "RunResult", "Calibration", "make_controller", "run_scenario",
+           "calibrate", "horizon_errors", "training_scenarios", "default_model", "margin_for",
+           "cache_dir"]
 
 log = logging.getLogger(__name__)
 CONTROLLERS = ("rg", "soft", "nlp")
@@ -195,25 +196,83 @@ def training_scenarios(like: Scenario, n: int, seed: int) -> List[Scenario]:
     return out
 
 
+@dataclass
+class Calibration:
+    """The closed-loop calibration of a model: the paper's one-step calibrator and, beyond the
+    paper, the horizon-wise one (i-step-ahead errors, i = 1..N, Bonferroni over the horizon).
+
+    Attribute access falls through to ``one_step`` (``quantile``, ``margin``, ``n_samples_``...).
+    """
+
+    one_step: ConformalCalibrator
+    horizon: Optional[HorizonCalibrator] = None
+
+    def __getattr__(self, name):
+        if name in ("one_step", "horizon"):
+            raise AttributeError(name)
+        return getattr(self.one_step, name)
+
+    def margins(self, confidence: float, lipschitz: float = 1.0) -> np.ndarray:
+        """Per-horizon-step margins Delta_i = L q_i + eps with joint coverage >= confidence."""
+        if self.horizon is None:
+            raise ValueError("this calibration has no horizon-wise part")
+        return self.horizon.margins(confidence, lipschitz=lipschitz)
+
+    def to_dict(self) -> dict:
+        """The one-step calibrator's dict (so ``ConformalCalibrator.from_dict`` reads it too) with
+        the horizon-wise calibrator under ``"horizon"``."""
+        return {**self.one_step.to_dict(),
+                "horizon": None if self.horizon is None else self.horizon.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Calibration":
+        h = d.get("horizon")
+        return cls(ConformalCalibrator.from_dict(d), None if h is None else HorizonCalibrator.from_dict(h))
+
+
+def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
+                   position_indices=(0, 1)) -> np.ndarray:
+    """i-step-ahead position errors, i = 1..N, of the model rolled out (in the lifted space) from
+    every recorded state with the inputs that were actually commanded: (n, N)."""
+    T = len(inputs)
+    if T < horizon:
+        return np.zeros((0, horizon))
+    starts = np.arange(T - horizon + 1)
+    U = np.stack([inputs[s:s + horizon] for s in starts])
+    roll = model.rollout_batch(states[starts], U)[:, 1:]
+    true = np.stack([states[s + 1:s + horizon + 1] for s in starts])
+    pos = list(position_indices)
+    return np.linalg.norm(roll[..., pos] - true[..., pos], axis=-1)
+
+
 def calibrate(model, like: Scenario, n_scenarios: int = 12, seed: int = 1000, controller: str = "rg",
-              delta: float = 0.05, max_steps: int = 300, progress: bool = True) -> ConformalCalibrator:
-    """Run the learned model under the deployment controller on random training scenarios (never
-    the evaluation ones), collect (x_true, x_pred) one-step pairs and fit a calibrator on the
-    position error. ``delta`` is the nominal margin the controller uses while collecting."""
-    x_true, x_pred = [], []
+              delta: float = 0.05, max_steps: int = 300, horizon: int = 10,
+              progress: bool = True) -> Calibration:
+    """Algorithm 1, lines 3 to 5: run the learned model under the deployment controller on random
+    training scenarios (never the evaluation ones) with the task's system, dt, disturbance, radius
+    and workspace; collect (x_true, x_pred) one-step pairs and the i-step-ahead errors; fit the
+    calibrators on the position error. ``delta`` is the nominal margin used while collecting."""
+    x_true, x_pred, multi = [], [], []
+    pos = list(like.system.position_indices)
     for i, s in enumerate(tqdm(training_scenarios(like, n_scenarios, seed), disable=not progress,
                                desc="calibration runs")):
         res = run_scenario(s, model, controller, delta=delta, seed=seed + i, max_steps=max_steps)
         x_true.append(res.trajectory[1:])
         x_pred.append(res.predictions)
-    pos = list(like.system.position_indices)
-    return ConformalCalibrator(norm_indices=pos).fit(np.vstack(x_true), np.vstack(x_pred))
+        multi.append(horizon_errors(model, res.trajectory, res.inputs, horizon, pos))
+    one = ConformalCalibrator(norm_indices=pos).fit(np.vstack(x_true), np.vstack(x_pred))
+    errors = np.vstack(multi)
+    hor = HorizonCalibrator(horizon, method="union", norm_indices=pos).fit_scores(errors) if len(errors) else None
+    return Calibration(one, hor)
 
 
-def margin_for(calibrator: ConformalCalibrator, confidence: float, lipschitz: float = 1.0) -> float:
-    """Delta = L * Q + eps (Theorem 1); 0 at confidence 0 (no tightening)."""
+def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wise: bool = False):
+    """Delta = L * Q + eps (Theorem 1); 0 at confidence 0 (no tightening). With ``horizon_wise``
+    one margin per horizon step from the horizon-wise calibration (an array)."""
     if not 0.0 <= confidence < 1.0:
         raise ValueError(f"confidence must be in [0, 1), got {confidence}")
+    if horizon_wise:
+        return calibrator.margins(confidence, lipschitz=lipschitz)
     return float(calibrator.margin(confidence, lipschitz=lipschitz))
 
 
@@ -245,7 +304,7 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
     if cache and path.is_file():
         try:
             model, extra = load_model(path)
-            return model, ConformalCalibrator.from_dict(extra["calibration"])
+            return model, Calibration.from_dict(extra["calibration"])
         except (ValueError, KeyError, OSError) as exc:  # a corrupt cache entry is rebuilt
             log.warning("ignoring unreadable cached model %s (%s)", path, exc)
     system = like.system
@@ -258,7 +317,9 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
     calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress)
     if cache:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        save_model(model, tmp, extra={"calibration": calibrator.to_dict(), "key": key})
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        save_model(model, tmp, extra={"calibration": calibrator.to_dict(), "key": key,
+                                      "system": {"name": system.name, **system.params()},
+                                      "n_train": data.n_samples})
         os.replace(tmp, path)
     return model, calibrator

@@ -79,10 +79,12 @@ def test_noise_acts_on_true_system_and_is_seeded(trained):
 def test_reference_generator_escapes_wall_where_soft_only_deadlocks(trained):
     model, _ = trained
     sc = load_scenario(example_path("wall_opening"))
-    rg = run_scenario(sc, model, "rg", delta=0.01, seed=0)
-    soft = run_scenario(sc, model, "soft", delta=0.01, seed=0, max_steps=300)
-    assert rg.reached_all and rg.collision_steps == 0
-    assert not soft.reached_all
+    for delta in (0.03, 0.05):
+        rg = run_scenario(sc, model, "rg", delta=delta, seed=0)
+        soft = run_scenario(sc, model, "soft", delta=delta, seed=0, max_steps=300)
+        assert rg.reached_all and rg.collision_steps == 0
+        # tracking the target directly either stalls at the wall or pushes through it on slack
+        assert not soft.reached_all or soft.collision_steps > 0
 
 
 def test_solver_failure_falls_back_and_never_raises(trained, caplog):
