@@ -146,7 +146,8 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
         t = k * system.dt
         t0 = time.perf_counter()
         target = scenario.targets[target_index]
-        waypoint = reference(x[pos], target, obstacles, t, float(np.max(mpc.delta)), scenario.agent_radius)
+        # the waypoint is near: the reference keeps the first step's margin (horizon-wise margins grow)
+        waypoint = reference(x[pos], target, obstacles, t, float(mpc.delta[0]), scenario.agent_radius)
         step = mpc.step(x, waypoint, t)
         times.append(1e3 * (time.perf_counter() - t0))
         u = step.u

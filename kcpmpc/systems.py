@@ -16,8 +16,9 @@ import numpy as np
 
 __all__ = ["System", "Unicycle", "KinematicBicycle", "SYSTEMS", "make_system", "system_names"]
 
-_NUMPY_MATH = types.SimpleNamespace(cos=np.cos, sin=np.sin, tan=np.tan)
-_CASADI_MATH = types.SimpleNamespace(cos=ca.cos, sin=ca.sin, tan=ca.tan)
+_NUMPY_MATH = types.SimpleNamespace(cos=np.cos, sin=np.sin, tan=np.tan, clip=np.clip)
+_CASADI_MATH = types.SimpleNamespace(cos=ca.cos, sin=ca.sin, tan=ca.tan,
+                                     clip=lambda v, lo, hi: ca.fmin(ca.fmax(v, lo), hi))
 
 
 def _check_positive(name: str, value: float) -> float:
@@ -147,7 +148,9 @@ class KinematicBicycle(System):
     """Kinematic bicycle (rear-axle reference), forward Euler.
 
     State (x, y, heading, speed), input (acceleration, steering angle):
-    x+ = x + dt v cos th, y+ = y + dt v sin th, th+ = th + dt v tan(delta) / L, v+ = v + dt a.
+    x+ = x + dt v cos th, y+ = y + dt v sin th, th+ = th + dt v tan(delta) / L,
+    v+ = clip(v + dt a, -max_reverse, max_speed): the drive saturates (1.5 m/s forward and
+    0.5 m/s in reverse by default), as a real one does.
     """
 
     name = "bicycle"
@@ -157,22 +160,29 @@ class KinematicBicycle(System):
     angle_indices = (2,)
     default_u_lower = (-2.0, -0.6)
     default_u_upper = (2.0, 0.6)
-    sample_lower = (-3.0, -3.0, -np.pi, -1.0)
-    sample_upper = (3.0, 3.0, np.pi, 1.0)
+    sample_lower = (-3.0, -3.0, -np.pi, -0.5)
+    sample_upper = (3.0, 3.0, np.pi, 1.5)
 
-    def __init__(self, dt: float = 0.1, wheelbase: float = 0.3, u_lower=None, u_upper=None):
+    def __init__(self, dt: float = 0.1, wheelbase: float = 0.3, max_speed: float = 1.5,
+                 max_reverse: float = 0.5, u_lower=None, u_upper=None):
         super().__init__(dt, u_lower, u_upper)
         self.wheelbase = _check_positive("wheelbase", wheelbase)
+        self.max_speed = _check_positive("max_speed", max_speed)
+        self.max_reverse = _check_positive("max_reverse", max_reverse)
+        self.sample_lower = (-3.0, -3.0, -np.pi, -self.max_reverse)
+        self.sample_upper = (3.0, 3.0, np.pi, self.max_speed)
 
     def params(self):
-        return {**super().params(), "wheelbase": self.wheelbase}
+        return {**super().params(), "wheelbase": self.wheelbase, "max_speed": self.max_speed,
+                "max_reverse": self.max_reverse}
 
     def _dynamics(self, x, u, m):
         px, py, th, v = x
         a, delta = u
         dt = self.dt
         return [px + dt * v * m.cos(th), py + dt * v * m.sin(th),
-                th + dt * v * m.tan(delta) / self.wheelbase, v + dt * a]
+                th + dt * v * m.tan(delta) / self.wheelbase,
+                m.clip(v + dt * a, -self.max_reverse, self.max_speed)]
 
     def stop_input(self, x):
         # brake toward zero speed without overshooting it in one step

@@ -81,7 +81,8 @@ def test_clone_and_get_params():
     lift = StateRBFLift(n_features=9, kernel="gaussian", angle_indices=(2,), random_state=4)
     params = lift.get_params()
     assert params == {"n_features": 9, "kernel": "gaussian", "angle_indices": (2,),
-                      "product_indices": (), "length_scale": None, "random_state": 4}
+                      "product_indices": (), "product_degree": 1, "length_scale": None,
+                      "random_state": 4}
     twin = clone(lift)
     assert twin.get_params() == params and not hasattr(twin, "centers_")
     assert lift.fit(np.random.default_rng(0).normal(size=(100, 3))) is lift
@@ -110,6 +111,6 @@ def test_bad_input_is_named():
 def test_bicycle_lift_works():
     s = make_system("bicycle")
     data = collect_random(s, 20, 30, seed=0)
-    model = make_model("bilinear", s, 12).fit_trajectories(data)  # speed x cos/sin heading in z
+    model = make_model("bilinear", s, 14).fit_trajectories(data)  # speed x cos/sin heading in z
     X, U, Xn = data.pairs()
     assert np.linalg.norm(model.predict(X, U)[:, :2] - Xn[:, :2], axis=1).max() < 1e-6
