@@ -343,6 +343,11 @@ def load_model(path: str | Path):
                   for n in zf.namelist() if n.endswith(".npy")}
         functions = {n[len("casadi/"):-4]: ca.Function.deserialize(zf.read(n).decode())
                      for n in zf.namelist() if n.startswith("casadi/")}
+    if meta["lift_class"] not in LIFTS or meta["model_class"] not in MODELS:
+        from . import encoder  # noqa: F401  (registers the MLP lift and model)
+    if meta["lift_class"] not in LIFTS or meta["model_class"] not in MODELS:
+        raise ValueError(f"{str(path)!r}: unknown model class {meta['model_class']!r} "
+                         f"with lift {meta['lift_class']!r}")
     lift = LIFTS[meta["lift_class"]](**meta["lift_params"])
     model = MODELS[meta["model_class"]](lift=lift, **meta["model_params"])
     for obj, key, prefix in ((lift, "lift_learned", "lift."), (model, "model_learned", "model.")):

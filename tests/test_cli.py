@@ -66,3 +66,21 @@ def test_bad_scenario_file_one_line_exit_2(tmp_path):
     proc = subprocess.run(RUN + ["run", str(bad)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1
     assert "system.dt" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_mlp_model_file_loads_in_a_fresh_process(tmp_path):
+    """The MLP lift registers itself on load: `evaluate` works without importing it first."""
+    from kcpmpc.data import collect_random
+    from kcpmpc.lifting import make_model, save_model
+    from kcpmpc.systems import Unicycle
+
+    system = Unicycle()
+    model = make_model("mlp", system, 11, epochs=2, hidden=(8, 8), progress=False)
+    model.fit_trajectories(collect_random(system, 12, 30))
+    path = tmp_path / "mlp.kcp"
+    save_model(model, path, extra={"system": {"name": "unicycle", **system.params()}, "n_train": 360})
+    out = tmp_path / "e.json"
+    proc = subprocess.run(RUN + ["evaluate", str(path), "--json", str(out)], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(out.read_text())["lift"] == "mlp"
