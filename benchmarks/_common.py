@@ -227,18 +227,38 @@ def _sign_changes(signal: np.ndarray, threshold: float) -> int:
     return int(np.sum(signs[1:] != signs[:-1])) if len(signs) > 1 else 0
 
 
-def reversals(inputs: np.ndarray) -> dict:
-    """The zig-zag of a unicycle run, from its commanded inputs (v, omega):
+def reversals(scenario, res) -> dict:
+    """The zig-zag of a run:
 
-    - ``velocity_reversals``: sign changes of the forward velocity v, counting only steps with
-      |v| > ``V_THRESHOLD`` (0.05 m/s): driving forward then backward (or back) once is one;
-    - ``turn_reversals``: sign changes of the heading rate omega, counting only steps with
-      |omega| > ``OMEGA_THRESHOLD`` (0.2 rad/s): turning left then right is one;
+    - ``velocity_reversals``: sign changes of the forward velocity, counting only steps with
+      |v| > ``V_THRESHOLD`` (0.05 m/s): driving forward then backward (or back) once is one. The
+      commanded v where the system has that input (unicycle), else the speed state (bicycle);
+    - ``turn_reversals``: sign changes of the heading rate, counting only steps with
+      |rate| > ``OMEGA_THRESHOLD`` (0.2 rad/s): turning left then right is one. The commanded
+      omega where the system has it (unicycle), else the realised heading change per second of
+      the trajectory (bicycle, whose input is a steering angle);
     - ``reversals``: their sum.
     """
-    u = np.asarray(inputs, dtype=float).reshape(-1, 2)
-    v, w = _sign_changes(u[:, 0], V_THRESHOLD), _sign_changes(u[:, 1], OMEGA_THRESHOLD)
-    return {"velocity_reversals": v, "turn_reversals": w, "reversals": v + w}
+    system = scenario.system
+    u = np.asarray(res.inputs, dtype=float).reshape(len(res.inputs), system.n_u)
+    x = np.asarray(res.trajectory, dtype=float)
+    names = list(system.input_names)
+    states = list(getattr(system, "state_names", ()))
+    if "v" in names:
+        v = u[:, names.index("v")]
+    elif "speed" in states:
+        v = x[1:, states.index("speed")]
+    else:
+        v = np.zeros(len(u))
+    if "omega" in names:
+        w = u[:, names.index("omega")]
+    elif system.angle_indices:
+        th = x[:, system.angle_indices[0]]
+        w = np.angle(np.exp(1j * np.diff(th))) / system.dt
+    else:
+        w = np.zeros(len(u))
+    nv, nw = _sign_changes(v, V_THRESHOLD), _sign_changes(w, OMEGA_THRESHOLD)
+    return {"velocity_reversals": nv, "turn_reversals": nw, "reversals": nv + nw}
 
 
 def path_length(trajectory: np.ndarray, position_indices=(0, 1)) -> float:
@@ -254,7 +274,7 @@ def run_metrics(scenario, res) -> dict:
     d["noisy"] = is_noisy(scenario)
     d["any_collision"] = d["collision_steps"] > 0
     d["path_length"] = path_length(res.trajectory, scenario.system.position_indices)
-    d.update(reversals(res.inputs))
+    d.update(reversals(scenario, res))
     return d
 
 

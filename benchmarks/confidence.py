@@ -13,8 +13,9 @@ and median of the runs' minima), the success rate (all targets reached) and the 
 the successful runs. The per-step interval treats steps as independent, which they are not within
 a run: read it as a guide, the per-run interval is the exact one.
 
-Full: 14 examples + 20 random tasks x 3 seeds x 4 confidences = 408 runs (about 5 minutes with
---jobs 2). ``--quick``: crossing and noisy_crossing + 2 random tasks, 1 seed, at most 150 steps.
+Full: the shipped examples (15 at the time of writing) + 20 random tasks x 3 seeds x
+4 confidences = 420 runs (about 3 minutes with --jobs 2). ``--quick``: crossing and
+noisy_crossing + 2 random tasks, 1 seed, at most 150 steps.
 
 ``--jobs N`` runs the sweep with joblib; on a cluster wrap ``main()`` in
 ``with joblib.parallel_config(backend="dask"):`` (after ``Client(address)``) or ``backend="ray"``

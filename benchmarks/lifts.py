@@ -7,11 +7,13 @@ model's data (unicycle, dt = 0.1, 100 episodes of 50 steps, noise-free), and clo
 generator + QP at confidence 0.98, each with the lift's cached default model of its scenario class
 (``default_model(scenario, lift)``: trained and calibrated in closed loop, as the CLI does).
 
-Full: every example scenario, one seed (the runs are deterministic given the seed; noise only on
-the two noisy examples). The MLP's default models take ~20 s of training and ~30 s of calibration
-each over the 6 scenario classes; a cold cache costs a few minutes, a warm one seconds. The MLP
-fit stops early (patience 20) well inside its 60 s wall-clock limit, so it is deterministic on
-this machine; on a much slower one the limit could cut it and change the numbers.
+Full: every example scenario (including the bicycle one: the accuracy columns are the unicycle's,
+the closed loop uses each scenario's own default model), one seed (the runs are deterministic given
+the seed; noise only on the two noisy examples). The MLP's default models take ~20 s of training
+and ~30 s of calibration each over the 7 scenario classes; a cold cache costs a few minutes, a
+warm one seconds. The MLP fit stops early (patience 20) well inside its 60 s wall-clock limit,
+so it is deterministic on this machine; on a much slower one the limit could cut it and change
+the numbers.
 ``--quick``: the MLP with 5 epochs, all lifts calibrated on 2 short random runs instead of the
 default recipe, closed loop on single_obstacle only, at most 150 steps.
 

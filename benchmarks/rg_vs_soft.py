@@ -7,17 +7,18 @@ several seeds. Per controller: success rate, time to goal, path length, slack-ac
 (steps where a soft obstacle constraint was violated in the plan), collisions and the zig-zag:
 
 - velocity reversals: sign changes of the commanded forward velocity v, ignoring steps with
-  |v| <= 0.05 m/s (driving forward then backward is one);
+  |v| <= 0.05 m/s (driving forward then backward is one); on the bicycle, of its speed state;
 - turn reversals: sign changes of the commanded heading rate omega, ignoring steps with
-  |omega| <= 0.2 rad/s (turning left then right is one);
+  |omega| <= 0.2 rad/s (turning left then right is one); on the bicycle (steering input), of the
+  realised heading rate;
 
 counted over the whole run (``_common.reversals``). Longer runs have more chances to reverse, so
 the rate per 10 s is reported too. Time to goal and path length are compared on the pairs
 (task, seed) that both controllers finished; the others count as failures in the success rate.
 
-Full: 14 examples + 20 random tasks x 3 seeds x 2 controllers = 204 runs (about 3 minutes with
---jobs 2). ``--quick``: single_obstacle and noisy_crossing + 2 random tasks, 1 seed, at most
-150 steps.
+Full: the shipped examples (15 at the time of writing) + 20 random tasks x 3 seeds x
+2 controllers = 210 runs (under 2 minutes with --jobs 2). ``--quick``: single_obstacle and
+noisy_crossing + 2 random tasks, 1 seed, at most 150 steps.
 
 ``--jobs N`` runs the sweep with joblib; on a cluster wrap ``main()`` in
 ``with joblib.parallel_config(backend="dask"):`` (after ``Client(address)``) or ``backend="ray"``
