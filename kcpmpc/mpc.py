@@ -47,7 +47,7 @@ __all__ = ["MPCSettings", "MPCStep", "MPC", "CONSTRAINT_FORMS"]
 log = logging.getLogger(__name__)
 CONSTRAINT_FORMS = ("halfspace", "nonlinear")
 FORMULATIONS = ("condensed", "sparse")
-_SLACK_ACTIVE = 1e-3  # metres: a slack above this counts as "needed" (10x the QP tolerance)
+_SLACK_ACTIVE = 2e-3  # metres: a slack above this counts as "needed" (twice the QP tolerance)
 
 
 @dataclass
@@ -323,10 +323,12 @@ class MPC:
                                          np.full(self.N, s.slack_max), ubw[bounded]])
         A0, P0 = _pattern(Ajac.sparsity()), _pattern(P.sparsity(), diagonal=True)
         self._m_rows = A0.shape[0]
+        # eps 1e-3 (OSQP's own default): 1 mm on metre-scale residuals; 1e-4 took 20 iterations
+        # at the median and 94 at p95 on dynamic_sequence, 1e-3 15 and 35.
         # scaling=4: OSQP re-equilibrates on every matrix update, which costs (3x the update at
         # scaling=10), but without it the iteration count has a heavy tail (p95 of the step
         # 10 ms against 1.3 ms on dynamic_sequence); 4 was the best median and tail measured
-        settings = dict(eps_abs=1e-4, eps_rel=1e-4, max_iter=4000, check_termination=5, scaling=4,
+        settings = dict(eps_abs=1e-3, eps_rel=1e-3, max_iter=4000, check_termination=5, scaling=4,
                         polishing=False, warm_starting=True, verbose=False, adaptive_rho=True)
         settings.update(s.osqp)
         self._osqp_settings = settings

@@ -7,6 +7,7 @@ obstacles. The noise acts on the true system only and is drawn from the run's se
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -97,10 +98,8 @@ def make_controller(scenario: Scenario, model, controller: str = "rg", delta=0.0
         raise ValueError(f"the model is for a state of {model.n_x_} and an input of {model.n_u_}, "
                          f"the scenario's {scenario.system.name} has {scenario.system.n_x} and "
                          f"{scenario.system.n_u}")
-    settings = settings or MPCSettings()
-    settings = MPCSettings(**{**settings.__dict__,
-                              "constraint": "nonlinear" if controller == "nlp" else "halfspace",
-                              "formulation": None})
+    settings = dataclasses.replace(settings or MPCSettings(),
+                                   constraint="nonlinear" if controller == "nlp" else "halfspace")
     mpc = MPC(model, scenario.system, scenario.obstacles, scenario.workspace,
               radius=scenario.agent_radius, delta=delta, settings=settings)
     if controller == "soft":
@@ -246,7 +245,7 @@ def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
     return np.linalg.norm(roll[..., pos] - true[..., pos], axis=-1)
 
 
-def calibrate(model, like: Scenario, n_scenarios: int = 12, seed: int = 1000, controller: str = "rg",
+def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
               delta: float = 0.05, max_steps: int = 300, horizon: int = 10,
               progress: bool = True) -> Calibration:
     """Algorithm 1, lines 3 to 5: run the learned model under the deployment controller on random
@@ -283,7 +282,7 @@ def cache_dir() -> Path:
 
 
 def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: int = 0,
-                  n_episodes: int = 100, steps: int = 50, n_calibration: int = 12,
+                  n_episodes: int = 100, steps: int = 50, n_calibration: int = 30,
                   cache: bool = True, progress: bool = True):
     """Train and calibrate the default model for a scenario's system, dt and disturbance.
 
