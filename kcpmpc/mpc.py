@@ -193,13 +193,7 @@ class MPC:
         self.condensed = self.settings.formulation == "condensed"
         self.n_w = m * N + (0 if self.condensed else p * N) + 1 + N
         self._pos = list(system.position_indices)
-        fns = model.casadi_functions()
-        # lift and rollout along the shifted plan, evaluated zero-copy every step
-        zs, ub = ca.SX.sym("z0", p), ca.SX.sym("ubar", m, N)
-        roll = fns["step"].mapaccum(N)
-        x_in = ca.SX.sym("x", model.n_x_)
-        z0 = fns["lift"](x_in)
-        self._prep = _buffered(ca.Function("prep", [x_in, ub], [z0, roll(z0, ub)]))
+        self._lead = self.dt * np.arange(1, N + 1)
         self.set_delta(delta)
         self._build()
         self.reset()
@@ -234,14 +228,18 @@ class MPC:
         eps = ca.SX.sym("eps", N)
         w = ca.vertcat(ca.vec(U), ca.vec(Z), eps_s, eps)
 
-        z0 = ca.SX.sym("z0", p)
-        zbar = ca.SX.sym("zbar", p, N + 1)   # the shifted previous plan z_0..z_N, rolled out
-        ubar = ca.SX.sym("ubar", m, N)
+        fns = model.casadi_functions()
+        x_meas = ca.SX.sym("x", model.n_x_)  # the measured state
+        ubar = ca.SX.sym("ubar", m, N)       # the previous plan's inputs, shifted one step
         ref = ca.SX.sym("ref", 2, N)
         u_prev = ca.SX.sym("u_prev", m)
         delta = ca.SX.sym("delta", N)
         offsets = ca.SX.sym("offsets", 2 * len(self.obstacles), N)  # predicted obstacle motion
-        self._params = [z0, zbar, ubar, ref, u_prev, delta, offsets]
+        self._params = [x_meas, ubar, ref, u_prev, delta, offsets]
+        # lift the measurement and roll the shifted plan out from it: z_0..z_N (Algorithm 1, l. 7)
+        z0 = fns["lift"](x_meas)
+        zbar = ca.horzcat(z0, fns["step"].mapaccum(N)(z0, ubar))
+        self._prep = _buffered(ca.Function("prep", [x_meas, ubar], [zbar]))
 
         Cp = ca.DM(model.C_[self._pos])
         R = np.broadcast_to(np.asarray(s.input_weight, dtype=float), (m,))
@@ -366,13 +364,12 @@ class MPC:
         Z = w[m * N:-(N + 1)].reshape(-1, self.p)
         return U, Z, float(w[-(N + 1)]), w[-N:]
 
-    def _theta(self, z0, zbar, ubar, ref, t) -> np.ndarray:
+    def _theta(self, x, ubar, ref, t) -> np.ndarray:
         """Stack the parameters as CasADi's column-major ``vec``: a row-major (N, n) array
         ravelled equals vec of its (n, N) transpose. Obstacles move with their measured
         velocity over the horizon."""
-        offsets = self.obstacle_set.predicted_offsets(t, self.dt * np.arange(1, self.N + 1))
-        parts = [z0, zbar.ravel(), ubar.ravel(), ref.ravel(), self._u_prev, self.delta, offsets.ravel()]
-        return np.concatenate([np.ravel(q) for q in parts])
+        offsets = self.obstacle_set.predicted_offsets(t, self._lead)
+        return np.concatenate([x, ubar, ref.ravel(), self._u_prev, self.delta, offsets.ravel()])
 
     def step(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0) -> MPCStep:
         """Solve the MPC at state ``x`` toward ``reference`` ((2,) or (N, 2)) at time ``t``."""
@@ -384,17 +381,11 @@ class MPC:
             return self._stop(x, "stop:infinite_margin", t_start)
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(ref))):
             return self._fallback(x, "nan_input", t_start, 0.0)
-        ubar = np.zeros((N, m)) if self._w is None else self._shifted(self._w[:m * N], m, N).reshape(N, m)
-        (x_arg, u_arg), (z0, zroll), evaluate, _ = self._prep
-        x_arg[:] = x
-        u_arg[:] = ubar.ravel()  # row-major (N, m) == column-major (m, N)
-        evaluate()
-        z0 = z0.copy()
-        zbar = np.vstack([z0, zroll.reshape(N, self.p)])  # z_0..z_N along the shifted plan
-        theta = self._theta(z0, zbar, ubar, ref, t)
+        ubar = np.zeros(N * m) if self._w is None else self._shifted(self._w[:m * N], m, N)
+        theta = self._theta(x, ubar, ref, t)
         if self.settings.constraint == "halfspace":
             return self._step_qp(x, theta, t_start)
-        return self._step_nlp(x, zbar, ubar, theta, t_start)
+        return self._step_nlp(x, ubar, theta, t_start)
 
     def _step_qp(self, x, theta, t_start) -> MPCStep:
         self._qp_args[0][:] = theta
@@ -418,11 +409,14 @@ class MPC:
         self._w, self._y = np.array(res.x), np.array(res.y)
         return self._result(x, theta, "solved", int(res.info.iter), t_start, t_setup, t_solve)
 
-    def _step_nlp(self, x, zbar, ubar, theta, t_start) -> MPCStep:
+    def _step_nlp(self, x, ubar, theta, t_start) -> MPCStep:
         args = dict(p=theta, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
-        if self._w is None:
-            zb = np.zeros(0) if self.condensed else zbar[1:].ravel()
-            args["x0"] = np.concatenate([ubar.ravel(), zb, np.zeros(1 + self.N)])
+        if self._w is None:  # first step: start from the rolled-out plan
+            (x_arg, u_arg), (zbar,), evaluate, _ = self._prep
+            x_arg[:], u_arg[:] = x, ubar
+            evaluate()
+            zb = np.zeros(0) if self.condensed else zbar[self.p:].copy()
+            args["x0"] = np.concatenate([ubar, zb, np.zeros(1 + self.N)])
         else:
             args.update(x0=self._shift_w(self._w), lam_g0=self._y, lam_x0=self._lam_x)
         t_setup = time.perf_counter()
