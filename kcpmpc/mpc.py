@@ -180,6 +180,13 @@ class MPC:
 
     def __init__(self, model, system, obstacles: Sequence = (), workspace: Optional[Workspace] = None,
                  radius: float = 0.0, delta=0.0, settings: Optional[MPCSettings] = None):
+        if not hasattr(model, "A_"):
+            raise ValueError("model is not fitted; call fit or fit_trajectories first")
+        if (model.n_x_, model.n_u_) != (system.n_x, system.n_u):
+            raise ValueError(f"model has state/input sizes ({model.n_x_}, {model.n_u_}), the system "
+                             f"{system.name} ({system.n_x}, {system.n_u})")
+        if not (np.isfinite(radius) and radius >= 0):
+            raise ValueError(f"radius must be a finite number >= 0, got {radius!r}")
         self.model, self.system = model, system
         self.settings = settings or MPCSettings()
         self.obstacles = list(obstacles)
@@ -189,7 +196,6 @@ class MPC:
         self.dt = system.dt
         N, p, m = self.settings.horizon, model.lift_dim_, model.n_u_
         self.N, self.p, self.m = N, p, m
-        self.M = len(self.obstacles) + (4 if workspace is not None else 0)
         self.condensed = self.settings.formulation == "condensed"
         self.n_w = m * N + (0 if self.condensed else p * N) + 1 + N
         self._pos = list(system.position_indices)

@@ -402,3 +402,13 @@ def test_condensed_and_sparse_give_the_same_solution(bilinear, system, constrain
         np.testing.assert_allclose(a.plan, b.plan, atol=1e-3)
         np.testing.assert_allclose(a.slacks, b.slacks, atol=1e-3)
         x = system.step(x, a.u)
+
+
+def test_bad_model_or_radius_is_named(bilinear):
+    from kcpmpc.systems import KinematicBicycle
+    with pytest.raises(ValueError, match="not fitted"):
+        MPC(make_model("bilinear", Unicycle(), 11), Unicycle())
+    with pytest.raises(ValueError, match="bicycle"):
+        MPC(bilinear, KinematicBicycle())
+    with pytest.raises(ValueError, match="radius"):
+        MPC(bilinear, Unicycle(), radius=-0.1)
