@@ -90,6 +90,9 @@ def _build_parser() -> _Parser:
     run_args(r, "scenario JSON file, or the name of a shipped example")
     r.add_argument("--controller", default="rg", choices=CONTROLLERS)
     r.add_argument("--confidence", type=_confidence, default=0.98)
+    r.add_argument("--aci", type=float, metavar="GAMMA", default=None,
+                   help="adapt the margin online (adaptive conformal inference, Gibbs & Candes "
+                   "2021) with step size GAMMA, e.g. 0.005, starting from the calibration scores")
     r.add_argument("--out", help="result JSON to write")
     r.add_argument("--plot", help="trajectory figure to write (PNG, PDF, SVG)")
     r.add_argument("--gif", help="animated GIF of the run to write")
@@ -156,7 +159,7 @@ def _print_table(rows: List[dict]) -> None:
 def _write_json(path, obj) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(obj, indent=1))
+    path.write_text(json.dumps(obj, indent=1, allow_nan=False))
 
 
 # -- commands ---------------------------------------------------------------------------------------
@@ -211,8 +214,16 @@ def cmd_run(args) -> int:
     scenario = _load_scenario(args.scenario)
     model, calibrator = _model_for(scenario, args)
     delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
+    online = None
+    if args.aci is not None:
+        from .conformal import AdaptiveConformal
+        if args.horizon_wise:
+            raise UsageError("--aci adapts the one-step margin; it does not combine with --horizon-wise")
+        if not (args.aci > 0 and np.isfinite(args.aci)):
+            raise UsageError(f"--aci: the step size must be a number > 0, got {args.aci}")
+        online = AdaptiveConformal(alpha=1.0 - args.confidence, gamma=args.aci).fit(calibrator.scores_)
     res = run_scenario(scenario, model, args.controller, delta=delta, confidence=args.confidence,
-                       seed=args.seed, progress=True)
+                       seed=args.seed, progress=True, online=online)
     _print_table([_summary_row(res)])
     if args.out:
         _write_json(args.out, res.to_dict())

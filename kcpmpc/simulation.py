@@ -21,7 +21,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from . import __version__
-from .conformal import ConformalCalibrator, HorizonCalibrator
+from .conformal import AdaptiveConformal, ConformalCalibrator, HorizonCalibrator
 from .data import collect_random
 from .lifting import load_model, make_model, save_model
 from .mpc import MPC, MPCSettings
@@ -34,6 +34,10 @@ __all__ = ["CONTROLLERS", "RunResult", "Calibration", "make_controller", "run_sc
 
 log = logging.getLogger(__name__)
 CONTROLLERS = ("rg", "soft", "nlp")
+
+
+def _collisions(clearance: np.ndarray, workspace_clearance: np.ndarray) -> np.ndarray:
+    return (clearance[1:] < 0) | (workspace_clearance[1:] < 0)
 
 
 @dataclass
@@ -64,21 +68,25 @@ class RunResult:
     waypoints: np.ndarray                # (steps, 2)
     plans: np.ndarray                    # (steps, N + 1, 2) predicted positions
     targets: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    deltas: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (steps,) first-step margin
 
     @property
     def collisions(self) -> np.ndarray:
         """Per step k = 1..steps: the true robot overlapped an obstacle or left the workspace."""
-        return (self.clearance[1:] < 0) | (self.workspace_clearance[1:] < 0)
+        return _collisions(self.clearance, self.workspace_clearance)
 
     def to_dict(self) -> dict:
+        """The result file. JSON has no infinity: an infinite margin (online adaptation) or the
+        clearance of a run without obstacles is written as null."""
         ms = np.asarray(self.solve_ms) if len(self.solve_ms) else np.zeros(1)
+        finite = lambda v: float(v) if np.isfinite(v) else None
         return {
             "scenario": self.scenario, "controller": self.controller,
-            "confidence": float(self.confidence), "delta": float(self.delta),
+            "confidence": float(self.confidence), "delta": finite(self.delta),
             "reached_all": bool(self.reached_all), "targets_reached": int(self.targets_reached),
             "steps": int(self.steps), "time_s": float(self.steps * self.dt),
             "collision_steps": int(self.collision_steps),
-            "min_clearance": float(self.min_clearance),
+            "min_clearance": finite(self.min_clearance),
             "slack_active_steps": int(self.slack_active_steps),
             "solver_failures": int(self.solver_failures),
             "solve_ms": {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)),
@@ -113,8 +121,14 @@ def make_controller(scenario: Scenario, model, controller: str = "rg", delta=0.0
 def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float = 0.0,
                  confidence: float = 0.0, seed: int = 0, max_steps: Optional[int] = None,
                  settings: Optional[MPCSettings] = None, progress: bool = False,
-                 controller_objects=None) -> RunResult:
-    """Run Algorithm 1 (lines 6 to 12) on ``scenario`` with tightening margin ``delta``."""
+                 controller_objects=None, online: Optional[AdaptiveConformal] = None) -> RunResult:
+    """Run Algorithm 1 (lines 6 to 12) on ``scenario`` with tightening margin ``delta``.
+
+    ``online``: a fitted ``AdaptiveConformal`` (Gibbs & Candes 2021) that sets the margin at
+    every step from the scores seen so far (calibration scores first, then the run's own one-step
+    position errors); ``delta`` is then only the first step's. An infinite margin (alpha_t <= 0)
+    stops the robot. The result's ``delta`` is the largest margin used.
+    """
     system = scenario.system
     mpc, reference = controller_objects or make_controller(scenario, model, controller, delta, settings)
     mpc.set_delta(delta)
@@ -126,9 +140,10 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
     obstacles = scenario.obstacle_set
     pos = list(system.position_indices)
     steps_max = scenario.max_steps if max_steps is None else int(max_steps)
+    online_eps = 1e-3  # the eps of Theorem 1, as in ConformalCalibrator
 
     def clearance(x, t):
-        return min(float(obstacles.min_signed_distance(x[pos], t, scenario.agent_radius)), np.inf)
+        return float(obstacles.min_signed_distance(x[pos], t, scenario.agent_radius))
 
     def wall(x):
         if scenario.workspace is None:
@@ -137,13 +152,16 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
 
     x = scenario.start.astype(float).copy()
     traj, inputs, preds, clear, wclear = [x], [], [], [clearance(x, 0.0)], [wall(x)]
-    slack, waypoints, plans, times = [], [], [], []
+    slack, waypoints, plans, times, deltas = [], [], [], [], []
     target_index = 0
     n_targets = len(scenario.targets)
     bar = tqdm(range(steps_max), disable=not progress, desc=f"{scenario.name}:{controller}", leave=False)
     for k in bar:
         t = k * system.dt
         t0 = time.perf_counter()
+        if online is not None and k > 0:
+            mpc.set_delta(online.margin(eps=online_eps))
+        deltas.append(float(mpc.delta[0]))
         target = scenario.targets[target_index]
         # the waypoint is near: the reference keeps the first step's margin (horizon-wise margins grow)
         waypoint = reference(x[pos], target, obstacles, t, float(mpc.delta[0]), scenario.agent_radius)
@@ -155,6 +173,8 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
         x = system.step(x, applied) + rng.normal(size=system.n_x) * dist.process_std
         traj.append(x)
         inputs.append(u)
+        if online is not None:
+            online.update(float(np.linalg.norm(x[pos] - preds[-1][pos])))
         clear.append(clearance(x, t + system.dt))
         wclear.append(wall(x))
         slack.append(step.slack_active)
@@ -165,10 +185,10 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
             if target_index == n_targets:
                 break
     clear_arr, wall_arr = np.array(clear), np.array(wclear)
-    collisions = (clear_arr[1:] < 0) | (wall_arr[1:] < 0)
+    collisions = _collisions(clear_arr, wall_arr)
     return RunResult(
         scenario=scenario.name, controller=controller, confidence=confidence,
-        delta=float(np.max(mpc.delta)), dt=system.dt,
+        delta=float(max(np.max(mpc.delta), max(deltas, default=0.0))), dt=system.dt,
         reached_all=target_index == n_targets, targets_reached=target_index, steps=len(inputs),
         collision_steps=int(collisions.sum()), min_clearance=float(clear_arr.min()),
         slack_active_steps=int(np.sum(slack)), solver_failures=mpc.failures, solve_ms=times,
@@ -176,7 +196,7 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
         predictions=np.array(preds).reshape(-1, system.n_x), clearance=clear_arr,
         workspace_clearance=wall_arr, slack_active=np.array(slack, dtype=bool),
         waypoints=np.array(waypoints).reshape(-1, 2), plans=np.array(plans),
-        targets=np.asarray(scenario.targets))
+        targets=np.asarray(scenario.targets), deltas=np.array(deltas))
 
 
 # -- closed-loop calibration (Algorithm 1, lines 3 to 5) --------------------------------------------

@@ -150,3 +150,30 @@ def test_controller_and_model_mismatch_are_named(trained):
     bike = parse_scenario({"system": {"name": "bicycle"}, "start": [0, 0, 0, 0], "targets": [[1, 1]]})
     with pytest.raises(ValueError, match="bicycle"):
         make_controller(bike, model, "rg")
+
+
+def test_online_adaptive_margin_updates_every_step_and_an_infinite_one_stops(trained):
+    from kcpmpc.conformal import AdaptiveConformal
+
+    model, _ = trained
+    noisy = {"process_std": [0.01, 0.01, 0.01], "input_std": [0.05, 0.05]}
+    sc = small_scenario(disturbance=noisy, max_steps=40)
+    aci = AdaptiveConformal(alpha=0.1, gamma=0.05).fit(np.full(50, 0.02))
+    res = run_scenario(sc, model, "rg", delta=0.02, seed=0, online=aci)
+    assert len(aci.errors_) == res.steps and len(res.deltas) == res.steps
+    assert len(set(np.round(res.deltas, 9))) > 3          # the margin moves with the scores
+    assert res.delta == pytest.approx(res.deltas.max())
+    # a miscovering start drives alpha_t below 0: an infinite margin, the robot stops, no crash
+    aci = AdaptiveConformal(alpha=0.01, gamma=0.5).fit(np.full(5, 1e-6))
+    res = run_scenario(sc, model, "rg", delta=0.02, seed=0, online=aci, max_steps=15)
+    assert np.isinf(res.deltas).any()
+    k = int(np.argmax(np.isinf(res.deltas)))
+    assert np.allclose(res.inputs[k], sc.system.stop_input(res.trajectory[k]))
+
+
+def test_result_without_obstacles_is_valid_json(trained):
+    model, _ = trained
+    sc = small_scenario(obstacles=[], max_steps=30)
+    d = run_scenario(sc, model, "rg", seed=0).to_dict()
+    assert d["min_clearance"] is None and d["reached_all"]
+    json.dumps(d, allow_nan=False)
