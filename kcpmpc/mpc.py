@@ -348,10 +348,12 @@ class MPC:
         self._lbg = np.concatenate([np.zeros(nd), np.zeros(ns), np.full(self.N, -np.inf)])
         self._ubg = np.concatenate([np.zeros(nd), np.full(ns, np.inf), np.full(self.N, self.settings.slack_max)])
         self._lbw, self._ubw = lbw, ubw
+        # tuned for the warm-started MPC (measured on dynamic_sequence: mu_init 1e-5 took 3.8 ms
+        # per step at the median, 1e-3 7.2 ms, adaptive mu 7.1 ms; tol 1e-4 changed nothing)
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                 "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4, "ipopt.max_iter": 200,
                 "ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
-                "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.mu_init": 1e-3,
+                "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.mu_init": 1e-5,
                 "ipopt.linear_solver": "mumps"}
         opts.update({k if k.startswith("ipopt.") else f"ipopt.{k}": v for k, v in self.settings.ipopt.items()})
         self._nlp = ca.nlpsol("mpc_nlp", "ipopt", {"x": w, "p": theta, "f": J, "g": g}, opts)
