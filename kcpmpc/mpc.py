@@ -200,6 +200,9 @@ class MPC:
         self.n_w = m * N + (0 if self.condensed else p * N) + 1 + N
         self._pos = list(system.position_indices)
         self._lead = self.dt * np.arange(1, N + 1)
+        self._zero_slacks = np.zeros(1 + N)
+        self._static = not any(ob.moving for ob in self.obstacles)
+        self._static_offsets = np.zeros(2 * len(self.obstacles) * N)
         self.set_delta(delta)
         self._build()
         self.reset()
@@ -360,10 +363,10 @@ class MPC:
         self._lam_x = None
 
     # -- one control step ------------------------------------------------------------------------
-    def _shifted(self, v, width, count):
+    @staticmethod
+    def _shifted(v, width, count):
         """Shift a stacked (count x width) block one step ahead, repeating the last entry."""
-        b = v.reshape(count, width)
-        return np.vstack([b[1:], b[-1:]]).ravel()
+        return np.concatenate([v[width:count * width], v[(count - 1) * width:count * width]])
 
     def _unpack(self, w):
         """Inputs (N, m), lifted states (N, p) or (0, p) when condensed, eps_s, eps (N,)."""
@@ -376,15 +379,20 @@ class MPC:
         """Stack the parameters as CasADi's column-major ``vec``: a row-major (N, n) array
         ravelled equals vec of its (n, N) transpose. Obstacles move with their measured
         velocity over the horizon."""
-        offsets = self.obstacle_set.predicted_offsets(t, self._lead)
-        return np.concatenate([x, ubar, ref.ravel(), self._u_prev, self.delta, offsets.ravel()])
+        offsets = (self._static_offsets if self._static else
+                   self.obstacle_set.predicted_offsets(t, self._lead).ravel())
+        return np.concatenate([x, ubar, ref.ravel(), self._u_prev, self.delta, offsets])
 
     def step(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0) -> MPCStep:
         """Solve the MPC at state ``x`` toward ``reference`` ((2,) or (N, 2)) at time ``t``."""
         t_start = time.perf_counter()
         N, m = self.N, self.m
         x = np.asarray(x, dtype=float)
-        ref = np.broadcast_to(np.asarray(reference, dtype=float), (N, 2))
+        ref = np.asarray(reference, dtype=float)
+        if x.shape != (self.model.n_x_,) or ref.shape not in ((2,), (N, 2)):
+            raise ValueError(f"step needs x of shape ({self.model.n_x_},) and a reference of shape "
+                             f"(2,) or ({N}, 2), got {x.shape} and {ref.shape}")
+        ref = np.tile(ref, N) if ref.shape == (2,) else ref.ravel()
         if not np.all(np.isfinite(self.delta)):
             return self._stop(x, "stop:infinite_margin", t_start)
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(ref))):
@@ -444,10 +452,13 @@ class MPC:
         return self._result(x, theta, "solved", int(stats.get("iter_count", 0)), t_start, t_setup, t_solve)
 
     def _shift_w(self, w):
+        """The previous solution shifted one step (the warm start); slacks start at zero."""
         N, p, m = self.N, self.p, self.m
-        U, Z, _, _ = self._unpack(w)
-        Z = self._shifted(Z.ravel(), p, N) if len(Z) else Z.ravel()
-        return np.concatenate([self._shifted(U.ravel(), m, N), Z, np.zeros(1 + N)])
+        parts = [w[m:m * N], w[m * (N - 1):m * N]]
+        if not self.condensed:
+            z = w[m * N:m * N + p * N]
+            parts += [z[p:], z[-p:]]
+        return np.concatenate(parts + [self._zero_slacks])
 
     def _result(self, x, theta, status, iterations, t_start, t_setup, t_solve) -> MPCStep:
         U, _, eps_s, eps = self._unpack(self._w)
