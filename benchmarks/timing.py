@@ -22,6 +22,7 @@ path, horizon 10 to 50, the target as the reference.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
@@ -57,6 +58,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--delta", type=float, default=0.05, help="tightening margin Delta [m]")
     p.add_argument("--horizon", type=int, default=10, help="horizon N of the QP vs NLP comparison")
     p.add_argument("--quick", action="store_true", help="CI-sized: 40 steps, small scaling grid")
+    p.add_argument("--compile", action="store_true",
+                   help="compile the QP's data function to C (MPCSettings(compile=True)); the NLP "
+                   "stays as built, so say so when quoting the speedup")
     p.add_argument("--scaling-obstacles", type=int, nargs="+", default=None,
                    help="obstacle counts of the scaling sweep (default 1 5 10 20 50; --quick 1 10)")
     p.add_argument("--scaling-horizons", type=int, nargs="+", default=None,
@@ -139,7 +143,8 @@ def closed_loop(args) -> dict:
         model = train_model(sc, args.seed)
         ctrls = {}
         for key, ctrl in CONTROLLERS.items():
-            mpc, ref = make_controller(sc, model, ctrl, args.delta, settings)
+            own = dataclasses.replace(settings, compile=args.compile and key == "qp")
+            mpc, ref = make_controller(sc, model, ctrl, args.delta, own)
             ctrls[key] = Recorder(mpc, ref)
         setups.append((name, sc, model, ctrls))
     # a short untimed warm-up of every controller (first calls allocate, load MUMPS, etc.)
@@ -236,7 +241,7 @@ def scaling(args, model, system) -> dict:
     for n, N in tqdm(grid, desc="QP scaling"):
         t0 = time.perf_counter()
         mpc = MPC(model, system, fields[n], ws, radius=0.0, delta=args.delta,
-                  settings=MPCSettings(horizon=N))
+                  settings=MPCSettings(horizon=N, compile=args.compile))
         build_s = time.perf_counter() - t0
         x = np.array([start[0], start[1], 0.0])
         ms, iters, failures = [], [], 0
@@ -344,7 +349,8 @@ def main(argv=None) -> dict:
     out["cpu"] = cpu_info()
     out["settings"] = {"steps": args.steps, "repeats": args.repeats, "seed": args.seed,
                        "scenarios": list(SCENARIOS), "model": f"bilinear, dim {LIFT_DIM}, trained "
-                       "on 100 x 50 random-excitation steps", "mpc": MPCSettings(horizon=args.horizon).__dict__}
+                       "on 100 x 50 random-excitation steps", "mpc": MPCSettings(horizon=args.horizon).__dict__,
+                       "qp_compiled": bool(args.compile)}
     _, sc0, model0, _ = setups[0]
     out["scaling"] = scaling(args, model0, sc0.system)
     print_report(out)

@@ -93,6 +93,8 @@ def _build_parser() -> _Parser:
     r.add_argument("--aci", type=float, metavar="GAMMA", default=None,
                    help="adapt the margin online (adaptive conformal inference, Gibbs & Candes "
                    "2021) with step size GAMMA, e.g. 0.005, starting from the calibration scores")
+    r.add_argument("--compile", action="store_true",
+                   help="compile the QP's data function to C with the system's compiler (cached)")
     r.add_argument("--out", help="result JSON to write")
     r.add_argument("--plot", help="trajectory figure to write (PNG, PDF, SVG)")
     r.add_argument("--gif", help="animated GIF of the run to write")
@@ -222,8 +224,10 @@ def cmd_run(args) -> int:
         if not (args.aci > 0 and np.isfinite(args.aci)):
             raise UsageError(f"--aci: the step size must be a number > 0, got {args.aci}")
         online = AdaptiveConformal(alpha=1.0 - args.confidence, gamma=args.aci).fit(calibrator.scores_)
+    from .mpc import MPCSettings
     res = run_scenario(scenario, model, args.controller, delta=delta, confidence=args.confidence,
-                       seed=args.seed, progress=True, online=online)
+                       seed=args.seed, progress=True, online=online,
+                       settings=MPCSettings(compile=args.compile))
     _print_table([_summary_row(res)])
     if args.out:
         _write_json(args.out, res.to_dict())

@@ -29,10 +29,16 @@ eps_s, one per step eps_k, quadratic plus L1 penalty, bounded) follows Zeilinger
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
+import os
+import shutil
+import subprocess
+import tempfile
 import time
 from dataclasses import dataclass, field, fields
+from pathlib import Path
 from typing import List, Optional, Sequence
 
 import casadi as ca
@@ -63,6 +69,10 @@ class MPCSettings:
     or ``sparse`` (states kept as variables with the dynamics as equalities: better for long
     horizons). ``None`` picks ``sparse``, measured fastest for both solvers at N = 10: its
     CasADi data function is four times cheaper to evaluate than the condensed one.
+    compile: generate C code for the QP's data function and compile it with the system's C
+    compiler (``$CC`` or ``cc``), cached on disk by the code's hash (``$KCPMPC_CACHE/compiled``):
+    the first build of a problem costs a few seconds, every step is then faster. Without a
+    compiler it logs a warning and keeps CasADi's virtual machine.
     osqp: extra OSQP settings; ipopt: extra IPOPT options.
     """
 
@@ -76,6 +86,7 @@ class MPCSettings:
     slack_max: float = 0.5
     constraint: str = "halfspace"
     formulation: Optional[str] = None
+    compile: bool = False
     osqp: dict = field(default_factory=dict)
     ipopt: dict = field(default_factory=dict)
 
@@ -132,6 +143,34 @@ def _buffered(fn: ca.Function):
     for i, o in enumerate(outs):
         buf.set_res(i, memoryview(o))
     return args, outs, evaluate, buf
+
+
+def _compiled(fn: ca.Function) -> ca.Function:
+    """``fn`` as C code compiled to a shared library (CasADi ``CodeGenerator`` + ``external``),
+    cached by the hash of the generated code; ``fn`` itself when no compiler works."""
+    cg = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
+    cg.add(fn)
+    code = cg.dump()
+    root = Path(os.environ.get("KCPMPC_CACHE", Path.home() / ".cache" / "kcpmpc")) / "compiled"
+    lib = root / f"{fn.name()}_{hashlib.sha256(code.encode()).hexdigest()[:16]}.so"
+    if not lib.is_file():
+        compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+        if compiler is None:
+            log.warning("no C compiler found; the MPC uses CasADi's virtual machine")
+            return fn
+        root.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory() as tmp:
+            src = Path(tmp) / "fn.c"
+            src.write_text(code)
+            out = Path(tmp) / "fn.so"
+            proc = subprocess.run([compiler, "-O2", "-shared", "-fPIC", "-o", str(out), str(src)],
+                                  capture_output=True, text=True)
+            if proc.returncode != 0:
+                log.warning("compiling the MPC data function failed (%s); using CasADi's virtual "
+                            "machine", proc.stderr.strip().splitlines()[-1:] or proc.returncode)
+                return fn
+            os.replace(out, lib)
+    return ca.external(fn.name(), str(lib))
 
 
 def _pattern(sparsity: ca.Sparsity, diagonal: bool = False) -> sp.csc_matrix:
@@ -322,7 +361,8 @@ class MPC:
         q = ca.substitute(grad, w, zero)
         self._qp_fn = ca.Function("qp_data", [theta], [q, Ajac, -g0, P],
                                   ["theta"], ["q", "A", "minus_g0", "P"], {"cse": True})
-        self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = _buffered(self._qp_fn)
+        fn = _compiled(self._qp_fn) if s.compile else self._qp_fn
+        self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = _buffered(fn)
         self._p_varies = bool(ca.depends_on(P, theta))
         nd, ns = int(g_dyn.numel()), self._n_safe
         self._lo_const = np.concatenate([np.zeros(nd), np.zeros(ns), np.full(self.N, -np.inf), lbw[bounded]])

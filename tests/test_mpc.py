@@ -412,3 +412,19 @@ def test_bad_model_or_radius_is_named(bilinear):
         MPC(bilinear, KinematicBicycle())
     with pytest.raises(ValueError, match="radius"):
         MPC(bilinear, Unicycle(), radius=-0.1)
+
+
+def test_compiled_data_function_gives_the_same_steps(bilinear, system, tmp_path, monkeypatch):
+    import shutil
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path))
+    obstacles = [CIRCLE, Circle([0.5, 0.6], 0.2, velocity=[0.0, -0.1])]
+    vm = make_mpc(bilinear, system, obstacles, delta=0.05, osqp={})
+    cc = make_mpc(bilinear, system, obstacles, delta=0.05, osqp={}, compile=True)
+    assert list(tmp_path.glob("compiled/qp_data_*.so"))
+    x = X_PRESS.copy()
+    for k in range(5):
+        a, b = vm.step(x, REF_BEHIND, 0.1 * k), cc.step(x, REF_BEHIND, 0.1 * k)
+        np.testing.assert_allclose(a.inputs, b.inputs, atol=1e-9)
+        x = system.step(x, a.u)
