@@ -380,6 +380,7 @@ class MPC:
         settings.update(s.osqp)
         self._osqp_settings = settings
         self._solver = osqp.OSQP()
+        self._osqp_inf = float(self._solver.constant("OSQP_INFTY"))
         self._solver.setup(P=P0, q=np.zeros(n), A=A0, l=np.full(self._m_rows, -np.inf),
                            u=np.full(self._m_rows, np.inf), **settings)
         if not self._p_varies:  # the constant Hessian's numbers, once
@@ -443,27 +444,49 @@ class MPC:
             return self._step_qp(x, theta, t_start)
         return self._step_nlp(x, ubar, theta, t_start)
 
+    def _osqp_extension(self):
+        """OSQP's compiled solver object behind its Python interface, when ``self._solver`` is a
+        plain ``osqp.OSQP``. The per-step calls go to it directly: the interface's bookkeeping
+        around ``update`` and ``solve`` (constants looked up, a results namespace built) cost
+        about a tenth of the whole step. Anything else (a wrapped or patched solver) goes through
+        the public interface."""
+        solver = self._solver
+        if type(solver) is not osqp.OSQP or "solve" in vars(solver) or "update" in vars(solver):
+            return None
+        ext = getattr(solver, "_solver", None)
+        needed = ("update_data_vec", "update_data_mat", "warm_start", "solve", "solution", "info")
+        return ext if all(hasattr(ext, a) for a in needed) else None
+
     def _step_qp(self, x, theta, t_start) -> MPCStep:
         self._qp_args[0][:] = theta
         self._qp_eval()
         q, Ax, minus_g0, Px = self._qp_outs
         lo, hi = self._lo_const + minus_g0, self._hi_const + minus_g0
-        solver = self._solver
-        if self._p_varies:
-            solver.update(q=q, l=lo, u=hi, Ax=Ax, Px=Px)
+        Px = Px if self._p_varies else None
+        warm = None if self._w is None else (self._shift_w(self._w), self._y)
+        ext = self._osqp_extension()
+        if ext is not None:
+            ext.update_data_vec(q=q, l=np.maximum(lo, -self._osqp_inf), u=np.minimum(hi, self._osqp_inf))
+            ext.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
+            if warm is not None:
+                ext.warm_start(*warm)
+            t_setup = time.perf_counter()
+            ext.solve()
+            info, x_opt, y_opt = ext.info, ext.solution.x, ext.solution.y
         else:
-            solver.update(q=q, l=lo, u=hi, Ax=Ax)
-        if self._w is not None:
-            solver.warm_start(x=self._shift_w(self._w), y=self._y)
-        t_setup = time.perf_counter()
-        res = solver.solve(raise_error=False)
+            extra = {} if Px is None else {"Px": Px}
+            self._solver.update(q=q, l=lo, u=hi, Ax=Ax, **extra)
+            if warm is not None:
+                self._solver.warm_start(x=warm[0], y=warm[1])
+            t_setup = time.perf_counter()
+            res = self._solver.solve(raise_error=False)
+            info, x_opt, y_opt = res.info, res.x, res.y
         t_solve = time.perf_counter()
         solve_ms = 1e3 * (t_solve - t_setup)
-        status = res.info.status
-        if res.info.status_val not in (1, 2) or not np.all(np.isfinite(res.x)):  # solved (inaccurate)
-            return self._fallback(x, str(status).replace(" ", "_"), t_start, solve_ms, t_setup)
-        self._w, self._y = np.array(res.x), np.array(res.y)
-        return self._result(x, theta, "solved", int(res.info.iter), t_start, t_setup, t_solve)
+        if info.status_val not in (1, 2) or not np.all(np.isfinite(x_opt)):  # solved (inaccurate)
+            return self._fallback(x, str(info.status).replace(" ", "_"), t_start, solve_ms, t_setup)
+        self._w, self._y = np.array(x_opt), np.array(y_opt)
+        return self._result(x, theta, "solved", int(info.iter), t_start, t_setup, t_solve)
 
     def _step_nlp(self, x, ubar, theta, t_start) -> MPCStep:
         args = dict(p=theta, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)

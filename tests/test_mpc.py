@@ -428,3 +428,17 @@ def test_compiled_data_function_gives_the_same_steps(bilinear, system, tmp_path,
         a, b = vm.step(x, REF_BEHIND, 0.1 * k), cc.step(x, REF_BEHIND, 0.1 * k)
         np.testing.assert_allclose(a.inputs, b.inputs, atol=1e-9)
         x = system.step(x, a.u)
+
+
+def test_direct_osqp_calls_match_the_public_interface(bilinear, system):
+    obstacles = [CIRCLE, Circle([0.5, 0.6], 0.2, velocity=[0.0, -0.1])]
+    direct = make_mpc(bilinear, system, obstacles, delta=0.05, osqp={})
+    public = make_mpc(bilinear, system, obstacles, delta=0.05, osqp={})
+    public._solver.update = public._solver.update  # an instance attribute: the public path
+    assert direct._osqp_extension() is not None and public._osqp_extension() is None
+    x = X_PRESS.copy()
+    for k in range(6):
+        a, b = direct.step(x, REF_BEHIND, 0.1 * k), public.step(x, REF_BEHIND, 0.1 * k)
+        assert a.status == b.status == "solved" and a.iterations == b.iterations
+        np.testing.assert_allclose(a.inputs, b.inputs, atol=1e-12)
+        x = system.step(x, a.u)
