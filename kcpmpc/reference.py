@@ -270,6 +270,9 @@ class ReferenceGenerator:
             resolution for the shortcut segments to keep the clearance exactly.
         lookahead: arc length [m] of the waypoint ahead on the path (0.8, ~ 0.8 v_max * N * dt).
         replan_every: replan every this many calls at the latest (5).
+        hysteresis: a periodic replan replaces the current path (still clear, same goal) only
+            when that path is more than this fraction longer than the new one (0.2). Without
+            it the route around a moving obstacle flips from side to side as the obstacle moves.
         prediction_horizon: time window [s] of the predicted sweep of moving obstacles (0.0: the
             obstacles where they are now). The MPC already extrapolates each obstacle over its
             own horizon with half-spaces; the reference only has to choose the way around. A
@@ -287,6 +290,7 @@ class ReferenceGenerator:
     lookahead: float = 0.8
     replan_every: int = 5
     prediction_horizon: float = 0.0
+    hysteresis: float = 0.2
 
     path_: np.ndarray = field(init=False, repr=False)
     goal_: Optional[np.ndarray] = field(init=False, repr=False)
@@ -301,6 +305,7 @@ class ReferenceGenerator:
             raise ValueError(f"replan_every must be an integer >= 1, got {self.replan_every!r}")
         self.replan_every = int(self.replan_every)
         self.prediction_horizon = _check_number("prediction_horizon", self.prediction_horizon)
+        self.hysteresis = _check_number("hysteresis", self.hysteresis)
         self._bounds = _workspace_bounds(self.workspace)
         if self._bounds is not None:
             n = np.prod(np.ceil((self._bounds[1] - self._bounds[0]) / self.resolution))
@@ -407,7 +412,8 @@ class ReferenceGenerator:
         i, j = grid.cell(p)
         return grid.centres[idx[0][i, j] * grid.ny + idx[1][i, j]].copy()
 
-    def _plan(self, position, target, obstacles, t, delta, radius) -> None:
+    def _plan(self, position, target, obstacles, t, delta, radius, periodic: bool = False) -> None:
+        previous = (self.path_, self._arc, self.goal_) if periodic else None
         self.n_replans_ += 1
         self._calls_since_plan = 0
         grid = self._grid = self._build_grid(position, target, obstacles, t, delta, radius)
@@ -443,7 +449,20 @@ class ReferenceGenerator:
         pts = grid.centres[[i * grid.ny + j for i, j in cells[1:-1]]].reshape(-1, 2)
         pts = np.vstack([start_pt, pts, goal_pt])
         smooth = self._shortcut(grid, pts)
-        self._set_path(np.vstack(head[:-1] + [smooth]), goal_pt)
+        path = np.vstack(head[:-1] + [smooth])
+        if previous is not None and len(head) == 1 and self._keeps(previous, path, goal_pt, position):
+            return
+        self._set_path(path, goal_pt)
+
+    def _keeps(self, previous, path, goal_pt, position) -> bool:
+        """Hysteresis: the current path (clear, same goal) stays unless the new one is shorter
+        by more than ``hysteresis``."""
+        old_path, old_arc, old_goal = previous
+        if old_goal is None or len(old_path) < 2 or not np.allclose(old_goal, goal_pt):
+            return False
+        old_left = old_arc[-1] - _project(old_path, old_arc, position)
+        new_len = float(_arc_lengths(path)[-1])
+        return old_left <= (1.0 + self.hysteresis) * new_len
 
     @staticmethod
     def _shortcut(grid: _Grid, pts: np.ndarray) -> np.ndarray:
@@ -500,9 +519,10 @@ class ReferenceGenerator:
             self._warned.discard("goal")
         self._calls_since_plan += 1
         if (target_changed or self._grid is None
-                or self._calls_since_plan >= self.replan_every
                 or self._blocked(position, obstacles, t, delta, radius)):
             self._plan(position, target, obstacles, t, delta, radius)
+        elif self._calls_since_plan >= self.replan_every:
+            self._plan(position, target, obstacles, t, delta, radius, periodic=True)
         return self._waypoint(position, obstacles, t, delta, radius)
 
     def _waypoint(self, position, obstacles, t, delta, radius) -> np.ndarray:

@@ -291,3 +291,31 @@ def test_invalid_call_inputs():
         ref(np.zeros(2), (1.0, 0.0), [], 0.0, -0.1)
     with pytest.raises(ValueError):
         ref(np.zeros(2), (1.0, 0.0), [], 0.0, math.nan)
+
+
+def test_hysteresis_keeps_a_clear_route_until_a_much_shorter_one_opens():
+    from kcpmpc.obstacles import Circle as RealCircle
+
+    start, target = np.array([-1.0, 0.0]), np.array([1.0, 0.0])
+    probe = ReferenceGenerator(workspace=((-2, -2), (2, 2)))
+    probe(start, target, [RealCircle([0.0, 0.0], 0.3)], 0.0, 0.05)
+    side = np.sign(probe.path_[:, 1][np.argmax(np.abs(probe.path_[:, 1]))])
+    # the obstacle leaves the line to the target on the side away from the route
+    moving = [RealCircle([0.0, 0.0], 0.3, velocity=[0.0, -side * 1.0])]
+    paths = {}
+    for h in (0.0, 5.0):
+        ref = ReferenceGenerator(workspace=((-2, -2), (2, 2)), hysteresis=h, replan_every=1)
+        ref(start, target, moving, 0.0, 0.05)
+        first = ref.path_.copy()
+        ref(start, target, moving, 1.5, 0.05)  # the obstacle is 1.5 m away now: the line is free
+        paths[h] = (first, ref.path_.copy())
+    first, later = paths[5.0]
+    assert np.array_equal(first, later)                     # kept the detour
+    first, later = paths[0.0]
+    assert _length(later) < _length(first) - 0.05           # took the straight line
+    with pytest.raises(ValueError, match="hysteresis"):
+        ReferenceGenerator(hysteresis=-0.1)
+
+
+def _length(path):
+    return float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
