@@ -256,10 +256,16 @@ class MPC:
         self.delta = d
 
     def reset(self) -> None:
+        """Forget the previous plan and the solver's adapted state: a new run starts as a fresh
+        controller would (same numbers whether or not the MPC object is reused)."""
         self._w = None
         self._y = None
+        self._lam_x = None
         self._u_prev = np.zeros(self.m)
         self.failures = 0
+        if self.settings.constraint == "halfspace":
+            self._solver.update_settings(rho=self._osqp_settings.get("rho", 0.1))
+            self._solver.warm_start(x=np.zeros(self.n_w), y=np.zeros(self._m_rows))
 
     # -- the symbolic problem, shared by both forms --------------------------------------------
     def _build(self) -> None:
@@ -401,7 +407,6 @@ class MPC:
                 "ipopt.linear_solver": "mumps"}
         opts.update({k if k.startswith("ipopt.") else f"ipopt.{k}": v for k, v in self.settings.ipopt.items()})
         self._nlp = ca.nlpsol("mpc_nlp", "ipopt", {"x": w, "p": theta, "f": J, "g": g}, opts)
-        self._lam_x = None
 
     # -- one control step ------------------------------------------------------------------------
     @staticmethod

@@ -177,3 +177,16 @@ def test_result_without_obstacles_is_valid_json(trained):
     d = run_scenario(sc, model, "rg", seed=0).to_dict()
     assert d["min_clearance"] is None and d["reached_all"]
     json.dumps(d, allow_nan=False)
+
+
+def test_reused_controller_gives_the_same_run_as_a_fresh_one(trained):
+    model, _ = trained
+    sc = small_scenario(max_steps=60)
+    objects = make_controller(sc, model, "rg", delta=0.02)
+    first = run_scenario(sc, model, "rg", delta=0.02, seed=0, controller_objects=objects)
+    again = run_scenario(sc, model, "rg", delta=0.02, seed=0, controller_objects=objects)
+    fresh = run_scenario(sc, model, "rg", delta=0.02, seed=0)
+    # the same run up to round-off (OSQP refactors its KKT system on reset)
+    assert first.steps == again.steps == fresh.steps
+    np.testing.assert_allclose(first.trajectory, again.trajectory, atol=1e-8)
+    np.testing.assert_allclose(first.trajectory, fresh.trajectory, atol=1e-8)
