@@ -376,15 +376,19 @@ class MPC:
                                          np.full(self.N, s.slack_max), ubw[bounded]])
         A0, P0 = _pattern(Ajac.sparsity()), _pattern(P.sparsity(), diagonal=True)
         self._m_rows = A0.shape[0]
-        # eps 1e-3 (OSQP's own default): 1 mm on metre-scale residuals; 1e-4 took 20 iterations
-        # at the median and 94 at p95 on dynamic_sequence, 1e-3 15 and 35.
+        # eps_abs 1e-3, eps_rel 1e-4: OSQP's default eps_rel 1e-3 scales with the lifted states
+        # (up to ~10) and let a plan cut Delta by a millimetre (a 0.8 mm overlap head-on at
+        # Delta = 1 mm); 1e-4 on both took a quarter more iterations.
         # scaling=4: OSQP re-equilibrates on every matrix update, which costs (3x the update at
         # scaling=10), but without it the iteration count has a heavy tail (p95 of the step
         # 10 ms against 1.3 ms on dynamic_sequence); 4 was the best median and tail measured
-        settings = dict(eps_abs=1e-3, eps_rel=1e-3, max_iter=4000, check_termination=5, scaling=4,
+        settings = dict(eps_abs=1e-3, eps_rel=1e-4, max_iter=4000, check_termination=5, scaling=4,
                         polishing=False, warm_starting=True, verbose=False, adaptive_rho=True)
         settings.update(s.osqp)
         self._osqp_settings = settings
+        # the safety rows hold to the solver's absolute tolerance: tighten them by it, so that a
+        # plan at the tolerance still keeps Delta
+        self._lo_const[nd:nd + ns] += float(settings["eps_abs"])
         self._solver = osqp.OSQP()
         self._osqp_inf = float(self._solver.constant("OSQP_INFTY"))
         self._solver.setup(P=P0, q=np.zeros(n), A=A0, l=np.full(self._m_rows, -np.inf),

@@ -481,6 +481,16 @@ class ReferenceGenerator:
         self._arc = _arc_lengths(self.path_)
         self.goal_ = None if goal is None else np.asarray(goal, dtype=float).copy()
 
+    def _in_static_margin(self, position, obstacles, t, delta, radius) -> bool:
+        """Whether the position keeps the tightened clearance delta + radius (the safety
+        requirement; the grid adds ``margin`` on top of it) and every obstacle closer than
+        delta + radius + margin is at rest."""
+        for o in obstacles:
+            d = float(_swept_distance(o, position[None], t, self.prediction_horizon, self.resolution)[0])
+            if d < delta + radius or (d < delta + radius + self.margin and not _is_static(o, t)):
+                return False
+        return True
+
     def _blocked(self, position, obstacles, t, delta, radius) -> bool:
         """Whether the rest of the path (beyond the projection of the position and beyond its
         first clear point) is now closer than ``delta + radius`` to the (swept) obstacles."""
@@ -529,10 +539,13 @@ class ReferenceGenerator:
         grid, path, arc = self._grid, self.path_, self._arc
         if len(path) < 2:   # at the goal already, or stopped
             return position.copy() if self.goal_ is None else self.goal_.copy()
-        if not grid.free_at(position[None])[0]:
+        if not grid.free_at(position[None])[0] and not self._in_static_margin(position, obstacles, t, delta, radius):
             if grid.free.any():
                 return self._exit_point(grid, position, obstacles, t, delta, radius)
             return position.copy()
+        # free, or only inside the planner's extra ``margin`` of static obstacles: follow the path
+        # (leading out to the exit point there stalls the robot at the edge of the band; a
+        # moving obstacle that comes that close is still backed away from)
         s = _project(path, arc, position)
         fractions = np.array([1.0, 0.75, 0.5, 0.25])
         candidates = _point_at(path, arc, s + self.lookahead * fractions)

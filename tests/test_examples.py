@@ -22,4 +22,5 @@ def test_examples_cover_the_named_kinds():
     names = set(list_examples())
     assert {"single_obstacle", "dynamic_sequence", "reversed_heading", "gap", "wall_opening",
             "crossing", "head_on", "symmetric", "robot_radius", "tight_workspace", "dt_005",
-            "dense_static", "noisy_crossing", "corridor", "bicycle"} <= names
+            "dense_static", "noisy_crossing", "corridor", "bicycle", "u_trap", "fast_head_on",
+            "moving_polygon"} <= names
