@@ -297,6 +297,17 @@ def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wi
 
 
 # -- the default model, trained, calibrated and cached -----------------------------------------------
+def _code_fingerprint() -> str:
+    """Hash of the source of every module a calibrated model depends on: a changed controller
+    or model never reuses a model calibrated by an older one."""
+    from . import conformal, data, encoder, lifting, mpc, obstacles, reference, systems
+    h = hashlib.sha256()
+    for module in (systems, data, lifting, encoder, conformal, obstacles, mpc, reference):
+        h.update(Path(module.__file__).read_bytes())
+    h.update(Path(__file__).read_bytes())
+    return h.hexdigest()[:16]
+
+
 def cache_dir() -> Path:
     return Path(os.environ.get("KCPMPC_CACHE", Path.home() / ".cache" / "kcpmpc"))
 
@@ -308,8 +319,8 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
 
     Cached on disk under a key of every setting that changes the result (package version,
     system and its parameters, disturbance, radius, workspace, lift, dimension, seed, data and
-    calibration sizes, the controller's default settings), so a changed setting never reuses a
-    stale model. The cache is ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``. Returns
+    calibration sizes, the controller's default settings, the source of the modules involved), so
+    a changed setting or a changed version of the code never reuses a stale model. The cache is ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``. Returns
     (model, calibrator).
     """
     key = {"version": __version__, "system": like.system.name, "params": like.system.params(),
@@ -317,8 +328,9 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
            "workspace": like.workspace.to_dict() if like.workspace is not None else None,
            "lift": lift, "dim": dim, "seed": seed, "n_episodes": n_episodes, "steps": steps,
            "n_calibration": n_calibration,
-           # the deployment controller the calibration runs under
-           "controller": repr(MPCSettings()) + repr(ReferenceGenerator())}
+           # the deployment controller the calibration runs under, settings and code
+           "controller": repr(MPCSettings()) + repr(ReferenceGenerator()),
+           "code": _code_fingerprint()}
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
     path = cache_dir() / f"{like.system.name}-{lift}-{digest}.kcp"
     if cache and path.is_file():
