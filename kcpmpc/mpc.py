@@ -271,7 +271,8 @@ class MPC:
     def _build(self) -> None:
         s, N, p, m = self.settings, self.N, self.p, self.m
         model = self.model
-        F = model.casadi_functions()["step"]
+        fns = model.casadi_functions()
+        F = fns["step"]
         zs, us = ca.SX.sym("z", p), ca.SX.sym("u", m)
         zn = F(zs, us)
         lin = ca.Function("lin", [zs, us], [ca.jacobian(zn, zs), ca.jacobian(zn, us), zn])
@@ -282,7 +283,6 @@ class MPC:
         eps = ca.SX.sym("eps", N)
         w = ca.vertcat(ca.vec(U), ca.vec(Z), eps_s, eps)
 
-        fns = model.casadi_functions()
         x_meas = ca.SX.sym("x", model.n_x_)  # the measured state
         ubar = ca.SX.sym("ubar", m, N)       # the previous plan's inputs, shifted one step
         ref = ca.SX.sym("ref", 2, N)
