@@ -158,10 +158,15 @@ def test_online_adaptive_margin_updates_every_step_and_an_infinite_one_stops(tra
     model, _ = trained
     noisy = {"process_std": [0.01, 0.01, 0.01], "input_std": [0.05, 0.05]}
     sc = small_scenario(disturbance=noisy, max_steps=40)
-    aci = AdaptiveConformal(alpha=0.1, gamma=0.05).fit(np.full(50, 0.02))
+    aci = AdaptiveConformal(alpha=0.1, gamma=0.05).fit(np.linspace(0.001, 0.04, 50))
     res = run_scenario(sc, model, "rg", delta=0.02, seed=0, online=aci)
     assert len(aci.errors_) == res.steps and len(res.deltas) == res.steps
-    assert len(set(np.round(res.deltas, 9))) > 3          # the margin moves with the scores
+    # the margin follows alpha_t: the quantile of the scores seen so far plus eps, every step
+    assert len(set(np.round(res.deltas, 9))) >= 3
+    for k in range(1, res.steps):
+        past = np.concatenate([np.linspace(0.001, 0.04, 50), aci.scores_[50:50 + k]])
+        expected = AdaptiveConformal(alpha=aci.alphas_[k]).fit(past).margin(eps=1e-3)
+        assert res.deltas[k] == pytest.approx(expected)
     assert res.delta == pytest.approx(res.deltas.max())
     # a miscovering start drives alpha_t below 0: an infinite margin, the robot stops, no crash
     aci = AdaptiveConformal(alpha=0.01, gamma=0.5).fit(np.full(5, 1e-6))
