@@ -41,7 +41,7 @@ from sklearn.base import BaseEstimator, TransformerMixin
 from tqdm.auto import tqdm
 
 from .data import Trajectories, check_finite
-from .lifting import KoopmanModel, register_model
+from .lifting import KoopmanModel, embedded_state, register_model
 
 __all__ = ["MLPLift", "MLPKoopman"]
 
@@ -117,9 +117,7 @@ class MLPLift(TransformerMixin, BaseEstimator):
 
     # -- fitting and evaluation --------------------------------------------------------------
     def _embed(self, cols: list, m) -> list:
-        angles = self._angles()
-        plain = [c for i, c in enumerate(cols) if i not in angles]
-        return plain + [m.cos(cols[i]) for i in angles] + [m.sin(cols[i]) for i in angles]
+        return embedded_state(cols, self.angle_indices, m)
 
     def fit(self, X, y=None) -> "MLPLift":
         """Input normalisation from X and a seeded Xavier initialisation of the weights."""

@@ -33,6 +33,20 @@ _CA = types.SimpleNamespace(cos=ca.cos, sin=ca.sin, log=ca.log, exp=ca.exp, sqrt
 _TINY = 1e-300  # r^2 log r at r = 0: 0 * log(tiny) = 0 in numpy and CasADi alike
 
 
+def angle_trig(cols: list, angle_indices: Sequence[int], m) -> tuple:
+    """cos and sin of the angle components (sorted), as lists of columns (numpy or CasADi)."""
+    angles = sorted(int(i) for i in angle_indices)
+    return [m.cos(cols[i]) for i in angles], [m.sin(cols[i]) for i in angles]
+
+
+def embedded_state(cols: list, angle_indices: Sequence[int], m, trig: Optional[tuple] = None) -> list:
+    """e(x) = [x without its angles, cos x_a, sin x_a]: the state where distances mean something
+    (the RBFs and the MLP encoder read it). ``trig`` reuses an ``angle_trig`` already computed."""
+    cos, sin = trig if trig is not None else angle_trig(cols, angle_indices, m)
+    angles = {int(i) for i in angle_indices}
+    return [c for i, c in enumerate(cols) if i not in angles] + cos + sin
+
+
 class StateRBFLift(TransformerMixin, BaseEstimator):
     """EDMD dictionary g(x) = [x, cos(x_a), sin(x_a), x_s cos(x_a), x_s sin(x_a), psi_1(x), ..., psi_k(x)].
 
@@ -70,22 +84,14 @@ class StateRBFLift(TransformerMixin, BaseEstimator):
 
     # the dictionary, written once for numpy (rows) and CasADi (one column vector)
     def _embed(self, cols: list, m) -> list:
-        angles = set(int(i) for i in self.angle_indices)
-        plain = [c for i, c in enumerate(cols) if i not in angles]
-        trig = [m.cos(cols[i]) for i in sorted(angles)] + [m.sin(cols[i]) for i in sorted(angles)]
-        return plain + trig
-
-    def _state_part(self, cols: list, m) -> list:
-        angles = sorted(int(i) for i in self.angle_indices)
-        cos = [m.cos(cols[i]) for i in angles]
-        sin = [m.sin(cols[i]) for i in angles]
-        products = [cols[int(s)] ** d * t for d in range(1, int(self.product_degree) + 1)
-                    for s in self.product_indices for t in cos + sin]
-        return list(cols) + cos + sin + products
+        return embedded_state(cols, self.angle_indices, m)
 
     def _features(self, cols: list, m) -> list:
-        out = self._state_part(cols, m)
-        e = self._embed(cols, m)
+        cos, sin = angle_trig(cols, self.angle_indices, m)
+        products = [cols[int(s)] ** d * t for d in range(1, int(self.product_degree) + 1)
+                    for s in self.product_indices for t in cos + sin]
+        out = list(cols) + cos + sin + products
+        e = embedded_state(cols, self.angle_indices, m, (cos, sin))
         for c in self.centers_:
             r2 = sum((ej - cj) ** 2 for ej, cj in zip(e, c)) / self.scale_ ** 2
             out.append(0.5 * r2 * m.log(r2 + _TINY) if self.kernel == "thin_plate" else m.exp(-r2))
