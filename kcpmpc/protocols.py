@@ -1,0 +1,89 @@
+"""The small contracts the pipeline relies on, in one place (PEP 544 protocols).
+
+Anything that has these methods can be plugged in: kcpmpc's own classes satisfy them, and so can a
+user's, without subclassing. Names (``"bilinear"``, ``"osqp"``, ``"unicycle"``) are resolved to
+objects at the edge (command line, scenario files, entry points); below that the pipeline takes
+objects.
+
+Data flow of Algorithm 1: a ``Plant`` is driven to record data; a ``Lift`` and a ``Model`` are fitted
+to it; a ``Reference`` proposes a waypoint; the MPC (whose QP goes to a ``QPBackend``) returns the
+input that is applied to the ``Plant``.
+"""
+from __future__ import annotations
+
+from typing import Dict, List, Optional, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+__all__ = ["Lift", "Model", "Reference", "Plant"]
+
+
+@runtime_checkable
+class Lift(Protocol):
+    """A dictionary z = g(x) (scikit-learn transformer) whose output starts with the raw state,
+    so the read-out x_hat = C z is a selection. ``casadi_function`` is the same map as a CasADi
+    ``Function`` g(x) -> z for the optimiser."""
+
+    def fit(self, X: np.ndarray, y: None = None) -> "Lift": ...
+
+    def transform(self, X: np.ndarray) -> np.ndarray: ...
+
+    def casadi_function(self): ...
+
+
+@runtime_checkable
+class Model(Protocol):
+    """A fitted lifted model: sizes ``n_x_``, ``n_u_``, ``lift_dim_``, the read-out ``C_`` (n_x, p),
+    numpy prediction and rollouts, and CasADi functions ``lift`` g(x) -> z, ``step``
+    F(z, u) -> z+, ``readout`` C z, ``predict`` (x, u) -> x_hat+ that the MPC linearises."""
+
+    n_x_: int
+    n_u_: int
+    lift_dim_: int
+    C_: np.ndarray
+
+    def fit(self, X: np.ndarray, U: np.ndarray, X_next: np.ndarray) -> "Model": ...
+
+    def predict(self, X: np.ndarray, U: np.ndarray) -> np.ndarray: ...
+
+    def rollout_batch(self, X0: np.ndarray, U: np.ndarray) -> np.ndarray: ...
+
+    def casadi_functions(self) -> Dict[str, object]: ...
+
+
+@runtime_checkable
+class Reference(Protocol):
+    """Algorithm 1, line 9: a local waypoint (2,) for the MPC from the robot's position, the
+    current target, the obstacles as measured now, the time, the margin and the robot radius.
+    ``reset`` forgets everything between episodes."""
+
+    def reset(self) -> None: ...
+
+    def __call__(self, position: np.ndarray, target: np.ndarray, obstacles: Sequence,
+                 t: float, delta: float, radius: float = 0.0) -> np.ndarray: ...
+
+
+@runtime_checkable
+class Plant(Protocol):
+    """What the closed loop talks to: a simulator with known equations, one whose equations
+    kcpmpc does not know (IR-SIM), or a robot driver.
+
+    ``dt`` is the control period [s]. ``reset(x0, seed)`` puts the plant at state ``x0`` (or its
+    own initial state when None) with its noise drawn from ``seed`` and returns the measured
+    state. ``apply(u)`` applies the input for one period and returns the measured state after it.
+    ``obstacles()`` returns the obstacles as measured now: a list of ``kcpmpc.obstacles.Obstacle``
+    whose geometry is at its measured pose and whose ``velocity`` is its measured velocity (a
+    snapshot: ``at(0)`` is the present). ``collided()`` says whether the last step collided in the
+    plant's own judgement (False when the plant has none). ``t`` is the plant's time [s].
+    """
+
+    dt: float
+    t: float
+
+    def reset(self, x0: Optional[np.ndarray] = None, seed: Optional[int] = None) -> np.ndarray: ...
+
+    def apply(self, u: np.ndarray) -> np.ndarray: ...
+
+    def obstacles(self) -> List: ...
+
+    def collided(self) -> bool: ...
