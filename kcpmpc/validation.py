@@ -1,0 +1,159 @@
+"""Input validation shared by every module: one function per kind of value, one message style.
+
+Every check raises ``ValueError`` with one line of the form ``"<name> must be <what>, got <value>"``
+(the value shortened as it would read in a JSON file), so the command line can print it and exit
+with status 2. ``name`` is what the user wrote: a parameter (``"dt"``) or a path into a file
+(``"obstacles[2].radius"``). Checks return the value converted (a float, an int, a float array),
+in the spirit of scikit-learn's ``check_scalar`` / ``check_array`` / ``check_is_fitted``.
+"""
+from __future__ import annotations
+
+import json
+import math
+import numbers
+from typing import Any, Iterable, Optional, Sequence, Union
+
+import numpy as np
+from sklearn.exceptions import NotFittedError
+
+__all__ = ["show", "is_number", "check_number", "check_choice", "check_array", "check_vector",
+           "check_point", "check_points", "check_is_fitted", "NotFittedError"]
+
+_SHOW_CHARS = 60
+
+
+def show(value: Any) -> str:
+    """``value`` as it would read in a JSON file, shortened for a one-line error message."""
+    try:
+        text = json.dumps(value.tolist() if isinstance(value, (np.ndarray, np.generic)) else value)
+    except (TypeError, ValueError):
+        text = repr(value)
+    return text if len(text) <= _SHOW_CHARS else text[:_SHOW_CHARS - 3] + "..."
+
+
+def is_number(value: Any) -> bool:
+    """A real number (Python or numpy), but not a bool and not a string."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
+def _bounds_text(greater_than, at_least, less_than, at_most) -> str:
+    parts = []
+    if greater_than is not None:
+        parts.append(f"> {greater_than:g}")
+    if at_least is not None:
+        parts.append(f">= {at_least:g}")
+    if less_than is not None:
+        parts.append(f"< {less_than:g}")
+    if at_most is not None:
+        parts.append(f"<= {at_most:g}")
+    return " and ".join(parts)
+
+
+def check_number(name: str, value: Any, *, greater_than: Optional[float] = None,
+                 at_least: Optional[float] = None, less_than: Optional[float] = None,
+                 at_most: Optional[float] = None, integer: bool = False,
+                 finite: bool = True) -> Union[float, int]:
+    """A real number (not a bool, not a string) within the given bounds, as a float (an int with
+    ``integer``, which accepts only integral types: ``3`` but not ``3.0``).
+
+    ``greater_than``/``less_than`` are strict bounds, ``at_least``/``at_most`` inclusive ones.
+    ``finite=False`` lets +-inf through (NaN never passes); bounds still apply.
+    """
+    what = "an integer" if integer else ("a finite number" if finite else "a number")
+    bounds = _bounds_text(greater_than, at_least, less_than, at_most)
+    wanted = f"{what} {bounds}" if bounds else what
+    ok_type = isinstance(value, numbers.Integral) if integer else True
+    if not (is_number(value) and ok_type):
+        raise ValueError(f"{name} must be {wanted}, got {show(value)}")
+    x = float(value)
+    if math.isnan(x) or (finite and not math.isfinite(x)):
+        raise ValueError(f"{name} must be {wanted}, got {show(value)}")
+    if ((greater_than is not None and not x > greater_than)
+            or (at_least is not None and not x >= at_least)
+            or (less_than is not None and not x < less_than)
+            or (at_most is not None and not x <= at_most)):
+        raise ValueError(f"{name} must be {wanted}, got {show(value)}")
+    return int(value) if integer else x
+
+
+def check_choice(name: str, value: Any, choices: Iterable[Any]) -> Any:
+    """One of ``choices`` (compared with ``==``); the message lists them."""
+    options = list(choices)
+    if not any(type(value) is type(c) and value == c for c in options):
+        listed = ", ".join(show(c) for c in options)
+        raise ValueError(f"{name} must be one of {listed}, got {show(value)}")
+    return value
+
+
+def check_array(name: str, value: Any, *, ndim: Optional[int] = None, width: Optional[int] = None,
+                shape: Optional[Sequence[int]] = None, allow_empty: bool = False,
+                finite: bool = True) -> np.ndarray:
+    """A float array (``check_array``-style) of the expected rank ``ndim``, last-axis size
+    ``width`` or exact ``shape``, non-empty unless ``allow_empty``, finite unless ``finite=False``
+    (NaN never passes)."""
+    if value is None or isinstance(value, (bool, np.bool_, str, bytes, dict)):
+        raise ValueError(f"{name} must be an array of numbers, got {show(value)}")
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be an array of numbers, got {show(value)}") from None
+    if ndim is not None and a.ndim != ndim:
+        raise ValueError(f"{name} must be {ndim}-dimensional, got shape {a.shape}")
+    if width is not None and (a.ndim == 0 or a.shape[-1] != width):
+        raise ValueError(f"{name} must have {width} columns, got shape {a.shape}")
+    if shape is not None and a.shape != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got shape {a.shape}")
+    if a.size == 0 and not allow_empty:
+        raise ValueError(f"{name} must not be empty")
+    if np.any(np.isnan(a)) or (finite and not np.all(np.isfinite(a))):
+        raise ValueError(f"{name} must be finite (it contains NaN or infinite values)")
+    return a
+
+
+def check_vector(name: str, value: Any, n: int, what: str = "") -> np.ndarray:
+    """A list (or 1-D array) of exactly ``n`` finite numbers, as a float array; ``what`` explains
+    ``n`` (for example ``" (one per state)"``). Each entry is checked with ``check_number``, so a
+    message names the entry (``"x0[2] must be a finite number, got null"``)."""
+    if isinstance(value, np.ndarray) and value.ndim == 1:
+        value = value.tolist()
+    if not isinstance(value, (list, tuple)):
+        raise ValueError(f"{name} must be a list of {n} numbers{what}, got {show(value)}")
+    if len(value) != n:
+        raise ValueError(f"{name} must be a list of {n} numbers{what}, got {len(value)}")
+    return np.array([check_number(f"{name}[{i}]", v) for i, v in enumerate(value)], dtype=float)
+
+
+def check_point(name: str, value: Any) -> np.ndarray:
+    """A point [x, y] of finite numbers, as a (2,) float array."""
+    return check_vector(name, value, 2, " [x, y]")
+
+
+def check_points(name: str, value: Any, min_count: int = 1) -> np.ndarray:
+    """A list of at least ``min_count`` points [x, y], as a (K, 2) float array."""
+    if isinstance(value, np.ndarray) and value.ndim == 2:
+        value = value.tolist()
+    if not isinstance(value, (list, tuple)):
+        raise ValueError(f"{name} must be a list of [x, y] points, got {show(value)}")
+    if len(value) < min_count:
+        raise ValueError(f"{name} must be a list of at least {min_count} "
+                         f"point{'s' * (min_count != 1)} [x, y], got {len(value)}")
+    return np.array([check_point(f"{name}[{i}]", p) for i, p in enumerate(value)],
+                    dtype=float).reshape(-1, 2)
+
+
+def check_is_fitted(estimator: Any, attributes: Union[str, Sequence[str], None] = None,
+                    name: str = "model") -> None:
+    """Raise ``NotFittedError`` (a ``ValueError``) unless ``estimator`` is fitted.
+
+    As scikit-learn's ``check_is_fitted``: fitted means it has every attribute in ``attributes``
+    or, when none are given, at least one public attribute ending in ``"_"`` (set by ``fit``).
+    """
+    if isinstance(attributes, str):
+        attributes = [attributes]
+    if attributes is not None:
+        fitted = all(hasattr(estimator, a) for a in attributes)
+    else:
+        fitted = any(k.endswith("_") and not k.startswith("_") for k in getattr(estimator, "__dict__", {}))
+    if not fitted:
+        raise NotFittedError(f"{name} must be fitted, got an unfitted {type(estimator).__name__} "
+                             f"(call fit first)")
