@@ -3,7 +3,7 @@
 The reference generator + QP (``rg``) with the cached bilinear default model of each scenario's
 class and the calibrated margin Delta = margin_for(calibrator, confidence) at confidences 0.98,
 0.5, 0.1 and 0 (0: no tightening), on the shipped examples plus random tasks (``random_scenario``,
-half of them with the noise disturbance of ``_common.NOISE``), over several seeds (each seed draws
+half of them with the noise disturbance of ``kcpmpc.experiments.NOISE``), over several seeds (each seed draws
 the process and input noise of a run; the random tasks are fixed by ``--seed``).
 
 Reported per confidence, for all runs and split noisy / noise-free: the per-step collision rate
@@ -17,20 +17,16 @@ Full: the shipped examples (15 at the time of writing) + 20 random tasks x 3 see
 4 confidences = 420 runs (about 3 minutes with --jobs 2). ``--quick``: crossing and
 noisy_crossing + 2 random tasks, 1 seed, at most 150 steps.
 
-``--jobs N`` runs the sweep with joblib; on a cluster wrap ``main()`` in
-``with joblib.parallel_config(backend="dask"):`` (after ``Client(address)``) or ``backend="ray"``
-(after ``ray.init()`` and ``register_ray()``), see ``benchmarks/_common.py``.
+``--jobs N`` runs the sweep on N local processes, ``--dask ADDRESS`` on a running Dask cluster
+(see ``kcpmpc.experiments``).
 """
 from __future__ import annotations
 
-import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-import _common as C  # noqa: E402
+from kcpmpc import experiments as C
 
 CONFIDENCES = (0.98, 0.5, 0.1, 0.0)
 QUICK_EXAMPLES = ("crossing", "noisy_crossing")
@@ -122,4 +118,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(C.script_main(main))

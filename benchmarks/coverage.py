@@ -26,20 +26,16 @@ Full: 40 fresh episodes per class and confidence (the same 40 tasks and noise se
 confidence), at most 300 steps each as in calibration: 480 runs, about 4 minutes with --jobs 2.
 ``--quick``: 3 episodes of at most 60 steps.
 
-``--jobs N`` runs the sweep with joblib; on a cluster wrap ``main()`` in
-``with joblib.parallel_config(backend="dask"):`` (after ``Client(address)``) or ``backend="ray"``
-(after ``ray.init()`` and ``register_ray()``), see ``benchmarks/_common.py``.
+``--jobs N`` runs the sweep on N local processes, ``--dask ADDRESS`` on a running Dask cluster
+(see ``kcpmpc.experiments``).
 """
 from __future__ import annotations
 
-import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-import _common as C  # noqa: E402
+from kcpmpc import experiments as C
 
 CONFIDENCES = (0.5, 0.8, 0.9, 0.95, 0.98, 0.99)
 CLASSES = ("dynamic_sequence", "corridor")
@@ -181,4 +177,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(C.script_main(main))

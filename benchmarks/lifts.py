@@ -17,20 +17,16 @@ the numbers.
 ``--quick``: the MLP with 5 epochs, all lifts calibrated on 2 short random runs instead of the
 default recipe, closed loop on single_obstacle only, at most 150 steps.
 
-``--jobs N`` runs the closed-loop sweep with joblib; on a cluster wrap ``main()`` in
-``with joblib.parallel_config(backend="dask"):`` (after ``Client(address)``) or ``backend="ray"``
-(after ``ray.init()`` and ``register_ray()``), see ``benchmarks/_common.py``.
+``--jobs N`` runs the closed-loop sweep on N local processes, ``--dask ADDRESS`` on a running
+Dask cluster (see ``kcpmpc.experiments``).
 """
 from __future__ import annotations
 
-import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-import _common as C  # noqa: E402
+from kcpmpc import experiments as C
 
 LIFTS = ("edmd", "bilinear", "mlp")
 DIM = 11
@@ -191,4 +187,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(C.script_main(main))

@@ -12,7 +12,7 @@ several seeds. Per controller: success rate, time to goal, path length, slack-ac
   |omega| <= 0.2 rad/s (turning left then right is one); on the bicycle (steering input), of the
   realised heading rate;
 
-counted over the whole run (``_common.reversals``). Longer runs have more chances to reverse, so
+counted over the whole run (``kcpmpc.experiments.reversals``). Longer runs have more chances to reverse, so
 the rate per 10 s is reported too. Time to goal and path length are compared on the pairs
 (task, seed) that both controllers finished; the others count as failures in the success rate.
 
@@ -20,20 +20,16 @@ Full: the shipped examples (15 at the time of writing) + 20 random tasks x 3 see
 2 controllers = 210 runs (under 2 minutes with --jobs 2). ``--quick``: single_obstacle and
 noisy_crossing + 2 random tasks, 1 seed, at most 150 steps.
 
-``--jobs N`` runs the sweep with joblib; on a cluster wrap ``main()`` in
-``with joblib.parallel_config(backend="dask"):`` (after ``Client(address)``) or ``backend="ray"``
-(after ``ray.init()`` and ``register_ray()``), see ``benchmarks/_common.py``.
+``--jobs N`` runs the sweep on N local processes, ``--dask ADDRESS`` on a running Dask cluster
+(see ``kcpmpc.experiments``).
 """
 from __future__ import annotations
 
-import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-import _common as C  # noqa: E402
+from kcpmpc import experiments as C
 
 CONTROLLERS = ("rg", "soft")
 CONFIDENCE = 0.98
@@ -144,4 +140,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(C.script_main(main))

@@ -50,6 +50,7 @@ def _positive_int(text: str) -> int:
 
 def _build_parser() -> _Parser:
     from .lifting import LIFT_NAMES
+    from .parallel import add_parallel_arguments
     from .simulation import CONTROLLERS
     from .systems import system_names
 
@@ -88,6 +89,7 @@ def _build_parser() -> _Parser:
 
     r = sub.add_parser("run", help="run one scenario in closed loop")
     run_args(r, "scenario JSON file, or the name of a shipped example")
+    add_parallel_arguments(r, -1, "the calibration runs")
     r.add_argument("--controller", default="rg", choices=CONTROLLERS)
     r.add_argument("--confidence", type=_confidence, default=0.98)
     r.add_argument("--aci", type=float, metavar="GAMMA", default=None,
@@ -101,11 +103,13 @@ def _build_parser() -> _Parser:
 
     s = sub.add_parser("sweep", help="the paper's comparisons on one scenario")
     run_args(s, "scenario JSON file, or the name of a shipped example")
+    add_parallel_arguments(s, -1, "the calibration runs and the sweep's runs")
     s.add_argument("--out", default="kcpmpc-sweep", help="directory for the JSON table and figures")
 
     d = sub.add_parser("demo", help="the paper's Figure 2 task end to end")
     d.add_argument("--out", default="kcpmpc-demo", help="directory for the figures and results")
     d.add_argument("--seed", type=int, default=0)
+    add_parallel_arguments(d, -1, "the calibration runs and the sweep's runs")
     return p
 
 
@@ -134,8 +138,9 @@ def _model_for(scenario, args):
         if "calibration" in extra:
             return model, Calibration.from_dict(extra["calibration"])
         print("calibrating the model in closed loop on random training scenarios ...", file=sys.stderr)
-        return model, calibrate(model, scenario)
-    return default_model(scenario, lift=args.lift, seed=args.seed, cache=not args.no_cache)
+        return model, calibrate(model, scenario, jobs=args.jobs)
+    return default_model(scenario, lift=args.lift, seed=args.seed, cache=not args.no_cache,
+                         jobs=args.jobs)
 
 
 def _summary_row(res) -> dict:
@@ -241,18 +246,19 @@ def cmd_run(args) -> int:
 
 
 def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: str,
-             horizon_wise: bool = False) -> List[dict]:
-    """The paper's comparisons: rg at several confidences, soft-only at the first."""
+             horizon_wise: bool = False, jobs: Optional[int] = -1) -> List[dict]:
+    """The paper's comparisons: rg at several confidences, soft-only at the first (in parallel)."""
+    from .parallel import parallel_map
     from .plotting import plot_clearance, plot_rg_vs_soft, plot_trajectory
     from .simulation import margin_for, run_scenario
 
     out.mkdir(parents=True, exist_ok=True)
-    runs = {}
     margin = lambda conf: margin_for(calibrator, conf, horizon_wise=horizon_wise)
-    for conf in SWEEP_CONFIDENCES:
-        runs[("rg", conf)] = run_scenario(scenario, model, "rg", margin(conf), conf, seed)
     conf0 = SWEEP_CONFIDENCES[0]
-    runs[("soft", conf0)] = run_scenario(scenario, model, "soft", margin(conf0), conf0, seed)
+    settings = [("rg", c) for c in SWEEP_CONFIDENCES] + [("soft", conf0)]
+    results = parallel_map(run_scenario, [(scenario, model, ctrl, margin(conf), conf, seed)
+                                          for ctrl, conf in settings], jobs, desc="sweep runs")
+    runs = dict(zip(settings, results))
     rows = [_summary_row(r) for r in runs.values()]
     _print_table(rows)
     for (ctrl, conf), r in runs.items():
@@ -275,7 +281,7 @@ def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: 
 def cmd_sweep(args) -> int:
     scenario = _load_scenario(args.scenario)
     model, calibrator = _model_for(scenario, args)
-    _compare(scenario, model, calibrator, args.seed, Path(args.out), "", args.horizon_wise)
+    _compare(scenario, model, calibrator, args.seed, Path(args.out), "", args.horizon_wise, args.jobs)
     return 0
 
 
@@ -287,10 +293,10 @@ def cmd_demo(args) -> int:
     scenario = load_scenario(example_path("dynamic_sequence"))
     print("kcpmpc demo: the paper's Figure 2 task (dynamic_sequence), bilinear Koopman model, "
           "closed-loop conformal calibration, reference generator + QP")
-    model, calibrator = default_model(scenario, lift="bilinear", seed=args.seed)
+    model, calibrator = default_model(scenario, lift="bilinear", seed=args.seed, jobs=args.jobs)
     print(f"model: bilinear lift, p = {model.lift_dim_}; calibration on "
           f"{calibrator.n_samples_} closed-loop steps of random training scenarios")
-    _compare(scenario, model, calibrator, args.seed, Path(args.out), "fig_")
+    _compare(scenario, model, calibrator, args.seed, Path(args.out), "fig_", jobs=args.jobs)
     print(f"done in {time.perf_counter() - t0:.1f} s")
     return 0
 
@@ -300,13 +306,18 @@ COMMANDS = {"train": cmd_train, "evaluate": cmd_evaluate, "run": cmd_run, "sweep
 
 
 def main(argv: Optional[List[str]] = None) -> int:
+    from .parallel import TaskError, dask_cluster
     from .scenario import ScenarioError
 
     try:
         args = _build_parser().parse_args(argv)
         logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR,
                             format="%(levelname)s %(name)s: %(message)s")
-        return COMMANDS[args.command](args)
+        with dask_cluster(getattr(args, "dask", None)):
+            return COMMANDS[args.command](args)
+    except TaskError as exc:  # a run failed on a worker: one line, not a bad input
+        print(f"kcpmpc: error: {exc}", file=sys.stderr)
+        return 1
     except (UsageError, ScenarioError) as exc:
         print(f"kcpmpc: error: {exc}", file=sys.stderr)
         return 2

@@ -25,11 +25,12 @@ from .conformal import AdaptiveConformal, ConformalCalibrator, HorizonCalibrator
 from .data import collect_random
 from .lifting import load_model, make_model, save_model
 from .mpc import MPC, MPCSettings
+from .parallel import parallel_map
 from .reference import ReferenceGenerator, TargetOnlyReference
 from .scenario import Scenario, random_scenario
 
 __all__ = ["CONTROLLERS", "RunResult", "Calibration", "make_controller", "run_scenario",
-           "calibrate", "horizon_errors", "training_scenarios", "default_model", "margin_for",
+           "calibrate", "calibration_episode", "horizon_errors", "training_scenarios", "default_model", "margin_for",
            "cache_dir"]
 
 log = logging.getLogger(__name__)
@@ -265,21 +266,34 @@ def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
     return np.linalg.norm(roll[..., pos] - true[..., pos], axis=-1)
 
 
+def calibration_episode(model, scenario: Scenario, delta: float, seed: int, controller: str = "rg",
+                        max_steps: int = 300, horizon: int = 10):
+    """One calibration episode (a top-level function of picklable arguments, so it runs on any
+    worker): the run's true next states, the model's one-step predictions of them and the
+    i-step-ahead position errors (``horizon_errors``)."""
+    res = run_scenario(scenario, model, controller, delta=delta, seed=seed, max_steps=max_steps)
+    multi = horizon_errors(model, res.trajectory, res.inputs, horizon,
+                           list(scenario.system.position_indices))
+    return res.trajectory[1:], res.predictions, multi
+
+
 def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
               delta: float = 0.05, max_steps: int = 300, horizon: int = 10,
-              progress: bool = True) -> Calibration:
+              progress: bool = True, jobs: Optional[int] = -1) -> Calibration:
     """Algorithm 1, lines 3 to 5: run the learned model under the deployment controller on random
     training scenarios (never the evaluation ones) with the task's system, dt, disturbance, radius
     and workspace; collect (x_true, x_pred) one-step pairs and the i-step-ahead errors; fit the
-    calibrators on the position error. ``delta`` is the nominal margin used while collecting."""
-    x_true, x_pred, multi = [], [], []
+    calibrators on the position error. ``delta`` is the nominal margin used while collecting.
+
+    The episodes run in parallel (``parallel_map`` over ``jobs`` workers, default every core, or
+    the cluster of an enclosing ``joblib.parallel_config``); episode i has seed ``seed + i``, so
+    the result does not depend on ``jobs``."""
+    tasks = [(model, s, delta, seed + i, controller, max_steps, horizon)
+             for i, s in enumerate(training_scenarios(like, n_scenarios, seed))]
+    episodes = parallel_map(calibration_episode, tasks, jobs, desc="calibration runs",
+                            progress=progress)
+    x_true, x_pred, multi = zip(*episodes)
     pos = list(like.system.position_indices)
-    for i, s in enumerate(tqdm(training_scenarios(like, n_scenarios, seed), disable=not progress,
-                               desc="calibration runs")):
-        res = run_scenario(s, model, controller, delta=delta, seed=seed + i, max_steps=max_steps)
-        x_true.append(res.trajectory[1:])
-        x_pred.append(res.predictions)
-        multi.append(horizon_errors(model, res.trajectory, res.inputs, horizon, pos))
     one = ConformalCalibrator(norm_indices=pos).fit(np.vstack(x_true), np.vstack(x_pred))
     errors = np.vstack(multi)
     hor = HorizonCalibrator(horizon, method="union", norm_indices=pos).fit_scores(errors) if len(errors) else None
@@ -314,14 +328,15 @@ def cache_dir() -> Path:
 
 def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: int = 0,
                   n_episodes: int = 100, steps: int = 50, n_calibration: int = 30,
-                  cache: bool = True, progress: bool = True):
+                  cache: bool = True, progress: bool = True, jobs: Optional[int] = -1):
     """Train and calibrate the default model for a scenario's system, dt and disturbance.
 
     Cached on disk under a key of every setting that changes the result (package version,
     system and its parameters, disturbance, radius, workspace, lift, dimension, seed, data and
     calibration sizes, the controller's default settings, the source of the modules involved), so
-    a changed setting or a changed version of the code never reuses a stale model. The cache is ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``. Returns
-    (model, calibrator).
+    a changed setting or a changed version of the code never reuses a stale model. The cache is
+    ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``. ``jobs``: workers of the calibration (``calibrate``;
+    not part of the key, the result does not depend on it). Returns (model, calibrator).
     """
     key = {"version": __version__, "system": like.system.name, "params": like.system.params(),
            "disturbance": like.disturbance.to_dict(), "radius": like.agent_radius,
@@ -346,7 +361,8 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
     if lift == "mlp":
         model.set_params(progress=progress)
     model.fit_trajectories(data)
-    calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress)
+    calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress,
+                           jobs=jobs)
     if cache:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{os.getpid()}.tmp")

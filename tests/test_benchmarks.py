@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from kcpmpc.experiments import load_results, records_path
+
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
@@ -27,7 +29,10 @@ def _run(name, out_dir, cache, *extra):
                            *extra], env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert out.with_suffix(".png").stat().st_size > 1000
-    return json.loads(out.read_text()), proc.stdout
+    summary = json.loads(out.read_text())
+    assert not set(summary) & {"runs", "episodes"}   # per-run records go beside, git ignores them
+    assert records_path(out).is_file() and "provenance" in summary
+    return load_results(out), proc.stdout
 
 
 def _finite(x):

@@ -1,29 +1,28 @@
-"""Shared pieces of the benchmark scripts: arguments, the scenario set, run helpers, intervals,
-the parallel map with a progress bar, tables and JSON.
+"""The benchmark sweeps as library code: scenario sets, per-run functions, pretraining per
+scenario class, aggregation (rates with Clopper-Pearson intervals), tables and JSON.
 
-Every script in ``benchmarks/`` imports this module with
-``sys.path.insert(0, os.path.dirname(__file__))`` and follows one contract:
+The scripts in ``benchmarks/`` are thin: arguments, their own aggregation and figure. Everything a
+worker runs is here or travels by value (``kcpmpc.parallel``), so a sweep runs on any machine that
+has kcpmpc installed, including the workers of a Dask cluster started before the script.
+
+Every script follows one contract:
 
 - ``--quick`` runs a CI-sized version (seconds to a minute or two); without it the full size.
-- ``--json OUT`` (default ``benchmarks/results/<name>.json``) and ``--figure PATH`` (default next
-  to the JSON with ``.png``); a table is printed.
+- ``--json OUT`` (default ``benchmarks/results/<name>.json``): the summary, with its provenance;
+  the per-run records (``runs``, ``episodes``) go beside it to ``<name>.runs.json``, which git
+  ignores (``load_results`` reads both back as one dict). ``--figure PATH`` (default next to the
+  JSON with ``.png``); a table is printed.
 - ``--seed`` makes everything explicit: the same command gives the same numbers (every run's
   noise, every random scenario and every model seed is derived from it).
-- ``--jobs N`` (default 1; -1 = all cores) runs the sweep with joblib, with a tqdm bar.
-
-Running the sweep on a cluster is a one-line switch around the script's ``main``::
-
-    from dask.distributed import Client; Client(address)
-    with joblib.parallel_config(backend="dask"):
-        main()
-
-or, with Ray, ``ray.init()`` then ``from ray.util.joblib import register_ray; register_ray()``
-and ``with joblib.parallel_config(backend="ray"): main()``. Workers need the package installed and
-a shared ``$KCPMPC_CACHE`` (or they retrain the default models themselves).
+- ``--jobs N`` (default 1; -1 = every core) and ``--dask ADDRESS`` (a running Dask scheduler) run
+  the sweep through ``kcpmpc.parallel.parallel_map``: one joblib path, with a tqdm bar; a failed
+  run stops the sweep with one line (exit status 1). ``joblib.parallel_config(backend="dask")``
+  (or ``"ray"``) around ``script_main(main)`` does the same as ``--dask``.
 
 Default models are per (system, dt, disturbance, radius, workspace); ``pretrain`` trains and
-caches every distinct one in the parent process before the parallel map, so two workers never
-train the same model at once and every worker reads the same cached file.
+caches every distinct one before the sweep (in parallel over classes), so two workers never train
+the same model at once and every worker reads the same cached file (when they share
+``$KCPMPC_CACHE``; otherwise each trains its own, with the same numbers).
 """
 from __future__ import annotations
 
@@ -37,26 +36,40 @@ from typing import Callable, Iterable, List, Optional, Sequence
 
 import numpy as np
 
-RESULTS_DIR = Path(__file__).resolve().parent / "results"
+from .parallel import TaskError, add_parallel_arguments, dask_cluster, parallel_map
+
 NOISE = {"process_std": [0.01, 0.01, 0.01], "input_std": [0.05, 0.05]}
+RECORD_KEYS = ("runs", "episodes")   # per-run records: written beside the summary, not in it
 
 # heading reversal thresholds (see ``reversals``)
 V_THRESHOLD = 0.05      # m/s: a forward velocity smaller than this has no sign
 OMEGA_THRESHOLD = 0.2   # rad/s: a heading rate smaller than this has no sign
 
-__all__ = ["NOISE", "RESULTS_DIR", "parser", "finish_args", "scenario_specs", "build_scenario",
-           "model_for", "pretrain", "parallel_map", "clopper_pearson", "run_metrics",
-           "reversals", "path_length", "write_json", "print_table", "Timer"]
+__all__ = ["NOISE", "parser", "finish_args", "script_main", "scenario_specs", "build_scenario",
+           "model_for", "pretrain", "parallel_map", "sweep_args", "sweep_run", "run_sweep",
+           "clopper_pearson", "rate", "summary", "run_metrics", "reversals", "path_length",
+           "provenance", "records_path", "write_json", "load_results", "print_table", "save_figure", "Timer",
+           "quiet_logs"]
 
 
 # -- arguments ---------------------------------------------------------------------------------------
+def results_dir() -> Path:
+    """``results/`` beside the running script (``benchmarks/results`` for ``python
+    benchmarks/x.py``), else ``benchmarks/results`` under the current folder."""
+    main = getattr(sys.modules.get("__main__"), "__file__", None)
+    if main and Path(main).suffix == ".py":
+        return Path(main).resolve().parent / "results"
+    return Path("benchmarks") / "results"
+
+
 def parser(name: str, doc: str) -> argparse.ArgumentParser:
     """The common arguments; a script adds its own before ``finish_args``."""
     p = argparse.ArgumentParser(prog=f"benchmarks/{name}.py", description=doc.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="CI-sized run")
-    p.add_argument("--json", default=str(RESULTS_DIR / f"{name}.json"), help="output JSON")
+    p.add_argument("--json", default=str(results_dir() / f"{name}.json"),
+                   help="output JSON (the summary; per-run records go to <name>.runs.json beside it)")
     p.add_argument("--figure", default=None, help="output PNG (default: next to the JSON)")
-    p.add_argument("--jobs", type=int, default=1, help="parallel workers (-1: all cores)")
+    add_parallel_arguments(p, 1, "the sweep")
     p.add_argument("--seed", type=int, default=0, help="base seed of scenarios, noise and models")
     return p
 
@@ -65,7 +78,35 @@ def finish_args(p: argparse.ArgumentParser, argv=None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.figure is None:
         args.figure = str(Path(args.json).with_suffix(".png"))
+    if args.dask and not _dask_active():
+        raise ValueError("--dask is handled by kcpmpc.experiments.script_main(main); "
+                         "call that instead of main()")
     return args
+
+
+def _dask_active() -> bool:
+    from joblib.parallel import get_active_backend
+
+    return type(get_active_backend()[0]).__name__ == "DaskDistributedBackend"
+
+
+def script_main(main: Callable[[Optional[list]], int], argv: Optional[Sequence[str]] = None) -> int:
+    """Run a benchmark's ``main(argv)``: inside ``dask_cluster(--dask)`` when given, a failed
+    task as one line with exit status 1, bad input (``ValueError``) as one line with status 2."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--dask", default=None)
+    address = pre.parse_known_args(argv)[0].dask
+    prog = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else "benchmark"
+    try:
+        with dask_cluster(address):
+            return main(argv)
+    except TaskError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 1
+    except ValueError as exc:
+        print(f"{prog}: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
 
 
 # -- scenarios ---------------------------------------------------------------------------------------
@@ -77,7 +118,7 @@ def scenario_specs(examples: Optional[Sequence[str]] = None, n_random: int = 20,
     A spec is ``("example", name)`` or ``("random", seed, index, noisy)``; ``build_scenario``
     turns it into a Scenario in any process, the same one every time.
     """
-    from kcpmpc.scenario import list_examples
+    from .scenario import list_examples
 
     names = list_examples() if examples is None else list(examples)
     return ([("example", n) for n in names]
@@ -85,7 +126,7 @@ def scenario_specs(examples: Optional[Sequence[str]] = None, n_random: int = 20,
 
 
 def build_scenario(spec: tuple):
-    from kcpmpc.scenario import example_path, load_scenario, random_scenario
+    from .scenario import example_path, load_scenario, random_scenario
 
     if spec[0] == "example":
         return load_scenario(example_path(spec[1]))
@@ -102,8 +143,8 @@ def is_noisy(scenario) -> bool:
 
 def model_for(scenario, lift: str = "bilinear", seed: int = 0):
     """The cached default (model, calibrator) of the scenario's class (``default_model``)."""
-    import kcpmpc.encoder  # noqa: F401  registers MLPLift, so load_model reads cached mlp models
-    from kcpmpc.simulation import default_model
+    from . import encoder  # noqa: F401  registers MLPLift, so load_model reads cached mlp models
+    from .simulation import default_model
 
     return default_model(scenario, lift=lift, seed=seed, progress=False)
 
@@ -122,7 +163,8 @@ def _train(spec: tuple, lift: str, seed: int) -> str:
     return spec[1] if spec[0] == "example" else f"random{spec[2]}"
 
 
-def pretrain(specs: Iterable[tuple], lift: str = "bilinear", seed: int = 0, jobs: int = 1) -> int:
+def pretrain(specs: Iterable[tuple], lift: str = "bilinear", seed: int = 0,
+             jobs: Optional[int] = 1) -> int:
     """Train and cache the default model of every distinct scenario class before the sweep.
 
     Distinct classes never share a cache file, so they train in parallel safely; the sweep's
@@ -135,29 +177,16 @@ def pretrain(specs: Iterable[tuple], lift: str = "bilinear", seed: int = 0, jobs
     return len(reps)
 
 
-# -- parallel map ------------------------------------------------------------------------------------
-def parallel_map(fn: Callable, tasks: Sequence, jobs: int = 1, desc: str = "runs") -> list:
-    """``[fn(*t) for t in tasks]``, in order, with joblib over ``jobs`` workers and a tqdm bar.
-
-    Uses the joblib backend in force, so ``joblib.parallel_config(backend="dask")`` (or "ray")
-    around the call sends the work to a cluster.
-    """
-    from joblib import Parallel, delayed
-    from tqdm.auto import tqdm
-
-    tasks = list(tasks)
-    if jobs == 1:
-        return [fn(*t) for t in tqdm(tasks, desc=desc, file=sys.stderr)]
-    gen = Parallel(n_jobs=jobs, return_as="generator")(delayed(fn)(*t) for t in tasks)
-    return list(tqdm(gen, total=len(tasks), desc=desc, file=sys.stderr))
-
-
 # -- the scenario-set sweeps (confidence, rg_vs_soft) ------------------------------------------------
 def sweep_args(name: str, doc: str, argv=None) -> argparse.Namespace:
     """The common arguments plus --n-random and --seeds of a sweep over the scenario set."""
+    from .scenario import list_examples
+
     p = parser(name, doc)
     p.add_argument("--n-random", type=int, default=None, help="random tasks (full 20, quick 2)")
     p.add_argument("--seeds", type=int, default=None, help="seeds per task (full 3, quick 1)")
+    p.add_argument("--examples", nargs="+", choices=list_examples(), default=None, metavar="NAME",
+                   help="shipped examples to run (default: all; --quick: the script's quick set)")
     args = finish_args(p, argv)
     quiet_logs()
     return args
@@ -165,7 +194,7 @@ def sweep_args(name: str, doc: str, argv=None) -> argparse.Namespace:
 
 def sweep_run(spec: tuple, controller: str, confidence: float, seed: int, max_steps) -> dict:
     """One closed-loop run with the default bilinear model and the calibrated margin."""
-    from kcpmpc.simulation import margin_for, run_scenario
+    from .simulation import margin_for, run_scenario
 
     quiet_logs()
     scenario = build_scenario(spec)
@@ -179,10 +208,12 @@ def run_sweep(args, quick_examples: Sequence[str], quick_steps: int, settings: S
               desc: str):
     """Every (controller, confidence) of ``settings`` on every task and seed of the scenario set
     (full: all examples + 20 random, 3 seeds; --quick: ``quick_examples`` + 2 random, 1 seed, at
-    most ``quick_steps`` steps). Returns (specs, n_seeds, runs)."""
+    most ``quick_steps`` steps; ``--examples`` replaces the examples). Returns
+    (specs, n_seeds, runs)."""
     n_random = args.n_random if args.n_random is not None else (2 if args.quick else 20)
     n_seeds = args.seeds if args.seeds is not None else (1 if args.quick else 3)
-    specs = scenario_specs(quick_examples if args.quick else None, n_random, args.seed)
+    examples = args.examples if args.examples else (quick_examples if args.quick else None)
+    specs = scenario_specs(examples, n_random, args.seed)
     max_steps = quick_steps if args.quick else None
     pretrain(specs, jobs=args.jobs)
     tasks = [(spec, ctrl, conf, args.seed + k, max_steps)
@@ -301,10 +332,10 @@ def provenance() -> dict:
     differed from it (other work in progress in the same tree changes the results)."""
     import subprocess
 
-    import kcpmpc
+    from . import __version__
 
     root = Path(__file__).resolve().parents[1]
-    out = {"kcpmpc_version": kcpmpc.__version__, "git_head": None, "kcpmpc_uncommitted": None}
+    out = {"kcpmpc_version": __version__, "git_head": None, "kcpmpc_uncommitted": None}
     try:
         git = lambda *a: subprocess.run(["git", "-C", str(root), *a], capture_output=True,
                                         text=True, timeout=10).stdout.rstrip("\n")
@@ -316,13 +347,43 @@ def provenance() -> dict:
     return out
 
 
-def write_json(path, obj) -> None:
-    """Write ``obj`` (with its provenance) as JSON, numpy types converted, non-finite as null."""
+def records_path(path) -> Path:
+    """Where the per-run records of the summary at ``path`` go: ``<stem>.runs.json`` beside it."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}.runs.json")
+
+
+def _write(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(_clean(obj), indent=1) + "\n")
+    tmp.replace(path)
+
+
+def write_json(path, obj, records: Sequence[str] = RECORD_KEYS) -> None:
+    """Write ``obj`` with its provenance as JSON (numpy types converted, non-finite as null): the
+    summary to ``path``; its per-run records (the keys ``records``) to ``records_path(path)``,
+    which git ignores, so the history keeps only summaries."""
     obj = {**obj, "provenance": provenance()}
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_clean(obj), indent=1) + "\n")
+    runs = {k: obj.pop(k) for k in records if k in obj}
+    _write(path, obj)
     print(f"wrote {path}")
+    if runs:
+        _write(records_path(path), {"summary": path.name, **runs})
+        print(f"wrote {records_path(path)} (per-run records)")
+
+
+def load_results(path) -> dict:
+    """A summary written by ``write_json`` with its per-run records merged back, when present."""
+    path = Path(path)
+    out = json.loads(path.read_text())
+    rec = records_path(path)
+    if rec.is_file():
+        runs = json.loads(rec.read_text())
+        runs.pop("summary", None)
+        out.update(runs)
+    return out
 
 
 def print_table(rows: List[dict], columns: Sequence[str], headers: Optional[Sequence[str]] = None):
