@@ -1,6 +1,8 @@
 """The ``kcpmpc`` command line: train, evaluate, run, sweep, demo.
 
-Bad arguments and bad scenario files give one line on stderr and exit status 2, never a traceback.
+Bad arguments, bad scenario or model files and unwritable outputs (checked before any work)
+give one line on stderr and exit status 2, never a traceback; results and figures are written
+atomically (``kcpmpc.atomic``).
 """
 from __future__ import annotations
 
@@ -9,6 +11,7 @@ import json
 import logging
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import List, Optional
 
@@ -159,9 +162,37 @@ def _print_table(rows: List[dict]) -> None:
 
 
 def _write_json(path, obj) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(obj, indent=1, allow_nan=False))
+    from .atomic import atomic_write
+
+    text = json.dumps(obj, indent=1, allow_nan=False)
+    with atomic_write(path) as f:
+        f.write(text)
+
+
+def _save_figure(fig, path) -> None:
+    from .atomic import atomic_path
+
+    with atomic_path(path) as tmp:  # the temporary name keeps the suffix: same format
+        fig.savefig(tmp, dpi=120)
+
+
+def _check_outputs(files=(), directories=(), figures=()) -> None:
+    """Every output path checked before any work starts (``kcpmpc.atomic.check_writable``);
+    a figure's suffix must be a format matplotlib writes."""
+    from matplotlib.figure import Figure
+
+    from .atomic import check_writable
+
+    formats = Figure().canvas.get_supported_filetypes()
+    for path in figures:
+        if path is not None and Path(path).suffix.lower().lstrip(".") not in formats:
+            raise UsageError(f"{path}: unknown figure format {Path(path).suffix!r}; "
+                             f"use one of {', '.join('.' + f for f in sorted(formats))}")
+    for path in (*files, *figures):
+        if path is not None:
+            check_writable(path)
+    for path in directories:
+        check_writable(path, directory=True)
 
 
 # -- commands ---------------------------------------------------------------------------------------
@@ -170,6 +201,7 @@ def cmd_train(args) -> int:
     from .lifting import evaluate_model, make_model, save_model
     from .systems import make_system
 
+    _check_outputs(files=[args.out])
     try:
         system = make_system(args.system, dt=args.dt)
         model = make_model(args.lift, system, args.dim, seed=args.seed)
@@ -193,10 +225,8 @@ def cmd_evaluate(args) -> int:
     from .lifting import evaluate_model, load_model
     from .systems import make_system
 
-    try:
-        model, extra = load_model(args.model)
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
+    _check_outputs(files=[args.json_out])
+    model, extra = load_model(args.model)
     spec = dict(extra.get("system") or {"name": "unicycle"})
     name = spec.pop("name")
     system = make_system(name, **spec)
@@ -213,6 +243,7 @@ def cmd_evaluate(args) -> int:
 def cmd_run(args) -> int:
     from .simulation import margin_for, run_scenario
 
+    _check_outputs(files=[args.out, args.gif], figures=[args.plot])
     scenario = _load_scenario(args.scenario)
     model, calibrator = _model_for(scenario, args)
     delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
@@ -233,10 +264,12 @@ def cmd_run(args) -> int:
         _write_json(args.out, res.to_dict())
     if args.plot:
         from .plotting import plot_trajectory
-        plot_trajectory(scenario, res).savefig(args.plot, dpi=120)
+        _save_figure(plot_trajectory(scenario, res), args.plot)
     if args.gif:
+        from .atomic import atomic_path
         from .plotting import animate_run
-        animate_run(scenario, res, args.gif)
+        with atomic_path(args.gif) as tmp:
+            animate_run(scenario, res, tmp)
     return 0
 
 
@@ -246,7 +279,6 @@ def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: 
     from .plotting import plot_clearance, plot_rg_vs_soft, plot_trajectory
     from .simulation import margin_for, run_scenario
 
-    out.mkdir(parents=True, exist_ok=True)
     runs = {}
     margin = lambda conf: margin_for(calibrator, conf, horizon_wise=horizon_wise)
     for conf in SWEEP_CONFIDENCES:
@@ -267,12 +299,13 @@ def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: 
         "rg_vs_soft": plot_rg_vs_soft(scenario, rg, runs[("soft", conf0)]),
     }
     for name, fig in figs.items():
-        fig.savefig(out / f"{figures_prefix}{name}.png", dpi=120)
+        _save_figure(fig, out / f"{figures_prefix}{name}.png")
     print(f"wrote results and figures to {out}/")
     return rows
 
 
 def cmd_sweep(args) -> int:
+    _check_outputs(directories=[args.out])
     scenario = _load_scenario(args.scenario)
     model, calibrator = _model_for(scenario, args)
     _compare(scenario, model, calibrator, args.seed, Path(args.out), "", args.horizon_wise)
@@ -283,6 +316,7 @@ def cmd_demo(args) -> int:
     from .scenario import example_path, load_scenario
     from .simulation import default_model
 
+    _check_outputs(directories=[args.out])
     t0 = time.perf_counter()
     scenario = load_scenario(example_path("dynamic_sequence"))
     print("kcpmpc demo: the paper's Figure 2 task (dynamic_sequence), bilinear Koopman model, "
@@ -299,19 +333,30 @@ COMMANDS = {"train": cmd_train, "evaluate": cmd_evaluate, "run": cmd_run, "sweep
             "demo": cmd_demo}
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"kcpmpc: warning: {message}", file=sys.stderr)
+
+
 def main(argv: Optional[List[str]] = None) -> int:
+    """Run one command; bad input (arguments, scenario or model files, unwritable outputs) is one
+    line on stderr and exit status 2. Warnings (a bypassed cache) are one line each."""
     from .scenario import ScenarioError
 
     try:
-        args = _build_parser().parse_args(argv)
-        logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR,
-                            format="%(levelname)s %(name)s: %(message)s")
-        return COMMANDS[args.command](args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            args = _build_parser().parse_args(argv)
+            logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR,
+                                format="%(levelname)s %(name)s: %(message)s")
+            return COMMANDS[args.command](args)
     except (UsageError, ScenarioError) as exc:
         print(f"kcpmpc: error: {exc}", file=sys.stderr)
         return 2
-    except ValueError as exc:  # bad input found deeper (a model file, a parameter)
+    except ValueError as exc:  # bad input found deeper (a model file, an output, a parameter)
         print(f"kcpmpc: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file that vanished or a device error while reading
+        print(f"kcpmpc: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("kcpmpc: interrupted", file=sys.stderr)

@@ -41,7 +41,8 @@ from sklearn.base import BaseEstimator, TransformerMixin
 from tqdm.auto import tqdm
 
 from .data import Trajectories, check_finite
-from .lifting import KoopmanModel, embedded_state, register_model
+from .lifting import KoopmanModel, embedded_state
+from .modelfile import register_model_class
 
 __all__ = ["MLPLift", "MLPKoopman"]
 
@@ -412,4 +413,5 @@ class MLPKoopman(KoopmanModel):
         return self
 
 
-register_model(MLPKoopman, MLPLift)
+register_model_class(MLPLift)
+register_model_class(MLPKoopman)

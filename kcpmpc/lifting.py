@@ -12,9 +12,7 @@ term v * cos th is exact. Both lifts and the models export CasADi ``Function``s 
 """
 from __future__ import annotations
 
-import json
 import types
-import zipfile
 from pathlib import Path
 from typing import Dict, Optional, Sequence
 
@@ -24,6 +22,7 @@ from sklearn.base import BaseEstimator, TransformerMixin, clone
 from sklearn.cluster import KMeans
 
 from .data import Trajectories, check_finite, collect_random
+from .modelfile import load_model, register_model_class, save_model
 
 __all__ = ["StateRBFLift", "KoopmanModel", "make_model", "save_model", "load_model", "evaluate_model",
            "LIFT_NAMES"]
@@ -276,95 +275,12 @@ class KoopmanModel(BaseEstimator):
 
     # -- persistence -------------------------------------------------------------------------
     def save(self, path: str | Path, extra: Optional[dict] = None) -> None:
+        """``kcpmpc.modelfile.save_model``: one data-only file, written atomically."""
         save_model(self, path, extra)
 
 
-def _learned(obj) -> dict:
-    return {k: v for k, v in vars(obj).items() if k.endswith("_") and not k.startswith("_")}
-
-
-def _split_learned(obj, prefix: str, arrays: dict) -> dict:
-    """Learned attributes: arrays go to ``arrays`` under ``prefix``, scalars come back as JSON."""
-    plain = {}
-    for k, v in _learned(obj).items():
-        if isinstance(v, np.ndarray):
-            arrays[prefix + k] = v
-        elif isinstance(v, (int, float, str, bool, np.integer, np.floating)):
-            plain[k] = v.item() if isinstance(v, np.generic) else v
-    return plain
-
-
-LIFTS: Dict[str, type] = {"StateRBFLift": StateRBFLift}
-MODELS: Dict[str, type] = {"KoopmanModel": KoopmanModel}
-
-
-def register_model(cls: type, lift_cls: type | None = None) -> type:
-    MODELS[cls.__name__] = cls
-    if lift_cls is not None:
-        LIFTS[lift_cls.__name__] = lift_cls
-    return cls
-
-
-def save_model(model: KoopmanModel, path: str | Path, extra: Optional[dict] = None) -> None:
-    """One zip file: settings and scalars as JSON, learned arrays as .npy, CasADi functions serialised.
-
-    ``extra`` holds JSON-serialisable companions (the conformal calibration, training settings).
-    """
-    if not hasattr(model, "A_"):
-        raise ValueError("the model is not fitted; call fit first")
-    arrays: dict = {}
-    lift_params = {k: (list(v) if isinstance(v, tuple) else v) for k, v in model.lift_.get_params().items()}
-    meta = {
-        "format": "kcpmpc-model", "version": 1,
-        "model_class": type(model).__name__, "model_params": {
-            k: v for k, v in model.get_params(deep=False).items() if k != "lift"},
-        "model_learned": _split_learned(model, "model.", arrays),
-        "lift_class": type(model.lift_).__name__, "lift_params": lift_params,
-        "lift_learned": _split_learned(model.lift_, "lift.", arrays),
-        "extra": extra or {},
-    }
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        zf.writestr("meta.json", json.dumps(meta, indent=1))
-        for name, a in arrays.items():
-            with zf.open(f"{name}.npy", "w") as f:
-                np.save(f, a, allow_pickle=False)
-        for name, fn in model.casadi_functions().items():
-            zf.writestr(f"casadi/{name}.txt", fn.serialize())
-
-
-def load_model(path: str | Path):
-    """Load a model written by ``save_model``; returns (model, extra). Predicts identically."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"model file {str(path)!r} does not exist")
-    try:
-        zf = zipfile.ZipFile(path)
-    except zipfile.BadZipFile:
-        raise ValueError(f"{str(path)!r} is not a kcpmpc model file") from None
-    with zf:
-        meta = json.loads(zf.read("meta.json"))
-        if meta.get("format") != "kcpmpc-model":
-            raise ValueError(f"{str(path)!r} is not a kcpmpc model file")
-        arrays = {n[:-4]: np.load(zf.open(n), allow_pickle=False)
-                  for n in zf.namelist() if n.endswith(".npy")}
-        functions = {n[len("casadi/"):-4]: ca.Function.deserialize(zf.read(n).decode())
-                     for n in zf.namelist() if n.startswith("casadi/")}
-    if meta["lift_class"] not in LIFTS or meta["model_class"] not in MODELS:
-        from . import encoder  # noqa: F401  (registers the MLP lift and model)
-    if meta["lift_class"] not in LIFTS or meta["model_class"] not in MODELS:
-        raise ValueError(f"{str(path)!r}: unknown model class {meta['model_class']!r} "
-                         f"with lift {meta['lift_class']!r}")
-    lift = LIFTS[meta["lift_class"]](**meta["lift_params"])
-    model = MODELS[meta["model_class"]](lift=lift, **meta["model_params"])
-    for obj, key, prefix in ((lift, "lift_learned", "lift."), (model, "model_learned", "model.")):
-        for k, v in meta[key].items():
-            setattr(obj, k, v)
-        for name, a in arrays.items():
-            if name.startswith(prefix):
-                setattr(obj, name[len(prefix):], a)
-    model.lift_ = lift
-    model.casadi_functions_ = functions
-    return model, meta["extra"]
+register_model_class(StateRBFLift)
+register_model_class(KoopmanModel)
 
 
 LIFT_NAMES = ("edmd", "bilinear", "mlp")

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import difflib
 import inspect
-import json
 import math
 import re
 from dataclasses import dataclass, field
@@ -26,6 +25,7 @@ from typing import List, Sequence, Tuple
 
 import numpy as np
 
+from kcpmpc.jsonsafe import loads, value_depth
 from kcpmpc.obstacles import (Obstacle, ObstacleSet, Workspace, _check_number, _check_points,
                               _check_vector, _show, obstacle_from_dict)
 from kcpmpc.systems import SYSTEMS, System, make_system, system_names
@@ -38,6 +38,13 @@ EXAMPLES_DIR = Path(__file__).parent / "examples"
 _TOP_KEYS = ("name", "system", "start", "targets", "tolerance", "max_steps", "agent_radius",
              "input_bounds", "workspace", "disturbance", "obstacles")
 _REQUIRED = ("system", "start", "targets")
+
+# limits, each refused with one line before any other work (docs/scenario-format.md, "Limits")
+MAX_FILE_BYTES = 16 * 2**20
+MAX_NESTING = 16
+MAX_OBSTACLES = 1000
+MAX_VERTICES = 64
+MAX_TARGETS = 1000
 
 
 class ScenarioError(ValueError):
@@ -227,9 +234,24 @@ def parse_scenario(data: dict, source: str | Path | None = None) -> Scenario:
         raise ScenarioError(exc.message, source) from None
 
 
+def _check_limits(data: dict) -> None:
+    """The documented limits, checked on the raw object before anything is built."""
+    if value_depth(data, MAX_NESTING) > MAX_NESTING:
+        raise ScenarioError(f"scenario: nested more than {MAX_NESTING} levels deep")
+    for key, limit in (("obstacles", MAX_OBSTACLES), ("targets", MAX_TARGETS)):
+        if isinstance(data.get(key), list) and len(data[key]) > limit:
+            raise ScenarioError(f"{key}: {len(data[key])} entries, more than the limit of {limit}")
+    for i, ob in enumerate(data.get("obstacles") or []):
+        v = ob.get("vertices") if isinstance(ob, dict) else None
+        if isinstance(v, list) and len(v) > MAX_VERTICES:
+            raise ScenarioError(f"obstacles[{i}].vertices: {len(v)} vertices, more than the limit "
+                                f"of {MAX_VERTICES}")
+
+
 def _parse(data, source) -> Scenario:
     if not isinstance(data, dict):
         raise ScenarioError(f"scenario: must be one JSON object, got {_show(data)}")
+    _check_limits(data)
     _keys("", data, _TOP_KEYS, _REQUIRED)
 
     name = data.get("name", Path(source).stem if source else "scenario")
@@ -298,32 +320,27 @@ def _parse(data, source) -> Scenario:
 
 
 # -- files ----------------------------------------------------------------------------------------
-def _no_duplicates(pairs):
-    out = {}
-    for key, value in pairs:
-        if key in out:
-            raise ScenarioError(f"duplicate key {key!r} in one JSON object")
-        out[key] = value
-    return out
-
-
 def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario file; any problem is a one-line ``ScenarioError``."""
+    """Read and validate a scenario file; any problem is a one-line ``ScenarioError``. The size
+    and the nesting are checked before the JSON is parsed (``kcpmpc.jsonsafe``)."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ScenarioError("no such file", path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError(f"cannot read the file: {exc}", path) from None
+        if not path.exists():
+            raise ScenarioError("no such file", path)
+        if not path.is_file():
+            raise ScenarioError("not a regular file", path)
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise ScenarioError(f"{size} bytes, more than the limit of {MAX_FILE_BYTES}", path)
+        with open(path, "rb") as f:
+            raw = f.read(MAX_FILE_BYTES + 1)
+    except OSError as exc:
+        raise ScenarioError(f"cannot read the file: {exc.strerror or exc}", path) from None
     try:
         # NaN/Infinity become non-finite floats, rejected by the field that holds them
-        data = json.loads(text, parse_constant=float, object_pairs_hook=_no_duplicates)
-    except json.JSONDecodeError as exc:
-        raise ScenarioError(f"not valid JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})",
-                            path) from None
-    except ScenarioError as exc:
-        raise ScenarioError(exc.message, path) from None
+        data = loads(raw, max_bytes=MAX_FILE_BYTES, max_depth=MAX_NESTING, allow_constants=True)
+    except ValueError as exc:
+        raise ScenarioError(str(exc), path) from None
     return parse_scenario(data, source=path)
 
 

@@ -13,6 +13,7 @@ import json
 import logging
 import os
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List, Optional
@@ -23,7 +24,9 @@ from tqdm.auto import tqdm
 from . import __version__
 from .conformal import AdaptiveConformal, ConformalCalibrator, HorizonCalibrator
 from .data import collect_random
-from .lifting import load_model, make_model, save_model
+from .atomic import OutputError, check_writable, clean_stale
+from .lifting import make_model
+from .modelfile import load_model, save_model
 from .mpc import MPC, MPCSettings
 from .reference import ReferenceGenerator, TargetOnlyReference
 from .scenario import Scenario, random_scenario
@@ -312,6 +315,28 @@ def cache_dir() -> Path:
     return Path(os.environ.get("KCPMPC_CACHE", Path.home() / ".cache" / "kcpmpc"))
 
 
+_WARNED: set = set()
+
+
+def _warn_once(message: str) -> None:
+    if message not in _WARNED:
+        _WARNED.add(message)
+        warnings.warn(message, RuntimeWarning, stacklevel=3)
+
+
+def _usable_cache(directory: Path) -> bool:
+    """Whether new models can be written to the cache: created if missing, written to (a probe
+    file), its stale temporary files removed. An unwritable cache is warned about once and
+    bypassed (entries already in it are still read)."""
+    try:
+        check_writable(directory, directory=True)
+    except OutputError as exc:
+        _warn_once(f"model cache bypassed: {exc}")
+        return False
+    clean_stale(directory)
+    return True
+
+
 def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: int = 0,
                   n_episodes: int = 100, steps: int = 50, n_calibration: int = 30,
                   cache: bool = True, progress: bool = True):
@@ -320,7 +345,9 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
     Cached on disk under a key of every setting that changes the result (package version,
     system and its parameters, disturbance, radius, workspace, lift, dimension, seed, data and
     calibration sizes, the controller's default settings, the source of the modules involved), so
-    a changed setting or a changed version of the code never reuses a stale model. The cache is ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``. Returns
+    a changed setting or a changed version of the code never reuses a stale model. The cache is
+    ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``; one that cannot be written is warned about once and
+    bypassed, and an entry that cannot be read is warned about and rebuilt. Returns
     (model, calibrator).
     """
     key = {"version": __version__, "system": like.system.name, "params": like.system.params(),
@@ -333,12 +360,13 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
            "code": _code_fingerprint()}
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
     path = cache_dir() / f"{like.system.name}-{lift}-{digest}.kcp"
-    if cache and path.is_file():
+    writable = cache and _usable_cache(path.parent)
+    if cache and path.exists():
         try:
             model, extra = load_model(path)
             return model, Calibration.from_dict(extra["calibration"])
-        except (ValueError, KeyError, OSError) as exc:  # a corrupt cache entry is rebuilt
-            log.warning("ignoring unreadable cached model %s (%s)", path, exc)
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:  # a corrupt entry is rebuilt
+            _warn_once(f"rebuilding the unreadable cached model: {exc}")
     system = like.system
     data = collect_random(system, n_episodes, steps, seed=seed,
                           process_std=like.disturbance.process_std, input_std=like.disturbance.input_std)
@@ -347,11 +375,11 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
         model.set_params(progress=progress)
     model.fit_trajectories(data)
     calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress)
-    if cache:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        save_model(model, tmp, extra={"calibration": calibrator.to_dict(), "key": key,
-                                      "system": {"name": system.name, **system.params()},
-                                      "n_train": data.n_samples})
-        os.replace(tmp, path)
+    if writable:
+        try:
+            save_model(model, path, extra={"calibration": calibrator.to_dict(), "key": key,
+                                           "system": {"name": system.name, **system.params()},
+                                           "n_train": data.n_samples})
+        except OutputError as exc:
+            _warn_once(f"cannot write the model cache: {exc}; the model is not cached")
     return model, calibrator

@@ -86,7 +86,7 @@ def test_save_load_round_trip(unicycle_model, unicycle_data, tmp_path):
     assert np.array_equal(loaded.predict(X, U), unicycle_model.predict(X, U))
     assert np.array_equal(loaded.rollout(X[0], U[:7]), unicycle_model.rollout(X[0], U[:7]))
     assert np.array_equal(loaded.val_loss_, unicycle_model.val_loss_)
-    g = loaded.casadi_functions_["lift"]
+    g = loaded.casadi_functions()["lift"]
     assert np.abs(np.array(g(X[:5].T)).T - unicycle_model.lift_state(X[:5])).max() < 1e-12
     # a loaded model can be trained again (its lift parameter is an MLPLift of the same shape)
     loaded.set_params(epochs=1).fit_trajectories(unicycle_data)

@@ -59,7 +59,7 @@ def test_casadi_exports_equal_numpy_and_round_trip(tmp_path, unicycle_data, lift
     assert extra == {"note": "x"}
     assert np.array_equal(loaded.predict(X, U), model.predict(X, U))
     assert np.array_equal(loaded.rollout(X[0], U[:5]), model.rollout(X[0], U[:5]))
-    g = loaded.casadi_functions_["lift"]
+    g = loaded.casadi_functions()["lift"]
     assert np.abs(np.asarray(g(X[0])).ravel() - Z[0]).max() < 1e-10
 
 

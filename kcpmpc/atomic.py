@@ -1,0 +1,151 @@
+"""Checked, atomic writes of every file kcpmpc produces (results, figures, models, the caches).
+
+* ``check_writable(path)``: called on every output path before any work starts, so that a
+  read-only directory, a directory given as a file target or a missing parent directory is one
+  ``OutputError`` line instead of a traceback after the run.
+* ``atomic_write(path)`` / ``atomic_path(path)``: the data goes to a temporary file in the target's
+  own directory (so the rename never crosses file systems), is flushed and ``fsync``-ed, then
+  ``os.replace``-d over the target. A failure at any point (an exception, a full disk) removes the
+  temporary file and leaves the previous target untouched; a killed process leaves its temporary
+  file behind, and the next write to the same directory removes it (``clean_stale``).
+
+Temporary files are named ``.<target name>.<pid>-<random>.tmp<suffix>``: hidden, tied to the
+process that wrote them (a file whose process is gone is stale) and ending in the target's
+suffix, for writers that choose the format from the name (matplotlib, pillow).
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import secrets
+from pathlib import Path
+from typing import IO, Iterator
+
+__all__ = ["OutputError", "check_writable", "atomic_write", "atomic_path", "clean_stale"]
+
+_TMP = re.compile(r"^\..+\.(?P<pid>\d+)-[0-9a-f]{8}\.tmp")
+
+
+class OutputError(ValueError):
+    """An output that cannot be written: one line naming the path and the reason."""
+
+    def __init__(self, message: str):
+        super().__init__(" ".join(str(message).split()))
+
+
+def _reason(exc: OSError) -> str:
+    return exc.strerror or type(exc).__name__
+
+
+def check_writable(path: str | Path, directory: bool = False) -> Path:
+    """Refuse ``path`` unless a file (or, with ``directory``, files inside it) can be written
+    there: the parent must exist and accept a new file, and a file target must not be a
+    directory. A missing ``directory`` is created. Writes and removes a probe file, which is the
+    only test that also holds for root, ACLs and read-only mounts. Returns ``Path(path)``."""
+    path = Path(path)
+    if directory:
+        if path.exists() and not path.is_dir():
+            raise OutputError(f"{path}: exists and is not a directory")
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(f"{path}: cannot create the directory ({_reason(exc)})") from None
+        where = path
+    else:
+        if path.is_dir():
+            raise OutputError(f"{path}: is a directory, not a file")
+        where = path.parent
+        if not where.exists():
+            raise OutputError(f"{path}: the directory {where} does not exist")
+        if not where.is_dir():
+            raise OutputError(f"{path}: {where} is not a directory")
+    try:
+        probe = where / f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp"
+        probe.open("xb").close()
+        probe.unlink()
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write in {where} ({_reason(exc)})") from None
+    return path
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True
+    return True
+
+
+def clean_stale(directory: str | Path) -> int:
+    """Remove the temporary files of dead processes in ``directory``; returns how many."""
+    removed = 0
+    try:
+        entries = list(os.scandir(directory))
+    except OSError:
+        return 0
+    for entry in entries:
+        m = _TMP.match(entry.name)
+        if m and not _alive(int(m["pid"])):
+            with contextlib.suppress(OSError):
+                os.unlink(entry.path)
+                removed += 1
+    return removed
+
+
+def _new_file_mode(target: Path) -> int:
+    """The target's own permissions when it exists, else the umask's default for a new file."""
+    try:
+        return target.stat().st_mode & 0o7777
+    except OSError:
+        umask = os.umask(0)
+        os.umask(umask)
+        return 0o666 & ~umask
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """A temporary path beside ``path`` to write to by name; renamed over ``path`` when the block
+    ends without an exception (after an fsync), removed otherwise. OS errors become
+    ``OutputError``."""
+    path = Path(path)
+    where = path.parent
+    clean_stale(where)
+    tmp = where / f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp{path.suffix}"
+    try:
+        tmp.open("xb").close()
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write in {where} ({_reason(exc)})") from None
+    try:
+        yield tmp
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.chmod(tmp, _new_file_mode(path))
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write the file ({_reason(exc)})") from None
+    finally:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+    with contextlib.suppress(OSError):  # make the rename itself durable (POSIX only)
+        fd = os.open(where, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | Path, mode: str = "w", encoding: str | None = "utf-8") -> Iterator[IO]:
+    """``open(path, mode)`` made atomic: the file object writes a temporary file that replaces
+    ``path`` only once the block has finished and the data is flushed."""
+    if mode not in ("w", "wb"):
+        raise ValueError(f"atomic_write writes whole files: mode 'w' or 'wb', got {mode!r}")
+    with atomic_path(path) as tmp:
+        with open(tmp, mode, encoding=None if "b" in mode else encoding) as f:
+            yield f
+            f.flush()
