@@ -70,8 +70,8 @@ class MPCSettings:
     horizons). ``None`` picks ``sparse``, measured fastest for both solvers at N = 10: its
     CasADi data function is four times cheaper to evaluate than the condensed one.
     compile: generate C code for the QP's data function and compile it with the system's C
-    compiler (``$CC`` or ``cc``), cached on disk by the code's hash (``$KCPMPC_CACHE/compiled``):
-    the first build of a problem costs a few seconds, every step is then faster. Without a
+    compiler (``$CC`` or ``cc``), cached on disk by the code's hash (``$KCPMPC_CACHE/compiled``,
+    verified before it is loaded: see ``_compiled``): the first build of a problem costs a few seconds, every step is then faster. Without a
     compiler it logs a warning and keeps CasADi's virtual machine.
     osqp: extra OSQP settings; ipopt: extra IPOPT options.
     """
@@ -145,32 +145,74 @@ def _buffered(fn: ca.Function):
     return args, outs, evaluate, buf
 
 
+class _NotBuilt(Exception):
+    """The C compiler is missing or failed (already logged)."""
+
+
 def _compiled(fn: ca.Function) -> ca.Function:
     """``fn`` as C code compiled to a shared library (CasADi ``CodeGenerator`` + ``external``),
-    cached by the hash of the generated code; ``fn`` itself when no compiler works."""
+    cached in ``$KCPMPC_CACHE/compiled`` under the hash of the generated code; ``fn`` itself
+    when no compiler works.
+
+    A cached library is loaded only when verified, so a library planted in the cache is never
+    loaded: the directory (created 0700), the library and its sidecar ``<name>.sha256`` must
+    belong to this user and be writable by no one else, and the sidecar, written atomically after
+    a build by this code, must hold the library's SHA-256. Anything else is rebuilt. (Whoever can
+    write as this user can also run code as this user; nothing protects against that.) The build
+    happens in the cache directory itself, so the final rename never crosses file systems; a
+    cache that cannot be used is warned about and the library is built in a private temporary
+    directory and loaded from there."""
+    from .atomic import OutputError, atomic_path, atomic_write
+
     cg = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
     cg.add(fn)
     code = cg.dump()
     root = Path(os.environ.get("KCPMPC_CACHE", Path.home() / ".cache" / "kcpmpc")) / "compiled"
-    lib = root / f"{fn.name()}_{hashlib.sha256(code.encode()).hexdigest()[:16]}.so"
-    if not lib.is_file():
+    name = f"{fn.name()}_{hashlib.sha256(code.encode()).hexdigest()[:16]}"
+    lib, sidecar = root / f"{name}.so", root / f"{name}.sha256"
+
+    def private(path: Path) -> bool:
+        st = path.stat()
+        return st.st_uid == os.getuid() and not st.st_mode & 0o022
+
+    def build(out: Path) -> bool:
         compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
         if compiler is None:
             log.warning("no C compiler found; the MPC uses CasADi's virtual machine")
-            return fn
-        root.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory() as tmp:
-            src = Path(tmp) / "fn.c"
+            return False
+        src = out.with_suffix(".c")
+        try:
             src.write_text(code)
-            out = Path(tmp) / "fn.so"
             proc = subprocess.run([compiler, "-O2", "-shared", "-fPIC", "-o", str(out), str(src)],
                                   capture_output=True, text=True)
-            if proc.returncode != 0:
-                log.warning("compiling the MPC data function failed (%s); using CasADi's virtual "
-                            "machine", proc.stderr.strip().splitlines()[-1:] or proc.returncode)
-                return fn
-            os.replace(out, lib)
-    return ca.external(fn.name(), str(lib))
+        finally:
+            src.unlink(missing_ok=True)
+        if proc.returncode != 0:
+            log.warning("compiling the MPC data function failed (%s); using CasADi's virtual "
+                        "machine", proc.stderr.strip().splitlines()[-1:] or proc.returncode)
+        return proc.returncode == 0
+
+    try:
+        root.mkdir(mode=0o700, parents=True, exist_ok=True)
+        if not private(root):
+            raise OutputError(f"{root} is not private to this user")
+        if lib.is_file() and sidecar.is_file() and private(lib) and private(sidecar) and \
+                sidecar.read_text().strip() == hashlib.sha256(lib.read_bytes()).hexdigest():
+            return ca.external(fn.name(), str(lib))
+        try:
+            with atomic_path(lib) as tmp:
+                if not build(tmp):
+                    raise _NotBuilt
+        except _NotBuilt:
+            return fn
+        with atomic_write(sidecar) as f:
+            f.write(hashlib.sha256(lib.read_bytes()).hexdigest() + "\n")
+        return ca.external(fn.name(), str(lib))
+    except (OSError, OutputError) as exc:
+        log.warning("the compiled-function cache %s is not usable (%s); building privately", root, exc)
+    with tempfile.TemporaryDirectory() as tmp:  # 0700; the library is loaded before it is removed
+        out = Path(tmp) / f"{name}.so"
+        return ca.external(fn.name(), str(out)) if build(out) else fn
 
 
 def _pattern(sparsity: ca.Sparsity, diagonal: bool = False) -> sp.csc_matrix:
