@@ -41,7 +41,8 @@ from sklearn.base import BaseEstimator, TransformerMixin
 from tqdm.auto import tqdm
 
 from .data import Trajectories, check_finite
-from .lifting import KoopmanModel, embedded_state, register_model
+from .dictionary import embedded_state
+from .lifting import KoopmanModel, register_model
 
 __all__ = ["MLPLift", "MLPKoopman"]
 

@@ -13,7 +13,6 @@ term v * cos th is exact. Both lifts and the models export CasADi ``Function``s 
 from __future__ import annotations
 
 import json
-import types
 import zipfile
 from pathlib import Path
 from typing import Dict, Optional, Sequence
@@ -21,37 +20,21 @@ from typing import Dict, Optional, Sequence
 import casadi as ca
 import numpy as np
 from sklearn.base import BaseEstimator, TransformerMixin, clone
-from sklearn.cluster import KMeans
 
 from .data import Trajectories, check_finite, collect_random
+from .dictionary import (BLOCKS, CASADI, NUMPY, RBF, Components, Dictionary, Inputs, Map, Polynomial,
+                         Product, Saturation, State, Trig, monomials)
 
 __all__ = ["StateRBFLift", "KoopmanModel", "make_model", "save_model", "load_model", "evaluate_model",
            "LIFT_NAMES"]
 
-_NP = types.SimpleNamespace(cos=np.cos, sin=np.sin, log=np.log, exp=np.exp, sqrt=np.sqrt)
-_CA = types.SimpleNamespace(cos=ca.cos, sin=ca.sin, log=ca.log, exp=ca.exp, sqrt=ca.sqrt)
-_TINY = 1e-300  # r^2 log r at r = 0: 0 * log(tiny) = 0 in numpy and CasADi alike
+class StateRBFLift(Dictionary):
+    """EDMD dictionary g(x) = [x, cos(x_a), sin(x_a), x_s^d cos(x_a), x_s^d sin(x_a), psi_1(x), ..., psi_k(x)].
 
-
-def angle_trig(cols: list, angle_indices: Sequence[int], m) -> tuple:
-    """cos and sin of the angle components (sorted), as lists of columns (numpy or CasADi)."""
-    angles = sorted(int(i) for i in angle_indices)
-    return [m.cos(cols[i]) for i in angles], [m.sin(cols[i]) for i in angles]
-
-
-def embedded_state(cols: list, angle_indices: Sequence[int], m, trig: Optional[tuple] = None) -> list:
-    """e(x) = [x without its angles, cos x_a, sin x_a]: the state where distances mean something
-    (the RBFs and the MLP encoder read it). ``trig`` reuses an ``angle_trig`` already computed."""
-    cos, sin = trig if trig is not None else angle_trig(cols, angle_indices, m)
-    angles = {int(i) for i in angle_indices}
-    return [c for i, c in enumerate(cols) if i not in angles] + cos + sin
-
-
-class StateRBFLift(TransformerMixin, BaseEstimator):
-    """EDMD dictionary g(x) = [x, cos(x_a), sin(x_a), x_s cos(x_a), x_s sin(x_a), psi_1(x), ..., psi_k(x)].
-
-    ``x_a`` are the angle components; psi_j are radial basis functions of the embedded state
-    e(x) = [x without angles, cos x_a, sin x_a] around k-means centres c_j:
+    A preset of ``Dictionary``: the blocks ``State()``, ``Trig(angles)``, for each speed x_s
+    ``Product([Polynomial((s,), product_degree), Trig(angles)])`` and ``RBF(k)``, with k the
+    remaining dimension. ``x_a`` are the angle components; psi_j are radial basis functions of
+    the embedded state e(x) = [x without angles, cos x_a, sin x_a] around k-means centres c_j:
     thin-plate psi = r^2 log r or Gaussian psi = exp(-(r / length_scale)^2), r = ||e(x) - c_j|| / s.
 
     Parameters
@@ -63,12 +46,12 @@ class StateRBFLift(TransformerMixin, BaseEstimator):
         along the heading, which makes a kinematic vehicle's position update linear in z.
     product_degree : powers x_s^d, d = 1..degree, in those products; 2 also carries the
         first-order effect of turning on the heading velocity (d/dt v cos th = -v^2 tan(delta)/L sin th
-        + ...), which halves the 10-step error of the kinematic bicycle.
+        + ...).
     length_scale : RBF scale s; ``None`` uses the median distance between centres.
     random_state : seed for k-means.
     """
 
-    KERNELS = ("thin_plate", "gaussian")
+    KERNELS = RBF.KERNELS
 
     def __init__(self, n_features: int = 11, kernel: str = "thin_plate",
                  angle_indices: Sequence[int] = (), product_indices: Sequence[int] = (),
@@ -82,22 +65,9 @@ class StateRBFLift(TransformerMixin, BaseEstimator):
         self.length_scale = length_scale
         self.random_state = random_state
 
-    # the dictionary, written once for numpy (rows) and CasADi (one column vector)
-    def _embed(self, cols: list, m) -> list:
-        return embedded_state(cols, self.angle_indices, m)
+    inputs = False
 
-    def _features(self, cols: list, m) -> list:
-        cos, sin = angle_trig(cols, self.angle_indices, m)
-        products = [cols[int(s)] ** d * t for d in range(1, int(self.product_degree) + 1)
-                    for s in self.product_indices for t in cos + sin]
-        out = list(cols) + cos + sin + products
-        e = embedded_state(cols, self.angle_indices, m, (cos, sin))
-        for c in self.centers_:
-            r2 = sum((ej - cj) ** 2 for ej, cj in zip(e, c)) / self.scale_ ** 2
-            out.append(0.5 * r2 * m.log(r2 + _TINY) if self.kernel == "thin_plate" else m.exp(-r2))
-        return out
-
-    def _check_params(self, n_x: int) -> int:
+    def _make_blocks(self, n_x: int) -> list:
         if self.kernel not in self.KERNELS:
             raise ValueError(f"kernel must be one of {self.KERNELS}, got {self.kernel!r}")
         for label, idx in (("angle_indices", self.angle_indices), ("product_indices", self.product_indices)):
@@ -114,56 +84,39 @@ class StateRBFLift(TransformerMixin, BaseEstimator):
             raise ValueError(f"lift dimension n_features={self.n_features} is smaller than the state "
                              f"part of the lift ({n_state}: the state, cos/sin of each angle and "
                              f"their products)")
-        return int(self.n_features) - n_state
+        angles = tuple(self.angle_indices)
+        blocks = [State(), Trig(angles)] if angles else [State()]
+        if angles:
+            blocks += [Product([Polynomial((int(s),), degree=int(self.product_degree)), Trig(angles)])
+                       for s in self.product_indices]
+        return blocks + [RBF(int(self.n_features) - n_state, self.kernel, angles, self.length_scale,
+                             self.random_state)]
 
     def fit(self, X, y=None) -> "StateRBFLift":
-        X = check_finite("X", X, ndim=2)
-        n_rbf = self._check_params(X.shape[1])
-        self.n_features_in_ = X.shape[1]
-        E = np.stack(self._embed([X[:, i] for i in range(X.shape[1])], _NP), axis=1)
-        if n_rbf == 0:
-            self.centers_ = np.zeros((0, E.shape[1]))
-        else:
-            if len(E) < n_rbf:
-                raise ValueError(f"need at least {n_rbf} samples for {n_rbf} RBF centres, got {len(E)}")
-            km = KMeans(n_clusters=n_rbf, n_init=4, random_state=self.random_state).fit(E)
-            self.centers_ = km.cluster_centers_
-        if self.length_scale is not None:
-            self.scale_ = float(self.length_scale)
-        elif n_rbf >= 2:
-            d = np.linalg.norm(self.centers_[:, None] - self.centers_[None], axis=-1)
-            self.scale_ = float(np.median(d[np.triu_indices(n_rbf, 1)]))
-        else:
-            self.scale_ = 1.0
-        self.n_features_out_ = int(self.n_features)
-        return self
-
-    def transform(self, X) -> np.ndarray:
-        X = check_finite("X", X)
-        if X.shape[-1] != self.n_features_in_:
-            raise ValueError(f"X must have {self.n_features_in_} columns, got shape {X.shape}")
-        return np.stack(self._features([X[..., i] for i in range(X.shape[-1])], _NP), axis=-1)
-
-    def casadi_function(self) -> ca.Function:
-        """g(x) -> z as a CasADi ``Function`` (SX, so it embeds cheaply in the optimiser)."""
-        x = ca.SX.sym("x", self.n_features_in_)
-        z = ca.vertcat(*self._features([x[i] for i in range(self.n_features_in_)], _CA))
-        return ca.Function("g", [x], [z], ["x"], ["z"])
+        return super().fit(X)
 
 
 class KoopmanModel(BaseEstimator):
-    """Lifted model z+ = A z + B u [+ sum_i u_i H_i z], x_hat = C z, fitted by ridge least squares.
+    """Lifted model z+ = A z + B m(w) [+ sum_j m_j(w) H_j z], x_hat = C z, fitted by ridge least squares.
 
-    EDMDc (Korda & Mezic 2018) when ``bilinear=False``; the bilinear Koopman realisation of
-    Bruder et al. 2021 when ``bilinear=True``. ``ridge`` is the Tikhonov weight on the normalised
-    normal equations. ``lift`` is any fitted-or-unfitted transformer whose output starts with the
-    raw state (``StateRBFLift`` by default).
+    w = h(x_hat, u) is the lifted input: u itself when ``inputs`` is None, else the features of the
+    input dictionary ``inputs`` (a ``Dictionary(..., inputs=True)``: tan of a steering input, a
+    speed times it, a saturating drive), evaluated at the read-out x_hat = C z so that the model
+    stays a map of (z, u). m(w) are the monomials of w of degree 1..``input_degree`` (just w at
+    degree 1). EDMDc (Korda & Mezic 2018) when ``bilinear=False``; the bilinear Koopman
+    realisation of Bruder et al. 2021 when ``bilinear=True`` (every m_j(w) times z is a
+    regressor). ``ridge`` is the Tikhonov weight on the normalised normal equations. ``lift`` is
+    any fitted-or-unfitted transformer whose output starts with the raw state (``StateRBFLift``
+    by default; a ``Dictionary`` starting with ``State()``).
     """
 
-    def __init__(self, lift=None, bilinear: bool = False, ridge: float = 1e-12):
+    def __init__(self, lift=None, bilinear: bool = False, ridge: float = 1e-12, inputs=None,
+                 input_degree: int = 1):
         self.lift = lift
         self.bilinear = bilinear
         self.ridge = ridge
+        self.inputs = inputs
+        self.input_degree = input_degree
 
     @property
     def kind(self) -> str:
@@ -171,10 +124,21 @@ class KoopmanModel(BaseEstimator):
         return "bilinear" if self.bilinear else "edmd"
 
     # -- fitting -------------------------------------------------------------------------
-    def _regressors(self, Z: np.ndarray, U: np.ndarray) -> np.ndarray:
-        blocks = [Z, U]
+    def _lifted_input(self, x: list, u: list, m) -> list:
+        """m(w) for the columns of x_hat and u (numpy arrays or CasADi scalars)."""
+        h = getattr(self, "inputs_", None)
+        w = list(u) if h is None else h._features(x, u, m)
+        return monomials(w, self.input_degree)
+
+    def _input_matrix(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        cols = self._lifted_input([X[:, i] for i in range(X.shape[1])],
+                                  [U[:, j] for j in range(U.shape[1])], NUMPY)
+        return np.stack(np.broadcast_arrays(*cols), axis=1)
+
+    def _regressors(self, Z: np.ndarray, W: np.ndarray) -> np.ndarray:
+        blocks = [Z, W]
         if self.bilinear:
-            blocks.append((U[:, :, None] * Z[:, None, :]).reshape(len(Z), -1))
+            blocks.append((W[:, :, None] * Z[:, None, :]).reshape(len(Z), -1))
         return np.hstack(blocks)
 
     def _check_xu(self, X, U, Xn=None):
@@ -188,6 +152,14 @@ class KoopmanModel(BaseEstimator):
                 raise ValueError(f"X_next must have {len(X)} rows, got {len(Xn)}")
         return X, U, Xn
 
+    def _fit_inputs(self, X, U, X_next) -> None:
+        d = self.input_degree
+        if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 1:
+            raise ValueError(f"input_degree must be an integer >= 1, got {d!r}")
+        if self.inputs is not None and not getattr(self.inputs, "inputs", False):
+            raise ValueError("inputs must be an input dictionary (Dictionary(blocks, inputs=True))")
+        self.inputs_ = None if self.inputs is None else clone(self.inputs).fit(X, U, X_next)
+
     def fit(self, X, U, X_next) -> "KoopmanModel":
         """Fit on transitions (X, U, X_next); see ``fit_trajectories`` for recorded episodes."""
         X, U, X_next = self._check_xu(X, U, X_next)
@@ -196,7 +168,10 @@ class KoopmanModel(BaseEstimator):
         lift = StateRBFLift() if self.lift is None else clone(self.lift)
         self.lift_ = lift.fit(np.vstack([X, X_next]))
         self.n_x_, self.n_u_ = X.shape[1], U.shape[1]
+        self._fit_inputs(X, U, X_next)
         Z, Zn = self.lift_.transform(X), self.lift_.transform(X_next)
+        if Z.shape[1] < self.n_x_ or not np.allclose(Z[:, :self.n_x_], X):
+            raise ValueError("the lift's output must start with the raw state (its first block State())")
         self._fit_matrices(Z, U, Zn)
         return self
 
@@ -204,16 +179,18 @@ class KoopmanModel(BaseEstimator):
         return self.fit(*data.pairs())
 
     def _fit_matrices(self, Z, U, Zn):
-        p, m = Z.shape[1], U.shape[1]
-        Phi = self._regressors(Z, U)
+        p = Z.shape[1]
+        W = self._input_matrix(Z[:, :self.n_x_], U)
+        q = W.shape[1]
+        Phi = self._regressors(Z, W)
         # ridge as an augmented least-squares problem: better conditioned than normal equations
         reg = np.sqrt(self.ridge * len(Phi)) * np.eye(Phi.shape[1])
-        W = np.linalg.lstsq(np.vstack([Phi, reg]), np.vstack([Zn, np.zeros((len(reg), p))]),
+        K = np.linalg.lstsq(np.vstack([Phi, reg]), np.vstack([Zn, np.zeros((len(reg), p))]),
                             rcond=None)[0].T
-        self.A_ = np.ascontiguousarray(W[:, :p])
-        self.B_ = np.ascontiguousarray(W[:, p:p + m])
-        self.H_ = (np.ascontiguousarray(W[:, p + m:].reshape(p, m, p).transpose(1, 0, 2))
-                   if self.bilinear else np.zeros((m, p, p)))
+        self.A_ = np.ascontiguousarray(K[:, :p])
+        self.B_ = np.ascontiguousarray(K[:, p:p + q])
+        self.H_ = (np.ascontiguousarray(K[:, p + q:].reshape(p, q, p).transpose(1, 0, 2))
+                   if self.bilinear else np.zeros((q, p, p)))
         self.C_ = np.eye(self.n_x_, p)
         self.lift_dim_ = p
         resid = Zn - self.step_lifted(Z, U)
@@ -224,17 +201,18 @@ class KoopmanModel(BaseEstimator):
         return self.lift_.transform(X)
 
     def step_lifted(self, Z: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """z+ = A z + B u + sum_i u_i H_i z, row-wise."""
-        Zn = Z @ self.A_.T + U @ self.B_.T
+        """z+ = A z + B m(w) + sum_j m_j(w) H_j z, w = h(C z, u), row-wise."""
+        W = self._input_matrix(Z[:, :self.n_x_], U)
+        Zn = Z @ self.A_.T + W @ self.B_.T
         if self.bilinear:
-            Zn = Zn + np.einsum("ni,ipq,nq->np", U, self.H_, Z)
+            Zn = Zn + np.einsum("ni,ipq,nq->np", W, self.H_, Z)
         return Zn
 
     def decode(self, Z: np.ndarray) -> np.ndarray:
         return Z @ self.C_.T
 
     def predict(self, X, U) -> np.ndarray:
-        """One-step prediction x_hat+ = C (A g(x) + B u + ...)."""
+        """One-step prediction x_hat+ = C (A g(x) + B m(w) + ...)."""
         X, U, _ = self._check_xu(X, U)
         return self.decode(self.step_lifted(self.lift_state(X), U))
 
@@ -242,12 +220,7 @@ class KoopmanModel(BaseEstimator):
         """Open-loop N-step prediction in the lifted space (no re-lifting): (N + 1, n_x)."""
         x0 = check_finite("x0", x0, ndim=1, width=self.n_x_)
         U = check_finite("U", U, ndim=2, width=self.n_u_)
-        z = self.lift_state(x0[None])
-        out = [x0]
-        for u in U:
-            z = self.step_lifted(z, u[None])
-            out.append(self.decode(z)[0])
-        return np.array(out)
+        return self.rollout_batch(x0[None], U[None])[0]
 
     def rollout_batch(self, X0: np.ndarray, U: np.ndarray) -> np.ndarray:
         """Rollouts from many initial states at once: X0 (K, n_x), U (K, N, n_u) -> (K, N + 1, n_x)."""
@@ -263,10 +236,11 @@ class KoopmanModel(BaseEstimator):
         """``lift`` g(x) -> z, ``step`` F(z, u) -> z+, ``readout`` C z -> x_hat, ``predict`` (x, u) -> x_hat+."""
         p, m = self.lift_dim_, self.n_u_
         z, u = ca.SX.sym("z", p), ca.SX.sym("u", m)
-        zn = ca.mtimes(ca.DM(self.A_), z) + ca.mtimes(ca.DM(self.B_), u)
+        w = self._lifted_input([z[i] for i in range(self.n_x_)], [u[j] for j in range(m)], CASADI)
+        zn = ca.mtimes(ca.DM(self.A_), z) + ca.mtimes(ca.DM(self.B_), ca.vertcat(*w))
         if self.bilinear:
-            for i in range(m):
-                zn = zn + u[i] * ca.mtimes(ca.DM(self.H_[i]), z)
+            for j, wj in enumerate(w):
+                zn = zn + wj * ca.mtimes(ca.DM(self.H_[j]), z)
         g = self.lift_.casadi_function()
         step = ca.Function("F", [z, u], [zn], ["z", "u"], ["z_next"])
         readout = ca.Function("C", [z], [ca.mtimes(ca.DM(self.C_), z)], ["z"], ["x"])
@@ -279,54 +253,69 @@ class KoopmanModel(BaseEstimator):
         save_model(self, path, extra)
 
 
-def _learned(obj) -> dict:
-    return {k: v for k, v in vars(obj).items() if k.endswith("_") and not k.startswith("_")}
-
-
-def _split_learned(obj, prefix: str, arrays: dict) -> dict:
-    """Learned attributes: arrays go to ``arrays`` under ``prefix``, scalars come back as JSON."""
-    plain = {}
-    for k, v in _learned(obj).items():
-        if isinstance(v, np.ndarray):
-            arrays[prefix + k] = v
-        elif isinstance(v, (int, float, str, bool, np.integer, np.floating)):
-            plain[k] = v.item() if isinstance(v, np.generic) else v
-    return plain
-
-
-LIFTS: Dict[str, type] = {"StateRBFLift": StateRBFLift}
+LIFTS: Dict[str, type] = {"StateRBFLift": StateRBFLift, **BLOCKS}
 MODELS: Dict[str, type] = {"KoopmanModel": KoopmanModel}
 
 
 def register_model(cls: type, lift_cls: type | None = None) -> type:
+    """Make a model class (and its lift class) loadable by ``load_model``."""
     MODELS[cls.__name__] = cls
     if lift_cls is not None:
         LIFTS[lift_cls.__name__] = lift_cls
     return cls
 
 
+def _encode(value, arrays: dict, prefix: str):
+    """JSON for a parameter or learned value: estimators (recursively) as {class, params,
+    learned}, arrays as {"array": name} with the array in ``arrays``, lists element-wise."""
+    if isinstance(value, BaseEstimator):
+        params = {k: _encode(v, arrays, f"{prefix}{k}.") for k, v in value.get_params(deep=False).items()}
+        learned = {k: _encode(v, arrays, f"{prefix}{k}.") for k, v in vars(value).items()
+                   if k.endswith("_") and not k.startswith("_") and k != "casadi_functions_"}
+        return {"class": type(value).__name__, "params": params, "learned": learned}
+    if isinstance(value, np.ndarray):
+        arrays[prefix] = value
+        return {"array": prefix}
+    if isinstance(value, (list, tuple)):
+        return [_encode(v, arrays, f"{prefix}{i}.") for i, v in enumerate(value)]
+    if isinstance(value, np.generic):
+        return value.item()
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    raise ValueError(f"cannot store {prefix[:-1]!r} of type {type(value).__name__} in a model file")
+
+
+def _decode(value, arrays: dict):
+    if isinstance(value, list):
+        return [_decode(v, arrays) for v in value]
+    if not isinstance(value, dict):
+        return value
+    if "array" in value:
+        return arrays[value["array"]]
+    classes = {**LIFTS, **MODELS}
+    if value.get("class") not in classes:
+        raise ValueError(f"unknown class {value.get('class')!r} in the model file")
+    obj = classes[value["class"]](**{k: _decode(v, arrays) for k, v in value["params"].items()})
+    for k, v in value["learned"].items():
+        setattr(obj, k, _decode(v, arrays))
+    return obj
+
+
 def save_model(model: KoopmanModel, path: str | Path, extra: Optional[dict] = None) -> None:
-    """One zip file: settings and scalars as JSON, learned arrays as .npy, CasADi functions serialised.
+    """One zip file: the model (class, parameters and learned values, nested estimators
+    included) as JSON, learned arrays as .npy, CasADi functions serialised.
 
     ``extra`` holds JSON-serialisable companions (the conformal calibration, training settings).
     """
     if not hasattr(model, "A_"):
         raise ValueError("the model is not fitted; call fit first")
     arrays: dict = {}
-    lift_params = {k: (list(v) if isinstance(v, tuple) else v) for k, v in model.lift_.get_params().items()}
-    meta = {
-        "format": "kcpmpc-model", "version": 1,
-        "model_class": type(model).__name__, "model_params": {
-            k: v for k, v in model.get_params(deep=False).items() if k != "lift"},
-        "model_learned": _split_learned(model, "model.", arrays),
-        "lift_class": type(model.lift_).__name__, "lift_params": lift_params,
-        "lift_learned": _split_learned(model.lift_, "lift.", arrays),
-        "extra": extra or {},
-    }
+    meta = {"format": "kcpmpc-model", "version": 2, "model": _encode(model, arrays, "model."),
+            "extra": extra or {}}
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
         zf.writestr("meta.json", json.dumps(meta, indent=1))
         for name, a in arrays.items():
-            with zf.open(f"{name}.npy", "w") as f:
+            with zf.open(f"{name}npy", "w") as f:
                 np.save(f, a, allow_pickle=False)
         for name, fn in model.casadi_functions().items():
             zf.writestr(f"casadi/{name}.txt", fn.serialize())
@@ -343,57 +332,95 @@ def load_model(path: str | Path):
         raise ValueError(f"{str(path)!r} is not a kcpmpc model file") from None
     with zf:
         meta = json.loads(zf.read("meta.json"))
-        if meta.get("format") != "kcpmpc-model":
-            raise ValueError(f"{str(path)!r} is not a kcpmpc model file")
-        arrays = {n[:-4]: np.load(zf.open(n), allow_pickle=False)
+        if meta.get("format") != "kcpmpc-model" or meta.get("version") != 2:
+            raise ValueError(f"{str(path)!r} is not a kcpmpc model file of version 2")
+        arrays = {n[:-3]: np.load(zf.open(n), allow_pickle=False)
                   for n in zf.namelist() if n.endswith(".npy")}
         functions = {n[len("casadi/"):-4]: ca.Function.deserialize(zf.read(n).decode())
                      for n in zf.namelist() if n.startswith("casadi/")}
-    if meta["lift_class"] not in LIFTS or meta["model_class"] not in MODELS:
-        from . import encoder  # noqa: F401  (registers the MLP lift and model)
-    if meta["lift_class"] not in LIFTS or meta["model_class"] not in MODELS:
-        raise ValueError(f"{str(path)!r}: unknown model class {meta['model_class']!r} "
-                         f"with lift {meta['lift_class']!r}")
-    lift = LIFTS[meta["lift_class"]](**meta["lift_params"])
-    model = MODELS[meta["model_class"]](lift=lift, **meta["model_params"])
-    for obj, key, prefix in ((lift, "lift_learned", "lift."), (model, "model_learned", "model.")):
-        for k, v in meta[key].items():
-            setattr(obj, k, v)
-        for name, a in arrays.items():
-            if name.startswith(prefix):
-                setattr(obj, name[len(prefix):], a)
-    model.lift_ = lift
+    from . import encoder  # noqa: F401  (registers the MLP lift and model)
+    model = _decode(meta["model"], arrays)
+    if not isinstance(model, KoopmanModel):
+        raise ValueError(f"{str(path)!r} holds a {type(model).__name__}, not a Koopman model")
     model.casadi_functions_ = functions
     return model, meta["extra"]
 
 
-LIFT_NAMES = ("edmd", "bilinear", "mlp")
+LIFT_NAMES = ("edmd", "bilinear", "mlp", "mlp-bilinear", "auto")
+
+
+def bicycle_inputs() -> tuple:
+    """The kinematic bicycle's lifted input (accel, steer) -> w = [accel, steer, tan(steer),
+    speed * tan(steer), clip(speed + k accel, lo, hi)], with degree-2 monomials.
+
+    The heading rate v tan(delta) / L is one feature, and v+ = clip(v + dt a) another, so the
+    speed and the heading are exact; the products of w and its squares with cos/sin of the heading
+    and the speed's products with them carry the rotation of the velocity (v cos th)+ =
+    v+ cos(th + dt v tan(delta) / L) to second order in the turn per step.
+    """
+    tan = Map("tan", inputs=(1,))
+    blocks = [Inputs(), tan, Product([Components(state=(3,)), tan]), Saturation(state=3, input=0)]
+    return Dictionary(blocks, inputs=True), 2
+
+
+def unicycle_inputs() -> tuple:
+    """The unicycle's lifted input: the raw (v, omega) with degree-2 monomials. v cos th is exact
+    at degree 1; omega^2 and v omega times cos/sin th carry the rotation of the heading
+    cos(th + dt omega) to second order: the 10-step error falls from 3e-3 m to 1e-4 m."""
+    return None, 2
+
+
+#: the lifted input of a system by name: a factory () -> (input Dictionary or None for the raw
+#: input, input_degree); other systems get the raw input at degree 1
+INPUT_DICTIONARIES: Dict[str, object] = {"unicycle": unicycle_inputs, "bicycle": bicycle_inputs}
+
+
+def register_input_dictionary(system_name: str, factory) -> None:
+    """Use ``factory() -> (Dictionary(..., inputs=True), input_degree)`` as the lifted input of the
+    ``bilinear`` and ``mlp-bilinear`` models of the system called ``system_name``."""
+    if not callable(factory):
+        raise ValueError(f"the input dictionary of {system_name!r} must be a factory, got {factory!r}")
+    INPUT_DICTIONARIES[system_name] = factory
 
 
 def make_model(lift: str, system, dim: int = 11, seed: int = 0, **options) -> KoopmanModel:
-    """An unfitted model by name: ``edmd`` (linear EDMDc), ``bilinear`` or ``mlp`` (Lusch et al. 2018).
+    """An unfitted model by name: ``edmd`` (linear EDMDc on the raw input), ``bilinear`` (the
+    system's lifted input, see ``INPUT_DICTIONARIES``), ``mlp`` (Lusch et al. 2018, linear in u)
+    or ``mlp-bilinear`` (the MLP lift with the bilinear input coupling). ``auto`` is a choice
+    among them, made by ``fit_model``.
 
-    ``options`` go to the model (``ridge``; for ``mlp`` the training settings, see ``kcpmpc.encoder``).
+    ``options`` go to the model (``ridge``; for the MLP lifts the training settings, see
+    ``kcpmpc.encoder``).
     """
     if lift not in LIFT_NAMES:
         raise ValueError(f"unknown lift {lift!r}; known lifts: {', '.join(LIFT_NAMES)}")
+    if lift == "auto":
+        raise ValueError("lift 'auto' is a choice among the others: use fit_model")
     if isinstance(dim, bool) or not isinstance(dim, (int, np.integer)):
         raise ValueError(f"dim must be an integer, got {dim!r}")
     speeds = tuple(i for i in range(system.n_x)
                    if i not in system.position_indices and i not in system.angle_indices)
     degree = 2 if speeds else 1
     n_state = system.n_x + 2 * len(system.angle_indices) * (1 + len(speeds) * degree)
+    if lift.startswith("mlp"):
+        n_state = system.n_x + 2 * len(system.angle_indices)
     if dim < n_state:
         raise ValueError(f"lift dimension {dim} is smaller than the state part of the lift "
-                         f"({n_state} for {system.name}: the state, cos/sin of each angle and "
-                         f"their products with the speeds)")
-    if lift == "mlp":
+                         f"({n_state} for {system.name}: the state, cos/sin of each angle"
+                         f"{'' if lift.startswith('mlp') else ' and their products with the speeds'})")
+    inputs, input_degree = None, 1
+    if lift in ("bilinear", "mlp-bilinear") and system.name in INPUT_DICTIONARIES:
+        inputs, input_degree = INPUT_DICTIONARIES[system.name]()
+    if lift.startswith("mlp"):
         from .encoder import MLPKoopman
+        if lift == "mlp-bilinear":
+            options = {"bilinear": True, "inputs": inputs, "input_degree": input_degree, **options}
         return MLPKoopman(n_features=dim, angle_indices=tuple(system.angle_indices),
                           random_state=seed, **options)
     rbf = StateRBFLift(n_features=dim, kernel="thin_plate", angle_indices=tuple(system.angle_indices),
                        product_indices=speeds, product_degree=degree, random_state=seed)
-    return KoopmanModel(lift=rbf, bilinear=(lift == "bilinear"), **options)
+    return KoopmanModel(lift=rbf, bilinear=(lift == "bilinear"), inputs=inputs,
+                        input_degree=input_degree, **options)
 
 
 def evaluate_model(model, system, seed: int = 1, n_episodes: int = 50, steps: int = 50,

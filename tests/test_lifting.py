@@ -33,7 +33,7 @@ def test_bilinear_is_exact_on_unicycle_position_linear_is_not(unicycle_data):
     step = np.linalg.norm(Xn[:, :2] - X[:, :2], axis=1)
     assert err_b.max() < 1e-6
     assert np.median(err_l) > 0.5 * np.median(step)  # the linear lift misses v cos(theta)
-    assert bil.lift_dim_ == 11 and bil.A_.shape == (11, 11) and bil.H_.shape == (2, 11, 11)
+    assert bil.lift_dim_ == 11 and bil.A_.shape == (11, 11) and bil.H_.shape == (5, 11, 11)  # v, w, v^2, v w, w^2
 
 
 @pytest.mark.parametrize("lift", ["edmd", "bilinear"])
@@ -86,7 +86,7 @@ def test_clone_and_get_params():
     twin = clone(lift)
     assert twin.get_params() == params and not hasattr(twin, "centers_")
     assert lift.fit(np.random.default_rng(0).normal(size=(100, 3))) is lift
-    assert lift.centers_.shape == (4, 4)
+    assert lift.blocks_[-1].centers_.shape == (4, 4)  # the RBF block: 9 - 3 - 2 centres
 
 
 def test_bad_input_is_named():

@@ -54,7 +54,9 @@ def independent_qp_solution(model, system, x, reference, obstacles, delta, setti
     First step: the previous plan is zero inputs, u_{-1} = 0, so the linearisation of
     z+ = A z + B u + sum_i u_i H_i z along the zero-input rollout zbar_k is
     z+ = A z + (B + [H_1 zbar_k, H_2 zbar_k]) u; the half-spaces are taken at the positions of
-    that rollout (exact for a linear model, where H = 0).
+    that rollout (exact for a linear model, where H = 0). With monomials of u of degree 2 in the
+    lifted input, only the degree-1 ones (the first m columns of B and the first m H_j) have a
+    derivative at u = 0.
     """
     N, m, dt = settings.horizon, model.n_u_, system.dt
     zbar = [model.lift_state(x[None])[0]]
@@ -72,7 +74,7 @@ def independent_qp_solution(model, system, x, reference, obstacles, delta, setti
     u_prev = ca.DM.zeros(m)
     positions = []
     for k in range(N):
-        Bk = model.B_ + np.stack([model.H_[i] @ zbar[k] for i in range(m)], axis=1)
+        Bk = model.B_[:, :m] + np.stack([model.H_[i] @ zbar[k] for i in range(m)], axis=1)
         z = ca.mtimes(ca.DM(model.A_), z) + ca.mtimes(ca.DM(Bk), U[:, k])
         p = z[:2]
         positions.append(p)
