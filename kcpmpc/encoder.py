@@ -41,8 +41,8 @@ from sklearn.base import BaseEstimator, TransformerMixin
 from tqdm.auto import tqdm
 
 from .data import Trajectories, check_finite
-from .lifting import KoopmanModel, embedded_state
-from .modelfile import register_model_class
+from .dictionary import embedded_state
+from .lifting import KoopmanModel, register_model
 
 __all__ = ["MLPLift", "MLPKoopman"]
 
@@ -413,5 +413,4 @@ class MLPKoopman(KoopmanModel):
         return self
 
 
-register_model_class(MLPLift)
-register_model_class(MLPKoopman)
+register_model(MLPKoopman, MLPLift)
