@@ -280,11 +280,11 @@ def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: 
     from .simulation import margin_for, run_scenario
 
     runs = {}
-    margin = lambda conf: margin_for(calibrator, conf, horizon_wise=horizon_wise)
+    margin = {conf: margin_for(calibrator, conf, horizon_wise=horizon_wise) for conf in SWEEP_CONFIDENCES}
     for conf in SWEEP_CONFIDENCES:
-        runs[("rg", conf)] = run_scenario(scenario, model, "rg", margin(conf), conf, seed)
+        runs[("rg", conf)] = run_scenario(scenario, model, "rg", margin[conf], conf, seed)
     conf0 = SWEEP_CONFIDENCES[0]
-    runs[("soft", conf0)] = run_scenario(scenario, model, "soft", margin(conf0), conf0, seed)
+    runs[("soft", conf0)] = run_scenario(scenario, model, "soft", margin[conf0], conf0, seed)
     rows = [_summary_row(r) for r in runs.values()]
     _print_table(rows)
     for (ctrl, conf), r in runs.items():

@@ -156,6 +156,12 @@ def _exact_integer_weights(weights: np.ndarray) -> list:
     return [num * (scale // den) for num, den in ratios]
 
 
+def min_samples(level: Fraction) -> int | None:
+    """The fewest scores n for which the split quantile at ``level`` is finite:
+    ceil((n + 1) level) <= n  <=>  n >= level / (1 - level); None at level 1 (never finite)."""
+    return None if level >= 1 else max(math.ceil(level / (1 - level)), 0)
+
+
 def _weighted_quantile_level(scores: np.ndarray, level: Fraction, weights: np.ndarray) -> float:
     """inf{q : sum_{i<=n} p_i 1[s_i <= q] >= level} with p = weights / sum(weights), exactly."""
     if level == 0:
@@ -321,6 +327,10 @@ class ConformalCalibrator(_CalibratorMixin, BaseEstimator):
             return _split_quantile_level(self.scores_, level)
         return _weighted_quantile_level(self.scores_, level, _check_weights(weights, self.n_samples_))
 
+    def min_samples(self, confidence: float) -> int | None:
+        """Scores needed for a finite split quantile at ``confidence`` (``min_samples``)."""
+        return min_samples(_exact_level(confidence, "confidence"))
+
     def margin(self, confidence: float, lipschitz: float = 1.0, eps: float | None = None,
                weights: Any = None) -> float:
         """Constraint tightening L * Q + eps of Theorem 1; 0.0 at confidence 0 (not even eps)."""
@@ -406,6 +416,14 @@ class HorizonCalibrator(_CalibratorMixin, BaseEstimator):
                              for i in range(n_steps)])
         q = _split_quantile_level(np.max(self.scores_ / self.scales_, axis=1), level)
         return self.scales_ * q
+
+    def min_samples(self, confidence: float) -> int | None:
+        """Score rows needed for finite quantiles at ``confidence`` (``min_samples`` at the
+        per-step level 1 - alpha / N of ``union``, at 1 - alpha for ``max``)."""
+        level = _exact_level(confidence, "confidence")
+        if self.method == "union":
+            level = 1 - (1 - level) / _check_int(self.horizon, "horizon", 1)
+        return min_samples(level)
 
     def margins(self, confidence: float, lipschitz: float = 1.0, eps: float | None = None
                 ) -> np.ndarray:

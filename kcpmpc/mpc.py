@@ -600,7 +600,7 @@ class MPC:
             self._plan = np.vstack([self._plan[1:], self._plan[-1:]])
             plan = np.vstack([x[self._pos], self._plan])
         else:
-            u = self.system.stop_input(x)
+            u = self._stop_input(x)
             plan = np.full((self.N + 1, 2), np.nan)
             U = np.tile(u, (self.N, 1))
         self._u_prev = u
@@ -609,8 +609,19 @@ class MPC:
                        status=f"fallback:{reason}", iterations=0, setup_ms=1e3 * (t_setup - t_start),
                        solve_ms=solve_ms, total_ms=1e3 * (time.perf_counter() - t_start))
 
+    def _stop_input(self, x) -> np.ndarray:
+        """The system's stop input, or zero clipped to the bounds when that is not a finite
+        (n_u,) vector (a non-finite measured state): never poisons the next step's u_prev."""
+        try:
+            u = np.asarray(self.system.stop_input(x), dtype=float)
+        except (ValueError, TypeError, ArithmeticError):
+            u = np.full(self.m, np.nan)
+        if u.shape != (self.m,) or not np.all(np.isfinite(u)):
+            u = self.system.clip_input(np.zeros(self.m))
+        return u
+
     def _stop(self, x, status, t_start) -> MPCStep:
-        u = self.system.stop_input(x)
+        u = self._stop_input(x)
         self._u_prev = u
         self._w = None
         ms = 1e3 * (time.perf_counter() - t_start)

@@ -291,12 +291,27 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
 
 def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wise: bool = False):
     """Delta = L * Q + eps (Theorem 1); 0 at confidence 0 (no tightening). With ``horizon_wise``
-    one margin per horizon step from the horizon-wise calibration (an array)."""
+    one margin per horizon step from the horizon-wise calibration (an array).
+
+    A confidence the calibration cannot support (Q = +inf: fewer scores than
+    ceil(c / (1 - c)), a robot that would never move) raises ``ValueError`` saying how many
+    scores it needs."""
     if not 0.0 <= confidence < 1.0:
         raise ValueError(f"confidence must be in [0, 1), got {confidence}")
     if horizon_wise:
-        return calibrator.margins(confidence, lipschitz=lipschitz)
-    return float(calibrator.margin(confidence, lipschitz=lipschitz))
+        if getattr(calibrator, "horizon", None) is None:
+            raise ValueError("this calibration has no horizon-wise part")
+        part = calibrator.horizon
+        delta = calibrator.margins(confidence, lipschitz=lipschitz)
+    else:
+        part = calibrator
+        delta = float(calibrator.margin(confidence, lipschitz=lipschitz))
+    if not np.all(np.isfinite(delta)):
+        raise ValueError(f"confidence {confidence:g} needs at least {part.min_samples(confidence)} "
+                         f"{'horizon-wise ' if horizon_wise else ''}calibration scores, the "
+                         f"calibration has {part.n_samples_}: lower the confidence or calibrate "
+                         f"on more data")
+    return delta
 
 
 # -- the default model, trained, calibrated and cached -----------------------------------------------

@@ -186,9 +186,10 @@ class KinematicBicycle(System):
 
     def stop_input(self, x):
         # brake toward zero speed without overshooting it in one step
+        # (an unknown, non-finite speed: no acceleration, the wheels straight)
         speed = float(np.asarray(x)[3])
-        a = np.clip(-speed / self.dt, self.u_lower[0], self.u_upper[0])
-        return np.array([a, 0.0])
+        a = np.clip(-speed / self.dt, self.u_lower[0], self.u_upper[0]) if math.isfinite(speed) else 0.0
+        return np.clip(np.array([a, 0.0]), self.u_lower, self.u_upper)
 
 
 SYSTEMS: Dict[str, Callable[..., System]] = {"unicycle": Unicycle, "bicycle": KinematicBicycle}
