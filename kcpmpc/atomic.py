@@ -108,10 +108,11 @@ def _new_file_mode(target: Path) -> int:
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | Path) -> Iterator[Path]:
+def atomic_path(path: str | Path, mode: int | None = None) -> Iterator[Path]:
     """A temporary path beside ``path`` to write to by name; renamed over ``path`` when the block
-    ends without an exception (after an fsync), removed otherwise. OS errors become
-    ``OutputError``."""
+    ends without an exception (after an fsync), removed otherwise. The file gets permissions
+    ``mode``, by default those of the file it replaces (or the umask's for a new one). OS errors
+    become ``OutputError``."""
     path = Path(path)
     where = path.parent
     clean_stale(where)
@@ -124,7 +125,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         yield tmp
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
-        os.chmod(tmp, _new_file_mode(path))
+        os.chmod(tmp, _new_file_mode(path) if mode is None else mode)
         os.replace(tmp, path)
     except OSError as exc:
         raise OutputError(f"{path}: cannot write the file ({_reason(exc)})") from None
@@ -140,12 +141,14 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
 
 @contextlib.contextmanager
-def atomic_write(path: str | Path, mode: str = "w", encoding: str | None = "utf-8") -> Iterator[IO]:
+def atomic_write(path: str | Path, mode: str = "w", encoding: str | None = "utf-8",
+                 permissions: int | None = None) -> Iterator[IO]:
     """``open(path, mode)`` made atomic: the file object writes a temporary file that replaces
-    ``path`` only once the block has finished and the data is flushed."""
+    ``path`` only once the block has finished and the data is flushed (``permissions`` as
+    ``atomic_path``'s ``mode``)."""
     if mode not in ("w", "wb"):
         raise ValueError(f"atomic_write writes whole files: mode 'w' or 'wb', got {mode!r}")
-    with atomic_path(path) as tmp:
+    with atomic_path(path, permissions) as tmp:
         with open(tmp, mode, encoding=None if "b" in mode else encoding) as f:
             yield f
             f.flush()

@@ -200,12 +200,12 @@ def _compiled(fn: ca.Function) -> ca.Function:
                 sidecar.read_text().strip() == hashlib.sha256(lib.read_bytes()).hexdigest():
             return ca.external(fn.name(), str(lib))
         try:
-            with atomic_path(lib) as tmp:
+            with atomic_path(lib, 0o600) as tmp:
                 if not build(tmp):
                     raise _NotBuilt
         except _NotBuilt:
             return fn
-        with atomic_write(sidecar) as f:
+        with atomic_write(sidecar, permissions=0o600) as f:
             f.write(hashlib.sha256(lib.read_bytes()).hexdigest() + "\n")
         return ca.external(fn.name(), str(lib))
     except (OSError, OutputError) as exc:
