@@ -11,6 +11,8 @@ from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from .plant import SystemPlant
+from .protocols import Plant
 from .systems import System
 
 __all__ = ["Trajectories", "collect_random", "collect_closed_loop", "check_finite"]
@@ -102,29 +104,35 @@ class Trajectories:
             return cls([f[f"x{i}"] for i in range(n)], [f[f"u{i}"] for i in range(n)])
 
 
-def _noise(rng: np.random.Generator, std: Optional[Sequence[float]], size: int) -> np.ndarray:
-    return np.zeros(size) if std is None else rng.normal(0.0, 1.0, size) * np.asarray(std, float)
-
-
 def collect_random(system: System, n_episodes: int = 100, steps: int = 50, seed: int = 0,
                    hold: Tuple[int, int] = (1, 5), state_lower: Sequence[float] | None = None,
                    state_upper: Sequence[float] | None = None,
                    process_std: Sequence[float] | None = None,
-                   input_std: Sequence[float] | None = None) -> Trajectories:
-    """Random excitation: initial states uniform in a box, inputs uniform in the bounds, each held
-    for a random number of steps in ``hold`` (zero-order hold excites the slow modes too)."""
+                   input_std: Sequence[float] | None = None,
+                   plant: Optional[Plant] = None) -> Trajectories:
+    """Random excitation: initial states uniform in a box (default the system's sample box),
+    inputs uniform in the bounds, each held for a random number of steps in ``hold`` (zero-order
+    hold excites the slow modes too), applied to ``plant`` (default a ``SystemPlant`` of the
+    system with the given noise). The plant is reset with this function's generator, so its
+    noise draws interleave with the excitation's: one seed gives the whole data set."""
     if n_episodes < 1 or steps < 1:
         raise ValueError(f"n_episodes and steps must be >= 1, got {n_episodes} and {steps}")
     if hold[0] < 1 or hold[1] < hold[0]:
         raise ValueError(f"hold must be (min, max) with 1 <= min <= max, got {hold}")
-    lo = np.asarray(system.sample_lower if state_lower is None else state_lower, float)
-    hi = np.asarray(system.sample_upper if state_upper is None else state_upper, float)
+    box = [system.sample_lower if state_lower is None else state_lower,
+           system.sample_upper if state_upper is None else state_upper]
+    if box[0] is None or box[1] is None:
+        raise ValueError(f"system {system.name!r} has no box of initial states (sample_lower, "
+                         f"sample_upper): pass state_lower and state_upper")
+    lo, hi = (np.asarray(b, dtype=float) for b in box)
     if lo.shape != (system.n_x,) or hi.shape != (system.n_x,) or np.any(lo > hi):
         raise ValueError(f"state box must be two vectors of {system.n_x} with lower <= upper")
+    if plant is None:
+        plant = SystemPlant(system, process_std=process_std, input_std=input_std)
     rng = np.random.default_rng(seed)
     data = Trajectories()
     for _ in range(n_episodes):
-        x = rng.uniform(lo, hi)
+        x = plant.reset(rng.uniform(lo, hi), seed=rng)
         xs, us = [x], []
         u, left = None, 0
         for _k in range(steps):
@@ -132,8 +140,7 @@ def collect_random(system: System, n_episodes: int = 100, steps: int = 50, seed:
                 u = rng.uniform(system.u_lower, system.u_upper)
                 left = int(rng.integers(hold[0], hold[1] + 1))
             left -= 1
-            applied = u + _noise(rng, input_std, system.n_u)
-            x = system.step(x, applied) + _noise(rng, process_std, system.n_x)
+            x = plant.apply(u)
             xs.append(x)
             us.append(u.copy())
         data.append(np.array(xs), np.array(us))
@@ -145,20 +152,24 @@ Controller = Callable[[np.ndarray, int], np.ndarray]
 
 def collect_closed_loop(system: System, controller: Controller, initial_states: Sequence[np.ndarray],
                         steps: int, seed: int = 0, process_std: Sequence[float] | None = None,
-                        input_std: Sequence[float] | None = None) -> Trajectories:
-    """Run ``controller(x, k) -> u`` from each initial state on the true system and record it.
+                        input_std: Sequence[float] | None = None,
+                        plant: Optional[Plant] = None) -> Trajectories:
+    """Run ``controller(x, k) -> u`` from each initial state on ``plant`` (default a
+    ``SystemPlant`` of the system with the given noise) and record it.
 
-    This is the deployment-like data of Algorithm 1, line 3: the recorded input is the commanded one,
-    the noise acts on the true system only.
+    This is the deployment-like data of Algorithm 1, line 3: the recorded input is the commanded
+    one (clipped to the bounds), the noise acts on the plant only.
     """
+    if plant is None:
+        plant = SystemPlant(system, process_std=process_std, input_std=input_std)
     rng = np.random.default_rng(seed)
     data = Trajectories()
     for x0 in initial_states:
-        x = check_finite("initial state", x0, ndim=1, width=system.n_x)
+        x = plant.reset(check_finite("initial state", x0, ndim=1, width=system.n_x), seed=rng)
         xs, us = [x], []
         for k in range(steps):
             u = system.clip_input(np.asarray(controller(x, k), dtype=float))
-            x = system.step(x, u + _noise(rng, input_std, system.n_u)) + _noise(rng, process_std, system.n_x)
+            x = plant.apply(u)
             xs.append(x)
             us.append(u)
         data.append(np.array(xs), np.array(us))

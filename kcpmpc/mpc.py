@@ -242,6 +242,7 @@ class MPC:
         self._zero_slacks = np.zeros(1 + N)
         self._static = not any(ob.moving for ob in self.obstacles)
         self._static_offsets = np.zeros(2 * len(self.obstacles) * N)
+        self._centres = np.array([ob.center_at(0.0) for ob in self.obstacles], dtype=float).reshape(-1, 2)
         self.set_delta(delta)
         self._build()
         self.reset()
@@ -425,16 +426,37 @@ class MPC:
         Z = w[m * N:-(N + 1)].reshape(-1, self.p)
         return U, Z, float(w[-(N + 1)]), w[-N:]
 
-    def _theta(self, x, ubar, ref, t) -> np.ndarray:
+    def _theta(self, x, ubar, ref, t, obstacles=None) -> np.ndarray:
         """Stack the parameters as CasADi's column-major ``vec``: a row-major (N, n) array
         ravelled equals vec of its (n, N) transpose. Obstacles move with their measured
         velocity over the horizon."""
-        offsets = (self._static_offsets if self._static else
-                   self.obstacle_set.predicted_offsets(t, self._lead).ravel())
+        if obstacles is not None:
+            offsets = self._measured_offsets(obstacles)
+        elif self._static:
+            offsets = self._static_offsets
+        else:
+            offsets = self.obstacle_set.predicted_offsets(t, self._lead).ravel()
         return np.concatenate([x, ubar, ref.ravel(), self._u_prev, self.delta, offsets])
 
-    def step(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0) -> MPCStep:
-        """Solve the MPC at state ``x`` toward ``reference`` ((2,) or (N, 2)) at time ``t``."""
+    def _measured_offsets(self, obstacles) -> np.ndarray:
+        """Offsets (N, M, 2) from the shapes built in to the measured obstacles, extrapolated with
+        their measured velocities: (centre now - centre built) + lead * velocity now."""
+        if len(obstacles) != len(self.obstacles):
+            raise ValueError(f"step: {len(obstacles)} measured obstacles, the MPC was built for "
+                             f"{len(self.obstacles)}")
+        if not self.obstacles:
+            return self._static_offsets
+        now = np.array([ob.center_at(0.0) for ob in obstacles], dtype=float)
+        velocity = np.array([ob.velocity_at(0.0) for ob in obstacles], dtype=float)
+        return (now - self._centres + self._lead[:, None, None] * velocity).ravel()
+
+    def step(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
+             obstacles: Optional[Sequence] = None) -> MPCStep:
+        """Solve the MPC at state ``x`` toward ``reference`` ((2,) or (N, 2)) at time ``t``.
+
+        ``obstacles``: the obstacles as measured now (a ``Plant``'s snapshots, in the order and
+        with the shapes the MPC was built with); their positions and velocities replace the
+        built-in motion model evaluated at ``t``."""
         t_start = time.perf_counter()
         N, m = self.N, self.m
         x = np.asarray(x, dtype=float)
@@ -448,7 +470,7 @@ class MPC:
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(ref))):
             return self._fallback(x, "nan_input", t_start, 0.0)
         ubar = np.zeros(N * m) if self._w is None else self._shifted(self._w[:m * N], m, N)
-        theta = self._theta(x, ubar, ref, t)
+        theta = self._theta(x, ubar, ref, t, obstacles)
         if self.settings.constraint == "halfspace":
             return self._step_qp(x, theta, t_start)
         return self._step_nlp(x, ubar, theta, t_start)

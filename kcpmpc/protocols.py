@@ -54,7 +54,8 @@ class Model(Protocol):
 @runtime_checkable
 class Reference(Protocol):
     """Algorithm 1, line 9: a local waypoint (2,) for the MPC from the robot's position, the
-    current target, the obstacles as measured now, the time, the margin and the robot radius.
+    current target, the obstacles, the time ``t`` at which to query them (the closed loop passes
+    a ``Plant``'s snapshots and t = 0, their present), the margin and the robot radius.
     ``reset`` forgets everything between episodes."""
 
     def reset(self) -> None: ...
@@ -69,18 +70,22 @@ class Plant(Protocol):
     kcpmpc does not know (IR-SIM), or a robot driver.
 
     ``dt`` is the control period [s]. ``reset(x0, seed)`` puts the plant at state ``x0`` (or its
-    own initial state when None) with its noise drawn from ``seed`` and returns the measured
+    own initial state when None) at time 0 with its noise drawn from ``seed`` (an int, or a numpy
+    ``Generator`` to draw from, as ``np.random.default_rng`` accepts) and returns the measured
     state. ``apply(u)`` applies the input for one period and returns the measured state after it.
     ``obstacles()`` returns the obstacles as measured now: a list of ``kcpmpc.obstacles.Obstacle``
     whose geometry is at its measured pose and whose ``velocity`` is its measured velocity (a
-    snapshot: ``at(0)`` is the present). ``collided()`` says whether the last step collided in the
-    plant's own judgement (False when the plant has none). ``t`` is the plant's time [s].
+    snapshot: ``at(0)`` is the present), in a fixed order with fixed shapes (the MPC is built
+    with the shapes and offsets them by the measured positions). ``collided()`` says whether the
+    last step collided in the plant's own judgement (False when the plant has none). ``t`` is
+    the plant's time [s]. ``kcpmpc.plant.SystemPlant`` is the plant of a system with known
+    equations.
     """
 
     dt: float
     t: float
 
-    def reset(self, x0: Optional[np.ndarray] = None, seed: Optional[int] = None) -> np.ndarray: ...
+    def reset(self, x0: Optional[np.ndarray] = None, seed=None) -> np.ndarray: ...
 
     def apply(self, u: np.ndarray) -> np.ndarray: ...
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from kcpmpc.obstacles import (Obstacle, ObstacleSet, Workspace, _check_number, _check_points,
                               _check_vector, _show, obstacle_from_dict)
-from kcpmpc.systems import SYSTEMS, System, make_system, system_names
+from kcpmpc.systems import System, make_system, system_class, system_names
 
 __all__ = ["Scenario", "Disturbance", "ScenarioError", "parse_scenario", "load_scenario",
            "example_path", "list_examples", "random_scenario"]
@@ -186,11 +186,14 @@ def _build_system(spec, input_bounds) -> Tuple[System, dict]:
     if "name" not in spec:
         raise ScenarioError("system.name: required")
     name = spec["name"]
-    if not isinstance(name, str) or name not in SYSTEMS:
+    if not isinstance(name, str) or name not in system_names():
         raise ScenarioError(f"system.name: unknown system {_show(name)}; known systems: "
                             f"{', '.join(system_names())}")
-    known = [p for p in inspect.signature(SYSTEMS[name]).parameters
-             if p not in ("self", "u_lower", "u_upper")]
+    try:
+        cls = system_class(name)
+    except ValueError as exc:  # a broken plugin
+        raise ScenarioError(f"system.name: {exc}") from None
+    known = [p for p in inspect.signature(cls).parameters if p not in ("self", "u_lower", "u_upper")]
     params = {}
     for key, value in spec.items():
         if key == "name":
@@ -238,7 +241,10 @@ def _parse(data, source) -> Scenario:
 
     # the input dimension comes from the system, so read the system's name first
     sys_name = data["system"].get("name") if isinstance(data["system"], dict) else None
-    n_u = len(SYSTEMS[sys_name].input_names) if isinstance(sys_name, str) and sys_name in SYSTEMS else None
+    try:
+        n_u = len(system_class(sys_name).input_names) if isinstance(sys_name, str) else None
+    except ValueError:  # reported by _build_system, naming the field
+        n_u = None
     input_bounds = None
     if "input_bounds" in data and n_u is not None:
         input_bounds = _bounds("input_bounds", data["input_bounds"], n_u, f" ({sys_name} inputs)")
@@ -379,9 +385,7 @@ def random_scenario(rng, system: str = "unicycle", n_obstacles=(2, 5), moving: b
     rng = np.random.default_rng(rng)
     box = np.array(workspace if workspace is not None else ((-3.0, -3.0), (3.0, 3.0)), dtype=float)
     lo, hi = box[0], box[1]
-    sys_cls = SYSTEMS.get(system)
-    if sys_cls is None:
-        raise ValueError(f"system: unknown system {system!r}; known systems: {', '.join(system_names())}")
+    sys_cls = system_class(system)
 
     def inner(m: float) -> np.ndarray:  # a uniform point at least m inside the box
         return rng.uniform(lo + m, hi - m)

@@ -1,9 +1,11 @@
 """The closed loop of Algorithm 1 and its closed-loop conformal calibration (lines 3 to 5).
 
-Each control step: measure the true state, update the obstacles' measured positions and velocities,
+The loop talks to a plant (``kcpmpc.protocols.Plant``), never to the equations. Each control
+step: read the measured state and the obstacles as measured now (their positions and velocities),
 ask the reference generator for a local waypoint (line 9), solve the MPC (line 10), apply the first
-input (plus the scenario's input noise) to the true system (plus process noise), advance the
-obstacles. The noise acts on the true system only and is drawn from the run's seed.
+input to the plant. The default plant, ``kcpmpc.plant.SystemPlant``, is the scenario's system with
+its disturbance (noise on the applied input and on the state, drawn from the run's seed) and its
+moving obstacles.
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional
+from typing import Callable, List, Optional
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -25,6 +27,9 @@ from .conformal import AdaptiveConformal, ConformalCalibrator, HorizonCalibrator
 from .data import collect_random
 from .lifting import load_model, make_model, save_model
 from .mpc import MPC, MPCSettings
+from .obstacles import min_signed_distance
+from .plant import SystemPlant
+from .protocols import Plant
 from .reference import ReferenceGenerator, TargetOnlyReference
 from .scenario import Scenario, random_scenario
 
@@ -69,6 +74,8 @@ class RunResult:
     plans: np.ndarray                    # (steps, N + 1, 2) predicted positions
     targets: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     deltas: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (steps,) first-step margin
+    # (steps,) bool: collisions in the plant's own judgement (``Plant.collided``)
+    plant_collided: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
     @property
     def collisions(self) -> np.ndarray:
@@ -121,8 +128,15 @@ def make_controller(scenario: Scenario, model, controller: str = "rg", delta=0.0
 def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float = 0.0,
                  confidence: float = 0.0, seed: int = 0, max_steps: Optional[int] = None,
                  settings: Optional[MPCSettings] = None, progress: bool = False,
-                 controller_objects=None, online: Optional[AdaptiveConformal] = None) -> RunResult:
+                 controller_objects=None, online: Optional[AdaptiveConformal] = None,
+                 plant: Optional[Plant] = None) -> RunResult:
     """Run Algorithm 1 (lines 6 to 12) on ``scenario`` with tightening margin ``delta``.
+
+    The loop talks to ``plant`` (default: ``SystemPlant.from_scenario``, the scenario's system
+    with its disturbance and moving obstacles), reset to the scenario's start with ``seed``:
+    every step it reads the measured state and the obstacles as measured now, asks the reference
+    for a waypoint, solves the MPC and applies its input. The clearance is the exact signed
+    distance to the measured obstacles.
 
     ``online``: a fitted ``AdaptiveConformal`` (Gibbs & Candes 2021) that sets the margin at
     every step from the scores seen so far (calibration scores first, then the run's own one-step
@@ -135,47 +149,47 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
     mpc.reset()
     if hasattr(reference, "reset"):
         reference.reset()
-    rng = np.random.default_rng(seed)
-    dist = scenario.disturbance
-    obstacles = scenario.obstacle_set
+    plant = SystemPlant.from_scenario(scenario) if plant is None else plant
     pos = list(system.position_indices)
     steps_max = scenario.max_steps if max_steps is None else int(max_steps)
     online_eps = 1e-3  # the eps of Theorem 1, as in ConformalCalibrator
 
-    def clearance(x, t):
-        return float(obstacles.min_signed_distance(x[pos], t, scenario.agent_radius))
+    def clearance(x, obstacles):
+        return float(min_signed_distance(obstacles, x[pos], 0.0, scenario.agent_radius))
 
     def wall(x):
         if scenario.workspace is None:
             return np.inf
         return float(scenario.workspace.signed_distance(x[pos], scenario.agent_radius))
 
-    x = scenario.start.astype(float).copy()
-    traj, inputs, preds, clear, wclear = [x], [], [], [clearance(x, 0.0)], [wall(x)]
-    slack, waypoints, plans, times, deltas = [], [], [], [], []
+    x = plant.reset(scenario.start, seed)
+    measured = plant.obstacles()
+    traj, inputs, preds, clear, wclear = [x], [], [], [clearance(x, measured)], [wall(x)]
+    slack, waypoints, plans, times, deltas, judged = [], [], [], [], [], []
     target_index = 0
     n_targets = len(scenario.targets)
     bar = tqdm(range(steps_max), disable=not progress, desc=f"{scenario.name}:{controller}", leave=False)
     for k in bar:
-        t = k * system.dt
         t0 = time.perf_counter()
         if online is not None and k > 0:
             mpc.set_delta(online.margin(eps=online_eps))
         deltas.append(float(mpc.delta[0]))
         target = scenario.targets[target_index]
-        # the waypoint is near: the reference keeps the first step's margin (horizon-wise margins grow)
-        waypoint = reference(x[pos], target, obstacles, t, float(mpc.delta[0]), scenario.agent_radius)
-        step = mpc.step(x, waypoint, t)
+        # the waypoint is near: the reference keeps the first step's margin (horizon-wise margins
+        # grow); snapshots are queried at time 0 (their present)
+        waypoint = reference(x[pos], target, measured, 0.0, float(mpc.delta[0]), scenario.agent_radius)
+        step = mpc.step(x, waypoint, plant.t, obstacles=measured)
         times.append(1e3 * (time.perf_counter() - t0))
         u = step.u
         preds.append(model.predict(x[None], u[None])[0])
-        applied = u + rng.normal(size=system.n_u) * dist.input_std
-        x = system.step(x, applied) + rng.normal(size=system.n_x) * dist.process_std
+        x = plant.apply(u)
+        measured = plant.obstacles()
+        judged.append(bool(plant.collided()))
         traj.append(x)
         inputs.append(u)
         if online is not None:
             online.update(float(np.linalg.norm(x[pos] - preds[-1][pos])))
-        clear.append(clearance(x, t + system.dt))
+        clear.append(clearance(x, measured))
         wclear.append(wall(x))
         slack.append(step.slack_active)
         waypoints.append(waypoint)
@@ -188,7 +202,7 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
     collisions = _collisions(clear_arr, wall_arr)
     return RunResult(
         scenario=scenario.name, controller=controller, confidence=confidence,
-        delta=float(max(np.max(mpc.delta), max(deltas, default=0.0))), dt=system.dt,
+        delta=float(max(np.max(mpc.delta), max(deltas, default=0.0))), dt=plant.dt,
         reached_all=target_index == n_targets, targets_reached=target_index, steps=len(inputs),
         collision_steps=int(collisions.sum()), min_clearance=float(clear_arr.min()),
         slack_active_steps=int(np.sum(slack)), solver_failures=mpc.failures, solve_ms=times,
@@ -196,7 +210,8 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
         predictions=np.array(preds).reshape(-1, system.n_x), clearance=clear_arr,
         workspace_clearance=wall_arr, slack_active=np.array(slack, dtype=bool),
         waypoints=np.array(waypoints).reshape(-1, 2), plans=np.array(plans),
-        targets=np.asarray(scenario.targets), deltas=np.array(deltas))
+        targets=np.asarray(scenario.targets), deltas=np.array(deltas),
+        plant_collided=np.array(judged, dtype=bool))
 
 
 # -- closed-loop calibration (Algorithm 1, lines 3 to 5) --------------------------------------------
@@ -267,16 +282,22 @@ def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
 
 def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
               delta: float = 0.05, max_steps: int = 300, horizon: int = 10,
-              progress: bool = True) -> Calibration:
+              progress: bool = True,
+              plant_factory: Optional[Callable[[Scenario], Plant]] = None) -> Calibration:
     """Algorithm 1, lines 3 to 5: run the learned model under the deployment controller on random
     training scenarios (never the evaluation ones) with the task's system, dt, disturbance, radius
     and workspace; collect (x_true, x_pred) one-step pairs and the i-step-ahead errors; fit the
-    calibrators on the position error. ``delta`` is the nominal margin used while collecting."""
+    calibrators on the position error. ``delta`` is the nominal margin used while collecting.
+    ``plant_factory(scenario)`` gives the plant of each training scenario (default
+    ``SystemPlant.from_scenario``)."""
     x_true, x_pred, multi = [], [], []
     pos = list(like.system.position_indices)
+    make_plant = plant_factory or SystemPlant.from_scenario
+    log.info("calibrating in closed loop on %d random training scenarios", n_scenarios)
     for i, s in enumerate(tqdm(training_scenarios(like, n_scenarios, seed), disable=not progress,
                                desc="calibration runs")):
-        res = run_scenario(s, model, controller, delta=delta, seed=seed + i, max_steps=max_steps)
+        res = run_scenario(s, model, controller, delta=delta, seed=seed + i, max_steps=max_steps,
+                           plant=make_plant(s))
         x_true.append(res.trajectory[1:])
         x_pred.append(res.predictions)
         multi.append(horizon_errors(model, res.trajectory, res.inputs, horizon, pos))

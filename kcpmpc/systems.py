@@ -1,24 +1,62 @@
-"""Systems with unknown dynamics x+ = f(x, u): the "true" plants that kcpmpc learns and controls.
+"""Systems x+ = f(x, u): what kcpmpc needs to know about a robot, and the "true" plants it ships.
 
-Every system exposes the same small interface (state and input sizes, ``dt``, input bounds, which
-state components are the position and which are angles) and its step twice: in numpy, for the
-simulator and data collection, and as a CasADi ``Function``, for the nonlinear baseline and tests.
-The dynamics are written once (``_dynamics``) against a tiny math namespace so both paths agree.
+A system is a subclass of ``System`` that states its layout as class attributes and, when its
+equations are known, its true step::
+
+    class DoubleIntegrator(System):
+        name = "double_integrator"
+        state_names = ("x", "y", "vx", "vy")
+        input_names = ("ax", "ay")
+        position_indices = (0, 1)            # which state components are the position (x, y)
+        default_u_lower, default_u_upper = (-1.0, -1.0), (1.0, 1.0)
+        sample_lower = (-3.0, -3.0, -1.0, -1.0)   # box of initial states for random excitation
+        sample_upper = (3.0, 3.0, 1.0, 1.0)
+
+        def step(self, x, u):                # the true step, plain numpy
+            return x + self.dt * np.array([x[2], x[3], u[0], u[1]])
+
+Control never needs the equations (the MPC uses the learned model); simulation and random data
+collection do. Three levels:
+
+* ``step(x, u)`` overridden: a plain numpy step (one state at a time is enough).
+* ``dynamics(x, u, m)`` overridden instead: the step written once on lists of components against
+  a math namespace ``m`` (``cos``, ``sin``, ``tan``, ``clip``), which gives both the numpy
+  ``step`` (broadcasting over leading axes) and the CasADi ``casadi_step`` (kcpmpc's own systems).
+* neither: a system whose equations kcpmpc does not know (a simulator such as IR-SIM, a real
+  robot). It can be learned from recorded data and controlled on a ``Plant``; ``step`` raises
+  ``UnknownDynamicsError``.
+
+Constructor parameters follow the scikit-learn convention: every ``__init__`` argument is stored
+under its own name, so ``params()`` rebuilds the system and files can record it.
+
+Systems are found by name: kcpmpc's own, those added with ``register_system(name, cls)``, and
+those of installed packages that declare an entry point in the group ``kcpmpc.systems``
+(``name = "package.module:Class"``), loaded when first asked for.
 """
 from __future__ import annotations
 
+import hashlib
+import inspect
 import math
 import types
-from typing import Callable, Dict, Sequence, Tuple
+from importlib import metadata
+from typing import Dict, List, Optional, Sequence, Tuple, Type
 
 import casadi as ca
 import numpy as np
 
-__all__ = ["System", "Unicycle", "KinematicBicycle", "SYSTEMS", "make_system", "system_names"]
+__all__ = ["System", "Unicycle", "KinematicBicycle", "UnknownDynamicsError", "register_system",
+           "system_class", "make_system", "system_names", "ENTRY_POINT_GROUP"]
+
+ENTRY_POINT_GROUP = "kcpmpc.systems"
 
 _NUMPY_MATH = types.SimpleNamespace(cos=np.cos, sin=np.sin, tan=np.tan, clip=np.clip)
 _CASADI_MATH = types.SimpleNamespace(cos=ca.cos, sin=ca.sin, tan=ca.tan,
                                      clip=lambda v, lo, hi: ca.fmin(ca.fmax(v, lo), hi))
+
+
+class UnknownDynamicsError(NotImplementedError, ValueError):
+    """The system's equations are not known to kcpmpc: it cannot be simulated, only run on a plant."""
 
 
 def _check_positive(name: str, value: float) -> float:
@@ -29,10 +67,41 @@ def _check_positive(name: str, value: float) -> float:
     return float(value)
 
 
-class System:
-    """Discrete-time system x+ = f(x, u) with box input bounds.
+def _check_layout(cls) -> None:
+    """The class attributes describe a usable system (names, indices, boxes)."""
+    where = f"system class {cls.__name__}"
+    if not isinstance(cls.name, str) or not cls.name.strip():
+        raise ValueError(f"{where}: name must be a non-empty string, got {cls.name!r}")
+    for attr in ("state_names", "input_names"):
+        names = getattr(cls, attr)
+        if (not isinstance(names, (tuple, list)) or not names
+                or not all(isinstance(n, str) and n.strip() for n in names)):
+            raise ValueError(f"{where}: {attr} must be a non-empty tuple of strings, got {names!r}")
+    columns = list(cls.state_names) + list(cls.input_names)
+    if "episode" in columns or len(set(columns)) != len(columns):
+        raise ValueError(f"{where}: state and input names must be distinct and not 'episode', "
+                         f"got {columns}")
+    n_x = len(cls.state_names)
+    for attr, count in (("position_indices", 2), ("angle_indices", None)):
+        idx = getattr(cls, attr)
+        ok = (isinstance(idx, (tuple, list)) and all(
+            isinstance(i, (int, np.integer)) and not isinstance(i, bool) and 0 <= i < n_x for i in idx)
+            and len(set(idx)) == len(idx) and (count is None or len(idx) == count))
+        if not ok:
+            size = "two distinct" if count else "distinct"
+            raise ValueError(f"{where}: {attr} must be {size} state indices in 0..{n_x - 1}, got {idx!r}")
+    if set(cls.position_indices) & set(cls.angle_indices):
+        raise ValueError(f"{where}: a state component cannot be both a position and an angle")
 
-    Subclasses set the class attributes and implement ``_dynamics`` on lists of components.
+
+class System:
+    """Discrete-time system x+ = f(x, u) with box input bounds (see the module docstring).
+
+    Class attributes: ``name``; ``state_names``, ``input_names`` (also the columns of recorded
+    data files); ``position_indices`` (the two components that are the position x, y) and
+    ``angle_indices`` (components that wrap, lifted as cos/sin); ``default_u_lower`` /
+    ``default_u_upper`` (input bounds); ``sample_lower`` / ``sample_upper`` (box of initial states
+    for random excitation, optional).
     """
 
     name: str = "system"
@@ -42,12 +111,12 @@ class System:
     angle_indices: Tuple[int, ...] = ()
     default_u_lower: Tuple[float, ...] = ()
     default_u_upper: Tuple[float, ...] = ()
-    #: box of initial states for random data collection (positions in metres, angles in radians)
-    sample_lower: Tuple[float, ...] = ()
-    sample_upper: Tuple[float, ...] = ()
+    sample_lower: Optional[Tuple[float, ...]] = None
+    sample_upper: Optional[Tuple[float, ...]] = None
 
     def __init__(self, dt: float = 0.1, u_lower: Sequence[float] | None = None,
                  u_upper: Sequence[float] | None = None):
+        _check_layout(type(self))
         self.dt = _check_positive("dt", dt)
         lower = np.asarray(self.default_u_lower if u_lower is None else u_lower, dtype=float)
         upper = np.asarray(self.default_u_upper if u_upper is None else u_upper, dtype=float)
@@ -61,7 +130,7 @@ class System:
         self.u_lower, self.u_upper = lower, upper
         self._casadi_step: ca.Function | None = None
 
-    # -- sizes -------------------------------------------------------------------------------
+    # -- sizes and description ---------------------------------------------------------------
     @property
     def n_x(self) -> int:
         return len(self.state_names)
@@ -70,35 +139,83 @@ class System:
     def n_u(self) -> int:
         return len(self.input_names)
 
-    def params(self) -> Dict[str, float]:
-        """Parameters that, with ``name``, rebuild this system (used as a cache key and in files)."""
-        return {"dt": self.dt, "u_lower": self.u_lower.tolist(), "u_upper": self.u_upper.tolist()}
+    def params(self) -> Dict[str, object]:
+        """The constructor's arguments, read from the attributes of the same names
+        (scikit-learn's convention): ``make_system(name, **params())`` rebuilds the system."""
+        out: Dict[str, object] = {}
+        for key, p in inspect.signature(type(self).__init__).parameters.items():
+            if key == "self" or p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
+                continue
+            if not hasattr(self, key):
+                raise ValueError(f"{type(self).__name__}.__init__ argument {key!r} is not stored "
+                                 f"as self.{key}: params() cannot rebuild the system")
+            value = getattr(self, key)
+            out[key] = value.tolist() if isinstance(value, np.ndarray) else value
+        return out
+
+    @property
+    def has_dynamics(self) -> bool:
+        """Whether kcpmpc knows the true step (``step`` or ``dynamics`` is defined)."""
+        cls = type(self)
+        return cls.step is not System.step or cls.dynamics is not System.dynamics
+
+    def dynamics_fingerprint(self) -> Optional[str]:
+        """Hash of the source code of this system's class and its bases below ``System``, or
+        None when the source is not visible (a class built at run time): a changed dynamics
+        changes it."""
+        h = hashlib.sha256()
+        for cls in type(self).__mro__:
+            if cls is System or not issubclass(cls, System):
+                continue
+            try:
+                h.update(inspect.getsource(cls).encode())
+            except (OSError, TypeError):
+                return None
+        return h.hexdigest()[:16]
+
+    def describe(self) -> dict:
+        """What a model file records about its system (JSON): name, parameters, dt, state
+        layout, input bounds and the dynamics' fingerprint."""
+        return {"name": self.name, "params": self.params(), "dt": self.dt,
+                "state_names": list(self.state_names), "input_names": list(self.input_names),
+                "position_indices": [int(i) for i in self.position_indices],
+                "angle_indices": [int(i) for i in self.angle_indices],
+                "u_lower": self.u_lower.tolist(), "u_upper": self.u_upper.tolist(),
+                "dynamics": self.dynamics_fingerprint()}
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(dt={self.dt})"
 
     # -- dynamics ----------------------------------------------------------------------------
-    def _dynamics(self, x: list, u: list, m: types.SimpleNamespace) -> list:
-        raise NotImplementedError
+    def dynamics(self, x: list, u: list, m: types.SimpleNamespace) -> list:
+        """The step on lists of components, against the math namespace ``m`` (numpy or CasADi).
+        Override this (or ``step``); the base class has no equations."""
+        raise UnknownDynamicsError(
+            f"system {self.name!r} has no known equations (neither step nor dynamics is defined): "
+            f"kcpmpc can learn it from recorded data and control it on a plant, not simulate it")
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """x+ = f(x, u) in numpy; broadcasts over leading axes (``x`` is (..., n_x))."""
+        """The true step x+ = f(x, u) in numpy; broadcasts over leading axes (``x`` is (..., n_x))."""
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
         if x.shape[-1:] != (self.n_x,) or u.shape[-1:] != (self.n_u,):
             raise ValueError(f"{self.name}.step needs x (..., {self.n_x}) and u (..., {self.n_u}), "
                              f"got {x.shape} and {u.shape}")
-        out = self._dynamics([x[..., i] for i in range(self.n_x)],
-                             [u[..., j] for j in range(self.n_u)], _NUMPY_MATH)
+        out = self.dynamics([x[..., i] for i in range(self.n_x)],
+                            [u[..., j] for j in range(self.n_u)], _NUMPY_MATH)
         return np.stack(np.broadcast_arrays(*out), axis=-1)
 
     def casadi_step(self) -> ca.Function:
-        """The same step as a CasADi ``Function`` ``f(x, u) -> x_next`` (built once, cached)."""
+        """The same step as a CasADi ``Function`` ``f(x, u) -> x_next`` (built once, cached);
+        needs ``dynamics``."""
+        if type(self).dynamics is System.dynamics:
+            raise UnknownDynamicsError(f"system {self.name!r} has no CasADi dynamics (only "
+                                       f"{'a numpy step' if self.has_dynamics else 'no equations'})")
         if self._casadi_step is None:
             x = ca.SX.sym("x", self.n_x)
             u = ca.SX.sym("u", self.n_u)
-            out = self._dynamics([x[i] for i in range(self.n_x)], [u[j] for j in range(self.n_u)],
-                                 _CASADI_MATH)
+            out = self.dynamics([x[i] for i in range(self.n_x)], [u[j] for j in range(self.n_u)],
+                                _CASADI_MATH)
             self._casadi_step = ca.Function("f", [x, u], [ca.vertcat(*out)], ["x", "u"], ["x_next"])
         return self._casadi_step
 
@@ -108,20 +225,10 @@ class System:
     def position(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(x)[..., list(self.position_indices)]
 
-    def heading(self, x: np.ndarray) -> np.ndarray:
-        """Heading angle, used by the simulator and plots (first angle component)."""
-        return np.asarray(x)[..., self.angle_indices[0]]
-
     def stop_input(self, x: np.ndarray) -> np.ndarray:
-        """The input that brings the system to rest fastest; the MPC's last-resort fallback."""
+        """The input that brings the system to rest fastest; the MPC's last-resort fallback.
+        The default is zero clipped to the bounds (right for velocity inputs)."""
         return np.clip(np.zeros(self.n_u), self.u_lower, self.u_upper)
-
-    def wrap_state(self, x: np.ndarray) -> np.ndarray:
-        """Wrap angle components to (-pi, pi]."""
-        x = np.array(x, dtype=float)
-        for i in self.angle_indices:
-            x[..., i] = np.arctan2(np.sin(x[..., i]), np.cos(x[..., i]))
-        return x
 
 
 class Unicycle(System):
@@ -137,7 +244,7 @@ class Unicycle(System):
     sample_lower = (-3.0, -3.0, -np.pi)
     sample_upper = (3.0, 3.0, np.pi)
 
-    def _dynamics(self, x, u, m):
+    def dynamics(self, x, u, m):
         px, py, th = x
         v, w = u
         dt = self.dt
@@ -160,8 +267,6 @@ class KinematicBicycle(System):
     angle_indices = (2,)
     default_u_lower = (-2.0, -0.6)
     default_u_upper = (2.0, 0.6)
-    sample_lower = (-3.0, -3.0, -np.pi, -0.5)
-    sample_upper = (3.0, 3.0, np.pi, 1.5)
 
     def __init__(self, dt: float = 0.1, wheelbase: float = 0.3, max_speed: float = 1.5,
                  max_reverse: float = 0.5, u_lower=None, u_upper=None):
@@ -172,11 +277,7 @@ class KinematicBicycle(System):
         self.sample_lower = (-3.0, -3.0, -np.pi, -self.max_reverse)
         self.sample_upper = (3.0, 3.0, np.pi, self.max_speed)
 
-    def params(self):
-        return {**super().params(), "wheelbase": self.wheelbase, "max_speed": self.max_speed,
-                "max_reverse": self.max_reverse}
-
-    def _dynamics(self, x, u, m):
+    def dynamics(self, x, u, m):
         px, py, th, v = x
         a, delta = u
         dt = self.dt
@@ -191,18 +292,66 @@ class KinematicBicycle(System):
         return np.array([a, 0.0])
 
 
-SYSTEMS: Dict[str, Callable[..., System]] = {"unicycle": Unicycle, "bicycle": KinematicBicycle}
+# -- the registry -----------------------------------------------------------------------------------
+_REGISTRY: Dict[str, Type[System]] = {"unicycle": Unicycle, "bicycle": KinematicBicycle}
 
 
-def system_names() -> list:
-    return sorted(SYSTEMS)
+def register_system(name: str, cls: Type[System], replace: bool = False) -> Type[System]:
+    """Make ``cls`` (a ``System`` subclass whose ``name`` is ``name``) known to ``make_system``,
+    scenario files and the command line. Registering another class under a taken name needs
+    ``replace=True``. Returns ``cls`` (usable as a decorator through ``functools.partial``)."""
+    if not (isinstance(cls, type) and issubclass(cls, System)):
+        raise ValueError(f"register_system({name!r}, ...): needs a subclass of kcpmpc.systems.System, "
+                         f"got {cls!r}")
+    _check_layout(cls)
+    if cls.name != name:
+        raise ValueError(f"register_system({name!r}, {cls.__name__}): the class's name is {cls.name!r}")
+    old = _REGISTRY.get(name)
+    if old is not None and old is not cls and not replace:
+        raise ValueError(f"system {name!r} is already registered ({old.__module__}.{old.__qualname__}); "
+                         f"pass replace=True to replace it")
+    _REGISTRY[name] = cls
+    return cls
+
+
+def _entry_points() -> list:
+    try:
+        return list(metadata.entry_points(group=ENTRY_POINT_GROUP))
+    except TypeError:  # Python 3.9: entry_points() takes no arguments
+        return list(metadata.entry_points().get(ENTRY_POINT_GROUP, []))
+
+
+def _load_entry_point(ep) -> Type[System]:
+    where = f"entry point {ep.name!r} ({ep.value}) of group {ENTRY_POINT_GROUP!r}"
+    try:
+        cls = ep.load()
+    except Exception as exc:  # a broken plugin: one line naming it
+        raise ValueError(f"cannot load the {where}: {type(exc).__name__}: {exc}") from None
+    try:
+        return register_system(ep.name, cls)
+    except ValueError as exc:
+        raise ValueError(f"the {where} is not a usable system: {exc}") from None
+
+
+def system_class(name: str) -> Type[System]:
+    """The class of a system by name: registered, else from an installed package's entry point."""
+    if name in _REGISTRY:
+        return _REGISTRY[name]
+    for ep in _entry_points():
+        if ep.name == name:
+            return _load_entry_point(ep)
+    raise ValueError(f"unknown system {name!r}; known systems: {', '.join(system_names())}")
+
+
+def system_names() -> List[str]:
+    """Names of the registered systems and of those installed packages declare (not loaded)."""
+    return sorted(set(_REGISTRY) | {ep.name for ep in _entry_points()})
 
 
 def make_system(name: str, **params) -> System:
-    """Build a registered system by name; unknown names or parameters raise ``ValueError``."""
-    if name not in SYSTEMS:
-        raise ValueError(f"unknown system {name!r}; known systems: {', '.join(system_names())}")
+    """Build a system by name; unknown names or parameters raise ``ValueError``."""
+    cls = system_class(name)
     try:
-        return SYSTEMS[name](**params)
+        return cls(**params)
     except TypeError as exc:  # an unexpected keyword
         raise ValueError(f"bad parameter for system {name!r}: {exc}") from None
