@@ -31,7 +31,7 @@ from kcpmpc.obstacles import (Obstacle, ObstacleSet, Workspace, _check_number, _
 from kcpmpc.systems import SYSTEMS, System, make_system, system_names
 
 __all__ = ["Scenario", "Disturbance", "ScenarioError", "parse_scenario", "load_scenario",
-           "example_path", "list_examples", "random_scenario"]
+           "example_path", "list_examples", "random_scenario", "dense_scenario", "DENSE_LAYOUTS"]
 
 EXAMPLES_DIR = Path(__file__).parent / "examples"
 
@@ -425,6 +425,123 @@ def random_scenario(rng, system: str = "unicycle", n_obstacles=(2, 5), moving: b
             "agent_radius": agent_radius, "obstacles": obstacles}
     if workspace is not None:
         data["workspace"] = {"lower": lo.tolist(), "upper": hi.tolist()}
+    if disturbance is not None:
+        data["disturbance"] = disturbance
+    return parse_scenario(data)
+
+
+DENSE_LAYOUTS = ("grid", "scatter")
+
+
+def _sweep_samples(ob: Obstacle, n: int = 21) -> np.ndarray:
+    """Times covering a back-and-forth obstacle's whole range (one time for a static one)."""
+    return np.linspace(0.0, ob.reverse_every, n) if ob.moving else np.zeros(1)
+
+
+def dense_scenario(rng, system: str = "unicycle", layout: str = "grid", n_obstacles=(30, 100),
+                   lane=(2.0, 4.0), agent_radius: float = 0.1, moving: float = 0.0,
+                   dt: float = 0.1, workspace=((-4.0, -4.0), (4.0, 4.0)),
+                   disturbance: dict | None = None) -> Scenario:
+    """A random dense field of small circles with lanes between them, to cross from left to right.
+
+    ``layout`` "grid": an aligned grid of circles (radius 0.05-0.15 m) whose lanes (the gaps
+    between neighbouring circles) are ``lane`` robot widths (2 * ``agent_radius``; a (low, high)
+    range is drawn once per field), as many columns and rows as fit in the field region
+    x in [-3, 3] (of the default box), capped at ``n_obstacles``' upper end. "scatter": circles
+    placed by rejection, each keeping ``lane`` robot widths (drawn per circle; a pair keeps the
+    larger) from every other over their whole sweeps, until ``n_obstacles`` (drawn in the
+    range) are placed or 4000 tries fail. A share ``moving`` of the circles moves back and forth
+    (0.05-0.15 m/s) about its place, over a quarter of its lane in a grid (two neighbours keep
+    three quarters of the lane) and half of it in a scatter. The start (heading within 90
+    degrees of +x) is left of the field and the target right of it, both 0.3 m + radius clear of
+    every sweep. Deterministic for a given ``rng`` (a numpy Generator or a seed).
+    """
+    rng = np.random.default_rng(rng)
+    if layout not in DENSE_LAYOUTS:
+        raise ValueError(f"layout: must be one of {DENSE_LAYOUTS}, got {layout!r}")
+    sys_cls = SYSTEMS.get(system)
+    if sys_cls is None:
+        raise ValueError(f"system: unknown system {system!r}; known systems: {', '.join(system_names())}")
+    if not 0.0 <= moving <= 1.0:
+        raise ValueError(f"moving: must be a share in [0, 1], got {moving!r}")
+    lo, hi = np.array(workspace, dtype=float)
+    width = 2.0 * agent_radius if agent_radius > 0 else 0.1
+    n_lo, n_hi = (n_obstacles, n_obstacles) if isinstance(n_obstacles, (int, np.integer)) else n_obstacles
+    lane_lo, lane_hi = (lane, lane) if isinstance(lane, (int, float)) else lane
+    field_lo = np.array([lo[0] + 1.0, lo[1] + 0.2])  # a free column at each side for start and target
+    field_hi = np.array([hi[0] - 1.0, hi[1] - 0.2])
+    span = field_hi - field_lo
+
+    def moving_spec(center, radius, gap):
+        d = {"shape": "circle", "center": [float(c) for c in center], "radius": float(radius)}
+        if rng.random() < moving:
+            heading, speed = rng.uniform(-np.pi, np.pi), rng.uniform(0.05, 0.15)
+            d["velocity"] = [speed * math.cos(heading), speed * math.sin(heading)]
+            d["reverse_every"] = float(0.5 * gap / speed)
+            d["center"] = (np.asarray(center) - 0.25 * gap * np.array([math.cos(heading), math.sin(heading)])).tolist()
+        return d
+
+    specs = []
+    if layout == "grid":
+        gap = float(rng.uniform(lane_lo, lane_hi)) * width
+        radius = float(rng.uniform(0.05, 0.15))
+        step = 2 * radius + gap
+        nx, ny = (np.floor((span - 2 * radius) / step).astype(int) + 1)
+        nx = min(nx, n_hi)
+        ny = min(ny, max(1, n_hi // nx))
+        extent = (np.array([nx, ny]) - 1) * step
+        origin = field_lo + radius + rng.uniform(0, 1, 2) * (span - 2 * radius - extent)
+        for i in range(nx):
+            for j in range(ny):
+                # a moving circle keeps half a lane to its neighbours over its sweep
+                specs.append(moving_spec(origin + step * np.array([i, j]), radius, gap / 2))
+    else:
+        target_count = _count(rng, (n_lo, n_hi), "n_obstacles")
+        placed = []  # (obstacle, gap)
+        for _ in range(4000):
+            if len(specs) == target_count:
+                break
+            radius = float(rng.uniform(0.05, 0.15))
+            gap = float(rng.uniform(lane_lo, lane_hi)) * width
+            center = rng.uniform(field_lo + radius, field_hi - radius)
+            d = moving_spec(center, radius, gap)
+            ob = obstacle_from_dict(d)
+            ts = _sweep_samples(ob)
+            ok = True
+            for other, other_gap in placed:
+                tt = _sweep_samples(other)
+                # the closest approach of the two sweeps, over every pair of their times
+                c1, c2 = ob.center_at(ts)[:, None, :], other.center_at(tt)[None, :, :]
+                clear = np.linalg.norm(c1 - c2, axis=-1).min() - ob.radius - other.radius
+                if clear < max(gap, other_gap):
+                    ok = False
+                    break
+            if ok:
+                specs.append(d)
+                placed.append((ob, gap))
+
+    sys_probe = sys_cls(dt=dt)
+    obstacles = [obstacle_from_dict(d) for d in specs]
+
+    def clear_point(x: float) -> np.ndarray:
+        for _ in range(200):
+            p = np.array([x, rng.uniform(lo[1] + 0.5, hi[1] - 0.5)])
+            if all(ob.signed_distance(p[None, None, :], _sweep_samples(ob)[None, :]).min()
+                   >= 0.3 + agent_radius for ob in obstacles):
+                return p
+        raise ValueError("dense_scenario: no clear start or target point found")
+
+    start_pos, target = clear_point(lo[0] + 0.5), clear_point(hi[0] - 0.5)
+    start = np.zeros(sys_probe.n_x)
+    start[list(sys_probe.position_indices)] = start_pos
+    if sys_probe.angle_indices:
+        start[sys_probe.angle_indices[0]] = rng.uniform(-np.pi / 2, np.pi / 2)
+    path = float(np.linalg.norm(target - start_pos))
+    data = {"name": f"dense-{layout}-{int(rng.integers(10**9))}", "system": {"name": system, "dt": dt},
+            "start": start.tolist(), "targets": [target.tolist()], "tolerance": 0.15,
+            "max_steps": int(math.ceil((2.0 * path / 0.25 + 20.0) / dt)),
+            "agent_radius": agent_radius, "workspace": {"lower": lo.tolist(), "upper": hi.tolist()},
+            "obstacles": specs}
     if disturbance is not None:
         data["disturbance"] = disturbance
     return parse_scenario(data)

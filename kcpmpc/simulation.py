@@ -25,6 +25,7 @@ from .conformal import AdaptiveConformal, ConformalCalibrator, HorizonCalibrator
 from .data import collect_random
 from .lifting import load_model, make_model, save_model
 from .mpc import MPC, MPCSettings
+from .progress import ProgressMonitor
 from .reference import ReferenceGenerator, TargetOnlyReference
 from .scenario import Scenario, random_scenario
 
@@ -69,6 +70,9 @@ class RunResult:
     plans: np.ndarray                    # (steps, N + 1, 2) predicted positions
     targets: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     deltas: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (steps,) first-step margin
+    termination: str = "max_steps"       # why the run ended: one of progress.TERMINATIONS
+    steps_without_progress: int = 0      # at the end of the run (progress.ProgressMonitor)
+    max_steps_without_progress: int = 0  # the longest such stretch of the run
 
     @property
     def collisions(self) -> np.ndarray:
@@ -89,6 +93,9 @@ class RunResult:
             "min_clearance": finite(self.min_clearance),
             "slack_active_steps": int(self.slack_active_steps),
             "solver_failures": int(self.solver_failures),
+            "termination": self.termination,
+            "steps_without_progress": int(self.steps_without_progress),
+            "max_steps_without_progress": int(self.max_steps_without_progress),
             "solve_ms": {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)),
                          "max": float(ms.max())},
             "trajectory": self.trajectory.tolist(),
@@ -121,8 +128,13 @@ def make_controller(scenario: Scenario, model, controller: str = "rg", delta=0.0
 def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float = 0.0,
                  confidence: float = 0.0, seed: int = 0, max_steps: Optional[int] = None,
                  settings: Optional[MPCSettings] = None, progress: bool = False,
-                 controller_objects=None, online: Optional[AdaptiveConformal] = None) -> RunResult:
+                 controller_objects=None, online: Optional[AdaptiveConformal] = None,
+                 stall_time: Optional[float] = 10.0) -> RunResult:
     """Run Algorithm 1 (lines 6 to 12) on ``scenario`` with tightening margin ``delta``.
+
+    The run ends when every target is reached, after ``max_steps`` (the scenario's by default), or
+    after ``stall_time`` seconds without progress (``progress.ProgressMonitor``; None: never);
+    the result's ``termination`` says which.
 
     ``online``: a fitted ``AdaptiveConformal`` (Gibbs & Candes 2021) that sets the margin at
     every step from the scores seen so far (calibration scores first, then the run's own one-step
@@ -155,6 +167,9 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
     slack, waypoints, plans, times, deltas = [], [], [], [], []
     target_index = 0
     n_targets = len(scenario.targets)
+    monitor = ProgressMonitor(system.dt, stall_time)
+    monitor.start(x[pos], scenario.targets[0])
+    termination = "max_steps"
     bar = tqdm(range(steps_max), disable=not progress, desc=f"{scenario.name}:{controller}", leave=False)
     for k in bar:
         t = k * system.dt
@@ -183,7 +198,12 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
         if np.linalg.norm(x[pos] - target) <= scenario.tolerance:
             target_index += 1
             if target_index == n_targets:
+                termination = "reached"
                 break
+        monitor.update(x[pos], scenario.targets[target_index], target_index)
+        if monitor.stalled:
+            termination = "stopped" if step.status.startswith("stop") else "stalled"
+            break
     clear_arr, wall_arr = np.array(clear), np.array(wclear)
     collisions = _collisions(clear_arr, wall_arr)
     return RunResult(
@@ -196,7 +216,9 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
         predictions=np.array(preds).reshape(-1, system.n_x), clearance=clear_arr,
         workspace_clearance=wall_arr, slack_active=np.array(slack, dtype=bool),
         waypoints=np.array(waypoints).reshape(-1, 2), plans=np.array(plans),
-        targets=np.asarray(scenario.targets), deltas=np.array(deltas))
+        targets=np.asarray(scenario.targets), deltas=np.array(deltas), termination=termination,
+        steps_without_progress=monitor.steps_without_progress,
+        max_steps_without_progress=monitor.max_steps_without_progress)
 
 
 # -- closed-loop calibration (Algorithm 1, lines 3 to 5) --------------------------------------------

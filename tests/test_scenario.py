@@ -354,3 +354,23 @@ def test_random_scenario_options():
     counts = [len(random_scenario(np.random.default_rng(i), n_obstacles=(2, 5)).obstacles)
               for i in range(10)]
     assert max(counts) >= 3
+
+
+@pytest.mark.parametrize("layout", ["grid", "scatter"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_dense_scenario_keeps_its_lanes(layout, seed):
+    from kcpmpc.scenario import dense_scenario
+    s = dense_scenario(seed, layout=layout, agent_radius=0.1, moving=0.3)
+    assert s == dense_scenario(seed, layout=layout, agent_radius=0.1, moving=0.3)
+    assert 30 <= len(s.obstacles) <= 100 and any(ob.moving for ob in s.obstacles)
+    # every pair of circles keeps >= 2 robot widths (grid: 3/4 of its lane while moving) at
+    # every time, checked on a fine time grid, independently of the generator's own sampling
+    t = np.linspace(0.0, 60.0, 601)
+    centers = np.stack([ob.center_at(t) for ob in s.obstacles])          # (n, T, 2)
+    radii = np.array([ob.radius for ob in s.obstacles])
+    gaps = np.linalg.norm(centers[:, None] - centers[None, :], axis=-1) - (radii[:, None] + radii[None, :])[..., None]
+    gaps[np.arange(len(radii)), np.arange(len(radii))] = np.inf
+    assert gaps.min() >= (0.75 if layout == "grid" else 1.0) * 2 * 2 * 0.1 - 1e-9
+    for p in (s.start_position, s.targets[0]):
+        assert s.obstacle_set.min_signed_distance(p, 0.0, 0.1) >= 0.3
+    assert s.start_position[0] < min(ob.center[0] for ob in s.obstacles) < s.targets[0][0]

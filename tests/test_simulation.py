@@ -12,7 +12,8 @@ from kcpmpc.simulation import (calibrate, default_model, make_controller, margin
 
 RESULT_KEYS = {"scenario", "controller", "confidence", "delta", "reached_all", "targets_reached",
                "steps", "time_s", "collision_steps", "min_clearance", "slack_active_steps",
-               "solver_failures", "solve_ms", "trajectory"}
+               "solver_failures", "termination", "steps_without_progress",
+               "max_steps_without_progress", "solve_ms", "trajectory"}
 
 
 def small_scenario(**changes):
