@@ -7,7 +7,11 @@ raw state is the first block of z:
     z = g(x) = [x, cos(x_a), sin(x_a), phi_theta(e(x))],   z+ = A z + B u,   x_hat = C z,
 
 with ``x_a`` the angle components, e(x) = [x without angles, cos x_a, sin x_a] the embedded state
-and phi_theta a tanh MLP. Because the decoder is the fixed read-out C, Lusch's reconstruction loss
+and phi_theta a tanh MLP. ``mlp-bilinear`` (``bilinear=True``) couples the input with z as the
+bilinear model does, z+ = A z + B m(w) + sum_j m_j(w) H_j z with the lifted input w = h(C z, u)
+of ``KoopmanModel`` (u itself, or an input dictionary): Lusch's model is linear in u, so it cannot
+express that a vehicle's forward input moves it along its heading, and reaches no example in
+closed loop; with the coupling it can. A, B and H are trained with the weights. Because the decoder is the fixed read-out C, Lusch's reconstruction loss
 ||x - C g(x)|| vanishes by construction; its place is taken by the one-step state prediction error.
 The training loss, on windows of ``window`` steps (all errors of the state divided by the standard
 deviation of the one-step state increments, so that position and heading count alike):
@@ -41,7 +45,7 @@ from sklearn.base import BaseEstimator, TransformerMixin
 from tqdm.auto import tqdm
 
 from .data import Trajectories, check_finite
-from .dictionary import embedded_state
+from .dictionary import CASADI, embedded_state
 from .lifting import KoopmanModel, register_model
 
 __all__ = ["MLPLift", "MLPKoopman"]
@@ -194,7 +198,8 @@ def _batch_matrices(Xw: np.ndarray, Uw: np.ndarray) -> Tuple[np.ndarray, np.ndar
 
 
 class MLPKoopman(KoopmanModel):
-    """Koopman model z+ = A z + B u with a learned MLP lift (``MLPLift``), trained end to end.
+    """Koopman model z+ = A z + B u (or, bilinear, + sum_j m_j(w) H_j z) with a learned MLP lift
+    (``MLPLift``), trained end to end.
 
     Parameters
     ----------
@@ -209,9 +214,12 @@ class MLPKoopman(KoopmanModel):
         unless ``max_seconds`` cuts the training).
     progress : show a tqdm bar with the train and validation losses.
     max_seconds : wall-clock limit of the fit (checked after every minibatch).
-    lift, bilinear, ridge : as in ``KoopmanModel``; ``lift`` is only accepted so that ``load_model``
-        can rebuild the model (the fitted lift is always ``MLPLift(n_features, angle_indices,
-        hidden)``), ``bilinear`` must be False, ``ridge`` regularises the least-squares A, B.
+    lift, bilinear, ridge, inputs, input_degree : as in ``KoopmanModel``; ``lift`` is only accepted
+        so that ``load_model`` can rebuild the model (the fitted lift is always
+        ``MLPLift(n_features, angle_indices, hidden)``); ``bilinear`` couples the lifted input
+        with z (z+ = A z + B m(w) + sum_j m_j(w) H_j z: ``mlp-bilinear``; H is trained with A and
+        B), ``inputs`` and ``input_degree`` lift the input, ``ridge`` regularises the
+        least-squares A, B, H.
 
     Use ``fit_trajectories(data)``: the multi-step loss needs episodes. ``fit(X, U, X_next)`` raises.
     After fitting: ``A_, B_, H_`` (zeros), ``C_``, ``lift_``, ``lift_dim_``, ``n_x_``, ``n_u_``,
@@ -227,8 +235,9 @@ class MLPKoopman(KoopmanModel):
                  weights: Sequence[float] = (1.0, 1.0, 0.3, 1e-3), l2: float = 1e-6,
                  patience: int = 20, validation_fraction: float = 0.2, random_state: int = 0,
                  progress: bool = True, max_seconds: float = 60.0, lift=None,
-                 bilinear: bool = False, ridge: float = 1e-12):
-        super().__init__(lift=lift, bilinear=bilinear, ridge=ridge)
+                 bilinear: bool = False, ridge: float = 1e-12, inputs=None, input_degree: int = 1):
+        super().__init__(lift=lift, bilinear=bilinear, ridge=ridge, inputs=inputs,
+                         input_degree=input_degree)
         self.n_features = n_features
         self.angle_indices = angle_indices
         self.hidden = hidden
@@ -246,7 +255,7 @@ class MLPKoopman(KoopmanModel):
 
     @property
     def kind(self) -> str:
-        return "mlp"
+        return "mlp-bilinear" if self.bilinear else "mlp"
 
     # -- checks ------------------------------------------------------------------------------
     def _check_settings(self) -> None:
@@ -268,8 +277,6 @@ class MLPKoopman(KoopmanModel):
             raise ValueError("weights must be 4 finite numbers >= 0 (reconstruction, linear dynamics, "
                              "prediction, infinity norm) with a positive reconstruction or prediction "
                              f"weight, got {self.weights!r}")
-        if self.bilinear:
-            raise ValueError("MLPKoopman learns a linear (bilinear=False) model only")
         if self.lift is not None:
             own = self._new_lift().get_params()
             other = self.lift.get_params() if isinstance(self.lift, MLPLift) else None
@@ -295,24 +302,36 @@ class MLPKoopman(KoopmanModel):
         if n in cache:
             return cache[n]
         lift, L = self._lift, int(self.window)
-        nx, nu, p, nw = self._nx, self._nu, int(self.n_features), lift._n_params()
-        theta = ca.MX.sym("theta", nw + p * p + p * nu)
+        nx, nu, p, nw, q = self._nx, self._nu, int(self.n_features), lift._n_params(), self._nq
+        nh = q * p * p if self.bilinear else 0
+        theta = ca.MX.sym("theta", nw + p * p + p * q + nh)
         X = ca.MX.sym("X", nx, (L + 1) * n)
         U = ca.MX.sym("U", nu, L * n)
         layers = lift.symbolic_layers(theta[:nw])
         A = ca.reshape(theta[nw:nw + p * p], p, p)
-        B = ca.reshape(theta[nw + p * p:], p, nu)
+        B = ca.reshape(theta[nw + p * p:nw + p * p + p * q], p, q)
+        Hs = ca.reshape(theta[nw + p * p + p * q:], q * p, p) if self.bilinear else None
+
+        def step(Z, Uk):  # z+ = A z + B m(w) + sum_j m_j(w) H_j z, w = h(C z, u), column-wise
+            M = self._lifted_input([Z[i, :] for i in range(nx)], [Uk[j, :] for j in range(nu)], CASADI)
+            out = ca.mtimes(A, Z) + ca.mtimes(B, ca.vertcat(*M))
+            if Hs is not None:
+                Y = ca.mtimes(Hs, Z)
+                for j, mj in enumerate(M):
+                    out = out + Y[j * p:(j + 1) * p, :] * ca.repmat(mj, p, 1)
+            return out
+
         scale = ca.repmat(ca.DM(1.0 / self._dx_scale), 1, L * n)
         G = lift.symbolic(X, layers)
         Z0, Z1 = G[:, :L * n], G[:, n:]
-        Zp = ca.mtimes(A, Z0) + ca.mtimes(B, U)
+        Zp = step(Z0, U)
         E1 = (X[:, n:] - Zp[:nx, :]) * scale
         rec = ca.sumsqr(E1) / (nx * L * n)
         inc = ca.sum2((Z1 - Z0) ** 2)
         lin = ca.sum1(ca.sum2((Z1 - Zp) ** 2) / (inc + 1e-12 * (1 + ca.sum1(inc)))) / p
         z, errs = G[:, :n], []
         for i in range(L):
-            z = ca.mtimes(A, z) + ca.mtimes(B, U[:, i * n:(i + 1) * n])
+            z = step(z, U[:, i * n:(i + 1) * n])
             errs.append(X[:, (i + 1) * n:(i + 2) * n] - z[:nx, :])
         Ek = ca.horzcat(*errs) * scale
         pred = ca.sumsqr(Ek) / (nx * L * n)
@@ -324,6 +343,13 @@ class MLPKoopman(KoopmanModel):
                          ["theta", "X", "U"], ["loss", "grad", "parts"])
         cache[n] = fn
         return fn
+
+    def _matrices(self) -> np.ndarray:
+        """vec A, vec B and (bilinear) vec [H_1; ...; H_q], column-major: the tail of theta."""
+        parts = [self.A_.ravel(order="F"), self.B_.ravel(order="F")]
+        if self.bilinear:
+            parts.append(self.H_.reshape(-1, self.H_.shape[2]).ravel(order="F"))
+        return np.concatenate(parts)
 
     def _loss(self, theta, batch, grad: bool = False):
         Xb, Ub = batch
@@ -352,8 +378,10 @@ class MLPKoopman(KoopmanModel):
         # A, B of EDMDc for the initial random features
         self.n_x_, self.n_u_ = self._nx, self._nu
         Z, Zn = self._lift.transform(X), self._lift.transform(Xn)
+        self._fit_inputs(X, U, Xn)
+        self._nq = self._input_matrix(X[:1], U[:1]).shape[1]
         self._fit_matrices(Z, U, Zn)
-        theta = np.concatenate([self._lift.get_theta(), self.A_.ravel(order="F"), self.B_.ravel(order="F")])
+        theta = np.concatenate([self._lift.get_theta(), self._matrices()])
 
         val_batch = _batch_matrices(*va_w)
         train_loss = [self._loss(theta, _batch_matrices(*tr_w))]
@@ -395,11 +423,14 @@ class MLPKoopman(KoopmanModel):
         self._lift.set_theta(best[:nw])
         Z, Zn = self._lift.transform(X), self._lift.transform(Xn)
         self._fit_matrices(Z, U, Zn)
-        refit = np.concatenate([best[:nw], self.A_.ravel(order="F"), self.B_.ravel(order="F")])
+        refit = np.concatenate([best[:nw], self._matrices()])
         self.refit_ = bool(self._loss(refit, val_batch) <= val_loss[best_epoch])
         if not self.refit_:
+            q = self._nq
             self.A_ = best[nw:nw + p * p].reshape(p, p, order="F").copy()
-            self.B_ = best[nw + p * p:].reshape(p, self.n_u_, order="F").copy()
+            self.B_ = best[nw + p * p:nw + p * p + p * q].reshape(p, q, order="F").copy()
+            if self.bilinear:
+                self.H_ = best[nw + p * p + p * q:].reshape(q * p, p, order="F").reshape(q, p, p).copy()
             resid = Zn - self.step_lifted(Z, U)
             self.train_rmse_ = float(np.sqrt(np.mean(resid[:, :self.n_x_] ** 2)))
         self.lift_ = self._lift
@@ -408,7 +439,7 @@ class MLPKoopman(KoopmanModel):
         self.best_epoch_ = int(best_epoch)
         self.n_epochs_ = len(train_loss) - 1
         self.fit_seconds_ = float(time.perf_counter() - start)
-        for k in ("_lift", "_loss_cache", "_nx", "_nu", "_dx_scale"):
+        for k in ("_lift", "_loss_cache", "_nx", "_nu", "_nq", "_dx_scale"):
             self.__dict__.pop(k, None)
         return self
 

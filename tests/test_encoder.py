@@ -121,5 +121,3 @@ def test_bad_input_raises(unicycle_data):
         MLPKoopman(angle_indices=(2,), n_features=9, **{**FAST, "window": 0}).fit_trajectories(unicycle_data)
     with pytest.raises(ValueError, match="no episode is 30 steps long"):
         MLPKoopman(angle_indices=(2,), n_features=9, **{**FAST, "window": 30}).fit_trajectories(unicycle_data)
-    with pytest.raises(ValueError, match="bilinear"):
-        MLPKoopman(angle_indices=(2,), n_features=9, bilinear=True, **FAST).fit_trajectories(unicycle_data)
