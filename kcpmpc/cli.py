@@ -167,23 +167,32 @@ def _write_json(path, obj) -> None:
 # -- commands ---------------------------------------------------------------------------------------
 def cmd_train(args) -> int:
     from .data import collect_random
-    from .lifting import evaluate_model, make_model, save_model
+    from .lifting import evaluate_model, fit_model, make_model, save_model
     from .systems import make_system
 
     try:
         system = make_system(args.system, dt=args.dt)
-        model = make_model(args.lift, system, args.dim, seed=args.seed)
+        if args.lift != "auto":
+            make_model(args.lift, system, args.dim, seed=args.seed)  # bad settings fail before the data
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     data = collect_random(system, args.episodes, args.steps, seed=args.seed)
-    t0 = time.perf_counter()
-    model.fit_trajectories(data)
-    seconds = time.perf_counter() - t0
+    model, report = fit_model(args.lift, system, data, args.dim, seed=args.seed)
+    seconds = report["fit_seconds"]
     extra = {"system": {"name": system.name, **system.params()}, "n_train": data.n_samples,
              "train_seconds": seconds, "seed": args.seed}
+    if "validation" in report:
+        extra["selection"] = report
+        print(f"--lift auto: {report['horizon']}-step position error on "
+              f"{report['validation_episodes']} held-out episodes (median / q98):")
+        for name, row in report["validation"].items():
+            err = ("diverged" if row["q98"] is None else
+                   f"{row['median']:.3g} m / {row['q98']:.3g} m")
+            print(f"  {name:>13}: {err}, fit {row['fit_seconds']:.2f} s"
+                  f"{'  <- chosen' if name == report['lift'] else ''}")
     save_model(model, args.out, extra=extra)
     ev = evaluate_model(model, system, seed=args.seed + 1, n_episodes=20)
-    print(f"trained {args.lift} lift, p = {model.lift_dim_}, on {data.n_samples} transitions "
+    print(f"trained {report['lift']} lift, p = {model.lift_dim_}, on {data.n_samples} transitions "
           f"in {seconds:.2f} s; held-out one-step position error median "
           f"{ev['one_step_position_error']['median']:.3g} m; wrote {args.out}")
     return 0
@@ -205,6 +214,8 @@ def cmd_evaluate(args) -> int:
     for key in ("one_step_position_error", "horizon_position_error"):
         print(f"{key:>26}: median {out[key]['median']:.4g} m, q98 {out[key]['q98']:.4g} m")
     print(f"{'lift':>26}: {out['lift']} (p = {out['dim']}, trained on {out['n_train']} transitions)")
+    if "selection" in extra:
+        out["selection"] = extra["selection"]
     if args.json_out:
         _write_json(args.json_out, out)
     return 0

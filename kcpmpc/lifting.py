@@ -25,8 +25,9 @@ from .data import Trajectories, check_finite, collect_random
 from .dictionary import (BLOCKS, CASADI, NUMPY, RBF, Components, Dictionary, Inputs, Map, Polynomial,
                          Product, Saturation, State, Trig, monomials)
 
-__all__ = ["StateRBFLift", "KoopmanModel", "make_model", "save_model", "load_model", "evaluate_model",
-           "LIFT_NAMES"]
+__all__ = ["StateRBFLift", "KoopmanModel", "make_model", "fit_model", "save_model", "load_model",
+           "evaluate_model", "horizon_position_errors", "register_input_dictionary", "LIFT_NAMES",
+           "AUTO_CANDIDATES"]
 
 class StateRBFLift(Dictionary):
     """EDMD dictionary g(x) = [x, cos(x_a), sin(x_a), x_s^d cos(x_a), x_s^d sin(x_a), psi_1(x), ..., psi_k(x)].
@@ -423,6 +424,61 @@ def make_model(lift: str, system, dim: int = 11, seed: int = 0, **options) -> Ko
                         input_degree=input_degree, **options)
 
 
+AUTO_CANDIDATES = ("edmd", "bilinear", "mlp", "mlp-bilinear")
+
+
+def horizon_position_errors(model, data: Trajectories, position_indices: Sequence[int],
+                            horizon: int = 10) -> np.ndarray:
+    """Position error after ``horizon`` steps of the open-loop rollout (in the lifted space) from
+    every window of the episodes in ``data``."""
+    pos = list(position_indices)
+    xs, us = data.windows(horizon)
+    roll = model.rollout_batch(xs[:, 0], us)
+    return np.linalg.norm(roll[:, -1][:, pos] - xs[:, -1][:, pos], axis=1)
+
+
+def fit_model(lift: str, system, data: Trajectories, dim: int = 11, seed: int = 0,
+              candidates: Sequence[str] = AUTO_CANDIDATES, horizon: int = 10,
+              validation_fraction: float = 0.2, options: Optional[Dict[str, dict]] = None):
+    """Fit the model of a lift name; returns (model, report).
+
+    ``auto`` fits every lift of ``candidates`` on the training episodes of a seeded split by
+    episode, measures the ``horizon``-step position error on the held-out episodes, picks the
+    lift with the smallest q98 of that error (the tail is what a conformal margin pays for; the
+    median breaks ties) and refits it on all the data, so the result equals ``--lift`` of the
+    choice. ``report`` holds ``lift`` (the fitted one), ``fit_seconds`` and, for ``auto``,
+    ``validation``: per candidate the median and q98 of the held-out error and the fit time.
+    ``options`` maps a lift name to the keyword options of ``make_model``.
+    """
+    import time
+
+    options = options or {}
+    if lift != "auto":
+        t0 = time.perf_counter()
+        model = make_model(lift, system, dim, seed=seed, **options.get(lift, {})).fit_trajectories(data)
+        return model, {"lift": lift, "fit_seconds": time.perf_counter() - t0}
+    unknown = [c for c in candidates if c not in LIFT_NAMES or c == "auto"]
+    if unknown or not candidates:
+        raise ValueError(f"auto candidates must be lifts other than auto, got {list(candidates)!r}")
+    train, val = data.split(validation_fraction, seed=seed)
+    rows = {}
+    for name in candidates:
+        t0 = time.perf_counter()
+        model = make_model(name, system, dim, seed=seed, **options.get(name, {})).fit_trajectories(train)
+        seconds = time.perf_counter() - t0
+        e = horizon_position_errors(model, val, system.position_indices, horizon)
+        finite = bool(np.all(np.isfinite(e)))
+        rows[name] = {"median": float(np.median(e)) if finite else None,
+                      "q98": float(np.quantile(e, 0.98)) if finite else None, "fit_seconds": seconds}
+    ok = [n for n in candidates if rows[n]["q98"] is not None]
+    if not ok:
+        raise ValueError("every candidate lift diverged on the validation episodes")
+    best = min(ok, key=lambda n: (rows[n]["q98"], rows[n]["median"]))
+    model, report = fit_model(best, system, data, dim, seed, options=options)
+    return model, {**report, "validation": rows, "horizon": horizon,
+                   "validation_episodes": val.n_episodes}
+
+
 def evaluate_model(model, system, seed: int = 1, n_episodes: int = 50, steps: int = 50,
                    horizon: int = 10, process_std=None, input_std=None) -> dict:
     """Held-out accuracy on fresh random-excitation data: one-step position error and the
@@ -432,9 +488,7 @@ def evaluate_model(model, system, seed: int = 1, n_episodes: int = 50, steps: in
     pos = list(system.position_indices)
     X, U, Xn = data.pairs()
     one = np.linalg.norm(model.predict(X, U)[:, pos] - Xn[:, pos], axis=1)
-    xs, us = data.windows(horizon)
-    roll = model.rollout_batch(xs[:, 0], us)
-    multi = np.linalg.norm(roll[:, -1][:, pos] - xs[:, -1][:, pos], axis=1)
+    multi = horizon_position_errors(model, data, pos, horizon)
     stats = lambda e: {"median": float(np.median(e)), "q98": float(np.quantile(e, 0.98))}
     return {"one_step_position_error": stats(one), "horizon_position_error": stats(multi),
             "horizon": horizon, "lift": model.kind, "dim": int(model.lift_dim_)}

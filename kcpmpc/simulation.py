@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 from . import __version__
 from .conformal import AdaptiveConformal, ConformalCalibrator, HorizonCalibrator
 from .data import collect_random
-from .lifting import load_model, make_model, save_model
+from .lifting import LIFT_NAMES, fit_model, load_model, save_model
 from .mpc import MPC, MPCSettings
 from .reference import ReferenceGenerator, TargetOnlyReference
 from .scenario import Scenario, random_scenario
@@ -314,19 +314,21 @@ def cache_dir() -> Path:
 
 def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: int = 0,
                   n_episodes: int = 100, steps: int = 50, n_calibration: int = 30,
-                  cache: bool = True, progress: bool = True):
+                  cache: bool = True, progress: bool = True, options: Optional[dict] = None):
     """Train and calibrate the default model for a scenario's system, dt and disturbance.
 
     Cached on disk under a key of every setting that changes the result (package version,
     system and its parameters, disturbance, radius, workspace, lift, dimension, seed, data and
     calibration sizes, the controller's default settings, the source of the modules involved), so
     a changed setting or a changed version of the code never reuses a stale model. The cache is ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``. Returns
-    (model, calibrator).
+    (model, calibrator). ``lift`` is any name of ``LIFT_NAMES`` (``auto`` chooses by validation,
+    see ``fit_model``); ``options`` maps a lift name to its ``make_model`` options (the MLP's
+    training settings, for instance).
     """
     key = {"version": __version__, "system": like.system.name, "params": like.system.params(),
            "disturbance": like.disturbance.to_dict(), "radius": like.agent_radius,
            "workspace": like.workspace.to_dict() if like.workspace is not None else None,
-           "lift": lift, "dim": dim, "seed": seed, "n_episodes": n_episodes, "steps": steps,
+           "lift": lift, "options": options or {}, "dim": dim, "seed": seed, "n_episodes": n_episodes, "steps": steps,
            "n_calibration": n_calibration,
            # the deployment controller the calibration runs under, settings and code
            "controller": repr(MPCSettings()) + repr(ReferenceGenerator()),
@@ -342,16 +344,15 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
     system = like.system
     data = collect_random(system, n_episodes, steps, seed=seed,
                           process_std=like.disturbance.process_std, input_std=like.disturbance.input_std)
-    model = make_model(lift, system, dim, seed=seed)
-    if lift == "mlp":
-        model.set_params(progress=progress)
-    model.fit_trajectories(data)
+    options = {name: ({"progress": progress} if name.startswith("mlp") else {}) | (options or {}).get(name, {})
+               for name in LIFT_NAMES}
+    model, report = fit_model(lift, system, data, dim, seed=seed, options=options)
     calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress)
     if cache:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
         save_model(model, tmp, extra={"calibration": calibrator.to_dict(), "key": key,
                                       "system": {"name": system.name, **system.params()},
-                                      "n_train": data.n_samples})
+                                      "n_train": data.n_samples, "selection": report})
         os.replace(tmp, path)
     return model, calibrator
