@@ -19,7 +19,7 @@ from kcpmpc.mpc import MPC, MPCSettings
 from kcpmpc.obstacles import Circle
 from kcpmpc.scenario import ScenarioError, example_path, load_scenario, parse_scenario
 from kcpmpc.simulation import Calibration, margin_for
-from kcpmpc.systems import SYSTEMS, make_system
+from kcpmpc.systems import make_system, system_names
 
 BASE = json.loads(example_path("single_obstacle").read_text())
 
@@ -137,7 +137,7 @@ def test_fuzz_load_scenario_text(tmp_path, edits):
 
 
 # -- a non-finite measured state -----------------------------------------------------------------
-@pytest.fixture(scope="module", params=sorted(SYSTEMS))
+@pytest.fixture(scope="module", params=system_names())
 def controller(request):
     system = make_system(request.param)
     model = make_model("edmd", system, 12)
@@ -147,7 +147,7 @@ def controller(request):
 
 
 def test_stop_input_is_finite_for_a_non_finite_state():
-    for name in SYSTEMS:
+    for name in system_names():
         system = make_system(name)
         for bad in (np.nan, np.inf, -np.inf):
             u = system.stop_input(np.full(system.n_x, bad))
