@@ -354,10 +354,11 @@ def records_path(path) -> Path:
 
 
 def _write(path: Path, obj) -> None:
+    from .atomic import atomic_write
+
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(_clean(obj), indent=1) + "\n")
-    tmp.replace(path)
+    with atomic_write(path) as f:
+        f.write(json.dumps(_clean(obj), indent=1) + "\n")
 
 
 def write_json(path, obj, records: Sequence[str] = RECORD_KEYS) -> None:
@@ -407,7 +408,10 @@ def print_table(rows: List[dict], columns: Sequence[str], headers: Optional[Sequ
 def save_figure(fig, path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
+    from .atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight", format=path.suffix.lstrip(".") or "png")
     print(f"wrote {path}")
 
 

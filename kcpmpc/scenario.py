@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import difflib
 import inspect
-import json
 import math
 import re
 from dataclasses import dataclass, field
@@ -26,18 +25,26 @@ from typing import List, Sequence, Tuple
 
 import numpy as np
 
+from kcpmpc.jsonsafe import loads, value_depth
 from kcpmpc.obstacles import (Obstacle, ObstacleSet, Workspace, _check_number, _check_points,
                               _check_vector, _show, obstacle_from_dict)
-from kcpmpc.systems import SYSTEMS, System, make_system, system_names
+from kcpmpc.systems import System, make_system, system_class, system_names
 
 __all__ = ["Scenario", "Disturbance", "ScenarioError", "parse_scenario", "load_scenario",
-           "example_path", "list_examples", "random_scenario"]
+           "example_path", "list_examples", "random_scenario", "dense_scenario", "DENSE_LAYOUTS"]
 
 EXAMPLES_DIR = Path(__file__).parent / "examples"
 
 _TOP_KEYS = ("name", "system", "start", "targets", "tolerance", "max_steps", "agent_radius",
              "input_bounds", "workspace", "disturbance", "obstacles")
 _REQUIRED = ("system", "start", "targets")
+
+# limits, each refused with one line before any other work (docs/scenario-format.md, "Limits")
+MAX_FILE_BYTES = 16 * 2**20
+MAX_NESTING = 16
+MAX_OBSTACLES = 1000
+MAX_VERTICES = 64
+MAX_TARGETS = 1000
 
 
 class ScenarioError(ValueError):
@@ -186,11 +193,14 @@ def _build_system(spec, input_bounds) -> Tuple[System, dict]:
     if "name" not in spec:
         raise ScenarioError("system.name: required")
     name = spec["name"]
-    if not isinstance(name, str) or name not in SYSTEMS:
+    if not isinstance(name, str) or name not in system_names():
         raise ScenarioError(f"system.name: unknown system {_show(name)}; known systems: "
                             f"{', '.join(system_names())}")
-    known = [p for p in inspect.signature(SYSTEMS[name]).parameters
-             if p not in ("self", "u_lower", "u_upper")]
+    try:
+        cls = system_class(name)
+    except ValueError as exc:  # a broken plugin
+        raise ScenarioError(f"system.name: {exc}") from None
+    known = [p for p in inspect.signature(cls).parameters if p not in ("self", "u_lower", "u_upper")]
     params = {}
     for key, value in spec.items():
         if key == "name":
@@ -227,9 +237,24 @@ def parse_scenario(data: dict, source: str | Path | None = None) -> Scenario:
         raise ScenarioError(exc.message, source) from None
 
 
+def _check_limits(data: dict) -> None:
+    """The documented limits, checked on the raw object before anything is built."""
+    if value_depth(data, MAX_NESTING) > MAX_NESTING:
+        raise ScenarioError(f"scenario: nested more than {MAX_NESTING} levels deep")
+    for key, limit in (("obstacles", MAX_OBSTACLES), ("targets", MAX_TARGETS)):
+        if isinstance(data.get(key), list) and len(data[key]) > limit:
+            raise ScenarioError(f"{key}: {len(data[key])} entries, more than the limit of {limit}")
+    for i, ob in enumerate(data.get("obstacles") or []):
+        v = ob.get("vertices") if isinstance(ob, dict) else None
+        if isinstance(v, list) and len(v) > MAX_VERTICES:
+            raise ScenarioError(f"obstacles[{i}].vertices: {len(v)} vertices, more than the limit "
+                                f"of {MAX_VERTICES}")
+
+
 def _parse(data, source) -> Scenario:
     if not isinstance(data, dict):
         raise ScenarioError(f"scenario: must be one JSON object, got {_show(data)}")
+    _check_limits(data)
     _keys("", data, _TOP_KEYS, _REQUIRED)
 
     name = data.get("name", Path(source).stem if source else "scenario")
@@ -238,7 +263,10 @@ def _parse(data, source) -> Scenario:
 
     # the input dimension comes from the system, so read the system's name first
     sys_name = data["system"].get("name") if isinstance(data["system"], dict) else None
-    n_u = len(SYSTEMS[sys_name].input_names) if isinstance(sys_name, str) and sys_name in SYSTEMS else None
+    try:
+        n_u = len(system_class(sys_name).input_names) if isinstance(sys_name, str) else None
+    except ValueError:  # reported by _build_system, naming the field
+        n_u = None
     input_bounds = None
     if "input_bounds" in data and n_u is not None:
         input_bounds = _bounds("input_bounds", data["input_bounds"], n_u, f" ({sys_name} inputs)")
@@ -298,32 +326,27 @@ def _parse(data, source) -> Scenario:
 
 
 # -- files ----------------------------------------------------------------------------------------
-def _no_duplicates(pairs):
-    out = {}
-    for key, value in pairs:
-        if key in out:
-            raise ScenarioError(f"duplicate key {key!r} in one JSON object")
-        out[key] = value
-    return out
-
-
 def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario file; any problem is a one-line ``ScenarioError``."""
+    """Read and validate a scenario file; any problem is a one-line ``ScenarioError``. The size
+    and the nesting are checked before the JSON is parsed (``kcpmpc.jsonsafe``)."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ScenarioError("no such file", path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError(f"cannot read the file: {exc}", path) from None
+        if not path.exists():
+            raise ScenarioError("no such file", path)
+        if not path.is_file():
+            raise ScenarioError("not a regular file", path)
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise ScenarioError(f"{size} bytes, more than the limit of {MAX_FILE_BYTES}", path)
+        with open(path, "rb") as f:
+            raw = f.read(MAX_FILE_BYTES + 1)
+    except OSError as exc:
+        raise ScenarioError(f"cannot read the file: {exc.strerror or exc}", path) from None
     try:
         # NaN/Infinity become non-finite floats, rejected by the field that holds them
-        data = json.loads(text, parse_constant=float, object_pairs_hook=_no_duplicates)
-    except json.JSONDecodeError as exc:
-        raise ScenarioError(f"not valid JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})",
-                            path) from None
-    except ScenarioError as exc:
-        raise ScenarioError(exc.message, path) from None
+        data = loads(raw, max_bytes=MAX_FILE_BYTES, max_depth=MAX_NESTING, allow_constants=True)
+    except ValueError as exc:
+        raise ScenarioError(str(exc), path) from None
     return parse_scenario(data, source=path)
 
 
@@ -379,9 +402,7 @@ def random_scenario(rng, system: str = "unicycle", n_obstacles=(2, 5), moving: b
     rng = np.random.default_rng(rng)
     box = np.array(workspace if workspace is not None else ((-3.0, -3.0), (3.0, 3.0)), dtype=float)
     lo, hi = box[0], box[1]
-    sys_cls = SYSTEMS.get(system)
-    if sys_cls is None:
-        raise ValueError(f"system: unknown system {system!r}; known systems: {', '.join(system_names())}")
+    sys_cls = system_class(system)
 
     def inner(m: float) -> np.ndarray:  # a uniform point at least m inside the box
         return rng.uniform(lo + m, hi - m)
@@ -425,6 +446,123 @@ def random_scenario(rng, system: str = "unicycle", n_obstacles=(2, 5), moving: b
             "agent_radius": agent_radius, "obstacles": obstacles}
     if workspace is not None:
         data["workspace"] = {"lower": lo.tolist(), "upper": hi.tolist()}
+    if disturbance is not None:
+        data["disturbance"] = disturbance
+    return parse_scenario(data)
+
+
+DENSE_LAYOUTS = ("grid", "scatter")
+
+
+def _sweep_samples(ob: Obstacle, n: int = 21) -> np.ndarray:
+    """Times covering a back-and-forth obstacle's whole range (one time for a static one)."""
+    return np.linspace(0.0, ob.reverse_every, n) if ob.moving else np.zeros(1)
+
+
+def dense_scenario(rng, system: str = "unicycle", layout: str = "grid", n_obstacles=(30, 100),
+                   lane=(2.0, 4.0), agent_radius: float = 0.1, moving: float = 0.0,
+                   dt: float = 0.1, workspace=((-4.0, -4.0), (4.0, 4.0)),
+                   disturbance: dict | None = None) -> Scenario:
+    """A random dense field of small circles with lanes between them, to cross from left to right.
+
+    ``layout`` "grid": an aligned grid of circles (radius 0.05-0.15 m) whose lanes (the gaps
+    between neighbouring circles) are ``lane`` robot widths (2 * ``agent_radius``; a (low, high)
+    range is drawn once per field), as many columns and rows as fit in the field region
+    x in [-3, 3] (of the default box), capped at ``n_obstacles``' upper end. "scatter": circles
+    placed by rejection, each keeping ``lane`` robot widths (drawn per circle; a pair keeps the
+    larger) from every other over their whole sweeps, until ``n_obstacles`` (drawn in the
+    range) are placed or 4000 tries fail. A share ``moving`` of the circles moves back and forth
+    (0.05-0.15 m/s) about its place, over a quarter of its lane in a grid (two neighbours keep
+    three quarters of the lane) and half of it in a scatter. The start (heading within 90
+    degrees of +x) is left of the field and the target right of it, both 0.3 m + radius clear of
+    every sweep. Deterministic for a given ``rng`` (a numpy Generator or a seed).
+    """
+    rng = np.random.default_rng(rng)
+    if layout not in DENSE_LAYOUTS:
+        raise ValueError(f"layout: must be one of {DENSE_LAYOUTS}, got {layout!r}")
+    sys_cls = SYSTEMS.get(system)
+    if sys_cls is None:
+        raise ValueError(f"system: unknown system {system!r}; known systems: {', '.join(system_names())}")
+    if not 0.0 <= moving <= 1.0:
+        raise ValueError(f"moving: must be a share in [0, 1], got {moving!r}")
+    lo, hi = np.array(workspace, dtype=float)
+    width = 2.0 * agent_radius if agent_radius > 0 else 0.1
+    n_lo, n_hi = (n_obstacles, n_obstacles) if isinstance(n_obstacles, (int, np.integer)) else n_obstacles
+    lane_lo, lane_hi = (lane, lane) if isinstance(lane, (int, float)) else lane
+    field_lo = np.array([lo[0] + 1.0, lo[1] + 0.2])  # a free column at each side for start and target
+    field_hi = np.array([hi[0] - 1.0, hi[1] - 0.2])
+    span = field_hi - field_lo
+
+    def moving_spec(center, radius, gap):
+        d = {"shape": "circle", "center": [float(c) for c in center], "radius": float(radius)}
+        if rng.random() < moving:
+            heading, speed = rng.uniform(-np.pi, np.pi), rng.uniform(0.05, 0.15)
+            d["velocity"] = [speed * math.cos(heading), speed * math.sin(heading)]
+            d["reverse_every"] = float(0.5 * gap / speed)
+            d["center"] = (np.asarray(center) - 0.25 * gap * np.array([math.cos(heading), math.sin(heading)])).tolist()
+        return d
+
+    specs = []
+    if layout == "grid":
+        gap = float(rng.uniform(lane_lo, lane_hi)) * width
+        radius = float(rng.uniform(0.05, 0.15))
+        step = 2 * radius + gap
+        nx, ny = (np.floor((span - 2 * radius) / step).astype(int) + 1)
+        nx = min(nx, n_hi)
+        ny = min(ny, max(1, n_hi // nx))
+        extent = (np.array([nx, ny]) - 1) * step
+        origin = field_lo + radius + rng.uniform(0, 1, 2) * (span - 2 * radius - extent)
+        for i in range(nx):
+            for j in range(ny):
+                # a moving circle keeps half a lane to its neighbours over its sweep
+                specs.append(moving_spec(origin + step * np.array([i, j]), radius, gap / 2))
+    else:
+        target_count = _count(rng, (n_lo, n_hi), "n_obstacles")
+        placed = []  # (obstacle, gap)
+        for _ in range(4000):
+            if len(specs) == target_count:
+                break
+            radius = float(rng.uniform(0.05, 0.15))
+            gap = float(rng.uniform(lane_lo, lane_hi)) * width
+            center = rng.uniform(field_lo + radius, field_hi - radius)
+            d = moving_spec(center, radius, gap)
+            ob = obstacle_from_dict(d)
+            ts = _sweep_samples(ob)
+            ok = True
+            for other, other_gap in placed:
+                tt = _sweep_samples(other)
+                # the closest approach of the two sweeps, over every pair of their times
+                c1, c2 = ob.center_at(ts)[:, None, :], other.center_at(tt)[None, :, :]
+                clear = np.linalg.norm(c1 - c2, axis=-1).min() - ob.radius - other.radius
+                if clear < max(gap, other_gap):
+                    ok = False
+                    break
+            if ok:
+                specs.append(d)
+                placed.append((ob, gap))
+
+    sys_probe = sys_cls(dt=dt)
+    obstacles = [obstacle_from_dict(d) for d in specs]
+
+    def clear_point(x: float) -> np.ndarray:
+        for _ in range(200):
+            p = np.array([x, rng.uniform(lo[1] + 0.5, hi[1] - 0.5)])
+            if all(ob.signed_distance(p[None, None, :], _sweep_samples(ob)[None, :]).min()
+                   >= 0.3 + agent_radius for ob in obstacles):
+                return p
+        raise ValueError("dense_scenario: no clear start or target point found")
+
+    start_pos, target = clear_point(lo[0] + 0.5), clear_point(hi[0] - 0.5)
+    start = np.zeros(sys_probe.n_x)
+    start[list(sys_probe.position_indices)] = start_pos
+    if sys_probe.angle_indices:
+        start[sys_probe.angle_indices[0]] = rng.uniform(-np.pi / 2, np.pi / 2)
+    path = float(np.linalg.norm(target - start_pos))
+    data = {"name": f"dense-{layout}-{int(rng.integers(10**9))}", "system": {"name": system, "dt": dt},
+            "start": start.tolist(), "targets": [target.tolist()], "tolerance": 0.15,
+            "max_steps": int(math.ceil((2.0 * path / 0.25 + 20.0) / dt)),
+            "agent_radius": agent_radius, "workspace": {"lower": lo.tolist(), "upper": hi.tolist()},
+            "obstacles": specs}
     if disturbance is not None:
         data["disturbance"] = disturbance
     return parse_scenario(data)

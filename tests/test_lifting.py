@@ -33,7 +33,7 @@ def test_bilinear_is_exact_on_unicycle_position_linear_is_not(unicycle_data):
     step = np.linalg.norm(Xn[:, :2] - X[:, :2], axis=1)
     assert err_b.max() < 1e-6
     assert np.median(err_l) > 0.5 * np.median(step)  # the linear lift misses v cos(theta)
-    assert bil.lift_dim_ == 11 and bil.A_.shape == (11, 11) and bil.H_.shape == (2, 11, 11)
+    assert bil.lift_dim_ == 11 and bil.A_.shape == (11, 11) and bil.H_.shape == (5, 11, 11)  # v, w, v^2, v w, w^2
 
 
 @pytest.mark.parametrize("lift", ["edmd", "bilinear"])
@@ -59,7 +59,7 @@ def test_casadi_exports_equal_numpy_and_round_trip(tmp_path, unicycle_data, lift
     assert extra == {"note": "x"}
     assert np.array_equal(loaded.predict(X, U), model.predict(X, U))
     assert np.array_equal(loaded.rollout(X[0], U[:5]), model.rollout(X[0], U[:5]))
-    g = loaded.casadi_functions_["lift"]
+    g = loaded.casadi_functions()["lift"]
     assert np.abs(np.asarray(g(X[0])).ravel() - Z[0]).max() < 1e-10
 
 
@@ -86,7 +86,7 @@ def test_clone_and_get_params():
     twin = clone(lift)
     assert twin.get_params() == params and not hasattr(twin, "centers_")
     assert lift.fit(np.random.default_rng(0).normal(size=(100, 3))) is lift
-    assert lift.centers_.shape == (4, 4)
+    assert lift.blocks_[-1].centers_.shape == (4, 4)  # the RBF block: 9 - 3 - 2 centres
 
 
 def test_bad_input_is_named():
