@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import logging
 import math
 import os
@@ -35,6 +34,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from kcpmpc.data import collect_random
+from kcpmpc.experiments import write_json
 from kcpmpc.lifting import make_model
 from kcpmpc.mpc import MPC, MPCSettings
 from kcpmpc.obstacles import Circle, Workspace
@@ -354,11 +354,8 @@ def main(argv=None) -> dict:
     _, sc0, model0, _ = setups[0]
     out["scaling"] = scaling(args, model0, sc0.system)
     print_report(out)
-    path = Path(args.json)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_clean(out), indent=1) + "\n")
+    write_json(args.json, out)   # with the provenance block of every benchmark
     figure(out, samples, args.figure)
-    print(f"wrote {path}")
     return out
 
 
