@@ -69,7 +69,7 @@ def figure(table: list, path) -> None:
         rows = [next(r for r in table if r["confidence"] == c and r["group"] == group) for c in confs]
         off = (j - 1) * width
 
-        def bars(ax, key):
+        def bars(ax, key, rows=rows, off=off, group=group):
             vals = np.array([r[key]["rate"] for r in rows])
             lo = np.array([r[key]["ci95"][0] for r in rows])
             hi = np.array([r[key]["ci95"][1] for r in rows])

@@ -169,7 +169,7 @@ def pretrain(specs: Iterable[tuple], lift: str = "bilinear", seed: int = 0,
 
     Distinct classes never share a cache file, so they train in parallel safely; the sweep's
     workers then only read. Returns the number of classes."""
-    reps = {}
+    reps: dict = {}
     for spec in specs:
         reps.setdefault(class_key(build_scenario(spec)), spec)
     parallel_map(_train, [(spec, lift, seed) for spec in reps.values()], jobs,
@@ -335,7 +335,7 @@ def provenance() -> dict:
     from . import __version__
 
     root = Path(__file__).resolve().parents[1]
-    out = {"kcpmpc_version": __version__, "git_head": None, "kcpmpc_uncommitted": None}
+    out: dict = {"kcpmpc_version": __version__, "git_head": None, "kcpmpc_uncommitted": None}
     try:
         git = lambda *a: subprocess.run(["git", "-C", str(root), *a], capture_output=True,
                                         text=True, timeout=10).stdout.rstrip("\n")
