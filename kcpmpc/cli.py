@@ -59,24 +59,24 @@ def _build_parser() -> _Parser:
 
     p = _Parser(prog="kcpmpc", description="Safe navigation with Koopman models, conformal "
                 "prediction and MPC.")
-    p.add_argument("--verbose", action="store_true", help="log solver warnings")
+    p.add_argument("--verbose", action="store_true", help="log solver and reference warnings")
     sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
     sub.required = True
 
     t = sub.add_parser("train", help="learn a lifted model from random excitation data")
-    t.add_argument("--system", default="unicycle", choices=system_names())
-    t.add_argument("--dt", type=float, default=0.1)
-    t.add_argument("--lift", default="bilinear", choices=LIFT_NAMES)
+    t.add_argument("--system", default="unicycle", choices=system_names(), help="robot model (default unicycle)")
+    t.add_argument("--dt", type=float, default=0.1, help="sampling time [s] (default 0.1)")
+    t.add_argument("--lift", default="bilinear", choices=LIFT_NAMES, help="lift family (default bilinear)")
     t.add_argument("--dim", type=_positive_int, default=11, help="lift dimension p (default 11)")
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--episodes", type=_positive_int, default=100)
-    t.add_argument("--steps", type=_positive_int, default=50)
+    t.add_argument("--seed", type=int, default=0, help="seed of the excitation data and the fit (default 0)")
+    t.add_argument("--episodes", type=_positive_int, default=100, help="random episodes (default 100)")
+    t.add_argument("--steps", type=_positive_int, default=50, help="steps per episode (default 50)")
     t.add_argument("--out", required=True, help="model file to write")
 
     e = sub.add_parser("evaluate", help="one-step and 10-step position errors on fresh data")
-    e.add_argument("model")
-    e.add_argument("--json", dest="json_out")
-    e.add_argument("--seed", type=int, default=1)
+    e.add_argument("model", help="a model file from `kcpmpc train`")
+    e.add_argument("--json", dest="json_out", metavar="OUT", help="also write the errors as JSON")
+    e.add_argument("--seed", type=int, default=1, help="seed of the fresh test data (default 1)")
 
     def run_args(q, scenario_help):
         q.add_argument("scenario", help=scenario_help)
@@ -84,7 +84,8 @@ def _build_parser() -> _Parser:
         group.add_argument("--lift", default="bilinear", choices=LIFT_NAMES,
                            help="lift of the default model (trained, calibrated and cached)")
         group.add_argument("--model", help="a model file from `kcpmpc train`")
-        q.add_argument("--seed", type=int, default=0)
+        q.add_argument("--seed", type=int, default=0,
+                       help="seed of the run's noise and of the default model (default 0)")
         q.add_argument("--no-cache", action="store_true", help="retrain the default model")
         q.add_argument("--horizon-wise", action="store_true",
                        help="one margin per horizon step from the i-step-ahead errors (beyond the "
@@ -93,8 +94,12 @@ def _build_parser() -> _Parser:
     r = sub.add_parser("run", help="run one scenario in closed loop")
     run_args(r, "scenario JSON file, or the name of a shipped example")
     add_parallel_arguments(r, -1, "the calibration runs")
-    r.add_argument("--controller", default="rg", choices=CONTROLLERS)
-    r.add_argument("--confidence", type=_confidence, default=0.98)
+    r.add_argument("--controller", default="rg", choices=CONTROLLERS,
+                   help="rg: reference generator + QP (default); soft: QP tracking the target "
+                   "(soft constraints only); nlp: reference generator + nonlinear program")
+    r.add_argument("--confidence", type=_confidence, default=0.98,
+                   help="conformal confidence 1 - alpha of the margin, in [0, 1) (default 0.98; "
+                   "0: no tightening)")
     r.add_argument("--aci", type=float, metavar="GAMMA", default=None,
                    help="adapt the margin online (adaptive conformal inference, Gibbs & Candes "
                    "2021) with step size GAMMA, e.g. 0.005, starting from the calibration scores")
@@ -111,18 +116,23 @@ def _build_parser() -> _Parser:
 
     d = sub.add_parser("demo", help="the paper's Figure 2 task end to end")
     d.add_argument("--out", default="kcpmpc-demo", help="directory for the figures and results")
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--seed", type=int, default=0, help="seed of the model and the runs (default 0)")
     add_parallel_arguments(d, -1, "the calibration runs and the sweep's runs")
     return p
 
 
 # -- helpers --------------------------------------------------------------------------------------
 def _load_scenario(name: str):
+    """A scenario file, or a shipped example by name; neither lists the examples."""
     from .scenario import example_path, list_examples, load_scenario
 
     path = Path(name)
-    if not path.exists() and name in list_examples():
-        path = example_path(name)
+    if not path.exists():
+        if name in list_examples():
+            path = example_path(name)
+        else:
+            raise UsageError(f"{name}: no such scenario file or shipped example; the examples are: "
+                             f"{', '.join(list_examples())}")
     return load_scenario(path)
 
 
@@ -331,13 +341,15 @@ def cmd_sweep(args) -> int:
 
 def cmd_demo(args) -> int:
     from .scenario import example_path, load_scenario
-    from .simulation import default_model
+    from .simulation import cache_dir, default_model
 
     _check_outputs(directories=[args.out])
     t0 = time.perf_counter()
     scenario = load_scenario(example_path("dynamic_sequence"))
     print("kcpmpc demo: the paper's Figure 2 task (dynamic_sequence), bilinear Koopman model, "
           "closed-loop conformal calibration, reference generator + QP")
+    print(f"writing the figures and results to {Path(args.out).resolve()}/ (--out DIR to change); "
+          f"the trained model is cached in {cache_dir()}")
     model, calibrator = default_model(scenario, lift="bilinear", seed=args.seed, jobs=args.jobs)
     print(f"model: bilinear lift, p = {model.lift_dim_}; calibration on "
           f"{calibrator.n_samples_} closed-loop steps of random training scenarios")

@@ -28,6 +28,11 @@ from .obstacles import Circle, Polygon
 __all__ = ["plot_trajectory", "plot_clearance", "plot_rg_vs_soft", "animate_run", "plot_timing"]
 
 ALPHA_FIRST, ALPHA_LAST = 0.1, 0.6   # obstacle opacity at the start and at the end of a run (Fig. 2)
+# dash patterns of the margins Delta in the clearance figure, one per run, so that close margins
+# in similar colours stay apart
+DELTA_DASHES = [(0, (6, 2)), (0, (2, 2)), (0, (7, 2, 1, 2)), (0, (1, 3))]
+STALL_FACTOR = 1.5   # a run that did not finish and ran longer than this many times the longest
+                     # finished one is cut off the time axis (its length is written instead)
 OBSTACLE_COLOR = "0.35"
 
 
@@ -162,7 +167,7 @@ def plot_trajectory(scenario, result_or_results=None, ax=None, show_waypoints: b
 
     Moving obstacles are drawn at ``n_snapshots`` times evenly spread over the (longest) run,
     their opacity rising from 0.1 at t = 0 to 0.6 at the end, with the robot drawn at the same
-    times and opacity; static obstacles are drawn once. A dashed ring marks the tightened
+    times and opacity (the legend says so); static obstacles are drawn once. A dashed ring marks the tightened
     boundary (the obstacle grown by Delta) at the last snapshot; ``delta`` defaults to the
     largest finite margin of the results, 0 draws none. Several results get one colour each,
     labelled by ``labels`` or by what tells them apart (controller, confidence).
@@ -200,8 +205,17 @@ def plot_trajectory(scenario, result_or_results=None, ax=None, show_waypoints: b
         if show_waypoints and len(r.waypoints):
             ax.plot(r.waypoints[:, 0], r.waypoints[:, 1], ls="none", marker=".", ms=3,
                     color=color, alpha=0.5, gid="waypoints")
-    if any(labels):
-        ax.legend(loc="best", fontsize="small")
+    handles, names = ax.get_legend_handles_labels()
+    if n > 1 and any(ob.moving for ob in scenario.obstacles):  # a key for the fading snapshots
+        for a, text in ((ALPHA_FIRST, "obstacles, robot at t = 0"),
+                        (ALPHA_LAST, f"... at t = {duration:.1f} s (darker: later)")):
+            handles.append(patches.Patch(fc=OBSTACLE_COLOR, ec="k", lw=0.6, alpha=a))
+            names.append(text)
+    if delta > 0:
+        handles.append(patches.Patch(fill=False, ec="k", ls="--", lw=0.8))
+        names.append(f"obstacle grown by Δ = {delta:.3g} m (last snapshot)")
+    if handles:
+        ax.legend(handles, names, loc="best", fontsize="small")
     if title is not None:
         ax.set_title(title)
     return fig
@@ -213,10 +227,13 @@ def plot_clearance(results, labels: Optional[Sequence[str]] = None, ax=None,
     """True minimum distance to the obstacles over time, t = k dt (Fig. 3 of the paper).
 
     One solid line per result (typically confidence levels 0.98, 0.5, 0.1 and 0), its margin
-    Delta dashed in the same colour, a zero line, and the intervals shaded in the run's colour:
+    Delta in the same colour with its own dash pattern and its value at the right edge, a zero
+    line, and the intervals shaded in the run's colour:
     ``shade="collisions"`` where the robot overlapped an obstacle or left the workspace
     (clearance < 0 or workspace_clearance < 0), ``"slack"`` where a slack of the MPC was active
-    (Fig. 4, right), ``"none"`` for no shading.
+    (Fig. 4, right), ``"none"`` for no shading. A run that stalled (did not finish and ran more
+    than ``STALL_FACTOR`` times as long as the longest finished one) is cut at 1.15 times that
+    length, with a note of how long it ran, so it does not squash the others.
     """
     if shade not in ("collisions", "slack", "none"):
         raise ValueError(f"shade: must be 'collisions', 'slack' or 'none', got {shade!r}")
@@ -224,14 +241,25 @@ def plot_clearance(results, labels: Optional[Sequence[str]] = None, ax=None,
     labels = _labels(results, labels)
     fig, ax = _new_axes(ax, figsize=(7.0, 3.8))
     ax.axhline(0.0, color="k", lw=0.8, gid="zero")
-    for i, (r, label) in enumerate(zip(results, labels)):
+    ends = [r.dt * (len(r.clearance) - 1) for r in results]
+    finished = [e for e, r in zip(ends, results) if r.reached_all]
+    t_max = max(finished) * 1.15 if finished and max(ends) > STALL_FACTOR * max(finished) else None
+    for i, (r, label, end) in enumerate(zip(results, labels, ends)):
         color = f"C{i}"
         d = np.asarray(r.clearance, dtype=float)
         t = r.dt * np.arange(len(d))
         ax.plot(t, np.where(np.isfinite(d), d, np.nan), color=color, lw=1.4, label=label or None,
                 gid="clearance")
         if np.isfinite(r.delta):
-            ax.axhline(r.delta, color=color, ls="--", lw=1.0, gid="delta")
+            ax.axhline(r.delta, color=color, ls=DELTA_DASHES[i % len(DELTA_DASHES)], lw=1.1,
+                       gid="delta")
+            ax.annotate(f"Δ {r.delta:.3g}", xy=(1.0, r.delta), xycoords=("axes fraction", "data"),
+                        xytext=(3, 0), textcoords="offset points", color=color, fontsize="x-small",
+                        va="center", annotation_clip=False, gid="delta_label")
+        if t_max is not None and end > t_max:
+            ax.annotate(f"runs on to {end:.0f} s →", xy=(1.0, 0.02 + 0.06 * i),
+                        xycoords="axes fraction", ha="right", color=color, fontsize="x-small",
+                        gid="cut")
         if shade == "collisions":
             mask = (d < 0) | (np.asarray(r.workspace_clearance) < 0)
             _shade(ax, mask, r.dt, color, samples=True, gid="collision")
@@ -239,7 +267,7 @@ def plot_clearance(results, labels: Optional[Sequence[str]] = None, ax=None,
             _shade(ax, r.slack_active, r.dt, color, samples=False, gid="slack")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("min distance to obstacles [m]")
-    ax.set_xlim(left=0.0)
+    ax.set_xlim(left=0.0, right=t_max)
     handles, names = ax.get_legend_handles_labels()
     if any(np.isfinite(r.delta) for r in results):  # a key for the dashed lines, not drawn
         handles.append(Line2D([], [], color="0.4", ls="--", lw=1.0))

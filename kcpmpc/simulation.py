@@ -50,7 +50,7 @@ def _collisions(clearance: np.ndarray, workspace_clearance: np.ndarray) -> np.nd
     return (clearance[1:] < 0) | (workspace_clearance[1:] < 0)
 
 
-@dataclass
+@dataclass(repr=False)
 class RunResult:
     """One closed-loop run. ``to_dict`` is the result file of the scenario format; the arrays
     beside it (clearance, waypoints, slacks, obstacle positions, one-step predictions) feed the
@@ -84,6 +84,15 @@ class RunResult:
     termination: str = "max_steps"       # why the run ended: one of progress.TERMINATIONS
     steps_without_progress: int = 0      # at the end of the run (progress.ProgressMonitor)
     max_steps_without_progress: int = 0  # the longest such stretch of the run
+
+    def __repr__(self) -> str:
+        """One line of the run's outcome (the arrays stay out of it: see ``to_dict``)."""
+        return (f"RunResult(scenario={self.scenario!r}, controller={self.controller!r}, "
+                f"confidence={self.confidence:g}, delta={self.delta:.4g}, "
+                f"targets={self.targets_reached}/{len(self.targets)}, reached_all={self.reached_all}, "
+                f"steps={self.steps}, time_s={self.steps * self.dt:.4g}, "
+                f"termination={self.termination!r}, collision_steps={self.collision_steps}, "
+                f"min_clearance={self.min_clearance:.4g}, solver_failures={self.solver_failures})")
 
     @property
     def collisions(self) -> np.ndarray:

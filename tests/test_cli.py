@@ -44,6 +44,8 @@ def test_sweep_writes_table_and_figures(tmp_path):
 
 @pytest.mark.parametrize("args, message", [
     (["run", "missing.json"], "missing.json"),
+    (["run", "singel_obstacle"], "the examples are: "),
+    (["run", "single_obstacle", "--jobs", "0"], "--jobs"),
     (["run", "single_obstacle", "--confidence", "2"], "confidence"),
     (["run", "single_obstacle", "--controller", "pid"], "--controller"),
     (["train", "--lift", "deep", "--out", "x.kcp"], "--lift"),
@@ -58,6 +60,28 @@ def test_bad_arguments_one_line_exit_2(args, message):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_unknown_example_lists_the_examples():
+    from kcpmpc.scenario import list_examples
+
+    proc = subprocess.run(RUN + ["run", "nope"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and ", ".join(list_examples()) in proc.stderr
+
+
+def test_every_option_has_help_text():
+    from kcpmpc.cli import _build_parser
+
+    def walk(parser):
+        for action in parser._actions:
+            if hasattr(action, "choices") and isinstance(action.choices, dict):  # subcommands
+                for name, sub in action.choices.items():
+                    yield from ((f"{name} {a}", h) for a, h in walk(sub))
+            elif action.dest != "help":
+                yield "/".join(action.option_strings) or action.dest, action.help
+
+    missing = [name for name, help_text in walk(_build_parser()) if not help_text]
+    assert missing == []
 
 
 def test_bad_scenario_file_one_line_exit_2(tmp_path):

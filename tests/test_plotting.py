@@ -121,6 +121,17 @@ def test_trajectory_one_result(scenario, tmp_path):
     assert saves(fig, tmp_path)
 
 
+def test_trajectory_legend_explains_the_fading_and_the_ring(scenario):
+    fig = plot_trajectory(scenario, fake_result(np.full(21, 0.4)), n_snapshots=5)
+    legend = fig.axes[0].get_legend()
+    texts = [t.get_text() for t in legend.get_texts()]
+    first = texts.index("obstacles, robot at t = 0")
+    assert texts[first + 1].startswith("... at t = 2.0 s")
+    assert texts[first + 2] == "obstacle grown by Δ = 0.05 m (last snapshot)"
+    alphas = [h.get_alpha() for h in legend.legend_handles[first:first + 2]]
+    assert alphas == [pytest.approx(0.1), pytest.approx(0.6)]
+
+
 def test_trajectory_several_results_colours_and_no_margin(scenario):
     results = [fake_result(np.full(11, 0.4), confidence=c) for c in (0.98, 0.5, 0.0)]
     fig = plot_trajectory(scenario, results, delta=0.0)
@@ -178,6 +189,29 @@ def test_clearance_shades_each_collision_interval(tmp_path):
                for s in spans)
     assert [t.get_text() for t in ax.get_legend().get_texts()][:2] == ["98 %", "0 %"]
     assert saves(fig, tmp_path)
+
+
+def test_clearance_margins_have_distinct_dashes_and_values():
+    results = [fake_result(np.full(11, 0.3), confidence=c, delta=d)
+               for c, d in ((0.98, 0.03), (0.5, 0.013), (0.1, 0.006), (0.0, 0.0))]
+    ax = plot_clearance(results).axes[0]
+    deltas = gids(ax, "lines", "delta")
+    assert all(ln.is_dashed() for ln in deltas)
+    texts = [t for t in ax.texts if t.get_gid() == "delta_label"]
+    assert [t.get_text() for t in texts] == ["Δ 0.03", "Δ 0.013", "Δ 0.006", "Δ 0"]
+    assert [t.get_color() for t in texts] == [ln.get_color() for ln in deltas]
+
+
+def test_clearance_time_axis_not_squashed_by_a_stalled_run():
+    done = [fake_result(np.full(n, 0.3)) for n in (81, 91)]    # 8 s and 9 s
+    for r in done:
+        r.reached_all = True
+    stalled = fake_result(np.full(301, 0.3))                  # gave up after 30 s
+    ax = plot_clearance(done + [stalled]).axes[0]
+    assert ax.get_xlim()[1] == pytest.approx(1.15 * 9.0)
+    assert [t.get_text() for t in ax.texts if t.get_gid() == "cut"] == ["runs on to 30 s →"]
+    ax = plot_clearance(done).axes[0]                          # nothing to cut
+    assert not [t for t in ax.texts if t.get_gid() == "cut"] and ax.get_xlim()[1] >= 9.0
 
 
 def test_clearance_infinite_delta_and_no_obstacles():
