@@ -34,6 +34,7 @@ from sklearn.base import BaseEstimator
 from sklearn.utils.validation import check_is_fitted
 
 __all__ = [
+    "EPS",
     "split_quantile",
     "weighted_quantile",
     "geometric_weights",
@@ -43,6 +44,7 @@ __all__ = [
     "AdaptiveConformal",
 ]
 
+EPS = 1e-3   # the extra margin eps of Theorem 1 [m]: Delta = L Q + eps
 _HORIZON_METHODS = ("union", "max")
 _SCALE_RULES = ("median", "std")
 
@@ -302,7 +304,7 @@ class ConformalCalibrator(_CalibratorMixin, BaseEstimator):
     Attributes: ``scores_`` (n,), ``n_samples_``.
     """
 
-    def __init__(self, norm_indices: Sequence[int] | None = (0, 1), eps: float = 1e-3,
+    def __init__(self, norm_indices: Sequence[int] | None = (0, 1), eps: float = EPS,
                  rho: float | None = None):
         self.norm_indices = norm_indices
         self.eps = eps
@@ -366,7 +368,7 @@ class HorizonCalibrator(_CalibratorMixin, BaseEstimator):
 
     def __init__(self, horizon: int, method: str = "union",
                  norm_indices: Sequence[int] | None = (0, 1), scales: Any = None,
-                 eps: float = 1e-3):
+                 eps: float = EPS):
         self.horizon = horizon
         self.method = method
         self.norm_indices = norm_indices

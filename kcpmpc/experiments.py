@@ -14,10 +14,12 @@ Every script follows one contract:
   JSON with ``.png``); a table is printed.
 - ``--seed`` makes everything explicit: the same command gives the same numbers (every run's
   noise, every random scenario and every model seed is derived from it).
-- ``--jobs N`` (default 1; -1 = every core) and ``--dask ADDRESS`` (a running Dask scheduler) run
-  the sweep through ``kcpmpc.parallel.parallel_map``: one joblib path, with a tqdm bar; a failed
-  run stops the sweep with one line (exit status 1). ``joblib.parallel_config(backend="dask")``
-  (or ``"ray"``) around ``script_main(main)`` does the same as ``--dask``.
+- ``--jobs N`` (default: the ``n_jobs`` of an enclosing ``joblib.parallel_config``, else 1; -1 =
+  every core) and ``--dask ADDRESS`` (a running Dask scheduler) run the sweep through
+  ``kcpmpc.parallel.parallel_map``: one joblib path, with a tqdm bar; a failed run stops the sweep
+  with one line (exit status 1). ``joblib.parallel_config(backend="dask")`` around
+  ``script_main(main)`` does the same as ``--dask``; so does ``backend="ray", n_jobs=-1`` after
+  ``ray.init()`` and ``ray.util.joblib.register_ray()`` (Ray, unlike Dask, honours n_jobs=1).
 
 Default models are per (system, dt, disturbance, radius, workspace); ``pretrain`` trains and
 caches every distinct one before the sweep (in parallel over classes), so two workers never train
@@ -69,7 +71,7 @@ def parser(name: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--json", default=str(results_dir() / f"{name}.json"),
                    help="output JSON (the summary; per-run records go to <name>.runs.json beside it)")
     p.add_argument("--figure", default=None, help="output PNG (default: next to the JSON)")
-    add_parallel_arguments(p, 1, "the sweep")
+    add_parallel_arguments(p, None, "the sweep")
     p.add_argument("--seed", type=int, default=0, help="base seed of scenarios, noise and models")
     return p
 
@@ -143,7 +145,6 @@ def is_noisy(scenario) -> bool:
 
 def model_for(scenario, lift: str = "bilinear", seed: int = 0):
     """The cached default (model, calibrator) of the scenario's class (``default_model``)."""
-    from . import encoder  # noqa: F401  registers MLPLift, so load_model reads cached mlp models
     from .simulation import default_model
 
     return default_model(scenario, lift=lift, seed=seed, progress=False)

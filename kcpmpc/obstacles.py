@@ -9,7 +9,7 @@ distance by at least Delta. The signed distance is 1-Lipschitz in position (``li
 
 Obstacles move as the scenario format says: constant velocity, or with ``reverse_every`` T the
 velocity flips sign every T seconds (a triangle wave in position). The controller only sees the
-current position and velocity and extrapolates it (``horizon_halfspaces``).
+current position and velocity and extrapolates it (``ObstacleSet.predicted_offsets``).
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ from typing import Iterable, Sequence, Tuple
 import numpy as np
 
 __all__ = ["Obstacle", "Circle", "Polygon", "Workspace", "ObstacleSet", "obstacle_from_dict",
-           "min_signed_distance", "horizon_halfspaces"]
+           "min_signed_distance"]
 
 _EPS = 1e-12
 
@@ -416,9 +416,6 @@ class Workspace:
         c = np.concatenate([-self.lower, self.upper]) - radius
         return A, c
 
-    def contains(self, p, radius: float = 0.0):
-        return self.signed_distance(p, radius) >= 0.0
-
     def to_dict(self) -> dict:
         return {"lower": self.lower.tolist(), "upper": self.upper.tolist()}
 
@@ -436,8 +433,9 @@ class ObstacleSet:
     """A fixed list of obstacles stacked into arrays (circles; polygons padded to a common
     vertex count by repeating an edge) so per-step queries are a few numpy calls.
 
-    Build it once per run and call ``horizon_halfspaces`` every control step; the module
-    functions of the same names accept a plain list too (and build one on the fly).
+    Build it once per run and query it every control step (``min_signed_distance``,
+    ``predicted_offsets``); the module function ``min_signed_distance`` accepts a plain list too
+    (and builds one on the fly).
     """
 
     def __init__(self, obstacles: Iterable[Obstacle]):
@@ -502,37 +500,6 @@ class ObstacleSet:
         best = best - radius
         return float(best) if single else best
 
-    def horizon_halfspaces(self, t: float, p_plan, dt: float,
-                           radius: float = 0.0) -> Tuple[np.ndarray, np.ndarray]:
-        """Half-spaces for an N-step horizon from the measured state of every obstacle at time t.
-
-        Step k = 1..N (time t + k dt): each obstacle is extrapolated with its measured velocity
-        velocity_at(t), constant over the horizon, and its half-space (``Obstacle.halfspace``) is
-        taken against p_plan[k-1]. Returns A (N, M, 2) and c (N, M).
-        """
-        p_plan = np.asarray(p_plan, dtype=float)
-        if p_plan.ndim != 2 or p_plan.shape[1] != 2:
-            raise ValueError(f"p_plan: must have shape (N, 2), got {p_plan.shape}")
-        n = len(p_plan)
-        A = np.empty((n, len(self.obstacles), 2))
-        c = np.empty((n, len(self.obstacles)))
-        lead = dt * np.arange(1, n + 1)
-        if len(self._circle_idx):
-            centers = self._centers + self._offsets(Circle, float(t), lead)  # (N, Mc, 2)
-            a, cc = _circle_halfspaces(p_plan[:, None, :], centers, self._radii)
-            A[:, self._circle_idx], c[:, self._circle_idx] = a, cc - radius
-        if len(self._polygon_idx):
-            offset = self._offsets(Polygon, float(t), lead)  # (N, Mp, 2)
-            a, cc = _polygon_halfspaces(p_plan[:, None, :] - offset, *self._features)
-            A[:, self._polygon_idx] = a
-            c[:, self._polygon_idx] = cc - (a * offset).sum(axis=-1) - radius
-        for i in self._others:
-            ob = self.obstacles[i]
-            offset = ob.displacement(t) + lead[:, None] * ob.velocity_at(t)  # (N, 2)
-            a, cc = ob._halfspace_static(p_plan - offset)
-            A[:, i], c[:, i] = a, cc - (a * offset).sum(axis=-1) - radius
-        return A, c
-
 
 def _as_set(obstacles) -> ObstacleSet:
     return obstacles if isinstance(obstacles, ObstacleSet) else ObstacleSet(obstacles)
@@ -544,13 +511,3 @@ def min_signed_distance(obstacles, p, t=0.0, radius: float = 0.0):
     ``obstacles`` is a list of ``Obstacle`` or an ``ObstacleSet`` (faster when reused).
     """
     return _as_set(obstacles).min_signed_distance(p, t, radius)
-
-
-def horizon_halfspaces(obstacles, t: float, p_plan, dt: float,
-                       radius: float = 0.0) -> Tuple[np.ndarray, np.ndarray]:
-    """A (N, M, 2), c (N, M): obstacle half-spaces over the horizon (see ``ObstacleSet``).
-
-    ``obstacles`` is a list of ``Obstacle`` or an ``ObstacleSet`` (build one once per run for
-    the fastest path: circles are handled as arrays, polygons one by one, vectorised over k).
-    """
-    return _as_set(obstacles).horizon_halfspaces(t, p_plan, dt, radius)

@@ -130,8 +130,12 @@ def parallel_map(fn: Callable, tasks: Sequence[tuple], jobs: Optional[int] = Non
     fn_blob, packed = _pack(fn, tasks)
     call = _Task(fn, fn_blob, desc, len(tasks))
     results: List[Any] = [None] * len(tasks)
-    gen = Parallel(n_jobs=jobs, return_as="generator_unordered", timeout=timeout)(
-        delayed(call)(i, blob) for i, blob in enumerate(packed))
+    from joblib.parallel import get_active_backend
+
+    # results as they finish where the back-end can (loky, threads, dask); Ray's returns a list
+    streams = getattr(get_active_backend()[0], "supports_return_generator", False)
+    gen = Parallel(n_jobs=jobs, return_as="generator_unordered" if streams else "list",
+                   timeout=timeout)(delayed(call)(i, blob) for i, blob in enumerate(packed))
     try:
         for i, value in tqdm(gen, total=len(tasks), desc=desc, file=sys.stderr, disable=not progress,
                              leave=False):
@@ -182,7 +186,8 @@ def check_jobs(text: str) -> int:
 def add_parallel_arguments(parser, jobs: Optional[int], what: str) -> None:
     """``--jobs N`` (default ``jobs``) and ``--dask ADDRESS`` on an argparse parser; ``what`` says
     what runs in parallel (for the help text)."""
-    default = "every core" if jobs == -1 else ("1" if jobs is None else str(jobs))
+    default = ("every core" if jobs == -1 else
+               "1, or the n_jobs of an enclosing joblib.parallel_config" if jobs is None else str(jobs))
     parser.add_argument("--jobs", type=check_jobs, default=jobs, metavar="N",
                         help=f"parallel workers for {what} (-1: every core; default {default})")
     parser.add_argument("--dask", metavar="ADDRESS", default=None,

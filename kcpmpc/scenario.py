@@ -385,9 +385,13 @@ def _random_shape(rng: np.random.Generator, center: np.ndarray) -> dict:
     return {"shape": "polygon", "vertices": vertices.round(4).tolist()}
 
 
+#: the box (lower, upper) random tasks are drawn in when no workspace is given [m]
+DEFAULT_BOX = ((-3.0, -3.0), (3.0, 3.0))
+
+
 def random_scenario(rng, system: str = "unicycle", n_obstacles=(2, 5), moving: bool = True,
                     dt: float = 0.1, disturbance: dict | None = None,
-                    workspace=((-3.0, -3.0), (3.0, 3.0)), n_targets=(1, 3),
+                    workspace=DEFAULT_BOX, n_targets=(1, 3),
                     agent_radius: float = 0.0, margin: float = 0.3) -> Scenario:
     """A random valid task, for closed-loop conformal calibration and benchmarks.
 
@@ -400,7 +404,7 @@ def random_scenario(rng, system: str = "unicycle", n_obstacles=(2, 5), moving: b
     object. Deterministic for a given ``rng`` (a numpy Generator or a seed).
     """
     rng = np.random.default_rng(rng)
-    box = np.array(workspace if workspace is not None else ((-3.0, -3.0), (3.0, 3.0)), dtype=float)
+    box = np.array(workspace if workspace is not None else DEFAULT_BOX, dtype=float)
     lo, hi = box[0], box[1]
     sys_cls = system_class(system)
 

@@ -24,7 +24,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from . import __version__
-from .conformal import AdaptiveConformal, ConformalCalibrator, HorizonCalibrator
+from .conformal import EPS, AdaptiveConformal, ConformalCalibrator, HorizonCalibrator
 from .data import collect_random
 from .atomic import OutputError, check_writable, clean_stale
 from .lifting import LIFT_NAMES, fit_model
@@ -36,7 +36,7 @@ from .plant import SystemPlant
 from .protocols import Plant
 from .progress import ProgressMonitor
 from .reference import ReferenceGenerator, TargetOnlyReference
-from .scenario import Scenario, random_scenario
+from .scenario import DEFAULT_BOX, Scenario, random_scenario
 
 __all__ = ["CONTROLLERS", "RunResult", "Calibration", "make_controller", "run_scenario",
            "calibrate", "calibration_episode", "horizon_errors", "training_scenarios", "default_model", "margin_for",
@@ -44,6 +44,7 @@ __all__ = ["CONTROLLERS", "RunResult", "Calibration", "make_controller", "run_sc
 
 log = logging.getLogger(__name__)
 CONTROLLERS = ("rg", "soft", "nlp")
+CALIBRATION_STEPS = 300   # the step limit of a calibration episode (and of its training task)
 
 
 def _collisions(clearance: np.ndarray, workspace_clearance: np.ndarray) -> np.ndarray:
@@ -176,7 +177,6 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
     plant = SystemPlant.from_scenario(scenario) if plant is None else plant
     pos = list(system.position_indices)
     steps_max = scenario.max_steps if max_steps is None else int(max_steps)
-    online_eps = 1e-3  # the eps of Theorem 1, as in ConformalCalibrator
 
     def clearance(x, obstacles):
         return float(min_signed_distance(obstacles, x[pos], 0.0, scenario.agent_radius))
@@ -199,7 +199,7 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
     for k in bar:
         t0 = time.perf_counter()
         if online is not None and k > 0:
-            mpc.set_delta(online.margin(eps=online_eps))
+            mpc.set_delta(online.margin(eps=EPS))
         deltas.append(float(mpc.delta[0]))
         target = scenario.targets[target_index]
         # the waypoint is near: the reference keeps the first step's margin (horizon-wise margins
@@ -252,7 +252,7 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
 def training_scenarios(like: Scenario, n: int, seed: int) -> List[Scenario]:
     """Random tasks with the same system, dt, disturbance, radius and workspace as ``like``."""
     ws = like.workspace
-    box = ((ws.lower.tolist(), ws.upper.tolist()) if ws is not None else ((-3.0, -3.0), (3.0, 3.0)))
+    box = (ws.lower.tolist(), ws.upper.tolist()) if ws is not None else DEFAULT_BOX
     dist = like.disturbance.to_dict() if like.disturbance.active else None
     out = []
     rng = np.random.default_rng(seed)
@@ -260,7 +260,7 @@ def training_scenarios(like: Scenario, n: int, seed: int) -> List[Scenario]:
         s = random_scenario(rng, system=like.system.name, dt=like.dt, disturbance=dist, workspace=box,
                             agent_radius=like.agent_radius)
         s.system = like.system  # same parameters and input bounds as the task
-        s.max_steps = 300
+        s.max_steps = CALIBRATION_STEPS
         out.append(s)
     return out
 
@@ -315,7 +315,7 @@ def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
 
 
 def calibration_episode(model, scenario: Scenario, delta: float, seed: int, controller: str = "rg",
-                        max_steps: int = 300, horizon: int = 10,
+                        max_steps: int = CALIBRATION_STEPS, horizon: int = 10,
                         plant_factory: Optional[Callable[[Scenario], Plant]] = None):
     """One calibration episode (a top-level function of picklable arguments, so it runs on any
     worker): the run's true next states, the model's one-step predictions of them and the
@@ -329,7 +329,7 @@ def calibration_episode(model, scenario: Scenario, delta: float, seed: int, cont
 
 
 def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
-              delta: float = 0.05, max_steps: int = 300, horizon: int = 10,
+              delta: float = 0.05, max_steps: int = CALIBRATION_STEPS, horizon: int = 10,
               progress: bool = True,
               plant_factory: Optional[Callable[[Scenario], Plant]] = None,
               jobs: Optional[int] = -1) -> Calibration:

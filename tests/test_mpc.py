@@ -10,7 +10,7 @@ import pytest
 from kcpmpc.data import collect_random
 from kcpmpc.lifting import make_model
 from kcpmpc.mpc import MPC, MPCSettings
-from kcpmpc.obstacles import Circle, ObstacleSet, Workspace
+from kcpmpc.obstacles import Circle, Workspace
 from kcpmpc.systems import Unicycle
 
 # scaling on: without it OSQP does not reach 1e-9 on the EDMD model's QP in 1e5 iterations
@@ -64,7 +64,11 @@ def independent_qp_solution(model, system, x, reference, obstacles, delta, setti
         zbar.append(model.A_ @ zbar[-1])
     zbar = np.array(zbar)
     pbar = zbar[1:, :2]
-    Ah, ch = ObstacleSet(obstacles).horizon_halfspaces(0.0, pbar, dt, 0.0)
+    # each obstacle's half-space at step k against the rollout, the obstacle at t = (k + 1) dt
+    # (static or constant-velocity obstacles: as the MPC extrapolates from t = 0)
+    halves = [[ob.halfspace(pbar[k], t=(k + 1) * dt) for ob in obstacles] for k in range(N)]
+    Ah = np.array([[a for a, _ in row] for row in halves]).reshape(N, len(obstacles), 2)
+    ch = np.array([[c for _, c in row] for row in halves]).reshape(N, len(obstacles))
 
     opti = ca.Opti()
     U = opti.variable(m, N)

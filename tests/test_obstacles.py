@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial import ConvexHull
 
-from kcpmpc.obstacles import (Circle, ObstacleSet, Polygon, Workspace, horizon_halfspaces,
+from kcpmpc.obstacles import (Circle, ObstacleSet, Polygon, Workspace,
                               min_signed_distance, obstacle_from_dict)
 
 SQUARE = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]  # counter-clockwise
@@ -217,31 +217,6 @@ def test_min_signed_distance():
             min(ob.signed_distance(pts[0], t) for ob in obs))
     assert min_signed_distance([], [0.0, 0.0], 0.0) == math.inf
     assert np.all(min_signed_distance([], pts, 0.0) == math.inf)
-
-
-@pytest.mark.parametrize("t", [0.0, 1.3, 3.5, 9.9])
-def test_horizon_halfspaces_match_single_obstacle_extrapolation(t):
-    obs = _mixed()
-    rng = np.random.default_rng(2)
-    plan, dt, radius = rng.uniform(-1, 3, size=(10, 2)), 0.1, 0.05
-    A, c = horizon_halfspaces(obs, t, plan, dt, radius)
-    assert A.shape == (10, len(obs), 2) and c.shape == (10, len(obs))
-    np.testing.assert_allclose(np.linalg.norm(A, axis=2), 1.0)
-    for k in range(10):
-        for m, ob in enumerate(obs):
-            # measured position and velocity at t, extrapolated (k + 1) dt ahead as a static copy
-            ahead = ob.at(t)._moved(ob.velocity_at(t) * (k + 1) * dt)
-            a_ref, c_ref = ahead.halfspace(plan[k], radius=radius)
-            np.testing.assert_allclose(A[k, m], a_ref, atol=1e-12)
-            assert c[k, m] == pytest.approx(c_ref, abs=1e-12)
-    A2, c2 = ObstacleSet(obs).horizon_halfspaces(t, plan, dt, radius)
-    np.testing.assert_array_equal(A, A2)
-    np.testing.assert_array_equal(c, c2)
-
-
-def test_horizon_halfspaces_no_obstacles():
-    A, c = horizon_halfspaces([], 0.0, np.zeros((5, 2)), 0.1)
-    assert A.shape == (5, 0, 2) and c.shape == (5, 0)
 
 
 # -- workspace ------------------------------------------------------------------------------------

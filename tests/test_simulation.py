@@ -1,6 +1,5 @@
 import json
 import logging
-import time
 import types
 
 import numpy as np
@@ -127,13 +126,20 @@ def test_calibration_uses_fresh_training_scenarios(trained):
         margin_for(cal, 1.0)
 
 
-def test_default_model_is_cached_and_keyed(model_cache):
+def test_default_model_is_cached_and_keyed(model_cache, monkeypatch):
+    import kcpmpc.simulation as simulation
+
     sc = small_scenario(system={"name": "unicycle", "dt": 0.2})
-    t0 = time.perf_counter()
     m1, c1 = default_model(sc, progress=False, n_calibration=2)
-    first = time.perf_counter() - t0
     files = set(model_cache.glob("*.kcp"))
-    m2, c2 = default_model(sc, progress=False, n_calibration=2)
+
+    def must_not_run(*args, **kwargs):
+        raise AssertionError("a cached default model was trained or calibrated again")
+
+    with monkeypatch.context() as patch:   # a reused entry neither fits nor calibrates
+        patch.setattr(simulation, "fit_model", must_not_run)
+        patch.setattr(simulation, "calibrate", must_not_run)
+        m2, c2 = default_model(sc, progress=False, n_calibration=2)
     assert set(model_cache.glob("*.kcp")) == files  # reused, nothing new written
     X = np.random.default_rng(0).normal(size=(5, 3))
     U = np.random.default_rng(1).normal(size=(5, 2))
@@ -141,7 +147,6 @@ def test_default_model_is_cached_and_keyed(model_cache):
     assert c1.quantile(0.9) == c2.quantile(0.9)
     default_model(sc, progress=False, n_calibration=2, seed=1)  # a changed setting: a new entry
     assert len(set(model_cache.glob("*.kcp"))) == len(files) + 1
-    assert first > 0
 
 
 def test_controller_and_model_mismatch_are_named(trained):
