@@ -13,9 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import logging
-import os
 import time
 from pathlib import Path
 from typing import List, Optional, Tuple
@@ -27,10 +25,10 @@ from . import __version__
 from .cbf import CBFQP
 from .conformal import ConformalCalibrator, HorizonCalibrator
 from .irsim import IRSimPlant, IRSimWorld, random_world_spec, record_data, variant, world_from_dict
-from .lifting import load_model, make_model, save_model
+from .lifting import make_model
 from .mpc import MPCSettings
 from .reference import ReferenceGenerator
-from .simulation import (CONTROLLERS, Calibration, RunResult, _code_fingerprint, cache_dir,
+from .simulation import (CONTROLLERS, Calibration, RunResult, _code_fingerprint, cached_model,
                          horizon_errors, run_scenario)
 
 __all__ = ["PEERS", "ALL_CONTROLLERS", "peer_applies", "world_model", "calibrate_world",
@@ -94,28 +92,18 @@ def world_model(world: IRSimWorld, lift: str = "bilinear", dim: Optional[int] = 
     key = {"version": __version__, "world": world.robot_key(), "lift": lift, "dim": dim,
            "seed": seed, "n_episodes": n_episodes, "steps": steps, "n_calibration": n_calibration,
            "controller": repr(MPCSettings()) + repr(ReferenceGenerator()), "code": code}
-    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
-    path = cache_dir() / f"{world.system.name}-{lift}-{digest}.kcp"
-    if cache and path.is_file():
-        try:
-            model, extra = load_model(path)
-            return model, Calibration.from_dict(extra["calibration"])
-        except (ValueError, KeyError, OSError) as exc:  # a corrupt cache entry is rebuilt
-            log.warning("ignoring unreadable cached model %s (%s)", path, exc)
-    data = record_data(world, n_episodes, steps, seed=seed)
-    model = make_model(lift, world.system, dim, seed=seed)
-    if lift == "mlp":
-        model.set_params(progress=progress)
-    model.fit_trajectories(data)
-    calibration = calibrate_world(model, world, n_calibration, seed=seed + 1000, progress=progress)
-    if cache:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        save_model(model, tmp, extra={"calibration": calibration.to_dict(), "key": key,
-                                      "system": {"name": world.system.name, **world.system.params()},
-                                      "n_train": data.n_samples})
-        os.replace(tmp, path)
-    return model, calibration
+
+    def build():
+        data = record_data(world, n_episodes, steps, seed=seed)
+        model = make_model(lift, world.system, dim, seed=seed)
+        if lift == "mlp":
+            model.set_params(progress=progress)
+        model.fit_trajectories(data)
+        calibration = calibrate_world(model, world, n_calibration, seed=seed + 1000, progress=progress)
+        return model, calibration, {"system": {"name": world.system.name, **world.system.params()},
+                                    "n_train": data.n_samples}
+
+    return cached_model(f"{world.system.name}-{lift}", key, build, cache)
 
 
 # -- one run, any controller, judged by IR-SIM -------------------------------------------------------

@@ -39,7 +39,7 @@ from .scenario import Scenario, random_scenario
 
 __all__ = ["CONTROLLERS", "RunResult", "Calibration", "make_controller", "run_scenario",
            "calibrate", "horizon_errors", "training_scenarios", "default_model", "margin_for",
-           "cache_dir"]
+           "cache_dir", "cached_model"]
 
 log = logging.getLogger(__name__)
 CONTROLLERS = ("rg", "soft", "nlp")
@@ -193,19 +193,23 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
         deltas.append(float(mpc.delta[0]))
         target = scenario.targets[target_index]
         # the waypoint is near: the reference keeps the first step's margin (horizon-wise margins
-        # grow); snapshots are queried at time 0 (their present)
-        waypoint = reference(x[pos], target, measured, 0.0, float(mpc.delta[0]), scenario.agent_radius)
+        # grow); snapshots are queried at time 0 (their present). A non-finite measured state
+        # gets the MPC's safe fallback input and no waypoint, prediction or score of its own.
+        finite = bool(np.all(np.isfinite(x)))
+        waypoint = (reference(x[pos], target, measured, 0.0, float(mpc.delta[0]), scenario.agent_radius)
+                    if finite else np.asarray(target, dtype=float))
         step = mpc.step(x, waypoint, plant.t, obstacles=measured)
         times.append(1e3 * (time.perf_counter() - t0))
         u = step.u
-        preds.append(model.predict(x[None], u[None])[0])
+        preds.append(model.predict(x[None], u[None])[0] if finite else np.full(system.n_x, np.nan))
         x = plant.apply(u)
         measured = plant.obstacles()
         judged.append(bool(plant.collided()))
         traj.append(x)
         inputs.append(u)
-        if online is not None:
-            online.update(float(np.linalg.norm(x[pos] - preds[-1][pos])))
+        score = float(np.linalg.norm(x[pos] - preds[-1][pos]))
+        if online is not None and np.isfinite(score):
+            online.update(score)
         clear.append(clearance(x, measured))
         wclear.append(wall(x))
         slack.append(step.slack_active)
@@ -394,6 +398,29 @@ def _usable_cache(directory: Path) -> bool:
     return True
 
 
+def cached_model(name: str, key: dict, build, cache: bool = True):
+    """(model, calibration) from the model cache file ``<name>-<hash of key>.kcp``, else
+    ``build() -> (model, calibration, extra)``, stored there atomically with the calibration,
+    the key and ``extra``. A cache that cannot be written is warned about once and bypassed;
+    an entry that cannot be read (corrupt, hostile, an older format) is warned about and rebuilt."""
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    path = cache_dir() / f"{name}-{digest}.kcp"
+    writable = cache and _usable_cache(path.parent)
+    if cache and path.exists():
+        try:
+            model, extra = load_model(path)
+            return model, Calibration.from_dict(extra["calibration"])
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:  # a corrupt entry is rebuilt
+            _warn_once(f"rebuilding the unreadable cached model: {exc}")
+    model, calibration, extra = build()
+    if writable:
+        try:
+            save_model(model, path, extra={"calibration": calibration.to_dict(), "key": key, **extra})
+        except OutputError as exc:
+            _warn_once(f"cannot write the model cache: {exc}; the model is not cached")
+    return model, calibration
+
+
 def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: int = 0,
                   n_episodes: int = 100, steps: int = 50, n_calibration: int = 30,
                   cache: bool = True, progress: bool = True):
@@ -415,28 +442,17 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
            # the deployment controller the calibration runs under, settings and code
            "controller": repr(MPCSettings()) + repr(ReferenceGenerator()),
            "code": _code_fingerprint()}
-    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
-    path = cache_dir() / f"{like.system.name}-{lift}-{digest}.kcp"
-    writable = cache and _usable_cache(path.parent)
-    if cache and path.exists():
-        try:
-            model, extra = load_model(path)
-            return model, Calibration.from_dict(extra["calibration"])
-        except (ValueError, KeyError, TypeError, AttributeError) as exc:  # a corrupt entry is rebuilt
-            _warn_once(f"rebuilding the unreadable cached model: {exc}")
-    system = like.system
-    data = collect_random(system, n_episodes, steps, seed=seed,
-                          process_std=like.disturbance.process_std, input_std=like.disturbance.input_std)
-    model = make_model(lift, system, dim, seed=seed)
-    if lift == "mlp":
-        model.set_params(progress=progress)
-    model.fit_trajectories(data)
-    calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress)
-    if writable:
-        try:
-            save_model(model, path, extra={"calibration": calibrator.to_dict(), "key": key,
-                                           "system": {"name": system.name, **system.params()},
-                                           "n_train": data.n_samples})
-        except OutputError as exc:
-            _warn_once(f"cannot write the model cache: {exc}; the model is not cached")
-    return model, calibrator
+
+    def build():
+        system = like.system
+        data = collect_random(system, n_episodes, steps, seed=seed, process_std=like.disturbance.process_std,
+                              input_std=like.disturbance.input_std)
+        model = make_model(lift, system, dim, seed=seed)
+        if lift == "mlp":
+            model.set_params(progress=progress)
+        model.fit_trajectories(data)
+        calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress)
+        return model, calibrator, {"system": {"name": system.name, **system.params()},
+                                   "n_train": data.n_samples}
+
+    return cached_model(f"{like.system.name}-{lift}", key, build, cache)

@@ -19,7 +19,7 @@ from kcpmpc.mpc import MPC, MPCSettings
 from kcpmpc.obstacles import Circle
 from kcpmpc.scenario import ScenarioError, example_path, load_scenario, parse_scenario
 from kcpmpc.simulation import Calibration, margin_for
-from kcpmpc.systems import SYSTEMS, make_system
+from kcpmpc.systems import make_system, system_names
 
 BASE = json.loads(example_path("single_obstacle").read_text())
 
@@ -137,7 +137,7 @@ def test_fuzz_load_scenario_text(tmp_path, edits):
 
 
 # -- a non-finite measured state -----------------------------------------------------------------
-@pytest.fixture(scope="module", params=sorted(SYSTEMS))
+@pytest.fixture(scope="module", params=system_names())
 def controller(request):
     system = make_system(request.param)
     model = make_model("edmd", system, 12)
@@ -147,7 +147,7 @@ def controller(request):
 
 
 def test_stop_input_is_finite_for_a_non_finite_state():
-    for name in SYSTEMS:
+    for name in system_names():
         system = make_system(name)
         for bad in (np.nan, np.inf, -np.inf):
             u = system.stop_input(np.full(system.n_x, bad))
@@ -203,3 +203,30 @@ def test_cli_refuses_the_confidence_before_the_run(tmp_path, capsys):
     assert err == ["kcpmpc: error: confidence 0.99 needs at least 99 calibration scores, the "
                    "calibration has 30: lower the confidence or calibrate on more data"]
     assert not out.exists()
+
+
+def test_closed_loop_survives_a_non_finite_measurement():
+    """A plant whose measurement is NaN for one step (a sensor glitch): the run goes on, that
+    step is one fallback, every input is finite and the task is still done."""
+    from kcpmpc.plant import SystemPlant
+    from kcpmpc.simulation import run_scenario
+
+    scenario = load_scenario(example_path("single_obstacle"))
+    system = scenario.system
+    model = make_model("bilinear", system, 11).fit_trajectories(collect_random(system, 20, 30, seed=0))
+
+    class Glitch:
+        def __init__(self, plant):
+            self.plant, self.k = plant, 0
+
+        def __getattr__(self, name):
+            return getattr(self.plant, name)
+
+        def apply(self, u):
+            x = self.plant.apply(u)
+            self.k += 1
+            return np.full_like(x, np.nan) if self.k == 3 else x
+
+    res = run_scenario(scenario, model, "rg", delta=0.05, plant=Glitch(SystemPlant.from_scenario(scenario)))
+    assert res.solver_failures == 1 and np.all(np.isfinite(res.inputs))
+    assert res.reached_all and res.collision_steps == 0
