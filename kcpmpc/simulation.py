@@ -27,7 +27,7 @@ from . import __version__
 from .conformal import AdaptiveConformal, ConformalCalibrator, HorizonCalibrator
 from .data import collect_random
 from .atomic import OutputError, check_writable, clean_stale
-from .lifting import make_model
+from .lifting import LIFT_NAMES, fit_model
 from .modelfile import load_model, save_model
 from .mpc import MPC, MPCSettings
 from .obstacles import min_signed_distance
@@ -113,7 +113,7 @@ class RunResult:
 
 
 def make_controller(scenario: Scenario, model, controller: str = "rg", delta=0.0,
-                    settings: Optional[MPCSettings] = None, reference_options: Optional[dict] = None):
+                    settings: Optional[MPCSettings] = None, reference_options: dict | None = None):
     """The MPC and the reference of a controller name: ``rg`` (reference generator + QP),
     ``soft`` (QP tracking the target directly: the paper's soft-constraints-only baseline) or
     ``nlp`` (reference generator + the nonlinear-constraint NLP)."""
@@ -423,7 +423,7 @@ def cached_model(name: str, key: dict, build, cache: bool = True):
 
 def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: int = 0,
                   n_episodes: int = 100, steps: int = 50, n_calibration: int = 30,
-                  cache: bool = True, progress: bool = True):
+                  cache: bool = True, progress: bool = True, options: dict | None = None):
     """Train and calibrate the default model for a scenario's system, dt and disturbance.
 
     Cached on disk under a key of every setting that changes the result (package version,
@@ -432,12 +432,14 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
     a changed setting or a changed version of the code never reuses a stale model. The cache is
     ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``; one that cannot be written is warned about once and
     bypassed, and an entry that cannot be read is warned about and rebuilt. Returns
-    (model, calibrator).
+    (model, calibrator). ``lift`` is any name of ``LIFT_NAMES`` (``auto`` chooses by validation,
+    see ``fit_model``); ``options`` maps a lift name to its ``make_model`` options (the MLP's
+    training settings, for instance).
     """
     key = {"version": __version__, "system": like.system.name, "params": like.system.params(),
            "disturbance": like.disturbance.to_dict(), "radius": like.agent_radius,
            "workspace": like.workspace.to_dict() if like.workspace is not None else None,
-           "lift": lift, "dim": dim, "seed": seed, "n_episodes": n_episodes, "steps": steps,
+           "lift": lift, "options": options or {}, "dim": dim, "seed": seed, "n_episodes": n_episodes, "steps": steps,
            "n_calibration": n_calibration,
            # the deployment controller the calibration runs under, settings and code
            "controller": repr(MPCSettings()) + repr(ReferenceGenerator()),
@@ -447,12 +449,11 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
         system = like.system
         data = collect_random(system, n_episodes, steps, seed=seed, process_std=like.disturbance.process_std,
                               input_std=like.disturbance.input_std)
-        model = make_model(lift, system, dim, seed=seed)
-        if lift == "mlp":
-            model.set_params(progress=progress)
-        model.fit_trajectories(data)
+        fit_options = {name: ({"progress": progress} if name.startswith("mlp") else {})
+                       | (options or {}).get(name, {}) for name in LIFT_NAMES}
+        model, report = fit_model(lift, system, data, dim, seed=seed, options=fit_options)
         calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress)
         return model, calibrator, {"system": {"name": system.name, **system.params()},
-                                   "n_train": data.n_samples}
+                                   "n_train": data.n_samples, "selection": report}
 
     return cached_model(f"{like.system.name}-{lift}", key, build, cache)
