@@ -388,9 +388,9 @@ def load_model(path: str | Path):
     """Read a file written by ``save_model``: returns (model, extra). The model predicts
     identically; any problem with the file is a one-line ``ModelFileError``."""
     path = Path(path)
-    if not path.is_file():
-        raise ModelFileError(path, "does not exist" if not path.exists() else "not a regular file")
     try:
+        if not path.is_file():
+            raise ModelFileError(path, "does not exist" if not path.exists() else "not a regular file")
         header_text, members = _read_members(path)
     except OSError as exc:
         raise ModelFileError(path, f"cannot read the file ({exc.strerror or exc})") from None

@@ -406,7 +406,7 @@ def cached_model(name: str, key: dict, build, cache: bool = True):
     digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
     path = cache_dir() / f"{name}-{digest}.kcp"
     writable = cache and _usable_cache(path.parent)
-    if cache and path.exists():
+    if cache and os.path.lexists(path):
         try:
             model, extra = load_model(path)
             return model, Calibration.from_dict(extra["calibration"])
