@@ -287,11 +287,12 @@ def test_hostile_cache_entry_is_rebuilt_not_run(payload, tmp_path, monkeypatch):
 
 # -- round trips -----------------------------------------------------------------------------------
 @pytest.mark.parametrize("lift,system", [("edmd", Unicycle()), ("bilinear", Unicycle()),
-                                         ("bilinear", KinematicBicycle()), ("mlp", Unicycle())])
+                                         ("bilinear", KinematicBicycle()), ("mlp", Unicycle()),
+                                         ("mlp-bilinear", KinematicBicycle())])
 def test_every_model_class_round_trips(lift, system, tmp_path):
     data = collect_random(system, 12, 25, seed=3)
     options = {"epochs": 2, "progress": False} if lift.startswith("mlp") else {}
-    dim = 11 if system.name == "unicycle" else 24
+    dim = 11 if system.name == "unicycle" else 12 if lift.startswith("mlp") else 24
     model = make_model(lift, system, dim, **options).fit_trajectories(data)
     save_model(model, tmp_path / "m.kcp", extra={"nested": {"a": [1, 2.5, None, "s"]}})
     loaded, extra = load_model(tmp_path / "m.kcp")
