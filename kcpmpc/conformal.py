@@ -278,10 +278,15 @@ class _CalibratorMixin:
 
     @classmethod
     def from_dict(cls, d: Dict[str, Any]):
-        """Rebuild a fitted calibrator from ``to_dict`` output."""
+        """Rebuild a fitted calibrator from ``to_dict`` output (read from files: anything else is
+        a ``ValueError`` naming the problem)."""
         if not isinstance(d, dict) or d.get("class") != cls.__name__:
             raise ValueError(f"d must be a dict written by {cls.__name__}.to_dict")
-        params = dict(d.get("params", {}))
+        params = d.get("params", {})
+        known = cls._get_param_names()
+        if not isinstance(params, dict) or not set(params) <= set(known):
+            raise ValueError(f"{cls.__name__} params must be an object with keys among {', '.join(known)}")
+        params = dict(params)
         if isinstance(params.get("norm_indices"), list):
             params["norm_indices"] = tuple(params["norm_indices"])
         return cls(**params).fit_scores(d.get("scores"))

@@ -289,6 +289,9 @@ class Calibration:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Calibration":
+        if not isinstance(d, dict):
+            raise ValueError(f"a calibration must be an object written by Calibration.to_dict, "
+                             f"got {type(d).__name__}")
         h = d.get("horizon")
         return cls(ConformalCalibrator.from_dict(d), None if h is None else HorizonCalibrator.from_dict(h))
 

@@ -230,3 +230,20 @@ def test_closed_loop_survives_a_non_finite_measurement():
     res = run_scenario(scenario, model, "rg", delta=0.05, plant=Glitch(SystemPlant.from_scenario(scenario)))
     assert res.solver_failures == 1 and np.all(np.isfinite(res.inputs))
     assert res.reached_all and res.collision_steps == 0
+
+
+CAL = Calibration(ConformalCalibrator().fit_scores(np.linspace(0, 0.1, 60)),
+                  HorizonCalibrator(3).fit_scores(np.ones((60, 3)))).to_dict()
+
+
+@FUZZ
+@given(key=st.sampled_from(["class", "params", "scores", "horizon", "eps", None]), value=JSON)
+def test_fuzz_stored_calibration(key, value):
+    """A calibration read from a model file: a valid one or one ValueError, nothing else."""
+    d = value if key is None else {**CAL, key: value}
+    try:
+        cal = Calibration.from_dict(d)
+    except ValueError as exc:
+        assert "\n" not in str(exc)
+    else:
+        assert cal.n_samples_ >= 1
