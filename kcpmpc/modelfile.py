@@ -373,7 +373,8 @@ def _check_model(path: Path, model) -> None:
         if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= MAX_SIZE:
             fail(f"{name} must be an integer in [1, {MAX_SIZE}], got {v!r}")
     try:
-        x, u = np.zeros((1, model.n_x_)), np.zeros((1, model.n_u_))
+        # a probe point off zero, where features such as log or 1/x of a learned lift are singular
+        x, u = np.full((1, model.n_x_), 0.1), np.full((1, model.n_u_), 0.1)
         numeric = np.asarray(model.predict(x, u), dtype=float)
         symbolic = np.asarray(model.casadi_functions()["predict"](x[0], u[0]), dtype=float).ravel()
         ok = numeric.shape == (1, model.n_x_) and np.all(np.isfinite(numeric)) \
