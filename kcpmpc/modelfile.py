@@ -39,7 +39,7 @@ import json
 import re
 import zipfile
 from pathlib import Path
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Dict, NoReturn, Optional, Tuple
 
 import numpy as np
 
@@ -99,8 +99,7 @@ def _param_names(cls: type) -> list:
     getter = getattr(cls, "_get_param_names", None)
     if getter is not None:
         return list(getter())
-    sig = inspect.signature(cls.__init__)
-    return [p for p in sig.parameters if p != "self"]
+    return list(inspect.signature(cls).parameters)
 
 
 # -- writing ---------------------------------------------------------------------------------------
@@ -135,14 +134,14 @@ class _Writer:
             if not all(isinstance(k, str) for k in value):
                 raise ValueError(f"{where}: cannot store a dict with keys that are not strings")
             return {"dict": {k: self.encode(v, f"{where}.{k}") for k, v in value.items()}}
-        name = next((n for n, c in _CLASSES.items() if c is type(value)), None)
-        if name is None:
+        cls_name = next((n for n, c in _CLASSES.items() if c is type(value)), None)
+        if cls_name is None:
             raise ValueError(f"{where}: cannot store a {type(value).__name__}; estimator classes "
                              f"are made storable with kcpmpc.modelfile.register_model_class")
         params = value.get_params(deep=False)
         learned = {k: v for k, v in vars(value).items() if _ATTR.match(k) and k not in params}
         return {"estimator": {
-            "class": name,
+            "class": cls_name,
             "params": {k: self.encode(v, f"{where}.{k}") for k, v in params.items()},
             "learned": {k: self.encode(v, f"{where}.{k}") for k, v in learned.items()}}}
 
@@ -191,7 +190,7 @@ class _Reader:
         self.arrays = arrays
         self.used: set = set()
 
-    def fail(self, message: str):
+    def fail(self, message: str) -> NoReturn:
         raise ModelFileError(self.path, message)
 
     def decode(self, value: Any, where: str) -> Any:
@@ -258,7 +257,7 @@ def _first_line(exc: BaseException) -> str:
 def _read_members(path: Path) -> Tuple[bytes, Dict[str, bytes]]:
     """The header text and the array members' bytes, with the archive's own checks (CRC) and the
     size limits applied before anything is decompressed in full."""
-    def fail(message):
+    def fail(message: str) -> NoReturn:
         raise ModelFileError(path, message)
 
     if not zipfile.is_zipfile(path):
@@ -300,7 +299,7 @@ def _read_members(path: Path) -> Tuple[bytes, Dict[str, bytes]]:
 
 
 def _check_header(path: Path, header: Any) -> None:
-    def fail(message):
+    def fail(message: str) -> NoReturn:
         raise ModelFileError(path, message)
 
     if not isinstance(header, dict):
@@ -322,7 +321,7 @@ def _check_header(path: Path, header: Any) -> None:
 
 
 def _load_arrays(path: Path, specs: dict, members: Dict[str, bytes]) -> Dict[str, np.ndarray]:
-    def fail(message):
+    def fail(message: str) -> NoReturn:
         raise ModelFileError(path, message)
 
     expected = {f"arrays/{name}.npy": name for name in specs}
@@ -363,7 +362,7 @@ def _check_model(path: Path, model) -> None:
     range, the numpy prediction defined, finite and equal to the CasADi one at a probe point."""
     from .protocols import Model
 
-    def fail(message):
+    def fail(message: str) -> NoReturn:
         raise ModelFileError(path, message)
 
     if not isinstance(model, Model):
@@ -376,7 +375,8 @@ def _check_model(path: Path, model) -> None:
         # a probe point off zero, where features such as log or 1/x of a learned lift are singular
         x, u = np.full((1, model.n_x_), 0.1), np.full((1, model.n_u_), 0.1)
         numeric = np.asarray(model.predict(x, u), dtype=float)
-        symbolic = np.asarray(model.casadi_functions()["predict"](x[0], u[0]), dtype=float).ravel()
+        predict: Any = model.casadi_functions()["predict"]
+        symbolic = np.asarray(predict(x[0], u[0]), dtype=float).ravel()
         ok = numeric.shape == (1, model.n_x_) and np.all(np.isfinite(numeric)) \
             and np.allclose(numeric[0], symbolic, rtol=1e-6, atol=1e-9)
     except Exception as exc:  # wrong shapes or values inside a registered class
