@@ -95,6 +95,9 @@ def _build_parser() -> _Parser:
                    "2021) with step size GAMMA, e.g. 0.005, starting from the calibration scores")
     r.add_argument("--compile", action="store_true",
                    help="compile the QP's data function to C with the system's compiler (cached)")
+    r.add_argument("--qp-solver", default=None, metavar="NAME",
+                   help="the QP back-end of the rg and soft controllers (default: MPCSettings' "
+                   "default; known: the names of kcpmpc.qp.qp_solver_names())")
     r.add_argument("--out", help="result JSON to write")
     r.add_argument("--plot", help="trajectory figure to write (PNG, PDF, SVG)")
     r.add_argument("--gif", help="animated GIF of the run to write")
@@ -211,8 +214,16 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_run(args) -> int:
+    from .mpc import MPCSettings
+    from .qp import qp_solver_names
     from .simulation import margin_for, run_scenario
 
+    solver = {}
+    if args.qp_solver is not None:  # checked before any work
+        if args.qp_solver not in qp_solver_names():
+            raise UsageError(f"--qp-solver: unknown QP solver {args.qp_solver!r}; known: "
+                             f"{', '.join(qp_solver_names())}")
+        solver = {"solver": args.qp_solver}
     scenario = _load_scenario(args.scenario)
     model, calibrator = _model_for(scenario, args)
     delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
@@ -224,10 +235,9 @@ def cmd_run(args) -> int:
         if not (args.aci > 0 and np.isfinite(args.aci)):
             raise UsageError(f"--aci: the step size must be a number > 0, got {args.aci}")
         online = AdaptiveConformal(alpha=1.0 - args.confidence, gamma=args.aci).fit(calibrator.scores_)
-    from .mpc import MPCSettings
     res = run_scenario(scenario, model, args.controller, delta=delta, confidence=args.confidence,
                        seed=args.seed, progress=True, online=online,
-                       settings=MPCSettings(compile=args.compile))
+                       settings=MPCSettings(compile=args.compile, **solver))
     _print_table([_summary_row(res)])
     if args.out:
         _write_json(args.out, res.to_dict())

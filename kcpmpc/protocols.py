@@ -15,7 +15,7 @@ from typing import Dict, List, Optional, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Lift", "Model", "Reference", "Plant"]
+__all__ = ["Lift", "Model", "Reference", "Plant", "QPBackend"]
 
 
 @runtime_checkable
@@ -87,3 +87,29 @@ class Plant(Protocol):
     def obstacles(self) -> List: ...
 
     def collided(self) -> bool: ...
+
+
+@runtime_checkable
+class QPBackend(Protocol):
+    """A QP solver for the MPC, OSQP style: min 1/2 x'Px + q'x s.t. l <= Ax <= u.
+
+    ``setup`` is called once per run with the sparsity (P the upper triangle and A as scipy CSC
+    matrices whose stored entries, structural zeros included, are every entry that will ever
+    change) and the constant bounds (rows with l == u are equalities for good); ``update`` then
+    gives new numbers (any argument may be None: unchanged; ``Px``/``Ax`` are the nonzeros in
+    the setup's storage order), ``warm_start`` the shifted previous solution and duals, and
+    ``solve`` returns a ``kcpmpc.qp.QPResult`` (status from ``kcpmpc.qp.Status``, iterations,
+    x, y). Optional attributes: ``tolerance`` (how far a solution may violate a row; the MPC
+    tightens its safety rows by it; 0 when absent) and ``formulation`` (``"condensed"`` or
+    ``"sparse"``, the problem form the solver prefers). ``solve`` may fail or raise: the MPC
+    then applies its fallback."""
+
+    def setup(self, P, q: np.ndarray, A, l: np.ndarray, u: np.ndarray) -> None: ...
+
+    def update(self, q: Optional[np.ndarray] = None, l: Optional[np.ndarray] = None,
+               u: Optional[np.ndarray] = None, Px: Optional[np.ndarray] = None,
+               Ax: Optional[np.ndarray] = None) -> None: ...
+
+    def warm_start(self, x: Optional[np.ndarray] = None, y: Optional[np.ndarray] = None) -> None: ...
+
+    def solve(self): ...

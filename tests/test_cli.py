@@ -32,6 +32,13 @@ def test_run_writes_result_and_figure(tmp_path):
     assert fig.stat().st_size > 1000
 
 
+def test_run_with_another_qp_solver(tmp_path):
+    result = tmp_path / "r.json"
+    assert main(["run", "single_obstacle", "--qp-solver", "piqp", "--out", str(result)]) == 0
+    r = json.loads(result.read_text())
+    assert r["reached_all"] and r["collision_steps"] == 0 and r["solver_failures"] == 0
+
+
 def test_sweep_writes_table_and_figures(tmp_path):
     assert main(["sweep", "symmetric", "--out", str(tmp_path)]) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
@@ -46,6 +53,7 @@ def test_sweep_writes_table_and_figures(tmp_path):
     (["run", "missing.json"], "missing.json"),
     (["run", "single_obstacle", "--confidence", "2"], "confidence"),
     (["run", "single_obstacle", "--controller", "pid"], "--controller"),
+    (["run", "single_obstacle", "--qp-solver", "cplex"], "known: osqp, daqp, piqp"),
     (["train", "--lift", "deep", "--out", "x.kcp"], "--lift"),
     (["train", "--dim", "2", "--out", "x.kcp"], "smaller than the state"),
     (["train", "--system", "segway", "--out", "x.kcp"], "--system"),

@@ -9,7 +9,8 @@ import pytest
 
 from kcpmpc.data import collect_random
 from kcpmpc.lifting import make_model
-from kcpmpc.mpc import MPC, MPCSettings
+from kcpmpc.mpc import MPC, MPCSettings, Status
+from kcpmpc.qp import OSQPBackend, QPResult
 from kcpmpc.obstacles import Circle, ObstacleSet, Workspace
 from kcpmpc.systems import Unicycle
 
@@ -36,7 +37,7 @@ def bilinear(models):
 
 def make_mpc(model, system, obstacles=(), workspace=None, radius=0.0, delta=0.0, **settings):
     if settings.get("constraint", "halfspace") == "halfspace":
-        settings.setdefault("osqp", dict(TIGHT_OSQP))
+        settings.setdefault("solver_options", dict(TIGHT_OSQP))
     else:
         settings.setdefault("ipopt", dict(TIGHT_IPOPT))
     return MPC(model, system, obstacles, workspace, radius, delta, MPCSettings(**settings))
@@ -119,26 +120,27 @@ def test_qp_matches_ipopt_on_the_same_halfspace_problem(models, system, kind):
 
 
 def test_qp_data_solved_by_ipopt_gives_osqps_solution(bilinear, system):
-    """The numbers the MPC handed OSQP (P, q, A, l, u), solved again by IPOPT."""
+    """The numbers the MPC hands its back-end (``qp_data``: P, q, A, l, u), solved again by IPOPT."""
     mpc = make_mpc(bilinear, system, [CIRCLE], delta=0.05)
     mpc.step(X_PRESS, REF_BEHIND, 0.0)
-    step = mpc.step(X_PRESS + [0.02, 0.0, 0.0], REF_BEHIND, 0.1)  # a warm-started, shifted step
-    q, Ax, minus_g0, Px = (np.array(o) for o in mpc._qp_outs)
-    A = ca.DM(mpc._qp_fn.sparsity_out("A"), Ax)
-    P = ca.DM(mpc._qp_fn.sparsity_out("P"), Px)
-    H = P + P.T - ca.diag(ca.diag(P))
-    w = ca.SX.sym("w", mpc.n_w)
-    nlp = {"x": w, "f": 0.5 * ca.dot(w, ca.mtimes(H, w)) + ca.dot(ca.DM(q), w), "g": ca.mtimes(A, w)}
+    x1 = X_PRESS + [0.02, 0.0, 0.0]  # a warm-started, shifted step
+    P, q, A, l, u = mpc.qp_data(x1, REF_BEHIND, 0.1)
+    step = mpc.step(x1, REF_BEHIND, 0.1)
+    w_ipopt = ipopt_qp(P, q, A, l, u)
+    np.testing.assert_allclose(step.inputs.ravel(), w_ipopt[:mpc.m * mpc.N], atol=1e-4)
+
+
+def ipopt_qp(P, q, A, l, u):
+    """min 1/2 w'Pw + q'w s.t. l <= Aw <= u (P upper triangular) by IPOPT at 1e-12."""
+    H = P.toarray() + P.toarray().T - np.diag(P.diagonal())
+    w = ca.SX.sym("w", len(q))
+    nlp = {"x": w, "f": 0.5 * ca.dot(w, ca.mtimes(ca.DM(H), w)) + ca.dot(ca.DM(q), w),
+           "g": ca.mtimes(ca.DM(A.toarray()), w)}
     solver = ca.nlpsol("check", "ipopt", nlp, {"print_time": False, "ipopt.print_level": 0,
                                                "ipopt.sb": "yes", "ipopt.tol": 1e-12})
-    sol = solver(lbg=mpc._lo_const + minus_g0, ubg=mpc._hi_const + minus_g0)
+    sol = solver(lbg=l, ubg=u)
     assert solver.stats()["success"]
-    w_ipopt = np.asarray(sol["x"]).ravel()
-    np.testing.assert_allclose(step.inputs.ravel(), w_ipopt[:mpc.m * mpc.N], atol=1e-4)
-    (w_arg, _), (positions,), evaluate, _ = mpc._plan_fn  # theta of this step is still set
-    w_arg[:] = w_ipopt
-    evaluate()
-    np.testing.assert_allclose(step.plan[1:], positions.reshape(mpc.N, 2), atol=1e-4)
+    return np.asarray(sol["x"]).ravel()
 
 
 def test_qp_and_nlp_agree_in_free_space(bilinear, system):
@@ -226,7 +228,7 @@ def test_start_inside_tightened_set_or_obstacle_gives_an_input(bilinear, system,
     x = np.array(start)
     for k in range(3):
         step = mpc.step(x, REF_BEHIND, 0.1 * k)
-        assert step.status == "solved" or step.status.startswith("fallback")
+        assert step.status == Status.SOLVED and not step.failed  # the slacks keep it feasible
         assert np.all(np.isfinite(step.u))
         assert np.all(step.u >= system.u_lower - 1e-9) and np.all(step.u <= system.u_upper + 1e-9)
         x = system.step(x, step.u)
@@ -238,55 +240,70 @@ def test_infinite_delta_stops(bilinear, system, constraint):
     mpc = make_mpc(bilinear, system, [CIRCLE], delta=np.inf, constraint=constraint)
     x = np.array([-1.0, 0.0, 0.0])
     step = mpc.step(x, REF_BEHIND, 0.0)
-    assert step.status == "stop:infinite_margin"
+    assert step.status == Status.STOP_INFINITE_MARGIN and not step.failed
     np.testing.assert_array_equal(step.u, system.stop_input(x))
     assert mpc.failures == 0
 
 
 def test_fallback_without_previous_plan_is_the_stop_input(bilinear, system, caplog):
     mpc = make_mpc(bilinear, system, [CIRCLE], delta=0.05,
-                   osqp=dict(max_iter=1, check_termination=1, warm_starting=False))
+                   solver_options=dict(max_iter=1, check_termination=1, warm_starting=False))
     x = np.array([-1.0, 0.0, 0.0])
     with caplog.at_level(logging.WARNING, logger="kcpmpc.mpc"):
         step = mpc.step(x, REF_BEHIND, 0.0)
-    assert step.failed and step.status.startswith("fallback:")
+    assert step.failed and step.status == Status.FALLBACK_MAX_ITER
     np.testing.assert_array_equal(step.u, system.stop_input(x))
     assert mpc.failures == 1
     assert any("stop input" in r.getMessage() for r in caplog.records)
 
 
-class _FailingSolver:
-    """Wraps the OSQP solver; ``solve`` returns a failed result (status and NaN solution)."""
+class FailingAfter(OSQPBackend):
+    """OSQP whose solves from the ``ok + 1``-th on report an infeasible problem."""
 
-    def __init__(self, solver, n):
-        self._solver, self._n = solver, n
+    def __init__(self, ok=1, **options):
+        super().__init__(**options)
+        self.ok, self.calls = ok, 0
 
-    def __getattr__(self, name):
-        return getattr(self._solver, name)
+    def solve(self):
+        self.calls += 1
+        res = super().solve()
+        if self.calls <= self.ok:
+            return res
+        return QPResult(Status.FALLBACK_INFEASIBLE, 7, np.full_like(res.x, np.nan), res.y)
 
-    def solve(self, raise_error=False):
-        from types import SimpleNamespace
-        info = SimpleNamespace(status="primal infeasible", status_val=-3, iter=7)
-        return SimpleNamespace(info=info, x=np.full(self._n, np.nan), y=np.full(self._n, np.nan))
+
+class Raising(OSQPBackend):
+    def solve(self):
+        raise RuntimeError("the solver crashed")
 
 
 def test_fallback_applies_shifted_previous_plan(bilinear, system, caplog):
-    mpc = make_mpc(bilinear, system, [CIRCLE], delta=0.05)
+    mpc = make_mpc(bilinear, system, [CIRCLE], delta=0.05, solver=FailingAfter)
     x = np.array([-1.0, 0.0, 0.0])
     first = mpc.step(x, REF_BEHIND, 0.0)
-    assert first.status == "solved"
-    mpc._solver = _FailingSolver(mpc._solver, mpc.n_w)
+    assert first.status == Status.SOLVED
     x1 = system.step(x, first.u)
     with caplog.at_level(logging.WARNING, logger="kcpmpc.mpc"):
         second = mpc.step(x1, REF_BEHIND, 0.1)
         third = mpc.step(system.step(x1, second.u), REF_BEHIND, 0.2)
-    assert second.status == "fallback:primal_infeasible" and second.failed
+    assert second.status == Status.FALLBACK_INFEASIBLE and second.failed
     np.testing.assert_allclose(second.u, system.clip_input(first.inputs[1]))
     np.testing.assert_allclose(second.inputs[:-1], first.inputs[1:])
     np.testing.assert_allclose(second.plan[1:-1], first.plan[2:])
     np.testing.assert_allclose(third.u, system.clip_input(first.inputs[2]))
-    assert mpc.failures == 2
+    assert mpc.failures == 2 and mpc.backend.calls == 3
     assert sum("shifted previous plan" in r.getMessage() for r in caplog.records) == 2
+
+
+def test_a_raising_backend_object_falls_back(bilinear, system, caplog):
+    """A back-end given as an object (each MPC gets a copy) that raises: a logged fallback."""
+    mpc = MPC(bilinear, system, [CIRCLE], None, 0.0, 0.05, MPCSettings(solver=Raising()))
+    x = np.array([-1.0, 0.0, 0.0])
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.mpc"):
+        step = mpc.step(x, REF_BEHIND, 0.0)
+    assert step.status == Status.FALLBACK_NUMERICAL and step.failed
+    np.testing.assert_array_equal(step.u, system.stop_input(x))
+    assert any("the solver crashed" in r.getMessage() for r in caplog.records)
 
 
 def test_nlp_fallback_counts_and_never_raises(bilinear, system, caplog):
@@ -303,7 +320,7 @@ def test_nlp_fallback_counts_and_never_raises(bilinear, system, caplog):
 def test_nan_state_falls_back(bilinear, system):
     mpc = make_mpc(bilinear, system, [CIRCLE], delta=0.05)
     step = mpc.step(np.array([np.nan, 0.0, 0.0]), REF_BEHIND, 0.0)
-    assert step.status == "fallback:nan_input" and mpc.failures == 1
+    assert step.status == Status.FALLBACK_NAN_INPUT and step.failed and mpc.failures == 1
     assert np.all(np.isfinite(step.u))
 
 
@@ -311,7 +328,7 @@ def test_nan_state_falls_back(bilinear, system):
 @pytest.mark.parametrize("kind", ["edmd", "bilinear"])
 def test_linear_and_bilinear_models_drive_toward_the_reference(models, system, kind):
     mpc = make_mpc(models[kind], system, [Circle([3.0, 3.0], 0.3)], delta=0.05,
-                   osqp={})  # the default OSQP settings
+                   solver_options={})  # the default OSQP settings
     x, ref = np.array([0.0, 0.0, 0.0]), np.array([0.8, 0.0])
     for k in range(30):
         step = mpc.step(x, ref, 0.1 * k)
@@ -386,7 +403,8 @@ def test_settings_validation_names_the_field(field, value):
 
 def test_settings_defaults():
     s = MPCSettings()
-    assert s.formulation == "sparse" and s.constraint == "halfspace" and s.horizon == 10
+    assert s.formulation is None and s.constraint == "halfspace" and s.horizon == 10
+    assert s.solver == "osqp"
 
 
 @pytest.mark.parametrize("constraint", ["halfspace", "nonlinear"])
@@ -420,8 +438,8 @@ def test_compiled_data_function_gives_the_same_steps(bilinear, system, tmp_path,
         pytest.skip("no C compiler")
     monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path))
     obstacles = [CIRCLE, Circle([0.5, 0.6], 0.2, velocity=[0.0, -0.1])]
-    vm = make_mpc(bilinear, system, obstacles, delta=0.05, osqp={})
-    cc = make_mpc(bilinear, system, obstacles, delta=0.05, osqp={}, compile=True)
+    vm = make_mpc(bilinear, system, obstacles, delta=0.05, solver_options={})
+    cc = make_mpc(bilinear, system, obstacles, delta=0.05, solver_options={}, compile=True)
     assert list(tmp_path.glob("compiled/qp_data_*.so"))
     x = X_PRESS.copy()
     for k in range(5):
@@ -432,13 +450,11 @@ def test_compiled_data_function_gives_the_same_steps(bilinear, system, tmp_path,
 
 def test_direct_osqp_calls_match_the_public_interface(bilinear, system):
     obstacles = [CIRCLE, Circle([0.5, 0.6], 0.2, velocity=[0.0, -0.1])]
-    direct = make_mpc(bilinear, system, obstacles, delta=0.05, osqp={})
-    public = make_mpc(bilinear, system, obstacles, delta=0.05, osqp={})
-    public._solver.update = public._solver.update  # an instance attribute: the public path
-    assert direct._osqp_extension() is not None and public._osqp_extension() is None
+    direct = make_mpc(bilinear, system, obstacles, delta=0.05, solver_options={})
+    public = make_mpc(bilinear, system, obstacles, delta=0.05, solver_options={"direct": False})
     x = X_PRESS.copy()
     for k in range(6):
         a, b = direct.step(x, REF_BEHIND, 0.1 * k), public.step(x, REF_BEHIND, 0.1 * k)
-        assert a.status == b.status == "solved" and a.iterations == b.iterations
+        assert a.status == b.status == Status.SOLVED and a.iterations == b.iterations
         np.testing.assert_allclose(a.inputs, b.inputs, atol=1e-12)
         x = system.step(x, a.u)

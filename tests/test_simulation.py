@@ -1,11 +1,12 @@
 import json
 import logging
 import time
-import types
 
 import numpy as np
 import pytest
 
+from kcpmpc.mpc import MPCSettings
+from kcpmpc.qp import OSQPBackend, QPResult
 from kcpmpc.scenario import example_path, load_scenario, parse_scenario
 from kcpmpc.simulation import (calibrate, default_model, make_controller, margin_for, run_scenario,
                                training_scenarios)
@@ -87,26 +88,29 @@ def test_reference_generator_escapes_wall_where_soft_only_deadlocks(trained):
         assert not soft.reached_all or soft.collision_steps > 0
 
 
+class EveryThirdFails(OSQPBackend):
+    """OSQP whose every third solve returns a NaN solution (a public seam: a back-end class)."""
+
+    calls = 0
+
+    def solve(self):
+        type(self).calls += 1
+        res = super().solve()
+        if type(self).calls % 3 == 0:
+            return QPResult(res.status, res.iterations, np.full_like(res.x, np.nan), res.y)
+        return res
+
+
 def test_solver_failure_falls_back_and_never_raises(trained, caplog):
     model, _ = trained
     sc = small_scenario(max_steps=40)
-    mpc, ref = make_controller(sc, model, "rg", delta=0.02)
-    real_solve = mpc._solver.solve
-    calls = {"n": 0}
-
-    def flaky(raise_error=False):
-        calls["n"] += 1
-        res = real_solve(raise_error=raise_error)
-        if calls["n"] % 3 == 0:  # every third solve fails
-            return types.SimpleNamespace(x=np.full_like(res.x, np.nan), y=res.y, info=res.info)
-        return res
-
-    mpc._solver.solve = flaky
+    EveryThirdFails.calls = 0
     with caplog.at_level(logging.WARNING, logger="kcpmpc.mpc"):
-        res = run_scenario(sc, model, "rg", delta=0.02, seed=0, controller_objects=(mpc, ref))
-    assert res.solver_failures == calls["n"] // 3 > 0
+        res = run_scenario(sc, model, "rg", delta=0.02, seed=0,
+                           settings=MPCSettings(solver=EveryThirdFails))
+    assert res.solver_failures == EveryThirdFails.calls // 3 > 0
     assert res.to_dict()["solver_failures"] == res.solver_failures
-    assert any("fallback" in r.getMessage() or "failed" in r.getMessage() for r in caplog.records)
+    assert any("fallback_numerical" in r.getMessage() for r in caplog.records)
     assert np.all(np.isfinite(res.trajectory))
 
 

@@ -1,0 +1,203 @@
+"""The MPC problem of the paper (eq. 6 with the softened constraints 7-8), written once in CasADi.
+
+    min  sum_k w_k ||C_p z_k - r_k||^2 + ||u_k||_R^2 + ||u_k - u_{k-1}||_Rd^2
+         + S (eps_s^2 + sum_k eps_k^2) + rho (eps_s + sum_k eps_k)
+    s.t. z_{k+1} = A_k z_k + B_k u_k + d_k          (the lifted model, linearised along the
+                                                     previous plan: exact for a linear lift)
+         h_j(C_p z_k) + eps_s + eps_k >= Delta_k     (every obstacle j and the workspace)
+         u_min <= u_k <= u_max,  eps >= 0,  eps_s + eps_k <= eps_max
+
+The QP and the NLP are this one problem; they differ only in the safety function h:
+
+* ``halfspace``: h_j(p) = sd_j(pbar_k) + grad sd_j(pbar_k)' (p - pbar_k), the first-order
+  expansion of the same signed distance at the previous plan's position pbar_k (shifted by one
+  step). The signed distance to a convex obstacle is convex, so this half-space a'p + c
+  (||a|| = 1) is a lower bound of it everywhere and tight at pbar_k: the convex feasible set of
+  Liu et al. 2018, the same half-space as ``Obstacle.halfspace``. The problem is then a convex QP.
+* ``nonlinear``: h_j(p) = the exact signed distance to obstacle j.
+
+The bilinear model z+ = A z + B u + sum_i u_i H_i z is linearised (by CasADi's Jacobians of the
+model's step function) along the previous plan shifted by one step, rolled out from the measured
+state: a time-varying linear model, still one QP per step. The slack structure (one shared slack
+eps_s, one per step eps_k, quadratic plus L1 penalty, bounded) follows Zeilinger et al. 2014.
+
+``MPCProblem`` holds the expressions; ``qp_data`` derives the QP's sparse data (P, q, A, l, u) as
+one CasADi function of the parameters, ``nlp`` the NLP for ``nlpsol``. Decision variables
+w = [vec(U), vec(Z), eps_s, eps] (Z empty when condensed); parameters
+theta = [x, vec(ubar), vec(ref), u_prev, delta, vec(offsets)].
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import casadi as ca
+import numpy as np
+
+from .obstacles import Circle, Polygon, Workspace
+
+__all__ = ["MPCProblem", "QPStructure", "CONSTRAINT_FORMS", "FORMULATIONS"]
+
+CONSTRAINT_FORMS = ("halfspace", "nonlinear")
+FORMULATIONS = ("condensed", "sparse")
+
+
+def _casadi_signed_distance(obstacle, p, offset):
+    """Exact signed distance from p to ``obstacle`` translated by ``offset``, in CasADi (the
+    square root is smoothed by 1e-16 m^2, i.e. at most 1e-8 m, so that it is differentiable)."""
+    if isinstance(obstacle, Circle):
+        d = p - (ca.DM(obstacle.center) + offset)
+        return ca.sqrt(ca.sumsqr(d) + 1e-16) - obstacle.radius
+    if isinstance(obstacle, Polygon):
+        v = obstacle.vertices
+        faces, seg2 = [], []
+        for i in range(len(v)):
+            a, b = v[i], v[(i + 1) % len(v)]
+            e = b - a
+            n = np.array([e[1], -e[0]]) / np.linalg.norm(e)  # outward for CCW
+            q = p - (ca.DM(a) + offset)
+            faces.append(ca.dot(ca.DM(n), q))
+            s = ca.fmin(ca.fmax(ca.dot(ca.DM(e), q) / float(e @ e), 0), 1)
+            seg2.append(ca.sumsqr(q - s * ca.DM(e)))
+        outside = ca.sqrt(ca.mmin(ca.vertcat(*seg2)) + 1e-16)
+        face = ca.mmax(ca.vertcat(*faces))
+        return ca.if_else(face > 0, outside, face)
+    raise ValueError(f"the MPC supports circles and polygons, got {type(obstacle).__name__}")
+
+
+@dataclass
+class QPStructure:
+    """The QP of a step: ``data`` maps theta to (q, A, minus_g0, P) nonzeros (A and P sparse with
+    the sparsity of ``data``'s outputs, P the upper triangle); the rows' bounds are
+    l = lo + minus_g0, u = hi + minus_g0. Rows: dynamics (``n_dyn``, equalities), safety
+    (``n_safe``, from row ``n_dyn``), slack sums (N), variable bounds as identity rows."""
+
+    data: ca.Function
+    lo: np.ndarray
+    hi: np.ndarray
+    n_dyn: int
+    n_safe: int
+    p_varies: bool
+
+
+class MPCProblem:
+    """The symbolic problem for a model, its system, obstacles, workspace and robot radius.
+
+    ``constraint`` picks the safety function (``halfspace`` or ``nonlinear``), ``condensed``
+    whether the lifted states are eliminated. Everything else is shared by the two forms.
+    """
+
+    def __init__(self, model, system, obstacles: Sequence, workspace: Optional[Workspace],
+                 radius: float, settings, constraint: str, condensed: bool):
+        s = settings
+        N, p, m = s.horizon, model.lift_dim_, model.n_u_
+        self.N, self.p, self.m, self.condensed = N, p, m, condensed
+        fns = model.casadi_functions()
+        F = fns["step"]
+        zs, us = ca.SX.sym("z", p), ca.SX.sym("u", m)
+        zn = F(zs, us)
+        lin = ca.Function("lin", [zs, us], [ca.jacobian(zn, zs), ca.jacobian(zn, us), zn])
+
+        U = ca.SX.sym("U", m, N)
+        Z = ca.SX.sym("Z", p, 0 if condensed else N)
+        eps_s = ca.SX.sym("eps_s")
+        eps = ca.SX.sym("eps", N)
+        w = ca.vertcat(ca.vec(U), ca.vec(Z), eps_s, eps)
+
+        x_meas = ca.SX.sym("x", model.n_x_)  # the measured state
+        ubar = ca.SX.sym("ubar", m, N)       # the previous plan's inputs, shifted one step
+        ref = ca.SX.sym("ref", 2, N)
+        u_prev = ca.SX.sym("u_prev", m)
+        delta = ca.SX.sym("delta", N)
+        offsets = ca.SX.sym("offsets", 2 * len(obstacles), N)  # predicted obstacle motion
+        params = [x_meas, ubar, ref, u_prev, delta, offsets]
+        # lift the measurement and roll the shifted plan out from it: z_0..z_N (Algorithm 1, l. 7)
+        z0 = fns["lift"](x_meas)
+        zbar = ca.horzcat(z0, F.mapaccum(N)(z0, ubar))
+        self.rollout = ca.Function("rollout", [x_meas, ubar], [zbar])
+
+        Cp = ca.DM(model.C_[list(system.position_indices)])
+        R = np.broadcast_to(np.asarray(s.input_weight, dtype=float), (m,))
+        J = 0
+        dyn, pos = [], []
+        z_prev = z0
+        for k in range(N):
+            Ak, Bk, fk = lin(zbar[:, k], ubar[:, k])
+            dk = fk - ca.mtimes(Ak, zbar[:, k]) - ca.mtimes(Bk, ubar[:, k])
+            z_next = ca.mtimes(Ak, z_prev) + ca.mtimes(Bk, U[:, k]) + dk
+            if condensed:
+                z_prev = z_next
+            else:
+                dyn.append(Z[:, k] - z_next)
+                z_prev = Z[:, k]
+            pk = ca.mtimes(Cp, z_prev)
+            pos.append(pk)
+            wk = s.terminal_weight if k == N - 1 else s.position_weight
+            J += wk * ca.sumsqr(pk - ref[:, k]) + ca.sumsqr(np.sqrt(R) * U[:, k])
+            J += s.rate_weight * ca.sumsqr(U[:, k] - (u_prev if k == 0 else U[:, k - 1]))
+        J += s.slack_quadratic * (eps_s ** 2 + ca.sumsqr(eps)) + s.slack_linear * (eps_s + ca.sum1(eps))
+
+        # the safety function: exact (nonlinear) or its expansion at the shifted plan (half-space);
+        # the only place where the two forms differ
+        ps, os_ = ca.SX.sym("p", 2), ca.SX.sym("o", 2)
+        distances = []
+        for ob in obstacles:
+            h = _casadi_signed_distance(ob, ps, os_) - radius
+            distances.append(ca.Function("h", [ps, os_], [h, ca.gradient(h, ps)]))
+        safety = []
+        for k in range(N):
+            pbar = ca.mtimes(Cp, zbar[:, k + 1])
+            hk = []
+            for j, h in enumerate(distances):
+                off = offsets[2 * j:2 * j + 2, k]
+                if constraint == "nonlinear":
+                    hk.append(h(pos[k], off)[0])
+                else:
+                    h0, grad = h(pbar, off)
+                    hk.append(h0 + ca.dot(grad, pos[k] - pbar))
+            if workspace is not None:  # a box: exact and linear in both forms
+                Aw, cw = workspace.halfspaces(radius)
+                hk.append(ca.mtimes(ca.DM(Aw), pos[k]) + ca.DM(cw))
+            safety.append(ca.vertcat(*hk) if hk else ca.SX(0, 1))
+        # every safety row: h + eps_s + eps_k - Delta_k >= 0
+        self.g_safe = ca.vertcat(*[safety[k] + eps_s + eps[k] - delta[k] for k in range(N)])
+        self.g_dyn = ca.vertcat(*dyn) if dyn else ca.SX(0, 1)
+        self.g_slack = eps_s + eps  # <= eps_max
+        self.w, self.J = w, J
+        self.theta = ca.vertcat(*[ca.vec(q) for q in params])
+        self.n_w = int(w.numel())
+        self.n_theta = int(self.theta.numel())
+        self.slack_max = s.slack_max
+        self.plan = ca.Function("plan", [w, self.theta], [ca.horzcat(*pos)])
+        nz = Z.numel()
+        self.lbw = np.concatenate([np.tile(system.u_lower, N), np.full(nz, -np.inf), np.zeros(1 + N)])
+        self.ubw = np.concatenate([np.tile(system.u_upper, N), np.full(nz, np.inf), np.full(1 + N, np.inf)])
+
+    def qp_data(self) -> QPStructure:
+        """The QP's sparse data from the expressions (exact: the problem is quadratic in w with
+        the half-space safety function), as one function of theta, with the bounds as identity
+        rows."""
+        n = self.n_w
+        lbw, ubw, w = self.lbw, self.ubw, self.w
+        bounded = np.flatnonzero(np.isfinite(lbw) | np.isfinite(ubw))
+        g = ca.vertcat(self.g_dyn, self.g_safe, self.g_slack, w[bounded.tolist()])
+        Ajac = ca.jacobian(g, w)
+        Hess, grad = ca.hessian(self.J, w)
+        P = ca.triu(Hess)  # depends on theta when the condensed model varies over time
+        zero = ca.DM.zeros(n)
+        g0 = ca.substitute(g, w, zero)
+        q = ca.substitute(grad, w, zero)
+        data = ca.Function("qp_data", [self.theta], [q, Ajac, -g0, P],
+                           ["theta"], ["q", "A", "minus_g0", "P"], {"cse": True})
+        nd, ns, N = int(self.g_dyn.numel()), int(self.g_safe.numel()), self.N
+        lo = np.concatenate([np.zeros(nd), np.zeros(ns), np.full(N, -np.inf), lbw[bounded]])
+        hi = np.concatenate([np.zeros(nd), np.full(ns, np.inf), np.full(N, self.slack_max), ubw[bounded]])
+        return QPStructure(data, lo, hi, nd, ns, bool(ca.depends_on(P, self.theta)))
+
+    def nlp(self):
+        """(problem dict for ``nlpsol``, lbg, ubg, lbw, ubw)."""
+        g = ca.vertcat(self.g_dyn, self.g_safe, self.g_slack)
+        nd, ns, N = int(self.g_dyn.numel()), int(self.g_safe.numel()), self.N
+        lbg = np.concatenate([np.zeros(nd), np.zeros(ns), np.full(N, -np.inf)])
+        ubg = np.concatenate([np.zeros(nd), np.full(ns, np.inf), np.full(N, self.slack_max)])
+        return {"x": self.w, "p": self.theta, "f": self.J, "g": g}, lbg, ubg, self.lbw, self.ubw

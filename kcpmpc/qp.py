@@ -1,0 +1,423 @@
+"""QP back-ends of the MPC: one status vocabulary, OSQP, DAQP and PIQP, and a registry of names.
+
+Every back-end solves min 1/2 x'Px + q'x s.t. l <= Ax <= u (OSQP's form: P the upper triangle,
+both matrices scipy CSC) with the ``kcpmpc.protocols.QPBackend`` calls: ``setup`` once with the
+sparsity, ``update`` of the numbers every step (the nonzeros in the order of the setup's
+patterns), ``warm_start`` and ``solve`` returning a ``QPResult``. A user's solver is anything with
+those calls: pass the object or its class as ``MPCSettings(solver=...)``, or register it under a
+name with ``register_qp_solver`` (the name is what ``kcpmpc run --qp-solver`` accepts).
+
+* ``osqp``: ADMM (Stellato et al. 2020) on the sparse problem, to a tolerance eps_abs; the
+  MPC tightens its safety rows by it (``tolerance``).
+* ``daqp``: the dual active-set solver of Arnstrom et al. 2022 on the dense condensed problem:
+  an exact solution (to 1e-6 in the constraints, well below the 1 mm of Delta's eps), so no
+  tightening. Rows with a single nonzero are passed as simple bounds.
+* ``piqp``: the proximal interior-point solver of Schwan et al. 2023 (sparse): structure
+  exploiting, its iteration count does not depend on the active set.
+"""
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+from typing import Callable, Dict, Optional, Union
+
+import numpy as np
+import scipy.sparse as sp
+
+__all__ = ["Status", "QPResult", "OSQPBackend", "DAQPBackend", "PIQPBackend",
+           "register_qp_solver", "qp_solver_names", "make_qp_solver"]
+
+_INF = 1e30  # bounds beyond this are infinite for DAQP and PIQP
+
+
+class Status(str, enum.Enum):
+    """The one vocabulary of outcomes, for a QP back-end's result and for an MPC step.
+
+    A back-end returns ``SOLVED``, ``SOLVED_INACCURATE`` or one of the ``FALLBACK_*`` reasons; on
+    any of the latter the MPC applies its fallback input and the step carries that status. The
+    MPC adds ``FALLBACK_NAN_INPUT`` (a non-finite state or reference) and ``STOP_INFINITE_MARGIN``
+    (the margin is infinite: the stop input, not a failure). Members compare equal to their
+    string values (``Status.SOLVED == "solved"``) and are written as them in JSON.
+    """
+
+    SOLVED = "solved"
+    SOLVED_INACCURATE = "solved_inaccurate"
+    FALLBACK_INFEASIBLE = "fallback_infeasible"
+    FALLBACK_MAX_ITER = "fallback_max_iter"
+    FALLBACK_NUMERICAL = "fallback_numerical"
+    FALLBACK_NAN_INPUT = "fallback_nan_input"
+    STOP_INFINITE_MARGIN = "stop_infinite_margin"
+
+    @property
+    def ok(self) -> bool:
+        return self in (Status.SOLVED, Status.SOLVED_INACCURATE)
+
+    @property
+    def failed(self) -> bool:
+        return self.value.startswith("fallback_")
+
+    def __str__(self) -> str:
+        return self.value
+
+
+@dataclass
+class QPResult:
+    """A back-end's answer: status, iterations, primal x (n,) and dual y (m,) (OSQP's signs:
+    y > 0 at an upper bound, y < 0 at a lower one)."""
+
+    status: Status
+    iterations: int
+    x: np.ndarray
+    y: np.ndarray
+
+
+def _checked(status: Status, iterations: int, x, y) -> QPResult:
+    """A result whose solution is finite, else ``FALLBACK_NUMERICAL``."""
+    x = np.asarray(x, dtype=float)
+    if status.ok and not np.all(np.isfinite(x)):
+        status = Status.FALLBACK_NUMERICAL
+    return QPResult(status, int(iterations), x, np.asarray(y, dtype=float))
+
+
+# -- OSQP -----------------------------------------------------------------------------------------
+_OSQP_STATUS = {"OSQP_SOLVED": Status.SOLVED, "OSQP_SOLVED_INACCURATE": Status.SOLVED_INACCURATE,
+                "OSQP_MAX_ITER_REACHED": Status.FALLBACK_MAX_ITER,
+                "OSQP_PRIMAL_INFEASIBLE": Status.FALLBACK_INFEASIBLE,
+                "OSQP_PRIMAL_INFEASIBLE_INACCURATE": Status.FALLBACK_INFEASIBLE,
+                "OSQP_DUAL_INFEASIBLE": Status.FALLBACK_INFEASIBLE,
+                "OSQP_DUAL_INFEASIBLE_INACCURATE": Status.FALLBACK_INFEASIBLE}
+
+
+class OSQPBackend:
+    """OSQP with the MPC's measured settings; ``options`` override them (OSQP's names).
+
+    eps_abs 1e-3, eps_rel 1e-4: OSQP's default eps_rel 1e-3 scales with the lifted states (up to
+    ~10) and let a plan cut Delta by a millimetre (a 0.8 mm overlap head-on at Delta = 1 mm); 1e-4
+    on both took a quarter more iterations. scaling=4: OSQP re-equilibrates on every matrix
+    update, which costs (3x the update at scaling=10), but without it the iteration count has a
+    heavy tail (p95 of the step 10 ms against 1.3 ms on dynamic_sequence); 4 was the best median
+    and tail measured.
+
+    ``direct``: the per-step calls go to OSQP's compiled solver object behind its Python
+    interface (the interface's bookkeeping around ``update`` and ``solve``, constants looked up
+    and a results namespace built, cost about a tenth of the whole step); ``False`` goes through
+    the public interface (same numbers).
+    """
+
+    formulation = "sparse"
+
+    def __init__(self, direct: bool = True, **options):
+        self.options = dict(eps_abs=1e-3, eps_rel=1e-4, max_iter=4000, check_termination=5,
+                            scaling=4, polishing=False, warm_starting=True, verbose=False,
+                            adaptive_rho=True)
+        self.options.update(options)
+        self.direct = bool(direct)
+        # the safety rows hold only to the absolute tolerance: the MPC tightens them by it
+        self.tolerance = float(self.options["eps_abs"])
+
+    def setup(self, P: sp.csc_matrix, q: np.ndarray, A: sp.csc_matrix, l: np.ndarray,
+              u: np.ndarray) -> None:
+        import osqp
+        self._solver = osqp.OSQP()
+        self._inf = float(self._solver.constant("OSQP_INFTY"))
+        self._status = {int(getattr(osqp.SolverStatus, k)): v for k, v in _OSQP_STATUS.items()}
+        self._solver.setup(P=P, q=q, A=A, l=self._clip(l), u=self._clip(u), **self.options)
+        ext = getattr(self._solver, "_solver", None) if self.direct else None
+        needed = ("update_data_vec", "update_data_mat", "warm_start", "solve", "solution", "info")
+        self._ext = ext if ext is not None and all(hasattr(ext, a) for a in needed) else None
+
+    def _clip(self, v):
+        return None if v is None else np.clip(v, -self._inf, self._inf)
+
+    def update(self, q=None, l=None, u=None, Px=None, Ax=None) -> None:
+        if self._ext is not None:
+            self._ext.update_data_vec(q=q, l=self._clip(l), u=self._clip(u))
+            if Px is not None or Ax is not None:
+                self._ext.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
+            return
+        data = {k: v for k, v in dict(q=q, l=l, u=u, Px=Px, Ax=Ax).items() if v is not None}
+        self._solver.update(**data)
+
+    def warm_start(self, x=None, y=None) -> None:
+        if self._ext is not None:
+            self._ext.warm_start(x, y)
+        else:
+            self._solver.warm_start(x=x, y=y)
+
+    def solve(self) -> QPResult:
+        if self._ext is not None:
+            self._ext.solve()
+            info, x, y = self._ext.info, self._ext.solution.x, self._ext.solution.y
+        else:
+            res = self._solver.solve(raise_error=False)
+            info, x, y = res.info, res.x, res.y
+        status = self._status.get(int(info.status_val), Status.FALLBACK_NUMERICAL)
+        return _checked(status, info.iter, x, y)
+
+
+# -- the row structure shared by DAQP and PIQP ----------------------------------------------------
+class _Rows:
+    """Rows of A split once by structure: single-nonzero rows become simple bounds on their
+    variable (at most one per variable), rows with l == u at setup equalities, the rest general
+    inequalities. ``bounds(Ax, l, u)`` maps the row bounds of a step to variable bounds."""
+
+    def __init__(self, A: sp.csc_matrix, l, u):
+        A = sp.csc_matrix(A)
+        n, m = A.shape[1], A.shape[0]
+        rows = A.indices
+        counts = np.bincount(rows, minlength=m)
+        cols = np.repeat(np.arange(n), np.diff(A.indptr))
+        single = counts[rows] == 1
+        first = np.unique(cols[single], return_index=True)[1]
+        b_nz = np.flatnonzero(single)[first]        # nonzero index of each bound's entry
+        self.n, self.m = n, m
+        self.bound_nz, self.bound_rows, self.bound_cols = b_nz, rows[b_nz], cols[b_nz]
+        general = np.setdiff1d(np.arange(m), self.bound_rows)
+        l, u = np.asarray(l, float), np.asarray(u, float)
+        eq = l[general] == u[general]
+        self.eq_rows, self.in_rows = general[eq], general[~eq]
+        self.A = A
+
+    def bounds(self, Ax, l, u):
+        a = Ax[self.bound_nz]
+        lo, hi = l[self.bound_rows] / a, u[self.bound_rows] / a
+        neg = a < 0
+        xl, xu = np.full(self.n, -_INF), np.full(self.n, _INF)
+        xl[self.bound_cols] = np.where(neg, hi, lo)
+        xu[self.bound_cols] = np.where(neg, lo, hi)
+        return np.clip(xl, -_INF, _INF), np.clip(xu, -_INF, _INF)
+
+    def row_duals(self, lam_x, lam_rows, Ax) -> np.ndarray:
+        """Duals of A's rows from variable-bound and general-row duals (OSQP's layout)."""
+        y = np.zeros(self.m)
+        y[self.bound_rows] = lam_x[self.bound_cols] / Ax[self.bound_nz]
+        y[np.concatenate([self.eq_rows, self.in_rows])] = lam_rows
+        return y
+
+
+def _keep(backend, **arrays) -> None:
+    """Copy the given (not None) arrays into the back-end's stored ``_name`` arrays."""
+    for name, value in arrays.items():
+        if value is not None:
+            getattr(backend, f"_{name}")[:] = value
+
+
+def _nz_positions(M: sp.csc_matrix, rows, shape):
+    """Flat indices of a CSC matrix's nonzeros (in storage order) selected to ``rows``'s order
+    in a dense row-major array of ``shape``."""
+    cols = np.repeat(np.arange(M.shape[1]), np.diff(M.indptr))
+    remap = np.full(M.shape[0], -1)
+    remap[rows] = np.arange(len(rows))
+    r = remap[M.indices]
+    keep = r >= 0
+    return np.flatnonzero(keep), r[keep] * shape[1] + cols[keep]
+
+
+# -- DAQP -----------------------------------------------------------------------------------------
+_DAQP_STATUS = {1: Status.SOLVED, 2: Status.SOLVED_INACCURATE, -1: Status.FALLBACK_INFEASIBLE,
+                -4: Status.FALLBACK_MAX_ITER}
+
+
+class DAQPBackend:
+    """DAQP (``daqp.Model``) on dense data: the Hessian P + P' - diag(P), the rows of A with two
+    or more nonzeros, single-nonzero rows as simple bounds, l == u rows as equalities. Each step
+    it starts from the previous step's working set (``warm_start`` with duals sets it instead).
+    ``options`` are DAQP settings (``primal_tol``, ``iter_limit``, ...)."""
+
+    formulation = "condensed"
+    tolerance = 0.0
+
+    def __init__(self, **options):
+        self.options = dict(options)
+
+    def setup(self, P: sp.csc_matrix, q, A: sp.csc_matrix, l, u) -> None:
+        import daqp
+        P = sp.csc_matrix(P)
+        n = P.shape[0]
+        self._rows = rows = _Rows(A, l, u)
+        general = np.concatenate([rows.eq_rows, rows.in_rows])
+        self._general = general
+        pcols = np.repeat(np.arange(n), np.diff(P.indptr))
+        self._p_upper = P.indices * n + pcols
+        self._p_lower = pcols * n + P.indices
+        self._a_sel, self._a_flat = _nz_positions(rows.A, general, (len(general), n))
+        self._H = np.zeros((n, n))
+        self._Ad = np.zeros((len(general), n))
+        self._bu = np.zeros(n + len(general))
+        self._bl = np.zeros(n + len(general))
+        self._sense = np.zeros(n + len(general), dtype=np.int32)
+        self._sense[n:n + len(rows.eq_rows)] = 5  # ACTIVE + IMMUTABLE: an equality
+        self._Ax = np.array(rows.A.data, dtype=float)
+        self._l, self._u, self._q = np.array(l, float), np.array(u, float), np.array(q, float)
+        self._model = daqp.Model()
+        self._set_H(P.data)
+        self._fill(self._l, self._u)
+        exitflag, _ = self._model.setup(self._H, self._q, self._Ad, self._bu, self._bl, self._sense)
+        if exitflag < 0:
+            raise RuntimeError(f"DAQP setup failed (exit flag {exitflag})")
+        if self.options:
+            self._model.settings = {**self._model.settings, **self.options}
+        self._sense_next = None
+
+    def _set_H(self, Px):
+        H = self._H.ravel()
+        H[self._p_lower] = Px
+        H[self._p_upper] = Px
+
+    def _fill(self, l, u):
+        rows, n = self._rows, self._rows.n
+        Ad = self._Ad.ravel()
+        Ad[self._a_flat] = self._Ax[self._a_sel]
+        xl, xu = rows.bounds(self._Ax, l, u)
+        self._bl[:n], self._bu[:n] = xl, xu
+        self._bl[n:] = np.clip(l[self._general], -_INF, _INF)
+        self._bu[n:] = np.clip(u[self._general], -_INF, _INF)
+
+    def update(self, q=None, l=None, u=None, Px=None, Ax=None) -> None:
+        if Px is not None:
+            self._set_H(Px)
+        _keep(self, q=q, l=l, u=u, Ax=Ax)
+        self._fill(self._l, self._u)
+        self._model.update(H=self._H if Px is not None else None, f=self._q,
+                           A=self._Ad if Ax is not None else None, bupper=self._bu,
+                           blower=self._bl, sense=self._sense_next)
+        self._sense_next = None
+
+    def warm_start(self, x=None, y=None) -> None:
+        """With duals y (A's rows), the next solve starts from their active set; without, from
+        the previous solve's working set (DAQP's default)."""
+        if y is None:
+            return
+        rows, n = self._rows, self._rows.n
+        lam = np.zeros(n + len(self._general))
+        lam[rows.bound_cols] = y[rows.bound_rows]
+        lam[n:] = y[self._general]
+        sense = self._sense.copy()
+        sense[lam > 0] |= 1
+        sense[lam < 0] |= 3  # active at the lower bound
+        self._sense_next = sense
+
+    def solve(self) -> QPResult:
+        x, _, exitflag, info = self._model.solve()
+        rows, n = self._rows, self._rows.n
+        lam = np.asarray(info["lam"], dtype=float)
+        y = rows.row_duals(lam[:n], lam[n:], self._Ax)
+        status = _DAQP_STATUS.get(int(exitflag), Status.FALLBACK_NUMERICAL)
+        return _checked(status, info["iterations"], x, y)
+
+
+# -- PIQP -----------------------------------------------------------------------------------------
+class PIQPBackend:
+    """PIQP's sparse solver: l == u rows as equalities, single-nonzero rows as variable bounds,
+    the rest as two-sided inequalities. ``options`` are PIQP settings (``eps_abs``, ...); the
+    default tolerance 1e-6 is reported as ``tolerance`` (the MPC tightens by it)."""
+
+    formulation = "sparse"
+
+    def __init__(self, **options):
+        self.options = dict(eps_abs=1e-6, eps_rel=1e-7)
+        self.options.update(options)
+        self.tolerance = float(self.options["eps_abs"])
+
+    def setup(self, P: sp.csc_matrix, q, A: sp.csc_matrix, l, u) -> None:
+        import piqp
+        self._piqp = piqp
+        self._rows = rows = _Rows(A, l, u)
+        self._P = sp.csc_matrix(P, copy=True)
+        self._Ax = np.array(rows.A.data, dtype=float)
+        self._l, self._u = np.array(l, float), np.array(u, float)
+        self._q = np.array(q, float)
+        A = rows.A
+        self._Aeq = sp.csc_matrix(A[rows.eq_rows])
+        self._G = sp.csc_matrix(A[rows.in_rows])
+        # positions of A's nonzeros in the row blocks, for updates
+        self._eq_sel, self._eq_pos = self._block_map(A, rows.eq_rows, self._Aeq)
+        self._in_sel, self._in_pos = self._block_map(A, rows.in_rows, self._G)
+        self._solver = piqp.SparseSolver()
+        for k, v in self.options.items():
+            setattr(self._solver.settings, k, v)
+        self._solver.setup(self._P, self._q, *self._data())
+
+    @staticmethod
+    def _block_map(A, rows, block):
+        """Which of A's nonzeros (storage order) land where in ``block`` = A[rows] (CSC)."""
+        marker = sp.csc_matrix((np.arange(1, A.nnz + 1, dtype=float), A.indices, A.indptr), A.shape)
+        sub = sp.csc_matrix(marker[rows])
+        sub.sort_indices()
+        block.sort_indices()
+        return sub.data.astype(int) - 1, np.arange(sub.nnz)
+
+    def _data(self):
+        rows = self._rows
+        self._Aeq.data[self._eq_pos] = self._Ax[self._eq_sel]
+        self._G.data[self._in_pos] = self._Ax[self._in_sel]
+        xl, xu = rows.bounds(self._Ax, self._l, self._u)
+        b = self._l[rows.eq_rows]
+        hl = np.clip(self._l[rows.in_rows], -_INF, _INF)
+        hu = np.clip(self._u[rows.in_rows], -_INF, _INF)
+        return self._Aeq, b, self._G, hl, hu, xl, xu
+
+    def update(self, q=None, l=None, u=None, Px=None, Ax=None) -> None:
+        _keep(self, q=q, l=l, u=u, Ax=Ax)
+        if Px is not None:
+            self._P.data[:] = Px
+        Aeq, b, G, hl, hu, xl, xu = self._data()
+        self._solver.update(P=self._P if Px is not None else None, c=self._q,
+                            A=Aeq if Ax is not None else None, b=b,
+                            G=G if Ax is not None else None, h_l=hl, h_u=hu, x_l=xl, x_u=xu)
+
+    def warm_start(self, x=None, y=None) -> None:
+        """Interior-point: no warm start (PIQP starts from its own central point)."""
+
+    def solve(self) -> QPResult:
+        piqp = self._piqp
+        status = self._solver.solve()
+        res = self._solver.result
+        mapping = {piqp.PIQP_SOLVED: Status.SOLVED, piqp.PIQP_MAX_ITER_REACHED: Status.FALLBACK_MAX_ITER,
+                   piqp.PIQP_PRIMAL_INFEASIBLE: Status.FALLBACK_INFEASIBLE,
+                   piqp.PIQP_DUAL_INFEASIBLE: Status.FALLBACK_INFEASIBLE}
+        rows = self._rows
+        lam_x = np.asarray(res.z_bu, float) - np.asarray(res.z_bl, float)
+        lam_in = np.asarray(res.z_u, float) - np.asarray(res.z_l, float)
+        lam_rows = np.concatenate([np.asarray(res.y, float), lam_in])
+        y = rows.row_duals(lam_x, lam_rows, self._Ax)
+        return _checked(mapping.get(status, Status.FALLBACK_NUMERICAL), res.info.iter, res.x, y)
+
+
+# -- the registry -----------------------------------------------------------------------------------
+_REGISTRY: Dict[str, Callable[..., object]] = {"osqp": OSQPBackend, "daqp": DAQPBackend,
+                                               "piqp": PIQPBackend}
+
+
+def register_qp_solver(name: str, factory: Callable[..., object]) -> None:
+    """Make ``factory(**options)`` (a class or a function returning a ``QPBackend``) available
+    as ``MPCSettings(solver=name)`` and ``kcpmpc run --qp-solver name``."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"a QP solver name must be a non-empty string, got {name!r}")
+    if not callable(factory):
+        raise ValueError(f"the QP solver {name!r} needs a callable factory, got {factory!r}")
+    _REGISTRY[name] = factory
+
+
+def qp_solver_names():
+    """The registered QP solver names, in registration order."""
+    return tuple(_REGISTRY)
+
+
+def make_qp_solver(spec: Union[str, Callable, object], options: Optional[dict] = None):
+    """A fresh back-end from a name, a class/factory (called with ``options``) or an object
+    with the ``QPBackend`` calls (copied, so that every MPC has its own)."""
+    import copy
+    options = dict(options or {})
+    if isinstance(spec, str):
+        if spec not in _REGISTRY:
+            raise ValueError(f"unknown QP solver {spec!r}; known: {', '.join(_REGISTRY)}")
+        return _REGISTRY[spec](**options)
+    if isinstance(spec, type) or (callable(spec) and not hasattr(spec, "solve")):
+        return spec(**options)
+    if all(callable(getattr(spec, a, None)) for a in ("setup", "update", "warm_start", "solve")):
+        if options:
+            raise ValueError("solver options apply to a solver given by name or class, not an object")
+        return copy.deepcopy(spec)
+    raise ValueError(f"solver must be a name, a class or an object with setup/update/warm_start/"
+                     f"solve, got {spec!r}")
