@@ -77,7 +77,7 @@ class MPCSettings:
     slack_linear: float = 1e3
     slack_max: float = 0.5
     constraint: str = "halfspace"
-    solver: object = "osqp"
+    solver: object = "daqp"
     solver_options: dict = field(default_factory=dict)
     formulation: Optional[str] = None
     compile: bool = False
@@ -250,7 +250,7 @@ class MPC:
         self._zero_slacks = np.zeros(1 + N)
         self._static = not any(ob.moving for ob in self.obstacles)
         self._static_offsets = np.zeros(2 * len(self.obstacles) * N)
-        self._plan_fn = _buffered(self.problem.plan)
+        self._plan_fn = None if self.qp else _buffered(self.problem.plan)
         self.set_delta(delta)
         if self.qp:
             self._build_qp()
@@ -345,7 +345,7 @@ class MPC:
         if not self.qp:
             raise ValueError("qp_data needs the halfspace (QP) form")
         x, ref = self._inputs(x, reference)
-        q, A, minus_g0, P = self._qp.data(self._theta(x, ref, t)[1])
+        q, A, minus_g0, P = self._qp.data(self._theta(x, ref, t)[1])[:4]
         minus_g0 = np.asarray(minus_g0).ravel()
         return QPData(_csc(P), np.asarray(q).ravel(), _csc(A), self._lo_const + minus_g0,
                       self._hi_const + minus_g0)
@@ -367,7 +367,7 @@ class MPC:
     def _step_qp(self, x, theta, t_start) -> MPCStep:
         self._qp_args[0][:] = theta
         self._qp_eval()
-        q, Ax, minus_g0, Px = self._qp_outs
+        q, Ax, minus_g0, Px = self._qp_outs[:4]
         backend = self.backend
         backend.update(q=q, l=self._lo_const + minus_g0, u=self._hi_const + minus_g0,
                        Px=Px if self._qp.p_varies else None, Ax=Ax)
@@ -427,9 +427,13 @@ class MPC:
 
     def _result(self, x, theta, status, iterations, t_start, t_setup, t_solve) -> MPCStep:
         U, _, eps_s, eps = self._unpack(self._w)
-        (w_arg, theta_arg), (positions,), evaluate, _ = self._plan_fn
-        w_arg[:], theta_arg[:] = self._w, theta
-        evaluate()
+        if self.qp:  # the positions' affine map came with the step's data
+            G, g = self._qp_outs[4:]
+            positions = G.reshape(self.n_w, -1).T @ self._w + g
+        else:
+            (w_arg, theta_arg), (positions,), evaluate, _ = self._plan_fn
+            w_arg[:], theta_arg[:] = self._w, theta
+            evaluate()
         self._plan = positions.reshape(self.N, 2).copy()
         plan = np.vstack([x[self._pos], self._plan])
         u = self.system.clip_input(U[0])

@@ -67,8 +67,9 @@ def _casadi_signed_distance(obstacle, p, offset):
 
 @dataclass
 class QPStructure:
-    """The QP of a step: ``data`` maps theta to (q, A, minus_g0, P) nonzeros (A and P sparse with
-    the sparsity of ``data``'s outputs, P the upper triangle); the rows' bounds are
+    """The QP of a step: ``data`` maps theta to (q, A, minus_g0, P, G, g) nonzeros (A and P sparse
+    with the sparsity of ``data``'s outputs, P the upper triangle; the plan's positions
+    [p_1; ...; p_N] = G w + g, G dense column-major); the rows' bounds are
     l = lo + minus_g0, u = hi + minus_g0. Rows: dynamics (``n_dyn``, equalities), safety
     (``n_safe``, from row ``n_dyn``), slack sums (N), variable bounds as identity rows."""
 
@@ -118,7 +119,7 @@ class MPCProblem:
 
         Cp = ca.DM(model.C_[list(system.position_indices)])
         R = np.broadcast_to(np.asarray(s.input_weight, dtype=float), (m,))
-        J = 0
+        res = []  # J = ||res||^2 + lin'w: weighted residuals, affine in w for the QP
         dyn, pos = [], []
         z_prev = z0
         for k in range(N):
@@ -133,9 +134,12 @@ class MPCProblem:
             pk = ca.mtimes(Cp, z_prev)
             pos.append(pk)
             wk = s.terminal_weight if k == N - 1 else s.position_weight
-            J += wk * ca.sumsqr(pk - ref[:, k]) + ca.sumsqr(np.sqrt(R) * U[:, k])
-            J += s.rate_weight * ca.sumsqr(U[:, k] - (u_prev if k == 0 else U[:, k - 1]))
-        J += s.slack_quadratic * (eps_s ** 2 + ca.sumsqr(eps)) + s.slack_linear * (eps_s + ca.sum1(eps))
+            res += [np.sqrt(wk) * (pk - ref[:, k]), np.sqrt(R) * U[:, k],
+                    np.sqrt(s.rate_weight) * (U[:, k] - (u_prev if k == 0 else U[:, k - 1]))]
+        res.append(np.sqrt(s.slack_quadratic) * ca.vertcat(eps_s, eps))
+        self.residuals = ca.vertcat(*res)
+        self.linear = ca.vertcat(ca.DM.zeros(m * N + Z.numel()), ca.DM.ones(1 + N) * s.slack_linear)
+        J = ca.sumsqr(self.residuals) + ca.dot(self.linear, w)
 
         # the safety function: exact (nonlinear) or its expansion at the shifted plan (half-space);
         # the only place where the two forms differ
@@ -168,7 +172,8 @@ class MPCProblem:
         self.n_w = int(w.numel())
         self.n_theta = int(self.theta.numel())
         self.slack_max = s.slack_max
-        self.plan = ca.Function("plan", [w, self.theta], [ca.horzcat(*pos)])
+        self.positions = ca.vec(ca.horzcat(*pos))  # [p_1; ...; p_N]
+        self.plan = ca.Function("plan", [w, self.theta], [self.positions])
         nz = Z.numel()
         self.lbw = np.concatenate([np.tile(system.u_lower, N), np.full(nz, -np.inf), np.zeros(1 + N)])
         self.ubw = np.concatenate([np.tile(system.u_upper, N), np.full(nz, np.inf), np.full(1 + N, np.inf)])
@@ -182,13 +187,19 @@ class MPCProblem:
         bounded = np.flatnonzero(np.isfinite(lbw) | np.isfinite(ubw))
         g = ca.vertcat(self.g_dyn, self.g_safe, self.g_slack, w[bounded.tolist()])
         Ajac = ca.jacobian(g, w)
-        Hess, grad = ca.hessian(self.J, w)
-        P = ca.triu(Hess)  # depends on theta when the condensed model varies over time
+        # J = ||r||^2 + lin'w with r = Jr w + r0: P = 2 Jr'Jr (depends on theta when the
+        # condensed model varies over time), q = 2 Jr'r0 + lin; cheaper than CasADi's Hessian
         zero = ca.DM.zeros(n)
+        Jr = ca.jacobian(self.residuals, w)
+        r0 = ca.substitute(self.residuals, w, zero)
+        P = ca.triu(2 * ca.mtimes(Jr.T, Jr))
+        q = 2 * ca.mtimes(Jr.T, r0) + self.linear
         g0 = ca.substitute(g, w, zero)
-        q = ca.substitute(grad, w, zero)
-        data = ca.Function("qp_data", [self.theta], [q, Ajac, -g0, P],
-                           ["theta"], ["q", "A", "minus_g0", "P"], {"cse": True})
+        # the plan's positions are affine in w too: read out of the solution as G w + g
+        G = ca.densify(ca.jacobian(self.positions, w))
+        g_plan = ca.substitute(self.positions, w, zero)
+        data = ca.Function("qp_data", [self.theta], [q, Ajac, -g0, P, G, g_plan],
+                           ["theta"], ["q", "A", "minus_g0", "P", "G", "g"], {"cse": True})
         nd, ns, N = int(self.g_dyn.numel()), int(self.g_safe.numel()), self.N
         lo = np.concatenate([np.zeros(nd), np.zeros(ns), np.full(N, -np.inf), lbw[bounded]])
         hi = np.concatenate([np.zeros(nd), np.full(ns, np.inf), np.full(N, self.slack_max), ubw[bounded]])

@@ -36,7 +36,8 @@ def bilinear(models):
 
 
 def make_mpc(model, system, obstacles=(), workspace=None, radius=0.0, delta=0.0, **settings):
-    if settings.get("constraint", "halfspace") == "halfspace":
+    if settings.get("constraint", "halfspace") == "halfspace":  # OSQP at a tight tolerance
+        settings.setdefault("solver", "osqp")
         settings.setdefault("solver_options", dict(TIGHT_OSQP))
     else:
         settings.setdefault("ipopt", dict(TIGHT_IPOPT))
@@ -210,7 +211,8 @@ def test_slacks_positive_when_tightened_set_unreachable(bilinear, system, constr
     # cannot reach distance 0.1, so the first constraint must be softened
     x = np.array([-0.32, 0.0, np.pi / 2])
     # default solver settings (OSQP at 1e-9 does not converge once the slack is active)
-    mpc = MPC(bilinear, system, [CIRCLE], None, 0.0, 0.1, MPCSettings(constraint=constraint))
+    mpc = MPC(bilinear, system, [CIRCLE], None, 0.0, 0.1,
+              MPCSettings(constraint=constraint, solver="osqp"))
     step = mpc.step(x, REF_BEHIND, 0.0)
     assert step.status == "solved"
     assert step.u.shape == (2,) and np.all(np.isfinite(step.u))
@@ -404,7 +406,7 @@ def test_settings_validation_names_the_field(field, value):
 def test_settings_defaults():
     s = MPCSettings()
     assert s.formulation is None and s.constraint == "halfspace" and s.horizon == 10
-    assert s.solver == "osqp"
+    assert s.solver == "daqp"
 
 
 @pytest.mark.parametrize("constraint", ["halfspace", "nonlinear"])

@@ -1,0 +1,149 @@
+"""Every QP back-end against an independent oracle, the registry, and the fallbacks of a failing
+back-end plugged in through ``MPCSettings(solver=...)``."""
+import logging
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from kcpmpc.data import collect_random
+from kcpmpc.lifting import make_model
+from kcpmpc.mpc import MPC, MPCSettings, Status
+from kcpmpc.obstacles import Circle, Polygon, Workspace
+from kcpmpc.qp import (DAQPBackend, OSQPBackend, QPResult, make_qp_solver, qp_solver_names,
+                       register_qp_solver)
+from kcpmpc.systems import Unicycle
+
+BACKENDS = ["osqp", "daqp", "piqp"]
+OBSTACLES = [Circle([0.0, 0.0], 0.3), Polygon([[0.3, 0.5], [0.8, 0.5], [0.8, 0.9], [0.3, 0.9]]),
+             Circle([0.6, -0.5], 0.2, velocity=[0.0, 0.2])]
+WORKSPACE = Workspace([-1.5, -1.5], [1.5, 1.5])
+REF = np.array([1.0, 0.1])
+STARTS = [np.array([-0.45, 0.0, 0.0]), np.array([-0.9, 0.4, -0.3]), np.array([-0.34, 0.0, 1.2])]
+
+
+@pytest.fixture(scope="module")
+def system():
+    return Unicycle()
+
+
+@pytest.fixture(scope="module")
+def model(system):
+    return make_model("bilinear", system, 11).fit_trajectories(collect_random(system, 60, 40))
+
+
+def make(model, system, solver, delta=0.05, **kw):
+    return MPC(model, system, OBSTACLES, WORKSPACE, 0.05, delta, MPCSettings(solver=solver, **kw))
+
+
+def oracle(data):
+    """The same QP (P, q, A, l, u) solved by IPOPT at 1e-12 on dense matrices: an independent
+    solve of the numbers, whatever the back-end."""
+    P, A = data.P.toarray(), data.A.toarray()
+    H = P + P.T - np.diag(np.diag(P))
+    w = ca.SX.sym("w", len(data.q))
+    nlp = {"x": w, "f": 0.5 * ca.dot(w, ca.mtimes(ca.DM(H), w)) + ca.dot(ca.DM(data.q), w),
+           "g": ca.mtimes(ca.DM(A), w)}
+    solver = ca.nlpsol("oracle", "ipopt", nlp, {"print_time": False, "ipopt.print_level": 0,
+                                                "ipopt.sb": "yes", "ipopt.tol": 1e-12})
+    sol = solver(lbg=data.l, ubg=data.u)
+    assert solver.stats()["success"]
+    return np.asarray(sol["x"]).ravel()
+
+
+@pytest.mark.parametrize("solver", BACKENDS)
+def test_first_input_equals_a_tight_reference_solution(model, system, solver):
+    """Over a short closed loop from three starts (pressing on a circle, between obstacles,
+    grazing with a slack), every step's first input equals the oracle's on that step's data."""
+    # OSQP at 1e-9 (at its default 1e-3 the input differs by up to ~1e-2: benchmarks/timing.py)
+    options = dict(eps_abs=1e-9, eps_rel=1e-9, polishing=True, max_iter=100000) if solver == "osqp" else {}
+    mpc = make(model, system, solver, solver_options=options)
+    for x0 in STARTS:
+        mpc.reset()
+        x = x0.copy()
+        for k in range(4):
+            data = mpc.qp_data(x, REF, 0.1 * k)
+            step = mpc.step(x, REF, 0.1 * k)
+            assert step.status == Status.SOLVED, step.status
+            w = oracle(data)
+            np.testing.assert_allclose(step.inputs[0], w[:mpc.m], atol=1e-5)
+            x = system.step(x, step.u)
+
+
+@pytest.mark.parametrize("solver", BACKENDS)
+def test_safety_rows_hold_to_the_backends_tolerance(model, system, solver):
+    """The returned plan keeps every tightened row of its own QP (lower bound minus the
+    back-end's tolerance, which the MPC added to the row first)."""
+    mpc = make(model, system, solver, formulation="condensed")  # w = inputs and slacks only
+    x = STARTS[0]
+    data = mpc.qp_data(x, REF, 0.0)
+    step = mpc.step(x, REF, 0.0)
+    w = np.concatenate([step.inputs.ravel(), [step.slack_shared], step.slacks])
+    rows = data.A @ w
+    tol = getattr(mpc.backend, "tolerance", 0.0)
+    assert np.all(rows >= data.l - tol - 1e-6)
+    assert np.all(rows <= data.u + 1e-6)
+
+
+def test_exact_backend_needs_no_tightening(model, system):
+    """DAQP's rows are its QP's exactly (tolerance 0); OSQP's safety rows are raised by eps_abs."""
+    d = make(model, system, "daqp").qp_data(STARTS[0], REF, 0.0)
+    o = make(model, system, "osqp", formulation="condensed").qp_data(STARTS[0], REF, 0.0)
+    finite = np.isfinite(d.l)
+    np.testing.assert_array_equal(np.isfinite(o.l), finite)
+    lifted = o.l[finite] - d.l[finite]
+    assert np.allclose(lifted[lifted != 0], OSQPBackend().tolerance)
+    assert np.count_nonzero(lifted) == 10 * (len(OBSTACLES) + 4)  # every safety row, only them
+    assert DAQPBackend.tolerance == 0.0
+
+
+@pytest.mark.parametrize("solver", BACKENDS)
+def test_failing_backend_falls_back_on_every_backend(model, system, solver, caplog):
+    """The back-end's class wrapped so that its second solve fails: the step applies the shifted
+    previous plan and says why; with no previous plan, the stop input."""
+    base = type(make_qp_solver(solver))
+
+    class FailsSecond(base):
+        calls = 0
+
+        def solve(self):
+            type(self).calls += 1
+            res = super().solve()
+            if type(self).calls == 2:
+                return QPResult(Status.FALLBACK_MAX_ITER, 1, res.x, res.y)
+            return res
+
+    mpc = make(model, system, FailsSecond)
+    x = STARTS[1]
+    first = mpc.step(x, REF, 0.0)
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.mpc"):
+        second = mpc.step(system.step(x, first.u), REF, 0.1)
+    assert second.status == Status.FALLBACK_MAX_ITER and second.failed and mpc.failures == 1
+    np.testing.assert_allclose(second.u, system.clip_input(first.inputs[1]))
+    assert "fallback_max_iter" in caplog.text
+
+
+def test_registry_takes_a_users_backend_by_name():
+    class Mine(OSQPBackend):
+        pass
+
+    register_qp_solver("mine", Mine)
+    assert "mine" in qp_solver_names()
+    assert isinstance(make_qp_solver("mine", {"eps_abs": 1e-4}), Mine)
+    with pytest.raises(ValueError, match="known: osqp, daqp, piqp"):
+        MPCSettings(solver="nope")
+    with pytest.raises(ValueError, match="solver"):
+        make_qp_solver(42)
+
+
+@pytest.mark.parametrize("solver", ["daqp", "piqp"])
+def test_backends_agree_with_osqp_in_closed_loop(model, system, solver):
+    """Ten closed-loop steps: the same trajectory as OSQP at a tight tolerance (to 1e-4)."""
+    tight = dict(eps_abs=1e-9, eps_rel=1e-9, polishing=True, max_iter=100000, scaling=10)
+    a = make(model, system, "osqp", solver_options=tight)
+    b = make(model, system, solver)
+    xa = xb = STARTS[1]
+    for k in range(10):
+        sa, sb = a.step(xa, REF, 0.1 * k), b.step(xb, REF, 0.1 * k)
+        xa, xb = system.step(xa, sa.u), system.step(xb, sb.u)
+    np.testing.assert_allclose(xa, xb, atol=1e-4)
