@@ -89,6 +89,7 @@ _AUTO_PAD = 1.0          # padding of the automatic workspace box [m]
 _AUTO_PAD_LARGE = 3.0    # padding used once when the target is unreachable in the automatic box
 _MAX_CELLS = 4_000_000   # larger grids are refused (explicit workspace) or coarsened (automatic)
 _MAX_SWEEP_SAMPLES = 41
+_SHORTCUT_CELLS = 80     # path cells a shortcut segment looks ahead (4 m at the default 0.05 m)
 _SQRT2 = math.sqrt(2.0)
 
 
@@ -149,6 +150,36 @@ def _swept_distance(obstacle: Any, P: np.ndarray, t: float, horizon: float,
 def _is_static(obstacle: Any, t: float) -> bool:
     v = np.asarray(obstacle.velocity_at(t), dtype=float).reshape(2)
     return bool(np.all(v == 0.0))
+
+
+class _Extents:
+    """Bounding circles of kcpmpc ``Circle``/``Polygon`` obstacles over time, vectorised (the
+    motion of ``ObstacleSet``), so that a query only evaluates the obstacles that can be near it.
+    ``near(t, lower, upper, pad, horizon)`` gives the indices of the obstacles whose bounding
+    circle at time t, grown by its sweep over ``horizon``, comes within ``pad`` of the box."""
+
+    def __init__(self, obstacles: Sequence[Any]):
+        from .obstacles import ObstacleSet
+        self.set = ObstacleSet(obstacles)
+        self.centre0 = np.array([o.center_at(0.0) for o in obstacles], dtype=float).reshape(-1, 2)
+        self.extent = np.array([float(o.radius) if hasattr(o, "radius") else
+                                float(np.max(np.linalg.norm(o.vertices - o.center_at(0.0), axis=1)))
+                                for o in obstacles])
+
+    def circles(self, t: float, horizon: float) -> Tuple[np.ndarray, np.ndarray]:
+        off = self.set.predicted_offsets(t, np.array([0.0, 1.0]))   # (2, M, 2): now, +1 s
+        speed = np.linalg.norm(off[1] - off[0], axis=1)
+        return self.centre0 + off[0], self.extent + speed * horizon
+
+    def near(self, t, lower, upper, pad, horizon) -> np.ndarray:
+        c, r = self.circles(t, horizon)
+        gap = np.maximum(np.maximum(lower - c, c - upper), 0.0)     # distance to the box
+        return np.flatnonzero(np.hypot(gap[:, 0], gap[:, 1]) <= r + pad)
+
+
+def _has_extent(obstacles: Sequence[Any]) -> bool:
+    from .obstacles import Circle, Polygon
+    return all(type(o) in (Circle, Polygon) for o in obstacles)
 
 
 @dataclass
@@ -326,7 +357,9 @@ class ReferenceGenerator:
         self._grid: Optional[_Grid] = None
         self._box = None            # (lower, upper) of the current grid
         self._auto_pad = _AUTO_PAD
-        self._static_cache = None   # (box, static obstacle objects, field)
+        self._static_cache = None   # (box, resolution, static obstacle objects, field, its cap)
+        self._extents = None        # (ids of the obstacles, their _Extents)
+        self._scene = None          # (delta, radius) of the last periodic check
         self._warned = set()
 
     def _warn_once(self, kind: str, message: str) -> None:
@@ -335,10 +368,50 @@ class ReferenceGenerator:
             logger.warning(message)
 
     # -- distance field ---------------------------------------------------------------------
-    def _field(self, obstacles: Sequence[Any], P: np.ndarray, t: float) -> np.ndarray:
+    def _near(self, obstacles: Sequence[Any], t: float, lower, upper, pad: float) -> list:
+        """The obstacles that can come within ``pad`` of the box [lower, upper] (all of them
+        when they are not kcpmpc shapes). The index of the extents is kept while the same
+        obstacle objects are passed."""
+        if not obstacles or not _has_extent(obstacles):
+            return list(obstacles)
+        key = tuple(map(id, obstacles))
+        if self._extents is None or self._extents[0] != key:
+            self._extents = (key, _Extents(obstacles))
+        idx = self._extents[1].near(t, lower, upper, pad, self.prediction_horizon)
+        return [obstacles[i] for i in idx]
+
+    def _field(self, obstacles: Sequence[Any], P: np.ndarray, t: float, cap: float) -> np.ndarray:
+        """The swept distance field at the points ``P``, exact where it is below ``cap`` (only
+        the obstacles that can come that close are evaluated; elsewhere it may be larger)."""
         d = np.full(len(P), np.inf)
-        for o in obstacles:
+        for o in self._near(obstacles, t, P.min(axis=0), P.max(axis=0), cap):
             np.minimum(d, _swept_distance(o, P, t, self.prediction_horizon, self.resolution), out=d)
+        return d
+
+    def _grid_field(self, obstacles, lower, res, nx, ny, t, cap) -> np.ndarray:
+        """The field on the grid's cells (nx, ny), exact below ``cap``: each obstacle is
+        evaluated only on the cells of its bounding square grown by ``cap`` (cost: the cells near
+        each obstacle, not obstacles x cells)."""
+        d = np.full((nx, ny), np.inf)
+        if not obstacles:
+            return d
+        upper = lower + res * np.array([nx, ny])
+        near = self._near(obstacles, t, lower, upper, cap)
+        if not _has_extent(near):
+            xs, ys = lower[0] + (np.arange(nx) + 0.5) * res, lower[1] + (np.arange(ny) + 0.5) * res
+            P = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+            return self._field(near, P, t, cap).reshape(nx, ny)
+        centres, radii = _Extents(near).circles(t, self.prediction_horizon)
+        lo = np.clip(np.floor((centres - (radii + cap)[:, None] - lower) / res).astype(int), 0, [nx, ny])
+        hi = np.clip(np.ceil((centres + (radii + cap)[:, None] - lower) / res).astype(int), 0, [nx, ny])
+        for o, (i0, j0), (i1, j1) in zip(near, lo, hi):
+            if i1 <= i0 or j1 <= j0:
+                continue
+            xs = lower[0] + (np.arange(i0, i1) + 0.5) * res
+            ys = lower[1] + (np.arange(j0, j1) + 0.5) * res
+            P = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+            w = _swept_distance(o, P, t, self.prediction_horizon, self.resolution)
+            np.minimum(d[i0:i1, j0:j1], w.reshape(i1 - i0, j1 - j0), out=d[i0:i1, j0:j1])
         return d
 
     def _auto_box(self, position, target, obstacles) -> Tuple[np.ndarray, np.ndarray]:
@@ -379,16 +452,23 @@ class ReferenceGenerator:
         centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
 
         static = tuple(o for o in obstacles if _is_static(o, t))
-        moving = [o for o in obstacles if not any(o is s for s in static)]
+        static_ids = set(map(id, static))
+        moving = [o for o in obstacles if id(o) not in static_ids]
+        need = delta + radius + self.margin
         c = self._static_cache
         if (c is not None and np.array_equal(c[0][0], lower) and np.array_equal(c[0][1], upper)
-                and c[1] == res and len(c[2]) == len(static) and all(a is b for a, b in zip(c[2], static))):
+                and c[1] == res and c[4] >= need and len(c[2]) == len(static)
+                and all(a is b for a, b in zip(c[2], static))):
             d_static = c[3]
+        else:  # exact up to a little more than needed, so that a growing Delta can reuse it
+            cap = need + 4 * res
+            d_static = self._grid_field(static, lower, res, nx, ny, t, cap).ravel()
+            self._static_cache = ((lower, upper), res, static, d_static, cap)
+        if moving:
+            d = np.minimum(d_static, self._grid_field(moving, lower, res, nx, ny, t, need).ravel())
         else:
-            d_static = self._field(static, centres, t)
-            self._static_cache = ((lower, upper), res, static, d_static)
-        d = np.minimum(d_static, self._field(moving, centres, t)) if moving else d_static
-        free = d >= delta + radius + self.margin
+            d = d_static
+        free = d >= need
         if self._bounds is not None:
             walls = np.minimum(np.min(centres - lower, axis=1), np.min(upper - centres, axis=1))
             free &= walls >= radius + self.margin
@@ -400,7 +480,7 @@ class ReferenceGenerator:
         field, or else the nearest free cell."""
         h = 0.5 * grid.resolution
         P = p + np.array([[0.0, 0.0], [h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h]])
-        d = self._field(obstacles, P, t)
+        d = self._field(obstacles, P, t, delta + radius + self.margin + grid.resolution)
         grad = np.array([d[1] - d[2], d[3] - d[4]]) / (2 * h)
         norm = float(np.hypot(*grad)) if np.all(np.isfinite(grad)) else 0.0
         if norm > 1e-6 and np.isfinite(d[0]):
@@ -466,9 +546,12 @@ class ReferenceGenerator:
 
     @staticmethod
     def _shortcut(grid: _Grid, pts: np.ndarray) -> np.ndarray:
+        """Line-of-sight shortcutting, each segment looking at most ``_SHORTCUT_CELLS`` path
+        cells ahead (a longer look costs cells^2 samples on large grids and smooths nothing the
+        look-ahead would see)."""
         out, i = [pts[0]], 0
         while i < len(pts) - 1:
-            vis = grid.visible(pts[i], pts[i + 1:])
+            vis = grid.visible(pts[i], pts[i + 1:i + 1 + _SHORTCUT_CELLS])
             vis[0] = True
             i = i + 1 + int(np.flatnonzero(vis)[-1])
             out.append(pts[i])
@@ -485,7 +568,7 @@ class ReferenceGenerator:
         """Whether the position keeps the tightened clearance delta + radius (the safety
         requirement; the grid adds ``margin`` on top of it) and every obstacle closer than
         delta + radius + margin is at rest."""
-        for o in obstacles:
+        for o in self._near(obstacles, t, position, position, delta + radius + self.margin):
             d = float(_swept_distance(o, position[None], t, self.prediction_horizon, self.resolution)[0])
             if d < delta + radius or (d < delta + radius + self.margin and not _is_static(o, t)):
                 return False
@@ -501,10 +584,21 @@ class ReferenceGenerator:
             return False
         n = int(math.ceil((self._arc[-1] - s0) / self.resolution)) + 1
         P = _point_at(self.path_, self._arc, np.linspace(s0, self._arc[-1], n))
-        ok = self._field(obstacles, P, t) >= delta + radius
+        ok = self._field(obstacles, P, t, delta + radius) >= delta + radius
         # a path leading out of a blocked region starts blocked: judge it from where it is clear
         first = int(np.argmax(ok))
         return bool(ok[first] and not np.all(ok[first:]))
+
+    def _unchanged(self, obstacles, t, delta, radius) -> bool:
+        """Whether the scene is the one of the last plan: every obstacle static (the same
+        objects) and the same Delta and radius. A periodic replan would then find the same free
+        space, so it is skipped (on large grids it is the tail of the control step)."""
+        c = self._static_cache
+        key = (delta, radius)
+        same = (c is not None and len(c[2]) == len(obstacles) and self._scene == key
+                and all(a is b for a, b in zip(c[2], obstacles)))
+        self._scene = key
+        return same
 
     # -- call -------------------------------------------------------------------------------
     def __call__(self, position, target, obstacles, t, delta, radius=0.0) -> np.ndarray:
@@ -531,7 +625,7 @@ class ReferenceGenerator:
         if (target_changed or self._grid is None
                 or self._blocked(position, obstacles, t, delta, radius)):
             self._plan(position, target, obstacles, t, delta, radius)
-        elif self._calls_since_plan >= self.replan_every:
+        elif self._calls_since_plan >= self.replan_every and not self._unchanged(obstacles, t, delta, radius):
             self._plan(position, target, obstacles, t, delta, radius, periodic=True)
         return self._waypoint(position, obstacles, t, delta, radius)
 
