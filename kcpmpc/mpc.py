@@ -62,8 +62,9 @@ class MPCSettings:
     data function is four times cheaper to evaluate at N = 10; DAQP, a dense solver: condensed);
     the NLP: sparse.
     compile: generate C code for the QP's data function and compile it with the system's C
-    compiler (``$CC`` or ``cc``), cached on disk by the code's hash (``$KCPMPC_CACHE/compiled``):
-    the first build of a problem costs a few seconds, every step is then faster. Without a
+    compiler (``$CC`` or ``cc``), cached on disk by the code's hash (``$KCPMPC_CACHE/compiled``,
+    verified before it is loaded: see ``_compiled``): the first build of a problem costs seconds
+    to minutes (the condensed form's code is large), every step is then faster. Without a
     compiler it logs a warning and keeps CasADi's virtual machine.
     ipopt: extra IPOPT options.
     """
@@ -154,32 +155,74 @@ def _buffered(fn: ca.Function):
     return args, outs, evaluate, buf
 
 
+class _NotBuilt(Exception):
+    """The C compiler is missing or failed (already logged)."""
+
+
 def _compiled(fn: ca.Function) -> ca.Function:
     """``fn`` as C code compiled to a shared library (CasADi ``CodeGenerator`` + ``external``),
-    cached by the hash of the generated code; ``fn`` itself when no compiler works."""
+    cached in ``$KCPMPC_CACHE/compiled`` under the hash of the generated code; ``fn`` itself
+    when no compiler works.
+
+    A cached library is loaded only when verified, so a library planted in the cache is never
+    loaded: the directory (created 0700), the library and its sidecar ``<name>.sha256`` must
+    belong to this user and be writable by no one else, and the sidecar, written atomically after
+    a build by this code, must hold the library's SHA-256. Anything else is rebuilt. (Whoever can
+    write as this user can also run code as this user; nothing protects against that.) The build
+    happens in the cache directory itself, so the final rename never crosses file systems; a
+    cache that cannot be used is warned about and the library is built in a private temporary
+    directory and loaded from there."""
+    from .atomic import OutputError, atomic_path, atomic_write
+
     cg = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
     cg.add(fn)
     code = cg.dump()
     root = Path(os.environ.get("KCPMPC_CACHE", Path.home() / ".cache" / "kcpmpc")) / "compiled"
-    lib = root / f"{fn.name()}_{hashlib.sha256(code.encode()).hexdigest()[:16]}.so"
-    if not lib.is_file():
+    name = f"{fn.name()}_{hashlib.sha256(code.encode()).hexdigest()[:16]}"
+    lib, sidecar = root / f"{name}.so", root / f"{name}.sha256"
+
+    def private(path: Path) -> bool:
+        st = path.stat()
+        return st.st_uid == os.getuid() and not st.st_mode & 0o022
+
+    def build(out: Path) -> bool:
         compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
         if compiler is None:
             log.warning("no C compiler found; the MPC uses CasADi's virtual machine")
-            return fn
-        root.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory() as tmp:
-            src = Path(tmp) / "fn.c"
+            return False
+        src = out.with_suffix(".c")
+        try:
             src.write_text(code)
-            out = Path(tmp) / "fn.so"
             proc = subprocess.run([compiler, "-O2", "-shared", "-fPIC", "-o", str(out), str(src)],
                                   capture_output=True, text=True)
-            if proc.returncode != 0:
-                log.warning("compiling the MPC data function failed (%s); using CasADi's virtual "
-                            "machine", proc.stderr.strip().splitlines()[-1:] or proc.returncode)
-                return fn
-            os.replace(out, lib)
-    return ca.external(fn.name(), str(lib))
+        finally:
+            src.unlink(missing_ok=True)
+        if proc.returncode != 0:
+            log.warning("compiling the MPC data function failed (%s); using CasADi's virtual "
+                        "machine", proc.stderr.strip().splitlines()[-1:] or proc.returncode)
+        return proc.returncode == 0
+
+    try:
+        root.mkdir(mode=0o700, parents=True, exist_ok=True)
+        if not private(root):
+            raise OutputError(f"{root} is not private to this user")
+        if lib.is_file() and sidecar.is_file() and private(lib) and private(sidecar) and \
+                sidecar.read_text().strip() == hashlib.sha256(lib.read_bytes()).hexdigest():
+            return ca.external(fn.name(), str(lib))
+        try:
+            with atomic_path(lib) as tmp:
+                if not build(tmp):
+                    raise _NotBuilt
+        except _NotBuilt:
+            return fn
+        with atomic_write(sidecar) as f:
+            f.write(hashlib.sha256(lib.read_bytes()).hexdigest() + "\n")
+        return ca.external(fn.name(), str(lib))
+    except (OSError, OutputError) as exc:
+        log.warning("the compiled-function cache %s is not usable (%s); building privately", root, exc)
+    with tempfile.TemporaryDirectory() as tmp:  # 0700; the library is loaded before it is removed
+        out = Path(tmp) / f"{name}.so"
+        return ca.external(fn.name(), str(out)) if build(out) else fn
 
 
 def _pattern(sparsity: ca.Sparsity, diagonal: bool = False) -> sp.csc_matrix:
@@ -250,6 +293,7 @@ class MPC:
         self._zero_slacks = np.zeros(1 + N)
         self._static = not any(ob.moving for ob in self.obstacles)
         self._static_offsets = np.zeros(2 * len(self.obstacles) * N)
+        self._centres = np.array([ob.center_at(0.0) for ob in self.obstacles], dtype=float).reshape(-1, 2)
         self._plan_fn = None if self.qp else _buffered(self.problem.plan)
         self.set_delta(delta)
         if self.qp:
@@ -329,29 +373,51 @@ class MPC:
                              f"(2,) or ({N}, 2), got {x.shape} and {ref.shape}")
         return x, (np.tile(ref, N) if ref.shape == (2,) else ref.ravel())
 
-    def _theta(self, x, ref, t):
+    def _theta(self, x, ref, t, obstacles=None):
         """The shifted previous inputs and the parameters, stacked as CasADi's column-major
         ``vec``: a row-major (N, n) array ravelled equals vec of its (n, N) transpose. Obstacles
         move with their measured velocity over the horizon."""
         N, m = self.N, self.m
         ubar = np.zeros(N * m) if self._w is None else self._shifted(self._w[:m * N], m, N)
-        offsets = (self._static_offsets if self._static else
-                   self.obstacle_set.predicted_offsets(t, self._lead).ravel())
+        if obstacles is not None:
+            offsets = self._measured_offsets(obstacles)
+        elif self._static:
+            offsets = self._static_offsets
+        else:
+            offsets = self.obstacle_set.predicted_offsets(t, self._lead).ravel()
         return ubar, np.concatenate([x, ubar, ref, self._u_prev, self.delta, offsets])
 
-    def qp_data(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0) -> QPData:
-        """The QP that ``step(x, reference, t)`` would hand the back-end now (after the same
-        tightening), without solving it or changing the controller's state."""
+    def _measured_offsets(self, obstacles) -> np.ndarray:
+        """Offsets (N, M, 2) from the shapes built in to the measured obstacles, extrapolated with
+        their measured velocities: (centre now - centre built) + lead * velocity now."""
+        if len(obstacles) != len(self.obstacles):
+            raise ValueError(f"step: {len(obstacles)} measured obstacles, the MPC was built for "
+                             f"{len(self.obstacles)}")
+        if not self.obstacles:
+            return self._static_offsets
+        now = np.array([ob.center_at(0.0) for ob in obstacles], dtype=float)
+        velocity = np.array([ob.velocity_at(0.0) for ob in obstacles], dtype=float)
+        return (now - self._centres + self._lead[:, None, None] * velocity).ravel()
+
+    def qp_data(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
+                obstacles: Optional[Sequence] = None) -> QPData:
+        """The QP that ``step(x, reference, t, obstacles)`` would hand the back-end now (after
+        the same tightening), without solving it or changing the controller's state."""
         if not self.qp:
             raise ValueError("qp_data needs the halfspace (QP) form")
         x, ref = self._inputs(x, reference)
-        q, A, minus_g0, P = self._qp.data(self._theta(x, ref, t)[1])[:4]
+        q, A, minus_g0, P = self._qp.data(self._theta(x, ref, t, obstacles)[1])[:4]
         minus_g0 = np.asarray(minus_g0).ravel()
         return QPData(_csc(P), np.asarray(q).ravel(), _csc(A), self._lo_const + minus_g0,
                       self._hi_const + minus_g0)
 
-    def step(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0) -> MPCStep:
-        """Solve the MPC at state ``x`` toward ``reference`` ((2,) or (N, 2)) at time ``t``."""
+    def step(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
+             obstacles: Optional[Sequence] = None) -> MPCStep:
+        """Solve the MPC at state ``x`` toward ``reference`` ((2,) or (N, 2)) at time ``t``.
+
+        ``obstacles``: the obstacles as measured now (a ``Plant``'s snapshots, in the order and
+        with the shapes the MPC was built with); their positions and velocities replace the
+        built-in motion model evaluated at ``t``."""
         t_start = time.perf_counter()
         x, ref = self._inputs(x, reference)
         if not np.all(np.isfinite(self.delta)):
@@ -359,7 +425,7 @@ class MPC:
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(ref))):
             return self._fallback(x, Status.FALLBACK_NAN_INPUT, "a non-finite state or reference",
                                   t_start, 0.0)
-        ubar, theta = self._theta(x, ref, t)
+        ubar, theta = self._theta(x, ref, t, obstacles)
         if self.qp:
             return self._step_qp(x, theta, t_start)
         return self._step_nlp(x, ubar, theta, t_start)
