@@ -203,3 +203,47 @@ def test_cli_refuses_the_confidence_before_the_run(tmp_path, capsys):
     assert err == ["kcpmpc: error: confidence 0.99 needs at least 99 calibration scores, the "
                    "calibration has 30: lower the confidence or calibrate on more data"]
     assert not out.exists()
+
+
+def test_closed_loop_survives_a_non_finite_measurement():
+    """A plant whose measurement is NaN for one step (a sensor glitch): the run goes on, that
+    step is one fallback, every input is finite and the task is still done."""
+    from kcpmpc.plant import SystemPlant
+    from kcpmpc.simulation import run_scenario
+
+    scenario = load_scenario(example_path("single_obstacle"))
+    system = scenario.system
+    model = make_model("bilinear", system, 11).fit_trajectories(collect_random(system, 20, 30, seed=0))
+
+    class Glitch:
+        def __init__(self, plant):
+            self.plant, self.k = plant, 0
+
+        def __getattr__(self, name):
+            return getattr(self.plant, name)
+
+        def apply(self, u):
+            x = self.plant.apply(u)
+            self.k += 1
+            return np.full_like(x, np.nan) if self.k == 3 else x
+
+    res = run_scenario(scenario, model, "rg", delta=0.05, plant=Glitch(SystemPlant.from_scenario(scenario)))
+    assert res.solver_failures == 1 and np.all(np.isfinite(res.inputs))
+    assert res.reached_all and res.collision_steps == 0
+
+
+CAL = Calibration(ConformalCalibrator().fit_scores(np.linspace(0, 0.1, 60)),
+                  HorizonCalibrator(3).fit_scores(np.ones((60, 3)))).to_dict()
+
+
+@FUZZ
+@given(key=st.sampled_from(["class", "params", "scores", "horizon", "eps", None]), value=JSON)
+def test_fuzz_stored_calibration(key, value):
+    """A calibration read from a model file: a valid one or one ValueError, nothing else."""
+    d = value if key is None else {**CAL, key: value}
+    try:
+        cal = Calibration.from_dict(d)
+    except ValueError as exc:
+        assert "\n" not in str(exc)
+    else:
+        assert cal.n_samples_ >= 1
