@@ -1,25 +1,24 @@
-"""Lifts compared at p = 11: EDMD (linear), bilinear and the MLP encoder (Lusch et al. 2018).
+"""Every lift on every system: held-out accuracy, training time, `auto`'s choice, closed loop.
 
-For each lift: held-out one-step and 10-step open-loop position errors (``evaluate_model`` on
-fresh random excitation, median and q98), the training time of ``fit_trajectories`` on the default
-model's data (unicycle, dt = 0.1, 100 episodes of 50 steps, noise-free), and closed-loop success
-(reached all targets, collisions, clearance) on the shipped example scenarios with the reference
-generator + QP at confidence 0.98, each with the lift's cached default model of its scenario class
-(``default_model(scenario, lift)``: trained and calibrated in closed loop, as the CLI does).
+Systems: the unicycle, the kinematic bicycle and an Ackermann robot with the steering angle in
+the state, IR-SIM's ``acker`` kinematics simulated from its equations (theta+ = theta + dt v
+tan(psi) / L, psi+ = the steering command; ``ACKERMANN`` below, registered as ``ackermann``).
+Lifts: ``edmd``, ``bilinear``, ``mlp``, ``mlp-bilinear`` (``kcpmpc.lifting.make_model``, p = 11)
+and ``auto`` (``fit_model``: the smallest held-out 10-step q98 among them).
 
-Full: every example scenario (including the bicycle one: the accuracy columns are the unicycle's,
-the closed loop uses each scenario's own default model), one seed (the runs are deterministic given
-the seed; noise only on the two noisy examples). The MLP's default models take ~20 s of training
-and ~30 s of calibration each over the 7 scenario classes; a cold cache costs a few minutes, a
-warm one seconds. The MLP fit stops early (patience 20) well inside its 60 s wall-clock limit,
-so it is deterministic on this machine; on a much slower one the limit could cut it and change
-the numbers.
-``--quick``: the MLP with 5 epochs, all lifts calibrated on 2 short random runs instead of the
-default recipe, closed loop on single_obstacle only, at most 150 steps.
+For each (system, lift): held-out one-step and 10-step open-loop position errors
+(``evaluate_model`` on fresh random excitation, median and q98) and the training time of the fit
+on 100 episodes of 50 steps (noise-free, dt = 0.1). Closed loop: each lift's cached default model
+of every scenario class (``default_model(scenario, lift)``: trained and calibrated in closed loop
+on 30 random tasks, as the command line does), the reference generator + QP at confidence 0.98,
+on the system's scenarios: the 17 unicycle examples, the bicycle example, and for the Ackermann
+robot the bicycle example's task and 4 random tasks driven by it. IR-SIM's own robots are measured
+by ``benchmarks/irsim.py``.
 
-``--jobs N`` runs the closed-loop sweep with joblib; on a cluster wrap ``main()`` in
-``with joblib.parallel_config(backend="dask"):`` (after ``Client(address)``) or ``backend="ray"``
-(after ``ray.init()`` and ``register_ray()``), see ``benchmarks/_common.py``.
+``--quick``: 30 training episodes, the MLP lifts with 5 epochs of (16, 16), all lifts calibrated on 2
+short random runs, closed loop on one scenario per system (``single_obstacle``, ``bicycle``, the
+bicycle task for the Ackermann robot), at most 150 steps. ``--jobs N`` runs the closed loop on N
+processes (see ``benchmarks/_common.py``).
 """
 from __future__ import annotations
 
@@ -31,89 +30,172 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import numpy as np  # noqa: E402
 
 import _common as C  # noqa: E402
+from kcpmpc.systems import System  # noqa: E402
 
-LIFTS = ("edmd", "bilinear", "mlp")
+SYSTEMS = ("unicycle", "bicycle", "ackermann")
+LIFTS = ("edmd", "bilinear", "mlp", "mlp-bilinear")
 DIM = 11
 CONFIDENCE = 0.98
-QUICK_SCENARIOS = ("single_obstacle",)
 QUICK_STEPS = 150
+QUICK_MLP = {"hidden": (16, 16), "epochs": 5, "window": 5, "progress": False}
+FULL_MLP = {"progress": False}
 
 
-def _quick_path(lift: str, seed: int):
-    from kcpmpc.simulation import cache_dir
+class Ackermann(System):
+    """Ackermann steering with the steering angle in the state, IR-SIM's ``acker`` equations:
+    x+ = x + dt v cos th, y+ = y + dt v sin th, th+ = th + dt v tan(psi) / L, psi+ = the command."""
 
-    return cache_dir() / f"bench-lifts-quick-{lift}-seed{seed}.kcp"
+    name = "ackermann"
+    state_names = ("x", "y", "theta", "steer")
+    input_names = ("v", "steer_command")
+    position_indices = (0, 1)
+    angle_indices = (2, 3)
+    default_u_lower = (-1.0, -0.6)
+    default_u_upper = (1.0, 0.6)
+    sample_lower = (-3.0, -3.0, -np.pi, -0.6)
+    sample_upper = (3.0, 3.0, np.pi, 0.6)
+
+    def __init__(self, dt: float = 0.1, wheelbase: float = 0.3, u_lower=None, u_upper=None):
+        super().__init__(dt, u_lower, u_upper)
+        self.wheelbase = float(wheelbase)
+
+    def dynamics(self, x, u, m):
+        px, py, th, psi = x
+        v, command = u
+        return [px + self.dt * v * m.cos(th), py + self.dt * v * m.sin(th),
+                th + self.dt * v * m.tan(psi) / self.wheelbase, command + 0.0 * psi]
 
 
-def train_and_evaluate(lift: str, seed: int, quick: bool) -> dict:
-    """Fit the lift on the default model's data, time the fit, evaluate it on held-out data."""
-    from kcpmpc.data import collect_random
-    from kcpmpc.lifting import evaluate_model, make_model
+def register() -> None:
+    """Make ``ackermann`` known to ``make_system`` and scenario files (in every worker)."""
+    from kcpmpc.systems import register_system
+
+    register_system("ackermann", Ackermann, replace=True)
+
+
+def scenario_specs(system: str, quick: bool, seed: int) -> list:
+    """Picklable specs of the closed-loop scenarios of a system (see ``build``)."""
+    from kcpmpc.scenario import example_path, list_examples, load_scenario
+
+    if system == "unicycle":
+        names = ["single_obstacle"] if quick else [
+            n for n in list_examples() if load_scenario(example_path(n)).system.name == "unicycle"]
+        return [("example", n, system) for n in names]
+    if system == "bicycle":
+        return [("example", "bicycle", system)]
+    return [("example", "bicycle", system)] + ([] if quick else
+                                               [("random", seed, i, system) for i in range(4)])
+
+
+def build(spec: tuple):
+    """The scenario of a spec: a shipped example driven by ``system``, or a random task."""
+    from kcpmpc.scenario import example_path, load_scenario, random_scenario
     from kcpmpc.systems import make_system
 
-    system = make_system("unicycle", dt=0.1)
-    data = collect_random(system, 100, 50, seed=seed)
-    options = {"progress": False}
-    if lift == "mlp" and quick:
-        options["epochs"] = 5
-    model = make_model(lift, system, DIM, seed=seed, **(options if lift == "mlp" else {}))
-    with C.Timer() as t:
-        model.fit_trajectories(data)
-    ev = evaluate_model(model, system, seed=seed + 1, n_episodes=20 if quick else 50)
-    out = {"lift": lift, "dim": int(model.lift_dim_), "train_seconds": t.seconds,
-           "one_step_median": ev["one_step_position_error"]["median"],
-           "one_step_q98": ev["one_step_position_error"]["q98"],
-           "horizon_median": ev["horizon_position_error"]["median"],
-           "horizon_q98": ev["horizon_position_error"]["q98"], "horizon": ev["horizon"]}
-    if lift == "mlp":
-        out["epochs_run"] = int(model.n_epochs_)
-    return out, model
+    register()
+    if spec[0] == "example":
+        s = load_scenario(example_path(spec[1]))
+        if s.system.name != spec[2]:
+            s.system = make_system(spec[2], dt=s.dt)
+            s.start = np.r_[s.start[:3], np.zeros(s.system.n_x - 3)]
+            s.name = f"{spec[1]}-{spec[2]}"
+        return s
+    _, seed, index, system = spec
+    s = random_scenario(np.random.default_rng([int(seed), 7919, int(index)]), system=system)
+    s.name = f"random{index:02d}-{system}"
+    return s
 
 
-def _quick_calibrated(model, lift: str, seed: int) -> None:
+def options(quick: bool) -> dict:
+    mlp = QUICK_MLP if quick else FULL_MLP
+    return {"mlp": dict(mlp), "mlp-bilinear": dict(mlp)}
+
+
+def accuracy(system_name: str, seed: int, quick: bool) -> tuple:
+    """Per lift: held-out errors and fit time; then ``auto``'s choice with every candidate's
+    validation error. Returns (rows, models by lift)."""
+    from kcpmpc.data import collect_random
+    from kcpmpc.lifting import evaluate_model, fit_model
+    from kcpmpc.systems import make_system
+
+    register()
+    system = make_system(system_name, dt=0.1)
+    data = collect_random(system, 30 if quick else 100, 50, seed=seed)
+    rows, models = [], {}
+    for lift in (*LIFTS, "auto"):
+        with C.Timer() as t:
+            model, report = fit_model(lift, system, data, DIM, seed=seed, options=options(quick))
+        ev = evaluate_model(model, system, seed=seed + 1, n_episodes=20 if quick else 50)
+        row = {"system": system_name, "lift": lift, "chosen": report["lift"], "dim": int(model.lift_dim_),
+               "train_seconds": t.seconds,
+               "one_step_median": ev["one_step_position_error"]["median"],
+               "one_step_q98": ev["one_step_position_error"]["q98"],
+               "horizon_median": ev["horizon_position_error"]["median"],
+               "horizon_q98": ev["horizon_position_error"]["q98"], "horizon": ev["horizon"]}
+        if lift == "auto":
+            row["validation"] = report["validation"]
+        rows.append(row)
+        models[lift] = model
+    return rows, models
+
+
+def _quick_path(system: str, lift: str, seed: int):
+    from kcpmpc.simulation import cache_dir
+
+    return cache_dir() / f"bench-lifts-quick-{system}-{lift}-seed{seed}.kcp"
+
+
+def _quick_calibrated(model, system: str, lift: str, spec: tuple, seed: int) -> None:
     """--quick: calibrate the freshly fitted model on 2 short runs and save it for the workers."""
-    from kcpmpc.lifting import save_model
-    from kcpmpc.scenario import example_path, load_scenario
+    from kcpmpc.modelfile import save_model
     from kcpmpc.simulation import calibrate
 
-    like = load_scenario(example_path(QUICK_SCENARIOS[0]))
-    cal = calibrate(model, like, n_scenarios=2, seed=seed + 1000, max_steps=60, progress=False)
-    path = _quick_path(lift, seed)
+    cal = calibrate(model, build(spec), n_scenarios=2, seed=seed + 1000, max_steps=60, progress=False)
+    path = _quick_path(system, lift, seed)
     path.parent.mkdir(parents=True, exist_ok=True)
     save_model(model, path, extra={"calibration": cal.to_dict()})
 
 
 def closed_loop(spec: tuple, lift: str, seed: int, quick: bool) -> dict:
-    import kcpmpc.encoder  # noqa: F401  registers MLPLift for load_model
-    from kcpmpc.conformal import ConformalCalibrator
-    from kcpmpc.lifting import load_model
-    from kcpmpc.simulation import margin_for, run_scenario
+    from kcpmpc.modelfile import load_model
+    from kcpmpc.simulation import Calibration, default_model, margin_for, run_scenario
 
     C.quiet_logs()
-    scenario = C.build_scenario(spec)
+    scenario = build(spec)
     if quick:
-        model, extra = load_model(_quick_path(lift, seed))
-        cal = ConformalCalibrator.from_dict(extra["calibration"])
+        model, extra = load_model(_quick_path(spec[2] if spec[0] == "example" else spec[3], lift, seed))
+        cal = Calibration.from_dict(extra["calibration"])
     else:
-        model, cal = C.model_for(scenario, lift, seed)
+        model, cal = default_model(scenario, lift=lift, seed=seed, progress=False, options=options(False))
     delta = margin_for(cal, CONFIDENCE)
     res = run_scenario(scenario, model, "rg", delta=delta, confidence=CONFIDENCE, seed=seed,
                        max_steps=QUICK_STEPS if quick else None)
-    return {"lift": lift, **C.run_metrics(scenario, res)}
+    return {"system": scenario.system.name, "lift": lift, "chosen": model.kind,
+            **C.run_metrics(scenario, res)}
 
 
-def aggregate(lift: str, runs: list) -> dict:
-    mine = [r for r in runs if r["lift"] == lift]
-    n = len(mine)
+def _pretrain(spec: tuple, lift: str, seed: int) -> str:
+    closed_loop_model(spec, lift, seed)
+    return spec[1]
+
+
+def closed_loop_model(spec: tuple, lift: str, seed: int) -> None:
+    from kcpmpc.simulation import default_model
+
+    C.quiet_logs()
+    default_model(build(spec), lift=lift, seed=seed, progress=False, options=options(False))
+
+
+def aggregate(runs: list) -> dict:
+    n = len(runs)
     return {"runs": n,
-            "success": C.rate(sum(r["reached_all"] for r in mine), n),
-            "collision_runs": C.rate(sum(r["any_collision"] for r in mine), n),
-            "collision_steps": int(sum(r["collision_steps"] for r in mine)),
-            "steps": int(sum(r["steps"] for r in mine)),
-            "min_clearance": float(min(r["min_clearance"] for r in mine)),
-            "solver_failures": int(sum(r["solver_failures"] for r in mine)),
-            "time_to_goal_s": C.summary([r["time_s"] for r in mine if r["reached_all"]]),
-            "delta_median": float(np.median([r["delta"] for r in mine]))}
+            "success": C.rate(sum(r["reached_all"] for r in runs), n),
+            "collision_runs": C.rate(sum(r["any_collision"] for r in runs), n),
+            "collision_steps": int(sum(r["collision_steps"] for r in runs)),
+            "min_clearance": float(min(r["min_clearance"] for r in runs)),
+            "solver_failures": int(sum(r["solver_failures"] for r in runs)),
+            "time_to_goal_s": C.summary([r["time_s"] for r in runs if r["reached_all"]]),
+            "delta_median": float(np.median([r["delta"] for r in runs]))}
 
 
 def figure(rows: list, path) -> None:
@@ -121,33 +203,21 @@ def figure(rows: list, path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = [r["lift"] for r in rows]
-    x = np.arange(len(rows))
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
-    ax = axes[0]
-    ax.bar(x - 0.2, [r["one_step_median"] for r in rows], 0.4, label="one step")
-    ax.bar(x + 0.2, [r["horizon_median"] for r in rows], 0.4, label=f"{rows[0]['horizon']} steps")
-    ax.set_yscale("log")
-    ax.set_xticks(x, names)
-    ax.set_ylabel("median position error [m]")
-    ax.set_title("held-out prediction error")
-    ax.legend()
-    ax = axes[1]
-    ax.bar(x, [r["train_seconds"] for r in rows], color="tab:gray")
-    ax.set_xticks(x, names)
-    ax.set_ylabel("fit time [s]")
-    ax.set_title(f"training (p = {DIM})")
-    ax = axes[2]
-    ax.bar(x - 0.2, [r["success_rate"] for r in rows], 0.4, label="reached all targets")
-    ax.bar(x + 0.2, [r["collision_run_rate"] for r in rows], 0.4, label="runs with a collision",
-           color="tab:red")
-    for xi, r in zip(x, rows):
-        ax.text(xi - 0.2, r["success_rate"] + 0.02, f"{r['success']}/{r['runs']}", ha="center",
-                fontsize=8)
-    ax.set_ylim(0, 1.35)
-    ax.set_xticks(x, names)
-    ax.set_title(f"closed loop, rg at confidence {CONFIDENCE:g}")
-    ax.legend(fontsize=8, loc="upper center", ncol=2)
+    fig, axes = plt.subplots(1, len(SYSTEMS), figsize=(4.5 * len(SYSTEMS), 3.8), squeeze=False)
+    for ax, system in zip(axes[0], SYSTEMS):
+        mine = [r for r in rows if r["system"] == system]
+        x = np.arange(len(mine))
+        ax.bar(x - 0.2, [max(r["one_step_median"], 1e-13) for r in mine], 0.4, label="one step")
+        ax.bar(x + 0.2, [max(r["horizon_median"], 1e-13) for r in mine], 0.4, label="10 steps")
+        for xi, r in zip(x, mine):
+            if r.get("runs"):
+                ax.text(xi, 2.0, f"{r['success']}/{r['runs']}", ha="center", fontsize=8)
+        ax.set_yscale("log")
+        ax.set_ylim(1e-13, 10)
+        ax.set_xticks(x, [r["lift"] for r in mine], rotation=20, fontsize=8)
+        ax.set_title(f"{system} (reached / runs on top)")
+        ax.set_ylabel("median position error [m]")
+    axes[0][0].legend(fontsize=8, loc="lower left")
     fig.tight_layout()
     C.save_figure(fig, path)
 
@@ -156,36 +226,36 @@ def main(argv=None) -> int:
     p = C.parser("lifts", __doc__)
     args = C.finish_args(p, argv)
     C.quiet_logs()
-    specs = C.scenario_specs(QUICK_SCENARIOS if args.quick else None, n_random=0, seed=args.seed)
-
-    accuracy = {}
-    for lift in LIFTS:  # sequential, so the fit times are not contended
-        accuracy[lift], model = train_and_evaluate(lift, args.seed, args.quick)
-        if args.quick:
-            _quick_calibrated(model, lift, args.seed)
-        else:
-            C.pretrain(specs, lift, args.seed, args.jobs)
-
-    tasks = [(spec, lift, args.seed, args.quick) for lift in LIFTS for spec in specs]
+    register()
+    rows, tasks = [], []
+    for system in SYSTEMS:  # sequential, so the fit times are not contended
+        sys_rows, models = accuracy(system, args.seed, args.quick)
+        rows += sys_rows
+        specs = scenario_specs(system, args.quick, args.seed)
+        for lift in (*LIFTS, "auto"):
+            if args.quick:
+                _quick_calibrated(models[lift], system, lift, specs[0], args.seed)
+            else:
+                classes = {C.class_key(build(s)): s for s in specs}
+                C.parallel_map(_pretrain, [(s, lift, args.seed) for s in classes.values()], args.jobs,
+                               desc=f"default {system} {lift} models")
+            tasks += [(spec, lift, args.seed, args.quick) for spec in specs]
     runs = C.parallel_map(closed_loop, tasks, args.jobs, desc="closed-loop runs")
-
-    rows = []
-    for lift in LIFTS:
-        agg = aggregate(lift, runs)
-        rows.append({**accuracy[lift], "runs": agg["runs"], "success": agg["success"]["k"],
-                     "success_rate": agg["success"]["rate"],
-                     "collision_runs": agg["collision_runs"]["k"],
-                     "collision_run_rate": agg["collision_runs"]["rate"],
-                     "collision_steps": agg["collision_steps"], "min_clearance": agg["min_clearance"],
-                     "solver_failures": agg["solver_failures"],
-                     "mean_time_s": agg["time_to_goal_s"]["mean"], "closed_loop": agg})
-    C.print_table(rows, ["lift", "one_step_median", "one_step_q98", "horizon_median", "horizon_q98",
-                         "train_seconds", "success", "runs", "collision_runs", "collision_steps",
-                         "min_clearance", "solver_failures", "mean_time_s"],
-                  ["lift", "1-step med", "1-step q98", "10-step med", "10-step q98", "fit s",
-                   "success", "runs", "coll runs", "coll steps", "min clear", "failures", "time s"])
+    for r in rows:
+        agg = aggregate([x for x in runs if x["system"] == r["system"] and x["lift"] == r["lift"]])
+        r.update({"runs": agg["runs"], "success": agg["success"]["k"],
+                  "collision_runs": agg["collision_runs"]["k"],
+                  "collision_steps": agg["collision_steps"], "min_clearance": agg["min_clearance"],
+                  "solver_failures": agg["solver_failures"],
+                  "mean_time_s": agg["time_to_goal_s"]["mean"], "closed_loop": agg})
+    C.print_table(rows, ["system", "lift", "chosen", "one_step_median", "one_step_q98", "horizon_median",
+                         "horizon_q98", "train_seconds", "success", "runs", "collision_runs",
+                         "min_clearance", "solver_failures"],
+                  ["system", "lift", "chosen", "1-step med", "1-step q98", "10-step med", "10-step q98",
+                   "fit s", "reached", "runs", "coll runs", "min clear", "failures"])
     C.write_json(args.json, {"benchmark": "lifts", "quick": args.quick, "seed": args.seed,
-                             "dim": DIM, "confidence": CONFIDENCE, "lifts": rows, "runs": runs})
+                             "dim": DIM, "confidence": CONFIDENCE, "systems": list(SYSTEMS),
+                             "lifts": rows, "runs": runs})
     figure(rows, args.figure)
     return 0
 

@@ -38,7 +38,7 @@ from .data import check_finite
 
 __all__ = ["NUMPY", "CASADI", "State", "Inputs", "Components", "Trig", "Map", "Polynomial", "Product",
            "RBF", "Saturation", "Custom", "Dictionary", "register_feature", "FEATURES", "BLOCKS",
-           "angle_trig", "embedded_state", "monomials"]
+           "angle_trig", "embedded_state", "monomials", "state_blocks"]
 
 _FUNCTIONS = ("cos", "sin", "tan", "tanh", "exp", "log", "sqrt", "fabs")
 NUMPY = types.SimpleNamespace(cos=np.cos, sin=np.sin, tan=np.tan, tanh=np.tanh, exp=np.exp,
@@ -389,6 +389,17 @@ class Dictionary(TransformerMixin, BaseEstimator):
             return ca.Function("g", [x], [self.symbolic(x)], ["x"], ["z"])
         u = ca.SX.sym("u", self.n_inputs_in_)
         return ca.Function("h", [x, u], [self.symbolic(x, u)], ["x", "u"], ["w"])
+
+
+def state_blocks(angle_indices: Sequence[int] = (), product_indices: Sequence[int] = (),
+                 product_degree: int = 1) -> list:
+    """The fixed state part of kcpmpc's lifts: ``State()``, ``Trig(angles)`` and, for each speed
+    x_s, ``Product([Polynomial((s,), product_degree), Trig(angles)])`` (x_s^d cos/sin x_a)."""
+    angles = tuple(int(i) for i in angle_indices)
+    if not angles:
+        return [State()]
+    return [State(), Trig(angles)] + [Product([Polynomial((int(s),), degree=int(product_degree)), Trig(angles)])
+                                      for s in product_indices]
 
 
 #: every block class by name (for model files)

@@ -45,39 +45,43 @@ from sklearn.base import BaseEstimator, TransformerMixin
 from tqdm.auto import tqdm
 
 from .data import Trajectories, check_finite
-from .dictionary import CASADI, embedded_state
+from .dictionary import CASADI, Dictionary, embedded_state, state_blocks
 from .lifting import KoopmanModel, register_model
 
 __all__ = ["MLPLift", "MLPKoopman"]
 
 
 class MLPLift(TransformerMixin, BaseEstimator):
-    """Lift g(x) = [x, cos(x_a), sin(x_a), phi(e(x))] with phi a tanh MLP and a linear output layer.
+    """Lift g(x) = [s(x), phi(e(x))]: the fixed state part s(x) = [x, cos(x_a), sin(x_a),
+    x_s^d cos(x_a), x_s^d sin(x_a)] (``kcpmpc.dictionary.state_blocks``, as in ``StateRBFLift``)
+    and phi a tanh MLP with a linear output layer.
 
     Parameters
     ----------
-    n_features : total lift dimension p; at least the state part n_x + 2 * (number of angles).
+    n_features : total lift dimension p; at least the state part.
     angle_indices : state components that are angles.
     hidden : widths of the hidden layers (tanh).
     random_state : seed of the Xavier initialisation done by ``fit``.
+    product_indices, product_degree : the speeds x_s and the powers d of the state part.
 
     ``fit(X)`` only sets the input normalisation (mean and standard deviation of e(x)) and draws the
     initial weights; the weights are trained by ``MLPKoopman``. Learned attributes, all numpy arrays
     so that ``save_model`` stores them: ``W0_, b0_, ..., W{L}_, b{L}_`` (L = len(hidden)),
-    ``mean_``, ``std_``; plus ``n_features_in_`` and ``n_features_out_``.
+    ``mean_``, ``std_``; plus ``state_part_`` (the fitted ``Dictionary`` of s), ``n_features_in_``
+    and ``n_features_out_``.
     """
 
     def __init__(self, n_features: int = 11, angle_indices: Sequence[int] = (),
-                 hidden: Sequence[int] = (32, 32), random_state: int = 0):
+                 hidden: Sequence[int] = (32, 32), random_state: int = 0,
+                 product_indices: Sequence[int] = (), product_degree: int = 1):
         self.n_features = n_features
         self.angle_indices = angle_indices
         self.hidden = hidden
         self.random_state = random_state
+        self.product_indices = product_indices
+        self.product_degree = product_degree
 
     # -- structure -------------------------------------------------------------------------
-    def _angles(self) -> List[int]:
-        return sorted(int(i) for i in self.angle_indices)
-
     def _check_params(self, n_x: int) -> int:
         """Validate the settings for a state of dimension ``n_x``; returns the MLP output size."""
         bad = [i for i in self.angle_indices if not 0 <= int(i) < n_x]
@@ -85,10 +89,17 @@ class MLPLift(TransformerMixin, BaseEstimator):
             raise ValueError(f"angle_indices {bad} out of range for a state of dimension {n_x}")
         if isinstance(self.n_features, bool) or int(self.n_features) != self.n_features:
             raise ValueError(f"n_features must be an integer, got {self.n_features!r}")
-        n_state = n_x + 2 * len(self.angle_indices)
+        bad = [i for i in self.product_indices if not 0 <= int(i) < n_x]
+        if bad:
+            raise ValueError(f"product_indices {bad} out of range for a state of dimension {n_x}")
+        degree = self.product_degree
+        if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 1:
+            raise ValueError(f"product_degree must be an integer >= 1, got {degree!r}")
+        n_state = n_x + 2 * len(self.angle_indices) * (1 + len(self.product_indices) * int(degree))
         if self.n_features < n_state:
             raise ValueError(f"lift dimension n_features={self.n_features} is smaller than the state "
-                             f"part of the lift ({n_state}: the state plus cos/sin of each angle)")
+                             f"part of the lift ({n_state}: the state, cos/sin of each angle and "
+                             f"their products with the speeds)")
         if (len(self.hidden) == 0 or
                 any(isinstance(h, bool) or int(h) != h or h < 1 for h in self.hidden)):
             raise ValueError(f"hidden must be a non-empty sequence of positive integers, got {self.hidden!r}")
@@ -130,6 +141,8 @@ class MLPLift(TransformerMixin, BaseEstimator):
         self._check_params(X.shape[1])
         self.n_features_in_ = int(X.shape[1])
         self.n_features_out_ = int(self.n_features)
+        self.state_part_ = Dictionary(state_blocks(self.angle_indices, self.product_indices,
+                                                   self.product_degree)).fit(X)
         E = np.stack(self._embed([X[:, i] for i in range(X.shape[1])], np), axis=1)
         std = E.std(axis=0)
         self.mean_ = E.mean(axis=0)
@@ -158,9 +171,7 @@ class MLPLift(TransformerMixin, BaseEstimator):
         for W, b in layers[:-1]:
             h = np.tanh(h @ W.T + b)
         phi = h @ layers[-1][0].T + layers[-1][1]
-        angles = self._angles()
-        trig = [np.cos(X[..., angles]), np.sin(X[..., angles])]
-        return np.concatenate([X, *trig, phi], axis=-1)
+        return np.concatenate([self.state_part_.transform(X), phi], axis=-1)
 
     def symbolic(self, X, layers=None):
         """g applied to the columns of a CasADi matrix X (n_x, N); ``layers`` are the (W, b) pairs,
@@ -173,8 +184,7 @@ class MLPLift(TransformerMixin, BaseEstimator):
         for W, b in layers[:-1]:
             h = ca.tanh(ca.mtimes(W, h) + ca.repmat(b, 1, n))
         phi = ca.mtimes(layers[-1][0], h) + ca.repmat(layers[-1][1], 1, n)
-        angles = self._angles()
-        return ca.vertcat(X, *[ca.cos(rows[i]) for i in angles], *[ca.sin(rows[i]) for i in angles], phi)
+        return ca.vertcat(*self.state_part_._features(rows, None, CASADI), phi)
 
     def symbolic_layers(self, theta) -> list:
         """Split a symbolic weight vector (layout of ``get_theta``) into (W, b) pairs."""
@@ -203,7 +213,7 @@ class MLPKoopman(KoopmanModel):
 
     Parameters
     ----------
-    n_features, angle_indices, hidden : the lift (see ``MLPLift``).
+    n_features, angle_indices, hidden, product_indices, product_degree : the lift (see ``MLPLift``).
     window : steps of the multi-step prediction loss (episodes shorter than this are not used).
     epochs, batch_size, learning_rate : Adam over shuffled minibatches of windows.
     weights : (reconstruction, linear dynamics, multi-step prediction, infinity norm) loss weights.
@@ -216,7 +226,7 @@ class MLPKoopman(KoopmanModel):
     max_seconds : wall-clock limit of the fit (checked after every minibatch).
     lift, bilinear, ridge, inputs, input_degree : as in ``KoopmanModel``; ``lift`` is only accepted
         so that ``load_model`` can rebuild the model (the fitted lift is always
-        ``MLPLift(n_features, angle_indices, hidden)``); ``bilinear`` couples the lifted input
+        ``MLPLift`` of the same settings); ``bilinear`` couples the lifted input
         with z (z+ = A z + B m(w) + sum_j m_j(w) H_j z: ``mlp-bilinear``; H is trained with A and
         B), ``inputs`` and ``input_degree`` lift the input, ``ridge`` regularises the
         least-squares A, B, H.
@@ -235,9 +245,12 @@ class MLPKoopman(KoopmanModel):
                  weights: Sequence[float] = (1.0, 1.0, 0.3, 1e-3), l2: float = 1e-6,
                  patience: int = 20, validation_fraction: float = 0.2, random_state: int = 0,
                  progress: bool = True, max_seconds: float = 60.0, lift=None,
-                 bilinear: bool = False, ridge: float = 1e-12, inputs=None, input_degree: int = 1):
+                 bilinear: bool = False, ridge: float = 1e-12, inputs=None, input_degree: int = 1,
+                 product_indices: Sequence[int] = (), product_degree: int = 1):
         super().__init__(lift=lift, bilinear=bilinear, ridge=ridge, inputs=inputs,
                          input_degree=input_degree)
+        self.product_indices = product_indices
+        self.product_degree = product_degree
         self.n_features = n_features
         self.angle_indices = angle_indices
         self.hidden = hidden
@@ -288,7 +301,8 @@ class MLPKoopman(KoopmanModel):
 
     def _new_lift(self) -> MLPLift:
         return MLPLift(n_features=self.n_features, angle_indices=tuple(self.angle_indices),
-                       hidden=tuple(self.hidden), random_state=self.random_state)
+                       hidden=tuple(self.hidden), random_state=self.random_state,
+                       product_indices=tuple(self.product_indices), product_degree=self.product_degree)
 
     # -- fitting -----------------------------------------------------------------------------
     def fit(self, X, U, X_next):

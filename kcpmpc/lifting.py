@@ -20,8 +20,8 @@ import numpy as np
 from sklearn.base import BaseEstimator, clone
 
 from .data import Trajectories, check_finite, collect_random
-from .dictionary import (BLOCKS, CASADI, NUMPY, RBF, Components, Dictionary, Inputs, Map, Polynomial,
-                         Product, Saturation, State, Trig, monomials)
+from .dictionary import (BLOCKS, CASADI, NUMPY, RBF, Components, Dictionary, Inputs, Map, Product,
+                         Saturation, monomials, state_blocks)
 from .modelfile import load_model, register_model_class, save_model
 
 __all__ = ["StateRBFLift", "KoopmanModel", "make_model", "fit_model", "save_model", "load_model",
@@ -85,13 +85,9 @@ class StateRBFLift(Dictionary):
             raise ValueError(f"lift dimension n_features={self.n_features} is smaller than the state "
                              f"part of the lift ({n_state}: the state, cos/sin of each angle and "
                              f"their products)")
-        angles = tuple(self.angle_indices)
-        blocks = [State(), Trig(angles)] if angles else [State()]
-        if angles:
-            blocks += [Product([Polynomial((int(s),), degree=int(self.product_degree)), Trig(angles)])
-                       for s in self.product_indices]
-        return blocks + [RBF(int(self.n_features) - n_state, self.kernel, angles, self.length_scale,
-                             self.random_state)]
+        return state_blocks(self.angle_indices, self.product_indices, self.product_degree) + [
+            RBF(int(self.n_features) - n_state, self.kernel, tuple(self.angle_indices), self.length_scale,
+                self.random_state)]
 
     def fit(self, X, y=None) -> "StateRBFLift":
         return super().fit(X)
@@ -290,9 +286,24 @@ def unicycle_inputs() -> tuple:
     return None, 2
 
 
+def ackermann_inputs() -> tuple:
+    """Ackermann kinematics with the steering angle in the state (IR-SIM's ``acker``: state
+    (x, y, theta, psi), input (v, psi command), theta+ = theta + dt v tan(psi) / L, psi+ = the
+    command): w = [v, psi command, cos and sin of the command, v tan(psi)] with degree-2
+    monomials, so the heading and cos/sin of the next steering angle are exact and the rotation of
+    the velocity is carried to second order as for the bicycle (without cos/sin of the command
+    the rollout diverges: q98 of the 10-step error 260 m)."""
+    blocks = [Inputs(), Map("cos", inputs=(1,)), Map("sin", inputs=(1,)),
+              Product([Components(inputs=(0,)), Map("tan", state=(3,))])]
+    return Dictionary(blocks, inputs=True), 2
+
+
 #: the lifted input of a system by name: a factory () -> (input Dictionary or None for the raw
 #: input, input_degree); other systems get the raw input at degree 1
-INPUT_DICTIONARIES: Dict[str, object] = {"unicycle": unicycle_inputs, "bicycle": bicycle_inputs}
+INPUT_DICTIONARIES: Dict[str, object] = {"unicycle": unicycle_inputs, "bicycle": bicycle_inputs,
+                                         "ackermann": ackermann_inputs,
+                                         "irsim-diff": unicycle_inputs,
+                                         "irsim-acker": ackermann_inputs}
 
 
 def register_input_dictionary(system_name: str, factory) -> None:
@@ -322,12 +333,10 @@ def make_model(lift: str, system, dim: int = 11, seed: int = 0, **options) -> Ko
                    if i not in system.position_indices and i not in system.angle_indices)
     degree = 2 if speeds else 1
     n_state = system.n_x + 2 * len(system.angle_indices) * (1 + len(speeds) * degree)
-    if lift.startswith("mlp"):
-        n_state = system.n_x + 2 * len(system.angle_indices)
     if dim < n_state:
         raise ValueError(f"lift dimension {dim} is smaller than the state part of the lift "
-                         f"({n_state} for {system.name}: the state, cos/sin of each angle"
-                         f"{'' if lift.startswith('mlp') else ' and their products with the speeds'})")
+                         f"({n_state} for {system.name}: the state, cos/sin of each angle and "
+                         f"their products with the speeds)")
     inputs, input_degree = None, 1
     if lift in ("bilinear", "mlp-bilinear") and system.name in INPUT_DICTIONARIES:
         inputs, input_degree = INPUT_DICTIONARIES[system.name]()
@@ -336,7 +345,7 @@ def make_model(lift: str, system, dim: int = 11, seed: int = 0, **options) -> Ko
         if lift == "mlp-bilinear":
             options = {"bilinear": True, "inputs": inputs, "input_degree": input_degree, **options}
         return MLPKoopman(n_features=dim, angle_indices=tuple(system.angle_indices),
-                          random_state=seed, **options)
+                          product_indices=speeds, product_degree=degree, random_state=seed, **options)
     rbf = StateRBFLift(n_features=dim, kernel="thin_plate", angle_indices=tuple(system.angle_indices),
                        product_indices=speeds, product_degree=degree, random_state=seed)
     return KoopmanModel(lift=rbf, bilinear=(lift == "bilinear"), inputs=inputs,

@@ -46,13 +46,16 @@ def _prob(r):
 def results(tmp_path_factory, model_cache):
     out = tmp_path_factory.mktemp("bench")
     return {name: _run(name, out, model_cache)
-            for name in ("lifts", "confidence", "rg_vs_soft", "coverage")}
+            for name in ("lifts", "horizon", "confidence", "rg_vs_soft", "coverage")}
 
 
 def test_lifts(results):
     data, stdout = results["lifts"]
     assert data["benchmark"] == "lifts" and data["quick"] is True and data["dim"] == 11
-    assert [r["lift"] for r in data["lifts"]] == ["edmd", "bilinear", "mlp"]
+    assert data["systems"] == ["unicycle", "bicycle", "ackermann"]
+    lifts = ["edmd", "bilinear", "mlp", "mlp-bilinear", "auto"]
+    assert [(r["system"], r["lift"]) for r in data["lifts"]] == [(s, lift) for s in data["systems"]
+                                                               for lift in lifts]
     for r in data["lifts"]:
         for key in ("one_step_median", "one_step_q98", "horizon_median", "horizon_q98",
                     "train_seconds", "min_clearance"):
@@ -60,10 +63,33 @@ def test_lifts(results):
         assert r["one_step_median"] <= r["one_step_q98"]
         assert 0 <= r["success"] <= r["runs"] and r["runs"] >= 1
         _prob(r["closed_loop"]["success"])
-    # the bilinear lift is exact on the unicycle: far better than EDMD one step ahead
-    errs = {r["lift"]: r["one_step_median"] for r in data["lifts"]}
-    assert errs["bilinear"] < 0.1 * errs["edmd"]
-    assert len(data["runs"]) == 3 and "bilinear" in stdout
+    by = {(r["system"], r["lift"]): r for r in data["lifts"]}
+    for system in data["systems"]:
+        # the lifted input is exact one step ahead: far better than EDMD, and far better over
+        # the horizon too; auto picks the smallest held-out 10-step q98 of the four
+        assert by[system, "bilinear"]["one_step_median"] < 0.1 * by[system, "edmd"]["one_step_median"]
+        assert by[system, "bilinear"]["horizon_median"] < 0.1 * by[system, "edmd"]["horizon_median"]
+        auto = by[system, "auto"]
+        val = auto["validation"]
+        assert set(val) == set(lifts[:-1])
+        assert auto["chosen"] == min(val, key=lambda k: (val[k]["q98"], val[k]["median"]))
+    assert len(data["runs"]) == 3 * 5 and "mlp-bilinear" in stdout
+
+
+def test_horizon(results):
+    data, stdout = results["horizon"]
+    assert data["benchmark"] == "horizon" and data["horizon"] == 10
+    rows = {(r["system"], r["model"], r["score"]): r for r in data["rows"]}
+    assert set(rows) == {(s, m, c) for s in ("bicycle", "ackermann") for m in ("bilinear", "raw")
+                         for c in ("one-step", "horizon")}
+    for r in data["rows"]:
+        assert r["delta"] >= 0 and r["delta_N"] >= r["delta_1"] >= 0
+        for key in ("one_step_coverage", "plan_coverage_delta", "plan_coverage_horizon"):
+            assert 0 <= r[key] <= 1
+    for s in ("bicycle", "ackermann"):
+        # the lifted input keeps the horizon-wise margins small; the raw input does not
+        assert rows[s, "bilinear", "horizon"]["delta_N"] < 0.5 * rows[s, "raw", "horizon"]["delta_N"]
+    assert "Delta_N" in stdout
 
 
 def test_confidence(results):

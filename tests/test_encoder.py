@@ -121,3 +121,26 @@ def test_bad_input_raises(unicycle_data):
         MLPKoopman(angle_indices=(2,), n_features=9, **{**FAST, "window": 0}).fit_trajectories(unicycle_data)
     with pytest.raises(ValueError, match="no episode is 30 steps long"):
         MLPKoopman(angle_indices=(2,), n_features=9, **{**FAST, "window": 30}).fit_trajectories(unicycle_data)
+
+
+@pytest.fixture(scope="module")
+def bilinear_model(unicycle_data):
+    return make_model("mlp-bilinear", Unicycle(), 9, **{**FAST, "epochs": 5}).fit_trajectories(unicycle_data)
+
+
+def test_mlp_bilinear_couples_the_input_and_exports_it(bilinear_model, unicycle_model, unicycle_data, tmp_path):
+    """z+ = A z + B m(u) + sum_j m_j(u) H_j z with the MLP lift: v cos th is in the span, so one
+    step ahead it is exact where Lusch's linear-in-u model is not (unicycle: m(u) = u and its
+    degree-2 monomials)."""
+    m = bilinear_model
+    assert m.kind == "mlp-bilinear" and m.H_.shape == (5, 9, 9) and np.abs(m.H_).max() > 0
+    X, U, Xn = collect_random(Unicycle(), 4, 15, seed=5).pairs()
+    err = lambda model: np.linalg.norm(model.predict(X, U)[:, :2] - Xn[:, :2], axis=1).max()
+    assert err(m) < 1e-6 < 0.01 < err(unicycle_model)
+    fns = m.casadi_functions()
+    Z = m.lift_state(X[:10])
+    assert np.abs(np.array(fns["step"](Z.T, U[:10].T)).T - m.step_lifted(Z, U[:10])).max() < 1e-10
+    path = tmp_path / "mlp-bilinear.kcp"
+    m.save(path)
+    loaded, _ = load_model(path)
+    assert loaded.kind == "mlp-bilinear" and np.array_equal(loaded.predict(X, U), m.predict(X, U))

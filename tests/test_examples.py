@@ -24,3 +24,23 @@ def test_examples_cover_the_named_kinds():
             "crossing", "head_on", "symmetric", "robot_radius", "tight_workspace", "dt_005",
             "dense_static", "noisy_crossing", "corridor", "bicycle", "u_trap", "fast_head_on",
             "moving_polygon"} <= names
+
+
+#: quick MLP training: the least-squares refit of A, B and H on the learned features after the
+#: epochs makes a short training enough in closed loop
+QUICK_MLP = {"mlp-bilinear": {"hidden": (16, 16), "epochs": 5, "window": 5}}
+
+
+@pytest.mark.parametrize("name", [n for n in list_examples()
+                                  if load_scenario(example_path(n)).system.name in ("unicycle", "bicycle")])
+def test_mlp_bilinear_reaches_every_example_without_collision(name):
+    """The MLP encoder with the bilinear input coupling (the issue: the linear-in-u MLP reached 0
+    of 18): its default model per scenario class, calibrated on 4 closed-loop runs."""
+    scenario = load_scenario(example_path(name))
+    model, calibration = default_model(scenario, lift="mlp-bilinear", n_calibration=4,
+                                       progress=False, options=QUICK_MLP)
+    assert model.kind == "mlp-bilinear"
+    result = run_scenario(scenario, model, "rg", delta=margin_for(calibration, 0.98),
+                          confidence=0.98, seed=0)
+    assert result.reached_all, f"{name}: reached {result.targets_reached} of {len(scenario.targets)}"
+    assert result.collision_steps == 0, f"{name}: min clearance {result.min_clearance:.3f} m"
