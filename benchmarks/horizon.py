@@ -14,8 +14,8 @@ closed-loop errors the coverage that each margin claims: the one-step margin's c
 one-step error, and the joint coverage over the horizon of the plan (every i-step error <= its
 step's margin), which is what the tightened plan relies on.
 
-``--quick``: calibration on 2 runs of 60 steps, 1 fresh task per setting, noise-free only, at most 150
-steps. ``--jobs N`` runs the closed loops on N processes.
+``--quick``: calibration on 3 runs of at most 150 steps, confidence 0.9, 1 fresh task per setting,
+noise-free only, at most 150 steps. ``--jobs N`` runs the closed loops on N processes.
 """
 from __future__ import annotations
 
@@ -32,6 +32,7 @@ import lifts as L  # noqa: E402
 SYSTEMS = ("bicycle", "ackermann")
 MODELS = ("bilinear", "raw")
 CONFIDENCE = 0.98
+QUICK_CONFIDENCE = 0.9  # Bonferroni at 0.98 over 10 steps needs >= 499 calibration windows
 HORIZON = 10
 
 
@@ -77,12 +78,13 @@ def prepare(system_name: str, variant: str, noisy: bool, seed: int, quick: bool)
     if variant == "raw":
         model.set_params(inputs=None, input_degree=1)
     model.fit_trajectories(data)
-    cal = calibrate(model, like, n_scenarios=2 if quick else 10, seed=seed + 1000,
-                    max_steps=60 if quick else 300, horizon=HORIZON, progress=False)
+    cal = calibrate(model, like, n_scenarios=3 if quick else 10, seed=seed + 1000,
+                    max_steps=150 if quick else 300, horizon=HORIZON, progress=False)
     save_model(model, model_path(system_name, variant, noisy, seed), extra={"calibration": cal.to_dict()})
-    margins = cal.margins(CONFIDENCE)
-    return {"system": system_name, "model": variant, "noisy": noisy,
-            "delta": float(cal.margin(CONFIDENCE)), "delta_1": float(margins[0]),
+    conf = QUICK_CONFIDENCE if quick else CONFIDENCE
+    margins = cal.margins(conf)
+    return {"system": system_name, "model": variant, "noisy": noisy, "confidence": conf,
+            "delta": float(cal.margin(conf)), "delta_1": float(margins[0]),
             "delta_N": float(margins[-1]), "margins": [float(m) for m in margins],
             "calibration_samples": int(cal.n_samples_)}
 
@@ -95,14 +97,15 @@ def run(system_name: str, variant: str, noisy: bool, index: int, score: str, see
     scenario = tasks(system_name, noisy, 1, seed, offset=100 + index)[0]
     model, extra = load_model(model_path(system_name, variant, noisy, seed))
     cal = Calibration.from_dict(extra["calibration"])
-    delta = margin_for(cal, CONFIDENCE, horizon_wise=(score == "horizon"))
-    res = run_scenario(scenario, model, "rg", delta=delta, confidence=CONFIDENCE, seed=seed + index,
+    conf = QUICK_CONFIDENCE if quick else CONFIDENCE
+    delta = margin_for(cal, conf, horizon_wise=(score == "horizon"))
+    res = run_scenario(scenario, model, "rg", delta=delta, confidence=conf, seed=seed + index,
                        max_steps=150 if quick else None)
     pos = list(scenario.system.position_indices)
     one = np.linalg.norm(res.trajectory[1:, pos] - res.predictions[:, pos], axis=1)
     multi = horizon_errors(model, res.trajectory, res.inputs, HORIZON, pos)
-    d_one = cal.margin(CONFIDENCE)
-    d_hor = cal.margins(CONFIDENCE)
+    d_one = cal.margin(conf)
+    d_hor = cal.margins(conf)
     metrics = C.run_metrics(scenario, res)
     metrics.pop("delta", None)
     return {"system": system_name, "model": variant, "noisy": noisy, "score": score,

@@ -3,8 +3,8 @@
 Systems: the unicycle, the kinematic bicycle and an Ackermann robot with the steering angle in
 the state, IR-SIM's ``acker`` kinematics simulated from its equations (theta+ = theta + dt v
 tan(psi) / L, psi+ = the steering command; ``ACKERMANN`` below, registered as ``ackermann``).
-Lifts: ``edmd``, ``bilinear``, ``mlp``, ``mlp-bilinear`` (``kcpmpc.lifting.make_model``, p = 11)
-and ``auto`` (``fit_model``: the smallest held-out 10-step q98 among them).
+Lifts: ``edmd``, ``bilinear``, ``mlp``, ``mlp-bilinear``, ``mlp-input`` (``kcpmpc.lifting.make_model``,
+p = 11) and ``auto`` (``fit_model``: the smallest held-out 10-step q98 of the first four).
 
 For each (system, lift): held-out one-step and 10-step open-loop position errors
 (``evaluate_model`` on fresh random excitation, median and q98) and the training time of the fit
@@ -33,7 +33,7 @@ import _common as C  # noqa: E402
 from kcpmpc.systems import System  # noqa: E402
 
 SYSTEMS = ("unicycle", "bicycle", "ackermann")
-LIFTS = ("edmd", "bilinear", "mlp", "mlp-bilinear")
+LIFTS = ("edmd", "bilinear", "mlp", "mlp-bilinear", "mlp-input")
 DIM = 11
 CONFIDENCE = 0.98
 QUICK_STEPS = 150
@@ -108,7 +108,7 @@ def build(spec: tuple):
 
 def options(quick: bool) -> dict:
     mlp = QUICK_MLP if quick else FULL_MLP
-    return {"mlp": dict(mlp), "mlp-bilinear": dict(mlp)}
+    return {name: dict(mlp) for name in ("mlp", "mlp-bilinear", "mlp-input")}
 
 
 def accuracy(system_name: str, seed: int, quick: bool) -> tuple:

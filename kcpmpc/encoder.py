@@ -45,7 +45,7 @@ from sklearn.base import BaseEstimator, TransformerMixin
 from tqdm.auto import tqdm
 
 from .data import Trajectories, check_finite
-from .dictionary import CASADI, Dictionary, embedded_state, state_blocks
+from .dictionary import CASADI, Dictionary, embedded_state, monomials, state_blocks
 from .lifting import KoopmanModel, register_model
 
 __all__ = ["MLPLift", "MLPKoopman"]
@@ -230,6 +230,9 @@ class MLPKoopman(KoopmanModel):
         with z (z+ = A z + B m(w) + sum_j m_j(w) H_j z: ``mlp-bilinear``; H is trained with A and
         B), ``inputs`` and ``input_degree`` lift the input, ``ridge`` regularises the
         least-squares A, B, H.
+    learned_inputs : r > 0 learns the input map as well (``mlp-input``): r features
+        psi_theta(x_hat, u) (one tanh layer of ``hidden[0]`` units on the normalised embedded
+        state and input) join the lifted input w before its monomials, trained with the rest.
 
     Use ``fit_trajectories(data)``: the multi-step loss needs episodes. ``fit(X, U, X_next)`` raises.
     After fitting: ``A_, B_, H_`` (zeros), ``C_``, ``lift_``, ``lift_dim_``, ``n_x_``, ``n_u_``,
@@ -246,11 +249,12 @@ class MLPKoopman(KoopmanModel):
                  patience: int = 20, validation_fraction: float = 0.2, random_state: int = 0,
                  progress: bool = True, max_seconds: float = 60.0, lift=None,
                  bilinear: bool = False, ridge: float = 1e-12, inputs=None, input_degree: int = 1,
-                 product_indices: Sequence[int] = (), product_degree: int = 1):
+                 product_indices: Sequence[int] = (), product_degree: int = 1, learned_inputs: int = 0):
         super().__init__(lift=lift, bilinear=bilinear, ridge=ridge, inputs=inputs,
                          input_degree=input_degree)
         self.product_indices = product_indices
         self.product_degree = product_degree
+        self.learned_inputs = learned_inputs
         self.n_features = n_features
         self.angle_indices = angle_indices
         self.hidden = hidden
@@ -268,7 +272,42 @@ class MLPKoopman(KoopmanModel):
 
     @property
     def kind(self) -> str:
+        if self.learned_inputs:
+            return "mlp-input"
         return "mlp-bilinear" if self.bilinear else "mlp"
+
+    # -- the learned input map -----------------------------------------------------------------
+    def _net_shapes(self) -> List[Tuple[str, Tuple[int, int]]]:
+        n_in, width, r = len(self.in_mean_), int(self.hidden[0]), int(self.learned_inputs)
+        return [("Wi0_", (width, n_in)), ("bi0_", (width, 1)), ("Wi1_", (r, width)), ("bi1_", (r, 1))]
+
+    def _net_vector(self) -> np.ndarray:
+        if not self.learned_inputs:
+            return np.zeros(0)
+        return np.concatenate([getattr(self, k).ravel(order="F") for k, _ in self._net_shapes()])
+
+    def _set_net(self, vector: np.ndarray) -> None:
+        pos = 0
+        for k, shape in (self._net_shapes() if self.learned_inputs else ()):
+            n = shape[0] * shape[1]
+            setattr(self, k, np.ascontiguousarray(vector[pos:pos + n].reshape(shape, order="F")))
+            pos += n
+
+    def _input_net(self, x: list, u: list, m, net=None) -> list:
+        """psi(x_hat, u): a one-hidden-layer tanh network of the normalised embedded state and
+        input (``hidden[0]`` units), ``learned_inputs`` outputs; ``net`` are symbolic weights
+        (W0, b0, W1, b1) during training, else the fitted ones."""
+        W0, b0, W1, b1 = net if net is not None else [getattr(self, k) for k, _ in self._net_shapes()]
+        h0 = [(c - mu) / sd for c, mu, sd in zip(embedded_state(x, self.angle_indices, m) + list(u),
+                                                 self.in_mean_, self.in_std_)]
+        hid = [m.tanh(sum(W0[k, i] * h0[i] for i in range(len(h0))) + b0[k, 0]) for k in range(W0.shape[0])]
+        return [sum(W1[r, k] * hid[k] for k in range(len(hid))) + b1[r, 0] for r in range(W1.shape[0])]
+
+    def _lifted_input(self, x: list, u: list, m, net=None) -> list:
+        w = self._input_features(x, u, m)
+        if self.learned_inputs:
+            w = w + self._input_net(x, u, m, net)
+        return monomials(w, self.input_degree)
 
     # -- checks ------------------------------------------------------------------------------
     def _check_settings(self) -> None:
@@ -279,6 +318,9 @@ class MLPKoopman(KoopmanModel):
 
         for name in ("window", "epochs", "batch_size", "patience"):
             positive_int(name)
+        r = self.learned_inputs
+        if isinstance(r, bool) or not isinstance(r, (int, np.integer)) or r < 0:
+            raise ValueError(f"learned_inputs must be an integer >= 0, got {r!r}")
         for name in ("learning_rate", "max_seconds"):
             if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)!r}")
@@ -318,16 +360,22 @@ class MLPKoopman(KoopmanModel):
         lift, L = self._lift, int(self.window)
         nx, nu, p, nw, q = self._nx, self._nu, int(self.n_features), lift._n_params(), self._nq
         nh = q * p * p if self.bilinear else 0
-        theta = ca.MX.sym("theta", nw + p * p + p * q + nh)
+        nn = self._net_vector().size
+        theta = ca.MX.sym("theta", nw + p * p + p * q + nh + nn)
         X = ca.MX.sym("X", nx, (L + 1) * n)
         U = ca.MX.sym("U", nu, L * n)
         layers = lift.symbolic_layers(theta[:nw])
         A = ca.reshape(theta[nw:nw + p * p], p, p)
         B = ca.reshape(theta[nw + p * p:nw + p * p + p * q], p, q)
-        Hs = ca.reshape(theta[nw + p * p + p * q:], q * p, p) if self.bilinear else None
+        Hs = ca.reshape(theta[nw + p * p + p * q:nw + p * p + p * q + nh], q * p, p) if self.bilinear else None
+        net, pos = [], nw + p * p + p * q + nh
+        for _, (r, c) in (self._net_shapes() if nn else ()):
+            net.append(ca.reshape(theta[pos:pos + r * c], r, c))
+            pos += r * c
 
         def step(Z, Uk):  # z+ = A z + B m(w) + sum_j m_j(w) H_j z, w = h(C z, u), column-wise
-            M = self._lifted_input([Z[i, :] for i in range(nx)], [Uk[j, :] for j in range(nu)], CASADI)
+            M = self._lifted_input([Z[i, :] for i in range(nx)], [Uk[j, :] for j in range(nu)], CASADI,
+                                   net or None)
             out = ca.mtimes(A, Z) + ca.mtimes(B, ca.vertcat(*M))
             if Hs is not None:
                 Y = ca.mtimes(Hs, Z)
@@ -359,16 +407,30 @@ class MLPKoopman(KoopmanModel):
         return fn
 
     def _matrices(self) -> np.ndarray:
-        """vec A, vec B and (bilinear) vec [H_1; ...; H_q], column-major: the tail of theta."""
+        """vec A, vec B, (bilinear) vec [H_1; ...; H_q] and the learned input map's weights,
+        column-major: the tail of theta."""
         parts = [self.A_.ravel(order="F"), self.B_.ravel(order="F")]
         if self.bilinear:
             parts.append(self.H_.reshape(-1, self.H_.shape[2]).ravel(order="F"))
-        return np.concatenate(parts)
+        return np.concatenate(parts + [self._net_vector()])
 
     def _loss(self, theta, batch, grad: bool = False):
         Xb, Ub = batch
         out = self._loss_function(Xb.shape[1] // (int(self.window) + 1))(theta, Xb, Ub)
         return (float(out[0]), np.asarray(out[1]).ravel()) if grad else float(out[0])
+
+    def _init_net(self, X: np.ndarray, U: np.ndarray) -> None:
+        """Normalisation of the learned input map's inputs and a seeded Xavier initialisation."""
+        if not self.learned_inputs:
+            return
+        E = np.stack(embedded_state([X[:, i] for i in range(X.shape[1])], self.angle_indices, np), axis=1)
+        EU = np.hstack([E, U])
+        std = EU.std(axis=0)
+        self.in_mean_, self.in_std_ = EU.mean(axis=0), np.where(std > 1e-12, std, 1.0)
+        rng = np.random.default_rng([self.random_state, 1])
+        for k, shape in self._net_shapes():
+            a = np.sqrt(6.0 / (shape[0] + shape[1])) if k.startswith("W") else 0.0
+            setattr(self, k, rng.uniform(-a, a, size=shape))
 
     def fit_trajectories(self, data: Trajectories) -> "MLPKoopman":
         """Train on recorded episodes, split by episode into training and validation sets."""
@@ -393,6 +455,7 @@ class MLPKoopman(KoopmanModel):
         self.n_x_, self.n_u_ = self._nx, self._nu
         Z, Zn = self._lift.transform(X), self._lift.transform(Xn)
         self._fit_inputs(X, U, Xn)
+        self._init_net(X, U)
         self._nq = self._input_matrix(X[:1], U[:1]).shape[1]
         self._fit_matrices(Z, U, Zn)
         theta = np.concatenate([self._lift.get_theta(), self._matrices()])
@@ -434,17 +497,20 @@ class MLPKoopman(KoopmanModel):
 
         # best parameters, then A, B refitted by least squares if that does not hurt validation
         nw, p = self._lift._n_params(), int(self.n_features)
+        q = self._nq
+        nh = q * p * p if self.bilinear else 0
         self._lift.set_theta(best[:nw])
+        self._set_net(best[nw + p * p + p * q + nh:])
         Z, Zn = self._lift.transform(X), self._lift.transform(Xn)
         self._fit_matrices(Z, U, Zn)
         refit = np.concatenate([best[:nw], self._matrices()])
         self.refit_ = bool(self._loss(refit, val_batch) <= val_loss[best_epoch])
         if not self.refit_:
-            q = self._nq
             self.A_ = best[nw:nw + p * p].reshape(p, p, order="F").copy()
             self.B_ = best[nw + p * p:nw + p * p + p * q].reshape(p, q, order="F").copy()
             if self.bilinear:
-                self.H_ = best[nw + p * p + p * q:].reshape(q * p, p, order="F").reshape(q, p, p).copy()
+                self.H_ = (best[nw + p * p + p * q:nw + p * p + p * q + nh]
+                           .reshape(q * p, p, order="F").reshape(q, p, p).copy())
             resid = Zn - self.step_lifted(Z, U)
             self.train_rmse_ = float(np.sqrt(np.mean(resid[:, :self.n_x_] ** 2)))
         self.lift_ = self._lift

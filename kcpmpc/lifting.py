@@ -121,11 +121,14 @@ class KoopmanModel(BaseEstimator):
         return "bilinear" if self.bilinear else "edmd"
 
     # -- fitting -------------------------------------------------------------------------
-    def _lifted_input(self, x: list, u: list, m) -> list:
-        """m(w) for the columns of x_hat and u (numpy arrays or CasADi scalars)."""
+    def _input_features(self, x: list, u: list, m) -> list:
+        """w = h(x_hat, u) for the columns of x_hat and u (numpy arrays or CasADi scalars)."""
         h = getattr(self, "inputs_", None)
-        w = list(u) if h is None else h._features(x, u, m)
-        return monomials(w, self.input_degree)
+        return list(u) if h is None else h._features(x, u, m)
+
+    def _lifted_input(self, x: list, u: list, m) -> list:
+        """m(w): the monomials of w of degree 1..input_degree."""
+        return monomials(self._input_features(x, u, m), self.input_degree)
 
     def _input_matrix(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
         cols = self._lifted_input([X[:, i] for i in range(X.shape[1])],
@@ -262,7 +265,7 @@ def register_model(cls: type, lift_cls: type | None = None) -> type:
     return register_model_class(cls)
 
 
-LIFT_NAMES = ("edmd", "bilinear", "mlp", "mlp-bilinear", "auto")
+LIFT_NAMES = ("edmd", "bilinear", "mlp", "mlp-bilinear", "mlp-input", "auto")
 
 
 def bicycle_inputs() -> tuple:
@@ -308,7 +311,7 @@ INPUT_DICTIONARIES: Dict[str, object] = {"unicycle": unicycle_inputs, "bicycle":
 
 def register_input_dictionary(system_name: str, factory) -> None:
     """Use ``factory() -> (Dictionary(..., inputs=True), input_degree)`` as the lifted input of the
-    ``bilinear`` and ``mlp-bilinear`` models of the system called ``system_name``."""
+    ``bilinear``, ``mlp-bilinear`` and ``mlp-input`` models of the system called ``system_name``."""
     if not callable(factory):
         raise ValueError(f"the input dictionary of {system_name!r} must be a factory, got {factory!r}")
     INPUT_DICTIONARIES[system_name] = factory
@@ -317,7 +320,8 @@ def register_input_dictionary(system_name: str, factory) -> None:
 def make_model(lift: str, system, dim: int = 11, seed: int = 0, **options) -> KoopmanModel:
     """An unfitted model by name: ``edmd`` (linear EDMDc on the raw input), ``bilinear`` (the
     system's lifted input, see ``INPUT_DICTIONARIES``), ``mlp`` (Lusch et al. 2018, linear in u)
-    or ``mlp-bilinear`` (the MLP lift with the bilinear input coupling). ``auto`` is a choice
+    ``mlp-bilinear`` (the MLP lift with the bilinear input coupling) or ``mlp-input``
+    (``mlp-bilinear`` that learns two more input features psi(x, u) as well). ``auto`` is a choice
     among them, made by ``fit_model``.
 
     ``options`` go to the model (``ridge``; for the MLP lifts the training settings, see
@@ -338,12 +342,13 @@ def make_model(lift: str, system, dim: int = 11, seed: int = 0, **options) -> Ko
                          f"({n_state} for {system.name}: the state, cos/sin of each angle and "
                          f"their products with the speeds)")
     inputs, input_degree = None, 1
-    if lift in ("bilinear", "mlp-bilinear") and system.name in INPUT_DICTIONARIES:
+    if lift in ("bilinear", "mlp-bilinear", "mlp-input") and system.name in INPUT_DICTIONARIES:
         inputs, input_degree = INPUT_DICTIONARIES[system.name]()
     if lift.startswith("mlp"):
         from .encoder import MLPKoopman
-        if lift == "mlp-bilinear":
-            options = {"bilinear": True, "inputs": inputs, "input_degree": input_degree, **options}
+        if lift in ("mlp-bilinear", "mlp-input"):
+            options = {"bilinear": True, "inputs": inputs, "input_degree": input_degree,
+                       "learned_inputs": 2 if lift == "mlp-input" else 0, **options}
         return MLPKoopman(n_features=dim, angle_indices=tuple(system.angle_indices),
                           product_indices=speeds, product_degree=degree, random_state=seed, **options)
     rbf = StateRBFLift(n_features=dim, kernel="thin_plate", angle_indices=tuple(system.angle_indices),

@@ -53,7 +53,7 @@ def test_lifts(results):
     data, stdout = results["lifts"]
     assert data["benchmark"] == "lifts" and data["quick"] is True and data["dim"] == 11
     assert data["systems"] == ["unicycle", "bicycle", "ackermann"]
-    lifts = ["edmd", "bilinear", "mlp", "mlp-bilinear", "auto"]
+    lifts = ["edmd", "bilinear", "mlp", "mlp-bilinear", "mlp-input", "auto"]
     assert [(r["system"], r["lift"]) for r in data["lifts"]] == [(s, lift) for s in data["systems"]
                                                                for lift in lifts]
     for r in data["lifts"]:
@@ -71,9 +71,9 @@ def test_lifts(results):
         assert by[system, "bilinear"]["horizon_median"] < 0.1 * by[system, "edmd"]["horizon_median"]
         auto = by[system, "auto"]
         val = auto["validation"]
-        assert set(val) == set(lifts[:-1])
+        assert set(val) == {"edmd", "bilinear", "mlp", "mlp-bilinear"}
         assert auto["chosen"] == min(val, key=lambda k: (val[k]["q98"], val[k]["median"]))
-    assert len(data["runs"]) == 3 * 5 and "mlp-bilinear" in stdout
+    assert len(data["runs"]) == 3 * 6 and "mlp-bilinear" in stdout
 
 
 def test_horizon(results):

@@ -144,3 +144,23 @@ def test_mlp_bilinear_couples_the_input_and_exports_it(bilinear_model, unicycle_
     m.save(path)
     loaded, _ = load_model(path)
     assert loaded.kind == "mlp-bilinear" and np.array_equal(loaded.predict(X, U), m.predict(X, U))
+
+
+def test_mlp_input_learns_the_input_map_too(unicycle_data, tmp_path):
+    """``mlp-input``: two learned input features psi(x, u) join the lifted input; the model's
+    numpy step, its CasADi export and a stored copy agree, and psi is part of the step (changing
+    its weights changes the prediction)."""
+    m = make_model("mlp-input", Unicycle(), 9, **{**FAST, "epochs": 3}).fit_trajectories(unicycle_data)
+    assert m.kind == "mlp-input" and m.B_.shape == (9, 14)  # (v, w, psi_1, psi_2) to degree 2
+    X, U, _ = unicycle_data.pairs()
+    fns = m.casadi_functions()
+    Z = m.lift_state(X[:10])
+    assert np.abs(np.array(fns["step"](Z.T, U[:10].T)).T - m.step_lifted(Z, U[:10])).max() < 1e-10
+    path = tmp_path / "mlp-input.kcp"
+    m.save(path)
+    loaded, _ = load_model(path)
+    assert loaded.kind == "mlp-input" and np.array_equal(loaded.predict(X, U), m.predict(X, U))
+    loaded.Wi1_ = loaded.Wi1_ + 1.0
+    assert not np.allclose(loaded.predict(X, U), m.predict(X, U))
+    with pytest.raises(ValueError, match="learned_inputs"):
+        MLPKoopman(angle_indices=(2,), n_features=9, learned_inputs=-1, **FAST).fit_trajectories(unicycle_data)
