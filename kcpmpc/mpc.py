@@ -33,7 +33,7 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from .obstacles import ObstacleSet, Workspace
+from .obstacles import ObstacleSet, Workspace, _polygon_signed_distance
 from .problem import CONSTRAINT_FORMS, FORMULATIONS, MPCProblem
 from .qp import Status, make_qp_solver, qp_solver_names
 
@@ -66,6 +66,10 @@ class MPCSettings:
     verified before it is loaded: see ``_compiled``): the first build of a problem costs seconds
     to minutes (the condensed form's code is large), every step is then faster. Without a
     compiler it logs a warning and keeps CasADi's virtual machine.
+    obstacle_slots: the obstacles of each shape (circles, convex polygons) in the problem: with
+    more, every step takes the nearest ones (to the robot and its previous plan), so a
+    scene of 1,000 obstacles costs what one of 16 does. An obstacle outside the slots is not
+    constrained: keep the slots more than the obstacles within reach of one horizon.
     ipopt: extra IPOPT options.
     """
 
@@ -82,6 +86,7 @@ class MPCSettings:
     solver_options: dict = field(default_factory=dict)
     formulation: Optional[str] = None
     compile: bool = False
+    obstacle_slots: int = 16
     ipopt: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -99,6 +104,9 @@ class MPCSettings:
             raise ValueError(f"constraint must be one of {CONSTRAINT_FORMS}, got {self.constraint!r}")
         if isinstance(self.solver, str) and self.solver not in qp_solver_names():
             raise ValueError(f"solver {self.solver!r} is unknown; known: {', '.join(qp_solver_names())}")
+        if (isinstance(self.obstacle_slots, bool) or not isinstance(self.obstacle_slots, (int, np.integer))
+                or self.obstacle_slots < 1):
+            raise ValueError(f"obstacle_slots must be a positive integer, got {self.obstacle_slots!r}")
         if not isinstance(self.solver_options, dict):
             raise ValueError(f"solver_options must be a dict, got {self.solver_options!r}")
         if self.formulation is not None and self.formulation not in FORMULATIONS:
@@ -285,14 +293,15 @@ class MPC:
             raise ValueError(f"the QP solver's formulation must be one of {FORMULATIONS}, "
                              f"got {self.formulation!r}")
         self.condensed = self.formulation == "condensed"
-        self.problem = MPCProblem(model, system, self.obstacles, workspace, self.radius, s,
-                                  s.constraint, self.condensed)
+        self._slots_setup()
+        self.problem = MPCProblem(model, system, (self._kc, self._kp, self._edges), workspace,
+                                  self.radius, s, s.constraint, self.condensed)
         self.n_w = self.problem.n_w
         self._pos = list(system.position_indices)
         self._lead = self.dt * np.arange(1, N + 1)
         self._zero_slacks = np.zeros(1 + N)
         self._static = not any(ob.moving for ob in self.obstacles)
-        self._static_offsets = np.zeros(2 * len(self.obstacles) * N)
+        self._static_params = None  # the slots' parameters when they never change
         self._centres = np.array([ob.center_at(0.0) for ob in self.obstacles], dtype=float).reshape(-1, 2)
         self._plan_fn = None if self.qp else _buffered(self.problem.plan)
         self.set_delta(delta)
@@ -379,25 +388,73 @@ class MPC:
         move with their measured velocity over the horizon."""
         N, m = self.N, self.m
         ubar = np.zeros(N * m) if self._w is None else self._shifted(self._w[:m * N], m, N)
-        if obstacles is not None:
-            offsets = self._measured_offsets(obstacles)
-        elif self._static:
-            offsets = self._static_offsets
-        else:
-            offsets = self.obstacle_set.predicted_offsets(t, self._lead).ravel()
-        return ubar, np.concatenate([x, ubar, ref, self._u_prev, self.delta, offsets])
+        slots = self._obstacle_params(x, t, obstacles)
+        return ubar, np.concatenate([x, ubar, ref, self._u_prev, self.delta, slots])
 
-    def _measured_offsets(self, obstacles) -> np.ndarray:
-        """Offsets (N, M, 2) from the shapes built in to the measured obstacles, extrapolated with
-        their measured velocities: (centre now - centre built) + lead * velocity now."""
+    # -- the obstacle slots -------------------------------------------------------------------
+    def _slots_setup(self) -> None:
+        """``obstacle_slots`` slots per shape (circles, polygons), or fewer when there are fewer
+        obstacles: then every obstacle has its own slot for good."""
+        ob, k = self.obstacle_set, self.settings.obstacle_slots
+        if ob._others:
+            other = type(self.obstacles[ob._others[0]]).__name__
+            raise ValueError(f"the MPC supports circles and polygons, got {other}")
+        self._ci, self._pi = ob._circle_idx, ob._polygon_idx
+        self._kc, self._kp = min(len(self._ci), k), min(len(self._pi), k)
+        self._features = (np.zeros((0, 8, 1)) if ob._features is None
+                          else np.moveaxis(ob._features, 0, 1))  # (Mp, 8, V)
+        self._edges = self._features.shape[2]
+
+    def _motion(self, t, obstacles):
+        """Each obstacle's displacement from its built shape now and its velocity (M, 2): from
+        the measured obstacles (in the built order and shapes), else the motion model at t."""
+        if obstacles is None:
+            off = self.obstacle_set.predicted_offsets(t, np.array([0.0, 1.0]))
+            return off[0], off[1] - off[0]
         if len(obstacles) != len(self.obstacles):
             raise ValueError(f"step: {len(obstacles)} measured obstacles, the MPC was built for "
                              f"{len(self.obstacles)}")
-        if not self.obstacles:
-            return self._static_offsets
-        now = np.array([ob.center_at(0.0) for ob in obstacles], dtype=float)
-        velocity = np.array([ob.velocity_at(0.0) for ob in obstacles], dtype=float)
-        return (now - self._centres + self._lead[:, None, None] * velocity).ravel()
+        # a snapshot's present: centre_at(0) is its reference point, velocity_at(0) its velocity
+        # (read directly: a thousand obstacles per step)
+        now = np.array([o._center0() for o in obstacles], dtype=float).reshape(-1, 2)
+        velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
+        return now - self._centres, velocity
+
+    def _obstacle_params(self, x, t, obstacles) -> np.ndarray:
+        """The slots' parameters: the nearest obstacles of each shape (smallest signed distance to
+        the measured position now or to the previous plan, at each plan step's predicted obstacle
+        position), moved with their velocity over the horizon (constant, as
+        measured): circle centres (N, Kc, 2) and radii, polygon features (Kp, 8, V) and
+        translations (N, Kp, 2), ravelled in the order of ``MPCProblem``'s parameters."""
+        fixed = self._kc == len(self._ci) and self._kp == len(self._pi)
+        if obstacles is None and self._static and fixed and self._static_params is not None:
+            return self._static_params
+        ob = self.obstacle_set
+        now, velocity = self._motion(t, obstacles)
+        moves = now[None] + self._lead[:, None, None] * velocity[None]  # (N, M, 2)
+        ci, pi = self._ci, self._pi
+        if self._kc < len(ci) or self._kp < len(pi):
+            # distance of each obstacle to the robot now and to the previous plan, step by step
+            # (the shifted plan is where this step's half-spaces are taken)
+            P = x[self._pos][None]
+            off = now[None]
+            if self._w is not None:
+                P = np.vstack([P, self._plan[1:], self._plan[-1:]])
+                off = np.concatenate([off, moves])
+        if self._kc < len(ci):
+            d = (np.hypot(*np.moveaxis(P[:, None] - ob._centers - off[:, ci], -1, 0)) - ob._radii).min(axis=0)
+            ci = ci[np.sort(np.argpartition(d, self._kc - 1)[:self._kc])]
+        if self._kp < len(pi):
+            d = _polygon_signed_distance(P[:, None] - off[:, pi], *ob._features).min(axis=0)
+            pi = pi[np.sort(np.argpartition(d, self._kp - 1)[:self._kp])]
+        rank = np.empty(len(self.obstacles), dtype=int)
+        rank[self._ci], rank[self._pi] = np.arange(len(self._ci)), np.arange(len(self._pi))
+        centres = ob._centers[rank[ci]] + moves[:, ci]
+        params = np.concatenate([centres.ravel(), ob._radii[rank[ci]],
+                                 self._features[rank[pi]].ravel(), moves[:, pi].ravel()])
+        if obstacles is None and self._static and fixed:
+            self._static_params = params
+        return params
 
     def qp_data(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
                 obstacles: Optional[Sequence] = None) -> QPData:

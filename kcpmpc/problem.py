@@ -24,17 +24,19 @@ eps_s, one per step eps_k, quadratic plus L1 penalty, bounded) follows Zeilinger
 ``MPCProblem`` holds the expressions; ``qp_data`` derives the QP's sparse data (P, q, A, l, u) as
 one CasADi function of the parameters, ``nlp`` the NLP for ``nlpsol``. Decision variables
 w = [vec(U), vec(Z), eps_s, eps] (Z empty when condensed); parameters
-theta = [x, vec(ubar), vec(ref), u_prev, delta, vec(offsets)].
+theta = [x, vec(ubar), vec(ref), u_prev, delta, vec(centres), radii, vec(features), vec(shifts)]:
+the obstacles enter through a fixed number of slots (circles: centre per step and radius;
+convex polygons: edge features and translation per step) that the MPC fills every step.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Optional, Tuple
 
 import casadi as ca
 import numpy as np
 
-from .obstacles import Circle, Polygon, Workspace
+from .obstacles import Workspace
 
 __all__ = ["MPCProblem", "QPStructure", "CONSTRAINT_FORMS", "FORMULATIONS"]
 
@@ -42,27 +44,22 @@ CONSTRAINT_FORMS = ("halfspace", "nonlinear")
 FORMULATIONS = ("condensed", "sparse")
 
 
-def _casadi_signed_distance(obstacle, p, offset):
-    """Exact signed distance from p to ``obstacle`` translated by ``offset``, in CasADi (the
-    square root is smoothed by 1e-16 m^2, i.e. at most 1e-8 m, so that it is differentiable)."""
-    if isinstance(obstacle, Circle):
-        d = p - (ca.DM(obstacle.center) + offset)
-        return ca.sqrt(ca.sumsqr(d) + 1e-16) - obstacle.radius
-    if isinstance(obstacle, Polygon):
-        v = obstacle.vertices
-        faces, seg2 = [], []
-        for i in range(len(v)):
-            a, b = v[i], v[(i + 1) % len(v)]
-            e = b - a
-            n = np.array([e[1], -e[0]]) / np.linalg.norm(e)  # outward for CCW
-            q = p - (ca.DM(a) + offset)
-            faces.append(ca.dot(ca.DM(n), q))
-            s = ca.fmin(ca.fmax(ca.dot(ca.DM(e), q) / float(e @ e), 0), 1)
-            seg2.append(ca.sumsqr(q - s * ca.DM(e)))
-        outside = ca.sqrt(ca.mmin(ca.vertcat(*seg2)) + 1e-16)
-        face = ca.mmax(ca.vertcat(*faces))
-        return ca.if_else(face > 0, outside, face)
-    raise ValueError(f"the MPC supports circles and polygons, got {type(obstacle).__name__}")
+def _circle_distance(p, centre, radius):
+    """Exact signed distance from p to a circle, in CasADi (the square root smoothed by
+    1e-16 m^2, at most 1e-8 m, so that it is differentiable at the centre)."""
+    return ca.sqrt(ca.sumsqr(p - centre) + 1e-16) - radius
+
+
+def _polygon_distance(p, features):
+    """Exact signed distance from p to a convex polygon given by its edge features (8, V): vertex
+    x, y, edge x, y, |edge|^2, outward unit normal x, y, offset (``obstacles._edge_features``, the
+    numpy definition): the nearest edge's distance outside, the largest edge offset inside."""
+    vx, vy, ex, ey, len2, nx, ny, off = (features[i, :] for i in range(8))
+    rx, ry = p[0] - vx, p[1] - vy
+    s = ca.fmin(ca.fmax((rx * ex + ry * ey) / len2, 0), 1)
+    dx, dy = rx - s * ex, ry - s * ey
+    face = ca.mmax(p[0] * nx + p[1] * ny - off)
+    return ca.if_else(face > 0, ca.sqrt(ca.mmin(dx * dx + dy * dy) + 1e-16), face)
 
 
 @dataclass
@@ -88,10 +85,11 @@ class MPCProblem:
     whether the lifted states are eliminated. Everything else is shared by the two forms.
     """
 
-    def __init__(self, model, system, obstacles: Sequence, workspace: Optional[Workspace],
+    def __init__(self, model, system, slots: Tuple[int, int, int], workspace: Optional[Workspace],
                  radius: float, settings, constraint: str, condensed: bool):
         s = settings
         N, p, m = s.horizon, model.lift_dim_, model.n_u_
+        n_circles, n_polygons, edges = slots
         self.N, self.p, self.m, self.condensed = N, p, m, condensed
         fns = model.casadi_functions()
         F = fns["step"]
@@ -110,8 +108,13 @@ class MPCProblem:
         ref = ca.SX.sym("ref", 2, N)
         u_prev = ca.SX.sym("u_prev", m)
         delta = ca.SX.sym("delta", N)
-        offsets = ca.SX.sym("offsets", 2 * len(obstacles), N)  # predicted obstacle motion
-        params = [x_meas, ubar, ref, u_prev, delta, offsets]
+        # the obstacle slots, filled every step: circle centres per step and radii; polygon
+        # edge features and their translation per step (the predicted motion)
+        centres = ca.SX.sym("centres", 2 * n_circles, N)
+        radii = ca.SX.sym("radii", n_circles)
+        features = ca.SX.sym("features", 8 * edges, n_polygons)
+        shifts = ca.SX.sym("shifts", 2 * n_polygons, N)
+        params = [x_meas, ubar, ref, u_prev, delta, centres, radii, features, shifts]
         # lift the measurement and roll the shifted plan out from it: z_0..z_N (Algorithm 1, l. 7)
         z0 = fns["lift"](x_meas)
         zbar = ca.horzcat(z0, F.mapaccum(N)(z0, ubar))
@@ -143,21 +146,24 @@ class MPCProblem:
 
         # the safety function: exact (nonlinear) or its expansion at the shifted plan (half-space);
         # the only place where the two forms differ
-        ps, os_ = ca.SX.sym("p", 2), ca.SX.sym("o", 2)
-        distances = []
-        for ob in obstacles:
-            h = _casadi_signed_distance(ob, ps, os_) - radius
-            distances.append(ca.Function("h", [ps, os_], [h, ca.gradient(h, ps)]))
+        ps, cs, rs = ca.SX.sym("p", 2), ca.SX.sym("c", 2), ca.SX.sym("r")
+        fs = ca.SX.sym("f", 8, edges)
+        hc = _circle_distance(ps, cs, rs) - radius
+        hp = _polygon_distance(ps, fs) - radius
+        circle = ca.Function("hc", [ps, cs, rs], [hc, ca.gradient(hc, ps)])
+        polygon = ca.Function("hp", [ps, fs], [hp, ca.gradient(hp, ps)])
         safety = []
         for k in range(N):
             pbar = ca.mtimes(Cp, zbar[:, k + 1])
+            shapes = [(circle, [centres[2 * j:2 * j + 2, k], radii[j]], 0) for j in range(n_circles)]
+            shapes += [(polygon, [ca.reshape(features[:, j], edges, 8).T], shifts[2 * j:2 * j + 2, k])
+                       for j in range(n_polygons)]
             hk = []
-            for j, h in enumerate(distances):
-                off = offsets[2 * j:2 * j + 2, k]
+            for h, args, shift in shapes:
                 if constraint == "nonlinear":
-                    hk.append(h(pos[k], off)[0])
+                    hk.append(h(pos[k] - shift, *args)[0])
                 else:
-                    h0, grad = h(pbar, off)
+                    h0, grad = h(pbar - shift, *args)
                     hk.append(h0 + ca.dot(grad, pos[k] - pbar))
             if workspace is not None:  # a box: exact and linear in both forms
                 Aw, cw = workspace.halfspaces(radius)

@@ -148,28 +148,45 @@ def _swept_distance(obstacle: Any, P: np.ndarray, t: float, horizon: float,
 
 
 def _is_static(obstacle: Any, t: float) -> bool:
+    if _has_extent([obstacle]):  # a kcpmpc shape: moves iff its velocity is not zero
+        return not obstacle.moving
     v = np.asarray(obstacle.velocity_at(t), dtype=float).reshape(2)
     return bool(np.all(v == 0.0))
 
 
 class _Extents:
     """Bounding circles of kcpmpc ``Circle``/``Polygon`` obstacles over time, vectorised (the
-    motion of ``ObstacleSet``), so that a query only evaluates the obstacles that can be near it.
-    ``near(t, lower, upper, pad, horizon)`` gives the indices of the obstacles whose bounding
-    circle at time t, grown by its sweep over ``horizon``, comes within ``pad`` of the box."""
+    obstacles' own motion model, ``obstacles._travel``), so that a query only evaluates the
+    obstacles that can be near it. Built from plain attributes (cheap enough to rebuild every
+    step for measured snapshots). ``fingerprint`` identifies the shapes and motions by value."""
 
     def __init__(self, obstacles: Sequence[Any]):
-        from .obstacles import ObstacleSet
-        self.set = ObstacleSet(obstacles)
-        self.centre0 = np.array([o.center_at(0.0) for o in obstacles], dtype=float).reshape(-1, 2)
-        self.extent = np.array([float(o.radius) if hasattr(o, "radius") else
-                                float(np.max(np.linalg.norm(o.vertices - o.center_at(0.0), axis=1)))
-                                for o in obstacles])
+        from .obstacles import Circle
+        self.centre0 = np.array([o._center0() for o in obstacles], dtype=float).reshape(-1, 2)
+        self.velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
+        self.period = np.array([o._period for o in obstacles], dtype=float)
+        shapes = [np.append(o.center, o.radius) if isinstance(o, Circle) else o.vertices.ravel()
+                  for o in obstacles]
+        self.extent = np.array([sh[2] if isinstance(o, Circle) else
+                                float(np.sqrt(np.max(np.sum((o.vertices - c) ** 2, axis=1))))
+                                for o, sh, c in zip(obstacles, shapes, self.centre0)])
+        self._shapes = shapes
+
+    def fingerprint(self, mask: np.ndarray) -> np.ndarray:
+        """The selected obstacles' shapes, velocities and periods as one array."""
+        shapes = [sh for sh, keep in zip(self._shapes, mask) if keep]
+        return np.concatenate(shapes + [self.velocity[mask].ravel(), self.period[mask],
+                                        [len(sh) for sh in shapes]]) if shapes else np.zeros(0)
+
+    @property
+    def static(self) -> np.ndarray:
+        return np.all(self.velocity == 0.0, axis=1)
 
     def circles(self, t: float, horizon: float) -> Tuple[np.ndarray, np.ndarray]:
-        off = self.set.predicted_offsets(t, np.array([0.0, 1.0]))   # (2, M, 2): now, +1 s
-        speed = np.linalg.norm(off[1] - off[0], axis=1)
-        return self.centre0 + off[0], self.extent + speed * horizon
+        from .obstacles import _travel
+        s, _ = _travel(float(t), self.period)
+        speed = np.hypot(self.velocity[:, 0], self.velocity[:, 1])
+        return self.centre0 + s[:, None] * self.velocity, self.extent + speed * horizon
 
     def near(self, t, lower, upper, pad, horizon) -> np.ndarray:
         c, r = self.circles(t, horizon)
@@ -357,8 +374,9 @@ class ReferenceGenerator:
         self._grid: Optional[_Grid] = None
         self._box = None            # (lower, upper) of the current grid
         self._auto_pad = _AUTO_PAD
-        self._static_cache = None   # (box, resolution, static obstacle objects, field, its cap)
-        self._extents = None        # (ids of the obstacles, their _Extents)
+        self._static_cache = None   # (box, resolution, static scene key, field, its cap)
+        self._n_static = 0
+        self._extents = None        # (ids of the obstacles, their _Extents, the obstacles)
         self._scene = None          # (delta, radius) of the last periodic check
         self._warned = set()
 
@@ -374,11 +392,37 @@ class ReferenceGenerator:
         obstacle objects are passed."""
         if not obstacles or not _has_extent(obstacles):
             return list(obstacles)
+        idx = self._extents_of(obstacles).near(t, lower, upper, pad, self.prediction_horizon)
+        return [obstacles[i] for i in idx]
+
+    def _extents_of(self, obstacles: Sequence[Any]) -> _Extents:
+        """The extents of these obstacles: kept while the same objects are passed, rebuilt for
+        new ones (measured snapshots)."""
         key = tuple(map(id, obstacles))
         if self._extents is None or self._extents[0] != key:
-            self._extents = (key, _Extents(obstacles))
-        idx = self._extents[1].near(t, lower, upper, pad, self.prediction_horizon)
-        return [obstacles[i] for i in idx]
+            self._extents = (key, _Extents(obstacles), obstacles)  # the objects keep their ids
+        return self._extents[1]
+
+    def _split(self, obstacles: Sequence[Any], t: float):
+        """(static obstacles, moving obstacles, the key of the static ones: by value when they
+        are kcpmpc shapes, so that measured snapshots of an unchanged scene reuse the static
+        field, else by identity)."""
+        if obstacles and _has_extent(obstacles):
+            ext = self._extents_of(obstacles)
+            mask = ext.static
+            static = [o for o, k in zip(obstacles, mask) if k]
+            moving = [o for o, k in zip(obstacles, mask) if not k]
+            return static, moving, ("value", ext.fingerprint(mask))
+        static = [o for o in obstacles if _is_static(o, t)]
+        ids = set(map(id, static))
+        return static, [o for o in obstacles if id(o) not in ids], ("identity", tuple(map(id, static)),
+                                                                    tuple(static))
+
+    @staticmethod
+    def _same_key(a, b) -> bool:
+        if a is None or b is None or a[0] != b[0]:
+            return False
+        return np.array_equal(a[1], b[1]) if a[0] == "value" else a[1] == b[1]
 
     def _field(self, obstacles: Sequence[Any], P: np.ndarray, t: float, cap: float) -> np.ndarray:
         """The swept distance field at the points ``P``, exact where it is below ``cap`` (only
@@ -451,19 +495,17 @@ class ReferenceGenerator:
         xs, ys = lower[0] + (np.arange(nx) + 0.5) * res, lower[1] + (np.arange(ny) + 0.5) * res
         centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
 
-        static = tuple(o for o in obstacles if _is_static(o, t))
-        static_ids = set(map(id, static))
-        moving = [o for o in obstacles if id(o) not in static_ids]
+        static, moving, key = self._split(obstacles, t)
         need = delta + radius + self.margin
         c = self._static_cache
         if (c is not None and np.array_equal(c[0][0], lower) and np.array_equal(c[0][1], upper)
-                and c[1] == res and c[4] >= need and len(c[2]) == len(static)
-                and all(a is b for a, b in zip(c[2], static))):
+                and c[1] == res and c[4] >= need and self._same_key(c[2], key)):
             d_static = c[3]
         else:  # exact up to a little more than needed, so that a growing Delta can reuse it
             cap = need + 4 * res
             d_static = self._grid_field(static, lower, res, nx, ny, t, cap).ravel()
-            self._static_cache = ((lower, upper), res, static, d_static, cap)
+            self._static_cache = ((lower, upper), res, key, d_static, cap)
+        self._n_static = len(static)
         if moving:
             d = np.minimum(d_static, self._grid_field(moving, lower, res, nx, ny, t, need).ravel())
         else:
@@ -595,10 +637,11 @@ class ReferenceGenerator:
         space, so it is skipped (on large grids it is the tail of the control step)."""
         c = self._static_cache
         key = (delta, radius)
-        same = (c is not None and len(c[2]) == len(obstacles) and self._scene == key
-                and all(a is b for a, b in zip(c[2], obstacles)))
-        self._scene = key
-        return same
+        if c is None or self._n_static != len(obstacles) or self._scene != key:
+            self._scene = key
+            return False
+        static, moving, static_key = self._split(obstacles, t)
+        return not moving and self._same_key(c[2], static_key)
 
     # -- call -------------------------------------------------------------------------------
     def __call__(self, position, target, obstacles, t, delta, radius=0.0) -> np.ndarray:
@@ -625,8 +668,11 @@ class ReferenceGenerator:
         if (target_changed or self._grid is None
                 or self._blocked(position, obstacles, t, delta, radius)):
             self._plan(position, target, obstacles, t, delta, radius)
-        elif self._calls_since_plan >= self.replan_every and not self._unchanged(obstacles, t, delta, radius):
-            self._plan(position, target, obstacles, t, delta, radius, periodic=True)
+        elif self._calls_since_plan >= self.replan_every:
+            if self._unchanged(obstacles, t, delta, radius):
+                self._calls_since_plan = 0
+            else:
+                self._plan(position, target, obstacles, t, delta, radius, periodic=True)
         return self._waypoint(position, obstacles, t, delta, radius)
 
     def _waypoint(self, position, obstacles, t, delta, radius) -> np.ndarray:
