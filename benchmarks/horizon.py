@@ -173,7 +173,8 @@ def main(argv=None) -> int:
                   ["system", "model", "noisy", "score", "Delta", "Delta_1", "Delta_N", "reached", "runs",
                    "coll runs", "min clear", "time s", "cov 1-step", "plan cov Delta", "plan cov Delta_i"])
     C.write_json(args.json, {"benchmark": "horizon", "quick": args.quick, "seed": args.seed,
-                             "confidence": CONFIDENCE, "horizon": HORIZON, "rows": rows, "runs": runs})
+                             "confidence": QUICK_CONFIDENCE if args.quick else CONFIDENCE,
+                             "horizon": HORIZON, "rows": rows, "runs": runs})
     figure(prepared, args.figure)
     return 0
 

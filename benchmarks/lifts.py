@@ -8,12 +8,14 @@ p = 11) and ``auto`` (``fit_model``: the smallest held-out 10-step q98 of the fi
 
 For each (system, lift): held-out one-step and 10-step open-loop position errors
 (``evaluate_model`` on fresh random excitation, median and q98) and the training time of the fit
-on 100 episodes of 50 steps (noise-free, dt = 0.1). Closed loop: each lift's cached default model
-of every scenario class (``default_model(scenario, lift)``: trained and calibrated in closed loop
-on 30 random tasks, as the command line does), the reference generator + QP at confidence 0.98,
-on the system's scenarios: the 17 unicycle examples, the bicycle example, and for the Ackermann
-robot the bicycle example's task and 4 random tasks driven by it. IR-SIM's own robots are measured
-by ``benchmarks/irsim.py``.
+on 100 episodes of 50 steps (noise-free, dt = 0.1; the MLP lifts 30 epochs). Closed loop: each
+lift's cached default model of every scenario class (``default_model(scenario, lift)``: trained
+and calibrated in closed loop on ``--calibration`` random tasks, 10 by default where the command
+line uses 30, to keep the run affordable), the reference generator + QP at confidence 0.98, on the
+system's scenarios: the 17 unicycle examples, the bicycle example, and for the Ackermann robot the
+bicycle example's task and 4 random tasks driven by it. ``auto``'s closed loop is its choice's
+(the same data and seed give the same model). IR-SIM's own robots are measured by
+``benchmarks/irsim.py``.
 
 ``--quick``: 30 training episodes, the MLP lifts with 5 epochs of (16, 16), all lifts calibrated on 2
 short random runs, closed loop on one scenario per system (``single_obstacle``, ``bicycle``, the
@@ -38,7 +40,7 @@ DIM = 11
 CONFIDENCE = 0.98
 QUICK_STEPS = 150
 QUICK_MLP = {"hidden": (16, 16), "epochs": 5, "window": 5, "progress": False}
-FULL_MLP = {"progress": False}
+FULL_MLP = {"epochs": 30, "progress": False}
 
 
 class Ackermann(System):
@@ -156,7 +158,7 @@ def _quick_calibrated(model, system: str, lift: str, spec: tuple, seed: int) -> 
     save_model(model, path, extra={"calibration": cal.to_dict()})
 
 
-def closed_loop(spec: tuple, lift: str, seed: int, quick: bool) -> dict:
+def closed_loop(spec: tuple, lift: str, seed: int, quick: bool, n_calibration: int = 10) -> dict:
     from kcpmpc.modelfile import load_model
     from kcpmpc.simulation import Calibration, default_model, margin_for, run_scenario
 
@@ -166,7 +168,8 @@ def closed_loop(spec: tuple, lift: str, seed: int, quick: bool) -> dict:
         model, extra = load_model(_quick_path(spec[2] if spec[0] == "example" else spec[3], lift, seed))
         cal = Calibration.from_dict(extra["calibration"])
     else:
-        model, cal = default_model(scenario, lift=lift, seed=seed, progress=False, options=options(False))
+        model, cal = default_model(scenario, lift=lift, seed=seed, progress=False, options=options(False),
+                                   n_calibration=n_calibration)
     delta = margin_for(cal, CONFIDENCE)
     res = run_scenario(scenario, model, "rg", delta=delta, confidence=CONFIDENCE, seed=seed,
                        max_steps=QUICK_STEPS if quick else None)
@@ -174,16 +177,13 @@ def closed_loop(spec: tuple, lift: str, seed: int, quick: bool) -> dict:
             **C.run_metrics(scenario, res)}
 
 
-def _pretrain(spec: tuple, lift: str, seed: int) -> str:
-    closed_loop_model(spec, lift, seed)
-    return spec[1]
-
-
-def closed_loop_model(spec: tuple, lift: str, seed: int) -> None:
+def _pretrain(spec: tuple, lift: str, seed: int, n_calibration: int) -> str:
     from kcpmpc.simulation import default_model
 
     C.quiet_logs()
-    default_model(build(spec), lift=lift, seed=seed, progress=False, options=options(False))
+    default_model(build(spec), lift=lift, seed=seed, progress=False, options=options(False),
+                  n_calibration=n_calibration)
+    return spec[1]
 
 
 def aggregate(runs: list) -> dict:
@@ -224,6 +224,7 @@ def figure(rows: list, path) -> None:
 
 def main(argv=None) -> int:
     p = C.parser("lifts", __doc__)
+    p.add_argument("--calibration", type=int, default=10, help="calibration tasks per default model")
     args = C.finish_args(p, argv)
     C.quiet_logs()
     register()
@@ -232,17 +233,18 @@ def main(argv=None) -> int:
         sys_rows, models = accuracy(system, args.seed, args.quick)
         rows += sys_rows
         specs = scenario_specs(system, args.quick, args.seed)
-        for lift in (*LIFTS, "auto"):
+        for lift in LIFTS:
             if args.quick:
                 _quick_calibrated(models[lift], system, lift, specs[0], args.seed)
             else:
                 classes = {C.class_key(build(s)): s for s in specs}
-                C.parallel_map(_pretrain, [(s, lift, args.seed) for s in classes.values()], args.jobs,
-                               desc=f"default {system} {lift} models")
-            tasks += [(spec, lift, args.seed, args.quick) for spec in specs]
+                C.parallel_map(_pretrain, [(s, lift, args.seed, args.calibration) for s in classes.values()],
+                               args.jobs, desc=f"default {system} {lift} models")
+            tasks += [(spec, lift, args.seed, args.quick, args.calibration) for spec in specs]
     runs = C.parallel_map(closed_loop, tasks, args.jobs, desc="closed-loop runs")
     for r in rows:
-        agg = aggregate([x for x in runs if x["system"] == r["system"] and x["lift"] == r["lift"]])
+        lift = r["chosen"] if r["lift"] == "auto" else r["lift"]
+        agg = aggregate([x for x in runs if x["system"] == r["system"] and x["lift"] == lift])
         r.update({"runs": agg["runs"], "success": agg["success"]["k"],
                   "collision_runs": agg["collision_runs"]["k"],
                   "collision_steps": agg["collision_steps"], "min_clearance": agg["min_clearance"],
@@ -255,6 +257,7 @@ def main(argv=None) -> int:
                    "fit s", "reached", "runs", "coll runs", "min clear", "failures"])
     C.write_json(args.json, {"benchmark": "lifts", "quick": args.quick, "seed": args.seed,
                              "dim": DIM, "confidence": CONFIDENCE, "systems": list(SYSTEMS),
+                             "calibration_tasks": 2 if args.quick else args.calibration,
                              "lifts": rows, "runs": runs})
     figure(rows, args.figure)
     return 0

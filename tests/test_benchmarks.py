@@ -73,7 +73,7 @@ def test_lifts(results):
         val = auto["validation"]
         assert set(val) == {"edmd", "bilinear", "mlp", "mlp-bilinear"}
         assert auto["chosen"] == min(val, key=lambda k: (val[k]["q98"], val[k]["median"]))
-    assert len(data["runs"]) == 3 * 6 and "mlp-bilinear" in stdout
+    assert len(data["runs"]) == 3 * 5 and "mlp-bilinear" in stdout  # auto's runs are its choice's
 
 
 def test_horizon(results):
