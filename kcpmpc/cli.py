@@ -98,6 +98,9 @@ def _build_parser() -> _Parser:
                    "2021) with step size GAMMA, e.g. 0.005, starting from the calibration scores")
     r.add_argument("--compile", action="store_true",
                    help="compile the QP's data function to C with the system's compiler (cached)")
+    r.add_argument("--qp-solver", default=None, metavar="NAME",
+                   help="the QP back-end of the rg and soft controllers (default: MPCSettings' "
+                   "default; known: the names of kcpmpc.qp.qp_solver_names())")
     r.add_argument("--out", help="result JSON to write")
     r.add_argument("--plot", help="trajectory figure to write (PNG, PDF, SVG)")
     r.add_argument("--gif", help="animated GIF of the run to write")
@@ -252,8 +255,16 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_run(args) -> int:
+    from .mpc import MPCSettings
+    from .qp import qp_solver_names
     from .simulation import margin_for, run_scenario
 
+    solver = {}
+    if args.qp_solver is not None:  # checked before any work
+        if args.qp_solver not in qp_solver_names():
+            raise UsageError(f"--qp-solver: unknown QP solver {args.qp_solver!r}; known: "
+                             f"{', '.join(qp_solver_names())}")
+        solver = {"solver": args.qp_solver}
     _check_outputs(files=[args.out, args.gif], figures=[args.plot])
     scenario = _load_scenario(args.scenario)
     model, calibrator = _model_for(scenario, args)
@@ -266,10 +277,9 @@ def cmd_run(args) -> int:
         if not (args.aci > 0 and np.isfinite(args.aci)):
             raise UsageError(f"--aci: the step size must be a number > 0, got {args.aci}")
         online = AdaptiveConformal(alpha=1.0 - args.confidence, gamma=args.aci).fit(calibrator.scores_)
-    from .mpc import MPCSettings
     res = run_scenario(scenario, model, args.controller, delta=delta, confidence=args.confidence,
                        seed=args.seed, progress=True, online=online,
-                       settings=MPCSettings(compile=args.compile))
+                       settings=MPCSettings(compile=args.compile, **solver))
     _print_table([_summary_row(res)])
     if args.out:
         _write_json(args.out, res.to_dict())
@@ -291,11 +301,11 @@ def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: 
     from .simulation import margin_for, run_scenario
 
     runs = {}
-    margin = lambda conf: margin_for(calibrator, conf, horizon_wise=horizon_wise)
+    margin = {conf: margin_for(calibrator, conf, horizon_wise=horizon_wise) for conf in SWEEP_CONFIDENCES}
     for conf in SWEEP_CONFIDENCES:
-        runs[("rg", conf)] = run_scenario(scenario, model, "rg", margin(conf), conf, seed)
+        runs[("rg", conf)] = run_scenario(scenario, model, "rg", margin[conf], conf, seed)
     conf0 = SWEEP_CONFIDENCES[0]
-    runs[("soft", conf0)] = run_scenario(scenario, model, "soft", margin(conf0), conf0, seed)
+    runs[("soft", conf0)] = run_scenario(scenario, model, "soft", margin[conf0], conf0, seed)
     rows = [_summary_row(r) for r in runs.values()]
     _print_table(rows)
     for (ctrl, conf), r in runs.items():

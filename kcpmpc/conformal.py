@@ -156,6 +156,12 @@ def _exact_integer_weights(weights: np.ndarray) -> list:
     return [num * (scale // den) for num, den in ratios]
 
 
+def min_samples(level: Fraction) -> int | None:
+    """The fewest scores n for which the split quantile at ``level`` is finite:
+    ceil((n + 1) level) <= n  <=>  n >= level / (1 - level); None at level 1 (never finite)."""
+    return None if level >= 1 else max(math.ceil(level / (1 - level)), 0)
+
+
 def _weighted_quantile_level(scores: np.ndarray, level: Fraction, weights: np.ndarray) -> float:
     """inf{q : sum_{i<=n} p_i 1[s_i <= q] >= level} with p = weights / sum(weights), exactly."""
     if level == 0:
@@ -272,10 +278,15 @@ class _CalibratorMixin:
 
     @classmethod
     def from_dict(cls, d: Dict[str, Any]):
-        """Rebuild a fitted calibrator from ``to_dict`` output."""
+        """Rebuild a fitted calibrator from ``to_dict`` output (read from files: anything else is
+        a ``ValueError`` naming the problem)."""
         if not isinstance(d, dict) or d.get("class") != cls.__name__:
             raise ValueError(f"d must be a dict written by {cls.__name__}.to_dict")
-        params = dict(d.get("params", {}))
+        params = d.get("params", {})
+        known = cls._get_param_names()
+        if not isinstance(params, dict) or not set(params) <= set(known):
+            raise ValueError(f"{cls.__name__} params must be an object with keys among {', '.join(known)}")
+        params = dict(params)
         if isinstance(params.get("norm_indices"), list):
             params["norm_indices"] = tuple(params["norm_indices"])
         return cls(**params).fit_scores(d.get("scores"))
@@ -320,6 +331,10 @@ class ConformalCalibrator(_CalibratorMixin, BaseEstimator):
         if weights is None:
             return _split_quantile_level(self.scores_, level)
         return _weighted_quantile_level(self.scores_, level, _check_weights(weights, self.n_samples_))
+
+    def min_samples(self, confidence: float) -> int | None:
+        """Scores needed for a finite split quantile at ``confidence`` (``min_samples``)."""
+        return min_samples(_exact_level(confidence, "confidence"))
 
     def margin(self, confidence: float, lipschitz: float = 1.0, eps: float | None = None,
                weights: Any = None) -> float:
@@ -406,6 +421,14 @@ class HorizonCalibrator(_CalibratorMixin, BaseEstimator):
                              for i in range(n_steps)])
         q = _split_quantile_level(np.max(self.scores_ / self.scales_, axis=1), level)
         return self.scales_ * q
+
+    def min_samples(self, confidence: float) -> int | None:
+        """Score rows needed for finite quantiles at ``confidence`` (``min_samples`` at the
+        per-step level 1 - alpha / N of ``union``, at 1 - alpha for ``max``)."""
+        level = _exact_level(confidence, "confidence")
+        if self.method == "union":
+            level = 1 - (1 - level) / _check_int(self.horizon, "horizon", 1)
+        return min_samples(level)
 
     def margins(self, confidence: float, lipschitz: float = 1.0, eps: float | None = None
                 ) -> np.ndarray:
