@@ -124,7 +124,7 @@ class CBFQP:
         solver.setup(P=sp.csc_matrix(np.diag(2.0 * W)), q=-2.0 * W * u_nom, A=A,
                      l=np.concatenate([lo, b]), u=np.concatenate([hi, np.full(len(b), np.inf)]),
                      verbose=False, eps_abs=1e-6, eps_rel=1e-6, polishing=False)
-        res = solver.solve()
+        res = solver.solve(raise_error=False)
         if res.info.status_val not in (1, 2) or not np.all(np.isfinite(res.x)):
             self.infeasible += 1
             u = np.clip(np.zeros(2), lo, hi)  # brake as hard as the box allows

@@ -49,6 +49,7 @@ def _positive_int(text: str) -> int:
 
 
 def _build_parser() -> _Parser:
+    from .irsim_run import PEERS
     from .lifting import LIFT_NAMES
     from .simulation import CONTROLLERS
     from .systems import system_names
@@ -86,9 +87,11 @@ def _build_parser() -> _Parser:
                        help="one margin per horizon step from the i-step-ahead errors (beyond the "
                        "paper; joint coverage over the horizon) instead of the one-step margin")
 
-    r = sub.add_parser("run", help="run one scenario in closed loop")
-    run_args(r, "scenario JSON file, or the name of a shipped example")
-    r.add_argument("--controller", default="rg", choices=CONTROLLERS)
+    r = sub.add_parser("run", help="run one scenario (or IR-SIM world) in closed loop")
+    run_args(r, "scenario JSON file, IR-SIM world YAML file, or the name of a shipped example")
+    r.add_argument("--controller", default="rg", choices=CONTROLLERS + PEERS,
+                   help="kcpmpc's rg, soft, nlp; on an IR-SIM world also the peers cbf (CBF-QP "
+                   "filter), dash and rvo (IR-SIM's behaviours)")
     r.add_argument("--confidence", type=_confidence, default=0.98)
     r.add_argument("--aci", type=float, metavar="GAMMA", default=None,
                    help="adapt the margin online (adaptive conformal inference, Gibbs & Candes "
@@ -210,9 +213,47 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def _run_world(args) -> int:
+    """``kcpmpc run WORLD.yaml``: an IR-SIM world, its robot's model learned in IR-SIM (or
+    ``--model``), the run judged by IR-SIM; the result file names the world."""
+    from .irsim import load_world, replayed_obstacles, world_path
+    from .irsim_run import PEERS, model_from_file, result_dict, run_world, world_model
+    from .simulation import margin_for
+
+    if args.aci is not None or args.compile:
+        raise UsageError("--aci and --compile are not available on IR-SIM worlds")
+    world = load_world(world_path(args.scenario))
+    model, delta = None, 0.0
+    if args.controller not in PEERS:
+        model, calibration = (model_from_file(args.model, world) if args.model else
+                              world_model(world, lift=args.lift, seed=args.seed,
+                                          cache=not args.no_cache))
+        delta = margin_for(calibration, args.confidence, horizon_wise=args.horizon_wise)
+    res, plant = run_world(world, args.controller, model, delta=delta, confidence=args.confidence,
+                           seed=args.seed, progress=True, return_plant=True)
+    _print_table([_summary_row(res)])
+    if args.out:
+        _write_json(args.out, result_dict(res, world))
+    if args.plot or args.gif:
+        import dataclasses
+        scenario = dataclasses.replace(world.scenario, obstacles=replayed_obstacles(plant))
+        if args.plot:
+            from .plotting import plot_trajectory
+            plot_trajectory(scenario, res, title=f"{world.name}: {args.controller}").savefig(args.plot, dpi=120)
+        if args.gif:
+            from .plotting import animate_run
+            animate_run(scenario, res, args.gif)
+    return 0
+
+
 def cmd_run(args) -> int:
+    from .irsim import is_world
     from .simulation import margin_for, run_scenario
 
+    if is_world(args.scenario):
+        return _run_world(args)
+    if args.controller not in ("rg", "soft", "nlp"):
+        raise UsageError(f"--controller {args.controller} runs on IR-SIM worlds (a .yaml file) only")
     scenario = _load_scenario(args.scenario)
     model, calibrator = _model_for(scenario, args)
     delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)

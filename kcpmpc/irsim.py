@@ -41,7 +41,7 @@ from .scenario import Scenario
 from .systems import System
 
 __all__ = ["IRSimError", "require_irsim", "IRSimSystem", "irsim_system", "IRSimWorld", "load_world",
-           "world_from_dict", "IRSimPlant", "record_data", "random_world_spec", "replayed_obstacles",
+           "world_from_dict", "list_worlds", "is_world", "world_path", "IRSimPlant", "record_data", "random_world_spec", "replayed_obstacles",
            "KINEMATICS"]
 
 MISSING = "IR-SIM is not installed; install the extra: pip install 'kcpmpc[irsim]'"
@@ -52,7 +52,7 @@ MAX_FILE_BYTES = 1_000_000
 KINEMATICS: Dict[str, Tuple[Tuple[str, ...], Tuple[str, ...], Tuple[int, ...], Tuple[int, ...]]] = {
     "diff": (("x", "y", "theta"), ("v", "omega"), (2,), (0, 1)),
     "omni": (("x", "y", "theta"), ("v_forward", "v_lateral"), (2,), (0, 1)),
-    "acker": (("x", "y", "theta", "steer"), ("v", "steer"), (2, 3), (0,)),
+    "acker": (("x", "y", "theta", "steer_angle"), ("v", "steer"), (2, 3), (0,)),
 }
 _TURNING = ("diff", "acker", "omni_angular")  # obstacle kinematics whose outline can rotate
 
@@ -79,8 +79,8 @@ def require_irsim():
 # -- the robot as a kcpmpc System whose equations are unknown --------------------------------------
 class IRSimSystem(System):
     """An IR-SIM robot seen from kcpmpc: sizes, control period, input bounds, which components
-    are the position and which are angles. The dynamics are IR-SIM's and unknown here: ``step``
-    raises, the model is learned from recorded data and the closed loop runs on ``IRSimPlant``.
+    are the position and which are angles. The dynamics are IR-SIM's and unknown here (neither
+    ``step`` nor ``dynamics`` is defined, ``kcpmpc.systems``): the model is learned from recorded data and the closed loop runs on ``IRSimPlant``.
     ``irsim_system(kinematics, velocity_state)`` gives the class of one layout.
 
     The state is IR-SIM's robot state and, with ``velocity_state`` (a robot with acceleration
@@ -91,7 +91,6 @@ class IRSimSystem(System):
 
     kinematics = "diff"
     velocity_components: Tuple[int, ...] = ()
-    has_dynamics = False
 
     def __init__(self, dt: float = 0.1, u_lower=None, u_upper=None, box_lower=(-5.0, -5.0),
                  box_upper=(5.0, 5.0), spec_hash: str = ""):
@@ -113,13 +112,6 @@ class IRSimSystem(System):
         the state (its products with cos/sin of the heading take 10 to 12 features)."""
         return 20 if self.velocity_components else 11
 
-    def params(self) -> dict:
-        return {**super().params(), "box_lower": list(self.box_lower),
-                "box_upper": list(self.box_upper), "spec_hash": self.spec_hash}
-
-    def _dynamics(self, x, u, m):
-        raise NotImplementedError(f"{self.name}: IR-SIM steps this robot; kcpmpc does not know "
-                                  f"its equations (use IRSimPlant)")
 
 
 _CLASSES: Dict[Tuple[str, bool], type] = {}
@@ -193,6 +185,28 @@ class IRSimWorld:
         robot block as written, the step time, the world box and the IR-SIM version."""
         return {"robot": self.robot_spec, "dt": self.dt, "workspace": self.workspace.to_dict(),
                 "irsim": self.irsim_version}
+
+
+WORLDS_DIR = Path(__file__).parent / "examples" / "irsim"
+
+
+def list_worlds() -> List[str]:
+    """Names of the IR-SIM worlds shipped in kcpmpc/examples/irsim (without .yaml)."""
+    return sorted(p.stem for p in WORLDS_DIR.glob("*.yaml"))
+
+
+def is_world(name: str) -> bool:
+    """Whether a ``kcpmpc run`` argument names an IR-SIM world: a .yaml/.yml file or a shipped
+    world's name."""
+    return str(name).lower().endswith((".yaml", ".yml")) or str(name) in list_worlds()
+
+
+def world_path(name: str) -> Path:
+    """The file of an IR-SIM world: a path as given, or a shipped world by name."""
+    path = Path(name)
+    if not path.exists() and str(name) in list_worlds():
+        path = WORLDS_DIR / f"{name}.yaml"
+    return path
 
 
 def _read_yaml(path: Path) -> dict:
@@ -295,7 +309,7 @@ def load_world(path) -> IRSimWorld:
     if getattr(robot.kf, "mode", "steer") != "steer":
         raise IRSimError(f"{path}: robot: acker mode {robot.kf.mode!r}; kcpmpc drives mode 'steer'")
     goals = [] if robot._goal is None else [np.asarray(g, float).ravel()[:2] for g in robot._goal]
-    if not goals:
+    if not goals or robot_spec.get("goal") is None:  # IR-SIM gives a robot without one a default
         raise IRSimError(f"{path}: robot: no goal; kcpmpc needs one or more goals as targets")
     world = env._world
     lower = np.asarray(world.offset, float)

@@ -33,7 +33,7 @@ from .reference import ReferenceGenerator
 from .simulation import (CONTROLLERS, Calibration, RunResult, _code_fingerprint, cache_dir,
                          horizon_errors, run_scenario)
 
-__all__ = ["PEERS", "ALL_CONTROLLERS", "peer_applies", "world_model", "calibrate_world",
+__all__ = ["PEERS", "ALL_CONTROLLERS", "peer_applies", "world_model", "model_from_file", "calibrate_world",
            "calibration_worlds", "run_world", "result_dict"]
 
 log = logging.getLogger(__name__)
@@ -116,6 +116,19 @@ def world_model(world: IRSimWorld, lift: str = "bilinear", dim: Optional[int] = 
                                       "n_train": data.n_samples})
         os.replace(tmp, path)
     return model, calibration
+
+
+def model_from_file(path, world: IRSimWorld):
+    """(model, calibration) from a model file for this world's robot: the file's calibration,
+    or one made now on random IR-SIM worlds like the task."""
+    model, extra = load_model(path)
+    system = world.system
+    if (model.n_x_, model.n_u_) != (system.n_x, system.n_u):
+        raise ValueError(f"{path}: a model of a {model.n_x_}-state, {model.n_u_}-input system; the "
+                         f"world's {system.name} robot has {system.n_x} and {system.n_u}")
+    if "calibration" in extra:
+        return model, Calibration.from_dict(extra["calibration"])
+    return model, calibrate_world(model, world)
 
 
 # -- one run, any controller, judged by IR-SIM -------------------------------------------------------

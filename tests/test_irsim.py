@@ -1,0 +1,170 @@
+"""IR-SIM worlds as plants, the CBF-QP peer and IR-SIM's behaviours (needs the irsim extra)."""
+import json
+import math
+import sys
+
+import numpy as np
+import pytest
+
+irsim = pytest.importorskip("irsim")
+
+from kcpmpc.cbf import CBFQP  # noqa: E402
+from kcpmpc.cli import main  # noqa: E402
+from kcpmpc.irsim import (IRSimError, IRSimPlant, list_worlds, load_world, random_world_spec,  # noqa: E402
+                          record_data, require_irsim, world_from_dict, world_path)
+from kcpmpc.irsim_run import run_world, world_model  # noqa: E402
+from kcpmpc.lifting import make_model, save_model  # noqa: E402
+from kcpmpc.obstacles import Circle, Polygon  # noqa: E402
+from kcpmpc.simulation import margin_for  # noqa: E402
+
+SMALL = "diff_small"
+
+
+@pytest.fixture(scope="session")
+def small_world():
+    return load_world(world_path(SMALL))
+
+
+@pytest.fixture(scope="session")
+def small_model(small_world):
+    """A quick model of the small world's robot, learned in IR-SIM and calibrated on two worlds."""
+    return world_model(small_world, n_episodes=30, steps=30, n_calibration=2, progress=False)
+
+
+def test_shipped_worlds_cover_kinematics_and_shapes():
+    kinds, shapes, moving = set(), set(), False
+    for name in list_worlds():
+        w = load_world(world_path(name))
+        kinds.add(w.kinematics)
+        shapes |= {type(o).__name__ for o in w.obstacles}
+        env = irsim.make(str(w.path), display=False, headless=True, log_level="ERROR")
+        moving |= any(not o.static for o in env.obstacle_list)
+        shapes |= {o.shape for o in env.obstacle_list}
+    assert kinds == {"diff", "omni", "acker"}
+    assert {"circle", "rectangle", "polygon", "Circle", "Polygon"} <= shapes and moving
+
+
+def test_world_read_through_irsim():
+    w = load_world(world_path("diff_static"))
+    spec = w.robot_spec
+    assert w.kinematics == "diff" and w.dt == 0.1
+    np.testing.assert_allclose(w.system.u_lower, spec["vel_min"])
+    np.testing.assert_allclose(w.system.u_upper, spec["vel_max"])
+    np.testing.assert_allclose(w.targets, [spec["goal"][:2]])
+    assert w.tolerance == spec["goal_threshold"] and w.radius == pytest.approx(0.2)
+    np.testing.assert_allclose(w.workspace.upper - w.workspace.lower, [8, 8])
+    # the acceleration limits put the applied velocity in the state
+    assert w.system.n_x == 5 and w.start.tolist() == [1.0, 1.2, 0.0, 0.0, 0.0]
+    # every obstacle but the unobstructed one; the rotated rectangle's corners, computed here
+    blocks = [o for o in w.spec["obstacle"] if not o.get("unobstructed")]
+    assert len(w.obstacles) == len(blocks)
+    rect = next(b for b in blocks if b["shape"]["name"] == "rectangle")
+    L, W = rect["shape"]["length"], rect["shape"]["width"]
+    x, y, th = rect["state"]
+    R = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    corners = np.array([[-L, -W], [L, -W], [L, W], [-L, W]]) / 2 @ R.T + [x, y]
+    poly = w.obstacles[blocks.index(rect)]
+    assert isinstance(poly, Polygon)
+    assert sorted(map(tuple, poly.vertices.round(6))) == sorted(map(tuple, corners.round(6)))
+    circle = w.obstacles[0]
+    assert isinstance(circle, Circle) and circle.radius == pytest.approx(0.45)
+
+
+def test_plant_measures_moving_obstacles_and_irsim_judges(small_world):
+    plant = IRSimPlant(small_world)
+    plant.reset(seed=0)
+    before = [o.center_at(0.0) for o in plant.obstacles()]
+    for _ in range(5):
+        plant.apply(np.zeros(2))
+    now = plant.obstacles()
+    plant.apply(np.zeros(2))
+    after = plant.obstacles()
+    moved = [j for j, o in enumerate(now) if np.linalg.norm(o.center_at(0.0) - before[j]) > 1e-6]
+    assert moved, "the dashing obstacle moved"
+    for j in moved:  # the measured velocity is the motion of the next step
+        np.testing.assert_allclose(now[j].velocity,
+                                   (after[j].center_at(0.0) - now[j].center_at(0.0)) / plant.dt, atol=1e-9)
+    # drive into the rectangle: IR-SIM flags the collision, the exact clearance is negative
+    x = plant.reset(np.array([1.9, 1.2, math.pi / 2]), seed=0)
+    for _ in range(20):
+        x = plant.apply(np.array([1.0, 0.0]))
+        if plant.collided():
+            break
+    assert plant.collided() and plant.clearance()[0] < 0.05
+    assert plant.judged[-1][2] and len(plant.judged) == len(plant.track)
+
+
+def test_model_learned_from_irsim_data(small_world):
+    data = record_data(small_world, 40, 30, seed=0)
+    model = make_model("bilinear", small_world.system, small_world.system.lift_dim).fit_trajectories(data)
+    X, U, Xn = record_data(small_world, 10, 30, seed=1).pairs()
+    err = np.linalg.norm(model.predict(X, U)[:, :2] - Xn[:, :2], axis=1)
+    assert np.median(err) < 1e-6  # no acceleration limits: the diff drive is bilinear in cos/sin
+
+
+def test_acceleration_limits_enter_the_state():
+    w = load_world(world_path("omni_moving"))
+    data = record_data(w, 40, 30, seed=0)
+    xs, us = data.windows(1)
+    applied, commanded, before = xs[:, 1, 3:], us[:, 0], xs[:, 0, 3:]
+    np.testing.assert_allclose(applied, np.clip(commanded, before - w.acce * w.dt,
+                                                before + w.acce * w.dt), atol=1e-9)
+
+
+def test_cbf_keeps_the_barrier_on_a_head_on_obstacle():
+    w = world_from_dict({"world": {"height": 6, "width": 6, "step_time": 0.1},
+                         "robot": [{"kinematics": {"name": "diff"}, "shape": {"name": "circle", "radius": 0.2},
+                                    "state": [0.5, 3.0, 0.0], "goal": [5.5, 3.05, 0.0],
+                                    "vel_min": [-1, -2], "vel_max": [1, 2]}],
+                         "obstacle": [{"shape": {"name": "circle", "radius": 0.5}, "state": [3.0, 3.0, 0.0]}]},
+                        "cbf-head-on")
+    res = run_world(w, "cbf", seed=0, max_steps=120)
+    assert res.collision_steps == 0 and res.min_clearance > 0
+    f = CBFQP("diff", w.system.u_lower, w.system.u_upper, w.radius, w.dt)
+    x = res.trajectory[-1]
+    G, b = f.rows(x, w.obstacles)
+    assert np.all(G @ f(x, w.targets[0], w.obstacles) >= b - 1e-5)  # the filtered input keeps h_dot >= -alpha h
+
+
+@pytest.mark.parametrize("controller", ["dash", "rvo"])
+def test_irsim_behaviours_drive_the_robot(small_world, controller):
+    res = run_world(small_world, controller, seed=0, max_steps=60)
+    assert res.steps > 0 and np.linalg.norm(res.trajectory[-1][:2] - res.trajectory[0][:2]) > 0.5
+
+
+def test_kcpmpc_run_on_a_world_end_to_end(small_world, small_model, tmp_path):
+    model, calibration = small_model
+    path = tmp_path / "m.kcp"
+    save_model(model, path, extra={"calibration": calibration.to_dict()})
+    out, fig = tmp_path / "r.json", tmp_path / "r.png"
+    assert main(["run", str(small_world.path), "--model", str(path), "--confidence", "0.98",
+                 "--out", str(out), "--plot", str(fig)]) == 0
+    r = json.loads(out.read_text())
+    assert r["world"] == SMALL and r["reached_all"] and r["collision_steps"] == 0
+    assert r["delta"] == pytest.approx(margin_for(calibration, 0.98))
+    assert fig.stat().st_size > 1000
+
+
+def test_random_worlds_are_valid_and_deterministic(small_world):
+    a = random_world_spec(3, small_world.robot_spec, {"height": 6, "width": 6})
+    assert a == random_world_spec(3, small_world.robot_spec, {"height": 6, "width": 6})
+    w = world_from_dict(a, "random-3")
+    plant = IRSimPlant(w)
+    plant.reset(seed=0)
+    assert plant.clearance()[0] > w.radius and not plant.collided()
+
+
+def test_bad_worlds_and_missing_extra(tmp_path, monkeypatch, capsys):
+    bad = tmp_path / "two.yaml"
+    bad.write_text("world: {height: 4, width: 4}\nrobot:\n  - {kinematics: {name: diff}, number: 2, goal: [1, 1, 0]}\n")
+    with pytest.raises(IRSimError, match="one robot"):
+        load_world(bad)
+    nogoal = tmp_path / "nogoal.yaml"
+    nogoal.write_text("world: {height: 4, width: 4}\nrobot:\n  - {kinematics: {name: diff}}\n")
+    assert main(["run", str(nogoal)]) == 2
+    assert "no goal" in capsys.readouterr().err
+    monkeypatch.setitem(sys.modules, "irsim", None)
+    with pytest.raises(IRSimError, match=r"pip install 'kcpmpc\[irsim\]'"):
+        require_irsim()
+    assert main(["run", str(world_path(SMALL))]) == 2
+    assert capsys.readouterr().err.strip().count("\n") == 0
