@@ -182,8 +182,10 @@ class IRSimWorld:
 
     def robot_key(self) -> dict:
         """What a model learned for this world's robot depends on (the cache key's part): the
-        robot block as written, the step time, the world box and the IR-SIM version."""
-        return {"robot": self.robot_spec, "dt": self.dt, "workspace": self.workspace.to_dict(),
+        robot block as written but for its start and goals (the data and the calibration worlds
+        draw their own), the step time, the world box and the IR-SIM version."""
+        robot = {k: v for k, v in self.robot_spec.items() if k not in ("state", "goal")}
+        return {"robot": robot, "dt": self.dt, "workspace": self.workspace.to_dict(),
                 "irsim": self.irsim_version}
 
 

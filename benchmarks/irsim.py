@@ -1,0 +1,182 @@
+"""kcpmpc (rg, soft, nlp) against peer controllers on IR-SIM worlds, judged by IR-SIM.
+
+Worlds: the shipped IR-SIM worlds (``kcpmpc/examples/irsim``) and ``--random`` random ones
+(``kcpmpc.irsim.random_world_spec``: 8 m x 8 m, circles, rotated rectangles and polygons, 40% of
+them dashing toward goals of their own), their robots taken in turn from the shipped diff, omni
+and acker worlds. Controllers on every world, the same IR-SIM seed for all: kcpmpc's ``rg``,
+``soft`` and ``nlp`` with each robot's model learned in IR-SIM and calibrated on other random
+IR-SIM worlds (``kcpmpc.irsim_run.world_model``, cached), at confidence 0.98; the CBF-QP filter
+``cbf`` (``kcpmpc.cbf``); IR-SIM's own ``dash`` and ``rvo`` behaviours where IR-SIM has them.
+
+Per controller: success (every goal reached), runs with a collision step and collision steps
+(IR-SIM's flag, a negative exact clearance or leaving the box), time to goal (median over the runs
+that reached it), the worst minimum clearance, milliseconds per step (median of the runs'
+medians: kcpmpc's reference + MPC, the CBF's QP, IR-SIM's whole step for its behaviours), and,
+against the CBF-QP on the worlds both reach, how often kcpmpc rg is at least as fast.
+
+``--quick``: the small shipped world and one random diff world, rg / cbf / dash, quick model
+sizes, at most 150 steps (for the tests).
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, _HERE)
+
+import numpy as np  # noqa: E402
+
+import _common as C  # noqa: E402
+
+
+def _import_irsim() -> None:
+    """Import IR-SIM's package ``irsim``, which this script's own name (``irsim.py``, first on
+    the path as the script's directory) would otherwise shadow; in every process."""
+    if "irsim" in sys.modules and hasattr(sys.modules["irsim"], "make"):
+        return
+    sys.modules.pop("irsim", None)
+    saved = sys.path[:]
+    sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
+    try:
+        from kcpmpc.irsim import require_irsim
+        require_irsim()
+    finally:
+        sys.path[:] = saved
+
+CONFIDENCE = 0.98
+ROBOTS = {"diff": "diff_static", "omni": "omni_moving", "acker": "acker_mixed"}  # robot blocks
+CONTROLLERS = ("rg", "soft", "nlp", "cbf", "dash", "rvo")
+QUICK = {"worlds": ("diff_small",), "random": 1, "controllers": ("rg", "cbf", "dash"),
+         "model": {"n_episodes": 30, "steps": 30, "n_calibration": 2}, "max_steps": 150}
+
+
+def world_specs(shipped, n_random: int, seed: int, kinds=("diff", "omni", "acker")) -> list:
+    """Picklable world specs: ("shipped", name) and ("random", kinematics, seed, index)."""
+    return [("shipped", n) for n in shipped] + [("random", kinds[i % len(kinds)], seed, i)
+                                                for i in range(n_random)]
+
+
+def build_world(spec):
+    from kcpmpc.irsim import load_world, random_world_spec, world_from_dict, world_path
+    if spec[0] == "shipped":
+        return load_world(world_path(spec[1]))
+    _, kind, seed, i = spec
+    robot = load_world(world_path(ROBOTS[kind])).robot_spec
+    rng = np.random.default_rng([seed, 500, i])  # never a calibration world's stream
+    return world_from_dict(random_world_spec(rng, robot), f"random-{kind}-{seed}-{i}")
+
+
+def model_of(world, sizes):
+    from kcpmpc.irsim_run import world_model
+    return world_model(world, progress=False, **sizes)
+
+
+def one_run(spec, controller: str, seed: int, sizes: dict, max_steps) -> dict:
+    _import_irsim()
+    C.quiet_logs()
+    from kcpmpc.irsim_run import PEERS, run_world
+    from kcpmpc.simulation import margin_for
+    world = build_world(spec)
+    model, delta = None, 0.0
+    if controller not in PEERS:
+        model, calibration = model_of(world, sizes)
+        delta = margin_for(calibration, CONFIDENCE)
+    res = run_world(world, controller, model, delta=delta, confidence=CONFIDENCE, seed=seed,
+                    max_steps=max_steps)
+    d = res.to_dict()
+    return {"world": world.name, "kinematics": world.kinematics, "controller": controller,
+            "seed": seed, "reached_all": d["reached_all"], "steps": d["steps"],
+            "time_s": d["time_s"], "collision_steps": d["collision_steps"],
+            "any_collision": d["collision_steps"] > 0, "min_clearance": d["min_clearance"],
+            "ms_median": d["solve_ms"]["median"], "delta": d["delta"],
+            "solver_failures": d["solver_failures"]}
+
+
+def aggregate(runs: list) -> dict:
+    out = {}
+    for ctrl in CONTROLLERS:
+        mine = [r for r in runs if r["controller"] == ctrl]
+        if not mine:
+            continue
+        done = [r["time_s"] for r in mine if r["reached_all"]]
+        clear = [r["min_clearance"] for r in mine if r["min_clearance"] is not None]
+        out[ctrl] = {"runs": len(mine),
+                     "success": C.rate(sum(r["reached_all"] for r in mine), len(mine)),
+                     "collision_runs": C.rate(sum(r["any_collision"] for r in mine), len(mine)),
+                     "collision_steps": int(sum(r["collision_steps"] for r in mine)),
+                     "time_to_goal_median_s": float(np.median(done)) if done else None,
+                     "worst_min_clearance": float(min(clear)) if clear else None,
+                     "ms_per_step_median": float(np.median([r["ms_median"] for r in mine]))}
+    by = {(r["world"], r["controller"]): r for r in runs}
+    both = [(by[(w, "rg")], r) for (w, c), r in by.items()
+            if c == "cbf" and r["reached_all"] and (w, "rg") in by]
+    out["rg_vs_cbf"] = {"worlds_cbf_reached": len(both),
+                        "rg_reached": sum(a["reached_all"] for a, _ in both),
+                        "rg_at_least_as_fast": sum(a["reached_all"] and a["time_s"] <= b["time_s"] + 1e-9
+                                                   for a, b in both)}
+    return out
+
+
+def figure(runs: list, agg: dict, path) -> None:
+    from matplotlib.figure import Figure
+    ctrls = [c for c in CONTROLLERS if c in agg]
+    fig = Figure(figsize=(10, 4), layout="constrained")
+    a, b = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    a.bar(ctrls, [agg[c]["success"]["rate"] for c in ctrls], color="tab:green", label="success")
+    a.bar(ctrls, [-agg[c]["collision_runs"]["rate"] for c in ctrls], color="tab:red",
+          label="runs with a collision (down)")
+    a.axhline(0, color="k", lw=0.6)
+    a.set_ylim(-1.05, 1.05)
+    a.set_title("success and collisions per run")
+    a.legend(fontsize="small")
+    times = [[r["time_s"] for r in runs if r["controller"] == c and r["reached_all"]] for c in ctrls]
+    b.boxplot([t if t else [np.nan] for t in times], tick_labels=ctrls)
+    b.set_ylabel("time to goal [s] (runs that reached it)")
+    b.set_title("time to goal")
+    C.save_figure(fig, path)
+
+
+def main(argv=None) -> int:
+    p = C.parser("irsim", __doc__)
+    p.add_argument("--random", type=int, default=21, help="number of random worlds (default 21)")
+    args = C.finish_args(p, argv)
+    _import_irsim()
+    C.quiet_logs()
+    from kcpmpc.irsim import list_worlds
+    from kcpmpc.irsim_run import peer_applies
+    if args.quick:
+        shipped, n_random, controllers = QUICK["worlds"], QUICK["random"], QUICK["controllers"]
+        sizes, max_steps = QUICK["model"], QUICK["max_steps"]
+        specs = world_specs(shipped, n_random, args.seed, kinds=("diff",))
+    else:
+        shipped, controllers, sizes, max_steps = list_worlds(), CONTROLLERS, {}, None
+        specs = world_specs(shipped, args.random, args.seed)
+    worlds = {spec: build_world(spec) for spec in specs}
+    robots = {}
+    for spec, w in worlds.items():  # one model per robot, trained here before the parallel map
+        key = repr(w.robot_key())
+        if key not in robots:
+            robots[key] = model_of(w, sizes)
+    tasks = [(spec, c, args.seed, sizes, max_steps) for spec, w in worlds.items()
+             for c in controllers if peer_applies(w, c)]
+    with C.Timer() as timer:
+        runs = C.parallel_map(one_run, tasks, jobs=args.jobs, desc="IR-SIM runs")
+    agg = aggregate(runs)
+    rows = [{"controller": c, "runs": a["runs"], "success": a["success"]["rate"],
+             "collision_runs": a["collision_runs"]["k"], "collision_steps": a["collision_steps"],
+             "time_s": a["time_to_goal_median_s"], "min_clear": a["worst_min_clearance"],
+             "ms": a["ms_per_step_median"]} for c, a in agg.items() if c in CONTROLLERS]
+    C.print_table(rows, ["controller", "runs", "success", "collision_runs", "collision_steps",
+                         "time_s", "min_clear", "ms"])
+    print("rg against cbf where cbf reaches the goal:", agg["rg_vs_cbf"])
+    C.write_json(args.json, {"confidence": CONFIDENCE, "worlds": [w.name for w in worlds.values()],
+                             "aggregate": agg, "runs": runs, "seconds": timer.seconds,
+                             "quick": args.quick, **C.provenance()})
+    figure(runs, agg, args.figure)
+    print(f"wrote {args.json} and {args.figure}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
