@@ -12,21 +12,22 @@ term v * cos th is exact. Both lifts and the models export CasADi ``Function``s 
 """
 from __future__ import annotations
 
-import json
-import zipfile
 from pathlib import Path
 from typing import Dict, Optional, Sequence
 
 import casadi as ca
 import numpy as np
-from sklearn.base import BaseEstimator, TransformerMixin, clone
+from sklearn.base import BaseEstimator, clone
 
 from .data import Trajectories, check_finite, collect_random
 from .dictionary import (BLOCKS, CASADI, NUMPY, RBF, Components, Dictionary, Inputs, Map, Polynomial,
                          Product, Saturation, State, Trig, monomials)
+from .modelfile import load_model, register_model_class, save_model
 
-__all__ = ["StateRBFLift", "KoopmanModel", "make_model", "save_model", "load_model", "evaluate_model",
-           "LIFT_NAMES"]
+__all__ = ["StateRBFLift", "KoopmanModel", "make_model", "fit_model", "save_model", "load_model",
+           "evaluate_model", "horizon_position_errors", "register_input_dictionary", "LIFT_NAMES",
+           "AUTO_CANDIDATES"]
+
 
 class StateRBFLift(Dictionary):
     """EDMD dictionary g(x) = [x, cos(x_a), sin(x_a), x_s^d cos(x_a), x_s^d sin(x_a), psi_1(x), ..., psi_k(x)].
@@ -253,97 +254,16 @@ class KoopmanModel(BaseEstimator):
         save_model(self, path, extra)
 
 
-LIFTS: Dict[str, type] = {"StateRBFLift": StateRBFLift, **BLOCKS}
-MODELS: Dict[str, type] = {"KoopmanModel": KoopmanModel}
+for _cls in (StateRBFLift, KoopmanModel, *BLOCKS.values()):
+    register_model_class(_cls)
 
 
 def register_model(cls: type, lift_cls: type | None = None) -> type:
-    """Make a model class (and its lift class) loadable by ``load_model``."""
-    MODELS[cls.__name__] = cls
+    """Make a model class and its lift class storable in model files
+    (``kcpmpc.modelfile.register_model_class`` for each)."""
     if lift_cls is not None:
-        LIFTS[lift_cls.__name__] = lift_cls
-    return cls
-
-
-def _encode(value, arrays: dict, prefix: str):
-    """JSON for a parameter or learned value: estimators (recursively) as {class, params,
-    learned}, arrays as {"array": name} with the array in ``arrays``, lists element-wise."""
-    if isinstance(value, BaseEstimator):
-        params = {k: _encode(v, arrays, f"{prefix}{k}.") for k, v in value.get_params(deep=False).items()}
-        learned = {k: _encode(v, arrays, f"{prefix}{k}.") for k, v in vars(value).items()
-                   if k.endswith("_") and not k.startswith("_") and k != "casadi_functions_"}
-        return {"class": type(value).__name__, "params": params, "learned": learned}
-    if isinstance(value, np.ndarray):
-        arrays[prefix] = value
-        return {"array": prefix}
-    if isinstance(value, (list, tuple)):
-        return [_encode(v, arrays, f"{prefix}{i}.") for i, v in enumerate(value)]
-    if isinstance(value, np.generic):
-        return value.item()
-    if value is None or isinstance(value, (bool, int, float, str)):
-        return value
-    raise ValueError(f"cannot store {prefix[:-1]!r} of type {type(value).__name__} in a model file")
-
-
-def _decode(value, arrays: dict):
-    if isinstance(value, list):
-        return [_decode(v, arrays) for v in value]
-    if not isinstance(value, dict):
-        return value
-    if "array" in value:
-        return arrays[value["array"]]
-    classes = {**LIFTS, **MODELS}
-    if value.get("class") not in classes:
-        raise ValueError(f"unknown class {value.get('class')!r} in the model file")
-    obj = classes[value["class"]](**{k: _decode(v, arrays) for k, v in value["params"].items()})
-    for k, v in value["learned"].items():
-        setattr(obj, k, _decode(v, arrays))
-    return obj
-
-
-def save_model(model: KoopmanModel, path: str | Path, extra: Optional[dict] = None) -> None:
-    """One zip file: the model (class, parameters and learned values, nested estimators
-    included) as JSON, learned arrays as .npy, CasADi functions serialised.
-
-    ``extra`` holds JSON-serialisable companions (the conformal calibration, training settings).
-    """
-    if not hasattr(model, "A_"):
-        raise ValueError("the model is not fitted; call fit first")
-    arrays: dict = {}
-    meta = {"format": "kcpmpc-model", "version": 2, "model": _encode(model, arrays, "model."),
-            "extra": extra or {}}
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        zf.writestr("meta.json", json.dumps(meta, indent=1))
-        for name, a in arrays.items():
-            with zf.open(f"{name}npy", "w") as f:
-                np.save(f, a, allow_pickle=False)
-        for name, fn in model.casadi_functions().items():
-            zf.writestr(f"casadi/{name}.txt", fn.serialize())
-
-
-def load_model(path: str | Path):
-    """Load a model written by ``save_model``; returns (model, extra). Predicts identically."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"model file {str(path)!r} does not exist")
-    try:
-        zf = zipfile.ZipFile(path)
-    except zipfile.BadZipFile:
-        raise ValueError(f"{str(path)!r} is not a kcpmpc model file") from None
-    with zf:
-        meta = json.loads(zf.read("meta.json"))
-        if meta.get("format") != "kcpmpc-model" or meta.get("version") != 2:
-            raise ValueError(f"{str(path)!r} is not a kcpmpc model file of version 2")
-        arrays = {n[:-3]: np.load(zf.open(n), allow_pickle=False)
-                  for n in zf.namelist() if n.endswith(".npy")}
-        functions = {n[len("casadi/"):-4]: ca.Function.deserialize(zf.read(n).decode())
-                     for n in zf.namelist() if n.startswith("casadi/")}
-    from . import encoder  # noqa: F401  (registers the MLP lift and model)
-    model = _decode(meta["model"], arrays)
-    if not isinstance(model, KoopmanModel):
-        raise ValueError(f"{str(path)!r} holds a {type(model).__name__}, not a Koopman model")
-    model.casadi_functions_ = functions
-    return model, meta["extra"]
+        register_model_class(lift_cls)
+    return register_model_class(cls)
 
 
 LIFT_NAMES = ("edmd", "bilinear", "mlp", "mlp-bilinear", "auto")
@@ -423,6 +343,61 @@ def make_model(lift: str, system, dim: int = 11, seed: int = 0, **options) -> Ko
                         input_degree=input_degree, **options)
 
 
+AUTO_CANDIDATES = ("edmd", "bilinear", "mlp", "mlp-bilinear")
+
+
+def horizon_position_errors(model, data: Trajectories, position_indices: Sequence[int],
+                            horizon: int = 10) -> np.ndarray:
+    """Position error after ``horizon`` steps of the open-loop rollout (in the lifted space) from
+    every window of the episodes in ``data``."""
+    pos = list(position_indices)
+    xs, us = data.windows(horizon)
+    roll = model.rollout_batch(xs[:, 0], us)
+    return np.linalg.norm(roll[:, -1][:, pos] - xs[:, -1][:, pos], axis=1)
+
+
+def fit_model(lift: str, system, data: Trajectories, dim: int = 11, seed: int = 0,
+              candidates: Sequence[str] = AUTO_CANDIDATES, horizon: int = 10,
+              validation_fraction: float = 0.2, options: Optional[Dict[str, dict]] = None):
+    """Fit the model of a lift name; returns (model, report).
+
+    ``auto`` fits every lift of ``candidates`` on the training episodes of a seeded split by
+    episode, measures the ``horizon``-step position error on the held-out episodes, picks the
+    lift with the smallest q98 of that error (the tail is what a conformal margin pays for; the
+    median breaks ties) and refits it on all the data, so the result equals ``--lift`` of the
+    choice. ``report`` holds ``lift`` (the fitted one), ``fit_seconds`` and, for ``auto``,
+    ``validation``: per candidate the median and q98 of the held-out error and the fit time.
+    ``options`` maps a lift name to the keyword options of ``make_model``.
+    """
+    import time
+
+    options = options or {}
+    if lift != "auto":
+        t0 = time.perf_counter()
+        model = make_model(lift, system, dim, seed=seed, **options.get(lift, {})).fit_trajectories(data)
+        return model, {"lift": lift, "fit_seconds": time.perf_counter() - t0}
+    unknown = [c for c in candidates if c not in LIFT_NAMES or c == "auto"]
+    if unknown or not candidates:
+        raise ValueError(f"auto candidates must be lifts other than auto, got {list(candidates)!r}")
+    train, val = data.split(validation_fraction, seed=seed)
+    rows = {}
+    for name in candidates:
+        t0 = time.perf_counter()
+        model = make_model(name, system, dim, seed=seed, **options.get(name, {})).fit_trajectories(train)
+        seconds = time.perf_counter() - t0
+        e = horizon_position_errors(model, val, system.position_indices, horizon)
+        finite = bool(np.all(np.isfinite(e)))
+        rows[name] = {"median": float(np.median(e)) if finite else None,
+                      "q98": float(np.quantile(e, 0.98)) if finite else None, "fit_seconds": seconds}
+    ok = [n for n in candidates if rows[n]["q98"] is not None]
+    if not ok:
+        raise ValueError("every candidate lift diverged on the validation episodes")
+    best = min(ok, key=lambda n: (rows[n]["q98"], rows[n]["median"]))
+    model, report = fit_model(best, system, data, dim, seed, options=options)
+    return model, {**report, "validation": rows, "horizon": horizon,
+                   "validation_episodes": val.n_episodes}
+
+
 def evaluate_model(model, system, seed: int = 1, n_episodes: int = 50, steps: int = 50,
                    horizon: int = 10, process_std=None, input_std=None) -> dict:
     """Held-out accuracy on fresh random-excitation data: one-step position error and the
@@ -432,9 +407,7 @@ def evaluate_model(model, system, seed: int = 1, n_episodes: int = 50, steps: in
     pos = list(system.position_indices)
     X, U, Xn = data.pairs()
     one = np.linalg.norm(model.predict(X, U)[:, pos] - Xn[:, pos], axis=1)
-    xs, us = data.windows(horizon)
-    roll = model.rollout_batch(xs[:, 0], us)
-    multi = np.linalg.norm(roll[:, -1][:, pos] - xs[:, -1][:, pos], axis=1)
+    multi = horizon_position_errors(model, data, pos, horizon)
     stats = lambda e: {"median": float(np.median(e)), "q98": float(np.quantile(e, 0.98))}
     return {"one_step_position_error": stats(one), "horizon_position_error": stats(multi),
             "horizon": horizon, "lift": model.kind, "dim": int(model.lift_dim_)}
