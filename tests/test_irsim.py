@@ -168,3 +168,21 @@ def test_bad_worlds_and_missing_extra(tmp_path, monkeypatch, capsys):
         require_irsim()
     assert main(["run", str(world_path(SMALL))]) == 2
     assert capsys.readouterr().err.strip().count("\n") == 0
+
+
+def test_benchmark_quick(small_model, tmp_path):
+    """benchmarks/irsim.py --quick end to end (the small world's model is cached by the fixture)."""
+    import os
+    import subprocess
+    from pathlib import Path
+    out = tmp_path / "irsim.json"
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "irsim.py"
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    proc = subprocess.run([sys.executable, str(script), "--quick", "--json", str(out)], env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = json.loads(out.read_text())
+    agg = r["aggregate"]
+    assert set(agg) == {"rg", "cbf", "dash", "rg_vs_cbf"} and len(r["runs"]) == 6
+    assert agg["rg"]["success"]["n"] == 2 and agg["rg"]["collision_steps"] == 0
+    assert out.with_suffix(".png").stat().st_size > 1000
