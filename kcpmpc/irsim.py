@@ -31,7 +31,7 @@ import math
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -66,13 +66,20 @@ class IRSimError(ValueError):
 
 def require_irsim():
     """The ``irsim`` module, or ``IRSimError`` with the install command."""
+    import contextlib
+    import io
+
+    import matplotlib
+    backend = matplotlib.get_backend()
     try:
-        import matplotlib
-        if matplotlib.get_backend().lower() not in ("agg", "pdf", "svg", "cairo"):
-            matplotlib.use("Agg")  # headless: IR-SIM would otherwise probe Tk and Qt
-        import irsim
+        # IR-SIM's import probes GUI backends, printing each failure, and switches to the first
+        # that loads: kcpmpc draws on its own figures, so the probe is silenced and undone
+        with contextlib.redirect_stdout(io.StringIO()):
+            import irsim
     except ImportError:
         raise IRSimError(MISSING) from None
+    if matplotlib.get_backend() != backend:
+        matplotlib.use(backend)
     return irsim
 
 

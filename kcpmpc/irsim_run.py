@@ -14,8 +14,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import logging
-import os
 import time
 from pathlib import Path
 from typing import List, Optional, Tuple
@@ -27,16 +25,15 @@ from . import __version__
 from .cbf import CBFQP
 from .conformal import ConformalCalibrator, HorizonCalibrator
 from .irsim import IRSimPlant, IRSimWorld, random_world_spec, record_data, variant, world_from_dict
-from .lifting import load_model, make_model, save_model
+from .lifting import fit_model, load_model
 from .mpc import MPCSettings
 from .reference import ReferenceGenerator
 from .simulation import (CONTROLLERS, Calibration, RunResult, _code_fingerprint, cache_dir,
-                         horizon_errors, run_scenario)
+                         cached_model, horizon_errors, lift_options, run_scenario)
 
 __all__ = ["PEERS", "ALL_CONTROLLERS", "peer_applies", "world_model", "model_from_file", "calibrate_world",
            "calibration_worlds", "run_world", "result_dict"]
 
-log = logging.getLogger(__name__)
 PEERS = ("cbf", "dash", "rvo")
 ALL_CONTROLLERS = CONTROLLERS + PEERS
 _BEHAVIOURS = {"dash": ("diff", "omni", "acker"), "rvo": ("diff", "omni")}  # IR-SIM's registry
@@ -96,26 +93,16 @@ def world_model(world: IRSimWorld, lift: str = "bilinear", dim: Optional[int] = 
            "controller": repr(MPCSettings()) + repr(ReferenceGenerator()), "code": code}
     digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
     path = cache_dir() / f"{world.system.name}-{lift}-{digest}.kcp"
-    if cache and path.is_file():
-        try:
-            model, extra = load_model(path)
-            return model, Calibration.from_dict(extra["calibration"])
-        except (ValueError, KeyError, OSError) as exc:  # a corrupt cache entry is rebuilt
-            log.warning("ignoring unreadable cached model %s (%s)", path, exc)
-    data = record_data(world, n_episodes, steps, seed=seed)
-    model = make_model(lift, world.system, dim, seed=seed)
-    if lift == "mlp":
-        model.set_params(progress=progress)
-    model.fit_trajectories(data)
-    calibration = calibrate_world(model, world, n_calibration, seed=seed + 1000, progress=progress)
-    if cache:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        save_model(model, tmp, extra={"calibration": calibration.to_dict(), "key": key,
-                                      "system": {"name": world.system.name, **world.system.params()},
-                                      "n_train": data.n_samples})
-        os.replace(tmp, path)
-    return model, calibration
+
+    def build():
+        data = record_data(world, n_episodes, steps, seed=seed)
+        model, report = fit_model(lift, world.system, data, dim, seed=seed,
+                                  options=lift_options(progress))
+        calibration = calibrate_world(model, world, n_calibration, seed=seed + 1000, progress=progress)
+        return model, calibration, {"key": key, "n_train": data.n_samples, "selection": report,
+                                    "system": {"name": world.system.name, **world.system.params()}}
+
+    return cached_model(path, cache, build)
 
 
 def model_from_file(path, world: IRSimWorld):

@@ -419,6 +419,29 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
            "code": _code_fingerprint()}
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
     path = cache_dir() / f"{like.system.name}-{lift}-{digest}.kcp"
+
+    def build():
+        system = like.system
+        data = collect_random(system, n_episodes, steps, seed=seed,
+                              process_std=like.disturbance.process_std, input_std=like.disturbance.input_std)
+        model, report = fit_model(lift, system, data, dim, seed=seed, options=lift_options(progress, options))
+        calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress)
+        return model, calibrator, {"key": key, "system": {"name": system.name, **system.params()},
+                                   "n_train": data.n_samples, "selection": report}
+
+    return cached_model(path, cache, build)
+
+
+def lift_options(progress: bool, options: dict | None = None) -> dict:
+    """``fit_model``'s options of every lift: the MLPs show their training progress."""
+    return {name: ({"progress": progress} if name.startswith("mlp") else {}) | (options or {}).get(name, {})
+            for name in LIFT_NAMES}
+
+
+def cached_model(path: Path, cache: bool, build):
+    """The (model, calibration) cached at ``path``, else ``build() -> (model, calibration,
+    extra)`` saved there with ``extra``: an entry that cannot be read is warned about and
+    rebuilt, a cache that cannot be written is warned about once and bypassed."""
     writable = cache and _usable_cache(path.parent)
     if cache and path.exists():
         try:
@@ -426,18 +449,10 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
             return model, Calibration.from_dict(extra["calibration"])
         except (ValueError, KeyError, TypeError, AttributeError) as exc:  # a corrupt entry is rebuilt
             _warn_once(f"rebuilding the unreadable cached model: {exc}")
-    system = like.system
-    data = collect_random(system, n_episodes, steps, seed=seed,
-                          process_std=like.disturbance.process_std, input_std=like.disturbance.input_std)
-    options = {name: ({"progress": progress} if name.startswith("mlp") else {}) | (options or {}).get(name, {})
-               for name in LIFT_NAMES}
-    model, report = fit_model(lift, system, data, dim, seed=seed, options=options)
-    calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress)
+    model, calibrator, extra = build()
     if writable:
         try:
-            save_model(model, path, extra={"calibration": calibrator.to_dict(), "key": key,
-                                           "system": {"name": system.name, **system.params()},
-                                           "n_train": data.n_samples, "selection": report})
+            save_model(model, path, extra={"calibration": calibrator.to_dict(), **extra})
         except OutputError as exc:
             _warn_once(f"cannot write the model cache: {exc}; the model is not cached")
     return model, calibrator

@@ -85,9 +85,9 @@ def test_plant_measures_moving_obstacles_and_irsim_judges(small_world):
         np.testing.assert_allclose(now[j].velocity,
                                    (after[j].center_at(0.0) - now[j].center_at(0.0)) / plant.dt, atol=1e-9)
     # drive into the rectangle: IR-SIM flags the collision, the exact clearance is negative
-    x = plant.reset(np.array([1.9, 1.2, math.pi / 2]), seed=0)
+    plant.reset(np.array([1.9, 1.2, math.pi / 2]), seed=0)
     for _ in range(20):
-        x = plant.apply(np.array([1.0, 0.0]))
+        plant.apply(np.array([1.0, 0.0]))
         if plant.collided():
             break
     assert plant.collided() and plant.clearance()[0] < 0.05
