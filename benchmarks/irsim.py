@@ -72,6 +72,12 @@ def model_of(world, sizes):
     return world_model(world, progress=False, **sizes)
 
 
+def pretrain(spec, sizes: dict) -> None:
+    _import_irsim()
+    C.quiet_logs()
+    model_of(build_world(spec), sizes)
+
+
 def one_run(spec, controller: str, seed: int, sizes: dict, max_steps) -> dict:
     _import_irsim()
     C.quiet_logs()
@@ -140,6 +146,8 @@ def figure(runs: list, agg: dict, path) -> None:
 def main(argv=None) -> int:
     p = C.parser("irsim", __doc__)
     p.add_argument("--random", type=int, default=21, help="number of random worlds (default 21)")
+    p.add_argument("--controllers", default=",".join(CONTROLLERS),
+                   help=f"comma-separated subset of {','.join(CONTROLLERS)}")
     args = C.finish_args(p, argv)
     _import_irsim()
     C.quiet_logs()
@@ -150,14 +158,15 @@ def main(argv=None) -> int:
         sizes, max_steps = QUICK["model"], QUICK["max_steps"]
         specs = world_specs(shipped, n_random, args.seed, kinds=("diff",))
     else:
-        shipped, controllers, sizes, max_steps = list_worlds(), CONTROLLERS, {}, None
+        shipped, sizes, max_steps = list_worlds(), {}, None
+        controllers = tuple(c for c in CONTROLLERS if c in args.controllers.split(","))
         specs = world_specs(shipped, args.random, args.seed)
     worlds = {spec: build_world(spec) for spec in specs}
-    robots = {}
-    for spec, w in worlds.items():  # one model per robot, trained here before the parallel map
-        key = repr(w.robot_key())
-        if key not in robots:
-            robots[key] = model_of(w, sizes)
+    robots = {}  # one world per robot: its model is trained (and cached) before the runs
+    for spec, w in worlds.items():
+        robots.setdefault(repr(w.robot_key()), spec)
+    C.parallel_map(pretrain, [(spec, sizes) for spec in robots.values()], jobs=args.jobs,
+                   desc="models")
     tasks = [(spec, c, args.seed, sizes, max_steps) for spec, w in worlds.items()
              for c in controllers if peer_applies(w, c)]
     with C.Timer() as timer:

@@ -164,6 +164,7 @@ class IRSimWorld:
     irsim_version: str = ""
     robot_spec: dict = field(default_factory=dict)
     wheelbase: float = 0.0         # a car's (IR-SIM's kinematics parameter; the CBF peer uses it)
+    max_speed: float = 1.0         # IR-SIM's top speed of the robot (omni: the diagonal's)
 
     @property
     def dt(self) -> float:
@@ -345,7 +346,8 @@ def load_world(path) -> IRSimWorld:
                       radius=_robot_disc(robot), acce=acce,
                       workspace=ws, obstacles=obstacles, max_steps=int(max_steps),
                       irsim_version=irsim.__version__, robot_spec=robot_spec,
-                      wheelbase=float(getattr(robot.kf, "wheelbase", 0.0) or 0.0))
+                      wheelbase=float(getattr(robot.kf, "wheelbase", 0.0) or 0.0),
+                      max_speed=speed)
 
 
 _TMP: Optional[tempfile.TemporaryDirectory] = None

@@ -29,7 +29,8 @@ from .lifting import fit_model, load_model
 from .mpc import MPCSettings
 from .reference import ReferenceGenerator
 from .simulation import (CONTROLLERS, Calibration, RunResult, _code_fingerprint, cache_dir,
-                         cached_model, horizon_errors, lift_options, run_scenario)
+                         cached_model, horizon_errors, lift_options, make_controller,
+                         run_scenario)
 
 __all__ = ["PEERS", "ALL_CONTROLLERS", "peer_applies", "world_model", "model_from_file", "calibrate_world",
            "calibration_worlds", "run_world", "result_dict"]
@@ -37,6 +38,10 @@ __all__ = ["PEERS", "ALL_CONTROLLERS", "peer_applies", "world_model", "model_fro
 PEERS = ("cbf", "dash", "rvo")
 ALL_CONTROLLERS = CONTROLLERS + PEERS
 _BEHAVIOURS = {"dash": ("diff", "omni", "acker"), "rvo": ("diff", "omni")}  # IR-SIM's registry
+#: the reference generator's look-ahead in seconds of the robot's top speed: its default 0.8 m
+#: is for 1 m/s, an omni robot goes sqrt(2) m/s diagonally (one quick model on omni_moving:
+#: 12.7 s to the goal with 0.8 m, 8.2 s with 1.4 m; diff_static: 9.6 s with 0.8 m, 10.0 s with 1 m)
+LOOKAHEAD_S = 0.8
 
 
 def peer_applies(world: IRSimWorld, controller: str) -> bool:
@@ -179,7 +184,8 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
               return_plant: bool = False):
     """Run one controller on one IR-SIM world (``ALL_CONTROLLERS``) from IR-SIM seed ``seed``;
     the result is judged by IR-SIM (see the module docstring). kcpmpc's controllers need the
-    ``model`` and the margin ``delta``. With ``return_plant`` returns (result, plant)."""
+    ``model`` and the margin ``delta``; their reference looks ``LOOKAHEAD_S`` seconds of the
+    robot's top speed ahead. With ``return_plant`` returns (result, plant)."""
     if controller not in ALL_CONTROLLERS:
         raise ValueError(f"unknown controller {controller!r}; known: {', '.join(ALL_CONTROLLERS)}")
     if not peer_applies(world, controller):
@@ -191,9 +197,12 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
         if model is None:
             raise ValueError(f"controller {controller!r} needs a model")
         plant = IRSimPlant(world)
-        res = run_scenario(world.scenario, model, controller, delta=delta, confidence=confidence,
+        scenario = world.scenario
+        objects = make_controller(scenario, model, controller, delta, settings,
+                                  reference_options={"lookahead": LOOKAHEAD_S * world.max_speed})
+        res = run_scenario(scenario, model, controller, delta=delta, confidence=confidence,
                            seed=seed, max_steps=steps, settings=settings, progress=progress,
-                           plant=plant)
+                           plant=plant, controller_objects=objects)
     res = _judged(res, plant)
     return (res, plant) if return_plant else res
 
