@@ -101,6 +101,9 @@ def _build_parser() -> _Parser:
                    "2021) with step size GAMMA, e.g. 0.005, starting from the calibration scores")
     r.add_argument("--compile", action="store_true",
                    help="compile the QP's data function to C with the system's compiler (cached)")
+    r.add_argument("--qp-solver", default=None, metavar="NAME",
+                   help="the QP back-end of the rg and soft controllers (default: MPCSettings' "
+                   "default; known: the names of kcpmpc.qp.qp_solver_names())")
     r.add_argument("--out", help="result JSON to write")
     r.add_argument("--plot", help="trajectory figure to write (PNG, PDF, SVG)")
     r.add_argument("--gif", help="animated GIF of the run to write")
@@ -254,7 +257,7 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
-def _run_world(args) -> int:
+def _run_world(args, settings) -> int:
     """``kcpmpc run WORLD.yaml``: an IR-SIM world, its robot's model learned in IR-SIM (or
     ``--model``), the run judged by IR-SIM; the result file names the world."""
     from .irsim import load_world, replayed_obstacles, world_path
@@ -271,7 +274,7 @@ def _run_world(args) -> int:
                                           cache=not args.no_cache))
         delta = margin_for(calibration, args.confidence, horizon_wise=args.horizon_wise)
     res, plant = run_world(world, args.controller, model, delta=delta, confidence=args.confidence,
-                           seed=args.seed, progress=True, return_plant=True)
+                           seed=args.seed, settings=settings, progress=True, return_plant=True)
     _print_table([_summary_row(res)])
     if args.out:
         _write_json(args.out, result_dict(res, world))
@@ -289,11 +292,19 @@ def _run_world(args) -> int:
 
 def cmd_run(args) -> int:
     from .irsim import is_world
+    from .mpc import MPCSettings
+    from .qp import qp_solver_names
     from .simulation import margin_for, run_scenario
 
+    solver = {}
+    if args.qp_solver is not None:  # checked before any work
+        if args.qp_solver not in qp_solver_names():
+            raise UsageError(f"--qp-solver: unknown QP solver {args.qp_solver!r}; known: "
+                             f"{', '.join(qp_solver_names())}")
+        solver = {"solver": args.qp_solver}
     _check_outputs(files=[args.out, args.gif], figures=[args.plot])
     if is_world(args.scenario):
-        return _run_world(args)
+        return _run_world(args, MPCSettings(**solver))
     if args.controller not in ("rg", "soft", "nlp"):
         raise UsageError(f"--controller {args.controller} runs on IR-SIM worlds (a .yaml file) only")
     scenario = _load_scenario(args.scenario)
@@ -307,10 +318,9 @@ def cmd_run(args) -> int:
         if not (args.aci > 0 and np.isfinite(args.aci)):
             raise UsageError(f"--aci: the step size must be a number > 0, got {args.aci}")
         online = AdaptiveConformal(alpha=1.0 - args.confidence, gamma=args.aci).fit(calibrator.scores_)
-    from .mpc import MPCSettings
     res = run_scenario(scenario, model, args.controller, delta=delta, confidence=args.confidence,
                        seed=args.seed, progress=True, online=online,
-                       settings=MPCSettings(compile=args.compile))
+                       settings=MPCSettings(compile=args.compile, **solver))
     _print_table([_summary_row(res)])
     if args.out:
         _write_json(args.out, res.to_dict())

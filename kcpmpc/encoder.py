@@ -45,39 +45,43 @@ from sklearn.base import BaseEstimator, TransformerMixin
 from tqdm.auto import tqdm
 
 from .data import Trajectories, check_finite
-from .dictionary import CASADI, embedded_state
+from .dictionary import CASADI, Dictionary, embedded_state, monomials, state_blocks
 from .lifting import KoopmanModel, register_model
 
 __all__ = ["MLPLift", "MLPKoopman"]
 
 
 class MLPLift(TransformerMixin, BaseEstimator):
-    """Lift g(x) = [x, cos(x_a), sin(x_a), phi(e(x))] with phi a tanh MLP and a linear output layer.
+    """Lift g(x) = [s(x), phi(e(x))]: the fixed state part s(x) = [x, cos(x_a), sin(x_a),
+    x_s^d cos(x_a), x_s^d sin(x_a)] (``kcpmpc.dictionary.state_blocks``, as in ``StateRBFLift``)
+    and phi a tanh MLP with a linear output layer.
 
     Parameters
     ----------
-    n_features : total lift dimension p; at least the state part n_x + 2 * (number of angles).
+    n_features : total lift dimension p; at least the state part.
     angle_indices : state components that are angles.
     hidden : widths of the hidden layers (tanh).
     random_state : seed of the Xavier initialisation done by ``fit``.
+    product_indices, product_degree : the speeds x_s and the powers d of the state part.
 
     ``fit(X)`` only sets the input normalisation (mean and standard deviation of e(x)) and draws the
     initial weights; the weights are trained by ``MLPKoopman``. Learned attributes, all numpy arrays
     so that ``save_model`` stores them: ``W0_, b0_, ..., W{L}_, b{L}_`` (L = len(hidden)),
-    ``mean_``, ``std_``; plus ``n_features_in_`` and ``n_features_out_``.
+    ``mean_``, ``std_``; plus ``state_part_`` (the fitted ``Dictionary`` of s), ``n_features_in_``
+    and ``n_features_out_``.
     """
 
     def __init__(self, n_features: int = 11, angle_indices: Sequence[int] = (),
-                 hidden: Sequence[int] = (32, 32), random_state: int = 0):
+                 hidden: Sequence[int] = (32, 32), random_state: int = 0,
+                 product_indices: Sequence[int] = (), product_degree: int = 1):
         self.n_features = n_features
         self.angle_indices = angle_indices
         self.hidden = hidden
         self.random_state = random_state
+        self.product_indices = product_indices
+        self.product_degree = product_degree
 
     # -- structure -------------------------------------------------------------------------
-    def _angles(self) -> List[int]:
-        return sorted(int(i) for i in self.angle_indices)
-
     def _check_params(self, n_x: int) -> int:
         """Validate the settings for a state of dimension ``n_x``; returns the MLP output size."""
         bad = [i for i in self.angle_indices if not 0 <= int(i) < n_x]
@@ -85,10 +89,17 @@ class MLPLift(TransformerMixin, BaseEstimator):
             raise ValueError(f"angle_indices {bad} out of range for a state of dimension {n_x}")
         if isinstance(self.n_features, bool) or int(self.n_features) != self.n_features:
             raise ValueError(f"n_features must be an integer, got {self.n_features!r}")
-        n_state = n_x + 2 * len(self.angle_indices)
+        bad = [i for i in self.product_indices if not 0 <= int(i) < n_x]
+        if bad:
+            raise ValueError(f"product_indices {bad} out of range for a state of dimension {n_x}")
+        degree = self.product_degree
+        if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 1:
+            raise ValueError(f"product_degree must be an integer >= 1, got {degree!r}")
+        n_state = n_x + 2 * len(self.angle_indices) * (1 + len(self.product_indices) * int(degree))
         if self.n_features < n_state:
             raise ValueError(f"lift dimension n_features={self.n_features} is smaller than the state "
-                             f"part of the lift ({n_state}: the state plus cos/sin of each angle)")
+                             f"part of the lift ({n_state}: the state, cos/sin of each angle and "
+                             f"their products with the speeds)")
         if (len(self.hidden) == 0 or
                 any(isinstance(h, bool) or int(h) != h or h < 1 for h in self.hidden)):
             raise ValueError(f"hidden must be a non-empty sequence of positive integers, got {self.hidden!r}")
@@ -130,6 +141,8 @@ class MLPLift(TransformerMixin, BaseEstimator):
         self._check_params(X.shape[1])
         self.n_features_in_ = int(X.shape[1])
         self.n_features_out_ = int(self.n_features)
+        self.state_part_ = Dictionary(state_blocks(self.angle_indices, self.product_indices,
+                                                   self.product_degree)).fit(X)
         E = np.stack(self._embed([X[:, i] for i in range(X.shape[1])], np), axis=1)
         std = E.std(axis=0)
         self.mean_ = E.mean(axis=0)
@@ -158,9 +171,7 @@ class MLPLift(TransformerMixin, BaseEstimator):
         for W, b in layers[:-1]:
             h = np.tanh(h @ W.T + b)
         phi = h @ layers[-1][0].T + layers[-1][1]
-        angles = self._angles()
-        trig = [np.cos(X[..., angles]), np.sin(X[..., angles])]
-        return np.concatenate([X, *trig, phi], axis=-1)
+        return np.concatenate([self.state_part_.transform(X), phi], axis=-1)
 
     def symbolic(self, X, layers=None):
         """g applied to the columns of a CasADi matrix X (n_x, N); ``layers`` are the (W, b) pairs,
@@ -173,8 +184,7 @@ class MLPLift(TransformerMixin, BaseEstimator):
         for W, b in layers[:-1]:
             h = ca.tanh(ca.mtimes(W, h) + ca.repmat(b, 1, n))
         phi = ca.mtimes(layers[-1][0], h) + ca.repmat(layers[-1][1], 1, n)
-        angles = self._angles()
-        return ca.vertcat(X, *[ca.cos(rows[i]) for i in angles], *[ca.sin(rows[i]) for i in angles], phi)
+        return ca.vertcat(*self.state_part_._features(rows, None, CASADI), phi)
 
     def symbolic_layers(self, theta) -> list:
         """Split a symbolic weight vector (layout of ``get_theta``) into (W, b) pairs."""
@@ -203,7 +213,7 @@ class MLPKoopman(KoopmanModel):
 
     Parameters
     ----------
-    n_features, angle_indices, hidden : the lift (see ``MLPLift``).
+    n_features, angle_indices, hidden, product_indices, product_degree : the lift (see ``MLPLift``).
     window : steps of the multi-step prediction loss (episodes shorter than this are not used).
     epochs, batch_size, learning_rate : Adam over shuffled minibatches of windows.
     weights : (reconstruction, linear dynamics, multi-step prediction, infinity norm) loss weights.
@@ -216,10 +226,13 @@ class MLPKoopman(KoopmanModel):
     max_seconds : wall-clock limit of the fit (checked after every minibatch).
     lift, bilinear, ridge, inputs, input_degree : as in ``KoopmanModel``; ``lift`` is only accepted
         so that ``load_model`` can rebuild the model (the fitted lift is always
-        ``MLPLift(n_features, angle_indices, hidden)``); ``bilinear`` couples the lifted input
+        ``MLPLift`` of the same settings); ``bilinear`` couples the lifted input
         with z (z+ = A z + B m(w) + sum_j m_j(w) H_j z: ``mlp-bilinear``; H is trained with A and
         B), ``inputs`` and ``input_degree`` lift the input, ``ridge`` regularises the
         least-squares A, B, H.
+    learned_inputs : r > 0 learns the input map as well (``mlp-input``): r features
+        psi_theta(x_hat, u) (one tanh layer of ``hidden[0]`` units on the normalised embedded
+        state and input) join the lifted input w before its monomials, trained with the rest.
 
     Use ``fit_trajectories(data)``: the multi-step loss needs episodes. ``fit(X, U, X_next)`` raises.
     After fitting: ``A_, B_, H_`` (zeros), ``C_``, ``lift_``, ``lift_dim_``, ``n_x_``, ``n_u_``,
@@ -235,9 +248,13 @@ class MLPKoopman(KoopmanModel):
                  weights: Sequence[float] = (1.0, 1.0, 0.3, 1e-3), l2: float = 1e-6,
                  patience: int = 20, validation_fraction: float = 0.2, random_state: int = 0,
                  progress: bool = True, max_seconds: float = 60.0, lift=None,
-                 bilinear: bool = False, ridge: float = 1e-12, inputs=None, input_degree: int = 1):
+                 bilinear: bool = False, ridge: float = 1e-12, inputs=None, input_degree: int = 1,
+                 product_indices: Sequence[int] = (), product_degree: int = 1, learned_inputs: int = 0):
         super().__init__(lift=lift, bilinear=bilinear, ridge=ridge, inputs=inputs,
                          input_degree=input_degree)
+        self.product_indices = product_indices
+        self.product_degree = product_degree
+        self.learned_inputs = learned_inputs
         self.n_features = n_features
         self.angle_indices = angle_indices
         self.hidden = hidden
@@ -255,7 +272,42 @@ class MLPKoopman(KoopmanModel):
 
     @property
     def kind(self) -> str:
+        if self.learned_inputs:
+            return "mlp-input"
         return "mlp-bilinear" if self.bilinear else "mlp"
+
+    # -- the learned input map -----------------------------------------------------------------
+    def _net_shapes(self) -> List[Tuple[str, Tuple[int, int]]]:
+        n_in, width, r = len(self.in_mean_), int(self.hidden[0]), int(self.learned_inputs)
+        return [("Wi0_", (width, n_in)), ("bi0_", (width, 1)), ("Wi1_", (r, width)), ("bi1_", (r, 1))]
+
+    def _net_vector(self) -> np.ndarray:
+        if not self.learned_inputs:
+            return np.zeros(0)
+        return np.concatenate([getattr(self, k).ravel(order="F") for k, _ in self._net_shapes()])
+
+    def _set_net(self, vector: np.ndarray) -> None:
+        pos = 0
+        for k, shape in (self._net_shapes() if self.learned_inputs else ()):
+            n = shape[0] * shape[1]
+            setattr(self, k, np.ascontiguousarray(vector[pos:pos + n].reshape(shape, order="F")))
+            pos += n
+
+    def _input_net(self, x: list, u: list, m, net=None) -> list:
+        """psi(x_hat, u): a one-hidden-layer tanh network of the normalised embedded state and
+        input (``hidden[0]`` units), ``learned_inputs`` outputs; ``net`` are symbolic weights
+        (W0, b0, W1, b1) during training, else the fitted ones."""
+        W0, b0, W1, b1 = net if net is not None else [getattr(self, k) for k, _ in self._net_shapes()]
+        h0 = [(c - mu) / sd for c, mu, sd in zip(embedded_state(x, self.angle_indices, m) + list(u),
+                                                 self.in_mean_, self.in_std_)]
+        hid = [m.tanh(sum(W0[k, i] * h0[i] for i in range(len(h0))) + b0[k, 0]) for k in range(W0.shape[0])]
+        return [sum(W1[r, k] * hid[k] for k in range(len(hid))) + b1[r, 0] for r in range(W1.shape[0])]
+
+    def _lifted_input(self, x: list, u: list, m, net=None) -> list:
+        w = self._input_features(x, u, m)
+        if self.learned_inputs:
+            w = w + self._input_net(x, u, m, net)
+        return monomials(w, self.input_degree)
 
     # -- checks ------------------------------------------------------------------------------
     def _check_settings(self) -> None:
@@ -266,6 +318,9 @@ class MLPKoopman(KoopmanModel):
 
         for name in ("window", "epochs", "batch_size", "patience"):
             positive_int(name)
+        r = self.learned_inputs
+        if isinstance(r, bool) or not isinstance(r, (int, np.integer)) or r < 0:
+            raise ValueError(f"learned_inputs must be an integer >= 0, got {r!r}")
         for name in ("learning_rate", "max_seconds"):
             if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)!r}")
@@ -288,7 +343,8 @@ class MLPKoopman(KoopmanModel):
 
     def _new_lift(self) -> MLPLift:
         return MLPLift(n_features=self.n_features, angle_indices=tuple(self.angle_indices),
-                       hidden=tuple(self.hidden), random_state=self.random_state)
+                       hidden=tuple(self.hidden), random_state=self.random_state,
+                       product_indices=tuple(self.product_indices), product_degree=self.product_degree)
 
     # -- fitting -----------------------------------------------------------------------------
     def fit(self, X, U, X_next):
@@ -304,16 +360,22 @@ class MLPKoopman(KoopmanModel):
         lift, L = self._lift, int(self.window)
         nx, nu, p, nw, q = self._nx, self._nu, int(self.n_features), lift._n_params(), self._nq
         nh = q * p * p if self.bilinear else 0
-        theta = ca.MX.sym("theta", nw + p * p + p * q + nh)
+        nn = self._net_vector().size
+        theta = ca.MX.sym("theta", nw + p * p + p * q + nh + nn)
         X = ca.MX.sym("X", nx, (L + 1) * n)
         U = ca.MX.sym("U", nu, L * n)
         layers = lift.symbolic_layers(theta[:nw])
         A = ca.reshape(theta[nw:nw + p * p], p, p)
         B = ca.reshape(theta[nw + p * p:nw + p * p + p * q], p, q)
-        Hs = ca.reshape(theta[nw + p * p + p * q:], q * p, p) if self.bilinear else None
+        Hs = ca.reshape(theta[nw + p * p + p * q:nw + p * p + p * q + nh], q * p, p) if self.bilinear else None
+        net, pos = [], nw + p * p + p * q + nh
+        for _, (r, c) in (self._net_shapes() if nn else ()):
+            net.append(ca.reshape(theta[pos:pos + r * c], r, c))
+            pos += r * c
 
         def step(Z, Uk):  # z+ = A z + B m(w) + sum_j m_j(w) H_j z, w = h(C z, u), column-wise
-            M = self._lifted_input([Z[i, :] for i in range(nx)], [Uk[j, :] for j in range(nu)], CASADI)
+            M = self._lifted_input([Z[i, :] for i in range(nx)], [Uk[j, :] for j in range(nu)], CASADI,
+                                   net or None)
             out = ca.mtimes(A, Z) + ca.mtimes(B, ca.vertcat(*M))
             if Hs is not None:
                 Y = ca.mtimes(Hs, Z)
@@ -345,16 +407,30 @@ class MLPKoopman(KoopmanModel):
         return fn
 
     def _matrices(self) -> np.ndarray:
-        """vec A, vec B and (bilinear) vec [H_1; ...; H_q], column-major: the tail of theta."""
+        """vec A, vec B, (bilinear) vec [H_1; ...; H_q] and the learned input map's weights,
+        column-major: the tail of theta."""
         parts = [self.A_.ravel(order="F"), self.B_.ravel(order="F")]
         if self.bilinear:
             parts.append(self.H_.reshape(-1, self.H_.shape[2]).ravel(order="F"))
-        return np.concatenate(parts)
+        return np.concatenate(parts + [self._net_vector()])
 
     def _loss(self, theta, batch, grad: bool = False):
         Xb, Ub = batch
         out = self._loss_function(Xb.shape[1] // (int(self.window) + 1))(theta, Xb, Ub)
         return (float(out[0]), np.asarray(out[1]).ravel()) if grad else float(out[0])
+
+    def _init_net(self, X: np.ndarray, U: np.ndarray) -> None:
+        """Normalisation of the learned input map's inputs and a seeded Xavier initialisation."""
+        if not self.learned_inputs:
+            return
+        E = np.stack(embedded_state([X[:, i] for i in range(X.shape[1])], self.angle_indices, np), axis=1)
+        EU = np.hstack([E, U])
+        std = EU.std(axis=0)
+        self.in_mean_, self.in_std_ = EU.mean(axis=0), np.where(std > 1e-12, std, 1.0)
+        rng = np.random.default_rng([self.random_state, 1])
+        for k, shape in self._net_shapes():
+            a = np.sqrt(6.0 / (shape[0] + shape[1])) if k.startswith("W") else 0.0
+            setattr(self, k, rng.uniform(-a, a, size=shape))
 
     def fit_trajectories(self, data: Trajectories) -> "MLPKoopman":
         """Train on recorded episodes, split by episode into training and validation sets."""
@@ -379,6 +455,7 @@ class MLPKoopman(KoopmanModel):
         self.n_x_, self.n_u_ = self._nx, self._nu
         Z, Zn = self._lift.transform(X), self._lift.transform(Xn)
         self._fit_inputs(X, U, Xn)
+        self._init_net(X, U)
         self._nq = self._input_matrix(X[:1], U[:1]).shape[1]
         self._fit_matrices(Z, U, Zn)
         theta = np.concatenate([self._lift.get_theta(), self._matrices()])
@@ -420,17 +497,20 @@ class MLPKoopman(KoopmanModel):
 
         # best parameters, then A, B refitted by least squares if that does not hurt validation
         nw, p = self._lift._n_params(), int(self.n_features)
+        q = self._nq
+        nh = q * p * p if self.bilinear else 0
         self._lift.set_theta(best[:nw])
+        self._set_net(best[nw + p * p + p * q + nh:])
         Z, Zn = self._lift.transform(X), self._lift.transform(Xn)
         self._fit_matrices(Z, U, Zn)
         refit = np.concatenate([best[:nw], self._matrices()])
         self.refit_ = bool(self._loss(refit, val_batch) <= val_loss[best_epoch])
         if not self.refit_:
-            q = self._nq
             self.A_ = best[nw:nw + p * p].reshape(p, p, order="F").copy()
             self.B_ = best[nw + p * p:nw + p * p + p * q].reshape(p, q, order="F").copy()
             if self.bilinear:
-                self.H_ = best[nw + p * p + p * q:].reshape(q * p, p, order="F").reshape(q, p, p).copy()
+                self.H_ = (best[nw + p * p + p * q:nw + p * p + p * q + nh]
+                           .reshape(q * p, p, order="F").reshape(q, p, p).copy())
             resid = Zn - self.step_lifted(Z, U)
             self.train_rmse_ = float(np.sqrt(np.mean(resid[:, :self.n_x_] ** 2)))
         self.lift_ = self._lift

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import time
 from pathlib import Path
 from typing import List, Optional, Tuple
@@ -25,12 +24,11 @@ from . import __version__
 from .cbf import CBFQP
 from .conformal import ConformalCalibrator, HorizonCalibrator
 from .irsim import IRSimPlant, IRSimWorld, random_world_spec, record_data, variant, world_from_dict
-from .lifting import fit_model, load_model
+from .lifting import LIFT_NAMES, fit_model, load_model
 from .mpc import MPCSettings
 from .reference import ReferenceGenerator
-from .simulation import (CONTROLLERS, Calibration, RunResult, _code_fingerprint, cache_dir,
-                         cached_model, horizon_errors, lift_options, make_controller,
-                         run_scenario)
+from .simulation import (CONTROLLERS, Calibration, RunResult, _code_fingerprint, cached_model,
+                         horizon_errors, make_controller, run_scenario)
 
 __all__ = ["PEERS", "ALL_CONTROLLERS", "peer_applies", "world_model", "model_from_file", "calibrate_world",
            "calibration_worlds", "run_world", "result_dict"]
@@ -96,18 +94,16 @@ def world_model(world: IRSimWorld, lift: str = "bilinear", dim: Optional[int] = 
     key = {"version": __version__, "world": world.robot_key(), "lift": lift, "dim": dim,
            "seed": seed, "n_episodes": n_episodes, "steps": steps, "n_calibration": n_calibration,
            "controller": repr(MPCSettings()) + repr(ReferenceGenerator()), "code": code}
-    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
-    path = cache_dir() / f"{world.system.name}-{lift}-{digest}.kcp"
 
     def build():
         data = record_data(world, n_episodes, steps, seed=seed)
-        model, report = fit_model(lift, world.system, data, dim, seed=seed,
-                                  options=lift_options(progress))
+        options = {name: {"progress": progress} if name.startswith("mlp") else {} for name in LIFT_NAMES}
+        model, report = fit_model(lift, world.system, data, dim, seed=seed, options=options)
         calibration = calibrate_world(model, world, n_calibration, seed=seed + 1000, progress=progress)
-        return model, calibration, {"key": key, "n_train": data.n_samples, "selection": report,
-                                    "system": {"name": world.system.name, **world.system.params()}}
+        return model, calibration, {"system": {"name": world.system.name, **world.system.params()},
+                                    "n_train": data.n_samples, "selection": report}
 
-    return cached_model(path, cache, build)
+    return cached_model(f"{world.system.name}-{lift}", key, build, cache)
 
 
 def model_from_file(path, world: IRSimWorld):
