@@ -52,6 +52,7 @@ def _positive_int(text: str) -> int:
 
 
 def _build_parser() -> _Parser:
+    from .irsim_run import PEERS
     from .lifting import LIFT_NAMES
     from .parallel import add_parallel_arguments
     from .simulation import CONTROLLERS
@@ -91,12 +92,13 @@ def _build_parser() -> _Parser:
                        help="one margin per horizon step from the i-step-ahead errors (beyond the "
                        "paper; joint coverage over the horizon) instead of the one-step margin")
 
-    r = sub.add_parser("run", help="run one scenario in closed loop")
-    run_args(r, "scenario JSON file, or the name of a shipped example")
+    r = sub.add_parser("run", help="run one scenario (or IR-SIM world) in closed loop")
+    run_args(r, "scenario JSON file, IR-SIM world YAML file, or the name of a shipped example")
     add_parallel_arguments(r, -1, "the calibration runs")
-    r.add_argument("--controller", default="rg", choices=CONTROLLERS,
-                   help="rg: reference generator + QP (default); soft: QP tracking the target "
-                   "(soft constraints only); nlp: reference generator + nonlinear program")
+    r.add_argument("--controller", default="rg", choices=CONTROLLERS + PEERS,
+                   help="kcpmpc's rg (reference generator + QP, default), soft (QP tracking the "
+                   "target, soft constraints only), nlp (reference generator + NLP); on an IR-SIM "
+                   "world also the peers cbf (CBF-QP filter), dash and rvo (IR-SIM's behaviours)")
     r.add_argument("--confidence", type=_confidence, default=0.98,
                    help="conformal confidence 1 - alpha of the margin, in [0, 1) (default 0.98; "
                    "0: no tightening)")
@@ -105,6 +107,9 @@ def _build_parser() -> _Parser:
                    "2021) with step size GAMMA, e.g. 0.005, starting from the calibration scores")
     r.add_argument("--compile", action="store_true",
                    help="compile the QP's data function to C with the system's compiler (cached)")
+    r.add_argument("--qp-solver", default=None, metavar="NAME",
+                   help="the QP back-end of the rg and soft controllers (default: MPCSettings' "
+                   "default; known: the names of kcpmpc.qp.qp_solver_names())")
     r.add_argument("--out", help="result JSON to write")
     r.add_argument("--plot", help="trajectory figure to write (PNG, PDF, SVG)")
     r.add_argument("--gif", help="animated GIF of the run to write")
@@ -266,10 +271,56 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def _run_world(args, settings) -> int:
+    """``kcpmpc run WORLD.yaml``: an IR-SIM world, its robot's model learned in IR-SIM (or
+    ``--model``), the run judged by IR-SIM; the result file names the world."""
+    from .irsim import load_world, replayed_obstacles, world_path
+    from .irsim_run import PEERS, model_from_file, result_dict, run_world, world_model
+    from .simulation import margin_for
+
+    if args.aci is not None or args.compile:
+        raise UsageError("--aci and --compile are not available on IR-SIM worlds")
+    world = load_world(world_path(args.scenario))
+    model, delta = None, 0.0
+    if args.controller not in PEERS:
+        model, calibration = (model_from_file(args.model, world) if args.model else
+                              world_model(world, lift=args.lift, seed=args.seed,
+                                          cache=not args.no_cache))
+        delta = margin_for(calibration, args.confidence, horizon_wise=args.horizon_wise)
+    res, plant = run_world(world, args.controller, model, delta=delta, confidence=args.confidence,
+                           seed=args.seed, settings=settings, progress=True, return_plant=True)
+    _print_table([_summary_row(res)])
+    if args.out:
+        _write_json(args.out, result_dict(res, world))
+    if args.plot or args.gif:
+        import dataclasses
+        scenario = dataclasses.replace(world.scenario, obstacles=replayed_obstacles(plant))
+        if args.plot:
+            from .plotting import plot_trajectory
+            plot_trajectory(scenario, res, title=f"{world.name}: {args.controller}").savefig(args.plot, dpi=120)
+        if args.gif:
+            from .plotting import animate_run
+            animate_run(scenario, res, args.gif)
+    return 0
+
+
 def cmd_run(args) -> int:
+    from .irsim import is_world
+    from .mpc import MPCSettings
+    from .qp import qp_solver_names
     from .simulation import margin_for, run_scenario
 
+    solver = {}
+    if args.qp_solver is not None:  # checked before any work
+        if args.qp_solver not in qp_solver_names():
+            raise UsageError(f"--qp-solver: unknown QP solver {args.qp_solver!r}; known: "
+                             f"{', '.join(qp_solver_names())}")
+        solver = {"solver": args.qp_solver}
     _check_outputs(files=[args.out, args.gif], figures=[args.plot])
+    if is_world(args.scenario):
+        return _run_world(args, MPCSettings(**solver))
+    if args.controller not in ("rg", "soft", "nlp"):
+        raise UsageError(f"--controller {args.controller} runs on IR-SIM worlds (a .yaml file) only")
     scenario = _load_scenario(args.scenario)
     model, calibrator = _model_for(scenario, args)
     delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
@@ -281,10 +332,9 @@ def cmd_run(args) -> int:
         if not (args.aci > 0 and np.isfinite(args.aci)):
             raise UsageError(f"--aci: the step size must be a number > 0, got {args.aci}")
         online = AdaptiveConformal(alpha=1.0 - args.confidence, gamma=args.aci).fit(calibrator.scores_)
-    from .mpc import MPCSettings
     res = run_scenario(scenario, model, args.controller, delta=delta, confidence=args.confidence,
                        seed=args.seed, progress=True, online=online,
-                       settings=MPCSettings(compile=args.compile))
+                       settings=MPCSettings(compile=args.compile, **solver))
     _print_table([_summary_row(res)])
     if args.out:
         _write_json(args.out, res.to_dict())
