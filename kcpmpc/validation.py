@@ -1,9 +1,9 @@
 """Input validation shared by every module: one function per kind of value, one message style.
 
-Every check raises ``ValueError`` with one line of the form ``"<name> must be <what>, got <value>"``
-(the value shortened as it would read in a JSON file), so the command line can print it and exit
-with status 2. ``name`` is what the user wrote: a parameter (``"dt"``) or a path into a file
-(``"obstacles[2].radius"``). Checks return the value converted (a float, an int, a float array),
+Every check raises ``ValueError`` with one line of the form ``"<name>: must be <what>, got <value>"``
+(or ``"<name>: needs ..."``; the value shortened as it would read in a JSON file), the style of
+the scenario-file messages, so the command line can print it and exit with status 2. ``name`` is
+what the user wrote: a parameter (``"dt"``) or a path into a file (``"obstacles[2].radius"``). Checks return the value converted (a float, an int, a float array),
 in the spirit of scikit-learn's ``check_scalar`` / ``check_array`` / ``check_is_fitted``.
 """
 from __future__ import annotations
@@ -57,22 +57,27 @@ def check_number(name: str, value: Any, *, greater_than: Optional[float] = None,
     ``integer``, which accepts only integral types: ``3`` but not ``3.0``).
 
     ``greater_than``/``less_than`` are strict bounds, ``at_least``/``at_most`` inclusive ones.
-    ``finite=False`` lets +-inf through (NaN never passes); bounds still apply.
+    ``finite=False`` lets +-inf through (NaN never passes); bounds still apply. The message says
+    what is wrong: ``"must be a number"`` (``"a positive integer"``...), ``"must be finite"``, or
+    the bounds (``"must be > 0 and < 1"``).
     """
-    what = "an integer" if integer else ("a finite number" if finite else "a number")
     bounds = _bounds_text(greater_than, at_least, less_than, at_most)
-    wanted = f"{what} {bounds}" if bounds else what
-    ok_type = isinstance(value, numbers.Integral) if integer else True
-    if not (is_number(value) and ok_type):
-        raise ValueError(f"{name} must be {wanted}, got {show(value)}")
+    if integer:
+        positive = (greater_than == 0 or at_least == 1) and bounds.count(" and ") == 0
+        kind = "a positive integer" if positive else "an integer"
+        if not (is_number(value) and isinstance(value, numbers.Integral)):
+            raise ValueError(f"{name}: must be {kind}, got {show(value)}")
+    elif not is_number(value):
+        raise ValueError(f"{name}: must be a number, got {show(value)}")
     x = float(value)
     if math.isnan(x) or (finite and not math.isfinite(x)):
-        raise ValueError(f"{name} must be {wanted}, got {show(value)}")
+        raise ValueError(f"{name}: must be finite, got {show(value)}")
     if ((greater_than is not None and not x > greater_than)
             or (at_least is not None and not x >= at_least)
             or (less_than is not None and not x < less_than)
             or (at_most is not None and not x <= at_most)):
-        raise ValueError(f"{name} must be {wanted}, got {show(value)}")
+        wanted = kind if integer and positive else bounds
+        raise ValueError(f"{name}: must be {wanted}, got {show(value)}")
     return int(value) if integer else x
 
 
@@ -81,7 +86,7 @@ def check_choice(name: str, value: Any, choices: Iterable[Any]) -> Any:
     options = list(choices)
     if not any(type(value) is type(c) and value == c for c in options):
         listed = ", ".join(show(c) for c in options)
-        raise ValueError(f"{name} must be one of {listed}, got {show(value)}")
+        raise ValueError(f"{name}: must be one of {listed}, got {show(value)}")
     return value
 
 
@@ -92,40 +97,40 @@ def check_array(name: str, value: Any, *, ndim: Optional[int] = None, width: Opt
     ``width`` or exact ``shape``, non-empty unless ``allow_empty``, finite unless ``finite=False``
     (NaN never passes)."""
     if value is None or isinstance(value, (bool, np.bool_, str, bytes, dict)):
-        raise ValueError(f"{name} must be an array of numbers, got {show(value)}")
+        raise ValueError(f"{name}: must be an array of numbers, got {show(value)}")
     try:
         a = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be an array of numbers, got {show(value)}") from None
+        raise ValueError(f"{name}: must be an array of numbers, got {show(value)}") from None
     if ndim is not None and a.ndim != ndim:
-        raise ValueError(f"{name} must be {ndim}-dimensional, got shape {a.shape}")
+        raise ValueError(f"{name}: must be {ndim}-dimensional, got shape {a.shape}")
     if width is not None and (a.ndim == 0 or a.shape[-1] != width):
-        raise ValueError(f"{name} must have {width} columns, got shape {a.shape}")
+        raise ValueError(f"{name}: must have {width} columns, got shape {a.shape}")
     if shape is not None and a.shape != tuple(shape):
-        raise ValueError(f"{name} must have shape {tuple(shape)}, got shape {a.shape}")
+        raise ValueError(f"{name}: must have shape {tuple(shape)}, got shape {a.shape}")
     if a.size == 0 and not allow_empty:
-        raise ValueError(f"{name} must not be empty")
+        raise ValueError(f"{name}: must not be empty")
     if np.any(np.isnan(a)) or (finite and not np.all(np.isfinite(a))):
-        raise ValueError(f"{name} must be finite (it contains NaN or infinite values)")
+        raise ValueError(f"{name}: must be finite (it contains NaN or infinite values)")
     return a
 
 
 def check_vector(name: str, value: Any, n: int, what: str = "") -> np.ndarray:
     """A list (or 1-D array) of exactly ``n`` finite numbers, as a float array; ``what`` explains
-    ``n`` (for example ``" (one per state)"``). Each entry is checked with ``check_number``, so a
-    message names the entry (``"x0[2] must be a finite number, got null"``)."""
+    ``n`` (for example ``" (unicycle state)"``). Each entry is checked with ``check_number``, so a
+    message names the entry (``"x0[2]: must be a number, got null"``)."""
     if isinstance(value, np.ndarray) and value.ndim == 1:
         value = value.tolist()
     if not isinstance(value, (list, tuple)):
-        raise ValueError(f"{name} must be a list of {n} numbers{what}, got {show(value)}")
+        raise ValueError(f"{name}: must be a list of {n} numbers{what}, got {show(value)}")
     if len(value) != n:
-        raise ValueError(f"{name} must be a list of {n} numbers{what}, got {len(value)}")
+        raise ValueError(f"{name}: needs {n} numbers{what}, got {len(value)}")
     return np.array([check_number(f"{name}[{i}]", v) for i, v in enumerate(value)], dtype=float)
 
 
 def check_point(name: str, value: Any) -> np.ndarray:
     """A point [x, y] of finite numbers, as a (2,) float array."""
-    return check_vector(name, value, 2, " [x, y]")
+    return check_vector(name, value, 2)
 
 
 def check_points(name: str, value: Any, min_count: int = 1) -> np.ndarray:
@@ -133,10 +138,10 @@ def check_points(name: str, value: Any, min_count: int = 1) -> np.ndarray:
     if isinstance(value, np.ndarray) and value.ndim == 2:
         value = value.tolist()
     if not isinstance(value, (list, tuple)):
-        raise ValueError(f"{name} must be a list of [x, y] points, got {show(value)}")
+        raise ValueError(f"{name}: must be a list of [x, y] points, got {show(value)}")
     if len(value) < min_count:
-        raise ValueError(f"{name} must be a list of at least {min_count} "
-                         f"point{'s' * (min_count != 1)} [x, y], got {len(value)}")
+        raise ValueError(f"{name}: needs at least {min_count} point{'s' * (min_count != 1)}, "
+                         f"got {len(value)}")
     return np.array([check_point(f"{name}[{i}]", p) for i, p in enumerate(value)],
                     dtype=float).reshape(-1, 2)
 
@@ -155,5 +160,5 @@ def check_is_fitted(estimator: Any, attributes: Union[str, Sequence[str], None] 
     else:
         fitted = any(k.endswith("_") and not k.startswith("_") for k in getattr(estimator, "__dict__", {}))
     if not fitted:
-        raise NotFittedError(f"{name} must be fitted, got an unfitted {type(estimator).__name__} "
+        raise NotFittedError(f"{name}: must be fitted, got an unfitted {type(estimator).__name__} "
                              f"(call fit first)")

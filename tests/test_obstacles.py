@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from matplotlib.path import Path as MplPath
 from scipy.spatial import ConvexHull
 
 from kcpmpc.obstacles import (Circle, ObstacleSet, Polygon, Workspace,
@@ -194,7 +195,7 @@ def test_signed_distance_matches_dense_boundary_sampling():
     dist = np.min(np.linalg.norm(probe[:, None] - boundary[None], axis=2), axis=1)
     sd = poly.signed_distance(probe)
     np.testing.assert_allclose(np.abs(sd), dist, atol=2e-3)
-    inside = np.all((probe @ poly._features[5:7]) <= poly._features[7], axis=1)
+    inside = MplPath(poly.vertices).contains_points(probe)   # an independent point-in-polygon test
     assert np.array_equal(sd < 0, inside)
 
 

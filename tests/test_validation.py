@@ -25,21 +25,21 @@ def test_numbers_pass_as_float(value):
 @pytest.mark.parametrize("value", [True, False, np.bool_(True), "1", None, [1.0], 1j, b"1"])
 def test_non_numbers_refused(value):
     assert not is_number(value)
-    with pytest.raises(ValueError, match=r"^x must be a finite number, got "):
+    with pytest.raises(ValueError, match=r"^x: must be a number, got "):
         check_number("x", value)
 
 
 @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf, np.float64("nan")])
 def test_non_finite_refused_by_default(value):
-    with pytest.raises(ValueError, match="must be a finite number"):
+    with pytest.raises(ValueError, match=r"^x: must be finite, got "):
         check_number("x", value)
 
 
 def test_infinity_allowed_on_request_but_never_nan():
     assert check_number("delta", math.inf, finite=False, at_least=0) == math.inf
-    with pytest.raises(ValueError, match=r"delta must be a number >= 0, got"):
+    with pytest.raises(ValueError, match=r"^delta: must be finite, got NaN"):
         check_number("delta", math.nan, finite=False, at_least=0)
-    with pytest.raises(ValueError, match=r">= 0"):
+    with pytest.raises(ValueError, match=r"^delta: must be >= 0, got -Infinity"):
         check_number("delta", -math.inf, finite=False, at_least=0)
 
 
@@ -57,20 +57,25 @@ def test_bounds(kwargs, ok, bad):
     for v in bad:
         with pytest.raises(ValueError) as err:
             check_number("a", v, **kwargs)
-        assert str(err.value).startswith("a must be a finite number ")
+        assert str(err.value).startswith("a: must be ")
+        assert str(err.value).endswith(f", got {show(v)}")
 
 
 def test_bound_message_names_every_bound():
-    with pytest.raises(ValueError, match=r"^alpha must be a finite number > 0 and < 1, got 1\.5$"):
+    with pytest.raises(ValueError, match=r"^alpha: must be > 0 and < 1, got 1\.5$"):
         check_number("alpha", 1.5, greater_than=0, less_than=1)
 
 
 def test_integers():
     assert check_number("horizon", 3, integer=True, at_least=1) == 3
     assert type(check_number("horizon", np.int32(3), integer=True)) is int
-    for bad in (3.0, 2.5, True, "3", 0):
-        with pytest.raises(ValueError, match=r"^horizon must be an integer >= 1, got "):
+    for bad in (3.0, 2.5, True, "3", 0, -2):
+        with pytest.raises(ValueError, match=r"^horizon: must be a positive integer, got "):
             check_number("horizon", bad, integer=True, at_least=1)
+    with pytest.raises(ValueError, match=r"^n: must be >= 0 and <= 9, got 10$"):
+        check_number("n", 10, integer=True, at_least=0, at_most=9)
+    with pytest.raises(ValueError, match=r"^n: must be an integer, got 1.5$"):
+        check_number("n", 1.5, integer=True, at_least=0, at_most=9)
 
 
 @given(st.one_of(st.integers(-10**6, 10**6), st.floats(allow_nan=True, allow_infinity=True)))
@@ -96,7 +101,7 @@ def test_show_shortens_long_values():
 # -- choices ------------------------------------------------------------------------------------
 def test_choice_lists_the_options():
     assert check_choice("method", "max", ("union", "max")) == "max"
-    with pytest.raises(ValueError, match=r'^method must be one of "union", "max", got "min"$'):
+    with pytest.raises(ValueError, match=r'^method: must be one of "union", "max", got "min"$'):
         check_choice("method", "min", ("union", "max"))
     with pytest.raises(ValueError):
         check_choice("flag", 1, (True, False))   # 1 == True, but it is not a bool
@@ -106,9 +111,9 @@ def test_choice_lists_the_options():
 def test_array_of_given_rank_and_width():
     a = check_array("X", [[1, 2, 3]], ndim=2, width=3)
     assert a.dtype == float and a.shape == (1, 3)
-    with pytest.raises(ValueError, match=r"^X must be 2-dimensional, got shape \(3,\)$"):
+    with pytest.raises(ValueError, match=r"^X: must be 2-dimensional, got shape \(3,\)$"):
         check_array("X", [1, 2, 3], ndim=2)
-    with pytest.raises(ValueError, match=r"^X must have 4 columns, got shape \(1, 3\)$"):
+    with pytest.raises(ValueError, match=r"^X: must have 4 columns, got shape \(1, 3\)$"):
         check_array("X", [[1, 2, 3]], width=4)
     with pytest.raises(ValueError, match=r"must have shape \(2, 2\)"):
         check_array("X", np.zeros((2, 3)), shape=(2, 2))
@@ -131,11 +136,11 @@ def test_array_refusals():
 # -- vectors and points -------------------------------------------------------------------------
 def test_vector_names_the_bad_entry():
     assert check_vector("x0", np.array([1, 2, 3]), 3).tolist() == [1.0, 2.0, 3.0]
-    with pytest.raises(ValueError, match=r"^x0\[1\] must be a finite number, got null$"):
+    with pytest.raises(ValueError, match=r"^x0\[1\]: must be a number, got null$"):
         check_vector("x0", [1.0, None, 3.0], 3)
-    with pytest.raises(ValueError, match=r"^x0 must be a list of 3 numbers \(one per state\), got 2$"):
+    with pytest.raises(ValueError, match=r"^x0: needs 3 numbers \(one per state\), got 2$"):
         check_vector("x0", [1.0, 2.0], 3, " (one per state)")
-    with pytest.raises(ValueError, match=r"must be a list of 3 numbers, got \"abc\""):
+    with pytest.raises(ValueError, match=r"^x0: must be a list of 3 numbers, got \"abc\""):
         check_vector("x0", "abc", 3)
 
 
@@ -144,25 +149,25 @@ def test_points():
     pts = check_points("vertices", [[0, 0], [1, 0], [0, 1]], min_count=3)
     assert pts.shape == (3, 2)
     assert check_points("path", np.ones((2, 2))).shape == (2, 2)
-    with pytest.raises(ValueError, match=r"^vertices must be a list of at least 3 points \[x, y\], got 2$"):
+    with pytest.raises(ValueError, match=r"^vertices: needs at least 3 points, got 2$"):
         check_points("vertices", [[0, 0], [1, 0]], min_count=3)
-    with pytest.raises(ValueError, match=r"^vertices\[1\] must be a list of 2 numbers \[x, y\], got 3$"):
+    with pytest.raises(ValueError, match=r"^vertices\[1\]: needs 2 numbers, got 3$"):
         check_points("vertices", [[0, 0], [1, 0, 2]])
-    with pytest.raises(ValueError, match=r"vertices\[0\]\[1\] must be a finite number"):
+    with pytest.raises(ValueError, match=r"^vertices\[0\]\[1\]: must be a number, got true"):
         check_points("vertices", [[0, True]])
 
 
 # -- fitted estimators --------------------------------------------------------------------------
 def test_is_fitted_like_sklearn():
     model = Ridge()
-    with pytest.raises(NotFittedError, match=r"^model must be fitted, got an unfitted Ridge"):
+    with pytest.raises(NotFittedError, match=r"^model: must be fitted, got an unfitted Ridge"):
         check_is_fitted(model)
     with pytest.raises(ValueError):          # NotFittedError is a ValueError: the CLI prints it
         check_is_fitted(model, "coef_")
     model.fit(np.eye(3), np.arange(3.0))
     check_is_fitted(model)
     check_is_fitted(model, ["coef_", "intercept_"])
-    with pytest.raises(NotFittedError, match=r"^estimator must be fitted"):
+    with pytest.raises(NotFittedError, match=r"^estimator: must be fitted"):
         check_is_fitted(model, "A_", name="estimator")
 
 
