@@ -160,5 +160,5 @@ def check_is_fitted(estimator: Any, attributes: Union[str, Sequence[str], None] 
     else:
         fitted = any(k.endswith("_") and not k.startswith("_") for k in getattr(estimator, "__dict__", {}))
     if not fitted:
-        raise NotFittedError(f"{name}: must be fitted, got an unfitted {type(estimator).__name__} "
-                             f"(call fit first)")
+        raise NotFittedError(f"{name}: not fitted (an unfitted {type(estimator).__name__}); "
+                             "call fit first")

@@ -160,14 +160,14 @@ def test_points():
 # -- fitted estimators --------------------------------------------------------------------------
 def test_is_fitted_like_sklearn():
     model = Ridge()
-    with pytest.raises(NotFittedError, match=r"^model: must be fitted, got an unfitted Ridge"):
+    with pytest.raises(NotFittedError, match=r"^model: not fitted \(an unfitted Ridge\); call fit first$"):
         check_is_fitted(model)
     with pytest.raises(ValueError):          # NotFittedError is a ValueError: the CLI prints it
         check_is_fitted(model, "coef_")
     model.fit(np.eye(3), np.arange(3.0))
     check_is_fitted(model)
     check_is_fitted(model, ["coef_", "intercept_"])
-    with pytest.raises(NotFittedError, match=r"^estimator: must be fitted"):
+    with pytest.raises(NotFittedError, match=r"^estimator: not fitted"):
         check_is_fitted(model, "A_", name="estimator")
 
 
