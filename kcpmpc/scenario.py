@@ -244,7 +244,8 @@ def _check_limits(data: dict) -> None:
     for key, limit in (("obstacles", MAX_OBSTACLES), ("targets", MAX_TARGETS)):
         if isinstance(data.get(key), list) and len(data[key]) > limit:
             raise ScenarioError(f"{key}: {len(data[key])} entries, more than the limit of {limit}")
-    for i, ob in enumerate(data.get("obstacles") or []):
+    obstacles = data.get("obstacles")
+    for i, ob in enumerate(obstacles if isinstance(obstacles, list) else []):
         v = ob.get("vertices") if isinstance(ob, dict) else None
         if isinstance(v, list) and len(v) > MAX_VERTICES:
             raise ScenarioError(f"obstacles[{i}].vertices: {len(v)} vertices, more than the limit "

@@ -44,6 +44,7 @@ def test_limits_allow_a_thousand_obstacles():
     (lambda d: d.update(targets=[[0.5, 0.0]] * (sc.MAX_TARGETS + 1)), "targets: 1001 entries"),
     (lambda d: d.update(name=json.loads("[" * 40 + "]" * 40)), "nested more than 16 levels"),
     (lambda d: d.update(obstacles=[1] * 10**6), "obstacles: 1000000 entries"),
+    (lambda d: d.update(obstacles=1), "obstacles: must be a list"),  # found by the fuzzing below
 ])
 def test_each_limit_is_refused_in_one_line(change, message, tmp_path):
     data = copy.deepcopy(BASE)
@@ -81,7 +82,7 @@ def test_nesting_inside_strings_does_not_count(tmp_path):
 
 
 # -- fuzzing ---------------------------------------------------------------------------------------
-FUZZ = settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+FUZZ = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 JSON = st.recursive(st.none() | st.booleans() | st.integers(-10**20, 10**20) | st.floats()
                     | st.text(max_size=6),
                     lambda inner: st.lists(inner, max_size=4) | st.dictionaries(
