@@ -1,50 +1,61 @@
-"""Per-step solve time of the half-space QP (OSQP) against the exact-distance NLP (IPOPT).
+"""Per-step time of the MPC on every QP back-end against the exact-distance NLP (IPOPT), and of
+the whole control step (reference generator + MPC).
 
 The same closed-loop runs on the ``single_obstacle`` and ``dynamic_sequence`` examples with the
-``rg`` controller (reference generator + QP) and the ``nlp`` controller (reference generator +
-NLP): same model, same MPC weights, same Delta, interleaved in one process (each repeat runs
-every scenario with both controllers, alternating which goes first). The MPC time of a step is
-``MPCStep.setup_ms + solve_ms`` (half-spaces or obstacle offsets, linearisation along the shifted
-plan, data update, solve); ``total_ms`` adds unpacking the result. The reference generator is
-timed separately and is not part of the comparison.
+``rg`` controller (reference generator + QP) on each QP back-end (``--backends``, default all
+registered) and the ``nlp`` controller (reference generator + NLP): same model, same MPC weights,
+same Delta, interleaved in one process (each repeat runs every scenario with every controller,
+the order rotated). The MPC time of a step is ``MPCStep.setup_ms + solve_ms`` (parameters and
+obstacle slots, data function, the back-end's update, solve); ``total_ms`` adds reading the
+plan out; ``parts_ms`` splits it. The whole control step is the reference generator's call plus
+``total_ms``. ``qp`` is the default back-end (``MPCSettings().solver``).
+
+Accuracy: a separate, untimed pass over the same runs solves every step's QP (``MPC.qp_data``)
+again with IPOPT at 1e-12 and records the largest difference in the first input per back-end.
 
 Model: a bilinear Koopman model (lift dimension 11) trained directly on random excitation of each
 scenario's system with its disturbance (``make_model('bilinear')``, no closed-loop calibration, so
 the benchmark needs no cached model); Delta is fixed (``--delta``, default 0.05 m, the order of
-the margin the conformal calibration gives at 98 %). Both controllers use the very same model
-object and settings.
+the margin the conformal calibration gives at 98 %).
 
-A scaling sweep of the QP alone: 1 to 50 random static circles placed away from the straight
-path, horizon 10 to 50, the target as the reference.
+A scaling sweep of every back-end: 1 to 50 random static circles placed away from the straight
+path (at most ``obstacle_slots`` = 16 of them in the QP, the nearest), horizon 10 to 30, the
+target as the reference.
 
-    python benchmarks/timing.py [--json OUT] [--figure PNG] [--steps 200] [--seed 0] [--quick]
+    python benchmarks/timing.py [--json OUT] [--figure PNG] [--steps 200] [--repeats 3]
+                                [--seed 0] [--quick] [--backends daqp osqp piqp] [--compile]
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import logging
 import math
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 from tqdm.auto import tqdm
 
-from kcpmpc.data import collect_random
-from kcpmpc.lifting import make_model
-from kcpmpc.mpc import MPC, MPCSettings
-from kcpmpc.obstacles import Circle, Workspace
-from kcpmpc.scenario import example_path, load_scenario
-from kcpmpc.simulation import make_controller, run_scenario
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _common import write_json  # noqa: E402
+
+from kcpmpc.data import collect_random  # noqa: E402
+from kcpmpc.lifting import make_model  # noqa: E402
+from kcpmpc.mpc import MPC, MPCSettings  # noqa: E402
+from kcpmpc.obstacles import Circle, Workspace  # noqa: E402
+from kcpmpc.qp import qp_solver_names  # noqa: E402
+from kcpmpc.scenario import example_path, load_scenario  # noqa: E402
+from kcpmpc.simulation import make_controller, run_scenario  # noqa: E402
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 SCENARIOS = ("single_obstacle", "dynamic_sequence")
-CONTROLLERS = {"qp": "rg", "nlp": "nlp"}
 LIFT_DIM = 11
+PARTS = ("parameters", "data", "update", "solve", "plan")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -56,23 +67,35 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--repeats", type=int, default=None, help="repeats of every run (default 3, --quick 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the training data and the noise")
     p.add_argument("--delta", type=float, default=0.05, help="tightening margin Delta [m]")
-    p.add_argument("--horizon", type=int, default=10, help="horizon N of the QP vs NLP comparison")
+    p.add_argument("--horizon", type=int, default=10, help="horizon N of the comparison")
+    p.add_argument("--backends", nargs="+", default=None,
+                   help="QP back-ends to time (default: every registered one)")
     p.add_argument("--quick", action="store_true", help="CI-sized: 40 steps, small scaling grid")
     p.add_argument("--compile", action="store_true",
-                   help="compile the QP's data function to C (MPCSettings(compile=True)); the NLP "
+                   help="compile the QP data functions to C (MPCSettings(compile=True)); the NLP "
                    "stays as built, so say so when quoting the speedup")
+    p.add_argument("--accuracy-steps", type=int, default=None,
+                   help="steps per scenario of the accuracy pass (default 60, --quick 10)")
     p.add_argument("--scaling-obstacles", type=int, nargs="+", default=None,
                    help="obstacle counts of the scaling sweep (default 1 5 10 20 50; --quick 1 10)")
     p.add_argument("--scaling-horizons", type=int, nargs="+", default=None,
-                   help="horizons of the scaling sweep (default 10 20 30 50; --quick 10 20)")
+                   help="horizons of the scaling sweep (default 10 20 30; --quick 10 20)")
     p.add_argument("--scaling-steps", type=int, default=None,
                    help="steps per scaling configuration (default 150, --quick 30)")
     args = p.parse_args(argv)
     q = args.quick
     args.steps = args.steps or (40 if q else 200)
     args.repeats = args.repeats or (1 if q else 3)
+    args.accuracy_steps = args.accuracy_steps or (10 if q else 60)
+    args.backends = args.backends or list(qp_solver_names())
+    unknown = [b for b in args.backends if b not in qp_solver_names()]
+    if unknown:
+        p.error(f"--backends: unknown {unknown}; known: {', '.join(qp_solver_names())}")
+    args.default = MPCSettings().solver
+    if args.default not in args.backends:
+        args.backends.insert(0, args.default)
     args.scaling_obstacles = args.scaling_obstacles or ([1, 10] if q else [1, 5, 10, 20, 50])
-    args.scaling_horizons = args.scaling_horizons or ([10, 20] if q else [10, 20, 30, 50])
+    args.scaling_horizons = args.scaling_horizons or ([10, 20] if q else [10, 20, 30])
     args.scaling_steps = args.scaling_steps or (30 if q else 150)
     if args.figure is None:
         args.figure = str(Path(args.json).with_suffix(".png"))
@@ -89,15 +112,17 @@ def cpu_info() -> dict:
                     break
     except OSError:
         pass
-    return {"model": name or platform.machine(), "count": os.cpu_count(), "python": platform.python_version()}
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    return {"model": name or platform.machine(), "count": os.cpu_count(),
+            "python": platform.python_version(), "load_average_1min_at_end": load}
 
 
 def stats(values) -> dict:
     v = np.asarray(values, dtype=float)
     if v.size == 0:
-        return {"median_ms": math.nan, "p95_ms": math.nan, "max_ms": math.nan}
+        return {"median_ms": math.nan, "p95_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan}
     return {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95)),
-            "max_ms": float(v.max())}
+            "p99_ms": float(np.percentile(v, 99)), "max_ms": float(v.max())}
 
 
 class Recorder:
@@ -112,8 +137,8 @@ class Recorder:
     def clear(self):
         self.steps, self.reference_ms = [], []
 
-    def _record_step(self, x, waypoint, t):
-        s = self._step(x, waypoint, t)
+    def _record_step(self, x, waypoint, t, obstacles=None):
+        s = self._step(x, waypoint, t, obstacles=obstacles)
         self.steps.append(s)
         return s
 
@@ -135,85 +160,142 @@ def train_model(scenario, seed: int):
     return make_model("bilinear", scenario.system, LIFT_DIM, seed=seed).fit_trajectories(data)
 
 
-def closed_loop(args) -> dict:
-    settings = MPCSettings(horizon=args.horizon)
+def controllers(args) -> dict:
+    """name -> (controller, settings): every back-end under ``rg``, and the NLP."""
+    base = MPCSettings(horizon=args.horizon)
+    out = {b: ("rg", dataclasses.replace(base, solver=b, compile=args.compile)) for b in args.backends}
+    out["nlp"] = ("nlp", base)
+    return out
+
+
+def closed_loop(args):
+    ctrl_specs = controllers(args)
     setups = []
     for name in SCENARIOS:
         sc = load_scenario(example_path(name))
         model = train_model(sc, args.seed)
         ctrls = {}
-        for key, ctrl in CONTROLLERS.items():
-            own = dataclasses.replace(settings, compile=args.compile and key == "qp")
-            mpc, ref = make_controller(sc, model, ctrl, args.delta, own)
+        for key, (ctrl, settings) in ctrl_specs.items():
+            mpc, ref = make_controller(sc, model, ctrl, args.delta, settings)
             ctrls[key] = Recorder(mpc, ref)
         setups.append((name, sc, model, ctrls))
     # a short untimed warm-up of every controller (first calls allocate, load MUMPS, etc.)
     for name, sc, model, ctrls in setups:
         for key, rec in ctrls.items():
-            run_scenario(sc, model, CONTROLLERS[key], args.delta, seed=args.seed, max_steps=5,
+            run_scenario(sc, model, ctrl_specs[key][0], args.delta, seed=args.seed, max_steps=5,
                          controller_objects=(rec.mpc, rec))
             rec.clear()
-    runs = {(name, key): [] for name, *_ in setups for key in CONTROLLERS}
-    order = [(r, s, key) for r in range(args.repeats) for s in range(len(setups))
-             for key in (("qp", "nlp") if (r + s) % 2 == 0 else ("nlp", "qp"))]
+    keys = list(ctrl_specs)
+    runs = {(name, key): [] for name, *_ in setups for key in keys}
+    order = [(r, s, keys[(i + r + s) % len(keys)]) for r in range(args.repeats)
+             for s in range(len(setups)) for i in range(len(keys))]
     for r, s, key in tqdm(order, desc="closed-loop runs"):
         name, sc, model, ctrls = setups[s]
         rec = ctrls[key]
         rec.clear()
-        res = run_scenario(sc, model, CONTROLLERS[key], args.delta, seed=args.seed + r,
+        res = run_scenario(sc, model, ctrl_specs[key][0], args.delta, seed=args.seed + r,
                            max_steps=args.steps, controller_objects=(rec.mpc, rec))
         runs[(name, key)].append({"steps": list(rec.steps), "reference_ms": list(rec.reference_ms),
                                   "result": res})
     return setups, runs
 
 
+def _oracle_first_input(data, m):
+    """The QP's first input by IPOPT at 1e-12 on dense matrices (independent of every back-end)."""
+    P, A = data.P.toarray(), data.A.toarray()
+    H = P + P.T - np.diag(np.diag(P))
+    w = ca.SX.sym("w", len(data.q))
+    nlp = {"x": w, "f": 0.5 * ca.dot(w, ca.mtimes(ca.DM(H), w)) + ca.dot(ca.DM(data.q), w),
+           "g": ca.mtimes(ca.DM(A), w)}
+    solver = ca.nlpsol("oracle", "ipopt", nlp, {"print_time": False, "ipopt.print_level": 0,
+                                                "ipopt.sb": "yes", "ipopt.tol": 1e-12})
+    sol = solver(lbg=data.l, ubg=data.u)
+    return np.asarray(sol["x"]).ravel()[:m] if solver.stats()["success"] else None
+
+
+def accuracy(args, setups) -> dict:
+    """Largest |u_0 - u_0*| per back-end over the runs, u_0* from IPOPT on the same QP data."""
+    out = {}
+    for b in tqdm(args.backends, desc="accuracy"):
+        worst = 0.0
+        for name, sc, model, _ in setups:
+            mpc, ref = make_controller(sc, model, "rg", args.delta,
+                                       MPCSettings(horizon=args.horizon, solver=b))
+            step = mpc.step
+            diffs = []
+
+            def checked(x, waypoint, t, obstacles=None):
+                data = mpc.qp_data(x, waypoint, t, obstacles)
+                s = step(x, waypoint, t, obstacles=obstacles)
+                u_star = _oracle_first_input(data, mpc.m)
+                if not s.failed and u_star is not None:
+                    diffs.append(float(np.max(np.abs(s.inputs[0] - u_star))))
+                return s
+
+            mpc.step = checked
+            run_scenario(sc, model, "rg", args.delta, seed=args.seed, max_steps=args.accuracy_steps,
+                         controller_objects=(mpc, ref))
+            worst = max([worst] + diffs)
+        out[b] = worst
+    return out
+
+
+def _summary(steps, reference_ms, results=None) -> dict:
+    solved = [s for s in steps if not s.failed]
+    out = {**stats([s.setup_ms + s.solve_ms for s in steps]),
+           "total": stats([s.total_ms for s in steps]),
+           "setup": stats([s.setup_ms for s in steps]),
+           "solve": stats([s.solve_ms for s in steps]),
+           "reference": stats(reference_ms),
+           "step": stats([r + s.total_ms for r, s in zip(reference_ms, steps)]),
+           "parts_median_ms": {k: float(np.median([s.parts_ms[k] for s in solved])) if solved
+                               else math.nan for k in PARTS},
+           "iterations_median": float(np.median([s.iterations for s in solved])) if solved else math.nan,
+           "iterations_max": int(max((s.iterations for s in solved), default=0)),
+           "n_steps": len(steps), "failures": int(sum(s.failed for s in steps)),
+           "slack_active_steps": int(sum(s.slack_active for s in steps))}
+    if results is not None:
+        out.update({"reached_all": [bool(r.reached_all) for r in results],
+                    "collision_steps": [int(r.collision_steps) for r in results],
+                    "min_clearance": [float(r.min_clearance) for r in results]})
+    return out
+
+
 def summarize(args, setups, runs) -> dict:
+    keys = list(args.backends) + ["nlp"]
     out = {"per_scenario": {}}
-    pooled = {key: {"mpc": [], "total": [], "setup": [], "solve": [], "iters": [], "ref": []}
-              for key in CONTROLLERS}
-    for name, sc, model, ctrls in setups:
+    pooled = {key: ([], []) for key in keys}
+    for name, *_ in setups:
         per = {}
-        for key in CONTROLLERS:
+        for key in keys:
             steps = [s for run in runs[(name, key)] for s in run["steps"]]
-            solved = [s for s in steps if s.status == "solved"]
-            mpc_ms = [s.setup_ms + s.solve_ms for s in steps]
             ref_ms = [v for run in runs[(name, key)] for v in run["reference_ms"]]
-            results = [run["result"] for run in runs[(name, key)]]
-            per[key] = {**stats(mpc_ms),
-                        "total": stats([s.total_ms for s in steps]),
-                        "setup": stats([s.setup_ms for s in steps]),
-                        "solve": stats([s.solve_ms for s in steps]),
-                        "reference": stats(ref_ms),
-                        "iterations_median": float(np.median([s.iterations for s in solved])) if solved else math.nan,
-                        "iterations_max": int(max((s.iterations for s in solved), default=0)),
-                        "n_steps": len(steps), "failures": int(sum(s.failed for s in steps)),
-                        "slack_active_steps": int(sum(s.slack_active for s in steps)),
-                        "reached_all": [bool(r.reached_all) for r in results],
-                        "collision_steps": [int(r.collision_steps) for r in results],
-                        "min_clearance": [float(r.min_clearance) for r in results]}
-            p = pooled[key]
-            p["mpc"] += mpc_ms
-            p["total"] += [s.total_ms for s in steps]
-            p["setup"] += [s.setup_ms for s in steps]
-            p["solve"] += [s.solve_ms for s in steps]
-            p["iters"] += [s.iterations for s in solved]
-            p["ref"] += ref_ms
+            per[key] = _summary(steps, ref_ms, [run["result"] for run in runs[(name, key)]])
+            pooled[key][0].extend(steps)
+            pooled[key][1].extend(ref_ms)
+        per["qp"] = per[args.default]
         per["speedup_median"] = per["nlp"]["median_ms"] / per["qp"]["median_ms"]
         out["per_scenario"][name] = per
-    for key in CONTROLLERS:
-        p = pooled[key]
-        out[key] = {**stats(p["mpc"]), "total": stats(p["total"]), "setup": stats(p["setup"]),
-                    "solve": stats(p["solve"]), "n_steps": len(p["mpc"])}
+    every = {key: _summary(*pooled[key]) for key in keys}
+    out["backends"] = {b: every[b] for b in args.backends}
+    out["qp_solver"] = args.default
+    out["qp"] = every[args.default]
+    out["nlp"] = every["nlp"]
+    out["step"] = {k: out["qp"]["step"][k] for k in ("median_ms", "p95_ms", "p99_ms")}
+    for b, d in out["backends"].items():
+        d["speedup_median"] = out["nlp"]["median_ms"] / d["median_ms"]
     out["speedup_median"] = out["nlp"]["median_ms"] / out["qp"]["median_ms"]
     out["speedup_p95"] = out["nlp"]["p95_ms"] / out["qp"]["p95_ms"]
-    out["n_steps"] = len(pooled["qp"]["mpc"]) + len(pooled["nlp"]["mpc"])
+    out["n_steps"] = sum(len(pooled[k][0]) for k in keys)
     out["horizon"] = args.horizon
     out["lift_dim"] = LIFT_DIM
     out["delta"] = args.delta
-    out["ipopt_iterations_median"] = float(np.median(pooled["nlp"]["iters"]))
-    out["osqp_iterations_median"] = float(np.median(pooled["qp"]["iters"]))
-    out["reference_ms"] = stats(pooled["qp"]["ref"] + pooled["nlp"]["ref"])
-    out["_samples"] = {key: pooled[key]["mpc"] for key in CONTROLLERS}
+    out["ipopt_iterations_median"] = out["nlp"]["iterations_median"]
+    out["qp_iterations_median"] = out["qp"]["iterations_median"]
+    if "osqp" in out["backends"]:
+        out["osqp_iterations_median"] = out["backends"]["osqp"]["iterations_median"]
+    out["reference_ms"] = out["qp"]["reference"]
+    out["_samples"] = {key: [s.setup_ms + s.solve_ms for s in pooled[key][0]] for key in keys}
     return out
 
 
@@ -232,16 +314,18 @@ def random_circles(rng, n, start, target, clearance=0.6):
 
 
 def scaling(args, model, system) -> dict:
+    """Every back-end on every (obstacles, horizon) of the grid, the same fields."""
     rng = np.random.default_rng(args.seed)
     start, target = np.array([-2.0, 0.0]), np.array([2.0, 0.0])
     ws = Workspace([-3.0, -3.0], [3.0, 3.0])
-    grid = [(n, N) for n in args.scaling_obstacles for N in args.scaling_horizons]
     fields = {n: random_circles(rng, n, start, target) for n in args.scaling_obstacles}
+    grid = [(b, n, N) for b in args.backends for n in args.scaling_obstacles
+            for N in args.scaling_horizons]
     rows = []
-    for n, N in tqdm(grid, desc="QP scaling"):
+    for b, n, N in tqdm(grid, desc="QP scaling"):
         t0 = time.perf_counter()
         mpc = MPC(model, system, fields[n], ws, radius=0.0, delta=args.delta,
-                  settings=MPCSettings(horizon=N, compile=args.compile))
+                  settings=MPCSettings(horizon=N, solver=b, compile=args.compile))
         build_s = time.perf_counter() - t0
         x = np.array([start[0], start[1], 0.0])
         ms, iters, failures = [], [], 0
@@ -251,11 +335,12 @@ def scaling(args, model, system) -> dict:
             iters.append(s.iterations)
             failures += s.failed
             x = system.step(x, s.u)
-        rows.append({"obstacles": n, "horizon": N, **stats(ms[1:] or ms),
+        rows.append({"backend": b, "obstacles": n, "horizon": N, **stats(ms[1:] or ms),
                      "iterations_median": float(np.median(iters)), "failures": int(failures),
                      "build_s": build_s, "n_steps": len(ms)})
-    return {"rows": rows, "obstacles": list(args.scaling_obstacles),
-            "horizons": list(args.scaling_horizons), "steps": args.scaling_steps}
+    return {"rows": rows, "backends": list(args.backends), "obstacles": list(args.scaling_obstacles),
+            "horizons": list(args.scaling_horizons), "steps": args.scaling_steps,
+            "obstacle_slots": MPCSettings().obstacle_slots}
 
 
 # -- output -----------------------------------------------------------------------------------------
@@ -271,27 +356,29 @@ def table(rows, columns):
 
 def print_report(out):
     print(f"\nMPC step (setup + solve) in ms, N = {out['horizon']}, lift dim = {out['lift_dim']}, "
-          f"Delta = {out['delta']}, CPU: {out['cpu']['model']} ({out['cpu']['count']} cores)")
+          f"Delta = {out['delta']}, CPU: {out['cpu']['model']} ({out['cpu']['count']} cores, "
+          f"load {out['cpu']['load_average_1min_at_end']})")
     rows = []
-    for name, per in list(out["per_scenario"].items()) + [("all", out)]:
-        for key in CONTROLLERS:
-            d = per[key]
-            rows.append({"scenario": name, "solver": key, "steps": d["n_steps"], "median": d["median_ms"],
-                         "p95": d["p95_ms"], "max": d["max_ms"], "total_median": d["total"]["median_ms"],
-                         "solve_median": d["solve"]["median_ms"],
-                         "iters": d.get("iterations_median",
-                                        out["osqp_iterations_median" if key == "qp" else "ipopt_iterations_median"]),
-                         "speedup": per["speedup_median"] if key == "nlp" else 1.0})
-    table(rows, ["scenario", "solver", "steps", "median", "p95", "max", "total_median", "solve_median",
-                 "iters", "speedup"])
-    print(f"\nreference generator (excluded above): median {out['reference_ms']['median_ms']:.3g} ms, "
-          f"p95 {out['reference_ms']['p95_ms']:.3g} ms")
-    print("\nQP scaling: step ms (setup + solve), median / p95")
+    for key, d in list(out["backends"].items()) + [("nlp", out["nlp"])]:
+        rows.append({"solver": key + (" (default)" if key == out["qp_solver"] else ""),
+                     "steps": d["n_steps"], "median": d["median_ms"], "p95": d["p95_ms"],
+                     "p99": d["p99_ms"], "max": d["max_ms"], "iters": d["iterations_median"],
+                     "step_median": d["step"]["median_ms"], "step_p99": d["step"]["p99_ms"],
+                     "nlp/this": out["nlp"]["median_ms"] / d["median_ms"],
+                     "max_du0": out["first_input_max_diff"].get(key, math.nan)})
+    table(rows, ["solver", "steps", "median", "p95", "p99", "max", "iters", "step_median",
+                 "step_p99", "nlp/this", "max_du0"])
+    print("\nparts of the default back-end's step (median ms): " +
+          ", ".join(f"{k} {v:.3g}" for k, v in out["qp"]["parts_median_ms"].items()) +
+          f"; reference generator {out['qp']['reference']['median_ms']:.3g} "
+          f"(p95 {out['qp']['reference']['p95_ms']:.3g})")
+    print("\nQP scaling: step ms (setup + solve), median / p99")
     sc = out["scaling"]
-    by = {(r["obstacles"], r["horizon"]): r for r in sc["rows"]}
-    rows = [{"obstacles": n, **{f"N={N}": f"{by[(n, N)]['median_ms']:.3g} / {by[(n, N)]['p95_ms']:.3g}"
-                                for N in sc["horizons"]}} for n in sc["obstacles"]]
-    table(rows, ["obstacles"] + [f"N={N}" for N in sc["horizons"]])
+    by = {(r["backend"], r["obstacles"], r["horizon"]): r for r in sc["rows"]}
+    rows = [{"backend": b, "obstacles": n,
+             **{f"N={N}": f"{by[(b, n, N)]['median_ms']:.3g} / {by[(b, n, N)]['p99_ms']:.3g}"
+                for N in sc["horizons"]}} for b in sc["backends"] for n in sc["obstacles"]]
+    table(rows, ["backend", "obstacles"] + [f"N={N}" for N in sc["horizons"]])
 
 
 def figure(out, samples, path):
@@ -300,25 +387,27 @@ def figure(out, samples, path):
     import matplotlib.pyplot as plt
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
-    lo = max(min(min(v) for v in samples.values()), 1e-3)
-    hi = max(max(v) for v in samples.values())
+    lo = max(min(min(v) for v in samples.values() if v), 1e-3)
+    hi = max(max(v) for v in samples.values() if v)
     bins = np.logspace(np.log10(lo), np.log10(hi), 50)
-    for key, color in (("qp", "tab:blue"), ("nlp", "tab:orange")):
-        ax1.hist(samples[key], bins=bins, alpha=0.6, color=color,
-                 label=f"{key.upper()} (median {out[key]['median_ms']:.2f} ms)")
+    for key, v in samples.items():
+        median = out["nlp" if key == "nlp" else "backends"]
+        median = (median if key == "nlp" else median[key])["median_ms"]
+        ax1.hist(v, bins=bins, alpha=0.5, label=f"{key} (median {median:.2f} ms)")
     ax1.set_xscale("log")
     ax1.set_xlabel("MPC step time (setup + solve) [ms]")
     ax1.set_ylabel("steps")
-    ax1.set_title(f"QP vs NLP, N = {out['horizon']}: {out['speedup_median']:.1f}x median speedup")
-    ax1.legend()
+    ax1.set_title(f"N = {out['horizon']}: NLP / {out['qp_solver']} = {out['speedup_median']:.0f}x (median)")
+    ax1.legend(fontsize=8)
     sc = out["scaling"]
-    for n in sc["obstacles"]:
-        rows = [r for r in sc["rows"] if r["obstacles"] == n]
-        ax2.plot([r["horizon"] for r in rows], [r["median_ms"] for r in rows], "o-", label=f"{n} obstacles")
+    n_mid = sc["obstacles"][len(sc["obstacles"]) // 2]
+    for b in sc["backends"]:
+        rows = [r for r in sc["rows"] if r["backend"] == b and r["obstacles"] == n_mid]
+        ax2.plot([r["horizon"] for r in rows], [r["median_ms"] for r in rows], "o-", label=b)
     ax2.set_xlabel("horizon N")
     ax2.set_ylabel("median QP step [ms]")
     ax2.set_yscale("log")
-    ax2.set_title("QP scaling")
+    ax2.set_title(f"scaling, {n_mid} obstacles")
     ax2.legend(fontsize=8)
     fig.tight_layout()
     path = Path(path)
@@ -328,37 +417,27 @@ def figure(out, samples, path):
     print(f"wrote {path}")
 
 
-def _clean(obj):
-    if isinstance(obj, dict):
-        return {str(k): _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(obj) else None
-    return obj
-
-
 def main(argv=None) -> dict:
     args = parse_args(argv)
     logging.getLogger("kcpmpc").setLevel(logging.ERROR)  # per-step reference/fallback warnings
     setups, runs = closed_loop(args)
     out = summarize(args, setups, runs)
     samples = out.pop("_samples")
+    out["first_input_max_diff"] = accuracy(args, setups)
+    for b, d in out["backends"].items():
+        d["first_input_max_diff"] = out["first_input_max_diff"][b]
+    _, sc0, model0, _ = setups[0]
+    out["scaling"] = scaling(args, model0, sc0.system)
     out["cpu"] = cpu_info()
     out["settings"] = {"steps": args.steps, "repeats": args.repeats, "seed": args.seed,
                        "scenarios": list(SCENARIOS), "model": f"bilinear, dim {LIFT_DIM}, trained "
-                       "on 100 x 50 random-excitation steps", "mpc": MPCSettings(horizon=args.horizon).__dict__,
-                       "qp_compiled": bool(args.compile)}
-    _, sc0, model0, _ = setups[0]
-    out["scaling"] = scaling(args, model0, sc0.system)
+                       "on 100 x 50 random-excitation steps",
+                       "mpc": {k: v for k, v in MPCSettings(horizon=args.horizon).__dict__.items()},
+                       "backends": list(args.backends), "qp_compiled": bool(args.compile),
+                       "command": "python benchmarks/timing.py " + " ".join(sys.argv[1:] if argv is None else argv)}
     print_report(out)
-    path = Path(args.json)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_clean(out), indent=1) + "\n")
     figure(out, samples, args.figure)
-    print(f"wrote {path}")
+    write_json(args.json, out)
     return out
 
 

@@ -40,6 +40,7 @@ from .qp import Status, make_qp_solver, qp_solver_names
 __all__ = ["MPCSettings", "MPCStep", "MPC", "QPData", "Status", "CONSTRAINT_FORMS"]
 
 log = logging.getLogger(__name__)
+_PARTS = ("parameters", "data", "update", "solve", "plan")
 _SLACK_ACTIVE = 2e-3  # metres: a slack above this counts as "needed" (twice the QP tolerance)
 
 
@@ -118,7 +119,10 @@ class MPCStep:
     """What one control step returns. Times in milliseconds (``time.perf_counter``):
     ``setup_ms`` everything before the solver is entered (parameters, data evaluation, the
     back-end's ``update`` and warm start), ``solve_ms`` the solver call alone, ``total_ms`` the
-    whole ``MPC.step`` (setup, solve and the plan read out of the solution)."""
+    whole ``MPC.step`` (setup, solve and the plan read out of the solution). ``parts_ms`` splits a
+    solved step's total into ``parameters`` (state checks, the parameter vector, the obstacle
+    slots), ``data`` (the QP data function; 0 for the NLP), ``update`` (the back-end's update and
+    warm start), ``solve`` and ``plan`` (inputs, plan and slacks read out)."""
 
     u: np.ndarray
     plan: np.ndarray            # predicted positions (N + 1, 2), the current one first
@@ -130,6 +134,7 @@ class MPCStep:
     setup_ms: float
     solve_ms: float
     total_ms: float
+    parts_ms: dict = field(default_factory=dict)  # a solved step: see _PARTS
 
     @property
     def slack_active(self) -> bool:
@@ -483,6 +488,7 @@ class MPC:
             return self._fallback(x, Status.FALLBACK_NAN_INPUT, "a non-finite state or reference",
                                   t_start, 0.0)
         ubar, theta = self._theta(x, ref, t, obstacles)
+        self._t_parameters = self._t_data = time.perf_counter()
         if self.qp:
             return self._step_qp(x, theta, t_start)
         return self._step_nlp(x, ubar, theta, t_start)
@@ -490,6 +496,7 @@ class MPC:
     def _step_qp(self, x, theta, t_start) -> MPCStep:
         self._qp_args[0][:] = theta
         self._qp_eval()
+        self._t_data = time.perf_counter()
         q, Ax, minus_g0, Px = self._qp_outs[:4]
         backend = self.backend
         backend.update(q=q, l=self._lo_const + minus_g0, u=self._hi_const + minus_g0,
@@ -561,10 +568,13 @@ class MPC:
         plan = np.vstack([x[self._pos], self._plan])
         u = self.system.clip_input(U[0])
         self._u_prev = u
+        t_end = time.perf_counter()
+        marks = (t_start, self._t_parameters, self._t_data, t_setup, t_solve, t_end)
+        parts = {k: 1e3 * (b - a) for k, a, b in zip(_PARTS, marks[:-1], marks[1:])}
         return MPCStep(u=u, plan=plan, inputs=U.copy(), slack_shared=max(eps_s, 0.0),
                        slacks=np.maximum(eps, 0.0), status=status, iterations=iterations,
                        setup_ms=1e3 * (t_setup - t_start), solve_ms=1e3 * (t_solve - t_setup),
-                       total_ms=1e3 * (time.perf_counter() - t_start))
+                       total_ms=1e3 * (t_end - t_start), parts_ms=parts)
 
     def _fallback(self, x, status, detail, t_start, solve_ms, t_setup=None) -> MPCStep:
         """Safe fallback: the next input of the shifted previous plan, else the stop input."""

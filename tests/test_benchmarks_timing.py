@@ -18,17 +18,28 @@ def test_timing_quick_writes_the_json_and_figure(tmp_path):
     proc = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--steps", "10", "--json", str(out),
                            "--scaling-obstacles", "1", "3", "--scaling-horizons", "10",
                            "--scaling-steps", "5"],
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert str(out) in proc.stdout
     data = json.loads(out.read_text())
     for key in ("qp", "nlp"):
-        for stat in ("median_ms", "p95_ms", "max_ms"):
+        for stat in ("median_ms", "p95_ms", "p99_ms", "max_ms"):
             assert positive(data[key][stat]), (key, stat)
-        assert data[key]["median_ms"] <= data[key]["p95_ms"] <= data[key]["max_ms"]
+        assert data[key]["median_ms"] <= data[key]["p95_ms"] <= data[key]["p99_ms"] <= data[key]["max_ms"]
         assert positive(data[key]["total"]["median_ms"])
+    assert set(data["backends"]) == {"osqp", "daqp", "piqp"} and data["qp_solver"] == "daqp"
+    for name, b in data["backends"].items():
+        for stat in ("median_ms", "p95_ms", "p99_ms", "max_ms", "iterations_median"):
+            assert positive(b[stat]), (name, stat)
+        assert set(b["parts_median_ms"]) == {"parameters", "data", "update", "solve", "plan"}
+        assert 0 <= data["first_input_max_diff"][name] < 0.2
+    assert data["qp"]["median_ms"] == data["backends"]["daqp"]["median_ms"]
+    assert data["first_input_max_diff"]["daqp"] < 1e-4  # an exact active-set solution
+    step = data["step"]
+    assert step["median_ms"] <= step["p95_ms"] <= step["p99_ms"]
+    assert step["median_ms"] >= data["qp"]["median_ms"]  # the reference generator on top
     for key in ("speedup_median", "n_steps", "horizon", "lift_dim", "ipopt_iterations_median",
-                "osqp_iterations_median"):
+                "osqp_iterations_median", "qp_iterations_median"):
         assert positive(data[key]), key
     assert data["horizon"] == 10 and data["lift_dim"] == 11
     assert data["cpu"]["model"] and data["cpu"]["count"] >= 1
@@ -37,7 +48,8 @@ def test_timing_quick_writes_the_json_and_figure(tmp_path):
         assert 0 < per["qp"]["n_steps"] <= 10 and 0 < per["nlp"]["n_steps"] <= 10
         assert positive(per["speedup_median"])
     rows = data["scaling"]["rows"]
-    assert {(r["obstacles"], r["horizon"]) for r in rows} == {(1, 10), (3, 10)}
+    assert {(r["backend"], r["obstacles"], r["horizon"]) for r in rows} == {
+        (b, n, 10) for b in ("osqp", "daqp", "piqp") for n in (1, 3)}
     assert all(positive(r["median_ms"]) and positive(r["p95_ms"]) for r in rows)
     figure = out.with_suffix(".png")
     assert figure.is_file() and figure.stat().st_size > 1000

@@ -6,13 +6,10 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from kcpmpc.data import collect_random
-from kcpmpc.lifting import make_model
 from kcpmpc.mpc import MPC, MPCSettings, Status
 from kcpmpc.obstacles import Circle, Polygon, Workspace
 from kcpmpc.qp import (DAQPBackend, OSQPBackend, QPResult, make_qp_solver, qp_solver_names,
                        register_qp_solver)
-from kcpmpc.systems import Unicycle
 
 BACKENDS = ["osqp", "daqp", "piqp"]
 OBSTACLES = [Circle([0.0, 0.0], 0.3), Polygon([[0.3, 0.5], [0.8, 0.5], [0.8, 0.9], [0.3, 0.9]]),
@@ -23,13 +20,13 @@ STARTS = [np.array([-0.45, 0.0, 0.0]), np.array([-0.9, 0.4, -0.3]), np.array([-0
 
 
 @pytest.fixture(scope="module")
-def system():
-    return Unicycle()
+def system(unicycle):
+    return unicycle
 
 
 @pytest.fixture(scope="module")
-def model(system):
-    return make_model("bilinear", system, 11).fit_trajectories(collect_random(system, 60, 40))
+def model(unicycle_bilinear):
+    return unicycle_bilinear
 
 
 def make(model, system, solver, delta=0.05, **kw):

@@ -3,23 +3,20 @@
 import numpy as np
 import pytest
 
-from kcpmpc.data import collect_random
-from kcpmpc.lifting import make_model
 from kcpmpc.mpc import MPC, MPCSettings, Status
 from kcpmpc.obstacles import Circle, Polygon
 from kcpmpc.scenario import MAX_OBSTACLES, parse_scenario
 from kcpmpc.simulation import run_scenario
-from kcpmpc.systems import Unicycle
 
 
 @pytest.fixture(scope="module")
-def system():
-    return Unicycle()
+def system(unicycle):
+    return unicycle
 
 
 @pytest.fixture(scope="module")
-def model(system):
-    return make_model("bilinear", system, 11).fit_trajectories(collect_random(system, 60, 40))
+def model(unicycle_bilinear):
+    return unicycle_bilinear
 
 
 def scattered(rng, n, half, keep_clear):
