@@ -37,7 +37,6 @@ import sys
 import time
 from pathlib import Path
 
-import casadi as ca
 import numpy as np
 from tqdm.auto import tqdm
 
@@ -48,7 +47,7 @@ from kcpmpc.data import collect_random  # noqa: E402
 from kcpmpc.lifting import make_model  # noqa: E402
 from kcpmpc.mpc import MPC, MPCSettings  # noqa: E402
 from kcpmpc.obstacles import Circle, Workspace  # noqa: E402
-from kcpmpc.qp import qp_solver_names  # noqa: E402
+from kcpmpc.qp import qp_solver_names, reference_solution  # noqa: E402
 from kcpmpc.scenario import example_path, load_scenario  # noqa: E402
 from kcpmpc.simulation import make_controller, run_scenario  # noqa: E402
 
@@ -200,19 +199,6 @@ def closed_loop(args):
     return setups, runs
 
 
-def _oracle_first_input(data, m):
-    """The QP's first input by IPOPT at 1e-12 on dense matrices (independent of every back-end)."""
-    P, A = data.P.toarray(), data.A.toarray()
-    H = P + P.T - np.diag(np.diag(P))
-    w = ca.SX.sym("w", len(data.q))
-    nlp = {"x": w, "f": 0.5 * ca.dot(w, ca.mtimes(ca.DM(H), w)) + ca.dot(ca.DM(data.q), w),
-           "g": ca.mtimes(ca.DM(A), w)}
-    solver = ca.nlpsol("oracle", "ipopt", nlp, {"print_time": False, "ipopt.print_level": 0,
-                                                "ipopt.sb": "yes", "ipopt.tol": 1e-12})
-    sol = solver(lbg=data.l, ubg=data.u)
-    return np.asarray(sol["x"]).ravel()[:m] if solver.stats()["success"] else None
-
-
 def accuracy(args, setups) -> dict:
     """Largest |u_0 - u_0*| per back-end over the runs, u_0* from IPOPT on the same QP data."""
     out = {}
@@ -227,9 +213,9 @@ def accuracy(args, setups) -> dict:
             def checked(x, waypoint, t, obstacles=None):
                 data = mpc.qp_data(x, waypoint, t, obstacles)
                 s = step(x, waypoint, t, obstacles=obstacles)
-                u_star = _oracle_first_input(data, mpc.m)
-                if not s.failed and u_star is not None:
-                    diffs.append(float(np.max(np.abs(s.inputs[0] - u_star))))
+                w_star = reference_solution(*data)
+                if not s.failed and w_star is not None:
+                    diffs.append(float(np.max(np.abs(s.inputs[0] - w_star[:mpc.m]))))
                 return s
 
             mpc.step = checked

@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 
 __all__ = ["Status", "QPResult", "OSQPBackend", "DAQPBackend", "PIQPBackend",
-           "register_qp_solver", "qp_solver_names", "make_qp_solver"]
+           "register_qp_solver", "qp_solver_names", "make_qp_solver", "reference_solution"]
 
 _INF = 1e30  # bounds beyond this are infinite for DAQP and PIQP
 
@@ -371,6 +371,23 @@ class PIQPBackend:
         lam_rows = np.concatenate([np.asarray(res.y, float), lam_in])
         y = rows.row_duals(lam_x, lam_rows, self._Ax)
         return _checked(mapping.get(status, Status.FALLBACK_NUMERICAL), res.info.iter, res.x, y)
+
+
+# -- a reference solution -------------------------------------------------------------------------
+def reference_solution(P: sp.csc_matrix, q, A: sp.csc_matrix, l, u, tol: float = 1e-12):
+    """The QP solved by IPOPT (interior point, through CasADi, dense matrices) to ``tol``: a
+    slow, tight reference independent of every back-end above, for tests and benchmarks.
+    Returns x, or None when IPOPT does not succeed."""
+    import casadi as ca
+    P, A = sp.csc_matrix(P).toarray(), sp.csc_matrix(A).toarray()
+    H = P + P.T - np.diag(np.diag(P))
+    w = ca.SX.sym("w", len(q))
+    nlp = {"x": w, "f": 0.5 * ca.dot(w, ca.mtimes(ca.DM(H), w)) + ca.dot(ca.DM(q), w),
+           "g": ca.mtimes(ca.DM(A), w)}
+    solver = ca.nlpsol("reference", "ipopt", nlp, {"print_time": False, "ipopt.print_level": 0,
+                                                   "ipopt.sb": "yes", "ipopt.tol": tol})
+    sol = solver(lbg=l, ubg=u)
+    return np.asarray(sol["x"]).ravel() if solver.stats()["success"] else None
 
 
 # -- the registry -----------------------------------------------------------------------------------

@@ -10,7 +10,7 @@ import pytest
 from kcpmpc.data import collect_random
 from kcpmpc.lifting import make_model
 from kcpmpc.mpc import MPC, MPCSettings, Status
-from kcpmpc.qp import OSQPBackend, QPResult
+from kcpmpc.qp import OSQPBackend, QPResult, reference_solution
 from kcpmpc.obstacles import Circle, ObstacleSet, Workspace
 from kcpmpc.systems import Unicycle
 
@@ -134,16 +134,9 @@ def test_qp_data_solved_by_ipopt_gives_osqps_solution(bilinear, system):
 
 
 def ipopt_qp(P, q, A, l, u):
-    """min 1/2 w'Pw + q'w s.t. l <= Aw <= u (P upper triangular) by IPOPT at 1e-12."""
-    H = P.toarray() + P.toarray().T - np.diag(P.diagonal())
-    w = ca.SX.sym("w", len(q))
-    nlp = {"x": w, "f": 0.5 * ca.dot(w, ca.mtimes(ca.DM(H), w)) + ca.dot(ca.DM(q), w),
-           "g": ca.mtimes(ca.DM(A.toarray()), w)}
-    solver = ca.nlpsol("check", "ipopt", nlp, {"print_time": False, "ipopt.print_level": 0,
-                                               "ipopt.sb": "yes", "ipopt.tol": 1e-12})
-    sol = solver(lbg=l, ubg=u)
-    assert solver.stats()["success"]
-    return np.asarray(sol["x"]).ravel()
+    w = reference_solution(P, q, A, l, u)
+    assert w is not None
+    return w
 
 
 def test_qp_and_nlp_agree_in_free_space(bilinear, system):

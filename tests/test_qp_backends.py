@@ -2,14 +2,13 @@
 back-end plugged in through ``MPCSettings(solver=...)``."""
 import logging
 
-import casadi as ca
 import numpy as np
 import pytest
 
 from kcpmpc.mpc import MPC, MPCSettings, Status
 from kcpmpc.obstacles import Circle, Polygon, Workspace
 from kcpmpc.qp import (DAQPBackend, OSQPBackend, QPResult, make_qp_solver, qp_solver_names,
-                       register_qp_solver)
+                       reference_solution, register_qp_solver)
 
 BACKENDS = ["osqp", "daqp", "piqp"]
 OBSTACLES = [Circle([0.0, 0.0], 0.3), Polygon([[0.3, 0.5], [0.8, 0.5], [0.8, 0.9], [0.3, 0.9]]),
@@ -34,18 +33,10 @@ def make(model, system, solver, delta=0.05, **kw):
 
 
 def oracle(data):
-    """The same QP (P, q, A, l, u) solved by IPOPT at 1e-12 on dense matrices: an independent
-    solve of the numbers, whatever the back-end."""
-    P, A = data.P.toarray(), data.A.toarray()
-    H = P + P.T - np.diag(np.diag(P))
-    w = ca.SX.sym("w", len(data.q))
-    nlp = {"x": w, "f": 0.5 * ca.dot(w, ca.mtimes(ca.DM(H), w)) + ca.dot(ca.DM(data.q), w),
-           "g": ca.mtimes(ca.DM(A), w)}
-    solver = ca.nlpsol("oracle", "ipopt", nlp, {"print_time": False, "ipopt.print_level": 0,
-                                                "ipopt.sb": "yes", "ipopt.tol": 1e-12})
-    sol = solver(lbg=data.l, ubg=data.u)
-    assert solver.stats()["success"]
-    return np.asarray(sol["x"]).ravel()
+    """The same QP solved by IPOPT at 1e-12 (independent of every back-end)."""
+    w = reference_solution(*data)
+    assert w is not None
+    return w
 
 
 @pytest.mark.parametrize("solver", BACKENDS)
