@@ -17,15 +17,17 @@ from typing import Dict, Optional, Sequence
 
 import casadi as ca
 import numpy as np
-from sklearn.base import BaseEstimator, TransformerMixin, clone
+from sklearn.base import BaseEstimator, clone
 
 from .data import Trajectories, check_finite, collect_random
-from .dictionary import (BLOCKS, CASADI, NUMPY, RBF, Components, Dictionary, Inputs, Map, Polynomial,
-                         Product, Saturation, State, Trig, monomials)
+from .dictionary import (BLOCKS, CASADI, NUMPY, RBF, Components, Dictionary, Inputs, Map, Product,
+                         Saturation, monomials, state_blocks)
 from .modelfile import load_model, register_model_class, save_model
 
-__all__ = ["StateRBFLift", "KoopmanModel", "make_model", "save_model", "load_model", "evaluate_model",
-           "LIFT_NAMES"]
+__all__ = ["StateRBFLift", "KoopmanModel", "make_model", "fit_model", "save_model", "load_model",
+           "evaluate_model", "horizon_position_errors", "register_input_dictionary", "LIFT_NAMES",
+           "AUTO_CANDIDATES"]
+
 
 class StateRBFLift(Dictionary):
     """EDMD dictionary g(x) = [x, cos(x_a), sin(x_a), x_s^d cos(x_a), x_s^d sin(x_a), psi_1(x), ..., psi_k(x)].
@@ -83,13 +85,9 @@ class StateRBFLift(Dictionary):
             raise ValueError(f"lift dimension n_features={self.n_features} is smaller than the state "
                              f"part of the lift ({n_state}: the state, cos/sin of each angle and "
                              f"their products)")
-        angles = tuple(self.angle_indices)
-        blocks = [State(), Trig(angles)] if angles else [State()]
-        if angles:
-            blocks += [Product([Polynomial((int(s),), degree=int(self.product_degree)), Trig(angles)])
-                       for s in self.product_indices]
-        return blocks + [RBF(int(self.n_features) - n_state, self.kernel, angles, self.length_scale,
-                             self.random_state)]
+        return state_blocks(self.angle_indices, self.product_indices, self.product_degree) + [
+            RBF(int(self.n_features) - n_state, self.kernel, tuple(self.angle_indices), self.length_scale,
+                self.random_state)]
 
     def fit(self, X, y=None) -> "StateRBFLift":
         return super().fit(X)
@@ -123,11 +121,14 @@ class KoopmanModel(BaseEstimator):
         return "bilinear" if self.bilinear else "edmd"
 
     # -- fitting -------------------------------------------------------------------------
-    def _lifted_input(self, x: list, u: list, m) -> list:
-        """m(w) for the columns of x_hat and u (numpy arrays or CasADi scalars)."""
+    def _input_features(self, x: list, u: list, m) -> list:
+        """w = h(x_hat, u) for the columns of x_hat and u (numpy arrays or CasADi scalars)."""
         h = getattr(self, "inputs_", None)
-        w = list(u) if h is None else h._features(x, u, m)
-        return monomials(w, self.input_degree)
+        return list(u) if h is None else h._features(x, u, m)
+
+    def _lifted_input(self, x: list, u: list, m) -> list:
+        """m(w): the monomials of w of degree 1..input_degree."""
+        return monomials(self._input_features(x, u, m), self.input_degree)
 
     def _input_matrix(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
         cols = self._lifted_input([X[:, i] for i in range(X.shape[1])],
@@ -264,7 +265,7 @@ def register_model(cls: type, lift_cls: type | None = None) -> type:
     return register_model_class(cls)
 
 
-LIFT_NAMES = ("edmd", "bilinear", "mlp", "mlp-bilinear", "auto")
+LIFT_NAMES = ("edmd", "bilinear", "mlp", "mlp-bilinear", "mlp-input", "auto")
 
 
 def bicycle_inputs() -> tuple:
@@ -288,14 +289,29 @@ def unicycle_inputs() -> tuple:
     return None, 2
 
 
+def ackermann_inputs() -> tuple:
+    """Ackermann kinematics with the steering angle in the state (IR-SIM's ``acker``: state
+    (x, y, theta, psi), input (v, psi command), theta+ = theta + dt v tan(psi) / L, psi+ = the
+    command): w = [v, psi command, cos and sin of the command, v tan(psi)] with degree-2
+    monomials, so the heading and cos/sin of the next steering angle are exact and the rotation of
+    the velocity is carried to second order as for the bicycle (without cos/sin of the command
+    the rollout diverges: q98 of the 10-step error 260 m)."""
+    blocks = [Inputs(), Map("cos", inputs=(1,)), Map("sin", inputs=(1,)),
+              Product([Components(inputs=(0,)), Map("tan", state=(3,))])]
+    return Dictionary(blocks, inputs=True), 2
+
+
 #: the lifted input of a system by name: a factory () -> (input Dictionary or None for the raw
 #: input, input_degree); other systems get the raw input at degree 1
-INPUT_DICTIONARIES: Dict[str, object] = {"unicycle": unicycle_inputs, "bicycle": bicycle_inputs}
+INPUT_DICTIONARIES: Dict[str, object] = {"unicycle": unicycle_inputs, "bicycle": bicycle_inputs,
+                                         "ackermann": ackermann_inputs,
+                                         "irsim-diff": unicycle_inputs,
+                                         "irsim-acker": ackermann_inputs}
 
 
 def register_input_dictionary(system_name: str, factory) -> None:
     """Use ``factory() -> (Dictionary(..., inputs=True), input_degree)`` as the lifted input of the
-    ``bilinear`` and ``mlp-bilinear`` models of the system called ``system_name``."""
+    ``bilinear``, ``mlp-bilinear`` and ``mlp-input`` models of the system called ``system_name``."""
     if not callable(factory):
         raise ValueError(f"the input dictionary of {system_name!r} must be a factory, got {factory!r}")
     INPUT_DICTIONARIES[system_name] = factory
@@ -304,7 +320,8 @@ def register_input_dictionary(system_name: str, factory) -> None:
 def make_model(lift: str, system, dim: int = 11, seed: int = 0, **options) -> KoopmanModel:
     """An unfitted model by name: ``edmd`` (linear EDMDc on the raw input), ``bilinear`` (the
     system's lifted input, see ``INPUT_DICTIONARIES``), ``mlp`` (Lusch et al. 2018, linear in u)
-    or ``mlp-bilinear`` (the MLP lift with the bilinear input coupling). ``auto`` is a choice
+    ``mlp-bilinear`` (the MLP lift with the bilinear input coupling) or ``mlp-input``
+    (``mlp-bilinear`` that learns two more input features psi(x, u) as well). ``auto`` is a choice
     among them, made by ``fit_model``.
 
     ``options`` go to the model (``ridge``; for the MLP lifts the training settings, see
@@ -320,25 +337,79 @@ def make_model(lift: str, system, dim: int = 11, seed: int = 0, **options) -> Ko
                    if i not in system.position_indices and i not in system.angle_indices)
     degree = 2 if speeds else 1
     n_state = system.n_x + 2 * len(system.angle_indices) * (1 + len(speeds) * degree)
-    if lift.startswith("mlp"):
-        n_state = system.n_x + 2 * len(system.angle_indices)
     if dim < n_state:
         raise ValueError(f"lift dimension {dim} is smaller than the state part of the lift "
-                         f"({n_state} for {system.name}: the state, cos/sin of each angle"
-                         f"{'' if lift.startswith('mlp') else ' and their products with the speeds'})")
+                         f"({n_state} for {system.name}: the state, cos/sin of each angle and "
+                         f"their products with the speeds)")
     inputs, input_degree = None, 1
-    if lift in ("bilinear", "mlp-bilinear") and system.name in INPUT_DICTIONARIES:
+    if lift in ("bilinear", "mlp-bilinear", "mlp-input") and system.name in INPUT_DICTIONARIES:
         inputs, input_degree = INPUT_DICTIONARIES[system.name]()
     if lift.startswith("mlp"):
         from .encoder import MLPKoopman
-        if lift == "mlp-bilinear":
-            options = {"bilinear": True, "inputs": inputs, "input_degree": input_degree, **options}
+        if lift in ("mlp-bilinear", "mlp-input"):
+            options = {"bilinear": True, "inputs": inputs, "input_degree": input_degree,
+                       "learned_inputs": 2 if lift == "mlp-input" else 0, **options}
         return MLPKoopman(n_features=dim, angle_indices=tuple(system.angle_indices),
-                          random_state=seed, **options)
+                          product_indices=speeds, product_degree=degree, random_state=seed, **options)
     rbf = StateRBFLift(n_features=dim, kernel="thin_plate", angle_indices=tuple(system.angle_indices),
                        product_indices=speeds, product_degree=degree, random_state=seed)
     return KoopmanModel(lift=rbf, bilinear=(lift == "bilinear"), inputs=inputs,
                         input_degree=input_degree, **options)
+
+
+AUTO_CANDIDATES = ("edmd", "bilinear", "mlp", "mlp-bilinear")
+
+
+def horizon_position_errors(model, data: Trajectories, position_indices: Sequence[int],
+                            horizon: int = 10) -> np.ndarray:
+    """Position error after ``horizon`` steps of the open-loop rollout (in the lifted space) from
+    every window of the episodes in ``data``."""
+    pos = list(position_indices)
+    xs, us = data.windows(horizon)
+    roll = model.rollout_batch(xs[:, 0], us)
+    return np.linalg.norm(roll[:, -1][:, pos] - xs[:, -1][:, pos], axis=1)
+
+
+def fit_model(lift: str, system, data: Trajectories, dim: int = 11, seed: int = 0,
+              candidates: Sequence[str] = AUTO_CANDIDATES, horizon: int = 10,
+              validation_fraction: float = 0.2, options: Optional[Dict[str, dict]] = None):
+    """Fit the model of a lift name; returns (model, report).
+
+    ``auto`` fits every lift of ``candidates`` on the training episodes of a seeded split by
+    episode, measures the ``horizon``-step position error on the held-out episodes, picks the
+    lift with the smallest q98 of that error (the tail is what a conformal margin pays for; the
+    median breaks ties) and refits it on all the data, so the result equals ``--lift`` of the
+    choice. ``report`` holds ``lift`` (the fitted one), ``fit_seconds`` and, for ``auto``,
+    ``validation``: per candidate the median and q98 of the held-out error and the fit time.
+    ``options`` maps a lift name to the keyword options of ``make_model``.
+    """
+    import time
+
+    options = options or {}
+    if lift != "auto":
+        t0 = time.perf_counter()
+        model = make_model(lift, system, dim, seed=seed, **options.get(lift, {})).fit_trajectories(data)
+        return model, {"lift": lift, "fit_seconds": time.perf_counter() - t0}
+    unknown = [c for c in candidates if c not in LIFT_NAMES or c == "auto"]
+    if unknown or not candidates:
+        raise ValueError(f"auto candidates must be lifts other than auto, got {list(candidates)!r}")
+    train, val = data.split(validation_fraction, seed=seed)
+    rows = {}
+    for name in candidates:
+        t0 = time.perf_counter()
+        model = make_model(name, system, dim, seed=seed, **options.get(name, {})).fit_trajectories(train)
+        seconds = time.perf_counter() - t0
+        e = horizon_position_errors(model, val, system.position_indices, horizon)
+        finite = bool(np.all(np.isfinite(e)))
+        rows[name] = {"median": float(np.median(e)) if finite else None,
+                      "q98": float(np.quantile(e, 0.98)) if finite else None, "fit_seconds": seconds}
+    ok = [n for n in candidates if rows[n]["q98"] is not None]
+    if not ok:
+        raise ValueError("every candidate lift diverged on the validation episodes")
+    best = min(ok, key=lambda n: (rows[n]["q98"], rows[n]["median"]))
+    model, report = fit_model(best, system, data, dim, seed, options=options)
+    return model, {**report, "validation": rows, "horizon": horizon,
+                   "validation_episodes": val.n_episodes}
 
 
 def evaluate_model(model, system, seed: int = 1, n_episodes: int = 50, steps: int = 50,
@@ -350,9 +421,7 @@ def evaluate_model(model, system, seed: int = 1, n_episodes: int = 50, steps: in
     pos = list(system.position_indices)
     X, U, Xn = data.pairs()
     one = np.linalg.norm(model.predict(X, U)[:, pos] - Xn[:, pos], axis=1)
-    xs, us = data.windows(horizon)
-    roll = model.rollout_batch(xs[:, 0], us)
-    multi = np.linalg.norm(roll[:, -1][:, pos] - xs[:, -1][:, pos], axis=1)
+    multi = horizon_position_errors(model, data, pos, horizon)
     stats = lambda e: {"median": float(np.median(e)), "q98": float(np.quantile(e, 0.98))}
     return {"one_step_position_error": stats(one), "horizon_position_error": stats(multi),
             "horizon": horizon, "lift": model.kind, "dim": int(model.lift_dim_)}
