@@ -270,7 +270,7 @@ def run_metrics(scenario, res) -> dict:
     """The result-format summary of a run (no trajectory) plus path length and reversals."""
     d = res.to_dict()
     d.pop("trajectory")
-    d["solve_ms"] = d["solve_ms"]["median"]
+    d["step_ms"] = d["step_ms"]["median"]
     d["noisy"] = is_noisy(scenario)
     d["any_collision"] = d["collision_steps"] > 0
     d["path_length"] = path_length(res.trajectory, scenario.system.position_indices)

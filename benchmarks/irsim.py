@@ -95,7 +95,7 @@ def one_run(spec, controller: str, seed: int, sizes: dict, max_steps) -> dict:
             "seed": seed, "reached_all": d["reached_all"], "steps": d["steps"],
             "time_s": d["time_s"], "collision_steps": d["collision_steps"],
             "any_collision": d["collision_steps"] > 0, "min_clearance": d["min_clearance"],
-            "ms_median": d["solve_ms"]["median"], "delta": d["delta"],
+            "ms_median": d["step_ms"]["median"], "delta": d["delta"],
             "solver_failures": d["solver_failures"]}
 
 

@@ -152,12 +152,12 @@ def _summary_row(res) -> dict:
     return {k: d[k] for k in ("controller", "confidence", "delta", "reached_all", "targets_reached",
                               "steps", "time_s", "collision_steps", "min_clearance",
                               "slack_active_steps", "solver_failures")} | {
-        "solve_ms_median": d["solve_ms"]["median"]}
+        "step_ms_median": d["step_ms"]["median"]}
 
 
 def _print_table(rows: List[dict]) -> None:
     cols = ["controller", "confidence", "delta", "reached_all", "targets_reached", "time_s",
-            "collision_steps", "min_clearance", "slack_active_steps", "solver_failures", "solve_ms_median"]
+            "collision_steps", "min_clearance", "slack_active_steps", "solver_failures", "step_ms_median"]
     heads = ["ctrl", "conf", "delta", "reached", "targets", "time_s", "collisions", "min_clear",
              "slack_steps", "failures", "ms/step"]
     fmt = lambda v: f"{v:.3f}" if isinstance(v, float) else str(v)

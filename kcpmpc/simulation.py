@@ -67,7 +67,7 @@ class RunResult:
     min_clearance: float
     slack_active_steps: int
     solver_failures: int
-    solve_ms: List[float]
+    step_ms: List[float]              # wall time of each control step (reference + MPC) [ms]
     trajectory: np.ndarray               # (steps + 1, n_x), the start first
     inputs: np.ndarray                   # (steps, n_u) commanded
     predictions: np.ndarray              # (steps, n_x) one-step model prediction of trajectory[1:]
@@ -92,7 +92,7 @@ class RunResult:
     def to_dict(self) -> dict:
         """The result file. JSON has no infinity: an infinite margin (online adaptation) or the
         clearance of a run without obstacles is written as null."""
-        ms = np.asarray(self.solve_ms) if len(self.solve_ms) else np.zeros(1)
+        ms = np.asarray(self.step_ms) if len(self.step_ms) else np.zeros(1)
         finite = lambda v: float(v) if np.isfinite(v) else None
         return {
             "scenario": self.scenario, "controller": self.controller,
@@ -106,7 +106,7 @@ class RunResult:
             "termination": self.termination,
             "steps_without_progress": int(self.steps_without_progress),
             "max_steps_without_progress": int(self.max_steps_without_progress),
-            "solve_ms": {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)),
+            "step_ms": {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)),
                          "max": float(ms.max())},
             "trajectory": self.trajectory.tolist(),
         }
@@ -231,7 +231,7 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
         delta=float(max(np.max(mpc.delta), max(deltas, default=0.0))), dt=plant.dt,
         reached_all=target_index == n_targets, targets_reached=target_index, steps=len(inputs),
         collision_steps=int(collisions.sum()), min_clearance=float(clear_arr.min()),
-        slack_active_steps=int(np.sum(slack)), solver_failures=mpc.failures, solve_ms=times,
+        slack_active_steps=int(np.sum(slack)), solver_failures=mpc.failures, step_ms=times,
         trajectory=np.array(traj), inputs=np.array(inputs).reshape(-1, system.n_u),
         predictions=np.array(preds).reshape(-1, system.n_x), clearance=clear_arr,
         workspace_clearance=wall_arr, slack_active=np.array(slack, dtype=bool),

@@ -18,6 +18,21 @@ def test_example_reaches_all_targets_without_collision(name):
     assert result.solver_failures == 0
 
 
+@pytest.mark.parametrize("solver", ["osqp", "piqp"])
+@pytest.mark.parametrize("name", ["dynamic_sequence", "u_trap", "moving_polygon", "bicycle"])
+def test_other_qp_backends_reach_the_targets_too(name, solver):
+    """The other QP back-ends on a few examples (the model and margin calibrated with the
+    default back-end, as a user switching ``--qp-solver`` gets them)."""
+    from kcpmpc.mpc import MPCSettings
+    scenario = load_scenario(example_path(name))
+    model, calibration = default_model(scenario, progress=False)
+    result = run_scenario(scenario, model, "rg", delta=margin_for(calibration, 0.98),
+                          confidence=0.98, seed=0, settings=MPCSettings(solver=solver))
+    assert result.reached_all, f"{name}/{solver}: reached {result.targets_reached}"
+    assert result.collision_steps == 0, f"{name}/{solver}: min clearance {result.min_clearance:.3f} m"
+    assert result.solver_failures == 0
+
+
 def test_examples_cover_the_named_kinds():
     names = set(list_examples())
     assert {"single_obstacle", "dynamic_sequence", "reversed_heading", "gap", "wall_opening",

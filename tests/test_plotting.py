@@ -54,7 +54,7 @@ def fake_result(clearance, slack=None, controller="rg", confidence=0.9, delta=0.
         scenario="plot-test", controller=controller, confidence=confidence, delta=delta, dt=dt,
         reached_all=False, targets_reached=0, steps=steps, collision_steps=int(collisions.sum()),
         min_clearance=float(clearance.min()), slack_active_steps=int(slack.sum()),
-        solver_failures=0, solve_ms=list(np.linspace(1.0, 3.0, steps)), trajectory=traj,
+        solver_failures=0, step_ms=list(np.linspace(1.0, 3.0, steps)), trajectory=traj,
         inputs=np.zeros((steps, 2)), predictions=traj[1:], clearance=clearance,
         workspace_clearance=wall, slack_active=slack, waypoints=traj[1:, :2] + 0.1,
         plans=plans, targets=np.array(SCENARIO["targets"], dtype=float))

@@ -14,7 +14,7 @@ from kcpmpc.simulation import (calibrate, default_model, make_controller, margin
 RESULT_KEYS = {"scenario", "controller", "confidence", "delta", "reached_all", "targets_reached",
                "steps", "time_s", "collision_steps", "min_clearance", "slack_active_steps",
                "solver_failures", "termination", "steps_without_progress",
-               "max_steps_without_progress", "solve_ms", "trajectory"}
+               "max_steps_without_progress", "step_ms", "trajectory"}
 
 
 def small_scenario(**changes):
@@ -50,7 +50,7 @@ def test_result_contract_and_end_to_end(trained):
     t = 0.1 * np.arange(len(traj))
     true = sc.obstacles[0].signed_distance(traj[:, :2], t)
     assert d["min_clearance"] == pytest.approx(true.min())
-    assert d["solve_ms"]["median"] <= d["solve_ms"]["p95"] <= d["solve_ms"]["max"]
+    assert d["step_ms"]["median"] <= d["step_ms"]["p95"] <= d["step_ms"]["max"]
 
 
 def test_collision_steps_count_true_overlaps(trained):
