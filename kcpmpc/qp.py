@@ -178,14 +178,16 @@ class _Rows:
         self.eq_rows, self.in_rows = general[eq], general[~eq]
         self.A = A
 
-    def bounds(self, Ax, l, u):
+    def bounds(self, Ax, l, u, xl, xu):
+        """Fill the variable bounds xl, xu (n,) (infinite where a variable has no bound row)."""
         a = Ax[self.bound_nz]
         lo, hi = l[self.bound_rows] / a, u[self.bound_rows] / a
-        neg = a < 0
-        xl, xu = np.full(self.n, -_INF), np.full(self.n, _INF)
-        xl[self.bound_cols] = np.where(neg, hi, lo)
-        xu[self.bound_cols] = np.where(neg, lo, hi)
-        return np.clip(xl, -_INF, _INF), np.clip(xu, -_INF, _INF)
+        if np.all(a > 0):
+            xl[self.bound_cols], xu[self.bound_cols] = lo, hi
+        else:
+            neg = a < 0
+            xl[self.bound_cols] = np.where(neg, hi, lo)
+            xu[self.bound_cols] = np.where(neg, lo, hi)
 
     def row_duals(self, lam_x, lam_rows, Ax) -> np.ndarray:
         """Duals of A's rows from variable-bound and general-row duals (OSQP's layout)."""
@@ -243,8 +245,8 @@ class DAQPBackend:
         self._a_sel, self._a_flat = _nz_positions(rows.A, general, (len(general), n))
         self._H = np.zeros((n, n))
         self._Ad = np.zeros((len(general), n))
-        self._bu = np.zeros(n + len(general))
-        self._bl = np.zeros(n + len(general))
+        self._bu = np.full(n + len(general), np.inf)
+        self._bl = np.full(n + len(general), -np.inf)
         self._sense = np.zeros(n + len(general), dtype=np.int32)
         self._sense[n:n + len(rows.eq_rows)] = 5  # ACTIVE + IMMUTABLE: an equality
         self._Ax = np.array(rows.A.data, dtype=float)
@@ -267,10 +269,9 @@ class DAQPBackend:
         rows, n = self._rows, self._rows.n
         Ad = self._Ad.ravel()
         Ad[self._a_flat] = self._Ax[self._a_sel]
-        xl, xu = rows.bounds(self._Ax, l, u)
-        self._bl[:n], self._bu[:n] = xl, xu
-        self._bl[n:] = np.clip(l[self._general], -_INF, _INF)
-        self._bu[n:] = np.clip(u[self._general], -_INF, _INF)
+        rows.bounds(self._Ax, l, u, self._bl[:n], self._bu[:n])  # DAQP reads +-inf as no bound
+        self._bl[n:] = l[self._general]
+        self._bu[n:] = u[self._general]
 
     def update(self, q=None, l=None, u=None, Px=None, Ax=None) -> None:
         if Px is not None:
@@ -340,7 +341,8 @@ class PIQPBackend:
         rows = self._rows
         self._Aeq.data[self._eq_pos] = self._Ax[self._eq_sel]
         self._G.data[self._in_pos] = self._Ax[self._in_sel]
-        xl, xu = rows.bounds(self._Ax, self._l, self._u)
+        xl, xu = np.full(rows.n, -_INF), np.full(rows.n, _INF)
+        rows.bounds(self._Ax, np.clip(self._l, -_INF, _INF), np.clip(self._u, -_INF, _INF), xl, xu)
         b = self._l[rows.eq_rows]
         hl = np.clip(self._l[rows.in_rows], -_INF, _INF)
         hu = np.clip(self._u[rows.in_rows], -_INF, _INF)
