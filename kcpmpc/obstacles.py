@@ -370,7 +370,7 @@ def obstacle_from_dict(d: dict) -> Obstacle:
     if not isinstance(d, dict):
         raise ValueError(f"must be an object, got {_show(d)}")
     shape = d.get("shape")
-    if shape not in _OBSTACLE_KEYS:
+    if not isinstance(shape, str) or shape not in _OBSTACLE_KEYS:
         raise ValueError(f"shape: must be 'circle' or 'polygon', got {_show(shape)}")
     required, optional = _OBSTACLE_KEYS[shape]
     for key in d:
