@@ -66,7 +66,8 @@ class MPCSettings:
     compiler (``$CC`` or ``cc``), cached on disk by the code's hash (``$KCPMPC_CACHE/compiled``,
     verified before it is loaded: see ``_compiled``): the first build of a problem costs seconds
     to minutes (the condensed form's code is large), every step is then faster. Without a
-    compiler it logs a warning and keeps CasADi's virtual machine.
+    compiler it logs a warning and keeps CasADi's virtual machine. For the NLP, CasADi's JIT of
+    IPOPT's functions (not cached: minutes per build).
     obstacle_slots: the obstacles of each shape (circles, convex polygons) in the problem: with
     more, every step takes the nearest ones (to the robot and its previous plan), so a
     scene of 1,000 obstacles costs what one of 16 does. An obstacle outside the slots is not
@@ -361,6 +362,10 @@ class MPC:
                 "ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
                 "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.mu_init": 1e-5,
                 "ipopt.linear_solver": "mumps"}
+        if self.settings.compile:  # CasADi's JIT of the NLP's functions (measured on dynamic_sequence,
+            # loaded machine: function evaluations 12 -> 1.3 ms a step, the step 52 -> 45 ms; the
+            # rest is IPOPT itself; the build takes minutes and is not cached)
+            opts.update({"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"]}})
         opts.update({k if k.startswith("ipopt.") else f"ipopt.{k}": v for k, v in self.settings.ipopt.items()})
         self._nlp = ca.nlpsol("mpc_nlp", "ipopt", problem, opts)
 
