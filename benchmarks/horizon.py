@@ -6,13 +6,13 @@ errors of the model rolled out with the commanded inputs (Bonferroni over the ho
 coverage). Which one the controller should use depends on how the i-step errors grow, that is on
 the lift. For each system (the kinematic bicycle and ``benchmarks/lifts.py``'s Ackermann robot),
 each model (``bilinear``, the lifted input of ``kcpmpc.lifting``; ``raw``, the same dictionary
-with the raw input, the model of the issue) and each disturbance (none; process std 0.01 on the
-position and heading, input std 0.05), the model is calibrated in closed loop on 10 random tasks
-and run on fresh ones with either margin at confidence 0.98. Reported per setting: the margins
+with the raw input, the model of the issue) and, on the bicycle, each disturbance (none; process
+std 0.01 on the position and heading, input std 0.05), the model is calibrated in closed loop on 6
+random tasks of at most 200 steps and run on 4 fresh ones with either margin at confidence 0.98. Reported per setting: the margins
 (Delta; Delta_1 and Delta_N), success, collisions, min clearance, and on the fresh runs' own
-closed-loop errors the coverage that each margin claims: the one-step margin's coverage of the
-one-step error, and the joint coverage over the horizon of the plan (every i-step error <= its
-step's margin), which is what the tightened plan relies on.
+closed-loop errors: the coverage of the one-step error by the one-step quantile Q (Theorem 1's
+claim), and the share of plans whose every i-step error is within the margin the MPC enforces at
+step i (Delta = Q + eps at every step, or Delta_i): what the tightened plan relies on.
 
 ``--quick``: calibration on 3 runs of at most 150 steps, confidence 0.9, 1 fresh task per setting,
 noise-free only, at most 150 steps. ``--jobs N`` runs the closed loops on N processes.
@@ -78,8 +78,8 @@ def prepare(system_name: str, variant: str, noisy: bool, seed: int, quick: bool)
     if variant == "raw":
         model.set_params(inputs=None, input_degree=1)
     model.fit_trajectories(data)
-    cal = calibrate(model, like, n_scenarios=3 if quick else 10, seed=seed + 1000,
-                    max_steps=150 if quick else 300, horizon=HORIZON, progress=False)
+    cal = calibrate(model, like, n_scenarios=3 if quick else 6, seed=seed + 1000,
+                    max_steps=150 if quick else 200, horizon=HORIZON, progress=False)
     save_model(model, model_path(system_name, variant, noisy, seed), extra={"calibration": cal.to_dict()})
     conf = QUICK_CONFIDENCE if quick else CONFIDENCE
     margins = cal.margins(conf)
@@ -111,8 +111,8 @@ def run(system_name: str, variant: str, noisy: bool, index: int, score: str, see
     return {"system": system_name, "model": variant, "noisy": noisy, "score": score,
             "one_step_scores": int(one.size), "one_step_covered": int(np.sum(one <= d_one - cal.eps)),
             "windows": int(len(multi)),
-            "plan_covered_by_delta": int(np.sum(np.all(multi <= d_one - cal.eps, axis=1))),
-            "plan_covered_by_horizon": int(np.sum(np.all(multi <= d_hor - cal.eps, axis=1))),
+            "plan_covered_by_delta": int(np.sum(np.all(multi <= d_one, axis=1))),
+            "plan_covered_by_horizon": int(np.sum(np.all(multi <= d_hor, axis=1))),
             **metrics}
 
 
@@ -143,8 +143,8 @@ def main(argv=None) -> int:
     C.quiet_logs()
     L.register()
     noises = (False,) if args.quick else (False, True)
-    n_test = 1 if args.quick else 6
-    settings = [(s, m, z) for s in SYSTEMS for m in MODELS for z in noises]
+    n_test = 1 if args.quick else 4
+    settings = [(s, m, z) for s in SYSTEMS for m in MODELS for z in noises if s == "bicycle" or not z]
     prepared = C.parallel_map(prepare, [(*st, args.seed, args.quick) for st in settings], args.jobs,
                               desc="calibrations")
     jobs = [(*st, i, score, args.seed, args.quick) for st in settings for i in range(n_test)

@@ -8,7 +8,7 @@ from sklearn.base import clone
 from kcpmpc.data import collect_random
 from kcpmpc.dictionary import (RBF, Components, Custom, Dictionary, Inputs, Map, Polynomial, Product,
                                Saturation, State, Trig, register_feature)
-from kcpmpc.lifting import KoopmanModel, evaluate_model, load_model, make_model
+from kcpmpc.lifting import KoopmanModel, evaluate_model, fit_model, load_model, make_model
 from kcpmpc.systems import make_system
 
 
@@ -93,3 +93,18 @@ def test_bicycle_is_accurate_over_the_horizon_and_round_trips(bicycle, tmp_path)
     loaded, _ = load_model(path)
     assert np.array_equal(loaded.predict(X, U), model.predict(X, U))
     assert loaded.get_params()["inputs__blocks"][3].get_params() == {"state": 3, "input": 0}
+
+
+def test_auto_picks_the_smallest_held_out_horizon_error_and_refits_it(bicycle):
+    system, data = bicycle
+    model, report = fit_model("auto", system, data, 11, seed=0, candidates=("edmd", "bilinear"))
+    val = report["validation"]
+    assert set(val) == {"edmd", "bilinear"} and report["lift"] == "bilinear" == model.kind
+    assert val["bilinear"]["q98"] < 0.1 * val["edmd"]["q98"]
+    assert report["validation_episodes"] == 12 and report["horizon"] == 10
+    # the choice refitted on all the episodes: the model `--lift bilinear` gives
+    same, _ = fit_model("bilinear", system, data, 11, seed=0)
+    X, U, _ = data.pairs()
+    assert np.array_equal(model.predict(X, U), same.predict(X, U))
+    with pytest.raises(ValueError, match="auto candidates"):
+        fit_model("auto", system, data, candidates=("auto",))
