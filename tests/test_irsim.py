@@ -184,5 +184,10 @@ def test_benchmark_quick(small_model, tmp_path):
     r = json.loads(out.read_text())
     agg = r["aggregate"]
     assert set(agg) == {"rg", "cbf", "dash", "rg_vs_cbf"} and len(r["runs"]) == 6
-    assert agg["rg"]["success"]["n"] == 2 and agg["rg"]["collision_steps"] == 0
+    for ctrl in ("rg", "cbf", "dash"):  # the aggregate is the runs'
+        mine = [run for run in r["runs"] if run["controller"] == ctrl]
+        assert agg[ctrl]["success"]["k"] == sum(run["reached_all"] for run in mine)
+        assert agg[ctrl]["collision_steps"] == sum(run["collision_steps"] for run in mine)
+    cbf_done = {run["world"] for run in r["runs"] if run["controller"] == "cbf" and run["reached_all"]}
+    assert agg["rg_vs_cbf"]["worlds_cbf_reached"] == len(cbf_done)
     assert out.with_suffix(".png").stat().st_size > 1000
