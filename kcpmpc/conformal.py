@@ -33,6 +33,8 @@ import numpy as np
 from sklearn.base import BaseEstimator
 from sklearn.utils.validation import check_is_fitted
 
+from .validation import check_number, is_number
+
 __all__ = [
     "EPS",
     "split_quantile",
@@ -52,13 +54,9 @@ _SCALE_RULES = ("median", "std")
 # -- validation ---------------------------------------------------------------------------------
 
 
-def _is_real(value: Any) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool)
-
-
 def _exact_level(value: Any, name: str) -> Fraction:
     """``value`` in [0, 1] as an exact Fraction (floats via their shortest decimal ``repr``)."""
-    if not _is_real(value):
+    if not is_number(value):
         raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")
     if isinstance(value, numbers.Rational):
         level = Fraction(value.numerator, value.denominator)
@@ -70,22 +68,6 @@ def _exact_level(value: Any, name: str) -> Fraction:
     if not 0 <= level <= 1:
         raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")
     return level
-
-
-def _check_scalar(value: Any, name: str, *, positive: bool = False) -> float:
-    """A finite real number that is >= 0 (or > 0 with ``positive``)."""
-    if not _is_real(value) or not math.isfinite(float(value)):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-    x = float(value)
-    if x < 0 or (positive and x == 0):
-        raise ValueError(f"{name} must be {'> 0' if positive else '>= 0'}, got {value!r}")
-    return x
-
-
-def _check_int(value: Any, name: str, minimum: int) -> int:
-    if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
 
 
 def _as_float_array(value: Any, name: str) -> np.ndarray:
@@ -130,7 +112,7 @@ def _check_norm_indices(norm_indices: Any, n_x: int) -> np.ndarray | slice:
     except TypeError:
         raise ValueError(f"norm_indices must be None or a sequence of state indices, "
                          f"got {norm_indices!r}") from None
-    ok = all(isinstance(i, numbers.Integral) and not isinstance(i, bool) and 0 <= i < n_x for i in idx)
+    ok = all(is_number(i) and isinstance(i, numbers.Integral) and 0 <= i < n_x for i in idx)
     if not idx or not ok or len(set(idx)) != len(idx):
         raise ValueError(f"norm_indices must be distinct indices in [0, {n_x}) (or None), "
                          f"got {norm_indices!r}")
@@ -209,8 +191,8 @@ def geometric_weights(n: int, rho: float) -> np.ndarray:
     Score i is the i-th oldest; the test point gets rho^0 = 1.  ``rho`` in (0, 1]; rho = 1 is
     ordinary split conformal prediction.
     """
-    n = _check_int(n, "n", 0)
-    rho = _check_scalar(rho, "rho", positive=True)
+    n = check_number("n", n, integer=True, at_least=0)
+    rho = check_number("rho", rho, greater_than=0)
     if rho > 1:
         raise ValueError(f"rho must be in (0, 1], got {rho!r}")
     return rho ** np.arange(n, -1, -1, dtype=float)
@@ -317,7 +299,7 @@ class ConformalCalibrator(_CalibratorMixin, BaseEstimator):
 
     def fit_scores(self, scores: Any) -> "ConformalCalibrator":
         """Calibrate on precomputed scores (n,)."""
-        _check_scalar(self.eps, "eps")
+        check_number("eps", self.eps, at_least=0)
         if self.rho is not None:
             geometric_weights(1, self.rho)  # validates rho
         self.scores_ = _check_scores(scores).copy()
@@ -341,8 +323,8 @@ class ConformalCalibrator(_CalibratorMixin, BaseEstimator):
     def margin(self, confidence: float, lipschitz: float = 1.0, eps: float | None = None,
                weights: Any = None) -> float:
         """Constraint tightening L * Q + eps of Theorem 1; 0.0 at confidence 0 (not even eps)."""
-        lipschitz = _check_scalar(lipschitz, "lipschitz", positive=True)
-        eps = _check_scalar(self.eps if eps is None else eps, "eps")
+        lipschitz = check_number("lipschitz", lipschitz, greater_than=0)
+        eps = check_number("eps", self.eps if eps is None else eps, at_least=0)
         if _exact_level(confidence, "confidence") == 0:
             return 0.0
         return _margin(self.quantile(confidence, weights), lipschitz, eps)
@@ -382,10 +364,10 @@ class HorizonCalibrator(_CalibratorMixin, BaseEstimator):
 
     def fit_scores(self, scores: Any) -> "HorizonCalibrator":
         """Calibrate on precomputed scores (n, N): row j holds sample j's 1..N-step errors."""
-        horizon = _check_int(self.horizon, "horizon", 1)
+        horizon = check_number("horizon", self.horizon, integer=True, at_least=1)
         if self.method not in _HORIZON_METHODS:
             raise ValueError(f"method must be one of {_HORIZON_METHODS}, got {self.method!r}")
-        _check_scalar(self.eps, "eps")
+        check_number("eps", self.eps, at_least=0)
         s = _check_scores(scores, "scores", ndim=2)
         if s.shape[1] != horizon:
             raise ValueError(f"scores must have horizon = {horizon} columns, got shape {s.shape}")
@@ -429,14 +411,14 @@ class HorizonCalibrator(_CalibratorMixin, BaseEstimator):
         per-step level 1 - alpha / N of ``union``, at 1 - alpha for ``max``)."""
         level = _exact_level(confidence, "confidence")
         if self.method == "union":
-            level = 1 - (1 - level) / _check_int(self.horizon, "horizon", 1)
+            level = 1 - (1 - level) / check_number("horizon", self.horizon, integer=True, at_least=1)
         return min_samples(level)
 
     def margins(self, confidence: float, lipschitz: float = 1.0, eps: float | None = None
                 ) -> np.ndarray:
         """Per-step tightenings L * q_i + eps (N,); zeros at confidence 0."""
-        lipschitz = _check_scalar(lipschitz, "lipschitz", positive=True)
-        eps = _check_scalar(self.eps if eps is None else eps, "eps")
+        lipschitz = check_number("lipschitz", lipschitz, greater_than=0)
+        eps = check_number("eps", self.eps if eps is None else eps, at_least=0)
         q = self.quantiles(confidence)
         if _exact_level(confidence, "confidence") == 0:
             return q
@@ -476,9 +458,9 @@ class AdaptiveConformal(BaseEstimator):
     def fit(self, scores: Any = None) -> "AdaptiveConformal":
         """Reset the online state; ``scores`` (optional, (n,)) are initial calibration scores."""
         alpha = float(_exact_level(self.alpha, "alpha"))
-        _check_scalar(self.gamma, "gamma", positive=True)
+        check_number("gamma", self.gamma, greater_than=0)
         if self.window is not None:
-            _check_int(self.window, "window", 1)
+            check_number("window", self.window, integer=True, at_least=1)
         self.scores_ = [] if scores is None else _check_scores(scores).tolist()
         self.alpha_t = alpha
         self.errors_: list = []
@@ -504,15 +486,14 @@ class AdaptiveConformal(BaseEstimator):
 
     def margin(self, lipschitz: float = 1.0, eps: float = 0.0) -> float:
         """Current tightening L * Q_t + eps; 0.0 when alpha_t >= 1 (no tightening)."""
-        lipschitz = _check_scalar(lipschitz, "lipschitz", positive=True)
-        eps = _check_scalar(eps, "eps")
+        lipschitz = check_number("lipschitz", lipschitz, greater_than=0)
+        eps = check_number("eps", eps, at_least=0)
         q = self.quantile()
         return 0.0 if self.alpha_t >= 1 else _margin(q, lipschitz, eps)
 
     def update(self, score: float) -> bool:
         """Observe s_t: record err_t, step alpha_t and append s_t to the history; returns err_t."""
-        if not _is_real(score) or not math.isfinite(float(score)):
-            raise ValueError(f"score must be a finite number, got {score!r}")
+        check_number("score", score)
         q = self.quantile()
         err = bool(self.alpha_t >= 1 or float(score) > q)
         self.alphas_.append(self.alpha_t)

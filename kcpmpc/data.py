@@ -14,25 +14,15 @@ import numpy as np
 from .plant import SystemPlant
 from .protocols import Plant
 from .systems import System
+from .validation import check_array
 
 __all__ = ["Trajectories", "collect_random", "collect_closed_loop", "check_finite"]
 
 
 def check_finite(name: str, array, ndim: int | None = None, width: int | None = None) -> np.ndarray:
-    """``check_array``-style validation: a float array, finite, of the expected rank and width."""
-    try:
-        a = np.asarray(array, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be numeric, got {type(array).__name__}") from None
-    if ndim is not None and a.ndim != ndim:
-        raise ValueError(f"{name} must be {ndim}-dimensional, got shape {a.shape}")
-    if width is not None and (a.ndim == 0 or a.shape[-1] != width):
-        raise ValueError(f"{name} must have {width} columns, got shape {a.shape}")
-    if a.size == 0:
-        raise ValueError(f"{name} is empty")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} contains NaN or infinite values")
-    return a
+    """A finite, non-empty float array of rank ``ndim`` and last-axis size ``width``
+    (``kcpmpc.validation.check_array``)."""
+    return check_array(name, array, ndim=ndim, width=width)
 
 
 @dataclass

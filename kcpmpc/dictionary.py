@@ -35,6 +35,7 @@ from sklearn.base import BaseEstimator, TransformerMixin, clone
 from sklearn.cluster import KMeans
 
 from .data import check_finite
+from .validation import check_number
 
 __all__ = ["NUMPY", "CASADI", "State", "Inputs", "Components", "Trig", "Map", "Polynomial", "Product",
            "RBF", "Saturation", "Custom", "Dictionary", "register_feature", "FEATURES", "BLOCKS",
@@ -99,9 +100,7 @@ def monomials(cols: list, degree: int) -> list:
 def _indices(label: str, idx: Sequence[int], n: Optional[int]) -> List[int]:
     out = []
     for i in idx:
-        if isinstance(i, bool) or int(i) != i:
-            raise ValueError(f"{label} must be integers, got {list(idx)!r}")
-        out.append(int(i))
+        out.append(check_number(label, i, integer=True))
     if n is None and out:
         raise ValueError(f"{label} {out}: a state dictionary has no input")
     bad = [i for i in out if n is not None and not 0 <= i < n]
@@ -199,8 +198,7 @@ class Polynomial(Components):
         self.degree = degree
 
     def _check(self, n_x, n_u):
-        if isinstance(self.degree, bool) or not isinstance(self.degree, (int, np.integer)) or self.degree < 1:
-            raise ValueError(f"degree must be an integer >= 1, got {self.degree!r}")
+        check_number("degree", self.degree, integer=True, at_least=1)
         super()._check(n_x, n_u)
 
     def features(self, x, u, m):
@@ -247,8 +245,7 @@ class RBF(Block):
     def fit(self, X, U=None, X_next=None):
         if self.kernel not in self.KERNELS:
             raise ValueError(f"kernel must be one of {self.KERNELS}, got {self.kernel!r}")
-        if isinstance(self.n, bool) or int(self.n) != self.n or self.n < 0:
-            raise ValueError(f"the number of RBFs must be an integer >= 0, got {self.n!r}")
+        check_number("n (the number of RBFs)", self.n, integer=True, at_least=0)
         _indices("angle_indices", self.angle_indices, X.shape[1])
         n = int(self.n)
         E = np.stack(embedded_state([X[:, i] for i in range(X.shape[1])], self.angle_indices, NUMPY), axis=1)

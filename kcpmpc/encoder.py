@@ -47,6 +47,7 @@ from tqdm.auto import tqdm
 from .data import Trajectories, check_finite
 from .dictionary import CASADI, Dictionary, embedded_state, monomials, state_blocks
 from .lifting import KoopmanModel, register_model
+from .validation import check_number
 
 __all__ = ["MLPLift", "MLPKoopman"]
 
@@ -87,14 +88,12 @@ class MLPLift(TransformerMixin, BaseEstimator):
         bad = [i for i in self.angle_indices if not 0 <= int(i) < n_x]
         if bad:
             raise ValueError(f"angle_indices {bad} out of range for a state of dimension {n_x}")
-        if isinstance(self.n_features, bool) or int(self.n_features) != self.n_features:
-            raise ValueError(f"n_features must be an integer, got {self.n_features!r}")
+        check_number("n_features", self.n_features, integer=True)
         bad = [i for i in self.product_indices if not 0 <= int(i) < n_x]
         if bad:
             raise ValueError(f"product_indices {bad} out of range for a state of dimension {n_x}")
         degree = self.product_degree
-        if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 1:
-            raise ValueError(f"product_degree must be an integer >= 1, got {degree!r}")
+        check_number("product_degree", degree, integer=True, at_least=1)
         n_state = n_x + 2 * len(self.angle_indices) * (1 + len(self.product_indices) * int(degree))
         if self.n_features < n_state:
             raise ValueError(f"lift dimension n_features={self.n_features} is smaller than the state "
@@ -311,16 +310,9 @@ class MLPKoopman(KoopmanModel):
 
     # -- checks ------------------------------------------------------------------------------
     def _check_settings(self) -> None:
-        def positive_int(name):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
-
         for name in ("window", "epochs", "batch_size", "patience"):
-            positive_int(name)
-        r = self.learned_inputs
-        if isinstance(r, bool) or not isinstance(r, (int, np.integer)) or r < 0:
-            raise ValueError(f"learned_inputs must be an integer >= 0, got {r!r}")
+            check_number(name, getattr(self, name), integer=True, at_least=1)
+        check_number("learned_inputs", self.learned_inputs, integer=True, at_least=0)
         for name in ("learning_rate", "max_seconds"):
             if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)!r}")

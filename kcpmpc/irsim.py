@@ -39,6 +39,7 @@ from .data import Trajectories
 from .obstacles import Circle, Obstacle, Polygon, Workspace, min_signed_distance
 from .scenario import Scenario
 from .systems import System
+from .validation import check_number
 
 __all__ = ["IRSimError", "require_irsim", "IRSimSystem", "irsim_system", "IRSimWorld", "load_world",
            "world_from_dict", "list_worlds", "is_world", "world_path", "IRSimPlant", "record_data", "random_world_spec", "replayed_obstacles",
@@ -339,8 +340,10 @@ def load_world(path) -> IRSimWorld:
     length = float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
     speed = max(float(robot.max_speed), 1e-3)
     max_steps = custom.get("max_steps", math.ceil((length / (0.25 * speed) + 10.0 * len(points)) / system.dt))
-    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
-        raise IRSimError(f"{path}: custom.max_steps: must be a positive integer, got {max_steps!r}")
+    try:
+        check_number("custom.max_steps", max_steps, integer=True, at_least=1)
+    except ValueError as exc:
+        raise IRSimError(f"{path}: {exc}") from None
     return IRSimWorld(name=path.stem, path=path, spec=spec, kinematics=kin, system=system,
                       start=start, targets=targets, tolerance=float(robot.goal_threshold),
                       radius=_robot_disc(robot), acce=acce,

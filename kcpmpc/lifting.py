@@ -23,6 +23,7 @@ from .data import Trajectories, check_finite, collect_random
 from .dictionary import (BLOCKS, CASADI, NUMPY, RBF, Components, Dictionary, Inputs, Map, Product,
                          Saturation, monomials, state_blocks)
 from .modelfile import load_model, register_model_class, save_model
+from .validation import check_number
 
 __all__ = ["StateRBFLift", "KoopmanModel", "make_model", "fit_model", "save_model", "load_model",
            "evaluate_model", "horizon_position_errors", "register_input_dictionary", "LIFT_NAMES",
@@ -75,12 +76,9 @@ class StateRBFLift(Dictionary):
             bad = [i for i in idx if not 0 <= int(i) < n_x]
             if bad:
                 raise ValueError(f"{label} {bad} out of range for a state of dimension {n_x}")
-        if isinstance(self.product_degree, bool) or not isinstance(self.product_degree, (int, np.integer)) \
-                or self.product_degree < 1:
-            raise ValueError(f"product_degree must be an integer >= 1, got {self.product_degree!r}")
+        check_number("product_degree", self.product_degree, integer=True, at_least=1)
         n_state = n_x + 2 * len(self.angle_indices) * (1 + len(self.product_indices) * self.product_degree)
-        if isinstance(self.n_features, bool) or int(self.n_features) != self.n_features:
-            raise ValueError(f"n_features must be an integer, got {self.n_features!r}")
+        check_number("n_features", self.n_features, integer=True)
         if self.n_features < n_state:
             raise ValueError(f"lift dimension n_features={self.n_features} is smaller than the state "
                              f"part of the lift ({n_state}: the state, cos/sin of each angle and "
@@ -154,8 +152,7 @@ class KoopmanModel(BaseEstimator):
 
     def _fit_inputs(self, X, U, X_next) -> None:
         d = self.input_degree
-        if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 1:
-            raise ValueError(f"input_degree must be an integer >= 1, got {d!r}")
+        check_number("input_degree", d, integer=True, at_least=1)
         if self.inputs is not None and not getattr(self.inputs, "inputs", False):
             raise ValueError("inputs must be an input dictionary (Dictionary(blocks, inputs=True))")
         self.inputs_ = None if self.inputs is None else clone(self.inputs).fit(X, U, X_next)
@@ -331,8 +328,7 @@ def make_model(lift: str, system, dim: int = 11, seed: int = 0, **options) -> Ko
         raise ValueError(f"unknown lift {lift!r}; known lifts: {', '.join(LIFT_NAMES)}")
     if lift == "auto":
         raise ValueError("lift 'auto' is a choice among the others: use fit_model")
-    if isinstance(dim, bool) or not isinstance(dim, (int, np.integer)):
-        raise ValueError(f"dim must be an integer, got {dim!r}")
+    check_number("dim", dim, integer=True)
     speeds = tuple(i for i in range(system.n_x)
                    if i not in system.position_indices and i not in system.angle_indices)
     degree = 2 if speeds else 1

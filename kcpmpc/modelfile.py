@@ -45,6 +45,7 @@ import numpy as np
 
 from .atomic import atomic_write
 from .jsonsafe import loads, value_depth
+from .validation import check_is_fitted, check_number, is_number
 
 __all__ = ["ModelFileError", "register_model_class", "model_classes", "save_model", "load_model",
            "FORMAT", "VERSION"]
@@ -156,8 +157,7 @@ def save_model(model, path: str | Path, extra: Optional[dict] = None) -> None:
     """Write a fitted model and ``extra`` (JSON: the calibration, the system, training settings)
     to one file, atomically (``kcpmpc.atomic``). Raises ``ValueError`` for an unfitted model or
     a value the format cannot hold (naming it), before anything is written."""
-    if not hasattr(model, "n_x_"):
-        raise ValueError("the model is not fitted; call fit first")
+    check_is_fitted(model, "n_x_", name="model")
     extra = {} if extra is None else extra
     if not isinstance(extra, dict):
         raise ValueError(f"extra must be a dict, got {type(extra).__name__}")
@@ -337,7 +337,7 @@ def _load_arrays(path: Path, specs: dict, members: Dict[str, bytes]) -> Dict[str
             fail(f"missing member {member}")
         if (not isinstance(spec, dict) or set(spec) != {"dtype", "shape", "sha256"}
                 or spec["dtype"] not in _DTYPES or not isinstance(spec["shape"], list)
-                or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in spec["shape"])
+                or not all(is_number(n) and isinstance(n, int) and n >= 0 for n in spec["shape"])
                 or not isinstance(spec["sha256"], str)):
             fail(f"header.json: arrays.{name} must be {{dtype (one of {', '.join(_DTYPES)}), "
                  f"shape (a list of sizes), sha256}}")
@@ -368,9 +368,10 @@ def _check_model(path: Path, model) -> None:
     if not isinstance(model, Model):
         fail(f"the stored {type(model).__name__} is not a fitted lifted model")
     for name in ("n_x_", "n_u_", "lift_dim_"):
-        v = getattr(model, name)
-        if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= MAX_SIZE:
-            fail(f"{name} must be an integer in [1, {MAX_SIZE}], got {v!r}")
+        try:
+            check_number(name, getattr(model, name), integer=True, at_least=1, at_most=MAX_SIZE)
+        except ValueError as exc:
+            fail(str(exc))
     try:
         # a probe point off zero, where features such as log or 1/x of a learned lift are singular
         x, u = np.full((1, model.n_x_), 0.1), np.full((1, model.n_u_), 0.1)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import math
 import os
 import shutil
 import subprocess
@@ -36,6 +35,7 @@ import scipy.sparse as sp
 from .obstacles import ObstacleSet, Workspace, _polygon_signed_distance
 from .problem import CONSTRAINT_FORMS, FORMULATIONS, MPCProblem
 from .qp import Status, make_qp_solver, qp_solver_names
+from .validation import check_is_fitted, check_number
 
 __all__ = ["MPCSettings", "MPCStep", "MPC", "QPData", "Status", "CONSTRAINT_FORMS"]
 
@@ -92,13 +92,10 @@ class MPCSettings:
     ipopt: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or self.horizon < 1:
-            raise ValueError(f"horizon must be a positive integer, got {self.horizon!r}")
+        check_number("horizon", self.horizon, integer=True, at_least=1)
         for f in ("position_weight", "terminal_weight", "rate_weight", "slack_quadratic",
                   "slack_linear", "slack_max"):
-            v = getattr(self, f)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ValueError(f"{f} must be a finite number >= 0, got {v!r}")
+            check_number(f, getattr(self, f), at_least=0)
         w = np.atleast_1d(np.asarray(self.input_weight, dtype=float))
         if not np.all(np.isfinite(w)) or np.any(w < 0):
             raise ValueError(f"input_weight must be finite and >= 0, got {self.input_weight!r}")
@@ -106,9 +103,7 @@ class MPCSettings:
             raise ValueError(f"constraint must be one of {CONSTRAINT_FORMS}, got {self.constraint!r}")
         if isinstance(self.solver, str) and self.solver not in qp_solver_names():
             raise ValueError(f"solver {self.solver!r} is unknown; known: {', '.join(qp_solver_names())}")
-        if (isinstance(self.obstacle_slots, bool) or not isinstance(self.obstacle_slots, (int, np.integer))
-                or self.obstacle_slots < 1):
-            raise ValueError(f"obstacle_slots must be a positive integer, got {self.obstacle_slots!r}")
+        check_number("obstacle_slots", self.obstacle_slots, integer=True, at_least=1)
         if not isinstance(self.solver_options, dict):
             raise ValueError(f"solver_options must be a dict, got {self.solver_options!r}")
         if self.formulation is not None and self.formulation not in FORMULATIONS:
@@ -275,8 +270,7 @@ class MPC:
 
     def __init__(self, model, system, obstacles: Sequence = (), workspace: Optional[Workspace] = None,
                  radius: float = 0.0, delta=0.0, settings: Optional[MPCSettings] = None):
-        if not hasattr(model, "A_"):
-            raise ValueError("model is not fitted; call fit or fit_trajectories first")
+        check_is_fitted(model, name="model")
         if (model.n_x_, model.n_u_) != (system.n_x, system.n_u):
             raise ValueError(f"model has state/input sizes ({model.n_x_}, {model.n_u_}), the system "
                              f"{system.name} ({system.n_x}, {system.n_u})")

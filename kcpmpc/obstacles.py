@@ -14,70 +14,17 @@ current position and velocity and extrapolates it (``ObstacleSet.predicted_offse
 from __future__ import annotations
 
 import difflib
-import json
 import math
 from typing import Iterable, Sequence, Tuple
 
 import numpy as np
 
+from .validation import check_number, check_points, check_vector, show
+
 __all__ = ["Obstacle", "Circle", "Polygon", "Workspace", "ObstacleSet", "obstacle_from_dict",
            "min_signed_distance"]
 
 _EPS = 1e-12
-
-
-# -- input checking (shared with kcpmpc.scenario: messages are "field: problem") ---------------
-def _show(value) -> str:
-    """A value as it would read in a JSON file, shortened for one-line error messages."""
-    try:
-        text = json.dumps(value.tolist() if isinstance(value, np.ndarray) else value)
-    except (TypeError, ValueError):
-        text = repr(value)
-    return text if len(text) <= 60 else text[:57] + "..."
-
-
-def _is_number(value) -> bool:
-    return (isinstance(value, (int, float, np.integer, np.floating))
-            and not isinstance(value, (bool, np.bool_)))
-
-
-def _check_number(name: str, value) -> float:
-    """A finite real number (not a bool, not a string), as a float."""
-    if not _is_number(value):
-        raise ValueError(f"{name}: must be a number, got {_show(value)}")
-    if not math.isfinite(value):
-        raise ValueError(f"{name}: must be finite, got {_show(value)}")
-    return float(value)
-
-
-def _check_positive(name: str, value) -> float:
-    if _check_number(name, value) <= 0:
-        raise ValueError(f"{name}: must be > 0, got {_show(value)}")
-    return float(value)
-
-
-def _check_vector(name: str, value, n: int, what: str = "") -> np.ndarray:
-    """A list of exactly ``n`` finite numbers, as a float array; ``what`` explains ``n``."""
-    if isinstance(value, np.ndarray):
-        value = value.tolist() if value.ndim == 1 else value
-    if not isinstance(value, (list, tuple)):
-        raise ValueError(f"{name}: must be a list of {n} numbers{what}, got {_show(value)}")
-    if len(value) != n:
-        raise ValueError(f"{name}: needs {n} numbers{what}, got {len(value)}")
-    return np.array([_check_number(f"{name}[{i}]", v) for i, v in enumerate(value)], dtype=float)
-
-
-def _check_points(name: str, value, min_count: int = 1) -> np.ndarray:
-    """A list of at least ``min_count`` points [x, y], as a (K, 2) float array."""
-    if isinstance(value, np.ndarray) and value.ndim == 2:
-        value = value.tolist()
-    if not isinstance(value, (list, tuple)):
-        raise ValueError(f"{name}: must be a list of [x, y] points, got {_show(value)}")
-    if len(value) < min_count:
-        raise ValueError(f"{name}: needs at least {min_count} point{'s' * (min_count > 1)}, "
-                         f"got {len(value)}")
-    return np.array([_check_vector(f"{name}[{i}]", p, 2) for i, p in enumerate(value)],
-                    dtype=float).reshape(-1, 2)
 
 
 def _points(p) -> Tuple[np.ndarray, bool]:
@@ -117,9 +64,9 @@ class Obstacle:
     lipschitz = 1.0  # |sd(p) - sd(q)| <= ||p - q||: a distance function is 1-Lipschitz
 
     def __init__(self, velocity: Sequence[float] = (0.0, 0.0), reverse_every: float | None = None):
-        self.velocity = _check_vector("velocity", velocity, 2)
+        self.velocity = check_vector("velocity", velocity, 2)
         self.reverse_every = (None if reverse_every is None
-                              else _check_positive("reverse_every", reverse_every))
+                              else check_number("reverse_every", reverse_every, greater_than=0))
 
     # -- motion ---------------------------------------------------------------------------
     @property
@@ -232,8 +179,8 @@ class Circle(Obstacle):
 
     def __init__(self, center: Sequence[float], radius: float,
                  velocity: Sequence[float] = (0.0, 0.0), reverse_every: float | None = None):
-        self.center = _check_vector("center", center, 2)
-        self.radius = _check_positive("radius", radius)
+        self.center = check_vector("center", center, 2)
+        self.radius = check_number("radius", radius, greater_than=0)
         super().__init__(velocity, reverse_every)
 
     def _center0(self):
@@ -263,7 +210,7 @@ class Polygon(Obstacle):
 
     def __init__(self, vertices, velocity: Sequence[float] = (0.0, 0.0),
                  reverse_every: float | None = None):
-        self.vertices = _convex_ccw(_check_points("vertices", vertices, min_count=3))
+        self.vertices = _convex_ccw(check_points("vertices", vertices, min_count=3))
         self._features = _edge_features(self.vertices)
         x, y = self.vertices[:, 0], self.vertices[:, 1]
         cross = x * np.roll(y, -1) - np.roll(x, -1) * y
@@ -368,10 +315,10 @@ _OBSTACLE_KEYS = {"circle": ({"shape", "center", "radius"}, {"velocity", "revers
 def obstacle_from_dict(d: dict) -> Obstacle:
     """Build an obstacle from a scenario-format object; bad input raises ValueError "key: problem"."""
     if not isinstance(d, dict):
-        raise ValueError(f"must be an object, got {_show(d)}")
+        raise ValueError(f"must be an object, got {show(d)}")
     shape = d.get("shape")
     if not isinstance(shape, str) or shape not in _OBSTACLE_KEYS:
-        raise ValueError(f"shape: must be 'circle' or 'polygon', got {_show(shape)}")
+        raise ValueError(f"shape: must be 'circle' or 'polygon', got {show(shape)}")
     required, optional = _OBSTACLE_KEYS[shape]
     for key in d:
         if key not in required | optional:
@@ -394,8 +341,8 @@ class Workspace:
     """The box lower <= p <= upper the position must stay in (a safety constraint)."""
 
     def __init__(self, lower: Sequence[float], upper: Sequence[float]):
-        self.lower = _check_vector("lower", lower, 2)
-        self.upper = _check_vector("upper", upper, 2)
+        self.lower = check_vector("lower", lower, 2)
+        self.upper = check_vector("upper", upper, 2)
         if np.any(self.lower >= self.upper):
             i = int(np.argmax(self.lower >= self.upper))
             raise ValueError(f"lower: must be < upper component by component, got "

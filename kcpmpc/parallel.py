@@ -32,7 +32,7 @@ import sys
 import sysconfig
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable, Iterator, List, Optional, Sequence
+from typing import Any, Callable, Iterator, List, Optional, Sequence, cast
 
 __all__ = ["TaskError", "parallel_map", "dask_cluster", "add_parallel_arguments", "check_jobs"]
 
@@ -79,18 +79,22 @@ def _pack(fn: Callable, tasks: Sequence[tuple]):
 
 
 class _Task:
-    """``fn`` as a joblib task of packed arguments: returns ``(index, fn(*args))``; unpacking
-    happens inside, so any failure, even a missing module on the worker, is one ``TaskError``."""
+    """``fn`` as a joblib task: returns ``(index, fn(*args))``. Packed (``_pack``) for another
+    process, unpacked inside, so any failure, even a missing module on the worker, is one
+    ``TaskError``; run as they are in this process."""
 
-    def __init__(self, fn: Callable, blob: bytes, desc: str, n: int):
+    def __init__(self, fn: Callable, blob: Optional[bytes], desc: str, n: int):
+        self.fn: Optional[Callable] = None if blob is not None else fn
         self.blob, self.desc, self.n = blob, desc, n
         self.__name__ = getattr(fn, "__name__", "task")   # names the tasks on a Dask dashboard
 
-    def __call__(self, index: int, args: bytes):
+    def __call__(self, index: int, args):
         import pickle
 
         try:
-            return index, pickle.loads(self.blob)(*pickle.loads(args))
+            if self.fn is not None:
+                return index, self.fn(*args)
+            return index, pickle.loads(cast(bytes, self.blob))(*pickle.loads(args))
         except Exception as exc:  # one line that says which task, not a worker's traceback
             raise TaskError(f"{self.desc}: task {index + 1}/{self.n} ({self.__name__}) failed: "
                             f"{_first_line(exc)}") from None
@@ -126,16 +130,22 @@ def parallel_map(fn: Callable, tasks: Sequence[tuple], jobs: Optional[int] = Non
     tasks = list(tasks)
     if not tasks:
         return []
-    _check_dask_workers()
-    fn_blob, packed = _pack(fn, tasks)
-    call = _Task(fn, fn_blob, desc, len(tasks))
-    results: List[Any] = [None] * len(tasks)
+    from joblib import effective_n_jobs
     from joblib.parallel import get_active_backend
 
+    _check_dask_workers()
+    backend = get_active_backend()[0]
+    remote = type(backend).__name__ == "DaskDistributedBackend" or effective_n_jobs(jobs) != 1
+    if remote:   # other processes: packed, script code by value
+        fn_blob, args = _pack(fn, tasks)
+        call = _Task(fn, fn_blob, desc, len(tasks))
+    else:        # joblib runs them here, one after another: as they are (no copies)
+        call, args = _Task(fn, None, desc, len(tasks)), tasks
+    results: List[Any] = [None] * len(tasks)
     # results as they finish where the back-end can (loky, threads, dask); Ray's returns a list
-    streams = getattr(get_active_backend()[0], "supports_return_generator", False)
+    streams = getattr(backend, "supports_return_generator", False)
     gen = Parallel(n_jobs=jobs, return_as="generator_unordered" if streams else "list",
-                   timeout=timeout)(delayed(call)(i, blob) for i, blob in enumerate(packed))
+                   timeout=timeout)(delayed(call)(i, a) for i, a in enumerate(args))
     try:
         for i, value in tqdm(gen, total=len(tasks), desc=desc, file=sys.stderr, disable=not progress,
                              leave=False):

@@ -81,6 +81,8 @@ from typing import Any, Optional, Sequence, Tuple
 import numpy as np
 from scipy import ndimage
 
+from .validation import check_number
+
 __all__ = ["ReferenceGenerator", "TargetOnlyReference"]
 
 logger = logging.getLogger(__name__)
@@ -91,19 +93,6 @@ _MAX_CELLS = 4_000_000   # larger grids are refused (explicit workspace) or coar
 _MAX_SWEEP_SAMPLES = 41
 _SHORTCUT_CELLS = 80     # path cells a shortcut segment looks ahead (4 m at the default 0.05 m)
 _SQRT2 = math.sqrt(2.0)
-
-
-def _check_number(name: str, value: Any, *, positive: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    if positive and value <= 0:
-        raise ValueError(f"{name} must be > 0, got {value!r}")
-    if value < 0:
-        raise ValueError(f"{name} must be >= 0, got {value!r}")
-    return value
 
 
 def _as_point(name: str, value: Any) -> np.ndarray:
@@ -345,15 +334,12 @@ class ReferenceGenerator:
     n_replans_: int = field(init=False, repr=False)
 
     def __post_init__(self):
-        self.resolution = _check_number("resolution", self.resolution, positive=True)
-        self.margin = _check_number("margin", self.margin)
-        self.lookahead = _check_number("lookahead", self.lookahead, positive=True)
-        if (isinstance(self.replan_every, bool) or not isinstance(self.replan_every, (int, np.integer))
-                or self.replan_every < 1):
-            raise ValueError(f"replan_every must be an integer >= 1, got {self.replan_every!r}")
-        self.replan_every = int(self.replan_every)
-        self.prediction_horizon = _check_number("prediction_horizon", self.prediction_horizon)
-        self.hysteresis = _check_number("hysteresis", self.hysteresis)
+        self.resolution = check_number("resolution", self.resolution, greater_than=0)
+        self.margin = check_number("margin", self.margin, at_least=0)
+        self.lookahead = check_number("lookahead", self.lookahead, greater_than=0)
+        self.replan_every = check_number("replan_every", self.replan_every, integer=True, at_least=1)
+        self.prediction_horizon = check_number("prediction_horizon", self.prediction_horizon, at_least=0)
+        self.hysteresis = check_number("hysteresis", self.hysteresis, at_least=0)
         self._bounds = _workspace_bounds(self.workspace)
         if self._bounds is not None:
             n = np.prod(np.ceil((self._bounds[1] - self._bounds[0]) / self.resolution))
@@ -651,7 +637,7 @@ class ReferenceGenerator:
         delta = float(delta)
         if math.isnan(delta) or delta < 0:
             raise ValueError(f"delta must be >= 0 (or +inf), got {delta!r}")
-        radius = _check_number("radius", radius)
+        radius = check_number("radius", radius, at_least=0)
         # a list of obstacles, or an ObstacleSet (its .obstacles)
         obstacles = list(getattr(obstacles, "obstacles", obstacles) if obstacles is not None else [])
         if math.isinf(delta):

@@ -26,9 +26,9 @@ from typing import List, Sequence, Tuple
 import numpy as np
 
 from kcpmpc.jsonsafe import loads, value_depth
-from kcpmpc.obstacles import (Obstacle, ObstacleSet, Workspace, _check_number, _check_points,
-                              _check_vector, _show, obstacle_from_dict)
+from kcpmpc.obstacles import Obstacle, ObstacleSet, Workspace, obstacle_from_dict
 from kcpmpc.systems import System, make_system, system_class, system_names
+from kcpmpc.validation import check_number, check_points, check_vector, show
 
 __all__ = ["Scenario", "Disturbance", "ScenarioError", "parse_scenario", "load_scenario",
            "example_path", "list_examples", "random_scenario", "dense_scenario", "DENSE_LAYOUTS"]
@@ -143,7 +143,7 @@ def _nested(path: str, exc: ValueError) -> ScenarioError:
 
 
 def _check(fn, *args):
-    """Run a checker from kcpmpc.obstacles, turning its ValueError into a ScenarioError."""
+    """Run a checker (``kcpmpc.validation``), turning its ValueError into a ScenarioError."""
     try:
         return fn(*args)
     except ValueError as exc:
@@ -154,7 +154,7 @@ def _keys(path: str, obj, allowed: Sequence[str], required: Sequence[str] = ()) 
     """``obj`` is an object whose keys are all in ``allowed`` and include ``required``."""
     where = path or "scenario"
     if not isinstance(obj, dict):
-        raise ScenarioError(f"{where}: must be an object, got {_show(obj)}")
+        raise ScenarioError(f"{where}: must be an object, got {show(obj)}")
     for key in obj:
         if key not in allowed:
             close = difflib.get_close_matches(str(key), list(allowed), n=1)
@@ -169,8 +169,8 @@ def _keys(path: str, obj, allowed: Sequence[str], required: Sequence[str] = ()) 
 
 def _bounds(path: str, obj, n: int, what: str) -> Tuple[np.ndarray, np.ndarray]:
     _keys(path, obj, ("lower", "upper"), ("lower", "upper"))
-    lower = _check(_check_vector, f"{path}.lower", obj["lower"], n, what)
-    upper = _check(_check_vector, f"{path}.upper", obj["upper"], n, what)
+    lower = _check(check_vector, f"{path}.lower", obj["lower"], n, what)
+    upper = _check(check_vector, f"{path}.upper", obj["upper"], n, what)
     bad = np.flatnonzero(lower >= upper)
     if len(bad):
         i = int(bad[0])
@@ -180,21 +180,21 @@ def _bounds(path: str, obj, n: int, what: str) -> Tuple[np.ndarray, np.ndarray]:
 
 
 def _number(path: str, value, minimum: float, strict: bool) -> float:
-    number = _check(_check_number, path, value)
+    number = _check(check_number, path, value)
     if number < minimum or (strict and number == minimum):
-        raise ScenarioError(f"{path}: must be {'>' if strict else '>='} {minimum:g}, got {_show(value)}")
+        raise ScenarioError(f"{path}: must be {'>' if strict else '>='} {minimum:g}, got {show(value)}")
     return number
 
 
 def _build_system(spec, input_bounds) -> Tuple[System, dict]:
     """system: an object with a registered ``name``; other keys are that system's parameters."""
     if not isinstance(spec, dict):
-        raise ScenarioError(f"system: must be an object, got {_show(spec)}")
+        raise ScenarioError(f"system: must be an object, got {show(spec)}")
     if "name" not in spec:
         raise ScenarioError("system.name: required")
     name = spec["name"]
     if not isinstance(name, str) or name not in system_names():
-        raise ScenarioError(f"system.name: unknown system {_show(name)}; known systems: "
+        raise ScenarioError(f"system.name: unknown system {show(name)}; known systems: "
                             f"{', '.join(system_names())}")
     try:
         cls = system_class(name)
@@ -211,16 +211,16 @@ def _build_system(spec, input_bounds) -> Tuple[System, dict]:
             extra = "; input bounds go in input_bounds" if key in ("u_lower", "u_upper") else ""
             raise ScenarioError(f"system.{key}: unknown parameter of system {name!r}{hint}; "
                                 f"known: {', '.join(known)}{extra}")
-        params[key] = _check(_check_number, f"system.{key}", value)
+        params[key] = _check(check_number, f"system.{key}", value)
     if "dt" in params:
         _number("system.dt", params["dt"], 0.0, strict=True)
     bounds = {} if input_bounds is None else {"u_lower": input_bounds[0], "u_upper": input_bounds[1]}
     try:
         system = make_system(name, **params, **bounds)
     except ValueError as exc:  # a parameter the system's own checks reject, e.g. wheelbase <= 0
-        msg = str(exc)
-        key = next((k for k in params if msg.startswith(k + " ")), None)
-        raise ScenarioError(f"system.{key}: {msg[len(key) + 1:]}" if key else f"system: {msg}") from None
+        msg = str(exc)   # "wheelbase: must be > 0, ..." (kcpmpc.validation) names the parameter
+        key = next((k for k in params if msg.startswith(k + ": ")), None)
+        raise ScenarioError(f"system.{msg}" if key else f"system: {msg}") from None
     return system, dict(spec)
 
 
@@ -254,13 +254,13 @@ def _check_limits(data: dict) -> None:
 
 def _parse(data, source) -> Scenario:
     if not isinstance(data, dict):
-        raise ScenarioError(f"scenario: must be one JSON object, got {_show(data)}")
+        raise ScenarioError(f"scenario: must be one JSON object, got {show(data)}")
     _check_limits(data)
     _keys("", data, _TOP_KEYS, _REQUIRED)
 
     name = data.get("name", Path(source).stem if source else "scenario")
     if not isinstance(name, str):
-        raise ScenarioError(f"name: must be a string, got {_show(name)}")
+        raise ScenarioError(f"name: must be a string, got {show(name)}")
 
     # the input dimension comes from the system, so read the system's name first
     sys_name = data["system"].get("name") if isinstance(data["system"], dict) else None
@@ -274,13 +274,11 @@ def _parse(data, source) -> Scenario:
     system, spec = _build_system(data["system"], input_bounds)
     n_x, n_u = system.n_x, system.n_u
 
-    start = _check(_check_vector, "start", data["start"], n_x, f" ({system.name} state)")
-    targets = _check(_check_points, "targets", data["targets"], 1)
+    start = _check(check_vector, "start", data["start"], n_x, f" ({system.name} state)")
+    targets = _check(check_points, "targets", data["targets"], 1)
     tolerance = _number("tolerance", data.get("tolerance", 0.1), 0.0, strict=True)
     max_steps = data.get("max_steps", 1000)
-    if (isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer))
-            or max_steps <= 0):
-        raise ScenarioError(f"max_steps: must be a positive integer, got {_show(max_steps)}")
+    max_steps = _check(lambda name, v: check_number(name, v, integer=True, at_least=1), "max_steps", max_steps)
     agent_radius = _number("agent_radius", data.get("agent_radius", 0.0), 0.0, strict=False)
 
     workspace = None
@@ -292,7 +290,7 @@ def _parse(data, source) -> Scenario:
         d = _keys("disturbance", data["disturbance"], ("process_std", "input_std"))
         stds = []
         for key, n, what in (("process_std", n_x, "state"), ("input_std", n_u, "input")):
-            std = _check(_check_vector, f"disturbance.{key}", d.get(key, [0.0] * n), n,
+            std = _check(check_vector, f"disturbance.{key}", d.get(key, [0.0] * n), n,
                          f" (one per {system.name} {what})")
             if np.any(std < 0):
                 i = int(np.flatnonzero(std < 0)[0])
@@ -302,7 +300,7 @@ def _parse(data, source) -> Scenario:
 
     raw = data.get("obstacles", [])
     if not isinstance(raw, list):
-        raise ScenarioError(f"obstacles: must be a list, got {_show(raw)}")
+        raise ScenarioError(f"obstacles: must be a list, got {show(raw)}")
     obstacles = []
     for i, item in enumerate(raw):
         try:

@@ -339,7 +339,7 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
               delta: float = 0.05, max_steps: int = CALIBRATION_STEPS, horizon: int = 10,
               progress: bool = True,
               plant_factory: Optional[Callable[[Scenario], Plant]] = None,
-              jobs: Optional[int] = -1) -> Calibration:
+              jobs: Optional[int] = None) -> Calibration:
     """Algorithm 1, lines 3 to 5: run the learned model under the deployment controller on random
     training scenarios (never the evaluation ones) with the task's system, dt, disturbance, radius
     and workspace; collect (x_true, x_pred) one-step pairs and the i-step-ahead errors; fit the
@@ -348,8 +348,13 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
     ``SystemPlant.from_scenario``).
 
     The episodes (``calibration_episode``) run in parallel (``parallel_map`` over ``jobs``
-    workers, default every core, or the cluster of an enclosing ``joblib.parallel_config``);
-    episode i has seed ``seed + i``, so the result does not depend on ``jobs``."""
+    workers, or the cluster of an enclosing ``joblib.parallel_config``); episode i has seed
+    ``seed + i``, so the result does not depend on ``jobs``. By default (``jobs=None``) every
+    core for the simulated plant, and one episode after another in this process with a
+    ``plant_factory`` (a real robot or a stateful simulator is one plant, built where the caller
+    is)."""
+    if jobs is None:
+        jobs = 1 if plant_factory is not None else -1
     log.info("calibrating in closed loop on %d random training scenarios", n_scenarios)
     tasks = [(model, s, delta, seed + i, controller, max_steps, horizon, plant_factory)
              for i, s in enumerate(training_scenarios(like, n_scenarios, seed))]

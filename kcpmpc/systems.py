@@ -45,6 +45,8 @@ from typing import Dict, List, Optional, Sequence, Tuple, Type
 import casadi as ca
 import numpy as np
 
+from .validation import check_number, is_number
+
 __all__ = ["System", "Unicycle", "KinematicBicycle", "UnknownDynamicsError", "register_system",
            "system_class", "make_system", "system_names", "ENTRY_POINT_GROUP"]
 
@@ -60,11 +62,7 @@ class UnknownDynamicsError(NotImplementedError, ValueError):
 
 
 def _check_positive(name: str, value: float) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    if not math.isfinite(value) or value <= 0:
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-    return float(value)
+    return check_number(name, value, greater_than=0)
 
 
 def _check_layout(cls) -> None:
@@ -85,7 +83,7 @@ def _check_layout(cls) -> None:
     for attr, count in (("position_indices", 2), ("angle_indices", None)):
         idx = getattr(cls, attr)
         ok = (isinstance(idx, (tuple, list)) and all(
-            isinstance(i, (int, np.integer)) and not isinstance(i, bool) and 0 <= i < n_x for i in idx)
+            is_number(i) and isinstance(i, (int, np.integer)) and 0 <= i < n_x for i in idx)
             and len(set(idx)) == len(idx) and (count is None or len(idx) == count))
         if not ok:
             size = "two distinct" if count else "distinct"

@@ -109,7 +109,7 @@ def test_clone_and_get_params():
 def test_bad_input_raises(unicycle_data):
     bad = Trajectories([x.copy() for x in unicycle_data.states], list(unicycle_data.inputs))
     bad.states[2][4, 1] = np.nan
-    with pytest.raises(ValueError, match="states of episode 2 contains NaN"):
+    with pytest.raises(ValueError, match="states of episode 2: must be finite"):
         MLPKoopman(angle_indices=(2,), n_features=9, **FAST).fit_trajectories(bad)
     with pytest.raises(ValueError, match="smaller than the state part"):
         MLPKoopman(angle_indices=(2,), n_features=4, **FAST).fit_trajectories(unicycle_data)

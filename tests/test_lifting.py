@@ -92,7 +92,7 @@ def test_clone_and_get_params():
 def test_bad_input_is_named():
     X = np.zeros((10, 3))
     X[2, 1] = np.nan
-    with pytest.raises(ValueError, match="X contains NaN"):
+    with pytest.raises(ValueError, match="X: must be finite"):
         StateRBFLift(angle_indices=(2,)).fit(X)
     with pytest.raises(ValueError, match="smaller than the state"):
         StateRBFLift(n_features=4, angle_indices=(2,)).fit(np.zeros((10, 3)))
@@ -100,7 +100,7 @@ def test_bad_input_is_named():
         make_model("edmd", Unicycle(), 2)
     with pytest.raises(ValueError, match="unknown lift 'deep'"):
         make_model("deep", Unicycle())
-    with pytest.raises(ValueError, match="X_next must have 3 columns"):
+    with pytest.raises(ValueError, match="X_next: must have 3 columns"):
         KoopmanModel().fit(np.zeros((10, 3)), np.zeros((10, 2)), np.zeros((10, 2)))
     with pytest.raises(ValueError, match="same number of rows"):
         KoopmanModel().fit(np.zeros((10, 3)), np.zeros((9, 2)), np.zeros((10, 3)))

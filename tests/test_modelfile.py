@@ -121,7 +121,7 @@ MEMBER_CORPUS = [
     ("method-as-attribute", with_header(lambda h: learned(h).update({"predict": 1})),
      "not a learned attribute"),
     ("missing-attribute", with_header(lambda h: learned(h).pop("n_x_")), "not a fitted lifted model"),
-    ("size-out-of-range", with_header(lambda h: learned(h).update(n_x_=10**12)), "n_x_ must be"),
+    ("size-out-of-range", with_header(lambda h: learned(h).update(n_x_=10**12)), "n_x_: must be"),
     ("dangling-array", with_header(lambda h: learned(h).update(A_={"array": "a999"})),
      "does not hold"),
     ("unused-array", lambda m: {**with_header(lambda h: h["arrays"].update(a9999={
