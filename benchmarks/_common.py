@@ -100,12 +100,13 @@ def is_noisy(scenario) -> bool:
     return bool(scenario.disturbance.active)
 
 
-def model_for(scenario, lift: str = "bilinear", seed: int = 0):
-    """The cached default (model, calibrator) of the scenario's class (``default_model``)."""
+def model_for(scenario, lift: str = "bilinear", seed: int = 0, confidence=None):
+    """The cached default (model, calibrator) of the scenario's class (``default_model``), with
+    the calibration at the deployed margin for ``confidence`` when given."""
     import kcpmpc.encoder  # noqa: F401  registers MLPLift, so load_model reads cached mlp models
     from kcpmpc.simulation import default_model
 
-    return default_model(scenario, lift=lift, seed=seed, progress=False)
+    return default_model(scenario, lift=lift, seed=seed, progress=False, confidence=confidence)
 
 
 def class_key(scenario) -> str:
@@ -116,21 +117,25 @@ def class_key(scenario) -> str:
                        s.workspace.to_dict() if s.workspace is not None else None], sort_keys=True)
 
 
-def _train(spec: tuple, lift: str, seed: int) -> str:
+def _train(spec: tuple, lift: str, seed: int, confidences: Sequence[float] = ()) -> str:
     quiet_logs()
     model_for(build_scenario(spec), lift, seed)
+    for confidence in confidences:
+        model_for(build_scenario(spec), lift, seed, confidence)
     return spec[1] if spec[0] == "example" else f"random{spec[2]}"
 
 
-def pretrain(specs: Iterable[tuple], lift: str = "bilinear", seed: int = 0, jobs: int = 1) -> int:
-    """Train and cache the default model of every distinct scenario class before the sweep.
+def pretrain(specs: Iterable[tuple], lift: str = "bilinear", seed: int = 0, jobs: int = 1,
+             confidences: Sequence[float] = ()) -> int:
+    """Train and cache the default model of every distinct scenario class before the sweep, with
+    its calibrations at the deployed margins of ``confidences``.
 
     Distinct classes never share a cache file, so they train in parallel safely; the sweep's
     workers then only read. Returns the number of classes."""
     reps = {}
     for spec in specs:
         reps.setdefault(class_key(build_scenario(spec)), spec)
-    parallel_map(_train, [(spec, lift, seed) for spec in reps.values()], jobs,
+    parallel_map(_train, [(spec, lift, seed, tuple(confidences)) for spec in reps.values()], jobs,
                  desc=f"default {lift} models")
     return len(reps)
 
@@ -169,7 +174,7 @@ def sweep_run(spec: tuple, controller: str, confidence: float, seed: int, max_st
 
     quiet_logs()
     scenario = build_scenario(spec)
-    model, cal = model_for(scenario)
+    model, cal = model_for(scenario, confidence=confidence)
     res = run_scenario(scenario, model, controller, delta=margin_for(cal, confidence),
                        confidence=confidence, seed=seed, max_steps=max_steps)
     return {"seed": seed, **run_metrics(scenario, res)}
@@ -184,7 +189,7 @@ def run_sweep(args, quick_examples: Sequence[str], quick_steps: int, settings: S
     n_seeds = args.seeds if args.seeds is not None else (1 if args.quick else 3)
     specs = scenario_specs(quick_examples if args.quick else None, n_random, args.seed)
     max_steps = quick_steps if args.quick else None
-    pretrain(specs, jobs=args.jobs)
+    pretrain(specs, jobs=args.jobs, confidences=sorted({conf for _, conf in settings}))
     tasks = [(spec, ctrl, conf, args.seed + k, max_steps)
              for spec in specs for k in range(n_seeds) for ctrl, conf in settings]
     return specs, n_seeds, parallel_map(sweep_run, tasks, args.jobs, desc=desc)

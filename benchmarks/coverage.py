@@ -1,34 +1,27 @@
-"""Empirical coverage of the closed-loop conformal margin on fresh closed-loop data.
+"""Coverage of the conformal margin, and the per-step collision rate, on fresh closed-loop episodes.
 
 For a scenario class (the class of a ``like`` example: system, dt, disturbance, radius, workspace)
-the cached bilinear default model is calibrated in closed loop on random training tasks
-(``default_model``: 12 runs, seeds 1000+). Here, for each confidence 1 - alpha in 0.5, 0.8, 0.9,
-0.95, 0.98, 0.99: fresh random training-like tasks (``training_scenarios(like, n, seed)`` with a
-seed the calibration never used) are run under the deployment controller (rg) with the calibrated
-Delta at that confidence, and each step's nonconformity score s = ||p_true - p_pred|| (the one-step
-position error, ``calibrator.nonconformity(trajectory[1:], predictions)``) is set against the
-conformal quantile Q(1 - alpha) (and against Delta = Q + eps, what the controller tightens by).
+the cached bilinear default model is calibrated in closed loop at the margin it deploys, per
+confidence (``calibrate_deployed``: a fixed point over the 30 training tasks of the nominal
+calibration). For each confidence 1 - alpha in 0.5, 0.8, 0.9, 0.95, 0.98, 0.99, fresh random
+training-like tasks (``training_scenarios`` with a seed the calibration never used) run under the
+deployment controller (rg) at that deployed margin, and each step's score s = ||p_true - p_pred||
+(the one-step position error) is set against Delta (what the constraints are tightened by, with
+L = 1) and against the quantile Q of the deployed calibration. Reported per level:
 
-Episodes, not steps, are the exchangeable unit (steps within a run are correlated), so besides
-the per-step coverage pooled over all fresh episodes (with a Clopper-Pearson interval that
-wrongly treats steps as independent: shown for contrast) this reports:
-- a 95% bootstrap interval of the pooled coverage resampling whole episodes;
-- the distribution across episodes of each episode's own coverage (mean, min, quartiles, and the
-  share of episodes at or above 1 - alpha);
-- an exact binomial check: one step drawn at random from each episode, covered or not, with a
-  Clopper-Pearson 95% interval (the draws are independent across episodes).
+- coverage of Delta and of Q pooled over all fresh steps, with 95% intervals from a bootstrap over
+  whole episodes (steps within a run are correlated; episodes are the exchangeable unit);
+- the per-step collision rate (true robot overlapping an obstacle or leaving the workspace) with
+  its one-sided 95% Clopper-Pearson upper bound, against alpha (Theorem 1 bounds it by alpha);
+- conditional coverage of Delta: steps that start within 0.25 m of an obstacle against free space;
+- side by side, where they apply: weighted CP (geometric weights rho = 0.999 on the calibration
+  scores in run order, Barber et al. 2023; evaluated offline on the same fresh scores, since the
+  tasks are exchangeable it should match split CP) and ACI (Gibbs & Candes 2021, gamma 0.005, from
+  the deployed calibration's scores, in closed loop: the margin of each step is its own Q_t + eps).
 
-Classes: ``dynamic_sequence`` (process noise 0.01, input noise 0.05: the interesting one) and
-``corridor`` (noise-free: the bilinear model is exact on the unicycle, the scores are ~1e-12, so
-coverage is trivially ~1 or decided by rounding: reported to show that).
-
-Full: 40 fresh episodes per class and confidence (the same 40 tasks and noise seeds at every
-confidence), at most 300 steps each as in calibration: 480 runs, about 4 minutes with --jobs 2.
-``--quick``: 3 episodes of at most 60 steps.
-
-``--jobs N`` runs the sweep with joblib; on a cluster wrap ``main()`` in
-``with joblib.parallel_config(backend="dask"):`` (after ``Client(address)``) or ``backend="ray"``
-(after ``ray.init()`` and ``register_ray()``), see ``benchmarks/_common.py``.
+Full: 40 fresh episodes per level and variant (the same tasks and noise seeds at every level), at
+most 300 steps each as in calibration. ``--quick``: 3 episodes of at most 60 steps.
+``--jobs N`` runs the episodes with joblib (see ``benchmarks/_common.py``).
 """
 from __future__ import annotations
 
@@ -42,61 +35,116 @@ import numpy as np  # noqa: E402
 import _common as C  # noqa: E402
 
 CONFIDENCES = (0.5, 0.8, 0.9, 0.95, 0.98, 0.99)
-CLASSES = ("dynamic_sequence", "corridor")
+CLASSES = ("dynamic_sequence",)
+VARIANTS = ("split", "weighted", "aci")
 FRESH_SEED = 50_000  # + --seed; calibration uses 1000 + model seed
 N_BOOT = 2000
+NEAR = 0.25          # metres: a step "near obstacles" starts closer than this
+RHO = 0.999
+GAMMA = 0.005
+EPS = 1e-3           # the eps of Theorem 1, as in ConformalCalibrator
 
 
-def episode(like_name: str, index: int, n: int, confidence: float, seed: int, max_steps: int) -> dict:
-    from kcpmpc.simulation import margin_for, run_scenario, training_scenarios
+def calibration(like_name: str, quick: bool, seed: int):
+    """The class's default model and its calibrations at the deployed margins of every level
+    (--quick: a calibration on 2 runs of at most 60 steps instead of the cached 30 of 300)."""
+    from kcpmpc.simulation import calibrate, calibrate_deployed
+
+    like = C.build_scenario(("example", like_name))
+    if not quick:
+        for conf in CONFIDENCES:
+            model, cal = C.model_for(like, confidence=conf)
+        return model, cal
+    model, _ = C.model_for(like)
+    cal = calibrate(model, like, n_scenarios=2, seed=seed + 1000, max_steps=60, horizon=None,
+                    progress=False)
+    for conf in CONFIDENCES:
+        calibrate_deployed(model, like, cal, conf, progress=False)
+    return model, cal
+
+
+def episode(like_name: str, index: int, n: int, confidence: float, seed: int, max_steps: int,
+            variant: str, cal_dict: dict) -> dict:
+    """One fresh closed-loop episode at the deployed margin (split) or with ACI online."""
+    from kcpmpc.conformal import AdaptiveConformal
+    from kcpmpc.simulation import Calibration, margin_for, run_scenario, training_scenarios
 
     C.quiet_logs()
     like = C.build_scenario(("example", like_name))
-    model, cal = C.model_for(like)
+    model, _ = C.model_for(like)
+    cal = Calibration.from_dict(cal_dict)
+    deployed = cal.at(confidence).calibrator
     task = training_scenarios(like, n, seed=FRESH_SEED + seed)[index]
     delta = margin_for(cal, confidence)
+    online = None
+    if variant == "aci":
+        online = AdaptiveConformal(alpha=1 - confidence, gamma=GAMMA).fit(deployed.scores_)
     res = run_scenario(task, model, "rg", delta=delta, confidence=confidence,
-                       seed=FRESH_SEED + seed + index, max_steps=max_steps)
-    scores = cal.nonconformity(res.trajectory[1:], res.predictions)
-    return {"class": like_name, "confidence": confidence, "episode": index, "steps": int(res.steps),
-            "quantile": float(cal.quantile(confidence)), "delta": float(delta),
-            "collision_steps": int(res.collision_steps), "scores": scores.tolist()}
+                       seed=FRESH_SEED + seed + index, max_steps=max_steps, online=online)
+    scores = deployed.nonconformity(res.trajectory[1:], res.predictions)
+    if variant == "aci":
+        quantiles = np.asarray(res.deltas) - EPS  # the margin of step k is Q_t + eps (inf: stop)
+    else:
+        quantiles = np.full(len(scores), deployed.quantile(confidence))
+    return {"class": like_name, "confidence": confidence, "variant": variant, "episode": index,
+            "steps": int(res.steps), "termination": res.termination, "delta": float(delta),
+            "scores": scores.tolist(), "quantiles": quantiles.tolist(),
+            "margins": np.asarray(res.deltas, dtype=float).tolist(),
+            "near": (res.clearance[:-1] < NEAR).tolist(),
+            "collisions": res.collisions.tolist()}
 
 
-def aggregate(eps: list, like_name: str, confidence: float, seed: int) -> dict:
-    mine = sorted((e for e in eps if e["class"] == like_name and e["confidence"] == confidence),
+def _bootstrap(hit: list, rng) -> list:
+    """95% interval of the pooled rate of per-episode hit lists, resampling whole episodes."""
+    k = np.array([np.sum(h) for h in hit])
+    n = np.array([len(h) for h in hit])
+    idx = rng.integers(0, len(n), (N_BOOT, len(n)))
+    boot = k[idx].sum(axis=1) / np.maximum(n[idx].sum(axis=1), 1)
+    return [float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975))]
+
+
+def _pooled(hit: list, rng) -> dict:
+    k, n = int(sum(np.sum(h) for h in hit)), int(sum(len(h) for h in hit))
+    return {"rate": float(k / n) if n else None, "k": k, "n": n, "bootstrap_ci95": _bootstrap(hit, rng)}
+
+
+def aggregate(eps: list, like_name: str, confidence: float, variant: str, seed: int,
+              weighted_q: float | None) -> dict:
+    from scipy.stats import beta
+
+    mine = sorted((e for e in eps if e["class"] == like_name and e["confidence"] == confidence
+                   and e["variant"] == ("split" if variant == "weighted" else variant)),
                   key=lambda e: e["episode"])
-    q, delta = mine[0]["quantile"], mine[0]["delta"]
-    scores = [np.asarray(e["scores"]) for e in mine if len(e["scores"])]
-    cov = np.array([np.mean(s <= q) for s in scores])
-    k = np.array([np.sum(s <= q) for s in scores])
-    n = np.array([len(s) for s in scores])
-    rng = np.random.default_rng([seed, int(round(confidence * 1e4)), len(like_name)])
-    boot = []
-    for _ in range(N_BOOT):
-        idx = rng.integers(0, len(n), len(n))
-        boot.append(k[idx].sum() / n[idx].sum())
-    one = [bool(s[rng.integers(len(s))] <= q) for s in scores]
-    target = confidence
-    pooled = k.sum() / n.sum()
-    all_scores = np.concatenate(scores)
+    mine = [e for e in mine if e["steps"]]
+    rng = np.random.default_rng([seed, int(round(confidence * 1e4)), VARIANTS.index(variant)])
+    s = [np.asarray(e["scores"]) for e in mine]
+    if variant == "weighted":
+        q = [np.full(len(x), weighted_q) for x in s]
+        m = [qq + EPS for qq in q]
+    else:
+        q = [np.asarray(e["quantiles"]) for e in mine]
+        m = [np.asarray(e["margins"]) for e in mine]
+    near = [np.asarray(e["near"], dtype=bool) for e in mine]
+    cov_delta = [x <= mm for x, mm in zip(s, m)]
+    cov_q = [x <= qq for x, qq in zip(s, q)]
+    col = [np.asarray(e["collisions"], dtype=bool) for e in mine]
+    k_col, n_steps = int(sum(c.sum() for c in col)), int(sum(len(c) for c in col))
+    upper = 1.0 if k_col == n_steps else float(beta.ppf(0.95, k_col + 1, n_steps - k_col))
+    alpha = 1 - confidence
+    delta = _pooled(cov_delta, rng)
     return {
-        "class": like_name, "confidence": confidence, "alpha": 1 - confidence,
-        "quantile": q, "delta": delta, "episodes": len(scores), "steps": int(n.sum()),
-        "pooled": {**C.rate(k.sum(), n.sum()), "ci95_note": "steps as independent (they are not)",
-                   "bootstrap_episodes_ci95": [float(np.quantile(boot, 0.025)),
-                                               float(np.quantile(boot, 0.975))]},
-        "pooled_ge_target": bool(pooled >= target),
-        "covered_by_delta": float(np.mean(all_scores <= delta)),
-        "per_episode": {"mean": float(cov.mean()), "min": float(cov.min()),
-                        "q25": float(np.quantile(cov, 0.25)), "median": float(np.median(cov)),
-                        "q75": float(np.quantile(cov, 0.75)),
-                        "share_at_or_above_target": float(np.mean(cov >= target)),
-                        "values": cov.tolist()},
-        "one_step_per_episode": C.rate(sum(one), len(one)),
-        "score_median": float(np.median(all_scores)), "score_max": float(all_scores.max()),
-        "scores_below_1e-9": float(np.mean(all_scores < 1e-9)),
-        "collision_steps": int(sum(e["collision_steps"] for e in mine)),
+        "class": like_name, "confidence": confidence, "alpha": alpha, "variant": variant,
+        "delta": float(np.median(np.concatenate(m))) if m else None,
+        "episodes": len(mine), "steps": n_steps,
+        "coverage_delta": delta, "coverage_q": _pooled(cov_q, rng),
+        "coverage_delta_near": _pooled([c[nr] for c, nr in zip(cov_delta, near)], rng),
+        "coverage_delta_free": _pooled([c[~nr] for c, nr in zip(cov_delta, near)], rng),
+        "collision_steps": k_col, "collision_rate": k_col / n_steps if n_steps else None,
+        "collision_upper95": upper,
+        "delta_covers": bool(delta["rate"] is not None and delta["rate"] >= confidence),
+        "collision_bound_below_alpha": bool(upper < alpha),
+        "terminations": {t: sum(e["termination"] == t for e in mine)
+                         for t in sorted({e["termination"] for e in mine})},
     }
 
 
@@ -105,42 +153,39 @@ def figure(table: list, path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(16, 4.2))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.2))
     confs = np.array(CONFIDENCES)
-    for ax, cls in zip(axes[:2], CLASSES):
-        rows = [r for r in table if r["class"] == cls]
-        pooled = np.array([r["pooled"]["rate"] for r in rows])
-        blo = np.array([r["pooled"]["bootstrap_episodes_ci95"][0] for r in rows])
-        bhi = np.array([r["pooled"]["bootstrap_episodes_ci95"][1] for r in rows])
-        one = np.array([r["one_step_per_episode"]["rate"] for r in rows])
-        olo = np.array([r["one_step_per_episode"]["ci95"][0] for r in rows])
-        ohi = np.array([r["one_step_per_episode"]["ci95"][1] for r in rows])
-        x = np.arange(len(confs))
-        ax.plot(x, confs, "k_", markersize=22, mew=2, label="1 - alpha")
-        ax.errorbar(x - 0.12, pooled, yerr=[pooled - blo, bhi - pooled], fmt="o", capsize=3,
-                    label="pooled steps (episode bootstrap 95%)")
-        ax.errorbar(x + 0.12, one, yerr=[one - olo, ohi - one], fmt="s", capsize=3, alpha=0.7,
-                    label="one step per episode (CP 95%)")
-        ax.set_xticks(x, [f"{c:g}" for c in confs])
-        ax.set_xlabel("confidence 1 - alpha")
-        ax.set_ylabel("empirical coverage")
-        noise = "noisy" if cls == "dynamic_sequence" else "noise-free"
-        ax.set_title(f"{cls} class ({noise}), {rows[0]['episodes']} fresh episodes", fontsize=10)
-        ax.set_ylim(0.3, 1.02)
-        ax.legend(fontsize=8, loc="lower right")
-    ax = axes[2]
-    rows = [r for r in table if r["class"] == CLASSES[0]]
-    ax.boxplot([r["per_episode"]["values"] for r in rows], showmeans=True)
-    ax.plot(np.arange(1, len(rows) + 1), confs, "k_", markersize=20, mew=2, label="1 - alpha")
-    ax.set_xticks(np.arange(1, len(rows) + 1), [f"{c:g}" for c in confs])
+    x = np.arange(len(confs))
+    ax = axes[0]
+    ax.plot(x, confs, "k_", markersize=22, mew=2, label="1 - alpha")
+    for j, variant in enumerate(VARIANTS):
+        rows = [r for r in table if r["variant"] == variant and r["class"] == CLASSES[0]]
+        v = np.array([r["coverage_delta"]["rate"] for r in rows])
+        lo = np.array([r["coverage_delta"]["bootstrap_ci95"][0] for r in rows])
+        hi = np.array([r["coverage_delta"]["bootstrap_ci95"][1] for r in rows])
+        ax.errorbar(x + 0.12 * (j - 1), v, yerr=[v - lo, hi - v], fmt="os^"[j], capsize=3,
+                    label=f"{variant}: coverage of Delta (episode bootstrap 95%)")
+    ax.set_xticks(x, [f"{c:g}" for c in confs])
     ax.set_xlabel("confidence 1 - alpha")
-    ax.set_title(f"per-episode coverage, {CLASSES[0]} class", fontsize=10)
+    ax.set_ylabel("empirical coverage")
+    ax.set_ylim(0.4, 1.02)
     ax.legend(fontsize=8, loc="lower right")
+    ax.set_title(f"{CLASSES[0]} class, fresh closed-loop episodes", fontsize=10)
+    ax = axes[1]
+    rows = [r for r in table if r["variant"] == "split" and r["class"] == CLASSES[0]]
+    ax.semilogy(x, 1 - confs, "k_", markersize=22, mew=2, label="alpha")
+    ax.semilogy(x, [r["collision_upper95"] for r in rows], "o", label="collision rate, CP 95% upper")
+    ax.set_xticks(x, [f"{c:g}" for c in confs])
+    ax.set_xlabel("confidence 1 - alpha")
+    ax.set_title("per-step collision rate bound (split)", fontsize=10)
+    ax.legend(fontsize=8)
     fig.tight_layout()
     C.save_figure(fig, path)
 
 
 def main(argv=None) -> int:
+    from kcpmpc.conformal import ConformalCalibrator
+
     p = C.parser("coverage", __doc__)
     p.add_argument("--episodes", type=int, default=None, help="fresh episodes (full 40, quick 3)")
     args = C.finish_args(p, argv)
@@ -148,33 +193,38 @@ def main(argv=None) -> int:
     n = args.episodes if args.episodes is not None else (3 if args.quick else 40)
     max_steps = 60 if args.quick else 300
     C.pretrain([("example", c) for c in CLASSES], jobs=args.jobs)
-
-    tasks = [(cls, i, n, conf, args.seed, max_steps)
-             for cls in CLASSES for conf in CONFIDENCES for i in range(n)]
+    cals = {cls: calibration(cls, args.quick, args.seed)[1] for cls in CLASSES}
+    tasks = [(cls, i, n, conf, args.seed, max_steps, variant, cals[cls].to_dict()) for cls in CLASSES
+             for conf in CONFIDENCES for variant in ("split", "aci") for i in range(n)]
     eps = C.parallel_map(episode, tasks, args.jobs, desc="fresh episodes")
-    table = [aggregate(eps, cls, conf, args.seed) for cls in CLASSES for conf in CONFIDENCES]
-
-    calibration = {}
-    for cls in CLASSES:
-        _, cal = C.model_for(C.build_scenario(("example", cls)))
-        s = np.asarray(cal.scores_)
-        calibration[cls] = {"n_samples": int(cal.n_samples_), "score_median": float(np.median(s)),
-                            "score_max": float(s.max()), "scores_below_1e-9": float(np.mean(s < 1e-9))}
-    rows = [{"class": r["class"], "1-alpha": r["confidence"], "Q": r["quantile"], "delta": r["delta"],
-             "eps": r["episodes"], "steps": r["steps"], "pooled": r["pooled"]["rate"],
-             "boot_ci": r["pooled"]["bootstrap_episodes_ci95"], "ep_mean": r["per_episode"]["mean"],
-             "ep_min": r["per_episode"]["min"], "ep>=1-a": r["per_episode"]["share_at_or_above_target"],
-             "one/ep": r["one_step_per_episode"]["rate"], "one_ci": r["one_step_per_episode"]["ci95"],
-             "by_delta": r["covered_by_delta"]} for r in table]
+    table, calibration_summary = [], {}
+    for cls, cal in cals.items():
+        calibration_summary[cls] = {}
+        for conf in CONFIDENCES:
+            entry = cal.at(conf)
+            scores = entry.calibrator.scores_
+            calibration_summary[cls][str(conf)] = {"delta": entry.delta, "iterations": entry.iterations,
+                                           "converged": entry.converged, "n_samples": len(scores)}
+            wq = ConformalCalibrator(rho=RHO).fit_scores(scores).quantile(conf)
+            table += [aggregate(eps, cls, conf, v, args.seed, wq) for v in VARIANTS]
+    rows = [{"variant": r["variant"], "1-alpha": r["confidence"], "delta": r["delta"],
+             "eps": r["episodes"], "steps": r["steps"],
+             "cov_delta": r["coverage_delta"]["rate"], "ci": r["coverage_delta"]["bootstrap_ci95"],
+             "cov_Q": r["coverage_q"]["rate"], "ci_Q": r["coverage_q"]["bootstrap_ci95"],
+             "near": r["coverage_delta_near"]["rate"], "free": r["coverage_delta_free"]["rate"],
+             "coll": r["collision_steps"], "coll_ub": r["collision_upper95"],
+             "ok": r["delta_covers"] and r["collision_bound_below_alpha"]} for r in table]
     C.print_table(rows, list(rows[0]))
-    for cls, c in calibration.items():
-        print(f"calibration {cls}: {c['n_samples']} scores, median {c['score_median']:.3g}, "
-              f"max {c['score_max']:.3g}, share < 1e-9 {c['scores_below_1e-9']:.3g}")
+    for cls, levels in calibration_summary.items():
+        for conf, c in levels.items():
+            print(f"calibration {cls} at {conf}: deployed Delta {c['delta']:.4g} after "
+                  f"{len(c['iterations'])} pass(es) {c['iterations']}")
     for e in eps:
-        e.pop("scores")
+        for key in ("scores", "quantiles", "margins", "near", "collisions"):
+            e.pop(key)
     C.write_json(args.json, {"benchmark": "coverage", "quick": args.quick, "seed": args.seed,
                              "episodes_per_confidence": n, "max_steps": max_steps,
-                             "confidences": list(CONFIDENCES), "calibration": calibration,
+                             "confidences": list(CONFIDENCES), "calibration": calibration_summary,
                              "summary": table, "episodes": eps})
     figure(table, args.figure)
     return 0

@@ -29,8 +29,8 @@ from .progress import ProgressMonitor
 from .reference import ReferenceGenerator, TargetOnlyReference
 from .scenario import Scenario, random_scenario
 
-__all__ = ["CONTROLLERS", "RunResult", "Calibration", "make_controller", "run_scenario",
-           "calibrate", "horizon_errors", "training_scenarios", "default_model", "margin_for",
+__all__ = ["CONTROLLERS", "RunResult", "Calibration", "DeployedCalibration", "make_controller",
+           "run_scenario", "calibrate", "calibrate_deployed", "calibration_episode", "horizon_errors", "training_scenarios", "default_model", "margin_for",
            "cache_dir"]
 
 log = logging.getLogger(__name__)
@@ -238,21 +238,61 @@ def training_scenarios(like: Scenario, n: int, seed: int) -> List[Scenario]:
     return out
 
 
+def _confidence_key(confidence: float) -> str:
+    return repr(float(confidence))
+
+
+@dataclass
+class DeployedCalibration:
+    """The calibration at one confidence, collected in closed loop at the margin it deploys.
+
+    ``delta`` is the deployed margin and ``calibrator`` was fitted on runs that used it, with
+    ``calibrator.margin(confidence) <= delta`` when ``converged``. ``iterations`` lists, per
+    calibration pass, (margin the runs used, margin their scores give).
+    """
+
+    confidence: float
+    delta: float
+    calibrator: ConformalCalibrator
+    iterations: List[tuple]
+    converged: bool
+
+    def to_dict(self) -> dict:
+        return {"confidence": float(self.confidence), "delta": float(self.delta),
+                "calibrator": self.calibrator.to_dict(),
+                "iterations": [[float(a), float(b)] for a, b in self.iterations],
+                "converged": bool(self.converged)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DeployedCalibration":
+        return cls(float(d["confidence"]), float(d["delta"]),
+                   ConformalCalibrator.from_dict(d["calibrator"]),
+                   [tuple(map(float, it)) for it in d["iterations"]], bool(d["converged"]))
+
+
 @dataclass
 class Calibration:
-    """The closed-loop calibration of a model: the paper's one-step calibrator and, beyond the
-    paper, the horizon-wise one (i-step-ahead errors, i = 1..N, Bonferroni over the horizon).
+    """The closed-loop calibration of a model: the paper's one-step calibrator at the nominal
+    collection margin ``runs["delta"]`` and, beyond the paper, the horizon-wise one (i-step-ahead
+    errors, i = 1..N, Bonferroni over the horizon); ``deployed`` holds, per confidence, the
+    calibration at the deployed margin (``calibrate_deployed``), which ``margin_for`` uses.
 
     Attribute access falls through to ``one_step`` (``quantile``, ``margin``, ``n_samples_``...).
     """
 
     one_step: ConformalCalibrator
     horizon: Optional[HorizonCalibrator] = None
+    runs: dict = field(default_factory=dict)
+    deployed: dict = field(default_factory=dict)
 
     def __getattr__(self, name):
-        if name in ("one_step", "horizon"):
+        if name in ("one_step", "horizon", "runs", "deployed"):
             raise AttributeError(name)
         return getattr(self.one_step, name)
+
+    def at(self, confidence: float) -> Optional[DeployedCalibration]:
+        """The calibration at the deployed margin for ``confidence``, if it was computed."""
+        return self.deployed.get(_confidence_key(confidence))
 
     def margins(self, confidence: float, lipschitz: float = 1.0) -> np.ndarray:
         """Per-horizon-step margins Delta_i = L q_i + eps with joint coverage >= confidence."""
@@ -262,14 +302,19 @@ class Calibration:
 
     def to_dict(self) -> dict:
         """The one-step calibrator's dict (so ``ConformalCalibrator.from_dict`` reads it too) with
-        the horizon-wise calibrator under ``"horizon"``."""
+        the horizon-wise calibrator under ``"horizon"``, the collection settings under ``"runs"``
+        and the deployed calibrations under ``"deployed"``."""
         return {**self.one_step.to_dict(),
-                "horizon": None if self.horizon is None else self.horizon.to_dict()}
+                "horizon": None if self.horizon is None else self.horizon.to_dict(),
+                "runs": dict(self.runs),
+                "deployed": [d.to_dict() for d in self.deployed.values()]}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Calibration":
         h = d.get("horizon")
-        return cls(ConformalCalibrator.from_dict(d), None if h is None else HorizonCalibrator.from_dict(h))
+        deployed = [DeployedCalibration.from_dict(e) for e in d.get("deployed", [])]
+        return cls(ConformalCalibrator.from_dict(d), None if h is None else HorizonCalibrator.from_dict(h),
+                   dict(d.get("runs", {})), {_confidence_key(e.confidence): e for e in deployed})
 
 
 def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
@@ -287,34 +332,102 @@ def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
     return np.linalg.norm(roll[..., pos] - true[..., pos], axis=-1)
 
 
+def calibration_episode(model, scenario: Scenario, controller: str, delta: float, seed: int,
+                        max_steps: int, horizon: Optional[int]) -> tuple:
+    """One calibration run: (true next states, one-step predictions, i-step-ahead errors or None).
+
+    A function of (model, scenario, margin, seed) only, so episodes run in any order or process."""
+    res = run_scenario(scenario, model, controller, delta=delta, seed=seed, max_steps=max_steps)
+    pos = list(scenario.system.position_indices)
+    multi = None if not horizon else horizon_errors(model, res.trajectory, res.inputs, horizon, pos)
+    return res.trajectory[1:], res.predictions, multi
+
+
 def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
-              delta: float = 0.05, max_steps: int = 300, horizon: int = 10,
+              delta: float = 0.05, max_steps: int = 300, horizon: Optional[int] = 10,
               progress: bool = True) -> Calibration:
     """Algorithm 1, lines 3 to 5: run the learned model under the deployment controller on random
     training scenarios (never the evaluation ones) with the task's system, dt, disturbance, radius
-    and workspace; collect (x_true, x_pred) one-step pairs and the i-step-ahead errors; fit the
-    calibrators on the position error. ``delta`` is the nominal margin used while collecting."""
-    x_true, x_pred, multi = [], [], []
+    and workspace; collect (x_true, x_pred) one-step pairs and the i-step-ahead errors (none with
+    ``horizon`` None); fit the calibrators on the position error. ``delta`` is the margin the
+    runs use (a nominal one; ``calibrate_deployed`` recalibrates at the deployed margin)."""
     pos = list(like.system.position_indices)
-    for i, s in enumerate(tqdm(training_scenarios(like, n_scenarios, seed), disable=not progress,
-                               desc="calibration runs")):
-        res = run_scenario(s, model, controller, delta=delta, seed=seed + i, max_steps=max_steps)
-        x_true.append(res.trajectory[1:])
-        x_pred.append(res.predictions)
-        multi.append(horizon_errors(model, res.trajectory, res.inputs, horizon, pos))
-    one = ConformalCalibrator(norm_indices=pos).fit(np.vstack(x_true), np.vstack(x_pred))
-    errors = np.vstack(multi)
-    hor = HorizonCalibrator(horizon, method="union", norm_indices=pos).fit_scores(errors) if len(errors) else None
-    return Calibration(one, hor)
+    tasks = training_scenarios(like, n_scenarios, seed)
+    episodes = [calibration_episode(model, s, controller, delta, seed + i, max_steps, horizon)
+                for i, s in enumerate(tqdm(tasks, disable=not progress, desc="calibration runs"))]
+    one = ConformalCalibrator(norm_indices=pos).fit(np.vstack([e[0] for e in episodes]),
+                                                    np.vstack([e[1] for e in episodes]))
+    hor = None
+    if horizon:
+        errors = np.vstack([e[2] for e in episodes])
+        if len(errors):
+            hor = HorizonCalibrator(horizon, method="union", norm_indices=pos).fit_scores(errors)
+    runs = {"n_scenarios": int(n_scenarios), "seed": int(seed), "controller": controller,
+            "delta": float(delta), "max_steps": int(max_steps)}
+    return Calibration(one, hor, runs)
+
+
+def calibrate_deployed(model, like: Scenario, calibration: Calibration, confidence: float,
+                       max_iter: int = 5, progress: bool = True) -> DeployedCalibration:
+    """Calibrate at the margin that will be deployed: a monotone fixed point (stored in
+    ``calibration.deployed`` and returned).
+
+    Proposition 1 needs the calibration scores and the deployment score to be exchangeable, i.e.
+    drawn from one closed loop; a calibration collected at a nominal margin is not (a larger
+    margin keeps the robot farther from obstacles, where it turns and brakes less). So: D_1 =
+    the nominal calibration's margin at ``confidence``; pass i runs the *same* training tasks and
+    noise seeds as the nominal calibration (common random numbers: D -> margin(D) is a
+    deterministic map) at D_i and gives m_i = L Q_i + eps; stop at the first i with m_i <= D_i,
+    else D_{i+1} = m_i. The deployed margin is that D_i: its own calibration's margin is at most
+    D_i, and deployment runs the same controller at the same margin on tasks of the same
+    distribution as the calibration runs, so their scores are exchangeable (up to the choice of
+    D_i from the calibration data itself, which moves it by less than one rank of the quantile).
+    A fixed point, and not "calibrate once at a guess", because the margin moves the closed loop
+    that makes the scores. Without convergence in ``max_iter`` passes the largest margin seen is
+    deployed (``converged`` False, logged).
+    """
+    runs = calibration.runs
+    if not 0.0 <= confidence < 1.0:
+        raise ValueError(f"confidence must be in [0, 1), got {confidence}")
+    if confidence == 0 or not runs:  # no tightening, or a calibration of unknown runs: as it is
+        entry = DeployedCalibration(confidence, margin_for(calibration.one_step, confidence),
+                                    calibration.one_step, [], bool(confidence == 0))
+        calibration.deployed[_confidence_key(confidence)] = entry
+        return entry
+    d = float(calibration.one_step.margin(confidence))
+    iterations, converged, cal = [], False, calibration.one_step
+    for _ in range(max_iter):
+        if not np.isfinite(d):
+            break
+        cal = calibrate(model, like, runs["n_scenarios"], runs["seed"], runs["controller"], d,
+                        runs["max_steps"], horizon=None, progress=progress).one_step
+        m = float(cal.margin(confidence))
+        iterations.append((d, m))
+        if m <= d:
+            converged = True
+            break
+        d = m
+    if not converged:
+        d = max([d] + [m for _, m in iterations])
+        log.warning("calibration at the deployed margin did not converge in %d passes at "
+                    "confidence %g; deploying the largest margin seen, %.4g", max_iter, confidence, d)
+    entry = DeployedCalibration(float(confidence), d, cal, iterations, converged)
+    calibration.deployed[_confidence_key(confidence)] = entry
+    return entry
 
 
 def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wise: bool = False):
-    """Delta = L * Q + eps (Theorem 1); 0 at confidence 0 (no tightening). With ``horizon_wise``
-    one margin per horizon step from the horizon-wise calibration (an array)."""
+    """Delta = L * Q + eps (Theorem 1); 0 at confidence 0 (no tightening). A ``Calibration`` with
+    a calibration at the deployed margin for ``confidence`` (``calibrate_deployed``) gives that
+    deployed margin. With ``horizon_wise`` one margin per horizon step from the horizon-wise
+    calibration (an array)."""
     if not 0.0 <= confidence < 1.0:
         raise ValueError(f"confidence must be in [0, 1), got {confidence}")
     if horizon_wise:
         return calibrator.margins(confidence, lipschitz=lipschitz)
+    entry = calibrator.at(confidence) if isinstance(calibrator, Calibration) else None
+    if entry is not None and lipschitz == 1.0:
+        return float(entry.delta)
     return float(calibrator.margin(confidence, lipschitz=lipschitz))
 
 
@@ -336,13 +449,16 @@ def cache_dir() -> Path:
 
 def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: int = 0,
                   n_episodes: int = 100, steps: int = 50, n_calibration: int = 30,
-                  cache: bool = True, progress: bool = True):
+                  cache: bool = True, progress: bool = True, confidence: Optional[float] = None):
     """Train and calibrate the default model for a scenario's system, dt and disturbance.
 
     Cached on disk under a key of every setting that changes the result (package version,
     system and its parameters, disturbance, radius, workspace, lift, dimension, seed, data and
     calibration sizes, the controller's default settings, the source of the modules involved), so
-    a changed setting or a changed version of the code never reuses a stale model. The cache is ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``. Returns
+    a changed setting or a changed version of the code never reuses a stale model. The cache is
+    ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``. With ``confidence`` the calibration at the deployed
+    margin for it is computed when missing (``calibrate_deployed``) and stored in the cached
+    file, so ``margin_for(calibrator, confidence)`` gives the deployed margin. Returns
     (model, calibrator).
     """
     key = {"version": __version__, "system": like.system.name, "params": like.system.params(),
@@ -358,9 +474,15 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
     if cache and path.is_file():
         try:
             model, extra = load_model(path)
-            return model, Calibration.from_dict(extra["calibration"])
+            calibrator = Calibration.from_dict(extra["calibration"])
         except (ValueError, KeyError, OSError) as exc:  # a corrupt cache entry is rebuilt
             log.warning("ignoring unreadable cached model %s (%s)", path, exc)
+        else:
+            if confidence is None or calibrator.at(confidence) is not None:
+                return model, calibrator
+            calibrate_deployed(model, like, calibrator, confidence, progress=progress)
+            _save_cached(path, model, {**extra, "calibration": calibrator.to_dict()})
+            return model, calibrator
     system = like.system
     data = collect_random(system, n_episodes, steps, seed=seed,
                           process_std=like.disturbance.process_std, input_std=like.disturbance.input_std)
@@ -369,11 +491,17 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
         model.set_params(progress=progress)
     model.fit_trajectories(data)
     calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress)
+    if confidence is not None:
+        calibrate_deployed(model, like, calibrator, confidence, progress=progress)
     if cache:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        save_model(model, tmp, extra={"calibration": calibrator.to_dict(), "key": key,
-                                      "system": {"name": system.name, **system.params()},
-                                      "n_train": data.n_samples})
-        os.replace(tmp, path)
+        _save_cached(path, model, {"calibration": calibrator.to_dict(), "key": key,
+                                   "system": {"name": system.name, **system.params()},
+                                   "n_train": data.n_samples})
     return model, calibrator
+
+
+def _save_cached(path: Path, model, extra: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    save_model(model, tmp, extra=extra)
+    os.replace(tmp, path)

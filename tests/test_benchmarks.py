@@ -99,22 +99,25 @@ def test_rg_vs_soft(results):
 def test_coverage(results):
     data, _ = results["coverage"]
     assert data["confidences"] == [0.5, 0.8, 0.9, 0.95, 0.98, 0.99]
-    classes = {r["class"] for r in data["summary"]}
-    assert classes == {"dynamic_sequence", "corridor"}
+    assert {(r["class"], r["variant"]) for r in data["summary"]} == {
+        ("dynamic_sequence", v) for v in ("split", "weighted", "aci")}
     for r in data["summary"]:
-        _prob(r["pooled"])
-        _prob(r["one_step_per_episode"])
-        lo, hi = r["pooled"]["bootstrap_episodes_ci95"]
-        assert 0 <= lo <= hi <= 1
-        pe = r["per_episode"]
-        assert 0 <= pe["min"] <= pe["median"] <= 1 and 0 <= pe["share_at_or_above_target"] <= 1
-        assert r["delta"] >= r["quantile"] >= 0 and 0 <= r["covered_by_delta"] <= 1
-    noisy = [r for r in data["summary"] if r["class"] == "dynamic_sequence"]
-    assert all(r["quantile"] > 1e-4 for r in noisy)  # noise makes the scores non-trivial
-    assert data["calibration"]["corridor"]["score_max"] < 1e-6  # noise-free: the scores are ~0
-    # quantiles grow with the confidence
-    qs = [r["quantile"] for r in noisy]
-    assert qs == sorted(qs)
+        for key in ("coverage_delta", "coverage_q", "coverage_delta_free"):
+            c = r[key]
+            assert 0 <= c["k"] <= c["n"] and c["rate"] == pytest.approx(c["k"] / c["n"])
+            lo, hi = c["bootstrap_ci95"]
+            assert 0 <= lo <= hi <= 1
+        # Delta = Q + eps covers at least what Q covers
+        assert r["coverage_delta"]["rate"] >= r["coverage_q"]["rate"]
+        assert r["collision_rate"] <= r["collision_upper95"] <= 1
+        assert r["delta_covers"] == (r["coverage_delta"]["rate"] >= r["confidence"])
+    for conf, c in data["calibration"]["dynamic_sequence"].items():
+        # the deployed margin is at least what its own calibration asks (the fixed point)
+        assert c["iterations"] and c["iterations"][-1][0] == c["delta"]
+        assert not c["converged"] or c["iterations"][-1][1] <= c["delta"]
+    split = [r for r in data["summary"] if r["variant"] == "split"]
+    deltas = [r["delta"] for r in split]
+    assert deltas == sorted(deltas) and deltas[0] > 1e-3  # noise makes the scores non-trivial
 
 
 def test_bad_argument_exits_2(tmp_path):
