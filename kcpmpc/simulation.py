@@ -1,9 +1,11 @@
 """The closed loop of Algorithm 1 and its closed-loop conformal calibration (lines 3 to 5).
 
-Each control step: measure the true state, update the obstacles' measured positions and velocities,
+The loop talks to a plant (``kcpmpc.protocols.Plant``), never to the equations. Each control
+step: read the measured state and the obstacles as measured now (their positions and velocities),
 ask the reference generator for a local waypoint (line 9), solve the MPC (line 10), apply the first
-input (plus the scenario's input noise) to the true system (plus process noise), advance the
-obstacles. The noise acts on the true system only and is drawn from the run's seed.
+input to the plant. The default plant, ``kcpmpc.plant.SystemPlant``, is the scenario's system with
+its disturbance (noise on the applied input and on the state, drawn from the run's seed) and its
+moving obstacles.
 """
 from __future__ import annotations
 
@@ -13,9 +15,10 @@ import json
 import logging
 import os
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional
+from typing import Callable, List, Optional
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -23,9 +26,14 @@ from tqdm.auto import tqdm
 from . import __version__
 from .conformal import AdaptiveConformal, ConformalCalibrator, HorizonCalibrator
 from .data import collect_random
-from .lifting import load_model, make_model, save_model
+from .atomic import OutputError, check_writable, clean_stale
+from .lifting import make_model
+from .modelfile import load_model, save_model
 from .mpc import MPC, MPCSettings
 from .progress import ProgressMonitor
+from .obstacles import min_signed_distance
+from .plant import SystemPlant
+from .protocols import Plant
 from .reference import ReferenceGenerator, TargetOnlyReference
 from .scenario import Scenario, random_scenario
 
@@ -73,6 +81,8 @@ class RunResult:
     termination: str = "max_steps"       # why the run ended: one of progress.TERMINATIONS
     steps_without_progress: int = 0      # at the end of the run (progress.ProgressMonitor)
     max_steps_without_progress: int = 0  # the longest such stretch of the run
+    # (steps,) bool: collisions in the plant's own judgement (``Plant.collided``)
+    plant_collided: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
     @property
     def collisions(self) -> np.ndarray:
@@ -129,8 +139,14 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
                  confidence: float = 0.0, seed: int = 0, max_steps: Optional[int] = None,
                  settings: Optional[MPCSettings] = None, progress: bool = False,
                  controller_objects=None, online: Optional[AdaptiveConformal] = None,
-                 stall_time: Optional[float] = 10.0) -> RunResult:
+                 plant: Optional[Plant] = None, stall_time: Optional[float] = 10.0) -> RunResult:
     """Run Algorithm 1 (lines 6 to 12) on ``scenario`` with tightening margin ``delta``.
+
+    The loop talks to ``plant`` (default: ``SystemPlant.from_scenario``, the scenario's system
+    with its disturbance and moving obstacles), reset to the scenario's start with ``seed``:
+    every step it reads the measured state and the obstacles as measured now, asks the reference
+    for a waypoint, solves the MPC and applies its input. The clearance is the exact signed
+    distance to the measured obstacles.
 
     The run ends when every target is reached, after ``max_steps`` (the scenario's by default), or
     after ``stall_time`` seconds without progress (``progress.ProgressMonitor``; None: never);
@@ -147,24 +163,23 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
     mpc.reset()
     if hasattr(reference, "reset"):
         reference.reset()
-    rng = np.random.default_rng(seed)
-    dist = scenario.disturbance
-    obstacles = scenario.obstacle_set
+    plant = SystemPlant.from_scenario(scenario) if plant is None else plant
     pos = list(system.position_indices)
     steps_max = scenario.max_steps if max_steps is None else int(max_steps)
     online_eps = 1e-3  # the eps of Theorem 1, as in ConformalCalibrator
 
-    def clearance(x, t):
-        return float(obstacles.min_signed_distance(x[pos], t, scenario.agent_radius))
+    def clearance(x, obstacles):
+        return float(min_signed_distance(obstacles, x[pos], 0.0, scenario.agent_radius))
 
     def wall(x):
         if scenario.workspace is None:
             return np.inf
         return float(scenario.workspace.signed_distance(x[pos], scenario.agent_radius))
 
-    x = scenario.start.astype(float).copy()
-    traj, inputs, preds, clear, wclear = [x], [], [], [clearance(x, 0.0)], [wall(x)]
-    slack, waypoints, plans, times, deltas = [], [], [], [], []
+    x = plant.reset(scenario.start, seed)
+    measured = plant.obstacles()
+    traj, inputs, preds, clear, wclear = [x], [], [], [clearance(x, measured)], [wall(x)]
+    slack, waypoints, plans, times, deltas, judged = [], [], [], [], [], []
     target_index = 0
     n_targets = len(scenario.targets)
     monitor = ProgressMonitor(system.dt, stall_time)
@@ -172,25 +187,26 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
     termination = "max_steps"
     bar = tqdm(range(steps_max), disable=not progress, desc=f"{scenario.name}:{controller}", leave=False)
     for k in bar:
-        t = k * system.dt
         t0 = time.perf_counter()
         if online is not None and k > 0:
             mpc.set_delta(online.margin(eps=online_eps))
         deltas.append(float(mpc.delta[0]))
         target = scenario.targets[target_index]
-        # the waypoint is near: the reference keeps the first step's margin (horizon-wise margins grow)
-        waypoint = reference(x[pos], target, obstacles, t, float(mpc.delta[0]), scenario.agent_radius)
-        step = mpc.step(x, waypoint, t)
+        # the waypoint is near: the reference keeps the first step's margin (horizon-wise margins
+        # grow); snapshots are queried at time 0 (their present)
+        waypoint = reference(x[pos], target, measured, 0.0, float(mpc.delta[0]), scenario.agent_radius)
+        step = mpc.step(x, waypoint, plant.t, obstacles=measured)
         times.append(1e3 * (time.perf_counter() - t0))
         u = step.u
         preds.append(model.predict(x[None], u[None])[0])
-        applied = u + rng.normal(size=system.n_u) * dist.input_std
-        x = system.step(x, applied) + rng.normal(size=system.n_x) * dist.process_std
+        x = plant.apply(u)
+        measured = plant.obstacles()
+        judged.append(bool(plant.collided()))
         traj.append(x)
         inputs.append(u)
         if online is not None:
             online.update(float(np.linalg.norm(x[pos] - preds[-1][pos])))
-        clear.append(clearance(x, t + system.dt))
+        clear.append(clearance(x, measured))
         wclear.append(wall(x))
         slack.append(step.slack_active)
         waypoints.append(waypoint)
@@ -208,7 +224,7 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
     collisions = _collisions(clear_arr, wall_arr)
     return RunResult(
         scenario=scenario.name, controller=controller, confidence=confidence,
-        delta=float(max(np.max(mpc.delta), max(deltas, default=0.0))), dt=system.dt,
+        delta=float(max(np.max(mpc.delta), max(deltas, default=0.0))), dt=plant.dt,
         reached_all=target_index == n_targets, targets_reached=target_index, steps=len(inputs),
         collision_steps=int(collisions.sum()), min_clearance=float(clear_arr.min()),
         slack_active_steps=int(np.sum(slack)), solver_failures=mpc.failures, solve_ms=times,
@@ -218,7 +234,8 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
         waypoints=np.array(waypoints).reshape(-1, 2), plans=np.array(plans),
         targets=np.asarray(scenario.targets), deltas=np.array(deltas), termination=termination,
         steps_without_progress=monitor.steps_without_progress,
-        max_steps_without_progress=monitor.max_steps_without_progress)
+        max_steps_without_progress=monitor.max_steps_without_progress,
+        plant_collided=np.array(judged, dtype=bool))
 
 
 # -- closed-loop calibration (Algorithm 1, lines 3 to 5) --------------------------------------------
@@ -333,11 +350,12 @@ def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
 
 
 def calibration_episode(model, scenario: Scenario, controller: str, delta: float, seed: int,
-                        max_steps: int, horizon: Optional[int]) -> tuple:
+                        max_steps: int, horizon: Optional[int], plant: Optional[Plant] = None) -> tuple:
     """One calibration run: (true next states, one-step predictions, i-step-ahead errors or None).
 
     A function of (model, scenario, margin, seed) only, so episodes run in any order or process."""
-    res = run_scenario(scenario, model, controller, delta=delta, seed=seed, max_steps=max_steps)
+    res = run_scenario(scenario, model, controller, delta=delta, seed=seed, max_steps=max_steps,
+                       plant=plant)
     pos = list(scenario.system.position_indices)
     multi = None if not horizon else horizon_errors(model, res.trajectory, res.inputs, horizon, pos)
     return res.trajectory[1:], res.predictions, multi
@@ -345,15 +363,21 @@ def calibration_episode(model, scenario: Scenario, controller: str, delta: float
 
 def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
               delta: float = 0.05, max_steps: int = 300, horizon: Optional[int] = 10,
-              progress: bool = True) -> Calibration:
+              progress: bool = True,
+              plant_factory: Optional[Callable[[Scenario], Plant]] = None) -> Calibration:
     """Algorithm 1, lines 3 to 5: run the learned model under the deployment controller on random
     training scenarios (never the evaluation ones) with the task's system, dt, disturbance, radius
     and workspace; collect (x_true, x_pred) one-step pairs and the i-step-ahead errors (none with
     ``horizon`` None); fit the calibrators on the position error. ``delta`` is the margin the
-    runs use (a nominal one; ``calibrate_deployed`` recalibrates at the deployed margin)."""
+    runs use (a nominal one; ``calibrate_deployed`` recalibrates at the deployed margin).
+    ``plant_factory(scenario)`` gives the plant of each training scenario (default
+    ``SystemPlant.from_scenario``)."""
     pos = list(like.system.position_indices)
+    make_plant = plant_factory or SystemPlant.from_scenario
+    log.info("calibrating in closed loop on %d random training scenarios", n_scenarios)
     tasks = training_scenarios(like, n_scenarios, seed)
-    episodes = [calibration_episode(model, s, controller, delta, seed + i, max_steps, horizon)
+    episodes = [calibration_episode(model, s, controller, delta, seed + i, max_steps, horizon,
+                                    make_plant(s))
                 for i, s in enumerate(tqdm(tasks, disable=not progress, desc="calibration runs"))]
     one = ConformalCalibrator(norm_indices=pos).fit(np.vstack([e[0] for e in episodes]),
                                                     np.vstack([e[1] for e in episodes]))
@@ -368,7 +392,9 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
 
 
 def calibrate_deployed(model, like: Scenario, calibration: Calibration, confidence: float,
-                       max_iter: int = 5, progress: bool = True) -> DeployedCalibration:
+                       max_iter: int = 5, progress: bool = True,
+                       plant_factory: Optional[Callable[[Scenario], Plant]] = None
+                       ) -> DeployedCalibration:
     """Calibrate at the margin that will be deployed: a monotone fixed point (stored in
     ``calibration.deployed`` and returned).
 
@@ -400,7 +426,8 @@ def calibrate_deployed(model, like: Scenario, calibration: Calibration, confiden
         if not np.isfinite(d):
             break
         cal = calibrate(model, like, runs["n_scenarios"], runs["seed"], runs["controller"], d,
-                        runs["max_steps"], horizon=None, progress=progress).one_step
+                        runs["max_steps"], horizon=None, progress=progress,
+                        plant_factory=plant_factory).one_step
         m = float(cal.margin(confidence))
         iterations.append((d, m))
         if m <= d:
@@ -435,9 +462,9 @@ def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wi
 def _code_fingerprint() -> str:
     """Hash of the source of every module a calibrated model depends on: a changed controller
     or model never reuses a model calibrated by an older one."""
-    from . import conformal, data, encoder, lifting, mpc, obstacles, reference, systems
+    from . import conformal, data, encoder, lifting, mpc, obstacles, progress, reference, systems
     h = hashlib.sha256()
-    for module in (systems, data, lifting, encoder, conformal, obstacles, mpc, reference):
+    for module in (systems, data, lifting, encoder, conformal, obstacles, mpc, reference, progress):
         h.update(Path(module.__file__).read_bytes())
     h.update(Path(__file__).read_bytes())
     return h.hexdigest()[:16]
@@ -445,6 +472,28 @@ def _code_fingerprint() -> str:
 
 def cache_dir() -> Path:
     return Path(os.environ.get("KCPMPC_CACHE", Path.home() / ".cache" / "kcpmpc"))
+
+
+_WARNED: set = set()
+
+
+def _warn_once(message: str) -> None:
+    if message not in _WARNED:
+        _WARNED.add(message)
+        warnings.warn(message, RuntimeWarning, stacklevel=3)
+
+
+def _usable_cache(directory: Path) -> bool:
+    """Whether new models can be written to the cache: created if missing, written to (a probe
+    file), its stale temporary files removed. An unwritable cache is warned about once and
+    bypassed (entries already in it are still read)."""
+    try:
+        check_writable(directory, directory=True)
+    except OutputError as exc:
+        _warn_once(f"model cache bypassed: {exc}")
+        return False
+    clean_stale(directory)
+    return True
 
 
 def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: int = 0,
@@ -471,17 +520,19 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
            "code": _code_fingerprint()}
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
     path = cache_dir() / f"{like.system.name}-{lift}-{digest}.kcp"
-    if cache and path.is_file():
+    writable = cache and _usable_cache(path.parent)
+    if cache and path.exists():
         try:
             model, extra = load_model(path)
             calibrator = Calibration.from_dict(extra["calibration"])
-        except (ValueError, KeyError, OSError) as exc:  # a corrupt cache entry is rebuilt
-            log.warning("ignoring unreadable cached model %s (%s)", path, exc)
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:  # a corrupt entry is rebuilt
+            _warn_once(f"rebuilding the unreadable cached model: {exc}")
         else:
             if confidence is None or calibrator.at(confidence) is not None:
                 return model, calibrator
             calibrate_deployed(model, like, calibrator, confidence, progress=progress)
-            _save_cached(path, model, {**extra, "calibration": calibrator.to_dict()})
+            if writable:
+                _save_cached(path, model, {**extra, "calibration": calibrator.to_dict()})
             return model, calibrator
     system = like.system
     data = collect_random(system, n_episodes, steps, seed=seed,
@@ -493,7 +544,7 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
     calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress)
     if confidence is not None:
         calibrate_deployed(model, like, calibrator, confidence, progress=progress)
-    if cache:
+    if writable:
         _save_cached(path, model, {"calibration": calibrator.to_dict(), "key": key,
                                    "system": {"name": system.name, **system.params()},
                                    "n_train": data.n_samples})
@@ -501,7 +552,7 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
 
 
 def _save_cached(path: Path, model, extra: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".{os.getpid()}.tmp")
-    save_model(model, tmp, extra=extra)
-    os.replace(tmp, path)
+    try:
+        save_model(model, path, extra=extra)
+    except OutputError as exc:
+        _warn_once(f"cannot write the model cache: {exc}; the model is not cached")
