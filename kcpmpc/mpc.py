@@ -73,6 +73,11 @@ class MPCSettings:
     compiler (``$CC`` or ``cc``), cached on disk by the code's hash (``$KCPMPC_CACHE/compiled``,
     verified before it is loaded: see ``_compiled``): the first build of a problem costs a few seconds, every step is then faster. Without a
     compiler it logs a warning and keeps CasADi's virtual machine.
+    standstill, standstill_probe, standstill_iterations: when the previous plan keeps every
+    position within ``standstill`` metres of the robot, the model is linearised along a probing
+    plan instead (every input at ``standstill_probe`` of its half range from the middle of its
+    bounds) and re-linearised along each solution, ``standstill_iterations`` solves in all (a
+    sequential QP; see ``MPC._step_standstill``); ``standstill_iterations`` 0 turns it off.
     osqp: extra OSQP settings; ipopt: extra IPOPT options.
     """
 
@@ -87,6 +92,9 @@ class MPCSettings:
     constraint: str = "halfspace"
     formulation: Optional[str] = None
     compile: bool = False
+    standstill: float = 0.02
+    standstill_probe: float = 0.1
+    standstill_iterations: int = 3
     osqp: dict = field(default_factory=dict)
     ipopt: dict = field(default_factory=dict)
 
@@ -94,13 +102,16 @@ class MPCSettings:
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or self.horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {self.horizon!r}")
         for f in ("position_weight", "terminal_weight", "rate_weight", "slack_quadratic",
-                  "slack_linear", "slack_max"):
+                  "slack_linear", "slack_max", "standstill", "standstill_probe"):
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"{f} must be a finite number >= 0, got {v!r}")
         w = np.atleast_1d(np.asarray(self.input_weight, dtype=float))
         if not np.all(np.isfinite(w)) or np.any(w < 0):
             raise ValueError(f"input_weight must be finite and >= 0, got {self.input_weight!r}")
+        n = self.standstill_iterations
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+            raise ValueError(f"standstill_iterations must be an integer >= 0, got {n!r}")
         if self.constraint not in CONSTRAINT_FORMS:
             raise ValueError(f"constraint must be one of {CONSTRAINT_FORMS}, got {self.constraint!r}")
         if self.formulation is None:
@@ -511,11 +522,46 @@ class MPC:
             return self._stop(x, "stop:infinite_margin", t_start)
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(ref))):
             return self._fallback(x, "nan_input", t_start, 0.0)
+        if self.settings.standstill_iterations and self._stands_still(x):
+            return self._step_standstill(x, ref, t, obstacles, t_start)
         ubar = np.zeros(N * m) if self._w is None else self._shifted(self._w[:m * N], m, N)
-        theta = self._theta(x, ubar, ref, t, obstacles)
+        return self._solve(x, ubar, self._theta(x, ubar, ref, t, obstacles), t_start)
+
+    def _solve(self, x, ubar, theta, t_start) -> MPCStep:
         if self.settings.constraint == "halfspace":
             return self._step_qp(x, theta, t_start)
         return self._step_nlp(x, ubar, theta, t_start)
+
+    def _stands_still(self, x) -> bool:
+        """No previous plan, or one that keeps every position within ``standstill`` of x."""
+        if self._w is None:
+            return True
+        return float(np.max(np.linalg.norm(self._plan - x[self._pos], axis=1))) < self.settings.standstill
+
+    def _step_standstill(self, x, ref, t, obstacles, t_start) -> MPCStep:
+        """The step from a standing plan: a few sequential QPs from a probing linearisation.
+
+        Linearised along a plan that stands still, the bilinear model z+ = A z + B u +
+        sum_i u_i H_i z loses the products of inputs: d z+ = (A + sum_i ubar_i H_i) dz + (B +
+        [H_i zbar]) du has no term du_i H_i dz, so turning (omega) has no predicted effect on
+        where driving (v) takes the robot. Wherever driving straight ahead or back does not bring
+        the robot nearer its waypoint (wedged beside an obstacle, the waypoint to the side), the
+        QP's optimum is then to stand, step after step: a deadlock without a collision, a slack
+        or a solver failure (measured on a 10 x 5 grid of circles: 1,200 steps standing 2 mm from a
+        circle). So: linearise along a probing plan that moves (``standstill_probe``), solve,
+        re-linearise along the solution at the same state, ``standstill_iterations`` solves in
+        all; the last one is the step. Plans that move are linearised along as before."""
+        s, N = self.settings, self.N
+        lo, hi = self.system.u_lower, self.system.u_upper
+        ubar = np.tile((lo + hi) / 2 + s.standstill_probe * (hi - lo) / 2, N)
+        u_prev = self._u_prev.copy()
+        for _ in range(s.standstill_iterations):
+            self._u_prev = u_prev  # each solve's rate penalty is against the applied input
+            step = self._solve(x, ubar, self._theta(x, ubar, ref, t, obstacles), t_start)
+            if step.failed:
+                return step
+            ubar = step.inputs.ravel()
+        return step
 
     def _osqp_extension(self):
         """OSQP's compiled solver object behind its Python interface, when ``self._solver`` is a

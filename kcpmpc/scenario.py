@@ -480,9 +480,7 @@ def dense_scenario(rng, system: str = "unicycle", layout: str = "grid", n_obstac
     rng = np.random.default_rng(rng)
     if layout not in DENSE_LAYOUTS:
         raise ValueError(f"layout: must be one of {DENSE_LAYOUTS}, got {layout!r}")
-    sys_cls = SYSTEMS.get(system)
-    if sys_cls is None:
-        raise ValueError(f"system: unknown system {system!r}; known systems: {', '.join(system_names())}")
+    sys_cls = system_class(system)
     if not 0.0 <= moving <= 1.0:
         raise ValueError(f"moving: must be a share in [0, 1], got {moving!r}")
     lo, hi = np.array(workspace, dtype=float)

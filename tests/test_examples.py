@@ -1,6 +1,6 @@
 """Every shipped example, as a user runs it: the default model for its system, dt, disturbance,
-radius and workspace, calibrated in closed loop, the reference generator + QP at confidence 0.98.
-All targets reached, no collision step."""
+radius and workspace, calibrated in closed loop at the margin it deploys, the reference generator +
+QP at confidence 0.98. All targets reached, no collision step, and the run says it ended there."""
 import pytest
 
 from kcpmpc.scenario import example_path, list_examples, load_scenario
@@ -10,12 +10,13 @@ from kcpmpc.simulation import default_model, margin_for, run_scenario
 @pytest.mark.parametrize("name", list_examples())
 def test_example_reaches_all_targets_without_collision(name):
     scenario = load_scenario(example_path(name))
-    model, calibration = default_model(scenario, progress=False)
+    model, calibration = default_model(scenario, progress=False, confidence=0.98)
     result = run_scenario(scenario, model, "rg", delta=margin_for(calibration, 0.98),
                           confidence=0.98, seed=0)
     assert result.reached_all, f"{name}: reached {result.targets_reached} of {len(scenario.targets)}"
     assert result.collision_steps == 0, f"{name}: min clearance {result.min_clearance:.3f} m"
     assert result.solver_failures == 0
+    assert result.termination == "reached"
 
 
 def test_examples_cover_the_named_kinds():

@@ -35,6 +35,9 @@ def bilinear(models):
 
 
 def make_mpc(model, system, obstacles=(), workspace=None, radius=0.0, delta=0.0, **settings):
+    # these tests check the QP/NLP at the linearisation along the shifted previous plan (zero
+    # inputs on a first step), so the probing linearisation of a standing plan is off here
+    settings.setdefault("standstill_iterations", 0)
     if settings.get("constraint", "halfspace") == "halfspace":
         settings.setdefault("osqp", dict(TIGHT_OSQP))
     else:

@@ -59,3 +59,25 @@ def test_a_deadlock_ends_the_run_as_stalled(trained):
     assert res.termination == "stalled" and not res.reached_all
     assert res.steps < 400 and res.steps_without_progress == 30
     assert res.collision_steps == 0
+
+
+def _wedge_field():
+    """The issue's dense field: a 10 x 5 grid of circles (radius 0.12 m, 0.26 m lanes)."""
+    obstacles = [{"shape": "circle", "center": [-2.25 + 0.5 * i, -1.0 + 0.5 * j], "radius": 0.12}
+                 for i in range(10) for j in range(5)]
+    return parse_scenario({"system": {"name": "unicycle", "dt": 0.1}, "start": [-2.8, -1.2, 0.3],
+                           "targets": [[2.8, 1.3]], "max_steps": 1500,
+                           "workspace": {"lower": [-3, -3], "upper": [3, 3]}, "obstacles": obstacles})
+
+
+def test_the_standing_linearisation_deadlock_is_fixed_and_reported(trained):
+    model, _ = trained
+    sc = _wedge_field()
+    # linearised along the standing plan (the probe turned off) the robot wedges beside a circle
+    # and stands there: the run now ends "stalled" instead of silently using up max_steps
+    old = run_scenario(sc, model, "rg", delta=0.001, settings=MPCSettings(standstill_iterations=0))
+    assert old.termination == "stalled" and not old.reached_all and old.collision_steps == 0
+    assert old.steps < 1500
+    # with the probing linearisation at a standstill it threads the lanes to the goal
+    new = run_scenario(sc, model, "rg", delta=0.001)
+    assert new.termination == "reached" and new.collision_steps == 0 and new.steps < 400
