@@ -122,11 +122,11 @@ def _load_scenario(name: str):
     return load_scenario(path)
 
 
-def _model_for(scenario, args):
+def _model_for(scenario, args, confidence=None):
     """(model, calibrator) from --model (calibrated now when the file has no calibration) or the
-    cached default model."""
+    cached default model; with ``confidence`` also calibrated at the margin it deploys."""
     from .lifting import load_model
-    from .simulation import Calibration, calibrate, default_model
+    from .simulation import Calibration, calibrate, calibrate_deployed, default_model
 
     if args.model:
         model, extra = load_model(args.model)
@@ -135,10 +135,16 @@ def _model_for(scenario, args):
                              f"{model.n_u_}-input system, the scenario's {scenario.system.name} "
                              f"has {scenario.system.n_x} and {scenario.system.n_u}")
         if "calibration" in extra:
-            return model, Calibration.from_dict(extra["calibration"])
-        print("calibrating the model in closed loop on random training scenarios ...", file=sys.stderr)
-        return model, calibrate(model, scenario)
-    return default_model(scenario, lift=args.lift, seed=args.seed, cache=not args.no_cache)
+            cal = Calibration.from_dict(extra["calibration"])
+        else:
+            print("calibrating the model in closed loop on random training scenarios ...", file=sys.stderr)
+            cal = calibrate(model, scenario)
+        if confidence and cal.at(confidence) is None and cal.runs:
+            print(f"calibrating at the deployed margin for confidence {confidence} ...", file=sys.stderr)
+            calibrate_deployed(model, scenario, cal, confidence)
+        return model, cal
+    return default_model(scenario, lift=args.lift, seed=args.seed, cache=not args.no_cache,
+                         confidence=confidence)
 
 
 def _summary_row(res) -> dict:
@@ -245,7 +251,7 @@ def cmd_run(args) -> int:
 
     _check_outputs(files=[args.out, args.gif], figures=[args.plot])
     scenario = _load_scenario(args.scenario)
-    model, calibrator = _model_for(scenario, args)
+    model, calibrator = _model_for(scenario, args, None if args.horizon_wise else args.confidence)
     delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
     online = None
     if args.aci is not None:

@@ -127,6 +127,26 @@ def test_calibration_uses_fresh_training_scenarios(trained):
         margin_for(cal, 1.0)
 
 
+def test_calibration_at_the_deployed_margin_is_a_fixed_point(trained):
+    from kcpmpc.simulation import Calibration, calibrate_deployed
+    model, _ = trained
+    like = load_scenario(example_path("noisy_crossing"))
+    cal = calibrate(model, like, n_scenarios=3, seed=7, max_steps=40, horizon=None, progress=False)
+    entry = calibrate_deployed(model, like, cal, 0.9, progress=False)
+    # the first pass runs at the nominal calibration's margin; each later one at the last margin
+    assert entry.iterations[0][0] == pytest.approx(cal.one_step.margin(0.9))
+    for (d0, m0), (d1, _) in zip(entry.iterations, entry.iterations[1:]):
+        assert m0 > d0 and d1 == m0
+    assert entry.converged and entry.calibrator.margin(0.9) <= entry.delta == entry.iterations[-1][0]
+    # oracle: the deployed scores are exactly those of the same tasks and seeds run at Delta
+    again = calibrate(model, like, n_scenarios=3, seed=7, max_steps=40, delta=entry.delta,
+                      horizon=None, progress=False)
+    np.testing.assert_array_equal(entry.calibrator.scores_, again.one_step.scores_)
+    assert margin_for(cal, 0.9) == entry.delta and cal.at(0.8) is None
+    back = Calibration.from_dict(json.loads(json.dumps(cal.to_dict())))
+    assert back.to_dict() == cal.to_dict() and margin_for(back, 0.9) == entry.delta
+
+
 def test_default_model_is_cached_and_keyed(model_cache):
     sc = small_scenario(system={"name": "unicycle", "dt": 0.2})
     t0 = time.perf_counter()
