@@ -27,19 +27,20 @@ from . import __version__
 from .conformal import AdaptiveConformal, ConformalCalibrator, HorizonCalibrator
 from .data import collect_random
 from .atomic import OutputError, check_writable, clean_stale
-from .lifting import make_model
+from .lifting import LIFT_NAMES, fit_model
 from .modelfile import load_model, save_model
 from .mpc import MPC, MPCSettings
-from .progress import ProgressMonitor
 from .obstacles import min_signed_distance
 from .plant import SystemPlant
 from .protocols import Plant
+from .progress import ProgressMonitor
+from .qp import Status
 from .reference import ReferenceGenerator, TargetOnlyReference
 from .scenario import Scenario, random_scenario
 
 __all__ = ["CONTROLLERS", "RunResult", "Calibration", "DeployedCalibration", "make_controller",
            "run_scenario", "calibrate", "calibrate_deployed", "calibration_episode", "horizon_errors", "training_scenarios", "default_model", "margin_for",
-           "cache_dir"]
+           "cache_dir", "cached_model"]
 
 log = logging.getLogger(__name__)
 CONTROLLERS = ("rg", "soft", "nlp")
@@ -78,11 +79,11 @@ class RunResult:
     plans: np.ndarray                    # (steps, N + 1, 2) predicted positions
     targets: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     deltas: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (steps,) first-step margin
+    # (steps,) bool: collisions in the plant's own judgement (``Plant.collided``)
+    plant_collided: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     termination: str = "max_steps"       # why the run ended: one of progress.TERMINATIONS
     steps_without_progress: int = 0      # at the end of the run (progress.ProgressMonitor)
     max_steps_without_progress: int = 0  # the longest such stretch of the run
-    # (steps,) bool: collisions in the plant's own judgement (``Plant.collided``)
-    plant_collided: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
     @property
     def collisions(self) -> np.ndarray:
@@ -113,7 +114,7 @@ class RunResult:
 
 
 def make_controller(scenario: Scenario, model, controller: str = "rg", delta=0.0,
-                    settings: Optional[MPCSettings] = None, reference_options: Optional[dict] = None):
+                    settings: Optional[MPCSettings] = None, reference_options: dict | None = None):
     """The MPC and the reference of a controller name: ``rg`` (reference generator + QP),
     ``soft`` (QP tracking the target directly: the paper's soft-constraints-only baseline) or
     ``nlp`` (reference generator + the nonlinear-constraint NLP)."""
@@ -193,19 +194,23 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
         deltas.append(float(mpc.delta[0]))
         target = scenario.targets[target_index]
         # the waypoint is near: the reference keeps the first step's margin (horizon-wise margins
-        # grow); snapshots are queried at time 0 (their present)
-        waypoint = reference(x[pos], target, measured, 0.0, float(mpc.delta[0]), scenario.agent_radius)
+        # grow); snapshots are queried at time 0 (their present). A non-finite measured state
+        # gets the MPC's safe fallback input and no waypoint, prediction or score of its own.
+        finite = bool(np.all(np.isfinite(x)))
+        waypoint = (reference(x[pos], target, measured, 0.0, float(mpc.delta[0]), scenario.agent_radius)
+                    if finite else np.asarray(target, dtype=float))
         step = mpc.step(x, waypoint, plant.t, obstacles=measured)
         times.append(1e3 * (time.perf_counter() - t0))
         u = step.u
-        preds.append(model.predict(x[None], u[None])[0])
+        preds.append(model.predict(x[None], u[None])[0] if finite else np.full(system.n_x, np.nan))
         x = plant.apply(u)
         measured = plant.obstacles()
         judged.append(bool(plant.collided()))
         traj.append(x)
         inputs.append(u)
-        if online is not None:
-            online.update(float(np.linalg.norm(x[pos] - preds[-1][pos])))
+        score = float(np.linalg.norm(x[pos] - preds[-1][pos]))
+        if online is not None and np.isfinite(score):
+            online.update(score)
         clear.append(clearance(x, measured))
         wclear.append(wall(x))
         slack.append(step.slack_active)
@@ -218,7 +223,7 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
                 break
         monitor.update(x[pos], scenario.targets[target_index], target_index)
         if monitor.stalled:
-            termination = "stopped" if step.status.startswith("stop") else "stalled"
+            termination = "stopped" if step.status == Status.STOP_INFINITE_MARGIN else "stalled"
             break
     clear_arr, wall_arr = np.array(clear), np.array(wclear)
     collisions = _collisions(clear_arr, wall_arr)
@@ -232,10 +237,10 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
         predictions=np.array(preds).reshape(-1, system.n_x), clearance=clear_arr,
         workspace_clearance=wall_arr, slack_active=np.array(slack, dtype=bool),
         waypoints=np.array(waypoints).reshape(-1, 2), plans=np.array(plans),
-        targets=np.asarray(scenario.targets), deltas=np.array(deltas), termination=termination,
+        targets=np.asarray(scenario.targets), deltas=np.array(deltas),
+        plant_collided=np.array(judged, dtype=bool), termination=termination,
         steps_without_progress=monitor.steps_without_progress,
-        max_steps_without_progress=monitor.max_steps_without_progress,
-        plant_collided=np.array(judged, dtype=bool))
+        max_steps_without_progress=monitor.max_steps_without_progress)
 
 
 # -- closed-loop calibration (Algorithm 1, lines 3 to 5) --------------------------------------------
@@ -328,6 +333,9 @@ class Calibration:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Calibration":
+        if not isinstance(d, dict):
+            raise ValueError(f"a calibration must be an object written by Calibration.to_dict, "
+                             f"got {type(d).__name__}")
         h = d.get("horizon")
         deployed = [DeployedCalibration.from_dict(e) for e in d.get("deployed", [])]
         return cls(ConformalCalibrator.from_dict(d), None if h is None else HorizonCalibrator.from_dict(h),
@@ -444,27 +452,45 @@ def calibrate_deployed(model, like: Scenario, calibration: Calibration, confiden
 
 
 def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wise: bool = False):
-    """Delta = L * Q + eps (Theorem 1); 0 at confidence 0 (no tightening). A ``Calibration`` with
-    a calibration at the deployed margin for ``confidence`` (``calibrate_deployed``) gives that
-    deployed margin. With ``horizon_wise`` one margin per horizon step from the horizon-wise
-    calibration (an array)."""
+    """Delta = L * Q + eps (Theorem 1); 0 at confidence 0 (no tightening). A ``Calibration``
+    with a calibration at the deployed margin for ``confidence`` (``calibrate_deployed``) gives
+    that deployed margin. With ``horizon_wise`` one margin per horizon step from the horizon-wise
+    calibration (an array).
+
+    A confidence the calibration cannot support (Q = +inf: fewer scores than
+    ceil(c / (1 - c)), a robot that would never move) raises ``ValueError`` saying how many
+    scores it needs."""
     if not 0.0 <= confidence < 1.0:
         raise ValueError(f"confidence must be in [0, 1), got {confidence}")
     if horizon_wise:
-        return calibrator.margins(confidence, lipschitz=lipschitz)
-    entry = calibrator.at(confidence) if isinstance(calibrator, Calibration) else None
-    if entry is not None and lipschitz == 1.0:
-        return float(entry.delta)
-    return float(calibrator.margin(confidence, lipschitz=lipschitz))
+        if getattr(calibrator, "horizon", None) is None:
+            raise ValueError("this calibration has no horizon-wise part")
+        part = calibrator.horizon
+        delta = calibrator.margins(confidence, lipschitz=lipschitz)
+    else:
+        part = calibrator
+        entry = calibrator.at(confidence) if isinstance(calibrator, Calibration) else None
+        if entry is not None and lipschitz == 1.0:
+            delta = float(entry.delta)
+        else:
+            delta = float(calibrator.margin(confidence, lipschitz=lipschitz))
+    if not np.all(np.isfinite(delta)):
+        raise ValueError(f"confidence {confidence:g} needs at least {part.min_samples(confidence)} "
+                         f"{'horizon-wise ' if horizon_wise else ''}calibration scores, the "
+                         f"calibration has {part.n_samples_}: lower the confidence or calibrate "
+                         f"on more data")
+    return delta
 
 
 # -- the default model, trained, calibrated and cached -----------------------------------------------
 def _code_fingerprint() -> str:
     """Hash of the source of every module a calibrated model depends on: a changed controller
     or model never reuses a model calibrated by an older one."""
-    from . import conformal, data, encoder, lifting, mpc, obstacles, progress, reference, systems
+    from . import (conformal, data, encoder, lifting, mpc, obstacles, problem, progress, qp,
+                   reference, systems)
     h = hashlib.sha256()
-    for module in (systems, data, lifting, encoder, conformal, obstacles, mpc, reference, progress):
+    for module in (systems, data, lifting, encoder, conformal, obstacles, problem, qp, mpc,
+                   reference, progress):
         h.update(Path(module.__file__).read_bytes())
     h.update(Path(__file__).read_bytes())
     return h.hexdigest()[:16]
@@ -496,63 +522,77 @@ def _usable_cache(directory: Path) -> bool:
     return True
 
 
+def cached_model(name: str, key: dict, build, cache: bool = True, update=None):
+    """(model, calibration) from the model cache file ``<name>-<hash of key>.kcp``, else
+    ``build() -> (model, calibration, extra)``, stored there atomically with the calibration,
+    the key and ``extra``. A cache that cannot be written is warned about once and bypassed;
+    an entry that cannot be read (corrupt, hostile, an older format) is warned about and rebuilt.
+    ``update(model, calibration) -> bool`` completes a loaded or built calibration in place (a
+    calibration at a deployed margin); when it changed something the entry is rewritten."""
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    path = cache_dir() / f"{name}-{digest}.kcp"
+    writable = cache and _usable_cache(path.parent)
+    loaded = None
+    if cache and os.path.lexists(path):
+        try:
+            model, extra = load_model(path)
+            loaded = model, Calibration.from_dict(extra["calibration"]), extra
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:  # a corrupt entry is rebuilt
+            _warn_once(f"rebuilding the unreadable cached model: {exc}")
+    changed = loaded is None
+    model, calibration, extra = loaded or build()
+    if update is not None:
+        changed = update(model, calibration) or changed
+    if writable and changed:
+        try:
+            save_model(model, path, extra={**extra, "calibration": calibration.to_dict(), "key": key})
+        except OutputError as exc:
+            _warn_once(f"cannot write the model cache: {exc}; the model is not cached")
+    return model, calibration
+
+
 def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: int = 0,
                   n_episodes: int = 100, steps: int = 50, n_calibration: int = 30,
-                  cache: bool = True, progress: bool = True, confidence: Optional[float] = None):
+                  cache: bool = True, progress: bool = True, options: dict | None = None,
+                  confidence: Optional[float] = None):
     """Train and calibrate the default model for a scenario's system, dt and disturbance.
 
     Cached on disk under a key of every setting that changes the result (package version,
     system and its parameters, disturbance, radius, workspace, lift, dimension, seed, data and
     calibration sizes, the controller's default settings, the source of the modules involved), so
     a changed setting or a changed version of the code never reuses a stale model. The cache is
-    ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``. With ``confidence`` the calibration at the deployed
-    margin for it is computed when missing (``calibrate_deployed``) and stored in the cached
-    file, so ``margin_for(calibrator, confidence)`` gives the deployed margin. Returns
-    (model, calibrator).
+    ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``; one that cannot be written is warned about once and
+    bypassed, and an entry that cannot be read is warned about and rebuilt. Returns
+    (model, calibrator). ``lift`` is any name of ``LIFT_NAMES`` (``auto`` chooses by validation,
+    see ``fit_model``); ``options`` maps a lift name to its ``make_model`` options (the MLP's
+    training settings, for instance). With ``confidence`` the calibration at the deployed margin
+    for it is computed when missing (``calibrate_deployed``) and stored in the cached file, so
+    ``margin_for(calibrator, confidence)`` gives the deployed margin.
     """
     key = {"version": __version__, "system": like.system.name, "params": like.system.params(),
            "disturbance": like.disturbance.to_dict(), "radius": like.agent_radius,
            "workspace": like.workspace.to_dict() if like.workspace is not None else None,
-           "lift": lift, "dim": dim, "seed": seed, "n_episodes": n_episodes, "steps": steps,
+           "lift": lift, "options": options or {}, "dim": dim, "seed": seed, "n_episodes": n_episodes, "steps": steps,
            "n_calibration": n_calibration,
            # the deployment controller the calibration runs under, settings and code
            "controller": repr(MPCSettings()) + repr(ReferenceGenerator()),
            "code": _code_fingerprint()}
-    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
-    path = cache_dir() / f"{like.system.name}-{lift}-{digest}.kcp"
-    writable = cache and _usable_cache(path.parent)
-    if cache and path.exists():
-        try:
-            model, extra = load_model(path)
-            calibrator = Calibration.from_dict(extra["calibration"])
-        except (ValueError, KeyError, TypeError, AttributeError) as exc:  # a corrupt entry is rebuilt
-            _warn_once(f"rebuilding the unreadable cached model: {exc}")
-        else:
-            if confidence is None or calibrator.at(confidence) is not None:
-                return model, calibrator
-            calibrate_deployed(model, like, calibrator, confidence, progress=progress)
-            if writable:
-                _save_cached(path, model, {**extra, "calibration": calibrator.to_dict()})
-            return model, calibrator
-    system = like.system
-    data = collect_random(system, n_episodes, steps, seed=seed,
-                          process_std=like.disturbance.process_std, input_std=like.disturbance.input_std)
-    model = make_model(lift, system, dim, seed=seed)
-    if lift == "mlp":
-        model.set_params(progress=progress)
-    model.fit_trajectories(data)
-    calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress)
-    if confidence is not None:
-        calibrate_deployed(model, like, calibrator, confidence, progress=progress)
-    if writable:
-        _save_cached(path, model, {"calibration": calibrator.to_dict(), "key": key,
-                                   "system": {"name": system.name, **system.params()},
-                                   "n_train": data.n_samples})
-    return model, calibrator
 
+    def build():
+        system = like.system
+        data = collect_random(system, n_episodes, steps, seed=seed, process_std=like.disturbance.process_std,
+                              input_std=like.disturbance.input_std)
+        fit_options = {name: ({"progress": progress} if name.startswith("mlp") else {})
+                       | (options or {}).get(name, {}) for name in LIFT_NAMES}
+        model, report = fit_model(lift, system, data, dim, seed=seed, options=fit_options)
+        calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress)
+        return model, calibrator, {"system": {"name": system.name, **system.params()},
+                                   "n_train": data.n_samples, "selection": report}
 
-def _save_cached(path: Path, model, extra: dict) -> None:
-    try:
-        save_model(model, path, extra=extra)
-    except OutputError as exc:
-        _warn_once(f"cannot write the model cache: {exc}; the model is not cached")
+    def deploy(model, calibration) -> bool:
+        if confidence is None or calibration.at(confidence) is not None:
+            return False
+        calibrate_deployed(model, like, calibration, confidence, progress=progress)
+        return True
+
+    return cached_model(f"{like.system.name}-{lift}", key, build, cache, update=deploy)
