@@ -29,6 +29,8 @@ def model(unicycle_bilinear):
 
 
 def make(model, system, solver, delta=0.05, **kw):
+    # every step compared with qp_data: the QP along the shifted plan, so no standstill probe
+    kw.setdefault("standstill_iterations", 0)
     return MPC(model, system, OBSTACLES, WORKSPACE, 0.05, delta, MPCSettings(solver=solver, **kw))
 
 
