@@ -90,10 +90,21 @@ JSON = st.recursive(st.none() | st.booleans() | st.integers(-10**20, 10**20) | s
                         st.sampled_from(["shape", "center", "radius", "vertices", "velocity", "name",
                                          "dt", "lower", "upper", "x"]), inner, max_size=4),
                     max_leaves=20)
-PATHS = [("name",), ("system",), ("system", "name"), ("system", "dt"), ("start",), ("start", 0),
-         ("targets",), ("targets", 0), ("tolerance",), ("max_steps",), ("agent_radius",),
-         ("input_bounds",), ("workspace",), ("disturbance",), ("obstacles",), ("obstacles", 0),
-         ("obstacles", 0, "center"), ("obstacles", 0, "radius"), ("obstacles", 0, "velocity"),
+# every field of the format, with a polygon, bounds, a workspace and a disturbance present
+RICH = {**BASE, "agent_radius": 0.05,
+        "input_bounds": {"lower": [-1.0, -2.0], "upper": [1.0, 2.0]},
+        "workspace": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0]},
+        "disturbance": {"process_std": [0.01, 0.01, 0.01], "input_std": [0.05, 0.05]},
+        "obstacles": BASE["obstacles"] + [{"shape": "polygon", "vertices": [[1.5, 0.5], [2.0, 0.5], [2.0, 1.0]],
+                                           "velocity": [-0.1, 0.0], "reverse_every": 2.0}]}
+PATHS = [("name",), ("system",), ("system", "name"), ("system", "dt"), ("system", "wheelbase"),
+         ("start",), ("start", 0), ("targets",), ("targets", 0), ("targets", 0, 1), ("tolerance",),
+         ("max_steps",), ("agent_radius",), ("input_bounds",), ("input_bounds", "lower"),
+         ("input_bounds", "upper", 1), ("workspace",), ("workspace", "lower"), ("workspace", "upper", 0),
+         ("disturbance",), ("disturbance", "process_std"), ("disturbance", "input_std", 0),
+         ("obstacles",), ("obstacles", 0), ("obstacles", 0, "shape"), ("obstacles", 0, "center"),
+         ("obstacles", 0, "radius"), ("obstacles", 0, "velocity"), ("obstacles", 1, "vertices"),
+         ("obstacles", 1, "vertices", 2), ("obstacles", 1, "reverse_every"), ("obstacles", 1, "shape"),
          ("extra_key",)]
 
 
@@ -101,10 +112,7 @@ def _set(data, path, value):
     target = data
     for key in path[:-1]:
         target = target[key]
-    if isinstance(target, list):
-        target[path[-1]] = value
-    else:
-        target[path[-1]] = value
+    target[path[-1]] = value
 
 
 def _parse_or_error(fn, arg):
@@ -114,10 +122,14 @@ def _parse_or_error(fn, arg):
         assert "\n" not in str(exc)
 
 
+def test_rich_scenario_is_valid():
+    assert len(parse_scenario(RICH).obstacles) == 2
+
+
 @FUZZ
 @given(edits=st.lists(st.tuples(st.sampled_from(PATHS), JSON), min_size=1, max_size=3))
 def test_fuzz_parse_scenario(edits):
-    data = copy.deepcopy(BASE)
+    data = copy.deepcopy(RICH)
     for path, value in edits:
         try:
             _set(data, path, value)
