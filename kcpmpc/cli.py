@@ -52,6 +52,7 @@ def _positive_int(text: str) -> int:
 
 
 def _build_parser() -> _Parser:
+    from .irsim_run import PEERS
     from .lifting import LIFT_NAMES
     from .simulation import CONTROLLERS
     from .systems import system_names
@@ -89,9 +90,11 @@ def _build_parser() -> _Parser:
                        help="one margin per horizon step from the i-step-ahead errors (beyond the "
                        "paper; joint coverage over the horizon) instead of the one-step margin")
 
-    r = sub.add_parser("run", help="run one scenario in closed loop")
-    run_args(r, "scenario JSON file, or the name of a shipped example")
-    r.add_argument("--controller", default="rg", choices=CONTROLLERS)
+    r = sub.add_parser("run", help="run one scenario (or IR-SIM world) in closed loop")
+    run_args(r, "scenario JSON file, IR-SIM world YAML file, or the name of a shipped example")
+    r.add_argument("--controller", default="rg", choices=CONTROLLERS + PEERS,
+                   help="kcpmpc's rg, soft, nlp; on an IR-SIM world also the peers cbf (CBF-QP "
+                   "filter), dash and rvo (IR-SIM's behaviours)")
     r.add_argument("--confidence", type=_confidence, default=0.98)
     r.add_argument("--aci", type=float, metavar="GAMMA", default=None,
                    help="adapt the margin online (adaptive conformal inference, Gibbs & Candes "
@@ -149,12 +152,12 @@ def _summary_row(res) -> dict:
     return {k: d[k] for k in ("controller", "confidence", "delta", "reached_all", "targets_reached",
                               "steps", "time_s", "collision_steps", "min_clearance",
                               "slack_active_steps", "solver_failures")} | {
-        "solve_ms_median": d["solve_ms"]["median"]}
+        "step_ms_median": d["step_ms"]["median"]}
 
 
 def _print_table(rows: List[dict]) -> None:
     cols = ["controller", "confidence", "delta", "reached_all", "targets_reached", "time_s",
-            "collision_steps", "min_clearance", "slack_active_steps", "solver_failures", "solve_ms_median"]
+            "collision_steps", "min_clearance", "slack_active_steps", "solver_failures", "step_ms_median"]
     heads = ["ctrl", "conf", "delta", "reached", "targets", "time_s", "collisions", "min_clear",
              "slack_steps", "failures", "ms/step"]
     fmt = lambda v: f"{v:.3f}" if isinstance(v, float) else str(v)
@@ -254,7 +257,41 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def _run_world(args, settings) -> int:
+    """``kcpmpc run WORLD.yaml``: an IR-SIM world, its robot's model learned in IR-SIM (or
+    ``--model``), the run judged by IR-SIM; the result file names the world."""
+    from .irsim import load_world, replayed_obstacles, world_path
+    from .irsim_run import PEERS, model_from_file, result_dict, run_world, world_model
+    from .simulation import margin_for
+
+    if args.aci is not None or args.compile:
+        raise UsageError("--aci and --compile are not available on IR-SIM worlds")
+    world = load_world(world_path(args.scenario))
+    model, delta = None, 0.0
+    if args.controller not in PEERS:
+        model, calibration = (model_from_file(args.model, world) if args.model else
+                              world_model(world, lift=args.lift, seed=args.seed,
+                                          cache=not args.no_cache))
+        delta = margin_for(calibration, args.confidence, horizon_wise=args.horizon_wise)
+    res, plant = run_world(world, args.controller, model, delta=delta, confidence=args.confidence,
+                           seed=args.seed, settings=settings, progress=True, return_plant=True)
+    _print_table([_summary_row(res)])
+    if args.out:
+        _write_json(args.out, result_dict(res, world))
+    if args.plot or args.gif:
+        import dataclasses
+        scenario = dataclasses.replace(world.scenario, obstacles=replayed_obstacles(plant))
+        if args.plot:
+            from .plotting import plot_trajectory
+            plot_trajectory(scenario, res, title=f"{world.name}: {args.controller}").savefig(args.plot, dpi=120)
+        if args.gif:
+            from .plotting import animate_run
+            animate_run(scenario, res, args.gif)
+    return 0
+
+
 def cmd_run(args) -> int:
+    from .irsim import is_world
     from .mpc import MPCSettings
     from .qp import qp_solver_names
     from .simulation import margin_for, run_scenario
@@ -266,6 +303,10 @@ def cmd_run(args) -> int:
                              f"{', '.join(qp_solver_names())}")
         solver = {"solver": args.qp_solver}
     _check_outputs(files=[args.out, args.gif], figures=[args.plot])
+    if is_world(args.scenario):
+        return _run_world(args, MPCSettings(**solver))
+    if args.controller not in ("rg", "soft", "nlp"):
+        raise UsageError(f"--controller {args.controller} runs on IR-SIM worlds (a .yaml file) only")
     scenario = _load_scenario(args.scenario)
     model, calibrator = _model_for(scenario, args)
     delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)

@@ -31,7 +31,7 @@ import math
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -41,7 +41,7 @@ from .scenario import Scenario
 from .systems import System
 
 __all__ = ["IRSimError", "require_irsim", "IRSimSystem", "irsim_system", "IRSimWorld", "load_world",
-           "world_from_dict", "IRSimPlant", "record_data", "random_world_spec", "replayed_obstacles",
+           "world_from_dict", "list_worlds", "is_world", "world_path", "IRSimPlant", "record_data", "random_world_spec", "replayed_obstacles",
            "KINEMATICS"]
 
 MISSING = "IR-SIM is not installed; install the extra: pip install 'kcpmpc[irsim]'"
@@ -52,7 +52,7 @@ MAX_FILE_BYTES = 1_000_000
 KINEMATICS: Dict[str, Tuple[Tuple[str, ...], Tuple[str, ...], Tuple[int, ...], Tuple[int, ...]]] = {
     "diff": (("x", "y", "theta"), ("v", "omega"), (2,), (0, 1)),
     "omni": (("x", "y", "theta"), ("v_forward", "v_lateral"), (2,), (0, 1)),
-    "acker": (("x", "y", "theta", "steer"), ("v", "steer"), (2, 3), (0,)),
+    "acker": (("x", "y", "theta", "steer_angle"), ("v", "steer"), (2, 3), (0,)),
 }
 _TURNING = ("diff", "acker", "omni_angular")  # obstacle kinematics whose outline can rotate
 
@@ -66,21 +66,28 @@ class IRSimError(ValueError):
 
 def require_irsim():
     """The ``irsim`` module, or ``IRSimError`` with the install command."""
+    import contextlib
+    import io
+
+    import matplotlib
+    backend = matplotlib.get_backend()
     try:
-        import matplotlib
-        if matplotlib.get_backend().lower() not in ("agg", "pdf", "svg", "cairo"):
-            matplotlib.use("Agg")  # headless: IR-SIM would otherwise probe Tk and Qt
-        import irsim
+        # IR-SIM's import probes GUI backends, printing each failure, and switches to the first
+        # that loads: kcpmpc draws on its own figures, so the probe is silenced and undone
+        with contextlib.redirect_stdout(io.StringIO()):
+            import irsim
     except ImportError:
         raise IRSimError(MISSING) from None
+    if matplotlib.get_backend() != backend:
+        matplotlib.use(backend)
     return irsim
 
 
 # -- the robot as a kcpmpc System whose equations are unknown --------------------------------------
 class IRSimSystem(System):
     """An IR-SIM robot seen from kcpmpc: sizes, control period, input bounds, which components
-    are the position and which are angles. The dynamics are IR-SIM's and unknown here: ``step``
-    raises, the model is learned from recorded data and the closed loop runs on ``IRSimPlant``.
+    are the position and which are angles. The dynamics are IR-SIM's and unknown here (neither
+    ``step`` nor ``dynamics`` is defined, ``kcpmpc.systems``): the model is learned from recorded data and the closed loop runs on ``IRSimPlant``.
     ``irsim_system(kinematics, velocity_state)`` gives the class of one layout.
 
     The state is IR-SIM's robot state and, with ``velocity_state`` (a robot with acceleration
@@ -91,7 +98,6 @@ class IRSimSystem(System):
 
     kinematics = "diff"
     velocity_components: Tuple[int, ...] = ()
-    has_dynamics = False
 
     def __init__(self, dt: float = 0.1, u_lower=None, u_upper=None, box_lower=(-5.0, -5.0),
                  box_upper=(5.0, 5.0), spec_hash: str = ""):
@@ -113,13 +119,6 @@ class IRSimSystem(System):
         the state (its products with cos/sin of the heading take 10 to 12 features)."""
         return 20 if self.velocity_components else 11
 
-    def params(self) -> dict:
-        return {**super().params(), "box_lower": list(self.box_lower),
-                "box_upper": list(self.box_upper), "spec_hash": self.spec_hash}
-
-    def _dynamics(self, x, u, m):
-        raise NotImplementedError(f"{self.name}: IR-SIM steps this robot; kcpmpc does not know "
-                                  f"its equations (use IRSimPlant)")
 
 
 _CLASSES: Dict[Tuple[str, bool], type] = {}
@@ -165,6 +164,7 @@ class IRSimWorld:
     irsim_version: str = ""
     robot_spec: dict = field(default_factory=dict)
     wheelbase: float = 0.0         # a car's (IR-SIM's kinematics parameter; the CBF peer uses it)
+    max_speed: float = 1.0         # IR-SIM's top speed of the robot (omni: the diagonal's)
 
     @property
     def dt(self) -> float:
@@ -190,9 +190,33 @@ class IRSimWorld:
 
     def robot_key(self) -> dict:
         """What a model learned for this world's robot depends on (the cache key's part): the
-        robot block as written, the step time, the world box and the IR-SIM version."""
-        return {"robot": self.robot_spec, "dt": self.dt, "workspace": self.workspace.to_dict(),
+        robot block as written but for its start and goals (the data and the calibration worlds
+        draw their own), the step time, the world box and the IR-SIM version."""
+        robot = {k: v for k, v in self.robot_spec.items() if k not in ("state", "goal")}
+        return {"robot": robot, "dt": self.dt, "workspace": self.workspace.to_dict(),
                 "irsim": self.irsim_version}
+
+
+WORLDS_DIR = Path(__file__).parent / "examples" / "irsim"
+
+
+def list_worlds() -> List[str]:
+    """Names of the IR-SIM worlds shipped in kcpmpc/examples/irsim (without .yaml)."""
+    return sorted(p.stem for p in WORLDS_DIR.glob("*.yaml"))
+
+
+def is_world(name: str) -> bool:
+    """Whether a ``kcpmpc run`` argument names an IR-SIM world: a .yaml/.yml file or a shipped
+    world's name."""
+    return str(name).lower().endswith((".yaml", ".yml")) or str(name) in list_worlds()
+
+
+def world_path(name: str) -> Path:
+    """The file of an IR-SIM world: a path as given, or a shipped world by name."""
+    path = Path(name)
+    if not path.exists() and str(name) in list_worlds():
+        path = WORLDS_DIR / f"{name}.yaml"
+    return path
 
 
 def _read_yaml(path: Path) -> dict:
@@ -295,7 +319,7 @@ def load_world(path) -> IRSimWorld:
     if getattr(robot.kf, "mode", "steer") != "steer":
         raise IRSimError(f"{path}: robot: acker mode {robot.kf.mode!r}; kcpmpc drives mode 'steer'")
     goals = [] if robot._goal is None else [np.asarray(g, float).ravel()[:2] for g in robot._goal]
-    if not goals:
+    if not goals or robot_spec.get("goal") is None:  # IR-SIM gives a robot without one a default
         raise IRSimError(f"{path}: robot: no goal; kcpmpc needs one or more goals as targets")
     world = env._world
     lower = np.asarray(world.offset, float)
@@ -322,7 +346,8 @@ def load_world(path) -> IRSimWorld:
                       radius=_robot_disc(robot), acce=acce,
                       workspace=ws, obstacles=obstacles, max_steps=int(max_steps),
                       irsim_version=irsim.__version__, robot_spec=robot_spec,
-                      wheelbase=float(getattr(robot.kf, "wheelbase", 0.0) or 0.0))
+                      wheelbase=float(getattr(robot.kf, "wheelbase", 0.0) or 0.0),
+                      max_speed=speed)
 
 
 _TMP: Optional[tempfile.TemporaryDirectory] = None
