@@ -15,6 +15,8 @@ dictionary, the input u:
   state at k-means centres;
 * ``Saturation(state, input)`` clip(x_s + k u_j, lo, hi) with the gain k and the limits fitted
   from transitions: the next value of a state that integrates an input and saturates (a drive);
+  ``RateLimit(state, input)`` x_s + clip(u_j - x_s, -r, r): a velocity that follows its command
+  under an acceleration limit;
 * ``Custom(name)`` a user function registered once with ``register_feature`` (a name, so that
   model files stay data).
 
@@ -37,7 +39,7 @@ from sklearn.cluster import KMeans
 from .data import check_finite
 
 __all__ = ["NUMPY", "CASADI", "State", "Inputs", "Components", "Trig", "Map", "Polynomial", "Product",
-           "RBF", "Saturation", "Custom", "Dictionary", "register_feature", "FEATURES", "BLOCKS",
+           "RBF", "Saturation", "RateLimit", "Custom", "Dictionary", "register_feature", "FEATURES", "BLOCKS",
            "angle_trig", "embedded_state", "monomials", "state_blocks"]
 
 _FUNCTIONS = ("cos", "sin", "tan", "tanh", "exp", "log", "sqrt", "fabs")
@@ -306,6 +308,28 @@ class Saturation(Block):
         return [m.clip(x[int(self.state)] + self.gain_ * u[int(self.input)], self.lower_, self.upper_)]
 
 
+class RateLimit(Block):
+    """x_s + clip(u_j - x_s, -r, r): the next value of a state that follows an input at a bounded
+    rate (a velocity under an acceleration limit, IR-SIM's ``acce``). r is fitted from
+    transitions (X, U, X_next) as the largest |x_s+ - x_s| in the data."""
+
+    def __init__(self, state: int = 0, input: int = 0):
+        self.state = state
+        self.input = input
+
+    def fit(self, X, U=None, X_next=None):
+        if U is None or X_next is None:
+            raise ValueError("RateLimit belongs to an input dictionary and is fitted on transitions")
+        s = _indices("RateLimit state", [self.state], X.shape[1])[0]
+        _indices("RateLimit input", [self.input], U.shape[1])
+        self.rate_ = float(np.max(np.abs(X_next[:, s] - X[:, s])))
+        return super().fit(X, U, X_next)
+
+    def features(self, x, u, m):
+        v = x[int(self.state)]
+        return [v + m.clip(u[int(self.input)] - v, -self.rate_, self.rate_)]
+
+
 class Custom(Block):
     """The user function registered as ``name`` (see ``register_feature``)."""
 
@@ -404,4 +428,4 @@ def state_blocks(angle_indices: Sequence[int] = (), product_indices: Sequence[in
 
 #: every block class by name (for model files)
 BLOCKS: Dict[str, type] = {c.__name__: c for c in (State, Inputs, Components, Trig, Map, Polynomial,
-                                                    Product, RBF, Saturation, Custom, Dictionary)}
+                                                    Product, RBF, Saturation, RateLimit, Custom, Dictionary)}

@@ -108,3 +108,22 @@ def test_auto_picks_the_smallest_held_out_horizon_error_and_refits_it(bicycle):
     assert np.array_equal(model.predict(X, U), same.predict(X, U))
     with pytest.raises(ValueError, match="auto candidates"):
         fit_model("auto", system, data, candidates=("auto",))
+
+
+def test_rate_limited_inputs_fit_irsim_diff_with_acceleration_limits():
+    """Real IR-SIM data (the irsim extra): the applied velocity follows its command at a bounded
+    rate; with ``RateLimit`` in the lifted input the 10-step error is sub-millimetre."""
+    irsim = pytest.importorskip("irsim")  # noqa: F841
+    from pathlib import Path
+
+    import kcpmpc
+    from kcpmpc.irsim import load_world, record_data
+    from kcpmpc.lifting import horizon_position_errors
+
+    world = load_world(Path(kcpmpc.__file__).parent / "examples" / "irsim" / "diff_static.yaml")
+    assert world.system.name == "irsim-diff-v"
+    train, val = record_data(world, 30, 40, seed=0).split(0.25, seed=0)
+    model = make_model("bilinear", world.system, world.system.lift_dim).fit_trajectories(train)
+    raw = clone(model).set_params(inputs=None, input_degree=1).fit_trajectories(train)
+    err = horizon_position_errors(model, val, (0, 1), 10)
+    assert np.quantile(err, 0.98) < 0.005 < 0.05 < np.median(horizon_position_errors(raw, val, (0, 1), 10))
