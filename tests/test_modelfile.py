@@ -404,3 +404,41 @@ def test_fuzz_header_values(model_file, tmp_path, key, name, value):
     members = with_header(lambda h: h["model"]["estimator"][key].update({name: value}))(
         read_members(model_file))
     _load_or_error(write_members(tmp_path / "fuzz.kcp", members))
+
+
+FINITE_JSON = st.recursive(st.none() | st.booleans() | st.integers(-10**6, 10**6)
+                           | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=5),
+                           lambda inner: st.lists(inner, max_size=3) | st.dictionaries(
+                               st.sampled_from(["name", "dt", "params", "state_names", "class", "scores",
+                                                "horizon", "eps", "x"]), inner, max_size=3), max_leaves=10)
+
+
+@pytest.fixture(scope="module")
+def calibrated_file(tmp_path_factory, unicycle_data):
+    """A unicycle model with its system and a 30-score calibration: at confidence 0.99 every
+    run is refused before it starts, so the fuzzing below only exercises reading the file."""
+    from kcpmpc.conformal import ConformalCalibrator
+    from kcpmpc.simulation import Calibration
+
+    system = Unicycle()
+    model = make_model("bilinear", system, 11).fit_trajectories(unicycle_data)
+    describe = getattr(system, "describe", None)
+    extra = {"system": describe() if describe else {"name": "unicycle", **system.params()},
+             "calibration": Calibration(ConformalCalibrator().fit_scores(np.full(30, 0.01))).to_dict(),
+             "n_train": 600}
+    path = tmp_path_factory.mktemp("calibrated") / "m.kcp"
+    save_model(model, path, extra)
+    return model, extra
+
+
+@FUZZ
+@given(key=st.sampled_from(["system", "calibration", "n_train"]), value=FINITE_JSON)
+def test_fuzz_extra_read_by_the_command_line(calibrated_file, tmp_path, capsys, key, value):
+    """Whatever a model file's extra holds, ``run --model`` ends in exit status 2 with one line
+    (the confidence is refused at the latest), never a traceback."""
+    model, extra = calibrated_file
+    path = tmp_path / "fuzz.kcp"
+    save_model(model, path, {**extra, key: value})
+    assert main(["run", "single_obstacle", "--model", str(path), "--confidence", "0.99"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("kcpmpc: error:"), err
