@@ -17,7 +17,8 @@ bicycle example's task and 4 random tasks driven by it. ``auto``'s closed loop i
 (the same data and seed give the same model). IR-SIM's own robots are measured by
 ``benchmarks/irsim.py``.
 
-``--quick``: 30 training episodes, the MLP lifts with 5 epochs of (16, 16), all lifts calibrated on 2
+``--quick``: 30 training episodes, the MLP lifts with 3 epochs of (8, 8), ``auto`` among edmd, bilinear
+and mlp-bilinear, all lifts calibrated on 2
 short random runs, closed loop on one scenario per system (``single_obstacle``, ``bicycle``, the
 bicycle task for the Ackermann robot), at most 150 steps. ``--jobs N`` runs the closed loop on N
 processes (see ``benchmarks/_common.py``).
@@ -39,7 +40,8 @@ LIFTS = ("edmd", "bilinear", "mlp", "mlp-bilinear", "mlp-input")
 DIM = 11
 CONFIDENCE = 0.98
 QUICK_STEPS = 150
-QUICK_MLP = {"hidden": (16, 16), "epochs": 5, "window": 5, "progress": False}
+QUICK_MLP = {"hidden": (8, 8), "epochs": 3, "window": 5, "progress": False}
+QUICK_AUTO = ("edmd", "bilinear", "mlp-bilinear")
 FULL_MLP = {"epochs": 30, "progress": False}
 
 
@@ -126,7 +128,8 @@ def accuracy(system_name: str, seed: int, quick: bool) -> tuple:
     rows, models = [], {}
     for lift in (*LIFTS, "auto"):
         with C.Timer() as t:
-            model, report = fit_model(lift, system, data, DIM, seed=seed, options=options(quick))
+            model, report = fit_model(lift, system, data, DIM, seed=seed, options=options(quick),
+                                      **({"candidates": QUICK_AUTO} if quick else {}))
         ev = evaluate_model(model, system, seed=seed + 1, n_episodes=20 if quick else 50)
         row = {"system": system_name, "lift": lift, "chosen": report["lift"], "dim": int(model.lift_dim_),
                "train_seconds": t.seconds,

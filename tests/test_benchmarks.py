@@ -71,7 +71,7 @@ def test_lifts(results):
         assert by[system, "bilinear"]["horizon_median"] < 0.1 * by[system, "edmd"]["horizon_median"]
         auto = by[system, "auto"]
         val = auto["validation"]
-        assert set(val) == {"edmd", "bilinear", "mlp", "mlp-bilinear"}
+        assert set(val) == {"edmd", "bilinear", "mlp-bilinear"}  # --quick: no linear-in-u MLP
         assert auto["chosen"] == min(val, key=lambda k: (val[k]["q98"], val[k]["median"]))
     assert len(data["runs"]) == 3 * 5 and "mlp-bilinear" in stdout  # auto's runs are its choice's
 
