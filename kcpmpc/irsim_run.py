@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import logging
 import time
 from pathlib import Path
 from typing import List, Optional, Tuple
@@ -25,19 +24,22 @@ from . import __version__
 from .cbf import CBFQP
 from .conformal import ConformalCalibrator, HorizonCalibrator
 from .irsim import IRSimPlant, IRSimWorld, random_world_spec, record_data, variant, world_from_dict
-from .lifting import make_model
+from .lifting import LIFT_NAMES, fit_model, load_model
 from .mpc import MPCSettings
 from .reference import ReferenceGenerator
 from .simulation import (CONTROLLERS, Calibration, RunResult, _code_fingerprint, cached_model,
-                         horizon_errors, run_scenario)
+                         horizon_errors, make_controller, run_scenario)
 
-__all__ = ["PEERS", "ALL_CONTROLLERS", "peer_applies", "world_model", "calibrate_world",
+__all__ = ["PEERS", "ALL_CONTROLLERS", "peer_applies", "world_model", "model_from_file", "calibrate_world",
            "calibration_worlds", "run_world", "result_dict"]
 
-log = logging.getLogger(__name__)
 PEERS = ("cbf", "dash", "rvo")
 ALL_CONTROLLERS = CONTROLLERS + PEERS
 _BEHAVIOURS = {"dash": ("diff", "omni", "acker"), "rvo": ("diff", "omni")}  # IR-SIM's registry
+#: the reference generator's look-ahead in seconds of the robot's top speed: its default 0.8 m
+#: is for 1 m/s, an omni robot goes sqrt(2) m/s diagonally (one quick model on omni_moving:
+#: 12.7 s to the goal with 0.8 m, 8.2 s with 1.4 m; diff_static: 9.6 s with 0.8 m, 10.0 s with 1 m)
+LOOKAHEAD_S = 0.8
 
 
 def peer_applies(world: IRSimWorld, controller: str) -> bool:
@@ -95,15 +97,26 @@ def world_model(world: IRSimWorld, lift: str = "bilinear", dim: Optional[int] = 
 
     def build():
         data = record_data(world, n_episodes, steps, seed=seed)
-        model = make_model(lift, world.system, dim, seed=seed)
-        if lift == "mlp":
-            model.set_params(progress=progress)
-        model.fit_trajectories(data)
+        options = {name: {"progress": progress} if name.startswith("mlp") else {} for name in LIFT_NAMES}
+        model, report = fit_model(lift, world.system, data, dim, seed=seed, options=options)
         calibration = calibrate_world(model, world, n_calibration, seed=seed + 1000, progress=progress)
         return model, calibration, {"system": {"name": world.system.name, **world.system.params()},
-                                    "n_train": data.n_samples}
+                                    "n_train": data.n_samples, "selection": report}
 
     return cached_model(f"{world.system.name}-{lift}", key, build, cache)
+
+
+def model_from_file(path, world: IRSimWorld):
+    """(model, calibration) from a model file for this world's robot: the file's calibration,
+    or one made now on random IR-SIM worlds like the task."""
+    model, extra = load_model(path)
+    system = world.system
+    if (model.n_x_, model.n_u_) != (system.n_x, system.n_u):
+        raise ValueError(f"{path}: a model of a {model.n_x_}-state, {model.n_u_}-input system; the "
+                         f"world's {system.name} robot has {system.n_x} and {system.n_u}")
+    if "calibration" in extra:
+        return model, Calibration.from_dict(extra["calibration"])
+    return model, calibrate_world(model, world)
 
 
 # -- one run, any controller, judged by IR-SIM -------------------------------------------------------
@@ -153,7 +166,7 @@ def _run_peer(world: IRSimWorld, controller: str, seed: int, max_steps: int,
         scenario=world.name, controller=controller, confidence=0.0, delta=0.0, dt=world.dt,
         reached_all=target_index == n_targets, targets_reached=target_index, steps=n,
         collision_steps=0, min_clearance=np.inf, slack_active_steps=0,
-        solver_failures=getattr(locals().get("filt"), "infeasible", 0), solve_ms=times,
+        solver_failures=getattr(locals().get("filt"), "infeasible", 0), step_ms=times,
         trajectory=np.array(traj), inputs=np.array(inputs).reshape(-1, world.system.n_u),
         predictions=np.zeros((0, world.system.n_x)), clearance=np.zeros(0),
         workspace_clearance=np.zeros(0), slack_active=np.zeros(n, dtype=bool),
@@ -167,7 +180,8 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
               return_plant: bool = False):
     """Run one controller on one IR-SIM world (``ALL_CONTROLLERS``) from IR-SIM seed ``seed``;
     the result is judged by IR-SIM (see the module docstring). kcpmpc's controllers need the
-    ``model`` and the margin ``delta``. With ``return_plant`` returns (result, plant)."""
+    ``model`` and the margin ``delta``; their reference looks ``LOOKAHEAD_S`` seconds of the
+    robot's top speed ahead. With ``return_plant`` returns (result, plant)."""
     if controller not in ALL_CONTROLLERS:
         raise ValueError(f"unknown controller {controller!r}; known: {', '.join(ALL_CONTROLLERS)}")
     if not peer_applies(world, controller):
@@ -179,9 +193,12 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
         if model is None:
             raise ValueError(f"controller {controller!r} needs a model")
         plant = IRSimPlant(world)
-        res = run_scenario(world.scenario, model, controller, delta=delta, confidence=confidence,
+        scenario = world.scenario
+        objects = make_controller(scenario, model, controller, delta, settings,
+                                  reference_options={"lookahead": LOOKAHEAD_S * world.max_speed})
+        res = run_scenario(scenario, model, controller, delta=delta, confidence=confidence,
                            seed=seed, max_steps=steps, settings=settings, progress=progress,
-                           plant=plant)
+                           plant=plant, controller_objects=objects)
     res = _judged(res, plant)
     return (res, plant) if return_plant else res
 

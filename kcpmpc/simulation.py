@@ -34,11 +34,12 @@ from .obstacles import min_signed_distance
 from .plant import SystemPlant
 from .protocols import Plant
 from .progress import ProgressMonitor
+from .qp import Status
 from .reference import ReferenceGenerator, TargetOnlyReference
 from .scenario import Scenario, random_scenario
 
-__all__ = ["CONTROLLERS", "RunResult", "Calibration", "make_controller", "run_scenario",
-           "calibrate", "horizon_errors", "training_scenarios", "default_model", "margin_for",
+__all__ = ["CONTROLLERS", "RunResult", "Calibration", "DeployedCalibration", "make_controller",
+           "run_scenario", "calibrate", "calibrate_deployed", "calibration_episode", "horizon_errors", "training_scenarios", "default_model", "margin_for",
            "cache_dir", "cached_model"]
 
 log = logging.getLogger(__name__)
@@ -67,7 +68,7 @@ class RunResult:
     min_clearance: float
     slack_active_steps: int
     solver_failures: int
-    solve_ms: List[float]
+    step_ms: List[float]              # wall time of each control step (reference + MPC) [ms]
     trajectory: np.ndarray               # (steps + 1, n_x), the start first
     inputs: np.ndarray                   # (steps, n_u) commanded
     predictions: np.ndarray              # (steps, n_x) one-step model prediction of trajectory[1:]
@@ -92,7 +93,7 @@ class RunResult:
     def to_dict(self) -> dict:
         """The result file. JSON has no infinity: an infinite margin (online adaptation) or the
         clearance of a run without obstacles is written as null."""
-        ms = np.asarray(self.solve_ms) if len(self.solve_ms) else np.zeros(1)
+        ms = np.asarray(self.step_ms) if len(self.step_ms) else np.zeros(1)
         finite = lambda v: float(v) if np.isfinite(v) else None
         return {
             "scenario": self.scenario, "controller": self.controller,
@@ -106,7 +107,7 @@ class RunResult:
             "termination": self.termination,
             "steps_without_progress": int(self.steps_without_progress),
             "max_steps_without_progress": int(self.max_steps_without_progress),
-            "solve_ms": {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)),
+            "step_ms": {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)),
                          "max": float(ms.max())},
             "trajectory": self.trajectory.tolist(),
         }
@@ -222,7 +223,7 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
                 break
         monitor.update(x[pos], scenario.targets[target_index], target_index)
         if monitor.stalled:
-            termination = "stopped" if step.status.startswith("stop") else "stalled"
+            termination = "stopped" if step.status == Status.STOP_INFINITE_MARGIN else "stalled"
             break
     clear_arr, wall_arr = np.array(clear), np.array(wclear)
     collisions = _collisions(clear_arr, wall_arr)
@@ -231,7 +232,7 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
         delta=float(max(np.max(mpc.delta), max(deltas, default=0.0))), dt=plant.dt,
         reached_all=target_index == n_targets, targets_reached=target_index, steps=len(inputs),
         collision_steps=int(collisions.sum()), min_clearance=float(clear_arr.min()),
-        slack_active_steps=int(np.sum(slack)), solver_failures=mpc.failures, solve_ms=times,
+        slack_active_steps=int(np.sum(slack)), solver_failures=mpc.failures, step_ms=times,
         trajectory=np.array(traj), inputs=np.array(inputs).reshape(-1, system.n_u),
         predictions=np.array(preds).reshape(-1, system.n_x), clearance=clear_arr,
         workspace_clearance=wall_arr, slack_active=np.array(slack, dtype=bool),
@@ -259,21 +260,61 @@ def training_scenarios(like: Scenario, n: int, seed: int) -> List[Scenario]:
     return out
 
 
+def _confidence_key(confidence: float) -> str:
+    return repr(float(confidence))
+
+
+@dataclass
+class DeployedCalibration:
+    """The calibration at one confidence, collected in closed loop at the margin it deploys.
+
+    ``delta`` is the deployed margin and ``calibrator`` was fitted on runs that used it, with
+    ``calibrator.margin(confidence) <= delta`` when ``converged``. ``iterations`` lists, per
+    calibration pass, (margin the runs used, margin their scores give).
+    """
+
+    confidence: float
+    delta: float
+    calibrator: ConformalCalibrator
+    iterations: List[tuple]
+    converged: bool
+
+    def to_dict(self) -> dict:
+        return {"confidence": float(self.confidence), "delta": float(self.delta),
+                "calibrator": self.calibrator.to_dict(),
+                "iterations": [[float(a), float(b)] for a, b in self.iterations],
+                "converged": bool(self.converged)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DeployedCalibration":
+        return cls(float(d["confidence"]), float(d["delta"]),
+                   ConformalCalibrator.from_dict(d["calibrator"]),
+                   [tuple(map(float, it)) for it in d["iterations"]], bool(d["converged"]))
+
+
 @dataclass
 class Calibration:
-    """The closed-loop calibration of a model: the paper's one-step calibrator and, beyond the
-    paper, the horizon-wise one (i-step-ahead errors, i = 1..N, Bonferroni over the horizon).
+    """The closed-loop calibration of a model: the paper's one-step calibrator at the nominal
+    collection margin ``runs["delta"]`` and, beyond the paper, the horizon-wise one (i-step-ahead
+    errors, i = 1..N, Bonferroni over the horizon); ``deployed`` holds, per confidence, the
+    calibration at the deployed margin (``calibrate_deployed``), which ``margin_for`` uses.
 
     Attribute access falls through to ``one_step`` (``quantile``, ``margin``, ``n_samples_``...).
     """
 
     one_step: ConformalCalibrator
     horizon: Optional[HorizonCalibrator] = None
+    runs: dict = field(default_factory=dict)
+    deployed: dict = field(default_factory=dict)
 
     def __getattr__(self, name):
-        if name in ("one_step", "horizon"):
+        if name in ("one_step", "horizon", "runs", "deployed"):
             raise AttributeError(name)
         return getattr(self.one_step, name)
+
+    def at(self, confidence: float) -> Optional[DeployedCalibration]:
+        """The calibration at the deployed margin for ``confidence``, if it was computed."""
+        return self.deployed.get(_confidence_key(confidence))
 
     def margins(self, confidence: float, lipschitz: float = 1.0) -> np.ndarray:
         """Per-horizon-step margins Delta_i = L q_i + eps with joint coverage >= confidence."""
@@ -283,9 +324,12 @@ class Calibration:
 
     def to_dict(self) -> dict:
         """The one-step calibrator's dict (so ``ConformalCalibrator.from_dict`` reads it too) with
-        the horizon-wise calibrator under ``"horizon"``."""
+        the horizon-wise calibrator under ``"horizon"``, the collection settings under ``"runs"``
+        and the deployed calibrations under ``"deployed"``."""
         return {**self.one_step.to_dict(),
-                "horizon": None if self.horizon is None else self.horizon.to_dict()}
+                "horizon": None if self.horizon is None else self.horizon.to_dict(),
+                "runs": dict(self.runs),
+                "deployed": [d.to_dict() for d in self.deployed.values()]}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Calibration":
@@ -293,7 +337,9 @@ class Calibration:
             raise ValueError(f"a calibration must be an object written by Calibration.to_dict, "
                              f"got {type(d).__name__}")
         h = d.get("horizon")
-        return cls(ConformalCalibrator.from_dict(d), None if h is None else HorizonCalibrator.from_dict(h))
+        deployed = [DeployedCalibration.from_dict(e) for e in d.get("deployed", [])]
+        return cls(ConformalCalibrator.from_dict(d), None if h is None else HorizonCalibrator.from_dict(h),
+                   dict(d.get("runs", {})), {_confidence_key(e.confidence): e for e in deployed})
 
 
 def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
@@ -311,36 +357,105 @@ def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
     return np.linalg.norm(roll[..., pos] - true[..., pos], axis=-1)
 
 
+def calibration_episode(model, scenario: Scenario, controller: str, delta: float, seed: int,
+                        max_steps: int, horizon: Optional[int], plant: Optional[Plant] = None) -> tuple:
+    """One calibration run: (true next states, one-step predictions, i-step-ahead errors or None).
+
+    A function of (model, scenario, margin, seed) only, so episodes run in any order or process."""
+    res = run_scenario(scenario, model, controller, delta=delta, seed=seed, max_steps=max_steps,
+                       plant=plant)
+    pos = list(scenario.system.position_indices)
+    multi = None if not horizon else horizon_errors(model, res.trajectory, res.inputs, horizon, pos)
+    return res.trajectory[1:], res.predictions, multi
+
+
 def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
-              delta: float = 0.05, max_steps: int = 300, horizon: int = 10,
+              delta: float = 0.05, max_steps: int = 300, horizon: Optional[int] = 10,
               progress: bool = True,
               plant_factory: Optional[Callable[[Scenario], Plant]] = None) -> Calibration:
     """Algorithm 1, lines 3 to 5: run the learned model under the deployment controller on random
     training scenarios (never the evaluation ones) with the task's system, dt, disturbance, radius
-    and workspace; collect (x_true, x_pred) one-step pairs and the i-step-ahead errors; fit the
-    calibrators on the position error. ``delta`` is the nominal margin used while collecting.
+    and workspace; collect (x_true, x_pred) one-step pairs and the i-step-ahead errors (none with
+    ``horizon`` None); fit the calibrators on the position error. ``delta`` is the margin the
+    runs use (a nominal one; ``calibrate_deployed`` recalibrates at the deployed margin).
     ``plant_factory(scenario)`` gives the plant of each training scenario (default
     ``SystemPlant.from_scenario``)."""
-    x_true, x_pred, multi = [], [], []
     pos = list(like.system.position_indices)
     make_plant = plant_factory or SystemPlant.from_scenario
     log.info("calibrating in closed loop on %d random training scenarios", n_scenarios)
-    for i, s in enumerate(tqdm(training_scenarios(like, n_scenarios, seed), disable=not progress,
-                               desc="calibration runs")):
-        res = run_scenario(s, model, controller, delta=delta, seed=seed + i, max_steps=max_steps,
-                           plant=make_plant(s))
-        x_true.append(res.trajectory[1:])
-        x_pred.append(res.predictions)
-        multi.append(horizon_errors(model, res.trajectory, res.inputs, horizon, pos))
-    one = ConformalCalibrator(norm_indices=pos).fit(np.vstack(x_true), np.vstack(x_pred))
-    errors = np.vstack(multi)
-    hor = HorizonCalibrator(horizon, method="union", norm_indices=pos).fit_scores(errors) if len(errors) else None
-    return Calibration(one, hor)
+    tasks = training_scenarios(like, n_scenarios, seed)
+    episodes = [calibration_episode(model, s, controller, delta, seed + i, max_steps, horizon,
+                                    make_plant(s))
+                for i, s in enumerate(tqdm(tasks, disable=not progress, desc="calibration runs"))]
+    one = ConformalCalibrator(norm_indices=pos).fit(np.vstack([e[0] for e in episodes]),
+                                                    np.vstack([e[1] for e in episodes]))
+    hor = None
+    if horizon:
+        errors = np.vstack([e[2] for e in episodes])
+        if len(errors):
+            hor = HorizonCalibrator(horizon, method="union", norm_indices=pos).fit_scores(errors)
+    runs = {"n_scenarios": int(n_scenarios), "seed": int(seed), "controller": controller,
+            "delta": float(delta), "max_steps": int(max_steps)}
+    return Calibration(one, hor, runs)
+
+
+def calibrate_deployed(model, like: Scenario, calibration: Calibration, confidence: float,
+                       max_iter: int = 5, progress: bool = True,
+                       plant_factory: Optional[Callable[[Scenario], Plant]] = None
+                       ) -> DeployedCalibration:
+    """Calibrate at the margin that will be deployed: a monotone fixed point (stored in
+    ``calibration.deployed`` and returned).
+
+    Proposition 1 needs the calibration scores and the deployment score to be exchangeable, i.e.
+    drawn from one closed loop; a calibration collected at a nominal margin is not (a larger
+    margin keeps the robot farther from obstacles, where it turns and brakes less). So: D_1 =
+    the nominal calibration's margin at ``confidence``; pass i runs the *same* training tasks and
+    noise seeds as the nominal calibration (common random numbers: D -> margin(D) is a
+    deterministic map) at D_i and gives m_i = L Q_i + eps; stop at the first i with m_i <= D_i,
+    else D_{i+1} = m_i. The deployed margin is that D_i: its own calibration's margin is at most
+    D_i, and deployment runs the same controller at the same margin on tasks of the same
+    distribution as the calibration runs, so their scores are exchangeable (up to the choice of
+    D_i from the calibration data itself, which moves it by less than one rank of the quantile).
+    A fixed point, and not "calibrate once at a guess", because the margin moves the closed loop
+    that makes the scores. Without convergence in ``max_iter`` passes the largest margin seen is
+    deployed (``converged`` False, logged).
+    """
+    runs = calibration.runs
+    if not 0.0 <= confidence < 1.0:
+        raise ValueError(f"confidence must be in [0, 1), got {confidence}")
+    if confidence == 0 or not runs:  # no tightening, or a calibration of unknown runs: as it is
+        entry = DeployedCalibration(confidence, margin_for(calibration.one_step, confidence),
+                                    calibration.one_step, [], bool(confidence == 0))
+        calibration.deployed[_confidence_key(confidence)] = entry
+        return entry
+    d = float(calibration.one_step.margin(confidence))
+    iterations, converged, cal = [], False, calibration.one_step
+    for _ in range(max_iter):
+        if not np.isfinite(d):
+            break
+        cal = calibrate(model, like, runs["n_scenarios"], runs["seed"], runs["controller"], d,
+                        runs["max_steps"], horizon=None, progress=progress,
+                        plant_factory=plant_factory).one_step
+        m = float(cal.margin(confidence))
+        iterations.append((d, m))
+        if m <= d:
+            converged = True
+            break
+        d = m
+    if not converged:
+        d = max([d] + [m for _, m in iterations])
+        log.warning("calibration at the deployed margin did not converge in %d passes at "
+                    "confidence %g; deploying the largest margin seen, %.4g", max_iter, confidence, d)
+    entry = DeployedCalibration(float(confidence), d, cal, iterations, converged)
+    calibration.deployed[_confidence_key(confidence)] = entry
+    return entry
 
 
 def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wise: bool = False):
-    """Delta = L * Q + eps (Theorem 1); 0 at confidence 0 (no tightening). With ``horizon_wise``
-    one margin per horizon step from the horizon-wise calibration (an array).
+    """Delta = L * Q + eps (Theorem 1); 0 at confidence 0 (no tightening). A ``Calibration``
+    with a calibration at the deployed margin for ``confidence`` (``calibrate_deployed``) gives
+    that deployed margin. With ``horizon_wise`` one margin per horizon step from the horizon-wise
+    calibration (an array).
 
     A confidence the calibration cannot support (Q = +inf: fewer scores than
     ceil(c / (1 - c)), a robot that would never move) raises ``ValueError`` saying how many
@@ -354,7 +469,11 @@ def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wi
         delta = calibrator.margins(confidence, lipschitz=lipschitz)
     else:
         part = calibrator
-        delta = float(calibrator.margin(confidence, lipschitz=lipschitz))
+        entry = calibrator.at(confidence) if isinstance(calibrator, Calibration) else None
+        if entry is not None and lipschitz == 1.0:
+            delta = float(entry.delta)
+        else:
+            delta = float(calibrator.margin(confidence, lipschitz=lipschitz))
     if not np.all(np.isfinite(delta)):
         raise ValueError(f"confidence {confidence:g} needs at least {part.min_samples(confidence)} "
                          f"{'horizon-wise ' if horizon_wise else ''}calibration scores, the "
@@ -367,9 +486,11 @@ def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wi
 def _code_fingerprint() -> str:
     """Hash of the source of every module a calibrated model depends on: a changed controller
     or model never reuses a model calibrated by an older one."""
-    from . import conformal, data, encoder, lifting, mpc, obstacles, reference, systems
+    from . import (conformal, data, encoder, lifting, mpc, obstacles, problem, progress, qp,
+                   reference, systems)
     h = hashlib.sha256()
-    for module in (systems, data, lifting, encoder, conformal, obstacles, mpc, reference):
+    for module in (systems, data, lifting, encoder, conformal, obstacles, problem, qp, mpc,
+                   reference, progress):
         h.update(Path(module.__file__).read_bytes())
     h.update(Path(__file__).read_bytes())
     return h.hexdigest()[:16]
@@ -401,24 +522,30 @@ def _usable_cache(directory: Path) -> bool:
     return True
 
 
-def cached_model(name: str, key: dict, build, cache: bool = True):
+def cached_model(name: str, key: dict, build, cache: bool = True, update=None):
     """(model, calibration) from the model cache file ``<name>-<hash of key>.kcp``, else
     ``build() -> (model, calibration, extra)``, stored there atomically with the calibration,
     the key and ``extra``. A cache that cannot be written is warned about once and bypassed;
-    an entry that cannot be read (corrupt, hostile, an older format) is warned about and rebuilt."""
+    an entry that cannot be read (corrupt, hostile, an older format) is warned about and rebuilt.
+    ``update(model, calibration) -> bool`` completes a loaded or built calibration in place (a
+    calibration at a deployed margin); when it changed something the entry is rewritten."""
     digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
     path = cache_dir() / f"{name}-{digest}.kcp"
     writable = cache and _usable_cache(path.parent)
+    loaded = None
     if cache and os.path.lexists(path):
         try:
             model, extra = load_model(path)
-            return model, Calibration.from_dict(extra["calibration"])
+            loaded = model, Calibration.from_dict(extra["calibration"]), extra
         except (ValueError, KeyError, TypeError, AttributeError) as exc:  # a corrupt entry is rebuilt
             _warn_once(f"rebuilding the unreadable cached model: {exc}")
-    model, calibration, extra = build()
-    if writable:
+    changed = loaded is None
+    model, calibration, extra = loaded or build()
+    if update is not None:
+        changed = update(model, calibration) or changed
+    if writable and changed:
         try:
-            save_model(model, path, extra={"calibration": calibration.to_dict(), "key": key, **extra})
+            save_model(model, path, extra={**extra, "calibration": calibration.to_dict(), "key": key})
         except OutputError as exc:
             _warn_once(f"cannot write the model cache: {exc}; the model is not cached")
     return model, calibration
@@ -426,7 +553,8 @@ def cached_model(name: str, key: dict, build, cache: bool = True):
 
 def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: int = 0,
                   n_episodes: int = 100, steps: int = 50, n_calibration: int = 30,
-                  cache: bool = True, progress: bool = True, options: dict | None = None):
+                  cache: bool = True, progress: bool = True, options: dict | None = None,
+                  confidence: Optional[float] = None):
     """Train and calibrate the default model for a scenario's system, dt and disturbance.
 
     Cached on disk under a key of every setting that changes the result (package version,
@@ -437,7 +565,9 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
     bypassed, and an entry that cannot be read is warned about and rebuilt. Returns
     (model, calibrator). ``lift`` is any name of ``LIFT_NAMES`` (``auto`` chooses by validation,
     see ``fit_model``); ``options`` maps a lift name to its ``make_model`` options (the MLP's
-    training settings, for instance).
+    training settings, for instance). With ``confidence`` the calibration at the deployed margin
+    for it is computed when missing (``calibrate_deployed``) and stored in the cached file, so
+    ``margin_for(calibrator, confidence)`` gives the deployed margin.
     """
     key = {"version": __version__, "system": like.system.name, "params": like.system.params(),
            "disturbance": like.disturbance.to_dict(), "radius": like.agent_radius,
@@ -459,4 +589,10 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
         return model, calibrator, {"system": {"name": system.name, **system.params()},
                                    "n_train": data.n_samples, "selection": report}
 
-    return cached_model(f"{like.system.name}-{lift}", key, build, cache)
+    def deploy(model, calibration) -> bool:
+        if confidence is None or calibration.at(confidence) is not None:
+            return False
+        calibrate_deployed(model, like, calibration, confidence, progress=progress)
+        return True
+
+    return cached_model(f"{like.system.name}-{lift}", key, build, cache, update=deploy)

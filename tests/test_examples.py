@@ -1,6 +1,6 @@
 """Every shipped example, as a user runs it: the default model for its system, dt, disturbance,
-radius and workspace, calibrated in closed loop, the reference generator + QP at confidence 0.98.
-All targets reached, no collision step."""
+radius and workspace, calibrated in closed loop at the margin it deploys, the reference generator +
+QP at confidence 0.98. All targets reached, no collision step, and the run says it ended there."""
 import pytest
 
 from kcpmpc.scenario import example_path, list_examples, load_scenario
@@ -10,11 +10,27 @@ from kcpmpc.simulation import default_model, margin_for, run_scenario
 @pytest.mark.parametrize("name", list_examples())
 def test_example_reaches_all_targets_without_collision(name):
     scenario = load_scenario(example_path(name))
-    model, calibration = default_model(scenario, progress=False)
+    model, calibration = default_model(scenario, progress=False, confidence=0.98)
     result = run_scenario(scenario, model, "rg", delta=margin_for(calibration, 0.98),
                           confidence=0.98, seed=0)
     assert result.reached_all, f"{name}: reached {result.targets_reached} of {len(scenario.targets)}"
     assert result.collision_steps == 0, f"{name}: min clearance {result.min_clearance:.3f} m"
+    assert result.solver_failures == 0
+    assert result.termination == "reached"
+
+
+@pytest.mark.parametrize("solver", ["osqp", "piqp"])
+@pytest.mark.parametrize("name", ["dynamic_sequence", "u_trap", "moving_polygon", "bicycle"])
+def test_other_qp_backends_reach_the_targets_too(name, solver):
+    """The other QP back-ends on a few examples (the model and margin calibrated with the
+    default back-end, as a user switching ``--qp-solver`` gets them)."""
+    from kcpmpc.mpc import MPCSettings
+    scenario = load_scenario(example_path(name))
+    model, calibration = default_model(scenario, progress=False)
+    result = run_scenario(scenario, model, "rg", delta=margin_for(calibration, 0.98),
+                          confidence=0.98, seed=0, settings=MPCSettings(solver=solver))
+    assert result.reached_all, f"{name}/{solver}: reached {result.targets_reached}"
+    assert result.collision_steps == 0, f"{name}/{solver}: min clearance {result.min_clearance:.3f} m"
     assert result.solver_failures == 0
 
 

@@ -44,6 +44,8 @@ def test_limits_allow_a_thousand_obstacles():
     (lambda d: d.update(targets=[[0.5, 0.0]] * (sc.MAX_TARGETS + 1)), "targets: 1001 entries"),
     (lambda d: d.update(name=json.loads("[" * 40 + "]" * 40)), "nested more than 16 levels"),
     (lambda d: d.update(obstacles=[1] * 10**6), "obstacles: 1000000 entries"),
+    (lambda d: d.update(obstacles=1), "obstacles: must be a list"),  # found by the fuzzing below
+    (lambda d: d.update(obstacles=[{"shape": []}]), "obstacles[0].shape: must be 'circle' or 'polygon'"),
 ])
 def test_each_limit_is_refused_in_one_line(change, message, tmp_path):
     data = copy.deepcopy(BASE)
@@ -81,17 +83,28 @@ def test_nesting_inside_strings_does_not_count(tmp_path):
 
 
 # -- fuzzing ---------------------------------------------------------------------------------------
-FUZZ = settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+FUZZ = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 JSON = st.recursive(st.none() | st.booleans() | st.integers(-10**20, 10**20) | st.floats()
                     | st.text(max_size=6),
                     lambda inner: st.lists(inner, max_size=4) | st.dictionaries(
                         st.sampled_from(["shape", "center", "radius", "vertices", "velocity", "name",
                                          "dt", "lower", "upper", "x"]), inner, max_size=4),
                     max_leaves=20)
-PATHS = [("name",), ("system",), ("system", "name"), ("system", "dt"), ("start",), ("start", 0),
-         ("targets",), ("targets", 0), ("tolerance",), ("max_steps",), ("agent_radius",),
-         ("input_bounds",), ("workspace",), ("disturbance",), ("obstacles",), ("obstacles", 0),
-         ("obstacles", 0, "center"), ("obstacles", 0, "radius"), ("obstacles", 0, "velocity"),
+# every field of the format, with a polygon, bounds, a workspace and a disturbance present
+RICH = {**BASE, "agent_radius": 0.05,
+        "input_bounds": {"lower": [-1.0, -2.0], "upper": [1.0, 2.0]},
+        "workspace": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0]},
+        "disturbance": {"process_std": [0.01, 0.01, 0.01], "input_std": [0.05, 0.05]},
+        "obstacles": BASE["obstacles"] + [{"shape": "polygon", "vertices": [[1.5, 0.5], [2.0, 0.5], [2.0, 1.0]],
+                                           "velocity": [-0.1, 0.0], "reverse_every": 2.0}]}
+PATHS = [("name",), ("system",), ("system", "name"), ("system", "dt"), ("system", "wheelbase"),
+         ("start",), ("start", 0), ("targets",), ("targets", 0), ("targets", 0, 1), ("tolerance",),
+         ("max_steps",), ("agent_radius",), ("input_bounds",), ("input_bounds", "lower"),
+         ("input_bounds", "upper", 1), ("workspace",), ("workspace", "lower"), ("workspace", "upper", 0),
+         ("disturbance",), ("disturbance", "process_std"), ("disturbance", "input_std", 0),
+         ("obstacles",), ("obstacles", 0), ("obstacles", 0, "shape"), ("obstacles", 0, "center"),
+         ("obstacles", 0, "radius"), ("obstacles", 0, "velocity"), ("obstacles", 1, "vertices"),
+         ("obstacles", 1, "vertices", 2), ("obstacles", 1, "reverse_every"), ("obstacles", 1, "shape"),
          ("extra_key",)]
 
 
@@ -99,10 +112,7 @@ def _set(data, path, value):
     target = data
     for key in path[:-1]:
         target = target[key]
-    if isinstance(target, list):
-        target[path[-1]] = value
-    else:
-        target[path[-1]] = value
+    target[path[-1]] = value
 
 
 def _parse_or_error(fn, arg):
@@ -112,10 +122,14 @@ def _parse_or_error(fn, arg):
         assert "\n" not in str(exc)
 
 
+def test_rich_scenario_is_valid():
+    assert len(parse_scenario(RICH).obstacles) == 2
+
+
 @FUZZ
 @given(edits=st.lists(st.tuples(st.sampled_from(PATHS), JSON), min_size=1, max_size=3))
 def test_fuzz_parse_scenario(edits):
-    data = copy.deepcopy(BASE)
+    data = copy.deepcopy(RICH)
     for path, value in edits:
         try:
             _set(data, path, value)
