@@ -8,9 +8,10 @@ generator + QP) with the default bilinear model of its class, calibrated in clos
 deployed margin for confidence 0.98, noise-free. Reported per (system, layout, motion): success
 (every target reached), runs that end ``stalled`` or ``stopped`` (the progress monitor of
 ``kcpmpc.progress``: 10 s without progress), collision steps, and the time to goal of the
-successful runs.
+successful runs; ``silent_failures`` counts runs that end on ``max_steps`` having moved less than
+5 cm over their last 10 s (a deadlock the monitor would have missed).
 
-Full: 8 fields per (system, layout, motion, robot radius) = 128 runs. ``--quick``: one moving
+Full: 6 fields per (system, layout, motion, robot radius) = 96 runs. ``--quick``: one moving
 field per (system, layout) with the point robot, at most 80 steps. ``--jobs N`` runs them with
 joblib (see ``benchmarks/_common.py``).
 """
@@ -58,6 +59,10 @@ def dense_run(system: str, layout: str, moving: float, radius: float, index: int
                        confidence=CONFIDENCE, seed=seed + index, max_steps=max_steps)
     d = res.to_dict()
     d.pop("trajectory")
+    # path length over the run's last 10 s: a run that ends on max_steps while it barely moved
+    # is a deadlock the progress monitor missed (an oracle independent of its definition)
+    last = res.trajectory[-int(round(10.0 / scenario.dt)) - 1:, :2]
+    d["end_motion_m"] = float(np.linalg.norm(np.diff(last, axis=0), axis=1).sum())
     return {"system": system, "layout": layout, "moving": moving, "radius": radius,
             "index": index, "n_obstacles": len(scenario.obstacles),
             "n_moving": int(sum(ob.moving for ob in scenario.obstacles)), **d,
@@ -70,7 +75,7 @@ def summarise(runs: list) -> dict:
     terms = {t: sum(r["termination"] == t for r in runs) for t in ("reached", "max_steps", "stalled", "stopped")}
     times = [r["time_s"] for r in runs if r["reached_all"]]
     return {"runs": n, "success": C.rate(len(ok), n), "terminations": terms,
-            "silent_failures": sum(not r["reached_all"] and r["termination"] not in ("stalled", "stopped", "max_steps")
+            "silent_failures": sum(r["termination"] == "max_steps" and r["end_motion_m"] < 0.05
                                    for r in runs),
             "collision_steps": int(sum(r["collision_steps"] for r in runs)),
             "runs_with_collision": int(sum(r["collision_steps"] > 0 for r in runs)),
@@ -113,10 +118,10 @@ def figure(groups: list, runs: list, path) -> None:
 
 def main(argv=None) -> int:
     p = C.parser("dense", __doc__)
-    p.add_argument("--fields", type=int, default=None, help="fields per group (full 8, quick 1)")
+    p.add_argument("--fields", type=int, default=None, help="fields per group (full 6, quick 1)")
     args = C.finish_args(p, argv)
     C.quiet_logs()
-    n = args.fields if args.fields is not None else (1 if args.quick else 8)
+    n = args.fields if args.fields is not None else (1 if args.quick else 6)
     max_steps = 80 if args.quick else None
     moving = (0.1,) if args.quick else MOVING
     radii = (0.0,) if args.quick else RADII

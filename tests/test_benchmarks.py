@@ -146,6 +146,25 @@ def test_coverage(results):
     assert deltas == sorted(deltas) and deltas[0] > 1e-3  # noise makes the scores non-trivial
 
 
+def test_dense(results):
+    data, stdout = results["dense"]
+    assert data["benchmark"] == "dense" and data["quick"] is True
+    runs = data["runs"]
+    assert {(r["system"], r["layout"]) for r in runs} == {
+        (s, lay) for s in ("unicycle", "bicycle") for lay in ("grid", "scatter")}
+    for r in runs:
+        assert 30 <= r["n_obstacles"] <= 100 and r["n_moving"] > 0
+        # every run says why it ended, consistently with its own record
+        assert r["termination"] in ("reached", "max_steps", "stalled", "stopped")
+        assert (r["termination"] == "reached") == r["reached_all"]
+        assert r["steps_without_progress"] <= r["max_steps_without_progress"] <= r["steps"]
+    o = data["overall"]
+    assert o["runs"] == len(runs) == sum(g["runs"] for g in data["groups"])
+    assert o["success"]["k"] == sum(r["reached_all"] and r["collision_steps"] == 0 for r in runs)
+    assert sum(o["terminations"].values()) == len(runs) and o["silent_failures"] == 0
+    assert "overall: success" in stdout
+
+
 def test_bad_argument_exits_2(tmp_path):
     proc = subprocess.run([sys.executable, str(BENCH / "lifts.py"), "--jobs", "many"],
                           capture_output=True, text=True, timeout=60)
