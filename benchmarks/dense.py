@@ -12,19 +12,16 @@ successful runs; ``silent_failures`` counts runs that end on ``max_steps`` havin
 5 cm over their last 10 s (a deadlock the monitor would have missed).
 
 Full: 6 fields per (system, layout, motion, robot radius) = 96 runs. ``--quick``: one moving
-field per (system, layout) with the point robot, at most 80 steps. ``--jobs N`` runs them with
-joblib (see ``benchmarks/_common.py``).
+field per (system, layout) with the point robot, at most 80 steps. ``--jobs N`` runs them on N
+local processes, ``--dask ADDRESS`` on a running Dask cluster (see ``kcpmpc.experiments``).
 """
 from __future__ import annotations
 
-import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-import _common as C  # noqa: E402
+from kcpmpc import experiments as C
 
 SYSTEMS = ("unicycle", "bicycle")
 LAYOUTS = ("grid", "scatter")
@@ -155,4 +152,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(C.script_main(main))
