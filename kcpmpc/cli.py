@@ -1,12 +1,14 @@
-"""The ``kcpmpc`` command line: train, evaluate, run, sweep, demo.
+"""The ``kcpmpc`` command line: train, evaluate, calibrate, run, sweep, demo.
 
 Bad arguments and bad scenario files give one line on stderr and exit status 2, never a traceback.
 """
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -59,9 +61,21 @@ def _build_parser() -> _Parser:
     sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
     sub.required = True
 
-    t = sub.add_parser("train", help="learn a lifted model from random excitation data")
-    t.add_argument("--system", default="unicycle", choices=system_names())
-    t.add_argument("--dt", type=float, default=0.1)
+    def system_args(q, default=None, dt=None):
+        q.add_argument("--system", default=default, choices=system_names(),
+                       help="the robot (a registered system or one an installed package declares)"
+                       + ("" if default else "; default: the system the model file records"))
+        q.add_argument("--dt", type=float, default=dt, help="control period [s]"
+                       + (f" (default {dt})" if dt else " (default: the system's)"))
+        q.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                       help="a parameter of the system's constructor (repeatable)")
+
+    t = sub.add_parser("train", help="learn a lifted model from recorded data or random excitation")
+    system_args(t, default="unicycle", dt=0.1)
+    t.add_argument("--data", help="recorded episodes (.csv or .npz: columns episode, the state "
+                   "names, the input names); default: random excitation of the system's equations")
+    t.add_argument("--validation", type=float, default=0.2,
+                   help="fraction of the --data episodes held out for validation (default 0.2)")
     t.add_argument("--lift", default="bilinear", choices=LIFT_NAMES)
     t.add_argument("--dim", type=_positive_int, default=11, help="lift dimension p (default 11)")
     t.add_argument("--seed", type=int, default=0)
@@ -69,10 +83,21 @@ def _build_parser() -> _Parser:
     t.add_argument("--steps", type=_positive_int, default=50)
     t.add_argument("--out", required=True, help="model file to write")
 
-    e = sub.add_parser("evaluate", help="one-step and 10-step position errors on fresh data")
+    e = sub.add_parser("evaluate", help="one-step and 10-step position errors on recorded or fresh data")
     e.add_argument("model")
+    e.add_argument("--data", help="recorded episodes to evaluate on (default: fresh random excitation)")
+    system_args(e)
     e.add_argument("--json", dest="json_out")
     e.add_argument("--seed", type=int, default=1)
+
+    c = sub.add_parser("calibrate", help="conformal scores and margins from recorded closed-loop "
+                       "logs, stored in the model file")
+    c.add_argument("model")
+    c.add_argument("--data", required=True, help="recorded closed-loop episodes (.csv or .npz)")
+    system_args(c)
+    c.add_argument("--horizon", type=_positive_int, default=10,
+                   help="horizon of the i-step-ahead scores (default 10, the MPC's)")
+    c.add_argument("--out", help="model file to write (default: the model file itself)")
 
     def run_args(q, scenario_help):
         q.add_argument("scenario", help=scenario_help)
@@ -82,6 +107,8 @@ def _build_parser() -> _Parser:
         group.add_argument("--model", help="a model file from `kcpmpc train`")
         q.add_argument("--seed", type=int, default=0)
         q.add_argument("--no-cache", action="store_true", help="retrain the default model")
+        q.add_argument("--calibration-runs", type=_positive_int, default=30, metavar="N",
+                       help="random training scenarios of the closed-loop calibration (default 30)")
         q.add_argument("--horizon-wise", action="store_true",
                        help="one margin per horizon step from the i-step-ahead errors (beyond the "
                        "paper; joint coverage over the horizon) instead of the one-step margin")
@@ -119,23 +146,105 @@ def _load_scenario(name: str):
     return load_scenario(path)
 
 
-def _model_for(scenario, args):
-    """(model, calibrator) from --model (calibrated now when the file has no calibration) or the
-    cached default model."""
-    from .lifting import load_model
-    from .simulation import Calibration, calibrate, default_model
+def _params(pairs: List[str]) -> dict:
+    """--param KEY=VALUE pairs; values are JSON (numbers, lists, true/false), else strings."""
+    out = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or not key:
+            raise UsageError(f"--param: expected KEY=VALUE, got {pair!r}")
+        try:
+            out[key] = json.loads(text)
+        except json.JSONDecodeError:
+            out[key] = text
+    return out
 
-    if args.model:
-        model, extra = load_model(args.model)
-        if model.n_x_ != scenario.system.n_x or model.n_u_ != scenario.system.n_u:
-            raise UsageError(f"--model {args.model}: it is a model of a {model.n_x_}-state, "
-                             f"{model.n_u_}-input system, the scenario's {scenario.system.name} "
-                             f"has {scenario.system.n_x} and {scenario.system.n_u}")
-        if "calibration" in extra:
-            return model, Calibration.from_dict(extra["calibration"])
-        print("calibrating the model in closed loop on random training scenarios ...", file=sys.stderr)
-        return model, calibrate(model, scenario)
-    return default_model(scenario, lift=args.lift, seed=args.seed, cache=not args.no_cache)
+
+def _system_for(args, extra: dict, model_path: str):
+    """The system of a command on a model file: --system (checked against the file's record), or
+    the system the file records; a file with neither is refused."""
+    from .systems import layout_mismatch, make_system, system_from_description
+
+    record = extra.get("system")
+    if args.system:
+        params = _params(args.param)
+        if args.dt is not None:
+            params["dt"] = args.dt
+        system = make_system(args.system, **params)
+        if record is not None and (diff := layout_mismatch(record, system)):
+            raise UsageError(f"{model_path}: it is a model of {record.get('name')!r}, not of "
+                             f"--system {args.system}: {diff}")
+        return system
+    if record is None:
+        raise UsageError(f"{model_path}: the model file records no system; pass --system NAME "
+                         f"(and --data FILE) to say which robot it is a model of")
+    if args.param or args.dt is not None:
+        raise UsageError("--param and --dt need --system")
+    return system_from_description(record)
+
+
+def _write_model(model, path, extra: dict) -> None:
+    from .lifting import save_model
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        save_model(model, tmp, extra=extra)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _data_record(path, data) -> dict:
+    """How recorded data are identified in a model file: name, SHA-256, sizes."""
+    return {"file": Path(path).name, "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
+            "episodes": data.n_episodes, "transitions": data.n_samples}
+
+
+def _model_for(scenario, args):
+    """(model, calibration) from --model or the cached default model.
+
+    A model file must record the scenario's system (name, state layout, dt); its stored
+    calibration is reused when it was obtained from recorded data of that system or in closed
+    loop for this very task (``calibration_task``), else the model is calibrated now and the
+    calibration stored in the file for the next run."""
+    from .lifting import load_model
+    from .simulation import Calibration, calibrate, calibration_task, default_model
+    from .systems import layout_mismatch
+
+    if not args.model:
+        return default_model(scenario, lift=args.lift, seed=args.seed, cache=not args.no_cache,
+                             n_calibration=args.calibration_runs)
+    model, extra = load_model(args.model)
+    record = extra.get("system")
+    if not isinstance(record, dict):
+        raise UsageError(f"--model {args.model}: the model file records no system, so it cannot be "
+                         f"checked against the scenario's {scenario.system.name}; retrain it with "
+                         f"`kcpmpc train`")
+    if diff := layout_mismatch(record, scenario.system):
+        raise UsageError(f"--model {args.model}: it is a model of {record.get('name')!r}, which does "
+                         f"not match the scenario's {scenario.system.name}: {diff}")
+    if record.get("params") != scenario.system.params():
+        print(f"kcpmpc: note: the model was trained with {scenario.system.name} parameters "
+              f"{record.get('params')}, the scenario has {scenario.system.params()}", file=sys.stderr)
+    task = json.loads(json.dumps(calibration_task(scenario, n_scenarios=args.calibration_runs)))
+    if "calibration" in extra:
+        stored = Calibration.from_dict(extra["calibration"])
+        how = stored.obtained
+        if how.get("method") == "recorded_data" or how.get("task") == task:
+            source = (f"recorded data {how.get('file')}" if how.get("method") == "recorded_data"
+                      else "closed loop on this task")
+            print(f"using the calibration stored in {args.model} ({source}, "
+                  f"{stored.n_samples_} scores)", file=sys.stderr)
+            return model, stored
+    print("calibrating the model in closed loop on random training scenarios ...", file=sys.stderr)
+    calibration = calibrate(model, scenario, n_scenarios=args.calibration_runs)
+    try:
+        _write_model(model, args.model, {**extra, "calibration": calibration.to_dict()})
+        print(f"stored the calibration in {args.model}", file=sys.stderr)
+    except OSError as exc:
+        print(f"kcpmpc: warning: cannot store the calibration in {args.model}: {exc}", file=sys.stderr)
+    return model, calibration
 
 
 def _summary_row(res) -> dict:
@@ -166,47 +275,86 @@ def _write_json(path, obj) -> None:
 
 # -- commands ---------------------------------------------------------------------------------------
 def cmd_train(args) -> int:
-    from .data import collect_random
-    from .lifting import evaluate_model, make_model, save_model
+    from .data import Trajectories, collect_random
+    from .lifting import evaluate_model, make_model
     from .systems import make_system
 
-    try:
-        system = make_system(args.system, dt=args.dt)
-        model = make_model(args.lift, system, args.dim, seed=args.seed)
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
-    data = collect_random(system, args.episodes, args.steps, seed=args.seed)
+    system = make_system(args.system, dt=args.dt, **_params(args.param))
+    model = make_model(args.lift, system, args.dim, seed=args.seed)
+    if args.data:
+        data = Trajectories.load(args.data, system)
+        if data.n_episodes < 2:
+            raise UsageError(f"--data {args.data}: needs at least two episodes (training and "
+                             f"validation are split by episode), got {data.n_episodes}")
+        train, validation = data.split(args.validation, seed=args.seed)
+        source = {"method": "recorded_data", **_data_record(args.data, data),
+                  "validation_episodes": validation.n_episodes}
+    else:
+        if not system.has_dynamics:
+            raise UsageError(f"system {system.name!r} has no known equations: train it from "
+                             f"recorded episodes with --data FILE")
+        train, validation = collect_random(system, args.episodes, args.steps, seed=args.seed), None
+        source = {"method": "random_excitation", "episodes": args.episodes, "steps": args.steps}
     t0 = time.perf_counter()
-    model.fit_trajectories(data)
+    model.fit_trajectories(train)
     seconds = time.perf_counter() - t0
-    extra = {"system": {"name": system.name, **system.params()}, "n_train": data.n_samples,
+    extra = {"system": system.describe(), "data": source, "n_train": train.n_samples,
              "train_seconds": seconds, "seed": args.seed}
-    save_model(model, args.out, extra=extra)
-    ev = evaluate_model(model, system, seed=args.seed + 1, n_episodes=20)
-    print(f"trained {args.lift} lift, p = {model.lift_dim_}, on {data.n_samples} transitions "
-          f"in {seconds:.2f} s; held-out one-step position error median "
-          f"{ev['one_step_position_error']['median']:.3g} m; wrote {args.out}")
+    _write_model(model, args.out, extra)
+    try:
+        ev = (evaluate_model(model, system, data=validation) if validation is not None
+              else evaluate_model(model, system, seed=args.seed + 1, n_episodes=20))
+        held = (f"; {'validation' if validation is not None else 'held-out'} one-step position "
+                f"error median {ev['one_step_position_error']['median']:.3g} m, q98 "
+                f"{ev['one_step_position_error']['q98']:.3g} m")
+    except ValueError as exc:  # validation episodes shorter than the horizon
+        held = f"; not evaluated ({exc})"
+    print(f"trained {args.lift} lift, p = {model.lift_dim_}, on {train.n_samples} transitions "
+          f"in {seconds:.2f} s{held}; wrote {args.out}")
     return 0
 
 
 def cmd_evaluate(args) -> int:
+    from .data import Trajectories
     from .lifting import evaluate_model, load_model
-    from .systems import make_system
 
-    try:
-        model, extra = load_model(args.model)
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
-    spec = dict(extra.get("system") or {"name": "unicycle"})
-    name = spec.pop("name")
-    system = make_system(name, **spec)
-    out = evaluate_model(model, system, seed=args.seed)
+    model, extra = load_model(args.model)
+    system = _system_for(args, extra, args.model)
+    if (model.n_x_, model.n_u_) != (system.n_x, system.n_u):
+        raise UsageError(f"{args.model}: a model of {model.n_x_} states and {model.n_u_} inputs, "
+                         f"{system.name} has {system.n_x} and {system.n_u}")
+    if args.data:
+        out = evaluate_model(model, system, data=Trajectories.load(args.data, system))
+    elif not system.has_dynamics:
+        raise UsageError(f"system {system.name!r} has no known equations: evaluate on recorded "
+                         f"episodes with --data FILE")
+    else:
+        out = evaluate_model(model, system, seed=args.seed)
     out["n_train"] = int(extra.get("n_train", 0))
     for key in ("one_step_position_error", "horizon_position_error"):
         print(f"{key:>26}: median {out[key]['median']:.4g} m, q98 {out[key]['q98']:.4g} m")
     print(f"{'lift':>26}: {out['lift']} (p = {out['dim']}, trained on {out['n_train']} transitions)")
     if args.json_out:
         _write_json(args.json_out, out)
+    return 0
+
+
+def cmd_calibrate(args) -> int:
+    from .data import Trajectories
+    from .lifting import load_model
+    from .simulation import calibrate_from_data, margin_for
+
+    model, extra = load_model(args.model)
+    system = _system_for(args, extra, args.model)
+    data = Trajectories.load(args.data, system)
+    calibration = calibrate_from_data(model, data, system, horizon=args.horizon,
+                                      obtained=_data_record(args.data, data))
+    out = args.out or args.model
+    _write_model(model, out, {**extra, "system": extra.get("system") or system.describe(),
+                              "calibration": calibration.to_dict()})
+    margins = ", ".join(f"{c:g}: {margin_for(calibration, c):.4g} m" for c in (0.9, 0.95, 0.98))
+    print(f"calibrated on {data.n_samples} recorded transitions ({data.n_episodes} episodes) of "
+          f"{args.data}; margins Delta at confidence {margins}; wrote {out}")
     return 0
 
 
@@ -295,8 +443,8 @@ def cmd_demo(args) -> int:
     return 0
 
 
-COMMANDS = {"train": cmd_train, "evaluate": cmd_evaluate, "run": cmd_run, "sweep": cmd_sweep,
-            "demo": cmd_demo}
+COMMANDS = {"train": cmd_train, "evaluate": cmd_evaluate, "calibrate": cmd_calibrate,
+            "run": cmd_run, "sweep": cmd_sweep, "demo": cmd_demo}
 
 
 def main(argv: Optional[List[str]] = None) -> int:

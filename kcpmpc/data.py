@@ -1,10 +1,18 @@
-"""Recorded trajectories (x, u, x+): random excitation for learning, any controller for calibration.
+"""Recorded trajectories (x, u, x+): random excitation for learning, any controller for calibration,
+and the files a robot's logs come in.
 
 Data are kept as episodes, because episodes, not single transitions, are the exchangeable unit for
 the train/validation split and for conformal calibration (Algorithm 1, line 3 of the paper).
+Collection drives a ``Plant`` (default the system's own ``SystemPlant``). Files (``.csv`` or
+``.npz``, no pickle) hold one row per time step with the columns ``episode``, the system's state
+names and its input names; the input of an episode's last row is empty.
 """
 from __future__ import annotations
 
+import csv
+import math
+import os
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, List, Optional, Sequence, Tuple
@@ -15,7 +23,7 @@ from .plant import SystemPlant
 from .protocols import Plant
 from .systems import System
 
-__all__ = ["Trajectories", "collect_random", "collect_closed_loop", "check_finite"]
+__all__ = ["Trajectories", "DataFileError", "collect_random", "collect_closed_loop", "check_finite"]
 
 
 def check_finite(name: str, array, ndim: int | None = None, width: int | None = None) -> np.ndarray:
@@ -92,16 +100,197 @@ class Trajectories:
         pick = lambda idx: Trajectories([self.states[i] for i in idx], [self.inputs[i] for i in idx])
         return pick(sorted(order[n_val:])), pick(sorted(order[:n_val]))
 
-    def save(self, path: str | Path) -> None:
-        arrays = {f"x{i}": x for i, x in enumerate(self.states)}
-        arrays.update({f"u{i}": u for i, u in enumerate(self.inputs)})
-        np.savez_compressed(path, n_episodes=self.n_episodes, **arrays)
+    # -- files: one row per time step, columns episode, state names, input names ---------------
+    def save(self, path: str | Path, system: System) -> None:
+        """Write the episodes to ``path`` (``.csv`` or ``.npz``, atomically): one row per time
+        step with the columns ``episode``, the system's state names, its input names; the last
+        row of an episode has empty inputs (NaN in ``.npz``, which also stores the names)."""
+        path = Path(path)
+        kind = _file_kind(path)
+        episode, X, U = self._rows(system)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            if kind == ".csv":
+                with open(tmp, "w", newline="", encoding="utf-8") as f:
+                    w = csv.writer(f)
+                    w.writerow(_columns(system))
+                    for e, x, u in zip(episode, X, U):
+                        w.writerow([int(e)] + [repr(float(v)) for v in x]
+                                   + ["" if np.isnan(v) else repr(float(v)) for v in u])
+            else:
+                with open(tmp, "wb") as f:
+                    np.savez_compressed(f, episode=episode, states=X, inputs=U,
+                                        state_names=np.array(system.state_names),
+                                        input_names=np.array(system.input_names))
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+
+    def _rows(self, system: System) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if not self.states:
+            raise ValueError("no episodes to save")
+        for i, (x, u) in enumerate(zip(self.states, self.inputs)):
+            if x.ndim != 2 or x.shape[1] != system.n_x or u.ndim != 2 or u.shape[1] != system.n_u:
+                raise ValueError(f"episode {i}: states {x.shape} and inputs {u.shape} do not fit "
+                                 f"{system.name} ({system.n_x} states, {system.n_u} inputs)")
+        episode = np.concatenate([np.full(len(x), i) for i, x in enumerate(self.states)])
+        X = np.concatenate(self.states)
+        U = np.concatenate([np.vstack([u, np.full((1, system.n_u), np.nan)]) for u in self.inputs])
+        return episode, X, U
 
     @classmethod
-    def load(cls, path: str | Path) -> "Trajectories":
-        with np.load(path) as f:
-            n = int(f["n_episodes"])
-            return cls([f[f"x{i}"] for i in range(n)], [f[f"u{i}"] for i in range(n)])
+    def load(cls, path: str | Path, system: System) -> "Trajectories":
+        """Read a ``.csv`` or ``.npz`` file written by ``save`` or by anything else that follows
+        its columns (in any order for CSV). Anything wrong is a ``DataFileError``: one line naming
+        the file, the line (CSV) or row (npz) and the column."""
+        path = Path(path)
+        kind = _file_kind(path)
+        if not path.is_file():
+            raise DataFileError(f"{path}: no such file")
+        try:
+            if kind == ".csv":
+                episode, X, U, where = _read_csv(path, system)
+            else:
+                episode, X, U, where = _read_npz(path, system)
+            return _episodes(episode, X, U, system, where)
+        except DataFileError as exc:
+            raise DataFileError(f"{path}: {exc}") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise DataFileError(f"{path}: cannot read the file: {exc}") from None
+
+
+class DataFileError(ValueError):
+    """A recorded-data file that breaks the format: one line naming the file, row and column."""
+
+
+def _file_kind(path: Path) -> str:
+    kind = path.suffix.lower()
+    if kind not in (".csv", ".npz"):
+        raise ValueError(f"{path}: recorded data are .csv or .npz files, got {kind or 'no suffix'!r}")
+    return kind
+
+
+def _columns(system: System) -> List[str]:
+    return ["episode", *system.state_names, *system.input_names]
+
+
+def _read_csv(path: Path, system: System):
+    expected = _columns(system)
+    with open(path, newline="", encoding="utf-8") as f:
+        reader = csv.reader(f)
+        header = [h.strip() for h in next(reader, [])]
+        if not header:
+            raise DataFileError("empty file: needs a header line " + ",".join(expected))
+        for name in expected:
+            if name not in header:
+                raise DataFileError(f"line 1: missing column {name!r}; the columns of "
+                                    f"{system.name} data are {', '.join(expected)}")
+        for name in header:
+            if name not in expected:
+                raise DataFileError(f"line 1: unknown column {name!r}; the columns of "
+                                    f"{system.name} data are {', '.join(expected)}")
+            if header.count(name) > 1:
+                raise DataFileError(f"line 1: column {name!r} appears twice")
+        order = [header.index(name) for name in expected]
+        n_x = system.n_x
+        lines, rows = [], []
+        for row in reader:
+            lineno = reader.line_num
+            if not any(cell.strip() for cell in row):
+                continue  # a blank line
+            if len(row) != len(header):
+                raise DataFileError(f"line {lineno}: {len(row)} values, the header has {len(header)} columns")
+            values = []
+            for j, col in enumerate(order):
+                name, cell = expected[j], row[col].strip()
+                if j == 0:
+                    try:
+                        values.append(int(cell))
+                    except ValueError:
+                        raise DataFileError(f"line {lineno}, column 'episode': must be an integer, "
+                                            f"got {cell!r}") from None
+                    continue
+                if cell == "" and j > n_x:
+                    values.append(math.nan)  # no input: the last row of an episode
+                    continue
+                try:
+                    v = float(cell)
+                except ValueError:
+                    v = math.nan
+                if not math.isfinite(v):
+                    raise DataFileError(f"line {lineno}, column {name!r}: must be a finite number, "
+                                        f"got {cell!r}")
+                values.append(v)
+            lines.append(lineno)
+            rows.append(values)
+    if not rows:
+        raise DataFileError("no data rows after the header")
+    table = np.array(rows, dtype=float)
+    return (table[:, 0].astype(np.int64), table[:, 1:1 + n_x], table[:, 1 + n_x:],
+            lambda i: f"line {lines[i]}")
+
+
+def _read_npz(path: Path, system: System):
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {k: f[k] for k in f.files}
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise DataFileError(f"not a readable .npz file ({why})") from None
+    for key in ("episode", "states", "inputs", "state_names", "input_names"):
+        if key not in arrays:
+            raise DataFileError(f"missing array {key!r}")
+    for key, names in (("state_names", system.state_names), ("input_names", system.input_names)):
+        got = arrays[key].tolist() if arrays[key].dtype.kind == "U" else None
+        if got != list(names):
+            raise DataFileError(f"{key} are {got}, {system.name} has {list(names)}")
+    episode, X, U = arrays["episode"], arrays["states"], arrays["inputs"]
+    if episode.ndim != 1 or episode.dtype.kind not in "iu":
+        raise DataFileError(f"'episode' must be a 1-d integer array, got {episode.dtype} {episode.shape}")
+    n = len(episode)
+    for key, a, width in (("states", X, system.n_x), ("inputs", U, system.n_u)):
+        if a.shape != (n, width) or a.dtype.kind != "f":
+            raise DataFileError(f"{key!r} must be a float array of shape ({n}, {width}), got "
+                                f"{a.dtype} {a.shape}")
+    if n == 0:
+        raise DataFileError("no rows")
+    bad = np.argwhere(~np.isfinite(X))
+    if len(bad):
+        i, j = bad[0]
+        raise DataFileError(f"row {i}, column {system.state_names[j]!r}: must be a finite number, got {X[i, j]}")
+    bad = np.argwhere(np.isinf(U))
+    if len(bad):
+        i, j = bad[0]
+        raise DataFileError(f"row {i}, column {system.input_names[j]!r}: must be a finite number, got {U[i, j]}")
+    return episode.astype(np.int64), X.astype(float), U.astype(float), lambda i: f"row {i}"
+
+
+def _episodes(episode, X, U, system: System, where) -> Trajectories:
+    """Rows (finite states; inputs finite or NaN = empty) to episodes: an episode's rows are
+    consecutive, at least two, inputs on every row but the last, none on the last."""
+    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
+    ends = np.r_[starts[1:], len(episode)]
+    seen = set()
+    out = Trajectories()
+    for a, b in zip(starts, ends):
+        e = int(episode[a])
+        if e in seen:
+            raise DataFileError(f"{where(a)}: episode {e} appears again after other episodes "
+                                f"(the rows of an episode must be consecutive)")
+        seen.add(e)
+        if b - a < 2:
+            raise DataFileError(f"{where(a)}: episode {e} has a single row; it needs at least two "
+                                f"(one transition)")
+        missing = np.argwhere(np.isnan(U[a:b - 1]))
+        if len(missing):
+            i, j = missing[0]
+            raise DataFileError(f"{where(a + i)}, column {system.input_names[j]!r}: empty, but only "
+                                f"the last row of episode {e} may have no input")
+        if not np.all(np.isnan(U[b - 1])):
+            raise DataFileError(f"{where(b - 1)}: the last row of episode {e} has an input; it "
+                                f"must be empty (no transition follows it)")
+        out.append(X[a:b], U[a:b - 1])
+    return out
 
 
 def collect_random(system: System, n_episodes: int = 100, steps: int = 50, seed: int = 0,

@@ -424,11 +424,14 @@ def make_model(lift: str, system, dim: int = 11, seed: int = 0, **options) -> Ko
 
 
 def evaluate_model(model, system, seed: int = 1, n_episodes: int = 50, steps: int = 50,
-                   horizon: int = 10, process_std=None, input_std=None) -> dict:
-    """Held-out accuracy on fresh random-excitation data: one-step position error and the
-    ``horizon``-step open-loop position error (rolled out in the lifted space), median and q98."""
-    data = collect_random(system, n_episodes, steps, seed=seed, process_std=process_std,
-                          input_std=input_std)
+                   horizon: int = 10, process_std=None, input_std=None,
+                   data: Optional[Trajectories] = None) -> dict:
+    """Held-out accuracy on ``data`` (recorded episodes) or else on fresh random-excitation
+    data: one-step position error and the ``horizon``-step open-loop position error (rolled out
+    in the lifted space), median and q98."""
+    if data is None:
+        data = collect_random(system, n_episodes, steps, seed=seed, process_std=process_std,
+                              input_std=input_std)
     pos = list(system.position_indices)
     X, U, Xn = data.pairs()
     one = np.linalg.norm(model.predict(X, U)[:, pos] - Xn[:, pos], axis=1)

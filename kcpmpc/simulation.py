@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import inspect
 import json
 import logging
 import os
@@ -24,7 +25,7 @@ from tqdm.auto import tqdm
 
 from . import __version__
 from .conformal import AdaptiveConformal, ConformalCalibrator, HorizonCalibrator
-from .data import collect_random
+from .data import Trajectories, collect_random
 from .lifting import load_model, make_model, save_model
 from .mpc import MPC, MPCSettings
 from .obstacles import min_signed_distance
@@ -32,10 +33,11 @@ from .plant import SystemPlant
 from .protocols import Plant
 from .reference import ReferenceGenerator, TargetOnlyReference
 from .scenario import Scenario, random_scenario
+from .systems import System
 
 __all__ = ["CONTROLLERS", "RunResult", "Calibration", "make_controller", "run_scenario",
-           "calibrate", "horizon_errors", "training_scenarios", "default_model", "margin_for",
-           "cache_dir"]
+           "calibrate", "calibrate_from_data", "calibration_task", "horizon_errors",
+           "training_scenarios", "default_model", "margin_for", "cache_dir"]
 
 log = logging.getLogger(__name__)
 CONTROLLERS = ("rg", "soft", "nlp")
@@ -233,17 +235,20 @@ def training_scenarios(like: Scenario, n: int, seed: int) -> List[Scenario]:
 
 @dataclass
 class Calibration:
-    """The closed-loop calibration of a model: the paper's one-step calibrator and, beyond the
-    paper, the horizon-wise one (i-step-ahead errors, i = 1..N, Bonferroni over the horizon).
+    """The calibration of a model: the paper's one-step calibrator and, beyond the paper, the
+    horizon-wise one (i-step-ahead errors, i = 1..N, Bonferroni over the horizon), with how it
+    was obtained (``obtained``: JSON; ``method`` is ``closed_loop`` with the ``task`` it was run
+    for, or ``recorded_data`` with the file's name and hash).
 
     Attribute access falls through to ``one_step`` (``quantile``, ``margin``, ``n_samples_``...).
     """
 
     one_step: ConformalCalibrator
     horizon: Optional[HorizonCalibrator] = None
+    obtained: dict = field(default_factory=dict)
 
     def __getattr__(self, name):
-        if name in ("one_step", "horizon"):
+        if name in ("one_step", "horizon", "obtained"):
             raise AttributeError(name)
         return getattr(self.one_step, name)
 
@@ -255,14 +260,17 @@ class Calibration:
 
     def to_dict(self) -> dict:
         """The one-step calibrator's dict (so ``ConformalCalibrator.from_dict`` reads it too) with
-        the horizon-wise calibrator under ``"horizon"``."""
+        the horizon-wise calibrator under ``"horizon"`` and the provenance under ``"obtained"``."""
         return {**self.one_step.to_dict(),
-                "horizon": None if self.horizon is None else self.horizon.to_dict()}
+                "horizon": None if self.horizon is None else self.horizon.to_dict(),
+                "obtained": self.obtained}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Calibration":
         h = d.get("horizon")
-        return cls(ConformalCalibrator.from_dict(d), None if h is None else HorizonCalibrator.from_dict(h))
+        obtained = d.get("obtained")
+        return cls(ConformalCalibrator.from_dict(d), None if h is None else HorizonCalibrator.from_dict(h),
+                   obtained if isinstance(obtained, dict) else {})
 
 
 def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
@@ -280,6 +288,32 @@ def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
     return np.linalg.norm(roll[..., pos] - true[..., pos], axis=-1)
 
 
+def _fit_calibration(model, episodes: Trajectories, predictions: List[np.ndarray], pos, horizon: int,
+                     obtained: dict) -> Calibration:
+    """Conformal scores of recorded episodes: the one-step position errors of ``predictions``
+    (one array per episode) and the i-step-ahead errors of the model rolled out along them."""
+    x_true = np.vstack([x[1:] for x in episodes.states])
+    multi = np.vstack([horizon_errors(model, x, u, horizon, pos)
+                       for x, u in zip(episodes.states, episodes.inputs)])
+    one = ConformalCalibrator(norm_indices=pos).fit(x_true, np.vstack(predictions))
+    hor = HorizonCalibrator(horizon, method="union", norm_indices=pos).fit_scores(multi) if len(multi) else None
+    return Calibration(one, hor, obtained)
+
+
+def calibration_task(like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
+                     delta: float = 0.05, max_steps: int = 300, horizon: int = 10) -> dict:
+    """Everything a closed-loop calibration's numbers depend on (JSON): the task's system
+    (``System.describe``: parameters, layout, dynamics' fingerprint), disturbance, radius and
+    workspace, the calibration's settings, the deployment controller's settings, the code."""
+    return {"system": like.system.describe(), "disturbance": like.disturbance.to_dict(),
+            "radius": like.agent_radius,
+            "workspace": like.workspace.to_dict() if like.workspace is not None else None,
+            "n_scenarios": n_scenarios, "seed": seed, "controller": controller, "delta": delta,
+            "max_steps": max_steps, "horizon": horizon,
+            "settings": repr(MPCSettings()) + repr(ReferenceGenerator()),
+            "version": __version__, "code": _code_fingerprint()}
+
+
 def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
               delta: float = 0.05, max_steps: int = 300, horizon: int = 10,
               progress: bool = True,
@@ -289,22 +323,32 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
     and workspace; collect (x_true, x_pred) one-step pairs and the i-step-ahead errors; fit the
     calibrators on the position error. ``delta`` is the nominal margin used while collecting.
     ``plant_factory(scenario)`` gives the plant of each training scenario (default
-    ``SystemPlant.from_scenario``)."""
-    x_true, x_pred, multi = [], [], []
-    pos = list(like.system.position_indices)
+    ``SystemPlant.from_scenario``). The result records ``calibration_task`` as ``obtained``."""
+    episodes, predictions = Trajectories(), []
     make_plant = plant_factory or SystemPlant.from_scenario
     log.info("calibrating in closed loop on %d random training scenarios", n_scenarios)
     for i, s in enumerate(tqdm(training_scenarios(like, n_scenarios, seed), disable=not progress,
                                desc="calibration runs")):
         res = run_scenario(s, model, controller, delta=delta, seed=seed + i, max_steps=max_steps,
                            plant=make_plant(s))
-        x_true.append(res.trajectory[1:])
-        x_pred.append(res.predictions)
-        multi.append(horizon_errors(model, res.trajectory, res.inputs, horizon, pos))
-    one = ConformalCalibrator(norm_indices=pos).fit(np.vstack(x_true), np.vstack(x_pred))
-    errors = np.vstack(multi)
-    hor = HorizonCalibrator(horizon, method="union", norm_indices=pos).fit_scores(errors) if len(errors) else None
-    return Calibration(one, hor)
+        episodes.append(res.trajectory, res.inputs)
+        predictions.append(res.predictions)
+    task = calibration_task(like, n_scenarios, seed, controller, delta, max_steps, horizon)
+    return _fit_calibration(model, episodes, predictions, list(like.system.position_indices), horizon,
+                            {"method": "closed_loop", "task": task})
+
+
+def calibrate_from_data(model, data: Trajectories, system: System, horizon: int = 10,
+                        obtained: Optional[dict] = None) -> Calibration:
+    """Conformal calibration from recorded closed-loop logs (the robot under the deployment
+    controller): the scores are the model's one-step position errors along the recorded
+    episodes and its i-step-ahead errors rolled out with the recorded inputs. ``obtained``
+    describes the data (default ``{"method": "recorded_data"}``)."""
+    if data.n_samples == 0:
+        raise ValueError("no transitions to calibrate on")
+    predictions = [model.predict(x[:-1], u) for x, u in zip(data.states, data.inputs)]
+    return _fit_calibration(model, data, predictions, list(system.position_indices), horizon,
+                            {"method": "recorded_data", **(obtained or {})})
 
 
 def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wise: bool = False):
@@ -318,14 +362,34 @@ def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wi
 
 
 # -- the default model, trained, calibrated and cached -----------------------------------------------
+_NOT_IN_THE_NUMBERS = ("__init__.py", "__main__.py", "cli.py", "plotting.py")
+
+
 def _code_fingerprint() -> str:
-    """Hash of the source of every module a calibrated model depends on: a changed controller
-    or model never reuses a model calibrated by an older one."""
-    from . import conformal, data, encoder, lifting, mpc, obstacles, reference, systems
+    """Hash of the source of every kcpmpc module but the command line and the figures (so a
+    module added later is covered too): a changed controller, model, scenario generator or
+    calibration never reuses a model calibrated by an older one."""
     h = hashlib.sha256()
-    for module in (systems, data, lifting, encoder, conformal, obstacles, mpc, reference):
-        h.update(Path(module.__file__).read_bytes())
-    h.update(Path(__file__).read_bytes())
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        if path.name not in _NOT_IN_THE_NUMBERS:
+            h.update(path.name.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _system_code(system: System) -> Optional[str]:
+    """Hash of the code of a system's dynamics: its class's source and, for a system defined
+    outside kcpmpc, the whole file that defines it (helpers beside the class); None when the
+    source is not visible."""
+    fingerprint = system.dynamics_fingerprint()
+    if fingerprint is None:
+        return None
+    h = hashlib.sha256(fingerprint.encode())
+    try:
+        source = Path(inspect.getsourcefile(type(system)) or "")
+        if source.is_file() and source.parent != Path(__file__).parent:
+            h.update(source.read_bytes())
+    except (OSError, TypeError):
+        return None
     return h.hexdigest()[:16]
 
 
@@ -338,20 +402,22 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
                   cache: bool = True, progress: bool = True):
     """Train and calibrate the default model for a scenario's system, dt and disturbance.
 
-    Cached on disk under a key of every setting that changes the result (package version,
-    system and its parameters, disturbance, radius, workspace, lift, dimension, seed, data and
-    calibration sizes, the controller's default settings, the source of the modules involved), so
-    a changed setting or a changed version of the code never reuses a stale model. The cache is ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``. Returns
-    (model, calibrator).
+    Cached on disk under a key of everything the numbers depend on: the calibration's task
+    (``calibration_task``: the system with its parameters, layout and dynamics' fingerprint, the
+    disturbance, radius, workspace, the controller's settings, the package version and the
+    source of every kcpmpc module that training and calibration use, ``scenario.py`` included),
+    the code of the system's dynamics (its class and, for a user's system, its file), the lift,
+    dimension, seed and the data and calibration sizes. A system whose source is not visible is
+    never cached. The cache is ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``. Returns (model,
+    calibration).
     """
-    key = {"version": __version__, "system": like.system.name, "params": like.system.params(),
-           "disturbance": like.disturbance.to_dict(), "radius": like.agent_radius,
-           "workspace": like.workspace.to_dict() if like.workspace is not None else None,
-           "lift": lift, "dim": dim, "seed": seed, "n_episodes": n_episodes, "steps": steps,
-           "n_calibration": n_calibration,
-           # the deployment controller the calibration runs under, settings and code
-           "controller": repr(MPCSettings()) + repr(ReferenceGenerator()),
-           "code": _code_fingerprint()}
+    system_code = _system_code(like.system)
+    if cache and system_code is None:
+        log.warning("system %r: the source of its dynamics is not visible; the model is not cached",
+                    like.system.name)
+        cache = False
+    key = {"task": calibration_task(like, n_calibration, seed + 1000), "system_code": system_code,
+           "lift": lift, "dim": dim, "seed": seed, "n_episodes": n_episodes, "steps": steps}
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
     path = cache_dir() / f"{like.system.name}-{lift}-{digest}.kcp"
     if cache and path.is_file():
@@ -372,7 +438,6 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
         save_model(model, tmp, extra={"calibration": calibrator.to_dict(), "key": key,
-                                      "system": {"name": system.name, **system.params()},
-                                      "n_train": data.n_samples})
+                                      "system": system.describe(), "n_train": data.n_samples})
         os.replace(tmp, path)
     return model, calibrator

@@ -46,7 +46,8 @@ import casadi as ca
 import numpy as np
 
 __all__ = ["System", "Unicycle", "KinematicBicycle", "UnknownDynamicsError", "register_system",
-           "system_class", "make_system", "system_names", "ENTRY_POINT_GROUP"]
+           "system_class", "make_system", "system_names", "system_from_description",
+           "layout_mismatch", "ENTRY_POINT_GROUP"]
 
 ENTRY_POINT_GROUP = "kcpmpc.systems"
 
@@ -355,3 +356,25 @@ def make_system(name: str, **params) -> System:
         return cls(**params)
     except TypeError as exc:  # an unexpected keyword
         raise ValueError(f"bad parameter for system {name!r}: {exc}") from None
+
+
+def system_from_description(record) -> System:
+    """Rebuild the system of a ``System.describe`` record (a model file's ``"system"``)."""
+    if not (isinstance(record, dict) and isinstance(record.get("name"), str)
+            and isinstance(record.get("params"), dict)):
+        raise ValueError("the system record must be an object with a name and params (System.describe)")
+    return make_system(record["name"], **record["params"])
+
+
+_LAYOUT = ("name", "state_names", "input_names", "position_indices", "angle_indices", "dt")
+
+
+def layout_mismatch(record, system: System) -> Optional[str]:
+    """How a ``System.describe`` record differs from ``system`` in name, state layout or dt (the
+    first difference, as a phrase), or None when they match."""
+    mine = system.describe()
+    record = record if isinstance(record, dict) else {}
+    for key in _LAYOUT:
+        if record.get(key) != mine[key]:
+            return f"{key} {record.get(key)!r}, not {mine[key]!r}"
+    return None

@@ -78,7 +78,7 @@ def test_mlp_model_file_loads_in_a_fresh_process(tmp_path):
     model = make_model("mlp", system, 11, epochs=2, hidden=(8, 8), progress=False)
     model.fit_trajectories(collect_random(system, 12, 30))
     path = tmp_path / "mlp.kcp"
-    save_model(model, path, extra={"system": {"name": "unicycle", **system.params()}, "n_train": 360})
+    save_model(model, path, extra={"system": system.describe(), "n_train": 360})
     out = tmp_path / "e.json"
     proc = subprocess.run(RUN + ["evaluate", str(path), "--json", str(out)], capture_output=True,
                           text=True, timeout=120)

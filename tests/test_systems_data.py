@@ -56,8 +56,8 @@ def test_collect_random_is_seeded_and_split_by_episode(tmp_path):
     assert train.n_episodes == 7 and val.n_episodes == 3
     ids = {id(x) for x in train.states} & {id(x) for x in val.states}
     assert not ids
-    a.save(tmp_path / "d.npz")
-    c = Trajectories.load(tmp_path / "d.npz")
+    a.save(tmp_path / "d.npz", s)
+    c = Trajectories.load(tmp_path / "d.npz", s)
     assert all(np.array_equal(x, y) for x, y in zip(a.states, c.states))
     X, W = a.windows(5)
     assert X.shape == (10 * 16, 6, 3) and W.shape == (160, 5, 2)
