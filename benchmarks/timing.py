@@ -112,8 +112,8 @@ class Recorder:
     def clear(self):
         self.steps, self.reference_ms = [], []
 
-    def _record_step(self, x, waypoint, t):
-        s = self._step(x, waypoint, t)
+    def _record_step(self, x, waypoint, t, **measured):
+        s = self._step(x, waypoint, t, **measured)
         self.steps.append(s)
         return s
 

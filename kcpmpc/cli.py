@@ -1,6 +1,8 @@
 """The ``kcpmpc`` command line: train, evaluate, calibrate, run, sweep, demo.
 
-Bad arguments and bad scenario files give one line on stderr and exit status 2, never a traceback.
+Bad arguments, bad scenario or model files and unwritable outputs (checked before any work)
+give one line on stderr and exit status 2, never a traceback; results and figures are written
+atomically (``kcpmpc.atomic``).
 """
 from __future__ import annotations
 
@@ -8,9 +10,9 @@ import argparse
 import hashlib
 import json
 import logging
-import os
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import List, Optional
 
@@ -183,18 +185,6 @@ def _system_for(args, extra: dict, model_path: str):
     return system_from_description(record)
 
 
-def _write_model(model, path, extra: dict) -> None:
-    from .lifting import save_model
-
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        save_model(model, tmp, extra=extra)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def _data_record(path, data) -> dict:
     """How recorded data are identified in a model file: name, SHA-256, sizes."""
     return {"file": Path(path).name, "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
@@ -208,7 +198,7 @@ def _model_for(scenario, args):
     calibration is reused when it was obtained from recorded data of that system or in closed
     loop for this very task (``calibration_task``), else the model is calibrated now and the
     calibration stored in the file for the next run."""
-    from .lifting import load_model
+    from .modelfile import load_model, save_model
     from .simulation import Calibration, calibrate, calibration_task, default_model
     from .systems import layout_mismatch
 
@@ -240,9 +230,9 @@ def _model_for(scenario, args):
     print("calibrating the model in closed loop on random training scenarios ...", file=sys.stderr)
     calibration = calibrate(model, scenario, n_scenarios=args.calibration_runs)
     try:
-        _write_model(model, args.model, {**extra, "calibration": calibration.to_dict()})
+        save_model(model, args.model, extra={**extra, "calibration": calibration.to_dict()})
         print(f"stored the calibration in {args.model}", file=sys.stderr)
-    except OSError as exc:
+    except (OSError, ValueError) as exc:
         print(f"kcpmpc: warning: cannot store the calibration in {args.model}: {exc}", file=sys.stderr)
     return model, calibration
 
@@ -268,17 +258,47 @@ def _print_table(rows: List[dict]) -> None:
 
 
 def _write_json(path, obj) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(obj, indent=1, allow_nan=False))
+    from .atomic import atomic_write
+
+    text = json.dumps(obj, indent=1, allow_nan=False)
+    with atomic_write(path) as f:
+        f.write(text)
+
+
+def _save_figure(fig, path) -> None:
+    from .atomic import atomic_path
+
+    with atomic_path(path) as tmp:  # the temporary name keeps the suffix: same format
+        fig.savefig(tmp, dpi=120)
+
+
+def _check_outputs(files=(), directories=(), figures=()) -> None:
+    """Every output path checked before any work starts (``kcpmpc.atomic.check_writable``);
+    a figure's suffix must be a format matplotlib writes."""
+    from matplotlib.figure import Figure
+
+    from .atomic import check_writable
+
+    formats = Figure().canvas.get_supported_filetypes()
+    for path in figures:
+        if path is not None and Path(path).suffix.lower().lstrip(".") not in formats:
+            raise UsageError(f"{path}: unknown figure format {Path(path).suffix!r}; "
+                             f"use one of {', '.join('.' + f for f in sorted(formats))}")
+    for path in (*files, *figures):
+        if path is not None:
+            check_writable(path)
+    for path in directories:
+        check_writable(path, directory=True)
 
 
 # -- commands ---------------------------------------------------------------------------------------
 def cmd_train(args) -> int:
     from .data import Trajectories, collect_random
     from .lifting import evaluate_model, make_model
+    from .modelfile import save_model
     from .systems import make_system
 
+    _check_outputs(files=[args.out])
     system = make_system(args.system, dt=args.dt, **_params(args.param))
     model = make_model(args.lift, system, args.dim, seed=args.seed)
     if args.data:
@@ -300,7 +320,7 @@ def cmd_train(args) -> int:
     seconds = time.perf_counter() - t0
     extra = {"system": system.describe(), "data": source, "n_train": train.n_samples,
              "train_seconds": seconds, "seed": args.seed}
-    _write_model(model, args.out, extra)
+    save_model(model, args.out, extra=extra)
     try:
         ev = (evaluate_model(model, system, data=validation) if validation is not None
               else evaluate_model(model, system, seed=args.seed + 1, n_episodes=20))
@@ -318,6 +338,7 @@ def cmd_evaluate(args) -> int:
     from .data import Trajectories
     from .lifting import evaluate_model, load_model
 
+    _check_outputs(files=[args.json_out])
     model, extra = load_model(args.model)
     system = _system_for(args, extra, args.model)
     if (model.n_x_, model.n_u_) != (system.n_x, system.n_u):
@@ -341,17 +362,18 @@ def cmd_evaluate(args) -> int:
 
 def cmd_calibrate(args) -> int:
     from .data import Trajectories
-    from .lifting import load_model
+    from .modelfile import load_model, save_model
     from .simulation import calibrate_from_data, margin_for
 
+    _check_outputs(files=[args.out or args.model])
     model, extra = load_model(args.model)
     system = _system_for(args, extra, args.model)
     data = Trajectories.load(args.data, system)
     calibration = calibrate_from_data(model, data, system, horizon=args.horizon,
                                       obtained=_data_record(args.data, data))
     out = args.out or args.model
-    _write_model(model, out, {**extra, "system": extra.get("system") or system.describe(),
-                              "calibration": calibration.to_dict()})
+    save_model(model, out, extra={**extra, "system": extra.get("system") or system.describe(),
+                                  "calibration": calibration.to_dict()})
     margins = ", ".join(f"{c:g}: {margin_for(calibration, c):.4g} m" for c in (0.9, 0.95, 0.98))
     print(f"calibrated on {data.n_samples} recorded transitions ({data.n_episodes} episodes) of "
           f"{args.data}; margins Delta at confidence {margins}; wrote {out}")
@@ -361,6 +383,7 @@ def cmd_calibrate(args) -> int:
 def cmd_run(args) -> int:
     from .simulation import margin_for, run_scenario
 
+    _check_outputs(files=[args.out, args.gif], figures=[args.plot])
     scenario = _load_scenario(args.scenario)
     model, calibrator = _model_for(scenario, args)
     delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
@@ -381,10 +404,12 @@ def cmd_run(args) -> int:
         _write_json(args.out, res.to_dict())
     if args.plot:
         from .plotting import plot_trajectory
-        plot_trajectory(scenario, res).savefig(args.plot, dpi=120)
+        _save_figure(plot_trajectory(scenario, res), args.plot)
     if args.gif:
+        from .atomic import atomic_path
         from .plotting import animate_run
-        animate_run(scenario, res, args.gif)
+        with atomic_path(args.gif) as tmp:
+            animate_run(scenario, res, tmp)
     return 0
 
 
@@ -394,7 +419,6 @@ def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: 
     from .plotting import plot_clearance, plot_rg_vs_soft, plot_trajectory
     from .simulation import margin_for, run_scenario
 
-    out.mkdir(parents=True, exist_ok=True)
     runs = {}
     margin = lambda conf: margin_for(calibrator, conf, horizon_wise=horizon_wise)
     for conf in SWEEP_CONFIDENCES:
@@ -415,12 +439,13 @@ def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: 
         "rg_vs_soft": plot_rg_vs_soft(scenario, rg, runs[("soft", conf0)]),
     }
     for name, fig in figs.items():
-        fig.savefig(out / f"{figures_prefix}{name}.png", dpi=120)
+        _save_figure(fig, out / f"{figures_prefix}{name}.png")
     print(f"wrote results and figures to {out}/")
     return rows
 
 
 def cmd_sweep(args) -> int:
+    _check_outputs(directories=[args.out])
     scenario = _load_scenario(args.scenario)
     model, calibrator = _model_for(scenario, args)
     _compare(scenario, model, calibrator, args.seed, Path(args.out), "", args.horizon_wise)
@@ -431,6 +456,7 @@ def cmd_demo(args) -> int:
     from .scenario import example_path, load_scenario
     from .simulation import default_model
 
+    _check_outputs(directories=[args.out])
     t0 = time.perf_counter()
     scenario = load_scenario(example_path("dynamic_sequence"))
     print("kcpmpc demo: the paper's Figure 2 task (dynamic_sequence), bilinear Koopman model, "
@@ -447,19 +473,30 @@ COMMANDS = {"train": cmd_train, "evaluate": cmd_evaluate, "calibrate": cmd_calib
             "run": cmd_run, "sweep": cmd_sweep, "demo": cmd_demo}
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"kcpmpc: warning: {message}", file=sys.stderr)
+
+
 def main(argv: Optional[List[str]] = None) -> int:
+    """Run one command; bad input (arguments, scenario or model files, unwritable outputs) is one
+    line on stderr and exit status 2. Warnings (a bypassed cache) are one line each."""
     from .scenario import ScenarioError
 
     try:
-        args = _build_parser().parse_args(argv)
-        logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR,
-                            format="%(levelname)s %(name)s: %(message)s")
-        return COMMANDS[args.command](args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            args = _build_parser().parse_args(argv)
+            logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR,
+                                format="%(levelname)s %(name)s: %(message)s")
+            return COMMANDS[args.command](args)
     except (UsageError, ScenarioError) as exc:
         print(f"kcpmpc: error: {exc}", file=sys.stderr)
         return 2
-    except ValueError as exc:  # bad input found deeper (a model file, a parameter)
+    except ValueError as exc:  # bad input found deeper (a model file, an output, a parameter)
         print(f"kcpmpc: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file that vanished or a device error while reading
+        print(f"kcpmpc: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("kcpmpc: interrupted", file=sys.stderr)

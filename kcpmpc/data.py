@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +18,7 @@ from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from .atomic import atomic_write
 from .plant import SystemPlant
 from .protocols import Plant
 from .systems import System
@@ -108,23 +108,18 @@ class Trajectories:
         path = Path(path)
         kind = _file_kind(path)
         episode, X, U = self._rows(system)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        try:
-            if kind == ".csv":
-                with open(tmp, "w", newline="", encoding="utf-8") as f:
-                    w = csv.writer(f)
-                    w.writerow(_columns(system))
-                    for e, x, u in zip(episode, X, U):
-                        w.writerow([int(e)] + [repr(float(v)) for v in x]
-                                   + ["" if np.isnan(v) else repr(float(v)) for v in u])
-            else:
-                with open(tmp, "wb") as f:
-                    np.savez_compressed(f, episode=episode, states=X, inputs=U,
-                                        state_names=np.array(system.state_names),
-                                        input_names=np.array(system.input_names))
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
+        if kind == ".csv":
+            with atomic_write(path, "w") as f:
+                w = csv.writer(f, lineterminator="\n")
+                w.writerow(_columns(system))
+                for e, x, u in zip(episode, X, U):
+                    w.writerow([int(e)] + [repr(float(v)) for v in x]
+                               + ["" if np.isnan(v) else repr(float(v)) for v in u])
+        else:
+            with atomic_write(path, "wb") as f:
+                np.savez_compressed(f, episode=episode, states=X, inputs=U,
+                                    state_names=np.array(system.state_names),
+                                    input_names=np.array(system.input_names))
 
     def _rows(self, system: System) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         if not self.states:

@@ -16,6 +16,7 @@ import json
 import logging
 import os
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, List, Optional
@@ -25,12 +26,15 @@ from tqdm.auto import tqdm
 
 from . import __version__
 from .conformal import AdaptiveConformal, ConformalCalibrator, HorizonCalibrator
+from .atomic import OutputError, check_writable, clean_stale
 from .data import Trajectories, collect_random
-from .lifting import load_model, make_model, save_model
+from .lifting import make_model
+from .modelfile import load_model, save_model
 from .mpc import MPC, MPCSettings
 from .obstacles import min_signed_distance
 from .plant import SystemPlant
 from .protocols import Plant
+from .progress import ProgressMonitor
 from .reference import ReferenceGenerator, TargetOnlyReference
 from .scenario import Scenario, random_scenario
 from .systems import System
@@ -78,6 +82,9 @@ class RunResult:
     deltas: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (steps,) first-step margin
     # (steps,) bool: collisions in the plant's own judgement (``Plant.collided``)
     plant_collided: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    termination: str = "max_steps"       # why the run ended: one of progress.TERMINATIONS
+    steps_without_progress: int = 0      # at the end of the run (progress.ProgressMonitor)
+    max_steps_without_progress: int = 0  # the longest such stretch of the run
 
     @property
     def collisions(self) -> np.ndarray:
@@ -98,6 +105,9 @@ class RunResult:
             "min_clearance": finite(self.min_clearance),
             "slack_active_steps": int(self.slack_active_steps),
             "solver_failures": int(self.solver_failures),
+            "termination": self.termination,
+            "steps_without_progress": int(self.steps_without_progress),
+            "max_steps_without_progress": int(self.max_steps_without_progress),
             "solve_ms": {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)),
                          "max": float(ms.max())},
             "trajectory": self.trajectory.tolist(),
@@ -131,7 +141,7 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
                  confidence: float = 0.0, seed: int = 0, max_steps: Optional[int] = None,
                  settings: Optional[MPCSettings] = None, progress: bool = False,
                  controller_objects=None, online: Optional[AdaptiveConformal] = None,
-                 plant: Optional[Plant] = None) -> RunResult:
+                 plant: Optional[Plant] = None, stall_time: Optional[float] = 10.0) -> RunResult:
     """Run Algorithm 1 (lines 6 to 12) on ``scenario`` with tightening margin ``delta``.
 
     The loop talks to ``plant`` (default: ``SystemPlant.from_scenario``, the scenario's system
@@ -139,6 +149,10 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
     every step it reads the measured state and the obstacles as measured now, asks the reference
     for a waypoint, solves the MPC and applies its input. The clearance is the exact signed
     distance to the measured obstacles.
+
+    The run ends when every target is reached, after ``max_steps`` (the scenario's by default), or
+    after ``stall_time`` seconds without progress (``progress.ProgressMonitor``; None: never);
+    the result's ``termination`` says which.
 
     ``online``: a fitted ``AdaptiveConformal`` (Gibbs & Candes 2021) that sets the margin at
     every step from the scores seen so far (calibration scores first, then the run's own one-step
@@ -170,6 +184,9 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
     slack, waypoints, plans, times, deltas, judged = [], [], [], [], [], []
     target_index = 0
     n_targets = len(scenario.targets)
+    monitor = ProgressMonitor(system.dt, stall_time)
+    monitor.start(x[pos], scenario.targets[0])
+    termination = "max_steps"
     bar = tqdm(range(steps_max), disable=not progress, desc=f"{scenario.name}:{controller}", leave=False)
     for k in bar:
         t0 = time.perf_counter()
@@ -199,7 +216,12 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
         if np.linalg.norm(x[pos] - target) <= scenario.tolerance:
             target_index += 1
             if target_index == n_targets:
+                termination = "reached"
                 break
+        monitor.update(x[pos], scenario.targets[target_index], target_index)
+        if monitor.stalled:
+            termination = "stopped" if step.status.startswith("stop") else "stalled"
+            break
     clear_arr, wall_arr = np.array(clear), np.array(wclear)
     collisions = _collisions(clear_arr, wall_arr)
     return RunResult(
@@ -213,7 +235,9 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
         workspace_clearance=wall_arr, slack_active=np.array(slack, dtype=bool),
         waypoints=np.array(waypoints).reshape(-1, 2), plans=np.array(plans),
         targets=np.asarray(scenario.targets), deltas=np.array(deltas),
-        plant_collided=np.array(judged, dtype=bool))
+        plant_collided=np.array(judged, dtype=bool), termination=termination,
+        steps_without_progress=monitor.steps_without_progress,
+        max_steps_without_progress=monitor.max_steps_without_progress)
 
 
 # -- closed-loop calibration (Algorithm 1, lines 3 to 5) --------------------------------------------
@@ -397,6 +421,28 @@ def cache_dir() -> Path:
     return Path(os.environ.get("KCPMPC_CACHE", Path.home() / ".cache" / "kcpmpc"))
 
 
+_WARNED: set = set()
+
+
+def _warn_once(message: str) -> None:
+    if message not in _WARNED:
+        _WARNED.add(message)
+        warnings.warn(message, RuntimeWarning, stacklevel=3)
+
+
+def _usable_cache(directory: Path) -> bool:
+    """Whether new models can be written to the cache: created if missing, written to (a probe
+    file), its stale temporary files removed. An unwritable cache is warned about once and
+    bypassed (entries already in it are still read)."""
+    try:
+        check_writable(directory, directory=True)
+    except OutputError as exc:
+        _warn_once(f"model cache bypassed: {exc}")
+        return False
+    clean_stale(directory)
+    return True
+
+
 def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: int = 0,
                   n_episodes: int = 100, steps: int = 50, n_calibration: int = 30,
                   cache: bool = True, progress: bool = True):
@@ -408,8 +454,9 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
     source of every kcpmpc module that training and calibration use, ``scenario.py`` included),
     the code of the system's dynamics (its class and, for a user's system, its file), the lift,
     dimension, seed and the data and calibration sizes. A system whose source is not visible is
-    never cached. The cache is ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``. Returns (model,
-    calibration).
+    never cached. The cache is ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``; one that cannot be
+    written is warned about once and bypassed, and an entry that cannot be read is warned about
+    and rebuilt. Returns (model, calibration).
     """
     system_code = _system_code(like.system)
     if cache and system_code is None:
@@ -420,12 +467,13 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
            "lift": lift, "dim": dim, "seed": seed, "n_episodes": n_episodes, "steps": steps}
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
     path = cache_dir() / f"{like.system.name}-{lift}-{digest}.kcp"
-    if cache and path.is_file():
+    writable = cache and _usable_cache(path.parent)
+    if cache and path.exists():
         try:
             model, extra = load_model(path)
             return model, Calibration.from_dict(extra["calibration"])
-        except (ValueError, KeyError, OSError) as exc:  # a corrupt cache entry is rebuilt
-            log.warning("ignoring unreadable cached model %s (%s)", path, exc)
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:  # a corrupt entry is rebuilt
+            _warn_once(f"rebuilding the unreadable cached model: {exc}")
     system = like.system
     data = collect_random(system, n_episodes, steps, seed=seed,
                           process_std=like.disturbance.process_std, input_std=like.disturbance.input_std)
@@ -434,10 +482,10 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
         model.set_params(progress=progress)
     model.fit_trajectories(data)
     calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress)
-    if cache:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        save_model(model, tmp, extra={"calibration": calibrator.to_dict(), "key": key,
-                                      "system": system.describe(), "n_train": data.n_samples})
-        os.replace(tmp, path)
+    if writable:
+        try:
+            save_model(model, path, extra={"calibration": calibrator.to_dict(), "key": key,
+                                           "system": system.describe(), "n_train": data.n_samples})
+        except OutputError as exc:
+            _warn_once(f"cannot write the model cache: {exc}; the model is not cached")
     return model, calibrator
