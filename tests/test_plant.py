@@ -146,7 +146,7 @@ def _fresh_interpreter(script: str, path: str = "") -> dict:
     proc = subprocess.run([sys.executable, "-c", textwrap.dedent(script)], capture_output=True,
                           text=True, env=env, timeout=120, check=False)
     assert proc.returncode == 0, proc.stderr
-    return json.loads(proc.stdout)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def test_register_system_makes_a_class_known_by_name():
@@ -355,3 +355,38 @@ def test_calibration_runs_on_the_plants_it_is_given(unicycle_model):
     cal = calibrate(unicycle_model, sc, n_scenarios=2, max_steps=30, progress=False, plant_factory=factory)
     assert len(made) == 2 and len(set(made)) == 2
     assert cal.n_samples_ > 0
+
+
+def test_the_command_line_refuses_to_simulate_a_robot_without_equations(tmp_path):
+    """A system that only describes its robot can be trained and evaluated from recorded data,
+    but not simulated: one line and exit status 2 (in a fresh interpreter, which registers it)."""
+    out = _fresh_interpreter(f"""
+        import contextlib, io, json, os
+        from kcpmpc.cli import main
+        from kcpmpc.data import collect_random
+        from kcpmpc.systems import register_system
+        from tests.test_plant import BlackBoxPlant, Measured
+        register_system("measured_robot", Measured)
+        os.chdir({str(tmp_path)!r})
+        collect_random(Measured(), 12, 20, seed=0, plant=BlackBoxPlant()).save("log.csv", Measured())
+        task = {{"system": {{"name": "measured_robot"}}, "start": [0, 0, 0], "targets": [[1, 0]]}}
+        open("task.json", "w").write(json.dumps(task))
+        def call(*args):
+            err = io.StringIO()
+            with contextlib.redirect_stderr(err):
+                code = main(list(args))
+            return [code, err.getvalue().strip().splitlines()[-1:]]
+        codes = {{
+            "train_random": call("train", "--system", "measured_robot", "--out", "m.kcp"),
+            "train_data": call("train", "--system", "measured_robot", "--data", "log.csv", "--out", "m.kcp"),
+            "evaluate_random": call("evaluate", "m.kcp"),
+            "evaluate_data": call("evaluate", "m.kcp", "--data", "log.csv"),
+            "run": call("run", "task.json", "--model", "m.kcp", "--calibration-runs", "1"),
+        }}
+        print(json.dumps(codes))
+        """)
+    assert {k: v[0] for k, v in out.items()} == {"train_random": 2, "train_data": 0, "evaluate_random": 2,
+                                                 "evaluate_data": 0, "run": 2}
+    assert "train it from recorded episodes with --data FILE" in out["train_random"][1][0]
+    assert "evaluate on recorded episodes with --data FILE" in out["evaluate_random"][1][0]
+    assert "'measured_robot' has no known equations" in out["run"][1][0]
