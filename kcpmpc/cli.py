@@ -53,6 +53,7 @@ def _positive_int(text: str) -> int:
 
 
 def _build_parser() -> _Parser:
+    from .irsim_run import PEERS
     from .lifting import LIFT_NAMES
     from .simulation import CONTROLLERS
     from .systems import system_names
@@ -115,15 +116,20 @@ def _build_parser() -> _Parser:
                        help="one margin per horizon step from the i-step-ahead errors (beyond the "
                        "paper; joint coverage over the horizon) instead of the one-step margin")
 
-    r = sub.add_parser("run", help="run one scenario in closed loop")
-    run_args(r, "scenario JSON file, or the name of a shipped example")
-    r.add_argument("--controller", default="rg", choices=CONTROLLERS)
+    r = sub.add_parser("run", help="run one scenario (or IR-SIM world) in closed loop")
+    run_args(r, "scenario JSON file, IR-SIM world YAML file, or the name of a shipped example")
+    r.add_argument("--controller", default="rg", choices=CONTROLLERS + PEERS,
+                   help="kcpmpc's rg, soft, nlp; on an IR-SIM world also the peers cbf (CBF-QP "
+                   "filter), dash and rvo (IR-SIM's behaviours)")
     r.add_argument("--confidence", type=_confidence, default=0.98)
     r.add_argument("--aci", type=float, metavar="GAMMA", default=None,
                    help="adapt the margin online (adaptive conformal inference, Gibbs & Candes "
                    "2021) with step size GAMMA, e.g. 0.005, starting from the calibration scores")
     r.add_argument("--compile", action="store_true",
                    help="compile the QP's data function to C with the system's compiler (cached)")
+    r.add_argument("--qp-solver", default=None, metavar="NAME",
+                   help="the QP back-end of the rg and soft controllers (default: MPCSettings' "
+                   "default; known: the names of kcpmpc.qp.qp_solver_names())")
     r.add_argument("--out", help="result JSON to write")
     r.add_argument("--plot", help="trajectory figure to write (PNG, PDF, SVG)")
     r.add_argument("--gif", help="animated GIF of the run to write")
@@ -294,13 +300,14 @@ def _check_outputs(files=(), directories=(), figures=()) -> None:
 # -- commands ---------------------------------------------------------------------------------------
 def cmd_train(args) -> int:
     from .data import Trajectories, collect_random
-    from .lifting import evaluate_model, make_model
+    from .lifting import evaluate_model, fit_model, make_model
     from .modelfile import save_model
     from .systems import make_system
 
     _check_outputs(files=[args.out])
     system = make_system(args.system, dt=args.dt, **_params(args.param))
-    model = make_model(args.lift, system, args.dim, seed=args.seed)
+    if args.lift != "auto":
+        make_model(args.lift, system, args.dim, seed=args.seed)  # bad settings fail before the data
     if args.data:
         data = Trajectories.load(args.data, system)
         if data.n_episodes < 2:
@@ -315,11 +322,19 @@ def cmd_train(args) -> int:
                              f"recorded episodes with --data FILE")
         train, validation = collect_random(system, args.episodes, args.steps, seed=args.seed), None
         source = {"method": "random_excitation", "episodes": args.episodes, "steps": args.steps}
-    t0 = time.perf_counter()
-    model.fit_trajectories(train)
-    seconds = time.perf_counter() - t0
+    model, report = fit_model(args.lift, system, train, args.dim, seed=args.seed)
+    seconds = report["fit_seconds"]
     extra = {"system": system.describe(), "data": source, "n_train": train.n_samples,
              "train_seconds": seconds, "seed": args.seed}
+    if "validation" in report:
+        extra["selection"] = report
+        print(f"--lift auto: {report['horizon']}-step position error on "
+              f"{report['validation_episodes']} held-out episodes (median / q98):")
+        for name, row in report["validation"].items():
+            err = ("diverged" if row["q98"] is None else
+                   f"{row['median']:.3g} m / {row['q98']:.3g} m")
+            print(f"  {name:>13}: {err}, fit {row['fit_seconds']:.2f} s"
+                  f"{'  <- chosen' if name == report['lift'] else ''}")
     save_model(model, args.out, extra=extra)
     try:
         ev = (evaluate_model(model, system, data=validation) if validation is not None
@@ -329,7 +344,7 @@ def cmd_train(args) -> int:
                 f"{ev['one_step_position_error']['q98']:.3g} m")
     except ValueError as exc:  # validation episodes shorter than the horizon
         held = f"; not evaluated ({exc})"
-    print(f"trained {args.lift} lift, p = {model.lift_dim_}, on {train.n_samples} transitions "
+    print(f"trained {report['lift']} lift, p = {model.lift_dim_}, on {train.n_samples} transitions "
           f"in {seconds:.2f} s{held}; wrote {args.out}")
     return 0
 
@@ -355,6 +370,8 @@ def cmd_evaluate(args) -> int:
     for key in ("one_step_position_error", "horizon_position_error"):
         print(f"{key:>26}: median {out[key]['median']:.4g} m, q98 {out[key]['q98']:.4g} m")
     print(f"{'lift':>26}: {out['lift']} (p = {out['dim']}, trained on {out['n_train']} transitions)")
+    if "selection" in extra:
+        out["selection"] = extra["selection"]
     if args.json_out:
         _write_json(args.json_out, out)
     return 0
@@ -380,10 +397,56 @@ def cmd_calibrate(args) -> int:
     return 0
 
 
+def _run_world(args, settings) -> int:
+    """``kcpmpc run WORLD.yaml``: an IR-SIM world, its robot's model learned in IR-SIM (or
+    ``--model``), the run judged by IR-SIM; the result file names the world."""
+    from .irsim import load_world, replayed_obstacles, world_path
+    from .irsim_run import PEERS, model_from_file, result_dict, run_world, world_model
+    from .simulation import margin_for
+
+    if args.aci is not None or args.compile:
+        raise UsageError("--aci and --compile are not available on IR-SIM worlds")
+    world = load_world(world_path(args.scenario))
+    model, delta = None, 0.0
+    if args.controller not in PEERS:
+        model, calibration = (model_from_file(args.model, world) if args.model else
+                              world_model(world, lift=args.lift, seed=args.seed,
+                                          cache=not args.no_cache))
+        delta = margin_for(calibration, args.confidence, horizon_wise=args.horizon_wise)
+    res, plant = run_world(world, args.controller, model, delta=delta, confidence=args.confidence,
+                           seed=args.seed, settings=settings, progress=True, return_plant=True)
+    _print_table([_summary_row(res)])
+    if args.out:
+        _write_json(args.out, result_dict(res, world))
+    if args.plot or args.gif:
+        import dataclasses
+        scenario = dataclasses.replace(world.scenario, obstacles=replayed_obstacles(plant))
+        if args.plot:
+            from .plotting import plot_trajectory
+            plot_trajectory(scenario, res, title=f"{world.name}: {args.controller}").savefig(args.plot, dpi=120)
+        if args.gif:
+            from .plotting import animate_run
+            animate_run(scenario, res, args.gif)
+    return 0
+
+
 def cmd_run(args) -> int:
+    from .irsim import is_world
+    from .mpc import MPCSettings
+    from .qp import qp_solver_names
     from .simulation import margin_for, run_scenario
 
+    solver = {}
+    if args.qp_solver is not None:  # checked before any work
+        if args.qp_solver not in qp_solver_names():
+            raise UsageError(f"--qp-solver: unknown QP solver {args.qp_solver!r}; known: "
+                             f"{', '.join(qp_solver_names())}")
+        solver = {"solver": args.qp_solver}
     _check_outputs(files=[args.out, args.gif], figures=[args.plot])
+    if is_world(args.scenario):
+        return _run_world(args, MPCSettings(**solver))
+    if args.controller not in ("rg", "soft", "nlp"):
+        raise UsageError(f"--controller {args.controller} runs on IR-SIM worlds (a .yaml file) only")
     scenario = _load_scenario(args.scenario)
     model, calibrator = _model_for(scenario, args)
     delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
@@ -395,10 +458,9 @@ def cmd_run(args) -> int:
         if not (args.aci > 0 and np.isfinite(args.aci)):
             raise UsageError(f"--aci: the step size must be a number > 0, got {args.aci}")
         online = AdaptiveConformal(alpha=1.0 - args.confidence, gamma=args.aci).fit(calibrator.scores_)
-    from .mpc import MPCSettings
     res = run_scenario(scenario, model, args.controller, delta=delta, confidence=args.confidence,
                        seed=args.seed, progress=True, online=online,
-                       settings=MPCSettings(compile=args.compile))
+                       settings=MPCSettings(compile=args.compile, **solver))
     _print_table([_summary_row(res)])
     if args.out:
         _write_json(args.out, res.to_dict())
@@ -420,11 +482,11 @@ def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: 
     from .simulation import margin_for, run_scenario
 
     runs = {}
-    margin = lambda conf: margin_for(calibrator, conf, horizon_wise=horizon_wise)
+    margin = {conf: margin_for(calibrator, conf, horizon_wise=horizon_wise) for conf in SWEEP_CONFIDENCES}
     for conf in SWEEP_CONFIDENCES:
-        runs[("rg", conf)] = run_scenario(scenario, model, "rg", margin(conf), conf, seed)
+        runs[("rg", conf)] = run_scenario(scenario, model, "rg", margin[conf], conf, seed)
     conf0 = SWEEP_CONFIDENCES[0]
-    runs[("soft", conf0)] = run_scenario(scenario, model, "soft", margin(conf0), conf0, seed)
+    runs[("soft", conf0)] = run_scenario(scenario, model, "soft", margin[conf0], conf0, seed)
     rows = [_summary_row(r) for r in runs.values()]
     _print_table(rows)
     for (ctrl, conf), r in runs.items():

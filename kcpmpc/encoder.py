@@ -7,7 +7,11 @@ raw state is the first block of z:
     z = g(x) = [x, cos(x_a), sin(x_a), phi_theta(e(x))],   z+ = A z + B u,   x_hat = C z,
 
 with ``x_a`` the angle components, e(x) = [x without angles, cos x_a, sin x_a] the embedded state
-and phi_theta a tanh MLP. Because the decoder is the fixed read-out C, Lusch's reconstruction loss
+and phi_theta a tanh MLP. ``mlp-bilinear`` (``bilinear=True``) couples the input with z as the
+bilinear model does, z+ = A z + B m(w) + sum_j m_j(w) H_j z with the lifted input w = h(C z, u)
+of ``KoopmanModel`` (u itself, or an input dictionary): Lusch's model is linear in u, so it cannot
+express that a vehicle's forward input moves it along its heading, and reaches no example in
+closed loop; with the coupling it can. A, B and H are trained with the weights. Because the decoder is the fixed read-out C, Lusch's reconstruction loss
 ||x - C g(x)|| vanishes by construction; its place is taken by the one-step state prediction error.
 The training loss, on windows of ``window`` steps (all errors of the state divided by the standard
 deviation of the one-step state increments, so that position and heading count alike):
@@ -41,39 +45,43 @@ from sklearn.base import BaseEstimator, TransformerMixin
 from tqdm.auto import tqdm
 
 from .data import Trajectories, check_finite
-from .dictionary import embedded_state
+from .dictionary import CASADI, Dictionary, embedded_state, monomials, state_blocks
 from .lifting import KoopmanModel, register_model
 
 __all__ = ["MLPLift", "MLPKoopman"]
 
 
 class MLPLift(TransformerMixin, BaseEstimator):
-    """Lift g(x) = [x, cos(x_a), sin(x_a), phi(e(x))] with phi a tanh MLP and a linear output layer.
+    """Lift g(x) = [s(x), phi(e(x))]: the fixed state part s(x) = [x, cos(x_a), sin(x_a),
+    x_s^d cos(x_a), x_s^d sin(x_a)] (``kcpmpc.dictionary.state_blocks``, as in ``StateRBFLift``)
+    and phi a tanh MLP with a linear output layer.
 
     Parameters
     ----------
-    n_features : total lift dimension p; at least the state part n_x + 2 * (number of angles).
+    n_features : total lift dimension p; at least the state part.
     angle_indices : state components that are angles.
     hidden : widths of the hidden layers (tanh).
     random_state : seed of the Xavier initialisation done by ``fit``.
+    product_indices, product_degree : the speeds x_s and the powers d of the state part.
 
     ``fit(X)`` only sets the input normalisation (mean and standard deviation of e(x)) and draws the
     initial weights; the weights are trained by ``MLPKoopman``. Learned attributes, all numpy arrays
     so that ``save_model`` stores them: ``W0_, b0_, ..., W{L}_, b{L}_`` (L = len(hidden)),
-    ``mean_``, ``std_``; plus ``n_features_in_`` and ``n_features_out_``.
+    ``mean_``, ``std_``; plus ``state_part_`` (the fitted ``Dictionary`` of s), ``n_features_in_``
+    and ``n_features_out_``.
     """
 
     def __init__(self, n_features: int = 11, angle_indices: Sequence[int] = (),
-                 hidden: Sequence[int] = (32, 32), random_state: int = 0):
+                 hidden: Sequence[int] = (32, 32), random_state: int = 0,
+                 product_indices: Sequence[int] = (), product_degree: int = 1):
         self.n_features = n_features
         self.angle_indices = angle_indices
         self.hidden = hidden
         self.random_state = random_state
+        self.product_indices = product_indices
+        self.product_degree = product_degree
 
     # -- structure -------------------------------------------------------------------------
-    def _angles(self) -> List[int]:
-        return sorted(int(i) for i in self.angle_indices)
-
     def _check_params(self, n_x: int) -> int:
         """Validate the settings for a state of dimension ``n_x``; returns the MLP output size."""
         bad = [i for i in self.angle_indices if not 0 <= int(i) < n_x]
@@ -81,10 +89,17 @@ class MLPLift(TransformerMixin, BaseEstimator):
             raise ValueError(f"angle_indices {bad} out of range for a state of dimension {n_x}")
         if isinstance(self.n_features, bool) or int(self.n_features) != self.n_features:
             raise ValueError(f"n_features must be an integer, got {self.n_features!r}")
-        n_state = n_x + 2 * len(self.angle_indices)
+        bad = [i for i in self.product_indices if not 0 <= int(i) < n_x]
+        if bad:
+            raise ValueError(f"product_indices {bad} out of range for a state of dimension {n_x}")
+        degree = self.product_degree
+        if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 1:
+            raise ValueError(f"product_degree must be an integer >= 1, got {degree!r}")
+        n_state = n_x + 2 * len(self.angle_indices) * (1 + len(self.product_indices) * int(degree))
         if self.n_features < n_state:
             raise ValueError(f"lift dimension n_features={self.n_features} is smaller than the state "
-                             f"part of the lift ({n_state}: the state plus cos/sin of each angle)")
+                             f"part of the lift ({n_state}: the state, cos/sin of each angle and "
+                             f"their products with the speeds)")
         if (len(self.hidden) == 0 or
                 any(isinstance(h, bool) or int(h) != h or h < 1 for h in self.hidden)):
             raise ValueError(f"hidden must be a non-empty sequence of positive integers, got {self.hidden!r}")
@@ -126,6 +141,8 @@ class MLPLift(TransformerMixin, BaseEstimator):
         self._check_params(X.shape[1])
         self.n_features_in_ = int(X.shape[1])
         self.n_features_out_ = int(self.n_features)
+        self.state_part_ = Dictionary(state_blocks(self.angle_indices, self.product_indices,
+                                                   self.product_degree)).fit(X)
         E = np.stack(self._embed([X[:, i] for i in range(X.shape[1])], np), axis=1)
         std = E.std(axis=0)
         self.mean_ = E.mean(axis=0)
@@ -154,9 +171,7 @@ class MLPLift(TransformerMixin, BaseEstimator):
         for W, b in layers[:-1]:
             h = np.tanh(h @ W.T + b)
         phi = h @ layers[-1][0].T + layers[-1][1]
-        angles = self._angles()
-        trig = [np.cos(X[..., angles]), np.sin(X[..., angles])]
-        return np.concatenate([X, *trig, phi], axis=-1)
+        return np.concatenate([self.state_part_.transform(X), phi], axis=-1)
 
     def symbolic(self, X, layers=None):
         """g applied to the columns of a CasADi matrix X (n_x, N); ``layers`` are the (W, b) pairs,
@@ -169,8 +184,7 @@ class MLPLift(TransformerMixin, BaseEstimator):
         for W, b in layers[:-1]:
             h = ca.tanh(ca.mtimes(W, h) + ca.repmat(b, 1, n))
         phi = ca.mtimes(layers[-1][0], h) + ca.repmat(layers[-1][1], 1, n)
-        angles = self._angles()
-        return ca.vertcat(X, *[ca.cos(rows[i]) for i in angles], *[ca.sin(rows[i]) for i in angles], phi)
+        return ca.vertcat(*self.state_part_._features(rows, None, CASADI), phi)
 
     def symbolic_layers(self, theta) -> list:
         """Split a symbolic weight vector (layout of ``get_theta``) into (W, b) pairs."""
@@ -194,11 +208,12 @@ def _batch_matrices(Xw: np.ndarray, Uw: np.ndarray) -> Tuple[np.ndarray, np.ndar
 
 
 class MLPKoopman(KoopmanModel):
-    """Koopman model z+ = A z + B u with a learned MLP lift (``MLPLift``), trained end to end.
+    """Koopman model z+ = A z + B u (or, bilinear, + sum_j m_j(w) H_j z) with a learned MLP lift
+    (``MLPLift``), trained end to end.
 
     Parameters
     ----------
-    n_features, angle_indices, hidden : the lift (see ``MLPLift``).
+    n_features, angle_indices, hidden, product_indices, product_degree : the lift (see ``MLPLift``).
     window : steps of the multi-step prediction loss (episodes shorter than this are not used).
     epochs, batch_size, learning_rate : Adam over shuffled minibatches of windows.
     weights : (reconstruction, linear dynamics, multi-step prediction, infinity norm) loss weights.
@@ -209,9 +224,15 @@ class MLPKoopman(KoopmanModel):
         unless ``max_seconds`` cuts the training).
     progress : show a tqdm bar with the train and validation losses.
     max_seconds : wall-clock limit of the fit (checked after every minibatch).
-    lift, bilinear, ridge : as in ``KoopmanModel``; ``lift`` is only accepted so that ``load_model``
-        can rebuild the model (the fitted lift is always ``MLPLift(n_features, angle_indices,
-        hidden)``), ``bilinear`` must be False, ``ridge`` regularises the least-squares A, B.
+    lift, bilinear, ridge, inputs, input_degree : as in ``KoopmanModel``; ``lift`` is only accepted
+        so that ``load_model`` can rebuild the model (the fitted lift is always
+        ``MLPLift`` of the same settings); ``bilinear`` couples the lifted input
+        with z (z+ = A z + B m(w) + sum_j m_j(w) H_j z: ``mlp-bilinear``; H is trained with A and
+        B), ``inputs`` and ``input_degree`` lift the input, ``ridge`` regularises the
+        least-squares A, B, H.
+    learned_inputs : r > 0 learns the input map as well (``mlp-input``): r features
+        psi_theta(x_hat, u) (one tanh layer of ``hidden[0]`` units on the normalised embedded
+        state and input) join the lifted input w before its monomials, trained with the rest.
 
     Use ``fit_trajectories(data)``: the multi-step loss needs episodes. ``fit(X, U, X_next)`` raises.
     After fitting: ``A_, B_, H_`` (zeros), ``C_``, ``lift_``, ``lift_dim_``, ``n_x_``, ``n_u_``,
@@ -227,8 +248,13 @@ class MLPKoopman(KoopmanModel):
                  weights: Sequence[float] = (1.0, 1.0, 0.3, 1e-3), l2: float = 1e-6,
                  patience: int = 20, validation_fraction: float = 0.2, random_state: int = 0,
                  progress: bool = True, max_seconds: float = 60.0, lift=None,
-                 bilinear: bool = False, ridge: float = 1e-12):
-        super().__init__(lift=lift, bilinear=bilinear, ridge=ridge)
+                 bilinear: bool = False, ridge: float = 1e-12, inputs=None, input_degree: int = 1,
+                 product_indices: Sequence[int] = (), product_degree: int = 1, learned_inputs: int = 0):
+        super().__init__(lift=lift, bilinear=bilinear, ridge=ridge, inputs=inputs,
+                         input_degree=input_degree)
+        self.product_indices = product_indices
+        self.product_degree = product_degree
+        self.learned_inputs = learned_inputs
         self.n_features = n_features
         self.angle_indices = angle_indices
         self.hidden = hidden
@@ -246,7 +272,42 @@ class MLPKoopman(KoopmanModel):
 
     @property
     def kind(self) -> str:
-        return "mlp"
+        if self.learned_inputs:
+            return "mlp-input"
+        return "mlp-bilinear" if self.bilinear else "mlp"
+
+    # -- the learned input map -----------------------------------------------------------------
+    def _net_shapes(self) -> List[Tuple[str, Tuple[int, int]]]:
+        n_in, width, r = len(self.in_mean_), int(self.hidden[0]), int(self.learned_inputs)
+        return [("Wi0_", (width, n_in)), ("bi0_", (width, 1)), ("Wi1_", (r, width)), ("bi1_", (r, 1))]
+
+    def _net_vector(self) -> np.ndarray:
+        if not self.learned_inputs:
+            return np.zeros(0)
+        return np.concatenate([getattr(self, k).ravel(order="F") for k, _ in self._net_shapes()])
+
+    def _set_net(self, vector: np.ndarray) -> None:
+        pos = 0
+        for k, shape in (self._net_shapes() if self.learned_inputs else ()):
+            n = shape[0] * shape[1]
+            setattr(self, k, np.ascontiguousarray(vector[pos:pos + n].reshape(shape, order="F")))
+            pos += n
+
+    def _input_net(self, x: list, u: list, m, net=None) -> list:
+        """psi(x_hat, u): a one-hidden-layer tanh network of the normalised embedded state and
+        input (``hidden[0]`` units), ``learned_inputs`` outputs; ``net`` are symbolic weights
+        (W0, b0, W1, b1) during training, else the fitted ones."""
+        W0, b0, W1, b1 = net if net is not None else [getattr(self, k) for k, _ in self._net_shapes()]
+        h0 = [(c - mu) / sd for c, mu, sd in zip(embedded_state(x, self.angle_indices, m) + list(u),
+                                                 self.in_mean_, self.in_std_)]
+        hid = [m.tanh(sum(W0[k, i] * h0[i] for i in range(len(h0))) + b0[k, 0]) for k in range(W0.shape[0])]
+        return [sum(W1[r, k] * hid[k] for k in range(len(hid))) + b1[r, 0] for r in range(W1.shape[0])]
+
+    def _lifted_input(self, x: list, u: list, m, net=None) -> list:
+        w = self._input_features(x, u, m)
+        if self.learned_inputs:
+            w = w + self._input_net(x, u, m, net)
+        return monomials(w, self.input_degree)
 
     # -- checks ------------------------------------------------------------------------------
     def _check_settings(self) -> None:
@@ -257,6 +318,9 @@ class MLPKoopman(KoopmanModel):
 
         for name in ("window", "epochs", "batch_size", "patience"):
             positive_int(name)
+        r = self.learned_inputs
+        if isinstance(r, bool) or not isinstance(r, (int, np.integer)) or r < 0:
+            raise ValueError(f"learned_inputs must be an integer >= 0, got {r!r}")
         for name in ("learning_rate", "max_seconds"):
             if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be a finite number > 0, got {getattr(self, name)!r}")
@@ -268,8 +332,6 @@ class MLPKoopman(KoopmanModel):
             raise ValueError("weights must be 4 finite numbers >= 0 (reconstruction, linear dynamics, "
                              "prediction, infinity norm) with a positive reconstruction or prediction "
                              f"weight, got {self.weights!r}")
-        if self.bilinear:
-            raise ValueError("MLPKoopman learns a linear (bilinear=False) model only")
         if self.lift is not None:
             own = self._new_lift().get_params()
             other = self.lift.get_params() if isinstance(self.lift, MLPLift) else None
@@ -281,7 +343,8 @@ class MLPKoopman(KoopmanModel):
 
     def _new_lift(self) -> MLPLift:
         return MLPLift(n_features=self.n_features, angle_indices=tuple(self.angle_indices),
-                       hidden=tuple(self.hidden), random_state=self.random_state)
+                       hidden=tuple(self.hidden), random_state=self.random_state,
+                       product_indices=tuple(self.product_indices), product_degree=self.product_degree)
 
     # -- fitting -----------------------------------------------------------------------------
     def fit(self, X, U, X_next):
@@ -295,24 +358,42 @@ class MLPKoopman(KoopmanModel):
         if n in cache:
             return cache[n]
         lift, L = self._lift, int(self.window)
-        nx, nu, p, nw = self._nx, self._nu, int(self.n_features), lift._n_params()
-        theta = ca.MX.sym("theta", nw + p * p + p * nu)
+        nx, nu, p, nw, q = self._nx, self._nu, int(self.n_features), lift._n_params(), self._nq
+        nh = q * p * p if self.bilinear else 0
+        nn = self._net_vector().size
+        theta = ca.MX.sym("theta", nw + p * p + p * q + nh + nn)
         X = ca.MX.sym("X", nx, (L + 1) * n)
         U = ca.MX.sym("U", nu, L * n)
         layers = lift.symbolic_layers(theta[:nw])
         A = ca.reshape(theta[nw:nw + p * p], p, p)
-        B = ca.reshape(theta[nw + p * p:], p, nu)
+        B = ca.reshape(theta[nw + p * p:nw + p * p + p * q], p, q)
+        Hs = ca.reshape(theta[nw + p * p + p * q:nw + p * p + p * q + nh], q * p, p) if self.bilinear else None
+        net, pos = [], nw + p * p + p * q + nh
+        for _, (r, c) in (self._net_shapes() if nn else ()):
+            net.append(ca.reshape(theta[pos:pos + r * c], r, c))
+            pos += r * c
+
+        def step(Z, Uk):  # z+ = A z + B m(w) + sum_j m_j(w) H_j z, w = h(C z, u), column-wise
+            M = self._lifted_input([Z[i, :] for i in range(nx)], [Uk[j, :] for j in range(nu)], CASADI,
+                                   net or None)
+            out = ca.mtimes(A, Z) + ca.mtimes(B, ca.vertcat(*M))
+            if Hs is not None:
+                Y = ca.mtimes(Hs, Z)
+                for j, mj in enumerate(M):
+                    out = out + Y[j * p:(j + 1) * p, :] * ca.repmat(mj, p, 1)
+            return out
+
         scale = ca.repmat(ca.DM(1.0 / self._dx_scale), 1, L * n)
         G = lift.symbolic(X, layers)
         Z0, Z1 = G[:, :L * n], G[:, n:]
-        Zp = ca.mtimes(A, Z0) + ca.mtimes(B, U)
+        Zp = step(Z0, U)
         E1 = (X[:, n:] - Zp[:nx, :]) * scale
         rec = ca.sumsqr(E1) / (nx * L * n)
         inc = ca.sum2((Z1 - Z0) ** 2)
         lin = ca.sum1(ca.sum2((Z1 - Zp) ** 2) / (inc + 1e-12 * (1 + ca.sum1(inc)))) / p
         z, errs = G[:, :n], []
         for i in range(L):
-            z = ca.mtimes(A, z) + ca.mtimes(B, U[:, i * n:(i + 1) * n])
+            z = step(z, U[:, i * n:(i + 1) * n])
             errs.append(X[:, (i + 1) * n:(i + 2) * n] - z[:nx, :])
         Ek = ca.horzcat(*errs) * scale
         pred = ca.sumsqr(Ek) / (nx * L * n)
@@ -325,10 +406,31 @@ class MLPKoopman(KoopmanModel):
         cache[n] = fn
         return fn
 
+    def _matrices(self) -> np.ndarray:
+        """vec A, vec B, (bilinear) vec [H_1; ...; H_q] and the learned input map's weights,
+        column-major: the tail of theta."""
+        parts = [self.A_.ravel(order="F"), self.B_.ravel(order="F")]
+        if self.bilinear:
+            parts.append(self.H_.reshape(-1, self.H_.shape[2]).ravel(order="F"))
+        return np.concatenate(parts + [self._net_vector()])
+
     def _loss(self, theta, batch, grad: bool = False):
         Xb, Ub = batch
         out = self._loss_function(Xb.shape[1] // (int(self.window) + 1))(theta, Xb, Ub)
         return (float(out[0]), np.asarray(out[1]).ravel()) if grad else float(out[0])
+
+    def _init_net(self, X: np.ndarray, U: np.ndarray) -> None:
+        """Normalisation of the learned input map's inputs and a seeded Xavier initialisation."""
+        if not self.learned_inputs:
+            return
+        E = np.stack(embedded_state([X[:, i] for i in range(X.shape[1])], self.angle_indices, np), axis=1)
+        EU = np.hstack([E, U])
+        std = EU.std(axis=0)
+        self.in_mean_, self.in_std_ = EU.mean(axis=0), np.where(std > 1e-12, std, 1.0)
+        rng = np.random.default_rng([self.random_state, 1])
+        for k, shape in self._net_shapes():
+            a = np.sqrt(6.0 / (shape[0] + shape[1])) if k.startswith("W") else 0.0
+            setattr(self, k, rng.uniform(-a, a, size=shape))
 
     def fit_trajectories(self, data: Trajectories) -> "MLPKoopman":
         """Train on recorded episodes, split by episode into training and validation sets."""
@@ -352,8 +454,11 @@ class MLPKoopman(KoopmanModel):
         # A, B of EDMDc for the initial random features
         self.n_x_, self.n_u_ = self._nx, self._nu
         Z, Zn = self._lift.transform(X), self._lift.transform(Xn)
+        self._fit_inputs(X, U, Xn)
+        self._init_net(X, U)
+        self._nq = self._input_matrix(X[:1], U[:1]).shape[1]
         self._fit_matrices(Z, U, Zn)
-        theta = np.concatenate([self._lift.get_theta(), self.A_.ravel(order="F"), self.B_.ravel(order="F")])
+        theta = np.concatenate([self._lift.get_theta(), self._matrices()])
 
         val_batch = _batch_matrices(*va_w)
         train_loss = [self._loss(theta, _batch_matrices(*tr_w))]
@@ -392,14 +497,20 @@ class MLPKoopman(KoopmanModel):
 
         # best parameters, then A, B refitted by least squares if that does not hurt validation
         nw, p = self._lift._n_params(), int(self.n_features)
+        q = self._nq
+        nh = q * p * p if self.bilinear else 0
         self._lift.set_theta(best[:nw])
+        self._set_net(best[nw + p * p + p * q + nh:])
         Z, Zn = self._lift.transform(X), self._lift.transform(Xn)
         self._fit_matrices(Z, U, Zn)
-        refit = np.concatenate([best[:nw], self.A_.ravel(order="F"), self.B_.ravel(order="F")])
+        refit = np.concatenate([best[:nw], self._matrices()])
         self.refit_ = bool(self._loss(refit, val_batch) <= val_loss[best_epoch])
         if not self.refit_:
             self.A_ = best[nw:nw + p * p].reshape(p, p, order="F").copy()
-            self.B_ = best[nw + p * p:].reshape(p, self.n_u_, order="F").copy()
+            self.B_ = best[nw + p * p:nw + p * p + p * q].reshape(p, q, order="F").copy()
+            if self.bilinear:
+                self.H_ = (best[nw + p * p + p * q:nw + p * p + p * q + nh]
+                           .reshape(q * p, p, order="F").reshape(q, p, p).copy())
             resid = Zn - self.step_lifted(Z, U)
             self.train_rmse_ = float(np.sqrt(np.mean(resid[:, :self.n_x_] ** 2)))
         self.lift_ = self._lift
@@ -408,7 +519,7 @@ class MLPKoopman(KoopmanModel):
         self.best_epoch_ = int(best_epoch)
         self.n_epochs_ = len(train_loss) - 1
         self.fit_seconds_ = float(time.perf_counter() - start)
-        for k in ("_lift", "_loss_cache", "_nx", "_nu", "_dx_scale"):
+        for k in ("_lift", "_loss_cache", "_nx", "_nu", "_nq", "_dx_scale"):
             self.__dict__.pop(k, None)
         return self
 

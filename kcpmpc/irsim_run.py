@@ -13,9 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
-import logging
-import os
 import time
 from pathlib import Path
 from typing import List, Optional, Tuple
@@ -27,19 +24,22 @@ from . import __version__
 from .cbf import CBFQP
 from .conformal import ConformalCalibrator, HorizonCalibrator
 from .irsim import IRSimPlant, IRSimWorld, random_world_spec, record_data, variant, world_from_dict
-from .lifting import load_model, make_model, save_model
+from .lifting import LIFT_NAMES, fit_model, load_model
 from .mpc import MPCSettings
 from .reference import ReferenceGenerator
-from .simulation import (CONTROLLERS, Calibration, RunResult, _code_fingerprint, cache_dir,
-                         horizon_errors, run_scenario)
+from .simulation import (CONTROLLERS, Calibration, RunResult, _code_fingerprint, cached_model,
+                         horizon_errors, make_controller, run_scenario)
 
-__all__ = ["PEERS", "ALL_CONTROLLERS", "peer_applies", "world_model", "calibrate_world",
+__all__ = ["PEERS", "ALL_CONTROLLERS", "peer_applies", "world_model", "model_from_file", "calibrate_world",
            "calibration_worlds", "run_world", "result_dict"]
 
-log = logging.getLogger(__name__)
 PEERS = ("cbf", "dash", "rvo")
 ALL_CONTROLLERS = CONTROLLERS + PEERS
 _BEHAVIOURS = {"dash": ("diff", "omni", "acker"), "rvo": ("diff", "omni")}  # IR-SIM's registry
+#: the reference generator's look-ahead in seconds of the robot's top speed: its default 0.8 m
+#: is for 1 m/s, an omni robot goes sqrt(2) m/s diagonally (one quick model on omni_moving:
+#: 12.7 s to the goal with 0.8 m, 8.2 s with 1.4 m; diff_static: 9.6 s with 0.8 m, 10.0 s with 1 m)
+LOOKAHEAD_S = 0.8
 
 
 def peer_applies(world: IRSimWorld, controller: str) -> bool:
@@ -94,28 +94,29 @@ def world_model(world: IRSimWorld, lift: str = "bilinear", dim: Optional[int] = 
     key = {"version": __version__, "world": world.robot_key(), "lift": lift, "dim": dim,
            "seed": seed, "n_episodes": n_episodes, "steps": steps, "n_calibration": n_calibration,
            "controller": repr(MPCSettings()) + repr(ReferenceGenerator()), "code": code}
-    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
-    path = cache_dir() / f"{world.system.name}-{lift}-{digest}.kcp"
-    if cache and path.is_file():
-        try:
-            model, extra = load_model(path)
-            return model, Calibration.from_dict(extra["calibration"])
-        except (ValueError, KeyError, OSError) as exc:  # a corrupt cache entry is rebuilt
-            log.warning("ignoring unreadable cached model %s (%s)", path, exc)
-    data = record_data(world, n_episodes, steps, seed=seed)
-    model = make_model(lift, world.system, dim, seed=seed)
-    if lift == "mlp":
-        model.set_params(progress=progress)
-    model.fit_trajectories(data)
-    calibration = calibrate_world(model, world, n_calibration, seed=seed + 1000, progress=progress)
-    if cache:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        save_model(model, tmp, extra={"calibration": calibration.to_dict(), "key": key,
-                                      "system": {"name": world.system.name, **world.system.params()},
-                                      "n_train": data.n_samples})
-        os.replace(tmp, path)
-    return model, calibration
+
+    def build():
+        data = record_data(world, n_episodes, steps, seed=seed)
+        options = {name: {"progress": progress} if name.startswith("mlp") else {} for name in LIFT_NAMES}
+        model, report = fit_model(lift, world.system, data, dim, seed=seed, options=options)
+        calibration = calibrate_world(model, world, n_calibration, seed=seed + 1000, progress=progress)
+        return model, calibration, {"system": {"name": world.system.name, **world.system.params()},
+                                    "n_train": data.n_samples, "selection": report}
+
+    return cached_model(f"{world.system.name}-{lift}", key, build, cache)
+
+
+def model_from_file(path, world: IRSimWorld):
+    """(model, calibration) from a model file for this world's robot: the file's calibration,
+    or one made now on random IR-SIM worlds like the task."""
+    model, extra = load_model(path)
+    system = world.system
+    if (model.n_x_, model.n_u_) != (system.n_x, system.n_u):
+        raise ValueError(f"{path}: a model of a {model.n_x_}-state, {model.n_u_}-input system; the "
+                         f"world's {system.name} robot has {system.n_x} and {system.n_u}")
+    if "calibration" in extra:
+        return model, Calibration.from_dict(extra["calibration"])
+    return model, calibrate_world(model, world)
 
 
 # -- one run, any controller, judged by IR-SIM -------------------------------------------------------
@@ -179,7 +180,8 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
               return_plant: bool = False):
     """Run one controller on one IR-SIM world (``ALL_CONTROLLERS``) from IR-SIM seed ``seed``;
     the result is judged by IR-SIM (see the module docstring). kcpmpc's controllers need the
-    ``model`` and the margin ``delta``. With ``return_plant`` returns (result, plant)."""
+    ``model`` and the margin ``delta``; their reference looks ``LOOKAHEAD_S`` seconds of the
+    robot's top speed ahead. With ``return_plant`` returns (result, plant)."""
     if controller not in ALL_CONTROLLERS:
         raise ValueError(f"unknown controller {controller!r}; known: {', '.join(ALL_CONTROLLERS)}")
     if not peer_applies(world, controller):
@@ -191,9 +193,12 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
         if model is None:
             raise ValueError(f"controller {controller!r} needs a model")
         plant = IRSimPlant(world)
-        res = run_scenario(world.scenario, model, controller, delta=delta, confidence=confidence,
+        scenario = world.scenario
+        objects = make_controller(scenario, model, controller, delta, settings,
+                                  reference_options={"lookahead": LOOKAHEAD_S * world.max_speed})
+        res = run_scenario(scenario, model, controller, delta=delta, confidence=confidence,
                            seed=seed, max_steps=steps, settings=settings, progress=progress,
-                           plant=plant)
+                           plant=plant, controller_objects=objects)
     res = _judged(res, plant)
     return (res, plant) if return_plant else res
 

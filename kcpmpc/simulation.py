@@ -28,7 +28,7 @@ from . import __version__
 from .conformal import AdaptiveConformal, ConformalCalibrator, HorizonCalibrator
 from .atomic import OutputError, check_writable, clean_stale
 from .data import Trajectories, collect_random
-from .lifting import make_model
+from .lifting import LIFT_NAMES, fit_model
 from .modelfile import load_model, save_model
 from .mpc import MPC, MPCSettings
 from .obstacles import min_signed_distance
@@ -41,7 +41,7 @@ from .systems import System
 
 __all__ = ["CONTROLLERS", "RunResult", "Calibration", "make_controller", "run_scenario",
            "calibrate", "calibrate_from_data", "calibration_task", "horizon_errors",
-           "training_scenarios", "default_model", "margin_for", "cache_dir"]
+           "training_scenarios", "default_model", "margin_for", "cache_dir", "cached_model"]
 
 log = logging.getLogger(__name__)
 CONTROLLERS = ("rg", "soft", "nlp")
@@ -115,7 +115,7 @@ class RunResult:
 
 
 def make_controller(scenario: Scenario, model, controller: str = "rg", delta=0.0,
-                    settings: Optional[MPCSettings] = None, reference_options: Optional[dict] = None):
+                    settings: Optional[MPCSettings] = None, reference_options: dict | None = None):
     """The MPC and the reference of a controller name: ``rg`` (reference generator + QP),
     ``soft`` (QP tracking the target directly: the paper's soft-constraints-only baseline) or
     ``nlp`` (reference generator + the nonlinear-constraint NLP)."""
@@ -195,19 +195,23 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
         deltas.append(float(mpc.delta[0]))
         target = scenario.targets[target_index]
         # the waypoint is near: the reference keeps the first step's margin (horizon-wise margins
-        # grow); snapshots are queried at time 0 (their present)
-        waypoint = reference(x[pos], target, measured, 0.0, float(mpc.delta[0]), scenario.agent_radius)
+        # grow); snapshots are queried at time 0 (their present). A non-finite measured state
+        # gets the MPC's safe fallback input and no waypoint, prediction or score of its own.
+        finite = bool(np.all(np.isfinite(x)))
+        waypoint = (reference(x[pos], target, measured, 0.0, float(mpc.delta[0]), scenario.agent_radius)
+                    if finite else np.asarray(target, dtype=float))
         step = mpc.step(x, waypoint, plant.t, obstacles=measured)
         times.append(1e3 * (time.perf_counter() - t0))
         u = step.u
-        preds.append(model.predict(x[None], u[None])[0])
+        preds.append(model.predict(x[None], u[None])[0] if finite else np.full(system.n_x, np.nan))
         x = plant.apply(u)
         measured = plant.obstacles()
         judged.append(bool(plant.collided()))
         traj.append(x)
         inputs.append(u)
-        if online is not None:
-            online.update(float(np.linalg.norm(x[pos] - preds[-1][pos])))
+        score = float(np.linalg.norm(x[pos] - preds[-1][pos]))
+        if online is not None and np.isfinite(score):
+            online.update(score)
         clear.append(clearance(x, measured))
         wclear.append(wall(x))
         slack.append(step.slack_active)
@@ -291,6 +295,9 @@ class Calibration:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Calibration":
+        if not isinstance(d, dict):
+            raise ValueError(f"a calibration must be an object written by Calibration.to_dict, "
+                             f"got {type(d).__name__}")
         h = d.get("horizon")
         obtained = d.get("obtained")
         return cls(ConformalCalibrator.from_dict(d), None if h is None else HorizonCalibrator.from_dict(h),
@@ -377,12 +384,27 @@ def calibrate_from_data(model, data: Trajectories, system: System, horizon: int 
 
 def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wise: bool = False):
     """Delta = L * Q + eps (Theorem 1); 0 at confidence 0 (no tightening). With ``horizon_wise``
-    one margin per horizon step from the horizon-wise calibration (an array)."""
+    one margin per horizon step from the horizon-wise calibration (an array).
+
+    A confidence the calibration cannot support (Q = +inf: fewer scores than
+    ceil(c / (1 - c)), a robot that would never move) raises ``ValueError`` saying how many
+    scores it needs."""
     if not 0.0 <= confidence < 1.0:
         raise ValueError(f"confidence must be in [0, 1), got {confidence}")
     if horizon_wise:
-        return calibrator.margins(confidence, lipschitz=lipschitz)
-    return float(calibrator.margin(confidence, lipschitz=lipschitz))
+        if getattr(calibrator, "horizon", None) is None:
+            raise ValueError("this calibration has no horizon-wise part")
+        part = calibrator.horizon
+        delta = calibrator.margins(confidence, lipschitz=lipschitz)
+    else:
+        part = calibrator
+        delta = float(calibrator.margin(confidence, lipschitz=lipschitz))
+    if not np.all(np.isfinite(delta)):
+        raise ValueError(f"confidence {confidence:g} needs at least {part.min_samples(confidence)} "
+                         f"{'horizon-wise ' if horizon_wise else ''}calibration scores, the "
+                         f"calibration has {part.n_samples_}: lower the confidence or calibrate "
+                         f"on more data")
+    return delta
 
 
 # -- the default model, trained, calibrated and cached -----------------------------------------------
@@ -443,20 +465,45 @@ def _usable_cache(directory: Path) -> bool:
     return True
 
 
+def cached_model(name: str, key: dict, build, cache: bool = True):
+    """(model, calibration) from the model cache file ``<name>-<hash of key>.kcp``, else
+    ``build() -> (model, calibration, extra)``, stored there atomically with the calibration,
+    the key and ``extra``. A cache that cannot be written is warned about once and bypassed;
+    an entry that cannot be read (corrupt, hostile, an older format) is warned about and rebuilt."""
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    path = cache_dir() / f"{name}-{digest}.kcp"
+    writable = cache and _usable_cache(path.parent)
+    if cache and os.path.lexists(path):
+        try:
+            model, extra = load_model(path)
+            return model, Calibration.from_dict(extra["calibration"])
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:  # a corrupt entry is rebuilt
+            _warn_once(f"rebuilding the unreadable cached model: {exc}")
+    model, calibration, extra = build()
+    if writable:
+        try:
+            save_model(model, path, extra={"calibration": calibration.to_dict(), "key": key, **extra})
+        except OutputError as exc:
+            _warn_once(f"cannot write the model cache: {exc}; the model is not cached")
+    return model, calibration
+
+
 def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: int = 0,
                   n_episodes: int = 100, steps: int = 50, n_calibration: int = 30,
-                  cache: bool = True, progress: bool = True):
+                  cache: bool = True, progress: bool = True, options: dict | None = None):
     """Train and calibrate the default model for a scenario's system, dt and disturbance.
 
     Cached on disk under a key of everything the numbers depend on: the calibration's task
     (``calibration_task``: the system with its parameters, layout and dynamics' fingerprint, the
     disturbance, radius, workspace, the controller's settings, the package version and the
     source of every kcpmpc module that training and calibration use, ``scenario.py`` included),
-    the code of the system's dynamics (its class and, for a user's system, its file), the lift,
-    dimension, seed and the data and calibration sizes. A system whose source is not visible is
-    never cached. The cache is ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``; one that cannot be
-    written is warned about once and bypassed, and an entry that cannot be read is warned about
-    and rebuilt. Returns (model, calibration).
+    the code of the system's dynamics (its class and, for a user's system, its file), the lift
+    and its options, dimension, seed and the data and calibration sizes. A system whose source
+    is not visible is never cached. The cache is ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``; one
+    that cannot be written is warned about once and bypassed, and an entry that cannot be read is
+    warned about and rebuilt (``cached_model``). Returns (model, calibration). ``lift`` is any
+    name of ``LIFT_NAMES`` (``auto`` chooses by validation, see ``fit_model``); ``options`` maps a
+    lift name to its ``make_model`` options (the MLP's training settings, for instance).
     """
     system_code = _system_code(like.system)
     if cache and system_code is None:
@@ -464,28 +511,18 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
                     like.system.name)
         cache = False
     key = {"task": calibration_task(like, n_calibration, seed + 1000), "system_code": system_code,
-           "lift": lift, "dim": dim, "seed": seed, "n_episodes": n_episodes, "steps": steps}
-    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
-    path = cache_dir() / f"{like.system.name}-{lift}-{digest}.kcp"
-    writable = cache and _usable_cache(path.parent)
-    if cache and path.exists():
-        try:
-            model, extra = load_model(path)
-            return model, Calibration.from_dict(extra["calibration"])
-        except (ValueError, KeyError, TypeError, AttributeError) as exc:  # a corrupt entry is rebuilt
-            _warn_once(f"rebuilding the unreadable cached model: {exc}")
-    system = like.system
-    data = collect_random(system, n_episodes, steps, seed=seed,
-                          process_std=like.disturbance.process_std, input_std=like.disturbance.input_std)
-    model = make_model(lift, system, dim, seed=seed)
-    if lift == "mlp":
-        model.set_params(progress=progress)
-    model.fit_trajectories(data)
-    calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress)
-    if writable:
-        try:
-            save_model(model, path, extra={"calibration": calibrator.to_dict(), "key": key,
-                                           "system": system.describe(), "n_train": data.n_samples})
-        except OutputError as exc:
-            _warn_once(f"cannot write the model cache: {exc}; the model is not cached")
-    return model, calibrator
+           "lift": lift, "options": options or {}, "dim": dim, "seed": seed,
+           "n_episodes": n_episodes, "steps": steps}
+
+    def build():
+        system = like.system
+        data = collect_random(system, n_episodes, steps, seed=seed, process_std=like.disturbance.process_std,
+                              input_std=like.disturbance.input_std)
+        fit_options = {name: ({"progress": progress} if name.startswith("mlp") else {})
+                       | (options or {}).get(name, {}) for name in LIFT_NAMES}
+        model, report = fit_model(lift, system, data, dim, seed=seed, options=fit_options)
+        calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress)
+        return model, calibrator, {"system": system.describe(), "n_train": data.n_samples,
+                                   "selection": report}
+
+    return cached_model(f"{like.system.name}-{lift}", key, build, cache)

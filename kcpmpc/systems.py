@@ -288,9 +288,10 @@ class KinematicBicycle(System):
 
     def stop_input(self, x):
         # brake toward zero speed without overshooting it in one step
+        # (an unknown, non-finite speed: no acceleration, the wheels straight)
         speed = float(np.asarray(x)[3])
-        a = np.clip(-speed / self.dt, self.u_lower[0], self.u_upper[0])
-        return np.array([a, 0.0])
+        a = np.clip(-speed / self.dt, self.u_lower[0], self.u_upper[0]) if math.isfinite(speed) else 0.0
+        return np.clip(np.array([a, 0.0]), self.u_lower, self.u_upper)
 
 
 # -- the registry -----------------------------------------------------------------------------------
@@ -300,7 +301,7 @@ _REGISTRY: Dict[str, Type[System]] = {"unicycle": Unicycle, "bicycle": Kinematic
 def register_system(name: str, cls: Type[System], replace: bool = False) -> Type[System]:
     """Make ``cls`` (a ``System`` subclass whose ``name`` is ``name``) known to ``make_system``,
     scenario files and the command line. Registering another class under a taken name needs
-    ``replace=True``. Returns ``cls`` (usable as a decorator through ``functools.partial``)."""
+    ``replace=True``. Returns ``cls``."""
     if not (isinstance(cls, type) and issubclass(cls, System)):
         raise ValueError(f"register_system({name!r}, ...): needs a subclass of kcpmpc.systems.System, "
                          f"got {cls!r}")
