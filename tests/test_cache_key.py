@@ -1,0 +1,92 @@
+"""The default model's cache can never serve a stale model: its key covers the code of a user
+system's dynamics (its class and the file beside it) and every kcpmpc module that training and
+calibration use (``scenario.py``, which draws the calibration tasks, included).
+
+Each case runs in a fresh interpreter (the user's system is registered there, and edited between
+runs as a user would edit it) sharing one cache directory; the cache's files are the seam."""
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+ROBOT = '''
+import numpy as np
+from kcpmpc.systems import System
+
+GAIN = {gain}
+
+
+class CacheRobot(System):
+    name = "cache_robot"
+    state_names = ("x", "y", "theta")
+    input_names = ("v", "omega")
+    angle_indices = (2,)
+    default_u_lower, default_u_upper = (-1.0, -2.0), (1.0, 2.0)
+    sample_lower, sample_upper = (-3.0, -3.0, -3.1), (3.0, 3.0, 3.1)
+
+    def step(self, x, u):
+        return x + self.dt * np.array([GAIN * u[0] * np.cos(x[2]), GAIN * u[0] * np.sin(x[2]),
+                                       {turn} * u[1]])
+'''
+
+SCRIPT = '''
+import json
+import numpy as np
+import kcpmpc
+from kcpmpc.scenario import parse_scenario
+from kcpmpc.simulation import cache_dir, default_model
+from kcpmpc.systems import register_system
+from cache_robot import CacheRobot
+
+register_system("cache_robot", CacheRobot)
+sc = parse_scenario({"system": {"name": "cache_robot"}, "start": [0, 0, 0], "targets": [[1, 0]],
+                     "obstacles": [{"shape": "circle", "center": [0.5, 1.0], "radius": 0.2}]})
+kw = dict(n_episodes=6, steps=20, n_calibration=1, progress=False)
+model, _ = default_model(sc, **kw)
+first = sorted(p.name for p in cache_dir().glob("*.kcp"))
+again, _ = default_model(sc, **kw)
+x, u = np.array([[0.0, 0.0, 0.3]]), np.array([[1.0, 1.0]])
+print(json.dumps({"kcpmpc": kcpmpc.__file__, "files": first, "after_reuse": sorted(p.name for p in cache_dir().glob("*.kcp")),
+                  "same": bool(np.array_equal(model.predict(x, u), again.predict(x, u))),
+                  "prediction": model.predict(x, u)[0].tolist()}))
+'''
+
+
+def run(tmp_path, package_root, gain="1.0", turn="1.0"):
+    (tmp_path / "user").mkdir(exist_ok=True)
+    (tmp_path / "user" / "cache_robot.py").write_text(ROBOT.format(gain=gain, turn=turn))
+    env = {"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "PYTHONDONTWRITEBYTECODE": "1",
+           "PYTHONPATH": f"{tmp_path / 'user'}{os.pathsep}{package_root}",
+           "KCPMPC_CACHE": str(tmp_path / "cache")}
+    proc = subprocess.run([sys.executable, "-c", textwrap.dedent(SCRIPT)], capture_output=True,
+                          text=True, env=env, timeout=300, check=False, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_a_changed_dynamics_or_kcpmpc_module_is_never_served_from_the_cache(tmp_path):
+    base = run(tmp_path, ROOT)
+    assert len(base["files"]) == 1 and base["after_reuse"] == base["files"] and base["same"]
+
+    # the user edits the dynamics of the same system name: a new entry, a different model
+    turned = run(tmp_path, ROOT, turn="0.5")
+    assert len(turned["files"]) == 2 and turned["prediction"] != base["prediction"]
+    assert abs(turned["prediction"][2] - (0.3 + 0.1 * 0.5)) < 1e-6  # learned from the new dynamics
+
+    # ... or a constant beside the class, in the same file
+    faster = run(tmp_path, ROOT, gain="1.5")
+    assert len(faster["files"]) == 3 and faster["prediction"][0] > base["prediction"][0]
+
+    # a copy of kcpmpc whose scenario.py differs (the generator of the calibration tasks)
+    copy = tmp_path / "kcpmpc-copy"
+    shutil.copytree(ROOT / "kcpmpc", copy / "kcpmpc", ignore=shutil.ignore_patterns("__pycache__"))
+    with open(copy / "kcpmpc" / "scenario.py", "a") as f:
+        f.write("\n# an edit\n")
+    edited = run(tmp_path, copy)
+    assert edited["kcpmpc"].startswith(str(copy))
+    assert len(edited["files"]) == 4
