@@ -143,6 +143,14 @@ def test_coverage(results):
     assert qs == sorted(qs)
 
 
+def test_scale(tmp_path, model_cache):
+    data, _ = _run("scale", tmp_path, model_cache, "--obstacles", "30", "--steps", "3")
+    (row,) = data["rows"]
+    assert row["obstacles"] == 30 and row["steps"] == 3
+    assert row["collision_steps"] == 0 and row["solver_failures"] == 0
+    assert 0 < row["step_median_ms"] <= row["step_p95_ms"] <= row["step_max_ms"]
+
+
 def test_bad_argument_exits_2(tmp_path):
     proc = subprocess.run([sys.executable, str(BENCH / "lifts.py"), "--jobs", "many"],
                           capture_output=True, text=True, timeout=60)
