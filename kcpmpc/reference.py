@@ -162,19 +162,25 @@ class _Extents:
 
     def __init__(self, obstacles: Sequence[Any]):
         from .obstacles import Circle
+        self.obstacles = obstacles
         self.centre0 = np.array([o._center0() for o in obstacles], dtype=float).reshape(-1, 2)
         self.velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
         self.period = np.array([o._period for o in obstacles], dtype=float)
-        shapes = [np.append(o.center, o.radius) if isinstance(o, Circle) else o.vertices.ravel()
-                  for o in obstacles]
-        self.extent = np.array([sh[2] if isinstance(o, Circle) else
-                                float(np.sqrt(np.max(np.sum((o.vertices - c) ** 2, axis=1))))
-                                for o, sh, c in zip(obstacles, shapes, self.centre0)])
-        self._shapes = shapes
+        circle = np.array([isinstance(o, Circle) for o in obstacles], dtype=bool)
+        self.extent = np.zeros(len(obstacles))
+        self.extent[circle] = [o.radius for o, c in zip(obstacles, circle) if c]
+        by_count = {}  # polygons grouped by vertex count: one array operation per group
+        for i in np.flatnonzero(~circle):
+            by_count.setdefault(len(obstacles[i].vertices), []).append(i)
+        for idx in by_count.values():
+            v = np.array([obstacles[i].vertices for i in idx])
+            self.extent[idx] = np.sqrt(np.max(np.sum((v - self.centre0[idx, None]) ** 2, axis=2), axis=1))
 
     def fingerprint(self, mask: np.ndarray) -> np.ndarray:
         """The selected obstacles' shapes, velocities and periods as one array."""
-        shapes = [sh for sh, keep in zip(self._shapes, mask) if keep]
+        from .obstacles import Circle
+        shapes = [np.append(o.center, o.radius) if isinstance(o, Circle) else o.vertices.ravel()
+                  for o, keep in zip(self.obstacles, mask) if keep]
         return np.concatenate(shapes + [self.velocity[mask].ravel(), self.period[mask],
                                         [len(sh) for sh in shapes]]) if shapes else np.zeros(0)
 
