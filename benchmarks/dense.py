@@ -66,7 +66,7 @@ def dense_run(system: str, layout: str, moving: float, radius: float, index: int
     return {"system": system, "layout": layout, "moving": moving, "radius": radius,
             "index": index, "n_obstacles": len(scenario.obstacles),
             "n_moving": int(sum(ob.moving for ob in scenario.obstacles)), **d,
-            "solve_ms": d["solve_ms"]["median"]}
+            "step_ms": d["step_ms"]["median"]}
 
 
 def summarise(runs: list) -> dict:
@@ -81,7 +81,7 @@ def summarise(runs: list) -> dict:
             "runs_with_collision": int(sum(r["collision_steps"] > 0 for r in runs)),
             "time_to_goal_s": C.summary(times),
             "obstacles": C.summary([r["n_obstacles"] for r in runs]),
-            "solve_ms_median": float(np.median([r["solve_ms"] for r in runs])) if runs else None}
+            "step_ms_median": float(np.median([r["step_ms"] for r in runs])) if runs else None}
 
 
 def figure(groups: list, runs: list, path) -> None:

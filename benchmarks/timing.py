@@ -10,8 +10,9 @@ obstacle slots, data function, the back-end's update, solve); ``total_ms`` adds 
 plan out; ``parts_ms`` splits it. The whole control step is the reference generator's call plus
 ``total_ms``. ``qp`` is the default back-end (``MPCSettings().solver``).
 
-Accuracy: a separate, untimed pass over the same runs solves every step's QP (``MPC.qp_data``)
-again with IPOPT at 1e-12 and records the largest difference in the first input per back-end.
+Accuracy: a separate, untimed pass over the same scenarios (one QP per step: the standstill probe
+off) solves every step's QP (``MPC.qp_data``) again with IPOPT at 1e-12 and records the largest
+difference in the first input per back-end.
 
 Model: a bilinear Koopman model (lift dimension 11) trained directly on random excitation of each
 scenario's system with its disturbance (``make_model('bilinear')``, no closed-loop calibration, so
@@ -205,8 +206,10 @@ def accuracy(args, setups) -> dict:
     for b in tqdm(args.backends, desc="accuracy"):
         worst = 0.0
         for name, sc, model, _ in setups:
+            # one QP per step (no standstill probe), so that qp_data is the QP the step solves
             mpc, ref = make_controller(sc, model, "rg", args.delta,
-                                       MPCSettings(horizon=args.horizon, solver=b))
+                                       MPCSettings(horizon=args.horizon, solver=b,
+                                                   standstill_iterations=0))
             step = mpc.step
             diffs = []
 
