@@ -8,7 +8,9 @@ the lift. For each system (the kinematic bicycle and ``benchmarks/lifts.py``'s A
 each model (``bilinear``, the lifted input of ``kcpmpc.lifting``; ``raw``, the same dictionary
 with the raw input, the model of the issue) and, on the bicycle, each disturbance (none; process
 std 0.01 on the position and heading, input std 0.05), the model is calibrated in closed loop on 6
-random tasks of at most 200 steps and run on 4 fresh ones with either margin at confidence 0.98. Reported per setting: the margins
+random tasks of at most 200 steps (440 to 900 windows) and run on 3 fresh ones (at most 300 steps)
+with either margin at confidence 0.95: Bonferroni over 10 steps at 0.98 needs 499 windows, which
+6 tasks do not always give (a calibration that cannot support the confidence is reported as such). Reported per setting: the margins
 (Delta; Delta_1 and Delta_N), success, collisions, min clearance, and on the fresh runs' own
 closed-loop errors: the coverage of the one-step error by the one-step quantile Q (Theorem 1's
 claim), and the share of plans whose every i-step error is within the margin the MPC enforces at
@@ -31,8 +33,8 @@ import lifts as L  # noqa: E402
 
 SYSTEMS = ("bicycle", "ackermann")
 MODELS = ("bilinear", "raw")
-CONFIDENCE = 0.98
-QUICK_CONFIDENCE = 0.9  # Bonferroni at 0.98 over 10 steps needs >= 499 calibration windows
+CONFIDENCE = 0.95  # Bonferroni at 0.98 over 10 steps needs >= 499 windows, 0.95 needs 199
+QUICK_CONFIDENCE = 0.9
 HORIZON = 10
 
 
@@ -64,12 +66,20 @@ def model_path(system: str, variant: str, noisy: bool, seed: int):
 
 
 def prepare(system_name: str, variant: str, noisy: bool, seed: int, quick: bool) -> dict:
-    """Fit and calibrate one model, save it for the workers; returns its margins."""
+    """Fit and calibrate one model and save it for the workers (a file of an earlier run with the
+    same settings is reused); returns its margins."""
     from kcpmpc.data import collect_random
     from kcpmpc.lifting import make_model
-    from kcpmpc.modelfile import save_model
-    from kcpmpc.simulation import calibrate
+    from kcpmpc.modelfile import load_model, save_model
+    from kcpmpc.simulation import Calibration, calibrate
 
+    settings = {"quick": bool(quick), "seed": int(seed), "horizon": HORIZON}
+    path = model_path(system_name, variant, noisy, seed)
+    conf = QUICK_CONFIDENCE if quick else CONFIDENCE
+    if path.exists():
+        _, extra = load_model(path)
+        if extra.get("settings") == settings:
+            return _margins(Calibration.from_dict(extra["calibration"]), system_name, variant, noisy, conf)
     like = tasks(system_name, noisy, 1, seed)[0]
     d = like.disturbance
     data = collect_random(like.system, 30 if quick else 100, 50, seed=seed, process_std=d.process_std,
@@ -80,10 +90,14 @@ def prepare(system_name: str, variant: str, noisy: bool, seed: int, quick: bool)
     model.fit_trajectories(data)
     cal = calibrate(model, like, n_scenarios=3 if quick else 6, seed=seed + 1000,
                     max_steps=150 if quick else 200, horizon=HORIZON, progress=False)
-    save_model(model, model_path(system_name, variant, noisy, seed), extra={"calibration": cal.to_dict()})
-    conf = QUICK_CONFIDENCE if quick else CONFIDENCE
+    save_model(model, path, extra={"calibration": cal.to_dict(), "settings": settings})
+    return _margins(cal, system_name, variant, noisy, conf)
+
+
+def _margins(cal, system_name: str, variant: str, noisy: bool, conf: float) -> dict:
     margins = cal.margins(conf)
     return {"system": system_name, "model": variant, "noisy": noisy, "confidence": conf,
+            "horizon_windows": int(cal.horizon.n_samples_),
             "delta": float(cal.margin(conf)), "delta_1": float(margins[0]),
             "delta_N": float(margins[-1]), "margins": [float(m) for m in margins],
             "calibration_samples": int(cal.n_samples_)}
@@ -98,9 +112,13 @@ def run(system_name: str, variant: str, noisy: bool, index: int, score: str, see
     model, extra = load_model(model_path(system_name, variant, noisy, seed))
     cal = Calibration.from_dict(extra["calibration"])
     conf = QUICK_CONFIDENCE if quick else CONFIDENCE
-    delta = margin_for(cal, conf, horizon_wise=(score == "horizon"))
+    try:
+        delta = margin_for(cal, conf, horizon_wise=(score == "horizon"))
+    except ValueError as exc:  # too few calibration windows for Bonferroni at this confidence
+        return {"system": system_name, "model": variant, "noisy": noisy, "score": score,
+                "unsupported": str(exc)}
     res = run_scenario(scenario, model, "rg", delta=delta, confidence=conf, seed=seed + index,
-                       max_steps=150 if quick else None)
+                       max_steps=150 if quick else 300)
     pos = list(scenario.system.position_indices)
     one = np.linalg.norm(res.trajectory[1:, pos] - res.predictions[:, pos], axis=1)
     multi = horizon_errors(model, res.trajectory, res.inputs, HORIZON, pos)
@@ -143,7 +161,7 @@ def main(argv=None) -> int:
     C.quiet_logs()
     L.register()
     noises = (False,) if args.quick else (False, True)
-    n_test = 1 if args.quick else 4
+    n_test = 1 if args.quick else 3
     settings = [(s, m, z) for s in SYSTEMS for m in MODELS for z in noises if s == "bicycle" or not z]
     prepared = C.parallel_map(prepare, [(*st, args.seed, args.quick) for st in settings], args.jobs,
                               desc="calibrations")
@@ -155,6 +173,9 @@ def main(argv=None) -> int:
         for score in ("one-step", "horizon"):
             mine = [r for r in runs if (r["system"], r["model"], r["noisy"], r["score"]) ==
                     (prep["system"], prep["model"], prep["noisy"], score)]
+            if any("unsupported" in r for r in mine):
+                rows.append({**prep, "score": score, "runs": 0, "unsupported": mine[0]["unsupported"]})
+                continue
             n = len(mine)
             windows = sum(r["windows"] for r in mine)
             rows.append({**prep, "score": score, "runs": n,
