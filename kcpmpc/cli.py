@@ -244,15 +244,22 @@ def cmd_train(args) -> int:
 
 def cmd_evaluate(args) -> int:
     from .lifting import evaluate_model, load_model
+    from .modelfile import ModelFileError
     from .systems import make_system
 
     _check_outputs(files=[args.json_out])
     model, extra = load_model(args.model)
-    spec = dict(extra.get("system") or {"name": "unicycle"})
-    name = spec.pop("name")
-    system = make_system(name, **spec)
+    spec = extra.get("system") or {"name": "unicycle"}
+    if not isinstance(spec, dict) or not isinstance(spec.get("name"), str):
+        raise ModelFileError(args.model, "extra.system must be an object with a system name")
+    spec = dict(spec)
+    system = make_system(spec.pop("name"), **spec)
+    if (model.n_x_, model.n_u_) != (system.n_x, system.n_u):
+        raise ModelFileError(args.model, f"a model of {model.n_x_} states and {model.n_u_} inputs "
+                             f"cannot be of the {system.name} it records")
     out = evaluate_model(model, system, seed=args.seed)
-    out["n_train"] = int(extra.get("n_train", 0))
+    n_train = extra.get("n_train", 0)
+    out["n_train"] = n_train if isinstance(n_train, int) and not isinstance(n_train, bool) else 0
     for key in ("one_step_position_error", "horizon_position_error"):
         print(f"{key:>26}: median {out[key]['median']:.4g} m, q98 {out[key]['q98']:.4g} m")
     print(f"{'lift':>26}: {out['lift']} (p = {out['dim']}, trained on {out['n_train']} transitions)")

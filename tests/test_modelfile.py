@@ -414,31 +414,23 @@ FINITE_JSON = st.recursive(st.none() | st.booleans() | st.integers(-10**6, 10**6
 
 
 @pytest.fixture(scope="module")
-def calibrated_file(tmp_path_factory, unicycle_data):
-    """A unicycle model with its system and a 30-score calibration: at confidence 0.99 every
-    run is refused before it starts, so the fuzzing below only exercises reading the file."""
-    from kcpmpc.conformal import ConformalCalibrator
-    from kcpmpc.simulation import Calibration
-
+def recorded_file(unicycle_data):
+    """A unicycle model and the extra ``kcpmpc train`` records with it."""
     system = Unicycle()
     model = make_model("bilinear", system, 11).fit_trajectories(unicycle_data)
     describe = getattr(system, "describe", None)
-    extra = {"system": describe() if describe else {"name": "unicycle", **system.params()},
-             "calibration": Calibration(ConformalCalibrator().fit_scores(np.full(30, 0.01))).to_dict(),
-             "n_train": 600}
-    path = tmp_path_factory.mktemp("calibrated") / "m.kcp"
-    save_model(model, path, extra)
-    return model, extra
+    return model, {"system": describe() if describe else {"name": "unicycle", **system.params()},
+                   "n_train": 600}
 
 
-@FUZZ
-@given(key=st.sampled_from(["system", "calibration", "n_train"]), value=FINITE_JSON)
-def test_fuzz_extra_read_by_the_command_line(calibrated_file, tmp_path, capsys, key, value):
-    """Whatever a model file's extra holds, ``run --model`` ends in exit status 2 with one line
-    (the confidence is refused at the latest), never a traceback."""
-    model, extra = calibrated_file
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(key=st.sampled_from(["system", "n_train", "selection"]), value=FINITE_JSON)
+def test_fuzz_extra_read_by_the_command_line(recorded_file, tmp_path, capsys, key, value):
+    """Whatever a model file's extra holds, ``evaluate`` either works or ends in exit status 2
+    with one line, never a traceback."""
+    model, extra = recorded_file
     path = tmp_path / "fuzz.kcp"
     save_model(model, path, {**extra, key: value})
-    assert main(["run", "single_obstacle", "--model", str(path), "--confidence", "0.99"]) == 2
+    rc = main(["evaluate", str(path)])
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("kcpmpc: error:"), err
+    assert rc == 0 or (rc == 2 and len(err) == 1 and err[0].startswith("kcpmpc: error:")), (rc, err)
