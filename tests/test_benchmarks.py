@@ -71,7 +71,7 @@ def test_lifts(results):
         assert by[system, "bilinear"]["horizon_median"] < 0.1 * by[system, "edmd"]["horizon_median"]
         auto = by[system, "auto"]
         val = auto["validation"]
-        assert set(val) == {"edmd", "bilinear", "mlp", "mlp-bilinear"}
+        assert set(val) == {"edmd", "bilinear", "mlp-bilinear"}  # --quick: no linear-in-u MLP
         assert auto["chosen"] == min(val, key=lambda k: (val[k]["q98"], val[k]["median"]))
     assert len(data["runs"]) == 3 * 5 and "mlp-bilinear" in stdout  # auto's runs are its choice's
 
@@ -144,6 +144,25 @@ def test_coverage(results):
     split = [r for r in data["summary"] if r["variant"] == "split"]
     deltas = [r["delta"] for r in split]
     assert deltas == sorted(deltas) and deltas[0] > 1e-3  # noise makes the scores non-trivial
+
+
+def test_dense(results):
+    data, stdout = results["dense"]
+    assert data["benchmark"] == "dense" and data["quick"] is True
+    runs = data["runs"]
+    assert {(r["system"], r["layout"]) for r in runs} == {
+        (s, lay) for s in ("unicycle", "bicycle") for lay in ("grid", "scatter")}
+    for r in runs:
+        assert 30 <= r["n_obstacles"] <= 100 and r["n_moving"] > 0
+        # every run says why it ended, consistently with its own record
+        assert r["termination"] in ("reached", "max_steps", "stalled", "stopped")
+        assert (r["termination"] == "reached") == r["reached_all"]
+        assert r["steps_without_progress"] <= r["max_steps_without_progress"] <= r["steps"]
+    o = data["overall"]
+    assert o["runs"] == len(runs) == sum(g["runs"] for g in data["groups"])
+    assert o["success"]["k"] == sum(r["reached_all"] and r["collision_steps"] == 0 for r in runs)
+    assert sum(o["terminations"].values()) == len(runs) and o["silent_failures"] == 0
+    assert "overall: success" in stdout
 
 
 def test_bad_argument_exits_2(tmp_path):
