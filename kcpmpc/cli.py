@@ -376,7 +376,8 @@ def cmd_evaluate(args) -> int:
                          f"episodes with --data FILE")
     else:
         out = evaluate_model(model, system, seed=args.seed)
-    out["n_train"] = int(extra.get("n_train", 0))
+    n_train = extra.get("n_train", 0)
+    out["n_train"] = n_train if isinstance(n_train, int) and not isinstance(n_train, bool) else 0
     for key in ("one_step_position_error", "horizon_position_error"):
         print(f"{key:>26}: median {out[key]['median']:.4g} m, q98 {out[key]['q98']:.4g} m")
     print(f"{'lift':>26}: {out['lift']} (p = {out['dim']}, trained on {out['n_train']} transitions)")
