@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import inspect
 import json
 import logging
 import os
@@ -27,6 +28,7 @@ from . import __version__
 from .conformal import EPS, AdaptiveConformal, ConformalCalibrator, HorizonCalibrator
 from .data import collect_random
 from .atomic import OutputError, check_writable, clean_stale
+from .data import Trajectories
 from .lifting import LIFT_NAMES, fit_model
 from .modelfile import load_model, save_model
 from .mpc import MPC, MPCSettings
@@ -38,10 +40,12 @@ from .progress import ProgressMonitor
 from .qp import Status
 from .reference import ReferenceGenerator, TargetOnlyReference
 from .scenario import DEFAULT_BOX, Scenario, random_scenario
+from .systems import System
 
 __all__ = ["CONTROLLERS", "RunResult", "Calibration", "DeployedCalibration", "make_controller",
-           "run_scenario", "calibrate", "calibrate_deployed", "calibration_episode", "horizon_errors", "training_scenarios", "default_model", "margin_for",
-           "cache_dir", "cached_model"]
+           "run_scenario", "calibrate", "calibrate_deployed", "calibrate_from_data",
+           "calibration_episode", "calibration_task", "horizon_errors", "training_scenarios",
+           "default_model", "margin_for", "cache_dir", "cached_model"]
 
 log = logging.getLogger(__name__)
 CONTROLLERS = ("rg", "soft", "nlp")
@@ -304,10 +308,13 @@ class DeployedCalibration:
 
 @dataclass
 class Calibration:
-    """The closed-loop calibration of a model: the paper's one-step calibrator at the nominal
-    collection margin ``runs["delta"]`` and, beyond the paper, the horizon-wise one (i-step-ahead
-    errors, i = 1..N, Bonferroni over the horizon); ``deployed`` holds, per confidence, the
-    calibration at the deployed margin (``calibrate_deployed``), which ``margin_for`` uses.
+    """The calibration of a model: the paper's one-step calibrator (in closed loop at the nominal
+    collection margin ``runs["delta"]``, or from recorded logs) and, beyond the paper, the
+    horizon-wise one (i-step-ahead errors, i = 1..N, Bonferroni over the horizon); ``deployed``
+    holds, per confidence, the calibration at the deployed margin (``calibrate_deployed``), which
+    ``margin_for`` uses; ``obtained`` says how it was obtained (JSON; ``method`` is
+    ``closed_loop`` with the ``task`` it was run for, or ``recorded_data`` with the file's name
+    and hash).
 
     Attribute access falls through to ``one_step`` (``quantile``, ``margin``, ``n_samples_``...).
     """
@@ -316,9 +323,10 @@ class Calibration:
     horizon: Optional[HorizonCalibrator] = None
     runs: dict = field(default_factory=dict)
     deployed: dict = field(default_factory=dict)
+    obtained: dict = field(default_factory=dict)
 
     def __getattr__(self, name):
-        if name in ("one_step", "horizon", "runs", "deployed"):
+        if name in ("one_step", "horizon", "runs", "deployed", "obtained"):
             raise AttributeError(name)
         return getattr(self.one_step, name)
 
@@ -334,12 +342,13 @@ class Calibration:
 
     def to_dict(self) -> dict:
         """The one-step calibrator's dict (so ``ConformalCalibrator.from_dict`` reads it too) with
-        the horizon-wise calibrator under ``"horizon"``, the collection settings under ``"runs"``
-        and the deployed calibrations under ``"deployed"``."""
+        the horizon-wise calibrator under ``"horizon"``, the collection settings under ``"runs"``,
+        the deployed calibrations under ``"deployed"`` and the provenance under ``"obtained"``."""
         return {**self.one_step.to_dict(),
                 "horizon": None if self.horizon is None else self.horizon.to_dict(),
                 "runs": dict(self.runs),
-                "deployed": [d.to_dict() for d in self.deployed.values()]}
+                "deployed": [d.to_dict() for d in self.deployed.values()],
+                "obtained": self.obtained}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Calibration":
@@ -348,8 +357,11 @@ class Calibration:
                              f"got {type(d).__name__}")
         h = d.get("horizon")
         deployed = [DeployedCalibration.from_dict(e) for e in d.get("deployed", [])]
+        obtained = d.get("obtained")
         return cls(ConformalCalibrator.from_dict(d), None if h is None else HorizonCalibrator.from_dict(h),
-                   dict(d.get("runs", {})), {_confidence_key(e.confidence): e for e in deployed})
+                   runs=dict(d.get("runs", {})),
+                   deployed={_confidence_key(e.confidence): e for e in deployed},
+                   obtained=obtained if isinstance(obtained, dict) else {})
 
 
 def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
@@ -388,6 +400,32 @@ def _factory_episode(model, scenario: Scenario, controller: str, delta: float, s
     return calibration_episode(model, scenario, controller, delta, seed, max_steps, horizon, plant)
 
 
+def _fit_calibration(model, episodes: Trajectories, predictions: List[np.ndarray], pos, horizon: int,
+                     obtained: dict) -> Calibration:
+    """Conformal scores of recorded episodes: the one-step position errors of ``predictions``
+    (one array per episode) and the i-step-ahead errors of the model rolled out along them."""
+    x_true = np.vstack([x[1:] for x in episodes.states])
+    multi = np.vstack([horizon_errors(model, x, u, horizon, pos)
+                       for x, u in zip(episodes.states, episodes.inputs)])
+    one = ConformalCalibrator(norm_indices=pos).fit(x_true, np.vstack(predictions))
+    hor = HorizonCalibrator(horizon, method="union", norm_indices=pos).fit_scores(multi) if len(multi) else None
+    return Calibration(one, hor, obtained=obtained)
+
+
+def calibration_task(like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
+                     delta: float = 0.05, max_steps: int = 300, horizon: int = 10) -> dict:
+    """Everything a closed-loop calibration's numbers depend on (JSON): the task's system
+    (``System.describe``: parameters, layout, dynamics' fingerprint), disturbance, radius and
+    workspace, the calibration's settings, the deployment controller's settings, the code."""
+    return {"system": like.system.describe(), "disturbance": like.disturbance.to_dict(),
+            "radius": like.agent_radius,
+            "workspace": like.workspace.to_dict() if like.workspace is not None else None,
+            "n_scenarios": n_scenarios, "seed": seed, "controller": controller, "delta": delta,
+            "max_steps": max_steps, "horizon": horizon,
+            "settings": repr(MPCSettings()) + repr(ReferenceGenerator()),
+            "version": __version__, "code": _code_fingerprint()}
+
+
 def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
               delta: float = 0.05, max_steps: int = CALIBRATION_STEPS, horizon: Optional[int] = 10,
               progress: bool = True,
@@ -399,7 +437,7 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
     ``horizon`` None); fit the calibrators on the position error. ``delta`` is the margin the
     runs use (a nominal one; ``calibrate_deployed`` recalibrates at the deployed margin).
     ``plant_factory(scenario)`` gives the plant of each training scenario (default
-    ``SystemPlant.from_scenario``).
+    ``SystemPlant.from_scenario``). The result records ``calibration_task`` as ``obtained``.
 
     The episodes run through ``parallel_map`` over ``jobs`` workers (or the cluster of an
     enclosing ``joblib.parallel_config``); episode i has seed ``seed + i``, so the result does not
@@ -422,7 +460,8 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
             hor = HorizonCalibrator(horizon, method="union", norm_indices=pos).fit_scores(errors)
     runs = {"n_scenarios": int(n_scenarios), "seed": int(seed), "controller": controller,
             "delta": float(delta), "max_steps": int(max_steps)}
-    return Calibration(one, hor, runs)
+    task = calibration_task(like, n_scenarios, seed, controller, delta, max_steps, horizon)
+    return Calibration(one, hor, runs=runs, obtained={"method": "closed_loop", "task": task})
 
 
 def calibrate_deployed(model, like: Scenario, calibration: Calibration, confidence: float,
@@ -477,6 +516,19 @@ def calibrate_deployed(model, like: Scenario, calibration: Calibration, confiden
     return entry
 
 
+def calibrate_from_data(model, data: Trajectories, system: System, horizon: int = 10,
+                        obtained: Optional[dict] = None) -> Calibration:
+    """Conformal calibration from recorded closed-loop logs (the robot under the deployment
+    controller): the scores are the model's one-step position errors along the recorded
+    episodes and its i-step-ahead errors rolled out with the recorded inputs. ``obtained``
+    describes the data (default ``{"method": "recorded_data"}``)."""
+    if data.n_samples == 0:
+        raise ValueError("no transitions to calibrate on")
+    predictions = [model.predict(x[:-1], u) for x, u in zip(data.states, data.inputs)]
+    return _fit_calibration(model, data, predictions, list(system.position_indices), horizon,
+                            {"method": "recorded_data", **(obtained or {})})
+
+
 def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wise: bool = False):
     """Delta = L * Q + eps (Theorem 1); 0 at confidence 0 (no tightening). A ``Calibration``
     with a calibration at the deployed margin for ``confidence`` (``calibrate_deployed``) gives
@@ -509,16 +561,34 @@ def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wi
 
 
 # -- the default model, trained, calibrated and cached -----------------------------------------------
+_NOT_IN_THE_NUMBERS = ("__init__.py", "__main__.py", "cli.py", "plotting.py")
+
+
 def _code_fingerprint() -> str:
-    """Hash of the source of every module a calibrated model depends on: a changed controller
-    or model never reuses a model calibrated by an older one."""
-    from . import (conformal, data, encoder, lifting, mpc, obstacles, problem, progress, qp,
-                   reference, systems)
+    """Hash of the source of every kcpmpc module but the command line and the figures (so a
+    module added later is covered too): a changed controller, model, scenario generator or
+    calibration never reuses a model calibrated by an older one."""
     h = hashlib.sha256()
-    for module in (systems, data, lifting, encoder, conformal, obstacles, problem, qp, mpc,
-                   reference, progress):
-        h.update(Path(module.__file__).read_bytes())
-    h.update(Path(__file__).read_bytes())
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        if path.name not in _NOT_IN_THE_NUMBERS:
+            h.update(path.name.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _system_code(system: System) -> Optional[str]:
+    """Hash of the code of a system's dynamics: its class's source and, for a system defined
+    outside kcpmpc, the whole file that defines it (helpers beside the class); None when the
+    source is not visible."""
+    fingerprint = system.dynamics_fingerprint()
+    if fingerprint is None:
+        return None
+    h = hashlib.sha256(fingerprint.encode())
+    try:
+        source = Path(inspect.getsourcefile(type(system)) or "")
+        if source.is_file() and source.parent != Path(__file__).parent:
+            h.update(source.read_bytes())
+    except (OSError, TypeError):
+        return None
     return h.hexdigest()[:16]
 
 
@@ -583,27 +653,30 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
                   confidence: Optional[float] = None, jobs: Optional[int] = -1):
     """Train and calibrate the default model for a scenario's system, dt and disturbance.
 
-    Cached on disk under a key of every setting that changes the result (package version,
-    system and its parameters, disturbance, radius, workspace, lift, dimension, seed, data and
-    calibration sizes, the controller's default settings, the source of the modules involved), so
-    a changed setting or a changed version of the code never reuses a stale model. The cache is
-    ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``; one that cannot be written is warned about once and
-    bypassed, and an entry that cannot be read is warned about and rebuilt. Returns
-    (model, calibrator). ``lift`` is any name of ``LIFT_NAMES`` (``auto`` chooses by validation,
-    see ``fit_model``); ``options`` maps a lift name to its ``make_model`` options (the MLP's
-    training settings, for instance). With ``confidence`` the calibration at the deployed margin
-    for it is computed when missing (``calibrate_deployed``) and stored in the cached file, so
-    ``margin_for(calibrator, confidence)`` gives the deployed margin. ``jobs``: workers of the
-    calibration runs (``calibrate``; not part of the key, the result does not depend on it).
+    Cached on disk under a key of everything the numbers depend on: the calibration's task
+    (``calibration_task``: the system with its parameters, layout and dynamics' fingerprint, the
+    disturbance, radius, workspace, the controller's settings, the package version and the
+    source of every kcpmpc module that training and calibration use, ``scenario.py`` included),
+    the code of the system's dynamics (its class and, for a user's system, its file), the lift
+    and its options, dimension, seed and the data and calibration sizes. A system whose source
+    is not visible is never cached. The cache is ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``; one
+    that cannot be written is warned about once and bypassed, and an entry that cannot be read is
+    warned about and rebuilt (``cached_model``). Returns (model, calibration). ``lift`` is any
+    name of ``LIFT_NAMES`` (``auto`` chooses by validation, see ``fit_model``); ``options`` maps a
+    lift name to its ``make_model`` options (the MLP's training settings, for instance).
+    With ``confidence`` the calibration at the deployed margin for it is computed when missing
+    (``calibrate_deployed``) and stored in the cached file, so ``margin_for(calibrator,
+    confidence)`` gives the deployed margin. ``jobs``: workers of the calibration runs
+    (``calibrate``; not part of the key, the result does not depend on it).
     """
-    key = {"version": __version__, "system": like.system.name, "params": like.system.params(),
-           "disturbance": like.disturbance.to_dict(), "radius": like.agent_radius,
-           "workspace": like.workspace.to_dict() if like.workspace is not None else None,
-           "lift": lift, "options": options or {}, "dim": dim, "seed": seed, "n_episodes": n_episodes, "steps": steps,
-           "n_calibration": n_calibration,
-           # the deployment controller the calibration runs under, settings and code
-           "controller": repr(MPCSettings()) + repr(ReferenceGenerator()),
-           "code": _code_fingerprint()}
+    system_code = _system_code(like.system)
+    if cache and system_code is None:
+        log.warning("system %r: the source of its dynamics is not visible; the model is not cached",
+                    like.system.name)
+        cache = False
+    key = {"task": calibration_task(like, n_calibration, seed + 1000), "system_code": system_code,
+           "lift": lift, "options": options or {}, "dim": dim, "seed": seed,
+           "n_episodes": n_episodes, "steps": steps}
 
     def build():
         system = like.system
@@ -614,8 +687,8 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
         model, report = fit_model(lift, system, data, dim, seed=seed, options=fit_options)
         calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress,
                                jobs=jobs)
-        return model, calibrator, {"system": {"name": system.name, **system.params()},
-                                   "n_train": data.n_samples, "selection": report}
+        return model, calibrator, {"system": system.describe(), "n_train": data.n_samples,
+                                   "selection": report}
 
     def deploy(model, calibration) -> bool:
         if confidence is None or calibration.at(confidence) is not None:
