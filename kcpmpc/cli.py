@@ -197,20 +197,21 @@ def _data_record(path, data) -> dict:
             "episodes": data.n_episodes, "transitions": data.n_samples}
 
 
-def _model_for(scenario, args):
-    """(model, calibration) from --model or the cached default model.
+def _model_for(scenario, args, confidence=None):
+    """(model, calibration) from --model or the cached default model; with ``confidence`` also
+    calibrated at the margin it deploys (``calibrate_deployed``).
 
     A model file must record the scenario's system (name, state layout, dt); its stored
     calibration is reused when it was obtained from recorded data of that system or in closed
-    loop for this very task (``calibration_task``), else the model is calibrated now and the
-    calibration stored in the file for the next run."""
+    loop for this very task (``calibration_task``), else the model is calibrated now; what was
+    calibrated is stored in the file for the next run."""
     from .modelfile import load_model, save_model
-    from .simulation import Calibration, calibrate, calibration_task, default_model
+    from .simulation import Calibration, calibrate, calibrate_deployed, calibration_task, default_model
     from .systems import layout_mismatch
 
     if not args.model:
         return default_model(scenario, lift=args.lift, seed=args.seed, cache=not args.no_cache,
-                             n_calibration=args.calibration_runs)
+                             n_calibration=args.calibration_runs, confidence=confidence)
     model, extra = load_model(args.model)
     record = extra.get("system")
     if not isinstance(record, dict):
@@ -224,6 +225,7 @@ def _model_for(scenario, args):
         print(f"kcpmpc: note: the model was trained with {scenario.system.name} parameters "
               f"{record.get('params')}, the scenario has {scenario.system.params()}", file=sys.stderr)
     task = json.loads(json.dumps(calibration_task(scenario, n_scenarios=args.calibration_runs)))
+    calibration, changed = None, False
     if "calibration" in extra:
         stored = Calibration.from_dict(extra["calibration"])
         how = stored.obtained
@@ -232,14 +234,20 @@ def _model_for(scenario, args):
                       else "closed loop on this task")
             print(f"using the calibration stored in {args.model} ({source}, "
                   f"{stored.n_samples_} scores)", file=sys.stderr)
-            return model, stored
-    print("calibrating the model in closed loop on random training scenarios ...", file=sys.stderr)
-    calibration = calibrate(model, scenario, n_scenarios=args.calibration_runs)
-    try:
-        save_model(model, args.model, extra={**extra, "calibration": calibration.to_dict()})
-        print(f"stored the calibration in {args.model}", file=sys.stderr)
-    except (OSError, ValueError) as exc:
-        print(f"kcpmpc: warning: cannot store the calibration in {args.model}: {exc}", file=sys.stderr)
+            calibration = stored
+    if calibration is None:
+        print("calibrating the model in closed loop on random training scenarios ...", file=sys.stderr)
+        calibration, changed = calibrate(model, scenario, n_scenarios=args.calibration_runs), True
+    if confidence and calibration.at(confidence) is None and calibration.runs:
+        print(f"calibrating at the deployed margin for confidence {confidence} ...", file=sys.stderr)
+        calibrate_deployed(model, scenario, calibration, confidence)
+        changed = True
+    if changed:
+        try:
+            save_model(model, args.model, extra={**extra, "calibration": calibration.to_dict()})
+            print(f"stored the calibration in {args.model}", file=sys.stderr)
+        except (OSError, ValueError) as exc:
+            print(f"kcpmpc: warning: cannot store the calibration in {args.model}: {exc}", file=sys.stderr)
     return model, calibration
 
 
@@ -448,7 +456,7 @@ def cmd_run(args) -> int:
     if args.controller not in ("rg", "soft", "nlp"):
         raise UsageError(f"--controller {args.controller} runs on IR-SIM worlds (a .yaml file) only")
     scenario = _load_scenario(args.scenario)
-    model, calibrator = _model_for(scenario, args)
+    model, calibrator = _model_for(scenario, args, None if args.horizon_wise else args.confidence)
     delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
     online = None
     if args.aci is not None:

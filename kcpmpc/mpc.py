@@ -72,6 +72,11 @@ class MPCSettings:
     more, every step takes the nearest ones (to the robot and its previous plan), so a
     scene of 1,000 obstacles costs what one of 16 does. An obstacle outside the slots is not
     constrained: keep the slots more than the obstacles within reach of one horizon.
+    standstill, standstill_probe, standstill_iterations: when the previous plan keeps every
+    position within ``standstill`` metres of the robot, the model is linearised along a probing
+    plan instead (every input at ``standstill_probe`` of its half range from the middle of its
+    bounds) and re-linearised along each solution, ``standstill_iterations`` solves in all (a
+    sequential QP; see ``MPC._step_standstill``); ``standstill_iterations`` 0 turns it off.
     ipopt: extra IPOPT options.
     """
 
@@ -89,19 +94,25 @@ class MPCSettings:
     formulation: Optional[str] = None
     compile: bool = False
     obstacle_slots: int = 16
+    standstill: float = 0.02
+    standstill_probe: float = 0.1
+    standstill_iterations: int = 3
     ipopt: dict = field(default_factory=dict)
 
     def __post_init__(self):
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or self.horizon < 1:
             raise ValueError(f"horizon must be a positive integer, got {self.horizon!r}")
         for f in ("position_weight", "terminal_weight", "rate_weight", "slack_quadratic",
-                  "slack_linear", "slack_max"):
+                  "slack_linear", "slack_max", "standstill", "standstill_probe"):
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"{f} must be a finite number >= 0, got {v!r}")
         w = np.atleast_1d(np.asarray(self.input_weight, dtype=float))
         if not np.all(np.isfinite(w)) or np.any(w < 0):
             raise ValueError(f"input_weight must be finite and >= 0, got {self.input_weight!r}")
+        n = self.standstill_iterations
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+            raise ValueError(f"standstill_iterations must be an integer >= 0, got {n!r}")
         if self.constraint not in CONSTRAINT_FORMS:
             raise ValueError(f"constraint must be one of {CONSTRAINT_FORMS}, got {self.constraint!r}")
         if isinstance(self.solver, str) and self.solver not in qp_solver_names():
@@ -392,12 +403,14 @@ class MPC:
                              f"(2,) or ({N}, 2), got {x.shape} and {ref.shape}")
         return x, (np.tile(ref, N) if ref.shape == (2,) else ref.ravel())
 
-    def _theta(self, x, ref, t, obstacles=None):
-        """The shifted previous inputs and the parameters, stacked as CasADi's column-major
-        ``vec``: a row-major (N, n) array ravelled equals vec of its (n, N) transpose. Obstacles
-        move with their measured velocity over the horizon."""
+    def _theta(self, x, ref, t, obstacles=None, ubar=None):
+        """The inputs to linearise along (``ubar``, by default the shifted previous ones) and the
+        parameters, stacked as CasADi's column-major ``vec``: a row-major (N, n) array ravelled
+        equals vec of its (n, N) transpose. Obstacles move with their measured velocity over the
+        horizon."""
         N, m = self.N, self.m
-        ubar = np.zeros(N * m) if self._w is None else self._shifted(self._w[:m * N], m, N)
+        if ubar is None:
+            ubar = np.zeros(N * m) if self._w is None else self._shifted(self._w[:m * N], m, N)
         slots = self._obstacle_params(x, t, obstacles)
         return ubar, np.concatenate([x, ubar, ref, self._u_prev, self.delta, slots])
 
@@ -469,7 +482,9 @@ class MPC:
     def qp_data(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
                 obstacles: Optional[Sequence] = None) -> QPData:
         """The QP that ``step(x, reference, t, obstacles)`` would hand the back-end now (after
-        the same tightening), without solving it or changing the controller's state."""
+        the same tightening), without solving it or changing the controller's state: the one
+        linearised along the shifted previous plan (from a standing plan the step solves
+        ``standstill_iterations`` QPs linearised along a probe instead, ``_step_standstill``)."""
         if not self.qp:
             raise ValueError("qp_data needs the halfspace (QP) form")
         x, ref = self._inputs(x, reference)
@@ -492,11 +507,46 @@ class MPC:
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(ref))):
             return self._fallback(x, Status.FALLBACK_NAN_INPUT, "a non-finite state or reference",
                                   t_start, 0.0)
-        ubar, theta = self._theta(x, ref, t, obstacles)
+        if self.settings.standstill_iterations and self._stands_still(x):
+            return self._step_standstill(x, ref, t, obstacles, t_start)
+        return self._solve(x, *self._theta(x, ref, t, obstacles), t_start)
+
+    def _solve(self, x, ubar, theta, t_start) -> MPCStep:
         self._t_parameters = self._t_data = time.perf_counter()
         if self.qp:
             return self._step_qp(x, theta, t_start)
         return self._step_nlp(x, ubar, theta, t_start)
+
+    def _stands_still(self, x) -> bool:
+        """No previous plan, or one that keeps every position within ``standstill`` of x."""
+        if self._w is None:
+            return True
+        return float(np.max(np.linalg.norm(self._plan - x[self._pos], axis=1))) < self.settings.standstill
+
+    def _step_standstill(self, x, ref, t, obstacles, t_start) -> MPCStep:
+        """The step from a standing plan: a few sequential QPs from a probing linearisation.
+
+        Linearised along a plan that stands still, the bilinear model z+ = A z + B u +
+        sum_i u_i H_i z loses the products of inputs: d z+ = (A + sum_i ubar_i H_i) dz + (B +
+        [H_i zbar]) du has no term du_i H_i dz, so turning (omega) has no predicted effect on
+        where driving (v) takes the robot. Wherever driving straight ahead or back does not bring
+        the robot nearer its waypoint (wedged beside an obstacle, the waypoint to the side), the
+        QP's optimum is then to stand, step after step: a deadlock without a collision, a slack
+        or a solver failure (measured on a 10 x 5 grid of circles: 1,200 steps standing 2 mm from a
+        circle). So: linearise along a probing plan that moves (``standstill_probe``), solve,
+        re-linearise along the solution at the same state, ``standstill_iterations`` solves in
+        all; the last one is the step. Plans that move are linearised along as before."""
+        s, N = self.settings, self.N
+        lo, hi = self.system.u_lower, self.system.u_upper
+        ubar = np.tile((lo + hi) / 2 + s.standstill_probe * (hi - lo) / 2, N)
+        u_prev = self._u_prev.copy()
+        for _ in range(s.standstill_iterations):
+            self._u_prev = u_prev  # each solve's rate penalty is against the applied input
+            step = self._solve(x, *self._theta(x, ref, t, obstacles, ubar), t_start)
+            if step.failed:
+                return step
+            ubar = step.inputs.ravel()
+        return step
 
     def _step_qp(self, x, theta, t_start) -> MPCStep:
         self._qp_args[0][:] = theta

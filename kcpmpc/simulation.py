@@ -26,8 +26,8 @@ from tqdm.auto import tqdm
 
 from . import __version__
 from .conformal import AdaptiveConformal, ConformalCalibrator, HorizonCalibrator
-from .atomic import OutputError, check_writable, clean_stale
 from .data import Trajectories, collect_random
+from .atomic import OutputError, check_writable, clean_stale
 from .lifting import LIFT_NAMES, fit_model
 from .modelfile import load_model, save_model
 from .mpc import MPC, MPCSettings
@@ -35,13 +35,15 @@ from .obstacles import min_signed_distance
 from .plant import SystemPlant
 from .protocols import Plant
 from .progress import ProgressMonitor
+from .qp import Status
 from .reference import ReferenceGenerator, TargetOnlyReference
 from .scenario import Scenario, random_scenario
 from .systems import System
 
-__all__ = ["CONTROLLERS", "RunResult", "Calibration", "make_controller", "run_scenario",
-           "calibrate", "calibrate_from_data", "calibration_task", "horizon_errors",
-           "training_scenarios", "default_model", "margin_for", "cache_dir", "cached_model"]
+__all__ = ["CONTROLLERS", "RunResult", "Calibration", "DeployedCalibration", "make_controller",
+           "run_scenario", "calibrate", "calibrate_deployed", "calibrate_from_data", "calibration_task",
+           "calibration_episode", "horizon_errors", "training_scenarios", "default_model", "margin_for",
+           "cache_dir", "cached_model"]
 
 log = logging.getLogger(__name__)
 CONTROLLERS = ("rg", "soft", "nlp")
@@ -224,7 +226,7 @@ def run_scenario(scenario: Scenario, model, controller: str = "rg", delta: float
                 break
         monitor.update(x[pos], scenario.targets[target_index], target_index)
         if monitor.stalled:
-            termination = "stopped" if step.status.startswith("stop") else "stalled"
+            termination = "stopped" if step.status == Status.STOP_INFINITE_MARGIN else "stalled"
             break
     clear_arr, wall_arr = np.array(clear), np.array(wclear)
     collisions = _collisions(clear_arr, wall_arr)
@@ -261,24 +263,64 @@ def training_scenarios(like: Scenario, n: int, seed: int) -> List[Scenario]:
     return out
 
 
+def _confidence_key(confidence: float) -> str:
+    return repr(float(confidence))
+
+
+@dataclass
+class DeployedCalibration:
+    """The calibration at one confidence, collected in closed loop at the margin it deploys.
+
+    ``delta`` is the deployed margin and ``calibrator`` was fitted on runs that used it, with
+    ``calibrator.margin(confidence) <= delta`` when ``converged``. ``iterations`` lists, per
+    calibration pass, (margin the runs used, margin their scores give).
+    """
+
+    confidence: float
+    delta: float
+    calibrator: ConformalCalibrator
+    iterations: List[tuple]
+    converged: bool
+
+    def to_dict(self) -> dict:
+        return {"confidence": float(self.confidence), "delta": float(self.delta),
+                "calibrator": self.calibrator.to_dict(),
+                "iterations": [[float(a), float(b)] for a, b in self.iterations],
+                "converged": bool(self.converged)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DeployedCalibration":
+        return cls(float(d["confidence"]), float(d["delta"]),
+                   ConformalCalibrator.from_dict(d["calibrator"]),
+                   [tuple(map(float, it)) for it in d["iterations"]], bool(d["converged"]))
+
+
 @dataclass
 class Calibration:
-    """The calibration of a model: the paper's one-step calibrator and, beyond the paper, the
-    horizon-wise one (i-step-ahead errors, i = 1..N, Bonferroni over the horizon), with how it
-    was obtained (``obtained``: JSON; ``method`` is ``closed_loop`` with the ``task`` it was run
-    for, or ``recorded_data`` with the file's name and hash).
+    """The closed-loop calibration of a model: the paper's one-step calibrator at the nominal
+    collection margin ``runs["delta"]`` and, beyond the paper, the horizon-wise one (i-step-ahead
+    errors, i = 1..N, Bonferroni over the horizon); ``deployed`` holds, per confidence, the
+    calibration at the deployed margin (``calibrate_deployed``), which ``margin_for`` uses;
+    ``obtained`` says how the scores were obtained (JSON: ``method`` is ``closed_loop`` with the
+    ``task`` it was run for, or ``recorded_data`` with the file's name and SHA-256).
 
     Attribute access falls through to ``one_step`` (``quantile``, ``margin``, ``n_samples_``...).
     """
 
     one_step: ConformalCalibrator
     horizon: Optional[HorizonCalibrator] = None
+    runs: dict = field(default_factory=dict)
+    deployed: dict = field(default_factory=dict)
     obtained: dict = field(default_factory=dict)
 
     def __getattr__(self, name):
-        if name in ("one_step", "horizon", "obtained"):
+        if name in ("one_step", "horizon", "runs", "deployed", "obtained"):
             raise AttributeError(name)
         return getattr(self.one_step, name)
+
+    def at(self, confidence: float) -> Optional[DeployedCalibration]:
+        """The calibration at the deployed margin for ``confidence``, if it was computed."""
+        return self.deployed.get(_confidence_key(confidence))
 
     def margins(self, confidence: float, lipschitz: float = 1.0) -> np.ndarray:
         """Per-horizon-step margins Delta_i = L q_i + eps with joint coverage >= confidence."""
@@ -288,10 +330,13 @@ class Calibration:
 
     def to_dict(self) -> dict:
         """The one-step calibrator's dict (so ``ConformalCalibrator.from_dict`` reads it too) with
-        the horizon-wise calibrator under ``"horizon"`` and the provenance under ``"obtained"``."""
+        the horizon-wise calibrator under ``"horizon"``, the collection settings under ``"runs"``
+        and the deployed calibrations under ``"deployed"``."""
         return {**self.one_step.to_dict(),
                 "horizon": None if self.horizon is None else self.horizon.to_dict(),
-                "obtained": self.obtained}
+                "runs": dict(self.runs),
+                "deployed": [d.to_dict() for d in self.deployed.values()],
+                "obtained": dict(self.obtained)}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Calibration":
@@ -299,9 +344,10 @@ class Calibration:
             raise ValueError(f"a calibration must be an object written by Calibration.to_dict, "
                              f"got {type(d).__name__}")
         h = d.get("horizon")
-        obtained = d.get("obtained")
+        deployed = [DeployedCalibration.from_dict(e) for e in d.get("deployed", [])]
         return cls(ConformalCalibrator.from_dict(d), None if h is None else HorizonCalibrator.from_dict(h),
-                   obtained if isinstance(obtained, dict) else {})
+                   dict(d.get("runs", {})), {_confidence_key(e.confidence): e for e in deployed},
+                   obtained if isinstance(obtained := d.get("obtained"), dict) else {})
 
 
 def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
@@ -319,20 +365,51 @@ def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
     return np.linalg.norm(roll[..., pos] - true[..., pos], axis=-1)
 
 
-def _fit_calibration(model, episodes: Trajectories, predictions: List[np.ndarray], pos, horizon: int,
-                     obtained: dict) -> Calibration:
-    """Conformal scores of recorded episodes: the one-step position errors of ``predictions``
-    (one array per episode) and the i-step-ahead errors of the model rolled out along them."""
-    x_true = np.vstack([x[1:] for x in episodes.states])
-    multi = np.vstack([horizon_errors(model, x, u, horizon, pos)
-                       for x, u in zip(episodes.states, episodes.inputs)])
-    one = ConformalCalibrator(norm_indices=pos).fit(x_true, np.vstack(predictions))
-    hor = HorizonCalibrator(horizon, method="union", norm_indices=pos).fit_scores(multi) if len(multi) else None
-    return Calibration(one, hor, obtained)
+def calibration_episode(model, scenario: Scenario, controller: str, delta: float, seed: int,
+                        max_steps: int, horizon: Optional[int], plant: Optional[Plant] = None) -> tuple:
+    """One calibration run: (true next states, one-step predictions, i-step-ahead errors or None).
+
+    A function of (model, scenario, margin, seed) only, so episodes run in any order or process."""
+    res = run_scenario(scenario, model, controller, delta=delta, seed=seed, max_steps=max_steps,
+                       plant=plant)
+    pos = list(scenario.system.position_indices)
+    multi = None if not horizon else horizon_errors(model, res.trajectory, res.inputs, horizon, pos)
+    return res.trajectory[1:], res.predictions, multi
+
+
+def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
+              delta: float = 0.05, max_steps: int = 300, horizon: Optional[int] = 10,
+              progress: bool = True,
+              plant_factory: Optional[Callable[[Scenario], Plant]] = None) -> Calibration:
+    """Algorithm 1, lines 3 to 5: run the learned model under the deployment controller on random
+    training scenarios (never the evaluation ones) with the task's system, dt, disturbance, radius
+    and workspace; collect (x_true, x_pred) one-step pairs and the i-step-ahead errors (none with
+    ``horizon`` None); fit the calibrators on the position error. ``delta`` is the margin the
+    runs use (a nominal one; ``calibrate_deployed`` recalibrates at the deployed margin).
+    ``plant_factory(scenario)`` gives the plant of each training scenario (default
+    ``SystemPlant.from_scenario``)."""
+    pos = list(like.system.position_indices)
+    make_plant = plant_factory or SystemPlant.from_scenario
+    log.info("calibrating in closed loop on %d random training scenarios", n_scenarios)
+    tasks = training_scenarios(like, n_scenarios, seed)
+    episodes = [calibration_episode(model, s, controller, delta, seed + i, max_steps, horizon,
+                                    make_plant(s))
+                for i, s in enumerate(tqdm(tasks, disable=not progress, desc="calibration runs"))]
+    one = ConformalCalibrator(norm_indices=pos).fit(np.vstack([e[0] for e in episodes]),
+                                                    np.vstack([e[1] for e in episodes]))
+    hor = None
+    if horizon:
+        errors = np.vstack([e[2] for e in episodes])
+        if len(errors):
+            hor = HorizonCalibrator(horizon, method="union", norm_indices=pos).fit_scores(errors)
+    runs = {"n_scenarios": int(n_scenarios), "seed": int(seed), "controller": controller,
+            "delta": float(delta), "max_steps": int(max_steps)}
+    task = calibration_task(like, n_scenarios, seed, controller, delta, max_steps, horizon)
+    return Calibration(one, hor, runs, obtained={"method": "closed_loop", "task": task})
 
 
 def calibration_task(like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
-                     delta: float = 0.05, max_steps: int = 300, horizon: int = 10) -> dict:
+                     delta: float = 0.05, max_steps: int = 300, horizon: Optional[int] = 10) -> dict:
     """Everything a closed-loop calibration's numbers depend on (JSON): the task's system
     (``System.describe``: parameters, layout, dynamics' fingerprint), disturbance, radius and
     workspace, the calibration's settings, the deployment controller's settings, the code."""
@@ -345,46 +422,81 @@ def calibration_task(like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
             "version": __version__, "code": _code_fingerprint()}
 
 
-def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
-              delta: float = 0.05, max_steps: int = 300, horizon: int = 10,
-              progress: bool = True,
-              plant_factory: Optional[Callable[[Scenario], Plant]] = None) -> Calibration:
-    """Algorithm 1, lines 3 to 5: run the learned model under the deployment controller on random
-    training scenarios (never the evaluation ones) with the task's system, dt, disturbance, radius
-    and workspace; collect (x_true, x_pred) one-step pairs and the i-step-ahead errors; fit the
-    calibrators on the position error. ``delta`` is the nominal margin used while collecting.
-    ``plant_factory(scenario)`` gives the plant of each training scenario (default
-    ``SystemPlant.from_scenario``). The result records ``calibration_task`` as ``obtained``."""
-    episodes, predictions = Trajectories(), []
-    make_plant = plant_factory or SystemPlant.from_scenario
-    log.info("calibrating in closed loop on %d random training scenarios", n_scenarios)
-    for i, s in enumerate(tqdm(training_scenarios(like, n_scenarios, seed), disable=not progress,
-                               desc="calibration runs")):
-        res = run_scenario(s, model, controller, delta=delta, seed=seed + i, max_steps=max_steps,
-                           plant=make_plant(s))
-        episodes.append(res.trajectory, res.inputs)
-        predictions.append(res.predictions)
-    task = calibration_task(like, n_scenarios, seed, controller, delta, max_steps, horizon)
-    return _fit_calibration(model, episodes, predictions, list(like.system.position_indices), horizon,
-                            {"method": "closed_loop", "task": task})
-
-
 def calibrate_from_data(model, data: Trajectories, system: System, horizon: int = 10,
                         obtained: Optional[dict] = None) -> Calibration:
     """Conformal calibration from recorded closed-loop logs (the robot under the deployment
     controller): the scores are the model's one-step position errors along the recorded
     episodes and its i-step-ahead errors rolled out with the recorded inputs. ``obtained``
-    describes the data (default ``{"method": "recorded_data"}``)."""
+    describes the data (default ``{"method": "recorded_data"}``); the calibration has no
+    ``runs`` (``calibrate_deployed`` keeps it as it is: the logs' margin is the robot's)."""
     if data.n_samples == 0:
         raise ValueError("no transitions to calibrate on")
-    predictions = [model.predict(x[:-1], u) for x, u in zip(data.states, data.inputs)]
-    return _fit_calibration(model, data, predictions, list(system.position_indices), horizon,
-                            {"method": "recorded_data", **(obtained or {})})
+    pos = list(system.position_indices)
+    x_true = np.vstack([x[1:] for x in data.states])
+    x_pred = np.vstack([model.predict(x[:-1], u) for x, u in zip(data.states, data.inputs)])
+    multi = np.vstack([horizon_errors(model, x, u, horizon, pos) for x, u in zip(data.states, data.inputs)])
+    one = ConformalCalibrator(norm_indices=pos).fit(x_true, x_pred)
+    hor = HorizonCalibrator(horizon, method="union", norm_indices=pos).fit_scores(multi) if len(multi) else None
+    return Calibration(one, hor, obtained={"method": "recorded_data", **(obtained or {})})
+
+
+def calibrate_deployed(model, like: Scenario, calibration: Calibration, confidence: float,
+                       max_iter: int = 5, progress: bool = True,
+                       plant_factory: Optional[Callable[[Scenario], Plant]] = None
+                       ) -> DeployedCalibration:
+    """Calibrate at the margin that will be deployed: a monotone fixed point (stored in
+    ``calibration.deployed`` and returned).
+
+    Proposition 1 needs the calibration scores and the deployment score to be exchangeable, i.e.
+    drawn from one closed loop; a calibration collected at a nominal margin is not (a larger
+    margin keeps the robot farther from obstacles, where it turns and brakes less). So: D_1 =
+    the nominal calibration's margin at ``confidence``; pass i runs the *same* training tasks and
+    noise seeds as the nominal calibration (common random numbers: D -> margin(D) is a
+    deterministic map) at D_i and gives m_i = L Q_i + eps; stop at the first i with m_i <= D_i,
+    else D_{i+1} = m_i. The deployed margin is that D_i: its own calibration's margin is at most
+    D_i, and deployment runs the same controller at the same margin on tasks of the same
+    distribution as the calibration runs, so their scores are exchangeable (up to the choice of
+    D_i from the calibration data itself, which moves it by less than one rank of the quantile).
+    A fixed point, and not "calibrate once at a guess", because the margin moves the closed loop
+    that makes the scores. Without convergence in ``max_iter`` passes the largest margin seen is
+    deployed (``converged`` False, logged).
+    """
+    runs = calibration.runs
+    if not 0.0 <= confidence < 1.0:
+        raise ValueError(f"confidence must be in [0, 1), got {confidence}")
+    if confidence == 0 or not runs:  # no tightening, or a calibration of unknown runs: as it is
+        entry = DeployedCalibration(confidence, margin_for(calibration.one_step, confidence),
+                                    calibration.one_step, [], bool(confidence == 0))
+        calibration.deployed[_confidence_key(confidence)] = entry
+        return entry
+    d = float(calibration.one_step.margin(confidence))
+    iterations, converged, cal = [], False, calibration.one_step
+    for _ in range(max_iter):
+        if not np.isfinite(d):
+            break
+        cal = calibrate(model, like, runs["n_scenarios"], runs["seed"], runs["controller"], d,
+                        runs["max_steps"], horizon=None, progress=progress,
+                        plant_factory=plant_factory).one_step
+        m = float(cal.margin(confidence))
+        iterations.append((d, m))
+        if m <= d:
+            converged = True
+            break
+        d = m
+    if not converged:
+        d = max([d] + [m for _, m in iterations])
+        log.warning("calibration at the deployed margin did not converge in %d passes at "
+                    "confidence %g; deploying the largest margin seen, %.4g", max_iter, confidence, d)
+    entry = DeployedCalibration(float(confidence), d, cal, iterations, converged)
+    calibration.deployed[_confidence_key(confidence)] = entry
+    return entry
 
 
 def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wise: bool = False):
-    """Delta = L * Q + eps (Theorem 1); 0 at confidence 0 (no tightening). With ``horizon_wise``
-    one margin per horizon step from the horizon-wise calibration (an array).
+    """Delta = L * Q + eps (Theorem 1); 0 at confidence 0 (no tightening). A ``Calibration``
+    with a calibration at the deployed margin for ``confidence`` (``calibrate_deployed``) gives
+    that deployed margin. With ``horizon_wise`` one margin per horizon step from the horizon-wise
+    calibration (an array).
 
     A confidence the calibration cannot support (Q = +inf: fewer scores than
     ceil(c / (1 - c)), a robot that would never move) raises ``ValueError`` saying how many
@@ -398,7 +510,11 @@ def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wi
         delta = calibrator.margins(confidence, lipschitz=lipschitz)
     else:
         part = calibrator
-        delta = float(calibrator.margin(confidence, lipschitz=lipschitz))
+        entry = calibrator.at(confidence) if isinstance(calibrator, Calibration) else None
+        if entry is not None and lipschitz == 1.0:
+            delta = float(entry.delta)
+        else:
+            delta = float(calibrator.margin(confidence, lipschitz=lipschitz))
     if not np.all(np.isfinite(delta)):
         raise ValueError(f"confidence {confidence:g} needs at least {part.min_samples(confidence)} "
                          f"{'horizon-wise ' if horizon_wise else ''}calibration scores, the "
@@ -465,24 +581,30 @@ def _usable_cache(directory: Path) -> bool:
     return True
 
 
-def cached_model(name: str, key: dict, build, cache: bool = True):
+def cached_model(name: str, key: dict, build, cache: bool = True, update=None):
     """(model, calibration) from the model cache file ``<name>-<hash of key>.kcp``, else
     ``build() -> (model, calibration, extra)``, stored there atomically with the calibration,
     the key and ``extra``. A cache that cannot be written is warned about once and bypassed;
-    an entry that cannot be read (corrupt, hostile, an older format) is warned about and rebuilt."""
+    an entry that cannot be read (corrupt, hostile, an older format) is warned about and rebuilt.
+    ``update(model, calibration) -> bool`` completes a loaded or built calibration in place (a
+    calibration at a deployed margin); when it changed something the entry is rewritten."""
     digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
     path = cache_dir() / f"{name}-{digest}.kcp"
     writable = cache and _usable_cache(path.parent)
+    loaded = None
     if cache and os.path.lexists(path):
         try:
             model, extra = load_model(path)
-            return model, Calibration.from_dict(extra["calibration"])
+            loaded = model, Calibration.from_dict(extra["calibration"]), extra
         except (ValueError, KeyError, TypeError, AttributeError) as exc:  # a corrupt entry is rebuilt
             _warn_once(f"rebuilding the unreadable cached model: {exc}")
-    model, calibration, extra = build()
-    if writable:
+    changed = loaded is None
+    model, calibration, extra = loaded or build()
+    if update is not None:
+        changed = update(model, calibration) or changed
+    if writable and changed:
         try:
-            save_model(model, path, extra={"calibration": calibration.to_dict(), "key": key, **extra})
+            save_model(model, path, extra={**extra, "calibration": calibration.to_dict(), "key": key})
         except OutputError as exc:
             _warn_once(f"cannot write the model cache: {exc}; the model is not cached")
     return model, calibration
@@ -490,7 +612,8 @@ def cached_model(name: str, key: dict, build, cache: bool = True):
 
 def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: int = 0,
                   n_episodes: int = 100, steps: int = 50, n_calibration: int = 30,
-                  cache: bool = True, progress: bool = True, options: dict | None = None):
+                  cache: bool = True, progress: bool = True, options: dict | None = None,
+                  confidence: Optional[float] = None):
     """Train and calibrate the default model for a scenario's system, dt and disturbance.
 
     Cached on disk under a key of everything the numbers depend on: the calibration's task
@@ -503,7 +626,10 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
     that cannot be written is warned about once and bypassed, and an entry that cannot be read is
     warned about and rebuilt (``cached_model``). Returns (model, calibration). ``lift`` is any
     name of ``LIFT_NAMES`` (``auto`` chooses by validation, see ``fit_model``); ``options`` maps a
-    lift name to its ``make_model`` options (the MLP's training settings, for instance).
+    lift name to its ``make_model`` options (the MLP's training settings, for instance). With
+    ``confidence`` the calibration at the deployed margin for it is computed when missing
+    (``calibrate_deployed``) and stored in the cached file, so ``margin_for(calibrator,
+    confidence)`` gives the deployed margin.
     """
     system_code = _system_code(like.system)
     if cache and system_code is None:
@@ -525,4 +651,10 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
         return model, calibrator, {"system": system.describe(), "n_train": data.n_samples,
                                    "selection": report}
 
-    return cached_model(f"{like.system.name}-{lift}", key, build, cache)
+    def deploy(model, calibration) -> bool:
+        if confidence is None or calibration.at(confidence) is not None:
+            return False
+        calibrate_deployed(model, like, calibration, confidence, progress=progress)
+        return True
+
+    return cached_model(f"{like.system.name}-{lift}", key, build, cache, update=deploy)

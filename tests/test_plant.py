@@ -375,7 +375,7 @@ def test_the_command_line_refuses_to_simulate_a_robot_without_equations(tmp_path
             err = io.StringIO()
             with contextlib.redirect_stderr(err):
                 code = main(list(args))
-            return [code, err.getvalue().strip().splitlines()[-1:]]
+            return [code, [line for line in err.getvalue().splitlines() if "error" in line]]
         codes = {{
             "train_random": call("train", "--system", "measured_robot", "--out", "m.kcp"),
             "train_data": call("train", "--system", "measured_robot", "--data", "log.csv", "--out", "m.kcp"),
