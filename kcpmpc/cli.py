@@ -199,14 +199,15 @@ def _data_record(path, data) -> dict:
 
 def _model_for(scenario, args, confidence=None):
     """(model, calibration) from --model or the cached default model; with ``confidence`` also
-    calibrated at the margin it deploys (``calibrate_deployed``).
+    calibrated at the margin it deploys (``calibrate_deployed``, stored with the calibration).
 
     A model file must record the scenario's system (name, state layout, dt); its stored
     calibration is reused when it was obtained from recorded data of that system or in closed
-    loop for this very task (``calibration_task``), else the model is calibrated now; what was
-    calibrated is stored in the file for the next run."""
+    loop for this very task (``calibration_task``), else the model is calibrated now and the
+    calibration stored in the file for the next run."""
     from .modelfile import load_model, save_model
-    from .simulation import Calibration, calibrate, calibrate_deployed, calibration_task, default_model
+    from .simulation import (Calibration, calibrate, calibrate_deployed, calibration_task,
+                             default_model)
     from .systems import layout_mismatch
 
     if not args.model:
@@ -247,7 +248,8 @@ def _model_for(scenario, args, confidence=None):
             save_model(model, args.model, extra={**extra, "calibration": calibration.to_dict()})
             print(f"stored the calibration in {args.model}", file=sys.stderr)
         except (OSError, ValueError) as exc:
-            print(f"kcpmpc: warning: cannot store the calibration in {args.model}: {exc}", file=sys.stderr)
+            print(f"kcpmpc: warning: cannot store the calibration in {args.model}: {exc}",
+                  file=sys.stderr)
     return model, calibration
 
 
@@ -374,7 +376,8 @@ def cmd_evaluate(args) -> int:
                          f"episodes with --data FILE")
     else:
         out = evaluate_model(model, system, seed=args.seed)
-    out["n_train"] = int(extra.get("n_train", 0))
+    n_train = extra.get("n_train", 0)
+    out["n_train"] = n_train if isinstance(n_train, int) and not isinstance(n_train, bool) else 0
     for key in ("one_step_position_error", "horizon_position_error"):
         print(f"{key:>26}: median {out[key]['median']:.4g} m, q98 {out[key]['q98']:.4g} m")
     print(f"{'lift':>26}: {out['lift']} (p = {out['dim']}, trained on {out['n_train']} transitions)")
@@ -456,6 +459,9 @@ def cmd_run(args) -> int:
     if args.controller not in ("rg", "soft", "nlp"):
         raise UsageError(f"--controller {args.controller} runs on IR-SIM worlds (a .yaml file) only")
     scenario = _load_scenario(args.scenario)
+    if not scenario.system.has_dynamics:  # the closed loop simulates it: refuse before any work
+        raise UsageError(f"system {scenario.system.name!r} has no known equations: it runs on a plant "
+                         f"that simulates or drives it (Python API: run_scenario(..., plant=...))")
     model, calibrator = _model_for(scenario, args, None if args.horizon_wise else args.confidence)
     delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
     online = None

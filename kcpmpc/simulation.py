@@ -26,8 +26,8 @@ from tqdm.auto import tqdm
 
 from . import __version__
 from .conformal import AdaptiveConformal, ConformalCalibrator, HorizonCalibrator
-from .data import Trajectories, collect_random
 from .atomic import OutputError, check_writable, clean_stale
+from .data import Trajectories, collect_random
 from .lifting import LIFT_NAMES, fit_model
 from .modelfile import load_model, save_model
 from .mpc import MPC, MPCSettings
@@ -41,9 +41,9 @@ from .scenario import Scenario, random_scenario
 from .systems import System
 
 __all__ = ["CONTROLLERS", "RunResult", "Calibration", "DeployedCalibration", "make_controller",
-           "run_scenario", "calibrate", "calibrate_deployed", "calibrate_from_data", "calibration_task",
-           "calibration_episode", "horizon_errors", "training_scenarios", "default_model", "margin_for",
-           "cache_dir", "cached_model"]
+           "run_scenario", "calibrate", "calibrate_deployed", "calibrate_from_data",
+           "calibration_episode", "calibration_task", "horizon_errors", "training_scenarios",
+           "default_model", "margin_for", "cache_dir", "cached_model"]
 
 log = logging.getLogger(__name__)
 CONTROLLERS = ("rg", "soft", "nlp")
@@ -297,12 +297,13 @@ class DeployedCalibration:
 
 @dataclass
 class Calibration:
-    """The closed-loop calibration of a model: the paper's one-step calibrator at the nominal
-    collection margin ``runs["delta"]`` and, beyond the paper, the horizon-wise one (i-step-ahead
-    errors, i = 1..N, Bonferroni over the horizon); ``deployed`` holds, per confidence, the
-    calibration at the deployed margin (``calibrate_deployed``), which ``margin_for`` uses;
-    ``obtained`` says how the scores were obtained (JSON: ``method`` is ``closed_loop`` with the
-    ``task`` it was run for, or ``recorded_data`` with the file's name and SHA-256).
+    """The calibration of a model: the paper's one-step calibrator (in closed loop at the nominal
+    collection margin ``runs["delta"]``, or from recorded logs) and, beyond the paper, the
+    horizon-wise one (i-step-ahead errors, i = 1..N, Bonferroni over the horizon); ``deployed``
+    holds, per confidence, the calibration at the deployed margin (``calibrate_deployed``), which
+    ``margin_for`` uses; ``obtained`` says how it was obtained (JSON; ``method`` is
+    ``closed_loop`` with the ``task`` it was run for, or ``recorded_data`` with the file's name
+    and hash).
 
     Attribute access falls through to ``one_step`` (``quantile``, ``margin``, ``n_samples_``...).
     """
@@ -330,13 +331,13 @@ class Calibration:
 
     def to_dict(self) -> dict:
         """The one-step calibrator's dict (so ``ConformalCalibrator.from_dict`` reads it too) with
-        the horizon-wise calibrator under ``"horizon"``, the collection settings under ``"runs"``
-        and the deployed calibrations under ``"deployed"``."""
+        the horizon-wise calibrator under ``"horizon"``, the collection settings under ``"runs"``,
+        the deployed calibrations under ``"deployed"`` and the provenance under ``"obtained"``."""
         return {**self.one_step.to_dict(),
                 "horizon": None if self.horizon is None else self.horizon.to_dict(),
                 "runs": dict(self.runs),
                 "deployed": [d.to_dict() for d in self.deployed.values()],
-                "obtained": dict(self.obtained)}
+                "obtained": self.obtained}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Calibration":
@@ -345,9 +346,11 @@ class Calibration:
                              f"got {type(d).__name__}")
         h = d.get("horizon")
         deployed = [DeployedCalibration.from_dict(e) for e in d.get("deployed", [])]
+        obtained = d.get("obtained")
         return cls(ConformalCalibrator.from_dict(d), None if h is None else HorizonCalibrator.from_dict(h),
-                   dict(d.get("runs", {})), {_confidence_key(e.confidence): e for e in deployed},
-                   obtained if isinstance(obtained := d.get("obtained"), dict) else {})
+                   runs=dict(d.get("runs", {})),
+                   deployed={_confidence_key(e.confidence): e for e in deployed},
+                   obtained=obtained if isinstance(obtained, dict) else {})
 
 
 def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
@@ -377,6 +380,32 @@ def calibration_episode(model, scenario: Scenario, controller: str, delta: float
     return res.trajectory[1:], res.predictions, multi
 
 
+def _fit_calibration(model, episodes: Trajectories, predictions: List[np.ndarray], pos, horizon: int,
+                     obtained: dict) -> Calibration:
+    """Conformal scores of recorded episodes: the one-step position errors of ``predictions``
+    (one array per episode) and the i-step-ahead errors of the model rolled out along them."""
+    x_true = np.vstack([x[1:] for x in episodes.states])
+    multi = np.vstack([horizon_errors(model, x, u, horizon, pos)
+                       for x, u in zip(episodes.states, episodes.inputs)])
+    one = ConformalCalibrator(norm_indices=pos).fit(x_true, np.vstack(predictions))
+    hor = HorizonCalibrator(horizon, method="union", norm_indices=pos).fit_scores(multi) if len(multi) else None
+    return Calibration(one, hor, obtained=obtained)
+
+
+def calibration_task(like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
+                     delta: float = 0.05, max_steps: int = 300, horizon: int = 10) -> dict:
+    """Everything a closed-loop calibration's numbers depend on (JSON): the task's system
+    (``System.describe``: parameters, layout, dynamics' fingerprint), disturbance, radius and
+    workspace, the calibration's settings, the deployment controller's settings, the code."""
+    return {"system": like.system.describe(), "disturbance": like.disturbance.to_dict(),
+            "radius": like.agent_radius,
+            "workspace": like.workspace.to_dict() if like.workspace is not None else None,
+            "n_scenarios": n_scenarios, "seed": seed, "controller": controller, "delta": delta,
+            "max_steps": max_steps, "horizon": horizon,
+            "settings": repr(MPCSettings()) + repr(ReferenceGenerator()),
+            "version": __version__, "code": _code_fingerprint()}
+
+
 def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
               delta: float = 0.05, max_steps: int = 300, horizon: Optional[int] = 10,
               progress: bool = True,
@@ -387,7 +416,7 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
     ``horizon`` None); fit the calibrators on the position error. ``delta`` is the margin the
     runs use (a nominal one; ``calibrate_deployed`` recalibrates at the deployed margin).
     ``plant_factory(scenario)`` gives the plant of each training scenario (default
-    ``SystemPlant.from_scenario``)."""
+    ``SystemPlant.from_scenario``). The result records ``calibration_task`` as ``obtained``."""
     pos = list(like.system.position_indices)
     make_plant = plant_factory or SystemPlant.from_scenario
     log.info("calibrating in closed loop on %d random training scenarios", n_scenarios)
@@ -405,39 +434,7 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
     runs = {"n_scenarios": int(n_scenarios), "seed": int(seed), "controller": controller,
             "delta": float(delta), "max_steps": int(max_steps)}
     task = calibration_task(like, n_scenarios, seed, controller, delta, max_steps, horizon)
-    return Calibration(one, hor, runs, obtained={"method": "closed_loop", "task": task})
-
-
-def calibration_task(like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
-                     delta: float = 0.05, max_steps: int = 300, horizon: Optional[int] = 10) -> dict:
-    """Everything a closed-loop calibration's numbers depend on (JSON): the task's system
-    (``System.describe``: parameters, layout, dynamics' fingerprint), disturbance, radius and
-    workspace, the calibration's settings, the deployment controller's settings, the code."""
-    return {"system": like.system.describe(), "disturbance": like.disturbance.to_dict(),
-            "radius": like.agent_radius,
-            "workspace": like.workspace.to_dict() if like.workspace is not None else None,
-            "n_scenarios": n_scenarios, "seed": seed, "controller": controller, "delta": delta,
-            "max_steps": max_steps, "horizon": horizon,
-            "settings": repr(MPCSettings()) + repr(ReferenceGenerator()),
-            "version": __version__, "code": _code_fingerprint()}
-
-
-def calibrate_from_data(model, data: Trajectories, system: System, horizon: int = 10,
-                        obtained: Optional[dict] = None) -> Calibration:
-    """Conformal calibration from recorded closed-loop logs (the robot under the deployment
-    controller): the scores are the model's one-step position errors along the recorded
-    episodes and its i-step-ahead errors rolled out with the recorded inputs. ``obtained``
-    describes the data (default ``{"method": "recorded_data"}``); the calibration has no
-    ``runs`` (``calibrate_deployed`` keeps it as it is: the logs' margin is the robot's)."""
-    if data.n_samples == 0:
-        raise ValueError("no transitions to calibrate on")
-    pos = list(system.position_indices)
-    x_true = np.vstack([x[1:] for x in data.states])
-    x_pred = np.vstack([model.predict(x[:-1], u) for x, u in zip(data.states, data.inputs)])
-    multi = np.vstack([horizon_errors(model, x, u, horizon, pos) for x, u in zip(data.states, data.inputs)])
-    one = ConformalCalibrator(norm_indices=pos).fit(x_true, x_pred)
-    hor = HorizonCalibrator(horizon, method="union", norm_indices=pos).fit_scores(multi) if len(multi) else None
-    return Calibration(one, hor, obtained={"method": "recorded_data", **(obtained or {})})
+    return Calibration(one, hor, runs=runs, obtained={"method": "closed_loop", "task": task})
 
 
 def calibrate_deployed(model, like: Scenario, calibration: Calibration, confidence: float,
@@ -490,6 +487,19 @@ def calibrate_deployed(model, like: Scenario, calibration: Calibration, confiden
     entry = DeployedCalibration(float(confidence), d, cal, iterations, converged)
     calibration.deployed[_confidence_key(confidence)] = entry
     return entry
+
+
+def calibrate_from_data(model, data: Trajectories, system: System, horizon: int = 10,
+                        obtained: Optional[dict] = None) -> Calibration:
+    """Conformal calibration from recorded closed-loop logs (the robot under the deployment
+    controller): the scores are the model's one-step position errors along the recorded
+    episodes and its i-step-ahead errors rolled out with the recorded inputs. ``obtained``
+    describes the data (default ``{"method": "recorded_data"}``)."""
+    if data.n_samples == 0:
+        raise ValueError("no transitions to calibrate on")
+    predictions = [model.predict(x[:-1], u) for x, u in zip(data.states, data.inputs)]
+    return _fit_calibration(model, data, predictions, list(system.position_indices), horizon,
+                            {"method": "recorded_data", **(obtained or {})})
 
 
 def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wise: bool = False):
@@ -626,8 +636,8 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
     that cannot be written is warned about once and bypassed, and an entry that cannot be read is
     warned about and rebuilt (``cached_model``). Returns (model, calibration). ``lift`` is any
     name of ``LIFT_NAMES`` (``auto`` chooses by validation, see ``fit_model``); ``options`` maps a
-    lift name to its ``make_model`` options (the MLP's training settings, for instance). With
-    ``confidence`` the calibration at the deployed margin for it is computed when missing
+    lift name to its ``make_model`` options (the MLP's training settings, for instance).
+    With ``confidence`` the calibration at the deployed margin for it is computed when missing
     (``calibrate_deployed``) and stored in the cached file, so ``margin_for(calibrator,
     confidence)`` gives the deployed margin.
     """
