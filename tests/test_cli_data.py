@@ -94,8 +94,8 @@ def test_run_reuses_a_stored_calibration_that_matches_and_stores_a_new_one(files
     assert "calibrating" not in second and "using the calibration stored" in second
     assert load_model(model_file)[1]["calibration"] == stored
     r = json.loads((tmp_path / "r.json").read_text())
-    assert r["delta"] == pytest.approx(
-        np.sort(stored["scores"])[int(np.ceil(0.9 * (len(stored["scores"]) + 1))) - 1] + 1e-3)
+    deployed = {d["confidence"]: d["delta"] for d in stored["deployed"]}
+    assert r["delta"] == pytest.approx(deployed[0.9])  # the stored calibration at the deployed margin
     # another task (three calibration runs): calibrated again
     assert main(run[:5] + ["3"] + run[6:]) == 0
     assert "calibrating the model in closed loop" in capsys.readouterr().err
