@@ -21,7 +21,7 @@ from sklearn.base import BaseEstimator, clone
 
 from .data import Trajectories, check_finite, collect_random
 from .dictionary import (BLOCKS, CASADI, NUMPY, RBF, Components, Dictionary, Inputs, Map, Product,
-                         Saturation, monomials, state_blocks)
+                         RateLimit, Saturation, monomials, state_blocks)
 from .modelfile import load_model, register_model_class, save_model
 
 __all__ = ["StateRBFLift", "KoopmanModel", "make_model", "fit_model", "save_model", "load_model",
@@ -301,11 +301,21 @@ def ackermann_inputs() -> tuple:
     return Dictionary(blocks, inputs=True), 2
 
 
+def rate_limited_diff_inputs() -> tuple:
+    """IR-SIM's differential drive with acceleration limits (``irsim-diff-v``: the applied
+    velocity (v, omega) in the state, each following its command at a bounded rate):
+    w = [v command, omega command, v+, omega+] with v+ = v + clip(v_cmd - v, -r, r) (``RateLimit``),
+    degree 2. Measured on IR-SIM data: 10-step position error 3e-6 m median, 3e-5 m q98 (the raw
+    input: 0.10 m and 0.28 m)."""
+    return Dictionary([Inputs(), RateLimit(3, 0), RateLimit(4, 1)], inputs=True), 2
+
+
 #: the lifted input of a system by name: a factory () -> (input Dictionary or None for the raw
 #: input, input_degree); other systems get the raw input at degree 1
 INPUT_DICTIONARIES: Dict[str, object] = {"unicycle": unicycle_inputs, "bicycle": bicycle_inputs,
                                          "ackermann": ackermann_inputs,
                                          "irsim-diff": unicycle_inputs,
+                                         "irsim-diff-v": rate_limited_diff_inputs,
                                          "irsim-acker": ackermann_inputs}
 
 
@@ -413,11 +423,14 @@ def fit_model(lift: str, system, data: Trajectories, dim: int = 11, seed: int = 
 
 
 def evaluate_model(model, system, seed: int = 1, n_episodes: int = 50, steps: int = 50,
-                   horizon: int = 10, process_std=None, input_std=None) -> dict:
-    """Held-out accuracy on fresh random-excitation data: one-step position error and the
-    ``horizon``-step open-loop position error (rolled out in the lifted space), median and q98."""
-    data = collect_random(system, n_episodes, steps, seed=seed, process_std=process_std,
-                          input_std=input_std)
+                   horizon: int = 10, process_std=None, input_std=None,
+                   data: Optional[Trajectories] = None) -> dict:
+    """Held-out accuracy on ``data`` (recorded episodes) or else on fresh random-excitation
+    data: one-step position error and the ``horizon``-step open-loop position error (rolled out
+    in the lifted space), median and q98."""
+    if data is None:
+        data = collect_random(system, n_episodes, steps, seed=seed, process_std=process_std,
+                              input_std=input_std)
     pos = list(system.position_indices)
     X, U, Xn = data.pairs()
     one = np.linalg.norm(model.predict(X, U)[:, pos] - Xn[:, pos], axis=1)

@@ -71,7 +71,7 @@ def test_lifts(results):
         assert by[system, "bilinear"]["horizon_median"] < 0.1 * by[system, "edmd"]["horizon_median"]
         auto = by[system, "auto"]
         val = auto["validation"]
-        assert set(val) == {"edmd", "bilinear", "mlp", "mlp-bilinear"}
+        assert set(val) == {"edmd", "bilinear", "mlp-bilinear"}  # --quick: no linear-in-u MLP
         assert auto["chosen"] == min(val, key=lambda k: (val[k]["q98"], val[k]["median"]))
     assert len(data["runs"]) == 3 * 5 and "mlp-bilinear" in stdout  # auto's runs are its choice's
 
@@ -163,6 +163,14 @@ def test_dense(results):
     assert o["success"]["k"] == sum(r["reached_all"] and r["collision_steps"] == 0 for r in runs)
     assert sum(o["terminations"].values()) == len(runs) and o["silent_failures"] == 0
     assert "overall: success" in stdout
+
+
+def test_scale(tmp_path, model_cache):
+    data, _ = _run("scale", tmp_path, model_cache, "--obstacles", "30", "--steps", "3")
+    (row,) = data["rows"]
+    assert row["obstacles"] == 30 and row["steps"] == 3
+    assert row["collision_steps"] == 0 and row["solver_failures"] == 0
+    assert 0 < row["step_median_ms"] <= row["step_p95_ms"] <= row["step_max_ms"]
 
 
 def test_bad_argument_exits_2(tmp_path):

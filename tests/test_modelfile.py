@@ -404,3 +404,33 @@ def test_fuzz_header_values(model_file, tmp_path, key, name, value):
     members = with_header(lambda h: h["model"]["estimator"][key].update({name: value}))(
         read_members(model_file))
     _load_or_error(write_members(tmp_path / "fuzz.kcp", members))
+
+
+FINITE_JSON = st.recursive(st.none() | st.booleans() | st.integers(-10**6, 10**6)
+                           | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=5),
+                           lambda inner: st.lists(inner, max_size=3) | st.dictionaries(
+                               st.sampled_from(["name", "dt", "params", "state_names", "class", "scores",
+                                                "horizon", "eps", "x"]), inner, max_size=3), max_leaves=10)
+
+
+@pytest.fixture(scope="module")
+def recorded_file(unicycle_data):
+    """A unicycle model and the extra ``kcpmpc train`` records with it."""
+    system = Unicycle()
+    model = make_model("bilinear", system, 11).fit_trajectories(unicycle_data)
+    describe = getattr(system, "describe", None)
+    return model, {"system": describe() if describe else {"name": "unicycle", **system.params()},
+                   "n_train": 600}
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(key=st.sampled_from(["system", "n_train", "selection"]), value=FINITE_JSON)
+def test_fuzz_extra_read_by_the_command_line(recorded_file, tmp_path, capsys, key, value):
+    """Whatever a model file's extra holds, ``evaluate`` either works or ends in exit status 2
+    with one line, never a traceback."""
+    model, extra = recorded_file
+    path = tmp_path / "fuzz.kcp"
+    save_model(model, path, {**extra, key: value})
+    rc = main(["evaluate", str(path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 0 or (rc == 2 and len(err) == 1 and err[0].startswith("kcpmpc: error:")), (rc, err)

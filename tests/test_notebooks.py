@@ -21,7 +21,8 @@ pytest.importorskip("ipykernel")
 
 NOTEBOOK_DIR = Path(__file__).resolve().parents[1] / "notebooks"
 NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
-EXPECTED = ["01_learning_the_lift", "02_conformal_calibration", "03_safe_navigation", "04_timing"]
+EXPECTED = ["01_learning_the_lift", "02_conformal_calibration", "03_safe_navigation", "04_timing",
+            "05_your_own_robot"]
 KERNEL = "python3"
 CELL_TIMEOUT = 300  # seconds per cell
 
@@ -71,7 +72,7 @@ def kernel_env(tmp_path_factory):
             os.environ["JUPYTER_PATH"] = old
 
 
-def test_the_four_notebooks_are_there():
+def test_the_notebooks_are_there():
     assert [p.stem for p in NOTEBOOKS] == EXPECTED
 
 
