@@ -80,7 +80,8 @@ def _build_parser() -> _Parser:
                    "names, the input names); default: random excitation of the system's equations")
     t.add_argument("--validation", type=float, default=0.2,
                    help="fraction of the --data episodes held out for validation (default 0.2)")
-    t.add_argument("--lift", default="bilinear", choices=LIFT_NAMES)
+    t.add_argument("--lift", default="bilinear", choices=LIFT_NAMES,
+                   help="lift family; auto picks the best by held-out 10-step error (default bilinear)")
     t.add_argument("--dim", type=_positive_int, default=11, help="lift dimension p (default 11)")
     t.add_argument("--seed", type=int, default=0, help="seed of the excitation data and the fit (default 0)")
     t.add_argument("--episodes", type=_positive_int, default=100, help="random episodes (default 100)")
@@ -88,15 +89,15 @@ def _build_parser() -> _Parser:
     t.add_argument("--out", required=True, help="model file to write")
 
     e = sub.add_parser("evaluate", help="one-step and 10-step position errors on recorded or fresh data")
-    e.add_argument("model")
+    e.add_argument("model", help="a model file from `kcpmpc train`")
     e.add_argument("--data", help="recorded episodes to evaluate on (default: fresh random excitation)")
     system_args(e)
-    e.add_argument("--json", dest="json_out")
-    e.add_argument("--seed", type=int, default=1)
+    e.add_argument("--json", dest="json_out", metavar="OUT", help="also write the errors as JSON")
+    e.add_argument("--seed", type=int, default=1, help="seed of the fresh test data (default 1)")
 
     c = sub.add_parser("calibrate", help="conformal scores and margins from recorded closed-loop "
                        "logs, stored in the model file")
-    c.add_argument("model")
+    c.add_argument("model", help="the model file to calibrate")
     c.add_argument("--data", required=True, help="recorded closed-loop episodes (.csv or .npz)")
     system_args(c)
     c.add_argument("--horizon", type=_positive_int, default=10,

@@ -20,7 +20,7 @@ from kcpmpc.experiments import load_results, script_main  # noqa: E402
 from kcpmpc.parallel import TaskError, parallel_map  # noqa: E402
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
-WALL_CLOCK = ("solve_ms",)   # the only fields allowed to differ between two runs
+WALL_CLOCK = ("step_ms",)   # the only fields allowed to differ between two runs
 
 
 @pytest.fixture(scope="module")
