@@ -208,12 +208,14 @@ def test_margin_for_refuses_an_infinite_margin_with_the_count_it_needs():
 def test_cli_refuses_the_confidence_before_the_run(tmp_path, capsys):
     system = make_system("unicycle")
     model = make_model("bilinear", system, 11).fit_trajectories(collect_random(system, 10, 20, seed=0))
-    cal = Calibration(ConformalCalibrator().fit_scores(np.full(30, 0.01)))
-    save_model(model, tmp_path / "m.kcp", extra={"calibration": cal.to_dict()})
+    cal = Calibration(ConformalCalibrator().fit_scores(np.full(30, 0.01)),
+                      obtained={"method": "recorded_data", "file": "log.csv"})
+    save_model(model, tmp_path / "m.kcp", extra={"system": system.describe(),
+                                                 "calibration": cal.to_dict()})
     out = tmp_path / "result.json"
     assert main(["run", "single_obstacle", "--model", str(tmp_path / "m.kcp"),
                  "--confidence", "0.99", "--out", str(out)]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    err = [line for line in capsys.readouterr().err.strip().splitlines() if "error" in line]
     assert err == ["kcpmpc: error: confidence 0.99 needs at least 99 calibration scores, the "
                    "calibration has 30: lower the confidence or calibrate on more data"]
     assert not out.exists()
