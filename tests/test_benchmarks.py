@@ -51,7 +51,7 @@ def _prob(r):
 def results(tmp_path_factory, model_cache):
     out = tmp_path_factory.mktemp("bench")
     return {name: _run(name, out, model_cache)
-            for name in ("lifts", "horizon", "confidence", "rg_vs_soft", "coverage")}
+            for name in ("lifts", "horizon", "confidence", "rg_vs_soft", "coverage", "dense")}
 
 
 def test_lifts(results):
