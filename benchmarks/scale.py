@@ -12,19 +12,17 @@ and max (the first plan is the max), the reference generator's and the MPC's own
 from __future__ import annotations
 
 import os
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import finish_args, parser, print_table, quiet_logs, save_figure, write_json  # noqa: E402
+from kcpmpc.experiments import finish_args, parser, print_table, quiet_logs, save_figure, write_json
 
-from kcpmpc.data import collect_random  # noqa: E402
-from kcpmpc.lifting import make_model  # noqa: E402
-from kcpmpc.obstacles import Circle, Polygon  # noqa: E402
-from kcpmpc.scenario import parse_scenario  # noqa: E402
-from kcpmpc.simulation import make_controller, run_scenario  # noqa: E402
+from kcpmpc.data import collect_random
+from kcpmpc.lifting import make_model
+from kcpmpc.obstacles import Circle, Polygon
+from kcpmpc.scenario import parse_scenario
+from kcpmpc.simulation import make_controller, run_scenario
 
 HALF = 15.0
 

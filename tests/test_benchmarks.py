@@ -22,7 +22,7 @@ def model_cache(tmp_path_factory):
     return tmp_path_factory.mktemp("kcpmpc_cache")
 
 
-def _run(name, out_dir, cache, *extra):
+def _run(name, out_dir, cache, *extra, records=True):
     out = out_dir / f"{name}.json"
     env = {**os.environ, "KCPMPC_CACHE": str(cache), "MPLBACKEND": "Agg"}
     proc = subprocess.run([sys.executable, str(BENCH / f"{name}.py"), "--quick", "--json", str(out),
@@ -31,7 +31,7 @@ def _run(name, out_dir, cache, *extra):
     assert out.with_suffix(".png").stat().st_size > 1000
     summary = json.loads(out.read_text())
     assert not set(summary) & {"runs", "episodes"}   # per-run records go beside, git ignores them
-    assert records_path(out).is_file() and "provenance" in summary
+    assert records_path(out).is_file() == records and "provenance" in summary
     return load_results(out), proc.stdout
 
 
@@ -172,7 +172,8 @@ def test_dense(results):
 
 
 def test_scale(tmp_path, model_cache):
-    data, _ = _run("scale", tmp_path, model_cache, "--obstacles", "30", "--steps", "3")
+    data, _ = _run("scale", tmp_path, model_cache, "--obstacles", "30", "--steps", "3",
+                   records=False)  # one summary row per size, no per-run records
     (row,) = data["rows"]
     assert row["obstacles"] == 30 and row["steps"] == 3
     assert row["collision_steps"] == 0 and row["solver_failures"] == 0
