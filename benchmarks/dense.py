@@ -12,7 +12,7 @@ successful runs; ``silent_failures`` counts runs that end on ``max_steps`` havin
 5 cm over their last 10 s (a deadlock the monitor would have missed).
 
 Full: 6 fields per (system, layout, motion, robot radius) = 96 runs. ``--quick``: one moving
-field per (system, layout) with the point robot, at most 80 steps. ``--jobs N`` runs them on N
+field per (system, layout) with the point robot. ``--jobs N`` runs them on N
 local processes, ``--dask ADDRESS`` on a running Dask cluster (see ``kcpmpc.experiments``).
 """
 from __future__ import annotations
@@ -119,7 +119,7 @@ def main(argv=None) -> int:
     args = C.finish_args(p, argv)
     C.quiet_logs()
     n = args.fields if args.fields is not None else (1 if args.quick else 6)
-    max_steps = 80 if args.quick else None
+    max_steps = None  # the field's own budget, from its length: a shorter one cuts runs in progress
     moving = (0.1,) if args.quick else MOVING
     radii = (0.0,) if args.quick else RADII
     groups = [(s, lay, m, r) for s in SYSTEMS for lay in LAYOUTS for m in moving for r in radii]

@@ -529,18 +529,29 @@ class MPC:
         or a solver failure (measured on a 10 x 5 grid of circles: 1,200 steps standing 2 mm from a
         circle). So: linearise along a probing plan that moves (``standstill_probe``), solve,
         re-linearise along the solution at the same state, ``standstill_iterations`` solves in
-        all; the last one is the step. Plans that move are linearised along as before."""
+        all; the last one is the step. Plans that move are linearised along as before.
+
+        The probe's half-spaces are taken along the probing plan, which may run into an obstacle
+        (a car at low speed beside a circle, the probe driving forward): the sequential QPs can
+        then buy their way through with the slacks (measured on random dense grids, bicycle,
+        ``benchmarks/dense.py``: 3 of 8 static grids brushed a circle by 2-4 cm with the slack
+        active, none with the standstill iterations off). So a result that uses the slack (or a
+        failed solve) is not applied: the step is then the ordinary one, linearised along the
+        shifted previous plan."""
         s, N = self.settings, self.N
         lo, hi = self.system.u_lower, self.system.u_upper
         ubar = np.tile((lo + hi) / 2 + s.standstill_probe * (hi - lo) / 2, N)
-        u_prev = self._u_prev.copy()
+        u_prev, w, y, plan = self._u_prev.copy(), self._w, self._y, getattr(self, "_plan", None)
         for _ in range(s.standstill_iterations):
             self._u_prev = u_prev  # each solve's rate penalty is against the applied input
             step = self._solve(x, *self._theta(x, ref, t, obstacles, ubar), t_start)
-            if step.failed:
-                return step
+            if step.failed or step.slack_active:
+                break
             ubar = step.inputs.ravel()
-        return step
+        else:
+            return step
+        self._u_prev, self._w, self._y, self._plan = u_prev, w, y, plan
+        return self._solve(x, *self._theta(x, ref, t, obstacles), t_start)
 
     def _step_qp(self, x, theta, t_start) -> MPCStep:
         self._qp_args[0][:] = theta
