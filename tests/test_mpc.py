@@ -225,6 +225,21 @@ def test_slacks_positive_when_tightened_set_unreachable(bilinear, system, constr
     assert step.slack_shared + step.slacks.max() <= mpc.settings.slack_max + 1e-6
 
 
+def test_a_standstill_step_that_needs_the_slack_is_the_ordinary_step(bilinear, system):
+    # the case above from a standstill (a first step): the probe's half-spaces, taken along a
+    # plan driving into the circle, let its QP drive on at full speed with the slack; that result
+    # is not applied: the step is the one linearised along the standing plan, as with the probe
+    # off (to the active-set solver's precision on this degenerate, slack-bound problem)
+    x = np.array([-0.32, 0.0, np.pi / 2])
+    probe, plain = (MPC(bilinear, system, [CIRCLE], None, 0.0, 0.1,
+                        MPCSettings(standstill_iterations=n)) for n in (3, 0))
+    step, oracle = probe.step(x, REF_BEHIND, 0.0), plain.step(x, REF_BEHIND, 0.0)
+    assert step.slack_active and oracle.slack_active and not step.failed
+    assert abs(step.u[0]) < 0.01
+    np.testing.assert_allclose(step.u, oracle.u, atol=1e-2)
+    np.testing.assert_allclose(step.plan, oracle.plan, atol=1e-2)
+
+
 @pytest.mark.parametrize("constraint", ["halfspace", "nonlinear"])
 @pytest.mark.parametrize("start", [[-0.32, 0.0, 0.0], [-0.25, 0.0, 0.0], [0.0, 0.0, 1.0]])
 def test_start_inside_tightened_set_or_obstacle_gives_an_input(bilinear, system, constraint, start):
