@@ -315,11 +315,16 @@ class MPC:
         self._static_params = None  # the slots' parameters when they never change
         self._centres = np.array([ob.center_at(0.0) for ob in self.obstacles], dtype=float).reshape(-1, 2)
         self._plan_fn = None if self.qp else _buffered(self.problem.plan)
+        self._x_shape, self._ref_shapes = (model.n_x_,), ((2,), (N, 2))
+        ends = np.cumsum([0, model.n_x_, N * m, 2 * N, m, N, self.problem.n_theta])
+        self._theta_at = [slice(a, b) for a, b in zip(ends[:-1], ends[1:])]
         self.set_delta(delta)
         if self.qp:
             self._build_qp()
+            self._theta_buf = self._qp_args[0]  # the parameters are written where CasADi reads
         else:
             self._build_nlp()
+            self._theta_buf = np.zeros(self.problem.n_theta)
         self.reset()
 
     # -- settings that change between steps ------------------------------------------------
@@ -375,11 +380,6 @@ class MPC:
         self._nlp = ca.nlpsol("mpc_nlp", "ipopt", problem, opts)
 
     # -- one control step ------------------------------------------------------------------------
-    @staticmethod
-    def _shifted(v, width, count):
-        """Shift a stacked (count x width) block one step ahead, repeating the last entry."""
-        return np.concatenate([v[width:count * width], v[(count - 1) * width:count * width]])
-
     def _unpack(self, w):
         """Inputs (N, m), lifted states (N, p) or (0, p) when condensed, eps_s, eps (N,)."""
         N, m = self.N, self.m
@@ -388,25 +388,36 @@ class MPC:
         return U, Z, float(w[-(N + 1)]), w[-N:]
 
     def _inputs(self, x, reference):
-        """Checked state and reference (stacked (N * 2,)); raises on wrong shapes."""
-        N = self.N
+        """Checked state and reference ((2,) or (N, 2), as given); raises on wrong shapes."""
         x = np.asarray(x, dtype=float)
         ref = np.asarray(reference, dtype=float)
-        if x.shape != (self.model.n_x_,) or ref.shape not in ((2,), (N, 2)):
+        if x.shape != self._x_shape or ref.shape not in self._ref_shapes:
             raise ValueError(f"step needs x of shape ({self.model.n_x_},) and a reference of shape "
-                             f"(2,) or ({N}, 2), got {x.shape} and {ref.shape}")
-        return x, (np.tile(ref, N) if ref.shape == (2,) else ref.ravel())
+                             f"(2,) or ({self.N}, 2), got {x.shape} and {ref.shape}")
+        return x, ref
 
     def _theta(self, x, ref, t, obstacles=None, ubar=None):
         """The inputs to linearise along (``ubar``, by default the shifted previous ones) and the
         parameters, stacked as CasADi's column-major ``vec``: a row-major (N, n) array ravelled
         equals vec of its (n, N) transpose. Obstacles move with their measured velocity over the
-        horizon."""
+        horizon. Both are views of one preallocated vector (the QP data function's input
+        buffer), valid until the next call."""
         N, m = self.N, self.m
-        if ubar is None:
-            ubar = np.zeros(N * m) if self._w is None else self._shifted(self._w[:m * N], m, N)
-        slots = self._obstacle_params(x, t, obstacles)
-        return ubar, np.concatenate([x, ubar, ref, self._u_prev, self.delta, slots])
+        theta, (x_at, u_at, r_at, p_at, d_at, s_at) = self._theta_buf, self._theta_at
+        theta[x_at] = x
+        ub = theta[u_at]
+        if ubar is not None:
+            ub[:] = ubar
+        elif self._w is None:
+            ub[:] = 0.0
+        else:  # the previous inputs shifted one step, the last one repeated
+            ub[:-m] = self._w[m:m * N]
+            ub[-m:] = self._w[m * (N - 1):m * N]
+        theta[r_at].reshape(N, 2)[:] = ref
+        theta[p_at] = self._u_prev
+        theta[d_at] = self.delta
+        theta[s_at] = self._obstacle_params(x, t, obstacles)
+        return ub, theta
 
     # -- the obstacle slots -------------------------------------------------------------------
     def _slots_setup(self) -> None:
@@ -421,6 +432,14 @@ class MPC:
         self._features = (np.zeros((0, 8, 1)) if ob._features is None
                           else np.moveaxis(ob._features, 0, 1))  # (Mp, 8, V)
         self._edges = self._features.shape[2]
+        if self._kc == len(self._ci) and self._kp == len(self._pi):
+            # the parameters of fixed slots: radii and polygon features never change
+            N, nc, nf = self.settings.horizon, 2 * len(self._ci), self._features.size
+            ends = np.cumsum([0, N * nc, len(self._ci), nf, N * 2 * len(self._pi)])
+            self._fixed_params = np.zeros(ends[-1])
+            self._fixed_params[ends[1]:ends[2]] = ob._radii
+            self._fixed_params[ends[2]:ends[3]] = self._features.ravel()
+            self._fixed_at = (slice(ends[0], ends[1]), slice(ends[3], ends[4]))
 
     def _motion(self, t, obstacles):
         """Each obstacle's displacement from its built shape now and its velocity (M, 2): from
@@ -444,12 +463,20 @@ class MPC:
         measured): circle centres (N, Kc, 2) and radii, polygon features (Kp, 8, V) and
         translations (N, Kp, 2), ravelled in the order of ``MPCProblem``'s parameters."""
         fixed = self._kc == len(self._ci) and self._kp == len(self._pi)
-        if obstacles is None and self._static and fixed and self._static_params is not None:
+        if fixed and self._static and (obstacles is None or all(
+                a is b for a, b in zip(obstacles, self.obstacles))) and self._static_params is not None:
             return self._static_params
         ob = self.obstacle_set
         now, velocity = self._motion(t, obstacles)
         moves = now[None] + self._lead[:, None, None] * velocity[None]  # (N, M, 2)
         ci, pi = self._ci, self._pi
+        if fixed:  # every obstacle in its own slot: only the motion changes
+            params, (c_at, s_at) = self._fixed_params, self._fixed_at
+            params[c_at].reshape(moves.shape[0], -1, 2)[:] = ob._centers + moves[:, ci]
+            params[s_at].reshape(moves.shape[0], -1, 2)[:] = moves[:, pi]
+            if self._static:
+                self._static_params = params.copy()
+            return params
         if self._kc < len(ci) or self._kp < len(pi):
             # distance of each obstacle to the robot now and to the previous plan, step by step
             # (the shifted plan is where this step's half-spaces are taken)
@@ -467,11 +494,8 @@ class MPC:
         rank = np.empty(len(self.obstacles), dtype=int)
         rank[self._ci], rank[self._pi] = np.arange(len(self._ci)), np.arange(len(self._pi))
         centres = ob._centers[rank[ci]] + moves[:, ci]
-        params = np.concatenate([centres.ravel(), ob._radii[rank[ci]],
-                                 self._features[rank[pi]].ravel(), moves[:, pi].ravel()])
-        if obstacles is None and self._static and fixed:
-            self._static_params = params
-        return params
+        return np.concatenate([centres.ravel(), ob._radii[rank[ci]],
+                               self._features[rank[pi]].ravel(), moves[:, pi].ravel()])
 
     def qp_data(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
                 obstacles: Optional[Sequence] = None) -> QPData:
@@ -543,8 +567,7 @@ class MPC:
         return step
 
     def _step_qp(self, x, theta, t_start) -> MPCStep:
-        self._qp_args[0][:] = theta
-        self._qp_eval()
+        self._qp_eval()  # theta is the function's input buffer (``_theta``)
         self._t_data = time.perf_counter()
         q, Ax, minus_g0, Px = self._qp_outs[:4]
         backend = self.backend
@@ -613,8 +636,10 @@ class MPC:
             (w_arg, theta_arg), (positions,), evaluate, _ = self._plan_fn
             w_arg[:], theta_arg[:] = self._w, theta
             evaluate()
-        self._plan = positions.reshape(self.N, 2).copy()
-        plan = np.vstack([x[self._pos], self._plan])
+        plan = np.empty((self.N + 1, 2))
+        plan[0] = x[self._pos]
+        plan[1:] = positions.reshape(self.N, 2)
+        self._plan = plan[1:].copy()
         u = self.system.clip_input(U[0])
         self._u_prev = u
         t_end = time.perf_counter()

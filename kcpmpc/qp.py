@@ -176,13 +176,14 @@ class _Rows:
         l, u = np.asarray(l, float), np.asarray(u, float)
         eq = l[general] == u[general]
         self.eq_rows, self.in_rows = general[eq], general[~eq]
+        self.general_rows = np.concatenate([self.eq_rows, self.in_rows])
         self.A = A
 
     def bounds(self, Ax, l, u, xl, xu):
         """Fill the variable bounds xl, xu (n,) (infinite where a variable has no bound row)."""
         a = Ax[self.bound_nz]
         lo, hi = l[self.bound_rows] / a, u[self.bound_rows] / a
-        if np.all(a > 0):
+        if a.min(initial=1.0) > 0:
             xl[self.bound_cols], xu[self.bound_cols] = lo, hi
         else:
             neg = a < 0
@@ -193,7 +194,7 @@ class _Rows:
         """Duals of A's rows from variable-bound and general-row duals (OSQP's layout)."""
         y = np.zeros(self.m)
         y[self.bound_rows] = lam_x[self.bound_cols] / Ax[self.bound_nz]
-        y[np.concatenate([self.eq_rows, self.in_rows])] = lam_rows
+        y[self.general_rows] = lam_rows
         return y
 
 

@@ -219,7 +219,8 @@ class System:
         return self._casadi_step
 
     def clip_input(self, u: np.ndarray) -> np.ndarray:
-        return np.clip(u, self.u_lower, self.u_upper)
+        # np.minimum/np.maximum: np.clip's Python wrapper costs more than the MPC's solve
+        return np.minimum(np.maximum(u, self.u_lower), self.u_upper)
 
     def position(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(x)[..., list(self.position_indices)]
