@@ -55,8 +55,10 @@ Construction of a plan:
 Replanning happens every ``replan_every`` calls, when the target changes, and when the rest of the
 current path becomes blocked: its points, checked every call against the swept field at the
 current time, come closer than ``Delta + radius`` (this also catches a Delta that grew).
-Between replans a call costs a projection on the path, a chord check and one small
-``signed_distance`` call per obstacle.
+Between replans a call costs a projection on the path (shared by the blocked check and the
+waypoint), a chord check and one small ``signed_distance`` call per obstacle (kcpmpc circles that
+are not swept: one array operation for all of them). A replan reuses the cell centres and
+their distance to the workspace walls while the box is the same.
 
 Special cases, none of which raise in the control loop:
 
@@ -93,6 +95,7 @@ _MAX_CELLS = 4_000_000   # larger grids are refused (explicit workspace) or coar
 _MAX_SWEEP_SAMPLES = 41
 _SHORTCUT_CELLS = 80     # path cells a shortcut segment looks ahead (4 m at the default 0.05 m)
 _SQRT2 = math.sqrt(2.0)
+_LOOKAHEAD_FRACTIONS = np.array([1.0, 0.75, 0.5, 0.25])  # of the look-ahead, first visible wins
 
 
 def _as_point(name: str, value: Any) -> np.ndarray:
@@ -149,18 +152,26 @@ class _Extents:
     obstacles that can be near it. Built from plain attributes (cheap enough to rebuild every
     step for measured snapshots). ``fingerprint`` identifies the shapes and motions by value."""
 
-    def __init__(self, obstacles: Sequence[Any]):
+    def __init__(self, obstacles: Sequence[Any], previous: Optional["_Extents"] = None):
         from .obstacles import Circle
         self.obstacles = obstacles
+        self._at = None  # (t, horizon, circles(t, horizon)) of the last query
         self.centre0 = np.array([o._center0() for o in obstacles], dtype=float).reshape(-1, 2)
         self.velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
         self.period = np.array([o._period for o in obstacles], dtype=float)
         circle = np.array([isinstance(o, Circle) for o in obstacles], dtype=bool)
+        self.is_circle = circle
         self.extent = np.zeros(len(obstacles))
         self.extent[circle] = [o.radius for o, c in zip(obstacles, circle) if c]
-        by_count = {}  # polygons grouped by vertex count: one array operation per group
+        # polygons grouped by vertex count: one array operation per group; a polygon that is the
+        # same object as in ``previous`` (a static one among measured snapshots) keeps its extent
+        old = previous.obstacles if previous is not None else ()
+        by_count = {}
         for i in np.flatnonzero(~circle):
-            by_count.setdefault(len(obstacles[i].vertices), []).append(i)
+            if i < len(old) and old[i] is obstacles[i]:
+                self.extent[i] = previous.extent[i]
+            else:
+                by_count.setdefault(len(obstacles[i].vertices), []).append(i)
         for idx in by_count.values():
             v = np.array([obstacles[i].vertices for i in idx])
             self.extent[idx] = np.sqrt(np.max(np.sum((v - self.centre0[idx, None]) ** 2, axis=2), axis=1))
@@ -178,10 +189,16 @@ class _Extents:
         return np.all(self.velocity == 0.0, axis=1)
 
     def circles(self, t: float, horizon: float) -> Tuple[np.ndarray, np.ndarray]:
+        """Centres at time t and radii covering the motion over ``horizon`` (kept for the
+        next query at the same t and horizon)."""
+        if self._at is not None and self._at[0] == t and self._at[1] == horizon:
+            return self._at[2]
         from .obstacles import _travel
         s, _ = _travel(float(t), self.period)
         speed = np.hypot(self.velocity[:, 0], self.velocity[:, 1])
-        return self.centre0 + s[:, None] * self.velocity, self.extent + speed * horizon
+        out = (self.centre0 + s[:, None] * self.velocity, self.extent + speed * horizon)
+        self._at = (t, horizon, out)
+        return out
 
     def near(self, t, lower, upper, pad, horizon) -> np.ndarray:
         c, r = self.circles(t, horizon)
@@ -207,6 +224,12 @@ class _Grid:
         ij = np.floor((p - self.lower) / self.resolution).astype(int)
         return int(np.clip(ij[0], 0, self.nx - 1)), int(np.clip(ij[1], 0, self.ny - 1))
 
+    def free_point(self, p: np.ndarray) -> bool:
+        """``free_at`` of one point (2,), without array overhead (called every step)."""
+        i = math.floor((float(p[0]) - float(self.lower[0])) / self.resolution)
+        j = math.floor((float(p[1]) - float(self.lower[1])) / self.resolution)
+        return 0 <= i < self.nx and 0 <= j < self.ny and bool(self.free[i, j])
+
     def free_at(self, P: np.ndarray) -> np.ndarray:
         """Whether the cells holding the points ``P`` (..., 2) are free (outside the box: blocked)."""
         ij = np.floor((P - self.lower) / self.resolution).astype(int)
@@ -215,12 +238,13 @@ class _Grid:
         j = np.clip(ij[..., 1], 0, self.ny - 1)
         return inside & self.free[i, j]
 
-    def visible(self, a: np.ndarray, B: np.ndarray) -> np.ndarray:
+    def visible(self, a: np.ndarray, B: np.ndarray, length: Optional[float] = None) -> np.ndarray:
         """For each end point in ``B`` (J, 2), whether the segment from ``a`` only crosses free
-        cells (sampled every half cell)."""
+        cells (sampled every half cell of ``length``, by default the longest segment's)."""
         if len(B) == 0:
             return np.zeros(0, dtype=bool)
-        length = float(np.max(np.linalg.norm(B - a, axis=1)))
+        if length is None:
+            length = float(np.max(np.linalg.norm(B - a, axis=1)))
         m = max(2, int(math.ceil(length / (0.5 * self.resolution))) + 1)
         s = np.linspace(0.0, 1.0, m)
         P = a[None, None, :] + s[None, :, None] * (B - a)[:, None, :]
@@ -367,6 +391,8 @@ class ReferenceGenerator:
         self._box = None            # (lower, upper) of the current grid
         self._auto_pad = _AUTO_PAD
         self._static_cache = None   # (box, resolution, static scene key, field, its cap)
+        self._geometry = None       # (resolution, lower, upper, the cells, their wall distance)
+        self._projection = None     # (arc lengths of the path, position bytes, its projection)
         self._n_static = 0
         self._extents = None        # (ids of the obstacles, their _Extents, the obstacles)
         self._scene = None          # (delta, radius) of the last periodic check
@@ -392,7 +418,8 @@ class ReferenceGenerator:
         new ones (measured snapshots)."""
         key = tuple(map(id, obstacles))
         if self._extents is None or self._extents[0] != key:
-            self._extents = (key, _Extents(obstacles), obstacles)  # the objects keep their ids
+            previous = self._extents[1] if self._extents is not None else None
+            self._extents = (key, _Extents(obstacles, previous), obstacles)  # the objects keep their ids
         return self._extents[1]
 
     def _split(self, obstacles: Sequence[Any], t: float):
@@ -420,33 +447,45 @@ class ReferenceGenerator:
         """The swept distance field at the points ``P``, exact where it is below ``cap`` (only
         the obstacles that can come that close are evaluated; elsewhere it may be larger)."""
         d = np.full(len(P), np.inf)
-        for o in self._near(obstacles, t, P.min(axis=0), P.max(axis=0), cap):
+        lower, upper = P.min(axis=0), P.max(axis=0)
+        if not obstacles or not _has_extent(obstacles):
+            rest = list(obstacles)
+        else:
+            ext = self._extents_of(obstacles)
+            idx = ext.near(t, lower, upper, cap, self.prediction_horizon)
+            # circles that are not swept (at rest, or no prediction horizon): one array operation
+            plain = ext.is_circle[idx] & ((self.prediction_horizon == 0.0) | ext.static[idx])
+            if plain.any():
+                c = ext.circles(t, 0.0)[0][idx[plain]]
+                dc = np.hypot(P[:, None, 0] - c[:, 0], P[:, None, 1] - c[:, 1]) - ext.extent[idx[plain]]
+                np.minimum(d, dc.min(axis=1), out=d)
+            rest = [obstacles[i] for i in idx[~plain]]
+        for o in rest:
             np.minimum(d, _swept_distance(o, P, t, self.prediction_horizon, self.resolution), out=d)
         return d
 
-    def _grid_field(self, obstacles, lower, res, nx, ny, t, cap) -> np.ndarray:
+    def _grid_field(self, obstacles, grid: "_Grid", t, cap) -> np.ndarray:
         """The field on the grid's cells (nx, ny), exact below ``cap``: each obstacle is
         evaluated only on the cells of its bounding square grown by ``cap`` (cost: the cells near
         each obstacle, not obstacles x cells)."""
+        lower, res, nx, ny = grid.lower, grid.resolution, grid.nx, grid.ny
         d = np.full((nx, ny), np.inf)
         if not obstacles:
             return d
-        upper = lower + res * np.array([nx, ny])
-        near = self._near(obstacles, t, lower, upper, cap)
-        if not _has_extent(near):
-            xs, ys = lower[0] + (np.arange(nx) + 0.5) * res, lower[1] + (np.arange(ny) + 0.5) * res
-            P = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
-            return self._field(near, P, t, cap).reshape(nx, ny)
-        centres, radii = _Extents(near).circles(t, self.prediction_horizon)
+        if not _has_extent(obstacles):
+            return self._field(obstacles, grid.centres, t, cap).reshape(nx, ny)
+        ext = self._extents_of(obstacles)
+        idx = ext.near(t, lower, lower + res * np.array([nx, ny]), cap, self.prediction_horizon)
+        centres, radii = ext.circles(t, self.prediction_horizon)
+        centres, radii = centres[idx], radii[idx]
         lo = np.clip(np.floor((centres - (radii + cap)[:, None] - lower) / res).astype(int), 0, [nx, ny])
         hi = np.clip(np.ceil((centres + (radii + cap)[:, None] - lower) / res).astype(int), 0, [nx, ny])
-        for o, (i0, j0), (i1, j1) in zip(near, lo, hi):
+        cells = grid.centres.reshape(nx, ny, 2)
+        for k, (i0, j0), (i1, j1) in zip(idx, lo, hi):
             if i1 <= i0 or j1 <= j0:
                 continue
-            xs = lower[0] + (np.arange(i0, i1) + 0.5) * res
-            ys = lower[1] + (np.arange(j0, j1) + 0.5) * res
-            P = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
-            w = _swept_distance(o, P, t, self.prediction_horizon, self.resolution)
+            P = cells[i0:i1, j0:j1].reshape(-1, 2)
+            w = _swept_distance(obstacles[k], P, t, self.prediction_horizon, self.resolution)
             np.minimum(d[i0:i1, j0:j1], w.reshape(i1 - i0, j1 - j0), out=d[i0:i1, j0:j1])
         return d
 
@@ -483,9 +522,17 @@ class ReferenceGenerator:
         if self._bounds is None and np.prod(np.ceil((upper - lower) / res)) > _MAX_CELLS:
             res = float(math.sqrt(np.prod(upper - lower) / _MAX_CELLS)) * 1.01
             self._warn_once("coarse", f"automatic workspace too large: resolution {res:.3f} m")
-        nx, ny = (int(n) for n in np.maximum(2, np.ceil((upper - lower) / res)))
-        xs, ys = lower[0] + (np.arange(nx) + 0.5) * res, lower[1] + (np.arange(ny) + 0.5) * res
-        centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+        g = self._geometry
+        if g is None or g[0] != res or not (np.array_equal(g[1], lower) and np.array_equal(g[2], upper)):
+            # cell centres and their distance to the box's walls: once per box
+            nx, ny = (int(n) for n in np.maximum(2, np.ceil((upper - lower) / res)))
+            xs, ys = lower[0] + (np.arange(nx) + 0.5) * res, lower[1] + (np.arange(ny) + 0.5) * res
+            centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+            walls = np.minimum.outer(np.minimum(xs - lower[0], upper[0] - xs),
+                                     np.minimum(ys - lower[1], upper[1] - ys)).ravel()
+            g = self._geometry = (res, lower, upper, _Grid(lower, res, nx, ny, centres,
+                                                           np.ones((nx, ny), bool)), walls)
+        cells, walls = g[3], g[4]
 
         static, moving, key = self._split(obstacles, t)
         need = delta + radius + self.margin
@@ -495,18 +542,17 @@ class ReferenceGenerator:
             d_static = c[3]
         else:  # exact up to a little more than needed, so that a growing Delta can reuse it
             cap = need + 4 * res
-            d_static = self._grid_field(static, lower, res, nx, ny, t, cap).ravel()
+            d_static = self._grid_field(static, cells, t, cap).ravel()
             self._static_cache = ((lower, upper), res, key, d_static, cap)
         self._n_static = len(static)
         if moving:
-            d = np.minimum(d_static, self._grid_field(moving, lower, res, nx, ny, t, need).ravel())
+            d = np.minimum(d_static, self._grid_field(moving, cells, t, need).ravel())
         else:
             d = d_static
         free = d >= need
         if self._bounds is not None:
-            walls = np.minimum(np.min(centres - lower, axis=1), np.min(upper - centres, axis=1))
             free &= walls >= radius + self.margin
-        return _Grid(lower, res, nx, ny, centres, free.reshape(nx, ny))
+        return _Grid(lower, res, cells.nx, cells.ny, cells.centres, free.reshape(cells.nx, cells.ny))
 
     # -- planning ---------------------------------------------------------------------------
     def _exit_point(self, grid: _Grid, p, obstacles, t, delta, radius) -> np.ndarray:
@@ -537,7 +583,7 @@ class ReferenceGenerator:
             return
         head = [position]
         start_pt = position
-        if not grid.free_at(position[None])[0]:
+        if not grid.free_point(position):
             self._warn_once("start", "reference: position inside the inflated obstacles; "
                                      "leading out first")
             start_pt = self._exit_point(grid, position, obstacles, t, delta, radius)
@@ -591,6 +637,15 @@ class ReferenceGenerator:
             out.append(pts[i])
         return np.asarray(out)
 
+    def _progress(self, position) -> float:
+        """``_project`` of the position on the current path, kept for the next call with the
+        same path and position (``_blocked`` and ``_waypoint`` both need it every step)."""
+        key = position.tobytes()
+        c = self._projection
+        if c is None or c[0] is not self._arc or c[1] != key:
+            c = self._projection = (self._arc, key, _project(self.path_, self._arc, position))
+        return c[2]
+
     def _set_path(self, path: np.ndarray, goal: Optional[np.ndarray]) -> None:
         """Store the plan; ``goal`` None means stop (no plan)."""
         keep = np.concatenate([[True], np.any(np.diff(path, axis=0) != 0, axis=1)])
@@ -613,7 +668,7 @@ class ReferenceGenerator:
         first clear point) is now closer than ``delta + radius`` to the (swept) obstacles."""
         if not len(obstacles) or len(self.path_) < 2:
             return False
-        s0 = _project(self.path_, self._arc, position) + self.resolution
+        s0 = self._progress(position) + self.resolution
         if s0 >= self._arc[-1]:
             return False
         n = int(math.ceil((self._arc[-1] - s0) / self.resolution)) + 1
@@ -671,18 +726,23 @@ class ReferenceGenerator:
         grid, path, arc = self._grid, self.path_, self._arc
         if len(path) < 2:   # at the goal already, or stopped
             return position.copy() if self.goal_ is None else self.goal_.copy()
-        if not grid.free_at(position[None])[0] and not self._in_static_margin(position, obstacles, t, delta, radius):
+        if not grid.free_point(position) and not self._in_static_margin(position, obstacles, t, delta, radius):
             if grid.free.any():
                 return self._exit_point(grid, position, obstacles, t, delta, radius)
             return position.copy()
         # free, or only inside the planner's extra ``margin`` of static obstacles: follow the path
         # (leading out to the exit point there stalls the robot at the edge of the band; a
         # moving obstacle that comes that close is still backed away from)
-        s = _project(path, arc, position)
-        fractions = np.array([1.0, 0.75, 0.5, 0.25])
+        s = self._progress(position)
+        fractions = _LOOKAHEAD_FRACTIONS
         candidates = _point_at(path, arc, s + self.lookahead * fractions)
-        vis = grid.visible(position, candidates)
-        k = int(np.flatnonzero(vis)[0]) if vis.any() else len(fractions) - 1
+        # the usual case checks one chord (sampled as finely as the longest one needs)
+        length = float(np.max(np.linalg.norm(candidates - position, axis=1)))
+        if grid.visible(position, candidates[:1], length)[0]:
+            k = 0
+        else:
+            vis = grid.visible(position, candidates[1:], length)
+            k = 1 + int(np.flatnonzero(vis)[0]) if vis.any() else len(fractions) - 1
         if s + self.lookahead * fractions[k] >= arc[-1]:
             return path[-1].copy()
         return candidates[k]
