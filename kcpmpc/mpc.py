@@ -26,7 +26,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NamedTuple, Optional, Sequence
+from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import casadi as ca
 import numpy as np
@@ -62,12 +62,12 @@ class MPCSettings:
     horizons). ``None`` takes the back-end's ``formulation`` (OSQP and PIQP: sparse, whose CasADi
     data function is four times cheaper to evaluate at N = 10; DAQP, a dense solver: condensed);
     the NLP: sparse.
-    compile: generate C code for the QP's data function and compile it with the system's C
-    compiler (``$CC`` or ``cc``), cached on disk by the code's hash (``$KCPMPC_CACHE/compiled``,
-    verified before it is loaded: see ``_compiled``): the first build of a problem costs seconds
-    to minutes (the condensed form's code is large), every step is then faster. Without a
-    compiler it logs a warning and keeps CasADi's virtual machine. For the NLP, CasADi's JIT of
-    IPOPT's functions (not cached: minutes per build).
+    compile: generate C code for the QP's data function (the NLP: IPOPT's functions) and
+    compile it with the system's C compiler (``$CC`` or ``cc``), cached on disk by the code's
+    hash (``$KCPMPC_CACHE/compiled``, verified before it is loaded: see ``_compiled``): the first
+    build of a problem costs seconds to a minute (the condensed form's code is large), every
+    step is then faster (N = 10: the data 0.10 -> 0.016 ms). Without a compiler it logs a
+    warning and keeps CasADi's virtual machine.
     obstacle_slots: the obstacles of each shape (circles, convex polygons) in the problem: with
     more, every step takes the nearest ones (to the robot and its previous plan), so a
     scene of 1,000 obstacles costs what one of 16 does. An obstacle outside the slots is not
@@ -179,10 +179,12 @@ class _NotBuilt(Exception):
     """The C compiler is missing or failed (already logged)."""
 
 
-def _compiled(fn: ca.Function) -> ca.Function:
-    """``fn`` as C code compiled to a shared library (CasADi ``CodeGenerator`` + ``external``),
-    cached in ``$KCPMPC_CACHE/compiled`` under the hash of the generated code; ``fn`` itself
-    when no compiler works.
+def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str], Any], fallback: Any):
+    """``functions`` as C code (CasADi ``CodeGenerator``) compiled to a shared library, cached in
+    ``$KCPMPC_CACHE/compiled`` under the hash of the generated code, and ``load(path)`` of it
+    (``external`` of a function, ``nlpsol`` of an NLP's functions); ``fallback`` when no
+    compiler works. Built at -O1: as fast as -O2 on the MPC's data function (0.016 ms), in a
+    quarter of the build time.
 
     A cached library is loaded only when verified, so a library planted in the cache is never
     loaded: the directory (created 0700), the library and its sidecar ``<name>.sha256`` must
@@ -194,12 +196,13 @@ def _compiled(fn: ca.Function) -> ca.Function:
     directory and loaded from there."""
     from .atomic import OutputError, atomic_path, atomic_write
 
-    cg = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
-    cg.add(fn)
+    cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+    for fn in functions:
+        cg.add(fn)
     code = cg.dump()
     root = Path(os.environ.get("KCPMPC_CACHE", Path.home() / ".cache" / "kcpmpc")) / "compiled"
-    name = f"{fn.name()}_{hashlib.sha256(code.encode()).hexdigest()[:16]}"
-    lib, sidecar = root / f"{name}.so", root / f"{name}.sha256"
+    stem = f"{name}_{hashlib.sha256(code.encode()).hexdigest()[:16]}"
+    lib, sidecar = root / f"{stem}.so", root / f"{stem}.sha256"
 
     def private(path: Path) -> bool:
         st = path.stat()
@@ -213,13 +216,13 @@ def _compiled(fn: ca.Function) -> ca.Function:
         src = out.with_suffix(".c")
         try:
             src.write_text(code)
-            proc = subprocess.run([compiler, "-O2", "-shared", "-fPIC", "-o", str(out), str(src)],
+            proc = subprocess.run([compiler, "-O1", "-shared", "-fPIC", "-o", str(out), str(src)],
                                   capture_output=True, text=True)
         finally:
             src.unlink(missing_ok=True)
         if proc.returncode != 0:
-            log.warning("compiling the MPC data function failed (%s); using CasADi's virtual "
-                        "machine", proc.stderr.strip().splitlines()[-1:] or proc.returncode)
+            log.warning("compiling %s failed (%s); using CasADi's virtual machine", name,
+                        proc.stderr.strip().splitlines()[-1:] or proc.returncode)
         return proc.returncode == 0
 
     try:
@@ -228,21 +231,21 @@ def _compiled(fn: ca.Function) -> ca.Function:
             raise OutputError(f"{root} is not private to this user")
         if lib.is_file() and sidecar.is_file() and private(lib) and private(sidecar) and \
                 sidecar.read_text().strip() == hashlib.sha256(lib.read_bytes()).hexdigest():
-            return ca.external(fn.name(), str(lib))
+            return load(str(lib))
         try:
             with atomic_path(lib, 0o600) as tmp:
                 if not build(tmp):
                     raise _NotBuilt
         except _NotBuilt:
-            return fn
+            return fallback
         with atomic_write(sidecar, permissions=0o600) as f:
             f.write(hashlib.sha256(lib.read_bytes()).hexdigest() + "\n")
-        return ca.external(fn.name(), str(lib))
+        return load(str(lib))
     except (OSError, OutputError) as exc:
         log.warning("the compiled-function cache %s is not usable (%s); building privately", root, exc)
     with tempfile.TemporaryDirectory() as tmp:  # 0700; the library is loaded before it is removed
-        out = Path(tmp) / f"{name}.so"
-        return ca.external(fn.name(), str(out)) if build(out) else fn
+        out = Path(tmp) / f"{stem}.so"
+        return load(str(out)) if build(out) else fallback
 
 
 def _pattern(sparsity: ca.Sparsity, diagonal: bool = False) -> sp.csc_matrix:
@@ -265,6 +268,7 @@ def _csc(M) -> sp.csc_matrix:
                          shape=M.shape)
 
 
+_NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")  # IPOPT's
 _IPOPT_STATUS = {"Solve_Succeeded": Status.SOLVED, "Solved_To_Acceptable_Level": Status.SOLVED_INACCURATE,
                  "Infeasible_Problem_Detected": Status.FALLBACK_INFEASIBLE,
                  "Maximum_Iterations_Exceeded": Status.FALLBACK_MAX_ITER}
@@ -351,7 +355,9 @@ class MPC:
     def _build_qp(self) -> None:
         qp = self.problem.qp_data()
         self._qp = qp
-        fn = _compiled(qp.data) if self.settings.compile else qp.data
+        fn = qp.data
+        if self.settings.compile:
+            fn = _compiled(fn.name(), [fn], lambda path: ca.external(qp.data.name(), path), fn)
         self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = _buffered(fn)
         self._lo_const, self._hi_const = qp.lo.copy(), qp.hi.copy()
         # a back-end that holds the safety rows only to a tolerance (OSQP's eps_abs) gets them
@@ -372,12 +378,14 @@ class MPC:
                 "ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
                 "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.mu_init": 1e-5,
                 "ipopt.linear_solver": "mumps"}
-        if self.settings.compile:  # CasADi's JIT of the NLP's functions (measured on dynamic_sequence,
-            # loaded machine: function evaluations 12 -> 1.3 ms a step, the step 52 -> 45 ms; the
-            # rest is IPOPT itself; the build takes minutes and is not cached)
-            opts.update({"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"]}})
         opts.update({k if k.startswith("ipopt.") else f"ipopt.{k}": v for k, v in self.settings.ipopt.items()})
         self._nlp = ca.nlpsol("mpc_nlp", "ipopt", problem, opts)
+        if self.settings.compile:  # IPOPT's functions compiled and cached like the QP's data
+            # (dynamic_sequence, loaded machine: 10.8 -> 8.9 ms a step, the same solutions; the
+            # rest is IPOPT itself)
+            functions = [self._nlp.oracle()] + [self._nlp.get_function(f) for f in _NLP_FUNCTIONS]
+            self._nlp = _compiled("mpc_nlp", functions,
+                                  lambda path: ca.nlpsol("mpc_nlp", "ipopt", path, opts), self._nlp)
 
     # -- one control step ------------------------------------------------------------------------
     def _unpack(self, w):
