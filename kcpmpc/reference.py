@@ -74,6 +74,7 @@ deadlocks in front of a symmetric obstacle.
 """
 from __future__ import annotations
 
+import functools
 import heapq
 import logging
 import math
@@ -219,6 +220,8 @@ class _Grid:
     ny: int
     centres: np.ndarray      # (nx * ny, 2), flat index i * ny + j
     free: np.ndarray         # (nx, ny) bool
+    _padded: Optional[np.ndarray] = field(default=None, init=False, repr=False)
+    _last: Optional[np.ndarray] = field(default=None, init=False, repr=False)
 
     def cell(self, p: np.ndarray) -> Tuple[int, int]:
         ij = np.floor((p - self.lower) / self.resolution).astype(int)
@@ -231,12 +234,14 @@ class _Grid:
         return 0 <= i < self.nx and 0 <= j < self.ny and bool(self.free[i, j])
 
     def free_at(self, P: np.ndarray) -> np.ndarray:
-        """Whether the cells holding the points ``P`` (..., 2) are free (outside the box: blocked)."""
-        ij = np.floor((P - self.lower) / self.resolution).astype(int)
-        inside = (ij[..., 0] >= 0) & (ij[..., 0] < self.nx) & (ij[..., 1] >= 0) & (ij[..., 1] < self.ny)
-        i = np.clip(ij[..., 0], 0, self.nx - 1)
-        j = np.clip(ij[..., 1], 0, self.ny - 1)
-        return inside & self.free[i, j]
+        """Whether the cells holding the points ``P`` (..., 2) are free (outside the box: blocked,
+        read from a border of blocked cells around the grid)."""
+        if self._padded is None:
+            self._padded = np.pad(self.free, 1)
+            self._last = np.array([self.nx + 1, self.ny + 1])
+        ij = np.floor((P - self.lower) / self.resolution).astype(int) + 1
+        np.minimum(np.maximum(ij, 0, out=ij), self._last, out=ij)
+        return self._padded[ij[..., 0], ij[..., 1]]
 
     def visible(self, a: np.ndarray, B: np.ndarray, length: Optional[float] = None) -> np.ndarray:
         """For each end point in ``B`` (J, 2), whether the segment from ``a`` only crosses free
@@ -245,10 +250,17 @@ class _Grid:
             return np.zeros(0, dtype=bool)
         if length is None:
             length = float(np.max(np.linalg.norm(B - a, axis=1)))
-        m = max(2, int(math.ceil(length / (0.5 * self.resolution))) + 1)
-        s = np.linspace(0.0, 1.0, m)
+        s = _fractions(max(2, int(math.ceil(length / (0.5 * self.resolution))) + 1))
         P = a[None, None, :] + s[None, :, None] * (B - a)[:, None, :]
         return np.all(self.free_at(P), axis=1)
+
+
+@functools.lru_cache(maxsize=512)
+def _fractions(m: int) -> np.ndarray:
+    """``linspace(0, 1, m)``, kept (read-only) for the chord checks of every step."""
+    s = np.linspace(0.0, 1.0, m)
+    s.flags.writeable = False
+    return s
 
 
 def _astar(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int]) -> list:
@@ -308,8 +320,11 @@ def _arc_lengths(path: np.ndarray) -> np.ndarray:
 
 
 def _point_at(path: np.ndarray, arc: np.ndarray, s: np.ndarray) -> np.ndarray:
-    s = np.clip(s, 0.0, arc[-1])
-    return np.stack([np.interp(s, arc, path[:, 0]), np.interp(s, arc, path[:, 1])], axis=-1)
+    s = np.minimum(np.maximum(s, 0.0), arc[-1])
+    out = np.empty(np.shape(s) + (2,))
+    out[..., 0] = np.interp(s, arc, path[:, 0])
+    out[..., 1] = np.interp(s, arc, path[:, 1])
+    return out
 
 
 def _project(path: np.ndarray, arc: np.ndarray, p: np.ndarray) -> float:
