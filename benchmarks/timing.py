@@ -21,7 +21,13 @@ the margin the conformal calibration gives at 98 %).
 
 A scaling sweep of every back-end: 1 to 50 random static circles placed away from the straight
 path (at most ``obstacle_slots`` = 16 of them in the QP, the nearest), horizon 10 to 30, the
-target as the reference.
+target as the reference, on CasADi's virtual machine (compiling every configuration's data
+function would take longer than the sweep).
+
+``--compile``: every controller of the closed-loop runs, the NLP included, has its CasADi
+functions compiled to C (``MPCSettings(compile=True)``, cached in ``$KCPMPC_CACHE``: the first
+run builds them, for a minute or more); the default back-end is then timed a second time on
+CasADi's virtual machine in the same runs (key ``qp_vm``).
 
     python benchmarks/timing.py [--json OUT] [--figure PNG] [--steps 200] [--repeats 3]
                                 [--seed 0] [--quick] [--backends daqp osqp piqp] [--compile]
@@ -54,6 +60,7 @@ RESULTS_DIR = Path(__file__).resolve().parent / "results"
 SCENARIOS = ("single_obstacle", "dynamic_sequence")
 LIFT_DIM = 11
 PARTS = ("parameters", "data", "update", "solve", "plan")
+VM = "qp_vm"  # with --compile: the default back-end on CasADi's virtual machine
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -70,8 +77,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="QP back-ends to time (default: every registered one)")
     p.add_argument("--quick", action="store_true", help="CI-sized: 40 steps, small scaling grid")
     p.add_argument("--compile", action="store_true",
-                   help="compile the QP data functions to C (MPCSettings(compile=True)); the NLP "
-                   "stays as built, so say so when quoting the speedup")
+                   help="compile the QP data functions and the NLP's functions to C "
+                   "(MPCSettings(compile=True), cached); the default back-end is then also timed on "
+                   "CasADi's virtual machine (the key qp_vm)")
     p.add_argument("--accuracy-steps", type=int, default=None,
                    help="steps per scenario of the accuracy pass (default 60, --quick 10)")
     p.add_argument("--scaling-obstacles", type=int, nargs="+", default=None,
@@ -133,7 +141,7 @@ class Recorder:
         self.clear()
 
     def clear(self):
-        self.steps, self.reference_ms = [], []
+        self.steps, self.reference_ms, self.replans = [], [], []
 
     def _record_step(self, x, waypoint, t, obstacles=None):
         s = self._step(x, waypoint, t, obstacles=obstacles)
@@ -145,9 +153,11 @@ class Recorder:
             self.reference.reset()
 
     def __call__(self, *args):
+        before = getattr(self.reference, "n_replans_", 0)
         t0 = time.perf_counter()
         w = self.reference(*args)
         self.reference_ms.append(1e3 * (time.perf_counter() - t0))
+        self.replans.append(getattr(self.reference, "n_replans_", 0) > before)
         return w
 
 
@@ -160,9 +170,11 @@ def train_model(scenario, seed: int):
 
 def controllers(args) -> dict:
     """name -> (controller, settings): every back-end under ``rg``, and the NLP."""
-    base = MPCSettings(horizon=args.horizon)
-    out = {b: ("rg", dataclasses.replace(base, solver=b, compile=args.compile)) for b in args.backends}
+    base = MPCSettings(horizon=args.horizon, compile=args.compile)
+    out = {b: ("rg", dataclasses.replace(base, solver=b)) for b in args.backends}
     out["nlp"] = ("nlp", base)
+    if args.compile:
+        out[VM] = ("rg", dataclasses.replace(base, solver=args.default, compile=False))
     return out
 
 
@@ -194,7 +206,7 @@ def closed_loop(args):
         res = run_scenario(sc, model, ctrl_specs[key][0], args.delta, seed=args.seed + r,
                            max_steps=args.steps, controller_objects=(rec.mpc, rec))
         runs[(name, key)].append({"steps": list(rec.steps), "reference_ms": list(rec.reference_ms),
-                                  "result": res})
+                                  "replans": list(rec.replans), "result": res})
     return setups, runs
 
 
@@ -227,13 +239,15 @@ def accuracy(args, setups) -> dict:
     return out
 
 
-def _summary(steps, reference_ms, results=None) -> dict:
+def _summary(steps, reference_ms, replans, results=None) -> dict:
     solved = [s for s in steps if not s.failed]
+    ref_ms, replans = np.asarray(reference_ms, dtype=float), np.asarray(replans, dtype=bool)
     out = {**stats([s.setup_ms + s.solve_ms for s in steps]),
            "total": stats([s.total_ms for s in steps]),
            "setup": stats([s.setup_ms for s in steps]),
            "solve": stats([s.solve_ms for s in steps]),
-           "reference": stats(reference_ms),
+           "reference": {**stats(ref_ms), "replan_fraction": float(replans.mean()) if replans.size else math.nan,
+                         "replans": stats(ref_ms[replans]), "between_replans": stats(ref_ms[~replans])},
            "step": stats([r + s.total_ms for r, s in zip(reference_ms, steps)]),
            "parts_median_ms": {k: float(np.median([s.parts_ms[k] for s in solved])) if solved
                                else math.nan for k in PARTS},
@@ -249,17 +263,19 @@ def _summary(steps, reference_ms, results=None) -> dict:
 
 
 def summarize(args, setups, runs) -> dict:
-    keys = list(args.backends) + ["nlp"]
+    keys = list(args.backends) + ["nlp"] + ([VM] if args.compile else [])
     out = {"per_scenario": {}}
-    pooled = {key: ([], []) for key in keys}
+    pooled = {key: ([], [], []) for key in keys}
     for name, *_ in setups:
         per = {}
         for key in keys:
             steps = [s for run in runs[(name, key)] for s in run["steps"]]
             ref_ms = [v for run in runs[(name, key)] for v in run["reference_ms"]]
-            per[key] = _summary(steps, ref_ms, [run["result"] for run in runs[(name, key)]])
+            replans = [v for run in runs[(name, key)] for v in run["replans"]]
+            per[key] = _summary(steps, ref_ms, replans, [run["result"] for run in runs[(name, key)]])
             pooled[key][0].extend(steps)
             pooled[key][1].extend(ref_ms)
+            pooled[key][2].extend(replans)
         per["qp"] = per[args.default]
         per["speedup_median"] = per["nlp"]["median_ms"] / per["qp"]["median_ms"]
         out["per_scenario"][name] = per
@@ -268,6 +284,9 @@ def summarize(args, setups, runs) -> dict:
     out["qp_solver"] = args.default
     out["qp"] = every[args.default]
     out["nlp"] = every["nlp"]
+    if args.compile:
+        out[VM] = every[VM]
+        out[VM]["speedup_median"] = out["nlp"]["median_ms"] / out[VM]["median_ms"]
     out["step"] = {k: out["qp"]["step"][k] for k in ("median_ms", "p95_ms", "p99_ms")}
     for b, d in out["backends"].items():
         d["speedup_median"] = out["nlp"]["median_ms"] / d["median_ms"]
@@ -312,7 +331,7 @@ def scaling(args, model, system) -> dict:
     for b, n, N in tqdm(grid, desc="QP scaling"):
         t0 = time.perf_counter()
         mpc = MPC(model, system, fields[n], ws, radius=0.0, delta=args.delta,
-                  settings=MPCSettings(horizon=N, solver=b, compile=args.compile))
+                  settings=MPCSettings(horizon=N, solver=b))
         build_s = time.perf_counter() - t0
         x = np.array([start[0], start[1], 0.0])
         ms, iters, failures = [], [], 0
@@ -346,7 +365,8 @@ def print_report(out):
           f"Delta = {out['delta']}, CPU: {out['cpu']['model']} ({out['cpu']['count']} cores, "
           f"load {out['cpu']['load_average_1min_at_end']})")
     rows = []
-    for key, d in list(out["backends"].items()) + [("nlp", out["nlp"])]:
+    vm = [(f"{out['qp_solver']} (vm)", out[VM])] if VM in out else []
+    for key, d in list(out["backends"].items()) + vm + [("nlp", out["nlp"])]:
         rows.append({"solver": key + (" (default)" if key == out["qp_solver"] else ""),
                      "steps": d["n_steps"], "median": d["median_ms"], "p95": d["p95_ms"],
                      "p99": d["p99_ms"], "max": d["max_ms"], "iters": d["iterations_median"],
@@ -358,8 +378,13 @@ def print_report(out):
     print("\nparts of the default back-end's step (median ms): " +
           ", ".join(f"{k} {v:.3g}" for k, v in out["qp"]["parts_median_ms"].items()) +
           f"; reference generator {out['qp']['reference']['median_ms']:.3g} "
-          f"(p95 {out['qp']['reference']['p95_ms']:.3g})")
-    print("\nQP scaling: step ms (setup + solve), median / p99")
+          f"(p95 {out['qp']['reference']['p95_ms']:.3g}; between replans median "
+          f"{out['qp']['reference']['between_replans']['median_ms']:.3g}, replans "
+          f"({100 * out['qp']['reference']['replan_fraction']:.0f} % of the calls) median "
+          f"{out['qp']['reference']['replans']['median_ms']:.3g} p95 "
+          f"{out['qp']['reference']['replans']['p95_ms']:.3g})")
+    print(f"functions {'compiled to C' if out['settings']['compiled'] else 'on CasADi VM'}")
+    print("\nQP scaling (CasADi VM): step ms (setup + solve), median / p99")
     sc = out["scaling"]
     by = {(r["backend"], r["obstacles"], r["horizon"]): r for r in sc["rows"]}
     rows = [{"backend": b, "obstacles": n,
@@ -378,9 +403,9 @@ def figure(out, samples, path):
     hi = max(max(v) for v in samples.values() if v)
     bins = np.logspace(np.log10(lo), np.log10(hi), 50)
     for key, v in samples.items():
-        median = out["nlp" if key == "nlp" else "backends"]
-        median = (median if key == "nlp" else median[key])["median_ms"]
-        ax1.hist(v, bins=bins, alpha=0.5, label=f"{key} (median {median:.2f} ms)")
+        median = (out[key] if key in ("nlp", VM) else out["backends"][key])["median_ms"]
+        label = f"{out['qp_solver']} (vm)" if key == VM else key
+        ax1.hist(v, bins=bins, alpha=0.5, label=f"{label} (median {median:.2f} ms)")
     ax1.set_xscale("log")
     ax1.set_xlabel("MPC step time (setup + solve) [ms]")
     ax1.set_ylabel("steps")
@@ -420,7 +445,7 @@ def main(argv=None) -> dict:
                        "scenarios": list(SCENARIOS), "model": f"bilinear, dim {LIFT_DIM}, trained "
                        "on 100 x 50 random-excitation steps",
                        "mpc": {k: v for k, v in MPCSettings(horizon=args.horizon).__dict__.items()},
-                       "backends": list(args.backends), "qp_compiled": bool(args.compile),
+                       "backends": list(args.backends), "compiled": bool(args.compile),
                        "command": "python benchmarks/timing.py " + " ".join(sys.argv[1:] if argv is None else argv)}
     print_report(out)
     figure(out, samples, args.figure)
