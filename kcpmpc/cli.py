@@ -133,7 +133,8 @@ def _build_parser() -> _Parser:
                    help="adapt the margin online (adaptive conformal inference, Gibbs & Candes "
                    "2021) with step size GAMMA, e.g. 0.005, starting from the calibration scores")
     r.add_argument("--compile", action="store_true",
-                   help="compile the QP's data function to C with the system's compiler (cached)")
+                   help="compile the QP's data function (the NLP: IPOPT's functions) to C with the "
+                   "system's compiler (cached)")
     r.add_argument("--qp-solver", default=None, metavar="NAME",
                    help="the QP back-end of the rg and soft controllers (default: MPCSettings' "
                    "default; known: the names of kcpmpc.qp.qp_solver_names())")
