@@ -528,9 +528,9 @@ class MPC:
         built-in motion model evaluated at ``t``."""
         t_start = time.perf_counter()
         x, ref = self._inputs(x, reference)
-        if not np.all(np.isfinite(self.delta)):
+        if not np.isfinite(self.delta).all():
             return self._stop(x, Status.STOP_INFINITE_MARGIN, t_start)
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(ref))):
+        if not (np.isfinite(x).all() and np.isfinite(ref).all()):
             return self._fallback(x, Status.FALLBACK_NAN_INPUT, "a non-finite state or reference",
                                   t_start, 0.0)
         if self.settings.standstill_iterations and self._stands_still(x):
@@ -591,7 +591,7 @@ class MPC:
             res, status = None, Status.FALLBACK_NUMERICAL
             detail = f"{type(exc).__name__}: {exc}"
         t_solve = time.perf_counter()
-        if res is not None and status.ok and not np.all(np.isfinite(res.x)):
+        if res is not None and status.ok and not np.isfinite(res.x).all():
             status = Status.FALLBACK_NUMERICAL
         if not status.ok:
             detail = detail if res is None else f"QP solver status {status.value}"

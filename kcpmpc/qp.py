@@ -74,7 +74,7 @@ class QPResult:
 def _checked(status: Status, iterations: int, x, y) -> QPResult:
     """A result whose solution is finite, else ``FALLBACK_NUMERICAL``."""
     x = np.asarray(x, dtype=float)
-    if status.ok and not np.all(np.isfinite(x)):
+    if status.ok and not np.isfinite(x).all():
         status = Status.FALLBACK_NUMERICAL
     return QPResult(status, int(iterations), x, np.asarray(y, dtype=float))
 
