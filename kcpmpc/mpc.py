@@ -33,7 +33,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .obstacles import ObstacleSet, Workspace, _polygon_signed_distance
-from .problem import CONSTRAINT_FORMS, FORMULATIONS, MPCProblem
+from .problem import CONSTRAINT_FORMS, FORMULATIONS, shared_problem
 from .qp import Status, make_qp_solver, qp_solver_names
 from .validation import check_is_fitted, check_number
 
@@ -305,8 +305,8 @@ class MPC:
                              f"got {self.formulation!r}")
         self.condensed = self.formulation == "condensed"
         self._slots_setup()
-        self.problem = MPCProblem(model, system, (self._kc, self._kp, self._edges), workspace,
-                                  self.radius, s, s.constraint, self.condensed)
+        self.problem = shared_problem(model, system, (self._kc, self._kp, self._edges), workspace,
+                                    self.radius, s, s.constraint, self.condensed)
         self.n_w = self.problem.n_w
         self._pos = list(system.position_indices)
         self._lead = self.dt * np.arange(1, N + 1)
@@ -359,7 +359,7 @@ class MPC:
             self._P0.data[:] = np.asarray(qp.data(np.zeros(self.problem.n_theta))[3].nonzeros(), float)
 
     def _build_nlp(self) -> None:
-        problem, self._lbg, self._ubg, self._lbw, self._ubw = self.problem.nlp()
+        _, self._lbg, self._ubg, self._lbw, self._ubw = self.problem.nlp()
         # tuned for the warm-started MPC (measured on dynamic_sequence: mu_init 1e-5 took 3.8 ms
         # per step at the median, 1e-3 7.2 ms, adaptive mu 7.1 ms; tol 1e-4 changed nothing)
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
@@ -372,7 +372,7 @@ class MPC:
             # rest is IPOPT itself; the build takes minutes and is not cached)
             opts.update({"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"]}})
         opts.update({k if k.startswith("ipopt.") else f"ipopt.{k}": v for k, v in self.settings.ipopt.items()})
-        self._nlp = ca.nlpsol("mpc_nlp", "ipopt", problem, opts)
+        self._nlp = self.problem.nlp_solver(opts)
 
     # -- one control step ------------------------------------------------------------------------
     @staticmethod

@@ -30,6 +30,8 @@ convex polygons: edge features and translation per step) that the MPC fills ever
 """
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Optional, Tuple
 
@@ -38,10 +40,16 @@ import numpy as np
 
 from .obstacles import Workspace
 
-__all__ = ["MPCProblem", "QPStructure", "CONSTRAINT_FORMS", "FORMULATIONS"]
+__all__ = ["MPCProblem", "QPStructure", "shared_problem", "CONSTRAINT_FORMS", "FORMULATIONS"]
 
 CONSTRAINT_FORMS = ("halfspace", "nonlinear")
 FORMULATIONS = ("condensed", "sparse")
+#: the settings that enter the problem's expressions (the rest choose back-ends and behaviour)
+PROBLEM_SETTINGS = ("horizon", "position_weight", "terminal_weight", "input_weight", "rate_weight",
+                    "slack_quadratic", "slack_linear", "slack_max")
+#: problems kept by ``shared_problem`` per process (least recently used dropped first)
+SHARED_PROBLEMS = 16
+_SHARED: "OrderedDict[str, MPCProblem]" = OrderedDict()
 
 
 def _circle_distance(p, centre, radius):
@@ -183,11 +191,18 @@ class MPCProblem:
         nz = Z.numel()
         self.lbw = np.concatenate([np.tile(system.u_lower, N), np.full(nz, -np.inf), np.zeros(1 + N)])
         self.ubw = np.concatenate([np.tile(system.u_upper, N), np.full(nz, np.inf), np.full(1 + N, np.inf)])
+        self._qp: Optional[QPStructure] = None
+        self._solvers: dict = {}
 
     def qp_data(self) -> QPStructure:
         """The QP's sparse data from the expressions (exact: the problem is quadratic in w with
         the half-space safety function), as one function of theta, with the bounds as identity
-        rows."""
+        rows. Derived once per problem (the Jacobians cost seconds); its arrays are read-only."""
+        if self._qp is None:
+            self._qp = self._derive_qp()
+        return self._qp
+
+    def _derive_qp(self) -> QPStructure:
         n = self.n_w
         lbw, ubw, w = self.lbw, self.ubw, self.w
         bounded = np.flatnonzero(np.isfinite(lbw) | np.isfinite(ubw))
@@ -209,6 +224,7 @@ class MPCProblem:
         nd, ns, N = int(self.g_dyn.numel()), int(self.g_safe.numel()), self.N
         lo = np.concatenate([np.zeros(nd), np.zeros(ns), np.full(N, -np.inf), lbw[bounded]])
         hi = np.concatenate([np.zeros(nd), np.full(ns, np.inf), np.full(N, self.slack_max), ubw[bounded]])
+        lo.flags.writeable = hi.flags.writeable = False
         return QPStructure(data, lo, hi, nd, ns, bool(ca.depends_on(P, self.theta)))
 
     def nlp(self):
@@ -218,3 +234,52 @@ class MPCProblem:
         lbg = np.concatenate([np.zeros(nd), np.zeros(ns), np.full(N, -np.inf)])
         ubg = np.concatenate([np.zeros(nd), np.full(ns, np.inf), np.full(N, self.slack_max)])
         return {"x": self.w, "p": self.theta, "f": self.J, "g": g}, lbg, ubg, self.lbw, self.ubw
+
+    def nlp_solver(self, opts: dict) -> ca.Function:
+        """IPOPT (``nlpsol``) on ``nlp()``'s problem with ``opts``, created once per problem and
+        options (a second or more each); the Function keeps no state between calls."""
+        key = repr(sorted(opts.items()))
+        if key not in self._solvers:
+            self._solvers[key] = ca.nlpsol("mpc_nlp", "ipopt", self.nlp()[0], opts)
+        return self._solvers[key]
+
+
+def _fingerprint(model, system, slots, workspace, radius, settings, constraint, condensed) -> Optional[str]:
+    """A digest of everything ``MPCProblem`` reads: the model's CasADi lift and step (serialised:
+    their structure and every number in them), its position readout, the system's input bounds,
+    the slots, the workspace's half-spaces, the radius, the problem's settings and its form. None
+    when a function cannot be serialised (a callback, say): such a problem is not shared."""
+    fns = model.casadi_functions()
+    try:
+        parts = [fns["lift"].serialize(), fns["step"].serialize()]
+    except RuntimeError:
+        return None
+    h = hashlib.sha256()
+    for part in parts:
+        h.update(part.encode())
+    arrays = [np.asarray(model.C_, float)[list(system.position_indices)], np.asarray(system.u_lower, float),
+              np.asarray(system.u_upper, float)]
+    arrays += list(workspace.halfspaces(radius)) if workspace is not None else []
+    arrays += [np.asarray(getattr(settings, k), float) for k in PROBLEM_SETTINGS]
+    for a in arrays:
+        h.update(repr(a.shape).encode() + np.ascontiguousarray(a, dtype=float).tobytes())
+    h.update(repr((tuple(int(k) for k in slots), float(radius), constraint, bool(condensed),
+                   workspace is None)).encode())
+    return h.hexdigest()
+
+
+def shared_problem(model, system, slots: Tuple[int, int, int], workspace: Optional[Workspace],
+                   radius: float, settings, constraint: str, condensed: bool) -> MPCProblem:
+    """``MPCProblem(...)`` built once per process for equal arguments (see ``_fingerprint``): the
+    calibration's closed-loop runs, a sweep's runs and repeated ``MPC`` objects of one model and
+    task share the expressions and the QP data function instead of rebuilding them (seconds each).
+    The problem holds no per-run state."""
+    key = _fingerprint(model, system, slots, workspace, radius, settings, constraint, condensed)
+    problem = _SHARED.pop(key, None) if key is not None else None
+    if problem is None:
+        problem = MPCProblem(model, system, slots, workspace, radius, settings, constraint, condensed)
+    if key is not None:
+        _SHARED[key] = problem
+        while len(_SHARED) > SHARED_PROBLEMS:
+            _SHARED.popitem(last=False)
+    return problem
