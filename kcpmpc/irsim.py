@@ -56,6 +56,10 @@ KINEMATICS: Dict[str, Tuple[Tuple[str, ...], Tuple[str, ...], Tuple[int, ...], T
     "acker": (("x", "y", "theta", "steer_angle"), ("v", "steer"), (2, 3), (0,)),
 }
 _TURNING = ("diff", "acker", "omni_angular")  # obstacle kinematics whose outline can rotate
+#: angles that follow a command at a bounded rate under ``acce`` (a car's steering, within
+#: vel_max < pi/2 so it never wraps): with the velocity in the state the lift keeps them as
+#: numbers, since cos/sin of the clipped next value are not features of (x, u)
+_RATE_LIMITED_ANGLES = {"acker": (3,)}
 
 
 class IRSimError(ValueError):
@@ -135,6 +139,8 @@ def irsim_system(kinematics: str, velocity_state: bool = False) -> type:
     if key not in _CLASSES:
         names, inputs, angles, vel = KINEMATICS[kinematics]
         vel = vel if velocity_state else ()
+        if vel:
+            angles = tuple(a for a in angles if a not in _RATE_LIMITED_ANGLES.get(kinematics, ()))
         attrs = {"name": f"irsim-{kinematics}" + ("-v" if vel else ""), "kinematics": kinematics,
                  "velocity_components": vel, "input_names": inputs, "angle_indices": angles,
                  "state_names": names + tuple(f"applied_{inputs[i]}" for i in vel),

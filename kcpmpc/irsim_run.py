@@ -27,8 +27,8 @@ from .irsim import IRSimPlant, IRSimWorld, random_world_spec, record_data, varia
 from .lifting import LIFT_NAMES, fit_model, load_model
 from .mpc import MPCSettings
 from .reference import ReferenceGenerator
-from .simulation import (CONTROLLERS, Calibration, RunResult, _code_fingerprint, cached_model,
-                         horizon_errors, make_controller, run_scenario)
+from .simulation import (CALIBRATION_STEPS, CONTROLLERS, Calibration, RunResult, _code_fingerprint,
+                         cached_model, horizon_errors, make_controller, run_scenario)
 
 __all__ = ["PEERS", "ALL_CONTROLLERS", "peer_applies", "world_model", "model_from_file", "calibrate_world",
            "calibration_worlds", "run_world", "result_dict"]
@@ -59,7 +59,7 @@ def calibration_worlds(world: IRSimWorld, n: int, seed: int) -> List[IRSimWorld]
 
 
 def calibrate_world(model, world: IRSimWorld, n_worlds: int = 30, seed: int = 1000,
-                    controller: str = "rg", delta: float = 0.05, max_steps: int = 300,
+                    controller: str = "rg", delta: float = 0.05, max_steps: int = CALIBRATION_STEPS,
                     horizon: int = 10, progress: bool = True) -> Calibration:
     """Algorithm 1, lines 3 to 5, on IR-SIM: the learned model under the deployment controller
     on ``n_worlds`` random worlds like the task; the one-step and i-step-ahead position errors of
@@ -100,7 +100,7 @@ def world_model(world: IRSimWorld, lift: str = "bilinear", dim: Optional[int] = 
         options = {name: {"progress": progress} if name.startswith("mlp") else {} for name in LIFT_NAMES}
         model, report = fit_model(lift, world.system, data, dim, seed=seed, options=options)
         calibration = calibrate_world(model, world, n_calibration, seed=seed + 1000, progress=progress)
-        return model, calibration, {"system": {"name": world.system.name, **world.system.params()},
+        return model, calibration, {"system": world.system.describe(),
                                     "n_train": data.n_samples, "selection": report}
 
     return cached_model(f"{world.system.name}-{lift}", key, build, cache)

@@ -307,13 +307,24 @@ def rate_limited_diff_inputs() -> tuple:
     return Dictionary([Inputs(), RateLimit(3, 0), RateLimit(4, 1)], inputs=True), 2
 
 
+def rate_limited_acker_inputs() -> tuple:
+    """IR-SIM's car with acceleration limits (``irsim-acker-v``: state (x, y, theta, psi, the
+    applied speed v), the steering psi kept as a number, see ``kcpmpc.irsim``): w = [v command,
+    psi command, v+] with v+ = v + clip(v_cmd - v, -r, r) (``RateLimit``), degree 2. Measured on
+    IR-SIM data (``acker_mixed``'s robot, 100 x 50 steps, 30 held-out episodes): 10-step position
+    error 1.8e-3 m median, 3.0e-2 m q98 (the raw input with psi as an angle: 7.3e-2 m and
+    0.23 m); v+ tan(psi) in w as well made the rollout diverge."""
+    return Dictionary([Inputs(), RateLimit(4, 0)], inputs=True), 2
+
+
 #: the lifted input of a system by name: a factory () -> (input Dictionary or None for the raw
 #: input, input_degree); other systems get the raw input at degree 1
 INPUT_DICTIONARIES: Dict[str, object] = {"unicycle": unicycle_inputs, "bicycle": bicycle_inputs,
                                          "ackermann": ackermann_inputs,
                                          "irsim-diff": unicycle_inputs,
                                          "irsim-diff-v": rate_limited_diff_inputs,
-                                         "irsim-acker": ackermann_inputs}
+                                         "irsim-acker": ackermann_inputs,
+                                         "irsim-acker-v": rate_limited_acker_inputs}
 
 
 def register_input_dictionary(system_name: str, factory) -> None:

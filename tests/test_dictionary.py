@@ -110,9 +110,13 @@ def test_auto_picks_the_smallest_held_out_horizon_error_and_refits_it(bicycle):
         fit_model("auto", system, data, candidates=("auto",))
 
 
-def test_rate_limited_inputs_fit_irsim_diff_with_acceleration_limits():
-    """Real IR-SIM data (the irsim extra): the applied velocity follows its command at a bounded
-    rate; with ``RateLimit`` in the lifted input the 10-step error is sub-millimetre."""
+@pytest.mark.parametrize("world_name, system_name, q98", [("diff_static", "irsim-diff-v", 0.005),
+                                                         ("acker_mixed", "irsim-acker-v", 0.15)])
+def test_rate_limited_inputs_fit_irsim_robots_with_acceleration_limits(world_name, system_name, q98):
+    """Real IR-SIM data (the irsim extra): the applied speed follows its command at a bounded
+    rate; with ``RateLimit`` in the lifted input the median 10-step error is a tenth of the raw
+    input's or less (the diff drive: sub-millimetre at q98; the car, whose steering is
+    rate-limited too and not in w: 4 mm median on this little data, 7 cm raw)."""
     irsim = pytest.importorskip("irsim")  # noqa: F841
     from pathlib import Path
 
@@ -120,10 +124,12 @@ def test_rate_limited_inputs_fit_irsim_diff_with_acceleration_limits():
     from kcpmpc.irsim import load_world, record_data
     from kcpmpc.lifting import horizon_position_errors
 
-    world = load_world(Path(kcpmpc.__file__).parent / "examples" / "irsim" / "diff_static.yaml")
-    assert world.system.name == "irsim-diff-v"
+    world = load_world(Path(kcpmpc.__file__).parent / "examples" / "irsim" / f"{world_name}.yaml")
+    assert world.system.name == system_name
     train, val = record_data(world, 30, 40, seed=0).split(0.25, seed=0)
     model = make_model("bilinear", world.system, world.system.lift_dim).fit_trajectories(train)
     raw = clone(model).set_params(inputs=None, input_degree=1).fit_trajectories(train)
     err = horizon_position_errors(model, val, (0, 1), 10)
-    assert np.quantile(err, 0.98) < 0.005 < 0.05 < np.median(horizon_position_errors(raw, val, (0, 1), 10))
+    raw_err = horizon_position_errors(raw, val, (0, 1), 10)
+    assert np.quantile(err, 0.98) < min(q98, np.quantile(raw_err, 0.98))
+    assert 10 * np.median(err) < np.median(raw_err)
