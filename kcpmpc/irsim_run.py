@@ -181,7 +181,13 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
     """Run one controller on one IR-SIM world (``ALL_CONTROLLERS``) from IR-SIM seed ``seed``;
     the result is judged by IR-SIM (see the module docstring). kcpmpc's controllers need the
     ``model`` and the margin ``delta``; their reference looks ``LOOKAHEAD_S`` seconds of the
-    robot's top speed ahead. With ``return_plant`` returns (result, plant)."""
+    robot's top speed ahead and plans around each moving obstacle's sweep over the MPC's horizon
+    (``ReferenceGenerator.prediction_horizon``: IR-SIM's obstacles dash along their own straight
+    paths and ignore the robot, and a car, which cannot sidestep, must choose its way around
+    before it gets there. Measured with the MPC's 1 s: the shipped acker world and three random
+    acker worlds 4 of 4 clean with the sweep, 2 of 4 without; ``omni_moving`` 10.8 s instead of
+    15.7 s (without it the robot waited beside a dasher); four random omni and three diff worlds
+    unchanged within 1.6 s). With ``return_plant`` returns (result, plant)."""
     if controller not in ALL_CONTROLLERS:
         raise ValueError(f"unknown controller {controller!r}; known: {', '.join(ALL_CONTROLLERS)}")
     if not peer_applies(world, controller):
@@ -194,8 +200,10 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
             raise ValueError(f"controller {controller!r} needs a model")
         plant = IRSimPlant(world)
         scenario = world.scenario
+        horizon = (settings or MPCSettings()).horizon * world.dt
         objects = make_controller(scenario, model, controller, delta, settings,
-                                  reference_options={"lookahead": LOOKAHEAD_S * world.max_speed})
+                                  reference_options={"lookahead": LOOKAHEAD_S * world.max_speed,
+                                                     "prediction_horizon": horizon})
         res = run_scenario(scenario, model, controller, delta=delta, confidence=confidence,
                            seed=seed, max_steps=steps, settings=settings, progress=progress,
                            plant=plant, controller_objects=objects)
