@@ -33,7 +33,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .obstacles import ObstacleSet, Workspace, _polygon_signed_distance
-from .problem import CONSTRAINT_FORMS, FORMULATIONS, MPCProblem
+from .problem import CONSTRAINT_FORMS, FORMULATIONS, shared_problem
 from .qp import Status, make_qp_solver, qp_solver_names
 from .validation import check_is_fitted, check_number
 
@@ -309,8 +309,8 @@ class MPC:
                              f"got {self.formulation!r}")
         self.condensed = self.formulation == "condensed"
         self._slots_setup()
-        self.problem = MPCProblem(model, system, (self._kc, self._kp, self._edges), workspace,
-                                  self.radius, s, s.constraint, self.condensed)
+        self.problem = shared_problem(model, system, (self._kc, self._kp, self._edges), workspace,
+                                    self.radius, s, s.constraint, self.condensed)
         self.n_w = self.problem.n_w
         self._pos = list(system.position_indices)
         self._lead = self.dt * np.arange(1, N + 1)
@@ -370,7 +370,7 @@ class MPC:
             self._P0.data[:] = np.asarray(qp.data(np.zeros(self.problem.n_theta))[3].nonzeros(), float)
 
     def _build_nlp(self) -> None:
-        problem, self._lbg, self._ubg, self._lbw, self._ubw = self.problem.nlp()
+        _, self._lbg, self._ubg, self._lbw, self._ubw = self.problem.nlp()
         # tuned for the warm-started MPC (measured on dynamic_sequence: mu_init 1e-5 took 3.8 ms
         # per step at the median, 1e-3 7.2 ms, adaptive mu 7.1 ms; tol 1e-4 changed nothing)
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
@@ -379,7 +379,7 @@ class MPC:
                 "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.mu_init": 1e-5,
                 "ipopt.linear_solver": "mumps"}
         opts.update({k if k.startswith("ipopt.") else f"ipopt.{k}": v for k, v in self.settings.ipopt.items()})
-        self._nlp = ca.nlpsol("mpc_nlp", "ipopt", problem, opts)
+        self._nlp = self.problem.nlp_solver(opts)
         if self.settings.compile:  # IPOPT's functions compiled and cached like the QP's data
             # (dynamic_sequence, loaded machine: 10.8 -> 8.9 ms a step, the same solutions; the
             # rest is IPOPT itself)
@@ -561,18 +561,29 @@ class MPC:
         or a solver failure (measured on a 10 x 5 grid of circles: 1,200 steps standing 2 mm from a
         circle). So: linearise along a probing plan that moves (``standstill_probe``), solve,
         re-linearise along the solution at the same state, ``standstill_iterations`` solves in
-        all; the last one is the step. Plans that move are linearised along as before."""
+        all; the last one is the step. Plans that move are linearised along as before.
+
+        The probe's half-spaces are taken along the probing plan, which may run into an obstacle
+        (a car at low speed beside a circle, the probe driving forward): the sequential QPs can
+        then buy their way through with the slacks (measured on random dense grids, bicycle,
+        ``benchmarks/dense.py``: 3 of 8 static grids brushed a circle by 2-4 cm with the slack
+        active, none with the standstill iterations off). So a result that uses the slack (or a
+        failed solve) is not applied: the step is then the ordinary one, linearised along the
+        shifted previous plan."""
         s, N = self.settings, self.N
         lo, hi = self.system.u_lower, self.system.u_upper
         ubar = np.tile((lo + hi) / 2 + s.standstill_probe * (hi - lo) / 2, N)
-        u_prev = self._u_prev.copy()
+        u_prev, w, y, plan = self._u_prev.copy(), self._w, self._y, getattr(self, "_plan", None)
         for _ in range(s.standstill_iterations):
             self._u_prev = u_prev  # each solve's rate penalty is against the applied input
             step = self._solve(x, *self._theta(x, ref, t, obstacles, ubar), t_start)
-            if step.failed:
-                return step
+            if step.failed or step.slack_active:
+                break
             ubar = step.inputs.ravel()
-        return step
+        else:
+            return step
+        self._u_prev, self._w, self._y, self._plan = u_prev, w, y, plan
+        return self._solve(x, *self._theta(x, ref, t, obstacles), t_start)
 
     def _step_qp(self, x, theta, t_start) -> MPCStep:
         self._qp_eval()  # theta is the function's input buffer (``_theta``)
