@@ -1,7 +1,8 @@
 """The benchmark scripts run end to end with --quick and write well-formed results.
 
-Each script runs once (module-scoped fixture) in a subprocess, into tmp dirs, with a shared
-model cache (session-scoped) so the default models train once for the whole file.
+Each script runs once (module-scoped fixture) in a subprocess, into tmp dirs, with the test
+session's model cache (``conftest.model_cache``), so the default models they share with the other
+tests train once.
 """
 import json
 import math
@@ -15,11 +16,6 @@ import pytest
 from kcpmpc.experiments import load_results, records_path
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
-
-
-@pytest.fixture(scope="session")
-def model_cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("kcpmpc_cache")
 
 
 def _run(name, out_dir, cache, *extra, records=True):
