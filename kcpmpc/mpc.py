@@ -26,14 +26,14 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NamedTuple, Optional, Sequence
+from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
 from .obstacles import ObstacleSet, Workspace, _polygon_signed_distance
-from .problem import CONSTRAINT_FORMS, FORMULATIONS, MPCProblem
+from .problem import CONSTRAINT_FORMS, FORMULATIONS, shared_problem
 from .qp import Status, make_qp_solver, qp_solver_names
 from .validation import check_is_fitted, check_number
 
@@ -62,12 +62,12 @@ class MPCSettings:
     horizons). ``None`` takes the back-end's ``formulation`` (OSQP and PIQP: sparse, whose CasADi
     data function is four times cheaper to evaluate at N = 10; DAQP, a dense solver: condensed);
     the NLP: sparse.
-    compile: generate C code for the QP's data function and compile it with the system's C
-    compiler (``$CC`` or ``cc``), cached on disk by the code's hash (``$KCPMPC_CACHE/compiled``,
-    verified before it is loaded: see ``_compiled``): the first build of a problem costs seconds
-    to minutes (the condensed form's code is large), every step is then faster. Without a
-    compiler it logs a warning and keeps CasADi's virtual machine. For the NLP, CasADi's JIT of
-    IPOPT's functions (not cached: minutes per build).
+    compile: generate C code for the QP's data function (the NLP: IPOPT's functions) and
+    compile it with the system's C compiler (``$CC`` or ``cc``), cached on disk by the code's
+    hash (``$KCPMPC_CACHE/compiled``, verified before it is loaded: see ``_compiled``): the first
+    build of a problem costs seconds to a minute (the condensed form's code is large), every
+    step is then faster (N = 10: the data 0.10 -> 0.016 ms). Without a compiler it logs a
+    warning and keeps CasADi's virtual machine.
     obstacle_slots: the obstacles of each shape (circles, convex polygons) in the problem: with
     more, every step takes the nearest ones (to the robot and its previous plan), so a
     scene of 1,000 obstacles costs what one of 16 does. An obstacle outside the slots is not
@@ -179,10 +179,12 @@ class _NotBuilt(Exception):
     """The C compiler is missing or failed (already logged)."""
 
 
-def _compiled(fn: ca.Function) -> ca.Function:
-    """``fn`` as C code compiled to a shared library (CasADi ``CodeGenerator`` + ``external``),
-    cached in ``$KCPMPC_CACHE/compiled`` under the hash of the generated code; ``fn`` itself
-    when no compiler works.
+def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str], Any], fallback: Any):
+    """``functions`` as C code (CasADi ``CodeGenerator``) compiled to a shared library, cached in
+    ``$KCPMPC_CACHE/compiled`` under the hash of the generated code, and ``load(path)`` of it
+    (``external`` of a function, ``nlpsol`` of an NLP's functions); ``fallback`` when no
+    compiler works. Built at -O1: as fast as -O2 on the MPC's data function (0.016 ms), in a
+    quarter of the build time.
 
     A cached library is loaded only when verified, so a library planted in the cache is never
     loaded: the directory (created 0700), the library and its sidecar ``<name>.sha256`` must
@@ -194,12 +196,13 @@ def _compiled(fn: ca.Function) -> ca.Function:
     directory and loaded from there."""
     from .atomic import OutputError, atomic_path, atomic_write
 
-    cg = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
-    cg.add(fn)
+    cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+    for fn in functions:
+        cg.add(fn)
     code = cg.dump()
     root = Path(os.environ.get("KCPMPC_CACHE", Path.home() / ".cache" / "kcpmpc")) / "compiled"
-    name = f"{fn.name()}_{hashlib.sha256(code.encode()).hexdigest()[:16]}"
-    lib, sidecar = root / f"{name}.so", root / f"{name}.sha256"
+    stem = f"{name}_{hashlib.sha256(code.encode()).hexdigest()[:16]}"
+    lib, sidecar = root / f"{stem}.so", root / f"{stem}.sha256"
 
     def private(path: Path) -> bool:
         st = path.stat()
@@ -213,13 +216,13 @@ def _compiled(fn: ca.Function) -> ca.Function:
         src = out.with_suffix(".c")
         try:
             src.write_text(code)
-            proc = subprocess.run([compiler, "-O2", "-shared", "-fPIC", "-o", str(out), str(src)],
+            proc = subprocess.run([compiler, "-O1", "-shared", "-fPIC", "-o", str(out), str(src)],
                                   capture_output=True, text=True)
         finally:
             src.unlink(missing_ok=True)
         if proc.returncode != 0:
-            log.warning("compiling the MPC data function failed (%s); using CasADi's virtual "
-                        "machine", proc.stderr.strip().splitlines()[-1:] or proc.returncode)
+            log.warning("compiling %s failed (%s); using CasADi's virtual machine", name,
+                        proc.stderr.strip().splitlines()[-1:] or proc.returncode)
         return proc.returncode == 0
 
     try:
@@ -228,21 +231,21 @@ def _compiled(fn: ca.Function) -> ca.Function:
             raise OutputError(f"{root} is not private to this user")
         if lib.is_file() and sidecar.is_file() and private(lib) and private(sidecar) and \
                 sidecar.read_text().strip() == hashlib.sha256(lib.read_bytes()).hexdigest():
-            return ca.external(fn.name(), str(lib))
+            return load(str(lib))
         try:
             with atomic_path(lib, 0o600) as tmp:
                 if not build(tmp):
                     raise _NotBuilt
         except _NotBuilt:
-            return fn
+            return fallback
         with atomic_write(sidecar, permissions=0o600) as f:
             f.write(hashlib.sha256(lib.read_bytes()).hexdigest() + "\n")
-        return ca.external(fn.name(), str(lib))
+        return load(str(lib))
     except (OSError, OutputError) as exc:
         log.warning("the compiled-function cache %s is not usable (%s); building privately", root, exc)
     with tempfile.TemporaryDirectory() as tmp:  # 0700; the library is loaded before it is removed
-        out = Path(tmp) / f"{name}.so"
-        return ca.external(fn.name(), str(out)) if build(out) else fn
+        out = Path(tmp) / f"{stem}.so"
+        return load(str(out)) if build(out) else fallback
 
 
 def _pattern(sparsity: ca.Sparsity, diagonal: bool = False) -> sp.csc_matrix:
@@ -265,6 +268,7 @@ def _csc(M) -> sp.csc_matrix:
                          shape=M.shape)
 
 
+_NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")  # IPOPT's
 _IPOPT_STATUS = {"Solve_Succeeded": Status.SOLVED, "Solved_To_Acceptable_Level": Status.SOLVED_INACCURATE,
                  "Infeasible_Problem_Detected": Status.FALLBACK_INFEASIBLE,
                  "Maximum_Iterations_Exceeded": Status.FALLBACK_MAX_ITER}
@@ -305,8 +309,8 @@ class MPC:
                              f"got {self.formulation!r}")
         self.condensed = self.formulation == "condensed"
         self._slots_setup()
-        self.problem = MPCProblem(model, system, (self._kc, self._kp, self._edges), workspace,
-                                  self.radius, s, s.constraint, self.condensed)
+        self.problem = shared_problem(model, system, (self._kc, self._kp, self._edges), workspace,
+                                    self.radius, s, s.constraint, self.condensed)
         self.n_w = self.problem.n_w
         self._pos = list(system.position_indices)
         self._lead = self.dt * np.arange(1, N + 1)
@@ -315,11 +319,16 @@ class MPC:
         self._static_params = None  # the slots' parameters when they never change
         self._centres = np.array([ob.center_at(0.0) for ob in self.obstacles], dtype=float).reshape(-1, 2)
         self._plan_fn = None if self.qp else _buffered(self.problem.plan)
+        self._x_shape, self._ref_shapes = (model.n_x_,), ((2,), (N, 2))
+        ends = np.cumsum([0, model.n_x_, N * m, 2 * N, m, N, self.problem.n_theta])
+        self._theta_at = [slice(a, b) for a, b in zip(ends[:-1], ends[1:])]
         self.set_delta(delta)
         if self.qp:
             self._build_qp()
+            self._theta_buf = self._qp_args[0]  # the parameters are written where CasADi reads
         else:
             self._build_nlp()
+            self._theta_buf = np.zeros(self.problem.n_theta)
         self.reset()
 
     # -- settings that change between steps ------------------------------------------------
@@ -346,7 +355,9 @@ class MPC:
     def _build_qp(self) -> None:
         qp = self.problem.qp_data()
         self._qp = qp
-        fn = _compiled(qp.data) if self.settings.compile else qp.data
+        fn = qp.data
+        if self.settings.compile:
+            fn = _compiled(fn.name(), [fn], lambda path: ca.external(qp.data.name(), path), fn)
         self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = _buffered(fn)
         self._lo_const, self._hi_const = qp.lo.copy(), qp.hi.copy()
         # a back-end that holds the safety rows only to a tolerance (OSQP's eps_abs) gets them
@@ -359,7 +370,7 @@ class MPC:
             self._P0.data[:] = np.asarray(qp.data(np.zeros(self.problem.n_theta))[3].nonzeros(), float)
 
     def _build_nlp(self) -> None:
-        problem, self._lbg, self._ubg, self._lbw, self._ubw = self.problem.nlp()
+        _, self._lbg, self._ubg, self._lbw, self._ubw = self.problem.nlp()
         # tuned for the warm-started MPC (measured on dynamic_sequence: mu_init 1e-5 took 3.8 ms
         # per step at the median, 1e-3 7.2 ms, adaptive mu 7.1 ms; tol 1e-4 changed nothing)
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
@@ -367,19 +378,16 @@ class MPC:
                 "ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
                 "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.mu_init": 1e-5,
                 "ipopt.linear_solver": "mumps"}
-        if self.settings.compile:  # CasADi's JIT of the NLP's functions (measured on dynamic_sequence,
-            # loaded machine: function evaluations 12 -> 1.3 ms a step, the step 52 -> 45 ms; the
-            # rest is IPOPT itself; the build takes minutes and is not cached)
-            opts.update({"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"]}})
         opts.update({k if k.startswith("ipopt.") else f"ipopt.{k}": v for k, v in self.settings.ipopt.items()})
-        self._nlp = ca.nlpsol("mpc_nlp", "ipopt", problem, opts)
+        self._nlp = self.problem.nlp_solver(opts)
+        if self.settings.compile:  # IPOPT's functions compiled and cached like the QP's data
+            # (dynamic_sequence, loaded machine: 10.8 -> 8.9 ms a step, the same solutions; the
+            # rest is IPOPT itself)
+            functions = [self._nlp.oracle()] + [self._nlp.get_function(f) for f in _NLP_FUNCTIONS]
+            self._nlp = _compiled("mpc_nlp", functions,
+                                  lambda path: ca.nlpsol("mpc_nlp", "ipopt", path, opts), self._nlp)
 
     # -- one control step ------------------------------------------------------------------------
-    @staticmethod
-    def _shifted(v, width, count):
-        """Shift a stacked (count x width) block one step ahead, repeating the last entry."""
-        return np.concatenate([v[width:count * width], v[(count - 1) * width:count * width]])
-
     def _unpack(self, w):
         """Inputs (N, m), lifted states (N, p) or (0, p) when condensed, eps_s, eps (N,)."""
         N, m = self.N, self.m
@@ -388,25 +396,36 @@ class MPC:
         return U, Z, float(w[-(N + 1)]), w[-N:]
 
     def _inputs(self, x, reference):
-        """Checked state and reference (stacked (N * 2,)); raises on wrong shapes."""
-        N = self.N
+        """Checked state and reference ((2,) or (N, 2), as given); raises on wrong shapes."""
         x = np.asarray(x, dtype=float)
         ref = np.asarray(reference, dtype=float)
-        if x.shape != (self.model.n_x_,) or ref.shape not in ((2,), (N, 2)):
+        if x.shape != self._x_shape or ref.shape not in self._ref_shapes:
             raise ValueError(f"step needs x of shape ({self.model.n_x_},) and a reference of shape "
-                             f"(2,) or ({N}, 2), got {x.shape} and {ref.shape}")
-        return x, (np.tile(ref, N) if ref.shape == (2,) else ref.ravel())
+                             f"(2,) or ({self.N}, 2), got {x.shape} and {ref.shape}")
+        return x, ref
 
     def _theta(self, x, ref, t, obstacles=None, ubar=None):
         """The inputs to linearise along (``ubar``, by default the shifted previous ones) and the
         parameters, stacked as CasADi's column-major ``vec``: a row-major (N, n) array ravelled
         equals vec of its (n, N) transpose. Obstacles move with their measured velocity over the
-        horizon."""
+        horizon. Both are views of one preallocated vector (the QP data function's input
+        buffer), valid until the next call."""
         N, m = self.N, self.m
-        if ubar is None:
-            ubar = np.zeros(N * m) if self._w is None else self._shifted(self._w[:m * N], m, N)
-        slots = self._obstacle_params(x, t, obstacles)
-        return ubar, np.concatenate([x, ubar, ref, self._u_prev, self.delta, slots])
+        theta, (x_at, u_at, r_at, p_at, d_at, s_at) = self._theta_buf, self._theta_at
+        theta[x_at] = x
+        ub = theta[u_at]
+        if ubar is not None:
+            ub[:] = ubar
+        elif self._w is None:
+            ub[:] = 0.0
+        else:  # the previous inputs shifted one step, the last one repeated
+            ub[:-m] = self._w[m:m * N]
+            ub[-m:] = self._w[m * (N - 1):m * N]
+        theta[r_at].reshape(N, 2)[:] = ref
+        theta[p_at] = self._u_prev
+        theta[d_at] = self.delta
+        theta[s_at] = self._obstacle_params(x, t, obstacles)
+        return ub, theta
 
     # -- the obstacle slots -------------------------------------------------------------------
     def _slots_setup(self) -> None:
@@ -421,6 +440,14 @@ class MPC:
         self._features = (np.zeros((0, 8, 1)) if ob._features is None
                           else np.moveaxis(ob._features, 0, 1))  # (Mp, 8, V)
         self._edges = self._features.shape[2]
+        if self._kc == len(self._ci) and self._kp == len(self._pi):
+            # the parameters of fixed slots: radii and polygon features never change
+            N, nc, nf = self.settings.horizon, 2 * len(self._ci), self._features.size
+            ends = np.cumsum([0, N * nc, len(self._ci), nf, N * 2 * len(self._pi)])
+            self._fixed_params = np.zeros(ends[-1])
+            self._fixed_params[ends[1]:ends[2]] = ob._radii
+            self._fixed_params[ends[2]:ends[3]] = self._features.ravel()
+            self._fixed_at = (slice(ends[0], ends[1]), slice(ends[3], ends[4]))
 
     def _motion(self, t, obstacles):
         """Each obstacle's displacement from its built shape now and its velocity (M, 2): from
@@ -444,12 +471,20 @@ class MPC:
         measured): circle centres (N, Kc, 2) and radii, polygon features (Kp, 8, V) and
         translations (N, Kp, 2), ravelled in the order of ``MPCProblem``'s parameters."""
         fixed = self._kc == len(self._ci) and self._kp == len(self._pi)
-        if obstacles is None and self._static and fixed and self._static_params is not None:
+        if fixed and self._static and (obstacles is None or all(
+                a is b for a, b in zip(obstacles, self.obstacles))) and self._static_params is not None:
             return self._static_params
         ob = self.obstacle_set
         now, velocity = self._motion(t, obstacles)
         moves = now[None] + self._lead[:, None, None] * velocity[None]  # (N, M, 2)
         ci, pi = self._ci, self._pi
+        if fixed:  # every obstacle in its own slot: only the motion changes
+            params, (c_at, s_at) = self._fixed_params, self._fixed_at
+            params[c_at].reshape(moves.shape[0], -1, 2)[:] = ob._centers + moves[:, ci]
+            params[s_at].reshape(moves.shape[0], -1, 2)[:] = moves[:, pi]
+            if self._static:
+                self._static_params = params.copy()
+            return params
         if self._kc < len(ci) or self._kp < len(pi):
             # distance of each obstacle to the robot now and to the previous plan, step by step
             # (the shifted plan is where this step's half-spaces are taken)
@@ -467,11 +502,8 @@ class MPC:
         rank = np.empty(len(self.obstacles), dtype=int)
         rank[self._ci], rank[self._pi] = np.arange(len(self._ci)), np.arange(len(self._pi))
         centres = ob._centers[rank[ci]] + moves[:, ci]
-        params = np.concatenate([centres.ravel(), ob._radii[rank[ci]],
-                                 self._features[rank[pi]].ravel(), moves[:, pi].ravel()])
-        if obstacles is None and self._static and fixed:
-            self._static_params = params
-        return params
+        return np.concatenate([centres.ravel(), ob._radii[rank[ci]],
+                               self._features[rank[pi]].ravel(), moves[:, pi].ravel()])
 
     def qp_data(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
                 obstacles: Optional[Sequence] = None) -> QPData:
@@ -496,9 +528,9 @@ class MPC:
         built-in motion model evaluated at ``t``."""
         t_start = time.perf_counter()
         x, ref = self._inputs(x, reference)
-        if not np.all(np.isfinite(self.delta)):
+        if not np.isfinite(self.delta).all():
             return self._stop(x, Status.STOP_INFINITE_MARGIN, t_start)
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(ref))):
+        if not (np.isfinite(x).all() and np.isfinite(ref).all()):
             return self._fallback(x, Status.FALLBACK_NAN_INPUT, "a non-finite state or reference",
                                   t_start, 0.0)
         if self.settings.standstill_iterations and self._stands_still(x):
@@ -529,22 +561,32 @@ class MPC:
         or a solver failure (measured on a 10 x 5 grid of circles: 1,200 steps standing 2 mm from a
         circle). So: linearise along a probing plan that moves (``standstill_probe``), solve,
         re-linearise along the solution at the same state, ``standstill_iterations`` solves in
-        all; the last one is the step. Plans that move are linearised along as before."""
+        all; the last one is the step. Plans that move are linearised along as before.
+
+        The probe's half-spaces are taken along the probing plan, which may run into an obstacle
+        (a car at low speed beside a circle, the probe driving forward): the sequential QPs can
+        then buy their way through with the slacks (measured on random dense grids, bicycle,
+        ``benchmarks/dense.py``: 3 of 8 static grids brushed a circle by 2-4 cm with the slack
+        active, none with the standstill iterations off). So a result that uses the slack (or a
+        failed solve) is not applied: the step is then the ordinary one, linearised along the
+        shifted previous plan."""
         s, N = self.settings, self.N
         lo, hi = self.system.u_lower, self.system.u_upper
         ubar = np.tile((lo + hi) / 2 + s.standstill_probe * (hi - lo) / 2, N)
-        u_prev = self._u_prev.copy()
+        u_prev, w, y, plan = self._u_prev.copy(), self._w, self._y, getattr(self, "_plan", None)
         for _ in range(s.standstill_iterations):
             self._u_prev = u_prev  # each solve's rate penalty is against the applied input
             step = self._solve(x, *self._theta(x, ref, t, obstacles, ubar), t_start)
-            if step.failed:
-                return step
+            if step.failed or step.slack_active:
+                break
             ubar = step.inputs.ravel()
-        return step
+        else:
+            return step
+        self._u_prev, self._w, self._y, self._plan = u_prev, w, y, plan
+        return self._solve(x, *self._theta(x, ref, t, obstacles), t_start)
 
     def _step_qp(self, x, theta, t_start) -> MPCStep:
-        self._qp_args[0][:] = theta
-        self._qp_eval()
+        self._qp_eval()  # theta is the function's input buffer (``_theta``)
         self._t_data = time.perf_counter()
         q, Ax, minus_g0, Px = self._qp_outs[:4]
         backend = self.backend
@@ -560,7 +602,7 @@ class MPC:
             res, status = None, Status.FALLBACK_NUMERICAL
             detail = f"{type(exc).__name__}: {exc}"
         t_solve = time.perf_counter()
-        if res is not None and status.ok and not np.all(np.isfinite(res.x)):
+        if res is not None and status.ok and not np.isfinite(res.x).all():
             status = Status.FALLBACK_NUMERICAL
         if not status.ok:
             detail = detail if res is None else f"QP solver status {status.value}"
@@ -613,8 +655,10 @@ class MPC:
             (w_arg, theta_arg), (positions,), evaluate, _ = self._plan_fn
             w_arg[:], theta_arg[:] = self._w, theta
             evaluate()
-        self._plan = positions.reshape(self.N, 2).copy()
-        plan = np.vstack([x[self._pos], self._plan])
+        plan = np.empty((self.N + 1, 2))
+        plan[0] = x[self._pos]
+        plan[1:] = positions.reshape(self.N, 2)
+        self._plan = plan[1:].copy()
         u = self.system.clip_input(U[0])
         self._u_prev = u
         t_end = time.perf_counter()
