@@ -9,6 +9,7 @@ import math
 import os
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -22,7 +23,7 @@ def _run(name, out_dir, cache, *extra, records=True):
     out = out_dir / f"{name}.json"
     env = {**os.environ, "KCPMPC_CACHE": str(cache), "MPLBACKEND": "Agg"}
     proc = subprocess.run([sys.executable, str(BENCH / f"{name}.py"), "--quick", "--json", str(out),
-                           *extra], env=env, capture_output=True, text=True, timeout=600)
+                           *extra], env=env, capture_output=True, text=True, timeout=1800)  # a hang guard
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert out.with_suffix(".png").stat().st_size > 1000
     summary = json.loads(out.read_text())
@@ -43,11 +44,18 @@ def _prob(r):
     assert 0.0 <= lo <= r["rate"] <= hi <= 1.0
 
 
+#: two lanes run side by side (the machine has two cores or more): the first's benchmarks train
+#: models of their own, the second's share the default models of the example classes, one after
+#: another, so that no model is trained twice at once
+LANES = (("lifts", "horizon", "dense"), ("confidence", "rg_vs_soft", "coverage"))
+
+
 @pytest.fixture(scope="module")
 def results(tmp_path_factory, model_cache):
     out = tmp_path_factory.mktemp("bench")
-    return {name: _run(name, out, model_cache)
-            for name in ("lifts", "horizon", "confidence", "rg_vs_soft", "coverage", "dense")}
+    with ThreadPoolExecutor(len(LANES)) as pool:
+        lanes = pool.map(lambda names: {n: _run(n, out, model_cache) for n in names}, LANES)
+        return {name: r for lane in lanes for name, r in lane.items()}
 
 
 def test_lifts(results):
