@@ -440,7 +440,8 @@ class MPC:
         self._features = (np.zeros((0, 8, 1)) if ob._features is None
                           else np.moveaxis(ob._features, 0, 1))  # (Mp, 8, V)
         self._edges = self._features.shape[2]
-        if self._kc == len(self._ci) and self._kp == len(self._pi):
+        self._fixed_slots = self._kc == len(self._ci) and self._kp == len(self._pi)
+        if self._fixed_slots:
             # the parameters of fixed slots: radii and polygon features never change
             N, nc, nf = self.settings.horizon, 2 * len(self._ci), self._features.size
             ends = np.cumsum([0, N * nc, len(self._ci), nf, N * 2 * len(self._pi)])
@@ -470,7 +471,7 @@ class MPC:
         position), moved with their velocity over the horizon (constant, as
         measured): circle centres (N, Kc, 2) and radii, polygon features (Kp, 8, V) and
         translations (N, Kp, 2), ravelled in the order of ``MPCProblem``'s parameters."""
-        fixed = self._kc == len(self._ci) and self._kp == len(self._pi)
+        fixed = self._fixed_slots
         if fixed and self._static and (obstacles is None or all(
                 a is b for a, b in zip(obstacles, self.obstacles))) and self._static_params is not None:
             return self._static_params

@@ -238,8 +238,7 @@ class DAQPBackend:
         P = sp.csc_matrix(P)
         n = P.shape[0]
         self._rows = rows = _Rows(A, l, u)
-        general = np.concatenate([rows.eq_rows, rows.in_rows])
-        self._general = general
+        self._general = general = rows.general_rows
         pcols = np.repeat(np.arange(n), np.diff(P.indptr))
         self._p_upper = P.indices * n + pcols
         self._p_lower = pcols * n + P.indices
