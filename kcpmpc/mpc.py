@@ -366,7 +366,7 @@ class MPC:
         self._qp = qp
         fn = qp.data
         if self.settings.compile:
-            fn = _compiled(fn.name(), [fn], lambda path: ca.external(qp.data.name(), path), fn)
+            fn = _compiled(fn.name(), [qp.codegen], lambda path: ca.external(fn.name(), path), fn)
         self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = _buffered(fn)
         self._lo_const, self._hi_const = qp.lo.copy(), qp.hi.copy()
         # a back-end that holds the safety rows only to a tolerance (OSQP's eps_abs) gets them

@@ -21,8 +21,10 @@ model's step function) along the previous plan shifted by one step, rolled out f
 state: a time-varying linear model, still one QP per step. The slack structure (one shared slack
 eps_s, one per step eps_k, quadratic plus L1 penalty, bounded) follows Zeilinger et al. 2014.
 
-``MPCProblem`` holds the expressions; ``qp_data`` derives the QP's sparse data (P, q, A, l, u) as
-one CasADi function of the parameters, ``nlp`` the NLP for ``nlpsol``. Decision variables
+``MPCProblem`` holds the expressions (the cost and the safety rows written once in the plan's
+positions, ``_positions_cost_safety``); ``qp_data`` derives the QP's sparse data (P, q, A, l, u)
+as one CasADi function of the parameters (for the condensed form from the condensing's structure),
+``nlp`` the NLP for ``nlpsol``. Decision variables
 w = [vec(U), vec(Z), eps_s, eps] (Z empty when condensed); parameters
 theta = [x, vec(ubar), vec(ref), u_prev, delta, vec(centres), radii, vec(features), vec(shifts)]:
 the obstacles enter through a fixed number of slots (circles: centre per step and radius;
@@ -74,11 +76,14 @@ def _polygon_distance(p, features):
 class QPStructure:
     """The QP of a step: ``data`` maps theta to (q, A, minus_g0, P, G, g) nonzeros (A and P sparse
     with the sparsity of ``data``'s outputs, P the upper triangle; the plan's positions
-    [p_1; ...; p_N] = G w + g, G dense column-major); the rows' bounds are
+    [p_1; ...; p_N] = G w + g, G dense column-major), as a straight-line SX function for CasADi's
+    virtual machine; ``codegen`` is the same function as a compact graph of loops and calls, the
+    one to generate C code from (``MPCSettings(compile=True)``); the rows' bounds are
     l = lo + minus_g0, u = hi + minus_g0. Rows: dynamics (``n_dyn``, equalities), safety
     (``n_safe``, from row ``n_dyn``), slack sums (N), variable bounds as identity rows."""
 
     data: ca.Function
+    codegen: ca.Function
     lo: np.ndarray
     hi: np.ndarray
     n_dyn: int
@@ -103,7 +108,8 @@ class MPCProblem:
         F = fns["step"]
         zs, us = ca.SX.sym("z", p), ca.SX.sym("u", m)
         zn = F(zs, us)
-        lin = ca.Function("lin", [zs, us], [ca.jacobian(zn, zs), ca.jacobian(zn, us), zn])
+        # one step of the model and its Jacobians: z+ = f(z, u), A = df/dz, B = df/du
+        lin = ca.Function("lin", [zs, us], [zn, ca.jacobian(zn, zs), ca.jacobian(zn, us)])
 
         U = ca.SX.sym("U", m, N)
         Z = ca.SX.sym("Z", p, 0 if condensed else N)
@@ -129,12 +135,20 @@ class MPCProblem:
         self.rollout = ca.Function("rollout", [x_meas, ubar], [zbar])
 
         Cp = ca.DM(model.C_[list(system.position_indices)])
-        R = np.broadcast_to(np.asarray(s.input_weight, dtype=float), (m,))
-        res = []  # J = ||res||^2 + lin'w: weighted residuals, affine in w for the QP
+        self._lin, self._lift, self._Cp = lin, fns["lift"], Cp
+        # the plan's positions [p_1 .. p_N] and the shifted plan's [pbar_1 .. pbar_N] as symbols:
+        # the cost and the safety rows are written once in them (``_positions_cost_safety``),
+        # then given the positions of the lifted model's rollout
+        P = ca.SX.sym("pos", 2, N)
+        Pbar = ca.SX.sym("pbar", 2, N)
+        res, safe = self._positions_cost_safety(P, Pbar, U, eps_s, eps, ref, u_prev, delta, centres,
+                                                 radii, features, shifts, slots, workspace, radius,
+                                                 settings, constraint)
+        self._P_sym, self._Pbar_sym, self._res_sym, self._safe_sym = P, Pbar, res, safe
         dyn, pos = [], []
         z_prev = z0
         for k in range(N):
-            Ak, Bk, fk = lin(zbar[:, k], ubar[:, k])
+            fk, Ak, Bk = lin(zbar[:, k], ubar[:, k])
             dk = fk - ca.mtimes(Ak, zbar[:, k]) - ca.mtimes(Bk, ubar[:, k])
             z_next = ca.mtimes(Ak, z_prev) + ca.mtimes(Bk, U[:, k]) + dk
             if condensed:
@@ -142,15 +156,42 @@ class MPCProblem:
             else:
                 dyn.append(Z[:, k] - z_next)
                 z_prev = Z[:, k]
-            pk = ca.mtimes(Cp, z_prev)
-            pos.append(pk)
-            wk = s.terminal_weight if k == N - 1 else s.position_weight
-            res += [np.sqrt(wk) * (pk - ref[:, k]), np.sqrt(R) * U[:, k],
-                    np.sqrt(s.rate_weight) * (U[:, k] - (u_prev if k == 0 else U[:, k - 1]))]
-        res.append(np.sqrt(s.slack_quadratic) * ca.vertcat(eps_s, eps))
-        self.residuals = ca.vertcat(*res)
+            pos.append(ca.mtimes(Cp, z_prev))
+        positions = ca.horzcat(*pos)
+        self.residuals, self.g_safe = ca.substitute([res, safe], [P, Pbar],
+                                                     [positions, ca.mtimes(Cp, zbar[:, 1:])])
         self.linear = ca.vertcat(ca.DM.zeros(m * N + Z.numel()), ca.DM.ones(1 + N) * s.slack_linear)
         J = ca.sumsqr(self.residuals) + ca.dot(self.linear, w)
+        self.g_dyn = ca.vertcat(*dyn) if dyn else ca.SX(0, 1)
+        self.g_slack = eps_s + eps  # <= eps_max
+        self.w, self.J = w, J
+        self.theta = ca.vertcat(*[ca.vec(q) for q in params])
+        self.n_w = int(w.numel())
+        self.n_theta = int(self.theta.numel())
+        self.slack_max = s.slack_max
+        self.positions = ca.vec(positions)  # [p_1; ...; p_N]
+        self.plan = ca.Function("plan", [w, self.theta], [self.positions])
+        nz = Z.numel()
+        self.lbw = np.concatenate([np.tile(system.u_lower, N), np.full(nz, -np.inf), np.zeros(1 + N)])
+        self.ubw = np.concatenate([np.tile(system.u_upper, N), np.full(nz, np.inf), np.full(1 + N, np.inf)])
+        self._qp: Optional[QPStructure] = None
+        self._solvers: dict = {}
+
+    @staticmethod
+    def _positions_cost_safety(P, Pbar, U, eps_s, eps, ref, u_prev, delta, centres, radii, features,
+                               shifts, slots, workspace, radius, settings, constraint):
+        """The weighted residuals of the cost (J = ||res||^2 + lin'w) and the safety rows
+        h + eps_s + eps_k - Delta_k (>= 0), in the positions P = [p_1 .. p_N] and the shifted
+        plan's Pbar (the half-spaces' expansion points)."""
+        s, N = settings, P.shape[1]
+        n_circles, n_polygons, edges = slots
+        R = np.broadcast_to(np.asarray(s.input_weight, dtype=float), (U.shape[0],))
+        res = []
+        for k in range(N):
+            wk = s.terminal_weight if k == N - 1 else s.position_weight
+            res += [np.sqrt(wk) * (P[:, k] - ref[:, k]), np.sqrt(R) * U[:, k],
+                    np.sqrt(s.rate_weight) * (U[:, k] - (u_prev if k == 0 else U[:, k - 1]))]
+        res.append(np.sqrt(s.slack_quadratic) * ca.vertcat(eps_s, eps))
 
         # the safety function: exact (nonlinear) or its expansion at the shifted plan (half-space);
         # the only place where the two forms differ
@@ -162,37 +203,22 @@ class MPCProblem:
         polygon = ca.Function("hp", [ps, fs], [hp, ca.gradient(hp, ps)])
         safety = []
         for k in range(N):
-            pbar = ca.mtimes(Cp, zbar[:, k + 1])
+            pk, pbar = P[:, k], Pbar[:, k]
             shapes = [(circle, [centres[2 * j:2 * j + 2, k], radii[j]], 0) for j in range(n_circles)]
             shapes += [(polygon, [ca.reshape(features[:, j], edges, 8).T], shifts[2 * j:2 * j + 2, k])
                        for j in range(n_polygons)]
             hk = []
             for h, args, shift in shapes:
                 if constraint == "nonlinear":
-                    hk.append(h(pos[k] - shift, *args)[0])
+                    hk.append(h(pk - shift, *args)[0])
                 else:
                     h0, grad = h(pbar - shift, *args)
-                    hk.append(h0 + ca.dot(grad, pos[k] - pbar))
+                    hk.append(h0 + ca.dot(grad, pk - pbar))
             if workspace is not None:  # a box: exact and linear in both forms
                 Aw, cw = workspace.halfspaces(radius)
-                hk.append(ca.mtimes(ca.DM(Aw), pos[k]) + ca.DM(cw))
-            safety.append(ca.vertcat(*hk) if hk else ca.SX(0, 1))
-        # every safety row: h + eps_s + eps_k - Delta_k >= 0
-        self.g_safe = ca.vertcat(*[safety[k] + eps_s + eps[k] - delta[k] for k in range(N)])
-        self.g_dyn = ca.vertcat(*dyn) if dyn else ca.SX(0, 1)
-        self.g_slack = eps_s + eps  # <= eps_max
-        self.w, self.J = w, J
-        self.theta = ca.vertcat(*[ca.vec(q) for q in params])
-        self.n_w = int(w.numel())
-        self.n_theta = int(self.theta.numel())
-        self.slack_max = s.slack_max
-        self.positions = ca.vec(ca.horzcat(*pos))  # [p_1; ...; p_N]
-        self.plan = ca.Function("plan", [w, self.theta], [self.positions])
-        nz = Z.numel()
-        self.lbw = np.concatenate([np.tile(system.u_lower, N), np.full(nz, -np.inf), np.zeros(1 + N)])
-        self.ubw = np.concatenate([np.tile(system.u_upper, N), np.full(nz, np.inf), np.full(1 + N, np.inf)])
-        self._qp: Optional[QPStructure] = None
-        self._solvers: dict = {}
+                hk.append(ca.mtimes(ca.DM(Aw), pk) + ca.DM(cw))
+            safety.append((ca.vertcat(*hk) if hk else ca.SX(0, 1)) + eps_s + eps[k] - delta[k])
+        return ca.vertcat(*res), ca.vertcat(*safety)
 
     def qp_data(self) -> QPStructure:
         """The QP's sparse data from the expressions (exact: the problem is quadratic in w with
@@ -206,26 +232,81 @@ class MPCProblem:
         n = self.n_w
         lbw, ubw, w = self.lbw, self.ubw, self.w
         bounded = np.flatnonzero(np.isfinite(lbw) | np.isfinite(ubw))
-        g = ca.vertcat(self.g_dyn, self.g_safe, self.g_slack, w[bounded.tolist()])
-        Ajac = ca.jacobian(g, w)
-        # J = ||r||^2 + lin'w with r = Jr w + r0: P = 2 Jr'Jr (depends on theta when the
-        # condensed model varies over time), q = 2 Jr'r0 + lin; cheaper than CasADi's Hessian
-        zero = ca.DM.zeros(n)
-        Jr = ca.jacobian(self.residuals, w)
-        r0 = ca.substitute(self.residuals, w, zero)
-        P = ca.triu(2 * ca.mtimes(Jr.T, Jr))
-        q = 2 * ca.mtimes(Jr.T, r0) + self.linear
-        g0 = ca.substitute(g, w, zero)
-        # the plan's positions are affine in w too: read out of the solution as G w + g
-        G = ca.densify(ca.jacobian(self.positions, w))
-        g_plan = ca.substitute(self.positions, w, zero)
-        data = ca.Function("qp_data", [self.theta], [q, Ajac, -g0, P, G, g_plan],
-                           ["theta"], ["q", "A", "minus_g0", "P", "G", "g"], {"cse": True})
+        if self.condensed:
+            codegen, P_varies = self._condensed_data(bounded)
+            data = codegen.expand()
+        else:
+            g = ca.vertcat(self.g_dyn, self.g_safe, self.g_slack, w[bounded.tolist()])
+            Ajac = ca.jacobian(g, w)
+            # J = ||r||^2 + lin'w with r = Jr w + r0: P = 2 Jr'Jr, q = 2 Jr'r0 + lin; cheaper
+            # than CasADi's Hessian
+            zero = ca.DM.zeros(n)
+            Jr = ca.jacobian(self.residuals, w)
+            r0 = ca.substitute(self.residuals, w, zero)
+            P = ca.triu(2 * ca.mtimes(Jr.T, Jr))
+            q = 2 * ca.mtimes(Jr.T, r0) + self.linear
+            g0 = ca.substitute(g, w, zero)
+            # the plan's positions are affine in w too: read out of the solution as G w + g
+            G = ca.densify(ca.jacobian(self.positions, w))
+            g_plan = ca.substitute(self.positions, w, zero)
+            data = ca.Function("qp_data", [self.theta], [q, Ajac, -g0, P, G, g_plan],
+                               ["theta"], ["q", "A", "minus_g0", "P", "G", "g"], {"cse": True})
+            codegen, P_varies = data, ca.depends_on(P, self.theta)
         nd, ns, N = int(self.g_dyn.numel()), int(self.g_safe.numel()), self.N
         lo = np.concatenate([np.zeros(nd), np.zeros(ns), np.full(N, -np.inf), lbw[bounded]])
         hi = np.concatenate([np.zeros(nd), np.full(ns, np.inf), np.full(N, self.slack_max), ubw[bounded]])
         lo.flags.writeable = hi.flags.writeable = False
-        return QPStructure(data, lo, hi, nd, ns, bool(ca.depends_on(P, self.theta)))
+        return QPStructure(data, codegen, lo, hi, nd, ns, bool(P_varies))
+
+    def _condensed_data(self, bounded: np.ndarray) -> Tuple[ca.Function, bool]:
+        """The condensed QP's data function, built from the structure rather than by
+        differentiating the rolled-out expressions (the same numbers, to rounding; the test
+        suite checks them against those Jacobians).
+
+        The positions are affine in the inputs: p = pbar + G (vec U - vec ubar), pbar = C_p zbar
+        the shifted plan's, with the blocks G_kj = C_p A_k ... A_{j+1} B_j (j <= k) of the model
+        linearised along it (the condensing of Borrelli, Bemporad and Morari 2017, sec. 8.2), taken
+        backward from C_p (2 x p rows, half the products of the forward recursion). The cost's
+        residuals and the safety rows are affine in (p, w) (``_positions_cost_safety``), their
+        coefficients in p functions of theta and pbar only; composed with p = G w + g they give
+        P = 2 Jr'Jr, q, A and g0. Built as a CasADi MX graph whose rollout and Jacobians are one
+        ``mapaccum`` loop and whose condensing calls one small function N (N + 1) / 2 times: its C
+        code is a few tens of kilobytes instead of the inlined graph's 700, which must come
+        from memory at every step (measured 64 against 16 us a call once the caches are cold)."""
+        N, m, p, n, nx = self.N, self.m, self.p, self.n_w, int(self.rollout.nnz_in(0))
+        w, vecP, vecPbar = self.w, ca.vec(self._P_sym), ca.vec(self._Pbar_sym)
+        zero_pw = [ca.DM.zeros(vecP.shape), ca.DM.zeros(n)]
+        # the cost and the safety rows: coefficients of p (theta and pbar) and of w (constant)
+        Jr_P, Jr_w = (ca.evalf(ca.jacobian(self._res_sym, v)) for v in (vecP, w))
+        Js_w = ca.evalf(ca.jacobian(self._safe_sym, w))
+        r0, s0 = ca.substitute([self._res_sym, self._safe_sym], [vecP, w], zero_pw)
+        local = ca.Function("qp_local", [self.theta, vecPbar],
+                            [ca.jacobian(self._safe_sym, vecP), s0, r0], {"cse": True})
+
+        theta = ca.MX.sym("theta", self.n_theta)
+        x, ubar = theta[:nx], ca.reshape(theta[nx:nx + m * N], m, N)
+        Zbar, A_all, B_all = self._lin.mapaccum(N)(self._lift(x), ubar)  # z_1..z_N, A_k, B_k
+        R, Bp = ca.SX.sym("R", 2, p), self._lin.sparsity_out(2)
+        A_s, B_s = ca.SX.sym("A", self._lin.sparsity_out(1)), ca.SX.sym("B", Bp)
+        back = ca.Function("qp_back", [R, A_s, B_s], [ca.mtimes(R, B_s), ca.mtimes(R, A_s)])
+        blocks = [[ca.MX(2, m) for _ in range(N)] for _ in range(N)]
+        for k in range(N):
+            Rk = ca.MX(self._Cp)
+            for j in range(k, -1, -1):
+                blocks[k][j], Rk = back(Rk, A_all[:, j * p:(j + 1) * p], B_all[:, j * m:(j + 1) * m])
+        G = ca.horzcat(ca.blockcat(blocks), ca.MX(2 * N, n - m * N))
+        pbar = ca.vec(ca.mtimes(self._Cp, Zbar))
+        g = pbar - ca.mtimes(G[:, :m * N], ca.vec(ubar))
+        Js_P, s0, r0 = local(theta, pbar)
+        Jr = ca.mtimes(Jr_P, G) + Jr_w
+        P = ca.triu(2 * ca.mtimes(Jr.T, Jr))
+        q = 2 * ca.mtimes(Jr.T, ca.mtimes(Jr_P, g) + r0) + self.linear
+        rest = ca.evalf(ca.jacobian(ca.vertcat(self.g_slack, w[bounded.tolist()]), w))
+        A = ca.vertcat(ca.mtimes(Js_P, G) + Js_w, rest)
+        minus_g0 = ca.vertcat(-(ca.mtimes(Js_P, g) + s0), ca.DM.zeros(rest.shape[0]))
+        data = ca.Function("qp_data", [theta], [q, A, minus_g0, P, ca.densify(G), g],
+                           ["theta"], ["q", "A", "minus_g0", "P", "G", "g"])
+        return data, ca.depends_on(P, theta)
 
     def nlp(self):
         """(problem dict for ``nlpsol``, lbg, ubg, lbw, ubw)."""

@@ -11,7 +11,7 @@ from kcpmpc.data import collect_random
 from kcpmpc.lifting import make_model
 from kcpmpc.mpc import MPC, MPCSettings, Status
 from kcpmpc.qp import OSQPBackend, QPResult, reference_solution
-from kcpmpc.obstacles import Circle, Workspace
+from kcpmpc.obstacles import Circle, Polygon, Workspace
 from kcpmpc.systems import Unicycle
 
 # scaling on: without it OSQP does not reach 1e-9 on the EDMD model's QP in 1e5 iterations
@@ -451,14 +451,47 @@ def test_bad_model_or_radius_is_named(bilinear):
         MPC(bilinear, Unicycle(), radius=-0.1)
 
 
-def test_compiled_data_function_gives_the_same_steps(bilinear, system, tmp_path, monkeypatch):
+def test_condensed_data_is_the_jacobians_of_the_rolled_out_problem(bilinear, system):
+    """The condensed QP's data (built from the condensing's structure, ``_condensed_data``) against
+    CasADi's Jacobians of the problem's own rolled-out cost and safety expressions, at random
+    parameters (a circle, a moving polygon and the workspace: every kind of safety row)."""
+    obstacles = [CIRCLE, Polygon([[0.4, 0.3], [0.8, 0.3], [0.6, 0.7]], velocity=[0.0, -0.2])]
+    mpc = make_mpc(bilinear, system, obstacles, Workspace([-2, -2], [2, 2]), radius=0.1,
+                   solver="daqp", solver_options={})
+    pr = mpc.problem
+    assert pr.condensed
+    w, bounded = pr.w, np.flatnonzero(np.isfinite(pr.lbw) | np.isfinite(pr.ubw))
+    g = ca.vertcat(pr.g_safe, pr.g_slack, w[bounded.tolist()])
+    zero = ca.DM.zeros(pr.n_w)
+    oracle = ca.Function("oracle", [pr.theta], [
+        ca.substitute(ca.gradient(pr.J, w), w, zero), ca.jacobian(g, w), -ca.substitute(g, w, zero),
+        ca.triu(ca.hessian(pr.J, w)[0]), ca.jacobian(pr.positions, w),
+        ca.substitute(pr.positions, w, zero)])
+    qp = pr.qp_data()
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        theta = rng.normal(size=pr.n_theta)
+        want = [ca.densify(v).full() for v in oracle(theta)]
+        for fn in (qp.data, qp.codegen):
+            got = [ca.densify(v).full() for v in fn(theta)]
+            for name, a, b in zip(["q", "A", "minus_g0", "P", "G", "g"], got, want):
+                scale = max(1.0, np.abs(b).max())
+                assert np.abs(a - b).max() <= 1e-12 * scale, name
+
+
+@pytest.mark.parametrize("solver, formulation", [("osqp", "sparse"), ("daqp", "condensed")])
+def test_compiled_data_function_gives_the_same_steps(bilinear, system, tmp_path, monkeypatch,
+                                                     solver, formulation):
     import shutil
     if shutil.which("cc") is None and shutil.which("gcc") is None:
         pytest.skip("no C compiler")
     monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path))
     obstacles = [CIRCLE, Circle([0.5, 0.6], 0.2, velocity=[0.0, -0.1])]
-    vm = make_mpc(bilinear, system, obstacles, delta=0.05, solver_options={})
-    cc = make_mpc(bilinear, system, obstacles, delta=0.05, solver_options={}, compile=True)
+    opts = {} if solver == "daqp" else dict(TIGHT_OSQP)
+    vm = make_mpc(bilinear, system, obstacles, delta=0.05, solver=solver, solver_options=opts)
+    cc = make_mpc(bilinear, system, obstacles, delta=0.05, solver=solver, solver_options=opts,
+                  compile=True)
+    assert vm.formulation == cc.formulation == formulation
     assert list(tmp_path.glob("compiled/qp_data_*.so"))
     x = X_PRESS.copy()
     for k in range(5):
