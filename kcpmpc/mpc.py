@@ -325,7 +325,6 @@ class MPC:
         self._lead = self.dt * np.arange(1, N + 1)
         self._zero_slacks = np.zeros(1 + N)
         self._static = not any(ob.moving for ob in self.obstacles)
-        self._static_params = None  # the slots' parameters when they never change
         self._centres = np.array([ob.center_at(0.0) for ob in self.obstacles], dtype=float).reshape(-1, 2)
         self._plan_fn = None if self.qp else _buffered(self.problem.plan)
         self._x_shape, self._ref_shapes = (model.n_x_,), ((2,), (N, 2))
@@ -338,6 +337,8 @@ class MPC:
         else:
             self._build_nlp()
             self._theta_buf = np.zeros(self.problem.n_theta)
+        if self._fixed_slots:
+            self._fixed_views()
         self.reset()
 
     # -- settings that change between steps ------------------------------------------------
@@ -348,6 +349,7 @@ class MPC:
         if d.shape != (self.N,) or np.any(np.isnan(d)) or np.any(d < 0):
             raise ValueError(f"delta must be a number >= 0 or {self.N} of them, got {delta!r}")
         self.delta = d
+        self._delta_finite = bool(np.isfinite(d).all())
 
     def reset(self) -> None:
         """Forget the previous plan and the solver's adapted state (the QP back-end is set up
@@ -433,7 +435,10 @@ class MPC:
         theta[r_at].reshape(N, 2)[:] = ref
         theta[p_at] = self._u_prev
         theta[d_at] = self.delta
-        theta[s_at] = self._obstacle_params(x, t, obstacles)
+        if self._fixed_slots:
+            self._move_fixed_slots(t, obstacles)
+        else:
+            theta[s_at] = self._obstacle_params(x, t, obstacles)
         return ub, theta
 
     # -- the obstacle slots -------------------------------------------------------------------
@@ -458,15 +463,34 @@ class MPC:
         self._inert_features = (np.pad(inert, ((0, 0), (0, self._edges - 3)), mode="edge")
                                 if self._kp else np.zeros((8, self._edges)))
         self._fixed_slots = self._kc >= len(self._ci) and self._kp >= len(self._pi)
-        if self._fixed_slots:
-            # the parameters of fixed slots: radii, polygon features and the inert slots' numbers
-            # never change; every step writes the obstacles' motion
-            self._fixed_params = self._padded(np.zeros((self.settings.horizon, len(self._ci), 2)),
-                                              ob._radii, self._features,
-                                              np.zeros((self.settings.horizon, len(self._pi), 2)))
-            N, kc, kp = self.settings.horizon, self._kc, self._kp
-            ends = np.cumsum([0, N * 2 * kc, kc, kp * 8 * self._edges, N * 2 * kp])
-            self._fixed_at = (slice(ends[0], ends[1]), slice(ends[3], ends[4]))
+
+    def _fixed_views(self) -> None:
+        """Fixed slots: the radii, polygon features and inert slots' numbers are written into
+        the parameter vector once; ``_move_fixed_slots`` then writes only the motion, through
+        views of the vector: circle centres and polygon translations (N, n, 2)."""
+        N, kc, kp, ob = self.N, self._kc, self._kp, self.obstacle_set
+        nc, npol = len(self._ci), len(self._pi)
+        slots = self._theta_buf[self._theta_at[5]]
+        slots[:] = self._padded(np.zeros((N, nc, 2)), ob._radii, self._features, np.zeros((N, npol, 2)))
+        ends = np.cumsum([0, N * 2 * kc, kc, kp * 8 * self._edges, N * 2 * kp])
+        self._slot_centres = slots[ends[0]:ends[1]].reshape(N, kc, 2)[:, :nc]
+        self._slot_shifts = slots[ends[3]:ends[4]].reshape(N, kp, 2)[:, :npol]
+        # a circle's centre is its displacement from the built shape plus its built centre
+        self._built_centres = np.zeros((len(self.obstacles), 2))
+        self._built_centres[self._ci] = ob._centers
+        self._moved = False  # static obstacles: written once, on the first step
+
+    def _move_fixed_slots(self, t, obstacles) -> None:
+        """Every obstacle in a slot of its own: its centre (circle) or translation (polygon) at
+        each plan step, moved with its velocity (constant, as measured)."""
+        if self._static and self._moved and (obstacles is None or all(
+                a is b for a, b in zip(obstacles, self.obstacles))):
+            return
+        now, velocity = self._motion(t, obstacles)
+        moves = (now + self._built_centres) + self._lead[:, None, None] * velocity  # (N, M, 2)
+        self._slot_centres[:] = moves[:, self._ci]
+        self._slot_shifts[:] = moves[:, self._pi]
+        self._moved = True
 
     def _padded(self, centres, radii, features, shifts) -> np.ndarray:
         """The slots' parameter vector from the slotted obstacles' circle centres (N, nc, 2),
@@ -499,34 +523,22 @@ class MPC:
         return now - self._centres, velocity
 
     def _obstacle_params(self, x, t, obstacles) -> np.ndarray:
-        """The slots' parameters: the nearest obstacles of each shape (smallest signed distance to
-        the measured position now or to the previous plan, at each plan step's predicted obstacle
-        position), moved with their velocity over the horizon (constant, as
-        measured): circle centres (N, Kc, 2) and radii, polygon features (Kp, 8, V) and
-        translations (N, Kp, 2), ravelled in the order of ``MPCProblem``'s parameters."""
-        fixed = self._fixed_slots
-        if fixed and self._static and (obstacles is None or all(
-                a is b for a, b in zip(obstacles, self.obstacles))) and self._static_params is not None:
-            return self._static_params
+        """More obstacles than slots: the slots' parameters, the nearest obstacles of each shape
+        (smallest signed distance to the measured position now or to the previous plan, at each
+        plan step's predicted obstacle position), moved with their velocity over the horizon
+        (constant, as measured): circle centres (N, Kc, 2) and radii, polygon features (Kp, 8, V)
+        and translations (N, Kp, 2), ravelled in the order of ``MPCProblem``'s parameters."""
         ob = self.obstacle_set
         now, velocity = self._motion(t, obstacles)
         moves = now[None] + self._lead[:, None, None] * velocity[None]  # (N, M, 2)
         ci, pi = self._ci, self._pi
-        if fixed:  # every obstacle in its own slot: only the motion changes
-            params, (c_at, s_at), N = self._fixed_params, self._fixed_at, moves.shape[0]
-            params[c_at].reshape(N, self._kc, 2)[:, :len(ci)] = ob._centers + moves[:, ci]
-            params[s_at].reshape(N, self._kp, 2)[:, :len(pi)] = moves[:, pi]
-            if self._static:
-                self._static_params = params.copy()
-            return params
-        if self._kc < len(ci) or self._kp < len(pi):
-            # distance of each obstacle to the robot now and to the previous plan, step by step
-            # (the shifted plan is where this step's half-spaces are taken)
-            P = x[self._pos][None]
-            off = now[None]
-            if self._w is not None:
-                P = np.vstack([P, self._plan[1:], self._plan[-1:]])
-                off = np.concatenate([off, moves])
+        # distance of each obstacle to the robot now and to the previous plan, step by step
+        # (the shifted plan is where this step's half-spaces are taken)
+        P = x[self._pos][None]
+        off = now[None]
+        if self._w is not None:
+            P = np.vstack([P, self._plan[1:], self._plan[-1:]])
+            off = np.concatenate([off, moves])
         if self._kc < len(ci):
             d = (np.hypot(*np.moveaxis(P[:, None] - ob._centers - off[:, ci], -1, 0)) - ob._radii).min(axis=0)
             ci = ci[np.sort(np.argpartition(d, self._kc - 1)[:self._kc])]
@@ -561,7 +573,7 @@ class MPC:
         built-in motion model evaluated at ``t``."""
         t_start = time.perf_counter()
         x, ref = self._inputs(x, reference)
-        if not np.isfinite(self.delta).all():
+        if not self._delta_finite:
             return self._stop(x, Status.STOP_INFINITE_MARGIN, t_start)
         if not (np.isfinite(x).all() and np.isfinite(ref).all()):
             return self._fallback(x, Status.FALLBACK_NAN_INPUT, "a non-finite state or reference",
@@ -580,7 +592,8 @@ class MPC:
         """No previous plan, or one that keeps every position within ``standstill`` of x."""
         if self._w is None:
             return True
-        return float(np.max(np.linalg.norm(self._plan - x[self._pos], axis=1))) < self.settings.standstill
+        d = self._plan - x[self._pos]
+        return bool(np.hypot(d[:, 0], d[:, 1]).max() < self.settings.standstill)
 
     def _step_standstill(self, x, ref, t, obstacles, t_start) -> MPCStep:
         """The step from a standing plan: a few sequential QPs from a probing linearisation.

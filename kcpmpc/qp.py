@@ -277,7 +277,8 @@ class DAQPBackend:
         if Px is not None:
             self._set_H(Px)
         _keep(self, q=q, l=l, u=u, Ax=Ax)
-        self._fill(self._l, self._u)
+        if l is not None or u is not None or Ax is not None:
+            self._fill(self._l, self._u)
         self._model.update(H=self._H if Px is not None else None, f=self._q,
                            A=self._Ad if Ax is not None else None, bupper=self._bu,
                            blower=self._bl)
