@@ -257,6 +257,19 @@ def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str],
         return load(str(out)) if build(out) else fallback
 
 
+def _composed(data: ca.Function, layout: ca.Function) -> ca.Function:
+    """theta -> (the layout's outputs, G, g): a back-end's ``layout`` of the QP data composed
+    with the data function (one evaluation gives the back-end's arrays and the plan's map)."""
+    theta = ca.MX.sym("theta", data.sparsity_in(0))
+    q, A, minus_g0, P, G, g = data(theta)
+    outs = layout(q, A, minus_g0, P)
+    for i in range(layout.n_out()):
+        if not layout.sparsity_out(i).is_dense():
+            raise ValueError(f"a QP back-end's layout output {layout.name_out(i)!r} must be dense")
+    return ca.Function(data.name(), [theta], [*outs, G, g], ["theta"],
+                       [*layout.name_out(), "G", "g"])
+
+
 def _pattern(sparsity: ca.Sparsity, diagonal: bool = False) -> sp.csc_matrix:
     """A scipy CSC matrix with CasADi's sparsity and placeholder values (OSQP keeps every
     structural entry, so later ``update``s of the nonzeros line up; CasADi and scipy both store
@@ -366,10 +379,6 @@ class MPC:
     def _build_qp(self) -> None:
         qp = self.problem.qp_data()
         self._qp = qp
-        fn = qp.data
-        if self.settings.compile:
-            fn = _compiled(fn.name(), [qp.codegen], lambda path: ca.external(fn.name(), path), fn)
-        self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = _buffered(fn)
         self._lo_const, self._hi_const = qp.lo.copy(), qp.hi.copy()
         # a back-end that holds the safety rows only to a tolerance (OSQP's eps_abs) gets them
         # tightened by it, so that a plan at the tolerance still keeps Delta
@@ -379,6 +388,21 @@ class MPC:
         self._P0 = _pattern(qp.data.sparsity_out("P"), diagonal=True)
         if not qp.p_varies:  # the constant Hessian's numbers, once
             self._P0.data[:] = np.asarray(qp.data(np.zeros(self.problem.n_theta))[3].nonzeros(), float)
+        data, codegen = qp.data, qp.codegen
+        layout = getattr(self.backend, "layout", None)
+        if layout is not None:  # the back-end's own arrays computed with the data
+            lay = layout(qp.data.sparsity_out("P"), qp.data.sparsity_out("A"),
+                         self._lo_const.copy(), self._hi_const.copy())
+            codegen = _composed(codegen, lay)
+            data = codegen.expand()
+        fn = data
+        if self.settings.compile:
+            fn = _compiled(data.name(), [codegen], lambda path: ca.external(data.name(), path), data)
+        self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = _buffered(fn)
+        # the layout's outputs as CasADi's (column-major) matrices, views of the output buffers
+        self._layout_views = None if layout is None else [
+            o.reshape(fn.size2_out(i), fn.size1_out(i)).T if fn.size2_out(i) > 1 else o
+            for i, o in enumerate(self._qp_outs[:-2])]
 
     def _build_nlp(self) -> None:
         _, self._lbg, self._ubg, self._lbw, self._ubw = self.problem.nlp()
@@ -634,10 +658,13 @@ class MPC:
     def _step_qp(self, x, theta, t_start) -> MPCStep:
         self._qp_eval()  # theta is the function's input buffer (``_theta``)
         self._t_data = time.perf_counter()
-        q, Ax, minus_g0, Px = self._qp_outs[:4]
         backend = self.backend
-        backend.update(q=q, l=self._lo_const + minus_g0, u=self._hi_const + minus_g0,
-                       Px=Px if self._qp.p_varies else None, Ax=Ax)
+        if self._layout_views is not None:
+            backend.update_layout(*self._layout_views)
+        else:
+            q, Ax, minus_g0, Px = self._qp_outs[:4]
+            backend.update(q=q, l=self._lo_const + minus_g0, u=self._hi_const + minus_g0,
+                           Px=Px if self._qp.p_varies else None, Ax=Ax)
         if self._w is not None:
             backend.warm_start(self._shift_w(self._w), self._y)
         t_setup = time.perf_counter()
@@ -695,7 +722,7 @@ class MPC:
     def _result(self, x, theta, status, iterations, t_start, t_setup, t_solve) -> MPCStep:
         U, _, eps_s, eps = self._unpack(self._w)
         if self.qp:  # the positions' affine map came with the step's data
-            G, g = self._qp_outs[4:]
+            G, g = self._qp_outs[-2:]
             positions = G.reshape(self.n_w, -1).T @ self._w + g
         else:
             (w_arg, theta_arg), (positions,), evaluate, _ = self._plan_fn

@@ -109,7 +109,14 @@ class QPBackend(Protocol):
     x, y). Optional attributes: ``tolerance`` (how far a solution may violate a row; the MPC
     tightens its safety rows by it; 0 when absent) and ``formulation`` (``"condensed"`` or
     ``"sparse"``, the problem form the solver prefers). ``solve`` may fail or raise: the MPC
-    then applies its fallback."""
+    then applies its fallback.
+
+    Optionally, ``layout(P, A, l, u)`` (CasADi sparsities of P and A, the constant row bounds)
+    returns a CasADi ``Function`` of (q, A, minus_g0, P) computing the solver's own dense arrays
+    from a step's data (row bounds l + minus_g0, u + minus_g0); the MPC then evaluates it within
+    its data function (compiled with it) and calls ``update_layout(*outputs)`` (CasADi's
+    column-major matrices, views of the output buffers, valid until the next step) instead of
+    ``update``. DAQP's back-end does; it saves the copies and index operations in Python."""
 
     def setup(self, P, q: np.ndarray, A, l: np.ndarray, u: np.ndarray) -> None: ...
 

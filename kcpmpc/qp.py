@@ -11,7 +11,8 @@ name with ``register_qp_solver`` (the name is what ``kcpmpc run --qp-solver`` ac
   MPC tightens its safety rows by it (``tolerance``).
 * ``daqp``: the dual active-set solver of Arnstrom et al. 2022 on the dense condensed problem:
   an exact solution (to 1e-6 in the constraints, well below the 1 mm of Delta's eps), so no
-  tightening. Rows with a single nonzero are passed as simple bounds.
+  tightening. Rows with a single nonzero are passed as simple bounds. Its ``layout`` lets the
+  MPC compute DAQP's dense arrays inside the (compiled) data function.
 * ``piqp``: the proximal interior-point solver of Schwan et al. 2023 (sparse): structure
   exploiting, its iteration count does not depend on the active set.
 """
@@ -21,6 +22,7 @@ import enum
 from dataclasses import dataclass
 from typing import Callable, Dict, Optional, Union
 
+import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
@@ -190,12 +192,18 @@ class _Rows:
             xl[self.bound_cols] = np.where(neg, hi, lo)
             xu[self.bound_cols] = np.where(neg, lo, hi)
 
-    def row_duals(self, lam_x, lam_rows, Ax) -> np.ndarray:
-        """Duals of A's rows from variable-bound and general-row duals (OSQP's layout)."""
-        y = np.zeros(self.m)
-        y[self.bound_rows] = lam_x[self.bound_cols] / Ax[self.bound_nz]
+    def row_duals(self, lam_x, lam_rows, bound_entries) -> np.ndarray:
+        """Duals of A's rows from variable-bound and general-row duals (OSQP's layout), given
+        A's entries of the bound rows (``Ax[bound_nz]``)."""
+        y = np.empty(self.m)
+        y[self.bound_rows] = lam_x[self.bound_cols] / bound_entries
         y[self.general_rows] = lam_rows
         return y
+
+
+def _sparsity_pattern(s: ca.Sparsity) -> sp.csc_matrix:
+    """A scipy CSC matrix of ones with a CasADi sparsity (the same nonzero order)."""
+    return sp.csc_matrix((np.ones(s.nnz()), np.array(s.row()), np.array(s.colind())), shape=s.shape)
 
 
 def _keep(backend, **arrays) -> None:
@@ -254,6 +262,7 @@ class DAQPBackend:
         self._model = daqp.Model()
         self._set_H(P.data)
         self._fill(self._l, self._u)
+        self._bound_a = self._Ax[rows.bound_nz]
         exitflag, _ = self._model.setup(self._H, self._q, self._Ad, self._bu, self._bl, self._sense)
         if exitflag < 0:
             raise RuntimeError(f"DAQP setup failed (exit flag {exitflag})")
@@ -279,6 +288,7 @@ class DAQPBackend:
         _keep(self, q=q, l=l, u=u, Ax=Ax)
         if l is not None or u is not None or Ax is not None:
             self._fill(self._l, self._u)
+        self._bound_a = self._Ax[self._rows.bound_nz]
         self._model.update(H=self._H if Px is not None else None, f=self._q,
                            A=self._Ad if Ax is not None else None, bupper=self._bu,
                            blower=self._bl)
@@ -288,11 +298,39 @@ class DAQPBackend:
         closed loop (dynamic_sequence: 2 iterations median, 3 from the active set of the
         previous duals, 16 cold)."""
 
+    def layout(self, P: ca.Sparsity, A: ca.Sparsity, l, u) -> ca.Function:
+        """The step's data in DAQP's own arrays, as a CasADi function of the MPC's data (q, A,
+        minus_g0 and P for the patterns ``P`` and ``A``, the rows' bounds l + minus_g0 and
+        u + minus_g0): H dense, f, the general rows of A (n x rows: DAQP's row-major), the upper
+        and lower bounds and A's entries of the bound rows. The MPC composes it with its data
+        function (``kcpmpc.protocols.QPBackend``), so that ``update_layout`` hands DAQP the
+        function's output buffers with no copy or index in Python."""
+        rows = _Rows(_sparsity_pattern(A), l, u)
+        n, general = P.size1(), rows.general_rows.tolist()
+        q, Ax = ca.MX.sym("q", n), ca.MX.sym("A", A)
+        minus_g0, Px = ca.MX.sym("minus_g0", A.size1()), ca.MX.sym("P", P)
+        H = ca.densify(Px + Px.T - ca.diag(ca.diag(Px)))
+        lrow, urow = ca.DM(np.asarray(l, float)) + minus_g0, ca.DM(np.asarray(u, float)) + minus_g0
+        a = Ax.nz[rows.bound_nz.tolist()]
+        lo, hi = lrow[rows.bound_rows.tolist()] / a, urow[rows.bound_rows.tolist()] / a
+        xl, xu = ca.MX(ca.DM.ones(n) * -np.inf), ca.MX(ca.DM.ones(n) * np.inf)
+        xl[rows.bound_cols.tolist()] = ca.if_else(a < 0, hi, lo)
+        xu[rows.bound_cols.tolist()] = ca.if_else(a < 0, lo, hi)
+        return ca.Function("daqp_layout", [q, Ax, minus_g0, Px],
+                           [H, q, ca.densify(Ax[general, :]).T, ca.vertcat(xu, urow[general]),
+                            ca.vertcat(xl, lrow[general]), a],
+                           ["q", "A", "minus_g0", "P"], ["H", "f", "A_t", "bupper", "blower", "a"])
+
+    def update_layout(self, H, f, A_t, bupper, blower, a) -> None:
+        """``update`` from ``layout``'s outputs (CasADi's column-major matrices)."""
+        self._bound_a = a
+        self._model.update(H=H.T, f=f, A=A_t.T, bupper=bupper, blower=blower)
+
     def solve(self) -> QPResult:
         x, _, exitflag, info = self._model.solve()
         rows, n = self._rows, self._rows.n
         lam = np.asarray(info["lam"], dtype=float)
-        y = rows.row_duals(lam[:n], lam[n:], self._Ax)
+        y = rows.row_duals(lam[:n], lam[n:], self._bound_a)
         status = _DAQP_STATUS.get(int(exitflag), Status.FALLBACK_NUMERICAL)
         return _checked(status, info["iterations"], x, y)
 
@@ -372,7 +410,7 @@ class PIQPBackend:
         lam_x = np.asarray(res.z_bu, float) - np.asarray(res.z_bl, float)
         lam_in = np.asarray(res.z_u, float) - np.asarray(res.z_l, float)
         lam_rows = np.concatenate([np.asarray(res.y, float), lam_in])
-        y = rows.row_duals(lam_x, lam_rows, self._Ax)
+        y = rows.row_duals(lam_x, lam_rows, self._Ax[rows.bound_nz])
         return _checked(mapping.get(status, Status.FALLBACK_NUMERICAL), res.info.iter, res.x, y)
 
 

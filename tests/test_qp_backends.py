@@ -87,6 +87,69 @@ def test_exact_backend_needs_no_tightening(model, system):
     assert DAQPBackend.tolerance == 0.0
 
 
+class DAQPWithoutLayout(DAQPBackend):
+    """DAQP through the generic ``update`` (a back-end without ``layout``)."""
+
+    layout = None
+
+
+def test_layout_gives_the_generic_updates_steps(model, system):
+    """DAQP's arrays computed in the data function (``layout``: bounds from the bound rows,
+    equalities, moving obstacles, the workspace) give the steps of its generic ``update``: the
+    same inputs, plans, slacks, duals and iterations along a closed loop with the standstill
+    probe on."""
+    fast = MPC(model, system, OBSTACLES, WORKSPACE, 0.05, 0.05, MPCSettings(solver="daqp"))
+    plain = MPC(model, system, OBSTACLES, WORKSPACE, 0.05, 0.05,
+                MPCSettings(solver=DAQPWithoutLayout))
+    assert callable(fast.backend.layout) and plain.backend.layout is None
+    for x0 in STARTS:
+        fast.reset(), plain.reset()
+        x = x0.copy()
+        for k in range(6):
+            a, b = fast.step(x, REF, 0.1 * k), plain.step(x, REF, 0.1 * k)
+            assert a.status == b.status == Status.SOLVED
+            np.testing.assert_allclose(a.inputs, b.inputs, rtol=0, atol=1e-10)
+            np.testing.assert_allclose(a.plan, b.plan, rtol=0, atol=1e-10)
+            np.testing.assert_allclose(a.slacks, b.slacks, rtol=0, atol=1e-10)
+            assert a.iterations == b.iterations
+            x = system.step(x, a.u)
+    fast_res, plain_res = fast.backend.solve(), plain.backend.solve()
+    np.testing.assert_allclose(fast_res.y, plain_res.y, rtol=0, atol=1e-8)
+
+
+def test_layout_on_negative_bound_rows_and_equalities_matches_ipopt():
+    """``layout`` + ``update_layout`` on a QP with bound rows of negative and non-unit entries,
+    an equality row and general rows: DAQP's solution equals IPOPT's (``reference_solution``)."""
+    import casadi as ca
+    import scipy.sparse as sp
+    rng = np.random.default_rng(5)
+    n = 5
+    M = rng.normal(size=(n, n))
+    P = sp.csc_matrix(np.triu(M @ M.T + n * np.eye(n)))
+    A = sp.csc_matrix(np.vstack([rng.normal(size=(3, n)),            # general rows
+                                 np.eye(n)[[0]] * -2.0, np.eye(n)[[2]] * 0.5,  # bound rows
+                                 rng.normal(size=(1, n))]))           # an equality
+    l = np.array([-1.0, -np.inf, -0.5, -0.4, -1.0, 0.3])
+    u = np.array([1.0, 0.8, np.inf, 0.6, 1.0, 0.3])
+    q = rng.normal(size=n)
+    backend = DAQPBackend()
+    backend.setup(P, q, A, l, u)
+    A_sp = ca.Sparsity(A.shape[0], A.shape[1], A.indptr.tolist(), A.indices.tolist())
+    P_sp = ca.Sparsity(P.shape[0], P.shape[1], P.indptr.tolist(), P.indices.tolist())
+    lay = backend.layout(P_sp, A_sp, l, u)
+    # the MPC's bounds are l + minus_g0: here minus_g0 shifts every row by 0.1
+    shift = np.full(len(l), 0.1)
+    outs = lay(q, ca.DM(A_sp, A.data), shift, ca.DM(P_sp, P.data))
+    backend.update_layout(*[np.asarray(o.full()) if o.size2() > 1 else np.asarray(o).ravel()
+                            for o in outs])
+    res = backend.solve()
+    assert res.status == Status.SOLVED
+    want = reference_solution(P, q, A, l + shift, u + shift)
+    np.testing.assert_allclose(res.x, want, atol=1e-7)
+    rows = A @ res.x
+    assert np.all(rows >= l + shift - 1e-8) and np.all(rows <= u + shift + 1e-8)
+
+
 @pytest.mark.parametrize("solver", BACKENDS)
 def test_failing_backend_falls_back_on_every_backend(model, system, solver, caplog):
     """The back-end's class wrapped so that its second solve fails: the step applies the shifted
