@@ -257,19 +257,6 @@ def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str],
         return load(str(out)) if build(out) else fallback
 
 
-def _composed(data: ca.Function, layout: ca.Function) -> ca.Function:
-    """theta -> (the layout's outputs, G, g): a back-end's ``layout`` of the QP data composed
-    with the data function (one evaluation gives the back-end's arrays and the plan's map)."""
-    theta = ca.MX.sym("theta", data.sparsity_in(0))
-    q, A, minus_g0, P, G, g = data(theta)
-    outs = layout(q, A, minus_g0, P)
-    for i in range(layout.n_out()):
-        if not layout.sparsity_out(i).is_dense():
-            raise ValueError(f"a QP back-end's layout output {layout.name_out(i)!r} must be dense")
-    return ca.Function(data.name(), [theta], [*outs, G, g], ["theta"],
-                       [*layout.name_out(), "G", "g"])
-
-
 def _pattern(sparsity: ca.Sparsity, diagonal: bool = False) -> sp.csc_matrix:
     """A scipy CSC matrix with CasADi's sparsity and placeholder values (OSQP keeps every
     structural entry, so later ``update``s of the nonzeros line up; CasADi and scipy both store
@@ -393,8 +380,10 @@ class MPC:
         if layout is not None:  # the back-end's own arrays computed with the data
             lay = layout(qp.data.sparsity_out("P"), qp.data.sparsity_out("A"),
                          self._lo_const.copy(), self._hi_const.copy())
-            codegen = _composed(codegen, lay)
-            data = codegen.expand()
+            for i in range(lay.n_out()):
+                if not lay.sparsity_out(i).is_dense():
+                    raise ValueError(f"a QP back-end's layout output {lay.name_out(i)!r} must be dense")
+            data, codegen = qp.composed(lay)
         fn = data
         if self.settings.compile:
             fn = _compiled(data.name(), [codegen], lambda path: ca.external(data.name(), path), data)

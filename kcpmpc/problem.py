@@ -77,18 +77,45 @@ class QPStructure:
     """The QP of a step: ``data`` maps theta to (q, A, minus_g0, P, G, g) nonzeros (A and P sparse
     with the sparsity of ``data``'s outputs, P the upper triangle; the plan's positions
     [p_1; ...; p_N] = G w + g, G dense column-major), as a straight-line SX function for CasADi's
-    virtual machine; ``codegen`` is the same function as a compact graph of loops and calls, the
-    one to generate C code from (``MPCSettings(compile=True)``); the rows' bounds are
-    l = lo + minus_g0, u = hi + minus_g0. Rows: dynamics (``n_dyn``, equalities), safety
-    (``n_safe``, from row ``n_dyn``), slack sums (N), variable bounds as identity rows."""
+    virtual machine; ``codegen`` is the same function to generate C code from
+    (``MPCSettings(compile=True)``); the rows' bounds are l = lo + minus_g0, u = hi + minus_g0.
+    Rows: dynamics (``n_dyn``, equalities), safety (``n_safe``, from row ``n_dyn``), slack sums
+    (N), variable bounds as identity rows.
 
-    data: ca.Function
-    codegen: ca.Function
+    Both are ``assemble(theta, *condense(theta))``: ``condense`` (the condensed form; None for
+    the sparse one) is an MX graph of loops and calls, ``assemble`` a straight-line SX function
+    (see ``MPCProblem._condensed_data``). ``composed(post)`` gives both for the outputs
+    ``post(q, A, minus_g0, P)`` (a back-end's ``layout``) followed by G, g."""
+
+    condense: Optional[ca.Function]
+    assemble: ca.Function
     lo: np.ndarray
     hi: np.ndarray
     n_dyn: int
     n_safe: int
     p_varies: bool
+
+    def __post_init__(self):
+        self.data, self.codegen = self.composed(None)
+
+    def composed(self, post: Optional[ca.Function]) -> Tuple[ca.Function, ca.Function]:
+        """(straight-line SX function, function for code generation) of theta -> the outputs of
+        ``post`` applied to (q, A, minus_g0, P), then G and g; ``post`` None keeps the six."""
+        a = self.assemble
+        args = [ca.SX.sym(a.name_in(i), a.sparsity_in(i)) for i in range(a.n_in())]
+        outs = a(*args)
+        names = a.name_out()
+        if post is not None:
+            outs = [*post(*outs[:4]), *outs[4:]]
+            names = [*post.name_out(), *names[4:]]
+        tail = ca.Function("qp_data" if self.condense is None else "qp_assemble", args, outs,
+                           a.name_in(), names, {"cse": True})
+        if self.condense is None:
+            return tail, tail
+        theta = ca.MX.sym("theta", self.condense.sparsity_in(0))
+        codegen = ca.Function("qp_data", [theta], tail(theta, *self.condense(theta)), ["theta"],
+                              names)
+        return codegen.expand(), codegen
 
 
 class MPCProblem:
@@ -233,8 +260,7 @@ class MPCProblem:
         lbw, ubw, w = self.lbw, self.ubw, self.w
         bounded = np.flatnonzero(np.isfinite(lbw) | np.isfinite(ubw))
         if self.condensed:
-            codegen, P_varies = self._condensed_data(bounded)
-            data = codegen.expand()
+            condense, assemble, P_varies = self._condensed_data(bounded)
         else:
             g = ca.vertcat(self.g_dyn, self.g_safe, self.g_slack, w[bounded.tolist()])
             Ajac = ca.jacobian(g, w)
@@ -249,19 +275,19 @@ class MPCProblem:
             # the plan's positions are affine in w too: read out of the solution as G w + g
             G = ca.densify(ca.jacobian(self.positions, w))
             g_plan = ca.substitute(self.positions, w, zero)
-            data = ca.Function("qp_data", [self.theta], [q, Ajac, -g0, P, G, g_plan],
-                               ["theta"], ["q", "A", "minus_g0", "P", "G", "g"], {"cse": True})
-            codegen, P_varies = data, ca.depends_on(P, self.theta)
+            condense, assemble = None, ca.Function("qp_data", [self.theta], [q, Ajac, -g0, P, G, g_plan],
+                                                   ["theta"], ["q", "A", "minus_g0", "P", "G", "g"])
+            P_varies = ca.depends_on(P, self.theta)
         nd, ns, N = int(self.g_dyn.numel()), int(self.g_safe.numel()), self.N
         lo = np.concatenate([np.zeros(nd), np.zeros(ns), np.full(N, -np.inf), lbw[bounded]])
         hi = np.concatenate([np.zeros(nd), np.full(ns, np.inf), np.full(N, self.slack_max), ubw[bounded]])
         lo.flags.writeable = hi.flags.writeable = False
-        return QPStructure(data, codegen, lo, hi, nd, ns, bool(P_varies))
+        return QPStructure(condense, assemble, lo, hi, nd, ns, bool(P_varies))
 
-    def _condensed_data(self, bounded: np.ndarray) -> Tuple[ca.Function, bool]:
-        """The condensed QP's data function, built from the structure rather than by
-        differentiating the rolled-out expressions (the same numbers, to rounding; the test
-        suite checks them against those Jacobians).
+    def _condensed_data(self, bounded: np.ndarray) -> Tuple[ca.Function, ca.Function, bool]:
+        """The condensed QP's data as (condense, assemble, P varies), built from the structure
+        rather than by differentiating the rolled-out expressions (the same numbers, to rounding;
+        the test suite checks them against those Jacobians).
 
         The positions are affine in the inputs: p = pbar + G (vec U - vec ubar), pbar = C_p zbar
         the shifted plan's, with the blocks G_kj = C_p A_k ... A_{j+1} B_j (j <= k) of the model
@@ -269,10 +295,14 @@ class MPCProblem:
         backward from C_p (2 x p rows, half the products of the forward recursion). The cost's
         residuals and the safety rows are affine in (p, w) (``_positions_cost_safety``), their
         coefficients in p functions of theta and pbar only; composed with p = G w + g they give
-        P = 2 Jr'Jr, q, A and g0. Built as a CasADi MX graph whose rollout and Jacobians are one
-        ``mapaccum`` loop and whose condensing calls one small function N (N + 1) / 2 times: its C
-        code is a few tens of kilobytes instead of the inlined graph's 700, which must come
-        from memory at every step (measured 64 against 16 us a call once the caches are cold)."""
+        P = 2 Jr'Jr, q, A and g0.
+
+        ``condense`` (theta -> the inputs' blocks of G, zbar_1..zbar_N) is an MX graph: the
+        rollout and the Jacobians one ``mapaccum`` loop, the condensing one small function called
+        N (N + 1) / 2 times; ``assemble`` (theta, G's blocks, zbar -> q, A, minus_g0, P, G, g) is
+        straight-line. Compiled, the step's data costs 0.020 ms hot and 0.046 ms with cold caches,
+        against 0.016 and 0.064 ms for the whole problem inlined (700 kB of code, which must come
+        from memory at every step), dynamic_sequence, N = 10."""
         N, m, p, n, nx = self.N, self.m, self.p, self.n_w, int(self.rollout.nnz_in(0))
         w, vecP, vecPbar = self.w, ca.vec(self._P_sym), ca.vec(self._Pbar_sym)
         zero_pw = [ca.DM.zeros(vecP.shape), ca.DM.zeros(n)]
@@ -281,7 +311,7 @@ class MPCProblem:
         Js_w = ca.evalf(ca.jacobian(self._safe_sym, w))
         r0, s0 = ca.substitute([self._res_sym, self._safe_sym], [vecP, w], zero_pw)
         local = ca.Function("qp_local", [self.theta, vecPbar],
-                            [ca.jacobian(self._safe_sym, vecP), s0, r0], {"cse": True})
+                            [ca.jacobian(self._safe_sym, vecP), s0, r0])
 
         theta = ca.MX.sym("theta", self.n_theta)
         x, ubar = theta[:nx], ca.reshape(theta[nx:nx + m * N], m, N)
@@ -294,19 +324,23 @@ class MPCProblem:
             Rk = ca.MX(self._Cp)
             for j in range(k, -1, -1):
                 blocks[k][j], Rk = back(Rk, A_all[:, j * p:(j + 1) * p], B_all[:, j * m:(j + 1) * m])
-        G = ca.horzcat(ca.blockcat(blocks), ca.MX(2 * N, n - m * N))
-        pbar = ca.vec(ca.mtimes(self._Cp, Zbar))
-        g = pbar - ca.mtimes(G[:, :m * N], ca.vec(ubar))
-        Js_P, s0, r0 = local(theta, pbar)
+        GU = ca.blockcat(blocks)
+        condense = ca.Function("qp_condense", [theta], [GU, Zbar], ["theta"], ["G_U", "zbar"])
+
+        th, Gs, Zs = ca.SX.sym("theta", self.n_theta), ca.SX.sym("G_U", GU.sparsity()), ca.SX.sym("zbar", Zbar.shape)
+        G = ca.horzcat(Gs, ca.SX(2 * N, n - m * N))
+        pbar = ca.vec(ca.mtimes(self._Cp, Zs))
+        g = pbar - ca.mtimes(Gs, th[nx:nx + m * N])
+        Js_P, s0, r0 = local(th, pbar)
         Jr = ca.mtimes(Jr_P, G) + Jr_w
         P = ca.triu(2 * ca.mtimes(Jr.T, Jr))
         q = 2 * ca.mtimes(Jr.T, ca.mtimes(Jr_P, g) + r0) + self.linear
         rest = ca.evalf(ca.jacobian(ca.vertcat(self.g_slack, w[bounded.tolist()]), w))
         A = ca.vertcat(ca.mtimes(Js_P, G) + Js_w, rest)
         minus_g0 = ca.vertcat(-(ca.mtimes(Js_P, g) + s0), ca.DM.zeros(rest.shape[0]))
-        data = ca.Function("qp_data", [theta], [q, A, minus_g0, P, ca.densify(G), g],
-                           ["theta"], ["q", "A", "minus_g0", "P", "G", "g"])
-        return data, ca.depends_on(P, theta)
+        assemble = ca.Function("qp_assemble", [th, Gs, Zs], [q, A, minus_g0, P, ca.densify(G), g],
+                               ["theta", "G_U", "zbar"], ["q", "A", "minus_g0", "P", "G", "g"])
+        return condense, assemble, ca.depends_on(P, ca.vertcat(th, ca.vec(Gs), ca.vec(Zs)))
 
     def nlp(self):
         """(problem dict for ``nlpsol``, lbg, ubg, lbw, ubw)."""

@@ -317,7 +317,7 @@ class DAQPBackend:
         xl[rows.bound_cols.tolist()] = ca.if_else(a < 0, hi, lo)
         xu[rows.bound_cols.tolist()] = ca.if_else(a < 0, lo, hi)
         return ca.Function("daqp_layout", [q, Ax, minus_g0, Px],
-                           [H, q, ca.densify(Ax[general, :]).T, ca.vertcat(xu, urow[general]),
+                           [H, q, ca.densify(Ax.T[:, general]), ca.vertcat(xu, urow[general]),
                             ca.vertcat(xl, lrow[general]), a],
                            ["q", "A", "minus_g0", "P"], ["H", "f", "A_t", "bupper", "blower", "a"])
 
