@@ -311,6 +311,7 @@ class MPC:
         self.N, self.p, self.m = N, p, m
         self.qp = s.constraint == "halfspace"
         self.backend = make_qp_solver(s.solver, s.solver_options) if self.qp else None
+        self._warm_start = bool(getattr(self.backend, "uses_warm_start", True))
         self.formulation = s.formulation or (getattr(self.backend, "formulation", "sparse")
                                              if self.qp else "sparse")
         if self.formulation not in FORMULATIONS:
@@ -654,12 +655,12 @@ class MPC:
             q, Ax, minus_g0, Px = self._qp_outs[:4]
             backend.update(q=q, l=self._lo_const + minus_g0, u=self._hi_const + minus_g0,
                            Px=Px if self._qp.p_varies else None, Ax=Ax)
-        if self._w is not None:
+        if self._w is not None and self._warm_start:
             backend.warm_start(self._shift_w(self._w), self._y)
         t_setup = time.perf_counter()
         try:
             res = backend.solve()
-            status = Status(res.status)
+            status = res.status if type(res.status) is Status else Status(res.status)
         except Exception as exc:  # a user's back-end may raise anything: fall back, never raise
             res, status = None, Status.FALLBACK_NUMERICAL
             detail = f"{type(exc).__name__}: {exc}"

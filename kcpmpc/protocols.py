@@ -107,8 +107,9 @@ class QPBackend(Protocol):
     the setup's storage order), ``warm_start`` the shifted previous solution and duals, and
     ``solve`` returns a ``kcpmpc.qp.QPResult`` (status from ``kcpmpc.qp.Status``, iterations,
     x, y). Optional attributes: ``tolerance`` (how far a solution may violate a row; the MPC
-    tightens its safety rows by it; 0 when absent) and ``formulation`` (``"condensed"`` or
-    ``"sparse"``, the problem form the solver prefers). ``solve`` may fail or raise: the MPC
+    tightens its safety rows by it; 0 when absent), ``formulation`` (``"condensed"`` or
+    ``"sparse"``, the problem form the solver prefers) and ``uses_warm_start`` (False: the MPC
+    does not call ``warm_start``; True when absent). ``solve`` may fail or raise: the MPC
     then applies its fallback.
 
     Optionally, ``layout(P, A, l, u)`` (CasADi sparsities of P and A, the constant row bounds)

@@ -179,6 +179,10 @@ class _Rows:
         eq = l[general] == u[general]
         self.eq_rows, self.in_rows = general[eq], general[~eq]
         self.general_rows = np.concatenate([self.eq_rows, self.in_rows])
+        # each row's dual in the solvers' order [variable bounds (n); general rows]
+        self.dual_at = np.empty(m, dtype=np.int64)
+        self.dual_at[self.bound_rows] = self.bound_cols
+        self.dual_at[self.general_rows] = n + np.arange(len(self.general_rows))
         self.A = A
 
     def bounds(self, Ax, l, u, xl, xu):
@@ -192,13 +196,17 @@ class _Rows:
             xl[self.bound_cols] = np.where(neg, hi, lo)
             xu[self.bound_cols] = np.where(neg, lo, hi)
 
-    def row_duals(self, lam_x, lam_rows, bound_entries) -> np.ndarray:
-        """Duals of A's rows from variable-bound and general-row duals (OSQP's layout), given
-        A's entries of the bound rows (``Ax[bound_nz]``)."""
-        y = np.empty(self.m)
-        y[self.bound_rows] = lam_x[self.bound_cols] / bound_entries
-        y[self.general_rows] = lam_rows
-        return y
+    def dual_scale(self, bound_entries) -> np.ndarray:
+        """The factor from a dual in the solvers' order to the row's: 1 / A's entry for a bound
+        row (``bound_entries = Ax[bound_nz]``), 1 for a general row."""
+        scale = np.ones(self.m)
+        scale[self.bound_rows] = 1.0 / np.asarray(bound_entries, float)
+        return scale
+
+    def row_duals(self, lam, scale) -> np.ndarray:
+        """Duals of A's rows (OSQP's layout) from duals in the solvers' order [variable bounds
+        (n); general rows in ``general_rows`` order] and ``dual_scale``."""
+        return lam[self.dual_at] * scale
 
 
 def _sparsity_pattern(s: ca.Sparsity) -> sp.csc_matrix:
@@ -237,6 +245,7 @@ class DAQPBackend:
 
     formulation = "condensed"
     tolerance = 0.0
+    uses_warm_start = False  # it keeps its own working set (``warm_start``)
 
     def __init__(self, **options):
         self.options = dict(options)
@@ -262,7 +271,7 @@ class DAQPBackend:
         self._model = daqp.Model()
         self._set_H(P.data)
         self._fill(self._l, self._u)
-        self._bound_a = self._Ax[rows.bound_nz]
+        self._dual_scale = rows.dual_scale(self._Ax[rows.bound_nz])
         exitflag, _ = self._model.setup(self._H, self._q, self._Ad, self._bu, self._bl, self._sense)
         if exitflag < 0:
             raise RuntimeError(f"DAQP setup failed (exit flag {exitflag})")
@@ -288,7 +297,7 @@ class DAQPBackend:
         _keep(self, q=q, l=l, u=u, Ax=Ax)
         if l is not None or u is not None or Ax is not None:
             self._fill(self._l, self._u)
-        self._bound_a = self._Ax[self._rows.bound_nz]
+        self._dual_scale = self._rows.dual_scale(self._Ax[self._rows.bound_nz])
         self._model.update(H=self._H if Px is not None else None, f=self._q,
                            A=self._Ad if Ax is not None else None, bupper=self._bu,
                            blower=self._bl)
@@ -316,21 +325,22 @@ class DAQPBackend:
         xl, xu = ca.MX(ca.DM.ones(n) * -np.inf), ca.MX(ca.DM.ones(n) * np.inf)
         xl[rows.bound_cols.tolist()] = ca.if_else(a < 0, hi, lo)
         xu[rows.bound_cols.tolist()] = ca.if_else(a < 0, lo, hi)
+        scale = ca.MX(ca.DM.ones(A.size1()))
+        scale[rows.bound_rows.tolist()] = 1 / a
         return ca.Function("daqp_layout", [q, Ax, minus_g0, Px],
                            [H, q, ca.densify(Ax.T[:, general]), ca.vertcat(xu, urow[general]),
-                            ca.vertcat(xl, lrow[general]), a],
-                           ["q", "A", "minus_g0", "P"], ["H", "f", "A_t", "bupper", "blower", "a"])
+                            ca.vertcat(xl, lrow[general]), scale],
+                           ["q", "A", "minus_g0", "P"],
+                           ["H", "f", "A_t", "bupper", "blower", "dual_scale"])
 
-    def update_layout(self, H, f, A_t, bupper, blower, a) -> None:
+    def update_layout(self, H, f, A_t, bupper, blower, dual_scale) -> None:
         """``update`` from ``layout``'s outputs (CasADi's column-major matrices)."""
-        self._bound_a = a
+        self._dual_scale = dual_scale
         self._model.update(H=H.T, f=f, A=A_t.T, bupper=bupper, blower=blower)
 
     def solve(self) -> QPResult:
         x, _, exitflag, info = self._model.solve()
-        rows, n = self._rows, self._rows.n
-        lam = np.asarray(info["lam"], dtype=float)
-        y = rows.row_duals(lam[:n], lam[n:], self._bound_a)
+        y = self._rows.row_duals(np.asarray(info["lam"], dtype=float), self._dual_scale)
         status = _DAQP_STATUS.get(int(exitflag), Status.FALLBACK_NUMERICAL)
         return _checked(status, info["iterations"], x, y)
 
@@ -410,7 +420,7 @@ class PIQPBackend:
         lam_x = np.asarray(res.z_bu, float) - np.asarray(res.z_bl, float)
         lam_in = np.asarray(res.z_u, float) - np.asarray(res.z_l, float)
         lam_rows = np.concatenate([np.asarray(res.y, float), lam_in])
-        y = rows.row_duals(lam_x, lam_rows, self._Ax[rows.bound_nz])
+        y = rows.row_duals(np.concatenate([lam_x, lam_rows]), rows.dual_scale(self._Ax[rows.bound_nz]))
         return _checked(mapping.get(status, Status.FALLBACK_NUMERICAL), res.info.iter, res.x, y)
 
 

@@ -117,10 +117,8 @@ def test_layout_gives_the_generic_updates_steps(model, system):
     np.testing.assert_allclose(fast_res.y, plain_res.y, rtol=0, atol=1e-8)
 
 
-def test_layout_on_negative_bound_rows_and_equalities_matches_ipopt():
-    """``layout`` + ``update_layout`` on a QP with bound rows of negative and non-unit entries,
-    an equality row and general rows: DAQP's solution equals IPOPT's (``reference_solution``)."""
-    import casadi as ca
+def small_qp():
+    """A QP with general rows, bound rows of entries -2 (pressed by q) and 0.5, an equality."""
     import scipy.sparse as sp
     rng = np.random.default_rng(5)
     n = 5
@@ -131,7 +129,41 @@ def test_layout_on_negative_bound_rows_and_equalities_matches_ipopt():
                                  rng.normal(size=(1, n))]))           # an equality
     l = np.array([-1.0, -np.inf, -0.5, -0.4, -1.0, 0.3])
     u = np.array([1.0, 0.8, np.inf, 0.6, 1.0, 0.3])
-    q = rng.normal(size=n)
+    q = rng.normal(size=n) + np.array([-30.0, 0.0, 0.0, 0.0, 0.0])
+    return P, q, A, l, u
+
+
+def assert_kkt(P, q, A, l, u, res, tol):
+    """Stationarity P x + q + A'y = 0 (P symmetric) and OSQP's dual signs: y > 0 only at an upper
+    bound, y < 0 only at a lower one; the row of entry -2 is active, so the check is not vacuous."""
+    import scipy.sparse as sp
+    assert res.status == Status.SOLVED
+    rows = A @ res.x
+    assert np.all(rows >= l - tol) and np.all(rows <= u + tol)
+    H = (P + sp.triu(P, 1).T).toarray()
+    np.testing.assert_allclose(H @ res.x + q + A.T @ res.y, 0.0, atol=100 * tol)
+    assert np.all((res.y <= 100 * tol) | np.isclose(rows, u, atol=tol))
+    assert np.all((res.y >= -100 * tol) | np.isclose(rows, l, atol=tol))
+    assert abs(res.y[3]) > 1e-3
+
+
+@pytest.mark.parametrize("solver", BACKENDS)
+def test_row_duals_satisfy_the_kkt_conditions(solver):
+    """Every back-end's duals (through the generic setup/update/solve) on a QP with negative and
+    non-unit bound rows and an equality, against the KKT conditions of that QP."""
+    P, q, A, l, u = small_qp()
+    options = dict(eps_abs=1e-10, eps_rel=1e-10, polishing=True, max_iter=100000) if solver == "osqp" else {}
+    backend = make_qp_solver(solver, options)
+    backend.setup(P, np.zeros_like(q), A, l, u)
+    backend.update(q=q, l=l, u=u, Px=P.data, Ax=A.data)
+    assert_kkt(P, q, A, l, u, backend.solve(), 1e-7)
+
+
+def test_layout_on_negative_bound_rows_and_equalities_matches_ipopt():
+    """``layout`` + ``update_layout`` on ``small_qp``: DAQP's solution equals IPOPT's
+    (``reference_solution``) and its duals satisfy the KKT conditions."""
+    import casadi as ca
+    P, q, A, l, u = small_qp()
     backend = DAQPBackend()
     backend.setup(P, q, A, l, u)
     A_sp = ca.Sparsity(A.shape[0], A.shape[1], A.indptr.tolist(), A.indices.tolist())
@@ -143,11 +175,8 @@ def test_layout_on_negative_bound_rows_and_equalities_matches_ipopt():
     backend.update_layout(*[np.asarray(o.full()) if o.size2() > 1 else np.asarray(o).ravel()
                             for o in outs])
     res = backend.solve()
-    assert res.status == Status.SOLVED
-    want = reference_solution(P, q, A, l + shift, u + shift)
-    np.testing.assert_allclose(res.x, want, atol=1e-7)
-    rows = A @ res.x
-    assert np.all(rows >= l + shift - 1e-8) and np.all(rows <= u + shift + 1e-8)
+    np.testing.assert_allclose(res.x, reference_solution(P, q, A, l + shift, u + shift), atol=1e-7)
+    assert_kkt(P, q, A, l + shift, u + shift, res, 1e-7)
 
 
 @pytest.mark.parametrize("solver", BACKENDS)
