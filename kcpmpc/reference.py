@@ -103,7 +103,7 @@ def _as_point(name: str, value: Any) -> np.ndarray:
     p = np.asarray(value, dtype=float).reshape(-1)
     if p.shape != (2,):
         raise ValueError(f"{name} must be a 2-vector, got shape {np.shape(value)}")
-    if not np.all(np.isfinite(p)):
+    if not (math.isfinite(p[0]) and math.isfinite(p[1])):   # a tenth of np.isfinite's cost
         raise ValueError(f"{name} must be finite, got {p.tolist()}")
     return p
 
@@ -128,7 +128,10 @@ def _workspace_bounds(workspace: Any) -> Optional[Tuple[np.ndarray, np.ndarray]]
 def _swept_distance(obstacle: Any, P: np.ndarray, t: float, horizon: float,
                     spacing: float) -> np.ndarray:
     """Signed distance (radius 0) from the points ``P`` (K, 2) to the obstacle swept over
-    ``[t, t + horizon]`` at its measured velocity, sampled every ``spacing`` metres at most."""
+    ``[t, t + horizon]`` at its measured velocity, sampled every ``spacing`` metres at most
+    (``horizon`` 0: the obstacle where it is, its velocity not read)."""
+    if horizon == 0.0:
+        return np.asarray(obstacle.signed_distance(P, t=t), dtype=float).reshape(len(P))
     v = np.asarray(obstacle.velocity_at(t), dtype=float).reshape(2)
     travel = float(np.hypot(v[0], v[1])) * horizon
     if not travel > 1e-12 or not np.all(np.isfinite(v)):
@@ -151,24 +154,30 @@ class _Extents:
     """Bounding circles of kcpmpc ``Circle``/``Polygon`` obstacles over time, vectorised (the
     obstacles' own motion model, ``obstacles._travel``), so that a query only evaluates the
     obstacles that can be near it. Built from plain attributes (cheap enough to rebuild every
-    step for measured snapshots). ``fingerprint`` identifies the shapes and motions by value."""
+    step for measured snapshots: one array of one row per obstacle). ``fingerprint`` identifies
+    the shapes and motions by value."""
 
     def __init__(self, obstacles: Sequence[Any], previous: Optional["_Extents"] = None):
         from .obstacles import Circle
         self.obstacles = obstacles
-        self._at = None  # (t, horizon, circles(t, horizon)) of the last query
-        self.centre0 = np.array([o._center0() for o in obstacles], dtype=float).reshape(-1, 2)
-        self.velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
-        self.period = np.array([o._period for o in obstacles], dtype=float)
-        circle = np.array([isinstance(o, Circle) for o in obstacles], dtype=bool)
-        self.is_circle = circle
-        self.extent = np.zeros(len(obstacles))
-        self.extent[circle] = [o.radius for o, c in zip(obstacles, circle) if c]
+        self._at = None  # (t, centres at t) of the last query
+        rows = []
+        for o in obstacles:
+            c, v, circle = o._center0(), o.velocity, type(o) is Circle
+            rows.append((c[0], c[1], v[0], v[1], o._period, o.radius if circle else 0.0, circle,
+                         v[0] == 0.0 and v[1] == 0.0))
+        table = np.array(rows, dtype=float).reshape(-1, 8)
+        self.centre0, self.velocity, self.period = table[:, 0:2], table[:, 2:4], table[:, 4]
+        self.extent = table[:, 5].copy()
+        self.is_circle, self.static = table[:, 6] > 0, table[:, 7] > 0
+        self._periodic = not all(math.isinf(row[4]) for row in rows)   # else s(t) = t for all
         # polygons grouped by vertex count: one array operation per group; a polygon that is the
         # same object as in ``previous`` (a static one among measured snapshots) keeps its extent
         old = previous.obstacles if previous is not None else ()
         by_count = {}
-        for i in np.flatnonzero(~circle):
+        for i, row in enumerate(rows):
+            if row[6]:
+                continue
             if i < len(old) and old[i] is obstacles[i]:
                 self.extent[i] = previous.extent[i]
             else:
@@ -185,21 +194,21 @@ class _Extents:
         return np.concatenate(shapes + [self.velocity[mask].ravel(), self.period[mask],
                                         [len(sh) for sh in shapes]]) if shapes else np.zeros(0)
 
-    @property
-    def static(self) -> np.ndarray:
-        return np.all(self.velocity == 0.0, axis=1)
+    @functools.cached_property
+    def speed(self) -> np.ndarray:
+        return np.hypot(self.velocity[:, 0], self.velocity[:, 1])
 
     def circles(self, t: float, horizon: float) -> Tuple[np.ndarray, np.ndarray]:
-        """Centres at time t and radii covering the motion over ``horizon`` (kept for the
-        next query at the same t and horizon)."""
-        if self._at is not None and self._at[0] == t and self._at[1] == horizon:
-            return self._at[2]
-        from .obstacles import _travel
-        s, _ = _travel(float(t), self.period)
-        speed = np.hypot(self.velocity[:, 0], self.velocity[:, 1])
-        out = (self.centre0 + s[:, None] * self.velocity, self.extent + speed * horizon)
-        self._at = (t, horizon, out)
-        return out
+        """Centres at time t (kept for the next query at the same t) and radii covering the
+        motion over ``horizon`` (the extents themselves for ``horizon`` 0)."""
+        if self._at is None or self._at[0] != t:
+            if self._periodic:
+                from .obstacles import _travel
+                s = _travel(float(t), self.period)[0][:, None]
+            else:
+                s = float(t)
+            self._at = (t, self.centre0 + s * self.velocity)
+        return self._at[1], self.extent if horizon == 0.0 else self.extent + self.speed * horizon
 
     def near(self, t, lower, upper, pad, horizon) -> np.ndarray:
         c, r = self.circles(t, horizon)
@@ -321,21 +330,30 @@ def _arc_lengths(path: np.ndarray) -> np.ndarray:
 
 
 def _point_at(path: np.ndarray, arc: np.ndarray, s: "np.ndarray | float") -> np.ndarray:
-    s = np.minimum(np.maximum(s, 0.0), arc[-1])
+    """The points at arc lengths ``s`` along the path (its ends beyond them: ``np.interp``
+    holds the end values outside ``[arc[0], arc[-1]]``, and ``arc[0]`` is 0)."""
     out = np.empty(np.shape(s) + (2,))
     out[..., 0] = np.interp(s, arc, path[:, 0])
     out[..., 1] = np.interp(s, arc, path[:, 1])
     return out
 
 
-def _project(path: np.ndarray, arc: np.ndarray, p: np.ndarray) -> float:
-    """Arc length of the point of the polyline nearest to ``p`` (first one on ties)."""
+def _segments(path: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The polyline's segments for ``_project``: starts, vectors, squared lengths, and those
+    lengths with 1 for zero-length segments (the divisor)."""
+    a = path[:-1]
+    ab = path[1:] - a
+    den = np.einsum("ij,ij->i", ab, ab)
+    return a, ab, den, np.where(den > 0, den, 1.0)
+
+
+def _project(path: np.ndarray, arc: np.ndarray, p: np.ndarray, segments=None) -> float:
+    """Arc length of the point of the polyline nearest to ``p`` (first one on ties);
+    ``segments``: the path's ``_segments``, when kept from an earlier call."""
     if len(path) == 1:
         return 0.0
-    a, b = path[:-1], path[1:]
-    ab = b - a
-    den = np.einsum("ij,ij->i", ab, ab)
-    u = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.where(den > 0, den, 1.0), 0.0, 1.0)
+    a, ab, den, divisor = _segments(path) if segments is None else segments
+    u = np.clip(np.einsum("ij,ij->i", p - a, ab) / divisor, 0.0, 1.0)
     d2 = np.sum((a + u[:, None] * ab - p) ** 2, axis=1)
     k = int(np.argmin(d2))
     return float(arc[k] + u[k] * math.sqrt(den[k]))
@@ -408,7 +426,8 @@ class ReferenceGenerator:
         self._auto_pad = _AUTO_PAD
         self._static_cache = None   # (box, resolution, static scene key, field, its cap)
         self._geometry = None       # (resolution, lower, upper, the cells, their wall distance)
-        self._projection: Optional[tuple] = None  # (arc lengths of the path, position bytes, its projection)
+        self._projection: Optional[tuple] = None  # (arc lengths of the path, position bytes, its
+        #                                            projection, the path's _segments)
         self._n_static = 0
         self._extents = None        # (ids of the obstacles, their _Extents, the obstacles)
         self._scene = None          # (delta, radius) of the last periodic check
@@ -662,11 +681,17 @@ class ReferenceGenerator:
 
     def _progress(self, position) -> float:
         """``_project`` of the position on the current path, kept for the next call with the
-        same path and position (``_blocked`` and ``_waypoint`` both need it every step)."""
+        same path and position (``_blocked`` and ``_waypoint`` both need it every step); the
+        path's ``_segments`` are kept while the path is the same."""
         key = position.tobytes()
         c = self._projection
         if c is None or c[0] is not self._arc or c[1] != key:
-            c = self._projection = (self._arc, key, _project(self.path_, self._arc, position))
+            if c is None or c[0] is not self._arc:
+                segments = _segments(self.path_) if len(self.path_) > 1 else None
+            else:
+                segments = c[3]
+            c = self._projection = (self._arc, key, _project(self.path_, self._arc, position, segments),
+                                    segments)
         return c[2]
 
     def _set_path(self, path: np.ndarray, goal: Optional[np.ndarray]) -> None:
@@ -729,7 +754,8 @@ class ReferenceGenerator:
             self._grid = None   # plan afresh once Delta is finite again
             return position.copy()
 
-        target_changed = self._target is None or not np.array_equal(target, self._target)
+        target_changed = (self._target is None or target[0] != self._target[0]
+                          or target[1] != self._target[1])
         if target_changed:
             self._target = target.copy()
             self._auto_pad = _AUTO_PAD
