@@ -84,6 +84,7 @@ from typing import Any, Optional, Sequence, Tuple
 import numpy as np
 from scipy import ndimage
 
+from .obstacles import _polygon_signed_distance
 from .validation import check_number
 
 __all__ = ["ReferenceGenerator", "TargetOnlyReference"]
@@ -160,7 +161,7 @@ class _Extents:
     def __init__(self, obstacles: Sequence[Any], previous: Optional["_Extents"] = None):
         from .obstacles import Circle
         self.obstacles = obstacles
-        self._at = None  # (t, centres at t) of the last query
+        self._at = None  # (t, displacements, centres) of the last query
         rows = []
         for o in obstacles:
             c, v, circle = o._center0(), o.velocity, type(o) is Circle
@@ -171,6 +172,7 @@ class _Extents:
         self.extent = table[:, 5].copy()
         self.is_circle, self.static = table[:, 6] > 0, table[:, 7] > 0
         self._periodic = not all(math.isinf(row[4]) for row in rows)   # else s(t) = t for all
+        self.only_circles = all(row[6] for row in rows)
         # polygons grouped by vertex count: one array operation per group; a polygon that is the
         # same object as in ``previous`` (a static one among measured snapshots) keeps its extent
         old = previous.obstacles if previous is not None else ()
@@ -201,14 +203,24 @@ class _Extents:
     def circles(self, t: float, horizon: float) -> Tuple[np.ndarray, np.ndarray]:
         """Centres at time t (kept for the next query at the same t) and radii covering the
         motion over ``horizon`` (the extents themselves for ``horizon`` 0)."""
+        centres = self._motion(t)[1]
+        return centres, self.extent if horizon == 0.0 else self.extent + self.speed * horizon
+
+    def displacement(self, t: float) -> np.ndarray:
+        """Every obstacle's ``displacement(t)``, as the obstacle computes it."""
+        return self._motion(t)[0]
+
+    def _motion(self, t: float) -> Tuple[np.ndarray, np.ndarray]:
+        """(displacements, centres) at time t, kept for the next query at the same t."""
         if self._at is None or self._at[0] != t:
             if self._periodic:
                 from .obstacles import _travel
                 s = _travel(float(t), self.period)[0][:, None]
             else:
                 s = float(t)
-            self._at = (t, self.centre0 + s * self.velocity)
-        return self._at[1], self.extent if horizon == 0.0 else self.extent + self.speed * horizon
+            offset = s * self.velocity
+            self._at = (t, offset, self.centre0 + offset)
+        return self._at[1:]
 
     def near(self, t, lower, upper, pad, horizon) -> np.ndarray:
         c, r = self.circles(t, horizon)
@@ -262,7 +274,7 @@ class _Grid:
             length = float(np.max(np.linalg.norm(B - a, axis=1)))
         s = _fractions(max(2, int(math.ceil(length / (0.5 * self.resolution))) + 1))
         P = a[None, None, :] + s[None, :, None] * (B - a)[:, None, :]
-        return np.all(self.free_at(P), axis=1)
+        return self.free_at(P).all(axis=1)
 
 
 @functools.lru_cache(maxsize=512)
@@ -353,8 +365,11 @@ def _project(path: np.ndarray, arc: np.ndarray, p: np.ndarray, segments=None) ->
     if len(path) == 1:
         return 0.0
     a, ab, den, divisor = _segments(path) if segments is None else segments
-    u = np.clip(np.einsum("ij,ij->i", p - a, ab) / divisor, 0.0, 1.0)
-    d2 = np.sum((a + u[:, None] * ab - p) ** 2, axis=1)
+    u = np.einsum("ij,ij->i", p - a, ab) / divisor
+    np.minimum(np.maximum(u, 0.0, out=u), 1.0, out=u)   # np.clip(u, 0, 1) without its wrapper
+    q = a + u[:, None] * ab - p
+    q *= q
+    d2 = q[:, 0] + q[:, 1]
     k = int(np.argmin(d2))
     return float(arc[k] + u[k] * math.sqrt(den[k]))
 
@@ -443,26 +458,28 @@ class ReferenceGenerator:
         """The obstacles that can come within ``pad`` of the box [lower, upper] (all of them
         when they are not kcpmpc shapes). The index of the extents is kept while the same
         obstacle objects are passed."""
-        if not obstacles or not _has_extent(obstacles):
+        ext = self._extents_of(obstacles)
+        if ext is None:
             return list(obstacles)
-        idx = self._extents_of(obstacles).near(t, lower, upper, pad, self.prediction_horizon)
-        return [obstacles[i] for i in idx]
+        return [obstacles[i] for i in ext.near(t, lower, upper, pad, self.prediction_horizon)]
 
-    def _extents_of(self, obstacles: Sequence[Any]) -> _Extents:
-        """The extents of these obstacles: kept while the same objects are passed, rebuilt for
-        new ones (measured snapshots)."""
+    def _extents_of(self, obstacles: Sequence[Any]) -> Optional[_Extents]:
+        """The extents of these obstacles, None when there are none or some are not kcpmpc
+        shapes: kept while the same objects are passed, rebuilt for new ones (measured
+        snapshots)."""
         key = tuple(map(id, obstacles))
         if self._extents is None or self._extents[0] != key:
             previous = self._extents[1] if self._extents is not None else None
-            self._extents = (key, _Extents(obstacles, previous), obstacles)  # the objects keep their ids
+            ext = _Extents(obstacles, previous) if obstacles and _has_extent(obstacles) else None
+            self._extents = (key, ext, obstacles)  # the objects keep their ids
         return self._extents[1]
 
     def _split(self, obstacles: Sequence[Any], t: float):
         """(static obstacles, moving obstacles, the key of the static ones: by value when they
         are kcpmpc shapes, so that measured snapshots of an unchanged scene reuse the static
         field, else by identity)."""
-        if obstacles and _has_extent(obstacles):
-            ext = self._extents_of(obstacles)
+        ext = self._extents_of(obstacles)
+        if ext is not None:
             mask = ext.static
             static = [o for o, k in zip(obstacles, mask) if k]
             moving = [o for o, k in zip(obstacles, mask) if not k]
@@ -481,20 +498,31 @@ class ReferenceGenerator:
     def _field(self, obstacles: Sequence[Any], P: np.ndarray, t: float, cap: float) -> np.ndarray:
         """The swept distance field at the points ``P``, exact where it is below ``cap`` (only
         the obstacles that can come that close are evaluated; elsewhere it may be larger)."""
-        d = np.full(len(P), np.inf)
-        lower, upper = P.min(axis=0), P.max(axis=0)
-        if not obstacles or not _has_extent(obstacles):
-            rest = list(obstacles)
+        ext = self._extents_of(obstacles)
+        if ext is None:
+            d, rest = np.full(len(P), np.inf), list(obstacles)
         else:
-            ext = self._extents_of(obstacles)
-            idx = ext.near(t, lower, upper, cap, self.prediction_horizon)
+            idx = ext.near(t, P.min(axis=0), P.max(axis=0), cap, self.prediction_horizon)
             # circles that are not swept (at rest, or no prediction horizon): one array operation
-            plain = ext.is_circle[idx] & ((self.prediction_horizon == 0.0) | ext.static[idx])
-            if plain.any():
-                c = ext.circles(t, 0.0)[0][idx[plain]]
-                dc = np.hypot(P[:, None, 0] - c[:, 0], P[:, None, 1] - c[:, 1]) - ext.extent[idx[plain]]
-                np.minimum(d, dc.min(axis=1), out=d)
-            rest = [obstacles[i] for i in idx[~plain]]
+            if self.prediction_horizon == 0.0 and ext.only_circles:
+                plain, swept = idx, ()
+            else:
+                mask = ext.is_circle[idx] & ((self.prediction_horizon == 0.0) | ext.static[idx])
+                plain, swept = idx[mask], idx[~mask]
+            if len(plain):
+                c = ext.circles(t, 0.0)[0][plain]
+                dc = np.hypot(P[:, None, 0] - c[:, 0], P[:, None, 1] - c[:, 1]) - ext.extent[plain]
+                d = dc.min(axis=1)
+            else:
+                d = np.full(len(P), np.inf)
+            if self.prediction_horizon == 0.0:
+                # the polygons where they are: Obstacle.signed_distance's arithmetic, without
+                # its per-call motion model (the displacements are the extents' own)
+                offset = ext.displacement(t)
+                for i in swept:
+                    np.minimum(d, _polygon_signed_distance(P - offset[i], *obstacles[i]._features), out=d)
+                return d
+            rest = [obstacles[i] for i in swept]
         for o in rest:
             np.minimum(d, _swept_distance(o, P, t, self.prediction_horizon, self.resolution), out=d)
         return d
@@ -507,9 +535,9 @@ class ReferenceGenerator:
         d = np.full((nx, ny), np.inf)
         if not obstacles:
             return d
-        if not _has_extent(obstacles):
-            return self._field(obstacles, grid.centres, t, cap).reshape(nx, ny)
         ext = self._extents_of(obstacles)
+        if ext is None:
+            return self._field(obstacles, grid.centres, t, cap).reshape(nx, ny)
         idx = ext.near(t, lower, lower + res * np.array([nx, ny]), cap, self.prediction_horizon)
         centres, radii = ext.circles(t, self.prediction_horizon)
         centres, radii = centres[idx], radii[idx]
@@ -723,8 +751,8 @@ class ReferenceGenerator:
         P = _point_at(self.path_, self._arc, np.linspace(s0, self._arc[-1], n))
         ok = self._field(obstacles, P, t, delta + radius) >= delta + radius
         # a path leading out of a blocked region starts blocked: judge it from where it is clear
-        first = int(np.argmax(ok))
-        return bool(ok[first] and not np.all(ok[first:]))
+        first = int(ok.argmax())
+        return bool(ok[first] and not ok[first:].all())
 
     def _unchanged(self, obstacles, t, delta, radius) -> bool:
         """Whether the scene is the one of the last plan: every obstacle static (the same
@@ -786,7 +814,8 @@ class ReferenceGenerator:
         fractions = _LOOKAHEAD_FRACTIONS
         candidates = _point_at(path, arc, s + self.lookahead * fractions)
         # the usual case checks one chord (sampled as finely as the longest one needs)
-        length = float(np.max(np.linalg.norm(candidates - position, axis=1)))
+        offset = candidates - position
+        length = math.sqrt(float((offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1]).max()))
         if grid.visible(position, candidates[:1], length)[0]:
             k = 0
         else:
