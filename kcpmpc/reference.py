@@ -258,8 +258,9 @@ class _Grid:
     def free_at(self, P: np.ndarray) -> np.ndarray:
         """Whether the cells holding the points ``P`` (..., 2) are free (outside the box: blocked,
         read from a border of blocked cells around the grid)."""
-        if self._padded is None:
-            self._padded = np.pad(self.free, 1)
+        if self._padded is None:   # np.pad(self.free, 1), without np.pad's overhead
+            self._padded = np.zeros((self.nx + 2, self.ny + 2), dtype=bool)
+            self._padded[1:-1, 1:-1] = self.free
             self._last = np.array([self.nx + 1, self.ny + 1])
         ij = np.floor((P - self.lower) / self.resolution).astype(int) + 1
         np.minimum(np.maximum(ij, 0, out=ij), self._last, out=ij)
@@ -287,19 +288,28 @@ def _fractions(m: int) -> np.ndarray:
 
 def _astar(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int]) -> list:
     """8-connected A* without corner cutting, octile heuristic, deterministic tie-breaking.
-    Returns the list of (i, j) cells from start to goal ([] if unreachable)."""
+    Returns the list of (i, j) cells from start to goal ([] if unreachable).
+
+    The search runs on the grid padded with a border of blocked cells (no bounds checks); its
+    flat indices keep the order of the grid's, so ties break by cell index as on the grid."""
     nx, ny = free.shape
-    fl = free.ravel().tolist()
-    s, g = start[0] * ny + start[1], goal[0] * ny + goal[1]
-    gi, gj = goal
-    cost = [math.inf] * (nx * ny)
-    parent = [-1] * (nx * ny)
-    closed = bytearray(nx * ny)
+    w = ny + 2   # row length of the padded grid
+    padded = np.zeros((nx + 2, w), dtype=bool)
+    padded[1:-1, 1:-1] = free
+    fl = padded.ravel().tolist()
+    gi, gj = goal[0] + 1, goal[1] + 1
+    s, g = (start[0] + 1) * w + start[1] + 1, gi * w + gj
+    n = len(fl)
+    cost = [math.inf] * n
+    parent = [-1] * n
+    closed = bytearray(n)
     cost[s] = 0.0
     heap = [(0.0, 0.0, s)]
-    straight = ((1, 0), (-1, 0), (0, 1), (0, -1))
-    diagonal = ((1, 1), (1, -1), (-1, 1), (-1, -1))
+    straight = tuple((di * w + dj, di, dj) for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)))
+    # diagonal moves with the two cells they pass between (both must be free)
+    diagonal = tuple((di * w + dj, di, dj, dj, di * w) for di, dj in ((1, 1), (1, -1), (-1, 1), (-1, -1)))
     push, pop = heapq.heappush, heapq.heappop
+    c_diag = _SQRT2 - 2.0
     while heap:
         _, _, k = pop(heap)
         if closed[k]:
@@ -307,32 +317,32 @@ def _astar(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int]) -> l
         if k == g:
             break
         closed[k] = 1
-        i, j = divmod(k, ny)
+        i, j = divmod(k, w)
         ck = cost[k]
-        for di, dj in straight + diagonal:
-            ni, nj = i + di, j + dj
-            if ni < 0 or nj < 0 or ni >= nx or nj >= ny:
-                continue
-            nk = ni * ny + nj
-            if not fl[nk] or closed[nk]:
-                continue
-            if di and dj:
-                if not (fl[i * ny + nj] and fl[ni * ny + j]):
-                    continue
-                c = ck + _SQRT2
-            else:
-                c = ck + 1.0
-            if c < cost[nk]:
+        c = ck + 1.0
+        for step, di, dj in straight:
+            nk = k + step
+            if fl[nk] and not closed[nk] and c < cost[nk]:
                 cost[nk] = c
                 parent[nk] = k
-                dx, dy = abs(ni - gi), abs(nj - gj)
-                h = dx + dy + (_SQRT2 - 2.0) * min(dx, dy)
+                dx, dy = abs(i + di - gi), abs(j + dj - gj)
+                h = dx + dy + c_diag * min(dx, dy)
+                push(heap, (c + h, h, nk))
+        c = ck + _SQRT2
+        for step, di, dj, side_a, side_b in diagonal:
+            nk = k + step
+            if fl[nk] and not closed[nk] and fl[k + side_a] and fl[k + side_b] and c < cost[nk]:
+                cost[nk] = c
+                parent[nk] = k
+                dx, dy = abs(i + di - gi), abs(j + dj - gj)
+                h = dx + dy + c_diag * min(dx, dy)
                 push(heap, (c + h, h, nk))
     if parent[g] < 0 and g != s:
         return []
     cells, k = [], g
     while k >= 0:
-        cells.append(divmod(k, ny))
+        i, j = divmod(k, w)
+        cells.append((i - 1, j - 1))
         k = parent[k]
     return cells[::-1]
 
@@ -774,7 +784,8 @@ class ReferenceGenerator:
         delta = float(delta)
         if math.isnan(delta) or delta < 0:
             raise ValueError(f"delta must be >= 0 (or +inf), got {delta!r}")
-        radius = check_number("radius", radius, at_least=0)
+        if not (type(radius) is float and 0.0 <= radius < math.inf):   # the usual case, checked
+            radius = check_number("radius", radius, at_least=0)
         # a list of obstacles, or an ObstacleSet (its .obstacles)
         obstacles = list(getattr(obstacles, "obstacles", obstacles) if obstacles is not None else [])
         if math.isinf(delta):

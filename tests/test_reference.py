@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from kcpmpc.obstacles import Circle, ObstacleSet, Polygon, Workspace
-from kcpmpc.reference import ReferenceGenerator, TargetOnlyReference
+from kcpmpc.reference import ReferenceGenerator, TargetOnlyReference, _project
 
 DT, STEP = 0.1, 0.05   # simulated single integrator: 0.5 m/s at most
 
@@ -291,6 +291,34 @@ def test_invalid_call_inputs():
         ref(np.zeros(2), (1.0, 0.0), [], 0.0, -0.1)
     with pytest.raises(ValueError):
         ref(np.zeros(2), (1.0, 0.0), [], 0.0, math.nan)
+    for radius in (-0.1, math.inf, math.nan, "0.1"):
+        with pytest.raises(ValueError):
+            ref(np.zeros(2), (1.0, 0.0), [], 0.0, 0.1, radius)
+
+
+def test_kept_projection_follows_a_new_path():
+    """``_progress`` keeps the path's segments: a new plan's path must not reuse them."""
+    obstacles = [Circle((0.0, 0.0), 0.4)]
+    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)))
+    p = np.array([-1.5, 0.2])
+    for target in [(1.5, 0.0), (0.0, 2.0), (-2.0, -2.5)]:
+        ref(p, target, obstacles, 0.0, 0.1)
+        assert ref._progress(p) == _project(ref.path_, ref._arc, p)
+        q = p + 0.05
+        assert ref._progress(q) == _project(ref.path_, ref._arc, q)
+
+
+def test_field_of_moving_polygons_is_their_signed_distance_at_each_time():
+    """``_field`` evaluates polygons with the extents' displacements, kept per time: exactly
+    ``Obstacle.signed_distance`` at every t, for measured snapshots and motion models alike."""
+    square = [[-0.3, -0.3], [0.3, -0.3], [0.3, 0.3], [-0.3, 0.3]]
+    obstacles = [Polygon(square, velocity=(0.4, 0.1), reverse_every=1.5),
+                 Polygon(np.array(square) + 1.0, velocity=(0.0, -0.2)), Polygon(np.array(square) - 1.0)]
+    ref = ReferenceGenerator()
+    P = np.random.default_rng(0).uniform(-2.5, 2.5, size=(50, 2))
+    for t in [0.0, 0.7, 1.9, 3.2, 0.7]:
+        exact = np.min([o.signed_distance(P, t=t) for o in obstacles], axis=0)
+        assert np.array_equal(ref._field(obstacles, P, t, math.inf), exact)
 
 
 def test_hysteresis_keeps_a_clear_route_until_a_much_shorter_one_opens():
