@@ -84,7 +84,7 @@ from typing import Any, Optional, Sequence, Tuple
 import numpy as np
 from scipy import ndimage
 
-from .obstacles import _polygon_signed_distance
+from .obstacles import Circle, Polygon, _polygon_signed_distance, _travel
 from .validation import check_number
 
 __all__ = ["ReferenceGenerator", "TargetOnlyReference"]
@@ -159,7 +159,6 @@ class _Extents:
     the shapes and motions by value."""
 
     def __init__(self, obstacles: Sequence[Any], previous: Optional["_Extents"] = None):
-        from .obstacles import Circle
         self.obstacles = obstacles
         self._at = None  # (t, displacements, centres) of the last query
         rows = []
@@ -190,7 +189,6 @@ class _Extents:
 
     def fingerprint(self, mask: np.ndarray) -> np.ndarray:
         """The selected obstacles' shapes, velocities and periods as one array."""
-        from .obstacles import Circle
         shapes = [np.append(o.center, o.radius) if isinstance(o, Circle) else o.vertices.ravel()
                   for o, keep in zip(self.obstacles, mask) if keep]
         return np.concatenate(shapes + [self.velocity[mask].ravel(), self.period[mask],
@@ -214,7 +212,6 @@ class _Extents:
         """(displacements, centres) at time t, kept for the next query at the same t."""
         if self._at is None or self._at[0] != t:
             if self._periodic:
-                from .obstacles import _travel
                 s = _travel(float(t), self.period)[0][:, None]
             else:
                 s = float(t)
@@ -229,7 +226,6 @@ class _Extents:
 
 
 def _has_extent(obstacles: Sequence[Any]) -> bool:
-    from .obstacles import Circle, Polygon
     return all(type(o) in (Circle, Polygon) for o in obstacles)
 
 
@@ -262,7 +258,10 @@ class _Grid:
             self._padded = np.zeros((self.nx + 2, self.ny + 2), dtype=bool)
             self._padded[1:-1, 1:-1] = self.free
             self._last = np.array([self.nx + 1, self.ny + 1])
-        ij = np.floor((P - self.lower) / self.resolution).astype(int) + 1
+        q = P - self.lower
+        q /= self.resolution
+        ij = np.floor(q, out=q).astype(int)
+        ij += 1
         np.minimum(np.maximum(ij, 0, out=ij), self._last, out=ij)
         return self._padded[ij[..., 0], ij[..., 1]]
 
@@ -360,28 +359,45 @@ def _point_at(path: np.ndarray, arc: np.ndarray, s: "np.ndarray | float") -> np.
     return out
 
 
-def _segments(path: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The polyline's segments for ``_project``: starts, vectors, squared lengths, and those
-    lengths with 1 for zero-length segments (the divisor)."""
+def _project(path: np.ndarray, arc: np.ndarray, p: np.ndarray) -> float:
+    """Arc length of the point of the polyline nearest to ``p`` (first one on ties)."""
+    if len(path) == 1:
+        return 0.0
     a = path[:-1]
     ab = path[1:] - a
     den = np.einsum("ij,ij->i", ab, ab)
-    return a, ab, den, np.where(den > 0, den, 1.0)
-
-
-def _project(path: np.ndarray, arc: np.ndarray, p: np.ndarray, segments=None) -> float:
-    """Arc length of the point of the polyline nearest to ``p`` (first one on ties);
-    ``segments``: the path's ``_segments``, when kept from an earlier call."""
-    if len(path) == 1:
-        return 0.0
-    a, ab, den, divisor = _segments(path) if segments is None else segments
-    u = np.einsum("ij,ij->i", p - a, ab) / divisor
+    u = np.einsum("ij,ij->i", p - a, ab) / np.where(den > 0, den, 1.0)
     np.minimum(np.maximum(u, 0.0, out=u), 1.0, out=u)   # np.clip(u, 0, 1) without its wrapper
     q = a + u[:, None] * ab - p
     q *= q
     d2 = q[:, 0] + q[:, 1]
     k = int(np.argmin(d2))
     return float(arc[k] + u[k] * math.sqrt(den[k]))
+
+
+def _segments(path: np.ndarray, arc: np.ndarray) -> list:
+    """The polyline's segments for ``_project_segments``, as floats: start x, y, vector x, y,
+    squared length, the divisor (the squared length, 1 for a zero-length segment) and the arc
+    length at the start."""
+    a = path[:-1]
+    ab = path[1:] - a
+    den = np.einsum("ij,ij->i", ab, ab)
+    return np.column_stack([a, ab, den, np.where(den > 0, den, 1.0), arc[:-1]]).tolist()
+
+
+def _project_segments(segments: list, p: np.ndarray) -> float:
+    """``_project`` on the path of ``segments`` (``_segments``): the same operations in float
+    arithmetic, so the same result, without array overhead (a smoothed point-robot path has a
+    few segments; ``_project`` is faster from a few tens of them on)."""
+    px, py = float(p[0]), float(p[1])
+    best, s = math.inf, 0.0
+    for ax, ay, abx, aby, den, divisor, start in segments:
+        u = min(max(((px - ax) * abx + (py - ay) * aby) / divisor, 0.0), 1.0)
+        qx, qy = ax + u * abx - px, ay + u * aby - py
+        d2 = qx * qx + qy * qy
+        if d2 < best:   # the first nearest, as np.argmin
+            best, s = d2, start + u * math.sqrt(den)
+    return s
 
 
 @dataclass
@@ -720,16 +736,12 @@ class ReferenceGenerator:
     def _progress(self, position) -> float:
         """``_project`` of the position on the current path, kept for the next call with the
         same path and position (``_blocked`` and ``_waypoint`` both need it every step); the
-        path's ``_segments`` are kept while the path is the same."""
+        path's ``_segments`` are kept while the path is the same (``_project_segments``)."""
         key = position.tobytes()
         c = self._projection
         if c is None or c[0] is not self._arc or c[1] != key:
-            if c is None or c[0] is not self._arc:
-                segments = _segments(self.path_) if len(self.path_) > 1 else None
-            else:
-                segments = c[3]
-            c = self._projection = (self._arc, key, _project(self.path_, self._arc, position, segments),
-                                    segments)
+            segments = c[3] if c is not None and c[0] is self._arc else _segments(self.path_, self._arc)
+            c = self._projection = (self._arc, key, _project_segments(segments, position), segments)
         return c[2]
 
     def _set_path(self, path: np.ndarray, goal: Optional[np.ndarray]) -> None:
