@@ -57,7 +57,9 @@ current path becomes blocked: its points, checked every call against the swept f
 current time, come closer than ``Delta + radius`` (this also catches a Delta that grew).
 Between replans a call costs a projection on the path (shared by the blocked check and the
 waypoint), a chord check and one small ``signed_distance`` call per obstacle (kcpmpc circles that
-are not swept: one array operation for all of them). A replan reuses the cell centres and
+are not swept: one array operation for all of them), none for the static kcpmpc obstacles whose
+lower bounds of the distance along the rest of the path (kept per path) are above the threshold:
+in a static scene the blocked check then evaluates nothing. A replan reuses the cell centres and
 their distance to the workspace walls while the box is the same.
 
 Special cases, none of which raise in the control loop:
@@ -74,6 +76,7 @@ deadlocks in front of a symmetric obstacle.
 """
 from __future__ import annotations
 
+import bisect
 import functools
 import heapq
 import logging
@@ -97,6 +100,7 @@ _MAX_CELLS = 4_000_000   # larger grids are refused (explicit workspace) or coar
 _MAX_SWEEP_SAMPLES = 41
 _SHORTCUT_CELLS = 80     # path cells a shortcut segment looks ahead (4 m at the default 0.05 m)
 _SQRT2 = math.sqrt(2.0)
+_SCREEN_SLACK = 1e-9     # [m] of clearance bounds against rounding (``ReferenceGenerator._unscreened``)
 _LOOKAHEAD_FRACTIONS = np.array([1.0, 0.75, 0.5, 0.25])  # of the look-ahead, first visible wins
 
 
@@ -172,6 +176,7 @@ class _Extents:
         self.is_circle, self.static = table[:, 6] > 0, table[:, 7] > 0
         self._periodic = not all(math.isinf(row[4]) for row in rows)   # else s(t) = t for all
         self.only_circles = all(row[6] for row in rows)
+        self.static_index = [i for i, row in enumerate(rows) if row[7]]
         # polygons grouped by vertex count: one array operation per group; a polygon that is the
         # same object as in ``previous`` (a static one among measured snapshots) keeps its extent
         old = previous.obstacles if previous is not None else ()
@@ -472,6 +477,8 @@ class ReferenceGenerator:
         self._n_static = 0
         self._extents = None        # (ids of the obstacles, their _Extents, the obstacles)
         self._scene = None          # (delta, radius) of the last periodic check
+        self._screen = None         # (arc lengths of the path, the static obstacles, their bounds
+        #                             per segment, the arc lengths as a list): _unscreened
         self._warned = set()
 
     def _warn_once(self, kind: str, message: str) -> None:
@@ -521,14 +528,18 @@ class ReferenceGenerator:
             return False
         return np.array_equal(a[1], b[1]) if a[0] == "value" else a[1] == b[1]
 
-    def _field(self, obstacles: Sequence[Any], P: np.ndarray, t: float, cap: float) -> np.ndarray:
+    def _field(self, obstacles: Sequence[Any], P: np.ndarray, t: float, cap: float,
+               among: Optional[np.ndarray] = None) -> np.ndarray:
         """The swept distance field at the points ``P``, exact where it is below ``cap`` (only
-        the obstacles that can come that close are evaluated; elsewhere it may be larger)."""
+        the obstacles that can come that close are evaluated; elsewhere it may be larger), of
+        the obstacles selected by the mask ``among`` (kcpmpc shapes only; None: all)."""
         ext = self._extents_of(obstacles)
         if ext is None:
             d, rest = np.full(len(P), np.inf), list(obstacles)
         else:
             idx = ext.near(t, P.min(axis=0), P.max(axis=0), cap, self.prediction_horizon)
+            if among is not None:
+                idx = idx[among[idx]]
             # circles that are not swept (at rest, or no prediction horizon): one array operation
             if self.prediction_horizon == 0.0 and ext.only_circles:
                 plain, swept = idx, ()
@@ -769,12 +780,64 @@ class ReferenceGenerator:
         s0 = self._progress(position) + self.resolution
         if s0 >= self._arc[-1]:
             return False
+        among = self._unscreened(obstacles, s0, delta + radius)
+        if among is not None and not among.any():
+            return False
         n = int(math.ceil((self._arc[-1] - s0) / self.resolution)) + 1
         P = _point_at(self.path_, self._arc, np.linspace(s0, self._arc[-1], n))
-        ok = self._field(obstacles, P, t, delta + radius) >= delta + radius
+        ok = self._field(obstacles, P, t, delta + radius, among) >= delta + radius
         # a path leading out of a blocked region starts blocked: judge it from where it is clear
         first = int(ok.argmax())
         return bool(ok[first] and not ok[first:].all())
+
+    def _unscreened(self, obstacles, s0: float, threshold: float) -> Optional[np.ndarray]:
+        """Which obstacles ``_blocked`` has to evaluate on the path beyond arc length ``s0``
+        (a mask; None: all of them). Not a static kcpmpc shape whose lower bound of the signed
+        distance over every segment from the one holding ``s0`` on is at least ``threshold``:
+        it is above ``threshold`` at every sample there, so it cannot change the check. The
+        bounds (``_clearance_bounds``) are kept while the path and the static obstacles are the
+        same objects."""
+        ext = self._extents_of(obstacles)
+        if ext is None or not ext.static_index:
+            return None
+        static = [obstacles[i] for i in ext.static_index]
+        c = self._screen
+        if (c is None or c[0] is not self._arc or len(c[1]) != len(static)
+                or not all(a is b for a, b in zip(c[1], static))):
+            bounds = self._clearance_bounds(obstacles, ext)
+            c = self._screen = (self._arc, static, bounds.T.tolist(), self._arc.tolist())
+        _, _, bounds, arc = c
+        j = min(bisect.bisect_right(arc, s0), len(arc) - 1) - 1   # the segment holding s0
+        keep = [b < threshold for b in bounds[j]]
+        if all(keep):
+            return None
+        among = ~ext.static
+        among[ext.static_index] = keep
+        return among
+
+    def _clearance_bounds(self, obstacles, ext: _Extents) -> np.ndarray:
+        """(static obstacles, segments): a lower bound of each static obstacle's signed distance
+        over the path from each segment to its end, less ``_SCREEN_SLACK`` (the rounding of
+        the samples and of the distances is far below it). Per segment: the distance to the
+        bounding circle, and for a polygon the larger of that and the best edge offset (a
+        polygon's signed distance is at least every edge's offset n'x - n'v, which is linear
+        along a segment: its smaller end value bounds it)."""
+        static = ext.static_index
+        a = self.path_[:-1]
+        b = self.path_[1:]
+        ab = b - a
+        den = np.sum(ab * ab, axis=1)
+        q = ext.centre0[static, None, :] - a                   # (static, segments, 2)
+        u = np.clip(np.sum(q * ab, axis=2) / np.where(den > 0, den, 1.0), 0.0, 1.0)
+        gap = np.linalg.norm(q - u[..., None] * ab, axis=2) - ext.extent[static, None]
+        for r, i in enumerate(static):
+            if type(obstacles[i]) is Polygon:
+                nx, ny, off = obstacles[i]._features[5:]
+                side_a = a[:, 0, None] * nx + a[:, 1, None] * ny - off   # (segments, edges)
+                side_b = b[:, 0, None] * nx + b[:, 1, None] * ny - off
+                gap[r] = np.maximum(gap[r], np.minimum(side_a, side_b).max(axis=1))
+        # from each segment to the path's end: a running minimum from the end
+        return np.minimum.accumulate(gap[:, ::-1], axis=1)[:, ::-1] - _SCREEN_SLACK
 
     def _unchanged(self, obstacles, t, delta, radius) -> bool:
         """Whether the scene is the one of the last plan: every obstacle static (the same
