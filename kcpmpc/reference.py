@@ -87,7 +87,7 @@ from typing import Any, Optional, Sequence, Tuple
 import numpy as np
 from scipy import ndimage
 
-from .obstacles import Circle, Polygon, _polygon_signed_distance, _travel
+from .obstacles import Circle, Polygon, _travel
 from .validation import check_number
 
 __all__ = ["ReferenceGenerator", "TargetOnlyReference"]
@@ -246,14 +246,20 @@ class _Grid:
     _padded: Optional[np.ndarray] = field(default=None, init=False, repr=False)
     _last: Optional[np.ndarray] = field(default=None, init=False, repr=False)
 
+    def _index(self, p: np.ndarray) -> Tuple[int, int]:
+        """The cell indices (not clipped to the grid) of one finite point (2,), without array
+        overhead."""
+        return (math.floor((float(p[0]) - float(self.lower[0])) / self.resolution),
+                math.floor((float(p[1]) - float(self.lower[1])) / self.resolution))
+
     def cell(self, p: np.ndarray) -> Tuple[int, int]:
-        ij = np.floor((p - self.lower) / self.resolution).astype(int)
-        return int(np.clip(ij[0], 0, self.nx - 1)), int(np.clip(ij[1], 0, self.ny - 1))
+        """The cell holding the point (2,), or the nearest border cell."""
+        i, j = self._index(p)
+        return min(max(i, 0), self.nx - 1), min(max(j, 0), self.ny - 1)
 
     def free_point(self, p: np.ndarray) -> bool:
-        """``free_at`` of one point (2,), without array overhead (called every step)."""
-        i = math.floor((float(p[0]) - float(self.lower[0])) / self.resolution)
-        j = math.floor((float(p[1]) - float(self.lower[1])) / self.resolution)
+        """``free_at`` of one point (2,) (called every step)."""
+        i, j = self._index(p)
         return 0 <= i < self.nx and 0 <= j < self.ny and bool(self.free[i, j])
 
     def free_at(self, P: np.ndarray) -> np.ndarray:
@@ -306,7 +312,8 @@ def _astar(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int]) -> l
     n = len(fl)
     cost = [math.inf] * n
     parent = [-1] * n
-    closed = bytearray(n)
+    open_ = fl[:]       # free and not closed yet (the start counts as free)
+    open_[s] = True
     cost[s] = 0.0
     heap = [(0.0, 0.0, s)]
     straight = tuple((di * w + dj, di, dj) for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)))
@@ -316,17 +323,17 @@ def _astar(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int]) -> l
     c_diag = _SQRT2 - 2.0
     while heap:
         _, _, k = pop(heap)
-        if closed[k]:
+        if not open_[k]:
             continue
         if k == g:
             break
-        closed[k] = 1
+        open_[k] = False
         i, j = divmod(k, w)
         ck = cost[k]
         c = ck + 1.0
         for step, di, dj in straight:
             nk = k + step
-            if fl[nk] and not closed[nk] and c < cost[nk]:
+            if open_[nk] and c < cost[nk]:
                 cost[nk] = c
                 parent[nk] = k
                 dx, dy = abs(i + di - gi), abs(j + dj - gj)
@@ -335,7 +342,7 @@ def _astar(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int]) -> l
         c = ck + _SQRT2
         for step, di, dj, side_a, side_b in diagonal:
             nk = k + step
-            if fl[nk] and not closed[nk] and fl[k + side_a] and fl[k + side_b] and c < cost[nk]:
+            if open_[nk] and fl[k + side_a] and fl[k + side_b] and c < cost[nk]:
                 cost[nk] = c
                 parent[nk] = k
                 dx, dy = abs(i + di - gi), abs(j + dj - gj)
@@ -557,7 +564,7 @@ class ReferenceGenerator:
                 # its per-call motion model (the displacements are the extents' own)
                 offset = ext.displacement(t)
                 for i in swept:
-                    np.minimum(d, _polygon_signed_distance(P - offset[i], *obstacles[i]._features), out=d)
+                    np.minimum(d, obstacles[i]._sd_static(P - offset[i]), out=d)
                 return d
             rest = [obstacles[i] for i in swept]
         for o in rest:
