@@ -907,8 +907,8 @@ class ReferenceGenerator:
         fractions = _LOOKAHEAD_FRACTIONS
         candidates = _point_at(path, arc, s + self.lookahead * fractions)
         # the usual case checks one chord (sampled as finely as the longest one needs)
-        offset = candidates - position
-        length = math.sqrt(float((offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1]).max()))
+        px, py = float(position[0]), float(position[1])
+        length = math.sqrt(max((x - px) * (x - px) + (y - py) * (y - py) for x, y in candidates.tolist()))
         if grid.visible(position, candidates[:1], length)[0]:
             k = 0
         else:
