@@ -484,8 +484,8 @@ class ReferenceGenerator:
         self._n_static = 0
         self._extents = None        # (ids of the obstacles, their _Extents, the obstacles)
         self._scene = None          # (delta, radius) of the last periodic check
-        self._screen = None         # (arc lengths of the path, the static obstacles, their bounds
-        #                             per segment, the arc lengths as a list): _unscreened
+        self._screen = None         # [arc lengths of the path, as a list, its _segments, the static
+        #                             obstacles, their bounds per segment]: _unscreened
         self._warned = set()
 
     def _warn_once(self, kind: str, message: str) -> None:
@@ -787,7 +787,7 @@ class ReferenceGenerator:
         s0 = self._progress(position) + self.resolution
         if s0 >= self._arc[-1]:
             return False
-        among = self._unscreened(obstacles, s0, delta + radius)
+        among = self._unscreened(obstacles, t, s0, delta + radius)
         if among is not None and not among.any():
             return False
         n = int(math.ceil((self._arc[-1] - s0) / self.resolution)) + 1
@@ -797,30 +797,42 @@ class ReferenceGenerator:
         first = int(ok.argmax())
         return bool(ok[first] and not ok[first:].all())
 
-    def _unscreened(self, obstacles, s0: float, threshold: float) -> Optional[np.ndarray]:
+    def _unscreened(self, obstacles, t: float, s0: float, threshold: float) -> Optional[np.ndarray]:
         """Which obstacles ``_blocked`` has to evaluate on the path beyond arc length ``s0``
-        (a mask; None: all of them). Not a static kcpmpc shape whose lower bound of the signed
-        distance over every segment from the one holding ``s0`` on is at least ``threshold``:
-        it is above ``threshold`` at every sample there, so it cannot change the check. The
-        bounds (``_clearance_bounds``) are kept while the path and the static obstacles are the
-        same objects."""
+        (a mask; None: all of them). Not a kcpmpc shape whose lower bound of the signed distance
+        over every segment from the one holding ``s0`` on is at least ``threshold``: it is
+        above ``threshold`` at every sample there, so it cannot change the check. The bounds,
+        less ``_SCREEN_SLACK`` (the rounding of the samples and of the distances is far below
+        it): for the static obstacles ``_clearance_bounds``, kept while the path and the static
+        obstacles are the same objects; for the moving ones (at ``prediction_horizon`` 0, where
+        they are not swept) the distance to the bounding circle at t, every call."""
         ext = self._extents_of(obstacles)
-        if ext is None or not ext.static_index:
+        if ext is None:
             return None
-        static = [obstacles[i] for i in ext.static_index]
         c = self._screen
-        if (c is None or c[0] is not self._arc or len(c[1]) != len(static)
-                or not all(a is b for a, b in zip(c[1], static))):
-            bounds = self._clearance_bounds(obstacles, ext)
-            c = self._screen = (self._arc, static, bounds.T.tolist(), self._arc.tolist())
-        _, _, bounds, arc = c
+        if c is None or c[0] is not self._arc:
+            c = self._screen = [self._arc, self._arc.tolist(), _segments(self.path_, self._arc), (), None]
+        static = [obstacles[i] for i in ext.static_index]
+        if len(c[3]) != len(static) or not all(a is b for a, b in zip(c[3], static)) or c[4] is None:
+            c[3], c[4] = static, self._clearance_bounds(obstacles, ext).T.tolist()
+        _, arc, segments, _, bounds = c
         j = min(bisect.bisect_right(arc, s0), len(arc) - 1) - 1   # the segment holding s0
-        keep = [b < threshold for b in bounds[j]]
+        keep = [True] * len(obstacles)
+        for i, bound in zip(ext.static_index, bounds[j]):
+            keep[i] = bound < threshold
+        if self.prediction_horizon == 0.0 and len(ext.static_index) < len(obstacles):
+            centres, extents = ext.circles(t, 0.0)[0].tolist(), ext.extent.tolist()
+            for i in np.flatnonzero(~ext.static).tolist():
+                cx, cy = centres[i]
+                d2 = math.inf
+                for ax, ay, abx, aby, _, divisor, _ in segments[j:]:
+                    u = min(max(((cx - ax) * abx + (cy - ay) * aby) / divisor, 0.0), 1.0)
+                    dx, dy = ax + u * abx - cx, ay + u * aby - cy
+                    d2 = min(d2, dx * dx + dy * dy)
+                keep[i] = math.sqrt(d2) - extents[i] - _SCREEN_SLACK < threshold
         if all(keep):
             return None
-        among = ~ext.static
-        among[ext.static_index] = keep
-        return among
+        return np.array(keep)
 
     def _clearance_bounds(self, obstacles, ext: _Extents) -> np.ndarray:
         """(static obstacles, segments): a lower bound of each static obstacle's signed distance

@@ -349,34 +349,51 @@ def _length(path):
     return float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
 
 
-def test_blocked_check_skipping_clear_static_obstacles_agrees_with_the_full_check():
-    """``_blocked`` does not evaluate static obstacles whose bounds keep clear of the rest of
-    the path (``_unscreened``): it must agree with the check over all obstacles, also when the
-    path or the static obstacles change (the bounds are kept per path and obstacle objects)."""
+def test_blocked_check_skipping_clear_obstacles_agrees_with_the_full_check():
+    """``_blocked`` does not evaluate obstacles whose bounds keep clear of the rest of the path
+    (``_unscreened``): it must agree with the check over all obstacles, also when the path or
+    the static obstacles change (their bounds are kept per path and obstacle objects) and for
+    moving ones at any time. The obstacles are placed about the threshold away from the path."""
     rng = np.random.default_rng(3)
     ref, full = ReferenceGenerator(), ReferenceGenerator()
     full._unscreened = lambda *args: None
     outcomes, skipped = set(), 0
+    triangle = np.array([[-0.2, -0.1], [0.2, -0.1], [0.0, 0.2]])
+
+    def beside(path, clearance):
+        k = int(rng.integers(len(path) - 1))
+        p = path[k] + rng.uniform() * (path[k + 1] - path[k])
+        angle = rng.uniform(0.0, 2 * np.pi)
+        return p + (clearance + rng.uniform(-0.05, 0.1)) * np.array([np.cos(angle), np.sin(angle)])
+
     for trial in range(150):
         path = np.cumsum(rng.uniform(-1.0, 1.0, size=(int(rng.integers(2, 6)), 2)), axis=0)
         for r in (ref, full):
             r._set_path(path, path[-1])
         for version in range(2):   # new obstacle objects along the same path
+            delta, t = rng.uniform(0.0, 0.3), rng.uniform(0.0, 2.0)
+            threshold = delta + 0.1
             obstacles = []
-            for k in range(int(rng.integers(1, 5))):
-                c = path[int(rng.integers(len(path)))] + rng.uniform(-0.8, 0.8, size=2)
+            for k in range(int(rng.integers(1, 4))):
                 if rng.random() < 0.5:
-                    obstacles.append(Circle(c, rng.uniform(0.05, 0.4)))
+                    radius = rng.uniform(0.05, 0.4)
+                    obstacles.append(Circle(beside(path, radius + threshold), radius))
                 else:
                     w, h = rng.uniform(0.05, 0.5, size=2)
+                    c = beside(path, max(w, h) + threshold)
                     obstacles.append(Polygon(c + [[-w, -h], [w, -h], [w, h], [-w, h]]))
-            if rng.random() < 0.3:
-                obstacles.append(Circle(path[0] + rng.uniform(-1, 1, size=2), 0.2, velocity=(0.3, 0.0)))
-            delta = rng.uniform(0.0, 0.3)
+            for k in range(int(rng.integers(0, 3))):
+                v = rng.uniform(-0.5, 0.5, size=2)
+                if k:
+                    obstacles.append(Circle(beside(path, 0.2 + threshold) - v * t, 0.2, velocity=v))
+                else:   # placed at time t through its triangle-wave motion
+                    moving = Polygon(triangle, velocity=v, reverse_every=0.7)
+                    c = beside(path, 0.2 + threshold) - moving._center0() - moving.displacement(t)
+                    obstacles.append(Polygon(triangle + c, velocity=v, reverse_every=0.7))
             for position in path[:-1] + rng.uniform(0.0, 1.0) * np.diff(path, axis=0):
-                blocked = ref._blocked(position, obstacles, 0.0, delta, 0.1)
-                assert blocked == full._blocked(position, obstacles, 0.0, delta, 0.1)
+                blocked = ref._blocked(position, obstacles, t, delta, 0.1)
+                assert blocked == full._blocked(position, obstacles, t, delta, 0.1)
                 outcomes.add(blocked)
-                among = ref._unscreened(obstacles, ref._progress(position) + ref.resolution, delta + 0.1)
+                among = ref._unscreened(obstacles, t, ref._progress(position) + ref.resolution, threshold)
                 skipped += among is not None and not among.all()
     assert outcomes == {True, False} and skipped > 50
