@@ -57,10 +57,11 @@ current path becomes blocked: its points, checked every call against the swept f
 current time, come closer than ``Delta + radius`` (this also catches a Delta that grew).
 Between replans a call costs a projection on the path (shared by the blocked check and the
 waypoint), a chord check and one small ``signed_distance`` call per obstacle (kcpmpc circles that
-are not swept: one array operation for all of them), none for the static kcpmpc obstacles whose
-lower bounds of the distance along the rest of the path (kept per path) are above the threshold:
-in a static scene the blocked check then evaluates nothing. A replan reuses the cell centres and
-their distance to the workspace walls while the box is the same.
+are not swept: one array operation for all of them), none for the kcpmpc obstacles whose lower
+bound of the distance along the rest of the path is above the threshold (kept per path for the
+static ones; for the moving ones, unswept, their bounding circle now): when no obstacle is that
+close the points of the path are not even sampled. A replan reuses the cell centres and their
+distance to the workspace walls while the box is the same.
 
 Special cases, none of which raise in the control loop:
 
