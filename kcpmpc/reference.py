@@ -178,6 +178,7 @@ class _Extents:
         self._periodic = not all(math.isinf(row[4]) for row in rows)   # else s(t) = t for all
         self.only_circles = all(row[6] for row in rows)
         self.static_index = [i for i, row in enumerate(rows) if row[7]]
+        self.moving_index = [i for i, row in enumerate(rows) if not row[7]]
         # polygons grouped by vertex count: one array operation per group; a polygon that is the
         # same object as in ``previous`` (a static one among measured snapshots) keeps its extent
         old = previous.obstacles if previous is not None else ()
@@ -821,9 +822,9 @@ class ReferenceGenerator:
         keep = [True] * len(obstacles)
         for i, bound in zip(ext.static_index, bounds[j]):
             keep[i] = bound < threshold
-        if self.prediction_horizon == 0.0 and len(ext.static_index) < len(obstacles):
+        if self.prediction_horizon == 0.0 and ext.moving_index:
             centres, extents = ext.circles(t, 0.0)[0].tolist(), ext.extent.tolist()
-            for i in np.flatnonzero(~ext.static).tolist():
+            for i in ext.moving_index:
                 cx, cy = centres[i]
                 d2 = math.inf
                 for ax, ay, abx, aby, _, divisor, _ in segments[j:]:
