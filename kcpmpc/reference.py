@@ -308,14 +308,14 @@ def _astar(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int]) -> l
     w = ny + 2   # row length of the padded grid
     padded = np.zeros((nx + 2, w), dtype=bool)
     padded[1:-1, 1:-1] = free
-    fl = padded.ravel().tolist()
+    fl = padded.tobytes()   # 1 free, 0 blocked (bytes: no per-cell Python objects to build)
     gi, gj = goal[0] + 1, goal[1] + 1
     s, g = (start[0] + 1) * w + start[1] + 1, gi * w + gj
     n = len(fl)
     cost = [math.inf] * n
     parent = [-1] * n
-    open_ = fl[:]       # free and not closed yet (the start counts as free)
-    open_[s] = True
+    open_ = bytearray(fl)   # free and not closed yet (the start counts as free)
+    open_[s] = 1
     cost[s] = 0.0
     heap = [(0.0, 0.0, s)]
     straight = tuple((di * w + dj, di, dj) for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)))
@@ -323,13 +323,16 @@ def _astar(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int]) -> l
     diagonal = tuple((di * w + dj, di, dj, dj, di * w) for di, dj in ((1, 1), (1, -1), (-1, 1), (-1, -1)))
     push, pop = heapq.heappush, heapq.heappop
     c_diag = _SQRT2 - 2.0
+    # octile heuristic dx + dy + (sqrt 2 - 2) min(dx, dy), from each row's and column's offset
+    row_dx = [abs(i - gi) for i in range(nx + 2)]
+    col_dy = [abs(j - gj) for j in range(w)]
     while heap:
         _, _, k = pop(heap)
         if not open_[k]:
             continue
         if k == g:
             break
-        open_[k] = False
+        open_[k] = 0
         i, j = divmod(k, w)
         ck = cost[k]
         c = ck + 1.0
@@ -338,8 +341,8 @@ def _astar(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int]) -> l
             if open_[nk] and c < cost[nk]:
                 cost[nk] = c
                 parent[nk] = k
-                dx, dy = abs(i + di - gi), abs(j + dj - gj)
-                h = dx + dy + c_diag * min(dx, dy)
+                dx, dy = row_dx[i + di], col_dy[j + dj]
+                h = dx + dy + c_diag * (dx if dx < dy else dy)
                 push(heap, (c + h, h, nk))
         c = ck + _SQRT2
         for step, di, dj, side_a, side_b in diagonal:
@@ -347,8 +350,8 @@ def _astar(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int]) -> l
             if open_[nk] and fl[k + side_a] and fl[k + side_b] and c < cost[nk]:
                 cost[nk] = c
                 parent[nk] = k
-                dx, dy = abs(i + di - gi), abs(j + dj - gj)
-                h = dx + dy + c_diag * min(dx, dy)
+                dx, dy = row_dx[i + di], col_dy[j + dj]
+                h = dx + dy + c_diag * (dx if dx < dy else dy)
                 push(heap, (c + h, h, nk))
     if parent[g] < 0 and g != s:
         return []
