@@ -100,6 +100,7 @@ _AUTO_PAD_LARGE = 3.0    # padding used once when the target is unreachable in t
 _MAX_CELLS = 4_000_000   # larger grids are refused (explicit workspace) or coarsened (automatic)
 _MAX_SWEEP_SAMPLES = 41
 _SHORTCUT_CELLS = 80     # path cells a shortcut segment looks ahead (4 m at the default 0.05 m)
+_SHORTCUT_CHUNK = 16     # of them checked at once, from the farthest
 _SQRT2 = math.sqrt(2.0)
 _SCREEN_SLACK = 1e-9     # [m] of clearance bounds against rounding (``ReferenceGenerator._unscreened``)
 _LOOKAHEAD_FRACTIONS = np.array([1.0, 0.75, 0.5, 0.25])  # of the look-ahead, first visible wins
@@ -747,12 +748,21 @@ class ReferenceGenerator:
     def _shortcut(grid: _Grid, pts: np.ndarray) -> np.ndarray:
         """Line-of-sight shortcutting, each segment looking at most ``_SHORTCUT_CELLS`` path
         cells ahead (a longer look costs cells^2 samples on large grids and smooths nothing the
-        look-ahead would see)."""
+        look-ahead would see). Each segment goes to the farthest visible cell: the cells are
+        checked from the farthest in chunks of ``_SHORTCUT_CHUNK``, all sampled as the longest
+        segment needs, until one is visible (else the next cell)."""
         out, i = [pts[0]], 0
         while i < len(pts) - 1:
-            vis = grid.visible(pts[i], pts[i + 1:i + 1 + _SHORTCUT_CELLS])
-            vis[0] = True
-            i = i + 1 + int(np.flatnonzero(vis)[-1])
+            ahead = pts[i + 1:i + 1 + _SHORTCUT_CELLS]
+            length = float(np.max(np.linalg.norm(ahead - pts[i], axis=1)))
+            k = 0
+            for stop in range(len(ahead), 1, -_SHORTCUT_CHUNK):
+                first = max(1, stop - _SHORTCUT_CHUNK)
+                vis = grid.visible(pts[i], ahead[first:stop], length)
+                if vis.any():
+                    k = first + int(np.flatnonzero(vis)[-1])
+                    break
+            i = i + 1 + k
             out.append(pts[i])
         return np.asarray(out)
 
