@@ -577,18 +577,19 @@ class ReferenceGenerator:
             np.minimum(d, _swept_distance(o, P, t, self.prediction_horizon, self.resolution), out=d)
         return d
 
-    def _grid_field(self, obstacles, grid: "_Grid", t, cap) -> np.ndarray:
-        """The field on the grid's cells (nx, ny), exact below ``cap``: each obstacle is
-        evaluated only on the cells of its bounding square grown by ``cap`` (cost: the cells near
-        each obstacle, not obstacles x cells)."""
+    def _grid_field(self, obstacles, grid: "_Grid", t, cap, static: bool) -> np.ndarray:
+        """The field of the static (``static``) or of the moving ones among ``obstacles`` on the
+        grid's cells (nx, ny), exact below ``cap``: each obstacle is evaluated only on the cells
+        of its bounding square grown by ``cap`` (cost: the cells near each obstacle, not
+        obstacles x cells). The extents are those of all the obstacles (kept between calls)."""
         lower, res, nx, ny = grid.lower, grid.resolution, grid.nx, grid.ny
         d = np.full((nx, ny), np.inf)
-        if not obstacles:
-            return d
         ext = self._extents_of(obstacles)
         if ext is None:
-            return self._field(obstacles, grid.centres, t, cap).reshape(nx, ny)
+            chosen = [o for o in obstacles if _is_static(o, t) == static]
+            return self._field(chosen, grid.centres, t, cap).reshape(nx, ny) if chosen else d
         idx = ext.near(t, lower, lower + res * np.array([nx, ny]), cap, self.prediction_horizon)
+        idx = idx[ext.static[idx] == static]
         centres, radii = ext.circles(t, self.prediction_horizon)
         centres, radii = centres[idx], radii[idx]
         lo = np.clip(np.floor((centres - (radii + cap)[:, None] - lower) / res).astype(int), 0, [nx, ny])
@@ -598,7 +599,10 @@ class ReferenceGenerator:
             if i1 <= i0 or j1 <= j0:
                 continue
             P = cells[i0:i1, j0:j1].reshape(-1, 2)
-            w = _swept_distance(obstacles[k], P, t, self.prediction_horizon, self.resolution)
+            if self.prediction_horizon == 0.0:   # as in _field: Obstacle.signed_distance's arithmetic
+                w = obstacles[k]._sd_static(P - ext.displacement(t)[k])
+            else:
+                w = _swept_distance(obstacles[k], P, t, self.prediction_horizon, self.resolution)
             np.minimum(d[i0:i1, j0:j1], w.reshape(i1 - i0, j1 - j0), out=d[i0:i1, j0:j1])
         return d
 
@@ -655,11 +659,11 @@ class ReferenceGenerator:
             d_static = c[3]
         else:  # exact up to a little more than needed, so that a growing Delta can reuse it
             cap = need + 4 * res
-            d_static = self._grid_field(static, cells, t, cap).ravel()
+            d_static = self._grid_field(obstacles, cells, t, cap, static=True).ravel()
             self._static_cache = ((lower, upper), res, key, d_static, cap)
         self._n_static = len(static)
         if moving:
-            d = np.minimum(d_static, self._grid_field(moving, cells, t, need).ravel())
+            d = np.minimum(d_static, self._grid_field(obstacles, cells, t, need, static=False).ravel())
         else:
             d = d_static
         clearance = d - need
