@@ -829,10 +829,10 @@ class ReferenceGenerator:
         if ext is None:
             return None
         c = self._screen
-        if c is None or c[0] is not self._arc:
-            c = self._screen = [self._arc, self._arc.tolist(), _segments(self.path_, self._arc), (), None]
+        if c is None or c[0] is not self._arc:   # a new path: its segments; bounds to compute
+            c = self._screen = [self._arc, self._arc.tolist(), _segments(self.path_, self._arc), None, None]
         static = [obstacles[i] for i in ext.static_index]
-        if len(c[3]) != len(static) or not all(a is b for a, b in zip(c[3], static)) or c[4] is None:
+        if c[3] is None or len(c[3]) != len(static) or any(a is not b for a, b in zip(c[3], static)):
             c[3], c[4] = static, self._clearance_bounds(obstacles, ext).T.tolist()
         _, arc, segments, _, bounds = c
         j = min(bisect.bisect_right(arc, s0), len(arc) - 1) - 1   # the segment holding s0
