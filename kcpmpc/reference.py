@@ -800,7 +800,9 @@ class ReferenceGenerator:
 
     def _blocked(self, position, obstacles, t, delta, radius) -> bool:
         """Whether the rest of the path (beyond the projection of the position and beyond its
-        first clear point) is now closer than ``delta + radius`` to the (swept) obstacles."""
+        first clear point) is now closer than ``delta + radius`` to the (swept) obstacles
+        (sampled every ``resolution``; obstacles ``_unscreened`` shows clear of it are not
+        evaluated, and with none left the path is not sampled)."""
         if not len(obstacles) or len(self.path_) < 2:
             return False
         s0 = self._progress(position) + self.resolution
