@@ -57,8 +57,11 @@ current path becomes blocked: its points, checked every call against the swept f
 current time, come closer than ``Delta + radius`` (this also catches a Delta that grew).
 Between replans a call costs a projection on the path (shared by the blocked check and the
 waypoint), a chord check and one small ``signed_distance`` call per obstacle (kcpmpc circles that
-are not swept: one array operation for all of them). A replan reuses the cell centres and
-their distance to the workspace walls while the box is the same.
+are not swept: one array operation for all of them), none for the kcpmpc obstacles whose lower
+bound of the distance along the rest of the path is above the threshold (kept per path for the
+static ones; for the moving ones, unswept, their bounding circle now): when no obstacle is that
+close the points of the path are not even sampled. A replan reuses the cell centres and their
+distance to the workspace walls while the box is the same.
 
 Special cases, none of which raise in the control loop:
 
@@ -74,6 +77,7 @@ deadlocks in front of a symmetric obstacle.
 """
 from __future__ import annotations
 
+import bisect
 import functools
 import heapq
 import logging
@@ -84,6 +88,7 @@ from typing import Any, Optional, Sequence, Tuple
 import numpy as np
 from scipy import ndimage
 
+from .obstacles import Circle, Polygon, _travel
 from .validation import check_number
 
 __all__ = ["ReferenceGenerator", "TargetOnlyReference"]
@@ -95,7 +100,9 @@ _AUTO_PAD_LARGE = 3.0    # padding used once when the target is unreachable in t
 _MAX_CELLS = 4_000_000   # larger grids are refused (explicit workspace) or coarsened (automatic)
 _MAX_SWEEP_SAMPLES = 41
 _SHORTCUT_CELLS = 80     # path cells a shortcut segment looks ahead (4 m at the default 0.05 m)
+_SHORTCUT_CHUNK = 16     # of them checked at once, from the farthest
 _SQRT2 = math.sqrt(2.0)
+_SCREEN_SLACK = 1e-9     # [m] of clearance bounds against rounding (``ReferenceGenerator._unscreened``)
 _LOOKAHEAD_FRACTIONS = np.array([1.0, 0.75, 0.5, 0.25])  # of the look-ahead, first visible wins
 
 
@@ -103,7 +110,7 @@ def _as_point(name: str, value: Any) -> np.ndarray:
     p = np.asarray(value, dtype=float).reshape(-1)
     if p.shape != (2,):
         raise ValueError(f"{name} must be a 2-vector, got shape {np.shape(value)}")
-    if not np.all(np.isfinite(p)):
+    if not (math.isfinite(p[0]) and math.isfinite(p[1])):   # a tenth of np.isfinite's cost
         raise ValueError(f"{name} must be finite, got {p.tolist()}")
     return p
 
@@ -128,7 +135,10 @@ def _workspace_bounds(workspace: Any) -> Optional[Tuple[np.ndarray, np.ndarray]]
 def _swept_distance(obstacle: Any, P: np.ndarray, t: float, horizon: float,
                     spacing: float) -> np.ndarray:
     """Signed distance (radius 0) from the points ``P`` (K, 2) to the obstacle swept over
-    ``[t, t + horizon]`` at its measured velocity, sampled every ``spacing`` metres at most."""
+    ``[t, t + horizon]`` at its measured velocity, sampled every ``spacing`` metres at most
+    (``horizon`` 0: the obstacle where it is, its velocity not read)."""
+    if horizon == 0.0:
+        return np.asarray(obstacle.signed_distance(P, t=t), dtype=float).reshape(len(P))
     v = np.asarray(obstacle.velocity_at(t), dtype=float).reshape(2)
     travel = float(np.hypot(v[0], v[1])) * horizon
     if not travel > 1e-12 or not np.all(np.isfinite(v)):
@@ -151,24 +161,32 @@ class _Extents:
     """Bounding circles of kcpmpc ``Circle``/``Polygon`` obstacles over time, vectorised (the
     obstacles' own motion model, ``obstacles._travel``), so that a query only evaluates the
     obstacles that can be near it. Built from plain attributes (cheap enough to rebuild every
-    step for measured snapshots). ``fingerprint`` identifies the shapes and motions by value."""
+    step for measured snapshots: one array of one row per obstacle). ``fingerprint`` identifies
+    the shapes and motions by value."""
 
     def __init__(self, obstacles: Sequence[Any], previous: Optional["_Extents"] = None):
-        from .obstacles import Circle
         self.obstacles = obstacles
-        self._at = None  # (t, horizon, circles(t, horizon)) of the last query
-        self.centre0 = np.array([o._center0() for o in obstacles], dtype=float).reshape(-1, 2)
-        self.velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
-        self.period = np.array([o._period for o in obstacles], dtype=float)
-        circle = np.array([isinstance(o, Circle) for o in obstacles], dtype=bool)
-        self.is_circle = circle
-        self.extent = np.zeros(len(obstacles))
-        self.extent[circle] = [o.radius for o, c in zip(obstacles, circle) if c]
+        self._at = None  # (t, displacements, centres) of the last query
+        rows = []
+        for o in obstacles:
+            c, v, circle = o._center0(), o.velocity, type(o) is Circle
+            rows.append((c[0], c[1], v[0], v[1], o._period, o.radius if circle else 0.0, circle,
+                         v[0] == 0.0 and v[1] == 0.0))
+        table = np.array(rows, dtype=float).reshape(-1, 8)
+        self.centre0, self.velocity, self.period = table[:, 0:2], table[:, 2:4], table[:, 4]
+        self.extent = table[:, 5].copy()
+        self.is_circle, self.static = table[:, 6] > 0, table[:, 7] > 0
+        self._periodic = not all(math.isinf(row[4]) for row in rows)   # else s(t) = t for all
+        self.only_circles = all(row[6] for row in rows)
+        self.static_index = [i for i, row in enumerate(rows) if row[7]]
+        self.moving_index = [i for i, row in enumerate(rows) if not row[7]]
         # polygons grouped by vertex count: one array operation per group; a polygon that is the
         # same object as in ``previous`` (a static one among measured snapshots) keeps its extent
         old = previous.obstacles if previous is not None else ()
         by_count = {}
-        for i in np.flatnonzero(~circle):
+        for i, row in enumerate(rows):
+            if row[6]:
+                continue
             if i < len(old) and old[i] is obstacles[i]:
                 self.extent[i] = previous.extent[i]
             else:
@@ -179,27 +197,35 @@ class _Extents:
 
     def fingerprint(self, mask: np.ndarray) -> np.ndarray:
         """The selected obstacles' shapes, velocities and periods as one array."""
-        from .obstacles import Circle
         shapes = [np.append(o.center, o.radius) if isinstance(o, Circle) else o.vertices.ravel()
                   for o, keep in zip(self.obstacles, mask) if keep]
         return np.concatenate(shapes + [self.velocity[mask].ravel(), self.period[mask],
                                         [len(sh) for sh in shapes]]) if shapes else np.zeros(0)
 
-    @property
-    def static(self) -> np.ndarray:
-        return np.all(self.velocity == 0.0, axis=1)
+    @functools.cached_property
+    def speed(self) -> np.ndarray:
+        return np.hypot(self.velocity[:, 0], self.velocity[:, 1])
 
     def circles(self, t: float, horizon: float) -> Tuple[np.ndarray, np.ndarray]:
-        """Centres at time t and radii covering the motion over ``horizon`` (kept for the
-        next query at the same t and horizon)."""
-        if self._at is not None and self._at[0] == t and self._at[1] == horizon:
-            return self._at[2]
-        from .obstacles import _travel
-        s, _ = _travel(float(t), self.period)
-        speed = np.hypot(self.velocity[:, 0], self.velocity[:, 1])
-        out = (self.centre0 + s[:, None] * self.velocity, self.extent + speed * horizon)
-        self._at = (t, horizon, out)
-        return out
+        """Centres at time t (kept for the next query at the same t) and radii covering the
+        motion over ``horizon`` (the extents themselves for ``horizon`` 0)."""
+        centres = self._motion(t)[1]
+        return centres, self.extent if horizon == 0.0 else self.extent + self.speed * horizon
+
+    def displacement(self, t: float) -> np.ndarray:
+        """Every obstacle's ``displacement(t)``, as the obstacle computes it."""
+        return self._motion(t)[0]
+
+    def _motion(self, t: float) -> Tuple[np.ndarray, np.ndarray]:
+        """(displacements, centres) at time t, kept for the next query at the same t."""
+        if self._at is None or self._at[0] != t:
+            if self._periodic:
+                s = _travel(float(t), self.period)[0][:, None]
+            else:
+                s = float(t)
+            offset = s * self.velocity
+            self._at = (t, offset, self.centre0 + offset)
+        return self._at[1:]
 
     def near(self, t, lower, upper, pad, horizon) -> np.ndarray:
         c, r = self.circles(t, horizon)
@@ -208,7 +234,6 @@ class _Extents:
 
 
 def _has_extent(obstacles: Sequence[Any]) -> bool:
-    from .obstacles import Circle, Polygon
     return all(type(o) in (Circle, Polygon) for o in obstacles)
 
 
@@ -224,23 +249,33 @@ class _Grid:
     _padded: Optional[np.ndarray] = field(default=None, init=False, repr=False)
     _last: Optional[np.ndarray] = field(default=None, init=False, repr=False)
 
+    def _index(self, p: np.ndarray) -> Tuple[int, int]:
+        """The cell indices (not clipped to the grid) of one finite point (2,), without array
+        overhead."""
+        return (math.floor((float(p[0]) - float(self.lower[0])) / self.resolution),
+                math.floor((float(p[1]) - float(self.lower[1])) / self.resolution))
+
     def cell(self, p: np.ndarray) -> Tuple[int, int]:
-        ij = np.floor((p - self.lower) / self.resolution).astype(int)
-        return int(np.clip(ij[0], 0, self.nx - 1)), int(np.clip(ij[1], 0, self.ny - 1))
+        """The cell holding the point (2,), or the nearest border cell."""
+        i, j = self._index(p)
+        return min(max(i, 0), self.nx - 1), min(max(j, 0), self.ny - 1)
 
     def free_point(self, p: np.ndarray) -> bool:
-        """``free_at`` of one point (2,), without array overhead (called every step)."""
-        i = math.floor((float(p[0]) - float(self.lower[0])) / self.resolution)
-        j = math.floor((float(p[1]) - float(self.lower[1])) / self.resolution)
+        """``free_at`` of one point (2,) (called every step)."""
+        i, j = self._index(p)
         return 0 <= i < self.nx and 0 <= j < self.ny and bool(self.free[i, j])
 
     def free_at(self, P: np.ndarray) -> np.ndarray:
         """Whether the cells holding the points ``P`` (..., 2) are free (outside the box: blocked,
         read from a border of blocked cells around the grid)."""
-        if self._padded is None:
-            self._padded = np.pad(self.free, 1)
+        if self._padded is None:   # np.pad(self.free, 1), without np.pad's overhead
+            self._padded = np.zeros((self.nx + 2, self.ny + 2), dtype=bool)
+            self._padded[1:-1, 1:-1] = self.free
             self._last = np.array([self.nx + 1, self.ny + 1])
-        ij = np.floor((P - self.lower) / self.resolution).astype(int) + 1
+        q = P - self.lower
+        q /= self.resolution
+        ij = np.floor(q, out=q).astype(int)
+        ij += 1
         np.minimum(np.maximum(ij, 0, out=ij), self._last, out=ij)
         return self._padded[ij[..., 0], ij[..., 1]]
 
@@ -253,7 +288,7 @@ class _Grid:
             length = float(np.max(np.linalg.norm(B - a, axis=1)))
         s = _fractions(max(2, int(math.ceil(length / (0.5 * self.resolution))) + 1))
         P = a[None, None, :] + s[None, :, None] * (B - a)[:, None, :]
-        return np.all(self.free_at(P), axis=1)
+        return self.free_at(P).all(axis=1)
 
 
 @functools.lru_cache(maxsize=512)
@@ -266,52 +301,65 @@ def _fractions(m: int) -> np.ndarray:
 
 def _astar(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int]) -> list:
     """8-connected A* without corner cutting, octile heuristic, deterministic tie-breaking.
-    Returns the list of (i, j) cells from start to goal ([] if unreachable)."""
+    Returns the list of (i, j) cells from start to goal ([] if unreachable).
+
+    The search runs on the grid padded with a border of blocked cells (no bounds checks); its
+    flat indices keep the order of the grid's, so ties break by cell index as on the grid."""
     nx, ny = free.shape
-    fl = free.ravel().tolist()
-    s, g = start[0] * ny + start[1], goal[0] * ny + goal[1]
-    gi, gj = goal
-    cost = [math.inf] * (nx * ny)
-    parent = [-1] * (nx * ny)
-    closed = bytearray(nx * ny)
+    w = ny + 2   # row length of the padded grid
+    padded = np.zeros((nx + 2, w), dtype=bool)
+    padded[1:-1, 1:-1] = free
+    fl = padded.tobytes()   # 1 free, 0 blocked (bytes: no per-cell Python objects to build)
+    gi, gj = goal[0] + 1, goal[1] + 1
+    s, g = (start[0] + 1) * w + start[1] + 1, gi * w + gj
+    n = len(fl)
+    cost = [math.inf] * n
+    parent = [-1] * n
+    open_ = bytearray(fl)   # free and not closed yet (the start counts as free)
+    open_[s] = 1
     cost[s] = 0.0
     heap = [(0.0, 0.0, s)]
-    straight = ((1, 0), (-1, 0), (0, 1), (0, -1))
-    diagonal = ((1, 1), (1, -1), (-1, 1), (-1, -1))
+    straight = tuple((di * w + dj, di, dj) for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)))
+    # diagonal moves with the two cells they pass between (both must be free)
+    diagonal = tuple((di * w + dj, di, dj, dj, di * w) for di, dj in ((1, 1), (1, -1), (-1, 1), (-1, -1)))
     push, pop = heapq.heappush, heapq.heappop
+    c_diag = _SQRT2 - 2.0
+    # octile heuristic dx + dy + (sqrt 2 - 2) min(dx, dy), from each row's and column's offset
+    row_dx = [abs(i - gi) for i in range(nx + 2)]
+    col_dy = [abs(j - gj) for j in range(w)]
     while heap:
         _, _, k = pop(heap)
-        if closed[k]:
+        if not open_[k]:
             continue
         if k == g:
             break
-        closed[k] = 1
-        i, j = divmod(k, ny)
+        open_[k] = 0
+        i, j = divmod(k, w)
         ck = cost[k]
-        for di, dj in straight + diagonal:
-            ni, nj = i + di, j + dj
-            if ni < 0 or nj < 0 or ni >= nx or nj >= ny:
-                continue
-            nk = ni * ny + nj
-            if not fl[nk] or closed[nk]:
-                continue
-            if di and dj:
-                if not (fl[i * ny + nj] and fl[ni * ny + j]):
-                    continue
-                c = ck + _SQRT2
-            else:
-                c = ck + 1.0
-            if c < cost[nk]:
+        c = ck + 1.0
+        for step, di, dj in straight:
+            nk = k + step
+            if open_[nk] and c < cost[nk]:
                 cost[nk] = c
                 parent[nk] = k
-                dx, dy = abs(ni - gi), abs(nj - gj)
-                h = dx + dy + (_SQRT2 - 2.0) * min(dx, dy)
+                dx, dy = row_dx[i + di], col_dy[j + dj]
+                h = dx + dy + c_diag * (dx if dx < dy else dy)
+                push(heap, (c + h, h, nk))
+        c = ck + _SQRT2
+        for step, di, dj, side_a, side_b in diagonal:
+            nk = k + step
+            if open_[nk] and fl[k + side_a] and fl[k + side_b] and c < cost[nk]:
+                cost[nk] = c
+                parent[nk] = k
+                dx, dy = row_dx[i + di], col_dy[j + dj]
+                h = dx + dy + c_diag * (dx if dx < dy else dy)
                 push(heap, (c + h, h, nk))
     if parent[g] < 0 and g != s:
         return []
     cells, k = [], g
     while k >= 0:
-        cells.append(divmod(k, ny))
+        i, j = divmod(k, w)
+        cells.append((i - 1, j - 1))
         k = parent[k]
     return cells[::-1]
 
@@ -321,7 +369,8 @@ def _arc_lengths(path: np.ndarray) -> np.ndarray:
 
 
 def _point_at(path: np.ndarray, arc: np.ndarray, s: "np.ndarray | float") -> np.ndarray:
-    s = np.minimum(np.maximum(s, 0.0), arc[-1])
+    """The points at arc lengths ``s`` along the path (its ends beyond them: ``np.interp``
+    holds the end values outside ``[arc[0], arc[-1]]``, and ``arc[0]`` is 0)."""
     out = np.empty(np.shape(s) + (2,))
     out[..., 0] = np.interp(s, arc, path[:, 0])
     out[..., 1] = np.interp(s, arc, path[:, 1])
@@ -332,13 +381,41 @@ def _project(path: np.ndarray, arc: np.ndarray, p: np.ndarray) -> float:
     """Arc length of the point of the polyline nearest to ``p`` (first one on ties)."""
     if len(path) == 1:
         return 0.0
-    a, b = path[:-1], path[1:]
-    ab = b - a
+    a = path[:-1]
+    ab = path[1:] - a
     den = np.einsum("ij,ij->i", ab, ab)
-    u = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.where(den > 0, den, 1.0), 0.0, 1.0)
-    d2 = np.sum((a + u[:, None] * ab - p) ** 2, axis=1)
+    u = np.einsum("ij,ij->i", p - a, ab) / np.where(den > 0, den, 1.0)
+    np.minimum(np.maximum(u, 0.0, out=u), 1.0, out=u)   # np.clip(u, 0, 1) without its wrapper
+    q = a + u[:, None] * ab - p
+    q *= q
+    d2 = q[:, 0] + q[:, 1]
     k = int(np.argmin(d2))
     return float(arc[k] + u[k] * math.sqrt(den[k]))
+
+
+def _segments(path: np.ndarray, arc: np.ndarray) -> list:
+    """The polyline's segments for ``_project_segments``, as floats: start x, y, vector x, y,
+    squared length, the divisor (the squared length, 1 for a zero-length segment) and the arc
+    length at the start."""
+    a = path[:-1]
+    ab = path[1:] - a
+    den = np.einsum("ij,ij->i", ab, ab)
+    return np.column_stack([a, ab, den, np.where(den > 0, den, 1.0), arc[:-1]]).tolist()
+
+
+def _project_segments(segments: list, p: np.ndarray) -> float:
+    """``_project`` on the path of ``segments`` (``_segments``): the same operations in float
+    arithmetic, so the same result, without array overhead (a smoothed point-robot path has a
+    few segments; ``_project`` is faster from a few tens of them on)."""
+    px, py = float(p[0]), float(p[1])
+    best, s = math.inf, 0.0
+    for ax, ay, abx, aby, den, divisor, start in segments:
+        u = min(max(((px - ax) * abx + (py - ay) * aby) / divisor, 0.0), 1.0)
+        qx, qy = ax + u * abx - px, ay + u * aby - py
+        d2 = qx * qx + qy * qy
+        if d2 < best:   # the first nearest, as np.argmin
+            best, s = d2, start + u * math.sqrt(den)
+    return s
 
 
 @dataclass
@@ -408,10 +485,13 @@ class ReferenceGenerator:
         self._auto_pad = _AUTO_PAD
         self._static_cache = None   # (box, resolution, static scene key, field, its cap)
         self._geometry = None       # (resolution, lower, upper, the cells, their wall distance)
-        self._projection: Optional[tuple] = None  # (arc lengths of the path, position bytes, its projection)
+        self._projection: Optional[tuple] = None  # (arc lengths of the path, position bytes, its
+        #                                            projection, the path's _segments)
         self._n_static = 0
         self._extents = None        # (ids of the obstacles, their _Extents, the obstacles)
         self._scene = None          # (delta, radius) of the last periodic check
+        self._screen = None         # [arc lengths of the path, as a list, its _segments, the static
+        #                             obstacles, their bounds per segment]: _unscreened
         self._warned = set()
 
     def _warn_once(self, kind: str, message: str) -> None:
@@ -424,26 +504,28 @@ class ReferenceGenerator:
         """The obstacles that can come within ``pad`` of the box [lower, upper] (all of them
         when they are not kcpmpc shapes). The index of the extents is kept while the same
         obstacle objects are passed."""
-        if not obstacles or not _has_extent(obstacles):
+        ext = self._extents_of(obstacles)
+        if ext is None:
             return list(obstacles)
-        idx = self._extents_of(obstacles).near(t, lower, upper, pad, self.prediction_horizon)
-        return [obstacles[i] for i in idx]
+        return [obstacles[i] for i in ext.near(t, lower, upper, pad, self.prediction_horizon)]
 
-    def _extents_of(self, obstacles: Sequence[Any]) -> _Extents:
-        """The extents of these obstacles: kept while the same objects are passed, rebuilt for
-        new ones (measured snapshots)."""
+    def _extents_of(self, obstacles: Sequence[Any]) -> Optional[_Extents]:
+        """The extents of these obstacles, None when there are none or some are not kcpmpc
+        shapes: kept while the same objects are passed, rebuilt for new ones (measured
+        snapshots)."""
         key = tuple(map(id, obstacles))
         if self._extents is None or self._extents[0] != key:
             previous = self._extents[1] if self._extents is not None else None
-            self._extents = (key, _Extents(obstacles, previous), obstacles)  # the objects keep their ids
+            ext = _Extents(obstacles, previous) if obstacles and _has_extent(obstacles) else None
+            self._extents = (key, ext, obstacles)  # the objects keep their ids
         return self._extents[1]
 
     def _split(self, obstacles: Sequence[Any], t: float):
         """(static obstacles, moving obstacles, the key of the static ones: by value when they
         are kcpmpc shapes, so that measured snapshots of an unchanged scene reuse the static
         field, else by identity)."""
-        if obstacles and _has_extent(obstacles):
-            ext = self._extents_of(obstacles)
+        ext = self._extents_of(obstacles)
+        if ext is not None:
             mask = ext.static
             static = [o for o, k in zip(obstacles, mask) if k]
             moving = [o for o, k in zip(obstacles, mask) if not k]
@@ -459,39 +541,55 @@ class ReferenceGenerator:
             return False
         return np.array_equal(a[1], b[1]) if a[0] == "value" else a[1] == b[1]
 
-    def _field(self, obstacles: Sequence[Any], P: np.ndarray, t: float, cap: float) -> np.ndarray:
+    def _field(self, obstacles: Sequence[Any], P: np.ndarray, t: float, cap: float,
+               among: Optional[np.ndarray] = None) -> np.ndarray:
         """The swept distance field at the points ``P``, exact where it is below ``cap`` (only
-        the obstacles that can come that close are evaluated; elsewhere it may be larger)."""
-        d = np.full(len(P), np.inf)
-        lower, upper = P.min(axis=0), P.max(axis=0)
-        if not obstacles or not _has_extent(obstacles):
-            rest = list(obstacles)
+        the obstacles that can come that close are evaluated; elsewhere it may be larger), of
+        the obstacles selected by the mask ``among`` (kcpmpc shapes only; None: all)."""
+        ext = self._extents_of(obstacles)
+        if ext is None:
+            d, rest = np.full(len(P), np.inf), list(obstacles)
         else:
-            ext = self._extents_of(obstacles)
-            idx = ext.near(t, lower, upper, cap, self.prediction_horizon)
+            idx = ext.near(t, P.min(axis=0), P.max(axis=0), cap, self.prediction_horizon)
+            if among is not None:
+                idx = idx[among[idx]]
             # circles that are not swept (at rest, or no prediction horizon): one array operation
-            plain = ext.is_circle[idx] & ((self.prediction_horizon == 0.0) | ext.static[idx])
-            if plain.any():
-                c = ext.circles(t, 0.0)[0][idx[plain]]
-                dc = np.hypot(P[:, None, 0] - c[:, 0], P[:, None, 1] - c[:, 1]) - ext.extent[idx[plain]]
-                np.minimum(d, dc.min(axis=1), out=d)
-            rest = [obstacles[i] for i in idx[~plain]]
+            if self.prediction_horizon == 0.0 and ext.only_circles:
+                plain, swept = idx, ()
+            else:
+                mask = ext.is_circle[idx] & ((self.prediction_horizon == 0.0) | ext.static[idx])
+                plain, swept = idx[mask], idx[~mask]
+            if len(plain):
+                c = ext.circles(t, 0.0)[0][plain]
+                dc = np.hypot(P[:, None, 0] - c[:, 0], P[:, None, 1] - c[:, 1]) - ext.extent[plain]
+                d = dc.min(axis=1)
+            else:
+                d = np.full(len(P), np.inf)
+            if self.prediction_horizon == 0.0:
+                # the polygons where they are: Obstacle.signed_distance's arithmetic, without
+                # its per-call motion model (the displacements are the extents' own)
+                offset = ext.displacement(t)
+                for i in swept:
+                    np.minimum(d, obstacles[i]._sd_static(P - offset[i]), out=d)
+                return d
+            rest = [obstacles[i] for i in swept]
         for o in rest:
             np.minimum(d, _swept_distance(o, P, t, self.prediction_horizon, self.resolution), out=d)
         return d
 
-    def _grid_field(self, obstacles, grid: "_Grid", t, cap) -> np.ndarray:
-        """The field on the grid's cells (nx, ny), exact below ``cap``: each obstacle is
-        evaluated only on the cells of its bounding square grown by ``cap`` (cost: the cells near
-        each obstacle, not obstacles x cells)."""
+    def _grid_field(self, obstacles, grid: "_Grid", t, cap, static: bool) -> np.ndarray:
+        """The field of the static (``static``) or of the moving ones among ``obstacles`` on the
+        grid's cells (nx, ny), exact below ``cap``: each obstacle is evaluated only on the cells
+        of its bounding square grown by ``cap`` (cost: the cells near each obstacle, not
+        obstacles x cells). The extents are those of all the obstacles (kept between calls)."""
         lower, res, nx, ny = grid.lower, grid.resolution, grid.nx, grid.ny
         d = np.full((nx, ny), np.inf)
-        if not obstacles:
-            return d
-        if not _has_extent(obstacles):
-            return self._field(obstacles, grid.centres, t, cap).reshape(nx, ny)
         ext = self._extents_of(obstacles)
+        if ext is None:
+            chosen = [o for o in obstacles if _is_static(o, t) == static]
+            return self._field(chosen, grid.centres, t, cap).reshape(nx, ny) if chosen else d
         idx = ext.near(t, lower, lower + res * np.array([nx, ny]), cap, self.prediction_horizon)
+        idx = idx[ext.static[idx] == static]
         centres, radii = ext.circles(t, self.prediction_horizon)
         centres, radii = centres[idx], radii[idx]
         lo = np.clip(np.floor((centres - (radii + cap)[:, None] - lower) / res).astype(int), 0, [nx, ny])
@@ -501,7 +599,10 @@ class ReferenceGenerator:
             if i1 <= i0 or j1 <= j0:
                 continue
             P = cells[i0:i1, j0:j1].reshape(-1, 2)
-            w = _swept_distance(obstacles[k], P, t, self.prediction_horizon, self.resolution)
+            if self.prediction_horizon == 0.0:   # as in _field: Obstacle.signed_distance's arithmetic
+                w = obstacles[k]._sd_static(P - ext.displacement(t)[k])
+            else:
+                w = _swept_distance(obstacles[k], P, t, self.prediction_horizon, self.resolution)
             np.minimum(d[i0:i1, j0:j1], w.reshape(i1 - i0, j1 - j0), out=d[i0:i1, j0:j1])
         return d
 
@@ -558,11 +659,11 @@ class ReferenceGenerator:
             d_static = c[3]
         else:  # exact up to a little more than needed, so that a growing Delta can reuse it
             cap = need + 4 * res
-            d_static = self._grid_field(static, cells, t, cap).ravel()
+            d_static = self._grid_field(obstacles, cells, t, cap, static=True).ravel()
             self._static_cache = ((lower, upper), res, key, d_static, cap)
         self._n_static = len(static)
         if moving:
-            d = np.minimum(d_static, self._grid_field(moving, cells, t, need).ravel())
+            d = np.minimum(d_static, self._grid_field(obstacles, cells, t, need, static=False).ravel())
         else:
             d = d_static
         clearance = d - need
@@ -651,22 +752,33 @@ class ReferenceGenerator:
     def _shortcut(grid: _Grid, pts: np.ndarray) -> np.ndarray:
         """Line-of-sight shortcutting, each segment looking at most ``_SHORTCUT_CELLS`` path
         cells ahead (a longer look costs cells^2 samples on large grids and smooths nothing the
-        look-ahead would see)."""
+        look-ahead would see). Each segment goes to the farthest visible cell: the cells are
+        checked from the farthest in chunks of ``_SHORTCUT_CHUNK``, all sampled as the longest
+        segment needs, until one is visible (else the next cell)."""
         out, i = [pts[0]], 0
         while i < len(pts) - 1:
-            vis = grid.visible(pts[i], pts[i + 1:i + 1 + _SHORTCUT_CELLS])
-            vis[0] = True
-            i = i + 1 + int(np.flatnonzero(vis)[-1])
+            ahead = pts[i + 1:i + 1 + _SHORTCUT_CELLS]
+            length = float(np.max(np.linalg.norm(ahead - pts[i], axis=1)))
+            k = 0
+            for stop in range(len(ahead), 1, -_SHORTCUT_CHUNK):
+                first = max(1, stop - _SHORTCUT_CHUNK)
+                vis = grid.visible(pts[i], ahead[first:stop], length)
+                if vis.any():
+                    k = first + int(np.flatnonzero(vis)[-1])
+                    break
+            i = i + 1 + k
             out.append(pts[i])
         return np.asarray(out)
 
     def _progress(self, position) -> float:
         """``_project`` of the position on the current path, kept for the next call with the
-        same path and position (``_blocked`` and ``_waypoint`` both need it every step)."""
+        same path and position (``_blocked`` and ``_waypoint`` both need it every step); the
+        path's ``_segments`` are kept while the path is the same (``_project_segments``)."""
         key = position.tobytes()
         c = self._projection
         if c is None or c[0] is not self._arc or c[1] != key:
-            c = self._projection = (self._arc, key, _project(self.path_, self._arc, position))
+            segments = c[3] if c is not None and c[0] is self._arc else _segments(self.path_, self._arc)
+            c = self._projection = (self._arc, key, _project_segments(segments, position), segments)
         return c[2]
 
     def _set_path(self, path: np.ndarray, goal: Optional[np.ndarray]) -> None:
@@ -688,18 +800,84 @@ class ReferenceGenerator:
 
     def _blocked(self, position, obstacles, t, delta, radius) -> bool:
         """Whether the rest of the path (beyond the projection of the position and beyond its
-        first clear point) is now closer than ``delta + radius`` to the (swept) obstacles."""
+        first clear point) is now closer than ``delta + radius`` to the (swept) obstacles
+        (sampled every ``resolution``; obstacles ``_unscreened`` shows clear of it are not
+        evaluated, and with none left the path is not sampled)."""
         if not len(obstacles) or len(self.path_) < 2:
             return False
         s0 = self._progress(position) + self.resolution
         if s0 >= self._arc[-1]:
             return False
+        among = self._unscreened(obstacles, t, s0, delta + radius)
+        if among is not None and not among.any():
+            return False
         n = int(math.ceil((self._arc[-1] - s0) / self.resolution)) + 1
         P = _point_at(self.path_, self._arc, np.linspace(s0, self._arc[-1], n))
-        ok = self._field(obstacles, P, t, delta + radius) >= delta + radius
+        ok = self._field(obstacles, P, t, delta + radius, among) >= delta + radius
         # a path leading out of a blocked region starts blocked: judge it from where it is clear
-        first = int(np.argmax(ok))
-        return bool(ok[first] and not np.all(ok[first:]))
+        first = int(ok.argmax())
+        return bool(ok[first] and not ok[first:].all())
+
+    def _unscreened(self, obstacles, t: float, s0: float, threshold: float) -> Optional[np.ndarray]:
+        """Which obstacles ``_blocked`` has to evaluate on the path beyond arc length ``s0``
+        (a mask; None: all of them). Not a kcpmpc shape whose lower bound of the signed distance
+        over every segment from the one holding ``s0`` on is at least ``threshold``: it is
+        above ``threshold`` at every sample there, so it cannot change the check. The bounds,
+        less ``_SCREEN_SLACK`` (the rounding of the samples and of the distances is far below
+        it): for the static obstacles ``_clearance_bounds``, kept while the path and the static
+        obstacles are the same objects; for the moving ones (at ``prediction_horizon`` 0, where
+        they are not swept) the distance to the bounding circle at t, every call."""
+        ext = self._extents_of(obstacles)
+        if ext is None:
+            return None
+        c = self._screen
+        if c is None or c[0] is not self._arc:   # a new path: its segments; bounds to compute
+            c = self._screen = [self._arc, self._arc.tolist(), _segments(self.path_, self._arc), None, None]
+        static = [obstacles[i] for i in ext.static_index]
+        if c[3] is None or len(c[3]) != len(static) or any(a is not b for a, b in zip(c[3], static)):
+            c[3], c[4] = static, self._clearance_bounds(obstacles, ext).T.tolist()
+        _, arc, segments, _, bounds = c
+        j = min(bisect.bisect_right(arc, s0), len(arc) - 1) - 1   # the segment holding s0
+        keep = [True] * len(obstacles)
+        for i, bound in zip(ext.static_index, bounds[j]):
+            keep[i] = bound < threshold
+        if self.prediction_horizon == 0.0 and ext.moving_index:
+            centres, extents = ext.circles(t, 0.0)[0].tolist(), ext.extent.tolist()
+            for i in ext.moving_index:
+                cx, cy = centres[i]
+                d2 = math.inf
+                for ax, ay, abx, aby, _, divisor, _ in segments[j:]:
+                    u = min(max(((cx - ax) * abx + (cy - ay) * aby) / divisor, 0.0), 1.0)
+                    dx, dy = ax + u * abx - cx, ay + u * aby - cy
+                    d2 = min(d2, dx * dx + dy * dy)
+                keep[i] = math.sqrt(d2) - extents[i] - _SCREEN_SLACK < threshold
+        if all(keep):
+            return None
+        return np.array(keep)
+
+    def _clearance_bounds(self, obstacles, ext: _Extents) -> np.ndarray:
+        """(static obstacles, segments): a lower bound of each static obstacle's signed distance
+        over the path from each segment to its end, less ``_SCREEN_SLACK`` (the rounding of
+        the samples and of the distances is far below it). Per segment: the distance to the
+        bounding circle, and for a polygon the larger of that and the best edge offset (a
+        polygon's signed distance is at least every edge's offset n'x - n'v, which is linear
+        along a segment: its smaller end value bounds it)."""
+        static = ext.static_index
+        a = self.path_[:-1]
+        b = self.path_[1:]
+        ab = b - a
+        den = np.sum(ab * ab, axis=1)
+        q = ext.centre0[static, None, :] - a                   # (static, segments, 2)
+        u = np.clip(np.sum(q * ab, axis=2) / np.where(den > 0, den, 1.0), 0.0, 1.0)
+        gap = np.linalg.norm(q - u[..., None] * ab, axis=2) - ext.extent[static, None]
+        for r, i in enumerate(static):
+            if type(obstacles[i]) is Polygon:
+                nx, ny, off = obstacles[i]._features[5:]
+                side_a = a[:, 0, None] * nx + a[:, 1, None] * ny - off   # (segments, edges)
+                side_b = b[:, 0, None] * nx + b[:, 1, None] * ny - off
+                gap[r] = np.maximum(gap[r], np.minimum(side_a, side_b).max(axis=1))
+        # from each segment to the path's end: a running minimum from the end
+        return np.minimum.accumulate(gap[:, ::-1], axis=1)[:, ::-1] - _SCREEN_SLACK
 
     def _unchanged(self, obstacles, t, delta, radius) -> bool:
         """Whether the scene is the one of the last plan: every obstacle static (the same
@@ -721,7 +899,8 @@ class ReferenceGenerator:
         delta = float(delta)
         if math.isnan(delta) or delta < 0:
             raise ValueError(f"delta must be >= 0 (or +inf), got {delta!r}")
-        radius = check_number("radius", radius, at_least=0)
+        if not (type(radius) is float and 0.0 <= radius < math.inf):   # the usual case, checked
+            radius = check_number("radius", radius, at_least=0)
         # a list of obstacles, or an ObstacleSet (its .obstacles)
         obstacles = list(getattr(obstacles, "obstacles", obstacles) if obstacles is not None else [])
         if math.isinf(delta):
@@ -729,7 +908,8 @@ class ReferenceGenerator:
             self._grid = None   # plan afresh once Delta is finite again
             return position.copy()
 
-        target_changed = self._target is None or not np.array_equal(target, self._target)
+        target_changed = (self._target is None or target[0] != self._target[0]
+                          or target[1] != self._target[1])
         if target_changed:
             self._target = target.copy()
             self._auto_pad = _AUTO_PAD
@@ -760,7 +940,8 @@ class ReferenceGenerator:
         fractions = _LOOKAHEAD_FRACTIONS
         candidates = _point_at(path, arc, s + self.lookahead * fractions)
         # the usual case checks one chord (sampled as finely as the longest one needs)
-        length = float(np.max(np.linalg.norm(candidates - position, axis=1)))
+        px, py = float(position[0]), float(position[1])
+        length = math.sqrt(max((x - px) * (x - px) + (y - py) * (y - py) for x, y in candidates.tolist()))
         if grid.visible(position, candidates[:1], length)[0]:
             k = 0
         else:

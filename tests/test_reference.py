@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from kcpmpc.obstacles import Circle, ObstacleSet, Polygon, Workspace
-from kcpmpc.reference import ReferenceGenerator, TargetOnlyReference
+from kcpmpc.reference import ReferenceGenerator, TargetOnlyReference, _project
 
 DT, STEP = 0.1, 0.05   # simulated single integrator: 0.5 m/s at most
 
@@ -291,6 +291,34 @@ def test_invalid_call_inputs():
         ref(np.zeros(2), (1.0, 0.0), [], 0.0, -0.1)
     with pytest.raises(ValueError):
         ref(np.zeros(2), (1.0, 0.0), [], 0.0, math.nan)
+    for radius in (-0.1, math.inf, math.nan, "0.1"):
+        with pytest.raises(ValueError):
+            ref(np.zeros(2), (1.0, 0.0), [], 0.0, 0.1, radius)
+
+
+def test_kept_projection_follows_a_new_path():
+    """``_progress`` keeps the path's segments: a new plan's path must not reuse them."""
+    obstacles = [Circle((0.0, 0.0), 0.4)]
+    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)))
+    p = np.array([-1.5, 0.2])
+    for target in [(1.5, 0.0), (0.0, 2.0), (-2.0, -2.5)]:
+        ref(p, target, obstacles, 0.0, 0.1)
+        assert ref._progress(p) == _project(ref.path_, ref._arc, p)
+        q = p + 0.05
+        assert ref._progress(q) == _project(ref.path_, ref._arc, q)
+
+
+def test_field_of_moving_polygons_is_their_signed_distance_at_each_time():
+    """``_field`` evaluates polygons with the extents' displacements, kept per time: exactly
+    ``Obstacle.signed_distance`` at every t, for measured snapshots and motion models alike."""
+    square = [[-0.3, -0.3], [0.3, -0.3], [0.3, 0.3], [-0.3, 0.3]]
+    obstacles = [Polygon(square, velocity=(0.4, 0.1), reverse_every=1.5),
+                 Polygon(np.array(square) + 1.0, velocity=(0.0, -0.2)), Polygon(np.array(square) - 1.0)]
+    ref = ReferenceGenerator()
+    P = np.random.default_rng(0).uniform(-2.5, 2.5, size=(50, 2))
+    for t in [0.0, 0.7, 1.9, 3.2, 0.7]:
+        exact = np.min([o.signed_distance(P, t=t) for o in obstacles], axis=0)
+        assert np.array_equal(ref._field(obstacles, P, t, math.inf), exact)
 
 
 def test_hysteresis_keeps_a_clear_route_until_a_much_shorter_one_opens():
@@ -319,3 +347,53 @@ def test_hysteresis_keeps_a_clear_route_until_a_much_shorter_one_opens():
 
 def _length(path):
     return float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+
+
+def test_blocked_check_skipping_clear_obstacles_agrees_with_the_full_check():
+    """``_blocked`` does not evaluate obstacles whose bounds keep clear of the rest of the path
+    (``_unscreened``): it must agree with the check over all obstacles, also when the path or
+    the static obstacles change (their bounds are kept per path and obstacle objects) and for
+    moving ones at any time. The obstacles are placed about the threshold away from the path."""
+    rng = np.random.default_rng(3)
+    ref, full = ReferenceGenerator(), ReferenceGenerator()
+    full._unscreened = lambda *args: None
+    outcomes, skipped = set(), 0
+    triangle = np.array([[-0.2, -0.1], [0.2, -0.1], [0.0, 0.2]])
+
+    def beside(path, clearance):
+        k = int(rng.integers(len(path) - 1))
+        p = path[k] + rng.uniform() * (path[k + 1] - path[k])
+        angle = rng.uniform(0.0, 2 * np.pi)
+        return p + (clearance + rng.uniform(-0.05, 0.1)) * np.array([np.cos(angle), np.sin(angle)])
+
+    for trial in range(150):
+        path = np.cumsum(rng.uniform(-1.0, 1.0, size=(int(rng.integers(2, 6)), 2)), axis=0)
+        for r in (ref, full):
+            r._set_path(path, path[-1])
+        for version in range(2):   # new obstacle objects along the same path
+            delta, t = rng.uniform(0.0, 0.3), rng.uniform(0.0, 2.0)
+            threshold = delta + 0.1
+            obstacles = []
+            for k in range(int(rng.integers(1, 4))):
+                if rng.random() < 0.5:
+                    radius = rng.uniform(0.05, 0.4)
+                    obstacles.append(Circle(beside(path, radius + threshold), radius))
+                else:
+                    w, h = rng.uniform(0.05, 0.5, size=2)
+                    c = beside(path, max(w, h) + threshold)
+                    obstacles.append(Polygon(c + [[-w, -h], [w, -h], [w, h], [-w, h]]))
+            for k in range(int(rng.integers(0, 3))):
+                v = rng.uniform(-0.5, 0.5, size=2)
+                if k:
+                    obstacles.append(Circle(beside(path, 0.2 + threshold) - v * t, 0.2, velocity=v))
+                else:   # placed at time t through its triangle-wave motion
+                    moving = Polygon(triangle, velocity=v, reverse_every=0.7)
+                    c = beside(path, 0.2 + threshold) - moving._center0() - moving.displacement(t)
+                    obstacles.append(Polygon(triangle + c, velocity=v, reverse_every=0.7))
+            for position in path[:-1] + rng.uniform(0.0, 1.0) * np.diff(path, axis=0):
+                blocked = ref._blocked(position, obstacles, t, delta, 0.1)
+                assert blocked == full._blocked(position, obstacles, t, delta, 0.1)
+                outcomes.add(blocked)
+                among = ref._unscreened(obstacles, t, ref._progress(position) + ref.resolution, threshold)
+                skipped += among is not None and not among.all()
+    assert outcomes == {True, False} and skipped > 50
