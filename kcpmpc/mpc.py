@@ -68,9 +68,9 @@ class MPCSettings:
     compile: generate C code for the QP's data function (the NLP: IPOPT's functions) and
     compile it with the system's C compiler (``$CC`` or ``cc``), cached on disk by the code's
     hash (``$KCPMPC_CACHE/compiled``, verified before it is loaded: see ``_compiled``): the first
-    build of a problem costs seconds to a minute (the condensed form's code is large), every
-    step is then faster (N = 10: the data 0.10 -> 0.016 ms). Without a compiler it logs a
-    warning and keeps CasADi's virtual machine.
+    build of a problem costs seconds (the condensed form with DAQP's layout, N = 10: 3 s), every
+    step is then faster (the same: the data 0.12 -> 0.05 ms in closed loop). Without a compiler
+    it logs a warning and keeps CasADi's virtual machine.
     obstacle_slots: the obstacles of each shape (circles, convex polygons) in the problem: with
     more, every step takes the nearest ones (to the robot and its previous plan), so a
     scene of 1,000 obstacles costs what one of 16 does. An obstacle outside the slots is not
@@ -192,8 +192,8 @@ def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str],
     """``functions`` as C code (CasADi ``CodeGenerator``) compiled to a shared library, cached in
     ``$KCPMPC_CACHE/compiled`` under the hash of the generated code, and ``load(path)`` of it
     (``external`` of a function, ``nlpsol`` of an NLP's functions); ``fallback`` when no
-    compiler works. Built at -O1: as fast as -O2 on the MPC's data function (0.016 ms), in a
-    quarter of the build time.
+    compiler works. Built at -O1: as fast as -O2 on the MPC's data function (0.020 ms hot,
+    0.044 ms with cold caches, dynamic_sequence), in about half the build time.
 
     A cached library is loaded only when verified, so a library planted in the cache is never
     loaded: the directory (created 0700), the library and its sidecar ``<name>.sha256`` must

@@ -96,11 +96,22 @@ class QPStructure:
     p_varies: bool
 
     def __post_init__(self):
+        self._composed: "OrderedDict[str, Tuple[ca.Function, ca.Function]]" = OrderedDict()
         self.data, self.codegen = self.composed(None)
 
     def composed(self, post: Optional[ca.Function]) -> Tuple[ca.Function, ca.Function]:
         """(straight-line SX function, function for code generation) of theta -> the outputs of
-        ``post`` applied to (q, A, minus_g0, P), then G and g; ``post`` None keeps the six."""
+        ``post`` applied to (q, A, minus_g0, P), then G and g; ``post`` None keeps the six. Kept
+        for an equal ``post`` (by its serialisation: the MPCs of one problem and back-end share
+        them)."""
+        key = "" if post is None else post.serialize()
+        if key not in self._composed:
+            self._composed[key] = self._compose(post)
+            while len(self._composed) > SHARED_PROBLEMS:
+                self._composed.popitem(last=False)
+        return self._composed[key]
+
+    def _compose(self, post: Optional[ca.Function]) -> Tuple[ca.Function, ca.Function]:
         a = self.assemble
         args = [ca.SX.sym(a.name_in(i), a.sparsity_in(i)) for i in range(a.n_in())]
         outs = a(*args)
@@ -300,9 +311,10 @@ class MPCProblem:
         ``condense`` (theta -> the inputs' blocks of G, zbar_1..zbar_N) is an MX graph: the
         rollout and the Jacobians one ``mapaccum`` loop, the condensing one small function called
         N (N + 1) / 2 times; ``assemble`` (theta, G's blocks, zbar -> q, A, minus_g0, P, G, g) is
-        straight-line. Compiled, the step's data costs 0.020 ms hot and 0.046 ms with cold caches,
-        against 0.016 and 0.064 ms for the whole problem inlined (700 kB of code, which must come
-        from memory at every step), dynamic_sequence, N = 10."""
+        straight-line. Compiled at -O1 (with DAQP's layout, dynamic_sequence, N = 10), the step's
+        data costs 0.020 ms hot and 0.044 ms with cold caches and builds in 3 s, against 0.022
+        and 0.102 ms and 7 s for the whole problem inlined (790 kB of code, which must come from
+        memory at every step)."""
         N, m, p, n, nx = self.N, self.m, self.p, self.n_w, int(self.rollout.nnz_in(0))
         w, vecP, vecPbar = self.w, ca.vec(self._P_sym), ca.vec(self._Pbar_sym)
         zero_pw = [ca.DM.zeros(vecP.shape), ca.DM.zeros(n)]
