@@ -29,8 +29,12 @@ functions compiled to C (``MPCSettings(compile=True)``, cached in ``$KCPMPC_CACH
 run builds them, for a minute or more); the default back-end is then timed a second time on
 CasADi's virtual machine in the same runs (key ``qp_vm``).
 
+``--cpu K`` pins the process to one CPU for the whole run (Linux): the figures the README cites
+are taken so, because a process that moves between cores finds its caches cold.
+
     python benchmarks/timing.py [--json OUT] [--figure PNG] [--steps 200] [--repeats 3]
                                 [--seed 0] [--quick] [--backends daqp osqp piqp] [--compile]
+                                [--cpu K]
 """
 from __future__ import annotations
 
@@ -88,7 +92,16 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="horizons of the scaling sweep (default 10 20 30; --quick 10 20)")
     p.add_argument("--scaling-steps", type=int, default=None,
                    help="steps per scaling configuration (default 150, --quick 30)")
+    p.add_argument("--cpu", type=int, default=None,
+                   help="run pinned to this CPU (os.sched_setaffinity; Linux): a process that moves "
+                   "between cores finds its caches cold (measured: the default back-end 0.172 -> "
+                   "0.150 ms median, the NLP 3.62 -> 3.48 ms)")
     args = p.parse_args(argv)
+    if args.cpu is not None:
+        if not hasattr(os, "sched_setaffinity"):
+            p.error("--cpu needs os.sched_setaffinity (Linux)")
+        if args.cpu not in os.sched_getaffinity(0):
+            p.error(f"--cpu {args.cpu}: not one of this process's CPUs {sorted(os.sched_getaffinity(0))}")
     q = args.quick
     args.steps = args.steps or (40 if q else 200)
     args.repeats = args.repeats or (1 if q else 3)
@@ -119,8 +132,10 @@ def cpu_info() -> dict:
     except OSError:
         pass
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    pinned = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
     return {"model": name or platform.machine(), "count": os.cpu_count(),
-            "python": platform.python_version(), "load_average_1min_at_end": load}
+            "python": platform.python_version(), "load_average_1min_at_end": load,
+            "affinity": pinned}
 
 
 def stats(values) -> dict:
@@ -431,6 +446,8 @@ def figure(out, samples, path):
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    if args.cpu is not None:
+        os.sched_setaffinity(0, {args.cpu})
     logging.getLogger("kcpmpc").setLevel(logging.ERROR)  # per-step reference/fallback warnings
     setups, runs = closed_loop(args)
     out = summarize(args, setups, runs)

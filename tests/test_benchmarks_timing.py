@@ -2,6 +2,7 @@
 (keys and positive numbers only: wall-clock thresholds belong in the benchmark, not a test)."""
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -15,9 +16,10 @@ def positive(v):
 
 def test_timing_quick_writes_the_json_and_figure(tmp_path):
     out = tmp_path / "timing.json"
+    pin = ["--cpu", str(max(os.sched_getaffinity(0)))] if hasattr(os, "sched_getaffinity") else []
     proc = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--steps", "10", "--json", str(out),
                            "--scaling-obstacles", "1", "3", "--scaling-horizons", "10",
-                           "--scaling-steps", "5"],
+                           "--scaling-steps", "5", *pin],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert str(out) in proc.stdout
@@ -43,6 +45,8 @@ def test_timing_quick_writes_the_json_and_figure(tmp_path):
         assert positive(data[key]), key
     assert data["horizon"] == 10 and data["lift_dim"] == 11
     assert data["cpu"]["model"] and data["cpu"]["count"] >= 1
+    if pin:  # the run says where it ran
+        assert data["cpu"]["affinity"] == [int(pin[1])]
     assert set(data["per_scenario"]) == {"single_obstacle", "dynamic_sequence"}
     for per in data["per_scenario"].values():
         assert 0 < per["qp"]["n_steps"] <= 10 and 0 < per["nlp"]["n_steps"] <= 10
