@@ -104,7 +104,10 @@ class QPStructure:
         ``post`` applied to (q, A, minus_g0, P), then G and g; ``post`` None keeps the six. Kept
         for an equal ``post`` (by its serialisation: the MPCs of one problem and back-end share
         them)."""
-        key = "" if post is None else post.serialize()
+        try:
+            key = "" if post is None else post.serialize()
+        except RuntimeError:  # a function that cannot be serialised (a callback): not kept
+            return self._compose(post)
         if key not in self._composed:
             self._composed[key] = self._compose(post)
             while len(self._composed) > SHARED_PROBLEMS:

@@ -117,6 +117,18 @@ def test_layout_gives_the_generic_updates_steps(model, system):
     np.testing.assert_allclose(fast_res.y, plain_res.y, rtol=0, atol=1e-8)
 
 
+def test_a_layout_with_a_sparse_output_is_refused_by_name(model, system):
+    import casadi as ca
+
+    class SparseLayout(DAQPBackend):
+        def layout(self, P, A, l, u):
+            q, Px = ca.MX.sym("q", P.size1()), ca.MX.sym("P", P)
+            return ca.Function("bad", [q, ca.MX.sym("A", A), ca.MX.sym("g", A.size1()), Px],
+                               [2 * Px], ["q", "A", "g", "P"], ["H_sparse"])
+    with pytest.raises(ValueError, match="'H_sparse' must be dense"):
+        make(model, system, SparseLayout)
+
+
 def small_qp():
     """A QP with general rows, bound rows of entries -2 (pressed by q) and 0.5, an equality."""
     import scipy.sparse as sp
