@@ -355,7 +355,10 @@ class MPCProblem:
         minus_g0 = ca.vertcat(-(ca.mtimes(Js_P, g) + s0), ca.DM.zeros(rest.shape[0]))
         assemble = ca.Function("qp_assemble", [th, Gs, Zs], [q, A, minus_g0, P, ca.densify(G), g],
                                ["theta", "G_U", "zbar"], ["q", "A", "minus_g0", "P", "G", "g"])
-        return condense, assemble, ca.depends_on(P, ca.vertcat(th, ca.vec(Gs), ca.vec(Zs)))
+        # P varies when it depends on theta or zbar, or on G and G on theta (not: a linear model)
+        varies = ca.depends_on(P, ca.vertcat(th, ca.vec(Zs))) or (
+            ca.depends_on(P, ca.vec(Gs)) and ca.depends_on(GU, theta))
+        return condense, assemble, varies
 
     def nlp(self):
         """(problem dict for ``nlpsol``, lbg, ubg, lbw, ubw)."""

@@ -479,6 +479,18 @@ def test_condensed_data_is_the_jacobians_of_the_rolled_out_problem(bilinear, sys
                 assert np.abs(a - b).max() <= 1e-12 * scale, name
 
 
+@pytest.mark.parametrize("kind, varies", [("edmd", False), ("bilinear", True)])
+def test_the_condensed_hessian_varies_only_with_a_time_varying_model(models, system, kind, varies):
+    """A linear model's condensed Hessian is constant (the back-end is given it once), a bilinear
+    one's changes with the plan it is linearised along."""
+    mpc = make_mpc(models[kind], system, [CIRCLE], solver="daqp", solver_options={})
+    qp = mpc.problem.qp_data()
+    assert qp.p_varies is varies
+    rng = np.random.default_rng(0)
+    P = [np.asarray(ca.densify(qp.data(rng.normal(size=mpc.problem.n_theta))[3]).full()) for _ in range(2)]
+    assert bool(np.abs(P[0] - P[1]).max() > 1e-9) is varies
+
+
 @pytest.mark.parametrize("solver, formulation", [("osqp", "sparse"), ("daqp", "condensed")])
 def test_compiled_data_function_gives_the_same_steps(bilinear, system, tmp_path, monkeypatch,
                                                      solver, formulation):
