@@ -65,8 +65,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from .reference import (_LOOKAHEAD_FRACTIONS, _Grid, _arc_lengths, _as_point, _point_at, _project,
-                        ReferenceGenerator)
+from .grid import _Grid, _arc_lengths, _point_at, _project
+from .reference import _LOOKAHEAD_FRACTIONS, ReferenceGenerator, _as_point
 from .validation import check_number
 
 __all__ = ["CarReference", "car_reference_options"]

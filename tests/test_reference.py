@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from kcpmpc.obstacles import Circle, ObstacleSet, Polygon, Workspace
-from kcpmpc.reference import ReferenceGenerator, TargetOnlyReference, _project
+from kcpmpc.grid import _project
+from kcpmpc.reference import ReferenceGenerator, TargetOnlyReference
 
 DT, STEP = 0.1, 0.05   # simulated single integrator: 0.5 m/s at most
 
