@@ -264,7 +264,8 @@ class MPCProblem:
     def qp_data(self) -> QPStructure:
         """The QP's sparse data from the expressions (exact: the problem is quadratic in w with
         the half-space safety function), as one function of theta, with the bounds as identity
-        rows. Derived once per problem (the Jacobians cost seconds); its arrays are read-only."""
+        rows. Derived once per problem (the sparse form's Jacobians cost seconds); its arrays are
+        read-only."""
         if self._qp is None:
             self._qp = self._derive_qp()
         return self._qp

@@ -311,9 +311,9 @@ class DAQPBackend:
         """The step's data in DAQP's own arrays, as a CasADi function of the MPC's data (q, A,
         minus_g0 and P for the patterns ``P`` and ``A``, the rows' bounds l + minus_g0 and
         u + minus_g0): H dense, f, the general rows of A (n x rows: DAQP's row-major), the upper
-        and lower bounds and A's entries of the bound rows. The MPC composes it with its data
-        function (``kcpmpc.protocols.QPBackend``), so that ``update_layout`` hands DAQP the
-        function's output buffers with no copy or index in Python."""
+        and lower bounds, and the duals' scale (``_Rows.dual_scale``). The MPC composes it with
+        its data function (``kcpmpc.protocols.QPBackend``), so that ``update_layout`` hands DAQP
+        the function's output buffers with no copy or index in Python."""
         rows = _Rows(_sparsity_pattern(A), l, u)
         n, general = P.size1(), rows.general_rows.tolist()
         q, Ax = ca.MX.sym("q", n), ca.MX.sym("A", A)
