@@ -185,22 +185,21 @@ class _Rows:
         self.dual_at[self.general_rows] = n + np.arange(len(self.general_rows))
         self.A = A
 
-    def bounds(self, Ax, l, u, xl, xu):
-        """Fill the variable bounds xl, xu (n,) (infinite where a variable has no bound row)."""
-        a = Ax[self.bound_nz]
+    def bounds(self, a, l, u, xl, xu, where=np.where) -> None:
+        """Fill the variable bounds xl, xu (n,) from A's entries of the bound rows ``a``
+        (``Ax[bound_nz]``) and the rows' bounds l, u: l / a and u / a, swapped where a < 0. The
+        same code for numpy arrays and, with ``where=casadi.if_else``, CasADi expressions (a
+        back-end's ``layout``); xl, xu keep their values (infinite) where no row bounds a variable."""
         lo, hi = l[self.bound_rows] / a, u[self.bound_rows] / a
-        if a.min(initial=1.0) > 0:
-            xl[self.bound_cols], xu[self.bound_cols] = lo, hi
-        else:
-            neg = a < 0
-            xl[self.bound_cols] = np.where(neg, hi, lo)
-            xu[self.bound_cols] = np.where(neg, lo, hi)
+        neg = a < 0
+        xl[self.bound_cols] = where(neg, hi, lo)
+        xu[self.bound_cols] = where(neg, lo, hi)
 
-    def dual_scale(self, bound_entries) -> np.ndarray:
-        """The factor from a dual in the solvers' order to the row's: 1 / A's entry for a bound
-        row (``bound_entries = Ax[bound_nz]``), 1 for a general row."""
-        scale = np.ones(self.m)
-        scale[self.bound_rows] = 1.0 / np.asarray(bound_entries, float)
+    def dual_scale(self, a, scale):
+        """The factor from a dual in the solvers' order to the row's, written into ``scale``
+        (ones, m; numpy or CasADi) and returned: 1 / A's entry ``a`` (``Ax[bound_nz]``) for a bound
+        row, 1 for a general row."""
+        scale[self.bound_rows] = 1.0 / a
         return scale
 
     def row_duals(self, lam, scale) -> np.ndarray:
@@ -271,7 +270,7 @@ class DAQPBackend:
         self._model = daqp.Model()
         self._set_H(P.data)
         self._fill(self._l, self._u)
-        self._dual_scale = rows.dual_scale(self._Ax[rows.bound_nz])
+        self._dual_scale = rows.dual_scale(self._Ax[rows.bound_nz], np.ones(rows.m))
         exitflag, _ = self._model.setup(self._H, self._q, self._Ad, self._bu, self._bl, self._sense)
         if exitflag < 0:
             raise RuntimeError(f"DAQP setup failed (exit flag {exitflag})")
@@ -287,7 +286,7 @@ class DAQPBackend:
         rows, n = self._rows, self._rows.n
         Ad = self._Ad.ravel()
         Ad[self._a_flat] = self._Ax[self._a_sel]
-        rows.bounds(self._Ax, l, u, self._bl[:n], self._bu[:n])  # DAQP reads +-inf as no bound
+        rows.bounds(self._Ax[rows.bound_nz], l, u, self._bl[:n], self._bu[:n])  # DAQP: +-inf, no bound
         self._bl[n:] = l[self._general]
         self._bu[n:] = u[self._general]
 
@@ -297,7 +296,8 @@ class DAQPBackend:
         _keep(self, q=q, l=l, u=u, Ax=Ax)
         if l is not None or u is not None or Ax is not None:
             self._fill(self._l, self._u)
-        self._dual_scale = self._rows.dual_scale(self._Ax[self._rows.bound_nz])
+        if Ax is not None:
+            self._dual_scale = self._rows.dual_scale(self._Ax[self._rows.bound_nz], np.ones(self._rows.m))
         self._model.update(H=self._H if Px is not None else None, f=self._q,
                            A=self._Ad if Ax is not None else None, bupper=self._bu,
                            blower=self._bl)
@@ -321,12 +321,9 @@ class DAQPBackend:
         H = ca.densify(Px + Px.T - ca.diag(ca.diag(Px)))
         lrow, urow = ca.DM(np.asarray(l, float)) + minus_g0, ca.DM(np.asarray(u, float)) + minus_g0
         a = Ax.nz[rows.bound_nz.tolist()]
-        lo, hi = lrow[rows.bound_rows.tolist()] / a, urow[rows.bound_rows.tolist()] / a
         xl, xu = ca.MX(ca.DM.ones(n) * -np.inf), ca.MX(ca.DM.ones(n) * np.inf)
-        xl[rows.bound_cols.tolist()] = ca.if_else(a < 0, hi, lo)
-        xu[rows.bound_cols.tolist()] = ca.if_else(a < 0, lo, hi)
-        scale = ca.MX(ca.DM.ones(A.size1()))
-        scale[rows.bound_rows.tolist()] = 1 / a
+        rows.bounds(a, lrow, urow, xl, xu, where=ca.if_else)
+        scale = rows.dual_scale(a, ca.MX(ca.DM.ones(A.size1())))
         return ca.Function("daqp_layout", [q, Ax, minus_g0, Px],
                            [H, q, ca.densify(Ax.T[:, general]), ca.vertcat(xu, urow[general]),
                             ca.vertcat(xl, lrow[general]), scale],
@@ -391,7 +388,8 @@ class PIQPBackend:
         self._Aeq.data[self._eq_pos] = self._Ax[self._eq_sel]
         self._G.data[self._in_pos] = self._Ax[self._in_sel]
         xl, xu = np.full(rows.n, -_INF), np.full(rows.n, _INF)
-        rows.bounds(self._Ax, np.clip(self._l, -_INF, _INF), np.clip(self._u, -_INF, _INF), xl, xu)
+        rows.bounds(self._Ax[rows.bound_nz], np.clip(self._l, -_INF, _INF), np.clip(self._u, -_INF, _INF),
+                    xl, xu)
         b = self._l[rows.eq_rows]
         hl = np.clip(self._l[rows.in_rows], -_INF, _INF)
         hu = np.clip(self._u[rows.in_rows], -_INF, _INF)
@@ -420,7 +418,8 @@ class PIQPBackend:
         lam_x = np.asarray(res.z_bu, float) - np.asarray(res.z_bl, float)
         lam_in = np.asarray(res.z_u, float) - np.asarray(res.z_l, float)
         lam_rows = np.concatenate([np.asarray(res.y, float), lam_in])
-        y = rows.row_duals(np.concatenate([lam_x, lam_rows]), rows.dual_scale(self._Ax[rows.bound_nz]))
+        y = rows.row_duals(np.concatenate([lam_x, lam_rows]),
+                           rows.dual_scale(self._Ax[rows.bound_nz], np.ones(rows.m)))
         return _checked(mapping.get(status, Status.FALLBACK_NUMERICAL), res.info.iter, res.x, y)
 
 
