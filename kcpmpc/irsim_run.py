@@ -22,14 +22,13 @@ from tqdm.auto import tqdm
 
 from . import __version__
 from .cbf import CBFQP
-from .conformal import ConformalCalibrator, HorizonCalibrator
 from .irsim import IRSimPlant, IRSimWorld, random_world_spec, record_data, variant, world_from_dict
 from .lifting import LIFT_NAMES, fit_model, load_model
 from .mpc import MPCSettings
 from .reference import ReferenceGenerator
-from .simulation import (CALIBRATION_STEPS, CONTROLLERS, Calibration, RunResult, _code_fingerprint,
-                         cached_model, common_slots, episode_groups, horizon_errors, make_controller,
-                         run_scenario)
+from .simulation import (CALIBRATION_STEPS, CONTROLLERS, Calibration, RunResult, _calibrators,
+                         _code_fingerprint, cached_model, common_slots, horizon_errors,
+                         make_controller, run_scenario)
 
 __all__ = ["PEERS", "ALL_CONTROLLERS", "peer_applies", "world_model", "model_from_file", "calibrate_world",
            "calibration_worlds", "run_world", "result_dict"]
@@ -74,12 +73,7 @@ def calibrate_world(model, world: IRSimWorld, n_worlds: int = 30, seed: int = 10
         x_true.append(res.trajectory[1:])
         x_pred.append(res.predictions)
         multi.append(horizon_errors(model, res.trajectory, res.inputs, horizon, (0, 1)))
-    one = ConformalCalibrator(norm_indices=[0, 1]).fit(np.vstack(x_true), np.vstack(x_pred),
-                                                       groups=episode_groups(x_pred))
-    errors = np.vstack(multi)
-    hor = (HorizonCalibrator(horizon, method="union", norm_indices=[0, 1])
-           .fit_scores(errors, groups=episode_groups(multi)) if len(errors) else None)
-    return Calibration(one, hor)
+    return Calibration(*_calibrators(x_true, x_pred, multi, [0, 1], horizon))
 
 
 def world_model(world: IRSimWorld, lift: str = "bilinear", dim: Optional[int] = None, seed: int = 0,

@@ -440,13 +440,23 @@ def _fit_calibration(model, episodes: Trajectories, predictions: List[np.ndarray
                      obtained: dict) -> Calibration:
     """Conformal scores of recorded episodes: the one-step position errors of ``predictions``
     (one array per episode) and the i-step-ahead errors of the model rolled out along them."""
-    x_true = np.vstack([x[1:] for x in episodes.states])
     multi = [horizon_errors(model, x, u, horizon, pos) for x, u in zip(episodes.states, episodes.inputs)]
-    one = ConformalCalibrator(norm_indices=pos).fit(x_true, np.vstack(predictions),
-                                                    groups=episode_groups(predictions))
-    hor = (HorizonCalibrator(horizon, method="union", norm_indices=pos)
-           .fit_scores(np.vstack(multi), groups=episode_groups(multi)) if sum(map(len, multi)) else None)
+    one, hor = _calibrators([x[1:] for x in episodes.states], predictions, multi, pos, horizon)
     return Calibration(one, hor, obtained=obtained)
+
+
+def _calibrators(x_true: Sequence[np.ndarray], predictions: Sequence[np.ndarray],
+                 multi: Optional[Sequence[np.ndarray]], pos, horizon: Optional[int]):
+    """The one-step and the horizon-wise calibrator (None without horizon errors) fitted on
+    per-episode arrays: true next states, one-step predictions, i-step-ahead errors; the episode
+    is each score's group (the calibrators' effective sample size)."""
+    one = ConformalCalibrator(norm_indices=pos).fit(np.vstack(x_true), np.vstack(predictions),
+                                                    groups=episode_groups(predictions))
+    hor = None
+    if horizon and multi is not None and sum(map(len, multi)):
+        hor = HorizonCalibrator(horizon, method="union", norm_indices=pos).fit_scores(
+            np.vstack(multi), groups=episode_groups(multi))
+    return one, hor
 
 
 def calibration_task(like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
@@ -492,15 +502,8 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
     tasks = [(model, s, controller, delta, seed + i, max_steps, horizon, plant_factory, settings)
              for i, s in enumerate(scenarios)]
     episodes = parallel_map(_factory_episode, tasks, jobs, desc="calibration runs", progress=progress)
-    one = ConformalCalibrator(norm_indices=pos).fit(np.vstack([e[0] for e in episodes]),
-                                                    np.vstack([e[1] for e in episodes]),
-                                                    groups=episode_groups([e[1] for e in episodes]))
-    hor = None
-    if horizon:
-        errors = np.vstack([e[2] for e in episodes])
-        if len(errors):
-            hor = HorizonCalibrator(horizon, method="union", norm_indices=pos).fit_scores(
-                errors, groups=episode_groups([e[2] for e in episodes]))
+    one, hor = _calibrators([e[0] for e in episodes], [e[1] for e in episodes],
+                            [e[2] for e in episodes] if horizon else None, pos, horizon)
     runs = {"n_scenarios": int(n_scenarios), "seed": int(seed), "controller": controller,
             "delta": float(delta), "max_steps": int(max_steps), "slots": list(settings.min_slots)}
     task = calibration_task(like, n_scenarios, seed, controller, delta, max_steps, horizon)
