@@ -11,31 +11,49 @@ episodes, ``kcpmpc sweep``'s runs, the benchmarks' sweeps). Every value of ``job
 kcpmpc installed (``pip install 'kcpmpc[cluster]'``) and, to share trained default models, the
 same ``$KCPMPC_CACHE`` (otherwise each worker trains its own: same numbers, more time).
 
-Tasks are functions of picklable arguments, packed with cloudpickle: what comes from the package is
-sent by reference (the worker imports it), what comes from a loose script (a benchmark, a user's
-file, ``__main__``: functions, classes, constants) by value, so a worker that has only kcpmpc
-installed can run it.
+Tasks are functions of picklable arguments, packed with cloudpickle (``_pack``): the package and
+every installed module are sent by reference (the worker imports its own kcpmpc), the rest by
+value, so a worker that has only kcpmpc installed can run them: ``__main__`` (a benchmark run as a
+script, a notebook), a spawned process's ``__mp_main__`` (the main script again under another name,
+which on a worker is the ``dask worker`` program, not the client's script) and any module loaded
+from a file outside the installation (a script's helper module). Packing registers those modules
+with ``cloudpickle.register_pickle_by_value`` for the duration of the pack, under one process-wide
+lock, by name (``sys.modules`` holds a spawned process's main module under both ``__main__`` and
+``__mp_main__``), and unregisters exactly the names it registered: concurrent and nested maps (a
+task that calls ``parallel_map`` on a worker, as a calibration does) never unregister a module
+twice or each other's.
 
 Failures: an exception in any task, including one unpacking it on the worker, stops the map at
 once (joblib cancels the tasks not started) and surfaces as one ``TaskError`` line naming the
-task; Ctrl-C cancels the same way. On Dask the workers are first checked to import kcpmpc (a task a
-worker cannot unpickle would otherwise stay pending for ever: distributed only logs it).
+task; Ctrl-C cancels the same way. On Dask the client first runs a probe on every worker
+(``client.run``, once per map, before any task): a worker that cannot import kcpmpc or has another
+version of it (``installed_kcpmpc``: version and source digest) is one ``TaskError`` line, not a
+task that stays pending for ever (distributed only logs one it cannot unpickle) or numbers from
+other code. A worker lost mid-map is Dask's to handle: it reschedules the worker's tasks (up to
+``distributed.scheduler.allowed-failures`` times, then one ``TaskError`` line: KilledWorker).
 ``timeout`` bounds each task's wall-clock time on the process and thread back-ends (joblib ignores
 it on Dask, with a warning; every closed-loop run is bounded by its step limit anyway).
 """
 from __future__ import annotations
 
 import functools
+import hashlib
 import importlib.util
 import os
 import sys
 import sysconfig
+import threading
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable, Iterator, List, Optional, Sequence, cast
+from typing import Any, Callable, Iterator, List, Optional, Sequence, Tuple, cast
 
 __all__ = ["TaskError", "parallel_map", "dask_cluster", "add_parallel_arguments", "check_jobs",
-           "one_thread"]
+           "one_thread", "installed_kcpmpc"]
+
+#: main modules: never importable by that name elsewhere (a worker's are its own program)
+_MAIN_NAMES = ("__main__", "__mp_main__")
+#: held from registering the script modules for pickling by value to unregistering them
+_PACK_LOCK = threading.RLock()
 
 
 def one_thread():
@@ -59,12 +77,16 @@ def _first_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
 
 
-def _is_script(module) -> bool:
-    """Whether a worker may be unable to import ``module``: a file that is not the package, not an
-    installed or standard-library module (``__main__`` is cloudpickled by value anyway)."""
-    name = getattr(module, "__name__", "__main__")
+def _by_value(module) -> bool:
+    """Whether ``module`` goes by value: a main module, or a file that is not the package, not an
+    installed or standard-library module (which a worker may not have)."""
+    name = getattr(module, "__name__", None)
     path = getattr(module, "__file__", None)
-    if name == "__main__" or name.split(".")[0] == "kcpmpc" or not path:
+    if not isinstance(name, str) or sys.modules.get(name) is not module:
+        return False   # not importable under its name: cloudpickle sends its objects by value
+    if name in _MAIN_NAMES:
+        return True
+    if name.split(".")[0] == "kcpmpc" or not path:
         return False
     resolved = Path(path).resolve()
     return not any(resolved.is_relative_to(root) for root in _install_roots())
@@ -76,19 +98,25 @@ def _install_roots() -> List[Path]:
             for k in ("purelib", "platlib", "stdlib", "platstdlib")]
 
 
-def _pack(fn: Callable, tasks: Sequence[tuple]):
-    """``fn`` and every task's arguments as cloudpickle bytes, with every loaded script module
-    pickled by value: a worker needs only kcpmpc (and the libraries) to run them."""
+def _pack(fn: Callable, tasks: Sequence[tuple]) -> Tuple[bytes, List[bytes]]:
+    """``fn`` and every task's arguments as cloudpickle bytes, the script modules (``_by_value``)
+    pickled by value: a worker needs only kcpmpc (and the libraries) to run them.
+
+    The registration is process-wide (cloudpickle keeps a set of module names), so it is done
+    under ``_PACK_LOCK`` and by name, and undone for exactly the names this call added: a name
+    registered before (by the caller, or by an enclosing pack) stays registered."""
     import cloudpickle
 
-    scripts = [m for m in list(sys.modules.values()) if _is_script(m)]
-    for m in scripts:
-        cloudpickle.register_pickle_by_value(m)
-    try:
-        return cloudpickle.dumps(fn), [cloudpickle.dumps(t) for t in tasks]
-    finally:
-        for m in scripts:
-            cloudpickle.unregister_pickle_by_value(m)
+    with _PACK_LOCK:
+        registered = cloudpickle.list_registry_pickle_by_value()
+        added = sorted({m.__name__ for m in list(sys.modules.values()) if _by_value(m)} - registered)
+        try:
+            for name in added:
+                cloudpickle.register_pickle_by_value(sys.modules[name])
+            return cloudpickle.dumps(fn), [cloudpickle.dumps(t) for t in tasks]
+        finally:
+            for name in set(added) & cloudpickle.list_registry_pickle_by_value():
+                cloudpickle.unregister_pickle_by_value(sys.modules[name])
 
 
 class _Task:
@@ -113,21 +141,61 @@ class _Task:
                             f"{_first_line(exc)}") from None
 
 
-def _check_dask_workers() -> None:
-    """On a Dask back-end, every worker must import kcpmpc: a task the worker cannot unpickle
-    would stay pending forever (distributed only logs it), so fail at once instead."""
-    from joblib.parallel import get_active_backend
+def installed_kcpmpc() -> Tuple[str, str]:
+    """This process's kcpmpc: its version and a digest of its source files (the package's
+    ``.py`` files, by relative path), which the Dask probe compares with each worker's."""
+    from . import __version__
 
-    backend = get_active_backend()[0]
+    return __version__, _source_digest()
+
+
+@functools.lru_cache(maxsize=1)
+def _source_digest() -> str:
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()[:12]
+
+
+def _in_dask_worker() -> bool:
+    try:
+        from distributed import get_worker
+        get_worker()
+    except (ImportError, ValueError):
+        return False
+    return True
+
+
+def _check_dask_workers(backend) -> None:
+    """On a Dask back-end, every worker must import this kcpmpc (``installed_kcpmpc``): a task a
+    worker cannot unpickle would stay pending for ever (distributed only logs it), another
+    version computes other numbers. Checked from the client, before the tasks; a map nested in a
+    task (on a worker) runs on workers the client has checked."""
     client = getattr(backend, "client", None)
-    if type(backend).__name__ != "DaskDistributedBackend" or client is None:
+    if type(backend).__name__ != "DaskDistributedBackend" or client is None or _in_dask_worker():
         return
     # a builtin as the probe: it unpickles on any worker, whatever is installed there
-    found = client.run(eval, "__import__('kcpmpc').__version__", on_error="return")
-    missing = sorted(w for w, v in found.items() if not isinstance(v, str))
+    found = client.run(eval, "__import__('kcpmpc.parallel').parallel.installed_kcpmpc()",
+                       on_error="return")
+    missing = sorted(w for w, v in found.items() if isinstance(v, ImportError))
     if missing:
         raise TaskError(f"kcpmpc cannot be imported on the Dask worker(s) {', '.join(missing)}: "
                         "install it there (pip install kcpmpc)")
+    here = installed_kcpmpc()
+    other = {w: v for w, v in found.items() if not isinstance(v, (tuple, list)) or tuple(v) != here}
+    if other:
+        seen = sorted({_describe(v) for v in other.values()})
+        raise TaskError(f"the Dask worker(s) {', '.join(sorted(other))} have another kcpmpc "
+                        f"({'; '.join(seen)}) than this process ({_describe(here)}): install the "
+                        "same kcpmpc on every worker")
+
+
+def _describe(identity) -> str:
+    """``installed_kcpmpc``'s answer in words (an older kcpmpc has no such function)."""
+    if isinstance(identity, BaseException):
+        return f"without installed_kcpmpc: {_first_line(identity)}"
+    return f"{identity[0]}, source {identity[1]}"
 
 
 def parallel_map(fn: Callable, tasks: Sequence[tuple], jobs: Optional[int] = None,
@@ -146,14 +214,15 @@ def parallel_map(fn: Callable, tasks: Sequence[tuple], jobs: Optional[int] = Non
     from joblib import effective_n_jobs
     from joblib.parallel import get_active_backend
 
-    _check_dask_workers()
     backend = get_active_backend()[0]
+    _check_dask_workers(backend)
     remote = type(backend).__name__ == "DaskDistributedBackend" or effective_n_jobs(jobs) != 1
+    args: Sequence[Any] = tasks
     if remote:   # other processes: packed, script code by value
         fn_blob, args = _pack(fn, tasks)
         call = _Task(fn, fn_blob, desc, len(tasks))
     else:        # joblib runs them here, one after another: as they are (no copies)
-        call, args = _Task(fn, None, desc, len(tasks)), tasks
+        call = _Task(fn, None, desc, len(tasks))
     results: List[Any] = [None] * len(tasks)
     # results as they finish where the back-end can (loky, threads, dask); Ray's returns a list
     streams = getattr(backend, "supports_return_generator", False)
