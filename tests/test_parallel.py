@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import joblib
@@ -90,6 +92,61 @@ def test_a_script_function_travels_by_value(tmp_path):
     spec.loader.exec_module(module)
     out = parallel_map(module.task, [(1,), (2,)], 2, progress=False)
     assert [v for v, _ in out] == [11, 12] and os.getpid() not in {p for _, p in out}
+
+
+def _loose_module(tmp_path, name):
+    script = tmp_path / f"{name}.py"
+    script.write_text("import os\nOFFSET = 10\ndef task(x):\n    return x + OFFSET, os.getpid()\n")
+    spec = importlib.util.spec_from_file_location(name, script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_script_module_under_two_names_is_registered_once(tmp_path, monkeypatch):
+    """Issue 29's condition: one script module in ``sys.modules`` under two names (a spawned
+    worker's ``__main__`` and ``__mp_main__``) was registered by value and unregistered twice,
+    and the second unregistering raised."""
+    import cloudpickle
+
+    module = _loose_module(tmp_path, "loose_script_two_names")
+    monkeypatch.setitem(sys.modules, "loose_script_two_names", module)
+    monkeypatch.setitem(sys.modules, "loose_script_alias", module)
+    before = cloudpickle.list_registry_pickle_by_value()
+    out = parallel_map(module.task, [(1,), (2,)], 2, progress=False)
+    assert [v for v, _ in out] == [11, 12] and os.getpid() not in {p for _, p in out}
+    assert cloudpickle.list_registry_pickle_by_value() == before
+
+
+def test_a_module_registered_by_the_caller_stays_registered(tmp_path, monkeypatch):
+    import cloudpickle
+
+    module = _loose_module(tmp_path, "loose_script_registered")
+    monkeypatch.setitem(sys.modules, "loose_script_registered", module)
+    cloudpickle.register_pickle_by_value(module)
+    try:
+        assert [v for v, _ in parallel_map(module.task, [(1,)], 2, progress=False)] == [11]
+        assert "loose_script_registered" in cloudpickle.list_registry_pickle_by_value()
+    finally:
+        cloudpickle.unregister_pickle_by_value(module)
+
+
+def test_concurrent_maps_pack_script_modules_safely(tmp_path, monkeypatch):
+    """Maps packed at once from several threads (each registers the script modules for the
+    pack) neither fail nor leave a module registered."""
+    import cloudpickle
+
+    module = _loose_module(tmp_path, "loose_script_threads")
+    monkeypatch.setitem(sys.modules, "loose_script_threads", module)
+    before = cloudpickle.list_registry_pickle_by_value()
+
+    def maps(k):
+        with joblib.parallel_config(backend="threading"):
+            return [parallel_map(module.task, [(k,), (j,)], 2, progress=False)[0][0] for j in range(20)]
+
+    with ThreadPoolExecutor(4) as pool:
+        assert list(pool.map(maps, range(4))) == [[10 + k] * 20 for k in range(4)]
+    assert cloudpickle.list_registry_pickle_by_value() == before
 
 
 def test_dask_without_address_is_a_no_op():
