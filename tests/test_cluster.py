@@ -171,6 +171,14 @@ def _kill_group(proc: subprocess.Popen) -> None:
             continue
 
 
+def _scheduler_address(file: Path):
+    """The address in a scheduler file, None until it is written whole."""
+    try:
+        return json.loads(file.read_text())["address"]
+    except (OSError, ValueError, KeyError):
+        return None
+
+
 @pytest.fixture(scope="module")
 def cli_cluster(tmp_path_factory, model_cache):
     """``dask scheduler`` on 127.0.0.1 at a free port (``--port 0``, the address read from its
@@ -185,27 +193,26 @@ def cli_cluster(tmp_path_factory, model_cache):
            "MPLBACKEND": "Agg"}
     file = folder / "scheduler.json"
     procs = []
-    try:
-        procs.append(subprocess.Popen(
-            [str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-             "--scheduler-file", str(file)], cwd=folder, env=env, start_new_session=True,
-            stdout=subprocess.DEVNULL, stderr=open(folder / "scheduler.log", "w")))
-        deadline = time.monotonic() + START_S
-        while not file.exists() or not file.read_text().strip():
-            assert procs[0].poll() is None and time.monotonic() < deadline, "the scheduler did not start"
-            time.sleep(0.2)
-        address = json.loads(file.read_text())["address"]
-        assert address.startswith("tcp://127.0.0.1:")
-        procs.append(subprocess.Popen(
-            [str(dask), "worker", address, "--nworkers", "2", "--nthreads", "1", "--no-dashboard"],
-            cwd=folder, env=env, start_new_session=True, stdout=subprocess.DEVNULL,
-            stderr=open(folder / "worker.log", "w")))
-        with distributed.Client(address, timeout=START_S) as c:
-            c.wait_for_workers(2, timeout=START_S)
-        yield address, env
-    finally:
-        for proc in reversed(procs):
-            _kill_group(proc)
+    with open(folder / "scheduler.log", "w") as slog, open(folder / "worker.log", "w") as wlog:
+        try:
+            procs.append(subprocess.Popen(
+                [str(dask), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                 "--scheduler-file", str(file)], cwd=folder, env=env, start_new_session=True,
+                stdout=subprocess.DEVNULL, stderr=slog))
+            deadline = time.monotonic() + START_S
+            while (address := _scheduler_address(file)) is None:
+                assert procs[0].poll() is None and time.monotonic() < deadline, "the scheduler did not start"
+                time.sleep(0.2)
+            assert address.startswith("tcp://127.0.0.1:")
+            procs.append(subprocess.Popen(
+                [str(dask), "worker", address, "--nworkers", "2", "--nthreads", "1", "--no-dashboard"],
+                cwd=folder, env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=wlog))
+            with distributed.Client(address, timeout=START_S) as c:
+                c.wait_for_workers(2, timeout=START_S)
+            yield address, env
+        finally:
+            for proc in reversed(procs):
+                _kill_group(proc)
 
 
 def _strip_results(path) -> dict:
