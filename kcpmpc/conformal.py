@@ -60,6 +60,7 @@ noise), where m = n is the right answer; its i-step-ahead errors, whose windows 
 """
 from __future__ import annotations
 
+import inspect
 import math
 import numbers
 from fractions import Fraction
@@ -100,7 +101,7 @@ def _exact_level(value: Any, name: str) -> Fraction:
     if not is_number(value):
         raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")
     if isinstance(value, numbers.Rational):
-        level = Fraction(value.numerator, value.denominator)
+        level = Fraction(int(value.numerator), int(value.denominator))
     else:
         x = float(value)
         if not math.isfinite(x):
@@ -153,7 +154,7 @@ def _check_norm_indices(norm_indices: Any, n_x: int) -> np.ndarray | slice:
     except TypeError:
         raise ValueError(f"norm_indices must be None or a sequence of state indices, "
                          f"got {norm_indices!r}") from None
-    ok = all(is_number(i) and isinstance(i, numbers.Integral) and 0 <= i < n_x for i in idx)
+    ok = all(is_number(i) and isinstance(i, numbers.Integral) and 0 <= int(i) < n_x for i in idx)
     if not idx or not ok or len(set(idx)) != len(idx):
         raise ValueError(f"norm_indices must be distinct indices in [0, {n_x}) (or None), "
                          f"got {norm_indices!r}")
@@ -389,7 +390,7 @@ def _margin(q: float, lipschitz: float, eps: float) -> float:
 # -- calibrators --------------------------------------------------------------------------------
 
 
-class _CalibratorMixin:
+class _CalibratorMixin(BaseEstimator):
     """Shared by the calibrators: ``fit`` from states, ``nonconformity`` and ``to_dict`` /
     ``from_dict`` with plain lists and floats (the constructor parameters and the calibration
     scores, from which ``fit_scores`` rebuilds every learned attribute).
@@ -398,6 +399,15 @@ class _CalibratorMixin:
     """
 
     _state_axes: tuple = ("n", "n_x")
+    guarantee: str
+    pac_delta: float
+    norm_indices: Sequence[int] | None
+    scores_: np.ndarray
+    groups_: np.ndarray | None
+
+    def fit_scores(self, scores: Any, groups: Any = None) -> Any:
+        """Calibrate on nonconformity scores (each subclass's own shapes); returns self."""
+        raise NotImplementedError
 
     def fit(self, x_true: Any, x_pred: Any = None, groups: Any = None):
         """Calibrate on true and predicted states (shape ``_state_axes``: (n, n_x) for
@@ -440,7 +450,7 @@ class _CalibratorMixin:
         if not isinstance(d, dict) or d.get("class") != cls.__name__:
             raise ValueError(f"d must be a dict written by {cls.__name__}.to_dict")
         params = d.get("params", {})
-        known = cls._get_param_names()
+        known = list(inspect.signature(cls).parameters)
         if not isinstance(params, dict) or not set(params) <= set(known):
             raise ValueError(f"{cls.__name__} params must be an object with keys among {', '.join(known)}")
         params = dict(params)
@@ -492,7 +502,7 @@ class ConformalCalibrator(_CalibratorMixin, BaseEstimator):
         self.scores_ = _check_scores(scores).copy()
         self.groups_ = _check_groups(groups, self.scores_.size)
         self.n_samples_ = int(self.scores_.size)
-        self._taus = None
+        self._taus: float | None = None
         return self
 
     @property
@@ -597,7 +607,7 @@ class HorizonCalibrator(_CalibratorMixin, BaseEstimator):
         self.scores_ = s.copy()
         self.groups_ = _check_groups(groups, s.shape[0])
         self.n_samples_ = int(s.shape[0])
-        self._taus = None
+        self._taus: np.ndarray | None = None
         return self
 
     @property

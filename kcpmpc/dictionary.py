@@ -42,7 +42,7 @@ from .validation import check_number
 
 __all__ = ["NUMPY", "CASADI", "State", "Inputs", "Components", "Trig", "Map", "Polynomial", "Product",
            "RBF", "Saturation", "RateLimit", "Custom", "Dictionary", "register_feature", "FEATURES", "BLOCKS",
-           "angle_trig", "embedded_state", "monomials", "state_blocks"]
+           "angle_trig", "embedded_state", "monomials", "state_blocks", "free_features"]
 
 _FUNCTIONS = ("cos", "sin", "tan", "tanh", "exp", "log", "sqrt", "fabs")
 NUMPY = types.SimpleNamespace(cos=np.cos, sin=np.sin, tan=np.tan, tanh=np.tanh, exp=np.exp,
@@ -409,7 +409,7 @@ class Dictionary(TransformerMixin, BaseEstimator):
     def casadi_function(self) -> ca.Function:
         """g(x) -> z, or h(x, u) -> w for an input dictionary, as a CasADi ``Function`` (SX)."""
         x = ca.SX.sym("x", self.n_features_in_)
-        if not self.inputs:
+        if self.n_inputs_in_ is None:  # a state dictionary
             return ca.Function("g", [x], [self.symbolic(x)], ["x"], ["z"])
         u = ca.SX.sym("u", self.n_inputs_in_)
         return ca.Function("h", [x, u], [self.symbolic(x, u)], ["x", "u"], ["w"])
@@ -424,6 +424,22 @@ def state_blocks(angle_indices: Sequence[int] = (), product_indices: Sequence[in
         return [State()]
     return [State(), Trig(angles)] + [Product([Polynomial((int(s),), degree=int(product_degree)), Trig(angles)])
                                       for s in product_indices]
+
+
+def free_features(n_features: int, n_x: int, angle_indices: Sequence[int] = (),
+                  product_indices: Sequence[int] = (), product_degree: int = 1, label: str = "n_features") -> int:
+    """The lift dimension left after the state part of ``state_blocks`` for a state of dimension
+    ``n_x``: ``n_features - (n_x + 2 a (1 + s d))`` with a angles, s speeds and degree d (no
+    products without angles). A ValueError naming ``label`` if the state part does not fit."""
+    check_number(label, n_features, integer=True)
+    check_number("product_degree", product_degree, integer=True, at_least=1)
+    n_angles = len(angle_indices)
+    n_state = n_x + 2 * n_angles * (1 + len(product_indices) * int(product_degree))
+    if n_features < n_state:
+        raise ValueError(f"{label}: lift dimension {n_features} is smaller than the state part of the "
+                         f"lift ({n_state}: the state, cos/sin of each angle and their products with "
+                         f"the speeds)")
+    return int(n_features) - n_state
 
 
 #: every block class by name (for model files)

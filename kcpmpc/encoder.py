@@ -45,11 +45,11 @@ from sklearn.base import BaseEstimator, TransformerMixin
 from tqdm.auto import tqdm
 
 from .data import Trajectories, check_finite
-from .dictionary import CASADI, Dictionary, embedded_state, monomials, state_blocks
-from .lifting import KoopmanModel, register_model
+from .dictionary import CASADI, Dictionary, embedded_state, free_features, monomials, state_blocks
+from .lifting import KoopmanModel, lifted_input, register_lift, register_model, state_structure
 from .validation import check_number
 
-__all__ = ["MLPLift", "MLPKoopman"]
+__all__ = ["MLPLift", "MLPKoopman", "mlp_model", "mlp_bilinear_model"]
 
 
 class MLPLift(TransformerMixin, BaseEstimator):
@@ -88,21 +88,15 @@ class MLPLift(TransformerMixin, BaseEstimator):
         bad = [i for i in self.angle_indices if not 0 <= int(i) < n_x]
         if bad:
             raise ValueError(f"angle_indices {bad} out of range for a state of dimension {n_x}")
-        check_number("n_features", self.n_features, integer=True)
         bad = [i for i in self.product_indices if not 0 <= int(i) < n_x]
         if bad:
             raise ValueError(f"product_indices {bad} out of range for a state of dimension {n_x}")
-        degree = self.product_degree
-        check_number("product_degree", degree, integer=True, at_least=1)
-        n_state = n_x + 2 * len(self.angle_indices) * (1 + len(self.product_indices) * int(degree))
-        if self.n_features < n_state:
-            raise ValueError(f"lift dimension n_features={self.n_features} is smaller than the state "
-                             f"part of the lift ({n_state}: the state, cos/sin of each angle and "
-                             f"their products with the speeds)")
+        n_free = free_features(self.n_features, n_x, self.angle_indices, self.product_indices,
+                               self.product_degree)
         if (len(self.hidden) == 0 or
                 any(isinstance(h, bool) or int(h) != h or h < 1 for h in self.hidden)):
             raise ValueError(f"hidden must be a non-empty sequence of positive integers, got {self.hidden!r}")
-        return int(self.n_features) - n_state
+        return n_free
 
     def _layer_sizes(self, n_x: int) -> List[int]:
         return [n_x + len(self.angle_indices), *(int(h) for h in self.hidden), self._check_params(n_x)]
@@ -517,3 +511,22 @@ class MLPKoopman(KoopmanModel):
 
 
 register_model(MLPKoopman, MLPLift)
+
+
+def mlp_model(system, dim: int, seed: int, **options) -> MLPKoopman:
+    """The ``mlp`` model of a system: the MLP lift of its state structure, linear in u."""
+    return MLPKoopman(n_features=dim, random_state=seed, **state_structure(system), **options)
+
+
+def mlp_bilinear_model(system, dim: int, seed: int, **options) -> MLPKoopman:
+    """The ``mlp-bilinear`` model of a system: ``mlp`` with the system's lifted input coupled with
+    z (``mlp-input``: with ``learned_inputs=2`` learned input features as well)."""
+    inputs, input_degree = lifted_input(system)
+    return mlp_model(system, dim, seed, **{"bilinear": True, "inputs": inputs, "input_degree": input_degree,
+                                           **options})
+
+
+register_lift("mlp", mlp_model)
+register_lift("mlp-bilinear", mlp_bilinear_model)
+register_lift("mlp-input", lambda system, dim, seed, **o: mlp_bilinear_model(system, dim, seed,
+                                                                             **{"learned_inputs": 2, **o}))

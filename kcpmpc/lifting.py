@@ -12,8 +12,9 @@ term v * cos th is exact. Both lifts and the models export CasADi ``Function``s 
 """
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
-from typing import Dict, Optional, Sequence
+from typing import Callable, Dict, Optional, Sequence
 
 import casadi as ca
 import numpy as np
@@ -21,14 +22,15 @@ from sklearn.base import BaseEstimator, clone
 
 from .data import Trajectories, check_finite, collect_random
 from .dictionary import (BLOCKS, CASADI, NUMPY, RBF, Components, Dictionary, Inputs, Map, Product,
-                         RateLimit, Saturation, monomials, state_blocks)
+                         RateLimit, Saturation, free_features, monomials, state_blocks)
 from .modelfile import load_model, register_model_class, save_model
 from .parallel import one_thread
 from .validation import check_number
 
 __all__ = ["StateRBFLift", "KoopmanModel", "make_model", "fit_model", "save_model", "load_model",
            "evaluate_model", "horizon_position_errors", "register_input_dictionary", "LIFT_NAMES",
-           "AUTO_CANDIDATES"]
+           "AUTO_CANDIDATES", "register_lift", "lift_names", "lifted_input", "state_structure", "rbf_model",
+           "LIFTS"]
 
 
 class StateRBFLift(Dictionary):
@@ -77,19 +79,11 @@ class StateRBFLift(Dictionary):
             bad = [i for i in idx if not 0 <= int(i) < n_x]
             if bad:
                 raise ValueError(f"{label} {bad} out of range for a state of dimension {n_x}")
-        check_number("product_degree", self.product_degree, integer=True, at_least=1)
-        n_state = n_x + 2 * len(self.angle_indices) * (1 + len(self.product_indices) * self.product_degree)
-        check_number("n_features", self.n_features, integer=True)
-        if self.n_features < n_state:
-            raise ValueError(f"lift dimension n_features={self.n_features} is smaller than the state "
-                             f"part of the lift ({n_state}: the state, cos/sin of each angle and "
-                             f"their products)")
+        n_rbf = free_features(self.n_features, n_x, self.angle_indices, self.product_indices,
+                              self.product_degree)
         return state_blocks(self.angle_indices, self.product_indices, self.product_degree) + [
-            RBF(int(self.n_features) - n_state, self.kernel, tuple(self.angle_indices), self.length_scale,
+            RBF(n_rbf, self.kernel, tuple(self.angle_indices), self.length_scale,
                 self.random_state)]
-
-    def fit(self, X, y=None) -> "StateRBFLift":
-        return super().fit(X)
 
 
 class KoopmanModel(BaseEstimator):
@@ -264,6 +258,7 @@ def register_model(cls: type, lift_cls: type | None = None) -> type:
     return register_model_class(cls)
 
 
+#: the built-in lifts' names (the command line's choices); ``auto`` chooses among the others
 LIFT_NAMES = ("edmd", "bilinear", "mlp", "mlp-bilinear", "mlp-input", "auto")
 
 
@@ -321,7 +316,7 @@ def rate_limited_acker_inputs() -> tuple:
 
 #: the lifted input of a system by name: a factory () -> (input Dictionary or None for the raw
 #: input, input_degree); other systems get the raw input at degree 1
-INPUT_DICTIONARIES: Dict[str, object] = {"unicycle": unicycle_inputs, "bicycle": bicycle_inputs,
+INPUT_DICTIONARIES: Dict[str, Callable[[], tuple]] = {"unicycle": unicycle_inputs, "bicycle": bicycle_inputs,
                                          "ackermann": ackermann_inputs,
                                          "irsim-diff": unicycle_inputs,
                                          "irsim-diff-v": rate_limited_diff_inputs,
@@ -337,43 +332,76 @@ def register_input_dictionary(system_name: str, factory) -> None:
     INPUT_DICTIONARIES[system_name] = factory
 
 
+def lifted_input(system) -> tuple:
+    """(input Dictionary or None for the raw input, input_degree) of ``system``: its entry of
+    ``INPUT_DICTIONARIES``, else the raw input at degree 1."""
+    factory = INPUT_DICTIONARIES.get(system.name)
+    return (None, 1) if factory is None else factory()
+
+
+def state_structure(system) -> dict:
+    """The state part of a system's lift (``state_blocks``' settings): its angles, its speeds (the
+    components that are neither positions nor angles, multiplied by cos/sin of the angles) and
+    the speeds' degree (2 if there are speeds, else 1)."""
+    speeds = tuple(i for i in range(system.n_x)
+                   if i not in system.position_indices and i not in system.angle_indices)
+    return {"angle_indices": tuple(system.angle_indices), "product_indices": speeds,
+            "product_degree": 2 if speeds else 1}
+
+
+def rbf_model(system, dim: int, seed: int, bilinear: bool = False, **options) -> KoopmanModel:
+    """The ``edmd`` (``bilinear=False``: raw input) or ``bilinear`` (the system's lifted input)
+    model on the thin-plate ``StateRBFLift`` of the system's state structure."""
+    inputs, input_degree = lifted_input(system) if bilinear else (None, 1)
+    rbf = StateRBFLift(n_features=dim, kernel="thin_plate", random_state=seed, **state_structure(system))
+    return KoopmanModel(lift=rbf, bilinear=bilinear, inputs=inputs, input_degree=input_degree, **options)
+
+
+#: lift name -> factory(system, dim, seed, **options) -> an unfitted model (``register_lift``)
+LIFTS: Dict[str, Callable[..., KoopmanModel]] = {
+    "edmd": rbf_model,
+    "bilinear": lambda system, dim, seed, **options: rbf_model(system, dim, seed, True, **options)}
+#: modules that register the other built-in lifts (``kcpmpc.encoder``: the MLP lifts), imported by
+#: name when a lift is first looked up, as ``kcpmpc.modelfile`` loads its built-in classes: the
+#: encoder builds on this module, so this module never imports it
+LIFT_MODULES = ("kcpmpc.encoder",)
+
+
+def register_lift(name: str, factory: Callable[..., KoopmanModel]) -> None:
+    """Make ``make_model(name, system, dim, seed, **options)`` call
+    ``factory(system, dim, seed, **options)``; ``lifted_input`` and ``state_structure`` give a
+    system's lifted input and state part."""
+    if not callable(factory):
+        raise ValueError(f"lift {name!r}: the factory must be callable, got {factory!r}")
+    LIFTS[name] = factory
+
+
+def lift_names() -> tuple:
+    """Every lift ``make_model`` knows (the built-in ``LIFT_NAMES`` and registered ones, without
+    ``auto``)."""
+    for module in LIFT_MODULES:
+        importlib.import_module(module)
+    return tuple(LIFTS)
+
+
 def make_model(lift: str, system, dim: int = 11, seed: int = 0, **options) -> KoopmanModel:
     """An unfitted model by name: ``edmd`` (linear EDMDc on the raw input), ``bilinear`` (the
     system's lifted input, see ``INPUT_DICTIONARIES``), ``mlp`` (Lusch et al. 2018, linear in u)
     ``mlp-bilinear`` (the MLP lift with the bilinear input coupling) or ``mlp-input``
-    (``mlp-bilinear`` that learns two more input features psi(x, u) as well). ``auto`` is a choice
-    among them, made by ``fit_model``.
+    (``mlp-bilinear`` that learns two more input features psi(x, u) as well), or a lift added with
+    ``register_lift``. ``auto`` is a choice among them, made by ``fit_model``.
 
     ``options`` go to the model (``ridge``; for the MLP lifts the training settings, see
     ``kcpmpc.encoder``).
     """
-    if lift not in LIFT_NAMES:
-        raise ValueError(f"unknown lift {lift!r}; known lifts: {', '.join(LIFT_NAMES)}")
     if lift == "auto":
         raise ValueError("lift 'auto' is a choice among the others: use fit_model")
-    check_number("dim", dim, integer=True)
-    speeds = tuple(i for i in range(system.n_x)
-                   if i not in system.position_indices and i not in system.angle_indices)
-    degree = 2 if speeds else 1
-    n_state = system.n_x + 2 * len(system.angle_indices) * (1 + len(speeds) * degree)
-    if dim < n_state:
-        raise ValueError(f"lift dimension {dim} is smaller than the state part of the lift "
-                         f"({n_state} for {system.name}: the state, cos/sin of each angle and "
-                         f"their products with the speeds)")
-    inputs, input_degree = None, 1
-    if lift in ("bilinear", "mlp-bilinear", "mlp-input") and system.name in INPUT_DICTIONARIES:
-        inputs, input_degree = INPUT_DICTIONARIES[system.name]()
-    if lift.startswith("mlp"):
-        from .encoder import MLPKoopman
-        if lift in ("mlp-bilinear", "mlp-input"):
-            options = {"bilinear": True, "inputs": inputs, "input_degree": input_degree,
-                       "learned_inputs": 2 if lift == "mlp-input" else 0, **options}
-        return MLPKoopman(n_features=dim, angle_indices=tuple(system.angle_indices),
-                          product_indices=speeds, product_degree=degree, random_state=seed, **options)
-    rbf = StateRBFLift(n_features=dim, kernel="thin_plate", angle_indices=tuple(system.angle_indices),
-                       product_indices=speeds, product_degree=degree, random_state=seed)
-    return KoopmanModel(lift=rbf, bilinear=(lift == "bilinear"), inputs=inputs,
-                        input_degree=input_degree, **options)
+    names = lift_names()
+    if lift not in names:
+        raise ValueError(f"unknown lift {lift!r}; known lifts: {', '.join(names + ('auto',))}")
+    structure = state_structure(system)
+    free_features(dim, system.n_x, label="dim", **structure)
+    return LIFTS[lift](system, dim, seed, **options)
 
 
 AUTO_CANDIDATES = ("edmd", "bilinear", "mlp", "mlp-bilinear")
@@ -409,7 +437,7 @@ def fit_model(lift: str, system, data: Trajectories, dim: int = 11, seed: int = 
         t0 = time.perf_counter()
         model = make_model(lift, system, dim, seed=seed, **options.get(lift, {})).fit_trajectories(data)
         return model, {"lift": lift, "fit_seconds": time.perf_counter() - t0}
-    unknown = [c for c in candidates if c not in LIFT_NAMES or c == "auto"]
+    unknown = [c for c in candidates if c not in lift_names()]
     if unknown or not candidates:
         raise ValueError(f"auto candidates must be lifts other than auto, got {list(candidates)!r}")
     train, val = data.split(validation_fraction, seed=seed)

@@ -11,9 +11,12 @@ input that is applied to the ``Plant``.
 """
 from __future__ import annotations
 
-from typing import Dict, List, Optional, Protocol, Sequence, runtime_checkable
+from typing import TYPE_CHECKING, Dict, List, Optional, Protocol, Sequence, runtime_checkable
 
 import numpy as np
+
+if TYPE_CHECKING:  # for the type checker only: kcpmpc.qp builds on this module, not the reverse
+    from .qp import QPResult
 
 __all__ = ["Lift", "Model", "Reference", "Plant", "QPBackend"]
 
@@ -127,4 +130,4 @@ class QPBackend(Protocol):
 
     def warm_start(self, x: Optional[np.ndarray] = None, y: Optional[np.ndarray] = None) -> None: ...
 
-    def solve(self): ...
+    def solve(self) -> QPResult: ...

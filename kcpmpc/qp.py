@@ -26,6 +26,8 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
+from .protocols import QPBackend
+
 __all__ = ["Status", "QPResult", "OSQPBackend", "DAQPBackend", "PIQPBackend",
            "register_qp_solver", "qp_solver_names", "make_qp_solver", "reference_solution"]
 
@@ -441,11 +443,11 @@ def reference_solution(P: sp.csc_matrix, q, A: sp.csc_matrix, l, u, tol: float =
 
 
 # -- the registry -----------------------------------------------------------------------------------
-_REGISTRY: Dict[str, Callable[..., object]] = {"osqp": OSQPBackend, "daqp": DAQPBackend,
+_REGISTRY: Dict[str, Callable[..., QPBackend]] = {"osqp": OSQPBackend, "daqp": DAQPBackend,
                                                "piqp": PIQPBackend}
 
 
-def register_qp_solver(name: str, factory: Callable[..., object]) -> None:
+def register_qp_solver(name: str, factory: Callable[..., QPBackend]) -> None:
     """Make ``factory(**options)`` (a class or a function returning a ``QPBackend``) available
     as ``MPCSettings(solver=name)`` and ``kcpmpc run --qp-solver name``."""
     if not isinstance(name, str) or not name:
@@ -460,7 +462,8 @@ def qp_solver_names():
     return tuple(_REGISTRY)
 
 
-def make_qp_solver(spec: Union[str, Callable, object], options: Optional[dict] = None):
+def make_qp_solver(spec: Union[str, Callable[..., QPBackend], QPBackend],
+                   options: Optional[dict] = None) -> QPBackend:
     """A fresh back-end from a name, a class/factory (called with ``options``) or an object
     with the ``QPBackend`` calls (copied, so that every MPC has its own)."""
     import copy
@@ -471,7 +474,8 @@ def make_qp_solver(spec: Union[str, Callable, object], options: Optional[dict] =
         return _REGISTRY[spec](**options)
     if isinstance(spec, type) or (callable(spec) and not hasattr(spec, "solve")):
         return spec(**options)
-    if all(callable(getattr(spec, a, None)) for a in ("setup", "update", "warm_start", "solve")):
+    if isinstance(spec, QPBackend) and all(callable(getattr(spec, a)) for a in
+                                           ("setup", "update", "warm_start", "solve")):
         if options:
             raise ValueError("solver options apply to a solver given by name or class, not an object")
         return copy.deepcopy(spec)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import math
 import numbers
-from typing import Any, Iterable, Optional, Sequence, Union
+from typing import Any, Iterable, Literal, Optional, Sequence, Union, overload
 
 import numpy as np
 from sklearn.exceptions import NotFittedError
@@ -47,6 +47,27 @@ def _bounds_text(greater_than, at_least, less_than, at_most) -> str:
     if at_most is not None:
         parts.append(f"<= {at_most:g}")
     return " and ".join(parts)
+
+
+@overload
+def check_number(name: str, value: Any, *, greater_than: Optional[float] = None,
+                 at_least: Optional[float] = None, less_than: Optional[float] = None,
+                 at_most: Optional[float] = None, integer: Literal[True],
+                 finite: bool = True) -> int: ...
+
+
+@overload
+def check_number(name: str, value: Any, *, greater_than: Optional[float] = None,
+                 at_least: Optional[float] = None, less_than: Optional[float] = None,
+                 at_most: Optional[float] = None, integer: Literal[False] = False,
+                 finite: bool = True) -> float: ...
+
+
+@overload
+def check_number(name: str, value: Any, *, greater_than: Optional[float] = None,
+                 at_least: Optional[float] = None, less_than: Optional[float] = None,
+                 at_most: Optional[float] = None, integer: bool = False,
+                 finite: bool = True) -> Union[float, int]: ...
 
 
 def check_number(name: str, value: Any, *, greater_than: Optional[float] = None,
