@@ -29,7 +29,7 @@ import scipy.sparse as sp
 from .protocols import QPBackend
 
 __all__ = ["Status", "QPResult", "OSQPBackend", "DAQPBackend", "PIQPBackend",
-           "register_qp_solver", "qp_solver_names", "make_qp_solver", "reference_solution"]
+           "register_qp_solver", "unregister_qp_solver", "qp_solver_names", "make_qp_solver", "reference_solution"]
 
 _INF = 1e30  # bounds beyond this are infinite for DAQP and PIQP
 
@@ -126,9 +126,18 @@ class OSQPBackend:
         self._inf = float(self._solver.constant("OSQP_INFTY"))
         self._status = {int(getattr(osqp.SolverStatus, k)): v for k, v in _OSQP_STATUS.items()}
         self._solver.setup(P=P, q=q, A=A, l=self._clip(l), u=self._clip(u), **self.options)
+        # OSQP's compiled solver object is the private attribute ``_solver`` of its Python
+        # interface: osqp 1.x has no public route to it. Without it (or its calls), the public
+        # interface; tests/test_qp_backends.py fails when osqp changes it.
         ext = getattr(self._solver, "_solver", None) if self.direct else None
         needed = ("update_data_vec", "update_data_mat", "warm_start", "solve", "solution", "info")
         self._ext = ext if ext is not None and all(hasattr(ext, a) for a in needed) else None
+
+    @property
+    def uses_compiled_solver(self) -> bool:
+        """True when the per-step calls go to OSQP's compiled solver object (``direct`` and an
+        osqp that has it), False when they go through the public interface."""
+        return self._ext is not None
 
     def _clip(self, v):
         return None if v is None else np.clip(v, -self._inf, self._inf)
@@ -445,6 +454,7 @@ def reference_solution(P: sp.csc_matrix, q, A: sp.csc_matrix, l, u, tol: float =
 # -- the registry -----------------------------------------------------------------------------------
 _REGISTRY: Dict[str, Callable[..., QPBackend]] = {"osqp": OSQPBackend, "daqp": DAQPBackend,
                                                "piqp": PIQPBackend}
+_BUILTIN = tuple(_REGISTRY)
 
 
 def register_qp_solver(name: str, factory: Callable[..., QPBackend]) -> None:
@@ -455,6 +465,14 @@ def register_qp_solver(name: str, factory: Callable[..., QPBackend]) -> None:
     if not callable(factory):
         raise ValueError(f"the QP solver {name!r} needs a callable factory, got {factory!r}")
     _REGISTRY[name] = factory
+
+
+def unregister_qp_solver(name: str) -> None:
+    """Forget a back-end added with ``register_qp_solver`` (the built-in ones stay)."""
+    if name in _BUILTIN or name not in _REGISTRY:
+        raise ValueError(f"{name!r} is not a registered QP solver of the user's; registered: "
+                         f"{', '.join(n for n in _REGISTRY if n not in _BUILTIN) or 'none'}")
+    del _REGISTRY[name]
 
 
 def qp_solver_names():

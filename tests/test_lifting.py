@@ -1,9 +1,12 @@
+import inspect
+
 import numpy as np
 import pytest
 from sklearn.base import clone
 
 from kcpmpc.data import collect_random
-from kcpmpc.lifting import KoopmanModel, StateRBFLift, load_model, make_model
+from kcpmpc.lifting import (LIFTS, KoopmanModel, StateRBFLift, fit_model, lift_names, load_model, make_model,
+                            rbf_model, register_lift)
 from kcpmpc.systems import Unicycle, make_system
 
 
@@ -78,11 +81,12 @@ def test_rollout_matches_repeated_lifted_steps(unicycle_data):
 
 
 def test_clone_and_get_params():
-    lift = StateRBFLift(n_features=9, kernel="gaussian", angle_indices=(2,), random_state=4)
+    given = dict(n_features=9, kernel="gaussian", angle_indices=(2,), random_state=4)
+    lift = StateRBFLift(**given)
     params = lift.get_params()
-    assert params == {"n_features": 9, "kernel": "gaussian", "angle_indices": (2,),
-                      "product_indices": (), "product_degree": 1, "length_scale": None,
-                      "random_state": 4}
+    # scikit-learn's contract: the parameters are the constructor's arguments, as given
+    assert set(params) == set(inspect.signature(StateRBFLift).parameters)
+    assert {k: params[k] for k in given} == given
     twin = clone(lift)
     assert twin.get_params() == params and not hasattr(twin, "centers_")
     assert lift.fit(np.random.default_rng(0).normal(size=(100, 3))) is lift
@@ -114,3 +118,40 @@ def test_bicycle_lift_works():
     model = make_model("bilinear", s, 14).fit_trajectories(data)  # speed x cos/sin heading in z
     X, U, Xn = data.pairs()
     assert np.linalg.norm(model.predict(X, U)[:, :2] - Xn[:, :2], axis=1).max() < 1e-6
+
+
+@pytest.fixture
+def user_lift():
+    """A user's lift ``thin-edmd`` (EDMDc on a Gaussian RBF lift) for one test, forgotten after it."""
+    def factory(system, dim, seed, **options):
+        model = rbf_model(system, dim, seed, **options)
+        model.lift.set_params(kernel="gaussian")
+        return model
+
+    register_lift("gauss-edmd", factory)
+    yield factory
+    del LIFTS["gauss-edmd"]
+
+
+def test_a_registered_lift_is_made_and_chosen_by_name(user_lift, unicycle_data):
+    assert lift_names() == ("edmd", "bilinear", "mlp", "mlp-bilinear", "mlp-input", "gauss-edmd")
+    model = make_model("gauss-edmd", Unicycle(), 11, seed=3, ridge=1e-9)
+    assert (model.lift.kernel, model.lift.random_state, model.ridge, model.bilinear) == ("gaussian", 3, 1e-9, False)
+    with pytest.raises(ValueError, match="dim: lift dimension 4 is smaller than the state part"):
+        make_model("gauss-edmd", Unicycle(), 4)
+    train, _ = unicycle_data
+    chosen, report = fit_model("auto", Unicycle(), train, candidates=("gauss-edmd", "bilinear"))
+    assert set(report["validation"]) == {"gauss-edmd", "bilinear"} and report["lift"] == "bilinear"
+    with pytest.raises(ValueError, match="must be callable"):
+        register_lift("broken", 42)
+
+
+def test_mlp_lifts_are_registered_by_the_encoder_and_built_with_the_systems_structure():
+    from kcpmpc.encoder import MLPKoopman
+    bicycle = make_system("bicycle")
+    for name, bilinear, learned in (("mlp", False, 0), ("mlp-bilinear", True, 0), ("mlp-input", True, 2)):
+        model = make_model(name, bicycle, 20, seed=2)
+        assert type(model) is MLPKoopman and model.kind == name
+        assert (model.bilinear, model.learned_inputs, model.random_state) == (bilinear, learned, 2)
+        assert (model.angle_indices, model.product_indices, model.product_degree) == ((2,), (3,), 2)
+        assert (model.inputs is not None) == bilinear  # the bicycle's lifted input

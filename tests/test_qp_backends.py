@@ -8,7 +8,7 @@ import pytest
 from kcpmpc.mpc import MPC, MPCSettings, Status
 from kcpmpc.obstacles import Circle, Polygon, Workspace
 from kcpmpc.qp import (DAQPBackend, OSQPBackend, QPResult, make_qp_solver, qp_solver_names,
-                       reference_solution, register_qp_solver)
+                       reference_solution, register_qp_solver, unregister_qp_solver)
 
 BACKENDS = ["osqp", "daqp", "piqp"]
 OBSTACLES = [Circle([0.0, 0.0], 0.3), Polygon([[0.3, 0.5], [0.8, 0.5], [0.8, 0.9], [0.3, 0.9]]),
@@ -171,6 +171,29 @@ def test_row_duals_satisfy_the_kkt_conditions(solver):
     assert_kkt(P, q, A, l, u, backend.solve(), 1e-7)
 
 
+def test_osqp_direct_route_reaches_the_compiled_solver_and_matches_the_public_interface():
+    """``OSQPBackend(direct=True)`` calls OSQP's compiled solver, the private ``_solver`` of
+    osqp's Python interface (no public route in osqp 1.x): this fails when osqp renames or
+    reshapes it, which would otherwise fall back silently to the slower public interface. Both
+    routes give the same iterates, step after step with warm starts and matrix updates."""
+    P, q, A, l, u = small_qp()
+    direct, public = OSQPBackend(), OSQPBackend(direct=False)
+    for backend in (direct, public):
+        backend.setup(P, np.zeros_like(q), A, l, u)
+    assert direct.uses_compiled_solver and not public.uses_compiled_solver
+    for k in range(3):
+        results = []
+        for backend in (direct, public):
+            backend.update(q=q * (1 + 0.1 * k), l=l, u=u, Px=P.data, Ax=A.data * (1 + 0.01 * k))
+            res = backend.solve()
+            backend.warm_start(res.x, res.y)
+            results.append(res)
+        a, b = results
+        assert a.status == b.status == Status.SOLVED and a.iterations == b.iterations > 0
+        np.testing.assert_array_equal(a.x, b.x)
+        np.testing.assert_array_equal(a.y, b.y)
+
+
 def test_layout_on_negative_bound_rows_and_equalities_matches_ipopt():
     """``layout`` + ``update_layout`` on ``small_qp``: DAQP's solution equals IPOPT's
     (``reference_solution``) and its duals satisfy the KKT conditions."""
@@ -217,17 +240,37 @@ def test_failing_backend_falls_back_on_every_backend(model, system, solver, capl
     assert "fallback_max_iter" in caplog.text
 
 
-def test_registry_takes_a_users_backend_by_name():
+@pytest.fixture
+def mine():
+    """A user's back-end registered as ``mine`` for one test, and forgotten after it."""
     class Mine(OSQPBackend):
         pass
 
     register_qp_solver("mine", Mine)
-    assert "mine" in qp_solver_names()
-    assert isinstance(make_qp_solver("mine", {"eps_abs": 1e-4}), Mine)
-    with pytest.raises(ValueError, match="known: osqp, daqp, piqp"):
+    yield Mine
+    unregister_qp_solver("mine")
+
+
+def test_registry_takes_a_users_backend_by_name(mine):
+    assert qp_solver_names() == ("osqp", "daqp", "piqp", "mine")
+    made = make_qp_solver("mine", {"eps_abs": 1e-4})
+    assert type(made) is mine and made.tolerance == 1e-4 and made.options["eps_abs"] == 1e-4
+    assert MPCSettings(solver="mine").solver == "mine"
+    with pytest.raises(ValueError, match="known: osqp, daqp, piqp, mine"):
         MPCSettings(solver="nope")
     with pytest.raises(ValueError, match="solver"):
         make_qp_solver(42)
+
+
+def test_unregistering_forgets_a_users_backend_and_keeps_the_builtin_ones():
+    register_qp_solver("gone", OSQPBackend)
+    unregister_qp_solver("gone")
+    assert qp_solver_names() == ("osqp", "daqp", "piqp")
+    with pytest.raises(ValueError, match="unknown QP solver 'gone'"):
+        make_qp_solver("gone")
+    for name in ("gone", "daqp"):
+        with pytest.raises(ValueError, match="not a registered QP solver of the user's; registered: none"):
+            unregister_qp_solver(name)
 
 
 @pytest.mark.parametrize("solver", ["daqp", "piqp"])
