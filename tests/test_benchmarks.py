@@ -16,6 +16,9 @@ import pytest
 
 from kcpmpc.experiments import load_results, records_path
 
+# every benchmark script run end to end (--quick) in a subprocess
+pytestmark = pytest.mark.slow
+
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
 

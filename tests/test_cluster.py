@@ -19,6 +19,9 @@ distributed = pytest.importorskip("distributed")   # in the dev and cluster extr
 from kcpmpc.experiments import load_results, script_main  # noqa: E402
 from kcpmpc.parallel import TaskError, parallel_map  # noqa: E402
 
+# a Dask cluster started and a sweep run on it
+pytestmark = pytest.mark.slow
+
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 WALL_CLOCK = ("step_ms",)   # the only fields allowed to differ between two runs
 

@@ -6,6 +6,9 @@ import pytest
 from kcpmpc.scenario import example_path, list_examples, load_scenario
 from kcpmpc.simulation import default_model, margin_for, run_scenario
 
+# every shipped example from a default model trained and calibrated from scratch, and closed loops
+pytestmark = pytest.mark.slow
+
 
 @pytest.mark.parametrize("name", list_examples())
 def test_example_reaches_all_targets_without_collision(name):

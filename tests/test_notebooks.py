@@ -87,6 +87,7 @@ def test_notebook_is_stripped(path):
         assert cell.get("execution_count") is None, f"code cell {i} has an execution count"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_runs(path, tmp_path, kernel_env):
     copy = tmp_path / path.name

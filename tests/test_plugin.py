@@ -13,6 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+# the example plugin pip-installed, then trained, calibrated and run from the command line
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "examples" / "kcpmpc-diffdrive"
 R, B, DT = 0.05, 0.3, 0.1  # wheel radius, track, period: the plugin's defaults
