@@ -26,8 +26,10 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
+from .protocols import QPBackend
+
 __all__ = ["Status", "QPResult", "OSQPBackend", "DAQPBackend", "PIQPBackend",
-           "register_qp_solver", "qp_solver_names", "make_qp_solver", "reference_solution"]
+           "register_qp_solver", "unregister_qp_solver", "qp_solver_names", "make_qp_solver", "reference_solution"]
 
 _INF = 1e30  # bounds beyond this are infinite for DAQP and PIQP
 
@@ -124,9 +126,18 @@ class OSQPBackend:
         self._inf = float(self._solver.constant("OSQP_INFTY"))
         self._status = {int(getattr(osqp.SolverStatus, k)): v for k, v in _OSQP_STATUS.items()}
         self._solver.setup(P=P, q=q, A=A, l=self._clip(l), u=self._clip(u), **self.options)
+        # OSQP's compiled solver object is the private attribute ``_solver`` of its Python
+        # interface: osqp 1.x has no public route to it. Without it (or its calls), the public
+        # interface; tests/test_qp_backends.py fails when osqp changes it.
         ext = getattr(self._solver, "_solver", None) if self.direct else None
         needed = ("update_data_vec", "update_data_mat", "warm_start", "solve", "solution", "info")
         self._ext = ext if ext is not None and all(hasattr(ext, a) for a in needed) else None
+
+    @property
+    def uses_compiled_solver(self) -> bool:
+        """True when the per-step calls go to OSQP's compiled solver object (``direct`` and an
+        osqp that has it), False when they go through the public interface."""
+        return self._ext is not None
 
     def _clip(self, v):
         return None if v is None else np.clip(v, -self._inf, self._inf)
@@ -441,11 +452,12 @@ def reference_solution(P: sp.csc_matrix, q, A: sp.csc_matrix, l, u, tol: float =
 
 
 # -- the registry -----------------------------------------------------------------------------------
-_REGISTRY: Dict[str, Callable[..., object]] = {"osqp": OSQPBackend, "daqp": DAQPBackend,
+_REGISTRY: Dict[str, Callable[..., QPBackend]] = {"osqp": OSQPBackend, "daqp": DAQPBackend,
                                                "piqp": PIQPBackend}
+_BUILTIN = tuple(_REGISTRY)
 
 
-def register_qp_solver(name: str, factory: Callable[..., object]) -> None:
+def register_qp_solver(name: str, factory: Callable[..., QPBackend]) -> None:
     """Make ``factory(**options)`` (a class or a function returning a ``QPBackend``) available
     as ``MPCSettings(solver=name)`` and ``kcpmpc run --qp-solver name``."""
     if not isinstance(name, str) or not name:
@@ -455,12 +467,21 @@ def register_qp_solver(name: str, factory: Callable[..., object]) -> None:
     _REGISTRY[name] = factory
 
 
+def unregister_qp_solver(name: str) -> None:
+    """Forget a back-end added with ``register_qp_solver`` (the built-in ones stay)."""
+    if name in _BUILTIN or name not in _REGISTRY:
+        raise ValueError(f"{name!r} is not a registered QP solver of the user's; registered: "
+                         f"{', '.join(n for n in _REGISTRY if n not in _BUILTIN) or 'none'}")
+    del _REGISTRY[name]
+
+
 def qp_solver_names():
     """The registered QP solver names, in registration order."""
     return tuple(_REGISTRY)
 
 
-def make_qp_solver(spec: Union[str, Callable, object], options: Optional[dict] = None):
+def make_qp_solver(spec: Union[str, Callable[..., QPBackend], QPBackend],
+                   options: Optional[dict] = None) -> QPBackend:
     """A fresh back-end from a name, a class/factory (called with ``options``) or an object
     with the ``QPBackend`` calls (copied, so that every MPC has its own)."""
     import copy
@@ -471,7 +492,8 @@ def make_qp_solver(spec: Union[str, Callable, object], options: Optional[dict] =
         return _REGISTRY[spec](**options)
     if isinstance(spec, type) or (callable(spec) and not hasattr(spec, "solve")):
         return spec(**options)
-    if all(callable(getattr(spec, a, None)) for a in ("setup", "update", "warm_start", "solve")):
+    if isinstance(spec, QPBackend) and all(callable(getattr(spec, a)) for a in
+                                           ("setup", "update", "warm_start", "solve")):
         if options:
             raise ValueError("solver options apply to a solver given by name or class, not an object")
         return copy.deepcopy(spec)

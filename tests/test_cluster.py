@@ -27,6 +27,9 @@ distributed = pytest.importorskip("distributed")   # in the dev and cluster extr
 from kcpmpc.experiments import load_results, script_main  # noqa: E402
 from kcpmpc.parallel import TaskError, parallel_map  # noqa: E402
 
+# a Dask cluster started and a sweep run on it
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "benchmarks"
 WALL_CLOCK = ("step_ms",)   # the only fields allowed to differ between two runs
@@ -245,7 +248,6 @@ MAIN_MODULE = ("(lambda m: (m.__name__, m is __import__('sys').modules.get('__mp
                "(__import__('sys').modules['__main__'])")
 
 
-@pytest.mark.slow
 def test_a_map_nested_in_a_task_runs_on_cli_started_workers(cli_cluster):
     """Issue 29's condition: on a worker spawned by its nanny, ``sys.modules`` holds the ``dask``
     program under both ``__main__`` and ``__mp_main__``; a map packed there (nested in a task)
@@ -260,7 +262,6 @@ def test_a_map_nested_in_a_task_runs_on_cli_started_workers(cli_cluster):
             [[0, 1], [0, 1, 2], [0, 1, 2, 3]]
 
 
-@pytest.mark.slow
 def test_sweep_on_cli_started_workers_matches_the_local_run(cli_cluster, local_sweep, tmp_path):
     address, env = cli_cluster
     out = tmp_path / "remote.json"
@@ -278,7 +279,6 @@ def _processing(client) -> dict:
             if any("sweep_run" in str(k) for k in keys)}
 
 
-@pytest.mark.slow
 def test_a_worker_killed_mid_sweep_is_rescheduled_or_one_line(cli_cluster, local_sweep, tmp_path):
     """One worker process is killed while it runs a closed-loop run of the sweep: Dask runs its
     tasks again elsewhere (its nanny also starts a new one) and the sweep's numbers are the local
