@@ -53,7 +53,7 @@ def calibration(like_name: str, quick: bool, seed: int) -> dict:
     """The class's calibrations at the deployed margins of every level, per guarantee:
     {"marginal": ..., "pac": ...} (--quick: a calibration on 2 runs of at most 60 steps instead
     of the cached 30 of 300)."""
-    from kcpmpc.simulation import Calibration, calibrate, calibrate_deployed
+    from kcpmpc.calibration import calibrate, calibrate_deployed, Calibration
 
     like = C.build_scenario(("example", like_name))
     if not quick:
@@ -77,7 +77,8 @@ def episode(like_name: str, index: int, n: int, confidence: float, seed: int, ma
     """One fresh closed-loop episode at the deployed margin (split, pac) or with ACI online;
     ``cal_dict`` is the calibration of the variant's guarantee."""
     from kcpmpc.conformal import AdaptiveConformal
-    from kcpmpc.simulation import Calibration, margin_for, run_scenario, training_scenarios
+    from kcpmpc.calibration import Calibration, margin_for, training_scenarios
+    from kcpmpc.controllers import run_scenario
 
     C.quiet_logs()
     like = C.build_scenario(("example", like_name))

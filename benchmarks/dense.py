@@ -48,7 +48,8 @@ def _model(system: str, layout: str, moving: float, radius: float, seed: int) ->
 def dense_run(system: str, layout: str, moving: float, radius: float, index: int, seed: int,
               max_steps) -> dict:
     """One run on one random dense field: the result summary plus the field's description."""
-    from kcpmpc.simulation import margin_for, run_scenario
+    from kcpmpc.calibration import margin_for
+    from kcpmpc.controllers import run_scenario
 
     C.quiet_logs()
     scenario = field(system, layout, moving, radius, index, seed)

@@ -57,7 +57,7 @@ def tasks(system_name: str, noisy: bool, n: int, seed: int, offset: int = 0) -> 
 
 
 def model_path(system: str, variant: str, noisy: bool, seed: int):
-    from kcpmpc.simulation import cache_dir
+    from kcpmpc.cache import cache_dir
 
     return cache_dir() / f"bench-horizon-{system}-{variant}-{'noisy' if noisy else 'clean'}-seed{seed}.kcp"
 
@@ -68,7 +68,7 @@ def prepare(system_name: str, variant: str, noisy: bool, seed: int, quick: bool)
     from kcpmpc.data import collect_random
     from kcpmpc.lifting import make_model
     from kcpmpc.modelfile import load_model, save_model
-    from kcpmpc.simulation import Calibration, calibrate
+    from kcpmpc.calibration import calibrate, Calibration
 
     settings = {"quick": bool(quick), "seed": int(seed), "horizon": HORIZON}
     path = model_path(system_name, variant, noisy, seed)
@@ -95,14 +95,15 @@ def _margins(cal, system_name: str, variant: str, noisy: bool, conf: float) -> d
     margins = cal.margins(conf)
     return {"system": system_name, "model": variant, "noisy": noisy, "confidence": conf,
             "horizon_windows": int(cal.horizon.n_samples_),
-            "delta": float(cal.margin(conf)), "delta_1": float(margins[0]),
+            "delta": float(cal.one_step.margin(conf)), "delta_1": float(margins[0]),
             "delta_N": float(margins[-1]), "margins": [float(m) for m in margins],
-            "calibration_samples": int(cal.n_samples_)}
+            "calibration_samples": int(cal.one_step.n_samples_)}
 
 
 def run(system_name: str, variant: str, noisy: bool, index: int, score: str, seed: int, quick: bool) -> dict:
     from kcpmpc.modelfile import load_model
-    from kcpmpc.simulation import Calibration, horizon_errors, margin_for, run_scenario
+    from kcpmpc.calibration import Calibration, horizon_errors, margin_for
+    from kcpmpc.controllers import run_scenario
 
     C.quiet_logs()
     scenario = tasks(system_name, noisy, 1, seed, offset=100 + index)[0]
@@ -119,7 +120,7 @@ def run(system_name: str, variant: str, noisy: bool, index: int, score: str, see
     pos = list(scenario.system.position_indices)
     one = np.linalg.norm(res.trajectory[1:, pos] - res.predictions[:, pos], axis=1)
     multi = horizon_errors(model, res.trajectory, res.inputs, HORIZON, pos)
-    d_one = cal.margin(conf)
+    d_one = cal.one_step.margin(conf)
     d_hor = cal.margins(conf)
     metrics = C.run_metrics(scenario, res)
     metrics.pop("delta", None)

@@ -82,7 +82,7 @@ def one_run(spec, controller: str, seed: int, sizes: dict, max_steps) -> dict:
     _import_irsim()
     C.quiet_logs()
     from kcpmpc.irsim_run import PEERS, run_world
-    from kcpmpc.simulation import margin_for
+    from kcpmpc.calibration import margin_for
     world = build_world(spec)
     model, delta = None, 0.0
     if controller not in PEERS:

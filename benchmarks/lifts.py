@@ -142,7 +142,7 @@ def accuracy(system_name: str, seed: int, quick: bool) -> tuple:
 
 
 def _quick_path(system: str, lift: str, seed: int):
-    from kcpmpc.simulation import cache_dir
+    from kcpmpc.cache import cache_dir
 
     return cache_dir() / f"bench-lifts-quick-{system}-{lift}-seed{seed}.kcp"
 
@@ -151,7 +151,7 @@ def _quick_calibrated(model, system: str, lift: str, spec: tuple, seed: int) -> 
     """--quick: calibrate the freshly fitted model on 2 short runs (in this process: one symbolic
     problem built, where two workers would build one each) and save it for the workers."""
     from kcpmpc.modelfile import save_model
-    from kcpmpc.simulation import calibrate
+    from kcpmpc.calibration import calibrate
 
     cal = calibrate(model, build(spec), n_scenarios=2, seed=seed + 1000, max_steps=60, progress=False,
                     jobs=1)
@@ -163,7 +163,8 @@ def _quick_calibrated(model, system: str, lift: str, spec: tuple, seed: int) -> 
 def closed_loop(spec: tuple, lift: str, seed: int, quick: bool, n_calibration: int = 10) -> dict:
     from kcpmpc.modelfile import load_model
     from kcpmpc.mpc import MPCSettings
-    from kcpmpc.simulation import Calibration, common_slots, default_model, margin_for, run_scenario
+    from kcpmpc.calibration import Calibration, common_slots, default_model, margin_for
+    from kcpmpc.controllers import run_scenario
 
     C.quiet_logs()
     scenario = build(spec)
@@ -185,7 +186,7 @@ def closed_loop(spec: tuple, lift: str, seed: int, quick: bool, n_calibration: i
 
 
 def _pretrain(spec: tuple, lift: str, seed: int, n_calibration: int) -> str:
-    from kcpmpc.simulation import default_model
+    from kcpmpc.calibration import default_model
 
     C.quiet_logs()
     default_model(build(spec), lift=lift, seed=seed, progress=False, options=options(False),

@@ -22,7 +22,7 @@ from kcpmpc.data import collect_random
 from kcpmpc.lifting import make_model
 from kcpmpc.obstacles import Circle, Polygon
 from kcpmpc.scenario import parse_scenario
-from kcpmpc.simulation import make_controller, run_scenario
+from kcpmpc.controllers import make_controller, run_scenario
 
 HALF = 15.0
 
@@ -85,7 +85,8 @@ def main(argv=None) -> dict:
             data = collect_random(sc.system, 100, 50, seed=args.seed)
             model = make_model("bilinear", sc.system, 11, seed=args.seed).fit_trajectories(data)
         t0 = time.perf_counter()
-        mpc, reference = make_controller(sc, model, "rg", 0.05)
+        ctrl = make_controller("rg", sc, model, 0.05)
+        mpc, reference = ctrl.mpc, ctrl.reference
         build = time.perf_counter() - t0
         mpc_ms, ref_ms = [], []
         step, ref_call = mpc.step, reference.__call__

@@ -58,7 +58,7 @@ from kcpmpc.mpc import MPC, MPCSettings
 from kcpmpc.obstacles import Circle, Workspace
 from kcpmpc.qp import qp_solver_names, reference_solution
 from kcpmpc.scenario import example_path, load_scenario
-from kcpmpc.simulation import make_controller, run_scenario
+from kcpmpc.controllers import make_controller, run_scenario
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 SCENARIOS = ("single_obstacle", "dynamic_sequence")
@@ -201,7 +201,8 @@ def closed_loop(args):
         model = train_model(sc, args.seed)
         ctrls = {}
         for key, (ctrl, settings) in ctrl_specs.items():
-            mpc, ref = make_controller(sc, model, ctrl, args.delta, settings)
+            made = make_controller(ctrl, sc, model, args.delta, settings)
+            mpc, ref = made.mpc, made.reference
             ctrls[key] = Recorder(mpc, ref)
         setups.append((name, sc, model, ctrls))
     # a short untimed warm-up of every controller (first calls allocate, load MUMPS, etc.)
@@ -232,9 +233,9 @@ def accuracy(args, setups) -> dict:
         worst = 0.0
         for name, sc, model, _ in setups:
             # one QP per step (no standstill probe), so that qp_data is the QP the step solves
-            mpc, ref = make_controller(sc, model, "rg", args.delta,
-                                       MPCSettings(horizon=args.horizon, solver=b,
-                                                   standstill_iterations=0))
+            made = make_controller("rg", sc, model, args.delta,
+                                   MPCSettings(horizon=args.horizon, solver=b, standstill_iterations=0))
+            mpc, ref = made.mpc, made.reference
             step = mpc.step
             diffs = []
 

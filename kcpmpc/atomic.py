@@ -15,17 +15,24 @@ suffix, for writers that choose the format from the name (matplotlib, pillow).
 
 * ``exclusive(path)``: one process at a time between looking an entry up and storing it (the
   model cache), so processes that share a cache build each entry once.
+* ``cache_root()``: the one directory of kcpmpc's caches (the model cache, the compiled
+  functions), ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``; ``code_digest(source)`` the hash of what
+  Python code does (its syntax tree without docstrings; comments never reach it), which the
+  caches' keys use so that editing prose invalidates nothing.
 """
 from __future__ import annotations
 
+import ast
 import contextlib
+import hashlib
 import os
 import re
 import secrets
 from pathlib import Path
 from typing import IO, Iterator
 
-__all__ = ["OutputError", "check_writable", "atomic_write", "atomic_path", "clean_stale", "exclusive"]
+__all__ = ["OutputError", "check_writable", "atomic_write", "atomic_path", "clean_stale", "exclusive",
+           "cache_root", "code_digest"]
 
 _TMP = re.compile(r"^\..+\.(?P<pid>\d+)-[0-9a-f]{8}\.tmp")
 
@@ -179,3 +186,24 @@ def exclusive(path: Path) -> Iterator[None]:
         yield
     finally:
         os.close(fd)
+
+
+def cache_root() -> Path:
+    """The root of kcpmpc's caches: ``$KCPMPC_CACHE``, else ``~/.cache/kcpmpc``."""
+    return Path(os.environ.get("KCPMPC_CACHE", Path.home() / ".cache" / "kcpmpc"))
+
+
+class _NoDocstrings(ast.NodeTransformer):
+    def visit_Expr(self, node: ast.Expr) -> ast.AST | None:
+        """A statement that is a bare string (a docstring) does nothing: dropped."""
+        if isinstance(node.value, ast.Constant) and isinstance(node.value.value, str):
+            return None
+        return node
+
+
+def code_digest(source: str) -> str:
+    """SHA-256 (16 hex digits) of Python source's behaviour: ``ast.dump`` of its syntax tree
+    without positions and without docstrings (every bare string statement); comments and
+    formatting never reach the tree. A changed number, name or operator changes it."""
+    tree = _NoDocstrings().visit(ast.parse(source))
+    return hashlib.sha256(ast.dump(tree, include_attributes=False).encode()).hexdigest()[:16]

@@ -46,7 +46,7 @@ MPC tracks a point, not the path) is replanned from where it is, since the manoe
 starts from its pose.
 
 The robot's heading comes with each call (``heading=``; ``uses_heading`` tells the closed loop
-to pass it). ``kcpmpc.simulation.make_controller`` chooses this reference for every system that
+to pass it). ``kcpmpc.controllers.make_controller`` chooses this reference for every system that
 declares a turning radius (``System.turning_radius`` > 0) and a heading (``System.heading_index``),
 with the prediction horizon of the moving obstacles' sweep set to the MPC's horizon (a car
 cannot sidestep: on the dense fields' moving grids that removed a contact bought with the slack).

@@ -63,10 +63,10 @@ def _positive_int(text: str) -> int:
 
 
 def _build_parser() -> _Parser:
-    from .irsim_run import PEERS
+    from . import irsim_run  # noqa: F401  (registers IR-SIM's behaviours as controllers)
+    from .controllers import controller_names
     from .lifting import LIFT_NAMES
     from .parallel import add_parallel_arguments
-    from .simulation import CONTROLLERS
     from .systems import system_names
 
     p = _Parser(prog="kcpmpc", description="Safe navigation with Koopman models, conformal "
@@ -132,10 +132,11 @@ def _build_parser() -> _Parser:
     r = sub.add_parser("run", help="run one scenario (or IR-SIM world) in closed loop")
     run_args(r, "scenario JSON file, IR-SIM world YAML file, or the name of a shipped example")
     add_parallel_arguments(r, -1, "the calibration runs")
-    r.add_argument("--controller", default="rg", choices=CONTROLLERS + PEERS,
+    r.add_argument("--controller", default="rg", choices=controller_names(),
                    help="kcpmpc's rg (reference generator + QP, default), soft (QP tracking the "
-                   "target, soft constraints only), nlp (reference generator + NLP); on an IR-SIM "
-                   "world also the peers cbf (CBF-QP filter), dash and rvo (IR-SIM's behaviours)")
+                   "target, soft constraints only), nlp (reference generator + NLP), the peer cbf "
+                   "(CBF-QP filter, no model), IR-SIM's behaviours dash and rvo (with IR-SIM; on "
+                   "a unicycle or an IR-SIM robot), or a registered one (kcpmpc.controllers)")
     r.add_argument("--confidence", type=_confidence, default=0.98,
                    help="conformal confidence 1 - alpha of the margin, in [0, 1) (default 0.98; "
                    "0: no tightening)")
@@ -255,8 +256,7 @@ def _model_for(scenario, args, confidence=None):
     loop for this very task (``calibration_task``), else the model is calibrated now and the
     calibration stored in the file for the next run."""
     from .modelfile import load_model, save_model
-    from .simulation import (Calibration, calibrate, calibrate_deployed, calibration_task,
-                             default_model)
+    from .calibration import calibrate, calibrate_deployed, Calibration, calibration_task, default_model
     from .systems import layout_mismatch
 
     guarantee = _guarantee(args)
@@ -285,7 +285,7 @@ def _model_for(scenario, args, confidence=None):
             source = (f"recorded data {how.get('file')}" if how.get("method") == "recorded_data"
                       else "closed loop on this task")
             print(f"using the calibration stored in {args.model} ({source}, "
-                  f"{stored.n_samples_} scores)", file=sys.stderr)
+                  f"{stored.one_step.n_samples_} scores)", file=sys.stderr)
             calibration = stored
     if calibration is None:
         print("calibrating the model in closed loop on random training scenarios ...", file=sys.stderr)
@@ -444,7 +444,7 @@ def cmd_evaluate(args) -> int:
 def cmd_calibrate(args) -> int:
     from .data import Trajectories
     from .modelfile import load_model, save_model
-    from .simulation import calibrate_from_data, margin_for
+    from .calibration import calibrate_from_data, margin_for
 
     _check_outputs(files=[args.out or args.model])
     model, extra = load_model(args.model)
@@ -465,14 +465,15 @@ def _run_world(args, settings) -> int:
     """``kcpmpc run WORLD.yaml``: an IR-SIM world, its robot's model learned in IR-SIM (or
     ``--model``), the run judged by IR-SIM; the result file names the world."""
     from .irsim import load_world, replayed_obstacles, world_path
-    from .irsim_run import PEERS, model_from_file, result_dict, run_world, world_model
-    from .simulation import margin_for
+    from .calibration import margin_for
+    from .controllers import controller_needs_model
+    from .irsim_run import model_from_file, result_dict, run_world, world_model
 
     if args.aci is not None or args.compile:
         raise UsageError("--aci and --compile are not available on IR-SIM worlds")
     world = load_world(world_path(args.scenario))
     model, delta = None, 0.0
-    if args.controller not in PEERS:
+    if controller_needs_model(args.controller):
         model, calibration = (model_from_file(args.model, world) if args.model else
                               world_model(world, lift=args.lift, seed=args.seed,
                                           cache=not args.no_cache))
@@ -496,10 +497,11 @@ def _run_world(args, settings) -> int:
 
 
 def cmd_run(args) -> int:
+    from .calibration import margin_for
+    from .controllers import controller_needs_model, run_scenario
     from .irsim import is_world
     from .mpc import MPCSettings
     from .qp import qp_solver_names
-    from .simulation import margin_for, run_scenario
 
     solver = {}
     if args.qp_solver is not None:  # checked before any work
@@ -510,14 +512,18 @@ def cmd_run(args) -> int:
     _check_outputs(files=[args.out, args.gif], figures=[args.plot])
     if is_world(args.scenario):
         return _run_world(args, MPCSettings(**solver))
-    if args.controller not in ("rg", "soft", "nlp"):
-        raise UsageError(f"--controller {args.controller} runs on IR-SIM worlds (a .yaml file) only")
     scenario = _load_scenario(args.scenario)
     if not scenario.system.has_dynamics:  # the closed loop simulates it: refuse before any work
         raise UsageError(f"system {scenario.system.name!r} has no known equations: it runs on a plant "
                          f"that simulates or drives it (Python API: run_scenario(..., plant=...))")
     if args.aci is not None and args.guarantee != "marginal":  # checked before any work
         raise UsageError("--aci adapts the margin online; it does not combine with --guarantee pac")
+    if not controller_needs_model(args.controller):  # a model-free controller: no model to train
+        if args.aci is not None or args.horizon_wise:
+            raise UsageError(f"--aci and --horizon-wise adapt a model's margin; --controller "
+                             f"{args.controller} uses no model")
+        return _finish_run(args, scenario, run_scenario(scenario, None, args.controller,
+                                                        seed=args.seed, progress=True))
     model, calibrator = _model_for(scenario, args, None if args.horizon_wise else args.confidence)
     delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
     online = None
@@ -527,10 +533,15 @@ def cmd_run(args) -> int:
             raise UsageError("--aci adapts the one-step margin; it does not combine with --horizon-wise")
         if not (args.aci > 0 and np.isfinite(args.aci)):
             raise UsageError(f"--aci: the step size must be a number > 0, got {args.aci}")
-        online = AdaptiveConformal(alpha=1.0 - args.confidence, gamma=args.aci).fit(calibrator.scores_)
+        online = AdaptiveConformal(alpha=1.0 - args.confidence, gamma=args.aci).fit(calibrator.one_step.scores_)
     res = run_scenario(scenario, model, args.controller, delta=delta, confidence=args.confidence,
                        seed=args.seed, progress=True, online=online,
                        settings=MPCSettings(compile=args.compile, **solver))
+    return _finish_run(args, scenario, res)
+
+
+def _finish_run(args, scenario, res) -> int:
+    """The summary line of a run on a scenario and its --out, --plot and --gif files."""
     _print_table([_summary_row(res)])
     if args.out:
         _write_json(args.out, res.to_dict())
@@ -550,7 +561,8 @@ def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: 
     """The paper's comparisons: rg at several confidences, soft-only at the first (in parallel)."""
     from .parallel import parallel_map
     from .plotting import plot_clearance, plot_rg_vs_soft, plot_trajectory
-    from .simulation import margin_for, run_scenario
+    from .calibration import margin_for
+    from .controllers import run_scenario
 
     margin = {conf: margin_for(calibrator, conf, horizon_wise=horizon_wise) for conf in SWEEP_CONFIDENCES}
     conf0 = SWEEP_CONFIDENCES[0]
@@ -563,7 +575,7 @@ def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: 
     for (ctrl, conf), r in runs.items():
         _write_json(out / f"result_{ctrl}_{conf:g}.json", r.to_dict())
     _write_json(out / "summary.json", {"scenario": scenario.name, "runs": rows,
-                                       "calibration_samples": int(calibrator.n_samples_)})
+                                       "calibration_samples": int(calibrator.one_step.n_samples_)})
     rg = runs[("rg", conf0)]
     figs = {
         "trajectory": plot_trajectory(scenario, rg),
@@ -587,7 +599,8 @@ def cmd_sweep(args) -> int:
 
 def cmd_demo(args) -> int:
     from .scenario import example_path, load_scenario
-    from .simulation import cache_dir, default_model
+    from .cache import cache_dir
+    from .calibration import default_model
 
     _check_outputs(directories=[args.out])
     t0 = time.perf_counter()
@@ -598,7 +611,7 @@ def cmd_demo(args) -> int:
           f"the trained model is cached in {cache_dir()}")
     model, calibrator = default_model(scenario, lift="bilinear", seed=args.seed, jobs=args.jobs)
     print(f"model: bilinear lift, p = {model.lift_dim_}; calibration on "
-          f"{calibrator.n_samples_} closed-loop steps of random training scenarios")
+          f"{calibrator.one_step.n_samples_} closed-loop steps of random training scenarios")
     _compare(scenario, model, calibrator, args.seed, Path(args.out), "fig_", jobs=args.jobs)
     print(f"done in {time.perf_counter() - t0:.1f} s")
     return 0

@@ -3,7 +3,9 @@ and the files a robot's logs come in.
 
 Data are kept as episodes, because episodes, not single transitions, are the exchangeable unit for
 the train/validation split and for conformal calibration (Algorithm 1, line 3 of the paper).
-Collection drives a ``Plant`` (default the system's own ``SystemPlant``). Files (``.csv`` or
+Collection drives a ``Plant`` (default the system's own ``SystemPlant``) with a recording
+controller (``RandomInputs``, ``FeedbackInputs``) through the one closed loop
+(``kcpmpc.closedloop.run``). Files (``.csv`` or
 ``.npz``, no pickle) hold one row per time step with the columns ``episode``, the system's state
 names and its input names; the input of an episode's last row is empty.
 """
@@ -19,12 +21,14 @@ from typing import Callable, List, Optional, Sequence, Tuple
 import numpy as np
 
 from .atomic import atomic_write
+from .closedloop import Task, run
 from .plant import SystemPlant
-from .protocols import Plant
+from .protocols import ControlStep, Controller, Observation, Plant
 from .systems import System
 from .validation import check_array
 
-__all__ = ["Trajectories", "DataFileError", "collect_random", "collect_closed_loop", "check_finite"]
+__all__ = ["Trajectories", "DataFileError", "RandomInputs", "FeedbackInputs", "FeedbackLaw",
+           "collect_random", "collect_closed_loop", "check_finite"]
 
 
 def check_finite(name: str, array, ndim: int | None = None, width: int | None = None) -> np.ndarray:
@@ -178,14 +182,15 @@ def _read_csv(path: Path, system: System):
                 raise DataFileError(f"line 1: column {name!r} appears twice")
         order = [header.index(name) for name in expected]
         n_x = system.n_x
-        lines, rows = [], []
+        lines: List[int] = []
+        rows: List[List[float]] = []
         for row in reader:
             lineno = reader.line_num
             if not any(cell.strip() for cell in row):
                 continue  # a blank line
             if len(row) != len(header):
                 raise DataFileError(f"line {lineno}: {len(row)} values, the header has {len(header)} columns")
-            values = []
+            values: List[float] = []
             for j, col in enumerate(order):
                 name, cell = expected[j], row[col].strip()
                 if j == 0:
@@ -278,6 +283,53 @@ def _episodes(episode, X, U, system: System, where) -> Trajectories:
     return out
 
 
+class RandomInputs:
+    """The random-input recorder as a closed-loop ``Controller``: inputs uniform in the system's
+    bounds, each held for a random number of steps in ``hold`` (zero-order hold excites the slow
+    modes too), drawn from ``rng`` at the step that needs them."""
+
+    def __init__(self, system: System, rng: np.random.Generator, hold: Tuple[int, int] = (1, 5)):
+        self.system, self.rng, self.hold = system, rng, hold
+        self._u = np.zeros(system.n_u)
+        self._left = 0
+
+    def reset(self) -> None:
+        self._left = 0
+
+    def step(self, observation: Observation) -> ControlStep:
+        if self._left == 0:
+            self._u = self.rng.uniform(self.system.u_lower, self.system.u_upper)
+            self._left = int(self.rng.integers(self.hold[0], self.hold[1] + 1))
+        self._left -= 1
+        return ControlStep(u=self._u.copy())
+
+
+class FeedbackInputs:
+    """A feedback law ``law(x, k) -> u`` as a closed-loop ``Controller`` (k counts the steps
+    since ``reset``); the input is clipped to the system's bounds."""
+
+    def __init__(self, system: System, law: "FeedbackLaw"):
+        self.system, self.law = system, law
+        self._k = 0
+
+    def reset(self) -> None:
+        self._k = 0
+
+    def step(self, observation: Observation) -> ControlStep:
+        u = self.system.clip_input(np.asarray(self.law(observation.x, self._k), dtype=float))
+        self._k += 1
+        return ControlStep(u=u)
+
+
+def _record(controller: Controller, plant: Plant, system: System, x0: np.ndarray,
+            steps: int, seed: np.random.Generator) -> Tuple[np.ndarray, np.ndarray]:
+    """One episode of ``controller`` on ``plant`` from ``x0`` through the closed loop: (states,
+    inputs)."""
+    res = run(controller, plant, Task("recording", system), seed=seed, x0=x0, max_steps=steps,
+              stall_time=None)
+    return res.trajectory, res.inputs
+
+
 def collect_random(system: System, n_episodes: int = 100, steps: int = 50, seed: int = 0,
                    hold: Tuple[int, int] = (1, 5), state_lower: Sequence[float] | None = None,
                    state_upper: Sequence[float] | None = None,
@@ -285,10 +337,10 @@ def collect_random(system: System, n_episodes: int = 100, steps: int = 50, seed:
                    input_std: Sequence[float] | None = None,
                    plant: Optional[Plant] = None) -> Trajectories:
     """Random excitation: initial states uniform in a box (default the system's sample box),
-    inputs uniform in the bounds, each held for a random number of steps in ``hold`` (zero-order
-    hold excites the slow modes too), applied to ``plant`` (default a ``SystemPlant`` of the
-    system with the given noise). The plant is reset with this function's generator, so its
-    noise draws interleave with the excitation's: one seed gives the whole data set."""
+    ``RandomInputs`` applied to ``plant`` (default a ``SystemPlant`` of the system with the given
+    noise) through the closed loop (``kcpmpc.closedloop.run``). The plant is reset with this
+    function's generator, so its noise draws interleave with the excitation's: one seed gives
+    the whole data set."""
     if n_episodes < 1 or steps < 1:
         raise ValueError(f"n_episodes and steps must be >= 1, got {n_episodes} and {steps}")
     if hold[0] < 1 or hold[1] < hold[0]:
@@ -301,50 +353,36 @@ def collect_random(system: System, n_episodes: int = 100, steps: int = 50, seed:
     lo, hi = (np.asarray(b, dtype=float) for b in box)
     if lo.shape != (system.n_x,) or hi.shape != (system.n_x,) or np.any(lo > hi):
         raise ValueError(f"state box must be two vectors of {system.n_x} with lower <= upper")
-    if plant is None:
-        plant = SystemPlant(system, process_std=process_std, input_std=input_std)
+    the_plant: Plant = (SystemPlant(system, process_std=process_std, input_std=input_std)
+                        if plant is None else plant)
     rng = np.random.default_rng(seed)
+    controller = RandomInputs(system, rng, hold)
     data = Trajectories()
     for _ in range(n_episodes):
-        x = plant.reset(rng.uniform(lo, hi), seed=rng)
-        xs, us = [x], []
-        u, left = None, 0
-        for _k in range(steps):
-            if left == 0:
-                u = rng.uniform(system.u_lower, system.u_upper)
-                left = int(rng.integers(hold[0], hold[1] + 1))
-            left -= 1
-            x = plant.apply(u)
-            xs.append(x)
-            us.append(u.copy())
-        data.append(np.array(xs), np.array(us))
+        data.append(*_record(controller, the_plant, system, rng.uniform(lo, hi), steps, rng))
     return data
 
 
-Controller = Callable[[np.ndarray, int], np.ndarray]
+FeedbackLaw = Callable[[np.ndarray, int], np.ndarray]
 
 
-def collect_closed_loop(system: System, controller: Controller, initial_states: Sequence[np.ndarray],
+def collect_closed_loop(system: System, controller: FeedbackLaw, initial_states: Sequence[np.ndarray],
                         steps: int, seed: int = 0, process_std: Sequence[float] | None = None,
                         input_std: Sequence[float] | None = None,
                         plant: Optional[Plant] = None) -> Trajectories:
-    """Run ``controller(x, k) -> u`` from each initial state on ``plant`` (default a
-    ``SystemPlant`` of the system with the given noise) and record it.
+    """Run ``controller(x, k) -> u`` (``FeedbackInputs``) from each initial state on ``plant``
+    (default a ``SystemPlant`` of the system with the given noise) through the closed loop and
+    record it.
 
     This is the deployment-like data of Algorithm 1, line 3: the recorded input is the commanded
     one (clipped to the bounds), the noise acts on the plant only.
     """
-    if plant is None:
-        plant = SystemPlant(system, process_std=process_std, input_std=input_std)
+    the_plant: Plant = (SystemPlant(system, process_std=process_std, input_std=input_std)
+                        if plant is None else plant)
     rng = np.random.default_rng(seed)
+    law = FeedbackInputs(system, controller)
     data = Trajectories()
     for x0 in initial_states:
-        x = plant.reset(check_finite("initial state", x0, ndim=1, width=system.n_x), seed=rng)
-        xs, us = [x], []
-        for k in range(steps):
-            u = system.clip_input(np.asarray(controller(x, k), dtype=float))
-            x = plant.apply(u)
-            xs.append(x)
-            us.append(u)
-        data.append(np.array(xs), np.array(us))
+        start = check_finite("initial state", x0, ndim=1, width=system.n_x)
+        data.append(*_record(law, the_plant, system, start, steps, rng))
     return data

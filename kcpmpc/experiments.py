@@ -146,7 +146,7 @@ def is_noisy(scenario) -> bool:
 def model_for(scenario, lift: str = "bilinear", seed: int = 0, confidence=None):
     """The cached default (model, calibrator) of the scenario's class (``default_model``), with
     the calibration at the deployed margin for ``confidence`` when given."""
-    from .simulation import default_model
+    from .calibration import default_model
 
     return default_model(scenario, lift=lift, seed=seed, progress=False, confidence=confidence)
 
@@ -199,7 +199,8 @@ def sweep_args(name: str, doc: str, argv=None) -> argparse.Namespace:
 
 def sweep_run(spec: tuple, controller: str, confidence: float, seed: int, max_steps) -> dict:
     """One closed-loop run with the default bilinear model and the calibrated margin."""
-    from .simulation import margin_for, run_scenario
+    from .calibration import margin_for
+    from .controllers import run_scenario
 
     quiet_logs()
     scenario = build_scenario(spec)

@@ -203,13 +203,13 @@ def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str],
     happens in the cache directory itself, so the final rename never crosses file systems; a
     cache that cannot be used is warned about and the library is built in a private temporary
     directory and loaded from there."""
-    from .atomic import OutputError, atomic_path, atomic_write
+    from .atomic import OutputError, atomic_path, atomic_write, cache_root
 
     cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
     for fn in functions:
         cg.add(fn)
     code = cg.dump()
-    root = Path(os.environ.get("KCPMPC_CACHE", Path.home() / ".cache" / "kcpmpc")) / "compiled"
+    root = cache_root() / "compiled"
     stem = f"{name}_{hashlib.sha256(code.encode()).hexdigest()[:16]}"
     lib, sidecar = root / f"{stem}.so", root / f"{stem}.sha256"
 

@@ -1,4 +1,4 @@
-"""Figures of the paper from closed-loop runs (``kcpmpc.simulation.RunResult``).
+"""Figures of the paper from closed-loop runs (``kcpmpc.closedloop.RunResult``).
 
 Every function takes results and returns a matplotlib ``Figure`` built with the object API
 (no pyplot state, nothing shown); the CLI saves them. Functions that draw one panel take an

@@ -7,15 +7,21 @@ objects.
 
 Data flow of Algorithm 1: a ``Plant`` is driven to record data; a ``Lift`` and a ``Model`` are fitted
 to it; a ``Reference`` proposes a waypoint; the MPC (whose QP goes to a ``QPBackend``) returns the
-input that is applied to the ``Plant``.
+input that is applied to the ``Plant``. The closed loop (``kcpmpc.closedloop.run``) drives any
+``Controller`` on any ``Plant``: every step it hands the controller an ``Observation`` and applies
+the input of the ``ControlStep`` it gets back.
 """
 from __future__ import annotations
 
-from typing import Dict, List, Optional, Protocol, Sequence, runtime_checkable
+from dataclasses import dataclass, field
+from typing import Dict, List, Mapping, Optional, Protocol, Sequence, Union, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Lift", "Model", "Reference", "Plant", "QPBackend"]
+from .status import Status
+
+__all__ = ["Lift", "Model", "Reference", "Plant", "QPBackend", "Observation", "ControlStep",
+           "Controller", "MarginController"]
 
 
 @runtime_checkable
@@ -84,8 +90,11 @@ class Plant(Protocol):
     equations.
     """
 
-    dt: float
-    t: float
+    @property
+    def dt(self) -> float: ...
+
+    @property
+    def t(self) -> float: ...
 
     def reset(self, x0: Optional[np.ndarray] = None, seed=None) -> np.ndarray: ...
 
@@ -128,3 +137,65 @@ class QPBackend(Protocol):
     def warm_start(self, x: Optional[np.ndarray] = None, y: Optional[np.ndarray] = None) -> None: ...
 
     def solve(self): ...
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What a controller sees at one control step: the plant's time ``t`` [s], the measured
+    state ``x`` (n_x,), the obstacles as measured now (``Plant.obstacles``: snapshots whose
+    ``at(0)`` is the present), the current ``target`` (2,) with its index ``target_index`` in
+    ``targets`` (k, 2), the task's targets in order (k = 0 for a run without targets, as a
+    recording is)."""
+
+    t: float
+    x: np.ndarray
+    obstacles: Sequence
+    target: np.ndarray
+    target_index: int = 0
+    targets: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+
+
+@dataclass
+class ControlStep:
+    """What a controller returns for one step: the input ``u`` (n_u,) to apply, the ``status``
+    (``Status``; a failed one is counted as a solver failure), and for the record and the
+    figures: the planned positions ``plan`` (N + 1, 2) (None: no plan), the ``waypoint`` (2,)
+    it steered to (None: none), whether a soft constraint's slack was active, the margin
+    ``delta`` used (a number, or one per horizon step, the first step's first), ``timing``
+    (named parts of the step in milliseconds, e.g. the MPC's ``solve``) and ``failures``, the
+    solver failures within the step (None: one if the status failed; the MPC's standstill
+    probes can fail before the step it applies is solved)."""
+
+    u: np.ndarray
+    status: Status = Status.SOLVED
+    plan: Optional[np.ndarray] = None
+    waypoint: Optional[np.ndarray] = None
+    slack_active: bool = False
+    delta: Union[float, np.ndarray] = 0.0
+    timing: Mapping[str, float] = field(default_factory=dict)
+    failures: Optional[int] = None
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """A controller of the closed loop: ``reset()`` forgets everything between runs (the loop
+    calls it before the first step), ``step(observation)`` returns the ``ControlStep`` whose
+    input is applied. kcpmpc's MPC with its reference generator, the CBF-QP, IR-SIM's behaviours
+    and the random-input recorder are controllers (``kcpmpc.controllers`` registers them by
+    name); so is anything else with these two methods.
+
+    A controller whose margin can change during a run (the online adaptive conformal margin of
+    ``kcpmpc.closedloop.run(..., online=...)``) is a ``MarginController``."""
+
+    def reset(self) -> None: ...
+
+    def step(self, observation: Observation) -> ControlStep: ...
+
+
+@runtime_checkable
+class MarginController(Controller, Protocol):
+    """A ``Controller`` that also takes ``set_margin(delta)``: the tightening margin Delta
+    (a number >= 0, or one per horizon step; +inf stops the robot) for its next steps. The
+    closed loop calls it before every step but the first when it adapts the margin online."""
+
+    def set_margin(self, delta: Union[float, np.ndarray]) -> None: ...

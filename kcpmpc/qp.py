@@ -18,7 +18,6 @@ name with ``register_qp_solver`` (the name is what ``kcpmpc run --qp-solver`` ac
 """
 from __future__ import annotations
 
-import enum
 from dataclasses import dataclass
 from typing import Callable, Dict, Optional, Union
 
@@ -26,40 +25,12 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
+from .status import Status
+
 __all__ = ["Status", "QPResult", "OSQPBackend", "DAQPBackend", "PIQPBackend",
            "register_qp_solver", "qp_solver_names", "make_qp_solver", "reference_solution"]
 
 _INF = 1e30  # bounds beyond this are infinite for DAQP and PIQP
-
-
-class Status(str, enum.Enum):
-    """The one vocabulary of outcomes, for a QP back-end's result and for an MPC step.
-
-    A back-end returns ``SOLVED``, ``SOLVED_INACCURATE`` or one of the ``FALLBACK_*`` reasons; on
-    any of the latter the MPC applies its fallback input and the step carries that status. The
-    MPC adds ``FALLBACK_NAN_INPUT`` (a non-finite state or reference) and ``STOP_INFINITE_MARGIN``
-    (the margin is infinite: the stop input, not a failure). Members compare equal to their
-    string values (``Status.SOLVED == "solved"``) and are written as them in JSON.
-    """
-
-    SOLVED = "solved"
-    SOLVED_INACCURATE = "solved_inaccurate"
-    FALLBACK_INFEASIBLE = "fallback_infeasible"
-    FALLBACK_MAX_ITER = "fallback_max_iter"
-    FALLBACK_NUMERICAL = "fallback_numerical"
-    FALLBACK_NAN_INPUT = "fallback_nan_input"
-    STOP_INFINITE_MARGIN = "stop_infinite_margin"
-
-    @property
-    def ok(self) -> bool:
-        return self in (Status.SOLVED, Status.SOLVED_INACCURATE)
-
-    @property
-    def failed(self) -> bool:
-        return self.value.startswith("fallback_")
-
-    def __str__(self) -> str:
-        return self.value
 
 
 @dataclass

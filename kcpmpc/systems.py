@@ -38,6 +38,7 @@ from __future__ import annotations
 import hashlib
 import inspect
 import math
+import textwrap
 import types
 from importlib import metadata
 from typing import Dict, List, Optional, Sequence, Tuple, Type
@@ -45,6 +46,7 @@ from typing import Dict, List, Optional, Sequence, Tuple, Type
 import casadi as ca
 import numpy as np
 
+from .atomic import code_digest
 from .validation import check_number, is_number
 
 __all__ = ["System", "Unicycle", "KinematicBicycle", "UnknownDynamicsError", "register_system",
@@ -179,16 +181,17 @@ class System:
         return cls.step is not System.step or cls.dynamics is not System.dynamics
 
     def dynamics_fingerprint(self) -> Optional[str]:
-        """Hash of the source code of this system's class and its bases below ``System``, or
-        None when the source is not visible (a class built at run time): a changed dynamics
-        changes it."""
+        """Hash of the code of this system's class and its bases below ``System``
+        (``kcpmpc.atomic.code_digest``: what it does, not its docstrings or comments), or None
+        when the source is not visible (a class built at run time): a changed dynamics changes
+        it."""
         h = hashlib.sha256()
         for cls in type(self).__mro__:
             if cls is System or not issubclass(cls, System):
                 continue
             try:
-                h.update(inspect.getsource(cls).encode())
-            except (OSError, TypeError):
+                h.update(code_digest(textwrap.dedent(inspect.getsource(cls))).encode())
+            except (OSError, TypeError, SyntaxError):
                 return None
         return h.hexdigest()[:16]
 

@@ -17,7 +17,7 @@ import numpy as np
 from sklearn.exceptions import NotFittedError
 
 __all__ = ["show", "is_number", "check_number", "check_choice", "check_array", "check_vector",
-           "check_point", "check_points", "check_is_fitted", "NotFittedError"]
+           "check_point", "check_points", "check_is_fitted", "check_model_fits", "NotFittedError"]
 
 _SHOW_CHARS = 60
 
@@ -162,3 +162,11 @@ def check_is_fitted(estimator: Any, attributes: Union[str, Sequence[str], None] 
     if not fitted:
         raise NotFittedError(f"{name}: not fitted (an unfitted {type(estimator).__name__}); "
                              "call fit first")
+
+
+def check_model_fits(model: Any, system: Any, source: str = "the model") -> None:
+    """A model (``n_x_``, ``n_u_``) of the system's state and input sizes, else ``ValueError``
+    naming ``source`` (a file, or "the model") and both sizes."""
+    if (model.n_x_, model.n_u_) != (system.n_x, system.n_u):
+        raise ValueError(f"{source}: a model of {model.n_x_} states and {model.n_u_} inputs, the "
+                         f"system {system.name} has {system.n_x} and {system.n_u}")

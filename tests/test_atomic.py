@@ -143,7 +143,7 @@ def test_cli_refuses_unwritable_outputs_before_any_work(tmp_path, readonly_dir, 
 @pytest.mark.parametrize("kind", ["a file", "read-only"])
 def test_unusable_model_cache_is_warned_about_once_and_bypassed(kind, tmp_path, readonly_dir, monkeypatch):
     from kcpmpc.scenario import example_path, load_scenario
-    from kcpmpc.simulation import default_model
+    from kcpmpc.calibration import default_model
 
     if kind == "a file":
         cache = tmp_path / "cache"
@@ -157,17 +157,17 @@ def test_unusable_model_cache_is_warned_about_once_and_bypassed(kind, tmp_path, 
         model, cal = default_model(scenario, **quick)
         default_model(scenario, **quick)
     assert len([w for w in record if "bypassed" in str(w.message)]) == 1
-    assert cal.n_samples_ > 0 and model.n_x_ == 3
+    assert cal.one_step.n_samples_ > 0 and model.n_x_ == 3
 
 
 def test_cli_warns_in_one_line_and_goes_on_with_an_unusable_cache(tmp_path, monkeypatch, capsys):
     cache = tmp_path / "cache"
     cache.write_text("x")
     monkeypatch.setenv("KCPMPC_CACHE", str(cache))
-    from kcpmpc import simulation
+    from kcpmpc import calibration
 
-    real = simulation.default_model  # at quick sizes
-    monkeypatch.setattr(simulation, "default_model", lambda s, **kw: real(
+    real = calibration.default_model  # at quick sizes
+    monkeypatch.setattr(calibration, "default_model", lambda s, **kw: real(
         s, **{**kw, "n_episodes": 10, "steps": 20, "n_calibration": 1, "progress": False}))
     out = tmp_path / "r.json"
     assert main(["run", "single_obstacle", "--confidence", "0", "--out", str(out)]) == 0
@@ -244,7 +244,8 @@ def _build_once(cache: str, folder: str) -> float:
     from kcpmpc.conformal import ConformalCalibrator
     from kcpmpc.data import collect_random
     from kcpmpc.lifting import make_model
-    from kcpmpc.simulation import Calibration, cached_model
+    from kcpmpc.cache import cached_model
+    from kcpmpc.calibration import Calibration
     from kcpmpc.systems import Unicycle
 
     here = Path(folder)

@@ -39,7 +39,8 @@ import json
 import numpy as np
 import kcpmpc
 from kcpmpc.scenario import parse_scenario
-from kcpmpc.simulation import cache_dir, default_model
+from kcpmpc.cache import cache_dir
+from kcpmpc.calibration import default_model
 from kcpmpc.systems import register_system
 from cache_robot import CacheRobot
 
@@ -82,11 +83,88 @@ def test_a_changed_dynamics_or_kcpmpc_module_is_never_served_from_the_cache(tmp_
     faster = run(tmp_path, ROOT, gain="1.5")
     assert len(faster["files"]) == 3 and faster["prediction"][0] > base["prediction"][0]
 
-    # a copy of kcpmpc whose scenario.py differs (the generator of the calibration tasks)
+    # a copy of kcpmpc whose prose differs: a docstring and a comment of scenario.py (the
+    # generator of the calibration tasks) and the docstring of a system class: still valid
     copy = tmp_path / "kcpmpc-copy"
     shutil.copytree(ROOT / "kcpmpc", copy / "kcpmpc", ignore=shutil.ignore_patterns("__pycache__"))
-    with open(copy / "kcpmpc" / "scenario.py", "a") as f:
-        f.write("\n# an edit\n")
+    scenario_py, systems_py = copy / "kcpmpc" / "scenario.py", copy / "kcpmpc" / "systems.py"
+    text = scenario_py.read_text()
+    scenario_py.write_text(text.replace('"""', '"""Edited prose. ', 1) + "\n# an edit\n")
+    systems = systems_py.read_text()
+    assert '"""Unicycle, forward Euler' in systems
+    systems_py.write_text(systems.replace('"""Unicycle, forward Euler', '"""A unicycle (edited), forward Euler'))
+    prose = run(tmp_path, copy)
+    assert prose["kcpmpc"].startswith(str(copy))
+    assert prose["files"] == faster["after_reuse"] and prose["prediction"] == faster["prediction"]
+
+    # ... and one whose code differs: a new entry
+    scenario_py.write_text(text + "\n_EDITED = 1\n")
     edited = run(tmp_path, copy)
-    assert edited["kcpmpc"].startswith(str(copy))
     assert len(edited["files"]) == 4
+
+
+UNICYCLE = '''
+import numpy as np
+from kcpmpc.systems import System
+
+TURN = {turn}
+
+
+class Copied(System):
+    """{doc}"""
+    name = "copied"
+    state_names = ("x", "y", "theta")
+    input_names = ("v", "omega")
+    angle_indices = (2,)
+    default_u_lower, default_u_upper = (-1.0, -2.0), (1.0, 2.0)
+
+    def dynamics(self, x, u, m):
+        # {comment}
+        px, py, th = x
+        return [px + self.dt * u[0] * m.cos(th), py + self.dt * u[0] * m.sin(th), th + self.dt * TURN * u[1]]
+'''
+
+
+def _copied_system(tmp_path, name, **fields):
+    import importlib.util
+
+    path = tmp_path / f"{name}.py"
+    path.write_text(UNICYCLE.format(**{"turn": "1.0", "doc": "A unicycle.", "comment": "the step", **fields}))
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # where inspect finds the class's source
+    spec.loader.exec_module(module)
+    return module.Copied()
+
+
+def test_the_system_fingerprint_follows_its_step_not_its_prose(tmp_path, monkeypatch):
+    from kcpmpc.cache import system_fingerprint
+
+    monkeypatch.setattr(sys, "modules", dict(sys.modules))
+
+    base = system_fingerprint(_copied_system(tmp_path, "base"))
+    prose = system_fingerprint(_copied_system(tmp_path, "prose", doc="Edited: a unicycle, Euler.",
+                                              comment="a comment that says something else"))
+    turned = system_fingerprint(_copied_system(tmp_path, "turned", turn="0.5"))
+    assert base is not None and prose == base and turned != base
+
+
+def test_the_code_digest_drops_docstrings_and_comments_and_keeps_every_number():
+    from kcpmpc.atomic import code_digest
+
+    code = 'def f(x):\n    """Twice x."""\n    return 2 * x  # double\n'
+    assert code_digest(code) == code_digest('def f(x):\n    """Another text."""\n\n    return 2 * x\n')
+    assert code_digest(code) == code_digest("def f(x):\n    return 2 * x\n")
+    assert code_digest(code) != code_digest('def f(x):\n    """Twice x."""\n    return 3 * x\n')
+    assert code_digest(code) != code_digest('def f(y):\n    """Twice x."""\n    return 2 * y\n')
+    assert code_digest("x = 'a'\n") != code_digest("x = 'b'\n")  # a string that is a value counts
+
+
+def test_the_model_cache_and_the_compiled_functions_share_one_root(tmp_path, monkeypatch):
+    from kcpmpc.atomic import cache_root
+    from kcpmpc.cache import cache_dir
+
+    monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path / "c"))
+    assert cache_dir() == cache_root() == tmp_path / "c"
+    monkeypatch.delenv("KCPMPC_CACHE")
+    assert cache_root() == Path.home() / ".cache" / "kcpmpc"

@@ -283,7 +283,7 @@ def test_pac_rank_effective_sample_size():
 
 
 def test_pac_quantile_min_samples_and_the_deployed_margin():
-    from kcpmpc.simulation import Calibration, calibrate_deployed, margin_for
+    from kcpmpc.calibration import calibrate_deployed, Calibration, margin_for
 
     # 0.99^229 > 0.1 >= 0.99^230: 230 i.i.d. scores are the fewest for (0.99, delta 0.1)
     pac = ConformalCalibrator(guarantee="pac", pac_delta=0.1)

@@ -4,7 +4,8 @@ QP at confidence 0.98. All targets reached, no collision step, and the run says 
 import pytest
 
 from kcpmpc.scenario import example_path, list_examples, load_scenario
-from kcpmpc.simulation import default_model, margin_for, run_scenario
+from kcpmpc.calibration import default_model, margin_for
+from kcpmpc.controllers import run_scenario
 
 
 @pytest.mark.parametrize("name", list_examples())

@@ -18,7 +18,7 @@ from kcpmpc.modelfile import save_model
 from kcpmpc.mpc import MPC, MPCSettings
 from kcpmpc.obstacles import Circle
 from kcpmpc.scenario import ScenarioError, example_path, load_scenario, parse_scenario
-from kcpmpc.simulation import Calibration, margin_for
+from kcpmpc.calibration import Calibration, margin_for
 from kcpmpc.systems import make_system, system_names
 
 BASE = json.loads(example_path("single_obstacle").read_text())
@@ -225,7 +225,7 @@ def test_closed_loop_survives_a_non_finite_measurement():
     """A plant whose measurement is NaN for one step (a sensor glitch): the run goes on, that
     step is one fallback, every input is finite and the task is still done."""
     from kcpmpc.plant import SystemPlant
-    from kcpmpc.simulation import run_scenario
+    from kcpmpc.controllers import run_scenario
 
     scenario = load_scenario(example_path("single_obstacle"))
     system = scenario.system
@@ -262,4 +262,4 @@ def test_fuzz_stored_calibration(key, value):
     except ValueError as exc:
         assert "\n" not in str(exc)
     else:
-        assert cal.n_samples_ >= 1
+        assert cal.one_step.n_samples_ >= 1

@@ -15,7 +15,7 @@ from kcpmpc.irsim import (IRSimError, IRSimPlant, list_worlds, load_world, rando
 from kcpmpc.irsim_run import run_world, world_model  # noqa: E402
 from kcpmpc.lifting import make_model, save_model  # noqa: E402
 from kcpmpc.obstacles import Circle, Polygon  # noqa: E402
-from kcpmpc.simulation import margin_for  # noqa: E402
+from kcpmpc.calibration import margin_for# noqa: E402
 
 SMALL = "diff_small"
 

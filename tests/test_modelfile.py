@@ -266,7 +266,7 @@ def test_hostile_model_file_is_never_executed(model_file, payload, tmp_path, mon
 
 def test_hostile_cache_entry_is_rebuilt_not_run(payload, tmp_path, monkeypatch):
     from kcpmpc.scenario import example_path, load_scenario
-    from kcpmpc.simulation import default_model
+    from kcpmpc.calibration import default_model
 
     marker = tmp_path / "marker"
     monkeypatch.setenv("KCPMPC_PAYLOAD_MARKER", str(marker))
@@ -281,7 +281,7 @@ def test_hostile_cache_entry_is_rebuilt_not_run(payload, tmp_path, monkeypatch):
     assert not marker.exists()
     x, u = np.array([[0.1, 0.2, 0.3]]), np.array([[0.5, -0.2]])
     assert np.array_equal(again.predict(x, u), first.predict(x, u))
-    assert np.array_equal(cal2.scores_, cal.scores_)
+    assert np.array_equal(cal2.one_step.scores_, cal.one_step.scores_)
     load_model(entry)  # rebuilt as a valid file
 
 

@@ -558,7 +558,7 @@ def test_padded_slots_step_as_the_unpadded_problem_and_share_one_problem(system,
     nearest circles are chosen (2); tasks of other obstacle counts padded alike share one problem."""
     from kcpmpc.obstacles import Polygon
     from kcpmpc.scenario import parse_scenario
-    from kcpmpc.simulation import common_slots
+    from kcpmpc.calibration import common_slots
     bilinear = models["bilinear"]
     obstacles = [Circle([0.0, 0.05], 0.25), Circle([0.6, 0.6], 0.2, velocity=[0.0, -0.2]),
                  Circle([1.5, -0.3], 0.2), Polygon([[0.3, -0.5], [0.7, -0.4], [0.5, -0.1]])]

@@ -124,7 +124,7 @@ def test_calibration_does_not_depend_on_jobs():
     from kcpmpc.data import collect_random
     from kcpmpc.lifting import make_model
     from kcpmpc.scenario import example_path, load_scenario
-    from kcpmpc.simulation import calibrate
+    from kcpmpc.calibration import calibrate
 
     like = load_scenario(example_path("noisy_crossing"))
     model = make_model("bilinear", like.system, 11, seed=0)
@@ -132,5 +132,5 @@ def test_calibration_does_not_depend_on_jobs():
     kw = dict(n_scenarios=3, max_steps=25, progress=False)
     serial = calibrate(model, like, jobs=1, **kw)
     parallel = calibrate(model, like, jobs=2, **kw)
-    np.testing.assert_array_equal(serial.scores_, parallel.scores_)
+    np.testing.assert_array_equal(serial.one_step.scores_, parallel.one_step.scores_)
     np.testing.assert_array_equal(serial.horizon.scores_, parallel.horizon.scores_)

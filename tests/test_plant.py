@@ -16,7 +16,8 @@ from kcpmpc.obstacles import Circle, Polygon
 from kcpmpc.plant import SystemPlant, snapshot
 from kcpmpc.protocols import Plant
 from kcpmpc.scenario import example_path, load_scenario
-from kcpmpc.simulation import calibrate, make_controller, run_scenario
+from kcpmpc.calibration import calibrate
+from kcpmpc.controllers import make_controller, run_scenario
 from kcpmpc.systems import System, Unicycle, UnknownDynamicsError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -277,7 +278,8 @@ def test_mpc_with_measured_obstacles_equals_its_motion_model(unicycle_model):
 def _old_closed_loop(scenario, model, delta, seed, max_steps):
     """The closed loop as it was written before plants: the equations, the motion model at t."""
     system, dist = scenario.system, scenario.disturbance
-    mpc, reference = make_controller(scenario, model, "rg", delta)
+    ctrl = make_controller("rg", scenario, model, delta)
+    mpc, reference = ctrl.mpc, ctrl.reference
     rng = np.random.default_rng(seed)
     pos = list(system.position_indices)
     x, traj, target_index = scenario.start.astype(float).copy(), [], 0
@@ -354,7 +356,7 @@ def test_calibration_runs_on_the_plants_it_is_given(unicycle_model):
 
     cal = calibrate(unicycle_model, sc, n_scenarios=2, max_steps=30, progress=False, plant_factory=factory)
     assert len(made) == 2 and len(set(made)) == 2
-    assert cal.n_samples_ > 0
+    assert cal.one_step.n_samples_ > 0
 
 
 def test_the_command_line_refuses_to_simulate_a_robot_without_equations(tmp_path):

@@ -14,7 +14,8 @@ from kcpmpc.lifting import make_model
 from kcpmpc.plotting import (_intervals, animate_run, plot_clearance, plot_rg_vs_soft,
                              plot_timing, plot_trajectory)
 from kcpmpc.scenario import parse_scenario
-from kcpmpc.simulation import RunResult, run_scenario
+from kcpmpc.closedloop import RunResult
+from kcpmpc.controllers import run_scenario
 
 SCENARIO = {
     "name": "plot-test",

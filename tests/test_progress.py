@@ -5,7 +5,8 @@ import pytest
 from kcpmpc.mpc import MPCSettings
 from kcpmpc.progress import TERMINATIONS, ProgressMonitor
 from kcpmpc.scenario import example_path, load_scenario, parse_scenario
-from kcpmpc.simulation import default_model, run_scenario
+from kcpmpc.calibration import default_model
+from kcpmpc.controllers import run_scenario
 
 
 @pytest.fixture(scope="module")

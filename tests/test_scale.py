@@ -6,7 +6,7 @@ import pytest
 from kcpmpc.mpc import MPC, MPCSettings, Status
 from kcpmpc.obstacles import Circle, Polygon
 from kcpmpc.scenario import MAX_OBSTACLES, parse_scenario
-from kcpmpc.simulation import run_scenario
+from kcpmpc.controllers import run_scenario
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,8 @@ import pytest
 from kcpmpc.mpc import MPCSettings
 from kcpmpc.qp import OSQPBackend, QPResult
 from kcpmpc.scenario import example_path, load_scenario, parse_scenario
-from kcpmpc.simulation import (calibrate, default_model, make_controller, margin_for, run_scenario,
-                               training_scenarios)
+from kcpmpc.calibration import calibrate, default_model, margin_for, training_scenarios
+from kcpmpc.controllers import make_controller, run_scenario
 
 RESULT_KEYS = {"scenario", "controller", "confidence", "delta", "reached_all", "targets_reached",
                "steps", "time_s", "collision_steps", "min_clearance", "slack_active_steps",
@@ -122,7 +122,7 @@ def test_calibration_uses_fresh_training_scenarios(trained):
     assert all(np.allclose(t.disturbance.process_std, like.disturbance.process_std) for t in tasks)
     assert all(t.to_dict()["obstacles"] != like.to_dict()["obstacles"] for t in tasks)
     cal = calibrate(model, like, n_scenarios=3, seed=5, max_steps=60, progress=False)
-    assert cal.n_samples_ > 50
+    assert cal.one_step.n_samples_ > 50
     # noisy dynamics give positive scores: a real margin, growing with confidence
     assert 0 < margin_for(cal, 0.5) < margin_for(cal, 0.9) < margin_for(cal, 0.98)
     assert margin_for(cal, 0.0) == 0.0
@@ -131,7 +131,7 @@ def test_calibration_uses_fresh_training_scenarios(trained):
 
 
 def test_calibration_at_the_deployed_margin_is_a_fixed_point(trained):
-    from kcpmpc.simulation import MARGIN_TOLERANCE, Calibration, calibrate_deployed
+    from kcpmpc.calibration import calibrate_deployed, Calibration, MARGIN_TOLERANCE
     model, _ = trained
     like = load_scenario(example_path("noisy_crossing"))
     cal = calibrate(model, like, n_scenarios=3, seed=7, max_steps=40, horizon=None, progress=False)
@@ -154,7 +154,7 @@ def test_calibration_at_the_deployed_margin_is_a_fixed_point(trained):
 
 
 def test_default_model_is_cached_and_keyed(tmp_path, monkeypatch):
-    import kcpmpc.simulation as simulation
+    import kcpmpc.calibration as calibration
 
     # a cache of its own: the session's is shared with other workers, which write into it
     monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path))
@@ -167,14 +167,14 @@ def test_default_model_is_cached_and_keyed(tmp_path, monkeypatch):
         raise AssertionError("a cached default model was trained or calibrated again")
 
     with monkeypatch.context() as patch:   # a reused entry neither fits nor calibrates
-        patch.setattr(simulation, "fit_model", must_not_run)
-        patch.setattr(simulation, "calibrate", must_not_run)
+        patch.setattr(calibration, "fit_model", must_not_run)
+        patch.setattr(calibration, "calibrate", must_not_run)
         m2, c2 = default_model(sc, progress=False, n_calibration=2)
     assert set(model_cache.glob("*.kcp")) == files  # reused, nothing new written
     X = np.random.default_rng(0).normal(size=(5, 3))
     U = np.random.default_rng(1).normal(size=(5, 2))
     assert np.array_equal(m1.predict(X, U), m2.predict(X, U))
-    assert c1.quantile(0.9) == c2.quantile(0.9)
+    assert c1.one_step.quantile(0.9) == c2.one_step.quantile(0.9)
     default_model(sc, progress=False, n_calibration=2, seed=1)  # a changed setting: a new entry
     assert len(set(model_cache.glob("*.kcp"))) == len(files) + 1
 
@@ -182,10 +182,10 @@ def test_default_model_is_cached_and_keyed(tmp_path, monkeypatch):
 def test_controller_and_model_mismatch_are_named(trained):
     model, _ = trained
     with pytest.raises(ValueError, match="unknown controller 'mpc'"):
-        make_controller(small_scenario(), model, "mpc")
+        make_controller("mpc", small_scenario(), model)
     bike = parse_scenario({"system": {"name": "bicycle"}, "start": [0, 0, 0, 0], "targets": [[1, 1]]})
     with pytest.raises(ValueError, match="bicycle"):
-        make_controller(bike, model, "rg")
+        make_controller("rg", bike, model)
 
 
 def test_online_adaptive_margin_updates_every_step_and_an_infinite_one_stops(trained):
@@ -223,7 +223,7 @@ def test_result_without_obstacles_is_valid_json(trained):
 def test_reused_controller_gives_the_same_run_as_a_fresh_one(trained):
     model, _ = trained
     sc = small_scenario(max_steps=60)
-    objects = make_controller(sc, model, "rg", delta=0.02)
+    objects = make_controller("rg", sc, model, delta=0.02)
     first = run_scenario(sc, model, "rg", delta=0.02, seed=0, controller_objects=objects)
     again = run_scenario(sc, model, "rg", delta=0.02, seed=0, controller_objects=objects)
     fresh = run_scenario(sc, model, "rg", delta=0.02, seed=0)
