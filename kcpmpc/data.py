@@ -28,7 +28,7 @@ from .systems import System
 from .validation import check_array
 
 __all__ = ["Trajectories", "DataFileError", "RandomInputs", "FeedbackInputs", "FeedbackLaw",
-           "collect_random", "collect_closed_loop", "check_finite"]
+           "record_episode", "collect_random", "collect_closed_loop", "check_finite"]
 
 
 def check_finite(name: str, array, ndim: int | None = None, width: int | None = None) -> np.ndarray:
@@ -321,10 +321,10 @@ class FeedbackInputs:
         return ControlStep(u=u)
 
 
-def _record(controller: Controller, plant: Plant, system: System, x0: np.ndarray,
-            steps: int, seed: np.random.Generator) -> Tuple[np.ndarray, np.ndarray]:
-    """One episode of ``controller`` on ``plant`` from ``x0`` through the closed loop: (states,
-    inputs)."""
+def record_episode(controller: Controller, plant: Plant, system: System, x0: np.ndarray,
+                   steps: int, seed=None) -> Tuple[np.ndarray, np.ndarray]:
+    """One episode of ``controller`` on ``plant`` from ``x0`` (the plant reset with ``seed``)
+    through the closed loop, ``steps`` long: (states (steps + 1, n_x), inputs (steps, n_u))."""
     res = run(controller, plant, Task("recording", system), seed=seed, x0=x0, max_steps=steps,
               stall_time=None)
     return res.trajectory, res.inputs
@@ -359,7 +359,7 @@ def collect_random(system: System, n_episodes: int = 100, steps: int = 50, seed:
     controller = RandomInputs(system, rng, hold)
     data = Trajectories()
     for _ in range(n_episodes):
-        data.append(*_record(controller, the_plant, system, rng.uniform(lo, hi), steps, rng))
+        data.append(*record_episode(controller, the_plant, system, rng.uniform(lo, hi), steps, rng))
     return data
 
 
@@ -384,5 +384,5 @@ def collect_closed_loop(system: System, controller: FeedbackLaw, initial_states:
     data = Trajectories()
     for x0 in initial_states:
         start = check_finite("initial state", x0, ndim=1, width=system.n_x)
-        data.append(*_record(law, the_plant, system, start, steps, rng))
+        data.append(*record_episode(law, the_plant, system, start, steps, rng))
     return data

@@ -35,7 +35,7 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from .data import Trajectories
+from .data import RandomInputs, Trajectories, record_episode
 from .obstacles import Circle, Obstacle, Polygon, Workspace, min_signed_distance
 from .scenario import Scenario
 from .systems import System, steering_radius
@@ -507,8 +507,8 @@ def record_data(world: IRSimWorld, n_episodes: int = 100, steps: int = 50, seed:
 
     The robot alone (no obstacles, collisions off) starts each episode at a state uniform in the
     world box (heading uniform, steering and a velocity in the state uniform in their bounds), and is driven by commands uniform in [vel_min, vel_max], each held for a random number
-    of steps in ``hold``; IR-SIM applies its acceleration limits. Recorded: the measured states
-    (heading unwrapped) and the commanded inputs.
+    of steps in ``hold`` (``kcpmpc.data.RandomInputs`` through the closed loop); IR-SIM applies its
+    acceleration limits. Recorded: the measured states (heading unwrapped) and the commanded inputs.
     """
     if n_episodes < 1 or steps < 1:
         raise ValueError(f"n_episodes and steps must be >= 1, got {n_episodes} and {steps}")
@@ -518,19 +518,11 @@ def record_data(world: IRSimWorld, n_episodes: int = 100, steps: int = 50, seed:
     system = world.system
     rng = np.random.default_rng(seed)
     lo, hi = np.asarray(system.sample_lower), np.asarray(system.sample_upper)
+    controller = RandomInputs(system, rng, hold)
     data = Trajectories()
     plant.reset(seed=seed)
     for _ in range(n_episodes):
-        x = plant.reset(rng.uniform(lo, hi), seed=seed)
-        xs, us, left, u = [x], [], 0, None
-        for _k in range(steps):
-            if left == 0:
-                u = rng.uniform(system.u_lower, system.u_upper)
-                left = int(rng.integers(hold[0], hold[1] + 1))
-            left -= 1
-            xs.append(plant.apply(u))
-            us.append(u.copy())
-        data.append(np.array(xs), np.array(us))
+        data.append(*record_episode(controller, plant, system, rng.uniform(lo, hi), steps, seed))
     return data
 
 

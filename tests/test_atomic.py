@@ -262,7 +262,7 @@ def _build_once(cache: str, folder: str) -> float:
         return model, Calibration(ConformalCalibrator().fit_scores([0.1, 0.2, 0.3]), None), {}
 
     (here / f"asked-{os.getpid()}").touch()
-    model, _ = cached_model("lock-test", {"k": 1}, build)
+    model, _ = cached_model("lock-test", {"k": 1}, build, Calibration.from_dict)
     return float(model.A_.sum())
 
 

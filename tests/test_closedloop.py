@@ -208,3 +208,26 @@ def test_irsim_behaviours_run_on_a_unicycle_scenario_and_refuse_a_bicycle():
     with pytest.raises(ValueError, match="IR-SIM's behaviours drive a unicycle"):
         make_controller("rvo", load_scenario(example_path("bicycle")))
 
+
+
+def test_irsim_recording_through_the_loop_is_bit_identical_to_a_plain_loop():
+    pytest.importorskip("irsim")
+    from kcpmpc.irsim import IRSimPlant, load_world, record_data, variant, world_path
+
+    world = load_world(world_path("omni_moving"))
+    data = record_data(world, 3, 12, seed=2, hold=(1, 3))
+    # the oracle: the same draws in a plain loop over IR-SIM's plant
+    path = variant(world, f"{world.name}-record", robot={"behavior": None, "sensors": None},
+                   obstacles=False, world_keys={"collision_mode": "unobstructed"})
+    plant, system, rng = IRSimPlant(world, path), world.system, np.random.default_rng(2)
+    plant.reset(seed=2)
+    for xs_got, us_got in zip(data.states, data.inputs):
+        xs, us, left = [plant.reset(rng.uniform(system.sample_lower, system.sample_upper), seed=2)], [], 0
+        for _ in range(12):
+            if left == 0:
+                u = rng.uniform(system.u_lower, system.u_upper)
+                left = int(rng.integers(1, 4))
+            left -= 1
+            xs.append(plant.apply(u))
+            us.append(u.copy())
+        assert np.array_equal(np.array(xs), xs_got) and np.array_equal(np.array(us), us_got)
