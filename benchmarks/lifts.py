@@ -163,6 +163,7 @@ def _quick_calibrated(model, system: str, lift: str, spec: tuple, seed: int) -> 
 def closed_loop(spec: tuple, lift: str, seed: int, quick: bool, n_calibration: int = 10) -> dict:
     from kcpmpc.modelfile import load_model
     from kcpmpc.mpc import MPCSettings
+    from kcpmpc.obstacles import merge_slots
     from kcpmpc.simulation import Calibration, common_slots, default_model, margin_for, run_scenario
 
     C.quiet_logs()
@@ -176,8 +177,7 @@ def closed_loop(spec: tuple, lift: str, seed: int, quick: bool, n_calibration: i
     delta = margin_for(cal, CONFIDENCE)
     settings = None
     if quick:  # the quick calibration's padded slots: the run reuses its symbolic problem
-        slots = np.maximum(cal.runs["slots"], common_slots([scenario]))
-        settings = MPCSettings(min_slots=tuple(int(k) for k in slots))
+        settings = MPCSettings(min_slots=merge_slots(cal.runs["slots"], common_slots([scenario])))
     res = run_scenario(scenario, model, "rg", delta=delta, confidence=CONFIDENCE, seed=seed,
                        max_steps=QUICK_STEPS if quick else None, settings=settings)
     return {"system": scenario.system.name, "lift": lift, "chosen": model.kind,

@@ -26,14 +26,14 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, NamedTuple, Optional, Sequence
+from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from .obstacles import ObstacleSet, Workspace, _edge_features, _polygon_signed_distance
-from .problem import CONSTRAINT_FORMS, FORMULATIONS, shared_problem
+from .obstacles import ObstacleSet, Slots, Workspace, check_slots, obstacle_kind
+from .problem import CONSTRAINT_FORMS, FORMULATIONS, SlotGroup, shared_problem
 from .qp import Status, make_qp_solver, qp_solver_names
 from .validation import check_is_fitted, check_number
 
@@ -41,9 +41,6 @@ __all__ = ["MPCSettings", "MPCStep", "MPC", "QPData", "Status", "CONSTRAINT_FORM
 
 log = logging.getLogger(__name__)
 _PARTS = ("parameters", "data", "update", "solve", "plan")
-#: metres (x and y) at which an inert slot's obstacle stands: far beyond any workspace, so its
-#: half-space never binds, and near enough for exact double-precision distances
-INERT_AT = 1e6
 _SLACK_ACTIVE = 2e-3  # metres: a slack above this counts as "needed" (twice the QP tolerance)
 
 
@@ -71,10 +68,13 @@ class MPCSettings:
     build of a problem costs seconds (the condensed form with DAQP's layout, N = 10: 3 s), every
     step is then faster (the same: the data 0.12 -> 0.05 ms in closed loop). Without a compiler
     it logs a warning and keeps CasADi's virtual machine.
-    obstacle_slots: the obstacles of each shape (circles, convex polygons) in the problem: with
-    more, every step takes the nearest ones (to the robot and its previous plan), so a
-    scene of 1,000 obstacles costs what one of 16 does. An obstacle outside the slots is not
+    obstacle_slots: the obstacles of each kind (circles, convex polygons, walls, a user's) in the
+    problem: with more, every step takes the nearest ones (to the robot and its previous plan),
+    so a scene of 1,000 obstacles costs what one of 16 does. An obstacle outside the slots is not
     constrained: keep the slots more than the obstacles within reach of one horizon.
+    min_slots: ``kcpmpc.obstacles.Slots``, per kind name at least (count, size) slots (the slots
+    beyond the obstacles hold inert ones): tasks padded alike share one symbolic problem
+    (``kcpmpc.simulation.common_slots``).
     standstill, standstill_probe, standstill_iterations: when the previous plan keeps every
     position within ``standstill`` metres of the robot, the model is linearised along a probing
     plan instead (every input at ``standstill_probe`` of its half range from the middle of its
@@ -97,7 +97,7 @@ class MPCSettings:
     formulation: Optional[str] = None
     compile: bool = False
     obstacle_slots: int = 16
-    min_slots: tuple = (0, 0, 0)
+    min_slots: Slots = field(default_factory=dict)
     standstill: float = 0.02
     standstill_probe: float = 0.1
     standstill_iterations: int = 3
@@ -119,11 +119,9 @@ class MPCSettings:
         if isinstance(self.solver, str) and self.solver not in qp_solver_names():
             raise ValueError(f"solver {self.solver!r} is unknown; known: {', '.join(qp_solver_names())}")
         check_number("obstacle_slots", self.obstacle_slots, integer=True, at_least=1)
-        if not isinstance(self.min_slots, (tuple, list)) or len(self.min_slots) != 3:
-            raise ValueError(f"min_slots must be (circles, polygons, edges), got {self.min_slots!r}")
-        for name, k in zip(("circles", "polygons", "edges"), self.min_slots):
-            check_number(f"min_slots {name}", k, integer=True, at_least=0)
-        self.min_slots = tuple(int(k) for k in self.min_slots)
+        self.min_slots = check_slots("min_slots", self.min_slots)
+        for kind in self.min_slots:
+            obstacle_kind(kind)  # an unknown kind: one line naming the known ones
         if not isinstance(self.solver_options, dict):
             raise ValueError(f"solver_options must be a dict, got {self.solver_options!r}")
         if self.formulation is not None and self.formulation not in FORMULATIONS:
@@ -178,9 +176,9 @@ def _buffered(fn: ca.Function):
     args = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
     outs = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
     for i, a in enumerate(args):
-        buf.set_arg(i, memoryview(a))
+        buf.set_arg(i, memoryview(a))  # type: ignore[call-arg, arg-type]  # the stubs miss this overload
     for i, o in enumerate(outs):
-        buf.set_res(i, memoryview(o))
+        buf.set_res(i, memoryview(o))  # type: ignore[call-arg, arg-type]
     return args, outs, evaluate, buf
 
 
@@ -252,8 +250,8 @@ def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str],
         return load(str(lib))
     except (OSError, OutputError) as exc:
         log.warning("the compiled-function cache %s is not usable (%s); building privately", root, exc)
-    with tempfile.TemporaryDirectory() as tmp:  # 0700; the library is loaded before it is removed
-        out = Path(tmp) / f"{stem}.so"
+    with tempfile.TemporaryDirectory() as private_dir:  # 0700; loaded before it is removed
+        out = Path(private_dir) / f"{stem}.so"
         return load(str(out)) if build(out) else fallback
 
 
@@ -283,6 +281,30 @@ _IPOPT_STATUS = {"Solve_Succeeded": Status.SOLVED, "Solved_To_Acceptable_Level":
                  "Maximum_Iterations_Exceeded": Status.FALLBACK_MAX_ITER}
 
 
+@dataclass(frozen=True)
+class _Slots:
+    """The MPC's slots of one kind: the problem's ``group``, the obstacles' positions in the MPC's
+    list (``index``), their parameters (M, n) for the group's size and anchors (M, 2), and an
+    empty slot's parameters and translation."""
+
+    group: SlotGroup
+    index: np.ndarray
+    params: np.ndarray
+    anchors: np.ndarray
+    inert_params: np.ndarray
+    inert_move: np.ndarray
+
+    def padded(self, params: np.ndarray, moves: np.ndarray) -> np.ndarray:
+        """The group's parameter vector from the slotted obstacles' parameters (k, n) and
+        translations (N, k, 2), the slots beyond them filled with inert obstacles."""
+        K, k = self.group.count, len(params)
+        f = np.broadcast_to(self.inert_params, (K, len(self.inert_params))).copy()
+        f[:k] = params
+        m = np.broadcast_to(self.inert_move, (moves.shape[0], K, 2)).copy()
+        m[:, :k] = moves
+        return np.concatenate([f.ravel(), m.ravel()])
+
+
 class MPC:
     """Koopman MPC for one task: a model, the obstacles' shapes, the workspace and a robot radius.
 
@@ -310,7 +332,7 @@ class MPC:
         N, p, m = s.horizon, model.lift_dim_, model.n_u_
         self.N, self.p, self.m = N, p, m
         self.qp = s.constraint == "halfspace"
-        self.backend = make_qp_solver(s.solver, s.solver_options) if self.qp else None
+        self.backend: Any = make_qp_solver(s.solver, s.solver_options) if self.qp else None
         self._warm_start = bool(getattr(self.backend, "uses_warm_start", True))
         self.formulation = s.formulation or (getattr(self.backend, "formulation", "sparse")
                                              if self.qp else "sparse")
@@ -319,15 +341,15 @@ class MPC:
                              f"got {self.formulation!r}")
         self.condensed = self.formulation == "condensed"
         self._slots_setup()
-        self.problem = shared_problem(model, system, (self._kc, self._kp, self._edges), workspace,
-                                    self.radius, s, s.constraint, self.condensed)
+        self.problem = shared_problem(model, system, [g.group for g in self._slots], workspace,
+                                      self.radius, s, s.constraint, self.condensed)
         self.n_w = self.problem.n_w
         self._pos = list(system.position_indices)
         self._lead = self.dt * np.arange(1, N + 1)
         self._zero_slacks = np.zeros(1 + N)
         self._static = not any(ob.moving for ob in self.obstacles)
-        self._centres = np.array([ob.center_at(0.0) for ob in self.obstacles], dtype=float).reshape(-1, 2)
-        self._plan_fn = None if self.qp else _buffered(self.problem.plan)
+        self._centres = self.obstacle_set.reference_points
+        self._plan_fn: Any = None if self.qp else _buffered(self.problem.plan)
         self._x_shape, self._ref_shapes = (model.n_x_,), ((2,), (N, 2))
         ends = np.cumsum([0, model.n_x_, N * m, 2 * N, m, N, self.problem.n_theta])
         self._theta_at = [slice(a, b) for a, b in zip(ends[:-1], ends[1:])]
@@ -355,9 +377,9 @@ class MPC:
     def reset(self) -> None:
         """Forget the previous plan and the solver's adapted state (the QP back-end is set up
         anew): a new run starts as a fresh controller would, whether or not the MPC is reused."""
-        self._w = None
-        self._y = None
-        self._lam_x = None
+        self._w: Any = None       # the previous solution, None before the first step
+        self._y: Any = None       # its duals
+        self._lam_x: Any = None   # the NLP's bound multipliers
         self._u_prev = np.zeros(self.m)
         self.failures = 0
         if self.qp:
@@ -398,7 +420,7 @@ class MPC:
         _, self._lbg, self._ubg, self._lbw, self._ubw = self.problem.nlp()
         # tuned for the warm-started MPC (measured on dynamic_sequence: mu_init 1e-5 took 3.8 ms
         # per step at the median, 1e-3 7.2 ms, adaptive mu 7.1 ms; tol 1e-4 changed nothing)
-        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+        opts: Dict[str, Any] = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                 "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4, "ipopt.max_iter": 200,
                 "ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
                 "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.mu_init": 1e-5,
@@ -429,7 +451,7 @@ class MPC:
                              f"(2,) or ({self.N}, 2), got {x.shape} and {ref.shape}")
         return x, ref
 
-    def _theta(self, x, ref, t, obstacles=None, ubar=None):
+    def _theta(self, x, ref, t, obstacles=None, ubar=None) -> Tuple[np.ndarray, np.ndarray]:
         """The inputs to linearise along (``ubar``, by default the shifted previous ones) and the
         parameters, stacked as CasADi's column-major ``vec``: a row-major (N, n) array ravelled
         equals vec of its (n, N) transpose. Obstacles move with their measured velocity over the
@@ -457,69 +479,61 @@ class MPC:
 
     # -- the obstacle slots -------------------------------------------------------------------
     def _slots_setup(self) -> None:
-        """``obstacle_slots`` slots per shape (circles, polygons), or fewer when there are fewer
-        obstacles, but at least ``min_slots``: the slots beyond the obstacles hold inert ones.
-        When every obstacle has a slot of its own, the slots are fixed for good."""
-        ob, k = self.obstacle_set, self.settings.obstacle_slots
-        if ob._others:
-            other = type(self.obstacles[ob._others[0]]).__name__
-            raise ValueError(f"the MPC supports circles and polygons, got {other}")
-        mc, mp, me = self.settings.min_slots
-        self._ci, self._pi = ob._circle_idx, ob._polygon_idx
-        self._kc, self._kp = max(min(len(self._ci), k), mc), max(min(len(self._pi), k), mp)
-        features = (np.zeros((0, 8, 1)) if ob._features is None
-                    else np.moveaxis(ob._features, 0, 1))  # (Mp, 8, V)
-        self._edges = max(features.shape[2], me) if self._kp else 1
-        # a polygon with fewer edges repeats its last one (as ObstacleSet pads)
-        self._features = np.pad(features, ((0, 0), (0, 0), (0, self._edges - features.shape[2])),
-                                mode="edge") if len(features) else np.zeros((0, 8, self._edges))
-        inert = _edge_features(INERT_AT + np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]))
-        self._inert_features = (np.pad(inert, ((0, 0), (0, self._edges - 3)), mode="edge")
-                                if self._kp else np.zeros((8, self._edges)))
-        self._fixed_slots = self._kc >= len(self._ci) and self._kp >= len(self._pi)
+        """``obstacle_slots`` slots per kind, or fewer when there are fewer obstacles, but at
+        least ``min_slots``: the slots beyond the obstacles hold inert ones. When every obstacle
+        has a slot of its own, the slots are fixed for good."""
+        ob, most, least = self.obstacle_set, self.settings.obstacle_slots, self.settings.min_slots
+        if ob.others:
+            other = type(self.obstacles[ob.others[0]]).__name__
+            raise ValueError(f"the MPC needs obstacles of registered kinds, got {other}")
+        groups = {g.kind.shape: g for g in ob.groups}
+        self._slots: List[_Slots] = []
+        for shape in sorted(set(groups) | set(least)):
+            g = groups.get(shape)
+            kind = g.kind if g is not None else obstacle_kind(shape)
+            n = 0 if g is None else len(g.index)
+            count = max(min(n, most), least.get(shape, (0, 0))[0])
+            if count == 0:
+                continue
+            size = max(0 if g is None else g.size, least.get(shape, (0, 0))[1], kind.min_slot_size)
+            members = [] if g is None else [self.obstacles[i] for i in g.index]
+            params = (g.params if g is not None and size == g.size else
+                      np.array([o.pack(size) for o in members], dtype=float).reshape(n, kind.param_count(size)))
+            index = np.zeros(0, dtype=int) if g is None else g.index
+            anchors = np.zeros((0, 2)) if g is None else g.anchors
+            self._slots.append(_Slots(SlotGroup(kind, count, size), index, params, anchors,
+                                      *kind.inert(size)))
+        self._fixed_slots = all(s.group.count >= len(s.index) for s in self._slots)
 
     def _fixed_views(self) -> None:
-        """Fixed slots: the radii, polygon features and inert slots' numbers are written into
-        the parameter vector once; ``_move_fixed_slots`` then writes only the motion, through
-        views of the vector: circle centres and polygon translations (N, n, 2)."""
-        N, kc, kp, ob = self.N, self._kc, self._kp, self.obstacle_set
-        nc, npol = len(self._ci), len(self._pi)
+        """Fixed slots: the parameters and inert slots' numbers are written into the parameter
+        vector once; ``_move_fixed_slots`` then writes only the translations (N, n, 2) of the
+        slotted obstacles, through views of the vector."""
+        N = self.N
         slots = self._theta_buf[self._theta_at[5]]
-        slots[:] = self._padded(np.zeros((N, nc, 2)), ob._radii, self._features, np.zeros((N, npol, 2)))
-        ends = np.cumsum([0, N * 2 * kc, kc, kp * 8 * self._edges, N * 2 * kp])
-        self._slot_centres = slots[ends[0]:ends[1]].reshape(N, kc, 2)[:, :nc]
-        self._slot_shifts = slots[ends[3]:ends[4]].reshape(N, kp, 2)[:, :npol]
-        # a circle's centre is its displacement from the built shape plus its built centre
-        self._built_centres = np.zeros((len(self.obstacles), 2))
-        self._built_centres[self._ci] = ob._centers
+        self._slot_moves = []
+        start = 0
+        for s in self._slots:
+            n_params = s.group.count * s.group.kind.param_count(s.group.size)
+            block = slots[start:start + n_params + 2 * N * s.group.count]
+            block[:] = s.padded(s.params, np.zeros((N, len(s.index), 2)))
+            self._slot_moves.append(block[n_params:].reshape(N, s.group.count, 2)[:, :len(s.index)])
+            start += len(block)
+        # a slot's translation is the obstacle's displacement plus its anchor
+        self._anchors = np.array([o.anchor for o in self.obstacles], dtype=float).reshape(-1, 2)
         self._moved = False  # static obstacles: written once, on the first step
 
     def _move_fixed_slots(self, t, obstacles) -> None:
-        """Every obstacle in a slot of its own: its centre (circle) or translation (polygon) at
-        each plan step, moved with its velocity (constant, as measured)."""
+        """Every obstacle in a slot of its own: its translation at each plan step, moved with its
+        velocity (constant, as measured)."""
         if self._static and self._moved and (obstacles is None or all(
                 a is b for a, b in zip(obstacles, self.obstacles))):
             return
         now, velocity = self._motion(t, obstacles)
-        moves = (now + self._built_centres) + self._lead[:, None, None] * velocity  # (N, M, 2)
-        self._slot_centres[:] = moves[:, self._ci]
-        self._slot_shifts[:] = moves[:, self._pi]
+        moves = (now + self._anchors) + self._lead[:, None, None] * velocity  # (N, M, 2)
+        for s, view in zip(self._slots, self._slot_moves):
+            view[:] = moves[:, s.index]
         self._moved = True
-
-    def _padded(self, centres, radii, features, shifts) -> np.ndarray:
-        """The slots' parameter vector from the slotted obstacles' circle centres (N, nc, 2),
-        radii (nc,), polygon features (np, 8, E) and translations (N, np, 2), the slots beyond
-        them filled with inert obstacles: a point circle and a triangle ``INERT_AT`` out."""
-        N, kc, kp = centres.shape[0], self._kc, self._kp
-        c = np.full((N, kc, 2), INERT_AT)
-        c[:, :centres.shape[1]] = centres
-        r = np.zeros(kc)
-        r[:len(radii)] = radii
-        f = np.broadcast_to(self._inert_features, (kp,) + self._inert_features.shape).copy()
-        f[:len(features)] = features
-        sh = np.zeros((N, kp, 2))
-        sh[:, :shifts.shape[1]] = shifts
-        return np.concatenate([c.ravel(), r, f.ravel(), sh.ravel()])
 
     def _motion(self, t, obstacles):
         """Each obstacle's displacement from its built shape now and its velocity (M, 2): from
@@ -530,22 +544,19 @@ class MPC:
         if len(obstacles) != len(self.obstacles):
             raise ValueError(f"step: {len(obstacles)} measured obstacles, the MPC was built for "
                              f"{len(self.obstacles)}")
-        # a snapshot's present: centre_at(0) is its reference point, velocity_at(0) its velocity
-        # (read directly: a thousand obstacles per step)
-        now = np.array([o._center0() for o in obstacles], dtype=float).reshape(-1, 2)
+        # a snapshot's present: its reference point, and its velocity (velocity_at(0))
+        now = np.array([o.reference_point for o in obstacles], dtype=float).reshape(-1, 2)
         velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
         return now - self._centres, velocity
 
     def _obstacle_params(self, x, t, obstacles) -> np.ndarray:
-        """More obstacles than slots: the slots' parameters, the nearest obstacles of each shape
-        (smallest signed distance to the measured position now or to the previous plan, at each
-        plan step's predicted obstacle position), moved with their velocity over the horizon
-        (constant, as measured): circle centres (N, Kc, 2) and radii, polygon features (Kp, 8, V)
-        and translations (N, Kp, 2), ravelled in the order of ``MPCProblem``'s parameters."""
-        ob = self.obstacle_set
+        """More obstacles than slots: the slots' parameters, the nearest obstacles of each kind
+        (smallest signed distance, the kind's ``stacked_distance``, to the measured position now
+        or to the previous plan, at each plan step's predicted obstacle position), moved with
+        their velocity over the horizon (constant, as measured), ravelled in the order of
+        ``MPCProblem``'s parameters."""
         now, velocity = self._motion(t, obstacles)
         moves = now[None] + self._lead[:, None, None] * velocity[None]  # (N, M, 2)
-        ci, pi = self._ci, self._pi
         # distance of each obstacle to the robot now and to the previous plan, step by step
         # (the shifted plan is where this step's half-spaces are taken)
         P = x[self._pos][None]
@@ -553,16 +564,15 @@ class MPC:
         if self._w is not None:
             P = np.vstack([P, self._plan[1:], self._plan[-1:]])
             off = np.concatenate([off, moves])
-        if self._kc < len(ci):
-            d = (np.hypot(*np.moveaxis(P[:, None] - ob._centers - off[:, ci], -1, 0)) - ob._radii).min(axis=0)
-            ci = ci[np.sort(np.argpartition(d, self._kc - 1)[:self._kc])]
-        if self._kp < len(pi):
-            d = _polygon_signed_distance(P[:, None] - off[:, pi], *ob._features).min(axis=0)
-            pi = pi[np.sort(np.argpartition(d, self._kp - 1)[:self._kp])]
-        rank = np.empty(len(self.obstacles), dtype=int)
-        rank[self._ci], rank[self._pi] = np.arange(len(self._ci)), np.arange(len(self._pi))
-        return self._padded(ob._centers[rank[ci]] + moves[:, ci], ob._radii[rank[ci]],
-                            self._features[rank[pi]], moves[:, pi])
+        parts = []
+        for s in self._slots:
+            sel = np.arange(len(s.index))
+            if s.group.count < len(s.index):
+                rel = P[:, None] - (s.anchors + off[:, s.index])
+                d = s.group.kind.stacked_distance(rel, s.params, s.group.size).min(axis=0)
+                sel = np.sort(np.argpartition(d, s.group.count - 1)[:s.group.count])
+            parts.append(s.padded(s.params[sel], s.anchors[sel] + moves[:, s.index[sel]]))
+        return np.concatenate(parts) if parts else np.zeros(0)
 
     def qp_data(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
                 obstacles: Optional[Sequence] = None) -> QPData:
@@ -596,7 +606,7 @@ class MPC:
             return self._step_standstill(x, ref, t, obstacles, t_start)
         return self._solve(x, *self._theta(x, ref, t, obstacles), t_start)
 
-    def _solve(self, x, ubar, theta, t_start) -> MPCStep:
+    def _solve(self, x, ubar, theta, t_start=0.0) -> MPCStep:
         self._t_parameters = self._t_data = time.perf_counter()
         if self.qp:
             return self._step_qp(x, theta, t_start)
@@ -633,7 +643,8 @@ class MPC:
         s, N = self.settings, self.N
         lo, hi = self.system.u_lower, self.system.u_upper
         ubar = np.tile((lo + hi) / 2 + s.standstill_probe * (hi - lo) / 2, N)
-        u_prev, w, y, plan = self._u_prev.copy(), self._w, self._y, getattr(self, "_plan", None)
+        u_prev, w, y = self._u_prev.copy(), self._w, self._y
+        plan: Any = getattr(self, "_plan", None)
         for _ in range(s.standstill_iterations):
             self._u_prev = u_prev  # each solve's rate penalty is against the applied input
             step = self._solve(x, *self._theta(x, ref, t, obstacles, ubar), t_start)
@@ -685,9 +696,9 @@ class MPC:
         try:
             sol = self._nlp(**args)
             stats = self._nlp.stats()
-            status = _IPOPT_STATUS.get(stats.get("return_status"), Status.FALLBACK_NUMERICAL)
+            status = _IPOPT_STATUS.get(str(stats.get("return_status")), Status.FALLBACK_NUMERICAL)
             detail = f"IPOPT {stats.get('return_status')}"
-            w = np.asarray(sol["x"]).ravel()
+            w: Any = np.asarray(sol["x"]).ravel()
         except RuntimeError as exc:  # IPOPT evaluation errors
             status, stats, w, detail = Status.FALLBACK_NUMERICAL, {}, None, f"IPOPT error: {exc}"
         t_solve = time.perf_counter()

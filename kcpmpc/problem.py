@@ -26,23 +26,26 @@ positions, ``_positions_cost_safety``); ``qp_data`` derives the QP's sparse data
 as one CasADi function of the parameters (for the condensed form from the condensing's structure),
 ``nlp`` the NLP for ``nlpsol``. Decision variables
 w = [vec(U), vec(Z), eps_s, eps] (Z empty when condensed); parameters
-theta = [x, vec(ubar), vec(ref), u_prev, delta, vec(centres), radii, vec(features), vec(shifts)]:
-the obstacles enter through a fixed number of slots (circles: centre per step and radius;
-convex polygons: edge features and translation per step) that the MPC fills every step.
+theta = [x, vec(ubar), vec(ref), u_prev, delta, then per slot group vec(params), vec(translations)]:
+the obstacles enter through a fixed number of slots per kind (``SlotGroup``: the kind, its count
+and its slot size), each slot the kind's parameters (``Obstacle.pack``) and its translation per
+step (the predicted motion), that the MPC fills every step; the safety function of a slot is the
+kind's ``casadi_distance`` (one row per convex piece).
 """
 from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Optional, Tuple
+from typing import Optional, Sequence, Tuple, Type
 
 import casadi as ca
 import numpy as np
 
-from .obstacles import Workspace
+from .obstacles import Obstacle, Workspace
 
-__all__ = ["MPCProblem", "QPStructure", "shared_problem", "CONSTRAINT_FORMS", "FORMULATIONS"]
+__all__ = ["MPCProblem", "QPStructure", "SlotGroup", "shared_problem", "CONSTRAINT_FORMS",
+           "FORMULATIONS"]
 
 CONSTRAINT_FORMS = ("halfspace", "nonlinear")
 FORMULATIONS = ("condensed", "sparse")
@@ -54,22 +57,19 @@ SHARED_PROBLEMS = 16
 _SHARED: "OrderedDict[str, MPCProblem]" = OrderedDict()
 
 
-def _circle_distance(p, centre, radius):
-    """Exact signed distance from p to a circle, in CasADi (the square root smoothed by
-    1e-16 m^2, at most 1e-8 m, so that it is differentiable at the centre)."""
-    return ca.sqrt(ca.sumsqr(p - centre) + 1e-16) - radius
+@dataclass(frozen=True)
+class SlotGroup:
+    """``count`` slots of one obstacle kind, each holding ``kind.param_count(size)`` parameters
+    (``size`` the kind's slot size key: a polygon's edge count) and a translation per step."""
 
+    kind: Type[Obstacle]
+    count: int
+    size: int
 
-def _polygon_distance(p, features):
-    """Exact signed distance from p to a convex polygon given by its edge features (8, V): vertex
-    x, y, edge x, y, |edge|^2, outward unit normal x, y, offset (``obstacles._edge_features``, the
-    numpy definition): the nearest edge's distance outside, the largest edge offset inside."""
-    vx, vy, ex, ey, len2, nx, ny, off = (features[i, :] for i in range(8))
-    rx, ry = p[0] - vx, p[1] - vy
-    s = ca.fmin(ca.fmax((rx * ex + ry * ey) / len2, 0), 1)
-    dx, dy = rx - s * ex, ry - s * ey
-    face = ca.mmax(p[0] * nx + p[1] * ny - off)
-    return ca.if_else(face > 0, ca.sqrt(ca.mmin(dx * dx + dy * dy) + 1e-16), face)
+    def distance(self) -> ca.Function:
+        """The kind's CasADi signed distance as a function (p, params) -> rows."""
+        p, f = ca.SX.sym("p", 2), ca.SX.sym("f", self.kind.param_count(self.size))
+        return ca.Function(f"h_{self.kind.shape}", [p, f], [self.kind.casadi_distance(p, f, self.size)])
 
 
 @dataclass
@@ -117,7 +117,7 @@ class QPStructure:
     def _compose(self, post: Optional[ca.Function]) -> Tuple[ca.Function, ca.Function]:
         a = self.assemble
         args = [ca.SX.sym(a.name_in(i), a.sparsity_in(i)) for i in range(a.n_in())]
-        outs = a(*args)
+        outs: list = list(a(*args))
         names = a.name_out()
         if post is not None:
             outs = [*post(*outs[:4]), *outs[4:]]
@@ -127,8 +127,8 @@ class QPStructure:
         if self.condense is None:
             return tail, tail
         theta = ca.MX.sym("theta", self.condense.sparsity_in(0))
-        codegen = ca.Function("qp_data", [theta], tail(theta, *self.condense(theta)), ["theta"],
-                              names)
+        codegen = ca.Function("qp_data", [theta], list(tail(theta, *self.condense(theta))),
+                              ["theta"], names)
         return codegen.expand(), codegen
 
 
@@ -139,11 +139,10 @@ class MPCProblem:
     whether the lifted states are eliminated. Everything else is shared by the two forms.
     """
 
-    def __init__(self, model, system, slots: Tuple[int, int, int], workspace: Optional[Workspace],
+    def __init__(self, model, system, slots: Sequence[SlotGroup], workspace: Optional[Workspace],
                  radius: float, settings, constraint: str, condensed: bool):
         s = settings
         N, p, m = s.horizon, model.lift_dim_, model.n_u_
-        n_circles, n_polygons, edges = slots
         self.N, self.p, self.m, self.condensed = N, p, m, condensed
         fns = model.casadi_functions()
         F = fns["step"]
@@ -163,13 +162,11 @@ class MPCProblem:
         ref = ca.SX.sym("ref", 2, N)
         u_prev = ca.SX.sym("u_prev", m)
         delta = ca.SX.sym("delta", N)
-        # the obstacle slots, filled every step: circle centres per step and radii; polygon
-        # edge features and their translation per step (the predicted motion)
-        centres = ca.SX.sym("centres", 2 * n_circles, N)
-        radii = ca.SX.sym("radii", n_circles)
-        features = ca.SX.sym("features", 8 * edges, n_polygons)
-        shifts = ca.SX.sym("shifts", 2 * n_polygons, N)
-        params = [x_meas, ubar, ref, u_prev, delta, centres, radii, features, shifts]
+        # the obstacle slots, filled every step: per kind the shapes' parameters and their
+        # translations per step (the predicted motion)
+        groups = [(g, ca.SX.sym(f"{g.kind.shape}_params", g.kind.param_count(g.size), g.count),
+                   ca.SX.sym(f"{g.kind.shape}_moves", 2 * g.count, N)) for g in slots]
+        params = [x_meas, ubar, ref, u_prev, delta] + [q for _, f, t in groups for q in (f, t)]
         # lift the measurement and roll the shifted plan out from it: z_0..z_N (Algorithm 1, l. 7)
         z0 = fns["lift"](x_meas)
         zbar = ca.horzcat(z0, F.mapaccum(N)(z0, ubar))
@@ -182,9 +179,8 @@ class MPCProblem:
         # then given the positions of the lifted model's rollout
         P = ca.SX.sym("pos", 2, N)
         Pbar = ca.SX.sym("pbar", 2, N)
-        res, safe = self._positions_cost_safety(P, Pbar, U, eps_s, eps, ref, u_prev, delta, centres,
-                                                 radii, features, shifts, slots, workspace, radius,
-                                                 settings, constraint)
+        res, safe = self._positions_cost_safety(P, Pbar, U, eps_s, eps, ref, u_prev, delta, groups,
+                                                 workspace, radius, settings, constraint)
         self._P_sym, self._Pbar_sym, self._res_sym, self._safe_sym = P, Pbar, res, safe
         dyn, pos = [], []
         z_prev = z0
@@ -219,13 +215,13 @@ class MPCProblem:
         self._solvers: dict = {}
 
     @staticmethod
-    def _positions_cost_safety(P, Pbar, U, eps_s, eps, ref, u_prev, delta, centres, radii, features,
-                               shifts, slots, workspace, radius, settings, constraint):
+    def _positions_cost_safety(P, Pbar, U, eps_s, eps, ref, u_prev, delta, groups, workspace,
+                               radius, settings, constraint):
         """The weighted residuals of the cost (J = ||res||^2 + lin'w) and the safety rows
         h + eps_s + eps_k - Delta_k (>= 0), in the positions P = [p_1 .. p_N] and the shifted
-        plan's Pbar (the half-spaces' expansion points)."""
+        plan's Pbar (the half-spaces' expansion points); ``groups``: (slot group, its parameters
+        (n, count), its translations (2 count, N)) symbols."""
         s, N = settings, P.shape[1]
-        n_circles, n_polygons, edges = slots
         R = np.broadcast_to(np.asarray(s.input_weight, dtype=float), (U.shape[0],))
         res = []
         for k in range(N):
@@ -236,25 +232,24 @@ class MPCProblem:
 
         # the safety function: exact (nonlinear) or its expansion at the shifted plan (half-space);
         # the only place where the two forms differ
-        ps, cs, rs = ca.SX.sym("p", 2), ca.SX.sym("c", 2), ca.SX.sym("r")
-        fs = ca.SX.sym("f", 8, edges)
-        hc = _circle_distance(ps, cs, rs) - radius
-        hp = _polygon_distance(ps, fs) - radius
-        circle = ca.Function("hc", [ps, cs, rs], [hc, ca.gradient(hc, ps)])
-        polygon = ca.Function("hp", [ps, fs], [hp, ca.gradient(hp, ps)])
+        shapes = []
+        for g, params, moves in groups:
+            ps, fs = ca.SX.sym("p", 2), ca.SX.sym("f", params.shape[0])
+            h = g.distance()(ps, fs) - radius
+            fn = ca.Function(f"h_{g.kind.shape}", [ps, fs], [h, ca.jacobian(h, ps)])
+            shapes.append((fn, params, moves))
         safety = []
         for k in range(N):
             pk, pbar = P[:, k], Pbar[:, k]
-            shapes = [(circle, [centres[2 * j:2 * j + 2, k], radii[j]], 0) for j in range(n_circles)]
-            shapes += [(polygon, [ca.reshape(features[:, j], edges, 8).T], shifts[2 * j:2 * j + 2, k])
-                       for j in range(n_polygons)]
             hk = []
-            for h, args, shift in shapes:
-                if constraint == "nonlinear":
-                    hk.append(h(pk - shift, *args)[0])
-                else:
-                    h0, grad = h(pbar - shift, *args)
-                    hk.append(h0 + ca.dot(grad, pk - pbar))
+            for h, params, moves in shapes:
+                for j in range(params.shape[1]):
+                    shift = moves[2 * j:2 * j + 2, k]
+                    if constraint == "nonlinear":
+                        hk.append(h(pk - shift, params[:, j])[0])
+                    else:
+                        h0, jac = h(pbar - shift, params[:, j])
+                        hk.append(h0 + ca.mtimes(jac, pk - pbar))
             if workspace is not None:  # a box: exact and linear in both forms
                 Aw, cw = workspace.halfspaces(radius)
                 hk.append(ca.mtimes(ca.DM(Aw), pk) + ca.DM(cw))
@@ -397,12 +392,13 @@ def _fingerprint(model, system, slots, workspace, radius, settings, constraint, 
     arrays += [np.asarray(getattr(settings, k), float) for k in PROBLEM_SETTINGS]
     for a in arrays:
         h.update(repr(a.shape).encode() + np.ascontiguousarray(a, dtype=float).tobytes())
-    h.update(repr((tuple(int(k) for k in slots), float(radius), constraint, bool(condensed),
-                   workspace is None)).encode())
+    for g in slots:  # each kind by its distance function's structure and numbers
+        h.update(repr((g.kind.shape, int(g.count), int(g.size))).encode() + g.distance().serialize().encode())
+    h.update(repr((float(radius), constraint, bool(condensed), workspace is None)).encode())
     return h.hexdigest()
 
 
-def shared_problem(model, system, slots: Tuple[int, int, int], workspace: Optional[Workspace],
+def shared_problem(model, system, slots: Sequence[SlotGroup], workspace: Optional[Workspace],
                    radius: float, settings, constraint: str, condensed: bool) -> MPCProblem:
     """``MPCProblem(...)`` built once per process for equal arguments (see ``_fingerprint``): the
     calibration's closed-loop runs, a sweep's runs and repeated ``MPC`` objects of one model and

@@ -20,7 +20,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, List, Optional, Sequence, Tuple
+from typing import Callable, List, Optional, Sequence
 
 import numpy as np
 from sklearn.base import clone
@@ -34,7 +34,7 @@ from .data import Trajectories
 from .lifting import LIFT_NAMES, fit_model
 from .modelfile import load_model, save_model
 from .mpc import MPC, MPCSettings
-from .obstacles import Circle, Polygon, min_signed_distance
+from .obstacles import ObstacleSet, Slots, merge_slots, min_signed_distance
 from .parallel import parallel_map
 from .plant import SystemPlant
 from .protocols import Plant
@@ -420,15 +420,12 @@ def _factory_episode(model, scenario: Scenario, controller: str, delta: float, s
                                settings)
 
 
-def common_slots(scenarios: Sequence[Scenario], most: int = MPCSettings.obstacle_slots) -> Tuple[int, int, int]:
-    """The MPC slots (circles, polygons, polygon edges) that fit every one of ``scenarios``
-    (at most ``most`` per shape): as ``MPCSettings.min_slots`` they give all of them one shared
-    symbolic problem, built once per process instead of once per obstacle count (seconds each)."""
-    circles = [sum(isinstance(o, Circle) for o in s.obstacles) for s in scenarios]
-    polygons = [[o for o in s.obstacles if isinstance(o, Polygon)] for s in scenarios]
-    edges = [len(o.vertices) for group in polygons for o in group]
-    return (min(max(circles, default=0), most), min(max(map(len, polygons), default=0), most),
-            max(edges, default=0))
+def common_slots(scenarios: Sequence[Scenario], most: int = MPCSettings.obstacle_slots) -> Slots:
+    """The MPC slots (per obstacle kind: the count and the slot size, a polygon's edges) that fit
+    every one of ``scenarios`` (at most ``most`` per kind): as ``MPCSettings.min_slots`` they give
+    all of them one shared symbolic problem, built once per process instead of once per obstacle
+    count (seconds each)."""
+    return merge_slots(*(ObstacleSet(s.obstacles).slots(most) for s in scenarios))
 
 
 def episode_groups(per_episode: Sequence[np.ndarray]) -> np.ndarray:
@@ -505,7 +502,7 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
     one, hor = _calibrators([e[0] for e in episodes], [e[1] for e in episodes],
                             [e[2] for e in episodes] if horizon else None, pos, horizon)
     runs = {"n_scenarios": int(n_scenarios), "seed": int(seed), "controller": controller,
-            "delta": float(delta), "max_steps": int(max_steps), "slots": list(settings.min_slots)}
+            "delta": float(delta), "max_steps": int(max_steps), "slots": {k: list(v) for k, v in settings.min_slots.items()}}
     task = calibration_task(like, n_scenarios, seed, controller, delta, max_steps, horizon)
     return Calibration(one, hor, runs=runs, obtained={"method": "closed_loop", "task": task})
 

@@ -550,7 +550,8 @@ def test_equal_problems_are_built_once_and_keep_no_run_state(system, models):
     assert len({id(m.problem) for m in others} | {id(first.problem)}) == 6
 
 
-@pytest.mark.parametrize("slots, min_slots", [(16, (4, 2, 6)), (2, (2, 2, 6))])
+@pytest.mark.parametrize("slots, min_slots", [(16, {"circle": (4, 0), "polygon": (2, 6)}),
+                                              (2, {"circle": (2, 0), "polygon": (2, 6)})])
 def test_padded_slots_step_as_the_unpadded_problem_and_share_one_problem(system, models, slots,
                                                                           min_slots):
     """``min_slots``: slots beyond the obstacles hold inert ones, so the padded MPC takes the
@@ -576,4 +577,5 @@ def test_padded_slots_step_as_the_unpadded_problem_and_share_one_problem(system,
     tasks = [parse_scenario({"name": f"t{n}", "system": {"name": "unicycle"}, "start": [-1, 0, 0],
                              "targets": [[1, 1]], "obstacles": [o.to_dict() for o in obstacles[-n:]]})
              for n in (1, 4)]
-    assert common_slots(tasks) == (3, 1, 3) and common_slots(tasks, most=2) == (2, 1, 3)
+    assert common_slots(tasks) == {"circle": (3, 0), "polygon": (1, 3)}
+    assert common_slots(tasks, most=2) == {"circle": (2, 0), "polygon": (1, 3)}
