@@ -65,8 +65,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from .grid import _Grid, _arc_lengths, _point_at, _project
-from .reference import _LOOKAHEAD_FRACTIONS, ReferenceGenerator, _as_point
+from .grid import Grid, arc_lengths, point_at, project
+from .reference import LOOKAHEAD_FRACTIONS, ReferenceGenerator, as_point
 from .validation import check_number
 
 __all__ = ["CarReference", "car_reference_options"]
@@ -179,8 +179,8 @@ class CarReference(ReferenceGenerator):
         self.radius_factor = check_number("radius_factor", self.radius_factor, at_least=1)
         self.cusp_cost = check_number("cusp_cost", self.cusp_cost, at_least=0)
         self.cusp_tolerance = check_number("cusp_tolerance", self.cusp_tolerance, greater_than=0)
-        self.max_expansions = check_number("max_expansions", self.max_expansions, integer=True,
-                                           at_least=1)
+        self.max_expansions = int(check_number("max_expansions", self.max_expansions, integer=True,
+                                               at_least=1))
         self.replan_distance = check_number("replan_distance", self.replan_distance, greater_than=0)
         super().__post_init__()
 
@@ -210,12 +210,12 @@ class CarReference(ReferenceGenerator):
 
     def _off_path(self, position: np.ndarray) -> bool:
         """Whether the robot is farther than ``replan_distance`` from the current segment."""
-        p = _as_point("position", position)
+        p = as_point("position", position)
         s = self._progress(p)
-        return float(np.hypot(*(_point_at(self.path_, self._arc, s) - p))) > self.replan_distance
+        return float(np.hypot(*(point_at(self.path_, self._arc, s) - p))) > self.replan_distance
 
     # -- planning ---------------------------------------------------------------------------
-    def _route(self, grid: _Grid, position, start_pt, goal, goal_pt) -> np.ndarray:
+    def _route(self, grid: Grid, position, start_pt, goal, goal_pt) -> np.ndarray:
         self._pending = None
         if self._heading is not None:
             found = self._search(grid, np.array([position[0], position[1], self._heading]),
@@ -234,7 +234,7 @@ class CarReference(ReferenceGenerator):
             keep = np.concatenate([[True], np.any(np.diff(pts, axis=0) != 0, axis=1)])
             self.path_, self.directions_ = pts[keep], dirs[keep]
             self.goal_ = None if goal is None else np.asarray(goal, dtype=float).copy()
-            self._arc = _arc_lengths(self.path_)
+            self._arc = arc_lengths(self.path_)
         else:
             super()._set_path(path, goal)
             self.directions_ = np.ones(len(self.path_))
@@ -260,7 +260,7 @@ class CarReference(ReferenceGenerator):
             return False
         pending = self._pending
         new_time = pending[2] if pending is not None and pending[0] is path else (
-            float(_arc_lengths(path)[-1]) / self.forward_speed)
+            float(arc_lengths(path)[-1]) / self.forward_speed)
         s = self._progress(position)
         old_left = self._times[-1] - float(np.interp(s, self._arc, self._times))
         old_left += self.cusp_cost * int(np.sum(self.cusps_ > self._bounds_of[0]))
@@ -269,7 +269,7 @@ class CarReference(ReferenceGenerator):
             return True
         return False
 
-    def _search(self, grid: _Grid, start: np.ndarray, goal: Tuple[int, int], goal_pt: np.ndarray):
+    def _search(self, grid: Grid, start: np.ndarray, goal: Tuple[int, int], goal_pt: np.ndarray):
         """Hybrid A* from the pose ``start`` to ``goal_pt``: (points (K, 2), directions (K,),
         cost [s]) or None (see the module docstring)."""
         res = grid.resolution
@@ -406,7 +406,7 @@ class CarReference(ReferenceGenerator):
             dirs_out.append(np.full(len(tail), d_tail))
         return np.vstack(pts), np.concatenate(dirs_out), float(total)
 
-    def _distances(self, grid: _Grid, goal: Tuple[int, int]) -> np.ndarray:
+    def _distances(self, grid: Grid, goal: Tuple[int, int]) -> np.ndarray:
         """``_distance_to`` the goal cell, kept while the free cells and the goal are the same
         (a static scene's replans)."""
         c = self._h_cache
@@ -427,7 +427,7 @@ class CarReference(ReferenceGenerator):
             if i1 <= i0:
                 s = float(self._arc[i0]) if len(self._arc) else 0.0
             else:
-                s = float(self._arc[i0]) + _project(self.path_[i0:i1 + 1],
+                s = float(self._arc[i0]) + project(self.path_[i0:i1 + 1],
                                                     self._arc[i0:i1 + 1] - self._arc[i0], position)
             last = self._segment >= len(self.cusps_)
             if last or self._arc[i1] - s > self.cusp_tolerance:
@@ -443,9 +443,9 @@ class CarReference(ReferenceGenerator):
             return position.copy() if self.goal_ is None else self.goal_.copy()
         s = self._progress(position)
         end = float(arc[self._bounds_of[1]])
-        fractions = _LOOKAHEAD_FRACTIONS
+        fractions = LOOKAHEAD_FRACTIONS
         ahead = np.minimum(s + self.lookahead * fractions, end)
-        candidates = _point_at(path, arc, ahead)
+        candidates = point_at(path, arc, ahead)
         if grid is not None and grid.free_point(position):
             length = float(np.max(np.linalg.norm(candidates - position, axis=1)))
             if grid.visible(position, candidates[:1], length)[0]:

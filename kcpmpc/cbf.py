@@ -9,8 +9,9 @@ p = (x, y) + l (cos th, sin th), whose velocity is linear in the input u = (v, w
     p_dot = J(th) u,   J(th) = [[cos th, -l sin th], [sin th, l cos th]]
 
 (omni: u = (v_forward, v_lateral), J(th) the rotation by th). For every obstacle o, with p_o the
-circle's centre (d = r_o + R) or the nearest point of a polygon (d = R), R the robot's disc about
-p (its radius plus l) plus a margin, and v_o the obstacle's measured velocity:
+centre of its bounding circle when that is the obstacle (a circle: d = r_o + R) or else its
+nearest point, from the obstacle's half-space at p (d = R), R the robot's disc about p (its
+radius plus l) plus a margin, and v_o the obstacle's measured velocity:
 
     h = ||p - p_o||^2 - d^2,   h_dot = 2 (p - p_o)' (J u - v_o) >= -alpha h
 
@@ -34,7 +35,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from .obstacles import Circle, Obstacle
+from .obstacles import Obstacle
 
 __all__ = ["CBFQP"]
 
@@ -95,8 +96,9 @@ class CBFQP:
         J = self._jacobian(x[2])
         G, b = [], []
         for ob in obstacles:
-            if isinstance(ob, Circle):
-                p_o, d = ob.center_at(0.0), ob.radius + self.R
+            if ob.exact_bounding_circle:  # a disc: its centre and radius
+                centre, r_o = ob.bounding
+                p_o, d = centre + ob.displacement(0.0), r_o + self.R
             else:  # nearest point of the shape: p - sd * a, with the unit normal a at p
                 a, c = ob.halfspace(p, 0.0)
                 p_o, d = p - (a @ p + c) * a, self.R

@@ -13,11 +13,13 @@ from typing import Optional, Tuple
 
 import numpy as np
 
+__all__ = ["Grid", "astar", "arc_lengths", "point_at", "project", "path_segments", "project_segments"]
+
 _SQRT2 = math.sqrt(2.0)
 
 
 @dataclass
-class _Grid:
+class Grid:
     lower: np.ndarray
     resolution: float
     nx: int
@@ -26,7 +28,7 @@ class _Grid:
     free: np.ndarray         # (nx, ny) bool
     clearance: Optional[np.ndarray] = None   # (nx, ny): field minus the inflation (>= 0: free)
     _padded: Optional[np.ndarray] = field(default=None, init=False, repr=False)
-    _last: Optional[np.ndarray] = field(default=None, init=False, repr=False)
+    _last: np.ndarray = field(default_factory=lambda: np.zeros(2, dtype=int), init=False, repr=False)
 
     def _index(self, p: np.ndarray) -> Tuple[int, int]:
         """The cell indices (not clipped to the grid) of one finite point (2,), without array
@@ -67,7 +69,7 @@ class _Grid:
             length = float(np.max(np.linalg.norm(B - a, axis=1)))
         s = _fractions(max(2, int(math.ceil(length / (0.5 * self.resolution))) + 1))
         P = a[None, None, :] + s[None, :, None] * (B - a)[:, None, :]
-        return self.free_at(P).all(axis=1)
+        return np.asarray(self.free_at(P).all(axis=1))
 
 
 @functools.lru_cache(maxsize=512)
@@ -78,7 +80,7 @@ def _fractions(m: int) -> np.ndarray:
     return s
 
 
-def _astar(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int]) -> list:
+def astar(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int]) -> list:
     """8-connected A* without corner cutting, octile heuristic, deterministic tie-breaking.
     Returns the list of (i, j) cells from start to goal ([] if unreachable).
 
@@ -143,11 +145,11 @@ def _astar(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int]) -> l
     return cells[::-1]
 
 
-def _arc_lengths(path: np.ndarray) -> np.ndarray:
+def arc_lengths(path: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
 
 
-def _point_at(path: np.ndarray, arc: np.ndarray, s: "np.ndarray | float") -> np.ndarray:
+def point_at(path: np.ndarray, arc: np.ndarray, s: "np.ndarray | float") -> np.ndarray:
     """The points at arc lengths ``s`` along the path (its ends beyond them: ``np.interp``
     holds the end values outside ``[arc[0], arc[-1]]``, and ``arc[0]`` is 0)."""
     out = np.empty(np.shape(s) + (2,))
@@ -156,7 +158,7 @@ def _point_at(path: np.ndarray, arc: np.ndarray, s: "np.ndarray | float") -> np.
     return out
 
 
-def _project(path: np.ndarray, arc: np.ndarray, p: np.ndarray) -> float:
+def project(path: np.ndarray, arc: np.ndarray, p: np.ndarray) -> float:
     """Arc length of the point of the polyline nearest to ``p`` (first one on ties)."""
     if len(path) == 1:
         return 0.0
@@ -172,8 +174,8 @@ def _project(path: np.ndarray, arc: np.ndarray, p: np.ndarray) -> float:
     return float(arc[k] + u[k] * math.sqrt(den[k]))
 
 
-def _segments(path: np.ndarray, arc: np.ndarray) -> list:
-    """The polyline's segments for ``_project_segments``, as floats: start x, y, vector x, y,
+def path_segments(path: np.ndarray, arc: np.ndarray) -> list:
+    """The polyline's segments for ``project_segments``, as floats: start x, y, vector x, y,
     squared length, the divisor (the squared length, 1 for a zero-length segment) and the arc
     length at the start."""
     a = path[:-1]
@@ -182,10 +184,10 @@ def _segments(path: np.ndarray, arc: np.ndarray) -> list:
     return np.column_stack([a, ab, den, np.where(den > 0, den, 1.0), arc[:-1]]).tolist()
 
 
-def _project_segments(segments: list, p: np.ndarray) -> float:
-    """``_project`` on the path of ``segments`` (``_segments``): the same operations in float
+def project_segments(segments: list, p: np.ndarray) -> float:
+    """``project`` on the path of ``segments`` (``segments``): the same operations in float
     arithmetic, so the same result, without array overhead (a smoothed point-robot path has a
-    few segments; ``_project`` is faster from a few tens of them on)."""
+    few segments; ``project`` is faster from a few tens of them on)."""
     px, py = float(p[0]), float(p[1])
     best, s = math.inf, 0.0
     for ax, ay, abx, aby, den, divisor, start in segments:

@@ -2,7 +2,7 @@
 
 IR-SIM (https://github.com/hanruihua/ir-sim, MIT) describes a world in YAML: a box, robots
 (kinematics ``diff``, ``acker``, ``omni`` with ``vel_min``/``vel_max`` and acceleration limits
-``acce``), obstacles (``circle``, ``rectangle``, ``polygon``; static, or moving under a behaviour
+``acce``), obstacles (``circle``, ``rectangle``, ``polygon``, ``linestring``; static, or moving under a behaviour
 such as ``dash`` toward a goal or ``rvo``) and its own collision checking. This module reads such a
 file *through IR-SIM itself* (so every IR-SIM default and distribution applies) into kcpmpc's
 objects, and drives IR-SIM as a ``kcpmpc.protocols.Plant``:
@@ -13,7 +13,8 @@ objects, and drives IR-SIM as a ``kcpmpc.protocols.Plant``:
   period; IR-SIM clips every command to the acceleration window ``velocity +- acce * dt`` itself;
 * every obstacle that can collide (not ``unobstructed``) is measured at every step from IR-SIM's
   state: circles as ``Circle``, rectangles (with their rotation) and polygons as ``Polygon`` (the
-  convex hull), with the velocity IR-SIM reports (``velocity_xy``), never read from a behaviour's
+  convex hull), linestrings (walls) as ``Wall`` of thickness 0 (IR-SIM collides with the line
+  itself), with the velocity IR-SIM reports (``velocity_xy``), never read from a behaviour's
   code. An obstacle that moves and can turn (``diff``/``acker`` kinematics) changes its outline
   over the MPC's horizon, so the controller sees its smallest enclosing disc instead;
 * a step collides when IR-SIM's collision flag is set or the exact clearance of the robot disc
@@ -31,12 +32,12 @@ import math
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
 from .data import Trajectories
-from .obstacles import Circle, Obstacle, Polygon, Workspace, min_signed_distance
+from .obstacles import Circle, Obstacle, Polygon, Wall, Workspace, min_signed_distance
 from .scenario import Scenario
 from .systems import System, steering_radius
 from .validation import check_number
@@ -310,6 +311,8 @@ def _measure(obj, as_disc: bool) -> Obstacle:
     if obj.shape == "circle":
         centre = np.asarray(geometry.centroid.coords[0])
         return Circle(centre, float(obj.radius), velocity=velocity)
+    if obj.shape == "linestring":  # IR-SIM's wall: the polyline itself collides (no thickness)
+        return Wall(np.asarray(geometry.coords, dtype=float)[:, :2], 0.0, velocity=velocity)
     hull = np.asarray(geometry.convex_hull.exterior.coords)[:-1]
     return Polygon(hull, velocity=velocity)
 
@@ -320,9 +323,9 @@ def _obstacle_objects(env, path: Path) -> list:
     for i, obj in enumerate(env.obstacle_list):
         if obj.unobstructed:
             continue
-        if obj.shape not in ("circle", "rectangle", "polygon"):
+        if obj.shape not in ("circle", "rectangle", "polygon", "linestring"):
             raise IRSimError(f"{path}: obstacle {i} ({obj.name}): shape {obj.shape!r} is not "
-                             f"supported; kcpmpc reads circle, rectangle and polygon")
+                             f"supported; kcpmpc reads circle, rectangle, polygon and linestring")
         out.append((obj, (not obj.static) and obj.kinematics in _TURNING))
     return out
 
@@ -359,7 +362,7 @@ def load_world(path) -> IRSimWorld:
     start = _kcpmpc_state(robot, system)
     obstacles = [_measure(o, disc) for o, disc in _obstacle_objects(env, path)]
     targets = np.array(goals)
-    custom = spec.get("custom") if isinstance(spec.get("custom"), dict) else {}
+    custom: dict = spec["custom"] if isinstance(spec.get("custom"), dict) else {}
     points = np.vstack([start[:2], targets])
     length = float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
     speed = max(float(robot.max_speed), 1e-3)
@@ -430,9 +433,9 @@ class IRSimPlant:
         self.path = Path(path) if path is not None else world.path
         self.dt = world.dt
         self.t = 0.0
-        self.env = None
-        self._seed = None
-        self._heading = None
+        self.env: Any = None   # the IR-SIM environment, made on the first reset
+        self._seed: Optional[int] = None
+        self._heading: Optional[float] = None
 
     def reset(self, x0: Optional[np.ndarray] = None, seed: Optional[int] = None) -> np.ndarray:
         if self.env is None or seed != self._seed:
@@ -522,7 +525,8 @@ def record_data(world: IRSimWorld, n_episodes: int = 100, steps: int = 50, seed:
     plant.reset(seed=seed)
     for _ in range(n_episodes):
         x = plant.reset(rng.uniform(lo, hi), seed=seed)
-        xs, us, left, u = [x], [], 0, None
+        xs, us, left = [x], [], 0
+        u = np.zeros(system.n_u)
         for _k in range(steps):
             if left == 0:
                 u = rng.uniform(system.u_lower, system.u_upper)
@@ -551,12 +555,14 @@ class _Replayed:
         return out
 
 
-class _ReplayedCircle(_Replayed, Circle):
-    pass
+_REPLAYED: Dict[type, type] = {}
 
 
-class _ReplayedPolygon(_Replayed, Polygon):
-    pass
+def _replayed_kind(kind: type) -> Any:
+    """The kind with the ``_Replayed`` motion (one class per kind)."""
+    if kind not in _REPLAYED:
+        _REPLAYED[kind] = type(f"Replayed{kind.__name__}", (_Replayed, kind), {})
+    return _REPLAYED[kind]
 
 
 def replayed_obstacles(plant: IRSimPlant) -> List[Obstacle]:
@@ -569,11 +575,8 @@ def replayed_obstacles(plant: IRSimPlant) -> List[Obstacle]:
     for j, ob in enumerate(shapes):
         centres = np.array([row[j] for row in plant.track]).reshape(-1, 2)
         offsets = centres - centres[0] if len(centres) else np.zeros((0, 2))
-        if isinstance(ob, Circle):
-            base = _ReplayedCircle(centres[0] if len(centres) else ob.center, ob.radius)
-        else:
-            start = ob.vertices - ob.center_at(0.0) + (centres[0] if len(centres) else ob.center_at(0.0))
-            base = _ReplayedPolygon(start)
+        start = ob.translated(centres[0] - ob.center_at(0.0)) if len(centres) else ob
+        base: Any = _replayed_kind(type(ob)).from_dict(start.to_dict())
         out.append(base._replay(times, offsets))
     return out
 
@@ -623,24 +626,26 @@ def random_world_spec(rng, robot: dict, world: Optional[dict] = None, n_obstacle
         state.append(0.0)
     block.update({"state": state, "goal": [float(goal[0]), float(goal[1]), 0.0]})
     block.pop("distribution", None)
-    obstacles, placed = [], []
+    obstacles: List[dict] = []
+    placed: List[Tuple[np.ndarray, float]] = []
     lo_n, hi_n = (int(v) for v in ((n_obstacles, n_obstacles) if isinstance(n_obstacles, int) else n_obstacles))
     for _ in range(int(rng.integers(lo_n, hi_n + 1))):
         for _try in range(200):
             c = rng.uniform(lo + 0.5, hi - 0.5)
             kind = rng.choice(["circle", "rectangle", "polygon"], p=[0.4, 0.3, 0.3])
+            shape: Dict[str, Any]
             if kind == "circle":
-                shape = {"name": "circle", "radius": round(float(rng.uniform(0.2, 0.5)), 3)}
-                bound = shape["radius"]
+                radius_o = round(float(rng.uniform(0.2, 0.5)), 3)
+                shape, bound = {"name": "circle", "radius": radius_o}, radius_o
             elif kind == "rectangle":
-                shape = {"name": "rectangle", "length": round(float(rng.uniform(0.4, 1.2)), 3),
-                         "width": round(float(rng.uniform(0.2, 0.5)), 3)}
-                bound = 0.5 * math.hypot(shape["length"], shape["width"])
+                length, width = (round(float(rng.uniform(*r)), 3) for r in ((0.4, 1.2), (0.2, 0.5)))
+                shape = {"name": "rectangle", "length": length, "width": width}
+                bound = 0.5 * math.hypot(length, width)
             else:
                 ring = _convex_ring(rng, float(rng.uniform(0.25, 0.5)))
                 shape = {"name": "polygon", "vertices": ring}
                 bound = float(np.max(np.linalg.norm(ring, axis=1)))
-            ob = {"shape": shape, "state": [round(float(c[0]), 3), round(float(c[1]), 3),
+            ob: Dict[str, Any] = {"shape": shape, "state": [round(float(c[0]), 3), round(float(c[1]), 3),
                                             round(float(rng.uniform(0, np.pi)), 3)]}
             path_end = c
             if rng.random() < moving:

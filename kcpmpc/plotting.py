@@ -23,7 +23,6 @@ from matplotlib import patches
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from .obstacles import Circle, Polygon
 
 __all__ = ["plot_trajectory", "plot_clearance", "plot_rg_vs_soft", "animate_run", "plot_timing"]
 
@@ -96,26 +95,6 @@ def _new_axes(ax, figsize=(6.0, 6.0)):
     return fig, fig.add_subplot()
 
 
-def _obstacle_patch(ob, t: float, **kw):
-    """A patch of ``ob`` at time t: a Circle, or the polygon translated by displacement(t)."""
-    if isinstance(ob, Circle):
-        return patches.Circle(tuple(ob.center_at(t)), ob.radius, **kw)
-    if isinstance(ob, Polygon):
-        return patches.Polygon(ob.vertices + ob.displacement(t), closed=True, **kw)
-    raise TypeError(f"cannot draw an obstacle of type {type(ob).__name__}")
-
-
-def _inflated_outline(ob, t: float, delta: float, n: int = 96) -> np.ndarray:
-    """The boundary of the obstacle at time t grown by ``delta`` (the tightened constraint):
-    for a convex polygon, the support point v*(n) + delta n in n directions (rounded corners)."""
-    angles = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
-    normals = np.stack([np.cos(angles), np.sin(angles)], axis=1)
-    if isinstance(ob, Circle):
-        return ob.center_at(t) + (ob.radius + delta) * normals
-    verts = ob.vertices + ob.displacement(t)
-    return verts[np.argmax(normals @ verts.T, axis=1)] + delta * normals
-
-
 def _positions(scenario, result) -> np.ndarray:
     return np.asarray(result.trajectory)[:, list(scenario.system.position_indices)]
 
@@ -186,12 +165,11 @@ def plot_trajectory(scenario, result_or_results=None, ax=None, show_waypoints: b
     for ob in scenario.obstacles:
         snaps = zip(times, alphas) if ob.moving else [(0.0, ALPHA_LAST)]
         for t, a in snaps:
-            ax.add_patch(_obstacle_patch(ob, t, fc=OBSTACLE_COLOR, ec="k", lw=0.6, alpha=a,
-                                         gid="obstacle"))
+            ax.add_patch(ob.patch(t, fc=OBSTACLE_COLOR, ec="k", lw=0.6, alpha=a, gid="obstacle"))
         if delta > 0:
             t_ring = times[-1] if ob.moving else 0.0
-            ax.add_patch(patches.Polygon(_inflated_outline(ob, t_ring, delta), closed=True,
-                                         fill=False, ec="k", ls="--", lw=0.8, gid="margin"))
+            ax.add_patch(ob.margin_patch(t_ring, delta, fill=False, ec="k", ls="--", lw=0.8,
+                                         gid="margin"))
     for i, (r, label) in enumerate(zip(results, labels)):
         color = f"C{i}"
         p = _positions(scenario, r)
@@ -315,7 +293,7 @@ def animate_run(scenario, result, path, fps: int = 10, stride: int = 2, dpi: int
     _draw_frame(ax, scenario)
     p = _positions(scenario, result)
     ax.plot(p[:, 0], p[:, 1], color="C0", lw=0.8, alpha=0.25)
-    obstacles = [(ob, ax.add_patch(_obstacle_patch(ob, 0.0, fc=OBSTACLE_COLOR, ec="k", alpha=0.6)))
+    obstacles = [(ob, ax.add_patch(ob.patch(0.0, fc=OBSTACLE_COLOR, ec="k", alpha=0.6)))
                  for ob in scenario.obstacles]
     trail, = ax.plot([], [], color="C0", lw=1.6)
     plan, = ax.plot([], [], color="C1", marker=".", ms=3, lw=0.8, label="plan")
@@ -330,10 +308,7 @@ def animate_run(scenario, result, path, fps: int = 10, stride: int = 2, dpi: int
     def update(k):
         t = k * result.dt
         for ob, patch in obstacles:
-            if isinstance(patch, patches.Circle):
-                patch.set_center(tuple(ob.center_at(t)))
-            else:
-                patch.set_xy(ob.vertices + ob.displacement(t))
+            ob.move_patch(patch, t)
         _move_robot(robot, p[k])
         trail.set_data(p[:k + 1, 0], p[:k + 1, 1])
         if k < len(result.plans):

@@ -83,16 +83,16 @@ import functools
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Any, Optional, Sequence, Tuple
+from typing import Any, Optional, Sequence, Set, Tuple
 
 import numpy as np
 from scipy import ndimage
 
-from .grid import _Grid, _arc_lengths, _astar, _point_at, _project, _project_segments, _segments
-from .obstacles import Circle, Polygon, _travel
+from .grid import Grid, arc_lengths, astar, path_segments, point_at, project, project_segments
+from .obstacles import Obstacle, is_registered, travel
 from .validation import check_number
 
-__all__ = ["ReferenceGenerator", "TargetOnlyReference"]
+__all__ = ["ReferenceGenerator", "TargetOnlyReference", "LOOKAHEAD_FRACTIONS", "as_point"]
 
 logger = logging.getLogger(__name__)
 
@@ -103,10 +103,10 @@ _MAX_SWEEP_SAMPLES = 41
 _SHORTCUT_CELLS = 80     # path cells a shortcut segment looks ahead (4 m at the default 0.05 m)
 _SHORTCUT_CHUNK = 16     # of them checked at once, from the farthest
 _SCREEN_SLACK = 1e-9     # [m] of clearance bounds against rounding (``ReferenceGenerator._unscreened``)
-_LOOKAHEAD_FRACTIONS = np.array([1.0, 0.75, 0.5, 0.25])  # of the look-ahead, first visible wins
+LOOKAHEAD_FRACTIONS = np.array([1.0, 0.75, 0.5, 0.25])  # of the look-ahead, first visible wins
 
 
-def _as_point(name: str, value: Any) -> np.ndarray:
+def as_point(name: str, value: Any) -> np.ndarray:
     p = np.asarray(value, dtype=float).reshape(-1)
     if p.shape != (2,):
         raise ValueError(f"{name} must be a 2-vector, got shape {np.shape(value)}")
@@ -126,7 +126,7 @@ def _workspace_bounds(workspace: Any) -> Optional[Tuple[np.ndarray, np.ndarray]]
         except (TypeError, ValueError):
             raise ValueError("workspace must be None, a (lower, upper) pair of 2-vectors or an "
                              f"object with .lower and .upper, got {workspace!r}") from None
-    lower, upper = _as_point("workspace lower", lower), _as_point("workspace upper", upper)
+    lower, upper = as_point("workspace lower", lower), as_point("workspace upper", upper)
     if np.any(lower >= upper):
         raise ValueError(f"workspace needs lower < upper, got {lower.tolist()} and {upper.tolist()}")
     return lower, upper
@@ -151,54 +151,48 @@ def _swept_distance(obstacle: Any, P: np.ndarray, t: float, horizon: float,
 
 
 def _is_static(obstacle: Any, t: float) -> bool:
-    if _has_extent([obstacle]):  # a kcpmpc shape: moves iff its velocity is not zero
+    if _has_extent([obstacle]):  # a kcpmpc obstacle: moves iff its velocity is not zero
         return not obstacle.moving
     v = np.asarray(obstacle.velocity_at(t), dtype=float).reshape(2)
     return bool(np.all(v == 0.0))
 
 
 class _Extents:
-    """Bounding circles of kcpmpc ``Circle``/``Polygon`` obstacles over time, vectorised (the
-    obstacles' own motion model, ``obstacles._travel``), so that a query only evaluates the
-    obstacles that can be near it. Built from plain attributes (cheap enough to rebuild every
-    step for measured snapshots: one array of one row per obstacle). ``fingerprint`` identifies
-    the shapes and motions by value."""
+    """Bounding circles of kcpmpc obstacles over time (each kind's ``bounding_circle``), moved
+    vectorised by the obstacles' own motion model (``obstacles.travel``), so that a query only
+    evaluates the obstacles that can be near it. Cheap enough to rebuild every step for measured
+    snapshots (a snapshot carries its original's bounding circle moved). ``fingerprint``
+    identifies the shapes and motions by value."""
 
     def __init__(self, obstacles: Sequence[Any], previous: Optional["_Extents"] = None):
         self.obstacles = obstacles
-        self._at = None  # (t, displacements, centres) of the last query
-        rows = []
-        for o in obstacles:
-            c, v, circle = o._center0(), o.velocity, type(o) is Circle
-            rows.append((c[0], c[1], v[0], v[1], o._period, o.radius if circle else 0.0, circle,
-                         v[0] == 0.0 and v[1] == 0.0))
-        table = np.array(rows, dtype=float).reshape(-1, 8)
-        self.centre0, self.velocity, self.period = table[:, 0:2], table[:, 2:4], table[:, 4]
-        self.extent = table[:, 5].copy()
-        self.is_circle, self.static = table[:, 6] > 0, table[:, 7] > 0
-        self._periodic = not all(math.isinf(row[4]) for row in rows)   # else s(t) = t for all
-        self.only_circles = all(row[6] for row in rows)
-        self.static_index = [i for i, row in enumerate(rows) if row[7]]
-        self.moving_index = [i for i, row in enumerate(rows) if not row[7]]
-        # polygons grouped by vertex count: one array operation per group; a polygon that is the
-        # same object as in ``previous`` (a static one among measured snapshots) keeps its extent
+        self.centre0: np.ndarray
+        self.extent: np.ndarray
+        self._at: Any = None  # (t, displacements, centres) of the last query
         old = previous.obstacles if previous is not None else ()
-        by_count = {}
-        for i, row in enumerate(rows):
-            if row[6]:
-                continue
-            if i < len(old) and old[i] is obstacles[i]:
-                self.extent[i] = previous.extent[i]
+        centres, extents = [], []
+        for i, o in enumerate(obstacles):
+            if previous is not None and i < len(old) and old[i] is o:
+                centres.append(previous.centre0[i])
+                extents.append(previous.extent[i])
             else:
-                by_count.setdefault(len(obstacles[i].vertices), []).append(i)
-        for idx in by_count.values():
-            v = np.array([obstacles[i].vertices for i in idx])
-            self.extent[idx] = np.sqrt(np.max(np.sum((v - self.centre0[idx, None]) ** 2, axis=2), axis=1))
+                c, r = o.bounding
+                centres.append(c)
+                extents.append(r)
+        self.centre0 = np.array(centres, dtype=float).reshape(-1, 2)
+        self.extent = np.array(extents, dtype=float)
+        self.velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
+        self.period = np.array([o.period for o in obstacles], dtype=float)
+        self.is_circle = np.array([o.exact_bounding_circle for o in obstacles], dtype=bool)
+        self.static = (self.velocity == 0.0).all(axis=1)
+        self._periodic = not np.isinf(self.period).all()   # else s(t) = t for all
+        self.only_circles = bool(self.is_circle.all())
+        self.static_index = np.flatnonzero(self.static).tolist()
+        self.moving_index = np.flatnonzero(~self.static).tolist()
 
     def fingerprint(self, mask: np.ndarray) -> np.ndarray:
         """The selected obstacles' shapes, velocities and periods as one array."""
-        shapes = [np.append(o.center, o.radius) if isinstance(o, Circle) else o.vertices.ravel()
-                  for o, keep in zip(self.obstacles, mask) if keep]
+        shapes = [np.concatenate([o.anchor, o.params]) for o, keep in zip(self.obstacles, mask) if keep]
         return np.concatenate(shapes + [self.velocity[mask].ravel(), self.period[mask],
                                         [len(sh) for sh in shapes]]) if shapes else np.zeros(0)
 
@@ -219,10 +213,7 @@ class _Extents:
     def _motion(self, t: float) -> Tuple[np.ndarray, np.ndarray]:
         """(displacements, centres) at time t, kept for the next query at the same t."""
         if self._at is None or self._at[0] != t:
-            if self._periodic:
-                s = _travel(float(t), self.period)[0][:, None]
-            else:
-                s = float(t)
+            s: Any = travel(float(t), self.period)[0][:, None] if self._periodic else float(t)
             offset = s * self.velocity
             self._at = (t, offset, self.centre0 + offset)
         return self._at[1:]
@@ -234,7 +225,8 @@ class _Extents:
 
 
 def _has_extent(obstacles: Sequence[Any]) -> bool:
-    return all(type(o) in (Circle, Polygon) for o in obstacles)
+    """Obstacles of registered kinds (their extents and motion are vectorised)."""
+    return all(is_registered(o) for o in obstacles)
 
 
 @dataclass
@@ -279,7 +271,7 @@ class ReferenceGenerator:
         self.resolution = check_number("resolution", self.resolution, greater_than=0)
         self.margin = check_number("margin", self.margin, at_least=0)
         self.lookahead = check_number("lookahead", self.lookahead, greater_than=0)
-        self.replan_every = check_number("replan_every", self.replan_every, integer=True, at_least=1)
+        self.replan_every = int(check_number("replan_every", self.replan_every, integer=True, at_least=1))
         self.prediction_horizon = check_number("prediction_horizon", self.prediction_horizon, at_least=0)
         self.hysteresis = check_number("hysteresis", self.hysteresis, at_least=0)
         self._bounds = _workspace_bounds(self.workspace)
@@ -299,19 +291,19 @@ class ReferenceGenerator:
         self._arc = np.zeros(0)
         self._target = None
         self._calls_since_plan = 0
-        self._grid: Optional[_Grid] = None
-        self._box = None            # (lower, upper) of the current grid
+        self._grid: Optional[Grid] = None
+        self._box: Any = None       # (lower, upper) of the current grid
         self._auto_pad = _AUTO_PAD
-        self._static_cache = None   # (box, resolution, static scene key, field, its cap)
-        self._geometry = None       # (resolution, lower, upper, the cells, their wall distance)
+        self._static_cache: Any = None   # (box, resolution, static scene key, field, its cap)
+        self._geometry: Any = None  # (resolution, lower, upper, the cells, their wall distance)
         self._projection: Optional[tuple] = None  # (arc lengths of the path, position bytes, its
-        #                                            projection, the path's _segments)
+        #                                            projection, the path's segments)
         self._n_static = 0
-        self._extents = None        # (ids of the obstacles, their _Extents, the obstacles)
-        self._scene = None          # (delta, radius) of the last periodic check
-        self._screen = None         # [arc lengths of the path, as a list, its _segments, the static
+        self._extents: Any = None   # (ids of the obstacles, their _Extents, the obstacles)
+        self._scene: Any = None     # (delta, radius) of the last periodic check
+        self._screen: Any = None    # [arc lengths of the path, as a list, its segments, the static
         #                             obstacles, their bounds per segment]: _unscreened
-        self._warned = set()
+        self._warned: Set[str] = set()
 
     def _warn_once(self, kind: str, message: str) -> None:
         if kind not in self._warned:
@@ -372,7 +364,9 @@ class ReferenceGenerator:
             idx = ext.near(t, P.min(axis=0), P.max(axis=0), cap, self.prediction_horizon)
             if among is not None:
                 idx = idx[among[idx]]
-            # circles that are not swept (at rest, or no prediction horizon): one array operation
+            # discs (the distance is the bounding circle's) that are not swept (at rest, or no
+            # prediction horizon): one array operation
+            swept: Any
             if self.prediction_horizon == 0.0 and ext.only_circles:
                 plain, swept = idx, ()
             else:
@@ -385,18 +379,18 @@ class ReferenceGenerator:
             else:
                 d = np.full(len(P), np.inf)
             if self.prediction_horizon == 0.0:
-                # the polygons where they are: Obstacle.signed_distance's arithmetic, without
+                # the other kinds where they are: Obstacle.signed_distance's arithmetic, without
                 # its per-call motion model (the displacements are the extents' own)
                 offset = ext.displacement(t)
                 for i in swept:
-                    np.minimum(d, obstacles[i]._sd_static(P - offset[i]), out=d)
+                    np.minimum(d, obstacles[i].static_distance(P - offset[i]), out=d)
                 return d
             rest = [obstacles[i] for i in swept]
         for o in rest:
             np.minimum(d, _swept_distance(o, P, t, self.prediction_horizon, self.resolution), out=d)
         return d
 
-    def _grid_field(self, obstacles, grid: "_Grid", t, cap, static: bool) -> np.ndarray:
+    def _grid_field(self, obstacles, grid: "Grid", t, cap, static: bool) -> np.ndarray:
         """The field of the static (``static``) or of the moving ones among ``obstacles`` on the
         grid's cells (nx, ny), exact below ``cap``: each obstacle is evaluated only on the cells
         of its bounding square grown by ``cap`` (cost: the cells near each obstacle, not
@@ -419,7 +413,7 @@ class ReferenceGenerator:
                 continue
             P = cells[i0:i1, j0:j1].reshape(-1, 2)
             if self.prediction_horizon == 0.0:   # as in _field: Obstacle.signed_distance's arithmetic
-                w = obstacles[k]._sd_static(P - ext.displacement(t)[k])
+                w = obstacles[k].static_distance(P - ext.displacement(t)[k])
             else:
                 w = _swept_distance(obstacles[k], P, t, self.prediction_horizon, self.resolution)
             np.minimum(d[i0:i1, j0:j1], w.reshape(i1 - i0, j1 - j0), out=d[i0:i1, j0:j1])
@@ -430,6 +424,8 @@ class ReferenceGenerator:
         for o in obstacles:
             vertices = getattr(o, "vertices", None)
             center, rad = getattr(o, "center", None), getattr(o, "radius", None)
+            if vertices is None and center is None and isinstance(o, Obstacle):
+                center, rad = o.bounding
             try:
                 if vertices is not None:
                     pts.extend(np.asarray(vertices, dtype=float).reshape(-1, 2))
@@ -438,14 +434,16 @@ class ReferenceGenerator:
                     pts.extend([c - r, c + r])
             except (TypeError, ValueError):
                 pass
-        pts = np.asarray(pts)
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        box = np.asarray(pts)
+        box = box[np.all(np.isfinite(box), axis=1)]
         res = self.resolution
-        lower = np.floor((pts.min(axis=0) - self._auto_pad) / res) * res
-        upper = np.ceil((pts.max(axis=0) + self._auto_pad) / res) * res
+        lower = np.floor((box.min(axis=0) - self._auto_pad) / res) * res
+        upper = np.ceil((box.max(axis=0) + self._auto_pad) / res) * res
         return lower, upper
 
-    def _build_grid(self, position, target, obstacles, t, delta, radius) -> _Grid:
+    def _build_grid(self, position, target, obstacles, t, delta, radius) -> Grid:
+        lower: Any
+        upper: Any
         if self._bounds is not None:
             lower, upper = self._bounds
         else:
@@ -466,7 +464,7 @@ class ReferenceGenerator:
             centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
             walls = np.minimum.outer(np.minimum(xs - lower[0], upper[0] - xs),
                                      np.minimum(ys - lower[1], upper[1] - ys)).ravel()
-            g = self._geometry = (res, lower, upper, _Grid(lower, res, nx, ny, centres,
+            g = self._geometry = (res, lower, upper, Grid(lower, res, nx, ny, centres,
                                                            np.ones((nx, ny), bool)), walls)
         cells, walls = g[3], g[4]
 
@@ -489,11 +487,11 @@ class ReferenceGenerator:
         if self._bounds is not None:
             clearance = np.minimum(clearance, walls - (radius + self.margin))
         shape = (cells.nx, cells.ny)
-        return _Grid(lower, res, cells.nx, cells.ny, cells.centres, (clearance >= 0).reshape(shape),
+        return Grid(lower, res, cells.nx, cells.ny, cells.centres, (clearance >= 0).reshape(shape),
                      clearance.reshape(shape))
 
     # -- planning ---------------------------------------------------------------------------
-    def _exit_point(self, grid: _Grid, p, obstacles, t, delta, radius) -> np.ndarray:
+    def _exit_point(self, grid: Grid, p, obstacles, t, delta, radius) -> np.ndarray:
         """A free point leading out of the blocked region: along the gradient of the distance
         field, or else the nearest free cell."""
         h = 0.5 * grid.resolution
@@ -548,11 +546,11 @@ class ReferenceGenerator:
             return
         self._set_path(path, goal_pt)
 
-    def _route(self, grid: _Grid, position, start_pt, goal, goal_pt) -> np.ndarray:
+    def _route(self, grid: Grid, position, start_pt, goal, goal_pt) -> np.ndarray:
         """The path from the position to ``goal_pt`` (in the goal cell ``goal``): A* from the
         cell of ``start_pt`` (the position, or the exit point leading out of the blocked
         region), smoothed, after the position when it is not ``start_pt``."""
-        cells = _astar(grid.free, grid.cell(start_pt), goal)   # never empty: same component
+        cells = astar(grid.free, grid.cell(start_pt), goal)   # never empty: same component
         pts = grid.centres[[i * grid.ny + j for i, j in cells[1:-1]]].reshape(-1, 2)
         smooth = self._shortcut(grid, np.vstack([start_pt, pts, goal_pt]))
         return smooth if start_pt is position else np.vstack([position, smooth])
@@ -563,12 +561,12 @@ class ReferenceGenerator:
         old_path, old_arc, old_goal = previous
         if old_goal is None or len(old_path) < 2 or not np.allclose(old_goal, goal_pt):
             return False
-        old_left = old_arc[-1] - _project(old_path, old_arc, position)
-        new_len = float(_arc_lengths(path)[-1])
+        old_left = old_arc[-1] - project(old_path, old_arc, position)
+        new_len = float(arc_lengths(path)[-1])
         return old_left <= (1.0 + self.hysteresis) * new_len
 
     @staticmethod
-    def _shortcut(grid: _Grid, pts: np.ndarray) -> np.ndarray:
+    def _shortcut(grid: Grid, pts: np.ndarray) -> np.ndarray:
         """Line-of-sight shortcutting, each segment looking at most ``_SHORTCUT_CELLS`` path
         cells ahead (a longer look costs cells^2 samples on large grids and smooths nothing the
         look-ahead would see). Each segment goes to the farthest visible cell: the cells are
@@ -590,21 +588,21 @@ class ReferenceGenerator:
         return np.asarray(out)
 
     def _progress(self, position) -> float:
-        """``_project`` of the position on the current path, kept for the next call with the
+        """``project`` of the position on the current path, kept for the next call with the
         same path and position (``_blocked`` and ``_waypoint`` both need it every step); the
-        path's ``_segments`` are kept while the path is the same (``_project_segments``)."""
+        path's ``path_segments`` are kept while the path is the same (``project_segments``)."""
         key = position.tobytes()
         c = self._projection
         if c is None or c[0] is not self._arc or c[1] != key:
-            segments = c[3] if c is not None and c[0] is self._arc else _segments(self.path_, self._arc)
-            c = self._projection = (self._arc, key, _project_segments(segments, position), segments)
+            segments = c[3] if c is not None and c[0] is self._arc else path_segments(self.path_, self._arc)
+            c = self._projection = (self._arc, key, project_segments(segments, position), segments)
         return c[2]
 
     def _set_path(self, path: np.ndarray, goal: Optional[np.ndarray]) -> None:
         """Store the plan; ``goal`` None means stop (no plan)."""
         keep = np.concatenate([[True], np.any(np.diff(path, axis=0) != 0, axis=1)])
         self.path_ = np.asarray(path, dtype=float)[keep]
-        self._arc = _arc_lengths(self.path_)
+        self._arc = arc_lengths(self.path_)
         self.goal_ = None if goal is None else np.asarray(goal, dtype=float).copy()
 
     def _in_static_margin(self, position, obstacles, t, delta, radius) -> bool:
@@ -631,7 +629,7 @@ class ReferenceGenerator:
         if among is not None and not among.any():
             return False
         n = int(math.ceil((self._arc[-1] - s0) / self.resolution)) + 1
-        P = _point_at(self.path_, self._arc, np.linspace(s0, self._arc[-1], n))
+        P = point_at(self.path_, self._arc, np.linspace(s0, self._arc[-1], n))
         ok = self._field(obstacles, P, t, delta + radius, among) >= delta + radius
         # a path leading out of a blocked region starts blocked: judge it from where it is clear
         first = int(ok.argmax())
@@ -651,7 +649,7 @@ class ReferenceGenerator:
             return None
         c = self._screen
         if c is None or c[0] is not self._arc:   # a new path: its segments; bounds to compute
-            c = self._screen = [self._arc, self._arc.tolist(), _segments(self.path_, self._arc), None, None]
+            c = self._screen = [self._arc, self._arc.tolist(), path_segments(self.path_, self._arc), None, None]
         static = [obstacles[i] for i in ext.static_index]
         if c[3] is None or len(c[3]) != len(static) or any(a is not b for a, b in zip(c[3], static)):
             c[3], c[4] = static, self._clearance_bounds(obstacles, ext).T.tolist()
@@ -678,9 +676,9 @@ class ReferenceGenerator:
         """(static obstacles, segments): a lower bound of each static obstacle's signed distance
         over the path from each segment to its end, less ``_SCREEN_SLACK`` (the rounding of
         the samples and of the distances is far below it). Per segment: the distance to the
-        bounding circle, and for a polygon the larger of that and the best edge offset (a
-        polygon's signed distance is at least every edge's offset n'x - n'v, which is linear
-        along a segment: its smaller end value bounds it)."""
+        bounding circle, and the larger of that and the best of the kind's
+        ``lower_bound_lines`` (a polygon's signed distance is at least every edge's offset
+        n'x - n'v, which is linear along a segment: its smaller end value bounds it)."""
         static = ext.static_index
         a = self.path_[:-1]
         b = self.path_[1:]
@@ -690,10 +688,11 @@ class ReferenceGenerator:
         u = np.clip(np.sum(q * ab, axis=2) / np.where(den > 0, den, 1.0), 0.0, 1.0)
         gap = np.linalg.norm(q - u[..., None] * ab, axis=2) - ext.extent[static, None]
         for r, i in enumerate(static):
-            if type(obstacles[i]) is Polygon:
-                nx, ny, off = obstacles[i]._features[5:]
-                side_a = a[:, 0, None] * nx + a[:, 1, None] * ny - off   # (segments, edges)
-                side_b = b[:, 0, None] * nx + b[:, 1, None] * ny - off
+            lines, offsets = obstacles[i].lower_bound_lines()
+            if len(offsets):
+                nx, ny = lines[:, 0], lines[:, 1]
+                side_a = a[:, 0, None] * nx + a[:, 1, None] * ny + offsets   # (segments, lines)
+                side_b = b[:, 0, None] * nx + b[:, 1, None] * ny + offsets
                 gap[r] = np.maximum(gap[r], np.minimum(side_a, side_b).max(axis=1))
         # from each segment to the path's end: a running minimum from the end
         return np.minimum.accumulate(gap[:, ::-1], axis=1)[:, ::-1] - _SCREEN_SLACK
@@ -713,7 +712,7 @@ class ReferenceGenerator:
     # -- call -------------------------------------------------------------------------------
     def __call__(self, position, target, obstacles, t, delta, radius=0.0) -> np.ndarray:
         """Next local waypoint (2,) for the MPC. Raises ValueError only on malformed inputs."""
-        position, target = _as_point("position", position), _as_point("target", target)
+        position, target = as_point("position", position), as_point("target", target)
         t = float(t)
         delta = float(delta)
         if math.isnan(delta) or delta < 0:
@@ -746,7 +745,7 @@ class ReferenceGenerator:
 
     def _waypoint(self, position, obstacles, t, delta, radius) -> np.ndarray:
         grid, path, arc = self._grid, self.path_, self._arc
-        if len(path) < 2:   # at the goal already, or stopped
+        if len(path) < 2 or grid is None:   # at the goal already, or stopped
             return position.copy() if self.goal_ is None else self.goal_.copy()
         if not grid.free_point(position) and not self._in_static_margin(position, obstacles, t, delta, radius):
             if grid.free.any():
@@ -756,8 +755,8 @@ class ReferenceGenerator:
         # (leading out to the exit point there stalls the robot at the edge of the band; a
         # moving obstacle that comes that close is still backed away from)
         s = self._progress(position)
-        fractions = _LOOKAHEAD_FRACTIONS
-        candidates = _point_at(path, arc, s + self.lookahead * fractions)
+        fractions = LOOKAHEAD_FRACTIONS
+        candidates = point_at(path, arc, s + self.lookahead * fractions)
         # the usual case checks one chord (sampled as finely as the longest one needs)
         px, py = float(position[0]), float(position[1])
         length = math.sqrt(max((x - px) * (x - px) + (y - py) * (y - py) for x, y in candidates.tolist()))
@@ -778,4 +777,4 @@ class TargetOnlyReference:
         """Nothing to forget (same interface as ``ReferenceGenerator``)."""
 
     def __call__(self, position, target, obstacles, t, delta, radius=0.0) -> np.ndarray:
-        return _as_point("target", target).copy()
+        return as_point("target", target).copy()

@@ -21,7 +21,7 @@ import re
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import List, Sequence, Tuple
+from typing import Any, List, Sequence, Tuple
 
 import numpy as np
 
@@ -50,7 +50,7 @@ MAX_TARGETS = 1000
 class ScenarioError(ValueError):
     """A scenario that breaks a rule of the format: one line naming the field and the problem."""
 
-    def __init__(self, message: str, source: str | None = None):
+    def __init__(self, message: str, source: str | Path | None = None):
         self.message = " ".join(str(message).split())  # always one line
         self.source = None if source is None else str(source)
         super().__init__(self.message if self.source is None else f"{self.source}: {self.message}")
@@ -121,7 +121,7 @@ class Scenario:
                                    "upper": self.input_bounds[1].tolist()}
         if self.workspace is not None:
             out["workspace"] = self.workspace.to_dict()
-        if self.disturbance.active:
+        if self.disturbance is not None and self.disturbance.active:
             out["disturbance"] = self.disturbance.to_dict()
         out["obstacles"] = [ob.to_dict() for ob in self.obstacles]
         return out
@@ -129,7 +129,7 @@ class Scenario:
     def __eq__(self, other) -> bool:
         return isinstance(other, Scenario) and self.to_dict() == other.to_dict()
 
-    __hash__ = None
+    __hash__ = None  # type: ignore[assignment]
 
 
 # -- validation helpers -------------------------------------------------------------------------
@@ -411,7 +411,7 @@ def random_scenario(rng, system: str = "unicycle", n_obstacles=(2, 5), moving: b
         return rng.uniform(lo + m, hi - m)
 
     start_pos = inner(0.4 + agent_radius)
-    points = [start_pos]
+    points: Any = [start_pos]
     for _ in range(_count(rng, n_targets, "n_targets")):
         for _ in range(200):
             p = inner(0.3 + agent_radius)
@@ -459,7 +459,7 @@ DENSE_LAYOUTS = ("grid", "scatter")
 
 def _sweep_samples(ob: Obstacle, n: int = 21) -> np.ndarray:
     """Times covering a back-and-forth obstacle's whole range (one time for a static one)."""
-    return np.linspace(0.0, ob.reverse_every, n) if ob.moving else np.zeros(1)
+    return np.linspace(0.0, float(ob.reverse_every or 0.0), n) if ob.moving else np.zeros(1)
 
 
 def dense_scenario(rng, system: str = "unicycle", layout: str = "grid", n_obstacles=(30, 100),
@@ -519,7 +519,7 @@ def dense_scenario(rng, system: str = "unicycle", layout: str = "grid", n_obstac
                 specs.append(moving_spec(origin + step * np.array([i, j]), radius, gap / 2))
     else:
         target_count = _count(rng, (n_lo, n_hi), "n_obstacles")
-        placed = []  # (obstacle, gap)
+        placed: List[Tuple[Obstacle, float]] = []  # (obstacle, gap)
         for _ in range(4000):
             if len(specs) == target_count:
                 break
@@ -534,7 +534,7 @@ def dense_scenario(rng, system: str = "unicycle", layout: str = "grid", n_obstac
                 tt = _sweep_samples(other)
                 # the closest approach of the two sweeps, over every pair of their times
                 c1, c2 = ob.center_at(ts)[:, None, :], other.center_at(tt)[None, :, :]
-                clear = np.linalg.norm(c1 - c2, axis=-1).min() - ob.radius - other.radius
+                clear = np.linalg.norm(c1 - c2, axis=-1).min() - ob.bounding[1] - other.bounding[1]
                 if clear < max(gap, other_gap):
                     ok = False
                     break

@@ -45,7 +45,7 @@ def test_limits_allow_a_thousand_obstacles():
     (lambda d: d.update(name=json.loads("[" * 40 + "]" * 40)), "nested more than 16 levels"),
     (lambda d: d.update(obstacles=[1] * 10**6), "obstacles: 1000000 entries"),
     (lambda d: d.update(obstacles=1), "obstacles: must be a list"),  # found by the fuzzing below
-    (lambda d: d.update(obstacles=[{"shape": []}]), "obstacles[0].shape: must be 'circle' or 'polygon'"),
+    (lambda d: d.update(obstacles=[{"shape": []}]), "obstacles[0].shape: must be 'circle', 'polygon' or 'wall'"),
 ])
 def test_each_limit_is_refused_in_one_line(change, message, tmp_path):
     data = copy.deepcopy(BASE)

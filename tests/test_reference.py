@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from kcpmpc.obstacles import Circle, ObstacleSet, Polygon, Workspace
-from kcpmpc.grid import _project
+from kcpmpc.grid import project
 from kcpmpc.reference import ReferenceGenerator, TargetOnlyReference
 
 DT, STEP = 0.1, 0.05   # simulated single integrator: 0.5 m/s at most
@@ -304,9 +304,9 @@ def test_kept_projection_follows_a_new_path():
     p = np.array([-1.5, 0.2])
     for target in [(1.5, 0.0), (0.0, 2.0), (-2.0, -2.5)]:
         ref(p, target, obstacles, 0.0, 0.1)
-        assert ref._progress(p) == _project(ref.path_, ref._arc, p)
+        assert ref._progress(p) == project(ref.path_, ref._arc, p)
         q = p + 0.05
-        assert ref._progress(q) == _project(ref.path_, ref._arc, q)
+        assert ref._progress(q) == project(ref.path_, ref._arc, q)
 
 
 def test_field_of_moving_polygons_is_their_signed_distance_at_each_time():
@@ -389,7 +389,7 @@ def test_blocked_check_skipping_clear_obstacles_agrees_with_the_full_check():
                     obstacles.append(Circle(beside(path, 0.2 + threshold) - v * t, 0.2, velocity=v))
                 else:   # placed at time t through its triangle-wave motion
                     moving = Polygon(triangle, velocity=v, reverse_every=0.7)
-                    c = beside(path, 0.2 + threshold) - moving._center0() - moving.displacement(t)
+                    c = beside(path, 0.2 + threshold) - moving.reference_point - moving.displacement(t)
                     obstacles.append(Polygon(triangle + c, velocity=v, reverse_every=0.7))
             for position in path[:-1] + rng.uniform(0.0, 1.0) * np.diff(path, axis=0):
                 blocked = ref._blocked(position, obstacles, t, delta, 0.1)

@@ -141,7 +141,7 @@ RULES = [
     # obstacles
     (("obstacles",), {"shape": "circle"}, "obstacles: must be a list"),
     (("obstacles", 0), "circle", "obstacles[0]: must be an object"),
-    (("obstacles", 0, "shape"), "square", "obstacles[0].shape: must be 'circle' or 'polygon'"),
+    (("obstacles", 0, "shape"), "square", "obstacles[0].shape: must be 'circle', 'polygon' or 'wall'"),
     (("obstacles", 0, "shape"), DELETE, "obstacles[0].shape: must be"),
     (("obstacles", 0, "radius"), 0.0, "obstacles[0].radius: must be > 0, got 0"),
     (("obstacles", 0, "radius"), -1, "obstacles[0].radius: must be > 0, got -1"),
