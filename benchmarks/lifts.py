@@ -165,6 +165,7 @@ def closed_loop(spec: tuple, lift: str, seed: int, quick: bool, n_calibration: i
     from kcpmpc.mpc import MPCSettings
     from kcpmpc.calibration import Calibration, common_slots, default_model, margin_for
     from kcpmpc.controllers import run_scenario
+    from kcpmpc.obstacles import merge_slots
 
     C.quiet_logs()
     scenario = build(spec)
@@ -177,8 +178,7 @@ def closed_loop(spec: tuple, lift: str, seed: int, quick: bool, n_calibration: i
     delta = margin_for(cal, CONFIDENCE)
     settings = None
     if quick:  # the quick calibration's padded slots: the run reuses its symbolic problem
-        slots = np.maximum(cal.runs["slots"], common_slots([scenario]))
-        settings = MPCSettings(min_slots=tuple(int(k) for k in slots))
+        settings = MPCSettings(min_slots=merge_slots(cal.runs["slots"], common_slots([scenario])))
     res = run_scenario(scenario, model, "rg", delta=delta, confidence=CONFIDENCE, seed=seed,
                        max_steps=QUICK_STEPS if quick else None, settings=settings)
     return {"system": scenario.system.name, "lift": lift, "chosen": model.kind,
