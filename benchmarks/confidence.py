@@ -3,7 +3,7 @@
 The reference generator + QP (``rg``) with the cached bilinear default model of each scenario's
 class and the calibrated margin Delta = margin_for(calibrator, confidence) at confidences 0.98,
 0.5, 0.1 and 0 (0: no tightening), on the shipped examples plus random tasks (``random_scenario``,
-half of them with the noise disturbance of ``kcpmpc.experiments.NOISE``), over several seeds (each seed draws
+half of them with the noise disturbance of ``kcpmpc.app.experiments.NOISE``), over several seeds (each seed draws
 the process and input noise of a run; the random tasks are fixed by ``--seed``).
 
 Reported per confidence, for all runs and split noisy / noise-free: the per-step collision rate
@@ -18,7 +18,7 @@ Full: the shipped examples (15 at the time of writing) + 20 random tasks x 3 see
 noisy_crossing + 2 random tasks, 1 seed, at most 150 steps.
 
 ``--jobs N`` runs the sweep on N local processes, ``--dask ADDRESS`` on a running Dask cluster
-(see ``kcpmpc.experiments``).
+(see ``kcpmpc.app.experiments``).
 """
 from __future__ import annotations
 
@@ -26,8 +26,7 @@ import sys
 
 import numpy as np
 
-from kcpmpc import experiments as C
-
+from kcpmpc.app import experiments as C
 CONFIDENCES = (0.98, 0.5, 0.1, 0.0)
 QUICK_EXAMPLES = ("crossing", "noisy_crossing")
 QUICK_STEPS = 150

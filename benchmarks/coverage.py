@@ -26,7 +26,7 @@ L = 1) and against the quantile Q of the deployed calibration. Reported per leve
 Full: 40 fresh episodes per level and variant (the same tasks and noise seeds at every level), at
 most 300 steps each as in calibration. ``--quick``: 3 episodes of at most 60 steps.
 ``--jobs N`` runs the episodes on N local processes, ``--dask ADDRESS`` on a running Dask cluster
-(see ``kcpmpc.experiments``).
+(see ``kcpmpc.app.experiments``).
 """
 from __future__ import annotations
 
@@ -34,8 +34,7 @@ import sys
 
 import numpy as np
 
-from kcpmpc import experiments as C
-
+from kcpmpc.app import experiments as C
 CONFIDENCES = (0.5, 0.8, 0.9, 0.95, 0.98, 0.99)
 CLASSES = ("dynamic_sequence",)
 VARIANTS = ("split", "weighted", "aci", "pac")
@@ -53,7 +52,7 @@ def calibration(like_name: str, quick: bool, seed: int) -> dict:
     """The class's calibrations at the deployed margins of every level, per guarantee:
     {"marginal": ..., "pac": ...} (--quick: a calibration on 2 runs of at most 60 steps instead
     of the cached 30 of 300)."""
-    from kcpmpc.calibration import calibrate, calibrate_deployed, Calibration
+    from kcpmpc.pipeline.calibration import calibrate, calibrate_deployed, Calibration
 
     like = C.build_scenario(("example", like_name))
     if not quick:
@@ -76,9 +75,9 @@ def episode(like_name: str, index: int, n: int, confidence: float, seed: int, ma
             variant: str, cal_dict: dict) -> dict:
     """One fresh closed-loop episode at the deployed margin (split, pac) or with ACI online;
     ``cal_dict`` is the calibration of the variant's guarantee."""
-    from kcpmpc.conformal import AdaptiveConformal
-    from kcpmpc.calibration import Calibration, margin_for, training_scenarios
-    from kcpmpc.controllers import run_scenario
+    from kcpmpc.safety.conformal import AdaptiveConformal
+    from kcpmpc.pipeline.calibration import Calibration, margin_for, training_scenarios
+    from kcpmpc.control.controllers import run_scenario
 
     C.quiet_logs()
     like = C.build_scenario(("example", like_name))
@@ -205,7 +204,7 @@ def figure(table: list, path) -> None:
 
 
 def main(argv=None) -> int:
-    from kcpmpc.conformal import ConformalCalibrator
+    from kcpmpc.safety.conformal import ConformalCalibrator
 
     p = C.parser("coverage", __doc__)
     p.add_argument("--episodes", type=int, default=None, help="fresh episodes (full 40, quick 3)")

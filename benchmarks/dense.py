@@ -1,19 +1,19 @@
 """Dense and narrow worlds: random fields of 30-100 small obstacles with lanes of 2-4 robot widths.
 
-Fields come from ``kcpmpc.scenario.dense_scenario``: aligned grids and random scatters of small
+Fields come from ``kcpmpc.world.scenario.dense_scenario``: aligned grids and random scatters of small
 circles (radius 0.05-0.15 m) in an 8 m x 8 m box, crossed from left to right, static or with 10%
 of the circles moving back and forth; the unicycle and the bicycle; a robot of radius 0.1 m and a
 point robot (lanes then in units of 0.1 m). Every run is the deployment controller (reference
 generator + QP) with the default bilinear model of its class, calibrated in closed loop at the
 deployed margin for confidence 0.98, noise-free. Reported per (system, layout, motion): success
 (every target reached), runs that end ``stalled`` or ``stopped`` (the progress monitor of
-``kcpmpc.progress``: 10 s without progress), collision steps, and the time to goal of the
+``kcpmpc.core.progress``: 10 s without progress), collision steps, and the time to goal of the
 successful runs; ``silent_failures`` counts runs that end on ``max_steps`` having moved less than
 5 cm over their last 10 s (a deadlock the monitor would have missed).
 
 Full: 6 fields per (system, layout, motion, robot radius) = 96 runs. ``--quick``: one moving
 field per (system, layout) with the point robot. ``--jobs N`` runs them on N
-local processes, ``--dask ADDRESS`` on a running Dask cluster (see ``kcpmpc.experiments``);
+local processes, ``--dask ADDRESS`` on a running Dask cluster (see ``kcpmpc.app.experiments``);
 ``--systems bicycle`` runs one system's groups only.
 """
 from __future__ import annotations
@@ -22,8 +22,7 @@ import sys
 
 import numpy as np
 
-from kcpmpc import experiments as C
-
+from kcpmpc.app import experiments as C
 SYSTEMS = ("unicycle", "bicycle")
 LAYOUTS = ("grid", "scatter")
 MOVING = (0.0, 0.1)
@@ -32,7 +31,7 @@ CONFIDENCE = 0.98
 
 
 def field(system: str, layout: str, moving: float, radius: float, index: int, seed: int):
-    from kcpmpc.scenario import dense_scenario
+    from kcpmpc.world.scenario import dense_scenario
 
     rng = np.random.default_rng([seed, SYSTEMS.index(system), LAYOUTS.index(layout),
                                  int(moving * 100), int(radius * 100), index])
@@ -48,8 +47,8 @@ def _model(system: str, layout: str, moving: float, radius: float, seed: int) ->
 def dense_run(system: str, layout: str, moving: float, radius: float, index: int, seed: int,
               max_steps) -> dict:
     """One run on one random dense field: the result summary plus the field's description."""
-    from kcpmpc.calibration import margin_for
-    from kcpmpc.controllers import run_scenario
+    from kcpmpc.pipeline.calibration import margin_for
+    from kcpmpc.control.controllers import run_scenario
 
     C.quiet_logs()
     scenario = field(system, layout, moving, radius, index, seed)

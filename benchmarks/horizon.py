@@ -5,7 +5,7 @@ position error; ``--horizon-wise`` tightens step i by Delta_i, calibrated on the
 errors of the model rolled out with the commanded inputs (Bonferroni over the horizon, joint
 coverage). Which one the controller should use depends on how the i-step errors grow, that is on
 the lift. For each system (the kinematic bicycle and ``benchmarks/lifts.py``'s Ackermann robot),
-each model (``bilinear``, the lifted input of ``kcpmpc.lifting``; ``raw``, the same dictionary
+each model (``bilinear``, the lifted input of ``kcpmpc.models.lifting``; ``raw``, the same dictionary
 with the raw input, the model of the issue) and, on the bicycle, each disturbance (none; process
 std 0.01 on the position and heading, input std 0.05), the model is calibrated in closed loop on 6
 random tasks of at most 200 steps (440 to 900 windows) and run on 3 fresh ones (at most 300 steps)
@@ -26,8 +26,7 @@ import sys
 import numpy as np
 
 import lifts as L   # benchmarks/lifts.py, beside this script (its systems and model options)
-from kcpmpc import experiments as C
-
+from kcpmpc.app import experiments as C
 SYSTEMS = ("bicycle", "ackermann")
 MODELS = ("bilinear", "raw")
 CONFIDENCE = 0.95  # Bonferroni at 0.98 over 10 steps needs >= 499 windows, 0.95 needs 199
@@ -42,8 +41,8 @@ def noise(system, noisy: bool):
 
 
 def tasks(system_name: str, noisy: bool, n: int, seed: int, offset: int = 0) -> list:
-    from kcpmpc.scenario import random_scenario
-    from kcpmpc.systems import make_system
+    from kcpmpc.world.scenario import random_scenario
+    from kcpmpc.world.systems import make_system
 
     L.register()
     system = make_system(system_name)
@@ -57,7 +56,7 @@ def tasks(system_name: str, noisy: bool, n: int, seed: int, offset: int = 0) -> 
 
 
 def model_path(system: str, variant: str, noisy: bool, seed: int):
-    from kcpmpc.cache import cache_dir
+    from kcpmpc.pipeline.cache import cache_dir
 
     return cache_dir() / f"bench-horizon-{system}-{variant}-{'noisy' if noisy else 'clean'}-seed{seed}.kcp"
 
@@ -65,10 +64,10 @@ def model_path(system: str, variant: str, noisy: bool, seed: int):
 def prepare(system_name: str, variant: str, noisy: bool, seed: int, quick: bool) -> dict:
     """Fit and calibrate one model and save it for the workers (a file of an earlier run with the
     same settings is reused); returns its margins."""
-    from kcpmpc.data import collect_random
-    from kcpmpc.lifting import make_model
-    from kcpmpc.modelfile import load_model, save_model
-    from kcpmpc.calibration import calibrate, Calibration
+    from kcpmpc.models.data import collect_random
+    from kcpmpc.models.lifting import make_model
+    from kcpmpc.models.modelfile import load_model, save_model
+    from kcpmpc.pipeline.calibration import calibrate, Calibration
 
     settings = {"quick": bool(quick), "seed": int(seed), "horizon": HORIZON}
     path = model_path(system_name, variant, noisy, seed)
@@ -101,9 +100,9 @@ def _margins(cal, system_name: str, variant: str, noisy: bool, conf: float) -> d
 
 
 def run(system_name: str, variant: str, noisy: bool, index: int, score: str, seed: int, quick: bool) -> dict:
-    from kcpmpc.modelfile import load_model
-    from kcpmpc.calibration import Calibration, horizon_errors, margin_for
-    from kcpmpc.controllers import run_scenario
+    from kcpmpc.models.modelfile import load_model
+    from kcpmpc.pipeline.calibration import Calibration, horizon_errors, margin_for
+    from kcpmpc.control.controllers import run_scenario
 
     C.quiet_logs()
     scenario = tasks(system_name, noisy, 1, seed, offset=100 + index)[0]

@@ -1,12 +1,12 @@
 """kcpmpc (rg, soft, nlp) against peer controllers on IR-SIM worlds, judged by IR-SIM.
 
 Worlds: the shipped IR-SIM worlds (``kcpmpc/examples/irsim``) and ``--random`` random ones
-(``kcpmpc.irsim.random_world_spec``: 8 m x 8 m, circles, rotated rectangles and polygons, 40% of
+(``kcpmpc.integrations.irsim.random_world_spec``: 8 m x 8 m, circles, rotated rectangles and polygons, 40% of
 them dashing toward goals of their own), their robots taken in turn from the shipped diff, omni
 and acker worlds. Controllers on every world, the same IR-SIM seed for all: kcpmpc's ``rg``,
 ``soft`` and ``nlp`` with each robot's model learned in IR-SIM and calibrated on other random
-IR-SIM worlds (``kcpmpc.irsim_run.world_model``, cached), at confidence 0.98; the CBF-QP filter
-``cbf`` (``kcpmpc.cbf``); IR-SIM's own ``dash`` and ``rvo`` behaviours where IR-SIM has them.
+IR-SIM worlds (``kcpmpc.integrations.irsim_run.world_model``, cached), at confidence 0.98; the CBF-QP filter
+``cbf`` (``kcpmpc.control.cbf``); IR-SIM's own ``dash`` and ``rvo`` behaviours where IR-SIM has them.
 
 Per controller: success (every goal reached), runs with a collision step and collision steps
 (IR-SIM's flag, a negative exact clearance or leaving the box), time to goal (median over the runs
@@ -25,8 +25,7 @@ import sys
 
 import numpy as np
 
-from kcpmpc import experiments as C
-
+from kcpmpc.app import experiments as C
 _HERE = os.path.dirname(os.path.abspath(__file__))
 
 
@@ -39,7 +38,7 @@ def _import_irsim() -> None:
     saved = sys.path[:]
     sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
     try:
-        from kcpmpc.irsim import require_irsim
+        from kcpmpc.integrations.irsim import require_irsim
         require_irsim()
     finally:
         sys.path[:] = saved
@@ -58,7 +57,7 @@ def world_specs(shipped, n_random: int, seed: int, kinds=("diff", "omni", "acker
 
 
 def build_world(spec):
-    from kcpmpc.irsim import load_world, random_world_spec, world_from_dict, world_path
+    from kcpmpc.integrations.irsim import load_world, random_world_spec, world_from_dict, world_path
     if spec[0] == "shipped":
         return load_world(world_path(spec[1]))
     _, kind, seed, i = spec
@@ -68,7 +67,7 @@ def build_world(spec):
 
 
 def model_of(world, sizes):
-    from kcpmpc.irsim_run import world_model
+    from kcpmpc.integrations.irsim_run import world_model
     return world_model(world, progress=False, **sizes)
 
 
@@ -81,8 +80,8 @@ def pretrain(spec, sizes: dict) -> None:
 def one_run(spec, controller: str, seed: int, sizes: dict, max_steps) -> dict:
     _import_irsim()
     C.quiet_logs()
-    from kcpmpc.irsim_run import PEERS, run_world
-    from kcpmpc.calibration import margin_for
+    from kcpmpc.integrations.irsim_run import PEERS, run_world
+    from kcpmpc.pipeline.calibration import margin_for
     world = build_world(spec)
     model, delta = None, 0.0
     if controller not in PEERS:
@@ -157,8 +156,8 @@ def main(argv=None) -> int:
                          f"got {args.kinematics!r}")
     _import_irsim()
     C.quiet_logs()
-    from kcpmpc.irsim import list_worlds
-    from kcpmpc.irsim_run import peer_applies
+    from kcpmpc.integrations.irsim import list_worlds
+    from kcpmpc.integrations.irsim_run import peer_applies
     if args.quick:
         shipped, n_random, controllers = QUICK["worlds"], QUICK["random"], QUICK["controllers"]
         sizes, max_steps = QUICK["model"], QUICK["max_steps"]

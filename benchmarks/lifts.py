@@ -3,7 +3,7 @@
 Systems: the unicycle, the kinematic bicycle and an Ackermann robot with the steering angle in
 the state, IR-SIM's ``acker`` kinematics simulated from its equations (theta+ = theta + dt v
 tan(psi) / L, psi+ = the steering command; ``ACKERMANN`` below, registered as ``ackermann``).
-Lifts: ``edmd``, ``bilinear``, ``mlp``, ``mlp-bilinear``, ``mlp-input`` (``kcpmpc.lifting.make_model``,
+Lifts: ``edmd``, ``bilinear``, ``mlp``, ``mlp-bilinear``, ``mlp-input`` (``kcpmpc.models.lifting.make_model``,
 p = 11) and ``auto`` (``fit_model``: the smallest held-out 10-step q98 of the first four).
 
 For each (system, lift): held-out one-step and 10-step open-loop position errors
@@ -21,7 +21,7 @@ bicycle example's task and 4 random tasks driven by it. ``auto``'s closed loop i
 and mlp-bilinear, all lifts calibrated on 2
 short random runs, closed loop on one scenario per system (``single_obstacle``, ``bicycle``, the
 bicycle task for the Ackermann robot), at most 150 steps. ``--jobs N`` runs the closed loop on N
-local processes, ``--dask ADDRESS`` on a running Dask cluster (see ``kcpmpc.experiments``).
+local processes, ``--dask ADDRESS`` on a running Dask cluster (see ``kcpmpc.app.experiments``).
 """
 from __future__ import annotations
 
@@ -29,8 +29,8 @@ import sys
 
 import numpy as np
 
-from kcpmpc import experiments as C
-from kcpmpc.systems import System
+from kcpmpc.app import experiments as C
+from kcpmpc.world.systems import System
 
 SYSTEMS = ("unicycle", "bicycle", "ackermann")
 LIFTS = ("edmd", "bilinear", "mlp", "mlp-bilinear", "mlp-input")
@@ -69,14 +69,14 @@ class Ackermann(System):
 
 def register() -> None:
     """Make ``ackermann`` known to ``make_system`` and scenario files (in every worker)."""
-    from kcpmpc.systems import register_system
+    from kcpmpc.world.systems import register_system
 
     register_system("ackermann", Ackermann, replace=True)
 
 
 def scenario_specs(system: str, quick: bool, seed: int) -> list:
     """Picklable specs of the closed-loop scenarios of a system (see ``build``)."""
-    from kcpmpc.scenario import example_path, list_examples, load_scenario
+    from kcpmpc.world.scenario import example_path, list_examples, load_scenario
 
     if system == "unicycle":
         names = ["single_obstacle"] if quick else [
@@ -90,8 +90,8 @@ def scenario_specs(system: str, quick: bool, seed: int) -> list:
 
 def build(spec: tuple):
     """The scenario of a spec: a shipped example driven by ``system``, or a random task."""
-    from kcpmpc.scenario import example_path, load_scenario, random_scenario
-    from kcpmpc.systems import make_system
+    from kcpmpc.world.scenario import example_path, load_scenario, random_scenario
+    from kcpmpc.world.systems import make_system
 
     register()
     if spec[0] == "example":
@@ -115,9 +115,9 @@ def options(quick: bool) -> dict:
 def accuracy(system_name: str, seed: int, quick: bool) -> tuple:
     """Per lift: held-out errors and fit time; then ``auto``'s choice with every candidate's
     validation error. Returns (rows, models by lift)."""
-    from kcpmpc.data import collect_random
-    from kcpmpc.lifting import evaluate_model, fit_model
-    from kcpmpc.systems import make_system
+    from kcpmpc.models.data import collect_random
+    from kcpmpc.models.lifting import evaluate_model, fit_model
+    from kcpmpc.world.systems import make_system
 
     register()
     system = make_system(system_name, dt=0.1)
@@ -142,7 +142,7 @@ def accuracy(system_name: str, seed: int, quick: bool) -> tuple:
 
 
 def _quick_path(system: str, lift: str, seed: int):
-    from kcpmpc.cache import cache_dir
+    from kcpmpc.pipeline.cache import cache_dir
 
     return cache_dir() / f"bench-lifts-quick-{system}-{lift}-seed{seed}.kcp"
 
@@ -150,8 +150,8 @@ def _quick_path(system: str, lift: str, seed: int):
 def _quick_calibrated(model, system: str, lift: str, spec: tuple, seed: int) -> None:
     """--quick: calibrate the freshly fitted model on 2 short runs (in this process: one symbolic
     problem built, where two workers would build one each) and save it for the workers."""
-    from kcpmpc.modelfile import save_model
-    from kcpmpc.calibration import calibrate
+    from kcpmpc.models.modelfile import save_model
+    from kcpmpc.pipeline.calibration import calibrate
 
     cal = calibrate(model, build(spec), n_scenarios=2, seed=seed + 1000, max_steps=60, progress=False,
                     jobs=1)
@@ -161,11 +161,11 @@ def _quick_calibrated(model, system: str, lift: str, spec: tuple, seed: int) -> 
 
 
 def closed_loop(spec: tuple, lift: str, seed: int, quick: bool, n_calibration: int = 10) -> dict:
-    from kcpmpc.modelfile import load_model
-    from kcpmpc.mpc import MPCSettings
-    from kcpmpc.calibration import Calibration, common_slots, default_model, margin_for
-    from kcpmpc.controllers import run_scenario
-    from kcpmpc.obstacles import merge_slots
+    from kcpmpc.models.modelfile import load_model
+    from kcpmpc.control.mpc import MPCSettings
+    from kcpmpc.pipeline.calibration import Calibration, common_slots, default_model, margin_for
+    from kcpmpc.control.controllers import run_scenario
+    from kcpmpc.world.obstacles import merge_slots
 
     C.quiet_logs()
     scenario = build(spec)
@@ -186,7 +186,7 @@ def closed_loop(spec: tuple, lift: str, seed: int, quick: bool, n_calibration: i
 
 
 def _pretrain(spec: tuple, lift: str, seed: int, n_calibration: int) -> str:
-    from kcpmpc.calibration import default_model
+    from kcpmpc.pipeline.calibration import default_model
 
     C.quiet_logs()
     default_model(build(spec), lift=lift, seed=seed, progress=False, options=options(False),

@@ -12,7 +12,7 @@ several seeds. Per controller: success rate, time to goal, path length, slack-ac
   |omega| <= 0.2 rad/s (turning left then right is one); on the bicycle (steering input), of the
   realised heading rate;
 
-counted over the whole run (``kcpmpc.experiments.reversals``). Longer runs have more chances to reverse, so
+counted over the whole run (``kcpmpc.app.experiments.reversals``). Longer runs have more chances to reverse, so
 the rate per 10 s is reported too. Time to goal and path length are compared on the pairs
 (task, seed) that both controllers finished; the others count as failures in the success rate.
 
@@ -21,7 +21,7 @@ Full: the shipped examples (15 at the time of writing) + 20 random tasks x 3 see
 noisy_crossing + 2 random tasks, 1 seed, at most 150 steps.
 
 ``--jobs N`` runs the sweep on N local processes, ``--dask ADDRESS`` on a running Dask cluster
-(see ``kcpmpc.experiments``).
+(see ``kcpmpc.app.experiments``).
 """
 from __future__ import annotations
 
@@ -29,8 +29,7 @@ import sys
 
 import numpy as np
 
-from kcpmpc import experiments as C
-
+from kcpmpc.app import experiments as C
 CONTROLLERS = ("rg", "soft")
 CONFIDENCE = 0.98
 QUICK_EXAMPLES = ("single_obstacle", "noisy_crossing")

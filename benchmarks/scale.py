@@ -16,13 +16,13 @@ import time
 
 import numpy as np
 
-from kcpmpc.experiments import finish_args, parser, print_table, quiet_logs, save_figure, write_json
+from kcpmpc.app.experiments import finish_args, parser, print_table, quiet_logs, save_figure, write_json
 
-from kcpmpc.data import collect_random
-from kcpmpc.lifting import make_model
-from kcpmpc.obstacles import Circle, Polygon
-from kcpmpc.scenario import parse_scenario
-from kcpmpc.controllers import make_controller, run_scenario
+from kcpmpc.models.data import collect_random
+from kcpmpc.models.lifting import make_model
+from kcpmpc.world.obstacles import Circle, Polygon
+from kcpmpc.world.scenario import parse_scenario
+from kcpmpc.control.controllers import make_controller, run_scenario
 
 HALF = 15.0
 

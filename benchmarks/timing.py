@@ -51,14 +51,14 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from kcpmpc.data import collect_random
-from kcpmpc.experiments import write_json
-from kcpmpc.lifting import make_model
-from kcpmpc.mpc import MPC, MPCSettings
-from kcpmpc.obstacles import Circle, Workspace
-from kcpmpc.qp import qp_solver_names, reference_solution
-from kcpmpc.scenario import example_path, load_scenario
-from kcpmpc.controllers import make_controller, run_scenario
+from kcpmpc.models.data import collect_random
+from kcpmpc.app.experiments import write_json
+from kcpmpc.models.lifting import make_model
+from kcpmpc.control.mpc import MPC, MPCSettings
+from kcpmpc.world.obstacles import Circle, Workspace
+from kcpmpc.control.qp import qp_solver_names, reference_solution
+from kcpmpc.world.scenario import example_path, load_scenario
+from kcpmpc.control.controllers import make_controller, run_scenario
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 SCENARIOS = ("single_obstacle", "dynamic_sequence")

@@ -27,13 +27,13 @@ def model_cache(tmp_path_factory, request):
 
 @pytest.fixture(scope="session")
 def unicycle():
-    from kcpmpc.systems import Unicycle
+    from kcpmpc.world.systems import Unicycle
     return Unicycle()
 
 
 @pytest.fixture(scope="session")
 def unicycle_bilinear(unicycle):
     """A bilinear model (p = 11) of the unicycle from 60 random episodes of 40 steps."""
-    from kcpmpc.data import collect_random
-    from kcpmpc.lifting import make_model
+    from kcpmpc.models.data import collect_random
+    from kcpmpc.models.lifting import make_model
     return make_model("bilinear", unicycle, 11).fit_trajectories(collect_random(unicycle, 60, 40))

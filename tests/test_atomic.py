@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kcpmpc.atomic import OutputError, atomic_path, atomic_write, check_writable, clean_stale
-from kcpmpc.cli import main
-from kcpmpc.data import collect_random
-from kcpmpc.lifting import make_model
-from kcpmpc.modelfile import load_model, save_model
-from kcpmpc.systems import Unicycle
+from kcpmpc.core.atomic import OutputError, atomic_path, atomic_write, check_writable, clean_stale
+from kcpmpc.app.cli import main
+from kcpmpc.models.data import collect_random
+from kcpmpc.models.lifting import make_model
+from kcpmpc.models.modelfile import load_model, save_model
+from kcpmpc.world.systems import Unicycle
 
 
 @pytest.fixture
@@ -142,8 +142,8 @@ def test_cli_refuses_unwritable_outputs_before_any_work(tmp_path, readonly_dir, 
 
 @pytest.mark.parametrize("kind", ["a file", "read-only"])
 def test_unusable_model_cache_is_warned_about_once_and_bypassed(kind, tmp_path, readonly_dir, monkeypatch):
-    from kcpmpc.scenario import example_path, load_scenario
-    from kcpmpc.calibration import default_model
+    from kcpmpc.world.scenario import example_path, load_scenario
+    from kcpmpc.pipeline.calibration import default_model
 
     if kind == "a file":
         cache = tmp_path / "cache"
@@ -164,8 +164,7 @@ def test_cli_warns_in_one_line_and_goes_on_with_an_unusable_cache(tmp_path, monk
     cache = tmp_path / "cache"
     cache.write_text("x")
     monkeypatch.setenv("KCPMPC_CACHE", str(cache))
-    from kcpmpc import calibration
-
+    from kcpmpc.pipeline import calibration
     real = calibration.default_model  # at quick sizes
     monkeypatch.setattr(calibration, "default_model", lambda s, **kw: real(
         s, **{**kw, "n_episodes": 10, "steps": 20, "n_calibration": 1, "progress": False}))
@@ -184,8 +183,8 @@ def _compiler():
 def test_planted_compiled_library_is_never_loaded(tmp_path, monkeypatch):
     if _compiler() is None:
         pytest.skip("no C compiler")
-    from kcpmpc.mpc import MPC, MPCSettings
-    from kcpmpc.obstacles import Circle
+    from kcpmpc.control.mpc import MPC, MPCSettings
+    from kcpmpc.world.obstacles import Circle
 
     system = Unicycle()
     model = make_model("bilinear", system, 11).fit_trajectories(collect_random(system, 10, 20, seed=0))
@@ -241,12 +240,12 @@ def _build_once(cache: str, folder: str) -> float:
     from pathlib import Path
 
     os.environ["KCPMPC_CACHE"] = cache
-    from kcpmpc.conformal import ConformalCalibrator
-    from kcpmpc.data import collect_random
-    from kcpmpc.lifting import make_model
-    from kcpmpc.cache import cached_model
-    from kcpmpc.calibration import Calibration
-    from kcpmpc.systems import Unicycle
+    from kcpmpc.safety.conformal import ConformalCalibrator
+    from kcpmpc.models.data import collect_random
+    from kcpmpc.models.lifting import make_model
+    from kcpmpc.pipeline.cache import cached_model
+    from kcpmpc.pipeline.calibration import Calibration
+    from kcpmpc.world.systems import Unicycle
 
     here = Path(folder)
 

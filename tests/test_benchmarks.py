@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from kcpmpc.experiments import load_results, records_path
+from kcpmpc.app.experiments import load_results, records_path
 
 # every benchmark script run end to end (--quick) in a subprocess
 pytestmark = pytest.mark.slow

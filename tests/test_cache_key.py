@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 ROBOT = '''
 import numpy as np
-from kcpmpc.systems import System
+from kcpmpc.world.systems import System
 
 GAIN = {gain}
 
@@ -43,10 +43,10 @@ SCRIPT = '''
 import json
 import numpy as np
 import kcpmpc
-from kcpmpc.scenario import parse_scenario
-from kcpmpc.cache import cache_dir
-from kcpmpc.calibration import default_model
-from kcpmpc.systems import register_system
+from kcpmpc.world.scenario import parse_scenario
+from kcpmpc.pipeline.cache import cache_dir
+from kcpmpc.pipeline.calibration import default_model
+from kcpmpc.world.systems import register_system
 from cache_robot import CacheRobot
 
 register_system("cache_robot", CacheRobot)
@@ -110,7 +110,7 @@ def test_a_changed_dynamics_or_kcpmpc_module_is_never_served_from_the_cache(tmp_
 
 UNICYCLE = '''
 import numpy as np
-from kcpmpc.systems import System
+from kcpmpc.world.systems import System
 
 TURN = {turn}
 
@@ -143,7 +143,7 @@ def _copied_system(tmp_path, name, **fields):
 
 
 def test_the_system_fingerprint_follows_its_step_not_its_prose(tmp_path, monkeypatch):
-    from kcpmpc.cache import system_fingerprint
+    from kcpmpc.pipeline.cache import system_fingerprint
 
     monkeypatch.setattr(sys, "modules", dict(sys.modules))
 
@@ -155,7 +155,7 @@ def test_the_system_fingerprint_follows_its_step_not_its_prose(tmp_path, monkeyp
 
 
 def test_the_code_digest_drops_docstrings_and_comments_and_keeps_every_number():
-    from kcpmpc.atomic import code_digest
+    from kcpmpc.core.atomic import code_digest
 
     code = 'def f(x):\n    """Twice x."""\n    return 2 * x  # double\n'
     assert code_digest(code) == code_digest('def f(x):\n    """Another text."""\n\n    return 2 * x\n')
@@ -166,8 +166,8 @@ def test_the_code_digest_drops_docstrings_and_comments_and_keeps_every_number():
 
 
 def test_the_model_cache_and_the_compiled_functions_share_one_root(tmp_path, monkeypatch):
-    from kcpmpc.atomic import cache_root
-    from kcpmpc.cache import cache_dir
+    from kcpmpc.core.atomic import cache_root
+    from kcpmpc.pipeline.cache import cache_dir
 
     monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path / "c"))
     assert cache_dir() == cache_root() == tmp_path / "c"

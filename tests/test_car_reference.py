@@ -4,11 +4,11 @@ import math
 import numpy as np
 import pytest
 
-from kcpmpc.car_reference import CarReference, _cs_to_point, car_reference_options
-from kcpmpc.irsim import irsim_system
-from kcpmpc.obstacles import Circle, Polygon
-from kcpmpc.reference import ReferenceGenerator
-from kcpmpc.systems import KinematicBicycle, System, Unicycle
+from kcpmpc.planning.car_reference import CarReference, _cs_to_point, car_reference_options
+from kcpmpc.integrations.irsim import irsim_system
+from kcpmpc.world.obstacles import Circle, Polygon
+from kcpmpc.planning.reference import ReferenceGenerator
+from kcpmpc.world.systems import KinematicBicycle, System, Unicycle
 
 R = KinematicBicycle().turning_radius   # 0.3 / tan 0.6 = 0.44 m
 

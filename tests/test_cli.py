@@ -4,9 +4,9 @@ import sys
 
 import pytest
 
-from kcpmpc.cli import main
+from kcpmpc.app.cli import main
 
-RUN = [sys.executable, "-m", "kcpmpc.cli"]
+RUN = [sys.executable, "-m", "kcpmpc.app.cli"]
 
 
 def test_train_and_evaluate(tmp_path, capsys):
@@ -72,14 +72,14 @@ def test_bad_arguments_one_line_exit_2(args, message):
 
 
 def test_unknown_example_lists_the_examples():
-    from kcpmpc.scenario import list_examples
+    from kcpmpc.world.scenario import list_examples
 
     proc = subprocess.run(RUN + ["run", "nope"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and ", ".join(list_examples()) in proc.stderr
 
 
 def test_every_option_has_help_text():
-    from kcpmpc.cli import _build_parser
+    from kcpmpc.app.cli import _build_parser
 
     def walk(parser):
         for action in parser._actions:
@@ -103,9 +103,9 @@ def test_bad_scenario_file_one_line_exit_2(tmp_path):
 
 def test_mlp_model_file_loads_in_a_fresh_process(tmp_path):
     """The MLP lift registers itself on load: `evaluate` works without importing it first."""
-    from kcpmpc.data import collect_random
-    from kcpmpc.lifting import make_model, save_model
-    from kcpmpc.systems import Unicycle
+    from kcpmpc.models.data import collect_random
+    from kcpmpc.models.lifting import make_model, save_model
+    from kcpmpc.world.systems import Unicycle
 
     system = Unicycle()
     model = make_model("mlp", system, 11, epochs=2, hidden=(8, 8), progress=False)

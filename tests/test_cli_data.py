@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from kcpmpc.cli import main
-from kcpmpc.data import collect_closed_loop, collect_random
-from kcpmpc.lifting import load_model, save_model
-from kcpmpc.systems import Unicycle
+from kcpmpc.app.cli import main
+from kcpmpc.models.data import collect_closed_loop, collect_random
+from kcpmpc.models.lifting import load_model, save_model
+from kcpmpc.world.systems import Unicycle
 
 SYSTEM = Unicycle(dt=0.1)
 
@@ -71,7 +71,7 @@ def test_calibrate_from_logs_stores_scores_and_how_they_were_obtained(files, tmp
     assert cal["horizon"] is not None
     # the scores are the model's one-step position errors along the logs: an independent recompute
     model, _ = load_model(files / "m.kcp")
-    from kcpmpc.data import Trajectories
+    from kcpmpc.models.data import Trajectories
     logs = Trajectories.load(files / "logs.npz", SYSTEM)
     X, U, Xn = logs.pairs()
     errors = np.linalg.norm(model.predict(X, U)[:, :2] - Xn[:, :2], axis=1)

@@ -1,4 +1,4 @@
-"""The one closed loop (kcpmpc.closedloop.run) and the controller registry (kcpmpc.controllers):
+"""The one closed loop (kcpmpc.loop.closedloop.run) and the controller registry (kcpmpc.control.controllers):
 any controller on any plant, the recorders through the same loop, a user's controller from the
 command line, the CBF-QP on kcpmpc's scenarios without a model."""
 import importlib.metadata as metadata
@@ -8,17 +8,17 @@ import numpy as np
 import pytest
 from shapely.geometry import Point
 
-from kcpmpc import calibration
-from kcpmpc.cli import main
-from kcpmpc.closedloop import Task, run
-from kcpmpc.controllers import (controller_names, controller_needs_model, make_controller,
+from kcpmpc.pipeline import calibration
+from kcpmpc.app.cli import main
+from kcpmpc.loop.closedloop import Task, run
+from kcpmpc.control.controllers import (controller_names, controller_needs_model, make_controller,
                                 register_controller, run_scenario, unregister_controller)
-from kcpmpc.data import collect_closed_loop, collect_random
-from kcpmpc.plant import SystemPlant
-from kcpmpc.protocols import ControlStep, Observation
-from kcpmpc.scenario import example_path, load_scenario, parse_scenario
-from kcpmpc.status import Status
-from kcpmpc.systems import KinematicBicycle, Unicycle
+from kcpmpc.models.data import collect_closed_loop, collect_random
+from kcpmpc.world.plant import SystemPlant
+from kcpmpc.core.protocols import ControlStep, Observation
+from kcpmpc.world.scenario import example_path, load_scenario, parse_scenario
+from kcpmpc.core.status import Status
+from kcpmpc.world.systems import KinematicBicycle, Unicycle
 
 
 class Towards:
@@ -137,7 +137,7 @@ def test_a_registered_controller_runs_from_the_cli_without_a_model(towards, tmp_
 
 
 PLUGIN = '''
-from kcpmpc.controllers import CBFController
+from kcpmpc.control.controllers import CBFController
 
 
 def factory(scenario, model=None, **options):
@@ -197,7 +197,7 @@ def test_the_cbf_drives_a_bicycle_by_acceleration_within_its_bounds():
 
 def test_irsim_behaviours_run_on_a_unicycle_scenario_and_refuse_a_bicycle():
     pytest.importorskip("irsim")
-    import kcpmpc.irsim_run  # noqa: F401  (registers dash and rvo)
+    import kcpmpc.integrations.irsim_run  # noqa: F401  (registers dash and rvo)
 
     sc = parse_scenario({"system": {"name": "unicycle"}, "start": [0, 0, 0], "targets": [[2, 0.5]],
                          "obstacles": [{"shape": "circle", "center": [1.0, 0.2], "radius": 0.2,
@@ -212,7 +212,7 @@ def test_irsim_behaviours_run_on_a_unicycle_scenario_and_refuse_a_bicycle():
 
 def test_irsim_recording_through_the_loop_is_bit_identical_to_a_plain_loop():
     pytest.importorskip("irsim")
-    from kcpmpc.irsim import IRSimPlant, load_world, record_data, variant, world_path
+    from kcpmpc.integrations.irsim import IRSimPlant, load_world, record_data, variant, world_path
 
     world = load_world(world_path("omni_moving"))
     data = record_data(world, 3, 12, seed=2, hold=(1, 3))

@@ -24,8 +24,8 @@ import pytest
 
 distributed = pytest.importorskip("distributed")   # in the dev and cluster extras
 
-from kcpmpc.experiments import load_results, script_main  # noqa: E402
-from kcpmpc.parallel import TaskError, parallel_map  # noqa: E402
+from kcpmpc.app.experiments import load_results, script_main  # noqa: E402
+from kcpmpc.core.parallel import TaskError, parallel_map  # noqa: E402
 
 # a Dask cluster started and a sweep run on it
 pytestmark = pytest.mark.slow
@@ -137,7 +137,7 @@ def test_a_worker_with_another_kcpmpc_fails_at_once_with_one_line(client):
     from joblib import parallel_config
 
     import kcpmpc
-    from kcpmpc.parallel import installed_kcpmpc
+    from kcpmpc.core.parallel import installed_kcpmpc
 
     worker = sorted(client.scheduler_info()["workers"])[0]
     client.run(setattr, kcpmpc, "__version__", "0.0.1", workers=[worker])

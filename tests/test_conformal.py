@@ -1,4 +1,4 @@
-"""Tests for kcpmpc.conformal: exact ranks, coverage, invariances, ACI bound, horizon calibration."""
+"""Tests for kcpmpc.safety.conformal: exact ranks, coverage, invariances, ACI bound, horizon calibration."""
 from __future__ import annotations
 
 import json
@@ -8,7 +8,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from kcpmpc.conformal import (
+from kcpmpc.safety.conformal import (
     AdaptiveConformal,
     ConformalCalibrator,
     HorizonCalibrator,
@@ -283,7 +283,7 @@ def test_pac_rank_effective_sample_size():
 
 
 def test_pac_quantile_min_samples_and_the_deployed_margin():
-    from kcpmpc.calibration import calibrate_deployed, Calibration, margin_for
+    from kcpmpc.pipeline.calibration import calibrate_deployed, Calibration, margin_for
 
     # 0.99^229 > 0.1 >= 0.99^230: 230 i.i.d. scores are the fewest for (0.99, delta 0.1)
     pac = ConformalCalibrator(guarantee="pac", pac_delta=0.1)

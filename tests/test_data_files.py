@@ -5,8 +5,8 @@ import csv
 import numpy as np
 import pytest
 
-from kcpmpc.data import DataFileError, Trajectories, collect_random
-from kcpmpc.systems import KinematicBicycle, Unicycle
+from kcpmpc.models.data import DataFileError, Trajectories, collect_random
+from kcpmpc.world.systems import KinematicBicycle, Unicycle
 
 SYSTEM = Unicycle(dt=0.1)
 HEADER = "episode,x,y,theta,v,omega\n"

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 from sklearn.base import clone
 
-from kcpmpc.data import collect_random
-from kcpmpc.dictionary import (RBF, Components, Custom, Dictionary, Inputs, Map, Polynomial, Product,
+from kcpmpc.models.data import collect_random
+from kcpmpc.models.dictionary import (RBF, Components, Custom, Dictionary, Inputs, Map, Polynomial, Product,
                                Saturation, State, Trig, register_feature)
-from kcpmpc.lifting import KoopmanModel, evaluate_model, fit_model, load_model, make_model
-from kcpmpc.systems import make_system
+from kcpmpc.models.lifting import KoopmanModel, evaluate_model, fit_model, load_model, make_model
+from kcpmpc.world.systems import make_system
 
 
 @register_feature("test_speed_turn")
@@ -121,8 +121,8 @@ def test_rate_limited_inputs_fit_irsim_robots_with_acceleration_limits(world_nam
     from pathlib import Path
 
     import kcpmpc
-    from kcpmpc.irsim import load_world, record_data
-    from kcpmpc.lifting import horizon_position_errors
+    from kcpmpc.integrations.irsim import load_world, record_data
+    from kcpmpc.models.lifting import horizon_position_errors
 
     world = load_world(Path(kcpmpc.__file__).parent / "examples" / "irsim" / f"{world_name}.yaml")
     assert world.system.name == system_name

@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 from sklearn.base import clone
 
-from kcpmpc.data import Trajectories, collect_random
-from kcpmpc.encoder import MLPKoopman, MLPLift
-from kcpmpc.lifting import load_model, make_model
-from kcpmpc.systems import Unicycle
+from kcpmpc.models.data import Trajectories, collect_random
+from kcpmpc.models.encoder import MLPKoopman, MLPLift
+from kcpmpc.models.lifting import load_model, make_model
+from kcpmpc.world.systems import Unicycle
 
 FAST = dict(hidden=(8, 8), window=5, epochs=40, batch_size=64, learning_rate=1e-2, progress=False)
 

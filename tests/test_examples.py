@@ -3,9 +3,9 @@ radius and workspace, calibrated in closed loop at the margin it deploys, the re
 QP at confidence 0.98. All targets reached, no collision step, and the run says it ended there."""
 import pytest
 
-from kcpmpc.scenario import example_path, list_examples, load_scenario
-from kcpmpc.calibration import default_model, margin_for
-from kcpmpc.controllers import run_scenario
+from kcpmpc.world.scenario import example_path, list_examples, load_scenario
+from kcpmpc.pipeline.calibration import default_model, margin_for
+from kcpmpc.control.controllers import run_scenario
 
 # every shipped example from a default model trained and calibrated from scratch, and closed loops
 pytestmark = pytest.mark.slow
@@ -28,7 +28,7 @@ def test_example_reaches_all_targets_without_collision(name):
 def test_other_qp_backends_reach_the_targets_too(name, solver):
     """The other QP back-ends on a few examples (the model and margin calibrated with the
     default back-end, as a user switching ``--qp-solver`` gets them)."""
-    from kcpmpc.mpc import MPCSettings
+    from kcpmpc.control.mpc import MPCSettings
     scenario = load_scenario(example_path(name))
     model, calibration = default_model(scenario, progress=False)
     result = run_scenario(scenario, model, "rg", delta=margin_for(calibration, 0.98),

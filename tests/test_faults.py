@@ -9,17 +9,17 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from kcpmpc import scenario as sc
-from kcpmpc.cli import main
-from kcpmpc.conformal import ConformalCalibrator, HorizonCalibrator
-from kcpmpc.data import collect_random
-from kcpmpc.lifting import make_model
-from kcpmpc.modelfile import save_model
-from kcpmpc.mpc import MPC, MPCSettings
-from kcpmpc.obstacles import Circle
-from kcpmpc.scenario import ScenarioError, example_path, load_scenario, parse_scenario
-from kcpmpc.calibration import Calibration, margin_for
-from kcpmpc.systems import make_system, system_names
+from kcpmpc.world import scenario as sc
+from kcpmpc.app.cli import main
+from kcpmpc.safety.conformal import ConformalCalibrator, HorizonCalibrator
+from kcpmpc.models.data import collect_random
+from kcpmpc.models.lifting import make_model
+from kcpmpc.models.modelfile import save_model
+from kcpmpc.control.mpc import MPC, MPCSettings
+from kcpmpc.world.obstacles import Circle
+from kcpmpc.world.scenario import ScenarioError, example_path, load_scenario, parse_scenario
+from kcpmpc.pipeline.calibration import Calibration, margin_for
+from kcpmpc.world.systems import make_system, system_names
 
 BASE = json.loads(example_path("single_obstacle").read_text())
 
@@ -224,8 +224,8 @@ def test_cli_refuses_the_confidence_before_the_run(tmp_path, capsys):
 def test_closed_loop_survives_a_non_finite_measurement():
     """A plant whose measurement is NaN for one step (a sensor glitch): the run goes on, that
     step is one fallback, every input is finite and the task is still done."""
-    from kcpmpc.plant import SystemPlant
-    from kcpmpc.controllers import run_scenario
+    from kcpmpc.world.plant import SystemPlant
+    from kcpmpc.control.controllers import run_scenario
 
     scenario = load_scenario(example_path("single_obstacle"))
     system = scenario.system

@@ -8,14 +8,14 @@ import pytest
 
 irsim = pytest.importorskip("irsim")
 
-from kcpmpc.cbf import CBFQP  # noqa: E402
-from kcpmpc.cli import main  # noqa: E402
-from kcpmpc.irsim import (IRSimError, IRSimPlant, list_worlds, load_world, random_world_spec,  # noqa: E402
+from kcpmpc.control.cbf import CBFQP  # noqa: E402
+from kcpmpc.app.cli import main  # noqa: E402
+from kcpmpc.integrations.irsim import (IRSimError, IRSimPlant, list_worlds, load_world, random_world_spec,  # noqa: E402
                           record_data, require_irsim, world_from_dict, world_path)
-from kcpmpc.irsim_run import run_world, world_model  # noqa: E402
-from kcpmpc.lifting import make_model, save_model  # noqa: E402
-from kcpmpc.obstacles import Circle, Polygon  # noqa: E402
-from kcpmpc.calibration import margin_for# noqa: E402
+from kcpmpc.integrations.irsim_run import run_world, world_model  # noqa: E402
+from kcpmpc.models.lifting import make_model, save_model  # noqa: E402
+from kcpmpc.world.obstacles import Circle, Polygon  # noqa: E402
+from kcpmpc.pipeline.calibration import margin_for# noqa: E402
 
 SMALL = "diff_small"
 
@@ -181,7 +181,7 @@ def test_benchmark_quick(small_model, tmp_path):
     proc = subprocess.run([sys.executable, str(script), "--quick", "--json", str(out)], env=env,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    from kcpmpc.experiments import load_results
+    from kcpmpc.app.experiments import load_results
     r = load_results(out)   # the summary and its per-run records beside it
     agg = r["aggregate"]
     assert set(agg) == {"rg", "cbf", "dash", "rg_vs_cbf"} and len(r["runs"]) == 6

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from sklearn.base import clone
 
-from kcpmpc.data import collect_random
-from kcpmpc.lifting import (LIFTS, KoopmanModel, StateRBFLift, fit_model, lift_names, load_model, make_model,
+from kcpmpc.models.data import collect_random
+from kcpmpc.models.lifting import (LIFTS, KoopmanModel, StateRBFLift, fit_model, lift_names, load_model, make_model,
                             rbf_model, register_lift)
-from kcpmpc.systems import Unicycle, make_system
+from kcpmpc.world.systems import Unicycle, make_system
 
 
 @pytest.fixture(scope="module")
@@ -147,7 +147,7 @@ def test_a_registered_lift_is_made_and_chosen_by_name(user_lift, unicycle_data):
 
 
 def test_mlp_lifts_are_registered_by_the_encoder_and_built_with_the_systems_structure():
-    from kcpmpc.encoder import MLPKoopman
+    from kcpmpc.models.encoder import MLPKoopman
     bicycle = make_system("bicycle")
     for name, bilinear, learned in (("mlp", False, 0), ("mlp-bilinear", True, 0), ("mlp-input", True, 2)):
         model = make_model(name, bicycle, 20, seed=2)

@@ -15,11 +15,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from kcpmpc.cli import main
-from kcpmpc.data import collect_random
-from kcpmpc.lifting import make_model
-from kcpmpc.modelfile import ModelFileError, load_model, register_model_class, save_model
-from kcpmpc.systems import KinematicBicycle, Unicycle
+from kcpmpc.app.cli import main
+from kcpmpc.models.data import collect_random
+from kcpmpc.models.lifting import make_model
+from kcpmpc.models.modelfile import ModelFileError, load_model, register_model_class, save_model
+from kcpmpc.world.systems import KinematicBicycle, Unicycle
 
 EXTRA = {"system": {"name": "unicycle", **Unicycle().params()}, "n_train": 600}
 
@@ -265,8 +265,8 @@ def test_hostile_model_file_is_never_executed(model_file, payload, tmp_path, mon
 
 
 def test_hostile_cache_entry_is_rebuilt_not_run(payload, tmp_path, monkeypatch):
-    from kcpmpc.scenario import example_path, load_scenario
-    from kcpmpc.calibration import default_model
+    from kcpmpc.world.scenario import example_path, load_scenario
+    from kcpmpc.pipeline.calibration import default_model
 
     marker = tmp_path / "marker"
     monkeypatch.setenv("KCPMPC_PAYLOAD_MARKER", str(marker))
@@ -305,7 +305,7 @@ def test_every_model_class_round_trips(lift, system, tmp_path):
 def test_registered_class_stores_nested_estimators_and_containers(tmp_path, unicycle_data):
     from sklearn.base import BaseEstimator
 
-    from kcpmpc.lifting import KoopmanModel
+    from kcpmpc.models.lifting import KoopmanModel
 
     @register_model_class
     class Annotated(KoopmanModel):

@@ -1,4 +1,4 @@
-"""Tests of kcpmpc.mpc: the half-space QP against an independent IPOPT solve of the same problem,
+"""Tests of kcpmpc.control.mpc: the half-space QP against an independent IPOPT solve of the same problem,
 the QP against the exact-distance NLP, the tightening margin, the slacks, the fallbacks, the
 models, the workspace, moving obstacles, settings validation and both formulations."""
 import logging
@@ -7,12 +7,12 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from kcpmpc.data import collect_random
-from kcpmpc.lifting import make_model
-from kcpmpc.mpc import MPC, MPCSettings, Status
-from kcpmpc.qp import OSQPBackend, QPResult, reference_solution
-from kcpmpc.obstacles import Circle, Polygon, Workspace
-from kcpmpc.systems import Unicycle
+from kcpmpc.models.data import collect_random
+from kcpmpc.models.lifting import make_model
+from kcpmpc.control.mpc import MPC, MPCSettings, Status
+from kcpmpc.control.qp import OSQPBackend, QPResult, reference_solution
+from kcpmpc.world.obstacles import Circle, Polygon, Workspace
+from kcpmpc.world.systems import Unicycle
 
 # scaling on: without it OSQP does not reach 1e-9 on the EDMD model's QP in 1e5 iterations
 TIGHT_OSQP = dict(eps_abs=1e-9, eps_rel=1e-9, polishing=True, max_iter=100000, scaling=10)
@@ -268,7 +268,7 @@ def test_fallback_without_previous_plan_is_the_stop_input(bilinear, system, capl
     mpc = make_mpc(bilinear, system, [CIRCLE], delta=0.05,
                    solver_options=dict(max_iter=1, check_termination=1, warm_starting=False))
     x = np.array([-1.0, 0.0, 0.0])
-    with caplog.at_level(logging.WARNING, logger="kcpmpc.mpc"):
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.control.mpc"):
         step = mpc.step(x, REF_BEHIND, 0.0)
     assert step.failed and step.status == Status.FALLBACK_MAX_ITER
     np.testing.assert_array_equal(step.u, system.stop_input(x))
@@ -302,7 +302,7 @@ def test_fallback_applies_shifted_previous_plan(bilinear, system, caplog):
     first = mpc.step(x, REF_BEHIND, 0.0)
     assert first.status == Status.SOLVED
     x1 = system.step(x, first.u)
-    with caplog.at_level(logging.WARNING, logger="kcpmpc.mpc"):
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.control.mpc"):
         second = mpc.step(x1, REF_BEHIND, 0.1)
         third = mpc.step(system.step(x1, second.u), REF_BEHIND, 0.2)
     assert second.status == Status.FALLBACK_INFEASIBLE and second.failed
@@ -318,7 +318,7 @@ def test_a_raising_backend_object_falls_back(bilinear, system, caplog):
     """A back-end given as an object (each MPC gets a copy) that raises: a logged fallback."""
     mpc = MPC(bilinear, system, [CIRCLE], None, 0.0, 0.05, MPCSettings(solver=Raising()))
     x = np.array([-1.0, 0.0, 0.0])
-    with caplog.at_level(logging.WARNING, logger="kcpmpc.mpc"):
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.control.mpc"):
         step = mpc.step(x, REF_BEHIND, 0.0)
     assert step.status == Status.FALLBACK_NUMERICAL and step.failed
     np.testing.assert_array_equal(step.u, system.stop_input(x))
@@ -329,7 +329,7 @@ def test_nlp_fallback_counts_and_never_raises(bilinear, system, caplog):
     mpc = make_mpc(bilinear, system, [CIRCLE], delta=0.05, constraint="nonlinear",
                    ipopt={"max_iter": 1, "acceptable_iter": 0})
     x = np.array([-1.0, 0.0, 0.0])
-    with caplog.at_level(logging.WARNING, logger="kcpmpc.mpc"):
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.control.mpc"):
         step = mpc.step(x, REF_BEHIND, 0.0)
     assert step.failed
     np.testing.assert_array_equal(step.u, system.stop_input(x))
@@ -442,7 +442,7 @@ def test_condensed_and_sparse_give_the_same_solution(bilinear, system, constrain
 
 
 def test_bad_model_or_radius_is_named(bilinear):
-    from kcpmpc.systems import KinematicBicycle
+    from kcpmpc.world.systems import KinematicBicycle
     with pytest.raises(ValueError, match="not fitted"):
         MPC(make_model("bilinear", Unicycle(), 11), Unicycle())
     with pytest.raises(ValueError, match="bicycle"):
@@ -557,9 +557,9 @@ def test_padded_slots_step_as_the_unpadded_problem_and_share_one_problem(system,
     """``min_slots``: slots beyond the obstacles hold inert ones, so the padded MPC takes the
     unpadded one's inputs (DAQP: exact) whether every obstacle has its own slot (16) or the
     nearest circles are chosen (2); tasks of other obstacle counts padded alike share one problem."""
-    from kcpmpc.obstacles import Polygon
-    from kcpmpc.scenario import parse_scenario
-    from kcpmpc.calibration import common_slots
+    from kcpmpc.world.obstacles import Polygon
+    from kcpmpc.world.scenario import parse_scenario
+    from kcpmpc.pipeline.calibration import common_slots
     bilinear = models["bilinear"]
     obstacles = [Circle([0.0, 0.05], 0.25), Circle([0.6, 0.6], 0.2, velocity=[0.0, -0.2]),
                  Circle([1.5, -0.3], 0.2), Polygon([[0.3, -0.5], [0.7, -0.4], [0.5, -0.1]])]

@@ -8,11 +8,11 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from kcpmpc.obstacles import (INERT_AT, Circle, Obstacle, ObstacleSet, Polygon, Wall,
+from kcpmpc.world.obstacles import (INERT_AT, Circle, Obstacle, ObstacleSet, Polygon, Wall,
                               obstacle_from_dict, obstacle_kind_names, register_obstacle_kind,
                               unregister_obstacle_kind)
-from kcpmpc.obstacles.base import read_keys
-from kcpmpc.validation import check_vector
+from kcpmpc.world.obstacles.base import read_keys
+from kcpmpc.core.validation import check_vector
 
 
 class AABox(Obstacle):
@@ -76,7 +76,7 @@ class AABox(Obstacle):
         return self.center, float(np.hypot(*self.half))
 
     def outline(self, t, grow=0.0, n=96) -> List[np.ndarray]:
-        from kcpmpc.obstacles.base import support_outline
+        from kcpmpc.world.obstacles.base import support_outline
         c = self.center_at(t)
         corners = c + self.half * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]])
         return [support_outline(corners, grow, n) if grow > 0 else corners]
@@ -211,7 +211,7 @@ def test_registry_refuses_a_taken_name_and_unknown_kinds(aabox):
 
 
 def wall_scenario():
-    from kcpmpc.scenario import parse_scenario
+    from kcpmpc.world.scenario import parse_scenario
     return parse_scenario({
         "name": "wall", "system": {"name": "unicycle"}, "start": [-1.5, 0.0, 0.0],
         "targets": [[1.5, 0.0]], "agent_radius": 0.1, "max_steps": 120,
@@ -221,7 +221,7 @@ def wall_scenario():
 
 
 def test_wall_scenario_file_round_trip(tmp_path):
-    from kcpmpc.scenario import load_scenario
+    from kcpmpc.world.scenario import load_scenario
     scenario = wall_scenario()
     path = tmp_path / "wall.json"
     path.write_text(json.dumps(scenario.to_dict()))
@@ -235,8 +235,8 @@ def test_wall_scenario_file_round_trip(tmp_path):
 def closed_loop(model, system, obstacles, steps=60):
     """The MPC (DAQP) with the reference generator from (-1.5, 0) toward (1.5, 0): the clearance
     of every step, and the final position."""
-    from kcpmpc.mpc import MPC, MPCSettings
-    from kcpmpc.reference import ReferenceGenerator
+    from kcpmpc.control.mpc import MPC, MPCSettings
+    from kcpmpc.planning.reference import ReferenceGenerator
     mpc = MPC(model, system, obstacles, radius=0.1, delta=0.05, settings=MPCSettings(solver="daqp"))
     ref = ReferenceGenerator(workspace=((-2.5, -2.0), (2.5, 2.0)))
     x = np.array([-1.5, 0.05, 0.0])
@@ -252,8 +252,8 @@ def closed_loop(model, system, obstacles, steps=60):
 
 
 def test_a_kind_defined_outside_kcpmpc_runs_the_mpc_reference_and_plot(aabox, unicycle, unicycle_bilinear, tmp_path):
-    from kcpmpc.plotting import plot_trajectory
-    from kcpmpc.scenario import parse_scenario
+    from kcpmpc.app.plotting import plot_trajectory
+    from kcpmpc.world.scenario import parse_scenario
     from kcpmpc.simulation import run_scenario
     box = AABox([0.0, 0.0], [0.3, 0.5])
     clearance, x = closed_loop(unicycle_bilinear, unicycle, [box])
@@ -301,7 +301,7 @@ obstacle:
 
 def test_irsim_linestrings_are_walls(tmp_path):
     pytest.importorskip("irsim")
-    from kcpmpc.irsim import IRSimPlant, load_world
+    from kcpmpc.integrations.irsim import IRSimPlant, load_world
     path = tmp_path / "walls.yaml"
     path.write_text(IRSIM_WALL_WORLD)
     world = load_world(path)

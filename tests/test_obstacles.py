@@ -1,4 +1,4 @@
-"""Tests for kcpmpc.obstacles: exact signed distances, motion, half-space lower bounds."""
+"""Tests for kcpmpc.world.obstacles: exact signed distances, motion, half-space lower bounds."""
 from __future__ import annotations
 
 import math
@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from matplotlib.path import Path as MplPath
 from scipy.spatial import ConvexHull
 
-from kcpmpc.obstacles import (Circle, ObstacleSet, Polygon, Workspace,
+from kcpmpc.world.obstacles import (Circle, ObstacleSet, Polygon, Workspace,
                               min_signed_distance, obstacle_from_dict)
 
 SQUARE = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]  # counter-clockwise

@@ -1,4 +1,4 @@
-"""kcpmpc.parallel: one joblib path for every value of jobs, failures as one line, script
+"""kcpmpc.core.parallel: one joblib path for every value of jobs, failures as one line, script
 functions shipped by value; and the calibration giving the same result at any ``jobs``."""
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import joblib
 import numpy as np
 import pytest
 
-from kcpmpc.parallel import TaskError, add_parallel_arguments, check_jobs, dask_cluster, parallel_map
+from kcpmpc.core.parallel import TaskError, add_parallel_arguments, check_jobs, dask_cluster, parallel_map
 
 
 def _square(x):
@@ -178,10 +178,10 @@ def test_jobs_argument():
 
 def test_calibration_does_not_depend_on_jobs():
     """The episodes have explicit seeds: serial and parallel calibration give the same scores."""
-    from kcpmpc.data import collect_random
-    from kcpmpc.lifting import make_model
-    from kcpmpc.scenario import example_path, load_scenario
-    from kcpmpc.calibration import calibrate
+    from kcpmpc.models.data import collect_random
+    from kcpmpc.models.lifting import make_model
+    from kcpmpc.world.scenario import example_path, load_scenario
+    from kcpmpc.pipeline.calibration import calibrate
 
     like = load_scenario(example_path("noisy_crossing"))
     model = make_model("bilinear", like.system, 11, seed=0)

@@ -9,16 +9,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kcpmpc.data import collect_closed_loop, collect_random
-from kcpmpc.lifting import make_model
-from kcpmpc.mpc import MPC
-from kcpmpc.obstacles import Circle, Polygon
-from kcpmpc.plant import SystemPlant, snapshot
-from kcpmpc.protocols import Plant
-from kcpmpc.scenario import example_path, load_scenario
-from kcpmpc.calibration import calibrate
-from kcpmpc.controllers import make_controller, run_scenario
-from kcpmpc.systems import System, Unicycle, UnknownDynamicsError
+from kcpmpc.models.data import collect_closed_loop, collect_random
+from kcpmpc.models.lifting import make_model
+from kcpmpc.control.mpc import MPC
+from kcpmpc.world.obstacles import Circle, Polygon
+from kcpmpc.world.plant import SystemPlant, snapshot
+from kcpmpc.core.protocols import Plant
+from kcpmpc.world.scenario import example_path, load_scenario
+from kcpmpc.pipeline.calibration import calibrate
+from kcpmpc.control.controllers import make_controller, run_scenario
+from kcpmpc.world.systems import System, Unicycle, UnknownDynamicsError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -153,8 +153,8 @@ def _fresh_interpreter(script: str, path: str = "") -> dict:
 def test_register_system_makes_a_class_known_by_name():
     out = _fresh_interpreter("""
         import json
-        from kcpmpc.systems import System, make_system, register_system, system_names
-        from kcpmpc.scenario import parse_scenario
+        from kcpmpc.world.systems import System, make_system, register_system, system_names
+        from kcpmpc.world.scenario import parse_scenario
         from tests.test_plant import DoubleIntegrator, Measured
         out = {}
         register_system("double_integrator", DoubleIntegrator)
@@ -182,7 +182,7 @@ def test_register_system_makes_a_class_known_by_name():
     assert out["scenario"]["drag"] == 0.2
     assert "already registered" in out["taken"]
     assert "the class's name is 'measured_robot'" in out["renamed"]
-    assert "needs a subclass of kcpmpc.systems.System" in out["not_a_system"]
+    assert "needs a subclass of kcpmpc.world.systems.System" in out["not_a_system"]
     assert "bad parameter" in out["bad_param"]
 
 
@@ -191,7 +191,7 @@ def test_systems_of_installed_packages_are_found_through_the_entry_point_group(t
     broken), as pip writes it; checked in a fresh interpreter so the registry stays clean."""
     (tmp_path / "my_robots.py").write_text(textwrap.dedent("""
         import numpy as np
-        from kcpmpc.systems import System
+        from kcpmpc.world.systems import System
 
         class Walker(System):
             name = "walker"
@@ -207,12 +207,12 @@ def test_systems_of_installed_packages_are_found_through_the_entry_point_group(t
     info.mkdir()
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: my-robots\nVersion: 1.0\n")
     (info / "entry_points.txt").write_text(
-        "[kcpmpc.systems]\nwalker = my_robots:Walker\nbroken = my_robots:DoesNotExist\n")
+        "[kcpmpc.world.systems]\nwalker = my_robots:Walker\nbroken = my_robots:DoesNotExist\n")
     out = _fresh_interpreter("""
         import json, sys
         import numpy as np
-        from kcpmpc.scenario import parse_scenario, ScenarioError
-        from kcpmpc.systems import make_system, system_names
+        from kcpmpc.world.scenario import parse_scenario, ScenarioError
+        from kcpmpc.world.systems import make_system, system_names
         out = {"names": system_names()}
         s = make_system("walker", dt=0.2)
         out["step"] = s.step(np.zeros(2), np.array([1.0, 0.5])).tolist()
@@ -364,9 +364,9 @@ def test_the_command_line_refuses_to_simulate_a_robot_without_equations(tmp_path
     but not simulated: one line and exit status 2 (in a fresh interpreter, which registers it)."""
     out = _fresh_interpreter(f"""
         import contextlib, io, json, os
-        from kcpmpc.cli import main
-        from kcpmpc.data import collect_random
-        from kcpmpc.systems import register_system
+        from kcpmpc.app.cli import main
+        from kcpmpc.models.data import collect_random
+        from kcpmpc.world.systems import register_system
         from tests.test_plant import BlackBoxPlant, Measured
         register_system("measured_robot", Measured)
         os.chdir({str(tmp_path)!r})

@@ -1,4 +1,4 @@
-"""Figures (kcpmpc.plotting): artists drawn, PNG/GIF written, interval helper edge cases."""
+"""Figures (kcpmpc.app.plotting): artists drawn, PNG/GIF written, interval helper edge cases."""
 import matplotlib
 
 matplotlib.use("Agg")
@@ -8,14 +8,14 @@ import pytest
 from matplotlib import patches
 from matplotlib.figure import Figure
 
-from kcpmpc import plotting
-from kcpmpc.data import collect_random
-from kcpmpc.lifting import make_model
-from kcpmpc.plotting import (_intervals, animate_run, plot_clearance, plot_rg_vs_soft,
+from kcpmpc.app import plotting
+from kcpmpc.models.data import collect_random
+from kcpmpc.models.lifting import make_model
+from kcpmpc.app.plotting import (_intervals, animate_run, plot_clearance, plot_rg_vs_soft,
                              plot_timing, plot_trajectory)
-from kcpmpc.scenario import parse_scenario
-from kcpmpc.closedloop import RunResult
-from kcpmpc.controllers import run_scenario
+from kcpmpc.world.scenario import parse_scenario
+from kcpmpc.loop.closedloop import RunResult
+from kcpmpc.control.controllers import run_scenario
 
 SCENARIO = {
     "name": "plot-test",

@@ -92,13 +92,13 @@ def plugin(tmp_path_factory):
 
 
 def kcpmpc(env, *args):
-    return subprocess.run([sys.executable, "-m", "kcpmpc.cli", *map(str, args)], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "kcpmpc.app.cli", *map(str, args)], capture_output=True,
                           text=True, env=env, timeout=600, check=False)
 
 
 def test_the_installed_plugin_is_found_by_its_entry_point(plugin):
     tmp, env = plugin
-    proc = subprocess.run([sys.executable, "-c", "from kcpmpc.systems import system_names, make_system; "
+    proc = subprocess.run([sys.executable, "-c", "from kcpmpc.world.systems import system_names, make_system; "
                            "s = make_system('diffdrive', track=0.4); print(system_names(), "
                            "type(s).__module__, s.params()['track'])"],
                           capture_output=True, text=True, env=env, timeout=120, check=False)

@@ -1,12 +1,12 @@
-"""The progress monitor and the termination of every run (kcpmpc.progress, run_scenario)."""
+"""The progress monitor and the termination of every run (kcpmpc.core.progress, run_scenario)."""
 import numpy as np
 import pytest
 
-from kcpmpc.mpc import MPCSettings
-from kcpmpc.progress import TERMINATIONS, ProgressMonitor
-from kcpmpc.scenario import example_path, load_scenario, parse_scenario
-from kcpmpc.calibration import default_model
-from kcpmpc.controllers import run_scenario
+from kcpmpc.control.mpc import MPCSettings
+from kcpmpc.core.progress import TERMINATIONS, ProgressMonitor
+from kcpmpc.world.scenario import example_path, load_scenario, parse_scenario
+from kcpmpc.pipeline.calibration import default_model
+from kcpmpc.control.controllers import run_scenario
 
 
 @pytest.fixture(scope="module")

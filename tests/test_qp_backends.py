@@ -5,9 +5,9 @@ import logging
 import numpy as np
 import pytest
 
-from kcpmpc.mpc import MPC, MPCSettings, Status
-from kcpmpc.obstacles import Circle, Polygon, Workspace
-from kcpmpc.qp import (DAQPBackend, OSQPBackend, QPResult, make_qp_solver, qp_solver_names,
+from kcpmpc.control.mpc import MPC, MPCSettings, Status
+from kcpmpc.world.obstacles import Circle, Polygon, Workspace
+from kcpmpc.control.qp import (DAQPBackend, OSQPBackend, QPResult, make_qp_solver, qp_solver_names,
                        reference_solution, register_qp_solver, unregister_qp_solver)
 
 BACKENDS = ["osqp", "daqp", "piqp"]
@@ -233,7 +233,7 @@ def test_failing_backend_falls_back_on_every_backend(model, system, solver, capl
     mpc = make(model, system, FailsSecond)
     x = STARTS[1]
     first = mpc.step(x, REF, 0.0)
-    with caplog.at_level(logging.WARNING, logger="kcpmpc.mpc"):
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.control.mpc"):
         second = mpc.step(system.step(x, first.u), REF, 0.1)
     assert second.status == Status.FALLBACK_MAX_ITER and second.failed and mpc.failures == 1
     np.testing.assert_allclose(second.u, system.clip_input(first.inputs[1]))

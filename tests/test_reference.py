@@ -4,9 +4,9 @@ import math
 import numpy as np
 import pytest
 
-from kcpmpc.obstacles import Circle, ObstacleSet, Polygon, Workspace
-from kcpmpc.grid import project
-from kcpmpc.reference import ReferenceGenerator, TargetOnlyReference
+from kcpmpc.world.obstacles import Circle, ObstacleSet, Polygon, Workspace
+from kcpmpc.planning.grid import project
+from kcpmpc.planning.reference import ReferenceGenerator, TargetOnlyReference
 
 DT, STEP = 0.1, 0.05   # simulated single integrator: 0.5 m/s at most
 
@@ -132,7 +132,7 @@ def test_start_inside_inflated_region_leads_out(position, caplog):
     obstacles = [Circle((0.0, 0.0), 0.3)]
     ref = ReferenceGenerator()
     p = np.array(position)
-    with caplog.at_level(logging.WARNING, logger="kcpmpc.reference"):
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.planning.reference"):
         w = ref(p, (1.5, 1.0), obstacles, 0.0, 0.2)
         ref(p, (1.5, 1.0), obstacles, 0.0, 0.2)
     assert np.all(np.isfinite(w))
@@ -150,7 +150,7 @@ def test_unreachable_target_heads_for_nearest_reachable_point(caplog):
     ring = [Circle((0.8 * math.cos(a), 0.8 * math.sin(a)), 0.2) for a in angles]
     target = (0.0, 0.0)
     ref = ReferenceGenerator()
-    with caplog.at_level(logging.WARNING, logger="kcpmpc.reference"):
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.planning.reference"):
         P, T = follow(ref, (-2.0, 0.2), target, ring, 0.05, steps=120)
     assert sum("unreachable" in r.message for r in caplog.records) == 1
     assert min_clearance(ring, P, T) >= 0.05
@@ -206,7 +206,7 @@ def test_static_field_is_cached():
 def test_fully_blocked_workspace_stops(caplog):
     ref = ReferenceGenerator(workspace=((-1, -1), (1, 1)))
     p = np.array([0.9, 0.9])
-    with caplog.at_level(logging.WARNING, logger="kcpmpc.reference"):
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.planning.reference"):
         w = ref(p, (-0.9, -0.9), [Circle((0.0, 0.0), 0.3)], 0.0, 5.0)
         assert np.array_equal(w, p)
         q = np.array([0.8, 0.9])
@@ -323,7 +323,7 @@ def test_field_of_moving_polygons_is_their_signed_distance_at_each_time():
 
 
 def test_hysteresis_keeps_a_clear_route_until_a_much_shorter_one_opens():
-    from kcpmpc.obstacles import Circle as RealCircle
+    from kcpmpc.world.obstacles import Circle as RealCircle
 
     start, target = np.array([-1.0, 0.0]), np.array([1.0, 0.0])
     probe = ReferenceGenerator(workspace=((-2, -2), (2, 2)))

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from kcpmpc.mpc import MPC, MPCSettings, Status
-from kcpmpc.obstacles import Circle, Polygon
-from kcpmpc.scenario import MAX_OBSTACLES, parse_scenario
-from kcpmpc.controllers import run_scenario
+from kcpmpc.control.mpc import MPC, MPCSettings, Status
+from kcpmpc.world.obstacles import Circle, Polygon
+from kcpmpc.world.scenario import MAX_OBSTACLES, parse_scenario
+from kcpmpc.control.controllers import run_scenario
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""Tests for kcpmpc.scenario: every rule of the scenario format, files, examples, random tasks."""
+"""Tests for kcpmpc.world.scenario: every rule of the scenario format, files, examples, random tasks."""
 from __future__ import annotations
 
 import copy
@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from kcpmpc.obstacles import Circle, Polygon, Workspace
-from kcpmpc.scenario import (Scenario, ScenarioError, example_path, list_examples, load_scenario,
+from kcpmpc.world.obstacles import Circle, Polygon, Workspace
+from kcpmpc.world.scenario import (Scenario, ScenarioError, example_path, list_examples, load_scenario,
                              parse_scenario, random_scenario)
 
 # the example of the format document, using every field
@@ -360,7 +360,7 @@ def test_random_scenario_options():
 @pytest.mark.parametrize("layout", ["grid", "scatter"])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_dense_scenario_keeps_its_lanes(layout, seed):
-    from kcpmpc.scenario import dense_scenario
+    from kcpmpc.world.scenario import dense_scenario
     s = dense_scenario(seed, layout=layout, agent_radius=0.1, moving=0.3)
     assert s == dense_scenario(seed, layout=layout, agent_radius=0.1, moving=0.3)
     assert 30 <= len(s.obstacles) <= 100 and any(ob.moving for ob in s.obstacles)

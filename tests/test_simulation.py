@@ -4,11 +4,11 @@ import logging
 import numpy as np
 import pytest
 
-from kcpmpc.mpc import MPCSettings
-from kcpmpc.qp import OSQPBackend, QPResult
-from kcpmpc.scenario import example_path, load_scenario, parse_scenario
-from kcpmpc.calibration import calibrate, default_model, margin_for, training_scenarios
-from kcpmpc.controllers import make_controller, run_scenario
+from kcpmpc.control.mpc import MPCSettings
+from kcpmpc.control.qp import OSQPBackend, QPResult
+from kcpmpc.world.scenario import example_path, load_scenario, parse_scenario
+from kcpmpc.pipeline.calibration import calibrate, default_model, margin_for, training_scenarios
+from kcpmpc.control.controllers import make_controller, run_scenario
 
 RESULT_KEYS = {"scenario", "controller", "confidence", "delta", "reached_all", "targets_reached",
                "steps", "time_s", "collision_steps", "min_clearance", "slack_active_steps",
@@ -105,7 +105,7 @@ def test_solver_failure_falls_back_and_never_raises(trained, caplog):
     model, _ = trained
     sc = small_scenario(max_steps=40)
     EveryThirdFails.calls = 0
-    with caplog.at_level(logging.WARNING, logger="kcpmpc.mpc"):
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.control.mpc"):
         res = run_scenario(sc, model, "rg", delta=0.02, seed=0,
                            settings=MPCSettings(solver=EveryThirdFails))
     assert res.solver_failures == EveryThirdFails.calls // 3 > 0
@@ -131,7 +131,7 @@ def test_calibration_uses_fresh_training_scenarios(trained):
 
 
 def test_calibration_at_the_deployed_margin_is_a_fixed_point(trained):
-    from kcpmpc.calibration import calibrate_deployed, Calibration, MARGIN_TOLERANCE
+    from kcpmpc.pipeline.calibration import calibrate_deployed, Calibration, MARGIN_TOLERANCE
     model, _ = trained
     like = load_scenario(example_path("noisy_crossing"))
     cal = calibrate(model, like, n_scenarios=3, seed=7, max_steps=40, horizon=None, progress=False)
@@ -154,7 +154,7 @@ def test_calibration_at_the_deployed_margin_is_a_fixed_point(trained):
 
 
 def test_default_model_is_cached_and_keyed(tmp_path, monkeypatch):
-    import kcpmpc.calibration as calibration
+    import kcpmpc.pipeline.calibration as calibration
 
     # a cache of its own: the session's is shared with other workers, which write into it
     monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path))
@@ -189,7 +189,7 @@ def test_controller_and_model_mismatch_are_named(trained):
 
 
 def test_online_adaptive_margin_updates_every_step_and_an_infinite_one_stops(trained):
-    from kcpmpc.conformal import AdaptiveConformal
+    from kcpmpc.safety.conformal import AdaptiveConformal
 
     model, _ = trained
     noisy = {"process_std": [0.01, 0.01, 0.01], "input_std": [0.05, 0.05]}

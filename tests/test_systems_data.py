@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from kcpmpc.data import Trajectories, collect_closed_loop, collect_random
-from kcpmpc.systems import KinematicBicycle, Unicycle, make_system, system_names
+from kcpmpc.models.data import Trajectories, collect_closed_loop, collect_random
+from kcpmpc.world.systems import KinematicBicycle, Unicycle, make_system, system_names
 
 
 @pytest.mark.parametrize("name", ["unicycle", "bicycle"])

@@ -1,5 +1,5 @@
 """The type checker sees through the ``QPBackend`` protocol: a user's back-end whose ``solve``
-returns something other than a ``kcpmpc.qp.QPResult`` is a mypy error where it is registered or
+returns something other than a ``kcpmpc.control.qp.QPResult`` is a mypy error where it is registered or
 used as a back-end; the same back-end returning a ``QPResult`` is clean (so the error is the
 return type's, not a setup problem)."""
 from pathlib import Path
@@ -13,8 +13,8 @@ ROOT = Path(__file__).resolve().parents[1]
 BACKEND = '''
 import numpy as np
 
-from kcpmpc.protocols import QPBackend
-from kcpmpc.qp import QPResult, Status, register_qp_solver
+from kcpmpc.core.protocols import QPBackend
+from kcpmpc.control.qp import QPResult, Status, register_qp_solver
 
 
 class Mine:

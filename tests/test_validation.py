@@ -1,4 +1,4 @@
-"""Tests for kcpmpc.validation: what passes, what is refused, and the one-line message."""
+"""Tests for kcpmpc.core.validation: what passes, what is refused, and the one-line message."""
 from __future__ import annotations
 
 import math
@@ -10,7 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from sklearn.linear_model import Ridge
 
-from kcpmpc.validation import (NotFittedError, check_array, check_choice, check_is_fitted,
+from kcpmpc.core.validation import (NotFittedError, check_array, check_choice, check_is_fitted,
                                check_number, check_point, check_points, check_vector, is_number,
                                show)
 

@@ -5,7 +5,7 @@ State (x, y, theta), input (omega_left, omega_right) in rad/s. With wheel radius
 omega = r (omega_r - omega_l) / b, integrated by forward Euler:
 x+ = x + dt v cos theta, y+ = y + dt v sin theta, theta+ = theta + dt omega.
 """
-from kcpmpc.systems import System
+from kcpmpc.world.systems import System
 
 __all__ = ["DiffDrive"]
 

@@ -1,0 +1,661 @@
+"""The ``kcpmpc`` command line: train, evaluate, calibrate, run, sweep, demo.
+
+Bad arguments, bad scenario or model files and unwritable outputs (checked before any work)
+give one line on stderr and exit status 2, never a traceback; results and figures are written
+atomically (``kcpmpc.core.atomic``).
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import List, Optional
+
+import numpy as np
+
+__all__ = ["main"]
+
+SWEEP_CONFIDENCES = (0.98, 0.5, 0.1, 0.0)
+
+
+class UsageError(Exception):
+    """A problem with what the user asked for: reported in one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, not usage + error
+        raise UsageError(message)
+
+
+def _confidence(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"confidence must be a number in [0, 1), got {text!r}") from None
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"confidence must be in [0, 1), got {text}")
+    return value
+
+
+def _pac_delta(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number in (0, 1), got {text!r}") from None
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1), got {text}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return value
+
+
+def _build_parser() -> _Parser:
+    from ..integrations import irsim_run  # noqa: F401  (registers IR-SIM's behaviours as controllers)
+    from ..control import controller_names
+    from ..models import LIFT_NAMES
+    from ..core import add_parallel_arguments
+    from ..world import system_names
+
+    p = _Parser(prog="kcpmpc", description="Safe navigation with Koopman models, conformal "
+                "prediction and MPC.")
+    p.add_argument("--verbose", action="store_true", help="log solver and reference warnings")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
+    sub.required = True
+
+    def system_args(q, default=None, dt=None):
+        q.add_argument("--system", default=default, choices=system_names(),
+                       help="the robot (a registered system or one an installed package declares)"
+                       + ("" if default else "; default: the system the model file records"))
+        q.add_argument("--dt", type=float, default=dt, help="control period [s]"
+                       + (f" (default {dt})" if dt else " (default: the system's)"))
+        q.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                       help="a parameter of the system's constructor (repeatable)")
+
+    t = sub.add_parser("train", help="learn a lifted model from recorded data or random excitation")
+    system_args(t, default="unicycle", dt=0.1)
+    t.add_argument("--data", help="recorded episodes (.csv or .npz: columns episode, the state "
+                   "names, the input names); default: random excitation of the system's equations")
+    t.add_argument("--validation", type=float, default=0.2,
+                   help="fraction of the --data episodes held out for validation (default 0.2)")
+    t.add_argument("--lift", default="bilinear", choices=LIFT_NAMES,
+                   help="lift family; auto picks the best by held-out 10-step error (default bilinear)")
+    t.add_argument("--dim", type=_positive_int, default=11, help="lift dimension p (default 11)")
+    t.add_argument("--seed", type=int, default=0, help="seed of the excitation data and the fit (default 0)")
+    t.add_argument("--episodes", type=_positive_int, default=100, help="random episodes (default 100)")
+    t.add_argument("--steps", type=_positive_int, default=50, help="steps per episode (default 50)")
+    t.add_argument("--out", required=True, help="model file to write")
+
+    e = sub.add_parser("evaluate", help="one-step and 10-step position errors on recorded or fresh data")
+    e.add_argument("model", help="a model file from `kcpmpc train`")
+    e.add_argument("--data", help="recorded episodes to evaluate on (default: fresh random excitation)")
+    system_args(e)
+    e.add_argument("--json", dest="json_out", metavar="OUT", help="also write the errors as JSON")
+    e.add_argument("--seed", type=int, default=1, help="seed of the fresh test data (default 1)")
+
+    c = sub.add_parser("calibrate", help="conformal scores and margins from recorded closed-loop "
+                       "logs, stored in the model file")
+    c.add_argument("model", help="the model file to calibrate")
+    c.add_argument("--data", required=True, help="recorded closed-loop episodes (.csv or .npz)")
+    system_args(c)
+    c.add_argument("--horizon", type=_positive_int, default=10,
+                   help="horizon of the i-step-ahead scores (default 10, the MPC's)")
+    c.add_argument("--out", help="model file to write (default: the model file itself)")
+
+    def run_args(q, scenario_help):
+        q.add_argument("scenario", help=scenario_help)
+        group = q.add_mutually_exclusive_group()
+        group.add_argument("--lift", default="bilinear", choices=LIFT_NAMES,
+                           help="lift of the default model (trained, calibrated and cached)")
+        group.add_argument("--model", help="a model file from `kcpmpc train`")
+        q.add_argument("--seed", type=int, default=0,
+                       help="seed of the run's noise and of the default model (default 0)")
+        q.add_argument("--no-cache", action="store_true", help="retrain the default model")
+        q.add_argument("--calibration-runs", type=_positive_int, default=30, metavar="N",
+                       help="random training scenarios of the closed-loop calibration (default 30)")
+        q.add_argument("--horizon-wise", action="store_true",
+                       help="one margin per horizon step from the i-step-ahead errors (beyond the "
+                       "paper; joint coverage over the horizon) instead of the one-step margin")
+
+    r = sub.add_parser("run", help="run one scenario (or IR-SIM world) in closed loop")
+    run_args(r, "scenario JSON file, IR-SIM world YAML file, or the name of a shipped example")
+    add_parallel_arguments(r, -1, "the calibration runs")
+    r.add_argument("--controller", default="rg", choices=controller_names(),
+                   help="kcpmpc's rg (reference generator + QP, default), soft (QP tracking the "
+                   "target, soft constraints only), nlp (reference generator + NLP), the peer cbf "
+                   "(CBF-QP filter, no model), IR-SIM's behaviours dash and rvo (with IR-SIM; on "
+                   "a unicycle or an IR-SIM robot), or a registered one (kcpmpc.control.controllers)")
+    r.add_argument("--confidence", type=_confidence, default=0.98,
+                   help="conformal confidence 1 - alpha of the margin, in [0, 1) (default 0.98; "
+                   "0: no tightening)")
+    r.add_argument("--guarantee", default="marginal", choices=("marginal", "pac"),
+                   help="marginal (default): coverage >= the confidence on average over "
+                   "calibrations; pac: with probability >= 1 - PAC_DELTA for this calibration "
+                   "(the calibration-conditional rank of Vovk 2012, a larger margin)")
+    r.add_argument("--pac-delta", type=_pac_delta, default=None, metavar="PAC_DELTA",
+                   help="the probability in (0, 1) that the pac guarantee may fail (default 0.1)")
+    r.add_argument("--aci", type=float, metavar="GAMMA", default=None,
+                   help="adapt the margin online (adaptive conformal inference, Gibbs & Candes "
+                   "2021) with step size GAMMA, e.g. 0.005, starting from the calibration scores")
+    r.add_argument("--compile", action="store_true",
+                   help="compile the QP's data function (the NLP: IPOPT's functions) to C with the "
+                   "system's compiler (cached)")
+    r.add_argument("--qp-solver", default=None, metavar="NAME",
+                   help="the QP back-end of the rg and soft controllers (default: MPCSettings' "
+                   "default; known: the names of kcpmpc.control.qp.qp_solver_names())")
+    r.add_argument("--out", help="result JSON to write")
+    r.add_argument("--plot", help="trajectory figure to write (PNG, PDF, SVG)")
+    r.add_argument("--gif", help="animated GIF of the run to write")
+
+    s = sub.add_parser("sweep", help="the paper's comparisons on one scenario")
+    run_args(s, "scenario JSON file, or the name of a shipped example")
+    add_parallel_arguments(s, -1, "the calibration runs and the sweep's runs")
+    s.add_argument("--out", default="kcpmpc-sweep", help="directory for the JSON table and figures")
+
+    d = sub.add_parser("demo", help="the paper's Figure 2 task end to end")
+    d.add_argument("--out", default="kcpmpc-demo", help="directory for the figures and results")
+    d.add_argument("--seed", type=int, default=0, help="seed of the model and the runs (default 0)")
+    add_parallel_arguments(d, -1, "the calibration runs and the sweep's runs")
+    return p
+
+
+# -- helpers --------------------------------------------------------------------------------------
+def _load_scenario(name: str):
+    """A scenario file, or a shipped example by name; neither lists the examples."""
+    from ..world import example_path, list_examples, load_scenario
+
+    path = Path(name)
+    if not path.exists():
+        if name in list_examples():
+            path = example_path(name)
+        else:
+            raise UsageError(f"{name}: no such scenario file or shipped example; the examples are: "
+                             f"{', '.join(list_examples())}")
+    return load_scenario(path)
+
+
+def _params(pairs: List[str]) -> dict:
+    """--param KEY=VALUE pairs; values are JSON (numbers, lists, true/false), else strings."""
+    out = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or not key:
+            raise UsageError(f"--param: expected KEY=VALUE, got {pair!r}")
+        try:
+            out[key] = json.loads(text)
+        except json.JSONDecodeError:
+            out[key] = text
+    return out
+
+
+def _system_for(args, extra: dict, model_path: str):
+    """The system of a command on a model file: --system (checked against the file's record), or
+    the system the file records; a file with neither is refused."""
+    from ..world import layout_mismatch, make_system, system_from_description
+
+    record = extra.get("system")
+    if args.system:
+        params = _params(args.param)
+        if args.dt is not None:
+            params["dt"] = args.dt
+        system = make_system(args.system, **params)
+        if record is not None and (diff := layout_mismatch(record, system)):
+            raise UsageError(f"{model_path}: it is a model of {record.get('name')!r}, not of "
+                             f"--system {args.system}: {diff}")
+        return system
+    if record is None:
+        raise UsageError(f"{model_path}: the model file records no system; pass --system NAME "
+                         f"(and --data FILE) to say which robot it is a model of")
+    if args.param or args.dt is not None:
+        raise UsageError("--param and --dt need --system")
+    return system_from_description(record)
+
+
+def _data_record(path, data) -> dict:
+    """How recorded data are identified in a model file: name, SHA-256, sizes."""
+    return {"file": Path(path).name, "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
+            "episodes": data.n_episodes, "transitions": data.n_samples}
+
+
+def _guarantee(args) -> dict:
+    """--guarantee and --pac-delta as the calibrators' parameters (defaults without them)."""
+    from ..safety.conformal import PAC_DELTA
+
+    guarantee = getattr(args, "guarantee", "marginal")
+    pac_delta = getattr(args, "pac_delta", None)
+    if pac_delta is not None and guarantee != "pac":
+        raise UsageError("--pac-delta applies to --guarantee pac only")
+    return {"guarantee": guarantee, "pac_delta": PAC_DELTA if pac_delta is None else pac_delta}
+
+
+def _set_guarantee(calibration, guarantee: dict) -> None:
+    """Give the calibration's calibrators the guarantee of ``_guarantee`` (its margins follow)."""
+    for part in (calibration.one_step, calibration.horizon):
+        if part is not None:
+            part.set_params(**guarantee)
+
+
+def _model_for(scenario, args, confidence=None):
+    """(model, calibration) from --model or the cached default model; with ``confidence`` also
+    calibrated at the margin it deploys (``calibrate_deployed``, stored with the calibration).
+
+    A model file must record the scenario's system (name, state layout, dt); its stored
+    calibration is reused when it was obtained from recorded data of that system or in closed
+    loop for this very task (``calibration_task``), else the model is calibrated now and the
+    calibration stored in the file for the next run."""
+    from ..models import load_model, save_model
+    from ..pipeline import calibrate, calibrate_deployed, Calibration, calibration_task, default_model
+    from ..world import layout_mismatch
+
+    guarantee = _guarantee(args)
+    if not args.model:
+        return default_model(scenario, lift=args.lift, seed=args.seed, cache=not args.no_cache,
+                             n_calibration=args.calibration_runs, confidence=confidence,
+                             jobs=getattr(args, "jobs", -1), **guarantee)
+    model, extra = load_model(args.model)
+    record = extra.get("system")
+    if not isinstance(record, dict):
+        raise UsageError(f"--model {args.model}: the model file records no system, so it cannot be "
+                         f"checked against the scenario's {scenario.system.name}; retrain it with "
+                         f"`kcpmpc train`")
+    if diff := layout_mismatch(record, scenario.system):
+        raise UsageError(f"--model {args.model}: it is a model of {record.get('name')!r}, which does "
+                         f"not match the scenario's {scenario.system.name}: {diff}")
+    if record.get("params") != scenario.system.params():
+        print(f"kcpmpc: note: the model was trained with {scenario.system.name} parameters "
+              f"{record.get('params')}, the scenario has {scenario.system.params()}", file=sys.stderr)
+    task = json.loads(json.dumps(calibration_task(scenario, n_scenarios=args.calibration_runs)))
+    calibration, changed = None, False
+    if "calibration" in extra:
+        stored = Calibration.from_dict(extra["calibration"])
+        how = stored.obtained
+        if how.get("method") == "recorded_data" or how.get("task") == task:
+            source = (f"recorded data {how.get('file')}" if how.get("method") == "recorded_data"
+                      else "closed loop on this task")
+            print(f"using the calibration stored in {args.model} ({source}, "
+                  f"{stored.one_step.n_samples_} scores)", file=sys.stderr)
+            calibration = stored
+    if calibration is None:
+        print("calibrating the model in closed loop on random training scenarios ...", file=sys.stderr)
+        calibration, changed = calibrate(model, scenario, n_scenarios=args.calibration_runs,
+                                         jobs=getattr(args, "jobs", None)), True
+    _set_guarantee(calibration, guarantee)
+    if confidence and calibration.at(confidence) is None and calibration.runs:
+        print(f"calibrating at the deployed margin for confidence {confidence} ...", file=sys.stderr)
+        calibrate_deployed(model, scenario, calibration, confidence)
+        changed = True
+    if changed:
+        try:
+            save_model(model, args.model, extra={**extra, "calibration": calibration.to_dict()})
+            print(f"stored the calibration in {args.model}", file=sys.stderr)
+        except (OSError, ValueError) as exc:
+            print(f"kcpmpc: warning: cannot store the calibration in {args.model}: {exc}",
+                  file=sys.stderr)
+    return model, calibration
+
+
+def _summary_row(res) -> dict:
+    d = res.to_dict()
+    return {k: d[k] for k in ("controller", "confidence", "delta", "reached_all", "targets_reached",
+                              "steps", "time_s", "collision_steps", "min_clearance",
+                              "slack_active_steps", "solver_failures")} | {
+        "step_ms_median": d["step_ms"]["median"]}
+
+
+def _print_table(rows: List[dict]) -> None:
+    cols = ["controller", "confidence", "delta", "reached_all", "targets_reached", "time_s",
+            "collision_steps", "min_clearance", "slack_active_steps", "solver_failures", "step_ms_median"]
+    heads = ["ctrl", "conf", "delta", "reached", "targets", "time_s", "collisions", "min_clear",
+             "slack_steps", "failures", "ms/step"]
+    fmt = lambda v: f"{v:.3f}" if isinstance(v, float) else str(v)
+    table = [heads] + [[fmt(r[c]) for c in cols] for r in rows]
+    widths = [max(len(row[i]) for row in table) for i in range(len(cols))]
+    for row in table:
+        print("  ".join(cell.rjust(w) for cell, w in zip(row, widths)))
+
+
+def _write_json(path, obj) -> None:
+    from ..core import atomic_write
+
+    text = json.dumps(obj, indent=1, allow_nan=False)
+    with atomic_write(path) as f:
+        f.write(text)
+
+
+def _save_figure(fig, path) -> None:
+    from ..core import atomic_path
+
+    with atomic_path(path) as tmp:  # the temporary name keeps the suffix: same format
+        fig.savefig(tmp, dpi=120)
+
+
+def _check_outputs(files=(), directories=(), figures=()) -> None:
+    """Every output path checked before any work starts (``kcpmpc.core.atomic.check_writable``);
+    a figure's suffix must be a format matplotlib writes."""
+    from matplotlib.figure import Figure
+
+    from ..core import check_writable
+
+    formats = Figure().canvas.get_supported_filetypes()
+    for path in figures:
+        if path is not None and Path(path).suffix.lower().lstrip(".") not in formats:
+            raise UsageError(f"{path}: unknown figure format {Path(path).suffix!r}; "
+                             f"use one of {', '.join('.' + f for f in sorted(formats))}")
+    for path in (*files, *figures):
+        if path is not None:
+            check_writable(path)
+    for path in directories:
+        check_writable(path, directory=True)
+
+
+# -- commands ---------------------------------------------------------------------------------------
+def cmd_train(args) -> int:
+    from ..models import Trajectories, collect_random
+    from ..models import evaluate_model, fit_model, make_model
+    from ..models import save_model
+    from ..world import make_system
+
+    _check_outputs(files=[args.out])
+    system = make_system(args.system, dt=args.dt, **_params(args.param))
+    if args.lift != "auto":
+        make_model(args.lift, system, args.dim, seed=args.seed)  # bad settings fail before the data
+    if args.data:
+        data = Trajectories.load(args.data, system)
+        if data.n_episodes < 2:
+            raise UsageError(f"--data {args.data}: needs at least two episodes (training and "
+                             f"validation are split by episode), got {data.n_episodes}")
+        train, validation = data.split(args.validation, seed=args.seed)
+        source = {"method": "recorded_data", **_data_record(args.data, data),
+                  "validation_episodes": validation.n_episodes}
+    else:
+        if not system.has_dynamics:
+            raise UsageError(f"system {system.name!r} has no known equations: train it from "
+                             f"recorded episodes with --data FILE")
+        train, validation = collect_random(system, args.episodes, args.steps, seed=args.seed), None
+        source = {"method": "random_excitation", "episodes": args.episodes, "steps": args.steps}
+    model, report = fit_model(args.lift, system, train, args.dim, seed=args.seed)
+    seconds = report["fit_seconds"]
+    extra = {"system": system.describe(), "data": source, "n_train": train.n_samples,
+             "train_seconds": seconds, "seed": args.seed}
+    if "validation" in report:
+        extra["selection"] = report
+        print(f"--lift auto: {report['horizon']}-step position error on "
+              f"{report['validation_episodes']} held-out episodes (median / q98):")
+        for name, row in report["validation"].items():
+            err = ("diverged" if row["q98"] is None else
+                   f"{row['median']:.3g} m / {row['q98']:.3g} m")
+            print(f"  {name:>13}: {err}, fit {row['fit_seconds']:.2f} s"
+                  f"{'  <- chosen' if name == report['lift'] else ''}")
+    save_model(model, args.out, extra=extra)
+    try:
+        ev = (evaluate_model(model, system, data=validation) if validation is not None
+              else evaluate_model(model, system, seed=args.seed + 1, n_episodes=20))
+        held = (f"; {'validation' if validation is not None else 'held-out'} one-step position "
+                f"error median {ev['one_step_position_error']['median']:.3g} m, q98 "
+                f"{ev['one_step_position_error']['q98']:.3g} m")
+    except ValueError as exc:  # validation episodes shorter than the horizon
+        held = f"; not evaluated ({exc})"
+    print(f"trained {report['lift']} lift, p = {model.lift_dim_}, on {train.n_samples} transitions "
+          f"in {seconds:.2f} s{held}; wrote {args.out}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from ..models import Trajectories
+    from ..models.lifting import evaluate_model, load_model
+
+    _check_outputs(files=[args.json_out])
+    model, extra = load_model(args.model)
+    system = _system_for(args, extra, args.model)
+    if (model.n_x_, model.n_u_) != (system.n_x, system.n_u):
+        raise UsageError(f"{args.model}: a model of {model.n_x_} states and {model.n_u_} inputs, "
+                         f"{system.name} has {system.n_x} and {system.n_u}")
+    if args.data:
+        out = evaluate_model(model, system, data=Trajectories.load(args.data, system))
+    elif not system.has_dynamics:
+        raise UsageError(f"system {system.name!r} has no known equations: evaluate on recorded "
+                         f"episodes with --data FILE")
+    else:
+        out = evaluate_model(model, system, seed=args.seed)
+    n_train = extra.get("n_train", 0)
+    out["n_train"] = n_train if isinstance(n_train, int) and not isinstance(n_train, bool) else 0
+    for key in ("one_step_position_error", "horizon_position_error"):
+        print(f"{key:>26}: median {out[key]['median']:.4g} m, q98 {out[key]['q98']:.4g} m")
+    print(f"{'lift':>26}: {out['lift']} (p = {out['dim']}, trained on {out['n_train']} transitions)")
+    if "selection" in extra:
+        out["selection"] = extra["selection"]
+    if args.json_out:
+        _write_json(args.json_out, out)
+    return 0
+
+
+def cmd_calibrate(args) -> int:
+    from ..models import Trajectories
+    from ..models import load_model, save_model
+    from ..pipeline import calibrate_from_data, margin_for
+
+    _check_outputs(files=[args.out or args.model])
+    model, extra = load_model(args.model)
+    system = _system_for(args, extra, args.model)
+    data = Trajectories.load(args.data, system)
+    calibration = calibrate_from_data(model, data, system, horizon=args.horizon,
+                                      obtained=_data_record(args.data, data))
+    out = args.out or args.model
+    save_model(model, out, extra={**extra, "system": extra.get("system") or system.describe(),
+                                  "calibration": calibration.to_dict()})
+    margins = ", ".join(f"{c:g}: {margin_for(calibration, c):.4g} m" for c in (0.9, 0.95, 0.98))
+    print(f"calibrated on {data.n_samples} recorded transitions ({data.n_episodes} episodes) of "
+          f"{args.data}; margins Delta at confidence {margins}; wrote {out}")
+    return 0
+
+
+def _run_world(args, settings) -> int:
+    """``kcpmpc run WORLD.yaml``: an IR-SIM world, its robot's model learned in IR-SIM (or
+    ``--model``), the run judged by IR-SIM; the result file names the world."""
+    from ..integrations import load_world, replayed_obstacles, world_path
+    from ..pipeline import margin_for
+    from ..control import controller_needs_model
+    from ..integrations import model_from_file, result_dict, run_world, world_model
+
+    if args.aci is not None or args.compile:
+        raise UsageError("--aci and --compile are not available on IR-SIM worlds")
+    world = load_world(world_path(args.scenario))
+    model, delta = None, 0.0
+    if controller_needs_model(args.controller):
+        model, calibration = (model_from_file(args.model, world) if args.model else
+                              world_model(world, lift=args.lift, seed=args.seed,
+                                          cache=not args.no_cache))
+        _set_guarantee(calibration, _guarantee(args))
+        delta = margin_for(calibration, args.confidence, horizon_wise=args.horizon_wise)
+    res, plant = run_world(world, args.controller, model, delta=delta, confidence=args.confidence,
+                           seed=args.seed, settings=settings, progress=True, return_plant=True)
+    _print_table([_summary_row(res)])
+    if args.out:
+        _write_json(args.out, result_dict(res, world))
+    if args.plot or args.gif:
+        import dataclasses
+        scenario = dataclasses.replace(world.scenario, obstacles=replayed_obstacles(plant))
+        if args.plot:
+            from .plotting import plot_trajectory
+            plot_trajectory(scenario, res, title=f"{world.name}: {args.controller}").savefig(args.plot, dpi=120)
+        if args.gif:
+            from .plotting import animate_run
+            animate_run(scenario, res, args.gif)
+    return 0
+
+
+def cmd_run(args) -> int:
+    from ..pipeline import margin_for
+    from ..control import controller_needs_model, run_scenario
+    from ..integrations import is_world
+    from ..control import MPCSettings
+    from ..control import qp_solver_names
+
+    solver = {}
+    if args.qp_solver is not None:  # checked before any work
+        if args.qp_solver not in qp_solver_names():
+            raise UsageError(f"--qp-solver: unknown QP solver {args.qp_solver!r}; known: "
+                             f"{', '.join(qp_solver_names())}")
+        solver = {"solver": args.qp_solver}
+    _check_outputs(files=[args.out, args.gif], figures=[args.plot])
+    if is_world(args.scenario):
+        return _run_world(args, MPCSettings(**solver))
+    scenario = _load_scenario(args.scenario)
+    if not scenario.system.has_dynamics:  # the closed loop simulates it: refuse before any work
+        raise UsageError(f"system {scenario.system.name!r} has no known equations: it runs on a plant "
+                         f"that simulates or drives it (Python API: run_scenario(..., plant=...))")
+    if args.aci is not None and args.guarantee != "marginal":  # checked before any work
+        raise UsageError("--aci adapts the margin online; it does not combine with --guarantee pac")
+    if not controller_needs_model(args.controller):  # a model-free controller: no model to train
+        if args.aci is not None or args.horizon_wise:
+            raise UsageError(f"--aci and --horizon-wise adapt a model's margin; --controller "
+                             f"{args.controller} uses no model")
+        return _finish_run(args, scenario, run_scenario(scenario, None, args.controller,
+                                                        seed=args.seed, progress=True))
+    model, calibrator = _model_for(scenario, args, None if args.horizon_wise else args.confidence)
+    delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
+    online = None
+    if args.aci is not None:
+        from ..safety import AdaptiveConformal
+        if args.horizon_wise:
+            raise UsageError("--aci adapts the one-step margin; it does not combine with --horizon-wise")
+        if not (args.aci > 0 and np.isfinite(args.aci)):
+            raise UsageError(f"--aci: the step size must be a number > 0, got {args.aci}")
+        online = AdaptiveConformal(alpha=1.0 - args.confidence, gamma=args.aci).fit(calibrator.one_step.scores_)
+    res = run_scenario(scenario, model, args.controller, delta=delta, confidence=args.confidence,
+                       seed=args.seed, progress=True, online=online,
+                       settings=MPCSettings(compile=args.compile, **solver))
+    return _finish_run(args, scenario, res)
+
+
+def _finish_run(args, scenario, res) -> int:
+    """The summary line of a run on a scenario and its --out, --plot and --gif files."""
+    _print_table([_summary_row(res)])
+    if args.out:
+        _write_json(args.out, res.to_dict())
+    if args.plot:
+        from .plotting import plot_trajectory
+        _save_figure(plot_trajectory(scenario, res), args.plot)
+    if args.gif:
+        from ..core import atomic_path
+        from .plotting import animate_run
+        with atomic_path(args.gif) as tmp:
+            animate_run(scenario, res, tmp)
+    return 0
+
+
+def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: str,
+             horizon_wise: bool = False, jobs: Optional[int] = -1) -> List[dict]:
+    """The paper's comparisons: rg at several confidences, soft-only at the first (in parallel)."""
+    from ..core import parallel_map
+    from .plotting import plot_clearance, plot_rg_vs_soft, plot_trajectory
+    from ..pipeline import margin_for
+    from ..control import run_scenario
+
+    margin = {conf: margin_for(calibrator, conf, horizon_wise=horizon_wise) for conf in SWEEP_CONFIDENCES}
+    conf0 = SWEEP_CONFIDENCES[0]
+    settings = [("rg", c) for c in SWEEP_CONFIDENCES] + [("soft", conf0)]
+    results = parallel_map(run_scenario, [(scenario, model, ctrl, margin[conf], conf, seed)
+                                          for ctrl, conf in settings], jobs, desc="sweep runs")
+    runs = dict(zip(settings, results))
+    rows = [_summary_row(r) for r in runs.values()]
+    _print_table(rows)
+    for (ctrl, conf), r in runs.items():
+        _write_json(out / f"result_{ctrl}_{conf:g}.json", r.to_dict())
+    _write_json(out / "summary.json", {"scenario": scenario.name, "runs": rows,
+                                       "calibration_samples": int(calibrator.one_step.n_samples_)})
+    rg = runs[("rg", conf0)]
+    figs = {
+        "trajectory": plot_trajectory(scenario, rg),
+        "clearance": plot_clearance([runs[("rg", c)] for c in SWEEP_CONFIDENCES],
+                                    labels=[f"confidence {c:g}" for c in SWEEP_CONFIDENCES]),
+        "rg_vs_soft": plot_rg_vs_soft(scenario, rg, runs[("soft", conf0)]),
+    }
+    for name, fig in figs.items():
+        _save_figure(fig, out / f"{figures_prefix}{name}.png")
+    print(f"wrote results and figures to {out}/")
+    return rows
+
+
+def cmd_sweep(args) -> int:
+    _check_outputs(directories=[args.out])
+    scenario = _load_scenario(args.scenario)
+    model, calibrator = _model_for(scenario, args)
+    _compare(scenario, model, calibrator, args.seed, Path(args.out), "", args.horizon_wise, args.jobs)
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from ..world import example_path, load_scenario
+    from ..pipeline import cache_dir
+    from ..pipeline import default_model
+
+    _check_outputs(directories=[args.out])
+    t0 = time.perf_counter()
+    scenario = load_scenario(example_path("dynamic_sequence"))
+    print("kcpmpc demo: the paper's Figure 2 task (dynamic_sequence), bilinear Koopman model, "
+          "closed-loop conformal calibration, reference generator + QP")
+    print(f"writing the figures and results to {Path(args.out).resolve()}/ (--out DIR to change); "
+          f"the trained model is cached in {cache_dir()}")
+    model, calibrator = default_model(scenario, lift="bilinear", seed=args.seed, jobs=args.jobs)
+    print(f"model: bilinear lift, p = {model.lift_dim_}; calibration on "
+          f"{calibrator.one_step.n_samples_} closed-loop steps of random training scenarios")
+    _compare(scenario, model, calibrator, args.seed, Path(args.out), "fig_", jobs=args.jobs)
+    print(f"done in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+COMMANDS = {"train": cmd_train, "evaluate": cmd_evaluate, "calibrate": cmd_calibrate,
+            "run": cmd_run, "sweep": cmd_sweep, "demo": cmd_demo}
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"kcpmpc: warning: {message}", file=sys.stderr)
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Run one command; bad input (arguments, scenario or model files, unwritable outputs) is one
+    line on stderr and exit status 2; a run that failed on a worker is one line and status 1.
+    Warnings (a bypassed cache) are one line each."""
+    from ..core import TaskError, dask_cluster
+    from ..world import ScenarioError
+
+    try:
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            args = _build_parser().parse_args(argv)
+            logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR,
+                                format="%(levelname)s %(name)s: %(message)s")
+            with dask_cluster(getattr(args, "dask", None)):
+                return COMMANDS[args.command](args)
+    except TaskError as exc:  # a run failed on a worker: one line, not a bad input
+        print(f"kcpmpc: error: {exc}", file=sys.stderr)
+        return 1
+    except (UsageError, ScenarioError) as exc:
+        print(f"kcpmpc: error: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:  # bad input found deeper (a model file, an output, a parameter)
+        print(f"kcpmpc: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file that vanished or a device error while reading
+        print(f"kcpmpc: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("kcpmpc: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

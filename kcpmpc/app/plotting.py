@@ -1,0 +1,348 @@
+"""Figures of the paper from closed-loop runs (``kcpmpc.loop.closedloop.RunResult``).
+
+Every function takes results and returns a matplotlib ``Figure`` built with the object API
+(no pyplot state, nothing shown); the CLI saves them. Functions that draw one panel take an
+optional ``ax`` and then draw into it and return its figure.
+
+- ``plot_trajectory``: Fig. 2, a run with its targets and the moving obstacles drawn at several
+  times, more opaque later.
+- ``plot_clearance``: Fig. 3, the true minimum distance to the obstacles over time for several
+  confidence levels, with the margin Delta of each and the collision intervals shaded.
+- ``plot_rg_vs_soft``: Fig. 4, reference generator against soft constraints only: trajectories,
+  and distance over time with the slack-active intervals shaded.
+- ``animate_run``: an animated GIF of one run (robot, moving obstacles, MPC plan, waypoint).
+- ``plot_timing``: per-step solve times of the QP and the NLP (the timing benchmark).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional, Sequence, Tuple
+
+import numpy as np
+from matplotlib import patches
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+
+
+__all__ = ["plot_trajectory", "plot_clearance", "plot_rg_vs_soft", "animate_run", "plot_timing"]
+
+ALPHA_FIRST, ALPHA_LAST = 0.1, 0.6   # obstacle opacity at the start and at the end of a run (Fig. 2)
+# dash patterns of the margins Delta in the clearance figure, one per run, so that close margins
+# in similar colours stay apart
+DELTA_DASHES = [(0, (6, 2)), (0, (2, 2)), (0, (7, 2, 1, 2)), (0, (1, 3))]
+STALL_FACTOR = 1.5   # a run that did not finish and ran longer than this many times the longest
+                     # finished one is cut off the time axis (its length is written instead)
+OBSTACLE_COLOR = "0.35"
+
+
+# -- small helpers ---------------------------------------------------------------------------------
+def _intervals(mask) -> List[Tuple[int, int]]:
+    """The contiguous runs of True in a 1-D mask as half-open index intervals [start, end)."""
+    m = np.asarray(mask, dtype=bool).ravel()
+    if m.size == 0:
+        return []
+    edges = np.diff(np.concatenate([[0], m.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
+
+
+def _shade(ax, mask, dt: float, color, samples: bool, gid: str, alpha: float = 0.2) -> int:
+    """Shade each True interval of ``mask`` with ``axvspan``; returns how many spans were drawn.
+
+    ``samples``: the mask is per state sample k at time k dt (each covers k dt +- dt/2, clipped to
+    the run); otherwise it is per control step k, holding over [k dt, (k+1) dt).
+    """
+    m = np.asarray(mask, dtype=bool)
+    shift = -0.5 if samples else 0.0
+    end_time = (len(m) - 1 if samples else len(m)) * dt
+    for start, end in _intervals(m):
+        lo, hi = max((start + shift) * dt, 0.0), min((end + shift) * dt, end_time)
+        ax.axvspan(lo, hi, color=color, alpha=alpha, lw=0, gid=gid)
+    return len(_intervals(m))
+
+
+def _as_list(result_or_results) -> list:
+    if result_or_results is None:
+        return []
+    if isinstance(result_or_results, (list, tuple)):
+        return list(result_or_results)
+    return [result_or_results]
+
+
+def _labels(results: Sequence, labels: Optional[Sequence[str]]) -> List[str]:
+    """Given labels, or the part of (controller, confidence) that tells the results apart."""
+    if labels is not None:
+        labels = list(labels)
+        if len(labels) != len(results):
+            raise ValueError(f"labels: needs one per result ({len(results)}), got {len(labels)}")
+        return [str(s) for s in labels]
+    controllers = {r.controller for r in results}
+    confidences = {float(r.confidence) for r in results}
+    out = []
+    for r in results:
+        parts = []
+        if len(controllers) > 1 or len(confidences) <= 1:
+            parts.append(r.controller)
+        if len(confidences) > 1:
+            parts.append(f"1-α = {r.confidence:g}")
+        out.append(", ".join(parts))
+    return out
+
+
+def _new_axes(ax, figsize=(6.0, 6.0)):
+    if ax is not None:
+        return ax.figure, ax
+    fig = Figure(figsize=figsize, layout="constrained")
+    return fig, fig.add_subplot()
+
+
+def _positions(scenario, result) -> np.ndarray:
+    return np.asarray(result.trajectory)[:, list(scenario.system.position_indices)]
+
+
+def _draw_frame(ax, scenario):
+    """Workspace box and targets (numbered, with their tolerance circles)."""
+    ws = scenario.workspace
+    if ws is not None:
+        lo, hi = ws.lower, ws.upper
+        ax.add_patch(patches.Rectangle(tuple(lo), *(hi - lo), fill=False, ec="k", lw=1.2,
+                                       gid="workspace"))
+        pad = 0.03 * float(np.max(hi - lo))
+        ax.set_xlim(lo[0] - pad, hi[0] + pad)
+        ax.set_ylim(lo[1] - pad, hi[1] + pad)
+    for i, target in enumerate(np.asarray(scenario.targets)):
+        ax.add_patch(patches.Circle(tuple(target), scenario.tolerance, fill=False, ec="tab:green",
+                                    ls="--", lw=1.0, gid="target"))
+        ax.plot(*target, marker="*", ms=11, color="tab:green", ls="none", gid="target_marker")
+        ax.annotate(str(i + 1), target, xytext=(5, 5), textcoords="offset points",
+                    color="darkgreen", fontweight="bold", gid="target_label")
+    start = scenario.start_position
+    ax.plot(*start, marker="o", ms=8, mfc="white", mec="k", ls="none", gid="start", label="start")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+
+
+def _draw_robot(ax, scenario, p, color, alpha=1.0):
+    """The robot at p: a disc of agent_radius, or a dot marker for a point robot (radius 0)."""
+    if scenario.agent_radius > 0:
+        return ax.add_patch(patches.Circle(tuple(p), scenario.agent_radius, fc=color, ec="k",
+                                           lw=0.5, alpha=alpha, gid="robot"))
+    return ax.plot(*p, marker="o", ms=6, mfc=color, mec="k", mew=0.5, ls="none", alpha=alpha,
+                   gid="robot")[0]
+
+
+def _move_robot(artist, p):
+    if isinstance(artist, patches.Circle):
+        artist.set_center(tuple(p))
+    else:
+        artist.set_data([p[0]], [p[1]])
+
+
+# -- Fig. 2 ----------------------------------------------------------------------------------------
+def plot_trajectory(scenario, result_or_results=None, ax=None, show_waypoints: bool = False,
+                    n_snapshots: int = 8, title: Optional[str] = None,
+                    labels: Optional[Sequence[str]] = None, delta: Optional[float] = None):
+    """The robot's path among the targets and the moving obstacles (Fig. 2 of the paper).
+
+    Moving obstacles are drawn at ``n_snapshots`` times evenly spread over the (longest) run,
+    their opacity rising from 0.1 at t = 0 to 0.6 at the end, with the robot drawn at the same
+    times and opacity (the legend says so); static obstacles are drawn once. A dashed ring marks the tightened
+    boundary (the obstacle grown by Delta) at the last snapshot; ``delta`` defaults to the
+    largest finite margin of the results, 0 draws none. Several results get one colour each,
+    labelled by ``labels`` or by what tells them apart (controller, confidence).
+    """
+    results = _as_list(result_or_results)
+    labels = _labels(results, labels)
+    fig, ax = _new_axes(ax)
+    _draw_frame(ax, scenario)
+    duration = max([r.steps * r.dt for r in results], default=0.0)
+    if delta is None:
+        deltas = [float(r.delta) for r in results if np.isfinite(r.delta)]
+        delta = max(deltas, default=0.0)
+    n = max(int(n_snapshots), 1) if duration > 0 else 1
+    times = np.linspace(0.0, duration, n)
+    alphas = np.linspace(ALPHA_FIRST, ALPHA_LAST, n) if n > 1 else np.array([ALPHA_LAST])
+    for ob in scenario.obstacles:
+        snaps = zip(times, alphas) if ob.moving else [(0.0, ALPHA_LAST)]
+        for t, a in snaps:
+            ax.add_patch(ob.patch(t, fc=OBSTACLE_COLOR, ec="k", lw=0.6, alpha=a, gid="obstacle"))
+        if delta > 0:
+            t_ring = times[-1] if ob.moving else 0.0
+            ax.add_patch(ob.margin_patch(t_ring, delta, fill=False, ec="k", ls="--", lw=0.8,
+                                         gid="margin"))
+    for i, (r, label) in enumerate(zip(results, labels)):
+        color = f"C{i}"
+        p = _positions(scenario, r)
+        ax.plot(p[:, 0], p[:, 1], color=color, lw=1.6, label=label or None, gid="trajectory")
+        if any(ob.moving for ob in scenario.obstacles) and duration > 0:
+            for t, a in zip(times, alphas):
+                k = min(int(round(t / r.dt)), len(p) - 1)
+                _draw_robot(ax, scenario, p[k], color, alpha=a)
+        else:
+            _draw_robot(ax, scenario, p[-1], color)
+        if show_waypoints and len(r.waypoints):
+            ax.plot(r.waypoints[:, 0], r.waypoints[:, 1], ls="none", marker=".", ms=3,
+                    color=color, alpha=0.5, gid="waypoints")
+    handles, names = ax.get_legend_handles_labels()
+    if n > 1 and any(ob.moving for ob in scenario.obstacles):  # a key for the fading snapshots
+        for a, text in ((ALPHA_FIRST, "obstacles, robot at t = 0"),
+                        (ALPHA_LAST, f"... at t = {duration:.1f} s (darker: later)")):
+            handles.append(patches.Patch(fc=OBSTACLE_COLOR, ec="k", lw=0.6, alpha=a))
+            names.append(text)
+    if delta > 0:
+        handles.append(patches.Patch(fill=False, ec="k", ls="--", lw=0.8))
+        names.append(f"obstacle grown by Δ = {delta:.3g} m (last snapshot)")
+    if handles:
+        ax.legend(handles, names, loc="best", fontsize="small")
+    if title is not None:
+        ax.set_title(title)
+    return fig
+
+
+# -- Fig. 3 ----------------------------------------------------------------------------------------
+def plot_clearance(results, labels: Optional[Sequence[str]] = None, ax=None,
+                   shade: str = "collisions", title: Optional[str] = None):
+    """True minimum distance to the obstacles over time, t = k dt (Fig. 3 of the paper).
+
+    One solid line per result (typically confidence levels 0.98, 0.5, 0.1 and 0), its margin
+    Delta in the same colour with its own dash pattern and its value at the right edge, a zero
+    line, and the intervals shaded in the run's colour:
+    ``shade="collisions"`` where the robot overlapped an obstacle or left the workspace
+    (clearance < 0 or workspace_clearance < 0), ``"slack"`` where a slack of the MPC was active
+    (Fig. 4, right), ``"none"`` for no shading. A run that stalled (did not finish and ran more
+    than ``STALL_FACTOR`` times as long as the longest finished one) is cut at 1.15 times that
+    length, with a note of how long it ran, so it does not squash the others.
+    """
+    if shade not in ("collisions", "slack", "none"):
+        raise ValueError(f"shade: must be 'collisions', 'slack' or 'none', got {shade!r}")
+    results = _as_list(results)
+    labels = _labels(results, labels)
+    fig, ax = _new_axes(ax, figsize=(7.0, 3.8))
+    ax.axhline(0.0, color="k", lw=0.8, gid="zero")
+    ends = [r.dt * (len(r.clearance) - 1) for r in results]
+    finished = [e for e, r in zip(ends, results) if r.reached_all]
+    t_max = max(finished) * 1.15 if finished and max(ends) > STALL_FACTOR * max(finished) else None
+    for i, (r, label, end) in enumerate(zip(results, labels, ends)):
+        color = f"C{i}"
+        d = np.asarray(r.clearance, dtype=float)
+        t = r.dt * np.arange(len(d))
+        ax.plot(t, np.where(np.isfinite(d), d, np.nan), color=color, lw=1.4, label=label or None,
+                gid="clearance")
+        if np.isfinite(r.delta):
+            ax.axhline(r.delta, color=color, ls=DELTA_DASHES[i % len(DELTA_DASHES)], lw=1.1,
+                       gid="delta")
+            ax.annotate(f"Δ {r.delta:.3g}", xy=(1.0, r.delta), xycoords=("axes fraction", "data"),
+                        xytext=(3, 0), textcoords="offset points", color=color, fontsize="x-small",
+                        va="center", annotation_clip=False, gid="delta_label")
+        if t_max is not None and end > t_max:
+            ax.annotate(f"runs on to {end:.0f} s →", xy=(1.0, 0.02 + 0.06 * i),
+                        xycoords="axes fraction", ha="right", color=color, fontsize="x-small",
+                        gid="cut")
+        if shade == "collisions":
+            mask = (d < 0) | (np.asarray(r.workspace_clearance) < 0)
+            _shade(ax, mask, r.dt, color, samples=True, gid="collision")
+        elif shade == "slack":
+            _shade(ax, r.slack_active, r.dt, color, samples=False, gid="slack")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("min distance to obstacles [m]")
+    ax.set_xlim(left=0.0, right=t_max)
+    handles, names = ax.get_legend_handles_labels()
+    if any(np.isfinite(r.delta) for r in results):  # a key for the dashed lines, not drawn
+        handles.append(Line2D([], [], color="0.4", ls="--", lw=1.0))
+        names.append("Δ (same colour)")
+    if handles:
+        ax.legend(handles, names, loc="best", fontsize="small")
+    if title is not None:
+        ax.set_title(title)
+    return fig
+
+
+# -- Fig. 4 ----------------------------------------------------------------------------------------
+def plot_rg_vs_soft(scenario, rg_result, soft_result,
+                    labels: Sequence[str] = ("reference generator", "soft constraints only")):
+    """Reference generator against the soft-constraints-only baseline (Fig. 4 of the paper):
+    both trajectories (left), both distances over time with the slack-active intervals shaded
+    in each run's colour (right)."""
+    fig = Figure(figsize=(12.0, 5.0), layout="constrained")
+    left, right = fig.subplots(1, 2, width_ratios=[1.0, 1.3])
+    pair = [rg_result, soft_result]
+    plot_trajectory(scenario, pair, ax=left, labels=labels)
+    plot_clearance(pair, labels=labels, ax=right, shade="slack")
+    left.set_title("trajectories")
+    right.set_title("distance to obstacles (shaded: slack active)")
+    return fig
+
+
+# -- animation -------------------------------------------------------------------------------------
+def animate_run(scenario, result, path, fps: int = 10, stride: int = 2, dpi: int = 80) -> Path:
+    """Write an animated GIF of one run: the robot, the obstacles moving, the targets, the MPC's
+    planned positions (``result.plans[k]``) and the reference waypoint, every ``stride`` steps.
+    Returns the path written. Needs pillow (a dependency of matplotlib)."""
+    try:
+        import PIL  # noqa: F401
+    except ImportError as exc:  # pragma: no cover - pillow ships with matplotlib
+        raise RuntimeError("animate_run needs pillow to write a GIF") from exc
+    from matplotlib.animation import FuncAnimation, PillowWriter
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    path = Path(path)
+    stride = max(int(stride), 1)
+    fig = Figure(figsize=(5.0, 5.0), dpi=dpi, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    _draw_frame(ax, scenario)
+    p = _positions(scenario, result)
+    ax.plot(p[:, 0], p[:, 1], color="C0", lw=0.8, alpha=0.25)
+    obstacles = [(ob, ax.add_patch(ob.patch(0.0, fc=OBSTACLE_COLOR, ec="k", alpha=0.6)))
+                 for ob in scenario.obstacles]
+    trail, = ax.plot([], [], color="C0", lw=1.6)
+    plan, = ax.plot([], [], color="C1", marker=".", ms=3, lw=0.8, label="plan")
+    waypoint, = ax.plot([], [], color="C3", marker="x", ms=8, ls="none", label="waypoint")
+    robot = _draw_robot(ax, scenario, p[0], "C0")
+    clock = ax.text(0.02, 0.97, "", transform=ax.transAxes, va="top")
+    ax.legend(loc="lower right", fontsize="small")
+    frames = list(range(0, len(p), stride))
+    if frames[-1] != len(p) - 1:
+        frames.append(len(p) - 1)
+
+    def update(k):
+        t = k * result.dt
+        for ob, patch in obstacles:
+            ob.move_patch(patch, t)
+        _move_robot(robot, p[k])
+        trail.set_data(p[:k + 1, 0], p[:k + 1, 1])
+        if k < len(result.plans):
+            plan.set_data(result.plans[k][:, 0], result.plans[k][:, 1])
+            waypoint.set_data([result.waypoints[k, 0]], [result.waypoints[k, 1]])
+        else:
+            plan.set_data([], [])
+            waypoint.set_data([], [])
+        clock.set_text(f"t = {t:.1f} s")
+        return [trail, plan, waypoint, robot, clock] + [patch for _, patch in obstacles]
+
+    anim = FuncAnimation(fig, update, frames=frames, blit=False)
+    anim.save(str(path), writer=PillowWriter(fps=fps), dpi=dpi)
+    return path
+
+
+# -- timing ----------------------------------------------------------------------------------------
+def plot_timing(qp_ms, nlp_ms=None, ax=None, labels: Sequence[str] = ("QP (half-spaces)", "NLP")):
+    """Histograms of per-step solve times on a log time axis, medians dashed (timing benchmark:
+    the QP with half-space constraints against the NLP with the exact distance)."""
+    fig, ax = _new_axes(ax, figsize=(6.0, 3.5))
+    series = [np.asarray(s, dtype=float) for s in (qp_ms, nlp_ms) if s is not None]
+    series = [s[np.isfinite(s) & (s > 0)] for s in series]
+    values = np.concatenate(series) if series else np.zeros(0)
+    if values.size:
+        lo, hi = values.min(), values.max()
+        bins = np.geomspace(lo, hi * 1.0001 if hi > lo else lo * 1.1, 40)
+        for i, (s, label) in enumerate(zip(series, labels)):
+            if s.size:
+                ax.hist(s, bins=bins, color=f"C{i}", alpha=0.6,
+                        label=f"{label} (median {np.median(s):.2g} ms)")
+                ax.axvline(np.median(s), color=f"C{i}", ls="--", lw=1.0)
+        ax.legend(loc="best", fontsize="small")
+    ax.set_xscale("log")
+    ax.set_xlabel("solve time per step [ms]")
+    ax.set_ylabel("steps")
+    return fig

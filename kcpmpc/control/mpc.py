@@ -1,0 +1,785 @@
+"""Koopman MPC for one task: the problem of ``kcpmpc.control.problem`` solved at every control step.
+
+``MPC.step`` lifts the measured state, evaluates the problem's data at this step's parameters
+(the shifted previous plan, the reference, the margin, the obstacles' predicted motion) and
+solves it:
+
+* ``halfspace``: the convex QP, on a QP back-end (``kcpmpc.control.qp``: OSQP, DAQP, PIQP or a user's,
+  ``MPCSettings(solver=...)``). The sparse data (P, q, A, l, u) and their sparsity are derived
+  from the CasADi expressions once; each step evaluates their numbers into preallocated buffers
+  (``Function.buffer``, optionally compiled to C), hands them to the back-end's ``update`` and
+  warm-starts it from the shifted previous solution. ``qp_data`` returns the same numbers.
+* ``nonlinear``: the exact-distance NLP, solved by IPOPT through ``nlpsol``, built in SX and
+  warm-started from the shifted previous solution.
+
+A failed step never raises: it applies the shifted previous plan (or the stop input), is counted
+and logged, and carries a ``Status`` naming why.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+
+from ..world import ObstacleSet, Slots, Workspace, check_slots, obstacle_kind
+from .problem import CONSTRAINT_FORMS, FORMULATIONS, SlotGroup, shared_problem
+from .qp import Status, make_qp_solver, qp_solver_names
+from ..core import check_is_fitted, check_number
+
+__all__ = ["MPCSettings", "MPCStep", "MPC", "QPData", "Status", "CONSTRAINT_FORMS"]
+
+log = logging.getLogger(__name__)
+_PARTS = ("parameters", "data", "update", "solve", "plan")
+_SLACK_ACTIVE = 2e-3  # metres: a slack above this counts as "needed" (twice the QP tolerance)
+
+
+@dataclass
+class MPCSettings:
+    """Settings of the MPC with their defaults; checked when set (acados style).
+
+    horizon: N steps. position_weight / terminal_weight: w_k on ||p_k - r_k||^2 (k < N, k = N).
+    input_weight: diagonal R (one per input, or one number for all). rate_weight: Rd on input
+    changes. slack_quadratic S, slack_linear rho (an exact penalty above the constraint
+    multipliers, so slacks stay zero whenever the tightened problem is feasible), slack_max eps_max.
+    constraint: ``halfspace`` (QP) or ``nonlinear`` (NLP, IPOPT).
+    solver: the QP back-end: a registered name (``kcpmpc.control.qp.qp_solver_names()``: ``osqp``,
+    ``daqp``, ``piqp``), a class or factory called with ``solver_options``, or an object with
+    the ``kcpmpc.core.protocols.QPBackend`` calls (each MPC gets its own copy).
+    solver_options: the back-end's own settings (e.g. OSQP's ``eps_abs``).
+    formulation: ``condensed`` (the lifted states eliminated: few variables, dense small blocks)
+    or ``sparse`` (states kept as variables with the dynamics as equalities: better for long
+    horizons). ``None`` takes the back-end's ``formulation`` (OSQP and PIQP: sparse, whose CasADi
+    data function is four times cheaper to evaluate at N = 10; DAQP, a dense solver: condensed);
+    the NLP: sparse.
+    compile: generate C code for the QP's data function (the NLP: IPOPT's functions) and
+    compile it with the system's C compiler (``$CC`` or ``cc``), cached on disk by the code's
+    hash (``$KCPMPC_CACHE/compiled``, verified before it is loaded: see ``_compiled``): the first
+    build of a problem costs seconds (the condensed form with DAQP's layout, N = 10: 3 s), every
+    step is then faster (the same: the data 0.12 -> 0.05 ms in closed loop). Without a compiler
+    it logs a warning and keeps CasADi's virtual machine.
+    obstacle_slots: the obstacles of each kind (circles, convex polygons, walls, a user's) in the
+    problem: with more, every step takes the nearest ones (to the robot and its previous plan),
+    so a scene of 1,000 obstacles costs what one of 16 does. An obstacle outside the slots is not
+    constrained: keep the slots more than the obstacles within reach of one horizon.
+    min_slots: ``kcpmpc.world.obstacles.Slots``, per kind name at least (count, size) slots (the slots
+    beyond the obstacles hold inert ones): tasks padded alike share one symbolic problem
+    (``kcpmpc.simulation.common_slots``).
+    standstill, standstill_probe, standstill_iterations: when the previous plan keeps every
+    position within ``standstill`` metres of the robot, the model is linearised along a probing
+    plan instead (every input at ``standstill_probe`` of its half range from the middle of its
+    bounds) and re-linearised along each solution, ``standstill_iterations`` solves in all (a
+    sequential QP; see ``MPC._step_standstill``); ``standstill_iterations`` 0 turns it off.
+    ipopt: extra IPOPT options.
+    """
+
+    horizon: int = 10
+    position_weight: float = 10.0
+    terminal_weight: float = 50.0
+    input_weight: object = 0.05
+    rate_weight: float = 0.5
+    slack_quadratic: float = 1e4
+    slack_linear: float = 1e3
+    slack_max: float = 0.5
+    constraint: str = "halfspace"
+    solver: object = "daqp"
+    solver_options: dict = field(default_factory=dict)
+    formulation: Optional[str] = None
+    compile: bool = False
+    obstacle_slots: int = 16
+    min_slots: Slots = field(default_factory=dict)
+    standstill: float = 0.02
+    standstill_probe: float = 0.1
+    standstill_iterations: int = 3
+    ipopt: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        check_number("horizon", self.horizon, integer=True, at_least=1)
+        for f in ("position_weight", "terminal_weight", "rate_weight", "slack_quadratic",
+                  "slack_linear", "slack_max", "standstill", "standstill_probe"):
+            check_number(f, getattr(self, f), at_least=0)
+        w = np.atleast_1d(np.asarray(self.input_weight, dtype=float))
+        if not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise ValueError(f"input_weight must be finite and >= 0, got {self.input_weight!r}")
+        n = self.standstill_iterations
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+            raise ValueError(f"standstill_iterations must be an integer >= 0, got {n!r}")
+        if self.constraint not in CONSTRAINT_FORMS:
+            raise ValueError(f"constraint must be one of {CONSTRAINT_FORMS}, got {self.constraint!r}")
+        if isinstance(self.solver, str) and self.solver not in qp_solver_names():
+            raise ValueError(f"solver {self.solver!r} is unknown; known: {', '.join(qp_solver_names())}")
+        check_number("obstacle_slots", self.obstacle_slots, integer=True, at_least=1)
+        self.min_slots = check_slots("min_slots", self.min_slots)
+        for kind in self.min_slots:
+            obstacle_kind(kind)  # an unknown kind: one line naming the known ones
+        if not isinstance(self.solver_options, dict):
+            raise ValueError(f"solver_options must be a dict, got {self.solver_options!r}")
+        if self.formulation is not None and self.formulation not in FORMULATIONS:
+            raise ValueError(f"formulation must be one of {FORMULATIONS}, got {self.formulation!r}")
+
+
+@dataclass
+class MPCStep:
+    """What one control step returns. Times in milliseconds (``time.perf_counter``):
+    ``setup_ms`` everything before the solver is entered (parameters, data evaluation, the
+    back-end's ``update`` and warm start), ``solve_ms`` the solver call alone, ``total_ms`` the
+    whole ``MPC.step`` (setup, solve and the plan read out of the solution). ``parts_ms`` splits a
+    solved step's total into ``parameters`` (state checks, the parameter vector, the obstacle
+    slots), ``data`` (the QP data function; 0 for the NLP), ``update`` (the back-end's update and
+    warm start), ``solve`` and ``plan`` (inputs, plan and slacks read out)."""
+
+    u: np.ndarray
+    plan: np.ndarray            # predicted positions (N + 1, 2), the current one first
+    inputs: np.ndarray          # planned inputs (N, n_u)
+    slack_shared: float
+    slacks: np.ndarray          # eps_k, (N,)
+    status: Status
+    iterations: int
+    setup_ms: float
+    solve_ms: float
+    total_ms: float
+    parts_ms: dict = field(default_factory=dict)  # a solved step: see _PARTS
+
+    @property
+    def slack_active(self) -> bool:
+        return self.slack_shared + float(self.slacks.max(initial=0.0)) > _SLACK_ACTIVE
+
+    @property
+    def failed(self) -> bool:
+        return Status(self.status).failed
+
+
+class QPData(NamedTuple):
+    """The QP of one step as the back-end gets it: min 1/2 w'Pw + q'w s.t. l <= Aw <= u, with P
+    the upper triangle (scipy CSC) and w = [vec(U), vec(Z), eps_s, eps]."""
+
+    P: sp.csc_matrix
+    q: np.ndarray
+    A: sp.csc_matrix
+    l: np.ndarray
+    u: np.ndarray
+
+
+def _buffered(fn: ca.Function):
+    """Zero-copy evaluation of a CasADi Function into numpy arrays (``Function.buffer``)."""
+    buf, evaluate = fn.buffer()
+    args = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+    outs = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+    for i, a in enumerate(args):
+        buf.set_arg(i, memoryview(a))  # type: ignore[call-arg, arg-type]  # the stubs miss this overload
+    for i, o in enumerate(outs):
+        buf.set_res(i, memoryview(o))  # type: ignore[call-arg, arg-type]
+    return args, outs, evaluate, buf
+
+
+class _NotBuilt(Exception):
+    """The C compiler is missing or failed (already logged)."""
+
+
+def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str], Any], fallback: Any):
+    """``functions`` as C code (CasADi ``CodeGenerator``) compiled to a shared library, cached in
+    ``$KCPMPC_CACHE/compiled`` under the hash of the generated code, and ``load(path)`` of it
+    (``external`` of a function, ``nlpsol`` of an NLP's functions); ``fallback`` when no
+    compiler works. Built at -O1: as fast as -O2 on the MPC's data function (0.020 ms hot,
+    0.044 ms with cold caches, dynamic_sequence), in about half the build time.
+
+    A cached library is loaded only when verified, so a library planted in the cache is never
+    loaded: the directory (created 0700), the library and its sidecar ``<name>.sha256`` must
+    belong to this user and be writable by no one else, and the sidecar, written atomically after
+    a build by this code, must hold the library's SHA-256. Anything else is rebuilt. (Whoever can
+    write as this user can also run code as this user; nothing protects against that.) The build
+    happens in the cache directory itself, so the final rename never crosses file systems; a
+    cache that cannot be used is warned about and the library is built in a private temporary
+    directory and loaded from there."""
+    from ..core import OutputError, atomic_path, atomic_write, cache_root
+
+    cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+    for fn in functions:
+        cg.add(fn)
+    code = cg.dump()
+    root = cache_root() / "compiled"
+    stem = f"{name}_{hashlib.sha256(code.encode()).hexdigest()[:16]}"
+    lib, sidecar = root / f"{stem}.so", root / f"{stem}.sha256"
+
+    def private(path: Path) -> bool:
+        st = path.stat()
+        return st.st_uid == os.getuid() and not st.st_mode & 0o022
+
+    def build(out: Path) -> bool:
+        compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+        if compiler is None:
+            log.warning("no C compiler found; the MPC uses CasADi's virtual machine")
+            return False
+        src = out.with_suffix(".c")
+        try:
+            src.write_text(code)
+            proc = subprocess.run([compiler, "-O1", "-shared", "-fPIC", "-o", str(out), str(src)],
+                                  capture_output=True, text=True)
+        finally:
+            src.unlink(missing_ok=True)
+        if proc.returncode != 0:
+            log.warning("compiling %s failed (%s); using CasADi's virtual machine", name,
+                        proc.stderr.strip().splitlines()[-1:] or proc.returncode)
+        return proc.returncode == 0
+
+    try:
+        root.mkdir(mode=0o700, parents=True, exist_ok=True)
+        if not private(root):
+            raise OutputError(f"{root} is not private to this user")
+        if lib.is_file() and sidecar.is_file() and private(lib) and private(sidecar) and \
+                sidecar.read_text().strip() == hashlib.sha256(lib.read_bytes()).hexdigest():
+            return load(str(lib))
+        try:
+            with atomic_path(lib, 0o600) as tmp:
+                if not build(tmp):
+                    raise _NotBuilt
+        except _NotBuilt:
+            return fallback
+        with atomic_write(sidecar, permissions=0o600) as f:
+            f.write(hashlib.sha256(lib.read_bytes()).hexdigest() + "\n")
+        return load(str(lib))
+    except (OSError, OutputError) as exc:
+        log.warning("the compiled-function cache %s is not usable (%s); building privately", root, exc)
+    with tempfile.TemporaryDirectory() as private_dir:  # 0700; loaded before it is removed
+        out = Path(private_dir) / f"{stem}.so"
+        return load(str(out)) if build(out) else fallback
+
+
+def _pattern(sparsity: ca.Sparsity, diagonal: bool = False) -> sp.csc_matrix:
+    """A scipy CSC matrix with CasADi's sparsity and placeholder values (OSQP keeps every
+    structural entry, so later ``update``s of the nonzeros line up; CasADi and scipy both store
+    column-compressed with sorted rows, hence the same nonzero order)."""
+    rows, cols = sparsity.get_triplet()
+    values = np.where(np.array(rows) == np.array(cols), 1.0, 1e-3) if diagonal else np.ones(len(rows))
+    M = sp.csc_matrix((values, (rows, cols)), shape=sparsity.shape)
+    if not (np.array_equal(M.indices, sparsity.row()) and np.array_equal(M.indptr, sparsity.colind())):
+        raise RuntimeError("sparsity order of CasADi and scipy differ")
+    return M
+
+
+def _csc(M) -> sp.csc_matrix:
+    """A CasADi DM as a scipy CSC matrix with the same sparsity (structural zeros kept)."""
+    M = ca.DM(M)
+    s = M.sparsity()
+    return sp.csc_matrix((np.asarray(M.nonzeros(), float), np.array(s.row()), np.array(s.colind())),
+                         shape=M.shape)
+
+
+_NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")  # IPOPT's
+_IPOPT_STATUS = {"Solve_Succeeded": Status.SOLVED, "Solved_To_Acceptable_Level": Status.SOLVED_INACCURATE,
+                 "Infeasible_Problem_Detected": Status.FALLBACK_INFEASIBLE,
+                 "Maximum_Iterations_Exceeded": Status.FALLBACK_MAX_ITER}
+
+
+@dataclass(frozen=True)
+class _Slots:
+    """The MPC's slots of one kind: the problem's ``group``, the obstacles' positions in the MPC's
+    list (``index``), their parameters (M, n) for the group's size and anchors (M, 2), and an
+    empty slot's parameters and translation."""
+
+    group: SlotGroup
+    index: np.ndarray
+    params: np.ndarray
+    anchors: np.ndarray
+    inert_params: np.ndarray
+    inert_move: np.ndarray
+
+    def padded(self, params: np.ndarray, moves: np.ndarray) -> np.ndarray:
+        """The group's parameter vector from the slotted obstacles' parameters (k, n) and
+        translations (N, k, 2), the slots beyond them filled with inert obstacles."""
+        K, k = self.group.count, len(params)
+        f = np.broadcast_to(self.inert_params, (K, len(self.inert_params))).copy()
+        f[:k] = params
+        m = np.broadcast_to(self.inert_move, (moves.shape[0], K, 2)).copy()
+        m[:, :k] = moves
+        return np.concatenate([f.ravel(), m.ravel()])
+
+
+class MPC:
+    """Koopman MPC for one task: a model, the obstacles' shapes, the workspace and a robot radius.
+
+    ``step(x, reference, t)`` is the one call per control step; it never raises on a solver
+    problem: it applies the shifted previous plan (or the system's stop input) and counts it.
+    ``delta`` is the tightening margin Delta, a number or one per horizon step; an infinite margin
+    means "stop safely". ``backend`` is the QP back-end (None for the NLP).
+    """
+
+    def __init__(self, model, system, obstacles: Sequence = (), workspace: Optional[Workspace] = None,
+                 radius: float = 0.0, delta=0.0, settings: Optional[MPCSettings] = None):
+        check_is_fitted(model, name="model")
+        if (model.n_x_, model.n_u_) != (system.n_x, system.n_u):
+            raise ValueError(f"model has state/input sizes ({model.n_x_}, {model.n_u_}), the system "
+                             f"{system.name} ({system.n_x}, {system.n_u})")
+        if not (np.isfinite(radius) and radius >= 0):
+            raise ValueError(f"radius must be a finite number >= 0, got {radius!r}")
+        self.model, self.system = model, system
+        self.settings = s = settings or MPCSettings()
+        self.obstacles = list(obstacles)
+        self.obstacle_set = ObstacleSet(self.obstacles)
+        self.workspace = workspace
+        self.radius = float(radius)
+        self.dt = system.dt
+        N, p, m = s.horizon, model.lift_dim_, model.n_u_
+        self.N, self.p, self.m = N, p, m
+        self.qp = s.constraint == "halfspace"
+        self.backend: Any = make_qp_solver(s.solver, s.solver_options) if self.qp else None
+        self._warm_start = bool(getattr(self.backend, "uses_warm_start", True))
+        self.formulation = s.formulation or (getattr(self.backend, "formulation", "sparse")
+                                             if self.qp else "sparse")
+        if self.formulation not in FORMULATIONS:
+            raise ValueError(f"the QP solver's formulation must be one of {FORMULATIONS}, "
+                             f"got {self.formulation!r}")
+        self.condensed = self.formulation == "condensed"
+        self._slots_setup()
+        self.problem = shared_problem(model, system, [g.group for g in self._slots], workspace,
+                                      self.radius, s, s.constraint, self.condensed)
+        self.n_w = self.problem.n_w
+        self._pos = list(system.position_indices)
+        self._lead = self.dt * np.arange(1, N + 1)
+        self._zero_slacks = np.zeros(1 + N)
+        self._static = not any(ob.moving for ob in self.obstacles)
+        self._centres = self.obstacle_set.reference_points
+        self._plan_fn: Any = None if self.qp else _buffered(self.problem.plan)
+        self._x_shape, self._ref_shapes = (model.n_x_,), ((2,), (N, 2))
+        ends = np.cumsum([0, model.n_x_, N * m, 2 * N, m, N, self.problem.n_theta])
+        self._theta_at = [slice(a, b) for a, b in zip(ends[:-1], ends[1:])]
+        self.set_delta(delta)
+        if self.qp:
+            self._build_qp()
+            self._theta_buf = self._qp_args[0]  # the parameters are written where CasADi reads
+        else:
+            self._build_nlp()
+            self._theta_buf = np.zeros(self.problem.n_theta)
+        if self._fixed_slots:
+            self._fixed_views()
+        self.reset()
+
+    # -- settings that change between steps ------------------------------------------------
+    def set_delta(self, delta) -> None:
+        d = np.asarray(delta, dtype=float)
+        if d.ndim == 0:
+            d = np.full(self.N, float(d))
+        if d.shape != (self.N,) or np.any(np.isnan(d)) or np.any(d < 0):
+            raise ValueError(f"delta must be a number >= 0 or {self.N} of them, got {delta!r}")
+        self.delta = d
+        self._delta_finite = bool(np.isfinite(d).all())
+
+    def reset(self) -> None:
+        """Forget the previous plan and the solver's adapted state (the QP back-end is set up
+        anew): a new run starts as a fresh controller would, whether or not the MPC is reused."""
+        self._w: Any = None       # the previous solution, None before the first step
+        self._y: Any = None       # its duals
+        self._lam_x: Any = None   # the NLP's bound multipliers
+        self._u_prev = np.zeros(self.m)
+        self.failures = 0
+        if self.qp:
+            self.backend.setup(self._P0, np.zeros(self.n_w), self._A0, self._lo_const, self._hi_const)
+
+    # -- the two forms ----------------------------------------------------------------------------
+    def _build_qp(self) -> None:
+        qp = self.problem.qp_data()
+        self._qp = qp
+        self._lo_const, self._hi_const = qp.lo.copy(), qp.hi.copy()
+        # a back-end that holds the safety rows only to a tolerance (OSQP's eps_abs) gets them
+        # tightened by it, so that a plan at the tolerance still keeps Delta
+        tol = float(getattr(self.backend, "tolerance", 0.0))
+        self._lo_const[qp.n_dyn:qp.n_dyn + qp.n_safe] += tol
+        self._A0 = _pattern(qp.data.sparsity_out("A"))
+        self._P0 = _pattern(qp.data.sparsity_out("P"), diagonal=True)
+        if not qp.p_varies:  # the constant Hessian's numbers, once
+            self._P0.data[:] = np.asarray(qp.data(np.zeros(self.problem.n_theta))[3].nonzeros(), float)
+        data, codegen = qp.data, qp.codegen
+        layout = getattr(self.backend, "layout", None)
+        if layout is not None:  # the back-end's own arrays computed with the data
+            lay = layout(qp.data.sparsity_out("P"), qp.data.sparsity_out("A"),
+                         self._lo_const.copy(), self._hi_const.copy())
+            for i in range(lay.n_out()):
+                if not lay.sparsity_out(i).is_dense():
+                    raise ValueError(f"a QP back-end's layout output {lay.name_out(i)!r} must be dense")
+            data, codegen = qp.composed(lay)
+        fn = data
+        if self.settings.compile:
+            fn = _compiled(data.name(), [codegen], lambda path: ca.external(data.name(), path), data)
+        self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = _buffered(fn)
+        # the layout's outputs as CasADi's (column-major) matrices, views of the output buffers
+        self._layout_views = None if layout is None else [
+            o.reshape(fn.size2_out(i), fn.size1_out(i)).T if fn.size2_out(i) > 1 else o
+            for i, o in enumerate(self._qp_outs[:-2])]
+
+    def _build_nlp(self) -> None:
+        _, self._lbg, self._ubg, self._lbw, self._ubw = self.problem.nlp()
+        # tuned for the warm-started MPC (measured on dynamic_sequence: mu_init 1e-5 took 3.8 ms
+        # per step at the median, 1e-3 7.2 ms, adaptive mu 7.1 ms; tol 1e-4 changed nothing)
+        opts: Dict[str, Any] = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+                "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4, "ipopt.max_iter": 200,
+                "ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
+                "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.mu_init": 1e-5,
+                "ipopt.linear_solver": "mumps"}
+        opts.update({k if k.startswith("ipopt.") else f"ipopt.{k}": v for k, v in self.settings.ipopt.items()})
+        self._nlp = self.problem.nlp_solver(opts)
+        if self.settings.compile:  # IPOPT's functions compiled and cached like the QP's data
+            # (dynamic_sequence, loaded machine: 10.8 -> 8.9 ms a step, the same solutions; the
+            # rest is IPOPT itself)
+            functions = [self._nlp.oracle()] + [self._nlp.get_function(f) for f in _NLP_FUNCTIONS]
+            self._nlp = _compiled("mpc_nlp", functions,
+                                  lambda path: ca.nlpsol("mpc_nlp", "ipopt", path, opts), self._nlp)
+
+    # -- one control step ------------------------------------------------------------------------
+    def _unpack(self, w):
+        """Inputs (N, m), lifted states (N, p) or (0, p) when condensed, eps_s, eps (N,)."""
+        N, m = self.N, self.m
+        U = w[:m * N].reshape(N, m)
+        Z = w[m * N:-(N + 1)].reshape(-1, self.p)
+        return U, Z, float(w[-(N + 1)]), w[-N:]
+
+    def _inputs(self, x, reference):
+        """Checked state and reference ((2,) or (N, 2), as given); raises on wrong shapes."""
+        x = np.asarray(x, dtype=float)
+        ref = np.asarray(reference, dtype=float)
+        if x.shape != self._x_shape or ref.shape not in self._ref_shapes:
+            raise ValueError(f"step needs x of shape ({self.model.n_x_},) and a reference of shape "
+                             f"(2,) or ({self.N}, 2), got {x.shape} and {ref.shape}")
+        return x, ref
+
+    def _theta(self, x, ref, t, obstacles=None, ubar=None) -> Tuple[np.ndarray, np.ndarray]:
+        """The inputs to linearise along (``ubar``, by default the shifted previous ones) and the
+        parameters, stacked as CasADi's column-major ``vec``: a row-major (N, n) array ravelled
+        equals vec of its (n, N) transpose. Obstacles move with their measured velocity over the
+        horizon. Both are views of one preallocated vector (the QP data function's input
+        buffer), valid until the next call."""
+        N, m = self.N, self.m
+        theta, (x_at, u_at, r_at, p_at, d_at, s_at) = self._theta_buf, self._theta_at
+        theta[x_at] = x
+        ub = theta[u_at]
+        if ubar is not None:
+            ub[:] = ubar
+        elif self._w is None:
+            ub[:] = 0.0
+        else:  # the previous inputs shifted one step, the last one repeated
+            ub[:-m] = self._w[m:m * N]
+            ub[-m:] = self._w[m * (N - 1):m * N]
+        theta[r_at].reshape(N, 2)[:] = ref
+        theta[p_at] = self._u_prev
+        theta[d_at] = self.delta
+        if self._fixed_slots:
+            self._move_fixed_slots(t, obstacles)
+        else:
+            theta[s_at] = self._obstacle_params(x, t, obstacles)
+        return ub, theta
+
+    # -- the obstacle slots -------------------------------------------------------------------
+    def _slots_setup(self) -> None:
+        """``obstacle_slots`` slots per kind, or fewer when there are fewer obstacles, but at
+        least ``min_slots``: the slots beyond the obstacles hold inert ones. When every obstacle
+        has a slot of its own, the slots are fixed for good."""
+        ob, most, least = self.obstacle_set, self.settings.obstacle_slots, self.settings.min_slots
+        if ob.others:
+            other = type(self.obstacles[ob.others[0]]).__name__
+            raise ValueError(f"the MPC needs obstacles of registered kinds, got {other}")
+        groups = {g.kind.shape: g for g in ob.groups}
+        self._slots: List[_Slots] = []
+        for shape in sorted(set(groups) | set(least)):
+            g = groups.get(shape)
+            kind = g.kind if g is not None else obstacle_kind(shape)
+            n = 0 if g is None else len(g.index)
+            count = max(min(n, most), least.get(shape, (0, 0))[0])
+            if count == 0:
+                continue
+            size = max(0 if g is None else g.size, least.get(shape, (0, 0))[1], kind.min_slot_size)
+            members = [] if g is None else [self.obstacles[i] for i in g.index]
+            params = (g.params if g is not None and size == g.size else
+                      np.array([o.pack(size) for o in members], dtype=float).reshape(n, kind.param_count(size)))
+            index = np.zeros(0, dtype=int) if g is None else g.index
+            anchors = np.zeros((0, 2)) if g is None else g.anchors
+            self._slots.append(_Slots(SlotGroup(kind, count, size), index, params, anchors,
+                                      *kind.inert(size)))
+        self._fixed_slots = all(s.group.count >= len(s.index) for s in self._slots)
+
+    def _fixed_views(self) -> None:
+        """Fixed slots: the parameters and inert slots' numbers are written into the parameter
+        vector once; ``_move_fixed_slots`` then writes only the translations (N, n, 2) of the
+        slotted obstacles, through views of the vector."""
+        N = self.N
+        slots = self._theta_buf[self._theta_at[5]]
+        self._slot_moves = []
+        start = 0
+        for s in self._slots:
+            n_params = s.group.count * s.group.kind.param_count(s.group.size)
+            block = slots[start:start + n_params + 2 * N * s.group.count]
+            block[:] = s.padded(s.params, np.zeros((N, len(s.index), 2)))
+            self._slot_moves.append(block[n_params:].reshape(N, s.group.count, 2)[:, :len(s.index)])
+            start += len(block)
+        # a slot's translation is the obstacle's displacement plus its anchor
+        self._anchors = np.array([o.anchor for o in self.obstacles], dtype=float).reshape(-1, 2)
+        self._moved = False  # static obstacles: written once, on the first step
+
+    def _move_fixed_slots(self, t, obstacles) -> None:
+        """Every obstacle in a slot of its own: its translation at each plan step, moved with its
+        velocity (constant, as measured)."""
+        if self._static and self._moved and (obstacles is None or all(
+                a is b for a, b in zip(obstacles, self.obstacles))):
+            return
+        now, velocity = self._motion(t, obstacles)
+        moves = (now + self._anchors) + self._lead[:, None, None] * velocity  # (N, M, 2)
+        for s, view in zip(self._slots, self._slot_moves):
+            view[:] = moves[:, s.index]
+        self._moved = True
+
+    def _motion(self, t, obstacles):
+        """Each obstacle's displacement from its built shape now and its velocity (M, 2): from
+        the measured obstacles (in the built order and shapes), else the motion model at t."""
+        if obstacles is None:
+            off = self.obstacle_set.predicted_offsets(t, np.array([0.0, 1.0]))
+            return off[0], off[1] - off[0]
+        if len(obstacles) != len(self.obstacles):
+            raise ValueError(f"step: {len(obstacles)} measured obstacles, the MPC was built for "
+                             f"{len(self.obstacles)}")
+        # a snapshot's present: its reference point, and its velocity (velocity_at(0))
+        now = np.array([o.reference_point for o in obstacles], dtype=float).reshape(-1, 2)
+        velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
+        return now - self._centres, velocity
+
+    def _obstacle_params(self, x, t, obstacles) -> np.ndarray:
+        """More obstacles than slots: the slots' parameters, the nearest obstacles of each kind
+        (smallest signed distance, the kind's ``stacked_distance``, to the measured position now
+        or to the previous plan, at each plan step's predicted obstacle position), moved with
+        their velocity over the horizon (constant, as measured), ravelled in the order of
+        ``MPCProblem``'s parameters."""
+        now, velocity = self._motion(t, obstacles)
+        moves = now[None] + self._lead[:, None, None] * velocity[None]  # (N, M, 2)
+        # distance of each obstacle to the robot now and to the previous plan, step by step
+        # (the shifted plan is where this step's half-spaces are taken)
+        P = x[self._pos][None]
+        off = now[None]
+        if self._w is not None:
+            P = np.vstack([P, self._plan[1:], self._plan[-1:]])
+            off = np.concatenate([off, moves])
+        parts = []
+        for s in self._slots:
+            sel = np.arange(len(s.index))
+            if s.group.count < len(s.index):
+                rel = P[:, None] - (s.anchors + off[:, s.index])
+                d = s.group.kind.stacked_distance(rel, s.params, s.group.size).min(axis=0)
+                sel = np.sort(np.argpartition(d, s.group.count - 1)[:s.group.count])
+            parts.append(s.padded(s.params[sel], s.anchors[sel] + moves[:, s.index[sel]]))
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    def qp_data(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
+                obstacles: Optional[Sequence] = None) -> QPData:
+        """The QP that ``step(x, reference, t, obstacles)`` would hand the back-end now (after
+        the same tightening), without solving it or changing the controller's state: the one
+        linearised along the shifted previous plan (from a standing plan the step solves
+        ``standstill_iterations`` QPs linearised along a probe instead, ``_step_standstill``)."""
+        if not self.qp:
+            raise ValueError("qp_data needs the halfspace (QP) form")
+        x, ref = self._inputs(x, reference)
+        q, A, minus_g0, P = self._qp.data(self._theta(x, ref, t, obstacles)[1])[:4]
+        minus_g0 = np.asarray(minus_g0).ravel()
+        return QPData(_csc(P), np.asarray(q).ravel(), _csc(A), self._lo_const + minus_g0,
+                      self._hi_const + minus_g0)
+
+    def step(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
+             obstacles: Optional[Sequence] = None) -> MPCStep:
+        """Solve the MPC at state ``x`` toward ``reference`` ((2,) or (N, 2)) at time ``t``.
+
+        ``obstacles``: the obstacles as measured now (a ``Plant``'s snapshots, in the order and
+        with the shapes the MPC was built with); their positions and velocities replace the
+        built-in motion model evaluated at ``t``."""
+        t_start = time.perf_counter()
+        x, ref = self._inputs(x, reference)
+        if not self._delta_finite:
+            return self._stop(x, Status.STOP_INFINITE_MARGIN, t_start)
+        if not (np.isfinite(x).all() and np.isfinite(ref).all()):
+            return self._fallback(x, Status.FALLBACK_NAN_INPUT, "a non-finite state or reference",
+                                  t_start, 0.0)
+        if self.settings.standstill_iterations and self._stands_still(x):
+            return self._step_standstill(x, ref, t, obstacles, t_start)
+        return self._solve(x, *self._theta(x, ref, t, obstacles), t_start)
+
+    def _solve(self, x, ubar, theta, t_start=0.0) -> MPCStep:
+        self._t_parameters = self._t_data = time.perf_counter()
+        if self.qp:
+            return self._step_qp(x, theta, t_start)
+        return self._step_nlp(x, ubar, theta, t_start)
+
+    def _stands_still(self, x) -> bool:
+        """No previous plan, or one that keeps every position within ``standstill`` of x."""
+        if self._w is None:
+            return True
+        d = self._plan - x[self._pos]
+        return bool(np.hypot(d[:, 0], d[:, 1]).max() < self.settings.standstill)
+
+    def _step_standstill(self, x, ref, t, obstacles, t_start) -> MPCStep:
+        """The step from a standing plan: a few sequential QPs from a probing linearisation.
+
+        Linearised along a plan that stands still, the bilinear model z+ = A z + B u +
+        sum_i u_i H_i z loses the products of inputs: d z+ = (A + sum_i ubar_i H_i) dz + (B +
+        [H_i zbar]) du has no term du_i H_i dz, so turning (omega) has no predicted effect on
+        where driving (v) takes the robot. Wherever driving straight ahead or back does not bring
+        the robot nearer its waypoint (wedged beside an obstacle, the waypoint to the side), the
+        QP's optimum is then to stand, step after step: a deadlock without a collision, a slack
+        or a solver failure (measured on a 10 x 5 grid of circles: 1,200 steps standing 2 mm from a
+        circle). So: linearise along a probing plan that moves (``standstill_probe``), solve,
+        re-linearise along the solution at the same state, ``standstill_iterations`` solves in
+        all; the last one is the step. Plans that move are linearised along as before.
+
+        The probe's half-spaces are taken along the probing plan, which may run into an obstacle
+        (a car at low speed beside a circle, the probe driving forward): the sequential QPs can
+        then buy their way through with the slacks (measured on random dense grids, bicycle,
+        ``benchmarks/dense.py``: 3 of 8 static grids brushed a circle by 2-4 cm with the slack
+        active, none with the standstill iterations off). So a result that uses the slack (or a
+        failed solve) is not applied: the step is then the ordinary one, linearised along the
+        shifted previous plan."""
+        s, N = self.settings, self.N
+        lo, hi = self.system.u_lower, self.system.u_upper
+        ubar = np.tile((lo + hi) / 2 + s.standstill_probe * (hi - lo) / 2, N)
+        u_prev, w, y = self._u_prev.copy(), self._w, self._y
+        plan: Any = getattr(self, "_plan", None)
+        for _ in range(s.standstill_iterations):
+            self._u_prev = u_prev  # each solve's rate penalty is against the applied input
+            step = self._solve(x, *self._theta(x, ref, t, obstacles, ubar), t_start)
+            if step.failed or step.slack_active:
+                break
+            ubar = step.inputs.ravel()
+        else:
+            return step
+        self._u_prev, self._w, self._y, self._plan = u_prev, w, y, plan
+        return self._solve(x, *self._theta(x, ref, t, obstacles), t_start)
+
+    def _step_qp(self, x, theta, t_start) -> MPCStep:
+        self._qp_eval()  # theta is the function's input buffer (``_theta``)
+        self._t_data = time.perf_counter()
+        backend = self.backend
+        if self._layout_views is not None:
+            backend.update_layout(*self._layout_views)
+        else:
+            q, Ax, minus_g0, Px = self._qp_outs[:4]
+            backend.update(q=q, l=self._lo_const + minus_g0, u=self._hi_const + minus_g0,
+                           Px=Px if self._qp.p_varies else None, Ax=Ax)
+        if self._w is not None and self._warm_start:
+            backend.warm_start(self._shift_w(self._w), self._y)
+        t_setup = time.perf_counter()
+        try:
+            res = backend.solve()
+            status = res.status if type(res.status) is Status else Status(res.status)
+        except Exception as exc:  # a user's back-end may raise anything: fall back, never raise
+            res, status = None, Status.FALLBACK_NUMERICAL
+            detail = f"{type(exc).__name__}: {exc}"
+        t_solve = time.perf_counter()
+        if res is not None and status.ok and not np.isfinite(res.x).all():
+            status = Status.FALLBACK_NUMERICAL
+        if not status.ok:
+            detail = detail if res is None else f"QP solver status {status.value}"
+            return self._fallback(x, status, detail, t_start, 1e3 * (t_solve - t_setup), t_setup)
+        self._w, self._y = np.array(res.x, dtype=float), np.array(res.y, dtype=float)
+        return self._result(x, theta, status, int(res.iterations), t_start, t_setup, t_solve)
+
+    def _step_nlp(self, x, ubar, theta, t_start) -> MPCStep:
+        args = dict(p=theta, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
+        if self._w is None:  # first step: start from the rolled-out plan
+            zbar = np.asarray(self.problem.rollout(x, ubar.reshape(self.N, self.m).T))
+            zb = np.zeros(0) if self.condensed else zbar[:, 1:].T.ravel()
+            args["x0"] = np.concatenate([ubar, zb, np.zeros(1 + self.N)])
+        else:
+            args.update(x0=self._shift_w(self._w), lam_g0=self._y, lam_x0=self._lam_x)
+        t_setup = time.perf_counter()
+        try:
+            sol = self._nlp(**args)
+            stats = self._nlp.stats()
+            status = _IPOPT_STATUS.get(str(stats.get("return_status")), Status.FALLBACK_NUMERICAL)
+            detail = f"IPOPT {stats.get('return_status')}"
+            w: Any = np.asarray(sol["x"]).ravel()
+        except RuntimeError as exc:  # IPOPT evaluation errors
+            status, stats, w, detail = Status.FALLBACK_NUMERICAL, {}, None, f"IPOPT error: {exc}"
+        t_solve = time.perf_counter()
+        if status.ok and not np.all(np.isfinite(w)):
+            status = Status.FALLBACK_NUMERICAL
+        if not status.ok:
+            return self._fallback(x, status, detail, t_start, 1e3 * (t_solve - t_setup), t_setup)
+        self._w = w
+        self._y = np.asarray(sol["lam_g"]).ravel()
+        self._lam_x = np.asarray(sol["lam_x"]).ravel()
+        return self._result(x, theta, status, int(stats.get("iter_count", 0)), t_start, t_setup, t_solve)
+
+    def _shift_w(self, w):
+        """The previous solution shifted one step (the warm start); slacks start at zero."""
+        N, p, m = self.N, self.p, self.m
+        parts = [w[m:m * N], w[m * (N - 1):m * N]]
+        if not self.condensed:
+            z = w[m * N:m * N + p * N]
+            parts += [z[p:], z[-p:]]
+        return np.concatenate(parts + [self._zero_slacks])
+
+    def _result(self, x, theta, status, iterations, t_start, t_setup, t_solve) -> MPCStep:
+        U, _, eps_s, eps = self._unpack(self._w)
+        if self.qp:  # the positions' affine map came with the step's data
+            G, g = self._qp_outs[-2:]
+            positions = G.reshape(self.n_w, -1).T @ self._w + g
+        else:
+            (w_arg, theta_arg), (positions,), evaluate, _ = self._plan_fn
+            w_arg[:], theta_arg[:] = self._w, theta
+            evaluate()
+        plan = np.empty((self.N + 1, 2))
+        plan[0] = x[self._pos]
+        plan[1:] = positions.reshape(self.N, 2)
+        self._plan = plan[1:].copy()
+        u = self.system.clip_input(U[0])
+        self._u_prev = u
+        t_end = time.perf_counter()
+        marks = (t_start, self._t_parameters, self._t_data, t_setup, t_solve, t_end)
+        parts = {k: 1e3 * (b - a) for k, a, b in zip(_PARTS, marks[:-1], marks[1:])}
+        return MPCStep(u=u, plan=plan, inputs=U.copy(), slack_shared=max(eps_s, 0.0),
+                       slacks=np.maximum(eps, 0.0), status=status, iterations=iterations,
+                       setup_ms=1e3 * (t_setup - t_start), solve_ms=1e3 * (t_solve - t_setup),
+                       total_ms=1e3 * (t_end - t_start), parts_ms=parts)
+
+    def _fallback(self, x, status, detail, t_start, solve_ms, t_setup=None) -> MPCStep:
+        """Safe fallback: the next input of the shifted previous plan, else the stop input."""
+        self.failures += 1
+        log.warning("MPC step failed (%s, %s); applying the %s", status.value, detail,
+                    "shifted previous plan" if self._w is not None else "stop input")
+        if self._w is not None:
+            self._w = self._shift_w(self._w)
+            U = self._unpack(self._w)[0]
+            u = self.system.clip_input(U[0])
+            self._plan = np.vstack([self._plan[1:], self._plan[-1:]])
+            plan = np.vstack([x[self._pos], self._plan])
+        else:
+            u = self._stop_input(x)
+            plan = np.full((self.N + 1, 2), np.nan)
+            U = np.tile(u, (self.N, 1))
+        self._u_prev = u
+        t_setup = t_setup or time.perf_counter()
+        return MPCStep(u=u, plan=plan, inputs=U, slack_shared=0.0, slacks=np.zeros(self.N),
+                       status=status, iterations=0, setup_ms=1e3 * (t_setup - t_start),
+                       solve_ms=solve_ms, total_ms=1e3 * (time.perf_counter() - t_start))
+
+    def _stop_input(self, x) -> np.ndarray:
+        """The system's stop input, or zero clipped to the bounds when that is not a finite
+        (n_u,) vector (a non-finite measured state): never poisons the next step's u_prev."""
+        try:
+            u = np.asarray(self.system.stop_input(x), dtype=float)
+        except (ValueError, TypeError, ArithmeticError):
+            u = np.full(self.m, np.nan)
+        if u.shape != (self.m,) or not np.all(np.isfinite(u)):
+            u = self.system.clip_input(np.zeros(self.m))
+        return u
+
+    def _stop(self, x, status, t_start) -> MPCStep:
+        u = self._stop_input(x)
+        self._u_prev = u
+        self._w = None
+        ms = 1e3 * (time.perf_counter() - t_start)
+        return MPCStep(u=u, plan=np.full((self.N + 1, 2), np.nan), inputs=np.tile(u, (self.N, 1)),
+                       slack_shared=0.0, slacks=np.zeros(self.N), status=status, iterations=0,
+                       setup_ms=ms, solve_ms=0.0, total_ms=ms)

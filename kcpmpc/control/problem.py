@@ -1,0 +1,415 @@
+"""The MPC problem of the paper (eq. 6 with the softened constraints 7-8), written once in CasADi.
+
+    min  sum_k w_k ||C_p z_k - r_k||^2 + ||u_k||_R^2 + ||u_k - u_{k-1}||_Rd^2
+         + S (eps_s^2 + sum_k eps_k^2) + rho (eps_s + sum_k eps_k)
+    s.t. z_{k+1} = A_k z_k + B_k u_k + d_k          (the lifted model, linearised along the
+                                                     previous plan: exact for a linear lift)
+         h_j(C_p z_k) + eps_s + eps_k >= Delta_k     (every obstacle j and the workspace)
+         u_min <= u_k <= u_max,  eps >= 0,  eps_s + eps_k <= eps_max
+
+The QP and the NLP are this one problem; they differ only in the safety function h:
+
+* ``halfspace``: h_j(p) = sd_j(pbar_k) + grad sd_j(pbar_k)' (p - pbar_k), the first-order
+  expansion of the same signed distance at the previous plan's position pbar_k (shifted by one
+  step). The signed distance to a convex obstacle is convex, so this half-space a'p + c
+  (||a|| = 1) is a lower bound of it everywhere and tight at pbar_k: the convex feasible set of
+  Liu et al. 2018, the same half-space as ``Obstacle.halfspace``. The problem is then a convex QP.
+* ``nonlinear``: h_j(p) = the exact signed distance to obstacle j.
+
+The bilinear model z+ = A z + B u + sum_i u_i H_i z is linearised (by CasADi's Jacobians of the
+model's step function) along the previous plan shifted by one step, rolled out from the measured
+state: a time-varying linear model, still one QP per step. The slack structure (one shared slack
+eps_s, one per step eps_k, quadratic plus L1 penalty, bounded) follows Zeilinger et al. 2014.
+
+``MPCProblem`` holds the expressions (the cost and the safety rows written once in the plan's
+positions, ``_positions_cost_safety``); ``qp_data`` derives the QP's sparse data (P, q, A, l, u)
+as one CasADi function of the parameters (for the condensed form from the condensing's structure),
+``nlp`` the NLP for ``nlpsol``. Decision variables
+w = [vec(U), vec(Z), eps_s, eps] (Z empty when condensed); parameters
+theta = [x, vec(ubar), vec(ref), u_prev, delta, then per slot group vec(params), vec(translations)]:
+the obstacles enter through a fixed number of slots per kind (``SlotGroup``: the kind, its count
+and its slot size), each slot the kind's parameters (``Obstacle.pack``) and its translation per
+step (the predicted motion), that the MPC fills every step; the safety function of a slot is the
+kind's ``casadi_distance`` (one row per convex piece).
+"""
+from __future__ import annotations
+
+import hashlib
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Optional, Sequence, Tuple, Type
+
+import casadi as ca
+import numpy as np
+
+from ..world import Obstacle, Workspace
+
+__all__ = ["MPCProblem", "QPStructure", "SlotGroup", "shared_problem", "CONSTRAINT_FORMS",
+           "FORMULATIONS"]
+
+CONSTRAINT_FORMS = ("halfspace", "nonlinear")
+FORMULATIONS = ("condensed", "sparse")
+#: the settings that enter the problem's expressions (the rest choose back-ends and behaviour)
+PROBLEM_SETTINGS = ("horizon", "position_weight", "terminal_weight", "input_weight", "rate_weight",
+                    "slack_quadratic", "slack_linear", "slack_max")
+#: problems kept by ``shared_problem`` per process (least recently used dropped first)
+SHARED_PROBLEMS = 16
+_SHARED: "OrderedDict[str, MPCProblem]" = OrderedDict()
+
+
+@dataclass(frozen=True)
+class SlotGroup:
+    """``count`` slots of one obstacle kind, each holding ``kind.param_count(size)`` parameters
+    (``size`` the kind's slot size key: a polygon's edge count) and a translation per step."""
+
+    kind: Type[Obstacle]
+    count: int
+    size: int
+
+    def distance(self) -> ca.Function:
+        """The kind's CasADi signed distance as a function (p, params) -> rows."""
+        p, f = ca.SX.sym("p", 2), ca.SX.sym("f", self.kind.param_count(self.size))
+        return ca.Function(f"h_{self.kind.shape}", [p, f], [self.kind.casadi_distance(p, f, self.size)])
+
+
+@dataclass
+class QPStructure:
+    """The QP of a step: ``data`` maps theta to (q, A, minus_g0, P, G, g) nonzeros (A and P sparse
+    with the sparsity of ``data``'s outputs, P the upper triangle; the plan's positions
+    [p_1; ...; p_N] = G w + g, G dense column-major), as a straight-line SX function for CasADi's
+    virtual machine; ``codegen`` is the same function to generate C code from
+    (``MPCSettings(compile=True)``); the rows' bounds are l = lo + minus_g0, u = hi + minus_g0.
+    Rows: dynamics (``n_dyn``, equalities), safety (``n_safe``, from row ``n_dyn``), slack sums
+    (N), variable bounds as identity rows.
+
+    Both are ``assemble(theta, *condense(theta))``: ``condense`` (the condensed form; None for
+    the sparse one) is an MX graph of loops and calls, ``assemble`` a straight-line SX function
+    (see ``MPCProblem._condensed_data``). ``composed(post)`` gives both for the outputs
+    ``post(q, A, minus_g0, P)`` (a back-end's ``layout``) followed by G, g."""
+
+    condense: Optional[ca.Function]
+    assemble: ca.Function
+    lo: np.ndarray
+    hi: np.ndarray
+    n_dyn: int
+    n_safe: int
+    p_varies: bool
+
+    def __post_init__(self):
+        self._composed: "OrderedDict[str, Tuple[ca.Function, ca.Function]]" = OrderedDict()
+        self.data, self.codegen = self.composed(None)
+
+    def composed(self, post: Optional[ca.Function]) -> Tuple[ca.Function, ca.Function]:
+        """(straight-line SX function, function for code generation) of theta -> the outputs of
+        ``post`` applied to (q, A, minus_g0, P), then G and g; ``post`` None keeps the six. Kept
+        for an equal ``post`` (by its serialisation: the MPCs of one problem and back-end share
+        them)."""
+        try:
+            key = "" if post is None else post.serialize()
+        except RuntimeError:  # a function that cannot be serialised (a callback): not kept
+            return self._compose(post)
+        if key not in self._composed:
+            self._composed[key] = self._compose(post)
+            while len(self._composed) > SHARED_PROBLEMS:
+                self._composed.popitem(last=False)
+        return self._composed[key]
+
+    def _compose(self, post: Optional[ca.Function]) -> Tuple[ca.Function, ca.Function]:
+        a = self.assemble
+        args = [ca.SX.sym(a.name_in(i), a.sparsity_in(i)) for i in range(a.n_in())]
+        outs: list = list(a(*args))
+        names = a.name_out()
+        if post is not None:
+            outs = [*post(*outs[:4]), *outs[4:]]
+            names = [*post.name_out(), *names[4:]]
+        tail = ca.Function("qp_data" if self.condense is None else "qp_assemble", args, outs,
+                           a.name_in(), names, {"cse": True})
+        if self.condense is None:
+            return tail, tail
+        theta = ca.MX.sym("theta", self.condense.sparsity_in(0))
+        codegen = ca.Function("qp_data", [theta], list(tail(theta, *self.condense(theta))),
+                              ["theta"], names)
+        return codegen.expand(), codegen
+
+
+class MPCProblem:
+    """The symbolic problem for a model, its system, obstacles, workspace and robot radius.
+
+    ``constraint`` picks the safety function (``halfspace`` or ``nonlinear``), ``condensed``
+    whether the lifted states are eliminated. Everything else is shared by the two forms.
+    """
+
+    def __init__(self, model, system, slots: Sequence[SlotGroup], workspace: Optional[Workspace],
+                 radius: float, settings, constraint: str, condensed: bool):
+        s = settings
+        N, p, m = s.horizon, model.lift_dim_, model.n_u_
+        self.N, self.p, self.m, self.condensed = N, p, m, condensed
+        fns = model.casadi_functions()
+        F = fns["step"]
+        zs, us = ca.SX.sym("z", p), ca.SX.sym("u", m)
+        zn = F(zs, us)
+        # one step of the model and its Jacobians: z+ = f(z, u), A = df/dz, B = df/du
+        lin = ca.Function("lin", [zs, us], [zn, ca.jacobian(zn, zs), ca.jacobian(zn, us)])
+
+        U = ca.SX.sym("U", m, N)
+        Z = ca.SX.sym("Z", p, 0 if condensed else N)
+        eps_s = ca.SX.sym("eps_s")
+        eps = ca.SX.sym("eps", N)
+        w = ca.vertcat(ca.vec(U), ca.vec(Z), eps_s, eps)
+
+        x_meas = ca.SX.sym("x", model.n_x_)  # the measured state
+        ubar = ca.SX.sym("ubar", m, N)       # the previous plan's inputs, shifted one step
+        ref = ca.SX.sym("ref", 2, N)
+        u_prev = ca.SX.sym("u_prev", m)
+        delta = ca.SX.sym("delta", N)
+        # the obstacle slots, filled every step: per kind the shapes' parameters and their
+        # translations per step (the predicted motion)
+        groups = [(g, ca.SX.sym(f"{g.kind.shape}_params", g.kind.param_count(g.size), g.count),
+                   ca.SX.sym(f"{g.kind.shape}_moves", 2 * g.count, N)) for g in slots]
+        params = [x_meas, ubar, ref, u_prev, delta] + [q for _, f, t in groups for q in (f, t)]
+        # lift the measurement and roll the shifted plan out from it: z_0..z_N (Algorithm 1, l. 7)
+        z0 = fns["lift"](x_meas)
+        zbar = ca.horzcat(z0, F.mapaccum(N)(z0, ubar))
+        self.rollout = ca.Function("rollout", [x_meas, ubar], [zbar])
+
+        Cp = ca.DM(model.C_[list(system.position_indices)])
+        self._lin, self._lift, self._Cp = lin, fns["lift"], Cp
+        # the plan's positions [p_1 .. p_N] and the shifted plan's [pbar_1 .. pbar_N] as symbols:
+        # the cost and the safety rows are written once in them (``_positions_cost_safety``),
+        # then given the positions of the lifted model's rollout
+        P = ca.SX.sym("pos", 2, N)
+        Pbar = ca.SX.sym("pbar", 2, N)
+        res, safe = self._positions_cost_safety(P, Pbar, U, eps_s, eps, ref, u_prev, delta, groups,
+                                                 workspace, radius, settings, constraint)
+        self._P_sym, self._Pbar_sym, self._res_sym, self._safe_sym = P, Pbar, res, safe
+        dyn, pos = [], []
+        z_prev = z0
+        for k in range(N):
+            fk, Ak, Bk = lin(zbar[:, k], ubar[:, k])
+            dk = fk - ca.mtimes(Ak, zbar[:, k]) - ca.mtimes(Bk, ubar[:, k])
+            z_next = ca.mtimes(Ak, z_prev) + ca.mtimes(Bk, U[:, k]) + dk
+            if condensed:
+                z_prev = z_next
+            else:
+                dyn.append(Z[:, k] - z_next)
+                z_prev = Z[:, k]
+            pos.append(ca.mtimes(Cp, z_prev))
+        positions = ca.horzcat(*pos)
+        self.residuals, self.g_safe = ca.substitute([res, safe], [P, Pbar],
+                                                     [positions, ca.mtimes(Cp, zbar[:, 1:])])
+        self.linear = ca.vertcat(ca.DM.zeros(m * N + Z.numel()), ca.DM.ones(1 + N) * s.slack_linear)
+        J = ca.sumsqr(self.residuals) + ca.dot(self.linear, w)
+        self.g_dyn = ca.vertcat(*dyn) if dyn else ca.SX(0, 1)
+        self.g_slack = eps_s + eps  # <= eps_max
+        self.w, self.J = w, J
+        self.theta = ca.vertcat(*[ca.vec(q) for q in params])
+        self.n_w = int(w.numel())
+        self.n_theta = int(self.theta.numel())
+        self.slack_max = s.slack_max
+        self.positions = ca.vec(positions)  # [p_1; ...; p_N]
+        self.plan = ca.Function("plan", [w, self.theta], [self.positions])
+        nz = Z.numel()
+        self.lbw = np.concatenate([np.tile(system.u_lower, N), np.full(nz, -np.inf), np.zeros(1 + N)])
+        self.ubw = np.concatenate([np.tile(system.u_upper, N), np.full(nz, np.inf), np.full(1 + N, np.inf)])
+        self._qp: Optional[QPStructure] = None
+        self._solvers: dict = {}
+
+    @staticmethod
+    def _positions_cost_safety(P, Pbar, U, eps_s, eps, ref, u_prev, delta, groups, workspace,
+                               radius, settings, constraint):
+        """The weighted residuals of the cost (J = ||res||^2 + lin'w) and the safety rows
+        h + eps_s + eps_k - Delta_k (>= 0), in the positions P = [p_1 .. p_N] and the shifted
+        plan's Pbar (the half-spaces' expansion points); ``groups``: (slot group, its parameters
+        (n, count), its translations (2 count, N)) symbols."""
+        s, N = settings, P.shape[1]
+        R = np.broadcast_to(np.asarray(s.input_weight, dtype=float), (U.shape[0],))
+        res = []
+        for k in range(N):
+            wk = s.terminal_weight if k == N - 1 else s.position_weight
+            res += [np.sqrt(wk) * (P[:, k] - ref[:, k]), np.sqrt(R) * U[:, k],
+                    np.sqrt(s.rate_weight) * (U[:, k] - (u_prev if k == 0 else U[:, k - 1]))]
+        res.append(np.sqrt(s.slack_quadratic) * ca.vertcat(eps_s, eps))
+
+        # the safety function: exact (nonlinear) or its expansion at the shifted plan (half-space);
+        # the only place where the two forms differ
+        shapes = []
+        for g, params, moves in groups:
+            ps, fs = ca.SX.sym("p", 2), ca.SX.sym("f", params.shape[0])
+            h = g.distance()(ps, fs) - radius
+            fn = ca.Function(f"h_{g.kind.shape}", [ps, fs], [h, ca.jacobian(h, ps)])
+            shapes.append((fn, params, moves))
+        safety = []
+        for k in range(N):
+            pk, pbar = P[:, k], Pbar[:, k]
+            hk = []
+            for h, params, moves in shapes:
+                for j in range(params.shape[1]):
+                    shift = moves[2 * j:2 * j + 2, k]
+                    if constraint == "nonlinear":
+                        hk.append(h(pk - shift, params[:, j])[0])
+                    else:
+                        h0, jac = h(pbar - shift, params[:, j])
+                        hk.append(h0 + ca.mtimes(jac, pk - pbar))
+            if workspace is not None:  # a box: exact and linear in both forms
+                Aw, cw = workspace.halfspaces(radius)
+                hk.append(ca.mtimes(ca.DM(Aw), pk) + ca.DM(cw))
+            safety.append((ca.vertcat(*hk) if hk else ca.SX(0, 1)) + eps_s + eps[k] - delta[k])
+        return ca.vertcat(*res), ca.vertcat(*safety)
+
+    def qp_data(self) -> QPStructure:
+        """The QP's sparse data from the expressions (exact: the problem is quadratic in w with
+        the half-space safety function), as one function of theta, with the bounds as identity
+        rows. Derived once per problem (the sparse form's Jacobians cost seconds); its arrays are
+        read-only."""
+        if self._qp is None:
+            self._qp = self._derive_qp()
+        return self._qp
+
+    def _derive_qp(self) -> QPStructure:
+        n = self.n_w
+        lbw, ubw, w = self.lbw, self.ubw, self.w
+        bounded = np.flatnonzero(np.isfinite(lbw) | np.isfinite(ubw))
+        if self.condensed:
+            condense, assemble, P_varies = self._condensed_data(bounded)
+        else:
+            g = ca.vertcat(self.g_dyn, self.g_safe, self.g_slack, w[bounded.tolist()])
+            Ajac = ca.jacobian(g, w)
+            # J = ||r||^2 + lin'w with r = Jr w + r0: P = 2 Jr'Jr, q = 2 Jr'r0 + lin; cheaper
+            # than CasADi's Hessian
+            zero = ca.DM.zeros(n)
+            Jr = ca.jacobian(self.residuals, w)
+            r0 = ca.substitute(self.residuals, w, zero)
+            P = ca.triu(2 * ca.mtimes(Jr.T, Jr))
+            q = 2 * ca.mtimes(Jr.T, r0) + self.linear
+            g0 = ca.substitute(g, w, zero)
+            # the plan's positions are affine in w too: read out of the solution as G w + g
+            G = ca.densify(ca.jacobian(self.positions, w))
+            g_plan = ca.substitute(self.positions, w, zero)
+            condense, assemble = None, ca.Function("qp_data", [self.theta], [q, Ajac, -g0, P, G, g_plan],
+                                                   ["theta"], ["q", "A", "minus_g0", "P", "G", "g"])
+            P_varies = ca.depends_on(P, self.theta)
+        nd, ns, N = int(self.g_dyn.numel()), int(self.g_safe.numel()), self.N
+        lo = np.concatenate([np.zeros(nd), np.zeros(ns), np.full(N, -np.inf), lbw[bounded]])
+        hi = np.concatenate([np.zeros(nd), np.full(ns, np.inf), np.full(N, self.slack_max), ubw[bounded]])
+        lo.flags.writeable = hi.flags.writeable = False
+        return QPStructure(condense, assemble, lo, hi, nd, ns, bool(P_varies))
+
+    def _condensed_data(self, bounded: np.ndarray) -> Tuple[ca.Function, ca.Function, bool]:
+        """The condensed QP's data as (condense, assemble, P varies), built from the structure
+        rather than by differentiating the rolled-out expressions (the same numbers, to rounding;
+        the test suite checks them against those Jacobians).
+
+        The positions are affine in the inputs: p = pbar + G (vec U - vec ubar), pbar = C_p zbar
+        the shifted plan's, with the blocks G_kj = C_p A_k ... A_{j+1} B_j (j <= k) of the model
+        linearised along it (the condensing of Borrelli, Bemporad and Morari 2017, sec. 8.2), taken
+        backward from C_p (2 x p rows, half the products of the forward recursion). The cost's
+        residuals and the safety rows are affine in (p, w) (``_positions_cost_safety``), their
+        coefficients in p functions of theta and pbar only; composed with p = G w + g they give
+        P = 2 Jr'Jr, q, A and g0.
+
+        ``condense`` (theta -> the inputs' blocks of G, zbar_1..zbar_N) is an MX graph: the
+        rollout and the Jacobians one ``mapaccum`` loop, the condensing one small function called
+        N (N + 1) / 2 times; ``assemble`` (theta, G's blocks, zbar -> q, A, minus_g0, P, G, g) is
+        straight-line. Compiled at -O1 (with DAQP's layout, dynamic_sequence, N = 10), the step's
+        data costs 0.020 ms hot and 0.044 ms with cold caches and builds in 3 s, against 0.022
+        and 0.102 ms and 7 s for the whole problem inlined (790 kB of code, which must come from
+        memory at every step)."""
+        N, m, p, n, nx = self.N, self.m, self.p, self.n_w, int(self.rollout.nnz_in(0))
+        w, vecP, vecPbar = self.w, ca.vec(self._P_sym), ca.vec(self._Pbar_sym)
+        zero_pw = [ca.DM.zeros(vecP.shape), ca.DM.zeros(n)]
+        # the cost and the safety rows: coefficients of p (theta and pbar) and of w (constant)
+        Jr_P, Jr_w = (ca.evalf(ca.jacobian(self._res_sym, v)) for v in (vecP, w))
+        Js_w = ca.evalf(ca.jacobian(self._safe_sym, w))
+        r0, s0 = ca.substitute([self._res_sym, self._safe_sym], [vecP, w], zero_pw)
+        local = ca.Function("qp_local", [self.theta, vecPbar],
+                            [ca.jacobian(self._safe_sym, vecP), s0, r0])
+
+        theta = ca.MX.sym("theta", self.n_theta)
+        x, ubar = theta[:nx], ca.reshape(theta[nx:nx + m * N], m, N)
+        Zbar, A_all, B_all = self._lin.mapaccum(N)(self._lift(x), ubar)  # z_1..z_N, A_k, B_k
+        R, Bp = ca.SX.sym("R", 2, p), self._lin.sparsity_out(2)
+        A_s, B_s = ca.SX.sym("A", self._lin.sparsity_out(1)), ca.SX.sym("B", Bp)
+        back = ca.Function("qp_back", [R, A_s, B_s], [ca.mtimes(R, B_s), ca.mtimes(R, A_s)])
+        blocks = [[ca.MX(2, m) for _ in range(N)] for _ in range(N)]
+        for k in range(N):
+            Rk = ca.MX(self._Cp)
+            for j in range(k, -1, -1):
+                blocks[k][j], Rk = back(Rk, A_all[:, j * p:(j + 1) * p], B_all[:, j * m:(j + 1) * m])
+        GU = ca.blockcat(blocks)
+        condense = ca.Function("qp_condense", [theta], [GU, Zbar], ["theta"], ["G_U", "zbar"])
+
+        th, Gs, Zs = ca.SX.sym("theta", self.n_theta), ca.SX.sym("G_U", GU.sparsity()), ca.SX.sym("zbar", Zbar.shape)
+        G = ca.horzcat(Gs, ca.SX(2 * N, n - m * N))
+        pbar = ca.vec(ca.mtimes(self._Cp, Zs))
+        g = pbar - ca.mtimes(Gs, th[nx:nx + m * N])
+        Js_P, s0, r0 = local(th, pbar)
+        Jr = ca.mtimes(Jr_P, G) + Jr_w
+        P = ca.triu(2 * ca.mtimes(Jr.T, Jr))
+        q = 2 * ca.mtimes(Jr.T, ca.mtimes(Jr_P, g) + r0) + self.linear
+        rest = ca.evalf(ca.jacobian(ca.vertcat(self.g_slack, w[bounded.tolist()]), w))
+        A = ca.vertcat(ca.mtimes(Js_P, G) + Js_w, rest)
+        minus_g0 = ca.vertcat(-(ca.mtimes(Js_P, g) + s0), ca.DM.zeros(rest.shape[0]))
+        assemble = ca.Function("qp_assemble", [th, Gs, Zs], [q, A, minus_g0, P, ca.densify(G), g],
+                               ["theta", "G_U", "zbar"], ["q", "A", "minus_g0", "P", "G", "g"])
+        # P varies when it depends on theta or zbar, or on G and G on theta (not: a linear model)
+        varies = ca.depends_on(P, ca.vertcat(th, ca.vec(Zs))) or (
+            ca.depends_on(P, ca.vec(Gs)) and ca.depends_on(GU, theta))
+        return condense, assemble, varies
+
+    def nlp(self):
+        """(problem dict for ``nlpsol``, lbg, ubg, lbw, ubw)."""
+        g = ca.vertcat(self.g_dyn, self.g_safe, self.g_slack)
+        nd, ns, N = int(self.g_dyn.numel()), int(self.g_safe.numel()), self.N
+        lbg = np.concatenate([np.zeros(nd), np.zeros(ns), np.full(N, -np.inf)])
+        ubg = np.concatenate([np.zeros(nd), np.full(ns, np.inf), np.full(N, self.slack_max)])
+        return {"x": self.w, "p": self.theta, "f": self.J, "g": g}, lbg, ubg, self.lbw, self.ubw
+
+    def nlp_solver(self, opts: dict) -> ca.Function:
+        """IPOPT (``nlpsol``) on ``nlp()``'s problem with ``opts``, created once per problem and
+        options (a second or more each); the Function keeps no state between calls."""
+        key = repr(sorted(opts.items()))
+        if key not in self._solvers:
+            self._solvers[key] = ca.nlpsol("mpc_nlp", "ipopt", self.nlp()[0], opts)
+        return self._solvers[key]
+
+
+def _fingerprint(model, system, slots, workspace, radius, settings, constraint, condensed) -> Optional[str]:
+    """A digest of everything ``MPCProblem`` reads: the model's CasADi lift and step (serialised:
+    their structure and every number in them), its position readout, the system's input bounds,
+    the slots, the workspace's half-spaces, the radius, the problem's settings and its form. None
+    when a function cannot be serialised (a callback, say): such a problem is not shared."""
+    fns = model.casadi_functions()
+    try:
+        parts = [fns["lift"].serialize(), fns["step"].serialize()]
+    except RuntimeError:
+        return None
+    h = hashlib.sha256()
+    for part in parts:
+        h.update(part.encode())
+    arrays = [np.asarray(model.C_, float)[list(system.position_indices)], np.asarray(system.u_lower, float),
+              np.asarray(system.u_upper, float)]
+    arrays += list(workspace.halfspaces(radius)) if workspace is not None else []
+    arrays += [np.asarray(getattr(settings, k), float) for k in PROBLEM_SETTINGS]
+    for a in arrays:
+        h.update(repr(a.shape).encode() + np.ascontiguousarray(a, dtype=float).tobytes())
+    for g in slots:  # each kind by its distance function's structure and numbers
+        h.update(repr((g.kind.shape, int(g.count), int(g.size))).encode() + g.distance().serialize().encode())
+    h.update(repr((float(radius), constraint, bool(condensed), workspace is None)).encode())
+    return h.hexdigest()
+
+
+def shared_problem(model, system, slots: Sequence[SlotGroup], workspace: Optional[Workspace],
+                   radius: float, settings, constraint: str, condensed: bool) -> MPCProblem:
+    """``MPCProblem(...)`` built once per process for equal arguments (see ``_fingerprint``): the
+    calibration's closed-loop runs, a sweep's runs and repeated ``MPC`` objects of one model and
+    task share the expressions and the QP data function instead of rebuilding them (seconds each).
+    The problem holds no per-run state."""
+    key = _fingerprint(model, system, slots, workspace, radius, settings, constraint, condensed)
+    problem = _SHARED.pop(key, None) if key is not None else None
+    if problem is None:
+        problem = MPCProblem(model, system, slots, workspace, radius, settings, constraint, condensed)
+    if key is not None:
+        _SHARED[key] = problem
+        while len(_SHARED) > SHARED_PROBLEMS:
+            _SHARED.popitem(last=False)
+    return problem

@@ -1,0 +1,24 @@
+"""Building blocks every layer uses: validation, atomic writes, JSON, parallel maps, progress, the protocols and the status vocabulary.
+
+Modules: validation, atomic, jsonsafe, parallel, progress, protocols, status.
+"""
+from .validation import (NotFittedError, check_array, check_choice, check_is_fitted, check_model_fits,
+                         check_number, check_point, check_points, check_vector, is_number, show)
+from .atomic import (OutputError, atomic_path, atomic_write, cache_root, check_writable, clean_stale, code_digest,
+                     exclusive, package_digest)
+from .jsonsafe import (loads, nesting_depth, value_depth)
+from .parallel import (TaskError, add_parallel_arguments, check_jobs, dask_cluster, installed_kcpmpc, one_thread,
+                       parallel_map)
+from .progress import (ProgressMonitor, TERMINATIONS)
+from .protocols import (ControlStep, Controller, Lift, MarginController, Model, Observation, Plant, QPBackend,
+                        QPResult, Reference)
+from .status import (Status)
+
+__all__ = ['NotFittedError', 'check_array', 'check_choice', 'check_is_fitted', 'check_model_fits',
+           'check_number', 'check_point', 'check_points', 'check_vector', 'is_number', 'show', 'OutputError',
+           'atomic_path', 'atomic_write', 'cache_root', 'check_writable', 'clean_stale', 'code_digest',
+           'exclusive', 'package_digest', 'loads', 'nesting_depth', 'value_depth', 'TaskError',
+           'add_parallel_arguments', 'check_jobs', 'dask_cluster', 'installed_kcpmpc', 'one_thread',
+           'parallel_map', 'ProgressMonitor', 'TERMINATIONS', 'ControlStep', 'Controller', 'Lift',
+           'MarginController', 'Model', 'Observation', 'Plant', 'QPBackend', 'QPResult', 'Reference',
+           'Status']

@@ -1,0 +1,44 @@
+"""The one vocabulary of outcomes of a control step and of a QP back-end (``Status``).
+
+It sits in the core layer because everything above speaks it: a QP back-end's result
+(``kcpmpc.control.qp``), an MPC step (``kcpmpc.control.mpc``), any controller's ``ControlStep``
+(``kcpmpc.core.protocols``) and the closed loop's termination (``kcpmpc.loop.closedloop``).
+"""
+from __future__ import annotations
+
+import enum
+
+__all__ = ["Status"]
+
+
+class Status(str, enum.Enum):
+    """The one vocabulary of outcomes, for a QP back-end's result, an MPC step and any
+    controller's step (``kcpmpc.core.protocols.ControlStep``).
+
+    A back-end returns ``SOLVED``, ``SOLVED_INACCURATE`` or one of the ``FALLBACK_*`` reasons; on
+    any of the latter the MPC applies its fallback input and the step carries that status. The
+    MPC adds ``FALLBACK_NAN_INPUT`` (a non-finite state or reference) and ``STOP_INFINITE_MARGIN``
+    (the margin is infinite: the stop input, not a failure). Members compare equal to their
+    string values (``Status.SOLVED == "solved"``) and are written as them in JSON. A controller
+    without a solver reports ``SOLVED``; a failed step (``failed``) is counted in
+    ``RunResult.solver_failures``.
+    """
+
+    SOLVED = "solved"
+    SOLVED_INACCURATE = "solved_inaccurate"
+    FALLBACK_INFEASIBLE = "fallback_infeasible"
+    FALLBACK_MAX_ITER = "fallback_max_iter"
+    FALLBACK_NUMERICAL = "fallback_numerical"
+    FALLBACK_NAN_INPUT = "fallback_nan_input"
+    STOP_INFINITE_MARGIN = "stop_infinite_margin"
+
+    @property
+    def ok(self) -> bool:
+        return self in (Status.SOLVED, Status.SOLVED_INACCURATE)
+
+    @property
+    def failed(self) -> bool:
+        return self.value.startswith("fallback_")
+
+    def __str__(self) -> str:
+        return self.value

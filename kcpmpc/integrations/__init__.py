@@ -1,0 +1,15 @@
+"""Other simulators: IR-SIM worlds, plants and behaviours.
+
+Modules: irsim, irsim_run.
+"""
+from .irsim import (IRSimError, IRSimPlant, IRSimSystem, IRSimWorld, KINEMATICS, irsim_system, is_world,
+                    list_worlds, load_world, random_world_spec, record_data, replayed_obstacles, require_irsim,
+                    world_from_dict, world_path)
+from .irsim_run import (ALL_CONTROLLERS, IRSimBehaviour, PEERS, calibrate_world, calibration_worlds,
+                        model_from_file, peer_applies, result_dict, run_world, world_controller, world_model)
+
+__all__ = ['IRSimError', 'IRSimPlant', 'IRSimSystem', 'IRSimWorld', 'KINEMATICS', 'irsim_system', 'is_world',
+           'list_worlds', 'load_world', 'random_world_spec', 'record_data', 'replayed_obstacles',
+           'require_irsim', 'world_from_dict', 'world_path', 'ALL_CONTROLLERS', 'IRSimBehaviour', 'PEERS',
+           'calibrate_world', 'calibration_worlds', 'model_from_file', 'peer_applies', 'result_dict',
+           'run_world', 'world_controller', 'world_model']

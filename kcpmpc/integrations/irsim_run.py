@@ -1,0 +1,312 @@
+"""kcpmpc and its peers on IR-SIM worlds: the learned model of a world's robot, its closed-loop
+calibration on random IR-SIM worlds, IR-SIM's own behaviours as controllers, and one harness that
+runs every controller on a world with IR-SIM as the judge.
+
+Controllers: kcpmpc's ``rg``, ``soft`` and ``nlp``, the distance-based CBF-QP filter ``cbf``
+(``kcpmpc.control.controllers``), and IR-SIM's own behaviours ``dash`` and ``rvo`` (``IRSimBehaviour``:
+IR-SIM's functions computing the command from what the controller observes), every one run by
+the one closed loop (``kcpmpc.loop.closedloop.run``) on an ``IRSimPlant``. Every run of a world starts
+from the same IR-SIM world with the same seed, and every result is judged the same way: a step
+collides when IR-SIM flags a collision, the exact clearance of the robot disc to an obstacle's
+current shape is negative, or the disc leaves the world box.
+
+With IR-SIM installed, ``dash`` and ``rvo`` are also registered controllers
+(``kcpmpc.control.controllers.register_controller``) for kcpmpc's scenarios where their kinematics fit:
+a unicycle scenario is IR-SIM's diff drive; a bicycle scenario is refused (its input is an
+acceleration, IR-SIM's car takes a speed).
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import math
+from typing import Any, List, Optional, Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike
+from tqdm.auto import tqdm
+
+from .. import __version__
+from ..pipeline import cached_model, code_fingerprint, model_key
+from ..pipeline import CALIBRATION_STEPS, Calibration, calibrators, common_slots, horizon_errors
+from ..loop import RunResult, run
+from ..control import (MPC_CONTROLLERS, CBFController, controller_names, make_controller,
+                          register_controller)
+from ..control import CBFQP
+from .irsim import IRSimPlant, IRSimWorld, random_world_spec, record_data, world_from_dict
+from ..models.lifting import LIFT_NAMES, fit_model, load_model
+from ..control import MPCSettings
+from ..core import ControlStep, Controller, Model, Observation
+from ..planning import ReferenceGenerator
+from ..world import Scenario
+from ..core import check_model_fits
+
+__all__ = ["PEERS", "ALL_CONTROLLERS", "IRSimBehaviour", "peer_applies", "world_controller",
+           "world_model", "model_from_file", "calibrate_world", "calibration_worlds", "run_world",
+           "result_dict"]
+
+PEERS = ("cbf", "dash", "rvo")
+ALL_CONTROLLERS = MPC_CONTROLLERS + PEERS
+_BEHAVIOURS = {"dash": ("diff", "omni", "acker"), "rvo": ("diff", "omni")}  # IR-SIM's registry
+#: the reference generator's look-ahead in seconds of the robot's top speed: its default 0.8 m
+#: is for 1 m/s, an omni robot goes sqrt(2) m/s diagonally (one quick model on omni_moving:
+#: 12.7 s to the goal with 0.8 m, 8.2 s with 1.4 m; diff_static: 9.6 s with 0.8 m, 10.0 s with 1 m)
+LOOKAHEAD_S = 0.8
+#: IR-SIM's ``radius_extend``: the disc of an object in its RVO is its radius plus this [m]
+RVO_EXTEND = 0.1
+
+
+def peer_applies(world: IRSimWorld, controller: str) -> bool:
+    """Whether a controller can drive the world's robot (IR-SIM has no ``rvo`` for a car)."""
+    return world.kinematics in _BEHAVIOURS.get(controller, (world.kinematics,))
+
+
+def _bounding_disc(obstacle) -> tuple:
+    """(centre, radius) of the disc about an obstacle's centre that contains it, from its
+    scenario-file record (a circle's radius, else the farthest vertex)."""
+    centre = np.asarray(obstacle.center_at(0.0), dtype=float)
+    record = obstacle.to_dict()
+    if "radius" in record:
+        return centre, float(record["radius"])
+    vertices = np.asarray(record["vertices"], dtype=float)
+    return centre, float(np.max(np.linalg.norm(vertices - centre, axis=1)))
+
+
+class IRSimBehaviour:
+    """IR-SIM's behaviour ``dash`` (straight to the goal) or ``rvo`` (reciprocal velocity
+    obstacles, van den Berg et al. 2008) as a controller: IR-SIM's own functions
+    (``irsim.lib.behavior.behavior_methods``: ``DiffDash``, ``OmniDash``, ``AckerDash``,
+    ``DiffRVO``, ``OmniRVO``) with IR-SIM's default parameters, given the measured state, the
+    current target and the obstacles as measured now (their discs about their centres widened by
+    ``RVO_EXTEND``, with their measured velocities), and the command clipped to the velocity
+    limits and, with ``acce``, to IR-SIM's acceleration window about the previous command.
+    ``kinematics`` is IR-SIM's (``diff``, ``omni``, ``acker``); the input is IR-SIM's velocity
+    command."""
+
+    needs_model = False
+
+    def __init__(self, behaviour: str, kinematics: str, u_lower: ArrayLike, u_upper: ArrayLike,
+                 radius: float, dt: float, goal_threshold: float, acce: Optional[ArrayLike] = None,
+                 angle_tolerance: float = 0.1):
+        if kinematics not in _BEHAVIOURS.get(behaviour, ()):
+            raise ValueError(f"controller {behaviour}: IR-SIM has no {behaviour!r} behaviour for a "
+                             f"{kinematics} robot")
+        self.behaviour, self.kinematics = behaviour, kinematics
+        self.u_lower, self.u_upper = np.asarray(u_lower, float), np.asarray(u_upper, float)
+        self.radius, self.dt, self.goal_threshold = float(radius), float(dt), float(goal_threshold)
+        self.acce = None if acce is None or not np.all(np.isfinite(acce)) else np.asarray(acce, float)
+        self.angle_tolerance = float(angle_tolerance)
+        self._v = np.zeros(2)
+
+    @classmethod
+    def for_world(cls, behaviour: str, world: IRSimWorld) -> "IRSimBehaviour":
+        return cls(behaviour, world.kinematics, world.system.u_lower, world.system.u_upper,
+                   world.radius, world.dt, world.tolerance, acce=world.acce)
+
+    @classmethod
+    def for_scenario(cls, behaviour: str, scenario: Scenario) -> "IRSimBehaviour":
+        """The behaviour on a kcpmpc scenario: a unicycle is IR-SIM's diff drive (input
+        (v, omega)); any other system is refused."""
+        system = scenario.system
+        if system.name != "unicycle":
+            raise ValueError(f"controller {behaviour}: IR-SIM's behaviours drive a unicycle "
+                             f"(IR-SIM's diff drive), not the system {system.name!r}")
+        return cls(behaviour, "diff", system.u_lower, system.u_upper, scenario.agent_radius,
+                   system.dt, scenario.tolerance)
+
+    def reset(self) -> None:
+        self._v = np.zeros(2)
+
+    def _rvo(self, x: np.ndarray, goal: np.ndarray, obstacles: Sequence) -> np.ndarray:
+        from irsim.lib.behavior.behavior_methods import DiffRVO, OmniRVO
+        from irsim.util.util import vel_world2omni
+
+        th = float(x[2])
+        c, s = math.cos(th), math.sin(th)
+        if self.kinematics == "diff":
+            vxy = self._v[0] * np.array([c, s])
+            speed = (float(self.u_upper[0]),) * 2
+        else:
+            vxy = np.array([[c, -s], [s, c]]) @ self._v
+            speed = (float(self.u_upper[0]), float(self.u_upper[1]))
+        d = goal - x[:2]
+        bearing = math.atan2(d[1], d[0])
+        far = float(np.linalg.norm(d)) > self.goal_threshold
+        desired = (speed[0] * math.cos(bearing), speed[1] * math.sin(bearing)) if far else (0.0, 0.0)
+        state = [x[0], x[1], vxy[0], vxy[1], self.radius + RVO_EXTEND, *desired, th]
+        neighbours = []
+        for ob in obstacles:
+            centre, r = _bounding_disc(ob)
+            v = np.asarray(ob.velocity_at(0.0), dtype=float)
+            neighbours.append([centre[0], centre[1], v[0], v[1], r + RVO_EXTEND])
+        if self.kinematics == "diff":
+            return DiffRVO(state, neighbours)
+        return vel_world2omni(th, OmniRVO(state, neighbours))
+
+    def step(self, observation: Observation) -> ControlStep:
+        from irsim.lib.behavior.behavior_methods import AckerDash, DiffDash, OmniDash
+
+        x = np.asarray(observation.x, dtype=float)
+        goal = np.asarray(observation.target, dtype=float)
+        state, g = x[:3].reshape(3, 1), goal.reshape(2, 1)
+        top = np.abs(self.u_upper).reshape(2, 1)
+        if self.behaviour == "rvo":
+            vel = self._rvo(x, goal, observation.obstacles)
+        elif self.kinematics == "diff":
+            angular = math.inf if self.acce is None else float(self.acce[1])
+            vel = DiffDash(state, g, top, self.goal_threshold, self.angle_tolerance, angular, self.dt)
+        elif self.kinematics == "omni":
+            vel = OmniDash(state, g, top, self.goal_threshold)
+        else:
+            vel = AckerDash(state, g, top, self.goal_threshold, self.angle_tolerance)
+        lo, hi = self.u_lower, self.u_upper
+        if self.acce is not None:
+            lo, hi = np.maximum(lo, self._v - self.acce * self.dt), np.minimum(hi, self._v + self.acce * self.dt)
+        u = np.clip(np.asarray(vel, dtype=float).ravel(), lo, np.maximum(hi, lo))
+        self._v = u
+        return ControlStep(u=u, waypoint=goal)
+
+
+def _behaviour_factory(behaviour: str):
+    def factory(scenario: Scenario, model: Optional[Model] = None, **options: Any) -> IRSimBehaviour:
+        return IRSimBehaviour.for_scenario(behaviour, scenario)
+    factory.__doc__ = f"IR-SIM's {behaviour!r} behaviour on a kcpmpc scenario (``IRSimBehaviour``)."
+    return factory
+
+
+if importlib.util.find_spec("irsim") is not None:  # IR-SIM's behaviours, where it is installed
+    for _name in ("dash", "rvo"):
+        register_controller(_name, _behaviour_factory(_name), needs_model=False)
+
+
+def world_controller(world: IRSimWorld, controller: str, model: Optional[Model] = None,
+                     delta=0.0, settings: Optional[MPCSettings] = None) -> Controller:
+    """The controller ``controller`` for the world's robot: the CBF-QP with the robot's limits,
+    acceleration window and wheelbase, IR-SIM's behaviour, kcpmpc's MPC controllers with a
+    reference looking ``LOOKAHEAD_S`` seconds of the top speed ahead (see ``run_world``), or a
+    registered controller of the world's scenario."""
+    if not peer_applies(world, controller):
+        raise ValueError(f"IR-SIM has no {controller!r} behaviour for a {world.kinematics} robot")
+    if controller == "cbf":
+        wheelbase = world.wheelbase if world.kinematics == "acker" else 1.0
+        acce = world.acce if np.all(np.isfinite(world.acce)) else None
+        return CBFController(CBFQP(world.kinematics, world.system.u_lower.tolist(),
+                                   world.system.u_upper.tolist(), world.radius, world.dt,
+                                   acce=None if acce is None else acce.tolist(), wheelbase=wheelbase),
+                             world.system)
+    if controller in ("dash", "rvo"):
+        return IRSimBehaviour.for_world(controller, world)
+    options = {}
+    if controller in MPC_CONTROLLERS:
+        horizon = (settings or MPCSettings()).horizon * world.dt
+        options["reference_options"] = {"lookahead": LOOKAHEAD_S * world.max_speed,
+                                        "prediction_horizon": horizon}
+    return make_controller(controller, world.scenario, model, delta, settings, **options)
+
+
+# -- the model of a world's robot ----------------------------------------------------------------------
+def calibration_worlds(world: IRSimWorld, n: int, seed: int) -> List[IRSimWorld]:
+    """Random IR-SIM worlds like the task: its robot block, world box and step time, random
+    start, goal and obstacles (``random_world_spec``); never the task itself."""
+    rng = np.random.default_rng(seed)
+    box = {k: v for k, v in (world.spec.get("world") or {}).items()
+           if k in ("height", "width", "step_time", "offset", "collision_mode")}
+    return [world_from_dict(random_world_spec(rng, world.robot_spec, box, radius=world.radius),
+                            f"{world.name}-calibration-{seed}-{i}") for i in range(n)]
+
+
+def calibrate_world(model, world: IRSimWorld, n_worlds: int = 30, seed: int = 1000,
+                    controller: str = "rg", delta: float = 0.05, max_steps: int = CALIBRATION_STEPS,
+                    horizon: int = 10, progress: bool = True) -> Calibration:
+    """Algorithm 1, lines 3 to 5, on IR-SIM: the learned model under the deployment controller
+    on ``n_worlds`` random worlds like the task; the one-step and i-step-ahead position errors of
+    the recorded closed loops calibrate the margin (as ``kcpmpc.pipeline.calibration.calibrate``)."""
+    x_true, x_pred, multi = [], [], []
+    worlds = calibration_worlds(world, n_worlds, seed)
+    settings = MPCSettings(min_slots=common_slots([w.scenario for w in worlds]))  # one problem
+    for i, w in enumerate(tqdm(worlds, disable=not progress, desc="calibration runs (IR-SIM)")):
+        res = run_world(w, controller, model, delta=delta, seed=seed + i, max_steps=max_steps,
+                        settings=settings)
+        x_true.append(res.trajectory[1:])
+        x_pred.append(res.predictions)
+        multi.append(horizon_errors(model, res.trajectory, res.inputs, horizon, (0, 1)))
+    return Calibration(*calibrators(x_true, x_pred, multi, [0, 1], horizon))
+
+
+def world_model(world: IRSimWorld, lift: str = "bilinear", dim: Optional[int] = None, seed: int = 0,
+                n_episodes: int = 100, steps: int = 50, n_calibration: int = 30,
+                cache: bool = True, progress: bool = True):
+    """The default model of a world's robot, learned from data recorded in IR-SIM
+    (``record_data``) and calibrated in closed loop on random IR-SIM worlds like the task.
+
+    Cached like ``kcpmpc.pipeline.calibration.default_model`` (``kcpmpc.pipeline.cache``), under a key of the
+    robot block as written, the step time, the world box, the IR-SIM version, the lift and sizes,
+    the controller's settings and the code's fingerprint. Returns (model, calibration)."""
+    dim = world.system.lift_dim if dim is None else dim
+    task = {"version": __version__, "world": world.robot_key(), "n_calibration": n_calibration,
+            "controller": repr(MPCSettings()) + repr(ReferenceGenerator()), "code": code_fingerprint()}
+    key = model_key(task, lift, dim, seed, n_episodes, steps)
+
+    def build():
+        data = record_data(world, n_episodes, steps, seed=seed)
+        options = {name: {"progress": progress} if name.startswith("mlp") else {} for name in LIFT_NAMES}
+        model, report = fit_model(lift, world.system, data, dim, seed=seed, options=options)
+        calibration = calibrate_world(model, world, n_calibration, seed=seed + 1000, progress=progress)
+        return model, calibration, {"system": world.system.describe(),
+                                    "n_train": data.n_samples, "selection": report}
+
+    return cached_model(f"{world.system.name}-{lift}", key, build, Calibration.from_dict, cache)
+
+
+def model_from_file(path, world: IRSimWorld):
+    """(model, calibration) from a model file for this world's robot: the file's calibration,
+    or one made now on random IR-SIM worlds like the task."""
+    model, extra = load_model(path)
+    check_model_fits(model, world.system, str(path))
+    if "calibration" in extra:
+        return model, Calibration.from_dict(extra["calibration"])
+    return model, calibrate_world(model, world)
+
+
+# -- one run, any controller, judged by IR-SIM -------------------------------------------------------
+def _judged(res: RunResult, plant: IRSimPlant) -> RunResult:
+    """The run with IR-SIM's judgement: exact clearances, box clearances, collision flags."""
+    judged = np.array(plant.judged[:res.steps + 1], dtype=float).reshape(-1, 3)
+    clear, wall, flag = judged[:, 0], judged[:, 1], judged[:, 2] > 0
+    collisions = (clear[1:] < 0) | (wall[1:] < 0) | flag[1:]
+    return dataclasses.replace(res, clearance=clear, workspace_clearance=wall,
+                               collision_steps=int(collisions.sum()),
+                               min_clearance=float(clear.min()))
+
+
+def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
+              confidence: float = 0.0, seed: int = 0, max_steps: Optional[int] = None,
+              settings: Optional[MPCSettings] = None, progress: bool = False,
+              return_plant: bool = False):
+    """Run one controller on one IR-SIM world (``ALL_CONTROLLERS``) from IR-SIM seed ``seed``;
+    the result is judged by IR-SIM (see the module docstring). kcpmpc's controllers need the
+    ``model`` and the margin ``delta``; their reference looks ``LOOKAHEAD_S`` seconds of the
+    robot's top speed ahead and plans around each moving obstacle's sweep over the MPC's horizon
+    (``ReferenceGenerator.prediction_horizon``: IR-SIM's obstacles dash along their own straight
+    paths and ignore the robot, and a car, which cannot sidestep, must choose its way around
+    before it gets there. Measured with the MPC's 1 s: the shipped acker world and three random
+    acker worlds 4 of 4 clean with the sweep, 2 of 4 without; ``omni_moving`` 10.8 s instead of
+    15.7 s (without it the robot waited beside a dasher); four random omni and three diff worlds
+    unchanged within 1.6 s). With ``return_plant`` returns (result, plant)."""
+    if controller not in ALL_CONTROLLERS and controller not in controller_names():
+        raise ValueError(f"unknown controller {controller!r}; known: {', '.join(ALL_CONTROLLERS)}")
+    ctrl = world_controller(world, controller, model, delta, settings)
+    plant = IRSimPlant(world)
+    res = run(ctrl, plant, world.scenario, seed=seed,
+              max_steps=world.max_steps if max_steps is None else int(max_steps),
+              predictor=None if model is None else model.predict, progress=progress,
+              name=controller, confidence=confidence)
+    res = _judged(res, plant)
+    return (res, plant) if return_plant else res
+
+
+def result_dict(res: RunResult, world: IRSimWorld) -> dict:
+    """The result file: the scenario format's result with the world's name, its file and the
+    IR-SIM version that judged it."""
+    return {**res.to_dict(), "world": world.name, "world_file": str(world.path),
+            "irsim_version": world.irsim_version}

@@ -1,0 +1,388 @@
+"""Recorded trajectories (x, u, x+): random excitation for learning, any controller for calibration,
+and the files a robot's logs come in.
+
+Data are kept as episodes, because episodes, not single transitions, are the exchangeable unit for
+the train/validation split and for conformal calibration (Algorithm 1, line 3 of the paper).
+Collection drives a ``Plant`` (default the system's own ``SystemPlant``) with a recording
+controller (``RandomInputs``, ``FeedbackInputs``) through the one closed loop
+(``kcpmpc.loop.closedloop.run``). Files (``.csv`` or
+``.npz``, no pickle) hold one row per time step with the columns ``episode``, the system's state
+names and its input names; the input of an episode's last row is empty.
+"""
+from __future__ import annotations
+
+import csv
+import math
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ..core import atomic_write
+from ..loop import Task, run
+from ..world import SystemPlant
+from ..core import ControlStep, Controller, Observation, Plant
+from ..world import System
+from ..core import check_array
+
+__all__ = ["Trajectories", "DataFileError", "RandomInputs", "FeedbackInputs", "FeedbackLaw",
+           "record_episode", "collect_random", "collect_closed_loop", "check_finite"]
+
+
+def check_finite(name: str, array, ndim: int | None = None, width: int | None = None) -> np.ndarray:
+    """A finite, non-empty float array of rank ``ndim`` and last-axis size ``width``
+    (``kcpmpc.core.validation.check_array``)."""
+    return check_array(name, array, ndim=ndim, width=width)
+
+
+@dataclass
+class Trajectories:
+    """Episodes of states ``states[i]`` (T_i + 1, n_x) and inputs ``inputs[i]`` (T_i, n_u)."""
+
+    states: List[np.ndarray] = field(default_factory=list)
+    inputs: List[np.ndarray] = field(default_factory=list)
+
+    def __post_init__(self):
+        if len(self.states) != len(self.inputs):
+            raise ValueError("states and inputs must hold the same number of episodes")
+        for i, (x, u) in enumerate(zip(self.states, self.inputs)):
+            if len(x) != len(u) + 1:
+                raise ValueError(f"episode {i}: needs one more state than inputs, got {len(x)} and {len(u)}")
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.states)
+
+    @property
+    def n_samples(self) -> int:
+        return int(sum(len(u) for u in self.inputs))
+
+    def append(self, states: np.ndarray, inputs: np.ndarray) -> None:
+        self.states.append(np.asarray(states, dtype=float))
+        self.inputs.append(np.asarray(inputs, dtype=float))
+
+    def pairs(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """All transitions stacked: X (n, n_x), U (n, n_u), X_next (n, n_x)."""
+        if not self.states:
+            raise ValueError("no episodes recorded")
+        X = np.concatenate([x[:-1] for x in self.states])
+        U = np.concatenate(self.inputs)
+        Xn = np.concatenate([x[1:] for x in self.states])
+        return X, U, Xn
+
+    def windows(self, length: int) -> Tuple[np.ndarray, np.ndarray]:
+        """All windows of ``length`` steps: states (K, length + 1, n_x), inputs (K, length, n_u)."""
+        xs, us = [], []
+        for x, u in zip(self.states, self.inputs):
+            for s in range(len(u) - length + 1):
+                xs.append(x[s:s + length + 1])
+                us.append(u[s:s + length])
+        if not xs:
+            raise ValueError(f"no episode is {length} steps long")
+        return np.stack(xs), np.stack(us)
+
+    def split(self, validation_fraction: float = 0.2, seed: int = 0) -> Tuple["Trajectories", "Trajectories"]:
+        """Split by episode (never inside one), seeded."""
+        if not 0.0 < validation_fraction < 1.0:
+            raise ValueError(f"validation_fraction must be in (0, 1), got {validation_fraction}")
+        if self.n_episodes < 2:
+            raise ValueError("need at least two episodes to split")
+        order = np.random.default_rng(seed).permutation(self.n_episodes)
+        n_val = min(max(1, int(round(validation_fraction * self.n_episodes))), self.n_episodes - 1)
+        pick = lambda idx: Trajectories([self.states[i] for i in idx], [self.inputs[i] for i in idx])
+        return pick(sorted(order[n_val:])), pick(sorted(order[:n_val]))
+
+    # -- files: one row per time step, columns episode, state names, input names ---------------
+    def save(self, path: str | Path, system: System) -> None:
+        """Write the episodes to ``path`` (``.csv`` or ``.npz``, atomically): one row per time
+        step with the columns ``episode``, the system's state names, its input names; the last
+        row of an episode has empty inputs (NaN in ``.npz``, which also stores the names)."""
+        path = Path(path)
+        kind = _file_kind(path)
+        episode, X, U = self._rows(system)
+        if kind == ".csv":
+            with atomic_write(path, "w") as f:
+                w = csv.writer(f, lineterminator="\n")
+                w.writerow(_columns(system))
+                for e, x, u in zip(episode, X, U):
+                    w.writerow([int(e)] + [repr(float(v)) for v in x]
+                               + ["" if np.isnan(v) else repr(float(v)) for v in u])
+        else:
+            with atomic_write(path, "wb") as f:
+                np.savez_compressed(f, episode=episode, states=X, inputs=U,
+                                    state_names=np.array(system.state_names),
+                                    input_names=np.array(system.input_names))
+
+    def _rows(self, system: System) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if not self.states:
+            raise ValueError("no episodes to save")
+        for i, (x, u) in enumerate(zip(self.states, self.inputs)):
+            if x.ndim != 2 or x.shape[1] != system.n_x or u.ndim != 2 or u.shape[1] != system.n_u:
+                raise ValueError(f"episode {i}: states {x.shape} and inputs {u.shape} do not fit "
+                                 f"{system.name} ({system.n_x} states, {system.n_u} inputs)")
+        episode = np.concatenate([np.full(len(x), i) for i, x in enumerate(self.states)])
+        X = np.concatenate(self.states)
+        U = np.concatenate([np.vstack([u, np.full((1, system.n_u), np.nan)]) for u in self.inputs])
+        return episode, X, U
+
+    @classmethod
+    def load(cls, path: str | Path, system: System) -> "Trajectories":
+        """Read a ``.csv`` or ``.npz`` file written by ``save`` or by anything else that follows
+        its columns (in any order for CSV). Anything wrong is a ``DataFileError``: one line naming
+        the file, the line (CSV) or row (npz) and the column."""
+        path = Path(path)
+        kind = _file_kind(path)
+        if not path.is_file():
+            raise DataFileError(f"{path}: no such file")
+        try:
+            if kind == ".csv":
+                episode, X, U, where = _read_csv(path, system)
+            else:
+                episode, X, U, where = _read_npz(path, system)
+            return _episodes(episode, X, U, system, where)
+        except DataFileError as exc:
+            raise DataFileError(f"{path}: {exc}") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise DataFileError(f"{path}: cannot read the file: {exc}") from None
+
+
+class DataFileError(ValueError):
+    """A recorded-data file that breaks the format: one line naming the file, row and column."""
+
+
+def _file_kind(path: Path) -> str:
+    kind = path.suffix.lower()
+    if kind not in (".csv", ".npz"):
+        raise ValueError(f"{path}: recorded data are .csv or .npz files, got {kind or 'no suffix'!r}")
+    return kind
+
+
+def _columns(system: System) -> List[str]:
+    return ["episode", *system.state_names, *system.input_names]
+
+
+def _read_csv(path: Path, system: System):
+    expected = _columns(system)
+    with open(path, newline="", encoding="utf-8") as f:
+        reader = csv.reader(f)
+        header = [h.strip() for h in next(reader, [])]
+        if not header:
+            raise DataFileError("empty file: needs a header line " + ",".join(expected))
+        for name in expected:
+            if name not in header:
+                raise DataFileError(f"line 1: missing column {name!r}; the columns of "
+                                    f"{system.name} data are {', '.join(expected)}")
+        for name in header:
+            if name not in expected:
+                raise DataFileError(f"line 1: unknown column {name!r}; the columns of "
+                                    f"{system.name} data are {', '.join(expected)}")
+            if header.count(name) > 1:
+                raise DataFileError(f"line 1: column {name!r} appears twice")
+        order = [header.index(name) for name in expected]
+        n_x = system.n_x
+        lines: List[int] = []
+        rows: List[List[float]] = []
+        for row in reader:
+            lineno = reader.line_num
+            if not any(cell.strip() for cell in row):
+                continue  # a blank line
+            if len(row) != len(header):
+                raise DataFileError(f"line {lineno}: {len(row)} values, the header has {len(header)} columns")
+            values: List[float] = []
+            for j, col in enumerate(order):
+                name, cell = expected[j], row[col].strip()
+                if j == 0:
+                    try:
+                        values.append(int(cell))
+                    except ValueError:
+                        raise DataFileError(f"line {lineno}, column 'episode': must be an integer, "
+                                            f"got {cell!r}") from None
+                    continue
+                if cell == "" and j > n_x:
+                    values.append(math.nan)  # no input: the last row of an episode
+                    continue
+                try:
+                    v = float(cell)
+                except ValueError:
+                    v = math.nan
+                if not math.isfinite(v):
+                    raise DataFileError(f"line {lineno}, column {name!r}: must be a finite number, "
+                                        f"got {cell!r}")
+                values.append(v)
+            lines.append(lineno)
+            rows.append(values)
+    if not rows:
+        raise DataFileError("no data rows after the header")
+    table = np.array(rows, dtype=float)
+    return (table[:, 0].astype(np.int64), table[:, 1:1 + n_x], table[:, 1 + n_x:],
+            lambda i: f"line {lines[i]}")
+
+
+def _read_npz(path: Path, system: System):
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {k: f[k] for k in f.files}
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise DataFileError(f"not a readable .npz file ({why})") from None
+    for key in ("episode", "states", "inputs", "state_names", "input_names"):
+        if key not in arrays:
+            raise DataFileError(f"missing array {key!r}")
+    for key, names in (("state_names", system.state_names), ("input_names", system.input_names)):
+        got = arrays[key].tolist() if arrays[key].dtype.kind == "U" else None
+        if got != list(names):
+            raise DataFileError(f"{key} are {got}, {system.name} has {list(names)}")
+    episode, X, U = arrays["episode"], arrays["states"], arrays["inputs"]
+    if episode.ndim != 1 or episode.dtype.kind not in "iu":
+        raise DataFileError(f"'episode' must be a 1-d integer array, got {episode.dtype} {episode.shape}")
+    n = len(episode)
+    for key, a, width in (("states", X, system.n_x), ("inputs", U, system.n_u)):
+        if a.shape != (n, width) or a.dtype.kind != "f":
+            raise DataFileError(f"{key!r} must be a float array of shape ({n}, {width}), got "
+                                f"{a.dtype} {a.shape}")
+    if n == 0:
+        raise DataFileError("no rows")
+    bad = np.argwhere(~np.isfinite(X))
+    if len(bad):
+        i, j = bad[0]
+        raise DataFileError(f"row {i}, column {system.state_names[j]!r}: must be a finite number, got {X[i, j]}")
+    bad = np.argwhere(np.isinf(U))
+    if len(bad):
+        i, j = bad[0]
+        raise DataFileError(f"row {i}, column {system.input_names[j]!r}: must be a finite number, got {U[i, j]}")
+    return episode.astype(np.int64), X.astype(float), U.astype(float), lambda i: f"row {i}"
+
+
+def _episodes(episode, X, U, system: System, where) -> Trajectories:
+    """Rows (finite states; inputs finite or NaN = empty) to episodes: an episode's rows are
+    consecutive, at least two, inputs on every row but the last, none on the last."""
+    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
+    ends = np.r_[starts[1:], len(episode)]
+    seen = set()
+    out = Trajectories()
+    for a, b in zip(starts, ends):
+        e = int(episode[a])
+        if e in seen:
+            raise DataFileError(f"{where(a)}: episode {e} appears again after other episodes "
+                                f"(the rows of an episode must be consecutive)")
+        seen.add(e)
+        if b - a < 2:
+            raise DataFileError(f"{where(a)}: episode {e} has a single row; it needs at least two "
+                                f"(one transition)")
+        missing = np.argwhere(np.isnan(U[a:b - 1]))
+        if len(missing):
+            i, j = missing[0]
+            raise DataFileError(f"{where(a + i)}, column {system.input_names[j]!r}: empty, but only "
+                                f"the last row of episode {e} may have no input")
+        if not np.all(np.isnan(U[b - 1])):
+            raise DataFileError(f"{where(b - 1)}: the last row of episode {e} has an input; it "
+                                f"must be empty (no transition follows it)")
+        out.append(X[a:b], U[a:b - 1])
+    return out
+
+
+class RandomInputs:
+    """The random-input recorder as a closed-loop ``Controller``: inputs uniform in the system's
+    bounds, each held for a random number of steps in ``hold`` (zero-order hold excites the slow
+    modes too), drawn from ``rng`` at the step that needs them."""
+
+    def __init__(self, system: System, rng: np.random.Generator, hold: Tuple[int, int] = (1, 5)):
+        self.system, self.rng, self.hold = system, rng, hold
+        self._u = np.zeros(system.n_u)
+        self._left = 0
+
+    def reset(self) -> None:
+        self._left = 0
+
+    def step(self, observation: Observation) -> ControlStep:
+        if self._left == 0:
+            self._u = self.rng.uniform(self.system.u_lower, self.system.u_upper)
+            self._left = int(self.rng.integers(self.hold[0], self.hold[1] + 1))
+        self._left -= 1
+        return ControlStep(u=self._u.copy())
+
+
+class FeedbackInputs:
+    """A feedback law ``law(x, k) -> u`` as a closed-loop ``Controller`` (k counts the steps
+    since ``reset``); the input is clipped to the system's bounds."""
+
+    def __init__(self, system: System, law: "FeedbackLaw"):
+        self.system, self.law = system, law
+        self._k = 0
+
+    def reset(self) -> None:
+        self._k = 0
+
+    def step(self, observation: Observation) -> ControlStep:
+        u = self.system.clip_input(np.asarray(self.law(observation.x, self._k), dtype=float))
+        self._k += 1
+        return ControlStep(u=u)
+
+
+def record_episode(controller: Controller, plant: Plant, system: System, x0: np.ndarray,
+                   steps: int, seed=None) -> Tuple[np.ndarray, np.ndarray]:
+    """One episode of ``controller`` on ``plant`` from ``x0`` (the plant reset with ``seed``)
+    through the closed loop, ``steps`` long: (states (steps + 1, n_x), inputs (steps, n_u))."""
+    res = run(controller, plant, Task("recording", system), seed=seed, x0=x0, max_steps=steps,
+              stall_time=None)
+    return res.trajectory, res.inputs
+
+
+def collect_random(system: System, n_episodes: int = 100, steps: int = 50, seed: int = 0,
+                   hold: Tuple[int, int] = (1, 5), state_lower: Sequence[float] | None = None,
+                   state_upper: Sequence[float] | None = None,
+                   process_std: Sequence[float] | None = None,
+                   input_std: Sequence[float] | None = None,
+                   plant: Optional[Plant] = None) -> Trajectories:
+    """Random excitation: initial states uniform in a box (default the system's sample box),
+    ``RandomInputs`` applied to ``plant`` (default a ``SystemPlant`` of the system with the given
+    noise) through the closed loop (``kcpmpc.loop.closedloop.run``). The plant is reset with this
+    function's generator, so its noise draws interleave with the excitation's: one seed gives
+    the whole data set."""
+    if n_episodes < 1 or steps < 1:
+        raise ValueError(f"n_episodes and steps must be >= 1, got {n_episodes} and {steps}")
+    if hold[0] < 1 or hold[1] < hold[0]:
+        raise ValueError(f"hold must be (min, max) with 1 <= min <= max, got {hold}")
+    box = [system.sample_lower if state_lower is None else state_lower,
+           system.sample_upper if state_upper is None else state_upper]
+    if box[0] is None or box[1] is None:
+        raise ValueError(f"system {system.name!r} has no box of initial states (sample_lower, "
+                         f"sample_upper): pass state_lower and state_upper")
+    lo, hi = (np.asarray(b, dtype=float) for b in box)
+    if lo.shape != (system.n_x,) or hi.shape != (system.n_x,) or np.any(lo > hi):
+        raise ValueError(f"state box must be two vectors of {system.n_x} with lower <= upper")
+    the_plant: Plant = (SystemPlant(system, process_std=process_std, input_std=input_std)
+                        if plant is None else plant)
+    rng = np.random.default_rng(seed)
+    controller = RandomInputs(system, rng, hold)
+    data = Trajectories()
+    for _ in range(n_episodes):
+        data.append(*record_episode(controller, the_plant, system, rng.uniform(lo, hi), steps, rng))
+    return data
+
+
+FeedbackLaw = Callable[[np.ndarray, int], np.ndarray]
+
+
+def collect_closed_loop(system: System, controller: FeedbackLaw, initial_states: Sequence[np.ndarray],
+                        steps: int, seed: int = 0, process_std: Sequence[float] | None = None,
+                        input_std: Sequence[float] | None = None,
+                        plant: Optional[Plant] = None) -> Trajectories:
+    """Run ``controller(x, k) -> u`` (``FeedbackInputs``) from each initial state on ``plant``
+    (default a ``SystemPlant`` of the system with the given noise) through the closed loop and
+    record it.
+
+    This is the deployment-like data of Algorithm 1, line 3: the recorded input is the commanded
+    one (clipped to the bounds), the noise acts on the plant only.
+    """
+    the_plant: Plant = (SystemPlant(system, process_std=process_std, input_std=input_std)
+                        if plant is None else plant)
+    rng = np.random.default_rng(seed)
+    law = FeedbackInputs(system, controller)
+    data = Trajectories()
+    for x0 in initial_states:
+        start = check_finite("initial state", x0, ndim=1, width=system.n_x)
+        data.append(*record_episode(law, the_plant, system, start, steps, rng))
+    return data

@@ -1,0 +1,453 @@
+"""Closed-loop conformal calibration (Algorithm 1, lines 3 to 5) and the default model.
+
+``calibrate`` runs the learned model under the deployment controller on random training tasks
+like the task (``training_scenarios``), through the one closed loop (``run_scenario``), and fits
+the one-step calibrator on the position errors of its one-step predictions and the horizon-wise
+one on the i-step-ahead errors (``horizon_errors``); ``calibrate_deployed`` recalibrates at the
+margin that is deployed (a monotone fixed point); ``calibrate_from_data`` calibrates from
+recorded logs; ``margin_for`` gives Delta = L Q + eps (Theorem 1). ``default_model`` trains,
+calibrates and caches (``kcpmpc.pipeline.cache``) the default model of a task's system.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Callable, List, Optional, Sequence
+
+import numpy as np
+from sklearn.base import clone
+
+from .. import __version__
+from .cache import cached_model, code_fingerprint, model_key, system_fingerprint
+from ..safety.conformal import PAC_DELTA, ConformalCalibrator, HorizonCalibrator
+from ..control import run_scenario
+from ..models import Trajectories, collect_random
+from ..models import LIFT_NAMES, fit_model
+from ..control import MPCSettings
+from ..world import ObstacleSet, Slots, merge_slots
+from ..core import parallel_map
+from ..core import Plant
+from ..planning import ReferenceGenerator
+from ..world.scenario import DEFAULT_BOX, Disturbance, Scenario, random_scenario
+from ..world import System
+
+__all__ = ["CALIBRATION_STEPS", "MARGIN_TOLERANCE", "Calibration", "DeployedCalibration",
+           "calibrate", "calibrate_deployed", "calibrate_from_data", "calibration_episode",
+           "calibration_task", "calibrators", "horizon_errors", "training_scenarios",
+           "default_model", "margin_for", "common_slots", "episode_groups"]
+
+log = logging.getLogger(__name__)
+CALIBRATION_STEPS = 300   # the step limit of a calibration episode (and of its training task)
+
+
+def disturbance(scenario: Scenario) -> Disturbance:
+    """The scenario's disturbance (``Scenario`` fills a missing one with no noise)."""
+    if scenario.disturbance is None:
+        raise ValueError(f"scenario {scenario.name!r}: has no disturbance record")
+    return scenario.disturbance
+
+
+def training_scenarios(like: Scenario, n: int, seed: int) -> List[Scenario]:
+    """Random tasks with the same system, dt, disturbance, radius and workspace as ``like``."""
+    ws = like.workspace
+    box = (ws.lower.tolist(), ws.upper.tolist()) if ws is not None else DEFAULT_BOX
+    noise = disturbance(like)
+    dist = noise.to_dict() if noise.active else None
+    out = []
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        s = random_scenario(rng, system=like.system.name, dt=like.dt, disturbance=dist, workspace=box,
+                            agent_radius=like.agent_radius)
+        s.system = like.system  # same parameters and input bounds as the task
+        s.max_steps = CALIBRATION_STEPS
+        out.append(s)
+    return out
+
+
+def _deployed_key(confidence: float, calibrator: ConformalCalibrator) -> str:
+    """Where ``Calibration.deployed`` keeps the calibration at ``confidence`` for the guarantee
+    of ``calibrator`` (its ``guarantee`` and ``pac_delta``): a PAC margin is another margin."""
+    key = repr(float(confidence))
+    return key if calibrator.guarantee == "marginal" else f"{key} pac {calibrator.pac_delta!r}"
+
+
+@dataclass
+class DeployedCalibration:
+    """The calibration at one confidence, collected in closed loop at the margin it deploys.
+
+    ``delta`` is the deployed margin and ``calibrator`` was fitted on runs that used it, with
+    ``calibrator.margin(confidence) <= delta`` when ``converged``. ``iterations`` lists, per
+    calibration pass, (margin the runs used, margin their scores give).
+    """
+
+    confidence: float
+    delta: float
+    calibrator: ConformalCalibrator
+    iterations: List[tuple]
+    converged: bool
+
+    def to_dict(self) -> dict:
+        return {"confidence": float(self.confidence), "delta": float(self.delta),
+                "calibrator": self.calibrator.to_dict(),
+                "iterations": [[float(a), float(b)] for a, b in self.iterations],
+                "converged": bool(self.converged)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DeployedCalibration":
+        return cls(float(d["confidence"]), float(d["delta"]),
+                   ConformalCalibrator.from_dict(d["calibrator"]),
+                   [tuple(map(float, it)) for it in d["iterations"]], bool(d["converged"]))
+
+
+@dataclass
+class Calibration:
+    """The calibration of a model: the paper's one-step calibrator (in closed loop at the nominal
+    collection margin ``runs["delta"]``, or from recorded logs) and, beyond the paper, the
+    horizon-wise one (i-step-ahead errors, i = 1..N, Bonferroni over the horizon); ``deployed``
+    holds, per confidence and guarantee, the calibration at the deployed margin
+    (``calibrate_deployed``), which ``margin_for`` uses; the guarantee is the one of
+    ``one_step`` (``one_step.set_params(guarantee="pac")`` selects the calibration-conditional
+    margins, ``default_model(guarantee=...)`` does it); ``obtained`` says how it was obtained (JSON; ``method`` is
+    ``closed_loop`` with the ``task`` it was run for, or ``recorded_data`` with the file's name
+    and hash).
+    """
+
+    one_step: ConformalCalibrator
+    horizon: Optional[HorizonCalibrator] = None
+    runs: dict = field(default_factory=dict)
+    deployed: dict = field(default_factory=dict)
+    obtained: dict = field(default_factory=dict)
+
+    def at(self, confidence: float) -> Optional[DeployedCalibration]:
+        """The calibration at the deployed margin for ``confidence`` and the guarantee of
+        ``one_step``, if it was computed."""
+        return self.deployed.get(_deployed_key(confidence, self.one_step))
+
+    def margins(self, confidence: float, lipschitz: float = 1.0) -> np.ndarray:
+        """Per-horizon-step margins Delta_i = L q_i + eps with joint coverage >= confidence."""
+        if self.horizon is None:
+            raise ValueError("this calibration has no horizon-wise part")
+        return self.horizon.margins(confidence, lipschitz=lipschitz)
+
+    def to_dict(self) -> dict:
+        """The one-step calibrator's dict (so ``ConformalCalibrator.from_dict`` reads it too) with
+        the horizon-wise calibrator under ``"horizon"``, the collection settings under ``"runs"``,
+        the deployed calibrations under ``"deployed"`` and the provenance under ``"obtained"``."""
+        return {**self.one_step.to_dict(),
+                "horizon": None if self.horizon is None else self.horizon.to_dict(),
+                "runs": dict(self.runs),
+                "deployed": [d.to_dict() for d in self.deployed.values()],
+                "obtained": self.obtained}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Calibration":
+        if not isinstance(d, dict):
+            raise ValueError(f"a calibration must be an object written by Calibration.to_dict, "
+                             f"got {type(d).__name__}")
+        h = d.get("horizon")
+        deployed = [DeployedCalibration.from_dict(e) for e in d.get("deployed", [])]
+        obtained = d.get("obtained")
+        return cls(ConformalCalibrator.from_dict(d), None if h is None else HorizonCalibrator.from_dict(h),
+                   runs=dict(d.get("runs", {})),
+                   deployed={_deployed_key(e.confidence, e.calibrator): e for e in deployed},
+                   obtained=obtained if isinstance(obtained, dict) else {})
+
+
+def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
+                   position_indices=(0, 1)) -> np.ndarray:
+    """i-step-ahead position errors, i = 1..N, of the model rolled out (in the lifted space) from
+    every recorded state with the inputs that were actually commanded: (n, N)."""
+    T = len(inputs)
+    if T < horizon:
+        return np.zeros((0, horizon))
+    starts = np.arange(T - horizon + 1)
+    U = np.stack([inputs[s:s + horizon] for s in starts])
+    roll = model.rollout_batch(states[starts], U)[:, 1:]
+    true = np.stack([states[s + 1:s + horizon + 1] for s in starts])
+    pos = list(position_indices)
+    return np.linalg.norm(roll[..., pos] - true[..., pos], axis=-1)
+
+
+def calibration_episode(model, scenario: Scenario, controller: str, delta: float, seed: int,
+                        max_steps: int, horizon: Optional[int], plant: Optional[Plant] = None,
+                        settings: Optional[MPCSettings] = None) -> tuple:
+    """One calibration run: (true next states, one-step predictions, i-step-ahead errors or None).
+
+    A function of (model, scenario, margin, seed) only, so episodes run in any order or process.
+    ``settings``: the MPC's (default ``MPCSettings()``; ``calibrate`` only pads its slots)."""
+    res = run_scenario(scenario, model, controller, delta=delta, seed=seed, max_steps=max_steps,
+                       plant=plant, settings=settings)
+    pos = list(scenario.system.position_indices)
+    multi = None if not horizon else horizon_errors(model, res.trajectory, res.inputs, horizon, pos)
+    return res.trajectory[1:], res.predictions, multi
+
+
+def _factory_episode(model, scenario: Scenario, controller: str, delta: float, seed: int,
+                     max_steps: int, horizon: Optional[int],
+                     plant_factory: Optional[Callable[[Scenario], Plant]],
+                     settings: Optional[MPCSettings] = None) -> tuple:
+    """``calibration_episode`` on the plant ``plant_factory(scenario)`` (the simulated system by
+    default), built where the episode runs."""
+    plant = None if plant_factory is None else plant_factory(scenario)
+    return calibration_episode(model, scenario, controller, delta, seed, max_steps, horizon, plant,
+                               settings)
+
+
+def common_slots(scenarios: Sequence[Scenario], most: int = MPCSettings.obstacle_slots) -> Slots:
+    """The MPC slots (per obstacle kind: the count and the slot size, a polygon's edges) that fit
+    every one of ``scenarios`` (at most ``most`` per kind): as ``MPCSettings.min_slots`` they give
+    all of them one shared symbolic problem, built once per process instead of once per obstacle
+    count (seconds each)."""
+    return merge_slots(*(ObstacleSet(s.obstacles).slots(most) for s in scenarios))
+
+
+def episode_groups(per_episode: Sequence[np.ndarray]) -> np.ndarray:
+    """The episode index of every row of ``np.vstack(per_episode)`` (the calibrators' groups)."""
+    return np.repeat(np.arange(len(per_episode)), [len(e) for e in per_episode])
+
+
+def _fit_calibration(model, episodes: Trajectories, predictions: List[np.ndarray], pos, horizon: int,
+                     obtained: dict) -> Calibration:
+    """Conformal scores of recorded episodes: the one-step position errors of ``predictions``
+    (one array per episode) and the i-step-ahead errors of the model rolled out along them."""
+    multi = [horizon_errors(model, x, u, horizon, pos) for x, u in zip(episodes.states, episodes.inputs)]
+    one, hor = calibrators([x[1:] for x in episodes.states], predictions, multi, pos, horizon)
+    return Calibration(one, hor, obtained=obtained)
+
+
+def calibrators(x_true: Sequence[np.ndarray], predictions: Sequence[np.ndarray],
+                 multi: Optional[Sequence[np.ndarray]], pos, horizon: Optional[int]):
+    """The one-step and the horizon-wise calibrator (None without horizon errors) fitted on
+    per-episode arrays: true next states, one-step predictions, i-step-ahead errors; the episode
+    is each score's group (the calibrators' effective sample size)."""
+    one = ConformalCalibrator(norm_indices=pos).fit(np.vstack(x_true), np.vstack(predictions),
+                                                    groups=episode_groups(predictions))
+    hor = None
+    if horizon and multi is not None and sum(map(len, multi)):
+        hor = HorizonCalibrator(horizon, method="union", norm_indices=pos).fit_scores(
+            np.vstack(multi), groups=episode_groups(multi))
+    return one, hor
+
+
+def calibration_task(like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
+                     delta: float = 0.05, max_steps: int = 300, horizon: Optional[int] = 10) -> dict:
+    """Everything a closed-loop calibration's numbers depend on (JSON): the task's system
+    (``System.describe``: parameters, layout, dynamics' fingerprint), disturbance, radius and
+    workspace, the calibration's settings, the deployment controller's settings, the code."""
+    return {"system": like.system.describe(), "disturbance": disturbance(like).to_dict(),
+            "radius": like.agent_radius,
+            "workspace": like.workspace.to_dict() if like.workspace is not None else None,
+            "n_scenarios": n_scenarios, "seed": seed, "controller": controller, "delta": delta,
+            "max_steps": max_steps, "horizon": horizon,
+            "settings": repr(MPCSettings()) + repr(ReferenceGenerator()),
+            "version": __version__, "code": code_fingerprint()}
+
+
+def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
+              delta: float = 0.05, max_steps: int = CALIBRATION_STEPS, horizon: Optional[int] = 10,
+              progress: bool = True,
+              plant_factory: Optional[Callable[[Scenario], Plant]] = None,
+              jobs: Optional[int] = None) -> Calibration:
+    """Algorithm 1, lines 3 to 5: run the learned model under the deployment controller on random
+    training scenarios (never the evaluation ones) with the task's system, dt, disturbance, radius
+    and workspace; collect (x_true, x_pred) one-step pairs and the i-step-ahead errors (none with
+    ``horizon`` None); fit the calibrators on the position error. ``delta`` is the margin the
+    runs use (a nominal one; ``calibrate_deployed`` recalibrates at the deployed margin).
+    ``plant_factory(scenario)`` gives the plant of each training scenario (default
+    ``SystemPlant.from_scenario``). The result records ``calibration_task`` as ``obtained`` and
+    the runs' settings as ``runs``, the MPC slots every task was padded to (``common_slots``) among
+    them.
+
+    The episodes run through ``parallel_map`` over ``jobs`` workers (or the cluster of an
+    enclosing ``joblib.parallel_config``); episode i has seed ``seed + i``, so the result does not
+    depend on ``jobs``. By default (``jobs=None``) every core for the simulated plant, and one
+    episode after another in this process with a ``plant_factory`` (a real robot or a stateful
+    simulator is one plant, built where the caller is)."""
+    if jobs is None:
+        jobs = 1 if plant_factory is not None else -1
+    pos = list(like.system.position_indices)
+    log.info("calibrating in closed loop on %d random training scenarios", n_scenarios)
+    scenarios = training_scenarios(like, n_scenarios, seed)
+    settings = MPCSettings(min_slots=common_slots(scenarios))
+    tasks = [(model, s, controller, delta, seed + i, max_steps, horizon, plant_factory, settings)
+             for i, s in enumerate(scenarios)]
+    episodes = parallel_map(_factory_episode, tasks, jobs, desc="calibration runs", progress=progress)
+    one, hor = calibrators([e[0] for e in episodes], [e[1] for e in episodes],
+                            [e[2] for e in episodes] if horizon else None, pos, horizon)
+    runs = {"n_scenarios": int(n_scenarios), "seed": int(seed), "controller": controller,
+            "delta": float(delta), "max_steps": int(max_steps), "slots": {k: list(v) for k, v in settings.min_slots.items()}}
+    task = calibration_task(like, n_scenarios, seed, controller, delta, max_steps, horizon)
+    return Calibration(one, hor, runs=runs, obtained={"method": "closed_loop", "task": task})
+
+
+#: metres: a calibration pass whose margin exceeds the margin its runs used by no more than this
+#: has converged (a micrometre moves the closed loop by rounding, not by a rank of the quantile)
+MARGIN_TOLERANCE = 1e-6
+
+
+def calibrate_deployed(model, like: Scenario, calibration: Calibration, confidence: float,
+                       max_iter: int = 5, progress: bool = True,
+                       plant_factory: Optional[Callable[[Scenario], Plant]] = None
+                       ) -> DeployedCalibration:
+    """Calibrate at the margin that will be deployed: a monotone fixed point (stored in
+    ``calibration.deployed`` and returned).
+
+    Proposition 1 needs the calibration scores and the deployment score to be exchangeable, i.e.
+    drawn from one closed loop; a calibration collected at a nominal margin is not (a larger
+    margin keeps the robot farther from obstacles, where it turns and brakes less). So: D_1 =
+    the nominal calibration's margin at ``confidence``; pass i runs the *same* training tasks and
+    noise seeds as the nominal calibration (common random numbers: D -> margin(D) is a
+    deterministic map) at D_i and gives m_i = L Q_i + eps; stop at the first i with m_i <= D_i
+    (up to ``MARGIN_TOLERANCE``: the passes' rounding), else D_{i+1} = m_i. The deployed margin is
+    max(D_i, m_i): at least its own calibration's margin, and deployment runs the same controller
+    (the calibration runs only pad its obstacle slots, ``common_slots``, which changes no step) at
+    the same margin on tasks of the same distribution as the calibration runs, so their scores
+    are exchangeable (up to the choice of D_i from the calibration data itself, which moves it by
+    less than one rank of the quantile).
+    A fixed point, and not "calibrate once at a guess", because the margin moves the closed loop
+    that makes the scores. Without convergence in ``max_iter`` passes the largest margin seen is
+    deployed (``converged`` False, logged). A confidence whose margin is infinite (too few scores)
+    raises ``ValueError`` as ``margin_for`` does. Every pass's calibrator takes the parameters of
+    ``calibration.one_step``, its guarantee with them (a "pac" one gives the fixed point of the
+    calibration-conditional margin, stored beside the marginal one).
+    """
+    runs = calibration.runs
+    if not 0.0 <= confidence < 1.0:
+        raise ValueError(f"confidence must be in [0, 1), got {confidence}")
+    if confidence == 0 or not runs:  # no tightening, or a calibration of unknown runs: as it is
+        entry = DeployedCalibration(confidence, margin_for(calibration.one_step, confidence),
+                                    calibration.one_step, [], bool(confidence == 0))
+        calibration.deployed[_deployed_key(confidence, calibration.one_step)] = entry
+        return entry
+    d = float(calibration.one_step.margin(confidence))
+    if not np.isfinite(d):  # checked before any run
+        raise ValueError(_too_few_scores(calibration.one_step, confidence))
+    iterations, converged, cal = [], False, calibration.one_step
+    for _ in range(max_iter):
+        if not np.isfinite(d):
+            raise ValueError(_too_few_scores(cal, confidence))
+        fresh = calibrate(model, like, runs["n_scenarios"], runs["seed"], runs["controller"], d,
+                          runs["max_steps"], horizon=None, progress=progress,
+                          plant_factory=plant_factory).one_step
+        cal = clone(calibration.one_step).fit_scores(fresh.scores_, fresh.groups_)
+        m = float(cal.margin(confidence))
+        iterations.append((d, m))
+        if m <= d + MARGIN_TOLERANCE:
+            converged, d = True, max(d, m)
+            break
+        d = m
+    if not converged:
+        d = max([d] + [m for _, m in iterations])
+        log.warning("calibration at the deployed margin did not converge in %d passes at "
+                    "confidence %g; deploying the largest margin seen, %.4g", max_iter, confidence, d)
+    entry = DeployedCalibration(float(confidence), d, cal, iterations, converged)
+    calibration.deployed[_deployed_key(confidence, calibration.one_step)] = entry
+    return entry
+
+
+def calibrate_from_data(model, data: Trajectories, system: System, horizon: int = 10,
+                        obtained: Optional[dict] = None) -> Calibration:
+    """Conformal calibration from recorded closed-loop logs (the robot under the deployment
+    controller): the scores are the model's one-step position errors along the recorded
+    episodes and its i-step-ahead errors rolled out with the recorded inputs. ``obtained``
+    describes the data (default ``{"method": "recorded_data"}``)."""
+    if data.n_samples == 0:
+        raise ValueError("no transitions to calibrate on")
+    predictions = [model.predict(x[:-1], u) for x, u in zip(data.states, data.inputs)]
+    return _fit_calibration(model, data, predictions, list(system.position_indices), horizon,
+                            {"method": "recorded_data", **(obtained or {})})
+
+
+def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wise: bool = False):
+    """Delta = L * Q + eps (Theorem 1); 0 at confidence 0 (no tightening). A ``Calibration``
+    with a calibration at the deployed margin for ``confidence`` (``calibrate_deployed``) gives
+    that deployed margin. With ``horizon_wise`` one margin per horizon step from the horizon-wise
+    calibration (an array).
+
+    A confidence the calibration cannot support (Q = +inf: fewer scores than its
+    ``min_samples``, ceil(c / (1 - c)) for the marginal guarantee, about
+    tau log(pac_delta) / log(c) for "pac"; a robot that would never move) raises ``ValueError``
+    saying how many scores it needs."""
+    if not 0.0 <= confidence < 1.0:
+        raise ValueError(f"confidence must be in [0, 1), got {confidence}")
+    if horizon_wise:
+        if getattr(calibrator, "horizon", None) is None:
+            raise ValueError("this calibration has no horizon-wise part")
+        part = calibrator.horizon
+        delta = calibrator.margins(confidence, lipschitz=lipschitz)
+    else:
+        entry = calibrator.at(confidence) if isinstance(calibrator, Calibration) else None
+        part = calibrator.one_step if isinstance(calibrator, Calibration) else calibrator
+        if entry is not None and lipschitz == 1.0:
+            delta = float(entry.delta)
+        else:
+            delta = float(part.margin(confidence, lipschitz=lipschitz))
+    if not np.all(np.isfinite(delta)):
+        raise ValueError(_too_few_scores(part, confidence, horizon_wise))
+    return delta
+
+
+def _too_few_scores(part, confidence: float, horizon_wise: bool = False) -> str:
+    return (f"confidence {confidence:g} needs at least {part.min_samples(confidence)} "
+            f"{'horizon-wise ' if horizon_wise else ''}calibration scores, the calibration has "
+            f"{part.n_samples_}: lower the confidence or calibrate on more data")
+
+
+# -- the default model, trained, calibrated and cached ---------------------------------------------
+def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: int = 0,
+                  n_episodes: int = 100, steps: int = 50, n_calibration: int = 30,
+                  cache: bool = True, progress: bool = True, options: dict | None = None,
+                  confidence: Optional[float] = None, jobs: Optional[int] = -1,
+                  guarantee: str = "marginal", pac_delta: float = PAC_DELTA):
+    """Train and calibrate the default model for a scenario's system, dt and disturbance.
+
+    Cached on disk under a key of everything the numbers depend on: the calibration's task
+    (``calibration_task``: the system with its parameters, layout and dynamics' fingerprint, the
+    disturbance, radius, workspace, the controller's settings, the package version and the
+    source of every kcpmpc module that training and calibration use, ``scenario.py`` included),
+    the code of the system's dynamics (its class and, for a user's system, its file), the lift
+    and its options, dimension, seed and the data and calibration sizes. A system whose source
+    is not visible is never cached. The cache is ``$KCPMPC_CACHE`` or ``~/.cache/kcpmpc``; one
+    that cannot be written is warned about once and bypassed, and an entry that cannot be read is
+    warned about and rebuilt (``cached_model``). Returns (model, calibration). ``lift`` is any
+    name of ``LIFT_NAMES`` (``auto`` chooses by validation, see ``fit_model``); ``options`` maps a
+    lift name to its ``make_model`` options (the MLP's training settings, for instance).
+    With ``confidence`` the calibration at the deployed margin for it is computed when missing
+    (``calibrate_deployed``) and stored in the cached file, so ``margin_for(calibrator,
+    confidence)`` gives the deployed margin. ``guarantee`` and ``pac_delta`` are set on the
+    one-step calibrator (``ConformalCalibrator``: "marginal" or the calibration-conditional
+    "pac"), so the margins are those of that guarantee. ``jobs``: workers of the calibration runs
+    (``calibrate``; not part of the key, the result does not depend on it).
+    """
+    system_code = system_fingerprint(like.system)
+    if cache and system_code is None:
+        log.warning("system %r: the source of its dynamics is not visible; the model is not cached",
+                    like.system.name)
+        cache = False
+    key = model_key(calibration_task(like, n_calibration, seed + 1000), lift, dim, seed,
+                    n_episodes, steps, system_code=system_code, options=options or {})
+
+    def build():
+        system = like.system
+        noise = disturbance(like)
+        data = collect_random(system, n_episodes, steps, seed=seed,
+                              process_std=noise.process_std.tolist(), input_std=noise.input_std.tolist())
+        fit_options = {name: ({"progress": progress} if name.startswith("mlp") else {})
+                       | (options or {}).get(name, {}) for name in LIFT_NAMES}
+        model, report = fit_model(lift, system, data, dim, seed=seed, options=fit_options)
+        calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress,
+                               jobs=jobs)
+        return model, calibrator, {"system": system.describe(), "n_train": data.n_samples,
+                                   "selection": report}
+
+    def deploy(model, calibration) -> bool:
+        for part in (calibration.one_step, calibration.horizon):
+            if part is not None:
+                part.set_params(guarantee=guarantee, pac_delta=pac_delta)
+        if confidence is None or calibration.at(confidence) is not None:
+            return False
+        calibrate_deployed(model, like, calibration, confidence, progress=progress)
+        return True
+
+    return cached_model(f"{like.system.name}-{lift}", key, build, Calibration.from_dict, cache,
+                        update=deploy)

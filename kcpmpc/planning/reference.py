@@ -1,0 +1,780 @@
+"""Reference generators: the local waypoint handed to the MPC at every step (Algorithm 1, line 9).
+The grid, A* and the polylines they use are in ``kcpmpc.planning.grid``.
+
+``ReferenceGenerator`` plans, for the single integrator ``p+ = p + dt * v``, a collision-free path
+from the current position to the current target through the free space *tightened* by the
+conformal margin Delta (plus the robot radius and a small grid ``margin``), and returns the point
+``lookahead`` metres ahead on that path. The MPC then only has to track a nearby waypoint that lies
+in tightened free space, so it keeps the clearance Delta proactively instead of reacting to it.
+
+Why a grid search (A*, 8-connected, octile heuristic) and not something else:
+
+* A short-horizon QP that pushes the reference away from obstacles with half-spaces is a local
+  method. It stalls in local minima: behind a wall, in front of a gap that is off the direct
+  line, and in the *symmetric deadlock* (obstacle exactly on the start-target line), where the
+  repulsions balance and the reference stops in front of the obstacle.
+* Sampling planners (RRT, PRM) escape those minima but are random: without fixed seeds and care
+  the waypoint changes from run to run and from step to step, which makes closed-loop results
+  irreproducible and the reference jittery.
+* A grid search is complete at its resolution (if a corridor at least one free cell wide exists,
+  it is found), deterministic (ties are broken by cell index, so the symmetric deadlock is broken
+  the same way every time), and cheap at the sizes involved (a 6 m x 6 m box at 0.05 m is
+  120 x 120 cells).
+
+Construction of a plan:
+
+1. Grid: cell centres over the workspace box (given, or else the bounding box of the position, the
+   target and any obstacle ``center``/``vertices`` attributes, padded by 1 m; enlarged once to 3 m
+   of padding when the target cannot be reached). The distance field ``min_i sd_i`` is evaluated
+   vectorised, one ``signed_distance`` call per obstacle on all cell centres. Obstacles whose
+   ``velocity_at(t)`` is zero are static: their field is cached and reused while the same
+   obstacle objects are static and the grid is unchanged. A cell is blocked if the field is below
+   ``Delta + radius + margin``. Walls of an explicit workspace block cells closer than
+   ``radius + margin`` (Delta is the margin of the obstacle predictions, not of the box).
+2. Moving obstacles are inflated by their predicted sweep: the union of the obstacle translated
+   by ``s * v`` for ``s`` in ``[0, prediction_horizon]`` with ``v = velocity_at(t)`` (constant
+   velocity extrapolation of the *measured* velocity). The sweep is sampled with a spacing of at
+   most one cell, computed in the same single vectorised call, and the sampled distance is lowered
+   by half a sample spacing so the sampled union contains the continuous sweep.
+3. A* (pure Python, ``heapq``) from the start cell to the goal cell, no corner cutting. The goal
+   is the target's cell if that cell is free and connected to the start (checked beforehand with
+   ``scipy.ndimage.label``, so A* never exhausts the grid); otherwise the free cell of the start's
+   component nearest to the target (a warning is logged once per target).
+4. The cell path is shortened by line-of-sight shortcutting against the blocked grid (segments
+   sampled every half cell). With ``margin >= ~0.96 * resolution`` a segment through free cells
+   keeps the true clearance ``Delta + radius`` (half a cell diagonal plus a quarter cell of
+   sampling, using that signed distances are 1-Lipschitz); the default margin equals the default
+   resolution.
+5. Waypoint: the point at ``lookahead`` of arc length beyond the projection of the position on
+   the path, pulled back (to 3/4, 1/2, 1/4 of the look-ahead) when the straight chord from the
+   position to it crosses a blocked cell, so that cutting corners does not cut into obstacles.
+   A good ``lookahead`` is a large part of what the MPC can travel over its horizon,
+   ``v_max * N * dt`` (1 m/s * 10 * 0.1 s = 1 m for the unicycle): the default 0.8 m. Measured in
+   closed loop on the shipped examples (27 runs): 0.4 m made the robot crawl behind its own
+   waypoint (1752 steps in all), 0.8 m took 1477 with no collision.
+
+Replanning happens every ``replan_every`` calls, when the target changes, and when the rest of the
+current path becomes blocked: its points, checked every call against the swept field at the
+current time, come closer than ``Delta + radius`` (this also catches a Delta that grew).
+Between replans a call costs a projection on the path (shared by the blocked check and the
+waypoint), a chord check and one small ``signed_distance`` call per obstacle (kcpmpc circles that
+are not swept: one array operation for all of them), none for the kcpmpc obstacles whose lower
+bound of the distance along the rest of the path is above the threshold (kept per path for the
+static ones; for the moving ones, unswept, their bounding circle now): when no obstacle is that
+close the points of the path are not even sampled. A replan reuses the cell centres and their
+distance to the workspace walls while the box is the same.
+
+Special cases, none of which raise in the control loop:
+
+* ``Delta = +inf`` (an infinite conformal margin: maximally conservative): return the position.
+* The position's cell is blocked (pushed in by noise, or Delta grew): the plan starts at an exit
+  point ``p + (Delta + radius + margin - d(p) + resolution) * grad d(p) / |grad d(p)|`` (``d`` is
+  the swept distance field, gradient by central differences), or at the nearest free cell when
+  that exit point is blocked too, and the waypoint is that exit point: straight out.
+* No free cell at all: return the position (stop), with a warning.
+
+``TargetOnlyReference`` returns the target itself: the soft-constraints-only baseline, which
+deadlocks in front of a symmetric obstacle.
+"""
+from __future__ import annotations
+
+import bisect
+import functools
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Any, Optional, Sequence, Set, Tuple
+
+import numpy as np
+from scipy import ndimage
+
+from .grid import Grid, arc_lengths, astar, path_segments, point_at, project, project_segments
+from ..world import Obstacle, is_registered, travel
+from ..core import check_number
+
+__all__ = ["ReferenceGenerator", "TargetOnlyReference", "LOOKAHEAD_FRACTIONS", "as_point"]
+
+logger = logging.getLogger(__name__)
+
+_AUTO_PAD = 1.0          # padding of the automatic workspace box [m]
+_AUTO_PAD_LARGE = 3.0    # padding used once when the target is unreachable in the automatic box
+_MAX_CELLS = 4_000_000   # larger grids are refused (explicit workspace) or coarsened (automatic)
+_MAX_SWEEP_SAMPLES = 41
+_SHORTCUT_CELLS = 80     # path cells a shortcut segment looks ahead (4 m at the default 0.05 m)
+_SHORTCUT_CHUNK = 16     # of them checked at once, from the farthest
+_SCREEN_SLACK = 1e-9     # [m] of clearance bounds against rounding (``ReferenceGenerator._unscreened``)
+LOOKAHEAD_FRACTIONS = np.array([1.0, 0.75, 0.5, 0.25])  # of the look-ahead, first visible wins
+
+
+def as_point(name: str, value: Any) -> np.ndarray:
+    p = np.asarray(value, dtype=float).reshape(-1)
+    if p.shape != (2,):
+        raise ValueError(f"{name} must be a 2-vector, got shape {np.shape(value)}")
+    if not (math.isfinite(p[0]) and math.isfinite(p[1])):   # a tenth of np.isfinite's cost
+        raise ValueError(f"{name} must be finite, got {p.tolist()}")
+    return p
+
+
+def _workspace_bounds(workspace: Any) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    if workspace is None:
+        return None
+    if hasattr(workspace, "lower") and hasattr(workspace, "upper"):
+        lower, upper = workspace.lower, workspace.upper
+    else:
+        try:
+            lower, upper = workspace
+        except (TypeError, ValueError):
+            raise ValueError("workspace must be None, a (lower, upper) pair of 2-vectors or an "
+                             f"object with .lower and .upper, got {workspace!r}") from None
+    lower, upper = as_point("workspace lower", lower), as_point("workspace upper", upper)
+    if np.any(lower >= upper):
+        raise ValueError(f"workspace needs lower < upper, got {lower.tolist()} and {upper.tolist()}")
+    return lower, upper
+
+
+def _swept_distance(obstacle: Any, P: np.ndarray, t: float, horizon: float,
+                    spacing: float) -> np.ndarray:
+    """Signed distance (radius 0) from the points ``P`` (K, 2) to the obstacle swept over
+    ``[t, t + horizon]`` at its measured velocity, sampled every ``spacing`` metres at most
+    (``horizon`` 0: the obstacle where it is, its velocity not read)."""
+    if horizon == 0.0:
+        return np.asarray(obstacle.signed_distance(P, t=t), dtype=float).reshape(len(P))
+    v = np.asarray(obstacle.velocity_at(t), dtype=float).reshape(2)
+    travel = float(np.hypot(v[0], v[1])) * horizon
+    if not travel > 1e-12 or not np.all(np.isfinite(v)):
+        return np.asarray(obstacle.signed_distance(P, t=t), dtype=float).reshape(len(P))
+    n = int(min(_MAX_SWEEP_SAMPLES, 1 + math.ceil(travel / spacing)))
+    s = np.linspace(0.0, horizon, n)
+    Q = (P[None, :, :] - s[:, None, None] * v[None, None, :]).reshape(-1, 2)
+    d = np.asarray(obstacle.signed_distance(Q, t=t), dtype=float).reshape(n, len(P)).min(axis=0)
+    return d - 0.5 * travel / (n - 1)
+
+
+def _is_static(obstacle: Any, t: float) -> bool:
+    if _has_extent([obstacle]):  # a kcpmpc obstacle: moves iff its velocity is not zero
+        return not obstacle.moving
+    v = np.asarray(obstacle.velocity_at(t), dtype=float).reshape(2)
+    return bool(np.all(v == 0.0))
+
+
+class _Extents:
+    """Bounding circles of kcpmpc obstacles over time (each kind's ``bounding_circle``), moved
+    vectorised by the obstacles' own motion model (``obstacles.travel``), so that a query only
+    evaluates the obstacles that can be near it. Cheap enough to rebuild every step for measured
+    snapshots (a snapshot carries its original's bounding circle moved). ``fingerprint``
+    identifies the shapes and motions by value."""
+
+    def __init__(self, obstacles: Sequence[Any], previous: Optional["_Extents"] = None):
+        self.obstacles = obstacles
+        self.centre0: np.ndarray
+        self.extent: np.ndarray
+        self._at: Any = None  # (t, displacements, centres) of the last query
+        old = previous.obstacles if previous is not None else ()
+        centres, extents = [], []
+        for i, o in enumerate(obstacles):
+            if previous is not None and i < len(old) and old[i] is o:
+                centres.append(previous.centre0[i])
+                extents.append(previous.extent[i])
+            else:
+                c, r = o.bounding
+                centres.append(c)
+                extents.append(r)
+        self.centre0 = np.array(centres, dtype=float).reshape(-1, 2)
+        self.extent = np.array(extents, dtype=float)
+        self.velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
+        self.period = np.array([o.period for o in obstacles], dtype=float)
+        self.is_circle = np.array([o.exact_bounding_circle for o in obstacles], dtype=bool)
+        self.static = (self.velocity == 0.0).all(axis=1)
+        self._periodic = not np.isinf(self.period).all()   # else s(t) = t for all
+        self.only_circles = bool(self.is_circle.all())
+        self.static_index = np.flatnonzero(self.static).tolist()
+        self.moving_index = np.flatnonzero(~self.static).tolist()
+
+    def fingerprint(self, mask: np.ndarray) -> np.ndarray:
+        """The selected obstacles' shapes, velocities and periods as one array."""
+        shapes = [np.concatenate([o.anchor, o.params]) for o, keep in zip(self.obstacles, mask) if keep]
+        return np.concatenate(shapes + [self.velocity[mask].ravel(), self.period[mask],
+                                        [len(sh) for sh in shapes]]) if shapes else np.zeros(0)
+
+    @functools.cached_property
+    def speed(self) -> np.ndarray:
+        return np.hypot(self.velocity[:, 0], self.velocity[:, 1])
+
+    def circles(self, t: float, horizon: float) -> Tuple[np.ndarray, np.ndarray]:
+        """Centres at time t (kept for the next query at the same t) and radii covering the
+        motion over ``horizon`` (the extents themselves for ``horizon`` 0)."""
+        centres = self._motion(t)[1]
+        return centres, self.extent if horizon == 0.0 else self.extent + self.speed * horizon
+
+    def displacement(self, t: float) -> np.ndarray:
+        """Every obstacle's ``displacement(t)``, as the obstacle computes it."""
+        return self._motion(t)[0]
+
+    def _motion(self, t: float) -> Tuple[np.ndarray, np.ndarray]:
+        """(displacements, centres) at time t, kept for the next query at the same t."""
+        if self._at is None or self._at[0] != t:
+            s: Any = travel(float(t), self.period)[0][:, None] if self._periodic else float(t)
+            offset = s * self.velocity
+            self._at = (t, offset, self.centre0 + offset)
+        return self._at[1:]
+
+    def near(self, t, lower, upper, pad, horizon) -> np.ndarray:
+        c, r = self.circles(t, horizon)
+        gap = np.maximum(np.maximum(lower - c, c - upper), 0.0)     # distance to the box
+        return np.flatnonzero(np.hypot(gap[:, 0], gap[:, 1]) <= r + pad)
+
+
+def _has_extent(obstacles: Sequence[Any]) -> bool:
+    """Obstacles of registered kinds (their extents and motion are vectorised)."""
+    return all(is_registered(o) for o in obstacles)
+
+
+@dataclass
+class ReferenceGenerator:
+    """Grid A* reference generator keeping the tightened clearance Delta (see module docstring).
+
+    Settings:
+        workspace: None (automatic box around position, target and obstacles, padded by 1 m), a
+            (lower, upper) pair of 2-vectors, or an object with ``.lower`` and ``.upper``.
+        resolution: grid cell size [m] (0.05).
+        margin: extra inflation beyond ``Delta + radius`` [m] (0.05); keep it >= ~0.96 *
+            resolution for the shortcut segments to keep the clearance exactly.
+        lookahead: arc length [m] of the waypoint ahead on the path (0.8, ~ 0.8 v_max * N * dt).
+        replan_every: replan every this many calls at the latest (5).
+        hysteresis: a periodic replan replaces the current path (still clear, same goal) only
+            when that path is more than this fraction longer than the new one (0.2). Without
+            it the route around a moving obstacle flips from side to side as the obstacle moves.
+        prediction_horizon: time window [s] of the predicted sweep of moving obstacles (0.0: the
+            obstacles where they are now). The MPC already extrapolates each obstacle over its
+            own horizon with half-spaces; the reference only has to choose the way around. A
+            sweep narrows gaps and made the robot wait beside moving obstacles in closed loop
+            (1.0 s: 1758 steps over the 27 runs above, 0.0 s: 1477, both collision-free).
+
+    After a call, ``path_`` (K, 2) is the last planned (smoothed) path, ``goal_`` the point it
+    leads to (the target, or the reachable point nearest it; None when stopped), ``n_replans_``
+    counts the plans.
+    """
+
+    workspace: Any = None
+    resolution: float = 0.05
+    margin: float = 0.05
+    lookahead: float = 0.8
+    replan_every: int = 5
+    prediction_horizon: float = 0.0
+    hysteresis: float = 0.2
+
+    path_: np.ndarray = field(init=False, repr=False)
+    goal_: Optional[np.ndarray] = field(init=False, repr=False)
+    n_replans_: int = field(init=False, repr=False)
+
+    def __post_init__(self):
+        self.resolution = check_number("resolution", self.resolution, greater_than=0)
+        self.margin = check_number("margin", self.margin, at_least=0)
+        self.lookahead = check_number("lookahead", self.lookahead, greater_than=0)
+        self.replan_every = int(check_number("replan_every", self.replan_every, integer=True, at_least=1))
+        self.prediction_horizon = check_number("prediction_horizon", self.prediction_horizon, at_least=0)
+        self.hysteresis = check_number("hysteresis", self.hysteresis, at_least=0)
+        self._bounds = _workspace_bounds(self.workspace)
+        if self._bounds is not None:
+            n = np.prod(np.ceil((self._bounds[1] - self._bounds[0]) / self.resolution))
+            if n > _MAX_CELLS:
+                raise ValueError(f"workspace / resolution gives {int(n)} grid cells, more than "
+                                 f"{_MAX_CELLS}: use a coarser resolution")
+        self.reset()
+
+    # -- state ------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the plan, the cached grid and the warnings (call between episodes)."""
+        self.path_ = np.zeros((0, 2))
+        self.goal_ = None
+        self.n_replans_ = 0
+        self._arc = np.zeros(0)
+        self._target = None
+        self._calls_since_plan = 0
+        self._grid: Optional[Grid] = None
+        self._box: Any = None       # (lower, upper) of the current grid
+        self._auto_pad = _AUTO_PAD
+        self._static_cache: Any = None   # (box, resolution, static scene key, field, its cap)
+        self._geometry: Any = None  # (resolution, lower, upper, the cells, their wall distance)
+        self._projection: Optional[tuple] = None  # (arc lengths of the path, position bytes, its
+        #                                            projection, the path's segments)
+        self._n_static = 0
+        self._extents: Any = None   # (ids of the obstacles, their _Extents, the obstacles)
+        self._scene: Any = None     # (delta, radius) of the last periodic check
+        self._screen: Any = None    # [arc lengths of the path, as a list, its segments, the static
+        #                             obstacles, their bounds per segment]: _unscreened
+        self._warned: Set[str] = set()
+
+    def _warn_once(self, kind: str, message: str) -> None:
+        if kind not in self._warned:
+            self._warned.add(kind)
+            logger.warning(message)
+
+    # -- distance field ---------------------------------------------------------------------
+    def _near(self, obstacles: Sequence[Any], t: float, lower, upper, pad: float) -> list:
+        """The obstacles that can come within ``pad`` of the box [lower, upper] (all of them
+        when they are not kcpmpc shapes). The index of the extents is kept while the same
+        obstacle objects are passed."""
+        ext = self._extents_of(obstacles)
+        if ext is None:
+            return list(obstacles)
+        return [obstacles[i] for i in ext.near(t, lower, upper, pad, self.prediction_horizon)]
+
+    def _extents_of(self, obstacles: Sequence[Any]) -> Optional[_Extents]:
+        """The extents of these obstacles, None when there are none or some are not kcpmpc
+        shapes: kept while the same objects are passed, rebuilt for new ones (measured
+        snapshots)."""
+        key = tuple(map(id, obstacles))
+        if self._extents is None or self._extents[0] != key:
+            previous = self._extents[1] if self._extents is not None else None
+            ext = _Extents(obstacles, previous) if obstacles and _has_extent(obstacles) else None
+            self._extents = (key, ext, obstacles)  # the objects keep their ids
+        return self._extents[1]
+
+    def _split(self, obstacles: Sequence[Any], t: float):
+        """(static obstacles, moving obstacles, the key of the static ones: by value when they
+        are kcpmpc shapes, so that measured snapshots of an unchanged scene reuse the static
+        field, else by identity)."""
+        ext = self._extents_of(obstacles)
+        if ext is not None:
+            mask = ext.static
+            static = [o for o, k in zip(obstacles, mask) if k]
+            moving = [o for o, k in zip(obstacles, mask) if not k]
+            return static, moving, ("value", ext.fingerprint(mask))
+        static = [o for o in obstacles if _is_static(o, t)]
+        ids = set(map(id, static))
+        return static, [o for o in obstacles if id(o) not in ids], ("identity", tuple(map(id, static)),
+                                                                    tuple(static))
+
+    @staticmethod
+    def _same_key(a, b) -> bool:
+        if a is None or b is None or a[0] != b[0]:
+            return False
+        return np.array_equal(a[1], b[1]) if a[0] == "value" else a[1] == b[1]
+
+    def _field(self, obstacles: Sequence[Any], P: np.ndarray, t: float, cap: float,
+               among: Optional[np.ndarray] = None) -> np.ndarray:
+        """The swept distance field at the points ``P``, exact where it is below ``cap`` (only
+        the obstacles that can come that close are evaluated; elsewhere it may be larger), of
+        the obstacles selected by the mask ``among`` (kcpmpc shapes only; None: all)."""
+        ext = self._extents_of(obstacles)
+        if ext is None:
+            d, rest = np.full(len(P), np.inf), list(obstacles)
+        else:
+            idx = ext.near(t, P.min(axis=0), P.max(axis=0), cap, self.prediction_horizon)
+            if among is not None:
+                idx = idx[among[idx]]
+            # discs (the distance is the bounding circle's) that are not swept (at rest, or no
+            # prediction horizon): one array operation
+            swept: Any
+            if self.prediction_horizon == 0.0 and ext.only_circles:
+                plain, swept = idx, ()
+            else:
+                mask = ext.is_circle[idx] & ((self.prediction_horizon == 0.0) | ext.static[idx])
+                plain, swept = idx[mask], idx[~mask]
+            if len(plain):
+                c = ext.circles(t, 0.0)[0][plain]
+                dc = np.hypot(P[:, None, 0] - c[:, 0], P[:, None, 1] - c[:, 1]) - ext.extent[plain]
+                d = dc.min(axis=1)
+            else:
+                d = np.full(len(P), np.inf)
+            if self.prediction_horizon == 0.0:
+                # the other kinds where they are: Obstacle.signed_distance's arithmetic, without
+                # its per-call motion model (the displacements are the extents' own)
+                offset = ext.displacement(t)
+                for i in swept:
+                    np.minimum(d, obstacles[i].static_distance(P - offset[i]), out=d)
+                return d
+            rest = [obstacles[i] for i in swept]
+        for o in rest:
+            np.minimum(d, _swept_distance(o, P, t, self.prediction_horizon, self.resolution), out=d)
+        return d
+
+    def _grid_field(self, obstacles, grid: "Grid", t, cap, static: bool) -> np.ndarray:
+        """The field of the static (``static``) or of the moving ones among ``obstacles`` on the
+        grid's cells (nx, ny), exact below ``cap``: each obstacle is evaluated only on the cells
+        of its bounding square grown by ``cap`` (cost: the cells near each obstacle, not
+        obstacles x cells). The extents are those of all the obstacles (kept between calls)."""
+        lower, res, nx, ny = grid.lower, grid.resolution, grid.nx, grid.ny
+        d = np.full((nx, ny), np.inf)
+        ext = self._extents_of(obstacles)
+        if ext is None:
+            chosen = [o for o in obstacles if _is_static(o, t) == static]
+            return self._field(chosen, grid.centres, t, cap).reshape(nx, ny) if chosen else d
+        idx = ext.near(t, lower, lower + res * np.array([nx, ny]), cap, self.prediction_horizon)
+        idx = idx[ext.static[idx] == static]
+        centres, radii = ext.circles(t, self.prediction_horizon)
+        centres, radii = centres[idx], radii[idx]
+        lo = np.clip(np.floor((centres - (radii + cap)[:, None] - lower) / res).astype(int), 0, [nx, ny])
+        hi = np.clip(np.ceil((centres + (radii + cap)[:, None] - lower) / res).astype(int), 0, [nx, ny])
+        cells = grid.centres.reshape(nx, ny, 2)
+        for k, (i0, j0), (i1, j1) in zip(idx, lo, hi):
+            if i1 <= i0 or j1 <= j0:
+                continue
+            P = cells[i0:i1, j0:j1].reshape(-1, 2)
+            if self.prediction_horizon == 0.0:   # as in _field: Obstacle.signed_distance's arithmetic
+                w = obstacles[k].static_distance(P - ext.displacement(t)[k])
+            else:
+                w = _swept_distance(obstacles[k], P, t, self.prediction_horizon, self.resolution)
+            np.minimum(d[i0:i1, j0:j1], w.reshape(i1 - i0, j1 - j0), out=d[i0:i1, j0:j1])
+        return d
+
+    def _auto_box(self, position, target, obstacles) -> Tuple[np.ndarray, np.ndarray]:
+        pts = [position, target]
+        for o in obstacles:
+            vertices = getattr(o, "vertices", None)
+            center, rad = getattr(o, "center", None), getattr(o, "radius", None)
+            if vertices is None and center is None and isinstance(o, Obstacle):
+                center, rad = o.bounding
+            try:
+                if vertices is not None:
+                    pts.extend(np.asarray(vertices, dtype=float).reshape(-1, 2))
+                elif center is not None and rad is not None:
+                    c, r = np.asarray(center, dtype=float).reshape(2), float(rad)
+                    pts.extend([c - r, c + r])
+            except (TypeError, ValueError):
+                pass
+        box = np.asarray(pts)
+        box = box[np.all(np.isfinite(box), axis=1)]
+        res = self.resolution
+        lower = np.floor((box.min(axis=0) - self._auto_pad) / res) * res
+        upper = np.ceil((box.max(axis=0) + self._auto_pad) / res) * res
+        return lower, upper
+
+    def _build_grid(self, position, target, obstacles, t, delta, radius) -> Grid:
+        lower: Any
+        upper: Any
+        if self._bounds is not None:
+            lower, upper = self._bounds
+        else:
+            lower, upper = self._box if self._box is not None else (None, None)
+            if (lower is None or np.any(position < lower) or np.any(position > upper)
+                    or np.any(target < lower) or np.any(target > upper)):
+                lower, upper = self._auto_box(position, target, obstacles)
+        self._box = (lower, upper)
+        res = self.resolution
+        if self._bounds is None and np.prod(np.ceil((upper - lower) / res)) > _MAX_CELLS:
+            res = float(math.sqrt(np.prod(upper - lower) / _MAX_CELLS)) * 1.01
+            self._warn_once("coarse", f"automatic workspace too large: resolution {res:.3f} m")
+        g = self._geometry
+        if g is None or g[0] != res or not (np.array_equal(g[1], lower) and np.array_equal(g[2], upper)):
+            # cell centres and their distance to the box's walls: once per box
+            nx, ny = (int(n) for n in np.maximum(2, np.ceil((upper - lower) / res)))
+            xs, ys = lower[0] + (np.arange(nx) + 0.5) * res, lower[1] + (np.arange(ny) + 0.5) * res
+            centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+            walls = np.minimum.outer(np.minimum(xs - lower[0], upper[0] - xs),
+                                     np.minimum(ys - lower[1], upper[1] - ys)).ravel()
+            g = self._geometry = (res, lower, upper, Grid(lower, res, nx, ny, centres,
+                                                           np.ones((nx, ny), bool)), walls)
+        cells, walls = g[3], g[4]
+
+        static, moving, key = self._split(obstacles, t)
+        need = delta + radius + self.margin
+        c = self._static_cache
+        if (c is not None and np.array_equal(c[0][0], lower) and np.array_equal(c[0][1], upper)
+                and c[1] == res and c[4] >= need and self._same_key(c[2], key)):
+            d_static = c[3]
+        else:  # exact up to a little more than needed, so that a growing Delta can reuse it
+            cap = need + 4 * res
+            d_static = self._grid_field(obstacles, cells, t, cap, static=True).ravel()
+            self._static_cache = ((lower, upper), res, key, d_static, cap)
+        self._n_static = len(static)
+        if moving:
+            d = np.minimum(d_static, self._grid_field(obstacles, cells, t, need, static=False).ravel())
+        else:
+            d = d_static
+        clearance = d - need
+        if self._bounds is not None:
+            clearance = np.minimum(clearance, walls - (radius + self.margin))
+        shape = (cells.nx, cells.ny)
+        return Grid(lower, res, cells.nx, cells.ny, cells.centres, (clearance >= 0).reshape(shape),
+                     clearance.reshape(shape))
+
+    # -- planning ---------------------------------------------------------------------------
+    def _exit_point(self, grid: Grid, p, obstacles, t, delta, radius) -> np.ndarray:
+        """A free point leading out of the blocked region: along the gradient of the distance
+        field, or else the nearest free cell."""
+        h = 0.5 * grid.resolution
+        P = p + np.array([[0.0, 0.0], [h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h]])
+        d = self._field(obstacles, P, t, delta + radius + self.margin + grid.resolution)
+        with np.errstate(invalid="ignore"):   # no obstacle within reach: inf - inf, no gradient
+            grad = np.array([d[1] - d[2], d[3] - d[4]]) / (2 * h)
+        norm = float(np.hypot(*grad)) if np.all(np.isfinite(grad)) else 0.0
+        if norm > 1e-6 and np.isfinite(d[0]):
+            step = max(delta + radius + self.margin - d[0], 0.0) + grid.resolution
+            e = p + step * grad / norm
+            if grid.free_at(e[None])[0]:
+                return e
+        _, idx = ndimage.distance_transform_edt(~grid.free, return_indices=True)
+        i, j = grid.cell(p)
+        return grid.centres[idx[0][i, j] * grid.ny + idx[1][i, j]].copy()
+
+    def _plan(self, position, target, obstacles, t, delta, radius, periodic: bool = False) -> None:
+        previous = (self.path_, self._arc, self.goal_) if periodic else None
+        self.n_replans_ += 1
+        self._calls_since_plan = 0
+        grid = self._grid = self._build_grid(position, target, obstacles, t, delta, radius)
+        if not grid.free.any():
+            self._warn_once("blocked", "reference: no free cell in the tightened workspace; stopping")
+            self._set_path(position[None], None)
+            return
+        start_pt = position
+        if not grid.free_point(position):
+            self._warn_once("start", "reference: position inside the inflated obstacles; "
+                                     "leading out first")
+            start_pt = self._exit_point(grid, position, obstacles, t, delta, radius)
+        start = grid.cell(start_pt)
+        labels, _ = ndimage.label(grid.free)
+        comp = labels[start]
+        tc = grid.cell(target)
+        if grid.free_at(target[None])[0] and labels[tc] == comp:
+            goal, goal_pt = tc, target
+        else:
+            if self._bounds is None and self._auto_pad < _AUTO_PAD_LARGE:
+                # maybe the way round is outside the automatic box: try once with a larger one
+                self._auto_pad, self._box = _AUTO_PAD_LARGE, None
+                self.n_replans_ -= 1
+                return self._plan(position, target, obstacles, t, delta, radius)
+            self._warn_once("goal", f"reference: target {target.tolist()} is blocked or unreachable; "
+                                    "heading for the nearest reachable free point")
+            idx = np.flatnonzero(labels.ravel() == comp)
+            k = idx[int(np.argmin(np.sum((grid.centres[idx] - target) ** 2, axis=1)))]
+            goal, goal_pt = divmod(int(k), grid.ny), grid.centres[k]
+        path = self._route(grid, position, start_pt, goal, goal_pt)
+        if (previous is not None and start_pt is position
+                and self._keeps(previous, path, goal_pt, position)):
+            return
+        self._set_path(path, goal_pt)
+
+    def _route(self, grid: Grid, position, start_pt, goal, goal_pt) -> np.ndarray:
+        """The path from the position to ``goal_pt`` (in the goal cell ``goal``): A* from the
+        cell of ``start_pt`` (the position, or the exit point leading out of the blocked
+        region), smoothed, after the position when it is not ``start_pt``."""
+        cells = astar(grid.free, grid.cell(start_pt), goal)   # never empty: same component
+        pts = grid.centres[[i * grid.ny + j for i, j in cells[1:-1]]].reshape(-1, 2)
+        smooth = self._shortcut(grid, np.vstack([start_pt, pts, goal_pt]))
+        return smooth if start_pt is position else np.vstack([position, smooth])
+
+    def _keeps(self, previous, path, goal_pt, position) -> bool:
+        """Hysteresis: the current path (clear, same goal) stays unless the new one is shorter
+        by more than ``hysteresis``."""
+        old_path, old_arc, old_goal = previous
+        if old_goal is None or len(old_path) < 2 or not np.allclose(old_goal, goal_pt):
+            return False
+        old_left = old_arc[-1] - project(old_path, old_arc, position)
+        new_len = float(arc_lengths(path)[-1])
+        return old_left <= (1.0 + self.hysteresis) * new_len
+
+    @staticmethod
+    def _shortcut(grid: Grid, pts: np.ndarray) -> np.ndarray:
+        """Line-of-sight shortcutting, each segment looking at most ``_SHORTCUT_CELLS`` path
+        cells ahead (a longer look costs cells^2 samples on large grids and smooths nothing the
+        look-ahead would see). Each segment goes to the farthest visible cell: the cells are
+        checked from the farthest in chunks of ``_SHORTCUT_CHUNK``, all sampled as the longest
+        segment needs, until one is visible (else the next cell)."""
+        out, i = [pts[0]], 0
+        while i < len(pts) - 1:
+            ahead = pts[i + 1:i + 1 + _SHORTCUT_CELLS]
+            length = float(np.max(np.linalg.norm(ahead - pts[i], axis=1)))
+            k = 0
+            for stop in range(len(ahead), 1, -_SHORTCUT_CHUNK):
+                first = max(1, stop - _SHORTCUT_CHUNK)
+                vis = grid.visible(pts[i], ahead[first:stop], length)
+                if vis.any():
+                    k = first + int(np.flatnonzero(vis)[-1])
+                    break
+            i = i + 1 + k
+            out.append(pts[i])
+        return np.asarray(out)
+
+    def _progress(self, position) -> float:
+        """``project`` of the position on the current path, kept for the next call with the
+        same path and position (``_blocked`` and ``_waypoint`` both need it every step); the
+        path's ``path_segments`` are kept while the path is the same (``project_segments``)."""
+        key = position.tobytes()
+        c = self._projection
+        if c is None or c[0] is not self._arc or c[1] != key:
+            segments = c[3] if c is not None and c[0] is self._arc else path_segments(self.path_, self._arc)
+            c = self._projection = (self._arc, key, project_segments(segments, position), segments)
+        return c[2]
+
+    def _set_path(self, path: np.ndarray, goal: Optional[np.ndarray]) -> None:
+        """Store the plan; ``goal`` None means stop (no plan)."""
+        keep = np.concatenate([[True], np.any(np.diff(path, axis=0) != 0, axis=1)])
+        self.path_ = np.asarray(path, dtype=float)[keep]
+        self._arc = arc_lengths(self.path_)
+        self.goal_ = None if goal is None else np.asarray(goal, dtype=float).copy()
+
+    def _in_static_margin(self, position, obstacles, t, delta, radius) -> bool:
+        """Whether the position keeps the tightened clearance delta + radius (the safety
+        requirement; the grid adds ``margin`` on top of it) and every obstacle closer than
+        delta + radius + margin is at rest."""
+        for o in self._near(obstacles, t, position, position, delta + radius + self.margin):
+            d = float(_swept_distance(o, position[None], t, self.prediction_horizon, self.resolution)[0])
+            if d < delta + radius or (d < delta + radius + self.margin and not _is_static(o, t)):
+                return False
+        return True
+
+    def _blocked(self, position, obstacles, t, delta, radius) -> bool:
+        """Whether the rest of the path (beyond the projection of the position and beyond its
+        first clear point) is now closer than ``delta + radius`` to the (swept) obstacles
+        (sampled every ``resolution``; obstacles ``_unscreened`` shows clear of it are not
+        evaluated, and with none left the path is not sampled)."""
+        if not len(obstacles) or len(self.path_) < 2:
+            return False
+        s0 = self._progress(position) + self.resolution
+        if s0 >= self._arc[-1]:
+            return False
+        among = self._unscreened(obstacles, t, s0, delta + radius)
+        if among is not None and not among.any():
+            return False
+        n = int(math.ceil((self._arc[-1] - s0) / self.resolution)) + 1
+        P = point_at(self.path_, self._arc, np.linspace(s0, self._arc[-1], n))
+        ok = self._field(obstacles, P, t, delta + radius, among) >= delta + radius
+        # a path leading out of a blocked region starts blocked: judge it from where it is clear
+        first = int(ok.argmax())
+        return bool(ok[first] and not ok[first:].all())
+
+    def _unscreened(self, obstacles, t: float, s0: float, threshold: float) -> Optional[np.ndarray]:
+        """Which obstacles ``_blocked`` has to evaluate on the path beyond arc length ``s0``
+        (a mask; None: all of them). Not a kcpmpc shape whose lower bound of the signed distance
+        over every segment from the one holding ``s0`` on is at least ``threshold``: it is
+        above ``threshold`` at every sample there, so it cannot change the check. The bounds,
+        less ``_SCREEN_SLACK`` (the rounding of the samples and of the distances is far below
+        it): for the static obstacles ``_clearance_bounds``, kept while the path and the static
+        obstacles are the same objects; for the moving ones (at ``prediction_horizon`` 0, where
+        they are not swept) the distance to the bounding circle at t, every call."""
+        ext = self._extents_of(obstacles)
+        if ext is None:
+            return None
+        c = self._screen
+        if c is None or c[0] is not self._arc:   # a new path: its segments; bounds to compute
+            c = self._screen = [self._arc, self._arc.tolist(), path_segments(self.path_, self._arc), None, None]
+        static = [obstacles[i] for i in ext.static_index]
+        if c[3] is None or len(c[3]) != len(static) or any(a is not b for a, b in zip(c[3], static)):
+            c[3], c[4] = static, self._clearance_bounds(obstacles, ext).T.tolist()
+        _, arc, segments, _, bounds = c
+        j = min(bisect.bisect_right(arc, s0), len(arc) - 1) - 1   # the segment holding s0
+        keep = [True] * len(obstacles)
+        for i, bound in zip(ext.static_index, bounds[j]):
+            keep[i] = bound < threshold
+        if self.prediction_horizon == 0.0 and ext.moving_index:
+            centres, extents = ext.circles(t, 0.0)[0].tolist(), ext.extent.tolist()
+            for i in ext.moving_index:
+                cx, cy = centres[i]
+                d2 = math.inf
+                for ax, ay, abx, aby, _, divisor, _ in segments[j:]:
+                    u = min(max(((cx - ax) * abx + (cy - ay) * aby) / divisor, 0.0), 1.0)
+                    dx, dy = ax + u * abx - cx, ay + u * aby - cy
+                    d2 = min(d2, dx * dx + dy * dy)
+                keep[i] = math.sqrt(d2) - extents[i] - _SCREEN_SLACK < threshold
+        if all(keep):
+            return None
+        return np.array(keep)
+
+    def _clearance_bounds(self, obstacles, ext: _Extents) -> np.ndarray:
+        """(static obstacles, segments): a lower bound of each static obstacle's signed distance
+        over the path from each segment to its end, less ``_SCREEN_SLACK`` (the rounding of
+        the samples and of the distances is far below it). Per segment: the distance to the
+        bounding circle, and the larger of that and the best of the kind's
+        ``lower_bound_lines`` (a polygon's signed distance is at least every edge's offset
+        n'x - n'v, which is linear along a segment: its smaller end value bounds it)."""
+        static = ext.static_index
+        a = self.path_[:-1]
+        b = self.path_[1:]
+        ab = b - a
+        den = np.sum(ab * ab, axis=1)
+        q = ext.centre0[static, None, :] - a                   # (static, segments, 2)
+        u = np.clip(np.sum(q * ab, axis=2) / np.where(den > 0, den, 1.0), 0.0, 1.0)
+        gap = np.linalg.norm(q - u[..., None] * ab, axis=2) - ext.extent[static, None]
+        for r, i in enumerate(static):
+            lines, offsets = obstacles[i].lower_bound_lines()
+            if len(offsets):
+                nx, ny = lines[:, 0], lines[:, 1]
+                side_a = a[:, 0, None] * nx + a[:, 1, None] * ny + offsets   # (segments, lines)
+                side_b = b[:, 0, None] * nx + b[:, 1, None] * ny + offsets
+                gap[r] = np.maximum(gap[r], np.minimum(side_a, side_b).max(axis=1))
+        # from each segment to the path's end: a running minimum from the end
+        return np.minimum.accumulate(gap[:, ::-1], axis=1)[:, ::-1] - _SCREEN_SLACK
+
+    def _unchanged(self, obstacles, t, delta, radius) -> bool:
+        """Whether the scene is the one of the last plan: every obstacle static (the same
+        objects) and the same Delta and radius. A periodic replan would then find the same free
+        space, so it is skipped (on large grids it is the tail of the control step)."""
+        c = self._static_cache
+        key = (delta, radius)
+        if c is None or self._n_static != len(obstacles) or self._scene != key:
+            self._scene = key
+            return False
+        static, moving, static_key = self._split(obstacles, t)
+        return not moving and self._same_key(c[2], static_key)
+
+    # -- call -------------------------------------------------------------------------------
+    def __call__(self, position, target, obstacles, t, delta, radius=0.0) -> np.ndarray:
+        """Next local waypoint (2,) for the MPC. Raises ValueError only on malformed inputs."""
+        position, target = as_point("position", position), as_point("target", target)
+        t = float(t)
+        delta = float(delta)
+        if math.isnan(delta) or delta < 0:
+            raise ValueError(f"delta must be >= 0 (or +inf), got {delta!r}")
+        if not (type(radius) is float and 0.0 <= radius < math.inf):   # the usual case, checked
+            radius = check_number("radius", radius, at_least=0)
+        # a list of obstacles, or an ObstacleSet (its .obstacles)
+        obstacles = list(getattr(obstacles, "obstacles", obstacles) if obstacles is not None else [])
+        if math.isinf(delta):
+            self._set_path(position[None], None)
+            self._grid = None   # plan afresh once Delta is finite again
+            return position.copy()
+
+        target_changed = (self._target is None or target[0] != self._target[0]
+                          or target[1] != self._target[1])
+        if target_changed:
+            self._target = target.copy()
+            self._auto_pad = _AUTO_PAD
+            self._warned.discard("goal")
+        self._calls_since_plan += 1
+        if (target_changed or self._grid is None
+                or self._blocked(position, obstacles, t, delta, radius)):
+            self._plan(position, target, obstacles, t, delta, radius)
+        elif self._calls_since_plan >= self.replan_every:
+            if self._unchanged(obstacles, t, delta, radius):
+                self._calls_since_plan = 0
+            else:
+                self._plan(position, target, obstacles, t, delta, radius, periodic=True)
+        return self._waypoint(position, obstacles, t, delta, radius)
+
+    def _waypoint(self, position, obstacles, t, delta, radius) -> np.ndarray:
+        grid, path, arc = self._grid, self.path_, self._arc
+        if len(path) < 2 or grid is None:   # at the goal already, or stopped
+            return position.copy() if self.goal_ is None else self.goal_.copy()
+        if not grid.free_point(position) and not self._in_static_margin(position, obstacles, t, delta, radius):
+            if grid.free.any():
+                return self._exit_point(grid, position, obstacles, t, delta, radius)
+            return position.copy()
+        # free, or only inside the planner's extra ``margin`` of static obstacles: follow the path
+        # (leading out to the exit point there stalls the robot at the edge of the band; a
+        # moving obstacle that comes that close is still backed away from)
+        s = self._progress(position)
+        fractions = LOOKAHEAD_FRACTIONS
+        candidates = point_at(path, arc, s + self.lookahead * fractions)
+        # the usual case checks one chord (sampled as finely as the longest one needs)
+        px, py = float(position[0]), float(position[1])
+        length = math.sqrt(max((x - px) * (x - px) + (y - py) * (y - py) for x, y in candidates.tolist()))
+        if grid.visible(position, candidates[:1], length)[0]:
+            k = 0
+        else:
+            vis = grid.visible(position, candidates[1:], length)
+            k = 1 + int(np.flatnonzero(vis)[0]) if vis.any() else len(fractions) - 1
+        if s + self.lookahead * fractions[k] >= arc[-1]:
+            return path[-1].copy()
+        return candidates[k]
+
+
+class TargetOnlyReference:
+    """The soft-constraints-only baseline: the waypoint is the target itself."""
+
+    def reset(self) -> None:
+        """Nothing to forget (same interface as ``ReferenceGenerator``)."""
+
+    def __call__(self, position, target, obstacles, t, delta, radius=0.0) -> np.ndarray:
+        return as_point("target", target).copy()

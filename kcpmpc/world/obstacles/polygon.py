@@ -1,0 +1,190 @@
+"""The polygon kind: a convex polygon given by its vertices."""
+from __future__ import annotations
+
+import math
+from typing import Any, List, Optional, Tuple
+
+import casadi as ca
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ...core import check_points
+from .base import EPS, INERT_AT, Obstacle, read_keys, support_outline
+
+__all__ = ["Polygon", "edge_features"]
+
+#: edge features per edge: vertex x, y, edge x, y, |edge|^2, outward unit normal x, y, offset
+FEATURES = 8
+
+
+def edge_features(v: np.ndarray) -> np.ndarray:
+    """Per-edge arrays (8, M) of a CCW polygon: vertex x, y, edge x, y, |edge|^2, outward normal
+    x, y (unit) and the offset n'v, so that the polygon is {x: n_i'x <= offset_i for all i}."""
+    e = np.roll(v, -1, axis=0) - v
+    len2 = e[:, 0] ** 2 + e[:, 1] ** 2
+    nx, ny = e[:, 1] / np.sqrt(len2), -e[:, 0] / np.sqrt(len2)
+    return np.stack([v[:, 0], v[:, 1], e[:, 0], e[:, 1], len2, nx, ny, nx * v[:, 0] + ny * v[:, 1]])
+
+
+def _parts(p, vx, vy, ex, ey, len2, nx, ny, off):
+    """Edge offsets n'p - offset and vectors from the nearest point of each edge to p.
+
+    ``p`` is (..., 2); the edge arrays are (..., M) and broadcast with p's leading axes, so one
+    call handles K points against one polygon ((M,) arrays) or against a stack of polygons.
+    """
+    px, py = p[..., 0, None], p[..., 1, None]
+    rx, ry = px - vx, py - vy
+    s = np.clip((rx * ex + ry * ey) / len2, 0.0, 1.0)
+    dx, dy = rx - s * ex, ry - s * ey
+    return px * nx + py * ny - off, dx, dy, dx * dx + dy * dy
+
+
+def _signed_distance(p, *features):
+    """Exact signed distance to a convex polygon: distance to the nearest edge outside;
+    inside, minus the distance to the boundary, which equals the largest edge offset."""
+    side, _, _, d2 = _parts(p, *features)
+    worst = side.max(axis=-1)
+    return np.where(worst <= 0.0, worst, np.sqrt(d2.min(axis=-1)))
+
+
+def _halfspaces(p, *features):
+    """Polygon half-spaces (a (..., 2), c (...)): outside, a = (p - q)/||p - q|| with q the nearest
+    point and c = -a'q; inside or on the boundary, the line of the closest edge (largest offset)."""
+    side, dx, dy, d2 = _parts(p, *features)
+    edge = np.arange(side.shape[-1])
+    near = edge == np.argmin(d2, axis=-1)[..., None]  # one-hot masks: cheaper than fancy indexing
+    dx, dy = (dx * near).sum(axis=-1), (dy * near).sum(axis=-1)
+    dist = np.sqrt(dx * dx + dy * dy)
+    outside = (side.max(axis=-1) > 0.0) & (dist > EPS)
+    dist = np.where(outside, dist, 1.0)
+    ax, ay = dx / dist, dy / dist
+    c_out = -(ax * (p[..., 0] - dx) + ay * (p[..., 1] - dy))
+    close = edge == np.argmax(side, axis=-1)[..., None]
+    nx, ny, off = ((f * close).sum(axis=-1) for f in features[5:])
+    a = np.stack([np.where(outside, ax, nx), np.where(outside, ay, ny)], axis=-1)
+    return a, np.where(outside, c_out, -off)
+
+
+def _convex_ccw(v: np.ndarray) -> np.ndarray:
+    """Check that vertices in order form a convex polygon; return them counter-clockwise."""
+    edges = np.roll(v, -1, axis=0) - v
+    lengths = np.linalg.norm(edges, axis=1)
+    if np.any(lengths <= EPS * max(1.0, float(np.abs(v).max()))):
+        i = int(np.argmax(lengths <= EPS * max(1.0, float(np.abs(v).max()))))
+        raise ValueError(f"vertices: vertex {i} and the next one coincide")
+    nxt = np.roll(edges, -1, axis=0)
+    cross = edges[:, 0] * nxt[:, 1] - edges[:, 1] * nxt[:, 0]
+    dot = np.einsum("ij,ij->i", edges, nxt)
+    tol = 1e-9 * lengths * np.roll(lengths, -1)
+    cross = np.where(np.abs(cross) <= tol, 0.0, cross)
+    area = 0.5 * float(np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1]))
+    if abs(area) <= EPS * max(1.0, float(np.abs(v).max())) ** 2:
+        raise ValueError("vertices: the polygon has zero area")
+    orient = 1.0 if area > 0 else -1.0
+    bad = (cross * orient < 0) | ((cross == 0) & (dot < 0))
+    turning = float(np.sum(np.arctan2(cross, dot)))
+    if np.any(bad) or abs(abs(turning) - 2.0 * math.pi) > 1e-6:
+        where = f" (at vertex {(int(np.argmax(bad)) + 1) % len(v)})" if np.any(bad) else \
+            " (the vertices wind around more than once)"
+        raise ValueError(f"vertices: the polygon is not convex{where}")
+    return v.copy() if orient > 0 else v[::-1].copy()
+
+
+class Polygon(Obstacle):
+    """A convex polygon: three or more ``vertices`` in order (either orientation; stored CCW).
+
+    Collinear consecutive vertices are allowed; repeated vertices, zero area, reflex corners and
+    self-intersecting (star) vertex orders are rejected. Its slot parameters are the edge
+    features (``edge_features``, feature-major, (8, size)), a polygon with fewer edges repeating
+    its last one; its slot size is its edge count.
+    """
+
+    shape = "polygon"
+    min_slot_size = 3
+
+    def __init__(self, vertices: ArrayLike, velocity: ArrayLike = (0.0, 0.0),
+                 reverse_every: Optional[float] = None):
+        self.vertices = _convex_ccw(check_points("vertices", vertices, min_count=3))
+        self.features = edge_features(self.vertices)
+        x, y = self.vertices[:, 0], self.vertices[:, 1]
+        cross = x * np.roll(y, -1) - np.roll(x, -1) * y
+        self.area = 0.5 * float(cross.sum())
+        self.centroid = np.array([((x + np.roll(x, -1)) * cross).sum(),
+                                  ((y + np.roll(y, -1)) * cross).sum()]) / (6.0 * self.area)
+        super().__init__(velocity, reverse_every)
+
+    @property
+    def reference_point(self) -> np.ndarray:
+        return self.centroid
+
+    @property
+    def slot_size(self) -> int:
+        return len(self.vertices)
+
+    @classmethod
+    def param_count(cls, size: int) -> int:
+        return FEATURES * size
+
+    def pack(self, size: int) -> np.ndarray:
+        return np.pad(self.features, ((0, 0), (0, size - self.features.shape[1])), mode="edge").ravel()
+
+    @classmethod
+    def inert(cls, size: int) -> Tuple[np.ndarray, np.ndarray]:
+        tri = edge_features(INERT_AT + np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]))
+        return np.pad(tri, ((0, 0), (0, size - 3)), mode="edge").ravel(), np.zeros(2)
+
+    @staticmethod
+    def _unpacked(params: np.ndarray, size: int) -> np.ndarray:
+        """(M, 8 size) parameters as the features (8, M, size)."""
+        return np.moveaxis(params.reshape(len(params), FEATURES, size), 1, 0)
+
+    @classmethod
+    def stacked_distance(cls, p: np.ndarray, params: np.ndarray, size: int) -> np.ndarray:
+        return _signed_distance(p, *cls._unpacked(params, size))
+
+    @classmethod
+    def casadi_distance(cls, p: Any, params: Any, size: int) -> Any:
+        """The nearest edge's distance outside, the largest edge offset inside (the numpy
+        definition ``stacked_distance``)."""
+        f = ca.reshape(params, size, FEATURES).T
+        vx, vy, ex, ey, len2, nx, ny, off = (f[i, :] for i in range(FEATURES))
+        rx, ry = p[0] - vx, p[1] - vy
+        s = ca.fmin(ca.fmax((rx * ex + ry * ey) / len2, 0), 1)
+        dx, dy = rx - s * ex, ry - s * ey
+        face = ca.mmax(p[0] * nx + p[1] * ny - off)
+        return ca.if_else(face > 0, ca.sqrt(ca.mmin(dx * dx + dy * dy) + 1e-16), face)
+
+    def static_halfspaces(self, p: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        a, c = _halfspaces(p, *self.features)
+        return a[:, None, :], c[:, None]
+
+    def bounding_circle(self) -> Tuple[np.ndarray, float]:
+        d = self.vertices - self.centroid
+        return self.centroid, float(np.sqrt(np.max(np.sum(d * d, axis=1))))
+
+    def lower_bound_lines(self) -> Tuple[np.ndarray, np.ndarray]:
+        """The edge lines n_i'x - offset_i: a convex polygon's signed distance is at least each."""
+        nx, ny, off = self.features[5:]
+        return np.stack([nx, ny], axis=1), -off
+
+    def outline(self, t: float, grow: float = 0.0, n: int = 96) -> List[np.ndarray]:
+        verts = self.vertices + self.displacement(t)
+        return [support_outline(verts, grow, n) if grow > 0 else verts]
+
+    def patch(self, t: float = 0.0, **kw: Any) -> Any:
+        from matplotlib import patches
+        return patches.Polygon(self.vertices + self.displacement(t), closed=True, **kw)
+
+    def move_patch(self, patch: Any, t: float) -> None:
+        patch.set_xy(self.vertices + self.displacement(t))
+
+    def translated(self, offset: np.ndarray) -> "Polygon":
+        return Polygon(self.vertices + offset)
+
+    def shape_dict(self) -> dict:
+        return {"vertices": self.vertices.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Polygon":
+        motion = read_keys(d, cls.shape, {"vertices"}, set())
+        return cls(d["vertices"], **motion)
