@@ -254,7 +254,7 @@ def closed_loop(model, system, obstacles, steps=60):
 def test_a_kind_defined_outside_kcpmpc_runs_the_mpc_reference_and_plot(aabox, unicycle, unicycle_bilinear, tmp_path):
     from kcpmpc.app.plotting import plot_trajectory
     from kcpmpc.world.scenario import parse_scenario
-    from kcpmpc.simulation import run_scenario
+    from kcpmpc.control.controllers import run_scenario
     box = AABox([0.0, 0.0], [0.3, 0.5])
     clearance, x = closed_loop(unicycle_bilinear, unicycle, [box])
     assert clearance.min() >= 0.0

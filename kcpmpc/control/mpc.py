@@ -74,7 +74,7 @@ class MPCSettings:
     constrained: keep the slots more than the obstacles within reach of one horizon.
     min_slots: ``kcpmpc.world.obstacles.Slots``, per kind name at least (count, size) slots (the slots
     beyond the obstacles hold inert ones): tasks padded alike share one symbolic problem
-    (``kcpmpc.simulation.common_slots``).
+    (``kcpmpc.pipeline.calibration.common_slots``).
     standstill, standstill_probe, standstill_iterations: when the previous plan keeps every
     position within ``standstill`` metres of the robot, the model is linearised along a probing
     plan instead (every input at ``standstill_probe`` of its half range from the middle of its
