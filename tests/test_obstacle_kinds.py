@@ -313,3 +313,21 @@ def test_irsim_linestrings_are_walls(tmp_path):
     expected = min(ob.signed_distance(np.array([1.0, 1.0]), 0.0, 0.2) for ob in world.obstacles)
     assert plant.clearance()[0] == pytest.approx(expected)
     assert not plant.collided()
+
+
+def test_a_kind_from_an_entry_point_is_loaded_by_name(monkeypatch):
+    """An installed package's ``kcpmpc.obstacles`` entry point is loaded when its name is read."""
+    from importlib import metadata
+
+    import kcpmpc.obstacles.registry as registry
+    ep = metadata.EntryPoint(name="aabox", value=f"{__name__}:AABox", group=registry.ENTRY_POINT_GROUP)
+    broken = metadata.EntryPoint(name="broken", value=f"{__name__}:Missing", group=registry.ENTRY_POINT_GROUP)
+    monkeypatch.setattr(registry, "_entry_points", lambda: [ep, broken])
+    try:
+        assert {"aabox", "broken"} <= set(obstacle_kind_names())
+        box = obstacle_from_dict({"shape": "aabox", "center": [0, 0], "half": [1, 2]})
+        assert type(box) is AABox and box.signed_distance([3.0, 0.0]) == pytest.approx(2.0)
+        with pytest.raises(ValueError, match="cannot load the entry point 'broken'"):
+            obstacle_from_dict({"shape": "broken"})
+    finally:
+        unregister_obstacle_kind("aabox")

@@ -5,7 +5,7 @@ One class per kind of obstacle (``Circle``, ``Polygon``, ``Wall``, or a user's s
 group) carries all of its maths: see ``kcpmpc.obstacles.base`` for the API. ``ObstacleSet``
 stacks many obstacles by kind; ``Slots`` are the MPC's obstacle slots per kind.
 """
-from .base import INERT_AT, Obstacle, travel
+from .base import INERT_AT, Obstacle, ObstacleKind, travel
 from .circle import Circle
 from .obstacle_set import KindGroup, ObstacleSet, Slots, check_slots, merge_slots, min_signed_distance
 from .polygon import Polygon
@@ -13,9 +13,6 @@ from .registry import (ENTRY_POINT_GROUP, is_registered, obstacle_from_dict, obs
                        register_obstacle_kind, unregister_obstacle_kind)
 from .wall import Wall
 from .workspace import Workspace
-
-#: the protocol a kind implements: the ``Obstacle`` base class and its abstract methods
-ObstacleKind = Obstacle
 
 __all__ = ["Obstacle", "ObstacleKind", "Circle", "Polygon", "Wall", "Workspace", "ObstacleSet",
            "KindGroup", "Slots", "check_slots", "merge_slots", "obstacle_from_dict",

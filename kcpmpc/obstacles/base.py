@@ -42,7 +42,8 @@ from numpy.typing import ArrayLike
 
 from ..validation import check_number, check_vector, show
 
-__all__ = ["Obstacle", "INERT_AT", "as_points", "travel", "read_keys"]
+__all__ = ["Obstacle", "ObstacleKind", "INERT_AT", "as_points", "travel", "read_keys",
+           "support_outline"]
 
 EPS = 1e-12
 #: metres (x and y) at which an inert slot's obstacle stands: far beyond any workspace, so its
@@ -304,6 +305,12 @@ class Obstacle:
     def from_dict(cls, d: dict) -> "Obstacle":
         """The obstacle from a scenario-format object; bad input raises ValueError "key: problem"."""
         raise NotImplementedError
+
+
+#: the protocol of a kind: a subclass of ``Obstacle`` that implements the methods under "what a
+#: kind supplies" (a base class rather than a ``typing.Protocol``: the motion and the derived
+#: geometry come with it)
+ObstacleKind = Obstacle
 
 
 def support_outline(vertices: np.ndarray, grow: float, n: int) -> np.ndarray:

@@ -97,6 +97,8 @@ def obstacle_from_dict(d: Any) -> Obstacle:
     if not isinstance(d, dict):
         raise ValueError(f"must be an object, got {show(d)}")
     shape = d.get("shape")
+    if isinstance(shape, str) and shape in _KINDS:  # registered: no entry point scan
+        return _KINDS[shape].from_dict(d)
     names = obstacle_kind_names()
     if not isinstance(shape, str) or shape not in names:
         choices = ", ".join(repr(n) for n in names[:-1]) + f" or {names[-1]!r}"
