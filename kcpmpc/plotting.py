@@ -23,7 +23,6 @@ from matplotlib import patches
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-
 __all__ = ["plot_trajectory", "plot_clearance", "plot_rg_vs_soft", "animate_run", "plot_timing"]
 
 ALPHA_FIRST, ALPHA_LAST = 0.1, 0.6   # obstacle opacity at the start and at the end of a run (Fig. 2)
