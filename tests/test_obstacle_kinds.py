@@ -319,9 +319,9 @@ def test_a_kind_from_an_entry_point_is_loaded_by_name(monkeypatch):
     """An installed package's ``kcpmpc.obstacles`` entry point is loaded when its name is read."""
     from importlib import metadata
 
-    import kcpmpc.obstacles.registry as registry
-    ep = metadata.EntryPoint(name="aabox", value=f"{__name__}:AABox", group=registry.ENTRY_POINT_GROUP)
-    broken = metadata.EntryPoint(name="broken", value=f"{__name__}:Missing", group=registry.ENTRY_POINT_GROUP)
+    import kcpmpc.world.obstacles.registry as registry
+    ep = metadata.EntryPoint(name="aabox", value=f"{__name__}:AABox", group=registry.OBSTACLE_ENTRY_POINTS)
+    broken = metadata.EntryPoint(name="broken", value=f"{__name__}:Missing", group=registry.OBSTACLE_ENTRY_POINTS)
     monkeypatch.setattr(registry, "_entry_points", lambda: [ep, broken])
     try:
         assert {"aabox", "broken"} <= set(obstacle_kind_names())
