@@ -322,7 +322,9 @@ def test_a_kind_from_an_entry_point_is_loaded_by_name(monkeypatch):
     import kcpmpc.world.obstacles.registry as registry
     ep = metadata.EntryPoint(name="aabox", value=f"{__name__}:AABox", group=registry.OBSTACLE_ENTRY_POINTS)
     broken = metadata.EntryPoint(name="broken", value=f"{__name__}:Missing", group=registry.OBSTACLE_ENTRY_POINTS)
-    monkeypatch.setattr(registry, "_entry_points", lambda: [ep, broken])
+    real = metadata.entry_points
+    monkeypatch.setattr(metadata, "entry_points", lambda **kw: [ep, broken]
+                        if kw.get("group") == registry.OBSTACLE_ENTRY_POINTS else real(**kw))
     try:
         assert {"aabox", "broken"} <= set(obstacle_kind_names())
         box = obstacle_from_dict({"shape": "aabox", "center": [0, 0], "half": [1, 2]})

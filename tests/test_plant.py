@@ -207,7 +207,7 @@ def test_systems_of_installed_packages_are_found_through_the_entry_point_group(t
     info.mkdir()
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: my-robots\nVersion: 1.0\n")
     (info / "entry_points.txt").write_text(
-        "[kcpmpc.world.systems]\nwalker = my_robots:Walker\nbroken = my_robots:DoesNotExist\n")
+        "[kcpmpc.systems]\nwalker = my_robots:Walker\nbroken = my_robots:DoesNotExist\n")
     out = _fresh_interpreter("""
         import json, sys
         import numpy as np

@@ -1,6 +1,6 @@
 """Building blocks every layer uses: validation, atomic writes, JSON, parallel maps, progress, the protocols and the status vocabulary.
 
-Modules: validation, atomic, jsonsafe, parallel, progress, protocols, status.
+Modules: validation, atomic, jsonsafe, parallel, progress, protocols, status, plugins.
 """
 from .validation import (NotFittedError, check_array, check_choice, check_is_fitted, check_model_fits,
                          check_number, check_point, check_points, check_vector, is_number, show)
@@ -13,6 +13,7 @@ from .progress import (ProgressMonitor, TERMINATIONS)
 from .protocols import (ControlStep, Controller, Lift, MarginController, Model, Observation, Plant, QPBackend,
                         QPResult, Reference)
 from .status import (Status)
+from .plugins import (entry_point_label, entry_points, load_entry_point)
 
 __all__ = ['NotFittedError', 'check_array', 'check_choice', 'check_is_fitted', 'check_model_fits',
            'check_number', 'check_point', 'check_points', 'check_vector', 'is_number', 'show', 'OutputError',
@@ -21,4 +22,4 @@ __all__ = ['NotFittedError', 'check_array', 'check_choice', 'check_is_fitted', '
            'add_parallel_arguments', 'check_jobs', 'dask_cluster', 'installed_kcpmpc', 'one_thread',
            'parallel_map', 'ProgressMonitor', 'TERMINATIONS', 'ControlStep', 'Controller', 'Lift',
            'MarginController', 'Model', 'Observation', 'Plant', 'QPBackend', 'QPResult', 'Reference',
-           'Status']
+           'Status', 'entry_point_label', 'entry_points', 'load_entry_point']

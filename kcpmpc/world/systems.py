@@ -40,14 +40,12 @@ import inspect
 import math
 import textwrap
 import types
-from importlib import metadata
 from typing import Dict, List, Optional, Sequence, Tuple, Type
 
 import casadi as ca
 import numpy as np
 
-from ..core import code_digest
-from ..core import check_number, is_number
+from ..core import check_number, code_digest, entry_point_label, entry_points, is_number, load_entry_point
 
 __all__ = ["System", "Unicycle", "KinematicBicycle", "UnknownDynamicsError", "register_system",
            "system_class", "make_system", "system_names", "system_from_description",
@@ -357,30 +355,19 @@ def register_system(name: str, cls: Type[System], replace: bool = False) -> Type
     return cls
 
 
-def _entry_points() -> list:
-    try:
-        return list(metadata.entry_points(group=ENTRY_POINT_GROUP))
-    except TypeError:  # Python 3.9: entry_points() takes no arguments
-        return list(metadata.entry_points().get(ENTRY_POINT_GROUP, []))
-
-
 def _load_entry_point(ep) -> Type[System]:
-    where = f"entry point {ep.name!r} ({ep.value}) of group {ENTRY_POINT_GROUP!r}"
-    try:
-        cls = ep.load()
-    except Exception as exc:  # a broken plugin: one line naming it
-        raise ValueError(f"cannot load the {where}: {type(exc).__name__}: {exc}") from None
+    cls = load_entry_point(ep)
     try:
         return register_system(ep.name, cls)
     except ValueError as exc:
-        raise ValueError(f"the {where} is not a usable system: {exc}") from None
+        raise ValueError(f"the {entry_point_label(ep)} is not a usable system: {exc}") from None
 
 
 def system_class(name: str) -> Type[System]:
     """The class of a system by name: registered, else from an installed package's entry point."""
     if name in _REGISTRY:
         return _REGISTRY[name]
-    for ep in _entry_points():
+    for ep in entry_points(ENTRY_POINT_GROUP):
         if ep.name == name:
             return _load_entry_point(ep)
     raise ValueError(f"unknown system {name!r}; known systems: {', '.join(system_names())}")
@@ -388,7 +375,7 @@ def system_class(name: str) -> Type[System]:
 
 def system_names() -> List[str]:
     """Names of the registered systems and of those installed packages declare (not loaded)."""
-    return sorted(set(_REGISTRY) | {ep.name for ep in _entry_points()})
+    return sorted(set(_REGISTRY) | {ep.name for ep in entry_points(ENTRY_POINT_GROUP)})
 
 
 def make_system(name: str, **params) -> System:

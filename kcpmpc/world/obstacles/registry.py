@@ -3,10 +3,9 @@ group (an installed package declares ``name = "module:Class"``; loaded when the 
 for, as systems are in ``kcpmpc.world.systems``)."""
 from __future__ import annotations
 
-from importlib import metadata
 from typing import Any, Dict, List, Type
 
-from ...core import show
+from ...core import entry_point_label, entry_points, load_entry_point, show
 from .base import Obstacle
 from .circle import Circle
 from .polygon import Polygon
@@ -46,19 +45,9 @@ def unregister_obstacle_kind(name: str) -> None:
         _KINDS.pop(name, None)
 
 
-def _entry_points() -> list:
-    try:
-        return list(metadata.entry_points(group=OBSTACLE_ENTRY_POINTS))
-    except TypeError:  # Python 3.9: entry_points() takes no arguments
-        return list(metadata.entry_points().get(OBSTACLE_ENTRY_POINTS, []))  # type: ignore[attr-defined]
-
-
 def _load_entry_point(ep: Any) -> Type[Obstacle]:
-    where = f"entry point {ep.name!r} ({ep.value}) of group {OBSTACLE_ENTRY_POINTS!r}"
-    try:
-        cls = ep.load()
-    except Exception as exc:  # a broken plugin: one line naming it
-        raise ValueError(f"cannot load the {where}: {type(exc).__name__}: {exc}") from None
+    where = entry_point_label(ep)
+    cls = load_entry_point(ep)
     if getattr(cls, "shape", None) != ep.name:
         raise ValueError(f"the {where} is not a usable obstacle kind: its shape is "
                          f"{getattr(cls, 'shape', None)!r}")
@@ -78,14 +67,14 @@ def is_registered(obstacle: Any) -> bool:
 
 def obstacle_kind_names() -> List[str]:
     """Names of the registered kinds and of those installed packages declare (not loaded)."""
-    return sorted(set(_KINDS) | {ep.name for ep in _entry_points()})
+    return sorted(set(_KINDS) | {ep.name for ep in entry_points(OBSTACLE_ENTRY_POINTS)})
 
 
 def obstacle_kind(name: str) -> Type[Obstacle]:
     """The class of a kind by its shape name: registered, else an installed package's entry point."""
     if name in _KINDS:
         return _KINDS[name]
-    for ep in _entry_points():
+    for ep in entry_points(OBSTACLE_ENTRY_POINTS):
         if ep.name == name:
             return _load_entry_point(ep)
     raise ValueError(f"unknown obstacle kind {name!r}; known: {', '.join(obstacle_kind_names())}")
