@@ -97,10 +97,9 @@ def model_classes() -> Dict[str, type]:
 
 
 def _param_names(cls: type) -> list:
-    getter = getattr(cls, "_get_param_names", None)
-    if getter is not None:
-        return list(getter())
-    return list(inspect.signature(cls).parameters)
+    """The constructor's named parameters (what scikit-learn's ``get_params`` returns)."""
+    return [name for name, p in inspect.signature(cls).parameters.items()
+            if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
 
 
 # -- writing ---------------------------------------------------------------------------------------

@@ -119,6 +119,7 @@ def test_jobs_argument():
     assert p.parse_args(["--jobs", "2", "--dask", "tcp://h:8786"]).dask == "tcp://h:8786"
 
 
+@pytest.mark.slow
 def test_calibration_does_not_depend_on_jobs():
     """The episodes have explicit seeds: serial and parallel calibration give the same scores."""
     from kcpmpc.data import collect_random

@@ -70,6 +70,7 @@ def _wedge_field():
                            "workspace": {"lower": [-3, -3], "upper": [3, 3]}, "obstacles": obstacles})
 
 
+@pytest.mark.slow
 def test_the_standing_linearisation_deadlock_is_fixed_and_reported(trained):
     model, _ = trained
     sc = _wedge_field()

@@ -8,6 +8,9 @@ from kcpmpc.obstacles import Circle, Polygon
 from kcpmpc.scenario import MAX_OBSTACLES, parse_scenario
 from kcpmpc.simulation import run_scenario
 
+# the full problem against the slots over many steps, and a closed loop among 1,000 obstacles
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def system(unicycle):
