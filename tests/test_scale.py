@@ -8,6 +8,9 @@ from kcpmpc.world.obstacles import Circle, Polygon
 from kcpmpc.world.scenario import MAX_OBSTACLES, parse_scenario
 from kcpmpc.control.controllers import run_scenario
 
+# the full problem against the slots over many steps, and a closed loop among 1,000 obstacles
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def system(unicycle):
