@@ -15,7 +15,7 @@ from kcpmpc.integrations.irsim import (IRSimError, IRSimPlant, list_worlds, load
 from kcpmpc.integrations.irsim_run import run_world, world_model  # noqa: E402
 from kcpmpc.models.lifting import make_model, save_model  # noqa: E402
 from kcpmpc.world.obstacles import Circle, Polygon  # noqa: E402
-from kcpmpc.pipeline.calibration import margin_for# noqa: E402
+from kcpmpc.pipeline.calibration import margin_for  # noqa: E402
 
 SMALL = "diff_small"
 
@@ -192,3 +192,18 @@ def test_benchmark_quick(small_model, tmp_path):
     cbf_done = {run["world"] for run in r["runs"] if run["controller"] == "cbf" and run["reached_all"]}
     assert agg["rg_vs_cbf"]["worlds_cbf_reached"] == len(cbf_done)
     assert out.with_suffix(".png").stat().st_size > 1000
+
+
+def test_irsim_internals_kcpmpc_reads():
+    """The two IR-SIM internals kcpmpc reads for want of a public route (a robot's queued goals,
+    the world's box) still exist with the meaning kcpmpc gives them: this fails first when IR-SIM
+    changes them."""
+    from kcpmpc.integrations.irsim import make_env
+
+    env = make_env(world_path("diff_static"), seed=0)
+    robot = env.robot_list[0]
+    goals = [np.asarray(g, float).ravel()[:2] for g in robot._goal]
+    assert np.allclose(goals[0], np.asarray(robot.goal, float).ravel()[:2])
+    box = env._world
+    assert np.asarray(box.offset, float).shape == (2,) and float(box.width) > 0 and float(box.height) > 0
+    assert load_world(world_path("diff_static")).scenario.targets[0] == pytest.approx(goals[0])

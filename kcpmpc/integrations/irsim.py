@@ -344,10 +344,14 @@ def load_world(path) -> IRSimWorld:
                          f"{', '.join(KINEMATICS)}")
     if getattr(robot.kf, "mode", "steer") != "steer":
         raise IRSimError(f"{path}: robot: acker mode {robot.kf.mode!r}; kcpmpc drives mode 'steer'")
-    goals = [] if robot._goal is None else [np.asarray(g, float).ravel()[:2] for g in robot._goal]
+    # third-party private: IR-SIM has no public list of a robot's goals (``robot.goal`` is the
+    # current one) nor of the world's box; tests/test_irsim.py::test_irsim_internals_kcpmpc_reads
+    # fails when either changes
+    queued = robot._goal  # third-party private (see above)
+    goals = [] if queued is None else [np.asarray(g, float).ravel()[:2] for g in queued]
     if not goals or robot_spec.get("goal") is None:  # IR-SIM gives a robot without one a default
         raise IRSimError(f"{path}: robot: no goal; kcpmpc needs one or more goals as targets")
-    world = env._world
+    world = env._world  # third-party private (see above)
     lower = np.asarray(world.offset, float)
     ws = Workspace(lower, lower + [float(world.width), float(world.height)])
     u_lower, u_upper = (np.asarray(v, float).ravel() for v in (robot.vel_min, robot.vel_max))
@@ -532,7 +536,8 @@ def record_data(world: IRSimWorld, n_episodes: int = 100, steps: int = 50, seed:
 class _Replayed:
     """Mixin: an obstacle whose displacement follows a recorded track (for figures only)."""
 
-    def _replay(self, times: np.ndarray, offsets: np.ndarray):
+    def replay(self, times: np.ndarray, offsets: np.ndarray):
+        """Follow the recorded track: displacement ``offsets`` (K, 2) at ``times`` (K,)."""
         self._times, self._offsets = times, offsets
         return self
 
@@ -559,16 +564,15 @@ def _replayed_kind(kind: type) -> Any:
 def replayed_obstacles(plant: IRSimPlant) -> List[Obstacle]:
     """The obstacles of the plant's last run, each moving along its recorded track (its shape
     at t = 0 translated): what ``kcpmpc.app.plotting`` draws for an IR-SIM run."""
-    first = plant.exact_obstacles() if not plant.track else None
     times = plant.dt * np.arange(len(plant.track))
     out = []
-    shapes = [_measure(obj, False) for obj, _ in plant._objects] if first is None else first
+    shapes = plant.exact_obstacles()
     for j, ob in enumerate(shapes):
         centres = np.array([row[j] for row in plant.track]).reshape(-1, 2)
         offsets = centres - centres[0] if len(centres) else np.zeros((0, 2))
         start = ob.translated(centres[0] - ob.center_at(0.0)) if len(centres) else ob
         base: Any = _replayed_kind(type(ob)).from_dict(start.to_dict())
-        out.append(base._replay(times, offsets))
+        out.append(base.replay(times, offsets))
     return out
 
 

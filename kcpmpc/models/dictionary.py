@@ -363,7 +363,9 @@ class Dictionary(TransformerMixin, BaseEstimator):
         self.blocks = blocks
         self.inputs = inputs
 
-    def _features(self, x: list, u: Optional[list], m) -> list:
+    def features(self, x: list, u: Optional[list], m) -> list:
+        """The fitted blocks' features of symbols or arrays ``x`` (one per state), ``u``, in the
+        back-end ``m`` (``NUMPY`` or ``CASADI``): the map g written once for both."""
         return [f for b in self.blocks_ for f in b.features(x, u, m)]
 
     def _make_blocks(self, n_x: int) -> Sequence[Block]:
@@ -397,14 +399,14 @@ class Dictionary(TransformerMixin, BaseEstimator):
             if U.shape[-1] != self.n_inputs_in_:
                 raise ValueError(f"U must have {self.n_inputs_in_} columns, got shape {U.shape}")
             u = [U[..., j] for j in range(U.shape[-1])]
-        cols = self._features([X[..., i] for i in range(X.shape[-1])], u, NUMPY)
+        cols = self.features([X[..., i] for i in range(X.shape[-1])], u, NUMPY)
         return np.stack(np.broadcast_arrays(*cols), axis=-1)
 
     def symbolic(self, x, u=None) -> ca.SX:
         """The features of CasADi column vectors x (and u) as one column."""
         xs = [x[i] for i in range(x.shape[0])]
         us = None if u is None else [u[j] for j in range(u.shape[0])]
-        return ca.vertcat(*self._features(xs, us, CASADI))
+        return ca.vertcat(*self.features(xs, us, CASADI))
 
     def casadi_function(self) -> ca.Function:
         """g(x) -> z, or h(x, u) -> w for an input dictionary, as a CasADi ``Function`` (SX)."""

@@ -108,7 +108,8 @@ class MLPLift(TransformerMixin, BaseEstimator):
             out += [(f"W{i}_", (sizes[i + 1], sizes[i])), (f"b{i}_", (sizes[i + 1],))]
         return out
 
-    def _n_params(self) -> int:
+    def n_params(self) -> int:
+        """The number of weights (the length of ``get_theta``)."""
         return int(sum(np.prod(s) for _, s in self._shapes()))
 
     def get_theta(self) -> np.ndarray:
@@ -177,7 +178,7 @@ class MLPLift(TransformerMixin, BaseEstimator):
         for W, b in layers[:-1]:
             h = ca.tanh(ca.mtimes(W, h) + ca.repmat(b, 1, n))
         phi = ca.mtimes(layers[-1][0], h) + ca.repmat(layers[-1][1], 1, n)
-        return ca.vertcat(*self.state_part_._features(rows, None, CASADI), phi)
+        return ca.vertcat(*self.state_part_.features(rows, None, CASADI), phi)
 
     def symbolic_layers(self, theta) -> list:
         """Split a symbolic weight vector (layout of ``get_theta``) into (W, b) pairs."""
@@ -344,7 +345,7 @@ class MLPKoopman(KoopmanModel):
         if n in cache:
             return cache[n]
         lift, L = self._lift, int(self.window)
-        nx, nu, p, nw, q = self._nx, self._nu, int(self.n_features), lift._n_params(), self._nq
+        nx, nu, p, nw, q = self._nx, self._nu, int(self.n_features), lift.n_params(), self._nq
         nh = q * p * p if self.bilinear else 0
         nn = self._net_vector().size
         theta = ca.MX.sym("theta", nw + p * p + p * q + nh + nn)
@@ -482,7 +483,7 @@ class MLPKoopman(KoopmanModel):
         bar.close()
 
         # best parameters, then A, B refitted by least squares if that does not hurt validation
-        nw, p = self._lift._n_params(), int(self.n_features)
+        nw, p = self._lift.n_params(), int(self.n_features)
         q = self._nq
         nh = q * p * p if self.bilinear else 0
         self._lift.set_theta(best[:nw])

@@ -117,7 +117,7 @@ class KoopmanModel(BaseEstimator):
     def _input_features(self, x: list, u: list, m) -> list:
         """w = h(x_hat, u) for the columns of x_hat and u (numpy arrays or CasADi scalars)."""
         h = getattr(self, "inputs_", None)
-        return list(u) if h is None else h._features(x, u, m)
+        return list(u) if h is None else h.features(x, u, m)
 
     def _lifted_input(self, x: list, u: list, m) -> list:
         """m(w): the monomials of w of degree 1..input_degree."""
