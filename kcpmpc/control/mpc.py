@@ -26,7 +26,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
 
 import casadi as ca
 import numpy as np
@@ -35,7 +35,7 @@ import scipy.sparse as sp
 from ..world import ObstacleSet, Slots, Workspace, check_slots, obstacle_kind
 from .problem import CONSTRAINT_FORMS, FORMULATIONS, SlotGroup, shared_problem
 from .qp import Status, make_qp_solver, qp_solver_names
-from ..core import check_is_fitted, check_number
+from ..core import QPBackend, check_is_fitted, check_number
 
 __all__ = ["MPCSettings", "MPCStep", "MPC", "QPData", "Status", "CONSTRAINT_FORMS"]
 
@@ -92,7 +92,7 @@ class MPCSettings:
     slack_linear: float = 1e3
     slack_max: float = 0.5
     constraint: str = "halfspace"
-    solver: object = "daqp"
+    solver: Union[str, Callable[..., QPBackend], QPBackend] = "daqp"
     solver_options: dict = field(default_factory=dict)
     formulation: Optional[str] = None
     compile: bool = False

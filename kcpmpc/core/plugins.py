@@ -14,7 +14,7 @@ def entry_points(group: str) -> List[Any]:
     try:
         return list(metadata.entry_points(group=group))
     except TypeError:  # Python 3.9: entry_points() takes no arguments and returns a dict
-        return list(metadata.entry_points().get(group, []))  # type: ignore[attr-defined]
+        return list(metadata.entry_points().get(group, []))
 
 
 def load_entry_point(ep: Any) -> Any:
