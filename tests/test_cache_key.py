@@ -95,7 +95,8 @@ def test_a_changed_dynamics_or_kcpmpc_module_is_never_served_from_the_cache(tmp_
     systems_py.write_text(systems.replace('"""Unicycle, forward Euler', '"""A unicycle (edited), forward Euler'))
     prose = run(tmp_path, copy)
     assert prose["kcpmpc"].startswith(str(copy))
-    assert prose["files"] == faster["after_reuse"] and prose["prediction"] == faster["prediction"]
+    # the base robot again: its entry is reused, nothing new is written
+    assert prose["files"] == faster["after_reuse"] and prose["prediction"] == base["prediction"]
 
     # ... and one whose code differs: a new entry
     scenario_py.write_text(text + "\n_EDITED = 1\n")
