@@ -145,7 +145,8 @@ class OnlineMargin(Protocol):
     def update(self, score: float) -> object: ...
 
 
-def run(controller: Controller, plant: Plant, task: Union[Task, Scenario], seed=None,
+def run(controller: Controller, plant: Plant, task: Union[Task, Scenario],
+        seed: Union[int, np.random.Generator, None] = None,
         x0: Optional[np.ndarray] = None, max_steps: Optional[int] = None,
         predictor: Optional[Predictor] = None, online: Optional[OnlineMargin] = None,
         stall_time: Optional[float] = 10.0, progress: bool = False,

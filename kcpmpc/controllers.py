@@ -121,11 +121,12 @@ class CBFController:
 
     @classmethod
     def for_scenario(cls, scenario: Scenario, model: Optional[Model] = None,
+                     delta: Union[float, np.ndarray] = 0.0, settings: Optional[MPCSettings] = None,
                      **options: Any) -> "CBFController":
-        """The filter for a scenario's unicycle (a diff drive) or bicycle (a car); ``options``
-        go to ``CBFQP`` (``alpha``, ``lookahead``, ``gain``, ``margin``)."""
+        """The filter for a scenario's unicycle (a diff drive) or bicycle (a car); it uses no
+        model, margin or MPC settings; ``options`` go to ``CBFQP`` (``alpha``, ``lookahead``,
+        ``gain``, ``margin``)."""
         system = scenario.system
-        options = {k: v for k, v in options.items() if k not in ("delta", "settings")}
         if isinstance(system, Unicycle):
             cbf = CBFQP("diff", system.u_lower.tolist(), system.u_upper.tolist(),
                         scenario.agent_radius, system.dt, **options)

@@ -31,7 +31,7 @@ import math
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -430,9 +430,9 @@ class IRSimPlant:
         self.path = Path(path) if path is not None else world.path
         self.dt = world.dt
         self.t = 0.0
-        self.env = None
-        self._seed = None
-        self._heading = None
+        self.env: Any = None   # IR-SIM's environment, made at the first reset
+        self._seed: Optional[int] = None
+        self._heading: Optional[float] = None
 
     def reset(self, x0: Optional[np.ndarray] = None, seed: Optional[int] = None) -> np.ndarray:
         if self.env is None or seed != self._seed:

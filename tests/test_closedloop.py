@@ -231,3 +231,40 @@ def test_irsim_recording_through_the_loop_is_bit_identical_to_a_plain_loop():
             xs.append(plant.apply(u))
             us.append(u.copy())
         assert np.array_equal(np.array(xs), xs_got) and np.array_equal(np.array(us), us_got)
+
+
+def test_mypy_catches_a_controller_or_plant_with_a_wrong_return_type(tmp_path):
+    api = pytest.importorskip("mypy.api")
+    (tmp_path / "wrong.py").write_text(
+        "import numpy as np\n"
+        "from kcpmpc.closedloop import Task, run\n"
+        "from kcpmpc.plant import SystemPlant\n"
+        "from kcpmpc.protocols import ControlStep, Observation\n"
+        "from kcpmpc.systems import Unicycle\n\n\n"
+        "class Raw:\n"
+        "    def reset(self) -> None: ...\n\n"
+        "    def step(self, observation: Observation) -> np.ndarray:\n"
+        "        return np.zeros(2)\n\n\n"
+        "class Good:\n"
+        "    def reset(self) -> None: ...\n\n"
+        "    def step(self, observation: Observation) -> ControlStep:\n"
+        "        return ControlStep(u=np.zeros(2))\n\n\n"
+        "class NoState:\n"
+        "    dt = 0.1\n"
+        "    t = 0.0\n\n"
+        "    def reset(self, x0=None, seed=None) -> np.ndarray:\n"
+        "        return np.zeros(3)\n\n"
+        "    def apply(self, u: np.ndarray) -> None: ...\n\n"
+        "    def obstacles(self) -> list:\n"
+        "        return []\n\n"
+        "    def collided(self) -> bool:\n"
+        "        return False\n\n\n"
+        "run(Good(), SystemPlant(Unicycle()), Task('ok', Unicycle()))\n"
+        "run(Raw(), SystemPlant(Unicycle()), Task('raw', Unicycle()))\n"
+        "run(Good(), NoState(), Task('plant', Unicycle()))\n")
+    out, _, status = api.run(["--ignore-missing-imports", "--follow-imports=silent",
+                              "--cache-dir", str(tmp_path / ".mypy"), str(tmp_path / "wrong.py")])
+    errors = [line for line in out.splitlines() if ": error:" in line]
+    assert status == 1 and len(errors) == 2, out
+    assert 'Argument 1 to "run" has incompatible type "Raw"' in errors[0]
+    assert 'Argument 2 to "run" has incompatible type "NoState"' in errors[1]
