@@ -125,7 +125,7 @@ def run(system_name: str, variant: str, noisy: bool, index: int, score: str, see
     metrics = C.run_metrics(scenario, res)
     metrics.pop("delta", None)
     return {"system": system_name, "model": variant, "noisy": noisy, "score": score,
-            "one_step_scores": int(one.size), "one_step_covered": int(np.sum(one <= d_one - cal.eps)),
+            "one_step_scores": int(one.size), "one_step_covered": int(np.sum(one <= d_one - cal.one_step.eps)),
             "windows": int(len(multi)),
             "plan_covered_by_delta": int(np.sum(np.all(multi <= d_one, axis=1))),
             "plan_covered_by_horizon": int(np.sum(np.all(multi <= d_hor, axis=1))),
