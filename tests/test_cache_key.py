@@ -92,7 +92,7 @@ def test_a_changed_dynamics_or_kcpmpc_module_is_never_served_from_the_cache(tmp_
     # generator of the calibration tasks) and the docstring of a system class: still valid
     copy = tmp_path / "kcpmpc-copy"
     shutil.copytree(ROOT / "kcpmpc", copy / "kcpmpc", ignore=shutil.ignore_patterns("__pycache__"))
-    scenario_py, systems_py = copy / "kcpmpc" / "scenario.py", copy / "kcpmpc" / "systems.py"
+    scenario_py, systems_py = copy / "kcpmpc" / "world" / "scenario.py", copy / "kcpmpc" / "world" / "systems.py"
     text = scenario_py.read_text()
     scenario_py.write_text(text.replace('"""', '"""Edited prose. ', 1) + "\n# an edit\n")
     systems = systems_py.read_text()

@@ -237,10 +237,10 @@ def test_mypy_catches_a_controller_or_plant_with_a_wrong_return_type(tmp_path):
     api = pytest.importorskip("mypy.api")
     (tmp_path / "wrong.py").write_text(
         "import numpy as np\n"
-        "from kcpmpc.closedloop import Task, run\n"
-        "from kcpmpc.plant import SystemPlant\n"
-        "from kcpmpc.protocols import ControlStep, Observation\n"
-        "from kcpmpc.systems import Unicycle\n\n\n"
+        "from kcpmpc.loop.closedloop import Task, run\n"
+        "from kcpmpc.world.plant import SystemPlant\n"
+        "from kcpmpc.core.protocols import ControlStep, Observation\n"
+        "from kcpmpc.world.systems import Unicycle\n\n\n"
         "class Raw:\n"
         "    def reset(self) -> None: ...\n\n"
         "    def step(self, observation: Observation) -> np.ndarray:\n"
