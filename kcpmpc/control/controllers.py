@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from importlib import metadata
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -38,7 +37,7 @@ from ..planning import ReferenceGenerator, TargetOnlyReference
 from ..world import Scenario
 from ..core import Status
 from ..world import KinematicBicycle, System, Unicycle
-from ..core import check_model_fits
+from ..core import check_model_fits, entry_points, load_entry_point
 
 __all__ = ["MPC_CONTROLLERS", "ENTRY_POINT_GROUP", "MPCController", "CBFController",
            "ControllerFactory", "register_controller", "unregister_controller", "controller_names",
@@ -199,20 +198,12 @@ def unregister_controller(name: str) -> None:
     del _REGISTRY[name]
 
 
-def _entry_points() -> list:
-    return list(metadata.entry_points(group=ENTRY_POINT_GROUP))
-
-
 def _lookup(name: str) -> Tuple[ControllerFactory, bool]:
     if name in _REGISTRY:
         return _REGISTRY[name]
-    for ep in _entry_points():
+    for ep in entry_points(ENTRY_POINT_GROUP):
         if ep.name == name:
-            where = f"entry point {ep.name!r} ({ep.value}) of group {ENTRY_POINT_GROUP!r}"
-            try:
-                factory = ep.load()
-            except Exception as exc:  # a broken plugin: one line naming it
-                raise ValueError(f"cannot load the {where}: {type(exc).__name__}: {exc}") from None
+            factory = load_entry_point(ep)
             register_controller(name, factory, bool(getattr(factory, "needs_model", True)))
             return _REGISTRY[name]
     raise ValueError(f"unknown controller {name!r}; known: {', '.join(controller_names())}")
@@ -222,7 +213,7 @@ def controller_names() -> List[str]:
     """The registered controllers (in registration order), then those installed packages
     declare in the entry point group ``kcpmpc.controllers`` (not loaded)."""
     names = list(_REGISTRY)
-    return names + sorted({ep.name for ep in _entry_points()} - set(names))
+    return names + sorted({ep.name for ep in entry_points(ENTRY_POINT_GROUP)} - set(names))
 
 
 def controller_needs_model(name: str) -> bool:
