@@ -158,6 +158,11 @@ def _source_digest() -> str:
     return h.hexdigest()[:12]
 
 
+def _dask_timeout() -> float:
+    """Seconds to wait for the scheduler (and for a first worker): ``$KCPMPC_DASK_TIMEOUT``, 10."""
+    return float(os.environ.get("KCPMPC_DASK_TIMEOUT", "10"))
+
+
 def _in_dask_worker() -> bool:
     try:
         from distributed import get_worker
@@ -175,6 +180,12 @@ def _check_dask_workers(backend) -> None:
     client = getattr(backend, "client", None)
     if type(backend).__name__ != "DaskDistributedBackend" or client is None or _in_dask_worker():
         return
+    if not client.scheduler_info()["workers"]:   # a cluster just started: the probe needs workers
+        try:
+            client.wait_for_workers(1, timeout=_dask_timeout())
+        except TimeoutError:
+            raise TaskError(f"no Dask worker joined the scheduler at {client.scheduler.address} "
+                            f"within {_dask_timeout():g} s") from None
     # a builtin as the probe: it unpickles on any worker, whatever is installed there
     found = client.run(eval, "__import__('kcpmpc.parallel').parallel.installed_kcpmpc()",
                        on_error="return")
@@ -255,7 +266,7 @@ def dask_cluster(address: Optional[str]) -> Iterator[Any]:
     from distributed import Client
 
     try:
-        client = Client(address, timeout=float(os.environ.get("KCPMPC_DASK_TIMEOUT", "10")))
+        client = Client(address, timeout=_dask_timeout())
     except (OSError, TimeoutError, ValueError) as exc:
         raise ValueError(f"--dask {address}: cannot reach the scheduler ({_first_line(exc)})") from None
     with client, joblib.parallel_config(backend="dask"):

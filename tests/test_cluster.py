@@ -149,6 +149,17 @@ def test_a_worker_with_another_kcpmpc_fails_at_once_with_one_line(client):
                               "the same kcpmpc on every worker")
 
 
+def test_a_scheduler_without_workers_is_one_line_after_the_timeout(monkeypatch):
+    from joblib import parallel_config
+
+    monkeypatch.setenv("KCPMPC_DASK_TIMEOUT", "1")
+    with distributed.LocalCluster(n_workers=0, dashboard_address=None, silence_logs=40) as cluster, \
+            distributed.Client(cluster, set_as_default=False) as c, \
+            parallel_config(backend="dask", client=c), pytest.raises(TaskError) as err:
+        parallel_map(_pid, [(0,)], 1, progress=False)
+    assert str(err.value) == f"no Dask worker joined the scheduler at {cluster.scheduler_address} within 1 s"
+
+
 # -- a cluster started with the distributed CLI -------------------------------------------------------
 SWEEP = ["--quick", "--examples", "single_obstacle", "--n-random", "0", "--seeds", "3"]
 START_S = 90      # bound on the cluster's start
