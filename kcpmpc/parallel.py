@@ -29,7 +29,8 @@ task; Ctrl-C cancels the same way. On Dask the client first runs a probe on ever
 (``client.run``, once per map, before any task): a worker that cannot import kcpmpc or has another
 version of it (``installed_kcpmpc``: version and source digest) is one ``TaskError`` line, not a
 task that stays pending for ever (distributed only logs one it cannot unpickle) or numbers from
-other code. A worker lost mid-map is Dask's to handle: it reschedules the worker's tasks (up to
+other code; a scheduler that no worker has joined is waited on for ``$KCPMPC_DASK_TIMEOUT`` (10 s),
+then one line too. A worker lost mid-map is Dask's to handle: it reschedules the worker's tasks (up to
 ``distributed.scheduler.allowed-failures`` times, then one ``TaskError`` line: KilledWorker).
 ``timeout`` bounds each task's wall-clock time on the process and thread back-ends (joblib ignores
 it on Dask, with a warning; every closed-loop run is bounded by its step limit anyway).
