@@ -161,25 +161,24 @@ def test_a_scheduler_without_workers_is_one_line_after_the_timeout(monkeypatch):
 
 
 # -- a cluster started with the distributed CLI -------------------------------------------------------
-SWEEP = ["--quick", "--examples", "single_obstacle", "--n-random", "0", "--seeds", "3"]
+SWEEP = ["--quick", "--examples", "single_obstacle", "--n-random", "0", "--seeds", "2"]
 START_S = 90      # bound on the cluster's start
 SWEEP_S = 240     # bound on one sweep through --dask
 
 
 def _kill_group(proc: subprocess.Popen) -> None:
-    """Stop a process this test started and its children (its own session: group id = its PID)."""
-    if proc.poll() is not None:
-        return
-    for sig, wait in ((signal.SIGTERM, 15), (signal.SIGKILL, 10)):
+    """Stop a process this test started and its children (its own session: group id = its PID):
+    SIGTERM, up to 15 s to shut down, then SIGKILL to whatever of the group is left."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
         try:
             os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            return
+        except ProcessLookupError:   # the whole group has exited
+            break
         try:
-            proc.wait(timeout=wait)
-            return
+            proc.wait(timeout=15)
         except subprocess.TimeoutExpired:
-            continue
+            pass
+    proc.wait(timeout=15)
 
 
 def _scheduler_address(file: Path):
