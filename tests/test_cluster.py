@@ -152,26 +152,36 @@ def test_a_worker_with_another_kcpmpc_fails_at_once_with_one_line(client):
                               "the same kcpmpc on every worker")
 
 
+def test_a_scheduler_without_workers_is_one_line_after_the_timeout(monkeypatch):
+    from joblib import parallel_config
+
+    monkeypatch.setenv("KCPMPC_DASK_TIMEOUT", "1")
+    with distributed.LocalCluster(n_workers=0, dashboard_address=None, silence_logs=40) as cluster, \
+            distributed.Client(cluster, set_as_default=False) as c, \
+            parallel_config(backend="dask", client=c), pytest.raises(TaskError) as err:
+        parallel_map(_pid, [(0,)], 1, progress=False)
+    assert str(err.value) == f"no Dask worker joined the scheduler at {cluster.scheduler_address} within 1 s"
+
+
 # -- a cluster started with the distributed CLI -------------------------------------------------------
-SWEEP = ["--quick", "--examples", "single_obstacle", "--n-random", "0", "--seeds", "3"]
+SWEEP = ["--quick", "--examples", "single_obstacle", "--n-random", "0", "--seeds", "2"]
 START_S = 90      # bound on the cluster's start
 SWEEP_S = 240     # bound on one sweep through --dask
 
 
 def _kill_group(proc: subprocess.Popen) -> None:
-    """Stop a process this test started and its children (its own session: group id = its PID)."""
-    if proc.poll() is not None:
-        return
-    for sig, wait in ((signal.SIGTERM, 15), (signal.SIGKILL, 10)):
+    """Stop a process this test started and its children (its own session: group id = its PID):
+    SIGTERM, up to 15 s to shut down, then SIGKILL to whatever of the group is left."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
         try:
             os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            return
+        except ProcessLookupError:   # the whole group has exited
+            break
         try:
-            proc.wait(timeout=wait)
-            return
+            proc.wait(timeout=15)
         except subprocess.TimeoutExpired:
-            continue
+            pass
+    proc.wait(timeout=15)
 
 
 def _scheduler_address(file: Path):

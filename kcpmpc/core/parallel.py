@@ -29,7 +29,8 @@ task; Ctrl-C cancels the same way. On Dask the client first runs a probe on ever
 (``client.run``, once per map, before any task): a worker that cannot import kcpmpc or has another
 version of it (``installed_kcpmpc``: version and source digest) is one ``TaskError`` line, not a
 task that stays pending for ever (distributed only logs one it cannot unpickle) or numbers from
-other code. A worker lost mid-map is Dask's to handle: it reschedules the worker's tasks (up to
+other code; a scheduler that no worker has joined is waited on for ``$KCPMPC_DASK_TIMEOUT`` (10 s),
+then one line too. A worker lost mid-map is Dask's to handle: it reschedules the worker's tasks (up to
 ``distributed.scheduler.allowed-failures`` times, then one ``TaskError`` line: KilledWorker).
 ``timeout`` bounds each task's wall-clock time on the process and thread back-ends (joblib ignores
 it on Dask, with a warning; every closed-loop run is bounded by its step limit anyway).
@@ -155,6 +156,11 @@ def _source_digest() -> str:
     return package_digest()
 
 
+def _dask_timeout() -> float:
+    """Seconds to wait for the scheduler (and for a first worker): ``$KCPMPC_DASK_TIMEOUT``, 10."""
+    return float(os.environ.get("KCPMPC_DASK_TIMEOUT", "10"))
+
+
 def _in_dask_worker() -> bool:
     try:
         from distributed import get_worker
@@ -172,6 +178,12 @@ def _check_dask_workers(backend) -> None:
     client = getattr(backend, "client", None)
     if type(backend).__name__ != "DaskDistributedBackend" or client is None or _in_dask_worker():
         return
+    if not client.scheduler_info()["workers"]:   # a cluster just started: the probe needs workers
+        try:
+            client.wait_for_workers(1, timeout=_dask_timeout())
+        except TimeoutError:
+            raise TaskError(f"no Dask worker joined the scheduler at {client.scheduler.address} "
+                            f"within {_dask_timeout():g} s") from None
     # a builtin as the probe: it unpickles on any worker, whatever is installed there
     found = client.run(eval, "__import__('kcpmpc.core.parallel').parallel.installed_kcpmpc()",
                        on_error="return")
@@ -252,7 +264,7 @@ def dask_cluster(address: Optional[str]) -> Iterator[Any]:
     from distributed import Client
 
     try:
-        client = Client(address, timeout=float(os.environ.get("KCPMPC_DASK_TIMEOUT", "10")))
+        client = Client(address, timeout=_dask_timeout())
     except (OSError, TimeoutError, ValueError) as exc:
         raise ValueError(f"--dask {address}: cannot reach the scheduler ({_first_line(exc)})") from None
     with client, joblib.parallel_config(backend="dask"):
