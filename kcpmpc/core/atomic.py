@@ -24,12 +24,13 @@ from __future__ import annotations
 
 import ast
 import contextlib
+import functools
 import hashlib
 import os
 import re
 import secrets
 from pathlib import Path
-from typing import IO, Iterator, Sequence
+from typing import IO, Iterator, Tuple
 
 __all__ = ["OutputError", "check_writable", "atomic_write", "atomic_path", "clean_stale", "exclusive",
            "cache_root", "code_digest", "package_digest"]
@@ -209,10 +210,12 @@ def code_digest(source: str) -> str:
     return hashlib.sha256(ast.dump(tree, include_attributes=False).encode()).hexdigest()[:16]
 
 
-def package_digest(exclude: Sequence[str] = ()) -> str:
+@functools.lru_cache(maxsize=8)
+def package_digest(exclude: Tuple[str, ...] = ()) -> str:
     """SHA-256 (16 hex digits) of the behaviour of every module of the kcpmpc package: each
     ``.py`` file's path relative to the package with its ``code_digest``, the shipped examples'
-    folder and the file names in ``exclude`` left out. Edits to docstrings and comments keep it."""
+    folder and the file names in ``exclude`` left out. Edits to docstrings and comments keep it;
+    computed once per process (the code does not change under it)."""
     root = Path(__file__).resolve().parents[1]
     h = hashlib.sha256()
     for path in sorted(root.rglob("*.py")):

@@ -144,16 +144,11 @@ class _Task:
 
 
 def installed_kcpmpc() -> Tuple[str, str]:
-    """This process's kcpmpc: its version and a digest of its source files (the package's
-    ``.py`` files, by relative path), which the Dask probe compares with each worker's."""
+    """This process's kcpmpc: its version and the digest of its code (``package_digest``: each
+    module's behaviour, by relative path), which the Dask probe compares with each worker's."""
     from .. import __version__
 
-    return __version__, _source_digest()
-
-
-@functools.lru_cache(maxsize=1)
-def _source_digest() -> str:
-    return package_digest()
+    return __version__, package_digest()
 
 
 def _dask_timeout() -> float:
