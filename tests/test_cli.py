@@ -23,6 +23,7 @@ def test_train_and_evaluate(tmp_path, capsys):
     assert 0 < ev["horizon_position_error"]["median"] <= ev["horizon_position_error"]["q98"]
 
 
+@pytest.mark.slow
 def test_run_writes_result_and_figure(tmp_path):
     result, fig = tmp_path / "r.json", tmp_path / "r.png"
     assert main(["run", "single_obstacle", "--confidence", "0.9", "--out", str(result),
@@ -32,6 +33,7 @@ def test_run_writes_result_and_figure(tmp_path):
     assert fig.stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_run_with_another_qp_solver(tmp_path):
     result = tmp_path / "r.json"
     assert main(["run", "single_obstacle", "--qp-solver", "piqp", "--out", str(result)]) == 0
@@ -39,6 +41,7 @@ def test_run_with_another_qp_solver(tmp_path):
     assert r["reached_all"] and r["collision_steps"] == 0 and r["solver_failures"] == 0
 
 
+@pytest.mark.slow
 def test_sweep_writes_table_and_figures(tmp_path):
     assert main(["sweep", "symmetric", "--out", str(tmp_path)]) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())

@@ -78,6 +78,7 @@ def test_calibrate_from_logs_stores_scores_and_how_they_were_obtained(files, tmp
     assert np.allclose(np.sort(cal["scores"]), np.sort(errors))
 
 
+@pytest.mark.slow
 def test_run_reuses_a_stored_calibration_that_matches_and_stores_a_new_one(files, tmp_path, capsys):
     model_file = tmp_path / "m.kcp"
     model_file.write_bytes((files / "m.kcp").read_bytes())

@@ -233,6 +233,7 @@ def test_irsim_recording_through_the_loop_is_bit_identical_to_a_plain_loop():
         assert np.array_equal(np.array(xs), xs_got) and np.array_equal(np.array(us), us_got)
 
 
+@pytest.mark.slow
 def test_mypy_catches_a_controller_or_plant_with_a_wrong_return_type(tmp_path):
     api = pytest.importorskip("mypy.api")
     (tmp_path / "wrong.py").write_text(

@@ -170,6 +170,7 @@ def test_bad_worlds_and_missing_extra(tmp_path, monkeypatch, capsys):
     assert capsys.readouterr().err.strip().count("\n") == 0
 
 
+@pytest.mark.slow
 def test_benchmark_quick(small_model, tmp_path):
     """benchmarks/irsim.py --quick end to end (the small world's model is cached by the fixture)."""
     import os

@@ -264,6 +264,7 @@ def test_hostile_model_file_is_never_executed(model_file, payload, tmp_path, mon
     assert not marker.exists()
 
 
+@pytest.mark.slow
 def test_hostile_cache_entry_is_rebuilt_not_run(payload, tmp_path, monkeypatch):
     from kcpmpc.world.scenario import example_path, load_scenario
     from kcpmpc.pipeline.calibration import default_model
@@ -423,6 +424,7 @@ def recorded_file(unicycle_data):
                    "n_train": 600}
 
 
+@pytest.mark.slow
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(key=st.sampled_from(["system", "n_train", "selection"]), value=FINITE_JSON)
 def test_fuzz_extra_read_by_the_command_line(recorded_file, tmp_path, capsys, key, value):

@@ -491,6 +491,7 @@ def test_the_condensed_hessian_varies_only_with_a_time_varying_model(models, sys
     assert bool(np.abs(P[0] - P[1]).max() > 1e-9) is varies
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("solver, formulation", [("osqp", "sparse"), ("daqp", "condensed")])
 def test_compiled_data_function_gives_the_same_steps(bilinear, system, tmp_path, monkeypatch,
                                                      solver, formulation):

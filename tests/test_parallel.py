@@ -131,6 +131,7 @@ def test_a_module_registered_by_the_caller_stays_registered(tmp_path, monkeypatc
         cloudpickle.unregister_pickle_by_value(module)
 
 
+@pytest.mark.slow
 def test_concurrent_maps_pack_script_modules_safely(tmp_path, monkeypatch):
     """Maps packed at once from several threads (each registers the script modules for the
     pack) neither fail nor leave a module registered."""

@@ -357,6 +357,7 @@ def test_random_scenario_options():
     assert max(counts) >= 3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("layout", ["grid", "scatter"])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_dense_scenario_keeps_its_lanes(layout, seed):

@@ -61,23 +61,12 @@ def peer_applies(world: IRSimWorld, controller: str) -> bool:
     return world.kinematics in _BEHAVIOURS.get(controller, (world.kinematics,))
 
 
-def _bounding_disc(obstacle) -> tuple:
-    """(centre, radius) of the disc about an obstacle's centre that contains it, from its
-    scenario-file record (a circle's radius, else the farthest vertex)."""
-    centre = np.asarray(obstacle.center_at(0.0), dtype=float)
-    record = obstacle.to_dict()
-    if "radius" in record:
-        return centre, float(record["radius"])
-    vertices = np.asarray(record["vertices"], dtype=float)
-    return centre, float(np.max(np.linalg.norm(vertices - centre, axis=1)))
-
-
 class IRSimBehaviour:
     """IR-SIM's behaviour ``dash`` (straight to the goal) or ``rvo`` (reciprocal velocity
     obstacles, van den Berg et al. 2008) as a controller: IR-SIM's own functions
     (``irsim.lib.behavior.behavior_methods``: ``DiffDash``, ``OmniDash``, ``AckerDash``,
     ``DiffRVO``, ``OmniRVO``) with IR-SIM's default parameters, given the measured state, the
-    current target and the obstacles as measured now (their discs about their centres widened by
+    current target and the obstacles as measured now (their bounding discs widened by
     ``RVO_EXTEND``, with their measured velocities), and the command clipped to the velocity
     limits and, with ``acce``, to IR-SIM's acceleration window about the previous command.
     ``kinematics`` is IR-SIM's (``diff``, ``omni``, ``acker``); the input is IR-SIM's velocity
@@ -136,7 +125,7 @@ class IRSimBehaviour:
         state = [x[0], x[1], vxy[0], vxy[1], self.radius + RVO_EXTEND, *desired, th]
         neighbours = []
         for ob in obstacles:
-            centre, r = _bounding_disc(ob)
+            centre, r = ob.bounding   # the kind's disc that contains it, as measured now
             v = np.asarray(ob.velocity_at(0.0), dtype=float)
             neighbours.append([centre[0], centre[1], v[0], v[1], r + RVO_EXTEND])
         if self.kinematics == "diff":
