@@ -180,7 +180,7 @@ def _check_dask_workers(backend) -> None:
             raise TaskError(f"no Dask worker joined the scheduler at {client.scheduler.address} "
                             f"within {_dask_timeout():g} s") from None
     # a builtin as the probe: it unpickles on any worker, whatever is installed there
-    found = client.run(eval, "__import__('kcpmpc.core.parallel').parallel.installed_kcpmpc()",
+    found = client.run(eval, "__import__('kcpmpc.core.parallel').core.parallel.installed_kcpmpc()",
                        on_error="return")
     missing = sorted(w for w, v in found.items() if isinstance(v, ImportError))
     if missing:
