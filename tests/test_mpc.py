@@ -420,10 +420,17 @@ def test_settings_validation_names_the_field(field, value):
         MPCSettings(**{field: value})
 
 
-def test_settings_defaults():
-    s = MPCSettings()
-    assert s.formulation is None and s.constraint == "halfspace" and s.horizon == 10
-    assert s.solver == "daqp"
+def test_default_settings_solve_the_condensed_qp_on_daqp(bilinear, system):
+    """The default MPC is the documented one: DAQP on the condensed QP (its back-end's form), and
+    the NLP takes the sparse form."""
+    from kcpmpc.control.qp import DAQPBackend
+
+    mpc = MPC(bilinear, system, [CIRCLE], None, 0.0, 0.0, MPCSettings())
+    assert isinstance(mpc.backend, DAQPBackend) and mpc.condensed and mpc.N == 10
+    step = mpc.step(np.array([-0.8, 0.1, 0.1]), np.array([1.0, 0.0]))
+    assert step.status == "solved" and step.plan.shape == (11, 2)
+    nlp = MPC(bilinear, system, [CIRCLE], None, 0.0, 0.0, MPCSettings(constraint="nonlinear"))
+    assert nlp.backend is None and not nlp.condensed
 
 
 @pytest.mark.parametrize("constraint", ["halfspace", "nonlinear"])

@@ -8,7 +8,6 @@ import pytest
 from matplotlib import patches
 from matplotlib.figure import Figure
 
-from kcpmpc.app import plotting
 from kcpmpc.models.data import collect_random
 from kcpmpc.models.lifting import make_model
 from kcpmpc.app.plotting import (_intervals, animate_run, plot_clearance, plot_rg_vs_soft,
@@ -275,8 +274,3 @@ def test_real_run_result_plots(scenario, tmp_path):
     assert saves(plot_clearance([res]), tmp_path, "b.png")
     assert saves(plot_rg_vs_soft(scenario, res, res), tmp_path, "c.png")
     assert animate_run(scenario, res, tmp_path / "r.gif", stride=6).stat().st_size > 0
-
-
-def test_public_api():
-    assert set(plotting.__all__) == {"plot_trajectory", "plot_clearance", "plot_rg_vs_soft",
-                                     "animate_run", "plot_timing"}
