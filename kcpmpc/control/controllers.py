@@ -26,18 +26,13 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from .cbf import CBFQP
-from ..planning import CarReference, car_reference_options
+from ..planning import CarReference, car_reference_options, ReferenceGenerator, TargetOnlyReference
 from ..loop import RunResult, run
 from ..safety import EPS, AdaptiveConformal
 from .mpc import MPC, MPCSettings
-from ..world import SystemPlant
-from ..core import (ControlStep, Controller, MarginController, Model, Observation, Plant,
-                        Reference)
-from ..planning import ReferenceGenerator, TargetOnlyReference
-from ..world import Scenario
-from ..core import Status
-from ..world import KinematicBicycle, System, Unicycle
-from ..core import check_model_fits, entry_points, load_entry_point
+from ..world import SystemPlant, Scenario, KinematicBicycle, System, Unicycle
+from ..core import (ControlStep, Controller, MarginController, Model, Observation, Plant, Reference, Status,
+                    check_model_fits, entry_points, load_entry_point)
 
 __all__ = ["MPC_CONTROLLERS", "ENTRY_POINT_GROUP", "MPCController", "CBFController",
            "ControllerFactory", "register_controller", "unregister_controller", "controller_names",

@@ -24,8 +24,7 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from ..core import QPBackend, QPResult
-from ..core import Status
+from ..core import QPBackend, QPResult, Status
 
 __all__ = ["Status", "QPResult", "OSQPBackend", "DAQPBackend", "PIQPBackend",
            "register_qp_solver", "unregister_qp_solver", "qp_solver_names", "make_qp_solver", "reference_solution"]

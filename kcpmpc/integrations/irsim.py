@@ -37,9 +37,8 @@ from typing import Any, Dict, List, Optional, Tuple
 import numpy as np
 
 from ..models import RandomInputs, Trajectories, record_episode
-from ..world import Circle, Obstacle, Polygon, Wall, Workspace, min_signed_distance
-from ..world import Scenario
-from ..world import System, steering_radius
+from ..world import (Circle, Obstacle, Polygon, Wall, Workspace, min_signed_distance, Scenario, System,
+                     steering_radius)
 from ..core import check_number
 
 __all__ = ["IRSimError", "require_irsim", "IRSimSystem", "irsim_system", "IRSimWorld", "load_world",

@@ -27,19 +27,16 @@ from numpy.typing import ArrayLike
 from tqdm.auto import tqdm
 
 from .. import __version__
-from ..pipeline import cached_model, code_fingerprint, model_key
-from ..pipeline import CALIBRATION_STEPS, Calibration, calibrators, common_slots, horizon_errors
+from ..pipeline import (cached_model, code_fingerprint, model_key, CALIBRATION_STEPS, Calibration,
+                        calibrators, common_slots, horizon_errors)
 from ..loop import RunResult, run
-from ..control import (MPC_CONTROLLERS, CBFController, controller_names, make_controller,
-                          register_controller)
-from ..control import CBFQP
+from ..control import (MPC_CONTROLLERS, CBFController, controller_names, make_controller, register_controller,
+                       CBFQP, MPCSettings)
 from .irsim import IRSimPlant, IRSimWorld, random_world_spec, record_data, world_from_dict
 from ..models.lifting import LIFT_NAMES, fit_model, load_model
-from ..control import MPCSettings
-from ..core import ControlStep, Controller, Model, Observation
+from ..core import ControlStep, Controller, Model, Observation, check_model_fits
 from ..planning import ReferenceGenerator
 from ..world import Scenario
-from ..core import check_model_fits
 
 __all__ = ["PEERS", "ALL_CONTROLLERS", "IRSimBehaviour", "peer_applies", "world_controller",
            "world_model", "model_from_file", "calibrate_world", "calibration_worlds", "run_world",

@@ -23,12 +23,8 @@ from typing import Callable, List, Optional, Protocol, Sequence, Union
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..world import Workspace, min_signed_distance
-from ..core import ProgressMonitor
-from ..core import Controller, MarginController, Observation, Plant
-from ..world import Scenario
-from ..core import Status
-from ..world import System
+from ..world import Workspace, min_signed_distance, Scenario, System
+from ..core import ProgressMonitor, Controller, MarginController, Observation, Plant, Status
 
 __all__ = ["RunResult", "Task", "OnlineMargin", "run"]
 

@@ -20,12 +20,9 @@ from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..core import atomic_write
+from ..core import atomic_write, ControlStep, Controller, Observation, Plant, check_array
 from ..loop import Task, run
-from ..world import SystemPlant
-from ..core import ControlStep, Controller, Observation, Plant
-from ..world import System
-from ..core import check_array
+from ..world import SystemPlant, System
 
 __all__ = ["Trajectories", "DataFileError", "RandomInputs", "FeedbackInputs", "FeedbackLaw",
            "record_episode", "collect_random", "collect_closed_loop", "check_finite"]

@@ -37,8 +37,7 @@ from sklearn.base import BaseEstimator, TransformerMixin, clone
 from sklearn.cluster import KMeans
 
 from .data import check_finite
-from ..core import one_thread
-from ..core import check_number
+from ..core import one_thread, check_number
 
 __all__ = ["NUMPY", "CASADI", "State", "Inputs", "Components", "Trig", "Map", "Polynomial", "Product",
            "RBF", "Saturation", "RateLimit", "Custom", "Dictionary", "register_feature", "FEATURES", "BLOCKS",

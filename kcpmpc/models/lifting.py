@@ -24,8 +24,7 @@ from .data import Trajectories, check_finite, collect_random
 from .dictionary import (BLOCKS, CASADI, NUMPY, RBF, Components, Dictionary, Inputs, Map, Product,
                          RateLimit, Saturation, free_features, monomials, state_blocks)
 from .modelfile import load_model, register_model_class, save_model
-from ..core import one_thread
-from ..core import check_number
+from ..core import one_thread, check_number
 
 __all__ = ["StateRBFLift", "KoopmanModel", "make_model", "fit_model", "save_model", "load_model",
            "evaluate_model", "horizon_position_errors", "register_input_dictionary", "LIFT_NAMES",

@@ -43,9 +43,7 @@ from typing import Any, Dict, NoReturn, Optional, Tuple
 
 import numpy as np
 
-from ..core import atomic_write
-from ..core import loads, value_depth
-from ..core import check_is_fitted, check_number, is_number
+from ..core import atomic_write, loads, value_depth, check_is_fitted, check_number, is_number
 
 __all__ = ["ModelFileError", "register_model_class", "model_classes", "save_model", "load_model",
            "FORMAT", "VERSION"]

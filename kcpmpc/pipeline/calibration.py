@@ -20,16 +20,12 @@ from sklearn.base import clone
 from .. import __version__
 from .cache import cached_model, code_fingerprint, model_key, system_fingerprint
 from ..safety.conformal import PAC_DELTA, ConformalCalibrator, HorizonCalibrator
-from ..control import run_scenario
-from ..models import Trajectories, collect_random
-from ..models import LIFT_NAMES, fit_model
-from ..control import MPCSettings
-from ..world import ObstacleSet, Slots, merge_slots
-from ..core import parallel_map
-from ..core import Plant
+from ..control import run_scenario, MPCSettings
+from ..models import Trajectories, collect_random, LIFT_NAMES, fit_model
+from ..world import ObstacleSet, Slots, merge_slots, System
+from ..core import parallel_map, Plant
 from ..planning import ReferenceGenerator
 from ..world.scenario import DEFAULT_BOX, Disturbance, Scenario, random_scenario
-from ..world import System
 
 __all__ = ["CALIBRATION_STEPS", "MARGIN_TOLERANCE", "Calibration", "DeployedCalibration",
            "calibrate", "calibrate_deployed", "calibrate_from_data", "calibration_episode",
