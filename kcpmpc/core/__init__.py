@@ -10,8 +10,8 @@ from .jsonsafe import (loads, nesting_depth, value_depth)
 from .parallel import (TaskError, add_parallel_arguments, check_jobs, dask_cluster, installed_kcpmpc, one_thread,
                        parallel_map)
 from .progress import (ProgressMonitor, TERMINATIONS)
-from .protocols import (ControlStep, Controller, Lift, MarginController, Model, Observation, Plant, QPBackend,
-                        QPResult, Reference)
+from .protocols import (ControlStep, Controller, LaserScan, Lift, MarginController, Model, Observation, Plant,
+                        QPBackend, QPResult, Reference, ScanningPlant)
 from .status import (Status)
 from .plugins import (entry_point_label, entry_points, load_entry_point)
 
@@ -20,6 +20,6 @@ __all__ = ['NotFittedError', 'check_array', 'check_choice', 'check_is_fitted', '
            'atomic_path', 'atomic_write', 'cache_root', 'check_writable', 'clean_stale', 'code_digest',
            'exclusive', 'package_digest', 'loads', 'nesting_depth', 'value_depth', 'TaskError',
            'add_parallel_arguments', 'check_jobs', 'dask_cluster', 'installed_kcpmpc', 'one_thread',
-           'parallel_map', 'ProgressMonitor', 'TERMINATIONS', 'ControlStep', 'Controller', 'Lift',
-           'MarginController', 'Model', 'Observation', 'Plant', 'QPBackend', 'QPResult', 'Reference',
-           'Status', 'entry_point_label', 'entry_points', 'load_entry_point']
+           'parallel_map', 'ProgressMonitor', 'TERMINATIONS', 'ControlStep', 'Controller', 'LaserScan',
+           'Lift', 'MarginController', 'Model', 'Observation', 'Plant', 'QPBackend', 'QPResult', 'Reference',
+           'ScanningPlant', 'Status', 'entry_point_label', 'entry_points', 'load_entry_point']

@@ -19,9 +19,10 @@ from typing import Dict, List, Mapping, Optional, Protocol, Sequence, Union, run
 import numpy as np
 
 from .status import Status
+from .validation import check_number, check_vector
 
 __all__ = ["Lift", "Model", "Reference", "Plant", "QPBackend", "QPResult", "Observation", "ControlStep",
-           "Controller", "MarginController"]
+           "Controller", "MarginController", "LaserScan", "ScanningPlant"]
 
 
 @runtime_checkable
@@ -210,3 +211,66 @@ class MarginController(Controller, Protocol):
     closed loop calls it before every step but the first when it adapts the margin online."""
 
     def set_margin(self, delta: Union[float, np.ndarray]) -> None: ...
+
+
+@dataclass(frozen=True)
+class LaserScan:
+    """A planar range scan with the fields of ROS ``sensor_msgs/LaserScan``: beam i points at
+    ``angle_min + i * angle_increment`` [rad] in the sensor's frame and returned ``ranges[i]`` [m];
+    a return is valid when it is finite and within ``[range_min, range_max)``, anything else
+    (NaN, +-inf, out of range) is "no return" (nothing seen on that beam up to ``range_max``, not
+    free space beyond it). ``pose`` is the sensor's pose (x, y, heading) in the world frame at
+    time ``t`` [s]; ``noise_std`` the documented standard deviation of a range [m] (0: exact)."""
+
+    angle_min: float
+    angle_increment: float
+    ranges: np.ndarray
+    range_min: float
+    range_max: float
+    pose: np.ndarray
+    t: float = 0.0
+    noise_std: float = 0.0
+
+    def __post_init__(self):
+        check_number("scan.angle_min", self.angle_min)
+        check_number("scan.angle_increment", self.angle_increment, greater_than=0.0)
+        check_number("scan.range_min", self.range_min, at_least=0.0)
+        check_number("scan.range_max", self.range_max, greater_than=self.range_min)
+        check_number("scan.t", self.t)
+        check_number("scan.noise_std", self.noise_std, at_least=0.0)
+        try:  # NaN and +-inf are "no return" (ROS's convention), so not check_array's rules
+            ranges = np.asarray(self.ranges, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError("scan.ranges: must be an array of numbers") from None
+        if ranges.ndim != 1 or ranges.size == 0:
+            raise ValueError(f"scan.ranges: must be a non-empty 1-dimensional array, got shape {ranges.shape}")
+        object.__setattr__(self, "ranges", ranges)
+        object.__setattr__(self, "pose", check_vector("scan.pose", self.pose, 3))
+
+    @property
+    def angles(self) -> np.ndarray:
+        """Each beam's angle in the sensor's frame (n,) [rad]."""
+        return self.angle_min + self.angle_increment * np.arange(len(self.ranges))
+
+    @property
+    def valid(self) -> np.ndarray:
+        """Which beams returned (n,) bool: finite and within [range_min, range_max)."""
+        r = self.ranges
+        with np.errstate(invalid="ignore"):
+            return np.isfinite(r) & (r >= self.range_min) & (r < self.range_max)
+
+    def points(self) -> np.ndarray:
+        """The valid returns as points in the world frame (k, 2), in beam order."""
+        ok = self.valid
+        a = self.angles[ok] + self.pose[2]
+        r = self.ranges[ok]
+        return self.pose[:2] + r[:, None] * np.column_stack([np.cos(a), np.sin(a)])
+
+
+@runtime_checkable
+class ScanningPlant(Plant, Protocol):
+    """A ``Plant`` with a planar range sensor: ``scan()`` returns the ``LaserScan`` taken at the
+    measured state after the last ``reset``/``apply`` (IR-SIM's ``lidar2d``, a simulated scan in
+    kcpmpc's own simulator, a physics engine's ray casts, a robot driver's /scan)."""
+
+    def scan(self) -> LaserScan: ...
