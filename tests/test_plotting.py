@@ -10,8 +10,9 @@ from matplotlib.figure import Figure
 
 from kcpmpc.models.data import collect_random
 from kcpmpc.models.lifting import make_model
-from kcpmpc.app.plotting import (_intervals, animate_run, plot_clearance, plot_rg_vs_soft,
-                             plot_timing, plot_trajectory)
+from kcpmpc.app.plotting import (MARGIN_COLOR, TIME_CMAP, _intervals, _spread, animate_run,
+                                 outcome, plot_clearance, plot_rg_vs_soft, plot_timing,
+                                 plot_trajectory)
 from kcpmpc.world.scenario import parse_scenario
 from kcpmpc.loop.closedloop import RunResult
 from kcpmpc.control.controllers import run_scenario
@@ -102,9 +103,10 @@ def test_trajectory_one_result(scenario, tmp_path):
     assert len(obstacles) == 2 * 5 + 1
     assert sum(isinstance(p, patches.Polygon) for p in obstacles) == 5
     circle0 = [p for p in obstacles if isinstance(p, patches.Circle) and p.get_radius() == 0.3]
-    alphas = [p.get_alpha() for p in circle0]
-    assert alphas == sorted(alphas)
-    assert alphas[0] == pytest.approx(0.1) and alphas[-1] == pytest.approx(0.6)
+    # each snapshot is filled with its time's colour: t = 0, 0.5, ..., 2 s on the colour bar
+    cmap = matplotlib.colormaps[TIME_CMAP]
+    for p, t in zip(circle0, np.linspace(0.0, 2.0, 5)):
+        assert matplotlib.colors.same_color(p.get_facecolor()[:3], cmap(t / 2.0)[:3])
     # the circle is drawn where it is at each time (triangle wave, reverses at t = 2 s)
     assert circle0[-1].center == pytest.approx(tuple(scenario.obstacles[0].center_at(2.0)))
     # the polygon is translated by displacement(t)
@@ -121,15 +123,40 @@ def test_trajectory_one_result(scenario, tmp_path):
     assert saves(fig, tmp_path)
 
 
-def test_trajectory_legend_explains_the_fading_and_the_ring(scenario):
+def test_trajectory_legend_colour_bar_and_grown_outline(scenario):
     fig = plot_trajectory(scenario, fake_result(np.full(21, 0.4)), n_snapshots=5)
-    legend = fig.axes[0].get_legend()
+    ax = fig.axes[0]
+    legend = [a.get_legend() for a in fig.axes if a.get_legend()][0]
     texts = [t.get_text() for t in legend.get_texts()]
-    first = texts.index("obstacles, robot at t = 0")
-    assert texts[first + 1].startswith("... at t = 2.0 s")
-    assert texts[first + 2] == "obstacle grown by Δ = 0.05 m (last snapshot)"
-    alphas = [h.get_alpha() for h in legend.legend_handles[first:first + 2]]
-    assert alphas == [pytest.approx(0.1), pytest.approx(0.6)]
+    assert texts == ["start", "rg", "targets (in order, tolerance dashed)",
+                     "obstacles (colour: time)", "grown by Δ = 0.05 m (last snapshot)"]
+    # the legend sits outside the workspace, in the column beside it
+    assert legend.axes is not ax and not legend.axes.axison
+    # a colour bar for the snapshots' times, its ticks at the snapshot times
+    bar = [a for a in fig.axes if a.get_xlabel() == "time of snapshot [s]"]
+    assert len(bar) == 1
+    assert [t.get_text() for t in bar[0].get_xticklabels()] == ["0.0", "0.5", "1.0", "1.5", "2.0"]
+    # the grown outline is dashed and in its own colour, not the obstacles' black edge
+    ring = gids(ax, "patches", "margin")[0]
+    assert ring.get_linestyle() == "--" and not ring.get_fill()
+    assert matplotlib.colors.same_color(ring.get_edgecolor()[:3], MARGIN_COLOR)
+    # the robot at each snapshot is ringed in that snapshot's colour
+    robots = gids(ax, "lines", "robot")
+    cmap = matplotlib.colormaps[TIME_CMAP]
+    assert len(robots) == 5
+    assert matplotlib.colors.same_color(robots[-1].get_markeredgecolor()[:3], cmap(1.0)[:3])
+
+
+def test_trajectory_zoom_inset_where_delta_is_small(scenario):
+    res = fake_result(np.linspace(0.5, 0.01, 21), delta=0.03)  # closest at the end of the run
+    ax = plot_trajectory(scenario, res).axes[0]
+    inset = [a for a in ax.figure.axes if a.get_gid() == "zoom"]
+    assert len(inset) == 1  # 0.03 m against a 4 m workspace
+    end = res.trajectory[-1, :2]
+    lo, hi = inset[0].get_xlim()
+    assert lo < end[0] < hi and len(gids(inset[0], "patches", "margin")) == 3
+    big = plot_trajectory(scenario, fake_result(np.full(21, 0.4), delta=0.3)).axes[0]
+    assert not [a for a in big.figure.axes if a.get_gid() == "zoom"]
 
 
 def test_trajectory_several_results_colours_and_no_margin(scenario):
@@ -187,7 +214,9 @@ def test_clearance_shades_each_collision_interval(tmp_path):
     assert (lo, hi) == pytest.approx((0.45, 0.75))  # samples 5..7 at t = 0.5..0.7, +- dt/2
     assert all(matplotlib.colors.same_color(s.get_facecolor()[:3], lines[1].get_color())
                for s in spans)
-    assert [t.get_text() for t in ax.get_legend().get_texts()][:2] == ["98 %", "0 %"]
+    texts = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert texts == ["98 % (max_steps)", "0 % (collided)", "Δ (same colour)", "shaded: collision"]
+    assert ax.get_ylabel() == "clearance of the robot's disc [m]"
     assert saves(fig, tmp_path)
 
 
@@ -200,6 +229,28 @@ def test_clearance_margins_have_distinct_dashes_and_values():
     texts = [t for t in ax.texts if t.get_gid() == "delta_label"]
     assert [t.get_text() for t in texts] == ["Δ 0.03", "Δ 0.013", "Δ 0.006", "Δ 0"]
     assert [t.get_color() for t in texts] == [ln.get_color() for ln in deltas]
+    # close margins: the labels are spread apart (in the margins' order), not on top of each other
+    lo, hi = ax.get_ylim()
+    heights = np.array([t.xyann[1] for t in texts])
+    assert np.all(np.diff(np.sort(heights)) >= 0.05 * (hi - lo) - 1e-12)
+    assert list(np.argsort(heights)) == list(np.argsort([0.03, 0.013, 0.006, 0.0]))
+
+
+def test_spread_keeps_order_and_gap_and_leaves_far_values_alone():
+    assert np.allclose(_spread([0.0, 1.0, 0.5], 0.0, 1.0, 0.1), [0.0, 1.0, 0.5])
+    y = _spread([0.3, 0.31, 0.305], 0.0, 1.0, 0.1)
+    assert np.allclose(np.sort(y), [0.3, 0.4, 0.5]) and list(np.argsort(y)) == [0, 2, 1]
+    y = _spread([0.98, 0.99, 1.0], 0.0, 1.0, 0.1)  # at the top: pushed down to fit
+    assert y.max() <= 1.0 + 1e-12 and np.allclose(np.diff(np.sort(y)), 0.1)
+
+
+def test_outcome_words():
+    r = fake_result(np.full(5, 0.3))
+    assert outcome(r) == "max_steps"
+    r.reached_all = True
+    assert outcome(r) == "reached"
+    r.collision_steps = 1
+    assert outcome(r) == "collided"
 
 
 def test_clearance_time_axis_not_squashed_by_a_stalled_run():
@@ -233,25 +284,33 @@ def test_rg_vs_soft(scenario, tmp_path):
     slack[[0, 1, 7, 19]] = True  # three slack-active intervals, one at each end
     soft = fake_result(np.linspace(0.5, -0.1, 21), controller="soft", slack=slack)
     fig = plot_rg_vs_soft(scenario, rg, soft)
-    left, right = fig.axes
+    left, right = fig.axes[:2]  # then the colour bar of the snapshots
     assert len(gids(left, "lines", "trajectory")) == 2
     assert len(gids(right, "lines", "clearance")) == 2
     spans = gids(right, "patches", "slack")
     assert len(spans) == 3
     assert spans[-1].get_x() + spans[-1].get_width() == pytest.approx(2.0)  # step 19 until t=2
     assert not gids(right, "patches", "collision")
+    assert right.get_title() == "clearance (shaded: slack active)"
     assert saves(fig, tmp_path)
+    # no slack anywhere: the title does not promise shading
+    fig = plot_rg_vs_soft(scenario, rg, fake_result(np.full(21, 0.3), controller="soft"))
+    assert fig.axes[1].get_title() == "clearance (no slack was active)"
+    assert not gids(fig.axes[1], "patches", "slack")
 
 
 # -- animation and timing ------------------------------------------------------------------
 def test_animate_run_writes_gif(scenario, tmp_path):
     from PIL import Image
     res = fake_result(np.full(9, 0.3))
-    out = animate_run(scenario, res, tmp_path / "run.gif", fps=5, stride=4)
+    out = animate_run(scenario, res, tmp_path / "run.gif", stride=4, dpi=40, size=20.0)
     assert out == tmp_path / "run.gif" and out.stat().st_size > 0
     with Image.open(out) as im:
         assert im.format == "GIF"
         assert im.n_frames == 3  # steps 0, 4, 8
+        assert im.size == (800, 800)
+        assert im.info["duration"] == pytest.approx(400, abs=10)  # real time: 4 steps of 0.1 s
+    assert [p.name for p in tmp_path.iterdir()] == ["run.gif"]  # no temporary left behind
 
 
 def test_plot_timing(tmp_path):

@@ -19,19 +19,28 @@ from pathlib import Path
 from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
-from matplotlib import patches
+from matplotlib import colormaps, patches
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-__all__ = ["plot_trajectory", "plot_clearance", "plot_rg_vs_soft", "animate_run", "plot_timing"]
+from ..core import atomic_path
 
-ALPHA_FIRST, ALPHA_LAST = 0.1, 0.6   # obstacle opacity at the start and at the end of a run (Fig. 2)
+__all__ = ["plot_trajectory", "plot_clearance", "plot_rg_vs_soft", "animate_run", "plot_timing", "outcome"]
+
+TIME_CMAP = "viridis"    # the colour of a moving obstacle's snapshot by its time (Fig. 2)
+SNAPSHOT_ALPHA = 0.45    # opacity of the obstacles' snapshots
+STATIC_COLOR = "0.45"    # static obstacles
+MARGIN_COLOR = "tab:red"  # the outline of an obstacle grown by Delta
+ZOOM_FRACTION = 0.02     # Delta under this fraction of the workspace's size: a zoom inset
 # dash patterns of the margins Delta in the clearance figure, one per run, so that close margins
 # in similar colours stay apart
 DELTA_DASHES = [(0, (6, 2)), (0, (2, 2)), (0, (7, 2, 1, 2)), (0, (1, 3))]
 STALL_FACTOR = 1.5   # a run that did not finish and ran longer than this many times the longest
                      # finished one is cut off the time axis (its length is written instead)
 OBSTACLE_COLOR = "0.35"
+LABEL_GAP = 0.05          # the clearance figure's Delta labels at least this far apart (axes fraction)
 
 
 # -- small helpers ---------------------------------------------------------------------------------
@@ -138,74 +147,183 @@ def _move_robot(artist, p):
 
 
 # -- Fig. 2 ----------------------------------------------------------------------------------------
+def _legend_outside(ax, handles, names) -> None:
+    """The legend to the right of the axes, outside the workspace (constrained layout makes room)."""
+    if handles:
+        ax.legend(handles, names, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0,
+                  fontsize="small", frameon=False)
+
+
+def _zoom_centre(scenario, results) -> Optional[np.ndarray]:
+    """Where the first run came closest to an obstacle (its position then), if it ever had one."""
+    for r in results:
+        d = np.asarray(r.clearance, dtype=float)
+        if d.size and np.isfinite(d).any():
+            return _positions(scenario, r)[int(np.nanargmin(np.where(np.isfinite(d), d, np.nan)))]
+    return None
+
+
 def plot_trajectory(scenario, result_or_results=None, ax=None, show_waypoints: bool = False,
                     n_snapshots: int = 8, title: Optional[str] = None,
-                    labels: Optional[Sequence[str]] = None, delta: Optional[float] = None):
+                    labels: Optional[Sequence[str]] = None, delta: Optional[float] = None,
+                    zoom: Optional[bool] = None):
     """The robot's path among the targets and the moving obstacles (Fig. 2 of the paper).
 
     Moving obstacles are drawn at ``n_snapshots`` times evenly spread over the (longest) run,
-    their opacity rising from 0.1 at t = 0 to 0.6 at the end, with the robot drawn at the same
-    times and opacity (the legend says so); static obstacles are drawn once. A dashed ring marks the tightened
-    boundary (the obstacle grown by Delta) at the last snapshot; ``delta`` defaults to the
-    largest finite margin of the results, 0 draws none. Several results get one colour each,
-    labelled by ``labels`` or by what tells them apart (controller, confidence).
+    each snapshot filled with its time's colour (``TIME_CMAP``, a colour bar labelled "time of
+    snapshot [s]"), and the robot at the same times ringed in the same colour; static obstacles
+    are drawn once in grey. The obstacles grown by Delta (the tightened boundary) are a dashed
+    red outline at the last snapshot; ``delta`` defaults to the largest finite margin of the
+    results, 0 draws none. When Delta is small against the workspace (under
+    ``ZOOM_FRACTION`` of its size) or ``zoom=True``, an inset magnifies the place where the
+    first run came closest to an obstacle (a box marks the place), so the grown outline can be
+    told from the obstacle. Several results get one colour each, labelled by ``labels`` or by
+    what tells them apart (controller, confidence). In a figure of its own the legend (runs,
+    start, targets, obstacles, grown outline) and the zoom sit in a column beside the
+    workspace; drawn into a given ``ax``, the legend goes below it and there is no zoom.
     """
     results = _as_list(result_or_results)
     labels = _labels(results, labels)
-    fig, ax = _new_axes(ax)
+    side = None  # our own figure: a column beside the workspace for the legend and the zoom
+    if ax is None:
+        fig = Figure(figsize=(10.0, 6.5), layout="constrained")
+        grid = fig.add_gridspec(2, 2, width_ratios=[3.0, 1.3])
+        ax = fig.add_subplot(grid[:, 0])
+        side = (fig.add_subplot(grid[0, 1]), grid[1, 1])
+        side[0].set_axis_off()
+    fig = ax.figure
     _draw_frame(ax, scenario)
     duration = max([r.steps * r.dt for r in results], default=0.0)
     if delta is None:
         deltas = [float(r.delta) for r in results if np.isfinite(r.delta)]
         delta = max(deltas, default=0.0)
-    n = max(int(n_snapshots), 1) if duration > 0 else 1
+    moving = any(ob.moving for ob in scenario.obstacles)
+    n = max(int(n_snapshots), 1) if duration > 0 and moving else 1
     times = np.linspace(0.0, duration, n)
-    alphas = np.linspace(ALPHA_FIRST, ALPHA_LAST, n) if n > 1 else np.array([ALPHA_LAST])
-    for ob in scenario.obstacles:
-        snaps = zip(times, alphas) if ob.moving else [(0.0, ALPHA_LAST)]
-        for t, a in snaps:
-            ax.add_patch(ob.patch(t, fc=OBSTACLE_COLOR, ec="k", lw=0.6, alpha=a, gid="obstacle"))
-        if delta > 0:
-            t_ring = times[-1] if ob.moving else 0.0
-            ax.add_patch(ob.margin_patch(t_ring, delta, fill=False, ec="k", ls="--", lw=0.8,
-                                         gid="margin"))
+    cmap = colormaps[TIME_CMAP]
+    norm = Normalize(0.0, duration if duration > 0 else 1.0)
+
+    def draw_obstacles(target_ax, at_times) -> None:
+        for ob in scenario.obstacles:
+            for t in (at_times if ob.moving else [0.0]):
+                colour = cmap(norm(t)) if ob.moving else STATIC_COLOR
+                target_ax.add_patch(ob.patch(t, fc=colour, ec="k", lw=0.6, alpha=SNAPSHOT_ALPHA,
+                                             gid="obstacle"))
+            if delta > 0:
+                t_ring = at_times[-1] if ob.moving else 0.0
+                target_ax.add_patch(ob.margin_patch(t_ring, delta, fill=False, ec=MARGIN_COLOR,
+                                                    ls="--", lw=1.0, gid="margin"))
+
+    draw_obstacles(ax, times)
     for i, (r, label) in enumerate(zip(results, labels)):
         color = f"C{i}"
         p = _positions(scenario, r)
         ax.plot(p[:, 0], p[:, 1], color=color, lw=1.6, label=label or None, gid="trajectory")
-        if any(ob.moving for ob in scenario.obstacles) and duration > 0:
-            for t, a in zip(times, alphas):
+        if n > 1:
+            for t in times:
                 k = min(int(round(t / r.dt)), len(p) - 1)
-                _draw_robot(ax, scenario, p[k], color, alpha=a)
+                robot = _draw_robot(ax, scenario, p[k], color)
+                _ring(robot, cmap(norm(t)))
         else:
             _draw_robot(ax, scenario, p[-1], color)
         if show_waypoints and len(r.waypoints):
             ax.plot(r.waypoints[:, 0], r.waypoints[:, 1], ls="none", marker=".", ms=3,
-                    color=color, alpha=0.5, gid="waypoints")
+                    color=color, alpha=0.5, label=f"waypoints ({label})" if label else "waypoints",
+                    gid="waypoints")
     handles, names = ax.get_legend_handles_labels()
-    if n > 1 and any(ob.moving for ob in scenario.obstacles):  # a key for the fading snapshots
-        for a, text in ((ALPHA_FIRST, "obstacles, robot at t = 0"),
-                        (ALPHA_LAST, f"... at t = {duration:.1f} s (darker: later)")):
-            handles.append(patches.Patch(fc=OBSTACLE_COLOR, ec="k", lw=0.6, alpha=a))
-            names.append(text)
-    if delta > 0:
-        handles.append(patches.Patch(fill=False, ec="k", ls="--", lw=0.8))
-        names.append(f"obstacle grown by Δ = {delta:.3g} m (last snapshot)")
-    if handles:
-        ax.legend(handles, names, loc="best", fontsize="small")
+    if len(scenario.targets):
+        handles.append(Line2D([], [], marker="*", ms=11, color="tab:green", ls="none"))
+        names.append("targets (in order, tolerance dashed)")
+    if scenario.obstacles:
+        handles.append(patches.Patch(fc=STATIC_COLOR if not moving else cmap(0.5), ec="k", lw=0.6,
+                                     alpha=SNAPSHOT_ALPHA))
+        names.append("obstacles" + (" (colour: time)" if n > 1 else ""))
+    if delta > 0 and scenario.obstacles:
+        handles.append(patches.Patch(fill=False, ec=MARGIN_COLOR, ls="--", lw=1.0))
+        names.append(f"grown by Δ = {delta:.3g} m" + (" (last snapshot)" if n > 1 else ""))
+    if side is not None:
+        side[0].legend(handles, names, loc="upper left", fontsize="small", frameon=False)
+    elif handles:  # drawn into a given axes: the legend below it
+        ax.legend(handles, names, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2,
+                  fontsize="small", frameon=False)
+    if n > 1:
+        bar = fig.colorbar(ScalarMappable(norm, cmap), ax=ax, location="bottom", shrink=0.6,
+                           pad=0.02, aspect=30)
+        bar.set_label("time of snapshot [s]")
+        bar.set_ticks(times)
+        bar.set_ticklabels([f"{t:.1f}" for t in times])
+    size = 0.0 if scenario.workspace is None else float(np.max(scenario.workspace.upper -
+                                                               scenario.workspace.lower))
+    centre = _zoom_centre(scenario, results) if scenario.obstacles else None
+    if zoom is None:
+        zoom = delta > 0 and size > 0 and delta < ZOOM_FRACTION * size
+    if zoom and centre is not None and delta > 0 and side is not None:
+        inset = fig.add_subplot(side[1], gid="zoom")
+        half = max(8.0 * delta, 3.0 * scenario.agent_radius, 0.04 * max(size, 1.0))
+        k_times = times if n > 1 else np.array([0.0])
+        draw_obstacles(inset, k_times)
+        for i, r in enumerate(results):
+            q = _positions(scenario, r)
+            inset.plot(q[:, 0], q[:, 1], color=f"C{i}", lw=1.2)
+        _draw_robot(inset, scenario, centre, "C0")
+        inset.set_xlim(centre[0] - half, centre[0] + half)
+        inset.set_ylim(centre[1] - half, centre[1] + half)
+        inset.set_aspect("equal")
+        inset.tick_params(labelsize="x-small")
+        inset.set_title("closest approach (zoom)", fontsize="small")
+        ax.add_patch(patches.Rectangle((centre[0] - half, centre[1] - half), 2 * half, 2 * half,
+                                       fill=False, ec="0.3", lw=0.8, gid="zoom_box"))
     if title is not None:
         ax.set_title(title)
     return fig
 
 
+def _ring(artist, colour) -> None:
+    """Outline a robot marker (disc patch or dot) in ``colour`` (its snapshot's time)."""
+    if isinstance(artist, patches.Patch):
+        artist.set_edgecolor(colour)
+        artist.set_linewidth(1.8)
+    else:
+        artist.set_markeredgecolor(colour)
+        artist.set_markeredgewidth(1.8)
+
+
 # -- Fig. 3 ----------------------------------------------------------------------------------------
+def outcome(result) -> str:
+    """How a run ended, in one word: ``collided`` (a collision step), ``reached`` (every
+    target), else its termination (``stalled``, ``max_steps``, ...)."""
+    if result.collision_steps > 0:
+        return "collided"
+    return "reached" if result.reached_all else str(result.termination)
+
+
+def _spread(values: Sequence[float], lo: float, hi: float, gap: float) -> np.ndarray:
+    """Label heights (data units) near ``values`` but at least ``gap`` x (hi - lo) apart, in
+    the values' order (each label keeps its line's rank), kept within [lo, hi] where they fit."""
+    v = np.asarray(values, dtype=float)
+    order = np.argsort(v, kind="stable")
+    step = gap * (hi - lo)
+    y = v[order].copy()
+    for i in range(1, len(y)):
+        y[i] = max(y[i], y[i - 1] + step)
+    overflow = y[-1] - hi if len(y) else 0.0
+    if overflow > 0:  # shift down as far as the bottom allows
+        y -= min(overflow, max(y[0] - lo, 0.0))
+    out = np.empty_like(y)
+    out[order] = y
+    return out
+
+
 def plot_clearance(results, labels: Optional[Sequence[str]] = None, ax=None,
                    shade: str = "collisions", title: Optional[str] = None):
-    """True minimum distance to the obstacles over time, t = k dt (Fig. 3 of the paper).
+    """Clearance of the robot's disc over time, t = k dt (Fig. 3 of the paper): the true signed
+    distance from the robot's disc (radius ``agent_radius``) to the nearest obstacle, negative
+    when they overlap.
 
-    One solid line per result (typically confidence levels 0.98, 0.5, 0.1 and 0), its margin
-    Delta in the same colour with its own dash pattern and its value at the right edge, a zero
-    line, and the intervals shaded in the run's colour:
+    One solid line per result (typically confidence levels 0.98, 0.5, 0.1 and 0), labelled with
+    how it ended (``outcome``: reached, stalled, collided, ...); its margin Delta in the same
+    colour with its own dash pattern and its value at the right edge (labels spread so they do
+    not overlap); a zero line; and the intervals shaded in the run's colour:
     ``shade="collisions"`` where the robot overlapped an obstacle or left the workspace
     (clearance < 0 or workspace_clearance < 0), ``"slack"`` where a slack of the MPC was active
     (Fig. 4, right), ``"none"`` for no shading. A run that stalled (did not finish and ran more
@@ -216,23 +334,23 @@ def plot_clearance(results, labels: Optional[Sequence[str]] = None, ax=None,
         raise ValueError(f"shade: must be 'collisions', 'slack' or 'none', got {shade!r}")
     results = _as_list(results)
     labels = _labels(results, labels)
-    fig, ax = _new_axes(ax, figsize=(7.0, 3.8))
+    fig, ax = _new_axes(ax, figsize=(8.0, 3.8))
     ax.axhline(0.0, color="k", lw=0.8, gid="zero")
     ends = [r.dt * (len(r.clearance) - 1) for r in results]
     finished = [e for e, r in zip(ends, results) if r.reached_all]
     t_max = max(finished) * 1.15 if finished and max(ends) > STALL_FACTOR * max(finished) else None
+    margins = []
     for i, (r, label, end) in enumerate(zip(results, labels, ends)):
         color = f"C{i}"
         d = np.asarray(r.clearance, dtype=float)
         t = r.dt * np.arange(len(d))
-        ax.plot(t, np.where(np.isfinite(d), d, np.nan), color=color, lw=1.4, label=label or None,
+        name = f"{label} ({outcome(r)})" if label else outcome(r)
+        ax.plot(t, np.where(np.isfinite(d), d, np.nan), color=color, lw=1.4, label=name,
                 gid="clearance")
         if np.isfinite(r.delta):
             ax.axhline(r.delta, color=color, ls=DELTA_DASHES[i % len(DELTA_DASHES)], lw=1.1,
                        gid="delta")
-            ax.annotate(f"Δ {r.delta:.3g}", xy=(1.0, r.delta), xycoords=("axes fraction", "data"),
-                        xytext=(3, 0), textcoords="offset points", color=color, fontsize="x-small",
-                        va="center", annotation_clip=False, gid="delta_label")
+            margins.append((float(r.delta), color))
         if t_max is not None and end > t_max:
             ax.annotate(f"runs on to {end:.0f} s →", xy=(1.0, 0.02 + 0.06 * i),
                         xycoords="axes fraction", ha="right", color=color, fontsize="x-small",
@@ -243,14 +361,27 @@ def plot_clearance(results, labels: Optional[Sequence[str]] = None, ax=None,
         elif shade == "slack":
             _shade(ax, r.slack_active, r.dt, color, samples=False, gid="slack")
     ax.set_xlabel("time [s]")
-    ax.set_ylabel("min distance to obstacles [m]")
+    ax.set_ylabel("clearance of the robot's disc [m]")
     ax.set_xlim(left=0.0, right=t_max)
+    if margins:
+        lo, hi = ax.get_ylim()
+        heights = _spread([m for m, _ in margins], lo, hi, LABEL_GAP)
+        for (m, color), y in zip(margins, heights):
+            ax.annotate(f"Δ {m:.3g}", xy=(1.0, m), xycoords=("axes fraction", "data"),
+                        xytext=(1.0, y), textcoords=("axes fraction", "data"), color=color,
+                        fontsize="x-small", va="center", annotation_clip=False, gid="delta_label",
+                        arrowprops=None if abs(y - m) < 1e-12 * max(1.0, abs(m)) else
+                        dict(arrowstyle="-", color=color, lw=0.6))
+        ax.set_ylim(lo, hi)
     handles, names = ax.get_legend_handles_labels()
-    if any(np.isfinite(r.delta) for r in results):  # a key for the dashed lines, not drawn
+    if margins:  # a key for the dashed lines, not drawn
         handles.append(Line2D([], [], color="0.4", ls="--", lw=1.0))
         names.append("Δ (same colour)")
-    if handles:
-        ax.legend(handles, names, loc="best", fontsize="small")
+    shaded = {"collisions": "shaded: collision", "slack": "shaded: slack active"}.get(shade)
+    if shaded and any(a.get_gid() in ("collision", "slack") for a in ax.patches):
+        handles.append(patches.Patch(color="0.4", alpha=0.2, lw=0))
+        names.append(shaded)
+    _legend_outside(ax, handles, names)
     if title is not None:
         ax.set_title(title)
     return fig
@@ -260,23 +391,27 @@ def plot_clearance(results, labels: Optional[Sequence[str]] = None, ax=None,
 def plot_rg_vs_soft(scenario, rg_result, soft_result,
                     labels: Sequence[str] = ("reference generator", "soft constraints only")):
     """Reference generator against the soft-constraints-only baseline (Fig. 4 of the paper):
-    both trajectories (left), both distances over time with the slack-active intervals shaded
-    in each run's colour (right)."""
-    fig = Figure(figsize=(12.0, 5.0), layout="constrained")
-    left, right = fig.subplots(1, 2, width_ratios=[1.0, 1.3])
+    both trajectories (left), both clearances over time with the slack-active intervals shaded
+    in each run's colour (right; its title says whether any slack was active)."""
+    fig = Figure(figsize=(14.0, 5.5), layout="constrained")
+    left, right = fig.subplots(1, 2, width_ratios=[1.0, 1.2])
     pair = [rg_result, soft_result]
     plot_trajectory(scenario, pair, ax=left, labels=labels)
     plot_clearance(pair, labels=labels, ax=right, shade="slack")
     left.set_title("trajectories")
-    right.set_title("distance to obstacles (shaded: slack active)")
+    spans = sum(a.get_gid() == "slack" for a in right.patches)
+    right.set_title("clearance" + (" (shaded: slack active)" if spans else " (no slack was active)"))
     return fig
 
 
 # -- animation -------------------------------------------------------------------------------------
-def animate_run(scenario, result, path, fps: int = 10, stride: int = 2, dpi: int = 80) -> Path:
+def animate_run(scenario, result, path, fps: Optional[float] = None, stride: int = 2,
+                dpi: int = 100, size: float = 8.0) -> Path:
     """Write an animated GIF of one run: the robot, the obstacles moving, the targets, the MPC's
-    planned positions (``result.plans[k]``) and the reference waypoint, every ``stride`` steps.
-    Returns the path written. Needs pillow (a dependency of matplotlib)."""
+    planned positions (``result.plans[k]``) and the reference waypoints, every ``stride`` steps,
+    at real time by default (``fps`` = 1 / (stride dt)), ``size`` x ``dpi`` pixels square (800
+    by default), the time in the title. Written atomically (``kcpmpc.core.atomic``). Returns
+    the path written. Needs pillow (a dependency of matplotlib)."""
     try:
         import PIL  # noqa: F401
     except ImportError as exc:  # pragma: no cover - pillow ships with matplotlib
@@ -286,7 +421,8 @@ def animate_run(scenario, result, path, fps: int = 10, stride: int = 2, dpi: int
 
     path = Path(path)
     stride = max(int(stride), 1)
-    fig = Figure(figsize=(5.0, 5.0), dpi=dpi, layout="constrained")
+    rate = 1.0 / (stride * result.dt) if fps is None else float(fps)
+    fig = Figure(figsize=(size, size), dpi=dpi, layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     _draw_frame(ax, scenario)
@@ -294,12 +430,13 @@ def animate_run(scenario, result, path, fps: int = 10, stride: int = 2, dpi: int
     ax.plot(p[:, 0], p[:, 1], color="C0", lw=0.8, alpha=0.25)
     obstacles = [(ob, ax.add_patch(ob.patch(0.0, fc=OBSTACLE_COLOR, ec="k", alpha=0.6)))
                  for ob in scenario.obstacles]
-    trail, = ax.plot([], [], color="C0", lw=1.6)
-    plan, = ax.plot([], [], color="C1", marker=".", ms=3, lw=0.8, label="plan")
-    waypoint, = ax.plot([], [], color="C3", marker="x", ms=8, ls="none", label="waypoint")
+    trail, = ax.plot([], [], color="C0", lw=1.6, label="robot's path")
+    plan, = ax.plot([], [], color="C1", marker=".", ms=3, lw=0.8, label="MPC plan")
+    refs, = ax.plot([], [], color="C3", lw=0.8, alpha=0.5, label="reference waypoints")
+    waypoint, = ax.plot([], [], color="C3", marker="x", ms=8, ls="none", label="current waypoint")
     robot = _draw_robot(ax, scenario, p[0], "C0")
-    clock = ax.text(0.02, 0.97, "", transform=ax.transAxes, va="top")
-    ax.legend(loc="lower right", fontsize="small")
+    handles, names = ax.get_legend_handles_labels()
+    _legend_outside(ax, handles, names)
     frames = list(range(0, len(p), stride))
     if frames[-1] != len(p) - 1:
         frames.append(len(p) - 1)
@@ -312,15 +449,18 @@ def animate_run(scenario, result, path, fps: int = 10, stride: int = 2, dpi: int
         trail.set_data(p[:k + 1, 0], p[:k + 1, 1])
         if k < len(result.plans):
             plan.set_data(result.plans[k][:, 0], result.plans[k][:, 1])
+            refs.set_data(result.waypoints[:k + 1, 0], result.waypoints[:k + 1, 1])
             waypoint.set_data([result.waypoints[k, 0]], [result.waypoints[k, 1]])
         else:
             plan.set_data([], [])
             waypoint.set_data([], [])
-        clock.set_text(f"t = {t:.1f} s")
-        return [trail, plan, waypoint, robot, clock] + [patch for _, patch in obstacles]
+        ax.set_title(f"t = {t:.1f} s")
+        return [trail, plan, refs, waypoint, robot] + [patch for _, patch in obstacles]
 
     anim = FuncAnimation(fig, update, frames=frames, blit=False)
-    anim.save(str(path), writer=PillowWriter(fps=fps), dpi=dpi)
+    with atomic_path(path) as tmp:
+        writer = PillowWriter(fps=rate)  # type: ignore[arg-type]  # a float rate works: 1000/fps ms
+        anim.save(str(tmp), writer=writer, dpi=dpi)
     return path
 
 
