@@ -10,6 +10,7 @@ import argparse
 import hashlib
 import json
 import logging
+import re
 import sys
 import time
 import warnings
@@ -27,9 +28,45 @@ class UsageError(Exception):
     """A problem with what the user asked for: reported in one line, exit status 2."""
 
 
+_INVALID_CHOICE = re.compile(r"invalid choice: '(?P<value>[^']*)' \(choose from (?P<choices>.*)\)$")
+
+
 class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors that suggest the likely option, command or name (difflib)
+    and say where the usage is."""
+
     def error(self, message):  # one line, not usage + error
-        raise UsageError(message)
+        from ..core import did_you_mean
+
+        found = _INVALID_CHOICE.search(message)
+        if found:
+            choices = [c.strip().strip("'") for c in found["choices"].split(",")]
+            message += did_you_mean(found["value"], choices)
+        raise UsageError(f"{message}; see '{self.prog} --help'")
+
+    def option_names(self) -> List[str]:
+        """Every option string this parser (not its subcommands) accepts."""
+        return [o for action in self._actions for o in action.option_strings]
+
+    def parse_args(self, args=None, namespace=None):
+        """As argparse's, but an unknown option names the likely one of its command."""
+        from ..core import did_you_mean
+
+        namespace, extras = self.parse_known_args(args, namespace)
+        if extras:
+            command = self.commands.get(getattr(namespace, "command", None) or "", self)
+            unknown = extras[0]
+            hint = did_you_mean(unknown.split("=")[0], command.option_names()) if unknown.startswith("-") else ""
+            raise UsageError(f"unrecognized argument {unknown!r}{hint}; see '{command.prog} --help'")
+        return namespace
+
+    @property
+    def commands(self) -> dict:
+        """The subcommands' parsers by name (empty for a parser without subcommands)."""
+        for action in self._actions:
+            if isinstance(action, argparse._SubParsersAction):  # third-party private: argparse's only route to its subparsers
+                return dict(action.choices)
+        return {}
 
 
 def _confidence(text: str) -> float:
@@ -174,6 +211,7 @@ def _build_parser() -> _Parser:
 # -- helpers --------------------------------------------------------------------------------------
 def _load_scenario(name: str):
     """A scenario file, or a shipped example by name; neither lists the examples."""
+    from ..core import did_you_mean
     from ..world import example_path, list_examples, load_scenario
 
     path = Path(name)
@@ -181,7 +219,9 @@ def _load_scenario(name: str):
         if name in list_examples():
             path = example_path(name)
         else:
-            raise UsageError(f"{name}: no such scenario file or shipped example; the examples are: "
+            stem = name[:-5] if name.endswith(".json") else name
+            raise UsageError(f"{name}: no such scenario file or shipped example"
+                             f"{did_you_mean(stem, list_examples())}; the examples are: "
                              f"{', '.join(list_examples())}")
     return load_scenario(path)
 

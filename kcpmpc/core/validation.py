@@ -8,6 +8,7 @@ in the spirit of scikit-learn's ``check_scalar`` / ``check_array`` / ``check_is_
 """
 from __future__ import annotations
 
+import difflib
 import json
 import math
 import numbers
@@ -16,7 +17,7 @@ from typing import Any, Iterable, Literal, Optional, Sequence, Union, overload
 import numpy as np
 from sklearn.exceptions import NotFittedError
 
-__all__ = ["show", "is_number", "check_number", "check_choice", "check_array", "check_vector",
+__all__ = ["show", "did_you_mean", "is_number", "check_number", "check_choice", "check_array", "check_vector",
            "check_point", "check_points", "check_is_fitted", "check_model_fits", "NotFittedError"]
 
 _SHOW_CHARS = 60
@@ -29,6 +30,13 @@ def show(value: Any) -> str:
     except (TypeError, ValueError):
         text = repr(value)
     return text if len(text) <= _SHOW_CHARS else text[:_SHOW_CHARS - 3] + "..."
+
+
+def did_you_mean(value: Any, choices: Iterable[Any]) -> str:
+    """`` (did you mean 'x'?)`` with the closest of ``choices`` to ``value`` (difflib's ratio),
+    or an empty string when none is close; the hint every "unknown name" message ends with."""
+    close = difflib.get_close_matches(str(value), [str(c) for c in choices], n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
 
 
 def is_number(value: Any) -> bool:

@@ -14,7 +14,6 @@ read as non-finite floats and rejected by the field that holds them, so the mess
 """
 from __future__ import annotations
 
-import difflib
 import inspect
 import math
 import re
@@ -28,7 +27,7 @@ import numpy as np
 from kcpmpc.core.jsonsafe import loads, value_depth
 from kcpmpc.world.obstacles import Obstacle, ObstacleSet, Workspace, obstacle_from_dict
 from kcpmpc.world.systems import System, make_system, system_class, system_names
-from kcpmpc.core.validation import check_number, check_points, check_vector, show
+from kcpmpc.core.validation import check_number, check_points, check_vector, did_you_mean, show
 
 __all__ = ["Scenario", "Disturbance", "ScenarioError", "parse_scenario", "load_scenario",
            "example_path", "list_examples", "random_scenario", "dense_scenario", "DENSE_LAYOUTS"]
@@ -157,10 +156,8 @@ def _keys(path: str, obj, allowed: Sequence[str], required: Sequence[str] = ()) 
         raise ScenarioError(f"{where}: must be an object, got {show(obj)}")
     for key in obj:
         if key not in allowed:
-            close = difflib.get_close_matches(str(key), list(allowed), n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
             inside = f" in {path}" if path else ""
-            raise ScenarioError(f"unknown key {key!r}{inside}{hint}")
+            raise ScenarioError(f"unknown key {key!r}{inside}{did_you_mean(key, allowed)}")
     for key in required:
         if key not in obj:
             raise ScenarioError(f"{path + '.' if path else ''}{key}: required")
@@ -206,8 +203,7 @@ def _build_system(spec, input_bounds) -> Tuple[System, dict]:
         if key == "name":
             continue
         if key not in known:
-            close = difflib.get_close_matches(str(key), known, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            hint = did_you_mean(key, known)
             extra = "; input bounds go in input_bounds" if key in ("u_lower", "u_upper") else ""
             raise ScenarioError(f"system.{key}: unknown parameter of system {name!r}{hint}; "
                                 f"known: {', '.join(known)}{extra}")
@@ -359,7 +355,8 @@ def example_path(name: str) -> Path:
     stem = name[:-5] if name.endswith(".json") else name
     path = EXAMPLES_DIR / f"{stem}.json"
     if not path.is_file():
-        raise ValueError(f"unknown example {name!r}; examples: {', '.join(list_examples())}")
+        raise ValueError(f"unknown example {name!r}{did_you_mean(stem, list_examples())}; "
+                         f"examples: {', '.join(list_examples())}")
     return path
 
 

@@ -32,7 +32,6 @@ velocity and extrapolates it (``ObstacleSet.predicted_offsets``).
 """
 from __future__ import annotations
 
-import difflib
 import math
 from functools import cached_property
 from typing import Any, ClassVar, List, Optional, Set, Tuple
@@ -40,7 +39,7 @@ from typing import Any, ClassVar, List, Optional, Set, Tuple
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ...core import check_number, check_vector, show
+from ...core import check_number, check_vector, did_you_mean, show
 
 __all__ = ["Obstacle", "ObstacleKind", "INERT_AT", "as_points", "travel", "read_keys",
            "support_outline"]
@@ -85,9 +84,7 @@ def read_keys(d: Any, shape: str, required: Set[str], optional: Set[str]) -> dic
     known = required | optional | {"shape", "velocity", "reverse_every"}
     for key in d:
         if key not in known:
-            close = difflib.get_close_matches(str(key), sorted(known), n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise ValueError(f"unknown key {key!r} for a {shape}{hint}")
+            raise ValueError(f"unknown key {key!r} for a {shape}{did_you_mean(key, sorted(known))}")
     missing = sorted(required - set(d))
     if missing:
         raise ValueError(f"{missing[0]}: required for a {shape}")
