@@ -11,7 +11,7 @@ from .parallel import (TaskError, add_parallel_arguments, check_jobs, dask_clust
                        parallel_map)
 from .progress import (ProgressMonitor, TERMINATIONS)
 from .protocols import (ControlStep, Controller, LaserScan, Lift, MarginController, Model, Observation, Plant,
-                        QPBackend, QPResult, Reference, ScanningPlant)
+                        Predictor, QPBackend, QPResult, Reference, ScanningPlant)
 from .status import (Status)
 from .plugins import (entry_point_label, entry_points, load_entry_point)
 
@@ -21,5 +21,5 @@ __all__ = ['NotFittedError', 'check_array', 'check_choice', 'check_is_fitted', '
            'exclusive', 'package_digest', 'loads', 'nesting_depth', 'value_depth', 'TaskError',
            'add_parallel_arguments', 'check_jobs', 'dask_cluster', 'installed_kcpmpc', 'one_thread',
            'parallel_map', 'ProgressMonitor', 'TERMINATIONS', 'ControlStep', 'Controller', 'LaserScan',
-           'Lift', 'MarginController', 'Model', 'Observation', 'Plant', 'QPBackend', 'QPResult', 'Reference',
-           'ScanningPlant', 'Status', 'entry_point_label', 'entry_points', 'load_entry_point']
+           'Lift', 'MarginController', 'Model', 'Observation', 'Plant', 'Predictor', 'QPBackend', 'QPResult',
+           'Reference', 'ScanningPlant', 'Status', 'entry_point_label', 'entry_points', 'load_entry_point']

@@ -22,7 +22,7 @@ from .status import Status
 from .validation import check_number, check_vector
 
 __all__ = ["Lift", "Model", "Reference", "Plant", "QPBackend", "QPResult", "Observation", "ControlStep",
-           "Controller", "MarginController", "LaserScan", "ScanningPlant"]
+           "Controller", "MarginController", "LaserScan", "ScanningPlant", "Predictor"]
 
 
 @runtime_checkable
@@ -274,3 +274,22 @@ class ScanningPlant(Plant, Protocol):
     kcpmpc's own simulator, a physics engine's ray casts, a robot driver's /scan)."""
 
     def scan(self) -> LaserScan: ...
+
+
+@runtime_checkable
+class Predictor(Protocol):
+    """Other agents' future positions from their track histories (scikit-learn conventions).
+
+    ``fit(tracks, dt)`` learns from recorded tracks: a sequence of arrays (T_i, 2), one agent's
+    positions sampled every ``dt`` seconds each (a predictor with nothing to learn only checks and
+    keeps ``dt``). After it, ``window_`` is the number of past positions ``predict`` reads and
+    ``dt_`` the sampling period. ``predict(history, horizon)`` takes the histories (M, W, 2) of M
+    agents at that period, oldest first, the last row the present (W >= 1; a predictor reads the
+    last ``window_`` rows, and a history shorter than that is padded at its start with its first
+    position: an agent at rest before), and returns the predicted positions (M, horizon, 2) at
+    steps k = 1..horizon. ``kcpmpc.prediction`` holds constant velocity, constant turn rate and
+    speed, and a learned linear model, registered by name (``register_predictor``)."""
+
+    def fit(self, tracks: Sequence[np.ndarray], dt: float) -> "Predictor": ...
+
+    def predict(self, history: np.ndarray, horizon: int) -> np.ndarray: ...

@@ -11,8 +11,8 @@ from .lifting import (AUTO_CANDIDATES, KoopmanModel, LIFTS, LIFT_NAMES, StateRBF
                       horizon_position_errors, lift_names, lifted_input, make_model, rbf_model,
                       register_input_dictionary, register_lift, state_structure)
 from .encoder import (MLPKoopman, MLPLift, mlp_bilinear_model, mlp_model)
-from .modelfile import (FORMAT, ModelFileError, VERSION, load_model, model_classes, register_model_class,
-                        save_model)
+from .modelfile import (FORMAT, ModelFileError, VERSION, load_estimator, load_model, model_classes,
+                        register_model_class, save_estimator, save_model)
 
 __all__ = ['DataFileError', 'FeedbackInputs', 'FeedbackLaw', 'RandomInputs', 'Trajectories', 'check_finite',
            'collect_closed_loop', 'collect_random', 'record_episode', 'BLOCKS', 'CASADI', 'Components',
@@ -22,5 +22,5 @@ __all__ = ['DataFileError', 'FeedbackInputs', 'FeedbackLaw', 'RandomInputs', 'Tr
            'LIFT_NAMES', 'StateRBFLift', 'evaluate_model', 'fit_model', 'horizon_position_errors',
            'lift_names', 'lifted_input', 'make_model', 'rbf_model', 'register_input_dictionary',
            'register_lift', 'state_structure', 'MLPKoopman', 'MLPLift', 'mlp_bilinear_model', 'mlp_model',
-           'FORMAT', 'ModelFileError', 'VERSION', 'load_model', 'model_classes', 'register_model_class',
-           'save_model']
+           'FORMAT', 'ModelFileError', 'VERSION', 'load_estimator', 'load_model', 'model_classes',
+           'register_model_class', 'save_estimator', 'save_model']

@@ -46,7 +46,7 @@ import numpy as np
 from ..core import atomic_write, loads, value_depth, check_is_fitted, check_number, is_number
 
 __all__ = ["ModelFileError", "register_model_class", "model_classes", "save_model", "load_model",
-           "FORMAT", "VERSION"]
+           "save_estimator", "load_estimator", "FORMAT", "VERSION"]
 
 FORMAT, VERSION = "kcpmpc-model", 2
 BUILTIN_MODULES = ("kcpmpc.models.lifting", "kcpmpc.models.encoder")
@@ -155,6 +155,13 @@ def save_model(model, path: str | Path, extra: Optional[dict] = None) -> None:
     to one file, atomically (``kcpmpc.core.atomic``). Raises ``ValueError`` for an unfitted model or
     a value the format cannot hold (naming it), before anything is written."""
     check_is_fitted(model, "n_x_", name="model")
+    save_estimator(model, path, extra)
+
+
+def save_estimator(model, path: str | Path, extra: Optional[dict] = None) -> None:
+    """``save_model`` for any registered estimator (``register_model_class``), fitted or not:
+    the same format and checks, without the lifted model's (another layer's fitted estimator,
+    such as ``kcpmpc.prediction``'s obstacle regions, validates itself after ``load_estimator``)."""
     extra = {} if extra is None else extra
     if not isinstance(extra, dict):
         raise ValueError(f"extra must be a dict, got {type(extra).__name__}")
@@ -386,6 +393,14 @@ def _check_model(path: Path, model) -> None:
 def load_model(path: str | Path):
     """Read a file written by ``save_model``: returns (model, extra). The model predicts
     identically; any problem with the file is a one-line ``ModelFileError``."""
+    model, extra = load_estimator(path)
+    _check_model(Path(path), model)
+    return model, extra
+
+
+def load_estimator(path: str | Path):
+    """Read a file written by ``save_estimator`` (or ``save_model``): (estimator, extra), every
+    check of ``load_model`` but the lifted model's (the caller checks what it expects)."""
     path = Path(path)
     try:
         if not path.is_file():
@@ -406,5 +421,4 @@ def load_model(path: str | Path):
     unused = sorted(set(arrays) - reader.used)
     if unused:
         raise ModelFileError(path, f"array {unused[0]} is stored but not used")
-    _check_model(path, model)
     return model, header["extra"]

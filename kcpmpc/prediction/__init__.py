@@ -1,3 +1,14 @@
 """Prediction: the other agents' future positions over the horizon from their track histories,
-with conformal regions (``kcpmpc.safety``) calibrated on recorded tracks."""
-__all__: list = []
+with conformal regions (``kcpmpc.safety``) calibrated on recorded tracks.
+
+Modules: predictors, regions.
+"""
+from .predictors import (ConstantTurnRate, ConstantVelocity, LinearPredictor, check_history, check_tracks,
+                         make_predictor, padded_history, predictor_names, register_predictor, track_windows)
+from .regions import (AgentForecaster, LaggedACI, ObstacleRegions, load_regions, prediction_scores,
+                      save_regions)
+
+__all__ = ['ConstantTurnRate', 'ConstantVelocity', 'LinearPredictor', 'check_history', 'check_tracks',
+           'make_predictor', 'padded_history', 'predictor_names', 'register_predictor', 'track_windows',
+           'AgentForecaster', 'LaggedACI', 'ObstacleRegions', 'load_regions', 'prediction_scores',
+           'save_regions']

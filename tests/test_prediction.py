@@ -1,0 +1,271 @@
+"""Tests for kcpmpc.prediction: the predictors, the conformal regions per horizon step, the
+lagged ACI and the forecaster a controller runs."""
+from __future__ import annotations
+
+import math
+from fractions import Fraction
+
+import numpy as np
+import pytest
+from sklearn.base import BaseEstimator
+
+from kcpmpc.core import Predictor
+from kcpmpc.prediction import (AgentForecaster, ConstantTurnRate, ConstantVelocity, LaggedACI, LinearPredictor,
+                               ObstacleRegions, load_regions, make_predictor, padded_history,
+                               predictor_names, prediction_scores, register_predictor, save_regions,
+                               track_windows)
+from kcpmpc.prediction import predictors as predictors_module
+
+DT = 0.1
+
+
+def turning_track(rng, T, speed=0.1, turn_sd=0.2, switch=0.1):
+    """An agent at constant step length whose turn per step is redrawn at random times: the
+    synthetic agent with known random turns."""
+    p, th, w = rng.uniform(-5, 5, 2), rng.uniform(-np.pi, np.pi), rng.normal(0, turn_sd)
+    out = [p.copy()]
+    for _ in range(T - 1):
+        if rng.random() < switch:
+            w = rng.normal(0, turn_sd)
+        th += w
+        p = p + speed * np.array([np.cos(th), np.sin(th)])
+        out.append(p.copy())
+    return np.array(out)
+
+
+def circle_track(T, omega, speed=0.1, start=0.0):
+    th = start + omega * np.arange(T)
+    d = speed * np.stack([np.cos(th), np.sin(th)], axis=1)
+    return np.cumsum(d, axis=0)
+
+
+# -- predictors -----------------------------------------------------------------------------------
+def test_registered_predictors_follow_the_protocol():
+    assert predictor_names()[:3] == ("cv", "ctrv", "learned")
+    for name in predictor_names():
+        assert isinstance(make_predictor(name), Predictor)
+    with pytest.raises(ValueError, match="unknown predictor 'nope'; known: cv, ctrv, learned"):
+        make_predictor("nope")
+
+
+def test_constant_velocity_is_exact_on_a_straight_line():
+    line = np.arange(8)[:, None] * np.array([0.1, -0.05]) + np.array([1.0, 2.0])
+    cv = ConstantVelocity().fit([line], DT)
+    out = cv.predict(line[None, :3], 5)
+    np.testing.assert_allclose(out[0], line[3:8], atol=1e-12)
+
+
+@pytest.mark.parametrize("omega", [0.3, -0.15])
+def test_ctrv_is_exact_on_a_circle_and_cv_is_not(omega):
+    track = circle_track(20, omega)
+    ctrv = ConstantTurnRate().fit([track], DT)
+    out = ctrv.predict(track[None, :5], 10)
+    np.testing.assert_allclose(out[0], track[5:15], atol=1e-12)
+    cv = ConstantVelocity().fit([track], DT).predict(track[None, :5], 10)
+    assert np.abs(cv[0] - track[5:15]).max() > 0.05
+
+
+def test_ctrv_of_an_agent_at_rest_stays():
+    still = np.tile([1.0, -1.0], (4, 1))
+    out = ConstantTurnRate().fit([still], DT).predict(still[None], 3)
+    np.testing.assert_array_equal(out[0], np.tile([1.0, -1.0], (3, 1)))
+
+
+def test_learned_predictor_recovers_a_fixed_turn():
+    # every track turns by the same omega per step: d_{t+1} = R(omega) d_t is linear in the
+    # history, so the learned model predicts it exactly
+    omega = 0.2
+    tracks = [circle_track(30, omega, start=s) for s in np.linspace(0, 6, 12)]
+    lp = LinearPredictor(window=3, ridge=0.0).fit(tracks, DT)
+    test = circle_track(25, omega, start=1.234) + np.array([3.0, -2.0])
+    np.testing.assert_allclose(lp.predict(test[None, :3], 10)[0], test[3:13], atol=1e-8)
+
+
+def test_short_histories_are_padded_with_the_first_position():
+    h = np.array([[[1.0, 2.0], [1.5, 2.0]]])
+    padded = padded_history(h, 4)
+    np.testing.assert_array_equal(padded[0], [[1, 2], [1, 2], [1, 2], [1.5, 2]])
+    # one position: the models without a learned drift keep the agent where it is
+    for name in ("cv", "ctrv"):
+        p = make_predictor(name).fit([circle_track(12, 0.1)], DT)
+        np.testing.assert_allclose(p.predict(h[:, :1], 3)[0], np.tile([1.0, 2.0], (3, 1)), atol=1e-9)
+
+
+def test_predictor_inputs_are_validated_in_one_line():
+    cv = ConstantVelocity()
+    with pytest.raises(ValueError, match=r"^dt: "):
+        cv.fit([circle_track(5, 0.1)], 0.0)
+    with pytest.raises(ValueError, match=r"^tracks\[1\]: must have 2 columns"):
+        cv.fit([circle_track(5, 0.1), np.zeros((5, 3))], DT)
+    cv.fit([circle_track(5, 0.1)], DT)
+    with pytest.raises(ValueError, match=r"^history: must be finite"):
+        cv.predict(np.full((1, 2, 2), np.nan), 3)
+    with pytest.raises(ValueError, match=r"^horizon: "):
+        cv.predict(np.zeros((1, 2, 2)), 0)
+
+
+def test_a_users_predictor_is_pluggable_by_name(monkeypatch):
+    monkeypatch.setattr(predictors_module, "_REGISTRY", dict(predictors_module._REGISTRY))
+
+    class Frozen(BaseEstimator):
+        def fit(self, tracks, dt):
+            self.dt_, self.window_ = dt, 1
+            return self
+
+        def predict(self, history, horizon):
+            return np.repeat(np.asarray(history)[:, -1:], horizon, axis=1)
+
+    register_predictor("frozen", Frozen)
+    assert "frozen" in predictor_names()
+    regions = ObstacleRegions("frozen", horizon=4).fit([circle_track(20, 0.1, start=s) for s in range(4)], DT)
+    # a frozen agent's k-step error on a 0.1 m/step circle is the chord of k steps
+    assert np.all(np.diff(regions.scores_, axis=1) > 0)
+
+
+def test_track_windows_pair_histories_with_their_futures():
+    tr = np.arange(20, dtype=float).reshape(10, 2)
+    H, F, g = track_windows([tr, tr[:4]], 3, 2)
+    assert H.shape == (6, 3, 2) and F.shape == (6, 2, 2) and set(g) == {0}
+    np.testing.assert_array_equal(H[0], tr[:3])
+    np.testing.assert_array_equal(F[0], tr[3:5])
+    with pytest.raises(ValueError, match="none is long enough"):
+        track_windows([tr[:4]], 3, 2)
+
+
+# -- conformal regions ------------------------------------------------------------------------------
+def test_union_radii_are_the_exact_split_quantiles_at_alpha_over_n():
+    rng = np.random.default_rng(3)
+    tracks = [turning_track(rng, 40) for _ in range(30)]
+    N = 8
+    regions = ObstacleRegions("ctrv", horizon=N).fit(tracks, DT)
+    S = regions.scores_
+    n = len(S)
+    for confidence in (0.9, 0.95, 0.8):
+        alpha = Fraction(repr(1 - confidence)) if False else 1 - Fraction(repr(confidence))
+        rank = math.ceil((n + 1) * (1 - alpha / N))      # the definition, in exact arithmetic
+        expected = np.sort(S, axis=0)[rank - 1] if rank <= n else np.full(N, np.inf)
+        np.testing.assert_array_equal(regions.radii(confidence), expected)
+    np.testing.assert_array_equal(regions.radii(0.0), np.zeros(N))
+
+
+def test_scores_are_the_prediction_errors_per_step():
+    rng = np.random.default_rng(4)
+    tracks = [turning_track(rng, 30) for _ in range(3)]
+    cv = ConstantVelocity().fit(tracks, DT)
+    S, groups = prediction_scores(cv, tracks, 5)
+    H, F, _ = track_windows(tracks, 2, 5)
+    manual = np.array([[np.linalg.norm(F[i, k] - (H[i, -1] + (k + 1) * (H[i, -1] - H[i, -2])))
+                        for k in range(5)] for i in range(len(H))])
+    np.testing.assert_allclose(S, manual, atol=1e-12)
+    assert len(groups) == len(S) and set(groups) == {0, 1, 2}
+
+
+@pytest.mark.parametrize("predictor", ["cv", "ctrv", "learned"])
+def test_regions_cover_a_randomly_turning_agent_at_the_nominal_rate(predictor):
+    """Monte Carlo: calibration on one window per held-out track (exchangeable with the test
+    windows), coverage on fresh agents. The union rule must cover jointly at >= 1 - alpha and each
+    step at >= 1 - alpha / N; the normalised single score ("max", sigma = 1) covers jointly at
+    about 1 - alpha, neither much less nor much more."""
+    rng = np.random.default_rng(11)
+    N, alpha, n_cal, n_test = 6, 0.1, 400, 4000
+    fit_tracks = [turning_track(rng, 40) for _ in range(40)]
+    base = make_predictor(predictor).fit(fit_tracks, DT)
+    W = base.window_
+
+    def windows(n):  # one (history, future) window per fresh agent: independent rows
+        return prediction_scores(base, [turning_track(rng, W + N) for _ in range(n)], N)[0]
+
+    test = windows(n_test)
+    joint_union, joint_max, per_step = [], [], []
+    for _ in range(5):
+        cal = windows(n_cal)
+        regions = ObstacleRegions(base, horizon=N)
+        regions.predictor_ = base
+        R = regions.fit_scores(cal).radii(1 - alpha)
+        joint_union.append(np.mean(np.all(test <= R, axis=1)))
+        per_step.append(np.mean(test <= R, axis=0))
+        R_max = ObstacleRegions(base, horizon=N, method="max").fit_scores(cal).radii(1 - alpha)
+        joint_max.append(np.mean(np.all(test <= R_max, axis=1)))
+    sd = math.sqrt(alpha * (1 - alpha) / n_test) + math.sqrt(alpha * (1 - alpha) / n_cal) / math.sqrt(5)
+    assert np.mean(joint_union) >= 1 - alpha - 3 * sd
+    assert np.mean(per_step, axis=0).min() >= 1 - alpha / N - 3 * math.sqrt(alpha / N / n_test) - 0.01
+    assert abs(np.mean(joint_max) - (1 - alpha)) <= 3 * sd + 1 / (n_cal + 1)
+
+
+def test_regions_validate_before_fitting():
+    with pytest.raises(ValueError, match=r"^method: must be one of union, max"):
+        ObstacleRegions(method="mean").fit([circle_track(20, 0.1)] * 2, DT)
+    with pytest.raises(ValueError, match=r"^tracks: need at least 2 tracks"):
+        ObstacleRegions().fit([circle_track(20, 0.1)], DT)
+    with pytest.raises(ValueError, match=r"^predictor: unknown predictor"):
+        ObstacleRegions("nope").fit([circle_track(20, 0.1)] * 2, DT)
+
+
+def test_regions_round_trip_through_a_model_file(tmp_path):
+    rng = np.random.default_rng(5)
+    tracks = [turning_track(rng, 30) for _ in range(10)]
+    regions = ObstacleRegions("learned", horizon=5).fit(tracks, DT)
+    path = tmp_path / "agents.kcp"
+    save_regions(regions, path, {"world": "crowd"})
+    back, extra = load_regions(path)
+    assert extra == {"world": "crowd"}
+    np.testing.assert_array_equal(back.radii(0.9), regions.radii(0.9))
+    h = tracks[0][None, :6]
+    np.testing.assert_array_equal(back.predict(h), regions.predict(h))
+    bad = tmp_path / "bad.kcp"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(ValueError) as err:
+        load_regions(bad)
+    assert "\n" not in str(err.value) and "bad.kcp" in str(err.value)
+
+
+# -- online adaptation and the forecaster ----------------------------------------------------------
+def test_lagged_aci_reaches_its_level_under_a_shift():
+    rng = np.random.default_rng(6)
+    N, a = 3, 0.05
+    aci = LaggedACI(rng.exponential(1.0, (500, N)), a, gamma=0.02, window=400)
+    R0 = aci.radii()
+    misses = []
+    for _ in range(3000):  # the crowd's errors are twice the calibration's
+        R = aci.radii()
+        e = 2.0 * rng.exponential(1.0, N)
+        covered = e <= R
+        misses.append(~covered)
+        aci.update([e[k:k + 1] for k in range(N)], [covered[k:k + 1] for k in range(N)])
+    miss = np.mean(misses[1000:], axis=0)
+    assert np.all(np.abs(miss - a) < 0.02)
+    assert np.all(aci.radii() > 1.5 * R0)   # the regions grew to the shifted errors
+
+
+def test_forecaster_counts_coverage_and_skips_static_obstacles():
+    tracks = [circle_track(40, 0.0, start=s) for s in (0.0, 1.0, 2.0)]
+    regions = ObstacleRegions("cv", horizon=4).fit(tracks, DT)  # straight lines: zero errors
+    fc = AgentForecaster(regions, confidence=0.9)
+    T, v = 12, np.array([0.1, 0.0])
+    for t in range(T):
+        now = np.array([[0.0, 0.0] + t * v, [5.0, 5.0]])   # a walker and a static obstacle
+        pred, R = fc.observe(now)
+        assert pred.shape == (2, 4, 2) and R.shape == (2, 4)
+        np.testing.assert_array_equal(pred[1], np.tile([5.0, 5.0], (4, 1)))
+        assert np.all(R[1] == 0.0)
+        if t >= 1:
+            np.testing.assert_allclose(pred[0], now[0] + np.arange(1, 5)[:, None] * v, atol=1e-12)
+    cov = fc.coverage()
+    # the walker is an agent from t = 1; its step-k predictions resolve at t + k <= T - 1
+    assert cov["resolved"] == [T - 1 - k for k in range(1, 5)]
+    assert cov["per_step"] == [1.0] * 4
+    assert cov["joint"] == 1.0 and cov["horizons"] == T - 1 - 4
+
+
+def test_forecaster_misses_when_an_agent_turns_away():
+    tracks = [circle_track(40, 0.0, start=s) for s in (0.0, 1.0, 2.0)]
+    regions = ObstacleRegions("cv", horizon=2).fit(tracks, DT)
+    fc = AgentForecaster(regions, confidence=0.5)
+    positions = [[0.0, 0.0], [0.1, 0.0], [0.2, 0.0], [0.2, 0.1], [0.2, 0.2]]  # a right-angle turn
+    for p in positions:
+        fc.observe(np.array([p]))
+    cov = fc.coverage()
+    assert cov["resolved"] == [3, 2]
+    # step 1: issued at t = 1 (hit), 2 (missed by the turn), 3 (hit); step 2: both cross the turn
+    assert cov["per_step"][0] == pytest.approx(2 / 3) and cov["per_step"][1] == 0.0
+    assert cov["joint"] == 0.0 and cov["horizons"] == 2
