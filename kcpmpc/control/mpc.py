@@ -294,15 +294,18 @@ class _Slots:
     inert_params: np.ndarray
     inert_move: np.ndarray
 
-    def padded(self, params: np.ndarray, moves: np.ndarray) -> np.ndarray:
-        """The group's parameter vector from the slotted obstacles' parameters (k, n) and
-        translations (N, k, 2), the slots beyond them filled with inert obstacles."""
+    def padded(self, params: np.ndarray, moves: np.ndarray, radii: np.ndarray) -> np.ndarray:
+        """The group's parameter vector from the slotted obstacles' parameters (k, n),
+        translations (N, k, 2) and region radii (N, k), the slots beyond them filled with inert
+        obstacles (radius 0)."""
         K, k = self.group.count, len(params)
         f = np.broadcast_to(self.inert_params, (K, len(self.inert_params))).copy()
         f[:k] = params
         m = np.broadcast_to(self.inert_move, (moves.shape[0], K, 2)).copy()
         m[:, :k] = moves
-        return np.concatenate([f.ravel(), m.ravel()])
+        r = np.zeros((moves.shape[0], K))
+        r[:, :k] = radii
+        return np.concatenate([f.ravel(), m.ravel(), r.ravel()])
 
 
 class MPC:
@@ -348,6 +351,8 @@ class MPC:
         self._lead = self.dt * np.arange(1, N + 1)
         self._zero_slacks = np.zeros(1 + N)
         self._static = not any(ob.moving for ob in self.obstacles)
+        self._forecast: Optional[Tuple[np.ndarray, np.ndarray]] = None
+        self._no_radii = np.zeros((N, len(self.obstacles)))
         self._centres = self.obstacle_set.reference_points
         self._plan_fn: Any = None if self.qp else _buffered(self.problem.plan)
         self._x_shape, self._ref_shapes = (model.n_x_,), ((2,), (N, 2))
@@ -511,29 +516,59 @@ class MPC:
         slotted obstacles, through views of the vector."""
         N = self.N
         slots = self._theta_buf[self._theta_at[5]]
-        self._slot_moves = []
+        self._slot_moves, self._slot_radii = [], []
         start = 0
         for s in self._slots:
-            n_params = s.group.count * s.group.kind.param_count(s.group.size)
-            block = slots[start:start + n_params + 2 * N * s.group.count]
-            block[:] = s.padded(s.params, np.zeros((N, len(s.index), 2)))
-            self._slot_moves.append(block[n_params:].reshape(N, s.group.count, 2)[:, :len(s.index)])
+            n_params, K = s.group.count * s.group.kind.param_count(s.group.size), s.group.count
+            block = slots[start:start + n_params + 3 * N * K]
+            block[:] = s.padded(s.params, np.zeros((N, len(s.index), 2)), np.zeros((N, len(s.index))))
+            self._slot_moves.append(block[n_params:n_params + 2 * N * K].reshape(N, K, 2)[:, :len(s.index)])
+            self._slot_radii.append(block[n_params + 2 * N * K:].reshape(N, K)[:, :len(s.index)])
             start += len(block)
         # a slot's translation is the obstacle's displacement plus its anchor
         self._anchors = np.array([o.anchor for o in self.obstacles], dtype=float).reshape(-1, 2)
         self._moved = False  # static obstacles: written once, on the first step
 
     def _move_fixed_slots(self, t, obstacles) -> None:
-        """Every obstacle in a slot of its own: its translation at each plan step, moved with its
-        velocity (constant, as measured)."""
-        if self._static and self._moved and (obstacles is None or all(
+        """Every obstacle in a slot of its own: its translation and region radius at each plan
+        step (``_predicted_moves``)."""
+        if self._static and self._moved and self._forecast is None and (obstacles is None or all(
                 a is b for a, b in zip(obstacles, self.obstacles))):
             return
-        now, velocity = self._motion(t, obstacles)
-        moves = (now + self._anchors) + self._lead[:, None, None] * velocity  # (N, M, 2)
-        for s, view in zip(self._slots, self._slot_moves):
+        _, moves, radii = self._predicted_moves(t, obstacles)
+        moves = moves + self._anchors
+        for s, view, rview in zip(self._slots, self._slot_moves, self._slot_radii):
             view[:] = moves[:, s.index]
-        self._moved = True
+            rview[:] = radii[:, s.index]
+        self._moved = self._forecast is None  # a forecast's numbers are rewritten next step
+
+    def _predicted_moves(self, t, obstacles):
+        """The one place the obstacles' motion over the horizon is computed: each obstacle's
+        displacement from its built shape now (M, 2), at each plan step (N, M, 2) and its region
+        radius there (N, M). With a forecast (``step``'s ``predicted`` and ``radii``) the
+        displacements are the predicted positions' and the radii the regions'; without one the
+        obstacles move with their velocity (constant, as measured) and the radii are 0."""
+        now, velocity = self._motion(t, obstacles)
+        if self._forecast is None:
+            moves = now[None] + self._lead[:, None, None] * velocity[None]
+            return now, moves, self._no_radii
+        predicted, radii = self._forecast
+        return now, predicted.transpose(1, 0, 2) - self._centres, radii.T
+
+    def _set_forecast(self, predicted, radii) -> None:
+        """Check and keep a step's forecast: positions (M, N, 2) and radii (M, N), or neither."""
+        if predicted is None and radii is None:
+            self._forecast = None
+            return
+        M, N = len(self.obstacles), self.N
+        P = np.asarray(predicted, dtype=float)
+        R = np.zeros((M, N)) if radii is None else np.asarray(radii, dtype=float)
+        if P.shape != (M, N, 2) or R.shape != (M, N):
+            raise ValueError(f"step: predicted positions must have shape ({M}, {N}, 2) and radii "
+                             f"({M}, {N}), got {P.shape} and {R.shape}")
+        if not (np.isfinite(P).all() and np.isfinite(R).all() and (R >= 0).all()):
+            raise ValueError("step: predicted positions and radii must be finite, radii >= 0")
+        self._forecast = (P, R)
 
     def _motion(self, t, obstacles):
         """Each obstacle's displacement from its built shape now and its velocity (M, 2): from
@@ -552,30 +587,32 @@ class MPC:
     def _obstacle_params(self, x, t, obstacles) -> np.ndarray:
         """More obstacles than slots: the slots' parameters, the nearest obstacles of each kind
         (smallest signed distance, the kind's ``stacked_distance``, to the measured position now
-        or to the previous plan, at each plan step's predicted obstacle position), moved with
-        their velocity over the horizon (constant, as measured), ravelled in the order of
-        ``MPCProblem``'s parameters."""
-        now, velocity = self._motion(t, obstacles)
-        moves = now[None] + self._lead[:, None, None] * velocity[None]  # (N, M, 2)
+        or to the previous plan, at each plan step's predicted obstacle position), moved over the
+        horizon and with their region radii as ``_predicted_moves`` gives them, ravelled in the
+        order of ``MPCProblem``'s parameters (the distances less the radii)."""
+        now, moves, radii = self._predicted_moves(t, obstacles)
         # distance of each obstacle to the robot now and to the previous plan, step by step
         # (the shifted plan is where this step's half-spaces are taken)
         P = x[self._pos][None]
-        off = now[None]
+        off, grow = now[None], np.zeros((1, len(now)))
         if self._w is not None:
             P = np.vstack([P, self._plan[1:], self._plan[-1:]])
-            off = np.concatenate([off, moves])
+            off, grow = np.concatenate([off, moves]), np.vstack([grow, radii])
         parts = []
         for s in self._slots:
             sel = np.arange(len(s.index))
             if s.group.count < len(s.index):
                 rel = P[:, None] - (s.anchors + off[:, s.index])
-                d = s.group.kind.stacked_distance(rel, s.params, s.group.size).min(axis=0)
+                d = (s.group.kind.stacked_distance(rel, s.params, s.group.size)
+                     - grow[:, s.index]).min(axis=0)
                 sel = np.sort(np.argpartition(d, s.group.count - 1)[:s.group.count])
-            parts.append(s.padded(s.params[sel], s.anchors[sel] + moves[:, s.index[sel]]))
+            parts.append(s.padded(s.params[sel], s.anchors[sel] + moves[:, s.index[sel]],
+                                  radii[:, s.index[sel]]))
         return np.concatenate(parts) if parts else np.zeros(0)
 
     def qp_data(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
-                obstacles: Optional[Sequence] = None) -> QPData:
+                obstacles: Optional[Sequence] = None, predicted: Optional[np.ndarray] = None,
+                radii: Optional[np.ndarray] = None) -> QPData:
         """The QP that ``step(x, reference, t, obstacles)`` would hand the back-end now (after
         the same tightening), without solving it or changing the controller's state: the one
         linearised along the shifted previous plan (from a standing plan the step solves
@@ -583,20 +620,27 @@ class MPC:
         if not self.qp:
             raise ValueError("qp_data needs the halfspace (QP) form")
         x, ref = self._inputs(x, reference)
+        self._set_forecast(predicted, radii)
         q, A, minus_g0, P = self._qp.data(self._theta(x, ref, t, obstacles)[1])[:4]
         minus_g0 = np.asarray(minus_g0).ravel()
         return QPData(_csc(P), np.asarray(q).ravel(), _csc(A), self._lo_const + minus_g0,
                       self._hi_const + minus_g0)
 
     def step(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
-             obstacles: Optional[Sequence] = None) -> MPCStep:
+             obstacles: Optional[Sequence] = None, predicted: Optional[np.ndarray] = None,
+             radii: Optional[np.ndarray] = None) -> MPCStep:
         """Solve the MPC at state ``x`` toward ``reference`` ((2,) or (N, 2)) at time ``t``.
 
         ``obstacles``: the obstacles as measured now (a ``Plant``'s snapshots, in the order and
         with the shapes the MPC was built with); their positions and velocities replace the
-        built-in motion model evaluated at ``t``."""
+        built-in motion model evaluated at ``t``. ``predicted`` (M, N, 2): each obstacle's
+        predicted reference point (``Obstacle.reference_point``) at steps 1..N instead of its
+        constant-velocity extrapolation, and ``radii`` (M, N) its region radius R_jk there (None:
+        0): the constraint of obstacle j at step k is then h_j + slack >= Delta_k + R_jk
+        (``kcpmpc.prediction``)."""
         t_start = time.perf_counter()
         x, ref = self._inputs(x, reference)
+        self._set_forecast(predicted, radii)
         if not self._delta_finite:
             return self._stop(x, Status.STOP_INFINITE_MARGIN, t_start)
         if not (np.isfinite(x).all() and np.isfinite(ref).all()):

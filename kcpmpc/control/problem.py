@@ -4,7 +4,8 @@
          + S (eps_s^2 + sum_k eps_k^2) + rho (eps_s + sum_k eps_k)
     s.t. z_{k+1} = A_k z_k + B_k u_k + d_k          (the lifted model, linearised along the
                                                      previous plan: exact for a linear lift)
-         h_j(C_p z_k) + eps_s + eps_k >= Delta_k     (every obstacle j and the workspace)
+         h_j(C_p z_k) + eps_s + eps_k >= Delta_k + R_jk   (every obstacle j, R_jk its region
+                                                     radius at step k; the workspace with R = 0)
          u_min <= u_k <= u_max,  eps >= 0,  eps_s + eps_k <= eps_max
 
 The QP and the NLP are this one problem; they differ only in the safety function h:
@@ -26,11 +27,13 @@ positions, ``_positions_cost_safety``); ``qp_data`` derives the QP's sparse data
 as one CasADi function of the parameters (for the condensed form from the condensing's structure),
 ``nlp`` the NLP for ``nlpsol``. Decision variables
 w = [vec(U), vec(Z), eps_s, eps] (Z empty when condensed); parameters
-theta = [x, vec(ubar), vec(ref), u_prev, delta, then per slot group vec(params), vec(translations)]:
-the obstacles enter through a fixed number of slots per kind (``SlotGroup``: the kind, its count
-and its slot size), each slot the kind's parameters (``Obstacle.pack``) and its translation per
-step (the predicted motion), that the MPC fills every step; the safety function of a slot is the
-kind's ``casadi_distance`` (one row per convex piece).
+theta = [x, vec(ubar), vec(ref), u_prev, delta, then per slot group vec(params), vec(translations),
+vec(radii)]: the obstacles enter through a fixed number of slots per kind (``SlotGroup``: the kind,
+its count and its slot size), each slot the kind's parameters (``Obstacle.pack``), its translation
+per step (the predicted motion) and its region radius per step R_jk (the conformal region of its
+predicted position, ``kcpmpc.prediction``; 0 without one), that the MPC fills every step; the
+safety function of a slot is the kind's ``casadi_distance`` (one row per convex piece), and its
+row at step k reads h_j + eps_s + eps_k >= Delta_k + R_jk.
 """
 from __future__ import annotations
 
@@ -162,11 +165,12 @@ class MPCProblem:
         ref = ca.SX.sym("ref", 2, N)
         u_prev = ca.SX.sym("u_prev", m)
         delta = ca.SX.sym("delta", N)
-        # the obstacle slots, filled every step: per kind the shapes' parameters and their
-        # translations per step (the predicted motion)
+        # the obstacle slots, filled every step: per kind the shapes' parameters, their
+        # translations per step (the predicted motion) and their region radii per step
         groups = [(g, ca.SX.sym(f"{g.kind.shape}_params", g.kind.param_count(g.size), g.count),
-                   ca.SX.sym(f"{g.kind.shape}_moves", 2 * g.count, N)) for g in slots]
-        params = [x_meas, ubar, ref, u_prev, delta] + [q for _, f, t in groups for q in (f, t)]
+                   ca.SX.sym(f"{g.kind.shape}_moves", 2 * g.count, N),
+                   ca.SX.sym(f"{g.kind.shape}_radii", g.count, N)) for g in slots]
+        params = [x_meas, ubar, ref, u_prev, delta] + [q for _, f, t, r in groups for q in (f, t, r)]
         # lift the measurement and roll the shifted plan out from it: z_0..z_N (Algorithm 1, l. 7)
         z0 = fns["lift"](x_meas)
         zbar = ca.horzcat(z0, F.mapaccum(N)(z0, ubar))
@@ -218,9 +222,10 @@ class MPCProblem:
     def _positions_cost_safety(P, Pbar, U, eps_s, eps, ref, u_prev, delta, groups, workspace,
                                radius, settings, constraint):
         """The weighted residuals of the cost (J = ||res||^2 + lin'w) and the safety rows
-        h + eps_s + eps_k - Delta_k (>= 0), in the positions P = [p_1 .. p_N] and the shifted
-        plan's Pbar (the half-spaces' expansion points); ``groups``: (slot group, its parameters
-        (n, count), its translations (2 count, N)) symbols."""
+        h + eps_s + eps_k - Delta_k - R_jk (>= 0), in the positions P = [p_1 .. p_N] and the
+        shifted plan's Pbar (the half-spaces' expansion points); ``groups``: (slot group, its
+        parameters (n, count), its translations (2 count, N), its region radii (count, N))
+        symbols."""
         s, N = settings, P.shape[1]
         R = np.broadcast_to(np.asarray(s.input_weight, dtype=float), (U.shape[0],))
         res = []
@@ -233,23 +238,23 @@ class MPCProblem:
         # the safety function: exact (nonlinear) or its expansion at the shifted plan (half-space);
         # the only place where the two forms differ
         shapes = []
-        for g, params, moves in groups:
+        for g, params, moves, radii in groups:
             ps, fs = ca.SX.sym("p", 2), ca.SX.sym("f", params.shape[0])
             h = g.distance()(ps, fs) - radius
             fn = ca.Function(f"h_{g.kind.shape}", [ps, fs], [h, ca.jacobian(h, ps)])
-            shapes.append((fn, params, moves))
+            shapes.append((fn, params, moves, radii))
         safety = []
         for k in range(N):
             pk, pbar = P[:, k], Pbar[:, k]
             hk = []
-            for h, params, moves in shapes:
+            for h, params, moves, radii in shapes:
                 for j in range(params.shape[1]):
                     shift = moves[2 * j:2 * j + 2, k]
                     if constraint == "nonlinear":
-                        hk.append(h(pk - shift, params[:, j])[0])
+                        hk.append(h(pk - shift, params[:, j])[0] - radii[j, k])
                     else:
                         h0, jac = h(pbar - shift, params[:, j])
-                        hk.append(h0 + ca.mtimes(jac, pk - pbar))
+                        hk.append(h0 + ca.mtimes(jac, pk - pbar) - radii[j, k])
             if workspace is not None:  # a box: exact and linear in both forms
                 Aw, cw = workspace.halfspaces(radius)
                 hk.append(ca.mtimes(ca.DM(Aw), pk) + ca.DM(cw))
