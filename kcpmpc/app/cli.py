@@ -158,6 +158,7 @@ def _build_parser() -> _Parser:
     r.add_argument("--out", help="result JSON to write")
     r.add_argument("--plot", help="trajectory figure to write (PNG, PDF, SVG)")
     r.add_argument("--gif", help="animated GIF of the run to write")
+    _obstacle_prediction_args(r, sub)
 
     s = sub.add_parser("sweep", help="the paper's comparisons on one scenario")
     run_args(s, "scenario JSON file, or the name of a shipped example")
@@ -472,6 +473,7 @@ def _run_world(args, settings) -> int:
     if args.aci is not None or args.compile:
         raise UsageError("--aci and --compile are not available on IR-SIM worlds")
     world = load_world(world_path(args.scenario))
+    forecaster = _obstacle_forecaster(args, world, settings.horizon)
     model, delta = None, 0.0
     if controller_needs_model(args.controller):
         model, calibration = (model_from_file(args.model, world) if args.model else
@@ -480,10 +482,11 @@ def _run_world(args, settings) -> int:
         _set_guarantee(calibration, _guarantee(args))
         delta = margin_for(calibration, args.confidence, horizon_wise=args.horizon_wise)
     res, plant = run_world(world, args.controller, model, delta=delta, confidence=args.confidence,
-                           seed=args.seed, settings=settings, progress=True, return_plant=True)
+                           seed=args.seed, settings=settings, progress=True, return_plant=True,
+                           forecaster=forecaster)
     _print_table([_summary_row(res)])
     if args.out:
-        _write_json(args.out, result_dict(res, world))
+        _write_json(args.out, {**result_dict(res, world), **_obstacle_record(args, forecaster)})
     if args.plot or args.gif:
         import dataclasses
         scenario = dataclasses.replace(world.scenario, obstacles=replayed_obstacles(plant))
@@ -518,6 +521,8 @@ def cmd_run(args) -> int:
                          f"that simulates or drives it (Python API: run_scenario(..., plant=...))")
     if args.aci is not None and args.guarantee != "marginal":  # checked before any work
         raise UsageError("--aci adapts the margin online; it does not combine with --guarantee pac")
+    settings = MPCSettings(compile=args.compile, **solver)
+    forecaster = _obstacle_forecaster(args, None, settings.horizon)
     if not controller_needs_model(args.controller):  # a model-free controller: no model to train
         if args.aci is not None or args.horizon_wise:
             raise UsageError(f"--aci and --horizon-wise adapt a model's margin; --controller "
@@ -534,17 +539,22 @@ def cmd_run(args) -> int:
         if not (args.aci > 0 and np.isfinite(args.aci)):
             raise UsageError(f"--aci: the step size must be a number > 0, got {args.aci}")
         online = AdaptiveConformal(alpha=1.0 - args.confidence, gamma=args.aci).fit(calibrator.one_step.scores_)
+    controller = None
+    if forecaster is not None:
+        from ..control import make_controller
+        controller = make_controller(args.controller, scenario, model, delta, settings, forecaster=forecaster)
     res = run_scenario(scenario, model, args.controller, delta=delta, confidence=args.confidence,
-                       seed=args.seed, progress=True, online=online,
-                       settings=MPCSettings(compile=args.compile, **solver))
-    return _finish_run(args, scenario, res)
+                       seed=args.seed, progress=True, online=online, settings=settings,
+                       controller_objects=controller)
+    return _finish_run(args, scenario, res, _obstacle_record(args, forecaster))
 
 
-def _finish_run(args, scenario, res) -> int:
-    """The summary line of a run on a scenario and its --out, --plot and --gif files."""
+def _finish_run(args, scenario, res, extra: Optional[dict] = None) -> int:
+    """The summary line of a run on a scenario and its --out (with ``extra``), --plot and --gif
+    files."""
     _print_table([_summary_row(res)])
     if args.out:
-        _write_json(args.out, res.to_dict())
+        _write_json(args.out, {**res.to_dict(), **(extra or {})})
     if args.plot:
         from .plotting import plot_trajectory
         _save_figure(plot_trajectory(scenario, res), args.plot)
@@ -617,8 +627,119 @@ def cmd_demo(args) -> int:
     return 0
 
 
+# -- other agents' predicted motion and its regions (kcpmpc.prediction) ----------------------------
+OBSTACLE_WORLDS = 20        # jittered copies of a world recorded for the obstacles' regions
+OBSTACLE_SEED = 5000        # their IR-SIM seeds start here (apart from a run's --seed)
+
+
+def _obstacle_prediction_args(r, sub) -> None:
+    """``run``'s obstacle-prediction options and the ``calibrate-obstacles`` command."""
+    from ..prediction import predictor_names
+
+    r.add_argument("--predictor", default=None, choices=predictor_names(),
+                   help="predict the other agents' positions over the horizon with this predictor "
+                   "and tighten each obstacle's constraint by its conformal region (default: "
+                   "constant measured velocity, no regions)")
+    r.add_argument("--obstacle-confidence", type=_confidence, default=0.95, metavar="C",
+                   help="confidence 1 - alpha of the agents' regions over the whole horizon "
+                   "(default 0.95; 0: predictions without regions)")
+    r.add_argument("--obstacle-aci", type=float, default=None, metavar="GAMMA",
+                   help="adapt the regions online (lagged adaptive conformal inference, Dixit et "
+                   "al. 2023) with step size GAMMA, e.g. 0.01")
+    r.add_argument("--obstacle-model", default=None, metavar="FILE",
+                   help="the predictor and its scores from `kcpmpc calibrate-obstacles` (default on "
+                   "an IR-SIM world: recorded now in jittered copies of it)")
+    o = sub.add_parser("calibrate-obstacles", help="fit a predictor of the other agents and its "
+                       "conformal scores on tracks recorded in an IR-SIM world (or a CSV)")
+    o.add_argument("scenario", help="IR-SIM world YAML file (whose jittered copies are recorded), "
+                   "or any name with --tracks")
+    o.add_argument("--tracks", default=None, metavar="CSV",
+                   help="recorded tracks instead (columns agent, t, x, y; one period)")
+    o.add_argument("--predictor", default="cv", choices=predictor_names(), help="default cv")
+    o.add_argument("--horizon", type=_positive_int, default=10, help="MPC horizon N (default 10)")
+    o.add_argument("--worlds", type=_positive_int, default=OBSTACLE_WORLDS,
+                   help=f"jittered copies of the world to record (default {OBSTACLE_WORLDS})")
+    o.add_argument("--seed", type=int, default=OBSTACLE_SEED,
+                   help=f"seed of the copies and the fit/calibration split (default {OBSTACLE_SEED})")
+    o.add_argument("--out", required=True, help="model file to write (.kcp)")
+
+
+def _obstacle_regions(args, world, horizon: int, predictor: str, worlds: int, seed: int):
+    """Fitted ``ObstacleRegions``: from --tracks, else recorded in the IR-SIM ``world``."""
+    from ..prediction import ObstacleRegions, read_tracks_csv
+
+    if getattr(args, "tracks", None):
+        tracks, dt = read_tracks_csv(args.tracks)
+    elif world is not None:
+        from ..integrations.irsim_tracks import record_world_tracks
+        tracks, dt = record_world_tracks(world, n_worlds=worlds, seed=seed), world.dt
+    else:
+        raise UsageError("obstacle regions need tracks: an IR-SIM world to record them in, or "
+                         "--tracks CSV (calibrate-obstacles) / --obstacle-model FILE (run)")
+    return ObstacleRegions(predictor, horizon=horizon, seed=seed).fit(tracks, dt), len(tracks)
+
+
+def _obstacle_forecaster(args, world, horizon: int):
+    """The run's ``AgentForecaster`` (None without --predictor), every option checked first."""
+    from ..control import MPC_CONTROLLERS
+    from ..prediction import AgentForecaster, load_regions
+
+    if args.predictor is None:
+        if args.obstacle_aci is not None or args.obstacle_model is not None:
+            raise UsageError("--obstacle-aci and --obstacle-model need --predictor")
+        return None
+    if args.controller not in MPC_CONTROLLERS:
+        raise UsageError(f"--predictor tightens kcpmpc's MPC; --controller {args.controller} is not one "
+                         f"({', '.join(MPC_CONTROLLERS)})")
+    gamma = args.obstacle_aci
+    if gamma is not None and not (gamma > 0 and np.isfinite(gamma)):
+        raise UsageError(f"--obstacle-aci: the step size must be a number > 0, got {gamma}")
+    if args.obstacle_model is not None:
+        regions, _ = load_regions(args.obstacle_model)
+        if regions.predictor != args.predictor:
+            raise UsageError(f"--obstacle-model {args.obstacle_model} holds the predictor "
+                             f"{regions.predictor!r}, not --predictor {args.predictor}")
+        if int(regions.horizon) != horizon:
+            raise UsageError(f"--obstacle-model {args.obstacle_model}: horizon {regions.horizon}, the "
+                             f"MPC's is {horizon}")
+    else:
+        regions, _ = _obstacle_regions(args, world, horizon, args.predictor, OBSTACLE_WORLDS, OBSTACLE_SEED)
+    return AgentForecaster(regions, args.obstacle_confidence, gamma)
+
+
+def _obstacle_record(args, forecaster) -> dict:
+    """The result file's ``obstacle_prediction``: the predictor, the calibrated radii per step,
+    the observed coverage (per step and over whole horizons); {} without a predictor."""
+    if forecaster is None:
+        return {}
+    return {"obstacle_prediction": {
+        "predictor": args.predictor, "confidence": args.obstacle_confidence,
+        "aci_gamma": args.obstacle_aci, "radii": forecaster.base.tolist(),
+        "final_radii": (forecaster.aci.radii() if forecaster.aci is not None else forecaster.base).tolist(),
+        "coverage": forecaster.coverage()}}
+
+
+def cmd_calibrate_obstacles(args) -> int:
+    from ..integrations import is_world, load_world, world_path
+    from ..prediction import save_regions
+
+    _check_outputs(files=[args.out])
+    world = load_world(world_path(args.scenario)) if args.tracks is None and is_world(args.scenario) else None
+    if args.tracks is None and world is None:
+        raise UsageError(f"{args.scenario}: not an IR-SIM world; give --tracks CSV to calibrate on "
+                         f"recorded tracks")
+    regions, n_tracks = _obstacle_regions(args, world, args.horizon, args.predictor, args.worlds, args.seed)
+    save_regions(regions, args.out, {"source": args.tracks if world is None else str(world.path),
+                                     "tracks": n_tracks, "predictor": args.predictor})
+    radii = ", ".join(f"{c:g}: {regions.radii(c)[-1]:.3g} m" for c in (0.9, 0.95))
+    print(f"fitted {args.predictor} on {n_tracks} tracks with {len(regions.scores_)} calibration "
+          f"windows; step-{args.horizon} radius at confidence {radii}; wrote {args.out}")
+    return 0
+
+
 COMMANDS = {"train": cmd_train, "evaluate": cmd_evaluate, "calibrate": cmd_calibrate,
-            "run": cmd_run, "sweep": cmd_sweep, "demo": cmd_demo}
+            "run": cmd_run, "sweep": cmd_sweep, "demo": cmd_demo,
+            "calibrate-obstacles": cmd_calibrate_obstacles}
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:

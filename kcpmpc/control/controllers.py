@@ -27,6 +27,7 @@ import numpy as np
 
 from .cbf import CBFQP
 from ..planning import CarReference, car_reference_options, ReferenceGenerator, TargetOnlyReference
+from ..prediction import AgentForecaster
 from ..loop import RunResult, run
 from ..safety import EPS, AdaptiveConformal
 from .mpc import MPC, MPCSettings
@@ -52,12 +53,21 @@ class MPCController:
     margin (horizon-wise margins grow), then the MPC's input toward it. A reference with
     ``uses_heading`` is also given the heading. A non-finite measured state gets the MPC's safe
     fallback input, with the target as its waypoint. ``set_margin`` sets the MPC's margin
-    Delta (``MPC.set_delta``)."""
+    Delta (``MPC.set_delta``).
 
-    def __init__(self, mpc: MPC, reference: Reference, system: System, radius: float = 0.0):
+    ``forecaster``: an ``kcpmpc.prediction.AgentForecaster`` (None: the obstacles move with their
+    measured velocity, no regions). It keeps every obstacle's track from the observations and
+    gives the MPC each one's predicted positions and region radii R_jk over the horizon
+    (``MPC.step``'s ``predicted`` and ``radii``); the reference generator then sees every
+    obstacle grown by the largest first-step radius (its margin Delta_1 + max_j R_j1: the
+    inflation the MPC's first step applies, as one number for the generator's one margin)."""
+
+    def __init__(self, mpc: MPC, reference: Reference, system: System, radius: float = 0.0,
+                 forecaster: Optional[AgentForecaster] = None):
         self.mpc = mpc
         self.reference = reference
         self.radius = float(radius)
+        self.forecaster = forecaster
         self._pos = list(system.position_indices)
         uses_heading = bool(getattr(type(reference), "uses_heading", False))
         self._heading = system.heading_index if uses_heading else None
@@ -68,19 +78,28 @@ class MPCController:
     def reset(self) -> None:
         self.mpc.reset()
         self.reference.reset()
+        if self.forecaster is not None:
+            self.forecaster.reset()
 
     def step(self, observation: Observation) -> ControlStep:
         x = observation.x
         delta = self.mpc.delta.copy()
         extra = {} if self._heading is None else {"heading": float(x[self._heading])}
+        predicted = radii = None
+        grow = 0.0
+        if self.forecaster is not None and len(observation.obstacles):
+            now = np.array([o.reference_point for o in observation.obstacles], dtype=float)
+            predicted, radii = self.forecaster.observe(now)
+            grow = float(radii[:, 0].max())
         if np.all(np.isfinite(x)):
             # snapshots are queried at time 0 (their present)
             waypoint = self.reference(x[self._pos], observation.target, observation.obstacles, 0.0,
-                                      float(delta[0]), self.radius, **extra)
+                                      float(delta[0]) + grow, self.radius, **extra)
         else:
             waypoint = np.asarray(observation.target, dtype=float)
         before = self.mpc.failures
-        step = self.mpc.step(x, waypoint, observation.t, obstacles=observation.obstacles)
+        step = self.mpc.step(x, waypoint, observation.t, obstacles=observation.obstacles,
+                             predicted=predicted, radii=radii)
         return ControlStep(u=step.u, status=step.status, plan=step.plan, waypoint=waypoint,
                            slack_active=step.slack_active, delta=delta,
                            timing={"setup": step.setup_ms, "solve": step.solve_ms,
@@ -163,8 +182,9 @@ class CBFController:
 def _mpc_factory(name: str) -> ControllerFactory:
     def factory(scenario: Scenario, model: Model, delta: Union[float, np.ndarray] = 0.0,
                 settings: Optional[MPCSettings] = None,
-                reference_options: Optional[dict] = None) -> MPCController:
-        return _mpc_controller(name, scenario, model, delta, settings, reference_options)
+                reference_options: Optional[dict] = None,
+                forecaster: Optional[AgentForecaster] = None) -> MPCController:
+        return _mpc_controller(name, scenario, model, delta, settings, reference_options, forecaster)
     factory.__doc__ = f"The {name!r} MPC controller of a scenario (``MPCController``)."
     return factory
 
@@ -229,10 +249,18 @@ def make_controller(name: str, scenario: Scenario, model: Optional[Model] = None
 
 
 def _mpc_controller(name: str, scenario: Scenario, model: Model, delta: Union[float, np.ndarray],
-                    settings: Optional[MPCSettings], reference_options: Optional[dict]) -> MPCController:
+                    settings: Optional[MPCSettings], reference_options: Optional[dict],
+                    forecaster: Optional[AgentForecaster] = None) -> MPCController:
     """The MPC and the reference of ``rg``, ``soft`` or ``nlp``. The reference generator of a
     system with a turning radius is ``CarReference`` (``car_reference_options``), planning round
-    each moving obstacle's sweep over the MPC's horizon."""
+    each moving obstacle's sweep over the MPC's horizon. ``forecaster``: the other agents'
+    predictions and regions (``MPCController``); its horizon must be the MPC's."""
+    if forecaster is not None and forecaster.horizon != (settings or MPCSettings()).horizon:
+        raise ValueError(f"forecaster: its horizon {forecaster.horizon} is not the MPC's "
+                         f"{(settings or MPCSettings()).horizon}")
+    if forecaster is not None and not math.isclose(forecaster.dt, scenario.system.dt, rel_tol=1e-6):
+        raise ValueError(f"forecaster: its tracks' period {forecaster.dt} s is not the control "
+                         f"period {scenario.system.dt} s")
     check_model_fits(model, scenario.system)
     settings = dataclasses.replace(settings or MPCSettings(),
                                    constraint="nonlinear" if name == "nlp" else "halfspace")
@@ -247,7 +275,7 @@ def _mpc_controller(name: str, scenario: Scenario, model: Model, delta: Union[fl
             car["prediction_horizon"] = settings.horizon * scenario.system.dt
         opts = {"workspace": scenario.workspace, **(car or {}), **(reference_options or {})}
         reference = CarReference(**opts) if car is not None else ReferenceGenerator(**opts)
-    return MPCController(mpc, reference, scenario.system, scenario.agent_radius)
+    return MPCController(mpc, reference, scenario.system, scenario.agent_radius, forecaster)
 
 
 class _AdaptiveMargin:

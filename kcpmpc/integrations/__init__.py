@@ -1,15 +1,17 @@
 """Other simulators: IR-SIM worlds, plants and behaviours.
 
-Modules: irsim, irsim_run.
+Modules: irsim, irsim_run, irsim_tracks.
 """
 from .irsim import (IRSimError, IRSimPlant, IRSimSystem, IRSimWorld, KINEMATICS, irsim_system, is_world,
                     list_worlds, load_world, random_world_spec, record_data, replayed_obstacles, require_irsim,
                     world_from_dict, world_path)
 from .irsim_run import (ALL_CONTROLLERS, IRSimBehaviour, PEERS, calibrate_world, calibration_worlds,
                         model_from_file, peer_applies, result_dict, run_world, world_controller, world_model)
+from .irsim_tracks import (CROWD_BEHAVIOURS, crowd_world_spec, record_world_tracks)
 
 __all__ = ['IRSimError', 'IRSimPlant', 'IRSimSystem', 'IRSimWorld', 'KINEMATICS', 'irsim_system', 'is_world',
            'list_worlds', 'load_world', 'random_world_spec', 'record_data', 'replayed_obstacles',
            'require_irsim', 'world_from_dict', 'world_path', 'ALL_CONTROLLERS', 'IRSimBehaviour', 'PEERS',
            'calibrate_world', 'calibration_worlds', 'model_from_file', 'peer_applies', 'result_dict',
-           'run_world', 'world_controller', 'world_model']
+           'run_world', 'world_controller', 'world_model', 'CROWD_BEHAVIOURS', 'crowd_world_spec',
+           'record_world_tracks']

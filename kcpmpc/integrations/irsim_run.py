@@ -166,11 +166,12 @@ if importlib.util.find_spec("irsim") is not None:  # IR-SIM's behaviours, where 
 
 
 def world_controller(world: IRSimWorld, controller: str, model: Optional[Model] = None,
-                     delta=0.0, settings: Optional[MPCSettings] = None) -> Controller:
+                     delta=0.0, settings: Optional[MPCSettings] = None, forecaster=None) -> Controller:
     """The controller ``controller`` for the world's robot: the CBF-QP with the robot's limits,
     acceleration window and wheelbase, IR-SIM's behaviour, kcpmpc's MPC controllers with a
     reference looking ``LOOKAHEAD_S`` seconds of the top speed ahead (see ``run_world``), or a
-    registered controller of the world's scenario."""
+    registered controller of the world's scenario. ``forecaster`` (an MPC controller's): the
+    other agents' predictions and regions (``kcpmpc.prediction.AgentForecaster``)."""
     if not peer_applies(world, controller):
         raise ValueError(f"IR-SIM has no {controller!r} behaviour for a {world.kinematics} robot")
     if controller == "cbf":
@@ -187,6 +188,8 @@ def world_controller(world: IRSimWorld, controller: str, model: Optional[Model] 
         horizon = (settings or MPCSettings()).horizon * world.dt
         options["reference_options"] = {"lookahead": LOOKAHEAD_S * world.max_speed,
                                         "prediction_horizon": horizon}
+        if forecaster is not None:
+            options["forecaster"] = forecaster
     return make_controller(controller, world.scenario, model, delta, settings, **options)
 
 
@@ -268,7 +271,7 @@ def _judged(res: RunResult, plant: IRSimPlant) -> RunResult:
 def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
               confidence: float = 0.0, seed: int = 0, max_steps: Optional[int] = None,
               settings: Optional[MPCSettings] = None, progress: bool = False,
-              return_plant: bool = False):
+              return_plant: bool = False, forecaster=None):
     """Run one controller on one IR-SIM world (``ALL_CONTROLLERS``) from IR-SIM seed ``seed``;
     the result is judged by IR-SIM (see the module docstring). kcpmpc's controllers need the
     ``model`` and the margin ``delta``; their reference looks ``LOOKAHEAD_S`` seconds of the
@@ -278,10 +281,11 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
     before it gets there. Measured with the MPC's 1 s: the shipped acker world and three random
     acker worlds 4 of 4 clean with the sweep, 2 of 4 without; ``omni_moving`` 10.8 s instead of
     15.7 s (without it the robot waited beside a dasher); four random omni and three diff worlds
-    unchanged within 1.6 s). With ``return_plant`` returns (result, plant)."""
+    unchanged within 1.6 s). With ``return_plant`` returns (result, plant). ``forecaster``: the
+    other agents' predictions and regions for an MPC controller (``world_controller``)."""
     if controller not in ALL_CONTROLLERS and controller not in controller_names():
         raise ValueError(f"unknown controller {controller!r}; known: {', '.join(ALL_CONTROLLERS)}")
-    ctrl = world_controller(world, controller, model, delta, settings)
+    ctrl = world_controller(world, controller, model, delta, settings, forecaster)
     plant = IRSimPlant(world)
     res = run(ctrl, plant, world.scenario, seed=seed,
               max_steps=world.max_steps if max_steps is None else int(max_steps),

@@ -180,7 +180,8 @@ class LaggedACI:
 
 class AgentForecaster:
     """A controller's view of the other agents: each obstacle's track, its predicted positions
-    and region radii over the horizon, and the regions' observed coverage.
+    and region radii over the horizon, and the regions' observed coverage. ``horizon`` and ``dt``
+    (the period of the calibration tracks) must be the controller's.
 
     ``observe(positions)`` takes the obstacles' positions now (M, 2) (the observation's, in a
     fixed order) and returns (predicted positions (M, N, 2), radii (M, N)). An obstacle gets a
@@ -199,6 +200,7 @@ class AgentForecaster:
         self.regions = regions
         self.confidence = check_number("confidence", confidence, at_least=0, less_than=1)
         self.horizon = N = int(regions.horizon)
+        self.dt = float(regions.dt_)
         self.window = int(regions.predictor_.window_)
         self.base = regions.radii(confidence) if confidence > 0 else np.zeros(N)
         if not np.all(np.isfinite(self.base)):
