@@ -269,3 +269,14 @@ def test_forecaster_misses_when_an_agent_turns_away():
     # step 1: issued at t = 1 (hit), 2 (missed by the turn), 3 (hit); step 2: both cross the turn
     assert cov["per_step"][0] == pytest.approx(2 / 3) and cov["per_step"][1] == 0.0
     assert cov["joint"] == 0.0 and cov["horizons"] == 2
+
+
+def test_learned_affine_map_is_the_models_rollout():
+    # the linear lift's one-product prediction equals rolling the same model out step by step
+    from kcpmpc.models import Dictionary, State
+    rng = np.random.default_rng(8)
+    tracks = [turning_track(rng, 30) for _ in range(8)]
+    fast = LinearPredictor(window=4).fit(tracks, DT)
+    slow = LinearPredictor(window=4, lift=Dictionary([State()])).fit(tracks, DT)
+    h = np.stack([t[:7] for t in tracks])
+    np.testing.assert_allclose(fast.predict(h, 10), slow.predict(h, 10), atol=1e-10)

@@ -155,7 +155,8 @@ class LinearPredictor(BaseEstimator):
     with the lift ``lift`` (None: the linear one, ``Dictionary([State()])``, an autoregressive
     model; a ``StateRBFLift`` gives a Koopman model), ridge weight ``ridge``, and one input held
     at 1 whose column B is the affine term b. ``predict`` rolls the lifted model out over the
-    horizon and sums the predicted displacements onto the present position.
+    horizon (with the linear lift through the rollouts' affine map, ``_affine``) and sums the
+    predicted displacements onto the present position.
 
     Learned: ``model_`` (the fitted ``KoopmanModel``), ``dt_``, ``window_``."""
 
@@ -174,6 +175,7 @@ class LinearPredictor(BaseEstimator):
         lift = Dictionary([State()]) if self.lift is None else self.lift
         self.model_ = KoopmanModel(lift=lift, ridge=float(self.ridge)).fit(X, np.ones((len(X), 1)), X_next)
         self.window_ = int(w)
+        self.__dict__.pop("_maps", None)
         return self
 
     @staticmethod
@@ -182,11 +184,31 @@ class LinearPredictor(BaseEstimator):
         d = np.diff(history, axis=1)[:, ::-1]
         return d.reshape(len(history), -1)
 
+    def _rollout(self, X0: np.ndarray, n: int) -> np.ndarray:
+        """The model's displacements (M, n, 2) from the states X0, rolled out n steps."""
+        return self.model_.rollout_batch(X0, np.ones((len(X0), n, 1)))[:, 1:, :2]
+
+    def _affine(self, n: int) -> Tuple[np.ndarray, np.ndarray]:
+        """With the linear lift the n-step displacements are affine in the state, D = X0 G + g:
+        G and g from the model's own rollouts of the zero state and the unit states (computed
+        once per horizon), so a step costs one matrix product for all agents."""
+        maps = self.__dict__.setdefault("_maps", {})
+        if n not in maps:
+            dim = 2 * (self.window_ - 1)
+            D = self._rollout(np.vstack([np.zeros(dim), np.eye(dim)]), n).reshape(dim + 1, -1)
+            maps[n] = (D[1:] - D[0], D[0])
+        return maps[n]
+
     def predict(self, history: np.ndarray, horizon: int) -> np.ndarray:
         h, n = _check_predict(self, history, horizon)
         check_is_fitted(self, "model_", name="LinearPredictor")
-        states = self.model_.rollout_batch(self._state(h), np.ones((len(h), n, 1)))
-        return h[:, -1, None] + np.cumsum(states[:, 1:, :2], axis=1)
+        X0 = self._state(h)
+        if self.lift is None:
+            G, g = self._affine(n)
+            steps = (X0 @ G + g).reshape(len(h), n, 2)
+        else:
+            steps = self._rollout(X0, n)
+        return h[:, -1, None] + np.cumsum(steps, axis=1)
 
 
 for _cls in (ConstantVelocity, ConstantTurnRate, LinearPredictor):
