@@ -23,6 +23,8 @@ Two parts, one JSON (``benchmarks/results/prediction.json``):
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import time
 from pathlib import Path
 
@@ -37,6 +39,8 @@ from kcpmpc.world.obstacles import Circle
 from kcpmpc.world.systems import Unicycle
 
 HERE = Path(__file__).resolve().parent
+# this directory's benchmarks/irsim.py would shadow IR-SIM's package ``irsim``: off the path
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != str(HERE)]
 ROBOT = {"kinematics": {"name": "diff"}, "shape": {"name": "circle", "radius": 0.2}, "goal_threshold": 0.15,
          "vel_min": [-1.0, -2.0], "vel_max": [1.0, 2.0], "acce": [2.0, 4.0]}
 
@@ -125,7 +129,7 @@ def crowd(args) -> dict:
             fc = None if regions is None else AgentForecaster(regions, confidence)
             res = run_world(w, "rg", model, delta=delta, seed=0, forecaster=fc)
             row = {"world": w.name, "reached": bool(res.reached_all), "collision_steps": int(res.collision_steps),
-                   "min_clearance": float(res.min_clearance), "time_s": float(res.time_to_goal)
+                   "min_clearance": float(res.min_clearance), "time_s": float(res.steps * res.dt)
                    if res.reached_all else None}
             if fc is not None:
                 row["coverage"] = fc.coverage()

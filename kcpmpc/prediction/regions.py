@@ -184,7 +184,8 @@ class AgentForecaster:
     (the period of the calibration tracks) must be the controller's.
 
     ``observe(positions)`` takes the obstacles' positions now (M, 2) (the observation's, in a
-    fixed order) and returns (predicted positions (M, N, 2), radii (M, N)). An obstacle gets a
+    fixed order; a different number of obstacles starts every track afresh) and returns
+    (predicted positions (M, N, 2), radii (M, N)). An obstacle gets a
     region only once its track has moved (more than ``still`` metres from where it began): a
     static obstacle keeps radius 0 and its place. ``confidence`` 1 - alpha of the regions
     (0: none); ``gamma``: the ``LaggedACI`` step size (None: the calibrated radii throughout).
@@ -196,7 +197,7 @@ class AgentForecaster:
 
     def __init__(self, regions: ObstacleRegions, confidence: float = 0.0,
                  gamma: Optional[float] = None, still: float = 1e-6):
-        check_is_fitted(regions, "scores_", name="ObstacleRegions")
+        check_is_fitted(regions, ["scores_", "predictor_", "dt_"], name="ObstacleRegions")
         self.regions = regions
         self.confidence = check_number("confidence", confidence, at_least=0, less_than=1)
         self.horizon = N = int(regions.horizon)
