@@ -141,7 +141,7 @@ def test_union_radii_are_the_exact_split_quantiles_at_alpha_over_n():
     S = regions.scores_
     n = len(S)
     for confidence in (0.9, 0.95, 0.8):
-        alpha = Fraction(repr(1 - confidence)) if False else 1 - Fraction(repr(confidence))
+        alpha = 1 - Fraction(repr(confidence))
         rank = math.ceil((n + 1) * (1 - alpha / N))      # the definition, in exact arithmetic
         expected = np.sort(S, axis=0)[rank - 1] if rank <= n else np.full(N, np.inf)
         np.testing.assert_array_equal(regions.radii(confidence), expected)
