@@ -12,7 +12,7 @@ import pytest
 from kcpmpc.models.data import collect_closed_loop, collect_random
 from kcpmpc.models.lifting import make_model
 from kcpmpc.control.mpc import MPC
-from kcpmpc.world.obstacles import Circle, Polygon
+from kcpmpc.world.obstacles import Circle, Polygon, Wall
 from kcpmpc.world.plant import SystemPlant, snapshot
 from kcpmpc.core.protocols import Plant
 from kcpmpc.world.scenario import example_path, load_scenario
@@ -271,8 +271,8 @@ def test_mpc_with_measured_obstacles_equals_its_motion_model(unicycle_model):
         b = measured_mpc.step(x, [1.5, 0.0], t, obstacles=[snapshot(o, t) for o in obs])
         assert np.allclose(a.u, b.u, atol=1e-7) and a.status == b.status
         x = system.step(x, a.u)
-    with pytest.raises(ValueError, match="1 measured obstacles, the MPC was built for 2"):
-        measured_mpc.step(x, [1.5, 0.0], 0.0, obstacles=obs[:1])
+    with pytest.raises(ValueError, match="measured obstacles of wall, for which the MPC has no slots"):
+        measured_mpc.step(x, [1.5, 0.0], 0.0, obstacles=[Wall([[0, 1], [1, 1]], 0.1)])
 
 
 def _old_closed_loop(scenario, model, delta, seed, max_steps):

@@ -74,7 +74,8 @@ class MPCSettings:
     constrained: keep the slots more than the obstacles within reach of one horizon.
     min_slots: ``kcpmpc.world.obstacles.Slots``, per kind name at least (count, size) slots (the slots
     beyond the obstacles hold inert ones): tasks padded alike share one symbolic problem
-    (``kcpmpc.pipeline.calibration.common_slots``).
+    (``kcpmpc.pipeline.calibration.common_slots``); an MPC built without obstacles takes a
+    varying list of measured ones at every step into these slots (``MPC.step``).
     standstill, standstill_probe, standstill_iterations: when the previous plan keeps every
     position within ``standstill`` metres of the robot, the model is linearised along a probing
     plan instead (every input at ``standstill_probe`` of its half range from the middle of its
@@ -360,6 +361,7 @@ class MPC:
         else:
             self._build_nlp()
             self._theta_buf = np.zeros(self.problem.n_theta)
+        self._slots_rewritten = False
         if self._fixed_slots:
             self._fixed_views()
         self.reset()
@@ -471,10 +473,13 @@ class MPC:
         theta[r_at].reshape(N, 2)[:] = ref
         theta[p_at] = self._u_prev
         theta[d_at] = self.delta
-        if self._fixed_slots:
+        if self._fixed_slots and not self._varying(obstacles):
+            if self._slots_rewritten:  # a varying list's step wrote the slots' parameters
+                self._fixed_views()
             self._move_fixed_slots(t, obstacles)
         else:
             theta[s_at] = self._obstacle_params(x, t, obstacles)
+            self._slots_rewritten = self._fixed_slots
         return ub, theta
 
     # -- the obstacle slots -------------------------------------------------------------------
@@ -522,6 +527,7 @@ class MPC:
         # a slot's translation is the obstacle's displacement plus its anchor
         self._anchors = np.array([o.anchor for o in self.obstacles], dtype=float).reshape(-1, 2)
         self._moved = False  # static obstacles: written once, on the first step
+        self._slots_rewritten = False
 
     def _move_fixed_slots(self, t, obstacles) -> None:
         """Every obstacle in a slot of its own: its translation at each plan step, moved with its
@@ -541,21 +547,53 @@ class MPC:
         if obstacles is None:
             off = self.obstacle_set.predicted_offsets(t, np.array([0.0, 1.0]))
             return off[0], off[1] - off[0]
-        if len(obstacles) != len(self.obstacles):
-            raise ValueError(f"step: {len(obstacles)} measured obstacles, the MPC was built for "
-                             f"{len(self.obstacles)}")
         # a snapshot's present: its reference point, and its velocity (velocity_at(0))
         now = np.array([o.reference_point for o in obstacles], dtype=float).reshape(-1, 2)
         velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
         return now - self._centres, velocity
 
+    def _varying(self, obstacles) -> bool:
+        """Whether ``obstacles`` is a varying list (what a sensor perceives now: any number and
+        outlines) rather than the built obstacles as measured: any list given to an MPC built
+        without obstacles, or a list of another length than the built one."""
+        return obstacles is not None and (not self.obstacles or len(obstacles) != len(self.obstacles))
+
+    def _measured_slots(self, obstacles):
+        """A varying list's obstacles stacked per slot kind, as the built ones are in
+        ``_Slots``: (their positions in the list, parameters packed at the slots' size, anchors)
+        per slot, their displacements now (zero: a snapshot is where it is) and velocities (M, 2).
+        An obstacle of a kind without slots, or larger than its kind's slots, is refused."""
+        groups = {g.kind.shape: g for g in ObstacleSet(obstacles).groups}
+        contents = []
+        for s in self._slots:
+            g = groups.pop(s.group.kind.shape, None)
+            if g is None:
+                contents.append((np.zeros(0, dtype=int), s.params[:0], np.zeros((0, 2))))
+                continue
+            if g.size > s.group.size:
+                raise ValueError(f"step: a measured {s.group.kind.shape} of size {g.size}, the MPC's "
+                                 f"slots hold size {s.group.size} (min_slots)")
+            params = g.params if g.size == s.group.size else np.array(
+                [obstacles[i].pack(s.group.size) for i in g.index], dtype=float)
+            contents.append((g.index, params, g.anchors))
+        if groups or len(obstacles) != sum(len(c[0]) for c in contents):
+            kinds = sorted(groups) or ["an unregistered kind"]
+            raise ValueError(f"step: measured obstacles of {', '.join(kinds)}, for which the MPC "
+                             f"has no slots (min_slots)")
+        velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
+        return contents, np.zeros_like(velocity), velocity
+
     def _obstacle_params(self, x, t, obstacles) -> np.ndarray:
-        """More obstacles than slots: the slots' parameters, the nearest obstacles of each kind
-        (smallest signed distance, the kind's ``stacked_distance``, to the measured position now
-        or to the previous plan, at each plan step's predicted obstacle position), moved with
-        their velocity over the horizon (constant, as measured), ravelled in the order of
-        ``MPCProblem``'s parameters."""
-        now, velocity = self._motion(t, obstacles)
+        """More obstacles than slots, or a varying list (``_varying``): the slots' parameters,
+        the nearest obstacles of each kind (smallest signed distance, the kind's
+        ``stacked_distance``, to the measured position now or to the previous plan, at each plan
+        step's predicted obstacle position), moved with their velocity over the horizon
+        (constant, as measured), ravelled in the order of ``MPCProblem``'s parameters."""
+        if self._varying(obstacles):
+            contents, now, velocity = self._measured_slots(obstacles)
+        else:
+            contents = [(s.index, s.params, s.anchors) for s in self._slots]
+            now, velocity = self._motion(t, obstacles)
         moves = now[None] + self._lead[:, None, None] * velocity[None]  # (N, M, 2)
         # distance of each obstacle to the robot now and to the previous plan, step by step
         # (the shifted plan is where this step's half-spaces are taken)
@@ -565,13 +603,13 @@ class MPC:
             P = np.vstack([P, self._plan[1:], self._plan[-1:]])
             off = np.concatenate([off, moves])
         parts = []
-        for s in self._slots:
-            sel = np.arange(len(s.index))
-            if s.group.count < len(s.index):
-                rel = P[:, None] - (s.anchors + off[:, s.index])
-                d = s.group.kind.stacked_distance(rel, s.params, s.group.size).min(axis=0)
+        for s, (index, params, anchors) in zip(self._slots, contents):
+            sel = np.arange(len(index))
+            if s.group.count < len(index):
+                rel = P[:, None] - (anchors + off[:, index])
+                d = s.group.kind.stacked_distance(rel, params, s.group.size).min(axis=0)
                 sel = np.sort(np.argpartition(d, s.group.count - 1)[:s.group.count])
-            parts.append(s.padded(s.params[sel], s.anchors[sel] + moves[:, s.index[sel]]))
+            parts.append(s.padded(params[sel], anchors[sel] + moves[:, index[sel]]))
         return np.concatenate(parts) if parts else np.zeros(0)
 
     def qp_data(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
@@ -594,7 +632,10 @@ class MPC:
 
         ``obstacles``: the obstacles as measured now (a ``Plant``'s snapshots, in the order and
         with the shapes the MPC was built with); their positions and velocities replace the
-        built-in motion model evaluated at ``t``."""
+        built-in motion model evaluated at ``t``. A varying list (what a sensor perceives: given
+        to an MPC built without obstacles, or of another length than the built list) may hold
+        any number of obstacles of the kinds the MPC has slots for (``min_slots``), each at most
+        its kind's slot size: every step the nearest of each kind fill the slots."""
         t_start = time.perf_counter()
         x, ref = self._inputs(x, reference)
         if not self._delta_finite:
