@@ -8,7 +8,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ...core import check_points
+from ...core import check_array, check_points
 from .base import EPS, INERT_AT, Obstacle, read_keys, support_outline
 
 __all__ = ["Polygon", "edge_features"]
@@ -90,6 +90,16 @@ def _convex_ccw(v: np.ndarray) -> np.ndarray:
     return v.copy() if orient > 0 else v[::-1].copy()
 
 
+def _geometry(v: np.ndarray) -> Tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """Vertices in order and what is derived from them: edge features, signed area, centroid."""
+    x, y = v[:, 0], v[:, 1]
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    cross = x * yn - xn * y
+    area = 0.5 * float(cross.sum())
+    centroid = np.array([((x + xn) * cross).sum(), ((y + yn) * cross).sum()]) / (6.0 * area)
+    return v, edge_features(v), area, centroid
+
+
 class Polygon(Obstacle):
     """A convex polygon: three or more ``vertices`` in order (either orientation; stored CCW).
 
@@ -104,14 +114,28 @@ class Polygon(Obstacle):
 
     def __init__(self, vertices: ArrayLike, velocity: ArrayLike = (0.0, 0.0),
                  reverse_every: Optional[float] = None):
-        self.vertices = _convex_ccw(check_points("vertices", vertices, min_count=3))
-        self.features = edge_features(self.vertices)
-        x, y = self.vertices[:, 0], self.vertices[:, 1]
-        cross = x * np.roll(y, -1) - np.roll(x, -1) * y
-        self.area = 0.5 * float(cross.sum())
-        self.centroid = np.array([((x + np.roll(x, -1)) * cross).sum(),
-                                  ((y + np.roll(y, -1)) * cross).sum()]) / (6.0 * self.area)
+        self.vertices, self.features, self.area, self.centroid = _geometry(
+            _convex_ccw(check_points("vertices", vertices, min_count=3)))
         super().__init__(velocity, reverse_every)
+
+    @classmethod
+    def from_hull(cls, vertices: np.ndarray) -> "Polygon":
+        """A static polygon from the vertices (K, 2), K >= 3, of a convex ring in order (either
+        orientation) that a convex-hull operation made (shapely's ``convex_hull``, a mitred
+        ``buffer`` of one): convex by construction, so only the array, its area and orientation
+        are checked (``__init__`` checks each vertex and the convexity, about ten times the cost)."""
+        v = check_array("vertices", vertices, ndim=2, width=2)
+        if len(v) < 3:
+            raise ValueError(f"vertices: needs at least 3 points, got {len(v)}")
+        out = cls.__new__(cls)
+        with np.errstate(divide="ignore", invalid="ignore"):  # a zero area is refused below
+            out.vertices, out.features, out.area, out.centroid = _geometry(v)
+        if out.area < 0:
+            out.vertices, out.features, out.area, out.centroid = _geometry(v[::-1].copy())
+        if not out.area > EPS * max(1.0, float(np.abs(v).max())) ** 2:
+            raise ValueError("vertices: the polygon has zero area")
+        Obstacle.__init__(out)
+        return out
 
     @property
     def reference_point(self) -> np.ndarray:
@@ -179,7 +203,7 @@ class Polygon(Obstacle):
         patch.set_xy(self.vertices + self.displacement(t))
 
     def translated(self, offset: np.ndarray) -> "Polygon":
-        return Polygon(self.vertices + offset)
+        return Polygon.from_hull(self.vertices + offset)
 
     def shape_dict(self) -> dict:
         return {"vertices": self.vertices.tolist()}

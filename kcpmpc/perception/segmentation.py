@@ -1,0 +1,77 @@
+"""A range scan's returns split into clusters: the adaptive breakpoint detector.
+
+Consecutive returns belong to one cluster unless they are farther apart than the adaptive
+breakpoint distance of Borges & Aldon ("Line extraction in 2D range images for mobile
+robotics", J. Intell. Robot. Syst. 40, 2004, eq. 3):
+
+    D_max = r_{i-1} sin(dphi) / sin(lambda - dphi) + k sigma_r,
+
+the largest gap a surface seen at an incidence angle down to ``lambda`` leaves between adjacent
+beams (dphi the angular increment; lambda is taken at least 2 dphi for coarse scans), plus ``k``
+standard deviations of the range noise, and at least ``min_gap`` (a surface seen at a grazing
+angle leaves wide gaps between its returns; a gap narrower than the robot is no passage, so
+joining across it is the safe side). A beam
+without a return between two returns also breaks the cluster (nothing is assumed about what it
+did not see). A scan that covers the whole circle joins its last cluster to its first when they
+meet across the seam.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..core import LaserScan, check_number
+
+__all__ = ["Breakpoints", "Segments", "segment"]
+
+
+@dataclass(frozen=True)
+class Breakpoints:
+    """The adaptive breakpoint detector's settings: ``incidence`` lambda [rad] (the shallowest
+    incidence angle of a surface still kept in one piece; Borges & Aldon use 10 degrees),
+    ``sigmas`` k (range noise standard deviations added to the gap) and ``min_gap`` [m] (the
+    smallest gap that separates clusters: below a robot's diameter)."""
+
+    incidence: float = math.radians(10.0)
+    sigmas: float = 3.0
+    min_gap: float = 0.25
+
+    def __post_init__(self):
+        check_number("segmentation.min_gap", self.min_gap, at_least=0.0)
+        check_number("segmentation.incidence", self.incidence, greater_than=0.0, less_than=math.pi / 2)
+        check_number("segmentation.sigmas", self.sigmas, at_least=0.0)
+
+
+@dataclass(frozen=True)
+class Segments:
+    """A scan's returns in the world frame (k, 2) in beam order, their beam indices (k,) and
+    cluster labels (k,) (0 .. count - 1, in beam order of each cluster's first return)."""
+
+    points: np.ndarray
+    beams: np.ndarray
+    labels: np.ndarray
+    count: int
+
+
+def segment(scan: LaserScan, settings: Breakpoints = Breakpoints()) -> Segments:
+    """The clusters of ``scan``'s valid returns (see the module): vectorised over the beams."""
+    beams = np.flatnonzero(scan.valid)
+    points = scan.points()
+    if len(beams) == 0:
+        return Segments(points, beams, np.zeros(0, dtype=int), 0)
+    inc = scan.angle_increment
+    reach = math.sin(inc) / math.sin(max(settings.incidence, 2 * inc) - inc)
+    slack = settings.sigmas * scan.noise_std
+    gap = np.hypot(*np.diff(points, axis=0).T)
+    breaks = (np.diff(beams) > 1) | (gap > np.maximum(scan.ranges[beams[:-1]] * reach + slack, settings.min_gap))
+    labels = np.concatenate([[0], np.cumsum(breaks)])
+    n = len(scan.ranges)
+    if (labels[-1] > 0 and n * inc >= 2 * math.pi - 1e-9 and beams[0] == 0 and beams[-1] == n - 1
+            and np.hypot(*(points[0] - points[-1])) <= max(scan.ranges[n - 1] * reach + slack, settings.min_gap)):
+        # the last cluster meets the first across the seam: one cluster, its returns in order
+        tail = labels == labels[-1]
+        order = np.concatenate([np.flatnonzero(tail), np.flatnonzero(~tail)])
+        points, beams, labels = points[order], beams[order], np.where(tail, 0, labels)[order]
+    return Segments(points, beams, labels, int(labels.max()) + 1)
