@@ -155,6 +155,11 @@ def _build_parser() -> _Parser:
     r.add_argument("--qp-solver", default=None, metavar="NAME",
                    help="the QP back-end of the rg and soft controllers (default: MPCSettings' "
                    "default; known: the names of kcpmpc.control.qp.qp_solver_names())")
+    r.add_argument("--obstacles", default="truth", choices=("truth", "lidar"),
+                   help="truth (default): the controller is given the obstacles as they are; "
+                   "lidar: only what the robot's lidar perceives (the scenario's \"lidar\" block, "
+                   "or its defaults), tracked as convex obstacles (kcpmpc.perception); collisions "
+                   "are judged on the true obstacles")
     r.add_argument("--out", help="result JSON to write")
     r.add_argument("--plot", help="trajectory figure to write (PNG, PDF, SVG)")
     r.add_argument("--gif", help="animated GIF of the run to write")
@@ -511,8 +516,12 @@ def cmd_run(args) -> int:
         solver = {"solver": args.qp_solver}
     _check_outputs(files=[args.out, args.gif], figures=[args.plot])
     if is_world(args.scenario):
+        if args.obstacles == "lidar":  # checked before any work
+            raise UsageError("--obstacles lidar: not yet available on IR-SIM worlds")
         return _run_world(args, MPCSettings(**solver))
     scenario = _load_scenario(args.scenario)
+    extra: dict = {}
+    runner = _perceiving(extra) if args.obstacles == "lidar" else run_scenario
     if not scenario.system.has_dynamics:  # the closed loop simulates it: refuse before any work
         raise UsageError(f"system {scenario.system.name!r} has no known equations: it runs on a plant "
                          f"that simulates or drives it (Python API: run_scenario(..., plant=...))")
@@ -522,8 +531,8 @@ def cmd_run(args) -> int:
         if args.aci is not None or args.horizon_wise:
             raise UsageError(f"--aci and --horizon-wise adapt a model's margin; --controller "
                              f"{args.controller} uses no model")
-        return _finish_run(args, scenario, run_scenario(scenario, None, args.controller,
-                                                        seed=args.seed, progress=True))
+        return _finish_run(args, scenario, runner(scenario, None, args.controller,
+                                                  seed=args.seed, progress=True), extra)
     model, calibrator = _model_for(scenario, args, None if args.horizon_wise else args.confidence)
     delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
     online = None
@@ -534,17 +543,56 @@ def cmd_run(args) -> int:
         if not (args.aci > 0 and np.isfinite(args.aci)):
             raise UsageError(f"--aci: the step size must be a number > 0, got {args.aci}")
         online = AdaptiveConformal(alpha=1.0 - args.confidence, gamma=args.aci).fit(calibrator.one_step.scores_)
-    res = run_scenario(scenario, model, args.controller, delta=delta, confidence=args.confidence,
-                       seed=args.seed, progress=True, online=online,
-                       settings=MPCSettings(compile=args.compile, **solver))
-    return _finish_run(args, scenario, res)
+    res = runner(scenario, model, args.controller, delta=delta, confidence=args.confidence,
+                 seed=args.seed, progress=True, online=online,
+                 settings=MPCSettings(compile=args.compile, **solver))
+    return _finish_run(args, scenario, res, extra)
 
 
-def _finish_run(args, scenario, res) -> int:
-    """The summary line of a run on a scenario and its --out, --plot and --gif files."""
+# -- --obstacles lidar: the controller given what a lidar perceives -------------------------------
+#: the MPC's slots per kind for perceived obstacles (the nearest fill them every step)
+LIDAR_SLOTS = {"polygon": 8, "wall": 4}
+
+
+def _perceiving(extra: dict):
+    """``run_scenario`` with the obstacles a lidar perceives (``kcpmpc.perception.LidarPlant`` on
+    the scenario's plant, its ``"lidar"`` block or ``Lidar()``'s defaults): the controller is
+    built without obstacles, with slots for the perceived kinds (``LIDAR_SLOTS``, the outlines'
+    sizes from ``ShapeSettings``), and collisions are judged on the true obstacles at each step's
+    time. ``extra`` receives the result file's perception fields."""
+    import dataclasses
+    from ..control import MPCSettings, run_scenario
+    from ..perception import LidarPlant, Perception
+    from ..world import Lidar, SystemPlant, merge_slots
+
+    def run(scenario, model, controller, settings=None, **kw):
+        perception = Perception()
+        sizes = {"polygon": perception.shapes.max_vertices, "wall": perception.shapes.max_segments}
+        settings = settings or MPCSettings()
+        settings = dataclasses.replace(settings, min_slots=merge_slots(
+            settings.min_slots, {k: (n, sizes[k]) for k, n in LIDAR_SLOTS.items()}))
+        lidar = scenario.lidar or Lidar()
+        plant = LidarPlant(SystemPlant.from_scenario(scenario), scenario.system, lidar, perception)
+        res = run_scenario(dataclasses.replace(scenario, obstacles=[]), model, controller,
+                           settings=settings, plant=plant, **kw)
+        k = np.arange(len(res.trajectory))
+        truth = np.asarray(scenario.obstacle_set.min_signed_distance(
+            scenario.system.position(res.trajectory), t=scenario.dt * k, radius=scenario.agent_radius))
+        collisions = (truth[1:] < 0) | (res.workspace_clearance[1:] < 0)
+        ms = np.asarray(plant.perception_ms)
+        extra.update(obstacle_source="lidar", lidar=lidar.to_dict(), tracks_per_step=plant.track_counts,
+                     perception_ms={"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95))})
+        return dataclasses.replace(res, clearance=truth, min_clearance=float(truth.min()),
+                                   collision_steps=int(collisions.sum()))
+    return run
+
+
+def _finish_run(args, scenario, res, extra: Optional[dict] = None) -> int:
+    """The summary line of a run on a scenario and its --out, --plot and --gif files (``extra``:
+    more fields of the result file)."""
     _print_table([_summary_row(res)])
     if args.out:
-        _write_json(args.out, res.to_dict())
+        _write_json(args.out, {**res.to_dict(), **(extra or {})})
     if args.plot:
         from .plotting import plot_trajectory
         _save_figure(plot_trajectory(scenario, res), args.plot)

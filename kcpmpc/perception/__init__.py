@@ -4,6 +4,7 @@ from .segmentation import Breakpoints, Segments, segment
 from .convex import Perceived, ShapeSettings, scan_obstacles
 from .tracking import Track, Tracker, TrackerSettings, cv_predict, cv_update
 from .scene import Perception
+from .plant import LidarPlant
 
 __all__ = ["Breakpoints", "Segments", "segment", "Perceived", "ShapeSettings", "scan_obstacles",
-           "Track", "Tracker", "TrackerSettings", "cv_predict", "cv_update", "Perception"]
+           "Track", "Tracker", "TrackerSettings", "cv_predict", "cv_update", "Perception", "LidarPlant"]

@@ -1,6 +1,6 @@
 """What the robot moves in: systems, obstacle kinds, scenarios and plants.
 
-Modules: systems, obstacles, scenario, plant.
+Modules: systems, obstacles, lidar, scenario, plant.
 """
 from .systems import (ENTRY_POINT_GROUP, KinematicBicycle, System, Unicycle, UnknownDynamicsError, layout_mismatch,
                       make_system, register_system, steering_radius, system_class, system_from_description,
@@ -9,6 +9,7 @@ from .obstacles import (Circle, INERT_AT, KindGroup, OBSTACLE_ENTRY_POINTS, Obst
                         Polygon, Slots, Wall, Workspace, check_slots, is_registered, merge_slots,
                         min_signed_distance, obstacle_from_dict, obstacle_kind, obstacle_kind_names,
                         register_obstacle_kind, travel, unregister_obstacle_kind)
+from .lidar import (Lidar, RING_POINTS)
 from .scenario import (DENSE_LAYOUTS, Disturbance, Scenario, ScenarioError, dense_scenario, example_path,
                        list_examples, load_scenario, parse_scenario, random_scenario)
 from .plant import (SystemPlant, snapshot)
@@ -19,6 +20,6 @@ __all__ = ['ENTRY_POINT_GROUP', 'KinematicBicycle', 'System', 'Unicycle', 'Unkno
            'OBSTACLE_ENTRY_POINTS', 'Obstacle', 'ObstacleKind', 'ObstacleSet', 'Polygon', 'Slots', 'Wall',
            'Workspace', 'check_slots', 'is_registered', 'merge_slots', 'min_signed_distance',
            'obstacle_from_dict', 'obstacle_kind', 'obstacle_kind_names', 'register_obstacle_kind', 'travel',
-           'unregister_obstacle_kind', 'DENSE_LAYOUTS', 'Disturbance', 'Scenario', 'ScenarioError',
+           'unregister_obstacle_kind', 'Lidar', 'RING_POINTS', 'DENSE_LAYOUTS', 'Disturbance', 'Scenario', 'ScenarioError',
            'dense_scenario', 'example_path', 'list_examples', 'load_scenario', 'parse_scenario',
            'random_scenario', 'SystemPlant', 'snapshot']

@@ -28,6 +28,7 @@ import numpy as np
 from kcpmpc.core.jsonsafe import loads, value_depth
 from kcpmpc.world.obstacles import Obstacle, ObstacleSet, Workspace, obstacle_from_dict
 from kcpmpc.world.systems import System, make_system, system_class, system_names
+from kcpmpc.world.lidar import Lidar
 from kcpmpc.core.validation import check_number, check_points, check_vector, show
 
 __all__ = ["Scenario", "Disturbance", "ScenarioError", "parse_scenario", "load_scenario",
@@ -36,7 +37,7 @@ __all__ = ["Scenario", "Disturbance", "ScenarioError", "parse_scenario", "load_s
 EXAMPLES_DIR = Path(__file__).resolve().parents[1] / "examples"
 
 _TOP_KEYS = ("name", "system", "start", "targets", "tolerance", "max_steps", "agent_radius",
-             "input_bounds", "workspace", "disturbance", "obstacles")
+             "input_bounds", "workspace", "disturbance", "obstacles", "lidar")
 _REQUIRED = ("system", "start", "targets")
 
 # limits, each refused with one line before any other work (docs/scenario-format.md, "Limits")
@@ -93,6 +94,7 @@ class Scenario:
     disturbance: Disturbance | None = None
     obstacles: List[Obstacle] = field(default_factory=list)
     source: str | None = None
+    lidar: Lidar | None = None  # the robot's simulated lidar ("lidar" block), for --obstacles lidar
 
     def __post_init__(self):
         if self.disturbance is None:
@@ -124,6 +126,8 @@ class Scenario:
         if self.disturbance is not None and self.disturbance.active:
             out["disturbance"] = self.disturbance.to_dict()
         out["obstacles"] = [ob.to_dict() for ob in self.obstacles]
+        if self.lidar is not None:
+            out["lidar"] = self.lidar.to_dict()
         return out
 
     def __eq__(self, other) -> bool:
@@ -308,6 +312,13 @@ def _parse(data, source) -> Scenario:
         except ValueError as exc:
             raise _nested(f"obstacles[{i}]", exc) from None
 
+    lidar = None
+    if "lidar" in data:
+        try:
+            lidar = Lidar.from_dict(data["lidar"])
+        except ValueError as exc:
+            raise ScenarioError(str(exc)) from None
+
     position = system.position(start)
     for i, ob in enumerate(obstacles):
         clearance = ob.signed_distance(position, 0.0, agent_radius)
@@ -321,7 +332,7 @@ def _parse(data, source) -> Scenario:
     return Scenario(name=name, system=system, system_spec=spec, start=start, targets=targets,
                     tolerance=tolerance, max_steps=int(max_steps), agent_radius=agent_radius,
                     input_bounds=input_bounds, workspace=workspace, disturbance=disturbance,
-                    obstacles=obstacles, source=source)
+                    obstacles=obstacles, source=source, lidar=lidar)
 
 
 # -- files ----------------------------------------------------------------------------------------

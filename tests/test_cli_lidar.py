@@ -1,0 +1,34 @@
+"""``kcpmpc run SCENARIO --obstacles lidar``: the controller given only what the lidar perceives,
+collisions judged on the true obstacles, the perception fields in the result file."""
+import json
+
+import numpy as np
+import pytest
+
+from kcpmpc.app.cli import main
+from kcpmpc.world import load_scenario, example_path
+
+
+@pytest.fixture(scope="module")
+def lidar_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("lidar") / "run.json"
+    assert main(["run", "single_obstacle", "--controller", "cbf", "--obstacles", "lidar",
+                 "--out", str(out)]) == 0
+    return json.loads(out.read_text())
+
+
+def test_a_lidar_run_records_its_perception_and_is_judged_on_the_truth(lidar_run):
+    d = lidar_run
+    assert d["obstacle_source"] == "lidar" and d["lidar"]["beams"] == 360
+    assert len(d["tracks_per_step"]) == d["steps"] + 1 and max(d["tracks_per_step"]) >= 1
+    assert d["perception_ms"]["p95"] >= d["perception_ms"]["median"] > 0
+    assert d["collision_steps"] == 0
+    scenario = load_scenario(example_path("single_obstacle"))
+    truth = scenario.obstacles[0].signed_distance(np.array(d["trajectory"])[:, :2], 0.0, scenario.agent_radius)
+    assert d["min_clearance"] == pytest.approx(float(truth.min()))
+
+
+def test_lidar_on_an_irsim_world_is_refused_before_any_work(capsys):
+    from kcpmpc.integrations import world_path
+    assert main(["run", str(world_path("diff_static")), "--obstacles", "lidar"]) == 2
+    assert "--obstacles lidar: not yet available on IR-SIM worlds" in capsys.readouterr().err
