@@ -28,7 +28,3 @@ def test_a_lidar_run_records_its_perception_and_is_judged_on_the_truth(lidar_run
     assert d["min_clearance"] == pytest.approx(float(truth.min()))
 
 
-def test_lidar_on_an_irsim_world_is_refused_before_any_work(capsys):
-    from kcpmpc.integrations import world_path
-    assert main(["run", str(world_path("diff_static")), "--obstacles", "lidar"]) == 2
-    assert "--obstacles lidar: not yet available on IR-SIM worlds" in capsys.readouterr().err

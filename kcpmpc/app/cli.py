@@ -477,6 +477,8 @@ def _run_world(args, settings) -> int:
     if args.aci is not None or args.compile:
         raise UsageError("--aci and --compile are not available on IR-SIM worlds")
     world = load_world(world_path(args.scenario))
+    if args.obstacles == "lidar":  # checked before any work
+        world.check_lidar()
     model, delta = None, 0.0
     if controller_needs_model(args.controller):
         model, calibration = (model_from_file(args.model, world) if args.model else
@@ -485,10 +487,14 @@ def _run_world(args, settings) -> int:
         _set_guarantee(calibration, _guarantee(args))
         delta = margin_for(calibration, args.confidence, horizon_wise=args.horizon_wise)
     res, plant = run_world(world, args.controller, model, delta=delta, confidence=args.confidence,
-                           seed=args.seed, settings=settings, progress=True, return_plant=True)
+                           seed=args.seed, settings=settings, progress=True, return_plant=True,
+                           obstacles=args.obstacles)
     _print_table([_summary_row(res)])
+    record = {}
+    if args.obstacles == "lidar":  # the LidarPlant round IR-SIM's
+        record, plant = plant.record(), plant.plant
     if args.out:
-        _write_json(args.out, result_dict(res, world))
+        _write_json(args.out, {**result_dict(res, world), **record})
     if args.plot or args.gif:
         import dataclasses
         scenario = dataclasses.replace(world.scenario, obstacles=replayed_obstacles(plant))
@@ -516,8 +522,6 @@ def cmd_run(args) -> int:
         solver = {"solver": args.qp_solver}
     _check_outputs(files=[args.out, args.gif], figures=[args.plot])
     if is_world(args.scenario):
-        if args.obstacles == "lidar":  # checked before any work
-            raise UsageError("--obstacles lidar: not yet available on IR-SIM worlds")
         return _run_world(args, MPCSettings(**solver))
     scenario = _load_scenario(args.scenario)
     extra: dict = {}
@@ -550,16 +554,12 @@ def cmd_run(args) -> int:
 
 
 # -- --obstacles lidar: the controller given what a lidar perceives -------------------------------
-#: the MPC's slots per kind for perceived obstacles (the nearest fill them every step)
-LIDAR_SLOTS = {"polygon": 8, "wall": 4}
-
-
 def _perceiving(extra: dict):
     """``run_scenario`` with the obstacles a lidar perceives (``kcpmpc.perception.LidarPlant`` on
     the scenario's plant, its ``"lidar"`` block or ``Lidar()``'s defaults): the controller is
-    built without obstacles, with slots for the perceived kinds (``LIDAR_SLOTS``, the outlines'
-    sizes from ``ShapeSettings``), and collisions are judged on the true obstacles at each step's
-    time. ``extra`` receives the result file's perception fields."""
+    built without obstacles, with slots for the perceived kinds (``ShapeSettings.slots``), and
+    collisions are judged on the true obstacles at each step's time. ``extra`` receives the
+    result file's perception fields (``LidarPlant.record``)."""
     import dataclasses
     from ..control import MPCSettings, run_scenario
     from ..perception import LidarPlant, Perception
@@ -567,10 +567,9 @@ def _perceiving(extra: dict):
 
     def run(scenario, model, controller, settings=None, **kw):
         perception = Perception()
-        sizes = {"polygon": perception.shapes.max_vertices, "wall": perception.shapes.max_segments}
         settings = settings or MPCSettings()
-        settings = dataclasses.replace(settings, min_slots=merge_slots(
-            settings.min_slots, {k: (n, sizes[k]) for k, n in LIDAR_SLOTS.items()}))
+        settings = dataclasses.replace(settings, min_slots=merge_slots(settings.min_slots,
+                                                                       perception.shapes.slots))
         lidar = scenario.lidar or Lidar()
         plant = LidarPlant(SystemPlant.from_scenario(scenario), scenario.system, lidar, perception)
         res = run_scenario(dataclasses.replace(scenario, obstacles=[]), model, controller,
@@ -579,9 +578,7 @@ def _perceiving(extra: dict):
         truth = np.asarray(scenario.obstacle_set.min_signed_distance(
             scenario.system.position(res.trajectory), t=scenario.dt * k, radius=scenario.agent_radius))
         collisions = (truth[1:] < 0) | (res.workspace_clearance[1:] < 0)
-        ms = np.asarray(plant.perception_ms)
-        extra.update(obstacle_source="lidar", lidar=lidar.to_dict(), tracks_per_step=plant.track_counts,
-                     perception_ms={"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95))})
+        extra.update(plant.record())
         return dataclasses.replace(res, clearance=truth, min_clearance=float(truth.min()),
                                    collision_steps=int(collisions.sum()))
     return run

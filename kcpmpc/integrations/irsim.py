@@ -39,7 +39,7 @@ import numpy as np
 from ..models import RandomInputs, Trajectories, record_episode
 from ..world import (Circle, Obstacle, Polygon, Wall, Workspace, min_signed_distance, Scenario, System,
                      steering_radius)
-from ..core import check_number
+from ..core import LaserScan, check_number
 
 __all__ = ["IRSimError", "require_irsim", "IRSimSystem", "irsim_system", "IRSimWorld", "load_world",
            "world_from_dict", "list_worlds", "is_world", "world_path", "IRSimPlant", "record_data", "random_world_spec", "replayed_obstacles",
@@ -188,6 +188,7 @@ class IRSimWorld:
     robot_spec: dict = field(default_factory=dict)
     wheelbase: float = 0.0         # a car's (IR-SIM's kinematics parameter; the CBF peer uses it)
     max_speed: float = 1.0         # IR-SIM's top speed of the robot (omni: the diagonal's)
+    lidar_beams: int = 0           # the beams of the robot's lidar2d (0: it has none)
 
     @property
     def dt(self) -> float:
@@ -210,6 +211,14 @@ class IRSimWorld:
                         tolerance=self.tolerance, max_steps=self.max_steps,
                         agent_radius=self.radius, workspace=self.workspace,
                         obstacles=list(self.obstacles), source=str(self.path))
+
+    def check_lidar(self) -> None:
+        """Refuse (one line) a world whose robot has no lidar2d of two or more beams, the
+        sensor ``--obstacles lidar`` drives from."""
+        if self.lidar_beams < 2:
+            have = "none" if self.lidar_beams == 0 else f"one of {self.lidar_beams} beam"
+            raise IRSimError(f"{self.path}: robot: --obstacles lidar needs a lidar2d sensor of 2 or "
+                             f"more beams in the robot's sensors, the world has {have}")
 
     def robot_key(self) -> dict:
         """What a model learned for this world's robot depends on (the cache key's part): the
@@ -380,7 +389,13 @@ def load_world(path) -> IRSimWorld:
                       workspace=ws, obstacles=obstacles, max_steps=int(max_steps),
                       irsim_version=irsim.__version__, robot_spec=robot_spec,
                       wheelbase=wheelbase,
-                      max_speed=speed)
+                      max_speed=speed, lidar_beams=_lidar_beams(robot))
+
+
+def _lidar_beams(robot) -> int:
+    """The beams of the robot's lidar2d (IR-SIM's ``robot.lidar``), 0 without one."""
+    lidar = getattr(robot, "lidar", None)
+    return 0 if lidar is None else int(lidar.number)
 
 
 _TMP: Optional[tempfile.TemporaryDirectory] = None
@@ -500,6 +515,18 @@ class IRSimPlant:
 
     def collided(self) -> bool:
         return bool(self.robot.collision)
+
+    def scan(self) -> LaserScan:
+        """The robot's lidar2d scan now (IR-SIM's ``get_lidar_scan``, ROS fields) as a
+        ``LaserScan`` at the sensor's pose; a beam that hit nothing reads ``range_max``, which
+        the scan counts as no return. The noise is IR-SIM's ``std`` when its ``noise`` is on."""
+        self.world.check_lidar()
+        lidar = self.robot.lidar
+        d = self.robot.get_lidar_scan()
+        pose = np.asarray(lidar.lidar_origin, dtype=float).ravel()[:3]
+        return LaserScan(float(d["angle_min"]), float(d["angle_increment"]), np.asarray(d["ranges"], float),
+                         float(d["range_min"]), float(d["range_max"]), pose, t=self.t,
+                         noise_std=float(lidar.std) if lidar.noise else 0.0)
 
     def arrived(self) -> bool:
         """IR-SIM's own arrival flag (its last goal reached)."""

@@ -36,7 +36,8 @@ from .irsim import IRSimPlant, IRSimWorld, random_world_spec, record_data, world
 from ..models.lifting import LIFT_NAMES, fit_model, load_model
 from ..core import ControlStep, Controller, Model, Observation, check_model_fits
 from ..planning import ReferenceGenerator
-from ..world import Scenario
+from ..world import Scenario, merge_slots
+from ..perception import LidarPlant, Perception
 
 __all__ = ["PEERS", "ALL_CONTROLLERS", "IRSimBehaviour", "peer_applies", "world_controller",
            "world_model", "model_from_file", "calibrate_world", "calibration_worlds", "run_world",
@@ -268,7 +269,7 @@ def _judged(res: RunResult, plant: IRSimPlant) -> RunResult:
 def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
               confidence: float = 0.0, seed: int = 0, max_steps: Optional[int] = None,
               settings: Optional[MPCSettings] = None, progress: bool = False,
-              return_plant: bool = False):
+              return_plant: bool = False, obstacles: str = "truth"):
     """Run one controller on one IR-SIM world (``ALL_CONTROLLERS``) from IR-SIM seed ``seed``;
     the result is judged by IR-SIM (see the module docstring). kcpmpc's controllers need the
     ``model`` and the margin ``delta``; their reference looks ``LOOKAHEAD_S`` seconds of the
@@ -278,17 +279,33 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
     before it gets there. Measured with the MPC's 1 s: the shipped acker world and three random
     acker worlds 4 of 4 clean with the sweep, 2 of 4 without; ``omni_moving`` 10.8 s instead of
     15.7 s (without it the robot waited beside a dasher); four random omni and three diff worlds
-    unchanged within 1.6 s). With ``return_plant`` returns (result, plant)."""
+    unchanged within 1.6 s). With ``return_plant`` returns (result, plant).
+
+    ``obstacles="lidar"``: the controller is given only what the robot's lidar2d perceives
+    (``kcpmpc.perception.LidarPlant`` on the IR-SIM plant, built without obstacles and with slots
+    for the perceived kinds); IR-SIM still judges with its ground truth; the plant returned is
+    then the ``LidarPlant`` (its ``plant`` the IR-SIM one, its ``record()`` the perception's)."""
     if controller not in ALL_CONTROLLERS and controller not in controller_names():
         raise ValueError(f"unknown controller {controller!r}; known: {', '.join(ALL_CONTROLLERS)}")
-    ctrl = world_controller(world, controller, model, delta, settings)
+    if obstacles not in ("truth", "lidar"):
+        raise ValueError(f"obstacles: must be 'truth' or 'lidar', got {obstacles!r}")
     plant = IRSimPlant(world)
-    res = run(ctrl, plant, world.scenario, seed=seed,
+    loop_plant: Any = plant
+    if obstacles == "lidar":
+        world.check_lidar()
+        perception = Perception()
+        settings = settings or MPCSettings()
+        settings = dataclasses.replace(settings, min_slots=merge_slots(settings.min_slots,
+                                                                       perception.shapes.slots))
+        loop_plant = LidarPlant(plant, world.system, None, perception)
+        world = dataclasses.replace(world, obstacles=[])
+    ctrl = world_controller(world, controller, model, delta, settings)
+    res = run(ctrl, loop_plant, world.scenario, seed=seed,
               max_steps=world.max_steps if max_steps is None else int(max_steps),
               predictor=None if model is None else model.predict, progress=progress,
               name=controller, confidence=confidence)
     res = _judged(res, plant)
-    return (res, plant) if return_plant else res
+    return (res, loop_plant) if return_plant else res
 
 
 def result_dict(res: RunResult, world: IRSimWorld) -> dict:

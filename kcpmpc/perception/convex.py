@@ -32,7 +32,7 @@ import numpy as np
 import shapely
 
 from ..core import LaserScan, check_number
-from ..world import Circle, Obstacle, Polygon, Wall
+from ..world import Circle, Obstacle, Polygon, Slots, Wall
 from .segmentation import Breakpoints, Segments, segment
 
 __all__ = ["ShapeSettings", "Perceived", "scan_obstacles"]
@@ -40,7 +40,8 @@ __all__ = ["ShapeSettings", "Perceived", "scan_obstacles"]
 
 @dataclass(frozen=True)
 class ShapeSettings:
-    """How clusters become obstacles (see the module). Lengths in metres: ``object_size`` (a
+    """How clusters become obstacles (see the module), and the MPC's slots for them (``slots``:
+    ``polygon_slots``, ``wall_slots``). Lengths in metres: ``object_size`` (a
     cluster spanning more is a wall), ``depth`` (an object's assumed depth behind what is seen),
     ``tolerance`` / ``wall_tolerance`` (outline simplification), ``circle_below`` (0: never a
     circle); counts ``max_vertices`` (the MPC's polygon slot size), ``max_segments`` (its wall
@@ -56,6 +57,8 @@ class ShapeSettings:
     max_segments: int = 4
     sigmas: float = 3.0
     segmentation: Breakpoints = field(default_factory=Breakpoints)
+    polygon_slots: int = 8
+    wall_slots: int = 4
 
     def __post_init__(self):
         check_number("perception.object_size", self.object_size, greater_than=0.0)
@@ -66,8 +69,18 @@ class ShapeSettings:
         check_number("perception.max_vertices", self.max_vertices, integer=True, at_least=4)
         check_number("perception.max_segments", self.max_segments, integer=True, at_least=1)
         check_number("perception.sigmas", self.sigmas, at_least=0.0)
+        check_number("perception.polygon_slots", self.polygon_slots, integer=True, at_least=1)
+        check_number("perception.wall_slots", self.wall_slots, integer=True, at_least=1)
         if not isinstance(self.segmentation, Breakpoints):
             raise ValueError(f"perception.segmentation: must be a Breakpoints, got {self.segmentation!r}")
+
+    @property
+    def slots(self) -> Slots:
+        """The MPC's slots for what these settings perceive (``MPCSettings.min_slots``): the
+        nearest ``polygon_slots`` polygons of ``max_vertices`` and ``wall_slots`` walls of
+        ``max_segments`` (and circles of ``polygon_slots`` when ``circle_below`` makes any)."""
+        out = {"polygon": (self.polygon_slots, self.max_vertices), "wall": (self.wall_slots, self.max_segments)}
+        return {**out, "circle": (self.polygon_slots, 0)} if self.circle_below > 0 else out
 
     def inflation(self, scan: LaserScan) -> float:
         """The grow of every outline: ``sigmas`` times the scan's range noise [m]."""

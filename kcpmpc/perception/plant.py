@@ -77,3 +77,12 @@ class LidarPlant:
 
     def collided(self) -> bool:
         return bool(self.plant.collided())
+
+    def record(self) -> dict:
+        """The result file's perception fields: ``obstacle_source`` "lidar", the simulated
+        lidar's block (null for the plant's own), the tracks after every scan and the
+        perception time per scan [ms] (median, p95)."""
+        ms = np.asarray(self.perception_ms if self.perception_ms else [0.0])
+        return {"obstacle_source": "lidar", "lidar": None if self.lidar is None else self.lidar.to_dict(),
+                "tracks_per_step": list(self.track_counts),
+                "perception_ms": {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95))}}
