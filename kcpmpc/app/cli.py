@@ -555,32 +555,14 @@ def cmd_run(args) -> int:
 
 # -- --obstacles lidar: the controller given what a lidar perceives -------------------------------
 def _perceiving(extra: dict):
-    """``run_scenario`` with the obstacles a lidar perceives (``kcpmpc.perception.LidarPlant`` on
-    the scenario's plant, its ``"lidar"`` block or ``Lidar()``'s defaults): the controller is
-    built without obstacles, with slots for the perceived kinds (``ShapeSettings.slots``), and
-    collisions are judged on the true obstacles at each step's time. ``extra`` receives the
-    result file's perception fields (``LidarPlant.record``)."""
-    import dataclasses
-    from ..control import MPCSettings, run_scenario
-    from ..perception import LidarPlant, Perception
-    from ..world import Lidar, SystemPlant, merge_slots
+    """``run_scenario``'s signature on ``kcpmpc.control.run_perceived`` (the obstacles a lidar
+    perceives, collisions judged on the truth); ``extra`` receives the perception fields."""
+    from ..control import run_perceived
 
-    def run(scenario, model, controller, settings=None, **kw):
-        perception = Perception()
-        settings = settings or MPCSettings()
-        settings = dataclasses.replace(settings, min_slots=merge_slots(settings.min_slots,
-                                                                       perception.shapes.slots))
-        lidar = scenario.lidar or Lidar()
-        plant = LidarPlant(SystemPlant.from_scenario(scenario), scenario.system, lidar, perception)
-        res = run_scenario(dataclasses.replace(scenario, obstacles=[]), model, controller,
-                           settings=settings, plant=plant, **kw)
-        k = np.arange(len(res.trajectory))
-        truth = np.asarray(scenario.obstacle_set.min_signed_distance(
-            scenario.system.position(res.trajectory), t=scenario.dt * k, radius=scenario.agent_radius))
-        collisions = (truth[1:] < 0) | (res.workspace_clearance[1:] < 0)
-        extra.update(plant.record())
-        return dataclasses.replace(res, clearance=truth, min_clearance=float(truth.min()),
-                                   collision_steps=int(collisions.sum()))
+    def run(scenario, model, controller, **kw):
+        res, record = run_perceived(scenario, model, controller, **kw)
+        extra.update(record)
+        return res
     return run
 
 
