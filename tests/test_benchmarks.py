@@ -195,6 +195,19 @@ def test_scale(tmp_path, model_cache):
     assert 0 < row["step_median_ms"] <= row["step_p95_ms"] <= row["step_max_ms"]
 
 
+def test_perception(tmp_path, model_cache):
+    data, stdout = _run("perception", tmp_path, model_cache)
+    assert data["benchmark"] == "perception" and data["quick"] is True
+    p = data["perception"]
+    assert p["beams"] == 360 and p["scans"] == sum(len(e["perception_ms"]) for e in data["episodes"])
+    assert 0 < p["median_ms"] <= p["p95_ms"] and 0 < p["cpu_median_ms"] <= p["cpu_p95_ms"]
+    for name in ("truth", "lidar"):
+        _prob(data["closed_loop"][name]["reached"])
+    for r in data["runs"]:  # the lidar's run judged on the truth, as the truth's
+        assert r["lidar"]["collision_steps"] >= 0 and r["lidar"]["tracks_max"] >= 1
+    assert "perception: " in stdout and "lidar" in stdout
+
+
 def test_bad_argument_exits_2(tmp_path):
     proc = subprocess.run([sys.executable, str(BENCH / "lifts.py"), "--jobs", "many"],
                           capture_output=True, text=True, timeout=60)

@@ -22,7 +22,7 @@ pytest.importorskip("ipykernel")
 NOTEBOOK_DIR = Path(__file__).resolve().parents[1] / "notebooks"
 NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
 EXPECTED = ["01_learning_the_lift", "02_conformal_calibration", "03_safe_navigation", "04_timing",
-            "05_your_own_robot"]
+            "05_your_own_robot", "06_from_scan_to_action"]
 KERNEL = "python3"
 CELL_TIMEOUT = 300  # seconds per cell
 

@@ -1,0 +1,157 @@
+"""From scan to action: perception time per scan, and runs from the lidar beside runs from the truth.
+
+Part 1, perception time: on random worlds (``kcpmpc.world.scenario.random_scenario``, the
+unicycle's, with a wall across each), a simulated 360-beam lidar (``kcpmpc.world.Lidar()``'s
+defaults: 8 m, 1 cm noise) scans from ``SCANS`` poses along the straight line from the start to
+the target, and ``kcpmpc.perception.Perception`` turns each scan into tracked convex obstacles:
+the wall time of each ``update`` (segmentation, outlines, tracking), its median and p95 over all
+scans, on one process, and the CPU time of the calling thread (``time.thread_time``: what the
+update costs when the process is not waiting for a core; the machine's load average is recorded
+beside both).
+
+Part 2, closed loop: on random tasks of the benchmark set (``kcpmpc.app.experiments``), the
+deployment controller (reference generator + QP, the default bilinear model, the margin at
+confidence 0.98) given the true obstacles (``run_scenario``) and given only what the lidar
+perceives (``kcpmpc.control.run_perceived``; collisions judged on the truth): reached, collision
+steps, minimum clearance, time to goal, control step and perception ms.
+
+Full: 20 perception worlds, 20 tasks. ``--quick``: 3 worlds, 2 tasks of at most 150 steps.
+The figure: one scan of the first world, its clusters and the convex obstacles perceived.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+import numpy as np
+
+from kcpmpc.app import experiments as C
+
+SCANS = 40
+CONFIDENCE = 0.98
+
+
+def perception_world(seed: int, index: int):
+    """A random task with a 4 m wall beside its path, 1.5 m off (a straight run the scan makes
+    a wall of)."""
+    from kcpmpc.world import Wall, random_scenario
+
+    rng = np.random.default_rng([seed, 104729, index])
+    s = random_scenario(rng, system="unicycle")
+    mid = 0.5 * (s.start_position + s.targets[-1])
+    along = s.targets[-1] - s.start_position
+    along = along / max(np.linalg.norm(along), 1e-9)
+    side = mid + 1.5 * np.array([-along[1], along[0]])
+    s.obstacles.append(Wall([side - 2.0 * along, side + 2.0 * along], 0.1))
+    return s
+
+
+def time_perception(seed: int, index: int) -> dict:
+    from kcpmpc.perception import Perception
+    from kcpmpc.world import Lidar, snapshot
+
+    s = perception_world(seed, index)
+    lidar, perception = Lidar(), Perception()
+    rng = np.random.default_rng([seed, index])
+    ms, cpu_ms, tracks = [], [], []
+    for k, a in enumerate(np.linspace(0.0, 1.0, SCANS)):
+        p = (1 - a) * s.start_position + a * s.targets[-1]
+        heading = float(np.arctan2(*(s.targets[-1] - s.start_position)[::-1]))
+        t = k * s.dt
+        scan = lidar.scan([snapshot(o, t) for o in s.obstacles], [*p, heading], t, rng)
+        cpu = time.thread_time()
+        perception.update(scan)
+        cpu_ms.append(1e3 * (time.thread_time() - cpu))
+        ms.append(perception.elapsed_ms)
+        tracks.append(len(perception.tracks))
+    return {"world": index, "obstacles": len(s.obstacles), "perception_ms": ms, "cpu_ms": cpu_ms,
+            "tracks": tracks}
+
+
+def closed_loop(spec: tuple, seed: int, max_steps) -> dict:
+    from kcpmpc.control import run_perceived, run_scenario
+    from kcpmpc.pipeline import margin_for
+
+    C.quiet_logs()
+    scenario = C.build_scenario(spec)
+    model, cal = C.model_for(scenario, confidence=CONFIDENCE)
+    delta = margin_for(cal, CONFIDENCE)
+    out = {"scenario": scenario.name}
+    truth = run_scenario(scenario, model, "rg", delta=delta, confidence=CONFIDENCE, seed=seed,
+                         max_steps=max_steps)
+    lidar, record = run_perceived(scenario, model, "rg", delta=delta, confidence=CONFIDENCE,
+                                  seed=seed, max_steps=max_steps)
+    for name, res in (("truth", truth), ("lidar", lidar)):
+        d = res.to_dict()
+        out[name] = {k: d[k] for k in ("reached_all", "collision_steps", "min_clearance", "time_s")}
+        out[name]["step_ms"] = d["step_ms"]["median"]
+    out["lidar"]["perception_ms"] = record["perception_ms"]["median"]
+    out["lidar"]["tracks_max"] = max(record["tracks_per_step"])
+    return out
+
+
+def figure(seed: int, path: str) -> None:
+    import matplotlib.pyplot as plt
+
+    from kcpmpc.perception import scan_obstacles
+    from kcpmpc.world import Lidar
+
+    s = perception_world(seed, 0)
+    scan = Lidar().scan(s.obstacles, [*s.start_position, 0.0], 0.0, np.random.default_rng(seed))
+    seen = scan_obstacles(scan)
+    fig, ax = plt.subplots(figsize=(6, 6))
+    for ob in s.obstacles:
+        ax.add_patch(ob.patch(0.0, facecolor="0.85", edgecolor="0.5"))
+    seg = seen.segments
+    ax.scatter(*seg.points.T, c=seg.labels, cmap="tab20", s=6, zorder=3)
+    for ob in seen.obstacles:
+        ax.add_patch(ob.patch(0.0, fill=False, edgecolor="tab:red", lw=1.2, zorder=4))
+    ax.plot(*s.start_position, "k^")
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    ax.set_title("a 360-beam scan: clusters (colours), the convex obstacles perceived (red)")
+    C.save_figure(fig, path)
+
+
+def main(argv=None) -> int:
+    args = C.finish_args(C.parser("perception", __doc__), argv)
+    C.quiet_logs()
+    n_worlds, n_tasks = (3, 2) if args.quick else (20, 20)
+    timing = [time_perception(args.seed, i) for i in range(n_worlds)]
+    load = os.getloadavg()
+    ms = np.concatenate([t["perception_ms"] for t in timing])
+    cpu = np.concatenate([t["cpu_ms"] for t in timing])
+    specs = C.scenario_specs([], n_tasks, args.seed)
+    C.pretrain(specs, jobs=args.jobs, confidences=[CONFIDENCE])
+    runs = C.parallel_map(closed_loop, [(spec, args.seed, 150 if args.quick else None) for spec in specs],
+                          args.jobs, desc="truth vs lidar")
+    table = {}
+    for name in ("truth", "lidar"):
+        rows = [r[name] for r in runs]
+        table[name] = {"reached": C.rate(sum(r["reached_all"] for r in rows), len(rows)),
+                       "collision_steps": int(sum(r["collision_steps"] for r in rows)),
+                       "min_clearance": C.summary(r["min_clearance"] for r in rows),
+                       "time_s": C.summary(r["time_s"] for r in rows if r["reached_all"]),
+                       "step_ms_median": float(np.median([r["step_ms"] for r in rows]))}
+    table["lidar"]["perception_ms_median"] = float(np.median([r["lidar"]["perception_ms"] for r in runs]))
+    out = {"benchmark": "perception", "quick": bool(args.quick), "seed": args.seed,
+           "perception": {"scans": int(len(ms)), "beams": 360, "median_ms": float(np.median(ms)),
+                          "p95_ms": float(np.percentile(ms, 95)), "cpu_median_ms": float(np.median(cpu)),
+                          "cpu_p95_ms": float(np.percentile(cpu, 95)), "load_average": list(load),
+                          "cores": os.cpu_count()},
+           "closed_loop": table, "runs": runs, "episodes": timing}
+    print(f"perception: {len(ms)} scans of 360 beams, median {np.median(ms):.3f} ms, p95 "
+          f"{np.percentile(ms, 95):.3f} ms wall; its thread's CPU time median {np.median(cpu):.3f} ms "
+          f"(load average {load[0]:.1f} on {os.cpu_count()} cores)")
+    C.print_table([{"obstacles": k, "reached": f"{v['reached']['k']}/{v['reached']['n']}",
+                    "collisions": v["collision_steps"], "min_clear": v["min_clearance"]["min"],
+                    "step_ms": v["step_ms_median"]} for k, v in table.items()],
+                  ["obstacles", "reached", "collisions", "min_clear", "step_ms"])
+    C.write_json(args.json, out)
+    figure(args.seed, args.figure)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(C.script_main(main))
