@@ -53,12 +53,12 @@ class ShapeSettings:
     tolerance: float = 0.01
     wall_tolerance: float = 0.03
     circle_below: float = 0.0
-    max_vertices: int = 8
-    max_segments: int = 4
+    max_vertices: int = 6
+    max_segments: int = 3
     sigmas: float = 3.0
     segmentation: Breakpoints = field(default_factory=Breakpoints)
-    polygon_slots: int = 8
-    wall_slots: int = 4
+    polygon_slots: int = 6
+    wall_slots: int = 3
 
     def __post_init__(self):
         check_number("perception.object_size", self.object_size, greater_than=0.0)
