@@ -192,6 +192,11 @@ def _build_parser() -> _Parser:
     r.add_argument("--qp-solver", default=None, metavar="NAME",
                    help="the QP back-end of the rg and soft controllers (default: MPCSettings' "
                    "default; known: the names of kcpmpc.control.qp.qp_solver_names())")
+    r.add_argument("--obstacles", default="truth", choices=("truth", "lidar"),
+                   help="truth (default): the controller is given the obstacles as they are; "
+                   "lidar: only what the robot's lidar perceives (the scenario's \"lidar\" block, "
+                   "or its defaults), tracked as convex obstacles (kcpmpc.perception); collisions "
+                   "are judged on the true obstacles")
     r.add_argument("--out", help="result JSON to write")
     r.add_argument("--plot", help="trajectory figure to write (PNG, PDF, SVG)")
     r.add_argument("--gif", help="animated GIF of the run to write")
@@ -513,6 +518,9 @@ def _run_world(args, settings) -> int:
     if args.aci is not None or args.compile:
         raise UsageError("--aci and --compile are not available on IR-SIM worlds")
     world = load_world(world_path(args.scenario))
+    if args.obstacles == "lidar":  # checked before any work
+        world.check_lidar()
+        _no_forecast_with_lidar(args)
     forecaster = _obstacle_forecaster(args, world, settings.horizon)
     model, delta = None, 0.0
     if controller_needs_model(args.controller):
@@ -523,10 +531,13 @@ def _run_world(args, settings) -> int:
         delta = margin_for(calibration, args.confidence, horizon_wise=args.horizon_wise)
     res, plant = run_world(world, args.controller, model, delta=delta, confidence=args.confidence,
                            seed=args.seed, settings=settings, progress=True, return_plant=True,
-                           forecaster=forecaster)
+                           forecaster=forecaster, obstacles=args.obstacles)
     _print_table([_summary_row(res)])
+    record = {}
+    if args.obstacles == "lidar":  # the LidarPlant round IR-SIM's
+        record, plant = plant.record(), plant.plant
     if args.out:
-        _write_json(args.out, {**result_dict(res, world), **_obstacle_record(args, forecaster)})
+        _write_json(args.out, {**result_dict(res, world), **record, **_obstacle_record(args, forecaster)})
     if args.plot or args.gif:
         import dataclasses
         scenario = dataclasses.replace(world.scenario, obstacles=replayed_obstacles(plant))
@@ -556,6 +567,10 @@ def cmd_run(args) -> int:
     if is_world(args.scenario):
         return _run_world(args, MPCSettings(**solver))
     scenario = _load_scenario(args.scenario)
+    extra: dict = {}
+    runner = _perceiving(extra) if args.obstacles == "lidar" else run_scenario
+    if args.obstacles == "lidar":
+        _no_forecast_with_lidar(args)
     if not scenario.system.has_dynamics:  # the closed loop simulates it: refuse before any work
         raise UsageError(f"system {scenario.system.name!r} has no known equations: it runs on a plant "
                          f"that simulates or drives it (Python API: run_scenario(..., plant=...))")
@@ -567,8 +582,8 @@ def cmd_run(args) -> int:
         if args.aci is not None or args.horizon_wise:
             raise UsageError(f"--aci and --horizon-wise adapt a model's margin; --controller "
                              f"{args.controller} uses no model")
-        return _finish_run(args, scenario, run_scenario(scenario, None, args.controller,
-                                                        seed=args.seed, progress=True))
+        return _finish_run(args, scenario, runner(scenario, None, args.controller,
+                                                  seed=args.seed, progress=True), extra)
     model, calibrator = _model_for(scenario, args, None if args.horizon_wise else args.confidence)
     delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
     online = None
@@ -583,15 +598,36 @@ def cmd_run(args) -> int:
     if forecaster is not None:
         from ..control import make_controller
         controller = make_controller(args.controller, scenario, model, delta, settings, forecaster=forecaster)
-    res = run_scenario(scenario, model, args.controller, delta=delta, confidence=args.confidence,
-                       seed=args.seed, progress=True, online=online, settings=settings,
-                       controller_objects=controller)
-    return _finish_run(args, scenario, res, _obstacle_record(args, forecaster))
+    res = runner(scenario, model, args.controller, delta=delta, confidence=args.confidence,
+                 seed=args.seed, progress=True, online=online, settings=settings,
+                 controller_objects=controller)
+    return _finish_run(args, scenario, res, {**extra, **_obstacle_record(args, forecaster)})
+
+
+# -- --obstacles lidar: the controller given what a lidar perceives -------------------------------
+def _no_forecast_with_lidar(args) -> None:
+    """The obstacle predictors follow tracks by their place in the measured list, which a lidar's
+    perceived list does not keep: the two do not combine yet (one line, before any work)."""
+    if getattr(args, "predictor", None) is not None:
+        raise UsageError("--predictor does not combine with --obstacles lidar yet (the regions "
+                         "follow the truth's obstacles by their order)")
+
+
+def _perceiving(extra: dict):
+    """``run_scenario``'s signature on ``kcpmpc.control.run_perceived`` (the obstacles a lidar
+    perceives, collisions judged on the truth); ``extra`` receives the perception fields."""
+    from ..control import run_perceived
+
+    def run(scenario, model, controller, **kw):
+        res, record = run_perceived(scenario, model, controller, **kw)
+        extra.update(record)
+        return res
+    return run
 
 
 def _finish_run(args, scenario, res, extra: Optional[dict] = None) -> int:
-    """The summary line of a run on a scenario and its --out (with ``extra``), --plot and --gif
-    files."""
+    """The summary line of a run on a scenario and its --out, --plot and --gif files (``extra``:
+    more fields of the result file)."""
     _print_table([_summary_row(res)])
     if args.out:
         _write_json(args.out, {**res.to_dict(), **(extra or {})})

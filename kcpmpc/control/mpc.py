@@ -74,7 +74,8 @@ class MPCSettings:
     constrained: keep the slots more than the obstacles within reach of one horizon.
     min_slots: ``kcpmpc.world.obstacles.Slots``, per kind name at least (count, size) slots (the slots
     beyond the obstacles hold inert ones): tasks padded alike share one symbolic problem
-    (``kcpmpc.pipeline.calibration.common_slots``).
+    (``kcpmpc.pipeline.calibration.common_slots``); an MPC built without obstacles takes a
+    varying list of measured ones at every step into these slots (``MPC.step``).
     standstill, standstill_probe, standstill_iterations: when the previous plan keeps every
     position within ``standstill`` metres of the robot, the model is linearised along a probing
     plan instead (every input at ``standstill_probe`` of its half range from the middle of its
@@ -365,6 +366,7 @@ class MPC:
         else:
             self._build_nlp()
             self._theta_buf = np.zeros(self.problem.n_theta)
+        self._slots_rewritten = False
         if self._fixed_slots:
             self._fixed_views()
         self.reset()
@@ -476,10 +478,13 @@ class MPC:
         theta[r_at].reshape(N, 2)[:] = ref
         theta[p_at] = self._u_prev
         theta[d_at] = self.delta
-        if self._fixed_slots:
+        if self._fixed_slots and not self._varying(obstacles):
+            if self._slots_rewritten:  # a varying list's step wrote the slots' parameters
+                self._fixed_views()
             self._move_fixed_slots(t, obstacles)
         else:
             theta[s_at] = self._obstacle_params(x, t, obstacles)
+            self._slots_rewritten = self._fixed_slots
         return ub, theta
 
     # -- the obstacle slots -------------------------------------------------------------------
@@ -528,6 +533,7 @@ class MPC:
         # a slot's translation is the obstacle's displacement plus its anchor
         self._anchors = np.array([o.anchor for o in self.obstacles], dtype=float).reshape(-1, 2)
         self._moved = False  # static obstacles: written once, on the first step
+        self._slots_rewritten = False
 
     def _move_fixed_slots(self, t, obstacles) -> None:
         """Every obstacle in a slot of its own: its translation and region radius at each plan
@@ -542,25 +548,33 @@ class MPC:
             rview[:] = radii[:, s.index]
         self._moved = self._forecast is None  # a forecast's numbers are rewritten next step
 
-    def _predicted_moves(self, t, obstacles):
+    def _predicted_moves(self, t, obstacles, varying: bool = False):
         """The one place the obstacles' motion over the horizon is computed: each obstacle's
-        displacement from its built shape now (M, 2), at each plan step (N, M, 2) and its region
+        displacement from its packed shape now (M, 2), at each plan step (N, M, 2) and its region
         radius there (N, M). With a forecast (``step``'s ``predicted`` and ``radii``) the
         displacements are the predicted positions' and the radii the regions'; without one the
-        obstacles move with their velocity (constant, as measured) and the radii are 0."""
-        now, velocity = self._motion(t, obstacles)
+        obstacles move with their velocity (constant, as measured) and the radii are 0. A varying
+        list (``_varying``) is packed where it is measured: its displacement now is 0."""
+        if varying:
+            velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
+            now = np.zeros_like(velocity)
+            centres = np.array([o.reference_point for o in obstacles], dtype=float).reshape(-1, 2)
+        else:
+            now, velocity = self._motion(t, obstacles)
+            centres = self._centres
         if self._forecast is None:
             moves = now[None] + self._lead[:, None, None] * velocity[None]
-            return now, moves, self._no_radii
+            return now, moves, np.zeros((self.N, len(now))) if varying else self._no_radii
         predicted, radii = self._forecast
-        return now, predicted.transpose(1, 0, 2) - self._centres, radii.T
+        return now, predicted.transpose(1, 0, 2) - centres, radii.T
 
-    def _set_forecast(self, predicted, radii) -> None:
-        """Check and keep a step's forecast: positions (M, N, 2) and radii (M, N), or neither."""
+    def _set_forecast(self, predicted, radii, obstacles=None) -> None:
+        """Check and keep a step's forecast: positions (M, N, 2) and radii (M, N), or neither;
+        M the measured obstacles' count (the built ones' without a measured list)."""
         if predicted is None and radii is None:
             self._forecast = None
             return
-        M, N = len(self.obstacles), self.N
+        M, N = len(self.obstacles if obstacles is None else obstacles), self.N
         P = np.asarray(predicted, dtype=float)
         R = np.zeros((M, N)) if radii is None else np.asarray(radii, dtype=float)
         if P.shape != (M, N, 2) or R.shape != (M, N):
@@ -576,21 +590,52 @@ class MPC:
         if obstacles is None:
             off = self.obstacle_set.predicted_offsets(t, np.array([0.0, 1.0]))
             return off[0], off[1] - off[0]
-        if len(obstacles) != len(self.obstacles):
-            raise ValueError(f"step: {len(obstacles)} measured obstacles, the MPC was built for "
-                             f"{len(self.obstacles)}")
         # a snapshot's present: its reference point, and its velocity (velocity_at(0))
         now = np.array([o.reference_point for o in obstacles], dtype=float).reshape(-1, 2)
         velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
         return now - self._centres, velocity
 
+    def _varying(self, obstacles) -> bool:
+        """Whether ``obstacles`` is a varying list (what a sensor perceives now: any number and
+        outlines) rather than the built obstacles as measured: any list given to an MPC built
+        without obstacles, or a list of another length than the built one."""
+        return obstacles is not None and (not self.obstacles or len(obstacles) != len(self.obstacles))
+
+    def _measured_slots(self, obstacles):
+        """A varying list's obstacles stacked per slot kind, as the built ones are in
+        ``_Slots``: (their positions in the list, parameters packed at the slots' size, anchors)
+        per slot.
+        An obstacle of a kind without slots, or larger than its kind's slots, is refused."""
+        groups = {g.kind.shape: g for g in ObstacleSet(obstacles).groups}
+        contents = []
+        for s in self._slots:
+            g = groups.pop(s.group.kind.shape, None)
+            if g is None:
+                contents.append((np.zeros(0, dtype=int), s.params[:0], np.zeros((0, 2))))
+                continue
+            if g.size > s.group.size:
+                raise ValueError(f"step: a measured {s.group.kind.shape} of size {g.size}, the MPC's "
+                                 f"slots hold size {s.group.size} (min_slots)")
+            params = g.params if g.size == s.group.size else np.array(
+                [obstacles[i].pack(s.group.size) for i in g.index], dtype=float)
+            contents.append((g.index, params, g.anchors))
+        if groups or len(obstacles) != sum(len(c[0]) for c in contents):
+            kinds = sorted(groups) or ["an unregistered kind"]
+            raise ValueError(f"step: measured obstacles of {', '.join(kinds)}, for which the MPC "
+                             f"has no slots (min_slots)")
+        return contents
+
     def _obstacle_params(self, x, t, obstacles) -> np.ndarray:
-        """More obstacles than slots: the slots' parameters, the nearest obstacles of each kind
-        (smallest signed distance, the kind's ``stacked_distance``, to the measured position now
-        or to the previous plan, at each plan step's predicted obstacle position), moved over the
-        horizon and with their region radii as ``_predicted_moves`` gives them, ravelled in the
-        order of ``MPCProblem``'s parameters (the distances less the radii)."""
-        now, moves, radii = self._predicted_moves(t, obstacles)
+        """More obstacles than slots, or a varying list (``_varying``): the slots' parameters,
+        the nearest obstacles of each kind (smallest signed distance, the kind's
+        ``stacked_distance``, less the region radius, to the measured position now or to the
+        previous plan, at each plan step's predicted obstacle position), moved over the horizon
+        and with their region radii as ``_predicted_moves`` gives them, ravelled in the order of
+        ``MPCProblem``'s parameters."""
+        varying = self._varying(obstacles)
+        contents = (self._measured_slots(obstacles) if varying else
+                    [(s.index, s.params, s.anchors) for s in self._slots])
+        now, moves, radii = self._predicted_moves(t, obstacles, varying)
         # distance of each obstacle to the robot now and to the previous plan, step by step
         # (the shifted plan is where this step's half-spaces are taken)
         P = x[self._pos][None]
@@ -599,15 +644,15 @@ class MPC:
             P = np.vstack([P, self._plan[1:], self._plan[-1:]])
             off, grow = np.concatenate([off, moves]), np.vstack([grow, radii])
         parts = []
-        for s in self._slots:
-            sel = np.arange(len(s.index))
-            if s.group.count < len(s.index):
-                rel = P[:, None] - (s.anchors + off[:, s.index])
-                d = (s.group.kind.stacked_distance(rel, s.params, s.group.size)
-                     - grow[:, s.index]).min(axis=0)
+        for s, (index, params, anchors) in zip(self._slots, contents):
+            sel = np.arange(len(index))
+            if s.group.count < len(index):
+                rel = P[:, None] - (anchors + off[:, index])
+                d = (s.group.kind.stacked_distance(rel, params, s.group.size)
+                     - grow[:, index]).min(axis=0)
                 sel = np.sort(np.argpartition(d, s.group.count - 1)[:s.group.count])
-            parts.append(s.padded(s.params[sel], s.anchors[sel] + moves[:, s.index[sel]],
-                                  radii[:, s.index[sel]]))
+            parts.append(s.padded(params[sel], anchors[sel] + moves[:, index[sel]],
+                                  radii[:, index[sel]]))
         return np.concatenate(parts) if parts else np.zeros(0)
 
     def qp_data(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
@@ -620,7 +665,7 @@ class MPC:
         if not self.qp:
             raise ValueError("qp_data needs the halfspace (QP) form")
         x, ref = self._inputs(x, reference)
-        self._set_forecast(predicted, radii)
+        self._set_forecast(predicted, radii, obstacles)
         q, A, minus_g0, P = self._qp.data(self._theta(x, ref, t, obstacles)[1])[:4]
         minus_g0 = np.asarray(minus_g0).ravel()
         return QPData(_csc(P), np.asarray(q).ravel(), _csc(A), self._lo_const + minus_g0,
@@ -633,14 +678,17 @@ class MPC:
 
         ``obstacles``: the obstacles as measured now (a ``Plant``'s snapshots, in the order and
         with the shapes the MPC was built with); their positions and velocities replace the
-        built-in motion model evaluated at ``t``. ``predicted`` (M, N, 2): each obstacle's
-        predicted reference point (``Obstacle.reference_point``) at steps 1..N instead of its
-        constant-velocity extrapolation, and ``radii`` (M, N) its region radius R_jk there (None:
-        0): the constraint of obstacle j at step k is then h_j + slack >= Delta_k + R_jk
-        (``kcpmpc.prediction``)."""
+        built-in motion model evaluated at ``t``. A varying list (what a sensor perceives: given
+        to an MPC built without obstacles, or of another length than the built list) may hold
+        any number of obstacles of the kinds the MPC has slots for (``min_slots``), each at most
+        its kind's slot size: every step the nearest of each kind fill the slots. ``predicted``
+        (M, N, 2): each obstacle's predicted reference point (``Obstacle.reference_point``) at
+        steps 1..N instead of its constant-velocity extrapolation, and ``radii`` (M, N) its region
+        radius R_jk there (None: 0): the constraint of obstacle j at step k is then
+        h_j + slack >= Delta_k + R_jk (``kcpmpc.prediction``)."""
         t_start = time.perf_counter()
         x, ref = self._inputs(x, reference)
-        self._set_forecast(predicted, radii)
+        self._set_forecast(predicted, radii, obstacles)
         if not self._delta_finite:
             return self._stop(x, Status.STOP_INFINITE_MARGIN, t_start)
         if not (np.isfinite(x).all() and np.isfinite(ref).all()):

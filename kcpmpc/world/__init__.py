@@ -1,6 +1,6 @@
 """What the robot moves in: systems, obstacle kinds, scenarios and plants.
 
-Modules: systems, obstacles, scenario, plant.
+Modules: systems, obstacles, scenario, plant, lidar.
 """
 from .systems import (ENTRY_POINT_GROUP, KinematicBicycle, System, Unicycle, UnknownDynamicsError, layout_mismatch,
                       make_system, register_system, steering_radius, system_class, system_from_description,
@@ -12,6 +12,7 @@ from .obstacles import (Circle, INERT_AT, KindGroup, OBSTACLE_ENTRY_POINTS, Obst
 from .scenario import (DENSE_LAYOUTS, Disturbance, Scenario, ScenarioError, dense_scenario, example_path,
                        list_examples, load_scenario, parse_scenario, random_scenario)
 from .plant import (SystemPlant, snapshot)
+from .lidar import (Lidar, RING_POINTS)
 
 __all__ = ['ENTRY_POINT_GROUP', 'KinematicBicycle', 'System', 'Unicycle', 'UnknownDynamicsError',
            'layout_mismatch', 'make_system', 'register_system', 'steering_radius', 'system_class',
@@ -21,4 +22,4 @@ __all__ = ['ENTRY_POINT_GROUP', 'KinematicBicycle', 'System', 'Unicycle', 'Unkno
            'obstacle_from_dict', 'obstacle_kind', 'obstacle_kind_names', 'register_obstacle_kind', 'travel',
            'unregister_obstacle_kind', 'DENSE_LAYOUTS', 'Disturbance', 'Scenario', 'ScenarioError',
            'dense_scenario', 'example_path', 'list_examples', 'load_scenario', 'parse_scenario',
-           'random_scenario', 'SystemPlant', 'snapshot']
+           'random_scenario', 'SystemPlant', 'snapshot', 'Lidar', 'RING_POINTS']
