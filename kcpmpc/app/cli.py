@@ -158,6 +158,10 @@ def _build_parser() -> _Parser:
     r.add_argument("--out", help="result JSON to write")
     r.add_argument("--plot", help="trajectory figure to write (PNG, PDF, SVG)")
     r.add_argument("--gif", help="animated GIF of the run to write")
+    r.add_argument("--plant", default=None, metavar="NAME",
+                   help="run the scenario with a physics engine's robot as the plant: "
+                   "pybullet:husky or pybullet:racecar (kcpmpc[pybullet]; the model is learned, "
+                   "calibrated and judged on PyBullet)")
 
     s = sub.add_parser("sweep", help="the paper's comparisons on one scenario")
     run_args(s, "scenario JSON file, or the name of a shipped example")
@@ -496,6 +500,38 @@ def _run_world(args, settings) -> int:
     return 0
 
 
+# -- PyBullet plants -------------------------------------------------------------------------------
+def _run_bullet(args, settings) -> int:
+    """``kcpmpc run SCENARIO --plant pybullet:ROBOT``: the scenario with PyBullet's robot
+    (``kcpmpc.integrations.bullet_run.bullet_scenario``), its model learned and calibrated on
+    PyBullet, the run judged by PyBullet; the result file names the plant."""
+    from ..control import controller_needs_model
+    from ..integrations.bullet import parse_plant, require_pybullet
+    from ..integrations.bullet_run import bullet_model, bullet_result_dict, bullet_scenario, run_bullet
+    from ..integrations import is_world
+    from ..pipeline import margin_for
+
+    robot = parse_plant(args.plant)   # checked before any work
+    require_pybullet()
+    if is_world(args.scenario):
+        raise UsageError("--plant: runs a scenario file; an IR-SIM world runs on IR-SIM")
+    if args.aci is not None or args.compile or args.model:
+        raise UsageError("--aci, --compile and --model are not available with --plant")
+    scenario = bullet_scenario(_load_scenario(args.scenario), robot)
+    model, delta = None, 0.0
+    if controller_needs_model(args.controller):
+        model, calibration = bullet_model(scenario, lift=args.lift, seed=args.seed,
+                                          n_calibration=args.calibration_runs, cache=not args.no_cache,
+                                          confidence=None if args.horizon_wise else args.confidence)
+        _set_guarantee(calibration, _guarantee(args))
+        delta = margin_for(calibration, args.confidence, horizon_wise=args.horizon_wise)
+    res, _ = run_bullet(scenario, model, args.controller, delta=delta, confidence=args.confidence,
+                        seed=args.seed, settings=settings, progress=True)
+    if args.out:
+        _write_json(args.out, bullet_result_dict(res, scenario))
+    return _finish_run(argparse.Namespace(**{**vars(args), "out": None}), scenario, res)  # the figures
+
+
 def cmd_run(args) -> int:
     from ..pipeline import margin_for
     from ..control import controller_needs_model, run_scenario
@@ -510,6 +546,8 @@ def cmd_run(args) -> int:
                              f"{', '.join(qp_solver_names())}")
         solver = {"solver": args.qp_solver}
     _check_outputs(files=[args.out, args.gif], figures=[args.plot])
+    if args.plant is not None:
+        return _run_bullet(args, MPCSettings(**solver))
     if is_world(args.scenario):
         return _run_world(args, MPCSettings(**solver))
     scenario = _load_scenario(args.scenario)

@@ -1,15 +1,24 @@
-"""Other simulators: IR-SIM worlds, plants and behaviours.
+"""Other simulators: IR-SIM worlds, PyBullet robots, their plants and behaviours.
 
-Modules: irsim, irsim_run.
+Modules: irsim, irsim_run, bullet, bullet_run.
 """
 from .irsim import (IRSimError, IRSimPlant, IRSimSystem, IRSimWorld, KINEMATICS, irsim_system, is_world,
                     list_worlds, load_world, random_world_spec, record_data, replayed_obstacles, require_irsim,
                     world_from_dict, world_path)
 from .irsim_run import (ALL_CONTROLLERS, IRSimBehaviour, PEERS, calibrate_world, calibration_worlds,
                         model_from_file, peer_applies, result_dict, run_world, world_controller, world_model)
+from .bullet import (BulletError, BulletHusky, BulletPlant, BulletRacecar, BulletSystem, HUSKY_TORQUE,
+                     OBSTACLE_HEIGHT, PHYSICS_HZ, PLANT_NAMES, ROBOTS, RobotSpec, bullet_system, parse_plant,
+                     record_bullet_data, registered_systems, require_pybullet)
+from .bullet_run import (CALIBRATION_RUNS, bullet_model, bullet_result_dict, bullet_scenario, robot_radius,
+                         run_bullet)
 
 __all__ = ['IRSimError', 'IRSimPlant', 'IRSimSystem', 'IRSimWorld', 'KINEMATICS', 'irsim_system', 'is_world',
            'list_worlds', 'load_world', 'random_world_spec', 'record_data', 'replayed_obstacles',
            'require_irsim', 'world_from_dict', 'world_path', 'ALL_CONTROLLERS', 'IRSimBehaviour', 'PEERS',
            'calibrate_world', 'calibration_worlds', 'model_from_file', 'peer_applies', 'result_dict',
-           'run_world', 'world_controller', 'world_model']
+           'run_world', 'world_controller', 'world_model', 'BulletError', 'BulletHusky', 'BulletPlant',
+           'BulletRacecar', 'BulletSystem', 'HUSKY_TORQUE', 'OBSTACLE_HEIGHT', 'PHYSICS_HZ', 'PLANT_NAMES',
+           'ROBOTS', 'RobotSpec', 'bullet_system', 'parse_plant', 'record_bullet_data', 'registered_systems',
+           'require_pybullet', 'CALIBRATION_RUNS', 'bullet_model', 'bullet_result_dict', 'bullet_scenario',
+           'robot_radius', 'run_bullet']

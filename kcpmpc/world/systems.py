@@ -47,7 +47,7 @@ import numpy as np
 
 from ..core import check_number, code_digest, entry_point_label, entry_points, is_number, load_entry_point
 
-__all__ = ["System", "Unicycle", "KinematicBicycle", "UnknownDynamicsError", "register_system",
+__all__ = ["System", "Unicycle", "KinematicBicycle", "UnknownDynamicsError", "register_system", "unregister_system",
            "system_class", "make_system", "system_names", "system_from_description",
            "layout_mismatch", "steering_radius", "ENTRY_POINT_GROUP"]
 
@@ -335,6 +335,7 @@ def steering_radius(wheelbase: float, max_steer: float) -> float:
 
 # -- the registry -----------------------------------------------------------------------------------
 _REGISTRY: Dict[str, Type[System]] = {"unicycle": Unicycle, "bicycle": KinematicBicycle}
+_BUILT_IN = tuple(_REGISTRY)
 
 
 def register_system(name: str, cls: Type[System], replace: bool = False) -> Type[System]:
@@ -353,6 +354,12 @@ def register_system(name: str, cls: Type[System], replace: bool = False) -> Type
                          f"pass replace=True to replace it")
     _REGISTRY[name] = cls
     return cls
+
+
+def unregister_system(name: str) -> None:
+    """Forget a registered system (the built-in unicycle and bicycle stay)."""
+    if name not in _BUILT_IN:
+        _REGISTRY.pop(name, None)
 
 
 def _load_entry_point(ep) -> Type[System]:

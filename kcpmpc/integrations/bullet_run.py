@@ -1,0 +1,137 @@
+"""kcpmpc on PyBullet's robots: any scenario with its robot replaced by a PyBullet robot, the
+robot's model learned from data recorded on PyBullet, calibrated in closed loop on PyBullet,
+and the run judged by PyBullet (``kcpmpc run SCENARIO --plant pybullet:husky``).
+
+``bullet_scenario`` keeps the scenario's start position and heading (the robot at rest), its
+targets, tolerance, step limit, workspace and obstacles, and gives it the robot's system and its
+bounding disc about the base link as the radius (at least the scenario's own). The model
+(``bullet_model``) is fitted to random excitation on the empty plane (``record_bullet_data``) and
+calibrated on random training scenarios like the task (``kcpmpc.pipeline.calibration.calibrate``
+with the PyBullet plant of each), at the deployed margin when a confidence is given. A run's
+clearances, box clearances and collisions are PyBullet's (``BulletPlant.judged``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Optional, Tuple
+
+import numpy as np
+
+from .. import __version__
+from ..control import MPCSettings, run_scenario
+from ..loop import RunResult
+from ..models.lifting import LIFT_NAMES, fit_model
+from ..pipeline import (Calibration, cached_model, calibrate, calibrate_deployed, calibration_task,
+                        model_key)
+from ..world import Scenario, parse_scenario
+from .bullet import (BulletPlant, BulletSystem, bullet_system, record_bullet_data, registered_systems,
+                     require_pybullet)
+
+__all__ = ["robot_radius", "bullet_scenario", "bullet_model", "run_bullet", "bullet_result_dict",
+           "CALIBRATION_RUNS"]
+
+#: closed-loop calibration runs of a PyBullet robot's model by default (each physics step is
+#: costly: a run of 300 control steps is 7200 physics steps)
+CALIBRATION_RUNS = 20
+
+
+@functools.lru_cache(maxsize=None)
+def _radius(robot: str, scale: float) -> float:
+    plant = BulletPlant(bullet_system(robot, scale=scale))
+    try:
+        return plant.radius
+    finally:
+        plant.close()
+
+
+def robot_radius(system: BulletSystem) -> float:
+    """The radius of the robot's bounding disc about its base link (its links' footprint)."""
+    return _radius(system.robot, float(system.scale))
+
+
+def bullet_scenario(scenario: Scenario, robot: str, scale: Optional[float] = None) -> Scenario:
+    """The scenario with its robot replaced by the PyBullet robot ``robot`` (see the module);
+    a start the robot's disc overlaps is refused as the scenario format refuses it."""
+    system = bullet_system(robot, dt=scenario.dt, scale=scale)
+    heading_index = scenario.system.heading_index
+    start = np.zeros(system.n_x)
+    start[:2] = scenario.start_position
+    start[2] = 0.0 if heading_index is None else float(scenario.start[heading_index])
+    data = {**scenario.to_dict(), "name": f"{scenario.name}@pybullet:{robot}",
+            "system": {"name": system.name, "dt": system.dt, "scale": system.scale},
+            "start": start.tolist(),
+            "agent_radius": max(float(scenario.agent_radius), robot_radius(system))}
+    data.pop("input_bounds", None)
+    data.pop("disturbance", None)
+    with registered_systems():
+        return parse_scenario(data, scenario.source)
+
+
+def _plant(scenario: Scenario) -> BulletPlant:
+    return BulletPlant.from_scenario(scenario)
+
+
+def bullet_model(like: Scenario, lift: str = "bilinear", dim: Optional[int] = None, seed: int = 0,
+                 n_episodes: int = 60, steps: int = 50, n_calibration: int = CALIBRATION_RUNS,
+                 confidence: Optional[float] = None, cache: bool = True, progress: bool = True):
+    """(model, calibration) of the PyBullet robot of ``like`` (a ``bullet_scenario``): fitted to
+    ``n_episodes`` random episodes on PyBullet (``record_bullet_data``), calibrated in closed loop on
+    ``n_calibration`` random training scenarios on PyBullet, and with ``confidence`` at the
+    deployed margin (``calibrate_deployed``). Cached like ``default_model`` under the
+    calibration's task, the PyBullet API version, the lift and the sizes."""
+    p, _ = require_pybullet()
+    system = like.system
+    if not isinstance(system, BulletSystem):
+        raise ValueError(f"scenario {like.name!r}: its system {system.name!r} is not a PyBullet robot")
+    dim = system.lift_dim if dim is None else dim
+    task = {**calibration_task(like, n_calibration, seed + 1000), "pybullet": p.getAPIVersion(),
+            "version": __version__}
+    key = model_key(task, lift, dim, seed, n_episodes, steps)
+
+    def build():
+        data = record_bullet_data(system, n_episodes, steps, seed=seed)
+        options = {name: {"progress": progress} if name.startswith("mlp") else {} for name in LIFT_NAMES}
+        model, report = fit_model(lift, system, data, dim, seed=seed, options=options)
+        calibration = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000,
+                                progress=progress, plant_factory=_plant, jobs=1)
+        return model, calibration, {"system": system.describe(), "n_train": data.n_samples,
+                                    "selection": report}
+
+    def deploy(model, calibration) -> bool:
+        if confidence is None or calibration.at(confidence) is not None:
+            return False
+        calibrate_deployed(model, like, calibration, confidence, progress=progress, plant_factory=_plant)
+        return True
+
+    with registered_systems():  # the calibration draws random scenarios of the robot
+        return cached_model(f"{system.name}-{lift}", key, build, Calibration.from_dict, cache, update=deploy)
+
+
+def run_bullet(scenario: Scenario, model=None, controller: str = "rg", delta=0.0,
+               confidence: float = 0.0, seed: int = 0, max_steps: Optional[int] = None,
+               settings: Optional[MPCSettings] = None, progress: bool = False
+               ) -> Tuple[RunResult, BulletPlant]:
+    """Run one controller on a ``bullet_scenario`` on PyBullet; the result's clearances, box
+    clearances and collision steps are PyBullet's (a step collides when the robot touched an
+    obstacle within it, or its disc left the workspace). Returns (result, plant)."""
+    plant = _plant(scenario)
+    res = run_scenario(scenario, model, controller, delta=delta, confidence=confidence, seed=seed,
+                       max_steps=max_steps, settings=settings, progress=progress, plant=plant)
+    judged = np.array(plant.judged[:res.steps + 1], dtype=float).reshape(-1, 3)
+    clear, box, contact = judged[:, 0], judged[:, 1], judged[:, 2] > 0
+    collisions = (clear[1:] < 0) | (box[1:] < 0) | contact[1:]
+    res = dataclasses.replace(res, clearance=clear, workspace_clearance=box,
+                              collision_steps=int(collisions.sum()), min_clearance=float(clear.min()))
+    return res, plant
+
+
+def bullet_result_dict(res: RunResult, scenario: Scenario) -> dict:
+    """The result file: the scenario format's result with the plant that judged it."""
+    p, _ = require_pybullet()
+    system = scenario.system
+    if not isinstance(system, BulletSystem):
+        raise ValueError(f"scenario {scenario.name!r}: its system {system.name!r} is not a PyBullet robot")
+    return {**res.to_dict(), "plant": f"pybullet:{system.robot}", "pybullet_api": p.getAPIVersion(),
+            "robot_scale": float(system.scale), "agent_radius": float(scenario.agent_radius),
+            "scenario_file": scenario.source}

@@ -1,0 +1,196 @@
+"""The PyBullet plant (kcpmpc.integrations.bullet): determinism, isolation of plants, PyBullet's
+clearances and contacts against shapely's geometry of the robot's links, the lidar against known
+box distances, the input ranges against the URDFs, and the command line's one-line errors."""
+import math
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+shapely = pytest.importorskip("shapely")
+
+from kcpmpc.app.cli import main  # noqa: E402
+from kcpmpc.integrations.bullet import (BulletError, BulletPlant, ROBOTS, bullet_system,  # noqa: E402
+                                        parse_plant, record_bullet_data, registered_systems)
+from kcpmpc.integrations.bullet_run import bullet_scenario, robot_radius  # noqa: E402
+from kcpmpc.world import Circle, Polygon, Wall, example_path, load_scenario, system_names  # noqa: E402
+
+ROBOT_NAMES = sorted(ROBOTS)
+
+
+def _drive(plant, inputs, x0):
+    xs = [plant.reset(x0)]
+    for u in inputs:
+        xs.append(plant.apply(u))
+    return np.array(xs)
+
+
+def _inputs(system, n=12, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(system.u_lower, system.u_upper, size=(n, system.n_u))
+
+
+@pytest.mark.parametrize("robot", ROBOT_NAMES)
+def test_plant_is_deterministic_and_plants_do_not_interfere(robot):
+    system = bullet_system(robot)
+    x0 = np.zeros(system.n_x)
+    x0[:3] = [0.3, -0.2, 0.7]
+    u = _inputs(system)
+    a, b = BulletPlant(system), BulletPlant(system)
+    alone = _drive(a, u, x0)
+    again = _drive(a, u, x0)     # the same plant after a run: reset rebuilds the world
+    # two plants in one process stepped in turn, the other one driven differently
+    a.reset(x0)
+    b.reset(np.zeros(system.n_x))
+    inter = [a.state()]
+    for k, uk in enumerate(u):
+        b.apply(u[::-1][k])
+        inter.append(a.apply(uk))
+    assert np.array_equal(alone, again)
+    assert np.array_equal(alone, np.array(inter))
+    assert np.linalg.norm(np.diff(alone[:, :2], axis=0), axis=1).sum() > 0.1     # it moved
+    assert alone.shape == (len(u) + 1, system.n_x) and np.all(np.isfinite(alone))
+
+
+@pytest.mark.parametrize("robot", ROBOT_NAMES)
+def test_state_velocities_are_the_pose_differences(robot):
+    """The measured body-frame velocities agree with the finite differences of the pose."""
+    system = bullet_system(robot)
+    plant = BulletPlant(system)
+    plant.reset(np.zeros(system.n_x))
+    u = np.array(system.u_upper) * 0.6
+    for _ in range(10):
+        x = plant.apply(u)
+    x_next = plant.apply(u)
+    world = (x_next[:2] - x[:2]) / system.dt
+    c, s = math.cos(x[2]), math.sin(x[2])
+    forward = c * world[0] + s * world[1]
+    assert forward == pytest.approx(0.5 * (x[3] + x_next[3]), abs=0.05)
+    assert (x_next[2] - x[2]) / system.dt == pytest.approx(0.5 * (x[5] + x_next[5]), abs=0.1)
+
+
+def _footprint(plant):
+    """The robot's links' planar bounding boxes (PyBullet's AABBs) as one shapely geometry."""
+    p = plant.p
+    boxes = [p.getAABB(plant.robot, j, physicsClientId=plant.client)
+             for j in range(-1, p.getNumJoints(plant.robot, physicsClientId=plant.client))]
+    return shapely.union_all([shapely.box(lo[0], lo[1], hi[0], hi[1]) for lo, hi in boxes
+                              if hi[0] - lo[0] > 1e-6])
+
+
+@pytest.mark.parametrize("robot", ROBOT_NAMES)
+def test_clearance_matches_shapely_and_contacts_are_collisions(robot):
+    system = bullet_system(robot)
+    box = [[0.8, -1.0], [1.6, -1.0], [1.6, 1.0], [0.8, 1.0]]
+    obstacles = [Polygon(box), Circle([0.0, -0.9], 0.2), Wall([[-1.5, 1.2], [1.5, 1.2]], 0.1)]
+    plant = BulletPlant(system, obstacles)
+    plant.reset(np.zeros(system.n_x))
+    foot = _footprint(plant)
+    exact = [shapely.Polygon(box), shapely.Point(0.0, -0.9).buffer(0.2, 256),
+             shapely.LineString([[-1.5, 1.2], [1.5, 1.2]]).buffer(0.1, 256)]
+    expected = min(foot.distance(g) for g in exact)
+    clearance, box_clearance = plant.clearance()
+    assert clearance == pytest.approx(expected, abs=3e-3)
+    assert box_clearance == math.inf and not plant.collided()
+    # driven into the box: PyBullet's contact is a collision, and its clearance goes negative
+    plant.reset(np.array([0.8 - plant.radius + 0.02] + [0.0] * (system.n_x - 1)))
+    forward = np.array(system.u_upper) if robot == "husky" else np.array([system.u_upper[0], 0.0])
+    for _ in range(3):
+        plant.apply(forward)
+    assert plant.collided() and plant.judged[-1][2]
+    assert plant.clearance()[0] < 1e-3
+
+
+def test_moving_obstacles_follow_their_motion_model():
+    system = bullet_system("husky")
+    ob = Circle([2.0, 0.0], 0.2, velocity=[-0.3, 0.0])
+    plant = BulletPlant(system, [ob])
+    plant.reset(np.zeros(system.n_x))
+    before = plant.clearance()[0]
+    for _ in range(5):
+        plant.apply(np.zeros(2))
+    assert plant.clearance()[0] == pytest.approx(before - 0.3 * 5 * system.dt, abs=5e-3)
+    snap = plant.obstacles()[0]
+    assert np.allclose(snap.center_at(0.0), [2.0 - 0.15, 0.0]) and np.allclose(snap.velocity, [-0.3, 0.0])
+
+
+@pytest.mark.parametrize("robot", ROBOT_NAMES)
+def test_scan_returns_the_known_box_distances(robot):
+    system = bullet_system(robot)
+    # a box whose near face is 1.2 m ahead and a wall 0.9 m to the left, nothing behind
+    plant = BulletPlant(system, [Polygon([[1.2, -0.6], [1.8, -0.6], [1.8, 0.6], [1.2, 0.6]]),
+                                 Wall([[-0.5, 0.9], [0.5, 0.9]], 0.0)], n_beams=8, range_max=4.0)
+    x0 = np.zeros(system.n_x)
+    x0[:2] = [0.0, 0.0]
+    plant.reset(x0)
+    scan = plant.scan()
+    assert np.allclose(scan.angles, -math.pi + np.arange(8) * math.pi / 4)
+    ahead, left, behind = scan.ranges[4], scan.ranges[6], scan.ranges[0]
+    assert ahead == pytest.approx(1.2, abs=2e-3)
+    assert left == pytest.approx(0.9, abs=2e-3)
+    assert not scan.valid[0] and behind == math.inf          # no return, not a hit of the robot
+    assert np.allclose(scan.points()[0], [1.2, 0.0], atol=2e-3)
+    # turned by 90 degrees: the box is on the right
+    x0[2] = math.pi / 2
+    plant.reset(x0)
+    assert plant.scan().ranges[2] == pytest.approx(1.2, abs=2e-3)
+
+
+def test_input_ranges_are_read_from_the_urdfs():
+    p = pytest.importorskip("pybullet")
+    husky, car = bullet_system("husky"), bullet_system("racecar")
+    assert np.allclose(husky.u_upper, [1.0, 1.0]) and np.allclose(husky.u_lower, [-1.0, -1.0])
+    plant = BulletPlant(car)
+    c = plant.client
+    joints = {p.getJointInfo(plant.robot, j, physicsClientId=c)[1].decode(): p.getJointInfo(plant.robot, j, physicsClientId=c)
+              for j in range(p.getNumJoints(plant.robot, physicsClientId=c))}
+    hinge = joints["left_steering_hinge_joint"]
+    assert (car.u_lower[1], car.u_upper[1]) == (hinge[8], hinge[9])           # the URDF's steering range
+    wheel = joints["left_rear_wheel_joint"]
+    assert car.u_upper[0] <= wheel[11] * car.wheel_radius                    # within its speed limit
+    assert car.turning_radius == pytest.approx(car.wheelbase / math.tan(1.0))
+    # commands beyond the bounds are the bounds
+    x0 = np.zeros(car.n_x)
+    a = _drive(plant, [np.array([5.0, 3.0])] * 5, x0)
+    b = _drive(plant, [np.array([car.u_upper[0], car.u_upper[1]])] * 5, x0)
+    assert np.array_equal(a, b)
+    assert b[-1, 6] == pytest.approx(1.0, abs=0.05)                           # the hinges follow
+
+
+def test_recording_is_regenerated_by_its_seed():
+    system = bullet_system("husky")
+    a = record_bullet_data(system, 2, 8, seed=3)
+    b = record_bullet_data(system, 2, 8, seed=3)
+    c = record_bullet_data(system, 2, 8, seed=4)
+    assert all(np.array_equal(x, y) for x, y in zip(a.states + a.inputs, b.states + b.inputs))
+    assert not np.array_equal(a.inputs[0], c.inputs[0])
+    U = np.vstack(a.inputs)
+    assert np.all(U >= system.u_lower) and np.all(U <= system.u_upper)
+    assert np.all(np.ptp(np.vstack(a.states)[:, 3:], axis=0) > 0.05)       # the velocities vary
+
+
+def test_bullet_scenario_and_the_registry():
+    before = system_names()
+    scenario = bullet_scenario(load_scenario(example_path("reversed_heading")), "racecar")
+    assert system_names() == before and "pybullet-racecar" not in before
+    assert scenario.system.name == "pybullet-racecar" and scenario.start[2] == pytest.approx(math.pi)
+    assert scenario.agent_radius == pytest.approx(robot_radius(scenario.system)) and scenario.agent_radius > 0.1
+    with registered_systems():
+        assert "pybullet-husky" in system_names()
+    assert system_names() == before
+
+
+def test_unknown_plant_and_missing_pybullet_are_one_line(capsys, monkeypatch):
+    with pytest.raises(BulletError, match="known: pybullet:husky, pybullet:racecar"):
+        parse_plant("pybullet:segway")
+    assert parse_plant("pybullet:husky") == "husky"
+    assert main(["run", "single_obstacle", "--plant", "gazebo:husky"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["kcpmpc: error: --plant: unknown plant 'gazebo:husky'; known: pybullet:husky, pybullet:racecar"]
+    monkeypatch.setitem(sys.modules, "pybullet", None)   # import pybullet: ImportError
+    assert main(["run", "single_obstacle", "--plant", "pybullet:husky"]) == 2
+    out = capsys.readouterr()
+    assert out.err.strip().splitlines() == [
+        "kcpmpc: error: PyBullet is not installed; install the extra: pip install 'kcpmpc[pybullet]'"]
+    assert out.out == ""
