@@ -49,6 +49,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 from numpy.typing import ArrayLike
+from tqdm.auto import tqdm
 
 from ..core import LaserScan, check_number
 from ..models import RandomInputs, Trajectories, record_episode
@@ -389,7 +390,7 @@ class BulletPlant:
         v = [cos * x[3] - sin * x[4], sin * x[3] + cos * x[4], 0.0]
         c(p.resetBaseVelocity, self.robot, v, [0.0, 0.0, x[5]])
         r = self.system.wheel_radius
-        half = self._track() / 2.0
+        half = self.track / 2.0
         for joints, side in ((self._left, -1.0), (self._right, 1.0)):
             for j in joints:
                 c(p.resetJointState, self.robot, j, 0.0, (x[3] + side * half * x[5]) / r)
@@ -403,8 +404,9 @@ class BulletPlant:
         self.judged = [self._judge()]
         return self.state()
 
-    def _track(self) -> float:
-        """Distance between the left and right wheels [m]."""
+    @property
+    def track(self) -> float:
+        """Distance between the left and right wheels' centres [m] (at the present pose)."""
         c = self._call
         y = [c(self.p.getLinkState, self.robot, j[0])[0] for j in (self._left, self._right)]
         return float(np.linalg.norm(np.subtract(y[0], y[1])[:2]))
@@ -498,12 +500,13 @@ class BulletPlant:
 
 # -- data recorded on PyBullet ---------------------------------------------------------------------
 def record_bullet_data(system: BulletSystem, n_episodes: int = 60, steps: int = 50, seed: int = 0,
-                hold: Tuple[int, int] = (1, 5)) -> Trajectories:
+                       hold: Tuple[int, int] = (1, 5), progress: bool = False) -> Trajectories:
     """Random excitation of the robot on an empty plane (Algorithm 1, line 1, without equations):
     each episode starts at rest at a position uniform in the default box with a uniform heading
     (``system.sample_lower``/``sample_upper``) and is driven by commands uniform in the input
     bounds, each held for a random number of steps in ``hold`` (``RandomInputs`` through the
-    closed loop). Recorded: the measured states (heading unwrapped) and the commanded inputs."""
+    closed loop). Recorded: the measured states (heading unwrapped) and the commanded inputs.
+    Deterministic in ``seed``: a recording is regenerated, not shipped."""
     check_number("n_episodes", n_episodes, integer=True, at_least=1)
     check_number("steps", steps, integer=True, at_least=1)
     plant = BulletPlant(system)
@@ -512,7 +515,7 @@ def record_bullet_data(system: BulletSystem, n_episodes: int = 60, steps: int = 
         lo, hi = np.asarray(system.sample_lower), np.asarray(system.sample_upper)
         controller = RandomInputs(system, rng, hold)
         data = Trajectories()
-        for _ in range(n_episodes):
+        for _ in tqdm(range(n_episodes), disable=not progress, desc=f"recording on PyBullet ({system.robot})"):
             data.append(*record_episode(controller, plant, system, rng.uniform(lo, hi), steps, seed))
     finally:
         plant.close()

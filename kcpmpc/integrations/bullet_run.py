@@ -90,7 +90,7 @@ def bullet_model(like: Scenario, lift: str = "bilinear", dim: Optional[int] = No
     key = model_key(task, lift, dim, seed, n_episodes, steps)
 
     def build():
-        data = record_bullet_data(system, n_episodes, steps, seed=seed)
+        data = record_bullet_data(system, n_episodes, steps, seed=seed, progress=progress)
         options = {name: {"progress": progress} if name.startswith("mlp") else {} for name in LIFT_NAMES}
         model, report = fit_model(lift, system, data, dim, seed=seed, options=options)
         calibration = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000,

@@ -1,0 +1,192 @@
+"""Textbook kinematic models against learned ones on PyBullet's Husky and racecar (physics plants).
+
+Per robot (``kcpmpc.integrations.bullet``), three controllers, each calibrated the same way
+(closed loop on random training scenarios on PyBullet, at the deployed margin for confidence
+0.98, ``kcpmpc.integrations.bullet_run``):
+
+(a) ``textbook``: kcpmpc's MPC (rg) on the robot's textbook kinematic model with its true
+    dimensions: the unicycle for the Husky (v the mean of the wheels' rim speeds, omega their
+    difference over the measured track width), the kinematic bicycle for the racecar (the
+    commanded rim speed and steering angle, the URDF's wheelbase at the robot's scale); the
+    velocities in the state follow the command exactly;
+(b) ``learned``: kcpmpc's MPC (rg) on the model learned from random excitation on PyBullet;
+(c) ``nlp``: the NLP baseline (IPOPT, exact obstacle distances) on the same learned model.
+
+Reported: the 10-step position error of both models on held-out PyBullet recordings (median,
+q98), the deployed margin Delta, and per scenario and controller: reached, collision steps
+(PyBullet's contacts or the disc leaving the workspace), minimum clearance (PyBullet's closest
+distance of the robot's geometry), time to goal, milliseconds per control step (median; the
+reference and the MPC, not the physics). One calibration per robot and model serves every
+scenario: the tasks of ``dynamic_sequence``'s box ([-3, 3]^2). Figure: each robot's paths on one
+scenario, one per controller.
+
+``--quick``: one scenario, smaller data and calibration (minutes).
+"""
+from __future__ import annotations
+
+import time
+
+import casadi as ca
+import numpy as np
+from sklearn.base import BaseEstimator
+
+from kcpmpc.app import experiments as C
+
+CONFIDENCE = 0.98
+SCENARIOS = ("single_obstacle", "dynamic_sequence", "gap", "crossing")
+QUICK = {"scenarios": ("single_obstacle",), "n_episodes": 30, "n_calibration": 6, "held_out": 6}
+FULL = {"scenarios": SCENARIOS, "n_episodes": 60, "n_calibration": 30, "held_out": 15}  # the CLI's sizes
+HORIZON = 10
+
+
+class TextbookModel(BaseEstimator):
+    """The robot's textbook kinematic model in its PyBullet state and inputs, as a kcpmpc
+    ``Model`` (identity lift): the pose stepped by ``kcpmpc.world.systems``' ``Unicycle`` (the
+    Husky: v = (u_l + u_r) / 2, omega = (u_r - u_l) / track) or ``KinematicBicycle`` (the
+    racecar: speed = the commanded rim speed, the commanded steering angle), the velocities set
+    to the commanded ones (the racecar's steering angle to its command). One CasADi function
+    is the model in numpy (mapped over rows) and in the MPC."""
+
+    def __init__(self, robot: str = "husky", dt: float = 0.1, track: float = 0.0, wheelbase: float = 0.0):
+        self.robot, self.dt, self.track, self.wheelbase = robot, dt, track, wheelbase
+
+    def fit(self, X=None, U=None, X_next=None) -> "TextbookModel":
+        from kcpmpc.world import KinematicBicycle, Unicycle
+
+        n_x, n_u = (6, 2) if self.robot == "husky" else (7, 2)
+        x, u = ca.SX.sym("x", n_x), ca.SX.sym("u", n_u)
+        if self.robot == "husky":
+            v, w = (u[0] + u[1]) / 2, (u[1] - u[0]) / self.track
+            pose = Unicycle(self.dt).casadi_step()(x[:3], ca.vertcat(v, w))
+            rest = [v, 0, w]
+        else:
+            bike = KinematicBicycle(self.dt, wheelbase=self.wheelbase, max_speed=1e3, max_reverse=1e3)
+            pose = bike.casadi_step()(ca.vertcat(x[:3], u[0]), ca.vertcat(0, u[1]))[:3]
+            rest = [u[0], 0, u[0] * ca.tan(u[1]) / self.wheelbase, u[1]]
+        self.step_ = ca.Function("F", [x, u], [ca.vertcat(pose, *rest)], ["z", "u"], ["z_next"])
+        self.n_x_, self.n_u_, self.lift_dim_ = n_x, n_u, n_x
+        self.C_ = np.eye(n_x)
+        return self
+
+    def predict(self, X, U) -> np.ndarray:
+        X, U = np.atleast_2d(X), np.atleast_2d(U)
+        return np.asarray(self.step_.map(len(X))(X.T, U.T)).T
+
+    def rollout_batch(self, X0, U) -> np.ndarray:
+        out, x = [np.asarray(X0, float)], np.asarray(X0, float)
+        for k in range(U.shape[1]):
+            x = self.predict(x, U[:, k])
+            out.append(x)
+        return np.stack(out, axis=1)
+
+    def casadi_functions(self) -> dict:
+        x, u = ca.SX.sym("x", self.n_x_), ca.SX.sym("u", self.n_u_)
+        lift = ca.Function("g", [x], [x], ["x"], ["z"])
+        readout = ca.Function("C", [x], [x], ["z"], ["x"])
+        predict = ca.Function("predict", [x, u], [self.step_(x, u)], ["x", "u"], ["x_next"])
+        return {"lift": lift, "step": self.step_, "readout": readout, "predict": predict}
+
+
+def textbook_model(system, plant) -> TextbookModel:
+    """The textbook model of a plant's robot with its true dimensions (the measured track)."""
+    return TextbookModel(system.robot, system.dt, plant.track, system.wheelbase).fit()
+
+
+def errors(model, data) -> dict:
+    """10-step position errors on held-out episodes: median, q98 [m]."""
+    from kcpmpc.models import horizon_position_errors
+
+    e = horizon_position_errors(model, data, (0, 1), HORIZON)
+    return {"median": float(np.median(e)), "q98": float(np.quantile(e, 0.98))}
+
+
+def calibrated_textbook(model, like, n_calibration: int, seed: int):
+    from kcpmpc.integrations.bullet import BulletPlant, registered_systems
+    from kcpmpc.pipeline import calibrate, calibrate_deployed
+
+    with registered_systems():
+        calibration = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000,
+                                plant_factory=BulletPlant.from_scenario, jobs=1)
+        calibrate_deployed(model, like, calibration, CONFIDENCE, plant_factory=BulletPlant.from_scenario)
+    return calibration
+
+
+def robot_rows(robot: str, sizes: dict, seed: int):
+    from kcpmpc.integrations.bullet import BulletPlant, record_bullet_data
+    from kcpmpc.integrations.bullet_run import bullet_model, bullet_scenario, run_bullet
+    from kcpmpc.pipeline import margin_for
+    from kcpmpc.world import example_path, load_scenario
+
+    like = bullet_scenario(load_scenario(example_path("dynamic_sequence")), robot)
+    system = like.system
+    plant = BulletPlant(system)
+    plant.reset(np.zeros(system.n_x))
+    textbook = textbook_model(system, plant)
+    plant.close()
+    t0 = time.perf_counter()
+    learned, cal_learned = bullet_model(like, lift="auto", seed=seed, n_episodes=sizes["n_episodes"],
+                                        n_calibration=sizes["n_calibration"], confidence=CONFIDENCE)
+    learned_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    cal_text = calibrated_textbook(textbook, like, sizes["n_calibration"], seed)
+    text_s = time.perf_counter() - t0
+    held_out = record_bullet_data(system, sizes["held_out"], 50, seed=seed + 99)
+    models = {"textbook": (textbook, cal_text, "rg"), "learned": (learned, cal_learned, "rg"),
+              "nlp": (learned, cal_learned, "nlp")}
+    summary = {"robot": robot, "scale": system.scale, "agent_radius": like.agent_radius,
+               "errors": {"textbook": errors(textbook, held_out), "learned": errors(learned, held_out)},
+               "delta": {k: float(margin_for(cal, CONFIDENCE)) for k, (_, cal, _) in models.items()},
+               "build_s": {"learned": learned_s, "textbook_calibration": text_s}}
+    rows, paths = [], {}
+    for name in sizes["scenarios"]:
+        scenario = bullet_scenario(load_scenario(example_path(name)), robot)
+        for label, (model, _, controller) in models.items():
+            delta = summary["delta"][label]
+            res, _ = run_bullet(scenario, model, controller, delta=delta, confidence=CONFIDENCE, seed=seed)
+            ms = np.asarray(res.step_ms) if len(res.step_ms) else np.zeros(1)
+            rows.append({"robot": robot, "scenario": name, "model": label, "delta": delta,
+                         "reached": bool(res.reached_all), "collision_steps": res.collision_steps,
+                         "min_clearance": res.min_clearance,
+                         "time_s": res.steps * res.dt if res.reached_all else None,
+                         "ms_per_step": float(np.median(ms))})
+            print(rows[-1])
+            if name == sizes["scenarios"][-1] or name == "dynamic_sequence":
+                paths.setdefault(name, (scenario, {}))[1][label] = res
+    return summary, rows, paths
+
+
+def figure(paths_by_robot: dict, path: str) -> None:
+    import matplotlib.pyplot as plt
+    from kcpmpc.app.plotting import plot_trajectory
+
+    items = [(robot, name, scenario, results) for robot, paths in paths_by_robot.items()
+             for name, (scenario, results) in paths.items()][:2]
+    fig, axes = plt.subplots(1, len(items), figsize=(6 * len(items), 5.5), squeeze=False)
+    for ax, (robot, name, scenario, results) in zip(axes[0], items):
+        plot_trajectory(scenario, list(results.values()), ax=ax, labels=list(results),
+                        title=f"{name} on PyBullet's {robot}")
+    C.save_figure(fig, path)
+
+
+def main(argv=None) -> int:
+    p = C.parser("physics", __doc__)
+    args = C.finish_args(p, argv)
+    sizes = QUICK if args.quick else FULL
+    summaries, rows, paths = [], [], {}
+    for robot in ("husky", "racecar"):
+        summary, robot_table, robot_paths = robot_rows(robot, sizes, args.seed)
+        summaries.append(summary)
+        rows += robot_table
+        paths[robot] = robot_paths
+        print(summary)
+    C.print_table(rows, ["robot", "scenario", "model", "delta", "reached", "collision_steps",
+                         "min_clearance", "time_s", "ms_per_step"])
+    C.write_json(args.json, {"benchmark": "physics", "quick": args.quick, "seed": args.seed,
+                             "confidence": CONFIDENCE, "sizes": dict(sizes), "robots": summaries,
+                             "rows": rows})
+    figure(paths, args.figure)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(C.script_main(main))
