@@ -11,6 +11,7 @@ pytest.importorskip("pybullet")
 shapely = pytest.importorskip("shapely")
 
 from kcpmpc.app.cli import main  # noqa: E402
+from kcpmpc.core import ScanningPlant  # noqa: E402
 from kcpmpc.integrations.bullet import (BulletError, BulletPlant, ROBOTS, bullet_system,  # noqa: E402
                                         parse_plant, record_bullet_data, registered_systems)
 from kcpmpc.integrations.bullet_run import bullet_scenario, robot_radius  # noqa: E402
@@ -124,6 +125,7 @@ def test_scan_returns_the_known_box_distances(robot):
     x0 = np.zeros(system.n_x)
     x0[:2] = [0.0, 0.0]
     plant.reset(x0)
+    assert isinstance(plant, ScanningPlant)
     scan = plant.scan()
     assert np.allclose(scan.angles, -math.pi + np.arange(8) * math.pi / 4)
     ahead, left, behind = scan.ranges[4], scan.ranges[6], scan.ranges[0]
@@ -194,3 +196,21 @@ def test_unknown_plant_and_missing_pybullet_are_one_line(capsys, monkeypatch):
     assert out.err.strip().splitlines() == [
         "kcpmpc: error: PyBullet is not installed; install the extra: pip install 'kcpmpc[pybullet]'"]
     assert out.out == ""
+
+
+@pytest.mark.slow
+def test_run_on_pybullet_end_to_end(tmp_path, monkeypatch, capsys):
+    """record on PyBullet, learn, calibrate in closed loop on PyBullet at the deployed margin,
+    run and judge: single_obstacle is reached without contact, the result names the plant."""
+    import json
+
+    monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "husky.json"
+    assert main(["run", "single_obstacle", "--plant", "pybullet:husky", "--calibration-runs", "4",
+                 "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["plant"] == "pybullet:husky" and res["scenario"] == "single-obstacle@pybullet:husky"
+    assert res["reached_all"] and res["collision_steps"] == 0 and res["min_clearance"] > 0
+    assert 0 < res["delta"] < 0.5 and res["confidence"] == 0.98
+    assert res["agent_radius"] == pytest.approx(robot_radius(bullet_system("husky")))
+    capsys.readouterr()
