@@ -27,7 +27,8 @@ from .modelfile import load_model, register_model_class, save_model
 from ..core import one_thread, check_number
 
 __all__ = ["StateRBFLift", "KoopmanModel", "make_model", "fit_model", "save_model", "load_model",
-           "evaluate_model", "horizon_position_errors", "register_input_dictionary", "LIFT_NAMES",
+           "evaluate_model", "horizon_position_errors", "select_ridge", "RIDGE_PATH",
+           "RIDGE_PATH_LIFTS", "register_input_dictionary", "LIFT_NAMES",
            "AUTO_CANDIDATES", "register_lift", "lift_names", "lifted_input", "state_structure", "rbf_model",
            "LIFTS"]
 
@@ -416,6 +417,46 @@ def horizon_position_errors(model, data: Trajectories, position_indices: Sequenc
     return np.linalg.norm(roll[:, -1][:, pos] - xs[:, -1][:, pos], axis=1)
 
 
+#: the ridge weights ``fit_model`` chooses among for the closed-form lifts (``RIDGE_PATH_LIFTS``)
+RIDGE_PATH = (1e-12, 1e-6, 1e-4)
+#: the lifts fitted in closed form (one least-squares solve each), whose ridge ``fit_model`` selects
+RIDGE_PATH_LIFTS = ("edmd", "bilinear")
+
+
+def select_ridge(lift: str, system, data: Trajectories, dim: int, seed: int, horizon: int = 10,
+                 validation_fraction: float = 0.2, options: Optional[dict] = None,
+                 ridges: Sequence[float] = RIDGE_PATH) -> tuple:
+    """The ridge weight of ``ridges`` whose model, fitted on the training episodes of a seeded
+    split by episode, has the smallest q98 of the ``horizon``-step position error on the held-out
+    ones (the median breaks ties; a rollout that diverges is never chosen), and the table of
+    (ridge, median, q98) per weight (None where it diverged).
+
+    Why: the bilinear model has hundreds of nearly collinear regressors (tan and the steering
+    angle, a saturating speed and the speed itself, times every lifted state). On exact data the
+    least squares fits them to rounding at any weight; with process noise the noise is fitted in
+    the collinear directions, and at the default weight 1e-12 the lifted dynamics can be unstable
+    off the data's manifold (the noisy bicycle: |eig A| 9.6, the 10-step rollout overflowing), so
+    every closed-loop QP built on it is ill-posed and the horizon-wise scores are not finite.
+    Choosing the weight by held-out rollouts (as ``sklearn.linear_model.RidgeCV`` does by
+    held-out one-step error) keeps the noise-free models at 1e-12 and regularises the noisy ones.
+    """
+    train, val = data.split(validation_fraction, seed=seed)
+    rows = []
+    for ridge in ridges:
+        model = make_model(lift, system, dim, seed=seed, **{**(options or {}), "ridge": ridge})
+        with np.errstate(all="ignore"):
+            e = horizon_position_errors(model.fit_trajectories(train), val, system.position_indices,
+                                        horizon)
+        finite = bool(e.size and np.all(np.isfinite(e)))
+        rows.append([float(ridge), float(np.median(e)) if finite else None,
+                     float(np.quantile(e, 0.98)) if finite else None])
+    ok = [r for r in rows if r[2] is not None]
+    if not ok:
+        raise ValueError(f"lift {lift!r}: the model diverges on the validation episodes at every "
+                         f"ridge weight of {list(ridges)}")
+    return min(ok, key=lambda r: (r[2], r[1]))[0], rows
+
+
 def fit_model(lift: str, system, data: Trajectories, dim: int = 11, seed: int = 0,
               candidates: Sequence[str] = AUTO_CANDIDATES, horizon: int = 10,
               validation_fraction: float = 0.2, options: Optional[Dict[str, dict]] = None):
@@ -427,15 +468,23 @@ def fit_model(lift: str, system, data: Trajectories, dim: int = 11, seed: int = 
     median breaks ties) and refits it on all the data, so the result equals ``--lift`` of the
     choice. ``report`` holds ``lift`` (the fitted one), ``fit_seconds`` and, for ``auto``,
     ``validation``: per candidate the median and q98 of the held-out error and the fit time.
-    ``options`` maps a lift name to the keyword options of ``make_model``.
+    ``options`` maps a lift name to the keyword options of ``make_model``. A lift of
+    ``RIDGE_PATH_LIFTS`` without a ``ridge`` option gets its ridge weight by ``select_ridge``
+    (reported as ``ridge`` and ``ridge_validation``).
     """
     import time
 
     options = options or {}
     if lift != "auto":
         t0 = time.perf_counter()
-        model = make_model(lift, system, dim, seed=seed, **options.get(lift, {})).fit_trajectories(data)
-        return model, {"lift": lift, "fit_seconds": time.perf_counter() - t0}
+        own = dict(options.get(lift, {}))
+        report: dict = {"lift": lift}
+        if lift in RIDGE_PATH_LIFTS and "ridge" not in own and data.n_episodes >= 2:
+            own["ridge"], report["ridge_validation"] = select_ridge(
+                lift, system, data, dim, seed, horizon, validation_fraction, own)
+            report["ridge"] = own["ridge"]
+        model = make_model(lift, system, dim, seed=seed, **own).fit_trajectories(data)
+        return model, {**report, "fit_seconds": time.perf_counter() - t0}
     unknown = [c for c in candidates if c not in lift_names()]
     if unknown or not candidates:
         raise ValueError(f"auto candidates must be lifts other than auto, got {list(candidates)!r}")

@@ -19,6 +19,7 @@ from sklearn.base import clone
 
 from .. import __version__
 from .cache import cached_model, code_fingerprint, model_key, system_fingerprint
+from .screening import screen_episodes
 from ..safety.conformal import PAC_DELTA, ConformalCalibrator, HorizonCalibrator
 from ..control import run_scenario, MPCSettings
 from ..models import Trajectories, collect_random, LIFT_NAMES, fit_model
@@ -44,7 +45,8 @@ def disturbance(scenario: Scenario) -> Disturbance:
 
 
 def training_scenarios(like: Scenario, n: int, seed: int) -> List[Scenario]:
-    """Random tasks with the same system, dt, disturbance, radius and workspace as ``like``."""
+    """Random tasks with the same system, dt, disturbance, radius and workspace as ``like``,
+    drivable by a car-like system (``random_scenario``'s ``turning_radius``: the system's)."""
     ws = like.workspace
     box = (ws.lower.tolist(), ws.upper.tolist()) if ws is not None else DEFAULT_BOX
     noise = disturbance(like)
@@ -53,7 +55,7 @@ def training_scenarios(like: Scenario, n: int, seed: int) -> List[Scenario]:
     rng = np.random.default_rng(seed)
     for _ in range(n):
         s = random_scenario(rng, system=like.system.name, dt=like.dt, disturbance=dist, workspace=box,
-                            agent_radius=like.agent_radius)
+                            agent_radius=like.agent_radius, turning_radius=like.system.turning_radius)
         s.system = like.system  # same parameters and input bounds as the task
         s.max_steps = CALIBRATION_STEPS
         out.append(s)
@@ -73,7 +75,8 @@ class DeployedCalibration:
 
     ``delta`` is the deployed margin and ``calibrator`` was fitted on runs that used it, with
     ``calibrator.margin(confidence) <= delta`` when ``converged``. ``iterations`` lists, per
-    calibration pass, (margin the runs used, margin their scores give).
+    calibration pass, (margin the runs used, margin their scores give); ``fallback_steps`` the
+    controller's fallback steps in each pass's runs.
     """
 
     confidence: float
@@ -81,18 +84,20 @@ class DeployedCalibration:
     calibrator: ConformalCalibrator
     iterations: List[tuple]
     converged: bool
+    fallback_steps: List[int] = field(default_factory=list)  # per pass: the runs' fallback steps
 
     def to_dict(self) -> dict:
         return {"confidence": float(self.confidence), "delta": float(self.delta),
                 "calibrator": self.calibrator.to_dict(),
                 "iterations": [[float(a), float(b)] for a, b in self.iterations],
-                "converged": bool(self.converged)}
+                "converged": bool(self.converged), "fallback_steps": [int(n) for n in self.fallback_steps]}
 
     @classmethod
     def from_dict(cls, d: dict) -> "DeployedCalibration":
         return cls(float(d["confidence"]), float(d["delta"]),
                    ConformalCalibrator.from_dict(d["calibrator"]),
-                   [tuple(map(float, it)) for it in d["iterations"]], bool(d["converged"]))
+                   [tuple(map(float, it)) for it in d["iterations"]], bool(d["converged"]),
+                   [int(n) for n in d.get("fallback_steps", [])])
 
 
 @dataclass
@@ -167,15 +172,19 @@ def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
 def calibration_episode(model, scenario: Scenario, controller: str, delta: float, seed: int,
                         max_steps: int, horizon: Optional[int], plant: Optional[Plant] = None,
                         settings: Optional[MPCSettings] = None) -> tuple:
-    """One calibration run: (true next states, one-step predictions, i-step-ahead errors or None).
+    """One calibration run: (true next states, one-step predictions, i-step-ahead errors or None,
+    the run's record: its steps, fallback steps, collision steps and termination).
 
     A function of (model, scenario, margin, seed) only, so episodes run in any order or process.
     ``settings``: the MPC's (default ``MPCSettings()``; ``calibrate`` only pads its slots)."""
     res = run_scenario(scenario, model, controller, delta=delta, seed=seed, max_steps=max_steps,
                        plant=plant, settings=settings)
     pos = list(scenario.system.position_indices)
-    multi = None if not horizon else horizon_errors(model, res.trajectory, res.inputs, horizon, pos)
-    return res.trajectory[1:], res.predictions, multi
+    with np.errstate(all="ignore"):  # a diverging rollout is found by ``screen_episodes``
+        multi = None if not horizon else horizon_errors(model, res.trajectory, res.inputs, horizon, pos)
+    record = {"steps": int(res.steps), "fallback_steps": int(res.solver_failures),
+              "collision_steps": int(res.collision_steps), "termination": res.termination}
+    return res.trajectory[1:], res.predictions, multi, record
 
 
 def _factory_episode(model, scenario: Scenario, controller: str, delta: float, seed: int,
@@ -252,7 +261,10 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
     ``plant_factory(scenario)`` gives the plant of each training scenario (default
     ``SystemPlant.from_scenario``). The result records ``calibration_task`` as ``obtained`` and
     the runs' settings as ``runs``, the MPC slots every task was padded to (``common_slots``) among
-    them.
+    them, with the runs' outcome: ``fallback_steps`` (the controller's fallback steps in all
+    episodes), ``episodes`` (each run's steps, fallback steps, collision steps, termination) and
+    ``diverged`` (``kcpmpc.pipeline.screening``: an episode whose state or predictions stop being
+    finite keeps its scores before that step; too many such episodes refuse the calibration).
 
     The episodes run through ``parallel_map`` over ``jobs`` workers (or the cluster of an
     enclosing ``joblib.parallel_config``); episode i has seed ``seed + i``, so the result does not
@@ -268,10 +280,17 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
     tasks = [(model, s, controller, delta, seed + i, max_steps, horizon, plant_factory, settings)
              for i, s in enumerate(scenarios)]
     episodes = parallel_map(_factory_episode, tasks, jobs, desc="calibration runs", progress=progress)
-    one, hor = calibrators([e[0] for e in episodes], [e[1] for e in episodes],
-                            [e[2] for e in episodes] if horizon else None, pos, horizon)
+    x_true, preds, multi, diverged = screen_episodes(
+        [e[0] for e in episodes], [e[1] for e in episodes], [e[2] for e in episodes] if horizon else None)
+    one, hor = calibrators(x_true, preds, multi, pos, horizon)
+    records = [e[3] for e in episodes]
+    fallbacks = sum(r["fallback_steps"] for r in records)
+    log.info("calibration runs: %d fallback steps in %d steps of %d episodes, %d diverged", fallbacks,
+             sum(r["steps"] for r in records), len(records), len(diverged))
     runs = {"n_scenarios": int(n_scenarios), "seed": int(seed), "controller": controller,
-            "delta": float(delta), "max_steps": int(max_steps), "slots": {k: list(v) for k, v in settings.min_slots.items()}}
+            "delta": float(delta), "max_steps": int(max_steps), "slots": {k: list(v) for k, v in settings.min_slots.items()},
+            "fallback_steps": int(fallbacks), "episodes": records,
+            "diverged": [d.to_dict() for d in diverged]}
     task = calibration_task(like, n_scenarios, seed, controller, delta, max_steps, horizon)
     return Calibration(one, hor, runs=runs, obtained={"method": "closed_loop", "task": task})
 
@@ -318,13 +337,15 @@ def calibrate_deployed(model, like: Scenario, calibration: Calibration, confiden
     d = float(calibration.one_step.margin(confidence))
     if not np.isfinite(d):  # checked before any run
         raise ValueError(_too_few_scores(calibration.one_step, confidence))
-    iterations, converged, cal = [], False, calibration.one_step
+    iterations, converged, cal, fallbacks = [], False, calibration.one_step, []
     for _ in range(max_iter):
         if not np.isfinite(d):
             raise ValueError(_too_few_scores(cal, confidence))
-        fresh = calibrate(model, like, runs["n_scenarios"], runs["seed"], runs["controller"], d,
-                          runs["max_steps"], horizon=None, progress=progress,
-                          plant_factory=plant_factory).one_step
+        passed = calibrate(model, like, runs["n_scenarios"], runs["seed"], runs["controller"], d,
+                           runs["max_steps"], horizon=None, progress=progress,
+                           plant_factory=plant_factory)
+        fresh = passed.one_step
+        fallbacks.append(int(passed.runs["fallback_steps"]))
         cal = clone(calibration.one_step).fit_scores(fresh.scores_, fresh.groups_)
         m = float(cal.margin(confidence))
         iterations.append((d, m))
@@ -336,7 +357,7 @@ def calibrate_deployed(model, like: Scenario, calibration: Calibration, confiden
         d = max([d] + [m for _, m in iterations])
         log.warning("calibration at the deployed margin did not converge in %d passes at "
                     "confidence %g; deploying the largest margin seen, %.4g", max_iter, confidence, d)
-    entry = DeployedCalibration(float(confidence), d, cal, iterations, converged)
+    entry = DeployedCalibration(float(confidence), d, cal, iterations, converged, fallbacks)
     calibration.deployed[_deployed_key(confidence, calibration.one_step)] = entry
     return entry
 

@@ -391,7 +391,8 @@ DEFAULT_BOX = ((-3.0, -3.0), (3.0, 3.0))
 def random_scenario(rng, system: str = "unicycle", n_obstacles=(2, 5), moving: bool = True,
                     dt: float = 0.1, disturbance: dict | None = None,
                     workspace=DEFAULT_BOX, n_targets=(1, 3),
-                    agent_radius: float = 0.0, margin: float = 0.3) -> Scenario:
+                    agent_radius: float = 0.0, margin: float = 0.3,
+                    turning_radius: float = 0.0) -> Scenario:
     """A random valid task, for closed-loop conformal calibration and benchmarks.
 
     Start (random heading) and ordered targets (>= 1 m apart) are drawn in the workspace (the
@@ -401,6 +402,12 @@ def random_scenario(rng, system: str = "unicycle", n_obstacles=(2, 5), moving: b
     swept region; one that cannot be placed in 200 tries is left out. ``n_obstacles`` and
     ``n_targets`` are counts or inclusive (low, high) ranges; ``disturbance`` is the format's
     object. Deterministic for a given ``rng`` (a numpy Generator or a seed).
+
+    ``turning_radius`` R > 0 (a car-like robot, ``System.turning_radius``) makes the task one it
+    can drive: the start keeps R more from the workspace boundary and every obstacle keeps R more
+    from the start (room for a turn of radius R), the start heading is within 90 degrees of the
+    bearing to the first target (no manoeuvre needed to set off), and consecutive targets are at
+    least 2R apart (no target inside the turning circle of the previous one).
     """
     rng = np.random.default_rng(rng)
     box = np.array(workspace if workspace is not None else DEFAULT_BOX, dtype=float)
@@ -410,12 +417,13 @@ def random_scenario(rng, system: str = "unicycle", n_obstacles=(2, 5), moving: b
     def inner(m: float) -> np.ndarray:  # a uniform point at least m inside the box
         return rng.uniform(lo + m, hi - m)
 
-    start_pos = inner(0.4 + agent_radius)
+    turn = float(turning_radius) if math.isfinite(turning_radius) else 0.0
+    start_pos = inner(0.4 + agent_radius + turn)
     points: Any = [start_pos]
     for _ in range(_count(rng, n_targets, "n_targets")):
         for _ in range(200):
             p = inner(0.3 + agent_radius)
-            if np.linalg.norm(p - points[-1]) >= 1.0:
+            if np.linalg.norm(p - points[-1]) >= max(1.0, 2.0 * turn):
                 break
         points.append(p)
     points = np.array(points)
@@ -431,9 +439,11 @@ def random_scenario(rng, system: str = "unicycle", n_obstacles=(2, 5), moving: b
                 d["reverse_every"] = float(rng.uniform(2.0, 6.0))
             ob = obstacle_from_dict(d)
             sweep = np.linspace(0.0, ob.reverse_every or 0.0, 41)  # the triangle wave's full range
-            clear = ob.signed_distance(points[:, None, :], sweep[None, :]).min()
             step = float(np.linalg.norm(ob.velocity)) * (sweep[1] - sweep[0]) if ob.moving else 0.0
-            if clear - step / 2 >= margin + agent_radius:  # sampling the sweep misses <= step/2
+            keep = np.full(len(points), margin + agent_radius)
+            keep[0] += turn  # room to turn at the start
+            clear = (ob.signed_distance(points[:, None, :], sweep[None, :]).min(axis=1) - keep).min()
+            if clear - step / 2 >= 0.0:  # sampling the sweep misses <= step/2
                 obstacles.append(d)
                 break
 
@@ -441,7 +451,9 @@ def random_scenario(rng, system: str = "unicycle", n_obstacles=(2, 5), moving: b
     start = np.zeros(sys_probe.n_x)
     start[list(sys_probe.position_indices)] = start_pos
     if sys_probe.angle_indices:
-        start[sys_probe.angle_indices[0]] = rng.uniform(-np.pi, np.pi)
+        bearing = math.atan2(*(points[1] - points[0])[::-1]) if turn > 0 and len(points) > 1 else 0.0
+        start[sys_probe.angle_indices[0]] = (bearing + rng.uniform(-np.pi / 2, np.pi / 2) if turn > 0
+                                             else rng.uniform(-np.pi, np.pi))
     path = float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
     data = {"name": f"random-{int(rng.integers(10**9))}", "system": {"name": system, "dt": dt},
             "start": start.tolist(), "targets": points[1:].tolist(),
