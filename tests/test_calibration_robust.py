@@ -9,24 +9,12 @@ from kcpmpc.models.lifting import horizon_position_errors
 from kcpmpc.pipeline import calibration as calibration_module
 from kcpmpc.pipeline.calibration import Calibration, calibrate
 from kcpmpc.pipeline.screening import MAX_DIVERGED_FRACTION, screen_episodes
-from kcpmpc.world.scenario import example_path, load_scenario, random_scenario
+from kcpmpc.world.scenario import CAR_NOISE, example_path, load_scenario, noisy_car_scenario
 from kcpmpc.world.systems import KinematicBicycle
 
-#: the noise of issue 30's task: process std on (x, y, heading, speed), input std on (accel, steer)
-CAR_NOISE = {"process_std": [0.005, 0.005, 0.005, 0.01], "input_std": [0.05, 0.02]}
-CAR_BOX = ((-3.0, -3.0), (3.0, 3.0))
-
-
 def noisy_car_task(seed: int):
-    """A noisy car-like task of issue 30's kind: a bicycle (wheelbase 0.3 m, dt 0.1 s) with the
-    noise above, two targets across a 6 x 6 m workspace, three random obstacles (movers among
-    them), drawn for the car's turning radius."""
-    car = KinematicBicycle(dt=0.1, wheelbase=0.3)
-    s = random_scenario(np.random.default_rng(seed), system="bicycle", n_obstacles=3, moving=True,
-                        dt=0.1, disturbance=CAR_NOISE, workspace=CAR_BOX, n_targets=2,
-                        turning_radius=car.turning_radius)
-    s.system = car
-    return s
+    """Issue 30's kind of task (``noisy_car_scenario``)."""
+    return noisy_car_scenario(np.random.default_rng(seed))
 
 
 # -- a diverging episode -----------------------------------------------------------------------

@@ -9,6 +9,7 @@ import pytest
 
 from kcpmpc.models.data import collect_random
 from kcpmpc.models.lifting import make_model
+from kcpmpc.core import Fallback
 from kcpmpc.control.mpc import MPC, MPCSettings, Status
 from kcpmpc.control.qp import OSQPBackend, QPResult, reference_solution
 from kcpmpc.world.obstacles import Circle, Polygon, Workspace
@@ -216,7 +217,7 @@ def test_slacks_positive_when_tightened_set_unreachable(bilinear, system, constr
     mpc = MPC(bilinear, system, [CIRCLE], None, 0.0, 0.1,
               MPCSettings(constraint=constraint, solver="osqp"))
     step = mpc.step(x, REF_BEHIND, 0.0)
-    assert step.status == "solved"
+    assert step.status == Status.SOLVED_RELAXED and step.status.ok  # solved, a constraint relaxed
     assert step.u.shape == (2,) and np.all(np.isfinite(step.u))
     assert step.slack_active
     # the softening needed at step 1 is at least Delta minus the best reachable distance
@@ -247,7 +248,9 @@ def test_start_inside_tightened_set_or_obstacle_gives_an_input(bilinear, system,
     x = np.array(start)
     for k in range(3):
         step = mpc.step(x, REF_BEHIND, 0.1 * k)
-        assert step.status == Status.SOLVED and not step.failed  # the slacks keep it feasible
+        # the slacks keep it feasible; a step that needed them says so
+        assert step.status == (Status.SOLVED_RELAXED if step.slack_active else Status.SOLVED)
+        assert not step.failed
         assert np.all(np.isfinite(step.u))
         assert np.all(step.u >= system.u_lower - 1e-9) and np.all(step.u <= system.u_upper + 1e-9)
         x = system.step(x, step.u)
@@ -272,8 +275,8 @@ def test_fallback_without_previous_plan_is_the_stop_input(bilinear, system, capl
         step = mpc.step(x, REF_BEHIND, 0.0)
     assert step.failed and step.status == Status.FALLBACK_MAX_ITER
     np.testing.assert_array_equal(step.u, system.stop_input(x))
-    assert mpc.failures == 1
-    assert any("stop input" in r.getMessage() for r in caplog.records)
+    assert mpc.failures == 1 and step.fallback == Fallback.STOP and step.iterations == 1
+    assert sum("stop fallback" in r.getMessage() for r in caplog.records) == 1
 
 
 class FailingAfter(OSQPBackend):
@@ -296,21 +299,29 @@ class Raising(OSQPBackend):
         raise RuntimeError("the solver crashed")
 
 
-def test_fallback_applies_shifted_previous_plan(bilinear, system, caplog):
+def test_fallback_brakes_from_the_last_applied_input_within_its_rate(bilinear, system, caplog):
+    """Failed steps never repeat the stale plan: each moves every input toward the stop input
+    by at most the braking rate, (u_upper - u_lower) dt / brake_time, and says so."""
     mpc = make_mpc(bilinear, system, [CIRCLE], delta=0.05, solver=FailingAfter)
     x = np.array([-1.0, 0.0, 0.0])
     first = mpc.step(x, REF_BEHIND, 0.0)
-    assert first.status == Status.SOLVED
-    x1 = system.step(x, first.u)
+    assert first.status == Status.SOLVED and first.u[0] > 0.5
+    rate = (system.u_upper - system.u_lower) * system.dt / mpc.settings.brake_time
+    stop = system.stop_input(x)
+    x, u = system.step(x, first.u), first.u
     with caplog.at_level(logging.WARNING, logger="kcpmpc.control.mpc"):
-        second = mpc.step(x1, REF_BEHIND, 0.1)
-        third = mpc.step(system.step(x1, second.u), REF_BEHIND, 0.2)
-    assert second.status == Status.FALLBACK_INFEASIBLE and second.failed
-    np.testing.assert_allclose(second.u, system.clip_input(first.inputs[1]))
-    np.testing.assert_allclose(second.inputs[:-1], first.inputs[1:])
-    np.testing.assert_allclose(second.plan[1:-1], first.plan[2:])
-    np.testing.assert_allclose(third.u, system.clip_input(first.inputs[2]))
-    assert mpc.failures == 2 and mpc.backend.calls == 3
+        for k in range(1, 6):
+            step = mpc.step(x, REF_BEHIND, 0.1 * k)
+            assert step.status == Status.FALLBACK_INFEASIBLE
+            # braking until the stop input is within one step's rate, then the stop
+            assert step.fallback == (Fallback.STOP if np.all(np.abs(u - stop) <= rate) else Fallback.BRAKE)
+            assert step.iterations == 7  # the failed solve's own count
+            assert np.all(np.abs(step.u - u) <= rate + 1e-12)
+            assert np.all(np.abs(step.u - stop) <= np.abs(u - stop) + 1e-12)
+            x, u = system.step(x, step.u), step.u
+    np.testing.assert_allclose(u, stop)  # stopped after brake_time
+    assert mpc.failures == 5 and mpc.backend.calls == 6
+    assert sum("fallback" in r.getMessage() for r in caplog.records) == 5
     assert sum("shifted previous plan" in r.getMessage() for r in caplog.records) == 2
 
 

@@ -5,6 +5,7 @@ import logging
 import numpy as np
 import pytest
 
+from kcpmpc.core import Fallback
 from kcpmpc.control.mpc import MPC, MPCSettings, Status
 from kcpmpc.world.obstacles import Circle, Polygon, Workspace
 from kcpmpc.control.qp import (DAQPBackend, OSQPBackend, QPResult, make_qp_solver, qp_solver_names,
@@ -54,7 +55,7 @@ def test_first_input_equals_a_tight_reference_solution(model, system, solver):
         for k in range(4):
             data = mpc.qp_data(x, REF, 0.1 * k)
             step = mpc.step(x, REF, 0.1 * k)
-            assert step.status == Status.SOLVED, step.status
+            assert step.status == (Status.SOLVED_RELAXED if step.slack_active else Status.SOLVED), step.status
             w = oracle(data)
             np.testing.assert_allclose(step.inputs[0], w[:mpc.m], atol=1e-5)
             x = system.step(x, step.u)
@@ -107,7 +108,7 @@ def test_layout_gives_the_generic_updates_steps(model, system):
         x = x0.copy()
         for k in range(6):
             a, b = fast.step(x, REF, 0.1 * k), plain.step(x, REF, 0.1 * k)
-            assert a.status == b.status == Status.SOLVED
+            assert a.status == b.status and a.status.ok
             np.testing.assert_allclose(a.inputs, b.inputs, rtol=0, atol=1e-10)
             np.testing.assert_allclose(a.plan, b.plan, rtol=0, atol=1e-10)
             np.testing.assert_allclose(a.slacks, b.slacks, rtol=0, atol=1e-10)
@@ -216,8 +217,8 @@ def test_layout_on_negative_bound_rows_and_equalities_matches_ipopt():
 
 @pytest.mark.parametrize("solver", BACKENDS)
 def test_failing_backend_falls_back_on_every_backend(model, system, solver, caplog):
-    """The back-end's class wrapped so that its second solve fails: the step applies the shifted
-    previous plan and says why; with no previous plan, the stop input."""
+    """The back-end's class wrapped so that its second solve fails: the step brakes from the
+    applied input (``kcpmpc.control.fallback``) and says why."""
     base = type(make_qp_solver(solver))
 
     class FailsSecond(base):
@@ -236,7 +237,11 @@ def test_failing_backend_falls_back_on_every_backend(model, system, solver, capl
     with caplog.at_level(logging.WARNING, logger="kcpmpc.control.mpc"):
         second = mpc.step(system.step(x, first.u), REF, 0.1)
     assert second.status == Status.FALLBACK_MAX_ITER and second.failed and mpc.failures == 1
-    np.testing.assert_allclose(second.u, system.clip_input(first.inputs[1]))
+    rate = (system.u_upper - system.u_lower) * system.dt / mpc.settings.brake_time
+    assert second.fallback in (Fallback.BRAKE, Fallback.STOP) and second.iterations == 1
+    assert np.all(np.abs(second.u - first.u) <= rate + 1e-12)  # braking from the applied input
+    stop = system.stop_input(system.step(x, first.u))
+    assert np.all(np.abs(second.u - stop) <= np.abs(first.u - stop) + 1e-12)
     assert "fallback_max_iter" in caplog.text
 
 

@@ -12,8 +12,10 @@ solves it:
 * ``nonlinear``: the exact-distance NLP, solved by IPOPT through ``nlpsol``, built in SX and
   warm-started from the shifted previous solution.
 
-A failed step never raises: it applies the shifted previous plan (or the stop input), is counted
-and logged, and carries a ``Status`` naming why.
+A failed step never raises: it applies a braking manoeuvre checked against the tightened
+constraints (``kcpmpc.control.fallback``), is counted and logged once, and carries a ``Status``
+naming why and a ``Fallback`` naming which manoeuvre ran. A solved step whose slack is active
+reports ``solved_relaxed``.
 """
 from __future__ import annotations
 
@@ -34,8 +36,9 @@ import scipy.sparse as sp
 
 from ..world import ObstacleSet, Slots, Workspace, check_slots, obstacle_kind
 from .problem import CONSTRAINT_FORMS, FORMULATIONS, SlotGroup, shared_problem
+from .fallback import BrakingFallback, system_rollout
 from .qp import Status, make_qp_solver, qp_solver_names
-from ..core import QPBackend, check_is_fitted, check_number
+from ..core import Fallback, QPBackend, check_is_fitted, check_number
 
 __all__ = ["MPCSettings", "MPCStep", "MPC", "QPData", "Status", "CONSTRAINT_FORMS"]
 
@@ -81,6 +84,8 @@ class MPCSettings:
     bounds) and re-linearised along each solution, ``standstill_iterations`` solves in all (a
     sequential QP; see ``MPC._step_standstill``); ``standstill_iterations`` 0 turns it off.
     ipopt: extra IPOPT options.
+    brake_time: seconds the fallback's braking takes to move an input across its whole range
+    (``kcpmpc.control.fallback``: the rate limit of the braking manoeuvre).
     """
 
     horizon: int = 10
@@ -102,12 +107,14 @@ class MPCSettings:
     standstill_probe: float = 0.1
     standstill_iterations: int = 3
     ipopt: dict = field(default_factory=dict)
+    brake_time: float = 0.5
 
     def __post_init__(self):
         check_number("horizon", self.horizon, integer=True, at_least=1)
         for f in ("position_weight", "terminal_weight", "rate_weight", "slack_quadratic",
                   "slack_linear", "slack_max", "standstill", "standstill_probe"):
             check_number(f, getattr(self, f), at_least=0)
+        check_number("brake_time", self.brake_time, greater_than=0)
         w = np.atleast_1d(np.asarray(self.input_weight, dtype=float))
         if not np.all(np.isfinite(w)) or np.any(w < 0):
             raise ValueError(f"input_weight must be finite and >= 0, got {self.input_weight!r}")
@@ -149,6 +156,7 @@ class MPCStep:
     solve_ms: float
     total_ms: float
     parts_ms: dict = field(default_factory=dict)  # a solved step: see _PARTS
+    fallback: Fallback = Fallback.NONE  # which fallback ran (``kcpmpc.control.fallback``)
 
     @property
     def slack_active(self) -> bool:
@@ -362,6 +370,9 @@ class MPC:
             self._theta_buf = np.zeros(self.problem.n_theta)
         if self._fixed_slots:
             self._fixed_views()
+        self._braking = BrakingFallback(system, N, s.brake_time, system_rollout(system, model))
+        self._probing = False  # inside the standstill probe: its failures are not the step's
+        self._now: Tuple[float, Optional[Sequence]] = (0.0, None)
         self.reset()
 
     # -- settings that change between steps ------------------------------------------------
@@ -597,6 +608,7 @@ class MPC:
         built-in motion model evaluated at ``t``."""
         t_start = time.perf_counter()
         x, ref = self._inputs(x, reference)
+        self._now = (t, obstacles)  # where the fallback checks its manoeuvre
         if not self._delta_finite:
             return self._stop(x, Status.STOP_INFINITE_MARGIN, t_start)
         if not (np.isfinite(x).all() and np.isfinite(ref).all()):
@@ -645,14 +657,18 @@ class MPC:
         ubar = np.tile((lo + hi) / 2 + s.standstill_probe * (hi - lo) / 2, N)
         u_prev, w, y = self._u_prev.copy(), self._w, self._y
         plan: Any = getattr(self, "_plan", None)
-        for _ in range(s.standstill_iterations):
-            self._u_prev = u_prev  # each solve's rate penalty is against the applied input
-            step = self._solve(x, *self._theta(x, ref, t, obstacles, ubar), t_start)
-            if step.failed or step.slack_active:
-                break
-            ubar = step.inputs.ravel()
-        else:
-            return step
+        self._probing = True  # a failed probe is not applied, counted or logged
+        try:
+            for _ in range(s.standstill_iterations):
+                self._u_prev = u_prev  # each solve's rate penalty is against the applied input
+                step = self._solve(x, *self._theta(x, ref, t, obstacles, ubar), t_start)
+                if step.failed or step.slack_active:
+                    break
+                ubar = step.inputs.ravel()
+            else:
+                return step
+        finally:
+            self._probing = False
         self._u_prev, self._w, self._y, self._plan = u_prev, w, y, plan
         return self._solve(x, *self._theta(x, ref, t, obstacles), t_start)
 
@@ -680,7 +696,8 @@ class MPC:
             status = Status.FALLBACK_NUMERICAL
         if not status.ok:
             detail = detail if res is None else f"QP solver status {status.value}"
-            return self._fallback(x, status, detail, t_start, 1e3 * (t_solve - t_setup), t_setup)
+            return self._fallback(x, status, detail, t_start, 1e3 * (t_solve - t_setup), t_setup,
+                                  0 if res is None else int(res.iterations))
         self._w, self._y = np.array(res.x, dtype=float), np.array(res.y, dtype=float)
         return self._result(x, theta, status, int(res.iterations), t_start, t_setup, t_solve)
 
@@ -705,7 +722,8 @@ class MPC:
         if status.ok and not np.all(np.isfinite(w)):
             status = Status.FALLBACK_NUMERICAL
         if not status.ok:
-            return self._fallback(x, status, detail, t_start, 1e3 * (t_solve - t_setup), t_setup)
+            return self._fallback(x, status, detail, t_start, 1e3 * (t_solve - t_setup), t_setup,
+                                  int(stats.get("iter_count", 0)))
         self._w = w
         self._y = np.asarray(sol["lam_g"]).ravel()
         self._lam_x = np.asarray(sol["lam_x"]).ravel()
@@ -738,45 +756,62 @@ class MPC:
         t_end = time.perf_counter()
         marks = (t_start, self._t_parameters, self._t_data, t_setup, t_solve, t_end)
         parts = {k: 1e3 * (b - a) for k, a, b in zip(_PARTS, marks[:-1], marks[1:])}
-        return MPCStep(u=u, plan=plan, inputs=U.copy(), slack_shared=max(eps_s, 0.0),
+        step = MPCStep(u=u, plan=plan, inputs=U.copy(), slack_shared=max(eps_s, 0.0),
                        slacks=np.maximum(eps, 0.0), status=status, iterations=iterations,
                        setup_ms=1e3 * (t_setup - t_start), solve_ms=1e3 * (t_solve - t_setup),
                        total_ms=1e3 * (t_end - t_start), parts_ms=parts)
+        if step.slack_active and status == Status.SOLVED:
+            step.status = Status.SOLVED_RELAXED
+        return step
 
-    def _fallback(self, x, status, detail, t_start, solve_ms, t_setup=None) -> MPCStep:
-        """Safe fallback: the next input of the shifted previous plan, else the stop input."""
+    def _fallback(self, x, status, detail, t_start, solve_ms, t_setup=None,
+                  iterations: int = 0) -> MPCStep:
+        """The safe fallback (``kcpmpc.control.fallback``): the braking manoeuvre from the last
+        applied input, or the stop input, whichever keeps the tightened constraints over the
+        horizon, checked at the obstacles' predicted positions. The previous solution is kept,
+        shifted, as the next solve's warm start and linearisation."""
+        if self._probing:  # a probe's failure: the ordinary step follows (_step_standstill)
+            return MPCStep(u=self._u_prev, plan=np.full((self.N + 1, 2), np.nan),
+                           inputs=np.tile(self._u_prev, (self.N, 1)), slack_shared=0.0,
+                           slacks=np.zeros(self.N), status=status, iterations=iterations,
+                           setup_ms=0.0, solve_ms=solve_ms, total_ms=0.0)
         self.failures += 1
-        log.warning("MPC step failed (%s, %s); applying the %s", status.value, detail,
-                    "shifted previous plan" if self._w is not None else "stop input")
         if self._w is not None:
             self._w = self._shift_w(self._w)
-            U = self._unpack(self._w)[0]
-            u = self.system.clip_input(U[0])
-            self._plan = np.vstack([self._plan[1:], self._plan[-1:]])
-            plan = np.vstack([x[self._pos], self._plan])
-        else:
-            u = self._stop_input(x)
-            plan = np.full((self.N + 1, 2), np.nan)
-            U = np.tile(u, (self.N, 1))
+        finite = bool(np.all(np.isfinite(x)))
+        if finite:
+            chosen, _ = self._braking.plan(x, self._u_prev, self.delta, self._clearance, self._lead)
+            u, U, plan, kind = chosen.inputs[0], chosen.inputs, chosen.positions, chosen.kind
+            safe = chosen.safe
+        else:  # nothing to roll out from: the stop input
+            u = self._braking.stop_input(x)
+            U, plan, kind, safe = np.tile(u, (self.N, 1)), np.full((self.N + 1, 2), np.nan), Fallback.STOP, False
+        log.warning("MPC step failed (%s, %s); applying the %s fallback%s", status.value, detail,
+                    kind.value, "" if safe else " (it does not keep the tightened constraints)")
+        if self._w is not None and finite:
+            self._plan = plan[1:].copy()
         self._u_prev = u
         t_setup = t_setup or time.perf_counter()
         return MPCStep(u=u, plan=plan, inputs=U, slack_shared=0.0, slacks=np.zeros(self.N),
-                       status=status, iterations=0, setup_ms=1e3 * (t_setup - t_start),
-                       solve_ms=solve_ms, total_ms=1e3 * (time.perf_counter() - t_start))
+                       status=status, iterations=iterations, setup_ms=1e3 * (t_setup - t_start),
+                       solve_ms=solve_ms, total_ms=1e3 * (time.perf_counter() - t_start),
+                       fallback=kind)
 
-    def _stop_input(self, x) -> np.ndarray:
-        """The system's stop input, or zero clipped to the bounds when that is not a finite
-        (n_u,) vector (a non-finite measured state): never poisons the next step's u_prev."""
-        try:
-            u = np.asarray(self.system.stop_input(x), dtype=float)
-        except (ValueError, TypeError, ArithmeticError):
-            u = np.full(self.m, np.nan)
-        if u.shape != (self.m,) or not np.all(np.isfinite(u)):
-            u = self.system.clip_input(np.zeros(self.m))
-        return u
+    def _clearance(self, positions: np.ndarray, lead: np.ndarray) -> np.ndarray:
+        """Signed distance beyond the robot's radius of predicted positions (N, 2), reached
+        ``lead`` seconds from now, to the obstacles where they are predicted then (measured:
+        moving on with their velocity; else the built motion model) and to the workspace."""
+        t, obstacles = self._now
+        if obstacles is None:
+            d = self.obstacle_set.min_signed_distance(positions, t + lead, self.radius)
+        else:
+            d = ObstacleSet(list(obstacles)).min_signed_distance(positions, lead, self.radius)
+        if self.workspace is not None:
+            d = np.minimum(d, self.workspace.signed_distance(positions, self.radius))
+        return np.asarray(d, dtype=float)
 
     def _stop(self, x, status, t_start) -> MPCStep:
-        u = self._stop_input(x)
+        u = self._braking.stop_input(x)
         self._u_prev = u
         self._w = None
         ms = 1e3 * (time.perf_counter() - t_start)

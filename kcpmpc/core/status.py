@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import enum
 
-__all__ = ["Status"]
+__all__ = ["Status", "Fallback"]
 
 
 class Status(str, enum.Enum):
@@ -18,7 +18,8 @@ class Status(str, enum.Enum):
     A back-end returns ``SOLVED``, ``SOLVED_INACCURATE`` or one of the ``FALLBACK_*`` reasons; on
     any of the latter the MPC applies its fallback input and the step carries that status. The
     MPC adds ``FALLBACK_NAN_INPUT`` (a non-finite state or reference) and ``STOP_INFINITE_MARGIN``
-    (the margin is infinite: the stop input, not a failure). Members compare equal to their
+    (the margin is infinite: the stop input, not a failure) and ``SOLVED_RELAXED`` (solved with
+    a slack active: a constraint was relaxed, the result JSON counts such steps). Members compare equal to their
     string values (``Status.SOLVED == "solved"``) and are written as them in JSON. A controller
     without a solver reports ``SOLVED``; a failed step (``failed``) is counted in
     ``RunResult.solver_failures``.
@@ -26,6 +27,7 @@ class Status(str, enum.Enum):
 
     SOLVED = "solved"
     SOLVED_INACCURATE = "solved_inaccurate"
+    SOLVED_RELAXED = "solved_relaxed"
     FALLBACK_INFEASIBLE = "fallback_infeasible"
     FALLBACK_MAX_ITER = "fallback_max_iter"
     FALLBACK_NUMERICAL = "fallback_numerical"
@@ -34,11 +36,24 @@ class Status(str, enum.Enum):
 
     @property
     def ok(self) -> bool:
-        return self in (Status.SOLVED, Status.SOLVED_INACCURATE)
+        return self in (Status.SOLVED, Status.SOLVED_INACCURATE, Status.SOLVED_RELAXED)
 
     @property
     def failed(self) -> bool:
         return self.value.startswith("fallback_")
+
+    def __str__(self) -> str:
+        return self.value
+
+
+class Fallback(str, enum.Enum):
+    """Which fallback a control step ran (``kcpmpc.control.fallback``): ``NONE`` (the solution
+    was applied), ``BRAKE`` (the rate-limited braking manoeuvre toward the stop input) or
+    ``STOP`` (the stop input at once). The step's ``Status`` says why it fell back."""
+
+    NONE = "none"
+    BRAKE = "brake"
+    STOP = "stop"
 
     def __str__(self) -> str:
         return self.value

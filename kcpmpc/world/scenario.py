@@ -31,7 +31,8 @@ from kcpmpc.world.systems import System, make_system, system_class, system_names
 from kcpmpc.core.validation import check_number, check_points, check_vector, show
 
 __all__ = ["Scenario", "Disturbance", "ScenarioError", "parse_scenario", "load_scenario",
-           "example_path", "list_examples", "random_scenario", "dense_scenario", "DENSE_LAYOUTS"]
+           "example_path", "list_examples", "random_scenario", "dense_scenario", "DENSE_LAYOUTS",
+           "noisy_car_scenario", "CAR_NOISE"]
 
 EXAMPLES_DIR = Path(__file__).resolve().parents[1] / "examples"
 
@@ -464,6 +465,24 @@ def random_scenario(rng, system: str = "unicycle", n_obstacles=(2, 5), moving: b
     if disturbance is not None:
         data["disturbance"] = disturbance
     return parse_scenario(data)
+
+
+#: the disturbance of ``noisy_car_scenario``: process std on (x, y, heading, speed), input std
+#: on (acceleration, steering)
+CAR_NOISE = {"process_std": [0.005, 0.005, 0.005, 0.01], "input_std": [0.05, 0.02]}
+
+
+def noisy_car_scenario(rng, n_obstacles=3, n_targets=2, workspace=((-3.0, -3.0), (3.0, 3.0)),
+                       disturbance: dict | None = None) -> Scenario:
+    """A random noisy car-like task: the kinematic bicycle (wheelbase 0.3 m, dt 0.1 s) with
+    ``CAR_NOISE`` (or ``disturbance``), ``n_targets`` targets across the 6 x 6 m ``workspace``,
+    ``n_obstacles`` random obstacles of which about half move (``random_scenario``), drawn for the
+    car's turning radius (room to turn at the start, a start heading toward the first target)."""
+    car = system_class("bicycle")(dt=0.1)
+    return random_scenario(rng, system="bicycle", n_obstacles=n_obstacles, moving=True, dt=car.dt,
+                           disturbance=CAR_NOISE if disturbance is None else disturbance,
+                           workspace=workspace, n_targets=n_targets,
+                           turning_radius=car.turning_radius)
 
 
 DENSE_LAYOUTS = ("grid", "scatter")

@@ -1,0 +1,123 @@
+"""The MPC's fallback when no acceptable solution exists: a braking manoeuvre, checked.
+
+A failed control step (the QP or NLP failed, or its answer was not acceptable) never repeats a
+stale plan's input: that input was planned for a state that is no longer the robot's, and once
+the shifted plan runs out its last input (full speed, typically) would be repeated for good.
+Instead ``BrakingFallback.plan`` computes, at every failed step from the measured state, two
+candidate manoeuvres over the MPC's horizon:
+
+* ``brake``: from the last applied input (the last good plan's, or the braking already under
+  way) toward the system's stop input (``System.stop_input`` at each predicted state) at a
+  bounded rate: each input moves by at most (u_upper - u_lower) dt / ``brake_time`` per step,
+  and stays within the input bounds;
+* ``stop``: the system's stop input at once (the hardest stop the bounds allow).
+
+Each is rolled out with the system's own equations (the model's lifted rollout for a system
+without them) and checked against the tightened constraints: the predicted positions keep a
+signed distance of at least the margin Delta_k (plus the robot's radius) from every obstacle at
+its predicted position, and stay in the workspace. The first candidate that passes is applied;
+if none does, the one with the largest smallest clearance is (logged). The policy for "no plan
+yet" (the first step failed, or every step so far) is the same manoeuvre from the input the
+MPC starts with (zero: no motion for a velocity-controlled robot, no acceleration for a car),
+so the robot brakes or stands; the step's ``fallback`` says which ran.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Optional, Tuple
+
+import numpy as np
+
+from ..core import Fallback
+
+__all__ = ["BrakingFallback", "FallbackPlan", "system_rollout"]
+
+
+@dataclass(frozen=True)
+class FallbackPlan:
+    """A fallback manoeuvre: ``kind`` (``Fallback.BRAKE`` or ``Fallback.STOP``), its inputs
+    (N, n_u), predicted positions (N + 1, 2, the current one first), its smallest clearance
+    beyond the margin over the horizon (>= 0: it keeps the tightened constraints) and whether it
+    does."""
+
+    kind: Fallback
+    inputs: np.ndarray
+    positions: np.ndarray
+    clearance: float
+
+    @property
+    def safe(self) -> bool:
+        return bool(self.clearance >= 0.0)
+
+
+def system_rollout(system, model) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """``rollout(x, U) -> (len(U) + 1, n_x)``: the states under inputs U by the system's own
+    equations (``System.step``), or by the model's lifted rollout for a system without them."""
+    if system.has_dynamics:
+        def rollout(x, U):
+            X = [np.asarray(x, dtype=float)]
+            for u in U:
+                X.append(np.asarray(system.step(X[-1], u), dtype=float))
+            return np.array(X)
+        return rollout
+    return lambda x, U: model.rollout_batch(np.asarray(x, float)[None], np.asarray(U, float)[None])[0]
+
+
+class BrakingFallback:
+    """The braking manoeuvre of a system (see the module), over ``horizon`` steps.
+
+    ``clearance(positions (N, 2), times (N,)) -> (N,)`` gives the signed distance beyond the
+    robot's radius of each predicted position to the obstacles (and the workspace boundary) at
+    the time it is reached; ``rollout(x, U) -> (N + 1, n_x)`` predicts the states."""
+
+    def __init__(self, system, horizon: int, brake_time: float,
+                 rollout: Callable[[np.ndarray, np.ndarray], np.ndarray]):
+        self.system = system
+        self.N = int(horizon)
+        span = np.asarray(system.u_upper, float) - np.asarray(system.u_lower, float)
+        self.rate = np.where(np.isfinite(span), span, 1.0) * system.dt / max(float(brake_time), system.dt)
+        self.rollout = rollout
+        self._pos = list(system.position_indices)
+
+    def stop_input(self, x: np.ndarray) -> np.ndarray:
+        """``System.stop_input``, or no motion clipped to the bounds when it is not finite."""
+        try:
+            u = np.asarray(self.system.stop_input(x), dtype=float)
+        except (ValueError, TypeError, ArithmeticError):
+            u = np.full(self.system.n_u, np.nan)
+        if u.shape != (self.system.n_u,) or not np.all(np.isfinite(u)):
+            u = self.system.clip_input(np.zeros(self.system.n_u))
+        return u
+
+    def _braking(self, x: np.ndarray, u_prev: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """The rate-limited braking inputs and their states, one step after another (each
+        step's stop input depends on the predicted state, e.g. a car's speed)."""
+        U, X = np.empty((self.N, self.system.n_u)), np.empty((self.N + 1, len(x)))
+        X[0], u = x, np.asarray(u_prev, float)
+        for k in range(self.N):
+            u = self.system.clip_input(u + np.clip(self.stop_input(X[k]) - u, -self.rate, self.rate))
+            U[k] = u
+            X[k + 1] = self.rollout(X[k], u[None])[-1]
+        return U, X
+
+    def plan(self, x: np.ndarray, u_prev: np.ndarray, margin: np.ndarray,
+             clearance: Callable[[np.ndarray, np.ndarray], np.ndarray],
+             lead: np.ndarray) -> Tuple[FallbackPlan, Optional[FallbackPlan]]:
+        """The manoeuvre to apply (the first of brake, stop that keeps the tightened
+        constraints, else the one with the larger smallest clearance) and the other one."""
+        candidates = []
+        U_brake, X_brake = self._braking(x, u_prev)
+        U_stop = np.tile(self.stop_input(x), (self.N, 1))
+        X_stop = self.rollout(x, U_stop)
+        # braking that is the stop input at once (already at it: no plan yet, a standing robot)
+        # is the stop
+        options = ((Fallback.STOP, U_stop, X_stop),) if np.allclose(U_brake, U_stop) else (
+            (Fallback.BRAKE, U_brake, X_brake), (Fallback.STOP, U_stop, X_stop))
+        for kind, U, X in options:
+            P = np.asarray(X, float)[:, self._pos]
+            c = np.asarray(clearance(P[1:], lead), float) - margin
+            worst = float(np.min(c)) if np.all(np.isfinite(P)) else -np.inf
+            candidates.append(FallbackPlan(kind, U, P, worst))
+        chosen = next((c for c in candidates if c.safe), max(candidates, key=lambda c: c.clearance))
+        other = next((c for c in candidates if c is not chosen), None)
+        return chosen, other
