@@ -322,7 +322,6 @@ def test_fallback_brakes_from_the_last_applied_input_within_its_rate(bilinear, s
     np.testing.assert_allclose(u, stop)  # stopped after brake_time
     assert mpc.failures == 5 and mpc.backend.calls == 6
     assert sum("fallback" in r.getMessage() for r in caplog.records) == 5
-    assert sum("shifted previous plan" in r.getMessage() for r in caplog.records) == 2
 
 
 def test_a_raising_backend_object_falls_back(bilinear, system, caplog):

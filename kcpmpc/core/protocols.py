@@ -175,8 +175,8 @@ class ControlStep:
     it steered to (None: none), whether a soft constraint's slack was active, the margin
     ``delta`` used (a number, or one per horizon step, the first step's first), ``timing``
     (named parts of the step in milliseconds, e.g. the MPC's ``solve``) and ``failures``, the
-    solver failures within the step (None: one if the status failed; the MPC's standstill
-    probes can fail before the step it applies is solved)."""
+    solver failures within the step (None: one if the status failed; the MPC counts at most
+    one per step: a failed standstill probe is not counted)."""
 
     u: np.ndarray
     status: Status = Status.SOLVED

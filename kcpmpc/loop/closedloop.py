@@ -69,6 +69,7 @@ class RunResult:
     termination: str = "max_steps"       # why the run ended: one of progress.TERMINATIONS
     steps_without_progress: int = 0      # at the end of the run (progress.ProgressMonitor)
     max_steps_without_progress: int = 0  # the longest such stretch of the run
+    relaxed_steps: int = 0               # steps solved with a constraint relaxed (``solved_relaxed``)
 
     def __repr__(self) -> str:
         """One line of the run's outcome (the arrays stay out of it: see ``to_dict``)."""
@@ -97,6 +98,7 @@ class RunResult:
             "collision_steps": int(self.collision_steps),
             "min_clearance": finite(self.min_clearance),
             "slack_active_steps": int(self.slack_active_steps),
+            "relaxed_steps": int(self.relaxed_steps),
             "solver_failures": int(self.solver_failures),
             "termination": self.termination,
             "steps_without_progress": int(self.steps_without_progress),
@@ -189,7 +191,7 @@ def run(controller: Controller, plant: Plant, task: Union[Task, Scenario],
     measured = plant.obstacles()
     traj, inputs, preds, clear, wclear = [x], [], [], [clearance(x, measured)], [wall(x)]
     slack, waypoints, plans, times, deltas, judged = [], [], [], [], [], []
-    margin_max, failures = 0.0, 0
+    margin_max, failures, relaxed = 0.0, 0, 0
     no_target = np.full(2, np.nan)
     target_index = 0
     monitor = ProgressMonitor(plant.dt, stall_time if n_targets else None)
@@ -225,6 +227,7 @@ def run(controller: Controller, plant: Plant, task: Union[Task, Scenario],
         deltas.append(float(delta[0]) if delta.size else 0.0)
         margin_max = max(margin_max, float(delta.max(initial=0.0)))
         failures += Status(step.status).failed if step.failures is None else step.failures
+        relaxed += step.status == Status.SOLVED_RELAXED
         slack.append(bool(step.slack_active))
         waypoints.append(no_target if step.waypoint is None else step.waypoint)
         plans.append(step.plan)
@@ -256,4 +259,4 @@ def run(controller: Controller, plant: Plant, task: Union[Task, Scenario],
         targets=targets.copy(), deltas=np.array(deltas),
         plant_collided=np.array(judged, dtype=bool), termination=termination,
         steps_without_progress=monitor.steps_without_progress,
-        max_steps_without_progress=monitor.max_steps_without_progress)
+        max_steps_without_progress=monitor.max_steps_without_progress, relaxed_steps=int(relaxed))
