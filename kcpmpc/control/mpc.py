@@ -36,6 +36,7 @@ import scipy.sparse as sp
 
 from ..world import ObstacleSet, Slots, Workspace, check_slots, obstacle_kind
 from .problem import CONSTRAINT_FORMS, FORMULATIONS, SlotGroup, shared_problem
+from .answer import SAFETY_TOLERANCE, row_violation
 from .fallback import BrakingFallback, system_rollout
 from .qp import Status, make_qp_solver, qp_solver_names
 from ..core import Fallback, QPBackend, check_is_fitted, check_number
@@ -404,7 +405,13 @@ class MPC:
         # a back-end that holds the safety rows only to a tolerance (OSQP's eps_abs) gets them
         # tightened by it, so that a plan at the tolerance still keeps Delta
         tol = float(getattr(self.backend, "tolerance", 0.0))
-        self._lo_const[qp.n_dyn:qp.n_dyn + qp.n_safe] += tol
+        self._safe = slice(qp.n_dyn, qp.n_dyn + qp.n_safe)
+        self._lo_const[self._safe] += tol
+        # the answer check (``kcpmpc.control.answer``): the rows before the back-end's tightening,
+        # the back-end's bound on its other rows, and its relative tolerance (OSQP's eps_rel)
+        self._lo_rows, self._hi_rows = qp.lo.copy(), qp.hi.copy()
+        self._abs_tol = tol
+        self._rel_tol = float(getattr(self.backend, "relative_tolerance", 0.0))
         self._A0 = _pattern(qp.data.sparsity_out("A"))
         self._P0 = _pattern(qp.data.sparsity_out("P"), diagonal=True)
         if not qp.p_varies:  # the constant Hessian's numbers, once
@@ -426,6 +433,10 @@ class MPC:
         self._layout_views = None if layout is None else [
             o.reshape(fn.size2_out(i), fn.size1_out(i)).T if fn.size2_out(i) > 1 else o
             for i, o in enumerate(self._qp_outs[:-2])]
+        # A with the data function's output buffer as its numbers (no copy per step)
+        self._A_now = self._A0.copy()
+        if layout is None:
+            self._A_now.data = self._qp_outs[1]
 
     def _build_nlp(self) -> None:
         _, self._lbg, self._ubg, self._lbw, self._ubw = self.problem.nlp()
@@ -680,8 +691,10 @@ class MPC:
             backend.update_layout(*self._layout_views)
         else:
             q, Ax, minus_g0, Px = self._qp_outs[:4]
-            backend.update(q=q, l=self._lo_const + minus_g0, u=self._hi_const + minus_g0,
-                           Px=Px if self._qp.p_varies else None, Ax=Ax)
+            lo, hi = self._lo_const + minus_g0, self._hi_const + minus_g0
+            if self._rel_tol:  # the stopping bound's relative part on the safety rows
+                lo[self._safe] += self._rel_tol * self._row_scale(lo, hi)
+            backend.update(q=q, l=lo, u=hi, Px=Px if self._qp.p_varies else None, Ax=Ax)
         if self._w is not None and self._warm_start:
             backend.warm_start(self._shift_w(self._w), self._y)
         t_setup = time.perf_counter()
@@ -694,12 +707,53 @@ class MPC:
         t_solve = time.perf_counter()
         if res is not None and status.ok and not np.isfinite(res.x).all():
             status = Status.FALLBACK_NUMERICAL
+        if res is not None and status.ok:
+            worst = self._answer_violation(np.asarray(res.x, dtype=float))
+            if worst > 0.0:
+                status = Status.FALLBACK_REJECTED
+                detail = f"the {res.status} answer violates its rows by {worst:.3g} beyond the tolerance"
         if not status.ok:
-            detail = detail if res is None else f"QP solver status {status.value}"
+            detail = detail if res is None or status == Status.FALLBACK_REJECTED else \
+                f"QP solver status {status.value}"
             return self._fallback(x, status, detail, t_start, 1e3 * (t_solve - t_setup), t_setup,
                                   0 if res is None else int(res.iterations))
         self._w, self._y = np.array(res.x, dtype=float), np.array(res.y, dtype=float)
         return self._result(x, theta, status, int(res.iterations), t_start, t_setup, t_solve)
+
+    def _row_scale(self, lo, hi) -> float:
+        """The largest finite row bound: the scale of OSQP's relative tolerance (at a solution
+        the active rows' Ax equal their bounds)."""
+        b = np.concatenate([lo, hi])
+        b = np.abs(b[np.isfinite(b)])
+        return float(b.max(initial=1.0))
+
+    def _answer_violation(self, w: np.ndarray) -> float:
+        """How far the answer w violates this step's rows beyond their tolerances
+        (``kcpmpc.control.answer``; 0: acceptable)."""
+        if self._layout_views is not None:  # the back-end's own arrays: bounds, general rows
+            A_t, bupper, blower = self._layout_views[2], self._layout_views[3], self._layout_views[4]
+            n = len(w)
+            v = np.concatenate([row_violation(w, blower[:n], bupper[:n]),
+                                row_violation(A_t.T @ w, blower[n:], bupper[n:])])
+            return float(max(v.max(initial=0.0) - SAFETY_TOLERANCE - self._abs_tol, 0.0))
+        minus_g0 = self._qp_outs[2]
+        lo, hi = self._lo_rows + minus_g0, self._hi_rows + minus_g0
+        v = row_violation(self._A_now @ w, lo, hi)
+        safe = v[self._safe].max(initial=0.0) - SAFETY_TOLERANCE
+        bound = self._abs_tol + self._rel_tol * self._row_scale(lo, hi)
+        v[self._safe] = 0.0
+        return float(max(safe, v.max(initial=0.0) - SAFETY_TOLERANCE - bound, 0.0))
+
+    @property
+    def solution(self) -> Optional[np.ndarray]:
+        """The last solution w (a copy, shifted one step by each fallback since; None before
+        the first solved step)."""
+        return None if self._w is None else np.array(self._w)
+
+    @property
+    def safety_rows(self) -> slice:
+        """The QP's safety rows (``qp_data``'s row order)."""
+        return self._safe
 
     def _step_nlp(self, x, ubar, theta, t_start) -> MPCStep:
         args = dict(p=theta, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)

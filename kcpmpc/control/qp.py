@@ -7,8 +7,9 @@ patterns), ``warm_start`` and ``solve`` returning a ``QPResult``. A user's solve
 those calls: pass the object or its class as ``MPCSettings(solver=...)``, or register it under a
 name with ``register_qp_solver`` (the name is what ``kcpmpc run --qp-solver`` accepts).
 
-* ``osqp``: ADMM (Stellato et al. 2020) on the sparse problem, to a tolerance eps_abs; the
-  MPC tightens its safety rows by it (``tolerance``).
+* ``osqp``: ADMM (Stellato et al. 2020) on the sparse problem, to a tolerance eps_abs +
+  eps_rel * max(||Ax||, ||z||); the MPC tightens its safety rows by it (``tolerance``,
+  ``relative_tolerance``). Its time limit status maps to ``fallback_max_iter``.
 * ``daqp``: the dual active-set solver of Arnstrom et al. 2022 on the dense condensed problem:
   an exact solution (to 1e-6 in the constraints, well below the 1 mm of Delta's eps), so no
   tightening. Rows with a single nonzero are passed as simple bounds. Its ``layout`` lets the
@@ -43,6 +44,7 @@ def _checked(status: Status, iterations: int, x, y) -> QPResult:
 # -- OSQP -----------------------------------------------------------------------------------------
 _OSQP_STATUS = {"OSQP_SOLVED": Status.SOLVED, "OSQP_SOLVED_INACCURATE": Status.SOLVED_INACCURATE,
                 "OSQP_MAX_ITER_REACHED": Status.FALLBACK_MAX_ITER,
+                "OSQP_TIME_LIMIT_REACHED": Status.FALLBACK_MAX_ITER,
                 "OSQP_PRIMAL_INFEASIBLE": Status.FALLBACK_INFEASIBLE,
                 "OSQP_PRIMAL_INFEASIBLE_INACCURATE": Status.FALLBACK_INFEASIBLE,
                 "OSQP_DUAL_INFEASIBLE": Status.FALLBACK_INFEASIBLE,
@@ -73,15 +75,18 @@ class OSQPBackend:
                             adaptive_rho=True)
         self.options.update(options)
         self.direct = bool(direct)
-        # the safety rows hold only to the absolute tolerance: the MPC tightens them by it
+        # the safety rows hold to OSQP's stopping bound eps_abs + eps_rel * max(||Ax||, ||z||):
+        # the MPC tightens them by it (``kcpmpc.control.answer``)
         self.tolerance = float(self.options["eps_abs"])
+        self.relative_tolerance = float(self.options["eps_rel"])
 
     def setup(self, P: sp.csc_matrix, q: np.ndarray, A: sp.csc_matrix, l: np.ndarray,
               u: np.ndarray) -> None:
         import osqp
         self._solver = osqp.OSQP()
         self._inf = float(self._solver.constant("OSQP_INFTY"))
-        self._status = {int(getattr(osqp.SolverStatus, k)): v for k, v in _OSQP_STATUS.items()}
+        self._status = {int(getattr(osqp.SolverStatus, k)): v for k, v in _OSQP_STATUS.items()
+                        if hasattr(osqp.SolverStatus, k)}
         self._solver.setup(P=P, q=q, A=A, l=self._clip(l), u=self._clip(u), **self.options)
         # OSQP's compiled solver object is the private attribute ``_solver`` of its Python
         # interface: osqp 1.x has no public route to it. Without it (or its calls), the public
