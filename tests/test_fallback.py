@@ -107,3 +107,50 @@ def test_every_example_survives_a_20_step_solver_outage(name, outage_solver):
     model, calibration = default_model(scenario, progress=False, confidence=0.98)
     result, log = run_with_outage(scenario, model, margin_for(calibration, 0.98))
     check_outage(scenario, result, log)
+
+
+# -- answers judged before use: no applied answer cuts into the tightened rows ------------------
+from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def shaped_mpcs():
+    """One MPC per back-end, the shape of the deployment MPC (N = 10, a circle and a square),
+    without the standstill probes (so each step solves exactly ``qp_data``'s QP)."""
+    from kcpmpc.control.mpc import MPC
+    from kcpmpc.control.qp import qp_solver_names
+    from kcpmpc.models.data import collect_random
+    from kcpmpc.models.lifting import make_model
+    from kcpmpc.world.obstacles import Circle, Polygon, Workspace
+    from kcpmpc.world.systems import Unicycle
+    system = Unicycle()
+    model = make_model("bilinear", system, 11).fit_trajectories(collect_random(system, 40, 40, seed=3))
+    obstacles = [Circle([0.0, 0.0], 0.3), Polygon([[0.8, -0.4], [1.2, -0.4], [1.2, 0.0], [0.8, 0.0]])]
+    return system, {name: MPC(model, system, obstacles, Workspace([-2, -2], [2, 2]), 0.0, 0.05,
+                              MPCSettings(solver=name, standstill_iterations=0))
+                    for name in qp_solver_names() if name in ("daqp", "osqp", "piqp")}
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(start=st.tuples(st.floats(-1.8, 1.8), st.floats(-1.8, 1.8), st.floats(-3.1, 3.1)),
+       goal=st.tuples(st.floats(-1.8, 1.8), st.floats(-1.8, 1.8)),
+       warm=st.integers(0, 3))
+def test_no_applied_answer_violates_the_tightened_safety_rows(shaped_mpcs, start, goal, warm):
+    """Random QPs of the MPC's shape (random states, references, previous plans): on every
+    back-end an applied answer keeps the tightened safety rows (the QP's rows before the
+    back-end's own tightening) to 1e-6, checked on ``qp_data`` independently of the MPC's
+    check; a failed step applies no answer."""
+    system, mpcs = shaped_mpcs
+    for name, mpc in mpcs.items():
+        mpc.reset()
+        x, ref = np.array(start), np.array(goal)
+        for k in range(warm + 1):  # a few steps: the QP linearised along a previous plan
+            qp = mpc.qp_data(x, ref, 0.1 * k)
+            step = mpc.step(x, ref, 0.1 * k)
+            if not step.failed:
+                w = mpc.solution
+                rows = mpc.safety_rows
+                tol = float(getattr(mpc.backend, "tolerance", 0.0))
+                Aw = qp.A @ w
+                assert np.min(Aw[rows] - (qp.l[rows] - tol)) >= -1e-6, name
+            x = system.step(x, step.u)
