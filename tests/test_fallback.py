@@ -154,3 +154,35 @@ def test_no_applied_answer_violates_the_tightened_safety_rows(shaped_mpcs, start
                 Aw = qp.A @ w
                 assert np.min(Aw[rows] - (qp.l[rows] - tol)) >= -1e-6, name
             x = system.step(x, step.u)
+
+
+# -- a deadline per control step ----------------------------------------------------------------
+@pytest.mark.parametrize("solver", ["daqp", "osqp", "piqp"])
+def test_a_spent_deadline_brakes_and_is_counted_and_a_generous_one_changes_nothing(
+        unicycle_bilinear, solver):
+    scenario = load_scenario(example_path("single_obstacle"))
+    tight = run_scenario(scenario, unicycle_bilinear, "rg", delta=0.05, seed=0, max_steps=20,
+                         settings=MPCSettings(solver=solver, deadline_ms=1e-9))
+    assert tight.deadline_misses == tight.steps == 20 and tight.solver_failures == 20
+    assert tight.to_dict()["deadline_misses"] == 20
+    assert np.allclose(tight.trajectory[-1], tight.trajectory[0])  # it never moved off
+    free = run_scenario(scenario, unicycle_bilinear, "rg", delta=0.05, seed=0,
+                        settings=MPCSettings(solver=solver, deadline_ms=1e4))
+    plain = run_scenario(scenario, unicycle_bilinear, "rg", delta=0.05, seed=0,
+                         settings=MPCSettings(solver=solver))
+    assert free.deadline_misses == 0 and free.reached_all
+    np.testing.assert_allclose(free.trajectory, plain.trajectory, atol=1e-9)
+
+
+def test_osqp_time_limit_is_its_own_max_iter_status():
+    from kcpmpc.control.qp import OSQPBackend
+    import scipy.sparse as sp
+    n = 40
+    rng = np.random.default_rng(0)
+    M = rng.normal(size=(n, n))
+    P = sp.csc_matrix(np.triu(M @ M.T + np.eye(n)))
+    A = sp.csc_matrix(rng.normal(size=(2 * n, n)))
+    backend = OSQPBackend(eps_abs=1e-12, eps_rel=1e-12)
+    backend.setup(P, rng.normal(size=n), A, -np.ones(2 * n), np.ones(2 * n))
+    backend.limit(10**6, 1e-7)
+    assert backend.solve().status == Status.FALLBACK_MAX_ITER

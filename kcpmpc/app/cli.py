@@ -155,6 +155,11 @@ def _build_parser() -> _Parser:
     r.add_argument("--qp-solver", default=None, metavar="NAME",
                    help="the QP back-end of the rg and soft controllers (default: MPCSettings' "
                    "default; known: the names of kcpmpc.control.qp.qp_solver_names())")
+    # -- the control step's deadline (issue 25) --
+    r.add_argument("--deadline-ms", type=float, default=None, metavar="MS",
+                   help="a budget of each QP control step in milliseconds: the solve is capped at "
+                   "what is left, and a step that runs out brakes (MPCSettings.deadline_ms; the "
+                   "result counts deadline_misses)")
     r.add_argument("--out", help="result JSON to write")
     r.add_argument("--plot", help="trajectory figure to write (PNG, PDF, SVG)")
     r.add_argument("--gif", help="animated GIF of the run to write")
@@ -509,6 +514,10 @@ def cmd_run(args) -> int:
             raise UsageError(f"--qp-solver: unknown QP solver {args.qp_solver!r}; known: "
                              f"{', '.join(qp_solver_names())}")
         solver = {"solver": args.qp_solver}
+    if args.deadline_ms is not None:  # checked before any work
+        if not (np.isfinite(args.deadline_ms) and args.deadline_ms > 0):
+            raise UsageError(f"--deadline-ms: must be a number > 0, got {args.deadline_ms}")
+        solver["deadline_ms"] = args.deadline_ms
     _check_outputs(files=[args.out, args.gif], figures=[args.plot])
     if is_world(args.scenario):
         return _run_world(args, MPCSettings(**solver))

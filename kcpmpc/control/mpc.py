@@ -87,6 +87,12 @@ class MPCSettings:
     ipopt: extra IPOPT options.
     brake_time: seconds the fallback's braking takes to move an input across its whole range
     (``kcpmpc.control.fallback``: the rate limit of the braking manoeuvre).
+    deadline_ms: a budget of the QP step (None: none): what is left of it when the solver is
+    entered caps the solve (the back-end's ``limit``: an iteration cap from the measured cost of
+    an iteration, a moving average over the run's solves, and OSQP's time limit); a step whose
+    budget is spent before the solve, or whose capped solve stops unfinished, falls back with
+    ``fallback_deadline``. The overshoot is at most one iteration of the estimate's error plus
+    the plan's read-out and the fallback's check.
     """
 
     horizon: int = 10
@@ -109,6 +115,7 @@ class MPCSettings:
     standstill_iterations: int = 3
     ipopt: dict = field(default_factory=dict)
     brake_time: float = 0.5
+    deadline_ms: Optional[float] = None
 
     def __post_init__(self):
         check_number("horizon", self.horizon, integer=True, at_least=1)
@@ -116,6 +123,8 @@ class MPCSettings:
                   "slack_linear", "slack_max", "standstill", "standstill_probe"):
             check_number(f, getattr(self, f), at_least=0)
         check_number("brake_time", self.brake_time, greater_than=0)
+        if self.deadline_ms is not None:
+            check_number("deadline_ms", self.deadline_ms, greater_than=0)
         w = np.atleast_1d(np.asarray(self.input_weight, dtype=float))
         if not np.all(np.isfinite(w)) or np.any(w < 0):
             raise ValueError(f"input_weight must be finite and >= 0, got {self.input_weight!r}")
@@ -374,6 +383,7 @@ class MPC:
         self._braking = BrakingFallback(system, N, s.brake_time, system_rollout(system, model))
         self._probing = False  # inside the standstill probe: its failures are not the step's
         self._now: Tuple[float, Optional[Sequence]] = (0.0, None)
+        self._ms_per_iteration = 0.02  # the deadline's estimate of an iteration's cost, updated
         self.reset()
 
     # -- settings that change between steps ------------------------------------------------
@@ -698,6 +708,10 @@ class MPC:
         if self._w is not None and self._warm_start:
             backend.warm_start(self._shift_w(self._w), self._y)
         t_setup = time.perf_counter()
+        capped = self._cap(backend, t_start, t_setup)
+        if capped is None:
+            return self._fallback(x, Status.FALLBACK_DEADLINE, "the step's deadline passed before "
+                                  "the solve", t_start, 0.0, t_setup)
         try:
             res = backend.solve()
             status = res.status if type(res.status) is Status else Status(res.status)
@@ -705,6 +719,11 @@ class MPC:
             res, status = None, Status.FALLBACK_NUMERICAL
             detail = f"{type(exc).__name__}: {exc}"
         t_solve = time.perf_counter()
+        if res is not None and res.iterations > 0:  # the moving average of an iteration's cost
+            per = 1e3 * (t_solve - t_setup) / res.iterations
+            self._ms_per_iteration += 0.1 * (per - self._ms_per_iteration)
+        if capped and status == Status.FALLBACK_MAX_ITER:
+            status, detail = Status.FALLBACK_DEADLINE, "the capped solve ran out of the deadline"
         if res is not None and status.ok and not np.isfinite(res.x).all():
             status = Status.FALLBACK_NUMERICAL
         if res is not None and status.ok:
@@ -719,6 +738,19 @@ class MPC:
                                   0 if res is None else int(res.iterations))
         self._w, self._y = np.array(res.x, dtype=float), np.array(res.y, dtype=float)
         return self._result(x, theta, status, int(res.iterations), t_start, t_setup, t_solve)
+
+    def _cap(self, backend, t_start: float, now: float) -> Optional[bool]:
+        """With ``deadline_ms``: cap the solve at what is left of the budget (True), or None
+        when nothing is left; False without a deadline (or a back-end without ``limit``)."""
+        deadline = self.settings.deadline_ms
+        limit = getattr(backend, "limit", None)
+        if deadline is None or limit is None:
+            return False
+        left = deadline - 1e3 * (now - t_start)
+        if left <= 0.0:
+            return None
+        limit(max(1, int(left / self._ms_per_iteration)), 1e-3 * left)
+        return True
 
     def _row_scale(self, lo, hi) -> float:
         """The largest finite row bound: the scale of OSQP's relative tolerance (at a solution

@@ -113,6 +113,10 @@ class OSQPBackend:
         data = {k: v for k, v in dict(q=q, l=l, u=u, Px=Px, Ax=Ax).items() if v is not None}
         self._solver.update(**data)
 
+    def limit(self, iterations: int, seconds: float) -> None:
+        """The next solves' caps (a step's deadline): OSQP's ``max_iter`` and ``time_limit``."""
+        self._solver.update_settings(max_iter=int(iterations), time_limit=float(seconds))
+
     def warm_start(self, x=None, y=None) -> None:
         if self._ext is not None:
             self._ext.warm_start(x, y)
@@ -275,6 +279,11 @@ class DAQPBackend:
                            A=self._Ad if Ax is not None else None, bupper=self._bu,
                            blower=self._bl)
 
+    def limit(self, iterations: int, seconds: float) -> None:
+        """The next solves' cap (a step's deadline): DAQP's ``iter_limit`` (its ``time_limit``
+        has no effect in daqp 0.11)."""
+        self._model.settings = {"iter_limit": int(iterations)}
+
     def warm_start(self, x=None, y=None) -> None:
         """Nothing: DAQP starts from the previous solve's working set, which measured best in
         closed loop (dynamic_sequence: 2 iterations median, 3 from the active set of the
@@ -376,6 +385,10 @@ class PIQPBackend:
         self._solver.update(P=self._P if Px is not None else None, c=self._q,
                             A=Aeq if Ax is not None else None, b=b,
                             G=G if Ax is not None else None, h_l=hl, h_u=hu, x_l=xl, x_u=xu)
+
+    def limit(self, iterations: int, seconds: float) -> None:
+        """The next solves' cap (a step's deadline): PIQP's ``max_iter`` (it has no time limit)."""
+        self._solver.settings.max_iter = int(iterations)
 
     def warm_start(self, x=None, y=None) -> None:
         """Interior-point: no warm start (PIQP starts from its own central point)."""

@@ -18,7 +18,8 @@ class Status(str, enum.Enum):
     A back-end returns ``SOLVED``, ``SOLVED_INACCURATE`` or one of the ``FALLBACK_*`` reasons; on
     any of the latter the MPC applies its fallback input and the step carries that status. The
     MPC adds ``FALLBACK_NAN_INPUT`` (a non-finite state or reference), ``FALLBACK_REJECTED`` (the
-    back-end's answer failed the MPC's own check of its rows, ``kcpmpc.control.answer``) and ``STOP_INFINITE_MARGIN``
+    back-end's answer failed the MPC's own check of its rows, ``kcpmpc.control.answer``),
+    ``FALLBACK_DEADLINE`` (the step's ``deadline_ms`` ran out before an answer) and ``STOP_INFINITE_MARGIN``
     (the margin is infinite: the stop input, not a failure) and ``SOLVED_RELAXED`` (solved with
     a slack active: a constraint was relaxed, the result JSON counts such steps). Members compare equal to their
     string values (``Status.SOLVED == "solved"``) and are written as them in JSON. A controller
@@ -34,6 +35,7 @@ class Status(str, enum.Enum):
     FALLBACK_NUMERICAL = "fallback_numerical"
     FALLBACK_NAN_INPUT = "fallback_nan_input"
     FALLBACK_REJECTED = "fallback_rejected"
+    FALLBACK_DEADLINE = "fallback_deadline"
     STOP_INFINITE_MARGIN = "stop_infinite_margin"
 
     @property

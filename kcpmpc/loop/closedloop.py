@@ -70,6 +70,7 @@ class RunResult:
     steps_without_progress: int = 0      # at the end of the run (progress.ProgressMonitor)
     max_steps_without_progress: int = 0  # the longest such stretch of the run
     relaxed_steps: int = 0               # steps solved with a constraint relaxed (``solved_relaxed``)
+    deadline_misses: int = 0             # steps whose deadline ran out (``fallback_deadline``)
 
     def __repr__(self) -> str:
         """One line of the run's outcome (the arrays stay out of it: see ``to_dict``)."""
@@ -99,6 +100,7 @@ class RunResult:
             "min_clearance": finite(self.min_clearance),
             "slack_active_steps": int(self.slack_active_steps),
             "relaxed_steps": int(self.relaxed_steps),
+            "deadline_misses": int(self.deadline_misses),
             "solver_failures": int(self.solver_failures),
             "termination": self.termination,
             "steps_without_progress": int(self.steps_without_progress),
@@ -191,7 +193,7 @@ def run(controller: Controller, plant: Plant, task: Union[Task, Scenario],
     measured = plant.obstacles()
     traj, inputs, preds, clear, wclear = [x], [], [], [clearance(x, measured)], [wall(x)]
     slack, waypoints, plans, times, deltas, judged = [], [], [], [], [], []
-    margin_max, failures, relaxed = 0.0, 0, 0
+    margin_max, failures, relaxed, misses = 0.0, 0, 0, 0
     no_target = np.full(2, np.nan)
     target_index = 0
     monitor = ProgressMonitor(plant.dt, stall_time if n_targets else None)
@@ -228,6 +230,7 @@ def run(controller: Controller, plant: Plant, task: Union[Task, Scenario],
         margin_max = max(margin_max, float(delta.max(initial=0.0)))
         failures += Status(step.status).failed if step.failures is None else step.failures
         relaxed += step.status == Status.SOLVED_RELAXED
+        misses += step.status == Status.FALLBACK_DEADLINE
         slack.append(bool(step.slack_active))
         waypoints.append(no_target if step.waypoint is None else step.waypoint)
         plans.append(step.plan)
@@ -259,4 +262,5 @@ def run(controller: Controller, plant: Plant, task: Union[Task, Scenario],
         targets=targets.copy(), deltas=np.array(deltas),
         plant_collided=np.array(judged, dtype=bool), termination=termination,
         steps_without_progress=monitor.steps_without_progress,
-        max_steps_without_progress=monitor.max_steps_without_progress, relaxed_steps=int(relaxed))
+        max_steps_without_progress=monitor.max_steps_without_progress, relaxed_steps=int(relaxed),
+        deadline_misses=int(misses))
