@@ -32,9 +32,15 @@ CasADi's virtual machine in the same runs (key ``qp_vm``).
 ``--cpu K`` pins the process to one CPU for the whole run (Linux): the figures the README cites
 are taken so, because a process that moves between cores finds its caches cold.
 
+``--load K`` runs the closed loops a second time beside K CPU-bound competing processes (busy
+loops, started before and stopped after the runs) and reports, quiet and loaded side by side, the
+whole control step's median, p99, p99.9 and max and the deadline misses (``fallback_deadline``
+steps; with ``--deadline-ms MS`` every controller's QP steps get ``MPCSettings(deadline_ms=MS)``)
+per back-end and for the NLP (key ``load`` of the JSON).
+
     python benchmarks/timing.py [--json OUT] [--figure PNG] [--steps 200] [--repeats 3]
                                 [--seed 0] [--quick] [--backends daqp osqp piqp] [--compile]
-                                [--cpu K]
+                                [--cpu K] [--load K] [--deadline-ms MS]
 """
 from __future__ import annotations
 
@@ -96,7 +102,15 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="run pinned to this CPU (os.sched_setaffinity; Linux): a process that moves "
                    "between cores finds its caches cold (measured: the default back-end 0.172 -> "
                    "0.150 ms median, the NLP 3.62 -> 3.48 ms)")
+    p.add_argument("--load", type=int, default=0, metavar="K",
+                   help="also run beside K CPU-bound competing processes (quiet and loaded side by side)")
+    p.add_argument("--deadline-ms", type=float, default=None, metavar="MS",
+                   help="MPCSettings(deadline_ms=MS) on every controller")
     args = p.parse_args(argv)
+    if args.load < 0:
+        p.error(f"--load: must be >= 0, got {args.load}")
+    if args.deadline_ms is not None and not args.deadline_ms > 0:
+        p.error(f"--deadline-ms: must be > 0, got {args.deadline_ms}")
     if args.cpu is not None:
         if not hasattr(os, "sched_setaffinity"):
             p.error("--cpu needs os.sched_setaffinity (Linux)")
@@ -141,9 +155,45 @@ def cpu_info() -> dict:
 def stats(values) -> dict:
     v = np.asarray(values, dtype=float)
     if v.size == 0:
-        return {"median_ms": math.nan, "p95_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan}
+        return {"median_ms": math.nan, "p95_ms": math.nan, "p99_ms": math.nan, "p999_ms": math.nan,
+                "max_ms": math.nan}
     return {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95)),
-            "p99_ms": float(np.percentile(v, 99)), "max_ms": float(v.max())}
+            "p99_ms": float(np.percentile(v, 99)), "p999_ms": float(np.percentile(v, 99.9)),
+            "max_ms": float(v.max())}
+
+
+def _busy() -> None:  # a competing CPU-bound process (--load)
+    x = 0
+    while True:
+        x = (x * 1103515245 + 12345) % 2147483648
+
+
+def whole_steps(runs, keys) -> dict:
+    """Per controller: the whole control step's (reference + MPC) statistics pooled over every
+    scenario and repeat, with the deadline misses and failures."""
+    out = {}
+    for key in keys:
+        steps = [s for (_, k), rs in runs.items() if k == key for run in rs for s in run["steps"]]
+        ref = [v for (_, k), rs in runs.items() if k == key for run in rs for v in run["reference_ms"]]
+        out[key] = {**stats([r + s.total_ms for r, s in zip(ref, steps)]), "n_steps": len(steps),
+                    "deadline_misses": int(sum(s.status == "fallback_deadline" for s in steps)),
+                    "failures": int(sum(s.failed for s in steps))}
+    return out
+
+
+def loaded(args) -> dict:
+    """The closed loops again beside ``args.load`` busy processes."""
+    import multiprocessing as mp
+    procs = [mp.Process(target=_busy, daemon=True) for _ in range(args.load)]
+    for proc in procs:
+        proc.start()
+    try:
+        _, runs = closed_loop(args)
+    finally:
+        for proc in procs:
+            proc.terminate()
+            proc.join()
+    return runs
 
 
 class Recorder:
@@ -185,7 +235,7 @@ def train_model(scenario, seed: int):
 
 def controllers(args) -> dict:
     """name -> (controller, settings): every back-end under ``rg``, and the NLP."""
-    base = MPCSettings(horizon=args.horizon, compile=args.compile)
+    base = MPCSettings(horizon=args.horizon, compile=args.compile, deadline_ms=args.deadline_ms)
     out = {b: ("rg", dataclasses.replace(base, solver=b)) for b in args.backends}
     out["nlp"] = ("nlp", base)
     if args.compile:
@@ -407,6 +457,14 @@ def print_report(out):
              **{f"N={N}": f"{by[(b, n, N)]['median_ms']:.3g} / {by[(b, n, N)]['p99_ms']:.3g}"
                 for N in sc["horizons"]}} for b in sc["backends"] for n in sc["obstacles"]]
     table(rows, ["backend", "obstacles"] + [f"N={N}" for N in sc["horizons"]])
+    if "load" in out:
+        ld = out["load"]
+        print(f"\nwhole control step, quiet vs {ld['competing_processes']} competing processes "
+              f"(deadline {ld['deadline_ms']} ms): median / p99 / p99.9 / max ms, misses")
+        fmt = lambda d: (f"{d['median_ms']:.3g} / {d['p99_ms']:.3g} / {d['p999_ms']:.3g} / "
+                         f"{d['max_ms']:.3g}, {d['deadline_misses']}")
+        table([{"controller": k, "quiet": fmt(ld["quiet"][k]), "loaded": fmt(ld["loaded"][k])}
+               for k in ld["quiet"]], ["controller", "quiet", "loaded"])
 
 
 def figure(out, samples, path):
@@ -452,6 +510,10 @@ def main(argv=None) -> dict:
     logging.getLogger("kcpmpc").setLevel(logging.ERROR)  # per-step reference/fallback warnings
     setups, runs = closed_loop(args)
     out = summarize(args, setups, runs)
+    if args.load:
+        keys = list(controllers(args))
+        out["load"] = {"competing_processes": args.load, "deadline_ms": args.deadline_ms,
+                       "quiet": whole_steps(runs, keys), "loaded": whole_steps(loaded(args), keys)}
     samples = out.pop("_samples")
     out["first_input_max_diff"] = accuracy(args, setups)
     for b, d in out["backends"].items():
@@ -464,6 +526,7 @@ def main(argv=None) -> dict:
                        "on 100 x 50 random-excitation steps",
                        "mpc": {k: v for k, v in MPCSettings(horizon=args.horizon).__dict__.items()},
                        "backends": list(args.backends), "compiled": bool(args.compile),
+                       "load": args.load, "deadline_ms": args.deadline_ms,
                        "command": "python benchmarks/timing.py " + " ".join(sys.argv[1:] if argv is None else argv)}
     print_report(out)
     figure(out, samples, args.figure)
