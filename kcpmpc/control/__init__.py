@@ -1,6 +1,6 @@
 """The MPC problem, QP back-ends, the controllers and their registry.
 
-Modules: problem, qp, mpc, cbf, controllers.
+Modules: problem, qp, mpc, cbf, controllers, answer, fallback.
 """
 from .problem import (CONSTRAINT_FORMS, FORMULATIONS, MPCProblem, QPStructure, SlotGroup, shared_problem)
 from .qp import (DAQPBackend, OSQPBackend, PIQPBackend, QPResult, Status, make_qp_solver, qp_solver_names,
@@ -10,6 +10,8 @@ from .cbf import (CBFQP)
 from .controllers import (CBFController, ControllerFactory, ENTRY_POINT_GROUP, MPCController, MPC_CONTROLLERS,
                           controller_names, controller_needs_model, make_controller, register_controller,
                           run_scenario, unregister_controller)
+from .answer import (SAFETY_TOLERANCE, row_violation)
+from .fallback import (BrakingFallback, FallbackPlan, system_rollout)
 
 __all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'SlotGroup', 'shared_problem',
            'DAQPBackend', 'OSQPBackend', 'PIQPBackend', 'QPResult', 'Status', 'make_qp_solver',
@@ -17,4 +19,5 @@ __all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'Slo
            'MPCSettings', 'MPCStep', 'QPData', 'CBFQP', 'CBFController', 'ControllerFactory',
            'ENTRY_POINT_GROUP', 'MPCController', 'MPC_CONTROLLERS', 'controller_names',
            'controller_needs_model', 'make_controller', 'register_controller', 'run_scenario',
-           'unregister_controller']
+           'unregister_controller', 'SAFETY_TOLERANCE', 'row_violation', 'BrakingFallback', 'FallbackPlan',
+           'system_rollout']

@@ -22,4 +22,4 @@ __all__ = ['NotFittedError', 'check_array', 'check_choice', 'check_is_fitted', '
            'add_parallel_arguments', 'check_jobs', 'dask_cluster', 'installed_kcpmpc', 'one_thread',
            'parallel_map', 'ProgressMonitor', 'TERMINATIONS', 'ControlStep', 'Controller', 'LaserScan',
            'Lift', 'MarginController', 'Model', 'Observation', 'Plant', 'QPBackend', 'QPResult', 'Reference',
-           'ScanningPlant', 'Status', 'Fallback', 'entry_point_label', 'entry_points', 'load_entry_point']
+           'ScanningPlant', 'Fallback', 'Status', 'entry_point_label', 'entry_points', 'load_entry_point']

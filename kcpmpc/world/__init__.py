@@ -9,8 +9,9 @@ from .obstacles import (Circle, INERT_AT, KindGroup, OBSTACLE_ENTRY_POINTS, Obst
                         Polygon, Slots, Wall, Workspace, check_slots, is_registered, merge_slots,
                         min_signed_distance, obstacle_from_dict, obstacle_kind, obstacle_kind_names,
                         register_obstacle_kind, travel, unregister_obstacle_kind)
-from .scenario import (DENSE_LAYOUTS, Disturbance, Scenario, ScenarioError, dense_scenario, example_path,
-                       list_examples, load_scenario, parse_scenario, random_scenario)
+from .scenario import (CAR_NOISE, DENSE_LAYOUTS, Disturbance, Scenario, ScenarioError, dense_scenario,
+                       example_path, list_examples, load_scenario, noisy_car_scenario, parse_scenario,
+                       random_scenario)
 from .plant import (SystemPlant, snapshot)
 
 __all__ = ['ENTRY_POINT_GROUP', 'KinematicBicycle', 'System', 'Unicycle', 'UnknownDynamicsError',
@@ -19,6 +20,6 @@ __all__ = ['ENTRY_POINT_GROUP', 'KinematicBicycle', 'System', 'Unicycle', 'Unkno
            'OBSTACLE_ENTRY_POINTS', 'Obstacle', 'ObstacleKind', 'ObstacleSet', 'Polygon', 'Slots', 'Wall',
            'Workspace', 'check_slots', 'is_registered', 'merge_slots', 'min_signed_distance',
            'obstacle_from_dict', 'obstacle_kind', 'obstacle_kind_names', 'register_obstacle_kind', 'travel',
-           'unregister_obstacle_kind', 'DENSE_LAYOUTS', 'Disturbance', 'Scenario', 'ScenarioError',
-           'dense_scenario', 'example_path', 'list_examples', 'load_scenario', 'parse_scenario',
-           'random_scenario', 'SystemPlant', 'snapshot']
+           'unregister_obstacle_kind', 'CAR_NOISE', 'DENSE_LAYOUTS', 'Disturbance', 'Scenario',
+           'ScenarioError', 'dense_scenario', 'example_path', 'list_examples', 'load_scenario',
+           'noisy_car_scenario', 'parse_scenario', 'random_scenario', 'SystemPlant', 'snapshot']
