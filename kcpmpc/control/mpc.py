@@ -327,7 +327,8 @@ class MPC:
     """Koopman MPC for one task: a model, the obstacles' shapes, the workspace and a robot radius.
 
     ``step(x, reference, t)`` is the one call per control step; it never raises on a solver
-    problem: it applies the shifted previous plan (or the system's stop input) and counts it.
+    problem: it brakes (``kcpmpc.control.fallback``: a checked braking manoeuvre or the stop
+    input) and counts it.
     ``delta`` is the tightening margin Delta, a number or one per horizon step; an infinite margin
     means "stop safely". ``backend`` is the QP back-end (None for the NLP).
     """

@@ -28,7 +28,7 @@ from tqdm.auto import tqdm
 
 from .. import __version__
 from ..pipeline import (cached_model, code_fingerprint, model_key, CALIBRATION_STEPS, Calibration,
-                        calibrators, common_slots, horizon_errors)
+                        calibrators, common_slots, horizon_errors, screen_episodes)
 from ..loop import RunResult, run
 from ..control import (MPC_CONTROLLERS, CBFController, controller_names, make_controller, register_controller,
                        CBFQP, MPCSettings)
@@ -216,7 +216,10 @@ def calibrate_world(model, world: IRSimWorld, n_worlds: int = 30, seed: int = 10
         x_true.append(res.trajectory[1:])
         x_pred.append(res.predictions)
         multi.append(horizon_errors(model, res.trajectory, res.inputs, horizon, (0, 1)))
-    return Calibration(*calibrators(x_true, x_pred, multi, [0, 1], horizon))
+    x_true, x_pred, screened, diverged = screen_episodes(x_true, x_pred, multi)  # as ``calibrate``
+    cal = Calibration(*calibrators(x_true, x_pred, screened, [0, 1], horizon))
+    cal.runs["diverged"] = [d.to_dict() for d in diverged]
+    return cal
 
 
 def world_model(world: IRSimWorld, lift: str = "bilinear", dim: Optional[int] = None, seed: int = 0,
