@@ -109,9 +109,10 @@ def test_solver_failure_falls_back_and_never_raises(trained, caplog):
     with caplog.at_level(logging.WARNING, logger="kcpmpc.control.mpc"):
         res = run_scenario(sc, model, "rg", delta=0.02, seed=0,
                            settings=MPCSettings(solver=EveryThirdFails))
-    assert res.solver_failures == EveryThirdFails.calls // 3 > 0
+    # one failure (and one log line) per failed step; a failed standstill probe is not one
+    logged = sum("fallback_numerical" in r.getMessage() for r in caplog.records)
+    assert 0 < res.solver_failures == logged <= EveryThirdFails.calls // 3
     assert res.to_dict()["solver_failures"] == res.solver_failures
-    assert any("fallback_numerical" in r.getMessage() for r in caplog.records)
     assert np.all(np.isfinite(res.trajectory))
 
 

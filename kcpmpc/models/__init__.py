@@ -7,9 +7,10 @@ from .data import (DataFileError, FeedbackInputs, FeedbackLaw, RandomInputs, Tra
 from .dictionary import (BLOCKS, CASADI, Components, Custom, Dictionary, FEATURES, Inputs, Map, NUMPY, Polynomial,
                          Product, RBF, RateLimit, Saturation, State, Trig, angle_trig, embedded_state,
                          free_features, monomials, register_feature, state_blocks)
-from .lifting import (AUTO_CANDIDATES, KoopmanModel, LIFTS, LIFT_NAMES, RIDGE_PATH, RIDGE_PATH_LIFTS, StateRBFLift,
-                      evaluate_model, fit_model, horizon_position_errors, lift_names, lifted_input, make_model,
-                      rbf_model, register_input_dictionary, register_lift, select_ridge, state_structure)
+from .lifting import (AUTO_CANDIDATES, KoopmanModel, LIFTS, LIFT_NAMES, RIDGE_PATH, RIDGE_PATH_LIFTS, RIDGE_SLACK,
+                      StateRBFLift, evaluate_model, fit_model, horizon_position_errors, lift_names, lifted_input,
+                      make_model, rbf_model, register_input_dictionary, register_lift, select_ridge,
+                      state_structure)
 from .encoder import (MLPKoopman, MLPLift, mlp_bilinear_model, mlp_model)
 from .modelfile import (FORMAT, ModelFileError, VERSION, load_model, model_classes, register_model_class,
                         save_model)
@@ -19,8 +20,8 @@ __all__ = ['DataFileError', 'FeedbackInputs', 'FeedbackLaw', 'RandomInputs', 'Tr
            'Custom', 'Dictionary', 'FEATURES', 'Inputs', 'Map', 'NUMPY', 'Polynomial', 'Product', 'RBF',
            'RateLimit', 'Saturation', 'State', 'Trig', 'angle_trig', 'embedded_state', 'free_features',
            'monomials', 'register_feature', 'state_blocks', 'AUTO_CANDIDATES', 'KoopmanModel', 'LIFTS',
-           'LIFT_NAMES', 'RIDGE_PATH', 'RIDGE_PATH_LIFTS', 'StateRBFLift', 'evaluate_model', 'fit_model',
-           'horizon_position_errors', 'lift_names', 'lifted_input', 'make_model', 'rbf_model',
+           'LIFT_NAMES', 'RIDGE_PATH', 'RIDGE_PATH_LIFTS', 'RIDGE_SLACK', 'StateRBFLift', 'evaluate_model',
+           'fit_model', 'horizon_position_errors', 'lift_names', 'lifted_input', 'make_model', 'rbf_model',
            'register_input_dictionary', 'register_lift', 'select_ridge', 'state_structure', 'MLPKoopman',
            'MLPLift', 'mlp_bilinear_model', 'mlp_model', 'FORMAT', 'ModelFileError', 'VERSION', 'load_model',
            'model_classes', 'register_model_class', 'save_model']

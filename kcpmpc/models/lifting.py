@@ -28,7 +28,7 @@ from ..core import one_thread, check_number
 
 __all__ = ["StateRBFLift", "KoopmanModel", "make_model", "fit_model", "save_model", "load_model",
            "evaluate_model", "horizon_position_errors", "select_ridge", "RIDGE_PATH",
-           "RIDGE_PATH_LIFTS", "register_input_dictionary", "LIFT_NAMES",
+           "RIDGE_PATH_LIFTS", "RIDGE_SLACK", "register_input_dictionary", "LIFT_NAMES",
            "AUTO_CANDIDATES", "register_lift", "lift_names", "lifted_input", "state_structure", "rbf_model",
            "LIFTS"]
 
@@ -419,6 +419,8 @@ def horizon_position_errors(model, data: Trajectories, position_indices: Sequenc
 
 #: the ridge weights ``fit_model`` chooses among for the closed-form lifts (``RIDGE_PATH_LIFTS``)
 RIDGE_PATH = (1e-12, 1e-6, 1e-4)
+#: how much larger than the best weight's held-out q98 the chosen (smallest) weight's may be
+RIDGE_SLACK = 0.1
 #: the lifts fitted in closed form (one least-squares solve each), whose ridge ``fit_model`` selects
 RIDGE_PATH_LIFTS = ("edmd", "bilinear")
 
@@ -426,10 +428,12 @@ RIDGE_PATH_LIFTS = ("edmd", "bilinear")
 def select_ridge(lift: str, system, data: Trajectories, dim: int, seed: int, horizon: int = 10,
                  validation_fraction: float = 0.2, options: Optional[dict] = None,
                  ridges: Sequence[float] = RIDGE_PATH) -> tuple:
-    """The ridge weight of ``ridges`` whose model, fitted on the training episodes of a seeded
-    split by episode, has the smallest q98 of the ``horizon``-step position error on the held-out
-    ones (the median breaks ties; a rollout that diverges is never chosen), and the table of
-    (ridge, median, q98) per weight (None where it diverged).
+    """The smallest ridge weight of ``ridges`` whose model, fitted on the training episodes of a
+    seeded split by episode, has a q98 of the ``horizon``-step position error on the held-out ones
+    within ``RIDGE_SLACK`` of the best weight's (a rollout that diverges is never chosen), and the
+    table of (ridge, median, q98) per weight (None where it diverged). The smallest such weight,
+    not the best: where the least-regularised fit already generalises, it is kept (the noise-free
+    models stay exact to rounding), and a larger weight is taken only where it is needed.
 
     Why: the bilinear model has hundreds of nearly collinear regressors (tan and the steering
     angle, a saturating speed and the speed itself, times every lifted state). On exact data the
@@ -438,7 +442,8 @@ def select_ridge(lift: str, system, data: Trajectories, dim: int, seed: int, hor
     off the data's manifold (the noisy bicycle: |eig A| 9.6, the 10-step rollout overflowing), so
     every closed-loop QP built on it is ill-posed and the horizon-wise scores are not finite.
     Choosing the weight by held-out rollouts (as ``sklearn.linear_model.RidgeCV`` does by
-    held-out one-step error) keeps the noise-free models at 1e-12 and regularises the noisy ones.
+    held-out one-step error) keeps the models the default fits well at 1e-12 and regularises the
+    ones it makes diverge.
     """
     train, val = data.split(validation_fraction, seed=seed)
     rows = []
@@ -454,7 +459,8 @@ def select_ridge(lift: str, system, data: Trajectories, dim: int, seed: int, hor
     if not ok:
         raise ValueError(f"lift {lift!r}: the model diverges on the validation episodes at every "
                          f"ridge weight of {list(ridges)}")
-    return min(ok, key=lambda r: (r[2], r[1]))[0], rows
+    best = min(r[2] for r in ok)
+    return min(r[0] for r in ok if r[2] <= (1.0 + RIDGE_SLACK) * best), rows
 
 
 def fit_model(lift: str, system, data: Trajectories, dim: int = 11, seed: int = 0,
