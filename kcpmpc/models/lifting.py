@@ -455,12 +455,12 @@ def select_ridge(lift: str, system, data: Trajectories, dim: int, seed: int, hor
         finite = bool(e.size and np.all(np.isfinite(e)))
         rows.append([float(ridge), float(np.median(e)) if finite else None,
                      float(np.quantile(e, 0.98)) if finite else None])
-    ok = [r for r in rows if r[2] is not None]
+    ok = [(float(r[0]), float(r[2])) for r in rows if r[2] is not None]
     if not ok:
         raise ValueError(f"lift {lift!r}: the model diverges on the validation episodes at every "
                          f"ridge weight of {list(ridges)}")
-    best = min(r[2] for r in ok)
-    return min(r[0] for r in ok if r[2] <= (1.0 + RIDGE_SLACK) * best), rows
+    best = min(q98 for _, q98 in ok)
+    return min(ridge for ridge, q98 in ok if q98 <= (1.0 + RIDGE_SLACK) * best), rows
 
 
 def fit_model(lift: str, system, data: Trajectories, dim: int = 11, seed: int = 0,
