@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import importlib
 from pathlib import Path
-from typing import Callable, Dict, Optional, Sequence
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import casadi as ca
 import numpy as np
@@ -446,7 +446,8 @@ def select_ridge(lift: str, system, data: Trajectories, dim: int, seed: int, hor
     ones it makes diverge.
     """
     train, val = data.split(validation_fraction, seed=seed)
-    rows = []
+    rows: List[list] = []
+    ok: List[Tuple[float, float]] = []  # (ridge, q98) where the rollout stays finite
     for ridge in ridges:
         model = make_model(lift, system, dim, seed=seed, **{**(options or {}), "ridge": ridge})
         with np.errstate(all="ignore"):
@@ -455,7 +456,8 @@ def select_ridge(lift: str, system, data: Trajectories, dim: int, seed: int, hor
         finite = bool(e.size and np.all(np.isfinite(e)))
         rows.append([float(ridge), float(np.median(e)) if finite else None,
                      float(np.quantile(e, 0.98)) if finite else None])
-    ok = [(float(r[0]), float(r[2])) for r in rows if r[2] is not None]
+        if finite:
+            ok.append((float(ridge), float(np.quantile(e, 0.98))))
     if not ok:
         raise ValueError(f"lift {lift!r}: the model diverges on the validation episodes at every "
                          f"ridge weight of {list(ridges)}")
