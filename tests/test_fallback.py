@@ -13,7 +13,7 @@ from kcpmpc.core import Fallback, Status
 from kcpmpc.world.scenario import example_path, list_examples, load_scenario
 
 OUTAGE = {"on": False}
-START, LENGTH = 30, 20
+START, LENGTH = 10, 20  # the outage from the 11th step: mid-run on every example (the shortest reach in ~30)
 
 
 class OutageBackend(DAQPBackend):
