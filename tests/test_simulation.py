@@ -11,7 +11,8 @@ from kcpmpc.pipeline.calibration import calibrate, default_model, margin_for, tr
 from kcpmpc.control.controllers import make_controller, run_scenario
 
 RESULT_KEYS = {"scenario", "controller", "confidence", "delta", "reached_all", "targets_reached",
-               "steps", "time_s", "collision_steps", "min_clearance", "slack_active_steps",
+               "steps", "time_s", "collision_steps", "min_clearance", "slack_active_steps", "relaxed_steps",
+               "deadline_misses",
                "solver_failures", "termination", "steps_without_progress",
                "max_steps_without_progress", "step_ms", "trajectory"}
 
@@ -108,9 +109,10 @@ def test_solver_failure_falls_back_and_never_raises(trained, caplog):
     with caplog.at_level(logging.WARNING, logger="kcpmpc.control.mpc"):
         res = run_scenario(sc, model, "rg", delta=0.02, seed=0,
                            settings=MPCSettings(solver=EveryThirdFails))
-    assert res.solver_failures == EveryThirdFails.calls // 3 > 0
+    # one failure (and one log line) per failed step; a failed standstill probe is not one
+    logged = sum("fallback_numerical" in r.getMessage() for r in caplog.records)
+    assert 0 < res.solver_failures == logged <= EveryThirdFails.calls // 3
     assert res.to_dict()["solver_failures"] == res.solver_failures
-    assert any("fallback_numerical" in r.getMessage() for r in caplog.records)
     assert np.all(np.isfinite(res.trajectory))
 
 

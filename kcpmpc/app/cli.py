@@ -197,6 +197,11 @@ def _build_parser() -> _Parser:
                    "lidar: only what the robot's lidar perceives (the scenario's \"lidar\" block, "
                    "or its defaults), tracked as convex obstacles (kcpmpc.perception); collisions "
                    "are judged on the true obstacles")
+    # -- the control step's deadline (issue 25) --
+    r.add_argument("--deadline-ms", type=float, default=None, metavar="MS",
+                   help="a budget of each QP control step in milliseconds: the solve is capped at "
+                   "what is left, and a step that runs out brakes (MPCSettings.deadline_ms; the "
+                   "result counts deadline_misses)")
     r.add_argument("--out", help="result JSON to write")
     r.add_argument("--plot", help="trajectory figure to write (PNG, PDF, SVG)")
     r.add_argument("--gif", help="animated GIF of the run to write")
@@ -599,6 +604,10 @@ def cmd_run(args) -> int:
             raise UsageError(f"--qp-solver: unknown QP solver {args.qp_solver!r}; known: "
                              f"{', '.join(qp_solver_names())}")
         solver = {"solver": args.qp_solver}
+    if args.deadline_ms is not None:  # checked before any work
+        if not (np.isfinite(args.deadline_ms) and args.deadline_ms > 0):
+            raise UsageError(f"--deadline-ms: must be a number > 0, got {args.deadline_ms}")
+        solver["deadline_ms"] = args.deadline_ms
     _check_outputs(files=[args.out, args.gif], figures=[args.plot])
     if args.plant is not None:
         return _run_bullet(args, MPCSettings(**solver))

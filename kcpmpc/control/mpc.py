@@ -12,8 +12,10 @@ solves it:
 * ``nonlinear``: the exact-distance NLP, solved by IPOPT through ``nlpsol``, built in SX and
   warm-started from the shifted previous solution.
 
-A failed step never raises: it applies the shifted previous plan (or the stop input), is counted
-and logged, and carries a ``Status`` naming why.
+A failed step never raises: it applies a braking manoeuvre checked against the tightened
+constraints (``kcpmpc.control.fallback``), is counted and logged once, and carries a ``Status``
+naming why and a ``Fallback`` naming which manoeuvre ran. A solved step whose slack is active
+reports ``solved_relaxed``.
 """
 from __future__ import annotations
 
@@ -34,8 +36,10 @@ import scipy.sparse as sp
 
 from ..world import ObstacleSet, Slots, Workspace, check_slots, obstacle_kind
 from .problem import CONSTRAINT_FORMS, FORMULATIONS, SlotGroup, shared_problem
+from .answer import SAFETY_TOLERANCE, row_violation
+from .fallback import BrakingFallback, system_rollout
 from .qp import Status, make_qp_solver, qp_solver_names
-from ..core import QPBackend, check_is_fitted, check_number
+from ..core import Fallback, QPBackend, check_is_fitted, check_number
 
 __all__ = ["MPCSettings", "MPCStep", "MPC", "QPData", "Status", "CONSTRAINT_FORMS"]
 
@@ -82,6 +86,14 @@ class MPCSettings:
     bounds) and re-linearised along each solution, ``standstill_iterations`` solves in all (a
     sequential QP; see ``MPC._step_standstill``); ``standstill_iterations`` 0 turns it off.
     ipopt: extra IPOPT options.
+    brake_time: seconds the fallback's braking takes to move an input across its whole range
+    (``kcpmpc.control.fallback``: the rate limit of the braking manoeuvre).
+    deadline_ms: a budget of the QP step (None: none): what is left of it when the solver is
+    entered caps the solve (the back-end's ``limit``: an iteration cap from the measured cost of
+    an iteration, a moving average over the run's solves, and OSQP's time limit); a step whose
+    budget is spent before the solve, or whose capped solve stops unfinished, falls back with
+    ``fallback_deadline``. The overshoot is at most one iteration of the estimate's error plus
+    the plan's read-out and the fallback's check.
     """
 
     horizon: int = 10
@@ -103,12 +115,17 @@ class MPCSettings:
     standstill_probe: float = 0.1
     standstill_iterations: int = 3
     ipopt: dict = field(default_factory=dict)
+    brake_time: float = 0.5
+    deadline_ms: Optional[float] = None
 
     def __post_init__(self):
         check_number("horizon", self.horizon, integer=True, at_least=1)
         for f in ("position_weight", "terminal_weight", "rate_weight", "slack_quadratic",
                   "slack_linear", "slack_max", "standstill", "standstill_probe"):
             check_number(f, getattr(self, f), at_least=0)
+        check_number("brake_time", self.brake_time, greater_than=0)
+        if self.deadline_ms is not None:
+            check_number("deadline_ms", self.deadline_ms, greater_than=0)
         w = np.atleast_1d(np.asarray(self.input_weight, dtype=float))
         if not np.all(np.isfinite(w)) or np.any(w < 0):
             raise ValueError(f"input_weight must be finite and >= 0, got {self.input_weight!r}")
@@ -150,6 +167,7 @@ class MPCStep:
     solve_ms: float
     total_ms: float
     parts_ms: dict = field(default_factory=dict)  # a solved step: see _PARTS
+    fallback: Fallback = Fallback.NONE  # which fallback ran (``kcpmpc.control.fallback``)
 
     @property
     def slack_active(self) -> bool:
@@ -313,7 +331,8 @@ class MPC:
     """Koopman MPC for one task: a model, the obstacles' shapes, the workspace and a robot radius.
 
     ``step(x, reference, t)`` is the one call per control step; it never raises on a solver
-    problem: it applies the shifted previous plan (or the system's stop input) and counts it.
+    problem: it brakes (``kcpmpc.control.fallback``: a checked braking manoeuvre or the stop
+    input) and counts it.
     ``delta`` is the tightening margin Delta, a number or one per horizon step; an infinite margin
     means "stop safely". ``backend`` is the QP back-end (None for the NLP).
     """
@@ -369,6 +388,10 @@ class MPC:
         self._slots_rewritten = False
         if self._fixed_slots:
             self._fixed_views()
+        self._braking = BrakingFallback(system, N, s.brake_time, system_rollout(system, model))
+        self._probing = False  # inside the standstill probe: its failures are not the step's
+        self._now: Tuple[float, Optional[Sequence]] = (0.0, None)
+        self._ms_per_iteration = 0.02  # the deadline's estimate of an iteration's cost, updated
         self.reset()
 
     # -- settings that change between steps ------------------------------------------------
@@ -400,7 +423,13 @@ class MPC:
         # a back-end that holds the safety rows only to a tolerance (OSQP's eps_abs) gets them
         # tightened by it, so that a plan at the tolerance still keeps Delta
         tol = float(getattr(self.backend, "tolerance", 0.0))
-        self._lo_const[qp.n_dyn:qp.n_dyn + qp.n_safe] += tol
+        self._safe = slice(qp.n_dyn, qp.n_dyn + qp.n_safe)
+        self._lo_const[self._safe] += tol
+        # the answer check (``kcpmpc.control.answer``): the rows before the back-end's tightening,
+        # the back-end's bound on its other rows, and its relative tolerance (OSQP's eps_rel)
+        self._lo_rows, self._hi_rows = qp.lo.copy(), qp.hi.copy()
+        self._abs_tol = tol
+        self._rel_tol = float(getattr(self.backend, "relative_tolerance", 0.0))
         self._A0 = _pattern(qp.data.sparsity_out("A"))
         self._P0 = _pattern(qp.data.sparsity_out("P"), diagonal=True)
         if not qp.p_varies:  # the constant Hessian's numbers, once
@@ -422,6 +451,10 @@ class MPC:
         self._layout_views = None if layout is None else [
             o.reshape(fn.size2_out(i), fn.size1_out(i)).T if fn.size2_out(i) > 1 else o
             for i, o in enumerate(self._qp_outs[:-2])]
+        # A with the data function's output buffer as its numbers (no copy per step)
+        self._A_now = self._A0.copy()
+        if layout is None:
+            self._A_now.data = self._qp_outs[1]
 
     def _build_nlp(self) -> None:
         _, self._lbg, self._ubg, self._lbw, self._ubw = self.problem.nlp()
@@ -689,6 +722,7 @@ class MPC:
         t_start = time.perf_counter()
         x, ref = self._inputs(x, reference)
         self._set_forecast(predicted, radii, obstacles)
+        self._now = (t, obstacles)  # where the fallback checks its manoeuvre
         if not self._delta_finite:
             return self._stop(x, Status.STOP_INFINITE_MARGIN, t_start)
         if not (np.isfinite(x).all() and np.isfinite(ref).all()):
@@ -737,14 +771,18 @@ class MPC:
         ubar = np.tile((lo + hi) / 2 + s.standstill_probe * (hi - lo) / 2, N)
         u_prev, w, y = self._u_prev.copy(), self._w, self._y
         plan: Any = getattr(self, "_plan", None)
-        for _ in range(s.standstill_iterations):
-            self._u_prev = u_prev  # each solve's rate penalty is against the applied input
-            step = self._solve(x, *self._theta(x, ref, t, obstacles, ubar), t_start)
-            if step.failed or step.slack_active:
-                break
-            ubar = step.inputs.ravel()
-        else:
-            return step
+        self._probing = True  # a failed probe is not applied, counted or logged
+        try:
+            for _ in range(s.standstill_iterations):
+                self._u_prev = u_prev  # each solve's rate penalty is against the applied input
+                step = self._solve(x, *self._theta(x, ref, t, obstacles, ubar), t_start)
+                if step.failed or step.slack_active:
+                    break
+                ubar = step.inputs.ravel()
+            else:
+                return step
+        finally:
+            self._probing = False
         self._u_prev, self._w, self._y, self._plan = u_prev, w, y, plan
         return self._solve(x, *self._theta(x, ref, t, obstacles), t_start)
 
@@ -756,11 +794,17 @@ class MPC:
             backend.update_layout(*self._layout_views)
         else:
             q, Ax, minus_g0, Px = self._qp_outs[:4]
-            backend.update(q=q, l=self._lo_const + minus_g0, u=self._hi_const + minus_g0,
-                           Px=Px if self._qp.p_varies else None, Ax=Ax)
+            lo, hi = self._lo_const + minus_g0, self._hi_const + minus_g0
+            if self._rel_tol:  # the stopping bound's relative part on the safety rows
+                lo[self._safe] += self._rel_tol * self._row_scale(lo, hi)
+            backend.update(q=q, l=lo, u=hi, Px=Px if self._qp.p_varies else None, Ax=Ax)
         if self._w is not None and self._warm_start:
             backend.warm_start(self._shift_w(self._w), self._y)
         t_setup = time.perf_counter()
+        capped = self._cap(backend, t_start, t_setup)
+        if capped is None:
+            return self._fallback(x, Status.FALLBACK_DEADLINE, "the step's deadline passed before "
+                                  "the solve", t_start, 0.0, t_setup)
         try:
             res = backend.solve()
             status = res.status if type(res.status) is Status else Status(res.status)
@@ -768,13 +812,73 @@ class MPC:
             res, status = None, Status.FALLBACK_NUMERICAL
             detail = f"{type(exc).__name__}: {exc}"
         t_solve = time.perf_counter()
+        if res is not None and res.iterations > 0:  # the moving average of an iteration's cost
+            per = 1e3 * (t_solve - t_setup) / res.iterations
+            self._ms_per_iteration += 0.1 * (per - self._ms_per_iteration)
+        if capped and status == Status.FALLBACK_MAX_ITER:
+            status, detail = Status.FALLBACK_DEADLINE, "the capped solve ran out of the deadline"
         if res is not None and status.ok and not np.isfinite(res.x).all():
             status = Status.FALLBACK_NUMERICAL
+        if res is not None and status.ok:
+            worst = self._answer_violation(np.asarray(res.x, dtype=float))
+            if worst > 0.0:
+                status = Status.FALLBACK_REJECTED
+                detail = f"the {res.status} answer violates its rows by {worst:.3g} beyond the tolerance"
         if not status.ok:
-            detail = detail if res is None else f"QP solver status {status.value}"
-            return self._fallback(x, status, detail, t_start, 1e3 * (t_solve - t_setup), t_setup)
+            detail = detail if res is None or status == Status.FALLBACK_REJECTED else \
+                f"QP solver status {status.value}"
+            return self._fallback(x, status, detail, t_start, 1e3 * (t_solve - t_setup), t_setup,
+                                  0 if res is None else int(res.iterations))
         self._w, self._y = np.array(res.x, dtype=float), np.array(res.y, dtype=float)
         return self._result(x, theta, status, int(res.iterations), t_start, t_setup, t_solve)
+
+    def _cap(self, backend, t_start: float, now: float) -> Optional[bool]:
+        """With ``deadline_ms``: cap the solve at what is left of the budget (True), or None
+        when nothing is left; False without a deadline (or a back-end without ``limit``)."""
+        deadline = self.settings.deadline_ms
+        limit = getattr(backend, "limit", None)
+        if deadline is None or limit is None:
+            return False
+        left = deadline - 1e3 * (now - t_start)
+        if left <= 0.0:
+            return None
+        limit(max(1, int(left / self._ms_per_iteration)), 1e-3 * left)
+        return True
+
+    def _row_scale(self, lo, hi) -> float:
+        """The largest finite row bound: the scale of OSQP's relative tolerance (at a solution
+        the active rows' Ax equal their bounds)."""
+        b = np.concatenate([lo, hi])
+        b = np.abs(b[np.isfinite(b)])
+        return float(b.max(initial=1.0))
+
+    def _answer_violation(self, w: np.ndarray) -> float:
+        """How far the answer w violates this step's rows beyond their tolerances
+        (``kcpmpc.control.answer``; 0: acceptable)."""
+        if self._layout_views is not None:  # the back-end's own arrays: bounds, general rows
+            A_t, bupper, blower = self._layout_views[2], self._layout_views[3], self._layout_views[4]
+            n = len(w)
+            v = np.concatenate([row_violation(w, blower[:n], bupper[:n]),
+                                row_violation(A_t.T @ w, blower[n:], bupper[n:])])
+            return float(max(v.max(initial=0.0) - SAFETY_TOLERANCE - self._abs_tol, 0.0))
+        minus_g0 = self._qp_outs[2]
+        lo, hi = self._lo_rows + minus_g0, self._hi_rows + minus_g0
+        v = row_violation(self._A_now @ w, lo, hi)
+        safe = v[self._safe].max(initial=0.0) - SAFETY_TOLERANCE
+        bound = self._abs_tol + self._rel_tol * self._row_scale(lo, hi)
+        v[self._safe] = 0.0
+        return float(max(safe, v.max(initial=0.0) - SAFETY_TOLERANCE - bound, 0.0))
+
+    @property
+    def solution(self) -> Optional[np.ndarray]:
+        """The last solution w (a copy, shifted one step by each fallback since; None before
+        the first solved step)."""
+        return None if self._w is None else np.array(self._w)
+
+    @property
+    def safety_rows(self) -> slice:
+        """The QP's safety rows (``qp_data``'s row order)."""
+        return self._safe
 
     def _step_nlp(self, x, ubar, theta, t_start) -> MPCStep:
         args = dict(p=theta, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
@@ -797,7 +901,8 @@ class MPC:
         if status.ok and not np.all(np.isfinite(w)):
             status = Status.FALLBACK_NUMERICAL
         if not status.ok:
-            return self._fallback(x, status, detail, t_start, 1e3 * (t_solve - t_setup), t_setup)
+            return self._fallback(x, status, detail, t_start, 1e3 * (t_solve - t_setup), t_setup,
+                                  int(stats.get("iter_count", 0)))
         self._w = w
         self._y = np.asarray(sol["lam_g"]).ravel()
         self._lam_x = np.asarray(sol["lam_x"]).ravel()
@@ -830,45 +935,62 @@ class MPC:
         t_end = time.perf_counter()
         marks = (t_start, self._t_parameters, self._t_data, t_setup, t_solve, t_end)
         parts = {k: 1e3 * (b - a) for k, a, b in zip(_PARTS, marks[:-1], marks[1:])}
-        return MPCStep(u=u, plan=plan, inputs=U.copy(), slack_shared=max(eps_s, 0.0),
+        step = MPCStep(u=u, plan=plan, inputs=U.copy(), slack_shared=max(eps_s, 0.0),
                        slacks=np.maximum(eps, 0.0), status=status, iterations=iterations,
                        setup_ms=1e3 * (t_setup - t_start), solve_ms=1e3 * (t_solve - t_setup),
                        total_ms=1e3 * (t_end - t_start), parts_ms=parts)
+        if step.slack_active and status == Status.SOLVED:
+            step.status = Status.SOLVED_RELAXED
+        return step
 
-    def _fallback(self, x, status, detail, t_start, solve_ms, t_setup=None) -> MPCStep:
-        """Safe fallback: the next input of the shifted previous plan, else the stop input."""
+    def _fallback(self, x, status, detail, t_start, solve_ms, t_setup=None,
+                  iterations: int = 0) -> MPCStep:
+        """The safe fallback (``kcpmpc.control.fallback``): the braking manoeuvre from the last
+        applied input, or the stop input, whichever keeps the tightened constraints over the
+        horizon, checked at the obstacles' predicted positions. The previous solution is kept,
+        shifted, as the next solve's warm start and linearisation."""
+        if self._probing:  # a probe's failure: the ordinary step follows (_step_standstill)
+            return MPCStep(u=self._u_prev, plan=np.full((self.N + 1, 2), np.nan),
+                           inputs=np.tile(self._u_prev, (self.N, 1)), slack_shared=0.0,
+                           slacks=np.zeros(self.N), status=status, iterations=iterations,
+                           setup_ms=0.0, solve_ms=solve_ms, total_ms=0.0)
         self.failures += 1
-        log.warning("MPC step failed (%s, %s); applying the %s", status.value, detail,
-                    "shifted previous plan" if self._w is not None else "stop input")
         if self._w is not None:
             self._w = self._shift_w(self._w)
-            U = self._unpack(self._w)[0]
-            u = self.system.clip_input(U[0])
-            self._plan = np.vstack([self._plan[1:], self._plan[-1:]])
-            plan = np.vstack([x[self._pos], self._plan])
-        else:
-            u = self._stop_input(x)
-            plan = np.full((self.N + 1, 2), np.nan)
-            U = np.tile(u, (self.N, 1))
+        finite = bool(np.all(np.isfinite(x)))
+        if finite:
+            chosen, _ = self._braking.plan(x, self._u_prev, self.delta, self._clearance, self._lead)
+            u, U, plan, kind = chosen.inputs[0], chosen.inputs, chosen.positions, chosen.kind
+            safe = chosen.safe
+        else:  # nothing to roll out from: the stop input
+            u = self._braking.stop_input(x)
+            U, plan, kind, safe = np.tile(u, (self.N, 1)), np.full((self.N + 1, 2), np.nan), Fallback.STOP, False
+        log.warning("MPC step failed (%s, %s); applying the %s fallback%s", status.value, detail,
+                    kind.value, "" if safe else " (it does not keep the tightened constraints)")
+        if self._w is not None and finite:
+            self._plan = plan[1:].copy()
         self._u_prev = u
         t_setup = t_setup or time.perf_counter()
         return MPCStep(u=u, plan=plan, inputs=U, slack_shared=0.0, slacks=np.zeros(self.N),
-                       status=status, iterations=0, setup_ms=1e3 * (t_setup - t_start),
-                       solve_ms=solve_ms, total_ms=1e3 * (time.perf_counter() - t_start))
+                       status=status, iterations=iterations, setup_ms=1e3 * (t_setup - t_start),
+                       solve_ms=solve_ms, total_ms=1e3 * (time.perf_counter() - t_start),
+                       fallback=kind)
 
-    def _stop_input(self, x) -> np.ndarray:
-        """The system's stop input, or zero clipped to the bounds when that is not a finite
-        (n_u,) vector (a non-finite measured state): never poisons the next step's u_prev."""
-        try:
-            u = np.asarray(self.system.stop_input(x), dtype=float)
-        except (ValueError, TypeError, ArithmeticError):
-            u = np.full(self.m, np.nan)
-        if u.shape != (self.m,) or not np.all(np.isfinite(u)):
-            u = self.system.clip_input(np.zeros(self.m))
-        return u
+    def _clearance(self, positions: np.ndarray, lead: np.ndarray) -> np.ndarray:
+        """Signed distance beyond the robot's radius of predicted positions (N, 2), reached
+        ``lead`` seconds from now, to the obstacles where they are predicted then (measured:
+        moving on with their velocity; else the built motion model) and to the workspace."""
+        t, obstacles = self._now
+        if obstacles is None:
+            d = self.obstacle_set.min_signed_distance(positions, t + lead, self.radius)
+        else:
+            d = ObstacleSet(list(obstacles)).min_signed_distance(positions, lead, self.radius)
+        if self.workspace is not None:
+            d = np.minimum(d, self.workspace.signed_distance(positions, self.radius))
+        return np.asarray(d, dtype=float)
 
     def _stop(self, x, status, t_start) -> MPCStep:
-        u = self._stop_input(x)
+        u = self._braking.stop_input(x)
         self._u_prev = u
         self._w = None
         ms = 1e3 * (time.perf_counter() - t_start)

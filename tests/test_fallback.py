@@ -1,0 +1,188 @@
+"""A solver outage mid-run: the robot brakes to a stop without collision and resumes (issue 25).
+
+The outage is a test back-end registered through ``register_qp_solver``: DAQP whose solves fail
+while a switch is on; a wrapper controller turns it on for 20 control steps mid-run."""
+import numpy as np
+import pytest
+
+from kcpmpc.control import run_scenario
+from kcpmpc.control.controllers import make_controller
+from kcpmpc.control.mpc import MPCSettings
+from kcpmpc.control.qp import DAQPBackend, QPResult, register_qp_solver, unregister_qp_solver
+from kcpmpc.core import Fallback, Status
+from kcpmpc.world.scenario import example_path, list_examples, load_scenario
+
+OUTAGE = {"on": False}
+START, LENGTH = 10, 20  # the outage from the 11th step: mid-run on every example (the shortest reach in ~30)
+
+
+class OutageBackend(DAQPBackend):
+    """DAQP whose solves report "infeasible" while ``OUTAGE["on"]``."""
+
+    def solve(self):
+        res = super().solve()
+        if OUTAGE["on"]:
+            return QPResult(Status.FALLBACK_INFEASIBLE, res.iterations, res.x, res.y)
+        return res
+
+
+class Outage:
+    """The controller with the back-end failing on its steps START .. START + LENGTH - 1;
+    records each step's status and input and the state it was computed at."""
+
+    def __init__(self, controller):
+        self.controller, self.k, self.log = controller, 0, []
+
+    def reset(self):
+        self.controller.reset()
+        self.k, self.log = 0, []
+
+    def step(self, observation):
+        OUTAGE["on"] = START <= self.k < START + LENGTH
+        try:
+            step = self.controller.step(observation)
+        finally:
+            OUTAGE["on"] = False
+        self.log.append((step.status, np.array(step.u), np.array(observation.x)))
+        self.k += 1
+        return step
+
+
+@pytest.fixture
+def outage_solver():
+    register_qp_solver("outage", OutageBackend)
+    yield "outage"
+    unregister_qp_solver("outage")
+
+
+def run_with_outage(scenario, model, delta):
+    ctrl = Outage(make_controller("rg", scenario, model, delta, MPCSettings(solver="outage")))
+    result = run_scenario(scenario, model, "rg", delta=delta, seed=0, controller_objects=ctrl)
+    return result, ctrl.log
+
+
+def check_outage(scenario, result, log):
+    """Every outage step fell back; by its end the robot commands the stop input (it has
+    stopped); no collision in the whole run, and it still reaches every target."""
+    system = scenario.system
+    window = log[START:START + LENGTH]
+    assert len(window) == LENGTH, "the run ended before the outage did"
+    assert all(Status(s).failed for s, _, _ in window)
+    for _, u, x in window[-5:]:  # stopped: the stop input at the measured state
+        np.testing.assert_allclose(u, system.stop_input(x), atol=1e-9)
+    assert result.collision_steps == 0, f"min clearance {result.min_clearance:.3f} m"
+    assert result.reached_all and result.termination == "reached"
+    assert not any(Status(s).failed for s, _, _ in log[START + LENGTH:])  # solves resumed
+
+
+def test_outage_on_an_example_brakes_to_a_stop_and_resumes(unicycle_bilinear, outage_solver):
+    scenario = load_scenario(example_path("dynamic_sequence"))
+    result, log = run_with_outage(scenario, unicycle_bilinear, 0.05)
+    check_outage(scenario, result, log)
+    speeds = [abs(u[0]) for _, u, _ in log[START - 1:START + 5]]
+    assert all(b <= a + 1e-12 for a, b in zip(speeds, speeds[1:]))  # braking, never speeding up
+
+
+def test_fallback_kind_is_in_the_step(unicycle_bilinear, outage_solver):
+    scenario = load_scenario(example_path("single_obstacle"))
+    ctrl = make_controller("rg", scenario, unicycle_bilinear, 0.05, MPCSettings(solver="outage"))
+    mpc = ctrl.mpc
+    x = np.asarray(scenario.start, float)
+    first = mpc.step(x, np.asarray(scenario.targets[0], float))
+    assert first.fallback == Fallback.NONE and first.status.ok
+    OUTAGE["on"] = True
+    try:
+        second = mpc.step(scenario.system.step(x, first.u), np.asarray(scenario.targets[0], float), 0.1)
+    finally:
+        OUTAGE["on"] = False
+    assert second.fallback in (Fallback.BRAKE, Fallback.STOP) and second.failed
+    assert np.all(np.isfinite(second.plan))  # the manoeuvre's predicted positions
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list_examples())
+def test_every_example_survives_a_20_step_solver_outage(name, outage_solver):
+    from kcpmpc.pipeline.calibration import default_model, margin_for
+    scenario = load_scenario(example_path(name))
+    model, calibration = default_model(scenario, progress=False, confidence=0.98)
+    result, log = run_with_outage(scenario, model, margin_for(calibration, 0.98))
+    check_outage(scenario, result, log)
+
+
+# -- answers judged before use: no applied answer cuts into the tightened rows ------------------
+from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def shaped_mpcs():
+    """One MPC per back-end, the shape of the deployment MPC (N = 10, a circle and a square),
+    without the standstill probes (so each step solves exactly ``qp_data``'s QP)."""
+    from kcpmpc.control.mpc import MPC
+    from kcpmpc.control.qp import qp_solver_names
+    from kcpmpc.models.data import collect_random
+    from kcpmpc.models.lifting import make_model
+    from kcpmpc.world.obstacles import Circle, Polygon, Workspace
+    from kcpmpc.world.systems import Unicycle
+    system = Unicycle()
+    model = make_model("bilinear", system, 11).fit_trajectories(collect_random(system, 40, 40, seed=3))
+    obstacles = [Circle([0.0, 0.0], 0.3), Polygon([[0.8, -0.4], [1.2, -0.4], [1.2, 0.0], [0.8, 0.0]])]
+    return system, {name: MPC(model, system, obstacles, Workspace([-2, -2], [2, 2]), 0.0, 0.05,
+                              MPCSettings(solver=name, standstill_iterations=0))
+                    for name in qp_solver_names() if name in ("daqp", "osqp", "piqp")}
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(start=st.tuples(st.floats(-1.8, 1.8), st.floats(-1.8, 1.8), st.floats(-3.1, 3.1)),
+       goal=st.tuples(st.floats(-1.8, 1.8), st.floats(-1.8, 1.8)),
+       warm=st.integers(0, 3))
+def test_no_applied_answer_violates_the_tightened_safety_rows(shaped_mpcs, start, goal, warm):
+    """Random QPs of the MPC's shape (random states, references, previous plans): on every
+    back-end an applied answer keeps the tightened safety rows (the QP's rows before the
+    back-end's own tightening) to 1e-6, checked on ``qp_data`` independently of the MPC's
+    check; a failed step applies no answer."""
+    system, mpcs = shaped_mpcs
+    for name, mpc in mpcs.items():
+        mpc.reset()
+        x, ref = np.array(start), np.array(goal)
+        for k in range(warm + 1):  # a few steps: the QP linearised along a previous plan
+            qp = mpc.qp_data(x, ref, 0.1 * k)
+            step = mpc.step(x, ref, 0.1 * k)
+            if not step.failed:
+                w = mpc.solution
+                rows = mpc.safety_rows
+                tol = float(getattr(mpc.backend, "tolerance", 0.0))
+                Aw = qp.A @ w
+                assert np.min(Aw[rows] - (qp.l[rows] - tol)) >= -1e-6, name
+            x = system.step(x, step.u)
+
+
+# -- a deadline per control step ----------------------------------------------------------------
+@pytest.mark.parametrize("solver", ["daqp", "osqp", "piqp"])
+def test_a_spent_deadline_brakes_and_is_counted_and_a_generous_one_changes_nothing(
+        unicycle_bilinear, solver):
+    scenario = load_scenario(example_path("single_obstacle"))
+    tight = run_scenario(scenario, unicycle_bilinear, "rg", delta=0.05, seed=0, max_steps=20,
+                         settings=MPCSettings(solver=solver, deadline_ms=1e-9))
+    assert tight.deadline_misses == tight.steps == 20 and tight.solver_failures == 20
+    assert tight.to_dict()["deadline_misses"] == 20
+    assert np.allclose(tight.trajectory[-1], tight.trajectory[0])  # it never moved off
+    free = run_scenario(scenario, unicycle_bilinear, "rg", delta=0.05, seed=0,
+                        settings=MPCSettings(solver=solver, deadline_ms=1e4))
+    plain = run_scenario(scenario, unicycle_bilinear, "rg", delta=0.05, seed=0,
+                         settings=MPCSettings(solver=solver))
+    assert free.deadline_misses == 0 and free.reached_all
+    np.testing.assert_allclose(free.trajectory, plain.trajectory, atol=1e-9)
+
+
+def test_osqp_time_limit_is_its_own_max_iter_status():
+    from kcpmpc.control.qp import OSQPBackend
+    import scipy.sparse as sp
+    n = 40
+    rng = np.random.default_rng(0)
+    M = rng.normal(size=(n, n))
+    P = sp.csc_matrix(np.triu(M @ M.T + np.eye(n)))
+    A = sp.csc_matrix(rng.normal(size=(2 * n, n)))
+    backend = OSQPBackend(eps_abs=1e-12, eps_rel=1e-12)
+    backend.setup(P, rng.normal(size=n), A, -np.ones(2 * n), np.ones(2 * n))
+    backend.limit(10**6, 1e-7)
+    assert backend.solve().status == Status.FALLBACK_MAX_ITER
