@@ -126,7 +126,7 @@ def test_an_npz_needing_pickle_or_not_a_zip_is_refused(tmp_path):
     np.savez(path, episode=np.array([0, 0]), states=np.array([{"a": 1}, 2], dtype=object),
              inputs=np.zeros((2, 2)), state_names=np.array(["x", "y", "theta"]),
              input_names=np.array(["v", "omega"]))
-    with pytest.raises(DataFileError, match="not a readable .npz file"):
+    with pytest.raises(DataFileError, match="member states: dtype object is not a plain number"):
         Trajectories.load(path, SYSTEM)
     (tmp_path / "text.npz").write_text("hello")
     with pytest.raises(DataFileError, match="not a readable .npz file"):

@@ -62,6 +62,19 @@ def _positive_int(text: str) -> int:
     return value
 
 
+MAX_SEED = 2**32 - 1  # numpy's and scikit-learn's seeds are 32-bit
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, {MAX_SEED}], got {text!r}")
+    return value
+
+
 def _build_parser() -> _Parser:
     from ..integrations import irsim_run  # noqa: F401  (registers IR-SIM's behaviours as controllers)
     from ..control import controller_names
@@ -93,7 +106,7 @@ def _build_parser() -> _Parser:
     t.add_argument("--lift", default="bilinear", choices=LIFT_NAMES,
                    help="lift family; auto picks the best by held-out 10-step error (default bilinear)")
     t.add_argument("--dim", type=_positive_int, default=11, help="lift dimension p (default 11)")
-    t.add_argument("--seed", type=int, default=0, help="seed of the excitation data and the fit (default 0)")
+    t.add_argument("--seed", type=_seed, default=0, help="seed of the excitation data and the fit (default 0)")
     t.add_argument("--episodes", type=_positive_int, default=100, help="random episodes (default 100)")
     t.add_argument("--steps", type=_positive_int, default=50, help="steps per episode (default 50)")
     t.add_argument("--out", required=True, help="model file to write")
@@ -103,7 +116,7 @@ def _build_parser() -> _Parser:
     e.add_argument("--data", help="recorded episodes to evaluate on (default: fresh random excitation)")
     system_args(e)
     e.add_argument("--json", dest="json_out", metavar="OUT", help="also write the errors as JSON")
-    e.add_argument("--seed", type=int, default=1, help="seed of the fresh test data (default 1)")
+    e.add_argument("--seed", type=_seed, default=1, help="seed of the fresh test data (default 1)")
 
     c = sub.add_parser("calibrate", help="conformal scores and margins from recorded closed-loop "
                        "logs, stored in the model file")
@@ -120,7 +133,7 @@ def _build_parser() -> _Parser:
         group.add_argument("--lift", default="bilinear", choices=LIFT_NAMES,
                            help="lift of the default model (trained, calibrated and cached)")
         group.add_argument("--model", help="a model file from `kcpmpc train`")
-        q.add_argument("--seed", type=int, default=0,
+        q.add_argument("--seed", type=_seed, default=0,
                        help="seed of the run's noise and of the default model (default 0)")
         q.add_argument("--no-cache", action="store_true", help="retrain the default model")
         q.add_argument("--calibration-runs", type=_positive_int, default=30, metavar="N",
@@ -166,7 +179,7 @@ def _build_parser() -> _Parser:
 
     d = sub.add_parser("demo", help="the paper's Figure 2 task end to end")
     d.add_argument("--out", default="kcpmpc-demo", help="directory for the figures and results")
-    d.add_argument("--seed", type=int, default=0, help="seed of the model and the runs (default 0)")
+    d.add_argument("--seed", type=_seed, default=0, help="seed of the model and the runs (default 0)")
     add_parallel_arguments(d, -1, "the calibration runs and the sweep's runs")
     return p
 
@@ -193,6 +206,8 @@ def _params(pairs: List[str]) -> dict:
         key, sep, text = pair.partition("=")
         if not sep or not key:
             raise UsageError(f"--param: expected KEY=VALUE, got {pair!r}")
+        if key == "dt":
+            raise UsageError("--param dt: the control period is set with --dt")
         try:
             out[key] = json.loads(text)
         except json.JSONDecodeError:

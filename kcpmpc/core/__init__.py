@@ -1,9 +1,10 @@
 """Building blocks every layer uses: validation, atomic writes, JSON, parallel maps, progress, the protocols and the status vocabulary.
 
-Modules: validation, atomic, jsonsafe, parallel, progress, protocols, status, plugins.
+Modules: validation, atomic, jsonsafe, parallel, progress, protocols, status, plugins, files.
 """
 from .validation import (NotFittedError, check_array, check_choice, check_is_fitted, check_model_fits,
-                         check_number, check_point, check_points, check_vector, is_number, show)
+                         check_number, check_point, check_points, check_vector, format_number, is_number, one_line,
+                         show)
 from .atomic import (OutputError, atomic_path, atomic_write, cache_root, check_writable, clean_stale, code_digest,
                      exclusive, package_digest)
 from .jsonsafe import (loads, nesting_depth, value_depth)
@@ -14,12 +15,15 @@ from .protocols import (ControlStep, Controller, LaserScan, Lift, MarginControll
                         QPBackend, QPResult, Reference, ScanningPlant)
 from .status import (Status)
 from .plugins import (entry_point_label, entry_points, load_entry_point)
+from .files import (InputFileError, check_file, check_numbers, load_npz, load_yaml, read_bytes)
 
 __all__ = ['NotFittedError', 'check_array', 'check_choice', 'check_is_fitted', 'check_model_fits',
-           'check_number', 'check_point', 'check_points', 'check_vector', 'is_number', 'show', 'OutputError',
-           'atomic_path', 'atomic_write', 'cache_root', 'check_writable', 'clean_stale', 'code_digest',
-           'exclusive', 'package_digest', 'loads', 'nesting_depth', 'value_depth', 'TaskError',
-           'add_parallel_arguments', 'check_jobs', 'dask_cluster', 'installed_kcpmpc', 'one_thread',
-           'parallel_map', 'ProgressMonitor', 'TERMINATIONS', 'ControlStep', 'Controller', 'LaserScan',
-           'Lift', 'MarginController', 'Model', 'Observation', 'Plant', 'QPBackend', 'QPResult', 'Reference',
-           'ScanningPlant', 'Status', 'entry_point_label', 'entry_points', 'load_entry_point']
+           'check_number', 'check_point', 'check_points', 'check_vector', 'format_number', 'is_number',
+           'one_line', 'show', 'OutputError', 'atomic_path', 'atomic_write', 'cache_root', 'check_writable',
+           'clean_stale', 'code_digest', 'exclusive', 'package_digest', 'loads', 'nesting_depth',
+           'value_depth', 'TaskError', 'add_parallel_arguments', 'check_jobs', 'dask_cluster',
+           'installed_kcpmpc', 'one_thread', 'parallel_map', 'ProgressMonitor', 'TERMINATIONS',
+           'ControlStep', 'Controller', 'LaserScan', 'Lift', 'MarginController', 'Model', 'Observation',
+           'Plant', 'QPBackend', 'QPResult', 'Reference', 'ScanningPlant', 'Status', 'entry_point_label',
+           'entry_points', 'load_entry_point', 'InputFileError', 'check_file', 'check_numbers', 'load_npz',
+           'load_yaml', 'read_bytes']

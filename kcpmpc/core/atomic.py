@@ -190,8 +190,9 @@ def exclusive(path: Path) -> Iterator[None]:
 
 
 def cache_root() -> Path:
-    """The root of kcpmpc's caches: ``$KCPMPC_CACHE``, else ``~/.cache/kcpmpc``."""
-    return Path(os.environ.get("KCPMPC_CACHE", Path.home() / ".cache" / "kcpmpc"))
+    """The root of kcpmpc's caches: ``$KCPMPC_CACHE``, else (unset or empty, as the XDG base
+    directory specification treats its variables) ``~/.cache/kcpmpc``."""
+    return Path(os.environ.get("KCPMPC_CACHE") or Path.home() / ".cache" / "kcpmpc")
 
 
 class _NoDocstrings(ast.NodeTransformer):

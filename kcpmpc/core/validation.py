@@ -16,19 +16,35 @@ from typing import Any, Iterable, Literal, Optional, Sequence, Union, overload
 import numpy as np
 from sklearn.exceptions import NotFittedError
 
-__all__ = ["show", "is_number", "check_number", "check_choice", "check_array", "check_vector",
+__all__ = ["show", "one_line", "format_number", "is_number", "check_number", "check_choice", "check_array", "check_vector",
            "check_point", "check_points", "check_is_fitted", "check_model_fits", "NotFittedError"]
 
 _SHOW_CHARS = 60
 
 
 def show(value: Any) -> str:
-    """``value`` as it would read in a JSON file, shortened for a one-line error message."""
+    """``value`` as it would read in a JSON file, shortened for a one-line error message (an
+    integer too long to print in full is described by its number of digits)."""
+    if isinstance(value, int) and value.bit_length() > 200:
+        return f"an integer of about {int(value.bit_length() * math.log10(2)) + 1} digits"
     try:
         text = json.dumps(value.tolist() if isinstance(value, (np.ndarray, np.generic)) else value)
     except (TypeError, ValueError):
         text = repr(value)
     return text if len(text) <= _SHOW_CHARS else text[:_SHOW_CHARS - 3] + "..."
+
+
+def one_line(text: str) -> str:
+    """``text`` with every run of whitespace (newlines included) as one space: a message that stays
+    one line whatever a file name or a value holds."""
+    return " ".join(str(text).split())
+
+
+def format_number(x: float) -> str:
+    """``x`` as short as ``:g`` prints it when that reads back as the same float, else in full
+    (``repr``): 0.98 is "0.98", 0.9999999999999999 is not "1"."""
+    short = f"{x:g}"
+    return short if float(short) == x else repr(float(x))
 
 
 def is_number(value: Any) -> bool:
@@ -90,7 +106,10 @@ def check_number(name: str, value: Any, *, greater_than: Optional[float] = None,
             raise ValueError(f"{name}: must be {kind}, got {show(value)}")
     elif not is_number(value):
         raise ValueError(f"{name}: must be a number, got {show(value)}")
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:  # an integer beyond the float range
+        raise ValueError(f"{name}: must be finite (within +-1.8e308), got {show(value)}") from None
     if math.isnan(x) or (finite and not math.isfinite(x)):
         raise ValueError(f"{name}: must be finite, got {show(value)}")
     if ((greater_than is not None and not x > greater_than)

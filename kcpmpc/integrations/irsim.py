@@ -39,7 +39,7 @@ import numpy as np
 from ..models import RandomInputs, Trajectories, record_episode
 from ..world import (Circle, Obstacle, Polygon, Wall, Workspace, min_signed_distance, Scenario, System,
                      steering_radius)
-from ..core import check_number
+from ..core import InputFileError, check_number, check_numbers, load_yaml, read_bytes
 
 __all__ = ["IRSimError", "require_irsim", "IRSimSystem", "irsim_system", "IRSimWorld", "load_world",
            "world_from_dict", "list_worlds", "is_world", "world_path", "IRSimPlant", "record_data", "random_world_spec", "replayed_obstacles",
@@ -47,6 +47,9 @@ __all__ = ["IRSimError", "require_irsim", "IRSimSystem", "irsim_system", "IRSimW
 
 MISSING = "IR-SIM is not installed; install the extra: pip install 'kcpmpc[irsim]'"
 MAX_FILE_BYTES = 1_000_000
+MAX_NESTING = 32       # YAML levels of a world file
+MAX_NODES = 100_000    # YAML nodes of a world file, every alias expanded
+MAX_OBSTACLES = 1000      # obstacles of a world file, as of a scenario file
 
 #: state names, input names, angle components of the IR-SIM kinematics kcpmpc controls, and
 #: the components of IR-SIM's velocity that are not already in its state
@@ -243,23 +246,30 @@ def world_path(name: str) -> Path:
 
 
 def _read_yaml(path: Path) -> dict:
-    import yaml
+    """A world file through the reader discipline (``kcpmpc.core.files``): its size, its nesting,
+    its aliases' expansion and its numbers checked before IR-SIM reads it, and at most
+    ``MAX_OBSTACLES`` obstacles (the scenario files' limit)."""
     try:
-        size = path.stat().st_size
-    except FileNotFoundError:
-        raise IRSimError(f"{path}: no such file") from None
-    if size > MAX_FILE_BYTES:
-        raise IRSimError(f"{path}: {size} bytes, more than the {MAX_FILE_BYTES} a world file may have")
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise IRSimError(f"{path}: cannot read the file: {exc}") from None
-    except yaml.YAMLError as exc:
-        raise IRSimError(f"{path}: not valid YAML: {str(exc).splitlines()[0]}") from None
+        data = load_yaml(read_bytes(path, MAX_FILE_BYTES), max_bytes=MAX_FILE_BYTES,
+                         max_depth=MAX_NESTING, max_nodes=MAX_NODES)
+        check_numbers(data)
+    except InputFileError as exc:
+        raise IRSimError(f"{path}: {exc}" if exc.path is None else str(exc)) from None
     if isinstance(data, dict) and isinstance(data.get("irsim"), dict):
         data = data["irsim"]
     if not isinstance(data, dict):
         raise IRSimError(f"{path}: a world file is a YAML mapping with world, robot and obstacle keys")
+    groups = data.get("obstacle") or []
+    count = 0
+    for i, group in enumerate(groups if isinstance(groups, list) else [groups]):
+        number = group.get("number", 1) if isinstance(group, dict) else 1
+        try:
+            count += check_number(f"obstacle[{i}].number", number, integer=True, at_least=0,
+                                  at_most=MAX_OBSTACLES)
+        except ValueError as exc:
+            raise IRSimError(f"{path}: {exc}") from None
+        if count > MAX_OBSTACLES:
+            raise IRSimError(f"{path}: obstacle: more than the limit of {MAX_OBSTACLES} obstacles")
     return data
 
 

@@ -24,7 +24,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ..world import Workspace, min_signed_distance, Scenario, System
-from ..core import ProgressMonitor, Controller, MarginController, Observation, Plant, Status
+from ..core import format_number, ProgressMonitor, Controller, MarginController, Observation, Plant, Status
 
 __all__ = ["RunResult", "Task", "OnlineMargin", "run"]
 
@@ -73,7 +73,7 @@ class RunResult:
     def __repr__(self) -> str:
         """One line of the run's outcome (the arrays stay out of it: see ``to_dict``)."""
         return (f"RunResult(scenario={self.scenario!r}, controller={self.controller!r}, "
-                f"confidence={self.confidence:g}, delta={self.delta:.4g}, "
+                f"confidence={format_number(self.confidence)}, delta={self.delta:.4g}, "
                 f"targets={self.targets_reached}/{len(self.targets)}, reached_all={self.reached_all}, "
                 f"steps={self.steps}, time_s={self.steps * self.dt:.4g}, "
                 f"termination={self.termination!r}, collision_steps={self.collision_steps}, "

@@ -13,19 +13,27 @@ from __future__ import annotations
 
 import csv
 import math
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..core import atomic_write, ControlStep, Controller, Observation, Plant, check_array
+from ..core import (InputFileError, atomic_write, ControlStep, Controller, Observation, Plant, check_array,
+                    check_file, load_npz)
 from ..loop import Task, run
 from ..world import SystemPlant, System
 
 __all__ = ["Trajectories", "DataFileError", "RandomInputs", "FeedbackInputs", "FeedbackLaw",
            "record_episode", "collect_random", "collect_closed_loop", "check_finite"]
+
+#: limits of a recorded-data file: its size (CSV rows become Python lists while read), the
+#: arrays an npz declares (each, and in all), and an episode id's magnitude (exact in a float)
+MAX_CSV_BYTES = 64 * 2**20
+MAX_NPZ_BYTES = 256 * 2**20
+MAX_NPZ_ARRAY_BYTES = 256 * 2**20
+MAX_EPISODE_ID = 2**53
+_NPZ_MEMBERS = ("episode", "states", "inputs", "state_names", "input_names")
 
 
 def check_finite(name: str, array, ndim: int | None = None, width: int | None = None) -> np.ndarray:
@@ -131,16 +139,19 @@ class Trajectories:
         the file, the line (CSV) or row (npz) and the column."""
         path = Path(path)
         kind = _file_kind(path)
-        if not path.is_file():
-            raise DataFileError(f"{path}: no such file")
         try:
+            check_file(path, MAX_CSV_BYTES if kind == ".csv" else MAX_NPZ_BYTES)
             if kind == ".csv":
                 episode, X, U, where = _read_csv(path, system)
             else:
                 episode, X, U, where = _read_npz(path, system)
             return _episodes(episode, X, U, system, where)
+        except InputFileError as exc:
+            raise DataFileError(str(exc)) from None
         except DataFileError as exc:
             raise DataFileError(f"{path}: {exc}") from None
+        except csv.Error as exc:  # a cell over csv.field_size_limit(), a NUL byte
+            raise DataFileError(f"{path}: not readable as CSV ({exc})") from None
         except (OSError, UnicodeDecodeError) as exc:
             raise DataFileError(f"{path}: cannot read the file: {exc}") from None
 
@@ -162,7 +173,7 @@ def _columns(system: System) -> List[str]:
 
 def _read_csv(path: Path, system: System):
     expected = _columns(system)
-    with open(path, newline="", encoding="utf-8") as f:
+    with open(path, newline="", encoding="utf-8-sig") as f:  # a byte-order mark is not a column
         reader = csv.reader(f)
         header = [h.strip() for h in next(reader, [])]
         if not header:
@@ -192,10 +203,14 @@ def _read_csv(path: Path, system: System):
                 name, cell = expected[j], row[col].strip()
                 if j == 0:
                     try:
-                        values.append(int(cell))
+                        e = int(cell)
                     except ValueError:
                         raise DataFileError(f"line {lineno}, column 'episode': must be an integer, "
-                                            f"got {cell!r}") from None
+                                            f"got {cell[:40]!r}") from None
+                    if abs(e) > MAX_EPISODE_ID:
+                        raise DataFileError(f"line {lineno}, column 'episode': must be an integer of "
+                                            f"at most 2^53 in magnitude, got {cell[:40]!r}") from None
+                    values.append(e)
                     continue
                 if cell == "" and j > n_x:
                     values.append(math.nan)  # no input: the last row of an episode
@@ -218,12 +233,8 @@ def _read_csv(path: Path, system: System):
 
 
 def _read_npz(path: Path, system: System):
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            arrays = {k: f[k] for k in f.files}
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
-        why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise DataFileError(f"not a readable .npz file ({why})") from None
+    arrays = load_npz(path, _NPZ_MEMBERS, max_bytes=MAX_NPZ_BYTES, max_array_bytes=MAX_NPZ_ARRAY_BYTES,
+                      max_total_bytes=MAX_NPZ_ARRAY_BYTES)
     for key in ("episode", "states", "inputs", "state_names", "input_names"):
         if key not in arrays:
             raise DataFileError(f"missing array {key!r}")
@@ -234,6 +245,8 @@ def _read_npz(path: Path, system: System):
     episode, X, U = arrays["episode"], arrays["states"], arrays["inputs"]
     if episode.ndim != 1 or episode.dtype.kind not in "iu":
         raise DataFileError(f"'episode' must be a 1-d integer array, got {episode.dtype} {episode.shape}")
+    if episode.size and np.abs(episode.astype(float)).max() > MAX_EPISODE_ID:
+        raise DataFileError("'episode': ids must be at most 2^53 in magnitude")
     n = len(episode)
     for key, a, width in (("states", X, system.n_x), ("inputs", U, system.n_u)):
         if a.shape != (n, width) or a.dtype.kind != "f":

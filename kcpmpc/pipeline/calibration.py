@@ -23,7 +23,7 @@ from ..safety.conformal import PAC_DELTA, ConformalCalibrator, HorizonCalibrator
 from ..control import run_scenario, MPCSettings
 from ..models import Trajectories, collect_random, LIFT_NAMES, fit_model
 from ..world import ObstacleSet, Slots, merge_slots, System
-from ..core import parallel_map, Plant
+from ..core import format_number, parallel_map, Plant
 from ..planning import ReferenceGenerator
 from ..world.scenario import DEFAULT_BOX, Disturbance, Scenario, random_scenario
 
@@ -384,7 +384,7 @@ def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wi
 
 
 def _too_few_scores(part, confidence: float, horizon_wise: bool = False) -> str:
-    return (f"confidence {confidence:g} needs at least {part.min_samples(confidence)} "
+    return (f"confidence {format_number(confidence)} needs at least {part.min_samples(confidence)} "
             f"{'horizon-wise ' if horizon_wise else ''}calibration scores, the calibration has "
             f"{part.n_samples_}: lower the confidence or calibrate on more data")
 

@@ -62,6 +62,11 @@ class UnknownDynamicsError(NotImplementedError, ValueError):
     """The system's equations are not known to kcpmpc: it cannot be simulated, only run on a plant."""
 
 
+#: the longest control period a system accepts [s]: beyond it a step's motion leaves any
+#: workspace and the model's least squares are ill-posed
+MAX_DT = 60.0
+
+
 def _check_positive(name: str, value: float) -> float:
     return check_number(name, value, greater_than=0)
 
@@ -125,7 +130,7 @@ class System:
     def __init__(self, dt: float = 0.1, u_lower: Sequence[float] | None = None,
                  u_upper: Sequence[float] | None = None):
         _check_layout(type(self))
-        self.dt = _check_positive("dt", dt)
+        self.dt = check_number("dt", dt, greater_than=0, at_most=MAX_DT)
         lower = np.asarray(self.default_u_lower if u_lower is None else u_lower, dtype=float)
         upper = np.asarray(self.default_u_upper if u_upper is None else u_upper, dtype=float)
         for label, b in (("u_lower", lower), ("u_upper", upper)):

@@ -1,0 +1,181 @@
+"""Hostile input files and outputs (issue 28): every case reproduced from the command line is one
+line on stderr and exit status 2 (the cache: a warning and a rebuild), found before any work."""
+import json
+import os
+import zipfile
+
+import numpy as np
+import pytest
+
+from kcpmpc.app.cli import main
+from kcpmpc.core import InputFileError, check_number, format_number, load_npz, load_yaml
+from kcpmpc.models.data import DataFileError, Trajectories
+from kcpmpc.world import example_path
+from kcpmpc.world.systems import Unicycle
+
+HUGE = int("9" * 400)
+WORLD = example_path("single_obstacle").parent / "irsim" / "diff_static.yaml"
+
+
+def refused(capsys, argv, *fragments):
+    """``kcpmpc argv`` exits 2 with one line on stderr containing every fragment."""
+    assert main([str(a) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("kcpmpc: error: "), err
+    for fragment in fragments:
+        assert fragment in err, err
+    return err
+
+
+def scenario(tmp_path, **changes):
+    data = json.loads(example_path("single_obstacle").read_text())
+    data.update(changes)
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(data))
+    return path
+
+
+# -- numbers ----------------------------------------------------------------------------------------
+@pytest.mark.parametrize("value", [HUGE, -HUGE, 10 ** 5000], ids=["huge", "-huge", "5001 digits"])
+def test_an_integer_too_big_for_a_float_is_one_message(value):
+    for integer in (False, True):
+        with pytest.raises(ValueError, match=r"^x: must be finite .* an integer of about \d+ digits$"):
+            check_number("x", value, integer=integer, at_least=1)
+
+
+@pytest.mark.parametrize("field", ["max_steps", "tolerance", "agent_radius"])
+def test_a_scenario_number_too_big_for_a_float(tmp_path, capsys, field):
+    refused(capsys, ["run", scenario(tmp_path, **{field: HUGE})], "s.json", field, "must be finite")
+
+
+def test_a_param_too_big_for_a_float_and_param_dt(tmp_path, capsys):
+    out = tmp_path / "m.kcp"
+    refused(capsys, ["train", "--system", "bicycle", "--param", f"wheelbase={HUGE}", "--out", out],
+            "wheelbase: must be finite")
+    refused(capsys, ["train", "--param", "dt=0.05", "--out", out], "--param dt", "--dt")
+    refused(capsys, ["train", "--dt", "1e300", "--out", out], "dt: must be > 0 and <= 60")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("seed", ["-1", "99999999999999999999", "x"])
+def test_a_bad_seed_names_the_option(tmp_path, capsys, seed):
+    refused(capsys, ["train", "--seed", seed, "--out", tmp_path / "m.kcp"], "--seed", "[0, 4294967295]")
+
+
+def test_a_confidence_is_never_rounded_to_one():
+    assert format_number(0.9999999999999999) == "0.9999999999999999"
+    assert format_number(0.98) == "0.98" and format_number(1e-300) == "1e-300"
+    assert float(format_number(0.1 + 0.2)) == 0.1 + 0.2
+
+
+def test_an_empty_cache_variable_is_unset(monkeypatch, tmp_path):
+    from kcpmpc.core import cache_root
+    monkeypatch.setenv("KCPMPC_CACHE", "")
+    assert cache_root() == tmp_path.home() / ".cache" / "kcpmpc"
+    monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path))
+    assert cache_root() == tmp_path
+
+
+# -- recorded data ----------------------------------------------------------------------------------
+HEADER = "episode,x,y,theta,v,omega\n"
+
+
+def test_a_huge_episode_id_a_bom_and_a_huge_cell(tmp_path):
+    system = Unicycle()
+    path = tmp_path / "d.csv"
+    path.write_text(HEADER + f"{10**30},0,0,0,0.1,0\n{10**30},0,0,0,,\n")
+    with pytest.raises(DataFileError, match="line 2, column 'episode': must be an integer of at most 2"):
+        Trajectories.load(path, system)
+    path.write_text("\ufeff" + HEADER + "0,0,0,0,0.1,0\n0,0.01,0,0,,\n", encoding="utf-8")
+    assert Trajectories.load(path, system).n_samples == 1
+    path.write_text(HEADER + "0," + "1" * 200_000 + ",0,0,0.1,0\n")
+    with pytest.raises(DataFileError, match="d.csv: not readable as CSV .*field larger than field limit"):
+        Trajectories.load(path, system)
+
+
+def test_a_data_file_over_its_size_limit_is_refused_unread(tmp_path, monkeypatch):
+    import kcpmpc.models.data as data
+    path = tmp_path / "d.csv"
+    path.write_text(HEADER + "0,0,0,0,0.1,0\n" * 100)
+    monkeypatch.setattr(data, "MAX_CSV_BYTES", 1000)
+    with pytest.raises(DataFileError, match=r"d.csv: \d+ bytes, more than the limit of 1000"):
+        Trajectories.load(path, Unicycle())
+    fifo = tmp_path / "f.csv"
+    os.mkfifo(fifo)
+    with pytest.raises(DataFileError, match="f.csv: not a regular file"):
+        Trajectories.load(fifo, Unicycle())
+
+
+def _npy_header_only(shape, dtype="<f8") -> bytes:
+    """A .npy member that declares ``shape`` but holds no data (200 bytes whatever the shape)."""
+    import io
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": dtype, "fortran_order": False, "shape": shape})
+    return buf.getvalue()
+
+
+def test_an_npz_declaring_a_huge_array_or_an_unused_member(tmp_path):
+    path = tmp_path / "d.npz"
+    with zipfile.ZipFile(path, "w") as zf:
+        zf.writestr("states.npy", _npy_header_only((10**6, 10**6)))
+    with pytest.raises(InputFileError, match=r"member states declares \(1000000, 1000000\) float64"):
+        load_npz(path, ["states"], max_bytes=2**20, max_array_bytes=2**30, max_total_bytes=2**30)
+    with pytest.raises(DataFileError, match="member states declares"):
+        Trajectories.load(path, Unicycle())
+    with zipfile.ZipFile(path, "w") as zf:
+        zf.writestr("states.npy", _npy_header_only((2, 3)))
+        zf.writestr("padding.npy", b"never read")
+    with pytest.raises(DataFileError, match="unexpected member 'padding.npy'"):
+        Trajectories.load(path, Unicycle())
+
+
+def test_a_small_npz_cannot_inflate_past_its_expansion_limit(tmp_path):
+    path = tmp_path / "z.npz"
+    np.savez_compressed(path, states=np.zeros((4096, 4096)))  # 128 MiB of zeros in ~130 KB
+    with pytest.raises(InputFileError, match="the limit for a file of"):
+        load_npz(path, ["states"], max_bytes=2**30, max_array_bytes=2**30, max_total_bytes=2**30)
+
+
+# -- YAML and world files ---------------------------------------------------------------------------
+def test_yaml_nesting_and_aliases_are_bounded():
+    with pytest.raises(InputFileError, match="nested more than 32 levels"):
+        load_yaml("a: " + "[" * 100_000 + "]" * 100_000, max_bytes=10**6, max_depth=32, max_nodes=1000)
+    laughs = "a0: &a0 [x, x, x, x, x, x, x, x, x]\n" + "".join(
+        f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 9)}]\n" for i in range(1, 10))
+    with pytest.raises(InputFileError, match="expands to more than 1000 nodes"):
+        load_yaml(laughs, max_bytes=10**6, max_depth=32, max_nodes=1000)
+    with pytest.raises(InputFileError, match="recursive YAML alias"):
+        load_yaml("&a [*a]", max_bytes=10**6, max_depth=32, max_nodes=1000)
+    # aliases within the bound are read as PyYAML reads them
+    text = "base: &b {r: 0.1}\none: *b\ntwo: *b\n"
+    import yaml
+    assert load_yaml(text, max_bytes=100, max_depth=4, max_nodes=100) == yaml.safe_load(text)
+
+
+def _world(tmp_path, edit, prefix=""):
+    import yaml
+    spec = yaml.safe_load(WORLD.read_text())
+    edit(spec)
+    path = tmp_path / "w.yaml"
+    path.write_text(prefix + yaml.safe_dump(spec))
+    return path
+
+
+@pytest.mark.parametrize("edit, fragment", [
+    (lambda s: s["robot"][0].__setitem__("goal", [float("nan"), 1.0, 0.0]), "robot[0].goal[0]: must be finite"),
+    (lambda s: s["world"].__setitem__("step_time", HUGE), "world.step_time: must be finite"),
+    (lambda s: s["obstacle"].append({"number": 100_000, "shape": {"name": "circle", "radius": 0.1}}),
+     "obstacle[7].number: must be >= 0 and <= 1000"),
+    (lambda s: s["obstacle"].extend([{"number": 600, "shape": {"name": "circle"}}] * 2),
+     "more than the limit of 1000 obstacles"),
+])
+def test_a_hostile_world_is_one_line_before_irsim_reads_it(tmp_path, capsys, edit, fragment):
+    refused(capsys, ["run", _world(tmp_path, edit)], "w.yaml", fragment)
+
+
+def test_a_deep_or_laughing_world_is_one_line(tmp_path, capsys):
+    deep = "a: " + "[" * 100_000 + "]" * 100_000 + "\n"
+    refused(capsys, ["run", _world(tmp_path, lambda s: None, deep)], "w.yaml: line 1: YAML nested")
+    laughs = "a0: &a0 [x, x, x, x, x, x, x, x, x]\n" + "".join(
+        f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 9)}]\n" for i in range(1, 10))
+    refused(capsys, ["run", _world(tmp_path, lambda s: None, laughs)], "w.yaml: the YAML expands")
