@@ -179,3 +179,35 @@ def test_a_deep_or_laughing_world_is_one_line(tmp_path, capsys):
     laughs = "a0: &a0 [x, x, x, x, x, x, x, x, x]\n" + "".join(
         f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 9)}]\n" for i in range(1, 10))
     refused(capsys, ["run", _world(tmp_path, lambda s: None, laughs)], "w.yaml: the YAML expands")
+
+
+# -- model archives ---------------------------------------------------------------------------------
+def _archive(path, members):
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name, blob in members.items():
+            zf.writestr(name, blob)
+    return path
+
+
+def test_a_model_zip_bomb_or_huge_header_is_refused_from_the_directory(tmp_path, capsys):
+    from kcpmpc.models import ModelFileError, load_model
+    bomb = _archive(tmp_path / "bomb.kcp", {"header.json": b"{}", "arrays/a0.npy": bytes(200 * 2**20)})
+    assert bomb.stat().st_size < 2**20
+    with pytest.raises(ModelFileError, match="bytes uncompressed, more than the limit of .* for a file of"):
+        load_model(bomb)
+    header = _archive(tmp_path / "header.kcp", {"header.json": b" " * (60 * 2**20) + b"{}"})
+    refused(capsys, ["evaluate", header], "header.kcp", "member header.json is 62914562 bytes, more than")
+
+
+def test_a_model_member_is_checked_against_its_declared_size_before_it_is_read(tmp_path):
+    from kcpmpc.models import ModelFileError, load_model
+    header = {"format": "kcpmpc-model", "version": 2, "model": {}, "extra": {},
+              "arrays": {"a0": {"dtype": "float64", "shape": [2], "sha256": "0" * 64}}}
+    path = _archive(tmp_path / "m.kcp", {"header.json": json.dumps(header),
+                                         "arrays/a0.npy": bytes(10 * 2**20)})
+    with pytest.raises(ModelFileError, match="not the size of the float64 \\[2\\] array the header declares"):
+        load_model(path)
+    header["arrays"]["a0"]["shape"] = [10**12, 10**12]
+    _archive(path, {"header.json": json.dumps(header), "arrays/a0.npy": b"x"})
+    with pytest.raises(ModelFileError, match="arrays.a0 must be"):
+        load_model(path)

@@ -131,7 +131,7 @@ MEMBER_CORPUS = [
     ("extra-member", lambda m: {**m, "casadi/lift.txt": b"payload"}, "unexpected member casadi/lift.txt"),
     ("checksum", with_array(lambda a: a + 1.0, fix_checksum=False), "SHA-256"),
     ("shape-differs-from-header", with_array(lambda a: a[:-1]), "the header says"),
-    ("dtype-differs-from-header", with_array(lambda a: a.astype(np.float32)), "the header says"),
+    ("dtype-differs-from-header", with_array(lambda a: a.astype(np.float32)), "the header declares"),
     ("non-finite-array", with_array(lambda a: np.where(a == a.flat[0], np.nan, a)), "non-finite"),
 ]
 
@@ -152,7 +152,7 @@ def _consistent(transform):
 
 MEMBER_CORPUS += [
     ("wrong-shape", _consistent(lambda a: a[:-1]), "does not evaluate"),
-    ("pickled-object-array", with_array(lambda a: np.array([{"x": 1}], dtype=object)), "not a numpy array"),
+    ("pickled-object-array", with_array(lambda a: np.array([{"x": 1}], dtype=object)), "the header declares"),
     ("string-array", _consistent(lambda a: np.array(["a", "b"])), "arrays.a"),
 ]
 
@@ -194,7 +194,7 @@ def test_cli_reports_a_malformed_model_in_one_line(model_file, tmp_path, capsys)
 
 
 def test_missing_file_and_directory(tmp_path):
-    with pytest.raises(ModelFileError, match="does not exist"):
+    with pytest.raises(ModelFileError, match="no such file"):
         load_model(tmp_path / "none.kcp")
     with pytest.raises(ModelFileError, match="not a regular file"):
         load_model(tmp_path)

@@ -15,7 +15,8 @@ from .protocols import (ControlStep, Controller, LaserScan, Lift, MarginControll
                         QPBackend, QPResult, Reference, ScanningPlant)
 from .status import (Status)
 from .plugins import (entry_point_label, entry_points, load_entry_point)
-from .files import (InputFileError, check_file, check_numbers, load_npz, load_yaml, read_bytes)
+from .files import (EXPANSION_FLOOR, InputFileError, MAX_EXPANSION, check_file, check_numbers, load_npz, load_yaml,
+                    read_bytes)
 
 __all__ = ['NotFittedError', 'check_array', 'check_choice', 'check_is_fitted', 'check_model_fits',
            'check_number', 'check_point', 'check_points', 'check_vector', 'format_number', 'is_number',
@@ -25,5 +26,5 @@ __all__ = ['NotFittedError', 'check_array', 'check_choice', 'check_is_fitted', '
            'installed_kcpmpc', 'one_thread', 'parallel_map', 'ProgressMonitor', 'TERMINATIONS',
            'ControlStep', 'Controller', 'LaserScan', 'Lift', 'MarginController', 'Model', 'Observation',
            'Plant', 'QPBackend', 'QPResult', 'Reference', 'ScanningPlant', 'Status', 'entry_point_label',
-           'entry_points', 'load_entry_point', 'InputFileError', 'check_file', 'check_numbers', 'load_npz',
-           'load_yaml', 'read_bytes']
+           'entry_points', 'load_entry_point', 'EXPANSION_FLOOR', 'InputFileError', 'MAX_EXPANSION',
+           'check_file', 'check_numbers', 'load_npz', 'load_yaml', 'read_bytes']

@@ -34,7 +34,7 @@ import numpy as np
 
 from .validation import check_number, one_line
 
-__all__ = ["InputFileError", "check_file", "read_bytes", "load_yaml", "check_numbers", "load_npz"]
+__all__ = ["MAX_EXPANSION", "EXPANSION_FLOOR", "InputFileError", "check_file", "read_bytes", "load_yaml", "check_numbers", "load_npz"]
 
 #: an archive may declare at most this many times its own size uncompressed (plus
 #: ``EXPANSION_FLOOR``): deflate reaches about 1000:1 on zeros, recorded numbers about 1:1
@@ -50,6 +50,7 @@ class InputFileError(ValueError):
     def __init__(self, path: Any, message: str, field: Optional[str] = None):
         self.path = None if path is None else str(path)
         self.field = field
+        self.message = one_line(message)
         where = [p for p in (self.path, field) if p]
         super().__init__(one_line(": ".join([*where, str(message)])))
 

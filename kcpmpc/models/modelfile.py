@@ -36,26 +36,30 @@ import importlib
 import inspect
 import io
 import json
+import math
 import re
 import zipfile
 from pathlib import Path
-from typing import Any, Dict, NoReturn, Optional, Tuple
+from typing import Any, Dict, NoReturn, Optional
 
 import numpy as np
 
-from ..core import atomic_write, loads, value_depth, check_is_fitted, check_number, is_number
+from ..core import (EXPANSION_FLOOR, MAX_EXPANSION, InputFileError, atomic_write, check_file, check_is_fitted,
+                    check_number, is_number, loads, value_depth)
 
 __all__ = ["ModelFileError", "register_model_class", "model_classes", "save_model", "load_model",
            "FORMAT", "VERSION"]
 
 FORMAT, VERSION = "kcpmpc-model", 2
 BUILTIN_MODULES = ("kcpmpc.models.lifting", "kcpmpc.models.encoder")
-MAX_HEADER_BYTES = 64 * 2**20
+MAX_FILE_BYTES = 2**30
+MAX_HEADER_BYTES = 16 * 2**20
 MAX_HEADER_DEPTH = 64
 MAX_EXTRA_DEPTH = 16
 MAX_ARRAYS = 4096
 MAX_ARRAY_BYTES = 256 * 2**20
 MAX_TOTAL_BYTES = 2**30
+_NPY_HEADER_BYTES = 65_536  # an .npy member's own header (numpy's limit of its length)
 MAX_SIZE = 100_000          # n_x_, n_u_, lift_dim_ of a stored model
 _DTYPES = ("bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64",
            "float32", "float64")
@@ -251,48 +255,47 @@ def _first_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text[0] if text else ''}"
 
 
-def _read_members(path: Path) -> Tuple[bytes, Dict[str, bytes]]:
-    """The header text and the array members' bytes, with the archive's own checks (CRC) and the
-    size limits applied before anything is decompressed in full."""
+def _open_archive(path: Path, zf: zipfile.ZipFile) -> Dict[str, zipfile.ZipInfo]:
+    """The archive's directory, checked before anything is decompressed: no member twice, at most
+    ``MAX_ARRAYS + 1`` members, a ``header.json``, sizes within the limits and, in all, within
+    ``MAX_TOTAL_BYTES`` and ``MAX_EXPANSION`` times the file's size (plus ``EXPANSION_FLOOR``)."""
     def fail(message: str) -> NoReturn:
         raise ModelFileError(path, message)
 
-    if not zipfile.is_zipfile(path):
-        fail("not a kcpmpc model file (not a ZIP archive)")
+    infos = zf.infolist()
+    names = [i.filename for i in infos]
+    if len(names) != len(set(names)):
+        fail("a member is stored twice")
+    if len(infos) > MAX_ARRAYS + 1:
+        fail(f"{len(infos)} members, more than the limit of {MAX_ARRAYS + 1}")
+    if "header.json" not in names:
+        if "meta.json" in names:
+            fail("written by an older kcpmpc (format 1, which stored executable CasADi "
+                 "functions); it is not read any more: train the model again")
+        fail("not a kcpmpc model file (no header.json member)")
+    limit_total = min(MAX_TOTAL_BYTES, MAX_EXPANSION * path.stat().st_size + EXPANSION_FLOOR)
+    total = 0
+    for info in infos:
+        limit = MAX_HEADER_BYTES if info.filename == "header.json" else MAX_ARRAY_BYTES
+        if info.file_size > limit:
+            fail(f"member {info.filename} is {info.file_size} bytes, more than the limit of {limit}")
+        total += info.file_size
+    if total > limit_total:
+        fail(f"{total} bytes uncompressed, more than the limit of {limit_total} for a file of "
+             f"{path.stat().st_size} bytes")
+    return {i.filename: i for i in infos}
+
+
+def _read_member(path: Path, zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> bytes:
+    """One member's bytes (the archive's CRC checked), never more than its directory entry says."""
     try:
-        with zipfile.ZipFile(path) as zf:
-            infos = zf.infolist()
-            names = [i.filename for i in infos]
-            if len(names) != len(set(names)):
-                fail("a member is stored twice")
-            if len(infos) > MAX_ARRAYS + 1:
-                fail(f"{len(infos)} members, more than the limit of {MAX_ARRAYS + 1}")
-            if "header.json" not in names:
-                if "meta.json" in names:
-                    fail("written by an older kcpmpc (format 1, which stored executable CasADi "
-                         "functions); it is not read any more: train the model again")
-                fail("not a kcpmpc model file (no header.json member)")
-            total = 0
-            for info in infos:
-                limit = MAX_HEADER_BYTES if info.filename == "header.json" else MAX_ARRAY_BYTES
-                if info.file_size > limit:
-                    fail(f"member {info.filename} is {info.file_size} bytes, more than the limit of {limit}")
-                total += info.file_size
-            if total > MAX_TOTAL_BYTES:
-                fail(f"{total} bytes uncompressed, more than the limit of {MAX_TOTAL_BYTES}")
-            data = {}
-            for info in infos:
-                with zf.open(info) as f:
-                    blob = f.read(info.file_size + 1)
-                if len(blob) != info.file_size:
-                    fail(f"member {info.filename} does not have the size its directory entry says")
-                data[info.filename] = blob
-    except ModelFileError:
-        raise
+        with zf.open(info) as f:
+            blob = f.read(info.file_size + 1)
     except Exception as exc:  # zipfile and zlib on hostile bytes raise many exception types
-        fail(f"corrupt ZIP archive ({_first_line(exc)})")
-    header = data.pop("header.json")
-    return header, data
+        raise ModelFileError(path, f"corrupt ZIP archive ({_first_line(exc)})") from None
+    if len(blob) != info.file_size:
+        raise ModelFileError(path, f"member {info.filename} does not have the size its directory entry says")
+    return blob
 
 
 def _check_header(path: Path, header: Any) -> None:
@@ -317,28 +320,48 @@ def _check_header(path: Path, header: Any) -> None:
         fail("header.json: arrays must be an object")
 
 
-def _load_arrays(path: Path, specs: dict, members: Dict[str, bytes]) -> Dict[str, np.ndarray]:
+def _check_specs(path: Path, specs: dict, infos: Dict[str, zipfile.ZipInfo]) -> Dict[str, str]:
+    """The header's array declarations against the archive's directory, before any array is
+    read: every member declared (an unexpected one is refused unread), every declared array
+    present, and each member's size that of its declared dtype and shape (plus the ``.npy``
+    header). Returns {member: array name}."""
     def fail(message: str) -> NoReturn:
         raise ModelFileError(path, message)
 
     expected = {f"arrays/{name}.npy": name for name in specs}
-    extra = sorted(set(members) - set(expected))
-    if extra:
-        fail(f"unexpected member {extra[0]}")
-    arrays = {}
+    unexpected = sorted(set(infos) - set(expected) - {"header.json"})
+    if unexpected:
+        fail(f"unexpected member {unexpected[0]}")
     for member, name in expected.items():
         spec = specs[name]
         if not _ARRAY_NAME.match(name):
             fail(f"header.json: bad array name {name!r}")
-        if member not in members:
+        if member not in infos:
             fail(f"missing member {member}")
         if (not isinstance(spec, dict) or set(spec) != {"dtype", "shape", "sha256"}
                 or spec["dtype"] not in _DTYPES or not isinstance(spec["shape"], list)
-                or not all(is_number(n) and isinstance(n, int) and n >= 0 for n in spec["shape"])
+                or len(spec["shape"]) > 32
+                or not all(is_number(n) and isinstance(n, int) and 0 <= n <= MAX_ARRAY_BYTES
+                           for n in spec["shape"])
                 or not isinstance(spec["sha256"], str)):
             fail(f"header.json: arrays.{name} must be {{dtype (one of {', '.join(_DTYPES)}), "
-                 f"shape (a list of sizes), sha256}}")
-        blob = members[member]
+                 f"shape (a list of at most 32 sizes), sha256}}")
+        data = math.prod(spec["shape"]) * np.dtype(spec["dtype"]).itemsize
+        if not data <= infos[member].file_size <= data + _NPY_HEADER_BYTES:
+            fail(f"member {member} is {infos[member].file_size} bytes, not the size of the "
+                 f"{spec['dtype']} {spec['shape']} array the header declares")
+    return expected
+
+
+def _load_arrays(path: Path, zf: zipfile.ZipFile, expected: Dict[str, str], specs: dict,
+                 infos: Dict[str, zipfile.ZipInfo]) -> Dict[str, np.ndarray]:
+    def fail(message: str) -> NoReturn:
+        raise ModelFileError(path, message)
+
+    arrays = {}
+    for member, name in expected.items():
+        spec = specs[name]
+        blob = _read_member(path, zf, infos[member])
         if hashlib.sha256(blob).hexdigest() != spec["sha256"]:
             fail(f"member {member} does not match its SHA-256 checksum (the file is corrupt)")
         try:
@@ -385,20 +408,32 @@ def _check_model(path: Path, model) -> None:
 
 def load_model(path: str | Path):
     """Read a file written by ``save_model``: returns (model, extra). The model predicts
-    identically; any problem with the file is a one-line ``ModelFileError``."""
+    identically; any problem with the file is a one-line ``ModelFileError``. The archive's
+    directory and then its header are checked before any array member is decompressed."""
     path = Path(path)
     try:
-        if not path.is_file():
-            raise ModelFileError(path, "does not exist" if not path.exists() else "not a regular file")
-        header_text, members = _read_members(path)
+        check_file(path, MAX_FILE_BYTES)
+    except InputFileError as exc:
+        raise ModelFileError(path, exc.message) from None
+    try:
+        if not zipfile.is_zipfile(path):
+            raise ModelFileError(path, "not a kcpmpc model file (not a ZIP archive)")
+        with zipfile.ZipFile(path) as zf:
+            infos = _open_archive(path, zf)
+            header_text = _read_member(path, zf, infos["header.json"])
+            try:
+                header = loads(header_text, max_bytes=MAX_HEADER_BYTES, max_depth=MAX_HEADER_DEPTH)
+            except ValueError as exc:
+                raise ModelFileError(path, f"header.json: {exc}") from None
+            _check_header(path, header)
+            expected = _check_specs(path, header["arrays"], infos)
+            arrays = _load_arrays(path, zf, expected, header["arrays"], infos)
+    except ModelFileError:
+        raise
     except OSError as exc:
         raise ModelFileError(path, f"cannot read the file ({exc.strerror or exc})") from None
-    try:
-        header = loads(header_text, max_bytes=MAX_HEADER_BYTES, max_depth=MAX_HEADER_DEPTH)
-    except ValueError as exc:
-        raise ModelFileError(path, f"header.json: {exc}") from None
-    _check_header(path, header)
-    arrays = _load_arrays(path, header["arrays"], members)
+    except Exception as exc:  # zipfile on a hostile directory raises many exception types
+        raise ModelFileError(path, f"corrupt ZIP archive ({_first_line(exc)})") from None
     model_classes()  # the built-in classes registered
     reader = _Reader(path, arrays)
     model = reader.estimator(header["model"].get("estimator") if isinstance(header["model"], dict)
