@@ -211,3 +211,76 @@ def test_a_model_member_is_checked_against_its_declared_size_before_it_is_read(t
     _archive(path, {"header.json": json.dumps(header), "arrays/a0.npy": b"x"})
     with pytest.raises(ModelFileError, match="arrays.a0 must be"):
         load_model(path)
+
+
+# -- calibrations in model and cache files ----------------------------------------------------------
+def _calibration_record():
+    from kcpmpc.pipeline import Calibration
+    from kcpmpc.safety import ConformalCalibrator
+    from kcpmpc.pipeline.calibration import DeployedCalibration
+    cal = Calibration(ConformalCalibrator().fit_scores(np.linspace(0.0, 0.1, 200)))
+    cal.deployed["0.9"] = DeployedCalibration(0.9, 0.05, ConformalCalibrator().fit_scores(np.full(60, 0.01)),
+                                              [(0.05, 0.04)], True)
+    return cal.to_dict()
+
+
+@pytest.mark.parametrize("edit, fragment", [
+    (lambda d: d.__setitem__("deployed", []), None),
+    (lambda d: d["deployed"][0].pop("delta"), "calibration.deployed[0]: missing key 'delta'"),
+    (lambda d: d["deployed"][0].__setitem__("delta", float("inf")), "calibration.deployed[0].delta: must be finite"),
+    (lambda d: d["deployed"][0].__setitem__("delta", HUGE), "calibration.deployed[0].delta: must be finite"),
+    (lambda d: d["deployed"][0].__setitem__("confidence", 1.0), "deployed[0].confidence: must be >= 0 and < 1"),
+    (lambda d: d["deployed"][0].__setitem__("converged", "yes"), "converged: must be true or false"),
+    (lambda d: d["deployed"][0].__setitem__("iterations", [[1]]), "iterations[0]: needs 2 numbers"),
+    (lambda d: d.__setitem__("scores", [-1.0, 0.5]), "calibration.scores: must be >= 0"),
+    (lambda d: d.__setitem__("scores", "x"), "calibration: "),
+    (lambda d: d.__setitem__("deployed", {}), "calibration.deployed: must be a list"),
+    (lambda d: d.__setitem__("runs", []), "calibration.runs: must be an object"),
+    (lambda d: d.__setitem__("surprise", 1), "calibration: unknown key 'surprise'"),
+])
+def test_a_stored_calibration_is_read_against_its_schema(edit, fragment):
+    from kcpmpc.pipeline import Calibration
+    d = _calibration_record()
+    edit(d)
+    if fragment is None:
+        assert Calibration.from_dict(d).at(0.9) is None
+        return
+    with pytest.raises(ValueError) as info:
+        Calibration.from_dict(d)
+    assert fragment in str(info.value) and "\n" not in str(info.value), info.value
+
+
+def test_the_cache_rebuilds_an_entry_with_another_key_or_an_edited_calibration(tmp_path, monkeypatch,
+                                                                             unicycle_bilinear):
+    from kcpmpc.models import load_model, save_model
+    from kcpmpc.pipeline import Calibration
+    from kcpmpc.pipeline.cache import cached_model
+    monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path))
+    builds = []
+
+    def build():
+        builds.append(1)
+        return unicycle_bilinear, Calibration.from_dict(_calibration_record()), {}
+
+    cached_model("m", {"k": 1}, build, Calibration.from_dict)
+    cached_model("m", {"k": 1}, build, Calibration.from_dict)
+    assert len(builds) == 1
+    (entry,) = tmp_path.glob("m-*.kcp")
+    model, extra = load_model(entry)
+    save_model(model, entry, extra={**extra, "key": {"k": 2}})  # another model under this name
+    with pytest.warns(RuntimeWarning, match="stored key is not the key"):
+        cached_model("m", {"k": 1}, build, Calibration.from_dict)
+    assert len(builds) == 2
+    model, extra = load_model(entry)
+    extra["calibration"]["deployed"][0]["delta"] = 0.0  # edited: the checksum no longer matches
+    save_model(model, entry, extra=extra)
+    with pytest.warns(RuntimeWarning, match="does not match its SHA-256"):
+        cached_model("m", {"k": 1}, build, Calibration.from_dict)
+    assert len(builds) == 3 and load_model(entry)[1]["calibration"]["deployed"][0]["delta"] == 0.05
+
+
+def test_a_system_record_that_is_not_an_object(tmp_path, capsys, unicycle_bilinear):
+    from kcpmpc.models import save_model
+    path = tmp_path / "m.kcp"
+    save_model(unicycle_bilinear, path, extra={"system": [1, 2]})
+    refused(capsys, ["evaluate", path, "--system", "unicycle"], "m.kcp: the system record must be an object")

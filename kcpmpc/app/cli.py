@@ -221,6 +221,8 @@ def _system_for(args, extra: dict, model_path: str):
     from ..world import layout_mismatch, make_system, system_from_description
 
     record = extra.get("system")
+    if record is not None and not isinstance(record, dict):
+        raise UsageError(f"{model_path}: the system record must be an object, got {type(record).__name__}")
     if args.system:
         params = _params(args.param)
         if args.dt is not None:
@@ -294,7 +296,10 @@ def _model_for(scenario, args, confidence=None):
     task = json.loads(json.dumps(calibration_task(scenario, n_scenarios=args.calibration_runs)))
     calibration, changed = None, False
     if "calibration" in extra:
-        stored = Calibration.from_dict(extra["calibration"])
+        try:
+            stored = Calibration.from_dict(extra["calibration"])
+        except ValueError as exc:
+            raise UsageError(f"--model {args.model}: {exc}") from None
         how = stored.obtained
         if how.get("method") == "recorded_data" or how.get("task") == task:
             source = (f"recorded data {how.get('file')}" if how.get("method") == "recorded_data"
@@ -541,6 +546,9 @@ def cmd_run(args) -> int:
                                                         seed=args.seed, progress=True))
     model, calibrator = _model_for(scenario, args, None if args.horizon_wise else args.confidence)
     delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
+    if args.model:  # a stored calibration is not authenticated: say what it deploys
+        print(f"kcpmpc: note: deploying the margin Delta = {delta:.4g} m of the calibration in "
+              f"{args.model}", file=sys.stderr)
     online = None
     if args.aci is not None:
         from ..safety import AdaptiveConformal

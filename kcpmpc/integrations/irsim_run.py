@@ -250,7 +250,10 @@ def model_from_file(path, world: IRSimWorld):
     model, extra = load_model(path)
     check_model_fits(model, world.system, str(path))
     if "calibration" in extra:
-        return model, Calibration.from_dict(extra["calibration"])
+        try:
+            return model, Calibration.from_dict(extra["calibration"])
+        except ValueError as exc:
+            raise ValueError(f"--model {path}: {exc}") from None
     return model, calibrate_world(model, world)
 
 

@@ -19,7 +19,7 @@ import warnings
 from pathlib import Path
 from typing import Any, Callable, Optional, Tuple
 
-from ..core import (OutputError, cache_root, check_writable, clean_stale, code_digest, exclusive,
+from ..core import (OutputError, one_line, cache_root, check_writable, clean_stale, code_digest, exclusive,
                     package_digest)
 from ..models import load_model, save_model
 from ..world import System
@@ -69,6 +69,16 @@ def model_key(task: dict, lift: str, dim: int, seed: int, n_episodes: int, steps
             "steps": steps, **more}
 
 
+def _canonical(value: Any) -> str:
+    return json.dumps(value, sort_keys=True, default=str)
+
+
+def _digest(value: Any) -> str:
+    """SHA-256 of a JSON value's canonical text (sorted keys): a cache entry's name and the
+    checksum of its calibration."""
+    return hashlib.sha256(_canonical(value).encode()).hexdigest()
+
+
 _WARNED: set = set()
 
 
@@ -98,12 +108,14 @@ def cached_model(name: str, key: dict, build: Callable[[], Tuple[Any, Any, dict]
     ``build() -> (model, calibration, extra)``, stored there atomically with the calibration
     (its ``to_dict``; ``read(dict)`` reads it back), the key and ``extra``. A cache that cannot
     be written is warned about once and bypassed; an entry that cannot be read (corrupt,
-    hostile, an older format) is warned about and rebuilt.
+    hostile, an older format), whose stored key is not ``key`` (another model under its name)
+    or whose calibration does not match its SHA-256 checksum or its schema is warned about and
+    rebuilt.
     ``update(model, calibration) -> bool`` completes a loaded or built calibration in place (a
     calibration at a deployed margin); when it changed something the entry is rewritten.
     Processes sharing a cache hold the entry's lock (``atomic.exclusive``) from the look-up to
     the write, so a second one waits for the first's model instead of training it again."""
-    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    digest = _digest(key)[:16]
     path = cache_dir() / f"{name}-{digest}.kcp"
     writable = cache and _usable_cache(path.parent)
     # processes sharing the cache build an entry once; the others wait and load it
@@ -112,16 +124,23 @@ def cached_model(name: str, key: dict, build: Callable[[], Tuple[Any, Any, dict]
         if cache and os.path.lexists(path):
             try:
                 model, extra = load_model(path)
-                loaded = model, read(extra["calibration"]), extra
-            except (ValueError, KeyError, TypeError, AttributeError) as exc:  # a corrupt entry is rebuilt
-                _warn_once(f"rebuilding the unreadable cached model: {exc}")
+                stored = extra.get("calibration")
+                if _canonical(extra.get("key")) != _canonical(key):
+                    raise ValueError(f"{path.name}: its stored key is not the key of this model")
+                if extra.get("calibration_sha256") != _digest(stored):
+                    raise ValueError(f"{path.name}: the calibration does not match its SHA-256 checksum")
+                loaded = model, read(stored), extra
+            except (ValueError, KeyError, TypeError, AttributeError, OverflowError) as exc:
+                _warn_once(f"rebuilding the unreadable cached model: {one_line(str(exc))}")
         changed = loaded is None
         model, calibration, extra = loaded or build()
         if update is not None:
             changed = update(model, calibration) or changed
         if writable and changed:
             try:
-                save_model(model, path, extra={**extra, "calibration": calibration.to_dict(), "key": key})
+                record = calibration.to_dict()
+                save_model(model, path, extra={**extra, "calibration": record, "key": key,
+                                               "calibration_sha256": _digest(record)})
             except OutputError as exc:
                 _warn_once(f"cannot write the model cache: {exc}; the model is not cached")
     return model, calibration

@@ -23,7 +23,7 @@ from ..safety.conformal import PAC_DELTA, ConformalCalibrator, HorizonCalibrator
 from ..control import run_scenario, MPCSettings
 from ..models import Trajectories, collect_random, LIFT_NAMES, fit_model
 from ..world import ObstacleSet, Slots, merge_slots, System
-from ..core import format_number, parallel_map, Plant
+from ..core import check_number, check_vector, format_number, one_line, parallel_map, Plant, show
 from ..planning import ReferenceGenerator
 from ..world.scenario import DEFAULT_BOX, Disturbance, Scenario, random_scenario
 
@@ -89,10 +89,21 @@ class DeployedCalibration:
                 "converged": bool(self.converged)}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "DeployedCalibration":
-        return cls(float(d["confidence"]), float(d["delta"]),
-                   ConformalCalibrator.from_dict(d["calibrator"]),
-                   [tuple(map(float, it)) for it in d["iterations"]], bool(d["converged"]))
+    def from_dict(cls, d: dict, where: str = "deployed") -> "DeployedCalibration":
+        """Read ``to_dict`` output, every field checked (``ValueError`` naming it)."""
+        _keys(where, d, _DEPLOYED_KEYS)
+        iterations = d["iterations"]
+        if not isinstance(iterations, list) or len(iterations) > MAX_ITERATIONS:
+            raise ValueError(f"{where}.iterations: must be a list of at most {MAX_ITERATIONS} pairs")
+        pairs = [tuple(check_vector(f"{where}.iterations[{i}]", it, 2)) for i, it in enumerate(iterations)]
+        if any(v < 0 for pair in pairs for v in pair):
+            raise ValueError(f"{where}.iterations: margins must be >= 0")
+        if not isinstance(d["converged"], bool):
+            raise ValueError(f"{where}.converged: must be true or false, got {show(d['converged'])}")
+        return cls(check_number(f"{where}.confidence", d["confidence"], at_least=0, less_than=1),
+                   check_number(f"{where}.delta", d["delta"], at_least=0),
+                   _calibrator(ConformalCalibrator, d["calibrator"], f"{where}.calibrator"),
+                   pairs, d["converged"])
 
 
 @dataclass
@@ -137,16 +148,56 @@ class Calibration:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Calibration":
-        if not isinstance(d, dict):
-            raise ValueError(f"a calibration must be an object written by Calibration.to_dict, "
-                             f"got {type(d).__name__}")
+        """Read ``to_dict`` output (a model or cache file's ``"calibration"``) against its schema:
+        known keys only, every calibrator's scores finite and >= 0 (distances), every margin and
+        confidence in range; anything else is a ``ValueError`` naming the field
+        (``calibration.deployed[0].delta: ...``)."""
+        where = "calibration"
+        _keys(where, d, _CALIBRATION_KEYS, required=("class", "scores"))
         h = d.get("horizon")
-        deployed = [DeployedCalibration.from_dict(e) for e in d.get("deployed", [])]
-        obtained = d.get("obtained")
-        return cls(ConformalCalibrator.from_dict(d), None if h is None else HorizonCalibrator.from_dict(h),
+        raw = d.get("deployed", [])
+        if not isinstance(raw, list) or len(raw) > MAX_DEPLOYED:
+            raise ValueError(f"{where}.deployed: must be a list of at most {MAX_DEPLOYED} entries")
+        deployed = [DeployedCalibration.from_dict(e, f"{where}.deployed[{i}]") for i, e in enumerate(raw)]
+        for key in ("runs", "obtained"):
+            if not isinstance(d.get(key, {}), dict):
+                raise ValueError(f"{where}.{key}: must be an object, got {show(d[key])}")
+        one_step = _calibrator(ConformalCalibrator, {k: d[k] for k in ("class", "params", "scores", "groups")
+                                                     if k in d}, where)
+        return cls(one_step, None if h is None else _calibrator(HorizonCalibrator, h, f"{where}.horizon"),
                    runs=dict(d.get("runs", {})),
                    deployed={_deployed_key(e.confidence, e.calibrator): e for e in deployed},
-                   obtained=obtained if isinstance(obtained, dict) else {})
+                   obtained=d.get("obtained", {}))
+
+
+_CALIBRATION_KEYS = ("class", "params", "scores", "groups", "horizon", "runs", "deployed", "obtained")
+_DEPLOYED_KEYS = ("confidence", "delta", "calibrator", "iterations", "converged")
+MAX_DEPLOYED = 1000      # deployed calibrations (confidence, guarantee) in one record
+MAX_ITERATIONS = 1000    # calibration passes of one deployed calibration
+
+
+def _keys(where: str, d: object, known: Sequence[str], required: Optional[Sequence[str]] = None) -> dict:
+    if not isinstance(d, dict):
+        raise ValueError(f"{where}: must be an object, got {show(d)}")
+    unknown = sorted(set(d) - set(known))
+    if unknown:
+        raise ValueError(f"{where}: unknown key {unknown[0]!r}")
+    missing = [k for k in (known if required is None else required) if k not in d]
+    if missing:
+        raise ValueError(f"{where}: missing key {missing[0]!r}")
+    return d
+
+
+def _calibrator(cls, d: object, where: str):
+    """A stored calibrator (``from_dict``) whose scores are distances (finite, >= 0); its own
+    errors, whatever their type on a hostile record, as one ``ValueError`` naming ``where``."""
+    try:
+        calibrator = cls.from_dict(d)
+    except (ValueError, TypeError, KeyError, OverflowError, AttributeError) as exc:
+        raise ValueError(f"{where}: {one_line(str(exc)) or type(exc).__name__}") from None
+    if np.any(np.asarray(calibrator.scores_, dtype=float) < 0):
+        raise ValueError(f"{where}.scores: must be >= 0 (distances)")
+    return calibrator
 
 
 def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
