@@ -284,3 +284,71 @@ def test_a_system_record_that_is_not_an_object(tmp_path, capsys, unicycle_biline
     path = tmp_path / "m.kcp"
     save_model(unicycle_bilinear, path, extra={"system": [1, 2]})
     refused(capsys, ["evaluate", path, "--system", "unicycle"], "m.kcp: the system record must be an object")
+
+
+# -- outputs --------------------------------------------------------------------------------------
+def test_an_output_that_is_an_input_is_refused(tmp_path, capsys, unicycle_bilinear):
+    from kcpmpc.models import save_model
+    data = tmp_path / "d.csv"
+    data.write_text(HEADER + "0,0,0,0,0.1,0\n0,0.01,0,0,,\n")
+    before = data.read_bytes()
+    refused(capsys, ["train", "--data", data, "--out", data], "is also an input of this command")
+    model = tmp_path / "m.kcp"
+    save_model(unicycle_bilinear, model, extra={"system": Unicycle().describe()})
+    link = tmp_path / "alias.kcp"
+    link.symlink_to(model)
+    refused(capsys, ["evaluate", model, "--json", link], "is also an input")
+    s = scenario(tmp_path)
+    refused(capsys, ["run", s, "--out", s], "is also an input")
+    refused(capsys, ["calibrate", model, "--data", data, "--out", data], "is also an input")
+    assert data.read_bytes() == before and s.stat().st_size > 0
+
+
+def test_special_files_are_never_replaced(tmp_path, capsys):
+    from kcpmpc.core import OutputError, atomic_write, check_writable
+    fifo = tmp_path / "out.json"
+    os.mkfifo(fifo)
+    refused(capsys, ["run", scenario(tmp_path), "--out", fifo], "out.json: exists and is not a regular file")
+    refused(capsys, ["run", scenario(tmp_path), "--out", "/dev/null", "--force"], "not a regular file")
+    with pytest.raises(OutputError, match="not a regular file"):
+        with atomic_write(fifo) as f:
+            f.write("x")
+    assert fifo.is_fifo()
+    with pytest.raises(OutputError, match="not a regular file"):
+        check_writable("/dev/null")
+
+
+def test_symlinks_are_written_through_and_only_in_their_folder(tmp_path, capsys):
+    from kcpmpc.core import atomic_write, check_writable, OutputError
+    inside, outside = tmp_path / "out", tmp_path / "elsewhere"
+    inside.mkdir()
+    outside.mkdir()
+    (outside / "victim.json").write_text("old")
+    away = inside / "away.json"
+    away.symlink_to(outside / "victim.json")
+    refused(capsys, ["run", scenario(tmp_path), "--out", away], "symlink out of its folder")
+    with pytest.raises(OutputError, match="symlink out of its folder"):
+        check_writable(away)
+    check_writable(away, force=True)
+    (inside / "real.json").write_text("old")
+    near = inside / "near.json"
+    near.symlink_to("real.json")
+    check_writable(near)
+    with atomic_write(near) as f:
+        f.write("new")
+    assert near.is_symlink() and (inside / "real.json").read_text() == "new"
+    assert (outside / "victim.json").read_text() == "old"
+
+
+def test_no_setuid_bit_is_copied_and_long_names_fit(tmp_path):
+    from kcpmpc.core import atomic_write
+    target = tmp_path / "f.json"
+    target.write_text("old")
+    os.chmod(target, 0o6755)
+    with atomic_write(target) as f:
+        f.write("new")
+    assert target.stat().st_mode & 0o7777 == 0o755
+    long = tmp_path / ("x" * 235 + ".json")  # 240 bytes: a valid name
+    with atomic_write(long) as f:
+        f.write("{}")
+    assert long.read_text() == "{}" and len(os.listdir(tmp_path)) == 2

@@ -181,6 +181,9 @@ def _build_parser() -> _Parser:
     d.add_argument("--out", default="kcpmpc-demo", help="directory for the figures and results")
     d.add_argument("--seed", type=_seed, default=0, help="seed of the model and the runs (default 0)")
     add_parallel_arguments(d, -1, "the calibration runs and the sweep's runs")
+    for q in (t, e, c, r, s, d):
+        q.add_argument("--force", action="store_true",
+                       help="write an output through a symlink that leads out of its folder")
     return p
 
 
@@ -361,9 +364,10 @@ def _save_figure(fig, path) -> None:
         fig.savefig(tmp, dpi=120)
 
 
-def _check_outputs(files=(), directories=(), figures=()) -> None:
-    """Every output path checked before any work starts (``kcpmpc.core.atomic.check_writable``);
-    a figure's suffix must be a format matplotlib writes."""
+def _check_outputs(files=(), directories=(), figures=(), inputs=(), force=False) -> None:
+    """Every output path checked before any work starts (``kcpmpc.core.atomic.check_writable``:
+    never one of the command's ``inputs``, never a special file, a symlink out of its folder only
+    with ``--force``); a figure's suffix must be a format matplotlib writes."""
     from matplotlib.figure import Figure
 
     from ..core import check_writable
@@ -375,7 +379,7 @@ def _check_outputs(files=(), directories=(), figures=()) -> None:
                              f"use one of {', '.join('.' + f for f in sorted(formats))}")
     for path in (*files, *figures):
         if path is not None:
-            check_writable(path)
+            check_writable(path, inputs=inputs, force=force)
     for path in directories:
         check_writable(path, directory=True)
 
@@ -387,7 +391,7 @@ def cmd_train(args) -> int:
     from ..models import save_model
     from ..world import make_system
 
-    _check_outputs(files=[args.out])
+    _check_outputs(files=[args.out], inputs=[args.data], force=args.force)
     system = make_system(args.system, dt=args.dt, **_params(args.param))
     if args.lift != "auto":
         make_model(args.lift, system, args.dim, seed=args.seed)  # bad settings fail before the data
@@ -436,7 +440,7 @@ def cmd_evaluate(args) -> int:
     from ..models import Trajectories
     from ..models.lifting import evaluate_model, load_model
 
-    _check_outputs(files=[args.json_out])
+    _check_outputs(files=[args.json_out], inputs=[args.model, args.data], force=args.force)
     model, extra = load_model(args.model)
     system = _system_for(args, extra, args.model)
     if (model.n_x_, model.n_u_) != (system.n_x, system.n_u):
@@ -466,7 +470,7 @@ def cmd_calibrate(args) -> int:
     from ..models import load_model, save_model
     from ..pipeline import calibrate_from_data, margin_for
 
-    _check_outputs(files=[args.out or args.model])
+    _check_outputs(files=[args.out or args.model], inputs=[args.data], force=args.force)
     model, extra = load_model(args.model)
     system = _system_for(args, extra, args.model)
     data = Trajectories.load(args.data, system)
@@ -504,15 +508,17 @@ def _run_world(args, settings) -> int:
     _print_table([_summary_row(res)])
     if args.out:
         _write_json(args.out, result_dict(res, world))
-    if args.plot or args.gif:
+    if args.plot or args.gif:  # through the atomic writer, as every output
         import dataclasses
         scenario = dataclasses.replace(world.scenario, obstacles=replayed_obstacles(plant))
         if args.plot:
             from .plotting import plot_trajectory
-            plot_trajectory(scenario, res, title=f"{world.name}: {args.controller}").savefig(args.plot, dpi=120)
+            _save_figure(plot_trajectory(scenario, res, title=f"{world.name}: {args.controller}"), args.plot)
         if args.gif:
+            from ..core import atomic_path
             from .plotting import animate_run
-            animate_run(scenario, res, args.gif)
+            with atomic_path(args.gif) as tmp:
+                animate_run(scenario, res, tmp)
     return 0
 
 
@@ -529,7 +535,8 @@ def cmd_run(args) -> int:
             raise UsageError(f"--qp-solver: unknown QP solver {args.qp_solver!r}; known: "
                              f"{', '.join(qp_solver_names())}")
         solver = {"solver": args.qp_solver}
-    _check_outputs(files=[args.out, args.gif], figures=[args.plot])
+    _check_outputs(files=[args.out, args.gif], figures=[args.plot], force=args.force,
+                   inputs=[args.model, args.scenario if Path(args.scenario).exists() else None])
     if is_world(args.scenario):
         return _run_world(args, MPCSettings(**solver))
     scenario = _load_scenario(args.scenario)

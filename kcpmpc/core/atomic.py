@@ -30,7 +30,7 @@ import os
 import re
 import secrets
 from pathlib import Path
-from typing import IO, Iterator, Tuple
+from typing import IO, Iterable, Iterator, Tuple
 
 __all__ = ["OutputError", "check_writable", "atomic_write", "atomic_path", "clean_stale", "exclusive",
            "cache_root", "code_digest", "package_digest"]
@@ -49,12 +49,37 @@ def _reason(exc: OSError) -> str:
     return exc.strerror or type(exc).__name__
 
 
-def check_writable(path: str | Path, directory: bool = False) -> Path:
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def check_writable(path: str | Path, directory: bool = False, inputs: Iterable[str | Path | None] = (),
+                   force: bool = False) -> Path:
     """Refuse ``path`` unless a file (or, with ``directory``, files inside it) can be written
     there: the parent must exist and accept a new file, and a file target must not be a
     directory. A missing ``directory`` is created. Writes and removes a probe file, which is the
-    only test that also holds for root, ACLs and read-only mounts. Returns ``Path(path)``."""
+    only test that also holds for root, ACLs and read-only mounts. A file target is also
+    refused when it is one of the command's ``inputs`` (the same file, through any link), when
+    it exists but is not a regular file (a FIFO, a device, a socket: never replaced), and, unless
+    ``force``, when it is a symlink whose target is outside its folder (``atomic_path`` writes
+    through a symlink: it replaces the target). Returns ``Path(path)``."""
     path = Path(path)
+    if not directory:
+        for source in inputs:
+            if source is not None and _same_file(path, Path(source)):
+                raise OutputError(f"{path}: is also an input of this command ({source}); "
+                                  f"write the output elsewhere")
+        if os.path.lexists(path):
+            target = Path(os.path.realpath(path))
+            if target.exists() and not target.is_file() and not target.is_dir():
+                raise OutputError(f"{path}: exists and is not a regular file; it is never replaced")
+            if (path.is_symlink() and not force
+                    and target.parent != Path(os.path.realpath(path.parent))):
+                raise OutputError(f"{path}: is a symlink out of its folder (to {target}); pass "
+                                  f"--force to write through it")
     if directory:
         if path.exists() and not path.is_dir():
             raise OutputError(f"{path}: exists and is not a directory")
@@ -72,7 +97,7 @@ def check_writable(path: str | Path, directory: bool = False) -> Path:
         if not where.is_dir():
             raise OutputError(f"{path}: {where} is not a directory")
     try:
-        probe = where / f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp"
+        probe = where / _tmp_name(path)
         probe.open("xb").close()
         probe.unlink()
     except OSError as exc:
@@ -109,25 +134,45 @@ def clean_stale(directory: str | Path) -> int:
 
 
 def _new_file_mode(target: Path) -> int:
-    """The target's own permissions when it exists, else the umask's default for a new file."""
+    """The target's own permissions when it exists (without setuid, setgid and sticky bits: a
+    new file never inherits privileges), else the umask's default for a new file."""
     try:
-        return target.stat().st_mode & 0o7777
+        return target.stat().st_mode & 0o777
     except OSError:
         umask = os.umask(0)
         os.umask(umask)
         return 0o666 & ~umask
 
 
+_NAME_MAX = 255
+
+
+def _tmp_name(path: Path) -> str:
+    """``.<name>.<pid>-<random>.tmp<suffix>``, the name cut so that the whole fits the file
+    system's 255 bytes whatever the target's (valid) name."""
+    suffix = path.suffix if len(path.suffix.encode()) <= 16 else ""
+    tail = f".{os.getpid()}-{secrets.token_hex(4)}.tmp{suffix}"
+    room = _NAME_MAX - 1 - len(tail.encode())
+    name = path.name.encode()[:room].decode("utf-8", "ignore")
+    return f".{name}{tail}"
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path, mode: int | None = None) -> Iterator[Path]:
     """A temporary path beside ``path`` to write to by name; renamed over ``path`` when the block
     ends without an exception (after an fsync), removed otherwise. The file gets permissions
-    ``mode``, by default those of the file it replaces (or the umask's for a new one). OS errors
+    ``mode``, by default those of the file it replaces (or the umask's for a new one). A symlink
+    to a regular file is written through: its target is replaced atomically and the link kept;
+    an existing target that is not a regular file (a FIFO, a device) is refused. OS errors
     become ``OutputError``."""
     path = Path(path)
+    if path.is_symlink():
+        path = Path(os.path.realpath(path))
+    if path.exists() and not path.is_file():
+        raise OutputError(f"{path}: exists and is not a regular file; it is never replaced")
     where = path.parent
     clean_stale(where)
-    tmp = where / f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp{path.suffix}"
+    tmp = where / _tmp_name(path)
     try:
         tmp.open("xb").close()
     except OSError as exc:

@@ -137,6 +137,8 @@ def cached_model(name: str, key: dict, build: Callable[[], Tuple[Any, Any, dict]
         if update is not None:
             changed = update(model, calibration) or changed
         if writable and changed:
+            if path.is_symlink():  # an entry is a file of the cache: never written through a link
+                path.unlink()
             try:
                 record = calibration.to_dict()
                 save_model(model, path, extra={**extra, "calibration": record, "key": key,
