@@ -352,3 +352,84 @@ def test_no_setuid_bit_is_copied_and_long_names_fit(tmp_path):
     with atomic_write(long) as f:
         f.write("{}")
     assert long.read_text() == "{}" and len(os.listdir(tmp_path)) == 2
+
+
+# -- bounded work ---------------------------------------------------------------------------------
+def test_dim_jobs_and_horizon_are_bounded_by_the_machine(tmp_path, capsys):
+    refused(capsys, ["train", "--dim", "5000", "--out", tmp_path / "m.kcp"], "--dim: a lift of dimension 5000 "
+            "needs about", "GiB available")
+    refused(capsys, ["train", "--dim", "500000", "--out", tmp_path / "m.kcp"], "--dim: must be at most 100000")
+    refused(capsys, ["run", "single_obstacle", "--jobs", "100000"], "--jobs", "per core")
+    refused(capsys, ["calibrate", tmp_path / "m.kcp", "--data", "d.csv", "--horizon", "5000"],
+            "--horizon: must be at most 1000")
+
+
+def _worker_state():
+    import signal
+    import threading
+    return (signal.getsignal(signal.SIGINT) is signal.SIG_IGN,
+            any(t.name == "kcpmpc-parent-watch" for t in threading.enumerate()), os.getpid())
+
+
+def test_local_workers_leave_ctrl_c_to_the_parent_and_watch_it():
+    from kcpmpc.core import parallel_map
+    results = parallel_map(_worker_state, [()] * 4, jobs=2, progress=False)
+    assert all(ignored and watched for ignored, watched, _ in results)
+    assert all(pid != os.getpid() for *_, pid in results)
+    here = parallel_map(_worker_state, [()], jobs=1, progress=False)[0]  # in this process: untouched
+    assert here[2] == os.getpid() and not here[1]
+
+
+SLEEPERS = """
+import os, sys, time
+from kcpmpc.core import parallel_map
+def nap(folder):
+    open(os.path.join(folder, str(os.getpid())), "w").close()
+    time.sleep(60)
+try:
+    parallel_map(nap, [(sys.argv[1],)] * 4, jobs=2, progress=False)
+except KeyboardInterrupt:
+    print("interrupted", file=sys.stderr)
+"""
+
+
+def _start_sleepers(tmp_path):
+    import subprocess
+    import sys
+    import time
+    proc = subprocess.Popen([sys.executable, "-c", SLEEPERS, str(tmp_path)], stderr=subprocess.PIPE,
+                            text=True, start_new_session=True, env={**os.environ, "PYTHONPATH": os.getcwd()})
+    deadline = time.monotonic() + 60
+    while len(list(tmp_path.iterdir())) < 2 and time.monotonic() < deadline:
+        time.sleep(0.2)
+    workers = [int(p.name) for p in tmp_path.iterdir()]
+    assert len(workers) == 2
+    return proc, workers
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    with open(f"/proc/{pid}/stat") as f:  # a zombie has ended
+        return f.read().split(") ")[-1][0] != "Z"
+
+
+@pytest.mark.slow
+def test_ctrl_c_is_one_line_and_a_killed_parent_leaves_no_worker(tmp_path):
+    import signal
+    import time
+    (tmp_path / "a").mkdir()
+    proc, workers = _start_sleepers(tmp_path / "a")
+    os.killpg(proc.pid, signal.SIGINT)  # as a terminal does: the whole process group
+    _, err = proc.communicate(timeout=60)
+    assert "Traceback" not in err and "interrupted" in err, err
+    (tmp_path / "b").mkdir()
+    proc, workers = _start_sleepers(tmp_path / "b")
+    proc.kill()
+    proc.wait()
+    deadline = time.monotonic() + 10
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(_alive(w) for w in workers)

@@ -75,6 +75,16 @@ def _seed(text: str) -> int:
     return value
 
 
+MAX_HORIZON = 1000  # i-step-ahead scores of a calibration
+
+
+def _horizon(text: str) -> int:
+    value = _positive_int(text)
+    if value > MAX_HORIZON:
+        raise argparse.ArgumentTypeError(f"must be at most {MAX_HORIZON}, got {text}")
+    return value
+
+
 def _build_parser() -> _Parser:
     from ..integrations import irsim_run  # noqa: F401  (registers IR-SIM's behaviours as controllers)
     from ..control import controller_names
@@ -123,7 +133,7 @@ def _build_parser() -> _Parser:
     c.add_argument("model", help="the model file to calibrate")
     c.add_argument("--data", required=True, help="recorded closed-loop episodes (.csv or .npz)")
     system_args(c)
-    c.add_argument("--horizon", type=_positive_int, default=10,
+    c.add_argument("--horizon", type=_horizon, default=10,
                    help="horizon of the i-step-ahead scores (default 10, the MPC's)")
     c.add_argument("--out", help="model file to write (default: the model file itself)")
 
@@ -384,6 +394,25 @@ def _check_outputs(files=(), directories=(), figures=(), inputs=(), force=False)
         check_writable(path, directory=True)
 
 
+MAX_DIM = 100_000  # a lift's dimension (model files hold at most this)
+
+
+def _check_fit_memory(args, system) -> None:
+    """--dim against the machine before any work: the least squares of a lift of dimension p hold
+    regressors of p (1 + n_u) columns over the transitions (a few copies), and the model's CasADi
+    functions one expression node per entry of its p x p (1 + n_u) matrices (about 1.5 KB each,
+    measured at p = 150 and 300 on the unicycle), so p is refused when that estimate exceeds the
+    available memory."""
+    from ..core import check_memory
+
+    if args.dim > MAX_DIM:
+        raise UsageError(f"--dim: must be at most {MAX_DIM}, got {args.dim}")
+    columns = args.dim * (1 + system.n_u)
+    rows = args.episodes * args.steps if not args.data else max(Path(args.data).stat().st_size // 16, 1)
+    needed = 8.0 * 3 * rows * columns + 1500.0 * args.dim * columns
+    check_memory("--dim", needed, f"a lift of dimension {args.dim}")
+
+
 # -- commands ---------------------------------------------------------------------------------------
 def cmd_train(args) -> int:
     from ..models import Trajectories, collect_random
@@ -393,6 +422,7 @@ def cmd_train(args) -> int:
 
     _check_outputs(files=[args.out], inputs=[args.data], force=args.force)
     system = make_system(args.system, dt=args.dt, **_params(args.param))
+    _check_fit_memory(args, system)
     if args.lift != "auto":
         make_model(args.lift, system, args.dim, seed=args.seed)  # bad settings fail before the data
     if args.data:

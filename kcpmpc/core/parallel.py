@@ -129,11 +129,14 @@ class _Task:
     def __init__(self, fn: Callable, blob: Optional[bytes], desc: str, n: int):
         self.fn: Optional[Callable] = None if blob is not None else fn
         self.blob, self.desc, self.n = blob, desc, n
+        self.parent = os.getpid()
         self.__name__ = getattr(fn, "__name__", "task")   # names the tasks on a Dask dashboard
 
     def __call__(self, index: int, args):
         import pickle
 
+        if os.getpid() != self.parent and not _in_dask_worker():
+            _local_worker()
         try:
             if self.fn is not None:
                 return index, self.fn(*args)
@@ -141,6 +144,34 @@ class _Task:
         except Exception as exc:  # one line that says which task, not a worker's traceback
             raise TaskError(f"{self.desc}: task {index + 1}/{self.n} ({self.__name__}) failed: "
                             f"{_first_line(exc)}") from None
+
+
+_WORKER_SET_UP = False
+
+
+def _local_worker() -> None:
+    """Once per worker process of this machine (joblib's loky): Ctrl-C is the parent's to handle
+    (it cancels the map and prints one line; the terminal sends SIGINT to the whole process group,
+    and a worker would print its own traceback), and the worker ends when its parent does (a
+    thread polls the parent's pid: a SIGKILL-ed parent leaves no worker behind; joblib would keep
+    an idle one for minutes)."""
+    global _WORKER_SET_UP
+    if _WORKER_SET_UP:
+        return
+    _WORKER_SET_UP = True
+    import signal
+    import time
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="kcpmpc-parent-watch", daemon=True).start()
 
 
 def installed_kcpmpc() -> Tuple[str, str]:
@@ -266,16 +297,25 @@ def dask_cluster(address: Optional[str]) -> Iterator[Any]:
         yield client
 
 
+#: --jobs at most this many times the machine's cores (more processes only share the cores)
+JOBS_PER_CORE = 4
+
+
 def check_jobs(text: str) -> int:
-    """argparse type of ``--jobs``: an integer other than 0 (-1: every core)."""
+    """argparse type of ``--jobs``: -1 (every core) or a positive integer of at most
+    ``JOBS_PER_CORE`` times this machine's cores."""
     import argparse
 
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"must be an integer (-1: every core), got {text!r}") from None
+    cores = os.cpu_count() or 1
     if value == 0 or value < -1:
         raise argparse.ArgumentTypeError(f"must be a positive integer or -1 (every core), got {text}")
+    if value > JOBS_PER_CORE * cores:
+        raise argparse.ArgumentTypeError(f"must be at most {JOBS_PER_CORE * cores} ({JOBS_PER_CORE} "
+                                         f"per core of this machine's {cores}), got {text}")
     return value
 
 

@@ -17,7 +17,8 @@ import numpy as np
 from sklearn.exceptions import NotFittedError
 
 __all__ = ["show", "one_line", "format_number", "is_number", "check_number", "check_choice", "check_array", "check_vector",
-           "check_point", "check_points", "check_is_fitted", "check_model_fits", "NotFittedError"]
+           "check_point", "check_points", "check_is_fitted", "check_model_fits", "NotFittedError",
+           "available_memory", "check_memory"]
 
 _SHOW_CHARS = 60
 
@@ -210,3 +211,29 @@ def check_model_fits(model: Any, system: Any, source: str = "the model") -> None
     if (model.n_x_, model.n_u_) != (system.n_x, system.n_u):
         raise ValueError(f"{source}: a model of {model.n_x_} states and {model.n_u_} inputs, the "
                          f"system {system.name} has {system.n_x} and {system.n_u}")
+
+
+def available_memory() -> Optional[int]:
+    """Bytes of memory this machine can give a new allocation: ``MemAvailable`` of
+    ``/proc/meminfo`` (Linux), else the physical memory (``sysconf``), else None (unknown)."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        import os
+        return int(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def check_memory(name: str, needed: float, what: str) -> None:
+    """Refuse work whose memory estimate ``needed`` (bytes) exceeds what the machine has
+    available (``available_memory``): one line naming the setting ``name`` and ``what`` needs it."""
+    have = available_memory()
+    if have is not None and needed > have:
+        raise ValueError(f"{name}: {what} needs about {needed / 2**30:.3g} GiB of memory, this "
+                         f"machine has {have / 2**30:.3g} GiB available")
