@@ -689,8 +689,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     """Run one command; bad input (arguments, scenario or model files, unwritable outputs) is one
     line on stderr and exit status 2; a run that failed on a worker is one line and status 1.
     Warnings (a bypassed cache) are one line each."""
-    from ..core import TaskError, dask_cluster
-    from ..world import ScenarioError
+    from ..core import TaskError, dask_cluster, one_line
 
     try:
         with warnings.catch_warnings():
@@ -701,16 +700,11 @@ def main(argv: Optional[List[str]] = None) -> int:
             with dask_cluster(getattr(args, "dask", None)):
                 return COMMANDS[args.command](args)
     except TaskError as exc:  # a run failed on a worker: one line, not a bad input
-        print(f"kcpmpc: error: {exc}", file=sys.stderr)
+        print(f"kcpmpc: error: {one_line(str(exc))}", file=sys.stderr)
         return 1
-    except (UsageError, ScenarioError) as exc:
-        print(f"kcpmpc: error: {exc}", file=sys.stderr)
-        return 2
-    except ValueError as exc:  # bad input found deeper (a model file, an output, a parameter)
-        print(f"kcpmpc: error: {str(exc).splitlines()[0]}", file=sys.stderr)
-        return 2
-    except OSError as exc:  # a file that vanished or a device error while reading
-        print(f"kcpmpc: error: {exc}", file=sys.stderr)
+    except (UsageError, ValueError, OSError) as exc:  # bad input (arguments, files, outputs)
+        # one line whatever a path or a value holds (a newline in a file name included)
+        print(f"kcpmpc: error: {one_line(str(exc))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("kcpmpc: interrupted", file=sys.stderr)

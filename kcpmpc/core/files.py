@@ -157,8 +157,9 @@ def load_yaml(text: bytes | str, *, max_bytes: int, max_depth: int, max_nodes: i
             text = text.decode("utf-8-sig")
         except UnicodeDecodeError as exc:
             raise InputFileError(None, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    loader = _bounded_loader(max_depth)(text)
+    loader = None
     try:
+        loader = _bounded_loader(max_depth)(text)  # its reader already refuses control characters
         node = loader.get_single_node()
         if node is None:
             return None
@@ -172,7 +173,8 @@ def load_yaml(text: bytes | str, *, max_bytes: int, max_depth: int, max_nodes: i
     except RecursionError:
         raise InputFileError(None, "YAML nested too deeply") from None
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
 
 
 def check_numbers(value: Any, where: str = "", finite: bool = False) -> None:

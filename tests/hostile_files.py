@@ -1,0 +1,295 @@
+"""Hostile files for the fuzz tests and ``benchmarks/hostile.py``: hypothesis strategies per file
+kind and the hand-made corpus of the cases of issue 28.
+
+Each kind has a strategy of file contents (bytes) and a reader (path -> anything). The property
+every reader must hold: it returns, or raises ``ValueError`` with a message of one line; any
+other exception (a traceback on the command line) is a failure. Strategies start from a valid
+file and break it: a field replaced by an arbitrary JSON value (huge integers, NaN, deep lists
+included), a field removed, the bytes truncated or flipped, or the whole file random.
+"""
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from pathlib import Path
+from typing import Any, Callable, Dict, Tuple
+
+import numpy as np
+from hypothesis import strategies as st
+
+from kcpmpc.world import example_path
+
+ROOT = Path(__file__).resolve().parents[1]
+WORLD = example_path("single_obstacle").parent / "irsim" / "diff_static.yaml"
+SCENARIO = example_path("single_obstacle")
+
+numbers = st.one_of(st.integers(min_value=-10**400, max_value=10**400), st.floats(allow_nan=True),
+                    st.sampled_from([0, -1, 1, 10**30, 2**63, 1e308, 1e-320]))
+scalars = st.one_of(st.none(), st.booleans(), numbers, st.text(max_size=20))
+values = st.recursive(scalars, lambda inner: st.one_of(st.lists(inner, max_size=5),
+                                                       st.dictionaries(st.text(max_size=8), inner, max_size=5)),
+                      max_leaves=20)
+
+
+def _paths(value: Any, prefix: Tuple = ()) -> list:
+    """Every path (a tuple of keys and indices) into a JSON-like value."""
+    out = [prefix]
+    if isinstance(value, dict):
+        for k, v in value.items():
+            out += _paths(v, prefix + (k,))
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            out += _paths(v, prefix + (i,))
+    return out
+
+
+def _replace(doc: Any, path: Tuple, new: Any, remove: bool) -> Any:
+    if not path:
+        return new
+    parent = doc
+    for key in path[:-1]:
+        parent = parent[key]
+    if remove:
+        del parent[path[-1]]
+    else:
+        parent[path[-1]] = new
+    return doc
+
+
+@st.composite
+def edited(draw, base: Any) -> Any:
+    """``base`` (a JSON-like document) with one to three fields replaced or removed."""
+    doc = json.loads(json.dumps(base))
+    for _ in range(draw(st.integers(1, 3))):
+        paths = _paths(doc)
+        path = draw(st.sampled_from(paths))
+        doc = _replace(doc, path, draw(values), remove=bool(path) and draw(st.booleans()))
+    return doc
+
+
+@st.composite
+def broken_bytes(draw, text: bytes) -> bytes:
+    """``text`` truncated, with bytes flipped, or replaced by random bytes."""
+    how = draw(st.sampled_from(["truncate", "flip", "random"]))
+    if how == "truncate":
+        return text[:draw(st.integers(0, len(text)))]
+    if how == "flip":
+        data = bytearray(text)
+        for _ in range(draw(st.integers(1, 8))):
+            data[draw(st.integers(0, len(data) - 1))] = draw(st.integers(0, 255))
+        return bytes(data)
+    return draw(st.binary(max_size=2000))
+
+
+def _json_bytes(doc: Any) -> bytes:
+    return json.dumps(doc, allow_nan=True, default=str).encode()
+
+
+def scenario_files():
+    base = json.loads(SCENARIO.read_text())
+    return st.one_of(edited(base).map(_json_bytes), broken_bytes(SCENARIO.read_bytes()))
+
+
+def world_files():
+    import yaml
+    base = yaml.safe_load(WORLD.read_text())
+    return st.one_of(edited(base).map(lambda d: yaml.safe_dump(d).encode()),
+                     broken_bytes(WORLD.read_bytes()))
+
+
+_CSV = b"episode,x,y,theta,v,omega\n0,0,0,0,0.1,0\n0,0.01,0,0,0.1,0\n0,0.02,0,0,,\n"
+
+
+@st.composite
+def _csv_rows(draw) -> bytes:
+    cells = st.one_of(st.sampled_from(["", "nan", "inf", "1e400", str(10**30), "0x10", "\ufeff0"]),
+                      numbers.map(str), st.text(max_size=10))
+    rows = draw(st.lists(st.lists(cells, min_size=0, max_size=8), max_size=6))
+    header = draw(st.sampled_from(["episode,x,y,theta,v,omega", "\ufeffepisode,x,y,theta,v,omega",
+                                   "episode,x,y", "x,y,theta,v,omega,episode"]))
+    return (header + "\n" + "\n".join(",".join(r) for r in rows)).encode("utf-8", "surrogatepass")
+
+
+def csv_files():
+    return st.one_of(_csv_rows(), broken_bytes(_CSV))
+
+
+def _npz_bytes(arrays: Dict[str, np.ndarray]) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def _valid_npz() -> Dict[str, np.ndarray]:
+    return {"episode": np.array([0, 0, 0]), "states": np.zeros((3, 3)),
+            "inputs": np.array([[0.1, 0.0], [0.1, 0.0], [np.nan, np.nan]]),
+            "state_names": np.array(["x", "y", "theta"]), "input_names": np.array(["v", "omega"])}
+
+
+@st.composite
+def _npz_edited(draw) -> bytes:
+    arrays = _valid_npz()
+    key = draw(st.sampled_from(sorted(arrays) + ["extra"]))
+    shape = draw(st.lists(st.integers(0, 4), max_size=3))
+    dtype = draw(st.sampled_from(["f8", "i8", "u8", "f4", "U3", "bool"]))
+    arrays[key] = np.zeros(shape, dtype=dtype)
+    if draw(st.booleans()):
+        arrays.pop(draw(st.sampled_from(sorted(arrays))))
+    return _npz_bytes(arrays)
+
+
+@st.composite
+def _npz_declared(draw) -> bytes:
+    """An npz whose member declares a shape it does not hold (the headers are read first)."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        head = io.BytesIO()
+        shape = tuple(draw(st.lists(st.integers(0, 10**7), min_size=1, max_size=3)))
+        np.lib.format.write_array_header_1_0(head, {"descr": draw(st.sampled_from(["<f8", "|O", "<U5", ">i4"])),
+                                                    "fortran_order": False, "shape": shape})
+        zf.writestr(draw(st.sampled_from(["states.npy", "episode.npy", "other.npy", "states"])),
+                    head.getvalue() + draw(st.binary(max_size=64)))
+    return buf.getvalue()
+
+
+def npz_files():
+    return st.one_of(_npz_edited(), _npz_declared(), broken_bytes(_npz_bytes(_valid_npz())))
+
+
+def calibration_records():
+    from kcpmpc.pipeline import Calibration
+    from kcpmpc.pipeline.calibration import DeployedCalibration
+    from kcpmpc.safety import ConformalCalibrator
+    cal = Calibration(ConformalCalibrator().fit_scores(np.linspace(0.0, 0.1, 50)))
+    cal.deployed["0.9"] = DeployedCalibration(0.9, 0.05, ConformalCalibrator().fit_scores(np.full(30, 0.01)),
+                                              [(0.05, 0.04)], True)
+    return edited(cal.to_dict()).map(_json_bytes)
+
+
+def model_files(model_bytes: bytes):
+    """A valid model archive's header edited, or its bytes broken."""
+    with zipfile.ZipFile(io.BytesIO(model_bytes)) as zf:
+        members = {i.filename: zf.read(i) for i in zf.infolist()}
+    header = json.loads(members["header.json"])
+
+    def rebuild(doc: Any) -> bytes:
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            for name, blob in {**members, "header.json": _json_bytes(doc)}.items():
+                zf.writestr(name, blob)
+        return buf.getvalue()
+
+    return st.one_of(edited(header).map(rebuild), broken_bytes(model_bytes))
+
+
+# -- readers ----------------------------------------------------------------------------------------
+def read_scenario(path: Path) -> Any:
+    from kcpmpc.world import load_scenario
+    return load_scenario(path)
+
+
+def read_world(path: Path) -> Any:
+    from kcpmpc.integrations import load_world
+    return load_world(path)
+
+
+def read_csv(path: Path) -> Any:
+    from kcpmpc.models import Trajectories
+    from kcpmpc.world.systems import Unicycle
+    return Trajectories.load(path, Unicycle())
+
+
+read_npz = read_csv
+
+
+def read_calibration(path: Path) -> Any:
+    from kcpmpc.core import loads
+    from kcpmpc.pipeline import Calibration
+    return Calibration.from_dict(loads(path.read_bytes(), max_bytes=2**20, max_depth=32, allow_constants=True))
+
+
+def read_model(path: Path) -> Any:
+    from kcpmpc.models import load_model
+    return load_model(path)
+
+
+#: kind -> (suffix, reader)
+READERS: Dict[str, Tuple[str, Callable[[Path], Any]]] = {
+    "scenario": (".json", read_scenario), "world": (".yaml", read_world), "csv": (".csv", read_csv),
+    "npz": (".npz", read_npz), "calibration": (".json", read_calibration), "model": (".kcp", read_model)}
+
+
+def strategy(kind: str, model_bytes: bytes = b""):
+    return {"scenario": scenario_files, "world": world_files, "csv": csv_files, "npz": npz_files,
+            "calibration": calibration_records,
+            "model": lambda: model_files(model_bytes)}[kind]()
+
+
+def holds(kind: str, data: bytes, folder: Path) -> None:
+    """The readers' property on one file: a value, or one ``ValueError`` line."""
+    suffix, reader = READERS[kind]
+    path = folder / f"fuzz{suffix}"
+    path.write_bytes(data)
+    try:
+        reader(path)
+    except ValueError as exc:
+        assert "\n" not in str(exc), str(exc)
+
+
+# -- the hand-made corpus of issue 28 ---------------------------------------------------------------
+def corpus(folder: Path) -> Dict[str, Tuple[list, Path]]:
+    """The reproduced cases as files in ``folder``: name -> (kcpmpc arguments, the file)."""
+    import yaml
+    folder.mkdir(parents=True, exist_ok=True)
+    out: Dict[str, Tuple[list, Path]] = {}
+
+    def put(name: str, suffix: str, data: bytes, argv: list) -> None:
+        path = folder / f"{name}{suffix}"
+        path.write_bytes(data)
+        out[name] = ([str(a).replace("{}", str(path)) for a in argv], path)
+
+    scenario = json.loads(SCENARIO.read_text())
+    put("scenario-huge-int", ".json", _json_bytes({**scenario, "max_steps": 10**400}), ["run", "{}"])
+    put("scenario-deep", ".json", b"[" * 10**6 + b"]" * 10**6, ["run", "{}"])
+    put("scenario-many", ".json", _json_bytes({**scenario, "obstacles": scenario["obstacles"] * 1001}),
+        ["run", "{}"])
+    world = yaml.safe_load(WORLD.read_text())
+    deep = b"a: " + b"[" * 100_000 + b"]" * 100_000 + b"\n"
+    put("world-deep", ".yaml", deep + WORLD.read_bytes(), ["run", "{}"])
+    laughs = "a0: &a0 [x, x, x, x, x, x, x, x, x]\n" + "".join(
+        f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 9)}]\n" for i in range(1, 10))
+    put("world-laughs", ".yaml", laughs.encode() + WORLD.read_bytes(), ["run", "{}"])
+    many = {**world, "obstacle": [{"number": 100_000, "shape": {"name": "circle", "radius": 0.1}}]}
+    put("world-many", ".yaml", yaml.safe_dump(many).encode(), ["run", "{}"])
+    nan_goal = json.loads(json.dumps(world))
+    nan_goal["robot"][0]["goal"] = [float("nan"), 1.0, 0.0]
+    put("world-nan-goal", ".yaml", yaml.safe_dump(nan_goal).encode(), ["run", "{}"])
+    huge = json.loads(json.dumps(world))
+    huge["world"]["step_time"] = 10**400
+    put("world-huge-int", ".yaml", yaml.safe_dump(huge).encode(), ["run", "{}"])
+    head = b"episode,x,y,theta,v,omega\n"
+    put("csv-huge-cell", ".csv", head + b"0," + b"1" * 200_000 + b",0,0,0.1,0\n",
+        ["train", "--data", "{}", "--out", folder / "out.kcp"])
+    put("csv-episode-1e30", ".csv", head + b"%d,0,0,0,0.1,0\n%d,0,0,0,,\n" % (10**30, 10**30),
+        ["train", "--data", "{}", "--out", folder / "out.kcp"])
+    npz = io.BytesIO()
+    with zipfile.ZipFile(npz, "w") as zf:
+        h = io.BytesIO()
+        np.lib.format.write_array_header_1_0(h, {"descr": "<f8", "fortran_order": False, "shape": (10**6, 10**6)})
+        zf.writestr("states.npy", h.getvalue())
+    put("npz-declares-1e12", ".npz", npz.getvalue(), ["train", "--data", "{}", "--out", folder / "out.kcp"])
+    unused = io.BytesIO()
+    np.savez_compressed(unused, **_valid_npz(), padding=np.zeros(2**27))  # 1 GiB of zeros, ~1 MB
+    put("npz-unused-member", ".npz", unused.getvalue(), ["train", "--data", "{}", "--out", folder / "out.kcp"])
+    bomb = io.BytesIO()
+    with zipfile.ZipFile(bomb, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("header.json", b"{}")
+        for i in range(4):
+            zf.writestr(f"arrays/a{i}.npy", bytes(250 * 2**20))
+    put("model-zip-bomb", ".kcp", bomb.getvalue(), ["evaluate", "{}"])
+    big_header = io.BytesIO()
+    with zipfile.ZipFile(big_header, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("header.json", b" " * (60 * 2**20) + b"{}")
+    put("model-60MiB-header", ".kcp", big_header.getvalue(), ["evaluate", "{}"])
+    return out
