@@ -63,7 +63,7 @@ def test_sweep_writes_table_and_figures(tmp_path):
     (["train", "--lift", "deep", "--out", "x.kcp"], "--lift"),
     (["train", "--dim", "2", "--out", "x.kcp"], "smaller than the state"),
     (["train", "--system", "segway", "--out", "x.kcp"], "--system"),
-    (["evaluate", "nothing.kcp"], "does not exist"),
+    (["evaluate", "nothing.kcp"], "no such file"),
     (["frobnicate"], "frobnicate"),
 ])
 def test_bad_arguments_one_line_exit_2(args, message):

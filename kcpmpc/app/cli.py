@@ -408,7 +408,9 @@ def _check_fit_memory(args, system) -> None:
     if args.dim > MAX_DIM:
         raise UsageError(f"--dim: must be at most {MAX_DIM}, got {args.dim}")
     columns = args.dim * (1 + system.n_u)
-    rows = args.episodes * args.steps if not args.data else max(Path(args.data).stat().st_size // 16, 1)
+    rows = args.episodes * args.steps
+    if args.data:  # about one transition per 16 bytes of a file (a missing one is reported by its reader)
+        rows = Path(args.data).stat().st_size // 16 if Path(args.data).is_file() else 1
     needed = 8.0 * 3 * rows * columns + 1500.0 * args.dim * columns
     check_memory("--dim", needed, f"a lift of dimension {args.dim}")
 
