@@ -5,7 +5,8 @@ outside: wall time and the process's peak resident memory (``os.wait4``'s rusage
 exit status and the first line of stderr. The goal is one line, exit status 2, within 2 s and
 500 MB per small file; the time includes the interpreter's start and kcpmpc's import (measured
 too, as ``import-only``), and the CPU time (user + system) is reported beside the wall time, which
-a loaded machine stretches. Prints a table and writes ``benchmarks/results/hostile.json``.
+a loaded machine stretches. The peak RSS is an upper bound: Linux counts in a child's
+``ru_maxrss`` the resident size it had as a fork of this script, before ``exec``. Prints a table and writes ``benchmarks/results/hostile.json``.
 """
 from __future__ import annotations
 
