@@ -72,7 +72,7 @@ def test_bad_tracks_files_are_one_line_exit_2(tmp_path, capsys, text, message):
     (["--predictor", "cv", "--obstacle-aci", "-1"], "--obstacle-aci: the step size must be"),
     (["--predictor", "cv"], "obstacle regions need tracks"),
     (["--predictor", "kalman"], "--predictor"),
-    (["--predictor", "cv", "--obstacle-model", "nothing.kcp"], "does not exist"),
+    (["--predictor", "cv", "--obstacle-model", "nothing.kcp"], "no such file"),
 ])
 def test_run_obstacle_options_are_checked_first(capsys, extra, message):
     one_line_error(capsys, ["run", "crossing", *extra], message)

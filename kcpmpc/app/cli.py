@@ -99,6 +99,29 @@ def _positive_int(text: str) -> int:
     return value
 
 
+MAX_SEED = 2**32 - 1  # numpy's and scikit-learn's seeds are 32-bit
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, {MAX_SEED}], got {text!r}")
+    return value
+
+
+MAX_HORIZON = 1000  # i-step-ahead scores of a calibration
+
+
+def _horizon(text: str) -> int:
+    value = _positive_int(text)
+    if value > MAX_HORIZON:
+        raise argparse.ArgumentTypeError(f"must be at most {MAX_HORIZON}, got {text}")
+    return value
+
+
 def _build_parser() -> _Parser:
     from ..integrations import irsim_run  # noqa: F401  (registers IR-SIM's behaviours as controllers)
     from ..control import controller_names
@@ -130,7 +153,7 @@ def _build_parser() -> _Parser:
     t.add_argument("--lift", default="bilinear", choices=LIFT_NAMES,
                    help="lift family; auto picks the best by held-out 10-step error (default bilinear)")
     t.add_argument("--dim", type=_positive_int, default=11, help="lift dimension p (default 11)")
-    t.add_argument("--seed", type=int, default=0, help="seed of the excitation data and the fit (default 0)")
+    t.add_argument("--seed", type=_seed, default=0, help="seed of the excitation data and the fit (default 0)")
     t.add_argument("--episodes", type=_positive_int, default=100, help="random episodes (default 100)")
     t.add_argument("--steps", type=_positive_int, default=50, help="steps per episode (default 50)")
     t.add_argument("--out", required=True, help="model file to write")
@@ -140,14 +163,14 @@ def _build_parser() -> _Parser:
     e.add_argument("--data", help="recorded episodes to evaluate on (default: fresh random excitation)")
     system_args(e)
     e.add_argument("--json", dest="json_out", metavar="OUT", help="also write the errors as JSON")
-    e.add_argument("--seed", type=int, default=1, help="seed of the fresh test data (default 1)")
+    e.add_argument("--seed", type=_seed, default=1, help="seed of the fresh test data (default 1)")
 
     c = sub.add_parser("calibrate", help="conformal scores and margins from recorded closed-loop "
                        "logs, stored in the model file")
     c.add_argument("model", help="the model file to calibrate")
     c.add_argument("--data", required=True, help="recorded closed-loop episodes (.csv or .npz)")
     system_args(c)
-    c.add_argument("--horizon", type=_positive_int, default=10,
+    c.add_argument("--horizon", type=_horizon, default=10,
                    help="horizon of the i-step-ahead scores (default 10, the MPC's)")
     c.add_argument("--out", help="model file to write (default: the model file itself)")
 
@@ -157,7 +180,7 @@ def _build_parser() -> _Parser:
         group.add_argument("--lift", default="bilinear", choices=LIFT_NAMES,
                            help="lift of the default model (trained, calibrated and cached)")
         group.add_argument("--model", help="a model file from `kcpmpc train`")
-        q.add_argument("--seed", type=int, default=0,
+        q.add_argument("--seed", type=_seed, default=0,
                        help="seed of the run's noise and of the default model (default 0)")
         q.add_argument("--no-cache", action="store_true", help="retrain the default model")
         q.add_argument("--calibration-runs", type=_positive_int, default=30, metavar="N",
@@ -218,8 +241,11 @@ def _build_parser() -> _Parser:
 
     d = sub.add_parser("demo", help="the paper's Figure 2 task end to end")
     d.add_argument("--out", default="kcpmpc-demo", help="directory for the figures and results")
-    d.add_argument("--seed", type=int, default=0, help="seed of the model and the runs (default 0)")
+    d.add_argument("--seed", type=_seed, default=0, help="seed of the model and the runs (default 0)")
     add_parallel_arguments(d, -1, "the calibration runs and the sweep's runs")
+    for q in (t, e, c, r, s, d):
+        q.add_argument("--force", action="store_true",
+                       help="write an output through a symlink that leads out of its folder")
     return p
 
 
@@ -248,6 +274,8 @@ def _params(pairs: List[str]) -> dict:
         key, sep, text = pair.partition("=")
         if not sep or not key:
             raise UsageError(f"--param: expected KEY=VALUE, got {pair!r}")
+        if key == "dt":
+            raise UsageError("--param dt: the control period is set with --dt")
         try:
             out[key] = json.loads(text)
         except json.JSONDecodeError:
@@ -261,6 +289,8 @@ def _system_for(args, extra: dict, model_path: str):
     from ..world import layout_mismatch, make_system, system_from_description
 
     record = extra.get("system")
+    if record is not None and not isinstance(record, dict):
+        raise UsageError(f"{model_path}: the system record must be an object, got {type(record).__name__}")
     if args.system:
         params = _params(args.param)
         if args.dt is not None:
@@ -334,7 +364,10 @@ def _model_for(scenario, args, confidence=None):
     task = json.loads(json.dumps(calibration_task(scenario, n_scenarios=args.calibration_runs)))
     calibration, changed = None, False
     if "calibration" in extra:
-        stored = Calibration.from_dict(extra["calibration"])
+        try:
+            stored = Calibration.from_dict(extra["calibration"])
+        except ValueError as exc:
+            raise UsageError(f"--model {args.model}: {exc}") from None
         how = stored.obtained
         if how.get("method") == "recorded_data" or how.get("task") == task:
             source = (f"recorded data {how.get('file')}" if how.get("method") == "recorded_data"
@@ -396,9 +429,10 @@ def _save_figure(fig, path) -> None:
         fig.savefig(tmp, dpi=120)
 
 
-def _check_outputs(files=(), directories=(), figures=()) -> None:
-    """Every output path checked before any work starts (``kcpmpc.core.atomic.check_writable``);
-    a figure's suffix must be a format matplotlib writes."""
+def _check_outputs(files=(), directories=(), figures=(), inputs=(), force=False) -> None:
+    """Every output path checked before any work starts (``kcpmpc.core.atomic.check_writable``:
+    never one of the command's ``inputs``, never a special file, a symlink out of its folder only
+    with ``--force``); a figure's suffix must be a format matplotlib writes."""
     from matplotlib.figure import Figure
 
     from ..core import check_writable
@@ -410,9 +444,30 @@ def _check_outputs(files=(), directories=(), figures=()) -> None:
                              f"use one of {', '.join('.' + f for f in sorted(formats))}")
     for path in (*files, *figures):
         if path is not None:
-            check_writable(path)
+            check_writable(path, inputs=inputs, force=force)
     for path in directories:
         check_writable(path, directory=True)
+
+
+MAX_DIM = 100_000  # a lift's dimension (model files hold at most this)
+
+
+def _check_fit_memory(args, system) -> None:
+    """--dim against the machine before any work: the least squares of a lift of dimension p hold
+    regressors of p (1 + n_u) columns over the transitions (a few copies), and the model's CasADi
+    functions one expression node per entry of its p x p (1 + n_u) matrices (about 1.5 KB each,
+    measured at p = 150 and 300 on the unicycle), so p is refused when that estimate exceeds the
+    available memory."""
+    from ..core import check_memory
+
+    if args.dim > MAX_DIM:
+        raise UsageError(f"--dim: must be at most {MAX_DIM}, got {args.dim}")
+    columns = args.dim * (1 + system.n_u)
+    rows = args.episodes * args.steps
+    if args.data:  # about one transition per 16 bytes of a file (a missing one is reported by its reader)
+        rows = Path(args.data).stat().st_size // 16 if Path(args.data).is_file() else 1
+    needed = 8.0 * 3 * rows * columns + 1500.0 * args.dim * columns
+    check_memory("--dim", needed, f"a lift of dimension {args.dim}")
 
 
 # -- commands ---------------------------------------------------------------------------------------
@@ -422,8 +477,9 @@ def cmd_train(args) -> int:
     from ..models import save_model
     from ..world import make_system
 
-    _check_outputs(files=[args.out])
+    _check_outputs(files=[args.out], inputs=[args.data], force=args.force)
     system = make_system(args.system, dt=args.dt, **_params(args.param))
+    _check_fit_memory(args, system)
     if args.lift != "auto":
         make_model(args.lift, system, args.dim, seed=args.seed)  # bad settings fail before the data
     if args.data:
@@ -471,7 +527,7 @@ def cmd_evaluate(args) -> int:
     from ..models import Trajectories
     from ..models.lifting import evaluate_model, load_model
 
-    _check_outputs(files=[args.json_out])
+    _check_outputs(files=[args.json_out], inputs=[args.model, args.data], force=args.force)
     model, extra = load_model(args.model)
     system = _system_for(args, extra, args.model)
     if (model.n_x_, model.n_u_) != (system.n_x, system.n_u):
@@ -501,7 +557,7 @@ def cmd_calibrate(args) -> int:
     from ..models import load_model, save_model
     from ..pipeline import calibrate_from_data, margin_for
 
-    _check_outputs(files=[args.out or args.model])
+    _check_outputs(files=[args.out or args.model], inputs=[args.data], force=args.force)
     model, extra = load_model(args.model)
     system = _system_for(args, extra, args.model)
     data = Trajectories.load(args.data, system)
@@ -547,15 +603,17 @@ def _run_world(args, settings) -> int:
         record, plant = plant.record(), plant.plant
     if args.out:
         _write_json(args.out, {**result_dict(res, world), **record, **_obstacle_record(args, forecaster)})
-    if args.plot or args.gif:
+    if args.plot or args.gif:  # through the atomic writer, as every output
         import dataclasses
         scenario = dataclasses.replace(world.scenario, obstacles=replayed_obstacles(plant))
         if args.plot:
             from .plotting import plot_trajectory
-            plot_trajectory(scenario, res, title=f"{world.name}: {args.controller}").savefig(args.plot, dpi=120)
+            _save_figure(plot_trajectory(scenario, res, title=f"{world.name}: {args.controller}"), args.plot)
         if args.gif:
+            from ..core import atomic_path
             from .plotting import animate_run
-            animate_run(scenario, res, args.gif)
+            with atomic_path(args.gif) as tmp:
+                animate_run(scenario, res, tmp)
     return 0
 
 
@@ -608,7 +666,8 @@ def cmd_run(args) -> int:
         if not (np.isfinite(args.deadline_ms) and args.deadline_ms > 0):
             raise UsageError(f"--deadline-ms: must be a number > 0, got {args.deadline_ms}")
         solver["deadline_ms"] = args.deadline_ms
-    _check_outputs(files=[args.out, args.gif], figures=[args.plot])
+    _check_outputs(files=[args.out, args.gif], figures=[args.plot], force=args.force,
+                   inputs=[args.model, args.scenario if Path(args.scenario).exists() else None])
     if args.plant is not None:
         return _run_bullet(args, MPCSettings(**solver))
     if is_world(args.scenario):
@@ -633,6 +692,9 @@ def cmd_run(args) -> int:
                                                   seed=args.seed, progress=True), extra)
     model, calibrator = _model_for(scenario, args, None if args.horizon_wise else args.confidence)
     delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
+    if args.model:  # a stored calibration is not authenticated: say what it deploys
+        print(f"kcpmpc: note: deploying the margin Delta = {delta:.4g} m of the calibration in "
+              f"{args.model}", file=sys.stderr)
     online = None
     if args.aci is not None:
         from ..safety import AdaptiveConformal
@@ -873,8 +935,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     """Run one command; bad input (arguments, scenario or model files, unwritable outputs) is one
     line on stderr and exit status 2; a run that failed on a worker is one line and status 1.
     Warnings (a bypassed cache) are one line each."""
-    from ..core import TaskError, dask_cluster
-    from ..world import ScenarioError
+    from ..core import TaskError, dask_cluster, one_line
 
     try:
         with warnings.catch_warnings():
@@ -885,16 +946,11 @@ def main(argv: Optional[List[str]] = None) -> int:
             with dask_cluster(getattr(args, "dask", None)):
                 return COMMANDS[args.command](args)
     except TaskError as exc:  # a run failed on a worker: one line, not a bad input
-        print(f"kcpmpc: error: {exc}", file=sys.stderr)
+        print(f"kcpmpc: error: {one_line(str(exc))}", file=sys.stderr)
         return 1
-    except (UsageError, ScenarioError) as exc:
-        print(f"kcpmpc: error: {exc}", file=sys.stderr)
-        return 2
-    except ValueError as exc:  # bad input found deeper (a model file, an output, a parameter)
-        print(f"kcpmpc: error: {str(exc).splitlines()[0]}", file=sys.stderr)
-        return 2
-    except OSError as exc:  # a file that vanished or a device error while reading
-        print(f"kcpmpc: error: {exc}", file=sys.stderr)
+    except (UsageError, ValueError, OSError) as exc:  # bad input (arguments, files, outputs)
+        # one line whatever a path or a value holds (a newline in a file name included)
+        print(f"kcpmpc: error: {one_line(str(exc))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("kcpmpc: interrupted", file=sys.stderr)

@@ -17,14 +17,18 @@ from typing import Any, Iterable, Literal, Optional, Sequence, Union, overload
 import numpy as np
 from sklearn.exceptions import NotFittedError
 
-__all__ = ["show", "did_you_mean", "is_number", "check_number", "check_choice", "check_array", "check_vector",
-           "check_point", "check_points", "check_is_fitted", "check_model_fits", "NotFittedError"]
+__all__ = ["show", "did_you_mean", "one_line", "format_number", "is_number", "check_number",
+           "check_choice", "check_array", "check_vector", "check_point", "check_points",
+           "check_is_fitted", "check_model_fits", "NotFittedError", "available_memory", "check_memory"]
 
 _SHOW_CHARS = 60
 
 
 def show(value: Any) -> str:
-    """``value`` as it would read in a JSON file, shortened for a one-line error message."""
+    """``value`` as it would read in a JSON file, shortened for a one-line error message (an
+    integer too long to print in full is described by its number of digits)."""
+    if isinstance(value, int) and value.bit_length() > 200:
+        return f"an integer of about {int(value.bit_length() * math.log10(2)) + 1} digits"
     try:
         text = json.dumps(value.tolist() if isinstance(value, (np.ndarray, np.generic)) else value)
     except (TypeError, ValueError):
@@ -37,6 +41,19 @@ def did_you_mean(value: Any, choices: Iterable[Any]) -> str:
     or an empty string when none is close; the hint every "unknown name" message ends with."""
     close = difflib.get_close_matches(str(value), [str(c) for c in choices], n=1)
     return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def one_line(text: str) -> str:
+    """``text`` with every run of whitespace (newlines included) as one space: a message that stays
+    one line whatever a file name or a value holds."""
+    return " ".join(str(text).split())
+
+
+def format_number(x: float) -> str:
+    """``x`` as short as ``:g`` prints it when that reads back as the same float, else in full
+    (``repr``): 0.98 is "0.98", 0.9999999999999999 is not "1"."""
+    short = f"{x:g}"
+    return short if float(short) == x else repr(float(x))
 
 
 def is_number(value: Any) -> bool:
@@ -98,7 +115,10 @@ def check_number(name: str, value: Any, *, greater_than: Optional[float] = None,
             raise ValueError(f"{name}: must be {kind}, got {show(value)}")
     elif not is_number(value):
         raise ValueError(f"{name}: must be a number, got {show(value)}")
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:  # an integer beyond the float range
+        raise ValueError(f"{name}: must be finite (within +-1.8e308), got {show(value)}") from None
     if math.isnan(x) or (finite and not math.isfinite(x)):
         raise ValueError(f"{name}: must be finite, got {show(value)}")
     if ((greater_than is not None and not x > greater_than)
@@ -199,3 +219,29 @@ def check_model_fits(model: Any, system: Any, source: str = "the model") -> None
     if (model.n_x_, model.n_u_) != (system.n_x, system.n_u):
         raise ValueError(f"{source}: a model of {model.n_x_} states and {model.n_u_} inputs, the "
                          f"system {system.name} has {system.n_x} and {system.n_u}")
+
+
+def available_memory() -> Optional[int]:
+    """Bytes of memory this machine can give a new allocation: ``MemAvailable`` of
+    ``/proc/meminfo`` (Linux), else the physical memory (``sysconf``), else None (unknown)."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        import os
+        return int(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def check_memory(name: str, needed: float, what: str) -> None:
+    """Refuse work whose memory estimate ``needed`` (bytes) exceeds what the machine has
+    available (``available_memory``): one line naming the setting ``name`` and ``what`` needs it."""
+    have = available_memory()
+    if have is not None and needed > have:
+        raise ValueError(f"{name}: {what} needs about {needed / 2**30:.3g} GiB of memory, this "
+                         f"machine has {have / 2**30:.3g} GiB available")
