@@ -79,6 +79,9 @@ def independent_qp_solution(model, system, x, reference, obstacles, delta, setti
     U = opti.variable(m, N)
     eps_s, eps = opti.variable(), opti.variable(N)
     R = np.broadcast_to(np.asarray(settings.input_weight, float), (m,))
+    Rd = np.broadcast_to(np.asarray(settings.rate_weight, float), (m,))
+    h = (system.u_upper - system.u_lower) / 2   # the cost's units: each input by its half range
+    L = settings.length_scale
     z, J = ca.DM(zbar[0]), 0
     u_prev = ca.DM.zeros(m)
     positions = []
@@ -88,8 +91,8 @@ def independent_qp_solution(model, system, x, reference, obstacles, delta, setti
         p = z[:2]
         positions.append(p)
         w = settings.terminal_weight if k == N - 1 else settings.position_weight
-        J += w * ca.sumsqr(p - reference) + ca.sumsqr(np.sqrt(R) * U[:, k])
-        J += settings.rate_weight * ca.sumsqr(U[:, k] - u_prev)
+        J += w * ca.sumsqr((p - reference) / L) + ca.sumsqr(np.sqrt(R) / h * U[:, k])
+        J += ca.sumsqr(np.sqrt(Rd) / h * (U[:, k] - u_prev))
         u_prev = U[:, k]
         for j in range(len(obstacles)):
             opti.subject_to(ca.dot(ca.DM(Ah[k, j]), p) + ch[k, j] + eps_s + eps[k] >= delta)
@@ -127,6 +130,24 @@ def test_qp_matches_ipopt_on_the_same_halfspace_problem(models, system, kind):
     np.testing.assert_allclose(step.u, inputs[0], atol=1e-4)
     np.testing.assert_allclose(step.plan[1:], plan, atol=1e-4)
     np.testing.assert_allclose(step.plan[0], X_PRESS[:2])
+
+
+def test_scaled_cost_with_per_input_weights_matches_ipopt(bilinear):
+    """The cost is on normalised quantities: positions over ``length_scale``, each input over its
+    half range (asymmetric bounds here), per-input R and Rd; the independent solve writes it out."""
+    system = Unicycle(u_lower=[-0.5, -3.0], u_upper=[1.0, 1.0])
+    mpc = make_mpc(bilinear, system, [CIRCLE], delta=0.05, length_scale=2.0,
+                   input_weight=[0.2, 0.01], rate_weight=[0.1, 2.0])
+    step = mpc.step(X_PRESS, REF_BEHIND, 0.0)
+    inputs, plan, *_ = independent_qp_solution(bilinear, system, X_PRESS, REF_BEHIND, [CIRCLE],
+                                               0.05, mpc.settings)
+    np.testing.assert_allclose(step.inputs, inputs, atol=1e-4)
+    np.testing.assert_allclose(step.plan[1:], plan, atol=1e-4)
+
+
+def test_per_input_weights_must_match_the_inputs(bilinear, system):
+    with pytest.raises(ValueError, match="rate_weight: needs one number or one per input"):
+        make_mpc(bilinear, system, [CIRCLE], rate_weight=[0.1, 0.2, 0.3])
 
 
 def test_qp_data_solved_by_ipopt_gives_osqps_solution(bilinear, system):
@@ -377,7 +398,7 @@ def test_workspace_keeps_the_plan_inside(bilinear, system):
     ws = Workspace([-1.0, -1.0], [1.0, 1.0])
     radius = 0.1
     mpc = make_mpc(bilinear, system, [Circle([-0.5, 0.6], 0.2)], workspace=ws, radius=radius,
-                   delta=0.05)
+                   delta=0.05, solver="daqp")  # an active-set solver: exact on the box's rows
     x, ref = np.array([0.0, 0.0, 0.2]), np.array([2.0, 0.5])  # outside the box
     for k in range(30):
         step = mpc.step(x, ref, 0.1 * k)
@@ -413,7 +434,8 @@ def test_moving_obstacle_halfspaces_move_with_the_measured_velocity(bilinear, sy
     ("constraint", "exact"), ("formulation", "dense"),
     ("position_weight", -1.0), ("terminal_weight", np.inf), ("rate_weight", -0.1),
     ("slack_quadratic", -1.0), ("slack_linear", float("nan")), ("slack_max", -0.5),
-    ("input_weight", -0.05), ("input_weight", [0.1, -1.0]),
+    ("input_weight", -0.05), ("input_weight", [0.1, -1.0]), ("rate_weight", [0.1, "a"]),
+    ("length_scale", 0.0), ("input_weight", []),
 ])
 def test_settings_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):

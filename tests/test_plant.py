@@ -183,7 +183,7 @@ def test_register_system_makes_a_class_known_by_name():
     assert "already registered" in out["taken"]
     assert "the class's name is 'measured_robot'" in out["renamed"]
     assert "needs a subclass of kcpmpc.world.systems.System" in out["not_a_system"]
-    assert "bad parameter" in out["bad_param"]
+    assert "mass: unknown parameter of system 'double_integrator'" in out["bad_param"]
 
 
 def test_systems_of_installed_packages_are_found_through_the_entry_point_group(tmp_path):

@@ -39,8 +39,11 @@ def test_registry_errors_list_known_names():
         make_system("segway")
     with pytest.raises(ValueError, match="dt"):
         make_system("unicycle", dt=-0.1)
-    with pytest.raises(ValueError, match="bad parameter"):
+    with pytest.raises(ValueError, match="mass: unknown parameter of system 'unicycle'; "
+                       "valid: dt, u_lower, u_upper"):
         make_system("unicycle", mass=3.0)
+    with pytest.raises(ValueError, match="did you mean 'wheelbase'"):
+        make_system("bicycle", wheelbse=3.0)
     with pytest.raises(ValueError, match="lower < upper"):
         Unicycle(u_lower=[1, 1], u_upper=[0, 2])
 

@@ -114,6 +114,19 @@ def _build_parser() -> _Parser:
                    help="horizon of the i-step-ahead scores (default 10, the MPC's)")
     c.add_argument("--out", help="model file to write (default: the model file itself)")
 
+    def robot_run_args(q):  # a user's robot on any task, in its own units (issue 22)
+        q.add_argument("--system", default=None, choices=system_names(), metavar="NAME",
+                       help="run the task with this robot (a registered system or one an "
+                       "installed package declares; the start pose mapped onto its position and "
+                       "heading, other states at rest); known: " + ", ".join(system_names()))
+        q.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                       help="a parameter of --system's constructor (repeatable)")
+        q.add_argument("--mpc", type=_mpc_options, default={}, metavar="KEY=VALUE,...",
+                       help="MPC settings over the scenario's \"mpc\" and the system's defaults: "
+                       "horizon, position_weight, terminal_weight, input_weight, rate_weight "
+                       "(weights on inputs in units of their half range; a number or [one, per, "
+                       "input]), length_scale [m], e.g. horizon=15,input_weight=0.1")
+
     def run_args(q, scenario_help):
         q.add_argument("scenario", help=scenario_help)
         group = q.add_mutually_exclusive_group()
@@ -128,6 +141,7 @@ def _build_parser() -> _Parser:
         q.add_argument("--horizon-wise", action="store_true",
                        help="one margin per horizon step from the i-step-ahead errors (beyond the "
                        "paper; joint coverage over the horizon) instead of the one-step margin")
+        robot_run_args(q)
 
     r = sub.add_parser("run", help="run one scenario (or IR-SIM world) in closed loop")
     run_args(r, "scenario JSON file, IR-SIM world YAML file, or the name of a shipped example")
@@ -184,6 +198,52 @@ def _load_scenario(name: str):
             raise UsageError(f"{name}: no such scenario file or shipped example; the examples are: "
                              f"{', '.join(list_examples())}")
     return load_scenario(path)
+
+
+def _mpc_options(text: str) -> dict:
+    """--mpc KEY=VALUE,...: values are JSON (a number, or a [list] that may hold commas), checked
+    by ``check_mpc_options``."""
+    import re
+
+    from ..core import check_mpc_options
+
+    out = {}
+    pairs = re.findall(r"\s*([^=,\s]+)\s*=\s*(\[[^\]]*\]|[^,]*)\s*(?:,|$)", text)
+    rebuilt = ",".join(f"{k}={v}" for k, v in pairs)
+    if not pairs or rebuilt.replace(" ", "") != text.replace(" ", "").rstrip(","):
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE[,KEY=VALUE...], got {text!r}")
+    for key, value in pairs:
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            raise argparse.ArgumentTypeError(f"{key}: must be a number or a list of numbers, "
+                                             f"got {value!r}") from None
+    try:
+        return check_mpc_options("", out)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _task(args):
+    """The scenario of ``run`` and ``sweep``: the file or shipped example, with --system's robot
+    (``with_system``; its notes printed) and --mpc's settings over the scenario's ``mpc``."""
+    import dataclasses
+
+    from ..world import ScenarioError, with_system
+
+    scenario = _load_scenario(args.scenario)
+    if args.system:
+        try:
+            scenario, notes = with_system(scenario, args.system, **_params(args.param))
+        except ScenarioError as exc:
+            raise UsageError(f"--system {args.system}: {exc.message}") from None
+        for note in notes:
+            print(f"kcpmpc: note: {note}", file=sys.stderr)
+    elif args.param:
+        raise UsageError("--param needs --system")
+    if args.mpc:
+        scenario = dataclasses.replace(scenario, mpc={**scenario.mpc, **args.mpc})
+    return scenario
 
 
 def _params(pairs: List[str]) -> dict:
@@ -309,16 +369,17 @@ def _model_for(scenario, args, confidence=None):
 def _summary_row(res) -> dict:
     d = res.to_dict()
     return {k: d[k] for k in ("controller", "confidence", "delta", "reached_all", "targets_reached",
-                              "steps", "time_s", "collision_steps", "min_clearance",
+                              "termination", "steps", "time_s", "collision_steps", "min_clearance",
                               "slack_active_steps", "solver_failures")} | {
         "step_ms_median": d["step_ms"]["median"]}
 
 
 def _print_table(rows: List[dict]) -> None:
-    cols = ["controller", "confidence", "delta", "reached_all", "targets_reached", "time_s",
-            "collision_steps", "min_clearance", "slack_active_steps", "solver_failures", "step_ms_median"]
-    heads = ["ctrl", "conf", "delta", "reached", "targets", "time_s", "collisions", "min_clear",
-             "slack_steps", "failures", "ms/step"]
+    cols = ["controller", "confidence", "delta", "reached_all", "targets_reached", "termination",
+            "time_s", "collision_steps", "min_clearance", "slack_active_steps", "solver_failures",
+            "step_ms_median"]
+    heads = ["ctrl", "conf", "delta", "reached", "targets", "termination", "time_s", "collisions",
+             "min_clear", "slack_steps", "failures", "ms/step"]
     fmt = lambda v: f"{v:.3f}" if isinstance(v, float) else str(v)
     table = [heads] + [[fmt(r[c]) for c in cols] for r in rows]
     widths = [max(len(row[i]) for row in table) for i in range(len(cols))]
@@ -511,8 +572,10 @@ def cmd_run(args) -> int:
         solver = {"solver": args.qp_solver}
     _check_outputs(files=[args.out, args.gif], figures=[args.plot])
     if is_world(args.scenario):
-        return _run_world(args, MPCSettings(**solver))
-    scenario = _load_scenario(args.scenario)
+        if args.system or args.param:
+            raise UsageError("--system and --param apply to scenario files, not to IR-SIM worlds")
+        return _run_world(args, MPCSettings(**solver, **args.mpc))
+    scenario = _task(args)
     if not scenario.system.has_dynamics:  # the closed loop simulates it: refuse before any work
         raise UsageError(f"system {scenario.system.name!r} has no known equations: it runs on a plant "
                          f"that simulates or drives it (Python API: run_scenario(..., plant=...))")
@@ -591,7 +654,7 @@ def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: 
 
 def cmd_sweep(args) -> int:
     _check_outputs(directories=[args.out])
-    scenario = _load_scenario(args.scenario)
+    scenario = _task(args)
     model, calibrator = _model_for(scenario, args)
     _compare(scenario, model, calibrator, args.seed, Path(args.out), "", args.horizon_wise, args.jobs)
     return 0

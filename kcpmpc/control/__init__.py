@@ -5,7 +5,7 @@ Modules: problem, qp, mpc, cbf, controllers.
 from .problem import (CONSTRAINT_FORMS, FORMULATIONS, MPCProblem, QPStructure, SlotGroup, shared_problem)
 from .qp import (DAQPBackend, OSQPBackend, PIQPBackend, QPResult, Status, make_qp_solver, qp_solver_names,
                  reference_solution, register_qp_solver, unregister_qp_solver)
-from .mpc import (MPC, MPCSettings, MPCStep, QPData)
+from .mpc import (MPC, MPCSettings, MPCStep, QPData, task_settings)
 from .cbf import (CBFQP)
 from .controllers import (CBFController, ControllerFactory, ENTRY_POINT_GROUP, MPCController, MPC_CONTROLLERS,
                           controller_names, controller_needs_model, make_controller, register_controller,
@@ -14,7 +14,7 @@ from .controllers import (CBFController, ControllerFactory, ENTRY_POINT_GROUP, M
 __all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'SlotGroup', 'shared_problem',
            'DAQPBackend', 'OSQPBackend', 'PIQPBackend', 'QPResult', 'Status', 'make_qp_solver',
            'qp_solver_names', 'reference_solution', 'register_qp_solver', 'unregister_qp_solver', 'MPC',
-           'MPCSettings', 'MPCStep', 'QPData', 'CBFQP', 'CBFController', 'ControllerFactory',
-           'ENTRY_POINT_GROUP', 'MPCController', 'MPC_CONTROLLERS', 'controller_names',
+           'MPCSettings', 'MPCStep', 'QPData', 'task_settings', 'CBFQP', 'CBFController',
+           'ControllerFactory', 'ENTRY_POINT_GROUP', 'MPCController', 'MPC_CONTROLLERS', 'controller_names',
            'controller_needs_model', 'make_controller', 'register_controller', 'run_scenario',
            'unregister_controller']

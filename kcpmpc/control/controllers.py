@@ -29,7 +29,7 @@ from .cbf import CBFQP
 from ..planning import CarReference, car_reference_options, ReferenceGenerator, TargetOnlyReference
 from ..loop import RunResult, run
 from ..safety import EPS, AdaptiveConformal
-from .mpc import MPC, MPCSettings
+from .mpc import MPC, MPCSettings, task_settings
 from ..world import SystemPlant, Scenario, KinematicBicycle, System, Unicycle
 from ..core import (ControlStep, Controller, MarginController, Model, Observation, Plant, Reference, Status,
                     check_model_fits, entry_points, load_entry_point)
@@ -230,11 +230,13 @@ def make_controller(name: str, scenario: Scenario, model: Optional[Model] = None
 
 def _mpc_controller(name: str, scenario: Scenario, model: Model, delta: Union[float, np.ndarray],
                     settings: Optional[MPCSettings], reference_options: Optional[dict]) -> MPCController:
-    """The MPC and the reference of ``rg``, ``soft`` or ``nlp``. The reference generator of a
+    """The MPC and the reference of ``rg``, ``soft`` or ``nlp``, with the task's settings
+    (``task_settings``: the system's ``mpc_defaults`` and the scenario's ``mpc`` over
+    ``settings``). The reference generator of a
     system with a turning radius is ``CarReference`` (``car_reference_options``), planning round
     each moving obstacle's sweep over the MPC's horizon."""
     check_model_fits(model, scenario.system)
-    settings = dataclasses.replace(settings or MPCSettings(),
+    settings = dataclasses.replace(task_settings(scenario.system, scenario.mpc, settings),
                                    constraint="nonlinear" if name == "nlp" else "halfspace")
     mpc = MPC(model, scenario.system, scenario.obstacles, scenario.workspace,
               radius=scenario.agent_radius, delta=delta, settings=settings)

@@ -24,7 +24,7 @@ import shutil
 import subprocess
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
 
@@ -35,9 +35,9 @@ import scipy.sparse as sp
 from ..world import ObstacleSet, Slots, Workspace, check_slots, obstacle_kind
 from .problem import CONSTRAINT_FORMS, FORMULATIONS, SlotGroup, shared_problem
 from .qp import Status, make_qp_solver, qp_solver_names
-from ..core import QPBackend, check_is_fitted, check_number
+from ..core import MPC_OPTIONS, QPBackend, check_is_fitted, check_mpc_options, check_number
 
-__all__ = ["MPCSettings", "MPCStep", "MPC", "QPData", "Status", "CONSTRAINT_FORMS"]
+__all__ = ["MPCSettings", "task_settings", "MPCStep", "MPC", "QPData", "Status", "CONSTRAINT_FORMS"]
 
 log = logging.getLogger(__name__)
 _PARTS = ("parameters", "data", "update", "solve", "plan")
@@ -48,9 +48,16 @@ _SLACK_ACTIVE = 2e-3  # metres: a slack above this counts as "needed" (twice the
 class MPCSettings:
     """Settings of the MPC with their defaults; checked when set (acados style).
 
-    horizon: N steps. position_weight / terminal_weight: w_k on ||p_k - r_k||^2 (k < N, k = N).
-    input_weight: diagonal R (one per input, or one number for all). rate_weight: Rd on input
-    changes. slack_quadratic S, slack_linear rho (an exact penalty above the constraint
+    horizon: N steps. The cost is written on normalised quantities (the scaling of acados and
+    do-mpc), so the same weights suit a robot driven by body speeds, wheel speeds,
+    accelerations or a steering angle: positions in units of ``length_scale`` [m] and each input
+    in units of its half range h_i = (u_upper_i - u_lower_i) / 2 (the system's input bounds).
+    position_weight / terminal_weight: w_k on ||(p_k - r_k) / length_scale||^2 (k < N, k = N).
+    input_weight: diagonal R on (u_k / h)^2 (one per input, or one number for all). rate_weight:
+    Rd on ((u_k - u_{k-1}) / h)^2 (the same). These, the horizon and ``length_scale`` are the
+    settings of ``kcpmpc.core.validation.MPC_OPTIONS`` that a scenario file (``"mpc"``), the
+    command line (``--mpc``) and a system (``System.mpc_defaults``) set (``task_settings``).
+    slack_quadratic S, slack_linear rho (an exact penalty above the constraint
     multipliers, so slacks stay zero whenever the tightened problem is feasible), slack_max eps_max.
     constraint: ``halfspace`` (QP) or ``nonlinear`` (NLP, IPOPT).
     solver: the QP back-end: a registered name (``kcpmpc.control.qp.qp_solver_names()``: ``osqp``,
@@ -87,7 +94,8 @@ class MPCSettings:
     position_weight: float = 10.0
     terminal_weight: float = 50.0
     input_weight: object = 0.05
-    rate_weight: float = 0.5
+    rate_weight: object = 0.5
+    length_scale: float = 1.0
     slack_quadratic: float = 1e4
     slack_linear: float = 1e3
     slack_max: float = 0.5
@@ -104,13 +112,9 @@ class MPCSettings:
     ipopt: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        check_number("horizon", self.horizon, integer=True, at_least=1)
-        for f in ("position_weight", "terminal_weight", "rate_weight", "slack_quadratic",
-                  "slack_linear", "slack_max", "standstill", "standstill_probe"):
+        check_mpc_options("", {k: getattr(self, k) for k in MPC_OPTIONS})
+        for f in ("slack_quadratic", "slack_linear", "slack_max", "standstill", "standstill_probe"):
             check_number(f, getattr(self, f), at_least=0)
-        w = np.atleast_1d(np.asarray(self.input_weight, dtype=float))
-        if not np.all(np.isfinite(w)) or np.any(w < 0):
-            raise ValueError(f"input_weight must be finite and >= 0, got {self.input_weight!r}")
         n = self.standstill_iterations
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
             raise ValueError(f"standstill_iterations must be an integer >= 0, got {n!r}")
@@ -126,6 +130,18 @@ class MPCSettings:
             raise ValueError(f"solver_options must be a dict, got {self.solver_options!r}")
         if self.formulation is not None and self.formulation not in FORMULATIONS:
             raise ValueError(f"formulation must be one of {FORMULATIONS}, got {self.formulation!r}")
+
+
+def task_settings(system, options: Optional[dict] = None,
+                  base: Optional[MPCSettings] = None) -> MPCSettings:
+    """The MPC settings of a task: ``base`` (default ``MPCSettings()``) with the system's
+    declared defaults (``System.mpc_defaults``) and then ``options`` (a scenario's ``"mpc"``
+    object, with the command line's ``--mpc`` merged in) applied on top, each checked by
+    ``check_mpc_options``."""
+    chosen = {**check_mpc_options(f"system {system.name!r} mpc_defaults",
+                                  dict(getattr(system, "mpc_defaults", {}))),
+              **check_mpc_options("mpc", dict(options or {}))}
+    return replace(base or MPCSettings(), **chosen)
 
 
 @dataclass
@@ -324,6 +340,11 @@ class MPC:
             raise ValueError(f"radius must be a finite number >= 0, got {radius!r}")
         self.model, self.system = model, system
         self.settings = s = settings or MPCSettings()
+        for key in ("input_weight", "rate_weight"):
+            n = np.size(getattr(s, key))
+            if n not in (1, model.n_u_):
+                raise ValueError(f"{key}: needs one number or one per input ({model.n_u_} for "
+                                 f"{system.name}), got {n}")
         self.obstacles = list(obstacles)
         self.obstacle_set = ObstacleSet(self.obstacles)
         self.workspace = workspace

@@ -1,11 +1,15 @@
 """The MPC problem of the paper (eq. 6 with the softened constraints 7-8), written once in CasADi.
 
-    min  sum_k w_k ||C_p z_k - r_k||^2 + ||u_k||_R^2 + ||u_k - u_{k-1}||_Rd^2
+    min  sum_k w_k ||(C_p z_k - r_k) / L||^2 + ||u_k / h||_R^2 + ||(u_k - u_{k-1}) / h||_Rd^2
          + S (eps_s^2 + sum_k eps_k^2) + rho (eps_s + sum_k eps_k)
     s.t. z_{k+1} = A_k z_k + B_k u_k + d_k          (the lifted model, linearised along the
                                                      previous plan: exact for a linear lift)
          h_j(C_p z_k) + eps_s + eps_k >= Delta_k     (every obstacle j and the workspace)
          u_min <= u_k <= u_max,  eps >= 0,  eps_s + eps_k <= eps_max
+
+on normalised quantities: positions in units of the length scale L (``MPCSettings.length_scale``),
+each input in units of its half range h = (u_max - u_min) / 2 (the scaling of acados and do-mpc),
+so one set of weights suits body speeds, wheel speeds, accelerations and steering angles alike.
 
 The QP and the NLP are this one problem; they differ only in the safety function h:
 
@@ -51,7 +55,7 @@ CONSTRAINT_FORMS = ("halfspace", "nonlinear")
 FORMULATIONS = ("condensed", "sparse")
 #: the settings that enter the problem's expressions (the rest choose back-ends and behaviour)
 PROBLEM_SETTINGS = ("horizon", "position_weight", "terminal_weight", "input_weight", "rate_weight",
-                    "slack_quadratic", "slack_linear", "slack_max")
+                    "length_scale", "slack_quadratic", "slack_linear", "slack_max")
 #: problems kept by ``shared_problem`` per process (least recently used dropped first)
 SHARED_PROBLEMS = 16
 _SHARED: "OrderedDict[str, MPCProblem]" = OrderedDict()
@@ -179,8 +183,11 @@ class MPCProblem:
         # then given the positions of the lifted model's rollout
         P = ca.SX.sym("pos", 2, N)
         Pbar = ca.SX.sym("pbar", 2, N)
-        res, safe = self._positions_cost_safety(P, Pbar, U, eps_s, eps, ref, u_prev, delta, groups,
-                                                 workspace, radius, settings, constraint)
+        # the inputs in units of their half ranges (the cost's normalisation)
+        unit = ca.DM(2.0 / (np.asarray(system.u_upper, float) - np.asarray(system.u_lower, float)))
+        res, safe = self._positions_cost_safety(P, Pbar, ca.mtimes(ca.diag(unit), U), eps_s, eps,
+                                                 ref, unit * u_prev, delta, groups, workspace,
+                                                 radius, settings, constraint)
         self._P_sym, self._Pbar_sym, self._res_sym, self._safe_sym = P, Pbar, res, safe
         dyn, pos = [], []
         z_prev = z0
@@ -219,15 +226,18 @@ class MPCProblem:
                                radius, settings, constraint):
         """The weighted residuals of the cost (J = ||res||^2 + lin'w) and the safety rows
         h + eps_s + eps_k - Delta_k (>= 0), in the positions P = [p_1 .. p_N] and the shifted
-        plan's Pbar (the half-spaces' expansion points); ``groups``: (slot group, its parameters
-        (n, count), its translations (2 count, N)) symbols."""
-        s, N = settings, P.shape[1]
-        R = np.broadcast_to(np.asarray(s.input_weight, dtype=float), (U.shape[0],))
+        plan's Pbar (the half-spaces' expansion points); ``U`` and ``u_prev`` are the inputs in
+        units of their half ranges, the positions are divided by the length scale here;
+        ``groups``: (slot group, its parameters (n, count), its translations (2 count, N))
+        symbols."""
+        s, N, m = settings, P.shape[1], U.shape[0]
+        R = np.broadcast_to(np.asarray(s.input_weight, dtype=float), (m,))
+        Rd = np.broadcast_to(np.asarray(s.rate_weight, dtype=float), (m,))
         res = []
         for k in range(N):
             wk = s.terminal_weight if k == N - 1 else s.position_weight
-            res += [np.sqrt(wk) * (P[:, k] - ref[:, k]), np.sqrt(R) * U[:, k],
-                    np.sqrt(s.rate_weight) * (U[:, k] - (u_prev if k == 0 else U[:, k - 1]))]
+            res += [np.sqrt(wk) / s.length_scale * (P[:, k] - ref[:, k]), np.sqrt(R) * U[:, k],
+                    np.sqrt(Rd) * (U[:, k] - (u_prev if k == 0 else U[:, k - 1]))]
         res.append(np.sqrt(s.slack_quadratic) * ca.vertcat(eps_s, eps))
 
         # the safety function: exact (nonlinear) or its expansion at the shifted plan (half-space);

@@ -8,6 +8,7 @@ in the spirit of scikit-learn's ``check_scalar`` / ``check_array`` / ``check_is_
 """
 from __future__ import annotations
 
+import difflib
 import json
 import math
 import numbers
@@ -17,7 +18,8 @@ import numpy as np
 from sklearn.exceptions import NotFittedError
 
 __all__ = ["show", "is_number", "check_number", "check_choice", "check_array", "check_vector",
-           "check_point", "check_points", "check_is_fitted", "check_model_fits", "NotFittedError"]
+           "check_point", "check_points", "check_is_fitted", "check_model_fits", "NotFittedError",
+           "MPC_OPTIONS", "check_mpc_options", "did_you_mean"]
 
 _SHOW_CHARS = 60
 
@@ -191,3 +193,47 @@ def check_model_fits(model: Any, system: Any, source: str = "the model") -> None
     if (model.n_x_, model.n_u_) != (system.n_x, system.n_u):
         raise ValueError(f"{source}: a model of {model.n_x_} states and {model.n_u_} inputs, the "
                          f"system {system.name} has {system.n_x} and {system.n_u}")
+
+
+def did_you_mean(key: Any, known: Sequence[str]) -> str:
+    """`` (did you mean 'x'?)`` for the closest of ``known`` to ``key`` (difflib), else ``""``."""
+    close = difflib.get_close_matches(str(key), list(known), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+#: the MPC settings a scenario file (``"mpc"``), the command line (``--mpc``) and a system
+#: (``System.mpc_defaults``) may set, with what each must be: the horizon an integer >= 1,
+#: ``length_scale`` (metres) a number > 0, the weights numbers >= 0 (``input_weight`` and
+#: ``rate_weight`` also one per input)
+MPC_OPTIONS = ("horizon", "position_weight", "terminal_weight", "input_weight", "rate_weight",
+               "length_scale")
+_PER_INPUT = ("input_weight", "rate_weight")
+
+
+def _mpc_option(name: str, key: str, value: Any) -> Any:
+    if key == "horizon":
+        return check_number(name, value, integer=True, at_least=1)
+    if key == "length_scale":
+        return check_number(name, value, greater_than=0)
+    if key in _PER_INPUT and isinstance(value, (list, tuple, np.ndarray)):
+        values = np.asarray(value).ravel().tolist() if isinstance(value, np.ndarray) else list(value)
+        if not values:
+            raise ValueError(f"{name}: must be a number >= 0 or one per input, got {show(value)}")
+        return [check_number(f"{name}[{i}]", v, at_least=0) for i, v in enumerate(values)]
+    return check_number(name, value, at_least=0)
+
+
+def check_mpc_options(name: str, options: Any) -> dict:
+    """The MPC settings of ``MPC_OPTIONS`` in ``options`` (a dict), each checked (``"<name>.<key>:
+    must be ..."``; an unknown key names the known ones, with a did-you-mean), as a new dict.
+    ``name`` "" gives messages that start with the key."""
+    where = f"{name}." if name else ""
+    if not isinstance(options, dict):
+        raise ValueError(f"{name or 'mpc'}: must be an object of MPC settings, got {show(options)}")
+    out = {}
+    for key, value in options.items():
+        if key not in MPC_OPTIONS:
+            raise ValueError(f"{where}{key}: unknown MPC setting{did_you_mean(key, MPC_OPTIONS)}; "
+                             f"known: {', '.join(MPC_OPTIONS)}")
+        out[key] = _mpc_option(f"{where}{key}", key, value)
+    return out

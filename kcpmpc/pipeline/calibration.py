@@ -20,7 +20,7 @@ from sklearn.base import clone
 from .. import __version__
 from .cache import cached_model, code_fingerprint, model_key, system_fingerprint
 from ..safety.conformal import PAC_DELTA, ConformalCalibrator, HorizonCalibrator
-from ..control import run_scenario, MPCSettings
+from ..control import run_scenario, MPCSettings, task_settings
 from ..models import Trajectories, collect_random, LIFT_NAMES, fit_model
 from ..world import ObstacleSet, Slots, merge_slots, System
 from ..core import parallel_map, Plant
@@ -55,6 +55,7 @@ def training_scenarios(like: Scenario, n: int, seed: int) -> List[Scenario]:
         s = random_scenario(rng, system=like.system.name, dt=like.dt, disturbance=dist, workspace=box,
                             agent_radius=like.agent_radius)
         s.system = like.system  # same parameters and input bounds as the task
+        s.mpc = dict(like.mpc)  # and the same MPC settings
         s.max_steps = CALIBRATION_STEPS
         out.append(s)
     return out
@@ -235,7 +236,7 @@ def calibration_task(like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
             "workspace": like.workspace.to_dict() if like.workspace is not None else None,
             "n_scenarios": n_scenarios, "seed": seed, "controller": controller, "delta": delta,
             "max_steps": max_steps, "horizon": horizon,
-            "settings": repr(MPCSettings()) + repr(ReferenceGenerator()),
+            "settings": repr(task_settings(like.system, like.mpc)) + repr(ReferenceGenerator()),
             "version": __version__, "code": code_fingerprint()}
 
 

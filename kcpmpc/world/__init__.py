@@ -4,21 +4,21 @@ Modules: systems, obstacles, scenario, plant.
 """
 from .systems import (ENTRY_POINT_GROUP, KinematicBicycle, System, Unicycle, UnknownDynamicsError, layout_mismatch,
                       make_system, register_system, steering_radius, system_class, system_from_description,
-                      system_names)
+                      system_names, system_parameters)
 from .obstacles import (Circle, INERT_AT, KindGroup, OBSTACLE_ENTRY_POINTS, Obstacle, ObstacleKind, ObstacleSet,
                         Polygon, Slots, Wall, Workspace, check_slots, is_registered, merge_slots,
                         min_signed_distance, obstacle_from_dict, obstacle_kind, obstacle_kind_names,
                         register_obstacle_kind, travel, unregister_obstacle_kind)
 from .scenario import (DENSE_LAYOUTS, Disturbance, Scenario, ScenarioError, dense_scenario, example_path,
-                       list_examples, load_scenario, parse_scenario, random_scenario)
+                       list_examples, load_scenario, parse_scenario, random_scenario, with_system)
 from .plant import (SystemPlant, snapshot)
 
 __all__ = ['ENTRY_POINT_GROUP', 'KinematicBicycle', 'System', 'Unicycle', 'UnknownDynamicsError',
            'layout_mismatch', 'make_system', 'register_system', 'steering_radius', 'system_class',
-           'system_from_description', 'system_names', 'Circle', 'INERT_AT', 'KindGroup',
+           'system_from_description', 'system_names', 'system_parameters', 'Circle', 'INERT_AT', 'KindGroup',
            'OBSTACLE_ENTRY_POINTS', 'Obstacle', 'ObstacleKind', 'ObstacleSet', 'Polygon', 'Slots', 'Wall',
            'Workspace', 'check_slots', 'is_registered', 'merge_slots', 'min_signed_distance',
            'obstacle_from_dict', 'obstacle_kind', 'obstacle_kind_names', 'register_obstacle_kind', 'travel',
            'unregister_obstacle_kind', 'DENSE_LAYOUTS', 'Disturbance', 'Scenario', 'ScenarioError',
            'dense_scenario', 'example_path', 'list_examples', 'load_scenario', 'parse_scenario',
-           'random_scenario', 'SystemPlant', 'snapshot']
+           'random_scenario', 'with_system', 'SystemPlant', 'snapshot']

@@ -28,15 +28,15 @@ import numpy as np
 from kcpmpc.core.jsonsafe import loads, value_depth
 from kcpmpc.world.obstacles import Obstacle, ObstacleSet, Workspace, obstacle_from_dict
 from kcpmpc.world.systems import System, make_system, system_class, system_names
-from kcpmpc.core.validation import check_number, check_points, check_vector, show
+from kcpmpc.core.validation import check_mpc_options, check_number, check_points, check_vector, show
 
-__all__ = ["Scenario", "Disturbance", "ScenarioError", "parse_scenario", "load_scenario",
+__all__ = ["Scenario", "Disturbance", "ScenarioError", "parse_scenario", "load_scenario", "with_system",
            "example_path", "list_examples", "random_scenario", "dense_scenario", "DENSE_LAYOUTS"]
 
 EXAMPLES_DIR = Path(__file__).resolve().parents[1] / "examples"
 
 _TOP_KEYS = ("name", "system", "start", "targets", "tolerance", "max_steps", "agent_radius",
-             "input_bounds", "workspace", "disturbance", "obstacles")
+             "input_bounds", "workspace", "disturbance", "obstacles", "mpc")
 _REQUIRED = ("system", "start", "targets")
 
 # limits, each refused with one line before any other work (docs/scenario-format.md, "Limits")
@@ -77,6 +77,8 @@ class Scenario:
     """One navigation task (scenario format): system, start state, ordered targets, obstacles.
 
     ``system`` is built from ``system_spec`` with ``input_bounds`` applied as its u_lower/u_upper.
+    ``mpc``: the MPC settings the task sets (``kcpmpc.core.validation.MPC_OPTIONS``: horizon,
+    weights, length scale), over the system's ``mpc_defaults``.
     Two scenarios are equal when they write the same ``to_dict()``.
     """
 
@@ -93,6 +95,7 @@ class Scenario:
     disturbance: Disturbance | None = None
     obstacles: List[Obstacle] = field(default_factory=list)
     source: str | None = None
+    mpc: dict = field(default_factory=dict)
 
     def __post_init__(self):
         if self.disturbance is None:
@@ -124,6 +127,8 @@ class Scenario:
         if self.disturbance is not None and self.disturbance.active:
             out["disturbance"] = self.disturbance.to_dict()
         out["obstacles"] = [ob.to_dict() for ob in self.obstacles]
+        if self.mpc:
+            out["mpc"] = dict(self.mpc)
         return out
 
     def __eq__(self, other) -> bool:
@@ -318,10 +323,62 @@ def _parse(data, source) -> Scenario:
         raise ScenarioError(f"start: position {position.tolist()} is outside the workspace "
                             f"(with agent_radius {agent_radius:g})")
 
+    mpc = _check(check_mpc_options, "mpc", data.get("mpc", {}))
     return Scenario(name=name, system=system, system_spec=spec, start=start, targets=targets,
                     tolerance=tolerance, max_steps=int(max_steps), agent_radius=agent_radius,
                     input_bounds=input_bounds, workspace=workspace, disturbance=disturbance,
-                    obstacles=obstacles, source=source)
+                    obstacles=obstacles, source=source, mpc=mpc)
+
+
+def with_system(scenario: Scenario, name: str, **params) -> Tuple[Scenario, List[str]]:
+    """The task of ``scenario`` for another robot, the system ``name`` built with ``params``,
+    and notes on what could not be carried over (one line each).
+
+    The start is mapped onto the new robot's state: its position (``position_indices``) and
+    heading (``heading_index``, else its first angle) are the old start's position and heading
+    (0 when the old robot has none); every other state starts at rest (0). The disturbance keeps
+    the position's and heading's process noise; other states and the inputs get none. The
+    scenario's input bounds belong to the old robot and are dropped (the new one's own bounds
+    apply; ``u_lower`` / ``u_upper`` in ``params`` become the new input bounds). Targets,
+    obstacles, workspace, radius, limits and ``mpc`` settings are kept; the control period is
+    the scenario's unless ``params`` give ``dt``. The result is checked as a scenario file is
+    (``parse_scenario``)."""
+    old, notes = scenario.system, []
+    params = {"dt": old.dt, **params}  # the task's control period unless given
+    try:
+        new = make_system(name, **params)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
+
+    def heading(system: System):
+        if system.heading_index is not None:
+            return system.heading_index
+        return system.angle_indices[0] if system.angle_indices else None
+
+    start = np.zeros(new.n_x)
+    start[list(new.position_indices)] = scenario.start_position
+    h_old, h_new = heading(old), heading(new)
+    if h_new is not None and h_old is not None:
+        start[h_new] = scenario.start[h_old]
+    noise = scenario.disturbance
+    data = scenario.to_dict()
+    data.pop("input_bounds", None)
+    if scenario.input_bounds is not None:
+        notes.append(f"the scenario's input bounds for {old.name} are dropped; {new.name}'s own apply")
+    if noise is not None and noise.active:
+        process = np.zeros(new.n_x)
+        process[list(new.position_indices)] = noise.process_std[list(old.position_indices)]
+        if h_new is not None and h_old is not None:
+            process[h_new] = noise.process_std[h_old]
+        data["disturbance"] = {"process_std": process.tolist(), "input_std": [0.0] * new.n_u}
+        if np.any(noise.input_std > 0):
+            notes.append(f"the scenario's input noise on {old.name}'s inputs is dropped")
+    bounds = ("u_lower", "u_upper")
+    data["system"] = {"name": name, **{k: v for k, v in params.items() if k not in bounds}}
+    if any(k in params for k in bounds):  # given as parameters: the scenario's input_bounds
+        data["input_bounds"] = {"lower": new.u_lower.tolist(), "upper": new.u_upper.tolist()}
+    data["start"] = start.tolist()
+    return parse_scenario(data, source=scenario.source), notes
 
 
 # -- files ----------------------------------------------------------------------------------------

@@ -45,10 +45,11 @@ from typing import Dict, List, Optional, Sequence, Tuple, Type
 import casadi as ca
 import numpy as np
 
-from ..core import check_number, code_digest, entry_point_label, entry_points, is_number, load_entry_point
+from ..core import (check_mpc_options, check_number, code_digest, did_you_mean, entry_point_label, entry_points,
+                    is_number, load_entry_point)
 
 __all__ = ["System", "Unicycle", "KinematicBicycle", "UnknownDynamicsError", "register_system",
-           "system_class", "make_system", "system_names", "system_from_description",
+           "system_class", "make_system", "system_names", "system_parameters", "system_from_description",
            "layout_mismatch", "steering_radius", "ENTRY_POINT_GROUP"]
 
 ENTRY_POINT_GROUP = "kcpmpc.systems"
@@ -91,6 +92,10 @@ def _check_layout(cls) -> None:
             raise ValueError(f"{where}: {attr} must be {size} state indices in 0..{n_x - 1}, got {idx!r}")
     if set(cls.position_indices) & set(cls.angle_indices):
         raise ValueError(f"{where}: a state component cannot be both a position and an angle")
+    try:
+        check_mpc_options("mpc_defaults", cls.mpc_defaults)
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
     if cls.heading_index is not None and cls.heading_index not in cls.angle_indices:
         raise ValueError(f"{where}: heading_index must be None or one of the angle_indices "
                          f"{tuple(cls.angle_indices)}, got {cls.heading_index!r}")
@@ -104,7 +109,9 @@ class System:
     ``angle_indices`` (components that wrap, lifted as cos/sin); ``heading_index`` (the angle
     that is the direction of travel, or None); ``default_u_lower`` / ``default_u_upper`` (input
     bounds); ``sample_lower`` / ``sample_upper`` (box of initial states for random excitation,
-    optional).
+    optional); ``mpc_defaults`` (the MPC settings that suit this robot, over kcpmpc's defaults:
+    the keys of ``kcpmpc.core.validation.MPC_OPTIONS``, e.g. ``{"length_scale": 2.0}`` for a
+    robot that works at the scale of metres; a scenario's ``"mpc"`` and ``--mpc`` override them).
 
     A robot that cannot turn in place says so through ``turning_radius`` (its minimum turning
     radius, 0 by default) and ``speed_range`` (its signed speed bounds); the closed loop then
@@ -121,6 +128,7 @@ class System:
     default_u_upper: Tuple[float, ...] = ()
     sample_lower: Optional[Tuple[float, ...]] = None
     sample_upper: Optional[Tuple[float, ...]] = None
+    mpc_defaults: Dict[str, object] = {}
 
     def __init__(self, dt: float = 0.1, u_lower: Sequence[float] | None = None,
                  u_upper: Sequence[float] | None = None):
@@ -378,9 +386,23 @@ def system_names() -> List[str]:
     return sorted(set(_REGISTRY) | {ep.name for ep in entry_points(ENTRY_POINT_GROUP)})
 
 
+def system_parameters(name: str) -> List[str]:
+    """The constructor parameters of the system ``name`` (what ``--param`` and a scenario's
+    ``system`` object may set), ``u_lower`` and ``u_upper`` included."""
+    return [p.name for p in inspect.signature(system_class(name)).parameters.values()
+            if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
+
+
 def make_system(name: str, **params) -> System:
-    """Build a system by name; unknown names or parameters raise ``ValueError``."""
+    """Build a system by name; an unknown name, or a parameter its constructor does not take
+    (named with a did-you-mean and the valid ones), raises ``ValueError``."""
     cls = system_class(name)
+    takes_any = any(p.kind is p.VAR_KEYWORD for p in inspect.signature(cls).parameters.values())
+    known = system_parameters(name)
+    for key in params:
+        if key not in known and not takes_any:
+            raise ValueError(f"{key}: unknown parameter of system {name!r}"
+                             f"{did_you_mean(key, known)}; valid: {', '.join(known)}")
     try:
         return cls(**params)
     except TypeError as exc:  # an unexpected keyword

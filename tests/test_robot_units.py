@@ -1,0 +1,168 @@
+"""A user's robot in its own units (issue 22): the MPC's settings from a scenario's ``"mpc"``, a
+system's ``mpc_defaults`` and ``--mpc``, one validation each; a scenario run with another robot
+(``with_system``, ``run --system``); ``--param`` errors naming the valid parameters; the
+``termination`` column; and a wheel-speed robot that reaches its goal on the default weights."""
+import json
+
+import numpy as np
+import pytest
+
+from kcpmpc.app.cli import main
+from kcpmpc.control import MPCSettings, run_scenario, task_settings
+from kcpmpc.core import TERMINATIONS
+from kcpmpc.models import collect_random, make_model
+from kcpmpc.world import (KinematicBicycle, ScenarioError, System, Unicycle, example_path,
+                          load_scenario, parse_scenario, register_system, with_system)
+
+
+class WheelDrive(System):
+    """A differential drive commanded by its wheel speeds in rad/s (5 cm wheels, 30 cm track)."""
+
+    name = "test_wheel_drive"
+    state_names = ("x", "y", "theta")
+    input_names = ("omega_left", "omega_right")
+    angle_indices = (2,)
+    default_u_lower = (-20.0, -20.0)
+    default_u_upper = (20.0, 20.0)
+    sample_lower = (-3.0, -3.0, -np.pi)
+    sample_upper = (3.0, 3.0, np.pi)
+
+    def __init__(self, dt=0.1, wheel_radius=0.05, u_lower=None, u_upper=None):
+        super().__init__(dt, u_lower, u_upper)
+        self.wheel_radius = wheel_radius
+
+    def dynamics(self, x, u, m):
+        v, w = self.wheel_radius * (u[1] + u[0]) / 2, self.wheel_radius * (u[1] - u[0]) / 0.3
+        return [x[0] + self.dt * v * m.cos(x[2]), x[1] + self.dt * v * m.sin(x[2]), x[2] + self.dt * w]
+
+
+class Point(System):
+    """A double integrator whose system declares a longer horizon."""
+
+    name = "test_point"
+    state_names = ("x", "y", "vx", "vy")
+    input_names = ("ax", "ay")
+    default_u_lower = (-1.0, -1.0)
+    default_u_upper = (1.0, 1.0)
+    mpc_defaults = {"horizon": 14, "length_scale": 2.0}
+
+    def dynamics(self, x, u, m):
+        return [x[0] + self.dt * x[2], x[1] + self.dt * x[3], x[2] + self.dt * u[0], x[3] + self.dt * u[1]]
+
+
+register_system(WheelDrive.name, WheelDrive, replace=True)
+register_system(Point.name, Point, replace=True)
+
+
+def scenario_dict(**more):
+    d = json.loads(example_path("single_obstacle").read_text())
+    d.update(more)
+    return d
+
+
+# -- the settings: scenario, system, command line ---------------------------------------------------
+def test_scenario_mpc_settings_are_checked_and_round_trip():
+    s = parse_scenario(scenario_dict(mpc={"horizon": 12, "input_weight": [0.1, 0.2]}))
+    assert s.mpc == {"horizon": 12, "input_weight": [0.1, 0.2]}
+    assert parse_scenario(s.to_dict()) == s
+    with pytest.raises(ScenarioError, match=r"^mpc\.horizn: unknown MPC setting \(did you mean 'horizon'\?\)"):
+        parse_scenario(scenario_dict(mpc={"horizn": 12}))
+    with pytest.raises(ScenarioError, match=r"^mpc\.rate_weight\[1\]: must be >= 0, got -1"):
+        parse_scenario(scenario_dict(mpc={"rate_weight": [0.1, -1]}))
+    with pytest.raises(ScenarioError, match=r"^mpc\.horizon: must be a positive integer, got 2.5"):
+        parse_scenario(scenario_dict(mpc={"horizon": 2.5}))
+
+
+def test_task_settings_layer_system_defaults_under_the_scenario():
+    base = MPCSettings(horizon=8, rate_weight=0.9, solver="osqp")
+    s = task_settings(Point(), {"length_scale": 0.5}, base)
+    assert (s.horizon, s.length_scale, s.rate_weight, s.solver) == (14, 0.5, 0.9, "osqp")
+    assert task_settings(Unicycle()) == MPCSettings()
+
+
+def test_a_system_with_bad_mpc_defaults_is_refused_at_registration():
+    bad = type("BadDefaults", (Point,), {"name": "test_bad", "mpc_defaults": {"horizon": 0}})
+    with pytest.raises(ValueError, match=r"system class BadDefaults: mpc_defaults\.horizon: must be a "
+                                         r"positive integer"):
+        register_system("test_bad", bad)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("horizon=0", "argument --mpc: horizon: must be a positive integer, got 0"),
+    ("horizn=3", "argument --mpc: horizn: unknown MPC setting (did you mean 'horizon'?)"),
+    ("input_weight=[0.1,x]", "argument --mpc: input_weight: must be a number or a list of numbers"),
+    ("weights", "argument --mpc: expected KEY=VALUE[,KEY=VALUE...], got 'weights'"),
+])
+def test_cli_mpc_errors_are_one_line_before_any_work(capsys, text, message):
+    assert main(["run", "single_obstacle", "--mpc", text]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("kcpmpc: error: " + message) and err.count("\n") == 1
+
+
+# -- another robot on the task ----------------------------------------------------------------
+def test_with_system_maps_the_start_pose_and_keeps_the_task():
+    task = load_scenario(example_path("single_obstacle"))
+    car, notes = with_system(task, "bicycle", wheelbase=0.4)
+    assert isinstance(car.system, KinematicBicycle) and car.system.wheelbase == 0.4
+    np.testing.assert_array_equal(car.start, [*task.start, 0.0])  # position, heading, at rest
+    point, _ = with_system(task, Point.name)
+    np.testing.assert_array_equal(point.start, [*task.start[:2], 0.0, 0.0])
+    assert point.obstacles[0].to_dict() == task.obstacles[0].to_dict()
+    assert np.array_equal(point.targets, task.targets) and notes == []
+    slow = load_scenario(example_path("dt_005"))
+    assert with_system(slow, WheelDrive.name)[0].dt == 0.05  # the task's control period
+
+
+def test_with_system_keeps_the_position_and_heading_noise_only():
+    task = parse_scenario(scenario_dict(disturbance={"process_std": [0.01, 0.02, 0.03],
+                                                     "input_std": [0.1, 0.0]},
+                                        input_bounds={"lower": [-0.5, -1], "upper": [0.5, 1]}))
+    car, notes = with_system(task, "bicycle")
+    np.testing.assert_array_equal(car.disturbance.process_std, [0.01, 0.02, 0.03, 0.0])
+    np.testing.assert_array_equal(car.disturbance.input_std, [0.0, 0.0])
+    np.testing.assert_array_equal(car.system.u_upper, KinematicBicycle().u_upper)
+    assert len(notes) == 2 and "input bounds" in notes[0] and "input noise" in notes[1]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--system", "bicycle", "--param", "wheelbse=0.4"],
+     "--system bicycle: wheelbse: unknown parameter of system 'bicycle' (did you mean 'wheelbase'?); "
+     "valid: dt, wheelbase, max_speed, max_reverse, u_lower, u_upper"),
+    (["--param", "wheelbase=0.4"], "--param needs --system"),
+    (["--system", "bicycle", "--param", "wheelbase=-1"], "--system bicycle: wheelbase: must be > 0"),
+])
+def test_cli_system_and_param_errors(capsys, argv, message):
+    assert main(["run", "single_obstacle", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("kcpmpc: error: " + message) and err.count("\n") == 1
+
+
+def test_cli_table_has_a_termination_column(capsys, tmp_path):
+    out = tmp_path / "run.json"
+    assert main(["run", "single_obstacle", "--controller", "cbf", "--out", str(out)]) == 0
+    head, row = capsys.readouterr().out.splitlines()[-2:]
+    cells = dict(zip(head.split(), row.split()))
+    result = json.loads(out.read_text())
+    assert cells["termination"] == result["termination"] in TERMINATIONS
+    assert cells["reached"] == str(result["reached_all"])
+
+
+# -- a wheel-speed robot on the default weights ---------------------------------------------------
+def raw_unit_settings(system: System) -> MPCSettings:
+    """The default weights as they were before the normalisation: on the raw inputs [(rad/s)^2]."""
+    half = (system.u_upper - system.u_lower) / 2
+    d = MPCSettings()
+    return MPCSettings(input_weight=(d.input_weight * half ** 2).tolist(),
+                       rate_weight=(d.rate_weight * half ** 2).tolist())
+
+
+def test_a_wheel_speed_robot_reaches_the_goal_on_the_default_weights():
+    """The cost in the robot's units: on the default (normalised) weights the wheel-speed drive
+    reaches single_obstacle's target; the same weights on raw rad/s (the old cost) stall it."""
+    task, _ = with_system(load_scenario(example_path("single_obstacle")), WheelDrive.name)
+    model = make_model("bilinear", task.system, 11).fit_trajectories(collect_random(task.system, 100, 50))
+    res = run_scenario(task, model, "rg", delta=0.02)
+    assert res.termination == "reached" and res.collision_steps == 0
+    raw = run_scenario(task, model, "rg", delta=0.02, settings=raw_unit_settings(task.system))
+    assert raw.termination != "reached"
+    assert res.steps < raw.steps
