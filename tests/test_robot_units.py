@@ -166,3 +166,19 @@ def test_a_wheel_speed_robot_reaches_the_goal_on_the_default_weights():
     raw = run_scenario(task, model, "rg", delta=0.02, settings=raw_unit_settings(task.system))
     assert raw.termination != "reached"
     assert res.steps < raw.steps
+
+
+def test_confidence_zero_runs_no_calibration(monkeypatch, capsys, tmp_path):
+    """At confidence 0 the margin is 0: the default model is trained, never calibrated."""
+    import kcpmpc.pipeline as pipeline
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a calibration ran at confidence 0")
+
+    for name in ("calibrate", "calibrate_deployed", "default_model"):
+        monkeypatch.setattr(pipeline, name, refuse)
+    out = tmp_path / "run.json"
+    assert main(["run", "single_obstacle", "--confidence", "0", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["delta"] == 0.0 and result["termination"] == "reached"
+    assert "no calibration" in capsys.readouterr().err

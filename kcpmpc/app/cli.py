@@ -307,23 +307,12 @@ def _set_guarantee(calibration, guarantee: dict) -> None:
             part.set_params(**guarantee)
 
 
-def _model_for(scenario, args, confidence=None):
-    """(model, calibration) from --model or the cached default model; with ``confidence`` also
-    calibrated at the margin it deploys (``calibrate_deployed``, stored with the calibration).
-
-    A model file must record the scenario's system (name, state layout, dt); its stored
-    calibration is reused when it was obtained from recorded data of that system or in closed
-    loop for this very task (``calibration_task``), else the model is calibrated now and the
-    calibration stored in the file for the next run."""
-    from ..models import load_model, save_model
-    from ..pipeline import calibrate, calibrate_deployed, Calibration, calibration_task, default_model
+def _model_file(scenario, args):
+    """(model, extra) of --model, checked to record the scenario's system (name, state layout,
+    dt); other parameters are noted."""
+    from ..models import load_model
     from ..world import layout_mismatch
 
-    guarantee = _guarantee(args)
-    if not args.model:
-        return default_model(scenario, lift=args.lift, seed=args.seed, cache=not args.no_cache,
-                             n_calibration=args.calibration_runs, confidence=confidence,
-                             jobs=getattr(args, "jobs", -1), **guarantee)
     model, extra = load_model(args.model)
     record = extra.get("system")
     if not isinstance(record, dict):
@@ -336,6 +325,37 @@ def _model_for(scenario, args, confidence=None):
     if record.get("params") != scenario.system.params():
         print(f"kcpmpc: note: the model was trained with {scenario.system.name} parameters "
               f"{record.get('params')}, the scenario has {scenario.system.params()}", file=sys.stderr)
+    return model, extra
+
+
+def _uncalibrated_model(scenario, args):
+    """The model of a run at confidence 0 (no margin): --model's, or the default model trained
+    without its calibration (``default_training``, seconds): no calibration runs."""
+    from ..pipeline import default_training
+
+    if args.model:
+        return _model_file(scenario, args)[0]
+    print("confidence 0: no margin, so no calibration; training the default model ...", file=sys.stderr)
+    return default_training(scenario, lift=args.lift, seed=args.seed, progress=False)[0]
+
+
+def _model_for(scenario, args, confidence=None):
+    """(model, calibration) from --model or the cached default model; with ``confidence`` also
+    calibrated at the margin it deploys (``calibrate_deployed``, stored with the calibration).
+
+    A model file must record the scenario's system (``_model_file``); its stored
+    calibration is reused when it was obtained from recorded data of that system or in closed
+    loop for this very task (``calibration_task``), else the model is calibrated now and the
+    calibration stored in the file for the next run."""
+    from ..models import save_model
+    from ..pipeline import calibrate, calibrate_deployed, Calibration, calibration_task, default_model
+
+    guarantee = _guarantee(args)
+    if not args.model:
+        return default_model(scenario, lift=args.lift, seed=args.seed, cache=not args.no_cache,
+                             n_calibration=args.calibration_runs, confidence=confidence,
+                             jobs=getattr(args, "jobs", -1), **guarantee)
+    model, extra = _model_file(scenario, args)
     task = json.loads(json.dumps(calibration_task(scenario, n_scenarios=args.calibration_runs)))
     calibration, changed = None, False
     if "calibration" in extra:
@@ -587,6 +607,10 @@ def cmd_run(args) -> int:
                              f"{args.controller} uses no model")
         return _finish_run(args, scenario, run_scenario(scenario, None, args.controller,
                                                         seed=args.seed, progress=True))
+    if args.confidence == 0 and args.aci is None and not args.horizon_wise:  # no margin: no calibration
+        return _finish_run(args, scenario, run_scenario(
+            scenario, _uncalibrated_model(scenario, args), args.controller, delta=0.0, confidence=0.0,
+            seed=args.seed, progress=True, settings=MPCSettings(compile=args.compile, **solver)))
     model, calibrator = _model_for(scenario, args, None if args.horizon_wise else args.confidence)
     delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
     online = None

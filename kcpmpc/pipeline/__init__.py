@@ -4,12 +4,12 @@ Modules: calibration, cache.
 """
 from .calibration import (CALIBRATION_STEPS, Calibration, DeployedCalibration, MARGIN_TOLERANCE, calibrate,
                           calibrate_deployed, calibrate_from_data, calibration_episode, calibration_task,
-                          calibrators, common_slots, default_model, episode_groups, horizon_errors, margin_for,
-                          training_scenarios)
+                          calibrators, common_slots, default_model, default_training, episode_groups,
+                          horizon_errors, margin_for, training_scenarios)
 from .cache import (cache_dir, cached_model, code_fingerprint, model_key, system_fingerprint)
 
 __all__ = ['CALIBRATION_STEPS', 'Calibration', 'DeployedCalibration', 'MARGIN_TOLERANCE', 'calibrate',
            'calibrate_deployed', 'calibrate_from_data', 'calibration_episode', 'calibration_task',
-           'calibrators', 'common_slots', 'default_model', 'episode_groups', 'horizon_errors', 'margin_for',
-           'training_scenarios', 'cache_dir', 'cached_model', 'code_fingerprint', 'model_key',
-           'system_fingerprint']
+           'calibrators', 'common_slots', 'default_model', 'default_training', 'episode_groups',
+           'horizon_errors', 'margin_for', 'training_scenarios', 'cache_dir', 'cached_model',
+           'code_fingerprint', 'model_key', 'system_fingerprint']

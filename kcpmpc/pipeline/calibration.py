@@ -30,7 +30,7 @@ from ..world.scenario import DEFAULT_BOX, Disturbance, Scenario, random_scenario
 __all__ = ["CALIBRATION_STEPS", "MARGIN_TOLERANCE", "Calibration", "DeployedCalibration",
            "calibrate", "calibrate_deployed", "calibrate_from_data", "calibration_episode",
            "calibration_task", "calibrators", "horizon_errors", "training_scenarios",
-           "default_model", "margin_for", "common_slots", "episode_groups"]
+           "default_model", "default_training", "margin_for", "common_slots", "episode_groups"]
 
 log = logging.getLogger(__name__)
 CALIBRATION_STEPS = 300   # the step limit of a calibration episode (and of its training task)
@@ -391,6 +391,22 @@ def _too_few_scores(part, confidence: float, horizon_wise: bool = False) -> str:
 
 
 # -- the default model, trained, calibrated and cached ---------------------------------------------
+def default_training(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: int = 0,
+                     n_episodes: int = 100, steps: int = 50, progress: bool = True,
+                     options: dict | None = None):
+    """The default model of ``default_model`` before its calibration: (model, record) fitted on
+    ``n_episodes`` random-excitation episodes of the task's system with its disturbance (seconds;
+    ``kcpmpc run --confidence 0`` deploys it with no margin and so needs no calibration)."""
+    system = like.system
+    noise = disturbance(like)
+    data = collect_random(system, n_episodes, steps, seed=seed,
+                          process_std=noise.process_std.tolist(), input_std=noise.input_std.tolist())
+    fit_options = {name: ({"progress": progress} if name.startswith("mlp") else {})
+                   | (options or {}).get(name, {}) for name in LIFT_NAMES}
+    model, report = fit_model(lift, system, data, dim, seed=seed, options=fit_options)
+    return model, {"system": system.describe(), "n_train": data.n_samples, "selection": report}
+
+
 def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: int = 0,
                   n_episodes: int = 100, steps: int = 50, n_calibration: int = 30,
                   cache: bool = True, progress: bool = True, options: dict | None = None,
@@ -425,17 +441,10 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
                     n_episodes, steps, system_code=system_code, options=options or {})
 
     def build():
-        system = like.system
-        noise = disturbance(like)
-        data = collect_random(system, n_episodes, steps, seed=seed,
-                              process_std=noise.process_std.tolist(), input_std=noise.input_std.tolist())
-        fit_options = {name: ({"progress": progress} if name.startswith("mlp") else {})
-                       | (options or {}).get(name, {}) for name in LIFT_NAMES}
-        model, report = fit_model(lift, system, data, dim, seed=seed, options=fit_options)
+        model, extra = default_training(like, lift, dim, seed, n_episodes, steps, progress, options)
         calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress,
                                jobs=jobs)
-        return model, calibrator, {"system": system.describe(), "n_train": data.n_samples,
-                                   "selection": report}
+        return model, calibrator, extra
 
     def deploy(model, calibration) -> bool:
         for part in (calibration.one_step, calibration.horizon):
