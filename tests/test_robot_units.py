@@ -182,3 +182,58 @@ def test_confidence_zero_runs_no_calibration(monkeypatch, capsys, tmp_path):
     result = json.loads(out.read_text())
     assert result["delta"] == 0.0 and result["termination"] == "reached"
     assert "no calibration" in capsys.readouterr().err
+
+
+# -- state limits ---------------------------------------------------------------------------
+class SpeedLimited(Point):
+    """The double integrator with a 1 m/s speed limit on each axis."""
+
+    name = "test_speed_limited"
+    mpc_defaults: dict = {}
+    state_limits = {"vx": (-1.0, 1.0), "vy": (-1.0, 1.0)}
+
+
+@pytest.fixture(scope="module")
+def point_model():
+    system = SpeedLimited()
+    return make_model("edmd", system, 6).fit_trajectories(
+        collect_random(system, 30, 30, state_lower=[-2, -2, -1, -1], state_upper=[2, 2, 1, 1]))
+
+
+@pytest.mark.parametrize("form", [dict(solver="daqp"), dict(solver="osqp", formulation="sparse"),
+                                  dict(constraint="nonlinear")])
+def test_planned_states_keep_a_binding_speed_limit(point_model, form):
+    """Heading for a far target at 0.95 m/s, the plan would speed up past 1 m/s; with the limit
+    its speeds (read off the planned positions: p_k+1 = p_k + dt v_k, exact for this linear
+    system) stay within it, and without the limit they do not."""
+    from kcpmpc.control import MPC
+
+    x0, target = np.array([0.0, 0.0, 0.95, 0.0]), np.array([3.0, 0.0])
+    settings = MPCSettings(standstill_iterations=0, **form)
+    speeds = {}
+    for name, system in (("limited", SpeedLimited()), ("free", Point())):
+        mpc = MPC(point_model, system, settings=settings)
+        step = mpc.step(x0, target)
+        assert step.status == "solved"
+        speeds[name] = np.abs(np.diff(step.plan[:, 0]) / system.dt)
+    assert speeds["free"].max() > 1.3  # the limit binds
+    assert speeds["limited"].max() <= 1.0 + 1e-4
+    assert speeds["limited"].max() >= 0.99  # and the plan drives at it
+
+
+def test_state_limits_name_the_state():
+    bad = type("Bad", (Point,), {"name": "test_bad_limits", "state_limits": {"speed": (0, 1)}})
+    with pytest.raises(ValueError, match=r"state_limits.speed: not a state of test_bad_limits; states: "
+                                         r"x, y, vx, vy"):
+        bad().state_bounds()
+    flipped = type("Flipped", (Point,), {"name": "test_flipped", "state_limits": {"vx": (1, -1)}})
+    with pytest.raises(ValueError, match=r"state_limits.vx: needs lower < upper"):
+        flipped().state_bounds()
+
+
+def test_random_excitation_starts_within_the_state_limits():
+    tight = type("Tight", (Point,), {"name": "test_tight", "state_limits": {"vx": (-0.2, 0.1)}})
+    data = collect_random(tight(), 20, 3, state_lower=[-1, -1, -1, -1], state_upper=[1, 1, 1, 1])
+    starts = np.array([x[0] for x in data.states])
+    assert starts[:, 2].min() >= -0.2 and starts[:, 2].max() <= 0.1
+    assert starts[:, 3].min() < -0.5  # the unlimited component keeps the box

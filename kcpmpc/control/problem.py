@@ -5,6 +5,7 @@
     s.t. z_{k+1} = A_k z_k + B_k u_k + d_k          (the lifted model, linearised along the
                                                      previous plan: exact for a linear lift)
          h_j(C_p z_k) + eps_s + eps_k >= Delta_k     (every obstacle j and the workspace)
+         x_min - eps_s - eps_k <= C_x z_k <= x_max + eps_s + eps_k   (declared state limits)
          u_min <= u_k <= u_max,  eps >= 0,  eps_s + eps_k <= eps_max
 
 on normalised quantities: positions in units of the length scale L (``MPCSettings.length_scale``),
@@ -176,18 +177,24 @@ class MPCProblem:
         zbar = ca.horzcat(z0, F.mapaccum(N)(z0, ubar))
         self.rollout = ca.Function("rollout", [x_meas, ubar], [zbar])
 
-        Cp = ca.DM(model.C_[list(system.position_indices)])
-        self._lin, self._lift, self._Cp = lin, fns["lift"], Cp
+        # the readout of the lifted state: the positions, then the states with limits
+        lo_x, hi_x = system.state_bounds()
+        limited = np.flatnonzero(np.isfinite(lo_x) | np.isfinite(hi_x))
+        nr = 2 + len(limited)
+        Cp = ca.DM(np.asarray(model.C_)[list(system.position_indices) + limited.tolist()])
+        self._lin, self._lift, self._Cp, self.n_read = lin, fns["lift"], Cp, nr
         # the plan's positions [p_1 .. p_N] and the shifted plan's [pbar_1 .. pbar_N] as symbols:
         # the cost and the safety rows are written once in them (``_positions_cost_safety``),
         # then given the positions of the lifted model's rollout
-        P = ca.SX.sym("pos", 2, N)
-        Pbar = ca.SX.sym("pbar", 2, N)
+        P = ca.SX.sym("pos", nr, N)
+        Pbar = ca.SX.sym("pbar", nr, N)
         # the inputs in units of their half ranges (the cost's normalisation)
         unit = ca.DM(2.0 / (np.asarray(system.u_upper, float) - np.asarray(system.u_lower, float)))
-        res, safe = self._positions_cost_safety(P, Pbar, ca.mtimes(ca.diag(unit), U), eps_s, eps,
-                                                 ref, unit * u_prev, delta, groups, workspace,
-                                                 radius, settings, constraint)
+        res, safe = self._positions_cost_safety(P[:2, :], Pbar[:2, :], ca.mtimes(ca.diag(unit), U),
+                                                 eps_s, eps, ref, unit * u_prev, delta, groups,
+                                                 workspace, radius, settings, constraint)
+        safe = ca.vertcat(safe, self._state_limit_rows(P[2:, :], eps_s, eps, lo_x[limited],
+                                                       hi_x[limited]))
         self._P_sym, self._Pbar_sym, self._res_sym, self._safe_sym = P, Pbar, res, safe
         dyn, pos = [], []
         z_prev = z0
@@ -213,7 +220,7 @@ class MPCProblem:
         self.n_w = int(w.numel())
         self.n_theta = int(self.theta.numel())
         self.slack_max = s.slack_max
-        self.positions = ca.vec(positions)  # [p_1; ...; p_N]
+        self.positions = ca.vec(positions[:2, :])  # [p_1; ...; p_N]
         self.plan = ca.Function("plan", [w, self.theta], [self.positions])
         nz = Z.numel()
         self.lbw = np.concatenate([np.tile(system.u_lower, N), np.full(nz, -np.inf), np.zeros(1 + N)])
@@ -265,6 +272,22 @@ class MPCProblem:
                 hk.append(ca.mtimes(ca.DM(Aw), pk) + ca.DM(cw))
             safety.append((ca.vertcat(*hk) if hk else ca.SX(0, 1)) + eps_s + eps[k] - delta[k])
         return ca.vertcat(*res), ca.vertcat(*safety)
+
+    @staticmethod
+    def _state_limit_rows(X, eps_s, eps, lower, upper):
+        """The soft state limits on the predicted states X = [x_1 .. x_N] (the limited
+        components, C z_k, linear in the lifted states: the same rows in the QP and the NLP):
+        upper_i - x_ik + eps_s + eps_k >= 0 and x_ik - lower_i + eps_s + eps_k >= 0 for each
+        finite bound, softened by the obstacles' slacks (their exact L1 penalty keeps them zero
+        whenever the limits can be kept; a slack is then in the state's units)."""
+        rows = []
+        for k in range(X.shape[1]):
+            for i in range(X.shape[0]):
+                if np.isfinite(upper[i]):
+                    rows.append(upper[i] - X[i, k] + eps_s + eps[k])
+                if np.isfinite(lower[i]):
+                    rows.append(X[i, k] - lower[i] + eps_s + eps[k])
+        return ca.vertcat(*rows) if rows else ca.SX(0, 1)
 
     def qp_data(self) -> QPStructure:
         """The QP's sparse data from the expressions (exact: the problem is quadratic in w with
@@ -337,10 +360,11 @@ class MPCProblem:
         theta = ca.MX.sym("theta", self.n_theta)
         x, ubar = theta[:nx], ca.reshape(theta[nx:nx + m * N], m, N)
         Zbar, A_all, B_all = self._lin.mapaccum(N)(self._lift(x), ubar)  # z_1..z_N, A_k, B_k
-        R, Bp = ca.SX.sym("R", 2, p), self._lin.sparsity_out(2)
+        nr = self.n_read
+        R, Bp = ca.SX.sym("R", nr, p), self._lin.sparsity_out(2)
         A_s, B_s = ca.SX.sym("A", self._lin.sparsity_out(1)), ca.SX.sym("B", Bp)
         back = ca.Function("qp_back", [R, A_s, B_s], [ca.mtimes(R, B_s), ca.mtimes(R, A_s)])
-        blocks = [[ca.MX(2, m) for _ in range(N)] for _ in range(N)]
+        blocks = [[ca.MX(nr, m) for _ in range(N)] for _ in range(N)]
         for k in range(N):
             Rk = ca.MX(self._Cp)
             for j in range(k, -1, -1):
@@ -349,7 +373,7 @@ class MPCProblem:
         condense = ca.Function("qp_condense", [theta], [GU, Zbar], ["theta"], ["G_U", "zbar"])
 
         th, Gs, Zs = ca.SX.sym("theta", self.n_theta), ca.SX.sym("G_U", GU.sparsity()), ca.SX.sym("zbar", Zbar.shape)
-        G = ca.horzcat(Gs, ca.SX(2 * N, n - m * N))
+        G = ca.horzcat(Gs, ca.SX(nr * N, n - m * N))
         pbar = ca.vec(ca.mtimes(self._Cp, Zs))
         g = pbar - ca.mtimes(Gs, th[nx:nx + m * N])
         Js_P, s0, r0 = local(th, pbar)
@@ -359,7 +383,9 @@ class MPCProblem:
         rest = ca.evalf(ca.jacobian(ca.vertcat(self.g_slack, w[bounded.tolist()]), w))
         A = ca.vertcat(ca.mtimes(Js_P, G) + Js_w, rest)
         minus_g0 = ca.vertcat(-(ca.mtimes(Js_P, g) + s0), ca.DM.zeros(rest.shape[0]))
-        assemble = ca.Function("qp_assemble", [th, Gs, Zs], [q, A, minus_g0, P, ca.densify(G), g],
+        plan = [k * nr + j for k in range(N) for j in (0, 1)]  # the positions among the readout
+        assemble = ca.Function("qp_assemble", [th, Gs, Zs],
+                               [q, A, minus_g0, P, ca.densify(G[plan, :]), g[plan]],
                                ["theta", "G_U", "zbar"], ["q", "A", "minus_g0", "P", "G", "g"])
         # P varies when it depends on theta or zbar, or on G and G on theta (not: a linear model)
         varies = ca.depends_on(P, ca.vertcat(th, ca.vec(Zs))) or (
@@ -397,7 +423,7 @@ def _fingerprint(model, system, slots, workspace, radius, settings, constraint, 
     for part in parts:
         h.update(part.encode())
     arrays = [np.asarray(model.C_, float)[list(system.position_indices)], np.asarray(system.u_lower, float),
-              np.asarray(system.u_upper, float)]
+              np.asarray(system.u_upper, float), *system.state_bounds(), np.asarray(model.C_, float)]
     arrays += list(workspace.halfspaces(radius)) if workspace is not None else []
     arrays += [np.asarray(getattr(settings, k), float) for k in PROBLEM_SETTINGS]
     for a in arrays:

@@ -333,7 +333,8 @@ def collect_random(system: System, n_episodes: int = 100, steps: int = 50, seed:
                    process_std: Sequence[float] | None = None,
                    input_std: Sequence[float] | None = None,
                    plant: Optional[Plant] = None) -> Trajectories:
-    """Random excitation: initial states uniform in a box (default the system's sample box),
+    """Random excitation: initial states uniform in a box (default the system's sample box,
+    clipped to its declared ``state_limits``),
     ``RandomInputs`` applied to ``plant`` (default a ``SystemPlant`` of the system with the given
     noise) through the closed loop (``kcpmpc.loop.closedloop.run``). The plant is reset with this
     function's generator, so its noise draws interleave with the excitation's: one seed gives
@@ -350,6 +351,8 @@ def collect_random(system: System, n_episodes: int = 100, steps: int = 50, seed:
     lo, hi = (np.asarray(b, dtype=float) for b in box)
     if lo.shape != (system.n_x,) or hi.shape != (system.n_x,) or np.any(lo > hi):
         raise ValueError(f"state box must be two vectors of {system.n_x} with lower <= upper")
+    limit_lo, limit_hi = system.state_bounds()  # initial states within the declared limits
+    lo, hi = np.clip(lo, limit_lo, limit_hi), np.clip(hi, limit_lo, limit_hi)
     the_plant: Plant = (SystemPlant(system, process_std=process_std, input_std=input_std)
                         if plant is None else plant)
     rng = np.random.default_rng(seed)

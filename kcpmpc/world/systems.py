@@ -111,7 +111,10 @@ class System:
     bounds); ``sample_lower`` / ``sample_upper`` (box of initial states for random excitation,
     optional); ``mpc_defaults`` (the MPC settings that suit this robot, over kcpmpc's defaults:
     the keys of ``kcpmpc.core.validation.MPC_OPTIONS``, e.g. ``{"length_scale": 2.0}`` for a
-    robot that works at the scale of metres; a scenario's ``"mpc"`` and ``--mpc`` override them).
+    robot that works at the scale of metres; a scenario's ``"mpc"`` and ``--mpc`` override them);
+    ``state_limits`` (``{state name: (lower, upper)}``, either side may be +-inf: the speeds or
+    the steering angle the robot cannot leave; the MPC keeps its predicted states within them as
+    soft constraints, ``kcpmpc.control.problem``; an instance may set its own in ``__init__``).
 
     A robot that cannot turn in place says so through ``turning_radius`` (its minimum turning
     radius, 0 by default) and ``speed_range`` (its signed speed bounds); the closed loop then
@@ -129,6 +132,7 @@ class System:
     sample_lower: Optional[Tuple[float, ...]] = None
     sample_upper: Optional[Tuple[float, ...]] = None
     mpc_defaults: Dict[str, object] = {}
+    state_limits: Dict[str, Tuple[float, float]] = {}
 
     def __init__(self, dt: float = 0.1, u_lower: Sequence[float] | None = None,
                  u_upper: Sequence[float] | None = None):
@@ -168,6 +172,29 @@ class System:
             value = getattr(self, key)
             out[key] = value.tolist() if isinstance(value, np.ndarray) else value
         return out
+
+    def state_bounds(self) -> Tuple[np.ndarray, np.ndarray]:
+        """(lower, upper) bounds of every state component from ``state_limits`` (+-inf where a
+        component has none); a limit on an unknown state, or one with lower >= upper, raises
+        ``ValueError`` naming it."""
+        lower, upper = np.full(self.n_x, -np.inf), np.full(self.n_x, np.inf)
+        limits = self.state_limits
+        if not isinstance(limits, dict):
+            raise ValueError(f"{self.name}: state_limits must be a dict of state name: (lower, "
+                             f"upper), got {limits!r}")
+        for key, bounds in limits.items():
+            if key not in self.state_names:
+                raise ValueError(f"state_limits.{key}: not a state of {self.name}"
+                                 f"{did_you_mean(key, self.state_names)}; states: "
+                                 f"{', '.join(self.state_names)}")
+            if not (isinstance(bounds, (tuple, list)) and len(bounds) == 2):
+                raise ValueError(f"state_limits.{key}: must be (lower, upper), got {bounds!r}")
+            lo, hi = (check_number(f"state_limits.{key}", b, finite=False) for b in bounds)
+            if not lo < hi:
+                raise ValueError(f"state_limits.{key}: needs lower < upper, got ({lo:g}, {hi:g})")
+            i = self.state_names.index(key)
+            lower[i], upper[i] = lo, hi
+        return lower, upper
 
     @property
     def turning_radius(self) -> float:
