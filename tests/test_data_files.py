@@ -60,7 +60,6 @@ def test_a_csv_written_by_hand_in_another_column_order_loads(tmp_path):
 @pytest.mark.parametrize("body, message", [
     ("", "empty file: needs a header line episode,x,y,theta,v,omega"),
     ("episode,x,y,theta,v\n", "missing column 'omega'"),
-    ("episode,x,y,theta,v,omega,speed\n", "unknown column 'speed'"),
     ("episode,x,y,x,theta,v,omega\n", "column 'x' appears twice"),
     (HEADER, "no data rows after the header"),
     (HEADER + "0,0,0,0,1,0\n0,0.1,0,0,,\n0,1,2,3,4\n", "line 4: 5 values, the header has 6 columns"),

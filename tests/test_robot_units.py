@@ -237,3 +237,35 @@ def test_random_excitation_starts_within_the_state_limits():
     starts = np.array([x[0] for x in data.states])
     assert starts[:, 2].min() >= -0.2 and starts[:, 2].max() <= 0.1
     assert starts[:, 3].min() < -0.5  # the unlimited component keeps the box
+
+
+# -- recorded data as it comes --------------------------------------------------------------
+CSV_HEAD = "episode,t,x,y,theta,v,omega,battery\n"
+
+
+def test_extra_csv_columns_are_ignored_with_a_warning_naming_them(tmp_path):
+    from kcpmpc.models import Trajectories
+
+    path = tmp_path / "log.csv"
+    path.write_text("episode,x,y,theta,v,omega,battery,note\n0,0,0,0,1,0,12.1,a\n0,0.1,0,0,,,12.0,b\n")
+    with pytest.warns(UserWarning, match=r"ignoring the columns 'battery', 'note' \(not unicycle data"):
+        data = Trajectories.load(path, Unicycle())
+    assert data.n_samples == 1 and np.allclose(data.states[0][1], [0.1, 0, 0])
+
+
+def test_a_time_column_checks_dt_and_splits_episodes_at_gaps(tmp_path):
+    from kcpmpc.models import DataFileError, Trajectories
+
+    rows = [(0.0, 0.0, 1), (0.1, 0.1, 1), (0.2, 0.2, 1), (0.7, 0.5, 1), (0.8, 0.6, 1), (0.9, 0.7, None)]
+    path = tmp_path / "timed.csv"
+    path.write_text(CSV_HEAD.replace(",battery", "") + "".join(
+        f"0,{t},{x},0,0,{'' if u is None else u},{'' if u is None else 0}\n" for t, x, u in rows))
+    data = Trajectories.load(path, Unicycle())  # the 0.5 s gap splits the episode
+    assert data.n_episodes == 2
+    np.testing.assert_allclose(data.states[0][:, 0], [0.0, 0.1, 0.2])
+    np.testing.assert_allclose(data.states[1][:, 0], [0.5, 0.6, 0.7])
+    assert data.n_samples == 4  # the transition across the gap is dropped
+    path.write_text(CSV_HEAD.replace(",battery", "") + "0,0,0,0,0,1,0\n0,0.13,0.1,0,0,,\n")
+    with pytest.raises(DataFileError, match=r"line 3, column 't': a step of 0.13 s, the system's dt "
+                                            r"is 0.1 s; resample the data to dt"):
+        Trajectories.load(path, Unicycle())

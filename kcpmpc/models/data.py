@@ -7,12 +7,15 @@ Collection drives a ``Plant`` (default the system's own ``SystemPlant``) with a 
 controller (``RandomInputs``, ``FeedbackInputs``) through the one closed loop
 (``kcpmpc.loop.closedloop.run``). Files (``.csv`` or
 ``.npz``, no pickle) hold one row per time step with the columns ``episode``, the system's state
-names and its input names; the input of an episode's last row is empty.
+names and its input names; the input of an episode's last row is empty. A CSV file may have
+more columns: a time column (``TIME_COLUMNS``, seconds) is checked against the system's dt and
+splits episodes at gaps (``_episodes``); any other column is ignored with a warning naming it.
 """
 from __future__ import annotations
 
 import csv
 import math
+import warnings
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -134,11 +137,12 @@ class Trajectories:
         if not path.is_file():
             raise DataFileError(f"{path}: no such file")
         try:
+            timing = None
             if kind == ".csv":
-                episode, X, U, where = _read_csv(path, system)
+                episode, X, U, where, timing = _read_csv(path, system)
             else:
                 episode, X, U, where = _read_npz(path, system)
-            return _episodes(episode, X, U, system, where)
+            return _episodes(episode, X, U, system, where, timing)
         except DataFileError as exc:
             raise DataFileError(f"{path}: {exc}") from None
         except (OSError, UnicodeDecodeError) as exc:
@@ -154,6 +158,14 @@ def _file_kind(path: Path) -> str:
     if kind not in (".csv", ".npz"):
         raise ValueError(f"{path}: recorded data are .csv or .npz files, got {kind or 'no suffix'!r}")
     return kind
+
+
+#: CSV columns read as the time of each row [s]: consecutive rows of an episode are one dt apart
+#: (within ``TIME_TOLERANCE`` of dt), and a step longer than ``GAP_STEPS`` dt splits the episode
+#: there (the transition across the gap is dropped: its next state was not recorded at dt)
+TIME_COLUMNS = ("t", "time", "timestamp")
+TIME_TOLERANCE = 0.01
+GAP_STEPS = 1.5
 
 
 def _columns(system: System) -> List[str]:
@@ -172,15 +184,20 @@ def _read_csv(path: Path, system: System):
                 raise DataFileError(f"line 1: missing column {name!r}; the columns of "
                                     f"{system.name} data are {', '.join(expected)}")
         for name in header:
-            if name not in expected:
-                raise DataFileError(f"line 1: unknown column {name!r}; the columns of "
-                                    f"{system.name} data are {', '.join(expected)}")
             if header.count(name) > 1:
                 raise DataFileError(f"line 1: column {name!r} appears twice")
+        extra = [name for name in header if name not in expected]
+        time_col = next((header.index(n) for n in extra if n in TIME_COLUMNS), None)
+        ignored = [n for n in extra if time_col is None or n != header[time_col]]
+        if ignored:
+            warnings.warn(f"{path}: ignoring the column{'s' * (len(ignored) > 1)} "
+                          f"{', '.join(map(repr, ignored))} (not {system.name} data: "
+                          f"{', '.join(expected)})", stacklevel=4)
         order = [header.index(name) for name in expected]
         n_x = system.n_x
         lines: List[int] = []
         rows: List[List[float]] = []
+        times: List[float] = []
         for row in reader:
             lineno = reader.line_num
             if not any(cell.strip() for cell in row):
@@ -208,13 +225,23 @@ def _read_csv(path: Path, system: System):
                     raise DataFileError(f"line {lineno}, column {name!r}: must be a finite number, "
                                         f"got {cell!r}")
                 values.append(v)
+            if time_col is not None:
+                cell = row[time_col].strip()
+                try:
+                    times.append(float(cell))
+                except ValueError:
+                    times.append(math.nan)
+                if not math.isfinite(times[-1]):
+                    raise DataFileError(f"line {lineno}, column {header[time_col]!r}: must be a "
+                                        f"finite number of seconds, got {cell!r}")
             lines.append(lineno)
             rows.append(values)
     if not rows:
         raise DataFileError("no data rows after the header")
     table = np.array(rows, dtype=float)
+    timing = None if time_col is None else (header[time_col], np.array(times))
     return (table[:, 0].astype(np.int64), table[:, 1:1 + n_x], table[:, 1 + n_x:],
-            lambda i: f"line {lines[i]}")
+            lambda i: f"line {lines[i]}", timing)
 
 
 def _read_npz(path: Path, system: System):
@@ -252,9 +279,10 @@ def _read_npz(path: Path, system: System):
     return episode.astype(np.int64), X.astype(float), U.astype(float), lambda i: f"row {i}"
 
 
-def _episodes(episode, X, U, system: System, where) -> Trajectories:
+def _episodes(episode, X, U, system: System, where, timing=None) -> Trajectories:
     """Rows (finite states; inputs finite or NaN = empty) to episodes: an episode's rows are
-    consecutive, at least two, inputs on every row but the last, none on the last."""
+    consecutive, at least two, inputs on every row but the last, none on the last; with
+    ``timing`` (the time column's name and values) each is split at its gaps (``_timed_pieces``)."""
     starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
     ends = np.r_[starts[1:], len(episode)]
     seen = set()
@@ -276,8 +304,33 @@ def _episodes(episode, X, U, system: System, where) -> Trajectories:
         if not np.all(np.isnan(U[b - 1])):
             raise DataFileError(f"{where(b - 1)}: the last row of episode {e} has an input; it "
                                 f"must be empty (no transition follows it)")
-        out.append(X[a:b], U[a:b - 1])
+        for lo, hi in _timed_pieces(int(a), int(b), system.dt, where, timing):
+            if hi - lo >= 2:  # a piece of one row between two gaps holds no transition
+                out.append(X[lo:hi], U[lo:hi - 1])
     return out
+
+
+def _timed_pieces(a: int, b: int, dt: float, where, timing) -> List[Tuple[int, int]]:
+    """The rows [a, b) of an episode split at the gaps of the file's time column (none: the
+    whole episode): each step must be dt (within ``TIME_TOLERANCE``) or a gap longer than
+    ``GAP_STEPS`` dt; anything else (time going back, a step off dt) is a ``DataFileError``
+    asking for data resampled to dt."""
+    if timing is None:
+        return [(a, b)]
+    name, times = timing
+    steps = np.diff(times[a:b])
+    pieces, start = [], a
+    for i, step in enumerate(steps):
+        row = a + i + 1
+        if step > GAP_STEPS * dt:
+            pieces.append((start, row))
+            start = row
+        elif abs(step - dt) > TIME_TOLERANCE * dt:
+            raise DataFileError(f"{where(row)}, column {name!r}: a step of {step:.6g} s, the "
+                                f"system's dt is {dt:g} s; resample the data to dt (zero-order "
+                                f"hold on the inputs) first")
+    pieces.append((start, b))
+    return pieces
 
 
 class RandomInputs:
