@@ -269,3 +269,14 @@ def test_a_time_column_checks_dt_and_splits_episodes_at_gaps(tmp_path):
     with pytest.raises(DataFileError, match=r"line 3, column 't': a step of 0.13 s, the system's dt "
                                             r"is 0.1 s; resample the data to dt"):
         Trajectories.load(path, Unicycle())
+
+
+def test_the_calibration_runs_and_its_cache_key_follow_the_tasks_mpc_settings():
+    """A calibration is made under the task's MPC settings: its training tasks carry them, and
+    the key that the default model's cache and a stored calibration are checked by changes with them."""
+    from kcpmpc.pipeline import calibration_task, training_scenarios
+
+    task = load_scenario(example_path("single_obstacle"))
+    tuned = parse_scenario({**task.to_dict(), "mpc": {"horizon": 12}})
+    assert calibration_task(task) != calibration_task(tuned)
+    assert all(s.mpc == {"horizon": 12} for s in training_scenarios(tuned, 3, seed=0))
