@@ -169,7 +169,9 @@ def test_cli_warns_in_one_line_and_goes_on_with_an_unusable_cache(tmp_path, monk
     monkeypatch.setattr(calibration, "default_model", lambda s, **kw: real(
         s, **{**kw, "n_episodes": 10, "steps": 20, "n_calibration": 1, "progress": False}))
     out = tmp_path / "r.json"
-    assert main(["run", "single_obstacle", "--confidence", "0", "--out", str(out)]) == 0
+    # --horizon-wise: the calibrated (cached) default model even at confidence 0, which alone
+    # trains the model without a calibration and so without the cache
+    assert main(["run", "single_obstacle", "--confidence", "0", "--horizon-wise", "--out", str(out)]) == 0
     warnings = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
     assert len(warnings) == 1 and warnings[0].startswith("kcpmpc: warning: model cache bypassed")
     assert json.loads(out.read_text())["scenario"] == "single-obstacle"

@@ -50,8 +50,13 @@ class Point(System):
         return [x[0] + self.dt * x[2], x[1] + self.dt * x[3], x[2] + self.dt * u[0], x[3] + self.dt * u[1]]
 
 
-register_system(WheelDrive.name, WheelDrive, replace=True)
-register_system(Point.name, Point, replace=True)
+@pytest.fixture(autouse=True)
+def registered(monkeypatch):
+    """The test systems known by name for each test only (other tests list the registry)."""
+    from kcpmpc.world import systems
+
+    for cls in (WheelDrive, Point):
+        monkeypatch.setitem(systems._REGISTRY, cls.name, cls)
 
 
 def scenario_dict(**more):
@@ -81,7 +86,7 @@ def test_task_settings_layer_system_defaults_under_the_scenario():
 
 
 def test_a_system_with_bad_mpc_defaults_is_refused_at_registration():
-    bad = type("BadDefaults", (Point,), {"name": "test_bad", "mpc_defaults": {"horizon": 0}})
+    bad = type("BadDefaults", (Point,), {"name": "test_bad", "mpc_defaults": {"horizon": 0}})  # refused
     with pytest.raises(ValueError, match=r"system class BadDefaults: mpc_defaults\.horizon: must be a "
                                          r"positive integer"):
         register_system("test_bad", bad)
