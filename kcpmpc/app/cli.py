@@ -174,6 +174,19 @@ def _build_parser() -> _Parser:
                    help="horizon of the i-step-ahead scores (default 10, the MPC's)")
     c.add_argument("--out", help="model file to write (default: the model file itself)")
 
+    def robot_run_args(q):  # a user's robot on any task, in its own units (issue 22)
+        q.add_argument("--system", default=None, choices=system_names(), metavar="NAME",
+                       help="run the task with this robot (a registered system or one an "
+                       "installed package declares; the start pose mapped onto its position and "
+                       "heading, other states at rest); known: " + ", ".join(system_names()))
+        q.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                       help="a parameter of --system's constructor (repeatable)")
+        q.add_argument("--mpc", type=_mpc_options, default={}, metavar="KEY=VALUE,...",
+                       help="MPC settings over the scenario's \"mpc\" and the system's defaults: "
+                       "horizon, position_weight, terminal_weight, input_weight, rate_weight "
+                       "(weights on inputs in units of their half range; a number or [one, per, "
+                       "input]), length_scale [m], e.g. horizon=15,input_weight=0.1")
+
     def run_args(q, scenario_help):
         q.add_argument("scenario", help=scenario_help)
         group = q.add_mutually_exclusive_group()
@@ -188,6 +201,7 @@ def _build_parser() -> _Parser:
         q.add_argument("--horizon-wise", action="store_true",
                        help="one margin per horizon step from the i-step-ahead errors (beyond the "
                        "paper; joint coverage over the horizon) instead of the one-step margin")
+        robot_run_args(q)
 
     r = sub.add_parser("run", help="run one scenario (or IR-SIM world) in closed loop")
     run_args(r, "scenario JSON file, IR-SIM world YAML file, or the name of a shipped example")
@@ -267,6 +281,52 @@ def _load_scenario(name: str):
     return load_scenario(path)
 
 
+def _mpc_options(text: str) -> dict:
+    """--mpc KEY=VALUE,...: values are JSON (a number, or a [list] that may hold commas), checked
+    by ``check_mpc_options``."""
+    import re
+
+    from ..core import check_mpc_options
+
+    out = {}
+    pairs = re.findall(r"\s*([^=,\s]+)\s*=\s*(\[[^\]]*\]|[^,]*)\s*(?:,|$)", text)
+    rebuilt = ",".join(f"{k}={v}" for k, v in pairs)
+    if not pairs or rebuilt.replace(" ", "") != text.replace(" ", "").rstrip(","):
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE[,KEY=VALUE...], got {text!r}")
+    for key, value in pairs:
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            raise argparse.ArgumentTypeError(f"{key}: must be a number or a list of numbers, "
+                                             f"got {value!r}") from None
+    try:
+        return check_mpc_options("", out)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _task(args):
+    """The scenario of ``run`` and ``sweep``: the file or shipped example, with --system's robot
+    (``with_system``; its notes printed) and --mpc's settings over the scenario's ``mpc``."""
+    import dataclasses
+
+    from ..world import ScenarioError, with_system
+
+    scenario = _load_scenario(args.scenario)
+    if args.system:
+        try:
+            scenario, notes = with_system(scenario, args.system, **_params(args.param))
+        except ScenarioError as exc:
+            raise UsageError(f"--system {args.system}: {exc.message}") from None
+        for note in notes:
+            print(f"kcpmpc: note: {note}", file=sys.stderr)
+    elif args.param:
+        raise UsageError("--param needs --system")
+    if args.mpc:
+        scenario = dataclasses.replace(scenario, mpc={**scenario.mpc, **args.mpc})
+    return scenario
+
+
 def _params(pairs: List[str]) -> dict:
     """--param KEY=VALUE pairs; values are JSON (numbers, lists, true/false), else strings."""
     out = {}
@@ -332,23 +392,12 @@ def _set_guarantee(calibration, guarantee: dict) -> None:
             part.set_params(**guarantee)
 
 
-def _model_for(scenario, args, confidence=None):
-    """(model, calibration) from --model or the cached default model; with ``confidence`` also
-    calibrated at the margin it deploys (``calibrate_deployed``, stored with the calibration).
-
-    A model file must record the scenario's system (name, state layout, dt); its stored
-    calibration is reused when it was obtained from recorded data of that system or in closed
-    loop for this very task (``calibration_task``), else the model is calibrated now and the
-    calibration stored in the file for the next run."""
-    from ..models import load_model, save_model
-    from ..pipeline import calibrate, calibrate_deployed, Calibration, calibration_task, default_model
+def _model_file(scenario, args):
+    """(model, extra) of --model, checked to record the scenario's system (name, state layout,
+    dt); other parameters are noted."""
+    from ..models import load_model
     from ..world import layout_mismatch
 
-    guarantee = _guarantee(args)
-    if not args.model:
-        return default_model(scenario, lift=args.lift, seed=args.seed, cache=not args.no_cache,
-                             n_calibration=args.calibration_runs, confidence=confidence,
-                             jobs=getattr(args, "jobs", -1), **guarantee)
     model, extra = load_model(args.model)
     record = extra.get("system")
     if not isinstance(record, dict):
@@ -361,6 +410,37 @@ def _model_for(scenario, args, confidence=None):
     if record.get("params") != scenario.system.params():
         print(f"kcpmpc: note: the model was trained with {scenario.system.name} parameters "
               f"{record.get('params')}, the scenario has {scenario.system.params()}", file=sys.stderr)
+    return model, extra
+
+
+def _uncalibrated_model(scenario, args):
+    """The model of a run at confidence 0 (no margin): --model's, or the default model trained
+    without its calibration (``default_training``, seconds): no calibration runs."""
+    from ..pipeline import default_training
+
+    if args.model:
+        return _model_file(scenario, args)[0]
+    print("confidence 0: no margin, so no calibration; training the default model ...", file=sys.stderr)
+    return default_training(scenario, lift=args.lift, seed=args.seed, progress=False)[0]
+
+
+def _model_for(scenario, args, confidence=None):
+    """(model, calibration) from --model or the cached default model; with ``confidence`` also
+    calibrated at the margin it deploys (``calibrate_deployed``, stored with the calibration).
+
+    A model file must record the scenario's system (``_model_file``); its stored
+    calibration is reused when it was obtained from recorded data of that system or in closed
+    loop for this very task (``calibration_task``), else the model is calibrated now and the
+    calibration stored in the file for the next run."""
+    from ..models import save_model
+    from ..pipeline import calibrate, calibrate_deployed, Calibration, calibration_task, default_model
+
+    guarantee = _guarantee(args)
+    if not args.model:
+        return default_model(scenario, lift=args.lift, seed=args.seed, cache=not args.no_cache,
+                             n_calibration=args.calibration_runs, confidence=confidence,
+                             jobs=getattr(args, "jobs", -1), **guarantee)
+    model, extra = _model_file(scenario, args)
     task = json.loads(json.dumps(calibration_task(scenario, n_scenarios=args.calibration_runs)))
     calibration, changed = None, False
     if "calibration" in extra:
@@ -397,16 +477,17 @@ def _model_for(scenario, args, confidence=None):
 def _summary_row(res) -> dict:
     d = res.to_dict()
     return {k: d[k] for k in ("controller", "confidence", "delta", "reached_all", "targets_reached",
-                              "steps", "time_s", "collision_steps", "min_clearance",
+                              "termination", "steps", "time_s", "collision_steps", "min_clearance",
                               "slack_active_steps", "solver_failures")} | {
         "step_ms_median": d["step_ms"]["median"]}
 
 
 def _print_table(rows: List[dict]) -> None:
-    cols = ["controller", "confidence", "delta", "reached_all", "targets_reached", "time_s",
-            "collision_steps", "min_clearance", "slack_active_steps", "solver_failures", "step_ms_median"]
-    heads = ["ctrl", "conf", "delta", "reached", "targets", "time_s", "collisions", "min_clear",
-             "slack_steps", "failures", "ms/step"]
+    cols = ["controller", "confidence", "delta", "reached_all", "targets_reached", "termination",
+            "time_s", "collision_steps", "min_clearance", "slack_active_steps", "solver_failures",
+            "step_ms_median"]
+    heads = ["ctrl", "conf", "delta", "reached", "targets", "termination", "time_s", "collisions",
+             "min_clear", "slack_steps", "failures", "ms/step"]
     fmt = lambda v: f"{v:.3f}" if isinstance(v, float) else str(v)
     table = [heads] + [[fmt(r[c]) for c in cols] for r in rows]
     widths = [max(len(row[i]) for row in table) for i in range(len(cols))]
@@ -650,8 +731,7 @@ def _run_bullet(args, settings) -> int:
 
 
 def cmd_run(args) -> int:
-    from ..pipeline import margin_for
-    from ..control import controller_needs_model, run_scenario
+    from ..control import controller_needs_model, run_scenario, task_settings
     from ..integrations import is_world
     from ..control import MPCSettings
     from ..control import qp_solver_names
@@ -669,10 +749,12 @@ def cmd_run(args) -> int:
     _check_outputs(files=[args.out, args.gif], figures=[args.plot], force=args.force,
                    inputs=[args.model, args.scenario if Path(args.scenario).exists() else None])
     if args.plant is not None:
-        return _run_bullet(args, MPCSettings(**solver))
+        return _run_bullet(args, MPCSettings(**solver, **args.mpc))
     if is_world(args.scenario):
-        return _run_world(args, MPCSettings(**solver))
-    scenario = _load_scenario(args.scenario)
+        if args.system or args.param:
+            raise UsageError("--system and --param apply to scenario files, not to IR-SIM worlds")
+        return _run_world(args, MPCSettings(**solver, **args.mpc))
+    scenario = _task(args)
     extra: dict = {}
     runner = _perceiving(extra) if args.obstacles == "lidar" else run_scenario
     if args.obstacles == "lidar":
@@ -683,13 +765,35 @@ def cmd_run(args) -> int:
     if args.aci is not None and args.guarantee != "marginal":  # checked before any work
         raise UsageError("--aci adapts the margin online; it does not combine with --guarantee pac")
     settings = MPCSettings(compile=args.compile, **solver)
-    forecaster = _obstacle_forecaster(args, None, settings.horizon)
+    horizon = task_settings(scenario.system, scenario.mpc, settings).horizon  # the MPC's own
+    forecaster = _obstacle_forecaster(args, None, horizon)
     if not controller_needs_model(args.controller):  # a model-free controller: no model to train
         if args.aci is not None or args.horizon_wise:
             raise UsageError(f"--aci and --horizon-wise adapt a model's margin; --controller "
                              f"{args.controller} uses no model")
         return _finish_run(args, scenario, runner(scenario, None, args.controller,
                                                   seed=args.seed, progress=True), extra)
+    online = None
+    if args.confidence == 0 and args.aci is None and not args.horizon_wise:  # no margin: no calibration
+        model, delta = _uncalibrated_model(scenario, args), 0.0
+    else:
+        model, delta, online = _calibrated_model(scenario, args)
+    controller = None
+    if forecaster is not None:
+        from ..control import make_controller
+        controller = make_controller(args.controller, scenario, model, delta, settings, forecaster=forecaster)
+    res = runner(scenario, model, args.controller, delta=delta, confidence=args.confidence,
+                 seed=args.seed, progress=True, online=online, settings=settings,
+                 controller_objects=controller)
+    return _finish_run(args, scenario, res, {**extra, **_obstacle_record(args, forecaster)})
+
+
+def _calibrated_model(scenario, args):
+    """(model, deployed margin, online adaptive margin or None) of ``run`` on a scenario: the
+    model and calibration of ``_model_for`` (``--model`` or the cached default), the margin at
+    ``--confidence``, ``--aci``'s adaptation."""
+    from ..pipeline import margin_for
+
     model, calibrator = _model_for(scenario, args, None if args.horizon_wise else args.confidence)
     delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
     if args.model:  # a stored calibration is not authenticated: say what it deploys
@@ -703,14 +807,7 @@ def cmd_run(args) -> int:
         if not (args.aci > 0 and np.isfinite(args.aci)):
             raise UsageError(f"--aci: the step size must be a number > 0, got {args.aci}")
         online = AdaptiveConformal(alpha=1.0 - args.confidence, gamma=args.aci).fit(calibrator.one_step.scores_)
-    controller = None
-    if forecaster is not None:
-        from ..control import make_controller
-        controller = make_controller(args.controller, scenario, model, delta, settings, forecaster=forecaster)
-    res = runner(scenario, model, args.controller, delta=delta, confidence=args.confidence,
-                 seed=args.seed, progress=True, online=online, settings=settings,
-                 controller_objects=controller)
-    return _finish_run(args, scenario, res, {**extra, **_obstacle_record(args, forecaster)})
+    return model, delta, online
 
 
 # -- --obstacles lidar: the controller given what a lidar perceives -------------------------------
@@ -786,7 +883,7 @@ def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: 
 
 def cmd_sweep(args) -> int:
     _check_outputs(directories=[args.out])
-    scenario = _load_scenario(args.scenario)
+    scenario = _task(args)
     model, calibrator = _model_for(scenario, args)
     _compare(scenario, model, calibrator, args.seed, Path(args.out), "", args.horizon_wise, args.jobs)
     return 0

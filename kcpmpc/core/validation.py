@@ -19,7 +19,8 @@ from sklearn.exceptions import NotFittedError
 
 __all__ = ["show", "did_you_mean", "one_line", "format_number", "is_number", "check_number",
            "check_choice", "check_array", "check_vector", "check_point", "check_points",
-           "check_is_fitted", "check_model_fits", "NotFittedError", "available_memory", "check_memory"]
+           "check_is_fitted", "check_model_fits", "NotFittedError", "available_memory", "check_memory",
+           "MPC_OPTIONS", "check_mpc_options"]
 
 _SHOW_CHARS = 60
 
@@ -245,3 +246,41 @@ def check_memory(name: str, needed: float, what: str) -> None:
     if have is not None and needed > have:
         raise ValueError(f"{name}: {what} needs about {needed / 2**30:.3g} GiB of memory, this "
                          f"machine has {have / 2**30:.3g} GiB available")
+
+
+#: the MPC settings a scenario file (``"mpc"``), the command line (``--mpc``) and a system
+#: (``System.mpc_defaults``) may set, with what each must be: the horizon an integer >= 1,
+#: ``length_scale`` (metres) a number > 0, the weights numbers >= 0 (``input_weight`` and
+#: ``rate_weight`` also one per input)
+MPC_OPTIONS = ("horizon", "position_weight", "terminal_weight", "input_weight", "rate_weight",
+               "length_scale")
+_PER_INPUT = ("input_weight", "rate_weight")
+
+
+def _mpc_option(name: str, key: str, value: Any) -> Any:
+    if key == "horizon":
+        return check_number(name, value, integer=True, at_least=1)
+    if key == "length_scale":
+        return check_number(name, value, greater_than=0)
+    if key in _PER_INPUT and isinstance(value, (list, tuple, np.ndarray)):
+        values = np.asarray(value).ravel().tolist() if isinstance(value, np.ndarray) else list(value)
+        if not values:
+            raise ValueError(f"{name}: must be a number >= 0 or one per input, got {show(value)}")
+        return [check_number(f"{name}[{i}]", v, at_least=0) for i, v in enumerate(values)]
+    return check_number(name, value, at_least=0)
+
+
+def check_mpc_options(name: str, options: Any) -> dict:
+    """The MPC settings of ``MPC_OPTIONS`` in ``options`` (a dict), each checked (``"<name>.<key>:
+    must be ..."``; an unknown key names the known ones, with a did-you-mean), as a new dict.
+    ``name`` "" gives messages that start with the key."""
+    where = f"{name}." if name else ""
+    if not isinstance(options, dict):
+        raise ValueError(f"{name or 'mpc'}: must be an object of MPC settings, got {show(options)}")
+    out = {}
+    for key, value in options.items():
+        if key not in MPC_OPTIONS:
+            raise ValueError(f"{where}{key}: unknown MPC setting{did_you_mean(key, MPC_OPTIONS)}; "
+                             f"known: {', '.join(MPC_OPTIONS)}")
+        out[key] = _mpc_option(f"{where}{key}", key, value)
+    return out
