@@ -132,6 +132,17 @@ def test_track_windows_pair_histories_with_their_futures():
         track_windows([tr[:4]], 3, 2)
 
 
+def test_padded_track_windows_start_as_a_forecaster_issues_them():
+    tr = np.arange(20, dtype=float).reshape(10, 2)
+    H, F, _ = track_windows([tr], 4, 2, padded=True)
+    assert H.shape == (10 - 2 - 1, 4, 2)          # t = 1 .. 7: from the track's second position
+    for t in range(1, 8):                           # the history a forecaster holds at time t
+        np.testing.assert_array_equal(H[t - 1], padded_history(tr[None, :t + 1], 4)[0])
+        np.testing.assert_array_equal(F[t - 1], tr[t + 1:t + 3])
+    H0, _, _ = track_windows([tr], 4, 2)
+    np.testing.assert_array_equal(H[2:], H0)        # the full windows are the unpadded ones
+
+
 # -- conformal regions ------------------------------------------------------------------------------
 def test_union_radii_are_the_exact_split_quantiles_at_alpha_over_n():
     rng = np.random.default_rng(3)

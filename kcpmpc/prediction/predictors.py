@@ -69,22 +69,24 @@ def padded_history(history: np.ndarray, window: int) -> np.ndarray:
     return np.concatenate([pad, history], axis=1)
 
 
-def track_windows(tracks: Sequence[np.ndarray], window: int, horizon: int
+def track_windows(tracks: Sequence[np.ndarray], window: int, horizon: int, padded: bool = False
                   ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every (history, future) pair of the tracks: at each time t of a track with ``window``
     positions up to t and ``horizon`` after it, the history (window, 2) ending at t and the
-    future positions (horizon, 2) at t + 1..t + horizon. Returns (histories (n, window, 2),
-    futures (n, horizon, 2), groups (n,): the track of each pair, for the conformal scores'
-    episodes)."""
+    future positions (horizon, 2) at t + 1..t + horizon. With ``padded`` also the times
+    t = 1..window - 2 of a track's start, their histories padded with its first position
+    (``padded_history``), as an ``AgentForecaster`` issues them before a track is ``window``
+    long. Returns (histories (n, window, 2), futures (n, horizon, 2), groups (n,): the track
+    of each pair, for the conformal scores' episodes)."""
     hs, fs, gs = [], [], []
+    first = 1 if padded else window - 1   # the earliest time t with a history
     for i, tr in enumerate(tracks):
-        n = len(tr) - window - horizon + 1
-        if n <= 0:
+        t = np.arange(first, len(tr) - horizon)
+        if t.size == 0:
             continue
-        idx = np.arange(n)[:, None]
-        hs.append(tr[idx + np.arange(window)])
-        fs.append(tr[idx + window + np.arange(horizon)])
-        gs.append(np.full(n, i))
+        hs.append(tr[np.maximum(t[:, None] - window + 1 + np.arange(window), 0)])
+        fs.append(tr[t[:, None] + 1 + np.arange(horizon)])
+        gs.append(np.full(t.size, i))
     if not hs:
         raise ValueError(f"tracks: none is long enough for a history of {window} positions and "
                          f"{horizon} steps ahead ({window + horizon} positions)")

@@ -47,8 +47,11 @@ def prediction_scores(predictor: Any, tracks: Sequence[np.ndarray], horizon: int
                       ) -> Tuple[np.ndarray, np.ndarray]:
     """The nonconformity scores (n, horizon) of a fitted ``Predictor`` on ``tracks``: the error
     ||p_{t+k} - p_hat_{t+k|t}|| at each step k of every (history, future) window
-    (``track_windows``), and the track of each row (n,)."""
-    H, F, groups = track_windows(tracks, int(predictor.window_), horizon)
+    (``track_windows``), and the track of each row (n,). The windows include those of each
+    track's start with padded histories (``padded=True``): an ``AgentForecaster`` issues regions
+    from a track's second position on, so the scores must be drawn the same way for a region
+    issued there to be exchangeable with them."""
+    H, F, groups = track_windows(tracks, int(predictor.window_), horizon, padded=True)
     P = predictor.predict(H, horizon)
     return np.hypot(*(F - P).transpose(2, 0, 1)), groups
 
