@@ -11,8 +11,9 @@ from matplotlib.figure import Figure
 from kcpmpc.models.data import collect_random
 from kcpmpc.models.lifting import make_model
 from kcpmpc.app.plotting import (MARGIN_COLOR, TIME_CMAP, _intervals, _spread, animate_run,
-                                 outcome, plot_clearance, plot_rg_vs_soft, plot_timing,
-                                 plot_trajectory)
+                                 outcome, plot_clearance, plot_regions, plot_rg_vs_soft,
+                                 plot_timing, plot_trajectory)
+from kcpmpc.world.obstacles import Circle
 from kcpmpc.world.scenario import parse_scenario
 from kcpmpc.loop.closedloop import RunResult
 from kcpmpc.control.controllers import run_scenario
@@ -333,3 +334,41 @@ def test_real_run_result_plots(scenario, tmp_path):
     assert saves(plot_clearance([res]), tmp_path, "b.png")
     assert saves(plot_rg_vs_soft(scenario, res, res), tmp_path, "c.png")
     assert animate_run(scenario, res, tmp_path / "r.gif", stride=6).stat().st_size > 0
+
+
+# -- the other agents' regions at one step -------------------------------------------------------
+def test_regions_draw_each_moving_agents_discs_in_the_plans_time_colours(scenario, tmp_path):
+    res = fake_result(np.full(21, 0.4))          # plans of N = 3 steps ahead
+    step, N = 7, 3
+    obstacles = [Circle([0.5, 0.5], 0.2), Circle([-1.0, 1.0], 0.25), Circle([1.5, 1.5], 0.3)]
+    P = np.array([[[0.5 + 0.1 * k, 0.5] for k in range(1, N + 1)],
+                  [[-1.0, 1.0 - 0.1 * k] for k in range(1, N + 1)],
+                  [[1.5, 1.5]] * N])
+    R = np.array([[0.05, 0.1, 0.2], [0.04, 0.08, 0.12], [0.0, 0.0, 0.0]])   # the third static
+    fig = plot_regions(scenario, res, step, obstacles, P, R, title="crowd")
+    ax = fig.axes[0]
+    regions = gids(ax, "patches", "region")
+    assert len(regions) == 2 * N                 # none for the static obstacle
+    drawn = sorted((tuple(np.round(c.center, 9)), round(c.radius, 9)) for c in regions)
+    expected = sorted((tuple(np.round(P[j, k], 9)), round(R[j, k], 9)) for j in (0, 1) for k in range(N))
+    assert drawn == expected
+    assert len(gids(ax, "patches", "obstacle")) == 3
+    # the plan is the run's plan at that step, its points coloured as the regions of the same step
+    plan = gids(ax, "lines", "plan")[0]
+    np.testing.assert_allclose(np.c_[plan.get_xdata(), plan.get_ydata()], res.plans[step])
+    plan_colours = gids(ax, "collections", "plan_points")[0].get_facecolors()
+    for k in range(N):
+        at_k = [c for c in regions if np.allclose(c.center, P[0, k])][0]
+        np.testing.assert_allclose(at_k.get_edgecolor(), plan_colours[k])
+    assert not np.allclose(plan_colours[0], plan_colours[-1])
+    path = gids(ax, "lines", "trajectory")[0]
+    assert len(path.get_xdata()) == step + 1
+    legend = ax.get_legend()
+    assert legend is not None and legend.get_bbox_to_anchor().x0 > ax.get_window_extent().x1 - 1
+    assert "time ahead [s]" in [a.get_xlabel() for a in fig.axes[1:]]
+    assert ax.get_title() == "crowd"
+    assert saves(fig, tmp_path)
+    with pytest.raises(ValueError, match="predicted"):
+        plot_regions(scenario, res, step, obstacles[:2], P, R)
+    with pytest.raises(ValueError, match="step"):
+        plot_regions(scenario, res, 99, obstacles, P, R)

@@ -12,6 +12,8 @@ optional ``ax`` and then draw into it and return its figure.
   and distance over time with the slack-active intervals shaded.
 - ``animate_run``: an animated GIF of one run (robot, moving obstacles, MPC plan, waypoint).
 - ``plot_timing``: per-step solve times of the QP and the NLP (the timing benchmark).
+- ``plot_regions``: one control step among other agents: each obstacle's predicted positions over
+  the horizon with its conformal region discs (``kcpmpc.prediction``), and the robot's plan.
 """
 from __future__ import annotations
 
@@ -27,7 +29,8 @@ from matplotlib.lines import Line2D
 
 from ..core import atomic_path
 
-__all__ = ["plot_trajectory", "plot_clearance", "plot_rg_vs_soft", "animate_run", "plot_timing", "outcome"]
+__all__ = ["plot_trajectory", "plot_clearance", "plot_rg_vs_soft", "animate_run", "plot_timing", "outcome",
+           "plot_regions"]
 
 TIME_CMAP = "viridis"    # the colour of a moving obstacle's snapshot by its time (Fig. 2)
 SNAPSHOT_ALPHA = 0.45    # opacity of the obstacles' snapshots
@@ -286,6 +289,66 @@ def _ring(artist, colour) -> None:
     else:
         artist.set_markeredgecolor(colour)
         artist.set_markeredgewidth(1.8)
+
+
+# -- the other agents' regions at one step -----------------------------------------------------------
+def plot_regions(scenario, result, step: int, obstacles: Sequence, predicted, radii, ax=None,
+                 extent: Optional[float] = None, title: Optional[str] = None):
+    """One control step among other agents: the obstacles as measured at ``step`` (grey), each
+    one's predicted positions over the horizon (``predicted`` (M, N, 2), dots joined by a line)
+    and its conformal region at every step k (a disc of radius ``radii`` (M, N) about the
+    predicted position: where the agent's reference point lies with the calibrated confidence),
+    the robot's path so far, its disc now and its MPC plan (``result.plans[step]``). The steps
+    ahead are coloured by their time (``TIME_CMAP``, a colour bar "time ahead [s]") in the
+    regions and the plan alike, so a planned position can be compared with the regions of the
+    same time. Obstacles whose radii are all 0 (not moving) get no regions. ``extent``: the
+    half-width of a view centred on the robot (None: the whole workspace). The legend sits
+    beside the axes."""
+    P = np.asarray(predicted, dtype=float)
+    R = np.asarray(radii, dtype=float)
+    if P.ndim != 3 or P.shape[2] != 2 or R.shape != P.shape[:2] or len(obstacles) != P.shape[0]:
+        raise ValueError(f"predicted: must be (M, N, 2) with radii (M, N) for the M = {len(obstacles)} "
+                         f"obstacles, got {P.shape} and {R.shape}")
+    if not 0 <= int(step) < len(result.plans):
+        raise ValueError(f"step: must be within the run's {len(result.plans)} control steps, got {step}")
+    step = int(step)
+    N, dt = P.shape[1], float(result.dt)
+    fig, ax = _new_axes(ax, figsize=(9.0, 6.5))
+    _draw_frame(ax, scenario)
+    cmap = colormaps[TIME_CMAP]
+    norm = Normalize(dt, N * dt)
+    colours = [cmap(norm((k + 1) * dt)) for k in range(N)]
+    for ob in obstacles:
+        ax.add_patch(ob.patch(0.0, fc=STATIC_COLOR, ec="k", lw=0.6, alpha=SNAPSHOT_ALPHA, gid="obstacle"))
+    for j in np.flatnonzero(R.max(axis=1) > 0):
+        for k in range(N - 1, -1, -1):   # the largest (last) region underneath
+            ax.add_patch(patches.Circle(tuple(P[j, k]), R[j, k], fill=False, ec=colours[k], lw=0.9,
+                                        gid="region"))
+        ax.plot(P[j, :, 0], P[j, :, 1], color="0.3", lw=0.6, gid="predicted_path")
+        ax.scatter(P[j, :, 0], P[j, :, 1], c=colours, s=9, zorder=3, gid="predicted")
+    p = _positions(scenario, result)
+    ax.plot(p[:step + 1, 0], p[:step + 1, 1], color="C0", lw=1.4, label="robot's path", gid="trajectory")
+    _draw_robot(ax, scenario, p[step], "C0", alpha=0.6)
+    plan = np.asarray(result.plans[step], dtype=float)
+    ax.plot(plan[:, 0], plan[:, 1], color="C3", lw=1.0, gid="plan")
+    ax.scatter(plan[1:, 0], plan[1:, 1], c=colours[:len(plan) - 1], marker="s", s=14, ec="C3", lw=0.6,
+               zorder=4, gid="plan_points")
+    if extent is not None:
+        ax.set_xlim(p[step, 0] - extent, p[step, 0] + extent)
+        ax.set_ylim(p[step, 1] - extent, p[step, 1] + extent)
+    handles, names = ax.get_legend_handles_labels()
+    handles += [Line2D([], [], color="C3", marker="s", ms=4, lw=1.0),
+                patches.Patch(fc=STATIC_COLOR, ec="k", lw=0.6, alpha=SNAPSHOT_ALPHA),
+                Line2D([], [], color="0.3", marker="o", ms=3, mfc=cmap(0.5), mec=cmap(0.5), lw=0.6),
+                patches.Patch(fill=False, ec=cmap(0.5), lw=0.9)]
+    names += ["MPC plan (colour: time ahead)", "obstacles now", "predicted positions",
+              "conformal regions (per step)"]
+    _legend_outside(ax, handles, names)
+    bar = fig.colorbar(ScalarMappable(norm, cmap), ax=ax, location="bottom", shrink=0.6, pad=0.02,
+                       aspect=30)
+    bar.set_label("time ahead [s]")
+    ax.set_title(title if title is not None else f"t = {step * dt:.1f} s")
+    return fig
 
 
 # -- Fig. 3 ----------------------------------------------------------------------------------------
