@@ -8,17 +8,26 @@ Two parts, one JSON (``benchmarks/results/prediction.json``):
   same obstacles, the same states; the slots' nearest-first choice, 16 slots). Medians in ms.
 * ``crowd``: reactive-crowd worlds (``kcpmpc.integrations.irsim_tracks.crowd_world_spec``: rvo
   and sfm walkers crossing the robot's path, some wandering; seeds ``--seed`` + i) for a
-  differential-drive robot, kcpmpc's ``rg`` controller with constant measured velocity and no
-  regions (today's behaviour, ``none``) against each predictor with regions at each confidence.
-  The predictors and their scores are fitted on tracks recorded in ``--calibration-worlds`` other
-  crowd worlds of the generator (seeds from 10,000 on, never the test worlds); the model of the
-  robot is the world's default (``world_model``, cached). Per configuration: worlds reached with
-  no collision step, collision steps, minimum clearance, time to goal, and the regions' observed
-  coverage per horizon step and over whole horizons against 1 - alpha.
+  differential-drive robot: kcpmpc's ``rg`` controller with constant measured velocity and no
+  regions (today's behaviour, ``none``), the CBF-QP peer (``cbf``, ``kcpmpc.control.cbf``) on the
+  walkers as IR-SIM measures them (ground truth), and ``rg`` with each predictor's regions at each
+  confidence. The predictors and their scores are fitted on tracks recorded as
+  ``kcpmpc calibrate-obstacles`` records them (``record_world_tracks``: the robot driven by
+  IR-SIM's ``dash``) in ``--calibration-worlds`` other crowd worlds of the generator (seeds from
+  10,000 on, never the test worlds); the model of the robot is the world's default
+  (``world_model``, cached) with its margin at 0.98. Per configuration: worlds reached with no
+  collision step, collision steps split by IR-SIM's judgement (a walker's exact clearance
+  negative, the robot's disc outside the box, IR-SIM's own flag), the minimum clearance to the
+  walkers and to the box, time to goal, and the regions' observed coverage per horizon step and
+  over whole horizons against 1 - alpha. Per-run records go to ``prediction.runs.json``.
+* the figure (``--figure``, default ``benchmarks/results/prediction.png``): one crowd step with
+  the regions drawn (``kcpmpc.app.plotting.plot_regions``), the first test world under
+  ``--figure-config`` (``--figure-only``: that alone).
 
     python benchmarks/prediction.py [--worlds 20] [--agents 20] [--calibration-worlds 10]
                                     [--confidences 0.9 0.95] [--predictors cv ctrv learned]
-                                    [--seed 0] [--json OUT] [--timing-only]
+                                    [--seed 0] [--json OUT] [--timing-only | --crowd-only]
+                                    [--jobs 2] [--figure PNG] [--figure-config ctrv@0.95]
 """
 from __future__ import annotations
 
@@ -30,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kcpmpc.app.experiments import write_json
+from kcpmpc.app import experiments as C
 from kcpmpc.control.mpc import MPC, MPCSettings
 from kcpmpc.models.data import collect_random
 from kcpmpc.models.lifting import make_model
@@ -41,6 +50,7 @@ from kcpmpc.world.systems import Unicycle
 HERE = Path(__file__).resolve().parent
 # this directory's benchmarks/irsim.py would shadow IR-SIM's package ``irsim``: off the path
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != str(HERE)]
+CONFIDENCE = 0.98   # the robot's own margin Delta, as in benchmarks/irsim.py
 ROBOT = {"kinematics": {"name": "diff"}, "shape": {"name": "circle", "radius": 0.2}, "goal_threshold": 0.15,
          "vel_min": [-1.0, -2.0], "vel_max": [1.0, 2.0], "acce": [2.0, 4.0]}
 
@@ -103,55 +113,155 @@ def timing(n_agents: int, steps: int, seed: int) -> dict:
     return out
 
 
-def crowd(args) -> dict:
-    from kcpmpc.integrations import run_world, world_from_dict, world_model
-    from kcpmpc.integrations.irsim_tracks import crowd_world_spec, record_world_tracks
+def crowd_world(seed: int, n_agents: int, name: str):
+    from kcpmpc.integrations import world_from_dict
+    from kcpmpc.integrations.irsim_tracks import crowd_world_spec
+    return world_from_dict(crowd_world_spec(seed, ROBOT, n_agents=n_agents), name)
 
-    def world(seed, name):
-        return world_from_dict(crowd_world_spec(seed, ROBOT, n_agents=args.crowd), name)
 
-    tests = [world(args.seed + i, f"crowd-{args.seed + i}") for i in range(args.worlds)]
-    tracks = []
-    for i in range(args.calibration_worlds):
-        tracks += record_world_tracks(world(10_000 + i, f"crowd-cal-{i}"), n_worlds=1, seed=20_000 + i,
-                                      jitter=0.0)
-    dt = tests[0].dt
-    model, calibration = world_model(tests[0])
+def robot_model(world):
+    from kcpmpc.integrations import world_model
     from kcpmpc.pipeline import margin_for
-    delta = margin_for(calibration, 0.98)
-    configs = [("none", None, 0.0)] + [(p, p, c) for p in args.predictors for c in args.confidences]
+    model, calibration = world_model(world, progress=False)
+    return model, margin_for(calibration, CONFIDENCE)
+
+
+def calibration_tracks(seed: int, n_agents: int) -> list:
+    """The walkers' tracks of one calibration crowd world (``record_world_tracks``: the robot
+    driven by IR-SIM's ``dash`` toward its goal, the world's ``max_steps``), as
+    ``kcpmpc calibrate-obstacles`` records them."""
+    C.quiet_logs()
+    from kcpmpc.integrations.irsim_tracks import record_world_tracks
+    w = crowd_world(10_000 + seed, n_agents, f"crowd-cal-{seed}")
+    return record_world_tracks(w, n_worlds=1, seed=20_000 + seed, jitter=0.0)
+
+
+def all_tracks(args) -> list:
+    """The tracks of the ``--calibration-worlds`` calibration crowds."""
+    return [t for ts in C.parallel_map(calibration_tracks, [(i, args.crowd) for i in range(args.calibration_worlds)],
+                                       jobs=args.jobs, desc="calibration crowds") for t in ts]
+
+
+def crowd_run(world_seed: int, n_agents: int, key: str, controller: str, regions, confidence: float) -> dict:
+    """One run on a test crowd world, judged by IR-SIM, with the judgement's parts."""
+    C.quiet_logs()
+    from kcpmpc.integrations import run_world
+    w = crowd_world(world_seed, n_agents, f"crowd-{world_seed}")
+    model, delta = (None, 0.0) if controller == "cbf" else robot_model(w)
+    fc = None if regions is None else AgentForecaster(regions, confidence)
+    res, plant = run_world(w, controller, model, delta=delta, seed=0, forecaster=fc, return_plant=True)
+    J = np.asarray(plant.judged[:res.steps + 1], dtype=float)[1:]
+    row = {"config": key, "world": w.name, "reached": bool(res.reached_all),
+           "collision_steps": int(res.collision_steps),
+           "obstacle_steps": int((J[:, 0] < 0).sum()), "box_steps": int((J[:, 1] < 0).sum()),
+           "irsim_flag_steps": int((J[:, 2] > 0).sum()),
+           "min_clearance": float(res.min_clearance), "min_box_clearance": float(J[:, 1].min()),
+           "time_s": float(res.steps * res.dt) if res.reached_all else None,
+           "ms_median": float(np.median(res.step_ms)) if len(res.step_ms) else None}
+    if fc is not None:
+        row["coverage"] = fc.coverage()
+    return row
+
+
+def coverage_summary(rows: list) -> dict:
+    """Coverage pooled over the runs: per step (resolved predictions inside their regions) and
+    over whole horizons, with each world's per-step coverage at the last step (its spread)."""
+    res_k = np.sum([r["coverage"]["resolved"] for r in rows], axis=0)
+    ins_k = np.sum([[0.0 if c is None else c * n for c, n in zip(r["coverage"]["per_step"],
+                                                                 r["coverage"]["resolved"])]
+                    for r in rows], axis=0)
+    hz = sum(r["coverage"]["horizons"] for r in rows)
+    joint = sum((r["coverage"]["joint"] or 0.0) * r["coverage"]["horizons"] for r in rows)
+    last = [r["coverage"]["per_step"][-1] for r in rows if r["coverage"]["per_step"][-1] is not None]
+    return {"coverage_per_step": (ins_k / np.maximum(res_k, 1)).tolist(), "resolved_per_step": res_k.tolist(),
+            "coverage_joint": joint / max(hz, 1), "horizons": int(hz),
+            "worst_world_last_step": float(min(last)) if last else None}
+
+
+def summarise(rows: list) -> dict:
+    clean = [r["reached"] and r["collision_steps"] == 0 for r in rows]
+    done = [r["time_s"] for r in rows if r["reached"]]
+    return {"runs": len(rows), "reached_clean": int(sum(clean)), "reached": int(sum(r["reached"] for r in rows)),
+            "collision_runs": int(sum(r["collision_steps"] > 0 for r in rows)),
+            "collision_steps": int(sum(r["collision_steps"] for r in rows)),
+            "obstacle_steps": int(sum(r["obstacle_steps"] for r in rows)),
+            "box_steps": int(sum(r["box_steps"] for r in rows)),
+            "irsim_flag_steps": int(sum(r["irsim_flag_steps"] for r in rows)),
+            "min_clearance": float(min(r["min_clearance"] for r in rows)),
+            "min_box_clearance": float(min(r["min_box_clearance"] for r in rows)),
+            "time_to_goal_median_s": float(np.median(done)) if done else None}
+
+
+def crowd(args) -> dict:
+    C.quiet_logs()
+    first = crowd_world(args.seed, args.crowd, f"crowd-{args.seed}")
+    _, delta = robot_model(first)   # the robot's model trained and cached before the workers
+    tracks = all_tracks(args)
+    regions = {p: ObstacleRegions(p, horizon=10).fit(tracks, first.dt) for p in args.predictors}
+    configs = ([("none", "rg", None, 0.0), ("cbf", "cbf", None, 0.0)]
+               + [(f"{p}@{c:g}", "rg", p, c) for p in args.predictors for c in args.confidences])
+    seeds = [args.seed + i for i in range(args.worlds)]
+    tasks = [(s, args.crowd, key, ctrl, None if p is None else regions[p], c)
+             for key, ctrl, p, c in configs for s in seeds]
+    with C.Timer() as timer:
+        runs = C.parallel_map(crowd_run, tasks, jobs=args.jobs, desc="crowd runs")
     results = {}
-    for label, predictor, confidence in configs:
-        key = label if predictor is None else f"{label}@{confidence:g}"
-        regions = None if predictor is None else ObstacleRegions(predictor, horizon=10).fit(tracks, dt)
-        rows = []
-        for w in tests:
-            fc = None if regions is None else AgentForecaster(regions, confidence)
-            res = run_world(w, "rg", model, delta=delta, seed=0, forecaster=fc)
-            row = {"world": w.name, "reached": bool(res.reached_all), "collision_steps": int(res.collision_steps),
-                   "min_clearance": float(res.min_clearance), "time_s": float(res.steps * res.dt)
-                   if res.reached_all else None}
-            if fc is not None:
-                row["coverage"] = fc.coverage()
-                row["radii"] = fc.base.tolist()
-            rows.append(row)
-            print(key, row["world"], row["reached"], row["collision_steps"], round(row["min_clearance"], 3))
-        clean = [r["reached"] and r["collision_steps"] == 0 for r in rows]
-        summary = {"reached_clean": float(np.mean(clean)), "collision_steps": int(sum(r["collision_steps"] for r in rows)),
-                   "min_clearance": float(min(r["min_clearance"] for r in rows))}
-        if regions is not None:
-            res_k = np.sum([r["coverage"]["resolved"] for r in rows], axis=0)
-            ins_k = np.sum([[0 if c is None else c * n for c, n in zip(r["coverage"]["per_step"],
-                                                                        r["coverage"]["resolved"])]
-                            for r in rows], axis=0)
-            hz = sum(r["coverage"]["horizons"] for r in rows)
-            joint = sum((r["coverage"]["joint"] or 0.0) * r["coverage"]["horizons"] for r in rows)
-            summary.update({"coverage_per_step": (ins_k / np.maximum(res_k, 1)).tolist(),
-                            "coverage_joint": joint / max(hz, 1), "nominal": confidence,
-                            "radii": regions.radii(confidence).tolist()})
-        results[key] = {"summary": summary, "runs": rows}
-    return {"worlds": [w.name for w in tests], "calibration_tracks": len(tracks), "delta": delta,
-            "configs": results}
+    for key, _, p, c in configs:
+        mine = [r for r in runs if r["config"] == key]
+        summary = summarise(mine)
+        if p is not None:
+            summary.update(coverage_summary(mine), nominal=c, per_step_nominal=1 - (1 - c) / 10,
+                           radii=regions[p].radii(c).tolist())
+        results[key] = summary
+    by = {(r["config"], r["world"]): r for r in runs}
+    fewer = {key: int(sum(by[(key, w)]["collision_steps"] < by[("none", w)]["collision_steps"]
+                          for w in {r["world"] for r in runs}))
+             for key in results if key != "none"}
+    return {"worlds": [f"crowd-{s}" for s in seeds], "walkers": args.crowd,
+            "calibration_worlds": args.calibration_worlds, "calibration_tracks": len(tracks),
+            "calibration_scores": {p: int(len(r.scores_)) for p, r in regions.items()},
+            "delta": delta, "seconds": timer.seconds, "configs": results,
+            "worlds_with_fewer_collision_steps_than_none": fewer, "runs": runs}, regions
+
+
+class RecordingForecaster(AgentForecaster):
+    """An ``AgentForecaster`` that keeps what it observed and issued at every step (the figure)."""
+
+    def reset(self) -> None:
+        super().reset()
+        self.log: list = []
+
+    def observe(self, positions):
+        predicted, radii = super().observe(positions)
+        self.log.append((np.array(positions, dtype=float), predicted.copy(), radii.copy()))
+        return predicted, radii
+
+
+def figure(args, regions: dict, path) -> dict:
+    """One crowd step with the regions drawn: the first test world under ``--figure-config``,
+    at the step (after the first second, when every walker has a region) with the most walkers
+    within 2 m of the robot, the closest approach among those."""
+    from kcpmpc.app.plotting import plot_regions
+    from kcpmpc.integrations import run_world
+    from kcpmpc.integrations.irsim_tracks import crowd_world_spec
+    predictor, confidence = args.figure_config.split("@")
+    w = crowd_world(args.seed, args.crowd, f"crowd-{args.seed}")
+    model, delta = robot_model(w)
+    fc = RecordingForecaster(regions[predictor], float(confidence))
+    res = run_world(w, "rg", model, delta=delta, seed=0, forecaster=fc)
+    first = int(round(1.0 / w.dt))
+    p = np.asarray(res.trajectory)[:, :2]
+    near = [int((np.hypot(*(fc.log[i][0] - p[i]).T) < 2.0).sum()) for i in range(res.steps)]
+    step = min(range(first, res.steps), key=lambda i: (-near[i], res.clearance[i]))
+    now, P, R = fc.log[step]
+    sizes = [ob["shape"]["radius"] for ob in crowd_world_spec(args.seed, ROBOT, n_agents=args.crowd)["obstacle"]]
+    obstacles = [Circle(p, r) for p, r in zip(now, sizes)]
+    fig = plot_regions(w.scenario, res, step, obstacles, P, R, extent=2.5,
+                       title=f"{w.name}, {predictor} at {confidence}: t = {step * w.dt:.1f} s "
+                             f"({near[step]} walkers within 2 m, clearance {res.clearance[step]:.2f} m)")
+    C.save_figure(fig, path)
+    print(f"wrote {path}")
+    return {"world": w.name, "config": args.figure_config, "step": step, "path": str(Path(path).name)}
 
 
 def main() -> None:
@@ -166,12 +276,34 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=str(HERE / "results" / "prediction.json"))
     ap.add_argument("--timing-only", action="store_true")
+    ap.add_argument("--crowd-only", action="store_true", help="skip the timing part")
+    ap.add_argument("--jobs", type=int, default=1, help="parallel runs")
+    ap.add_argument("--figure", default=str(HERE / "results" / "prediction.png"),
+                    help="the figure of one crowd step with the regions")
+    ap.add_argument("--figure-config", default="ctrv@0.95", help="PREDICTOR@CONFIDENCE of the figure")
+    ap.add_argument("--figure-only", action="store_true",
+                    help="only the figure (the calibration tracks recorded again); no JSON")
     args = ap.parse_args()
-    out = {"timing": timing(args.agents, args.steps, args.seed)}
-    print("timing:", out["timing"])
+    if args.figure_only:
+        C.quiet_logs()
+        predictor = args.figure_config.split("@")[0]
+        dt = crowd_world(args.seed, args.crowd, f"crowd-{args.seed}").dt
+        figure(args, {predictor: ObstacleRegions(predictor, horizon=10).fit(all_tracks(args), dt)}, args.figure)
+        return
+    out: dict = {}
+    if not args.crowd_only:
+        out["timing"] = timing(args.agents, args.steps, args.seed)
+        print("timing:", out["timing"])
     if not args.timing_only:
-        out["crowd"] = crowd(args)
-    write_json(args.json, out)
+        out["crowd"], regions = crowd(args)
+        out["runs"] = out["crowd"].pop("runs")
+        rows = [{"config": k, **{c: v.get(c) for c in ("reached_clean", "collision_steps", "box_steps",
+                                                        "min_clearance", "time_to_goal_median_s",
+                                                        "coverage_joint")}}
+                for k, v in out["crowd"]["configs"].items()]
+        C.print_table(rows, list(rows[0]))
+        out["crowd"]["figure"] = figure(args, regions, args.figure)
+    C.write_json(args.json, out)
 
 
 if __name__ == "__main__":
