@@ -26,7 +26,7 @@ the geometry is shapely 2's vectorised operations over the scan's clusters at on
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import List
+from typing import List, Tuple
 
 import numpy as np
 import shapely
@@ -102,11 +102,13 @@ class Perceived:
         return [*self.objects, *self.walls]
 
 
-def _rings(geoms: np.ndarray) -> List[np.ndarray]:
-    """Each polygon's exterior ring without its closing vertex."""
+def _rings(geoms: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """The polygons' exterior rings without their closing vertices, stacked (V, 2), and each
+    ring's first row."""
     coords, index = shapely.get_coordinates(shapely.get_exterior_ring(geoms), return_index=True)
-    cuts = np.flatnonzero(np.diff(index)) + 1
-    return [c[:-1] for c in np.split(coords, cuts)]
+    last = np.append(index[1:] != index[:-1], True)  # each ring's closing vertex
+    keep = ~last
+    return coords[keep], np.flatnonzero(np.diff(index[keep], prepend=-1))
 
 
 def _objects(points: np.ndarray, labels: np.ndarray, sensor: np.ndarray, grow: float,
@@ -122,7 +124,7 @@ def _objects(points: np.ndarray, labels: np.ndarray, sensor: np.ndarray, grow: f
     if many.any():
         grown[many] = shapely.oriented_envelope(grown[many])
     grown = shapely.orient_polygons(grown)  # counter-clockwise exteriors
-    out: List[Obstacle] = [Polygon.from_hull(ring) for ring in _rings(grown)]
+    out: List[Obstacle] = list(Polygon.from_hulls(*_rings(grown)))
     if s.circle_below > 0:
         radius = shapely.minimum_bounding_radius(grown)
         for i in np.flatnonzero(radius < s.circle_below):
@@ -151,17 +153,15 @@ def scan_obstacles(scan: LaserScan, settings: ShapeSettings = ShapeSettings()) -
     grow = settings.inflation(scan)
     if seg.count == 0:
         return Perceived([], [], seg, np.zeros(0, dtype=int))
-    lo = np.full((seg.count, 2), np.inf)
-    hi = np.full((seg.count, 2), -np.inf)
-    np.minimum.at(lo, seg.labels, seg.points)
-    np.maximum.at(hi, seg.labels, seg.points)
-    is_wall = np.hypot(*(hi - lo).T) > settings.object_size
+    first = np.flatnonzero(np.diff(seg.labels, prepend=-1))  # labels run in order: 0, 0, 1, ...
+    span = np.maximum.reduceat(seg.points, first) - np.minimum.reduceat(seg.points, first)
+    is_wall = np.hypot(span[:, 0], span[:, 1]) > settings.object_size
     on_wall = is_wall[seg.labels]
     objects: List[Obstacle] = []
     object_labels = np.flatnonzero(~is_wall)
     if len(object_labels):
         keep = ~on_wall
-        _, dense = np.unique(seg.labels[keep], return_inverse=True)
+        dense = np.cumsum(~is_wall)[seg.labels[keep]] - 1
         objects = _objects(seg.points[keep], dense, scan.pose[:2], grow, settings)
     walls = _walls(seg.points[on_wall], seg.labels[on_wall], grow, settings) if is_wall.any() else []
     return Perceived(objects, walls, seg, object_labels)

@@ -159,7 +159,9 @@ class Tracker:
                 k.misses += bool(free)
                 k.offset = k.position - k.outline.reference_point
         self.tracks = [k for k in self.tracks if k.misses < s.max_misses and t - k.seen <= s.max_occluded]
-        born = np.setdiff1d(np.arange(len(objects)), cols)
+        taken = np.zeros(len(objects), dtype=bool)
+        taken[cols] = True
+        born = np.flatnonzero(~taken).tolist()
         P0 = np.diag([s.position_std ** 2] * 2 + [s.velocity_std ** 2] * 2)
         for j in born:
             self.tracks.append(Track(self._next_id, objects[j], np.concatenate([z[j], [0.0, 0.0]]),

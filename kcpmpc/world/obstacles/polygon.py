@@ -20,7 +20,11 @@ FEATURES = 8
 def edge_features(v: np.ndarray) -> np.ndarray:
     """Per-edge arrays (8, M) of a CCW polygon: vertex x, y, edge x, y, |edge|^2, outward normal
     x, y (unit) and the offset n'v, so that the polygon is {x: n_i'x <= offset_i for all i}."""
-    e = np.roll(v, -1, axis=0) - v
+    return _features(v, np.roll(v, -1, axis=0) - v)
+
+
+def _features(v: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """``edge_features`` of vertices v (M, 2) and their edges e (M, 2) to the next vertex."""
     len2 = e[:, 0] ** 2 + e[:, 1] ** 2
     nx, ny = e[:, 1] / np.sqrt(len2), -e[:, 0] / np.sqrt(len2)
     return np.stack([v[:, 0], v[:, 1], e[:, 0], e[:, 1], len2, nx, ny, nx * v[:, 0] + ny * v[:, 1]])
@@ -121,20 +125,48 @@ class Polygon(Obstacle):
     @classmethod
     def from_hull(cls, vertices: np.ndarray) -> "Polygon":
         """A static polygon from the vertices (K, 2), K >= 3, of a convex ring in order (either
-        orientation) that a convex-hull operation made (shapely's ``convex_hull``, a mitred
-        ``buffer`` of one): convex by construction, so only the array, its area and orientation
-        are checked (``__init__`` checks each vertex and the convexity, about ten times the cost)."""
+        orientation) that a convex-hull operation made (``from_hulls`` of one ring)."""
         v = check_array("vertices", vertices, ndim=2, width=2)
         if len(v) < 3:
             raise ValueError(f"vertices: needs at least 3 points, got {len(v)}")
-        out = cls.__new__(cls)
-        with np.errstate(divide="ignore", invalid="ignore"):  # a zero area is refused below
-            out.vertices, out.features, out.area, out.centroid = _geometry(v)
-        if out.area < 0:
-            out.vertices, out.features, out.area, out.centroid = _geometry(v[::-1].copy())
-        if not out.area > EPS * max(1.0, float(np.abs(v).max())) ** 2:
+        return cls.from_hulls(v, np.zeros(1, dtype=int))[0]
+
+    @classmethod
+    def from_hulls(cls, vertices: np.ndarray, starts: np.ndarray) -> List["Polygon"]:
+        """Static polygons from convex rings stacked in ``vertices`` (V, 2), ring r the rows
+        ``starts[r]`` up to the next start, each of three or more vertices in order (either
+        orientation) made by a convex-hull operation: convex by construction, so only the array
+        and each ring's size, area and orientation are checked (``__init__`` checks each vertex
+        and the convexity), and the geometry of all the rings is computed at once."""
+        v = check_array("vertices", vertices, ndim=2, width=2)
+        starts = np.asarray(starts, dtype=int)
+        ends = np.append(starts[1:], len(v))
+        counts = ends - starts
+        if len(starts) == 0 or starts[0] != 0 or np.any(counts < 3):
+            raise ValueError(f"vertices: every ring needs at least 3 points, got {counts.min(initial=0)}")
+        ring = np.repeat(np.arange(len(starts)), counts)
+        nxt = np.arange(1, len(v) + 1)
+        nxt[ends - 1] = starts
+        area = 0.5 * np.add.reduceat(v[:, 0] * v[nxt, 1] - v[nxt, 0] * v[:, 1], starts)
+        if np.any(area < 0):  # clockwise rings reversed in place
+            flip = (area < 0)[ring]
+            at = np.arange(len(v))
+            v = v[np.where(flip, starts[ring] + ends[ring] - 1 - at, at)]
+            area = np.abs(area)
+        scale = np.maximum(np.maximum.reduceat(np.abs(v).max(axis=1), starts), 1.0)
+        if not np.all(area > EPS * scale ** 2):
             raise ValueError("vertices: the polygon has zero area")
-        Obstacle.__init__(out)
+        w = v[nxt]
+        cross = v[:, 0] * w[:, 1] - w[:, 0] * v[:, 1]
+        centroid = np.column_stack([np.add.reduceat((v[:, 0] + w[:, 0]) * cross, starts),
+                                    np.add.reduceat((v[:, 1] + w[:, 1]) * cross, starts)]) / (6.0 * area[:, None])
+        features = _features(v, w - v)
+        out = []
+        for r, (a, b) in enumerate(zip(starts.tolist(), ends.tolist())):
+            p = cls.__new__(cls)
+            p.vertices, p.features, p.area, p.centroid = v[a:b], features[:, a:b], float(area[r]), centroid[r]
+            Obstacle.__init__(p)
+            out.append(p)
         return out
 
     @property
