@@ -12,7 +12,7 @@ import difflib
 import json
 import math
 import numbers
-from typing import Any, Iterable, Literal, Optional, Sequence, Union, overload
+from typing import Any, Iterable, Literal, Optional, Sequence, Tuple, Union, overload
 
 import numpy as np
 from sklearn.exceptions import NotFittedError
@@ -144,10 +144,22 @@ def check_array(name: str, value: Any, *, ndim: Optional[int] = None, width: Opt
     return a
 
 
+def _finite_floats(value: Any, shape: Tuple[Optional[int], ...]) -> bool:
+    """Whether ``value`` is already what a check returns: a float array (or a tuple of floats) of
+    ``shape`` (None: any length), all finite (the fast path; anything else is checked entry by
+    entry, so a message names the entry)."""
+    if isinstance(value, tuple) and len(shape) == 1:
+        return len(value) == shape[0] and all(type(v) is float and math.isfinite(v) for v in value)
+    return (isinstance(value, np.ndarray) and value.dtype.kind == "f" and value.ndim == len(shape)
+            and all(k is None or k == m for k, m in zip(shape, value.shape)) and bool(np.isfinite(value).all()))
+
+
 def check_vector(name: str, value: Any, n: int, what: str = "") -> np.ndarray:
     """A list (or 1-D array) of exactly ``n`` finite numbers, as a float array; ``what`` explains
     ``n`` (for example ``" (unicycle state)"``). Each entry is checked with ``check_number``, so a
     message names the entry (``"x0[2]: must be a number, got null"``)."""
+    if _finite_floats(value, (n,)):
+        return np.array(value, dtype=float)
     if isinstance(value, np.ndarray) and value.ndim == 1:
         value = value.tolist()
     if not isinstance(value, (list, tuple)):
@@ -164,6 +176,8 @@ def check_point(name: str, value: Any) -> np.ndarray:
 
 def check_points(name: str, value: Any, min_count: int = 1) -> np.ndarray:
     """A list of at least ``min_count`` points [x, y], as a (K, 2) float array."""
+    if _finite_floats(value, (None, 2)) and len(value) >= min_count:
+        return np.array(value, dtype=float)
     if isinstance(value, np.ndarray) and value.ndim == 2:
         value = value.tolist()
     if not isinstance(value, (list, tuple)):
