@@ -28,3 +28,19 @@ def test_a_lidar_run_records_its_perception_and_is_judged_on_the_truth(lidar_run
     assert d["min_clearance"] == pytest.approx(float(truth.min()))
 
 
+
+
+@pytest.mark.slow
+def test_a_lidar_run_forecasts_the_perceived_tracks(tmp_path):
+    # --predictor with --obstacles lidar: the regions follow the perception's track ids
+    from test_cli_obstacles import write_tracks
+
+    model, out = tmp_path / "agents.kcp", tmp_path / "run.json"
+    assert main(["calibrate-obstacles", "x", "--tracks", str(write_tracks(tmp_path / "w.csv", n_agents=30)),
+                 "--predictor", "cv", "--out", str(model)]) == 0
+    assert main(["run", "crossing", "--obstacles", "lidar", "--predictor", "cv", "--obstacle-model",
+                 str(model), "--out", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert d["obstacle_source"] == "lidar" and d["collision_steps"] == 0
+    cov = d["obstacle_prediction"]["coverage"]
+    assert cov["horizons"] > 0 and min(cov["resolved"]) > 0   # the crossing agent was tracked and forecast

@@ -154,6 +154,7 @@ def test_tracks_of_a_moving_box_recover_its_velocity_and_keep_one_identity():
     assert moving.age(scan.t) == pytest.approx(2.9)
     reported = max(obstacles, key=lambda o: np.linalg.norm(o.velocity))
     np.testing.assert_allclose(reported.velocity, moving.velocity)
+    assert reported.track_id == moving.id and {o.track_id for o in obstacles[:2]} == {0, 1}
     # the snapshot is where the box is now (its outline contains the box's seen face)
     assert shapely.distance(as_shapely(reported), box) == 0.0
 

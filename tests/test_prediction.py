@@ -257,6 +257,47 @@ def test_forecaster_counts_coverage_and_skips_static_obstacles():
     assert cov["joint"] == 1.0 and cov["horizons"] == T - 1 - 4
 
 
+def test_a_tracks_history_survives_reordering_births_and_deaths_of_others():
+    # the oracle: a forecaster that sees the walker alone, in a list of one
+    tracks = [circle_track(40, 0.0, start=s) for s in (0.0, 1.0, 2.0)]
+    regions = ObstacleRegions("cv", horizon=4).fit(tracks, DT)
+    alone, crowd = AgentForecaster(regions, confidence=0.9), AgentForecaster(regions, confidence=0.9)
+    rng = np.random.default_rng(3)
+    others = {10: [5.0, 5.0], 11: [-3.0, 1.0]}
+    v = np.array([0.1, 0.05])
+    for t in range(15):
+        walker = np.array([1.0, -1.0]) + t * v
+        if t == 4:
+            others[12] = [2.0, 2.0]          # a birth
+        if t == 7:
+            del others[10]                   # a death
+        if t == 9:
+            others[13] = [0.0, 3.0]
+        ids = np.array([7, *others, -1])     # the walker (id 7), the others, an untracked wall
+        pos = np.array([walker, *others.values(), [9.0, 0.0]])
+        order = rng.permutation(len(ids))     # every step in another order
+        pred, R = crowd.observe(pos[order], ids[order])
+        p1, R1 = alone.observe(walker[None], np.array([7]))
+        w = int(np.flatnonzero(ids[order] == 7)[0])
+        np.testing.assert_allclose(pred[w], p1[0], atol=1e-12)
+        np.testing.assert_array_equal(R[w], R1[0])
+        assert np.all(np.delete(R, w, axis=0) == 0.0)  # the static others and the wall: no region
+        if t >= 1:
+            np.testing.assert_allclose(pred[w], walker + np.arange(1, 5)[:, None] * v, atol=1e-12)
+    assert crowd.coverage() == alone.coverage()
+    with pytest.raises(ValueError, match="ids: 1 track ids for 2 positions"):
+        crowd.observe(np.zeros((2, 2)), np.array([1]))
+
+
+def test_track_ids_are_the_perceptions_or_none_for_the_truth():
+    from kcpmpc.prediction import track_ids
+    from kcpmpc.world import Circle, Wall
+    a, b, w = Circle([0.0, 0.0], 0.5), Circle([1.0, 0.0], 0.5), Wall([[0.0, 2.0], [1.0, 2.0]])
+    assert track_ids([a, b, w]) is None
+    a.track_id, b.track_id = 4, 2
+    np.testing.assert_array_equal(track_ids([a, b, w]), [4, 2, -1])
+
+
 def test_forecaster_misses_when_an_agent_turns_away():
     tracks = [circle_track(40, 0.0, start=s) for s in (0.0, 1.0, 2.0)]
     regions = ObstacleRegions("cv", horizon=2).fit(tracks, DT)

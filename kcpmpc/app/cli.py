@@ -520,7 +520,6 @@ def _run_world(args, settings) -> int:
     world = load_world(world_path(args.scenario))
     if args.obstacles == "lidar":  # checked before any work
         world.check_lidar()
-        _no_forecast_with_lidar(args)
     forecaster = _obstacle_forecaster(args, world, settings.horizon)
     model, delta = None, 0.0
     if controller_needs_model(args.controller):
@@ -569,8 +568,6 @@ def cmd_run(args) -> int:
     scenario = _load_scenario(args.scenario)
     extra: dict = {}
     runner = _perceiving(extra) if args.obstacles == "lidar" else run_scenario
-    if args.obstacles == "lidar":
-        _no_forecast_with_lidar(args)
     if not scenario.system.has_dynamics:  # the closed loop simulates it: refuse before any work
         raise UsageError(f"system {scenario.system.name!r} has no known equations: it runs on a plant "
                          f"that simulates or drives it (Python API: run_scenario(..., plant=...))")
@@ -605,14 +602,6 @@ def cmd_run(args) -> int:
 
 
 # -- --obstacles lidar: the controller given what a lidar perceives -------------------------------
-def _no_forecast_with_lidar(args) -> None:
-    """The obstacle predictors follow tracks by their place in the measured list, which a lidar's
-    perceived list does not keep: the two do not combine yet (one line, before any work)."""
-    if getattr(args, "predictor", None) is not None:
-        raise UsageError("--predictor does not combine with --obstacles lidar yet (the regions "
-                         "follow the truth's obstacles by their order)")
-
-
 def _perceiving(extra: dict):
     """``run_scenario``'s signature on ``kcpmpc.control.run_perceived`` (the obstacles a lidar
     perceives, collisions judged on the truth); ``extra`` receives the perception fields."""

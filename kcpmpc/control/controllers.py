@@ -27,7 +27,7 @@ import numpy as np
 
 from .cbf import CBFQP
 from ..planning import CarReference, car_reference_options, ReferenceGenerator, TargetOnlyReference
-from ..prediction import AgentForecaster
+from ..prediction import AgentForecaster, track_ids
 from ..loop import RunResult, run
 from ..safety import EPS, AdaptiveConformal
 from .mpc import MPC, MPCSettings
@@ -89,7 +89,7 @@ class MPCController:
         grow = 0.0
         if self.forecaster is not None and len(observation.obstacles):
             now = np.array([o.reference_point for o in observation.obstacles], dtype=float)
-            predicted, radii = self.forecaster.observe(now)
+            predicted, radii = self.forecaster.observe(now, track_ids(observation.obstacles))
             grow = float(radii[:, 0].max())
         if np.all(np.isfinite(x)):
             # snapshots are queried at time 0 (their present)

@@ -184,10 +184,12 @@ class Tracker:
         return inside & beyond
 
     def obstacles(self) -> List[Obstacle]:
-        """The tracks as obstacle snapshots: velocity the filtered one once confirmed, else zero."""
+        """The tracks as obstacle snapshots: velocity the filtered one once confirmed, else zero;
+        ``track_id`` the track's id."""
         out = []
         for k in self.tracks:
             ob = k.outline.translated(k.offset) if np.any(k.offset) else k.outline
             ob.velocity = k.velocity.copy() if k.hits >= self.settings.confirm else np.zeros(2)
+            ob.track_id = k.id
             out.append(ob)
         return out

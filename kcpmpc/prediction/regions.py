@@ -40,7 +40,7 @@ from ..safety import HorizonCalibrator, split_quantile
 from .predictors import check_tracks, make_predictor, track_windows
 
 __all__ = ["ObstacleRegions", "LaggedACI", "AgentForecaster", "save_regions", "load_regions",
-           "prediction_scores"]
+           "prediction_scores", "track_ids"]
 
 
 def prediction_scores(predictor: Any, tracks: Sequence[np.ndarray], horizon: int
@@ -183,9 +183,12 @@ class AgentForecaster:
     and region radii over the horizon, and the regions' observed coverage. ``horizon`` and ``dt``
     (the period of the calibration tracks) must be the controller's.
 
-    ``observe(positions)`` takes the obstacles' positions now (M, 2) (the observation's, in a
-    fixed order; a different number of obstacles starts every track afresh) and returns
-    (predicted positions (M, N, 2), radii (M, N)). An obstacle gets a
+    ``observe(positions, ids)`` takes the obstacles' positions now (M, 2) and their track ids
+    (M,) (the perception's: a history follows its id through reorderings, births and deaths of
+    the others; a new id starts afresh, an id no longer given is forgotten; a negative id is an
+    untracked obstacle, fresh at every observation; None: the index in the list is the id, for
+    the truth's fixed list, and a different number of obstacles starts every track afresh) and
+    returns (predicted positions (M, N, 2), radii (M, N)), in the order given. An obstacle gets a
     region only once its track has moved (more than ``still`` metres from where it began): a
     static obstacle keeps radius 0 and its place. ``confidence`` 1 - alpha of the regions
     (0: none); ``gamma``: the ``LaggedACI`` step size (None: the calibrated radii throughout).
@@ -220,25 +223,30 @@ class AgentForecaster:
         self._rad: Any = None
         self._agent: Any = None
         self._hits: Any = None
+        self._ids: Any = None
         self.resolved = np.zeros(N, dtype=int)
         self.inside = np.zeros(N, dtype=int)
         self.horizons = self.horizons_covered = 0
         self.aci = (None if self.gamma is None or self.confidence == 0 else
                     LaggedACI(self.regions.scores_, self.regions.step_level(self.confidence), self.gamma))
 
-    def observe(self, positions: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    def observe(self, positions: np.ndarray, ids: Optional[np.ndarray] = None
+                ) -> Tuple[np.ndarray, np.ndarray]:
         now = np.asarray(positions, dtype=float).reshape(-1, 2)
         N, M = self.horizon, len(now)
-        if self._hist is None or self._hist.shape[0] != M:
-            self._hist = np.repeat(now[:, None], self.window, axis=1)
-            self._start = now.copy()
-            self._pos = np.zeros((N, M, N, 2))
-            self._rad = np.zeros((N, M, N))
-            self._agent = np.zeros((N, M), dtype=bool)
-            self._hits = np.ones((N, M, N), dtype=bool)
-        else:
+        if ids is None:
+            if self._ids is not None and len(self._ids) != M:
+                self._hist = None  # the truth's list changed: every track afresh
+            ids = np.arange(M)
+        ids = np.asarray(ids, dtype=int).reshape(-1)
+        if len(ids) != M:
+            raise ValueError(f"ids: {len(ids)} track ids for {M} positions")
+        if self._hist is not None and np.array_equal(ids, self._ids) and not np.any(ids < 0):
             self._hist[:, :-1] = self._hist[:, 1:]
             self._hist[:, -1] = now
+        else:
+            self._keep_rows(now, np.full(M, -1) if self._hist is None else self._rows(ids))
+        self._ids = ids
         self._resolve(now)
         agent = np.hypot(*(now - self._start).T) > self.still
         radii = self.aci.radii() if self.aci is not None else self.base
@@ -251,6 +259,28 @@ class AgentForecaster:
         self._hits[slot] = True
         self._i += 1
         return predicted, R
+
+    def _rows(self, ids: np.ndarray) -> np.ndarray:
+        """Each id's row in the last observation (-1: new, or untracked)."""
+        known = {k: r for r, k in enumerate(self._ids.tolist()) if k >= 0}
+        return np.array([known.get(k, -1) for k in ids.tolist()], dtype=int).reshape(-1)
+
+    def _keep_rows(self, now: np.ndarray, old: np.ndarray) -> None:
+        """The tracks of this observation: row i continues the last observation's row
+        ``old[i]`` (its history shifted by ``now[i]``, its pending predictions kept) or, for -1,
+        starts afresh at ``now[i]`` (no predictions pending)."""
+        N, M, seen = self.horizon, len(now), old >= 0
+        hist = np.repeat(now[:, None], self.window, axis=1)
+        start = now.copy()
+        pos, rad = np.zeros((N, M, N, 2)), np.zeros((N, M, N))
+        agent, hits = np.zeros((N, M), dtype=bool), np.ones((N, M, N), dtype=bool)
+        if seen.any():
+            was = old[seen]
+            hist[seen, :-1] = self._hist[was, 1:]
+            start[seen] = self._start[was]
+            pos[:, seen], rad[:, seen] = self._pos[:, was], self._rad[:, was]
+            agent[:, seen], hits[:, seen] = self._agent[:, was], self._hits[:, was]
+        self._hist, self._start, self._pos, self._rad, self._agent, self._hits = hist, start, pos, rad, agent, hits
 
     def _resolve(self, now: np.ndarray) -> None:
         """Score the predictions that resolve now: step k of the one issued k steps ago."""
@@ -284,6 +314,16 @@ class AgentForecaster:
         return {"per_step": per_step, "resolved": self.resolved.tolist(),
                 "joint": None if self.horizons == 0 else self.horizons_covered / self.horizons,
                 "horizons": int(self.horizons)}
+
+
+def track_ids(obstacles: Sequence[Any]) -> Optional[np.ndarray]:
+    """The ``AgentForecaster.observe`` ids of measured obstacles: their ``track_id`` (-1 for one
+    without, as a perception's untracked walls), or None when none has one (the truth's list:
+    the index is the id)."""
+    ids = [getattr(o, "track_id", None) for o in obstacles]
+    if all(i is None for i in ids):
+        return None
+    return np.array([-1 if i is None else int(i) for i in ids], dtype=int)
 
 
 def save_regions(regions: ObstacleRegions, path: Union[str, Path], extra: Optional[dict] = None) -> None:

@@ -102,6 +102,9 @@ class Obstacle:
     lipschitz: ClassVar[float] = 1.0
     #: the signed distance is the distance to ``bounding_circle()`` (a disc): screening is exact
     exact_bounding_circle: ClassVar[bool] = False
+    #: a perceived obstacle's track id (``kcpmpc.perception.Tracker``'s, set on its snapshots): which
+    #: object it is from scan to scan; None for an obstacle that is not tracked (the truth's)
+    track_id: Optional[int] = None
     #: the smallest slot size ``inert`` can fill (a polygon's three edges)
     min_slot_size: ClassVar[int] = 0
 
