@@ -159,6 +159,23 @@ def test_tracks_of_a_moving_box_recover_its_velocity_and_keep_one_identity():
     assert shapely.distance(as_shapely(reported), box) == 0.0
 
 
+def test_a_static_object_through_a_noisy_lidar_is_reported_nearly_static():
+    # range noise of 10 cm jitters the outline's reference point: r grows with it, so the
+    # filter does not read the jitter as motion (without: speeds of metres per second)
+    box = shapely.box(1.2, 0.0, 1.8, 0.5)
+    scans = [cast(box, POSE, t=0.1 * k, std=0.1, seed=k)[0] for k in range(40)]
+
+    def fastest(settings):
+        per, speeds = Perception(tracking=settings), []
+        for scan in scans:
+            seen = per.update(scan)
+            speeds += [np.linalg.norm(o.velocity) for o in seen[:len(per.tracks)]]
+        return max(speeds)
+
+    assert fastest(TrackerSettings()) < 0.3
+    assert fastest(TrackerSettings(noise_sigmas=0.0)) > 1.0
+
+
 def test_what_is_not_seen_is_kept_and_what_is_seen_free_dies():
     box = shapely.box(2.0, -0.2, 2.4, 0.2)
     blocker = shapely.box(1.0, -0.5, 1.1, 0.5)

@@ -18,7 +18,9 @@ track without an object is **missed** only when the scan could have seen it (its
 position within the field of view and range, the beam towards it passing beyond it or returning
 nothing): a track behind something else, or out of view, is kept as it is predicted (what is not
 seen is not assumed free) for at most ``max_occluded`` seconds; a track missed ``max_misses``
-times in a row is a **death**. A track's velocity is reported once it has ``confirm`` hits (zero
+times in a row is a **death**. The measurement std is r = sqrt(position_std^2 + (noise_sigmas
+sigma_r)^2) with sigma_r the scan's range noise (an outline's reference point moves with the noise
+up to the outline's inflation). A track's velocity is reported once it has ``confirm`` hits (zero
 before: one position says nothing of its motion).
 """
 from __future__ import annotations
@@ -38,9 +40,10 @@ __all__ = ["TrackerSettings", "Track", "Tracker", "cv_predict", "cv_update"]
 
 @dataclass(frozen=True)
 class TrackerSettings:
-    """``gate`` [m], ``position_std`` r [m] (of an outline's reference point between scans: view
+    """``gate`` [m], ``position_std`` [m] (the noise-free part of r: of an outline's reference point between scans: view
     changes move it more than the range noise), ``acceleration_std`` q [m/s^2], ``velocity_std``
-    [m/s] (a birth's), ``confirm`` hits before a velocity is reported, ``max_misses`` in a row,
+    [m/s] (a birth's), ``confirm`` hits before a velocity is reported, ``noise_sigmas`` the range
+    noise stds added to r, ``max_misses`` in a row,
     ``max_occluded`` [s] (see the module)."""
 
     gate: float = 0.6
@@ -48,6 +51,7 @@ class TrackerSettings:
     acceleration_std: float = 1.0
     velocity_std: float = 1.0
     confirm: int = 3
+    noise_sigmas: float = 3.0
     max_misses: int = 3
     max_occluded: float = 3.0
 
@@ -57,6 +61,7 @@ class TrackerSettings:
         check_number("tracking.acceleration_std", self.acceleration_std, at_least=0.0)
         check_number("tracking.velocity_std", self.velocity_std, greater_than=0.0)
         check_number("tracking.confirm", self.confirm, integer=True, at_least=1)
+        check_number("tracking.noise_sigmas", self.noise_sigmas, at_least=0.0)
         check_number("tracking.max_misses", self.max_misses, integer=True, at_least=1)
         check_number("tracking.max_occluded", self.max_occluded, at_least=0.0)
 
@@ -129,6 +134,7 @@ class Tracker:
     def update(self, scan: LaserScan, objects: Sequence[Obstacle]) -> List[Track]:
         """Advance the tracks to ``scan.t`` and update them with ``objects`` (perceived in ``scan``)."""
         s, t = self.settings, float(scan.t)
+        r = math.hypot(s.position_std, s.noise_sigmas * scan.noise_std)
         dt = max(t - self.t, 0.0) if self.tracks else 0.0
         z = np.array([o.reference_point for o in objects], dtype=float).reshape(-1, 2)
         T = len(self.tracks)
@@ -140,7 +146,7 @@ class Tracker:
             ok = cost[rows, cols] <= s.gate
             rows, cols = rows[ok], cols[ok]
             if len(rows):
-                x[rows], P[rows] = cv_update(x[rows], P[rows], z[cols], s.position_std)
+                x[rows], P[rows] = cv_update(x[rows], P[rows], z[cols], r)
             for i, k in enumerate(self.tracks):
                 k.state, k.covariance = x[i], P[i]
         else:
@@ -162,7 +168,7 @@ class Tracker:
         taken = np.zeros(len(objects), dtype=bool)
         taken[cols] = True
         born = np.flatnonzero(~taken).tolist()
-        P0 = np.diag([s.position_std ** 2] * 2 + [s.velocity_std ** 2] * 2)
+        P0 = np.diag([r ** 2] * 2 + [s.velocity_std ** 2] * 2)
         for j in born:
             self.tracks.append(Track(self._next_id, objects[j], np.concatenate([z[j], [0.0, 0.0]]),
                                      P0.copy(), t, t))
