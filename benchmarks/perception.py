@@ -12,8 +12,9 @@ beside both).
 Part 2, closed loop: on random tasks of the benchmark set (``kcpmpc.app.experiments``), the
 deployment controller (reference generator + QP, the default bilinear model, the margin at
 confidence 0.98) given the true obstacles (``run_scenario``) and given only what the lidar
-perceives (``kcpmpc.control.run_perceived``; collisions judged on the truth): reached, collision
-steps, minimum clearance, time to goal, control step and perception ms.
+perceives (``kcpmpc.control.run_perceived``; collisions judged on the truth), and the CBF-QP
+peer (``--controller cbf``) given the true obstacles: reached, collision steps, minimum clearance,
+time to goal, control step and perception ms.
 
 Full: 20 perception worlds, 20 tasks. ``--quick``: 3 worlds, 2 tasks of at most 150 steps.
 The figure: one scan of the first world, its clusters and the convex obstacles perceived.
@@ -82,7 +83,8 @@ def closed_loop(spec: tuple, seed: int, max_steps) -> dict:
                          max_steps=max_steps)
     lidar, record = run_perceived(scenario, model, "rg", delta=delta, confidence=CONFIDENCE,
                                   seed=seed, max_steps=max_steps)
-    for name, res in (("truth", truth), ("lidar", lidar)):
+    cbf = run_scenario(scenario, None, "cbf", seed=seed, max_steps=max_steps)
+    for name, res in (("truth", truth), ("lidar", lidar), ("cbf_truth", cbf)):
         d = res.to_dict()
         out[name] = {k: d[k] for k in ("reached_all", "collision_steps", "min_clearance", "time_s")}
         out[name]["step_ms"] = d["step_ms"]["median"]
@@ -127,7 +129,7 @@ def main(argv=None) -> int:
     runs = C.parallel_map(closed_loop, [(spec, args.seed, 150 if args.quick else None) for spec in specs],
                           args.jobs, desc="truth vs lidar")
     table = {}
-    for name in ("truth", "lidar"):
+    for name in ("truth", "lidar", "cbf_truth"):
         rows = [r[name] for r in runs]
         table[name] = {"reached": C.rate(sum(r["reached_all"] for r in rows), len(rows)),
                        "collision_steps": int(sum(r["collision_steps"] for r in rows)),
