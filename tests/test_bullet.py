@@ -151,13 +151,35 @@ def test_input_ranges_are_read_from_the_urdfs():
     assert (car.u_lower[1], car.u_upper[1]) == (hinge[8], hinge[9])           # the URDF's steering range
     wheel = joints["left_rear_wheel_joint"]
     assert car.u_upper[0] <= wheel[11] * car.wheel_radius                    # within its speed limit
-    assert car.turning_radius == pytest.approx(car.wheelbase / math.tan(1.0))
+    assert car.turning_radius >= car.wheelbase / math.tan(1.0)    # the kinematic bound
     # commands beyond the bounds are the bounds
     x0 = np.zeros(car.n_x)
     a = _drive(plant, [np.array([5.0, 3.0])] * 5, x0)
     b = _drive(plant, [np.array([car.u_upper[0], car.u_upper[1]])] * 5, x0)
     assert np.array_equal(a, b)
     assert b[-1, 6] == pytest.approx(1.0, abs=0.05)                           # the hinges follow
+
+
+def test_turning_radius_is_the_circle_the_car_drives():
+    """The declared turning radius is the steady circle PyBullet drives at the top speed and full
+    lock: a least-squares circle through the positions (independent of the velocities the
+    measurement uses) has that radius, and only the rear wheels are driven (the front ones roll)."""
+    car = bullet_system("racecar")
+    plant = BulletPlant(car)
+    xs = _drive(plant, [np.array([car.u_upper[0], car.u_upper[1]])] * 30, np.zeros(car.n_x))[15:, :2]
+    # circle fit: x^2 + y^2 = 2 a x + 2 b y + c
+    A = np.column_stack([2 * xs, np.ones(len(xs))])
+    (a, b, c), *_ = np.linalg.lstsq(A, (xs ** 2).sum(axis=1), rcond=None)
+    fitted = math.sqrt(c + a * a + b * b)
+    assert car.turning_radius == pytest.approx(fitted, rel=0.2)
+    assert car.turning_radius > 1.5 * car.wheelbase / math.tan(1.0)   # far from the kinematic bound
+    p = plant.p
+    front = [j for j in range(p.getNumJoints(plant.robot, physicsClientId=plant.client))
+             if b"front_wheel" in p.getJointInfo(plant.robot, j, physicsClientId=plant.client)[1]]
+    rear = [j for j in range(p.getNumJoints(plant.robot, physicsClientId=plant.client))
+            if b"rear_wheel" in p.getJointInfo(plant.robot, j, physicsClientId=plant.client)[1]]
+    torque = [abs(p.getJointState(plant.robot, j, physicsClientId=plant.client)[3]) for j in front + rear]
+    assert max(torque[:len(front)]) == 0.0 and min(torque[len(front):]) > 0.0
 
 
 def test_recording_is_regenerated_by_its_seed():
@@ -214,3 +236,39 @@ def test_run_on_pybullet_end_to_end(tmp_path, monkeypatch, capsys):
     assert 0 < res["delta"] < 0.5 and res["confidence"] == 0.98
     assert res["agent_radius"] == pytest.approx(robot_radius(bullet_system("husky")))
     capsys.readouterr()
+
+
+def test_lidar_obstacles_on_pybullet():
+    """``--obstacles lidar`` on PyBullet: the controller is built without the scenario's
+    obstacles and gets the tracks of BulletPlant.scan(); the perceived shapes lie on the true
+    body (shapely), and the run's clearances and contacts are still PyBullet's."""
+    from shapely.geometry import Polygon as ShapelyPolygon
+    from shapely.ops import unary_union
+
+    from kcpmpc.integrations.bullet_run import run_bullet
+    from kcpmpc.models.lifting import fit_model
+    from kcpmpc.perception import LidarPlant
+
+    scenario = bullet_scenario(load_scenario(example_path("single_obstacle")), "husky")
+    model, _ = fit_model("bilinear", scenario.system, record_bullet_data(scenario.system, 6, 30, seed=0),
+                         scenario.system.lift_dim)
+    res, plant = run_bullet(scenario, model, "rg", delta=0.05, max_steps=25, obstacles="lidar")
+    assert isinstance(plant, LidarPlant) and isinstance(plant.plant, BulletPlant)
+    record = plant.record()
+    assert record["obstacle_source"] == "lidar" and len(record["tracks_per_step"]) == res.steps + 1
+    assert min(record["tracks_per_step"]) >= 1                      # the obstacle is seen at every scan
+    truth = unary_union([ShapelyPolygon(r) for ob in scenario.obstacles for r in ob.outline(plant.t)])
+    seen = unary_union([ShapelyPolygon(r) for ob in plant.obstacles() for r in ob.outline(plant.t)])
+    scan = plant.scan()
+    finite = np.isfinite(scan.ranges)
+    angles = scan.pose[2] + scan.angle_min + scan.angle_increment * np.arange(len(scan.ranges))
+    hits = scan.pose[:2] + scan.ranges[finite, None] * np.column_stack([np.cos(angles), np.sin(angles)])[finite]
+    tol = 4 * scan.noise_std + 0.005                                         # the range noise
+    assert len(hits) > 3 and truth.buffer(tol).contains(shapely.geometry.MultiPoint(hits))  # PyBullet's rays
+    assert seen.buffer(tol).contains(shapely.geometry.MultiPoint(hits))     # the tracks cover what is seen
+    assert truth.buffer(0.3).contains(seen)                                  # and nothing far from the body
+    judged = np.array(plant.plant.judged[:res.steps + 1])
+    assert np.array_equal(res.clearance, judged[:, 0])              # PyBullet's clearances
+    assert res.collision_steps == int(((judged[1:, 0] < 0) | (judged[1:, 1] < 0) | (judged[1:, 2] > 0)).sum())
+    with pytest.raises(ValueError, match="obstacles: must be"):
+        run_bullet(scenario, model, obstacles="radar")

@@ -571,6 +571,8 @@ def _run_bullet(args, settings) -> int:
         raise UsageError("--plant: runs a scenario file; an IR-SIM world runs on IR-SIM")
     if args.aci is not None or args.compile or args.model:
         raise UsageError("--aci, --compile and --model are not available with --plant")
+    if args.obstacles == "lidar":
+        _no_forecast_with_lidar(args)
     scenario = bullet_scenario(_load_scenario(args.scenario), robot)
     model, delta = None, 0.0
     if controller_needs_model(args.controller):
@@ -579,10 +581,11 @@ def _run_bullet(args, settings) -> int:
                                           confidence=None if args.horizon_wise else args.confidence)
         _set_guarantee(calibration, _guarantee(args))
         delta = margin_for(calibration, args.confidence, horizon_wise=args.horizon_wise)
-    res, _ = run_bullet(scenario, model, args.controller, delta=delta, confidence=args.confidence,
-                        seed=args.seed, settings=settings, progress=True)
-    if args.out:
-        _write_json(args.out, bullet_result_dict(res, scenario))
+    res, plant = run_bullet(scenario, model, args.controller, delta=delta, confidence=args.confidence,
+                            seed=args.seed, settings=settings, progress=True, obstacles=args.obstacles)
+    if args.out:   # with --obstacles lidar also the perception fields (LidarPlant.record)
+        record = plant.record() if args.obstacles == "lidar" else {}  # type: ignore[union-attr]
+        _write_json(args.out, {**bullet_result_dict(res, scenario), **record})
     return _finish_run(argparse.Namespace(**{**vars(args), "out": None}), scenario, res)  # the figures
 
 

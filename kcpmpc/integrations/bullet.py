@@ -42,6 +42,7 @@ driving them with random inputs (``record_bullet_data``).
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import os
 from dataclasses import dataclass
@@ -57,7 +58,7 @@ from ..world import (Obstacle, Scenario, System, Workspace, register_system, sna
                      system_names, unregister_system)
 
 __all__ = ["BulletError", "require_pybullet", "ROBOTS", "PLANT_NAMES", "RobotSpec", "BulletSystem",
-           "BulletHusky", "BulletRacecar", "bullet_system", "parse_plant", "BulletPlant",
+           "BulletHusky", "BulletRacecar", "bullet_system", "measured_turning_radius", "parse_plant", "BulletPlant",
            "record_bullet_data", "registered_systems", "PHYSICS_HZ", "OBSTACLE_HEIGHT", "HUSKY_TORQUE"]
 
 MISSING = "PyBullet is not installed; install the extra: pip install 'kcpmpc[pybullet]'"
@@ -123,6 +124,7 @@ class RobotSpec:
     max_steer: float
     scale: float
     wheelbase: float = 0.0
+    driven: Tuple[str, ...] = ()
 
 
 ROBOTS: Dict[str, RobotSpec] = {
@@ -132,7 +134,8 @@ ROBOTS: Dict[str, RobotSpec] = {
     "racecar": RobotSpec("racecar/racecar.urdf", ("left_rear_wheel_joint", "left_front_wheel_joint"),
                          ("right_rear_wheel_joint", "right_front_wheel_joint"),
                          ("left_steering_hinge_joint", "right_steering_hinge_joint"), 0.05, 10.0, 100.0,
-                         1.0, 1.0, 0.6, wheelbase=0.325),
+                         1.0, 1.0, 0.6, wheelbase=0.325,
+                         driven=("left_rear_wheel_joint", "right_rear_wheel_joint")),
 }
 PLANT_NAMES = tuple(f"pybullet:{name}" for name in ROBOTS)
 
@@ -205,10 +208,15 @@ class BulletSystem(System):
 
     @property
     def turning_radius(self) -> float:
-        """The car's: wheelbase / tan of its steering bound; 0 for the Husky."""
+        """The car's tightest turn as PyBullet drives it (``measured_turning_radius``); 0 for the
+        Husky. The kinematic wheelbase / tan(steering bound) (``steering_radius``) is only a lower
+        bound: the hinges turn in parallel (the URDF has no Ackermann linkage) and the tyres slip
+        at speed, so a reference planned with it asks for turns the car cannot drive."""
         if not self.spec.steering:
             return 0.0
-        return steering_radius(self.wheelbase, min(-float(self.u_lower[1]), float(self.u_upper[1])))
+        kinematic = steering_radius(self.wheelbase, min(-float(self.u_lower[1]), float(self.u_upper[1])))
+        return max(kinematic, measured_turning_radius(self.robot, float(self.scale), float(self.dt),
+                                                      tuple(self.u_lower), tuple(self.u_upper)))
 
 
 class BulletHusky(BulletSystem):
@@ -322,6 +330,7 @@ class BulletPlant:
         self._left = [names[n] for n in spec.left]
         self._right = [names[n] for n in spec.right]
         self._steer = [names[n] for n in spec.steering]
+        self._driven = [names[n] for n in spec.driven] or self._left + self._right
         links = range(-1, c(p.getNumJoints, self.robot))
         boxes = np.array([np.concatenate(c(p.getAABB, self.robot, j)) for j in links])
         self._rest_z = 1.0 - float(boxes[:, 2].min()) + 1e-4      # wheels on the plane
@@ -430,7 +439,7 @@ class BulletPlant:
         torque = self.system.spec.torque * self.system.scale
         w = u / self.system.wheel_radius   # rim speeds to angular speeds
         if self._steer:
-            speeds = {j: float(w[0]) for j in self._left + self._right}
+            speeds = {j: float(w[0]) for j in self._driven}
         else:
             speeds = {**{j: float(w[0]) for j in self._left}, **{j: float(w[1]) for j in self._right}}
         for j, speed in speeds.items():
@@ -496,6 +505,28 @@ class BulletPlant:
         return LaserScan(angle_min=-math.pi, angle_increment=increment, ranges=ranges, range_min=0.0,
                          range_max=self.range_max, pose=np.array([pos[0], pos[1], yaw]), t=self.t,
                          noise_std=self.noise_std)
+
+
+@functools.lru_cache(maxsize=None)
+def measured_turning_radius(robot: str, scale: float, dt: float, u_lower: Tuple[float, ...],
+                            u_upper: Tuple[float, ...], seconds: float = 3.0) -> float:
+    """The radius a steered robot of ``ROBOTS`` turns at on PyBullet: from rest, the top speed
+    and the full steering lock to either side for ``seconds``; the radius is the median of
+    speed / |yaw rate| over the second half (the steady turn), the larger side's. Measured once
+    per robot, scale, period and input bounds (a few seconds of physics)."""
+    system = _SYSTEMS[robot](dt=dt, u_lower=u_lower, u_upper=u_upper, scale=scale)
+    plant = BulletPlant(system)
+    steps = max(2, int(round(seconds / dt)))
+    try:
+        radii = []
+        for u in ((u_upper[0], u_upper[1]), (u_upper[0], u_lower[1])):
+            plant.reset(np.zeros(system.n_x))
+            states = np.array([plant.apply(np.array(u)) for _ in range(steps)])[steps // 2:]
+            radii.append(float(np.median(np.hypot(states[:, 3], states[:, 4])
+                                         / np.maximum(np.abs(states[:, 5]), 1e-9))))
+    finally:
+        plant.close()
+    return max(radii)
 
 
 # -- data recorded on PyBullet ---------------------------------------------------------------------

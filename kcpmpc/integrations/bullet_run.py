@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Optional, Tuple
+from typing import Optional, Tuple, Union
 
 import numpy as np
 
@@ -24,11 +24,12 @@ from ..loop import RunResult
 from ..models.lifting import LIFT_NAMES, fit_model
 from ..pipeline import (Calibration, cached_model, calibrate, calibrate_deployed, calibration_task,
                         model_key)
-from ..world import Scenario, parse_scenario
+from ..perception import LidarPlant, Perception
+from ..world import Lidar, Scenario, merge_slots, parse_scenario
 from .bullet import (BulletPlant, BulletSystem, bullet_system, record_bullet_data, registered_systems,
                      require_pybullet)
 
-__all__ = ["robot_radius", "bullet_scenario", "bullet_model", "run_bullet", "bullet_result_dict",
+__all__ = ["robot_radius", "bullet_scenario", "bullet_model", "run_bullet", "lidar_plant", "bullet_result_dict",
            "CALIBRATION_RUNS"]
 
 #: closed-loop calibration runs of a PyBullet robot's model by default (each physics step is
@@ -108,17 +109,45 @@ def bullet_model(like: Scenario, lift: str = "bilinear", dim: Optional[int] = No
         return cached_model(f"{system.name}-{lift}", key, build, Calibration.from_dict, cache, update=deploy)
 
 
+def lidar_plant(scenario: Scenario, perception: Optional[Perception] = None) -> LidarPlant:
+    """The PyBullet plant of a ``bullet_scenario`` seen through its own lidar: ``LidarPlant``
+    round ``BulletPlant.scan`` (``rayTestBatch``), with the scenario's ``"lidar"`` block's beams,
+    range and noise (``Lidar()``'s defaults without one; the scan covers 360 degrees)."""
+    lidar = scenario.lidar or Lidar()
+    plant = BulletPlant.from_scenario(scenario, n_beams=lidar.beams, range_max=lidar.range_max,
+                                      noise_std=lidar.noise_std)
+    return LidarPlant(plant, scenario.system, None, perception or Perception())
+
+
 def run_bullet(scenario: Scenario, model=None, controller: str = "rg", delta=0.0,
                confidence: float = 0.0, seed: int = 0, max_steps: Optional[int] = None,
-               settings: Optional[MPCSettings] = None, progress: bool = False
-               ) -> Tuple[RunResult, BulletPlant]:
+               settings: Optional[MPCSettings] = None, progress: bool = False,
+               obstacles: str = "truth", perception: Optional[Perception] = None
+               ) -> Tuple[RunResult, Union[BulletPlant, LidarPlant]]:
     """Run one controller on a ``bullet_scenario`` on PyBullet; the result's clearances, box
     clearances and collision steps are PyBullet's (a step collides when the robot touched an
-    obstacle within it, or its disc left the workspace). Returns (result, plant)."""
-    plant = _plant(scenario)
+    obstacle within it, or its disc left the workspace). ``obstacles`` "lidar": the controller
+    is built without the scenario's obstacles and sees only what the plant's lidar perceives
+    (``lidar_plant``; MPC slots for the perceived kinds, as ``kcpmpc.control.run_perceived``),
+    while PyBullet still judges against the true bodies. Returns (result, plant): the
+    ``BulletPlant``, or with a lidar the ``LidarPlant`` round it (``.plant``; ``.record()`` the
+    result file's perception fields)."""
+    if obstacles not in ("truth", "lidar"):
+        raise ValueError(f"obstacles: must be 'truth' or 'lidar', got {obstacles!r}")
+    plant: Union[BulletPlant, LidarPlant]
+    if obstacles == "lidar":
+        plant = lidar_plant(scenario, perception)
+        settings = settings or MPCSettings()
+        settings = dataclasses.replace(settings, min_slots=merge_slots(settings.min_slots,
+                                                                       plant.perception.shapes.slots))
+        scenario = dataclasses.replace(scenario, obstacles=[])
+    else:
+        plant = _plant(scenario)
     res = run_scenario(scenario, model, controller, delta=delta, confidence=confidence, seed=seed,
                        max_steps=max_steps, settings=settings, progress=progress, plant=plant)
-    judged = np.array(plant.judged[:res.steps + 1], dtype=float).reshape(-1, 3)
+    bullet = plant.plant if isinstance(plant, LidarPlant) else plant
+    assert isinstance(bullet, BulletPlant)
+    judged = np.array(bullet.judged[:res.steps + 1], dtype=float).reshape(-1, 3)
     clear, box, contact = judged[:, 0], judged[:, 1], judged[:, 2] > 0
     collisions = (clear[1:] < 0) | (box[1:] < 0) | contact[1:]
     res = dataclasses.replace(res, clearance=clear, workspace_clearance=box,
