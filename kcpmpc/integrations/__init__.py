@@ -9,10 +9,10 @@ from .irsim_run import (ALL_CONTROLLERS, IRSimBehaviour, PEERS, calibrate_world,
                         model_from_file, peer_applies, result_dict, run_world, world_controller, world_model)
 from .irsim_tracks import (CROWD_BEHAVIOURS, crowd_world_spec, record_world_tracks)
 from .bullet import (BulletError, BulletHusky, BulletPlant, BulletRacecar, BulletSystem, HUSKY_TORQUE,
-                     OBSTACLE_HEIGHT, PHYSICS_HZ, PLANT_NAMES, ROBOTS, RobotSpec, bullet_system, parse_plant,
-                     record_bullet_data, registered_systems, require_pybullet)
-from .bullet_run import (CALIBRATION_RUNS, bullet_model, bullet_result_dict, bullet_scenario, robot_radius,
-                         run_bullet)
+                     OBSTACLE_HEIGHT, PHYSICS_HZ, PLANT_NAMES, ROBOTS, RobotSpec, bullet_system,
+                     measured_turning_radius, parse_plant, record_bullet_data, registered_systems, require_pybullet)
+from .bullet_run import (CALIBRATION_RUNS, bullet_model, bullet_result_dict, bullet_scenario, lidar_plant,
+                         robot_radius, run_bullet)
 
 __all__ = ['IRSimError', 'IRSimPlant', 'IRSimSystem', 'IRSimWorld', 'KINEMATICS', 'irsim_system', 'is_world',
            'list_worlds', 'load_world', 'random_world_spec', 'record_data', 'replayed_obstacles',
@@ -21,6 +21,6 @@ __all__ = ['IRSimError', 'IRSimPlant', 'IRSimSystem', 'IRSimWorld', 'KINEMATICS'
            'run_world', 'world_controller', 'world_model', 'CROWD_BEHAVIOURS', 'crowd_world_spec',
            'record_world_tracks', 'BulletError', 'BulletHusky', 'BulletPlant', 'BulletRacecar',
            'BulletSystem', 'HUSKY_TORQUE', 'OBSTACLE_HEIGHT', 'PHYSICS_HZ', 'PLANT_NAMES', 'ROBOTS',
-           'RobotSpec', 'bullet_system', 'parse_plant', 'record_bullet_data', 'registered_systems',
-           'require_pybullet', 'CALIBRATION_RUNS', 'bullet_model', 'bullet_result_dict', 'bullet_scenario',
-           'robot_radius', 'run_bullet']
+           'RobotSpec', 'bullet_system', 'measured_turning_radius', 'parse_plant', 'record_bullet_data',
+           'registered_systems', 'require_pybullet', 'CALIBRATION_RUNS', 'bullet_model',
+           'bullet_result_dict', 'bullet_scenario', 'lidar_plant', 'robot_radius', 'run_bullet']
