@@ -233,6 +233,8 @@ def test_physics(tmp_path, model_cache):
         assert isinstance(r["collision_steps"], int) and r["collision_steps"] >= 0
         assert _finite(r["min_clearance"]) and _finite(r["ms_per_step"]) and r["ms_per_step"] > 0
         assert (r["time_s"] is None) != r["reached"]
+        if r["model"] == "learned":   # both robots, the racecar with its drivable reference
+            assert r["reached"] and r["collision_steps"] == 0
     assert "husky" in stdout and "racecar" in stdout
 
 
