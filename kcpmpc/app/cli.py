@@ -714,8 +714,9 @@ def _run_bullet(args, settings) -> int:
         raise UsageError("--plant: runs a scenario file; an IR-SIM world runs on IR-SIM")
     if args.aci is not None or args.compile or args.model:
         raise UsageError("--aci, --compile and --model are not available with --plant")
-    if args.obstacles == "lidar":
-        _no_forecast_with_lidar(args)
+    if getattr(args, "predictor", None) is not None or args.system or args.param:
+        raise UsageError("--predictor, --system and --param are not available with --plant "
+                         "(the plant's robot is the system; its agents are not forecast yet)")
     scenario = bullet_scenario(_load_scenario(args.scenario), robot)
     model, delta = None, 0.0
     if controller_needs_model(args.controller):
