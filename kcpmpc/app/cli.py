@@ -569,6 +569,8 @@ def cmd_run(args) -> int:
     scenario = _load_scenario(args.scenario)
     extra: dict = {}
     runner = _perceiving(extra) if args.obstacles == "lidar" else run_scenario
+    if scenario.occupancy is not None:   # a map: its pieces near the robot each step
+        runner = _mapped_runner(args, extra)
     if args.obstacles == "lidar":
         _no_forecast_with_lidar(args)
     if not scenario.system.has_dynamics:  # the closed loop simulates it: refuse before any work
@@ -620,6 +622,22 @@ def _perceiving(extra: dict):
 
     def run(scenario, model, controller, **kw):
         res, record = run_perceived(scenario, model, controller, **kw)
+        extra.update(record)
+        return res
+    return run
+
+
+def _mapped_runner(args, extra: dict):
+    """``run_scenario``'s signature on ``kcpmpc.control.run_mapped`` (the map's convex pieces
+    near the robot, collisions judged on the map's cells); ``extra`` receives the map fields.
+    A simulated lidar does not see a map's cells yet: refused before any work."""
+    from ..control import run_mapped
+    if args.obstacles == "lidar":
+        raise UsageError("--obstacles lidar: the simulated lidar does not see a scenario's map yet; "
+                         "use --obstacles truth")
+
+    def run(scenario, model, controller, **kw):
+        res, record = run_mapped(scenario, model, controller, **kw)
         extra.update(record)
         return res
     return run

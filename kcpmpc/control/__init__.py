@@ -1,6 +1,6 @@
 """The MPC problem, QP back-ends, the controllers and their registry.
 
-Modules: problem, qp, mpc, cbf, controllers, perceived.
+Modules: problem, qp, mpc, cbf, controllers, perceived, mapped.
 """
 from .problem import (CONSTRAINT_FORMS, FORMULATIONS, MPCProblem, QPStructure, SlotGroup, shared_problem)
 from .qp import (DAQPBackend, OSQPBackend, PIQPBackend, QPResult, Status, make_qp_solver, qp_solver_names,
@@ -10,6 +10,7 @@ from .cbf import (CBFQP)
 from .controllers import (CBFController, ControllerFactory, ENTRY_POINT_GROUP, MPCController, MPC_CONTROLLERS,
                           controller_names, controller_needs_model, make_controller, register_controller,
                           run_scenario, unregister_controller)
+from .mapped import (map_slots, run_mapped)
 from .perceived import (run_perceived)
 
 __all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'SlotGroup', 'shared_problem',
@@ -18,4 +19,4 @@ __all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'Slo
            'MPCSettings', 'MPCStep', 'QPData', 'CBFQP', 'CBFController', 'ControllerFactory',
            'ENTRY_POINT_GROUP', 'MPCController', 'MPC_CONTROLLERS', 'controller_names',
            'controller_needs_model', 'make_controller', 'register_controller', 'run_scenario',
-           'unregister_controller', 'run_perceived']
+           'unregister_controller', 'run_perceived', 'run_mapped', 'map_slots']

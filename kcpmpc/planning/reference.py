@@ -249,6 +249,10 @@ class ReferenceGenerator:
             own horizon with half-spaces; the reference only has to choose the way around. A
             sweep narrows gaps and made the robot wait beside moving obstacles in closed loop
             (1.0 s: 1758 steps over the 27 runs above, 0.0 s: 1477, both collision-free).
+        static_map: None, or a map of static structure planned on as a whole besides the
+            obstacles (``kcpmpc.world.OccupancyMap``: anything with ``distance(P)``, a lower
+            bound of the points' distance to it): its cells closer than Delta + radius + margin
+            are blocked, so the route goes round the whole map, not only the obstacles given.
 
     After a call, ``path_`` (K, 2) is the last planned (smoothed) path, ``goal_`` the point it
     leads to (the target, or the reachable point nearest it; None when stopped), ``n_replans_``
@@ -262,6 +266,7 @@ class ReferenceGenerator:
     replan_every: int = 5
     prediction_horizon: float = 0.0
     hysteresis: float = 0.2
+    static_map: Any = None
 
     path_: np.ndarray = field(init=False, repr=False)
     goal_: Optional[np.ndarray] = field(init=False, repr=False)
@@ -477,6 +482,8 @@ class ReferenceGenerator:
         else:  # exact up to a little more than needed, so that a growing Delta can reuse it
             cap = need + 4 * res
             d_static = self._grid_field(obstacles, cells, t, cap, static=True).ravel()
+            if self.static_map is not None:
+                d_static = np.minimum(d_static, self.static_map.distance(cells.centres))
             self._static_cache = ((lower, upper), res, key, d_static, cap)
         self._n_static = len(static)
         if moving:

@@ -1,6 +1,6 @@
 """What the robot moves in: systems, obstacle kinds, scenarios and plants.
 
-Modules: systems, obstacles, scenario, plant, lidar.
+Modules: systems, obstacles, scenario, plant, lidar, occupancy.
 """
 from .systems import (ENTRY_POINT_GROUP, KinematicBicycle, System, Unicycle, UnknownDynamicsError, layout_mismatch,
                       make_system, register_system, steering_radius, system_class, system_from_description,
@@ -13,6 +13,7 @@ from .scenario import (DENSE_LAYOUTS, Disturbance, Scenario, ScenarioError, dens
                        list_examples, load_scenario, parse_scenario, random_scenario)
 from .plant import (SystemPlant, snapshot)
 from .lidar import (Lidar, RING_POINTS)
+from .occupancy import (MAX_MAP_BYTES, MAX_MAP_CELLS, MapPlant, OccupancyMap, map_from_dict, read_map_yaml)
 
 __all__ = ['ENTRY_POINT_GROUP', 'KinematicBicycle', 'System', 'Unicycle', 'UnknownDynamicsError',
            'layout_mismatch', 'make_system', 'register_system', 'steering_radius', 'system_class',
@@ -22,4 +23,5 @@ __all__ = ['ENTRY_POINT_GROUP', 'KinematicBicycle', 'System', 'Unicycle', 'Unkno
            'obstacle_from_dict', 'obstacle_kind', 'obstacle_kind_names', 'register_obstacle_kind', 'travel',
            'unregister_obstacle_kind', 'DENSE_LAYOUTS', 'Disturbance', 'Scenario', 'ScenarioError',
            'dense_scenario', 'example_path', 'list_examples', 'load_scenario', 'parse_scenario',
-           'random_scenario', 'SystemPlant', 'snapshot', 'Lidar', 'RING_POINTS']
+           'random_scenario', 'SystemPlant', 'snapshot', 'Lidar', 'RING_POINTS',
+           'OccupancyMap', 'MapPlant', 'read_map_yaml', 'map_from_dict', 'MAX_MAP_BYTES', 'MAX_MAP_CELLS']

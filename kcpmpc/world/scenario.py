@@ -28,6 +28,7 @@ from kcpmpc.core.jsonsafe import loads, value_depth
 from kcpmpc.world.obstacles import Obstacle, ObstacleSet, Workspace, obstacle_from_dict
 from kcpmpc.world.systems import System, make_system, system_class, system_names
 from kcpmpc.world.lidar import Lidar
+from kcpmpc.world.occupancy import OccupancyMap, map_from_dict
 from kcpmpc.core.validation import check_number, check_points, check_vector, did_you_mean, show
 
 __all__ = ["Scenario", "Disturbance", "ScenarioError", "parse_scenario", "load_scenario",
@@ -36,7 +37,7 @@ __all__ = ["Scenario", "Disturbance", "ScenarioError", "parse_scenario", "load_s
 EXAMPLES_DIR = Path(__file__).resolve().parents[1] / "examples"
 
 _TOP_KEYS = ("name", "system", "start", "targets", "tolerance", "max_steps", "agent_radius",
-             "input_bounds", "workspace", "disturbance", "obstacles", "lidar")
+             "input_bounds", "workspace", "disturbance", "obstacles", "lidar", "map")
 _REQUIRED = ("system", "start", "targets")
 
 # limits, each refused with one line before any other work (docs/scenario-format.md, "Limits")
@@ -94,6 +95,7 @@ class Scenario:
     obstacles: List[Obstacle] = field(default_factory=list)
     source: str | None = None
     lidar: Lidar | None = None  # the robot's simulated lidar ("lidar" block), for --obstacles lidar
+    occupancy: OccupancyMap | None = None  # the "map" block: an occupancy grid (kcpmpc.world.occupancy)
 
     def __post_init__(self):
         if self.disturbance is None:
@@ -127,6 +129,8 @@ class Scenario:
         out["obstacles"] = [ob.to_dict() for ob in self.obstacles]
         if self.lidar is not None:
             out["lidar"] = self.lidar.to_dict()
+        if self.occupancy is not None:
+            out["map"] = self.occupancy.to_dict()
         return out
 
     def __eq__(self, other) -> bool:
@@ -315,7 +319,19 @@ def _parse(data, source) -> Scenario:
         except ValueError as exc:
             raise ScenarioError(str(exc)) from None
 
+    occupancy = None
+    if "map" in data:   # paths relative to the scenario file's folder
+        try:
+            occupancy = map_from_dict(data["map"], Path(source).parent if source else None)
+        except ValueError as exc:
+            raise ScenarioError(str(exc)) from None
+
     position = system.position(start)
+    if occupancy is not None:
+        clearance = float(occupancy.signed_distance(position[None])[0]) - agent_radius
+        if clearance <= 0.0:
+            raise ScenarioError(f"start: position {position.tolist()} is not clear of the map's blocked "
+                                f"cells by agent_radius {agent_radius:g} (distance {clearance + agent_radius:.4g})")
     for i, ob in enumerate(obstacles):
         clearance = ob.signed_distance(position, 0.0, agent_radius)
         if clearance <= 0.0:
@@ -328,7 +344,7 @@ def _parse(data, source) -> Scenario:
     return Scenario(name=name, system=system, system_spec=spec, start=start, targets=targets,
                     tolerance=tolerance, max_steps=int(max_steps), agent_radius=agent_radius,
                     input_bounds=input_bounds, workspace=workspace, disturbance=disturbance,
-                    obstacles=obstacles, source=source, lidar=lidar)
+                    obstacles=obstacles, source=source, lidar=lidar, occupancy=occupancy)
 
 
 # -- files ----------------------------------------------------------------------------------------
