@@ -534,7 +534,7 @@ def _run_world(args, settings) -> int:
                            forecaster=forecaster, obstacles=args.obstacles)
     _print_table([_summary_row(res)])
     record = {}
-    if args.obstacles == "lidar":  # the LidarPlant round IR-SIM's
+    if args.obstacles == "lidar" or world.occupancy is not None:  # the LidarPlant or MapPlant round IR-SIM's
         record, plant = plant.record(), plant.plant
     if args.out:
         _write_json(args.out, {**result_dict(res, world), **record, **_obstacle_record(args, forecaster)})

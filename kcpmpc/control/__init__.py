@@ -10,7 +10,7 @@ from .cbf import (CBFQP)
 from .controllers import (CBFController, ControllerFactory, ENTRY_POINT_GROUP, MPCController, MPC_CONTROLLERS,
                           controller_names, controller_needs_model, make_controller, register_controller,
                           run_scenario, unregister_controller)
-from .mapped import (map_slots, run_mapped)
+from .mapped import (map_options, map_slots, run_mapped)
 from .perceived import (run_perceived)
 
 __all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'SlotGroup', 'shared_problem',
@@ -19,4 +19,4 @@ __all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'Slo
            'MPCSettings', 'MPCStep', 'QPData', 'CBFQP', 'CBFController', 'ControllerFactory',
            'ENTRY_POINT_GROUP', 'MPCController', 'MPC_CONTROLLERS', 'controller_names',
            'controller_needs_model', 'make_controller', 'register_controller', 'run_scenario',
-           'unregister_controller', 'run_perceived', 'run_mapped', 'map_slots']
+           'unregister_controller', 'run_perceived', 'run_mapped', 'map_slots', 'map_options']

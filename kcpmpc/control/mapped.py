@@ -23,7 +23,7 @@ from ..world import MapPlant, Scenario, SystemPlant, merge_slots
 from .controllers import make_controller, run_scenario
 from .mpc import MPCSettings
 
-__all__ = ["run_mapped", "map_slots"]
+__all__ = ["run_mapped", "map_slots", "map_options"]
 
 
 def map_slots(scenario: Scenario, count: int = 8) -> dict:
@@ -36,24 +36,21 @@ def map_slots(scenario: Scenario, count: int = 8) -> dict:
 
 
 def _reach(scenario: Scenario, settings: MPCSettings) -> float:
-    bounds = scenario.system.u_upper, scenario.system.u_lower
-    speed = float(np.max(np.abs(np.concatenate(bounds))[np.isfinite(np.concatenate(bounds))], initial=1.0))
+    bounds = np.concatenate([scenario.system.u_upper, scenario.system.u_lower])
+    speed = float(np.max(np.abs(bounds[np.isfinite(bounds)]), initial=1.0))
     return settings.horizon * scenario.dt * speed + 1.0
 
 
-def run_mapped(scenario: Scenario, model: Any = None, controller: str = "rg",
-               settings: Optional[MPCSettings] = None, radius: Optional[float] = None,
-               delta: Any = 0.0, **options: Any) -> Tuple[RunResult, dict]:
-    """The run (see the module) and the result file's map fields (``MapPlant.record``);
-    ``options`` go to ``run_scenario`` (confidence, seed, max_steps, online, ...)."""
+def map_options(scenario: Scenario, settings: Optional[MPCSettings] = None,
+                radius: Optional[float] = None) -> Tuple[MPCSettings, dict, float]:
+    """For a mapped scenario (see the module): the MPC settings with the map's slots, the
+    reference generator's options (the map, the box, the map's resolution as its grid's and
+    margin) and the query radius of ``MapPlant`` (``radius``, by default the MPC's reach)."""
     occupancy = scenario.occupancy
     if occupancy is None:
         raise ValueError("map: the scenario has no map block")
     settings = settings or MPCSettings()
     settings = dataclasses.replace(settings, min_slots=merge_slots(settings.min_slots, map_slots(scenario)))
-    plant = MapPlant(SystemPlant.from_scenario(scenario), scenario.system, occupancy,
-                     _reach(scenario, settings) if radius is None else radius)
-    bare = dataclasses.replace(scenario, obstacles=[])
     if scenario.workspace is not None:
         box = (scenario.workspace.lower, scenario.workspace.upper)
     else:
@@ -61,6 +58,19 @@ def run_mapped(scenario: Scenario, model: Any = None, controller: str = "rg",
         box = (pts.min(axis=0), pts.max(axis=0))
     reference = {"static_map": occupancy, "workspace": box,
                  "resolution": occupancy.resolution, "margin": occupancy.resolution}
+    return settings, reference, _reach(scenario, settings) if radius is None else float(radius)
+
+
+def run_mapped(scenario: Scenario, model: Any = None, controller: str = "rg",
+               settings: Optional[MPCSettings] = None, radius: Optional[float] = None,
+               delta: Any = 0.0, **options: Any) -> Tuple[RunResult, dict]:
+    """The run (see the module) and the result file's map fields (``MapPlant.record``);
+    ``options`` go to ``run_scenario`` (confidence, seed, max_steps, online, ...)."""
+    settings, reference, radius = map_options(scenario, settings, radius)
+    occupancy = scenario.occupancy
+    assert occupancy is not None   # map_options checked it
+    plant = MapPlant(SystemPlant.from_scenario(scenario), scenario.system, occupancy, radius)
+    bare = dataclasses.replace(scenario, obstacles=[])
     ctrl = options.pop("controller_objects", None)
     if ctrl is None and model is not None:
         ctrl = make_controller(controller, bare, model, delta, settings, reference_options=reference)

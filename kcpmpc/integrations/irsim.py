@@ -15,7 +15,8 @@ objects, and drives IR-SIM as a ``kcpmpc.core.protocols.Plant``:
   state: circles as ``Circle``, rectangles (with their rotation) and polygons as ``Polygon`` (the
   convex hull), linestrings (walls) as ``Wall`` of thickness 0 (IR-SIM collides with the line
   itself), with the velocity IR-SIM reports (``velocity_xy``), never read from a behaviour's
-  code. An obstacle that moves and can turn (``diff``/``acker`` kinematics) changes its outline
+  code. A world's ``obstacle_map`` (an image, or a generator such as ``perlin``) is read as IR-SIM
+  built it into an ``OccupancyMap`` (``IRSimWorld.occupancy``), not as one obstacle. An obstacle that moves and can turn (``diff``/``acker`` kinematics) changes its outline
   over the MPC's horizon, so the controller sees its smallest enclosing disc instead;
 * a step collides when IR-SIM's collision flag is set or the exact clearance of the robot disc
   to an obstacle's current shape (or to the world box) is negative.
@@ -37,7 +38,7 @@ from typing import Any, Dict, List, Optional, Tuple
 import numpy as np
 
 from ..models import RandomInputs, Trajectories, record_episode
-from ..world import (Circle, Obstacle, Polygon, Wall, Workspace, min_signed_distance, Scenario, System,
+from ..world import (MAX_MAP_CELLS, OccupancyMap, Circle, Obstacle, Polygon, Wall, Workspace, min_signed_distance, Scenario, System,
                      steering_radius)
 from ..core import LaserScan, check_number
 
@@ -189,6 +190,7 @@ class IRSimWorld:
     wheelbase: float = 0.0         # a car's (IR-SIM's kinematics parameter; the CBF peer uses it)
     max_speed: float = 1.0         # IR-SIM's top speed of the robot (omni: the diagonal's)
     lidar_beams: int = 0           # the beams of the robot's lidar2d (0: it has none)
+    occupancy: Optional[OccupancyMap] = None   # the world's obstacle_map (``_world_map``)
 
     @property
     def dt(self) -> float:
@@ -210,7 +212,8 @@ class IRSimWorld:
                         start=self.start.copy(), targets=self.targets.copy(),
                         tolerance=self.tolerance, max_steps=self.max_steps,
                         agent_radius=self.radius, workspace=self.workspace,
-                        obstacles=list(self.obstacles), source=str(self.path))
+                        obstacles=list(self.obstacles), source=str(self.path),
+                        occupancy=self.occupancy)
 
     def check_lidar(self) -> None:
         """Refuse (one line) a world whose robot has no lidar2d of two or more beams, the
@@ -329,13 +332,31 @@ def _obstacle_objects(env, path: Path) -> list:
     """The obstacles that can collide, with whether the controller sees each as a disc."""
     out = []
     for i, obj in enumerate(env.obstacle_list):
-        if obj.unobstructed:
+        if obj.unobstructed or obj.shape == "map":   # the world's grid: ``_world_map``
             continue
         if obj.shape not in ("circle", "rectangle", "polygon", "linestring"):
             raise IRSimError(f"{path}: obstacle {i} ({obj.name}): shape {obj.shape!r} is not "
                              f"supported; kcpmpc reads circle, rectangle, polygon and linestring")
         out.append((obj, (not obj.static) and obj.kinematics in _TURNING))
     return out
+
+
+def _world_map(world, path: Path) -> Optional[OccupancyMap]:
+    """The world's ``obstacle_map`` (an image or a generator such as ``perlin``, as IR-SIM
+    built it: ``world.grid_map`` (nx, ny) of 0-100 along x then y, cells above 50 occupied,
+    IR-SIM's own rule) as an ``OccupancyMap`` over the world box; None without one."""
+    grid = getattr(world, "grid_map", None)
+    if grid is None:
+        return None
+    grid = np.asarray(grid, dtype=float)
+    if grid.ndim != 2 or grid.size > MAX_MAP_CELLS:
+        raise IRSimError(f"{path}: world.obstacle_map: a grid of shape {grid.shape}, kcpmpc reads 2-D "
+                         f"grids of at most {MAX_MAP_CELLS} cells")
+    res_x, res_y = float(world.width) / grid.shape[0], float(world.height) / grid.shape[1]
+    if not math.isclose(res_x, res_y, rel_tol=1e-6):
+        raise IRSimError(f"{path}: world.obstacle_map: cells of {res_x:g} x {res_y:g} m; kcpmpc's maps "
+                         f"have square cells (make the image's aspect the world's)")
+    return OccupancyMap(np.where(grid > 50, 1, 0), res_x, np.asarray(world.offset, dtype=float))
 
 
 def load_world(path) -> IRSimWorld:
@@ -389,7 +410,8 @@ def load_world(path) -> IRSimWorld:
                       workspace=ws, obstacles=obstacles, max_steps=int(max_steps),
                       irsim_version=irsim.__version__, robot_spec=robot_spec,
                       wheelbase=wheelbase,
-                      max_speed=speed, lidar_beams=_lidar_beams(robot))
+                      max_speed=speed, lidar_beams=_lidar_beams(robot),
+                      occupancy=_world_map(world, path))
 
 
 def _lidar_beams(robot) -> int:

@@ -30,13 +30,13 @@ from .. import __version__
 from ..pipeline import (cached_model, code_fingerprint, model_key, CALIBRATION_STEPS, Calibration,
                         calibrators, common_slots, horizon_errors)
 from ..loop import RunResult, run
-from ..control import (MPC_CONTROLLERS, CBFController, controller_names, make_controller, register_controller,
+from ..control import (map_options, MPC_CONTROLLERS, CBFController, controller_names, make_controller, register_controller,
                        CBFQP, MPCSettings)
 from .irsim import IRSimPlant, IRSimWorld, random_world_spec, record_data, world_from_dict
 from ..models.lifting import LIFT_NAMES, fit_model, load_model
 from ..core import ControlStep, Controller, Model, Observation, check_model_fits
 from ..planning import ReferenceGenerator
-from ..world import Scenario, merge_slots
+from ..world import MapPlant, Scenario, merge_slots
 from ..perception import LidarPlant, Perception
 
 __all__ = ["PEERS", "ALL_CONTROLLERS", "IRSimBehaviour", "peer_applies", "world_controller",
@@ -167,12 +167,14 @@ if importlib.util.find_spec("irsim") is not None:  # IR-SIM's behaviours, where 
 
 
 def world_controller(world: IRSimWorld, controller: str, model: Optional[Model] = None,
-                     delta=0.0, settings: Optional[MPCSettings] = None, forecaster=None) -> Controller:
+                     delta=0.0, settings: Optional[MPCSettings] = None, forecaster=None,
+                     reference_options: Optional[dict] = None) -> Controller:
     """The controller ``controller`` for the world's robot: the CBF-QP with the robot's limits,
     acceleration window and wheelbase, IR-SIM's behaviour, kcpmpc's MPC controllers with a
     reference looking ``LOOKAHEAD_S`` seconds of the top speed ahead (see ``run_world``), or a
     registered controller of the world's scenario. ``forecaster`` (an MPC controller's): the
-    other agents' predictions and regions (``kcpmpc.prediction.AgentForecaster``)."""
+    other agents' predictions and regions (``kcpmpc.prediction.AgentForecaster``);
+    ``reference_options`` more options of the MPC's reference (a map's: ``map_options``)."""
     if not peer_applies(world, controller):
         raise ValueError(f"IR-SIM has no {controller!r} behaviour for a {world.kinematics} robot")
     if controller == "cbf":
@@ -188,7 +190,7 @@ def world_controller(world: IRSimWorld, controller: str, model: Optional[Model] 
     if controller in MPC_CONTROLLERS:
         horizon = (settings or MPCSettings()).horizon * world.dt
         options["reference_options"] = {"lookahead": LOOKAHEAD_S * world.max_speed,
-                                        "prediction_horizon": horizon}
+                                        "prediction_horizon": horizon, **(reference_options or {})}
         if forecaster is not None:
             options["forecaster"] = forecaster
     return make_controller(controller, world.scenario, model, delta, settings, **options)
@@ -302,8 +304,12 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
         settings = dataclasses.replace(settings, min_slots=merge_slots(settings.min_slots,
                                                                        perception.shapes.slots))
         loop_plant = LidarPlant(plant, world.system, None, perception)
-        world = dataclasses.replace(world, obstacles=[])
-    ctrl = world_controller(world, controller, model, delta, settings, forecaster)
+        world = dataclasses.replace(world, obstacles=[], occupancy=None)
+    reference = None
+    if world.occupancy is not None:   # its convex pieces near the robot each step, planned on whole
+        settings, reference, radius = map_options(world.scenario, settings)
+        loop_plant = MapPlant(plant, world.system, world.occupancy, radius)
+    ctrl = world_controller(world, controller, model, delta, settings, forecaster, reference)
     res = run(ctrl, loop_plant, world.scenario, seed=seed,
               max_steps=world.max_steps if max_steps is None else int(max_steps),
               predictor=None if model is None else model.predict, progress=progress,

@@ -38,7 +38,7 @@ import time
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Any, List, Optional, Sequence, Tuple
+from typing import Any, List, Optional, Tuple
 
 import numpy as np
 from scipy import ndimage
@@ -84,7 +84,7 @@ class OccupancyMap:
         self.max_vertices = check_number("map.max_vertices", self.max_vertices, integer=True, at_least=4)
 
     @classmethod
-    def from_image(cls, pixels: Any, resolution: float, origin: Sequence[float],
+    def from_image(cls, pixels: Any, resolution: float, origin: Any,
                    occupied_thresh: float = 0.65, free_thresh: float = 0.196, negate: bool = False,
                    **kw: Any) -> "OccupancyMap":
         """The map of an image (H, W) or (H, W, channels) of values in [0, 1] (integers: scaled
@@ -99,7 +99,7 @@ class OccupancyMap:
             raise ValueError(f"map.image: must be a 2-dimensional image, got shape {a.shape}")
         p = a if negate else 1.0 - a
         state = np.where(p > occupied_thresh, 1, np.where(p < free_thresh, 0, -1))
-        return cls(state[::-1].T, resolution, origin, **kw)   # row 0 is the top: j = H - 1 - row
+        return cls(state[::-1].T, resolution, np.asarray(origin, dtype=float), **kw)   # row 0 is the top: j = H - 1 - row
 
     # -- geometry -------------------------------------------------------------------------------
     @property
@@ -229,17 +229,22 @@ def _read_image(path: Path, name: str) -> np.ndarray:
     from PIL import Image, UnidentifiedImageError
 
     _file(path, name)
+    bad = (UnidentifiedImageError, OSError, SyntaxError, ValueError)
     try:
-        with Image.open(path) as img:
-            w, h = img.size
-            if w * h > MAX_MAP_CELLS:
-                raise ValueError(f"{name}: {str(path)!r} is {w} x {h} pixels, more than the limit of "
-                                 f"{MAX_MAP_CELLS} cells")
-            if img.mode not in ("L", "I;16", "I", "F"):
-                img = img.convert("RGBA" if "A" in img.getbands() else "RGB")
-            return np.asarray(img)
-    except (UnidentifiedImageError, OSError, SyntaxError) as exc:
+        img = Image.open(path)   # reads the header only
+    except bad as exc:
         raise ValueError(f"{name}: cannot read {str(path)!r} as an image ({' '.join(str(exc).split())})") from None
+    with img:
+        w, h = img.size
+        if w * h > MAX_MAP_CELLS:
+            raise ValueError(f"{name}: {str(path)!r} is {w} x {h} pixels, more than the limit of "
+                             f"{MAX_MAP_CELLS} cells")
+        try:
+            if img.mode in ("L", "I;16", "I", "F"):
+                return np.asarray(img)
+            return np.asarray(img.convert("RGBA" if "A" in img.getbands() else "RGB"))
+        except bad as exc:
+            raise ValueError(f"{name}: cannot read {str(path)!r} as an image ({' '.join(str(exc).split())})") from None
 
 
 def map_from_dict(d: Any, base: Optional[Path] = None, where: str = "map") -> OccupancyMap:
@@ -331,7 +336,7 @@ class MapPlant:
         self.query_ms: List[float] = []
         self.piece_counts: List[int] = []
         self._near: List[Polygon] = []
-        self.map.pieces  # built once, before the run
+        self.n_pieces = len(self.map.pieces)   # built once, before the run
 
     @property
     def t(self) -> float:

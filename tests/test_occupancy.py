@@ -1,0 +1,167 @@
+"""Occupancy-grid maps (kcpmpc.world.occupancy): reading the ROS map_server format, the convex
+pieces checked against the grid itself with shapely, the distance bounds, the planner on a map."""
+import json
+
+import numpy as np
+import pytest
+import shapely
+from PIL import Image
+from scipy import ndimage
+
+from kcpmpc.planning import ReferenceGenerator
+from kcpmpc.world import MapPlant, OccupancyMap, ScenarioError, SystemPlant, Unicycle, load_scenario, parse_scenario
+from kcpmpc.world import occupancy as occ_mod
+from kcpmpc.world.scenario import EXAMPLES_DIR
+
+
+def _random_map(seed, shape=(60, 50), sigma=3.0, level=0.3, resolution=0.1):
+    g = ndimage.gaussian_filter(np.random.default_rng(seed).normal(size=shape), sigma)
+    state = np.where(g > level * g.std(), 1, 0)
+    state[np.random.default_rng(seed + 1).random(shape) < 0.02] = -1
+    return OccupancyMap(state, resolution, [-1.0, 2.0])
+
+
+def _cell_squares(m, cells):
+    return shapely.box(*m.cell_boxes(cells).T)
+
+
+def test_image_thresholds_and_orientation():
+    # ROS trinary: p = 1 - v; p > 0.65 occupied, p < 0.196 free, else unknown; row 0 is the top
+    img = np.array([[0, 254, 205],
+                    [254, 254, 254]], dtype=np.uint8)
+    m = OccupancyMap.from_image(img, 0.5, [1.0, 2.0])
+    assert m.shape == (3, 2)
+    assert m.state[0, 1] == 1 and m.state[1, 1] == 0 and m.state[2, 1] == -1   # top row: y index 1
+    assert (m.state[:, 0] == 0).all()
+    neg = OccupancyMap.from_image(img, 0.5, [1.0, 2.0], negate=True)
+    assert neg.state[0, 1] == 0 and neg.state[1, 1] == 1
+    assert m.blocked[2, 1] and not OccupancyMap(m.state, 0.5, [1, 2], unknown_blocked=False).blocked[2, 1]
+    np.testing.assert_allclose(m.cell_boxes([[0, 1]]), [[1.0, 2.5, 1.5, 3.0]])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_pieces_never_claim_a_blocked_cell_free(seed):
+    m = _random_map(seed)
+    cells = np.argwhere(m.blocked)
+    assert len(cells) > 50
+    squares = _cell_squares(m, cells)
+    rng = np.random.default_rng(seed)
+    for p in rng.uniform(m.origin, m.upper, size=(5, 2)):
+        radius = 1.2
+        near = m.pieces_near(p, radius)
+        union = shapely.union_all([shapely.Polygon(q.vertices) for q in near]).buffer(1e-9)
+        within = shapely.distance(squares, shapely.Point(p)) <= radius
+        assert within.any()
+        assert shapely.covers(union, squares[within]).all()
+        # nearest first (by bounding circle), and nothing left out that is within the radius
+        gaps = [np.hypot(*(q.bounding_circle()[0] - p)) - q.bounding_circle()[1] for q in near]
+        assert np.all(np.diff(gaps) >= 0)
+        rest = [q for q in m.pieces if all(q is not r for r in near)]
+        assert all(q.signed_distance(p) > radius for q in rest)
+    # the pieces are convex and do not swallow much free space: each is filled to ``fill``
+    for q in m.pieces:
+        poly = shapely.Polygon(q.vertices)
+        assert poly.is_valid and abs(poly.convex_hull.area - poly.area) < 1e-9
+        inside = shapely.covers(poly.buffer(1e-9), squares)
+        assert inside.sum() * m.resolution ** 2 >= m.fill * poly.area - 1e-9 or inside.sum() == 1
+
+
+def test_distance_is_a_lower_bound_of_the_exact_one():
+    m = _random_map(3)
+    P = np.random.default_rng(3).uniform(m.origin - 1.0, m.upper + 1.0, size=(400, 2))
+    exact = m.signed_distance(P)
+    squares = _cell_squares(m, np.argwhere(m.blocked))
+    oracle = shapely.distance(shapely.union_all(squares), shapely.points(P))
+    free = exact > 0
+    np.testing.assert_allclose(exact[free], oracle[free], atol=1e-9)
+    assert np.all(oracle[~free] == 0.0)
+    assert np.all(m.distance(P) <= np.maximum(exact, 0.0) + 1e-9)
+    assert np.median(np.maximum(exact, 0) - m.distance(P)) < 2.0 * m.resolution
+
+
+def _write_map(tmp_path, img, **fields):
+    Image.fromarray(img).save(tmp_path / "m.pgm")
+    lines = {"image": "m.pgm", "resolution": 0.1, "origin": [0.0, 0.0, 0.0], **fields}
+    (tmp_path / "m.yaml").write_text("\n".join(f"{k}: {json.dumps(v)}" for k, v in lines.items()))
+    return tmp_path / "m.yaml"
+
+
+def test_read_map_yaml_and_scenario_block(tmp_path):
+    img = np.full((20, 30), 254, dtype=np.uint8)
+    img[5:8, 10:20] = 0
+    path = _write_map(tmp_path, img)
+    m = occ_mod.read_map_yaml(path)
+    assert m.shape == (30, 20) and m.blocked.sum() == 30
+    scenario = {"system": {"name": "unicycle"}, "start": [0.5, 0.5, 0.0], "targets": [[2.5, 1.8]],
+                "map": {"yaml": "m.yaml"}}
+    (tmp_path / "s.json").write_text(json.dumps(scenario))
+    s = load_scenario(tmp_path / "s.json")
+    assert s.occupancy is not None and s.occupancy.blocked.sum() == 30
+    assert s.to_dict()["map"] == {"yaml": "m.yaml"}
+    inline = parse_scenario({**scenario, "map": {"image": str(tmp_path / "m.pgm"), "resolution": 0.1,
+                                                  "origin": [0, 0, 0]}})
+    np.testing.assert_array_equal(inline.occupancy.state, s.occupancy.state)
+    with pytest.raises(ScenarioError, match="start: .*not clear of the map"):
+        parse_scenario({**scenario, "start": [1.5, 1.3, 0.0]}, source=tmp_path / "s.json")
+
+
+@pytest.mark.parametrize("block, match", [
+    ({"image": "m.pgm", "resolution": 0, "origin": [0, 0, 0]}, r"map\.resolution: must be > 0"),
+    ({"image": "m.pgm", "resolution": 0.1}, r"map\.origin: required"),
+    ({"image": "m.pgm", "resolution": 0.1, "origin": [0, 0, 0.5]}, r"map\.origin: a rotated map"),
+    ({"image": "m.pgm", "resolution": 0.1, "origin": [0, 0, 0], "free_thresh": 0.9}, r"map\.free_thresh"),
+    ({"image": "m.pgm", "resolution": 0.1, "origin": [0, 0, 0], "mode": "scale"}, r"map\.mode"),
+    ({"image": "m.pgm", "resolution": 0.1, "origin": [0, 0, 0], "negate": 2}, r"map\.negate"),
+    ({"image": "nope.pgm", "resolution": 0.1, "origin": [0, 0, 0]}, r"map\.image: no such file"),
+    ({"image": "bad.pgm", "resolution": 0.1, "origin": [0, 0, 0]}, r"map\.image: cannot read .*bad\.pgm"),
+    ({"image": "m.pgm", "resolution": 0.1, "origin": [0, 0, 0], "colour": 1}, r"map: unknown key 'colour'"),
+    ({"yaml": "bad.yaml"}, r"bad\.yaml: not a YAML map file"),
+    ({"yaml": "m.yaml", "image": "m.pgm"}, r"map: give either yaml"),
+])
+def test_malformed_map_is_one_line(tmp_path, block, match):
+    _write_map(tmp_path, np.full((4, 4), 254, dtype=np.uint8))
+    (tmp_path / "bad.pgm").write_bytes(b"P5\n not an image")
+    (tmp_path / "bad.yaml").write_text("image: [unclosed")
+    scenario = {"system": {"name": "unicycle"}, "start": [0.05, 0.05, 0.0], "targets": [[0.3, 0.3]], "map": block}
+    (tmp_path / "s.json").write_text(json.dumps(scenario))
+    with pytest.raises(ScenarioError, match=match) as err:
+        load_scenario(tmp_path / "s.json")
+    assert "\n" not in str(err.value) and str(err.value).startswith(str(tmp_path / "s.json"))
+
+
+def test_size_limits_before_decoding(tmp_path, monkeypatch):
+    path = _write_map(tmp_path, np.full((40, 40), 254, dtype=np.uint8))
+    monkeypatch.setattr(occ_mod, "MAX_MAP_CELLS", 100)
+    with pytest.raises(ValueError, match=r"m\.yaml: map\.image: .*40 x 40 pixels, more than the limit of 100"):
+        occ_mod.read_map_yaml(path)
+    monkeypatch.setattr(occ_mod, "MAX_MAP_BYTES", 10)
+    with pytest.raises(ValueError, match=r"map\.yaml: .*bytes, more than the limit of 10"):
+        occ_mod.read_map_yaml(path)
+
+
+def test_reference_plans_on_the_whole_map():
+    s = load_scenario(EXAMPLES_DIR / "maps" / "cave.json")
+    m = s.occupancy
+    box = (s.workspace.lower, s.workspace.upper)
+    delta, radius = 0.05, s.agent_radius
+    rg = ReferenceGenerator(workspace=box, static_map=m, resolution=m.resolution, margin=m.resolution)
+    rg(s.start_position, s.targets[0], [], 0.0, delta, radius)
+    np.testing.assert_allclose(rg.goal_, s.targets[0])
+    path = rg.path_
+    s_ = np.linspace(0, 1, 50)[:, None]
+    samples = np.vstack([a + s_ * (b - a) for a, b in zip(path[:-1], path[1:])])
+    assert m.signed_distance(samples).min() >= delta + radius - 1e-9
+    # without the map the straight line crosses blocked cells
+    line = s.start_position + s_ * (s.targets[0] - s.start_position)
+    assert m.signed_distance(line).min() < 0
+
+
+def test_map_plant_adds_the_pieces_near_the_robot():
+    s = load_scenario(EXAMPLES_DIR / "maps" / "cave.json")
+    plant = MapPlant(SystemPlant(Unicycle()), s.system, s.occupancy, radius=0.8)
+    x = plant.reset(s.start)
+    assert plant.obstacles() == s.occupancy.pieces_near(s.system.position(x), 0.8)
+    plant.apply(np.array([0.5, 0.0]))
+    rec = plant.record()
+    assert rec["map_pieces_per_step"][-1] == len(plant.obstacles()) > 0
+    assert len(rec["map_pieces_per_step"]) == 2 and rec["map_pieces"] == len(s.occupancy.pieces)
