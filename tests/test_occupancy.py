@@ -165,3 +165,32 @@ def test_map_plant_adds_the_pieces_near_the_robot():
     rec = plant.record()
     assert rec["map_pieces_per_step"][-1] == len(plant.obstacles()) > 0
     assert len(rec["map_pieces_per_step"]) == 2 and rec["map_pieces"] == len(s.occupancy.pieces)
+
+
+def test_cli_refuses_a_bad_map_and_a_lidar_on_a_map_before_any_work(tmp_path, capsys):
+    from kcpmpc.app.cli import main
+    cave = EXAMPLES_DIR / "maps" / "cave.json"
+    assert main(["run", str(cave), "--obstacles", "lidar"]) == 2
+    assert "--obstacles lidar: the simulated lidar does not see" in capsys.readouterr().err
+    scenario = json.loads(cave.read_text())
+    scenario["map"] = {"yaml": str(tmp_path / "missing.yaml")}
+    (tmp_path / "s.json").write_text(json.dumps(scenario))
+    assert main(["run", str(tmp_path / "s.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("kcpmpc: error:") and "map.yaml: no such file" in err and "\n" not in err
+
+
+def test_irsim_obstacle_map_is_read_as_irsim_builds_it():
+    pytest.importorskip("irsim")
+    from kcpmpc.integrations import load_world
+    from kcpmpc.integrations.irsim import WORLDS_DIR, make_env
+    path = WORLDS_DIR / "maps" / "perlin.yaml"
+    world = load_world(path)
+    m = world.occupancy
+    assert m is not None and m.resolution == pytest.approx(0.1) and m.shape == (120, 80)
+    # IR-SIM's own list of occupied cell centres lies in blocked cells, and only those
+    grid = make_env(path, seed=0)._world  # third-party private, as kcpmpc.integrations.irsim reads it
+    centres = np.asarray(grid.obstacle_positions, dtype=float).T
+    assert len(centres) == m.blocked.sum()
+    assert np.all(m.signed_distance(centres) < 0)
+    assert all(o.shape != "map" for o in world.obstacles)
