@@ -212,3 +212,14 @@ def test_bad_argument_exits_2(tmp_path):
     proc = subprocess.run([sys.executable, str(BENCH / "lifts.py"), "--jobs", "many"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "--jobs" in proc.stderr
+
+
+def test_maps(tmp_path, model_cache):
+    data, stdout = _run("maps", tmp_path, model_cache, records=False)
+    assert data["benchmark"] == "maps" and data["quick"] is True
+    for row in data["maps"]:
+        assert row["pieces"] >= 1 and row["cover_ratio"] >= 1.0
+        k, n = (int(v) for v in row["coverage_checks"].split("/"))
+        assert k == n >= 1
+        assert row["query_ms_p95"] >= row["query_ms_median"] > 0
+    assert "cave (ROS map)" in stdout

@@ -194,3 +194,16 @@ def test_irsim_obstacle_map_is_read_as_irsim_builds_it():
     assert len(centres) == m.blocked.sum()
     assert np.all(m.signed_distance(centres) < 0)
     assert all(o.shape != "map" for o in world.obstacles)
+
+
+@pytest.mark.slow
+def test_cave_map_run_reaches_without_collision(tmp_path):
+    from kcpmpc.app.cli import main
+    out = tmp_path / "run.json"
+    assert main(["run", str(EXAMPLES_DIR / "maps" / "cave.json"), "--out", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert d["reached_all"] and d["collision_steps"] == 0
+    assert len(d["map_pieces_per_step"]) == d["steps"] + 1 and d["map_pieces"] > 10
+    s = load_scenario(EXAMPLES_DIR / "maps" / "cave.json")
+    exact = s.occupancy.signed_distance(np.array(d["trajectory"])[:, :2]) - s.agent_radius
+    assert d["min_clearance"] == pytest.approx(float(exact.min())) and exact.min() > 0
