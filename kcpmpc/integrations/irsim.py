@@ -404,14 +404,21 @@ def load_world(path) -> IRSimWorld:
         check_number("custom.max_steps", max_steps, integer=True, at_least=1)
     except ValueError as exc:
         raise IRSimError(f"{path}: {exc}") from None
+    occupancy = _world_map(world, path)
+    radius = _robot_disc(robot)
+    if occupancy is not None:   # IR-SIM stops a robot that starts touching its map
+        gap = float(occupancy.signed_distance(start[None, :2])[0])
+        if gap <= radius:
+            raise IRSimError(f"{path}: robot: the start {start[:2].tolist()} is not clear of the "
+                             f"obstacle_map's occupied cells (distance {gap:.4g} m, robot disc radius "
+                             f"{radius:.4g} m)")
     return IRSimWorld(name=path.stem, path=path, spec=spec, kinematics=kin, system=system,
                       start=start, targets=targets, tolerance=float(robot.goal_threshold),
-                      radius=_robot_disc(robot), acce=acce,
+                      radius=radius, acce=acce,
                       workspace=ws, obstacles=obstacles, max_steps=int(max_steps),
                       irsim_version=irsim.__version__, robot_spec=robot_spec,
                       wheelbase=wheelbase,
-                      max_speed=speed, lidar_beams=_lidar_beams(robot),
-                      occupancy=_world_map(world, path))
+                      max_speed=speed, lidar_beams=_lidar_beams(robot), occupancy=occupancy)
 
 
 def _lidar_beams(robot) -> int:

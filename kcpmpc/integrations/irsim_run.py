@@ -261,10 +261,15 @@ def model_from_file(path, world: IRSimWorld):
 
 
 # -- one run, any controller, judged by IR-SIM -------------------------------------------------------
-def _judged(res: RunResult, plant: IRSimPlant) -> RunResult:
-    """The run with IR-SIM's judgement: exact clearances, box clearances, collision flags."""
+def _judged(res: RunResult, plant: IRSimPlant, world: Optional[IRSimWorld] = None) -> RunResult:
+    """The run with IR-SIM's judgement: exact clearances, box clearances, collision flags; with
+    the ``world``'s map, the clearance also to its blocked cells (``OccupancyMap.signed_distance``
+    of the robot disc)."""
     judged = np.array(plant.judged[:res.steps + 1], dtype=float).reshape(-1, 3)
     clear, wall, flag = judged[:, 0], judged[:, 1], judged[:, 2] > 0
+    if world is not None and world.occupancy is not None:
+        cells = world.occupancy.signed_distance(res.trajectory[:len(clear), :2]) - world.radius
+        clear = np.minimum(clear, cells)
     collisions = (clear[1:] < 0) | (wall[1:] < 0) | flag[1:]
     return dataclasses.replace(res, clearance=clear, workspace_clearance=wall,
                                collision_steps=int(collisions.sum()),
@@ -297,6 +302,7 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
         raise ValueError(f"obstacles: must be 'truth' or 'lidar', got {obstacles!r}")
     plant = IRSimPlant(world)
     loop_plant: Any = plant
+    judge = world
     if obstacles == "lidar":
         world.check_lidar()
         perception = Perception()
@@ -314,7 +320,7 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
               max_steps=world.max_steps if max_steps is None else int(max_steps),
               predictor=None if model is None else model.predict, progress=progress,
               name=controller, confidence=confidence)
-    res = _judged(res, plant)
+    res = _judged(res, plant, judge)
     return (res, loop_plant) if return_plant else res
 
 
