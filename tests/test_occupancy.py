@@ -194,6 +194,12 @@ def test_irsim_obstacle_map_is_read_as_irsim_builds_it():
     assert len(centres) == m.blocked.sum()
     assert np.all(m.signed_distance(centres) < 0)
     assert all(o.shape != "map" for o in world.obstacles)
+    # a start touching the map is refused in one line before any work (IR-SIM would stop the robot)
+    from kcpmpc.integrations.irsim import IRSimError, variant
+    x, y = centres[0]
+    with pytest.raises(IRSimError, match=r"robot: the start .* is not clear of the obstacle_map") as err:
+        load_world(variant(world, "touching", robot={"state": [float(x), float(y), 0.0]}))
+    assert "\n" not in str(err.value)
 
 
 @pytest.mark.slow

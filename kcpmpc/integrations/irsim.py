@@ -405,6 +405,9 @@ def load_world(path) -> IRSimWorld:
     except ValueError as exc:
         raise IRSimError(f"{path}: {exc}") from None
     occupancy = _world_map(world, path)
+    if occupancy is None and any(o.shape == "map" for o in env.obstacle_list):
+        raise IRSimError(f"{path}: world.obstacle_map: IR-SIM {irsim.__version__} made a map obstacle "
+                         f"but no grid_map kcpmpc can read")
     radius = _robot_disc(robot)
     if occupancy is not None:   # IR-SIM stops a robot that starts touching its map
         gap = float(occupancy.signed_distance(start[None, :2])[0])
