@@ -1,7 +1,6 @@
 """Occupancy-grid maps: the convex cover of the blocked cells and the per-step query of the pieces.
 
-For each map (the shipped ROS map ``kcpmpc/examples/maps/cave.yaml``, IR-SIM's Perlin map of
-``kcpmpc/examples/irsim/maps/perlin.yaml`` when IR-SIM is installed, and random maps: Gaussian-
+For each map (the shipped ROS map ``kcpmpc/examples/maps/cave.yaml`` and random maps: Gaussian-
 smoothed noise thresholded, seeded, of 100 x 100 to 400 x 400 cells at 0.1 m): its cells, the
 blocked fraction, the number of convex pieces (``OccupancyMap.pieces``) and the time to build
 them (once per map), the area the pieces cover over the blocked area (their union, shapely), and
@@ -81,7 +80,7 @@ def figure(path: str) -> None:
         ax.add_patch(q.patch(0.0, facecolor="tab:orange", alpha=0.5))
     ax.add_patch(plt.Circle(tuple(p), 1.0, fill=False, ls="--"))
     ax.plot(*p, "k^")
-    ax.set_title("the blocked cells, their convex pieces (red), the pieces within 1 m (orange)")
+    ax.set_title("blocked cells, convex pieces (red), pieces whose bounding circle comes within 1 m (orange)")
     C.save_figure(fig, path)
 
 
@@ -91,12 +90,6 @@ def main(argv=None) -> int:
 
     queries = 200 if args.quick else QUERIES
     maps = [("cave (ROS map)", read_map_yaml(EXAMPLES / "maps" / "cave.yaml"))]
-    if not args.quick:
-        try:
-            from kcpmpc.integrations import load_world
-            maps.append(("perlin (IR-SIM)", load_world(EXAMPLES / "irsim" / "maps" / "perlin.yaml").occupancy))
-        except ImportError:
-            pass
     sizes = (100,) if args.quick else (100, 200, 400)
     maps += [(f"random {n} x {n}", random_map(args.seed, n)) for n in sizes]
     rows = [measure(name, m, args.seed, queries) for name, m in maps]
