@@ -151,6 +151,10 @@ def test_reference_plans_on_the_whole_map():
     s_ = np.linspace(0, 1, 50)[:, None]
     samples = np.vstack([a + s_ * (b - a) for a, b in zip(path[:-1], path[1:])])
     assert m.signed_distance(samples).min() >= delta + radius - 1e-9
+    # the map's own pieces among the obstacles (MapPlant's) change nothing: planned on already
+    again = ReferenceGenerator(workspace=box, static_map=m, resolution=m.resolution, margin=m.resolution)
+    again(s.start_position, s.targets[0], m.pieces_near(s.start_position, 2.0), 0.0, delta, radius)
+    np.testing.assert_array_equal(again.path_, path)
     # without the map the straight line crosses blocked cells
     line = s.start_position + s_ * (s.targets[0] - s.start_position)
     assert m.signed_distance(line).min() < 0

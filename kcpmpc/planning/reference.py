@@ -252,7 +252,9 @@ class ReferenceGenerator:
         static_map: None, or a map of static structure planned on as a whole besides the
             obstacles (``kcpmpc.world.OccupancyMap``: anything with ``distance(P)``, a lower
             bound of the points' distance to it): its cells closer than Delta + radius + margin
-            are blocked, so the route goes round the whole map, not only the obstacles given.
+            are blocked, so the route goes round the whole map, not only the obstacles given;
+            the map's own ``pieces`` among the obstacles given (``MapPlant``'s) are left out,
+            so the scene the planner sees does not change as they come and go.
 
     After a call, ``path_`` (K, 2) is the last planned (smoothed) path, ``goal_`` the point it
     leads to (the target, or the reachable point nearest it; None when stopped), ``n_replans_``
@@ -280,6 +282,7 @@ class ReferenceGenerator:
         self.prediction_horizon = check_number("prediction_horizon", self.prediction_horizon, at_least=0)
         self.hysteresis = check_number("hysteresis", self.hysteresis, at_least=0)
         self._bounds = _workspace_bounds(self.workspace)
+        self._map_ids = frozenset(map(id, getattr(self.static_map, "pieces", ())))
         if self._bounds is not None:
             n = np.prod(np.ceil((self._bounds[1] - self._bounds[0]) / self.resolution))
             if n > _MAX_CELLS:
@@ -728,6 +731,8 @@ class ReferenceGenerator:
             radius = check_number("radius", radius, at_least=0)
         # a list of obstacles, or an ObstacleSet (its .obstacles)
         obstacles = list(getattr(obstacles, "obstacles", obstacles) if obstacles is not None else [])
+        if self._map_ids:   # the map's own pieces: planned on as the whole map already
+            obstacles = [o for o in obstacles if id(o) not in self._map_ids]
         if math.isinf(delta):
             self._set_path(position[None], None)
             self._grid = None   # plan afresh once Delta is finite again
