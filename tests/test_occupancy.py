@@ -169,6 +169,9 @@ def test_map_plant_adds_the_pieces_near_the_robot():
     rec = plant.record()
     assert rec["map_pieces_per_step"][-1] == len(plant.obstacles()) > 0
     assert len(rec["map_pieces_per_step"]) == 2 and rec["map_pieces"] == len(s.occupancy.pieces)
+    capped = MapPlant(SystemPlant(Unicycle()), s.system, s.occupancy, radius=3.0, max_pieces=5)
+    capped.reset(s.start)
+    assert capped.obstacles() == s.occupancy.pieces_near(s.start[:2], 3.0)[:5]
 
 
 def test_cli_refuses_a_bad_map_and_a_lidar_on_a_map_before_any_work(tmp_path, capsys):

@@ -326,12 +326,17 @@ def read_map_yaml(path: "str | Path", unknown_blocked: bool = True) -> Occupancy
 class MapPlant:
     """``plant`` in a mapped world: ``obstacles()`` are the inner plant's and the map's pieces
     within ``radius`` of the robot (``OccupancyMap.pieces_near``; choose ``radius`` to cover the
-    MPC's reach over its horizon). ``collided()`` is the inner plant's; ``query_ms`` and
-    ``piece_counts`` record each step's query."""
+    MPC's reach over its horizon), at most the ``max_pieces`` nearest (None: all; the MPC keeps
+    the nearest to its plan in its slots, and the cost of its varying list grows with the list).
+    ``collided()`` is the inner plant's; ``query_ms`` and ``piece_counts`` record each step's
+    query."""
 
-    def __init__(self, plant: Any, system: System, occupancy: OccupancyMap, radius: float = 2.0):
+    def __init__(self, plant: Any, system: System, occupancy: OccupancyMap, radius: float = 2.0,
+                 max_pieces: Optional[int] = 24):
         self.plant, self.system, self.map = plant, system, occupancy
         self.radius = check_number("radius", radius, greater_than=0.0)
+        self.max_pieces = None if max_pieces is None else check_number("max_pieces", max_pieces, integer=True,
+                                                                        at_least=1)
         self.dt = plant.dt
         self.query_ms: List[float] = []
         self.piece_counts: List[int] = []
@@ -344,7 +349,7 @@ class MapPlant:
 
     def _query(self, x: np.ndarray) -> np.ndarray:
         t0 = time.perf_counter()
-        self._near = self.map.pieces_near(self.system.position(x), self.radius)
+        self._near = self.map.pieces_near(self.system.position(x), self.radius)[:self.max_pieces]
         self.query_ms.append(1e3 * (time.perf_counter() - t0))
         self.piece_counts.append(len(self._near))
         return x
