@@ -679,7 +679,7 @@ def _run_world(args, settings) -> int:
                            forecaster=forecaster, obstacles=args.obstacles)
     _print_table([_summary_row(res)])
     record = {}
-    if args.obstacles == "lidar":  # the LidarPlant round IR-SIM's
+    if args.obstacles == "lidar" or world.occupancy is not None:  # the LidarPlant or MapPlant round IR-SIM's
         record, plant = plant.record(), plant.plant
     if args.out:
         _write_json(args.out, {**result_dict(res, world), **record, **_obstacle_record(args, forecaster)})
@@ -760,6 +760,8 @@ def cmd_run(args) -> int:
     scenario = _task(args)
     extra: dict = {}
     runner = _perceiving(extra) if args.obstacles == "lidar" else run_scenario
+    if scenario.occupancy is not None:   # a map: its pieces near the robot each step
+        runner = _mapped_runner(args, extra)
     if not scenario.system.has_dynamics:  # the closed loop simulates it: refuse before any work
         raise UsageError(f"system {scenario.system.name!r} has no known equations: it runs on a plant "
                          f"that simulates or drives it (Python API: run_scenario(..., plant=...))")
@@ -819,6 +821,22 @@ def _perceiving(extra: dict):
 
     def run(scenario, model, controller, **kw):
         res, record = run_perceived(scenario, model, controller, **kw)
+        extra.update(record)
+        return res
+    return run
+
+
+def _mapped_runner(args, extra: dict):
+    """``run_scenario``'s signature on ``kcpmpc.control.run_mapped`` (the map's convex pieces
+    near the robot, collisions judged on the map's cells); ``extra`` receives the map fields.
+    A simulated lidar does not see a map's cells yet: refused before any work."""
+    from ..control import run_mapped
+    if args.obstacles == "lidar":
+        raise UsageError("--obstacles lidar: the simulated lidar does not see a scenario's map yet; "
+                         "use --obstacles truth")
+
+    def run(scenario, model, controller, **kw):
+        res, record = run_mapped(scenario, model, controller, **kw)
         extra.update(record)
         return res
     return run

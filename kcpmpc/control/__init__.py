@@ -1,6 +1,6 @@
 """The MPC problem, QP back-ends, the controllers and their registry.
 
-Modules: problem, qp, mpc, cbf, controllers, answer, fallback, perceived.
+Modules: problem, qp, mpc, cbf, controllers, answer, fallback, mapped, perceived.
 """
 from .problem import (CONSTRAINT_FORMS, FORMULATIONS, MPCProblem, QPStructure, SlotGroup, shared_problem)
 from .qp import (DAQPBackend, OSQPBackend, PIQPBackend, QPResult, Status, make_qp_solver, qp_solver_names,
@@ -12,6 +12,7 @@ from .controllers import (CBFController, ControllerFactory, ENTRY_POINT_GROUP, M
                           run_scenario, unregister_controller)
 from .answer import (SAFETY_TOLERANCE, row_violation)
 from .fallback import (BrakingFallback, FallbackPlan, system_rollout)
+from .mapped import (map_options, map_slots, run_mapped)
 from .perceived import (run_perceived)
 
 __all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'SlotGroup', 'shared_problem',
@@ -21,4 +22,4 @@ __all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'Slo
            'ControllerFactory', 'ENTRY_POINT_GROUP', 'MPCController', 'MPC_CONTROLLERS', 'controller_names',
            'controller_needs_model', 'make_controller', 'register_controller', 'run_scenario',
            'unregister_controller', 'SAFETY_TOLERANCE', 'row_violation', 'BrakingFallback', 'FallbackPlan',
-           'system_rollout', 'run_perceived']
+           'system_rollout', 'map_options', 'map_slots', 'run_mapped', 'run_perceived']
