@@ -82,7 +82,8 @@ def test_a_changed_dynamics_or_kcpmpc_module_is_never_served_from_the_cache(tmp_
     # the user edits the dynamics of the same system name: a new entry, a different model
     turned = run(tmp_path, ROOT, turn="0.5")
     assert len(turned["files"]) == 2 and turned["prediction"] != base["prediction"]
-    assert abs(turned["prediction"][2] - (0.3 + 0.1 * 0.5)) < 1e-6  # learned from the new dynamics
+    # learned from the new dynamics (to the ridge weight fit_model chooses on held-out rollouts)
+    assert abs(turned["prediction"][2] - (0.3 + 0.1 * 0.5)) < 1e-3
 
     # ... or a constant beside the class, in the same file
     faster = run(tmp_path, ROOT, gain="1.5")

@@ -56,7 +56,9 @@ def test_nearest_slots_give_the_full_problems_steps(model, system, solver):
     for k in range(25):
         a, b = full.step(x, goal, 0.1 * k), slots.step(x, goal, 0.1 * k)
         assert a.status == b.status == Status.SOLVED
-        np.testing.assert_allclose(b.inputs, a.inputs, atol=1e-5)
+        # DAQP's answers are exact; OSQP's agree to its stopping rule (safety rows tightened by
+        # eps_abs + eps_rel times the largest row bound, which differs between the two problems)
+        np.testing.assert_allclose(b.inputs, a.inputs, atol=1e-5 if solver == "daqp" else 5e-5)
         x = system.step(x, a.u)
 
 

@@ -98,8 +98,8 @@ class MPCController:
         else:
             waypoint = np.asarray(observation.target, dtype=float)
         before = self.mpc.failures
-        step = self.mpc.step(x, waypoint, observation.t, obstacles=observation.obstacles,
-                             predicted=predicted, radii=radii)
+        forecast = {} if predicted is None else {"predicted": predicted, "radii": radii}
+        step = self.mpc.step(x, waypoint, observation.t, obstacles=observation.obstacles, **forecast)
         return ControlStep(u=step.u, status=step.status, plan=step.plan, waypoint=waypoint,
                            slack_active=step.slack_active, delta=delta,
                            timing={"setup": step.setup_ms, "solve": step.solve_ms,
