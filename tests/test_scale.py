@@ -56,9 +56,14 @@ def test_nearest_slots_give_the_full_problems_steps(model, system, solver):
     for k in range(25):
         a, b = full.step(x, goal, 0.1 * k), slots.step(x, goal, 0.1 * k)
         assert a.status == b.status == Status.SOLVED
-        # DAQP's answers are exact; OSQP's agree to its stopping rule (safety rows tightened by
-        # eps_abs + eps_rel times the largest row bound, which differs between the two problems)
-        np.testing.assert_allclose(b.inputs, a.inputs, atol=1e-5 if solver == "daqp" else 5e-5)
+        # DAQP's answers are exact; OSQP's rows are tightened by its stopping bound (eps_abs +
+        # eps_rel times the largest row bound, which differs between the two problems): the
+        # applied input agrees closely, the plan's tail to that bound
+        if solver == "daqp":
+            np.testing.assert_allclose(b.inputs, a.inputs, atol=1e-5)
+        else:
+            np.testing.assert_allclose(b.u, a.u, atol=5e-5)
+            np.testing.assert_allclose(b.inputs, a.inputs, atol=5e-4)
         x = system.step(x, a.u)
 
 
