@@ -156,6 +156,11 @@ def test_trajectory_zoom_inset_where_delta_is_small(scenario):
     end = res.trajectory[-1, :2]
     lo, hi = inset[0].get_xlim()
     assert lo < end[0] < hi and len(gids(inset[0], "patches", "margin")) == 3
+    # the obstacles drawn once each, where they were at the closest approach (t = 2 s)
+    drawn = gids(inset[0], "patches", "obstacle")
+    assert len(drawn) == 3 and inset[0].get_title() == "closest approach, t = 2.0 s (zoom)"
+    circle = [p for p in drawn if isinstance(p, patches.Circle) and p.get_radius() == 0.3][0]
+    assert circle.center == pytest.approx(tuple(scenario.obstacles[0].center_at(2.0)))
     big = plot_trajectory(scenario, fake_result(np.full(21, 0.4), delta=0.3)).axes[0]
     assert not [a for a in big.figure.axes if a.get_gid() == "zoom"]
 

@@ -157,12 +157,14 @@ def _legend_outside(ax, handles, names) -> None:
                   fontsize="small", frameon=False)
 
 
-def _zoom_centre(scenario, results) -> Optional[np.ndarray]:
-    """Where the first run came closest to an obstacle (its position then), if it ever had one."""
+def _zoom_centre(scenario, results) -> Optional[Tuple[np.ndarray, float]]:
+    """Where and when the first run came closest to an obstacle (its position, the time), if it
+    ever had one."""
     for r in results:
         d = np.asarray(r.clearance, dtype=float)
         if d.size and np.isfinite(d).any():
-            return _positions(scenario, r)[int(np.nanargmin(np.where(np.isfinite(d), d, np.nan)))]
+            k = int(np.nanargmin(np.where(np.isfinite(d), d, np.nan)))
+            return _positions(scenario, r)[k], k * r.dt
     return None
 
 
@@ -179,7 +181,8 @@ def plot_trajectory(scenario, result_or_results=None, ax=None, show_waypoints: b
     red outline at the last snapshot; ``delta`` defaults to the largest finite margin of the
     results, 0 draws none. When Delta is small against the workspace (under
     ``ZOOM_FRACTION`` of its size) or ``zoom=True``, an inset magnifies the place where the
-    first run came closest to an obstacle (a box marks the place), so the grown outline can be
+    first run came closest to an obstacle, with the obstacles where they were at that time (a
+    box marks the place), so the grown outline can be
     told from the obstacle. Several results get one colour each, labelled by ``labels`` or by
     what tells them apart (controller, confidence). In a figure of its own the legend (runs,
     start, targets, obstacles, grown outline) and the zoom sit in a column beside the
@@ -257,14 +260,14 @@ def plot_trajectory(scenario, result_or_results=None, ax=None, show_waypoints: b
         bar.set_ticklabels([f"{t:.1f}" for t in times])
     size = 0.0 if scenario.workspace is None else float(np.max(scenario.workspace.upper -
                                                                scenario.workspace.lower))
-    centre = _zoom_centre(scenario, results) if scenario.obstacles else None
+    closest = _zoom_centre(scenario, results) if scenario.obstacles else None
     if zoom is None:
         zoom = delta > 0 and size > 0 and delta < ZOOM_FRACTION * size
-    if zoom and centre is not None and delta > 0 and side is not None:
+    if zoom and closest is not None and delta > 0 and side is not None:
+        centre, t_close = closest
         inset = fig.add_subplot(side[1], gid="zoom")
         half = max(8.0 * delta, 3.0 * scenario.agent_radius, 0.04 * max(size, 1.0))
-        k_times = times if n > 1 else np.array([0.0])
-        draw_obstacles(inset, k_times)
+        draw_obstacles(inset, np.array([t_close]))  # the obstacles where they were then
         for i, r in enumerate(results):
             q = _positions(scenario, r)
             inset.plot(q[:, 0], q[:, 1], color=f"C{i}", lw=1.2)
@@ -273,7 +276,7 @@ def plot_trajectory(scenario, result_or_results=None, ax=None, show_waypoints: b
         inset.set_ylim(centre[1] - half, centre[1] + half)
         inset.set_aspect("equal")
         inset.tick_params(labelsize="x-small")
-        inset.set_title("closest approach (zoom)", fontsize="small")
+        inset.set_title(f"closest approach, t = {t_close:.1f} s (zoom)", fontsize="small")
         ax.add_patch(patches.Rectangle((centre[0] - half, centre[1] - half), 2 * half, 2 * half,
                                        fill=False, ec="0.3", lw=0.8, gid="zoom_box"))
     if title is not None:
