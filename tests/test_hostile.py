@@ -1,5 +1,6 @@
 """Hostile input files and outputs (issue 28): every case reproduced from the command line is one
 line on stderr and exit status 2 (the cache: a warning and a rebuild), found before any work."""
+import hashlib
 import json
 import os
 import zipfile
@@ -189,6 +190,17 @@ def _archive(path, members):
     return path
 
 
+def _edit_header(path, change):
+    """Rewrite a model archive with ``change(header)`` applied to its header.json, every other
+    member as it was (a hand edit: no checksum recomputed)."""
+    with zipfile.ZipFile(path) as zf:
+        members = {name: zf.read(name) for name in zf.namelist()}
+    header = json.loads(members["header.json"])
+    change(header)
+    members["header.json"] = json.dumps(header).encode()
+    return _archive(path, members)
+
+
 def test_a_model_zip_bomb_or_huge_header_is_refused_from_the_directory(tmp_path, capsys):
     from kcpmpc.models import ModelFileError, load_model
     bomb = _archive(tmp_path / "bomb.kcp", {"header.json": b"{}", "arrays/a0.npy": bytes(200 * 2**20)})
@@ -200,8 +212,9 @@ def test_a_model_zip_bomb_or_huge_header_is_refused_from_the_directory(tmp_path,
 
 
 def test_a_model_member_is_checked_against_its_declared_size_before_it_is_read(tmp_path):
-    from kcpmpc.models import ModelFileError, load_model
-    header = {"format": "kcpmpc-model", "version": 2, "model": {}, "extra": {},
+    from kcpmpc.models import ModelFileError, canonical_json, load_model
+    header = {"format": "kcpmpc-model", "version": 3, "model": {}, "extra": {},
+              "extra_sha256": hashlib.sha256(canonical_json({})).hexdigest(),
               "arrays": {"a0": {"dtype": "float64", "shape": [2], "sha256": "0" * 64}}}
     path = _archive(tmp_path / "m.kcp", {"header.json": json.dumps(header),
                                          "arrays/a0.npy": bytes(10 * 2**20)})
@@ -271,12 +284,28 @@ def test_the_cache_rebuilds_an_entry_with_another_key_or_an_edited_calibration(t
     with pytest.warns(RuntimeWarning, match="stored key is not the key"):
         cached_model("m", {"k": 1}, build, Calibration.from_dict)
     assert len(builds) == 2
-    model, extra = load_model(entry)
-    extra["calibration"]["deployed"][0]["delta"] = 0.0  # edited: the checksum no longer matches
-    save_model(model, entry, extra=extra)
+    _edit_header(entry, lambda h: h["extra"]["calibration"]["deployed"][0].update(delta=0.0))
     with pytest.warns(RuntimeWarning, match="does not match its SHA-256"):
         cached_model("m", {"k": 1}, build, Calibration.from_dict)
     assert len(builds) == 3 and load_model(entry)[1]["calibration"]["deployed"][0]["delta"] == 0.05
+
+
+def test_an_edited_calibration_in_a_model_file_is_refused_and_version_2_still_reads(tmp_path, capsys,
+                                                                                  unicycle_bilinear):
+    from kcpmpc.models import load_model, save_model
+    path = tmp_path / "m.kcp"
+    save_model(unicycle_bilinear, path, extra={"calibration": _calibration_record()})
+    _edit_header(path, lambda h: h["extra"]["calibration"]["deployed"][0].update(delta=0.0))
+    refused(capsys, ["evaluate", path], "m.kcp: extra (the calibration and settings) does not match its SHA-256")
+
+    def version_2(header):
+        header["version"] = 2
+        del header["extra_sha256"]
+    save_model(unicycle_bilinear, path, extra={"calibration": _calibration_record()})
+    _edit_header(path, version_2)
+    assert load_model(path)[1]["calibration"] == _calibration_record()
+    _edit_header(path, lambda h: h.update(extra_sha256="0" * 64))  # a version 2 header has no such key
+    refused(capsys, ["evaluate", path], "m.kcp: header.json: unknown key 'extra_sha256'")
 
 
 def test_a_system_record_that_is_not_an_object(tmp_path, capsys, unicycle_bilinear):

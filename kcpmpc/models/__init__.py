@@ -12,7 +12,7 @@ from .lifting import (AUTO_CANDIDATES, KoopmanModel, LIFTS, LIFT_NAMES, RIDGE_PA
                       make_model, rbf_model, register_input_dictionary, register_lift, select_ridge,
                       state_structure)
 from .encoder import (MLPKoopman, MLPLift, mlp_bilinear_model, mlp_model)
-from .modelfile import (FORMAT, ModelFileError, VERSION, load_estimator, load_model, model_classes,
+from .modelfile import (FORMAT, ModelFileError, VERSION, canonical_json, load_estimator, load_model, model_classes,
                         register_model_class, save_estimator, save_model)
 
 __all__ = ['DataFileError', 'FeedbackInputs', 'FeedbackLaw', 'RandomInputs', 'Trajectories', 'check_finite',
@@ -24,5 +24,5 @@ __all__ = ['DataFileError', 'FeedbackInputs', 'FeedbackLaw', 'RandomInputs', 'Tr
            'fit_model', 'horizon_position_errors', 'lift_names', 'lifted_input', 'make_model', 'rbf_model',
            'register_input_dictionary', 'register_lift', 'select_ridge', 'state_structure', 'MLPKoopman',
            'MLPLift', 'mlp_bilinear_model', 'mlp_model', 'FORMAT', 'ModelFileError', 'VERSION',
-           'load_estimator', 'load_model', 'model_classes', 'register_model_class', 'save_estimator',
-           'save_model']
+           'canonical_json', 'load_estimator', 'load_model', 'model_classes', 'register_model_class',
+           'save_estimator', 'save_model']

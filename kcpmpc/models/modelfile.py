@@ -2,8 +2,11 @@
 
 A model file is a ZIP archive with exactly these members:
 
-* ``header.json``: ``{"format": "kcpmpc-model", "version": 2, "model": <estimator>,
-  "arrays": {name: {"dtype", "shape", "sha256"}}, "extra": <free JSON>}``;
+* ``header.json``: ``{"format": "kcpmpc-model", "version": 3, "model": <estimator>,
+  "arrays": {name: {"dtype", "shape", "sha256"}}, "extra": <free JSON>, "extra_sha256": <hex>}``;
+  ``extra_sha256`` is the SHA-256 of ``extra``'s canonical JSON (``canonical_json``), so the
+  calibration stored there is checked like the arrays. Version 2 files (no ``extra_sha256``) are
+  still read, with a logged note that their ``extra`` carries no checksum;
 * ``arrays/<name>.npy``: one numpy array each, written and read with ``allow_pickle=False``.
 
 An ``<estimator>`` is ``{"estimator": {"class": NAME, "params": {...}, "learned": {...}}}``:
@@ -23,7 +26,8 @@ module (``kcpmpc.models.lifting`` and ``kcpmpc.models.encoder`` register theirs)
 classes is added there.
 
 Every check failure is a ``ModelFileError`` (a ``ValueError``): one line naming the file and what
-is wrong (not a ZIP, a corrupt member, a missing or extra member, a checksum, shape or dtype that
+is wrong (not a ZIP, a corrupt member, a missing or extra member, a checksum of an array or of
+``extra``, shape or dtype that
 does not match the header, a non-finite number, an unknown class, parameter or tag, JSON nested
 too deeply or too large, a model that does not evaluate). Limits: header ``MAX_HEADER_BYTES``
 and ``MAX_HEADER_DEPTH``; ``extra`` nested at most ``MAX_EXTRA_DEPTH``; at most ``MAX_ARRAYS``
@@ -36,6 +40,7 @@ import importlib
 import inspect
 import io
 import json
+import logging
 import math
 import re
 import zipfile
@@ -48,9 +53,10 @@ from ..core import (EXPANSION_FLOOR, MAX_EXPANSION, InputFileError, atomic_write
                     check_number, is_number, loads, value_depth)
 
 __all__ = ["ModelFileError", "register_model_class", "model_classes", "save_model", "load_model",
-           "save_estimator", "load_estimator", "FORMAT", "VERSION"]
+           "save_estimator", "load_estimator", "canonical_json", "FORMAT", "VERSION"]
 
-FORMAT, VERSION = "kcpmpc-model", 2
+FORMAT, VERSION = "kcpmpc-model", 3
+READ_VERSIONS = (2, 3)  # version 2: the same, without extra_sha256
 BUILTIN_MODULES = ("kcpmpc.models.lifting", "kcpmpc.models.encoder")
 MAX_FILE_BYTES = 2**30
 MAX_HEADER_BYTES = 16 * 2**20
@@ -64,7 +70,8 @@ MAX_SIZE = 100_000          # n_x_, n_u_, lift_dim_ of a stored model
 _DTYPES = ("bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64",
            "float32", "float64")
 _TAGS = ("tuple", "dict", "array", "estimator")
-_HEADER_KEYS = {"format", "version", "model", "arrays", "extra"}
+_HEADER_KEYS = {"format", "version", "model", "arrays", "extra", "extra_sha256"}
+_LOG = logging.getLogger(__name__)
 _ATTR = re.compile(r"^[A-Za-z][A-Za-z0-9_]*_$")
 _ARRAY_NAME = re.compile(r"^a[0-9]{1,6}$")
 
@@ -148,6 +155,12 @@ class _Writer:
             "learned": {k: self.encode(v, f"{where}.{k}") for k, v in learned.items()}}}
 
 
+def canonical_json(value: Any) -> bytes:
+    """The one byte form of a JSON value that its checksums are taken of: sorted keys, no
+    whitespace, finite numbers only (``ValueError`` otherwise)."""
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+
+
 def _npy(a: np.ndarray) -> bytes:
     buf = io.BytesIO()
     np.save(buf, a, allow_pickle=False)
@@ -180,6 +193,7 @@ def save_estimator(model, path: str | Path, extra: Optional[dict] = None) -> Non
                          for name, a in writer.arrays.items()},
               "extra": extra}
     try:
+        header["extra_sha256"] = hashlib.sha256(canonical_json(extra)).hexdigest()
         text = json.dumps(header, indent=1, allow_nan=False)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"extra is not plain JSON with finite numbers: {exc}") from None
@@ -313,16 +327,25 @@ def _check_header(path: Path, header: Any) -> None:
         fail(f"header.json must be a JSON object, got {type(header).__name__}")
     if header.get("format") != FORMAT:
         fail(f"not a kcpmpc model file (format {header.get('format')!r})")
-    if header.get("version") != VERSION:
-        fail(f"format version {header.get('version')!r}; this kcpmpc reads version {VERSION}")
-    if set(header) != _HEADER_KEYS:
-        missing, unknown = sorted(_HEADER_KEYS - set(header)), sorted(set(header) - _HEADER_KEYS)
+    version = header.get("version")
+    if type(version) is not int or version not in READ_VERSIONS:
+        fail(f"format version {version!r}; this kcpmpc reads versions "
+             f"{', '.join(map(str, READ_VERSIONS))}")
+    keys = _HEADER_KEYS if version == VERSION else _HEADER_KEYS - {"extra_sha256"}
+    if set(header) != keys:
+        missing, unknown = sorted(keys - set(header)), sorted(set(header) - keys)
         fail(f"header.json: missing key {missing[0]!r}" if missing else
              f"header.json: unknown key {unknown[0]!r}")
     if not isinstance(header["extra"], dict):
         fail(f"header.json: extra must be an object, got {type(header['extra']).__name__}")
     if value_depth(header["extra"], MAX_EXTRA_DEPTH) > MAX_EXTRA_DEPTH:
         fail(f"header.json: extra is nested more than {MAX_EXTRA_DEPTH} levels deep")
+    if version != VERSION:
+        _LOG.info("model file %s: format version %s, whose extra (the calibration) carries no checksum; "
+                  "saving it again adds one", path, version)
+    elif hashlib.sha256(canonical_json(header["extra"])).hexdigest() != header["extra_sha256"]:
+        fail("extra (the calibration and settings) does not match its SHA-256 checksum "
+             "(the file was edited or is corrupt)")
     if not isinstance(header["arrays"], dict):
         fail("header.json: arrays must be an object")
 

@@ -74,8 +74,7 @@ def _canonical(value: Any) -> str:
 
 
 def _digest(value: Any) -> str:
-    """SHA-256 of a JSON value's canonical text (sorted keys): a cache entry's name and the
-    checksum of its calibration."""
+    """SHA-256 of a JSON value's canonical text (sorted keys): a cache entry's name."""
     return hashlib.sha256(_canonical(value).encode()).hexdigest()
 
 
@@ -109,8 +108,8 @@ def cached_model(name: str, key: dict, build: Callable[[], Tuple[Any, Any, dict]
     (its ``to_dict``; ``read(dict)`` reads it back), the key and ``extra``. A cache that cannot
     be written is warned about once and bypassed; an entry that cannot be read (corrupt,
     hostile, an older format), whose stored key is not ``key`` (another model under its name)
-    or whose calibration does not match its SHA-256 checksum or its schema is warned about and
-    rebuilt.
+    or whose calibration does not match the file's checksum of ``extra`` (``kcpmpc.models``) or
+    its schema is warned about and rebuilt.
     ``update(model, calibration) -> bool`` completes a loaded or built calibration in place (a
     calibration at a deployed margin); when it changed something the entry is rewritten.
     Processes sharing a cache hold the entry's lock (``atomic.exclusive``) from the look-up to
@@ -127,8 +126,6 @@ def cached_model(name: str, key: dict, build: Callable[[], Tuple[Any, Any, dict]
                 stored = extra.get("calibration")
                 if _canonical(extra.get("key")) != _canonical(key):
                     raise ValueError(f"{path.name}: its stored key is not the key of this model")
-                if extra.get("calibration_sha256") != _digest(stored):
-                    raise ValueError(f"{path.name}: the calibration does not match its SHA-256 checksum")
                 loaded = model, read(stored), extra
             except (ValueError, KeyError, TypeError, AttributeError, OverflowError) as exc:
                 _warn_once(f"rebuilding the unreadable cached model: {one_line(str(exc))}")
@@ -141,8 +138,7 @@ def cached_model(name: str, key: dict, build: Callable[[], Tuple[Any, Any, dict]
                 path.unlink()
             try:
                 record = calibration.to_dict()
-                save_model(model, path, extra={**extra, "calibration": record, "key": key,
-                                               "calibration_sha256": _digest(record)})
+                save_model(model, path, extra={**extra, "calibration": record, "key": key})
             except OutputError as exc:
                 _warn_once(f"cannot write the model cache: {exc}; the model is not cached")
     return model, calibration
