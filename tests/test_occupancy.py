@@ -112,7 +112,7 @@ def test_read_map_yaml_and_scenario_block(tmp_path):
     ({"image": "m.pgm", "resolution": 0.1, "origin": [0, 0, 0], "free_thresh": 0.9}, r"map\.free_thresh"),
     ({"image": "m.pgm", "resolution": 0.1, "origin": [0, 0, 0], "mode": "scale"}, r"map\.mode"),
     ({"image": "m.pgm", "resolution": 0.1, "origin": [0, 0, 0], "negate": 2}, r"map\.negate"),
-    ({"image": "nope.pgm", "resolution": 0.1, "origin": [0, 0, 0]}, r"map\.image: no such file"),
+    ({"image": "nope.pgm", "resolution": 0.1, "origin": [0, 0, 0]}, r"map\.image: .*nope\.pgm: no such file"),
     ({"image": "bad.pgm", "resolution": 0.1, "origin": [0, 0, 0]}, r"map\.image: cannot read .*bad\.pgm"),
     ({"image": "m.pgm", "resolution": 0.1, "origin": [0, 0, 0], "colour": 1}, r"map: unknown key 'colour'"),
     ({"yaml": "bad.yaml"}, r"bad\.yaml: not a YAML map file"),
@@ -135,8 +135,23 @@ def test_size_limits_before_decoding(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match=r"m\.yaml: map\.image: .*40 x 40 pixels, more than the limit of 100"):
         occ_mod.read_map_yaml(path)
     monkeypatch.setattr(occ_mod, "MAX_MAP_BYTES", 10)
-    with pytest.raises(ValueError, match=r"map\.yaml: .*bytes, more than the limit of 10"):
+    with pytest.raises(ValueError, match=r"m\.yaml: map\.image: .*m\.pgm: 1613 bytes, more than the limit of 10"):
         occ_mod.read_map_yaml(path)
+    monkeypatch.setattr(occ_mod, "MAX_MAP_YAML_BYTES", 10)
+    with pytest.raises(ValueError, match=r"map\.yaml: .*m\.yaml: \d+ bytes, more than the limit of 10"):
+        occ_mod.read_map_yaml(path)
+
+
+def test_a_hostile_map_yaml_is_refused_while_parsing(tmp_path):
+    laughs = "a: &a [x, x, x, x, x, x, x, x, x, x]\n" + "".join(
+        f"{c}: &{c} [*{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}, *{p}]\n"
+        for p, c in zip("abcdefgh", "bcdefghi"))
+    (tmp_path / "laughs.yaml").write_text(laughs)
+    with pytest.raises(ValueError, match=r"map\.yaml: .*laughs\.yaml: not a YAML map file \(the YAML expands"):
+        occ_mod.read_map_yaml(tmp_path / "laughs.yaml")
+    (tmp_path / "deep.yaml").write_text("a: " + "[" * 50 + "]" * 50)
+    with pytest.raises(ValueError, match=r"deep\.yaml: not a YAML map file \(line 1: YAML nested more than 8"):
+        occ_mod.read_map_yaml(tmp_path / "deep.yaml")
 
 
 def test_reference_plans_on_the_whole_map():
@@ -184,7 +199,7 @@ def test_cli_refuses_a_bad_map_and_a_lidar_on_a_map_before_any_work(tmp_path, ca
     (tmp_path / "s.json").write_text(json.dumps(scenario))
     assert main(["run", str(tmp_path / "s.json")]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("kcpmpc: error:") and "map.yaml: no such file" in err and "\n" not in err
+    assert err.startswith("kcpmpc: error:") and "map.yaml: " in err and "missing.yaml: no such file" in err and "\n" not in err
 
 
 def test_irsim_obstacle_map_is_read_as_irsim_builds_it():

@@ -14,7 +14,8 @@ from .scenario import (CAR_NOISE, DENSE_LAYOUTS, Disturbance, Scenario, Scenario
                        random_scenario, with_system)
 from .plant import (SystemPlant, snapshot)
 from .lidar import (Lidar, RING_POINTS)
-from .occupancy import (MAX_MAP_BYTES, MAX_MAP_CELLS, MapPlant, OccupancyMap, map_from_dict, read_map_yaml)
+from .occupancy import (MAX_MAP_BYTES, MAX_MAP_CELLS, MAX_MAP_YAML_BYTES, MapPlant, OccupancyMap, map_from_dict,
+                        read_map_yaml)
 
 __all__ = ['ENTRY_POINT_GROUP', 'KinematicBicycle', 'System', 'Unicycle', 'UnknownDynamicsError',
            'layout_mismatch', 'make_system', 'register_system', 'steering_radius', 'system_class',
@@ -25,5 +26,5 @@ __all__ = ['ENTRY_POINT_GROUP', 'KinematicBicycle', 'System', 'Unicycle', 'Unkno
            'register_obstacle_kind', 'travel', 'unregister_obstacle_kind', 'CAR_NOISE', 'DENSE_LAYOUTS',
            'Disturbance', 'Scenario', 'ScenarioError', 'dense_scenario', 'example_path', 'list_examples',
            'load_scenario', 'noisy_car_scenario', 'parse_scenario', 'random_scenario', 'with_system',
-           'SystemPlant', 'snapshot', 'Lidar', 'RING_POINTS', 'MAX_MAP_BYTES', 'MAX_MAP_CELLS', 'MapPlant',
-           'OccupancyMap', 'map_from_dict', 'read_map_yaml']
+           'SystemPlant', 'snapshot', 'Lidar', 'RING_POINTS', 'MAX_MAP_BYTES', 'MAX_MAP_CELLS',
+           'MAX_MAP_YAML_BYTES', 'MapPlant', 'OccupancyMap', 'map_from_dict', 'read_map_yaml']

@@ -26,10 +26,11 @@ Euclidean distance transform of the grid (``scipy.ndimage.distance_transform_edt
 centres) less half a cell diagonal and the point's distance to its (clipped) cell's centre.
 ``MapPlant`` is any plant whose obstacles also include the map's pieces near the robot.
 
-Every map file is untrusted: its size (``MAX_MAP_BYTES``) is checked before it is read, the
-image's dimensions (``MAX_MAP_CELLS``) from its header before it is decoded (Pillow, which
+Every map file is untrusted and read through ``kcpmpc.core.files``: its size (``MAX_MAP_BYTES``;
+a map YAML ``MAX_MAP_YAML_BYTES``, parsed with bounded nesting and alias expansion) is checked
+before it is read, the image's dimensions (``MAX_MAP_CELLS``) from its header before it is decoded (Pillow, which
 matplotlib reads images with, opens lazily), and every field with ``kcpmpc.core.validation``;
-each problem is one ``ValueError`` line naming the file and the field.
+each problem is one ``ValueError`` (``InputFileError`` for the files themselves) line naming the file and the field.
 """
 from __future__ import annotations
 
@@ -43,13 +44,15 @@ from typing import Any, List, Optional, Tuple
 import numpy as np
 from scipy import ndimage
 
+from ..core.files import InputFileError, check_file, load_yaml, read_bytes
 from ..core.validation import check_array, check_number, show
 from .obstacles import Obstacle, Polygon
 from .systems import System
 
-__all__ = ["OccupancyMap", "MapPlant", "read_map_yaml", "map_from_dict", "MAX_MAP_BYTES", "MAX_MAP_CELLS"]
+__all__ = ["OccupancyMap", "MapPlant", "read_map_yaml", "map_from_dict", "MAX_MAP_BYTES", "MAX_MAP_YAML_BYTES", "MAX_MAP_CELLS"]
 
 MAX_MAP_BYTES = 64 * 2**20
+MAX_MAP_YAML_BYTES = 2**20
 MAX_MAP_CELLS = 4096 * 4096
 _MAP_KEYS = ("yaml", "image", "resolution", "origin", "occupied_thresh", "free_thresh", "negate", "mode",
              "unknown_blocked")
@@ -214,12 +217,11 @@ class OccupancyMap:
 
 # -- reading the ROS map_server format ------------------------------------------------------------
 def _file(path: Path, name: str) -> Path:
-    """An existing regular file no larger than ``MAX_MAP_BYTES``."""
-    if not path.is_file():
-        raise ValueError(f"{name}: no such file {str(path)!r}")
-    size = path.stat().st_size
-    if size > MAX_MAP_BYTES:
-        raise ValueError(f"{name}: {str(path)!r} has {size} bytes, more than the limit of {MAX_MAP_BYTES}")
+    """An existing regular file no larger than ``MAX_MAP_BYTES`` (``kcpmpc.core.check_file``)."""
+    try:
+        check_file(path, MAX_MAP_BYTES)
+    except InputFileError as exc:
+        raise ValueError(f"{name}: {exc}") from None
     return path
 
 
@@ -305,13 +307,13 @@ def _flag(name: str, value: Any) -> bool:
 def read_map_yaml(path: "str | Path", unknown_blocked: bool = True) -> OccupancyMap:
     """A ROS ``map_server`` map YAML and its image (relative to the YAML's folder); every error
     is one line naming the file and the field."""
-    import yaml
-
-    path = _file(Path(path), "map.yaml")
+    path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text())
-    except (yaml.YAMLError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: not a YAML map file ({' '.join(str(exc).split())[:120]})") from None
+        data = load_yaml(read_bytes(path, MAX_MAP_YAML_BYTES), max_bytes=MAX_MAP_YAML_BYTES, max_depth=8,
+                         max_nodes=10_000)
+    except InputFileError as exc:
+        raise ValueError(f"map.yaml: {exc}" if exc.path is not None else
+                         f"map.yaml: {path}: not a YAML map file ({exc.message})") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: must be a YAML mapping of the map's fields, got {show(data)}")
     if "yaml" in data or "unknown_blocked" in data:
