@@ -238,9 +238,6 @@ def test_run_on_pybullet_end_to_end(tmp_path, monkeypatch, capsys):
     capsys.readouterr()
 
 
-@pytest.mark.xfail(strict=True, reason="known regression after merging the perception speed-ups "
-                   "(sense3) with the PyBullet lidar (bullet2): the last scan's hits are not all "
-                   "inside the tracks' outlines; to be traced (a follow-up of issues 23 and 26)")
 def test_lidar_obstacles_on_pybullet():
     """``--obstacles lidar`` on PyBullet: the controller is built without the scenario's
     obstacles and gets the tracks of BulletPlant.scan(); the perceived shapes lie on the true
@@ -261,7 +258,8 @@ def test_lidar_obstacles_on_pybullet():
     assert record["obstacle_source"] == "lidar" and len(record["tracks_per_step"]) == res.steps + 1
     assert min(record["tracks_per_step"]) >= 1                      # the obstacle is seen at every scan
     truth = unary_union([ShapelyPolygon(r) for ob in scenario.obstacles for r in ob.outline(plant.t)])
-    seen = unary_union([ShapelyPolygon(r) for ob in plant.obstacles() for r in ob.outline(plant.t)])
+    # a track is a snapshot of now (time 0), moving with its filtered velocity from there
+    seen = unary_union([ShapelyPolygon(r) for ob in plant.obstacles() for r in ob.outline(0.0)])
     scan = plant.scan()
     finite = np.isfinite(scan.ranges)
     angles = scan.pose[2] + scan.angle_min + scan.angle_increment * np.arange(len(scan.ranges))
