@@ -2,6 +2,7 @@
 clearances and contacts against shapely's geometry of the robot's links, the lidar against known
 box distances, the input ranges against the URDFs, and the command line's one-line errors."""
 import math
+import subprocess
 import sys
 
 import numpy as np
@@ -236,6 +237,15 @@ def test_run_on_pybullet_end_to_end(tmp_path, monkeypatch, capsys):
     assert 0 < res["delta"] < 0.5 and res["confidence"] == 0.98
     assert res["agent_radius"] == pytest.approx(robot_radius(bullet_system("husky")))
     capsys.readouterr()
+
+
+def test_importing_pybullet_through_kcpmpc_prints_nothing():
+    """PyBullet's C module prints its build time on stdout at import; kcpmpc's import of it is
+    silenced, so a command's stdout (a JSON result, a table) stays clean."""
+    code = ("import sys; from kcpmpc.integrations.bullet import require_pybullet; "
+            "require_pybullet(); print('after', file=sys.stdout)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout == "after\n" and "build time" not in out.stderr
 
 
 def test_lidar_obstacles_on_pybullet():

@@ -45,6 +45,7 @@ import contextlib
 import functools
 import math
 import os
+import sys
 from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -80,9 +81,12 @@ class BulletError(ValueError):
 
 
 def require_pybullet():
-    """The ``pybullet`` and ``pybullet_data`` modules, or ``BulletError`` naming the extra."""
+    """The ``pybullet`` and ``pybullet_data`` modules, or ``BulletError`` naming the extra. The
+    import is quiet: PyBullet's C module prints its build time on the process's stdout, which
+    would corrupt a command's output there (``_quiet``)."""
     try:
-        import pybullet
+        with _quiet():
+            import pybullet
         import pybullet_data
     except ImportError:
         raise BulletError(MISSING) from None
@@ -93,6 +97,8 @@ def require_pybullet():
 def _quiet():
     """Silence PyBullet's C-level prints (the URDF importer's warnings about links without
     inertia go to the process's stdout, not through Python)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
     saved = [os.dup(1), os.dup(2)]
     with open(os.devnull, "wb") as null:
         try:
