@@ -1,0 +1,59 @@
+"""The README's code blocks as written: every ``python`` block runs, and every ``kcpmpc ...``
+command of a ``bash`` block is accepted by the command line's parser (parsed, not run)."""
+from __future__ import annotations
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+from kcpmpc.app import cli
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+BLOCK = re.compile(r"^```(\w+)\n(.*?)^```", re.S | re.M)
+
+
+def blocks(language: str, text: str = "") -> list:
+    return [body for lang, body in BLOCK.findall(text or README.read_text(encoding="utf-8")) if lang == language]
+
+
+def commands(text: str = "") -> list:
+    """The ``kcpmpc`` invocations of the bash blocks (each part of ``a && b``), without comments."""
+    found = []
+    for body in blocks("bash", text):
+        for line in body.splitlines():
+            for part in line.split("&&"):
+                words = shlex.split(part, comments=True)
+                if words and words[0] == "kcpmpc":
+                    found.append(words[1:])
+    return found
+
+
+def parser():
+    build = getattr(cli, "build_parser", None) or cli._build_parser  # noqa: SLF001 (as tests/test_cli.py)
+    return build()
+
+
+def test_the_readme_has_python_and_command_line_blocks():
+    assert blocks("python") and len(commands()) >= 4
+
+
+@pytest.mark.parametrize("words", commands(), ids=lambda w: " ".join(w[:2]))
+def test_a_readme_command_parses(words):
+    args = parser().parse_args(words)
+    assert args.command == words[0]
+
+
+def test_the_command_check_fails_on_a_misspelled_option():
+    words = commands("```bash\nkcpmpc run dynamic_sequence --confidnce 0.98  # typo\n```\n")
+    assert words == [["run", "dynamic_sequence", "--confidnce", "0.98"]]
+    with pytest.raises(Exception, match="confidnce"):
+        parser().parse_args(words[0])
+
+
+@pytest.mark.parametrize("index", range(len(blocks("python"))))
+def test_a_readme_python_block_runs(index, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code = blocks("python")[index]
+    exec(compile(code, f"README.md python block {index}", "exec"), {"__name__": "__readme__"})
