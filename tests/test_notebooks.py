@@ -3,7 +3,9 @@
 Each notebook is executed with nbclient in a copy under a temporary directory (the kernel's working
 directory too), so nothing is written back into the repository. The kernel inherits the
 environment, hence the session's ``KCPMPC_CACHE`` of ``conftest.py``: the default models that one
-notebook trains are reused by the next ones and never leave the test session.
+notebook trains are reused by the next ones and never leave the test session. With
+``$KCPMPC_NOTEBOOKS_OUT`` set, each executed notebook is also written there (the documentation
+site renders those copies: ``docs/gen_pages.py``); the repository's notebooks stay without outputs.
 """
 from __future__ import annotations
 
@@ -102,3 +104,7 @@ def test_notebook_runs(path, tmp_path, kernel_env):
     images = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs
               if "image/png" in o.get("data", {})]
     assert images, "no figure was rendered as PNG"
+    out = os.environ.get("KCPMPC_NOTEBOOKS_OUT")
+    if out:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        nbformat.write(nb, str(Path(out) / path.name))

@@ -1,4 +1,5 @@
-"""The README's module table lists every module of the package and nothing else.
+"""The module table (``docs/reference/modules.md``, moved there from the README) lists every module
+of the package and nothing else.
 
 The table is the one whose header starts with ``| module |``; its first column names modules in
 backticks by their dotted path (``kcpmpc.qp``, or ``kcpmpc.control.qp`` once modules live in
@@ -11,6 +12,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "kcpmpc"
+MODULE_TABLE = ROOT / "docs" / "reference" / "modules.md"
 
 
 def package_modules(package: Path = PACKAGE) -> tuple:
@@ -31,7 +33,7 @@ def package_modules(package: Path = PACKAGE) -> tuple:
 
 
 def readme_modules(text: str) -> list:
-    """The names in the first column of the README's module table, relative to ``kcpmpc``."""
+    """The names in the first column of the module table, relative to ``kcpmpc``."""
     lines = text.splitlines()
     start = next(i for i, line in enumerate(lines) if re.match(r"\|\s*module\s*\|", line))
     names = []
@@ -63,9 +65,9 @@ def test_the_table_parser_reads_the_first_column_only():
 
 def test_readme_module_table_lists_every_module_and_only_modules():
     modules, packages = package_modules()
-    listed = readme_modules((ROOT / "README.md").read_text(encoding="utf-8"))
+    listed = readme_modules(MODULE_TABLE.read_text(encoding="utf-8"))
     assert len(listed) == len(set(listed)), f"listed twice: {sorted(n for n in listed if listed.count(n) > 1)}"
     missing = sorted(modules - set(listed))
-    assert not missing, f"modules missing from the README's module table: {missing}"
+    assert not missing, f"modules missing from the module table ({MODULE_TABLE.name}): {missing}"
     unknown = sorted(set(listed) - modules - packages)
-    assert not unknown, f"README's module table lists what is not a module: {unknown}"
+    assert not unknown, f"the module table ({MODULE_TABLE.name}) lists what is not a module: {unknown}"
