@@ -101,3 +101,20 @@ def test_every_figure_of_the_readme_is_caught_when_changed():
         assert any(b.startswith(f"line {line}: {changed}") for b in bad), (fig, changed, bad)
         checked += 1
     assert checked >= 10
+
+
+def test_the_generated_tables_hold_the_json_numbers():
+    """The results pages' tables (docs/gen_results.py) render every committed summary, with its
+    numbers as written to 4 significant digits."""
+    import sys
+    sys.path.insert(0, str(ROOT / "docs"))
+    import gen_results
+
+    for name in gen_results.benchmarks():
+        assert gen_results.render(name).startswith(f"## Figures of `{name}.json`")
+    timing = json.loads((RESULTS / "timing.json").read_text())
+    table = gen_results.render("timing")
+    assert f"| {timing['qp']['median_ms']:.4g} |" in table
+    page = gen_results.render_page("intro\n\n<!-- results: dense -->\n")
+    assert page.startswith("intro\n\n## Figures of `dense.json`") and "<!-- results" not in page
+    assert "git_head" not in table and "provenance" not in table
