@@ -18,7 +18,7 @@ from typing import Any, Iterator
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
-MARKER = re.compile(r"<!--\s*results:\s*([\w.-]+)\s*-->")
+MARKER = re.compile(r"^<!--\s*results:\s*([\w.-]+)\s*-->[ \t]*$", re.M)   # on a line of its own
 MAX_ROWS = 60          # longer lists are summarised (the JSON holds them all)
 MAX_DEPTH = 4          # deeper structures are flattened into dotted keys
 SKIP = {"provenance", "git_head", "kcpmpc_uncommitted"}   # where it ran, not what it measured

@@ -141,6 +141,7 @@ def unsupported(markdown: str, results: Path = RESULTS) -> List[str]:
     A page's ``results`` tags are its sources everywhere on it; ``source`` tags override them for
     the text after them; ``measured`` blocks are exempt.
     """
+    markdown = CODE.sub(_blank, FENCE.sub(_blank, markdown))   # a tag quoted in code is no tag
     page_sources = [m.group(2).strip() for m in TAG.finditer(markdown) if m.group(1) == "results"]
     cache: Dict[tuple, List[float]] = {}
     bad = []

@@ -23,7 +23,7 @@ def test_every_quoted_figure_comes_from_its_json(page):
 
 
 def test_every_committed_summary_has_a_results_page():
-    named = {m for p in PAGES for m in re.findall(r"<!--\s*results:\s*([\w.-]+)\s*-->", p.read_text())}
+    named = {m for p in PAGES for m in re.findall(r"^<!--\s*results:\s*([\w.-]+)\s*-->\s*$", p.read_text(), re.M)}
     summaries = {p.stem for p in RESULTS.glob("*.json") if not p.name.endswith(".runs.json")}
     assert summaries - named == set(), f"benchmark summaries without a results page: {sorted(summaries - named)}"
     assert named - summaries == set(), f"results pages naming no committed JSON: {sorted(named - summaries)}"
@@ -66,6 +66,8 @@ def test_the_checker_reads_the_part_of_a_json_a_tag_names(results):
 
 def test_the_checker_fails_on_figures_without_a_source_and_exempts_measured_blocks(results):
     assert unsupported("It took 6.7 s.", results) == ["line 1: 6.7 (no source tag)"]
+    assert unsupported("A tag in code, `<!-- measured: x -->`, is none: 6.7 s.", results) == [
+        "line 1: 6.7 (no source tag)"]
     assert unsupported("<!-- measured: kcpmpc demo -->\nIt took 6.7 s.\n<!-- /measured -->", results) == []
     with pytest.raises(ValueError, match="without its command"):
         unsupported("<!-- measured: -->\nIt took 6.7 s.\n<!-- /measured -->", results)
@@ -115,6 +117,6 @@ def test_the_generated_tables_hold_the_json_numbers():
     timing = json.loads((RESULTS / "timing.json").read_text())
     table = gen_results.render("timing")
     assert f"| {timing['qp']['median_ms']:.4g} |" in table
-    page = gen_results.render_page("intro\n\n<!-- results: dense -->\n")
-    assert page.startswith("intro\n\n## Figures of `dense.json`") and "<!-- results" not in page
+    page = gen_results.render_page("intro\n\n<!-- results: dense -->\n\nquoted: `<!-- results: NAME -->`\n")
+    assert page.startswith("intro\n\n## Figures of `dense.json`") and page.endswith("quoted: `<!-- results: NAME -->`\n")
     assert "git_head" not in table and "provenance" not in table
