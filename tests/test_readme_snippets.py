@@ -1,5 +1,7 @@
 """The README's code blocks as written: every ``python`` block runs, and every ``kcpmpc ...``
-command of a ``bash`` block is accepted by the command line's parser (parsed, not run)."""
+command of a ``bash`` block is accepted by the command line's parser (parsed, not run). The
+self-contained Python blocks of the docs pages in ``DOC_PAGES`` run too (slow tier: one trains
+and calibrates the default model)."""
 from __future__ import annotations
 
 import re
@@ -10,7 +12,9 @@ import pytest
 
 from kcpmpc.app import cli
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+DOC_PAGES = [ROOT / "docs" / "getting-started.md", ROOT / "docs" / "guide" / "safety.md"]
 BLOCK = re.compile(r"^```(\w+)\n(.*?)^```", re.S | re.M)
 
 
@@ -57,3 +61,14 @@ def test_a_readme_python_block_runs(index, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     code = blocks("python")[index]
     exec(compile(code, f"README.md python block {index}", "exec"), {"__name__": "__readme__"})
+
+
+DOC_BLOCKS = [(page, i) for page in DOC_PAGES for i in range(len(blocks("python", page.read_text(encoding="utf-8"))))]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("page, index", DOC_BLOCKS, ids=[f"{p.stem}-{i}" for p, i in DOC_BLOCKS])
+def test_a_docs_python_block_runs(page, index, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code = blocks("python", page.read_text(encoding="utf-8"))[index]
+    exec(compile(code, f"{page.name} python block {index}", "exec"), {"__name__": "__docs__"})
