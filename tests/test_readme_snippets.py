@@ -4,6 +4,7 @@ self-contained Python blocks of the docs pages in ``DOC_PAGES`` run too (slow ti
 and calibrates the default model)."""
 from __future__ import annotations
 
+import functools
 import re
 import shlex
 from pathlib import Path
@@ -15,6 +16,10 @@ from kcpmpc.app import cli
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 DOC_PAGES = [ROOT / "docs" / "getting-started.md", ROOT / "docs" / "guide" / "safety.md"]
+# pages whose commands parse with kcpmpc alone (robots.md's name the example plugin's robots)
+COMMAND_PAGES = [ROOT / "docs" / name for name in ("getting-started.md", "cluster.md", "guide/cli.md",
+                                                    "guide/irsim.md", "guide/physics.md", "guide/sensing.md",
+                                                    "guide/prediction.md")]
 BLOCK = re.compile(r"^```(\w+)\n(.*?)^```", re.S | re.M)
 
 
@@ -34,7 +39,9 @@ def commands(text: str = "") -> list:
     return found
 
 
+@functools.lru_cache(maxsize=1)
 def parser():
+    """The command line's parser, built once (parsing does not change it)."""
     build = getattr(cli, "build_parser", None) or cli._build_parser  # noqa: SLF001 (as tests/test_cli.py)
     return build()
 
@@ -45,6 +52,15 @@ def test_the_readme_has_python_and_command_line_blocks():
 
 @pytest.mark.parametrize("words", commands(), ids=lambda w: " ".join(w[:2]))
 def test_a_readme_command_parses(words):
+    args = parser().parse_args(words)
+    assert args.command == words[0]
+
+
+DOC_COMMANDS = [(page.name, words) for page in COMMAND_PAGES for words in commands(page.read_text(encoding="utf-8"))]
+
+
+@pytest.mark.parametrize("page, words", DOC_COMMANDS, ids=[f"{p}-{' '.join(w[:2])}" for p, w in DOC_COMMANDS])
+def test_a_docs_command_parses(page, words):
     args = parser().parse_args(words)
     assert args.command == words[0]
 
