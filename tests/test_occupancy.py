@@ -201,12 +201,44 @@ def test_irsim_obstacle_map_is_read_as_irsim_builds_it():
     assert len(centres) == m.blocked.sum()
     assert np.all(m.signed_distance(centres) < 0)
     assert all(o.shape != "map" for o in world.obstacles)
-    # a start touching the map is refused in one line before any work (IR-SIM would stop the robot)
+    # a start inside the map is refused in one line before any work (IR-SIM would stop the robot)
     from kcpmpc.integrations.irsim import IRSimError, variant
     x, y = centres[0]
-    with pytest.raises(IRSimError, match=r"robot: the start .* is not clear of the obstacle_map") as err:
-        load_world(variant(world, "touching", robot={"state": [float(x), float(y), 0.0]}))
+    with pytest.raises(IRSimError, match=r"robot: the start .* overlaps the obstacle_map's occupied cells by") as err:
+        load_world(variant(world, "inside", robot={"state": [float(x), float(y), 0.0]}))
     assert "\n" not in str(err.value)
+
+
+def test_irsim_start_touching_the_map_is_accepted_with_a_warning(caplog):
+    """A robot disc overlapping the map by at most half a cell is accepted (warned), and IR-SIM
+    then judges no collision after a first move away; a deeper overlap is refused."""
+    pytest.importorskip("irsim")
+    import shapely
+    from kcpmpc.integrations import load_world
+    from kcpmpc.integrations.irsim import WORLDS_DIR, IRSimError, make_env, variant
+    world = load_world(WORLDS_DIR / "maps" / "perlin.yaml")
+    m, r = world.occupancy, world.radius
+    boxes = m.cell_boxes(np.argwhere(m.blocked))
+    # the cell of the first blocked column's lowest-left free neighbour: a start r - 0.4 cell from it
+    k = int(np.argmin(boxes[:, 0] + 1e-3 * boxes[:, 1]))
+    x0, y0 = boxes[k, 0], 0.5 * (boxes[k, 1] + boxes[k, 3])
+    for depth, accepted in ((0.0, True), (0.4 * m.resolution, True), (0.6 * m.resolution, False)):
+        position = [float(x0 - r + depth), float(y0)]
+        tree = shapely.STRtree(shapely.box(*boxes.T))
+        exact = float(tree.query_nearest(shapely.Point(position), return_distance=True)[1][0])
+        assert exact == pytest.approx(r - depth, abs=1e-9)   # the oracle: shapely's distance
+        path = variant(world, f"touch{depth:g}", robot={"state": [*position, 3.14159]})
+        if accepted:
+            caplog.clear()
+            load_world(path)
+            assert "touches the obstacle_map's occupied cells" in caplog.text
+        else:
+            with pytest.raises(IRSimError, match="half a cell, is accepted"):
+                load_world(path)
+    # IR-SIM: from a touching start, one step away is not a collision
+    env = make_env(variant(world, "touch", robot={"state": [float(x0 - r), float(y0), 3.14159]}), seed=0)
+    env.step(np.array([[0.2], [0.0]]))
+    assert not env.robot_list[0].collision
 
 
 @pytest.mark.slow

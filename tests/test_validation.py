@@ -178,3 +178,23 @@ def test_is_fitted_ignores_private_attributes():
 
     with pytest.raises(NotFittedError):
         check_is_fitted(Thing())
+
+
+def test_check_fields_checks_every_bounded_field_by_name():
+    from dataclasses import dataclass, field
+    from kcpmpc.core import bounded, check_fields
+
+    @dataclass(frozen=True)
+    class S:
+        a: float = bounded(1.0, greater_than=0.0)
+        n: int = bounded(2, integer=True, at_least=1)
+        free: object = field(default=None)
+
+        def __post_init__(self):
+            check_fields("s", self)
+
+    S(free="anything")
+    with pytest.raises(ValueError, match=r"^s\.a: must be > 0, got 0"):
+        S(a=0.0)
+    with pytest.raises(ValueError, match=r"^s\.n: must be a positive integer, got 2\.0"):
+        S(n=2.0)

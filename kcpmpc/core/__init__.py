@@ -2,9 +2,10 @@
 
 Modules: validation, atomic, jsonsafe, parallel, progress, protocols, status, plugins, files.
 """
-from .validation import (MPC_OPTIONS, NotFittedError, available_memory, check_array, check_choice, check_is_fitted,
-                         check_memory, check_model_fits, check_mpc_options, check_number, check_point,
-                         check_points, check_vector, did_you_mean, format_number, is_number, one_line, show)
+from .validation import (MPC_OPTIONS, NotFittedError, available_memory, bounded, check_array, check_choice,
+                         check_fields, check_is_fitted, check_memory, check_model_fits, check_mpc_options,
+                         check_number, check_point, check_points, check_vector, did_you_mean, format_number,
+                         is_number, one_line, show)
 from .atomic import (OutputError, atomic_path, atomic_write, cache_root, check_writable, clean_stale, code_digest,
                      exclusive, package_digest)
 from .jsonsafe import (loads, nesting_depth, value_depth)
@@ -18,14 +19,15 @@ from .plugins import (entry_point_label, entry_points, load_entry_point)
 from .files import (EXPANSION_FLOOR, InputFileError, MAX_EXPANSION, check_file, check_numbers, load_npz, load_yaml,
                     read_bytes)
 
-__all__ = ['MPC_OPTIONS', 'NotFittedError', 'available_memory', 'check_array', 'check_choice',
-           'check_is_fitted', 'check_memory', 'check_model_fits', 'check_mpc_options', 'check_number',
-           'check_point', 'check_points', 'check_vector', 'did_you_mean', 'format_number', 'is_number',
-           'one_line', 'show', 'OutputError', 'atomic_path', 'atomic_write', 'cache_root', 'check_writable',
-           'clean_stale', 'code_digest', 'exclusive', 'package_digest', 'loads', 'nesting_depth',
-           'value_depth', 'TaskError', 'add_parallel_arguments', 'check_jobs', 'dask_cluster',
-           'installed_kcpmpc', 'one_thread', 'parallel_map', 'ProgressMonitor', 'TERMINATIONS',
-           'ControlStep', 'Controller', 'LaserScan', 'Lift', 'MarginController', 'Model', 'Observation',
-           'Plant', 'Predictor', 'QPBackend', 'QPResult', 'Reference', 'ScanningPlant', 'Fallback', 'Status',
-           'entry_point_label', 'entry_points', 'load_entry_point', 'EXPANSION_FLOOR', 'InputFileError',
-           'MAX_EXPANSION', 'check_file', 'check_numbers', 'load_npz', 'load_yaml', 'read_bytes']
+__all__ = ['MPC_OPTIONS', 'NotFittedError', 'available_memory', 'bounded', 'check_array', 'check_choice',
+           'check_fields', 'check_is_fitted', 'check_memory', 'check_model_fits', 'check_mpc_options',
+           'check_number', 'check_point', 'check_points', 'check_vector', 'did_you_mean', 'format_number',
+           'is_number', 'one_line', 'show', 'OutputError', 'atomic_path', 'atomic_write', 'cache_root',
+           'check_writable', 'clean_stale', 'code_digest', 'exclusive', 'package_digest', 'loads',
+           'nesting_depth', 'value_depth', 'TaskError', 'add_parallel_arguments', 'check_jobs',
+           'dask_cluster', 'installed_kcpmpc', 'one_thread', 'parallel_map', 'ProgressMonitor',
+           'TERMINATIONS', 'ControlStep', 'Controller', 'LaserScan', 'Lift', 'MarginController', 'Model',
+           'Observation', 'Plant', 'Predictor', 'QPBackend', 'QPResult', 'Reference', 'ScanningPlant',
+           'Fallback', 'Status', 'entry_point_label', 'entry_points', 'load_entry_point', 'EXPANSION_FLOOR',
+           'InputFileError', 'MAX_EXPANSION', 'check_file', 'check_numbers', 'load_npz', 'load_yaml',
+           'read_bytes']

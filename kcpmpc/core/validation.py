@@ -8,6 +8,7 @@ in the spirit of scikit-learn's ``check_scalar`` / ``check_array`` / ``check_is_
 """
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import json
 import math
@@ -20,7 +21,7 @@ from sklearn.exceptions import NotFittedError
 __all__ = ["show", "did_you_mean", "one_line", "format_number", "is_number", "check_number",
            "check_choice", "check_array", "check_vector", "check_point", "check_points",
            "check_is_fitted", "check_model_fits", "NotFittedError", "available_memory", "check_memory",
-           "MPC_OPTIONS", "check_mpc_options"]
+           "MPC_OPTIONS", "check_mpc_options", "bounded", "check_fields"]
 
 _SHOW_CHARS = 60
 
@@ -129,6 +130,20 @@ def check_number(name: str, value: Any, *, greater_than: Optional[float] = None,
         wanted = kind if integer and positive else bounds
         raise ValueError(f"{name}: must be {wanted}, got {show(value)}")
     return int(value) if integer else x
+
+
+def bounded(default: Any, **bounds: Any) -> Any:
+    """A dataclass field of a settings object with its ``check_number`` bounds (``greater_than``,
+    ``at_least``, ``less_than``, ``at_most``, ``integer``) kept beside it, for ``check_fields``."""
+    return dataclasses.field(default=default, metadata={"bounds": bounds})
+
+
+def check_fields(prefix: str, settings: Any) -> None:
+    """Check every ``bounded`` field of the dataclass instance ``settings`` by ``check_number``,
+    named ``prefix.field`` in the message (the one check of every settings dataclass)."""
+    for f in dataclasses.fields(settings):
+        if "bounds" in f.metadata:
+            check_number(f"{prefix}.{f.name}", getattr(settings, f.name), **f.metadata["bounds"])
 
 
 def check_choice(name: str, value: Any, choices: Iterable[Any]) -> Any:

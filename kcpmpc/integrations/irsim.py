@@ -29,6 +29,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import logging
 import math
 import tempfile
 from dataclasses import dataclass, field
@@ -51,6 +52,8 @@ MAX_FILE_BYTES = 1_000_000
 MAX_NESTING = 32       # YAML levels of a world file
 MAX_NODES = 100_000    # YAML nodes of a world file, every alias expanded
 MAX_OBSTACLES = 1000      # obstacles of a world file, as of a scenario file
+START_OVERLAP_CELLS = 0.5  # a start may overlap a map by this many cells (``_check_start_on_map``)
+log = logging.getLogger(__name__)
 
 #: state names, input names, angle components of the IR-SIM kinematics kcpmpc controls, and
 #: the components of IR-SIM's velocity that are not already in its state
@@ -419,12 +422,8 @@ def load_world(path) -> IRSimWorld:
         raise IRSimError(f"{path}: world.obstacle_map: IR-SIM {irsim.__version__} made a map obstacle "
                          f"but no grid_map kcpmpc can read")
     radius = _robot_disc(robot)
-    if occupancy is not None:   # IR-SIM stops a robot that starts touching its map
-        gap = float(occupancy.signed_distance(start[None, :2])[0])
-        if gap <= radius:
-            raise IRSimError(f"{path}: robot: the start {start[:2].tolist()} is not clear of the "
-                             f"obstacle_map's occupied cells (distance {gap:.4g} m, robot disc radius "
-                             f"{radius:.4g} m)")
+    if occupancy is not None:
+        _check_start_on_map(occupancy, start[:2], radius, path)
     return IRSimWorld(name=path.stem, path=path, spec=spec, kinematics=kin, system=system,
                       start=start, targets=targets, tolerance=float(robot.goal_threshold),
                       radius=radius, acce=acce,
@@ -432,6 +431,23 @@ def load_world(path) -> IRSimWorld:
                       irsim_version=irsim.__version__, robot_spec=robot_spec,
                       wheelbase=wheelbase,
                       max_speed=speed, lidar_beams=_lidar_beams(robot), occupancy=occupancy)
+
+
+def _check_start_on_map(occupancy: OccupancyMap, position: np.ndarray, radius: float, path: Path) -> None:
+    """Accept a start whose robot disc overlaps the map's occupied cells by at most half a cell
+    (the map's own quantisation; IR-SIM's demo worlds place robots touching their maps), with a
+    warning: IR-SIM judges collisions after each move, so a first move away is collision-free,
+    and the reference leads out of the inflated obstacles first. A deeper overlap is refused in
+    one line (IR-SIM would stop the robot where it starts)."""
+    overlap = radius - float(occupancy.signed_distance(position[None])[0])
+    tolerance = START_OVERLAP_CELLS * occupancy.resolution
+    if overlap > tolerance:
+        raise IRSimError(f"{path}: robot: the start {position.tolist()} overlaps the obstacle_map's "
+                         f"occupied cells by {overlap:.4g} m (robot disc radius {radius:.4g} m; at most "
+                         f"{tolerance:.4g} m, half a cell, is accepted)")
+    if overlap >= 0.0:
+        log.warning("%s: robot: the start %s touches the obstacle_map's occupied cells (overlap %.3g m, "
+                    "within half a cell); leading out first", path.name, position.tolist(), max(overlap, 0.0))
 
 
 def _lidar_beams(robot) -> int:

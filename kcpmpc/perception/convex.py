@@ -31,7 +31,7 @@ from typing import List, Tuple
 import numpy as np
 import shapely
 
-from ..core import LaserScan, check_number
+from ..core import LaserScan, bounded, check_fields
 from ..world import Circle, Obstacle, Polygon, Slots, Wall
 from .segmentation import Breakpoints, Segments, segment
 
@@ -48,29 +48,20 @@ class ShapeSettings:
     slot size); ``sigmas`` the range noise standard deviations of the inflation;
     ``segmentation`` the breakpoint detector's."""
 
-    object_size: float = 1.0
-    depth: float = 0.2
-    tolerance: float = 0.01
-    wall_tolerance: float = 0.03
-    circle_below: float = 0.0
-    max_vertices: int = 6
-    max_segments: int = 3
-    sigmas: float = 3.0
+    object_size: float = bounded(1.0, greater_than=0.0)
+    depth: float = bounded(0.2, at_least=0.0)
+    tolerance: float = bounded(0.01, greater_than=0.0)
+    wall_tolerance: float = bounded(0.03, greater_than=0.0)
+    circle_below: float = bounded(0.0, at_least=0.0)
+    max_vertices: int = bounded(6, integer=True, at_least=4)
+    max_segments: int = bounded(3, integer=True, at_least=1)
+    sigmas: float = bounded(3.0, at_least=0.0)
     segmentation: Breakpoints = field(default_factory=Breakpoints)
-    polygon_slots: int = 6
-    wall_slots: int = 3
+    polygon_slots: int = bounded(6, integer=True, at_least=1)
+    wall_slots: int = bounded(3, integer=True, at_least=1)
 
     def __post_init__(self):
-        check_number("perception.object_size", self.object_size, greater_than=0.0)
-        check_number("perception.depth", self.depth, at_least=0.0)
-        check_number("perception.tolerance", self.tolerance, greater_than=0.0)
-        check_number("perception.wall_tolerance", self.wall_tolerance, greater_than=0.0)
-        check_number("perception.circle_below", self.circle_below, at_least=0.0)
-        check_number("perception.max_vertices", self.max_vertices, integer=True, at_least=4)
-        check_number("perception.max_segments", self.max_segments, integer=True, at_least=1)
-        check_number("perception.sigmas", self.sigmas, at_least=0.0)
-        check_number("perception.polygon_slots", self.polygon_slots, integer=True, at_least=1)
-        check_number("perception.wall_slots", self.wall_slots, integer=True, at_least=1)
+        check_fields("perception", self)
         if not isinstance(self.segmentation, Breakpoints):
             raise ValueError(f"perception.segmentation: must be a Breakpoints, got {self.segmentation!r}")
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core import LaserScan, check_number
+from ..core import LaserScan, bounded, check_fields
 
 __all__ = ["Breakpoints", "Segments", "segment"]
 
@@ -34,14 +34,12 @@ class Breakpoints:
     ``sigmas`` k (range noise standard deviations added to the gap) and ``min_gap`` [m] (the
     smallest gap that separates clusters: below a robot's diameter)."""
 
-    incidence: float = math.radians(10.0)
-    sigmas: float = 3.0
-    min_gap: float = 0.25
+    incidence: float = bounded(math.radians(10.0), greater_than=0.0, less_than=math.pi / 2)
+    sigmas: float = bounded(3.0, at_least=0.0)
+    min_gap: float = bounded(0.25, at_least=0.0)
 
     def __post_init__(self):
-        check_number("segmentation.min_gap", self.min_gap, at_least=0.0)
-        check_number("segmentation.incidence", self.incidence, greater_than=0.0, less_than=math.pi / 2)
-        check_number("segmentation.sigmas", self.sigmas, at_least=0.0)
+        check_fields("segmentation", self)
 
 
 @dataclass(frozen=True)

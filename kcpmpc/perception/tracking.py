@@ -32,7 +32,7 @@ from typing import List, Sequence
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from ..core import LaserScan, check_number
+from ..core import LaserScan, bounded, check_fields
 from ..world import Obstacle
 
 __all__ = ["TrackerSettings", "Track", "Tracker", "cv_predict", "cv_update"]
@@ -46,24 +46,17 @@ class TrackerSettings:
     noise stds added to r, ``max_misses`` in a row,
     ``max_occluded`` [s] (see the module)."""
 
-    gate: float = 0.6
-    position_std: float = 0.03
-    acceleration_std: float = 1.0
-    velocity_std: float = 1.0
-    confirm: int = 3
-    noise_sigmas: float = 3.0
-    max_misses: int = 3
-    max_occluded: float = 3.0
+    gate: float = bounded(0.6, greater_than=0.0)
+    position_std: float = bounded(0.03, greater_than=0.0)
+    acceleration_std: float = bounded(1.0, at_least=0.0)
+    velocity_std: float = bounded(1.0, greater_than=0.0)
+    confirm: int = bounded(3, integer=True, at_least=1)
+    noise_sigmas: float = bounded(3.0, at_least=0.0)
+    max_misses: int = bounded(3, integer=True, at_least=1)
+    max_occluded: float = bounded(3.0, at_least=0.0)
 
     def __post_init__(self):
-        check_number("tracking.gate", self.gate, greater_than=0.0)
-        check_number("tracking.position_std", self.position_std, greater_than=0.0)
-        check_number("tracking.acceleration_std", self.acceleration_std, at_least=0.0)
-        check_number("tracking.velocity_std", self.velocity_std, greater_than=0.0)
-        check_number("tracking.confirm", self.confirm, integer=True, at_least=1)
-        check_number("tracking.noise_sigmas", self.noise_sigmas, at_least=0.0)
-        check_number("tracking.max_misses", self.max_misses, integer=True, at_least=1)
-        check_number("tracking.max_occluded", self.max_occluded, at_least=0.0)
+        check_fields("tracking", self)
 
 
 def cv_predict(x: np.ndarray, P: np.ndarray, dt: float, q: float):
