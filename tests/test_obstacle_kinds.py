@@ -333,3 +333,21 @@ def test_a_kind_from_an_entry_point_is_loaded_by_name(monkeypatch):
             obstacle_from_dict({"shape": "broken"})
     finally:
         unregister_obstacle_kind("aabox")
+
+
+def test_each_kinds_stack_equals_its_members_packs_at_any_slot_size():
+    """``stack`` (one gather per kind) is ``pack`` of every member, stacked, at slot sizes from
+    the largest member's up (the varying list's path packs through it)."""
+    import numpy as np
+    from kcpmpc.world.obstacles import Circle, Polygon, Wall
+    rng = np.random.default_rng(3)
+    polygons = [Polygon(np.c_[np.cos(a), np.sin(a)] * rng.uniform(0.2, 1.0) + rng.normal(size=2))
+                for a in (np.sort(rng.uniform(0, 2 * np.pi, n)) for n in (3, 5, 4, 6))]
+    walls = [Wall(rng.normal(size=(n + 1, 2)), rng.uniform(0, 0.3)) for n in (1, 3, 2)]
+    circles = [Circle(rng.normal(size=2), r) for r in (0.1, 0.5)]
+    for members in (polygons, walls, circles):
+        kind = type(members[0])
+        for size in range(max(o.slot_size for o in members), 8):
+            expected = np.array([o.pack(size) for o in members])
+            np.testing.assert_array_equal(kind.stack(members, size), expected)
+        assert kind.stack([], 6).shape == (0, kind.param_count(6))

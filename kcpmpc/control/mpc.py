@@ -34,7 +34,7 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from ..world import ObstacleSet, Slots, Workspace, check_slots, obstacle_kind
+from ..world import ObstacleSet, Slots, Workspace, anchors, check_slots, kind_index, obstacle_kind
 from .problem import CONSTRAINT_FORMS, FORMULATIONS, SlotGroup, shared_problem
 from .answer import SAFETY_TOLERANCE, row_violation
 from .fallback import BrakingFallback, system_rollout
@@ -659,21 +659,23 @@ class MPC:
         """A varying list's obstacles stacked per slot kind, as the built ones are in
         ``_Slots``: (their positions in the list, parameters packed at the slots' size, anchors)
         per slot.
-        An obstacle of a kind without slots, or larger than its kind's slots, is refused."""
-        groups = {g.kind.shape: g for g in ObstacleSet(obstacles).groups}
+        An obstacle of a kind without slots, or larger than its kind's slots, is refused.
+        Each kind's parameters are stacked at the slots' size at once (the kind's ``stack``)."""
+        by_kind, others = kind_index(obstacles)
+        groups = {kind.shape: index for kind, index in by_kind.items()}
         contents = []
         for s in self._slots:
-            g = groups.pop(s.group.kind.shape, None)
-            if g is None:
+            index = groups.pop(s.group.kind.shape, None)
+            if index is None:
                 contents.append((np.zeros(0, dtype=int), s.params[:0], np.zeros((0, 2))))
                 continue
-            if g.size > s.group.size:
-                raise ValueError(f"step: a measured {s.group.kind.shape} of size {g.size}, the MPC's "
+            members = [obstacles[i] for i in index]
+            size = max(o.slot_size for o in members)
+            if size > s.group.size:
+                raise ValueError(f"step: a measured {s.group.kind.shape} of size {size}, the MPC's "
                                  f"slots hold size {s.group.size} (min_slots)")
-            params = g.params if g.size == s.group.size else np.array(
-                [obstacles[i].pack(s.group.size) for i in g.index], dtype=float)
-            contents.append((g.index, params, g.anchors))
-        if groups or len(obstacles) != sum(len(c[0]) for c in contents):
+            contents.append((index, s.group.kind.stack(members, s.group.size), anchors(members)))
+        if groups or others:
             kinds = sorted(groups) or ["an unregistered kind"]
             raise ValueError(f"step: measured obstacles of {', '.join(kinds)}, for which the MPC "
                              f"has no slots (min_slots)")

@@ -11,7 +11,7 @@ has one per piece.
 
 A kind (a subclass of ``Obstacle``, registered by its ``shape`` name, see ``registry``) supplies:
 
-* ``pack(size)`` / ``param_count(size)`` / ``inert(size)``: the shape as a fixed-size float vector
+* ``pack(size)`` / ``stack(members, size)`` / ``param_count(size)`` / ``inert(size)``: the shape as a fixed-size float vector
   for the MPC's slots (``size`` the kind's ``slot_size``, e.g. a polygon's edge count; the slot's
   per-step translation carries ``anchor`` plus the displacement), and an empty slot's vector and
   translation far away (``INERT_AT``), where it never binds;
@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 from functools import cached_property
-from typing import Any, ClassVar, List, Optional, Set, Tuple
+from typing import Any, ClassVar, List, Optional, Sequence, Set, Tuple
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -249,6 +249,12 @@ class Obstacle:
         """The shape relative to ``anchor`` as the slot's parameters, for slots of ``size``
         (>= slot_size: the extra room padded so that the distance is unchanged)."""
         raise NotImplementedError
+
+    @classmethod
+    def stack(cls, members: Sequence["Obstacle"], size: int) -> np.ndarray:
+        """``pack(size)`` of each of ``members`` (obstacles of this kind) stacked, (M,
+        param_count(size)); a kind whose parameters pad in one array operation overrides it."""
+        return np.array([o.pack(size) for o in members], dtype=float).reshape(len(members), cls.param_count(size))
 
     @classmethod
     def inert(cls, size: int) -> Tuple[np.ndarray, np.ndarray]:

@@ -1,7 +1,7 @@
 """The circle kind: a disc with ``center`` [x, y] (at t = 0) and ``radius`` > 0."""
 from __future__ import annotations
 
-from typing import Any, List, Optional, Tuple
+from typing import Any, List, Optional, Sequence, Tuple
 
 import casadi as ca
 import numpy as np
@@ -40,6 +40,10 @@ class Circle(Obstacle):
 
     def pack(self, size: int) -> np.ndarray:
         return np.array([self.radius])
+
+    @classmethod
+    def stack(cls, members: Sequence[Any], size: int) -> np.ndarray:
+        return np.array([o.radius for o in members], dtype=float).reshape(-1, 1)
 
     @classmethod
     def inert(cls, size: int) -> Tuple[np.ndarray, np.ndarray]:

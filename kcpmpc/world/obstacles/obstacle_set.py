@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Dict, Iterable, List, Mapping, Tuple, Type
+from typing import Any, Dict, Iterable, List, Mapping, Sequence, Tuple, Type
 
 import numpy as np
 
@@ -10,7 +10,8 @@ from ...core import check_number
 from .base import Obstacle, as_points, travel
 from .registry import is_registered
 
-__all__ = ["ObstacleSet", "KindGroup", "Slots", "check_slots", "merge_slots", "min_signed_distance"]
+__all__ = ["ObstacleSet", "KindGroup", "Slots", "check_slots", "merge_slots", "min_signed_distance", "kind_index",
+           "anchors"]
 
 #: the MPC's obstacle slots: a kind's shape name -> (slots, slot size), the size the kind's
 #: ``slot_size`` key (a polygon's edge count, a wall's segment count; 0 for a circle)
@@ -40,6 +41,26 @@ def merge_slots(*slots: Mapping[str, Tuple[int, int]]) -> Slots:
             old = out.get(kind, (0, 0))
             out[kind] = (max(old[0], int(count)), max(old[1], int(size)))
     return dict(sorted(out.items()))
+
+
+def kind_index(obstacles: Sequence[Obstacle]) -> Tuple[Dict[Type[Obstacle], np.ndarray], List[int]]:
+    """The positions of ``obstacles`` per registered kind (in list order), and the positions of
+    the others (subclasses that are not registered kinds); anything not an ``Obstacle`` is refused."""
+    by_kind: Dict[Type[Obstacle], List[int]] = {}
+    others: List[int] = []
+    for i, ob in enumerate(obstacles):
+        if not isinstance(ob, Obstacle):
+            raise ValueError(f"obstacles[{i}]: must be an Obstacle, got {type(ob).__name__}")
+        if is_registered(ob):
+            by_kind.setdefault(type(ob), []).append(i)
+        else:
+            others.append(i)
+    return {k: np.array(v, dtype=int) for k, v in by_kind.items()}, others
+
+
+def anchors(obstacles: Sequence[Obstacle]) -> np.ndarray:
+    """The obstacles' ``anchor`` points stacked (M, 2)."""
+    return np.array([o.anchor for o in obstacles], dtype=float).reshape(-1, 2)
 
 
 @dataclass(frozen=True)
@@ -74,26 +95,16 @@ class ObstacleSet:
 
     def __init__(self, obstacles: Iterable[Obstacle]):
         self.obstacles = list(obstacles)
-        by_kind: Dict[Type[Obstacle], List[int]] = {}
-        self.others: List[int] = []
-        for i, ob in enumerate(self.obstacles):
-            if not isinstance(ob, Obstacle):
-                raise ValueError(f"obstacles[{i}]: must be an Obstacle, got {type(ob).__name__}")
-            if is_registered(ob):
-                by_kind.setdefault(type(ob), []).append(i)
-            else:
-                self.others.append(i)
+        by_kind, self.others = kind_index(self.obstacles)
         self.velocities = np.array([o.velocity for o in self.obstacles], dtype=float).reshape(-1, 2)
         self.periods = np.array([o.period for o in self.obstacles], dtype=float)
         self.groups: List[KindGroup] = []
         for kind in sorted(by_kind, key=lambda k: k.shape):
-            idx = np.array(by_kind[kind], dtype=int)
+            idx = by_kind[kind]
             members = [self.obstacles[i] for i in idx]
             size = max(o.slot_size for o in members)
-            self.groups.append(KindGroup(
-                kind, idx, size, np.array([o.pack(size) for o in members], dtype=float),
-                np.array([o.anchor for o in members], dtype=float).reshape(-1, 2),
-                self.velocities[idx], self.periods[idx]))
+            self.groups.append(KindGroup(kind, idx, size, kind.stack(members, size), anchors(members),
+                                         self.velocities[idx], self.periods[idx]))
         names = [g.kind.shape for g in self.groups]
         if len(set(names)) != len(names):
             raise ValueError(f"obstacles: two kinds share the shape name {names!r}")

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import math
-from typing import Any, List, Optional, Tuple
+from typing import Any, List, Optional, Sequence, Tuple
 
 import casadi as ca
 import numpy as np
@@ -183,6 +183,17 @@ class Polygon(Obstacle):
 
     def pack(self, size: int) -> np.ndarray:
         return np.pad(self.features, ((0, 0), (0, size - self.features.shape[1])), mode="edge").ravel()
+
+    @classmethod
+    def stack(cls, members: Sequence[Any], size: int) -> np.ndarray:
+        """``pack(size)`` of every member in one gather: each polygon's last edge repeated."""
+        features = [o.features for o in members]
+        if not features:
+            return np.zeros((0, cls.param_count(size)))
+        counts = np.array([f.shape[1] for f in features])
+        starts = np.cumsum(counts) - counts
+        cols = starts[:, None] + np.minimum(np.arange(size), counts[:, None] - 1)
+        return np.concatenate(features, axis=1)[:, cols].transpose(1, 0, 2).reshape(len(features), -1)
 
     @classmethod
     def inert(cls, size: int) -> Tuple[np.ndarray, np.ndarray]:

@@ -17,7 +17,7 @@ thickness of 0 is the polyline itself (IR-SIM's collision geometry).
 """
 from __future__ import annotations
 
-from typing import Any, List, Optional, Tuple
+from typing import Any, List, Optional, Sequence, Tuple
 
 import casadi as ca
 import numpy as np
@@ -77,6 +77,21 @@ class Wall(Obstacle):
     def pack(self, size: int) -> np.ndarray:
         f = np.hstack([self.features, self._padding(size - self.features.shape[1])])
         return np.concatenate([[0.5 * self.thickness], f.ravel()])
+
+    @classmethod
+    def stack(cls, members: Sequence[Any], size: int) -> np.ndarray:
+        """``pack(size)`` of every member in one gather: the room beyond a wall's segments
+        filled with ``_padding``'s segment."""
+        features = [o.features for o in members]
+        if not features:
+            return np.zeros((0, cls.param_count(size)))
+        counts = np.array([f.shape[1] for f in features])
+        starts = np.cumsum(counts) - counts
+        j = np.arange(size)
+        cols = np.where(j < counts[:, None], starts[:, None] + j, counts.sum())
+        f = np.concatenate(features + [cls._padding(1)], axis=1)[:, cols].transpose(1, 0, 2)
+        half = 0.5 * np.array([o.thickness for o in members], dtype=float)
+        return np.hstack([half[:, None], f.reshape(len(features), -1)])
 
     @classmethod
     def inert(cls, size: int) -> Tuple[np.ndarray, np.ndarray]:
