@@ -34,7 +34,7 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from ..world import ObstacleSet, Slots, Workspace, anchors, check_slots, kind_index, obstacle_kind
+from ..world import ObstacleSet, Slots, Workspace, anchor_points, check_slots, kind_index, obstacle_kind
 from .problem import CONSTRAINT_FORMS, FORMULATIONS, SlotGroup, shared_problem
 from .answer import SAFETY_TOLERANCE, row_violation
 from .fallback import BrakingFallback, system_rollout
@@ -674,7 +674,7 @@ class MPC:
             if size > s.group.size:
                 raise ValueError(f"step: a measured {s.group.kind.shape} of size {size}, the MPC's "
                                  f"slots hold size {s.group.size} (min_slots)")
-            contents.append((index, s.group.kind.stack(members, s.group.size), anchors(members)))
+            contents.append((index, s.group.kind.stack(members, s.group.size), anchor_points(members)))
         if groups or others:
             kinds = sorted(groups) or ["an unregistered kind"]
             raise ValueError(f"step: measured obstacles of {', '.join(kinds)}, for which the MPC "

@@ -6,7 +6,7 @@ from .systems import (ENTRY_POINT_GROUP, KinematicBicycle, System, Unicycle, Unk
                       make_system, register_system, steering_radius, system_class, system_from_description,
                       system_names, system_parameters, unregister_system)
 from .obstacles import (Circle, INERT_AT, KindGroup, OBSTACLE_ENTRY_POINTS, Obstacle, ObstacleKind, ObstacleSet,
-                        Polygon, Slots, Wall, Workspace, anchors, check_slots, is_registered, kind_index,
+                        Polygon, Slots, Wall, Workspace, anchor_points, check_slots, is_registered, kind_index,
                         merge_slots, min_signed_distance, obstacle_from_dict, obstacle_kind, obstacle_kind_names,
                         register_obstacle_kind, travel, unregister_obstacle_kind)
 from .scenario import (CAR_NOISE, DENSE_LAYOUTS, Disturbance, Scenario, ScenarioError, dense_scenario,
@@ -20,8 +20,8 @@ __all__ = ['ENTRY_POINT_GROUP', 'KinematicBicycle', 'System', 'Unicycle', 'Unkno
            'layout_mismatch', 'make_system', 'register_system', 'steering_radius', 'system_class',
            'system_from_description', 'system_names', 'system_parameters', 'unregister_system', 'Circle',
            'INERT_AT', 'KindGroup', 'OBSTACLE_ENTRY_POINTS', 'Obstacle', 'ObstacleKind', 'ObstacleSet',
-           'Polygon', 'Slots', 'Wall', 'Workspace', 'anchors', 'check_slots', 'is_registered', 'kind_index',
-           'merge_slots', 'min_signed_distance', 'obstacle_from_dict', 'obstacle_kind',
+           'Polygon', 'Slots', 'Wall', 'Workspace', 'anchor_points', 'check_slots', 'is_registered',
+           'kind_index', 'merge_slots', 'min_signed_distance', 'obstacle_from_dict', 'obstacle_kind',
            'obstacle_kind_names', 'register_obstacle_kind', 'travel', 'unregister_obstacle_kind',
            'CAR_NOISE', 'DENSE_LAYOUTS', 'Disturbance', 'Scenario', 'ScenarioError', 'dense_scenario',
            'example_path', 'list_examples', 'load_scenario', 'noisy_car_scenario', 'parse_scenario',

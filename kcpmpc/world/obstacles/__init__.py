@@ -7,7 +7,7 @@ stacks many obstacles by kind; ``Slots`` are the MPC's obstacle slots per kind.
 """
 from .base import INERT_AT, Obstacle, ObstacleKind, travel
 from .circle import Circle
-from .obstacle_set import (KindGroup, ObstacleSet, Slots, anchors, check_slots, kind_index, merge_slots,
+from .obstacle_set import (KindGroup, ObstacleSet, Slots, anchor_points, check_slots, kind_index, merge_slots,
                            min_signed_distance)
 from .polygon import Polygon
 from .registry import (OBSTACLE_ENTRY_POINTS, is_registered, obstacle_from_dict, obstacle_kind, obstacle_kind_names,
@@ -19,4 +19,4 @@ __all__ = ["Obstacle", "ObstacleKind", "Circle", "Polygon", "Wall", "Workspace",
            "KindGroup", "Slots", "check_slots", "merge_slots", "obstacle_from_dict",
            "min_signed_distance", "register_obstacle_kind", "unregister_obstacle_kind",
            "obstacle_kind", "obstacle_kind_names", "is_registered", "OBSTACLE_ENTRY_POINTS", "INERT_AT", "travel",
-           "kind_index", "anchors"]
+           "kind_index", "anchor_points"]

@@ -11,7 +11,7 @@ from .base import Obstacle, as_points, travel
 from .registry import is_registered
 
 __all__ = ["ObstacleSet", "KindGroup", "Slots", "check_slots", "merge_slots", "min_signed_distance", "kind_index",
-           "anchors"]
+           "anchor_points"]
 
 #: the MPC's obstacle slots: a kind's shape name -> (slots, slot size), the size the kind's
 #: ``slot_size`` key (a polygon's edge count, a wall's segment count; 0 for a circle)
@@ -58,7 +58,7 @@ def kind_index(obstacles: Sequence[Obstacle]) -> Tuple[Dict[Type[Obstacle], np.n
     return {k: np.array(v, dtype=int) for k, v in by_kind.items()}, others
 
 
-def anchors(obstacles: Sequence[Obstacle]) -> np.ndarray:
+def anchor_points(obstacles: Sequence[Obstacle]) -> np.ndarray:
     """The obstacles' ``anchor`` points stacked (M, 2)."""
     return np.array([o.anchor for o in obstacles], dtype=float).reshape(-1, 2)
 
@@ -103,7 +103,7 @@ class ObstacleSet:
             idx = by_kind[kind]
             members = [self.obstacles[i] for i in idx]
             size = max(o.slot_size for o in members)
-            self.groups.append(KindGroup(kind, idx, size, kind.stack(members, size), anchors(members),
+            self.groups.append(KindGroup(kind, idx, size, kind.stack(members, size), anchor_points(members),
                                          self.velocities[idx], self.periods[idx]))
         names = [g.kind.shape for g in self.groups]
         if len(set(names)) != len(names):
