@@ -66,3 +66,51 @@ def test_a_lidar_plant_perceives_what_its_inner_plant_holds():
     assert shapely.Polygon(seen[0].vertices).intersection(box).area > 0.5 * 0.2 * 0.6
     with pytest.raises(ValueError, match="lidar: the plant has no scan"):
         LidarPlant(inner, system)
+
+
+def _slab_range(o, d, boxes, range_max):
+    """The exact ray-box intersection (the slab method, Kay & Kajiya 1986): the nearest entry
+    t >= 0 of the ray o + t d into any box (K, 4), +inf for none within range_max."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        t1, t2 = (boxes[:, :2] - o) * inv, (boxes[:, 2:] - o) * inv
+    t1 = np.where(np.isnan(t1), -np.inf, t1)
+    t2 = np.where(np.isnan(t2), np.inf, t2)
+    near = np.max(np.minimum(t1, t2), axis=1)
+    far = np.min(np.maximum(t1, t2), axis=1)
+    t = np.where((far >= np.maximum(near, 0.0)) & (near >= 0.0), near, np.inf)
+    return float(min(t.min(), np.inf)) if float(t.min()) <= range_max else np.inf
+
+
+def test_the_lidar_sees_a_maps_blocked_cells_exactly():
+    """Every beam's range on a random map equals the exact ray-box intersection with the
+    blocked cells' squares (slab method), from free poses; the map's outline segments cover
+    exactly the blocked cells' boundary (shapely)."""
+    from scipy import ndimage
+
+    from kcpmpc.world import OccupancyMap
+    g = ndimage.gaussian_filter(np.random.default_rng(5).normal(size=(60, 50)), 2.0)
+    m = OccupancyMap(np.where(g > 0.4 * g.std(), 1, 0), 0.1, [-1.0, 0.5])
+    boxes = m.cell_boxes(np.argwhere(m.blocked))
+    union = shapely.union_all(shapely.set_precision(shapely.box(*boxes.T), 1e-6))  # snapped: exact sides meet
+    seg = m.boundary
+    lines = shapely.multilinestrings(list(seg))
+    outline = union.boundary
+    assert lines.length == pytest.approx(outline.length, abs=1e-6)
+    assert shapely.difference(lines, outline.buffer(1e-6)).length < 1e-9
+    lidar = Lidar(beams=181, range_max=4.0, noise_std=0.0)
+    rng = np.random.default_rng(0)
+    P = rng.uniform(m.origin - 0.5, m.upper + 0.5, size=(40, 2))
+    P = P[m.signed_distance(P) > 0.02][:8]
+    assert len(P) == 8
+    for p in P:
+        pose = np.array([*p, rng.uniform(-np.pi, np.pi)])
+        scan = lidar.scan([], pose, segments=seg)
+        for r, a in zip(scan.ranges, scan.angles + pose[2]):
+            expected = _slab_range(p, np.array([math.cos(a), math.sin(a)]), boxes, 4.0)
+            assert r == pytest.approx(expected, abs=1e-9) or (r == np.inf and expected == np.inf)
+    # and the obstacles still: the nearer of a circle and the map along each beam
+    c = Circle(P[0] + [0.3, 0.0], 0.1)
+    both = lidar.scan([c], [*P[0], 0.0], segments=seg)
+    alone = lidar.scan([], [*P[0], 0.0], segments=seg)
+    assert np.all(both.ranges <= alone.ranges) and both.ranges[lidar.beams // 2] == pytest.approx(0.2, abs=1e-3)

@@ -174,11 +174,9 @@ def test_map_plant_adds_the_pieces_near_the_robot():
     assert capped.obstacles() == s.occupancy.pieces_near(s.start[:2], 3.0)[:5]
 
 
-def test_cli_refuses_a_bad_map_and_a_lidar_on_a_map_before_any_work(tmp_path, capsys):
+def test_cli_refuses_a_bad_map_before_any_work(tmp_path, capsys):
     from kcpmpc.app.cli import main
     cave = EXAMPLES_DIR / "maps" / "cave.json"
-    assert main(["run", str(cave), "--obstacles", "lidar"]) == 2
-    assert "--obstacles lidar: the simulated lidar does not see" in capsys.readouterr().err
     scenario = json.loads(cave.read_text())
     scenario["map"] = {"yaml": str(tmp_path / "missing.yaml")}
     (tmp_path / "s.json").write_text(json.dumps(scenario))
@@ -252,3 +250,23 @@ def test_cave_map_run_reaches_without_collision(tmp_path):
     s = load_scenario(EXAMPLES_DIR / "maps" / "cave.json")
     exact = s.occupancy.signed_distance(np.array(d["trajectory"])[:, :2]) - s.agent_radius
     assert d["min_clearance"] == pytest.approx(float(exact.min())) and exact.min() > 0
+
+
+def test_a_lidar_plant_on_a_mapped_scenario_sees_the_maps_cells():
+    """The simulated lidar of a mapped scenario returns on the map's blocked cells (within its
+    noise of the exact distance, shapely) and the perception makes obstacles of them."""
+    import shapely
+    from kcpmpc.perception import LidarPlant
+    from kcpmpc.world import Lidar, SystemPlant
+    s = load_scenario(EXAMPLES_DIR / "maps" / "cave.json")
+    bare = SystemPlant.from_scenario(s)
+    plant = LidarPlant(bare, s.system, Lidar(noise_std=0.0), occupancy=s.occupancy)
+    plant.reset(s.start)
+    scan = plant.scan()
+    assert scan.valid.sum() > 0.5 * len(scan.ranges) and plant.obstacles()
+    cells = shapely.union_all(shapely.box(*s.occupancy.cell_boxes(np.argwhere(s.occupancy.blocked)).T))
+    hits = scan.points()
+    assert np.all(shapely.distance(cells, shapely.points(hits)) < 1e-6)
+    blind = LidarPlant(SystemPlant.from_scenario(s), s.system, Lidar(noise_std=0.0))
+    blind.reset(s.start)
+    assert not blind.scan().valid.any()   # the cave scenario has no obstacles but its map

@@ -760,7 +760,7 @@ def cmd_run(args) -> int:
     scenario = _task(args)
     extra: dict = {}
     runner = _perceiving(extra) if args.obstacles == "lidar" else run_scenario
-    if scenario.occupancy is not None:   # a map: its pieces near the robot each step
+    if scenario.occupancy is not None and args.obstacles != "lidar":   # a map: its pieces near the robot each step
         runner = _mapped_runner(args, extra)
     if not scenario.system.has_dynamics:  # the closed loop simulates it: refuse before any work
         raise UsageError(f"system {scenario.system.name!r} has no known equations: it runs on a plant "
@@ -829,11 +829,8 @@ def _perceiving(extra: dict):
 def _mapped_runner(args, extra: dict):
     """``run_scenario``'s signature on ``kcpmpc.control.run_mapped`` (the map's convex pieces
     near the robot, collisions judged on the map's cells); ``extra`` receives the map fields.
-    A simulated lidar does not see a map's cells yet: refused before any work."""
+    (With ``--obstacles lidar`` the simulated lidar sees the map instead: ``_perceiving``.)"""
     from ..control import run_mapped
-    if args.obstacles == "lidar":
-        raise UsageError("--obstacles lidar: the simulated lidar does not see a scenario's map yet; "
-                         "use --obstacles truth")
 
     def run(scenario, model, controller, **kw):
         res, record = run_mapped(scenario, model, controller, **kw)

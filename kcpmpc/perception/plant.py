@@ -2,7 +2,8 @@
 
 The wrapper scans after every ``reset`` and ``apply`` (the inner plant's own ``scan()`` when it
 is a ``ScanningPlant``: IR-SIM's ``lidar2d``, a physics engine's ray casts; otherwise a
-simulated ``kcpmpc.world.Lidar`` cast against the inner plant's obstacles, the ground truth),
+simulated ``kcpmpc.world.Lidar`` cast against the inner plant's obstacles, the ground truth, and
+the outline of ``occupancy``'s blocked cells when given: a mapped scenario),
 runs ``Perception.update`` on the scan, and returns the tracked obstacles from ``obstacles()``.
 The closed loop and the controllers are unchanged; ``collided()`` is the inner plant's (a
 simulator judging on its ground truth). ``perception_ms`` and ``track_counts`` record each
@@ -14,7 +15,7 @@ from typing import Any, List, Optional
 import numpy as np
 
 from ..core import LaserScan, Plant, ScanningPlant
-from ..world import Lidar, Obstacle, System
+from ..world import Lidar, Obstacle, OccupancyMap, System
 from .scene import Perception
 
 __all__ = ["LidarPlant"]
@@ -23,13 +24,14 @@ __all__ = ["LidarPlant"]
 class LidarPlant:
     """``plant`` seen through a lidar (see the module): ``system`` gives the sensor's pose (the
     position and, when it has one, the heading; else heading 0); ``lidar`` the simulated sensor
-    (needed unless ``plant`` has its own ``scan()``)."""
+    (needed unless ``plant`` has its own ``scan()``), which also sees ``occupancy``'s cells."""
 
     def __init__(self, plant: Plant, system: System, lidar: Optional[Lidar] = None,
-                 perception: Optional[Perception] = None):
+                 perception: Optional[Perception] = None, occupancy: Optional[OccupancyMap] = None):
         if lidar is None and not isinstance(plant, ScanningPlant):
             raise ValueError("lidar: the plant has no scan() of its own, so a Lidar is needed")
         self.plant, self.system, self.lidar = plant, system, lidar
+        self.occupancy = occupancy
         self.perception = perception or Perception()
         self.dt = plant.dt
         self.perception_ms: List[float] = []
@@ -49,7 +51,8 @@ class LidarPlant:
         x = self._x
         heading = 0.0 if self.system.heading_index is None else float(x[self.system.heading_index])
         pose = np.array([*self.system.position(x), heading])
-        return self.lidar.scan(self.plant.obstacles(), pose, self.t, self._rng)
+        segments = None if self.occupancy is None else self.occupancy.boundary
+        return self.lidar.scan(self.plant.obstacles(), pose, self.t, self._rng, segments=segments)
 
     def _perceive(self) -> None:
         self._seen = self.perception.update(self.scan())

@@ -13,7 +13,7 @@ from .scenario import (CAR_NOISE, DENSE_LAYOUTS, Disturbance, Scenario, Scenario
                        example_path, list_examples, load_scenario, noisy_car_scenario, parse_scenario,
                        random_scenario, with_system)
 from .plant import (SystemPlant, snapshot)
-from .lidar import (Lidar, RING_POINTS)
+from .lidar import (Lidar, RING_POINTS, ray_segment_ranges)
 from .occupancy import (MAX_MAP_BYTES, MAX_MAP_CELLS, MapPlant, OccupancyMap, map_from_dict, read_map_yaml)
 
 __all__ = ['ENTRY_POINT_GROUP', 'KinematicBicycle', 'System', 'Unicycle', 'UnknownDynamicsError',
@@ -26,4 +26,5 @@ __all__ = ['ENTRY_POINT_GROUP', 'KinematicBicycle', 'System', 'Unicycle', 'Unkno
            'CAR_NOISE', 'DENSE_LAYOUTS', 'Disturbance', 'Scenario', 'ScenarioError', 'dense_scenario',
            'example_path', 'list_examples', 'load_scenario', 'noisy_car_scenario', 'parse_scenario',
            'random_scenario', 'with_system', 'SystemPlant', 'snapshot', 'Lidar', 'RING_POINTS',
-           'MAX_MAP_BYTES', 'MAX_MAP_CELLS', 'MapPlant', 'OccupancyMap', 'map_from_dict', 'read_map_yaml']
+           'ray_segment_ranges', 'MAX_MAP_BYTES', 'MAX_MAP_CELLS', 'MapPlant', 'OccupancyMap',
+           'map_from_dict', 'read_map_yaml']

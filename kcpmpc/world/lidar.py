@@ -13,6 +13,10 @@ parts are exact; round outlines (circles, the walls' end caps) are their ``outli
 
 Defaults of the block (every key optional): ``beams`` 360, ``range_max`` 8 m, ``range_min``
 0.05 m, ``noise_std`` 0.01 m, ``fov`` 2 pi rad.
+
+A map is seen through ``scan``'s ``segments``: the outline of its blocked cells
+(``OccupancyMap.boundary``), every ray intersected with every segment within range in numpy
+(``ray_segment_ranges``, exact).
 """
 from __future__ import annotations
 
@@ -26,11 +30,35 @@ import shapely
 from ..core import LaserScan, check_number, show
 from .obstacles import Obstacle
 
-__all__ = ["Lidar", "RING_POINTS"]
+__all__ = ["Lidar", "RING_POINTS", "ray_segment_ranges"]
 
 #: vertices of a round outline's ring in the ray casting
 RING_POINTS = 256
 _KEYS = ("beams", "range_max", "range_min", "noise_std", "fov")
+
+
+def ray_segment_ranges(origin: np.ndarray, angles: np.ndarray, segments: np.ndarray,
+                       range_max: float) -> np.ndarray:
+    """The distance from ``origin`` (2,) along each ray of ``angles`` (B,) to the nearest of the
+    line ``segments`` (E, 2, 2) it meets within ``range_max`` (+inf for none), exactly: with ray
+    direction d, segment a + u e (u in [0, 1]) and w = a - origin, the hit is at t = (w x e) /
+    (d x e) with u = (w x d) / (d x e), for d x e != 0 (a ray along a segment meets its ends,
+    which the neighbouring segments share). Only the segments whose box comes within
+    ``range_max`` of the origin are tested: one (B, E') array operation."""
+    a, b = segments[:, 0], segments[:, 1]
+    near = np.all((np.minimum(a, b) <= origin + range_max) & (np.maximum(a, b) >= origin - range_max), axis=1)
+    a, e = a[near] - origin, (b - segments[:, 0])[near]
+    out = np.full(len(angles), np.inf)
+    if not len(a):
+        return out
+    d = np.column_stack([np.cos(angles), np.sin(angles)])
+    denom = d[:, None, 0] * e[None, :, 1] - d[:, None, 1] * e[None, :, 0]
+    ok = np.abs(denom) > 1e-12
+    denom = np.where(ok, denom, 1.0)
+    t = (a[None, :, 0] * e[None, :, 1] - a[None, :, 1] * e[None, :, 0]) / denom
+    u = (a[None, :, 0] * d[:, None, 1] - a[None, :, 1] * d[:, None, 0]) / denom
+    hit = ok & (t >= 0.0) & (t <= range_max) & (u >= 0.0) & (u <= 1.0)
+    return np.where(hit, t, np.inf).min(axis=1, initial=np.inf)
 
 
 @dataclass(frozen=True)
@@ -75,12 +103,16 @@ class Lidar:
         return self.fov / (self.beams if full or self.beams == 1 else self.beams - 1)
 
     def scan(self, obstacles: Sequence[Obstacle], pose: Any, t: float = 0.0,
-             rng: Optional[np.random.Generator] = None, at: float = 0.0) -> LaserScan:
+             rng: Optional[np.random.Generator] = None, at: float = 0.0,
+             segments: Optional[np.ndarray] = None) -> LaserScan:
         """The scan from ``pose`` (x, y, heading) of ``obstacles`` at their time ``at`` (0: the
-        snapshots' present), stamped ``t``; ``rng`` draws the noise (none without it)."""
+        snapshots' present) and of static line ``segments`` (E, 2, 2) (a map's
+        ``OccupancyMap.boundary``), stamped ``t``; ``rng`` draws the noise (none without it)."""
         pose = np.asarray(pose, dtype=float)
         a = self.angle_min + self.angle_increment * np.arange(self.beams) + pose[2]
         ranges = np.full(self.beams, np.inf)
+        if segments is not None and len(segments):
+            ranges = np.minimum(ranges, ray_segment_ranges(pose[:2], a, segments, self.range_max))
         rings = [r for ob in obstacles for r in ob.outline(at, 0.0, RING_POINTS)]
         if rings:
             closed = [np.vstack([r, r[:1]]) for r in rings]

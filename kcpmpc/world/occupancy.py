@@ -57,6 +57,14 @@ _CORNERS = np.array([[0, 0], [1, 0], [1, 1], [0, 1]])
 _EIGHT = np.ones((3, 3), dtype=bool)
 
 
+def _runs(mask: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The runs of True along axis 1 of ``mask`` (A, B): (row, start, stop) of each, stop exclusive."""
+    d = np.diff(np.pad(mask, ((0, 0), (1, 1))).astype(np.int8), axis=1)
+    rows, start = np.nonzero(d == 1)
+    _, stop = np.nonzero(d == -1)   # row-major order: each run's stop follows its start
+    return rows, start, stop
+
+
 @dataclass(eq=False)
 class OccupancyMap:
     """A grid of cells (see the module): ``state`` (nx, ny) int, 1 occupied, 0 free, -1 unknown,
@@ -196,6 +204,22 @@ class OccupancyMap:
         circles = [p.bounding_circle() for p in self.pieces]
         return (np.array([c for c, _ in circles], dtype=float).reshape(-1, 2),
                 np.array([r for _, r in circles], dtype=float))
+
+    @cached_property
+    def boundary(self) -> np.ndarray:
+        """The blocked cells' outline as line segments (E, 2, 2): every cell side between a
+        blocked cell and one that is not (or the outside of the grid), collinear neighbours
+        joined into one segment (runs along each grid line, one array operation per axis). What a
+        lidar sees of the map (``kcpmpc.world.Lidar.scan``'s ``segments``)."""
+        b = np.pad(self.blocked, 1)
+        x0, y0 = self.origin
+        r = self.resolution
+        # sides at x = x0 + i r (i = 0 .. nx) along y, and at y = y0 + j r along x
+        i, j0, j1 = _runs(b[1:, 1:-1] != b[:-1, 1:-1])
+        j, i0, i1 = _runs((b[1:-1, 1:] != b[1:-1, :-1]).T)
+        vertical = np.stack([np.c_[x0 + i * r, y0 + j0 * r], np.c_[x0 + i * r, y0 + j1 * r]], axis=1)
+        horizontal = np.stack([np.c_[x0 + i0 * r, y0 + j * r], np.c_[x0 + i1 * r, y0 + j * r]], axis=1)
+        return np.concatenate([vertical, horizontal]).astype(float)
 
     def pieces_near(self, p: np.ndarray, radius: float) -> List[Polygon]:
         """Every piece that can come within ``radius`` of the point ``p`` (its bounding circle
