@@ -202,41 +202,63 @@ def test_irsim_obstacle_map_is_read_as_irsim_builds_it():
     # a start inside the map is refused in one line before any work (IR-SIM would stop the robot)
     from kcpmpc.integrations.irsim import IRSimError, variant
     x, y = centres[0]
-    with pytest.raises(IRSimError, match=r"robot: the start .* overlaps the obstacle_map's occupied cells by") as err:
+    with pytest.raises(IRSimError, match=r"robot: the start .* touches the obstacle_map's occupied cells") as err:
         load_world(variant(world, "inside", robot={"state": [float(x), float(y), 0.0]}))
     assert "\n" not in str(err.value)
 
 
-def test_irsim_start_touching_the_map_is_accepted_with_a_warning(caplog):
-    """A robot disc overlapping the map by at most half a cell is accepted (warned), and IR-SIM
-    then judges no collision after a first move away; a deeper overlap is refused."""
+def test_irsim_start_touching_the_map_is_refused_in_stop_mode_and_accepted_otherwise(caplog):
+    """IR-SIM stops a robot touching its map at reset in collision_mode 'stop' (checked on IR-SIM
+    itself), so kcpmpc refuses any contact there; in 'unobstructed' a start overlapping by at
+    most half a cell is accepted with a warning, a deeper one refused."""
     pytest.importorskip("irsim")
     import shapely
     from kcpmpc.integrations import load_world
     from kcpmpc.integrations.irsim import WORLDS_DIR, IRSimError, make_env, variant
+    caplog.set_level("WARNING", logger="kcpmpc.integrations.irsim")
     world = load_world(WORLDS_DIR / "maps" / "perlin.yaml")
     m, r = world.occupancy, world.radius
     boxes = m.cell_boxes(np.argwhere(m.blocked))
-    # the cell of the first blocked column's lowest-left free neighbour: a start r - 0.4 cell from it
-    k = int(np.argmin(boxes[:, 0] + 1e-3 * boxes[:, 1]))
-    x0, y0 = boxes[k, 0], 0.5 * (boxes[k, 1] + boxes[k, 3])
-    for depth, accepted in ((0.0, True), (0.4 * m.resolution, True), (0.6 * m.resolution, False)):
-        position = [float(x0 - r + depth), float(y0)]
-        tree = shapely.STRtree(shapely.box(*boxes.T))
-        exact = float(tree.query_nearest(shapely.Point(position), return_distance=True)[1][0])
-        assert exact == pytest.approx(r - depth, abs=1e-9)   # the oracle: shapely's distance
-        path = variant(world, f"touch{depth:g}", robot={"state": [*position, 3.14159]})
-        if accepted:
-            caplog.clear()
-            load_world(path)
-            assert "touches the obstacle_map's occupied cells" in caplog.text
-        else:
-            with pytest.raises(IRSimError, match="half a cell, is accepted"):
+    # a blocked cell inside the world whose left side is the nearest blocked square to a disc 1.2 r out
+    left = np.c_[boxes[:, 0] - 1.2 * r, 0.5 * (boxes[:, 1] + boxes[:, 3])]
+    ok = (left[:, 0] > m.origin[0] + 2 * r) & np.isclose(m.signed_distance(left), 1.2 * r)
+    x0, y0 = boxes[np.flatnonzero(ok)[0], 0], left[np.flatnonzero(ok)[0], 1]
+    tree = shapely.STRtree(shapely.box(*boxes.T))
+    for mode in ("stop", "unobstructed"):
+        for depth, accepted in ((0.0, mode != "stop"), (0.4 * m.resolution, mode != "stop"),
+                                (0.6 * m.resolution, False)):
+            position = [float(x0 - r + depth), float(y0)]
+            exact = float(tree.query_nearest(shapely.Point(position), return_distance=True)[1][0])
+            assert exact == pytest.approx(r - depth, abs=1e-9)   # the oracle: shapely's distance
+            path = variant(world, f"touch-{mode}-{depth:g}", robot={"state": [*position, 3.14159]},
+                           world_keys={"collision_mode": mode})
+            if accepted:
+                caplog.clear()
                 load_world(path)
-    # IR-SIM: from a touching start, one step away is not a collision
-    env = make_env(variant(world, "touch", robot={"state": [float(x0 - r), float(y0), 3.14159]}), seed=0)
-    env.step(np.array([[0.2], [0.0]]))
-    assert not env.robot_list[0].collision
+                assert "touches the obstacle_map's occupied cells" in caplog.text
+            else:
+                with pytest.raises(IRSimError, match="touches the obstacle_map's occupied cells") as err:
+                    load_world(path)
+                assert "\n" not in str(err.value)
+    # IR-SIM itself: in 'stop' a start overlapping by 1 cm is a collision at reset, and the robot
+    # never moves, even away from the map
+    env = make_env(variant(world, "touch", robot={"state": [float(x0 - r + 0.01), float(y0), 3.14159]}), seed=0)
+    env.reset()
+    env.step(np.array([[0.2], [0.0]]))   # forward, heading pi: away from the map
+    assert env.robot_list[0].collision and env.robot_list[0].state[0, 0] == pytest.approx(x0 - r + 0.01)
+
+
+def test_irsim_goal_not_reachable_clear_of_the_map_is_refused():
+    pytest.importorskip("irsim")
+    from kcpmpc.integrations import load_world
+    from kcpmpc.integrations.irsim import WORLDS_DIR, IRSimError, variant
+    world = load_world(WORLDS_DIR / "maps" / "perlin.yaml")
+    m = world.occupancy
+    centre = m.cell_boxes(np.argwhere(m.blocked)[:1])[0]
+    goal = [float(centre[0] + 0.05), float(centre[1] + 0.05), 0.0]   # a blocked cell's centre
+    with pytest.raises(IRSimError, match=r"robot: goal 0 .* cannot be reached clear of the obstacle_map") as err:
+        load_world(variant(world, "blocked-goal", robot={"goal": goal}))
+    assert "\n" not in str(err.value)
 
 
 @pytest.mark.slow

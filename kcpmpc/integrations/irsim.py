@@ -53,6 +53,7 @@ MAX_NESTING = 32       # YAML levels of a world file
 MAX_NODES = 100_000    # YAML nodes of a world file, every alias expanded
 MAX_OBSTACLES = 1000      # obstacles of a world file, as of a scenario file
 START_OVERLAP_CELLS = 0.5  # a start may overlap a map by this many cells (``_check_start_on_map``)
+_TOUCH = 1e-9  # m: a gap this small is contact (rounding of the map's cell coordinates)
 log = logging.getLogger(__name__)
 
 #: state names, input names, angle components of the IR-SIM kinematics kcpmpc controls, and
@@ -423,7 +424,10 @@ def load_world(path) -> IRSimWorld:
                          f"but no grid_map kcpmpc can read")
     radius = _robot_disc(robot)
     if occupancy is not None:
-        _check_start_on_map(occupancy, start[:2], radius, path)
+        world_block = spec.get("world")
+        mode = str(world_block.get("collision_mode", "stop") if isinstance(world_block, dict) else "stop")
+        _check_start_on_map(occupancy, start[:2], radius, path, mode)
+        _check_goals_on_map(occupancy, targets, radius, float(robot.goal_threshold), path)
     return IRSimWorld(name=path.stem, path=path, spec=spec, kinematics=kin, system=system,
                       start=start, targets=targets, tolerance=float(robot.goal_threshold),
                       radius=radius, acce=acce,
@@ -433,21 +437,39 @@ def load_world(path) -> IRSimWorld:
                       max_speed=speed, lidar_beams=_lidar_beams(robot), occupancy=occupancy)
 
 
-def _check_start_on_map(occupancy: OccupancyMap, position: np.ndarray, radius: float, path: Path) -> None:
-    """Accept a start whose robot disc overlaps the map's occupied cells by at most half a cell
-    (the map's own quantisation; IR-SIM's demo worlds place robots touching their maps), with a
-    warning: IR-SIM judges collisions after each move, so a first move away is collision-free,
-    and the reference leads out of the inflated obstacles first. A deeper overlap is refused in
-    one line (IR-SIM would stop the robot where it starts)."""
+def _check_start_on_map(occupancy: OccupancyMap, position: np.ndarray, radius: float, path: Path,
+                        collision_mode: str) -> None:
+    """The robot's start on the map, before any work. IR-SIM checks collisions at ``reset``: in
+    ``collision_mode`` 'stop' a robot whose disc touches the map there is stopped for good, so
+    any contact (overlap >= 0) is refused in one line. In the other modes IR-SIM lets it move: an
+    overlap of at most half a cell (the map's own quantisation) is accepted with a warning (the
+    reference leads out of the inflated obstacles first), a deeper one refused."""
     overlap = radius - float(occupancy.signed_distance(position[None])[0])
-    tolerance = START_OVERLAP_CELLS * occupancy.resolution
+    tolerance = -_TOUCH if collision_mode == "stop" else START_OVERLAP_CELLS * occupancy.resolution
     if overlap > tolerance:
-        raise IRSimError(f"{path}: robot: the start {position.tolist()} overlaps the obstacle_map's "
-                         f"occupied cells by {overlap:.4g} m (robot disc radius {radius:.4g} m; at most "
-                         f"{tolerance:.4g} m, half a cell, is accepted)")
-    if overlap >= 0.0:
+        allowed = ("IR-SIM's collision_mode 'stop' stops a robot touching the map at reset" if collision_mode == "stop"
+                   else f"at most {tolerance:.4g} m, half a cell, is accepted")
+        raise IRSimError(f"{path}: robot: the start {position.tolist()} touches the obstacle_map's "
+                         f"occupied cells (overlap {max(overlap, 0.0):.4g} m, robot disc radius {radius:.4g} m; "
+                         f"{allowed})")
+    if overlap >= -_TOUCH:
         log.warning("%s: robot: the start %s touches the obstacle_map's occupied cells (overlap %.3g m, "
                     "within half a cell); leading out first", path.name, position.tolist(), max(overlap, 0.0))
+
+
+def _check_goals_on_map(occupancy: OccupancyMap, goals: np.ndarray, radius: float, threshold: float,
+                        path: Path) -> None:
+    """Each goal must have a point within IR-SIM's ``goal_threshold`` where the robot's disc is
+    clear of the map's occupied cells (sampled on rings round the goal, exact distances), else
+    it cannot be reached without a collision: refused in one line before any work."""
+    angles = np.linspace(0.0, 2.0 * np.pi, 360, endpoint=False)
+    rings = np.linspace(0.0, threshold, 11)[:, None, None] * np.stack([np.cos(angles), np.sin(angles)], -1)
+    for k, goal in enumerate(goals):
+        best = float(occupancy.signed_distance((goal + rings).reshape(-1, 2)).max()) - radius
+        if best <= 0.0:
+            raise IRSimError(f"{path}: robot: goal {k} {goal.tolist()} cannot be reached clear of the "
+                             f"obstacle_map: within its goal_threshold {threshold:g} m the robot disc "
+                             f"(radius {radius:.4g} m) comes at best {best:.3g} m from occupied cells")
 
 
 def _lidar_beams(robot) -> int:
