@@ -17,7 +17,8 @@ peer (``--controller cbf``) given the true obstacles: reached, collision steps, 
 time to goal, control step and perception ms.
 
 Full: 20 perception worlds, 20 tasks. ``--quick``: 3 worlds, 2 tasks of at most 150 steps.
-The figure: one scan of the first world, its clusters and the convex obstacles perceived.
+The figure: one scan of the first world, its clusters, the convex obstacles perceived and the
+MPC's half-spaces at the robot (``scan_figure``).
 """
 from __future__ import annotations
 
@@ -93,26 +94,45 @@ def closed_loop(spec: tuple, seed: int, max_steps) -> dict:
     return out
 
 
-def figure(seed: int, path: str) -> None:
+def scan_figure(seed: int):
+    """The figure of one step: the first world's true obstacles (grey), a 360-beam scan from the
+    start (its returns coloured by cluster), the convex obstacles perceived (red), and the MPC's
+    half-spaces a'p + c >= 0 of each perceived obstacle at the robot's position (dashed: the
+    separating lines of the convex feasible set, ``Obstacle.halfspaces``, one per convex piece,
+    whose safe side the QP keeps its plan on, tightened by the margin). Returns (figure, the
+    scan's ``Perceived``, the half-spaces' rows (R, 3): a, c)."""
     import matplotlib.pyplot as plt
 
     from kcpmpc.perception import scan_obstacles
     from kcpmpc.world import Lidar
 
     s = perception_world(seed, 0)
-    scan = Lidar().scan(s.obstacles, [*s.start_position, 0.0], 0.0, np.random.default_rng(seed))
+    p = s.start_position
+    scan = Lidar().scan(s.obstacles, [*p, 0.0], 0.0, np.random.default_rng(seed))
     seen = scan_obstacles(scan)
     fig, ax = plt.subplots(figsize=(6, 6))
     for ob in s.obstacles:
         ax.add_patch(ob.patch(0.0, facecolor="0.85", edgecolor="0.5"))
     seg = seen.segments
     ax.scatter(*seg.points.T, c=seg.labels, cmap="tab20", s=6, zorder=3)
+    rows = []
     for ob in seen.obstacles:
         ax.add_patch(ob.patch(0.0, fill=False, edgecolor="tab:red", lw=1.2, zorder=4))
-    ax.plot(*s.start_position, "k^")
+        A, c = ob.halfspaces(p)
+        for a, ci in zip(A, c):
+            foot = p - (a @ p + ci) * a   # the line's point nearest the robot
+            ax.axline(tuple(foot), tuple(foot + [-a[1], a[0]]), color="tab:blue", lw=0.7, ls="--", zorder=2)
+            rows.append([*a, ci])
+    ax.plot(*p, "k^")
     ax.set_aspect("equal")
     ax.autoscale_view()
-    ax.set_title("a 360-beam scan: clusters (colours), the convex obstacles perceived (red)")
+    ax.set_title("a 360-beam scan: clusters (colours), convex obstacles (red),\n"
+                 "the MPC's half-spaces at the robot (dashed blue)")
+    return fig, seen, np.array(rows).reshape(-1, 3)
+
+
+def figure(seed: int, path: str) -> None:
+    fig, _, _ = scan_figure(seed)
     C.save_figure(fig, path)
 
 

@@ -213,3 +213,36 @@ def test_a_polygon_from_a_hull_equals_the_checked_constructor():
         Polygon.from_hull([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
     with pytest.raises(ValueError, match="vertices: must be finite"):
         Polygon.from_hull([[0.0, 0.0], [1.0, np.nan], [2.0, 0.0]])
+
+
+def test_the_scan_figure_draws_the_scan_its_obstacles_and_the_mpcs_halfspaces():
+    """benchmarks/perception.py's figure: one scatter of every return, one patch per true and per
+    perceived obstacle, and one dashed line per half-space row, each a separating line: every
+    perceived obstacle's outline on its far side and the robot on the near side."""
+    import importlib.util
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "perception.py"
+    spec = importlib.util.spec_from_file_location("perception_benchmark", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    fig, seen, rows = bench.scan_figure(0)
+    ax = fig.axes[0]
+    world = bench.perception_world(0, 0)
+    (scatter,) = ax.collections
+    assert len(scatter.get_offsets()) == len(seen.segments.points) > 0
+    assert len(ax.patches) == len(world.obstacles) + len(seen.obstacles)
+    dashed = [ln for ln in ax.lines if ln.get_linestyle() == "--"]
+    assert len(dashed) == len(rows) >= len(seen.obstacles)
+    p = world.start_position
+    k = 0
+    for ob in seen.obstacles:   # min over an obstacle's rows bounds its signed distance from below
+        n = len(ob.halfspaces(p)[1])
+        a, c = rows[k:k + n, :2], rows[k:k + n, 2]
+        ring = np.vstack(ob.outline(0.0, 0.0))
+        assert np.all(a @ p + c > 0) and np.all((ring @ a.T + c).min(axis=1) <= 1e-6)
+        k += n
+    assert k == len(rows)
+    plt.close(fig)
