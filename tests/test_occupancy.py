@@ -292,3 +292,17 @@ def test_a_lidar_plant_on_a_mapped_scenario_sees_the_maps_cells():
     blind = LidarPlant(SystemPlant.from_scenario(s), s.system, Lidar(noise_std=0.0))
     blind.reset(s.start)
     assert not blind.scan().valid.any()   # the cave scenario has no obstacles but its map
+
+
+@pytest.mark.slow
+def test_cave_map_lidar_run_reaches_without_collision(tmp_path):
+    """--obstacles lidar on a mapped scenario: the simulated lidar sees the cave's cells, the MPC
+    only the perceived obstacles; judged on the map's exact cell distances."""
+    from kcpmpc.app.cli import main
+    out = tmp_path / "run.json"
+    assert main(["run", str(EXAMPLES_DIR / "maps" / "cave.json"), "--obstacles", "lidar", "--out", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert d["obstacle_source"] == "lidar" and d["reached_all"] and d["collision_steps"] == 0
+    s = load_scenario(EXAMPLES_DIR / "maps" / "cave.json")
+    exact = s.occupancy.signed_distance(np.array(d["trajectory"])[:, :2]) - s.agent_radius
+    assert d["min_clearance"] == pytest.approx(float(exact.min())) and exact.min() > 0
