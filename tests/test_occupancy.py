@@ -189,11 +189,9 @@ def test_map_plant_adds_the_pieces_near_the_robot():
     assert capped.obstacles() == s.occupancy.pieces_near(s.start[:2], 3.0)[:5]
 
 
-def test_cli_refuses_a_bad_map_and_a_lidar_on_a_map_before_any_work(tmp_path, capsys):
+def test_cli_refuses_a_bad_map_before_any_work(tmp_path, capsys):
     from kcpmpc.app.cli import main
     cave = EXAMPLES_DIR / "maps" / "cave.json"
-    assert main(["run", str(cave), "--obstacles", "lidar"]) == 2
-    assert "--obstacles lidar: the simulated lidar does not see" in capsys.readouterr().err
     scenario = json.loads(cave.read_text())
     scenario["map"] = {"yaml": str(tmp_path / "missing.yaml")}
     (tmp_path / "s.json").write_text(json.dumps(scenario))
@@ -216,11 +214,65 @@ def test_irsim_obstacle_map_is_read_as_irsim_builds_it():
     assert len(centres) == m.blocked.sum()
     assert np.all(m.signed_distance(centres) < 0)
     assert all(o.shape != "map" for o in world.obstacles)
-    # a start touching the map is refused in one line before any work (IR-SIM would stop the robot)
+    # a start inside the map is refused in one line before any work (IR-SIM would stop the robot)
     from kcpmpc.integrations.irsim import IRSimError, variant
     x, y = centres[0]
-    with pytest.raises(IRSimError, match=r"robot: the start .* is not clear of the obstacle_map") as err:
-        load_world(variant(world, "touching", robot={"state": [float(x), float(y), 0.0]}))
+    with pytest.raises(IRSimError, match=r"robot: the start .* touches the obstacle_map's occupied cells") as err:
+        load_world(variant(world, "inside", robot={"state": [float(x), float(y), 0.0]}))
+    assert "\n" not in str(err.value)
+
+
+def test_irsim_start_touching_the_map_is_refused_in_stop_mode_and_accepted_otherwise(caplog):
+    """IR-SIM stops a robot touching its map at reset in collision_mode 'stop' (checked on IR-SIM
+    itself), so kcpmpc refuses any contact there; in 'unobstructed' a start overlapping by at
+    most half a cell is accepted with a warning, a deeper one refused."""
+    pytest.importorskip("irsim")
+    import shapely
+    from kcpmpc.integrations import load_world
+    from kcpmpc.integrations.irsim import WORLDS_DIR, IRSimError, make_env, variant
+    caplog.set_level("WARNING", logger="kcpmpc.integrations.irsim")
+    world = load_world(WORLDS_DIR / "maps" / "perlin.yaml")
+    m, r = world.occupancy, world.radius
+    boxes = m.cell_boxes(np.argwhere(m.blocked))
+    # a blocked cell inside the world whose left side is the nearest blocked square to a disc 1.2 r out
+    left = np.c_[boxes[:, 0] - 1.2 * r, 0.5 * (boxes[:, 1] + boxes[:, 3])]
+    ok = (left[:, 0] > m.origin[0] + 2 * r) & np.isclose(m.signed_distance(left), 1.2 * r)
+    x0, y0 = boxes[np.flatnonzero(ok)[0], 0], left[np.flatnonzero(ok)[0], 1]
+    tree = shapely.STRtree(shapely.box(*boxes.T))
+    for mode in ("stop", "unobstructed"):
+        for depth, accepted in ((0.0, mode != "stop"), (0.4 * m.resolution, mode != "stop"),
+                                (0.6 * m.resolution, False)):
+            position = [float(x0 - r + depth), float(y0)]
+            exact = float(tree.query_nearest(shapely.Point(position), return_distance=True)[1][0])
+            assert exact == pytest.approx(r - depth, abs=1e-9)   # the oracle: shapely's distance
+            path = variant(world, f"touch-{mode}-{depth:g}", robot={"state": [*position, 3.14159]},
+                           world_keys={"collision_mode": mode})
+            if accepted:
+                caplog.clear()
+                load_world(path)
+                assert "touches the obstacle_map's occupied cells" in caplog.text
+            else:
+                with pytest.raises(IRSimError, match="touches the obstacle_map's occupied cells") as err:
+                    load_world(path)
+                assert "\n" not in str(err.value)
+    # IR-SIM itself: in 'stop' a start overlapping by 1 cm is a collision at reset, and the robot
+    # never moves, even away from the map
+    env = make_env(variant(world, "touch", robot={"state": [float(x0 - r + 0.01), float(y0), 3.14159]}), seed=0)
+    env.reset()
+    env.step(np.array([[0.2], [0.0]]))   # forward, heading pi: away from the map
+    assert env.robot_list[0].collision and env.robot_list[0].state[0, 0] == pytest.approx(x0 - r + 0.01)
+
+
+def test_irsim_goal_not_reachable_clear_of_the_map_is_refused():
+    pytest.importorskip("irsim")
+    from kcpmpc.integrations import load_world
+    from kcpmpc.integrations.irsim import WORLDS_DIR, IRSimError, variant
+    world = load_world(WORLDS_DIR / "maps" / "perlin.yaml")
+    m = world.occupancy
+    centre = m.cell_boxes(np.argwhere(m.blocked)[:1])[0]
+    goal = [float(centre[0] + 0.05), float(centre[1] + 0.05), 0.0]   # a blocked cell's centre
+    with pytest.raises(IRSimError, match=r"robot: goal 0 .* cannot be reached clear of the obstacle_map") as err:
+        load_world(variant(world, "blocked-goal", robot={"goal": goal}))
     assert "\n" not in str(err.value)
 
 
@@ -232,6 +284,40 @@ def test_cave_map_run_reaches_without_collision(tmp_path):
     d = json.loads(out.read_text())
     assert d["reached_all"] and d["collision_steps"] == 0
     assert len(d["map_pieces_per_step"]) == d["steps"] + 1 and d["map_pieces"] > 10
+    s = load_scenario(EXAMPLES_DIR / "maps" / "cave.json")
+    exact = s.occupancy.signed_distance(np.array(d["trajectory"])[:, :2]) - s.agent_radius
+    assert d["min_clearance"] == pytest.approx(float(exact.min())) and exact.min() > 0
+
+
+def test_a_lidar_plant_on_a_mapped_scenario_sees_the_maps_cells():
+    """The simulated lidar of a mapped scenario returns on the map's blocked cells (within its
+    noise of the exact distance, shapely) and the perception makes obstacles of them."""
+    import shapely
+    from kcpmpc.perception import LidarPlant
+    from kcpmpc.world import Lidar, SystemPlant
+    s = load_scenario(EXAMPLES_DIR / "maps" / "cave.json")
+    bare = SystemPlant.from_scenario(s)
+    plant = LidarPlant(bare, s.system, Lidar(noise_std=0.0), occupancy=s.occupancy)
+    plant.reset(s.start)
+    scan = plant.scan()
+    assert scan.valid.sum() > 0.5 * len(scan.ranges) and plant.obstacles()
+    cells = shapely.union_all(shapely.box(*s.occupancy.cell_boxes(np.argwhere(s.occupancy.blocked)).T))
+    hits = scan.points()
+    assert np.all(shapely.distance(cells, shapely.points(hits)) < 1e-6)
+    blind = LidarPlant(SystemPlant.from_scenario(s), s.system, Lidar(noise_std=0.0))
+    blind.reset(s.start)
+    assert not blind.scan().valid.any()   # the cave scenario has no obstacles but its map
+
+
+@pytest.mark.slow
+def test_cave_map_lidar_run_reaches_without_collision(tmp_path):
+    """--obstacles lidar on a mapped scenario: the simulated lidar sees the cave's cells, the MPC
+    only the perceived obstacles; judged on the map's exact cell distances."""
+    from kcpmpc.app.cli import main
+    out = tmp_path / "run.json"
+    assert main(["run", str(EXAMPLES_DIR / "maps" / "cave.json"), "--obstacles", "lidar", "--out", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert d["obstacle_source"] == "lidar" and d["reached_all"] and d["collision_steps"] == 0
     s = load_scenario(EXAMPLES_DIR / "maps" / "cave.json")
     exact = s.occupancy.signed_distance(np.array(d["trajectory"])[:, :2]) - s.agent_radius
     assert d["min_clearance"] == pytest.approx(float(exact.min())) and exact.min() > 0
