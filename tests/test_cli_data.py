@@ -83,7 +83,7 @@ def test_run_reuses_a_stored_calibration_that_matches_and_stores_a_new_one(files
     model_file = tmp_path / "m.kcp"
     model_file.write_bytes((files / "m.kcp").read_bytes())
     run = ["run", "single_obstacle", "--model", str(model_file), "--calibration-runs", "2",
-           "--confidence", "0.9", "--out", str(tmp_path / "r.json")]
+           "--confidence", "0.9", "--out", str(tmp_path / "r.json"), "-v"]  # -v: what it does
     assert main(run) == 0
     first = capsys.readouterr().err
     assert "calibrating the model in closed loop" in first and "stored the calibration" in first

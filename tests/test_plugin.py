@@ -128,7 +128,7 @@ def test_train_evaluate_calibrate_and_run_a_plugin_robot_from_csv(plugin):
             "workspace": {"lower": [-2.5, -2.5], "upper": [2.5, 2.5]},
             "obstacles": [{"shape": "circle", "center": [0.0, -0.3], "radius": 0.3}]}
     (tmp / "task.json").write_text(json.dumps(task))
-    proc = kcpmpc(env, "run", tmp / "task.json", "--model", model, "--out", tmp / "r.json")
+    proc = kcpmpc(env, "run", tmp / "task.json", "--model", model, "--out", tmp / "r.json", "-v")
     assert proc.returncode == 0, proc.stderr
     assert "using the calibration stored" in proc.stderr and "calibrating" not in proc.stderr
     result = json.loads((tmp / "r.json").read_text())

@@ -13,8 +13,8 @@ from kcpmpc.core import Predictor
 from kcpmpc.prediction import (AgentForecaster, ConstantTurnRate, ConstantVelocity, LaggedACI, LinearPredictor,
                                ObstacleRegions, load_regions, make_predictor, padded_history,
                                predictor_names, prediction_scores, register_predictor, save_regions,
+                               unregister_predictor,
                                track_windows)
-from kcpmpc.prediction import predictors as predictors_module
 
 DT = 0.1
 
@@ -104,8 +104,14 @@ def test_predictor_inputs_are_validated_in_one_line():
         cv.predict(np.zeros((1, 2, 2)), 0)
 
 
-def test_a_users_predictor_is_pluggable_by_name(monkeypatch):
-    monkeypatch.setattr(predictors_module, "_REGISTRY", dict(predictors_module._REGISTRY))
+@pytest.fixture
+def frozen_registered():
+    yield
+    unregister_predictor("frozen")
+    assert "frozen" not in predictor_names()
+
+
+def test_a_users_predictor_is_pluggable_by_name(frozen_registered):
 
     class Frozen(BaseEstimator):
         def fit(self, tracks, dt):

@@ -12,7 +12,8 @@ from kcpmpc.control import MPCSettings, run_scenario, task_settings
 from kcpmpc.core import TERMINATIONS
 from kcpmpc.models import collect_random, make_model
 from kcpmpc.world import (KinematicBicycle, ScenarioError, System, Unicycle, example_path,
-                          load_scenario, parse_scenario, register_system, with_system)
+                          load_scenario, parse_scenario, register_system, unregister_system,
+                          with_system)
 
 
 class WheelDrive(System):
@@ -51,12 +52,13 @@ class Point(System):
 
 
 @pytest.fixture(autouse=True)
-def registered(monkeypatch):
+def registered():
     """The test systems known by name for each test only (other tests list the registry)."""
-    from kcpmpc.world import systems
-
     for cls in (WheelDrive, Point):
-        monkeypatch.setitem(systems._REGISTRY, cls.name, cls)
+        register_system(cls.name, cls)
+    yield
+    for cls in (WheelDrive, Point):
+        unregister_system(cls.name)
 
 
 def scenario_dict(**more):
@@ -183,10 +185,10 @@ def test_confidence_zero_runs_no_calibration(monkeypatch, capsys, tmp_path):
     for name in ("calibrate", "calibrate_deployed", "default_model"):
         monkeypatch.setattr(pipeline, name, refuse)
     out = tmp_path / "run.json"
-    assert main(["run", "single_obstacle", "--confidence", "0", "--out", str(out)]) == 0
+    assert main(["run", "single_obstacle", "--confidence", "0", "--out", str(out), "-v"]) == 0
     result = json.loads(out.read_text())
     assert result["delta"] == 0.0 and result["termination"] == "reached"
-    assert "no calibration" in capsys.readouterr().err
+    assert "no calibration" in capsys.readouterr().err   # said with -v
 
 
 # -- state limits ---------------------------------------------------------------------------

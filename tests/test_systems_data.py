@@ -35,7 +35,7 @@ def test_bicycle_turns_with_steering_and_speed():
 
 def test_registry_errors_list_known_names():
     assert system_names() == ["bicycle", "unicycle"]
-    with pytest.raises(ValueError, match="known systems: bicycle, unicycle"):
+    with pytest.raises(ValueError, match="known: bicycle, unicycle"):
         make_system("segway")
     with pytest.raises(ValueError, match="dt"):
         make_system("unicycle", dt=-0.1)

@@ -7,19 +7,23 @@ atomically (``kcpmpc.core.atomic``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import logging
+import os
 import re
 import sys
 import time
 import warnings
 from pathlib import Path
-from typing import List, Optional
+from typing import Dict, List, Optional
 
 import numpy as np
 
 __all__ = ["main"]
+
+log = logging.getLogger(__name__)
 
 SWEEP_CONFIDENCES = (0.98, 0.5, 0.1, 0.0)
 
@@ -69,34 +73,32 @@ class _Parser(argparse.ArgumentParser):
         return {}
 
 
-def _confidence(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"confidence must be a number in [0, 1), got {text!r}") from None
-    if not 0.0 <= value < 1.0:
-        raise argparse.ArgumentTypeError(f"confidence must be in [0, 1), got {text}")
-    return value
+def _number_arg(name: str, integer: bool = False, *, greater_than: Optional[float] = None,
+                at_least: Optional[float] = None, less_than: Optional[float] = None,
+                at_most: Optional[float] = None):
+    """An argparse type: a number within the bounds of ``kcpmpc.core.validation.check_number``
+    (strict ``greater_than``/``less_than``, inclusive ``at_least``/``at_most``), its message one
+    line that quotes the value as given ("must be >= 0 and < 1, got 1.5")."""
+    from ..core import check_number
+
+    def parse(text: str):
+        try:
+            value: object = int(text) if integer else float(text)
+        except ValueError:
+            value = text
+        try:
+            return check_number(name, value, integer=integer, greater_than=greater_than,
+                                at_least=at_least, less_than=less_than, at_most=at_most)
+        except ValueError as exc:
+            message = str(exc).partition(": ")[2].rsplit(", got ", 1)[0]
+            raise argparse.ArgumentTypeError(f"{message}, got {text}") from None
+    parse.__name__ = name  # argparse names a type by it in its own messages
+    return parse
 
 
-def _pac_delta(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number in (0, 1), got {text!r}") from None
-    if not 0.0 < value < 1.0:
-        raise argparse.ArgumentTypeError(f"must be in (0, 1), got {text}")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
-    return value
+_confidence = _number_arg("confidence", at_least=0.0, less_than=1.0)
+_pac_delta = _number_arg("pac_delta", greater_than=0.0, less_than=1.0)
+_positive_int = _number_arg("positive_int", integer=True, at_least=1)
 
 
 MAX_SEED = 2**32 - 1  # numpy's and scikit-learn's seeds are 32-bit
@@ -115,25 +117,53 @@ def _seed(text: str) -> int:
 MAX_HORIZON = 1000  # i-step-ahead scores of a calibration
 
 
-def _horizon(text: str) -> int:
-    value = _positive_int(text)
-    if value > MAX_HORIZON:
-        raise argparse.ArgumentTypeError(f"must be at most {MAX_HORIZON}, got {text}")
-    return value
+_horizon = _number_arg("horizon", integer=True, at_least=1, at_most=MAX_HORIZON)
+
+
+# -- the names the parser offers, known without importing the registries -------------------------
+#: per registry: its module, the function of that module listing its names, its entry point group
+#: and the names kcpmpc itself registers (tests/test_cli_imports.py checks them against the
+#: registries). A registry already imported (a script that registered a name and then calls
+#: ``main``) is asked itself.
+_REGISTRIES = {
+    "system": ("kcpmpc.world.systems", "system_names", "kcpmpc.systems", ("bicycle", "unicycle")),
+    "controller": ("kcpmpc.control.controllers", "controller_names", "kcpmpc.controllers",
+                   ("rg", "soft", "nlp", "cbf", "dash", "rvo")),
+    "predictor": ("kcpmpc.prediction.predictors", "predictor_names", None, ("cv", "ctrv", "learned")),
+}
+#: ``kcpmpc.models.lifting.LIFT_NAMES``
+LIFT_CHOICES = ("edmd", "bilinear", "mlp", "mlp-bilinear", "mlp-input", "auto")
+
+
+def registry_names() -> Dict[str, List[str]]:
+    """The names of each registry of ``_REGISTRIES`` that the command line accepts: kcpmpc's own,
+    then those of installed packages' entry points (not loaded; one scan of the installed
+    packages), then any registered in this process (when the registry's module is imported)."""
+    from ..core import entry_point_names
+
+    declared = entry_point_names([group for _, _, group, _ in _REGISTRIES.values() if group])
+    out = {}
+    for kind, (module, lister, group, built_in) in _REGISTRIES.items():
+        names = list(built_in)
+        names += [n for n in declared.get(group or "", []) if n not in names]
+        if module in sys.modules:
+            names += [n for n in getattr(sys.modules[module], lister)() if n not in names]
+        out[kind] = names
+    return out
 
 
 def _build_parser() -> _Parser:
-    from ..integrations import irsim_run  # noqa: F401  (registers IR-SIM's behaviours as controllers)
-    from ..control import controller_names
-    from ..models import LIFT_NAMES
     from ..core import add_parallel_arguments
-    from ..world import system_names
 
+    names = registry_names()
+    system_names = lambda: names["system"]  # noqa: E731
+    controller_names = lambda: names["controller"]  # noqa: E731
+    LIFT_NAMES = LIFT_CHOICES
     p = _Parser(prog="kcpmpc", description="Safe navigation with Koopman models, conformal "
                 "prediction and MPC.")
-    p.add_argument("--verbose", action="store_true", help="log solver and reference warnings")
     sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
     sub.required = True
+    verbosity_args(p, argparse.SUPPRESS)
 
     def system_args(q, default=None, dt=None):
         q.add_argument("--system", default=default, choices=system_names(),
@@ -242,7 +272,7 @@ def _build_parser() -> _Parser:
     r.add_argument("--out", help="result JSON to write")
     r.add_argument("--plot", help="trajectory figure to write (PNG, PDF, SVG)")
     r.add_argument("--gif", help="animated GIF of the run to write")
-    _obstacle_prediction_args(r, sub)
+    _obstacle_prediction_args(r, sub, names["predictor"])
     r.add_argument("--plant", default=None, metavar="NAME",
                    help="run the scenario with a physics engine's robot as the plant: "
                    "pybullet:husky or pybullet:racecar (kcpmpc[pybullet]; the model is learned, "
@@ -257,10 +287,120 @@ def _build_parser() -> _Parser:
     d.add_argument("--out", default="kcpmpc-demo", help="directory for the figures and results")
     d.add_argument("--seed", type=_seed, default=0, help="seed of the model and the runs (default 0)")
     add_parallel_arguments(d, -1, "the calibration runs and the sweep's runs")
-    for q in (t, e, c, r, s, d):
+    rec = _record_args(sub)
+    for q in (t, e, c, r, s, d, rec):
         q.add_argument("--force", action="store_true",
                        help="write an output through a symlink that leads out of its folder")
+    for q in (r, s):
+        q.add_argument("--fail-on-collision", action="store_true",
+                       help=f"exit with status {COLLISION_STATUS} when a run has a collision step "
+                       "(after writing its outputs)")
+    for q in sub.choices.values():
+        verbosity_args(q, argparse.SUPPRESS)
+    p.set_defaults(verbose=0, quiet=0)
     return p
+
+
+# -- what the command line says: -v / -q, one line per message, a summary line per run -------------
+COLLISION_STATUS = 1   # exit status of --fail-on-collision when a run collided
+SUMMARY_LOGGER = "kcpmpc.summary"
+
+
+def verbosity_args(q, default) -> None:
+    """-v / -q (repeatable) on a parser; on the subcommands too, so they may follow the command."""
+    q.add_argument("-v", "--verbose", action="count", default=default,
+                   help="more messages: -v what kcpmpc is doing (training, calibrating, caches), "
+                   "-vv also debugging detail")
+    q.add_argument("-q", "--quiet", action="count", default=default,
+                   help="fewer messages: -q no summary line, -qq errors only")
+
+
+class _LineHandler(logging.Handler):
+    """Each record as one line on stderr, written through ``tqdm.write`` so that it never lands
+    inside a progress bar; "kcpmpc: LEVEL: message" ("kcpmpc: message" for a run's summary)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        from tqdm import tqdm
+        from ..core import one_line
+
+        try:
+            text = one_line(record.getMessage())
+            level = "" if record.name == SUMMARY_LOGGER else f"{record.levelname.lower()}: "
+            tqdm.write(f"kcpmpc: {level}{text}", file=sys.stderr)
+        except Exception:  # logging's contract: a broken message never stops the program
+            self.handleError(record)
+
+
+@contextlib.contextmanager
+def messages(verbose: int = 0, quiet: int = 0):
+    """kcpmpc's loggers for one command: WARNING by default (library chatter hidden), INFO with
+    -v, DEBUG with -vv, ERROR with -qq; the run summary (``SUMMARY_LOGGER``, INFO) shown unless
+    -q. Restored afterwards (``main`` may be called from a program that logs on its own)."""
+    level = verbose - quiet
+    root, summary = logging.getLogger("kcpmpc"), logging.getLogger(SUMMARY_LOGGER)
+    saved = (root.level, root.propagate, summary.level)
+    handler = _LineHandler()
+    root.setLevel(logging.DEBUG if level >= 2 else logging.INFO if level == 1
+                  else logging.WARNING if level >= -1 else logging.ERROR)
+    summary.setLevel(logging.INFO if level >= 0 else logging.WARNING)
+    root.addHandler(handler)
+    root.propagate = False
+    try:
+        yield
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(saved[0])
+        root.propagate = saved[1]
+        summary.setLevel(saved[2])
+
+
+def outcome(res) -> str:
+    """How a run ended, plainly: ``collided`` (a collision step, whatever else), ``reached``
+    (every target), else ``stalled`` (with why: the step limit, or a deliberate stop)."""
+    if res.collision_steps:
+        return "collided"
+    if res.reached_all:
+        return "reached"
+    why = {"max_steps": " (step limit)", "stopped": " (stopped: infinite margin)"}
+    return "stalled" + why.get(res.termination, "")
+
+
+def summary_line(res) -> str:
+    """One line per run: its scenario and controller, ``outcome``, targets reached, collision
+    steps, the least clearance of the robot's disc (to the obstacles) and the run's simulated time."""
+    clearance = (f"min clearance {res.min_clearance:.4g} m" if np.isfinite(res.min_clearance)
+                 else "no obstacle")
+    return (f"{res.scenario} {res.controller}: {outcome(res)}; {res.targets_reached}/{len(res.targets)} "
+            f"targets, {res.collision_steps} collision steps, {clearance}, {res.steps * res.dt:.1f} s")
+
+
+def _summarise(args, results) -> int:
+    """The summary line of each run (logged) and the exit status: ``COLLISION_STATUS`` with
+    ``--fail-on-collision`` when a run collided, else 0."""
+    log = logging.getLogger(SUMMARY_LOGGER)
+    for res in results:
+        log.info("%s", summary_line(res))
+    collided = any(res.collision_steps for res in results)
+    return COLLISION_STATUS if collided and getattr(args, "fail_on_collision", False) else 0
+
+
+#: what ``_check_inputs`` looks at: the input files of every command
+INPUT_ARGS = ("model", "data", "tracks", "obstacle_model")
+
+
+def _check_inputs(args) -> None:
+    """Every input file the command names is a regular file, checked before the heavy imports
+    (``kcpmpc.core.check_file``; each reader then checks its own size limit and contents). A
+    scenario that is not a file may be a shipped example's name (``_load_scenario``)."""
+    from ..core import check_file
+
+    for name in INPUT_ARGS:
+        path = getattr(args, name, None)
+        if path is not None:
+            check_file(path, sys.maxsize)
+    scenario = getattr(args, "scenario", None)
+    if scenario is not None and os.path.lexists(scenario):
+        check_file(scenario, sys.maxsize)
 
 
 # -- helpers --------------------------------------------------------------------------------------
@@ -319,7 +459,7 @@ def _task(args):
         except ScenarioError as exc:
             raise UsageError(f"--system {args.system}: {exc.message}") from None
         for note in notes:
-            print(f"kcpmpc: note: {note}", file=sys.stderr)
+            log.warning("%s", note)
     elif args.param:
         raise UsageError("--param needs --system")
     if args.mpc:
@@ -408,8 +548,8 @@ def _model_file(scenario, args):
         raise UsageError(f"--model {args.model}: it is a model of {record.get('name')!r}, which does "
                          f"not match the scenario's {scenario.system.name}: {diff}")
     if record.get("params") != scenario.system.params():
-        print(f"kcpmpc: note: the model was trained with {scenario.system.name} parameters "
-              f"{record.get('params')}, the scenario has {scenario.system.params()}", file=sys.stderr)
+        log.warning("the model was trained with %s parameters %s, the scenario has %s",
+                    scenario.system.name, record.get("params"), scenario.system.params())
     return model, extra
 
 
@@ -420,7 +560,7 @@ def _uncalibrated_model(scenario, args):
 
     if args.model:
         return _model_file(scenario, args)[0]
-    print("confidence 0: no margin, so no calibration; training the default model ...", file=sys.stderr)
+    log.info("confidence 0: no margin, so no calibration; training the default model ...")
     return default_training(scenario, lift=args.lift, seed=args.seed, progress=False)[0]
 
 
@@ -452,25 +592,24 @@ def _model_for(scenario, args, confidence=None):
         if how.get("method") == "recorded_data" or how.get("task") == task:
             source = (f"recorded data {how.get('file')}" if how.get("method") == "recorded_data"
                       else "closed loop on this task")
-            print(f"using the calibration stored in {args.model} ({source}, "
-                  f"{stored.one_step.n_samples_} scores)", file=sys.stderr)
+            log.info("using the calibration stored in %s (%s, %d scores)", args.model, source,
+                     stored.one_step.n_samples_)
             calibration = stored
     if calibration is None:
-        print("calibrating the model in closed loop on random training scenarios ...", file=sys.stderr)
+        log.info("calibrating the model in closed loop on random training scenarios ...")
         calibration, changed = calibrate(model, scenario, n_scenarios=args.calibration_runs,
                                          jobs=getattr(args, "jobs", None)), True
     _set_guarantee(calibration, guarantee)
     if confidence and calibration.at(confidence) is None and calibration.runs:
-        print(f"calibrating at the deployed margin for confidence {confidence} ...", file=sys.stderr)
+        log.info("calibrating at the deployed margin for confidence %s ...", confidence)
         calibrate_deployed(model, scenario, calibration, confidence)
         changed = True
     if changed:
         try:
             save_model(model, args.model, extra={**extra, "calibration": calibration.to_dict()})
-            print(f"stored the calibration in {args.model}", file=sys.stderr)
+            log.info("stored the calibration in %s", args.model)
         except (OSError, ValueError) as exc:
-            print(f"kcpmpc: warning: cannot store the calibration in {args.model}: {exc}",
-                  file=sys.stderr)
+            log.warning("cannot store the calibration in %s: %s", args.model, exc)
     return model, calibration
 
 
@@ -694,7 +833,7 @@ def _run_world(args, settings) -> int:
             from .plotting import animate_run
             with atomic_path(args.gif) as tmp:
                 animate_run(scenario, res, tmp)
-    return 0
+    return _summarise(args, [res])
 
 
 # -- PyBullet plants -------------------------------------------------------------------------------
@@ -800,8 +939,7 @@ def _calibrated_model(scenario, args):
     model, calibrator = _model_for(scenario, args, None if args.horizon_wise else args.confidence)
     delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
     if args.model:  # a stored calibration is not authenticated: say what it deploys
-        print(f"kcpmpc: note: deploying the margin Delta = {delta:.4g} m of the calibration in "
-              f"{args.model}", file=sys.stderr)
+        log.warning("deploying the margin Delta = %.4g m of the calibration in %s", delta, args.model)
     online = None
     if args.aci is not None:
         from ..safety import AdaptiveConformal
@@ -856,12 +994,13 @@ def _finish_run(args, scenario, res, extra: Optional[dict] = None) -> int:
         from .plotting import animate_run
         with atomic_path(args.gif) as tmp:
             animate_run(scenario, res, tmp)
-    return 0
+    return _summarise(args, [res])
 
 
 def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: str,
-             horizon_wise: bool = False, jobs: Optional[int] = -1) -> List[dict]:
-    """The paper's comparisons: rg at several confidences, soft-only at the first (in parallel)."""
+             horizon_wise: bool = False, jobs: Optional[int] = -1) -> list:
+    """The paper's comparisons: rg at several confidences, soft-only at the first (in parallel);
+    returns the runs' results."""
     from ..core import parallel_map
     from .plotting import plot_clearance, plot_rg_vs_soft, plot_trajectory
     from ..pipeline import margin_for
@@ -889,15 +1028,16 @@ def _compare(scenario, model, calibrator, seed: int, out: Path, figures_prefix: 
     for name, fig in figs.items():
         _save_figure(fig, out / f"{figures_prefix}{name}.png")
     print(f"wrote results and figures to {out}/")
-    return rows
+    return list(runs.values())
 
 
 def cmd_sweep(args) -> int:
     _check_outputs(directories=[args.out])
     scenario = _task(args)
     model, calibrator = _model_for(scenario, args)
-    _compare(scenario, model, calibrator, args.seed, Path(args.out), "", args.horizon_wise, args.jobs)
-    return 0
+    results = _compare(scenario, model, calibrator, args.seed, Path(args.out), "", args.horizon_wise,
+                       args.jobs)
+    return _summarise(args, results)
 
 
 def cmd_demo(args) -> int:
@@ -915,9 +1055,9 @@ def cmd_demo(args) -> int:
     model, calibrator = default_model(scenario, lift="bilinear", seed=args.seed, jobs=args.jobs)
     print(f"model: bilinear lift, p = {model.lift_dim_}; calibration on "
           f"{calibrator.one_step.n_samples_} closed-loop steps of random training scenarios")
-    _compare(scenario, model, calibrator, args.seed, Path(args.out), "fig_", jobs=args.jobs)
+    results = _compare(scenario, model, calibrator, args.seed, Path(args.out), "fig_", jobs=args.jobs)
     print(f"done in {time.perf_counter() - t0:.1f} s")
-    return 0
+    return _summarise(args, results)
 
 
 # -- other agents' predicted motion and its regions (kcpmpc.prediction) ----------------------------
@@ -925,10 +1065,9 @@ OBSTACLE_WORLDS = 20        # jittered copies of a world recorded for the obstac
 OBSTACLE_SEED = 5000        # their IR-SIM seeds start here (apart from a run's --seed)
 
 
-def _obstacle_prediction_args(r, sub) -> None:
+def _obstacle_prediction_args(r, sub, predictors: List[str]) -> None:
     """``run``'s obstacle-prediction options and the ``calibrate-obstacles`` command."""
-    from ..prediction import predictor_names
-
+    predictor_names = lambda: predictors  # noqa: E731
     r.add_argument("--predictor", default=None, choices=predictor_names(),
                    help="predict the other agents' positions over the horizon with this predictor "
                    "and tighten each obstacle's constraint by its conformal region (default: "
@@ -1030,28 +1169,100 @@ def cmd_calibrate_obstacles(args) -> int:
     return 0
 
 
-COMMANDS = {"train": cmd_train, "evaluate": cmd_evaluate, "calibrate": cmd_calibrate,
+# -- kcpmpc record: closed-loop logs for `calibrate --data` and `train --data` -----------------------
+def _record_args(sub):
+    """The ``record`` command's parser."""
+    from ..core import add_parallel_arguments
+
+    q = sub.add_parser("record", help="record closed-loop logs (CSV or npz) of a controller on "
+                       "random training tasks like a scenario, for `calibrate --data` and `train --data`")
+    q.add_argument("scenario", help="scenario JSON file or the name of a shipped example: its "
+                   "system, dt, disturbance, radius and workspace (never its own task)")
+    q.add_argument("--out", required=True, help="the logs to write (.csv or .npz)")
+    q.add_argument("--controller", default="rg", help="the controller recorded (default rg, the "
+                   "deployment controller; any of `kcpmpc run --controller`)")
+    group = q.add_mutually_exclusive_group()
+    group.add_argument("--lift", default="bilinear", choices=LIFT_CHOICES,
+                       help="lift of the default model a model-based controller runs (trained, "
+                       "not calibrated; default bilinear)")
+    group.add_argument("--model", help="a model file from `kcpmpc train` instead")
+    q.add_argument("--delta", type=_number_arg("delta", at_least=0.0), default=0.05, metavar="M",
+                   help="the margin the controller keeps [m] (default 0.05, the nominal margin of "
+                   "closed-loop calibration)")
+    q.add_argument("--episodes", type=_positive_int, default=10, help="episodes (default 10)")
+    q.add_argument("--steps", type=_positive_int, default=None,
+                   help="at most this many steps per episode (default: calibration's)")
+    q.add_argument("--seed", type=_seed, default=0,
+                   help="seed of the tasks, their noise and the default model (default 0)")
+    add_parallel_arguments(q, -1, "the episodes")
+    return q
+
+
+def _record_episode(scenario, model, controller: str, delta: float, seed: int, max_steps: int):
+    """One recorded episode: (states, inputs) of ``controller`` on ``scenario``."""
+    from ..control import run_scenario
+
+    res = run_scenario(scenario, model, controller, delta=delta, seed=seed, max_steps=max_steps)
+    return res.trajectory, res.inputs
+
+
+def cmd_record(args) -> int:
+    from ..core import did_you_mean, parallel_map
+    from ..integrations import irsim_run  # noqa: F401  (IR-SIM's behaviours as controllers)
+    from ..control import controller_names, controller_needs_model
+    from ..models import Trajectories
+    from ..pipeline import CALIBRATION_STEPS, default_training, training_scenarios
+
+    if Path(args.out).suffix.lower() not in (".csv", ".npz"):
+        raise UsageError(f"--out {args.out}: the logs are written as .csv or .npz")
+    _check_outputs(files=[args.out], inputs=[args.model], force=args.force)
+    if args.controller not in controller_names():
+        raise UsageError(f"--controller: unknown controller {args.controller!r}"
+                         f"{did_you_mean(args.controller, controller_names())}; known: "
+                         f"{', '.join(controller_names())}")
+    like = _load_scenario(args.scenario)
+    if not like.system.has_dynamics:
+        raise UsageError(f"system {like.system.name!r} has no known equations: record it on its "
+                         f"plant (Python API: kcpmpc.models.record_episode)")
+    model = None
+    if controller_needs_model(args.controller):
+        model = (_model_file(like, args)[0] if args.model else
+                 default_training(like, lift=args.lift, seed=args.seed, progress=False)[0])
+    tasks = training_scenarios(like, args.episodes, args.seed)
+    steps = args.steps or CALIBRATION_STEPS
+    episodes = parallel_map(_record_episode, [(s, model, args.controller, args.delta, args.seed + i, steps)
+                                              for i, s in enumerate(tasks)], args.jobs, desc="episodes")
+    data = Trajectories()
+    for states, inputs in episodes:
+        data.append(states, inputs)
+    data.save(args.out, like.system)
+    print(f"recorded {data.n_episodes} episodes ({data.n_samples} transitions) of {args.controller} "
+          f"on {like.system.name} tasks like {like.name}; wrote {args.out}")
+    return 0
+
+
+COMMANDS = {"record": cmd_record, "train": cmd_train, "evaluate": cmd_evaluate, "calibrate": cmd_calibrate,
             "run": cmd_run, "sweep": cmd_sweep, "demo": cmd_demo,
             "calibrate-obstacles": cmd_calibrate_obstacles}
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
-    print(f"kcpmpc: warning: {message}", file=sys.stderr)
+    logging.getLogger("kcpmpc").warning("%s", message)
 
 
 def main(argv: Optional[List[str]] = None) -> int:
     """Run one command; bad input (arguments, scenario or model files, unwritable outputs) is one
-    line on stderr and exit status 2; a run that failed on a worker is one line and status 1.
-    Warnings (a bypassed cache) are one line each."""
+    line on stderr and exit status 2; a run that failed on a worker is one line and status 1, as
+    is a run with a collision step under ``--fail-on-collision`` (``COLLISION_STATUS``).
+    Messages (``messages``: -v / -q) and warnings (a bypassed cache) are one line each."""
     from ..core import TaskError, dask_cluster, one_line
 
     try:
         with warnings.catch_warnings():
             warnings.showwarning = _show_warning
             args = _build_parser().parse_args(argv)
-            logging.basicConfig(level=logging.WARNING if args.verbose else logging.ERROR,
-                                format="%(levelname)s %(name)s: %(message)s")
-            with dask_cluster(getattr(args, "dask", None)):
+            _check_inputs(args)   # before the heavy imports of the command
+            with messages(args.verbose, args.quiet), dask_cluster(getattr(args, "dask", None)):
                 return COMMANDS[args.command](args)
     except TaskError as exc:  # a run failed on a worker: one line, not a bad input
         print(f"kcpmpc: error: {one_line(str(exc))}", file=sys.stderr)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -33,7 +33,7 @@ from ..safety import EPS, AdaptiveConformal
 from .mpc import MPC, MPCSettings, task_settings
 from ..world import SystemPlant, Scenario, KinematicBicycle, System, Unicycle
 from ..core import (ControlStep, Controller, MarginController, Model, Observation, Plant, Reference, Status,
-                    check_model_fits, entry_points, load_entry_point)
+                    Registry, check_model_fits)
 
 __all__ = ["MPC_CONTROLLERS", "ENTRY_POINT_GROUP", "MPCController", "CBFController",
            "ControllerFactory", "register_controller", "unregister_controller", "controller_names",
@@ -189,46 +189,49 @@ def _mpc_factory(name: str) -> ControllerFactory:
     return factory
 
 
-_REGISTRY: Dict[str, Tuple[ControllerFactory, bool]] = {
-    **{name: (_mpc_factory(name), True) for name in MPC_CONTROLLERS},
-    "cbf": (CBFController.for_scenario, False),
-}
+def _check_controller(name: str, entry: Any) -> Tuple[ControllerFactory, bool]:
+    factory, needs_model = entry
+    if not callable(factory):
+        raise ValueError(f"the controller {name!r} needs a callable factory, got {factory!r}")
+    return factory, bool(needs_model)
 
 
-def register_controller(name: str, factory: ControllerFactory, needs_model: bool = True) -> None:
+#: the controllers by name: (factory, needs a model) (``kcpmpc.core.Registry``); an entry point's
+#: factory says whether it needs a model by its attribute ``needs_model`` (default True)
+_CONTROLLERS: Registry[Tuple[ControllerFactory, bool]] = Registry(
+    "controller", {**{name: (_mpc_factory(name), True) for name in MPC_CONTROLLERS},
+                   "cbf": (CBFController.for_scenario, False)},
+    ENTRY_POINT_GROUP, check=_check_controller,
+    adapt=lambda name, factory: (factory, getattr(factory, "needs_model", True)))
+
+
+def register_controller(name: str, factory: ControllerFactory, needs_model: bool = True,
+                        replace: bool = False) -> None:
     """Make ``factory(scenario, model, delta=..., settings=..., **options)`` (returning a
     ``Controller``) known as ``name`` to ``make_controller``, ``run_scenario`` and ``kcpmpc run
     --controller``. ``delta`` is the margin of the run and ``settings`` the ``MPCSettings`` or
     None (a factory may ignore both). ``needs_model=False``: the factory is given ``model=None``
-    and the command line trains no model for it."""
-    if not isinstance(name, str) or not name:
-        raise ValueError(f"a controller name must be a non-empty string, got {name!r}")
-    if not callable(factory):
-        raise ValueError(f"the controller {name!r} needs a callable factory, got {factory!r}")
-    _REGISTRY[name] = (factory, bool(needs_model))
+    and the command line trains no model for it. A name taken by another factory needs
+    ``replace=True``."""
+    _CONTROLLERS.register(name, (factory, needs_model), replace)
 
 
 def unregister_controller(name: str) -> None:
-    """Forget a registered controller (``KeyError`` for an unknown name)."""
-    del _REGISTRY[name]
+    """Forget a registered controller (``KeyError`` for an unknown name; a built-in one is
+    restored)."""
+    if name not in _CONTROLLERS:
+        raise KeyError(name)
+    _CONTROLLERS.unregister(name)
 
 
 def _lookup(name: str) -> Tuple[ControllerFactory, bool]:
-    if name in _REGISTRY:
-        return _REGISTRY[name]
-    for ep in entry_points(ENTRY_POINT_GROUP):
-        if ep.name == name:
-            factory = load_entry_point(ep)
-            register_controller(name, factory, bool(getattr(factory, "needs_model", True)))
-            return _REGISTRY[name]
-    raise ValueError(f"unknown controller {name!r}; known: {', '.join(controller_names())}")
+    return _CONTROLLERS.get(name)
 
 
 def controller_names() -> List[str]:
     """The registered controllers (in registration order), then those installed packages
     declare in the entry point group ``kcpmpc.controllers`` (not loaded)."""
-    names = list(_REGISTRY)
-    return names + sorted({ep.name for ep in entry_points(ENTRY_POINT_GROUP)} - set(names))
+    return _CONTROLLERS.names()
 
 
 def controller_needs_model(name: str) -> bool:

@@ -19,13 +19,13 @@ name with ``register_qp_solver`` (the name is what ``kcpmpc run --qp-solver`` ac
 """
 from __future__ import annotations
 
-from typing import Callable, Dict, Optional, Union
+from typing import Callable, Optional, Union
 
 import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from ..core import QPBackend, QPResult, Status
+from ..core import QPBackend, QPResult, Registry, Status, callable_factory
 
 __all__ = ["Status", "QPResult", "OSQPBackend", "DAQPBackend", "PIQPBackend",
            "register_qp_solver", "unregister_qp_solver", "qp_solver_names", "make_qp_solver", "reference_solution"]
@@ -427,32 +427,31 @@ def reference_solution(P: sp.csc_matrix, q, A: sp.csc_matrix, l, u, tol: float =
 
 
 # -- the registry -----------------------------------------------------------------------------------
-_REGISTRY: Dict[str, Callable[..., QPBackend]] = {"osqp": OSQPBackend, "daqp": DAQPBackend,
-                                               "piqp": PIQPBackend}
-_BUILTIN = tuple(_REGISTRY)
+#: the QP back-ends by name (``kcpmpc.core.Registry``)
+_SOLVERS: Registry[Callable[..., QPBackend]] = Registry(
+    "QP solver", {"osqp": OSQPBackend, "daqp": DAQPBackend, "piqp": PIQPBackend},
+    check=callable_factory("QP solver"))
 
 
-def register_qp_solver(name: str, factory: Callable[..., QPBackend]) -> None:
+def register_qp_solver(name: str, factory: Callable[..., QPBackend], replace: bool = False) -> None:
     """Make ``factory(**options)`` (a class or a function returning a ``QPBackend``) available
-    as ``MPCSettings(solver=name)`` and ``kcpmpc run --qp-solver name``."""
-    if not isinstance(name, str) or not name:
-        raise ValueError(f"a QP solver name must be a non-empty string, got {name!r}")
-    if not callable(factory):
-        raise ValueError(f"the QP solver {name!r} needs a callable factory, got {factory!r}")
-    _REGISTRY[name] = factory
+    as ``MPCSettings(solver=name)`` and ``kcpmpc run --qp-solver name``; a name taken by another
+    factory needs ``replace=True``."""
+    _SOLVERS.register(name, factory, replace)
 
 
 def unregister_qp_solver(name: str) -> None:
     """Forget a back-end added with ``register_qp_solver`` (the built-in ones stay)."""
-    if name in _BUILTIN or name not in _REGISTRY:
+    users = [n for n in _SOLVERS.registered() if not _SOLVERS.is_built_in(n)]
+    if name not in users:
         raise ValueError(f"{name!r} is not a registered QP solver of the user's; registered: "
-                         f"{', '.join(n for n in _REGISTRY if n not in _BUILTIN) or 'none'}")
-    del _REGISTRY[name]
+                         f"{', '.join(users) or 'none'}")
+    _SOLVERS.unregister(name)
 
 
 def qp_solver_names():
     """The registered QP solver names, in registration order."""
-    return tuple(_REGISTRY)
+    return tuple(_SOLVERS.names())
 
 
 def make_qp_solver(spec: Union[str, Callable[..., QPBackend], QPBackend],
@@ -462,9 +461,7 @@ def make_qp_solver(spec: Union[str, Callable[..., QPBackend], QPBackend],
     import copy
     options = dict(options or {})
     if isinstance(spec, str):
-        if spec not in _REGISTRY:
-            raise ValueError(f"unknown QP solver {spec!r}; known: {', '.join(_REGISTRY)}")
-        return _REGISTRY[spec](**options)
+        return _SOLVERS.get(spec)(**options)
     if isinstance(spec, type) or (callable(spec) and not hasattr(spec, "solve")):
         return spec(**options)
     if isinstance(spec, QPBackend) and all(callable(getattr(spec, a)) for a in

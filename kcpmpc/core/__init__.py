@@ -14,7 +14,8 @@ from .progress import (ProgressMonitor, TERMINATIONS)
 from .protocols import (ControlStep, Controller, LaserScan, Lift, MarginController, Model, Observation, Plant,
                         Predictor, QPBackend, QPResult, Reference, ScanningPlant)
 from .status import (Fallback, Status)
-from .plugins import (entry_point_label, entry_points, load_entry_point)
+from .plugins import (Registry, callable_factory, entry_point_label, entry_point_names, entry_points,
+                      load_entry_point)
 from .files import (EXPANSION_FLOOR, InputFileError, MAX_EXPANSION, check_file, check_numbers, load_npz, load_yaml,
                     read_bytes)
 
@@ -27,5 +28,6 @@ __all__ = ['MPC_OPTIONS', 'NotFittedError', 'available_memory', 'check_array', '
            'installed_kcpmpc', 'one_thread', 'parallel_map', 'ProgressMonitor', 'TERMINATIONS',
            'ControlStep', 'Controller', 'LaserScan', 'Lift', 'MarginController', 'Model', 'Observation',
            'Plant', 'Predictor', 'QPBackend', 'QPResult', 'Reference', 'ScanningPlant', 'Fallback', 'Status',
-           'entry_point_label', 'entry_points', 'load_entry_point', 'EXPANSION_FLOOR', 'InputFileError',
-           'MAX_EXPANSION', 'check_file', 'check_numbers', 'load_npz', 'load_yaml', 'read_bytes']
+           'Registry', 'callable_factory', 'entry_point_label', 'entry_point_names', 'entry_points',
+           'load_entry_point', 'EXPANSION_FLOOR', 'InputFileError', 'MAX_EXPANSION', 'check_file',
+           'check_numbers', 'load_npz', 'load_yaml', 'read_bytes']

@@ -264,7 +264,7 @@ def parallel_map(fn: Callable, tasks: Sequence[tuple], jobs: Optional[int] = Non
     gen = Parallel(n_jobs=jobs, return_as="generator_unordered" if streams else "list",
                    timeout=timeout)(delayed(call)(i, a) for i, a in enumerate(args))
     try:
-        for i, value in tqdm(gen, total=len(tasks), desc=desc, file=sys.stderr, disable=not progress,
+        for i, value in tqdm(gen, total=len(tasks), desc=desc, file=sys.stderr, disable=None if progress else True,
                              leave=False):
             results[i] = value
     except TaskError:

@@ -15,7 +15,6 @@ import numbers
 from typing import Any, Iterable, Literal, Optional, Sequence, Tuple, Union, overload
 
 import numpy as np
-from sklearn.exceptions import NotFittedError
 
 __all__ = ["show", "did_you_mean", "one_line", "format_number", "is_number", "check_number",
            "check_choice", "check_array", "check_vector", "check_point", "check_points",
@@ -23,6 +22,12 @@ __all__ = ["show", "did_you_mean", "one_line", "format_number", "is_number", "ch
            "MPC_OPTIONS", "check_mpc_options"]
 
 _SHOW_CHARS = 60
+
+
+class NotFittedError(ValueError, AttributeError):
+    """An estimator used before ``fit``: a ``ValueError`` and an ``AttributeError``, as
+    scikit-learn's ``NotFittedError`` (defined here so that importing ``kcpmpc.core``, and so the
+    command line's parser, does not import scikit-learn)."""
 
 
 def show(value: Any) -> str:

@@ -546,7 +546,7 @@ def record_bullet_data(system: BulletSystem, n_episodes: int = 60, steps: int = 
         lo, hi = np.asarray(system.sample_lower), np.asarray(system.sample_upper)
         controller = RandomInputs(system, rng, hold)
         data = Trajectories()
-        for _ in tqdm(range(n_episodes), disable=not progress, desc=f"recording on PyBullet ({system.robot})"):
+        for _ in tqdm(range(n_episodes), disable=None if progress else True, desc=f"recording on PyBullet ({system.robot})"):
             data.append(*record_episode(controller, plant, system, rng.uniform(lo, hi), steps, seed))
     finally:
         plant.close()

@@ -216,7 +216,7 @@ def calibrate_world(model, world: IRSimWorld, n_worlds: int = 30, seed: int = 10
     x_true, x_pred, multi = [], [], []
     worlds = calibration_worlds(world, n_worlds, seed)
     settings = MPCSettings(min_slots=common_slots([w.scenario for w in worlds]))  # one problem
-    for i, w in enumerate(tqdm(worlds, disable=not progress, desc="calibration runs (IR-SIM)")):
+    for i, w in enumerate(tqdm(worlds, disable=None if progress else True, desc="calibration runs (IR-SIM)")):
         res = run_world(w, controller, model, delta=delta, seed=seed + i, max_steps=max_steps,
                         settings=settings)
         x_true.append(res.trajectory[1:])

@@ -201,8 +201,10 @@ def run(controller: Controller, plant: Plant, task: Union[Task, Scenario],
         monitor.start(x[pos], targets[0])
     termination = "max_steps"
     label = type(controller).__name__ if name is None else name
-    bar = tqdm(range(steps_max), disable=not progress, desc=f"{task.name}:{label}", leave=False)
-    for k in bar:
+    # the bar counts targets (the step limit is a budget, not the length of the run), on a terminal only
+    bar = tqdm(total=n_targets, disable=None if progress and n_targets else True,
+               desc=f"{task.name}:{label}", unit="target", leave=False)
+    for k in range(steps_max):
         if adaptive is not None and online is not None and k > 0:
             adaptive.set_margin(online.margin())
         target = targets[target_index] if n_targets else no_target
@@ -238,6 +240,7 @@ def run(controller: Controller, plant: Plant, task: Union[Task, Scenario],
             continue
         if np.linalg.norm(x[pos] - target) <= task.tolerance:
             target_index += 1
+            bar.update()
             if target_index == n_targets:
                 termination = "reached"
                 break
@@ -245,6 +248,7 @@ def run(controller: Controller, plant: Plant, task: Union[Task, Scenario],
         if monitor.stalled:
             termination = "stopped" if step.status == Status.STOP_INFINITE_MARGIN else "stalled"
             break
+    bar.close()
     clear_arr, wall_arr = np.array(clear), np.array(wclear)
     collisions = _collisions(clear_arr, wall_arr)
     planned = plans and all(p is not None for p in plans)

@@ -456,7 +456,7 @@ class MLPKoopman(KoopmanModel):
         b1, b2, eps, lr = 0.9, 0.999, 1e-8, float(self.learning_rate)
         n_win, bs = len(tr_w[0]), int(self.batch_size)
         out_of_time = False
-        bar = tqdm(range(1, int(self.epochs) + 1), disable=not self.progress, desc="MLP Koopman", leave=False)
+        bar = tqdm(range(1, int(self.epochs) + 1), disable=None if self.progress else True, desc="MLP Koopman", leave=False)
         for epoch in bar:
             order = rng.permutation(n_win)
             losses = []

@@ -313,10 +313,10 @@ class ReferenceGenerator:
         #                             obstacles, their bounds per segment]: _unscreened
         self._warned: Set[str] = set()
 
-    def _warn_once(self, kind: str, message: str) -> None:
+    def _warn_once(self, kind: str, message: str, level: int = logging.WARNING) -> None:
         if kind not in self._warned:
             self._warned.add(kind)
-            logger.warning(message)
+            logger.log(level, message)
 
     # -- distance field ---------------------------------------------------------------------
     def _near(self, obstacles: Sequence[Any], t: float, lower, upper, pad: float) -> list:
@@ -531,7 +531,7 @@ class ReferenceGenerator:
         start_pt = position
         if not grid.free_point(position):
             self._warn_once("start", "reference: position inside the inflated obstacles; "
-                                     "leading out first")
+                                     "leading out first", logging.DEBUG)  # routine near an obstacle
             start_pt = self._exit_point(grid, position, obstacles, t, delta, radius)
         start = grid.cell(start_pt)
         labels, _ = ndimage.label(grid.free)

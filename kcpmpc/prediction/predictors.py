@@ -22,15 +22,15 @@ by name with ``register_predictor(name, factory)``, as a QP back-end is
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Dict, Sequence, Tuple
+from typing import Any, Callable, Sequence, Tuple
 
 import numpy as np
 from sklearn.base import BaseEstimator
 
-from ..core import Predictor, check_array, check_is_fitted, check_number
+from ..core import Predictor, Registry, callable_factory, check_array, check_is_fitted, check_number
 from ..models import Dictionary, KoopmanModel, State, register_model_class
 
-__all__ = ["ConstantVelocity", "ConstantTurnRate", "LinearPredictor", "register_predictor",
+__all__ = ["ConstantVelocity", "ConstantTurnRate", "LinearPredictor", "register_predictor", "unregister_predictor",
            "predictor_names", "make_predictor", "check_tracks", "check_history", "track_windows",
            "padded_history"]
 
@@ -216,30 +216,36 @@ class LinearPredictor(BaseEstimator):
 for _cls in (ConstantVelocity, ConstantTurnRate, LinearPredictor):
     register_model_class(_cls)
 
-_REGISTRY: Dict[str, Callable[..., Predictor]] = {
-    "cv": ConstantVelocity, "ctrv": ConstantTurnRate, "learned": LinearPredictor}
+#: the predictors by name (``kcpmpc.core.Registry``)
+_PREDICTORS: Registry[Callable[..., Predictor]] = Registry(
+    "predictor", {"cv": ConstantVelocity, "ctrv": ConstantTurnRate, "learned": LinearPredictor},
+    check=callable_factory("predictor"))
 
 
-def register_predictor(name: str, factory: Callable[..., Predictor]) -> None:
+def register_predictor(name: str, factory: Callable[..., Predictor], replace: bool = False) -> None:
     """Make ``factory(**options)`` (a class or a function returning a ``Predictor``) known as
-    ``name`` to ``make_predictor`` and ``kcpmpc run --predictor``."""
-    if not isinstance(name, str) or not name:
-        raise ValueError(f"a predictor name must be a non-empty string, got {name!r}")
-    if not callable(factory):
-        raise ValueError(f"the predictor {name!r} needs a callable factory, got {factory!r}")
-    _REGISTRY[name] = factory
+    ``name`` to ``make_predictor`` and ``kcpmpc run --predictor``; a name taken by another
+    factory needs ``replace=True``."""
+    _PREDICTORS.register(name, factory, replace)
+
+
+def unregister_predictor(name: str) -> None:
+    """Forget a registered predictor (a built-in one is restored, not removed)."""
+    _PREDICTORS.unregister(name)
 
 
 def predictor_names() -> Tuple[str, ...]:
     """The registered predictor names, in registration order."""
-    return tuple(_REGISTRY)
+    return tuple(_PREDICTORS.names())
 
 
 def make_predictor(name: str, **options: Any) -> Predictor:
     """A fresh (unfitted) predictor of a registered name with ``options``."""
-    if name not in _REGISTRY:
-        raise ValueError(f"predictor: unknown predictor {name!r}; known: {', '.join(_REGISTRY)}")
-    predictor = _REGISTRY[name](**options)
+    try:
+        factory = _PREDICTORS.get(name)
+    except ValueError as exc:
+        raise ValueError(f"predictor: {exc}") from None
+    predictor = factory(**options)
     if not isinstance(predictor, Predictor):
         raise ValueError(f"predictor {name!r}: its factory did not return a Predictor (fit, predict)")
     return predictor

@@ -40,13 +40,12 @@ import inspect
 import math
 import textwrap
 import types
-from typing import Dict, List, Optional, Sequence, Tuple, Type
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Type
 
 import casadi as ca
 import numpy as np
 
-from ..core import (check_mpc_options, check_number, code_digest, did_you_mean, entry_point_label, entry_points,
-                    is_number, load_entry_point)
+from ..core import Registry, check_mpc_options, check_number, code_digest, did_you_mean, is_number
 
 __all__ = ["System", "Unicycle", "KinematicBicycle", "UnknownDynamicsError", "register_system", "unregister_system",
            "system_class", "make_system", "system_names", "system_parameters", "system_from_description",
@@ -374,55 +373,41 @@ def steering_radius(wheelbase: float, max_steer: float) -> float:
 
 
 # -- the registry -----------------------------------------------------------------------------------
-_REGISTRY: Dict[str, Type[System]] = {"unicycle": Unicycle, "bicycle": KinematicBicycle}
-_BUILT_IN = tuple(_REGISTRY)
-
-
-def register_system(name: str, cls: Type[System], replace: bool = False) -> Type[System]:
-    """Make ``cls`` (a ``System`` subclass whose ``name`` is ``name``) known to ``make_system``,
-    scenario files and the command line. Registering another class under a taken name needs
-    ``replace=True``. Returns ``cls``."""
+def _check_system(name: str, cls: Any) -> Type[System]:
     if not (isinstance(cls, type) and issubclass(cls, System)):
         raise ValueError(f"register_system({name!r}, ...): needs a subclass of kcpmpc.world.systems.System, "
                          f"got {cls!r}")
     _check_layout(cls)
     if cls.name != name:
         raise ValueError(f"register_system({name!r}, {cls.__name__}): the class's name is {cls.name!r}")
-    old = _REGISTRY.get(name)
-    if old is not None and old is not cls and not replace:
-        raise ValueError(f"system {name!r} is already registered ({old.__module__}.{old.__qualname__}); "
-                         f"pass replace=True to replace it")
-    _REGISTRY[name] = cls
     return cls
 
 
+#: the systems by name: kcpmpc's, registered ones, installed packages' (``kcpmpc.core.Registry``)
+_SYSTEMS: Registry[Type[System]] = Registry("system", {"bicycle": KinematicBicycle, "unicycle": Unicycle},
+                                           ENTRY_POINT_GROUP, check=_check_system)
+
+
+def register_system(name: str, cls: Type[System], replace: bool = False) -> Type[System]:
+    """Make ``cls`` (a ``System`` subclass whose ``name`` is ``name``) known to ``make_system``,
+    scenario files and the command line. Registering another class under a taken name needs
+    ``replace=True``. Returns ``cls``."""
+    return _SYSTEMS.register(name, cls, replace)
+
+
 def unregister_system(name: str) -> None:
-    """Forget a registered system (the built-in unicycle and bicycle stay)."""
-    if name not in _BUILT_IN:
-        _REGISTRY.pop(name, None)
-
-
-def _load_entry_point(ep) -> Type[System]:
-    cls = load_entry_point(ep)
-    try:
-        return register_system(ep.name, cls)
-    except ValueError as exc:
-        raise ValueError(f"the {entry_point_label(ep)} is not a usable system: {exc}") from None
+    """Forget a registered system (the built-in unicycle and bicycle are restored, not removed)."""
+    _SYSTEMS.unregister(name)
 
 
 def system_class(name: str) -> Type[System]:
     """The class of a system by name: registered, else from an installed package's entry point."""
-    if name in _REGISTRY:
-        return _REGISTRY[name]
-    for ep in entry_points(ENTRY_POINT_GROUP):
-        if ep.name == name:
-            return _load_entry_point(ep)
-    raise ValueError(f"unknown system {name!r}; known systems: {', '.join(system_names())}")
+    return _SYSTEMS.get(name)
 
 
 def system_names() -> List[str]:
     """Names of the registered systems and of those installed packages declare (not loaded)."""
-    return sorted(set(_REGISTRY) | {ep.name for ep in entry_points(ENTRY_POINT_GROUP)})
+    return sorted(_SYSTEMS.names())
 
 
 def system_parameters(name: str) -> List[str]:

@@ -3,9 +3,9 @@ group (an installed package declares ``name = "module:Class"``; loaded when the 
 for, as systems are in ``kcpmpc.world.systems``)."""
 from __future__ import annotations
 
-from typing import Any, Dict, List, Type
+from typing import Any, List, Type
 
-from ...core import entry_point_label, entry_points, load_entry_point, show
+from ...core import Registry, show
 from .base import Obstacle
 from .circle import Circle
 from .polygon import Polygon
@@ -15,46 +15,32 @@ __all__ = ["OBSTACLE_ENTRY_POINTS", "register_obstacle_kind", "unregister_obstac
            "obstacle_kind", "obstacle_kind_names", "obstacle_from_dict", "is_registered"]
 
 OBSTACLE_ENTRY_POINTS = "kcpmpc.obstacles"
-_KINDS: Dict[str, Type[Obstacle]] = {cls.shape: cls for cls in (Circle, Polygon, Wall)}
-_BUILT_IN = dict(_KINDS)
+def _check_kind(name: str, cls: Any) -> Type[Obstacle]:
+    if not (isinstance(cls, type) and issubclass(cls, Obstacle)) or cls is Obstacle:
+        raise ValueError(f"register_obstacle_kind: needs a subclass of kcpmpc.world.obstacles.Obstacle, "
+                         f"got {cls!r}")
+    if not isinstance(cls.shape, str) or not cls.shape.isidentifier():
+        raise ValueError(f"register_obstacle_kind({cls.__name__}): shape must be a name, got {cls.shape!r}")
+    if cls.shape != name:
+        raise ValueError(f"its shape is {cls.shape!r}")
+    return cls
+
+
+#: the obstacle kinds by shape name (``kcpmpc.core.Registry``)
+_KINDS: Registry[Type[Obstacle]] = Registry("obstacle kind", {cls.shape: cls for cls in (Circle, Polygon, Wall)},
+                                            OBSTACLE_ENTRY_POINTS, check=_check_kind)
 
 
 def register_obstacle_kind(cls: Type[Obstacle], replace: bool = False) -> Type[Obstacle]:
     """Make ``cls`` (an ``Obstacle`` subclass) known by its ``shape`` to scenario files, the MPC
     and the rest. Registering another class under a taken name needs ``replace=True``.
     Returns ``cls`` (usable as a class decorator)."""
-    if not (isinstance(cls, type) and issubclass(cls, Obstacle)) or cls is Obstacle:
-        raise ValueError(f"register_obstacle_kind: needs a subclass of kcpmpc.world.obstacles.Obstacle, "
-                         f"got {cls!r}")
-    name = cls.shape
-    if not isinstance(name, str) or not name.isidentifier():
-        raise ValueError(f"register_obstacle_kind({cls.__name__}): shape must be a name, got {name!r}")
-    old = _KINDS.get(name)
-    if old is not None and old is not cls and not replace:
-        raise ValueError(f"obstacle kind {name!r} is already registered ({old.__module__}."
-                         f"{old.__qualname__}); pass replace=True to replace it")
-    _KINDS[name] = cls
-    return cls
+    return _KINDS.register(getattr(cls, "shape", None), cls, replace)  # type: ignore[arg-type]
 
 
 def unregister_obstacle_kind(name: str) -> None:
     """Forget a registered kind (a built-in one is restored, not removed)."""
-    if name in _BUILT_IN:
-        _KINDS[name] = _BUILT_IN[name]
-    else:
-        _KINDS.pop(name, None)
-
-
-def _load_entry_point(ep: Any) -> Type[Obstacle]:
-    where = entry_point_label(ep)
-    cls = load_entry_point(ep)
-    if getattr(cls, "shape", None) != ep.name:
-        raise ValueError(f"the {where} is not a usable obstacle kind: its shape is "
-                         f"{getattr(cls, 'shape', None)!r}")
-    try:
-        return register_obstacle_kind(cls)
-    except ValueError as exc:
-        raise ValueError(f"the {where} is not a usable obstacle kind: {exc}") from None
+    _KINDS.unregister(name)
 
 
 def is_registered(obstacle: Any) -> bool:
@@ -62,22 +48,18 @@ def is_registered(obstacle: Any) -> bool:
     overrides some of it): only then is it stacked with its kind's vectorised maths
     (``ObstacleSet``, the MPC's slots, the reference generator's screening)."""
     cls = type(obstacle)
-    return cls is _KINDS.get(getattr(cls, "shape", None))  # type: ignore[arg-type]
+    shape = getattr(cls, "shape", None)
+    return isinstance(shape, str) and shape in _KINDS and cls is _KINDS.get(shape)
 
 
 def obstacle_kind_names() -> List[str]:
     """Names of the registered kinds and of those installed packages declare (not loaded)."""
-    return sorted(set(_KINDS) | {ep.name for ep in entry_points(OBSTACLE_ENTRY_POINTS)})
+    return sorted(_KINDS.names())
 
 
 def obstacle_kind(name: str) -> Type[Obstacle]:
     """The class of a kind by its shape name: registered, else an installed package's entry point."""
-    if name in _KINDS:
-        return _KINDS[name]
-    for ep in entry_points(OBSTACLE_ENTRY_POINTS):
-        if ep.name == name:
-            return _load_entry_point(ep)
-    raise ValueError(f"unknown obstacle kind {name!r}; known: {', '.join(obstacle_kind_names())}")
+    return _KINDS.get(name)
 
 
 def obstacle_from_dict(d: Any) -> Obstacle:
@@ -87,7 +69,7 @@ def obstacle_from_dict(d: Any) -> Obstacle:
         raise ValueError(f"must be an object, got {show(d)}")
     shape = d.get("shape")
     if isinstance(shape, str) and shape in _KINDS:  # registered: no entry point scan
-        return _KINDS[shape].from_dict(d)
+        return _KINDS.get(shape).from_dict(d)
     names = obstacle_kind_names()
     if not isinstance(shape, str) or shape not in names:
         choices = ", ".join(repr(n) for n in names[:-1]) + f" or {names[-1]!r}"
