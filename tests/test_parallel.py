@@ -193,3 +193,13 @@ def test_calibration_does_not_depend_on_jobs():
     parallel = calibrate(model, like, jobs=2, **kw)
     np.testing.assert_array_equal(serial.one_step.scores_, parallel.one_step.scores_)
     np.testing.assert_array_equal(serial.horizon.scores_, parallel.horizon.scores_)
+
+
+@pytest.mark.parametrize("cores, load, expected", [(2, 1.5, 1), (2, 0.0, 2), (8, 7.0, 1), (8, 3.2, 4),
+                                                   (16, 0.4, 15)])
+def test_jobs_auto_is_one_unless_two_cores_are_idle(monkeypatch, cores, load, expected):
+    from kcpmpc.core import parallel
+
+    monkeypatch.setattr(parallel.os, "cpu_count", lambda: cores)
+    monkeypatch.setattr(parallel.os, "getloadavg", lambda: (load, load, load))
+    assert parallel.default_jobs() == expected == parallel.check_jobs("auto")

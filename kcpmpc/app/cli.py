@@ -235,7 +235,7 @@ def _build_parser() -> _Parser:
 
     r = sub.add_parser("run", help="run one scenario (or IR-SIM world) in closed loop")
     run_args(r, "scenario JSON file, IR-SIM world YAML file, or the name of a shipped example")
-    add_parallel_arguments(r, -1, "the calibration runs")
+    add_parallel_arguments(r, "auto", "the calibration runs")
     r.add_argument("--controller", default="rg", choices=controller_names(),
                    help="kcpmpc's rg (reference generator + QP, default), soft (QP tracking the "
                    "target, soft constraints only), nlp (reference generator + NLP), the peer cbf "
@@ -280,13 +280,13 @@ def _build_parser() -> _Parser:
 
     s = sub.add_parser("sweep", help="the paper's comparisons on one scenario")
     run_args(s, "scenario JSON file, or the name of a shipped example")
-    add_parallel_arguments(s, -1, "the calibration runs and the sweep's runs")
+    add_parallel_arguments(s, "auto", "the calibration runs and the sweep's runs")
     s.add_argument("--out", default="kcpmpc-sweep", help="directory for the JSON table and figures")
 
     d = sub.add_parser("demo", help="the paper's Figure 2 task end to end")
     d.add_argument("--out", default="kcpmpc-demo", help="directory for the figures and results")
     d.add_argument("--seed", type=_seed, default=0, help="seed of the model and the runs (default 0)")
-    add_parallel_arguments(d, -1, "the calibration runs and the sweep's runs")
+    add_parallel_arguments(d, "auto", "the calibration runs and the sweep's runs")
     rec = _record_args(sub)
     for q in (t, e, c, r, s, d, rec):
         q.add_argument("--force", action="store_true",
@@ -635,9 +635,9 @@ def _print_table(rows: List[dict]) -> None:
 
 
 def _write_json(path, obj) -> None:
-    from ..core import atomic_write
+    from ..core import atomic_write, dumps
 
-    text = json.dumps(obj, indent=1, allow_nan=False)
+    text = dumps(obj, indent=1)   # floats to the precision measured (kcpmpc.core.jsonsafe)
     with atomic_write(path) as f:
         f.write(text)
 
@@ -1194,7 +1194,7 @@ def _record_args(sub):
                    help="at most this many steps per episode (default: calibration's)")
     q.add_argument("--seed", type=_seed, default=0,
                    help="seed of the tasks, their noise and the default model (default 0)")
-    add_parallel_arguments(q, -1, "the episodes")
+    add_parallel_arguments(q, "auto", "the episodes")
     return q
 
 

@@ -360,11 +360,11 @@ def records_path(path) -> Path:
 
 
 def _write(path: Path, obj) -> None:
-    from ..core import atomic_write
+    from ..core import atomic_write, dumps
 
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_write(path) as f:
-        f.write(json.dumps(_clean(obj), indent=1) + "\n")
+        f.write(dumps(_clean(obj), indent=1) + "\n")
 
 
 def write_json(path, obj, records: Sequence[str] = RECORD_KEYS) -> None:

@@ -7,9 +7,9 @@ from .validation import (MPC_OPTIONS, NotFittedError, available_memory, check_ar
                          check_points, check_vector, did_you_mean, format_number, is_number, one_line, show)
 from .atomic import (OutputError, atomic_path, atomic_write, cache_root, check_writable, clean_stale, code_digest,
                      exclusive, package_digest)
-from .jsonsafe import (loads, nesting_depth, value_depth)
-from .parallel import (TaskError, add_parallel_arguments, check_jobs, dask_cluster, installed_kcpmpc, one_thread,
-                       parallel_map)
+from .jsonsafe import (RESULT_DIGITS, dumps, loads, nesting_depth, rounded, value_depth)
+from .parallel import (TaskError, add_parallel_arguments, check_jobs, dask_cluster, default_jobs, installed_kcpmpc,
+                       one_thread, parallel_map)
 from .progress import (ProgressMonitor, TERMINATIONS)
 from .protocols import (ControlStep, Controller, LaserScan, Lift, MarginController, Model, Observation, Plant,
                         Predictor, QPBackend, QPResult, Reference, ScanningPlant)
@@ -23,11 +23,12 @@ __all__ = ['MPC_OPTIONS', 'NotFittedError', 'available_memory', 'check_array', '
            'check_is_fitted', 'check_memory', 'check_model_fits', 'check_mpc_options', 'check_number',
            'check_point', 'check_points', 'check_vector', 'did_you_mean', 'format_number', 'is_number',
            'one_line', 'show', 'OutputError', 'atomic_path', 'atomic_write', 'cache_root', 'check_writable',
-           'clean_stale', 'code_digest', 'exclusive', 'package_digest', 'loads', 'nesting_depth',
-           'value_depth', 'TaskError', 'add_parallel_arguments', 'check_jobs', 'dask_cluster',
-           'installed_kcpmpc', 'one_thread', 'parallel_map', 'ProgressMonitor', 'TERMINATIONS',
-           'ControlStep', 'Controller', 'LaserScan', 'Lift', 'MarginController', 'Model', 'Observation',
-           'Plant', 'Predictor', 'QPBackend', 'QPResult', 'Reference', 'ScanningPlant', 'Fallback', 'Status',
-           'Registry', 'callable_factory', 'entry_point_label', 'entry_point_names', 'entry_points',
-           'load_entry_point', 'EXPANSION_FLOOR', 'InputFileError', 'MAX_EXPANSION', 'check_file',
-           'check_numbers', 'load_npz', 'load_yaml', 'read_bytes']
+           'clean_stale', 'code_digest', 'exclusive', 'package_digest', 'RESULT_DIGITS', 'dumps', 'loads',
+           'nesting_depth', 'rounded', 'value_depth', 'TaskError', 'add_parallel_arguments', 'check_jobs',
+           'dask_cluster', 'default_jobs', 'installed_kcpmpc', 'one_thread', 'parallel_map',
+           'ProgressMonitor', 'TERMINATIONS', 'ControlStep', 'Controller', 'LaserScan', 'Lift',
+           'MarginController', 'Model', 'Observation', 'Plant', 'Predictor', 'QPBackend', 'QPResult',
+           'Reference', 'ScanningPlant', 'Fallback', 'Status', 'Registry', 'callable_factory',
+           'entry_point_label', 'entry_point_names', 'entry_points', 'load_entry_point', 'EXPANSION_FLOOR',
+           'InputFileError', 'MAX_EXPANSION', 'check_file', 'check_numbers', 'load_npz', 'load_yaml',
+           'read_bytes']

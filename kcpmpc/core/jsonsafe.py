@@ -6,6 +6,10 @@ text first, without parsing: string literals are blanked out, then the running c
 brackets is a cumulative sum (numpy, linear time). Every reader of JSON files (scenarios, model
 headers) calls ``loads`` with its own documented limits; each violation is a ``ValueError`` with
 one line, which the reader prefixes with the file's name.
+
+Result files go the other way: ``dumps`` writes floats rounded to ``RESULT_DIGITS`` significant
+digits, the precision kcpmpc measures, so that a time of 97 steps of 0.1 s reads 9.7, not the
+float noise 9.700000000000001.
 """
 from __future__ import annotations
 
@@ -15,7 +19,12 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["nesting_depth", "value_depth", "loads"]
+__all__ = ["nesting_depth", "value_depth", "loads", "RESULT_DIGITS", "rounded", "dumps"]
+
+#: significant digits of the floats in result files: 12 keep 0.1 us of a time under 1e5 s and
+#: 1e-9 m of a distance under 1 km (finer than anything measured) and drop the last bits of
+#: float arithmetic (the shortest repr of a rounded float is what is written)
+RESULT_DIGITS = 12
 
 _STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.DOTALL)
 
@@ -81,3 +90,29 @@ def loads(text: str | bytes, *, max_bytes: int, max_depth: int, allow_constants:
         raise ValueError(f"not valid JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})") from None
     except RecursionError:  # a depth the bracket count missed cannot happen; never a traceback
         raise ValueError("JSON nested too deeply") from None
+
+
+def rounded(value: Any, digits: int = RESULT_DIGITS) -> Any:
+    """``value`` with every float (Python or numpy, in dicts, lists, tuples and arrays) rounded to
+    ``digits`` significant digits; numpy integers and bools become Python ones, non-finite floats
+    are left as they are."""
+    if isinstance(value, dict):
+        return {k: rounded(v, digits) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [rounded(v, digits) for v in value]
+    if isinstance(value, np.ndarray):
+        return rounded(value.tolist(), digits)
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        x = float(value)
+        return float(f"{x:.{digits}g}") if np.isfinite(x) else x
+    return value
+
+
+def dumps(obj: Any, digits: int = RESULT_DIGITS, **kwargs: Any) -> str:
+    """JSON text of a result (``json.dumps`` with ``allow_nan=False``) with its floats
+    ``rounded`` to ``digits`` significant digits."""
+    return json.dumps(rounded(obj, digits), allow_nan=False, **kwargs)

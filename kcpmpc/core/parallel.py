@@ -45,11 +45,11 @@ import sysconfig
 import threading
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable, Iterator, List, Optional, Sequence, Tuple, cast
+from typing import Any, Callable, Iterator, List, Optional, Sequence, Tuple, Union, cast
 
 from .atomic import package_digest
 
-__all__ = ["TaskError", "parallel_map", "dask_cluster", "add_parallel_arguments", "check_jobs",
+__all__ = ["TaskError", "parallel_map", "dask_cluster", "add_parallel_arguments", "check_jobs", "default_jobs",
            "one_thread", "installed_kcpmpc"]
 
 #: main modules: never importable by that name elsewhere (a worker's are its own program)
@@ -301,11 +301,31 @@ def dask_cluster(address: Optional[str]) -> Iterator[Any]:
 JOBS_PER_CORE = 4
 
 
+#: idle cores (cores minus the 1-minute load average) from which ``default_jobs`` runs in parallel
+IDLE_CORES_FOR_PARALLEL = 2
+
+
+def default_jobs() -> int:
+    """The default of ``--jobs auto``: 1 (this process) unless at least
+    ``IDLE_CORES_FOR_PARALLEL`` cores are idle (the cores minus the 1-minute load average), then
+    one worker per idle core. Each worker process imports kcpmpc and builds its own MPC functions
+    first, which on a busy machine costs more than the parallel runs save (measured by
+    ``benchmarks/jobs.py``; docs/guide/cli.md)."""
+    cores = os.cpu_count() or 1
+    try:
+        idle = cores - os.getloadavg()[0]
+    except OSError:  # no load average on this platform: assume the cores are busy
+        idle = 0.0
+    return int(idle) if idle >= IDLE_CORES_FOR_PARALLEL else 1
+
+
 def check_jobs(text: str) -> int:
-    """argparse type of ``--jobs``: -1 (every core) or a positive integer of at most
-    ``JOBS_PER_CORE`` times this machine's cores."""
+    """argparse type of ``--jobs``: ``auto`` (``default_jobs``), -1 (every core) or a positive
+    integer of at most ``JOBS_PER_CORE`` times this machine's cores."""
     import argparse
 
+    if text == "auto":
+        return default_jobs()
     try:
         value = int(text)
     except ValueError:
@@ -319,13 +339,15 @@ def check_jobs(text: str) -> int:
     return value
 
 
-def add_parallel_arguments(parser, jobs: Optional[int], what: str) -> None:
-    """``--jobs N`` (default ``jobs``) and ``--dask ADDRESS`` on an argparse parser; ``what`` says
-    what runs in parallel (for the help text)."""
+def add_parallel_arguments(parser, jobs: Union[int, str, None], what: str) -> None:
+    """``--jobs N`` (default ``jobs``: a number, ``"auto"`` for ``default_jobs`` at parse time, or
+    None) and ``--dask ADDRESS`` on an argparse parser; ``what`` says what runs in parallel (for
+    the help text)."""
     default = ("every core" if jobs == -1 else
+               "auto: 1 unless two or more cores are idle, then the idle cores" if jobs == "auto" else
                "1, or the n_jobs of an enclosing joblib.parallel_config" if jobs is None else str(jobs))
     parser.add_argument("--jobs", type=check_jobs, default=jobs, metavar="N",
-                        help=f"parallel workers for {what} (-1: every core; default {default})")
+                        help=f"parallel workers for {what} (-1: every core, auto; default {default})")
     parser.add_argument("--dask", metavar="ADDRESS", default=None,
                         help=f"run {what} on the Dask scheduler at ADDRESS (e.g. tcp://host:8786); "
                         "needs kcpmpc[cluster] here and kcpmpc on the workers")
