@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import hashlib
+import importlib.util
 import json
 import logging
 import os
@@ -128,9 +129,11 @@ _horizon = _number_arg("horizon", integer=True, at_least=1, at_most=MAX_HORIZON)
 _REGISTRIES = {
     "system": ("kcpmpc.world.systems", "system_names", "kcpmpc.systems", ("bicycle", "unicycle")),
     "controller": ("kcpmpc.control.controllers", "controller_names", "kcpmpc.controllers",
-                   ("rg", "soft", "nlp", "cbf", "dash", "rvo")),
+                   ("rg", "soft", "nlp", "cbf")),
     "predictor": ("kcpmpc.prediction.predictors", "predictor_names", None, ("cv", "ctrv", "learned")),
 }
+#: names registered where an optional package is installed: kind -> (package, names)
+_OPTIONAL_NAMES = {"controller": ("irsim", ("dash", "rvo"))}   # kcpmpc.integrations.irsim_run
 #: ``kcpmpc.models.lifting.LIFT_NAMES``
 LIFT_CHOICES = ("edmd", "bilinear", "mlp", "mlp-bilinear", "mlp-input", "auto")
 
@@ -145,6 +148,9 @@ def registry_names() -> Dict[str, List[str]]:
     out = {}
     for kind, (module, lister, group, built_in) in _REGISTRIES.items():
         names = list(built_in)
+        package, optional = _OPTIONAL_NAMES.get(kind, ("", ()))
+        if optional and importlib.util.find_spec(package) is not None:  # found, not imported
+            names += optional
         names += [n for n in declared.get(group or "", []) if n not in names]
         if module in sys.modules:
             names += [n for n in getattr(sys.modules[module], lister)() if n not in names]
