@@ -107,9 +107,9 @@ def test_run_reuses_a_calibration_from_recorded_data(files, tmp_path, capsys):
     assert main(["calibrate", str(files / "m.kcp"), "--data", str(files / "logs.npz"),
                  "--out", str(model_file)]) == 0
     capsys.readouterr()
-    assert main(["run", "single_obstacle", "--model", str(model_file), "--confidence", "0.5"]) == 0
+    assert main(["run", "single_obstacle", "--model", str(model_file), "--confidence", "0.5", "-v"]) == 0
     err = capsys.readouterr().err
-    assert "calibrating" not in err and "recorded data logs.npz" in err
+    assert "calibrating" not in err and "recorded data logs.npz" in err   # said with -v
 
 
 @pytest.fixture()
@@ -163,4 +163,5 @@ def test_evaluate_and_calibrate_refuse_a_model_that_records_no_system(odd_models
 ])
 def test_bad_data_arguments_one_line_exit_2(files, capsys, args, message):
     (files / "one.csv").write_text("episode,x,y,theta,v,omega\n0,0,0,0,1,0\n0,0.1,0,0,,\n")
+    (files / "train.json").write_text("{}")   # a file, of a kind that is not recorded data
     one_line_error(capsys, [a.format(d=files) for a in args], message)

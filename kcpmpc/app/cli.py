@@ -162,6 +162,7 @@ def _build_parser() -> _Parser:
     from ..core import add_parallel_arguments
 
     names = registry_names()
+    # the blocks below call these as they called the registries' functions
     system_names = lambda: names["system"]  # noqa: E731
     controller_names = lambda: names["controller"]  # noqa: E731
     LIFT_NAMES = LIFT_CHOICES
