@@ -132,14 +132,15 @@ def test_start_inside_inflated_region_leads_out(position, caplog):
     obstacles = [Circle((0.0, 0.0), 0.3)]
     ref = ReferenceGenerator()
     p = np.array(position)
-    with caplog.at_level(logging.WARNING, logger="kcpmpc.planning.reference"):
+    with caplog.at_level(logging.DEBUG, logger="kcpmpc.planning.reference"):  # routine: a debug line
         w = ref(p, (1.5, 1.0), obstacles, 0.0, 0.2)
         ref(p, (1.5, 1.0), obstacles, 0.0, 0.2)
     assert np.all(np.isfinite(w))
     d = w - p
     p_next = p + d * min(1.0, STEP / np.linalg.norm(d))
     assert clearance(obstacles, p_next, 0.0) > clearance(obstacles, p, 0.0)
-    assert sum("inside" in r.message for r in caplog.records) == 1   # warned once
+    assert sum("inside" in r.message for r in caplog.records) == 1   # said once
+    assert all(r.levelno == logging.DEBUG for r in caplog.records if "inside" in r.message)
     # and it then gets out and on to the target
     P, T = follow(ref, p, (1.5, 1.0), obstacles, 0.2)
     assert reached(P, (1.5, 1.0))
