@@ -104,3 +104,15 @@ def test_outcome(fields, expected):
     res = Result()
     res.__dict__.update(fields)
     assert outcome(res) == expected
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--confidence", "1.0000000001"], "argument --confidence: must be >= 0 and < 1, got 1.0000000001"),
+    (["--confidence", "0.98x"], 'argument --confidence: must be a number, got 0.98x'),
+    (["--calibration-runs", "2.5"], "argument --calibration-runs: must be a positive integer, got 2.5"),
+    (["--guarantee", "pac", "--pac-delta", "1"], "argument --pac-delta: must be > 0 and < 1, got 1"),
+])
+def test_number_options_quote_the_value_as_typed(argv, message, capsys):
+    assert main(["run", "single_obstacle", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"kcpmpc: error: {message}; see 'kcpmpc run --help'") and err.count("\n") == 1
