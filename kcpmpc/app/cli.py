@@ -118,7 +118,11 @@ def _seed(text: str) -> int:
 MAX_HORIZON = 1000  # i-step-ahead scores of a calibration
 
 
-_horizon = _number_arg("horizon", integer=True, at_least=1, at_most=MAX_HORIZON)
+def _horizon(text: str) -> int:
+    value = _positive_int(text)
+    if value > MAX_HORIZON:
+        raise argparse.ArgumentTypeError(f"must be at most {MAX_HORIZON}, got {text}")
+    return value
 
 
 # -- the names the parser offers, known without importing the registries -------------------------
