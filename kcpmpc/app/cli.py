@@ -24,7 +24,7 @@ import numpy as np
 
 __all__ = ["main"]
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("kcpmpc.app.cli")   # by name: `python -m kcpmpc.app.cli` runs it as __main__
 
 SWEEP_CONFIDENCES = (0.98, 0.5, 0.1, 0.0)
 
