@@ -86,6 +86,7 @@ nav:
       - Prediction: results/prediction.md
       - PyBullet: results/physics.md
       - Hostile files and fuzzing: results/files.md
+      - Processes: results/jobs.md
   - Notebooks:
       - notebooks.md
       - notebooks/01_learning_the_lift.ipynb
