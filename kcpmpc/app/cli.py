@@ -239,6 +239,7 @@ def _build_parser() -> _Parser:
                    help="a budget of each QP control step in milliseconds: the solve is capped at "
                    "what is left, and a step that runs out brakes (MPCSettings.deadline_ms; the "
                    "result counts deadline_misses)")
+    _calibration_args(r, t, e, c)
     r.add_argument("--out", help="result JSON to write")
     r.add_argument("--plot", help="trajectory figure to write (PNG, PDF, SVG)")
     r.add_argument("--gif", help="animated GIF of the run to write")
@@ -261,6 +262,81 @@ def _build_parser() -> _Parser:
         q.add_argument("--force", action="store_true",
                        help="write an output through a symlink that leads out of its folder")
     return p
+
+
+# -- calibration conditions, its health at run time, recorded data (issue 22) ---------------------
+def _calibration_args(r, *data_commands) -> None:
+    """``run``'s --reuse-calibration and --on-shift; the recorded-data options of ``train``,
+    ``evaluate`` and ``calibrate`` (--columns, the bag topics)."""
+    from ..safety import SHIFT_ACTIONS
+
+    r.add_argument("--reuse-calibration", action="store_true",
+                   help="keep --model's stored calibration even when it was made under other "
+                   "conditions (noise, robot parameters, controller): warned about, not recalibrated")
+    r.add_argument("--on-shift", default="warn", choices=SHIFT_ACTIONS,
+                   help="when the run's one-step errors miss the calibrated quantile clearly more "
+                   "often than alpha (a binomial test over a window; the result's "
+                   "calibration_health): warn (default), adapt (switch on the adaptive margin, "
+                   "step size --aci or 0.005), stop (infinite margin: the robot brakes to a stop)")
+    for q in data_commands:
+        q.add_argument("--columns", default=None, metavar="ROLE=COLUMN,...",
+                       help="which columns of a CSV/npz --data file hold the states, inputs, time "
+                       "and episode, e.g. x=pos_x,y=pos_y,v=cmd_v,time=stamp,episode=run (default: "
+                       "the system's own names)")
+        q.add_argument("--state-topic", default=None, metavar="TOPIC",
+                       help="a ROS bag --data (.bag, .mcap, .db3 or a ROS 2 bag folder): the "
+                       "nav_msgs/Odometry topic of the robot's pose and twist")
+        q.add_argument("--input-topic", default=None, metavar="TOPIC",
+                       help="a ROS bag --data: the geometry_msgs/Twist (or TwistStamped) topic of "
+                       "the commands")
+
+
+def _load_data(args, system):
+    """--data as ``Trajectories``: a CSV/npz file (--columns) or a ROS bag (--state-topic,
+    --input-topic)."""
+    from ..models import read_recorded
+
+    columns = {}
+    for pair in (args.columns.split(",") if args.columns else []):
+        role, sep, column = pair.partition("=")
+        if not sep or not role.strip() or not column.strip():
+            raise UsageError(f"--columns: expected ROLE=COLUMN[,ROLE=COLUMN...], got {args.columns!r}")
+        if role.strip() in columns:
+            raise UsageError(f"--columns: role {role.strip()!r} given twice")
+        columns[role.strip()] = column.strip()
+    return read_recorded(args.data, system, columns=columns, state_topic=args.state_topic,
+                         input_topic=args.input_topic)
+
+
+def _shift_guard(scenario, args, calibration, delta, online):
+    """The run's online margin: ``ShiftGuard`` around the deployed margin (the health of the
+    calibration at --confidence, --on-shift's action, --aci's adaptive margin if given)."""
+    from ..safety import CalibrationHealth, ShiftGuard
+
+    entry = calibration.at(args.confidence)
+    part = entry.calibrator if entry is not None else calibration.one_step
+    quantile = float(part.quantile(args.confidence))
+    if args.confidence == 0 or not np.isfinite(quantile):
+        return online
+    health = CalibrationHealth(quantile, 1.0 - args.confidence)
+    return ShiftGuard(delta, health, args.on_shift, scores=part.scores_,
+                      gamma=0.005 if args.aci is None else args.aci, online=online)
+
+
+def _health_record(online) -> dict:
+    """The result's ``calibration_health`` (and a warning line when a shift was reported)."""
+    from ..safety import ShiftGuard
+
+    if not isinstance(online, ShiftGuard):
+        return {}
+    report = online.report()
+    if report["shift_detected"]:
+        print(f"kcpmpc: warning: calibration shift at step {report['detected_at_step']}: "
+              f"{report['total_misses']} of {report['total_scores']} one-step errors exceeded the "
+              f"calibrated quantile {report['quantile']:.4g} m (expected {report['alpha']:.3g} of "
+              f"them; last window {report['misses']}/{report['scores']}, binomial p = "
+              f"{report['p_value']:.2g}); --on-shift {report['on_shift']}", file=sys.stderr)
+    return {"calibration_health": report}
 
 
 # -- helpers --------------------------------------------------------------------------------------
@@ -369,9 +445,17 @@ def _system_for(args, extra: dict, model_path: str):
 
 
 def _data_record(path, data) -> dict:
-    """How recorded data are identified in a model file: name, SHA-256, sizes."""
-    return {"file": Path(path).name, "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
-            "episodes": data.n_episodes, "transitions": data.n_samples}
+    """How recorded data are identified in a model file: name, SHA-256 (of a ROS 2 bag folder:
+    of its files' names and contents, in name order), sizes."""
+    path = Path(path)
+    h = hashlib.sha256()
+    if path.is_dir():
+        for f in sorted(p for p in path.iterdir() if p.is_file()):
+            h.update(f.name.encode() + b"\0" + hashlib.sha256(f.read_bytes()).digest())
+    else:
+        h.update(path.read_bytes())
+    return {"file": path.name, "sha256": h.hexdigest(), "episodes": data.n_episodes,
+            "transitions": data.n_samples}
 
 
 def _guarantee(args) -> dict:
@@ -433,7 +517,8 @@ def _model_for(scenario, args, confidence=None):
     loop for this very task (``calibration_task``), else the model is calibrated now and the
     calibration stored in the file for the next run."""
     from ..models import save_model
-    from ..pipeline import calibrate, calibrate_deployed, Calibration, calibration_task, default_model
+    from ..pipeline import (calibrate, calibrate_deployed, Calibration, calibration_task, condition_differences,
+                            default_model, scenario_conditions)
 
     guarantee = _guarantee(args)
     if not args.model:
@@ -449,15 +534,27 @@ def _model_for(scenario, args, confidence=None):
         except ValueError as exc:
             raise UsageError(f"--model {args.model}: {exc}") from None
         how = stored.obtained
-        if how.get("method") == "recorded_data" or how.get("task") == task:
+        reuse = getattr(args, "reuse_calibration", False)
+        differences = condition_differences(stored.conditions,
+                                            scenario_conditions(scenario, getattr(args, "controller", "rg")))
+        if differences:
+            print(f"kcpmpc: warning: the calibration in {args.model} was made under other conditions: "
+                  f"{'; '.join(differences)}; "
+                  + ("reusing it (--reuse-calibration; --on-shift watches it)" if reuse else
+                     "recalibrating (--reuse-calibration keeps it)"), file=sys.stderr)
+        if reuse or (not differences and (how.get("method") == "recorded_data" or how.get("task") == task)):
             source = (f"recorded data {how.get('file')}" if how.get("method") == "recorded_data"
-                      else "closed loop on this task")
+                      else "closed loop on this task" if how.get("task") == task else "closed loop")
             print(f"using the calibration stored in {args.model} ({source}, "
                   f"{stored.one_step.n_samples_} scores)", file=sys.stderr)
+            if stored.conditions and stored.conditions["noise"] is None:
+                print("kcpmpc: note: the calibration's noise is not known (recorded data); "
+                      "--on-shift watches its one-step errors", file=sys.stderr)
             calibration = stored
     if calibration is None:
         print("calibrating the model in closed loop on random training scenarios ...", file=sys.stderr)
         calibration, changed = calibrate(model, scenario, n_scenarios=args.calibration_runs,
+                                         controller=getattr(args, "controller", "rg"),
                                          jobs=getattr(args, "jobs", None)), True
     _set_guarantee(calibration, guarantee)
     if confidence and calibration.at(confidence) is None and calibration.runs:
@@ -553,7 +650,7 @@ def _check_fit_memory(args, system) -> None:
 
 # -- commands ---------------------------------------------------------------------------------------
 def cmd_train(args) -> int:
-    from ..models import Trajectories, collect_random
+    from ..models import collect_random
     from ..models import evaluate_model, fit_model, make_model
     from ..models import save_model
     from ..world import make_system
@@ -564,7 +661,7 @@ def cmd_train(args) -> int:
     if args.lift != "auto":
         make_model(args.lift, system, args.dim, seed=args.seed)  # bad settings fail before the data
     if args.data:
-        data = Trajectories.load(args.data, system)
+        data = _load_data(args, system)
         if data.n_episodes < 2:
             raise UsageError(f"--data {args.data}: needs at least two episodes (training and "
                              f"validation are split by episode), got {data.n_episodes}")
@@ -605,7 +702,6 @@ def cmd_train(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from ..models import Trajectories
     from ..models.lifting import evaluate_model, load_model
 
     _check_outputs(files=[args.json_out], inputs=[args.model, args.data], force=args.force)
@@ -615,7 +711,7 @@ def cmd_evaluate(args) -> int:
         raise UsageError(f"{args.model}: a model of {model.n_x_} states and {model.n_u_} inputs, "
                          f"{system.name} has {system.n_x} and {system.n_u}")
     if args.data:
-        out = evaluate_model(model, system, data=Trajectories.load(args.data, system))
+        out = evaluate_model(model, system, data=_load_data(args, system))
     elif not system.has_dynamics:
         raise UsageError(f"system {system.name!r} has no known equations: evaluate on recorded "
                          f"episodes with --data FILE")
@@ -634,14 +730,13 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    from ..models import Trajectories
     from ..models import load_model, save_model
     from ..pipeline import calibrate_from_data, margin_for
 
     _check_outputs(files=[args.out or args.model], inputs=[args.data], force=args.force)
     model, extra = load_model(args.model)
     system = _system_for(args, extra, args.model)
-    data = Trajectories.load(args.data, system)
+    data = _load_data(args, system)
     calibration = calibrate_from_data(model, data, system, horizon=args.horizon,
                                       obtained=_data_record(args.data, data))
     out = args.out or args.model
@@ -788,7 +883,8 @@ def cmd_run(args) -> int:
     res = runner(scenario, model, args.controller, delta=delta, confidence=args.confidence,
                  seed=args.seed, progress=True, online=online, settings=settings,
                  controller_objects=controller)
-    return _finish_run(args, scenario, res, {**extra, **_obstacle_record(args, forecaster)})
+    return _finish_run(args, scenario, res, {**extra, **_obstacle_record(args, forecaster),
+                                             **_health_record(online)})
 
 
 def _calibrated_model(scenario, args):
@@ -810,7 +906,7 @@ def _calibrated_model(scenario, args):
         if not (args.aci > 0 and np.isfinite(args.aci)):
             raise UsageError(f"--aci: the step size must be a number > 0, got {args.aci}")
         online = AdaptiveConformal(alpha=1.0 - args.confidence, gamma=args.aci).fit(calibrator.one_step.scores_)
-    return model, delta, online
+    return model, delta, _shift_guard(scenario, args, calibrator, delta, online)
 
 
 # -- --obstacles lidar: the controller given what a lidar perceives -------------------------------

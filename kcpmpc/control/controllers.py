@@ -28,7 +28,7 @@ import numpy as np
 from .cbf import CBFQP
 from ..planning import CarReference, car_reference_options, ReferenceGenerator, TargetOnlyReference
 from ..prediction import AgentForecaster, track_ids
-from ..loop import RunResult, run
+from ..loop import OnlineMargin, RunResult, run
 from ..safety import EPS, AdaptiveConformal
 from .mpc import MPC, MPCSettings, task_settings
 from ..world import SystemPlant, Scenario, KinematicBicycle, System, Unicycle
@@ -298,8 +298,8 @@ def run_scenario(scenario: Scenario, model: Optional[Model] = None, controller: 
                  max_steps: Optional[int] = None, settings: Optional[MPCSettings] = None,
                  progress: bool = False,
                  controller_objects: Union[Controller, Sequence[Any], None] = None,
-                 online: Optional[AdaptiveConformal] = None, plant: Optional[Plant] = None,
-                 stall_time: Optional[float] = 10.0) -> RunResult:
+                 online: Union[AdaptiveConformal, OnlineMargin, None] = None,
+                 plant: Optional[Plant] = None, stall_time: Optional[float] = 10.0) -> RunResult:
     """Run Algorithm 1 (lines 6 to 12) on ``scenario`` with controller ``controller`` (a name of
     ``controller_names``) at tightening margin ``delta``, through ``kcpmpc.loop.closedloop.run``.
 
@@ -316,7 +316,9 @@ def run_scenario(scenario: Scenario, model: Optional[Model] = None, controller: 
     ``online``: a fitted ``AdaptiveConformal`` (Gibbs & Candes 2021) that sets the margin at
     every step from the scores seen so far (calibration scores first, then the run's own one-step
     position errors); ``delta`` is then only the first step's. An infinite margin (alpha_t <= 0)
-    stops the robot. The result's ``delta`` is the largest margin used.
+    stops the robot. The result's ``delta`` is the largest margin used. Any other
+    ``kcpmpc.loop.OnlineMargin`` (``kcpmpc.safety.ShiftGuard``: the deployed margin watched by a
+    calibration-health monitor) is used as it is.
     """
     ctrl: Controller
     if controller_objects is None:
@@ -331,5 +333,5 @@ def run_scenario(scenario: Scenario, model: Optional[Model] = None, controller: 
     the_plant: Plant = SystemPlant.from_scenario(scenario) if plant is None else plant
     return run(ctrl, the_plant, scenario, seed=seed, max_steps=max_steps,
                predictor=None if model is None else model.predict,
-               online=None if online is None else _AdaptiveMargin(online),
+               online=_AdaptiveMargin(online) if isinstance(online, AdaptiveConformal) else online,
                stall_time=stall_time, progress=progress, name=controller, confidence=confidence)

@@ -1,9 +1,9 @@
 """Recorded data, lifting dictionaries, Koopman models and model files.
 
-Modules: data, dictionary, lifting, encoder, modelfile.
+Modules: data, dictionary, lifting, encoder, modelfile, bags.
 """
-from .data import (DataFileError, FeedbackInputs, FeedbackLaw, RandomInputs, Trajectories, check_finite,
-                   collect_closed_loop, collect_random, record_episode)
+from .data import (DataFileError, FeedbackInputs, FeedbackLaw, RandomInputs, Trajectories, check_columns,
+                   check_finite, collect_closed_loop, collect_random, record_episode)
 from .dictionary import (BLOCKS, CASADI, Components, Custom, Dictionary, FEATURES, Inputs, Map, NUMPY, Polynomial,
                          Product, RBF, RateLimit, Saturation, State, Trig, angle_trig, embedded_state,
                          free_features, monomials, register_feature, state_blocks)
@@ -14,15 +14,19 @@ from .lifting import (AUTO_CANDIDATES, KoopmanModel, LIFTS, LIFT_NAMES, RIDGE_PA
 from .encoder import (MLPKoopman, MLPLift, mlp_bilinear_model, mlp_model)
 from .modelfile import (FORMAT, ModelFileError, VERSION, load_estimator, load_model, model_classes,
                         register_model_class, save_estimator, save_model)
+from .bags import (BAG_GAP_STEPS, BAG_SUFFIXES, INPUT_FIELDS, MAX_BAG_BYTES, MAX_BAG_MESSAGES, ODOMETRY,
+                   STATE_FIELDS, TWIST_TYPES, align, is_bag, quaternion_yaw, read_bag, read_recorded)
 
-__all__ = ['DataFileError', 'FeedbackInputs', 'FeedbackLaw', 'RandomInputs', 'Trajectories', 'check_finite',
-           'collect_closed_loop', 'collect_random', 'record_episode', 'BLOCKS', 'CASADI', 'Components',
-           'Custom', 'Dictionary', 'FEATURES', 'Inputs', 'Map', 'NUMPY', 'Polynomial', 'Product', 'RBF',
-           'RateLimit', 'Saturation', 'State', 'Trig', 'angle_trig', 'embedded_state', 'free_features',
-           'monomials', 'register_feature', 'state_blocks', 'AUTO_CANDIDATES', 'KoopmanModel', 'LIFTS',
-           'LIFT_NAMES', 'RIDGE_PATH', 'RIDGE_PATH_LIFTS', 'RIDGE_SLACK', 'StateRBFLift', 'evaluate_model',
-           'fit_model', 'horizon_position_errors', 'lift_names', 'lifted_input', 'make_model', 'rbf_model',
-           'register_input_dictionary', 'register_lift', 'select_ridge', 'state_structure', 'MLPKoopman',
-           'MLPLift', 'mlp_bilinear_model', 'mlp_model', 'FORMAT', 'ModelFileError', 'VERSION',
-           'load_estimator', 'load_model', 'model_classes', 'register_model_class', 'save_estimator',
-           'save_model']
+__all__ = ['DataFileError', 'FeedbackInputs', 'FeedbackLaw', 'RandomInputs', 'Trajectories', 'check_columns',
+           'check_finite', 'collect_closed_loop', 'collect_random', 'record_episode', 'BLOCKS', 'CASADI',
+           'Components', 'Custom', 'Dictionary', 'FEATURES', 'Inputs', 'Map', 'NUMPY', 'Polynomial',
+           'Product', 'RBF', 'RateLimit', 'Saturation', 'State', 'Trig', 'angle_trig', 'embedded_state',
+           'free_features', 'monomials', 'register_feature', 'state_blocks', 'AUTO_CANDIDATES',
+           'KoopmanModel', 'LIFTS', 'LIFT_NAMES', 'RIDGE_PATH', 'RIDGE_PATH_LIFTS', 'RIDGE_SLACK',
+           'StateRBFLift', 'evaluate_model', 'fit_model', 'horizon_position_errors', 'lift_names',
+           'lifted_input', 'make_model', 'rbf_model', 'register_input_dictionary', 'register_lift',
+           'select_ridge', 'state_structure', 'MLPKoopman', 'MLPLift', 'mlp_bilinear_model', 'mlp_model',
+           'FORMAT', 'ModelFileError', 'VERSION', 'load_estimator', 'load_model', 'model_classes',
+           'register_model_class', 'save_estimator', 'save_model', 'BAG_GAP_STEPS', 'BAG_SUFFIXES',
+           'INPUT_FIELDS', 'MAX_BAG_BYTES', 'MAX_BAG_MESSAGES', 'ODOMETRY', 'STATE_FIELDS', 'TWIST_TYPES',
+           'align', 'is_bag', 'quaternion_yaw', 'read_bag', 'read_recorded']

@@ -18,16 +18,16 @@ import math
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from ..core import (InputFileError, atomic_write, ControlStep, Controller, Observation, Plant, check_array,
-                    check_file, load_npz)
+                    check_file, did_you_mean, load_npz)
 from ..loop import Task, run
 from ..world import SystemPlant, System
 
-__all__ = ["Trajectories", "DataFileError", "RandomInputs", "FeedbackInputs", "FeedbackLaw",
+__all__ = ["Trajectories", "DataFileError", "check_columns", "RandomInputs", "FeedbackInputs", "FeedbackLaw",
            "record_episode", "collect_random", "collect_closed_loop", "check_finite"]
 
 #: limits of a recorded-data file: its size (CSV rows become Python lists while read), the
@@ -136,19 +136,23 @@ class Trajectories:
         return episode, X, U
 
     @classmethod
-    def load(cls, path: str | Path, system: System) -> "Trajectories":
+    def load(cls, path: str | Path, system: System,
+             columns: Optional[Dict[str, str]] = None) -> "Trajectories":
         """Read a ``.csv`` or ``.npz`` file written by ``save`` or by anything else that follows
-        its columns (in any order for CSV). Anything wrong is a ``DataFileError``: one line naming
-        the file, the line (CSV) or row (npz) and the column."""
+        its columns (in any order). ``columns`` maps a role (a state or input name; in CSV also
+        ``time`` and ``episode``) to the file's column of it (``check_columns``; default: the
+        role's own name). Anything wrong is a ``DataFileError``: one line naming the file, the
+        line (CSV) or row (npz) and the column. ROS bags: ``kcpmpc.models.bags.read_recorded``."""
         path = Path(path)
         kind = _file_kind(path)
+        columns = check_columns(columns or {}, system, kind)
         try:
             check_file(path, MAX_CSV_BYTES if kind == ".csv" else MAX_NPZ_BYTES)
             timing = None
             if kind == ".csv":
-                episode, X, U, where, timing = _read_csv(path, system)
+                episode, X, U, where, timing = _read_csv(path, system, columns)
             else:
-                episode, X, U, where = _read_npz(path, system)
+                episode, X, U, where = _read_npz(path, system, columns)
             return _episodes(episode, X, U, system, where, timing)
         except InputFileError as exc:
             raise DataFileError(str(exc)) from None
@@ -167,8 +171,28 @@ class DataFileError(ValueError):
 def _file_kind(path: Path) -> str:
     kind = path.suffix.lower()
     if kind not in (".csv", ".npz"):
-        raise ValueError(f"{path}: recorded data are .csv or .npz files, got {kind or 'no suffix'!r}")
+        raise ValueError(f"{path}: recorded data are .csv or .npz files or ROS bags (.bag, .mcap, "
+                         f".db3, a ROS 2 bag folder, with --state-topic and --input-topic), got "
+                         f"{kind or 'no suffix'!r}")
     return kind
+
+
+def check_columns(columns: Dict[str, str], system: System, kind: str = ".csv") -> Dict[str, str]:
+    """``--columns``: role -> column of a recorded-data file, every role a state or input name
+    of ``system`` (or, in a CSV file, ``time`` and ``episode``), no column named twice; a
+    ``ValueError`` naming the problem otherwise."""
+    roles = [*system.state_names, *system.input_names] + (["time", "episode"] if kind == ".csv" else [])
+    for role, column in columns.items():
+        if role not in roles:
+            raise ValueError(f"--columns: unknown role {role!r}{did_you_mean(role, roles)}; the roles "
+                             f"of {system.name} {kind} data are {', '.join(roles)}")
+        if not isinstance(column, str) or not column:
+            raise ValueError(f"--columns {role}: needs a column name")
+    used = list(columns.values())
+    for column in used:
+        if used.count(column) > 1:
+            raise ValueError(f"--columns: column {column!r} is given to two roles")
+    return dict(columns)
 
 
 #: CSV columns read as the time of each row [s]: consecutive rows of an episode are one dt apart
@@ -183,8 +207,10 @@ def _columns(system: System) -> List[str]:
     return ["episode", *system.state_names, *system.input_names]
 
 
-def _read_csv(path: Path, system: System):
-    expected = _columns(system)
+def _read_csv(path: Path, system: System, columns: Dict[str, str]):
+    roles = _columns(system)
+    expected = [columns.get(name, name) for name in roles]   # the file's names of the roles
+    declared = lambda name: f" (--columns {roles[expected.index(name)]}={name})" if name in columns.values() else ""
     with open(path, newline="", encoding="utf-8-sig") as f:  # a byte-order mark is not a column
         reader = csv.reader(f)
         header = [h.strip() for h in next(reader, [])]
@@ -192,13 +218,19 @@ def _read_csv(path: Path, system: System):
             raise DataFileError("empty file: needs a header line " + ",".join(expected))
         for name in expected:
             if name not in header:
-                raise DataFileError(f"line 1: missing column {name!r}; the columns of "
+                raise DataFileError(f"line 1: missing column {name!r}{declared(name)}; the columns of "
                                     f"{system.name} data are {', '.join(expected)}")
         for name in header:
             if header.count(name) > 1:
                 raise DataFileError(f"line 1: column {name!r} appears twice")
         extra = [name for name in header if name not in expected]
-        time_col = next((header.index(n) for n in extra if n in TIME_COLUMNS), None)
+        if "time" in columns:
+            if columns["time"] not in header:
+                raise DataFileError(f"line 1: missing column {columns['time']!r} (--columns "
+                                    f"time={columns['time']})")
+            time_col: Optional[int] = header.index(columns["time"])
+        else:
+            time_col = next((header.index(n) for n in extra if n in TIME_COLUMNS), None)
         ignored = [n for n in extra if time_col is None or n != header[time_col]]
         if ignored:
             warnings.warn(f"{path}: ignoring the column{'s' * (len(ignored) > 1)} "
@@ -259,17 +291,25 @@ def _read_csv(path: Path, system: System):
             lambda i: f"line {lines[i]}", timing)
 
 
-def _read_npz(path: Path, system: System):
+def _read_npz(path: Path, system: System, columns: Dict[str, str]):
     arrays = load_npz(path, _NPZ_MEMBERS, max_bytes=MAX_NPZ_BYTES, max_array_bytes=MAX_NPZ_ARRAY_BYTES,
                       max_total_bytes=MAX_NPZ_ARRAY_BYTES)
     for key in ("episode", "states", "inputs", "state_names", "input_names"):
         if key not in arrays:
             raise DataFileError(f"missing array {key!r}")
+    order = {}
     for key, names in (("state_names", system.state_names), ("input_names", system.input_names)):
-        got = arrays[key].tolist() if arrays[key].dtype.kind == "U" else None
-        if got != list(names):
-            raise DataFileError(f"{key} are {got}, {system.name} has {list(names)}")
+        got = arrays[key].tolist() if arrays[key].dtype.kind == "U" and arrays[key].ndim == 1 else None
+        wanted = [columns.get(n, n) for n in names]   # the file's names of the system's
+        if got is None or sorted(got) != sorted(wanted) or len(set(got)) != len(got):
+            raise DataFileError(f"{key} are {got}, {system.name} has {wanted}"
+                                + (" (after --columns)" if columns else ""))
+        order[key] = [got.index(n) for n in wanted]
     episode, X, U = arrays["episode"], arrays["states"], arrays["inputs"]
+    if X.ndim == 2 and X.shape[1] == system.n_x:
+        X = X[:, order["state_names"]]
+    if U.ndim == 2 and U.shape[1] == system.n_u:
+        U = U[:, order["input_names"]]
     if episode.ndim != 1 or episode.dtype.kind not in "iu":
         raise DataFileError(f"'episode' must be a 1-d integer array, got {episode.dtype} {episode.shape}")
     if episode.size and np.abs(episode.astype(float)).max() > MAX_EPISODE_ID:

@@ -24,11 +24,13 @@ from ..safety.conformal import PAC_DELTA, ConformalCalibrator, HorizonCalibrator
 from ..control import run_scenario, MPCSettings, task_settings
 from ..models import Trajectories, collect_random, LIFT_NAMES, fit_model
 from ..world import ObstacleSet, Slots, merge_slots, System
-from ..core import check_number, check_vector, format_number, one_line, parallel_map, Plant, show
+from ..core import (check_number, check_numbers, check_vector, format_number, one_line, parallel_map, Plant,
+                    show)
 from ..planning import ReferenceGenerator
 from ..world.scenario import DEFAULT_BOX, Disturbance, Scenario, random_scenario
 
 __all__ = ["CALIBRATION_STEPS", "MARGIN_TOLERANCE", "Calibration", "DeployedCalibration",
+           "calibration_conditions", "scenario_conditions", "check_conditions", "condition_differences",
            "calibrate", "calibrate_deployed", "calibrate_from_data", "calibration_episode",
            "calibration_task", "calibrators", "horizon_errors", "training_scenarios",
            "default_model", "default_training", "margin_for", "common_slots", "episode_groups"]
@@ -121,7 +123,8 @@ class Calibration:
     ``one_step`` (``one_step.set_params(guarantee="pac")`` selects the calibration-conditional
     margins, ``default_model(guarantee=...)`` does it); ``obtained`` says how it was obtained (JSON; ``method`` is
     ``closed_loop`` with the ``task`` it was run for, or ``recorded_data`` with the file's name
-    and hash).
+    and hash); ``conditions`` what it was made under (``calibration_conditions``), which
+    ``condition_differences`` compares with a deployment's.
     """
 
     one_step: ConformalCalibrator
@@ -129,6 +132,7 @@ class Calibration:
     runs: dict = field(default_factory=dict)
     deployed: dict = field(default_factory=dict)
     obtained: dict = field(default_factory=dict)
+    conditions: dict = field(default_factory=dict)
 
     def at(self, confidence: float) -> Optional[DeployedCalibration]:
         """The calibration at the deployed margin for ``confidence`` and the guarantee of
@@ -149,7 +153,7 @@ class Calibration:
                 "horizon": None if self.horizon is None else self.horizon.to_dict(),
                 "runs": dict(self.runs),
                 "deployed": [d.to_dict() for d in self.deployed.values()],
-                "obtained": self.obtained}
+                "obtained": self.obtained, "conditions": self.conditions}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Calibration":
@@ -172,10 +176,12 @@ class Calibration:
         return cls(one_step, None if h is None else _calibrator(HorizonCalibrator, h, f"{where}.horizon"),
                    runs=dict(d.get("runs", {})),
                    deployed={_deployed_key(e.confidence, e.calibrator): e for e in deployed},
-                   obtained=d.get("obtained", {}))
+                   obtained=d.get("obtained", {}),
+                   conditions=check_conditions(d.get("conditions", {}), f"{where}.conditions"))
 
 
-_CALIBRATION_KEYS = ("class", "params", "scores", "groups", "horizon", "runs", "deployed", "obtained")
+_CALIBRATION_KEYS = ("class", "params", "scores", "groups", "horizon", "runs", "deployed", "obtained",
+                     "conditions")
 _DEPLOYED_KEYS = ("confidence", "delta", "calibrator", "iterations", "converged", "fallback_steps")
 _DEPLOYED_REQUIRED = _DEPLOYED_KEYS[:-1]  # fallback_steps: absent in records made before it
 MAX_DEPLOYED = 1000      # deployed calibrations (confidence, guarantee) in one record
@@ -212,6 +218,103 @@ def _calibrator(cls, d: object, where: str):
     if np.any(np.asarray(calibrator.scores_, dtype=float) < 0):
         raise ValueError(f"{where}.scores: must be >= 0 (distances)")
     return calibrator
+
+
+# -- what a calibration was made under ------------------------------------------------------------
+_CONDITION_KEYS = ("system", "noise", "source", "data", "controller", "confidences")
+MAX_CONFIDENCES = 1000   # confidence levels one calibration record lists
+#: noise levels closer than this (relative) are the same condition (rounding of a stored file)
+NOISE_RTOL = 1e-6
+
+
+def calibration_conditions(system: System, noise: Optional[Disturbance], source: str,
+                           controller: Optional[str] = None, data: Optional[dict] = None,
+                           confidences: Sequence[float] = ()) -> dict:
+    """What a calibration was made under (JSON): the robot (``name`` and ``params``, dt among
+    them), the noise (the disturbance's standard deviations, or None when unknown: recorded
+    data), the ``source`` (``closed_loop`` or ``recorded_data``, with ``data``: the file's name
+    and SHA-256), the deployment controller (None: unknown) and the confidence levels it was
+    deployed at (``calibrate_deployed`` adds them)."""
+    return {"system": {"name": system.name, "params": system.params()},
+            "noise": None if noise is None else noise.to_dict(), "source": source,
+            "data": None if data is None else {k: data[k] for k in ("file", "sha256") if k in data},
+            "controller": controller, "confidences": [float(c) for c in confidences]}
+
+
+def scenario_conditions(scenario: Scenario, controller: str = "rg") -> dict:
+    """The conditions of a closed-loop calibration or deployment on ``scenario``."""
+    return calibration_conditions(scenario.system, disturbance(scenario), "closed_loop", controller)
+
+
+def check_conditions(d: object, where: str = "conditions") -> dict:
+    """A stored ``calibration_conditions`` record (``{}``: a record made before them), every
+    field checked: known keys, a system name and parameters of plain finite numbers, noise
+    vectors of finite numbers >= 0, the source, confidences in [0, 1); a ``ValueError`` naming
+    the field otherwise."""
+    if d == {}:
+        return {}
+    _keys(where, d, _CONDITION_KEYS)
+    assert isinstance(d, dict)
+    system = _keys(f"{where}.system", d["system"], ("name", "params"))
+    if not isinstance(system["name"], str) or not isinstance(system["params"], dict):
+        raise ValueError(f"{where}.system: needs a name (text) and params (an object)")
+    check_numbers(system["params"], f"{where}.system.params", finite=True)
+    noise = d["noise"]
+    if noise is not None:
+        _keys(f"{where}.noise", noise, ("process_std", "input_std"))
+        for key in ("process_std", "input_std"):
+            values = noise[key]
+            if not isinstance(values, list) or len(values) > 1000:
+                raise ValueError(f"{where}.noise.{key}: must be a list of at most 1000 numbers")
+            for i, v in enumerate(values):
+                check_number(f"{where}.noise.{key}[{i}]", v, at_least=0)
+    if d["source"] not in ("closed_loop", "recorded_data"):
+        raise ValueError(f"{where}.source: must be closed_loop or recorded_data, got {show(d['source'])}")
+    if d["data"] is not None:
+        data = _keys(f"{where}.data", d["data"], ("file", "sha256"), required=())
+        if not all(isinstance(v, str) and len(v) <= 4096 for v in data.values()):
+            raise ValueError(f"{where}.data: the file's name and hash must be text")
+    if d["controller"] is not None and not isinstance(d["controller"], str):
+        raise ValueError(f"{where}.controller: must be a name or null, got {show(d['controller'])}")
+    confidences = d["confidences"]
+    if not isinstance(confidences, list) or len(confidences) > MAX_CONFIDENCES:
+        raise ValueError(f"{where}.confidences: must be a list of at most {MAX_CONFIDENCES} numbers")
+    for i, c in enumerate(confidences):
+        check_number(f"{where}.confidences[{i}]", c, at_least=0, less_than=1)
+    return dict(d)
+
+
+def condition_differences(recorded: dict, now: dict) -> List[str]:
+    """How the conditions of a deployment (``now``) differ from those a calibration recorded:
+    one phrase per difference (the robot, its parameters, the noise, the controller); empty when
+    they agree or nothing was recorded. Noise levels agree within ``NOISE_RTOL`` (relative);
+    unknown noise (recorded data) is no difference (the run's health monitor, ``ShiftGuard``,
+    checks the errors themselves)."""
+    if not recorded:
+        return []
+    out = []
+    was, is_ = recorded["system"], now["system"]
+    if was["name"] != is_["name"]:
+        out.append(f"robot {was['name']} -> {is_['name']}")
+    else:
+        changed = sorted(k for k in set(was["params"]) | set(is_["params"])
+                         if was["params"].get(k) != is_["params"].get(k))
+        out.extend(f"{k} {show(was['params'].get(k))} -> {show(is_['params'].get(k))}" for k in changed)
+    if recorded["noise"] is not None and now["noise"] is not None:
+        for key in ("process_std", "input_std"):
+            a, b = np.asarray(recorded["noise"][key], float), np.asarray(now["noise"][key], float)
+            if a.shape != b.shape or not np.allclose(a, b, rtol=NOISE_RTOL, atol=0):
+                ratio = (f" ({float(b.max() / a.max()):.3g}x)" if a.shape == b.shape and a.max() > 0
+                         else "")
+                out.append(f"noise {key} {_vector_text(a)} -> {_vector_text(b)}{ratio}")
+    if recorded["controller"] is not None and now["controller"] not in (None, recorded["controller"]):
+        out.append(f"controller {recorded['controller']} -> {now['controller']}")
+    return out
+
+
+def _vector_text(values: np.ndarray) -> str:
+    """``[0.01, 0.01]``: a vector in a message."""
+    return "[" + ", ".join(format_number(float(v)) for v in values) + "]"
 
 
 def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
@@ -352,7 +455,8 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
             "fallback_steps": int(fallbacks), "episodes": records,
             "diverged": [d.to_dict() for d in diverged]}
     task = calibration_task(like, n_scenarios, seed, controller, delta, max_steps, horizon)
-    return Calibration(one, hor, runs=runs, obtained={"method": "closed_loop", "task": task})
+    return Calibration(one, hor, runs=runs, obtained={"method": "closed_loop", "task": task},
+                       conditions=scenario_conditions(like, controller))
 
 
 #: metres: a calibration pass whose margin exceeds the margin its runs used by no more than this
@@ -419,6 +523,8 @@ def calibrate_deployed(model, like: Scenario, calibration: Calibration, confiden
                     "confidence %g; deploying the largest margin seen, %.4g", max_iter, confidence, d)
     entry = DeployedCalibration(float(confidence), d, cal, iterations, converged, fallbacks)
     calibration.deployed[_deployed_key(confidence, calibration.one_step)] = entry
+    if calibration.conditions and float(confidence) not in calibration.conditions["confidences"]:
+        calibration.conditions["confidences"].append(float(confidence))
     return entry
 
 
@@ -431,8 +537,10 @@ def calibrate_from_data(model, data: Trajectories, system: System, horizon: int 
     if data.n_samples == 0:
         raise ValueError("no transitions to calibrate on")
     predictions = [model.predict(x[:-1], u) for x, u in zip(data.states, data.inputs)]
-    return _fit_calibration(model, data, predictions, list(system.position_indices), horizon,
-                            {"method": "recorded_data", **(obtained or {})})
+    calibration = _fit_calibration(model, data, predictions, list(system.position_indices), horizon,
+                                   {"method": "recorded_data", **(obtained or {})})
+    calibration.conditions = calibration_conditions(system, None, "recorded_data", data=obtained)
+    return calibration
 
 
 def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wise: bool = False):
