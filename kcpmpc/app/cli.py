@@ -319,8 +319,8 @@ def _shift_guard(scenario, args, calibration, delta, online):
     if args.confidence == 0 or not np.isfinite(quantile):
         return online
     health = CalibrationHealth(quantile, 1.0 - args.confidence)
-    return ShiftGuard(delta, health, args.on_shift, scores=part.scores_,
-                      gamma=0.005 if args.aci is None else args.aci, online=online)
+    return ShiftGuard(delta, health, args.on_shift, gamma=0.005 if args.aci is None else args.aci,
+                      online=online)
 
 
 def _health_record(online) -> dict:

@@ -15,17 +15,21 @@ overlapping windows are strongly dependent).
 ``ShiftGuard`` is the closed loop's online margin (``kcpmpc.loop.OnlineMargin``) around the
 deployed margin: it feeds every one-step position error to the health monitor and, once a shift
 is reported, acts as told: ``warn`` logs it and keeps the margin, ``stop`` makes the margin
-infinite (the controller brakes to a stop, status ``stop_infinite_margin``), ``adapt`` switches
-on adaptive conformal inference (``AdaptiveConformal``, Gibbs & Candes 2021) over the window's
-most recent scores (the calibration scores, then the run's own, the shifted ones among them) and
-deploys max(deployed margin, L Q_t + eps): never less than the calibrated margin.
+infinite (the controller brakes to a stop, status ``stop_infinite_margin``; against moving
+obstacles braking is not always safe), ``adapt`` switches on adaptive conformal inference
+(``AdaptiveConformal``, Gibbs & Candes 2021) over the run's own scores (the window's, the
+shifted ones) and deploys max(deployed margin, L Q_t + eps): never less than the calibrated
+margin. Where ACI's quantile is infinite (fewer than (1 - alpha) / alpha scores since the shift,
+or alpha_t <= 0) the largest score of the window stands for it (the conformal quantile of n
+scores at level n / (n + 1)): the margin grows with the shifted errors at once and stays finite,
+so the robot keeps avoiding moving obstacles instead of braking in their way.
 """
 from __future__ import annotations
 
 import logging
 import math
 from collections import deque
-from typing import Any, Deque, Optional, Sequence, Union
+from typing import Any, Deque, Optional, Union
 
 import numpy as np
 from scipy.stats import binom
@@ -102,19 +106,17 @@ class CalibrationHealth:
 
 class ShiftGuard:
     """The deployed margin ``delta`` (a number, or one per horizon step) watched by ``health``;
-    on a reported shift ``action`` (``SHIFT_ACTIONS``, module docstring) applies. ``scores`` are
-    the calibration scores that start the adaptive margin of ``adapt`` (step size ``gamma``);
-    ``online`` an ``AdaptiveConformal`` that sets the margin from the first step (``--aci``),
-    whatever the health."""
+    on a reported shift ``action`` (``SHIFT_ACTIONS``, module docstring) applies; ``gamma`` is the
+    step size of ``adapt``'s adaptive margin; ``online`` an ``AdaptiveConformal`` that sets the
+    margin from the first step (``--aci``), whatever the health."""
 
     def __init__(self, delta: Union[float, np.ndarray], health: CalibrationHealth, action: str = "warn",
-                 scores: Optional[Sequence[float]] = None, gamma: float = 0.005,
+                 gamma: float = 0.005,
                  online: Optional[AdaptiveConformal] = None, eps: float = EPS):
         if action not in SHIFT_ACTIONS:
             raise ValueError(f"on_shift: must be one of {', '.join(SHIFT_ACTIONS)}, got {action!r}")
         self.delta = delta
         self.health, self.action = health, action
-        self.scores = np.zeros(0) if scores is None else np.asarray(scores, dtype=float)
         self.gamma = check_number("gamma", gamma, greater_than=0)
         self.online, self.eps = online, eps
         self.adapted = online is not None
@@ -123,7 +125,11 @@ class ShiftGuard:
         """The margin of the next step (module docstring)."""
         if self.online is not None and not (self.health.shift_detected and self.action == "stop"):
             m = self.online.margin(eps=self.eps)
-            return m if not self.health.shift_detected or self.action != "adapt" else np.maximum(self.delta, m)
+            if not self.health.shift_detected or self.action != "adapt":
+                return m
+            if not math.isfinite(m):   # the largest recent score: the quantile at level n / (n + 1)
+                m = max(self.health.recent) + self.eps
+            return np.maximum(self.delta, m)
         if self.health.shift_detected and self.action == "stop":
             return math.inf
         return self.delta
@@ -146,7 +152,7 @@ class ShiftGuard:
             if self.action == "adapt" and self.online is None:
                 self.online = AdaptiveConformal(alpha=self.health.alpha, gamma=self.gamma,
                                                 window=self.health.window).fit(
-                    np.r_[self.scores, np.asarray(self.health.recent, dtype=float)])
+                    np.asarray(self.health.recent, dtype=float))
                 self.adapted = True
         return miss
 
