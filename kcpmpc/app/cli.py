@@ -268,11 +268,17 @@ def _build_parser() -> _Parser:
 def _calibration_args(r, *data_commands) -> None:
     """``run``'s --reuse-calibration and --on-shift; the recorded-data options of ``train``,
     ``evaluate`` and ``calibrate`` (--columns, the bag topics)."""
+    from ..pipeline.calibration import CALIBRATION_TOLERANCE
     from ..safety import SHIFT_ACTIONS
 
     r.add_argument("--reuse-calibration", action="store_true",
                    help="keep --model's stored calibration even when it was made under other "
                    "conditions (noise, robot parameters, controller): warned about, not recalibrated")
+    r.add_argument("--calibration-tolerance", type=float, default=CALIBRATION_TOLERANCE, metavar="M",
+                   help="stop the closed-loop calibration once the quantile at --confidence lies in a "
+                   "95%% interval no wider than M metres (binomial order statistics over the "
+                   f"episodes run so far; default {CALIBRATION_TOLERANCE}; 0: run every "
+                   "--calibration-runs episode)")
     r.add_argument("--on-shift", default="warn", choices=SHIFT_ACTIONS,
                    help="when the run's one-step errors miss the calibrated quantile clearly more "
                    "often than alpha (a binomial test over a window; the result's "
@@ -306,6 +312,14 @@ def _load_data(args, system):
         columns[role.strip()] = column.strip()
     return read_recorded(args.data, system, columns=columns, state_topic=args.state_topic,
                          input_topic=args.input_topic)
+
+
+def _tolerance(args) -> Optional[float]:
+    """--calibration-tolerance (``run`` only; 0: no early stop), checked."""
+    tolerance = getattr(args, "calibration_tolerance", None)
+    if tolerance is not None and not (np.isfinite(tolerance) and tolerance >= 0):
+        raise UsageError(f"--calibration-tolerance: must be a number of metres >= 0, got {tolerance}")
+    return tolerance or None
 
 
 def _shift_guard(scenario, args, calibration, delta, online):
@@ -524,7 +538,7 @@ def _model_for(scenario, args, confidence=None):
     if not args.model:
         return default_model(scenario, lift=args.lift, seed=args.seed, cache=not args.no_cache,
                              n_calibration=args.calibration_runs, confidence=confidence,
-                             jobs=getattr(args, "jobs", -1), **guarantee)
+                             jobs=getattr(args, "jobs", -1), tolerance=_tolerance(args), **guarantee)
     model, extra = _model_file(scenario, args)
     task = json.loads(json.dumps(calibration_task(scenario, n_scenarios=args.calibration_runs)))
     calibration, changed = None, False
@@ -555,7 +569,8 @@ def _model_for(scenario, args, confidence=None):
         print("calibrating the model in closed loop on random training scenarios ...", file=sys.stderr)
         calibration, changed = calibrate(model, scenario, n_scenarios=args.calibration_runs,
                                          controller=getattr(args, "controller", "rg"),
-                                         jobs=getattr(args, "jobs", None)), True
+                                         jobs=getattr(args, "jobs", None), confidence=confidence,
+                                         tolerance=_tolerance(args)), True
     _set_guarantee(calibration, guarantee)
     if confidence and calibration.at(confidence) is None and calibration.runs:
         print(f"calibrating at the deployed margin for confidence {confidence} ...", file=sys.stderr)

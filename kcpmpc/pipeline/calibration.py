@@ -20,7 +20,7 @@ from sklearn.base import clone
 from .. import __version__
 from .cache import cached_model, code_fingerprint, model_key, system_fingerprint
 from .screening import screen_episodes
-from ..safety.conformal import PAC_DELTA, ConformalCalibrator, HorizonCalibrator
+from ..safety.conformal import PAC_DELTA, ConformalCalibrator, HorizonCalibrator, quantile_interval
 from ..control import run_scenario, MPCSettings, task_settings
 from ..models import Trajectories, collect_random, LIFT_NAMES, fit_model
 from ..world import ObstacleSet, Slots, merge_slots, System
@@ -29,7 +29,8 @@ from ..core import (check_number, check_numbers, check_vector, format_number, on
 from ..planning import ReferenceGenerator
 from ..world.scenario import DEFAULT_BOX, Disturbance, Scenario, random_scenario
 
-__all__ = ["CALIBRATION_STEPS", "MARGIN_TOLERANCE", "Calibration", "DeployedCalibration",
+__all__ = ["CALIBRATION_STEPS", "CALIBRATION_TOLERANCE", "EARLY_STOP_BATCH", "EARLY_STOP_MIN_EPISODES",
+           "MARGIN_TOLERANCE", "Calibration", "DeployedCalibration",
            "calibration_conditions", "scenario_conditions", "check_conditions", "condition_differences",
            "calibrate", "calibrate_deployed", "calibrate_from_data", "calibration_episode",
            "calibration_task", "calibrators", "horizon_errors", "training_scenarios",
@@ -415,7 +416,8 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
               delta: float = 0.05, max_steps: int = CALIBRATION_STEPS, horizon: Optional[int] = 10,
               progress: bool = True,
               plant_factory: Optional[Callable[[Scenario], Plant]] = None,
-              jobs: Optional[int] = None) -> Calibration:
+              jobs: Optional[int] = None, confidence: Optional[float] = None,
+              tolerance: Optional[float] = None) -> Calibration:
     """Algorithm 1, lines 3 to 5: run the learned model under the deployment controller on random
     training scenarios (never the evaluation ones) with the task's system, dt, disturbance, radius
     and workspace; collect (x_true, x_pred) one-step pairs and the i-step-ahead errors (none with
@@ -433,7 +435,17 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
     enclosing ``joblib.parallel_config``); episode i has seed ``seed + i``, so the result does not
     depend on ``jobs``. By default (``jobs=None``) every core for the simulated plant, and one
     episode after another in this process with a ``plant_factory`` (a real robot or a stateful
-    simulator is one plant, built where the caller is)."""
+    simulator is one plant, built where the caller is).
+
+    **Early stopping** (``confidence`` and ``tolerance`` [m] given): the episodes run in batches
+    of ``EARLY_STOP_BATCH``; after each batch, once at least ``EARLY_STOP_MIN_EPISODES`` have
+    run, the one-step quantile at ``confidence`` is *determined* when its distribution-free 95%
+    interval (``kcpmpc.safety.conformal.quantile_interval``: binomial order statistics on the
+    effective sample size n / tau) is no wider than ``tolerance``, and the calibration stops
+    there. ``runs["n_scenarios"]`` is then the episodes run (the deployed calibration's passes
+    run the same ones) and ``runs["early_stop"]`` records the rule's state. The number of
+    episodes depends on the scores, as the deployed margin's fixed point does: a choice of the
+    calibration from its own data, which moves the quantile within the stated interval."""
     if jobs is None:
         jobs = 1 if plant_factory is not None else -1
     pos = list(like.system.position_indices)
@@ -442,22 +454,44 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
     settings = MPCSettings(min_slots=common_slots(scenarios))
     tasks = [(model, s, controller, delta, seed + i, max_steps, horizon, plant_factory, settings)
              for i, s in enumerate(scenarios)]
-    episodes = parallel_map(_factory_episode, tasks, jobs, desc="calibration runs", progress=progress)
-    x_true, preds, multi, diverged = screen_episodes(
-        [e[0] for e in episodes], [e[1] for e in episodes], [e[2] for e in episodes] if horizon else None)
-    one, hor = calibrators(x_true, preds, multi, pos, horizon)
+    early = confidence is not None and tolerance is not None and 0 < confidence < 1 and tolerance > 0
+    batches = ([tasks[i:i + EARLY_STOP_BATCH] for i in range(0, len(tasks), EARLY_STOP_BATCH)]
+               if early else [tasks])
+    episodes: list = []
+    stop: dict = {}
+    for batch in batches:
+        episodes += parallel_map(_factory_episode, batch, jobs, desc="calibration runs", progress=progress)
+        x_true, preds, multi, diverged = screen_episodes(
+            [e[0] for e in episodes], [e[1] for e in episodes], [e[2] for e in episodes] if horizon else None)
+        one, hor = calibrators(x_true, preds, multi, pos, horizon)
+        if early and len(episodes) >= EARLY_STOP_MIN_EPISODES:
+            assert confidence is not None and tolerance is not None
+            lo, hi = quantile_interval(one.scores_, confidence, tau=one.autocorrelation_time_)
+            stop = {"confidence": float(confidence), "tolerance": float(tolerance), "interval": [lo, hi],
+                    "episodes": len(episodes), "requested": int(n_scenarios)}
+            if hi - lo <= tolerance:
+                log.info("calibration determined after %d of %d episodes: the quantile at %g lies in "
+                         "[%.4g, %.4g] m", len(episodes), n_scenarios, confidence, lo, hi)
+                break
     records = [e[3] for e in episodes]
     fallbacks = sum(r["fallback_steps"] for r in records)
     log.info("calibration runs: %d fallback steps in %d steps of %d episodes, %d diverged", fallbacks,
              sum(r["steps"] for r in records), len(records), len(diverged))
-    runs = {"n_scenarios": int(n_scenarios), "seed": int(seed), "controller": controller,
+    runs = {"n_scenarios": len(episodes), "seed": int(seed), "controller": controller,
             "delta": float(delta), "max_steps": int(max_steps), "slots": {k: list(v) for k, v in settings.min_slots.items()},
             "fallback_steps": int(fallbacks), "episodes": records,
             "diverged": [d.to_dict() for d in diverged]}
+    if stop:
+        runs["early_stop"] = {**stop, "interval": [v if np.isfinite(v) else None for v in stop["interval"]]}
     task = calibration_task(like, n_scenarios, seed, controller, delta, max_steps, horizon)
     return Calibration(one, hor, runs=runs, obtained={"method": "closed_loop", "task": task},
                        conditions=scenario_conditions(like, controller))
 
+
+EARLY_STOP_BATCH = 6          # calibration episodes between two checks of the stopping rule
+EARLY_STOP_MIN_EPISODES = 6   # episodes before the first check
+#: metres: the default width of the quantile's 95% interval at which a calibration stops early
+CALIBRATION_TOLERANCE = 0.005
 
 #: metres: a calibration pass whose margin exceeds the margin its runs used by no more than this
 #: has converged (a micrometre moves the closed loop by rounding, not by a rank of the quantile)
@@ -505,9 +539,11 @@ def calibrate_deployed(model, like: Scenario, calibration: Calibration, confiden
     for _ in range(max_iter):
         if not np.isfinite(d):
             raise ValueError(_too_few_scores(cal, confidence))
+        stop = runs.get("early_stop") or {}
         passed = calibrate(model, like, runs["n_scenarios"], runs["seed"], runs["controller"], d,
                            runs["max_steps"], horizon=None, progress=progress,
-                           plant_factory=plant_factory)
+                           plant_factory=plant_factory, confidence=confidence if stop else None,
+                           tolerance=stop.get("tolerance"))
         fresh = passed.one_step
         fallbacks.append(int(passed.runs["fallback_steps"]))
         cal = clone(calibration.one_step).fit_scores(fresh.scores_, fresh.groups_)
@@ -599,7 +635,8 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
                   n_episodes: int = 100, steps: int = 50, n_calibration: int = 30,
                   cache: bool = True, progress: bool = True, options: dict | None = None,
                   confidence: Optional[float] = None, jobs: Optional[int] = -1,
-                  guarantee: str = "marginal", pac_delta: float = PAC_DELTA):
+                  guarantee: str = "marginal", pac_delta: float = PAC_DELTA,
+                  tolerance: Optional[float] = CALIBRATION_TOLERANCE):
     """Train and calibrate the default model for a scenario's system, dt and disturbance.
 
     Cached on disk under a key of everything the numbers depend on: the calibration's task
@@ -618,7 +655,10 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
     confidence)`` gives the deployed margin. ``guarantee`` and ``pac_delta`` are set on the
     one-step calibrator (``ConformalCalibrator``: "marginal" or the calibration-conditional
     "pac"), so the margins are those of that guarantee. ``jobs``: workers of the calibration runs
-    (``calibrate``; not part of the key, the result does not depend on it).
+    (``calibrate``; not part of the key, the result does not depend on it). With ``confidence``
+    and ``tolerance`` [m] the calibration stops early once the quantile at that confidence is
+    determined to the tolerance (``calibrate``; both in the key); ``tolerance`` None runs all
+    ``n_calibration`` episodes.
     """
     system_code = system_fingerprint(like.system)
     if cache and system_code is None:
@@ -626,12 +666,13 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
                     like.system.name)
         cache = False
     key = model_key(calibration_task(like, n_calibration, seed + 1000), lift, dim, seed,
-                    n_episodes, steps, system_code=system_code, options=options or {})
+                    n_episodes, steps, system_code=system_code, options=options or {},
+                    early_stop=None if confidence is None or tolerance is None else [confidence, tolerance])
 
     def build():
         model, extra = default_training(like, lift, dim, seed, n_episodes, steps, progress, options)
         calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress,
-                               jobs=jobs)
+                               jobs=jobs, confidence=confidence, tolerance=tolerance)
         return model, calibrator, extra
 
     def deploy(model, calibration) -> bool:

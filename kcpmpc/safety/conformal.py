@@ -75,6 +75,7 @@ from ..core import check_choice, check_number, is_number
 __all__ = [
     "EPS",
     "split_quantile",
+    "quantile_interval",
     "pac_rank",
     "integrated_autocorrelation_time",
     "weighted_quantile",
@@ -335,6 +336,28 @@ def split_quantile(scores: Any, alpha: float) -> float:
     """
     s = _check_scores(scores)
     return _split_quantile_level(s, 1 - _exact_level(alpha, "alpha"))
+
+
+def quantile_interval(scores: Any, confidence: float, coverage: float = 0.95,
+                      tau: float = 1.0) -> tuple:
+    """A distribution-free interval [s_(l), s_(u)] of order statistics that holds the population
+    quantile at ``confidence`` with probability >= ``coverage`` (the binomial order-statistic
+    interval: the count of scores below that quantile is Binomial(n, confidence); l and u are its
+    (1 - coverage) / 2 and (1 + coverage) / 2 quantiles, on the effective sample size
+    m = floor(n / tau) for scores correlated within episodes and mapped back to ranks of n as
+    the "pac" rank is). (+inf, +inf)-ended when n is too small for the upper rank."""
+    from scipy.stats import binom   # here: scipy.stats costs a third of a second to import
+
+    s = np.sort(_check_scores(scores))
+    n = s.size
+    confidence = check_number("confidence", confidence, greater_than=0, less_than=1)
+    coverage = check_number("coverage", coverage, greater_than=0, less_than=1)
+    m = max(1, math.floor(n / max(1.0, float(tau))))
+    lo_m = binom.ppf((1 - coverage) / 2, m, confidence)
+    hi_m = binom.ppf((1 + coverage) / 2, m, confidence) + 1
+    lo = max(1, math.floor(lo_m * n / m))
+    hi = math.ceil(hi_m * n / m)
+    return float(s[lo - 1]), (float(s[hi - 1]) if hi <= n else math.inf)
 
 
 def weighted_quantile(scores: Any, alpha: float, weights: Any) -> float:

@@ -32,8 +32,6 @@ from collections import deque
 from typing import Any, Deque, Optional, Union
 
 import numpy as np
-from scipy.stats import binom
-
 from ..core import check_number
 from .conformal import EPS, AdaptiveConformal
 
@@ -74,6 +72,8 @@ class CalibrationHealth:
 
     def p_value_of(self, misses: int, n: int) -> float:
         """P(Binomial(n, alpha) >= misses): the one-sided binomial test's p-value."""
+        from scipy.stats import binom   # here: scipy.stats costs a third of a second to import
+
         return 1.0 if misses <= 0 else float(binom.sf(misses - 1, n, self.alpha))
 
     def update(self, score: float) -> bool:
