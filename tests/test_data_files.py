@@ -134,3 +134,46 @@ def test_an_npz_needing_pickle_or_not_a_zip_is_refused(tmp_path):
         Trajectories.load(tmp_path / "missing.csv", SYSTEM)
     with pytest.raises(ValueError, match="recorded data are .csv or .npz files"):
         Trajectories.load(tmp_path / "d.json", SYSTEM)
+
+
+# -- --columns: which column holds which state, input, time, episode -----------------------------
+def test_columns_name_the_files_own_columns(tmp_path, data):
+    """A log with its own names and a time column called 'stamp' reads as the system's data;
+    the time column splits at a gap."""
+    path = tmp_path / "log.csv"
+    names = {"x": "pos_x", "y": "pos_y", "theta": "yaw", "v": "cmd_v", "omega": "cmd_w"}
+    rows = ["run,pos_x,pos_y,yaw,cmd_v,cmd_w,stamp,x"]
+    for e, (x, u) in enumerate(zip(data.states, data.inputs)):
+        for k, state in enumerate(x):
+            cmd = ["", ""] if k == len(u) else [repr(float(v)) for v in u[k]]
+            rows.append(",".join([str(e), *map(repr, map(float, state)), *cmd, repr(0.1 * k), "9"]))
+    path.write_text("\n".join(rows) + "\n")
+    with pytest.warns(UserWarning, match="ignoring the column 'x'"):
+        d = Trajectories.load(path, SYSTEM, columns={**names, "time": "stamp", "episode": "run"})
+    assert same(d, data)
+
+
+def test_columns_rename_and_reorder_npz_names(tmp_path, data):
+    path = tmp_path / "d.npz"
+    data.save(path, SYSTEM)
+    with np.load(path) as saved:
+        episode, X, U = saved["episode"], saved["states"], saved["inputs"]
+    np.savez(path, episode=episode, states=X[:, [2, 0, 1]], inputs=U[:, ::-1],
+             state_names=np.array(["yaw", "px", "py"]), input_names=np.array(["omega", "v"]))
+    d = Trajectories.load(path, SYSTEM, columns={"x": "px", "y": "py", "theta": "yaw"})
+    assert same(d, data)
+    with pytest.raises(DataFileError, match="state_names"):
+        Trajectories.load(path, SYSTEM)
+
+
+@pytest.mark.parametrize("columns, message", [
+    ({"speed": "v"}, "unknown role 'speed'"),
+    ({"x": "a", "y": "a"}, "column 'a' is given to two roles"),
+    ({"x": "pos_x"}, "missing column 'pos_x' (--columns x=pos_x)"),
+])
+def test_bad_columns_are_one_line(tmp_path, data, columns, message):
+    path = tmp_path / "d.csv"
+    data.save(path, SYSTEM)
+    with pytest.raises(ValueError) as err:
+        Trajectories.load(path, SYSTEM, columns=columns)
+    assert message in str(err.value) and "\n" not in str(err.value)
