@@ -28,13 +28,13 @@ def test_interval_covers_the_population_quantile():
 def test_early_stopped_calibration_against_the_full_run():
     like = load_scenario(example_path("noisy_crossing"))
     model, _ = default_training(like, n_episodes=20, steps=30, progress=False)
-    n, tolerance, confidence = 2 * EARLY_STOP_BATCH, 0.02, 0.9
+    n, tolerance, confidence = 3 * EARLY_STOP_BATCH, 0.01, 0.9
     kw = dict(n_scenarios=n, max_steps=80, horizon=None, progress=False, jobs=1)
     early = calibrate(model, like, confidence=confidence, tolerance=tolerance, **kw)
     full = calibrate(model, like, **kw)
-    assert early.runs["n_scenarios"] == EARLY_STOP_BATCH and full.runs["n_scenarios"] == n
-    lo, hi = early.runs["early_stop"]["interval"]
-    assert hi - lo <= tolerance
+    record = early.runs["early_stop"]
+    assert early.runs["n_scenarios"] == record["episodes"] < full.runs["n_scenarios"] == n
+    assert abs(record["quantiles"][-1] - record["quantiles"][-2]) <= tolerance
     m_early, m_full = margin_for(early.one_step, confidence), margin_for(full.one_step, confidence)
     assert abs(m_early - m_full) <= tolerance
-    assert lo <= full.one_step.quantile(confidence) <= hi
+    assert np.array_equal(early.one_step.scores_, full.one_step.scores_[:early.one_step.n_samples_])

@@ -275,10 +275,9 @@ def _calibration_args(r, *data_commands) -> None:
                    help="keep --model's stored calibration even when it was made under other "
                    "conditions (noise, robot parameters, controller): warned about, not recalibrated")
     r.add_argument("--calibration-tolerance", type=float, default=CALIBRATION_TOLERANCE, metavar="M",
-                   help="stop the closed-loop calibration once the quantile at --confidence lies in a "
-                   "95%% interval no wider than M metres (binomial order statistics over the "
-                   f"episodes run so far; default {CALIBRATION_TOLERANCE}; 0: run every "
-                   "--calibration-runs episode)")
+                   help="stop the closed-loop calibration (from 12 episodes on) once a batch of 6 "
+                   "episodes moved the quantile at --confidence by at most M metres (default "
+                   f"{CALIBRATION_TOLERANCE}; 0: run every --calibration-runs episode)")
     r.add_argument("--on-shift", default="warn", choices=SHIFT_ACTIONS,
                    help="when the run's one-step errors miss the calibrated quantile clearly more "
                    "often than alpha (a binomial test over a window; the result's "

@@ -438,14 +438,18 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
     simulator is one plant, built where the caller is).
 
     **Early stopping** (``confidence`` and ``tolerance`` [m] given): the episodes run in batches
-    of ``EARLY_STOP_BATCH``; after each batch, once at least ``EARLY_STOP_MIN_EPISODES`` have
-    run, the one-step quantile at ``confidence`` is *determined* when its distribution-free 95%
-    interval (``kcpmpc.safety.conformal.quantile_interval``: binomial order statistics on the
-    effective sample size n / tau) is no wider than ``tolerance``, and the calibration stops
-    there. ``runs["n_scenarios"]`` is then the episodes run (the deployed calibration's passes
-    run the same ones) and ``runs["early_stop"]`` records the rule's state. The number of
-    episodes depends on the scores, as the deployed margin's fixed point does: a choice of the
-    calibration from its own data, which moves the quantile within the stated interval."""
+    of ``EARLY_STOP_BATCH``; after each batch the conformal quantile Q_b at ``confidence`` of
+    all scores so far is computed, and the calibration stops at the first batch b, from
+    ``EARLY_STOP_MIN_EPISODES`` episodes on, with |Q_b - Q_(b-1)| <= ``tolerance``: the last
+    batch of episodes moved the quantile by no more than the tolerance. This is a stability
+    rule, not a confidence statement: a distribution-free 95% interval of the population
+    quantile (``kcpmpc.safety.conformal.quantile_interval``, binomial order statistics on the
+    effective sample size n / tau) is recorded beside it, and at confidence 0.98 it stays
+    unbounded until about 183 effective scores. ``runs["n_scenarios"]`` is the episodes run (the
+    deployed calibration's passes run the same ones) and ``runs["early_stop"]`` records the
+    rule's state (the quantiles per batch, the interval). The number of episodes depends on the
+    scores, as the deployed margin's fixed point does: a choice of the calibration from its own
+    data."""
     if jobs is None:
         jobs = 1 if plant_factory is not None else -1
     pos = list(like.system.position_indices)
@@ -459,19 +463,22 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
                if early else [tasks])
     episodes: list = []
     stop: dict = {}
+    quantiles: List[float] = []
     for batch in batches:
         episodes += parallel_map(_factory_episode, batch, jobs, desc="calibration runs", progress=progress)
         x_true, preds, multi, diverged = screen_episodes(
             [e[0] for e in episodes], [e[1] for e in episodes], [e[2] for e in episodes] if horizon else None)
         one, hor = calibrators(x_true, preds, multi, pos, horizon)
-        if early and len(episodes) >= EARLY_STOP_MIN_EPISODES:
+        if early:
             assert confidence is not None and tolerance is not None
+            quantiles.append(float(one.quantile(confidence)))
             lo, hi = quantile_interval(one.scores_, confidence, tau=one.autocorrelation_time_)
             stop = {"confidence": float(confidence), "tolerance": float(tolerance), "interval": [lo, hi],
-                    "episodes": len(episodes), "requested": int(n_scenarios)}
-            if hi - lo <= tolerance:
-                log.info("calibration determined after %d of %d episodes: the quantile at %g lies in "
-                         "[%.4g, %.4g] m", len(episodes), n_scenarios, confidence, lo, hi)
+                    "quantiles": list(quantiles), "episodes": len(episodes), "requested": int(n_scenarios)}
+            if (len(episodes) >= EARLY_STOP_MIN_EPISODES and len(quantiles) > 1
+                    and abs(quantiles[-1] - quantiles[-2]) <= tolerance):   # inf - inf is nan: not stable
+                log.info("calibration stable after %d of %d episodes: the quantile at %g moved from %.4g "
+                         "to %.4g m", len(episodes), n_scenarios, confidence, quantiles[-2], quantiles[-1])
                 break
     records = [e[3] for e in episodes]
     fallbacks = sum(r["fallback_steps"] for r in records)
@@ -482,15 +489,16 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
             "fallback_steps": int(fallbacks), "episodes": records,
             "diverged": [d.to_dict() for d in diverged]}
     if stop:
-        runs["early_stop"] = {**stop, "interval": [v if np.isfinite(v) else None for v in stop["interval"]]}
+        finite = lambda values: [v if np.isfinite(v) else None for v in values]
+        runs["early_stop"] = {**stop, "interval": finite(stop["interval"]), "quantiles": finite(stop["quantiles"])}
     task = calibration_task(like, n_scenarios, seed, controller, delta, max_steps, horizon)
     return Calibration(one, hor, runs=runs, obtained={"method": "closed_loop", "task": task},
                        conditions=scenario_conditions(like, controller))
 
 
 EARLY_STOP_BATCH = 6          # calibration episodes between two checks of the stopping rule
-EARLY_STOP_MIN_EPISODES = 6   # episodes before the first check
-#: metres: the default width of the quantile's 95% interval at which a calibration stops early
+EARLY_STOP_MIN_EPISODES = 12  # episodes before the calibration may stop
+#: metres: the default move of the quantile over a batch at which a calibration stops early
 CALIBRATION_TOLERANCE = 0.005
 
 #: metres: a calibration pass whose margin exceeds the margin its runs used by no more than this
