@@ -268,17 +268,15 @@ def _build_parser() -> _Parser:
 def _calibration_args(r, *data_commands) -> None:
     """``run``'s --reuse-calibration and --on-shift; the recorded-data options of ``train``,
     ``evaluate`` and ``calibrate`` (--columns, the bag topics)."""
-    from ..pipeline.calibration import CALIBRATION_TOLERANCE
-    from ..safety import SHIFT_ACTIONS
-
     r.add_argument("--reuse-calibration", action="store_true",
                    help="keep --model's stored calibration even when it was made under other "
                    "conditions (noise, robot parameters, controller): warned about, not recalibrated")
-    r.add_argument("--calibration-tolerance", type=float, default=CALIBRATION_TOLERANCE, metavar="M",
+    r.add_argument("--calibration-tolerance", type=float, default=None, metavar="M",
                    help="stop the closed-loop calibration (from 12 episodes on) once a batch of 6 "
                    "episodes moved the quantile at --confidence by at most M metres (default "
-                   f"{CALIBRATION_TOLERANCE}; 0: run every --calibration-runs episode)")
-    r.add_argument("--on-shift", default="warn", choices=SHIFT_ACTIONS,
+                   "kcpmpc.pipeline.CALIBRATION_TOLERANCE, 0.005; 0: run every --calibration-runs "
+                   "episode)")
+    r.add_argument("--on-shift", default="warn", choices=("warn", "adapt", "stop"),  # safety.SHIFT_ACTIONS
                    help="when the run's one-step errors miss the calibrated quantile clearly more "
                    "often than alpha (a binomial test over a window; the result's "
                    "calibration_health): warn (default), adapt (switch on the adaptive margin, "
@@ -315,8 +313,12 @@ def _load_data(args, system):
 
 def _tolerance(args) -> Optional[float]:
     """--calibration-tolerance (``run`` only; 0: no early stop), checked."""
-    tolerance = getattr(args, "calibration_tolerance", None)
-    if tolerance is not None and not (np.isfinite(tolerance) and tolerance >= 0):
+    from ..pipeline import CALIBRATION_TOLERANCE
+
+    if not hasattr(args, "calibration_tolerance"):   # sweep: every calibration run
+        return None
+    tolerance = CALIBRATION_TOLERANCE if args.calibration_tolerance is None else args.calibration_tolerance
+    if not (np.isfinite(tolerance) and tolerance >= 0):
         raise UsageError(f"--calibration-tolerance: must be a number of metres >= 0, got {tolerance}")
     return tolerance or None
 
@@ -573,7 +575,7 @@ def _model_for(scenario, args, confidence=None):
     _set_guarantee(calibration, guarantee)
     if confidence and calibration.at(confidence) is None and calibration.runs:
         print(f"calibrating at the deployed margin for confidence {confidence} ...", file=sys.stderr)
-        calibrate_deployed(model, scenario, calibration, confidence)
+        calibrate_deployed(model, scenario, calibration, confidence, jobs=getattr(args, "jobs", None))
         changed = True
     if changed:
         try:

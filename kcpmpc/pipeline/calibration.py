@@ -508,8 +508,8 @@ MARGIN_TOLERANCE = 1e-6
 
 def calibrate_deployed(model, like: Scenario, calibration: Calibration, confidence: float,
                        max_iter: int = 5, progress: bool = True,
-                       plant_factory: Optional[Callable[[Scenario], Plant]] = None
-                       ) -> DeployedCalibration:
+                       plant_factory: Optional[Callable[[Scenario], Plant]] = None,
+                       jobs: Optional[int] = None) -> DeployedCalibration:
     """Calibrate at the margin that will be deployed: a monotone fixed point (stored in
     ``calibration.deployed`` and returned).
 
@@ -530,7 +530,8 @@ def calibrate_deployed(model, like: Scenario, calibration: Calibration, confiden
     deployed (``converged`` False, logged). A confidence whose margin is infinite (too few scores)
     raises ``ValueError`` as ``margin_for`` does. Every pass's calibrator takes the parameters of
     ``calibration.one_step``, its guarantee with them (a "pac" one gives the fixed point of the
-    calibration-conditional margin, stored beside the marginal one).
+    calibration-conditional margin, stored beside the marginal one). ``jobs``: the passes'
+    workers (``calibrate``).
     """
     runs = calibration.runs
     if not 0.0 <= confidence < 1.0:
@@ -551,7 +552,7 @@ def calibrate_deployed(model, like: Scenario, calibration: Calibration, confiden
         passed = calibrate(model, like, runs["n_scenarios"], runs["seed"], runs["controller"], d,
                            runs["max_steps"], horizon=None, progress=progress,
                            plant_factory=plant_factory, confidence=confidence if stop else None,
-                           tolerance=stop.get("tolerance"))
+                           tolerance=stop.get("tolerance"), jobs=jobs)
         fresh = passed.one_step
         fallbacks.append(int(passed.runs["fallback_steps"]))
         cal = clone(calibration.one_step).fit_scores(fresh.scores_, fresh.groups_)
@@ -689,7 +690,7 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
                 part.set_params(guarantee=guarantee, pac_delta=pac_delta)
         if confidence is None or calibration.at(confidence) is not None:
             return False
-        calibrate_deployed(model, like, calibration, confidence, progress=progress)
+        calibrate_deployed(model, like, calibration, confidence, progress=progress, jobs=jobs)
         return True
 
     return cached_model(f"{like.system.name}-{lift}", key, build, Calibration.from_dict, cache,
