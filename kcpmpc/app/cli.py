@@ -328,10 +328,12 @@ def _shift_guard(scenario, args, calibration, delta, online):
     calibration at --confidence, --on-shift's action, --aci's adaptive margin if given)."""
     from ..safety import CalibrationHealth, ShiftGuard
 
+    if args.confidence == 0:   # no margin to watch
+        return online
     entry = calibration.at(args.confidence)
     part = entry.calibrator if entry is not None else calibration.one_step
     quantile = float(part.quantile(args.confidence))
-    if args.confidence == 0 or not np.isfinite(quantile):
+    if not np.isfinite(quantile):
         return online
     health = CalibrationHealth(quantile, 1.0 - args.confidence)
     return ShiftGuard(delta, health, args.on_shift, gamma=0.005 if args.aci is None else args.aci,

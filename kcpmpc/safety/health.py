@@ -123,16 +123,17 @@ class ShiftGuard:
 
     def margin(self) -> Any:
         """The margin of the next step (module docstring)."""
-        if self.online is not None and not (self.health.shift_detected and self.action == "stop"):
-            m = self.online.margin(eps=self.eps)
-            if not self.health.shift_detected or self.action != "adapt":
-                return m
-            if not math.isfinite(m):   # the largest recent score: the quantile at level n / (n + 1)
-                m = max(self.health.recent) + self.eps
-            return np.maximum(self.delta, m)
-        if self.health.shift_detected and self.action == "stop":
+        shifted = self.health.shift_detected
+        if shifted and self.action == "stop":
             return math.inf
-        return self.delta
+        if self.online is None:
+            return self.delta
+        m = self.online.margin(eps=self.eps)
+        if not (shifted and self.action == "adapt"):
+            return m   # --aci's own margin
+        if not math.isfinite(m):   # the largest recent score: the quantile at level n / (n + 1)
+            m = max(self.health.recent) + self.eps
+        return np.maximum(self.delta, m)
 
     def update(self, score: float) -> bool:
         """One online score: to the health monitor (and the adaptive margin once it runs); the
