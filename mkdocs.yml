@@ -87,6 +87,8 @@ nav:
       - PyBullet: results/physics.md
       - Hostile files and fuzzing: results/files.md
       - Processes: results/jobs.md
+      - Calibration under a shift: results/shift.md
+      - Cold start: results/coldstart.md
   - Notebooks:
       - notebooks.md
       - notebooks/01_learning_the_lift.ipynb

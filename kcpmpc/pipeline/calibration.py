@@ -20,15 +20,18 @@ from sklearn.base import clone
 from .. import __version__
 from .cache import cached_model, code_fingerprint, model_key, system_fingerprint
 from .screening import screen_episodes
-from ..safety.conformal import PAC_DELTA, ConformalCalibrator, HorizonCalibrator
+from ..safety.conformal import PAC_DELTA, ConformalCalibrator, HorizonCalibrator, quantile_interval
 from ..control import run_scenario, MPCSettings, task_settings
 from ..models import Trajectories, collect_random, LIFT_NAMES, fit_model
 from ..world import ObstacleSet, Slots, merge_slots, System
-from ..core import check_number, check_vector, format_number, one_line, parallel_map, Plant, show
+from ..core import (check_number, check_numbers, check_vector, format_number, one_line, parallel_map, Plant,
+                    show)
 from ..planning import ReferenceGenerator
 from ..world.scenario import DEFAULT_BOX, Disturbance, Scenario, random_scenario
 
-__all__ = ["CALIBRATION_STEPS", "MARGIN_TOLERANCE", "Calibration", "DeployedCalibration",
+__all__ = ["CALIBRATION_STEPS", "CALIBRATION_TOLERANCE", "EARLY_STOP_BATCH", "EARLY_STOP_MIN_EPISODES",
+           "MARGIN_TOLERANCE", "Calibration", "DeployedCalibration",
+           "calibration_conditions", "scenario_conditions", "check_conditions", "condition_differences",
            "calibrate", "calibrate_deployed", "calibrate_from_data", "calibration_episode",
            "calibration_task", "calibrators", "horizon_errors", "training_scenarios",
            "default_model", "default_training", "margin_for", "common_slots", "episode_groups"]
@@ -121,7 +124,8 @@ class Calibration:
     ``one_step`` (``one_step.set_params(guarantee="pac")`` selects the calibration-conditional
     margins, ``default_model(guarantee=...)`` does it); ``obtained`` says how it was obtained (JSON; ``method`` is
     ``closed_loop`` with the ``task`` it was run for, or ``recorded_data`` with the file's name
-    and hash).
+    and hash); ``conditions`` what it was made under (``calibration_conditions``), which
+    ``condition_differences`` compares with a deployment's.
     """
 
     one_step: ConformalCalibrator
@@ -129,6 +133,7 @@ class Calibration:
     runs: dict = field(default_factory=dict)
     deployed: dict = field(default_factory=dict)
     obtained: dict = field(default_factory=dict)
+    conditions: dict = field(default_factory=dict)
 
     def at(self, confidence: float) -> Optional[DeployedCalibration]:
         """The calibration at the deployed margin for ``confidence`` and the guarantee of
@@ -149,7 +154,7 @@ class Calibration:
                 "horizon": None if self.horizon is None else self.horizon.to_dict(),
                 "runs": dict(self.runs),
                 "deployed": [d.to_dict() for d in self.deployed.values()],
-                "obtained": self.obtained}
+                "obtained": self.obtained, "conditions": self.conditions}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Calibration":
@@ -172,10 +177,12 @@ class Calibration:
         return cls(one_step, None if h is None else _calibrator(HorizonCalibrator, h, f"{where}.horizon"),
                    runs=dict(d.get("runs", {})),
                    deployed={_deployed_key(e.confidence, e.calibrator): e for e in deployed},
-                   obtained=d.get("obtained", {}))
+                   obtained=d.get("obtained", {}),
+                   conditions=check_conditions(d.get("conditions", {}), f"{where}.conditions"))
 
 
-_CALIBRATION_KEYS = ("class", "params", "scores", "groups", "horizon", "runs", "deployed", "obtained")
+_CALIBRATION_KEYS = ("class", "params", "scores", "groups", "horizon", "runs", "deployed", "obtained",
+                     "conditions")
 _DEPLOYED_KEYS = ("confidence", "delta", "calibrator", "iterations", "converged", "fallback_steps")
 _DEPLOYED_REQUIRED = _DEPLOYED_KEYS[:-1]  # fallback_steps: absent in records made before it
 MAX_DEPLOYED = 1000      # deployed calibrations (confidence, guarantee) in one record
@@ -212,6 +219,103 @@ def _calibrator(cls, d: object, where: str):
     if np.any(np.asarray(calibrator.scores_, dtype=float) < 0):
         raise ValueError(f"{where}.scores: must be >= 0 (distances)")
     return calibrator
+
+
+# -- what a calibration was made under ------------------------------------------------------------
+_CONDITION_KEYS = ("system", "noise", "source", "data", "controller", "confidences")
+MAX_CONFIDENCES = 1000   # confidence levels one calibration record lists
+#: noise levels closer than this (relative) are the same condition (rounding of a stored file)
+NOISE_RTOL = 1e-6
+
+
+def calibration_conditions(system: System, noise: Optional[Disturbance], source: str,
+                           controller: Optional[str] = None, data: Optional[dict] = None,
+                           confidences: Sequence[float] = ()) -> dict:
+    """What a calibration was made under (JSON): the robot (``name`` and ``params``, dt among
+    them), the noise (the disturbance's standard deviations, or None when unknown: recorded
+    data), the ``source`` (``closed_loop`` or ``recorded_data``, with ``data``: the file's name
+    and SHA-256), the deployment controller (None: unknown) and the confidence levels it was
+    deployed at (``calibrate_deployed`` adds them)."""
+    return {"system": {"name": system.name, "params": system.params()},
+            "noise": None if noise is None else noise.to_dict(), "source": source,
+            "data": None if data is None else {k: data[k] for k in ("file", "sha256") if k in data},
+            "controller": controller, "confidences": [float(c) for c in confidences]}
+
+
+def scenario_conditions(scenario: Scenario, controller: str = "rg") -> dict:
+    """The conditions of a closed-loop calibration or deployment on ``scenario``."""
+    return calibration_conditions(scenario.system, disturbance(scenario), "closed_loop", controller)
+
+
+def check_conditions(d: object, where: str = "conditions") -> dict:
+    """A stored ``calibration_conditions`` record (``{}``: a record made before them), every
+    field checked: known keys, a system name and parameters of plain finite numbers, noise
+    vectors of finite numbers >= 0, the source, confidences in [0, 1); a ``ValueError`` naming
+    the field otherwise."""
+    if d == {}:
+        return {}
+    _keys(where, d, _CONDITION_KEYS)
+    assert isinstance(d, dict)
+    system = _keys(f"{where}.system", d["system"], ("name", "params"))
+    if not isinstance(system["name"], str) or not isinstance(system["params"], dict):
+        raise ValueError(f"{where}.system: needs a name (text) and params (an object)")
+    check_numbers(system["params"], f"{where}.system.params", finite=True)
+    noise = d["noise"]
+    if noise is not None:
+        _keys(f"{where}.noise", noise, ("process_std", "input_std"))
+        for key in ("process_std", "input_std"):
+            values = noise[key]
+            if not isinstance(values, list) or len(values) > 1000:
+                raise ValueError(f"{where}.noise.{key}: must be a list of at most 1000 numbers")
+            for i, v in enumerate(values):
+                check_number(f"{where}.noise.{key}[{i}]", v, at_least=0)
+    if d["source"] not in ("closed_loop", "recorded_data"):
+        raise ValueError(f"{where}.source: must be closed_loop or recorded_data, got {show(d['source'])}")
+    if d["data"] is not None:
+        data = _keys(f"{where}.data", d["data"], ("file", "sha256"), required=())
+        if not all(isinstance(v, str) and len(v) <= 4096 for v in data.values()):
+            raise ValueError(f"{where}.data: the file's name and hash must be text")
+    if d["controller"] is not None and not isinstance(d["controller"], str):
+        raise ValueError(f"{where}.controller: must be a name or null, got {show(d['controller'])}")
+    confidences = d["confidences"]
+    if not isinstance(confidences, list) or len(confidences) > MAX_CONFIDENCES:
+        raise ValueError(f"{where}.confidences: must be a list of at most {MAX_CONFIDENCES} numbers")
+    for i, c in enumerate(confidences):
+        check_number(f"{where}.confidences[{i}]", c, at_least=0, less_than=1)
+    return dict(d)
+
+
+def condition_differences(recorded: dict, now: dict) -> List[str]:
+    """How the conditions of a deployment (``now``) differ from those a calibration recorded:
+    one phrase per difference (the robot, its parameters, the noise, the controller); empty when
+    they agree or nothing was recorded. Noise levels agree within ``NOISE_RTOL`` (relative);
+    unknown noise (recorded data) is no difference (the run's health monitor, ``ShiftGuard``,
+    checks the errors themselves)."""
+    if not recorded:
+        return []
+    out = []
+    was, is_ = recorded["system"], now["system"]
+    if was["name"] != is_["name"]:
+        out.append(f"robot {was['name']} -> {is_['name']}")
+    else:
+        changed = sorted(k for k in set(was["params"]) | set(is_["params"])
+                         if was["params"].get(k) != is_["params"].get(k))
+        out.extend(f"{k} {show(was['params'].get(k))} -> {show(is_['params'].get(k))}" for k in changed)
+    if recorded["noise"] is not None and now["noise"] is not None:
+        for key in ("process_std", "input_std"):
+            a, b = np.asarray(recorded["noise"][key], float), np.asarray(now["noise"][key], float)
+            if a.shape != b.shape or not np.allclose(a, b, rtol=NOISE_RTOL, atol=0):
+                ratio = (f" ({float(b.max() / a.max()):.3g}x)" if a.shape == b.shape and a.max() > 0
+                         else "")
+                out.append(f"noise {key} {_vector_text(a)} -> {_vector_text(b)}{ratio}")
+    if recorded["controller"] is not None and now["controller"] not in (None, recorded["controller"]):
+        out.append(f"controller {recorded['controller']} -> {now['controller']}")
+    return out
+
+
+def _vector_text(values: np.ndarray) -> str:
+    """``[0.01, 0.01]``: a vector in a message."""
+    return "[" + ", ".join(format_number(float(v)) for v in values) + "]"
 
 
 def horizon_errors(model, states: np.ndarray, inputs: np.ndarray, horizon: int,
@@ -312,7 +416,8 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
               delta: float = 0.05, max_steps: int = CALIBRATION_STEPS, horizon: Optional[int] = 10,
               progress: bool = True,
               plant_factory: Optional[Callable[[Scenario], Plant]] = None,
-              jobs: Optional[int] = None) -> Calibration:
+              jobs: Optional[int] = None, confidence: Optional[float] = None,
+              tolerance: Optional[float] = None) -> Calibration:
     """Algorithm 1, lines 3 to 5: run the learned model under the deployment controller on random
     training scenarios (never the evaluation ones) with the task's system, dt, disturbance, radius
     and workspace; collect (x_true, x_pred) one-step pairs and the i-step-ahead errors (none with
@@ -330,7 +435,21 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
     enclosing ``joblib.parallel_config``); episode i has seed ``seed + i``, so the result does not
     depend on ``jobs``. By default (``jobs=None``) every core for the simulated plant, and one
     episode after another in this process with a ``plant_factory`` (a real robot or a stateful
-    simulator is one plant, built where the caller is)."""
+    simulator is one plant, built where the caller is).
+
+    **Early stopping** (``confidence`` and ``tolerance`` [m] given): the episodes run in batches
+    of ``EARLY_STOP_BATCH``; after each batch the conformal quantile Q_b at ``confidence`` of
+    all scores so far is computed, and the calibration stops at the first batch b, from
+    ``EARLY_STOP_MIN_EPISODES`` episodes on, with |Q_b - Q_(b-1)| <= ``tolerance``: the last
+    batch of episodes moved the quantile by no more than the tolerance. This is a stability
+    rule, not a confidence statement: a distribution-free 95% interval of the population
+    quantile (``kcpmpc.safety.conformal.quantile_interval``, binomial order statistics on the
+    effective sample size n / tau) is recorded beside it, and at confidence 0.98 it stays
+    unbounded until about 183 effective scores. ``runs["n_scenarios"]`` is the episodes run (the
+    deployed calibration's passes run the same ones) and ``runs["early_stop"]`` records the
+    rule's state (the quantiles per batch, the interval). The number of episodes depends on the
+    scores, as the deployed margin's fixed point does: a choice of the calibration from its own
+    data."""
     if jobs is None:
         jobs = 1 if plant_factory is not None else -1
     pos = list(like.system.position_indices)
@@ -339,21 +458,48 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
     settings = MPCSettings(min_slots=common_slots(scenarios))
     tasks = [(model, s, controller, delta, seed + i, max_steps, horizon, plant_factory, settings)
              for i, s in enumerate(scenarios)]
-    episodes = parallel_map(_factory_episode, tasks, jobs, desc="calibration runs", progress=progress)
-    x_true, preds, multi, diverged = screen_episodes(
-        [e[0] for e in episodes], [e[1] for e in episodes], [e[2] for e in episodes] if horizon else None)
-    one, hor = calibrators(x_true, preds, multi, pos, horizon)
+    early = confidence is not None and tolerance is not None and 0 < confidence < 1 and tolerance > 0
+    batches = ([tasks[i:i + EARLY_STOP_BATCH] for i in range(0, len(tasks), EARLY_STOP_BATCH)]
+               if early else [tasks])
+    episodes: list = []
+    stop: dict = {}
+    quantiles: List[float] = []
+    for batch in batches:
+        episodes += parallel_map(_factory_episode, batch, jobs, desc="calibration runs", progress=progress)
+        x_true, preds, multi, diverged = screen_episodes(
+            [e[0] for e in episodes], [e[1] for e in episodes], [e[2] for e in episodes] if horizon else None)
+        one, hor = calibrators(x_true, preds, multi, pos, horizon)
+        if early:
+            assert confidence is not None and tolerance is not None
+            quantiles.append(float(one.quantile(confidence)))
+            lo, hi = quantile_interval(one.scores_, confidence, tau=one.autocorrelation_time_)
+            stop = {"confidence": float(confidence), "tolerance": float(tolerance), "interval": [lo, hi],
+                    "quantiles": list(quantiles), "episodes": len(episodes), "requested": int(n_scenarios)}
+            if (len(episodes) >= EARLY_STOP_MIN_EPISODES and len(quantiles) > 1
+                    and abs(quantiles[-1] - quantiles[-2]) <= tolerance):   # inf - inf is nan: not stable
+                log.info("calibration stable after %d of %d episodes: the quantile at %g moved from %.4g "
+                         "to %.4g m", len(episodes), n_scenarios, confidence, quantiles[-2], quantiles[-1])
+                break
     records = [e[3] for e in episodes]
     fallbacks = sum(r["fallback_steps"] for r in records)
     log.info("calibration runs: %d fallback steps in %d steps of %d episodes, %d diverged", fallbacks,
              sum(r["steps"] for r in records), len(records), len(diverged))
-    runs = {"n_scenarios": int(n_scenarios), "seed": int(seed), "controller": controller,
+    runs = {"n_scenarios": len(episodes), "seed": int(seed), "controller": controller,
             "delta": float(delta), "max_steps": int(max_steps), "slots": {k: list(v) for k, v in settings.min_slots.items()},
             "fallback_steps": int(fallbacks), "episodes": records,
             "diverged": [d.to_dict() for d in diverged]}
+    if stop:
+        finite = lambda values: [v if np.isfinite(v) else None for v in values]
+        runs["early_stop"] = {**stop, "interval": finite(stop["interval"]), "quantiles": finite(stop["quantiles"])}
     task = calibration_task(like, n_scenarios, seed, controller, delta, max_steps, horizon)
-    return Calibration(one, hor, runs=runs, obtained={"method": "closed_loop", "task": task})
+    return Calibration(one, hor, runs=runs, obtained={"method": "closed_loop", "task": task},
+                       conditions=scenario_conditions(like, controller))
 
+
+EARLY_STOP_BATCH = 6          # calibration episodes between two checks of the stopping rule
+EARLY_STOP_MIN_EPISODES = 12  # episodes before the calibration may stop
+#: metres: the default move of the quantile over a batch at which a calibration stops early
+CALIBRATION_TOLERANCE = 0.005
 
 #: metres: a calibration pass whose margin exceeds the margin its runs used by no more than this
 #: has converged (a micrometre moves the closed loop by rounding, not by a rank of the quantile)
@@ -362,8 +508,8 @@ MARGIN_TOLERANCE = 1e-6
 
 def calibrate_deployed(model, like: Scenario, calibration: Calibration, confidence: float,
                        max_iter: int = 5, progress: bool = True,
-                       plant_factory: Optional[Callable[[Scenario], Plant]] = None
-                       ) -> DeployedCalibration:
+                       plant_factory: Optional[Callable[[Scenario], Plant]] = None,
+                       jobs: Optional[int] = None) -> DeployedCalibration:
     """Calibrate at the margin that will be deployed: a monotone fixed point (stored in
     ``calibration.deployed`` and returned).
 
@@ -384,7 +530,8 @@ def calibrate_deployed(model, like: Scenario, calibration: Calibration, confiden
     deployed (``converged`` False, logged). A confidence whose margin is infinite (too few scores)
     raises ``ValueError`` as ``margin_for`` does. Every pass's calibrator takes the parameters of
     ``calibration.one_step``, its guarantee with them (a "pac" one gives the fixed point of the
-    calibration-conditional margin, stored beside the marginal one).
+    calibration-conditional margin, stored beside the marginal one). ``jobs``: the passes'
+    workers (``calibrate``).
     """
     runs = calibration.runs
     if not 0.0 <= confidence < 1.0:
@@ -401,9 +548,11 @@ def calibrate_deployed(model, like: Scenario, calibration: Calibration, confiden
     for _ in range(max_iter):
         if not np.isfinite(d):
             raise ValueError(_too_few_scores(cal, confidence))
+        stop = runs.get("early_stop") or {}
         passed = calibrate(model, like, runs["n_scenarios"], runs["seed"], runs["controller"], d,
                            runs["max_steps"], horizon=None, progress=progress,
-                           plant_factory=plant_factory)
+                           plant_factory=plant_factory, confidence=confidence if stop else None,
+                           tolerance=stop.get("tolerance"), jobs=jobs)
         fresh = passed.one_step
         fallbacks.append(int(passed.runs["fallback_steps"]))
         cal = clone(calibration.one_step).fit_scores(fresh.scores_, fresh.groups_)
@@ -419,6 +568,8 @@ def calibrate_deployed(model, like: Scenario, calibration: Calibration, confiden
                     "confidence %g; deploying the largest margin seen, %.4g", max_iter, confidence, d)
     entry = DeployedCalibration(float(confidence), d, cal, iterations, converged, fallbacks)
     calibration.deployed[_deployed_key(confidence, calibration.one_step)] = entry
+    if calibration.conditions and float(confidence) not in calibration.conditions["confidences"]:
+        calibration.conditions["confidences"].append(float(confidence))
     return entry
 
 
@@ -431,8 +582,10 @@ def calibrate_from_data(model, data: Trajectories, system: System, horizon: int 
     if data.n_samples == 0:
         raise ValueError("no transitions to calibrate on")
     predictions = [model.predict(x[:-1], u) for x, u in zip(data.states, data.inputs)]
-    return _fit_calibration(model, data, predictions, list(system.position_indices), horizon,
-                            {"method": "recorded_data", **(obtained or {})})
+    calibration = _fit_calibration(model, data, predictions, list(system.position_indices), horizon,
+                                   {"method": "recorded_data", **(obtained or {})})
+    calibration.conditions = calibration_conditions(system, None, "recorded_data", data=obtained)
+    return calibration
 
 
 def margin_for(calibrator, confidence: float, lipschitz: float = 1.0, horizon_wise: bool = False):
@@ -491,7 +644,8 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
                   n_episodes: int = 100, steps: int = 50, n_calibration: int = 30,
                   cache: bool = True, progress: bool = True, options: dict | None = None,
                   confidence: Optional[float] = None, jobs: Optional[int] = -1,
-                  guarantee: str = "marginal", pac_delta: float = PAC_DELTA):
+                  guarantee: str = "marginal", pac_delta: float = PAC_DELTA,
+                  tolerance: Optional[float] = CALIBRATION_TOLERANCE):
     """Train and calibrate the default model for a scenario's system, dt and disturbance.
 
     Cached on disk under a key of everything the numbers depend on: the calibration's task
@@ -510,7 +664,10 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
     confidence)`` gives the deployed margin. ``guarantee`` and ``pac_delta`` are set on the
     one-step calibrator (``ConformalCalibrator``: "marginal" or the calibration-conditional
     "pac"), so the margins are those of that guarantee. ``jobs``: workers of the calibration runs
-    (``calibrate``; not part of the key, the result does not depend on it).
+    (``calibrate``; not part of the key, the result does not depend on it). With ``confidence``
+    and ``tolerance`` [m] the calibration stops early once the quantile at that confidence is
+    determined to the tolerance (``calibrate``; both in the key); ``tolerance`` None runs all
+    ``n_calibration`` episodes.
     """
     system_code = system_fingerprint(like.system)
     if cache and system_code is None:
@@ -518,12 +675,13 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
                     like.system.name)
         cache = False
     key = model_key(calibration_task(like, n_calibration, seed + 1000), lift, dim, seed,
-                    n_episodes, steps, system_code=system_code, options=options or {})
+                    n_episodes, steps, system_code=system_code, options=options or {},
+                    early_stop=None if confidence is None or tolerance is None else [confidence, tolerance])
 
     def build():
         model, extra = default_training(like, lift, dim, seed, n_episodes, steps, progress, options)
         calibrator = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000, progress=progress,
-                               jobs=jobs)
+                               jobs=jobs, confidence=confidence, tolerance=tolerance)
         return model, calibrator, extra
 
     def deploy(model, calibration) -> bool:
@@ -532,7 +690,7 @@ def default_model(like: Scenario, lift: str = "bilinear", dim: int = 11, seed: i
                 part.set_params(guarantee=guarantee, pac_delta=pac_delta)
         if confidence is None or calibration.at(confidence) is not None:
             return False
-        calibrate_deployed(model, like, calibration, confidence, progress=progress)
+        calibrate_deployed(model, like, calibration, confidence, progress=progress, jobs=jobs)
         return True
 
     return cached_model(f"{like.system.name}-{lift}", key, build, Calibration.from_dict, cache,
