@@ -401,14 +401,15 @@ INPUT_ARGS = ("model", "data", "tracks", "obstacle_model")
 
 
 def _check_inputs(args) -> None:
-    """Every input file the command names is a regular file, checked before the heavy imports
+    """Every input file the command names is a regular file (``--data`` may also be a ROS 2 bag's
+    folder, which its reader checks), checked before the heavy imports
     (``kcpmpc.core.check_file``; each reader then checks its own size limit and contents). A
     scenario that is not a file may be a shipped example's name (``_load_scenario``)."""
     from ..core import check_file
 
     for name in INPUT_ARGS:
         path = getattr(args, name, None)
-        if path is not None:
+        if path is not None and not (name == "data" and os.path.isdir(path)):  # a ROS 2 bag is a folder
             check_file(path, sys.maxsize)
     scenario = getattr(args, "scenario", None)
     if scenario is not None and os.path.lexists(scenario):
