@@ -20,6 +20,15 @@ Two parts, one JSON (``benchmarks/results/prediction.json``):
   negative, the robot's disc outside the box, IR-SIM's own flag), the minimum clearance to the
   walkers and to the box, time to goal, and the regions' observed coverage per horizon step and
   over whole horizons against 1 - alpha. Per-run records go to ``prediction.runs.json``.
+* ``lidar`` (``--lidar``, ``--lidar-only``: that part alone, merged into the JSON): the same test
+  worlds with a 360-beam lidar2d on the robot (``LIDAR``) and the controller given only what
+  ``kcpmpc.perception`` perceives (``run_world(obstacles="lidar")``; IR-SIM judges on the truth):
+  ``rg`` without regions, and with ``--lidar-predictor``'s regions at ``--lidar-confidence``
+  calibrated two ways: on perceived tracks against the truth (``record_perceived_runs``,
+  ``ObstacleRegions.fit_perceived``: what ``kcpmpc calibrate-obstacles --obstacles lidar``
+  does) and, for comparison, on true tracks. Coverage there is judged against the truth
+  (``perceived_scores`` of the run's own perceived tracks against the issued radii), and the
+  forecaster's time per step on the perceived tracks is reported.
 * the figure (``--figure``, default ``benchmarks/results/prediction.png``): one crowd step with
   the regions drawn (``kcpmpc.app.plotting.plot_regions``), the first test world under
   ``--figure-config`` (``--figure-only``: that alone).
@@ -28,10 +37,12 @@ Two parts, one JSON (``benchmarks/results/prediction.json``):
                                     [--confidences 0.9 0.95] [--predictors cv ctrv learned]
                                     [--seed 0] [--json OUT] [--timing-only | --crowd-only]
                                     [--jobs 2] [--figure PNG] [--figure-config ctrv@0.95]
+                                    [--lidar | --lidar-only] [--lidar-predictor learned]
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -43,6 +54,7 @@ from kcpmpc.app import experiments as C
 from kcpmpc.control.mpc import MPC, MPCSettings
 from kcpmpc.models.data import collect_random
 from kcpmpc.models.lifting import make_model
+from kcpmpc.perception import Perception
 from kcpmpc.prediction import AgentForecaster, ObstacleRegions, predictor_names
 from kcpmpc.world.obstacles import Circle
 from kcpmpc.world.systems import Unicycle
@@ -53,6 +65,8 @@ sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != str(HER
 CONFIDENCE = 0.98   # the robot's own margin Delta, as in benchmarks/irsim.py
 ROBOT = {"kinematics": {"name": "diff"}, "shape": {"name": "circle", "radius": 0.2}, "goal_threshold": 0.15,
          "vel_min": [-1.0, -2.0], "vel_max": [1.0, 2.0], "acce": [2.0, 4.0]}
+LIDAR = {"type": "lidar2d", "range_min": 0, "range_max": 6, "angle_range": 6.2832, "number": 360,
+         "noise": True, "std": 0.02}
 
 
 def synthetic_tracks(rng, n, T):
@@ -113,10 +127,12 @@ def timing(n_agents: int, steps: int, seed: int) -> dict:
     return out
 
 
-def crowd_world(seed: int, n_agents: int, name: str):
+def crowd_world(seed: int, n_agents: int, name: str, lidar: bool = False):
+    """Crowd world ``seed``; with ``lidar`` the same world with ``LIDAR`` on the robot."""
     from kcpmpc.integrations import world_from_dict
     from kcpmpc.integrations.irsim_tracks import crowd_world_spec
-    return world_from_dict(crowd_world_spec(seed, ROBOT, n_agents=n_agents), name)
+    robot = {**ROBOT, "sensors": [LIDAR]} if lidar else ROBOT
+    return world_from_dict(crowd_world_spec(seed, robot, n_agents=n_agents), name)
 
 
 def robot_model(world):
@@ -224,6 +240,122 @@ def crowd(args) -> dict:
             "worlds_with_fewer_collision_steps_than_none": fewer, "runs": runs}, regions
 
 
+# -- the perception layer's tracks ------------------------------------------------------------------
+class RecordingPerception(Perception):
+    """A ``Perception`` that keeps what it gave at every scan (the run's ``PerceivedRun``)."""
+
+    def reset(self) -> None:
+        super().reset()
+        self.log: list = []
+
+    def update(self, scan):
+        out = super().update(scan)
+        self.log.append(out)
+        return out
+
+
+class TimedForecaster(AgentForecaster):
+    """An ``AgentForecaster`` that times its ``observe`` (ms per step)."""
+
+    def reset(self) -> None:
+        super().reset()
+        self.ms: list = []
+
+    def observe(self, positions, ids=None):
+        t0 = time.perf_counter()
+        out = super().observe(positions, ids)
+        self.ms.append(1e3 * (time.perf_counter() - t0))
+        return out
+
+
+def perceived_calibration(seed: int, n_agents: int) -> list:
+    """The perception layer's runs in one calibration crowd world with the lidar (the robot
+    driven by ``dash``), as ``kcpmpc calibrate-obstacles --obstacles lidar`` records them."""
+    C.quiet_logs()
+    from kcpmpc.integrations.irsim_tracks import record_perceived_runs
+    w = crowd_world(10_000 + seed, n_agents, f"crowd-cal-{seed}-lidar", lidar=True)
+    return record_perceived_runs(w, n_worlds=1, seed=20_000 + seed, jitter=0.0)
+
+
+def lidar_run(world_seed: int, n_agents: int, key: str, regions, confidence: float) -> dict:
+    """One run with the controller given the perceived obstacles; coverage against the truth."""
+    C.quiet_logs()
+    from kcpmpc.integrations import run_world
+    from kcpmpc.integrations.irsim_tracks import perceived_run
+    from kcpmpc.prediction import perceived_scores
+    truth = crowd_world(world_seed, n_agents, f"crowd-{world_seed}")
+    w = crowd_world(world_seed, n_agents, f"crowd-{world_seed}-lidar", lidar=True)
+    model, delta = robot_model(truth)
+    fc = None if regions is None else TimedForecaster(regions, confidence)
+    perception = RecordingPerception()
+    res, seen = run_world(w, "rg", model, delta=delta, seed=0, forecaster=fc, return_plant=True,
+                          obstacles="lidar", perception=perception)
+    J = np.asarray(seen.plant.judged[:res.steps + 1], dtype=float)[1:]
+    row = {"config": key, "world": truth.name, "reached": bool(res.reached_all),
+           "collision_steps": int(res.collision_steps),
+           "obstacle_steps": int((J[:, 0] < 0).sum()), "box_steps": int((J[:, 1] < 0).sum()),
+           "irsim_flag_steps": int((J[:, 2] > 0).sum()),
+           "min_clearance": float(res.min_clearance), "min_box_clearance": float(J[:, 1].min()),
+           "time_s": float(res.steps * res.dt) if res.reached_all else None,
+           "ms_median": float(np.median(res.step_ms)) if len(res.step_ms) else None}
+    if fc is not None:
+        T = min(len(perception.log), len(res.trajectory))
+        run = perceived_run(seen.plant, perception.log[:T], np.asarray(res.trajectory)[:T, :2])
+        try:
+            scores, _ = perceived_scores(regions.predictor_, [run], int(regions.horizon))
+        except ValueError:   # no perceived track long enough in this run
+            scores = np.zeros((0, int(regions.horizon)))
+        inside = scores <= fc.base[None]
+        row["truth_coverage"] = {"per_step": inside.mean(axis=0).tolist() if len(scores) else None,
+                                 "joint": float(inside.all(axis=1).mean()) if len(scores) else None,
+                                 "windows": int(len(scores))}
+        row["forecaster_ms_median"] = float(np.median(fc.ms)) if fc.ms else None
+        row["tracked_max"] = int(max(seen.track_counts)) if seen.track_counts else 0
+    return row
+
+
+def lidar(args) -> dict:
+    """The ``lidar`` part (module docstring)."""
+    C.quiet_logs()
+    first = crowd_world(args.seed, args.crowd, f"crowd-{args.seed}")
+    robot_model(first)
+    dt, p, c = first.dt, args.lidar_predictor, args.lidar_confidence
+    with C.Timer() as cal_timer:
+        runs = [r for rs in C.parallel_map(perceived_calibration, [(i, args.crowd) for i in range(args.calibration_worlds)],
+                                           jobs=args.jobs, desc="perceived calibration crowds") for r in rs]
+        perceived = ObstacleRegions(p, horizon=10).fit_perceived(runs, dt)
+        on_truth = ObstacleRegions(p, horizon=10).fit(all_tracks(args), dt)
+    configs = [("lidar none", None), (f"lidar {p}@{c:g} perceived-calibrated", perceived),
+               (f"lidar {p}@{c:g} truth-calibrated", on_truth)]
+    seeds = [args.seed + i for i in range(args.worlds)]
+    with C.Timer() as timer:
+        rows = C.parallel_map(lidar_run, [(s, args.crowd, key, reg, c) for key, reg in configs for s in seeds],
+                              jobs=args.jobs, desc="lidar runs")
+    results = {}
+    for key, reg in configs:
+        mine = [r for r in rows if r["config"] == key]
+        summary = summarise(mine)
+        if reg is not None:
+            cov = [r["truth_coverage"] for r in mine if r["truth_coverage"]["windows"]]
+            n = np.array([v["windows"] for v in cov], dtype=float)
+            summary.update(
+                radii=reg.radii(c).tolist(), nominal=c, per_step_nominal=1 - (1 - c) / 10,
+                truth_coverage_per_step=(np.sum([np.array(v["per_step"]) * k for v, k in zip(cov, n)], axis=0)
+                                         / n.sum()).tolist(),
+                truth_coverage_joint=float(sum(v["joint"] * k for v, k in zip(cov, n)) / n.sum()),
+                windows=int(n.sum()),
+                forecaster_ms_median=float(np.median([r["forecaster_ms_median"] for r in mine
+                                                      if r["forecaster_ms_median"] is not None])),
+                tracked_max=int(max(r["tracked_max"] for r in mine)))
+        summary["step_ms_median"] = float(np.median([r["ms_median"] for r in mine if r["ms_median"] is not None]))
+        results[key] = summary
+    return {"worlds": [f"crowd-{s}" for s in seeds], "lidar": LIDAR, "predictor": p, "confidence": c,
+            "calibration_worlds": args.calibration_worlds, "calibration_perceived_tracks":
+            int(sum(len(r.tracks) for r in runs)), "calibration_scores": int(len(perceived.scores_)),
+            "calibration_seconds": cal_timer.seconds, "seconds": timer.seconds, "configs": results,
+            "runs": rows}
+
+
 class RecordingForecaster(AgentForecaster):
     """An ``AgentForecaster`` that keeps what it observed and issued at every step (the figure)."""
 
@@ -283,7 +415,23 @@ def main() -> None:
     ap.add_argument("--figure-config", default="ctrv@0.95", help="PREDICTOR@CONFIDENCE of the figure")
     ap.add_argument("--figure-only", action="store_true",
                     help="only the figure (the calibration tracks recorded again); no JSON")
+    ap.add_argument("--lidar", action="store_true", help="also the lidar part")
+    ap.add_argument("--lidar-only", action="store_true",
+                    help="only the lidar part, merged into the JSON's other parts")
+    ap.add_argument("--lidar-predictor", default="learned", choices=predictor_names())
+    ap.add_argument("--lidar-confidence", type=float, default=0.9)
     args = ap.parse_args()
+    if args.lidar_only:
+        path = Path(args.json)
+        out = json.loads(path.read_text()) if path.exists() else {}
+        out["lidar"] = lidar(args)
+        out["lidar_runs"] = out["lidar"].pop("runs")
+        rows = [{"config": k, **{c: v.get(c) for c in ("reached_clean", "collision_steps", "box_steps",
+                                                        "min_clearance", "truth_coverage_joint")}}
+                for k, v in out["lidar"]["configs"].items()]
+        C.print_table(rows, list(rows[0]))
+        C.write_json(args.json, out)
+        return
     if args.figure_only:
         C.quiet_logs()
         predictor = args.figure_config.split("@")[0]
@@ -303,6 +451,9 @@ def main() -> None:
                 for k, v in out["crowd"]["configs"].items()]
         C.print_table(rows, list(rows[0]))
         out["crowd"]["figure"] = figure(args, regions, args.figure)
+    if args.lidar:
+        out["lidar"] = lidar(args)
+        out["lidar_runs"] = out["lidar"].pop("runs")
     C.write_json(args.json, out)
 
 

@@ -285,7 +285,8 @@ def _judged(res: RunResult, plant: IRSimPlant, world: Optional[IRSimWorld] = Non
 def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
               confidence: float = 0.0, seed: int = 0, max_steps: Optional[int] = None,
               settings: Optional[MPCSettings] = None, progress: bool = False,
-              return_plant: bool = False, forecaster=None, obstacles: str = "truth"):
+              return_plant: bool = False, forecaster=None, obstacles: str = "truth",
+              perception: Optional[Perception] = None):
     """Run one controller on one IR-SIM world (``ALL_CONTROLLERS``) from IR-SIM seed ``seed``;
     the result is judged by IR-SIM (see the module docstring). kcpmpc's controllers need the
     ``model`` and the margin ``delta``; their reference looks ``LOOKAHEAD_S`` seconds of the
@@ -301,7 +302,8 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
     ``obstacles="lidar"``: the controller is given only what the robot's lidar2d perceives
     (``kcpmpc.perception.LidarPlant`` on the IR-SIM plant, built without obstacles and with slots
     for the perceived kinds); IR-SIM still judges with its ground truth; the plant returned is
-    then the ``LidarPlant`` (its ``plant`` the IR-SIM one, its ``record()`` the perception's)."""
+    then the ``LidarPlant`` (its ``plant`` the IR-SIM one, its ``record()`` the perception's);
+    ``perception`` the perception layer to run (default ``Perception()``)."""
     if controller not in ALL_CONTROLLERS and controller not in controller_names():
         raise ValueError(f"unknown controller {controller!r}; known: {', '.join(ALL_CONTROLLERS)}")
     if obstacles not in ("truth", "lidar"):
@@ -311,7 +313,7 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
     judge = world
     if obstacles == "lidar":
         world.check_lidar()
-        perception = Perception()
+        perception = perception or Perception()
         settings = settings or MPCSettings()
         settings = dataclasses.replace(settings, min_slots=merge_slots(settings.min_slots,
                                                                        perception.shapes.slots))

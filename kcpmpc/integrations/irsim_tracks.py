@@ -19,8 +19,10 @@ import numpy as np
 
 from .irsim import IRSimPlant, IRSimWorld, variant, world_from_dict
 from ..core import check_number
+from ..perception import LidarPlant, Perception
+from ..prediction import PerceivedRun
 
-__all__ = ["record_world_tracks", "crowd_world_spec", "CROWD_BEHAVIOURS"]
+__all__ = ["record_world_tracks", "record_perceived_runs", "perceived_run", "crowd_world_spec", "CROWD_BEHAVIOURS"]
 
 CROWD_BEHAVIOURS = ("rvo", "sfm")
 log = logging.getLogger(__name__)
@@ -70,6 +72,44 @@ def record_world_tracks(world: IRSimWorld, n_worlds: int = 20, seed: int = 1000,
         raise ValueError(f"world {world.name}: no obstacle moved in {n} recorded worlds; "
                          f"nothing to predict")
     return tracks
+
+
+def perceived_run(plant: IRSimPlant, perceived: Sequence[Sequence[Any]], robot: Any) -> PerceivedRun:
+    """The ``PerceivedRun`` of an IR-SIM run: the obstacles perceived at each step beside the
+    plant's recorded true centres, the bounding radii of its exact obstacles and the robot's
+    positions ``robot`` (T, 2)."""
+    radii = [ob.bounding[1] for ob in plant.exact_obstacles()]
+    centres = np.asarray(plant.track, dtype=float).reshape(len(plant.track), len(radii), 2)
+    return PerceivedRun(perceived, centres[:len(perceived)], radii, robot)
+
+
+def record_perceived_runs(world: IRSimWorld, n_worlds: int = 20, seed: int = 1000,
+                          steps: Optional[int] = None, jitter: float = 0.5) -> List[PerceivedRun]:
+    """The perception layer's view of ``n_worlds`` jittered copies of ``world`` (as
+    ``record_world_tracks``: the robot driven by IR-SIM's ``dash``, IR-SIM seeds ``seed``, ...):
+    at every step the obstacles ``kcpmpc.perception`` perceives through the robot's lidar2d
+    (``LidarPlant``, as ``run_world(obstacles="lidar")`` gives them to the controller) beside
+    IR-SIM's true obstacles, one ``PerceivedRun`` per copy (what
+    ``ObstacleRegions.fit_perceived`` calibrates on)."""
+    n = int(check_number("n_worlds", n_worlds, integer=True, at_least=1))
+    check_number("jitter", jitter, at_least=0)
+    world.check_lidar()
+    T = int(world.max_steps if steps is None else check_number("steps", steps, integer=True, at_least=2))
+    rng = np.random.default_rng(seed)
+    runs: List[PerceivedRun] = []
+    for i in range(n):
+        copy_of = world_from_dict(_jittered(world.spec, rng, jitter), f"{world.name}-perceived-{seed}-{i}")
+        path = variant(copy_of, f"{world.name}-perceived-{seed}-{i}-dash", robot={"behavior": {"name": "dash"}})
+        plant = IRSimPlant(copy_of, path)
+        seen = LidarPlant(plant, copy_of.system, None, Perception())
+        robot = [copy_of.system.position(seen.reset(seed=int(seed) + i))]
+        perceived = [seen.obstacles()]
+        for _ in range(T - 1):
+            robot.append(copy_of.system.position(seen.apply(None)))
+            perceived.append(seen.obstacles())
+        runs.append(perceived_run(plant, perceived, robot))
+        log.info("recorded %d perceived tracks in %s", len(runs[-1].tracks), copy_of.name)
+    return runs
 
 
 def crowd_world_spec(rng: Any, robot: dict, n_agents: int = 8, behaviours: Sequence[str] = CROWD_BEHAVIOURS,

@@ -28,8 +28,9 @@ the regions and measures their coverage.
 from __future__ import annotations
 
 import math
+from functools import cached_property
 from pathlib import Path
-from typing import Any, Dict, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from sklearn.base import BaseEstimator, clone
@@ -40,7 +41,9 @@ from ..safety import HorizonCalibrator, split_quantile
 from .predictors import check_tracks, make_predictor, track_windows
 
 __all__ = ["ObstacleRegions", "LaggedACI", "AgentForecaster", "save_regions", "load_regions",
-           "prediction_scores", "track_ids"]
+           "prediction_scores", "track_ids", "PerceivedRun", "perceived_scores", "MATCH_GATE"]
+
+MATCH_GATE = 1.0   # metres beyond a true agent's radius within which a perceived track is matched to it
 
 
 def prediction_scores(predictor: Any, tracks: Sequence[np.ndarray], horizon: int
@@ -54,6 +57,96 @@ def prediction_scores(predictor: Any, tracks: Sequence[np.ndarray], horizon: int
     H, F, groups = track_windows(tracks, int(predictor.window_), horizon, padded=True)
     P = predictor.predict(H, horizon)
     return np.hypot(*(F - P).transpose(2, 0, 1)), groups
+
+
+class PerceivedRun:
+    """One recorded run of a perception layer beside the truth: ``perceived[t]`` the obstacles
+    the perception gave at step t (each with its ``track_id``; one without, a wall, is not a
+    track), ``centres`` (T, M, 2) and ``radii`` (M,) the true agents' bounding discs at each step
+    (one list in a fixed order), ``robot`` (T, 2) the robot's position. ``tracks`` are the perceived tracks: per track id, the step it
+    was born, its reference points (L, 2) and its outline at each of those steps (computed once)."""
+
+    def __init__(self, perceived: Sequence[Sequence[Any]], centres: Any, radii: Any, robot: Any):
+        self.perceived = [list(p) for p in perceived]
+        self.robot = np.asarray(robot, dtype=float)
+        self.centres = np.asarray(centres, dtype=float)
+        self.radii = np.asarray(radii, dtype=float).reshape(-1)
+        T = len(self.perceived)
+        if T < 2 or self.centres.shape != (T, len(self.radii), 2) or self.robot.shape != (T, 2):
+            raise ValueError(f"perceived run: needs true centres (T, M, 2), radii (M,) and robot positions "
+                             f"(T, 2) for its {T} steps (>= 2), got {self.centres.shape}, {self.radii.shape} "
+                             f"and {self.robot.shape}")
+
+    @cached_property
+    def tracks(self) -> List[Tuple[int, np.ndarray, List[Any]]]:
+        """(birth step, reference points (L, 2), outlines) of every perceived track, in order of
+        birth (a track id is one track: the perception never reuses an id)."""
+        seen: Dict[int, Tuple[int, List[np.ndarray], List[Any]]] = {}
+        for t, obs in enumerate(self.perceived):
+            for o in obs:
+                k = getattr(o, "track_id", None)
+                if k is None:
+                    continue
+                start, points, outlines = seen.setdefault(int(k), (t, [], []))
+                if start + len(points) == t:   # contiguous (a track is given at every step it lives)
+                    points.append(np.asarray(o.reference_point, dtype=float))
+                    outlines.append(o)
+        return [(s, np.array(p), o) for s, p, o in seen.values()]
+
+
+def perceived_scores(predictor: Any, runs: Sequence[PerceivedRun], horizon: int,
+                     selected: Optional[Sequence[Tuple[int, int]]] = None,
+                     gate: float = MATCH_GATE) -> Tuple[np.ndarray, np.ndarray]:
+    """The nonconformity scores (n, horizon) of a fitted ``Predictor`` on perceived tracks
+    against the truth, and the track of each row (n,): what a region about a perceived track's
+    prediction must add for the MPC's tightened constraint to keep the robot off the true agent.
+
+    A window is issued at every step t >= 1 of a perceived track (its history padded from its
+    birth, as ``AgentForecaster`` keeps it) with ``horizon`` true steps after it. Its track is
+    matched to the true agent a with the nearest centre at t (none farther than ``gate`` beyond
+    the agent's bounding radius r_a: a clutter track has no window). The MPC's obstacle at step k
+    is the perceived outline O_t moved by p_hat_k - p_t (O_tk), and its constraint reads
+    sd(x_k, O_tk) - r >= Delta_k + R_k (r the robot's radius); the robot is clear of the agent's
+    bounding disc when ||x_k - c_a(t + k)|| - r_a - r >= 0. So R_k keeps it clear whenever it is
+    at least the score
+
+        s_k = max(0, sd(x_{t+k}, O_tk) - (||x_{t+k} - c_a(t + k)|| - r_a)),
+
+    the clearance the perceived, predicted outline promises beyond the true one, at the robot's
+    recorded position x_{t+k} (its closed-loop position standing in for the planned one). It
+    holds the tracking error along the line of sight and the outline's misestimate on the side
+    the robot sees (a lidar sees an agent's near side only; its far side never faces the robot).
+    With a perfect outline (the agent's disc) s_k <= ||c_a(t + k) - p_hat_k||, the score of
+    ``prediction_scores`` on true tracks. ``selected``: (run, track) index pairs to score
+    (default all tracks of all runs)."""
+    n = int(check_number("horizon", horizon, integer=True, at_least=1))
+    W = int(predictor.window_)
+    tracks = [r.tracks for r in runs]
+    pairs = selected if selected is not None else [(i, j) for i, ts in enumerate(tracks) for j in range(len(ts))]
+    hist, meta = [], []
+    for g, (i, j) in enumerate(pairs):
+        run, (start, points, outlines) = runs[i], tracks[i][j]
+        t = np.arange(1, min(len(points), len(run.perceived) - n - start))
+        if t.size == 0:
+            continue
+        d = np.hypot(*(run.centres[start + t] - points[t][:, None]).transpose(2, 0, 1))  # (n_t, M)
+        a = np.argmin(d, axis=1)
+        ok = d[np.arange(t.size), a] <= run.radii[a] + gate
+        t, a = t[ok], a[ok]
+        hist.append(points[np.maximum(t[:, None] - W + 1 + np.arange(W), 0)])
+        meta += [(i, start + k, outlines[k], points[k], agent, g) for k, agent in zip(t.tolist(), a.tolist())]
+    if not meta:
+        raise ValueError(f"perceived tracks: none is matched to a true agent with {n} true steps after it")
+    P = predictor.predict(np.concatenate(hist), n)                           # (windows, n, 2)
+    ks = 1 + np.arange(n)
+    scores = np.empty((len(meta), n))
+    for w, (i, t_abs, outline, p_t, agent, _) in enumerate(meta):
+        run = runs[i]
+        x = run.robot[t_abs + ks]
+        promised = outline.signed_distance(x - (P[w] - p_t))
+        true = np.hypot(*(x - run.centres[t_abs + ks, agent]).T) - run.radii[agent]
+        scores[w] = np.maximum(0.0, promised - true)
+    return scores, np.array([m[-1] for m in meta])
 
 
 class ObstacleRegions(BaseEstimator):
@@ -81,10 +174,10 @@ class ObstacleRegions(BaseEstimator):
         return HorizonCalibrator(self.horizon, method=self.method, norm_indices=None,
                                  scales=self.scales, eps=0.0)
 
-    def fit(self, tracks: Sequence[np.ndarray], dt: float) -> "ObstacleRegions":
-        """Split the tracks (by agent, ``seed``), fit the predictor on one part and score it on
-        the other (``calibration`` of them, at least one)."""
-        n = check_number("horizon", self.horizon, integer=True, at_least=1)
+    def _split(self, tracks: Sequence[np.ndarray], dt: float) -> Tuple[np.ndarray, np.ndarray]:
+        """Check the settings and the tracks, fit the predictor on one part of the tracks (by
+        agent, ``seed``) and return the (calibration, fit) indices."""
+        check_number("horizon", self.horizon, integer=True, at_least=1)
         frac = check_number("calibration", self.calibration, greater_than=0, less_than=1)
         check_number("seed", self.seed, integer=True)
         self._calibrator()  # method checked before any work
@@ -99,7 +192,26 @@ class ObstacleRegions(BaseEstimator):
         base = make_predictor(self.predictor) if isinstance(self.predictor, str) else clone(self.predictor)
         self.predictor_: Any = base.fit([tracks[i] for i in fit], dt)
         self.dt_ = float(dt)
-        scores, groups = prediction_scores(self.predictor_, [tracks[i] for i in cal], int(n))
+        return cal, fit
+
+    def fit(self, tracks: Sequence[np.ndarray], dt: float) -> "ObstacleRegions":
+        """Split the tracks (by agent, ``seed``), fit the predictor on one part and score it on
+        the other (``calibration`` of them, at least one)."""
+        cal, _ = self._split(tracks, dt)
+        scores, groups = prediction_scores(self.predictor_, [tracks[i] for i in cal], int(self.horizon))
+        return self.fit_scores(scores, groups)
+
+    def fit_perceived(self, runs: Sequence[PerceivedRun], dt: float) -> "ObstacleRegions":
+        """Calibrate on a perception layer's tracks (``PerceivedRun``): the perceived tracks
+        (of at least two positions) split by track as in ``fit``, the predictor fitted on one
+        part's perceived positions, the scores of the other against the truth
+        (``perceived_scores``: tracking error and outline estimate included)."""
+        index = [(i, j) for i, r in enumerate(runs) for j, (_, p, _) in enumerate(r.tracks) if len(p) >= 2]
+        if not index:
+            raise ValueError("perceived runs: no perceived track of two or more positions")
+        tracks = [runs[i].tracks[j][1] for i, j in index]
+        cal, _ = self._split(tracks, dt)
+        scores, groups = perceived_scores(self.predictor_, runs, int(self.horizon), [index[c] for c in cal])
         return self.fit_scores(scores, groups)
 
     def fit_scores(self, scores: Any, groups: Any = None) -> "ObstacleRegions":
