@@ -23,12 +23,18 @@ Two parts, one JSON (``benchmarks/results/prediction.json``):
 * ``lidar`` (``--lidar``, ``--lidar-only``: that part alone, merged into the JSON): the same test
   worlds with a 360-beam lidar2d on the robot (``LIDAR``) and the controller given only what
   ``kcpmpc.perception`` perceives (``run_world(obstacles="lidar")``; IR-SIM judges on the truth):
-  ``rg`` without regions, and with ``--lidar-predictor``'s regions at ``--lidar-confidence``
-  calibrated two ways: on perceived tracks against the truth (``record_perceived_runs``,
-  ``ObstacleRegions.fit_perceived``: what ``kcpmpc calibrate-obstacles --obstacles lidar``
-  does) and, for comparison, on true tracks. Coverage there is judged against the truth
+  ``rg`` with ``--lidar-predictor``'s regions at ``--lidar-confidence`` calibrated on perceived
+  tracks against the truth (``record_perceived_runs``, ``ObstacleRegions.fit_perceived``: what
+  ``kcpmpc calibrate-obstacles --obstacles lidar`` does) in ``--lidar-calibration-worlds``
+  calibration crowds; with ``--lidar-compare`` also without regions and with the regions
+  calibrated on true tracks. Coverage there is judged against the truth
   (``perceived_scores`` of the run's own perceived tracks against the issued radii), and the
   forecaster's time per step on the perceived tracks is reported.
+* ``aci`` (``--aci-only``, merged into the JSON): the choice of ``--obstacle-aci``'s step size.
+  ``--lidar-predictor``'s regions calibrated on the true tracks of ``--aci-worlds`` sfm crowds are
+  replayed on as many shifted crowds (rvo walkers at 0.6-1.0 m/s, ``SHIFTED``) with the
+  calibrated radii and with ``LaggedACI`` at each step size of ``ACI_GAMMAS``: coverage per step
+  and over whole horizons, and the mean step-N radius.
 * the figure (``--figure``, default ``benchmarks/results/prediction.png``): one crowd step with
   the regions drawn (``kcpmpc.app.plotting.plot_regions``), the first test world under
   ``--figure-config`` (``--figure-only``: that alone).
@@ -320,13 +326,15 @@ def lidar(args) -> dict:
     first = crowd_world(args.seed, args.crowd, f"crowd-{args.seed}")
     robot_model(first)
     dt, p, c = first.dt, args.lidar_predictor, args.lidar_confidence
+    n_cal = args.lidar_calibration_worlds or args.calibration_worlds
     with C.Timer() as cal_timer:
-        runs = [r for rs in C.parallel_map(perceived_calibration, [(i, args.crowd) for i in range(args.calibration_worlds)],
+        runs = [r for rs in C.parallel_map(perceived_calibration, [(i, args.crowd) for i in range(n_cal)],
                                            jobs=args.jobs, desc="perceived calibration crowds") for r in rs]
         perceived = ObstacleRegions(p, horizon=10).fit_perceived(runs, dt)
+    configs = [(f"lidar {p}@{c:g} perceived-calibrated", perceived)]
+    if args.lidar_compare:
         on_truth = ObstacleRegions(p, horizon=10).fit(all_tracks(args), dt)
-    configs = [("lidar none", None), (f"lidar {p}@{c:g} perceived-calibrated", perceived),
-               (f"lidar {p}@{c:g} truth-calibrated", on_truth)]
+        configs = [("lidar none", None), *configs, (f"lidar {p}@{c:g} truth-calibrated", on_truth)]
     seeds = [args.seed + i for i in range(args.worlds)]
     with C.Timer() as timer:
         rows = C.parallel_map(lidar_run, [(s, args.crowd, key, reg, c) for key, reg in configs for s in seeds],
@@ -350,10 +358,64 @@ def lidar(args) -> dict:
         summary["step_ms_median"] = float(np.median([r["ms_median"] for r in mine if r["ms_median"] is not None]))
         results[key] = summary
     return {"worlds": [f"crowd-{s}" for s in seeds], "lidar": LIDAR, "predictor": p, "confidence": c,
-            "calibration_worlds": args.calibration_worlds, "calibration_perceived_tracks":
+            "calibration_worlds": n_cal, "calibration_perceived_tracks":
             int(sum(len(r.tracks) for r in runs)), "calibration_scores": int(len(perceived.scores_)),
             "calibration_seconds": cal_timer.seconds, "seconds": timer.seconds, "configs": results,
             "runs": rows}
+
+
+# -- the ACI step size under a shifted crowd ----------------------------------------------------------
+ACI_GAMMAS = (0.001, 0.005, 0.01, 0.02, 0.05)
+SHIFTED = {"behaviours": ("rvo",), "speed": (0.6, 1.0)}   # the test crowds: rvo walkers, faster
+CALIBRATED = {"behaviours": ("sfm",)}                      # the calibration crowds: sfm walkers
+
+
+def shifted_tracks(seed: int, n_agents: int, shifted: bool) -> list:
+    """The walkers' true tracks (T, M, 2) of one crowd world of the ACI experiment (robot driven
+    by ``dash``): sfm walkers at the generator's speeds, or (``shifted``) faster rvo walkers."""
+    C.quiet_logs()
+    from kcpmpc.integrations import world_from_dict
+    from kcpmpc.integrations.irsim_tracks import crowd_world_spec, record_world_tracks
+    spec = crowd_world_spec(seed, ROBOT, n_agents=n_agents, **(SHIFTED if shifted else CALIBRATED))
+    w = world_from_dict(spec, f"crowd-aci-{seed}-{'rvo' if shifted else 'sfm'}")
+    return [np.stack(record_world_tracks(w, n_worlds=1, seed=30_000 + seed, jitter=0.0), axis=1)]
+
+
+def aci(args) -> dict:
+    """The ``aci`` part: the predictor's regions calibrated on sfm crowds, replayed on shifted
+    crowds (faster rvo walkers) with the calibrated radii and with ``LaggedACI`` at each step size
+    of ``ACI_GAMMAS``: per-step and whole-horizon coverage against 1 - alpha, and the mean step-N
+    radius (what the coverage costs)."""
+    C.quiet_logs()
+    n = args.aci_worlds
+    cal = C.parallel_map(shifted_tracks, [(40_000 + i, args.crowd, False) for i in range(n)], jobs=args.jobs,
+                         desc="ACI calibration crowds (sfm)")
+    test = C.parallel_map(shifted_tracks, [(50_000 + i, args.crowd, True) for i in range(n)], jobs=args.jobs,
+                          desc="ACI test crowds (rvo, faster)")
+    dt = crowd_world(args.seed, args.crowd, f"crowd-{args.seed}").dt
+    out: dict = {"calibration": "sfm walkers", "test": f"rvo walkers at {SHIFTED['speed']} m/s",
+                 "worlds": n, "predictor": args.lidar_predictor, "confidence": args.lidar_confidence,
+                 "per_step_nominal": 1 - (1 - args.lidar_confidence) / 10, "gammas": {}}
+    tracks = [P[:, j] for rs in cal for P in rs for j in range(P.shape[1])]
+    regions = ObstacleRegions(args.lidar_predictor, horizon=10).fit(tracks, dt)
+    for gamma in (None, *ACI_GAMMAS):
+        resolved, inside, hz, covered, last = np.zeros(10), np.zeros(10), 0, 0, []
+        for rs in test:
+            for P in rs:
+                fc = AgentForecaster(regions, args.lidar_confidence, gamma)
+                for t in range(len(P)):
+                    _, R = fc.observe(P[t])
+                    last.append(float(R[:, -1].max()))
+                c = fc.coverage()
+                resolved += c["resolved"]
+                inside += [0.0 if v is None else v * k for v, k in zip(c["per_step"], c["resolved"])]
+                hz += c["horizons"]
+                covered += (c["joint"] or 0.0) * c["horizons"]
+        out["gammas"]["none" if gamma is None else f"{gamma:g}"] = {
+            "coverage_per_step": (inside / np.maximum(resolved, 1)).tolist(),
+            "coverage_joint": covered / max(hz, 1), "horizons": int(hz),
+            "mean_last_radius": float(np.mean(last))}
+    return out
 
 
 class RecordingForecaster(AgentForecaster):
@@ -419,8 +481,26 @@ def main() -> None:
     ap.add_argument("--lidar-only", action="store_true",
                     help="only the lidar part, merged into the JSON's other parts")
     ap.add_argument("--lidar-predictor", default="learned", choices=predictor_names())
-    ap.add_argument("--lidar-confidence", type=float, default=0.9)
+    ap.add_argument("--lidar-calibration-worlds", type=int, default=None,
+                    help="calibration crowds of the lidar part (default --calibration-worlds)")
+    ap.add_argument("--lidar-compare", action="store_true",
+                    help="the lidar part also without regions and with regions calibrated on true tracks")
+    ap.add_argument("--lidar-confidence", type=float, default=0.9,
+                    help="the confidence of the lidar and ACI parts")
+    ap.add_argument("--aci-only", action="store_true",
+                    help="only the ACI step-size experiment, merged into the JSON's other parts")
+    ap.add_argument("--aci-worlds", type=int, default=6, help="crowds of each kind in the ACI experiment")
     args = ap.parse_args()
+    if args.aci_only:
+        path = Path(args.json)
+        out = json.loads(path.read_text()) if path.exists() else {}
+        out["aci"] = aci(args)
+        C.print_table([{"gamma": g, "coverage_joint": v["coverage_joint"], "step1": v["coverage_per_step"][0],
+                        "step10": v["coverage_per_step"][-1], "mean_last_radius": v["mean_last_radius"]}
+                       for g, v in out["aci"]["gammas"].items()],
+                      ["gamma", "coverage_joint", "step1", "step10", "mean_last_radius"])
+        C.write_json(args.json, out)
+        return
     if args.lidar_only:
         path = Path(args.json)
         out = json.loads(path.read_text()) if path.exists() else {}

@@ -107,3 +107,26 @@ def test_run_reports_the_predictor_radii_and_coverage(tmp_path, capsys):
     assert r["collision_steps"] == 0
     cov = op["coverage"]
     assert cov["resolved"][0] > 0 and all(0.0 <= c <= 1.0 for c in cov["per_step"])
+
+
+def test_calibrate_obstacles_from_the_perception_is_checked_first(tmp_path, capsys):
+    pytest.importorskip("irsim")
+    csv = write_tracks(tmp_path / "walkers.csv")
+    one_line_error(capsys, ["calibrate-obstacles", "x", "--tracks", str(csv), "--obstacles", "lidar",
+                            "--out", str(tmp_path / "o.kcp")], "--obstacles lidar records an IR-SIM world")
+    one_line_error(capsys, ["calibrate-obstacles", "diff_moving", "--obstacles", "lidar",
+                            "--out", str(tmp_path / "o.kcp")], "--obstacles lidar needs a lidar2d sensor")
+    assert not (tmp_path / "o.kcp").exists()
+
+
+def test_a_tracks_file_is_read_under_the_files_discipline(tmp_path, capsys, monkeypatch):
+    """The tracks CSV goes through kcpmpc.core.files: a file over the limit is refused from its
+    size before it is read, a directory is not a regular file."""
+    from kcpmpc.prediction import tracks as tracks_module
+
+    csv = write_tracks(tmp_path / "walkers.csv")
+    monkeypatch.setattr(tracks_module, "MAX_TRACK_BYTES", 100)
+    with pytest.raises(ValueError, match=r"walkers.csv: \d+ bytes, more than the limit of 100$"):
+        read_tracks_csv(csv)
+    one_line_error(capsys, ["calibrate-obstacles", "x", "--tracks", str(tmp_path), "--out",
+                            str(tmp_path / "o.kcp")], "not a regular file")

@@ -208,3 +208,27 @@ def test_irsim_internals_kcpmpc_reads():
     box = env._world
     assert np.asarray(box.offset, float).shape == (2,) and float(box.width) > 0 and float(box.height) > 0
     assert load_world(world_path("diff_static")).scenario.targets[0] == pytest.approx(goals[0])
+
+
+@pytest.mark.parametrize("kinematics, velocity", [("diff", [1.0, 0.0]), ("omni", [1.0, 0.8])])
+def test_braking_distance_is_how_far_irsim_runs_on(kinematics, velocity):
+    """Oracle: IR-SIM itself. The robot at top speed is commanded to stop; the distance it runs
+    on under its acceleration limits is the world's ``braking_distance``, and the box the MPC
+    plans in is the world's shrunk by it (by less where the start would be too near)."""
+    spec = {"world": {"height": 10, "width": 10, "step_time": 0.1},
+            "robot": [{"kinematics": {"name": kinematics}, "shape": {"name": "circle", "radius": 0.2},
+                       "state": [2.0, 5.0, 0.0], "goal": [8.0, 5.0, 0.0], "acce": [2.0, 3.0],
+                       "vel_min": [-1.0, -0.8], "vel_max": [1.0, 0.8]}]}
+    w = world_from_dict(spec, f"braking-{kinematics}")
+    plant = IRSimPlant(w)
+    x = plant.reset(np.array([2.0, 5.0, 0.0, *velocity]), seed=0)
+    p0 = x[:2].copy()
+    for _ in range(20):
+        x = plant.apply(np.zeros(2))
+    assert np.linalg.norm(x[:2] - p0) == pytest.approx(w.braking_distance, abs=1e-9)
+    ws = w.braking_workspace()
+    np.testing.assert_allclose(ws.lower, w.workspace.lower + w.braking_distance)
+    near = world_from_dict({**spec, "robot": [{**spec["robot"][0], "state": [0.3, 5.0, 0.0]}]}, "near")
+    assert near.braking_workspace().lower[0] == pytest.approx(0.3 - 0.2)   # the start keeps its radius
+    still = world_from_dict({**spec, "robot": [{k: v for k, v in spec["robot"][0].items() if k != "acce"}]}, "still")
+    assert still.braking_distance == 0.0 and still.braking_workspace() is still.workspace

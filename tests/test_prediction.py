@@ -332,3 +332,118 @@ def test_learned_affine_map_is_the_models_rollout():
     slow = LinearPredictor(window=4, lift=Dictionary([State()])).fit(tracks, DT)
     h = np.stack([t[:7] for t in tracks])
     np.testing.assert_allclose(fast.predict(h, 10), slow.predict(h, 10), atol=1e-10)
+
+
+# -- regions calibrated on a perception layer's tracks ---------------------------------------------
+def perceived_world(rng, T, M, noise, radius=0.25, shrink=0.0):
+    """A synthetic perception run: M randomly turning agents (discs of ``radius``), perceived
+    each step as a disc of ``radius - shrink`` about the true centre plus N(0, noise^2) (a track
+    per agent, ids 0..M-1, and an untracked wall), the robot moving along a line."""
+    from kcpmpc.prediction import PerceivedRun
+    from kcpmpc.world import Circle, Wall
+
+    centres = np.stack([turning_track(rng, T) for _ in range(M)], axis=1)       # (T, M, 2)
+    perceived = []
+    for t in range(T):
+        obs = []
+        for j in range(M):
+            c = Circle(centres[t, j] + rng.normal(0, noise, 2), radius - shrink)
+            c.track_id = j
+            obs.append(c)
+        perceived.append([*obs, Wall([[-9, -9], [9, -9]])])
+    robot = np.stack([np.linspace(-6, 6, T), np.zeros(T)], axis=1)
+    return PerceivedRun(perceived, centres, np.full(M, radius), robot)
+
+
+def test_perceived_scores_are_the_promised_clearance_beyond_the_true_one():
+    """The score of each window against an independent oracle (shapely): the perceived outline
+    (a polygon) moved by the predicted displacement, its distance from the robot's position minus
+    the true disc's, at least 0; clutter far from every agent has no window."""
+    from shapely.geometry import Point, Polygon as ShapelyPolygon
+    from kcpmpc.prediction import PerceivedRun, perceived_scores
+    from kcpmpc.world import Polygon
+
+    rng = np.random.default_rng(3)
+    T, N = 30, 4
+    centres = np.stack([circle_track(T, 0.05), circle_track(T, -0.1, start=1.0) + [3.0, 1.0]], axis=1)
+    square = np.array([[-0.2, -0.2], [0.2, -0.2], [0.2, 0.2], [-0.2, 0.2]])
+    perceived = []
+    for t in range(T):
+        obs = []
+        for j in range(2):
+            o = Polygon(square * rng.uniform(0.7, 1.1) + centres[t, j] + rng.normal(0, 0.03, 2))
+            o.track_id = 10 + j
+            obs.append(o)
+        clutter = Polygon(square + [40.0, 40.0])
+        clutter.track_id = 99
+        perceived.append([*obs, clutter])
+    robot = np.stack([np.linspace(-2, 4, T), np.full(T, -1.5)], axis=1)
+    run = PerceivedRun(perceived, centres, [0.25, 0.3], robot)
+    cv = ConstantVelocity().fit([centres[:, 0]], DT)
+    S, groups = perceived_scores(cv, [run], N)
+    expect = []
+    for j in range(2):
+        pts = np.array([[o for o in step if o.track_id == 10 + j][0].reference_point for step in perceived])
+        for t in range(1, T - N):
+            o = [o for o in perceived[t] if o.track_id == 10 + j][0]
+            P = cv.predict(pts[np.maximum(t - 1 + np.arange(2), 0)][None], N)[0]
+            row = []
+            for k in range(1, N + 1):
+                moved = ShapelyPolygon(o.vertices + (P[k - 1] - pts[t]))
+                x = Point(robot[t + k])
+                true = x.distance(Point(centres[t + k, j])) - run.radii[j]
+                row.append(max(0.0, moved.exterior.distance(x) * (1 if not moved.contains(x) else -1) - true))
+            expect.append(row)
+    np.testing.assert_allclose(S, np.array(expect), atol=1e-9)
+    assert set(groups.tolist()) == {0, 1}   # the clutter track has no window
+
+
+def test_perceived_regions_cover_the_truth_at_the_nominal_rate():
+    """Monte Carlo: regions calibrated on perceived tracks (noisy centres, outlines 5 cm too
+    small) cover fresh perceived runs against the truth at >= 1 - alpha / N per step; regions
+    calibrated on the true tracks do not (the perception's noise and outline are not in them)."""
+    from kcpmpc.prediction import perceived_scores
+
+    rng = np.random.default_rng(8)
+    N, alpha = 5, 0.1
+    cal = [perceived_world(rng, 60, 6, 0.03, shrink=0.05) for _ in range(8)]
+    regions = ObstacleRegions("cv", horizon=N).fit_perceived(cal, DT)
+    truth = ObstacleRegions("cv", horizon=N).fit([r.centres[:, j] for r in cal for j in range(6)], DT)
+    test = [perceived_world(rng, 60, 6, 0.03, shrink=0.05) for _ in range(12)]
+    S, _ = perceived_scores(regions.predictor_, test, N)
+    per_step = np.mean(S <= regions.radii(1 - alpha), axis=0)
+    assert per_step.min() >= 1 - alpha / N - 3 * math.sqrt(alpha / N / len(S)) - 0.01
+    assert np.mean(np.all(S <= regions.radii(1 - alpha), axis=1)) >= 1 - alpha - 0.02
+    assert np.mean(S <= truth.radii(1 - alpha), axis=0)[0] < 1 - alpha
+
+
+def test_fit_perceived_validates_its_runs():
+    from kcpmpc.prediction import PerceivedRun
+
+    with pytest.raises(ValueError, match=r"^perceived run: needs true centres"):
+        PerceivedRun([[], []], np.zeros((3, 1, 2)), [0.2], np.zeros((2, 2)))
+    empty = PerceivedRun([[], [], []], np.zeros((3, 1, 2)), [0.2], np.zeros((3, 2)))
+    with pytest.raises(ValueError, match=r"^perceived runs: no perceived track"):
+        ObstacleRegions("cv").fit_perceived([empty], DT)
+
+
+def test_default_aci_step_converges_to_the_nominal_rate_on_a_shifted_stream():
+    """Monte Carlo: regions calibrated on gently turning agents, run on agents that turn harder
+    and walk faster (the shift). The calibrated radii under-cover; with the default ACI step size
+    the adaptive regions' per-step coverage over the stream converges to 1 - alpha / N (the lagged
+    ACI's long-run guarantee, Gibbs & Candes 2021, Prop. 4.1, one update per resolved step)."""
+    from kcpmpc.prediction import DEFAULT_ACI_GAMMA
+
+    rng = np.random.default_rng(21)
+    N, conf = 5, 0.9
+    regions = ObstacleRegions("cv", horizon=N).fit([turning_track(rng, 60, turn_sd=0.1) for _ in range(60)], DT)
+    stream = np.stack([turning_track(rng, 3000, speed=0.15, turn_sd=0.4, switch=0.2) for _ in range(8)], axis=1)
+    out = {}
+    for gamma in (None, DEFAULT_ACI_GAMMA):
+        fc = AgentForecaster(regions, conf, gamma)
+        for t in range(len(stream)):
+            fc.observe(stream[t])
+        out[gamma] = np.array(fc.coverage()["per_step"])
+    nominal = 1 - (1 - conf) / N
+    assert out[None].min() < nominal - 0.05                      # the shift is real
+    assert np.all(np.abs(out[DEFAULT_ACI_GAMMA] - nominal) < 0.01)

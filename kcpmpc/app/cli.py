@@ -927,7 +927,7 @@ OBSTACLE_SEED = 5000        # their IR-SIM seeds start here (apart from a run's 
 
 def _obstacle_prediction_args(r, sub) -> None:
     """``run``'s obstacle-prediction options and the ``calibrate-obstacles`` command."""
-    from ..prediction import predictor_names
+    from ..prediction import DEFAULT_ACI_GAMMA, predictor_names
 
     r.add_argument("--predictor", default=None, choices=predictor_names(),
                    help="predict the other agents' positions over the horizon with this predictor "
@@ -936,9 +936,11 @@ def _obstacle_prediction_args(r, sub) -> None:
     r.add_argument("--obstacle-confidence", type=_confidence, default=0.95, metavar="C",
                    help="confidence 1 - alpha of the agents' regions over the whole horizon "
                    "(default 0.95; 0: predictions without regions)")
-    r.add_argument("--obstacle-aci", type=float, default=None, metavar="GAMMA",
+    r.add_argument("--obstacle-aci", type=float, nargs="?", const=DEFAULT_ACI_GAMMA, default=None,
+                   metavar="GAMMA",
                    help="adapt the regions online (lagged adaptive conformal inference, Dixit et "
-                   "al. 2023) with step size GAMMA, e.g. 0.01")
+                   f"al. 2023) with step size GAMMA (without a value {DEFAULT_ACI_GAMMA:g}, Gibbs & "
+                   "Candes 2021's choice)")
     r.add_argument("--obstacle-model", default=None, metavar="FILE",
                    help="the predictor and its scores from `kcpmpc calibrate-obstacles` (default on "
                    "an IR-SIM world: recorded now in jittered copies of it)")
@@ -954,15 +956,25 @@ def _obstacle_prediction_args(r, sub) -> None:
                    help=f"jittered copies of the world to record (default {OBSTACLE_WORLDS})")
     o.add_argument("--seed", type=int, default=OBSTACLE_SEED,
                    help=f"seed of the copies and the fit/calibration split (default {OBSTACLE_SEED})")
+    o.add_argument("--obstacles", default="truth", choices=("truth", "lidar"),
+                   help="truth (default): calibrate on the agents' true tracks; lidar: on the tracks "
+                   "the perception layer makes from the robot's lidar2d, scored against the truth "
+                   "(for `run --obstacles lidar`)")
     o.add_argument("--out", required=True, help="model file to write (.kcp)")
 
 
 def _obstacle_regions(args, world, horizon: int, predictor: str, worlds: int, seed: int):
-    """Fitted ``ObstacleRegions``: from --tracks, else recorded in the IR-SIM ``world``."""
+    """Fitted ``ObstacleRegions``: from --tracks, else recorded in the IR-SIM ``world`` (with
+    ``--obstacles lidar`` the perception layer's tracks, scored against the truth)."""
     from ..prediction import ObstacleRegions, read_tracks_csv
 
     if getattr(args, "tracks", None):
         tracks, dt = read_tracks_csv(args.tracks)
+    elif world is not None and getattr(args, "obstacles", "truth") == "lidar":  # the perception's tracks
+        from ..integrations.irsim_tracks import record_perceived_runs
+        runs = record_perceived_runs(world, n_worlds=worlds, seed=seed)
+        regions = ObstacleRegions(predictor, horizon=horizon, seed=seed).fit_perceived(runs, world.dt)
+        return regions, sum(len(r.tracks) for r in runs)
     elif world is not None:
         from ..integrations.irsim_tracks import record_world_tracks
         tracks, dt = record_world_tracks(world, n_worlds=worlds, seed=seed), world.dt
@@ -988,7 +1000,11 @@ def _obstacle_forecaster(args, world, horizon: int):
     if gamma is not None and not (gamma > 0 and np.isfinite(gamma)):
         raise UsageError(f"--obstacle-aci: the step size must be a number > 0, got {gamma}")
     if args.obstacle_model is not None:
-        regions, _ = load_regions(args.obstacle_model)
+        regions, extra = load_regions(args.obstacle_model)
+        source = extra.get("obstacles", "truth") if isinstance(extra, dict) else "truth"
+        if source != getattr(args, "obstacles", "truth"):
+            warnings.warn(f"--obstacle-model {args.obstacle_model} was calibrated on {source} tracks, the "
+                          f"run's obstacles are {args.obstacles}: its regions may not cover what the MPC sees", stacklevel=2)
         if regions.predictor != args.predictor:
             raise UsageError(f"--obstacle-model {args.obstacle_model} holds the predictor "
                              f"{regions.predictor!r}, not --predictor {args.predictor}")
@@ -1021,9 +1037,14 @@ def cmd_calibrate_obstacles(args) -> int:
     if args.tracks is None and world is None:
         raise UsageError(f"{args.scenario}: not an IR-SIM world; give --tracks CSV to calibrate on "
                          f"recorded tracks")
+    if args.obstacles == "lidar":  # checked before any work
+        if world is None:
+            raise UsageError("calibrate-obstacles --obstacles lidar records an IR-SIM world; not with --tracks")
+        world.check_lidar()
     regions, n_tracks = _obstacle_regions(args, world, args.horizon, args.predictor, args.worlds, args.seed)
     save_regions(regions, args.out, {"source": args.tracks if world is None else str(world.path),
-                                     "tracks": n_tracks, "predictor": args.predictor})
+                                     "tracks": n_tracks, "predictor": args.predictor,
+                                     "obstacles": args.obstacles})
     radii = ", ".join(f"{c:g}: {regions.radii(c)[-1]:.3g} m" for c in (0.9, 0.95))
     print(f"fitted {args.predictor} on {n_tracks} tracks with {len(regions.scores_)} calibration "
           f"windows; step-{args.horizon} radius at confidence {radii}; wrote {args.out}")

@@ -59,6 +59,8 @@ KINEMATICS: Dict[str, Tuple[Tuple[str, ...], Tuple[str, ...], Tuple[int, ...], T
     "omni": (("x", "y", "theta"), ("v_forward", "v_lateral"), (2,), (0, 1)),
     "acker": (("x", "y", "theta", "steer_angle"), ("v", "steer"), (2, 3), (0,)),
 }
+#: the translational inputs of each kinematics (those that move the position; braking_distance)
+_TRANSLATIONAL = {"diff": (0,), "acker": (0,), "omni": (0, 1)}
 _TURNING = ("diff", "acker", "omni_angular")  # obstacle kinematics whose outline can rotate
 #: angles that follow a command at a bounded rate under ``acce`` (a car's steering, within
 #: vel_max < pi/2 so it never wraps): with the velocity in the state the lift keeps them as
@@ -202,6 +204,35 @@ class IRSimWorld:
     @property
     def agent_radius(self) -> float:
         return self.radius
+
+    @property
+    def braking_distance(self) -> float:
+        """How far the robot runs on while IR-SIM brakes it from its top speed under ``acce``:
+        each step's velocity is the last one less a dt (IR-SIM clips a command to ``velocity
+        +- acce * dt``), integrated over the step, so a component at speed v runs on
+        dt sum_{i >= 1} max(0, v - i a dt); over the translational inputs (diff and acker: the
+        speed; omni: both) the norm of the components'; v the larger of |vel_min|, |vel_max|;
+        0 without acceleration limits."""
+        idx = list(_TRANSLATIONAL[self.kinematics])
+        v = np.maximum(np.abs(self.system.u_lower[idx]), np.abs(self.system.u_upper[idx]))
+        a = self.acce[idx] if len(self.acce) > max(idx) else np.full(len(idx), np.inf)
+        limited = np.isfinite(a) & (a > 0)
+        dv = a[limited] * self.dt
+        n = np.floor(v[limited] / dv)
+        d = self.dt * (n * v[limited] - dv * n * (n + 1) / 2)
+        return float(np.linalg.norm(d))
+
+    def braking_workspace(self) -> Workspace:
+        """The world box shrunk on every side by ``braking_distance`` (the box a kcpmpc MPC
+        plans in: its model and plan may stop the robot at once, IR-SIM brakes it at ``acce``,
+        so a plan that ends at the shrunk box's edge at top speed still stops inside the world's
+        box), by less where the start or a target would otherwise lie within the robot's
+        radius of the shrunk box (they keep that clearance, or the one they have)."""
+        ws, d = self.workspace, self.braking_distance
+        points = np.vstack([self.start[None, :2], self.targets])
+        room = float(np.min(ws.signed_distance(points))) - self.radius
+        d = min(d, max(room, 0.0), 0.45 * float(np.min(ws.upper - ws.lower)))
+        return ws if d <= 0 else Workspace(ws.lower + d, ws.upper - d)
 
     @property
     def start_position(self) -> np.ndarray:

@@ -172,7 +172,8 @@ def world_controller(world: IRSimWorld, controller: str, model: Optional[Model] 
     """The controller ``controller`` for the world's robot: the CBF-QP with the robot's limits,
     acceleration window and wheelbase, IR-SIM's behaviour, kcpmpc's MPC controllers with a
     reference looking ``LOOKAHEAD_S`` seconds of the top speed ahead (see ``run_world``), or a
-    registered controller of the world's scenario. ``forecaster`` (an MPC controller's): the
+    registered controller of the world's scenario. kcpmpc's MPC controllers plan in the world's
+    box shrunk by the robot's braking distance (``IRSimWorld.braking_workspace``). ``forecaster`` (an MPC controller's): the
     other agents' predictions and regions (``kcpmpc.prediction.AgentForecaster``);
     ``reference_options`` more options of the MPC's reference (a map's: ``map_options``)."""
     if not peer_applies(world, controller):
@@ -193,6 +194,8 @@ def world_controller(world: IRSimWorld, controller: str, model: Optional[Model] 
                                         "prediction_horizon": horizon, **(reference_options or {})}
         if forecaster is not None:
             options["forecaster"] = forecaster
+        scenario = dataclasses.replace(world.scenario, workspace=world.braking_workspace())
+        return make_controller(controller, scenario, model, delta, settings, **options)
     return make_controller(controller, world.scenario, model, delta, settings, **options)
 
 

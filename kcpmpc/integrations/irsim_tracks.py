@@ -105,7 +105,7 @@ def record_perceived_runs(world: IRSimWorld, n_worlds: int = 20, seed: int = 100
         robot = [copy_of.system.position(seen.reset(seed=int(seed) + i))]
         perceived = [seen.obstacles()]
         for _ in range(T - 1):
-            robot.append(copy_of.system.position(seen.apply(None)))
+            robot.append(copy_of.system.position(seen.apply(None)))  # type: ignore[arg-type]  # None: IR-SIM steps its own behaviour
             perceived.append(seen.obstacles())
         runs.append(perceived_run(plant, perceived, robot))
         log.info("recorded %d perceived tracks in %s", len(runs[-1].tracks), copy_of.name)

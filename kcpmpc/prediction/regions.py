@@ -41,8 +41,13 @@ from ..safety import HorizonCalibrator, split_quantile
 from .predictors import check_tracks, make_predictor, track_windows
 
 __all__ = ["ObstacleRegions", "LaggedACI", "AgentForecaster", "save_regions", "load_regions",
-           "prediction_scores", "track_ids", "PerceivedRun", "perceived_scores", "MATCH_GATE"]
+           "prediction_scores", "track_ids", "PerceivedRun", "perceived_scores", "MATCH_GATE",
+           "DEFAULT_ACI_GAMMA"]
 
+#: ``LaggedACI``'s step size by default (``kcpmpc run --obstacle-aci`` without a value): Gibbs &
+#: Candes 2021's choice (gamma = 0.005 in their experiments); benchmarks/prediction.py's ``aci``
+#: part measures the coverage of the step sizes around it under a shifted crowd
+DEFAULT_ACI_GAMMA = 0.005
 MATCH_GATE = 1.0   # metres beyond a true agent's radius within which a perceived track is matched to it
 
 

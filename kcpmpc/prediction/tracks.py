@@ -3,22 +3,28 @@
 One row per agent and time: ``agent`` a label (any text), ``t`` the time [s], ``x``, ``y`` the
 position [m]. Each agent's rows are sorted by time; every agent must be sampled at one common
 period dt (consecutive times differ by dt to 1e-6 of it) with at least two rows. The result is
-what the predictors fit on: a list of arrays (T_i, 2) and dt. Any problem is one line naming the
-file, the row and what is wrong (a ``ValueError``), found before anything is fitted.
+what the predictors fit on: a list of arrays (T_i, 2) and dt. The file is read through
+``kcpmpc.core.files`` (``read_bytes``: a regular file of at most ``MAX_TRACK_BYTES``, sized by
+``stat`` before it is read). Any problem is one line naming the file, the row and what is wrong
+(an ``InputFileError``, a ``ValueError``), found before anything is fitted.
 """
 from __future__ import annotations
 
 import csv
+import io
 import math
 from pathlib import Path
 from typing import Dict, List, Tuple, Union
 
 import numpy as np
 
-__all__ = ["read_tracks_csv", "TRACK_COLUMNS", "MAX_TRACK_ROWS"]
+from ..core import InputFileError, read_bytes
+
+__all__ = ["read_tracks_csv", "TRACK_COLUMNS", "MAX_TRACK_ROWS", "MAX_TRACK_BYTES"]
 
 TRACK_COLUMNS = ("agent", "t", "x", "y")
 MAX_TRACK_ROWS = 5_000_000
+MAX_TRACK_BYTES = 256 * 2**20
 _REL_TOL = 1e-6
 
 
@@ -27,12 +33,13 @@ def read_tracks_csv(path: Union[str, Path]) -> Tuple[List[np.ndarray], float]:
     columns); see the module docstring for the rules."""
     path = Path(path)
 
-    def fail(message: str) -> ValueError:
-        return ValueError(f"{path}: {message}")
+    def fail(message: str) -> InputFileError:
+        return InputFileError(path, message)
 
     rows: Dict[str, List[Tuple[float, float, float]]] = {}
+    data = read_bytes(path, MAX_TRACK_BYTES)
     try:
-        with open(path, newline="", encoding="utf-8") as f:
+        with io.StringIO(data.decode("utf-8"), newline="") as f:
             reader = csv.reader(f)
             header = next(reader, None)
             if header is None:
