@@ -44,6 +44,7 @@ Two parts, one JSON (``benchmarks/results/prediction.json``):
                                     [--seed 0] [--json OUT] [--timing-only | --crowd-only]
                                     [--jobs 2] [--figure PNG] [--figure-config ctrv@0.95]
                                     [--lidar | --lidar-only] [--lidar-predictor learned]
+                                    [--aci-only] [--merge] [--crowd-key KEY] [--no-baselines]
 """
 from __future__ import annotations
 
@@ -220,8 +221,8 @@ def crowd(args) -> dict:
     _, delta = robot_model(first)   # the robot's model trained and cached before the workers
     tracks = all_tracks(args)
     regions = {p: ObstacleRegions(p, horizon=10).fit(tracks, first.dt) for p in args.predictors}
-    configs = ([("none", "rg", None, 0.0), ("cbf", "cbf", None, 0.0)]
-               + [(f"{p}@{c:g}", "rg", p, c) for p in args.predictors for c in args.confidences])
+    configs = ([] if args.no_baselines else [("none", "rg", None, 0.0), ("cbf", "cbf", None, 0.0)])
+    configs += [(f"{p}@{c:g}", "rg", p, c) for p in args.predictors for c in args.confidences]
     seeds = [args.seed + i for i in range(args.worlds)]
     tasks = [(s, args.crowd, key, ctrl, None if p is None else regions[p], c)
              for key, ctrl, p, c in configs for s in seeds]
@@ -236,9 +237,10 @@ def crowd(args) -> dict:
                            radii=regions[p].radii(c).tolist())
         results[key] = summary
     by = {(r["config"], r["world"]): r for r in runs}
-    fewer = {key: int(sum(by[(key, w)]["collision_steps"] < by[("none", w)]["collision_steps"]
-                          for w in {r["world"] for r in runs}))
-             for key in results if key != "none"}
+    fewer = {} if "none" not in results else {
+        key: int(sum(by[(key, w)]["collision_steps"] < by[("none", w)]["collision_steps"]
+                     for w in {r["world"] for r in runs}))
+        for key in results if key != "none"}
     return {"worlds": [f"crowd-{s}" for s in seeds], "walkers": args.crowd,
             "calibration_worlds": args.calibration_worlds, "calibration_tracks": len(tracks),
             "calibration_scores": {p: int(len(r.scores_)) for p, r in regions.items()},
@@ -478,6 +480,10 @@ def main() -> None:
     ap.add_argument("--figure-only", action="store_true",
                     help="only the figure (the calibration tracks recorded again); no JSON")
     ap.add_argument("--lidar", action="store_true", help="also the lidar part")
+    ap.add_argument("--merge", action="store_true", help="update the JSON's parts run now, keep the others")
+    ap.add_argument("--crowd-key", default="crowd", help="the JSON key of the crowd part (default crowd)")
+    ap.add_argument("--no-baselines", action="store_true", help="the crowd part without none and cbf")
+    ap.add_argument("--no-figure", action="store_true", help="the crowd part without the figure")
     ap.add_argument("--lidar-only", action="store_true",
                     help="only the lidar part, merged into the JSON's other parts")
     ap.add_argument("--lidar-predictor", default="learned", choices=predictor_names())
@@ -518,19 +524,22 @@ def main() -> None:
         dt = crowd_world(args.seed, args.crowd, f"crowd-{args.seed}").dt
         figure(args, {predictor: ObstacleRegions(predictor, horizon=10).fit(all_tracks(args), dt)}, args.figure)
         return
-    out: dict = {}
+    path = Path(args.json)
+    out: dict = json.loads(path.read_text()) if args.merge and path.exists() else {}
     if not args.crowd_only:
         out["timing"] = timing(args.agents, args.steps, args.seed)
         print("timing:", out["timing"])
     if not args.timing_only:
-        out["crowd"], regions = crowd(args)
-        out["runs"] = out["crowd"].pop("runs")
+        key = args.crowd_key
+        out[key], regions = crowd(args)
+        out["runs" if key == "crowd" else f"{key}_runs"] = out[key].pop("runs")
         rows = [{"config": k, **{c: v.get(c) for c in ("reached_clean", "collision_steps", "box_steps",
                                                         "min_clearance", "time_to_goal_median_s",
                                                         "coverage_joint")}}
-                for k, v in out["crowd"]["configs"].items()]
+                for k, v in out[key]["configs"].items()]
         C.print_table(rows, list(rows[0]))
-        out["crowd"]["figure"] = figure(args, regions, args.figure)
+        if not args.no_figure:
+            out[key]["figure"] = figure(args, regions, args.figure)
     if args.lidar:
         out["lidar"] = lidar(args)
         out["lidar_runs"] = out["lidar"].pop("runs")

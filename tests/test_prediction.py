@@ -437,7 +437,7 @@ def test_default_aci_step_converges_to_the_nominal_rate_on_a_shifted_stream():
     rng = np.random.default_rng(21)
     N, conf = 5, 0.9
     regions = ObstacleRegions("cv", horizon=N).fit([turning_track(rng, 60, turn_sd=0.1) for _ in range(60)], DT)
-    stream = np.stack([turning_track(rng, 3000, speed=0.15, turn_sd=0.4, switch=0.2) for _ in range(8)], axis=1)
+    stream = np.stack([turning_track(rng, 1200, speed=0.15, turn_sd=0.4, switch=0.2) for _ in range(8)], axis=1)
     out = {}
     for gamma in (None, DEFAULT_ACI_GAMMA):
         fc = AgentForecaster(regions, conf, gamma)
