@@ -26,8 +26,8 @@ Two parts, one JSON (``benchmarks/results/prediction.json``):
   ``rg`` with ``--lidar-predictor``'s regions at ``--lidar-confidence`` calibrated on perceived
   tracks against the truth (``record_perceived_runs``, ``ObstacleRegions.fit_perceived``: what
   ``kcpmpc calibrate-obstacles --obstacles lidar`` does) in ``--lidar-calibration-worlds``
-  calibration crowds; with ``--lidar-compare`` also without regions and with the regions
-  calibrated on true tracks. Coverage there is judged against the truth
+  calibration crowds; ``--lidar-configs`` adds ``none`` (no regions) and ``truth-calibrated``
+  (the regions calibrated on true tracks, for comparison). Coverage there is judged against the truth
   (``perceived_scores`` of the run's own perceived tracks against the issued radii), and the
   forecaster's time per step on the perceived tracks is reported.
 * ``aci`` (``--aci-only``, merged into the JSON): the choice of ``--obstacle-aci``'s step size.
@@ -49,7 +49,6 @@ Two parts, one JSON (``benchmarks/results/prediction.json``):
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -69,6 +68,7 @@ from kcpmpc.world.systems import Unicycle
 HERE = Path(__file__).resolve().parent
 # this directory's benchmarks/irsim.py would shadow IR-SIM's package ``irsim``: off the path
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != str(HERE)]
+RECORDS = ("runs", "lidar_runs", "crowd_braking_runs")   # per-run records: beside the summary
 CONFIDENCE = 0.98   # the robot's own margin Delta, as in benchmarks/irsim.py
 ROBOT = {"kinematics": {"name": "diff"}, "shape": {"name": "circle", "radius": 0.2}, "goal_threshold": 0.15,
          "vel_min": [-1.0, -2.0], "vel_max": [1.0, 2.0], "acce": [2.0, 4.0]}
@@ -93,7 +93,8 @@ def synthetic_tracks(rng, n, T):
 
 def timing(n_agents: int, steps: int, seed: int) -> dict:
     """Medians (ms) of the forecaster per predictor and of the MPC step with and without the
-    forecast (module docstring)."""
+    forecast (module docstring); the forecaster's also in process CPU time (``forecaster_cpu_ms``:
+    what a shared machine's other processes do not inflate)."""
     rng = np.random.default_rng(seed)
     system = Unicycle()
     model = make_model("bilinear", system, 11).fit_trajectories(collect_random(system, 40, 40, seed=seed))
@@ -104,13 +105,15 @@ def timing(n_agents: int, steps: int, seed: int) -> dict:
     forecasters = {}
     for name in predictor_names():
         fc = AgentForecaster(ObstacleRegions(name, horizon=10).fit(tracks, system.dt), 0.9)
-        times = []
+        times, cpu = [], []
         for t in range(steps):
             now = np.array([w[t] for w in walkers])
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fc.observe(now)
             times.append(1e3 * (time.perf_counter() - t0))
+            cpu.append(1e3 * (time.process_time() - c0))
         out["forecaster_ms"][name] = float(np.median(times))
+        out.setdefault("forecaster_cpu_ms", {})[name] = float(np.median(cpu))
         forecasters[name] = fc
     mpc = MPC(model, system, obstacles, radius=0.2, delta=0.05, settings=MPCSettings())
     fc = AgentForecaster(ObstacleRegions("ctrv", horizon=10).fit(tracks, system.dt), 0.9)
@@ -330,13 +333,16 @@ def lidar(args) -> dict:
     dt, p, c = first.dt, args.lidar_predictor, args.lidar_confidence
     n_cal = args.lidar_calibration_worlds or args.calibration_worlds
     with C.Timer() as cal_timer:
-        runs = [r for rs in C.parallel_map(perceived_calibration, [(i, args.crowd) for i in range(n_cal)],
+        wanted = "perceived-calibrated" in args.lidar_configs
+        runs = [r for rs in C.parallel_map(perceived_calibration, [(i, args.crowd) for i in range(n_cal if wanted else 0)],
                                            jobs=args.jobs, desc="perceived calibration crowds") for r in rs]
-        perceived = ObstacleRegions(p, horizon=10).fit_perceived(runs, dt)
-    configs = [(f"lidar {p}@{c:g} perceived-calibrated", perceived)]
-    if args.lidar_compare:
-        on_truth = ObstacleRegions(p, horizon=10).fit(all_tracks(args), dt)
-        configs = [("lidar none", None), *configs, (f"lidar {p}@{c:g} truth-calibrated", on_truth)]
+        perceived = ObstacleRegions(p, horizon=10).fit_perceived(runs, dt) if wanted else None
+        on_truth = (ObstacleRegions(p, horizon=10).fit(all_tracks(args), dt)
+                    if "truth-calibrated" in args.lidar_configs else None)
+    known = {"none": ("lidar none", None),
+             "perceived-calibrated": (f"lidar {p}@{c:g} perceived-calibrated", perceived),
+             "truth-calibrated": (f"lidar {p}@{c:g} truth-calibrated", on_truth)}
+    configs = [known[k] for k in args.lidar_configs]
     seeds = [args.seed + i for i in range(args.worlds)]
     with C.Timer() as timer:
         rows = C.parallel_map(lidar_run, [(s, args.crowd, key, reg, c) for key, reg in configs for s in seeds],
@@ -361,7 +367,7 @@ def lidar(args) -> dict:
         results[key] = summary
     return {"worlds": [f"crowd-{s}" for s in seeds], "lidar": LIDAR, "predictor": p, "confidence": c,
             "calibration_worlds": n_cal, "calibration_perceived_tracks":
-            int(sum(len(r.tracks) for r in runs)), "calibration_scores": int(len(perceived.scores_)),
+            int(sum(len(r.tracks) for r in runs)), "calibration_scores": None if perceived is None else int(len(perceived.scores_)),
             "calibration_seconds": cal_timer.seconds, "seconds": timer.seconds, "configs": results,
             "runs": rows}
 
@@ -489,8 +495,9 @@ def main() -> None:
     ap.add_argument("--lidar-predictor", default="learned", choices=predictor_names())
     ap.add_argument("--lidar-calibration-worlds", type=int, default=None,
                     help="calibration crowds of the lidar part (default --calibration-worlds)")
-    ap.add_argument("--lidar-compare", action="store_true",
-                    help="the lidar part also without regions and with regions calibrated on true tracks")
+    ap.add_argument("--lidar-configs", nargs="+", default=["perceived-calibrated"],
+                    choices=["none", "perceived-calibrated", "truth-calibrated"],
+                    help="the lidar part's configurations (default perceived-calibrated)")
     ap.add_argument("--lidar-confidence", type=float, default=0.9,
                     help="the confidence of the lidar and ACI parts")
     ap.add_argument("--aci-only", action="store_true",
@@ -499,24 +506,29 @@ def main() -> None:
     args = ap.parse_args()
     if args.aci_only:
         path = Path(args.json)
-        out = json.loads(path.read_text()) if path.exists() else {}
+        out = C.load_results(path) if path.exists() else {}
         out["aci"] = aci(args)
         C.print_table([{"gamma": g, "coverage_joint": v["coverage_joint"], "step1": v["coverage_per_step"][0],
                         "step10": v["coverage_per_step"][-1], "mean_last_radius": v["mean_last_radius"]}
                        for g, v in out["aci"]["gammas"].items()],
                       ["gamma", "coverage_joint", "step1", "step10", "mean_last_radius"])
-        C.write_json(args.json, out)
+        C.write_json(args.json, out, RECORDS)
         return
     if args.lidar_only:
         path = Path(args.json)
-        out = json.loads(path.read_text()) if path.exists() else {}
-        out["lidar"] = lidar(args)
+        out = C.load_results(path) if path.exists() else {}
+        part = lidar(args)
+        if args.merge and "lidar" in out:   # configurations run now beside those run before
+            now = set(part["configs"])
+            runs = [r for r in out.get("lidar_runs", []) if r["config"] not in now] + part["runs"]
+            part = {**out["lidar"], "configs": {**out["lidar"]["configs"], **part["configs"]}, "runs": runs}
+        out["lidar"] = part
         out["lidar_runs"] = out["lidar"].pop("runs")
         rows = [{"config": k, **{c: v.get(c) for c in ("reached_clean", "collision_steps", "box_steps",
                                                         "min_clearance", "truth_coverage_joint")}}
                 for k, v in out["lidar"]["configs"].items()]
         C.print_table(rows, list(rows[0]))
-        C.write_json(args.json, out)
+        C.write_json(args.json, out, RECORDS)
         return
     if args.figure_only:
         C.quiet_logs()
@@ -525,7 +537,7 @@ def main() -> None:
         figure(args, {predictor: ObstacleRegions(predictor, horizon=10).fit(all_tracks(args), dt)}, args.figure)
         return
     path = Path(args.json)
-    out: dict = json.loads(path.read_text()) if args.merge and path.exists() else {}
+    out: dict = C.load_results(path) if args.merge and path.exists() else {}
     if not args.crowd_only:
         out["timing"] = timing(args.agents, args.steps, args.seed)
         print("timing:", out["timing"])
@@ -543,7 +555,7 @@ def main() -> None:
     if args.lidar:
         out["lidar"] = lidar(args)
         out["lidar_runs"] = out["lidar"].pop("runs")
-    C.write_json(args.json, out)
+    C.write_json(args.json, out, RECORDS)
 
 
 if __name__ == "__main__":

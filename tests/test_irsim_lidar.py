@@ -57,3 +57,27 @@ def test_a_world_without_a_lidar_is_refused_in_one_line_before_any_work(capsys):
     assert main(["run", str(world_path("diff_static")), "--obstacles", "lidar"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--obstacles lidar needs a lidar2d sensor" in err[0]
+
+
+def test_perceived_runs_pair_the_lidars_tracks_with_the_truth():
+    """``record_perceived_runs`` on a small crowd: every step's perceived obstacles beside
+    IR-SIM's true walkers and the robot; the perceived tracks sit within a walker's radius of a
+    true centre, and the regions calibrated on them are finite and non-negative, and grow along
+    the horizon."""
+    from kcpmpc.integrations.irsim_tracks import crowd_world_spec, record_perceived_runs
+    from kcpmpc.prediction import ObstacleRegions
+
+    robot = {**lidar_world(noise=True)["robot"][0]}
+    robot.pop("state"), robot.pop("goal")
+    w = world_from_dict(crowd_world_spec(3, robot, n_agents=4), "crowd-lidar")
+    runs = record_perceived_runs(w, n_worlds=2, seed=7, steps=60, jitter=0.0)
+    assert len(runs) == 2 and all(len(r.perceived) == 60 and r.centres.shape == (60, 4, 2) for r in runs)
+    tracks = [t for r in runs for t in r.tracks]
+    assert len(tracks) >= 4
+    run = runs[0]
+    for start, points, _ in run.tracks:
+        d = np.hypot(*(run.centres[start:start + len(points)] - points[:, None]).transpose(2, 0, 1)).min(axis=1)
+        assert np.median(d) < run.radii.max() + 0.1
+    regions = ObstacleRegions("cv", horizon=5).fit_perceived(runs, w.dt)
+    R = regions.radii(0.9)
+    assert len(regions.scores_) > 0 and np.all(np.isfinite(R)) and np.all(R >= 0) and R[-1] > R[0]
