@@ -53,6 +53,14 @@ def test_the_parser_names_are_the_registries_names():
     assert list(LIFT_CHOICES) == out["lift"][0]
 
 
+def test_defaults_written_out_in_the_parser_are_the_libraries():
+    """The parser writes some library defaults out (so --help imports nothing heavy): they must
+    be the library's own."""
+    from kcpmpc.app.cli import OBSTACLE_ACI_GAMMA
+    from kcpmpc.prediction import DEFAULT_ACI_GAMMA
+    assert OBSTACLE_ACI_GAMMA == DEFAULT_ACI_GAMMA
+
+
 def test_a_name_registered_in_this_process_is_offered():
     from kcpmpc.control import register_controller, unregister_controller
 
