@@ -530,6 +530,33 @@ def test_the_condensed_hessian_varies_only_with_a_time_varying_model(models, sys
     assert bool(np.abs(P[0] - P[1]).max() > 1e-9) is varies
 
 
+@pytest.mark.parametrize("kind", ["edmd", "bilinear"])
+def test_daqp_is_given_the_hessian_only_when_it_varies(models, system, kind, monkeypatch):
+    """A linear model's constant Hessian reaches DAQP once (setup): its updates carry H=None, so
+    DAQP keeps its factorisation; a bilinear model's is updated every step. Either way every
+    step's answer is the exact solution of that step's QP (``qp_data``, solved by IPOPT)."""
+    import daqp
+    calls = []
+    update = daqp.Model.update
+
+    class Spy(daqp.Model):
+        def update(self, *args, **kwargs):
+            calls.append(kwargs.get("H") is not None)
+            return update(self, *args, **kwargs)
+
+    monkeypatch.setattr(daqp, "Model", Spy)
+    mpc = make_mpc(models[kind], system, [CIRCLE], delta=0.05, solver="daqp", solver_options={})
+    x = X_PRESS.copy()
+    for k in range(6):
+        qp = mpc.qp_data(x, REF_BEHIND, t=k * system.dt)
+        want = ipopt_qp(qp.P, qp.q, qp.A, qp.l, qp.u)
+        step = mpc.step(x, REF_BEHIND, t=k * system.dt)
+        assert step.status.ok
+        np.testing.assert_allclose(mpc.solution[:2 * mpc.N], want[:2 * mpc.N], atol=1e-5)
+        x = system.step(x, step.u)
+    assert len(calls) == 6 and all(calls) is (kind == "bilinear") and any(calls) is (kind == "bilinear")
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("solver, formulation", [("osqp", "sparse"), ("daqp", "condensed")])
 def test_compiled_data_function_gives_the_same_steps(bilinear, system, tmp_path, monkeypatch,

@@ -472,6 +472,8 @@ class MPC:
         self._layout_views = None if layout is None else [
             o.reshape(fn.size2_out(i), fn.size1_out(i)).T if fn.size2_out(i) > 1 else o
             for i, o in enumerate(self._qp_outs[:-2])]
+        if self._layout_views is not None and not qp.p_varies:
+            self._layout_views[0] = None  # a constant Hessian: the back-end keeps setup's
         # A with the data function's output buffer as its numbers (no copy per step)
         self._A_now = self._A0.copy()
         if layout is None:

@@ -313,9 +313,11 @@ class DAQPBackend:
                            ["H", "f", "A_t", "bupper", "blower", "dual_scale"])
 
     def update_layout(self, H, f, A_t, bupper, blower, dual_scale) -> None:
-        """``update`` from ``layout``'s outputs (CasADi's column-major matrices)."""
+        """``update`` from ``layout``'s outputs (CasADi's column-major matrices); H None: the
+        Hessian is constant, and DAQP keeps its factorisation (daqp's ``update`` refactorises
+        only when given H: the update mask without ``UPDATE_Rinv``)."""
         self._dual_scale = dual_scale
-        self._model.update(H=H.T, f=f, A=A_t.T, bupper=bupper, blower=blower)
+        self._model.update(H=None if H is None else H.T, f=f, A=A_t.T, bupper=bupper, blower=blower)
 
     def solve(self) -> QPResult:
         x, _, exitflag, info = self._model.solve()

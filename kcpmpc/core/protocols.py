@@ -127,7 +127,9 @@ class QPBackend(Protocol):
     from a step's data (row bounds l + minus_g0, u + minus_g0); the MPC then evaluates it within
     its data function (compiled with it) and calls ``update_layout(*outputs)`` (CasADi's
     column-major matrices, views of the output buffers, valid until the next step) instead of
-    ``update``. DAQP's back-end does; it saves the copies and index operations in Python."""
+    ``update``, with None for the first (the Hessian) when P is constant (a linear model's: the
+    numbers given at ``setup`` hold), as ``update`` gets ``Px=None``. DAQP's back-end does; it saves
+    the copies and index operations in Python."""
 
     def setup(self, P, q: np.ndarray, A, l: np.ndarray, u: np.ndarray) -> None: ...
 
