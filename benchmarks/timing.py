@@ -14,9 +14,10 @@ Accuracy: a separate, untimed pass over the same scenarios (one QP per step: the
 off) solves every step's QP (``MPC.qp_data``) again with IPOPT at 1e-12 and records the largest
 difference in the first input per back-end.
 
-Model: a bilinear Koopman model (lift dimension 11) trained directly on random excitation of each
-scenario's system with its disturbance (``make_model('bilinear')``, no closed-loop calibration, so
-the benchmark needs no cached model); Delta is fixed (``--delta``, default 0.05 m, the order of
+Model: a bilinear Koopman model (lift dimension 11; ``--lift edmd``: a linear one, whose condensed
+Hessian is constant) trained directly on random excitation of each scenario's system with its
+disturbance (``make_model('bilinear')``, no closed-loop calibration, so the benchmark needs no
+cached model); Delta is fixed (``--delta``, default 0.05 m, the order of
 the margin the conformal calibration gives at 98 %).
 
 A scaling sweep of every back-end: 1 to 50 random static circles placed away from the straight
@@ -69,6 +70,7 @@ from kcpmpc.control.controllers import make_controller, run_scenario
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 SCENARIOS = ("single_obstacle", "dynamic_sequence")
 LIFT_DIM = 11
+LIFTS = ("bilinear", "edmd")
 PARTS = ("parameters", "data", "update", "solve", "plan")
 VM = "qp_vm"  # with --compile: the default back-end on CasADi's virtual machine
 
@@ -106,6 +108,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="also run beside K CPU-bound competing processes (quiet and loaded side by side)")
     p.add_argument("--deadline-ms", type=float, default=None, metavar="MS",
                    help="MPCSettings(deadline_ms=MS) on every controller")
+    p.add_argument("--lift", choices=LIFTS, default="bilinear",
+                   help="the model's lift: bilinear (the condensed Hessian varies with the plan) or "
+                   "edmd (linear: a constant Hessian, which DAQP factorises once)")
     args = p.parse_args(argv)
     if args.load < 0:
         p.error(f"--load: must be >= 0, got {args.load}")
@@ -226,11 +231,11 @@ class Recorder:
         return w
 
 
-def train_model(scenario, seed: int):
+def train_model(scenario, seed: int, lift: str = "bilinear"):
     d = scenario.disturbance
     data = collect_random(scenario.system, 100, 50, seed=seed, process_std=d.process_std,
                           input_std=d.input_std)
-    return make_model("bilinear", scenario.system, LIFT_DIM, seed=seed).fit_trajectories(data)
+    return make_model(lift, scenario.system, LIFT_DIM, seed=seed).fit_trajectories(data)
 
 
 def controllers(args) -> dict:
@@ -248,7 +253,7 @@ def closed_loop(args):
     setups = []
     for name in SCENARIOS:
         sc = load_scenario(example_path(name))
-        model = train_model(sc, args.seed)
+        model = train_model(sc, args.seed, args.lift)
         ctrls = {}
         for key, (ctrl, settings) in ctrl_specs.items():
             made = make_controller(ctrl, sc, model, args.delta, settings)
@@ -522,7 +527,7 @@ def main(argv=None) -> dict:
     out["scaling"] = scaling(args, model0, sc0.system)
     out["cpu"] = cpu_info()
     out["settings"] = {"steps": args.steps, "repeats": args.repeats, "seed": args.seed,
-                       "scenarios": list(SCENARIOS), "model": f"bilinear, dim {LIFT_DIM}, trained "
+                       "scenarios": list(SCENARIOS), "model": f"{args.lift}, dim {LIFT_DIM}, trained "
                        "on 100 x 50 random-excitation steps",
                        "mpc": {k: v for k, v in MPCSettings(horizon=args.horizon).__dict__.items()},
                        "backends": list(args.backends), "compiled": bool(args.compile),
