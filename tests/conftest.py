@@ -16,13 +16,17 @@ def model_cache(tmp_path_factory, request):
     else:
         path = tmp_path_factory.getbasetemp().parent / "kcpmpc-cache"
         path.mkdir(exist_ok=True)
-    old = os.environ.get("KCPMPC_CACHE")
+    old = {k: os.environ.get(k) for k in ("KCPMPC_CACHE", "KCPMPC_COMPILE")}
     os.environ["KCPMPC_CACHE"] = str(path)
+    # MPCSettings(compile=None) on CasADi's virtual machine: every distinct problem would be
+    # compiled for seconds otherwise; the tests that compile say compile=True
+    os.environ["KCPMPC_COMPILE"] = "0"
     yield path
-    if old is None:
-        os.environ.pop("KCPMPC_CACHE", None)
-    else:
-        os.environ["KCPMPC_CACHE"] = old
+    for k, v in old.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
 
 
 @pytest.fixture(scope="session")

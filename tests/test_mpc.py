@@ -567,7 +567,8 @@ def test_compiled_data_function_gives_the_same_steps(bilinear, system, tmp_path,
     monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path))
     obstacles = [CIRCLE, Circle([0.5, 0.6], 0.2, velocity=[0.0, -0.1])]
     opts = {} if solver == "daqp" else dict(TIGHT_OSQP)
-    vm = make_mpc(bilinear, system, obstacles, delta=0.05, solver=solver, solver_options=opts)
+    vm = make_mpc(bilinear, system, obstacles, delta=0.05, solver=solver, solver_options=opts,
+                  compile=False)
     cc = make_mpc(bilinear, system, obstacles, delta=0.05, solver=solver, solver_options=opts,
                   compile=True)
     assert vm.formulation == cc.formulation == formulation
@@ -577,6 +578,41 @@ def test_compiled_data_function_gives_the_same_steps(bilinear, system, tmp_path,
         a, b = vm.step(x, REF_BEHIND, 0.1 * k), cc.step(x, REF_BEHIND, 0.1 * k)
         np.testing.assert_allclose(a.inputs, b.inputs, atol=1e-9)
         x = system.step(x, a.u)
+
+
+@pytest.mark.parametrize("environment, compiler, attempted", [
+    ({}, True, True), ({}, False, False), ({"KCPMPC_COMPILE": "0"}, True, False)])
+def test_compile_by_default_where_a_compiler_exists(bilinear, system, tmp_path, monkeypatch, caplog,
+                                                    environment, compiler, attempted):
+    """MPCSettings(compile=None), the default: the QP's data function goes to the C compiler
+    when one is found (here a stand-in that records its call and fails, so the MPC logs the
+    failure and keeps the virtual machine, with the same steps); without a compiler, or with
+    KCPMPC_COMPILE=0, nothing is built and the virtual machine runs."""
+    monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("KCPMPC_COMPILE", raising=False)
+    for k, v in environment.items():
+        monkeypatch.setenv(k, v)
+    called = tmp_path / "called"
+    fake = tmp_path / "fakecc"
+    fake.write_text(f"#!/bin/sh\n: > {called}\necho 'fakecc: no' >&2\nexit 1\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))  # no cc or gcc on the path
+    if compiler:
+        monkeypatch.setenv("CC", str(fake))
+    else:
+        monkeypatch.delenv("CC", raising=False)
+    assert MPCSettings().compile is None
+    with caplog.at_level(logging.INFO, logger="kcpmpc.control.mpc"):
+        auto = make_mpc(bilinear, system, [CIRCLE], delta=0.05, solver="daqp", solver_options={})
+    assert called.exists() is attempted
+    assert any("compiling qp_data" in r.getMessage() and r.levelno == logging.WARNING
+               for r in caplog.records) is attempted
+    vm = make_mpc(bilinear, system, [CIRCLE], delta=0.05, solver="daqp", solver_options={},
+                  compile=False)
+    a, b = auto.step(X_PRESS, REF_BEHIND), vm.step(X_PRESS, REF_BEHIND)
+    np.testing.assert_allclose(a.inputs, b.inputs, atol=1e-12)
+    with pytest.raises(ValueError, match="compile"):
+        MPCSettings(compile="yes")
 
 
 def test_direct_osqp_calls_match_the_public_interface(bilinear, system):

@@ -223,9 +223,9 @@ def _build_parser() -> _Parser:
     r.add_argument("--aci", type=float, metavar="GAMMA", default=None,
                    help="adapt the margin online (adaptive conformal inference, Gibbs & Candes "
                    "2021) with step size GAMMA, e.g. 0.005, starting from the calibration scores")
-    r.add_argument("--compile", action="store_true",
+    r.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                    help="compile the QP's data function (the NLP: IPOPT's functions) to C with the "
-                   "system's compiler (cached)")
+                   "system's compiler (cached); default: the QP's where a C compiler is found")
     r.add_argument("--qp-solver", default=None, metavar="NAME",
                    help="the QP back-end of the rg and soft controllers (default: MPCSettings' "
                    "default; known: the names of kcpmpc.control.qp.qp_solver_names())")

@@ -26,6 +26,7 @@ import shutil
 import subprocess
 import tempfile
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
@@ -77,8 +78,12 @@ class MPCSettings:
     compile it with the system's C compiler (``$CC`` or ``cc``), cached on disk by the code's
     hash (``$KCPMPC_CACHE/compiled``, verified before it is loaded: see ``_compiled``): the first
     build of a problem costs seconds (the condensed form with DAQP's layout, N = 10: 3 s), every
-    step is then faster (the same: the data 0.12 -> 0.05 ms in closed loop). Without a compiler
-    it logs a warning and keeps CasADi's virtual machine.
+    step is then faster (the same: the data 0.12 -> 0.05 ms in closed loop). ``True``: the QP's
+    data or the NLP's functions, with a warning and CasADi's virtual machine when no compiler
+    works. ``None`` (the default): the QP's data function compiled when a C compiler is found,
+    else the virtual machine (logged once); the NLP (whose functions take a minute to build)
+    stays on the virtual machine; the environment variable ``KCPMPC_COMPILE=0`` makes ``None``
+    mean ``False`` (the test suite does). ``False``: the virtual machine.
     obstacle_slots: the obstacles of each kind (circles, convex polygons, walls, a user's) in the
     problem: with more, every step takes the nearest ones (to the robot and its previous plan),
     so a scene of 1,000 obstacles costs what one of 16 does. An obstacle outside the slots is not
@@ -116,7 +121,7 @@ class MPCSettings:
     solver: Union[str, Callable[..., QPBackend], QPBackend] = "daqp"
     solver_options: dict = field(default_factory=dict)
     formulation: Optional[str] = None
-    compile: bool = False
+    compile: Optional[bool] = None
     obstacle_slots: int = 16
     min_slots: Slots = field(default_factory=dict)
     standstill: float = 0.02
@@ -131,6 +136,9 @@ class MPCSettings:
         for f in ("slack_quadratic", "slack_linear", "slack_max", "standstill", "standstill_probe"):
             check_number(f, getattr(self, f), at_least=0)
         check_number("brake_time", self.brake_time, greater_than=0)
+        if self.compile is not None and not isinstance(self.compile, (bool, np.bool_)):
+            raise ValueError(f"compile must be True, False or None (compile where a C compiler "
+                             f"is found), got {self.compile!r}")
         if self.deadline_ms is not None:
             check_number("deadline_ms", self.deadline_ms, greater_than=0)
         n = self.standstill_iterations
@@ -217,6 +225,31 @@ def _buffered(fn: ca.Function):
     return args, outs, evaluate, buf
 
 
+def _c_compiler() -> Optional[str]:
+    """The C compiler the MPC builds with: ``$CC``, else ``cc`` or ``gcc`` on the path."""
+    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+
+
+_told_no_compiler = False
+
+
+def _compiling(setting: Optional[bool], nlp: bool) -> bool:
+    """Whether an MPC compiles its functions (``MPCSettings.compile``): True and False as given;
+    None compiles the QP's data function when a C compiler is found and ``$KCPMPC_COMPILE`` is
+    not ``0``, never the NLP's; without a compiler it logs once that the virtual machine runs."""
+    global _told_no_compiler
+    if setting is not None:
+        return bool(setting)
+    if nlp or os.environ.get("KCPMPC_COMPILE", "").strip() == "0":
+        return False
+    if _c_compiler() is None:
+        if not _told_no_compiler:
+            log.info("no C compiler found; the MPC's data functions run on CasADi's virtual machine")
+            _told_no_compiler = True
+        return False
+    return True
+
+
 class _NotBuilt(Exception):
     """The C compiler is missing or failed (already logged)."""
 
@@ -251,7 +284,7 @@ def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str],
         return st.st_uid == os.getuid() and not st.st_mode & 0o022
 
     def build(out: Path) -> bool:
-        compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+        compiler = _c_compiler()
         if compiler is None:
             log.warning("no C compiler found; the MPC uses CasADi's virtual machine")
             return False
@@ -288,6 +321,28 @@ def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str],
     with tempfile.TemporaryDirectory() as private_dir:  # 0700; loaded before it is removed
         out = Path(private_dir) / f"{stem}.so"
         return load(str(out)) if build(out) else fallback
+
+
+_LOADED: "OrderedDict[Tuple[int, str], Tuple[ca.Function, ca.Function]]" = OrderedDict()
+
+
+def _loaded_qp_data(data: ca.Function, codegen: ca.Function) -> ca.Function:
+    """The compiled QP data function (``_compiled``) of ``codegen``, loaded once per process: the
+    MPCs of one problem and back-end share ``codegen`` (``QPData.composed``), and generating its
+    code again costs a tenth of a second per MPC (kept per cache directory). ``data`` (the
+    virtual machine) when no compiler works, tried again by the next MPC."""
+    from ..core import cache_root
+    key = (id(codegen), str(cache_root()))
+    hit = _LOADED.get(key)
+    if hit is not None and hit[0] is codegen:  # the entry keeps codegen alive: its id is its own
+        _LOADED.move_to_end(key)
+        return hit[1]
+    fn = _compiled(data.name(), [codegen], lambda path: ca.external(data.name(), path), data)
+    if fn is not data:
+        _LOADED[key] = (codegen, fn)
+        while len(_LOADED) > 16:
+            _LOADED.popitem(last=False)
+    return fn
 
 
 def _pattern(sparsity: ca.Sparsity, diagonal: bool = False) -> sp.csc_matrix:
@@ -465,8 +520,8 @@ class MPC:
                     raise ValueError(f"a QP back-end's layout output {lay.name_out(i)!r} must be dense")
             data, codegen = qp.composed(lay)
         fn = data
-        if self.settings.compile:
-            fn = _compiled(data.name(), [codegen], lambda path: ca.external(data.name(), path), data)
+        if _compiling(self.settings.compile, nlp=False):
+            fn = _loaded_qp_data(data, codegen)
         self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = _buffered(fn)
         # the layout's outputs as CasADi's (column-major) matrices, views of the output buffers
         self._layout_views = None if layout is None else [
@@ -490,7 +545,7 @@ class MPC:
                 "ipopt.linear_solver": "mumps"}
         opts.update({k if k.startswith("ipopt.") else f"ipopt.{k}": v for k, v in self.settings.ipopt.items()})
         self._nlp = self.problem.nlp_solver(opts)
-        if self.settings.compile:  # IPOPT's functions compiled and cached like the QP's data
+        if _compiling(self.settings.compile, nlp=True):  # compiled and cached like the QP's data
             # (dynamic_sequence, loaded machine: 10.8 -> 8.9 ms a step, the same solutions; the
             # rest is IPOPT itself)
             functions = [self._nlp.oracle()] + [self._nlp.get_function(f) for f in _NLP_FUNCTIONS]
