@@ -174,6 +174,26 @@ def test_a_spent_deadline_brakes_and_is_counted_and_a_generous_one_changes_nothi
     np.testing.assert_allclose(free.trajectory, plain.trajectory, atol=1e-9)
 
 
+def test_the_nlp_deadline_is_ipopts_wall_time_and_its_limit_brakes(unicycle_bilinear, caplog):
+    """The NLP's deadline_ms is IPOPT's max_wall_time: a 1.5 ms budget (a cold IPOPT solve takes more)
+    stops every solve, mapped to fallback_deadline, counted, braking from rest (the robot stays);
+    a generous one changes nothing. (The standstill probe off: its solves, each with IPOPT's
+    whole limit, would spend the budget before the step's own solve.)"""
+    import logging
+    scenario = load_scenario(example_path("single_obstacle"))
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.control.mpc"):
+        tight = run_scenario(scenario, unicycle_bilinear, "nlp", delta=0.05, seed=0, max_steps=8,
+                             settings=MPCSettings(deadline_ms=1.5, standstill_iterations=0))
+    assert tight.deadline_misses == tight.steps == 8
+    assert any("Maximum_WallTime_Exceeded" in r.getMessage() for r in caplog.records)
+    assert np.allclose(tight.trajectory[-1], tight.trajectory[0])
+    free = run_scenario(scenario, unicycle_bilinear, "nlp", delta=0.05, seed=0, max_steps=8,
+                        settings=MPCSettings(deadline_ms=1e4))
+    plain = run_scenario(scenario, unicycle_bilinear, "nlp", delta=0.05, seed=0, max_steps=8)
+    assert free.deadline_misses == 0
+    np.testing.assert_allclose(free.trajectory, plain.trajectory, atol=1e-9)
+
+
 def test_osqp_time_limit_is_its_own_max_iter_status():
     from kcpmpc.control.qp import OSQPBackend
     import scipy.sparse as sp

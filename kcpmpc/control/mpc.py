@@ -100,12 +100,17 @@ class MPCSettings:
     ipopt: extra IPOPT options.
     brake_time: seconds the fallback's braking takes to move an input across its whole range
     (``kcpmpc.control.fallback``: the rate limit of the braking manoeuvre).
-    deadline_ms: a budget of the QP step (None: none): what is left of it when the solver is
-    entered caps the solve (the back-end's ``limit``: an iteration cap from the measured cost of
-    an iteration, a moving average over the run's solves, and OSQP's time limit); a step whose
-    budget is spent before the solve, or whose capped solve stops unfinished, falls back with
-    ``fallback_deadline``. The overshoot is at most one iteration of the estimate's error plus
-    the plan's read-out and the fallback's check.
+    deadline_ms: a budget of the MPC step (None: none). The QP: what is left of it when the
+    solver is entered caps the solve (the back-end's ``limit``: an iteration cap from the
+    measured cost of an iteration, a moving average over the run's solves, and OSQP's time
+    limit). The NLP: IPOPT's ``max_wall_time`` is the budget (IPOPT's options are fixed when its
+    solver is built, so the time before the solve is not taken off, and each of a standing
+    plan's probing solves has the whole limit: up to ``standstill_iterations`` + 1 limits in
+    all). A step whose budget is
+    spent before the solve, or whose capped solve stops unfinished, falls back with
+    ``fallback_deadline``. The overshoot is at most one iteration (the QP: of the estimate's
+    error; IPOPT checks its clock once an iteration; the NLP also the time before its solve)
+    plus the plan's read-out and the fallback's check (docs/guide/safety.md).
     """
 
     horizon: int = 10
@@ -368,7 +373,10 @@ def _csc(M) -> sp.csc_matrix:
 _NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")  # IPOPT's
 _IPOPT_STATUS = {"Solve_Succeeded": Status.SOLVED, "Solved_To_Acceptable_Level": Status.SOLVED_INACCURATE,
                  "Infeasible_Problem_Detected": Status.FALLBACK_INFEASIBLE,
-                 "Maximum_Iterations_Exceeded": Status.FALLBACK_MAX_ITER}
+                 "Maximum_Iterations_Exceeded": Status.FALLBACK_MAX_ITER,
+                 # IPOPT's max_wall_time / max_cpu_time: the step's deadline (``_build_nlp``)
+                 "Maximum_WallTime_Exceeded": Status.FALLBACK_DEADLINE,
+                 "Maximum_CpuTime_Exceeded": Status.FALLBACK_DEADLINE}
 
 
 @dataclass(frozen=True)
@@ -543,6 +551,8 @@ class MPC:
                 "ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
                 "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.mu_init": 1e-5,
                 "ipopt.linear_solver": "mumps"}
+        if self.settings.deadline_ms is not None:  # IPOPT stops at its wall-clock limit
+            opts["ipopt.max_wall_time"] = 1e-3 * self.settings.deadline_ms
         opts.update({k if k.startswith("ipopt.") else f"ipopt.{k}": v for k, v in self.settings.ipopt.items()})
         self._nlp = self.problem.nlp_solver(opts)
         if _compiling(self.settings.compile, nlp=True):  # compiled and cached like the QP's data
@@ -967,6 +977,10 @@ class MPC:
         else:
             args.update(x0=self._shift_w(self._w), lam_g0=self._y, lam_x0=self._lam_x)
         t_setup = time.perf_counter()
+        deadline = self.settings.deadline_ms
+        if deadline is not None and 1e3 * (t_setup - t_start) >= deadline:
+            return self._fallback(x, Status.FALLBACK_DEADLINE, "the step's deadline passed before "
+                                  "the solve", t_start, 0.0, t_setup)
         try:
             sol = self._nlp(**args)
             stats = self._nlp.stats()
