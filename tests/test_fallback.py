@@ -99,6 +99,45 @@ def test_fallback_kind_is_in_the_step(unicycle_bilinear, outage_solver):
     assert np.all(np.isfinite(second.plan))  # the manoeuvre's predicted positions
 
 
+@pytest.mark.parametrize("ahead, region", [(None, 0.0), (0.7, 0.0), (0.7, 0.7), (0.02, 0.0)])
+def test_the_fallback_checks_the_forecast_obstacles_grown_by_their_regions(
+        unicycle_bilinear, caplog, ahead, region):
+    """The braking check sees the obstacles where the MPC's constraints do: a forecast's
+    positions (here a circle forecast to sit ``ahead`` metres before the robot, while its
+    measured/built place is far off) grown by the region radii R_jk. Whether the fallback
+    reports its manoeuvre as keeping the tightened constraints agrees with the exact clearance
+    of the applied manoeuvre's positions, ||p_k - c_k|| - r - R_jk - Delta_k >= 0."""
+    import logging
+    from kcpmpc.control.mpc import MPC
+    from kcpmpc.world.obstacles import Circle
+    from kcpmpc.world.systems import Unicycle
+    system, r, delta = Unicycle(), 0.2, 0.05
+    mpc = MPC(unicycle_bilinear, system, [Circle([3.0, 3.0], r)], None, 0.0, delta,
+              MPCSettings(solver="daqp", standstill_iterations=0))
+    x, ref = np.array([-1.0, 0.0, 0.0]), np.array([2.0, 0.0])
+    for k in range(6):  # moving toward the reference: the braking starts at speed
+        step = mpc.step(x, ref, 0.1 * k)
+        assert step.status.ok
+        x = system.step(x, step.u)
+    N = mpc.N
+    if ahead is None:
+        forecast = {}
+        centres = np.tile([3.0, 3.0], (N, 1))
+    else:
+        centres = np.tile(x[:2] + [ahead + r, 0.0], (N, 1))
+        forecast = dict(predicted=centres[None], radii=np.full((1, N), region))
+    mpc.settings.deadline_ms = 1e-9  # this step falls back
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.control.mpc"):
+        step = mpc.step(x, ref, 0.6, **forecast)
+    assert step.status == Status.FALLBACK_DEADLINE
+    message = caplog.records[-1].getMessage()
+    reported_safe = "does not keep" not in message
+    P = step.plan[1:]
+    exact = np.linalg.norm(P - centres, axis=1) - r - region - delta
+    assert reported_safe is bool(exact.min() >= 0.0), (message, exact.min())
+    assert reported_safe is (ahead is None or (ahead, region) == (0.7, 0.0))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list_examples())
 def test_every_example_survives_a_20_step_solver_outage(name, outage_solver):

@@ -475,6 +475,7 @@ class MPC:
         self._braking = BrakingFallback(system, N, s.brake_time, system_rollout(system, model))
         self._probing = False  # inside the standstill probe: its failures are not the step's
         self._now: Tuple[float, Optional[Sequence]] = (0.0, None)
+        self._measured_set: Tuple[Optional[Sequence], ObstacleSet] = (None, ObstacleSet([]))
         self._ms_per_iteration = 0.02  # the deadline's estimate of an iteration's cost, updated
         self.reset()
 
@@ -722,12 +723,19 @@ class MPC:
         without obstacles, or a list of another length than the built one."""
         return obstacles is not None and (not self.obstacles or len(obstacles) != len(self.obstacles))
 
+    def _measured_obstacles(self, obstacles) -> ObstacleSet:
+        """The ``ObstacleSet`` of a varying list, built once per step (the step's slots and its
+        fallback's check share it)."""
+        if self._measured_set[0] is not obstacles:
+            self._measured_set = (obstacles, ObstacleSet(list(obstacles)))
+        return self._measured_set[1]
+
     def _measured_slots(self, obstacles):
         """A varying list's obstacles stacked per slot kind, as the built ones are in
         ``_Slots``: (their positions in the list, parameters packed at the slots' size, anchors)
         per slot.
         An obstacle of a kind without slots, or larger than its kind's slots, is refused."""
-        groups = {g.kind.shape: g for g in ObstacleSet(obstacles).groups}
+        groups = {g.kind.shape: g for g in self._measured_obstacles(obstacles).groups}
         contents = []
         for s in self._slots:
             g = groups.pop(s.group.kind.shape, None)
@@ -787,6 +795,7 @@ class MPC:
             raise ValueError("qp_data needs the halfspace (QP) form")
         x, ref = self._inputs(x, reference)
         self._set_forecast(predicted, radii, obstacles)
+        self._measured_set = (None, self._measured_set[1])
         q, A, minus_g0, P = self._qp.data(self._theta(x, ref, t, obstacles)[1])[:4]
         minus_g0 = np.asarray(minus_g0).ravel()
         return QPData(_csc(P), np.asarray(q).ravel(), _csc(A), self._lo_const + minus_g0,
@@ -811,6 +820,7 @@ class MPC:
         x, ref = self._inputs(x, reference)
         self._set_forecast(predicted, radii, obstacles)
         self._now = (t, obstacles)  # where the fallback checks its manoeuvre
+        self._measured_set = (None, self._measured_set[1])  # a list may change between steps
         if not self._delta_finite:
             return self._stop(x, Status.STOP_INFINITE_MARGIN, t_start)
         if not (np.isfinite(x).all() and np.isfinite(ref).all()):
@@ -1069,14 +1079,22 @@ class MPC:
                        fallback=kind)
 
     def _clearance(self, positions: np.ndarray, lead: np.ndarray) -> np.ndarray:
-        """Signed distance beyond the robot's radius of predicted positions (N, 2), reached
-        ``lead`` seconds from now, to the obstacles where they are predicted then (measured:
-        moving on with their velocity; else the built motion model) and to the workspace."""
+        """Signed distance beyond the robot's radius of predicted positions (N, 2) at the plan's
+        steps 1..N (``lead`` their times, the MPC's ``dt * (1..N)``) to the obstacles where the
+        MPC's constraints put them then (``_predicted_moves``: a forecast's positions, else the
+        measured velocity or the built motion model), each grown by its region radius R_jk as in
+        the constraint h_j >= Delta_k + R_jk, and to the workspace."""
         t, obstacles = self._now
-        if obstacles is None:
-            d = self.obstacle_set.min_signed_distance(positions, t + lead, self.radius)
-        else:
-            d = ObstacleSet(list(obstacles)).min_signed_distance(positions, lead, self.radius)
+        varying = self._varying(obstacles)
+        _, moves, radii = self._predicted_moves(t, obstacles, varying)
+        # a varying list is packed where measured (its displacement now is 0)
+        groups = self._measured_obstacles(obstacles).groups if varying else self.obstacle_set.groups
+        d = np.full(len(positions), np.inf)
+        for g in groups:  # vectorised per kind, as ObstacleSet.min_signed_distance
+            rel = positions[:, None, :] - (g.anchors + moves[:len(positions), g.index])
+            h = g.kind.stacked_distance(rel, g.params, g.size) - radii[:len(positions), g.index]
+            d = np.minimum(d, h.min(axis=-1, initial=np.inf))
+        d = d - self.radius
         if self.workspace is not None:
             d = np.minimum(d, self.workspace.signed_distance(positions, self.radius))
         return np.asarray(d, dtype=float)
