@@ -245,3 +245,33 @@ def test_osqp_time_limit_is_its_own_max_iter_status():
     backend.setup(P, rng.normal(size=n), A, -np.ones(2 * n), np.ones(2 * n))
     backend.limit(10**6, 1e-7)
     assert backend.solve().status == Status.FALLBACK_MAX_ITER
+
+
+@pytest.mark.parametrize("solver", ["daqp", "osqp", "piqp"])
+def test_no_applied_answer_violates_the_tightened_rows_in_captured_closed_loops(
+        unicycle_bilinear, solver):
+    """QPs captured from closed loops on shipped examples (moving circles and polygons, a robot
+    radius, a head-on mover): before each step its QP is taken (``qp_data``, the standstill
+    probe off so that it is the QP the step solves); every applied answer keeps that QP's
+    safety rows, before the back-end's own tightening, to 1e-6."""
+    captured = []
+    for name in ("dynamic_sequence", "fast_head_on", "robot_radius"):
+        scenario = load_scenario(example_path(name))
+        made = make_controller("rg", scenario, unicycle_bilinear, 0.05,
+                               MPCSettings(solver=solver, standstill_iterations=0))
+        mpc, step = made.mpc, made.mpc.step
+        tol = float(getattr(mpc.backend, "tolerance", 0.0))
+
+        def capture(x, waypoint, t, obstacles=None, mpc=mpc, step=step, **forecast):
+            qp = mpc.qp_data(x, waypoint, t, obstacles, **forecast)
+            s = step(x, waypoint, t, obstacles=obstacles, **forecast)
+            if not s.failed:
+                rows = mpc.safety_rows
+                captured.append(float(np.min((qp.A @ mpc.solution)[rows] - (qp.l[rows] - tol))))
+            return s
+
+        mpc.step = capture
+        run_scenario(scenario, unicycle_bilinear, "rg", delta=0.05, seed=0, max_steps=40,
+                     controller_objects=made)
+    assert len(captured) >= 100  # most steps solved and applied
+    assert min(captured) >= -1e-6, min(captured)
