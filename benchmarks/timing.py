@@ -173,16 +173,30 @@ def _busy() -> None:  # a competing CPU-bound process (--load)
         x = (x * 1103515245 + 12345) % 2147483648
 
 
-def whole_steps(runs, keys) -> dict:
+def whole_steps(runs, keys, deadline_ms=None) -> dict:
     """Per controller: the whole control step's (reference + MPC) statistics pooled over every
-    scenario and repeat, with the deadline misses and failures."""
+    scenario and repeat, with the deadline misses and failures, the MPC step's own statistics
+    (``mpc``), and with a deadline how far the MPC step and the whole step went beyond it (the
+    largest overshoot, and how many steps did), and whether every run reached every target."""
     out = {}
     for key in keys:
         steps = [s for (_, k), rs in runs.items() if k == key for run in rs for s in run["steps"]]
         ref = [v for (_, k), rs in runs.items() if k == key for run in rs for v in run["reference_ms"]]
-        out[key] = {**stats([r + s.total_ms for r, s in zip(ref, steps)]), "n_steps": len(steps),
+        whole = np.array([r + s.total_ms for r, s in zip(ref, steps)])
+        mpc = np.array([s.total_ms for s in steps])
+        results = [run["result"] for (_, k), rs in runs.items() if k == key for run in rs]
+        out[key] = {**stats(whole), "n_steps": len(steps), "mpc": stats(mpc),
                     "deadline_misses": int(sum(s.status == "fallback_deadline" for s in steps)),
-                    "failures": int(sum(s.failed for s in steps))}
+                    "failures": int(sum(s.failed for s in steps)),
+                    "reached_all_runs": int(sum(bool(r.reached_all) for r in results)),
+                    "runs": len(results),
+                    "collision_steps": int(sum(int(r.collision_steps) for r in results))}
+        if deadline_ms is not None and len(steps):
+            out[key].update({
+                "mpc_over_deadline": int((mpc > deadline_ms).sum()),
+                "mpc_overshoot_max_ms": float(max(mpc.max() - deadline_ms, 0.0)),
+                "step_over_deadline": int((whole > deadline_ms).sum()),
+                "step_overshoot_max_ms": float(max(whole.max() - deadline_ms, 0.0))})
     return out
 
 
@@ -470,6 +484,17 @@ def print_report(out):
                          f"{d['max_ms']:.3g}, {d['deadline_misses']}")
         table([{"controller": k, "quiet": fmt(ld["quiet"][k]), "loaded": fmt(ld["loaded"][k])}
                for k in ld["quiet"]], ["controller", "quiet", "loaded"])
+    for part in ([out["deadline"]["quiet"]] if "deadline" in out else
+                 [out["load"]["quiet"], out["load"]["loaded"]] if "load" in out else []):
+        if out["settings"]["deadline_ms"] is None:
+            break
+        print(f"\ndeadline {out['settings']['deadline_ms']} ms: steps over it (MPC step / whole step), "
+              f"largest overshoot ms, deadline misses, runs reaching every target")
+        table([{"controller": k, "over": f"{d.get('mpc_over_deadline')} / {d.get('step_over_deadline')}",
+                "overshoot": f"{d.get('mpc_overshoot_max_ms', math.nan):.3g} / "
+                             f"{d.get('step_overshoot_max_ms', math.nan):.3g}",
+                "misses": d["deadline_misses"], "reached": f"{d['reached_all_runs']}/{d['runs']}"}
+               for k, d in part.items()], ["controller", "over", "overshoot", "misses", "reached"])
 
 
 def figure(out, samples, path):
@@ -510,6 +535,7 @@ def figure(out, samples, path):
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    load_at_start = os.getloadavg() if hasattr(os, "getloadavg") else None
     if args.cpu is not None:
         os.sched_setaffinity(0, {args.cpu})
     logging.getLogger("kcpmpc").setLevel(logging.ERROR)  # per-step reference/fallback warnings
@@ -518,14 +544,18 @@ def main(argv=None) -> dict:
     if args.load:
         keys = list(controllers(args))
         out["load"] = {"competing_processes": args.load, "deadline_ms": args.deadline_ms,
-                       "quiet": whole_steps(runs, keys), "loaded": whole_steps(loaded(args), keys)}
+                       "quiet": whole_steps(runs, keys, args.deadline_ms),
+                       "loaded": whole_steps(loaded(args), keys, args.deadline_ms)}
+    elif args.deadline_ms is not None:
+        out["deadline"] = {"deadline_ms": args.deadline_ms,
+                           "quiet": whole_steps(runs, list(controllers(args)), args.deadline_ms)}
     samples = out.pop("_samples")
     out["first_input_max_diff"] = accuracy(args, setups)
     for b, d in out["backends"].items():
         d["first_input_max_diff"] = out["first_input_max_diff"][b]
     _, sc0, model0, _ = setups[0]
     out["scaling"] = scaling(args, model0, sc0.system)
-    out["cpu"] = cpu_info()
+    out["cpu"] = {**cpu_info(), "load_average_at_start": load_at_start}
     out["settings"] = {"steps": args.steps, "repeats": args.repeats, "seed": args.seed,
                        "scenarios": list(SCENARIOS), "model": f"{args.lift}, dim {LIFT_DIM}, trained "
                        "on 100 x 50 random-excitation steps",

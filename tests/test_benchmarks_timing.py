@@ -62,3 +62,27 @@ def test_timing_quick_writes_the_json_and_figure(tmp_path):
     assert all(positive(r["median_ms"]) and positive(r["p95_ms"]) for r in rows)
     figure = out.with_suffix(".png")
     assert figure.is_file() and figure.stat().st_size > 1000
+
+
+def test_timing_with_a_deadline_and_load_reports_overshoot_and_misses(tmp_path):
+    """--deadline-ms with --load: quiet and loaded whole steps side by side, each with the MPC
+    step's own statistics, the steps beyond the deadline and the largest overshoot, the misses
+    and the runs that reached every target (a linear model: --lift edmd)."""
+    out = tmp_path / "timing.json"
+    proc = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--steps", "10", "--json", str(out),
+                           "--backends", "daqp", "--lift", "edmd", "--load", "1", "--deadline-ms", "2",
+                           "--scaling-obstacles", "1", "--scaling-horizons", "10",
+                           "--scaling-steps", "5"], capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    data = json.loads(out.read_text())
+    assert data["settings"]["deadline_ms"] == 2 and data["settings"]["model"].startswith("edmd")
+    assert len(data["cpu"]["load_average_at_start"]) == 3
+    load = data["load"]
+    assert load["competing_processes"] == 1 and load["deadline_ms"] == 2
+    for part in ("quiet", "loaded"):
+        assert set(load[part]) == {"daqp", "nlp"}
+        for d in load[part].values():
+            assert d["n_steps"] > 0 and d["runs"] == 2
+            assert 0 <= d["mpc_over_deadline"] <= d["step_over_deadline"] <= d["n_steps"]
+            assert d["mpc_overshoot_max_ms"] >= 0 and d["mpc"]["median_ms"] <= d["median_ms"]
+            assert 0 <= d["deadline_misses"] <= d["failures"] <= d["n_steps"]
