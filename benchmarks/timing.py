@@ -254,7 +254,7 @@ def train_model(scenario, seed: int, lift: str = "bilinear"):
 
 def controllers(args) -> dict:
     """name -> (controller, settings): every back-end under ``rg``, and the NLP."""
-    base = MPCSettings(horizon=args.horizon, compile=args.compile, deadline_ms=args.deadline_ms)
+    base = MPCSettings(horizon=args.horizon, compile=bool(args.compile), deadline_ms=args.deadline_ms)
     out = {b: ("rg", dataclasses.replace(base, solver=b)) for b in args.backends}
     out["nlp"] = ("nlp", base)
     if args.compile:
@@ -303,7 +303,8 @@ def accuracy(args, setups) -> dict:
         for name, sc, model, _ in setups:
             # one QP per step (no standstill probe), so that qp_data is the QP the step solves
             made = make_controller("rg", sc, model, args.delta,
-                                   MPCSettings(horizon=args.horizon, solver=b, standstill_iterations=0))
+                                   MPCSettings(horizon=args.horizon, solver=b, standstill_iterations=0,
+                                               compile=False))  # untimed
             mpc, ref = made.mpc, made.reference
             step = mpc.step
             diffs = []
@@ -416,7 +417,7 @@ def scaling(args, model, system) -> dict:
     for b, n, N in tqdm(grid, desc="QP scaling"):
         t0 = time.perf_counter()
         mpc = MPC(model, system, fields[n], ws, radius=0.0, delta=args.delta,
-                  settings=MPCSettings(horizon=N, solver=b))
+                  settings=MPCSettings(horizon=N, solver=b, compile=False))
         build_s = time.perf_counter() - t0
         x = np.array([start[0], start[1], 0.0])
         ms, iters, failures = [], [], 0
