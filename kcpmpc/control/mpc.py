@@ -106,9 +106,8 @@ class MPCSettings:
     limit). The NLP: IPOPT's ``max_wall_time`` is the budget (IPOPT's options are fixed when its
     solver is built, so the time before the solve is not taken off, and each of a standing
     plan's probing solves has the whole limit: up to ``standstill_iterations`` + 1 limits in
-    all). A step whose budget is
-    spent before the solve, or whose capped solve stops unfinished, falls back with
-    ``fallback_deadline``. The overshoot is at most one iteration (the QP: of the estimate's
+    all). A step whose budget is spent before the solve, or whose capped solve stops
+    unfinished, falls back with ``fallback_deadline``. The overshoot is at most one iteration (the QP: of the estimate's
     error; IPOPT checks its clock once an iteration; the NLP also the time before its solve)
     plus the plan's read-out and the fallback's check (docs/guide/safety.md).
     """
