@@ -262,7 +262,7 @@ def test_no_applied_answer_violates_the_tightened_rows_in_captured_closed_loops(
         mpc, step = made.mpc, made.mpc.step
         tol = float(getattr(mpc.backend, "tolerance", 0.0))
 
-        def capture(x, waypoint, t, obstacles=None, mpc=mpc, step=step, **forecast):
+        def capture(x, waypoint, t, obstacles=None, mpc=mpc, step=step, tol=tol, **forecast):
             qp = mpc.qp_data(x, waypoint, t, obstacles, **forecast)
             s = step(x, waypoint, t, obstacles=obstacles, **forecast)
             if not s.failed:
