@@ -26,7 +26,6 @@ import shutil
 import subprocess
 import tempfile
 import time
-from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
@@ -327,28 +326,6 @@ def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str],
         return load(str(out)) if build(out) else fallback
 
 
-_LOADED: "OrderedDict[Tuple[int, str], Tuple[ca.Function, ca.Function]]" = OrderedDict()
-
-
-def _loaded_qp_data(data: ca.Function, codegen: ca.Function) -> ca.Function:
-    """The compiled QP data function (``_compiled``) of ``codegen``, loaded once per process: the
-    MPCs of one problem and back-end share ``codegen`` (``QPData.composed``), and generating its
-    code again costs a tenth of a second per MPC (kept per cache directory). ``data`` (the
-    virtual machine) when no compiler works, tried again by the next MPC."""
-    from ..core import cache_root
-    key = (id(codegen), str(cache_root()))
-    hit = _LOADED.get(key)
-    if hit is not None and hit[0] is codegen:  # the entry keeps codegen alive: its id is its own
-        _LOADED.move_to_end(key)
-        return hit[1]
-    fn = _compiled(data.name(), [codegen], lambda path: ca.external(data.name(), path), data)
-    if fn is not data:
-        _LOADED[key] = (codegen, fn)
-        while len(_LOADED) > 16:
-            _LOADED.popitem(last=False)
-    return fn
-
-
 def _pattern(sparsity: ca.Sparsity, diagonal: bool = False) -> sp.csc_matrix:
     """A scipy CSC matrix with CasADi's sparsity and placeholder values (OSQP keeps every
     structural entry, so later ``update``s of the nonzeros line up; CasADi and scipy both store
@@ -529,7 +506,7 @@ class MPC:
             data, codegen = qp.composed(lay)
         fn = data
         if _compiling(self.settings.compile, nlp=False):
-            fn = _loaded_qp_data(data, codegen)
+            fn = _compiled(data.name(), [codegen], lambda path: ca.external(data.name(), path), data)
         self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = _buffered(fn)
         # the layout's outputs as CasADi's (column-major) matrices, views of the output buffers
         self._layout_views = None if layout is None else [
