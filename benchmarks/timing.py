@@ -14,9 +14,10 @@ Accuracy: a separate, untimed pass over the same scenarios (one QP per step: the
 off) solves every step's QP (``MPC.qp_data``) again with IPOPT at 1e-12 and records the largest
 difference in the first input per back-end.
 
-Model: a bilinear Koopman model (lift dimension 11) trained directly on random excitation of each
-scenario's system with its disturbance (``make_model('bilinear')``, no closed-loop calibration, so
-the benchmark needs no cached model); Delta is fixed (``--delta``, default 0.05 m, the order of
+Model: a bilinear Koopman model (lift dimension 11; ``--lift edmd``: a linear one, whose condensed
+Hessian is constant) trained directly on random excitation of each scenario's system with its
+disturbance (``make_model('bilinear')``, no closed-loop calibration, so the benchmark needs no
+cached model); Delta is fixed (``--delta``, default 0.05 m, the order of
 the margin the conformal calibration gives at 98 %).
 
 A scaling sweep of every back-end: 1 to 50 random static circles placed away from the straight
@@ -69,6 +70,7 @@ from kcpmpc.control.controllers import make_controller, run_scenario
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 SCENARIOS = ("single_obstacle", "dynamic_sequence")
 LIFT_DIM = 11
+LIFTS = ("bilinear", "edmd")
 PARTS = ("parameters", "data", "update", "solve", "plan")
 VM = "qp_vm"  # with --compile: the default back-end on CasADi's virtual machine
 
@@ -106,6 +108,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="also run beside K CPU-bound competing processes (quiet and loaded side by side)")
     p.add_argument("--deadline-ms", type=float, default=None, metavar="MS",
                    help="MPCSettings(deadline_ms=MS) on every controller")
+    p.add_argument("--lift", choices=LIFTS, default="bilinear",
+                   help="the model's lift: bilinear (the condensed Hessian varies with the plan) or "
+                   "edmd (linear: a constant Hessian, which DAQP factorises once)")
     args = p.parse_args(argv)
     if args.load < 0:
         p.error(f"--load: must be >= 0, got {args.load}")
@@ -168,16 +173,30 @@ def _busy() -> None:  # a competing CPU-bound process (--load)
         x = (x * 1103515245 + 12345) % 2147483648
 
 
-def whole_steps(runs, keys) -> dict:
+def whole_steps(runs, keys, deadline_ms=None) -> dict:
     """Per controller: the whole control step's (reference + MPC) statistics pooled over every
-    scenario and repeat, with the deadline misses and failures."""
+    scenario and repeat, with the deadline misses and failures, the MPC step's own statistics
+    (``mpc``), and with a deadline how far the MPC step and the whole step went beyond it (the
+    largest overshoot, and how many steps did), and whether every run reached every target."""
     out = {}
     for key in keys:
         steps = [s for (_, k), rs in runs.items() if k == key for run in rs for s in run["steps"]]
         ref = [v for (_, k), rs in runs.items() if k == key for run in rs for v in run["reference_ms"]]
-        out[key] = {**stats([r + s.total_ms for r, s in zip(ref, steps)]), "n_steps": len(steps),
+        whole = np.array([r + s.total_ms for r, s in zip(ref, steps)])
+        mpc = np.array([s.total_ms for s in steps])
+        results = [run["result"] for (_, k), rs in runs.items() if k == key for run in rs]
+        out[key] = {**stats(whole), "n_steps": len(steps), "mpc": stats(mpc),
                     "deadline_misses": int(sum(s.status == "fallback_deadline" for s in steps)),
-                    "failures": int(sum(s.failed for s in steps))}
+                    "failures": int(sum(s.failed for s in steps)),
+                    "reached_all_runs": int(sum(bool(r.reached_all) for r in results)),
+                    "runs": len(results),
+                    "collision_steps": int(sum(int(r.collision_steps) for r in results))}
+        if deadline_ms is not None and len(steps):
+            out[key].update({
+                "mpc_over_deadline": int((mpc > deadline_ms).sum()),
+                "mpc_overshoot_max_ms": float(max(mpc.max() - deadline_ms, 0.0)),
+                "step_over_deadline": int((whole > deadline_ms).sum()),
+                "step_overshoot_max_ms": float(max(whole.max() - deadline_ms, 0.0))})
     return out
 
 
@@ -226,16 +245,16 @@ class Recorder:
         return w
 
 
-def train_model(scenario, seed: int):
+def train_model(scenario, seed: int, lift: str = "bilinear"):
     d = scenario.disturbance
     data = collect_random(scenario.system, 100, 50, seed=seed, process_std=d.process_std,
                           input_std=d.input_std)
-    return make_model("bilinear", scenario.system, LIFT_DIM, seed=seed).fit_trajectories(data)
+    return make_model(lift, scenario.system, LIFT_DIM, seed=seed).fit_trajectories(data)
 
 
 def controllers(args) -> dict:
     """name -> (controller, settings): every back-end under ``rg``, and the NLP."""
-    base = MPCSettings(horizon=args.horizon, compile=args.compile, deadline_ms=args.deadline_ms)
+    base = MPCSettings(horizon=args.horizon, compile=bool(args.compile), deadline_ms=args.deadline_ms)
     out = {b: ("rg", dataclasses.replace(base, solver=b)) for b in args.backends}
     out["nlp"] = ("nlp", base)
     if args.compile:
@@ -248,7 +267,7 @@ def closed_loop(args):
     setups = []
     for name in SCENARIOS:
         sc = load_scenario(example_path(name))
-        model = train_model(sc, args.seed)
+        model = train_model(sc, args.seed, args.lift)
         ctrls = {}
         for key, (ctrl, settings) in ctrl_specs.items():
             made = make_controller(ctrl, sc, model, args.delta, settings)
@@ -284,7 +303,8 @@ def accuracy(args, setups) -> dict:
         for name, sc, model, _ in setups:
             # one QP per step (no standstill probe), so that qp_data is the QP the step solves
             made = make_controller("rg", sc, model, args.delta,
-                                   MPCSettings(horizon=args.horizon, solver=b, standstill_iterations=0))
+                                   MPCSettings(horizon=args.horizon, solver=b, standstill_iterations=0,
+                                               compile=False))  # untimed
             mpc, ref = made.mpc, made.reference
             step = mpc.step
             diffs = []
@@ -397,7 +417,7 @@ def scaling(args, model, system) -> dict:
     for b, n, N in tqdm(grid, desc="QP scaling"):
         t0 = time.perf_counter()
         mpc = MPC(model, system, fields[n], ws, radius=0.0, delta=args.delta,
-                  settings=MPCSettings(horizon=N, solver=b))
+                  settings=MPCSettings(horizon=N, solver=b, compile=False))
         build_s = time.perf_counter() - t0
         x = np.array([start[0], start[1], 0.0])
         ms, iters, failures = [], [], 0
@@ -465,6 +485,17 @@ def print_report(out):
                          f"{d['max_ms']:.3g}, {d['deadline_misses']}")
         table([{"controller": k, "quiet": fmt(ld["quiet"][k]), "loaded": fmt(ld["loaded"][k])}
                for k in ld["quiet"]], ["controller", "quiet", "loaded"])
+    for part in ([out["deadline"]["quiet"]] if "deadline" in out else
+                 [out["load"]["quiet"], out["load"]["loaded"]] if "load" in out else []):
+        if out["settings"]["deadline_ms"] is None:
+            break
+        print(f"\ndeadline {out['settings']['deadline_ms']} ms: steps over it (MPC step / whole step), "
+              f"largest overshoot ms, deadline misses, runs reaching every target")
+        table([{"controller": k, "over": f"{d.get('mpc_over_deadline')} / {d.get('step_over_deadline')}",
+                "overshoot": f"{d.get('mpc_overshoot_max_ms', math.nan):.3g} / "
+                             f"{d.get('step_overshoot_max_ms', math.nan):.3g}",
+                "misses": d["deadline_misses"], "reached": f"{d['reached_all_runs']}/{d['runs']}"}
+               for k, d in part.items()], ["controller", "over", "overshoot", "misses", "reached"])
 
 
 def figure(out, samples, path):
@@ -505,6 +536,7 @@ def figure(out, samples, path):
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    load_at_start = os.getloadavg() if hasattr(os, "getloadavg") else None
     if args.cpu is not None:
         os.sched_setaffinity(0, {args.cpu})
     logging.getLogger("kcpmpc").setLevel(logging.ERROR)  # per-step reference/fallback warnings
@@ -513,16 +545,20 @@ def main(argv=None) -> dict:
     if args.load:
         keys = list(controllers(args))
         out["load"] = {"competing_processes": args.load, "deadline_ms": args.deadline_ms,
-                       "quiet": whole_steps(runs, keys), "loaded": whole_steps(loaded(args), keys)}
+                       "quiet": whole_steps(runs, keys, args.deadline_ms),
+                       "loaded": whole_steps(loaded(args), keys, args.deadline_ms)}
+    elif args.deadline_ms is not None:
+        out["deadline"] = {"deadline_ms": args.deadline_ms,
+                           "quiet": whole_steps(runs, list(controllers(args)), args.deadline_ms)}
     samples = out.pop("_samples")
     out["first_input_max_diff"] = accuracy(args, setups)
     for b, d in out["backends"].items():
         d["first_input_max_diff"] = out["first_input_max_diff"][b]
     _, sc0, model0, _ = setups[0]
     out["scaling"] = scaling(args, model0, sc0.system)
-    out["cpu"] = cpu_info()
+    out["cpu"] = {**cpu_info(), "load_average_at_start": load_at_start}
     out["settings"] = {"steps": args.steps, "repeats": args.repeats, "seed": args.seed,
-                       "scenarios": list(SCENARIOS), "model": f"bilinear, dim {LIFT_DIM}, trained "
+                       "scenarios": list(SCENARIOS), "model": f"{args.lift}, dim {LIFT_DIM}, trained "
                        "on 100 x 50 random-excitation steps",
                        "mpc": {k: v for k, v in MPCSettings(horizon=args.horizon).__dict__.items()},
                        "backends": list(args.backends), "compiled": bool(args.compile),

@@ -99,6 +99,45 @@ def test_fallback_kind_is_in_the_step(unicycle_bilinear, outage_solver):
     assert np.all(np.isfinite(second.plan))  # the manoeuvre's predicted positions
 
 
+@pytest.mark.parametrize("ahead, region", [(None, 0.0), (0.7, 0.0), (0.7, 0.7), (0.02, 0.0)])
+def test_the_fallback_checks_the_forecast_obstacles_grown_by_their_regions(
+        unicycle_bilinear, caplog, ahead, region):
+    """The braking check sees the obstacles where the MPC's constraints do: a forecast's
+    positions (here a circle forecast to sit ``ahead`` metres before the robot, while its
+    measured/built place is far off) grown by the region radii R_jk. Whether the fallback
+    reports its manoeuvre as keeping the tightened constraints agrees with the exact clearance
+    of the applied manoeuvre's positions, ||p_k - c_k|| - r - R_jk - Delta_k >= 0."""
+    import logging
+    from kcpmpc.control.mpc import MPC
+    from kcpmpc.world.obstacles import Circle
+    from kcpmpc.world.systems import Unicycle
+    system, r, delta = Unicycle(), 0.2, 0.05
+    mpc = MPC(unicycle_bilinear, system, [Circle([3.0, 3.0], r)], None, 0.0, delta,
+              MPCSettings(solver="daqp", standstill_iterations=0))
+    x, ref = np.array([-1.0, 0.0, 0.0]), np.array([2.0, 0.0])
+    for k in range(6):  # moving toward the reference: the braking starts at speed
+        step = mpc.step(x, ref, 0.1 * k)
+        assert step.status.ok
+        x = system.step(x, step.u)
+    N = mpc.N
+    if ahead is None:
+        forecast = {}
+        centres = np.tile([3.0, 3.0], (N, 1))
+    else:
+        centres = np.tile(x[:2] + [ahead + r, 0.0], (N, 1))
+        forecast = dict(predicted=centres[None], radii=np.full((1, N), region))
+    mpc.settings.deadline_ms = 1e-9  # this step falls back
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.control.mpc"):
+        step = mpc.step(x, ref, 0.6, **forecast)
+    assert step.status == Status.FALLBACK_DEADLINE
+    message = caplog.records[-1].getMessage()
+    reported_safe = "does not keep" not in message
+    P = step.plan[1:]
+    exact = np.linalg.norm(P - centres, axis=1) - r - region - delta
+    assert reported_safe is bool(exact.min() >= 0.0), (message, exact.min())
+    assert reported_safe is (ahead is None or (ahead, region) == (0.7, 0.0))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list_examples())
 def test_every_example_survives_a_20_step_solver_outage(name, outage_solver):
@@ -174,6 +213,26 @@ def test_a_spent_deadline_brakes_and_is_counted_and_a_generous_one_changes_nothi
     np.testing.assert_allclose(free.trajectory, plain.trajectory, atol=1e-9)
 
 
+def test_the_nlp_deadline_is_ipopts_wall_time_and_its_limit_brakes(unicycle_bilinear, caplog):
+    """The NLP's deadline_ms is IPOPT's max_wall_time: a 1.5 ms budget (a cold IPOPT solve takes more)
+    stops every solve, mapped to fallback_deadline, counted, braking from rest (the robot stays);
+    a generous one changes nothing. (The standstill probe off: its solves, each with IPOPT's
+    whole limit, would spend the budget before the step's own solve.)"""
+    import logging
+    scenario = load_scenario(example_path("single_obstacle"))
+    with caplog.at_level(logging.WARNING, logger="kcpmpc.control.mpc"):
+        tight = run_scenario(scenario, unicycle_bilinear, "nlp", delta=0.05, seed=0, max_steps=8,
+                             settings=MPCSettings(deadline_ms=1.5, standstill_iterations=0))
+    assert tight.deadline_misses == tight.steps == 8
+    assert any("Maximum_WallTime_Exceeded" in r.getMessage() for r in caplog.records)
+    assert np.allclose(tight.trajectory[-1], tight.trajectory[0])
+    free = run_scenario(scenario, unicycle_bilinear, "nlp", delta=0.05, seed=0, max_steps=8,
+                        settings=MPCSettings(deadline_ms=1e4))
+    plain = run_scenario(scenario, unicycle_bilinear, "nlp", delta=0.05, seed=0, max_steps=8)
+    assert free.deadline_misses == 0
+    np.testing.assert_allclose(free.trajectory, plain.trajectory, atol=1e-9)
+
+
 def test_osqp_time_limit_is_its_own_max_iter_status():
     from kcpmpc.control.qp import OSQPBackend
     import scipy.sparse as sp
@@ -186,3 +245,33 @@ def test_osqp_time_limit_is_its_own_max_iter_status():
     backend.setup(P, rng.normal(size=n), A, -np.ones(2 * n), np.ones(2 * n))
     backend.limit(10**6, 1e-7)
     assert backend.solve().status == Status.FALLBACK_MAX_ITER
+
+
+@pytest.mark.parametrize("solver", ["daqp", "osqp", "piqp"])
+def test_no_applied_answer_violates_the_tightened_rows_in_captured_closed_loops(
+        unicycle_bilinear, solver):
+    """QPs captured from closed loops on shipped examples (moving circles and polygons, a robot
+    radius, a head-on mover): before each step its QP is taken (``qp_data``, the standstill
+    probe off so that it is the QP the step solves); every applied answer keeps that QP's
+    safety rows, before the back-end's own tightening, to 1e-6."""
+    captured = []
+    for name in ("dynamic_sequence", "fast_head_on", "robot_radius"):
+        scenario = load_scenario(example_path(name))
+        made = make_controller("rg", scenario, unicycle_bilinear, 0.05,
+                               MPCSettings(solver=solver, standstill_iterations=0))
+        mpc, step = made.mpc, made.mpc.step
+        tol = float(getattr(mpc.backend, "tolerance", 0.0))
+
+        def capture(x, waypoint, t, obstacles=None, mpc=mpc, step=step, tol=tol, **forecast):
+            qp = mpc.qp_data(x, waypoint, t, obstacles, **forecast)
+            s = step(x, waypoint, t, obstacles=obstacles, **forecast)
+            if not s.failed:
+                rows = mpc.safety_rows
+                captured.append(float(np.min((qp.A @ mpc.solution)[rows] - (qp.l[rows] - tol))))
+            return s
+
+        mpc.step = capture
+        run_scenario(scenario, unicycle_bilinear, "rg", delta=0.05, seed=0, max_steps=40,
+                     controller_objects=made)
+    assert len(captured) >= 100  # most steps solved and applied
+    assert min(captured) >= -1e-6, min(captured)

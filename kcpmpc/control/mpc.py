@@ -77,8 +77,12 @@ class MPCSettings:
     compile it with the system's C compiler (``$CC`` or ``cc``), cached on disk by the code's
     hash (``$KCPMPC_CACHE/compiled``, verified before it is loaded: see ``_compiled``): the first
     build of a problem costs seconds (the condensed form with DAQP's layout, N = 10: 3 s), every
-    step is then faster (the same: the data 0.12 -> 0.05 ms in closed loop). Without a compiler
-    it logs a warning and keeps CasADi's virtual machine.
+    step is then faster (the same: the data 0.12 -> 0.05 ms in closed loop). ``True``: the QP's
+    data or the NLP's functions, with a warning and CasADi's virtual machine when no compiler
+    works. ``None`` (the default): the QP's data function compiled when a C compiler is found,
+    else the virtual machine (logged once); the NLP (whose functions take a minute to build)
+    stays on the virtual machine; the environment variable ``KCPMPC_COMPILE=0`` makes ``None``
+    mean ``False`` (the test suite does). ``False``: the virtual machine.
     obstacle_slots: the obstacles of each kind (circles, convex polygons, walls, a user's) in the
     problem: with more, every step takes the nearest ones (to the robot and its previous plan),
     so a scene of 1,000 obstacles costs what one of 16 does. An obstacle outside the slots is not
@@ -95,12 +99,16 @@ class MPCSettings:
     ipopt: extra IPOPT options.
     brake_time: seconds the fallback's braking takes to move an input across its whole range
     (``kcpmpc.control.fallback``: the rate limit of the braking manoeuvre).
-    deadline_ms: a budget of the QP step (None: none): what is left of it when the solver is
-    entered caps the solve (the back-end's ``limit``: an iteration cap from the measured cost of
-    an iteration, a moving average over the run's solves, and OSQP's time limit); a step whose
-    budget is spent before the solve, or whose capped solve stops unfinished, falls back with
-    ``fallback_deadline``. The overshoot is at most one iteration of the estimate's error plus
-    the plan's read-out and the fallback's check.
+    deadline_ms: a budget of the MPC step (None: none). The QP: what is left of it when the
+    solver is entered caps the solve (the back-end's ``limit``: an iteration cap from the
+    measured cost of an iteration, a moving average over the run's solves, and OSQP's time
+    limit). The NLP: IPOPT's ``max_wall_time`` is the budget (IPOPT's options are fixed when its
+    solver is built, so the time before the solve is not taken off, and each of a standing
+    plan's probing solves has the whole limit: up to ``standstill_iterations`` + 1 limits in
+    all). A step whose budget is spent before the solve, or whose capped solve stops
+    unfinished, falls back with ``fallback_deadline``. The overshoot is at most one iteration (the QP: of the estimate's
+    error; IPOPT checks its clock once an iteration; the NLP also the time before its solve)
+    plus the plan's read-out and the fallback's check (docs/guide/safety.md).
     """
 
     horizon: int = 10
@@ -116,7 +124,7 @@ class MPCSettings:
     solver: Union[str, Callable[..., QPBackend], QPBackend] = "daqp"
     solver_options: dict = field(default_factory=dict)
     formulation: Optional[str] = None
-    compile: bool = False
+    compile: Optional[bool] = None
     obstacle_slots: int = 16
     min_slots: Slots = field(default_factory=dict)
     standstill: float = 0.02
@@ -131,6 +139,9 @@ class MPCSettings:
         for f in ("slack_quadratic", "slack_linear", "slack_max", "standstill", "standstill_probe"):
             check_number(f, getattr(self, f), at_least=0)
         check_number("brake_time", self.brake_time, greater_than=0)
+        if self.compile is not None and not isinstance(self.compile, (bool, np.bool_)):
+            raise ValueError(f"compile must be True, False or None (compile where a C compiler "
+                             f"is found), got {self.compile!r}")
         if self.deadline_ms is not None:
             check_number("deadline_ms", self.deadline_ms, greater_than=0)
         n = self.standstill_iterations
@@ -217,6 +228,31 @@ def _buffered(fn: ca.Function):
     return args, outs, evaluate, buf
 
 
+def _c_compiler() -> Optional[str]:
+    """The C compiler the MPC builds with: ``$CC``, else ``cc`` or ``gcc`` on the path."""
+    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+
+
+_told_no_compiler = False
+
+
+def _compiling(setting: Optional[bool], nlp: bool) -> bool:
+    """Whether an MPC compiles its functions (``MPCSettings.compile``): True and False as given;
+    None compiles the QP's data function when a C compiler is found and ``$KCPMPC_COMPILE`` is
+    not ``0``, never the NLP's; without a compiler it logs once that the virtual machine runs."""
+    global _told_no_compiler
+    if setting is not None:
+        return bool(setting)
+    if nlp or os.environ.get("KCPMPC_COMPILE", "").strip() == "0":
+        return False
+    if _c_compiler() is None:
+        if not _told_no_compiler:
+            log.info("no C compiler found; the MPC's data functions run on CasADi's virtual machine")
+            _told_no_compiler = True
+        return False
+    return True
+
+
 class _NotBuilt(Exception):
     """The C compiler is missing or failed (already logged)."""
 
@@ -251,7 +287,7 @@ def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str],
         return st.st_uid == os.getuid() and not st.st_mode & 0o022
 
     def build(out: Path) -> bool:
-        compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+        compiler = _c_compiler()
         if compiler is None:
             log.warning("no C compiler found; the MPC uses CasADi's virtual machine")
             return False
@@ -313,7 +349,10 @@ def _csc(M) -> sp.csc_matrix:
 _NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")  # IPOPT's
 _IPOPT_STATUS = {"Solve_Succeeded": Status.SOLVED, "Solved_To_Acceptable_Level": Status.SOLVED_INACCURATE,
                  "Infeasible_Problem_Detected": Status.FALLBACK_INFEASIBLE,
-                 "Maximum_Iterations_Exceeded": Status.FALLBACK_MAX_ITER}
+                 "Maximum_Iterations_Exceeded": Status.FALLBACK_MAX_ITER,
+                 # IPOPT's max_wall_time / max_cpu_time: the step's deadline (``_build_nlp``)
+                 "Maximum_WallTime_Exceeded": Status.FALLBACK_DEADLINE,
+                 "Maximum_CpuTime_Exceeded": Status.FALLBACK_DEADLINE}
 
 
 @dataclass(frozen=True)
@@ -412,6 +451,7 @@ class MPC:
         self._braking = BrakingFallback(system, N, s.brake_time, system_rollout(system, model))
         self._probing = False  # inside the standstill probe: its failures are not the step's
         self._now: Tuple[float, Optional[Sequence]] = (0.0, None)
+        self._measured_set: Tuple[Optional[Sequence], ObstacleSet] = (None, ObstacleSet([]))
         self._ms_per_iteration = 0.02  # the deadline's estimate of an iteration's cost, updated
         self.reset()
 
@@ -465,13 +505,15 @@ class MPC:
                     raise ValueError(f"a QP back-end's layout output {lay.name_out(i)!r} must be dense")
             data, codegen = qp.composed(lay)
         fn = data
-        if self.settings.compile:
+        if _compiling(self.settings.compile, nlp=False):
             fn = _compiled(data.name(), [codegen], lambda path: ca.external(data.name(), path), data)
         self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = _buffered(fn)
         # the layout's outputs as CasADi's (column-major) matrices, views of the output buffers
         self._layout_views = None if layout is None else [
             o.reshape(fn.size2_out(i), fn.size1_out(i)).T if fn.size2_out(i) > 1 else o
             for i, o in enumerate(self._qp_outs[:-2])]
+        if self._layout_views is not None and not qp.p_varies:
+            self._layout_views[0] = None  # a constant Hessian: the back-end keeps setup's
         # A with the data function's output buffer as its numbers (no copy per step)
         self._A_now = self._A0.copy()
         if layout is None:
@@ -486,9 +528,11 @@ class MPC:
                 "ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
                 "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.mu_init": 1e-5,
                 "ipopt.linear_solver": "mumps"}
+        if self.settings.deadline_ms is not None:  # IPOPT stops at its wall-clock limit
+            opts["ipopt.max_wall_time"] = 1e-3 * self.settings.deadline_ms
         opts.update({k if k.startswith("ipopt.") else f"ipopt.{k}": v for k, v in self.settings.ipopt.items()})
         self._nlp = self.problem.nlp_solver(opts)
-        if self.settings.compile:  # IPOPT's functions compiled and cached like the QP's data
+        if _compiling(self.settings.compile, nlp=True):  # compiled and cached like the QP's data
             # (dynamic_sequence, loaded machine: 10.8 -> 8.9 ms a step, the same solutions; the
             # rest is IPOPT itself)
             functions = [self._nlp.oracle()] + [self._nlp.get_function(f) for f in _NLP_FUNCTIONS]
@@ -655,6 +699,13 @@ class MPC:
         without obstacles, or a list of another length than the built one."""
         return obstacles is not None and (not self.obstacles or len(obstacles) != len(self.obstacles))
 
+    def _measured_obstacles(self, obstacles) -> ObstacleSet:
+        """The ``ObstacleSet`` of a varying list for the fallback's clearance check, built at most
+        once per step (the slots stack the kinds' parameters directly, ``_measured_slots``)."""
+        if self._measured_set[0] is not obstacles:
+            self._measured_set = (obstacles, ObstacleSet(list(obstacles)))
+        return self._measured_set[1]
+
     def _measured_slots(self, obstacles):
         """A varying list's obstacles stacked per slot kind, as the built ones are in
         ``_Slots``: (their positions in the list, parameters packed at the slots' size, anchors)
@@ -722,6 +773,7 @@ class MPC:
             raise ValueError("qp_data needs the halfspace (QP) form")
         x, ref = self._inputs(x, reference)
         self._set_forecast(predicted, radii, obstacles)
+        self._measured_set = (None, self._measured_set[1])
         q, A, minus_g0, P = self._qp.data(self._theta(x, ref, t, obstacles)[1])[:4]
         minus_g0 = np.asarray(minus_g0).ravel()
         return QPData(_csc(P), np.asarray(q).ravel(), _csc(A), self._lo_const + minus_g0,
@@ -746,6 +798,7 @@ class MPC:
         x, ref = self._inputs(x, reference)
         self._set_forecast(predicted, radii, obstacles)
         self._now = (t, obstacles)  # where the fallback checks its manoeuvre
+        self._measured_set = (None, self._measured_set[1])  # a list may change between steps
         if not self._delta_finite:
             return self._stop(x, Status.STOP_INFINITE_MARGIN, t_start)
         if not (np.isfinite(x).all() and np.isfinite(ref).all()):
@@ -912,6 +965,10 @@ class MPC:
         else:
             args.update(x0=self._shift_w(self._w), lam_g0=self._y, lam_x0=self._lam_x)
         t_setup = time.perf_counter()
+        deadline = self.settings.deadline_ms
+        if deadline is not None and 1e3 * (t_setup - t_start) >= deadline:
+            return self._fallback(x, Status.FALLBACK_DEADLINE, "the step's deadline passed before "
+                                  "the solve", t_start, 0.0, t_setup)
         try:
             sol = self._nlp(**args)
             stats = self._nlp.stats()
@@ -1000,14 +1057,22 @@ class MPC:
                        fallback=kind)
 
     def _clearance(self, positions: np.ndarray, lead: np.ndarray) -> np.ndarray:
-        """Signed distance beyond the robot's radius of predicted positions (N, 2), reached
-        ``lead`` seconds from now, to the obstacles where they are predicted then (measured:
-        moving on with their velocity; else the built motion model) and to the workspace."""
+        """Signed distance beyond the robot's radius of predicted positions (N, 2) at the plan's
+        steps 1..N (``lead`` their times, the MPC's ``dt * (1..N)``) to the obstacles where the
+        MPC's constraints put them then (``_predicted_moves``: a forecast's positions, else the
+        measured velocity or the built motion model), each grown by its region radius R_jk as in
+        the constraint h_j >= Delta_k + R_jk, and to the workspace."""
         t, obstacles = self._now
-        if obstacles is None:
-            d = self.obstacle_set.min_signed_distance(positions, t + lead, self.radius)
-        else:
-            d = ObstacleSet(list(obstacles)).min_signed_distance(positions, lead, self.radius)
+        varying = self._varying(obstacles)
+        _, moves, radii = self._predicted_moves(t, obstacles, varying)
+        # a varying list is packed where measured (its displacement now is 0)
+        groups = self._measured_obstacles(obstacles).groups if varying else self.obstacle_set.groups
+        d = np.full(len(positions), np.inf)
+        for g in groups:  # vectorised per kind, as ObstacleSet.min_signed_distance
+            rel = positions[:, None, :] - (g.anchors + moves[:len(positions), g.index])
+            h = g.kind.stacked_distance(rel, g.params, g.size) - radii[:len(positions), g.index]
+            d = np.minimum(d, h.min(axis=-1, initial=np.inf))
+        d = d - self.radius
         if self.workspace is not None:
             d = np.minimum(d, self.workspace.signed_distance(positions, self.radius))
         return np.asarray(d, dtype=float)
