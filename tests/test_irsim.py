@@ -10,7 +10,7 @@ irsim = pytest.importorskip("irsim")
 
 from kcpmpc.control.cbf import CBFQP  # noqa: E402
 from kcpmpc.app.cli import main  # noqa: E402
-from kcpmpc.integrations.irsim import (IRSimError, IRSimPlant, list_worlds, load_world, random_world_spec,  # noqa: E402
+from kcpmpc.integrations.irsim import (IRSimError, IRSimPlant, list_worlds, load_world, make_env, random_world_spec,  # noqa: E402
                           record_data, require_irsim, world_from_dict, world_path)
 from kcpmpc.integrations.irsim_run import run_world, world_model  # noqa: E402
 from kcpmpc.models.lifting import make_model, save_model  # noqa: E402
@@ -37,7 +37,7 @@ def test_shipped_worlds_cover_kinematics_and_shapes():
         w = load_world(world_path(name))
         kinds.add(w.kinematics)
         shapes |= {type(o).__name__ for o in w.obstacles}
-        env = irsim.make(str(w.path), display=False, headless=True, log_level="ERROR")
+        env = make_env(w.path)   # kcpmpc's way: never a collection inside loguru's lock
         moving |= any(not o.static for o in env.obstacle_list)
         shapes |= {o.shape for o in env.obstacle_list}
     assert kinds == {"diff", "omni", "acker"}
@@ -199,7 +199,6 @@ def test_irsim_internals_kcpmpc_reads():
     """The two IR-SIM internals kcpmpc reads for want of a public route (a robot's queued goals,
     the world's box) still exist with the meaning kcpmpc gives them: this fails first when IR-SIM
     changes them."""
-    from kcpmpc.integrations.irsim import make_env
 
     env = make_env(world_path("diff_static"), seed=0)
     robot = env.robot_list[0]

@@ -27,6 +27,7 @@ IR-SIM robot (``record_data``). IR-SIM is imported only when one of these functi
 from __future__ import annotations
 
 import copy
+import gc
 import hashlib
 import json
 import logging
@@ -332,12 +333,24 @@ def _robot_block(spec: dict, path: Path) -> dict:
 
 
 def make_env(path: Path, seed: Optional[int] = None):
-    """An IR-SIM environment of a world file, headless; IR-SIM's own errors as one line."""
+    """An IR-SIM environment of a world file, headless; IR-SIM's own errors as one line.
+
+    IR-SIM's ``EnvLogger`` removes its loguru sinks from a ``weakref.finalize`` of the
+    environment, and a garbage collection inside loguru's ``logger.add`` (which the next
+    environment's logger calls, holding loguru's lock) runs that finalizer there: a deadlock
+    (loguru issue #712). So the previous environments' garbage is collected first and the
+    collector is paused while the environment is built."""
     irsim = require_irsim()
+    gc.collect()
+    enabled = gc.isenabled()
+    gc.disable()
     try:
         return irsim.make(str(path), display=False, headless=True, seed=seed, log_level="ERROR")
     except Exception as exc:  # IR-SIM validates the file; any failure is the file's
         raise IRSimError(f"{path}: IR-SIM cannot build the world: {type(exc).__name__}: {exc}") from None
+    finally:
+        if enabled:
+            gc.enable()
 
 
 def _robot_disc(robot) -> float:
