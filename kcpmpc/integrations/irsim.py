@@ -37,7 +37,8 @@ from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
-from ..models import RandomInputs, Trajectories, record_episode
+from ..models import (RandomInputs, Trajectories, ackermann_inputs, rate_limited_acker_inputs,
+                      rate_limited_diff_inputs, record_episode, register_input_dictionary, unicycle_inputs)
 from ..world import (MAX_MAP_CELLS, OccupancyMap, Circle, Obstacle, Polygon, Wall, Workspace, min_signed_distance, Scenario, System,
                      steering_radius)
 from ..core import InputFileError, LaserScan, check_number, check_numbers, load_yaml, read_bytes
@@ -147,6 +148,9 @@ class IRSimSystem(System):
 
 
 _CLASSES: Dict[Tuple[str, bool], type] = {}
+#: the lifted input of each layout (kinematics, velocity in the state), ``kcpmpc.models.lifting``
+_INPUT_DICTIONARIES = {("diff", False): unicycle_inputs, ("diff", True): rate_limited_diff_inputs,
+                       ("acker", False): ackermann_inputs, ("acker", True): rate_limited_acker_inputs}
 
 
 def irsim_system(kinematics: str, velocity_state: bool = False) -> type:
@@ -166,7 +170,11 @@ def irsim_system(kinematics: str, velocity_state: bool = False) -> type:
                  "state_names": names + tuple(f"applied_{inputs[i]}" for i in vel),
                  "position_indices": (0, 1), "heading_index": 2, "default_u_lower": (-1.0, -1.0),
                  "default_u_upper": (1.0, 1.0)}
-        _CLASSES[key] = type(f"IRSim{kinematics.capitalize()}{'V' if vel else ''}", (IRSimSystem,), attrs)
+        cls = type(f"IRSim{kinematics.capitalize()}{'V' if vel else ''}", (IRSimSystem,), attrs)
+        factory = _INPUT_DICTIONARIES.get((kinematics, bool(vel)))
+        if factory is not None:  # the lifted input goes with the class, not with its name
+            register_input_dictionary(cls, factory)
+        _CLASSES[key] = cls
     return _CLASSES[key]
 
 

@@ -25,12 +25,14 @@ from .dictionary import (BLOCKS, CASADI, NUMPY, RBF, Components, Dictionary, Inp
                          RateLimit, Saturation, free_features, monomials, state_blocks)
 from .modelfile import load_model, register_model_class, save_model
 from ..core import one_thread, check_number
+from ..world import KinematicBicycle, System, Unicycle, system_class
 
 __all__ = ["StateRBFLift", "KoopmanModel", "make_model", "fit_model", "save_model", "load_model",
            "evaluate_model", "horizon_position_errors", "select_ridge", "RIDGE_PATH",
            "RIDGE_PATH_LIFTS", "RIDGE_SLACK", "register_input_dictionary", "LIFT_NAMES",
            "AUTO_CANDIDATES", "register_lift", "lift_names", "lifted_input", "state_structure", "rbf_model",
-           "LIFTS"]
+           "LIFTS", "INPUT_DICTIONARIES", "unicycle_inputs", "bicycle_inputs", "ackermann_inputs",
+           "rate_limited_diff_inputs", "rate_limited_acker_inputs"]
 
 
 class StateRBFLift(Dictionary):
@@ -314,28 +316,33 @@ def rate_limited_acker_inputs() -> tuple:
     return Dictionary([Inputs(), RateLimit(4, 0)], inputs=True), 2
 
 
-#: the lifted input of a system by name: a factory () -> (input Dictionary or None for the raw
-#: input, input_degree); other systems get the raw input at degree 1
-INPUT_DICTIONARIES: Dict[str, Callable[[], tuple]] = {"unicycle": unicycle_inputs, "bicycle": bicycle_inputs,
-                                         "ackermann": ackermann_inputs,
-                                         "irsim-diff": unicycle_inputs,
-                                         "irsim-diff-v": rate_limited_diff_inputs,
-                                         "irsim-acker": ackermann_inputs,
-                                         "irsim-acker-v": rate_limited_acker_inputs}
+#: the lifted input of a system by its class: a factory () -> (input Dictionary or None for the raw
+#: input, input_degree); a system gets the entry of the nearest class in its method resolution
+#: order, other systems the raw input at degree 1. Keyed by class, not by name: a user's system
+#: that shares a name with one of these (``ackermann``, ``unicycle``) is not given its input.
+#: IR-SIM's robot classes register theirs when they are made (``kcpmpc.integrations.irsim``).
+INPUT_DICTIONARIES: Dict[type, Callable[[], tuple]] = {Unicycle: unicycle_inputs,
+                                                        KinematicBicycle: bicycle_inputs}
 
 
-def register_input_dictionary(system_name: str, factory) -> None:
+def register_input_dictionary(system, factory) -> None:
     """Use ``factory() -> (Dictionary(..., inputs=True), input_degree)`` as the lifted input of the
-    ``bilinear``, ``mlp-bilinear`` and ``mlp-input`` models of the system called ``system_name``."""
+    ``bilinear``, ``mlp-bilinear`` and ``mlp-input`` models of ``system``: a ``System`` subclass,
+    or a system's registered name (``kcpmpc.world.systems.system_class``), kept by its class."""
     if not callable(factory):
-        raise ValueError(f"the input dictionary of {system_name!r} must be a factory, got {factory!r}")
-    INPUT_DICTIONARIES[system_name] = factory
+        raise ValueError(f"the input dictionary of {system!r} must be a factory, got {factory!r}")
+    cls = system_class(system) if isinstance(system, str) else system
+    if not (isinstance(cls, type) and issubclass(cls, System)):
+        raise ValueError(f"register_input_dictionary: expected a System subclass or a system's name, "
+                         f"got {system!r}")
+    INPUT_DICTIONARIES[cls] = factory
 
 
 def lifted_input(system) -> tuple:
-    """(input Dictionary or None for the raw input, input_degree) of ``system``: its entry of
-    ``INPUT_DICTIONARIES``, else the raw input at degree 1."""
-    factory = INPUT_DICTIONARIES.get(system.name)
+    """(input Dictionary or None for the raw input, input_degree) of ``system``: the entry of
+    ``INPUT_DICTIONARIES`` for its class or the nearest base that has one, else the raw input at
+    degree 1."""
+    factory = next((INPUT_DICTIONARIES[c] for c in type(system).__mro__ if c in INPUT_DICTIONARIES), None)
     return (None, 1) if factory is None else factory()
 
 
