@@ -57,3 +57,77 @@ def test_irsim_robot_classes_carry_their_lifted_input():
     assert isinstance(inputs, Dictionary) and degree == 2
     assert lifted_input(irsim_system("diff", velocity_state=True)())[1] == 2
     assert lifted_input(irsim_system("diff")()) == (None, 2)
+
+
+# -- input-rate limits over the horizon ---------------------------------------------------------
+class RateLimited(Unicycle):
+    """The unicycle whose speed follows its command at 1 m/s^2 at most, its turn rate at 4 rad/s^2."""
+
+    name = "test_rate_limited"
+    input_rate_limits = {"v": 1.0, "omega": 4.0}
+
+
+@pytest.fixture(scope="module")
+def unicycle_model():
+    from kcpmpc.models import collect_random
+
+    system = Unicycle()
+    return make_model("bilinear", system, 11).fit_trajectories(collect_random(system, 40, 30, seed=3))
+
+
+@pytest.mark.parametrize("form", [dict(solver="daqp"), dict(solver="osqp", formulation="sparse"),
+                                  dict(constraint="nonlinear")])
+def test_planned_inputs_keep_a_binding_rate_limit(unicycle_model, form):
+    """From rest toward a target 2 m away and to the side, the free plan jumps to full speed and
+    a sharp turn in the first step; with the declared rates every planned change, the first from
+    the input applied last, is within rate * dt (QP condensed and sparse, NLP), and the plan
+    still speeds up at that rate."""
+    from kcpmpc.control import MPC, MPCSettings
+
+    x0, target = np.zeros(3), np.array([2.0, 1.0])
+    settings = MPCSettings(standstill_iterations=0, **form)
+    changes = {}
+    for name, system in (("limited", RateLimited()), ("free", Unicycle())):
+        mpc = MPC(unicycle_model, system, settings=settings)
+        step = mpc.step(x0, target)
+        assert step.status == "solved"
+        changes[name] = np.abs(np.diff(np.vstack([np.zeros(2), step.inputs]), axis=0))
+    step_bound = RateLimited().input_rate_bounds()
+    np.testing.assert_allclose(step_bound, [0.1, 0.4])
+    assert np.any(changes["free"] > 2 * step_bound)  # the limit binds
+    assert np.all(changes["limited"] <= step_bound + 1e-6)
+    assert changes["limited"][:, 0].min() >= 0.095  # and the plan accelerates at it (OSQP: to its tolerance)
+
+
+def test_input_rate_limits_name_the_input():
+    bad = type("Bad", (Unicycle,), {"name": "test_bad_rates", "input_rate_limits": {"speed": 1.0}})
+    with pytest.raises(ValueError, match=r"input_rate_limits.speed: not an input of test_bad_rates; "
+                                         r"inputs: v, omega"):
+        bad().input_rate_bounds()
+    zero = type("Zero", (Unicycle,), {"name": "test_zero_rates", "input_rate_limits": {"v": 0}})
+    with pytest.raises(ValueError, match=r"input_rate_limits.v: must be > 0"):
+        zero().input_rate_bounds()
+
+
+def test_the_braking_fallback_keeps_the_rate_limit():
+    """The fallback's braking from full speed moves each input by no more than its rate limit."""
+    from kcpmpc.control import BrakingFallback, system_rollout
+
+    system = RateLimited()
+    fb = BrakingFallback(system, 10, 0.2, system_rollout(system, None))
+    chosen, other = fb.plan(np.zeros(3), np.array([1.0, 2.0]), np.zeros(10),
+                            lambda positions, times: np.full(len(positions), 10.0), np.arange(1, 11) * 0.1)
+    assert chosen.kind == "brake" and chosen.safe and other.kind == "stop"
+    U = chosen.inputs
+    assert np.abs(U[-1]).max() < 0.2  # it brakes
+    assert np.all(np.abs(np.diff(np.vstack([[1.0, 2.0], U]), axis=0)) <= system.input_rate_bounds() + 1e-12)
+
+
+def test_irsim_acceleration_limits_are_the_inputs_rate_limits():
+    pytest.importorskip("irsim")
+    from kcpmpc.integrations.irsim import irsim_system
+
+    robot = irsim_system("diff", velocity_state=True)(acce=[0.5, np.inf])
+    assert robot.input_rate_limits == {"v": 0.5}
+    np.testing.assert_allclose(robot.input_rate_bounds(), [0.05, np.inf])
+    assert irsim_system("diff")().input_rate_limits == {}

@@ -8,8 +8,9 @@ candidate manoeuvres over the MPC's horizon:
 
 * ``brake``: from the last applied input (the last good plan's, or the braking already under
   way) toward the system's stop input (``System.stop_input`` at each predicted state) at a
-  bounded rate: each input moves by at most (u_upper - u_lower) dt / ``brake_time`` per step,
-  and stays within the input bounds;
+  bounded rate: each input moves by at most (u_upper - u_lower) dt / ``brake_time`` per step
+  (and at most its declared rate limit times dt, ``System.input_rate_bounds``), and stays within
+  the input bounds;
 * ``stop``: the system's stop input at once (the hardest stop the bounds allow).
 
 Each is rolled out with the system's own equations (the model's lifted rollout for a system
@@ -75,7 +76,8 @@ class BrakingFallback:
         self.system = system
         self.N = int(horizon)
         span = np.asarray(system.u_upper, float) - np.asarray(system.u_lower, float)
-        self.rate = np.where(np.isfinite(span), span, 1.0) * system.dt / max(float(brake_time), system.dt)
+        self.rate = np.minimum(np.where(np.isfinite(span), span, 1.0) * system.dt
+                               / max(float(brake_time), system.dt), system.input_rate_bounds())
         self.rollout = rollout
         self._pos = list(system.position_indices)
 

@@ -7,6 +7,8 @@
          h_j(C_p z_k) + eps_s + eps_k >= Delta_k + R_jk   (every obstacle j, R_jk its region
                                                      radius at step k; the workspace with R = 0)
          x_min - eps_s - eps_k <= C_x z_k <= x_max + eps_s + eps_k   (declared state limits)
+         -dt r <= u_k - u_{k-1} <= dt r                  (declared input rates r, from the
+                                                     input applied last u_{-1}; hard)
          u_min <= u_k <= u_max,  eps >= 0,  eps_s + eps_k <= eps_max
 
 on normalised quantities: positions in units of the length scale L (``MPCSettings.length_scale``),
@@ -198,7 +200,8 @@ class MPCProblem:
                                                  eps_s, eps, ref, unit * u_prev, delta, groups,
                                                  workspace, radius, settings, constraint)
         safe = ca.vertcat(safe, self._state_limit_rows(P[2:, :], eps_s, eps, lo_x[limited],
-                                                       hi_x[limited]))
+                                                       hi_x[limited]),
+                          self._input_rate_rows(U, u_prev, system.input_rate_bounds()))
         self._P_sym, self._Pbar_sym, self._res_sym, self._safe_sym = P, Pbar, res, safe
         dyn, pos = [], []
         z_prev = z0
@@ -291,6 +294,20 @@ class MPCProblem:
                     rows.append(upper[i] - X[i, k] + eps_s + eps[k])
                 if np.isfinite(lower[i]):
                     rows.append(X[i, k] - lower[i] + eps_s + eps[k])
+        return ca.vertcat(*rows) if rows else ca.SX(0, 1)
+
+    @staticmethod
+    def _input_rate_rows(U, u_prev, step):
+        """The input-rate limits over the horizon, hard: step_i - (u_ik - u_i,k-1) >= 0 and
+        (u_ik - u_i,k-1) + step_i >= 0 for every input with a finite largest change per step
+        (``System.input_rate_bounds``), u_-1 the input applied last (linear in the inputs and the
+        parameters: the same rows in the QP and the NLP). They are always feasible together with
+        the input bounds, which the applied input keeps."""
+        rows = []
+        for k in range(U.shape[1]):
+            du = U[:, k] - (u_prev if k == 0 else U[:, k - 1])
+            for i in np.flatnonzero(np.isfinite(step)):
+                rows += [step[i] - du[i], du[i] + step[i]]
         return ca.vertcat(*rows) if rows else ca.SX(0, 1)
 
     def qp_data(self) -> QPStructure:
@@ -427,7 +444,8 @@ def _fingerprint(model, system, slots, workspace, radius, settings, constraint, 
     for part in parts:
         h.update(part.encode())
     arrays = [np.asarray(model.C_, float)[list(system.position_indices)], np.asarray(system.u_lower, float),
-              np.asarray(system.u_upper, float), *system.state_bounds(), np.asarray(model.C_, float)]
+              np.asarray(system.u_upper, float), *system.state_bounds(), np.asarray(model.C_, float),
+              system.input_rate_bounds()]
     arrays += list(workspace.halfspaces(radius)) if workspace is not None else []
     arrays += [np.asarray(getattr(settings, k), float) for k in PROBLEM_SETTINGS]
     for a in arrays:

@@ -110,7 +110,9 @@ class IRSimSystem(System):
     velocity_components: Tuple[int, ...] = ()
 
     def __init__(self, dt: float = 0.1, u_lower=None, u_upper=None, box_lower=(-5.0, -5.0),
-                 box_upper=(5.0, 5.0), spec_hash: str = "", wheelbase: float = 0.0):
+                 box_upper=(5.0, 5.0), spec_hash: str = "", wheelbase: float = 0.0,
+                 acce: Optional[Tuple[float, ...]] = None):
+        self.acce = None if acce is None else tuple(float(a) for a in acce)
         self.box_lower, self.box_upper = tuple(map(float, box_lower)), tuple(map(float, box_upper))
         self.spec_hash = spec_hash
         self.wheelbase = check_number("wheelbase", wheelbase, at_least=0)
@@ -123,6 +125,14 @@ class IRSimSystem(System):
         lo += [float(self.u_lower[i]) for i in self.velocity_components]
         hi += [float(self.u_upper[i]) for i in self.velocity_components]
         self.sample_lower, self.sample_upper = tuple(lo), tuple(hi)
+
+    @property
+    def input_rate_limits(self) -> Dict[str, float]:  # type: ignore[override]
+        """IR-SIM's acceleration limits ``acce`` as the inputs' rate limits (the finite ones):
+        the MPC plans no change of command faster than IR-SIM lets the velocity follow."""
+        if self.acce is None:
+            return {}
+        return {name: a for name, a in zip(self.input_names, self.acce) if math.isfinite(a)}
 
     @property
     def lift_dim(self) -> int:
@@ -409,7 +419,7 @@ def load_world(path) -> IRSimWorld:
     cls = irsim_system(kin, velocity_state=bool(np.any(np.isfinite(acce))))
     wheelbase = float(getattr(robot.kf, "wheelbase", 0.0) or 0.0)
     system = cls(float(env.step_time), u_lower, u_upper, ws.lower.tolist(), ws.upper.tolist(), spec_hash,
-                 wheelbase)
+                 wheelbase, acce.tolist() if np.any(np.isfinite(acce)) else None)
     start = _kcpmpc_state(robot, system)
     obstacles = [_measure(o, disc) for o, disc in _obstacle_objects(env, path)]
     targets = np.array(goals)

@@ -119,7 +119,11 @@ class System:
     robot that works at the scale of metres; a scenario's ``"mpc"`` and ``--mpc`` override them);
     ``state_limits`` (``{state name: (lower, upper)}``, either side may be +-inf: the speeds or
     the steering angle the robot cannot leave; the MPC keeps its predicted states within them as
-    soft constraints, ``kcpmpc.control.problem``; an instance may set its own in ``__init__``).
+    soft constraints, ``kcpmpc.control.problem``; an instance may set its own in ``__init__``);
+    ``input_rate_limits`` (``{input name: rate}``, the largest |du/dt| the robot's actuators
+    follow, in the input's units per second: an acceleration limit on a speed input, a steering
+    rate; the MPC keeps every planned change u_k - u_{k-1} within rate * dt over the horizon, from
+    the input applied last, as hard constraints).
 
     A robot that cannot turn in place says so through ``turning_radius`` (its minimum turning
     radius, 0 by default) and ``speed_range`` (its signed speed bounds); the closed loop then
@@ -138,6 +142,7 @@ class System:
     sample_upper: Optional[Tuple[float, ...]] = None
     mpc_defaults: Dict[str, object] = {}
     state_limits: Dict[str, Tuple[float, float]] = {}
+    input_rate_limits: Dict[str, float] = {}
 
     def __init__(self, dt: float = 0.1, u_lower: Sequence[float] | None = None,
                  u_upper: Sequence[float] | None = None):
@@ -200,6 +205,24 @@ class System:
             i = self.state_names.index(key)
             lower[i], upper[i] = lo, hi
         return lower, upper
+
+    def input_rate_bounds(self) -> np.ndarray:
+        """The largest change of each input in one step, rate * dt, from ``input_rate_limits``
+        (+inf where an input has none); a limit on an unknown input, or one that is not > 0,
+        raises ``ValueError`` naming it."""
+        bounds = np.full(self.n_u, np.inf)
+        limits = self.input_rate_limits
+        if not isinstance(limits, dict):
+            raise ValueError(f"{self.name}: input_rate_limits must be a dict of input name: rate, "
+                             f"got {limits!r}")
+        for key, rate in limits.items():
+            if key not in self.input_names:
+                raise ValueError(f"input_rate_limits.{key}: not an input of {self.name}"
+                                 f"{did_you_mean(key, self.input_names)}; inputs: "
+                                 f"{', '.join(self.input_names)}")
+            bounds[self.input_names.index(key)] = check_number(f"input_rate_limits.{key}", rate,
+                                                               greater_than=0, finite=False) * self.dt
+        return bounds
 
     @property
     def turning_radius(self) -> float:
