@@ -131,3 +131,31 @@ def test_irsim_acceleration_limits_are_the_inputs_rate_limits():
     assert robot.input_rate_limits == {"v": 0.5}
     np.testing.assert_allclose(robot.input_rate_bounds(), [0.05, np.inf])
     assert irsim_system("diff")().input_rate_limits == {}
+
+
+# -- the margins of a robot commanded by accelerations ------------------------------------------
+class Accelerated(System):
+    """A double integrator: the input moves the position from the second step on."""
+
+    name = "test_accelerated"
+    state_names = ("x", "y", "vx", "vy")
+    input_names = ("ax", "ay")
+    default_u_lower, default_u_upper = (-1.0, -1.0), (1.0, 1.0)
+    sample_lower, sample_upper = (-2.0, -2.0, -1.0, -1.0), (2.0, 2.0, 1.0, 1.0)
+
+    def dynamics(self, x, u, m):
+        return [x[0] + self.dt * x[2], x[1] + self.dt * x[3], x[2] + self.dt * u[0], x[3] + self.dt * u[1]]
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.01])
+def test_input_delay_tells_acceleration_inputs_from_velocity_inputs(noise):
+    """One step for the unicycle (velocities), two for the double integrator (accelerations),
+    on exact data and with 1 cm of process noise on the positions (the fit then leaks a little
+    of the input into the first position)."""
+    from kcpmpc.models import collect_random, input_delay
+
+    for system, delay in ((Unicycle(), 1), (Accelerated(), 2)):
+        std = [noise, noise] + [0.0] * (system.n_x - 2)
+        model = make_model("bilinear", system, 11).fit_trajectories(
+            collect_random(system, 60, 40, seed=2, process_std=std))
+        assert input_delay(model, system) == delay

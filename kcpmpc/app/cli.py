@@ -798,9 +798,10 @@ def _calibrated_model(scenario, args):
     from ..pipeline import margin_for
 
     model, calibrator = _model_for(scenario, args, None if args.horizon_wise else args.confidence)
-    delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
+    horizon_wise = args.horizon_wise or _delayed_input(model, scenario.system, calibrator, args)
+    delta = margin_for(calibrator, args.confidence, horizon_wise=horizon_wise)
     if args.model:  # a stored calibration is not authenticated: say what it deploys
-        print(f"kcpmpc: note: deploying the margin Delta = {delta:.4g} m of the calibration in "
+        print(f"kcpmpc: note: deploying the margin Delta = {np.max(delta):.4g} m of the calibration in "
               f"{args.model}", file=sys.stderr)
     online = None
     if args.aci is not None:
@@ -811,6 +812,24 @@ def _calibrated_model(scenario, args):
             raise UsageError(f"--aci: the step size must be a number > 0, got {args.aci}")
         online = AdaptiveConformal(alpha=1.0 - args.confidence, gamma=args.aci).fit(calibrator.one_step.scores_)
     return model, delta, online
+
+
+def _delayed_input(model, system, calibrator, args) -> bool:
+    """Whether ``run`` deploys the horizon-wise margins without ``--horizon-wise``: for a robot
+    whose input moves its position only from the second step on (``kcpmpc.models.input_delay``:
+    commanded by accelerations), the constraint at step k must absorb the k-step prediction error,
+    as in a tube (the first planned position is the velocity's, not the input's, so a one-step
+    margin leaves the error of the steps before unanswered); not with ``--aci`` (it adapts the
+    one-step margin) nor for a calibration without a horizon-wise part."""
+    from ..models import input_delay
+
+    if args.aci is not None or getattr(calibrator, "horizon", None) is None or args.confidence == 0:
+        return False
+    if input_delay(model, system) < 2:
+        return False
+    print(f"kcpmpc: note: {system.name}'s input moves its position after 2 steps: deploying the "
+          f"horizon-wise margins (the k-step error at step k)", file=sys.stderr)
+    return True
 
 
 # -- --obstacles lidar: the controller given what a lidar perceives -------------------------------

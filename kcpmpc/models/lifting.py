@@ -31,7 +31,7 @@ __all__ = ["StateRBFLift", "KoopmanModel", "make_model", "fit_model", "save_mode
            "evaluate_model", "horizon_position_errors", "select_ridge", "RIDGE_PATH",
            "RIDGE_PATH_LIFTS", "RIDGE_SLACK", "register_input_dictionary", "LIFT_NAMES",
            "AUTO_CANDIDATES", "register_lift", "lift_names", "lifted_input", "state_structure", "rbf_model",
-           "LIFTS", "INPUT_DICTIONARIES", "unicycle_inputs", "bicycle_inputs", "ackermann_inputs",
+           "LIFTS", "input_delay", "INPUT_DICTIONARIES", "unicycle_inputs", "bicycle_inputs", "ackermann_inputs",
            "rate_limited_diff_inputs", "rate_limited_acker_inputs"]
 
 
@@ -422,6 +422,36 @@ def horizon_position_errors(model, data: Trajectories, position_indices: Sequenc
     xs, us = data.windows(horizon)
     roll = model.rollout_batch(xs[:, 0], us)
     return np.linalg.norm(roll[:, -1][:, pos] - xs[:, -1][:, pos], axis=1)
+
+
+def input_delay(model, system, n_states: int = 16, seed: int = 0, ratio: float = 0.5) -> int:
+    """How many steps the model's input takes to move the position: 1 when the first predicted
+    position depends on the input (a robot commanded by velocities, wheel speeds or a car's
+    speed), 2 when only the second does (commanded by accelerations: the first position is set by
+    the velocity already in the state). Read off the model's CasADi step at ``n_states`` seeded
+    states of the system's sampling box (the origin without one) and mid-range inputs: the delay
+    is 2 where the largest |d p_1 / d u_0| is below ``ratio`` times the largest |d p_2 / d u_0|
+    (about 1 for a velocity input, whose first step moves the position as much as the second;
+    0 for an acceleration input, to the leak of a fit on noisy data, about 0.1 at 1 cm of
+    process noise)."""
+    fns = model.casadi_functions()
+    F, C = fns["step"], np.asarray(model.C_, float)[list(system.position_indices)]
+    x, u0, u1 = ca.SX.sym("x", model.n_x_), ca.SX.sym("u0", model.n_u_), ca.SX.sym("u1", model.n_u_)
+    z1 = F(fns["lift"](x), u0)
+    p1, p2 = ca.mtimes(ca.DM(C), z1), ca.mtimes(ca.DM(C), F(z1, u1))
+    jac = ca.Function("delay", [x, u0, u1], [ca.jacobian(p1, u0), ca.jacobian(p2, u0)])
+    rng = np.random.default_rng(seed)
+    if system.sample_lower is not None and system.sample_upper is not None:
+        lo, hi = np.asarray(system.sample_lower, float), np.asarray(system.sample_upper, float)
+        states = rng.uniform(lo, hi, (n_states, len(lo)))
+    else:
+        states = np.zeros((1, model.n_x_))
+    u_mid = (np.asarray(system.u_lower, float) + np.asarray(system.u_upper, float)) / 2
+    first = second = 0.0
+    for xs in states:
+        j1, j2 = (np.abs(np.asarray(j, float)).max() for j in jac(xs, u_mid, u_mid))
+        first, second = max(first, j1), max(second, j2)
+    return 2 if first < ratio * second else 1
 
 
 #: the ridge weights ``fit_model`` chooses among for the closed-form lifts (``RIDGE_PATH_LIFTS``)
