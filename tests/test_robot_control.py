@@ -159,3 +159,75 @@ def test_input_delay_tells_acceleration_inputs_from_velocity_inputs(noise):
         model = make_model("bilinear", system, 11).fit_trajectories(
             collect_random(system, 60, 40, seed=2, process_std=std))
         assert input_delay(model, system) == delay
+
+
+# -- state limits tightened by the calibrated error of each state -------------------------------
+class SpeedLimited(Accelerated):
+    """The double integrator with a 1 m/s speed limit on each axis."""
+
+    name = "test_speed_limited_2"
+    state_limits = {"vx": (-1.0, 1.0), "vy": (-1.0, 1.0)}
+
+
+@pytest.fixture(scope="module")
+def limited_model():
+    from kcpmpc.models import collect_random
+
+    system = SpeedLimited()
+    return make_model("edmd", system, 6).fit_trajectories(
+        collect_random(system, 30, 30, seed=4, state_lower=[-2, -2, -1, -1], state_upper=[2, 2, 1, 1]))
+
+
+@pytest.mark.parametrize("form", [dict(solver="daqp"), dict(solver="osqp", formulation="sparse"),
+                                  dict(constraint="nonlinear")])
+def test_planned_states_keep_the_limits_tightened_by_their_margins(limited_model, form):
+    """Heading for a far target at 0.75 m/s, the plan speeds up to the limit; with a margin of
+    0.2 m/s on each speed its speeds (read off the planned positions, exact for this linear
+    system) stay within 1 - 0.2 and reach it; the tightening is what binds."""
+    from kcpmpc.control import MPC, MPCSettings
+
+    system, x0, target = SpeedLimited(), np.array([0.0, 0.0, 0.75, 0.0]), np.array([4.0, 0.0])
+    top = {}
+    for margin in (0.0, 0.2):
+        settings = MPCSettings(standstill_iterations=0, state_margins={"vx": margin, "vy": margin}, **form)
+        step = MPC(limited_model, system, settings=settings).step(x0, target)
+        assert step.status == "solved"
+        top[margin] = np.abs(np.diff(step.plan[:, 0]) / system.dt).max()
+    assert top[0.0] >= 0.99 and top[0.0] <= 1.0 + 1e-4
+    assert 0.8 - 1e-2 <= top[0.2] <= 0.8 + 1e-4
+
+
+def test_bad_state_margins_are_one_line():
+    from kcpmpc.control import MPCSettings, limit_bounds
+
+    with pytest.raises(ValueError, match=r"state_margins.vx: must be >= 0"):
+        MPCSettings(state_margins={"vx": -0.1})
+    with pytest.raises(ValueError, match=r"state_margins.speed: not a state of test_speed_limited_2"):
+        limit_bounds(SpeedLimited(), MPCSettings(state_margins={"speed": 0.1}))
+    lo, hi = limit_bounds(SpeedLimited(), MPCSettings(state_margins={"vx": 5.0}))
+    assert lo[2] == hi[2] == 0.0 and np.isinf(lo[0])  # crossed margins: the middle
+
+
+def test_the_calibration_records_each_limited_states_error_quantile(limited_model):
+    """Calibrated from recorded logs with noise on the speeds: one calibrator per limited state
+    (vx, vy; not the positions), whose margin is the split-conformal quantile of that state's own
+    one-step error (an exact oracle: the ceil((n + 1)(1 - alpha))-th smallest), kept through the
+    calibration's dictionary."""
+    from kcpmpc.models import collect_random
+    from kcpmpc.pipeline import Calibration, calibrate_from_data
+
+    system = SpeedLimited()
+    data = collect_random(system, 20, 30, seed=5, process_std=[0.0, 0.0, 0.02, 0.01],
+                          state_lower=[-2, -2, -1, -1], state_upper=[2, 2, 1, 1])
+    cal = calibrate_from_data(limited_model, data, system)
+    assert set(cal.state_errors) == {"vx", "vy"}
+    margins = cal.state_margins(0.9)
+    for i, name in ((2, "vx"), (3, "vy")):
+        errors = np.sort(np.concatenate([np.abs(x[1:, i] - limited_model.predict(x[:-1], u)[:, i])
+                                         for x, u in zip(data.states, data.inputs)]))
+        k = int(np.ceil((len(errors) + 1) * 0.9))
+        assert margins[name] == pytest.approx(errors[k - 1], rel=1e-9)
+    assert margins["vx"] > 1.5 * margins["vy"]  # each state its own error
+    again = Calibration.from_dict(cal.to_dict())
+    assert again.state_margins(0.9) == pytest.approx(margins)
+    assert Calibration(cal.one_step).state_margins(0.9) == {}

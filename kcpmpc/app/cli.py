@@ -7,6 +7,7 @@ atomically (``kcpmpc.core.atomic``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import logging
@@ -780,7 +781,8 @@ def cmd_run(args) -> int:
     if args.confidence == 0 and args.aci is None and not args.horizon_wise:  # no margin: no calibration
         model, delta = _uncalibrated_model(scenario, args), 0.0
     else:
-        model, delta, online = _calibrated_model(scenario, args)
+        model, delta, online, state_margins = _calibrated_model(scenario, args)
+        settings = dataclasses.replace(settings, state_margins=state_margins)
     controller = None
     if forecaster is not None:
         from ..control import make_controller
@@ -792,9 +794,10 @@ def cmd_run(args) -> int:
 
 
 def _calibrated_model(scenario, args):
-    """(model, deployed margin, online adaptive margin or None) of ``run`` on a scenario: the
-    model and calibration of ``_model_for`` (``--model`` or the cached default), the margin at
-    ``--confidence``, ``--aci``'s adaptation."""
+    """(model, deployed margin, online adaptive margin or None, state margins) of ``run`` on a
+    scenario: the model and calibration of ``_model_for`` (``--model`` or the cached default),
+    the margin at ``--confidence``, ``--aci``'s adaptation, the calibrated one-step error of each
+    state with declared limits at ``--confidence`` (``Calibration.state_margins``)."""
     from ..pipeline import margin_for
 
     model, calibrator = _model_for(scenario, args, None if args.horizon_wise else args.confidence)
@@ -811,7 +814,8 @@ def _calibrated_model(scenario, args):
         if not (args.aci > 0 and np.isfinite(args.aci)):
             raise UsageError(f"--aci: the step size must be a number > 0, got {args.aci}")
         online = AdaptiveConformal(alpha=1.0 - args.confidence, gamma=args.aci).fit(calibrator.one_step.scores_)
-    return model, delta, online
+    state_margins = calibrator.state_margins(args.confidence) if hasattr(calibrator, "state_margins") else {}
+    return model, delta, online, state_margins
 
 
 def _delayed_input(model, system, calibrator, args) -> bool:

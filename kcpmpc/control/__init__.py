@@ -2,7 +2,8 @@
 
 Modules: problem, qp, mpc, cbf, controllers, answer, fallback, mapped, perceived.
 """
-from .problem import (CONSTRAINT_FORMS, FORMULATIONS, MPCProblem, QPStructure, SlotGroup, shared_problem)
+from .problem import (CONSTRAINT_FORMS, FORMULATIONS, MPCProblem, QPStructure, SlotGroup, limit_bounds,
+                      shared_problem)
 from .qp import (DAQPBackend, OSQPBackend, PIQPBackend, QPResult, Status, make_qp_solver, qp_solver_names,
                  reference_solution, register_qp_solver, unregister_qp_solver)
 from .mpc import (MPC, MPCSettings, MPCStep, QPData, task_settings)
@@ -15,11 +16,11 @@ from .fallback import (BrakingFallback, FallbackPlan, system_rollout)
 from .mapped import (map_options, map_slots, run_mapped)
 from .perceived import (run_perceived)
 
-__all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'SlotGroup', 'shared_problem',
-           'DAQPBackend', 'OSQPBackend', 'PIQPBackend', 'QPResult', 'Status', 'make_qp_solver',
-           'qp_solver_names', 'reference_solution', 'register_qp_solver', 'unregister_qp_solver', 'MPC',
-           'MPCSettings', 'MPCStep', 'QPData', 'task_settings', 'CBFQP', 'CBFController',
-           'ControllerFactory', 'ENTRY_POINT_GROUP', 'MPCController', 'MPC_CONTROLLERS', 'controller_names',
-           'controller_needs_model', 'make_controller', 'register_controller', 'run_scenario',
-           'unregister_controller', 'SAFETY_TOLERANCE', 'row_violation', 'BrakingFallback', 'FallbackPlan',
-           'system_rollout', 'map_options', 'map_slots', 'run_mapped', 'run_perceived']
+__all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'SlotGroup', 'limit_bounds',
+           'shared_problem', 'DAQPBackend', 'OSQPBackend', 'PIQPBackend', 'QPResult', 'Status',
+           'make_qp_solver', 'qp_solver_names', 'reference_solution', 'register_qp_solver',
+           'unregister_qp_solver', 'MPC', 'MPCSettings', 'MPCStep', 'QPData', 'task_settings', 'CBFQP',
+           'CBFController', 'ControllerFactory', 'ENTRY_POINT_GROUP', 'MPCController', 'MPC_CONTROLLERS',
+           'controller_names', 'controller_needs_model', 'make_controller', 'register_controller',
+           'run_scenario', 'unregister_controller', 'SAFETY_TOLERANCE', 'row_violation', 'BrakingFallback',
+           'FallbackPlan', 'system_rollout', 'map_options', 'map_slots', 'run_mapped', 'run_perceived']

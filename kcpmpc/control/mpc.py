@@ -101,6 +101,10 @@ class MPCSettings:
     budget is spent before the solve, or whose capped solve stops unfinished, falls back with
     ``fallback_deadline``. The overshoot is at most one iteration of the estimate's error plus
     the plan's read-out and the fallback's check.
+    state_margins: {state name: margin >= 0}, how much the declared state limits
+    (``System.state_limits``) are tightened on each side, in the state's units: the calibrated
+    one-step error of that state (``kcpmpc.pipeline.Calibration.state_margins``), as Delta is
+    the position's (``kcpmpc.control.problem.limit_bounds``).
     """
 
     horizon: int = 10
@@ -125,6 +129,7 @@ class MPCSettings:
     ipopt: dict = field(default_factory=dict)
     brake_time: float = 0.5
     deadline_ms: Optional[float] = None
+    state_margins: dict = field(default_factory=dict)
 
     def __post_init__(self):
         check_mpc_options("", {k: getattr(self, k) for k in MPC_OPTIONS})
@@ -146,6 +151,10 @@ class MPCSettings:
             obstacle_kind(kind)  # an unknown kind: one line naming the known ones
         if not isinstance(self.solver_options, dict):
             raise ValueError(f"solver_options must be a dict, got {self.solver_options!r}")
+        if not isinstance(self.state_margins, dict):
+            raise ValueError(f"state_margins must be a dict of state name: margin, got {self.state_margins!r}")
+        for name, m in self.state_margins.items():
+            check_number(f"state_margins.{name}", m, at_least=0)
         if self.formulation is not None and self.formulation not in FORMULATIONS:
             raise ValueError(f"formulation must be one of {FORMULATIONS}, got {self.formulation!r}")
 

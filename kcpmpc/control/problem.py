@@ -6,7 +6,8 @@
                                                      previous plan: exact for a linear lift)
          h_j(C_p z_k) + eps_s + eps_k >= Delta_k + R_jk   (every obstacle j, R_jk its region
                                                      radius at step k; the workspace with R = 0)
-         x_min - eps_s - eps_k <= C_x z_k <= x_max + eps_s + eps_k   (declared state limits)
+         x_min - eps_s - eps_k <= C_x z_k <= x_max + eps_s + eps_k   (declared state limits,
+                                                     tightened by the calibrated state errors)
          -dt r <= u_k - u_{k-1} <= dt r                  (declared input rates r, from the
                                                      input applied last u_{-1}; hard)
          u_min <= u_k <= u_max,  eps >= 0,  eps_s + eps_k <= eps_max
@@ -54,7 +55,7 @@ import numpy as np
 
 from ..world import Obstacle, Workspace
 
-__all__ = ["MPCProblem", "QPStructure", "SlotGroup", "shared_problem", "CONSTRAINT_FORMS",
+__all__ = ["MPCProblem", "QPStructure", "SlotGroup", "shared_problem", "limit_bounds", "CONSTRAINT_FORMS",
            "FORMULATIONS"]
 
 CONSTRAINT_FORMS = ("halfspace", "nonlinear")
@@ -184,7 +185,7 @@ class MPCProblem:
         self.rollout = ca.Function("rollout", [x_meas, ubar], [zbar])
 
         # the readout of the lifted state: the positions, then the states with limits
-        lo_x, hi_x = system.state_bounds()
+        lo_x, hi_x = limit_bounds(system, settings)
         limited = np.flatnonzero(np.isfinite(lo_x) | np.isfinite(hi_x))
         nr = 2 + len(limited)
         Cp = ca.DM(np.asarray(model.C_)[list(system.position_indices) + limited.tolist()])
@@ -430,6 +431,24 @@ class MPCProblem:
         return self._solvers[key]
 
 
+def limit_bounds(system, settings) -> Tuple[np.ndarray, np.ndarray]:
+    """The state limits the MPC keeps: the system's declared ones (``System.state_bounds``)
+    tightened on each side by ``settings.state_margins`` (the calibrated one-step error of each
+    state), a limit whose margins would cross kept at its middle; a margin for a state that is
+    not the system's raises ``ValueError`` naming it."""
+    lower, upper = system.state_bounds()
+    for name, margin in settings.state_margins.items():
+        if name not in system.state_names:
+            raise ValueError(f"state_margins.{name}: not a state of {system.name}; states: "
+                             f"{', '.join(system.state_names)}")
+        i = system.state_names.index(name)
+        lo, hi = lower[i] + margin, upper[i] - margin
+        if lo > hi:
+            lo = hi = (lower[i] + upper[i]) / 2
+        lower[i], upper[i] = lo, hi
+    return lower, upper
+
+
 def _fingerprint(model, system, slots, workspace, radius, settings, constraint, condensed) -> Optional[str]:
     """A digest of everything ``MPCProblem`` reads: the model's CasADi lift and step (serialised:
     their structure and every number in them), its position readout, the system's input bounds,
@@ -444,7 +463,7 @@ def _fingerprint(model, system, slots, workspace, radius, settings, constraint, 
     for part in parts:
         h.update(part.encode())
     arrays = [np.asarray(model.C_, float)[list(system.position_indices)], np.asarray(system.u_lower, float),
-              np.asarray(system.u_upper, float), *system.state_bounds(), np.asarray(model.C_, float),
+              np.asarray(system.u_upper, float), *limit_bounds(system, settings), np.asarray(model.C_, float),
               system.input_rate_bounds()]
     arrays += list(workspace.halfspaces(radius)) if workspace is not None else []
     arrays += [np.asarray(getattr(settings, k), float) for k in PROBLEM_SETTINGS]

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Callable, List, Optional, Sequence
+from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 from sklearn.base import clone
@@ -31,7 +31,8 @@ from ..world.scenario import DEFAULT_BOX, Disturbance, Scenario, random_scenario
 __all__ = ["CALIBRATION_STEPS", "MARGIN_TOLERANCE", "Calibration", "DeployedCalibration",
            "calibrate", "calibrate_deployed", "calibrate_from_data", "calibration_episode",
            "calibration_task", "calibrators", "horizon_errors", "training_scenarios",
-           "default_model", "default_training", "margin_for", "common_slots", "episode_groups"]
+           "default_model", "default_training", "margin_for", "common_slots", "episode_groups",
+           "state_error_calibrators"]
 
 log = logging.getLogger(__name__)
 CALIBRATION_STEPS = 300   # the step limit of a calibration episode (and of its training task)
@@ -129,6 +130,15 @@ class Calibration:
     runs: dict = field(default_factory=dict)
     deployed: dict = field(default_factory=dict)
     obtained: dict = field(default_factory=dict)
+    #: per state with declared limits (``System.state_limits``), the calibrator of its own
+    #: one-step error |x_i - x_hat_i| (``state_error_calibrators``), by state name
+    state_errors: Dict[str, ConformalCalibrator] = field(default_factory=dict)
+
+    def state_margins(self, confidence: float) -> Dict[str, float]:
+        """The one-step error of each limited state at ``confidence`` (its split-conformal
+        quantile, no eps: the states' own units), by state name: what ``MPCSettings.state_margins``
+        tightens the declared limits by; empty for a calibration without state errors."""
+        return {name: float(cal.margin(confidence)) for name, cal in self.state_errors.items()}
 
     def at(self, confidence: float) -> Optional[DeployedCalibration]:
         """The calibration at the deployed margin for ``confidence`` and the guarantee of
@@ -149,7 +159,8 @@ class Calibration:
                 "horizon": None if self.horizon is None else self.horizon.to_dict(),
                 "runs": dict(self.runs),
                 "deployed": [d.to_dict() for d in self.deployed.values()],
-                "obtained": self.obtained}
+                "obtained": self.obtained,
+                "state_errors": {name: c.to_dict() for name, c in self.state_errors.items()}}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Calibration":
@@ -169,13 +180,19 @@ class Calibration:
                 raise ValueError(f"{where}.{key}: must be an object, got {show(d[key])}")
         one_step = _calibrator(ConformalCalibrator, {k: d[k] for k in ("class", "params", "scores", "groups")
                                                      if k in d}, where)
+        states = d.get("state_errors", {})
+        if not isinstance(states, dict) or not all(isinstance(k, str) for k in states):
+            raise ValueError(f"{where}.state_errors: must be an object of state name: calibrator")
         return cls(one_step, None if h is None else _calibrator(HorizonCalibrator, h, f"{where}.horizon"),
                    runs=dict(d.get("runs", {})),
                    deployed={_deployed_key(e.confidence, e.calibrator): e for e in deployed},
-                   obtained=d.get("obtained", {}))
+                   obtained=d.get("obtained", {}),
+                   state_errors={k: _calibrator(ConformalCalibrator, v, f"{where}.state_errors.{k}")
+                                 for k, v in states.items()})
 
 
-_CALIBRATION_KEYS = ("class", "params", "scores", "groups", "horizon", "runs", "deployed", "obtained")
+_CALIBRATION_KEYS = ("class", "params", "scores", "groups", "horizon", "runs", "deployed", "obtained",
+                     "state_errors")
 _DEPLOYED_KEYS = ("confidence", "delta", "calibrator", "iterations", "converged", "fallback_steps")
 _DEPLOYED_REQUIRED = _DEPLOYED_KEYS[:-1]  # fallback_steps: absent in records made before it
 MAX_DEPLOYED = 1000      # deployed calibrations (confidence, guarantee) in one record
@@ -271,13 +288,15 @@ def episode_groups(per_episode: Sequence[np.ndarray]) -> np.ndarray:
     return np.repeat(np.arange(len(per_episode)), [len(e) for e in per_episode])
 
 
-def _fit_calibration(model, episodes: Trajectories, predictions: List[np.ndarray], pos, horizon: int,
-                     obtained: dict) -> Calibration:
+def _fit_calibration(model, system: System, episodes: Trajectories, predictions: List[np.ndarray], pos,
+                     horizon: int, obtained: dict) -> Calibration:
     """Conformal scores of recorded episodes: the one-step position errors of ``predictions``
     (one array per episode) and the i-step-ahead errors of the model rolled out along them."""
     multi = [horizon_errors(model, x, u, horizon, pos) for x, u in zip(episodes.states, episodes.inputs)]
-    one, hor = calibrators([x[1:] for x in episodes.states], predictions, multi, pos, horizon)
-    return Calibration(one, hor, obtained=obtained)
+    x_true = [x[1:] for x in episodes.states]
+    one, hor = calibrators(x_true, predictions, multi, pos, horizon)
+    return Calibration(one, hor, obtained=obtained,
+                       state_errors=state_error_calibrators(system, x_true, predictions))
 
 
 def calibrators(x_true: Sequence[np.ndarray], predictions: Sequence[np.ndarray],
@@ -292,6 +311,21 @@ def calibrators(x_true: Sequence[np.ndarray], predictions: Sequence[np.ndarray],
         hor = HorizonCalibrator(horizon, method="union", norm_indices=pos).fit_scores(
             np.vstack(multi), groups=episode_groups(multi))
     return one, hor
+
+
+def state_error_calibrators(system: System, x_true: Sequence[np.ndarray],
+                            predictions: Sequence[np.ndarray]) -> Dict[str, ConformalCalibrator]:
+    """One calibrator per state with declared limits (``System.state_bounds``) on its own
+    one-step error |x_i - x_hat_i| (no eps: the score is in the state's units), fitted on the
+    same per-episode pairs as the position's: the calibrated error that the MPC tightens that
+    state's limits by (``Calibration.state_margins``)."""
+    lower, upper = system.state_bounds()
+    limited = np.flatnonzero(np.isfinite(lower) | np.isfinite(upper))
+    if not len(limited) or not sum(map(len, predictions)):
+        return {}
+    truth, pred, groups = np.vstack(x_true), np.vstack(predictions), episode_groups(predictions)
+    return {system.state_names[i]: ConformalCalibrator(norm_indices=[int(i)], eps=0.0).fit(
+        truth, pred, groups=groups) for i in limited}
 
 
 def calibration_task(like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
@@ -352,7 +386,8 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
             "fallback_steps": int(fallbacks), "episodes": records,
             "diverged": [d.to_dict() for d in diverged]}
     task = calibration_task(like, n_scenarios, seed, controller, delta, max_steps, horizon)
-    return Calibration(one, hor, runs=runs, obtained={"method": "closed_loop", "task": task})
+    return Calibration(one, hor, runs=runs, obtained={"method": "closed_loop", "task": task},
+                       state_errors=state_error_calibrators(like.system, x_true, preds))
 
 
 #: metres: a calibration pass whose margin exceeds the margin its runs used by no more than this
@@ -431,7 +466,7 @@ def calibrate_from_data(model, data: Trajectories, system: System, horizon: int 
     if data.n_samples == 0:
         raise ValueError("no transitions to calibrate on")
     predictions = [model.predict(x[:-1], u) for x, u in zip(data.states, data.inputs)]
-    return _fit_calibration(model, data, predictions, list(system.position_indices), horizon,
+    return _fit_calibration(model, system, data, predictions, list(system.position_indices), horizon,
                             {"method": "recorded_data", **(obtained or {})})
 
 
