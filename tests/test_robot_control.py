@@ -231,3 +231,36 @@ def test_the_calibration_records_each_limited_states_error_quantile(limited_mode
     again = Calibration.from_dict(cal.to_dict())
     assert again.state_margins(0.9) == pytest.approx(margins)
     assert Calibration(cal.one_step).state_margins(0.9) == {}
+
+
+# -- --lift auto on a saturating robot -------------------------------------------------------------
+class Saturating(SpeedLimited):
+    """The speed-limited double integrator whose speeds saturate at the limit (the plant's own)."""
+
+    name = "test_saturating"
+
+    def dynamics(self, x, u, m):
+        return [x[0] + self.dt * x[2], x[1] + self.dt * x[3],
+                m.clip(x[2] + self.dt * u[0], -1.0, 1.0), m.clip(x[3] + self.dt * u[1], -1.0, 1.0)]
+
+
+def test_lift_auto_considers_the_saturation_block_and_says_why():
+    """For a robot with declared state limits ``auto`` also fits ``saturation`` (clip(v + k a)
+    in the lifted input), which captures the saturating speed: it is picked, by a q98 of the
+    10-step error far below the others', and the report names it with the scores; a robot
+    without limits is not offered it."""
+    from kcpmpc.models import collect_random, evaluate_model, fit_model
+
+    system = Saturating()
+    data = collect_random(system, 40, 40, seed=6, state_lower=[-2, -2, -1, -1], state_upper=[2, 2, 1, 1])
+    model, report = fit_model("auto", system, data, 8, candidates=("edmd", "bilinear"))
+    rows = report["validation"]
+    assert set(rows) == {"edmd", "bilinear", "saturation"} and report["lift"] == "saturation"
+    assert rows["saturation"]["q98"] < 0.1 * min(rows["edmd"]["q98"], rows["bilinear"]["q98"])
+    assert report["reason"].startswith("saturation: the smallest q98 of the 10-step position error")
+    assert f"{rows['saturation']['q98']:.3g} m" in report["reason"]
+    held_out = evaluate_model(model, system, seed=9, n_episodes=10, steps=40)
+    assert held_out["horizon_position_error"]["q98"] < 1e-3   # exact to the fit: the speed's clip
+    _, plain = fit_model("auto", Accelerated(), collect_random(Accelerated(), 10, 20, seed=6), 8,
+                         candidates=("edmd",))
+    assert set(plain["validation"]) == {"edmd"}

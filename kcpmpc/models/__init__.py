@@ -11,7 +11,8 @@ from .lifting import (AUTO_CANDIDATES, INPUT_DICTIONARIES, KoopmanModel, LIFTS, 
                       RIDGE_PATH_LIFTS, RIDGE_SLACK, StateRBFLift, ackermann_inputs, bicycle_inputs,
                       evaluate_model, fit_model, horizon_position_errors, input_delay, lift_names, lifted_input,
                       make_model, rate_limited_acker_inputs, rate_limited_diff_inputs, rbf_model,
-                      register_input_dictionary, register_lift, select_ridge, state_structure, unicycle_inputs)
+                      register_input_dictionary, register_lift, saturation_model, select_ridge, state_structure,
+                      unicycle_inputs)
 from .encoder import (MLPKoopman, MLPLift, mlp_bilinear_model, mlp_model)
 from .modelfile import (FORMAT, ModelFileError, VERSION, load_estimator, load_model, model_classes,
                         register_model_class, save_estimator, save_model)
@@ -25,6 +26,7 @@ __all__ = ['DataFileError', 'FeedbackInputs', 'FeedbackLaw', 'RandomInputs', 'Tr
            'StateRBFLift', 'ackermann_inputs', 'bicycle_inputs', 'evaluate_model', 'fit_model',
            'horizon_position_errors', 'input_delay', 'lift_names', 'lifted_input', 'make_model',
            'rate_limited_acker_inputs', 'rate_limited_diff_inputs', 'rbf_model', 'register_input_dictionary',
-           'register_lift', 'select_ridge', 'state_structure', 'unicycle_inputs', 'MLPKoopman', 'MLPLift',
-           'mlp_bilinear_model', 'mlp_model', 'FORMAT', 'ModelFileError', 'VERSION', 'load_estimator',
-           'load_model', 'model_classes', 'register_model_class', 'save_estimator', 'save_model']
+           'register_lift', 'saturation_model', 'select_ridge', 'state_structure', 'unicycle_inputs',
+           'MLPKoopman', 'MLPLift', 'mlp_bilinear_model', 'mlp_model', 'FORMAT', 'ModelFileError', 'VERSION',
+           'load_estimator', 'load_model', 'model_classes', 'register_model_class', 'save_estimator',
+           'save_model']

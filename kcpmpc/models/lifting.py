@@ -31,7 +31,7 @@ __all__ = ["StateRBFLift", "KoopmanModel", "make_model", "fit_model", "save_mode
            "evaluate_model", "horizon_position_errors", "select_ridge", "RIDGE_PATH",
            "RIDGE_PATH_LIFTS", "RIDGE_SLACK", "register_input_dictionary", "LIFT_NAMES",
            "AUTO_CANDIDATES", "register_lift", "lift_names", "lifted_input", "state_structure", "rbf_model",
-           "LIFTS", "input_delay", "INPUT_DICTIONARIES", "unicycle_inputs", "bicycle_inputs", "ackermann_inputs",
+           "LIFTS", "saturation_model", "input_delay", "INPUT_DICTIONARIES", "unicycle_inputs", "bicycle_inputs", "ackermann_inputs",
            "rate_limited_diff_inputs", "rate_limited_acker_inputs"]
 
 
@@ -261,7 +261,7 @@ def register_model(cls: type, lift_cls: type | None = None) -> type:
 
 
 #: the built-in lifts' names (the command line's choices); ``auto`` chooses among the others
-LIFT_NAMES = ("edmd", "bilinear", "mlp", "mlp-bilinear", "mlp-input", "auto")
+LIFT_NAMES = ("edmd", "bilinear", "mlp", "mlp-bilinear", "mlp-input", "saturation", "auto")
 
 
 def bicycle_inputs() -> tuple:
@@ -365,9 +365,26 @@ def rbf_model(system, dim: int, seed: int, bilinear: bool = False, **options) ->
 
 
 #: lift name -> factory(system, dim, seed, **options) -> an unfitted model (``register_lift``)
+def saturation_model(system, dim: int, seed: int, **options) -> KoopmanModel:
+    """The ``saturation`` lift: EDMDc on the thin-plate ``StateRBFLift`` whose lifted input is
+    w = [u, clip(x_s + k u_j, lo, hi) for every state s with declared limits
+    (``System.state_limits``) and every input j] (``Saturation``: lo, hi and the gain k fitted on
+    the transitions; the pairs where u_j does not drive x_s get k ~ 0). A speed that integrates an
+    acceleration and saturates at its limit is then in the span of w, which no polynomial or RBF
+    of the state reaches (a linear model overshoots the limit by up to dt * accel per step). A
+    system without state limits gets the raw input, i.e. ``edmd``."""
+    lower, upper = system.state_bounds()
+    limited = np.flatnonzero(np.isfinite(lower) | np.isfinite(upper))
+    blocks = [Saturation(state=int(i), input=j) for i in limited for j in range(system.n_u)]
+    inputs = Dictionary([Inputs(), *blocks], inputs=True) if blocks else None
+    rbf = StateRBFLift(n_features=dim, kernel="thin_plate", random_state=seed, **state_structure(system))
+    return KoopmanModel(lift=rbf, bilinear=False, inputs=inputs, input_degree=1, **options)
+
+
 LIFTS: Dict[str, Callable[..., KoopmanModel]] = {
     "edmd": rbf_model,
-    "bilinear": lambda system, dim, seed, **options: rbf_model(system, dim, seed, True, **options)}
+    "bilinear": lambda system, dim, seed, **options: rbf_model(system, dim, seed, True, **options),
+    "saturation": saturation_model}
 #: modules that register the other built-in lifts (``kcpmpc.models.encoder``: the MLP lifts), imported by
 #: name when a lift is first looked up, as ``kcpmpc.models.modelfile`` loads its built-in classes: the
 #: encoder builds on this module, so this module never imports it
@@ -459,7 +476,7 @@ RIDGE_PATH = (1e-12, 1e-6, 1e-4)
 #: how much larger than the best weight's held-out q98 the chosen (smallest) weight's may be
 RIDGE_SLACK = 0.1
 #: the lifts fitted in closed form (one least-squares solve each), whose ridge ``fit_model`` selects
-RIDGE_PATH_LIFTS = ("edmd", "bilinear")
+RIDGE_PATH_LIFTS = ("edmd", "bilinear", "saturation")
 
 
 def select_ridge(lift: str, system, data: Trajectories, dim: int, seed: int, horizon: int = 10,
@@ -507,12 +524,14 @@ def fit_model(lift: str, system, data: Trajectories, dim: int = 11, seed: int = 
               validation_fraction: float = 0.2, options: Optional[Dict[str, dict]] = None):
     """Fit the model of a lift name; returns (model, report).
 
-    ``auto`` fits every lift of ``candidates`` on the training episodes of a seeded split by
+    ``auto`` fits every lift of ``candidates`` (and ``saturation`` for a system with declared
+    state limits: a saturating speed) on the training episodes of a seeded split by
     episode, measures the ``horizon``-step position error on the held-out episodes, picks the
     lift with the smallest q98 of that error (the tail is what a conformal margin pays for; the
     median breaks ties) and refits it on all the data, so the result equals ``--lift`` of the
     choice. ``report`` holds ``lift`` (the fitted one), ``fit_seconds`` and, for ``auto``,
-    ``validation``: per candidate the median and q98 of the held-out error and the fit time.
+    ``validation``: per candidate the median and q98 of the held-out error and the fit time,
+    and ``reason``: why that lift (its q98 against the runner-up's).
     ``options`` maps a lift name to the keyword options of ``make_model``. A lift of
     ``RIDGE_PATH_LIFTS`` without a ``ridge`` option gets its ridge weight by ``select_ridge``
     (reported as ``ridge`` and ``ridge_validation``).
@@ -533,6 +552,8 @@ def fit_model(lift: str, system, data: Trajectories, dim: int = 11, seed: int = 
     unknown = [c for c in candidates if c not in lift_names()]
     if unknown or not candidates:
         raise ValueError(f"auto candidates must be lifts other than auto, got {list(candidates)!r}")
+    if np.isfinite(np.concatenate(system.state_bounds())).any() and "saturation" not in candidates:
+        candidates = (*candidates, "saturation")
     train, val = data.split(validation_fraction, seed=seed)
     rows = {}
     for name in candidates:
@@ -546,10 +567,15 @@ def fit_model(lift: str, system, data: Trajectories, dim: int = 11, seed: int = 
     ok = [n for n in candidates if rows[n]["q98"] is not None]
     if not ok:
         raise ValueError("every candidate lift diverged on the validation episodes")
-    best = min(ok, key=lambda n: (rows[n]["q98"], rows[n]["median"]))
+    ranked = sorted(ok, key=lambda n: (rows[n]["q98"], rows[n]["median"]))
+    best = ranked[0]
+    reason = (f"{best}: the smallest q98 of the {horizon}-step position error on {val.n_episodes} held-out "
+              f"episodes: {rows[best]['q98']:.3g} m")
+    if len(ranked) > 1:
+        reason += f" against {rows[ranked[1]]['q98']:.3g} m for {ranked[1]}"
     model, report = fit_model(best, system, data, dim, seed, options=options)
     return model, {**report, "validation": rows, "horizon": horizon,
-                   "validation_episodes": val.n_episodes}
+                   "validation_episodes": val.n_episodes, "reason": reason}
 
 
 def evaluate_model(model, system, seed: int = 1, n_episodes: int = 50, steps: int = 50,
