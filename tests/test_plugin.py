@@ -104,6 +104,7 @@ def test_the_installed_plugin_is_found_by_its_entry_point(plugin):
                           capture_output=True, text=True, env=env, timeout=120, check=False)
     assert proc.returncode == 0, proc.stderr
     assert "'diffdrive'" in proc.stdout and "kcpmpc_diffdrive 0.4" in proc.stdout
+    assert "'dint'" in proc.stdout and "'carlike'" in proc.stdout   # the package's other robots
 
 
 def test_train_evaluate_calibrate_and_run_a_plugin_robot_from_csv(plugin):
