@@ -134,7 +134,7 @@ def user_lift():
 
 
 def test_a_registered_lift_is_made_and_chosen_by_name(user_lift, unicycle_data):
-    assert lift_names() == ("edmd", "bilinear", "mlp", "mlp-bilinear", "mlp-input", "gauss-edmd")
+    assert lift_names() == ("edmd", "bilinear", "saturation", "mlp", "mlp-bilinear", "mlp-input", "gauss-edmd")
     model = make_model("gauss-edmd", Unicycle(), 11, seed=3, ridge=1e-9)
     assert (model.lift.kernel, model.lift.random_state, model.ridge, model.bilinear) == ("gaussian", 3, 1e-9, False)
     with pytest.raises(ValueError, match="dim: lift dimension 4 is smaller than the state part"):

@@ -42,9 +42,8 @@ cusp, pulled back when its chord crosses a blocked cell; the next segment starts
 is within ``cusp_tolerance`` of the cusp. Between replans a call costs what
 ``ReferenceGenerator``'s does. A periodic replan keeps the current path unless the new one is
 faster by more than ``hysteresis``; a robot more than ``replan_distance`` off its segment (the
-MPC tracks a point, not the path), or on the last segment with the goal inside one of its
-turning circles (no arc it can drive reaches the goal it is handed near the end), is replanned
-from where it is, since the manoeuvre it needs starts from its pose.
+MPC tracks a point, not the path) is replanned from where it is, since the manoeuvre it needs
+starts from its pose.
 
 The robot's heading comes with each call (``heading=``; ``uses_heading`` tells the closed loop
 to pass it). ``kcpmpc.control.controllers.make_controller`` chooses this reference for every system that
@@ -204,11 +203,8 @@ class CarReference(ReferenceGenerator):
         if heading is not None:
             heading = check_number("heading", heading)
         self._heading = heading
-        # checked on the calls that ``ReferenceGenerator`` replans on (its count of calls since
-        # the last plan is incremented and reset there, so it never reaches replan_every here)
-        if (heading is not None and len(self.path_) > 1 and self._calls_since_plan + 1 >= self.replan_every
-                and (self._off_path(np.asarray(position, dtype=float))
-                     or self._goal_in_turning_circle(np.asarray(position, dtype=float), heading))):
+        if (heading is not None and len(self.path_) > 1 and self._calls_since_plan >= self.replan_every
+                and self._off_path(np.asarray(position, dtype=float))):
             self._grid = None   # plan afresh from here: the manoeuvre has to start from this pose
         return super().__call__(position, target, obstacles, t, delta, radius)
 
@@ -217,19 +213,6 @@ class CarReference(ReferenceGenerator):
         p = as_point("position", position)
         s = self._progress(p)
         return float(np.hypot(*(point_at(self.path_, self._arc, s) - p))) > self.replan_distance
-
-    def _goal_in_turning_circle(self, position: np.ndarray, heading: float) -> bool:
-        """Whether the robot is on the path's last segment with the goal inside one of its two
-        turning circles (radius R, centred R to the left and to the right of the pose): no arc
-        of radius >= R, forward or backward, reaches it, so the waypoint the MPC is handed near
-        the end (the goal itself) cannot be driven to; only a manoeuvre planned from this pose
-        can (a robot that drifted off the planned arcs near the goal stood still there)."""
-        if self.goal_ is None or self._segment < len(self.cusps_):
-            return False
-        r = self.turning_radius
-        normal = np.array([-math.sin(heading), math.cos(heading)])
-        return any(float(np.hypot(*(self.goal_ - (position + side * r * normal)))) < r
-                   for side in (1.0, -1.0))
 
     # -- planning ---------------------------------------------------------------------------
     def _route(self, grid: Grid, position, start_pt, goal, goal_pt) -> np.ndarray:
