@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import hashlib
 import importlib.util
 import json
@@ -1043,7 +1044,8 @@ def cmd_run(args) -> int:
     if args.confidence == 0 and args.aci is None and not args.horizon_wise:  # no margin: no calibration
         model, delta = _uncalibrated_model(scenario, args), 0.0
     else:
-        model, delta, online = _calibrated_model(scenario, args)
+        model, delta, online, state_margins = _calibrated_model(scenario, args)
+        settings = dataclasses.replace(settings, state_margins=state_margins)
     controller = None
     if forecaster is not None:
         from ..control import make_controller
@@ -1056,15 +1058,17 @@ def cmd_run(args) -> int:
 
 
 def _calibrated_model(scenario, args):
-    """(model, deployed margin, online adaptive margin or None) of ``run`` on a scenario: the
-    model and calibration of ``_model_for`` (``--model`` or the cached default), the margin at
-    ``--confidence``, ``--aci``'s adaptation."""
+    """(model, deployed margin, online adaptive margin or None, state margins) of ``run`` on a
+    scenario: the model and calibration of ``_model_for`` (``--model`` or the cached default),
+    the margin at ``--confidence``, ``--aci``'s adaptation, the calibrated one-step error of each
+    state with declared limits at ``--confidence`` (``Calibration.state_margins``)."""
     from ..pipeline import margin_for
 
     model, calibrator = _model_for(scenario, args, None if args.horizon_wise else args.confidence)
-    delta = margin_for(calibrator, args.confidence, horizon_wise=args.horizon_wise)
+    horizon_wise = args.horizon_wise or _delayed_input(model, scenario.system, calibrator, args)
+    delta = margin_for(calibrator, args.confidence, horizon_wise=horizon_wise)
     if args.model:  # a stored calibration is not authenticated: say what it deploys
-        log.warning("deploying the margin Delta = %.4g m of the calibration in %s", delta, args.model)
+        log.warning("deploying the margin Delta = %.4g m of the calibration in %s", np.max(delta), args.model)
     online = None
     if args.aci is not None:
         from ..safety import AdaptiveConformal
@@ -1073,7 +1077,26 @@ def _calibrated_model(scenario, args):
         if not (args.aci > 0 and np.isfinite(args.aci)):
             raise UsageError(f"--aci: the step size must be a number > 0, got {args.aci}")
         online = AdaptiveConformal(alpha=1.0 - args.confidence, gamma=args.aci).fit(calibrator.one_step.scores_)
-    return model, delta, _shift_guard(scenario, args, calibrator, delta, online)
+    state_margins = calibrator.state_margins(args.confidence) if hasattr(calibrator, "state_margins") else {}
+    return model, delta, _shift_guard(scenario, args, calibrator, delta, online), state_margins
+
+
+def _delayed_input(model, system, calibrator, args) -> bool:
+    """Whether ``run`` deploys the horizon-wise margins without ``--horizon-wise``: for a robot
+    whose input moves its position only from the second step on (``kcpmpc.models.input_delay``:
+    commanded by accelerations), the constraint at step k must absorb the k-step prediction error,
+    as in a tube (the first planned position is the velocity's, not the input's, so a one-step
+    margin leaves the error of the steps before unanswered); not with ``--aci`` (it adapts the
+    one-step margin) nor for a calibration without a horizon-wise part."""
+    from ..models import input_delay
+
+    if args.aci is not None or getattr(calibrator, "horizon", None) is None or args.confidence == 0:
+        return False
+    if input_delay(model, system) < 2:
+        return False
+    log.info("%s's input moves its position after 2 steps: deploying the horizon-wise margins "
+             "(the k-step error at step k)", system.name)
+    return True
 
 
 # -- --obstacles lidar: the controller given what a lidar perceives -------------------------------

@@ -39,7 +39,8 @@ from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
-from ..models import RandomInputs, Trajectories, record_episode
+from ..models import (RandomInputs, Trajectories, ackermann_inputs, rate_limited_acker_inputs,
+                      rate_limited_diff_inputs, record_episode, register_input_dictionary, unicycle_inputs)
 from ..world import (MAX_MAP_CELLS, OccupancyMap, Circle, Obstacle, Polygon, Wall, Workspace, min_signed_distance, Scenario, System,
                      steering_radius)
 from ..core import InputFileError, LaserScan, check_number, check_numbers, load_yaml, read_bytes
@@ -116,7 +117,9 @@ class IRSimSystem(System):
     velocity_components: Tuple[int, ...] = ()
 
     def __init__(self, dt: float = 0.1, u_lower=None, u_upper=None, box_lower=(-5.0, -5.0),
-                 box_upper=(5.0, 5.0), spec_hash: str = "", wheelbase: float = 0.0):
+                 box_upper=(5.0, 5.0), spec_hash: str = "", wheelbase: float = 0.0,
+                 acce: Optional[Tuple[float, ...]] = None):
+        self.acce = None if acce is None else tuple(float(a) for a in acce)
         self.box_lower, self.box_upper = tuple(map(float, box_lower)), tuple(map(float, box_upper))
         self.spec_hash = spec_hash
         self.wheelbase = check_number("wheelbase", wheelbase, at_least=0)
@@ -129,6 +132,14 @@ class IRSimSystem(System):
         lo += [float(self.u_lower[i]) for i in self.velocity_components]
         hi += [float(self.u_upper[i]) for i in self.velocity_components]
         self.sample_lower, self.sample_upper = tuple(lo), tuple(hi)
+
+    @property
+    def input_rate_limits(self) -> Dict[str, float]:  # type: ignore[override]
+        """IR-SIM's acceleration limits ``acce`` as the inputs' rate limits (the finite ones):
+        the MPC plans no change of command faster than IR-SIM lets the velocity follow."""
+        if self.acce is None:
+            return {}
+        return {name: a for name, a in zip(self.input_names, self.acce) if math.isfinite(a)}
 
     @property
     def lift_dim(self) -> int:
@@ -154,6 +165,9 @@ class IRSimSystem(System):
 
 
 _CLASSES: Dict[Tuple[str, bool], type] = {}
+#: the lifted input of each layout (kinematics, velocity in the state), ``kcpmpc.models.lifting``
+_INPUT_DICTIONARIES = {("diff", False): unicycle_inputs, ("diff", True): rate_limited_diff_inputs,
+                       ("acker", False): ackermann_inputs, ("acker", True): rate_limited_acker_inputs}
 
 
 def irsim_system(kinematics: str, velocity_state: bool = False) -> type:
@@ -173,7 +187,11 @@ def irsim_system(kinematics: str, velocity_state: bool = False) -> type:
                  "state_names": names + tuple(f"applied_{inputs[i]}" for i in vel),
                  "position_indices": (0, 1), "heading_index": 2, "default_u_lower": (-1.0, -1.0),
                  "default_u_upper": (1.0, 1.0)}
-        _CLASSES[key] = type(f"IRSim{kinematics.capitalize()}{'V' if vel else ''}", (IRSimSystem,), attrs)
+        cls = type(f"IRSim{kinematics.capitalize()}{'V' if vel else ''}", (IRSimSystem,), attrs)
+        factory = _INPUT_DICTIONARIES.get((kinematics, bool(vel)))
+        if factory is not None:  # the lifted input goes with the class, not with its name
+            register_input_dictionary(cls, factory)
+        _CLASSES[key] = cls
     return _CLASSES[key]
 
 
@@ -449,7 +467,7 @@ def load_world(path) -> IRSimWorld:
     cls = irsim_system(kin, velocity_state=bool(np.any(np.isfinite(acce))))
     wheelbase = float(getattr(robot.kf, "wheelbase", 0.0) or 0.0)
     system = cls(float(env.step_time), u_lower, u_upper, ws.lower.tolist(), ws.upper.tolist(), spec_hash,
-                 wheelbase)
+                 wheelbase, acce.tolist() if np.any(np.isfinite(acce)) else None)
     start = _kcpmpc_state(robot, system)
     obstacles = [_measure(o, disc) for o, disc in _obstacle_objects(env, path)]
     targets = np.array(goals)

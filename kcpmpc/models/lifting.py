@@ -25,12 +25,14 @@ from .dictionary import (BLOCKS, CASADI, NUMPY, RBF, Components, Dictionary, Inp
                          RateLimit, Saturation, free_features, monomials, state_blocks)
 from .modelfile import load_model, register_model_class, save_model
 from ..core import one_thread, check_number
+from ..world import KinematicBicycle, System, Unicycle, system_class
 
 __all__ = ["StateRBFLift", "KoopmanModel", "make_model", "fit_model", "save_model", "load_model",
            "evaluate_model", "horizon_position_errors", "select_ridge", "RIDGE_PATH",
            "RIDGE_PATH_LIFTS", "RIDGE_SLACK", "register_input_dictionary", "LIFT_NAMES",
            "AUTO_CANDIDATES", "register_lift", "lift_names", "lifted_input", "state_structure", "rbf_model",
-           "LIFTS"]
+           "LIFTS", "saturation_model", "input_delay", "INPUT_DICTIONARIES", "unicycle_inputs", "bicycle_inputs", "ackermann_inputs",
+           "rate_limited_diff_inputs", "rate_limited_acker_inputs"]
 
 
 class StateRBFLift(Dictionary):
@@ -259,7 +261,7 @@ def register_model(cls: type, lift_cls: type | None = None) -> type:
 
 
 #: the built-in lifts' names (the command line's choices); ``auto`` chooses among the others
-LIFT_NAMES = ("edmd", "bilinear", "mlp", "mlp-bilinear", "mlp-input", "auto")
+LIFT_NAMES = ("edmd", "bilinear", "mlp", "mlp-bilinear", "mlp-input", "saturation", "auto")
 
 
 def bicycle_inputs() -> tuple:
@@ -314,28 +316,33 @@ def rate_limited_acker_inputs() -> tuple:
     return Dictionary([Inputs(), RateLimit(4, 0)], inputs=True), 2
 
 
-#: the lifted input of a system by name: a factory () -> (input Dictionary or None for the raw
-#: input, input_degree); other systems get the raw input at degree 1
-INPUT_DICTIONARIES: Dict[str, Callable[[], tuple]] = {"unicycle": unicycle_inputs, "bicycle": bicycle_inputs,
-                                         "ackermann": ackermann_inputs,
-                                         "irsim-diff": unicycle_inputs,
-                                         "irsim-diff-v": rate_limited_diff_inputs,
-                                         "irsim-acker": ackermann_inputs,
-                                         "irsim-acker-v": rate_limited_acker_inputs}
+#: the lifted input of a system by its class: a factory () -> (input Dictionary or None for the raw
+#: input, input_degree); a system gets the entry of the nearest class in its method resolution
+#: order, other systems the raw input at degree 1. Keyed by class, not by name: a user's system
+#: that shares a name with one of these (``ackermann``, ``unicycle``) is not given its input.
+#: IR-SIM's robot classes register theirs when they are made (``kcpmpc.integrations.irsim``).
+INPUT_DICTIONARIES: Dict[type, Callable[[], tuple]] = {Unicycle: unicycle_inputs,
+                                                        KinematicBicycle: bicycle_inputs}
 
 
-def register_input_dictionary(system_name: str, factory) -> None:
+def register_input_dictionary(system, factory) -> None:
     """Use ``factory() -> (Dictionary(..., inputs=True), input_degree)`` as the lifted input of the
-    ``bilinear``, ``mlp-bilinear`` and ``mlp-input`` models of the system called ``system_name``."""
+    ``bilinear``, ``mlp-bilinear`` and ``mlp-input`` models of ``system``: a ``System`` subclass,
+    or a system's registered name (``kcpmpc.world.systems.system_class``), kept by its class."""
     if not callable(factory):
-        raise ValueError(f"the input dictionary of {system_name!r} must be a factory, got {factory!r}")
-    INPUT_DICTIONARIES[system_name] = factory
+        raise ValueError(f"the input dictionary of {system!r} must be a factory, got {factory!r}")
+    cls = system_class(system) if isinstance(system, str) else system
+    if not (isinstance(cls, type) and issubclass(cls, System)):
+        raise ValueError(f"register_input_dictionary: expected a System subclass or a system's name, "
+                         f"got {system!r}")
+    INPUT_DICTIONARIES[cls] = factory
 
 
 def lifted_input(system) -> tuple:
-    """(input Dictionary or None for the raw input, input_degree) of ``system``: its entry of
-    ``INPUT_DICTIONARIES``, else the raw input at degree 1."""
-    factory = INPUT_DICTIONARIES.get(system.name)
+    """(input Dictionary or None for the raw input, input_degree) of ``system``: the entry of
+    ``INPUT_DICTIONARIES`` for its class or the nearest base that has one, else the raw input at
+    degree 1."""
+    factory = next((INPUT_DICTIONARIES[c] for c in type(system).__mro__ if c in INPUT_DICTIONARIES), None)
     return (None, 1) if factory is None else factory()
 
 
@@ -358,9 +365,26 @@ def rbf_model(system, dim: int, seed: int, bilinear: bool = False, **options) ->
 
 
 #: lift name -> factory(system, dim, seed, **options) -> an unfitted model (``register_lift``)
+def saturation_model(system, dim: int, seed: int, **options) -> KoopmanModel:
+    """The ``saturation`` lift: EDMDc on the thin-plate ``StateRBFLift`` whose lifted input is
+    w = [u, clip(x_s + k u_j, lo, hi) for every state s with declared limits
+    (``System.state_limits``) and every input j] (``Saturation``: lo, hi and the gain k fitted on
+    the transitions; the pairs where u_j does not drive x_s get k ~ 0). A speed that integrates an
+    acceleration and saturates at its limit is then in the span of w, which no polynomial or RBF
+    of the state reaches (a linear model overshoots the limit by up to dt * accel per step). A
+    system without state limits gets the raw input, i.e. ``edmd``."""
+    lower, upper = system.state_bounds()
+    limited = np.flatnonzero(np.isfinite(lower) | np.isfinite(upper))
+    blocks = [Saturation(state=int(i), input=j) for i in limited for j in range(system.n_u)]
+    inputs = Dictionary([Inputs(), *blocks], inputs=True) if blocks else None
+    rbf = StateRBFLift(n_features=dim, kernel="thin_plate", random_state=seed, **state_structure(system))
+    return KoopmanModel(lift=rbf, bilinear=False, inputs=inputs, input_degree=1, **options)
+
+
 LIFTS: Dict[str, Callable[..., KoopmanModel]] = {
     "edmd": rbf_model,
-    "bilinear": lambda system, dim, seed, **options: rbf_model(system, dim, seed, True, **options)}
+    "bilinear": lambda system, dim, seed, **options: rbf_model(system, dim, seed, True, **options),
+    "saturation": saturation_model}
 #: modules that register the other built-in lifts (``kcpmpc.models.encoder``: the MLP lifts), imported by
 #: name when a lift is first looked up, as ``kcpmpc.models.modelfile`` loads its built-in classes: the
 #: encoder builds on this module, so this module never imports it
@@ -417,12 +441,42 @@ def horizon_position_errors(model, data: Trajectories, position_indices: Sequenc
     return np.linalg.norm(roll[:, -1][:, pos] - xs[:, -1][:, pos], axis=1)
 
 
+def input_delay(model, system, n_states: int = 16, seed: int = 0, ratio: float = 0.5) -> int:
+    """How many steps the model's input takes to move the position: 1 when the first predicted
+    position depends on the input (a robot commanded by velocities, wheel speeds or a car's
+    speed), 2 when only the second does (commanded by accelerations: the first position is set by
+    the velocity already in the state). Read off the model's CasADi step at ``n_states`` seeded
+    states of the system's sampling box (the origin without one) and mid-range inputs: the delay
+    is 2 where the largest |d p_1 / d u_0| is below ``ratio`` times the largest |d p_2 / d u_0|
+    (about 1 for a velocity input, whose first step moves the position as much as the second;
+    0 for an acceleration input, to the leak of a fit on noisy data, about 0.1 at 1 cm of
+    process noise)."""
+    fns = model.casadi_functions()
+    F, C = fns["step"], np.asarray(model.C_, float)[list(system.position_indices)]
+    x, u0, u1 = ca.SX.sym("x", model.n_x_), ca.SX.sym("u0", model.n_u_), ca.SX.sym("u1", model.n_u_)
+    z1 = F(fns["lift"](x), u0)
+    p1, p2 = ca.mtimes(ca.DM(C), z1), ca.mtimes(ca.DM(C), F(z1, u1))
+    jac = ca.Function("delay", [x, u0, u1], [ca.jacobian(p1, u0), ca.jacobian(p2, u0)])
+    rng = np.random.default_rng(seed)
+    if system.sample_lower is not None and system.sample_upper is not None:
+        lo, hi = np.asarray(system.sample_lower, float), np.asarray(system.sample_upper, float)
+        states = rng.uniform(lo, hi, (n_states, len(lo)))
+    else:
+        states = np.zeros((1, model.n_x_))
+    u_mid = (np.asarray(system.u_lower, float) + np.asarray(system.u_upper, float)) / 2
+    first = second = 0.0
+    for xs in states:
+        j1, j2 = (np.abs(np.asarray(j, float)).max() for j in jac(xs, u_mid, u_mid))
+        first, second = max(first, j1), max(second, j2)
+    return 2 if first < ratio * second else 1
+
+
 #: the ridge weights ``fit_model`` chooses among for the closed-form lifts (``RIDGE_PATH_LIFTS``)
 RIDGE_PATH = (1e-12, 1e-6, 1e-4)
 #: how much larger than the best weight's held-out q98 the chosen (smallest) weight's may be
 RIDGE_SLACK = 0.1
 #: the lifts fitted in closed form (one least-squares solve each), whose ridge ``fit_model`` selects
-RIDGE_PATH_LIFTS = ("edmd", "bilinear")
+RIDGE_PATH_LIFTS = ("edmd", "bilinear", "saturation")
 
 
 def select_ridge(lift: str, system, data: Trajectories, dim: int, seed: int, horizon: int = 10,
@@ -470,12 +524,14 @@ def fit_model(lift: str, system, data: Trajectories, dim: int = 11, seed: int = 
               validation_fraction: float = 0.2, options: Optional[Dict[str, dict]] = None):
     """Fit the model of a lift name; returns (model, report).
 
-    ``auto`` fits every lift of ``candidates`` on the training episodes of a seeded split by
+    ``auto`` fits every lift of ``candidates`` (and ``saturation`` for a system with declared
+    state limits: a saturating speed) on the training episodes of a seeded split by
     episode, measures the ``horizon``-step position error on the held-out episodes, picks the
     lift with the smallest q98 of that error (the tail is what a conformal margin pays for; the
     median breaks ties) and refits it on all the data, so the result equals ``--lift`` of the
     choice. ``report`` holds ``lift`` (the fitted one), ``fit_seconds`` and, for ``auto``,
-    ``validation``: per candidate the median and q98 of the held-out error and the fit time.
+    ``validation``: per candidate the median and q98 of the held-out error and the fit time,
+    and ``reason``: why that lift (its q98 against the runner-up's).
     ``options`` maps a lift name to the keyword options of ``make_model``. A lift of
     ``RIDGE_PATH_LIFTS`` without a ``ridge`` option gets its ridge weight by ``select_ridge``
     (reported as ``ridge`` and ``ridge_validation``).
@@ -496,6 +552,8 @@ def fit_model(lift: str, system, data: Trajectories, dim: int = 11, seed: int = 
     unknown = [c for c in candidates if c not in lift_names()]
     if unknown or not candidates:
         raise ValueError(f"auto candidates must be lifts other than auto, got {list(candidates)!r}")
+    if np.isfinite(np.concatenate(system.state_bounds())).any() and "saturation" not in candidates:
+        candidates = (*candidates, "saturation")
     train, val = data.split(validation_fraction, seed=seed)
     rows = {}
     for name in candidates:
@@ -509,10 +567,15 @@ def fit_model(lift: str, system, data: Trajectories, dim: int = 11, seed: int = 
     ok = [n for n in candidates if rows[n]["q98"] is not None]
     if not ok:
         raise ValueError("every candidate lift diverged on the validation episodes")
-    best = min(ok, key=lambda n: (rows[n]["q98"], rows[n]["median"]))
+    ranked = sorted(ok, key=lambda n: (rows[n]["q98"], rows[n]["median"]))
+    best = ranked[0]
+    reason = (f"{best}: the smallest q98 of the {horizon}-step position error on {val.n_episodes} held-out "
+              f"episodes: {rows[best]['q98']:.3g} m")
+    if len(ranked) > 1:
+        reason += f" against {rows[ranked[1]]['q98']:.3g} m for {ranked[1]}"
     model, report = fit_model(best, system, data, dim, seed, options=options)
     return model, {**report, "validation": rows, "horizon": horizon,
-                   "validation_episodes": val.n_episodes}
+                   "validation_episodes": val.n_episodes, "reason": reason}
 
 
 def evaluate_model(model, system, seed: int = 1, n_episodes: int = 50, steps: int = 50,

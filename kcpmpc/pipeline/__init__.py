@@ -7,7 +7,7 @@ from .calibration import (CALIBRATION_STEPS, CALIBRATION_TOLERANCE, Calibration,
                           calibrate_deployed, calibrate_from_data, calibration_conditions, calibration_episode,
                           calibration_task, calibrators, check_conditions, common_slots, condition_differences,
                           default_model, default_training, episode_groups, horizon_errors, margin_for,
-                          scenario_conditions, training_scenarios)
+                          scenario_conditions, state_error_calibrators, training_scenarios)
 from .cache import (cache_dir, cached_model, code_fingerprint, model_key, system_fingerprint)
 from .screening import (Divergence, MAX_DIVERGED_FRACTION, first_divergence, screen_episodes)
 
@@ -16,6 +16,6 @@ __all__ = ['CALIBRATION_STEPS', 'CALIBRATION_TOLERANCE', 'Calibration', 'Deploye
            'calibrate_deployed', 'calibrate_from_data', 'calibration_conditions', 'calibration_episode',
            'calibration_task', 'calibrators', 'check_conditions', 'common_slots', 'condition_differences',
            'default_model', 'default_training', 'episode_groups', 'horizon_errors', 'margin_for',
-           'scenario_conditions', 'training_scenarios', 'cache_dir', 'cached_model', 'code_fingerprint',
-           'model_key', 'system_fingerprint', 'Divergence', 'MAX_DIVERGED_FRACTION', 'first_divergence',
-           'screen_episodes']
+           'scenario_conditions', 'state_error_calibrators', 'training_scenarios', 'cache_dir',
+           'cached_model', 'code_fingerprint', 'model_key', 'system_fingerprint', 'Divergence',
+           'MAX_DIVERGED_FRACTION', 'first_divergence', 'screen_episodes']
