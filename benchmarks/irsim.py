@@ -95,7 +95,9 @@ def one_run(spec, controller: str, seed: int, sizes: dict, max_steps) -> dict:
             "time_s": d["time_s"], "collision_steps": d["collision_steps"],
             "any_collision": d["collision_steps"] > 0, "min_clearance": d["min_clearance"],
             "ms_median": d["step_ms"]["median"], "delta": d["delta"],
-            "solver_failures": d["solver_failures"]}
+            "solver_failures": d["solver_failures"], "termination": d["termination"],
+            "max_steps_without_progress": d["max_steps_without_progress"],
+            **{k: d[k] for k in ("waiting_steps", "escape_steps", "escapes") if k in d}}
 
 
 def aggregate(runs: list) -> dict:

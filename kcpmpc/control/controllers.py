@@ -104,7 +104,9 @@ class MPCController:
                            slack_active=step.slack_active, delta=delta,
                            timing={"setup": step.setup_ms, "solve": step.solve_ms,
                                    "total": step.total_ms},
-                           failures=self.mpc.failures - before)
+                           failures=self.mpc.failures - before,
+                           waiting=bool(getattr(self.reference, "waiting_", False)),
+                           escaping=bool(getattr(self.reference, "escaping_", False)))
 
 
 class CBFController:

@@ -14,7 +14,8 @@ ended, one of ``TERMINATIONS``:
 
 * ``reached``: every target reached;
 * ``stalled``: no progress for ``stall_time`` while the controller kept commanding motion or
-  standing still on its own (a deadlock);
+  standing still on its own (a deadlock); steps the controller spends waiting for a moving
+  obstacle to pass (``ControlStep.waiting``) do not count;
 * ``stopped``: no progress for ``stall_time`` while the controller deliberately commanded the stop
   (an infinite conformal margin, i.e. the adaptive level asked for no risk at all);
 * ``max_steps``: the step budget ran out while the robot was still making progress.
@@ -46,6 +47,7 @@ class ProgressMonitor:
         self.radius = float(radius)
         self.steps_without_progress = 0
         self.max_steps_without_progress = 0
+        self.waiting_steps = 0
         self._anchor: Optional[np.ndarray] = None
         self._best = math.inf
         self._target = -1
@@ -54,15 +56,19 @@ class ProgressMonitor:
         self._anchor, self._best, self._target = position.copy(), distance, target_index
         self.steps_without_progress = 0
 
-    def update(self, position, target, target_index: int) -> int:
+    def update(self, position, target, target_index: int, waiting: bool = False) -> int:
         """Record the true ``position`` after a step, with the current ``target`` (2,) and its
-        index; returns the steps without progress so far."""
+        index; returns the steps without progress so far. A step ``waiting`` (the controller
+        waits for a moving obstacle to pass, ``ControlStep.waiting``) resets the count on
+        progress as any other, but is not counted as a step without progress: it is counted in
+        ``waiting_steps``."""
         p = np.asarray(position, dtype=float)
         distance = float(np.linalg.norm(p - np.asarray(target, dtype=float)))
+        self.waiting_steps += bool(waiting)
         if (target_index != self._target or distance < self._best - self.distance_tol
                 or np.linalg.norm(p - self._anchor) > self.radius):
             self._progress(p, distance, target_index)
-        else:
+        elif not waiting:
             self.steps_without_progress += 1
         self.max_steps_without_progress = max(self.max_steps_without_progress,
                                               self.steps_without_progress)

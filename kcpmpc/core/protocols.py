@@ -176,7 +176,10 @@ class ControlStep:
     ``delta`` used (a number, or one per horizon step, the first step's first), ``timing``
     (named parts of the step in milliseconds, e.g. the MPC's ``solve``) and ``failures``, the
     solver failures within the step (None: one if the status failed; the MPC counts at most
-    one per step: a failed standstill probe is not counted)."""
+    one per step: a failed standstill probe is not counted); ``waiting``: the controller is
+    waiting for a moving obstacle to pass (the progress monitor does not count the step as one
+    without progress); ``escaping``: it follows an escape from a pocket it was stuck in
+    (``kcpmpc.planning.ReferenceGenerator``'s ``waiting_`` and ``escaping_``)."""
 
     u: np.ndarray
     status: Status = Status.SOLVED
@@ -186,6 +189,8 @@ class ControlStep:
     delta: Union[float, np.ndarray] = 0.0
     timing: Mapping[str, float] = field(default_factory=dict)
     failures: Optional[int] = None
+    waiting: bool = False
+    escaping: bool = False
 
 
 @runtime_checkable

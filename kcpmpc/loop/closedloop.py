@@ -7,7 +7,10 @@ clearance to the measured obstacles and to the workspace boundary, the plant's o
 verdict, and what the controller reports (status, plan, waypoint, slack, margin, wall time). A
 target counts as reached when the true position comes within the task's tolerance; the run ends
 when every target is reached, after ``max_steps``, or after ``stall_time`` seconds without
-progress (``kcpmpc.core.progress.ProgressMonitor``).
+progress (``kcpmpc.core.progress.ProgressMonitor``; the steps a controller reports waiting for a
+moving obstacle to pass do not count). The result keeps why the run ended (``termination``) and
+the steps spent waiting and following an escape from a pocket (``ControlStep.waiting``,
+``ControlStep.escaping``).
 
 With Algorithm 1's MPC as the controller this is lines 6 to 12 of the paper; with a random-input
 controller and no targets it records training data (``kcpmpc.models.data``). The loop knows no model:
@@ -71,6 +74,9 @@ class RunResult:
     max_steps_without_progress: int = 0  # the longest such stretch of the run
     relaxed_steps: int = 0               # steps solved with a constraint relaxed (``solved_relaxed``)
     deadline_misses: int = 0             # steps whose deadline ran out (``fallback_deadline``)
+    waiting_steps: int = 0               # steps the controller waited for a moving obstacle
+    escape_steps: int = 0                # steps it followed an escape from a pocket
+    escapes: int = 0                     # escapes begun
 
     def __repr__(self) -> str:
         """One line of the run's outcome (the arrays stay out of it: see ``to_dict``)."""
@@ -105,6 +111,8 @@ class RunResult:
             "termination": self.termination,
             "steps_without_progress": int(self.steps_without_progress),
             "max_steps_without_progress": int(self.max_steps_without_progress),
+            "waiting_steps": int(self.waiting_steps), "escape_steps": int(self.escape_steps),
+            "escapes": int(self.escapes),
             "step_ms": {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)),
                          "max": float(ms.max())},
             "trajectory": self.trajectory.tolist(),
@@ -194,6 +202,7 @@ def run(controller: Controller, plant: Plant, task: Union[Task, Scenario],
     traj, inputs, preds, clear, wclear = [x], [], [], [clearance(x, measured)], [wall(x)]
     slack, waypoints, plans, times, deltas, judged = [], [], [], [], [], []
     margin_max, failures, relaxed, misses = 0.0, 0, 0, 0
+    escape_steps, escapes, escaping = 0, 0, False
     no_target = np.full(2, np.nan)
     target_index = 0
     monitor = ProgressMonitor(plant.dt, stall_time if n_targets else None)
@@ -232,6 +241,9 @@ def run(controller: Controller, plant: Plant, task: Union[Task, Scenario],
         relaxed += step.status == Status.SOLVED_RELAXED
         misses += step.status == Status.FALLBACK_DEADLINE
         slack.append(bool(step.slack_active))
+        escapes += step.escaping and not escaping
+        escaping = bool(step.escaping)
+        escape_steps += escaping
         waypoints.append(no_target if step.waypoint is None else step.waypoint)
         plans.append(step.plan)
         if not n_targets:
@@ -241,7 +253,7 @@ def run(controller: Controller, plant: Plant, task: Union[Task, Scenario],
             if target_index == n_targets:
                 termination = "reached"
                 break
-        monitor.update(x[pos], targets[target_index], target_index)
+        monitor.update(x[pos], targets[target_index], target_index, waiting=bool(step.waiting))
         if monitor.stalled:
             termination = "stopped" if step.status == Status.STOP_INFINITE_MARGIN else "stalled"
             break
@@ -263,4 +275,5 @@ def run(controller: Controller, plant: Plant, task: Union[Task, Scenario],
         plant_collided=np.array(judged, dtype=bool), termination=termination,
         steps_without_progress=monitor.steps_without_progress,
         max_steps_without_progress=monitor.max_steps_without_progress, relaxed_steps=int(relaxed),
-        deadline_misses=int(misses))
+        deadline_misses=int(misses), waiting_steps=monitor.waiting_steps,
+        escape_steps=int(escape_steps), escapes=int(escapes))

@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import heapq
 import math
+import time
 from dataclasses import dataclass, field
 from typing import ClassVar, Optional, Tuple
 
@@ -151,7 +152,8 @@ class CarReference(ReferenceGenerator):
             room for the MPC to track them).
         cusp_cost: seconds charged for each change of direction (1.0: stopping and starting).
         cusp_tolerance: distance [m] to a cusp at which the next segment starts (0.1).
-        max_expansions: poses the search expands before it gives up (10,000).
+        max_expansions: poses the search expands before it gives up (10,000); ``budget_ms``
+            bounds its time as well.
         replan_distance: a robot farther than this [m] from the current segment (checked every
             ``replan_every`` calls) gets a new plan from where it is (0.15).
 
@@ -194,6 +196,7 @@ class CarReference(ReferenceGenerator):
         self._times = np.zeros(0)  # (K,) cumulative driving time along the path [s]
         self._pending: Optional[Tuple[np.ndarray, np.ndarray, float]] = None
         self._h_cache: Optional[Tuple[Tuple[int, int], np.ndarray, np.ndarray]] = None
+        self.out_of_budget_ = False
 
     # -- call -------------------------------------------------------------------------------
     def __call__(self, position, target, obstacles, t, delta, radius=0.0,
@@ -215,7 +218,9 @@ class CarReference(ReferenceGenerator):
         return float(np.hypot(*(point_at(self.path_, self._arc, s) - p))) > self.replan_distance
 
     # -- planning ---------------------------------------------------------------------------
-    def _route(self, grid: Grid, position, start_pt, goal, goal_pt) -> np.ndarray:
+    def _route(self, grid: Grid, position, start_pt, goal, goal_pt) -> Optional[np.ndarray]:
+        """Hybrid A* from the pose; when it finds nothing, the point-robot path. When the
+        budget runs out first, None (keep the current path) if there is one."""
         self._pending = None
         if self._heading is not None:
             found = self._search(grid, np.array([position[0], position[1], self._heading]),
@@ -223,6 +228,9 @@ class CarReference(ReferenceGenerator):
             if found is not None:
                 self._pending = found
                 return found[0]
+            if self.out_of_budget_ and len(self.path_) >= 2:
+                self.replan_complete_ = False
+                return None
             self._warn_once("car", "car reference: no drivable path found; following the "
                                    "point-robot path")
         return super()._route(grid, position, start_pt, goal, goal_pt)
@@ -296,6 +304,11 @@ class CarReference(ReferenceGenerator):
         pad = np.pad(clear, 1, constant_values=-np.inf)
         lower, nx, ny = grid.lower, grid.nx, grid.ny
         key_size, bins = 2 * res, _HEADING_BINS
+        pocket = self._pocket_cost(grid)   # a primitive ending in a pocket costs 1 + its extra
+        extra_pad = None if pocket is None else np.pad(pocket, 1)
+        remaining = self._remaining()
+        deadline = None if remaining is None else time.perf_counter() + remaining
+        self.out_of_budget_ = False
         goal_tol = 2 * res
 
         last = np.array([nx + 1, ny + 1])
@@ -341,6 +354,9 @@ class CarReference(ReferenceGenerator):
         # the best way to the goal found so far: (cost, node, shot points, shot direction)
         end: Optional[Tuple[float, int, np.ndarray, float]] = None
         while heap and expansions < self.max_expansions:
+            if deadline is not None and expansions % 16 == 15 and time.perf_counter() > deadline:
+                self.out_of_budget_ = True
+                break
             f, _, k = heapq.heappop(heap)
             if end is not None and f >= end[0]:
                 break   # no pose left can lead to a cheaper way (within the heuristic's weight)
@@ -374,6 +390,7 @@ class CarReference(ReferenceGenerator):
             if away.any():
                 hs[away] = np.hypot(goal_pt[0] - P[away, -1, 0], goal_pt[1] - P[away, -1, 1]) / self.forward_speed
             ok &= np.isfinite(hs)
+            step_cost = cost if extra_pad is None else cost * (1.0 + extra_pad[ends[:, 0], ends[:, 1]])
             for p in np.flatnonzero(ok):
                 ex, ey = float(P[p, -1, 0]), float(P[p, -1, 1])
                 eth = th + float(turn[p])
@@ -381,7 +398,7 @@ class CarReference(ReferenceGenerator):
                         int(round(eth / (2 * math.pi) * bins)) % bins) in closed:
                     continue
                 d = float(dirs[p])
-                gn = g + float(cost[p]) + (self.cusp_cost if node_dir[k] not in (0.0, d) else 0.0)
+                gn = g + float(step_cost[p]) + (self.cusp_cost if node_dir[k] not in (0.0, d) else 0.0)
                 hn = float(hs[p])
                 node_pose.append(np.array([ex, ey, eth]))
                 node_parent.append(k)

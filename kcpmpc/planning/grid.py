@@ -1,6 +1,6 @@
 """The grid and the polylines of the reference generators (``kcpmpc.planning.reference``,
 ``kcpmpc.planning.car_reference``): an occupancy grid over the workspace box with point and segment
-queries, 8-connected A* on it, and arc-length parametrised polylines (points at arc lengths, the
+queries, 8-connected A* on it (with extra costs per cell and a time budget), and arc-length parametrised polylines (points at arc lengths, the
 projection of a point).
 """
 from __future__ import annotations
@@ -8,12 +8,13 @@ from __future__ import annotations
 import functools
 import heapq
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Optional, Tuple
 
 import numpy as np
 
-__all__ = ["Grid", "astar", "arc_lengths", "point_at", "project", "path_segments", "project_segments"]
+__all__ = ["Grid", "Search", "astar", "grid_search", "arc_lengths", "point_at", "project", "path_segments", "project_segments"]
 
 _SQRT2 = math.sqrt(2.0)
 
@@ -80,17 +81,51 @@ def _fractions(m: int) -> np.ndarray:
     return s
 
 
+@dataclass(frozen=True)
+class Search:
+    """What ``grid_search`` found: the ``cells`` (i, j) from the start, to the goal when
+    ``complete``, else to the expanded cell nearest the goal by the heuristic (the budget ran out;
+    [] when the goal is unreachable), their ``cost`` (the sum of the moves' lengths in cells times
+    1 + the extra cost of the cell entered) and the cells ``expanded``."""
+
+    cells: list
+    complete: bool
+    cost: float
+    expanded: int
+
+
 def astar(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int]) -> list:
+    """``grid_search``'s cells without extra costs or a budget: the list of (i, j) cells from
+    start to goal ([] if unreachable)."""
+    return grid_search(free, start, goal).cells
+
+
+_CHECK_EVERY = 64   # expansions between two looks at the clock of a budgeted search
+
+
+def grid_search(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int],
+                extra: Optional[np.ndarray] = None, budget_s: Optional[float] = None) -> Search:
     """8-connected A* without corner cutting, octile heuristic, deterministic tie-breaking.
-    Returns the list of (i, j) cells from start to goal ([] if unreachable).
+
+    ``extra`` (nx, ny) >= 0: a move into a cell costs its length times 1 + the cell's extra cost
+    (the octile heuristic stays admissible, so the path is still a cheapest one). ``budget_s``:
+    the search stops after that many seconds of its own time (checked every ``_CHECK_EVERY``
+    expansions, and never before the first ones) with the cheapest-looking partial path (to the
+    expanded cell nearest the goal by the heuristic), ``complete`` False: an anytime search.
 
     The search runs on the grid padded with a border of blocked cells (no bounds checks); its
     flat indices keep the order of the grid's, so ties break by cell index as on the grid."""
+    deadline = None if budget_s is None else time.perf_counter() + float(budget_s)
     nx, ny = free.shape
     w = ny + 2   # row length of the padded grid
     padded = np.zeros((nx + 2, w), dtype=bool)
     padded[1:-1, 1:-1] = free
     fl = padded.tobytes()   # 1 free, 0 blocked (bytes: no per-cell Python objects to build)
+    weight = None
+    if extra is not None:
+        wp = np.ones((nx + 2, w))
+        wp[1:-1, 1:-1] += extra
+        weight = wp.ravel().tolist()
     gi, gj = goal[0] + 1, goal[1] + 1
     s, g = (start[0] + 1) * w + start[1] + 1, gi * w + gj
     n = len(fl)
@@ -108,41 +143,51 @@ def astar(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int]) -> li
     # octile heuristic dx + dy + (sqrt 2 - 2) min(dx, dy), from each row's and column's offset
     row_dx = [abs(i - gi) for i in range(nx + 2)]
     col_dy = [abs(j - gj) for j in range(w)]
+    expanded, best, best_h = 0, s, math.inf
+    complete = False
     while heap:
-        _, _, k = pop(heap)
+        _, h_k, k = pop(heap)
         if not open_[k]:
             continue
         if k == g:
+            complete = True
             break
         open_[k] = 0
+        expanded += 1
+        if k == s or h_k < best_h:
+            best, best_h = k, h_k
+        if deadline is not None and expanded % _CHECK_EVERY == 0 and time.perf_counter() > deadline:
+            break
         i, j = divmod(k, w)
         ck = cost[k]
-        c = ck + 1.0
         for step, di, dj in straight:
             nk = k + step
+            c = ck + (1.0 if weight is None else weight[nk])
             if open_[nk] and c < cost[nk]:
                 cost[nk] = c
                 parent[nk] = k
                 dx, dy = row_dx[i + di], col_dy[j + dj]
                 h = dx + dy + c_diag * (dx if dx < dy else dy)
                 push(heap, (c + h, h, nk))
-        c = ck + _SQRT2
         for step, di, dj, side_a, side_b in diagonal:
             nk = k + step
+            c = ck + (_SQRT2 if weight is None else _SQRT2 * weight[nk])
             if open_[nk] and fl[k + side_a] and fl[k + side_b] and c < cost[nk]:
                 cost[nk] = c
                 parent[nk] = k
                 dx, dy = row_dx[i + di], col_dy[j + dj]
                 h = dx + dy + c_diag * (dx if dx < dy else dy)
                 push(heap, (c + h, h, nk))
-    if parent[g] < 0 and g != s:
-        return []
-    cells, k = [], g
+    complete = complete or g == s
+    if not complete and not heap:   # exhausted: the goal is unreachable
+        return Search([], False, math.inf, expanded)
+    end = g if complete else best
+    cells, k = [], end
     while k >= 0:
         i, j = divmod(k, w)
         cells.append((i - 1, j - 1))
         k = parent[k]
-    return cells[::-1]
+    return Search(cells[::-1], complete, float(cost[end]), expanded)
 
 
 def arc_lengths(path: np.ndarray) -> np.ndarray:

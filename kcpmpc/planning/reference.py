@@ -82,15 +82,16 @@ import bisect
 import functools
 import logging
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Any, Optional, Sequence, Set, Tuple
 
 import numpy as np
 from scipy import ndimage
 
-from .grid import Grid, arc_lengths, astar, path_segments, point_at, project, project_segments
+from .grid import Grid, arc_lengths, grid_search, path_segments, point_at, project, project_segments
 from ..world import Obstacle, is_registered, travel
-from ..core import check_number
+from ..core import ProgressMonitor, check_number
 
 __all__ = ["ReferenceGenerator", "TargetOnlyReference", "LOOKAHEAD_FRACTIONS", "as_point"]
 
@@ -256,9 +257,36 @@ class ReferenceGenerator:
             the map's own ``pieces`` among the obstacles given (``MapPlant``'s) are left out,
             so the scene the planner sees does not change as they come and go.
 
+        escape_after: calls without progress toward the target (``kcpmpc.core.ProgressMonitor``'s
+            definition) after which the robot is taken to be stuck (25; None: never): unless a
+            moving obstacle is in its way (``waiting_``), the path ahead is marked as a pocket and
+            the route replanned round it (``escaping_``; see "Stalls and escapes" below).
+        pocket_radius: radius [m] of the discs marking a pocket (0.4).
+        pocket_cost: extra cost per cell of a pocket's cells in the grid search (10: a path
+            through a pocket counts 11 times its length there, so a way round up to that much
+            longer is preferred, and a pocket that is the only way stays passable).
+        budget_ms: the time [ms] a replan's search may take (None: unbounded). A search that
+            runs out keeps the current path (or, without one, follows the best partial path).
+
+    Stalls and escapes. A robot can stand still with a path ahead that the MPC cannot follow
+    (a pocket between obstacles its tightened constraints do not let it through, or a heading
+    its horizon cannot turn out of). The generator watches its own progress (the robot's
+    position at every call, ``ProgressMonitor``): after ``escape_after`` calls without progress
+    it looks whether a moving obstacle is within ``Delta + radius + margin + lookahead`` of the
+    position or of the path's next ``lookahead`` metres (its swept distance when
+    ``prediction_horizon`` > 0). If one is, the robot is waiting for it to pass (``waiting_``;
+    those calls do not count as calls without progress, and once the way is clear it gets
+    ``escape_after`` more calls to move on). If none is, the stretch of the path from
+    ``pocket_radius`` behind the robot's projection to ``lookahead`` ahead is marked with discs
+    of ``pocket_radius`` and the route is replanned at once; every later search of the same
+    target pays ``pocket_cost`` for the marked cells, so the route backs out and goes round when
+    a way round exists (``escaping_`` until the robot is nearer the target than where the
+    escape began, ``n_escapes_`` counts the escapes). Pockets are forgotten when the target changes.
+
     After a call, ``path_`` (K, 2) is the last planned (smoothed) path, ``goal_`` the point it
     leads to (the target, or the reachable point nearest it; None when stopped), ``n_replans_``
-    counts the plans.
+    counts the plans, ``replan_complete_`` whether the last replan's search completed within its
+    budget, ``pockets_`` (K, 3) the marked discs (x, y, radius).
     """
 
     workspace: Any = None
@@ -269,6 +297,10 @@ class ReferenceGenerator:
     prediction_horizon: float = 0.0
     hysteresis: float = 0.2
     static_map: Any = None
+    escape_after: Optional[int] = 25
+    pocket_radius: float = 0.4
+    pocket_cost: float = 10.0
+    budget_ms: Optional[float] = None
 
     path_: np.ndarray = field(init=False, repr=False)
     goal_: Optional[np.ndarray] = field(init=False, repr=False)
@@ -281,6 +313,12 @@ class ReferenceGenerator:
         self.replan_every = int(check_number("replan_every", self.replan_every, integer=True, at_least=1))
         self.prediction_horizon = check_number("prediction_horizon", self.prediction_horizon, at_least=0)
         self.hysteresis = check_number("hysteresis", self.hysteresis, at_least=0)
+        if self.escape_after is not None:
+            self.escape_after = int(check_number("escape_after", self.escape_after, integer=True, at_least=1))
+        self.pocket_radius = check_number("pocket_radius", self.pocket_radius, greater_than=0)
+        self.pocket_cost = check_number("pocket_cost", self.pocket_cost, at_least=0)
+        if self.budget_ms is not None:
+            self.budget_ms = check_number("budget_ms", self.budget_ms, at_least=0)
         self._bounds = _workspace_bounds(self.workspace)
         self._map_ids = frozenset(map(id, getattr(self.static_map, "pieces", ())))
         if self._bounds is not None:
@@ -312,6 +350,14 @@ class ReferenceGenerator:
         self._screen: Any = None    # [arc lengths of the path, as a list, its segments, the static
         #                             obstacles, their bounds per segment]: _unscreened
         self._warned: Set[str] = set()
+        self.waiting_ = False
+        self.escaping_ = False
+        self.n_escapes_ = 0
+        self.replan_complete_ = True
+        self.pockets_ = np.zeros((0, 3))
+        self._monitor = ProgressMonitor(1.0, self.escape_after)
+        self._escape_distance = math.inf   # distance to the target to beat to end an escape
+        self._deadline: Optional[float] = None   # perf_counter time the current search must end by
 
     def _warn_once(self, kind: str, message: str) -> None:
         if kind not in self._warned:
@@ -551,19 +597,54 @@ class ReferenceGenerator:
             k = idx[int(np.argmin(np.sum((grid.centres[idx] - target) ** 2, axis=1)))]
             goal, goal_pt = divmod(int(k), grid.ny), grid.centres[k]
         path = self._route(grid, position, start_pt, goal, goal_pt)
+        if path is None:   # the budget ran out: keep the current path, try again next call
+            self._calls_since_plan = self.replan_every
+            return
         if (previous is not None and start_pt is position
                 and self._keeps(previous, path, goal_pt, position)):
             return
         self._set_path(path, goal_pt)
 
-    def _route(self, grid: Grid, position, start_pt, goal, goal_pt) -> np.ndarray:
+    def _route(self, grid: Grid, position, start_pt, goal, goal_pt) -> Optional[np.ndarray]:
         """The path from the position to ``goal_pt`` (in the goal cell ``goal``): A* from the
         cell of ``start_pt`` (the position, or the exit point leading out of the blocked
-        region), smoothed, after the position when it is not ``start_pt``."""
-        cells = astar(grid.free, grid.cell(start_pt), goal)   # never empty: same component
-        pts = grid.centres[[i * grid.ny + j for i, j in cells[1:-1]]].reshape(-1, 2)
+        region) with the pockets' extra cost, smoothed, after the position when it is not
+        ``start_pt``. When the budget runs out: None if there is a current path to keep, else
+        the best partial path."""
+        search = grid_search(grid.free, grid.cell(start_pt), goal, self._pocket_cost(grid),
+                             self._remaining())
+        self.replan_complete_ = search.complete
+        cells = search.cells   # never empty: same component
+        if not search.complete:
+            if len(self.path_) >= 2:
+                return None
+            end = grid.centres[cells[-1][0] * grid.ny + cells[-1][1]]
+            pts = grid.centres[[i * grid.ny + j for i, j in cells[1:]]].reshape(-1, 2)
+            goal_pt = end if len(pts) else start_pt
+            pts = pts[:-1]
+        else:
+            pts = grid.centres[[i * grid.ny + j for i, j in cells[1:-1]]].reshape(-1, 2)
         smooth = self._shortcut(grid, np.vstack([start_pt, pts, goal_pt]))
         return smooth if start_pt is position else np.vstack([position, smooth])
+
+    def _remaining(self) -> Optional[float]:
+        """Seconds left of the current replan's budget (None: unbounded)."""
+        return None if self._deadline is None else max(0.0, self._deadline - time.perf_counter())
+
+    def _pocket_cost(self, grid: Grid) -> Optional[np.ndarray]:
+        """The extra cost (nx, ny) of the cells in a marked pocket (None without pockets)."""
+        if not len(self.pockets_):
+            return None
+        extra = np.zeros((grid.nx, grid.ny))
+        res, lower = grid.resolution, grid.lower
+        cells = grid.centres.reshape(grid.nx, grid.ny, 2)
+        for x, y, r in self.pockets_.tolist():
+            (i0, j0), (i1, j1) = (np.clip(np.floor((np.array([x, y]) + sign * r - lower) / res).astype(int)
+                                          + (sign > 0), 0, [grid.nx, grid.ny]) for sign in (-1, 1))
+            block = cells[i0:i1, j0:j1]
+            inside = (block[..., 0] - x) ** 2 + (block[..., 1] - y) ** 2 <= r * r
+            extra[i0:i1, j0:j1][inside] = self.pocket_cost
+        return extra
 
     def _keeps(self, previous, path, goal_pt, position) -> bool:
         """Hysteresis: the current path (clear, same goal) stays unless the new one is shorter
@@ -744,16 +825,115 @@ class ReferenceGenerator:
             self._target = target.copy()
             self._auto_pad = _AUTO_PAD
             self._warned.discard("goal")
+            self._forget_pockets(position, target)
         self._calls_since_plan += 1
-        if (target_changed or self._grid is None
-                or self._blocked(position, obstacles, t, delta, radius)):
-            self._plan(position, target, obstacles, t, delta, radius)
-        elif self._calls_since_plan >= self.replan_every:
-            if self._unchanged(obstacles, t, delta, radius):
-                self._calls_since_plan = 0
-            else:
-                self._plan(position, target, obstacles, t, delta, radius, periodic=True)
+        self._deadline = None if self.budget_ms is None else time.perf_counter() + 1e-3 * self.budget_ms
+        try:
+            if not target_changed and self._stuck(position, target, obstacles, t, delta, radius):
+                self._escape(position, target, obstacles, t, delta, radius)
+            elif (target_changed or self._grid is None
+                    or self._blocked(position, obstacles, t, delta, radius)):
+                self._plan(position, target, obstacles, t, delta, radius)
+            elif self._calls_since_plan >= self.replan_every:
+                if self._unchanged(obstacles, t, delta, radius):
+                    self._calls_since_plan = 0
+                else:
+                    self._plan(position, target, obstacles, t, delta, radius, periodic=True)
+        finally:
+            self._deadline = None
         return self._waypoint(position, obstacles, t, delta, radius)
+
+    def replan(self, position, target, obstacles, t, delta, radius=0.0,
+               budget_ms: Optional[float] = None) -> bool:
+        """Plan now from ``position`` to ``target`` (the arguments of a call), the search given
+        ``budget_ms`` milliseconds (None: unbounded): returns whether it completed. A search
+        that runs out keeps the current path (``path_``), or without one takes the best partial
+        path (to the expanded cell nearest the target by the heuristic). The grid is built
+        before the search, outside the budget."""
+        position, target = as_point("position", position), as_point("target", target)
+        delta = float(delta)
+        if math.isnan(delta) or delta < 0 or math.isinf(delta):
+            raise ValueError(f"delta must be a finite number >= 0, got {delta!r}")
+        radius = check_number("radius", radius, at_least=0)
+        if budget_ms is not None:
+            budget_ms = check_number("budget_ms", budget_ms, at_least=0)
+        obstacles = list(getattr(obstacles, "obstacles", obstacles) if obstacles is not None else [])
+        if self._map_ids:
+            obstacles = [o for o in obstacles if id(o) not in self._map_ids]
+        if self._target is None or not np.array_equal(target, self._target):
+            self._target = target.copy()
+            self._forget_pockets(position, target)
+        self._deadline = None if budget_ms is None else time.perf_counter() + 1e-3 * budget_ms
+        try:
+            self.replan_complete_ = True
+            self._plan(position, target, obstacles, float(t), delta, float(radius))
+        finally:
+            self._deadline = None
+        return self.replan_complete_
+
+    # -- stalls and escapes -----------------------------------------------------------------
+    def _forget_pockets(self, position, target) -> None:
+        """A new target: no pockets, no escape, progress counted afresh."""
+        self.pockets_ = np.zeros((0, 3))
+        self.escaping_ = self.waiting_ = False
+        self._monitor.start(position, target)
+        self._escape_distance = math.inf
+
+    def _stuck(self, position, target, obstacles, t, delta, radius) -> bool:
+        """Record the position's progress (``ProgressMonitor``); True when the robot has made
+        none for ``escape_after`` calls and no moving obstacle is in its way (``waiting_``)."""
+        if self.escape_after is None:
+            return False
+        monitor = self._monitor
+        if self.escaping_ and float(np.hypot(*(position - target))) < self._escape_distance:
+            self.escaping_ = False
+        if self.waiting_:
+            self.waiting_ = self._mover_in_way(position, obstacles, t, delta, radius)
+            if self.waiting_:
+                monitor.update(position, target, 0, waiting=True)
+            else:   # the way is clear: time to move on before an escape
+                monitor.start(position, target)
+            return False
+        monitor.update(position, target, 0)
+        if not monitor.stalled:
+            return False
+        self.waiting_ = self._mover_in_way(position, obstacles, t, delta, radius)
+        return not self.waiting_
+
+    def _ahead(self, position, back: float = 0.0) -> np.ndarray:
+        """Points of the path from ``back`` metres behind the position's projection to
+        ``lookahead`` ahead of it (every half ``pocket_radius``), the position first."""
+        if len(self.path_) < 2:
+            return position[None]
+        s = self._progress(position)
+        n = max(2, int(math.ceil((self.lookahead + back) / (0.5 * self.pocket_radius))) + 1)
+        arcs = np.clip(np.linspace(s - back, s + self.lookahead, n), 0.0, self._arc[-1])
+        return np.vstack([position, point_at(self.path_, self._arc, arcs)])
+
+    def _mover_in_way(self, position, obstacles, t, delta, radius) -> bool:
+        """Whether a moving obstacle is within ``Delta + radius + margin + lookahead`` of the
+        position or of the path's next ``lookahead`` metres."""
+        moving = [o for o in obstacles if not _is_static(o, t)]
+        if not moving:
+            return False
+        reach = delta + radius + self.margin + self.lookahead
+        P = self._ahead(position)
+        d = np.full(len(P), np.inf)
+        for o in moving:
+            np.minimum(d, _swept_distance(o, P, t, self.prediction_horizon, self.resolution), out=d)
+        return bool(d.min() < reach)
+
+    def _escape(self, position, target, obstacles, t, delta, radius) -> None:
+        """Mark the path ahead as a pocket and replan round it (see the class docstring)."""
+        P = self._ahead(position, back=self.pocket_radius)
+        self.pockets_ = np.vstack([self.pockets_, np.column_stack([P, np.full(len(P), self.pocket_radius)])])
+        self.escaping_ = True
+        self.n_escapes_ += 1
+        self._escape_distance = min(self._escape_distance, float(np.hypot(*(position - target))))
+        logger.info("reference: no progress for %d calls; replanning round the pocket at %s (escape %d)",
+                    self.escape_after, np.round(position, 2).tolist(), self.n_escapes_)
+        self._monitor.start(position, target)
+        self._plan(position, target, obstacles, t, delta, radius)
 
     def _waypoint(self, position, obstacles, t, delta, radius) -> np.ndarray:
         grid, path, arc = self._grid, self.path_, self._arc

@@ -1,0 +1,160 @@
+"""Anytime grid search (extra costs, a time budget) and the reference generator's stall escape."""
+import math
+
+import numpy as np
+import pytest
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from kcpmpc.core import ProgressMonitor
+from kcpmpc.planning.grid import astar, grid_search
+from kcpmpc.planning.reference import ReferenceGenerator
+from kcpmpc.world.obstacles import Circle
+
+
+def dijkstra_cost(free, extra, start, goal):
+    """The cheapest cost from start to goal by scipy's Dijkstra on the same graph (8-connected,
+    no corner cutting, a move costs its length times 1 + the entered cell's extra): an oracle."""
+    nx, ny = free.shape
+    rows, cols, w = [], [], []
+    for i in range(nx):
+        for j in range(ny):
+            if not free[i, j]:
+                continue
+            for di in (-1, 0, 1):
+                for dj in (-1, 0, 1):
+                    a, b = i + di, j + dj
+                    if (di, dj) == (0, 0) or not (0 <= a < nx and 0 <= b < ny) or not free[a, b]:
+                        continue
+                    if di and dj and not (free[i + di, j] and free[i, j + dj]):
+                        continue
+                    rows.append(i * ny + j)
+                    cols.append(a * ny + b)
+                    w.append(math.hypot(di, dj) * (1.0 + extra[a, b]))
+    graph = coo_matrix((w, (rows, cols)), shape=(nx * ny, nx * ny)).tocsr()
+    return float(dijkstra(graph, directed=True, indices=start[0] * ny + start[1])[goal[0] * ny + goal[1]])
+
+
+def path_cost(cells, extra):
+    return sum(math.hypot(b[0] - a[0], b[1] - a[1]) * (1.0 + extra[b]) for a, b in zip(cells, cells[1:]))
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_search_with_extra_costs_is_cheapest_as_dijkstra(seed):
+    rng = np.random.default_rng(seed)
+    free = rng.random((18, 15)) > 0.25
+    extra = np.where(rng.random(free.shape) < 0.3, rng.uniform(0, 5, free.shape), 0.0)
+    start, goal = (0, 0), (17, 14)
+    free[start] = free[goal] = True
+    found = grid_search(free, start, goal, extra)
+    best = dijkstra_cost(free, extra, start, goal)
+    if math.isinf(best):
+        assert found.cells == [] and not found.complete
+        return
+    assert found.complete and found.cells[0] == start and found.cells[-1] == goal
+    assert found.cost == pytest.approx(best, abs=1e-9)
+    assert path_cost(found.cells, extra) == pytest.approx(best, abs=1e-9)
+    plain = grid_search(free, start, goal)
+    assert plain.cells == astar(free, start, goal)
+    assert plain.cost == pytest.approx(dijkstra_cost(free, np.zeros(free.shape), start, goal), abs=1e-9)
+
+
+def test_budgeted_search_is_partial_and_an_ample_budget_is_the_full_search():
+    free = np.ones((200, 200), dtype=bool)
+    free[50:150, 100] = False
+    full = grid_search(free, (0, 0), (199, 199))
+    assert grid_search(free, (0, 0), (199, 199), budget_s=60.0).cells == full.cells
+    partial = grid_search(free, (0, 0), (199, 199), budget_s=0.0)
+    assert not partial.complete and partial.cells[0] == (0, 0) and partial.expanded < full.expanded
+
+
+def test_replan_with_no_budget_keeps_the_path_and_an_ample_one_finds_the_new():
+    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None)
+    target = np.array([2.0, 0.0])
+    ref((-2.0, 0.0), target, [], 0.0, 0.05)
+    old = ref.path_.copy()
+    wall = [Circle((0.0, 0.0), 0.8)]
+    assert not ref.replan((-2.0, 0.0), target, wall, 0.0, 0.05, budget_ms=0.0)
+    np.testing.assert_array_equal(ref.path_, old)         # kept: the budget ran out
+    assert ref.replan((-2.0, 0.0), target, wall, 0.0, 0.05, budget_ms=60_000.0)
+    fresh = ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None)
+    fresh((-2.0, 0.0), target, wall, 0.0, 0.05)
+    np.testing.assert_allclose(ref.path_, fresh.path_)    # the full search's path
+    assert min(wall[0].signed_distance(ref.path_, t=0.0)) > 0.05
+
+
+def test_first_plan_out_of_budget_follows_a_partial_path_toward_the_target():
+    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None, budget_ms=0.0)
+    w = ref((-2.0, 0.0), (2.0, 0.0), [Circle((0.0, 0.0), 0.8)], 0.0, 0.05)
+    assert not ref.replan_complete_ and np.all(np.isfinite(w))
+    assert ref.path_[0] == pytest.approx([-2.0, 0.0])
+
+
+def stand(ref, position, target, obstacles, calls, t0=0.0):
+    """Call the reference ``calls`` times from a robot that does not move (stuck)."""
+    for k in range(calls):
+        ref(position, target, obstacles, t0 + 0.1 * k, 0.05)
+
+
+def pocket_length(ref, path):
+    """Arc length of ``path`` inside the marked pockets (sampled every centimetre)."""
+    seg = np.diff(path, axis=0)
+    pts = np.vstack([path[i] + np.linspace(0, 1, max(2, int(np.linalg.norm(s) / 0.01)))[:, None] * s
+                     for i, s in enumerate(seg)])
+    c, r = ref.pockets_[:, :2], ref.pockets_[:, 2]
+    inside = (np.linalg.norm(pts[:, None] - c[None], axis=2) <= r).any(axis=1)
+    return 0.01 * inside.sum()
+
+
+def test_a_robot_stuck_in_a_pocket_gets_a_route_round_it():
+    # two discs with a narrow gap on the straight line, open space round them
+    obstacles = [Circle((0.0, 0.42), 0.3), Circle((0.0, -0.42), 0.3)]
+    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=10)
+    position, target = np.array([-0.6, 0.0]), np.array([2.0, 0.0])
+    ref(position, target, obstacles, 0.0, 0.0)
+    through = ref.path_.copy()
+    assert np.all(np.abs(through[:, 1]) < 0.05)       # the gap
+    stand(ref, position, target, obstacles, 9)
+    assert ref.n_escapes_ == 0
+    stand(ref, position, target, obstacles, 2)
+    assert ref.n_escapes_ == 1 and ref.escaping_ and not ref.waiting_ and len(ref.pockets_)
+    assert pocket_length(ref, ref.path_) < 0.5 * pocket_length(ref, through)
+    assert np.abs(ref.path_[:, 1]).max() > 0.6        # round a disc, not through the gap
+    # the escape ends once the robot is nearer the target than where it began
+    ref(np.array([1.2, 0.0]), target, obstacles, 5.0, 0.0)
+    assert not ref.escaping_
+    ref(position, np.array([2.0, 0.5]), obstacles, 5.1, 0.0)   # a new target: pockets forgotten
+    assert len(ref.pockets_) == 0
+
+
+def test_a_robot_waiting_for_a_mover_does_not_escape_and_moves_on_when_it_has_gone():
+    ref = ReferenceGenerator(workspace=((-4, -4), (4, 4)), escape_after=10)
+    position, target = np.array([-1.0, 0.0]), np.array([2.0, 0.0])
+    mover = [Circle((0.0, -0.3), 0.3, velocity=(0.0, 0.2))]
+    stand(ref, position, target, mover, 30)
+    assert ref.waiting_ and ref.n_escapes_ == 0
+    gone = [Circle((0.0, 3.5), 0.3)]     # it has passed and stopped far away
+    stand(ref, position, target, gone, 1, t0=3.0)
+    assert not ref.waiting_
+    stand(ref, position, target, gone, 9, t0=3.1)
+    assert ref.n_escapes_ == 0           # escape_after more calls to move on first
+    stand(ref, position, target, gone, 2, t0=4.0)
+    assert ref.n_escapes_ == 1
+
+
+def test_waiting_steps_do_not_count_as_steps_without_progress():
+    m = ProgressMonitor(0.1, stall_time=1.0)
+    m.start((0.0, 0.0), (5.0, 0.0))
+    for _ in range(30):
+        m.update((0.0, 0.0), (5.0, 0.0), 0, waiting=True)
+    assert not m.stalled and m.waiting_steps == 30 and m.steps_without_progress == 0
+    for _ in range(10):
+        m.update((0.0, 0.0), (5.0, 0.0), 0)
+    assert m.stalled
+
+
+@pytest.mark.parametrize("kwargs", [{"escape_after": 0}, {"pocket_radius": 0.0}, {"pocket_cost": -1.0},
+                                    {"budget_ms": -1.0}])
+def test_invalid_escape_settings(kwargs):
+    with pytest.raises(ValueError):
+        ReferenceGenerator(**kwargs)
