@@ -12,7 +12,10 @@ Per controller: success (every goal reached), runs with a collision step and col
 (IR-SIM's flag, a negative exact clearance or leaving the box), time to goal (median over the runs
 that reached it), the worst minimum clearance, milliseconds per step (median of the runs'
 medians: kcpmpc's reference + MPC, the CBF's QP, IR-SIM's whole step for its behaviours), and,
-against the CBF-QP on the worlds both reach, how often kcpmpc rg is at least as fast.
+against the CBF-QP on the worlds both reach, how often kcpmpc rg is at least as fast; how each
+controller's runs ended (``termination``), the runs of kcpmpc's controllers that ended ``stalled``
+on a world the CBF-QP or the NLP reached (``stalled_where_peer_reached``), and the steps spent
+waiting for movers and the escapes from pockets. ``--no-shipped``: the random worlds only.
 
 ``--quick``: the small shipped world and one random diff world, rg / cbf / dash, quick model
 sizes, at most 150 steps (for the tests). ``--kinematics acker`` keeps the worlds of one robot
@@ -122,6 +125,17 @@ def aggregate(runs: list) -> dict:
                         "rg_reached": sum(a["reached_all"] for a, _ in both),
                         "rg_at_least_as_fast": sum(a["reached_all"] and a["time_s"] <= b["time_s"] + 1e-9
                                                    for a, b in both)}
+    reached = {w for (w, c), r in by.items() if c in ("cbf", "nlp") and r["reached_all"]}
+    out["stalled_where_peer_reached"] = {
+        c: sorted(w for (w, k), r in by.items() if k == c and w in reached and r.get("termination") == "stalled")
+        for c in ("rg", "soft", "nlp")}
+    out["termination"] = {c: {t: sum(r["controller"] == c and r.get("termination") == t for r in runs)
+                              for t in ("reached", "stalled", "stopped", "max_steps")}
+                          for c in CONTROLLERS if any(r["controller"] == c for r in runs)}
+    out["waiting_steps"] = {c: int(sum(r.get("waiting_steps", 0) for r in runs if r["controller"] == c))
+                            for c in ("rg", "nlp")}
+    out["escapes"] = {c: int(sum(r.get("escapes", 0) for r in runs if r["controller"] == c))
+                      for c in ("rg", "nlp")}
     return out
 
 
@@ -151,6 +165,7 @@ def main(argv=None) -> int:
                    help=f"comma-separated subset of {','.join(CONTROLLERS)}")
     p.add_argument("--kinematics", default=",".join(ROBOTS),
                    help=f"only the worlds of these robots: a comma-separated subset of {','.join(ROBOTS)}")
+    p.add_argument("--no-shipped", action="store_true", help="only the random worlds")
     args = C.finish_args(p, argv)
     kinds = args.kinematics.split(",")
     if set(kinds) - set(ROBOTS):
@@ -165,7 +180,7 @@ def main(argv=None) -> int:
         sizes, max_steps = QUICK["model"], QUICK["max_steps"]
         specs = world_specs(shipped, n_random, args.seed, kinds=("diff",))
     else:
-        shipped, sizes, max_steps = list_worlds(), {}, None
+        shipped, sizes, max_steps = ([] if args.no_shipped else list_worlds()), {}, None
         controllers = tuple(c for c in CONTROLLERS if c in args.controllers.split(","))
         specs = world_specs(shipped, args.random, args.seed)
     worlds = {spec: w for spec in specs if (w := build_world(spec)).kinematics in kinds}
@@ -186,6 +201,7 @@ def main(argv=None) -> int:
     C.print_table(rows, ["controller", "runs", "success", "collision_runs", "collision_steps",
                          "time_s", "min_clear", "ms"])
     print("rg against cbf where cbf reaches the goal:", agg["rg_vs_cbf"])
+    print("stalled where a peer reached the goal:", agg["stalled_where_peer_reached"])
     C.write_json(args.json, {"confidence": CONFIDENCE, "worlds": [w.name for w in worlds.values()],
                              "aggregate": agg, "runs": runs, "seconds": timer.seconds,
                              "quick": args.quick, **C.provenance()})

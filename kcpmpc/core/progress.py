@@ -62,12 +62,13 @@ class ProgressMonitor:
         waits for a moving obstacle to pass, ``ControlStep.waiting``) resets the count on
         progress as any other, but is not counted as a step without progress: it is counted in
         ``waiting_steps``."""
-        p = np.asarray(position, dtype=float)
-        distance = float(np.linalg.norm(p - np.asarray(target, dtype=float)))
+        px, py = float(position[0]), float(position[1])   # floats: called every control step
+        distance = math.hypot(px - float(target[0]), py - float(target[1]))
         self.waiting_steps += bool(waiting)
+        anchor = self._anchor
         if (target_index != self._target or distance < self._best - self.distance_tol
-                or np.linalg.norm(p - self._anchor) > self.radius):
-            self._progress(p, distance, target_index)
+                or anchor is None or math.hypot(px - anchor[0], py - anchor[1]) > self.radius):
+            self._progress(np.array([px, py]), distance, target_index)
         elif not waiting:
             self.steps_without_progress += 1
         self.max_steps_without_progress = max(self.max_steps_without_progress,
