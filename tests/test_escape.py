@@ -158,3 +158,31 @@ def test_waiting_steps_do_not_count_as_steps_without_progress():
 def test_invalid_escape_settings(kwargs):
     with pytest.raises(ValueError):
         ReferenceGenerator(**kwargs)
+
+
+def test_the_loop_does_not_end_a_run_waiting_for_a_mover_and_records_waits_and_escapes():
+    from kcpmpc.core.protocols import ControlStep
+    from kcpmpc.loop.closedloop import Task, run
+    from kcpmpc.world.plant import SystemPlant
+    from kcpmpc.world.systems import Unicycle
+
+    class Standing:
+        """Stands still: waiting for 150 steps, then escaping for 5, then waiting again."""
+
+        def reset(self):
+            self.k = 0
+
+        def step(self, observation):
+            self.k += 1
+            return ControlStep(u=np.zeros(2), waiting=self.k <= 150 or self.k > 155,
+                               escaping=150 < self.k <= 155)
+
+    task = Task("wait", Unicycle(), np.zeros(3), targets=np.array([[3.0, 0.0]]), max_steps=300)
+    res = run(Standing(), SystemPlant(Unicycle()), task, stall_time=1.0)   # 10 steps
+    # 150 waiting steps do not stall it; 5 escaping steps without progress do not reach 10
+    assert res.termination == "max_steps" and res.steps == 300
+    assert res.waiting_steps == 295 and res.escape_steps == 5 and res.escapes == 1
+    d = res.to_dict()
+    assert (d["waiting_steps"], d["escape_steps"], d["escapes"]) == (295, 5, 1)
+    res = run(Standing(), SystemPlant(Unicycle()), task, stall_time=0.3)   # 3 steps: the escape stalls
+    assert res.termination == "stalled" and res.steps == 153
