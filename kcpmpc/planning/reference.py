@@ -281,7 +281,11 @@ class ReferenceGenerator:
     of ``pocket_radius`` and the route is replanned at once; every later search of the same
     target pays ``pocket_cost`` for the marked cells, so the route backs out and goes round when
     a way round exists (``escaping_`` until the robot is nearer the target than where the
-    escape began, ``n_escapes_`` counts the escapes). Pockets are forgotten when the target changes.
+    escape began, ``n_escapes_`` counts the escapes). When the target is out of reach of the
+    robot's free region (a mover that stopped closed the way it came in by), the escape and every
+    later plan for that target block only the cells closer than ``Delta + radius`` (no
+    ``margin``): the gaps the MPC's constraints still admit. Pockets are forgotten when the
+    target changes.
 
     After a call, ``path_`` (K, 2) is the last planned (smoothed) path, ``goal_`` the point it
     leads to (the target, or the reachable point nearest it; None when stopped), ``n_replans_``
@@ -358,6 +362,7 @@ class ReferenceGenerator:
         self._monitor = ProgressMonitor(1.0, self.escape_after)
         self._escape_distance = math.inf   # distance to the target to beat to end an escape
         self._deadline: Optional[float] = None   # perf_counter time the current search must end by
+        self._squeeze = False   # an escape found the target out of reach: plan without ``margin``
 
     def _warn_once(self, kind: str, message: str) -> None:
         if kind not in self._warned:
@@ -523,7 +528,8 @@ class ReferenceGenerator:
         cells, walls = g[3], g[4]
 
         static, moving, key = self._split(obstacles, t)
-        need = delta + radius + self.margin
+        margin = 0.0 if self._squeeze else self.margin
+        need = delta + radius + margin
         c = self._static_cache
         if (c is not None and np.array_equal(c[0][0], lower) and np.array_equal(c[0][1], upper)
                 and c[1] == res and c[4] >= need and self._same_key(c[2], key)):
@@ -541,7 +547,7 @@ class ReferenceGenerator:
             d = d_static
         clearance = d - need
         if self._bounds is not None:
-            clearance = np.minimum(clearance, walls - (radius + self.margin))
+            clearance = np.minimum(clearance, walls - (radius + margin))
         shape = (cells.nx, cells.ny)
         return Grid(lower, res, cells.nx, cells.ny, cells.centres, (clearance >= 0).reshape(shape),
                      clearance.reshape(shape))
@@ -875,7 +881,7 @@ class ReferenceGenerator:
     def _forget_pockets(self, position, target) -> None:
         """A new target: no pockets, no escape, progress counted afresh."""
         self.pockets_ = np.zeros((0, 3))
-        self.escaping_ = self.waiting_ = False
+        self.escaping_ = self.waiting_ = self._squeeze = False
         self._monitor.start(position, target)
         self._escape_distance = math.inf
 
@@ -934,6 +940,11 @@ class ReferenceGenerator:
                     self.escape_after, np.round(position, 2).tolist(), self.n_escapes_)
         self._monitor.start(position, target)
         self._plan(position, target, obstacles, t, delta, radius)
+        if not self._squeeze and self.margin > 0 and (self.goal_ is None or not np.array_equal(self.goal_, target)):
+            # the target is out of reach of the robot's free region: plan through the gaps that
+            # keep Delta + radius without the grid's extra margin, for the rest of this target
+            self._squeeze = True
+            self._plan(position, target, obstacles, t, delta, radius)
 
     def _waypoint(self, position, obstacles, t, delta, radius) -> np.ndarray:
         grid, path, arc = self._grid, self.path_, self._arc
