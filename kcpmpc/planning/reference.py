@@ -603,8 +603,7 @@ class ReferenceGenerator:
             k = idx[int(np.argmin(np.sum((grid.centres[idx] - target) ** 2, axis=1)))]
             goal, goal_pt = divmod(int(k), grid.ny), grid.centres[k]
         path = self._route(grid, position, start_pt, goal, goal_pt)
-        if path is None:   # the budget ran out: keep the current path, try again next call
-            self._calls_since_plan = self.replan_every
+        if path is None:   # the budget ran out: keep the current path until the next replan
             return
         if (previous is not None and start_pt is position
                 and self._keeps(previous, path, goal_pt, position)):
