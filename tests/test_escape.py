@@ -90,10 +90,10 @@ def test_first_plan_out_of_budget_follows_a_partial_path_toward_the_target():
     assert ref.path_[0] == pytest.approx([-2.0, 0.0])
 
 
-def stand(ref, position, target, obstacles, calls, t0=0.0):
+def stand(ref, position, target, obstacles, calls, t0=0.0, delta=0.05):
     """Call the reference ``calls`` times from a robot that does not move (stuck)."""
     for k in range(calls):
-        ref(position, target, obstacles, t0 + 0.1 * k, 0.05)
+        ref(position, target, obstacles, t0 + 0.1 * k, delta)
 
 
 def pocket_length(ref, path):
@@ -186,3 +186,17 @@ def test_the_loop_does_not_end_a_run_waiting_for_a_mover_and_records_waits_and_e
     assert (d["waiting_steps"], d["escape_steps"], d["escapes"]) == (295, 5, 1)
     res = run(Standing(), SystemPlant(Unicycle()), task, stall_time=0.3)   # 3 steps: the escape stalls
     assert res.termination == "stalled" and res.steps == 153
+
+
+def test_an_escape_from_a_closed_pocket_plans_through_the_gaps_that_keep_delta_and_radius():
+    angles = np.arange(8) * np.pi / 4 + np.pi / 8
+    ring = [Circle((0.8 * math.cos(a), 0.8 * math.sin(a)), 0.26) for a in angles]   # gaps 9 cm
+    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=5)
+    position, target = np.array([0.0, 0.0]), np.array([2.0, 0.0])
+    ref(position, target, ring, 0.0, 0.0)
+    assert not np.array_equal(ref.goal_, target)      # closed at the grid's margin
+    stand(ref, position, target, ring, 6, delta=0.0)
+    assert ref.n_escapes_ == 1
+    np.testing.assert_array_equal(ref.goal_, target)  # through a gap
+    P = np.vstack([np.linspace(a, b, 50) for a, b in zip(ref.path_[:-1], ref.path_[1:])])
+    assert min(float(np.min(o.signed_distance(P, t=0.0))) for o in ring) > -0.02
