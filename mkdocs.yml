@@ -89,6 +89,7 @@ nav:
       - Processes: results/jobs.md
       - Calibration under a shift: results/shift.md
       - Cold start: results/coldstart.md
+      - Reference generators: results/reference.md
   - Notebooks:
       - notebooks.md
       - notebooks/01_learning_the_lift.ipynb
