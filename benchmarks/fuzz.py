@@ -25,7 +25,7 @@ from hypothesis import HealthCheck, given, seed, settings  # noqa: E402
 
 from kcpmpc.core import atomic_write  # noqa: E402
 
-KINDS = ("scenario", "world", "csv", "npz", "calibration", "model")
+KINDS = ("scenario", "world", "csv", "npz", "calibration", "model", "map", "mapimage")
 
 
 def _model_bytes(folder: Path) -> bytes:

@@ -23,6 +23,8 @@ from kcpmpc.world import example_path
 ROOT = Path(__file__).resolve().parents[1]
 WORLD = example_path("single_obstacle").parent / "irsim" / "diff_static.yaml"
 SCENARIO = example_path("single_obstacle")
+MAP_YAML = example_path("single_obstacle").parent / "maps" / "cave.yaml"
+MAP_IMAGE = MAP_YAML.with_suffix(".pgm")
 
 numbers = st.one_of(st.integers(min_value=-10**400, max_value=10**400), st.floats(allow_nan=True),
                     st.sampled_from([0, -1, 1, 10**30, 2**63, 1e308, 1e-320]))
@@ -209,6 +211,38 @@ def read_calibration(path: Path) -> Any:
     return Calibration.from_dict(loads(path.read_bytes(), max_bytes=2**20, max_depth=32, allow_constants=True))
 
 
+def map_files():
+    """A ROS map YAML edited field by field or byte by byte (its image the shipped cave's)."""
+    import yaml
+    base = yaml.safe_load(MAP_YAML.read_text())
+    return st.one_of(edited(base).map(lambda d: yaml.safe_dump(d).encode()),
+                     broken_bytes(MAP_YAML.read_bytes()))
+
+
+def map_images():
+    """The shipped cave's PGM image with its bytes broken (its header, its pixels)."""
+    return broken_bytes(MAP_IMAGE.read_bytes())
+
+
+def read_map(path: Path) -> Any:
+    """A map YAML whose image is the shipped cave's (copied beside it once)."""
+    import yaml
+
+    from kcpmpc.world.occupancy import read_map_yaml
+    image = path.parent / Path(yaml.safe_load(MAP_YAML.read_text())["image"]).name
+    if not image.exists():
+        image.write_bytes(MAP_IMAGE.read_bytes())
+    return read_map_yaml(path)
+
+
+def read_map_image(path: Path) -> Any:
+    """A fuzzed image read through a valid map YAML that names it."""
+    from kcpmpc.world.occupancy import read_map_yaml
+    yaml_path = path.with_suffix(".yaml")
+    yaml_path.write_text(f"image: {path.name}\nresolution: 0.05\norigin: [0.0, 0.0, 0.0]\n")
+    return read_map_yaml(yaml_path)
+
+
 def read_model(path: Path) -> Any:
     from kcpmpc.models import load_model
     return load_model(path)
@@ -217,12 +251,13 @@ def read_model(path: Path) -> Any:
 #: kind -> (suffix, reader)
 READERS: Dict[str, Tuple[str, Callable[[Path], Any]]] = {
     "scenario": (".json", read_scenario), "world": (".yaml", read_world), "csv": (".csv", read_csv),
-    "npz": (".npz", read_npz), "calibration": (".json", read_calibration), "model": (".kcp", read_model)}
+    "npz": (".npz", read_npz), "calibration": (".json", read_calibration), "model": (".kcp", read_model),
+    "map": (".yaml", read_map), "mapimage": (".pgm", read_map_image)}
 
 
 def strategy(kind: str, model_bytes: bytes = b""):
     return {"scenario": scenario_files, "world": world_files, "csv": csv_files, "npz": npz_files,
-            "calibration": calibration_records,
+            "calibration": calibration_records, "map": map_files, "mapimage": map_images,
             "model": lambda: model_files(model_bytes)}[kind]()
 
 

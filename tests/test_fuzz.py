@@ -19,7 +19,7 @@ def model_bytes(tmp_path_factory, unicycle_bilinear):
     return path.read_bytes()
 
 
-@pytest.mark.parametrize("kind", ["scenario", "csv", "npz", "calibration"])
+@pytest.mark.parametrize("kind", ["scenario", "csv", "npz", "calibration", "map", "mapimage"])
 def test_fuzzed_files_are_one_line_or_read(kind, tmp_path_factory):
     folder = tmp_path_factory.mktemp(kind)
 

@@ -14,7 +14,7 @@ RESULT_KEYS = {"scenario", "controller", "confidence", "delta", "reached_all", "
                "steps", "time_s", "collision_steps", "min_clearance", "slack_active_steps", "relaxed_steps",
                "deadline_misses",
                "solver_failures", "termination", "steps_without_progress",
-               "max_steps_without_progress", "step_ms", "trajectory"}
+               "max_steps_without_progress", "waiting_steps", "escape_steps", "escapes", "step_ms", "trajectory"}
 
 
 def small_scenario(**changes):

@@ -198,3 +198,12 @@ def test_check_fields_checks_every_bounded_field_by_name():
         S(a=0.0)
     with pytest.raises(ValueError, match=r"^s\.n: must be a positive integer, got 2\.0"):
         S(n=2.0)
+
+
+def test_check_array_refuses_an_integer_too_big_for_a_float_in_one_line():
+    """A 400-digit integer inside an array (found by fuzzing map files' origin) is one line, not
+    numpy's OverflowError."""
+    with pytest.raises(ValueError, match=r"^origin: must be finite \(within \+-1\.8e308\), got an integer too big"):
+        check_array("origin", [10**400, 0, 0], ndim=1)
+    with pytest.raises(ValueError, match="too big for a float"):
+        check_array("origin", [[0.0, -10**309]])

@@ -140,7 +140,7 @@ _REGISTRIES = {
 #: names registered where an optional package is installed: kind -> (package, names)
 _OPTIONAL_NAMES = {"controller": ("irsim", ("dash", "rvo"))}   # kcpmpc.integrations.irsim_run
 #: ``kcpmpc.models.lifting.LIFT_NAMES``
-LIFT_CHOICES = ("edmd", "bilinear", "mlp", "mlp-bilinear", "mlp-input", "auto")
+LIFT_CHOICES = ("edmd", "bilinear", "mlp", "mlp-bilinear", "mlp-input", "saturation", "auto")
 
 
 def registry_names() -> Dict[str, List[str]]:

@@ -170,6 +170,8 @@ def check_array(name: str, value: Any, *, ndim: Optional[int] = None, width: Opt
         raise ValueError(f"{name}: must be an array of numbers, got {show(value)}")
     try:
         a = np.asarray(value, dtype=float)
+    except OverflowError:  # an integer beyond a float
+        raise ValueError(f"{name}: must be finite (within +-1.8e308), got an integer too big for a float") from None
     except (TypeError, ValueError):
         raise ValueError(f"{name}: must be an array of numbers, got {show(value)}") from None
     if ndim is not None and a.ndim != ndim:
