@@ -68,10 +68,13 @@ class Ackermann(System):
 
 
 def register() -> None:
-    """Make ``ackermann`` known to ``make_system`` and scenario files (in every worker)."""
+    """Make ``ackermann`` known to ``make_system`` and scenario files (in every worker), with its
+    lifted input (``ackermann_inputs``; lifted inputs go by the system's class, not its name)."""
+    from kcpmpc.models.lifting import ackermann_inputs, register_input_dictionary
     from kcpmpc.world.systems import register_system
 
     register_system("ackermann", Ackermann, replace=True)
+    register_input_dictionary(Ackermann, ackermann_inputs)
 
 
 def scenario_specs(system: str, quick: bool, seed: int) -> list:

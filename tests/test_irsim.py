@@ -185,7 +185,8 @@ def test_benchmark_quick(small_model, tmp_path):
     from kcpmpc.app.experiments import load_results
     r = load_results(out)   # the summary and its per-run records beside it
     agg = r["aggregate"]
-    assert set(agg) == {"rg", "cbf", "dash", "rg_vs_cbf"} and len(r["runs"]) == 6
+    assert {"rg", "cbf", "dash", "rg_vs_cbf", "termination", "stalled_where_peer_reached"} <= set(agg)
+    assert len(r["runs"]) == 6
     for ctrl in ("rg", "cbf", "dash"):  # the aggregate is the runs'
         mine = [run for run in r["runs"] if run["controller"] == ctrl]
         assert agg[ctrl]["success"]["k"] == sum(run["reached_all"] for run in mine)
