@@ -168,6 +168,19 @@ def all_tracks(args) -> list:
                                        jobs=args.jobs, desc="calibration crowds") for t in ts]
 
 
+def outcome_row(key: str, world: str, res, judged) -> dict:
+    """One run's row: reached, collision steps split by cause from the plant's judgements
+    (obstacle clearance, box clearance, IR-SIM's flag per step), clearances, time, ms per step."""
+    J = np.asarray(judged[:res.steps + 1], dtype=float)[1:]
+    return {"config": key, "world": world, "reached": bool(res.reached_all),
+            "collision_steps": int(res.collision_steps),
+            "obstacle_steps": int((J[:, 0] < 0).sum()), "box_steps": int((J[:, 1] < 0).sum()),
+            "irsim_flag_steps": int((J[:, 2] > 0).sum()),
+            "min_clearance": float(res.min_clearance), "min_box_clearance": float(J[:, 1].min()),
+            "time_s": float(res.steps * res.dt) if res.reached_all else None,
+            "ms_median": float(np.median(res.step_ms)) if len(res.step_ms) else None}
+
+
 def crowd_run(world_seed: int, n_agents: int, key: str, controller: str, regions, confidence: float) -> dict:
     """One run on a test crowd world, judged by IR-SIM, with the judgement's parts."""
     C.quiet_logs()
@@ -176,14 +189,7 @@ def crowd_run(world_seed: int, n_agents: int, key: str, controller: str, regions
     model, delta = (None, 0.0) if controller == "cbf" else robot_model(w)
     fc = None if regions is None else AgentForecaster(regions, confidence)
     res, plant = run_world(w, controller, model, delta=delta, seed=0, forecaster=fc, return_plant=True)
-    J = np.asarray(plant.judged[:res.steps + 1], dtype=float)[1:]
-    row = {"config": key, "world": w.name, "reached": bool(res.reached_all),
-           "collision_steps": int(res.collision_steps),
-           "obstacle_steps": int((J[:, 0] < 0).sum()), "box_steps": int((J[:, 1] < 0).sum()),
-           "irsim_flag_steps": int((J[:, 2] > 0).sum()),
-           "min_clearance": float(res.min_clearance), "min_box_clearance": float(J[:, 1].min()),
-           "time_s": float(res.steps * res.dt) if res.reached_all else None,
-           "ms_median": float(np.median(res.step_ms)) if len(res.step_ms) else None}
+    row = outcome_row(key, w.name, res, plant.judged)
     if fc is not None:
         row["coverage"] = fc.coverage()
     return row
@@ -301,14 +307,7 @@ def lidar_run(world_seed: int, n_agents: int, key: str, regions, confidence: flo
     perception = RecordingPerception()
     res, seen = run_world(w, "rg", model, delta=delta, seed=0, forecaster=fc, return_plant=True,
                           obstacles="lidar", perception=perception)
-    J = np.asarray(seen.plant.judged[:res.steps + 1], dtype=float)[1:]
-    row = {"config": key, "world": truth.name, "reached": bool(res.reached_all),
-           "collision_steps": int(res.collision_steps),
-           "obstacle_steps": int((J[:, 0] < 0).sum()), "box_steps": int((J[:, 1] < 0).sum()),
-           "irsim_flag_steps": int((J[:, 2] > 0).sum()),
-           "min_clearance": float(res.min_clearance), "min_box_clearance": float(J[:, 1].min()),
-           "time_s": float(res.steps * res.dt) if res.reached_all else None,
-           "ms_median": float(np.median(res.step_ms)) if len(res.step_ms) else None}
+    row = outcome_row(key, truth.name, res, seen.plant.judged)
     if fc is not None:
         T = min(len(perception.log), len(res.trajectory))
         run = perceived_run(seen.plant, perception.log[:T], np.asarray(res.trajectory)[:T, :2])
