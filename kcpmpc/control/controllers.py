@@ -271,18 +271,23 @@ def _mpc_controller(name: str, scenario: Scenario, model: Model, delta: Union[fl
     if forecaster is not None and not math.isclose(forecaster.dt, scenario.system.dt, rel_tol=1e-6):
         raise ValueError(f"forecaster: its tracks' period {forecaster.dt} s is not the control "
                          f"period {scenario.system.dt} s")
+    footprint = scenario.footprint
     mpc = MPC(model, scenario.system, scenario.obstacles, scenario.workspace,
-              radius=scenario.agent_radius, delta=delta, settings=settings)
+              radius=scenario.agent_radius, delta=delta, settings=settings, footprint=footprint)
     reference: Reference
+    planned_radius = scenario.agent_radius
     if name == "soft":
         reference = TargetOnlyReference()
     else:
         car = car_reference_options(scenario.system)   # a robot that cannot turn in place
         if car is not None:   # it cannot sidestep: plan round the moving obstacles' sweep
             car["prediction_horizon"] = settings.horizon * scenario.system.dt
+            if footprint is not None:   # Hybrid A* checks the covering discs of its poses
+                car["footprint_offsets"] = tuple(footprint.offsets.tolist())
+                planned_radius = footprint.disc_radius
         opts = {"workspace": scenario.workspace, **(car or {}), **(reference_options or {})}
         reference = CarReference(**opts) if car is not None else ReferenceGenerator(**opts)
-    return MPCController(mpc, reference, scenario.system, scenario.agent_radius, forecaster)
+    return MPCController(mpc, reference, scenario.system, planned_radius, forecaster)
 
 
 class _AdaptiveMargin:

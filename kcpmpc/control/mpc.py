@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 import os
 import shutil
 import subprocess
@@ -34,7 +35,8 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from ..world import ObstacleSet, Slots, Workspace, anchor_points, check_slots, kind_index, obstacle_kind
+from ..world import (Footprint, ObstacleSet, Slots, Workspace, anchor_points, check_slots, disc_centres, kind_index,
+                     obstacle_kind)
 from .problem import CONSTRAINT_FORMS, FORMULATIONS, SlotGroup, shared_problem
 from .answer import SAFETY_TOLERANCE, row_violation
 from .fallback import BrakingFallback, system_rollout
@@ -399,10 +401,13 @@ class MPC:
     input) and counts it.
     ``delta`` is the tightening margin Delta, a number or one per horizon step; an infinite margin
     means "stop safely". ``backend`` is the QP back-end (None for the NLP).
+    ``footprint`` (``kcpmpc.world.Footprint``): a long robot's body, kept clear by its covering
+    discs (``MPCProblem``); ``radius`` is then the discs'.
     """
 
     def __init__(self, model, system, obstacles: Sequence = (), workspace: Optional[Workspace] = None,
-                 radius: float = 0.0, delta=0.0, settings: Optional[MPCSettings] = None):
+                 radius: float = 0.0, delta=0.0, settings: Optional[MPCSettings] = None,
+                 footprint: Optional[Footprint] = None):
         check_is_fitted(model, name="model")
         if (model.n_x_, model.n_u_) != (system.n_x, system.n_u):
             raise ValueError(f"model has state/input sizes ({model.n_x_}, {model.n_u_}), the system "
@@ -419,7 +424,11 @@ class MPC:
         self.obstacles = list(obstacles)
         self.obstacle_set = ObstacleSet(self.obstacles)
         self.workspace = workspace
-        self.radius = float(radius)
+        # a long robot: its footprint's covering discs, each kept clear as a disc robot
+        self.footprint = footprint
+        self.radius = float(radius) if footprint is None else footprint.disc_radius
+        self._offsets = footprint.offsets if footprint is not None and footprint.turns else None
+        self._direction = np.array([1.0, 0.0])   # the heading's unit vector at the last fallback
         self.dt = system.dt
         N, p, m = s.horizon, model.lift_dim_, model.n_u_
         self.N, self.p, self.m = N, p, m
@@ -434,7 +443,7 @@ class MPC:
         self.condensed = self.formulation == "condensed"
         self._slots_setup()
         self.problem = shared_problem(model, system, [g.group for g in self._slots], workspace,
-                                      self.radius, s, s.constraint, self.condensed)
+                                      self.radius, s, s.constraint, self.condensed, footprint)
         self.n_w = self.problem.n_w
         self._pos = list(system.position_indices)
         self._lead = self.dt * np.arange(1, N + 1)
@@ -1047,6 +1056,9 @@ class MPC:
         if self._w is not None:
             self._w = self._shift_w(self._w)
         finite = bool(np.all(np.isfinite(x)))
+        if finite and self._offsets is not None:
+            th = float(x[self.system.heading_index])
+            self._direction = np.array([math.cos(th), math.sin(th)])
         if finite:
             chosen, _ = self._braking.plan(x, self._u_prev, self.delta, self._clearance, self._lead)
             u, U, plan, kind = chosen.inputs[0], chosen.inputs, chosen.positions, chosen.kind
@@ -1070,7 +1082,15 @@ class MPC:
         steps 1..N (``lead`` their times, the MPC's ``dt * (1..N)``) to the obstacles where the
         MPC's constraints put them then (``_predicted_moves``: a forecast's positions, else the
         measured velocity or the built motion model), each grown by its region radius R_jk as in
-        the constraint h_j >= Delta_k + R_jk, and to the workspace."""
+        the constraint h_j >= Delta_k + R_jk, and to the workspace. A footprint's discs are
+        checked at the heading of the fallback's state (a braking manoeuvre hardly turns)."""
+        if self._offsets is not None:   # the fallback's check only: a few discs, not the hot path
+            centres = disc_centres(positions, self._direction, self._offsets)
+            return np.min([self._disc_clearance(c, lead) for c in centres], axis=0)
+        return self._disc_clearance(positions, lead)
+
+    def _disc_clearance(self, positions: np.ndarray, lead: np.ndarray) -> np.ndarray:
+        """``_clearance`` of a disc of the robot's radius at each of ``positions`` (N, 2)."""
         t, obstacles = self._now
         varying = self._varying(obstacles)
         _, moves, radii = self._predicted_moves(t, obstacles, varying)

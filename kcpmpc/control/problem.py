@@ -41,7 +41,9 @@ its count and its slot size), each slot the kind's parameters (``Obstacle.pack``
 per step (the predicted motion) and its region radius per step R_jk (the conformal region of its
 predicted position, ``kcpmpc.prediction``; 0 without one), that the MPC fills every step; the
 safety function of a slot is the kind's ``casadi_distance`` (one row per convex piece), and its
-row at step k reads h_j + eps_s + eps_k >= Delta_k + R_jk.
+row at step k reads h_j + eps_s + eps_k >= Delta_k + R_jk. A long robot's rows are written per
+covering disc of its footprint (``kcpmpc.world.footprint``), at the disc's centre, a function of
+the plan's pose.
 """
 from __future__ import annotations
 
@@ -53,7 +55,7 @@ from typing import Optional, Sequence, Tuple, Type
 import casadi as ca
 import numpy as np
 
-from ..world import Obstacle, Workspace
+from ..world import Footprint, Obstacle, Workspace, disc_centres
 
 __all__ = ["MPCProblem", "QPStructure", "SlotGroup", "shared_problem", "limit_bounds", "CONSTRAINT_FORMS",
            "FORMULATIONS"]
@@ -148,11 +150,16 @@ class MPCProblem:
 
     ``constraint`` picks the safety function (``halfspace`` or ``nonlinear``), ``condensed``
     whether the lifted states are eliminated. Everything else is shared by the two forms.
+    ``footprint`` (``kcpmpc.world.Footprint``): a long robot's covering discs, each with the
+    rows of a disc robot of ``radius`` (the discs' radius) at its centre, a function of the
+    pose (the readout then adds the heading); None: one disc of ``radius`` at the state point.
     """
 
     def __init__(self, model, system, slots: Sequence[SlotGroup], workspace: Optional[Workspace],
-                 radius: float, settings, constraint: str, condensed: bool):
+                 radius: float, settings, constraint: str, condensed: bool,
+                 footprint: Optional[Footprint] = None):
         s = settings
+        offsets = _turning_offsets(system, footprint)
         N, p, m = s.horizon, model.lift_dim_, model.n_u_
         self.N, self.p, self.m, self.condensed = N, p, m, condensed
         fns = model.casadi_functions()
@@ -187,8 +194,10 @@ class MPCProblem:
         # the readout of the lifted state: the positions, then the states with limits
         lo_x, hi_x = limit_bounds(system, settings)
         limited = np.flatnonzero(np.isfinite(lo_x) | np.isfinite(hi_x))
-        nr = 2 + len(limited)
-        Cp = ca.DM(np.asarray(model.C_)[list(system.position_indices) + limited.tolist()])
+        # a footprint whose discs turn with the robot reads its heading last
+        heading = [] if offsets is None else [system.heading_index]
+        nr = 2 + len(limited) + len(heading)
+        Cp = ca.DM(np.asarray(model.C_)[list(system.position_indices) + limited.tolist() + heading])
         self._lin, self._lift, self._Cp, self.n_read = lin, fns["lift"], Cp, nr
         # the plan's positions [p_1 .. p_N] and the shifted plan's [pbar_1 .. pbar_N] as symbols:
         # the cost and the safety rows are written once in them (``_positions_cost_safety``),
@@ -197,10 +206,11 @@ class MPCProblem:
         Pbar = ca.SX.sym("pbar", nr, N)
         # the inputs in units of their half ranges (the cost's normalisation)
         unit = ca.DM(2.0 / (np.asarray(system.u_upper, float) - np.asarray(system.u_lower, float)))
-        res, safe = self._positions_cost_safety(P[:2, :], Pbar[:2, :], ca.mtimes(ca.diag(unit), U),
+        pose = [0, 1] if offsets is None else [0, 1, nr - 1]   # the safety rows' arguments
+        res, safe = self._positions_cost_safety(P[pose, :], Pbar[pose, :], ca.mtimes(ca.diag(unit), U),
                                                  eps_s, eps, ref, unit * u_prev, delta, groups,
-                                                 workspace, radius, settings, constraint)
-        safe = ca.vertcat(safe, self._state_limit_rows(P[2:, :], eps_s, eps, lo_x[limited],
+                                                 workspace, radius, settings, constraint, offsets)
+        safe = ca.vertcat(safe, self._state_limit_rows(P[2:2 + len(limited), :], eps_s, eps, lo_x[limited],
                                                        hi_x[limited]),
                           self._input_rate_rows(U, u_prev, system.input_rate_bounds()))
         self._P_sym, self._Pbar_sym, self._res_sym, self._safe_sym = P, Pbar, res, safe
@@ -238,44 +248,64 @@ class MPCProblem:
 
     @staticmethod
     def _positions_cost_safety(P, Pbar, U, eps_s, eps, ref, u_prev, delta, groups, workspace,
-                               radius, settings, constraint):
+                               radius, settings, constraint, offsets=None):
         """The weighted residuals of the cost (J = ||res||^2 + lin'w) and the safety rows
         h + eps_s + eps_k - Delta_k - R_jk (>= 0), in the positions P = [p_1 .. p_N] and the
         shifted plan's Pbar (the half-spaces' expansion points); ``U`` and ``u_prev`` are the
         inputs in units of their half ranges, the positions are divided by the length scale here;
         ``groups``: (slot group, its parameters (n, count), its translations (2 count, N), its
-        region radii (count, N)) symbols."""
+        region radii (count, N)) symbols.
+
+        ``offsets`` (a footprint's turning discs, ``kcpmpc.world.footprint``): P and Pbar are
+        poses (x, y, heading) and each obstacle's (and the box's) rows are written per disc, at
+        its centre c_i = p + a_i (cos th, sin th) (``disc_centres``), ``radius`` the discs'; the
+        half-space form is then the same function's first-order expansion in the pose at the
+        shifted plan's pose (in the heading too, where it is no longer a lower bound: the
+        centre's error is about a_i dth^2 / 2 for a heading change dth between plans)."""
         s, N, m = settings, P.shape[1], U.shape[0]
         R = np.broadcast_to(np.asarray(s.input_weight, dtype=float), (m,))
         Rd = np.broadcast_to(np.asarray(s.rate_weight, dtype=float), (m,))
         res = []
         for k in range(N):
             wk = s.terminal_weight if k == N - 1 else s.position_weight
-            res += [np.sqrt(wk) / s.length_scale * (P[:, k] - ref[:, k]), np.sqrt(R) * U[:, k],
+            res += [np.sqrt(wk) / s.length_scale * (P[:2, k] - ref[:, k]), np.sqrt(R) * U[:, k],
                     np.sqrt(Rd) * (U[:, k] - (u_prev if k == 0 else U[:, k - 1]))]
         res.append(np.sqrt(s.slack_quadratic) * ca.vertcat(eps_s, eps))
 
         # the safety function: exact (nonlinear) or its expansion at the shifted plan (half-space);
         # the only place where the two forms differ
+        ps = ca.SX.sym("p", P.shape[0])
+        centres = [ps] if offsets is None else disc_centres(ps[:2], ca.vertcat(ca.cos(ps[2]), ca.sin(ps[2])),
+                                                            offsets)
+        pad = ca.DM.zeros(P.shape[0] - 2)   # a translation moves the position, not the heading
         shapes = []
         for g, params, moves, radii in groups:
-            ps, fs = ca.SX.sym("p", 2), ca.SX.sym("f", params.shape[0])
-            h = g.distance()(ps, fs) - radius
+            fs = ca.SX.sym("f", params.shape[0])
+            dist = g.distance()
+            h = ca.vertcat(*[dist(c, fs) for c in centres]) - radius
             fn = ca.Function(f"h_{g.kind.shape}", [ps, fs], [h, ca.jacobian(h, ps)])
             shapes.append((fn, params, moves, radii))
+        box = None
+        if workspace is not None and offsets is not None:  # a box per disc: linear in its centre
+            Aw, cw = workspace.halfspaces(radius)
+            hw = ca.vertcat(*[ca.mtimes(ca.DM(Aw), c) + ca.DM(cw) for c in centres])
+            box = ca.Function("h_box", [ps], [hw, ca.jacobian(hw, ps)])
         safety = []
         for k in range(N):
             pk, pbar = P[:, k], Pbar[:, k]
             hk = []
             for h, params, moves, radii in shapes:
                 for j in range(params.shape[1]):
-                    shift = moves[2 * j:2 * j + 2, k]
+                    shift = ca.vertcat(moves[2 * j:2 * j + 2, k], pad)
                     if constraint == "nonlinear":
                         hk.append(h(pk - shift, params[:, j])[0] - radii[j, k])
                     else:
                         h0, jac = h(pbar - shift, params[:, j])
                         hk.append(h0 + ca.mtimes(jac, pk - pbar) - radii[j, k])
-            if workspace is not None:  # a box: exact and linear in both forms
+            if box is not None:
+                hk.append(box(pk)[0] if constraint == "nonlinear" else
+                          box(pbar)[0] + ca.mtimes(box(pbar)[1], pk - pbar))
+            elif workspace is not None:  # a box: exact and linear in both forms
                 Aw, cw = workspace.halfspaces(radius)
                 hk.append(ca.mtimes(ca.DM(Aw), pk) + ca.DM(cw))
             safety.append((ca.vertcat(*hk) if hk else ca.SX(0, 1)) + eps_s + eps[k] - delta[k])
@@ -431,6 +461,18 @@ class MPCProblem:
         return self._solvers[key]
 
 
+def _turning_offsets(system, footprint: Optional[Footprint]) -> Optional[np.ndarray]:
+    """The offsets of a footprint's discs that turn with the robot (None: a disc about the state
+    point, the safety rows in the position alone); a turning footprint needs the system's
+    heading (``System.heading_index``)."""
+    if footprint is None or not footprint.turns:
+        return None
+    if system.heading_index is None:
+        raise ValueError(f"footprint: the discs of a {footprint.length:g} x {footprint.width:g} m body "
+                         f"turn with the robot, but {system.name} declares no heading_index")
+    return footprint.offsets
+
+
 def limit_bounds(system, settings) -> Tuple[np.ndarray, np.ndarray]:
     """The state limits the MPC keeps: the system's declared ones (``System.state_bounds``)
     tightened on each side by ``settings.state_margins`` (the calibrated one-step error of each
@@ -449,7 +491,8 @@ def limit_bounds(system, settings) -> Tuple[np.ndarray, np.ndarray]:
     return lower, upper
 
 
-def _fingerprint(model, system, slots, workspace, radius, settings, constraint, condensed) -> Optional[str]:
+def _fingerprint(model, system, slots, workspace, radius, settings, constraint, condensed,
+                 footprint=None) -> Optional[str]:
     """A digest of everything ``MPCProblem`` reads: the model's CasADi lift and step (serialised:
     their structure and every number in them), its position readout, the system's input bounds,
     the slots, the workspace's half-spaces, the radius, the problem's settings and its form. None
@@ -472,19 +515,22 @@ def _fingerprint(model, system, slots, workspace, radius, settings, constraint, 
     for g in slots:  # each kind by its distance function's structure and numbers
         h.update(repr((g.kind.shape, int(g.count), int(g.size))).encode() + g.distance().serialize().encode())
     h.update(repr((float(radius), constraint, bool(condensed), workspace is None)).encode())
+    h.update(repr(None if footprint is None else footprint.to_dict()).encode())
     return h.hexdigest()
 
 
 def shared_problem(model, system, slots: Sequence[SlotGroup], workspace: Optional[Workspace],
-                   radius: float, settings, constraint: str, condensed: bool) -> MPCProblem:
+                   radius: float, settings, constraint: str, condensed: bool,
+                   footprint: Optional[Footprint] = None) -> MPCProblem:
     """``MPCProblem(...)`` built once per process for equal arguments (see ``_fingerprint``): the
     calibration's closed-loop runs, a sweep's runs and repeated ``MPC`` objects of one model and
     task share the expressions and the QP data function instead of rebuilding them (seconds each).
     The problem holds no per-run state."""
-    key = _fingerprint(model, system, slots, workspace, radius, settings, constraint, condensed)
+    key = _fingerprint(model, system, slots, workspace, radius, settings, constraint, condensed, footprint)
     problem = _SHARED.pop(key, None) if key is not None else None
     if problem is None:
-        problem = MPCProblem(model, system, slots, workspace, radius, settings, constraint, condensed)
+        problem = MPCProblem(model, system, slots, workspace, radius, settings, constraint, condensed,
+                             footprint)
     if key is not None:
         _SHARED[key] = problem
         while len(_SHARED) > SHARED_PROBLEMS:

@@ -41,7 +41,7 @@ import numpy as np
 
 from ..models import (RandomInputs, Trajectories, ackermann_inputs, rate_limited_acker_inputs,
                       rate_limited_diff_inputs, record_episode, register_input_dictionary, unicycle_inputs)
-from ..world import (MAX_MAP_CELLS, OccupancyMap, Circle, Obstacle, Polygon, Wall, Workspace, min_signed_distance, Scenario, System,
+from ..world import (MAX_MAP_CELLS, Footprint, OccupancyMap, Circle, Obstacle, Polygon, Wall, Workspace, min_signed_distance, Scenario, System,
                      steering_radius)
 from ..core import InputFileError, LaserScan, check_number, check_numbers, load_yaml, read_bytes
 
@@ -219,6 +219,7 @@ class IRSimWorld:
     max_speed: float = 1.0         # IR-SIM's top speed of the robot (omni: the diagonal's)
     lidar_beams: int = 0           # the beams of the robot's lidar2d (0: it has none)
     occupancy: Optional[OccupancyMap] = None   # the world's obstacle_map (``_world_map``)
+    footprint: Optional[Footprint] = None      # a rectangle robot's body (``_robot_footprint``)
 
     @property
     def dt(self) -> float:
@@ -270,7 +271,7 @@ class IRSimWorld:
                         tolerance=self.tolerance, max_steps=self.max_steps,
                         agent_radius=self.radius, workspace=self.workspace,
                         obstacles=list(self.obstacles), source=str(self.path),
-                        occupancy=self.occupancy)
+                        occupancy=self.occupancy, footprint=self.footprint)
 
     def check_lidar(self) -> None:
         """Refuse (one line) a world whose robot has no lidar2d of two or more beams, the
@@ -375,6 +376,20 @@ def _robot_disc(robot) -> float:
     """Radius of the smallest disc about the robot's state point containing its shape."""
     verts = np.asarray(robot.original_vertices, dtype=float)  # (2, n), the shape at state 0
     return float(np.max(np.hypot(verts[0], verts[1])))
+
+
+def _robot_footprint(robot) -> Optional[Footprint]:
+    """A rectangle robot's ``Footprint`` (its shape at state 0 an axis-aligned rectangle centred
+    on the heading's axis: IR-SIM's ``rectangle``, a car's about its rear axle) when it turns
+    (``diff``, ``acker``: its state has a heading), else None."""
+    verts = np.asarray(robot.original_vertices, dtype=float)
+    if robot.kinematics not in ("diff", "acker") or verts.shape != (2, 4):
+        return None
+    lo, hi = verts.min(axis=1), verts.max(axis=1)
+    on_box = np.all(np.isclose(verts, lo[:, None]) | np.isclose(verts, hi[:, None]), axis=0)
+    if not on_box.all() or not math.isclose(lo[1], -hi[1], abs_tol=1e-9) or np.any(hi - lo <= 0):
+        return None
+    return Footprint(float(hi[0] - lo[0]), float(hi[1] - lo[1]), float((hi[0] + lo[0]) / 2))
 
 
 def _kcpmpc_state(robot, system: IRSimSystem, heading: Optional[float] = None) -> np.ndarray:
@@ -485,28 +500,36 @@ def load_world(path) -> IRSimWorld:
         raise IRSimError(f"{path}: world.obstacle_map: IR-SIM {irsim.__version__} made a map obstacle "
                          f"but no grid_map kcpmpc can read")
     radius = _robot_disc(robot)
+    footprint = _robot_footprint(robot)
     if occupancy is not None:
         world_block = spec.get("world")
         mode = str(world_block.get("collision_mode", "stop") if isinstance(world_block, dict) else "stop")
-        _check_start_on_map(occupancy, start[:2], radius, path, mode)
-        _check_goals_on_map(occupancy, targets, radius, float(robot.goal_threshold), path)
+        _check_start_on_map(occupancy, start[:3], radius, path, mode, footprint)
+        _check_goals_on_map(occupancy, targets, radius, float(robot.goal_threshold), path, footprint)
     return IRSimWorld(name=path.stem, path=path, spec=spec, kinematics=kin, system=system,
                       start=start, targets=targets, tolerance=float(robot.goal_threshold),
                       radius=radius, acce=acce,
                       workspace=ws, obstacles=obstacles, max_steps=int(max_steps),
                       irsim_version=irsim.__version__, robot_spec=robot_spec,
                       wheelbase=wheelbase,
-                      max_speed=speed, lidar_beams=_lidar_beams(robot), occupancy=occupancy)
+                      max_speed=speed, lidar_beams=_lidar_beams(robot), occupancy=occupancy,
+                      footprint=footprint)
 
 
-def _check_start_on_map(occupancy: OccupancyMap, position: np.ndarray, radius: float, path: Path,
-                        collision_mode: str) -> None:
+def _check_start_on_map(occupancy: OccupancyMap, pose: np.ndarray, radius: float, path: Path,
+                        collision_mode: str, footprint: Optional[Footprint] = None) -> None:
     """The robot's start on the map, before any work. IR-SIM checks collisions at ``reset``: in
     ``collision_mode`` 'stop' a robot whose disc touches the map there is stopped for good, so
     any contact (overlap >= 0) is refused in one line. In the other modes IR-SIM lets it move: an
     overlap of at most half a cell (the map's own quantisation) is accepted with a warning (the
-    reference leads out of the inflated obstacles first), a deeper one refused."""
-    overlap = radius - float(occupancy.signed_distance(position[None])[0])
+    reference leads out of the inflated obstacles first), a deeper one refused. A ``footprint``'s
+    covering discs are checked at the start pose instead of the bounding disc."""
+    position = pose[:2]
+    if footprint is not None:
+        radius = footprint.disc_radius
+        overlap = radius - float(occupancy.signed_distance(footprint.centres(pose[:3])).min())
+    else:
+        overlap = radius - float(occupancy.signed_distance(position[None])[0])
     tolerance = -_TOUCH if collision_mode == "stop" else START_OVERLAP_CELLS * occupancy.resolution
     if overlap > tolerance:
         allowed = ("IR-SIM's collision_mode 'stop' stops a robot touching the map at reset" if collision_mode == "stop"
@@ -520,14 +543,25 @@ def _check_start_on_map(occupancy: OccupancyMap, position: np.ndarray, radius: f
 
 
 def _check_goals_on_map(occupancy: OccupancyMap, goals: np.ndarray, radius: float, threshold: float,
-                        path: Path) -> None:
+                        path: Path, footprint: Optional[Footprint] = None) -> None:
     """Each goal must have a point within IR-SIM's ``goal_threshold`` where the robot's disc is
     clear of the map's occupied cells (sampled on rings round the goal, exact distances), else
-    it cannot be reached without a collision: refused in one line before any work."""
+    it cannot be reached without a collision: refused in one line before any work. A
+    ``footprint``'s covering discs are checked at 36 headings at each point instead."""
     angles = np.linspace(0.0, 2.0 * np.pi, 360, endpoint=False)
     rings = np.linspace(0.0, threshold, 11)[:, None, None] * np.stack([np.cos(angles), np.sin(angles)], -1)
     for k, goal in enumerate(goals):
-        best = float(occupancy.signed_distance((goal + rings).reshape(-1, 2)).max()) - radius
+        points = (goal + rings).reshape(-1, 2)
+        if footprint is not None:
+            radius = footprint.disc_radius
+            headings = np.linspace(0.0, 2.0 * np.pi, 36, endpoint=False)
+            poses = np.concatenate([np.repeat(points[::10], len(headings), axis=0),
+                                    np.tile(headings, len(points[::10]))[:, None]], axis=1)
+            centres = footprint.centres(poses)
+            best = float(occupancy.signed_distance(centres.reshape(-1, 2)).reshape(len(poses), -1)
+                         .min(axis=1).max()) - radius
+        else:
+            best = float(occupancy.signed_distance(points).max()) - radius
         if best <= 0.0:
             raise IRSimError(f"{path}: robot: goal {k} {goal.tolist()} cannot be reached clear of the "
                              f"obstacle_map: within its goal_threshold {threshold:g} m the robot disc "
@@ -648,12 +682,27 @@ class IRSimPlant:
         return [_measure(obj, False) for obj, _ in self._objects]
 
     def clearance(self, exact: Optional[List[Obstacle]] = None) -> Tuple[float, float]:
-        """(obstacle, world-box) clearance of the robot disc now; +inf without obstacles."""
-        p = np.asarray(self.robot.state, dtype=float).ravel()[:2]
-        r = self.world.radius
+        """(obstacle, world-box) clearance of the robot disc now; +inf without obstacles. A robot
+        with a ``footprint``: of its rectangle (shapely's distance to the obstacles' outlines;
+        where it touches one, its covering discs' signed distance, <= 0; to the box, its
+        corners')."""
+        pose = np.asarray(self.robot.state, dtype=float).ravel()[:3]
         obs = self.exact_obstacles() if exact is None else exact
-        d = float(min_signed_distance(obs, p, 0.0, r)) if obs else math.inf
-        return d, float(self.world.workspace.signed_distance(p, r))
+        fp, ws = self.world.footprint, self.world.workspace
+        if fp is None:
+            r = self.world.radius
+            d = float(min_signed_distance(obs, pose[:2], 0.0, r)) if obs else math.inf
+            return d, float(ws.signed_distance(pose[:2], r))
+        import shapely
+        corners = fp.outline(pose)
+        d = math.inf
+        if obs:
+            outlines = [shapely.Polygon(ring) for ob in obs for ring in ob.outline(0.0)]
+            d = float(np.min(shapely.distance(shapely.Polygon(corners), outlines)))
+            if d <= 0.0:
+                d = min(0.0, min(float(min_signed_distance(obs, c, 0.0, fp.disc_radius))
+                                 for c in fp.centres(pose)))
+        return d, float(np.min(ws.signed_distance(corners, 0.0)))
 
     def collided(self) -> bool:
         return bool(self.robot.collision)

@@ -277,8 +277,8 @@ def _judged(res: RunResult, plant: IRSimPlant, world: Optional[IRSimWorld] = Non
     judged = np.array(plant.judged[:res.steps + 1], dtype=float).reshape(-1, 3)
     clear, wall, flag = judged[:, 0], judged[:, 1], judged[:, 2] > 0
     if world is not None and world.occupancy is not None:
-        cells = world.occupancy.signed_distance(res.trajectory[:len(clear), :2]) - world.radius
-        clear = np.minimum(clear, cells)
+        clear = np.minimum(clear, world.occupancy.robot_clearance(res.trajectory[:len(clear)], world.radius,
+                                                                  world.footprint))
     collisions = (clear[1:] < 0) | (wall[1:] < 0) | flag[1:]
     return dataclasses.replace(res, clearance=clear, workspace_clearance=wall,
                                collision_steps=int(collisions.sum()),

@@ -68,7 +68,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from .grid import Grid, arc_lengths, point_at, project
 from .reference import LOOKAHEAD_FRACTIONS, ReferenceGenerator, as_point
-from ..core import check_number
+from ..core import check_array, check_number
 
 __all__ = ["CarReference", "car_reference_options"]
 
@@ -156,6 +156,10 @@ class CarReference(ReferenceGenerator):
             bounds its time as well.
         replan_distance: a robot farther than this [m] from the current segment (checked every
             ``replan_every`` calls) gets a new plan from where it is (0.15).
+        footprint_offsets: a long robot's covering discs, their centres' offsets [m] along the
+            heading from its position (``kcpmpc.world.Footprint.offsets``; the call's ``radius``
+            then the discs'): each arc sample's discs, at the sample's heading, must be free;
+            (0,): the robot is a disc about its position.
 
     ``directions_`` (K,) holds the direction (+1 forward, -1 backward) of each point of
     ``path_`` (the point-robot fallback: all +1), ``cusps_`` the indices where it changes.
@@ -169,6 +173,7 @@ class CarReference(ReferenceGenerator):
     cusp_tolerance: float = 0.1
     max_expansions: int = 10_000
     replan_distance: float = 0.15
+    footprint_offsets: Tuple[float, ...] = (0.0,)
 
     uses_heading: ClassVar[bool] = True
     directions_: np.ndarray = field(init=False, repr=False)
@@ -184,6 +189,7 @@ class CarReference(ReferenceGenerator):
         self.max_expansions = int(check_number("max_expansions", self.max_expansions, integer=True,
                                                at_least=1))
         self.replan_distance = check_number("replan_distance", self.replan_distance, greater_than=0)
+        self.footprint_offsets = tuple(check_array("footprint_offsets", self.footprint_offsets, ndim=1).tolist())
         super().__post_init__()
 
     def reset(self) -> None:
@@ -297,6 +303,8 @@ class CarReference(ReferenceGenerator):
         safe = np.where(kap == 0.0, 1.0, kap)[:, None]
         lx = np.where(kap[:, None] == 0.0, sigma, np.sin(kap[:, None] * sigma) / safe)
         ly = np.where(kap[:, None] == 0.0, 0.0, (1.0 - np.cos(kap[:, None] * sigma)) / safe)
+        turned = kap[:, None] * sigma          # (P, m) each sample's heading change
+        offsets = np.asarray(self.footprint_offsets, dtype=float)
         turn = kap * dirs * step
         speed = np.where(dirs > 0, self.forward_speed, max(self.reverse_speed, 1e-9))
         cost = step / speed * (1.0 + _CURVE_COST * (kap != 0.0))
@@ -326,6 +334,15 @@ class CarReference(ReferenceGenerator):
             dist = math.hypot(goal_pt[0] - x, goal_pt[1] - y)
             return dist / self.forward_speed, dist
 
+        def discs(P, heading):   # (..., D, 2) the covering discs' centres at the poses
+            return P[..., None, :] + offsets[:, None] * np.stack([np.cos(heading), np.sin(heading)],
+                                                                  axis=-1)[..., None, :]
+
+        def body(pts, heading0, d):   # a shot's discs: the heading along its points' chords
+            step_dir = np.diff(pts, axis=0)
+            motion = np.arctan2(step_dir[:, 1], step_dir[:, 0]) + (0.0 if d > 0 else math.pi)
+            return discs(pts, np.concatenate([[heading0], motion]))
+
         def shot(pose, g, last_dir):
             best = None
             for d, v in ((1.0, self.forward_speed), (-1.0, self.reverse_speed)):
@@ -337,11 +354,12 @@ class CarReference(ReferenceGenerator):
                         self.cusp_cost if last_dir not in (0.0, d) else 0.0)
                     if best is not None and time >= best[0]:
                         continue
-                    if np.all(grid.free_at(pts)):
+                    if np.all(grid.free_at(body(pts, pose[2], d))):
                         best = (time, pts, d)
             return best
 
-        node_clear = [float(pad[tuple(cells_of(start[:2]))])]
+        start_ij = cells_of(discs(start[:2], np.asarray(start[2])))
+        node_clear = [float(pad[start_ij[..., 0], start_ij[..., 1]].min())]
         node_pose = [start]
         node_parent = [-1]
         node_dir = [0.0]
@@ -382,7 +400,8 @@ class CarReference(ReferenceGenerator):
             P[..., 0] = x + c * lx - s * ly
             P[..., 1] = y + s * lx + c * ly
             ij = cells_of(P)
-            depth = pad[ij[..., 0], ij[..., 1]]
+            dj = cells_of(discs(P, th + turned))
+            depth = pad[dj[..., 0], dj[..., 1]].min(axis=-1)   # (P, m) the deepest disc's
             ok = np.all(depth >= min(0.0, node_clear[k] - 1e-9), axis=1)
             ends = ij[:, -1]
             hs = h_pad[ends[:, 0], ends[:, 1]]

@@ -1,10 +1,11 @@
 """What the robot moves in: systems, obstacle kinds, scenarios and plants.
 
-Modules: systems, obstacles, scenario, plant, lidar, occupancy.
+Modules: systems, footprint, obstacles, scenario, plant, lidar, occupancy.
 """
 from .systems import (ENTRY_POINT_GROUP, KinematicBicycle, System, Unicycle, UnknownDynamicsError, layout_mismatch,
                       make_system, register_system, steering_radius, system_class, system_from_description,
                       system_names, system_parameters, unregister_system)
+from .footprint import (Footprint, disc_centres)
 from .obstacles import (Circle, INERT_AT, KindGroup, OBSTACLE_ENTRY_POINTS, Obstacle, ObstacleKind, ObstacleSet,
                         Polygon, Slots, Wall, Workspace, anchor_points, check_slots, is_registered, kind_index,
                         merge_slots, min_signed_distance, obstacle_from_dict, obstacle_kind, obstacle_kind_names,
@@ -19,7 +20,7 @@ from .occupancy import (MAX_MAP_BYTES, MAX_MAP_CELLS, MAX_MAP_YAML_BYTES, MapPla
 
 __all__ = ['ENTRY_POINT_GROUP', 'KinematicBicycle', 'System', 'Unicycle', 'UnknownDynamicsError',
            'layout_mismatch', 'make_system', 'register_system', 'steering_radius', 'system_class',
-           'system_from_description', 'system_names', 'system_parameters', 'unregister_system', 'Circle',
+           'system_from_description', 'system_names', 'system_parameters', 'unregister_system', 'Footprint', 'disc_centres', 'Circle',
            'INERT_AT', 'KindGroup', 'OBSTACLE_ENTRY_POINTS', 'Obstacle', 'ObstacleKind', 'ObstacleSet',
            'Polygon', 'Slots', 'Wall', 'Workspace', 'anchor_points', 'check_slots', 'is_registered',
            'kind_index', 'merge_slots', 'min_signed_distance', 'obstacle_from_dict', 'obstacle_kind',

@@ -46,6 +46,7 @@ from scipy import ndimage
 
 from ..core.files import InputFileError, check_file, load_yaml, read_bytes
 from ..core.validation import check_array, check_number, show
+from .footprint import Footprint
 from .obstacles import Obstacle, Polygon
 from .systems import System
 
@@ -171,6 +172,28 @@ class OccupancyMap:
         hit[inside] = self.blocked[ij[inside, 0], ij[inside, 1]]
         out[hit] = -0.5 * self.resolution
         return out
+
+    def robot_clearance(self, poses: np.ndarray, radius: float, footprint: Optional[Footprint] = None) -> np.ndarray:
+        """The clearance of the robot to the blocked cells at each pose (K, >= 3: x, y, heading
+        first; (K, 2) positions without a footprint): a disc of
+        ``radius`` at the position (``signed_distance`` less the radius), or a ``footprint``'s
+        rectangle (shapely's exact distance to the cells' squares; where it touches them, its
+        covering discs' signed clearance, <= 0)."""
+        poses = np.asarray(poses, dtype=float)
+        if footprint is None:
+            return self.signed_distance(poses[:, :2]) - radius
+        poses = poses[:, :3]
+        if not self.blocked.any():
+            return np.full(len(poses), np.inf)
+        import shapely
+        bodies = shapely.polygons([footprint.outline(q) for q in poses])
+        (ib, _), near = self._tree.query_nearest(bodies, return_distance=True, all_matches=False)
+        d = np.full(len(poses), np.inf)
+        d[ib] = near
+        discs = self.signed_distance(footprint.centres(poses).reshape(-1, 2)).reshape(len(poses), -1)
+        touching = d <= 0.0
+        d[touching] = np.minimum(0.0, discs[touching].min(axis=1) - footprint.disc_radius)
+        return d
 
     # -- convex pieces --------------------------------------------------------------------------
     @cached_property

@@ -28,6 +28,7 @@ from kcpmpc.core.jsonsafe import loads, value_depth
 from kcpmpc.world.obstacles import Obstacle, ObstacleSet, Workspace, obstacle_from_dict
 from kcpmpc.world.systems import System, make_system, system_class, system_names
 from kcpmpc.world.lidar import Lidar
+from kcpmpc.world.footprint import Footprint
 from kcpmpc.world.occupancy import OccupancyMap, map_from_dict
 from kcpmpc.core.validation import (check_mpc_options, check_number, check_points, check_vector,
                                     did_you_mean, show)
@@ -101,6 +102,7 @@ class Scenario:
     lidar: Lidar | None = None  # the robot's simulated lidar ("lidar" block), for --obstacles lidar
     mpc: dict = field(default_factory=dict)
     occupancy: OccupancyMap | None = None  # the "map" block: an occupancy grid (kcpmpc.world.occupancy)
+    footprint: Footprint | None = None  # a long robot's body (kcpmpc.world.footprint), else a disc
 
     def __post_init__(self):
         if self.disturbance is None:
