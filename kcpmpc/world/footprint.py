@@ -23,9 +23,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, List, Optional, Sequence
+from typing import Any, List, Optional
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..core import check_number
 
@@ -35,10 +36,10 @@ __all__ = ["Footprint", "disc_centres"]
 RADIUS_OVER_HALF_WIDTH = 1.25
 
 
-def disc_centres(position: Any, direction: Any, offsets: Sequence[float]) -> List[Any]:
+def disc_centres(position: Any, direction: Any, offsets: ArrayLike) -> List[Any]:
     """The covering discs' centres p + a_i d for the offsets a_i along the heading's unit vector
     d = (cos th, sin th): numpy arrays (..., 2) broadcast, CasADi columns (2,) alike."""
-    return [position + float(a) * direction for a in offsets]
+    return [position + float(a) * direction for a in np.asarray(offsets, dtype=float).ravel()]
 
 
 @dataclass(frozen=True)
@@ -91,9 +92,9 @@ class Footprint:
         d = np.stack([np.cos(poses[..., 2]), np.sin(poses[..., 2])], axis=-1)
         return np.stack(disc_centres(poses[..., :2], d, self.offsets), axis=-2)
 
-    def outline(self, pose: Sequence[float]) -> np.ndarray:
+    def outline(self, pose: ArrayLike) -> np.ndarray:
         """(4, 2) the rectangle's corners at ``pose`` (x, y, heading), counter-clockwise."""
-        x, y, th = (float(v) for v in pose[:3])
+        x, y, th = (float(v) for v in np.asarray(pose, dtype=float).ravel()[:3])
         a = self.offset + np.array([-1, 1, 1, -1]) * self.length / 2
         b = np.array([-1, -1, 1, 1]) * self.width / 2
         c, s = math.cos(th), math.sin(th)
