@@ -118,8 +118,7 @@ def test_cave_car_reaches_its_goal_without_collision(tmp_path):
     to the map's cells)."""
     from kcpmpc.app.cli import main
     out = tmp_path / "run.json"
-    assert main(["run", str(WORLDS_DIR / "maps" / "cave_car.yaml"), "--calibration-runs", "10",
-                 "--out", str(out)]) == 0
+    assert main(["run", str(WORLDS_DIR / "maps" / "cave_car.yaml"), "--out", str(out)]) == 0
     d = json.loads(out.read_text())
     assert d["reached_all"] and d["collision_steps"] == 0
     world = load_world(WORLDS_DIR / "maps" / "cave_car.yaml")

@@ -247,6 +247,11 @@ def _c_compiler() -> Optional[str]:
 _told_no_compiler = False
 
 
+#: generated C code beyond this size is not compiled (a long robot's many discs and slots: about
+#: 5 MB, many minutes at -O1); the MPC then runs CasADi's virtual machine
+MAX_COMPILED_BYTES = 2_000_000
+
+
 def _compiling(setting: Optional[bool], nlp: bool) -> bool:
     """Whether an MPC compiles its functions (``MPCSettings.compile``): True and False as given;
     None compiles the QP's data function when a C compiler is found and ``$KCPMPC_COMPILE`` is
@@ -272,7 +277,7 @@ def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str],
     """``functions`` as C code (CasADi ``CodeGenerator``) compiled to a shared library, cached in
     ``$KCPMPC_CACHE/compiled`` under the hash of the generated code, and ``load(path)`` of it
     (``external`` of a function, ``nlpsol`` of an NLP's functions); ``fallback`` when no
-    compiler works. Built at -O1: as fast as -O2 on the MPC's data function (0.020 ms hot,
+    compiler works or the code is larger than ``MAX_COMPILED_BYTES``. Built at -O1: as fast as -O2 on the MPC's data function (0.020 ms hot,
     0.044 ms with cold caches, dynamic_sequence), in about half the build time.
 
     A cached library is loaded only when verified, so a library planted in the cache is never
@@ -289,6 +294,10 @@ def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str],
     for fn in functions:
         cg.add(fn)
     code = cg.dump()
+    if len(code) > MAX_COMPILED_BYTES:   # minutes of the C compiler: the virtual machine instead
+        log.info("the generated code of %s is %.1f MB (over %.1f MB); using CasADi's virtual machine",
+                 name, len(code) / 1e6, MAX_COMPILED_BYTES / 1e6)
+        return fallback
     root = cache_root() / "compiled"
     stem = f"{name}_{hashlib.sha256(code.encode()).hexdigest()[:16]}"
     lib, sidecar = root / f"{stem}.so", root / f"{stem}.sha256"
