@@ -547,7 +547,7 @@ def _check_goals_on_map(occupancy: OccupancyMap, goals: np.ndarray, radius: floa
     """Each goal must have a point within IR-SIM's ``goal_threshold`` where the robot's disc is
     clear of the map's occupied cells (sampled on rings round the goal, exact distances), else
     it cannot be reached without a collision: refused in one line before any work. A
-    ``footprint``'s covering discs are checked at 36 headings at each point instead."""
+    ``footprint``'s covering discs are checked at 36 headings at every tenth point instead."""
     angles = np.linspace(0.0, 2.0 * np.pi, 360, endpoint=False)
     rings = np.linspace(0.0, threshold, 11)[:, None, None] * np.stack([np.cos(angles), np.sin(angles)], -1)
     for k, goal in enumerate(goals):
