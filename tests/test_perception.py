@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 import shapely
+import shapely.affinity
 
 from kcpmpc.core import LaserScan
 from kcpmpc.perception import (Breakpoints, Perception, ShapeSettings, Tracker, TrackerSettings,
@@ -174,6 +175,48 @@ def test_a_static_object_through_a_noisy_lidar_is_reported_nearly_static():
 
     assert fastest(TrackerSettings()) < 0.3
     assert fastest(TrackerSettings(noise_sigmas=0.0)) > 1.0
+
+
+def _drive_past(world_at, settings, steps=50, speed=0.5):
+    """Tracks of ``world_at(t)`` scanned from a robot driving along the x axis at ``speed``:
+    the reported (track id, velocity) pairs after every scan, and the perception."""
+    per, out = Perception(tracking=settings), []
+    for k in range(steps):
+        t = 0.1 * k
+        scan, _ = cast(world_at(t), [-1.5 + speed * t, 0.0, 0.0], t=t, std=STD, seed=k)
+        out.append([(o.track_id, o.velocity.copy()) for o in per.update(scan)])
+    return per, out
+
+
+def test_a_static_box_seen_from_a_moving_robot_is_reported_static_and_a_moving_one_keeps_its_speed():
+    # the visible part of a static box changes as the robot drives past: its outline's reference
+    # point drifts, and without the significance gate the filter reports the drift as motion
+    box = shapely.box(1.0, 0.5, 1.6, 1.1)
+    fastest = {}
+    for confidence in (0.0, 0.99):
+        per, out = _drive_past(lambda t: box, TrackerSettings(motion_confidence=confidence), speed=1.0)
+        assert {i for step in out for i, _ in step} == {0}  # one track throughout
+        fastest[confidence] = max(np.linalg.norm(v) for step in out for _, v in step)
+    assert fastest[0.0] > 0.2 and fastest[0.99] == 0.0
+    # a box moving beside the path at 0.3 m/s (slower than the chi-square test detects at once)
+    # is reported moving once it has gone farther than its outline's radius, with its speed
+    velocity = np.array([0.3, 0.0])
+    per, out = _drive_past(lambda t: shapely.affinity.translate(shapely.box(1.0, 0.8, 1.6, 1.4), *(velocity * t)),
+                           TrackerSettings())
+    (track,) = per.tracks
+    assert track.displaced and track.moving
+    (reported,) = [v for i, v in out[-1] if i == track.id]
+    np.testing.assert_allclose(reported, velocity, atol=0.06)
+    moving_from = next(k for k, step in enumerate(out) if any(np.any(v) for _, v in step))
+    radius = track.outline.bounding[1]
+    assert 0.1 * moving_from <= (radius + 3.1 * math.hypot(0.03, 3 * STD)) / 0.3 + 0.5  # soon after that
+    # a fast mover is reported at once (its velocity is significant against its covariance)
+    fast = np.array([0.0, -1.2])
+    per, out = _drive_past(lambda t: shapely.affinity.translate(shapely.box(2.0, 2.5, 2.4, 2.9), *(fast * t)),
+                           TrackerSettings(), steps=15, speed=0.0)
+    moving_from = next(k for k, step in enumerate(out) if any(np.any(v) for _, v in step))
+    assert moving_from <= TrackerSettings().confirm + 3
+    np.testing.assert_allclose(out[-1][0][1], fast, atol=0.15)
 
 
 def test_what_is_not_seen_is_kept_and_what_is_seen_free_dies():

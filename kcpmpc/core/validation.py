@@ -182,7 +182,7 @@ def check_array(name: str, value: Any, *, ndim: Optional[int] = None, width: Opt
         raise ValueError(f"{name}: must have shape {tuple(shape)}, got shape {a.shape}")
     if a.size == 0 and not allow_empty:
         raise ValueError(f"{name}: must not be empty")
-    if np.any(np.isnan(a)) or (finite and not np.all(np.isfinite(a))):
+    if not np.isfinite(a).all() and (finite or np.isnan(a).any()):
         raise ValueError(f"{name}: must be finite (it contains NaN or infinite values)")
     return a
 

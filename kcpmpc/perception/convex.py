@@ -26,7 +26,7 @@ the geometry is shapely 2's vectorised operations over the scan's clusters at on
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import List, Tuple
+from typing import List
 
 import numpy as np
 import shapely
@@ -93,29 +93,31 @@ class Perceived:
         return [*self.objects, *self.walls]
 
 
-def _rings(geoms: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """The polygons' exterior rings without their closing vertices, stacked (V, 2), and each
-    ring's first row."""
-    coords, index = shapely.get_coordinates(shapely.get_exterior_ring(geoms), return_index=True)
-    last = np.append(index[1:] != index[:-1], True)  # each ring's closing vertex
-    keep = ~last
-    return coords[keep], np.flatnonzero(np.diff(index[keep], prepend=-1))
-
-
-def _objects(points: np.ndarray, labels: np.ndarray, sensor: np.ndarray, grow: float,
+def _objects(points: np.ndarray, labels: np.ndarray, counts: np.ndarray, sensor: np.ndarray, grow: float,
              s: ShapeSettings) -> List[Obstacle]:
+    """The objects of the returns ``points`` (k, 2) with sorted cluster ``labels`` 0 .. C-1 and
+    ``counts`` (C,) (see the module): each step one shapely call for all the clusters."""
     ray = points - sensor
-    back = points + s.depth * ray / np.maximum(np.hypot(ray[:, 0], ray[:, 1]), 1e-12)[:, None]
-    both = np.concatenate([labels, labels])
-    order = np.argsort(both, kind="stable")
-    hulls = shapely.convex_hull(shapely.multipoints(np.vstack([points, back])[order], indices=both[order]))
-    grown = shapely.simplify(shapely.buffer(hulls, grow + s.tolerance, cap_style="square",
+    back = points + ray * (s.depth / np.maximum(np.sqrt(ray[:, 0] ** 2 + ray[:, 1] ** 2), 1e-12))[:, None]
+    # one linestring per cluster through its returns then their backs (two or more points each):
+    # its hull is the hull of the cluster's returns and backs
+    first = counts.cumsum() - counts
+    front_at = np.arange(len(points)) + first[labels]
+    coords = np.empty((2 * len(points), 2))
+    coords[front_at] = points
+    coords[front_at + counts[labels]] = back
+    lines = shapely.linestrings(coords, indices=np.arange(len(counts)).repeat(2 * counts))
+    grown = shapely.simplify(shapely.buffer(shapely.convex_hull(lines), grow + s.tolerance, cap_style="square",
                                             join_style="mitre", mitre_limit=10.0), s.tolerance)
-    many = shapely.get_num_coordinates(grown) - 1 > s.max_vertices
-    if many.any():
+    ring, index = shapely.get_coordinates(grown, return_index=True)  # exteriors (no holes), closed
+    sizes = np.bincount(index) - 1
+    if sizes.max() > s.max_vertices:
+        many = sizes > s.max_vertices
         grown[many] = shapely.oriented_envelope(grown[many])
-    grown = shapely.orient_polygons(grown)  # counter-clockwise exteriors
-    out: List[Obstacle] = list(Polygon.from_hulls(*_rings(grown)))
+        ring, index = shapely.get_coordinates(grown, return_index=True)
+        sizes = np.bincount(index) - 1
+    keep = index[1:] == index[:-1]  # each ring without its closing vertex (the last one's cut below)
+    out: List[Obstacle] = list(Polygon.from_hulls(ring[:-1][keep], sizes.cumsum() - sizes))
     if s.circle_below > 0:
         radius = shapely.minimum_bounding_radius(grown)
         for i in np.flatnonzero(radius < s.circle_below):
@@ -125,16 +127,20 @@ def _objects(points: np.ndarray, labels: np.ndarray, sensor: np.ndarray, grow: f
 
 
 def _walls(points: np.ndarray, labels: np.ndarray, grow: float, s: ShapeSettings) -> List[Wall]:
+    """The walls of the returns ``points`` (k, 2) with sorted cluster ``labels`` 0 .. W-1."""
     tol = s.wall_tolerance + grow
-    lines = shapely.simplify(shapely.linestrings(points, indices=np.unique(labels, return_inverse=True)[1]), tol)
+    lines = shapely.simplify(shapely.linestrings(points, indices=labels), tol, preserve_topology=False)
     coords, index = shapely.get_coordinates(lines, return_index=True)
-    walls = []
-    for run in np.split(coords, np.flatnonzero(np.diff(index)) + 1):
-        run = run[np.concatenate([[True], np.any(np.diff(run, axis=0) != 0, axis=1)])]
-        for a in range(0, max(len(run) - 1, 1), s.max_segments):
-            piece = run[a:a + s.max_segments + 1]
-            if len(piece) >= 2:
-                walls.append(Wall(piece, 2.0 * (grow + tol)))
+    step = coords[1:] - coords[:-1]
+    keep = (index[1:] != index[:-1]) | (step[:, 0] != 0) | (step[:, 1] != 0)  # repeated vertices out
+    coords, index = np.concatenate([coords[:1], coords[1:][keep]]), np.concatenate([index[:1], index[1:][keep]])
+    ends = np.bincount(index).cumsum().tolist()
+    walls, a = [], 0
+    for b in ends:  # each polyline cut into walls of max_segments segments
+        for c in range(a, max(b - 1, a + 1), s.max_segments):
+            if min(c + s.max_segments + 1, b) - c >= 2:
+                walls.append(Wall(coords[c:min(c + s.max_segments + 1, b)], 2.0 * (grow + tol)))
+        a = b
     return walls
 
 
@@ -144,15 +150,21 @@ def scan_obstacles(scan: LaserScan, settings: ShapeSettings = ShapeSettings()) -
     grow = settings.inflation(scan)
     if seg.count == 0:
         return Perceived([], [], seg, np.zeros(0, dtype=int))
-    first = np.flatnonzero(np.diff(seg.labels, prepend=-1))  # labels run in order: 0, 0, 1, ...
+    labels = seg.labels  # labels run in order: 0, 0, 1, ...
+    counts = np.bincount(labels)
+    first = counts.cumsum() - counts
     span = np.maximum.reduceat(seg.points, first) - np.minimum.reduceat(seg.points, first)
-    is_wall = np.hypot(span[:, 0], span[:, 1]) > settings.object_size
-    on_wall = is_wall[seg.labels]
+    is_wall = span[:, 0] ** 2 + span[:, 1] ** 2 > settings.object_size ** 2
     objects: List[Obstacle] = []
-    object_labels = np.flatnonzero(~is_wall)
+    walls: List[Wall] = []
+    if not is_wall.any():
+        return Perceived(_objects(seg.points, labels, counts, scan.pose[:2], grow, settings), walls, seg,
+                         np.arange(seg.count))
+    object_labels = (~is_wall).nonzero()[0]
+    on_wall = is_wall[labels]
     if len(object_labels):
         keep = ~on_wall
-        dense = np.cumsum(~is_wall)[seg.labels[keep]] - 1
-        objects = _objects(seg.points[keep], dense, scan.pose[:2], grow, settings)
-    walls = _walls(seg.points[on_wall], seg.labels[on_wall], grow, settings) if is_wall.any() else []
+        objects = _objects(seg.points[keep], (~is_wall).cumsum()[labels[keep]] - 1, counts[object_labels],
+                           scan.pose[:2], grow, settings)
+    walls = _walls(seg.points[on_wall], is_wall.cumsum()[labels[on_wall]] - 1, grow, settings)
     return Perceived(objects, walls, seg, object_labels)

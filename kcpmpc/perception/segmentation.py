@@ -54,22 +54,35 @@ class Segments:
 
 
 def segment(scan: LaserScan, settings: Breakpoints = Breakpoints()) -> Segments:
-    """The clusters of ``scan``'s valid returns (see the module): vectorised over the beams."""
-    beams = np.flatnonzero(scan.valid)
-    points = scan.points()
+    """The clusters of ``scan``'s valid returns (see the module): vectorised over the beams, a
+    fixed number of numpy operations per scan whatever its beam and cluster counts."""
+    r = scan.ranges
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(r) & (r >= scan.range_min) & (r < scan.range_max)  # LaserScan.valid
+    beams = np.flatnonzero(ok)
     if len(beams) == 0:
-        return Segments(points, beams, np.zeros(0, dtype=int), 0)
+        return Segments(np.zeros((0, 2)), beams, np.zeros(0, dtype=int), 0)
     inc = scan.angle_increment
+    rv = r[beams]
+    a = scan.angle_min + scan.pose[2] + inc * beams
+    points = np.empty((len(beams), 2))
+    np.multiply(rv, np.cos(a), out=points[:, 0])
+    np.multiply(rv, np.sin(a), out=points[:, 1])
+    points += scan.pose[:2]
     reach = math.sin(inc) / math.sin(max(settings.incidence, 2 * inc) - inc)
     slack = settings.sigmas * scan.noise_std
-    gap = np.hypot(*np.diff(points, axis=0).T)
-    breaks = (np.diff(beams) > 1) | (gap > np.maximum(scan.ranges[beams[:-1]] * reach + slack, settings.min_gap))
-    labels = np.concatenate([[0], np.cumsum(breaks)])
-    n = len(scan.ranges)
+    step = points[1:] - points[:-1]
+    gap2 = step[:, 0] * step[:, 0] + step[:, 1] * step[:, 1]
+    limit = np.maximum(rv[:-1] * reach + slack, settings.min_gap)
+    breaks = (beams[1:] - beams[:-1] > 1) | (gap2 > limit * limit)
+    labels = np.zeros(len(beams), dtype=int)
+    np.cumsum(breaks, out=labels[1:])
+    n = len(r)
     if (labels[-1] > 0 and n * inc >= 2 * math.pi - 1e-9 and beams[0] == 0 and beams[-1] == n - 1
-            and np.hypot(*(points[0] - points[-1])) <= max(scan.ranges[n - 1] * reach + slack, settings.min_gap)):
+            and math.dist(points[0], points[-1]) <= max(r[n - 1] * reach + slack, settings.min_gap)):
         # the last cluster meets the first across the seam: one cluster, its returns in order
-        tail = labels == labels[-1]
-        order = np.concatenate([np.flatnonzero(tail), np.flatnonzero(~tail)])
-        points, beams, labels = points[order], beams[order], np.where(tail, 0, labels)[order]
-    return Segments(points, beams, labels, int(labels.max()) + 1)
+        tail = int(np.searchsorted(labels, labels[-1]))
+        order = np.concatenate([np.arange(tail, len(beams)), np.arange(tail)])
+        labels[tail:] = 0
+        points, beams, labels = points[order], beams[order], labels[order]
+    return Segments(points, beams, labels, int(labels[-1]) + 1)  # labels run 0, 0, 1, ... in order

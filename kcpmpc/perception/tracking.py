@@ -8,8 +8,7 @@ acceleration Q = q^2 [[dt^4/4 I, dt^3/2 I], [dt^3/2 I, dt^2 I]] (Bar-Shalom, Li 
 ``Q_discrete_white_noise``), and measured by the
 reference point of the object's outline in each scan, z = H x + v, H = [I 0], v ~ N(0, r^2 I). The
 filter is filterpy's ``KalmanFilter`` (predict; update in Joseph form) written once for the stack
-of tracks (one ``einsum`` per step for all of them instead of one filterpy object per track:
-tests/test_perception.py checks it equals filterpy's, step for step).
+of tracks (see below).
 
 Association: the Hungarian assignment (``scipy.optimize.linear_sum_assignment``) of the scan's
 objects to the tracks' predicted positions by Euclidean distance, pairs farther than ``gate``
@@ -21,7 +20,26 @@ seen is not assumed free) for at most ``max_occluded`` seconds; a track missed `
 times in a row is a **death**. The measurement std is r = sqrt(position_std^2 + (noise_sigmas
 sigma_r)^2) with sigma_r the scan's range noise (an outline's reference point moves with the noise
 up to the outline's inflation). A track's velocity is reported once it has ``confirm`` hits (zero
-before: one position says nothing of its motion).
+before: one position says nothing of its motion) and only while its motion is significant.
+
+The significance gate. The reference point measured is that of the *visible* outline, and what
+is visible of a static object changes as the sensor moves round it: its reference point drifts,
+and the filter reads the drift as a velocity. The drift is bounded by the object's size (the visible outline lies within the object
+grown by the assumed depth), a real motion is not. So a confirmed track is **moving**, its
+filtered velocity reported, when either
+
+* its velocity is significant against its own covariance: the chi-square test
+  v' P_v^-1 v > chi2_2(c) (the quantile of 2 degrees of freedom at ``motion_confidence`` c,
+  -2 ln(1 - c)): a fast mover, at once; or
+* it is **displaced**: its filtered position has moved from where it was first measured by more
+  than its outline's bounding radius plus sqrt(chi2_2(c)) r: a slower mover, once it has gone
+  farther than a change of view can move the reference point (sticky: it stays displaced);
+
+otherwise its velocity is reported as zero (the filter's state is kept as it is). The
+Kalman filter is one stacked filter over all tracks (numpy, a few operations per scan
+whatever the number of tracks) rather than one filterpy object per track: filterpy's
+``KalmanFilter`` is written for one state, and a Python object per track costs per-track calls
+every scan; tests/test_perception.py checks the stacked filter equals filterpy's step for step.
 """
 from __future__ import annotations
 
@@ -44,7 +62,8 @@ class TrackerSettings:
     changes move it more than the range noise), ``acceleration_std`` q [m/s^2], ``velocity_std``
     [m/s] (a birth's), ``confirm`` hits before a velocity is reported, ``noise_sigmas`` the range
     noise stds added to r, ``max_misses`` in a row,
-    ``max_occluded`` [s] (see the module)."""
+    ``max_occluded`` [s], ``motion_confidence`` the level of the motion tests (0: every
+    confirmed track's velocity is reported; see the module)."""
 
     gate: float = bounded(0.6, greater_than=0.0)
     position_std: float = bounded(0.03, greater_than=0.0)
@@ -54,6 +73,7 @@ class TrackerSettings:
     noise_sigmas: float = bounded(3.0, at_least=0.0)
     max_misses: int = bounded(3, integer=True, at_least=1)
     max_occluded: float = bounded(3.0, at_least=0.0)
+    motion_confidence: float = bounded(0.99, at_least=0.0, less_than=1.0)
 
     def __post_init__(self):
         check_fields("tracking", self)
@@ -63,17 +83,24 @@ def cv_predict(x: np.ndarray, P: np.ndarray, dt: float, q: float):
     """The constant-velocity prediction of states x (T, 4) and covariances P (T, 4, 4)."""
     F = np.eye(4)
     F[0, 2] = F[1, 3] = dt
-    Q = q * q * np.kron(np.array([[dt ** 4 / 4, dt ** 3 / 2], [dt ** 3 / 2, dt ** 2]]), np.eye(2))
+    a, b, c = q * q * dt ** 4 / 4, q * q * dt ** 3 / 2, q * q * dt ** 2
+    Q = np.array([[a, 0, b, 0], [0, a, 0, b], [b, 0, c, 0], [0, b, 0, c]])
     return x @ F.T, F @ P @ F.T + Q
 
 
 def cv_update(x: np.ndarray, P: np.ndarray, z: np.ndarray, r: float):
     """The update of states x (T, 4), covariances P (T, 4, 4) by position measurements z (T, 2)
-    of variance r^2 each, in Joseph form (P = (I - K H) P (I - K H)' + K R K')."""
-    S = P[:, :2, :2] + r * r * np.eye(2)
-    K = np.linalg.solve(S, P[:, :2, :]).transpose(0, 2, 1)  # P H' S^-1, S symmetric
-    x = x + np.einsum("tij,tj->ti", K, z - x[:, :2])
-    IKH = np.eye(4) - np.concatenate([K, np.zeros((len(K), 4, 2))], axis=2)
+    of variance r^2 each, in Joseph form (P = (I - K H) P (I - K H)' + K R K'); the innovation
+    covariance S = H P H' + R is 2 x 2, inverted in closed form."""
+    sa, sb, sd = P[:, 0, 0] + r * r, P[:, 0, 1], P[:, 1, 1] + r * r
+    Sinv = np.empty((len(P), 2, 2))
+    Sinv[:, 0, 0], Sinv[:, 0, 1], Sinv[:, 1, 0], Sinv[:, 1, 1] = sd, -sb, -sb, sa
+    Sinv /= (sa * sd - sb * sb)[:, None, None]
+    K = P[:, :, :2] @ Sinv  # P H' S^-1 (T, 4, 2)
+    x = x + (K @ (z - x[:, :2])[:, :, None])[:, :, 0]
+    IKH = np.zeros(P.shape)
+    IKH[:, :, :2] = -K
+    IKH[:, [0, 1, 2, 3], [0, 1, 2, 3]] += 1.0
     P = IKH @ P @ IKH.transpose(0, 2, 1) + r * r * K @ K.transpose(0, 2, 1)
     return x, P
 
@@ -82,8 +109,10 @@ def cv_update(x: np.ndarray, P: np.ndarray, z: np.ndarray, r: float):
 class Track:
     """One tracked object: its ``id``, the ``outline`` last measured (an obstacle snapshot),
     filtered ``state`` (x, y, vx, vy) and ``covariance`` (4, 4), the time it was born and last
-    seen [s], its hits (scans it was seen in) and misses in a row, and ``offset``, how far it has
-    been predicted to move since it was last seen."""
+    seen [s], its hits (scans it was seen in) and misses in a row, ``offset``, how far it has
+    been predicted to move since it was last seen, ``anchor`` its first measured position,
+    ``displaced`` whether it has since moved beyond what a change of view explains and
+    ``moving`` whether its velocity is reported (see the module)."""
 
     id: int
     outline: Obstacle
@@ -94,6 +123,9 @@ class Track:
     hits: int = 1
     misses: int = 0
     offset: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    anchor: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    displaced: bool = False
+    moving: bool = False
 
     @property
     def position(self) -> np.ndarray:
@@ -111,7 +143,7 @@ class Track:
 class Tracker:
     """Tracks of the objects of successive scans (see the module): ``update(scan, objects)``
     once per scan, then ``obstacles()`` are the tracks as obstacle snapshots (the outline where it
-    was seen, moved with the track since, with the track's velocity)."""
+    was seen, moved with the track since, with the track's reported velocity)."""
 
     def __init__(self, settings: TrackerSettings = TrackerSettings()):
         if not isinstance(settings, TrackerSettings):
@@ -131,43 +163,66 @@ class Tracker:
         dt = max(t - self.t, 0.0) if self.tracks else 0.0
         z = np.array([o.reference_point for o in objects], dtype=float).reshape(-1, 2)
         T = len(self.tracks)
+        rows = cols = np.zeros(0, dtype=int)
         if T:
             x, P = cv_predict(np.array([k.state for k in self.tracks]),
                               np.array([k.covariance for k in self.tracks]), dt, s.acceleration_std)
-            cost = np.hypot(*(x[:, None, :2] - z[None]).transpose(2, 0, 1))
-            rows, cols = linear_sum_assignment(np.where(cost <= s.gate, cost, 1e9))
-            ok = cost[rows, cols] <= s.gate
-            rows, cols = rows[ok], cols[ok]
+            if len(z):
+                d = x[:, None, :2] - z[None]
+                cost = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
+                rows, cols = linear_sum_assignment(np.where(cost <= s.gate, cost, 1e9))
+                ok = cost[rows, cols] <= s.gate
+                rows, cols = rows[ok], cols[ok]
             if len(rows):
                 x[rows], P[rows] = cv_update(x[rows], P[rows], z[cols], r)
             for i, k in enumerate(self.tracks):
                 k.state, k.covariance = x[i], P[i]
-        else:
-            rows = cols = np.zeros(0, dtype=int)
-        matched = np.zeros(T, dtype=bool)
-        matched[rows] = True
-        for i, j in zip(rows.tolist(), cols.tolist()):
-            k = self.tracks[i]
-            k.outline, k.seen, k.hits, k.misses = objects[j], t, k.hits + 1, 0
-            k.offset = np.zeros(2)
-        missed = np.flatnonzero(~matched)
-        if len(missed):
-            seen_free = self._seen_free(scan, np.array([self.tracks[i].position for i in missed]))
-            for i, free in zip(missed.tolist(), seen_free):
+            matched = np.zeros(T, dtype=bool)
+            matched[rows] = True
+            for i, j in zip(rows.tolist(), cols.tolist()):
                 k = self.tracks[i]
-                k.misses += bool(free)
-                k.offset = k.position - k.outline.reference_point
-        self.tracks = [k for k in self.tracks if k.misses < s.max_misses and t - k.seen <= s.max_occluded]
+                k.outline, k.seen, k.hits, k.misses = objects[j], t, k.hits + 1, 0
+                k.offset = np.zeros(2)
+            missed = (~matched).nonzero()[0]
+            if len(missed):
+                seen_free = self._seen_free(scan, x[missed, :2])
+                for i, free in zip(missed.tolist(), seen_free.tolist()):
+                    k = self.tracks[i]
+                    k.misses += free
+                    k.offset = k.position - k.outline.reference_point
+            self._gate(x, P, r)
+            self.tracks = [k for k in self.tracks if k.misses < s.max_misses and t - k.seen <= s.max_occluded]
         taken = np.zeros(len(objects), dtype=bool)
         taken[cols] = True
-        born = np.flatnonzero(~taken).tolist()
-        P0 = np.diag([r ** 2] * 2 + [s.velocity_std ** 2] * 2)
-        for j in born:
-            self.tracks.append(Track(self._next_id, objects[j], np.concatenate([z[j], [0.0, 0.0]]),
-                                     P0.copy(), t, t))
+        for j in (~taken).nonzero()[0].tolist():
+            P0 = np.zeros((4, 4))
+            P0[0, 0] = P0[1, 1] = r * r
+            P0[2, 2] = P0[3, 3] = s.velocity_std ** 2
+            self.tracks.append(Track(self._next_id, objects[j], np.array([z[j, 0], z[j, 1], 0.0, 0.0]),
+                                     P0, t, t, anchor=z[j].copy()))
             self._next_id += 1
         self.t = t
         return self.tracks
+
+    def _gate(self, x: np.ndarray, P: np.ndarray, r: float) -> None:
+        """Each track's ``displaced`` and ``moving`` (see the module) from the filtered states x
+        (T, 4) and covariances P (T, 4, 4) of ``self.tracks``."""
+        s = self.settings
+        if s.motion_confidence == 0:
+            for k in self.tracks:
+                k.moving = k.hits >= s.confirm
+            return
+        chi2 = -2.0 * math.log1p(-s.motion_confidence)  # the chi-square quantile of 2 degrees of freedom
+        vx, vy = x[:, 2], x[:, 3]
+        a, b, d = P[:, 2, 2], P[:, 2, 3], P[:, 3, 3]
+        significant = (d * vx * vx - 2 * b * vx * vy + a * vy * vy > chi2 * (a * d - b * b)).tolist()
+        moved = x[:, :2] - np.array([k.anchor for k in self.tracks])
+        far = (moved[:, 0] ** 2 + moved[:, 1] ** 2).tolist()
+        noise = math.sqrt(chi2) * r
+        for k, fast, m2 in zip(self.tracks, significant, far):
+            if not k.displaced and m2 > noise * noise:  # beyond the noise: beyond the outline too?
+                k.displaced = m2 > (k.outline.bounding[1] + noise) ** 2
+            k.moving = k.hits >= s.confirm and (k.displaced or fast)
 
     def _seen_free(self, scan: LaserScan, p: np.ndarray) -> np.ndarray:
         """Whether the scan saw past each point p (T, 2): within its field of view and range, and
@@ -183,12 +238,12 @@ class Tracker:
         return inside & beyond
 
     def obstacles(self) -> List[Obstacle]:
-        """The tracks as obstacle snapshots: velocity the filtered one once confirmed, else zero;
-        ``track_id`` the track's id."""
+        """The tracks as obstacle snapshots: velocity the filtered one when the track is
+        ``moving``, else zero; ``track_id`` the track's id."""
         out = []
         for k in self.tracks:
-            ob = k.outline.translated(k.offset) if np.any(k.offset) else k.outline
-            ob.velocity = k.velocity.copy() if k.hits >= self.settings.confirm else np.zeros(2)
+            ob = k.outline if k.seen == self.t else k.outline.translated(k.offset)
+            ob.velocity = k.velocity.copy() if k.moving else np.zeros(2)
             ob.track_id = k.id
             out.append(ob)
         return out

@@ -49,6 +49,9 @@ EPS = 1e-12
 #: half-space never binds, and near enough for exact double-precision distances
 INERT_AT = 1e6
 
+#: the default velocity of an obstacle: standing still
+STILL = (0.0, 0.0)
+
 
 def as_points(p: Any) -> Tuple[np.ndarray, bool]:
     """Points as an (..., 2) float array, and whether a single point (2,) was given."""
@@ -108,8 +111,8 @@ class Obstacle:
     #: the smallest slot size ``inert`` can fill (a polygon's three edges)
     min_slot_size: ClassVar[int] = 0
 
-    def __init__(self, velocity: ArrayLike = (0.0, 0.0), reverse_every: Optional[float] = None):
-        self.velocity = check_vector("velocity", velocity, 2)
+    def __init__(self, velocity: ArrayLike = STILL, reverse_every: Optional[float] = None):
+        self.velocity = np.zeros(2) if velocity is STILL else check_vector("velocity", velocity, 2)
         self.reverse_every = (None if reverse_every is None
                               else check_number("reverse_every", reverse_every, greater_than=0))
 

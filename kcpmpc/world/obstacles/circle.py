@@ -8,7 +8,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ...core import check_number, check_vector
-from .base import EPS, INERT_AT, Obstacle, read_keys
+from .base import EPS, INERT_AT, STILL, Obstacle, read_keys
 
 __all__ = ["Circle"]
 
@@ -21,7 +21,7 @@ class Circle(Obstacle):
     exact_bounding_circle = True
 
     def __init__(self, center: ArrayLike, radius: float,
-                 velocity: ArrayLike = (0.0, 0.0), reverse_every: Optional[float] = None):
+                 velocity: ArrayLike = STILL, reverse_every: Optional[float] = None):
         self.center = check_vector("center", center, 2)
         self.radius = check_number("radius", radius, greater_than=0)
         super().__init__(velocity, reverse_every)

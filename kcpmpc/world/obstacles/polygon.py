@@ -8,8 +8,8 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ...core import check_array, check_points
-from .base import EPS, INERT_AT, Obstacle, read_keys, support_outline
+from ...core import check_array, check_points, check_vector
+from .base import EPS, INERT_AT, STILL, Obstacle, read_keys, support_outline
 
 __all__ = ["Polygon", "edge_features"]
 
@@ -26,8 +26,9 @@ def edge_features(v: np.ndarray) -> np.ndarray:
 def _features(v: np.ndarray, e: np.ndarray) -> np.ndarray:
     """``edge_features`` of vertices v (M, 2) and their edges e (M, 2) to the next vertex."""
     len2 = e[:, 0] ** 2 + e[:, 1] ** 2
-    nx, ny = e[:, 1] / np.sqrt(len2), -e[:, 0] / np.sqrt(len2)
-    return np.stack([v[:, 0], v[:, 1], e[:, 0], e[:, 1], len2, nx, ny, nx * v[:, 0] + ny * v[:, 1]])
+    length = np.sqrt(len2)
+    nx, ny = e[:, 1] / length, -e[:, 0] / length
+    return np.array([v[:, 0], v[:, 1], e[:, 0], e[:, 1], len2, nx, ny, nx * v[:, 0] + ny * v[:, 1]])
 
 
 def _parts(p, vx, vy, ex, ey, len2, nx, ny, off):
@@ -116,7 +117,7 @@ class Polygon(Obstacle):
     shape = "polygon"
     min_slot_size = 3
 
-    def __init__(self, vertices: ArrayLike, velocity: ArrayLike = (0.0, 0.0),
+    def __init__(self, vertices: ArrayLike, velocity: ArrayLike = STILL,
                  reverse_every: Optional[float] = None):
         self.vertices, self.features, self.area, self.centroid = _geometry(
             _convex_ccw(check_points("vertices", vertices, min_count=3)))
@@ -140,26 +141,26 @@ class Polygon(Obstacle):
         and the convexity), and the geometry of all the rings is computed at once."""
         v = check_array("vertices", vertices, ndim=2, width=2)
         starts = np.asarray(starts, dtype=int)
-        ends = np.append(starts[1:], len(v))
+        ends = np.empty_like(starts)
+        ends[:-1], ends[-1:] = starts[1:], len(v)
         counts = ends - starts
-        if len(starts) == 0 or starts[0] != 0 or np.any(counts < 3):
+        if len(starts) == 0 or starts[0] != 0 or counts.min() < 3:
             raise ValueError(f"vertices: every ring needs at least 3 points, got {counts.min(initial=0)}")
-        ring = np.repeat(np.arange(len(starts)), counts)
         nxt = np.arange(1, len(v) + 1)
         nxt[ends - 1] = starts
-        area = 0.5 * np.add.reduceat(v[:, 0] * v[nxt, 1] - v[nxt, 0] * v[:, 1], starts)
-        if np.any(area < 0):  # clockwise rings reversed in place
-            flip = (area < 0)[ring]
-            at = np.arange(len(v))
-            v = v[np.where(flip, starts[ring] + ends[ring] - 1 - at, at)]
-            area = np.abs(area)
-        scale = np.maximum(np.maximum.reduceat(np.abs(v).max(axis=1), starts), 1.0)
-        if not np.all(area > EPS * scale ** 2):
-            raise ValueError("vertices: the polygon has zero area")
         w = v[nxt]
         cross = v[:, 0] * w[:, 1] - w[:, 0] * v[:, 1]
-        centroid = np.column_stack([np.add.reduceat((v[:, 0] + w[:, 0]) * cross, starts),
-                                    np.add.reduceat((v[:, 1] + w[:, 1]) * cross, starts)]) / (6.0 * area[:, None])
+        area = 0.5 * np.add.reduceat(cross, starts)
+        if (area < 0).any():  # clockwise rings reversed in place
+            ring = np.repeat(np.arange(len(starts)), counts)
+            at = np.arange(len(v))
+            v = v[np.where((area < 0)[ring], starts[ring] + ends[ring] - 1 - at, at)]
+            w = v[nxt]
+            cross = v[:, 0] * w[:, 1] - w[:, 0] * v[:, 1]
+            area = np.abs(area)
+        if not (area > EPS * max(1.0, float(abs(v).max())) ** 2).all():
+            raise ValueError("vertices: the polygon has zero area")
+        centroid = np.add.reduceat((v + w) * cross[:, None], starts) / (6.0 * area[:, None])
         features = _features(v, w - v)
         out = []
         for r, (a, b) in enumerate(zip(starts.tolist(), ends.tolist())):
@@ -246,7 +247,16 @@ class Polygon(Obstacle):
         patch.set_xy(self.vertices + self.displacement(t))
 
     def translated(self, offset: np.ndarray) -> "Polygon":
-        return Polygon.from_hull(self.vertices + offset)
+        """A static copy moved by ``offset``: the vertices, centroid and edge offsets moved, the
+        edges, normals and area as they are (no checks: a moved convex polygon is one)."""
+        d = check_vector("offset", offset, 2)
+        out = Polygon.__new__(Polygon)
+        out.vertices, out.area, out.centroid = self.vertices + d, self.area, self.centroid + d
+        out.features = self.features.copy()
+        out.features[:2] += d[:, None]
+        out.features[7] += d @ self.features[5:7]
+        Obstacle.__init__(out)
+        return out
 
     def shape_dict(self) -> dict:
         return {"vertices": self.vertices.tolist()}

@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ...core import check_number, check_points
-from .base import EPS, INERT_AT, Obstacle, read_keys, support_outline
+from .base import EPS, INERT_AT, STILL, Obstacle, read_keys, support_outline
 
 __all__ = ["Wall"]
 
@@ -43,18 +43,18 @@ class Wall(Obstacle):
     shape = "wall"
     min_slot_size = 1
 
-    def __init__(self, vertices: ArrayLike, thickness: float = 0.0, velocity: ArrayLike = (0.0, 0.0),
+    def __init__(self, vertices: ArrayLike, thickness: float = 0.0, velocity: ArrayLike = STILL,
                  reverse_every: Optional[float] = None):
         v = check_points("vertices", vertices, min_count=2)
-        e = np.diff(v, axis=0)
-        length = np.hypot(e[:, 0], e[:, 1])
-        small = length <= EPS * max(1.0, float(np.abs(v).max()))
-        if np.any(small):
-            raise ValueError(f"vertices: vertex {int(np.argmax(small))} and the next one coincide")
+        e = v[1:] - v[:-1]
+        len2 = e[:, 0] ** 2 + e[:, 1] ** 2
+        small = len2 <= (EPS * max(1.0, float(abs(v).max()))) ** 2
+        if small.any():
+            raise ValueError(f"vertices: vertex {int(small.argmax())} and the next one coincide")
         self.vertices = v
         self.mean = v.mean(axis=0)
         self.thickness = check_number("thickness", thickness, at_least=0)
-        self.features = np.stack([v[:-1, 0], v[:-1, 1], e[:, 0], e[:, 1], length ** 2])
+        self.features = np.array([v[:-1, 0], v[:-1, 1], e[:, 0], e[:, 1], len2])
         super().__init__(velocity, reverse_every)
 
     @property
