@@ -71,8 +71,54 @@ def time_perception(seed: int, index: int) -> dict:
             "tracks": tracks}
 
 
+def timed_perception():
+    """A ``Perception`` that keeps each update's thread CPU time and wall time [ms] in
+    ``cpu_ms`` and ``wall_ms``."""
+    from kcpmpc.perception import Perception
+
+    class Timed(Perception):
+        def __init__(self):
+            super().__init__()
+            self.cpu_ms, self.wall_ms = [], []
+
+        def update(self, scan):
+            cpu = time.thread_time()
+            out = super().update(scan)
+            self.cpu_ms.append(1e3 * (time.thread_time() - cpu))
+            self.wall_ms.append(self.elapsed_ms)
+            return out
+
+    return Timed()
+
+
+def timed_controller(cpu_ms: list):
+    """A controller factory: the ``rg`` controller, each step's thread CPU time [ms] appended to
+    ``cpu_ms``."""
+    from kcpmpc.control import make_controller
+
+    def factory(scenario, model, **options):
+        inner = make_controller("rg", scenario, model, **options)
+
+        class Timed:
+            def __getattr__(self, name):
+                return getattr(inner, name)
+
+            def reset(self):
+                inner.reset()
+
+            def step(self, observation):
+                cpu = time.thread_time()
+                out = inner.step(observation)
+                cpu_ms.append(1e3 * (time.thread_time() - cpu))
+                return out
+
+        return Timed()
+
+    return factory
+
+
 def closed_loop(spec: tuple, seed: int, max_steps) -> dict:
-    from kcpmpc.control import run_perceived, run_scenario
+    from kcpmpc.control import register_controller, run_perceived, run_scenario
     from kcpmpc.pipeline import margin_for
 
     C.quiet_logs()
@@ -82,15 +128,26 @@ def closed_loop(spec: tuple, seed: int, max_steps) -> dict:
     out = {"scenario": scenario.name}
     truth = run_scenario(scenario, model, "rg", delta=delta, confidence=CONFIDENCE, seed=seed,
                          max_steps=max_steps)
-    lidar, record = run_perceived(scenario, model, "rg", delta=delta, confidence=CONFIDENCE,
-                                  seed=seed, max_steps=max_steps)
+    control_cpu: list = []
+    register_controller("rg-timed", timed_controller(control_cpu), replace=True)
+    perception = timed_perception()
+    lidar, record = run_perceived(scenario, model, "rg-timed", delta=delta, confidence=CONFIDENCE,
+                                  seed=seed, max_steps=max_steps, perception=perception)
     cbf = run_scenario(scenario, None, "cbf", seed=seed, max_steps=max_steps)
     for name, res in (("truth", truth), ("lidar", lidar), ("cbf_truth", cbf)):
         d = res.to_dict()
         out[name] = {k: d[k] for k in ("reached_all", "collision_steps", "min_clearance", "time_s")}
         out[name]["step_ms"] = d["step_ms"]["median"]
+    out["lidar"]["collision_at"] = (np.flatnonzero(np.asarray(lidar.clearance)[1:] < 0) + 1).tolist()
     out["lidar"]["perception_ms"] = record["perception_ms"]["median"]
     out["lidar"]["tracks_max"] = max(record["tracks_per_step"])
+    # the whole step: the perception of the scan a step acts on, then the control step
+    steps = len(lidar.step_ms)
+    whole_cpu = np.asarray(perception.cpu_ms[:steps]) + np.asarray(control_cpu[:steps])
+    out["lidar"]["perception_cpu_ms"] = float(np.median(perception.cpu_ms))
+    out["lidar"]["control_cpu_ms"] = float(np.median(control_cpu))
+    out["lidar"]["whole_step_cpu_ms"] = float(np.median(whole_cpu))
+    out["lidar"]["whole_step_ms"] = float(np.median(np.asarray(perception.wall_ms[:steps]) + np.asarray(lidar.step_ms)))
     return out
 
 
@@ -156,7 +213,8 @@ def main(argv=None) -> int:
                        "min_clearance": C.summary(r["min_clearance"] for r in rows),
                        "time_s": C.summary(r["time_s"] for r in rows if r["reached_all"]),
                        "step_ms_median": float(np.median([r["step_ms"] for r in rows]))}
-    table["lidar"]["perception_ms_median"] = float(np.median([r["lidar"]["perception_ms"] for r in runs]))
+    for key in ("perception_ms", "perception_cpu_ms", "control_cpu_ms", "whole_step_cpu_ms", "whole_step_ms"):
+        table["lidar"][f"{key}_median"] = float(np.median([r["lidar"][key] for r in runs]))
     out = {"benchmark": "perception", "quick": bool(args.quick), "seed": args.seed,
            "perception": {"scans": int(len(ms)), "beams": 360, "median_ms": float(np.median(ms)),
                           "p95_ms": float(np.percentile(ms, 95)), "cpu_median_ms": float(np.median(cpu)),
@@ -166,6 +224,10 @@ def main(argv=None) -> int:
     print(f"perception: {len(ms)} scans of 360 beams, median {np.median(ms):.3f} ms, p95 "
           f"{np.percentile(ms, 95):.3f} ms wall; its thread's CPU time median {np.median(cpu):.3f} ms "
           f"(load average {load[0]:.1f} on {os.cpu_count()} cores)")
+    w = table["lidar"]
+    print(f"the whole step from the lidar (perception, then the control step): median over the runs of each "
+          f"run's median {w['whole_step_cpu_ms_median']:.3f} ms CPU (perception {w['perception_cpu_ms_median']:.3f}, "
+          f"control {w['control_cpu_ms_median']:.3f}), {w['whole_step_ms_median']:.3f} ms wall")
     C.print_table([{"obstacles": k, "reached": f"{v['reached']['k']}/{v['reached']['n']}",
                     "collisions": v["collision_steps"], "min_clear": v["min_clearance"]["min"],
                     "step_ms": v["step_ms_median"]} for k, v in table.items()],
