@@ -28,6 +28,17 @@ def test_a_lidar_run_records_its_perception_and_is_judged_on_the_truth(lidar_run
     assert d["min_clearance"] == pytest.approx(float(truth.min()))
 
 
+@pytest.mark.parametrize("block, message", [({"beams": 0}, "lidar.beams: must be a positive integer"),
+                                            ({"noise_std": "x"}, "lidar.noise_std: must be a number"),
+                                            ({"range": 3}, "lidar: unknown key 'range'")])
+def test_a_malformed_lidar_block_is_one_line_and_exit_2_before_any_work(tmp_path, capsys, block, message):
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps({"system": {"name": "unicycle"}, "start": [0, 0, 0], "targets": [[1, 1]],
+                                "lidar": block}))
+    assert main(["run", str(path), "--obstacles", "lidar", "--out", str(tmp_path / "r.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not (tmp_path / "r.json").exists()
 
 
 @pytest.mark.slow
