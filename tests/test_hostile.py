@@ -95,10 +95,10 @@ def test_a_huge_episode_id_a_bom_and_a_huge_cell(tmp_path):
 
 
 def test_a_data_file_over_its_size_limit_is_refused_unread(tmp_path, monkeypatch):
-    import kcpmpc.models.data as data
+    import kcpmpc.core.formats as formats   # the limit's one definition, read by the light reader
     path = tmp_path / "d.csv"
     path.write_text(HEADER + "0,0,0,0,0.1,0\n" * 100)
-    monkeypatch.setattr(data, "MAX_CSV_BYTES", 1000)
+    monkeypatch.setattr(formats, "MAX_CSV_BYTES", 1000)
     with pytest.raises(DataFileError, match=r"d.csv: \d+ bytes, more than the limit of 1000"):
         Trajectories.load(path, Unicycle())
     fifo = tmp_path / "f.csv"

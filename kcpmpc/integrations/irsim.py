@@ -43,17 +43,14 @@ from ..models import (RandomInputs, Trajectories, ackermann_inputs, rate_limited
                       rate_limited_diff_inputs, record_episode, register_input_dictionary, unicycle_inputs)
 from ..world import (MAX_MAP_CELLS, OccupancyMap, Circle, Obstacle, Polygon, Wall, Workspace, min_signed_distance, Scenario, System,
                      steering_radius)
-from ..core import InputFileError, LaserScan, check_number, check_numbers, load_yaml, read_bytes
+from ..core import InputFileError, LaserScan, check_number
+from ..core.formats import read_world_document
 
 __all__ = ["IRSimError", "require_irsim", "IRSimSystem", "irsim_system", "IRSimWorld", "load_world",
            "world_from_dict", "list_worlds", "is_world", "world_path", "IRSimPlant", "record_data", "random_world_spec", "replayed_obstacles",
            "KINEMATICS"]
 
 MISSING = "IR-SIM is not installed; install the extra: pip install 'kcpmpc[irsim]'"
-MAX_FILE_BYTES = 1_000_000
-MAX_NESTING = 32       # YAML levels of a world file
-MAX_NODES = 100_000    # YAML nodes of a world file, every alias expanded
-MAX_OBSTACLES = 1000      # obstacles of a world file, as of a scenario file
 START_OVERLAP_CELLS = 0.5  # a start may overlap a map by this many cells (``_check_start_on_map``)
 _TOUCH = 1e-9  # m: a gap this small is contact (rounding of the map's cell coordinates)
 log = logging.getLogger(__name__)
@@ -312,31 +309,12 @@ def world_path(name: str) -> Path:
 
 
 def _read_yaml(path: Path) -> dict:
-    """A world file through the reader discipline (``kcpmpc.core.files``): its size, its nesting,
-    its aliases' expansion and its numbers checked before IR-SIM reads it, and at most
-    ``MAX_OBSTACLES`` obstacles (the scenario files' limit)."""
+    """A world file through the reader discipline (``kcpmpc.core.formats.read_world_document``),
+    its failures as ``IRSimError``."""
     try:
-        data = load_yaml(read_bytes(path, MAX_FILE_BYTES), max_bytes=MAX_FILE_BYTES,
-                         max_depth=MAX_NESTING, max_nodes=MAX_NODES)
-        check_numbers(data)
+        return read_world_document(path)
     except InputFileError as exc:
-        raise IRSimError(f"{path}: {exc}" if exc.path is None else str(exc)) from None
-    if isinstance(data, dict) and isinstance(data.get("irsim"), dict):
-        data = data["irsim"]
-    if not isinstance(data, dict):
-        raise IRSimError(f"{path}: a world file is a YAML mapping with world, robot and obstacle keys")
-    groups = data.get("obstacle") or []
-    count = 0
-    for i, group in enumerate(groups if isinstance(groups, list) else [groups]):
-        number = group.get("number", 1) if isinstance(group, dict) else 1
-        try:
-            count += check_number(f"obstacle[{i}].number", number, integer=True, at_least=0,
-                                  at_most=MAX_OBSTACLES)
-        except ValueError as exc:
-            raise IRSimError(f"{path}: {exc}") from None
-        if count > MAX_OBSTACLES:
-            raise IRSimError(f"{path}: obstacle: more than the limit of {MAX_OBSTACLES} obstacles")
-    return data
+        raise IRSimError(str(exc)) from None
 
 
 def _robot_block(spec: dict, path: Path) -> dict:
@@ -435,10 +413,11 @@ def _world_map(world, path: Path) -> Optional[OccupancyMap]:
     return OccupancyMap(np.where(grid > 50, 1, 0), res_x, np.asarray(world.offset, dtype=float))
 
 
-def load_world(path) -> IRSimWorld:
-    """Read an IR-SIM world file (as written for IR-SIM) into an ``IRSimWorld``."""
+def load_world(path, document: Optional[dict] = None) -> IRSimWorld:
+    """Read an IR-SIM world file (as written for IR-SIM) into an ``IRSimWorld``; ``document``:
+    the file's ``kcpmpc.core.formats.read_world_document``, if already read."""
     path = Path(path)
-    spec = _read_yaml(path)
+    spec = _read_yaml(path) if document is None else document
     robot_spec = _robot_block(spec, path)
     env = make_env(path, seed=0)
     irsim = require_irsim()

@@ -33,21 +33,19 @@ read.
 """
 from __future__ import annotations
 
-from pathlib import Path, PurePath
+from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
-from ..core import InputFileError, check_file, load_yaml, one_line, read_bytes
+from ..core import InputFileError, one_line
+from ..core.formats import BAG_SUFFIXES, MAX_BAG_BYTES, MAX_BAG_MESSAGES, bag_files
 from ..world import System
 from .data import DataFileError, Trajectories, check_columns
 
 __all__ = ["read_recorded", "read_bag", "is_bag", "BAG_SUFFIXES", "align", "quaternion_yaw", "STATE_FIELDS", "INPUT_FIELDS", "BAG_GAP_STEPS",
            "ODOMETRY", "TWIST_TYPES", "MAX_BAG_BYTES", "MAX_BAG_MESSAGES"]
 
-MAX_BAG_BYTES = 4 * 2**30          # a bag's files together
-MAX_BAG_MESSAGES = 5_000_000       # messages on the two topics
-MAX_METADATA_BYTES = 2**20
 BAG_GAP_STEPS = 5                  # a topic silent for more control periods splits the episode
 
 ODOMETRY = "nav_msgs/msg/Odometry"
@@ -62,8 +60,6 @@ INPUT_FIELDS = {"v": "cmd_vx", "vx": "cmd_vx", "vy": "cmd_vy", "omega": "cmd_wz"
                 "wz": "cmd_wz", "yaw_rate": "cmd_wz"}
 
 
-#: suffixes of ROS bags: ROS 1, and the storage files of a ROS 2 bag
-BAG_SUFFIXES = (".bag", ".mcap", ".db3")
 
 
 def is_bag(path: Path) -> bool:
@@ -72,51 +68,21 @@ def is_bag(path: Path) -> bool:
 
 
 def read_recorded(path: str | Path, system: System, columns: Optional[Dict[str, str]] = None,
-                  state_topic: Optional[str] = None, input_topic: Optional[str] = None) -> Trajectories:
+                  state_topic: Optional[str] = None, input_topic: Optional[str] = None,
+                  document=None) -> Trajectories:
     """Recorded episodes of ``system`` from any file kcpmpc reads: a ROS bag (``read_bag``; a
-    bag path or either topic given) or a CSV/npz file (``Trajectories.load``), ``columns``
-    mapping roles to the file's columns or the bag's fields."""
+    bag path or either topic given) or a CSV/npz file (``Trajectories.load``, given its
+    ``document`` if already read), ``columns`` mapping roles to the file's columns or the bag's
+    fields."""
     path = Path(path)
     if state_topic is not None or input_topic is not None or is_bag(path):
         return read_bag(path, system, state_topic, input_topic, columns)
-    return Trajectories.load(path, system, columns)
+    return Trajectories.load(path, system, columns, document)
 
 
 def quaternion_yaw(x: np.ndarray, y: np.ndarray, z: np.ndarray, w: np.ndarray) -> np.ndarray:
     """The yaw (rotation about z, ZYX Euler angles) of unit quaternions (x, y, z, w)."""
     return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-def _bag_files(path: Path) -> Tuple[Path, List[Path]]:
-    """(what ``rosbags`` opens, the files it reads): a ROS 1 ``.bag`` file, or a ROS 2 bag folder
-    (named, or by one of its storage files) whose ``metadata.yaml`` lists its files; sizes and
-    the metadata checked before ``rosbags`` parses anything."""
-    if path.is_file() and path.suffix.lower() == ".bag":
-        check_file(path, MAX_BAG_BYTES)
-        return path, [path]
-    folder = path if path.is_dir() else path.parent
-    if not path.exists():
-        raise InputFileError(path, "no such file or folder")
-    if not path.is_dir() and path.suffix.lower() not in BAG_SUFFIXES:
-        raise InputFileError(path, "not a ROS bag (.bag, .mcap, .db3 or a ROS 2 bag folder)")
-    meta = folder / "metadata.yaml"
-    if not meta.exists():
-        raise InputFileError(path, f"not a ROS 2 bag: no metadata.yaml in {folder} (a ROS 2 bag is the "
-                             f"folder `ros2 bag record` writes)")
-    try:
-        info = load_yaml(read_bytes(meta, MAX_METADATA_BYTES), max_bytes=MAX_METADATA_BYTES,
-                         max_depth=32, max_nodes=100_000)
-    except InputFileError as exc:
-        raise InputFileError(meta, exc.message) from None
-    bag = info.get("rosbag2_bagfile_information") if isinstance(info, dict) else None
-    files = bag.get("relative_file_paths") if isinstance(bag, dict) else None
-    if not isinstance(files, list) or not files or not all(isinstance(f, str) for f in files):
-        raise InputFileError(meta, "not a ROS 2 bag's metadata", "rosbag2_bagfile_information.relative_file_paths")
-    paths = [folder / PurePath(f).name for f in files]
-    total = sum(check_file(p, MAX_BAG_BYTES) for p in paths)
-    if total > MAX_BAG_BYTES:
-        raise InputFileError(folder, f"{total} bytes in its files, more than the limit of {MAX_BAG_BYTES}")
-    return folder, paths
 
 
 def _fields(role_map: Dict[str, str], names, defaults: Dict[str, str], allowed, what: str,
@@ -148,7 +114,7 @@ def read_bag(path: str | Path, system: System, state_topic: Optional[str], input
     state_fields = _fields(columns, system.state_names, STATE_FIELDS, ODOMETRY_FIELDS, "state", system)
     input_fields = _fields(columns, system.input_names, INPUT_FIELDS, COMMAND_FIELDS, "input", system)
     try:
-        opened, _ = _bag_files(path)
+        opened, _ = bag_files(path)
         odom_t, odom, cmd_t, cmd = _read_topics(path, opened, state_topic, input_topic)
         X = np.column_stack([odom[f] for f in state_fields])
         U = np.column_stack([cmd[f] for f in input_fields])

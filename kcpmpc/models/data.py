@@ -23,20 +23,14 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from ..core import (InputFileError, atomic_write, ControlStep, Controller, Observation, Plant, check_array,
-                    check_file, did_you_mean, load_npz)
+                    did_you_mean)
+from ..core.formats import MAX_EPISODE_ID, CsvTable, read_csv_table, read_npz_arrays
 from ..loop import Task, run
 from ..world import SystemPlant, System
 
 __all__ = ["Trajectories", "DataFileError", "check_columns", "RandomInputs", "FeedbackInputs", "FeedbackLaw",
            "record_episode", "collect_random", "collect_closed_loop", "check_finite"]
 
-#: limits of a recorded-data file: its size (CSV rows become Python lists while read), the
-#: arrays an npz declares (each, and in all), and an episode id's magnitude (exact in a float)
-MAX_CSV_BYTES = 64 * 2**20
-MAX_NPZ_BYTES = 256 * 2**20
-MAX_NPZ_ARRAY_BYTES = 256 * 2**20
-MAX_EPISODE_ID = 2**53
-_NPZ_MEMBERS = ("episode", "states", "inputs", "state_names", "input_names")
 
 
 def check_finite(name: str, array, ndim: int | None = None, width: int | None = None) -> np.ndarray:
@@ -136,31 +130,33 @@ class Trajectories:
         return episode, X, U
 
     @classmethod
-    def load(cls, path: str | Path, system: System,
-             columns: Optional[Dict[str, str]] = None) -> "Trajectories":
+    def load(cls, path: str | Path, system: System, columns: Optional[Dict[str, str]] = None,
+             document=None) -> "Trajectories":
         """Read a ``.csv`` or ``.npz`` file written by ``save`` or by anything else that follows
         its columns (in any order). ``columns`` maps a role (a state or input name; in CSV also
         ``time`` and ``episode``) to the file's column of it (``check_columns``; default: the
         role's own name). Anything wrong is a ``DataFileError``: one line naming the file, the
-        line (CSV) or row (npz) and the column. ROS bags: ``kcpmpc.models.bags.read_recorded``."""
+        line (CSV) or row (npz) and the column. The file is read by ``kcpmpc.core.formats``'s
+        ``read_csv_table`` or ``read_npz_arrays`` (its size, its CSV structure and episode ids, its
+        npz members' declared sizes), unless ``document`` is that reader's result for this file.
+        ROS bags: ``kcpmpc.models.bags.read_recorded``."""
         path = Path(path)
         kind = _file_kind(path)
         columns = check_columns(columns or {}, system, kind)
         try:
-            check_file(path, MAX_CSV_BYTES if kind == ".csv" else MAX_NPZ_BYTES)
             timing = None
             if kind == ".csv":
-                episode, X, U, where, timing = _read_csv(path, system, columns)
+                table = read_csv_table(path, columns.get("episode", "episode")) if document is None else document
+                episode, X, U, where, timing = _read_csv(path, table, system, columns)
             else:
-                episode, X, U, where = _read_npz(path, system, columns)
+                arrays = read_npz_arrays(path) if document is None else document
+                episode, X, U, where = _read_npz(arrays, system, columns)
             return _episodes(episode, X, U, system, where, timing)
         except InputFileError as exc:
             raise DataFileError(str(exc)) from None
         except DataFileError as exc:
             raise DataFileError(f"{path}: {exc}") from None
-        except csv.Error as exc:  # a cell over csv.field_size_limit(), a NUL byte
-            raise DataFileError(f"{path}: not readable as CSV ({exc})") from None
-        except (OSError, UnicodeDecodeError) as exc:
+        except OSError as exc:
             raise DataFileError(f"{path}: cannot read the file: {exc}") from None
 
 
@@ -207,93 +203,72 @@ def _columns(system: System) -> List[str]:
     return ["episode", *system.state_names, *system.input_names]
 
 
-def _read_csv(path: Path, system: System, columns: Dict[str, str]):
+def _read_csv(path: Path, table: CsvTable, system: System, columns: Dict[str, str]):
+    """The episode ids, states and inputs of a CSV file's table (``read_csv_table``): the
+    system's columns (or ``columns``'), a time column, each cell a finite number."""
     roles = _columns(system)
     expected = [columns.get(name, name) for name in roles]   # the file's names of the roles
     declared = lambda name: f" (--columns {roles[expected.index(name)]}={name})" if name in columns.values() else ""
-    with open(path, newline="", encoding="utf-8-sig") as f:  # a byte-order mark is not a column
-        reader = csv.reader(f)
-        header = [h.strip() for h in next(reader, [])]
-        if not header:
-            raise DataFileError("empty file: needs a header line " + ",".join(expected))
-        for name in expected:
-            if name not in header:
-                raise DataFileError(f"line 1: missing column {name!r}{declared(name)}; the columns of "
-                                    f"{system.name} data are {', '.join(expected)}")
-        for name in header:
-            if header.count(name) > 1:
-                raise DataFileError(f"line 1: column {name!r} appears twice")
-        extra = [name for name in header if name not in expected]
-        if "time" in columns:
-            if columns["time"] not in header:
-                raise DataFileError(f"line 1: missing column {columns['time']!r} (--columns "
-                                    f"time={columns['time']})")
-            time_col: Optional[int] = header.index(columns["time"])
-        else:
-            time_col = next((header.index(n) for n in extra if n in TIME_COLUMNS), None)
-        ignored = [n for n in extra if time_col is None or n != header[time_col]]
-        if ignored:
-            warnings.warn(f"{path}: ignoring the column{'s' * (len(ignored) > 1)} "
-                          f"{', '.join(map(repr, ignored))} (not {system.name} data: "
-                          f"{', '.join(expected)})", stacklevel=4)
-        order = [header.index(name) for name in expected]
-        n_x = system.n_x
-        lines: List[int] = []
-        rows: List[List[float]] = []
-        times: List[float] = []
-        for row in reader:
-            lineno = reader.line_num
-            if not any(cell.strip() for cell in row):
-                continue  # a blank line
-            if len(row) != len(header):
-                raise DataFileError(f"line {lineno}: {len(row)} values, the header has {len(header)} columns")
-            values: List[float] = []
-            for j, col in enumerate(order):
-                name, cell = expected[j], row[col].strip()
-                if j == 0:
-                    try:
-                        e = int(cell)
-                    except ValueError:
-                        raise DataFileError(f"line {lineno}, column 'episode': must be an integer, "
-                                            f"got {cell[:40]!r}") from None
-                    if abs(e) > MAX_EPISODE_ID:
-                        raise DataFileError(f"line {lineno}, column 'episode': must be an integer of "
-                                            f"at most 2^53 in magnitude, got {cell[:40]!r}") from None
-                    values.append(e)
-                    continue
-                if cell == "" and j > n_x:
-                    values.append(math.nan)  # no input: the last row of an episode
-                    continue
-                try:
-                    v = float(cell)
-                except ValueError:
-                    v = math.nan
-                if not math.isfinite(v):
-                    raise DataFileError(f"line {lineno}, column {name!r}: must be a finite number, "
-                                        f"got {cell!r}")
-                values.append(v)
-            if time_col is not None:
-                cell = row[time_col].strip()
-                try:
-                    times.append(float(cell))
-                except ValueError:
-                    times.append(math.nan)
-                if not math.isfinite(times[-1]):
-                    raise DataFileError(f"line {lineno}, column {header[time_col]!r}: must be a "
-                                        f"finite number of seconds, got {cell!r}")
-            lines.append(lineno)
-            rows.append(values)
+    header = table.header
+    if not header:
+        raise DataFileError("empty file: needs a header line " + ",".join(expected))
+    for name in expected:
+        if name not in header:
+            raise DataFileError(f"line 1: missing column {name!r}{declared(name)}; the columns of "
+                                f"{system.name} data are {', '.join(expected)}")
+    extra = [name for name in header if name not in expected]
+    if "time" in columns:
+        if columns["time"] not in header:
+            raise DataFileError(f"line 1: missing column {columns['time']!r} (--columns "
+                                f"time={columns['time']})")
+        time_col: Optional[int] = header.index(columns["time"])
+    else:
+        time_col = next((header.index(n) for n in extra if n in TIME_COLUMNS), None)
+    ignored = [n for n in extra if time_col is None or n != header[time_col]]
+    if ignored:
+        warnings.warn(f"{path}: ignoring the column{'s' * (len(ignored) > 1)} "
+                      f"{', '.join(map(repr, ignored))} (not {system.name} data: "
+                      f"{', '.join(expected)})", stacklevel=4)
+    order = [header.index(name) for name in expected[1:]]
+    n_x = system.n_x
+    rows: List[List[float]] = []
+    times: List[float] = []
+    for lineno, row in zip(table.lines, table.rows):
+        values: List[float] = []
+        for j, col in enumerate(order, start=1):
+            name, cell = expected[j], row[col].strip()
+            if cell == "" and j > n_x:
+                values.append(math.nan)  # no input: the last row of an episode
+                continue
+            try:
+                v = float(cell)
+            except ValueError:
+                v = math.nan
+            if not math.isfinite(v):
+                raise DataFileError(f"line {lineno}, column {name!r}: must be a finite number, "
+                                    f"got {cell!r}")
+            values.append(v)
+        if time_col is not None:
+            cell = row[time_col].strip()
+            try:
+                times.append(float(cell))
+            except ValueError:
+                times.append(math.nan)
+            if not math.isfinite(times[-1]):
+                raise DataFileError(f"line {lineno}, column {header[time_col]!r}: must be a "
+                                    f"finite number of seconds, got {cell!r}")
+        rows.append(values)
     if not rows:
         raise DataFileError("no data rows after the header")
-    table = np.array(rows, dtype=float)
+    if table.episodes is None:   # read for another episode column than --columns names
+        raise DataFileError(f"line 1: missing column {expected[0]!r}")
+    table_values = np.array(rows, dtype=float)
     timing = None if time_col is None else (header[time_col], np.array(times))
-    return (table[:, 0].astype(np.int64), table[:, 1:1 + n_x], table[:, 1 + n_x:],
-            lambda i: f"line {lines[i]}", timing)
+    lines = table.lines
+    return (table.episodes, table_values[:, :n_x], table_values[:, n_x:], lambda i: f"line {lines[i]}", timing)
 
 
-def _read_npz(path: Path, system: System, columns: Dict[str, str]):
-    arrays = load_npz(path, _NPZ_MEMBERS, max_bytes=MAX_NPZ_BYTES, max_array_bytes=MAX_NPZ_ARRAY_BYTES,
-                      max_total_bytes=MAX_NPZ_ARRAY_BYTES)
+def _read_npz(arrays: Dict[str, np.ndarray], system: System, columns: Dict[str, str]):
     for key in ("episode", "states", "inputs", "state_names", "input_names"):
         if key not in arrays:
             raise DataFileError(f"missing array {key!r}")

@@ -40,8 +40,6 @@ import importlib
 import inspect
 import io
 import json
-import logging
-import math
 import re
 import zipfile
 from pathlib import Path
@@ -49,42 +47,20 @@ from typing import Any, Dict, NoReturn, Optional
 
 import numpy as np
 
-from ..core import (EXPANSION_FLOOR, MAX_EXPANSION, InputFileError, atomic_write, check_file, check_is_fitted,
-                    check_number, is_number, loads, value_depth)
+from ..core import atomic_write, check_is_fitted, check_number, value_depth
+from ..core.archive import (MAX_EXTRA_DEPTH, MAX_HEADER_BYTES, MODEL_DTYPES, MODEL_FORMAT, MODEL_VERSION, ModelArchive,
+                            ModelFileError, canonical_json, first_line, read_model_archive)
 
 __all__ = ["ModelFileError", "register_model_class", "model_classes", "save_model", "load_model",
            "save_estimator", "load_estimator", "canonical_json", "FORMAT", "VERSION"]
 
-FORMAT, VERSION = "kcpmpc-model", 3
-READ_VERSIONS = (2, 3)  # version 2: the same, without extra_sha256
+FORMAT, VERSION = MODEL_FORMAT, MODEL_VERSION
 BUILTIN_MODULES = ("kcpmpc.models.lifting", "kcpmpc.models.encoder")
-MAX_FILE_BYTES = 2**30
-MAX_HEADER_BYTES = 16 * 2**20
-MAX_HEADER_DEPTH = 64
-MAX_EXTRA_DEPTH = 16
-MAX_ARRAYS = 4096
-MAX_ARRAY_BYTES = 256 * 2**20
-MAX_TOTAL_BYTES = 2**30
-_NPY_HEADER_BYTES = 65_536  # an .npy member's own header (numpy's limit of its length)
 MAX_SIZE = 100_000          # n_x_, n_u_, lift_dim_ of a stored model
-_DTYPES = ("bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64",
-           "float32", "float64")
 _TAGS = ("tuple", "dict", "array", "estimator")
-_HEADER_KEYS = {"format", "version", "model", "arrays", "extra", "extra_sha256"}
-_LOG = logging.getLogger(__name__)
 _ATTR = re.compile(r"^[A-Za-z][A-Za-z0-9_]*_$")
-_ARRAY_NAME = re.compile(r"^a[0-9]{1,6}$")
 
 _CLASSES: Dict[str, type] = {}
-
-
-class ModelFileError(ValueError):
-    """A model file that is not a valid kcpmpc model: one line naming the file and the problem."""
-
-    def __init__(self, path, message: str):
-        self.path = str(path)
-        self.message = " ".join(str(message).split())
-        super().__init__(f"model file {self.path}: {self.message}")
 
 
 def register_model_class(cls: type, name: Optional[str] = None) -> type:
@@ -128,7 +104,7 @@ class _Writer:
                 raise ValueError(f"{where}: cannot store the non-finite number {value}")
             return float(value)
         if isinstance(value, np.ndarray):
-            if value.dtype.name not in _DTYPES:
+            if value.dtype.name not in MODEL_DTYPES:
                 raise ValueError(f"{where}: cannot store an array of dtype {value.dtype}")
             if value.dtype.kind == "f" and not np.all(np.isfinite(value)):
                 raise ValueError(f"{where}: cannot store an array with non-finite entries")
@@ -153,12 +129,6 @@ class _Writer:
             "class": cls_name,
             "params": {k: self.encode(v, f"{where}.{k}") for k, v in params.items()},
             "learned": {k: self.encode(v, f"{where}.{k}") for k, v in learned.items()}}}
-
-
-def canonical_json(value: Any) -> bytes:
-    """The one byte form of a JSON value that its checksums are taken of: sorted keys, no
-    whitespace, finite numbers only (``ValueError`` otherwise)."""
-    return json.dumps(value, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
 
 
 def _npy(a: np.ndarray) -> bytes:
@@ -262,149 +232,13 @@ class _Reader:
         try:
             obj = cls(**kwargs)
         except Exception as exc:  # a registered class refusing its stored parameters
-            self.fail(f"{where}: {name} refuses its parameters: {_first_line(exc)}")
+            self.fail(f"{where}: {name} refuses its parameters: {first_line(exc)}")
         for k, v in learned.items():
             if not _ATTR.match(k) or k in known or hasattr(cls, k):
                 self.fail(f"{where}: {k!r} is not a learned attribute name (letters, digits and "
                           f"_, ending in _, not a parameter or a class attribute)")
             setattr(obj, k, self.decode(v, f"{where}.{k}"))
         return obj
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0] if text else ''}"
-
-
-def _open_archive(path: Path, zf: zipfile.ZipFile) -> Dict[str, zipfile.ZipInfo]:
-    """The archive's directory, checked before anything is decompressed: no member twice, at most
-    ``MAX_ARRAYS + 1`` members, a ``header.json``, sizes within the limits and, in all, within
-    ``MAX_TOTAL_BYTES`` and ``MAX_EXPANSION`` times the file's size (plus ``EXPANSION_FLOOR``)."""
-    def fail(message: str) -> NoReturn:
-        raise ModelFileError(path, message)
-
-    infos = zf.infolist()
-    names = [i.filename for i in infos]
-    if len(names) != len(set(names)):
-        fail("a member is stored twice")
-    if len(infos) > MAX_ARRAYS + 1:
-        fail(f"{len(infos)} members, more than the limit of {MAX_ARRAYS + 1}")
-    if "header.json" not in names:
-        if "meta.json" in names:
-            fail("written by an older kcpmpc (format 1, which stored executable CasADi "
-                 "functions); it is not read any more: train the model again")
-        fail("not a kcpmpc model file (no header.json member)")
-    limit_total = min(MAX_TOTAL_BYTES, MAX_EXPANSION * path.stat().st_size + EXPANSION_FLOOR)
-    total = 0
-    for info in infos:
-        limit = MAX_HEADER_BYTES if info.filename == "header.json" else MAX_ARRAY_BYTES
-        if info.file_size > limit:
-            fail(f"member {info.filename} is {info.file_size} bytes, more than the limit of {limit}")
-        total += info.file_size
-    if total > limit_total:
-        fail(f"{total} bytes uncompressed, more than the limit of {limit_total} for a file of "
-             f"{path.stat().st_size} bytes")
-    return {i.filename: i for i in infos}
-
-
-def _read_member(path: Path, zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> bytes:
-    """One member's bytes (the archive's CRC checked), never more than its directory entry says."""
-    try:
-        with zf.open(info) as f:
-            blob = f.read(info.file_size + 1)
-    except Exception as exc:  # zipfile and zlib on hostile bytes raise many exception types
-        raise ModelFileError(path, f"corrupt ZIP archive ({_first_line(exc)})") from None
-    if len(blob) != info.file_size:
-        raise ModelFileError(path, f"member {info.filename} does not have the size its directory entry says")
-    return blob
-
-
-def _check_header(path: Path, header: Any) -> None:
-    def fail(message: str) -> NoReturn:
-        raise ModelFileError(path, message)
-
-    if not isinstance(header, dict):
-        fail(f"header.json must be a JSON object, got {type(header).__name__}")
-    if header.get("format") != FORMAT:
-        fail(f"not a kcpmpc model file (format {header.get('format')!r})")
-    version = header.get("version")
-    if type(version) is not int or version not in READ_VERSIONS:
-        fail(f"format version {version!r}; this kcpmpc reads versions "
-             f"{', '.join(map(str, READ_VERSIONS))}")
-    keys = _HEADER_KEYS if version == VERSION else _HEADER_KEYS - {"extra_sha256"}
-    if set(header) != keys:
-        missing, unknown = sorted(keys - set(header)), sorted(set(header) - keys)
-        fail(f"header.json: missing key {missing[0]!r}" if missing else
-             f"header.json: unknown key {unknown[0]!r}")
-    if not isinstance(header["extra"], dict):
-        fail(f"header.json: extra must be an object, got {type(header['extra']).__name__}")
-    if value_depth(header["extra"], MAX_EXTRA_DEPTH) > MAX_EXTRA_DEPTH:
-        fail(f"header.json: extra is nested more than {MAX_EXTRA_DEPTH} levels deep")
-    if version != VERSION:
-        _LOG.info("model file %s: format version %s, whose extra (the calibration) carries no checksum; "
-                  "saving it again adds one", path, version)
-    elif hashlib.sha256(canonical_json(header["extra"])).hexdigest() != header["extra_sha256"]:
-        fail("extra (the calibration and settings) does not match its SHA-256 checksum "
-             "(the file was edited or is corrupt)")
-    if not isinstance(header["arrays"], dict):
-        fail("header.json: arrays must be an object")
-
-
-def _check_specs(path: Path, specs: dict, infos: Dict[str, zipfile.ZipInfo]) -> Dict[str, str]:
-    """The header's array declarations against the archive's directory, before any array is
-    read: every member declared (an unexpected one is refused unread), every declared array
-    present, and each member's size that of its declared dtype and shape (plus the ``.npy``
-    header). Returns {member: array name}."""
-    def fail(message: str) -> NoReturn:
-        raise ModelFileError(path, message)
-
-    expected = {f"arrays/{name}.npy": name for name in specs}
-    unexpected = sorted(set(infos) - set(expected) - {"header.json"})
-    if unexpected:
-        fail(f"unexpected member {unexpected[0]}")
-    for member, name in expected.items():
-        spec = specs[name]
-        if not _ARRAY_NAME.match(name):
-            fail(f"header.json: bad array name {name!r}")
-        if member not in infos:
-            fail(f"missing member {member}")
-        if (not isinstance(spec, dict) or set(spec) != {"dtype", "shape", "sha256"}
-                or spec["dtype"] not in _DTYPES or not isinstance(spec["shape"], list)
-                or len(spec["shape"]) > 32
-                or not all(is_number(n) and isinstance(n, int) and 0 <= n <= MAX_ARRAY_BYTES
-                           for n in spec["shape"])
-                or not isinstance(spec["sha256"], str)):
-            fail(f"header.json: arrays.{name} must be {{dtype (one of {', '.join(_DTYPES)}), "
-                 f"shape (a list of at most 32 sizes), sha256}}")
-        data = math.prod(spec["shape"]) * np.dtype(spec["dtype"]).itemsize
-        if not data <= infos[member].file_size <= data + _NPY_HEADER_BYTES:
-            fail(f"member {member} is {infos[member].file_size} bytes, not the size of the "
-                 f"{spec['dtype']} {spec['shape']} array the header declares")
-    return expected
-
-
-def _load_arrays(path: Path, zf: zipfile.ZipFile, expected: Dict[str, str], specs: dict,
-                 infos: Dict[str, zipfile.ZipInfo]) -> Dict[str, np.ndarray]:
-    def fail(message: str) -> NoReturn:
-        raise ModelFileError(path, message)
-
-    arrays = {}
-    for member, name in expected.items():
-        spec = specs[name]
-        blob = _read_member(path, zf, infos[member])
-        if hashlib.sha256(blob).hexdigest() != spec["sha256"]:
-            fail(f"member {member} does not match its SHA-256 checksum (the file is corrupt)")
-        try:
-            a = np.load(io.BytesIO(blob), allow_pickle=False)
-        except Exception as exc:  # numpy's .npy parser on bad bytes
-            fail(f"member {member} is not a numpy array ({_first_line(exc)})")
-        if not isinstance(a, np.ndarray) or a.dtype.name != spec["dtype"] or list(a.shape) != spec["shape"]:
-            fail(f"member {member} holds {getattr(a, 'dtype', '?')} {list(getattr(a, 'shape', ()))}, "
-                 f"the header says {spec['dtype']} {spec['shape']}")
-        if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
-            fail(f"member {member} has non-finite entries")
-        arrays[name] = a
-    return arrays
 
 
 def _check_model(path: Path, model) -> None:
@@ -431,48 +265,29 @@ def _check_model(path: Path, model) -> None:
         ok = numeric.shape == (1, model.n_x_) and np.all(np.isfinite(numeric)) \
             and np.allclose(numeric[0], symbolic, rtol=1e-6, atol=1e-9)
     except Exception as exc:  # wrong shapes or values inside a registered class
-        fail(f"the stored model does not evaluate ({_first_line(exc)})")
+        fail(f"the stored model does not evaluate ({first_line(exc)})")
     if not ok:
         fail("the stored model's prediction is not finite or differs from its CasADi export")
 
 
-def load_model(path: str | Path):
+def load_model(path: str | Path, archive: Optional[ModelArchive] = None):
     """Read a file written by ``save_model``: returns (model, extra). The model predicts
-    identically; any problem with the file is a one-line ``ModelFileError``."""
-    model, extra = load_estimator(path)
+    identically; any problem with the file is a one-line ``ModelFileError``. ``archive``: the
+    file's ``read_model_archive``, if already read."""
+    model, extra = load_estimator(path, archive)
     _check_model(Path(path), model)
     return model, extra
 
 
-def load_estimator(path: str | Path):
+def load_estimator(path: str | Path, archive: Optional[ModelArchive] = None):
     """Read a file written by ``save_estimator`` (or ``save_model``): (estimator, extra), every
     check of ``load_model`` but the lifted model's (the caller checks what it expects). The
-    archive's directory and then its header are checked before any array member is
-    decompressed."""
+    archive is checked by ``kcpmpc.core.archive.read_model_archive`` (its directory, then its
+    header, before any array member is decompressed), or given as ``archive``, that function's
+    result for this file (the command line reads it before the heavy imports)."""
     path = Path(path)
-    try:
-        check_file(path, MAX_FILE_BYTES)
-    except InputFileError as exc:
-        raise ModelFileError(path, exc.message) from None
-    try:
-        if not zipfile.is_zipfile(path):
-            raise ModelFileError(path, "not a kcpmpc model file (not a ZIP archive)")
-        with zipfile.ZipFile(path) as zf:
-            infos = _open_archive(path, zf)
-            header_text = _read_member(path, zf, infos["header.json"])
-            try:
-                header = loads(header_text, max_bytes=MAX_HEADER_BYTES, max_depth=MAX_HEADER_DEPTH)
-            except ValueError as exc:
-                raise ModelFileError(path, f"header.json: {exc}") from None
-            _check_header(path, header)
-            expected = _check_specs(path, header["arrays"], infos)
-            arrays = _load_arrays(path, zf, expected, header["arrays"], infos)
-    except ModelFileError:
-        raise
-    except OSError as exc:
-        raise ModelFileError(path, f"cannot read the file ({exc.strerror or exc})") from None
-    except Exception as exc:  # zipfile on a hostile directory raises many exception types
-        raise ModelFileError(path, f"corrupt ZIP archive ({_first_line(exc)})") from None
+    archive = read_model_archive(path) if archive is None else archive
+    header, arrays = archive.header, archive.arrays
     model_classes()  # the built-in classes registered
     reader = _Reader(path, arrays)
     model = reader.estimator(header["model"].get("estimator") if isinstance(header["model"], dict)

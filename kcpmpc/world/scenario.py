@@ -24,7 +24,9 @@ from typing import Any, List, Sequence, Tuple
 
 import numpy as np
 
-from kcpmpc.core.jsonsafe import loads, value_depth
+from kcpmpc.core.files import InputFileError
+from kcpmpc.core.formats import (MAX_OBSTACLES, MAX_SCENARIO_BYTES, MAX_SCENARIO_NESTING, MAX_TARGETS,  # noqa: F401
+                                 MAX_VERTICES, check_scenario_limits, read_scenario_document)  # (the limits' names of docs/scenario-format.md)
 from kcpmpc.world.obstacles import Obstacle, ObstacleSet, Workspace, obstacle_from_dict
 from kcpmpc.world.systems import System, make_system, system_class, system_names
 from kcpmpc.world.lidar import Lidar
@@ -42,12 +44,10 @@ _TOP_KEYS = ("name", "system", "start", "targets", "tolerance", "max_steps", "ag
              "input_bounds", "workspace", "disturbance", "obstacles", "lidar", "mpc", "map")
 _REQUIRED = ("system", "start", "targets")
 
-# limits, each refused with one line before any other work (docs/scenario-format.md, "Limits")
-MAX_FILE_BYTES = 16 * 2**20
-MAX_NESTING = 16
-MAX_OBSTACLES = 1000
-MAX_VERTICES = 64
-MAX_TARGETS = 1000
+# limits, each refused with one line before any other work (docs/scenario-format.md, "Limits"),
+# defined with the light reader of scenario files (``kcpmpc.core.formats``)
+MAX_FILE_BYTES = MAX_SCENARIO_BYTES
+MAX_NESTING = MAX_SCENARIO_NESTING
 
 
 class ScenarioError(ValueError):
@@ -248,25 +248,13 @@ def parse_scenario(data: dict, source: str | Path | None = None) -> Scenario:
         raise ScenarioError(exc.message, source) from None
 
 
-def _check_limits(data: dict) -> None:
-    """The documented limits, checked on the raw object before anything is built."""
-    if value_depth(data, MAX_NESTING) > MAX_NESTING:
-        raise ScenarioError(f"scenario: nested more than {MAX_NESTING} levels deep")
-    for key, limit in (("obstacles", MAX_OBSTACLES), ("targets", MAX_TARGETS)):
-        if isinstance(data.get(key), list) and len(data[key]) > limit:
-            raise ScenarioError(f"{key}: {len(data[key])} entries, more than the limit of {limit}")
-    obstacles = data.get("obstacles")
-    for i, ob in enumerate(obstacles if isinstance(obstacles, list) else []):
-        v = ob.get("vertices") if isinstance(ob, dict) else None
-        if isinstance(v, list) and len(v) > MAX_VERTICES:
-            raise ScenarioError(f"obstacles[{i}].vertices: {len(v)} vertices, more than the limit "
-                                f"of {MAX_VERTICES}")
-
-
 def _parse(data, source) -> Scenario:
     if not isinstance(data, dict):
         raise ScenarioError(f"scenario: must be one JSON object, got {show(data)}")
-    _check_limits(data)
+    try:
+        check_scenario_limits(data)
+    except InputFileError as exc:
+        raise ScenarioError(exc.message) from None
     _keys("", data, _TOP_KEYS, _REQUIRED)
 
     name = data.get("name", Path(source).stem if source else "scenario")
@@ -408,28 +396,18 @@ def with_system(scenario: Scenario, name: str, **params) -> Tuple[Scenario, List
 
 
 # -- files ----------------------------------------------------------------------------------------
-def load_scenario(path: str | Path) -> Scenario:
+def load_scenario(path: str | Path, document: Any = None) -> Scenario:
     """Read and validate a scenario file; any problem is a one-line ``ScenarioError``. The size
-    and the nesting are checked before the JSON is parsed (``kcpmpc.core.jsonsafe``)."""
+    and the nesting are checked before the JSON is parsed, the limits after
+    (``kcpmpc.core.formats.read_scenario_document``); ``document``: that function's result for
+    this file, if already read."""
     path = Path(path)
-    try:
-        if not path.exists():
-            raise ScenarioError("no such file", path)
-        if not path.is_file():
-            raise ScenarioError("not a regular file", path)
-        size = path.stat().st_size
-        if size > MAX_FILE_BYTES:
-            raise ScenarioError(f"{size} bytes, more than the limit of {MAX_FILE_BYTES}", path)
-        with open(path, "rb") as f:
-            raw = f.read(MAX_FILE_BYTES + 1)
-    except OSError as exc:
-        raise ScenarioError(f"cannot read the file: {exc.strerror or exc}", path) from None
-    try:
-        # NaN/Infinity become non-finite floats, rejected by the field that holds them
-        data = loads(raw, max_bytes=MAX_FILE_BYTES, max_depth=MAX_NESTING, allow_constants=True)
-    except ValueError as exc:
-        raise ScenarioError(str(exc), path) from None
-    return parse_scenario(data, source=path)
+    if document is None:
+        try:
+            document = read_scenario_document(path)
+        except InputFileError as exc:
+            raise ScenarioError(exc.message, path) from None
+    return parse_scenario(document, source=path)
 
 
 def list_examples() -> List[str]:
