@@ -82,7 +82,7 @@ def test_unknown_example_lists_the_examples():
 
 
 def test_every_option_has_help_text():
-    from kcpmpc.app.cli import _build_parser
+    from kcpmpc.app.cli import build_parser
 
     def walk(parser):
         for action in parser._actions:
@@ -92,7 +92,7 @@ def test_every_option_has_help_text():
             elif action.dest != "help":
                 yield "/".join(action.option_strings) or action.dest, action.help
 
-    missing = [name for name, help_text in walk(_build_parser()) if not help_text]
+    missing = [name for name, help_text in walk(build_parser()) if not help_text]
     assert missing == []
 
 

@@ -1,13 +1,14 @@
 """The command line's parser is built without the heavy libraries: ``kcpmpc --help`` (and every
 subcommand's) imports neither scikit-learn, CasADi, SciPy nor matplotlib; the names it offers
-are the registries' names."""
+(``kcpmpc.core.names``) are the registries' names; a hostile input file is refused before any of
+them is imported."""
 import json
 import subprocess
 import sys
 
 import pytest
 
-from kcpmpc.app.cli import LIFT_CHOICES, registry_names
+from kcpmpc.app.cli import registry_names
 
 HEAVY = ("sklearn", "casadi", "scipy", "matplotlib", "shapely", "joblib")
 
@@ -35,30 +36,20 @@ def test_help_and_bad_input_import_no_heavy_library(argv):
 
 
 def test_the_parser_names_are_the_registries_names():
-    """kcpmpc's own names as the parser lists them without importing the registries equal what
-    the registries list once imported (a fresh process: no test's registrations)."""
-    code = ("import json; import kcpmpc.integrations; from kcpmpc.app.cli import _REGISTRIES, _OPTIONAL_NAMES;"
-            "_REGISTRIES['controller'] = (*_REGISTRIES['controller'][:3],"
-            " _REGISTRIES['controller'][3] + _OPTIONAL_NAMES['controller'][1]);"  # IR-SIM is installed here
+    """kcpmpc's own names as ``kcpmpc.core.names`` declares them (which the parser lists without
+    importing the registries) are what the registries register once imported (a fresh process: no
+    test's registrations); the lift names and the defaults are the libraries' by construction."""
+    code = ("import json; import kcpmpc.integrations; from kcpmpc.core.names import REGISTRIES, OPTIONAL_NAMES;"
             "from kcpmpc.world import system_names; from kcpmpc.control import controller_names;"
-            "from kcpmpc.prediction import predictor_names; from kcpmpc.models import LIFT_NAMES;"
-            "print(json.dumps({'system': [list(_REGISTRIES['system'][3]), system_names()],"
-            "'controller': [list(_REGISTRIES['controller'][3]), controller_names()],"
-            "'predictor': [list(_REGISTRIES['predictor'][3]), list(predictor_names())],"
-            "'lift': [list(LIFT_NAMES), list(LIFT_NAMES)]}))")
+            "from kcpmpc.prediction import predictor_names;"
+            "print(json.dumps({'system': [list(REGISTRIES['system'][3]), system_names()],"
+            "'controller': [list(REGISTRIES['controller'][3] + OPTIONAL_NAMES['controller'][1]),"  # IR-SIM is installed here
+            " controller_names()],"
+            "'predictor': [list(REGISTRIES['predictor'][3]), list(predictor_names())]}))")
     out = json.loads(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                                     check=True).stdout)
     for kind, (static, registered) in out.items():
         assert static == registered, kind
-    assert list(LIFT_CHOICES) == out["lift"][0]
-
-
-def test_defaults_written_out_in_the_parser_are_the_libraries():
-    """The parser writes some library defaults out (so --help imports nothing heavy): they must
-    be the library's own."""
-    from kcpmpc.app.cli import OBSTACLE_ACI_GAMMA
-    from kcpmpc.prediction import DEFAULT_ACI_GAMMA
-    assert OBSTACLE_ACI_GAMMA == DEFAULT_ACI_GAMMA
 
 
 def test_a_name_registered_in_this_process_is_offered():
@@ -70,3 +61,23 @@ def test_a_name_registered_in_this_process_is_offered():
     finally:
         unregister_controller("probe_ctrl")
     assert "probe_ctrl" not in registry_names()["controller"]
+
+
+def test_a_hostile_file_is_refused_before_any_heavy_import(tmp_path):
+    """Every case of the hostile corpus (``tests/hostile_files.corpus``: scenarios, IR-SIM worlds,
+    CSV and npz data, model files) is one line and exit status 2 from the light readers of
+    ``kcpmpc.core.formats`` and ``kcpmpc.core.archive``: after all of them, in one process, none
+    of the scientific stack has been imported."""
+    import hostile_files as H
+
+    cases = {name: argv for name, (argv, _) in H.corpus(tmp_path).items()}
+    code = ("import json, sys\nfrom kcpmpc.app.cli import main\n"
+            "status = {name: main(argv) for name, argv in json.loads(sys.argv[1]).items()}\n"
+            f"print(json.dumps([status, sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r}))]))")
+    out = subprocess.run([sys.executable, "-c", code, json.dumps(cases)], capture_output=True, text=True,
+                         check=True)
+    status, heavy = json.loads(out.stdout.strip().splitlines()[-1])
+    assert status == {name: 2 for name in cases}
+    assert heavy == []
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == len(cases) and all(line.startswith("kcpmpc: error: ") for line in lines)

@@ -7,7 +7,9 @@ import logging
 import numpy as np
 import pytest
 
-from kcpmpc.app.cli import COLLISION_STATUS, main, messages, outcome
+from kcpmpc.app.cli import main, messages
+from kcpmpc.app.cli_common import COLLISION_STATUS
+from kcpmpc.app.cli_run import outcome
 from kcpmpc.control import register_controller, unregister_controller
 from kcpmpc.core import ControlStep, Observation
 from kcpmpc.world import example_path

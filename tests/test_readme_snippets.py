@@ -42,7 +42,7 @@ def commands(text: str = "") -> list:
 @functools.lru_cache(maxsize=1)
 def parser():
     """The command line's parser, built once (parsing does not change it)."""
-    build = getattr(cli, "build_parser", None) or cli._build_parser  # noqa: SLF001 (as tests/test_cli.py)
+    build = cli.build_parser
     return build()
 
 

@@ -34,14 +34,15 @@ from .mpc import MPC, MPCSettings, task_settings
 from ..world import SystemPlant, Scenario, KinematicBicycle, System, Unicycle
 from ..core import (ControlStep, Controller, MarginController, Model, Observation, Plant, Reference, Status,
                     Registry, check_model_fits)
+from ..core import names
 
 __all__ = ["MPC_CONTROLLERS", "ENTRY_POINT_GROUP", "MPCController", "CBFController",
            "ControllerFactory", "register_controller", "unregister_controller", "controller_names",
            "controller_needs_model", "make_controller", "run_scenario"]
 
 #: the MPC controllers of the paper (a reference generator, or none, and the MPC)
-MPC_CONTROLLERS = ("rg", "soft", "nlp")
-ENTRY_POINT_GROUP = "kcpmpc.controllers"
+MPC_CONTROLLERS = names.MPC_CONTROLLERS   # defined in kcpmpc.core.names for the parser
+ENTRY_POINT_GROUP = names.CONTROLLER_ENTRY_POINTS
 
 #: ``factory(scenario, model, delta=..., settings=..., **options) -> Controller``
 ControllerFactory = Callable[..., Controller]

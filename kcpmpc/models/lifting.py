@@ -25,6 +25,7 @@ from .dictionary import (BLOCKS, CASADI, NUMPY, RBF, Components, Dictionary, Inp
                          RateLimit, Saturation, free_features, monomials, state_blocks)
 from .modelfile import load_model, register_model_class, save_model
 from ..core import one_thread, check_number
+from ..core import names
 from ..world import KinematicBicycle, System, Unicycle, system_class
 
 __all__ = ["StateRBFLift", "KoopmanModel", "make_model", "fit_model", "save_model", "load_model",
@@ -260,8 +261,9 @@ def register_model(cls: type, lift_cls: type | None = None) -> type:
     return register_model_class(cls)
 
 
-#: the built-in lifts' names (the command line's choices); ``auto`` chooses among the others
-LIFT_NAMES = ("edmd", "bilinear", "mlp", "mlp-bilinear", "mlp-input", "saturation", "auto")
+#: the built-in lifts' names (the command line's choices; ``auto`` chooses among the others),
+#: defined in ``kcpmpc.core.names`` for the parser
+LIFT_NAMES = names.LIFT_NAMES
 
 
 def bicycle_inputs() -> tuple:

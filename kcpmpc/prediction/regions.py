@@ -36,6 +36,8 @@ import numpy as np
 from sklearn.base import BaseEstimator, clone
 
 from ..core import check_is_fitted, check_number
+from ..core import names
+from ..core.archive import ModelArchive
 from ..models import load_estimator, register_model_class, save_estimator
 from ..safety import HorizonCalibrator, split_quantile
 from .predictors import check_tracks, make_predictor, track_windows
@@ -44,10 +46,10 @@ __all__ = ["ObstacleRegions", "LaggedACI", "AgentForecaster", "save_regions", "l
            "prediction_scores", "track_ids", "PerceivedRun", "perceived_scores", "MATCH_GATE",
            "DEFAULT_ACI_GAMMA"]
 
-#: ``LaggedACI``'s step size by default (``kcpmpc run --obstacle-aci`` without a value): Gibbs &
-#: Candes 2021's choice (gamma = 0.005 in their experiments); benchmarks/prediction.py's ``aci``
-#: part measures the coverage of the step sizes around it under a shifted crowd
-DEFAULT_ACI_GAMMA = 0.005
+#: ``LaggedACI``'s step size by default (``kcpmpc run --obstacle-aci`` without a value; defined in
+#: ``kcpmpc.core.names`` for the parser): Gibbs & Candes 2021's choice; benchmarks/prediction.py's
+#: ``aci`` part measures the coverage of the step sizes around it under a shifted crowd
+DEFAULT_ACI_GAMMA = names.DEFAULT_ACI_GAMMA
 MATCH_GATE = 1.0   # metres beyond a true agent's radius within which a perceived track is matched to it
 
 
@@ -453,11 +455,12 @@ def save_regions(regions: ObstacleRegions, path: Union[str, Path], extra: Option
     save_estimator(regions, path, extra)
 
 
-def load_regions(path: Union[str, Path]) -> Tuple[ObstacleRegions, dict]:
+def load_regions(path: Union[str, Path], archive: Optional[ModelArchive] = None) -> Tuple[ObstacleRegions, dict]:
     """Read a file of ``save_regions``: (regions, extra); a file that is not one, or whose
     predictor does not predict finite positions of the right shape at a probe, is a one-line
-    ``ValueError`` naming the file."""
-    est, extra = load_estimator(path)
+    ``ValueError`` naming the file. ``archive``: the file's ``kcpmpc.core.archive.read_model_archive``,
+    if already read."""
+    est, extra = load_estimator(path, archive)
     if not isinstance(est, ObstacleRegions):
         raise ValueError(f"{path}: holds a {type(est).__name__}, not obstacle regions")
     try:

@@ -33,13 +33,14 @@ from typing import Any, Deque, Optional, Union
 
 import numpy as np
 from ..core import check_number
+from ..core import names
 from .conformal import EPS, AdaptiveConformal
 
 __all__ = ["CalibrationHealth", "ShiftGuard", "SHIFT_ACTIONS", "HEALTH_WINDOW", "HEALTH_LEVEL"]
 
 log = logging.getLogger(__name__)
 
-SHIFT_ACTIONS = ("warn", "adapt", "stop")
+SHIFT_ACTIONS = names.SHIFT_ACTIONS   # defined in kcpmpc.core.names for the parser
 HEALTH_WINDOW = 100      # scores in the sliding window
 HEALTH_LEVEL = 1e-3      # the binomial test's level per check
 

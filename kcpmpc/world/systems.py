@@ -46,12 +46,13 @@ import casadi as ca
 import numpy as np
 
 from ..core import Registry, check_mpc_options, check_number, code_digest, did_you_mean, is_number
+from ..core import names
 
 __all__ = ["System", "Unicycle", "KinematicBicycle", "UnknownDynamicsError", "register_system", "unregister_system",
            "system_class", "make_system", "system_names", "system_parameters", "system_from_description",
            "layout_mismatch", "steering_radius", "ENTRY_POINT_GROUP"]
 
-ENTRY_POINT_GROUP = "kcpmpc.systems"
+ENTRY_POINT_GROUP = names.SYSTEM_ENTRY_POINTS   # defined in kcpmpc.core.names for the parser
 
 _NUMPY_MATH = types.SimpleNamespace(cos=np.cos, sin=np.sin, tan=np.tan, clip=np.clip)
 _CASADI_MATH = types.SimpleNamespace(cos=ca.cos, sin=ca.sin, tan=ca.tan,
