@@ -25,7 +25,7 @@ from hypothesis import HealthCheck, given, seed, settings  # noqa: E402
 
 from kcpmpc.core import atomic_write  # noqa: E402
 
-KINDS = ("scenario", "world", "csv", "npz", "calibration", "model", "map", "mapimage")
+KINDS = ("scenario", "world", "csv", "npz", "calibration", "model", "map", "mapimage", "bag")
 
 
 def _model_bytes(folder: Path) -> bytes:
@@ -46,9 +46,8 @@ def fuzz(kind: str, examples: int, random_seed: int, folder: Path) -> dict:
     @given(H.strategy(kind, model))
     def check(data):
         counts["examples"] += 1
-        suffix, reader = H.READERS[kind]
-        path = folder / f"fuzz{suffix}"
-        path.write_bytes(data)
+        _, reader = H.READERS[kind]
+        path = H.write_case(kind, data, folder)
         try:
             reader(path)
             counts["read"] += 1

@@ -248,24 +248,182 @@ def read_model(path: Path) -> Any:
     return load_model(path)
 
 
+# -- ROS bags (kcpmpc.models.bags): a ROS 2 bag folder, SQLite3 or MCAP ------------------------------
+BAG_TOPICS = {"/odom": "nav_msgs/msg/Odometry", "/cmd_vel": "geometry_msgs/msg/Twist"}
+_BAG_CACHE: Dict[Tuple, Dict[str, bytes]] = {}
+
+
+def _bag_messages(variant: str) -> Tuple[list, Dict[str, str]]:
+    """The messages [(topic, t_ns, fields)] and the topics' types of a small bag (two episodes of
+    a unicycle driving a curve, odometry and commands at 10 Hz), broken as ``variant`` says."""
+    out = []
+    t0 = 10**9
+    for episode in range(2):
+        for k in range(8):
+            t = t0 + k * 10**8
+            out.append(("/odom", t, (0.1 * k, 0.01 * k * k, 0.05 * k)))
+            out.append(("/cmd_vel", t - 10**7, (1.0, 0.5)))
+        t0 += 3 * 10**9
+    types = dict(BAG_TOPICS)
+    if variant == "missing_topic":
+        out, types = [m for m in out if m[0] == "/odom"], {"/odom": BAG_TOPICS["/odom"]}
+    elif variant == "wrong_type":
+        types["/cmd_vel"] = "std_msgs/msg/String"
+    elif variant == "swapped_types":
+        types = {"/odom": BAG_TOPICS["/cmd_vel"], "/cmd_vel": BAG_TOPICS["/odom"]}
+    elif variant == "out_of_order":
+        out = out[::-1]
+    elif variant == "same_time":
+        out = [(topic, 10**9, f) for topic, _, f in out]
+    elif variant == "time_overflow":
+        out = [(topic, 2**63 - 1 - i, f) for i, (topic, _, f) in enumerate(out)]
+    elif variant == "no_overlap":
+        out = [(topic, t + (10**15 if topic == "/cmd_vel" else 0), f) for topic, t, f in out]
+    elif variant == "non_finite":
+        out = [(topic, t, tuple(float("nan") if i == 1 else v for i, v in enumerate(f))) for topic, t, f in out]
+    elif variant == "huge_values":
+        out = [(topic, t, tuple(1e308 for _ in f)) for topic, t, f in out]
+    elif variant == "empty":
+        out = []
+    elif variant == "one_message":
+        out = out[:1]
+    return out, types
+
+
+BAG_VARIANTS = ("valid", "missing_topic", "wrong_type", "swapped_types", "out_of_order", "same_time",
+                "time_overflow", "no_overlap", "non_finite", "huge_values", "empty", "one_message")
+
+
+def bag_folder(storage: str, variant: str = "valid") -> Dict[str, bytes]:
+    """A ROS 2 bag written by rosbags' own writer (``storage`` mcap or sqlite3), as its files'
+    names and bytes (built once per storage and variant)."""
+    key = (storage, variant)
+    if key not in _BAG_CACHE:
+        import tempfile
+
+        from rosbags.rosbag2 import StoragePlugin, Writer
+        from rosbags.typesys import Stores, get_typestore
+
+        ts = get_typestore(Stores.ROS2_HUMBLE)
+        T = ts.types
+        messages, types = _bag_messages(variant)
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "bag"
+            plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+            with Writer(path, version=9, storage_plugin=plugin) as writer:
+                conns = {topic: writer.add_connection(topic, msgtype, typestore=ts) for topic, msgtype in types.items()}
+                for topic, t, fields in messages:
+                    msgtype = types[topic]
+                    v3 = T["geometry_msgs/msg/Vector3"]
+                    if msgtype == "nav_msgs/msg/Odometry":
+                        x, y, yaw = (list(fields) + [0.0, 0.0, 0.0])[:3]
+                        msg = T[msgtype](
+                            header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](
+                                sec=t // 10**9 % 2**31, nanosec=t % 10**9), frame_id="odom"),
+                            child_frame_id="base_link",
+                            pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=T["geometry_msgs/msg/Pose"](
+                                position=T["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=0.0),
+                                orientation=T["geometry_msgs/msg/Quaternion"](
+                                    x=0.0, y=0.0, z=float(np.sin(yaw / 2)), w=float(np.cos(yaw / 2)))),
+                                covariance=np.zeros(36)),
+                            twist=T["geometry_msgs/msg/TwistWithCovariance"](
+                                twist=T["geometry_msgs/msg/Twist"](linear=v3(x=0.0, y=0.0, z=0.0),
+                                                                   angular=v3(x=0.0, y=0.0, z=0.0)),
+                                covariance=np.zeros(36)))
+                    elif msgtype == "geometry_msgs/msg/Twist":
+                        v, w = (list(fields) + [0.0, 0.0])[:2]
+                        msg = T[msgtype](linear=v3(x=float(v), y=0.0, z=0.0), angular=v3(x=0.0, y=0.0, z=float(w)))
+                    else:
+                        msg = T[msgtype](data="x")
+                    writer.write(conns[topic], t, ts.serialize_cdr(msg, msgtype))
+            _BAG_CACHE[key] = {p.name: p.read_bytes() for p in sorted(path.iterdir())}
+    return dict(_BAG_CACHE[key])
+
+
+@st.composite
+def _huge_sizes(draw, data: bytes) -> bytes:
+    """``data`` with an integer field overwritten by a huge one (a record length, a page count):
+    2^63 - 1, 2^32 - 1 or 2^31 as 8 or 4 bytes, little or big endian, at a drawn offset."""
+    if not data:
+        return data
+    blob = bytearray(data)
+    for _ in range(draw(st.integers(1, 3))):
+        value = draw(st.sampled_from([2**63 - 1, 2**32 - 1, 2**31, 2**40]))
+        width = draw(st.sampled_from([4, 8]))
+        order = draw(st.sampled_from(["little", "big"]))
+        raw = (value % 2**(8 * width)).to_bytes(width, order)
+        at = draw(st.integers(0, max(0, len(blob) - width)))
+        blob[at:at + width] = raw[:len(blob) - at]
+    return bytes(blob)
+
+
+@st.composite
+def _bags(draw) -> Dict[str, bytes]:
+    """A bag folder: a variant written by rosbags in SQLite3 or MCAP storage (wrong types, missing
+    topics, timestamps out of order or at the int64 limit, non-finite or huge values, empty), then
+    possibly its storage file truncated, flipped, random or given huge integer fields, or its
+    metadata.yaml edited or broken."""
+    files = bag_folder(draw(st.sampled_from(["mcap", "sqlite3"])), draw(st.sampled_from(BAG_VARIANTS)))
+    storage_name = next(n for n in files if n != "metadata.yaml")
+    how = draw(st.sampled_from(["as_written", "storage_bytes", "huge_sizes", "metadata", "metadata_bytes"]))
+    if how == "storage_bytes":
+        files[storage_name] = draw(broken_bytes(files[storage_name]))
+    elif how == "huge_sizes":
+        files[storage_name] = draw(_huge_sizes(files[storage_name]))
+    elif how in ("metadata", "metadata_bytes"):
+        import yaml
+        if how == "metadata":
+            doc = draw(edited(yaml.safe_load(files["metadata.yaml"])))
+            files["metadata.yaml"] = yaml.safe_dump(doc).encode()
+        else:
+            files["metadata.yaml"] = draw(broken_bytes(files["metadata.yaml"]))
+    return files
+
+
+def bag_files():
+    return _bags()
+
+
+def read_bag_folder(path: Path) -> Any:
+    """A fuzzed bag folder read as a unicycle's episodes (``read_recorded`` with both topics)."""
+    from kcpmpc.models import read_recorded
+    from kcpmpc.world.systems import Unicycle
+    return read_recorded(path, Unicycle(), state_topic="/odom", input_topic="/cmd_vel")
+
+
+def write_case(kind: str, data: Any, folder: Path) -> Path:
+    """A generated file (bytes) or bag folder ({name: bytes}) of ``kind`` written in ``folder``."""
+    import shutil
+    suffix, _ = READERS[kind]
+    path = folder / f"fuzz{suffix}"
+    if isinstance(data, dict):
+        shutil.rmtree(path, ignore_errors=True)
+        path.mkdir()
+        for name, blob in data.items():
+            (path / name).write_bytes(blob)
+    else:
+        path.write_bytes(data)
+    return path
+
+
 #: kind -> (suffix, reader)
 READERS: Dict[str, Tuple[str, Callable[[Path], Any]]] = {
     "scenario": (".json", read_scenario), "world": (".yaml", read_world), "csv": (".csv", read_csv),
     "npz": (".npz", read_npz), "calibration": (".json", read_calibration), "model": (".kcp", read_model),
-    "map": (".yaml", read_map), "mapimage": (".pgm", read_map_image)}
+    "map": (".yaml", read_map), "mapimage": (".pgm", read_map_image),
+    "bag": ("-bag", read_bag_folder)}
 
 
 def strategy(kind: str, model_bytes: bytes = b""):
     return {"scenario": scenario_files, "world": world_files, "csv": csv_files, "npz": npz_files,
             "calibration": calibration_records, "map": map_files, "mapimage": map_images,
-            "model": lambda: model_files(model_bytes)}[kind]()
+            "model": lambda: model_files(model_bytes), "bag": bag_files}[kind]()
 
 
 def holds(kind: str, data: bytes, folder: Path) -> None:
     """The readers' property on one file: a value, or one ``ValueError`` line."""
-    suffix, reader = READERS[kind]
-    path = folder / f"fuzz{suffix}"
-    path.write_bytes(data)
+    _, reader = READERS[kind]
+    path = write_case(kind, data, folder)
     try:
         reader(path)
     except ValueError as exc:

@@ -236,7 +236,7 @@ def _run_world(args, settings) -> int:
     forecaster = obstacle_forecaster(args, world, settings.horizon)
     model, delta = None, 0.0
     if controller_needs_model(args.controller):
-        model, calibration = (model_from_file(args.model, world) if args.model else
+        model, calibration = (model_from_file(args.model, world, documents(args).get(args.model)) if args.model else
                               world_model(world, lift=args.lift, seed=args.seed,
                                           cache=not args.no_cache))
         set_guarantee(calibration, guarantee_params(args))

@@ -1,6 +1,6 @@
 """Building blocks every layer uses: validation, atomic writes, JSON, parallel maps, progress, the protocols and the status vocabulary.
 
-Modules: validation, atomic, jsonsafe, parallel, progress, protocols, status, plugins, files.
+Modules: validation, atomic, jsonsafe, parallel, progress, protocols, status, plugins, archive, files, formats, names.
 """
 from .validation import (MPC_OPTIONS, NotFittedError, available_memory, bounded, check_array, check_choice,
                          check_fields, check_is_fitted, check_memory, check_model_fits, check_mpc_options,
@@ -17,8 +17,18 @@ from .protocols import (ControlStep, Controller, LaserScan, Lift, MarginControll
 from .status import (Fallback, Status)
 from .plugins import (Registry, callable_factory, entry_point_label, entry_point_names, entry_points,
                       load_entry_point)
+from .archive import (MAX_ARRAYS, MAX_ARRAY_BYTES, MAX_EXTRA_DEPTH, MAX_HEADER_BYTES, MAX_HEADER_DEPTH,
+                      MAX_MODEL_BYTES, MAX_TOTAL_BYTES, MODEL_DTYPES, MODEL_FORMAT, MODEL_READ_VERSIONS,
+                      MODEL_VERSION, ModelArchive, ModelFileError, canonical_json, first_line, read_model_archive)
 from .files import (EXPANSION_FLOOR, InputFileError, MAX_EXPANSION, check_file, check_numbers, load_npz, load_yaml,
                     read_bytes)
+from .formats import (BAG_SUFFIXES, CsvTable, MAX_BAG_BYTES, MAX_BAG_MESSAGES, MAX_CSV_BYTES, MAX_EPISODE_ID,
+                      MAX_METADATA_BYTES, MAX_NPZ_ARRAY_BYTES, MAX_NPZ_BYTES, MAX_OBSTACLES, MAX_SCENARIO_BYTES,
+                      MAX_SCENARIO_NESTING, MAX_TARGETS, MAX_VERTICES, MAX_WORLD_BYTES, MAX_WORLD_NESTING,
+                      MAX_WORLD_NODES, NPZ_MEMBERS, bag_files, check_scenario_limits, read_csv_table,
+                      read_npz_arrays, read_scenario_document, read_world_document)
+from .names import (CONTROLLER_ENTRY_POINTS, DEFAULT_ACI_GAMMA, LIFT_NAMES, MPC_CONTROLLERS, OPTIONAL_NAMES,
+                    REGISTRIES, SHIFT_ACTIONS, SYSTEM_ENTRY_POINTS)
 
 __all__ = ['MPC_OPTIONS', 'NotFittedError', 'available_memory', 'bounded', 'check_array', 'check_choice',
            'check_fields', 'check_is_fitted', 'check_memory', 'check_model_fits', 'check_mpc_options',
@@ -31,5 +41,15 @@ __all__ = ['MPC_OPTIONS', 'NotFittedError', 'available_memory', 'bounded', 'chec
            'LaserScan', 'Lift', 'MarginController', 'Model', 'Observation', 'Plant', 'Predictor',
            'QPBackend', 'QPResult', 'Reference', 'ScanningPlant', 'Fallback', 'Status', 'Registry',
            'callable_factory', 'entry_point_label', 'entry_point_names', 'entry_points', 'load_entry_point',
-           'EXPANSION_FLOOR', 'InputFileError', 'MAX_EXPANSION', 'check_file', 'check_numbers', 'load_npz',
-           'load_yaml', 'read_bytes']
+           'MAX_ARRAYS', 'MAX_ARRAY_BYTES', 'MAX_EXTRA_DEPTH', 'MAX_HEADER_BYTES', 'MAX_HEADER_DEPTH',
+           'MAX_MODEL_BYTES', 'MAX_TOTAL_BYTES', 'MODEL_DTYPES', 'MODEL_FORMAT', 'MODEL_READ_VERSIONS',
+           'MODEL_VERSION', 'ModelArchive', 'ModelFileError', 'canonical_json', 'first_line',
+           'read_model_archive', 'EXPANSION_FLOOR', 'InputFileError', 'MAX_EXPANSION', 'check_file',
+           'check_numbers', 'load_npz', 'load_yaml', 'read_bytes', 'BAG_SUFFIXES', 'CsvTable',
+           'MAX_BAG_BYTES', 'MAX_BAG_MESSAGES', 'MAX_CSV_BYTES', 'MAX_EPISODE_ID', 'MAX_METADATA_BYTES',
+           'MAX_NPZ_ARRAY_BYTES', 'MAX_NPZ_BYTES', 'MAX_OBSTACLES', 'MAX_SCENARIO_BYTES',
+           'MAX_SCENARIO_NESTING', 'MAX_TARGETS', 'MAX_VERTICES', 'MAX_WORLD_BYTES', 'MAX_WORLD_NESTING',
+           'MAX_WORLD_NODES', 'NPZ_MEMBERS', 'bag_files', 'check_scenario_limits', 'read_csv_table',
+           'read_npz_arrays', 'read_scenario_document', 'read_world_document', 'CONTROLLER_ENTRY_POINTS',
+           'DEFAULT_ACI_GAMMA', 'LIFT_NAMES', 'MPC_CONTROLLERS', 'OPTIONAL_NAMES', 'REGISTRIES',
+           'SHIFT_ACTIONS', 'SYSTEM_ENTRY_POINTS']

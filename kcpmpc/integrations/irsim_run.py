@@ -35,6 +35,7 @@ from ..control import (map_options, MPC_CONTROLLERS, CBFController, controller_n
 from .irsim import IRSimPlant, IRSimWorld, random_world_spec, record_data, world_from_dict
 from ..models.lifting import LIFT_NAMES, fit_model, load_model
 from ..core import ControlStep, Controller, Model, Observation, check_model_fits
+from ..core.archive import ModelArchive
 from ..planning import ReferenceGenerator
 from ..world import MapPlant, Scenario, merge_slots
 from ..perception import LidarPlant, Perception
@@ -256,10 +257,11 @@ def world_model(world: IRSimWorld, lift: str = "bilinear", dim: Optional[int] = 
     return cached_model(f"{world.system.name}-{lift}", key, build, Calibration.from_dict, cache)
 
 
-def model_from_file(path, world: IRSimWorld):
+def model_from_file(path, world: IRSimWorld, archive: Optional[ModelArchive] = None):
     """(model, calibration) from a model file for this world's robot: the file's calibration,
-    or one made now on random IR-SIM worlds like the task."""
-    model, extra = load_model(path)
+    or one made now on random IR-SIM worlds like the task. ``archive``: the file's
+    ``kcpmpc.core.archive.read_model_archive``, if already read."""
+    model, extra = load_model(path, archive)
     check_model_fits(model, world.system, str(path))
     if "calibration" in extra:
         try:

@@ -194,6 +194,13 @@ def _read_topics(path: Path, opened: Path, state_topic: str, input_topic: str):
     if bad.size:
         raise InputFileError(path, f"message {bad[0]}: the orientation must be finite numbers",
                              f"{state_topic}.orientation")
+    scale = np.max(np.abs(q), axis=1)   # scaled first: the norm of huge components would overflow
+    bad = np.flatnonzero(scale == 0)
+    if bad.size:
+        raise InputFileError(path, f"message {bad[0]}: the orientation is the zero quaternion",
+                             f"{state_topic}.orientation")
+    q = q / scale[:, None]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)   # the yaw of the rotation it stands for
     states["yaw"] = quaternion_yaw(q[:, 0], q[:, 1], q[:, 2], q[:, 3])
     return np.asarray(odom_t, dtype=np.int64), states, np.asarray(cmd_t, dtype=np.int64), commands
 
