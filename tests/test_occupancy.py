@@ -11,6 +11,7 @@ from scipy import ndimage
 from kcpmpc.planning import ReferenceGenerator
 from kcpmpc.world import MapPlant, OccupancyMap, ScenarioError, SystemPlant, Unicycle, load_scenario, parse_scenario
 from kcpmpc.world import occupancy as occ_mod
+from kcpmpc.core import formats
 from kcpmpc.world.scenario import EXAMPLES_DIR
 
 
@@ -131,13 +132,13 @@ def test_malformed_map_is_one_line(tmp_path, block, match):
 
 def test_size_limits_before_decoding(tmp_path, monkeypatch):
     path = _write_map(tmp_path, np.full((40, 40), 254, dtype=np.uint8))
-    monkeypatch.setattr(occ_mod, "MAX_MAP_CELLS", 100)
+    monkeypatch.setattr(formats, "MAX_MAP_CELLS", 100)
     with pytest.raises(ValueError, match=r"m\.yaml: map\.image: .*40 x 40 pixels, more than the limit of 100"):
         occ_mod.read_map_yaml(path)
-    monkeypatch.setattr(occ_mod, "MAX_MAP_BYTES", 10)
+    monkeypatch.setattr(formats, "MAX_MAP_BYTES", 10)
     with pytest.raises(ValueError, match=r"m\.yaml: map\.image: .*m\.pgm: 1613 bytes, more than the limit of 10"):
         occ_mod.read_map_yaml(path)
-    monkeypatch.setattr(occ_mod, "MAX_MAP_YAML_BYTES", 10)
+    monkeypatch.setattr(formats, "MAX_MAP_YAML_BYTES", 10)
     with pytest.raises(ValueError, match=r"map\.yaml: .*m\.yaml: \d+ bytes, more than the limit of 10"):
         occ_mod.read_map_yaml(path)
 

@@ -120,12 +120,12 @@ def read_inputs(args) -> Dict[str, Any]:
     evaluate and calibrate) through ``read_model_archive`` (its directory, header, checksums and
     arrays), ``--data`` through ``read_csv_table`` or ``read_npz_arrays`` (a bag: ``bag_files``,
     its sizes and metadata), the scenario argument through ``read_world_document`` (``.yaml``/
-    ``.yml``) or ``read_scenario_document``. A scenario that is not a file may be a shipped
-    example's name (``scenario_arg``)."""
-    from ..core import check_file
+    ``.yml``) or ``read_scenario_document`` (and the files of its ``map`` block: ``check_map_block``).
+    A scenario that is not a file may be a shipped example's name (``scenario_arg``)."""
+    from ..core import InputFileError, check_file
     from ..core.archive import read_model_archive
-    from ..core.formats import (BAG_SUFFIXES, bag_files, read_csv_table, read_npz_arrays, read_scenario_document,
-                                read_world_document)
+    from ..core.formats import (BAG_SUFFIXES, bag_files, check_map_block, read_csv_table, read_npz_arrays,
+                                read_scenario_document, read_world_document)
 
     for name in INPUT_ARGS:
         path = getattr(args, name, None)
@@ -154,6 +154,11 @@ def read_inputs(args) -> Dict[str, Any]:
             documents[scenario] = read_world_document(scenario)
         else:
             documents[scenario] = read_scenario_document(scenario)
+            if isinstance(documents[scenario], dict) and "map" in documents[scenario]:
+                try:   # the map YAML and its image's size and dimensions
+                    check_map_block(documents[scenario]["map"], Path(scenario).parent)
+                except ValueError as exc:
+                    raise InputFileError(scenario, str(exc)) from None
     return documents
 
 

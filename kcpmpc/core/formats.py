@@ -27,7 +27,8 @@ from .jsonsafe import loads, value_depth
 __all__ = ["MAX_SCENARIO_BYTES", "MAX_SCENARIO_NESTING", "MAX_OBSTACLES", "MAX_VERTICES", "MAX_TARGETS",
            "MAX_WORLD_BYTES", "MAX_WORLD_NESTING", "MAX_WORLD_NODES", "MAX_CSV_BYTES", "MAX_NPZ_BYTES",
            "MAX_NPZ_ARRAY_BYTES", "MAX_EPISODE_ID", "NPZ_MEMBERS", "MAX_BAG_BYTES", "MAX_BAG_MESSAGES",
-           "MAX_METADATA_BYTES", "BAG_SUFFIXES", "check_scenario_limits", "read_scenario_document",
+           "MAX_METADATA_BYTES", "BAG_SUFFIXES", "MAX_MAP_BYTES", "MAX_MAP_YAML_BYTES", "MAX_MAP_CELLS",
+           "MAX_MAP_YAML_NESTING", "MAX_MAP_YAML_NODES", "read_map_yaml_document", "open_map_image", "check_map_block", "check_scenario_limits", "read_scenario_document",
            "read_world_document", "CsvTable", "read_csv_table", "read_npz_arrays", "bag_files"]
 
 # -- scenario files (docs/scenario-format.md, "Limits") -------------------------------------------
@@ -71,6 +72,67 @@ def read_scenario_document(path: str | Path) -> Any:
     except ValueError as exc:
         raise InputFileError(path, str(exc)) from None
     return data
+
+
+# -- occupancy maps (a ROS map_server YAML and its image) --------------------------------------------
+MAX_MAP_BYTES = 64 * 2**20        # a map's image file
+MAX_MAP_YAML_BYTES = 2**20
+MAX_MAP_CELLS = 4096 * 4096       # an image's pixels, read from its header before it is decoded
+MAX_MAP_YAML_NESTING = 8
+MAX_MAP_YAML_NODES = 10_000
+
+
+def read_map_yaml_document(path: str | Path) -> Any:
+    """A ROS ``map_server`` map YAML's document: its size, nesting and alias expansion bounded
+    (``load_yaml``); ``InputFileError`` naming the file."""
+    try:
+        return load_yaml(read_bytes(path, MAX_MAP_YAML_BYTES), max_bytes=MAX_MAP_YAML_BYTES,
+                         max_depth=MAX_MAP_YAML_NESTING, max_nodes=MAX_MAP_YAML_NODES)
+    except InputFileError as exc:
+        if exc.path is not None:
+            raise
+        raise InputFileError(path, f"not a YAML map file ({exc.message})") from None
+
+
+def open_map_image(path: str | Path, name: str):
+    """A map's image opened by Pillow (any format it reads), its header only: a regular file of
+    at most ``MAX_MAP_BYTES`` of at most ``MAX_MAP_CELLS`` pixels; a one-line ``ValueError``
+    starting with ``name`` otherwise. The caller decodes it (and closes it)."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        check_file(path, MAX_MAP_BYTES)
+    except InputFileError as exc:
+        raise ValueError(f"{name}: {exc}") from None
+    try:
+        img = Image.open(path)   # reads the header only
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+        raise ValueError(f"{name}: cannot read {str(path)!r} as an image ({' '.join(str(exc).split())})") from None
+    w, h = img.size
+    if w * h > MAX_MAP_CELLS:
+        img.close()
+        raise ValueError(f"{name}: {str(path)!r} is {w} x {h} pixels, more than the limit of "
+                         f"{MAX_MAP_CELLS} cells")
+    return img
+
+
+def check_map_block(block: Any, base: Path) -> None:
+    """The files a scenario's ``map`` block names (relative to ``base``, the scenario's folder):
+    the map YAML (``read_map_yaml_document``) and the image's size and dimensions
+    (``open_map_image``), before anything is decoded; the block's other fields are the scenario
+    parser's. A ``ValueError`` of one line."""
+    if not isinstance(block, dict):
+        return
+    if isinstance(block.get("yaml"), str) and block["yaml"]:
+        path = base / block["yaml"]
+        try:
+            doc = read_map_yaml_document(path)
+        except InputFileError as exc:   # named as the map loader names it
+            raise ValueError(f"map.yaml: {exc}") from None
+        base, block = path.parent, doc if isinstance(doc, dict) else {}
+    image = block.get("image")
+    if isinstance(image, str) and image:
+        open_map_image(Path(image) if Path(image).is_absolute() else base / image, "map.image").close()
 
 
 # -- IR-SIM world files -----------------------------------------------------------------------------

@@ -26,7 +26,7 @@ Euclidean distance transform of the grid (``scipy.ndimage.distance_transform_edt
 centres) less half a cell diagonal and the point's distance to its (clipped) cell's centre.
 ``MapPlant`` is any plant whose obstacles also include the map's pieces near the robot.
 
-Every map file is untrusted and read through ``kcpmpc.core.files``: its size (``MAX_MAP_BYTES``;
+Every map file is untrusted and read through ``kcpmpc.core.formats`` (the limits' definitions, checks the command line runs before its heavy imports): its size (``MAX_MAP_BYTES``;
 a map YAML ``MAX_MAP_YAML_BYTES``, parsed with bounded nesting and alias expansion) is checked
 before it is read, the image's dimensions (``MAX_MAP_CELLS``) from its header before it is decoded (Pillow, which
 matplotlib reads images with, opens lazily), and every field with ``kcpmpc.core.validation``;
@@ -44,16 +44,14 @@ from typing import Any, List, Optional, Tuple
 import numpy as np
 from scipy import ndimage
 
-from ..core.files import InputFileError, check_file, load_yaml, read_bytes
+from ..core.files import InputFileError
+from ..core.formats import MAX_MAP_BYTES, MAX_MAP_CELLS, MAX_MAP_YAML_BYTES, open_map_image, read_map_yaml_document
 from ..core.validation import check_array, check_number, show
 from .obstacles import Obstacle, Polygon
 from .systems import System
 
 __all__ = ["OccupancyMap", "MapPlant", "read_map_yaml", "map_from_dict", "MAX_MAP_BYTES", "MAX_MAP_YAML_BYTES", "MAX_MAP_CELLS"]
 
-MAX_MAP_BYTES = 64 * 2**20
-MAX_MAP_YAML_BYTES = 2**20
-MAX_MAP_CELLS = 4096 * 4096
 _MAP_KEYS = ("yaml", "image", "resolution", "origin", "occupied_thresh", "free_thresh", "negate", "mode",
              "unknown_blocked")
 _CORNERS = np.array([[0, 0], [1, 0], [1, 1], [0, 1]])
@@ -240,36 +238,17 @@ class OccupancyMap:
 
 
 # -- reading the ROS map_server format ------------------------------------------------------------
-def _file(path: Path, name: str) -> Path:
-    """An existing regular file no larger than ``MAX_MAP_BYTES`` (``kcpmpc.core.check_file``)."""
-    try:
-        check_file(path, MAX_MAP_BYTES)
-    except InputFileError as exc:
-        raise ValueError(f"{name}: {exc}") from None
-    return path
-
-
 def _read_image(path: Path, name: str) -> np.ndarray:
-    """The pixels of a PGM/PNG (any format Pillow reads): dimensions checked from the header
-    before decoding."""
-    from PIL import Image, UnidentifiedImageError
+    """The pixels of a PGM/PNG (any format Pillow reads): its size and dimensions checked from
+    the file and its header before decoding (``kcpmpc.core.formats.open_map_image``)."""
+    from PIL import UnidentifiedImageError
 
-    _file(path, name)
-    bad = (UnidentifiedImageError, OSError, SyntaxError, ValueError)
-    try:
-        img = Image.open(path)   # reads the header only
-    except bad as exc:
-        raise ValueError(f"{name}: cannot read {str(path)!r} as an image ({' '.join(str(exc).split())})") from None
-    with img:
-        w, h = img.size
-        if w * h > MAX_MAP_CELLS:
-            raise ValueError(f"{name}: {str(path)!r} is {w} x {h} pixels, more than the limit of "
-                             f"{MAX_MAP_CELLS} cells")
+    with open_map_image(path, name) as img:
         try:
             if img.mode in ("L", "I;16", "I", "F"):
                 return np.asarray(img)
             return np.asarray(img.convert("RGBA" if "A" in img.getbands() else "RGB"))
-        except bad as exc:
+        except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
             raise ValueError(f"{name}: cannot read {str(path)!r} as an image ({' '.join(str(exc).split())})") from None
 
 
@@ -333,11 +312,9 @@ def read_map_yaml(path: "str | Path", unknown_blocked: bool = True) -> Occupancy
     is one line naming the file and the field."""
     path = Path(path)
     try:
-        data = load_yaml(read_bytes(path, MAX_MAP_YAML_BYTES), max_bytes=MAX_MAP_YAML_BYTES, max_depth=8,
-                         max_nodes=10_000)
+        data = read_map_yaml_document(path)
     except InputFileError as exc:
-        raise ValueError(f"map.yaml: {exc}" if exc.path is not None else
-                         f"map.yaml: {path}: not a YAML map file ({exc.message})") from None
+        raise ValueError(f"map.yaml: {exc}") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: must be a YAML mapping of the map's fields, got {show(data)}")
     if "yaml" in data or "unknown_blocked" in data:
