@@ -23,10 +23,12 @@ from .archive import (MAX_ARRAYS, MAX_ARRAY_BYTES, MAX_EXTRA_DEPTH, MAX_HEADER_B
 from .files import (EXPANSION_FLOOR, InputFileError, MAX_EXPANSION, check_file, check_numbers, load_npz, load_yaml,
                     read_bytes)
 from .formats import (BAG_SUFFIXES, CsvTable, MAX_BAG_BYTES, MAX_BAG_MESSAGES, MAX_CSV_BYTES, MAX_EPISODE_ID,
+                      MAX_MAP_BYTES, MAX_MAP_CELLS, MAX_MAP_YAML_BYTES, MAX_MAP_YAML_NESTING, MAX_MAP_YAML_NODES,
                       MAX_METADATA_BYTES, MAX_NPZ_ARRAY_BYTES, MAX_NPZ_BYTES, MAX_OBSTACLES, MAX_SCENARIO_BYTES,
                       MAX_SCENARIO_NESTING, MAX_TARGETS, MAX_VERTICES, MAX_WORLD_BYTES, MAX_WORLD_NESTING,
-                      MAX_WORLD_NODES, NPZ_MEMBERS, bag_files, check_scenario_limits, read_csv_table,
-                      read_npz_arrays, read_scenario_document, read_world_document)
+                      MAX_WORLD_NODES, NPZ_MEMBERS, bag_files, check_map_block, check_scenario_limits,
+                      open_map_image, read_csv_table, read_map_yaml_document, read_npz_arrays,
+                      read_scenario_document, read_world_document)
 from .names import (CONTROLLER_ENTRY_POINTS, DEFAULT_ACI_GAMMA, LIFT_NAMES, MPC_CONTROLLERS, OPTIONAL_NAMES,
                     REGISTRIES, SHIFT_ACTIONS, SYSTEM_ENTRY_POINTS)
 
@@ -46,10 +48,12 @@ __all__ = ['MPC_OPTIONS', 'NotFittedError', 'available_memory', 'bounded', 'chec
            'MODEL_VERSION', 'ModelArchive', 'ModelFileError', 'canonical_json', 'first_line',
            'read_model_archive', 'EXPANSION_FLOOR', 'InputFileError', 'MAX_EXPANSION', 'check_file',
            'check_numbers', 'load_npz', 'load_yaml', 'read_bytes', 'BAG_SUFFIXES', 'CsvTable',
-           'MAX_BAG_BYTES', 'MAX_BAG_MESSAGES', 'MAX_CSV_BYTES', 'MAX_EPISODE_ID', 'MAX_METADATA_BYTES',
-           'MAX_NPZ_ARRAY_BYTES', 'MAX_NPZ_BYTES', 'MAX_OBSTACLES', 'MAX_SCENARIO_BYTES',
-           'MAX_SCENARIO_NESTING', 'MAX_TARGETS', 'MAX_VERTICES', 'MAX_WORLD_BYTES', 'MAX_WORLD_NESTING',
-           'MAX_WORLD_NODES', 'NPZ_MEMBERS', 'bag_files', 'check_scenario_limits', 'read_csv_table',
+           'MAX_BAG_BYTES', 'MAX_BAG_MESSAGES', 'MAX_CSV_BYTES', 'MAX_EPISODE_ID', 'MAX_MAP_BYTES',
+           'MAX_MAP_CELLS', 'MAX_MAP_YAML_BYTES', 'MAX_MAP_YAML_NESTING', 'MAX_MAP_YAML_NODES',
+           'MAX_METADATA_BYTES', 'MAX_NPZ_ARRAY_BYTES', 'MAX_NPZ_BYTES', 'MAX_OBSTACLES',
+           'MAX_SCENARIO_BYTES', 'MAX_SCENARIO_NESTING', 'MAX_TARGETS', 'MAX_VERTICES', 'MAX_WORLD_BYTES',
+           'MAX_WORLD_NESTING', 'MAX_WORLD_NODES', 'NPZ_MEMBERS', 'bag_files', 'check_map_block',
+           'check_scenario_limits', 'open_map_image', 'read_csv_table', 'read_map_yaml_document',
            'read_npz_arrays', 'read_scenario_document', 'read_world_document', 'CONTROLLER_ENTRY_POINTS',
            'DEFAULT_ACI_GAMMA', 'LIFT_NAMES', 'MPC_CONTROLLERS', 'OPTIONAL_NAMES', 'REGISTRIES',
            'SHIFT_ACTIONS', 'SYSTEM_ENTRY_POINTS']
