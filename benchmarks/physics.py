@@ -93,21 +93,76 @@ def textbook_model(system, plant) -> TextbookModel:
 
 
 def errors(model, data) -> dict:
-    """10-step position errors on held-out episodes: median, q98 [m]."""
+    """10-step position errors on held-out episodes: median, q98 [m] (over every 10-step window)."""
     from kcpmpc.models import horizon_position_errors
 
     e = horizon_position_errors(model, data, (0, 1), HORIZON)
     return {"median": float(np.median(e)), "q98": float(np.quantile(e, 0.98))}
 
 
+def ratios(errors_: dict) -> dict:
+    """How many times smaller the learned model's errors are than the textbook model's."""
+    return {q: errors_["textbook"][q] / errors_["learned"][q] for q in ("median", "q98")}
+
+
+class VelocityForest(BaseEstimator):
+    """A reference, not a kcpmpc model: the best a model of the measured state can do, bounded
+    from the other side. The next body velocities (forward, lateral, yaw rate; the racecar's
+    steering angle with them) regressed on the measured ones and the input by scikit-learn's ``ExtraTreesRegressor`` (a nonparametric
+    conditional mean, no lift, no linear structure), the pose integrated from them by the
+    trapezoidal rule (heading, then position along the mean heading): on PyBullet's recordings
+    the trapezoid's own one-step position error is about a millimetre, so the rollout's error is
+    the velocities' unpredictability from the measured state."""
+
+    def __init__(self, dt: float = 0.1, n_estimators: int = 100, seed: int = 0):
+        self.dt, self.n_estimators, self.seed = dt, n_estimators, seed
+
+    def fit(self, data) -> "VelocityForest":
+        from sklearn.ensemble import ExtraTreesRegressor
+
+        X, U, Xn = data.pairs()
+        self.forest_ = ExtraTreesRegressor(self.n_estimators, min_samples_leaf=2, random_state=self.seed,
+                                           n_jobs=1).fit(np.hstack([X[:, 3:], U]), Xn[:, 3:])
+        return self
+
+    def predict(self, X, U) -> np.ndarray:
+        nu = self.forest_.predict(np.hstack([X[:, 3:], U]))
+        heading = X[:, 2] + self.dt * (X[:, 5] + nu[:, 2]) / 2
+        mid = (X[:, 2] + heading) / 2
+        v = (X[:, 3:5] + nu[:, :2]) / 2
+        c, s = np.cos(mid), np.sin(mid)
+        pos = X[:, :2] + self.dt * np.column_stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1]])
+        return np.column_stack([pos, heading, nu])
+
+    def rollout_batch(self, X0, U) -> np.ndarray:
+        out, x = [np.asarray(X0, float)], np.asarray(X0, float)
+        for k in range(U.shape[1]):
+            x = self.predict(x, U[:, k])
+            out.append(x)
+        return np.stack(out, axis=1)
+
+
+def closed_loop_data(results):
+    """The benchmark's own closed-loop runs as episodes (held out from every model's training)."""
+    from kcpmpc.models import Trajectories
+
+    data = Trajectories()
+    for res in results:
+        if len(res.inputs) > HORIZON:
+            data.append(res.trajectory[:len(res.inputs) + 1], res.inputs)
+    return data
+
+
 def calibrated_textbook(model, like, n_calibration: int, seed: int):
     from kcpmpc.integrations.bullet import BulletPlant, registered_systems
-    from kcpmpc.pipeline import calibrate, calibrate_deployed
+    from kcpmpc.pipeline import CALIBRATION_TOLERANCE, calibrate, calibrate_deployed
 
-    with registered_systems():
+    with registered_systems():  # as bullet_model: the same tasks, the same stopping rule
         calibration = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000,
-                                plant_factory=BulletPlant.from_scenario, jobs=1)
-        calibrate_deployed(model, like, calibration, CONFIDENCE, plant_factory=BulletPlant.from_scenario)
+                                plant_factory=BulletPlant.from_scenario, jobs=1, confidence=CONFIDENCE,
+                                tolerance=CALIBRATION_TOLERANCE, compile=False)
+        calibrate_deployed(model, like, calibration, CONFIDENCE, plant_factory=BulletPlant.from_scenario,
+                           compile=False)
     return calibration
 
 
@@ -131,18 +186,27 @@ def robot_rows(robot: str, sizes: dict, seed: int):
     cal_text = calibrated_textbook(textbook, like, sizes["n_calibration"], seed)
     text_s = time.perf_counter() - t0
     held_out = record_bullet_data(system, sizes["held_out"], 50, seed=seed + 99)
+    # the bound's training data: the learned model's recording (the same seed and sizes)
+    bound = VelocityForest(system.dt, seed=seed).fit(record_bullet_data(system, sizes["n_episodes"], 50, seed=seed))
     models = {"textbook": (textbook, cal_text, "rg"), "learned": (learned, cal_learned, "rg"),
               "nlp": (learned, cal_learned, "nlp")}
     summary = {"robot": robot, "scale": system.scale, "agent_radius": like.agent_radius,
-               "errors": {"textbook": errors(textbook, held_out), "learned": errors(learned, held_out)},
+               "errors": {"textbook": errors(textbook, held_out), "learned": errors(learned, held_out),
+                          "bound": errors(bound, held_out)},
                "delta": {k: float(margin_for(cal, CONFIDENCE)) for k, (_, cal, _) in models.items()},
-               "build_s": {"learned": learned_s, "textbook_calibration": text_s}}
-    rows, paths = [], {}
+               "build_s": {"learned": learned_s, "textbook_calibration": text_s},
+               "calibration_runs": {"textbook": int(cal_text.runs["n_scenarios"]),
+                                    "learned": int(cal_learned.runs["n_scenarios"])}}
+    summary["ratios"] = ratios(summary["errors"])
+    summary["bound_ratios"] = ratios({"textbook": summary["errors"]["textbook"],
+                                      "learned": summary["errors"]["bound"]})
+    rows, paths, results = [], {}, []
     for name in sizes["scenarios"]:
         scenario = bullet_scenario(load_scenario(example_path(name)), robot)
         for label, (model, _, controller) in models.items():
             delta = summary["delta"][label]
             res, _ = run_bullet(scenario, model, controller, delta=delta, confidence=CONFIDENCE, seed=seed)
+            results.append(res)
             ms = np.asarray(res.step_ms) if len(res.step_ms) else np.zeros(1)
             rows.append({"robot": robot, "scenario": name, "model": label, "delta": delta,
                          "reached": bool(res.reached_all), "collision_steps": res.collision_steps,
@@ -152,6 +216,10 @@ def robot_rows(robot: str, sizes: dict, seed: int):
             print(rows[-1])
             if name == sizes["scenarios"][-1] or name == "dynamic_sequence":
                 paths.setdefault(name, (scenario, {}))[1][label] = res
+    runs = closed_loop_data(results)
+    summary["closed_loop_errors"] = {"textbook": errors(textbook, runs), "learned": errors(learned, runs),
+                                     "windows": int(sum(max(0, len(u) - HORIZON + 1) for u in runs.inputs))}
+    summary["closed_loop_ratios"] = ratios(summary["closed_loop_errors"])
     return summary, rows, paths
 
 

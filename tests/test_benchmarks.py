@@ -225,6 +225,13 @@ def test_physics(tmp_path, model_cache):
         assert r["delta"]["nlp"] == r["delta"]["learned"]          # one calibration of the learned model
         # learned on PyBullet: better over 10 steps than the textbook kinematics of the true dimensions
         assert r["errors"]["learned"]["median"] < r["errors"]["textbook"]["median"]
+        for part, errors in (("ratios", r["errors"]), ("closed_loop_ratios", r["closed_loop_errors"])):
+            for q in ("median", "q98"):
+                assert r[part][q] == pytest.approx(errors["textbook"][q] / errors["learned"][q])
+        b = r["errors"]["bound"]   # the nonparametric reference of the measured state
+        assert _finite(b["median"]) and 0 <= b["median"] <= b["q98"]
+        assert r["closed_loop_errors"]["windows"] > 0
+        assert 1 <= r["calibration_runs"]["learned"] <= data["sizes"]["n_calibration"]
     rows = data["rows"]
     assert [(r["robot"], r["model"]) for r in rows] == [(robot, m) for robot in ("husky", "racecar")
                                                         for m in ("textbook", "learned", "nlp")]

@@ -283,3 +283,27 @@ def test_lidar_obstacles_on_pybullet():
     assert res.collision_steps == int(((judged[1:, 0] < 0) | (judged[1:, 1] < 0) | (judged[1:, 2] > 0)).sum())
     with pytest.raises(ValueError, match="obstacles: must be"):
         run_bullet(scenario, model, obstacles="radar")
+
+
+def test_bullet_model_calibrates_with_the_stopping_rule(monkeypatch):
+    """``bullet_model`` hands its confidence and tolerance to ``calibrate`` (the early-stopping
+    rule of the closed-loop calibration on PyBullet; tolerance None runs every calibration run),
+    and its runs' MPCs are not compiled."""
+    from kcpmpc.integrations import bullet_run
+    from kcpmpc.pipeline import CALIBRATION_TOLERANCE
+
+    class Called(Exception):
+        pass
+
+    def fake(model, like, **kw):
+        raise Called(kw)
+
+    monkeypatch.setattr(bullet_run, "calibrate", fake)
+    scenario = bullet_scenario(load_scenario(example_path("single_obstacle")), "husky")
+    for tolerance, expected in ((CALIBRATION_TOLERANCE, CALIBRATION_TOLERANCE), (None, None)):
+        with pytest.raises(Called) as called:
+            bullet_run.bullet_model(scenario, lift="bilinear", n_episodes=3, steps=12, n_calibration=18,
+                                    confidence=0.98, tolerance=tolerance, cache=False, progress=False)
+        kw = called.value.args[0]
+        assert kw["confidence"] == 0.98 and kw["tolerance"] == expected and kw["n_scenarios"] == 18
+        assert kw["compile"] is False   # a physics step costs far more than the compiled QP saves

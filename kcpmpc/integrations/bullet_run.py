@@ -22,8 +22,8 @@ from .. import __version__
 from ..control import MPCSettings, run_scenario
 from ..loop import RunResult
 from ..models.lifting import LIFT_NAMES, fit_model
-from ..pipeline import (Calibration, cached_model, calibrate, calibrate_deployed, calibration_task,
-                        model_key)
+from ..pipeline import (CALIBRATION_TOLERANCE, Calibration, cached_model, calibrate, calibrate_deployed,
+                        calibration_task, model_key)
 from ..perception import LidarPlant, Perception
 from ..world import Lidar, Scenario, merge_slots, parse_scenario
 from .bullet import (BulletPlant, BulletSystem, bullet_system, record_bullet_data, registered_systems,
@@ -75,12 +75,18 @@ def _plant(scenario: Scenario) -> BulletPlant:
 
 def bullet_model(like: Scenario, lift: str = "bilinear", dim: Optional[int] = None, seed: int = 0,
                  n_episodes: int = 60, steps: int = 50, n_calibration: int = CALIBRATION_RUNS,
-                 confidence: Optional[float] = None, cache: bool = True, progress: bool = True):
+                 confidence: Optional[float] = None, cache: bool = True, progress: bool = True,
+                 tolerance: Optional[float] = CALIBRATION_TOLERANCE):
     """(model, calibration) of the PyBullet robot of ``like`` (a ``bullet_scenario``): fitted to
     ``n_episodes`` random episodes on PyBullet (``record_bullet_data``), calibrated in closed loop on
-    ``n_calibration`` random training scenarios on PyBullet, and with ``confidence`` at the
-    deployed margin (``calibrate_deployed``). Cached like ``default_model`` under the
-    calibration's task, the PyBullet API version, the lift and the sizes."""
+    up to ``n_calibration`` random training scenarios on PyBullet, and with ``confidence`` at the
+    deployed margin (``calibrate_deployed``). With ``confidence`` and ``tolerance`` [m] the
+    calibration stops early once a batch of runs moved the quantile at that confidence by at most
+    the tolerance (``calibrate``'s stopping rule; the deployed passes then run the same, fewer,
+    tasks); ``tolerance`` None runs all ``n_calibration``. The calibration's MPCs are not compiled
+    (``calibrate``'s ``compile``): a physics step costs milliseconds, the compiled QP data saves
+    a fraction of one, and a fresh problem's compilation costs seconds of the C compiler. Cached like ``default_model`` under the
+    calibration's task, the PyBullet API version, the lift, the sizes and the stopping rule."""
     p, _ = require_pybullet()
     system = like.system
     if not isinstance(system, BulletSystem):
@@ -88,21 +94,24 @@ def bullet_model(like: Scenario, lift: str = "bilinear", dim: Optional[int] = No
     dim = system.lift_dim if dim is None else dim
     task = {**calibration_task(like, n_calibration, seed + 1000), "pybullet": p.getAPIVersion(),
             "version": __version__}
-    key = model_key(task, lift, dim, seed, n_episodes, steps)
+    early = None if confidence is None or tolerance is None else [confidence, tolerance]
+    key = model_key(task, lift, dim, seed, n_episodes, steps, early_stop=early)
 
     def build():
         data = record_bullet_data(system, n_episodes, steps, seed=seed, progress=progress)
         options = {name: {"progress": progress} if name.startswith("mlp") else {} for name in LIFT_NAMES}
         model, report = fit_model(lift, system, data, dim, seed=seed, options=options)
         calibration = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000,
-                                progress=progress, plant_factory=_plant, jobs=1)
+                                progress=progress, plant_factory=_plant, jobs=1,
+                                confidence=confidence, tolerance=tolerance, compile=False)
         return model, calibration, {"system": system.describe(), "n_train": data.n_samples,
                                     "selection": report}
 
     def deploy(model, calibration) -> bool:
         if confidence is None or calibration.at(confidence) is not None:
             return False
-        calibrate_deployed(model, like, calibration, confidence, progress=progress, plant_factory=_plant)
+        calibrate_deployed(model, like, calibration, confidence, progress=progress, plant_factory=_plant,
+                           compile=False)
         return True
 
     with registered_systems():  # the calibration draws random scenarios of the robot
@@ -131,13 +140,16 @@ def run_bullet(scenario: Scenario, model=None, controller: str = "rg", delta=0.0
     (``lidar_plant``; MPC slots for the perceived kinds, as ``kcpmpc.control.run_perceived``),
     while PyBullet still judges against the true bodies. Returns (result, plant): the
     ``BulletPlant``, or with a lidar the ``LidarPlant`` round it (``.plant``; ``.record()`` the
-    result file's perception fields)."""
+    result file's perception fields). The MPC is not compiled unless ``settings.compile`` says
+    so (its default None means False here, as in the calibration)."""
     if obstacles not in ("truth", "lidar"):
         raise ValueError(f"obstacles: must be 'truth' or 'lidar', got {obstacles!r}")
     plant: Union[BulletPlant, LidarPlant]
+    settings = settings or MPCSettings()
+    if settings.compile is None:   # as the calibration's runs (see bullet_model): not compiled
+        settings = dataclasses.replace(settings, compile=False)
     if obstacles == "lidar":
         plant = lidar_plant(scenario, perception)
-        settings = settings or MPCSettings()
         settings = dataclasses.replace(settings, min_slots=merge_slots(settings.min_slots,
                                                                        plant.perception.shapes.slots))
         scenario = dataclasses.replace(scenario, obstacles=[])

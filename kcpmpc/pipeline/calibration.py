@@ -450,7 +450,7 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
               progress: bool = True,
               plant_factory: Optional[Callable[[Scenario], Plant]] = None,
               jobs: Optional[int] = None, confidence: Optional[float] = None,
-              tolerance: Optional[float] = None) -> Calibration:
+              tolerance: Optional[float] = None, compile: Optional[bool] = None) -> Calibration:
     """Algorithm 1, lines 3 to 5: run the learned model under the deployment controller on random
     training scenarios (never the evaluation ones) with the task's system, dt, disturbance, radius
     and workspace; collect (x_true, x_pred) one-step pairs and the i-step-ahead errors (none with
@@ -482,13 +482,17 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
     deployed calibration's passes run the same ones) and ``runs["early_stop"]`` records the
     rule's state (the quantiles per batch, the interval). The number of episodes depends on the
     scores, as the deployed margin's fixed point does: a choice of the calibration from its own
-    data."""
+    data.
+
+    ``compile``: the runs' ``MPCSettings.compile`` (None: the default, compiled where a C compiler
+    is found); False keeps a calibration whose plant costs far more per step than the MPC (a
+    physics engine) from compiling a problem it runs only a few thousand steps."""
     if jobs is None:
         jobs = 1 if plant_factory is not None else -1
     pos = list(like.system.position_indices)
     log.info("calibrating in closed loop on %d random training scenarios", n_scenarios)
     scenarios = training_scenarios(like, n_scenarios, seed)
-    settings = MPCSettings(min_slots=common_slots(scenarios))
+    settings = MPCSettings(min_slots=common_slots(scenarios), compile=compile)
     tasks = [(model, s, controller, delta, seed + i, max_steps, horizon, plant_factory, settings)
              for i, s in enumerate(scenarios)]
     early = confidence is not None and tolerance is not None and 0 < confidence < 1 and tolerance > 0
@@ -543,7 +547,7 @@ MARGIN_TOLERANCE = 1e-6
 def calibrate_deployed(model, like: Scenario, calibration: Calibration, confidence: float,
                        max_iter: int = 5, progress: bool = True,
                        plant_factory: Optional[Callable[[Scenario], Plant]] = None,
-                       jobs: Optional[int] = None) -> DeployedCalibration:
+                       jobs: Optional[int] = None, compile: Optional[bool] = None) -> DeployedCalibration:
     """Calibrate at the margin that will be deployed: a monotone fixed point (stored in
     ``calibration.deployed`` and returned).
 
@@ -565,7 +569,7 @@ def calibrate_deployed(model, like: Scenario, calibration: Calibration, confiden
     raises ``ValueError`` as ``margin_for`` does. Every pass's calibrator takes the parameters of
     ``calibration.one_step``, its guarantee with them (a "pac" one gives the fixed point of the
     calibration-conditional margin, stored beside the marginal one). ``jobs``: the passes'
-    workers (``calibrate``).
+    workers and ``compile`` their MPCs' compilation (``calibrate``).
     """
     runs = calibration.runs
     if not 0.0 <= confidence < 1.0:
@@ -586,7 +590,7 @@ def calibrate_deployed(model, like: Scenario, calibration: Calibration, confiden
         passed = calibrate(model, like, runs["n_scenarios"], runs["seed"], runs["controller"], d,
                            runs["max_steps"], horizon=None, progress=progress,
                            plant_factory=plant_factory, confidence=confidence if stop else None,
-                           tolerance=stop.get("tolerance"), jobs=jobs)
+                           tolerance=stop.get("tolerance"), jobs=jobs, compile=compile)
         fresh = passed.one_step
         fallbacks.append(int(passed.runs["fallback_steps"]))
         cal = clone(calibration.one_step).fit_scores(fresh.scores_, fresh.groups_)
