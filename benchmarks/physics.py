@@ -12,8 +12,13 @@ Per robot (``kcpmpc.integrations.bullet``), three controllers, each calibrated t
 (b) ``learned``: kcpmpc's MPC (rg) on the model learned from random excitation on PyBullet;
 (c) ``nlp``: the NLP baseline (IPOPT, exact obstacle distances) on the same learned model.
 
-Reported: the 10-step position error of both models on held-out PyBullet recordings (median,
-q98), the deployed margin Delta, and per scenario and controller: reached, collision steps
+Reported: the 10-step position error of both models on held-out PyBullet recordings (the
+median and the q98 over every 10-step window of 15 fresh random-excitation episodes, the
+learned model's own training recording excluded) and their ratios; the same error of
+``VelocityForest``, a nonparametric reference of how predictable the motion is from the
+measured state at all; both models' errors on the benchmark's own closed-loop runs (every controller's, held
+out from every fit); the calibration runs each model's stopping rule used; the deployed margin
+Delta, and per scenario and controller: reached, collision steps
 (PyBullet's contacts or the disc leaving the workspace), minimum clearance (PyBullet's closest
 distance of the robot's geometry), time to goal, milliseconds per control step (median; the
 reference and the MPC, not the physics). One calibration per robot and model serves every
@@ -106,13 +111,14 @@ def ratios(errors_: dict) -> dict:
 
 
 class VelocityForest(BaseEstimator):
-    """A reference, not a kcpmpc model: the best a model of the measured state can do, bounded
-    from the other side. The next body velocities (forward, lateral, yaw rate; the racecar's
+    """A reference, not a kcpmpc model: how predictable the robot's motion is from the measured
+    state, for a model free of a lift's linear structure. The next body velocities (forward, lateral, yaw rate; the racecar's
     steering angle with them) regressed on the measured ones and the input by scikit-learn's ``ExtraTreesRegressor`` (a nonparametric
     conditional mean, no lift, no linear structure), the pose integrated from them by the
     trapezoidal rule (heading, then position along the mean heading): on PyBullet's recordings
     the trapezoid's own one-step position error is about a millimetre, so the rollout's error is
-    the velocities' unpredictability from the measured state."""
+    that of the velocities: what the measured state and the input do not determine (the Husky's
+    skid-turn yaw rate oscillates under a constant command), plus the forest's own error."""
 
     def __init__(self, dt: float = 0.1, n_estimators: int = 100, seed: int = 0):
         self.dt, self.n_estimators, self.seed = dt, n_estimators, seed

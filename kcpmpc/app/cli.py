@@ -986,7 +986,8 @@ def _run_bullet(args, settings) -> int:
     if controller_needs_model(args.controller):
         model, calibration = bullet_model(scenario, lift=args.lift, seed=args.seed,
                                           n_calibration=args.calibration_runs, cache=not args.no_cache,
-                                          confidence=None if args.horizon_wise else args.confidence)
+                                          confidence=None if args.horizon_wise else args.confidence,
+                                          tolerance=_tolerance(args))
         _set_guarantee(calibration, _guarantee(args))
         delta = margin_for(calibration, args.confidence, horizon_wise=args.horizon_wise)
     res, plant = run_bullet(scenario, model, args.controller, delta=delta, confidence=args.confidence,
