@@ -44,7 +44,22 @@ FULL = {"scenarios": SCENARIOS, "n_episodes": 60, "n_calibration": 30, "held_out
 HORIZON = 10
 
 
-class TextbookModel(BaseEstimator):
+class StepModel(BaseEstimator):
+    """A model of the state itself: ``rollout_batch`` applies its one-step ``predict``."""
+
+    def predict(self, X, U) -> np.ndarray:
+        raise NotImplementedError
+
+    def rollout_batch(self, X0, U) -> np.ndarray:
+        """Rollouts from many states at once: X0 (K, n_x), U (K, N, n_u) -> (K, N + 1, n_x)."""
+        out, x = [np.asarray(X0, float)], np.asarray(X0, float)
+        for k in range(U.shape[1]):
+            x = self.predict(x, U[:, k])
+            out.append(x)
+        return np.stack(out, axis=1)
+
+
+class TextbookModel(StepModel):
     """The robot's textbook kinematic model in its PyBullet state and inputs, as a kcpmpc
     ``Model`` (identity lift): the pose stepped by ``kcpmpc.world.systems``' ``Unicycle`` (the
     Husky: v = (u_l + u_r) / 2, omega = (u_r - u_l) / track) or ``KinematicBicycle`` (the
@@ -77,13 +92,6 @@ class TextbookModel(BaseEstimator):
         X, U = np.atleast_2d(X), np.atleast_2d(U)
         return np.asarray(self.step_.map(len(X))(X.T, U.T)).T
 
-    def rollout_batch(self, X0, U) -> np.ndarray:
-        out, x = [np.asarray(X0, float)], np.asarray(X0, float)
-        for k in range(U.shape[1]):
-            x = self.predict(x, U[:, k])
-            out.append(x)
-        return np.stack(out, axis=1)
-
     def casadi_functions(self) -> dict:
         x, u = ca.SX.sym("x", self.n_x_), ca.SX.sym("u", self.n_u_)
         lift = ca.Function("g", [x], [x], ["x"], ["z"])
@@ -110,7 +118,7 @@ def ratios(errors_: dict) -> dict:
     return {q: errors_["textbook"][q] / errors_["learned"][q] for q in ("median", "q98")}
 
 
-class VelocityForest(BaseEstimator):
+class VelocityForest(StepModel):
     """A reference, not a kcpmpc model: how predictable the robot's motion is from the measured
     state, for a model free of a lift's linear structure. The next body velocities (forward, lateral, yaw rate; the racecar's
     steering angle with them) regressed on the measured ones and the input by scikit-learn's ``ExtraTreesRegressor`` (a nonparametric
@@ -139,13 +147,6 @@ class VelocityForest(BaseEstimator):
         c, s = np.cos(mid), np.sin(mid)
         pos = X[:, :2] + self.dt * np.column_stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1]])
         return np.column_stack([pos, heading, nu])
-
-    def rollout_batch(self, X0, U) -> np.ndarray:
-        out, x = [np.asarray(X0, float)], np.asarray(X0, float)
-        for k in range(U.shape[1]):
-            x = self.predict(x, U[:, k])
-            out.append(x)
-        return np.stack(out, axis=1)
 
 
 def closed_loop_data(results):
