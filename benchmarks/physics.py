@@ -12,8 +12,13 @@ Per robot (``kcpmpc.integrations.bullet``), three controllers, each calibrated t
 (b) ``learned``: kcpmpc's MPC (rg) on the model learned from random excitation on PyBullet;
 (c) ``nlp``: the NLP baseline (IPOPT, exact obstacle distances) on the same learned model.
 
-Reported: the 10-step position error of both models on held-out PyBullet recordings (median,
-q98), the deployed margin Delta, and per scenario and controller: reached, collision steps
+Reported: the 10-step position error of both models on held-out PyBullet recordings (the
+median and the q98 over every 10-step window of 15 fresh random-excitation episodes, the
+learned model's own training recording excluded) and their ratios; the same error of
+``VelocityForest``, a nonparametric reference of how predictable the motion is from the
+measured state at all; both models' errors on the benchmark's own closed-loop runs (every controller's, held
+out from every fit); the calibration runs each model's stopping rule used; the deployed margin
+Delta, and per scenario and controller: reached, collision steps
 (PyBullet's contacts or the disc leaving the workspace), minimum clearance (PyBullet's closest
 distance of the robot's geometry), time to goal, milliseconds per control step (median; the
 reference and the MPC, not the physics). One calibration per robot and model serves every
@@ -39,7 +44,22 @@ FULL = {"scenarios": SCENARIOS, "n_episodes": 60, "n_calibration": 30, "held_out
 HORIZON = 10
 
 
-class TextbookModel(BaseEstimator):
+class StepModel(BaseEstimator):
+    """A model of the state itself: ``rollout_batch`` applies its one-step ``predict``."""
+
+    def predict(self, X, U) -> np.ndarray:
+        raise NotImplementedError
+
+    def rollout_batch(self, X0, U) -> np.ndarray:
+        """Rollouts from many states at once: X0 (K, n_x), U (K, N, n_u) -> (K, N + 1, n_x)."""
+        out, x = [np.asarray(X0, float)], np.asarray(X0, float)
+        for k in range(U.shape[1]):
+            x = self.predict(x, U[:, k])
+            out.append(x)
+        return np.stack(out, axis=1)
+
+
+class TextbookModel(StepModel):
     """The robot's textbook kinematic model in its PyBullet state and inputs, as a kcpmpc
     ``Model`` (identity lift): the pose stepped by ``kcpmpc.world.systems``' ``Unicycle`` (the
     Husky: v = (u_l + u_r) / 2, omega = (u_r - u_l) / track) or ``KinematicBicycle`` (the
@@ -72,13 +92,6 @@ class TextbookModel(BaseEstimator):
         X, U = np.atleast_2d(X), np.atleast_2d(U)
         return np.asarray(self.step_.map(len(X))(X.T, U.T)).T
 
-    def rollout_batch(self, X0, U) -> np.ndarray:
-        out, x = [np.asarray(X0, float)], np.asarray(X0, float)
-        for k in range(U.shape[1]):
-            x = self.predict(x, U[:, k])
-            out.append(x)
-        return np.stack(out, axis=1)
-
     def casadi_functions(self) -> dict:
         x, u = ca.SX.sym("x", self.n_x_), ca.SX.sym("u", self.n_u_)
         lift = ca.Function("g", [x], [x], ["x"], ["z"])
@@ -93,21 +106,70 @@ def textbook_model(system, plant) -> TextbookModel:
 
 
 def errors(model, data) -> dict:
-    """10-step position errors on held-out episodes: median, q98 [m]."""
+    """10-step position errors on held-out episodes: median, q98 [m] (over every 10-step window)."""
     from kcpmpc.models import horizon_position_errors
 
     e = horizon_position_errors(model, data, (0, 1), HORIZON)
     return {"median": float(np.median(e)), "q98": float(np.quantile(e, 0.98))}
 
 
+def ratios(errors_: dict) -> dict:
+    """How many times smaller the learned model's errors are than the textbook model's."""
+    return {q: errors_["textbook"][q] / errors_["learned"][q] for q in ("median", "q98")}
+
+
+class VelocityForest(StepModel):
+    """A reference, not a kcpmpc model: how predictable the robot's motion is from the measured
+    state, for a model free of a lift's linear structure. The next body velocities (forward, lateral, yaw rate; the racecar's
+    steering angle with them) regressed on the measured ones and the input by scikit-learn's ``ExtraTreesRegressor`` (a nonparametric
+    conditional mean, no lift, no linear structure), the pose integrated from them by the
+    trapezoidal rule (heading, then position along the mean heading): on PyBullet's recordings
+    the trapezoid's own one-step position error is about a millimetre, so the rollout's error is
+    that of the velocities: what the measured state and the input do not determine (the Husky's
+    skid-turn yaw rate oscillates under a constant command), plus the forest's own error."""
+
+    def __init__(self, dt: float = 0.1, n_estimators: int = 100, seed: int = 0):
+        self.dt, self.n_estimators, self.seed = dt, n_estimators, seed
+
+    def fit(self, data) -> "VelocityForest":
+        from sklearn.ensemble import ExtraTreesRegressor
+
+        X, U, Xn = data.pairs()
+        self.forest_ = ExtraTreesRegressor(self.n_estimators, min_samples_leaf=2, random_state=self.seed,
+                                           n_jobs=1).fit(np.hstack([X[:, 3:], U]), Xn[:, 3:])
+        return self
+
+    def predict(self, X, U) -> np.ndarray:
+        nu = self.forest_.predict(np.hstack([X[:, 3:], U]))
+        heading = X[:, 2] + self.dt * (X[:, 5] + nu[:, 2]) / 2
+        mid = (X[:, 2] + heading) / 2
+        v = (X[:, 3:5] + nu[:, :2]) / 2
+        c, s = np.cos(mid), np.sin(mid)
+        pos = X[:, :2] + self.dt * np.column_stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1]])
+        return np.column_stack([pos, heading, nu])
+
+
+def closed_loop_data(results):
+    """The benchmark's own closed-loop runs as episodes (held out from every model's training)."""
+    from kcpmpc.models import Trajectories
+
+    data = Trajectories()
+    for res in results:
+        if len(res.inputs) > HORIZON:
+            data.append(res.trajectory[:len(res.inputs) + 1], res.inputs)
+    return data
+
+
 def calibrated_textbook(model, like, n_calibration: int, seed: int):
     from kcpmpc.integrations.bullet import BulletPlant, registered_systems
-    from kcpmpc.pipeline import calibrate, calibrate_deployed
+    from kcpmpc.pipeline import CALIBRATION_TOLERANCE, calibrate, calibrate_deployed
 
-    with registered_systems():
+    with registered_systems():  # as bullet_model: the same tasks, the same stopping rule
         calibration = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000,
-                                plant_factory=BulletPlant.from_scenario, jobs=1)
-        calibrate_deployed(model, like, calibration, CONFIDENCE, plant_factory=BulletPlant.from_scenario)
+                                plant_factory=BulletPlant.from_scenario, jobs=1, confidence=CONFIDENCE,
+                                tolerance=CALIBRATION_TOLERANCE, compile=False)
+        calibrate_deployed(model, like, calibration, CONFIDENCE, plant_factory=BulletPlant.from_scenario,
+                           compile=False)
     return calibration
 
 
@@ -131,18 +193,27 @@ def robot_rows(robot: str, sizes: dict, seed: int):
     cal_text = calibrated_textbook(textbook, like, sizes["n_calibration"], seed)
     text_s = time.perf_counter() - t0
     held_out = record_bullet_data(system, sizes["held_out"], 50, seed=seed + 99)
+    # the bound's training data: the learned model's recording (the same seed and sizes)
+    bound = VelocityForest(system.dt, seed=seed).fit(record_bullet_data(system, sizes["n_episodes"], 50, seed=seed))
     models = {"textbook": (textbook, cal_text, "rg"), "learned": (learned, cal_learned, "rg"),
               "nlp": (learned, cal_learned, "nlp")}
     summary = {"robot": robot, "scale": system.scale, "agent_radius": like.agent_radius,
-               "errors": {"textbook": errors(textbook, held_out), "learned": errors(learned, held_out)},
+               "errors": {"textbook": errors(textbook, held_out), "learned": errors(learned, held_out),
+                          "bound": errors(bound, held_out)},
                "delta": {k: float(margin_for(cal, CONFIDENCE)) for k, (_, cal, _) in models.items()},
-               "build_s": {"learned": learned_s, "textbook_calibration": text_s}}
-    rows, paths = [], {}
+               "build_s": {"learned": learned_s, "textbook_calibration": text_s},
+               "calibration_runs": {"textbook": int(cal_text.runs["n_scenarios"]),
+                                    "learned": int(cal_learned.runs["n_scenarios"])}}
+    summary["ratios"] = ratios(summary["errors"])
+    summary["bound_ratios"] = ratios({"textbook": summary["errors"]["textbook"],
+                                      "learned": summary["errors"]["bound"]})
+    rows, paths, results = [], {}, []
     for name in sizes["scenarios"]:
         scenario = bullet_scenario(load_scenario(example_path(name)), robot)
         for label, (model, _, controller) in models.items():
             delta = summary["delta"][label]
             res, _ = run_bullet(scenario, model, controller, delta=delta, confidence=CONFIDENCE, seed=seed)
+            results.append(res)
             ms = np.asarray(res.step_ms) if len(res.step_ms) else np.zeros(1)
             rows.append({"robot": robot, "scenario": name, "model": label, "delta": delta,
                          "reached": bool(res.reached_all), "collision_steps": res.collision_steps,
@@ -152,6 +223,10 @@ def robot_rows(robot: str, sizes: dict, seed: int):
             print(rows[-1])
             if name == sizes["scenarios"][-1] or name == "dynamic_sequence":
                 paths.setdefault(name, (scenario, {}))[1][label] = res
+    runs = closed_loop_data(results)
+    summary["closed_loop_errors"] = {"textbook": errors(textbook, runs), "learned": errors(learned, runs),
+                                     "windows": int(sum(max(0, len(u) - HORIZON + 1) for u in runs.inputs))}
+    summary["closed_loop_ratios"] = ratios(summary["closed_loop_errors"])
     return summary, rows, paths
 
 

@@ -15,7 +15,7 @@ from .cli_common import UsageError, log, model_file
 __all__: List[str] = []
 
 
-def _tolerance(args) -> Optional[float]:
+def calibration_tolerance(args) -> Optional[float]:
     """--calibration-tolerance (``run`` only; 0: no early stop), checked."""
     from ..pipeline import CALIBRATION_TOLERANCE
 
@@ -105,7 +105,7 @@ def model_for(scenario, args, confidence=None):
     if not args.model:
         return default_model(scenario, lift=args.lift, seed=args.seed, cache=not args.no_cache,
                              n_calibration=args.calibration_runs, confidence=confidence,
-                             jobs=getattr(args, "jobs", -1), tolerance=_tolerance(args), **guarantee)
+                             jobs=getattr(args, "jobs", -1), tolerance=calibration_tolerance(args), **guarantee)
     model, extra = model_file(scenario, args)
     task = json.loads(json.dumps(calibration_task(scenario, n_scenarios=args.calibration_runs)))
     calibration, changed = None, False
@@ -137,7 +137,7 @@ def model_for(scenario, args, confidence=None):
         calibration, changed = calibrate(model, scenario, n_scenarios=args.calibration_runs,
                                          controller=getattr(args, "controller", "rg"),
                                          jobs=getattr(args, "jobs", None), confidence=confidence,
-                                         tolerance=_tolerance(args)), True
+                                         tolerance=calibration_tolerance(args)), True
     set_guarantee(calibration, guarantee)
     if confidence and calibration.at(confidence) is None and calibration.runs:
         log.info("calibrating at the deployed margin for confidence %s ...", confidence)

@@ -17,8 +17,8 @@ from ..core import add_parallel_arguments, names
 from .cli_common import (COLLISION_STATUS, SUMMARY_LOGGER, UsageError, check_outputs, confidence_arg, documents,
                          log, mpc_options, pac_delta_arg, parse_params, positive_int, save_figure, scenario_arg,
                          seed_arg, write_json)
-from .cli_margins import (calibrated_model, guarantee_params, health_record, model_for, set_guarantee,
-                          uncalibrated_model)
+from .cli_margins import (calibrated_model, calibration_tolerance, guarantee_params, health_record, model_for,
+                          set_guarantee, uncalibrated_model)
 from .cli_obstacles import add_prediction_arguments, obstacle_forecaster, obstacle_record
 
 __all__: List[str] = []
@@ -288,7 +288,8 @@ def _run_bullet(args, settings) -> int:
     if controller_needs_model(args.controller):
         model, calibration = bullet_model(scenario, lift=args.lift, seed=args.seed,
                                           n_calibration=args.calibration_runs, cache=not args.no_cache,
-                                          confidence=None if args.horizon_wise else args.confidence)
+                                          confidence=None if args.horizon_wise else args.confidence,
+                                          tolerance=calibration_tolerance(args))
         set_guarantee(calibration, guarantee_params(args))
         delta = margin_for(calibration, args.confidence, horizon_wise=args.horizon_wise)
     res, plant = run_bullet(scenario, model, args.controller, delta=delta, confidence=args.confidence,
