@@ -13,12 +13,15 @@ Per controller: success (every goal reached), runs with a collision step and col
 that reached it), the worst minimum clearance, milliseconds per step (median of the runs'
 medians: kcpmpc's reference + MPC, the CBF's QP, IR-SIM's whole step for its behaviours), and,
 against the CBF-QP on the worlds both reach, how often kcpmpc rg is at least as fast; how each
-controller's runs ended (``termination``), the runs of kcpmpc's controllers that ended ``stalled``
-on a world the CBF-QP or the NLP reached (``stalled_where_peer_reached``), and the steps spent
-waiting for movers and the escapes from pockets. ``--no-shipped``: the random worlds only.
+controller's runs ended (``termination``) and their outcome (``outcome``: ``collided`` for a run
+with a collision step, else ``reached`` or the termination), the outcome of every controller on
+every world (``by_world``), the runs of kcpmpc's controllers that ended ``stalled`` on a world the
+CBF-QP or the NLP reached (``stalled_where_peer_reached``) and every such run that did not reach
+it cleanly, by outcome (``failed_where_peer_reached``), and the steps spent waiting for movers and
+the escapes from pockets. ``--no-shipped``: the random worlds only.
 
-``--quick``: the small shipped world and one random diff world, rg / cbf / dash, quick model
-sizes, at most 150 steps (for the tests). ``--kinematics acker`` keeps the worlds of one robot
+``--quick``: the small shipped world and two random diff worlds, rg / nlp / cbf / dash, quick
+model sizes, at most 150 steps (for the tests). ``--kinematics acker`` keeps the worlds of one robot
 (the random worlds keep their names and seeds: ``random-acker-0-8`` is the same world).
 """
 from __future__ import annotations
@@ -49,7 +52,10 @@ def _import_irsim() -> None:
 CONFIDENCE = 0.98
 ROBOTS = {"diff": "diff_static", "omni": "omni_moving", "acker": "acker_mixed"}  # robot blocks
 CONTROLLERS = ("rg", "soft", "nlp", "cbf", "dash", "rvo")
-QUICK = {"worlds": ("diff_small",), "random": 1, "controllers": ("rg", "cbf", "dash"),
+KCPMPC = ("rg", "soft", "nlp")          # kcpmpc's controllers
+PEERS_REACHING = ("cbf", "nlp")         # a world one of these reaches must be reached by kcpmpc's
+FAILURES = ("collided", "stalled", "max_steps", "stopped")   # the outcomes other than reached
+QUICK = {"worlds": ("diff_small",), "random": 2, "controllers": ("rg", "nlp", "cbf", "dash"),
          "model": {"n_episodes": 30, "steps": 30, "n_calibration": 2}, "max_steps": 150}
 
 
@@ -90,11 +96,12 @@ def one_run(spec, controller: str, seed: int, sizes: dict, max_steps) -> dict:
     if controller not in PEERS:
         model, calibration = model_of(world, sizes)
         delta = margin_for(calibration, CONFIDENCE)
+    from kcpmpc.app.plotting import outcome
     res = run_world(world, controller, model, delta=delta, confidence=CONFIDENCE, seed=seed,
                     max_steps=max_steps)
     d = res.to_dict()
     return {"world": world.name, "kinematics": world.kinematics, "controller": controller,
-            "seed": seed, "reached_all": d["reached_all"], "steps": d["steps"],
+            "seed": seed, "reached_all": d["reached_all"], "outcome": outcome(res), "steps": d["steps"],
             "time_s": d["time_s"], "collision_steps": d["collision_steps"],
             "any_collision": d["collision_steps"] > 0, "min_clearance": d["min_clearance"],
             "ms_median": d["step_ms"]["median"], "delta": d["delta"],
@@ -125,10 +132,22 @@ def aggregate(runs: list) -> dict:
                         "rg_reached": sum(a["reached_all"] for a, _ in both),
                         "rg_at_least_as_fast": sum(a["reached_all"] and a["time_s"] <= b["time_s"] + 1e-9
                                                    for a, b in both)}
-    reached = {w for (w, c), r in by.items() if c in ("cbf", "nlp") and r["reached_all"]}
+    reached = {w for (w, c), r in by.items() if c in PEERS_REACHING and r["reached_all"]}
+    mine = {c: {w: r for (w, k), r in by.items() if k == c and w in reached} for c in KCPMPC}
     out["stalled_where_peer_reached"] = {
-        c: sorted(w for (w, k), r in by.items() if k == c and w in reached and r.get("termination") == "stalled")
-        for c in ("rg", "soft", "nlp")}
+        c: sorted(w for w, r in runs_c.items() if r.get("termination") == "stalled")
+        for c, runs_c in mine.items() if runs_c}
+    # every run of kcpmpc's that did not reach cleanly a world a peer reached, by its outcome
+    # (``kcpmpc.app.plotting.outcome``: collided, stalled, max_steps, stopped)
+    out["failed_where_peer_reached"] = {
+        c: {"worlds_peer_reached": len(runs_c),
+            **{o: sorted(w for w, r in runs_c.items() if r["outcome"] == o) for o in FAILURES}}
+        for c, runs_c in mine.items() if runs_c}
+    out["outcome"] = {c: {o: sum(r["controller"] == c and r["outcome"] == o for r in runs)
+                          for o in ("reached",) + FAILURES}
+                      for c in CONTROLLERS if any(r["controller"] == c for r in runs)}
+    out["by_world"] = {w: {c: by[(w, c)]["outcome"] for c in CONTROLLERS if (w, c) in by}
+                       for w in dict.fromkeys(r["world"] for r in runs)}
     out["termination"] = {c: {t: sum(r["controller"] == c and r.get("termination") == t for r in runs)
                               for t in ("reached", "stalled", "stopped", "max_steps")}
                           for c in CONTROLLERS if any(r["controller"] == c for r in runs)}
@@ -142,8 +161,9 @@ def aggregate(runs: list) -> dict:
 def figure(runs: list, agg: dict, path) -> None:
     from matplotlib.figure import Figure
     ctrls = [c for c in CONTROLLERS if c in agg]
-    fig = Figure(figsize=(10, 4), layout="constrained")
-    a, b = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    fig = Figure(figsize=(10, 4 + 0.35 * len(ctrls)), layout="constrained")
+    grid = fig.add_gridspec(2, 2, height_ratios=[4, 0.35 * len(ctrls) + 0.8])
+    a, b, c = fig.add_subplot(grid[0, 0]), fig.add_subplot(grid[0, 1]), fig.add_subplot(grid[1, :])
     a.bar(ctrls, [agg[c]["success"]["rate"] for c in ctrls], color="tab:green", label="success")
     a.bar(ctrls, [-agg[c]["collision_runs"]["rate"] for c in ctrls], color="tab:red",
           label="runs with a collision (down)")
@@ -155,7 +175,30 @@ def figure(runs: list, agg: dict, path) -> None:
     b.boxplot([t if t else [np.nan] for t in times], tick_labels=ctrls)
     b.set_ylabel("time to goal [s] (runs that reached it)")
     b.set_title("time to goal")
+    outcome_grid(c, agg["by_world"], ctrls)
     C.save_figure(fig, path)
+
+
+OUTCOME_COLOURS = {"reached": "tab:green", "collided": "tab:red", "stalled": "tab:orange",
+                   "max_steps": "tab:gray", "stopped": "tab:purple"}
+
+
+def outcome_grid(ax, by_world: dict, ctrls: list) -> None:
+    """Every controller's outcome on every world (a column per world), coloured by outcome."""
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+    names = list(OUTCOME_COLOURS)
+    worlds = list(by_world)
+    codes = np.array([[names.index(by_world[w][c]) if c in by_world[w] else np.nan for w in worlds]
+                      for c in ctrls], dtype=float)
+    ax.imshow(np.ma.masked_invalid(codes), cmap=ListedColormap(list(OUTCOME_COLOURS.values())),
+              vmin=-0.5, vmax=len(names) - 0.5, aspect="auto", interpolation="nearest")
+    ax.set_yticks(range(len(ctrls)), ctrls)
+    ax.set_xticks([])
+    ax.set_xlabel(f"{len(worlds)} worlds")
+    ax.set_title("outcome per world")
+    ax.legend(handles=[Patch(color=OUTCOME_COLOURS[o], label=o) for o in names], fontsize="small",
+              ncols=len(names), loc="upper center", bbox_to_anchor=(0.5, -0.25), frameon=False)
 
 
 def main(argv=None) -> int:
@@ -202,6 +245,7 @@ def main(argv=None) -> int:
                          "time_s", "min_clear", "ms"])
     print("rg against cbf where cbf reaches the goal:", agg["rg_vs_cbf"])
     print("stalled where a peer reached the goal:", agg["stalled_where_peer_reached"])
+    print("not reached cleanly where a peer reached the goal:", agg["failed_where_peer_reached"])
     C.write_json(args.json, {"confidence": CONFIDENCE, "worlds": [w.name for w in worlds.values()],
                              "aggregate": agg, "runs": runs, "seconds": timer.seconds,
                              "quick": args.quick, **C.provenance()})

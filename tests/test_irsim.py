@@ -185,14 +185,29 @@ def test_benchmark_quick(small_model, tmp_path):
     from kcpmpc.app.experiments import load_results
     r = load_results(out)   # the summary and its per-run records beside it
     agg = r["aggregate"]
-    assert {"rg", "cbf", "dash", "rg_vs_cbf", "termination", "stalled_where_peer_reached"} <= set(agg)
-    assert len(r["runs"]) == 6
-    for ctrl in ("rg", "cbf", "dash"):  # the aggregate is the runs'
-        mine = [run for run in r["runs"] if run["controller"] == ctrl]
+    assert {"rg", "nlp", "cbf", "dash", "rg_vs_cbf", "termination", "stalled_where_peer_reached",
+            "failed_where_peer_reached", "by_world"} <= set(agg)
+    runs = r["runs"]
+    assert len(runs) == 12   # diff_small and two random worlds, four controllers
+    for ctrl in ("rg", "nlp", "cbf", "dash"):  # the aggregate is the runs'
+        mine = [run for run in runs if run["controller"] == ctrl]
         assert agg[ctrl]["success"]["k"] == sum(run["reached_all"] for run in mine)
         assert agg[ctrl]["collision_steps"] == sum(run["collision_steps"] for run in mine)
-    cbf_done = {run["world"] for run in r["runs"] if run["controller"] == "cbf" and run["reached_all"]}
+    cbf_done = {run["world"] for run in runs if run["controller"] == "cbf" and run["reached_all"]}
     assert agg["rg_vs_cbf"]["worlds_cbf_reached"] == len(cbf_done)
+    # every run ends with a named outcome, and kcpmpc's rg reaches cleanly (no collision step,
+    # no stall) every world the CBF-QP or the NLP reaches; the NLP reaches a random world
+    outcome = {(run["world"], run["controller"]): run["outcome"] for run in runs}
+    assert set(outcome.values()) <= {"reached", "collided", "stalled", "max_steps", "stopped"}
+    for run in runs:
+        assert (run["outcome"] == "reached") == (run["reached_all"] and run["collision_steps"] == 0)
+        assert agg["by_world"][run["world"]][run["controller"]] == run["outcome"]
+    peer_done = {w for (w, c), o in outcome.items() if c in ("cbf", "nlp") and o == "reached"}
+    assert any(w.startswith("random-") and outcome[(w, "nlp")] == "reached" for w in peer_done)
+    assert {w: outcome[(w, "rg")] for w in peer_done} == {w: "reached" for w in peer_done}
+    failed = agg["failed_where_peer_reached"]["rg"]
+    assert failed["worlds_peer_reached"] == len(peer_done) and not any(failed[o] for o in failed
+                                                                        if o != "worlds_peer_reached")
     assert out.with_suffix(".png").stat().st_size > 1000
 
 
