@@ -247,3 +247,26 @@ def test_braking_distance_is_how_far_irsim_runs_on(kinematics, velocity):
     assert near.braking_workspace().lower[0] == pytest.approx(0.3 - 0.2)   # the start keeps its radius
     still = world_from_dict({**spec, "robot": [{k: v for k, v in spec["robot"][0].items() if k != "acce"}]}, "still")
     assert still.braking_distance == 0.0 and still.braking_workspace() is still.workspace
+
+
+@pytest.mark.slow
+def test_rg_commands_what_irsim_applies_past_a_dasher():
+    """A dasher coming head-on at the diff robot of the random worlds (acceleration limits 2 m/s^2
+    and 4 rad/s^2): kcpmpc's rg passes it without a collision step, and IR-SIM applies every
+    command as given (the applied velocity in the state equals the command), so the plans never
+    brake or reverse faster than the robot can (planned changes beyond IR-SIM's acceleration
+    window: the model's prediction of what IR-SIM applies is wrong there, and a robot backing
+    away from a dasher stood still and was hit)."""
+    robot = load_world(world_path("diff_static")).robot_spec
+    spec = {"world": {"height": 8, "width": 8, "step_time": 0.1, "collision_mode": "stop"},
+            "robot": [{**robot, "state": [1.0, 4.0, 0.0], "goal": [7.0, 4.0, 0.0]}],
+            "obstacle": [{"shape": {"name": "circle", "radius": 0.36}, "state": [5.5, 4.1, 0.0],
+                          "kinematics": {"name": "omni"}, "behavior": {"name": "dash"},
+                          "goal": [0.5, 4.1, 0.0], "vel_min": [-0.37, -0.37], "vel_max": [0.37, 0.37]}]}
+    world = world_from_dict(spec, "dasher-head-on")
+    assert np.isfinite(world.acce).all() and world.system.velocity_components == (0, 1)
+    model, calibration = world_model(world, n_episodes=30, steps=30, n_calibration=2, progress=False)
+    res = run_world(world, "rg", model, delta=margin_for(calibration, 0.98), seed=0, max_steps=200)
+    assert res.reached_all and res.collision_steps == 0 and res.min_clearance > 0
+    applied = res.trajectory[1:, 3:5]
+    np.testing.assert_allclose(applied, res.inputs, atol=1e-6)
