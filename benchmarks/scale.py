@@ -91,8 +91,8 @@ def main(argv=None) -> dict:
         mpc_ms, ref_ms = [], []
         step, ref_call = mpc.step, reference.__call__
 
-        def timed_step(x, waypoint, t, obstacles=None):
-            s = step(x, waypoint, t, obstacles=obstacles)
+        def timed_step(x, waypoint, t, obstacles=None, **kw):
+            s = step(x, waypoint, t, obstacles=obstacles, **kw)
             mpc_ms.append(s.total_ms)
             return s
 

@@ -227,8 +227,8 @@ class Recorder:
     def clear(self):
         self.steps, self.reference_ms, self.replans = [], [], []
 
-    def _record_step(self, x, waypoint, t, obstacles=None):
-        s = self._step(x, waypoint, t, obstacles=obstacles)
+    def _record_step(self, x, waypoint, t, obstacles=None, **kw):
+        s = self._step(x, waypoint, t, obstacles=obstacles, **kw)
         self.steps.append(s)
         return s
 
@@ -309,9 +309,9 @@ def accuracy(args, setups) -> dict:
             step = mpc.step
             diffs = []
 
-            def checked(x, waypoint, t, obstacles=None, mpc=mpc, step=step, diffs=diffs):
+            def checked(x, waypoint, t, obstacles=None, mpc=mpc, step=step, diffs=diffs, **kw):
                 data = mpc.qp_data(x, waypoint, t, obstacles)
-                s = step(x, waypoint, t, obstacles=obstacles)
+                s = step(x, waypoint, t, obstacles=obstacles, **kw)
                 w_star = reference_solution(*data)
                 if not s.failed and w_star is not None:
                     diffs.append(float(np.max(np.abs(s.inputs[0] - w_star[:mpc.m]))))

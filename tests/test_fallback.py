@@ -263,7 +263,8 @@ def test_no_applied_answer_violates_the_tightened_rows_in_captured_closed_loops(
         tol = float(getattr(mpc.backend, "tolerance", 0.0))
 
         def capture(x, waypoint, t, obstacles=None, mpc=mpc, step=step, tol=tol, **forecast):
-            qp = mpc.qp_data(x, waypoint, t, obstacles, **forecast)
+            qp = mpc.qp_data(x, waypoint, t, obstacles,
+                         **{k: v for k, v in forecast.items() if k != "started"})
             s = step(x, waypoint, t, obstacles=obstacles, **forecast)
             if not s.failed:
                 rows = mpc.safety_rows

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from typing import Any, Callable, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -82,6 +83,7 @@ class MPCController:
             self.forecaster.reset()
 
     def step(self, observation: Observation) -> ControlStep:
+        started = time.perf_counter()  # the MPC's deadline counts from here (the reference's time too)
         x = observation.x
         delta = self.mpc.delta.copy()
         extra = {} if self._heading is None else {"heading": float(x[self._heading])}
@@ -99,7 +101,8 @@ class MPCController:
             waypoint = np.asarray(observation.target, dtype=float)
         before = self.mpc.failures
         forecast = {} if predicted is None else {"predicted": predicted, "radii": radii}
-        step = self.mpc.step(x, waypoint, observation.t, obstacles=observation.obstacles, **forecast)
+        step = self.mpc.step(x, waypoint, observation.t, obstacles=observation.obstacles,
+                             started=started, **forecast)
         return ControlStep(u=step.u, status=step.status, plan=step.plan, waypoint=waypoint,
                            slack_active=step.slack_active, delta=delta,
                            timing={"setup": step.setup_ms, "solve": step.solve_ms,

@@ -13,10 +13,13 @@ candidate manoeuvres over the MPC's horizon:
   the input bounds;
 * ``stop``: the system's stop input at once (the hardest stop the bounds allow).
 
-Each is rolled out with the system's own equations (the model's lifted rollout for a system
-without them) and checked against the tightened constraints: the predicted positions keep a
+Both are rolled out together, as a batch of two, with the system's own equations (the model's
+lifted rollout for a system without them; a system written as ``System.dynamics`` is stepped on
+its components directly, without ``System.step``'s per-call checks) and checked in one
+evaluation against the tightened constraints: the predicted positions of both, (2, N, 2), keep a
 signed distance of at least the margin Delta_k (plus the robot's radius) from every obstacle at
-its predicted position, and stay in the workspace. The first candidate that passes is applied;
+its predicted position (per obstacle kind, the kind's ``stacked_distance`` over every step and
+obstacle at once), and stay in the workspace. The first candidate that passes is applied;
 if none does, the one with the largest smallest clearance is (logged). The policy for "no plan
 yet" (the first step failed, or every step so far) is the same manoeuvre from the input the
 MPC starts with (zero: no motion for a velocity-controlled robot, no acceleration for a car),
@@ -80,6 +83,9 @@ class BrakingFallback:
                                / max(float(brake_time), system.dt), system.input_rate_bounds())
         self.rollout = rollout
         self._pos = list(system.position_indices)
+        self._step = system.batch_step()
+        # the base class's stop input does not depend on the state: computed once per plan
+        self._constant_stop = not system.state_dependent_stop
 
     def stop_input(self, x: np.ndarray) -> np.ndarray:
         """``System.stop_input``, or no motion clipped to the bounds when it is not finite."""
@@ -91,35 +97,54 @@ class BrakingFallback:
             u = self.system.clip_input(np.zeros(self.system.n_u))
         return u
 
-    def _braking(self, x: np.ndarray, u_prev: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        """The rate-limited braking inputs and their states, one step after another (each
-        step's stop input depends on the predicted state, e.g. a car's speed)."""
-        U, X = np.empty((self.N, self.system.n_u)), np.empty((self.N + 1, len(x)))
-        X[0], u = x, np.asarray(u_prev, float)
-        for k in range(self.N):
-            u = self.system.clip_input(u + np.clip(self.stop_input(X[k]) - u, -self.rate, self.rate))
-            U[k] = u
-            X[k + 1] = self.rollout(X[k], u[None])[-1]
+    def _candidates(self, x: np.ndarray, u_prev: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """The inputs (2, N, n_u) and states (2, N + 1, n_x) of the braking manoeuvre (first)
+        and the stop (second), rolled out together. The braking moves each input toward the
+        stop input at the predicted state (e.g. a car's speed) by at most ``rate`` a step."""
+        N, n_u, lo, hi = self.N, self.system.n_u, self.system.u_lower, self.system.u_upper
+        stop = self.stop_input(x)
+        U = np.empty((2, N, n_u))
+        U[1] = stop
+        u = np.asarray(u_prev, float)
+        if self._constant_stop:  # the braking in closed form: u_prev moved toward the stop
+            k = np.arange(1, N + 1)[:, None] * self.rate
+            U[0] = np.minimum(np.maximum(u + np.clip(stop - u, -k, k), lo), hi)
+        if self._step is None:  # a system with its own step, or a model's rollout
+            if not self._constant_stop:
+                states = [np.asarray(x, float)]
+                for k in range(N):
+                    u = np.minimum(np.maximum(u + np.clip(self.stop_input(states[-1]) - u, -self.rate,
+                                                          self.rate), lo), hi)
+                    U[0, k] = u
+                    states.append(self.rollout(states[-1], u[None])[-1])
+                return U, np.array([np.array(states), self.rollout(x, U[1])])
+            return U, np.array([self.rollout(x, U[0]), self.rollout(x, U[1])])
+        X = np.empty((2, N + 1, len(x)))
+        X[:, 0] = x
+        for k in range(N):
+            if not self._constant_stop:
+                u = np.minimum(np.maximum(u + np.clip(self.stop_input(X[0, k]) - u, -self.rate,
+                                                      self.rate), lo), hi)
+                U[0, k] = u
+            self._step(X[:, k], U[:, k], X[:, k + 1])
         return U, X
 
     def plan(self, x: np.ndarray, u_prev: np.ndarray, margin: np.ndarray,
              clearance: Callable[[np.ndarray, np.ndarray], np.ndarray],
              lead: np.ndarray) -> Tuple[FallbackPlan, Optional[FallbackPlan]]:
         """The manoeuvre to apply (the first of brake, stop that keeps the tightened
-        constraints, else the one with the larger smallest clearance) and the other one."""
-        candidates = []
-        U_brake, X_brake = self._braking(x, u_prev)
-        U_stop = np.tile(self.stop_input(x), (self.N, 1))
-        X_stop = self.rollout(x, U_stop)
+        constraints, else the one with the larger smallest clearance) and the other one.
+        ``clearance(positions (2, N, 2), lead) -> (2, N)`` checks both at once."""
+        U, X = self._candidates(x, u_prev)
+        P = X[:, :, self._pos]
+        c = np.asarray(clearance(P[:, 1:], lead), float) - margin
+        finite = np.isfinite(P).all(axis=(1, 2))
+        worst = np.where(finite, c.min(axis=1), -np.inf)
+        brake, stop = (FallbackPlan(Fallback.BRAKE, U[0], P[0], float(worst[0])),
+                       FallbackPlan(Fallback.STOP, U[1], P[1], float(worst[1])))
         # braking that is the stop input at once (already at it: no plan yet, a standing robot)
         # is the stop
-        options = ((Fallback.STOP, U_stop, X_stop),) if np.allclose(U_brake, U_stop) else (
-            (Fallback.BRAKE, U_brake, X_brake), (Fallback.STOP, U_stop, X_stop))
-        for kind, U, X in options:
-            P = np.asarray(X, float)[:, self._pos]
-            c = np.asarray(clearance(P[1:], lead), float) - margin
-            worst = float(np.min(c)) if np.all(np.isfinite(P)) else -np.inf
-            candidates.append(FallbackPlan(kind, U, P, worst))
-        chosen = next((c for c in candidates if c.safe), max(candidates, key=lambda c: c.clearance))
-        other = next((c for c in candidates if c is not chosen), None)
-        return chosen, other
+        if np.all(np.abs(U[0] - U[1]) <= 1e-8 + 1e-5 * np.abs(U[1])):  # np.allclose, cheaper
+            return stop, None
+        chosen = brake if brake.safe or (not stop.safe and brake.clearance >= stop.clearance) else stop
+        return chosen, stop if chosen is brake else brake

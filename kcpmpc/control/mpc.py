@@ -96,11 +96,15 @@ class MPCSettings:
     plan instead (every input at ``standstill_probe`` of its half range from the middle of its
     bounds) and re-linearised along each solution, ``standstill_iterations`` solves in all (a
     sequential QP; see ``MPC._step_standstill``); ``standstill_iterations`` 0 turns it off.
+    standstill_share: with ``deadline_ms``, the part of the budget the probing solves may use
+    (0.5): a probe starts only while the moving average of a solve's time fits in what is left
+    of that part, and is capped at it; the ordinary solve keeps the rest of the budget.
     ipopt: extra IPOPT options.
     brake_time: seconds the fallback's braking takes to move an input across its whole range
     (``kcpmpc.control.fallback``: the rate limit of the braking manoeuvre).
-    deadline_ms: a budget of the MPC step (None: none). The QP: what is left of it when the
-    solver is entered caps the solve (the back-end's ``limit``: an iteration cap from the
+    deadline_ms: a budget of the control step (None: none), counted from ``MPC.step``'s
+    ``started`` (the controller's clock before its reference generator ran; by default the MPC
+    step's entry). The QP: what is left of it when the solver is entered caps the solve (the back-end's ``limit``: an iteration cap from the
     measured cost of an iteration, a moving average over the run's solves, and OSQP's time
     limit). The NLP: IPOPT's ``max_wall_time`` is the budget (IPOPT's options are fixed when its
     solver is built, so the time before the solve is not taken off, and each of a standing
@@ -134,6 +138,7 @@ class MPCSettings:
     standstill: float = 0.02
     standstill_probe: float = 0.1
     standstill_iterations: int = 3
+    standstill_share: float = 0.5
     ipopt: dict = field(default_factory=dict)
     brake_time: float = 0.5
     deadline_ms: Optional[float] = None
@@ -143,6 +148,7 @@ class MPCSettings:
         check_mpc_options("", {k: getattr(self, k) for k in MPC_OPTIONS})
         for f in ("slack_quadratic", "slack_linear", "slack_max", "standstill", "standstill_probe"):
             check_number(f, getattr(self, f), at_least=0)
+        check_number("standstill_share", self.standstill_share, at_least=0, at_most=1)
         check_number("brake_time", self.brake_time, greater_than=0)
         if self.compile is not None and not isinstance(self.compile, (bool, np.bool_)):
             raise ValueError(f"compile must be True, False or None (compile where a C compiler "
@@ -462,6 +468,9 @@ class MPC:
         self._now: Tuple[float, Optional[Sequence]] = (0.0, None)
         self._measured_set: Tuple[Optional[Sequence], ObstacleSet] = (None, ObstacleSet([]))
         self._ms_per_iteration = 0.02  # the deadline's estimate of an iteration's cost, updated
+        self._ms_per_solve = 0.0  # and of a solve's (``_solve``), for the probes' budget
+        self._ms_fallback = 0.0  # and of the fallback's (``_fallback``), kept out of the solve's cap
+        self._budget_end: Optional[float] = None  # perf_counter time the step's budget ends
         self.reset()
 
     # -- settings that change between steps ------------------------------------------------
@@ -790,7 +799,7 @@ class MPC:
 
     def step(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
              obstacles: Optional[Sequence] = None, predicted: Optional[np.ndarray] = None,
-             radii: Optional[np.ndarray] = None) -> MPCStep:
+             radii: Optional[np.ndarray] = None, started: Optional[float] = None) -> MPCStep:
         """Solve the MPC at state ``x`` toward ``reference`` ((2,) or (N, 2)) at time ``t``.
 
         ``obstacles``: the obstacles as measured now (a ``Plant``'s snapshots, in the order and
@@ -802,8 +811,13 @@ class MPC:
         (M, N, 2): each obstacle's predicted reference point (``Obstacle.reference_point``) at
         steps 1..N instead of its constant-velocity extrapolation, and ``radii`` (M, N) its region
         radius R_jk there (None: 0): the constraint of obstacle j at step k is then
-        h_j + slack >= Delta_k + R_jk (``kcpmpc.prediction``)."""
+        h_j + slack >= Delta_k + R_jk (``kcpmpc.prediction``). ``started``: the
+        ``time.perf_counter()`` at which the control step began (before its reference was
+        computed), from which ``deadline_ms`` counts (None: now)."""
         t_start = time.perf_counter()
+        deadline = self.settings.deadline_ms
+        self._budget_end = None if deadline is None else (
+            (t_start if started is None else min(float(started), t_start)) + 1e-3 * deadline)
         x, ref = self._inputs(x, reference)
         self._set_forecast(predicted, radii, obstacles)
         self._now = (t, obstacles)  # where the fallback checks its manoeuvre
@@ -818,10 +832,11 @@ class MPC:
         return self._solve(x, *self._theta(x, ref, t, obstacles), t_start)
 
     def _solve(self, x, ubar, theta, t_start=0.0) -> MPCStep:
-        self._t_parameters = self._t_data = time.perf_counter()
-        if self.qp:
-            return self._step_qp(x, theta, t_start)
-        return self._step_nlp(x, ubar, theta, t_start)
+        t0 = self._t_parameters = self._t_data = time.perf_counter()
+        step = self._step_qp(x, theta, t_start) if self.qp else self._step_nlp(x, ubar, theta, t_start)
+        # the moving average of a solve's time, failed ones included (the probes' budget)
+        self._ms_per_solve += 0.1 * (1e3 * (time.perf_counter() - t0) - self._ms_per_solve)
+        return step
 
     def _stands_still(self, x) -> bool:
         """No previous plan, or one that keeps every position within ``standstill`` of x."""
@@ -856,9 +871,15 @@ class MPC:
         ubar = np.tile((lo + hi) / 2 + s.standstill_probe * (hi - lo) / 2, N)
         u_prev, w, y = self._u_prev.copy(), self._w, self._y
         plan: Any = getattr(self, "_plan", None)
+        budget_end = self._budget_end
+        if budget_end is not None:  # the probes' part of the budget (standstill_share)
+            self._budget_end = budget_end - (1.0 - s.standstill_share) * 1e-3 * float(s.deadline_ms or 0.0)
         self._probing = True  # a failed probe is not applied, counted or logged
         try:
             for _ in range(s.standstill_iterations):
+                if self._budget_end is not None and \
+                        time.perf_counter() + 1e-3 * self._ms_per_solve > self._budget_end:
+                    break  # the next probe would not fit in the probes' part
                 self._u_prev = u_prev  # each solve's rate penalty is against the applied input
                 step = self._solve(x, *self._theta(x, ref, t, obstacles, ubar), t_start)
                 if step.failed or step.slack_active:
@@ -868,6 +889,7 @@ class MPC:
                 return step
         finally:
             self._probing = False
+            self._budget_end = budget_end
         self._u_prev, self._w, self._y, self._plan = u_prev, w, y, plan
         return self._solve(x, *self._theta(x, ref, t, obstacles), t_start)
 
@@ -886,7 +908,7 @@ class MPC:
         if self._w is not None and self._warm_start:
             backend.warm_start(self._shift_w(self._w), self._y)
         t_setup = time.perf_counter()
-        capped = self._cap(backend, t_start, t_setup)
+        capped = self._cap(backend, t_setup)
         if capped is None:
             return self._fallback(x, Status.FALLBACK_DEADLINE, "the step's deadline passed before "
                                   "the solve", t_start, 0.0, t_setup)
@@ -917,14 +939,15 @@ class MPC:
         self._w, self._y = np.array(res.x, dtype=float), np.array(res.y, dtype=float)
         return self._result(x, theta, status, int(res.iterations), t_start, t_setup, t_solve)
 
-    def _cap(self, backend, t_start: float, now: float) -> Optional[bool]:
+    def _cap(self, backend, now: float) -> Optional[bool]:
         """With ``deadline_ms``: cap the solve at what is left of the budget (True), or None
         when nothing is left; False without a deadline (or a back-end without ``limit``)."""
-        deadline = self.settings.deadline_ms
         limit = getattr(backend, "limit", None)
-        if deadline is None or limit is None:
+        if self._budget_end is None or limit is None:
             return False
-        left = deadline - 1e3 * (now - t_start)
+        # room for the fallback kept back: its moving average, at most a quarter of the budget
+        reserve = min(self._ms_fallback, 0.25 * float(self.settings.deadline_ms or 0.0))
+        left = 1e3 * (self._budget_end - now) - reserve
         if left <= 0.0:
             return None
         limit(max(1, int(left / self._ms_per_iteration)), 1e-3 * left)
@@ -974,8 +997,7 @@ class MPC:
         else:
             args.update(x0=self._shift_w(self._w), lam_g0=self._y, lam_x0=self._lam_x)
         t_setup = time.perf_counter()
-        deadline = self.settings.deadline_ms
-        if deadline is not None and 1e3 * (t_setup - t_start) >= deadline:
+        if self._budget_end is not None and t_setup >= self._budget_end:
             return self._fallback(x, Status.FALLBACK_DEADLINE, "the step's deadline passed before "
                                   "the solve", t_start, 0.0, t_setup)
         try:
@@ -1044,6 +1066,7 @@ class MPC:
                            slacks=np.zeros(self.N), status=status, iterations=iterations,
                            setup_ms=0.0, solve_ms=solve_ms, total_ms=0.0)
         self.failures += 1
+        t_fallback = time.perf_counter()
         if self._w is not None:
             self._w = self._shift_w(self._w)
         finite = bool(np.all(np.isfinite(x)))
@@ -1060,26 +1083,29 @@ class MPC:
             self._plan = plan[1:].copy()
         self._u_prev = u
         t_setup = t_setup or time.perf_counter()
+        self._ms_fallback += 0.2 * (1e3 * (time.perf_counter() - t_fallback) - self._ms_fallback)
         return MPCStep(u=u, plan=plan, inputs=U, slack_shared=0.0, slacks=np.zeros(self.N),
                        status=status, iterations=iterations, setup_ms=1e3 * (t_setup - t_start),
                        solve_ms=solve_ms, total_ms=1e3 * (time.perf_counter() - t_start),
                        fallback=kind)
 
     def _clearance(self, positions: np.ndarray, lead: np.ndarray) -> np.ndarray:
-        """Signed distance beyond the robot's radius of predicted positions (N, 2) at the plan's
-        steps 1..N (``lead`` their times, the MPC's ``dt * (1..N)``) to the obstacles where the
-        MPC's constraints put them then (``_predicted_moves``: a forecast's positions, else the
+        """Signed distance beyond the robot's radius of predicted positions (..., N, 2) at the
+        plan's steps 1..N (``lead`` their times, the MPC's ``dt * (1..N)``) to the obstacles where
+        the MPC's constraints put them then (``_predicted_moves``: a forecast's positions, else the
         measured velocity or the built motion model), each grown by its region radius R_jk as in
-        the constraint h_j >= Delta_k + R_jk, and to the workspace."""
+        the constraint h_j >= Delta_k + R_jk, and to the workspace: (..., N), every candidate,
+        step and obstacle of a kind in one evaluation of the kind's ``stacked_distance``."""
         t, obstacles = self._now
         varying = self._varying(obstacles)
         _, moves, radii = self._predicted_moves(t, obstacles, varying)
         # a varying list is packed where measured (its displacement now is 0)
         groups = self._measured_obstacles(obstacles).groups if varying else self.obstacle_set.groups
-        d = np.full(len(positions), np.inf)
+        n = positions.shape[-2]
+        d = np.full(positions.shape[:-1], np.inf)
         for g in groups:  # vectorised per kind, as ObstacleSet.min_signed_distance
-            rel = positions[:, None, :] - (g.anchors + moves[:len(positions), g.index])
-            h = g.kind.stacked_distance(rel, g.params, g.size) - radii[:len(positions), g.index]
+            rel = positions[..., None, :] - (g.anchors + moves[:n, g.index])
+            h = g.kind.stacked_distance(rel, g.params, g.size) - radii[:n, g.index]
             d = np.minimum(d, h.min(axis=-1, initial=np.inf))
         d = d - self.radius
         if self.workspace is not None:

@@ -793,6 +793,25 @@ class ReferenceGenerator:
         # from each segment to the path's end: a running minimum from the end
         return np.minimum.accumulate(gap[:, ::-1], axis=1)[:, ::-1] - _SCREEN_SLACK
 
+    def _kept_anyway(self, position, target, obstacles, t, delta, radius) -> bool:
+        """Whether a periodic replan would keep the current path (``_keeps``), so it is
+        skipped: the path leads to the target, the position is free in the grid's sense (it
+        keeps ``Delta + radius + margin`` from every obstacle and ``radius + margin`` from the
+        workspace's walls, so a replan would start there), and what is left of the path is at
+        most ``1 + hysteresis`` times the straight line to the target, which no new path can
+        beat. Whether the path is still clear is ``_blocked``'s check, at every call."""
+        if self.goal_ is None or len(self.path_) < 2 or not np.array_equal(self.goal_, target):
+            return False
+        left = float(self._arc[-1]) - self._progress(position)
+        if left > (1.0 + self.hysteresis) * math.hypot(*(target - position)):
+            return False
+        if self._bounds is not None and np.min(np.minimum(position - self._bounds[0], self._bounds[1] - position)) \
+                < radius + self.margin:
+            return False
+        need = delta + radius + (0.0 if self._squeeze else self.margin)
+        return all(float(_swept_distance(o, position[None], t, self.prediction_horizon, self.resolution)[0])
+                   >= need for o in self._near(obstacles, t, position, position, need))
+
     def _unchanged(self, obstacles, t, delta, radius) -> bool:
         """Whether the scene is the one of the last plan: every obstacle static (the same
         objects) and the same Delta and radius. A periodic replan would then find the same free
@@ -840,7 +859,8 @@ class ReferenceGenerator:
                     or self._blocked(position, obstacles, t, delta, radius)):
                 self._plan(position, target, obstacles, t, delta, radius)
             elif self._calls_since_plan >= self.replan_every:
-                if self._unchanged(obstacles, t, delta, radius):
+                if self._unchanged(obstacles, t, delta, radius) or \
+                        self._kept_anyway(position, target, obstacles, t, delta, radius):
                     self._calls_since_plan = 0
                 else:
                     self._plan(position, target, obstacles, t, delta, radius, periodic=True)

@@ -40,7 +40,7 @@ import inspect
 import math
 import textwrap
 import types
-from typing import Any, Dict, List, Optional, Sequence, Tuple, Type
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Type
 
 import casadi as ca
 import numpy as np
@@ -239,6 +239,26 @@ class System:
         """Whether kcpmpc knows the true step (``step`` or ``dynamics`` is defined)."""
         cls = type(self)
         return cls.step is not System.step or cls.dynamics is not System.dynamics
+
+    def batch_step(self) -> Optional[Callable[[np.ndarray, np.ndarray, np.ndarray], None]]:
+        """``step(X (B, n_x), U (B, n_u), out (B, n_x))``: ``dynamics`` on the components as
+        arrays, written into ``out``, without ``step``'s per-call conversions and checks (a
+        rollout in a hot loop, ``kcpmpc.control.fallback``); None for a system with its own
+        ``step`` or no equations."""
+        cls = type(self)
+        if cls.step is not System.step or cls.dynamics is System.dynamics:
+            return None
+
+        def step(X: np.ndarray, U: np.ndarray, out: np.ndarray) -> None:
+            for i, c in enumerate(self.dynamics(list(X.T), list(U.T), _NUMPY_MATH)):
+                out[:, i] = c
+        return step
+
+    @property
+    def state_dependent_stop(self) -> bool:
+        """Whether ``stop_input`` depends on the state (it is overridden; the base class's is
+        zero clipped to the bounds)."""
+        return type(self).stop_input is not System.stop_input
 
     def dynamics_fingerprint(self) -> Optional[str]:
         """Hash of the code of this system's class and its bases below ``System``
