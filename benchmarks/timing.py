@@ -108,6 +108,12 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="also run beside K CPU-bound competing processes (quiet and loaded side by side)")
     p.add_argument("--deadline-ms", type=float, default=None, metavar="MS",
                    help="MPCSettings(deadline_ms=MS) on every controller")
+    p.add_argument("--examples", nargs="*", default=None, metavar="NAME",
+                   help="with --deadline-ms: also run every shipped example (or these) with rg on "
+                   "--example-backends and report per example whether it reached every target, its "
+                   "misses by cause and its largest whole step (key deadline_examples)")
+    p.add_argument("--example-backends", nargs="+", default=["daqp", "osqp"],
+                   help="the back-ends of --examples (default daqp osqp)")
     p.add_argument("--lift", choices=LIFTS, default="bilinear",
                    help="the model's lift: bilinear (the condensed Hessian varies with the plan) or "
                    "edmd (linear: a constant Hessian, which DAQP factorises once)")
@@ -121,6 +127,8 @@ def parse_args(argv=None) -> argparse.Namespace:
             p.error("--cpu needs os.sched_setaffinity (Linux)")
         if args.cpu not in os.sched_getaffinity(0):
             p.error(f"--cpu {args.cpu}: not one of this process's CPUs {sorted(os.sched_getaffinity(0))}")
+    if args.examples is not None and args.deadline_ms is None:
+        p.error("--examples needs --deadline-ms")
     q = args.quick
     args.steps = args.steps or (40 if q else 200)
     args.repeats = args.repeats or (1 if q else 3)
@@ -187,6 +195,7 @@ def whole_steps(runs, keys, deadline_ms=None) -> dict:
         results = [run["result"] for (_, k), rs in runs.items() if k == key for run in rs]
         out[key] = {**stats(whole), "n_steps": len(steps), "mpc": stats(mpc),
                     "deadline_misses": int(sum(s.status == "fallback_deadline" for s in steps)),
+                    "deadline_causes": causes(steps),
                     "failures": int(sum(s.failed for s in steps)),
                     "reached_all_runs": int(sum(bool(r.reached_all) for r in results)),
                     "runs": len(results),
@@ -198,6 +207,46 @@ def whole_steps(runs, keys, deadline_ms=None) -> dict:
                 "step_over_deadline": int((whole > deadline_ms).sum()),
                 "step_overshoot_max_ms": float(max(whole.max() - deadline_ms, 0.0))})
     return out
+
+
+def causes(steps) -> dict:
+    """The deadline misses by cause (``MPCStep.deadline_cause``: reference, setup, solve)."""
+    out: dict = {}
+    for s in steps:
+        if s.status == "fallback_deadline":
+            out[s.deadline_cause] = out.get(s.deadline_cause, 0) + 1
+    return dict(sorted(out.items()))
+
+
+def deadline_examples(args) -> dict:
+    """Every shipped example (or ``--examples``) with ``rg`` on each of ``--example-backends``
+    at ``--deadline-ms``, compiled as the closed loops are: per example and back-end whether it
+    reached every target, collision steps, steps, misses by cause, the whole step's median and
+    largest time and how many whole steps went beyond the deadline."""
+    from kcpmpc.world.scenario import list_examples
+    names = args.examples or list_examples()
+    rows = []
+    for name in tqdm(names, desc="examples at the deadline"):
+        sc = load_scenario(example_path(name))
+        model = train_model(sc, args.seed, args.lift)
+        for b in args.example_backends:
+            settings = MPCSettings(solver=b, compile=bool(args.compile), deadline_ms=args.deadline_ms)
+            made = make_controller("rg", sc, model, args.delta, settings)
+            rec = Recorder(made.mpc, made.reference)
+            res = run_scenario(sc, model, "rg", args.delta, seed=args.seed,
+                               controller_objects=(rec.mpc, rec))
+            whole = np.array([r + st.total_ms for r, st in zip(rec.reference_ms, rec.steps)])
+            rows.append({"example": name, "backend": b, "reached_all": bool(res.reached_all),
+                         "termination": res.termination, "collision_steps": int(res.collision_steps),
+                         "steps": int(res.steps), "deadline_misses": int(res.deadline_misses),
+                         "deadline_causes": causes(rec.steps),
+                         "step_median_ms": float(np.median(whole)) if whole.size else math.nan,
+                         "step_max_ms": float(whole.max(initial=0.0)),
+                         "step_over_deadline": int((whole > args.deadline_ms).sum())})
+    return {"deadline_ms": args.deadline_ms, "backends": list(args.example_backends), "rows": rows,
+            "reached_all": {b: int(sum(r["reached_all"] for r in rows if r["backend"] == b))
+                            for b in args.example_backends},
+            "examples": len(names)}
 
 
 def loaded(args) -> dict:
@@ -494,8 +543,23 @@ def print_report(out):
         table([{"controller": k, "over": f"{d.get('mpc_over_deadline')} / {d.get('step_over_deadline')}",
                 "overshoot": f"{d.get('mpc_overshoot_max_ms', math.nan):.3g} / "
                              f"{d.get('step_overshoot_max_ms', math.nan):.3g}",
-                "misses": d["deadline_misses"], "reached": f"{d['reached_all_runs']}/{d['runs']}"}
+                "misses": f"{d['deadline_misses']} {d['deadline_causes'] or ''}",
+                "reached": f"{d['reached_all_runs']}/{d['runs']}"}
                for k, d in part.items()], ["controller", "over", "overshoot", "misses", "reached"])
+    if "deadline_examples" in out:
+        print_examples(out["deadline_examples"])
+
+
+def print_examples(ex) -> None:
+    print(f"\nevery example at the {ex['deadline_ms']} ms deadline (rg): reached, misses by cause, "
+          f"whole step median / max ms, whole steps over the deadline")
+    table([{"example": r["example"], "backend": r["backend"],
+            "reached": "yes" if r["reached_all"] else f"no ({r['termination']})",
+            "collisions": r["collision_steps"], "steps": r["steps"],
+            "misses": f"{r['deadline_misses']} {r['deadline_causes'] or ''}",
+            "step": f"{r['step_median_ms']:.3g} / {r['step_max_ms']:.3g}",
+            "over": r["step_over_deadline"]} for r in ex["rows"]],
+          ["example", "backend", "reached", "collisions", "steps", "misses", "step", "over"])
 
 
 def figure(out, samples, path):
@@ -550,6 +614,8 @@ def main(argv=None) -> dict:
     elif args.deadline_ms is not None:
         out["deadline"] = {"deadline_ms": args.deadline_ms,
                            "quiet": whole_steps(runs, list(controllers(args)), args.deadline_ms)}
+    if args.examples is not None:
+        out["deadline_examples"] = deadline_examples(args)
     samples = out.pop("_samples")
     out["first_input_max_diff"] = accuracy(args, setups)
     for b, d in out["backends"].items():

@@ -204,6 +204,8 @@ def test_a_spent_deadline_brakes_and_is_counted_and_a_generous_one_changes_nothi
                          settings=MPCSettings(solver=solver, deadline_ms=1e-9))
     assert tight.deadline_misses == tight.steps == 20 and tight.solver_failures == 20
     assert tight.to_dict()["deadline_misses"] == 20
+    # the budget counts from the control step's start: the reference generator spent it
+    assert tight.to_dict()["deadline_causes"] == {"reference": 20}
     assert np.allclose(tight.trajectory[-1], tight.trajectory[0])  # it never moved off
     free = run_scenario(scenario, unicycle_bilinear, "rg", delta=0.05, seed=0,
                         settings=MPCSettings(solver=solver, deadline_ms=1e4))
@@ -276,3 +278,35 @@ def test_no_applied_answer_violates_the_tightened_rows_in_captured_closed_loops(
                      controller_objects=made)
     assert len(captured) >= 100  # most steps solved and applied
     assert min(captured) >= -1e-6, min(captured)
+
+
+def test_a_deadline_miss_names_its_cause(unicycle_bilinear):
+    """``started`` long ago: the budget was spent before the MPC step (its reference); from the
+    MPC step's own entry a budget too small for anything: spent before the solve."""
+    import time
+
+    scenario = load_scenario(example_path("single_obstacle"))
+    made = make_controller("rg", scenario, unicycle_bilinear, 0.05,
+                           MPCSettings(solver="daqp", deadline_ms=1.0))
+    x, target = np.asarray(scenario.start, float), np.asarray(scenario.targets[0], float)
+    late = made.mpc.step(x, target, started=time.perf_counter() - 1.0)
+    assert late.status == Status.FALLBACK_DEADLINE and late.deadline_cause == "reference"
+    made.mpc.settings.deadline_ms = 1e-6  # a nanosecond: above perf_counter's resolution
+    spent = made.mpc.step(x, target)
+    assert spent.status == Status.FALLBACK_DEADLINE and spent.deadline_cause == "setup"
+    made.mpc.settings.deadline_ms = 1e4
+    solved = made.mpc.step(x, target)
+    assert solved.status.ok and solved.deadline_cause is None
+
+
+def test_the_standstill_probes_get_their_share_of_the_deadline(unicycle_bilinear):
+    """standstill_share 0: no probe fits in the probes' part, so every step is the ordinary
+    solve, as with the probes off; a generous budget's default share runs them as without one."""
+    scenario = load_scenario(example_path("single_obstacle"))
+    run = lambda **kw: run_scenario(scenario, unicycle_bilinear, "rg", delta=0.05, seed=0,
+                                    max_steps=40, settings=MPCSettings(solver="daqp", **kw))
+    no_share = run(deadline_ms=1e4, standstill_share=0.0)
+    off = run(standstill_iterations=0)
+    np.testing.assert_allclose(no_share.trajectory, off.trajectory, atol=1e-9)
+    probing = run()
+    assert not np.allclose(probing.trajectory[:len(off.trajectory)][-1], off.trajectory[-1])

@@ -197,11 +197,27 @@ def test_static_field_is_cached():
             return super().signed_distance(p, t, radius)
 
     obstacles = [Counting((0.0, 0.0), 0.3)]
-    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), replan_every=1)
+    # hysteresis 0: the path round the circle is longer than the straight line, so no periodic
+    # replan is skipped as one that would keep the path
+    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), replan_every=1, hysteresis=0.0)
     p = np.array([-1.0, 0.0])
     for k in range(5):
         ref(p, (1.0, 0.0), obstacles, 0.1 * k, 0.1 + 0.01 * k)
     assert ref.n_replans_ == 5 and Counting.calls == 1
+
+
+@pytest.mark.parametrize("hysteresis, replans", [(0.2, 1), (0.0, 5)])
+def test_a_periodic_replan_that_would_keep_the_path_is_skipped(hysteresis, replans):
+    """A moving obstacle far off the path: each periodic replan would find the same free way.
+    With the default hysteresis the path round a static circle (at most 1.2 times the straight
+    line) would be kept by any replan (``_keeps``), so none runs; with hysteresis 0 each does,
+    and finds the same path."""
+    obstacles = [Circle((0.0, 0.0), 0.3), Circle((0.0, 2.5), 0.2, velocity=(0.1, 0.0))]
+    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), replan_every=1, hysteresis=hysteresis)
+    p = np.array([-1.0, 0.0])
+    waypoints = [ref(p, (1.0, 0.0), obstacles, 0.1 * k, 0.1) for k in range(5)]
+    assert ref.n_replans_ == replans
+    assert all(np.allclose(w, waypoints[0]) for w in waypoints)
 
 
 def test_fully_blocked_workspace_stops(caplog):
@@ -252,7 +268,7 @@ def test_path_exposed_and_workspace_forms():
 
 
 def test_replans_every_few_steps_and_on_target_change():
-    ref = ReferenceGenerator(replan_every=5)
+    ref = ReferenceGenerator(replan_every=5, hysteresis=0.0)  # no replan could keep the path
     obstacles = [Circle((0.0, 0.0), 0.3)]
     p = np.array([-1.0, 0.0])
     for _ in range(10):

@@ -12,7 +12,7 @@ from kcpmpc.control.controllers import make_controller, run_scenario
 
 RESULT_KEYS = {"scenario", "controller", "confidence", "delta", "reached_all", "targets_reached",
                "steps", "time_s", "collision_steps", "min_clearance", "slack_active_steps", "relaxed_steps",
-               "deadline_misses",
+               "deadline_misses", "deadline_causes",
                "solver_failures", "termination", "steps_without_progress",
                "max_steps_without_progress", "waiting_steps", "escape_steps", "escapes", "step_ms", "trajectory"}
 

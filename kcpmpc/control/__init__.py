@@ -6,7 +6,7 @@ from .problem import (CONSTRAINT_FORMS, FORMULATIONS, MPCProblem, QPStructure, S
                       shared_problem)
 from .qp import (DAQPBackend, OSQPBackend, PIQPBackend, QPResult, Status, make_qp_solver, qp_solver_names,
                  reference_solution, register_qp_solver, unregister_qp_solver)
-from .mpc import (MPC, MPCSettings, MPCStep, QPData, task_settings)
+from .mpc import (DEADLINE_CAUSES, MPC, MPCSettings, MPCStep, QPData, task_settings)
 from .cbf import (CBFQP)
 from .controllers import (CBFController, ControllerFactory, ENTRY_POINT_GROUP, MPCController, MPC_CONTROLLERS,
                           controller_names, controller_needs_model, make_controller, register_controller,
@@ -19,7 +19,7 @@ from .perceived import (run_perceived)
 __all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'SlotGroup', 'limit_bounds',
            'shared_problem', 'DAQPBackend', 'OSQPBackend', 'PIQPBackend', 'QPResult', 'Status',
            'make_qp_solver', 'qp_solver_names', 'reference_solution', 'register_qp_solver',
-           'unregister_qp_solver', 'MPC', 'MPCSettings', 'MPCStep', 'QPData', 'task_settings', 'CBFQP',
+           'unregister_qp_solver', 'DEADLINE_CAUSES', 'MPC', 'MPCSettings', 'MPCStep', 'QPData', 'task_settings', 'CBFQP',
            'CBFController', 'ControllerFactory', 'ENTRY_POINT_GROUP', 'MPCController', 'MPC_CONTROLLERS',
            'controller_names', 'controller_needs_model', 'make_controller', 'register_controller',
            'run_scenario', 'unregister_controller', 'SAFETY_TOLERANCE', 'row_violation', 'BrakingFallback',

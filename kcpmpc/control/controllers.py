@@ -44,6 +44,10 @@ __all__ = ["MPC_CONTROLLERS", "ENTRY_POINT_GROUP", "MPCController", "CBFControll
 MPC_CONTROLLERS = ("rg", "soft", "nlp")
 ENTRY_POINT_GROUP = "kcpmpc.controllers"
 
+#: with ``MPCSettings.deadline_ms``: the part of it a replan's search may take (the reference
+#: generator's ``budget_ms``, unless given); the MPC's budget counts the reference's time
+REFERENCE_SHARE = 0.4
+
 #: ``factory(scenario, model, delta=..., settings=..., **options) -> Controller``
 ControllerFactory = Callable[..., Controller]
 
@@ -109,7 +113,8 @@ class MPCController:
                                    "total": step.total_ms},
                            failures=self.mpc.failures - before,
                            waiting=bool(getattr(self.reference, "waiting_", False)),
-                           escaping=bool(getattr(self.reference, "escaping_", False)))
+                           escaping=bool(getattr(self.reference, "escaping_", False)),
+                           deadline_cause=step.deadline_cause)
 
 
 class CBFController:
@@ -284,6 +289,8 @@ def _mpc_controller(name: str, scenario: Scenario, model: Model, delta: Union[fl
         if car is not None:   # it cannot sidestep: plan round the moving obstacles' sweep
             car["prediction_horizon"] = settings.horizon * scenario.system.dt
         opts = {"workspace": scenario.workspace, **(car or {}), **(reference_options or {})}
+        if settings.deadline_ms is not None:  # a replan's search gets its part of the step's budget
+            opts.setdefault("budget_ms", REFERENCE_SHARE * settings.deadline_ms)
         reference = CarReference(**opts) if car is not None else ReferenceGenerator(**opts)
     return MPCController(mpc, reference, scenario.system, scenario.agent_radius, forecaster)
 

@@ -41,10 +41,14 @@ from .fallback import BrakingFallback, system_rollout
 from .qp import Status, make_qp_solver, qp_solver_names
 from ..core import MPC_OPTIONS, Fallback, QPBackend, check_is_fitted, check_mpc_options, check_number
 
-__all__ = ["MPCSettings", "task_settings", "MPCStep", "MPC", "QPData", "Status", "CONSTRAINT_FORMS"]
+__all__ = ["MPCSettings", "task_settings", "MPCStep", "MPC", "QPData", "Status", "CONSTRAINT_FORMS",
+           "DEADLINE_CAUSES"]
 
 log = logging.getLogger(__name__)
 _PARTS = ("parameters", "data", "update", "solve", "plan")
+#: where a step's deadline ran out: the budget was spent when the MPC step began (its reference
+#: generator took it), before the solve (parameters, data, the standstill probes), in the solve
+DEADLINE_CAUSES = ("reference", "setup", "solve")
 _SLACK_ACTIVE = 2e-3  # metres: a slack above this counts as "needed" (twice the QP tolerance)
 
 
@@ -210,6 +214,7 @@ class MPCStep:
     total_ms: float
     parts_ms: dict = field(default_factory=dict)  # a solved step: see _PARTS
     fallback: Fallback = Fallback.NONE  # which fallback ran (``kcpmpc.control.fallback``)
+    deadline_cause: Optional[str] = None  # ``fallback_deadline``: one of DEADLINE_CAUSES
 
     @property
     def slack_active(self) -> bool:
@@ -471,6 +476,7 @@ class MPC:
         self._ms_per_solve = 0.0  # and of a solve's (``_solve``), for the probes' budget
         self._ms_fallback = 0.0  # and of the fallback's (``_fallback``), kept out of the solve's cap
         self._budget_end: Optional[float] = None  # perf_counter time the step's budget ends
+        self._late = False  # the budget was spent when the step began
         self.reset()
 
     # -- settings that change between steps ------------------------------------------------
@@ -818,6 +824,7 @@ class MPC:
         deadline = self.settings.deadline_ms
         self._budget_end = None if deadline is None else (
             (t_start if started is None else min(float(started), t_start)) + 1e-3 * deadline)
+        self._late = self._budget_end is not None and t_start >= self._budget_end  # reference's fault
         x, ref = self._inputs(x, reference)
         self._set_forecast(predicted, radii, obstacles)
         self._now = (t, obstacles)  # where the fallback checks its manoeuvre
@@ -1084,10 +1091,12 @@ class MPC:
         self._u_prev = u
         t_setup = t_setup or time.perf_counter()
         self._ms_fallback += 0.2 * (1e3 * (time.perf_counter() - t_fallback) - self._ms_fallback)
+        cause = None if status != Status.FALLBACK_DEADLINE else \
+            "solve" if solve_ms > 0.0 else "reference" if self._late else "setup"
         return MPCStep(u=u, plan=plan, inputs=U, slack_shared=0.0, slacks=np.zeros(self.N),
                        status=status, iterations=iterations, setup_ms=1e3 * (t_setup - t_start),
                        solve_ms=solve_ms, total_ms=1e3 * (time.perf_counter() - t_start),
-                       fallback=kind)
+                       fallback=kind, deadline_cause=cause)
 
     def _clearance(self, positions: np.ndarray, lead: np.ndarray) -> np.ndarray:
         """Signed distance beyond the robot's radius of predicted positions (..., N, 2) at the

@@ -181,7 +181,8 @@ class ControlStep:
     one per step: a failed standstill probe is not counted); ``waiting``: the controller is
     waiting for a moving obstacle to pass (the progress monitor does not count the step as one
     without progress); ``escaping``: it follows an escape from a pocket it was stuck in
-    (``kcpmpc.planning.ReferenceGenerator``'s ``waiting_`` and ``escaping_``)."""
+    (``kcpmpc.planning.ReferenceGenerator``'s ``waiting_`` and ``escaping_``); ``deadline_cause``:
+    for a step whose deadline ran out, where (the MPC's: ``reference``, ``setup``, ``solve``)."""
 
     u: np.ndarray
     status: Status = Status.SOLVED
@@ -193,6 +194,7 @@ class ControlStep:
     failures: Optional[int] = None
     waiting: bool = False
     escaping: bool = False
+    deadline_cause: Optional[str] = None  # a ``fallback_deadline`` step: what used the budget
 
 
 @runtime_checkable

@@ -74,6 +74,7 @@ class RunResult:
     max_steps_without_progress: int = 0  # the longest such stretch of the run
     relaxed_steps: int = 0               # steps solved with a constraint relaxed (``solved_relaxed``)
     deadline_misses: int = 0             # steps whose deadline ran out (``fallback_deadline``)
+    deadline_causes: dict = field(default_factory=dict)  # those steps by cause (``ControlStep.deadline_cause``)
     waiting_steps: int = 0               # steps the controller waited for a moving obstacle
     escape_steps: int = 0                # steps it followed an escape from a pocket
     escapes: int = 0                     # escapes begun
@@ -107,6 +108,7 @@ class RunResult:
             "slack_active_steps": int(self.slack_active_steps),
             "relaxed_steps": int(self.relaxed_steps),
             "deadline_misses": int(self.deadline_misses),
+            "deadline_causes": {str(k): int(v) for k, v in sorted(self.deadline_causes.items())},
             "solver_failures": int(self.solver_failures),
             "termination": self.termination,
             "steps_without_progress": int(self.steps_without_progress),
@@ -202,6 +204,7 @@ def run(controller: Controller, plant: Plant, task: Union[Task, Scenario],
     traj, inputs, preds, clear, wclear = [x], [], [], [clearance(x, measured)], [wall(x)]
     slack, waypoints, plans, times, deltas, judged = [], [], [], [], [], []
     margin_max, failures, relaxed, misses = 0.0, 0, 0, 0
+    causes: dict = {}
     escape_steps, escapes, escaping = 0, 0, False
     no_target = np.full(2, np.nan)
     target_index = 0
@@ -241,7 +244,10 @@ def run(controller: Controller, plant: Plant, task: Union[Task, Scenario],
         margin_max = max(margin_max, float(delta.max(initial=0.0)))
         failures += Status(step.status).failed if step.failures is None else step.failures
         relaxed += step.status == Status.SOLVED_RELAXED
-        misses += step.status == Status.FALLBACK_DEADLINE
+        if step.status == Status.FALLBACK_DEADLINE:
+            misses += 1
+            cause = step.deadline_cause or "unknown"
+            causes[cause] = causes.get(cause, 0) + 1
         slack.append(bool(step.slack_active))
         escapes += step.escaping and not escaping
         escaping = bool(step.escaping)
@@ -279,5 +285,5 @@ def run(controller: Controller, plant: Plant, task: Union[Task, Scenario],
         plant_collided=np.array(judged, dtype=bool), termination=termination,
         steps_without_progress=monitor.steps_without_progress,
         max_steps_without_progress=monitor.max_steps_without_progress, relaxed_steps=int(relaxed),
-        deadline_misses=int(misses), waiting_steps=monitor.waiting_steps,
+        deadline_misses=int(misses), deadline_causes=causes, waiting_steps=monitor.waiting_steps,
         escape_steps=int(escape_steps), escapes=int(escapes))
