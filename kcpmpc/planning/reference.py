@@ -191,6 +191,11 @@ class _Extents:
         self.static_index = np.flatnonzero(self.static).tolist()
         self.moving_index = np.flatnonzero(~self.static).tolist()
 
+    @functools.cached_property
+    def static_fingerprint(self) -> np.ndarray:
+        """``fingerprint`` of the static obstacles, once per extents (per step for snapshots)."""
+        return self.fingerprint(self.static)
+
     def fingerprint(self, mask: np.ndarray) -> np.ndarray:
         """The selected obstacles' shapes, velocities and periods as one array."""
         shapes = [np.concatenate([o.anchor, o.params]) for o, keep in zip(self.obstacles, mask) if keep]
@@ -352,7 +357,7 @@ class ReferenceGenerator:
         self._extents: Any = None   # (ids of the obstacles, their _Extents, the obstacles)
         self._scene: Any = None     # (delta, radius) of the last periodic check
         self._screen: Any = None    # [arc lengths of the path, as a list, its segments, the static
-        #                             obstacles, their bounds per segment]: _unscreened
+        #                             obstacles' fingerprint, their bounds per segment]: _unscreened
         self._warned: Set[str] = set()
         self.waiting_ = False
         self.escaping_ = False
@@ -399,7 +404,7 @@ class ReferenceGenerator:
             mask = ext.static
             static = [o for o, k in zip(obstacles, mask) if k]
             moving = [o for o, k in zip(obstacles, mask) if not k]
-            return static, moving, ("value", ext.fingerprint(mask))
+            return static, moving, ("value", ext.static_fingerprint)
         static = [o for o in obstacles if _is_static(o, t)]
         ids = set(map(id, static))
         return static, [o for o in obstacles if id(o) not in ids], ("identity", tuple(map(id, static)),
@@ -737,8 +742,8 @@ class ReferenceGenerator:
         over every segment from the one holding ``s0`` on is at least ``threshold``: it is
         above ``threshold`` at every sample there, so it cannot change the check. The bounds,
         less ``_SCREEN_SLACK`` (the rounding of the samples and of the distances is far below
-        it): for the static obstacles ``_clearance_bounds``, kept while the path and the static
-        obstacles are the same objects; for the moving ones (at ``prediction_horizon`` 0, where
+        it): for the static obstacles ``_clearance_bounds``, kept while the path is the same object
+        and the static obstacles the same by value (``_Extents.static_fingerprint``); for the moving ones (at ``prediction_horizon`` 0, where
         they are not swept) the distance to the bounding circle at t, every call."""
         ext = self._extents_of(obstacles)
         if ext is None:
@@ -746,9 +751,10 @@ class ReferenceGenerator:
         c = self._screen
         if c is None or c[0] is not self._arc:   # a new path: its segments; bounds to compute
             c = self._screen = [self._arc, self._arc.tolist(), path_segments(self.path_, self._arc), None, None]
-        static = [obstacles[i] for i in ext.static_index]
-        if c[3] is None or len(c[3]) != len(static) or any(a is not b for a, b in zip(c[3], static)):
-            c[3], c[4] = static, self._clearance_bounds(obstacles, ext).T.tolist()
+        # the static obstacles by value: measured snapshots of an unchanged scene are new objects
+        key = ext.static_fingerprint
+        if c[3] is None or not np.array_equal(c[3], key):
+            c[3], c[4] = key, self._clearance_bounds(obstacles, ext).T.tolist()
         _, arc, segments, _, bounds = c
         j = min(bisect.bisect_right(arc, s0), len(arc) - 1) - 1   # the segment holding s0
         keep = [True] * len(obstacles)
