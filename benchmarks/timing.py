@@ -35,13 +35,24 @@ are taken so, because a process that moves between cores finds its caches cold.
 
 ``--load K`` runs the closed loops a second time beside K CPU-bound competing processes (busy
 loops, started before and stopped after the runs) and reports, quiet and loaded side by side, the
-whole control step's median, p99, p99.9 and max and the deadline misses (``fallback_deadline``
-steps; with ``--deadline-ms MS`` every controller's QP steps get ``MPCSettings(deadline_ms=MS)``)
-per back-end and for the NLP (key ``load`` of the JSON).
+whole control step's median, p99, p99.9 and max per back-end and for the NLP (key ``load``).
+
+``--deadline-ms MS`` runs the closed loops once more with every controller given
+``MPCSettings(deadline_ms=MS)`` (and, with ``--load``, once more beside the busy processes): the
+whole step's statistics, the steps of the MPC and of the whole step beyond the deadline, the
+largest overshoots, the deadline misses (``fallback_deadline`` steps) by cause and the runs that
+reached every target (key ``deadline``). ``--examples`` adds every shipped example at the deadline
+on ``--example-backends`` (key ``deadline_examples``). The main runs never have a deadline.
+
+``goals``: issue 25's quiet, pinned goals against the default back-end of the main runs (the MPC
+step's median, the NLP over it, the whole control step's median and p99), each with ``met``.
+
+One run gives every key: ``python benchmarks/timing.py --compile --cpu 1 --load 2 --deadline-ms 2
+--examples`` (``--quick``: 40 steps, one repeat, a small scaling sweep).
 
     python benchmarks/timing.py [--json OUT] [--figure PNG] [--steps 200] [--repeats 3]
                                 [--seed 0] [--quick] [--backends daqp osqp piqp] [--compile]
-                                [--cpu K] [--load K] [--deadline-ms MS]
+                                [--cpu K] [--load K] [--deadline-ms MS] [--examples [NAME ...]]
 """
 from __future__ import annotations
 
@@ -249,14 +260,31 @@ def deadline_examples(args) -> dict:
             "examples": len(names)}
 
 
-def loaded(args) -> dict:
+GOALS = {"mpc_step_median_ms": ("<=", 0.1), "nlp_over_mpc_step": (">=", 35.0),
+         "control_step_median_ms": ("<=", 0.25), "control_step_p99_ms": ("<=", 0.6)}
+
+
+def goals(out, args) -> dict:
+    """Issue 25's quiet, pinned goals against this run's default back-end (``qp``, compiled with
+    ``--compile``): its MPC step's median, the NLP's median over it, the whole control step's
+    median and p99 (no deadline). ``met`` is only the comparison: whether the machine was quiet
+    and the run pinned is in ``cpu``."""
+    values = {"mpc_step_median_ms": out["qp"]["median_ms"], "nlp_over_mpc_step": out["speedup_median"],
+              "control_step_median_ms": out["qp"]["step"]["median_ms"],
+              "control_step_p99_ms": out["qp"]["step"]["p99_ms"]}
+    return {k: {"value": float(v), "goal": GOALS[k][1], "sense": GOALS[k][0],
+                "met": bool(v <= GOALS[k][1] if GOALS[k][0] == "<=" else v >= GOALS[k][1]),
+                "backend": args.default, "compiled": bool(args.compile)} for k, v in values.items()}
+
+
+def loaded(args, deadline_ms=None) -> dict:
     """The closed loops again beside ``args.load`` busy processes."""
     import multiprocessing as mp
     procs = [mp.Process(target=_busy, daemon=True) for _ in range(args.load)]
     for proc in procs:
         proc.start()
     try:
-        _, runs = closed_loop(args)
+        _, runs = closed_loop(args, deadline_ms)
     finally:
         for proc in procs:
             proc.terminate()
@@ -301,9 +329,9 @@ def train_model(scenario, seed: int, lift: str = "bilinear"):
     return make_model(lift, scenario.system, LIFT_DIM, seed=seed).fit_trajectories(data)
 
 
-def controllers(args) -> dict:
+def controllers(args, deadline_ms=None) -> dict:
     """name -> (controller, settings): every back-end under ``rg``, and the NLP."""
-    base = MPCSettings(horizon=args.horizon, compile=bool(args.compile), deadline_ms=args.deadline_ms)
+    base = MPCSettings(horizon=args.horizon, compile=bool(args.compile), deadline_ms=deadline_ms)
     out = {b: ("rg", dataclasses.replace(base, solver=b)) for b in args.backends}
     out["nlp"] = ("nlp", base)
     if args.compile:
@@ -311,8 +339,8 @@ def controllers(args) -> dict:
     return out
 
 
-def closed_loop(args):
-    ctrl_specs = controllers(args)
+def closed_loop(args, deadline_ms=None):
+    ctrl_specs = controllers(args, deadline_ms)
     setups = []
     for name in SCENARIOS:
         sc = load_scenario(example_path(name))
@@ -534,11 +562,15 @@ def print_report(out):
                          f"{d['max_ms']:.3g}, {d['deadline_misses']}")
         table([{"controller": k, "quiet": fmt(ld["quiet"][k]), "loaded": fmt(ld["loaded"][k])}
                for k in ld["quiet"]], ["controller", "quiet", "loaded"])
-    for part in ([out["deadline"]["quiet"]] if "deadline" in out else
-                 [out["load"]["quiet"], out["load"]["loaded"]] if "load" in out else []):
-        if out["settings"]["deadline_ms"] is None:
-            break
-        print(f"\ndeadline {out['settings']['deadline_ms']} ms: steps over it (MPC step / whole step), "
+    print("\ngoals (quiet, pinned): " + ", ".join(
+        f"{k} {g['value']:.3g} {g['sense']} {g['goal']:g}: {'met' if g['met'] else 'not met'}"
+        for k, g in out["goals"].items()))
+    dl = out.get("deadline", {})
+    for label in ("quiet", "loaded"):
+        if label not in dl:
+            continue
+        part = dl[label]
+        print(f"\n{label}: deadline {out['settings']['deadline_ms']} ms: steps over it (MPC step / whole step), "
               f"largest overshoot ms, deadline misses, runs reaching every target")
         table([{"controller": k, "over": f"{d.get('mpc_over_deadline')} / {d.get('step_over_deadline')}",
                 "overshoot": f"{d.get('mpc_overshoot_max_ms', math.nan):.3g} / "
@@ -606,14 +638,17 @@ def main(argv=None) -> dict:
     logging.getLogger("kcpmpc").setLevel(logging.ERROR)  # per-step reference/fallback warnings
     setups, runs = closed_loop(args)
     out = summarize(args, setups, runs)
-    if args.load:
-        keys = list(controllers(args))
-        out["load"] = {"competing_processes": args.load, "deadline_ms": args.deadline_ms,
-                       "quiet": whole_steps(runs, keys, args.deadline_ms),
-                       "loaded": whole_steps(loaded(args), keys, args.deadline_ms)}
-    elif args.deadline_ms is not None:
-        out["deadline"] = {"deadline_ms": args.deadline_ms,
-                           "quiet": whole_steps(runs, list(controllers(args)), args.deadline_ms)}
+    keys = list(controllers(args))
+    out["goals"] = goals(out, args)
+    if args.load:  # the same closed loops beside busy processes (no deadline)
+        out["load"] = {"competing_processes": args.load, "deadline_ms": None,
+                       "quiet": whole_steps(runs, keys), "loaded": whole_steps(loaded(args), keys)}
+    if args.deadline_ms is not None:  # the closed loops again, every controller with the deadline
+        D = args.deadline_ms
+        out["deadline"] = {"deadline_ms": D, "quiet": whole_steps(closed_loop(args, D)[1], keys, D)}
+        if args.load:
+            out["deadline"]["competing_processes"] = args.load
+            out["deadline"]["loaded"] = whole_steps(loaded(args, D), keys, D)
     if args.examples is not None:
         out["deadline_examples"] = deadline_examples(args)
     samples = out.pop("_samples")

@@ -65,12 +65,15 @@ def test_timing_quick_writes_the_json_and_figure(tmp_path):
 
 
 def test_timing_with_a_deadline_and_load_reports_overshoot_and_misses(tmp_path):
-    """--deadline-ms with --load: quiet and loaded whole steps side by side, each with the MPC
-    step's own statistics, the steps beyond the deadline and the largest overshoot, the misses
-    and the runs that reached every target (a linear model: --lift edmd)."""
+    """--deadline-ms with --load: quiet and loaded whole steps side by side (no deadline), then
+    the closed loops with the deadline, quiet and loaded, each with the MPC step's own
+    statistics, the steps beyond the deadline and the largest overshoot, the misses by cause
+    and the runs that reached every target (a linear model: --lift edmd); --examples runs the
+    named examples at the deadline; the goals are compared."""
     out = tmp_path / "timing.json"
     proc = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--steps", "10", "--json", str(out),
                            "--backends", "daqp", "--lift", "edmd", "--load", "1", "--deadline-ms", "2",
+                           "--examples", "single_obstacle", "--example-backends", "daqp",
                            "--scaling-obstacles", "1", "--scaling-horizons", "10",
                            "--scaling-steps", "5"], capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -78,11 +81,27 @@ def test_timing_with_a_deadline_and_load_reports_overshoot_and_misses(tmp_path):
     assert data["settings"]["deadline_ms"] == 2 and data["settings"]["model"].startswith("edmd")
     assert len(data["cpu"]["load_average_at_start"]) == 3
     load = data["load"]
-    assert load["competing_processes"] == 1 and load["deadline_ms"] == 2
+    assert load["competing_processes"] == 1 and load["deadline_ms"] is None
     for part in ("quiet", "loaded"):
         assert set(load[part]) == {"daqp", "nlp"}
         for d in load[part].values():
+            assert d["n_steps"] > 0 and d["runs"] == 2 and d["deadline_misses"] == 0
+    deadline = data["deadline"]
+    assert deadline["deadline_ms"] == 2 and deadline["competing_processes"] == 1
+    for part in ("quiet", "loaded"):
+        assert set(deadline[part]) == {"daqp", "nlp"}
+        for d in deadline[part].values():
             assert d["n_steps"] > 0 and d["runs"] == 2
             assert 0 <= d["mpc_over_deadline"] <= d["step_over_deadline"] <= d["n_steps"]
             assert d["mpc_overshoot_max_ms"] >= 0 and d["mpc"]["median_ms"] <= d["median_ms"]
             assert 0 <= d["deadline_misses"] <= d["failures"] <= d["n_steps"]
+            assert sum(d["deadline_causes"].values()) == d["deadline_misses"]
+            assert set(d["deadline_causes"]) <= {"reference", "setup", "solve"}
+    (row,) = data["deadline_examples"]["rows"]
+    assert row["example"] == "single_obstacle" and row["backend"] == "daqp" and row["steps"] > 0
+    assert sum(row["deadline_causes"].values()) == row["deadline_misses"]
+    assert set(data["goals"]) == {"mpc_step_median_ms", "nlp_over_mpc_step", "control_step_median_ms",
+                                  "control_step_p99_ms"}
+    for g in data["goals"].values():
+        assert positive(g["value"]) and g["met"] == (g["value"] <= g["goal"] if g["sense"] == "<="
+                                                     else g["value"] >= g["goal"])

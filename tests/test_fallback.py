@@ -310,3 +310,39 @@ def test_the_standstill_probes_get_their_share_of_the_deadline(unicycle_bilinear
     np.testing.assert_allclose(no_share.trajectory, off.trajectory, atol=1e-9)
     probing = run()
     assert not np.allclose(probing.trajectory[:len(off.trajectory)][-1], off.trajectory[-1])
+
+
+class StoppedBackend(DAQPBackend):
+    """DAQP whose every solve reports that its cap stopped it, with DAQP's answer (``exact``) or
+    with that answer moved far outside the rows."""
+
+    exact = True
+
+    def solve(self):
+        res = super().solve()
+        x = res.x if StoppedBackend.exact else res.x + 10.0
+        return QPResult(Status.FALLBACK_MAX_ITER, res.iterations, x, res.y)
+
+
+@pytest.mark.parametrize("exact", [True, False])
+def test_a_capped_solves_iterate_is_applied_only_if_it_keeps_the_rows(unicycle_bilinear, exact):
+    """The deadline stopped the solve: an iterate that passes the answer check is applied
+    (``solved_inaccurate``, not a miss); one that does not brakes with ``fallback_deadline``,
+    cause ``solve``. Without a deadline the same status is an ordinary ``fallback_max_iter``."""
+    register_qp_solver("stopped", StoppedBackend)
+    StoppedBackend.exact = exact
+    try:
+        scenario = load_scenario(example_path("single_obstacle"))
+        x, target = np.asarray(scenario.start, float), np.asarray(scenario.targets[0], float)
+        made = make_controller("rg", scenario, unicycle_bilinear, 0.05,
+                               MPCSettings(solver="stopped", deadline_ms=1e4, standstill_iterations=0))
+        step = made.mpc.step(x, target)
+        if exact:
+            assert step.status == Status.SOLVED_INACCURATE and step.fallback == Fallback.NONE
+        else:
+            assert step.status == Status.FALLBACK_DEADLINE and step.deadline_cause == "solve"
+        plain = make_controller("rg", scenario, unicycle_bilinear, 0.05,
+                                MPCSettings(solver="stopped", standstill_iterations=0))
+        assert plain.mpc.step(x, target).status == Status.FALLBACK_MAX_ITER
+    finally:
+        unregister_qp_solver("stopped")

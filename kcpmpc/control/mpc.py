@@ -108,15 +108,16 @@ class MPCSettings:
     (``kcpmpc.control.fallback``: the rate limit of the braking manoeuvre).
     deadline_ms: a budget of the control step (None: none), counted from ``MPC.step``'s
     ``started`` (the controller's clock before its reference generator ran; by default the MPC
-    step's entry). The QP: what is left of it when the solver is entered caps the solve (the back-end's ``limit``: an iteration cap from the
-    measured cost of an iteration, a moving average over the run's solves, and OSQP's time
-    limit). The NLP: IPOPT's ``max_wall_time`` is the budget (IPOPT's options are fixed when its
-    solver is built, so the time before the solve is not taken off, and each of a standing
-    plan's probing solves has the whole limit: up to ``standstill_iterations`` + 1 limits in
-    all). A step whose budget is spent before the solve, or whose capped solve stops
-    unfinished, falls back with ``fallback_deadline``. The overshoot is at most one iteration (the QP: of the estimate's
-    error; IPOPT checks its clock once an iteration; the NLP also the time before its solve)
-    plus the plan's read-out and the fallback's check (docs/guide/safety.md).
+    step's entry). The QP: what is left of it when the solver is entered, less a reserve for the
+    fallback (the moving average of its time, at most a quarter of the budget), caps the solve
+    (the back-end's ``limit``: an iteration cap from the measured cost of an iteration, a moving
+    average over the run's solves, and OSQP's time limit). The NLP: IPOPT's ``max_wall_time`` is
+    the budget (IPOPT's options are fixed when its solver is built, so the time before the solve
+    is not taken off). A step whose budget is spent before the solve, or whose capped solve stops
+    with an iterate that fails the answer check (``kcpmpc.control.answer``; the NLP: any
+    unfinished solve), falls back with ``fallback_deadline`` and its ``deadline_cause``
+    (``DEADLINE_CAUSES``); a capped QP solve's iterate that passes the check is applied as
+    ``solved_inaccurate``. The overshoot bound is in docs/guide/safety.md.
     state_margins: {state name: margin >= 0}, how much the declared state limits
     (``System.state_limits``) are tightened on each side, in the state's units: the calibrated
     one-step error of that state (``kcpmpc.pipeline.Calibration.state_margins``), as Delta is
@@ -929,17 +930,19 @@ class MPC:
         if res is not None and res.iterations > 0:  # the moving average of an iteration's cost
             per = 1e3 * (t_solve - t_setup) / res.iterations
             self._ms_per_iteration += 0.1 * (per - self._ms_per_iteration)
-        if capped and status == Status.FALLBACK_MAX_ITER:
-            status, detail = Status.FALLBACK_DEADLINE, "the capped solve ran out of the deadline"
+        stopped = capped and status == Status.FALLBACK_MAX_ITER  # the deadline stopped the solve
+        if stopped:  # its iterate is applied (solved_inaccurate) only if it keeps the rows (below)
+            status, detail = Status.SOLVED_INACCURATE, "the capped solve ran out of the deadline"
         if res is not None and status.ok and not np.isfinite(res.x).all():
-            status = Status.FALLBACK_NUMERICAL
+            status = Status.FALLBACK_DEADLINE if stopped else Status.FALLBACK_NUMERICAL
         if res is not None and status.ok:
             worst = self._answer_violation(np.asarray(res.x, dtype=float))
             if worst > 0.0:
-                status = Status.FALLBACK_REJECTED
-                detail = f"the {res.status} answer violates its rows by {worst:.3g} beyond the tolerance"
+                status = Status.FALLBACK_DEADLINE if stopped else Status.FALLBACK_REJECTED
+                detail = (f"{detail}; its iterate violates its rows by {worst:.3g}" if stopped else
+                          f"the {res.status} answer violates its rows by {worst:.3g} beyond the tolerance")
         if not status.ok:
-            detail = detail if res is None or status == Status.FALLBACK_REJECTED else \
+            detail = detail if res is None or stopped or status == Status.FALLBACK_REJECTED else \
                 f"QP solver status {status.value}"
             return self._fallback(x, status, detail, t_start, 1e3 * (t_solve - t_setup), t_setup,
                                   0 if res is None else int(res.iterations))
