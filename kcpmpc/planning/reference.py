@@ -357,7 +357,7 @@ class ReferenceGenerator:
         self._extents: Any = None   # (ids of the obstacles, their _Extents, the obstacles)
         self._scene: Any = None     # (delta, radius) of the last periodic check
         self._screen: Any = None    # [arc lengths of the path, as a list, its segments, the static
-        #                             obstacles' fingerprint, their bounds per segment]: _unscreened
+        #                             obstacles, their bounds per segment, their fingerprint]: _unscreened
         self._warned: Set[str] = set()
         self.waiting_ = False
         self.escaping_ = False
@@ -750,12 +750,17 @@ class ReferenceGenerator:
             return None
         c = self._screen
         if c is None or c[0] is not self._arc:   # a new path: its segments; bounds to compute
-            c = self._screen = [self._arc, self._arc.tolist(), path_segments(self.path_, self._arc), None, None]
-        # the static obstacles by value: measured snapshots of an unchanged scene are new objects
-        key = ext.static_fingerprint
-        if c[3] is None or not np.array_equal(c[3], key):
-            c[3], c[4] = key, self._clearance_bounds(obstacles, ext).T.tolist()
-        _, arc, segments, _, bounds = c
+            c = self._screen = [self._arc, self._arc.tolist(), path_segments(self.path_, self._arc), None, None,
+                                None]
+        # the same static obstacles, or the same by value (measured snapshots of an unchanged
+        # scene are new objects)
+        static = [obstacles[i] for i in ext.static_index]
+        if c[3] is None or len(c[3]) != len(static) or any(a is not b for a, b in zip(c[3], static)):
+            key = ext.static_fingerprint
+            if c[5] is None or not np.array_equal(c[5], key):
+                c[4], c[5] = self._clearance_bounds(obstacles, ext).T.tolist(), key
+            c[3] = static
+        _, arc, segments, _, bounds, _ = c
         j = min(bisect.bisect_right(arc, s0), len(arc) - 1) - 1   # the segment holding s0
         keep = [True] * len(obstacles)
         for i, bound in zip(ext.static_index, bounds[j]):
