@@ -316,28 +316,34 @@ class StoppedBackend(DAQPBackend):
     """DAQP whose every solve reports that its cap stopped it, with DAQP's answer (``exact``) or
     with that answer moved far outside the rows."""
 
-    exact = True
+    iterate = "exact"
 
     def solve(self):
         res = super().solve()
-        x = res.x if StoppedBackend.exact else res.x + 10.0
+        x = np.array(res.x, dtype=float)
+        if StoppedBackend.iterate == "outside":
+            x += 10.0
+        elif StoppedBackend.iterate == "slack":  # the shared slack raised: the rows still hold
+            x[-(self._n_slacks + 1)] += 0.3
         return QPResult(Status.FALLBACK_MAX_ITER, res.iterations, x, res.y)
 
 
-@pytest.mark.parametrize("exact", [True, False])
-def test_a_capped_solves_iterate_is_applied_only_if_it_keeps_the_rows(unicycle_bilinear, exact):
-    """The deadline stopped the solve: an iterate that passes the answer check is applied
-    (``solved_inaccurate``, not a miss); one that does not brakes with ``fallback_deadline``,
-    cause ``solve``. Without a deadline the same status is an ordinary ``fallback_max_iter``."""
+@pytest.mark.parametrize("iterate", ["exact", "outside", "slack"])
+def test_a_capped_solves_iterate_is_applied_only_if_it_keeps_the_rows(unicycle_bilinear, iterate):
+    """The deadline stopped the solve: an iterate that passes the answer check with no slack
+    active is applied (``solved_inaccurate``, not a miss); one outside the rows, or one that
+    leans on a slack, brakes with ``fallback_deadline``, cause ``solve``. Without a deadline the
+    same status is an ordinary ``fallback_max_iter``."""
     register_qp_solver("stopped", StoppedBackend)
-    StoppedBackend.exact = exact
+    StoppedBackend.iterate = iterate
     try:
         scenario = load_scenario(example_path("single_obstacle"))
         x, target = np.asarray(scenario.start, float), np.asarray(scenario.targets[0], float)
         made = make_controller("rg", scenario, unicycle_bilinear, 0.05,
                                MPCSettings(solver="stopped", deadline_ms=1e4, standstill_iterations=0))
+        StoppedBackend._n_slacks = made.mpc.N
         step = made.mpc.step(x, target)
-        if exact:
+        if iterate == "exact":
             assert step.status == Status.SOLVED_INACCURATE and step.fallback == Fallback.NONE
         else:
             assert step.status == Status.FALLBACK_DEADLINE and step.deadline_cause == "solve"

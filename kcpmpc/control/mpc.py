@@ -116,8 +116,8 @@ class MPCSettings:
     is not taken off). A step whose budget is spent before the solve, or whose capped solve stops
     with an iterate that fails the answer check (``kcpmpc.control.answer``; the NLP: any
     unfinished solve), falls back with ``fallback_deadline`` and its ``deadline_cause``
-    (``DEADLINE_CAUSES``); a capped QP solve's iterate that passes the check is applied as
-    ``solved_inaccurate``. The overshoot bound is in docs/guide/safety.md.
+    (``DEADLINE_CAUSES``); a capped QP solve's iterate that passes the check with no slack
+    active is applied as ``solved_inaccurate``. The overshoot bound is in docs/guide/safety.md.
     state_margins: {state name: margin >= 0}, how much the declared state limits
     (``System.state_limits``) are tightened on each side, in the state's units: the calibrated
     one-step error of that state (``kcpmpc.pipeline.Calibration.state_margins``), as Delta is
@@ -935,6 +935,10 @@ class MPC:
             status, detail = Status.SOLVED_INACCURATE, "the capped solve ran out of the deadline"
         if res is not None and status.ok and not np.isfinite(res.x).all():
             status = Status.FALLBACK_DEADLINE if stopped else Status.FALLBACK_NUMERICAL
+        if res is not None and stopped and status.ok:  # an unfinished iterate may lean on the slacks
+            _, _, eps_s, eps = self._unpack(np.asarray(res.x, dtype=float))
+            if max(eps_s, 0.0) + float(np.maximum(eps, 0.0).max(initial=0.0)) > _SLACK_ACTIVE:
+                status, detail = Status.FALLBACK_DEADLINE, f"{detail}; its iterate relaxes the constraints"
         if res is not None and status.ok:
             worst = self._answer_violation(np.asarray(res.x, dtype=float))
             if worst > 0.0:
