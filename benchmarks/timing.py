@@ -35,13 +35,24 @@ are taken so, because a process that moves between cores finds its caches cold.
 
 ``--load K`` runs the closed loops a second time beside K CPU-bound competing processes (busy
 loops, started before and stopped after the runs) and reports, quiet and loaded side by side, the
-whole control step's median, p99, p99.9 and max and the deadline misses (``fallback_deadline``
-steps; with ``--deadline-ms MS`` every controller's QP steps get ``MPCSettings(deadline_ms=MS)``)
-per back-end and for the NLP (key ``load`` of the JSON).
+whole control step's median, p99, p99.9 and max per back-end and for the NLP (key ``load``).
+
+``--deadline-ms MS`` runs the closed loops once more with every controller given
+``MPCSettings(deadline_ms=MS)`` (and, with ``--load``, once more beside the busy processes): the
+whole step's statistics, the steps of the MPC and of the whole step beyond the deadline, the
+largest overshoots, the deadline misses (``fallback_deadline`` steps) by cause and the runs that
+reached every target (key ``deadline``). ``--examples`` adds every shipped example at the deadline
+on ``--example-backends`` (key ``deadline_examples``). The main runs never have a deadline.
+
+``goals``: issue 25's quiet, pinned goals against the default back-end of the main runs (the MPC
+step's median, the NLP over it, the whole control step's median and p99), each with ``met``.
+
+One run gives every key: ``python benchmarks/timing.py --compile --cpu 1 --load 2 --deadline-ms 2
+--examples`` (``--quick``: 40 steps, one repeat, a small scaling sweep).
 
     python benchmarks/timing.py [--json OUT] [--figure PNG] [--steps 200] [--repeats 3]
                                 [--seed 0] [--quick] [--backends daqp osqp piqp] [--compile]
-                                [--cpu K] [--load K] [--deadline-ms MS]
+                                [--cpu K] [--load K] [--deadline-ms MS] [--examples [NAME ...]]
 """
 from __future__ import annotations
 
@@ -108,6 +119,12 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="also run beside K CPU-bound competing processes (quiet and loaded side by side)")
     p.add_argument("--deadline-ms", type=float, default=None, metavar="MS",
                    help="MPCSettings(deadline_ms=MS) on every controller")
+    p.add_argument("--examples", nargs="*", default=None, metavar="NAME",
+                   help="with --deadline-ms: also run every shipped example (or these) with rg on "
+                   "--example-backends and report per example whether it reached every target, its "
+                   "misses by cause and its largest whole step (key deadline_examples)")
+    p.add_argument("--example-backends", nargs="+", default=["daqp", "osqp"],
+                   help="the back-ends of --examples (default daqp osqp)")
     p.add_argument("--lift", choices=LIFTS, default="bilinear",
                    help="the model's lift: bilinear (the condensed Hessian varies with the plan) or "
                    "edmd (linear: a constant Hessian, which DAQP factorises once)")
@@ -121,6 +138,8 @@ def parse_args(argv=None) -> argparse.Namespace:
             p.error("--cpu needs os.sched_setaffinity (Linux)")
         if args.cpu not in os.sched_getaffinity(0):
             p.error(f"--cpu {args.cpu}: not one of this process's CPUs {sorted(os.sched_getaffinity(0))}")
+    if args.examples is not None and args.deadline_ms is None:
+        p.error("--examples needs --deadline-ms")
     q = args.quick
     args.steps = args.steps or (40 if q else 200)
     args.repeats = args.repeats or (1 if q else 3)
@@ -187,6 +206,7 @@ def whole_steps(runs, keys, deadline_ms=None) -> dict:
         results = [run["result"] for (_, k), rs in runs.items() if k == key for run in rs]
         out[key] = {**stats(whole), "n_steps": len(steps), "mpc": stats(mpc),
                     "deadline_misses": int(sum(s.status == "fallback_deadline" for s in steps)),
+                    "deadline_causes": causes(steps),
                     "failures": int(sum(s.failed for s in steps)),
                     "reached_all_runs": int(sum(bool(r.reached_all) for r in results)),
                     "runs": len(results),
@@ -200,14 +220,71 @@ def whole_steps(runs, keys, deadline_ms=None) -> dict:
     return out
 
 
-def loaded(args) -> dict:
+def causes(steps) -> dict:
+    """The deadline misses by cause (``MPCStep.deadline_cause``: reference, setup, solve)."""
+    out: dict = {}
+    for s in steps:
+        if s.status == "fallback_deadline":
+            out[s.deadline_cause] = out.get(s.deadline_cause, 0) + 1
+    return dict(sorted(out.items()))
+
+
+def deadline_examples(args) -> dict:
+    """Every shipped example (or ``--examples``) with ``rg`` on each of ``--example-backends``
+    at ``--deadline-ms``, compiled as the closed loops are: per example and back-end whether it
+    reached every target, collision steps, steps, misses by cause, the whole step's median and
+    largest time and how many whole steps went beyond the deadline."""
+    from kcpmpc.world.scenario import list_examples
+    names = args.examples or list_examples()
+    rows = []
+    for name in tqdm(names, desc="examples at the deadline"):
+        sc = load_scenario(example_path(name))
+        model = train_model(sc, args.seed, args.lift)
+        for b in args.example_backends:
+            settings = MPCSettings(solver=b, compile=bool(args.compile), deadline_ms=args.deadline_ms)
+            made = make_controller("rg", sc, model, args.delta, settings)
+            rec = Recorder(made.mpc, made.reference)
+            res = run_scenario(sc, model, "rg", args.delta, seed=args.seed,
+                               controller_objects=(rec.mpc, rec))
+            whole = np.array([r + st.total_ms for r, st in zip(rec.reference_ms, rec.steps)])
+            rows.append({"example": name, "backend": b, "reached_all": bool(res.reached_all),
+                         "termination": res.termination, "collision_steps": int(res.collision_steps),
+                         "steps": int(res.steps), "deadline_misses": int(res.deadline_misses),
+                         "deadline_causes": causes(rec.steps),
+                         "step_median_ms": float(np.median(whole)) if whole.size else math.nan,
+                         "step_max_ms": float(whole.max(initial=0.0)),
+                         "step_over_deadline": int((whole > args.deadline_ms).sum())})
+    return {"deadline_ms": args.deadline_ms, "backends": list(args.example_backends), "rows": rows,
+            "reached_all": {b: int(sum(r["reached_all"] for r in rows if r["backend"] == b))
+                            for b in args.example_backends},
+            "examples": len(names)}
+
+
+GOALS = {"mpc_step_median_ms": ("<=", 0.1), "nlp_over_mpc_step": (">=", 35.0),
+         "control_step_median_ms": ("<=", 0.25), "control_step_p99_ms": ("<=", 0.6)}
+
+
+def goals(out, args) -> dict:
+    """Issue 25's quiet, pinned goals against this run's default back-end (``qp``, compiled with
+    ``--compile``): its MPC step's median, the NLP's median over it, the whole control step's
+    median and p99 (no deadline). ``met`` is only the comparison: whether the machine was quiet
+    and the run pinned is in ``cpu``."""
+    values = {"mpc_step_median_ms": out["qp"]["median_ms"], "nlp_over_mpc_step": out["speedup_median"],
+              "control_step_median_ms": out["qp"]["step"]["median_ms"],
+              "control_step_p99_ms": out["qp"]["step"]["p99_ms"]}
+    return {k: {"value": float(v), "goal": GOALS[k][1], "sense": GOALS[k][0],
+                "met": bool(v <= GOALS[k][1] if GOALS[k][0] == "<=" else v >= GOALS[k][1]),
+                "backend": args.default, "compiled": bool(args.compile)} for k, v in values.items()}
+
+
+def loaded(args, deadline_ms=None) -> dict:
     """The closed loops again beside ``args.load`` busy processes."""
     import multiprocessing as mp
     procs = [mp.Process(target=_busy, daemon=True) for _ in range(args.load)]
     for proc in procs:
         proc.start()
     try:
-        _, runs = closed_loop(args)
+        _, runs = closed_loop(args, deadline_ms)
     finally:
         for proc in procs:
             proc.terminate()
@@ -227,8 +304,8 @@ class Recorder:
     def clear(self):
         self.steps, self.reference_ms, self.replans = [], [], []
 
-    def _record_step(self, x, waypoint, t, obstacles=None):
-        s = self._step(x, waypoint, t, obstacles=obstacles)
+    def _record_step(self, x, waypoint, t, obstacles=None, **kw):
+        s = self._step(x, waypoint, t, obstacles=obstacles, **kw)
         self.steps.append(s)
         return s
 
@@ -252,9 +329,9 @@ def train_model(scenario, seed: int, lift: str = "bilinear"):
     return make_model(lift, scenario.system, LIFT_DIM, seed=seed).fit_trajectories(data)
 
 
-def controllers(args) -> dict:
+def controllers(args, deadline_ms=None) -> dict:
     """name -> (controller, settings): every back-end under ``rg``, and the NLP."""
-    base = MPCSettings(horizon=args.horizon, compile=bool(args.compile), deadline_ms=args.deadline_ms)
+    base = MPCSettings(horizon=args.horizon, compile=bool(args.compile), deadline_ms=deadline_ms)
     out = {b: ("rg", dataclasses.replace(base, solver=b)) for b in args.backends}
     out["nlp"] = ("nlp", base)
     if args.compile:
@@ -262,8 +339,8 @@ def controllers(args) -> dict:
     return out
 
 
-def closed_loop(args):
-    ctrl_specs = controllers(args)
+def closed_loop(args, deadline_ms=None):
+    ctrl_specs = controllers(args, deadline_ms)
     setups = []
     for name in SCENARIOS:
         sc = load_scenario(example_path(name))
@@ -309,9 +386,9 @@ def accuracy(args, setups) -> dict:
             step = mpc.step
             diffs = []
 
-            def checked(x, waypoint, t, obstacles=None, mpc=mpc, step=step, diffs=diffs):
+            def checked(x, waypoint, t, obstacles=None, mpc=mpc, step=step, diffs=diffs, **kw):
                 data = mpc.qp_data(x, waypoint, t, obstacles)
-                s = step(x, waypoint, t, obstacles=obstacles)
+                s = step(x, waypoint, t, obstacles=obstacles, **kw)
                 w_star = reference_solution(*data)
                 if not s.failed and w_star is not None:
                     diffs.append(float(np.max(np.abs(s.inputs[0] - w_star[:mpc.m]))))
@@ -485,17 +562,36 @@ def print_report(out):
                          f"{d['max_ms']:.3g}, {d['deadline_misses']}")
         table([{"controller": k, "quiet": fmt(ld["quiet"][k]), "loaded": fmt(ld["loaded"][k])}
                for k in ld["quiet"]], ["controller", "quiet", "loaded"])
-    for part in ([out["deadline"]["quiet"]] if "deadline" in out else
-                 [out["load"]["quiet"], out["load"]["loaded"]] if "load" in out else []):
-        if out["settings"]["deadline_ms"] is None:
-            break
-        print(f"\ndeadline {out['settings']['deadline_ms']} ms: steps over it (MPC step / whole step), "
+    print("\ngoals (quiet, pinned): " + ", ".join(
+        f"{k} {g['value']:.3g} {g['sense']} {g['goal']:g}: {'met' if g['met'] else 'not met'}"
+        for k, g in out["goals"].items()))
+    dl = out.get("deadline", {})
+    for label in ("quiet", "loaded"):
+        if label not in dl:
+            continue
+        part = dl[label]
+        print(f"\n{label}: deadline {out['settings']['deadline_ms']} ms: steps over it (MPC step / whole step), "
               f"largest overshoot ms, deadline misses, runs reaching every target")
         table([{"controller": k, "over": f"{d.get('mpc_over_deadline')} / {d.get('step_over_deadline')}",
                 "overshoot": f"{d.get('mpc_overshoot_max_ms', math.nan):.3g} / "
                              f"{d.get('step_overshoot_max_ms', math.nan):.3g}",
-                "misses": d["deadline_misses"], "reached": f"{d['reached_all_runs']}/{d['runs']}"}
+                "misses": f"{d['deadline_misses']} {d['deadline_causes'] or ''}",
+                "reached": f"{d['reached_all_runs']}/{d['runs']}"}
                for k, d in part.items()], ["controller", "over", "overshoot", "misses", "reached"])
+    if "deadline_examples" in out:
+        print_examples(out["deadline_examples"])
+
+
+def print_examples(ex) -> None:
+    print(f"\nevery example at the {ex['deadline_ms']} ms deadline (rg): reached, misses by cause, "
+          f"whole step median / max ms, whole steps over the deadline")
+    table([{"example": r["example"], "backend": r["backend"],
+            "reached": "yes" if r["reached_all"] else f"no ({r['termination']})",
+            "collisions": r["collision_steps"], "steps": r["steps"],
+            "misses": f"{r['deadline_misses']} {r['deadline_causes'] or ''}",
+            "step": f"{r['step_median_ms']:.3g} / {r['step_max_ms']:.3g}",
+            "over": r["step_over_deadline"]} for r in ex["rows"]],
+          ["example", "backend", "reached", "collisions", "steps", "misses", "step", "over"])
 
 
 def figure(out, samples, path):
@@ -542,14 +638,19 @@ def main(argv=None) -> dict:
     logging.getLogger("kcpmpc").setLevel(logging.ERROR)  # per-step reference/fallback warnings
     setups, runs = closed_loop(args)
     out = summarize(args, setups, runs)
-    if args.load:
-        keys = list(controllers(args))
-        out["load"] = {"competing_processes": args.load, "deadline_ms": args.deadline_ms,
-                       "quiet": whole_steps(runs, keys, args.deadline_ms),
-                       "loaded": whole_steps(loaded(args), keys, args.deadline_ms)}
-    elif args.deadline_ms is not None:
-        out["deadline"] = {"deadline_ms": args.deadline_ms,
-                           "quiet": whole_steps(runs, list(controllers(args)), args.deadline_ms)}
+    keys = list(controllers(args))
+    out["goals"] = goals(out, args)
+    if args.load:  # the same closed loops beside busy processes (no deadline)
+        out["load"] = {"competing_processes": args.load, "deadline_ms": None,
+                       "quiet": whole_steps(runs, keys), "loaded": whole_steps(loaded(args), keys)}
+    if args.deadline_ms is not None:  # the closed loops again, every controller with the deadline
+        D = args.deadline_ms
+        out["deadline"] = {"deadline_ms": D, "quiet": whole_steps(closed_loop(args, D)[1], keys, D)}
+        if args.load:
+            out["deadline"]["competing_processes"] = args.load
+            out["deadline"]["loaded"] = whole_steps(loaded(args, D), keys, D)
+    if args.examples is not None:
+        out["deadline_examples"] = deadline_examples(args)
     samples = out.pop("_samples")
     out["first_input_max_diff"] = accuracy(args, setups)
     for b, d in out["backends"].items():

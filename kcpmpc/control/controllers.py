@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from typing import Any, Callable, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -43,6 +44,10 @@ __all__ = ["MPC_CONTROLLERS", "ENTRY_POINT_GROUP", "MPCController", "CBFControll
 #: the MPC controllers of the paper (a reference generator, or none, and the MPC)
 MPC_CONTROLLERS = names.MPC_CONTROLLERS   # defined in kcpmpc.core.names for the parser
 ENTRY_POINT_GROUP = names.CONTROLLER_ENTRY_POINTS
+
+#: with ``MPCSettings.deadline_ms``: the part of it a replan's search may take (the reference
+#: generator's ``budget_ms``, unless given); the MPC's budget counts the reference's time
+REFERENCE_SHARE = 0.4
 
 #: ``factory(scenario, model, delta=..., settings=..., **options) -> Controller``
 ControllerFactory = Callable[..., Controller]
@@ -83,6 +88,7 @@ class MPCController:
             self.forecaster.reset()
 
     def step(self, observation: Observation) -> ControlStep:
+        started = time.perf_counter()  # the MPC's deadline counts from here (the reference's time too)
         x = observation.x
         delta = self.mpc.delta.copy()
         extra = {} if self._heading is None else {"heading": float(x[self._heading])}
@@ -100,14 +106,16 @@ class MPCController:
             waypoint = np.asarray(observation.target, dtype=float)
         before = self.mpc.failures
         forecast = {} if predicted is None else {"predicted": predicted, "radii": radii}
-        step = self.mpc.step(x, waypoint, observation.t, obstacles=observation.obstacles, **forecast)
+        step = self.mpc.step(x, waypoint, observation.t, obstacles=observation.obstacles,
+                             started=started, **forecast)
         return ControlStep(u=step.u, status=step.status, plan=step.plan, waypoint=waypoint,
                            slack_active=step.slack_active, delta=delta,
                            timing={"setup": step.setup_ms, "solve": step.solve_ms,
                                    "total": step.total_ms},
                            failures=self.mpc.failures - before,
                            waiting=bool(getattr(self.reference, "waiting_", False)),
-                           escaping=bool(getattr(self.reference, "escaping_", False)))
+                           escaping=bool(getattr(self.reference, "escaping_", False)),
+                           deadline_cause=step.deadline_cause)
 
 
 class CBFController:
@@ -287,6 +295,8 @@ def _mpc_controller(name: str, scenario: Scenario, model: Model, delta: Union[fl
                 car["footprint_offsets"] = tuple(footprint.offsets.tolist())
                 planned_radius = footprint.disc_radius
         opts = {"workspace": scenario.workspace, **(car or {}), **(reference_options or {})}
+        if settings.deadline_ms is not None:  # a replan's search gets its part of the step's budget
+            opts.setdefault("budget_ms", REFERENCE_SHARE * settings.deadline_ms)
         reference = CarReference(**opts) if car is not None else ReferenceGenerator(**opts)
     return MPCController(mpc, reference, scenario.system, planned_radius, forecaster)
 

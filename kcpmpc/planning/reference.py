@@ -191,6 +191,11 @@ class _Extents:
         self.static_index = np.flatnonzero(self.static).tolist()
         self.moving_index = np.flatnonzero(~self.static).tolist()
 
+    @functools.cached_property
+    def static_fingerprint(self) -> np.ndarray:
+        """``fingerprint`` of the static obstacles, once per extents (per step for snapshots)."""
+        return self.fingerprint(self.static)
+
     def fingerprint(self, mask: np.ndarray) -> np.ndarray:
         """The selected obstacles' shapes, velocities and periods as one array."""
         shapes = [np.concatenate([o.anchor, o.params]) for o, keep in zip(self.obstacles, mask) if keep]
@@ -352,7 +357,7 @@ class ReferenceGenerator:
         self._extents: Any = None   # (ids of the obstacles, their _Extents, the obstacles)
         self._scene: Any = None     # (delta, radius) of the last periodic check
         self._screen: Any = None    # [arc lengths of the path, as a list, its segments, the static
-        #                             obstacles, their bounds per segment]: _unscreened
+        #                             obstacles, their bounds per segment, their fingerprint]: _unscreened
         self._warned: Set[str] = set()
         self.waiting_ = False
         self.escaping_ = False
@@ -399,7 +404,7 @@ class ReferenceGenerator:
             mask = ext.static
             static = [o for o, k in zip(obstacles, mask) if k]
             moving = [o for o, k in zip(obstacles, mask) if not k]
-            return static, moving, ("value", ext.fingerprint(mask))
+            return static, moving, ("value", ext.static_fingerprint)
         static = [o for o in obstacles if _is_static(o, t)]
         ids = set(map(id, static))
         return static, [o for o in obstacles if id(o) not in ids], ("identity", tuple(map(id, static)),
@@ -737,19 +742,25 @@ class ReferenceGenerator:
         over every segment from the one holding ``s0`` on is at least ``threshold``: it is
         above ``threshold`` at every sample there, so it cannot change the check. The bounds,
         less ``_SCREEN_SLACK`` (the rounding of the samples and of the distances is far below
-        it): for the static obstacles ``_clearance_bounds``, kept while the path and the static
-        obstacles are the same objects; for the moving ones (at ``prediction_horizon`` 0, where
+        it): for the static obstacles ``_clearance_bounds``, kept while the path is the same object
+        and the static obstacles the same by value (``_Extents.static_fingerprint``); for the moving ones (at ``prediction_horizon`` 0, where
         they are not swept) the distance to the bounding circle at t, every call."""
         ext = self._extents_of(obstacles)
         if ext is None:
             return None
         c = self._screen
         if c is None or c[0] is not self._arc:   # a new path: its segments; bounds to compute
-            c = self._screen = [self._arc, self._arc.tolist(), path_segments(self.path_, self._arc), None, None]
+            c = self._screen = [self._arc, self._arc.tolist(), path_segments(self.path_, self._arc), None, None,
+                                None]
+        # the same static obstacles, or the same by value (measured snapshots of an unchanged
+        # scene are new objects)
         static = [obstacles[i] for i in ext.static_index]
         if c[3] is None or len(c[3]) != len(static) or any(a is not b for a, b in zip(c[3], static)):
-            c[3], c[4] = static, self._clearance_bounds(obstacles, ext).T.tolist()
-        _, arc, segments, _, bounds = c
+            key = ext.static_fingerprint
+            if c[5] is None or not np.array_equal(c[5], key):
+                c[4], c[5] = self._clearance_bounds(obstacles, ext).T.tolist(), key
+            c[3] = static
+        _, arc, segments, _, bounds, _ = c
         j = min(bisect.bisect_right(arc, s0), len(arc) - 1) - 1   # the segment holding s0
         keep = [True] * len(obstacles)
         for i, bound in zip(ext.static_index, bounds[j]):
@@ -792,6 +803,25 @@ class ReferenceGenerator:
                 gap[r] = np.maximum(gap[r], np.minimum(side_a, side_b).max(axis=1))
         # from each segment to the path's end: a running minimum from the end
         return np.minimum.accumulate(gap[:, ::-1], axis=1)[:, ::-1] - _SCREEN_SLACK
+
+    def _kept_anyway(self, position, target, obstacles, t, delta, radius) -> bool:
+        """Whether a periodic replan would keep the current path (``_keeps``), so it is
+        skipped: the path leads to the target, the position is free in the grid's sense (it
+        keeps ``Delta + radius + margin`` from every obstacle and ``radius + margin`` from the
+        workspace's walls, so a replan would start there), and what is left of the path is at
+        most ``1 + hysteresis`` times the straight line to the target, which no new path can
+        beat. Whether the path is still clear is ``_blocked``'s check, at every call."""
+        if self.goal_ is None or len(self.path_) < 2 or not np.array_equal(self.goal_, target):
+            return False
+        left = float(self._arc[-1]) - self._progress(position)
+        if left > (1.0 + self.hysteresis) * math.hypot(*(target - position)):
+            return False
+        if self._bounds is not None and np.min(np.minimum(position - self._bounds[0], self._bounds[1] - position)) \
+                < radius + self.margin:
+            return False
+        need = delta + radius + (0.0 if self._squeeze else self.margin)
+        return all(float(_swept_distance(o, position[None], t, self.prediction_horizon, self.resolution)[0])
+                   >= need for o in self._near(obstacles, t, position, position, need))
 
     def _unchanged(self, obstacles, t, delta, radius) -> bool:
         """Whether the scene is the one of the last plan: every obstacle static (the same
@@ -840,7 +870,8 @@ class ReferenceGenerator:
                     or self._blocked(position, obstacles, t, delta, radius)):
                 self._plan(position, target, obstacles, t, delta, radius)
             elif self._calls_since_plan >= self.replan_every:
-                if self._unchanged(obstacles, t, delta, radius):
+                if self._unchanged(obstacles, t, delta, radius) or \
+                        self._kept_anyway(position, target, obstacles, t, delta, radius):
                     self._calls_since_plan = 0
                 else:
                     self._plan(position, target, obstacles, t, delta, radius, periodic=True)
