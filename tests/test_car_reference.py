@@ -126,3 +126,27 @@ def test_without_a_heading_it_is_the_point_robot_reference():
     np.testing.assert_array_equal(car(*args), point(*args))
     np.testing.assert_array_equal(car.path_, point.path_)
     assert np.all(car.directions_ == 1)
+
+
+def test_a_car_off_its_path_is_replanned_from_its_pose():
+    """A car pushed more than ``replan_distance`` off its path (the MPC tracks a point, not the
+    path) gets a new path from where it is by the time the periodic replan falls due, also in a
+    static scene (where the periodic replan itself is skipped)."""
+    obstacles = [Circle((2.0, 0.0), 0.4)]
+    ref = CarReference(workspace=((-1, -2), (5, 2)), turning_radius=R, forward_speed=1.0,
+                       replan_every=5, replan_distance=0.15)
+    target = np.array([4.0, 0.0])
+    ref(np.array([0.0, 0.0]), target, obstacles, 0.0, 0.0, 0.1, heading=0.0)
+    first = ref.path_.copy()
+    pushed = np.array([0.5, -0.8])   # 0.8 m beside the path, heading up
+    dist = np.min(np.linalg.norm(first - pushed, axis=1))
+    assert dist > 0.5
+    for k in range(ref.replan_every):
+        ref(pushed, target, obstacles, 0.0, 0.0, 0.1, heading=math.pi / 2)
+    assert ref.n_replans_ == 2
+    np.testing.assert_allclose(ref.path_[0], pushed)
+    # on its path, the car keeps it (the periodic replan's hysteresis keeps the current path)
+    on_path = ref.path_[3].copy()
+    for k in range(3 * ref.replan_every):
+        ref(on_path, target, obstacles, 0.0, 0.0, 0.1, heading=math.pi / 2)
+    np.testing.assert_allclose(ref.path_[0], pushed)

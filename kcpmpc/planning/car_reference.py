@@ -206,7 +206,9 @@ class CarReference(ReferenceGenerator):
         if heading is not None:
             heading = check_number("heading", heading)
         self._heading = heading
-        if (heading is not None and len(self.path_) > 1 and self._calls_since_plan >= self.replan_every
+        # checked on the call on which the base class's periodic replan falls due (its count
+        # is raised by that call, then reset by the replan)
+        if (heading is not None and len(self.path_) > 1 and self._calls_since_plan + 1 >= self.replan_every
                 and self._off_path(np.asarray(position, dtype=float))):
             self._grid = None   # plan afresh from here: the manoeuvre has to start from this pose
         return super().__call__(position, target, obstacles, t, delta, radius)
