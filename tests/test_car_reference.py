@@ -116,7 +116,9 @@ def test_a_goal_beside_the_car_takes_a_turn_the_car_can_follow():
     poses = drive(ref, (0.0, 0.0, 0.0), np.array([0.0, 0.5]), [])
     # the follower stops where the goal is abeam: within the dense fields' 0.15 m tolerance
     assert np.linalg.norm(poses[-1, :2] - [0.0, 0.5]) < 0.15
-    assert len(ref.cusps_) >= 1 or np.ptp(poses[:, 0]) > R   # a reversal or a loop round
+    step = np.diff(poses[:, :2], axis=0)
+    backward = np.sum(step * np.stack([np.cos(poses[:-1, 2]), np.sin(poses[:-1, 2])], axis=1), axis=1) < 0
+    assert backward.any() or np.ptp(poses[:, 0]) > R   # a reversal or a loop round
 
 
 def test_without_a_heading_it_is_the_point_robot_reference():
@@ -147,6 +149,30 @@ def test_a_car_off_its_path_is_replanned_from_its_pose():
     np.testing.assert_allclose(ref.path_[0], pushed)
     # on its path, the car keeps it (the periodic replan's hysteresis keeps the current path)
     on_path = ref.path_[3].copy()
+    along = (ref.path_[4] - ref.path_[3]) * ref.directions_[4]
     for k in range(3 * ref.replan_every):
-        ref(on_path, target, obstacles, 0.0, 0.0, 0.1, heading=math.pi / 2)
+        ref(on_path, target, obstacles, 0.0, 0.0, 0.1, heading=math.atan2(along[1], along[0]))
     np.testing.assert_allclose(ref.path_[0], pushed)
+
+
+def test_a_goal_inside_the_cars_turning_circle_gets_a_manoeuvre_from_its_pose():
+    """On its path but facing across it, with the goal inside one of its turning circles
+    (|d|^2 < 2 R |lateral|): no arc the car can drive reaches the goal, so it is not handed out
+    as the waypoint for long: by the time the periodic replan is due, the path starts at the
+    car's pose with a manoeuvre (a reversal, or a loop round longer than the straight way)."""
+    ref = CarReference(workspace=((-3, -2), (2, 2)), turning_radius=R, forward_speed=1.0, replan_every=5)
+    target = np.array([0.0, 0.0])
+    ref(np.array([-2.0, 0.0]), target, [], 0.0, 0.0, 0.0, heading=0.0)
+    assert np.ptp(ref.path_[:, 1]) < 1e-9   # straight along y = 0
+    car = np.array([-0.2, 0.0])
+    d = target - car
+    assert d @ d < 2 * R * abs(d[0])   # heading pi/2: the goal is 0.2 m to its right
+    ws = [ref(car, target, [], 0.0, 0.0, 0.0, heading=math.pi / 2) for _ in range(ref.replan_every)]
+    np.testing.assert_allclose(ref.path_[0], car)
+    assert len(ref.cusps_) >= 1 or arc_length(ref.path_) > math.pi * R / 2
+    lateral = -(ws[-1] - car)[0]   # the waypoint of the new path: reachable on one arc
+    assert np.sum((ws[-1] - car) ** 2) >= 2 * R * abs(lateral) - 1e-9
+
+
+def arc_length(P):
+    return float(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1)))

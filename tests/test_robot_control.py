@@ -264,3 +264,34 @@ def test_lift_auto_considers_the_saturation_block_and_says_why():
     _, plain = fit_model("auto", Accelerated(), collect_random(Accelerated(), 10, 20, seed=6), 8,
                          candidates=("edmd",))
     assert set(plain["validation"]) == {"edmd"}
+
+
+def test_a_car_declaring_its_turning_radius_gets_the_products_of_its_inputs():
+    """A user's car (speed, steering) that declares its turning radius: its heading rate
+    v tan(delta) / L is a product of its inputs, so its raw input is lifted at degree 2; the
+    10-step rollout in reverse with the wheel turned then follows the true step (the degree-1
+    model turns the wrong way round in reverse)."""
+    from kcpmpc.models import collect_random
+
+    class Cart(PluginCar):
+        name = "test_cart"
+        heading_index = 2
+        sample_lower, sample_upper = (-2.0, -2.0, -np.pi), (2.0, 2.0, np.pi)
+
+        @property
+        def turning_radius(self):
+            return 0.3 / np.tan(0.5)
+
+    car = Cart()
+    assert lifted_input(car) == (None, 2) and lifted_input(PluginCar()) == (None, 1)
+    data = collect_random(car, 60, 40, seed=4)
+    model = make_model("bilinear", car, 11).fit_trajectories(data)
+    errors = []
+    for x0 in np.random.default_rng(2).uniform([-2, -2, -3], [2, 2, 3], (10, 3)):
+        U = np.tile([-0.5, 0.45], (10, 1))
+        x = x0
+        for u in U:
+            x = car.step(x, u)
+        errors.append(np.linalg.norm(model.rollout(x0, U)[-1][:2] - x[:2]))
+    # the car moves 0.5 m and turns by 0.8 rad over these 10 steps
+    assert np.median(errors) < 0.05

@@ -13,6 +13,7 @@ term v * cos th is exact. Both lifts and the models export CasADi ``Function``s 
 from __future__ import annotations
 
 import importlib
+import math
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -340,10 +341,17 @@ def register_input_dictionary(system, factory) -> None:
 
 def lifted_input(system) -> tuple:
     """(input Dictionary or None for the raw input, input_degree) of ``system``: the entry of
-    ``INPUT_DICTIONARIES`` for its class or the nearest base that has one, else the raw input at
-    degree 1."""
+    ``INPUT_DICTIONARIES`` for its class or the nearest base that has one, else the raw input,
+    at degree 2 for a robot that declares a turning radius (``System.turning_radius`` > 0: its
+    heading rate is its speed times a function of its steering, v tan(delta) / L for a
+    kinematic car, a product of two inputs that no model linear in the monomials of degree 1
+    represents; the degree-2 monomials carry v delta, the sign of the turn in reverse included),
+    at degree 1 for any other."""
     factory = next((INPUT_DICTIONARIES[c] for c in type(system).__mro__ if c in INPUT_DICTIONARIES), None)
-    return (None, 1) if factory is None else factory()
+    if factory is not None:
+        return factory()
+    radius = float(getattr(system, "turning_radius", 0.0) or 0.0)
+    return (None, 2) if 0.0 < radius < math.inf else (None, 1)
 
 
 def state_structure(system) -> dict:
