@@ -287,3 +287,27 @@ def test_the_calibration_runs_and_its_cache_key_follow_the_tasks_mpc_settings():
     tuned = parse_scenario({**task.to_dict(), "mpc": {"horizon": 12}})
     assert calibration_task(task) != calibration_task(tuned)
     assert all(s.mpc == {"horizon": 12} for s in training_scenarios(tuned, 3, seed=0))
+
+
+def test_named_component_limits_share_one_validation():
+    """``System.state_bounds``, ``System.input_rate_bounds`` and the MPC's state margins read
+    their per-component dicts through ``named_limits``: the same messages, with a did-you-mean."""
+    from kcpmpc.control.problem import limit_bounds
+    from kcpmpc.control.mpc import MPCSettings
+    from kcpmpc.world import named_limits
+
+    robot = type("Typo", (Point,), {"name": "test_typo", "state_limits": {"vxx": (-1, 1)},
+                                    "input_rate_limits": {"ayy": 1.0}})()
+    with pytest.raises(ValueError, match=r"^state_limits.vxx: not a state of test_typo \(did you mean "
+                                         r"'vx'\?\); states: x, y, vx, vy$"):
+        robot.state_bounds()
+    with pytest.raises(ValueError, match=r"^input_rate_limits.ayy: not an input of test_typo "
+                                         r"\(did you mean 'ay'\?\); inputs: ax, ay$"):
+        robot.input_rate_bounds()
+    fine = Point()
+    with pytest.raises(ValueError, match=r"^state_margins.vy_: not a state of .* \(did you mean 'vy'\?\)"):
+        limit_bounds(fine, MPCSettings(state_margins={"vy_": 0.1}))
+    with pytest.raises(ValueError, match=r"^test_typo: state_limits must be a dict of state name: "
+                                         r"\(lower, upper\), got \[1, 2\]$"):
+        named_limits("state_limits", [1, 2], robot, "state", "(lower, upper)", lambda p, v: v)
+    assert named_limits("input_rate_limits", {"ay": 2.0}, robot, "input", "rate", lambda p, v: v) == {1: 2.0}

@@ -53,7 +53,7 @@ from typing import Optional, Sequence, Tuple, Type
 import casadi as ca
 import numpy as np
 
-from ..world import Obstacle, Workspace
+from ..world import Obstacle, Workspace, named_limits
 
 __all__ = ["MPCProblem", "QPStructure", "SlotGroup", "shared_problem", "limit_bounds", "CONSTRAINT_FORMS",
            "FORMULATIONS"]
@@ -437,11 +437,8 @@ def limit_bounds(system, settings) -> Tuple[np.ndarray, np.ndarray]:
     state), a limit whose margins would cross kept at its middle; a margin for a state that is
     not the system's raises ``ValueError`` naming it."""
     lower, upper = system.state_bounds()
-    for name, margin in settings.state_margins.items():
-        if name not in system.state_names:
-            raise ValueError(f"state_margins.{name}: not a state of {system.name}; states: "
-                             f"{', '.join(system.state_names)}")
-        i = system.state_names.index(name)
+    for i, margin in named_limits("state_margins", dict(settings.state_margins), system, "state",
+                                  "margin", lambda path, m: m).items():
         lo, hi = lower[i] + margin, upper[i] - margin
         if lo > hi:
             lo = hi = (lower[i] + upper[i]) / 2

@@ -3,8 +3,8 @@
 Modules: systems, obstacles, scenario, plant, lidar, occupancy.
 """
 from .systems import (ENTRY_POINT_GROUP, KinematicBicycle, System, Unicycle, UnknownDynamicsError, layout_mismatch,
-                      make_system, register_system, steering_radius, system_class, system_from_description,
-                      system_names, system_parameters, unregister_system)
+                      make_system, named_limits, register_system, steering_radius, system_class,
+                      system_from_description, system_names, system_parameters, unregister_system)
 from .obstacles import (Circle, INERT_AT, KindGroup, OBSTACLE_ENTRY_POINTS, Obstacle, ObstacleKind, ObstacleSet,
                         Polygon, Slots, Wall, Workspace, anchor_points, check_slots, is_registered, kind_index,
                         merge_slots, min_signed_distance, obstacle_from_dict, obstacle_kind, obstacle_kind_names,
@@ -18,7 +18,7 @@ from .occupancy import (MAX_MAP_BYTES, MAX_MAP_CELLS, MAX_MAP_YAML_BYTES, MapPla
                         read_map_yaml)
 
 __all__ = ['ENTRY_POINT_GROUP', 'KinematicBicycle', 'System', 'Unicycle', 'UnknownDynamicsError',
-           'layout_mismatch', 'make_system', 'register_system', 'steering_radius', 'system_class',
+           'layout_mismatch', 'make_system', 'named_limits', 'register_system', 'steering_radius', 'system_class',
            'system_from_description', 'system_names', 'system_parameters', 'unregister_system', 'Circle',
            'INERT_AT', 'KindGroup', 'OBSTACLE_ENTRY_POINTS', 'Obstacle', 'ObstacleKind', 'ObstacleSet',
            'Polygon', 'Slots', 'Wall', 'Workspace', 'anchor_points', 'check_slots', 'is_registered',

@@ -40,7 +40,7 @@ import inspect
 import math
 import textwrap
 import types
-from typing import Any, Dict, List, Optional, Sequence, Tuple, Type
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Type
 
 import casadi as ca
 import numpy as np
@@ -49,7 +49,7 @@ from ..core import Registry, check_mpc_options, check_number, code_digest, did_y
 
 __all__ = ["System", "Unicycle", "KinematicBicycle", "UnknownDynamicsError", "register_system", "unregister_system",
            "system_class", "make_system", "system_names", "system_parameters", "system_from_description",
-           "layout_mismatch", "steering_radius", "ENTRY_POINT_GROUP"]
+           "layout_mismatch", "steering_radius", "named_limits", "ENTRY_POINT_GROUP"]
 
 ENTRY_POINT_GROUP = "kcpmpc.systems"
 
@@ -185,42 +185,21 @@ class System:
     def state_bounds(self) -> Tuple[np.ndarray, np.ndarray]:
         """(lower, upper) bounds of every state component from ``state_limits`` (+-inf where a
         component has none); a limit on an unknown state, or one with lower >= upper, raises
-        ``ValueError`` naming it."""
+        ``ValueError`` naming it (``named_limits``)."""
         lower, upper = np.full(self.n_x, -np.inf), np.full(self.n_x, np.inf)
-        limits = self.state_limits
-        if not isinstance(limits, dict):
-            raise ValueError(f"{self.name}: state_limits must be a dict of state name: (lower, "
-                             f"upper), got {limits!r}")
-        for key, bounds in limits.items():
-            if key not in self.state_names:
-                raise ValueError(f"state_limits.{key}: not a state of {self.name}"
-                                 f"{did_you_mean(key, self.state_names)}; states: "
-                                 f"{', '.join(self.state_names)}")
-            if not (isinstance(bounds, (tuple, list)) and len(bounds) == 2):
-                raise ValueError(f"state_limits.{key}: must be (lower, upper), got {bounds!r}")
-            lo, hi = (check_number(f"state_limits.{key}", b, finite=False) for b in bounds)
-            if not lo < hi:
-                raise ValueError(f"state_limits.{key}: needs lower < upper, got ({lo:g}, {hi:g})")
-            i = self.state_names.index(key)
+        for i, (lo, hi) in named_limits("state_limits", self.state_limits, self, "state",
+                                        "(lower, upper)", _bound_pair).items():
             lower[i], upper[i] = lo, hi
         return lower, upper
 
     def input_rate_bounds(self) -> np.ndarray:
         """The largest change of each input in one step, rate * dt, from ``input_rate_limits``
         (+inf where an input has none); a limit on an unknown input, or one that is not > 0,
-        raises ``ValueError`` naming it."""
+        raises ``ValueError`` naming it (``named_limits``)."""
         bounds = np.full(self.n_u, np.inf)
-        limits = self.input_rate_limits
-        if not isinstance(limits, dict):
-            raise ValueError(f"{self.name}: input_rate_limits must be a dict of input name: rate, "
-                             f"got {limits!r}")
-        for key, rate in limits.items():
-            if key not in self.input_names:
-                raise ValueError(f"input_rate_limits.{key}: not an input of {self.name}"
-                                 f"{did_you_mean(key, self.input_names)}; inputs: "
-                                 f"{', '.join(self.input_names)}")
-            bounds[self.input_names.index(key)] = check_number(f"input_rate_limits.{key}", rate,
-                                                               greater_than=0, finite=False) * self.dt
+        for i, rate in named_limits("input_rate_limits", self.input_rate_limits, self, "input", "rate",
+                                    lambda path, r: check_number(path, r, greater_than=0, finite=False)).items():
+            bounds[i] = rate * self.dt
         return bounds
 
     @property
@@ -386,6 +365,38 @@ class KinematicBicycle(System):
         a = np.clip(-speed / self.dt, self.u_lower[0], self.u_upper[0]) if math.isfinite(speed) else 0.0
         return np.clip(np.array([a, 0.0]), self.u_lower, self.u_upper)
 
+
+
+def named_limits(field: str, limits: Any, system: "System", kind: str, entry: str,
+                 parse: Callable[[str, Any], Any]) -> Dict[int, Any]:
+    """The entries of a per-component limits dict ``{name: value}`` of ``system`` (its
+    ``state_limits``, ``input_rate_limits``, or the MPC's ``state_margins``) by component index,
+    each value read by ``parse(path, value)`` (``path`` is ``field.name``, for its message).
+    ``kind`` is ``"state"`` or ``"input"``, the names ``system.state_names`` or
+    ``system.input_names``; ``entry`` says what a value is, for the message of a non-dict. A
+    non-dict, or a name that is not one of the system's (with a did-you-mean and the valid
+    names), raises ``ValueError`` naming the field."""
+    names = list(system.state_names if kind == "state" else system.input_names)
+    if not isinstance(limits, dict):
+        raise ValueError(f"{system.name}: {field} must be a dict of {kind} name: {entry}, got {limits!r}")
+    out: Dict[int, Any] = {}
+    for key, value in limits.items():
+        if key not in names:
+            article = "an" if kind[0] in "aeiou" else "a"
+            raise ValueError(f"{field}.{key}: not {article} {kind} of {system.name}"
+                             f"{did_you_mean(str(key), names)}; {kind}s: {', '.join(names)}")
+        out[names.index(key)] = parse(f"{field}.{key}", value)
+    return out
+
+
+def _bound_pair(path: str, bounds: Any) -> Tuple[float, float]:
+    """(lower, upper) of one state limit, lower < upper (either may be infinite)."""
+    if not (isinstance(bounds, (tuple, list)) and len(bounds) == 2):
+        raise ValueError(f"{path}: must be (lower, upper), got {bounds!r}")
+    lo, hi = (check_number(path, b, finite=False) for b in bounds)
+    if not lo < hi:
+        raise ValueError(f"{path}: needs lower < upper, got ({lo:g}, {hi:g})")
+    return lo, hi
 
 def steering_radius(wheelbase: float, max_steer: float) -> float:
     """The turning radius wheelbase / tan(max_steer) of a kinematic car (0 when the steering
