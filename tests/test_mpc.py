@@ -604,6 +604,7 @@ def test_compile_by_default_where_a_compiler_exists(bilinear, system, tmp_path, 
     assert MPCSettings().compile is None
     with caplog.at_level(logging.INFO, logger="kcpmpc.control.mpc"):
         auto = make_mpc(bilinear, system, [CIRCLE], delta=0.05, solver="daqp", solver_options={})
+        join_background_builds()
     assert called.exists() is attempted
     assert any("compiling qp_data" in r.getMessage() and r.levelno == logging.WARNING
                for r in caplog.records) is attempted
@@ -682,3 +683,37 @@ def test_padded_slots_step_as_the_unpadded_problem_and_share_one_problem(system,
              for n in (1, 4)]
     assert common_slots(tasks) == {"circle": (3, 0), "polygon": (1, 3)}
     assert common_slots(tasks, most=2) == {"circle": (2, 0), "polygon": (1, 3)}
+
+
+def join_background_builds():
+    import threading
+    for t in threading.enumerate():
+        if t.name.startswith("kcpmpc-build"):
+            t.join()
+
+
+def test_the_default_does_not_wait_for_a_first_build(tmp_path, monkeypatch):
+    """``MPCSettings(compile=None)``: a library not in the cache yet is built by a background
+    thread while the virtual machine runs (``_compiled(..., wait=False)`` returns the fallback at
+    once); the next use loads the built library; one build per library at a time."""
+    import shutil
+    import casadi as ca
+    from kcpmpc.control.mpc import _compiled
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path))
+    x = ca.SX.sym("x", 2)
+    fn = ca.Function("test_twice", [x], [2 * x])
+    loaded = []
+
+    def load(path):
+        loaded.append(path)
+        return ca.external("test_twice", path)
+
+    assert _compiled("test_twice", [fn], load, "vm", wait=False) == "vm"
+    assert _compiled("test_twice", [fn], load, "vm", wait=False) == "vm"   # no second build
+    assert len(list(tmp_path.glob("compiled/.*.building"))) == 1
+    join_background_builds()
+    assert not list(tmp_path.glob("compiled/.*.building")) and not loaded
+    ext = _compiled("test_twice", [fn], load, "vm", wait=False)
+    assert len(loaded) == 1 and np.allclose(np.asarray(ext(np.array([1.0, 3.0]))).ravel(), [2.0, 6.0])

@@ -25,10 +25,11 @@ import os
 import shutil
 import subprocess
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Set, Tuple, Union
 
 import casadi as ca
 import numpy as np
@@ -80,7 +81,8 @@ class MPCSettings:
     step is then faster (the same: the data 0.12 -> 0.05 ms in closed loop). ``True``: the QP's
     data or the NLP's functions, with a warning and CasADi's virtual machine when no compiler
     works. ``None`` (the default): the QP's data function compiled when a C compiler is found,
-    else the virtual machine (logged once); the NLP (whose functions take a minute to build)
+    else the virtual machine (logged once), without waiting for a first build (the virtual
+    machine runs until the library is in the cache: ``_compiled``); the NLP (whose functions take a minute to build)
     stays on the virtual machine; the environment variable ``KCPMPC_COMPILE=0`` makes ``None``
     mean ``False`` (the test suite does). ``False``: the virtual machine.
     obstacle_slots: the obstacles of each kind (circles, convex polygons, walls, a user's) in the
@@ -266,7 +268,8 @@ class _NotBuilt(Exception):
     """The C compiler is missing or failed (already logged)."""
 
 
-def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str], Any], fallback: Any):
+def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str], Any], fallback: Any,
+              wait: bool = True):
     """``functions`` as C code (CasADi ``CodeGenerator``) compiled to a shared library, cached in
     ``$KCPMPC_CACHE/compiled`` under the hash of the generated code, and ``load(path)`` of it
     (``external`` of a function, ``nlpsol`` of an NLP's functions); ``fallback`` when no
@@ -280,7 +283,15 @@ def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str],
     write as this user can also run code as this user; nothing protects against that.) The build
     happens in the cache directory itself, so the final rename never crosses file systems; a
     cache that cannot be used is warned about and the library is built in a private temporary
-    directory and loaded from there."""
+    directory and loaded from there.
+
+    ``wait`` False (``MPCSettings.compile`` None): a library not yet in the cache is not waited
+    for: ``fallback`` is returned at once and the library is built for the processes after this
+    one by a background thread (``_build_later``). A first build costs seconds of a core (3.8 s
+    for the MPC's data function of a three-state robot, N = 10), which a short run (a
+    calibration episode, a task of a few hundred steps at 0.1 ms a step saved) never pays back;
+    the thread runs the compiler while this process goes on, and the process waits for it only
+    at its exit."""
     from ..core import OutputError, atomic_path, atomic_write, cache_root
 
     cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
@@ -319,20 +330,65 @@ def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str],
         if lib.is_file() and sidecar.is_file() and private(lib) and private(sidecar) and \
                 sidecar.read_text().strip() == hashlib.sha256(lib.read_bytes()).hexdigest():
             return load(str(lib))
-        try:
-            with atomic_path(lib, 0o600) as tmp:
-                if not build(tmp):
-                    raise _NotBuilt
-        except _NotBuilt:
+
+        def publish() -> bool:   # build into the cache: the library, then its sidecar
+            try:
+                with atomic_path(lib, 0o600) as tmp:
+                    if not build(tmp):
+                        raise _NotBuilt
+            except _NotBuilt:
+                return False
+            with atomic_write(sidecar, permissions=0o600) as f:
+                f.write(hashlib.sha256(lib.read_bytes()).hexdigest() + "\n")
+            return True
+
+        if not wait:
+            _build_later(root / f".{stem}.building", publish)
             return fallback
-        with atomic_write(sidecar, permissions=0o600) as f:
-            f.write(hashlib.sha256(lib.read_bytes()).hexdigest() + "\n")
-        return load(str(lib))
+        return load(str(lib)) if publish() else fallback
     except (OSError, OutputError) as exc:
         log.warning("the compiled-function cache %s is not usable (%s); building privately", root, exc)
     with tempfile.TemporaryDirectory() as private_dir:  # 0700; loaded before it is removed
         out = Path(private_dir) / f"{stem}.so"
         return load(str(out)) if build(out) else fallback
+
+
+#: seconds after which a build marker left by a process that stopped is taken over
+_STALE_BUILD_S = 600.0
+_building: Set[str] = set()   # the markers this process builds
+
+
+def _build_later(marker: Path, publish: Callable[[], bool]) -> None:
+    """Run ``publish`` (a library's build into the cache) in a non-daemon thread, unless a build
+    of it is already under way on this machine: one process holds ``marker`` (created
+    exclusively, removed when its build ends; one older than ``_STALE_BUILD_S`` is taken over)."""
+    if str(marker) in _building:
+        return
+    try:
+        fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600)
+    except FileExistsError:
+        try:
+            if time.time() - marker.stat().st_mtime < _STALE_BUILD_S:
+                return   # another process builds it
+            marker.unlink()
+            fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600)
+        except OSError:
+            return
+    except OSError:
+        return
+    os.close(fd)
+    _building.add(str(marker))
+
+    def run() -> None:
+        try:
+            publish()
+        except Exception as exc:   # a failed background build only leaves the library unbuilt
+            log.warning("building %s in the background failed (%s)", marker.name, exc)
+        finally:
+            marker.unlink(missing_ok=True)
+            _building.discard(str(marker))
+
+    threading.Thread(target=run, name=f"kcpmpc-build{marker.stem}", daemon=False).start()
 
 
 def _pattern(sparsity: ca.Sparsity, diagonal: bool = False) -> sp.csc_matrix:
@@ -515,7 +571,8 @@ class MPC:
             data, codegen = qp.composed(lay)
         fn = data
         if _compiling(self.settings.compile, nlp=False):
-            fn = _compiled(data.name(), [codegen], lambda path: ca.external(data.name(), path), data)
+            fn = _compiled(data.name(), [codegen], lambda path: ca.external(data.name(), path), data,
+                           wait=self.settings.compile is not None)
         self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = _buffered(fn)
         # the layout's outputs as CasADi's (column-major) matrices, views of the output buffers
         self._layout_views = None if layout is None else [
