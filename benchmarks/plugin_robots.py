@@ -118,7 +118,7 @@ def cell(task: str, robot: str, params: list, source: str, work: Path, env: dict
 
 def main(argv=None) -> int:
     p = C.parser("plugin_robots", __doc__)
-    p.add_argument("--robots", default=",".join(ROBOTS), help="comma-separated robots of "
+    p.add_argument("--robots", default=",".join(ROBOTS), help="comma-separated robots (in this order) of "
                    + ", ".join(ROBOTS))
     p.add_argument("--tasks", default=",".join(TASKS), help="comma-separated shipped tasks")
     p.add_argument("--sources", default=",".join(SOURCES), help="equations, csv or both")
@@ -149,15 +149,20 @@ def main(argv=None) -> int:
                         continue
                     row["name"] = robot
                     rows.append(row)
+                    write(args, rows)   # after every cell: a stopped run keeps the cells done
                     print(f"{task:>17} {robot:>16} {source:>9}: {row['targets_reached']}/{row['targets']} targets, "
                           f"{row['termination']}, {row['collision_steps']} collision steps, clearance "
                           f"{row['min_clearance']:.3f} m, {row['time_s']:.1f} s; wall {row['wall_s']:.0f} s, "
                           f"CPU {row['cpu_s']:.0f} s", flush=True)
+    write(args, rows)
+    return 0
+
+
+def write(args, rows: list) -> None:
     every = all(r.get("reached_all") and r.get("collision_steps") == 0 for r in rows)
     C.write_json(args.json, {"benchmark": "plugin_robots", "confidence": 0.98, "jobs": args.jobs or 1,
                              "cpu_count": os.cpu_count(), "all_reached_without_collision": every,
                              "cells": rows})
-    return 0
 
 
 if __name__ == "__main__":
