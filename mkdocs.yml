@@ -89,6 +89,7 @@ nav:
       - Processes: results/jobs.md
       - Calibration under a shift: results/shift.md
       - Cold start: results/coldstart.md
+      - Plugin robots: results/plugin_robots.md
       - Reference generators: results/reference.md
   - Notebooks:
       - notebooks.md
