@@ -154,25 +154,3 @@ def test_a_car_off_its_path_is_replanned_from_its_pose():
         ref(on_path, target, obstacles, 0.0, 0.0, 0.1, heading=math.atan2(along[1], along[0]))
     np.testing.assert_allclose(ref.path_[0], pushed)
 
-
-def test_a_goal_inside_the_cars_turning_circle_gets_a_manoeuvre_from_its_pose():
-    """On its path but facing across it, with the goal inside one of its turning circles
-    (|d|^2 < 2 R |lateral|): no arc the car can drive reaches the goal, so it is not handed out
-    as the waypoint for long: by the time the periodic replan is due, the path starts at the
-    car's pose with a manoeuvre (a reversal, or a loop round longer than the straight way)."""
-    ref = CarReference(workspace=((-3, -2), (2, 2)), turning_radius=R, forward_speed=1.0, replan_every=5)
-    target = np.array([0.0, 0.0])
-    ref(np.array([-2.0, 0.0]), target, [], 0.0, 0.0, 0.0, heading=0.0)
-    assert np.ptp(ref.path_[:, 1]) < 1e-9   # straight along y = 0
-    car = np.array([-0.2, 0.0])
-    d = target - car
-    assert d @ d < 2 * R * abs(d[0])   # heading pi/2: the goal is 0.2 m to its right
-    ws = [ref(car, target, [], 0.0, 0.0, 0.0, heading=math.pi / 2) for _ in range(ref.replan_every)]
-    np.testing.assert_allclose(ref.path_[0], car)
-    assert len(ref.cusps_) >= 1 or arc_length(ref.path_) > math.pi * R / 2
-    lateral = -(ws[-1] - car)[0]   # the waypoint of the new path: reachable on one arc
-    assert np.sum((ws[-1] - car) ** 2) >= 2 * R * abs(lateral) - 1e-9
-
-
-def arc_length(P):
-    return float(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1)))

@@ -39,16 +39,11 @@ by one over poses (x, y, heading), Hybrid A* (Dolgov, Thrun, Montemerlo and Dieb
 Waypoint: the point ``lookahead`` ahead on the *current segment* (the projection of the position
 is taken on that segment only, since a path that reverses overlaps itself), never beyond its
 cusp, pulled back when its chord crosses a blocked cell; the next segment starts once the robot
-is within ``cusp_tolerance`` of the cusp. Of the look-ahead candidates the farthest one the car
-reaches on one arc is handed out: a point at d from the car, l of it to the side, lies inside
-one of the two circles of radius R the car turns on when |d|^2 < 2 R |l| (the pure-pursuit
-curvature 2 l / |d|^2 above 1 / R), and an MPC tracking such a point turns on that circle round
-it (a goal beside a car that cut the path's last curve). Between replans a call costs what
+is within ``cusp_tolerance`` of the cusp. Between replans a call costs what
 ``ReferenceGenerator``'s does. A periodic replan keeps the current path unless the new one is
 faster by more than ``hysteresis``; a robot more than ``replan_distance`` off its segment (the
-MPC tracks a point, not the path), or whose candidates all lie inside its turning circles, is
-replanned from where it is when the periodic replan falls due, since the manoeuvre it needs
-starts from its pose.
+MPC tracks a point, not the path) is replanned from where it is when the periodic replan falls
+due, since the manoeuvre it needs starts from its pose.
 
 The robot's heading comes with each call (``heading=``; ``uses_heading`` tells the closed loop
 to pass it). ``kcpmpc.control.controllers.make_controller`` chooses this reference for every system that
@@ -202,7 +197,6 @@ class CarReference(ReferenceGenerator):
         self._pending: Optional[Tuple[np.ndarray, np.ndarray, float]] = None
         self._h_cache: Optional[Tuple[Tuple[int, int], np.ndarray, np.ndarray]] = None
         self.out_of_budget_ = False
-        self.unreachable_ = False   # the last waypoint lies inside a turning circle of the car
 
     # -- call -------------------------------------------------------------------------------
     def __call__(self, position, target, obstacles, t, delta, radius=0.0,
@@ -215,22 +209,9 @@ class CarReference(ReferenceGenerator):
         # checked on the call on which the base class's periodic replan falls due (its count
         # is raised by that call, then reset by the replan)
         if (heading is not None and len(self.path_) > 1 and self._calls_since_plan + 1 >= self.replan_every
-                and (self.unreachable_ or self._off_path(np.asarray(position, dtype=float)))):
+                and self._off_path(np.asarray(position, dtype=float))):
             self._grid = None   # plan afresh from here: the manoeuvre has to start from this pose
         return super().__call__(position, target, obstacles, t, delta, radius)
-
-    def _reachable(self, position: np.ndarray, points: np.ndarray) -> np.ndarray:
-        """(K,) whether each point can be reached from the car's pose on one arc of radius at
-        least R, forward or backward: outside both circles of radius R it turns on (centres R to
-        either side), or within the search's goal tolerance. With d the point relative to the
-        car and l its lateral part, |d -/+ R n|^2 >= R^2 <=> |d|^2 >= 2 R |l| (the pure-pursuit
-        curvature 2 l / |d|^2 of the point is at most 1 / R)."""
-        if self._heading is None:
-            return np.ones(len(points), dtype=bool)
-        d = points - position
-        dist2 = np.einsum("ij,ij->i", d, d)
-        lateral = -math.sin(self._heading) * d[:, 0] + math.cos(self._heading) * d[:, 1]
-        return (dist2 >= 2 * self.turning_radius * np.abs(lateral)) | (dist2 <= (2 * self.resolution) ** 2)
 
     def _off_path(self, position: np.ndarray) -> bool:
         """Whether the robot is farther than ``replan_distance`` from the current segment."""
@@ -494,9 +475,5 @@ class CarReference(ReferenceGenerator):
         else:   # leading out of the inflated obstacles along the planned manoeuvre
             k = len(fractions) - 1
         if self._segment >= len(self.cusps_) and s + self.lookahead * fractions[k] >= arc[-1]:
-            candidates[k:] = self.goal_ if self.goal_ is not None else path[-1]
-        # the farthest of these the car reaches on one arc (tracking a point inside a turning
-        # circle, the MPC turns on that circle round it); none: replanned from the pose when due
-        reach = np.flatnonzero(self._reachable(position, candidates[k:]))
-        self.unreachable_ = len(reach) == 0
-        return candidates[k + int(reach[0])].copy() if len(reach) else candidates[k].copy()
+            return self.goal_.copy() if self.goal_ is not None else path[-1].copy()
+        return candidates[k]
