@@ -175,3 +175,23 @@ def test_the_model_cache_and_the_compiled_functions_share_one_root(tmp_path, mon
     assert cache_dir() == cache_root() == tmp_path / "c"
     monkeypatch.delenv("KCPMPC_CACHE")
     assert cache_root() == Path.home() / ".cache" / "kcpmpc"
+
+
+def test_package_digest_keeps_each_files_digest_by_its_bytes(tmp_path, monkeypatch):
+    """``package_digest`` memoises each module's ``code_digest`` in the cache by the SHA-256 of
+    the file's bytes: the same digest from an empty and from a filled memo, and a memo entry that
+    is not a digest is recomputed, not trusted."""
+    import json as json_
+    from kcpmpc.core import atomic
+
+    monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path))
+    atomic.package_digest.cache_clear()
+    first = atomic.package_digest(("cli.py",))
+    memo = json_.loads((tmp_path / "code_digests.json").read_text())
+    assert memo and all(len(v) == 16 for v in memo.values())
+    atomic.package_digest.cache_clear()
+    assert atomic.package_digest(("cli.py",)) == first
+    (tmp_path / "code_digests.json").write_text(json_.dumps({k: "not a digest" for k in memo}))
+    atomic.package_digest.cache_clear()
+    assert atomic.package_digest(("cli.py",)) == first
+    atomic.package_digest.cache_clear()

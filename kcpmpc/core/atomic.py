@@ -26,6 +26,7 @@ import ast
 import contextlib
 import functools
 import hashlib
+import json
 import os
 import re
 import secrets
@@ -256,18 +257,42 @@ def code_digest(source: str) -> str:
     return hashlib.sha256(ast.dump(tree, include_attributes=False).encode()).hexdigest()[:16]
 
 
+_HEX16 = re.compile(r"[0-9a-f]{16}")
+
+
 @functools.lru_cache(maxsize=8)
 def package_digest(exclude: Tuple[str, ...] = ()) -> str:
     """SHA-256 (16 hex digits) of the behaviour of every module of the kcpmpc package: each
     ``.py`` file's path relative to the package with its ``code_digest``, the shipped examples'
     folder and the file names in ``exclude`` left out. Edits to docstrings and comments keep it;
-    computed once per process (the code does not change under it)."""
+    computed once per process (the code does not change under it). Parsing every module takes
+    about a second of CPU, so each file's ``code_digest`` is kept in ``code_digests.json`` under
+    ``cache_root()`` by the SHA-256 of the file's bytes (only the current files' entries; an
+    entry that is not 16 hex digits, or a memo that cannot be read or written, is recomputed)."""
     root = Path(__file__).resolve().parents[1]
-    h = hashlib.sha256()
+    memo_path = cache_root() / "code_digests.json"
+    try:
+        memo = json.loads(memo_path.read_text(encoding="utf-8"))
+        memo = {k: v for k, v in memo.items() if isinstance(v, str) and _HEX16.fullmatch(v)} \
+            if isinstance(memo, dict) else {}
+    except (OSError, ValueError):
+        memo = {}
+    used, h = {}, hashlib.sha256()
     for path in sorted(root.rglob("*.py")):
         rel = path.relative_to(root)
         if rel.parts[0] == "examples" or path.name in exclude:
             continue
-        h.update(rel.as_posix().encode() + b"\0" + code_digest(path.read_text(encoding="utf-8")).encode())
+        data = path.read_bytes()
+        key = hashlib.sha256(data).hexdigest()
+        digest = memo.get(key) or code_digest(data.decode("utf-8"))
+        used[key] = digest
+        h.update(rel.as_posix().encode() + b"\0" + digest.encode())
+    if any(k not in memo for k in used):
+        try:
+            memo_path.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_write(memo_path, permissions=0o600) as f:
+                json.dump({**memo, **used} if len(memo) < 4 * len(used) else used, f)
+        except OSError:
+            pass
     return h.hexdigest()[:16]
 
