@@ -42,8 +42,8 @@ cusp, pulled back when its chord crosses a blocked cell; the next segment starts
 is within ``cusp_tolerance`` of the cusp. Between replans a call costs what
 ``ReferenceGenerator``'s does. A periodic replan keeps the current path unless the new one is
 faster by more than ``hysteresis``; a robot more than ``replan_distance`` off its segment (the
-MPC tracks a point, not the path) is replanned from where it is, since the manoeuvre it needs
-starts from its pose.
+MPC tracks a point, not the path) is replanned from where it is when the periodic replan falls
+due, since the manoeuvre it needs starts from its pose.
 
 The robot's heading comes with each call (``heading=``; ``uses_heading`` tells the closed loop
 to pass it). ``kcpmpc.control.controllers.make_controller`` chooses this reference for every system that
@@ -212,7 +212,9 @@ class CarReference(ReferenceGenerator):
         if heading is not None:
             heading = check_number("heading", heading)
         self._heading = heading
-        if (heading is not None and len(self.path_) > 1 and self._calls_since_plan >= self.replan_every
+        # checked on the call on which the base class's periodic replan falls due (its count
+        # is raised by that call, then reset by the replan)
+        if (heading is not None and len(self.path_) > 1 and self._calls_since_plan + 1 >= self.replan_every
                 and self._off_path(np.asarray(position, dtype=float))):
             self._grid = None   # plan afresh from here: the manoeuvre has to start from this pose
         return super().__call__(position, target, obstacles, t, delta, radius)
