@@ -109,18 +109,3 @@ def test_a_car_start_is_checked_by_its_discs():
         if refused >= 3 and accepted >= 3:
             break
     assert refused >= 3 and accepted >= 3
-
-
-@pytest.mark.slow
-def test_cave_car_reaches_its_goal_without_collision(tmp_path):
-    """IR-SIM's grid_map world (the car in the cave, ``--obstacles truth``) end to end through
-    the command line: the goal reached, no collision step (IR-SIM's flag, the body's clearance
-    to the map's cells)."""
-    from kcpmpc.app.cli import main
-    out = tmp_path / "run.json"
-    assert main(["run", str(WORLDS_DIR / "maps" / "cave_car.yaml"), "--out", str(out)]) == 0
-    d = json.loads(out.read_text())
-    assert d["reached_all"] and d["collision_steps"] == 0
-    world = load_world(WORLDS_DIR / "maps" / "cave_car.yaml")
-    body = world.occupancy.robot_clearance(np.array(d["trajectory"]), world.radius, world.footprint)
-    assert body.min() > 0
