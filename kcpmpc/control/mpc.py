@@ -292,8 +292,8 @@ def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str],
     """``functions`` as C code (CasADi ``CodeGenerator``) compiled to a shared library, cached in
     ``$KCPMPC_CACHE/compiled`` under the hash of the generated code, and ``load(path)`` of it
     (``external`` of a function, ``nlpsol`` of an NLP's functions); ``fallback`` when no
-    compiler works or the code is larger than ``MAX_COMPILED_BYTES``. Built at -O1: as fast as -O2 on the MPC's data function (0.020 ms hot,
-    0.044 ms with cold caches, dynamic_sequence), in about half the build time.
+    compiler works or the code is larger than ``MAX_COMPILED_BYTES``. Built at -O1, which runs the
+    MPC's data function as fast as -O2 in about half the build time.
 
     A cached library is loaded only when verified, so a library planted in the cache is never
     loaded: the directory (created 0700), the library and its sidecar ``<name>.sha256`` must
@@ -306,9 +306,8 @@ def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str],
 
     ``wait`` False (``MPCSettings.compile`` None): a library not yet in the cache is not waited
     for: ``fallback`` is returned at once and the library is built for the processes after this
-    one by a background thread (``_build_later``). A first build costs seconds of a core (3.8 s
-    for the MPC's data function of a three-state robot, N = 10), which a short run (a
-    calibration episode, a task of a few hundred steps at 0.1 ms a step saved) never pays back;
+    one by a background thread (``_build_later``). A first build costs seconds of a core, which a
+    short run (a calibration episode, a task of a few hundred steps) never pays back;
     the thread runs the compiler while this process goes on, and the process waits for it only
     at its exit."""
     from ..core import OutputError, atomic_path, atomic_write, cache_root
