@@ -1190,8 +1190,8 @@ class MPC:
         the constraint h_j >= Delta_k + R_jk, and to the workspace: (..., N). A footprint's discs are
         checked at the heading of the fallback's state (a braking manoeuvre hardly turns)."""
         if self._offsets is not None:   # the fallback's check only: a few discs, not the hot path
-            centres = disc_centres(positions, self._direction, self._offsets)
-            return np.min([self._disc_clearance(c, lead) for c in centres], axis=0)
+            centres = np.stack(disc_centres(positions, self._direction, self._offsets))
+            return self._disc_clearance(centres, lead).min(axis=0)   # every disc in one evaluation
         return self._disc_clearance(positions, lead)
 
     def _disc_clearance(self, positions: np.ndarray, lead: np.ndarray) -> np.ndarray:
