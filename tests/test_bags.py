@@ -55,14 +55,15 @@ def _messages(data):
     return sorted(out, key=lambda m: m[1])
 
 
-def _odometry(ts, t, x, y, yaw):
+def _odometry(ts, t, x, y, yaw, scale=1.0):
     T = ts.types
     stamp = T["builtin_interfaces/msg/Time"](sec=t // 10**9, nanosec=t % 10**9)
     Header = T["std_msgs/msg/Header"]
     header = Header(stamp=stamp, frame_id="odom", **({"seq": 0} if "seq" in Header.__dataclass_fields__ else {}))
     pose = T["geometry_msgs/msg/Pose"](
         position=T["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=0.0),
-        orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=float(np.sin(yaw / 2)), w=float(np.cos(yaw / 2))))
+        orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=float(scale * np.sin(yaw / 2)),
+                                                      w=float(scale * np.cos(yaw / 2))))
     v3 = T["geometry_msgs/msg/Vector3"]
     twist = T["geometry_msgs/msg/Twist"](linear=v3(x=0.0, y=0.0, z=0.0), angular=v3(x=0.0, y=0.0, z=0.0))
     return T["nav_msgs/msg/Odometry"](
@@ -182,3 +183,21 @@ def test_quaternion_yaw_matches_scipy():
     rng = np.random.default_rng(0)
     q = Rotation.random(50, random_state=rng).as_quat()   # x, y, z, w
     np.testing.assert_allclose(quaternion_yaw(*q.T), Rotation.from_quat(q).as_euler("ZYX")[:, 0], atol=1e-12)
+
+
+def test_orientations_are_normalised_and_the_zero_quaternion_is_refused(tmp_path, system, data):
+    """A quaternion of any non-zero scale (even near the float limits) stands for the same rotation,
+    so the yaw read from a bag does not depend on it; a zero quaternion is no rotation: refused,
+    naming the message and the field."""
+    good = [m for m in _messages(data) if m[1] < 10**9 + 25 * DT_NS]   # the first episode
+    topics = {"state_topic": "/odom", "input_topic": "/cmd_vel"}
+    unit = read_recorded(write_bag(tmp_path / "unit", good), system, **topics)
+    scaled = [(topic, t, (*f, 1e-300 if k % 2 else 1e300) if topic == "/odom" else f)
+              for k, (topic, t, f) in enumerate(good)]
+    got = read_recorded(write_bag(tmp_path / "scaled", scaled), system, **topics)
+    np.testing.assert_allclose(got.states[0], unit.states[0], atol=1e-12)
+    odom = [i for i, m in enumerate(good) if m[0] == "/odom"]
+    topic, t, f = good[odom[7]]
+    zero = [*good[:odom[7]], (topic, t, (*f, 0.0)), *good[odom[7] + 1:]]
+    with pytest.raises(DataFileError, match=r"/odom\.orientation: message 7: the orientation is the zero quaternion"):
+        read_recorded(write_bag(tmp_path / "zero", zero), system, **topics)
