@@ -68,7 +68,8 @@ def run(tmp_path, package_root, gain="1.0", turn="1.0"):
     (tmp_path / "user" / "cache_robot.py").write_text(ROBOT.format(gain=gain, turn=turn))
     env = {"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "PYTHONDONTWRITEBYTECODE": "1",
            "PYTHONPATH": f"{tmp_path / 'user'}{os.pathsep}{package_root}",
-           "KCPMPC_CACHE": str(tmp_path / "cache")}
+           "KCPMPC_CACHE": str(tmp_path / "cache"),
+           "KCPMPC_COMPILE": "0"}   # the model cache is under test, not the compiled code's (half the CPU)
     proc = subprocess.run([sys.executable, "-c", textwrap.dedent(SCRIPT)], capture_output=True,
                           text=True, env=env, timeout=300, check=False, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr

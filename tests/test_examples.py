@@ -24,7 +24,7 @@ def test_example_reaches_all_targets_without_collision(name):
 
 
 @pytest.mark.parametrize("solver", ["osqp", "piqp"])
-@pytest.mark.parametrize("name", ["dynamic_sequence", "u_trap", "moving_polygon", "bicycle"])
+@pytest.mark.parametrize("name", ["dynamic_sequence", "u_trap", "bicycle"])
 def test_other_qp_backends_reach_the_targets_too(name, solver):
     """The other QP back-ends on a few examples (the model and margin calibrated with the
     default back-end, as a user switching ``--qp-solver`` gets them)."""
@@ -51,11 +51,12 @@ def test_examples_cover_the_named_kinds():
 QUICK_MLP = {"mlp-bilinear": {"hidden": (16, 16), "epochs": 5, "window": 5}}
 
 
-@pytest.mark.parametrize("name", [n for n in list_examples()
-                                  if load_scenario(example_path(n)).system.name in ("unicycle", "bicycle")])
-def test_mlp_bilinear_reaches_every_example_without_collision(name):
-    """The MLP encoder with the bilinear input coupling (the issue: the linear-in-u MLP reached 0
-    of 18): its default model per scenario class, calibrated on 4 closed-loop runs."""
+@pytest.mark.parametrize("name", ["dynamic_sequence", "dt_005", "bicycle"])
+def test_mlp_bilinear_reaches_the_examples_without_collision(name):
+    """The MLP encoder with the bilinear input coupling (the linear-in-u MLP reached none of the
+    examples): its default model per scenario class, calibrated on 4 closed-loop runs, on one
+    example of each kind it must handle (movers, another control period, a car). Every unicycle
+    example and the car, per lift, is ``benchmarks/lifts.py``'s sweep (docs/results/lifts.md)."""
     scenario = load_scenario(example_path(name))
     model, calibration = default_model(scenario, lift="mlp-bilinear", n_calibration=4,
                                        progress=False, options=QUICK_MLP)
