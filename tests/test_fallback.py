@@ -79,8 +79,40 @@ def test_outage_on_an_example_brakes_to_a_stop_and_resumes(unicycle_bilinear, ou
     scenario = load_scenario(example_path("dynamic_sequence"))
     result, log = run_with_outage(scenario, unicycle_bilinear, 0.05)
     check_outage(scenario, result, log)
-    speeds = [abs(u[0]) for _, u, _ in log[START - 1:START + 5]]
-    assert all(b <= a + 1e-12 for a, b in zip(speeds, speeds[1:]))  # braking, never speeding up
+    # once the last good plan's own inputs are used up (a horizon into the outage), every
+    # candidate brakes: never speeding up
+    speeds = [abs(u[0]) for _, u, _ in log[START + 10:START + LENGTH]]
+    assert all(b <= a + 1e-12 for a, b in zip(speeds, speeds[1:]))
+
+
+def test_an_outage_with_a_mover_approaching_follows_the_shifted_plan(unicycle_bilinear, outage_solver,
+                                                                     monkeypatch):
+    """A circle heads for the robot at 1 m/s; the solver fails from the 11th step, while the
+    last good plan is swerving round it. Braking or stopping there leaves the robot in the
+    circle's way (collision steps, checked by running the same outage with the shifted-plan
+    candidate withheld); the shifted plan, checked against the tightened rows and applied when
+    braking is not safe, carries the swerve on: no collision step."""
+    from kcpmpc.control.fallback import BrakingFallback
+    from kcpmpc.world.scenario import parse_scenario
+    scenario = parse_scenario({
+        "name": "oncoming", "system": {"name": "unicycle", "dt": 0.1}, "start": [-2.0, 0.0, 0.0],
+        "targets": [[2.0, 0.0]], "max_steps": 40,
+        "obstacles": [{"shape": "circle", "center": [1.0, 0.05], "radius": 0.25, "velocity": [-1.0, 0.0]}]})
+    plan, kinds, withheld = BrakingFallback.plan, [], {"on": False}
+
+    def recorded(self, x, u_prev, margin, clearance, lead, previous=None):
+        chosen, candidates = plan(self, x, u_prev, margin, clearance, lead,
+                                  None if withheld["on"] else previous)
+        kinds.append(chosen.kind)
+        return chosen, candidates
+
+    monkeypatch.setattr(BrakingFallback, "plan", recorded)
+    result, log = run_with_outage(scenario, unicycle_bilinear, 0.05)
+    assert result.collision_steps == 0, f"min clearance {result.min_clearance:.3f} m"
+    assert Fallback.SHIFT in kinds and all(Status(s).failed for s, _, _ in log[START:START + LENGTH])
+    withheld["on"], kinds[:] = True, []
+    without, _ = run_with_outage(scenario, unicycle_bilinear, 0.05)
+    assert without.collision_steps > 0 and Fallback.SHIFT not in kinds
 
 
 def test_fallback_kind_is_in_the_step(unicycle_bilinear, outage_solver):
@@ -95,7 +127,7 @@ def test_fallback_kind_is_in_the_step(unicycle_bilinear, outage_solver):
         second = mpc.step(scenario.system.step(x, first.u), np.asarray(scenario.targets[0], float), 0.1)
     finally:
         OUTAGE["on"] = False
-    assert second.fallback in (Fallback.BRAKE, Fallback.STOP) and second.failed
+    assert second.fallback in (Fallback.BRAKE, Fallback.SHIFT, Fallback.STOP) and second.failed
     assert np.all(np.isfinite(second.plan))  # the manoeuvre's predicted positions
 
 

@@ -115,9 +115,10 @@ def test_the_braking_fallback_keeps_the_rate_limit():
 
     system = RateLimited()
     fb = BrakingFallback(system, 10, 0.2, system_rollout(system, None))
-    chosen, other = fb.plan(np.zeros(3), np.array([1.0, 2.0]), np.zeros(10),
-                            lambda positions, times: np.full(positions.shape[:-1], 10.0), np.arange(1, 11) * 0.1)
-    assert chosen.kind == "brake" and chosen.safe and other.kind == "stop"
+    chosen, candidates = fb.plan(np.zeros(3), np.array([1.0, 2.0]), np.zeros(10),
+                                 lambda positions, times: np.full(positions.shape[:-1], 10.0),
+                                 np.arange(1, 11) * 0.1)
+    assert chosen.kind == "brake" and chosen.safe and [c.kind for c in candidates] == ["brake", "stop"]
     U = chosen.inputs
     assert np.abs(U[-1]).max() < 0.2  # it brakes
     assert np.all(np.abs(np.diff(np.vstack([[1.0, 2.0], U]), axis=0)) <= system.input_rate_bounds() + 1e-12)

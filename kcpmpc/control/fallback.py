@@ -3,26 +3,35 @@
 A failed control step (the QP or NLP failed, or its answer was not acceptable) never repeats a
 stale plan's input: that input was planned for a state that is no longer the robot's, and once
 the shifted plan runs out its last input (full speed, typically) would be repeated for good.
-Instead ``BrakingFallback.plan`` computes, at every failed step from the measured state, two
-candidate manoeuvres over the MPC's horizon:
+Instead ``BrakingFallback.plan`` computes, at every failed step from the measured state, up to
+three candidate manoeuvres over the MPC's horizon:
 
 * ``brake``: from the last applied input (the last good plan's, or the braking already under
   way) toward the system's stop input (``System.stop_input`` at each predicted state) at a
   bounded rate: each input moves by at most (u_upper - u_lower) dt / ``brake_time`` per step
   (and at most its declared rate limit times dt, ``System.input_rate_bounds``), and stays within
   the input bounds;
+* ``shift``: the plan applied last (the last good solution's inputs, or the fallback's own
+  manoeuvre of the step before) shifted by one step, its tail extended by one step of the
+  braking toward the stop input: the standard recursive-feasibility candidate of MPC (Mayne et
+  al., "Constrained model predictive control: stability and optimality", Automatica 36, 2000:
+  the shifted optimal sequence with a terminal control law). The last good plan was solved
+  with the obstacles' predicted motion, so it swerves round a mover where braking would stop in
+  its way; over consecutive failed steps its own inputs run out and it becomes a braking
+  manoeuvre (after N failed steps it brakes throughout);
 * ``stop``: the system's stop input at once (the hardest stop the bounds allow).
 
-Both are rolled out together, as a batch of two, with the system's own equations (the model's
-lifted rollout for a system without them; a system written as ``System.dynamics`` is stepped on
-its components directly, without ``System.step``'s per-call checks) and checked in one
-evaluation against the tightened constraints: the predicted positions of both, (2, N, 2), keep a
-signed distance of at least the margin Delta_k (plus the robot's radius) from every obstacle at
-its predicted position (per obstacle kind, the kind's ``stacked_distance`` over every step and
-obstacle at once), and stay in the workspace. The first candidate that passes is applied;
-if none does, the one with the largest smallest clearance is (logged). The policy for "no plan
-yet" (the first step failed, or every step so far) is the same manoeuvre from the input the
-MPC starts with (zero: no motion for a velocity-controlled robot, no acceleration for a car),
+All are rolled out together, as one batch, with the system's own equations (the model's lifted
+rollout for a system without them; a system written as ``System.dynamics`` is stepped on its
+components directly, without ``System.step``'s per-call checks) from the measured state, and
+checked in one evaluation against the tightened constraints: the predicted positions of all,
+(B, N, 2), keep a signed distance of at least the margin Delta_k (plus the robot's radius) from
+every obstacle at its predicted position (per obstacle kind, the kind's ``stacked_distance`` over
+every step and obstacle at once), and stay in the workspace. The first that passes, in the order
+brake, shift, stop, is applied; if none does, the one with the largest smallest clearance is
+(logged). A shifted plan equal to the braking or the stop is that one. The policy for "no plan
+yet" (the first step failed, or every step so far) is the braking and the stop from the input
+the MPC starts with (zero: no motion for a velocity-controlled robot, no acceleration for a car),
 so the robot brakes or stands; the step's ``fallback`` says which ran.
 """
 from __future__ import annotations
@@ -39,7 +48,7 @@ __all__ = ["BrakingFallback", "FallbackPlan", "system_rollout"]
 
 @dataclass(frozen=True)
 class FallbackPlan:
-    """A fallback manoeuvre: ``kind`` (``Fallback.BRAKE`` or ``Fallback.STOP``), its inputs
+    """A fallback manoeuvre: ``kind`` (``Fallback.BRAKE``, ``SHIFT`` or ``STOP``), its inputs
     (N, n_u), predicted positions (N + 1, 2, the current one first), its smallest clearance
     beyond the margin over the horizon (>= 0: it keeps the tightened constraints) and whether it
     does."""
@@ -97,54 +106,81 @@ class BrakingFallback:
             u = self.system.clip_input(np.zeros(self.system.n_u))
         return u
 
-    def _candidates(self, x: np.ndarray, u_prev: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-        """The inputs (2, N, n_u) and states (2, N + 1, n_x) of the braking manoeuvre (first)
-        and the stop (second), rolled out together. The braking moves each input toward the
-        stop input at the predicted state (e.g. a car's speed) by at most ``rate`` a step."""
+    def _candidates(self, x: np.ndarray, u_prev: np.ndarray,
+                    previous: Optional[np.ndarray]) -> Tuple[np.ndarray, np.ndarray]:
+        """The inputs (B, N, n_u) and states (B, N + 1, n_x) of the braking manoeuvre (first),
+        the stop (second) and, given ``previous``, the shifted plan (third), rolled out together.
+        The braking moves each input toward the stop input at the predicted state (e.g. a car's
+        speed) by at most ``rate`` a step; the shifted plan is ``previous[1:]`` followed by one
+        such braking step from ``previous[-1]``."""
         N, n_u, lo, hi = self.N, self.system.n_u, self.system.u_lower, self.system.u_upper
         stop = self.stop_input(x)
-        U = np.empty((2, N, n_u))
+        U = np.empty((2 if previous is None else 3, N, n_u))
         U[1] = stop
+        if previous is not None:
+            U[2, :-1] = previous[1:]
         u = np.asarray(u_prev, float)
         if self._constant_stop:  # the braking in closed form: u_prev moved toward the stop
             k = np.arange(1, N + 1)[:, None] * self.rate
             U[0] = np.minimum(np.maximum(u + np.clip(stop - u, -k, k), lo), hi)
+            if previous is not None:
+                U[2, -1] = self._toward(previous[-1], stop)
         if self._step is None:  # a system with its own step, or a model's rollout
-            if not self._constant_stop:
-                states = [np.asarray(x, float)]
+            if not self._constant_stop:  # step by step: each braking input at its predicted state
+                states = [[np.asarray(x, float)] for _ in U]
                 for k in range(N):
-                    u = np.minimum(np.maximum(u + np.clip(self.stop_input(states[-1]) - u, -self.rate,
-                                                          self.rate), lo), hi)
-                    U[0, k] = u
-                    states.append(self.rollout(states[-1], u[None])[-1])
-                return U, np.array([np.array(states), self.rollout(x, U[1])])
-            return U, np.array([self.rollout(x, U[0]), self.rollout(x, U[1])])
-        X = np.empty((2, N + 1, len(x)))
+                    U[0, k] = u = self._toward(u, self.stop_input(states[0][-1]))
+                    if previous is not None and k == N - 1:
+                        U[2, k] = self._toward(previous[-1], self.stop_input(states[2][-1]))
+                    for r in (0, 2)[:len(U) - 1]:
+                        states[r].append(self.rollout(states[r][-1], U[r, k][None])[-1])
+                states[1] = list(self.rollout(x, U[1]))
+                return U, np.array(states)
+            return U, np.array([self.rollout(x, Ub) for Ub in U])
+        X = np.empty((len(U), N + 1, len(x)))
         X[:, 0] = x
         for k in range(N):
             if not self._constant_stop:
-                u = np.minimum(np.maximum(u + np.clip(self.stop_input(X[0, k]) - u, -self.rate,
-                                                      self.rate), lo), hi)
-                U[0, k] = u
+                u = U[0, k] = self._toward(u, self.stop_input(X[0, k]))
+                if previous is not None and k == N - 1:
+                    U[2, k] = self._toward(previous[-1], self.stop_input(X[2, k]))
             self._step(X[:, k], U[:, k], X[:, k + 1])
         return U, X
 
+    def _toward(self, u: np.ndarray, stop: np.ndarray) -> np.ndarray:
+        """One braking step: ``u`` moved toward ``stop`` by at most ``rate``, within the bounds."""
+        return np.minimum(np.maximum(u + np.clip(stop - u, -self.rate, self.rate),
+                                     self.system.u_lower), self.system.u_upper)
+
     def plan(self, x: np.ndarray, u_prev: np.ndarray, margin: np.ndarray,
              clearance: Callable[[np.ndarray, np.ndarray], np.ndarray],
-             lead: np.ndarray) -> Tuple[FallbackPlan, Optional[FallbackPlan]]:
-        """The manoeuvre to apply (the first of brake, stop that keeps the tightened
-        constraints, else the one with the larger smallest clearance) and the other one.
-        ``clearance(positions (2, N, 2), lead) -> (2, N)`` checks both at once."""
-        U, X = self._candidates(x, u_prev)
+             lead: np.ndarray, previous: Optional[np.ndarray] = None
+             ) -> Tuple[FallbackPlan, Tuple[FallbackPlan, ...]]:
+        """The manoeuvre to apply and every candidate, in the order of preference: brake, the
+        shifted ``previous`` plan (the inputs (N, n_u) of the plan applied last, a solution's or a
+        fallback's; None: no such candidate), stop. The first that keeps the tightened
+        constraints is applied, else the one with the largest smallest clearance (the earlier
+        on a tie). ``clearance(positions (B, N, 2), lead) -> (B, N)`` checks them all at once."""
+        if previous is not None:
+            previous = np.asarray(previous, float)
+            if previous.shape != (self.N, self.system.n_u) or not np.isfinite(previous).all():
+                previous = None
+        U, X = self._candidates(x, u_prev, previous)
         P = X[:, :, self._pos]
         c = np.asarray(clearance(P[:, 1:], lead), float) - margin
         finite = np.isfinite(P).all(axis=(1, 2))
         worst = np.where(finite, c.min(axis=1), -np.inf)
-        brake, stop = (FallbackPlan(Fallback.BRAKE, U[0], P[0], float(worst[0])),
-                       FallbackPlan(Fallback.STOP, U[1], P[1], float(worst[1])))
+        plans = [FallbackPlan(kind, U[i], P[i], float(worst[i])) for i, kind in
+                 enumerate((Fallback.BRAKE, Fallback.STOP, Fallback.SHIFT)[:len(U)])]
         # braking that is the stop input at once (already at it: no plan yet, a standing robot)
-        # is the stop
-        if np.all(np.abs(U[0] - U[1]) <= 1e-8 + 1e-5 * np.abs(U[1])):  # np.allclose, cheaper
-            return stop, None
-        chosen = brake if brake.safe or (not stop.safe and brake.clearance >= stop.clearance) else stop
-        return chosen, stop if chosen is brake else brake
+        # is the stop; a shifted plan that is the braking or the stop is that one
+        order = ([] if _same(U[0], U[1]) else [plans[0]]) + \
+            [p for p in plans[2:] if not (_same(p.inputs, U[0]) or _same(p.inputs, U[1]))] + [plans[1]]
+        safe = [p for p in order if p.safe]
+        chosen = safe[0] if safe else max(order, key=lambda p: p.clearance)  # max: the first on a tie
+        return chosen, tuple(order)
+
+
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    """np.allclose(a, b), cheaper."""
+    return bool(np.all(np.abs(a - b) <= 1e-8 + 1e-5 * np.abs(b)))

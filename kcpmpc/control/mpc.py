@@ -473,8 +473,8 @@ class MPC:
     """Koopman MPC for one task: a model, the obstacles' shapes, the workspace and a robot radius.
 
     ``step(x, reference, t)`` is the one call per control step; it never raises on a solver
-    problem: it brakes (``kcpmpc.control.fallback``: a checked braking manoeuvre or the stop
-    input) and counts it.
+    problem: it falls back (``kcpmpc.control.fallback``: a checked braking manoeuvre, the last
+    plan shifted, or the stop input) and counts it.
     ``delta`` is the tightening margin Delta, a number or one per horizon step; an infinite margin
     means "stop safely". ``backend`` is the QP back-end (None for the NLP).
     ``footprint`` (``kcpmpc.world.Footprint``): a long robot's body, kept clear by its covering
@@ -570,6 +570,7 @@ class MPC:
         self._y: Any = None       # its duals
         self._lam_x: Any = None   # the NLP's bound multipliers
         self._u_prev = np.zeros(self.m)
+        self._applied: Optional[np.ndarray] = None  # the inputs of the plan applied last (a fallback's too)
         self.failures = 0
         if self.qp:
             self.backend.setup(self._P0, np.zeros(self.n_w), self._A0, self._lo_const, self._hi_const)
@@ -951,7 +952,7 @@ class MPC:
         s, N = self.settings, self.N
         lo, hi = self.system.u_lower, self.system.u_upper
         ubar = np.tile((lo + hi) / 2 + s.standstill_probe * (hi - lo) / 2, N)
-        u_prev, w, y = self._u_prev.copy(), self._w, self._y
+        u_prev, w, y, applied = self._u_prev.copy(), self._w, self._y, self._applied
         plan: Any = getattr(self, "_plan", None)
         budget_end = self._budget_end
         if budget_end is not None:  # the probes' part of the budget (standstill_share)
@@ -972,7 +973,7 @@ class MPC:
         finally:
             self._probing = False
             self._budget_end = budget_end
-        self._u_prev, self._w, self._y, self._plan = u_prev, w, y, plan
+        self._u_prev, self._w, self._y, self._plan, self._applied = u_prev, w, y, plan, applied
         return self._solve(x, *self._theta(x, ref, t, obstacles), t_start)
 
     def _step_qp(self, x, theta, t_start) -> MPCStep:
@@ -1130,7 +1131,7 @@ class MPC:
         plan[1:] = positions.reshape(self.N, 2)
         self._plan = plan[1:].copy()
         u = self.system.clip_input(U[0])
-        self._u_prev = u
+        self._u_prev, self._applied = u, U
         t_end = time.perf_counter()
         marks = (t_start, self._t_parameters, self._t_data, t_setup, t_solve, t_end)
         parts = {k: 1e3 * (b - a) for k, a, b in zip(_PARTS, marks[:-1], marks[1:])}
@@ -1145,8 +1146,9 @@ class MPC:
     def _fallback(self, x, status, detail, t_start, solve_ms, t_setup=None,
                   iterations: int = 0) -> MPCStep:
         """The safe fallback (``kcpmpc.control.fallback``): the braking manoeuvre from the last
-        applied input, or the stop input, whichever keeps the tightened constraints over the
-        horizon, checked at the obstacles' predicted positions. The previous solution is kept,
+        applied input, the last applied plan shifted by one step, or the stop input, the first
+        that keeps the tightened constraints over the horizon, checked at the obstacles'
+        predicted positions. The previous solution is kept,
         shifted, as the next solve's warm start and linearisation."""
         if self._probing:  # a probe's failure: the ordinary step follows (_step_standstill)
             return MPCStep(u=self._u_prev, plan=np.full((self.N + 1, 2), np.nan),
@@ -1162,7 +1164,8 @@ class MPC:
             th = float(x[self.system.heading_index])
             self._direction = np.array([math.cos(th), math.sin(th)])
         if finite:
-            chosen, _ = self._braking.plan(x, self._u_prev, self.delta, self._clearance, self._lead)
+            chosen, _ = self._braking.plan(x, self._u_prev, self.delta, self._clearance, self._lead,
+                                           self._applied)
             u, U, plan, kind = chosen.inputs[0], chosen.inputs, chosen.positions, chosen.kind
             safe = chosen.safe
         else:  # nothing to roll out from: the stop input
@@ -1172,7 +1175,7 @@ class MPC:
                     kind.value, "" if safe else " (it does not keep the tightened constraints)")
         if self._w is not None and finite:
             self._plan = plan[1:].copy()
-        self._u_prev = u
+        self._u_prev, self._applied = u, U
         t_setup = t_setup or time.perf_counter()
         self._ms_fallback += 0.2 * (1e3 * (time.perf_counter() - t_fallback) - self._ms_fallback)
         cause = None if status != Status.FALLBACK_DEADLINE else \
@@ -1216,7 +1219,7 @@ class MPC:
 
     def _stop(self, x, status, t_start) -> MPCStep:
         u = self._braking.stop_input(x)
-        self._u_prev = u
+        self._u_prev, self._applied = u, None
         self._w = None
         ms = 1e3 * (time.perf_counter() - t_start)
         return MPCStep(u=u, plan=np.full((self.N + 1, 2), np.nan), inputs=np.tile(u, (self.N, 1)),

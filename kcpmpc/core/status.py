@@ -52,12 +52,14 @@ class Status(str, enum.Enum):
 
 class Fallback(str, enum.Enum):
     """Which fallback a control step ran (``kcpmpc.control.fallback``): ``NONE`` (the solution
-    was applied), ``BRAKE`` (the rate-limited braking manoeuvre toward the stop input) or
-    ``STOP`` (the stop input at once). The step's ``Status`` says why it fell back."""
+    was applied), ``BRAKE`` (the rate-limited braking manoeuvre toward the stop input),
+    ``SHIFT`` (the last applied plan shifted by one step, its tail braking) or ``STOP`` (the
+    stop input at once). The step's ``Status`` says why it fell back."""
 
     NONE = "none"
     BRAKE = "brake"
     STOP = "stop"
+    SHIFT = "shift"
 
     def __str__(self) -> str:
         return self.value
