@@ -41,7 +41,13 @@ whole control step's median, p99, p99.9 and max per back-end and for the NLP (ke
 ``MPCSettings(deadline_ms=MS)`` (and, with ``--load``, once more beside the busy processes): the
 whole step's statistics, the steps of the MPC and of the whole step beyond the deadline, the
 largest overshoots, the deadline misses (``fallback_deadline`` steps) by cause and the runs that
-reached every target (key ``deadline``). ``--examples`` adds every shipped example at the deadline
+reached every target (key ``deadline``). These runs go on to each scenario's own step limit (its
+``max_steps``; ``--quick``: ``--steps``), as a run of the example would: a run slowed by its
+fallbacks is judged by the example's limit, not the timing runs' length. The overshoot is split
+into its two sources (docs/guide/safety.md, "Overshoot bound"): the reference generator's time
+beyond the deadline (``reference_late_max_ms``) and the MPC step's time beyond the later of the
+deadline and its own start (``mpc_late_max_ms``), with the fallback's own time
+(``fallback_ms``, from ``MPCStep.parts_ms``) and the fallback manoeuvres applied by kind. ``--examples`` adds every shipped example at the deadline
 on ``--example-backends`` (key ``deadline_examples``). The main runs never have a deadline.
 
 ``goals``: issue 25's quiet, pinned goals against the default back-end of the main runs (the MPC
@@ -192,6 +198,23 @@ def _busy() -> None:  # a competing CPU-bound process (--load)
         x = (x * 1103515245 + 12345) % 2147483648
 
 
+def late_parts(reference_ms, steps, deadline_ms) -> dict:
+    """The two sources of a whole step's overshoot beyond ``deadline_ms``: the reference
+    generator's own time beyond it, and the MPC step's time beyond the later of the deadline and
+    the MPC step's start (largest of each); the fallback's own time; the fallbacks by kind."""
+    ref = np.asarray(reference_ms, dtype=float)
+    mpc = np.array([s.total_ms for s in steps])
+    fb = [s.parts_ms["fallback"] for s in steps if "fallback" in s.parts_ms]
+    kinds: dict = {}
+    for s in steps:
+        if s.failed:
+            kinds[str(s.fallback)] = kinds.get(str(s.fallback), 0) + 1
+    return {"reference_late_max_ms": float(np.maximum(ref - deadline_ms, 0.0).max(initial=0.0)),
+            "mpc_late_max_ms": float(np.maximum(ref + mpc - np.maximum(ref, deadline_ms), 0.0)
+                                     .max(initial=0.0)),
+            "fallback_ms": stats(fb) if fb else None, "fallbacks": dict(sorted(kinds.items()))}
+
+
 def whole_steps(runs, keys, deadline_ms=None) -> dict:
     """Per controller: the whole control step's (reference + MPC) statistics pooled over every
     scenario and repeat, with the deadline misses and failures, the MPC step's own statistics
@@ -216,7 +239,8 @@ def whole_steps(runs, keys, deadline_ms=None) -> dict:
                 "mpc_over_deadline": int((mpc > deadline_ms).sum()),
                 "mpc_overshoot_max_ms": float(max(mpc.max() - deadline_ms, 0.0)),
                 "step_over_deadline": int((whole > deadline_ms).sum()),
-                "step_overshoot_max_ms": float(max(whole.max() - deadline_ms, 0.0))})
+                "step_overshoot_max_ms": float(max(whole.max() - deadline_ms, 0.0)),
+                **late_parts(ref, steps, deadline_ms)})
     return out
 
 
@@ -253,7 +277,8 @@ def deadline_examples(args) -> dict:
                          "deadline_causes": causes(rec.steps),
                          "step_median_ms": float(np.median(whole)) if whole.size else math.nan,
                          "step_max_ms": float(whole.max(initial=0.0)),
-                         "step_over_deadline": int((whole > args.deadline_ms).sum())})
+                         "step_over_deadline": int((whole > args.deadline_ms).sum()),
+                         **late_parts(rec.reference_ms, rec.steps, args.deadline_ms)})
     return {"deadline_ms": args.deadline_ms, "backends": list(args.example_backends), "rows": rows,
             "reached_all": {b: int(sum(r["reached_all"] for r in rows if r["backend"] == b))
                             for b in args.example_backends},
@@ -361,12 +386,14 @@ def closed_loop(args, deadline_ms=None):
     runs = {(name, key): [] for name, *_ in setups for key in keys}
     order = [(r, s, keys[(i + r + s) % len(keys)]) for r in range(args.repeats)
              for s in range(len(setups)) for i in range(len(keys))]
+    # with a deadline: to the scenario's own step limit (reaching every target as the example would)
+    max_steps = args.steps if deadline_ms is None or args.quick else None
     for r, s, key in tqdm(order, desc="closed-loop runs"):
         name, sc, model, ctrls = setups[s]
         rec = ctrls[key]
         rec.clear()
         res = run_scenario(sc, model, ctrl_specs[key][0], args.delta, seed=args.seed + r,
-                           max_steps=args.steps, controller_objects=(rec.mpc, rec))
+                           max_steps=max_steps, controller_objects=(rec.mpc, rec))
         runs[(name, key)].append({"steps": list(rec.steps), "reference_ms": list(rec.reference_ms),
                                   "replans": list(rec.replans), "result": res})
     return setups, runs
@@ -571,27 +598,36 @@ def print_report(out):
             continue
         part = dl[label]
         print(f"\n{label}: deadline {out['settings']['deadline_ms']} ms: steps over it (MPC step / whole step), "
-              f"largest overshoot ms, deadline misses, runs reaching every target")
+              f"largest overshoot ms, its parts (reference late / MPC late), the fallback's max ms, "
+              f"deadline misses, runs reaching every target, collision steps")
         table([{"controller": k, "over": f"{d.get('mpc_over_deadline')} / {d.get('step_over_deadline')}",
                 "overshoot": f"{d.get('mpc_overshoot_max_ms', math.nan):.3g} / "
                              f"{d.get('step_overshoot_max_ms', math.nan):.3g}",
+                "parts": f"{d.get('reference_late_max_ms', math.nan):.3g} / "
+                         f"{d.get('mpc_late_max_ms', math.nan):.3g}",
+                "fallback": f"{(d.get('fallback_ms') or {}).get('max_ms', math.nan):.3g}",
                 "misses": f"{d['deadline_misses']} {d['deadline_causes'] or ''}",
-                "reached": f"{d['reached_all_runs']}/{d['runs']}"}
-               for k, d in part.items()], ["controller", "over", "overshoot", "misses", "reached"])
+                "reached": f"{d['reached_all_runs']}/{d['runs']}", "collisions": d["collision_steps"]}
+               for k, d in part.items()],
+              ["controller", "over", "overshoot", "parts", "fallback", "misses", "reached", "collisions"])
     if "deadline_examples" in out:
         print_examples(out["deadline_examples"])
 
 
 def print_examples(ex) -> None:
     print(f"\nevery example at the {ex['deadline_ms']} ms deadline (rg): reached, misses by cause, "
-          f"whole step median / max ms, whole steps over the deadline")
+          f"whole step median / max ms, whole steps over the deadline, overshoot parts "
+          f"(reference late / MPC late ms), fallbacks by kind")
     table([{"example": r["example"], "backend": r["backend"],
             "reached": "yes" if r["reached_all"] else f"no ({r['termination']})",
             "collisions": r["collision_steps"], "steps": r["steps"],
             "misses": f"{r['deadline_misses']} {r['deadline_causes'] or ''}",
             "step": f"{r['step_median_ms']:.3g} / {r['step_max_ms']:.3g}",
-            "over": r["step_over_deadline"]} for r in ex["rows"]],
-          ["example", "backend", "reached", "collisions", "steps", "misses", "step", "over"])
+            "over": r["step_over_deadline"],
+            "late": f"{r['reference_late_max_ms']:.3g} / {r['mpc_late_max_ms']:.3g}",
+            "fallbacks": r["fallbacks"] or ""} for r in ex["rows"]],
+          ["example", "backend", "reached", "collisions", "steps", "misses", "step", "over", "late",
+           "fallbacks"])
 
 
 def figure(out, samples, path):

@@ -97,6 +97,11 @@ def test_timing_with_a_deadline_and_load_reports_overshoot_and_misses(tmp_path):
             assert 0 <= d["deadline_misses"] <= d["failures"] <= d["n_steps"]
             assert sum(d["deadline_causes"].values()) == d["deadline_misses"]
             assert set(d["deadline_causes"]) <= {"reference", "setup", "solve"}
+            # the overshoot is at most its two parts; every fallback is counted by its kind
+            assert d["step_overshoot_max_ms"] <= d["reference_late_max_ms"] + d["mpc_late_max_ms"] + 1e-9
+            assert sum(d["fallbacks"].values()) == d["failures"]
+            assert set(d["fallbacks"]) <= {"brake", "shift", "stop"}
+            assert (d["fallback_ms"] is None) == (d["failures"] == 0)
     (row,) = data["deadline_examples"]["rows"]
     assert row["example"] == "single_obstacle" and row["backend"] == "daqp" and row["steps"] > 0
     assert sum(row["deadline_causes"].values()) == row["deadline_misses"]

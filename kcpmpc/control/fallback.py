@@ -122,7 +122,7 @@ class BrakingFallback:
         u = np.asarray(u_prev, float)
         if self._constant_stop:  # the braking in closed form: u_prev moved toward the stop
             k = np.arange(1, N + 1)[:, None] * self.rate
-            U[0] = np.minimum(np.maximum(u + np.clip(stop - u, -k, k), lo), hi)
+            U[0] = np.minimum(np.maximum(u + np.minimum(np.maximum(stop - u, -k), k), lo), hi)
             if previous is not None:
                 U[2, -1] = self._toward(previous[-1], stop)
         if self._step is None:  # a system with its own step, or a model's rollout
@@ -149,8 +149,8 @@ class BrakingFallback:
 
     def _toward(self, u: np.ndarray, stop: np.ndarray) -> np.ndarray:
         """One braking step: ``u`` moved toward ``stop`` by at most ``rate``, within the bounds."""
-        return np.minimum(np.maximum(u + np.clip(stop - u, -self.rate, self.rate),
-                                     self.system.u_lower), self.system.u_upper)
+        step = np.minimum(np.maximum(stop - u, -self.rate), self.rate)  # np.clip's wrapper costs more
+        return np.minimum(np.maximum(u + step, self.system.u_lower), self.system.u_upper)
 
     def plan(self, x: np.ndarray, u_prev: np.ndarray, margin: np.ndarray,
              clearance: Callable[[np.ndarray, np.ndarray], np.ndarray],
@@ -170,15 +170,17 @@ class BrakingFallback:
         c = np.asarray(clearance(P[:, 1:], lead), float) - margin
         finite = np.isfinite(P).all(axis=(1, 2))
         worst = np.where(finite, c.min(axis=1), -np.inf)
-        plans = [FallbackPlan(kind, U[i], P[i], float(worst[i])) for i, kind in
-                 enumerate((Fallback.BRAKE, Fallback.STOP, Fallback.SHIFT)[:len(U)])]
         # braking that is the stop input at once (already at it: no plan yet, a standing robot)
         # is the stop; a shifted plan that is the braking or the stop is that one
-        order = ([] if _same(U[0], U[1]) else [plans[0]]) + \
-            [p for p in plans[2:] if not (_same(p.inputs, U[0]) or _same(p.inputs, U[1]))] + [plans[1]]
-        safe = [p for p in order if p.safe]
-        chosen = safe[0] if safe else max(order, key=lambda p: p.clearance)  # max: the first on a tie
-        return chosen, tuple(order)
+        rows = ([] if _same(U[0], U[1]) else [0]) + \
+            [2 for _ in U[2:] if not (_same(U[2], U[0]) or _same(U[2], U[1]))] + [1]
+        safe = [i for i in rows if worst[i] >= 0.0]
+        chosen = safe[0] if safe else max(rows, key=lambda i: worst[i])  # max: the first on a tie
+        plans = tuple(FallbackPlan(_KINDS[i], U[i], P[i], float(worst[i])) for i in rows)
+        return plans[rows.index(chosen)], plans
+
+
+_KINDS = (Fallback.BRAKE, Fallback.STOP, Fallback.SHIFT)  # the candidates' rows in _candidates
 
 
 def _same(a: np.ndarray, b: np.ndarray) -> bool:

@@ -205,7 +205,8 @@ class MPCStep:
     whole ``MPC.step`` (setup, solve and the plan read out of the solution). ``parts_ms`` splits a
     solved step's total into ``parameters`` (state checks, the parameter vector, the obstacle
     slots), ``data`` (the QP data function; 0 for the NLP), ``update`` (the back-end's update and
-    warm start), ``solve`` and ``plan`` (inputs, plan and slacks read out)."""
+    warm start), ``solve`` and ``plan`` (inputs, plan and slacks read out); a fallback step's
+    holds ``fallback``, the fallback's own time (its candidates rolled out and checked)."""
 
     u: np.ndarray
     plan: np.ndarray            # predicted positions (N + 1, 2), the current one first
@@ -217,7 +218,7 @@ class MPCStep:
     setup_ms: float
     solve_ms: float
     total_ms: float
-    parts_ms: dict = field(default_factory=dict)  # a solved step: see _PARTS
+    parts_ms: dict = field(default_factory=dict)  # a solved step: see _PARTS; a fallback: "fallback"
     fallback: Fallback = Fallback.NONE  # which fallback ran (``kcpmpc.control.fallback``)
     deadline_cause: Optional[str] = None  # ``fallback_deadline``: one of DEADLINE_CAUSES
 
@@ -1177,13 +1178,14 @@ class MPC:
             self._plan = plan[1:].copy()
         self._u_prev, self._applied = u, U
         t_setup = t_setup or time.perf_counter()
-        self._ms_fallback += 0.2 * (1e3 * (time.perf_counter() - t_fallback) - self._ms_fallback)
+        ms_fallback = 1e3 * (time.perf_counter() - t_fallback)
+        self._ms_fallback += 0.2 * (ms_fallback - self._ms_fallback)
         cause = None if status != Status.FALLBACK_DEADLINE else \
             "solve" if solve_ms > 0.0 else "reference" if self._late else "setup"
         return MPCStep(u=u, plan=plan, inputs=U, slack_shared=0.0, slacks=np.zeros(self.N),
                        status=status, iterations=iterations, setup_ms=1e3 * (t_setup - t_start),
                        solve_ms=solve_ms, total_ms=1e3 * (time.perf_counter() - t_start),
-                       fallback=kind, deadline_cause=cause)
+                       fallback=kind, deadline_cause=cause, parts_ms={"fallback": ms_fallback})
 
     def _clearance(self, positions: np.ndarray, lead: np.ndarray) -> np.ndarray:
         """Signed distance beyond the robot's radius of predicted positions (..., N, 2) at the
