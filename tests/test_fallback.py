@@ -321,8 +321,13 @@ def test_a_deadline_miss_names_its_cause(unicycle_bilinear):
     made = make_controller("rg", scenario, unicycle_bilinear, 0.05,
                            MPCSettings(solver="daqp", deadline_ms=1.0))
     x, target = np.asarray(scenario.start, float), np.asarray(scenario.targets[0], float)
+    backend, updates = made.mpc.backend, []
+    for name in ("update", "update_layout"):  # the back-end's data update: the MPC's setup
+        method = getattr(backend, name)
+        setattr(backend, name, lambda *a, method=method, **kw: updates.append(1) or method(*a, **kw))
     late = made.mpc.step(x, target, started=time.perf_counter() - 1.0)
     assert late.status == Status.FALLBACK_DEADLINE and late.deadline_cause == "reference"
+    assert not updates and set(late.parts_ms) == {"fallback"}  # no setup past the deadline
     made.mpc.settings.deadline_ms = 1e-6  # a nanosecond: above perf_counter's resolution
     spent = made.mpc.step(x, target)
     assert spent.status == Status.FALLBACK_DEADLINE and spent.deadline_cause == "setup"

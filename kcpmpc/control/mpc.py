@@ -911,6 +911,9 @@ class MPC:
         if not (np.isfinite(x).all() and np.isfinite(ref).all()):
             return self._fallback(x, Status.FALLBACK_NAN_INPUT, "a non-finite state or reference",
                                   t_start, 0.0)
+        if self._late:  # no setup past the deadline: only the fallback's time goes beyond it
+            return self._fallback(x, Status.FALLBACK_DEADLINE, "the step's deadline passed before "
+                                  "the MPC step", t_start, 0.0)
         if self.settings.standstill_iterations and self._stands_still(x):
             return self._step_standstill(x, ref, t, obstacles, t_start)
         return self._solve(x, *self._theta(x, ref, t, obstacles), t_start)
