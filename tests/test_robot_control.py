@@ -116,7 +116,7 @@ def test_the_braking_fallback_keeps_the_rate_limit():
     system = RateLimited()
     fb = BrakingFallback(system, 10, 0.2, system_rollout(system, None))
     chosen, candidates = fb.plan(np.zeros(3), np.array([1.0, 2.0]), np.zeros(10),
-                                 lambda positions, times: np.full(positions.shape[:-1], 10.0),
+                                 lambda positions, times, headings: np.full(positions.shape[:-1], 10.0),
                                  np.arange(1, 11) * 0.1)
     assert chosen.kind == "brake" and chosen.safe and [c.kind for c in candidates] == ["brake", "stop"]
     U = chosen.inputs

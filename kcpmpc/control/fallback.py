@@ -79,9 +79,10 @@ def system_rollout(system, model) -> Callable[[np.ndarray, np.ndarray], np.ndarr
 class BrakingFallback:
     """The braking manoeuvre of a system (see the module), over ``horizon`` steps.
 
-    ``clearance(positions (N, 2), times (N,)) -> (N,)`` gives the signed distance beyond the
-    robot's radius of each predicted position to the obstacles (and the workspace boundary) at
-    the time it is reached; ``rollout(x, U) -> (N + 1, n_x)`` predicts the states."""
+    ``clearance(positions (B, N, 2), times (N,), headings (B, N) or None) -> (B, N)`` gives the
+    signed distance beyond the robot's radius (a long robot: its footprint's, at the predicted
+    heading) of each predicted position to the obstacles (and the workspace boundary) at the
+    time it is reached; ``rollout(x, U) -> (N + 1, n_x)`` predicts the states."""
 
     def __init__(self, system, horizon: int, brake_time: float,
                  rollout: Callable[[np.ndarray, np.ndarray], np.ndarray]):
@@ -92,6 +93,7 @@ class BrakingFallback:
                                / max(float(brake_time), system.dt), system.input_rate_bounds())
         self.rollout = rollout
         self._pos = list(system.position_indices)
+        self._heading = system.heading_index
         self._step = system.batch_step()
         # the base class's stop input does not depend on the state: computed once per plan
         self._constant_stop = not system.state_dependent_stop
@@ -153,21 +155,23 @@ class BrakingFallback:
         return np.minimum(np.maximum(u + step, self.system.u_lower), self.system.u_upper)
 
     def plan(self, x: np.ndarray, u_prev: np.ndarray, margin: np.ndarray,
-             clearance: Callable[[np.ndarray, np.ndarray], np.ndarray],
+             clearance: Callable[[np.ndarray, np.ndarray, Optional[np.ndarray]], np.ndarray],
              lead: np.ndarray, previous: Optional[np.ndarray] = None
              ) -> Tuple[FallbackPlan, Tuple[FallbackPlan, ...]]:
         """The manoeuvre to apply and every candidate, in the order of preference: brake, the
         shifted ``previous`` plan (the inputs (N, n_u) of the plan applied last, a solution's or a
         fallback's; None: no such candidate), stop. The first that keeps the tightened
         constraints is applied, else the one with the largest smallest clearance (the earlier
-        on a tie). ``clearance(positions (B, N, 2), lead) -> (B, N)`` checks them all at once."""
+        on a tie). ``clearance(positions (B, N, 2), lead, headings (B, N) or None) -> (B, N)``
+        checks them all at once (a long robot's discs at the predicted headings)."""
         if previous is not None:
             previous = np.asarray(previous, float)
             if previous.shape != (self.N, self.system.n_u) or not np.isfinite(previous).all():
                 previous = None
         U, X = self._candidates(x, u_prev, previous)
         P = X[:, :, self._pos]
-        c = np.asarray(clearance(P[:, 1:], lead), float) - margin
+        headings = None if self._heading is None else X[:, 1:, self._heading]
+        c = np.asarray(clearance(P[:, 1:], lead, headings), float) - margin
         finite = np.isfinite(P).all(axis=(1, 2))
         worst = np.where(finite, c.min(axis=1), -np.inf)
         # braking that is the stop input at once (already at it: no plan yet, a standing robot)

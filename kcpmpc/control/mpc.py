@@ -1190,15 +1190,18 @@ class MPC:
                        solve_ms=solve_ms, total_ms=1e3 * (time.perf_counter() - t_start),
                        fallback=kind, deadline_cause=cause, parts_ms={"fallback": ms_fallback})
 
-    def _clearance(self, positions: np.ndarray, lead: np.ndarray) -> np.ndarray:
+    def _clearance(self, positions: np.ndarray, lead: np.ndarray,
+                   headings: Optional[np.ndarray] = None) -> np.ndarray:
         """Signed distance beyond the robot's radius of predicted positions (..., N, 2) at the
         plan's steps 1..N (``lead`` their times, the MPC's ``dt * (1..N)``) to the obstacles where
         the MPC's constraints put them then (``_predicted_moves``: a forecast's positions, else the
         measured velocity or the built motion model), each grown by its region radius R_jk as in
         the constraint h_j >= Delta_k + R_jk, and to the workspace: (..., N). A footprint's discs are
-        checked at the heading of the fallback's state (a braking manoeuvre hardly turns)."""
+        checked at the predicted ``headings`` (..., N) (None: the heading of the fallback's state)."""
         if self._offsets is not None:   # the fallback's check only: a few discs, not the hot path
-            centres = np.stack(disc_centres(positions, self._direction, self._offsets))
+            direction = self._direction if headings is None else \
+                np.stack([np.cos(headings), np.sin(headings)], axis=-1)
+            centres = np.stack(disc_centres(positions, direction, self._offsets))
             return self._disc_clearance(centres, lead).min(axis=0)   # every disc in one evaluation
         return self._disc_clearance(positions, lead)
 
