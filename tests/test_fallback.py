@@ -100,9 +100,9 @@ def test_an_outage_with_a_mover_approaching_follows_the_shifted_plan(unicycle_bi
         "obstacles": [{"shape": "circle", "center": [1.0, 0.05], "radius": 0.25, "velocity": [-1.0, 0.0]}]})
     plan, kinds, withheld = BrakingFallback.plan, [], {"on": False}
 
-    def recorded(self, x, u_prev, margin, clearance, lead, previous=None):
+    def recorded(self, x, u_prev, margin, clearance, lead, previous=None, **kw):
         chosen, candidates = plan(self, x, u_prev, margin, clearance, lead,
-                                  None if withheld["on"] else previous)
+                                  None if withheld["on"] else previous, **kw)
         kinds.append(chosen.kind)
         return chosen, candidates
 
@@ -389,3 +389,39 @@ def test_a_capped_solves_iterate_is_applied_only_if_it_keeps_the_rows(unicycle_b
         assert plain.mpc.step(x, target).status == Status.FALLBACK_MAX_ITER
     finally:
         unregister_qp_solver("stopped")
+
+
+def test_a_deadline_miss_follows_the_shifted_plan_and_a_failure_brakes(unicycle_bilinear, outage_solver):
+    """Driving in the open, a step that misses its deadline applies the last good plan shifted
+    by one step (its next input; the plan's tail brakes to rest within the horizon, so the check
+    covers its whole stopping distance, as braking's does); a failed solve at the same point
+    brakes. Both candidates keep the tightened rows here."""
+    from kcpmpc.control.mpc import MPC
+    from kcpmpc.world.obstacles import Circle
+    from kcpmpc.world.systems import Unicycle
+    system = Unicycle()
+    outcomes = {}
+    for case in ("deadline", "failure"):
+        mpc = MPC(unicycle_bilinear, system, [Circle([3.0, 3.0], 0.2)], None, 0.0, 0.05,
+                  MPCSettings(solver="outage", standstill_iterations=0))
+        x, ref = np.array([-1.0, 0.0, 0.0]), np.array([2.0, 0.0])
+        for k in range(6):
+            step = mpc.step(x, ref, 0.1 * k)
+            assert step.status.ok
+            x = system.step(x, step.u)
+        plan = step.inputs
+        if case == "deadline":
+            mpc.settings.deadline_ms = 1e-9
+        OUTAGE["on"] = case == "failure"
+        try:
+            outcomes[case] = mpc.step(x, ref, 0.6)
+        finally:
+            OUTAGE["on"] = False
+        missed = outcomes[case]
+        assert missed.failed and np.all(np.isfinite(missed.plan))
+        np.testing.assert_allclose(missed.inputs[-1], system.stop_input(x), atol=1e-9)  # at rest by the end
+        if case == "deadline":
+            assert missed.status == Status.FALLBACK_DEADLINE and missed.fallback == Fallback.SHIFT
+            np.testing.assert_allclose(missed.u, plan[1], atol=1e-12)  # the plan's next input
+        else:
+            assert missed.status == Status.FALLBACK_INFEASIBLE and missed.fallback == Fallback.BRAKE

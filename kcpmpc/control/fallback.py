@@ -12,13 +12,14 @@ three candidate manoeuvres over the MPC's horizon:
   (and at most its declared rate limit times dt, ``System.input_rate_bounds``), and stays within
   the input bounds;
 * ``shift``: the plan applied last (the last good solution's inputs, or the fallback's own
-  manoeuvre of the step before) shifted by one step, its tail extended by one step of the
-  braking toward the stop input: the standard recursive-feasibility candidate of MPC (Mayne et
-  al., "Constrained model predictive control: stability and optimality", Automatica 36, 2000:
-  the shifted optimal sequence with a terminal control law). The last good plan was solved
-  with the obstacles' predicted motion, so it swerves round a mover where braking would stop in
-  its way; over consecutive failed steps its own inputs run out and it becomes a braking
-  manoeuvre (after N failed steps it brakes throughout);
+  manoeuvre of the step before) shifted by one step, kept up to the last input from which the
+  braking above reaches the stop input by the horizon's end, then that braking: the standard
+  recursive-feasibility candidate of MPC (Mayne et al., "Constrained model predictive control:
+  stability and optimality", Automatica 36, 2000: the shifted optimal sequence with a terminal
+  control law, here the braking to rest). It ends at rest within the horizon, so its check
+  covers its whole stopping distance, as the braking manoeuvre's does. The last good plan was
+  solved with the obstacles' predicted motion, so it swerves round a mover where braking would
+  stop in its way; over consecutive failed steps its kept part runs out and it is the braking;
 * ``stop``: the system's stop input at once (the hardest stop the bounds allow).
 
 All are rolled out together, as one batch, with the system's own equations (the model's lifted
@@ -27,9 +28,12 @@ components directly, without ``System.step``'s per-call checks) from the measure
 checked in one evaluation against the tightened constraints: the predicted positions of all,
 (B, N, 2), keep a signed distance of at least the margin Delta_k (plus the robot's radius) from
 every obstacle at its predicted position (per obstacle kind, the kind's ``stacked_distance`` over
-every step and obstacle at once), and stay in the workspace. The first that passes, in the order
-brake, shift, stop, is applied; if none does, the one with the largest smallest clearance is
-(logged). A shifted plan equal to the braking or the stop is that one. The policy for "no plan
+every step and obstacle at once), and stay in the workspace. The first that passes is applied,
+in the order brake, shift, stop after a failed solve (``plan``'s ``late`` False), and shift,
+brake, stop after a missed deadline (``late``: the last plan was good and is one step old; its
+next input is what it planned, where braking at every miss would slow a robot on a busy
+computer to a crawl); if none passes, the one with the largest smallest clearance is (logged).
+A shifted plan equal to the braking or the stop is that one. The policy for "no plan
 yet" (the first step failed, or every step so far) is the braking and the stop from the input
 the MPC starts with (zero: no motion for a velocity-controlled robot, no acceleration for a car),
 so the robot brakes or stands; the step's ``fallback`` says which ran.
@@ -113,27 +117,32 @@ class BrakingFallback:
         """The inputs (B, N, n_u) and states (B, N + 1, n_x) of the braking manoeuvre (first),
         the stop (second) and, given ``previous``, the shifted plan (third), rolled out together.
         The braking moves each input toward the stop input at the predicted state (e.g. a car's
-        speed) by at most ``rate`` a step; the shifted plan is ``previous[1:]`` followed by one
-        such braking step from ``previous[-1]``."""
+        speed) by at most ``rate`` a step; the shifted plan is ``previous[1:]`` up to the last
+        step from which that braking reaches the stop input by the horizon's end, then braking
+        (``_shift_length``)."""
         N, n_u, lo, hi = self.N, self.system.n_u, self.system.u_lower, self.system.u_upper
         stop = self.stop_input(x)
         U = np.empty((2 if previous is None else 3, N, n_u))
         U[1] = stop
+        m = 0
         if previous is not None:
-            U[2, :-1] = previous[1:]
+            m = self._shift_length(u_prev, previous, stop)
+            U[2, :m] = previous[1:m + 1]
         u = np.asarray(u_prev, float)
-        if self._constant_stop:  # the braking in closed form: u_prev moved toward the stop
+        if self._constant_stop:  # the braking in closed form: an input moved toward the stop
             k = np.arange(1, N + 1)[:, None] * self.rate
             U[0] = np.minimum(np.maximum(u + np.minimum(np.maximum(stop - u, -k), k), lo), hi)
             if previous is not None:
-                U[2, -1] = self._toward(previous[-1], stop)
+                v = U[2, m - 1] if m else u
+                U[2, m:] = np.minimum(np.maximum(v + np.minimum(np.maximum(stop - v, -k[:N - m]),
+                                                                k[:N - m]), lo), hi)
         if self._step is None:  # a system with its own step, or a model's rollout
             if not self._constant_stop:  # step by step: each braking input at its predicted state
                 states = [[np.asarray(x, float)] for _ in U]
                 for k in range(N):
                     U[0, k] = u = self._toward(u, self.stop_input(states[0][-1]))
-                    if previous is not None and k == N - 1:
-                        U[2, k] = self._toward(previous[-1], self.stop_input(states[2][-1]))
+                    if previous is not None and k >= m:
+                        U[2, k] = self._toward(U[2, k - 1] if k else u_prev, self.stop_input(states[2][-1]))
                     for r in (0, 2)[:len(U) - 1]:
                         states[r].append(self.rollout(states[r][-1], U[r, k][None])[-1])
                 states[1] = list(self.rollout(x, U[1]))
@@ -144,10 +153,23 @@ class BrakingFallback:
         for k in range(N):
             if not self._constant_stop:
                 u = U[0, k] = self._toward(u, self.stop_input(X[0, k]))
-                if previous is not None and k == N - 1:
-                    U[2, k] = self._toward(previous[-1], self.stop_input(X[2, k]))
+                if previous is not None and k >= m:
+                    U[2, k] = self._toward(U[2, k - 1] if k else u_prev, self.stop_input(X[2, k]))
             self._step(X[:, k], U[:, k], X[:, k + 1])
         return U, X
+
+    def _shift_length(self, u_prev: np.ndarray, previous: np.ndarray, stop: np.ndarray) -> int:
+        """How many of the shifted plan's inputs ``previous[1:]`` the shifted candidate keeps:
+        the most, m, such that braking from the last kept one (``u_prev`` for none) reaches the
+        stop input (at the current state) within the N - m steps left, each input moving by at
+        most ``rate`` a step. The candidate then ends at rest within the horizon, so its check
+        covers its whole stopping distance, as the braking manoeuvre's does."""
+        starts = np.vstack([u_prev, previous[1:]])   # (N, n_u): the input braking starts from
+        with np.errstate(divide="ignore", invalid="ignore"):
+            steps = np.nan_to_num(np.abs(stop - starts) / self.rate, nan=0.0, posinf=np.inf)
+        need = np.ceil(steps.max(axis=1) - 1e-9)    # braking steps from each start
+        fits = np.flatnonzero(np.arange(self.N) + need <= self.N)
+        return int(fits[-1]) if len(fits) else 0
 
     def _toward(self, u: np.ndarray, stop: np.ndarray) -> np.ndarray:
         """One braking step: ``u`` moved toward ``stop`` by at most ``rate``, within the bounds."""
@@ -156,13 +178,13 @@ class BrakingFallback:
 
     def plan(self, x: np.ndarray, u_prev: np.ndarray, margin: np.ndarray,
              clearance: Callable[[np.ndarray, np.ndarray, Optional[np.ndarray]], np.ndarray],
-             lead: np.ndarray, previous: Optional[np.ndarray] = None
+             lead: np.ndarray, previous: Optional[np.ndarray] = None, late: bool = False
              ) -> Tuple[FallbackPlan, Tuple[FallbackPlan, ...]]:
         """The manoeuvre to apply and every candidate, in the order of preference: brake, the
         shifted ``previous`` plan (the inputs (N, n_u) of the plan applied last, a solution's or a
-        fallback's; None: no such candidate), stop. The first that keeps the tightened
-        constraints is applied, else the one with the largest smallest clearance (the earlier
-        on a tie). ``clearance(positions (B, N, 2), lead, headings (B, N) or None) -> (B, N)``
+        fallback's; None: no such candidate), stop; with ``late`` (the step missed its deadline)
+        the shifted plan first. The first that keeps the tightened constraints is applied, else
+        the one with the largest smallest clearance (the earlier on a tie). ``clearance(positions (B, N, 2), lead, headings (B, N) or None) -> (B, N)``
         checks them all at once (a long robot's discs at the predicted headings)."""
         if previous is not None:
             previous = np.asarray(previous, float)
@@ -176,8 +198,9 @@ class BrakingFallback:
         worst = np.where(finite, c.min(axis=1), -np.inf)
         # braking that is the stop input at once (already at it: no plan yet, a standing robot)
         # is the stop; a shifted plan that is the braking or the stop is that one
-        rows = ([] if _same(U[0], U[1]) else [0]) + \
-            [2 for _ in U[2:] if not (_same(U[2], U[0]) or _same(U[2], U[1]))] + [1]
+        brake = [] if _same(U[0], U[1]) else [0]
+        shift = [2 for _ in U[2:] if not (_same(U[2], U[0]) or _same(U[2], U[1]))]
+        rows = (shift + brake if late else brake + shift) + [1]
         safe = [i for i in rows if worst[i] >= 0.0]
         chosen = safe[0] if safe else max(rows, key=lambda i: worst[i])  # max: the first on a tie
         plans = tuple(FallbackPlan(_KINDS[i], U[i], P[i], float(worst[i])) for i in rows)

@@ -1169,7 +1169,7 @@ class MPC:
             self._direction = np.array([math.cos(th), math.sin(th)])
         if finite:
             chosen, _ = self._braking.plan(x, self._u_prev, self.delta, self._clearance, self._lead,
-                                           self._applied)
+                                           self._applied, late=status == Status.FALLBACK_DEADLINE)
             u, U, plan, kind = chosen.inputs[0], chosen.inputs, chosen.positions, chosen.kind
             safe = chosen.safe
         else:  # nothing to roll out from: the stop input
