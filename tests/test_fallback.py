@@ -79,8 +79,40 @@ def test_outage_on_an_example_brakes_to_a_stop_and_resumes(unicycle_bilinear, ou
     scenario = load_scenario(example_path("dynamic_sequence"))
     result, log = run_with_outage(scenario, unicycle_bilinear, 0.05)
     check_outage(scenario, result, log)
-    speeds = [abs(u[0]) for _, u, _ in log[START - 1:START + 5]]
-    assert all(b <= a + 1e-12 for a, b in zip(speeds, speeds[1:]))  # braking, never speeding up
+    # once the last good plan's own inputs are used up (a horizon into the outage), every
+    # candidate brakes: never speeding up
+    speeds = [abs(u[0]) for _, u, _ in log[START + 10:START + LENGTH]]
+    assert all(b <= a + 1e-12 for a, b in zip(speeds, speeds[1:]))
+
+
+def test_an_outage_with_a_mover_approaching_follows_the_shifted_plan(unicycle_bilinear, outage_solver,
+                                                                     monkeypatch):
+    """A circle heads for the robot at 1 m/s; the solver fails from the 11th step, while the
+    last good plan is swerving round it. Braking or stopping there leaves the robot in the
+    circle's way (collision steps, checked by running the same outage with the shifted-plan
+    candidate withheld); the shifted plan, checked against the tightened rows and applied when
+    braking is not safe, carries the swerve on: no collision step."""
+    from kcpmpc.control.fallback import BrakingFallback
+    from kcpmpc.world.scenario import parse_scenario
+    scenario = parse_scenario({
+        "name": "oncoming", "system": {"name": "unicycle", "dt": 0.1}, "start": [-2.0, 0.0, 0.0],
+        "targets": [[2.0, 0.0]], "max_steps": 40,
+        "obstacles": [{"shape": "circle", "center": [1.0, 0.05], "radius": 0.25, "velocity": [-1.0, 0.0]}]})
+    plan, kinds, withheld = BrakingFallback.plan, [], {"on": False}
+
+    def recorded(self, x, u_prev, margin, clearance, lead, previous=None, **kw):
+        chosen, candidates = plan(self, x, u_prev, margin, clearance, lead,
+                                  None if withheld["on"] else previous, **kw)
+        kinds.append(chosen.kind)
+        return chosen, candidates
+
+    monkeypatch.setattr(BrakingFallback, "plan", recorded)
+    result, log = run_with_outage(scenario, unicycle_bilinear, 0.05)
+    assert result.collision_steps == 0, f"min clearance {result.min_clearance:.3f} m"
+    assert Fallback.SHIFT in kinds and all(Status(s).failed for s, _, _ in log[START:START + LENGTH])
+    withheld["on"], kinds[:] = True, []
+    without, _ = run_with_outage(scenario, unicycle_bilinear, 0.05)
+    assert without.collision_steps > 0 and Fallback.SHIFT not in kinds
 
 
 def test_fallback_kind_is_in_the_step(unicycle_bilinear, outage_solver):
@@ -95,7 +127,7 @@ def test_fallback_kind_is_in_the_step(unicycle_bilinear, outage_solver):
         second = mpc.step(scenario.system.step(x, first.u), np.asarray(scenario.targets[0], float), 0.1)
     finally:
         OUTAGE["on"] = False
-    assert second.fallback in (Fallback.BRAKE, Fallback.STOP) and second.failed
+    assert second.fallback in (Fallback.BRAKE, Fallback.SHIFT, Fallback.STOP) and second.failed
     assert np.all(np.isfinite(second.plan))  # the manoeuvre's predicted positions
 
 
@@ -289,8 +321,13 @@ def test_a_deadline_miss_names_its_cause(unicycle_bilinear):
     made = make_controller("rg", scenario, unicycle_bilinear, 0.05,
                            MPCSettings(solver="daqp", deadline_ms=1.0))
     x, target = np.asarray(scenario.start, float), np.asarray(scenario.targets[0], float)
+    backend, updates = made.mpc.backend, []
+    for name in ("update", "update_layout"):  # the back-end's data update: the MPC's setup
+        method = getattr(backend, name)
+        setattr(backend, name, lambda *a, method=method, **kw: updates.append(1) or method(*a, **kw))
     late = made.mpc.step(x, target, started=time.perf_counter() - 1.0)
     assert late.status == Status.FALLBACK_DEADLINE and late.deadline_cause == "reference"
+    assert not updates and set(late.parts_ms) == {"fallback"}  # no setup past the deadline
     made.mpc.settings.deadline_ms = 1e-6  # a nanosecond: above perf_counter's resolution
     spent = made.mpc.step(x, target)
     assert spent.status == Status.FALLBACK_DEADLINE and spent.deadline_cause == "setup"
@@ -352,3 +389,39 @@ def test_a_capped_solves_iterate_is_applied_only_if_it_keeps_the_rows(unicycle_b
         assert plain.mpc.step(x, target).status == Status.FALLBACK_MAX_ITER
     finally:
         unregister_qp_solver("stopped")
+
+
+def test_a_deadline_miss_follows_the_shifted_plan_and_a_failure_brakes(unicycle_bilinear, outage_solver):
+    """Driving in the open, a step that misses its deadline applies the last good plan shifted
+    by one step (its next input; the plan's tail brakes to rest within the horizon, so the check
+    covers its whole stopping distance, as braking's does); a failed solve at the same point
+    brakes. Both candidates keep the tightened rows here."""
+    from kcpmpc.control.mpc import MPC
+    from kcpmpc.world.obstacles import Circle
+    from kcpmpc.world.systems import Unicycle
+    system = Unicycle()
+    outcomes = {}
+    for case in ("deadline", "failure"):
+        mpc = MPC(unicycle_bilinear, system, [Circle([3.0, 3.0], 0.2)], None, 0.0, 0.05,
+                  MPCSettings(solver="outage", standstill_iterations=0))
+        x, ref = np.array([-1.0, 0.0, 0.0]), np.array([2.0, 0.0])
+        for k in range(6):
+            step = mpc.step(x, ref, 0.1 * k)
+            assert step.status.ok
+            x = system.step(x, step.u)
+        plan = step.inputs
+        if case == "deadline":
+            mpc.settings.deadline_ms = 1e-9
+        OUTAGE["on"] = case == "failure"
+        try:
+            outcomes[case] = mpc.step(x, ref, 0.6)
+        finally:
+            OUTAGE["on"] = False
+        missed = outcomes[case]
+        assert missed.failed and np.all(np.isfinite(missed.plan))
+        np.testing.assert_allclose(missed.inputs[-1], system.stop_input(x), atol=1e-9)  # at rest by the end
+        if case == "deadline":
+            assert missed.status == Status.FALLBACK_DEADLINE and missed.fallback == Fallback.SHIFT
+            np.testing.assert_allclose(missed.u, plan[1], atol=1e-12)  # the plan's next input
+        else:
+            assert missed.status == Status.FALLBACK_INFEASIBLE and missed.fallback == Fallback.BRAKE

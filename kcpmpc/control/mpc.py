@@ -205,7 +205,8 @@ class MPCStep:
     whole ``MPC.step`` (setup, solve and the plan read out of the solution). ``parts_ms`` splits a
     solved step's total into ``parameters`` (state checks, the parameter vector, the obstacle
     slots), ``data`` (the QP data function; 0 for the NLP), ``update`` (the back-end's update and
-    warm start), ``solve`` and ``plan`` (inputs, plan and slacks read out)."""
+    warm start), ``solve`` and ``plan`` (inputs, plan and slacks read out); a fallback step's
+    holds ``fallback``, the fallback's own time (its candidates rolled out and checked)."""
 
     u: np.ndarray
     plan: np.ndarray            # predicted positions (N + 1, 2), the current one first
@@ -217,7 +218,7 @@ class MPCStep:
     setup_ms: float
     solve_ms: float
     total_ms: float
-    parts_ms: dict = field(default_factory=dict)  # a solved step: see _PARTS
+    parts_ms: dict = field(default_factory=dict)  # a solved step: see _PARTS; a fallback: "fallback"
     fallback: Fallback = Fallback.NONE  # which fallback ran (``kcpmpc.control.fallback``)
     deadline_cause: Optional[str] = None  # ``fallback_deadline``: one of DEADLINE_CAUSES
 
@@ -473,8 +474,8 @@ class MPC:
     """Koopman MPC for one task: a model, the obstacles' shapes, the workspace and a robot radius.
 
     ``step(x, reference, t)`` is the one call per control step; it never raises on a solver
-    problem: it brakes (``kcpmpc.control.fallback``: a checked braking manoeuvre or the stop
-    input) and counts it.
+    problem: it falls back (``kcpmpc.control.fallback``: a checked braking manoeuvre, the last
+    plan shifted, or the stop input) and counts it.
     ``delta`` is the tightening margin Delta, a number or one per horizon step; an infinite margin
     means "stop safely". ``backend`` is the QP back-end (None for the NLP).
     ``footprint`` (``kcpmpc.world.Footprint``): a long robot's body, kept clear by its covering
@@ -570,6 +571,7 @@ class MPC:
         self._y: Any = None       # its duals
         self._lam_x: Any = None   # the NLP's bound multipliers
         self._u_prev = np.zeros(self.m)
+        self._applied: Optional[np.ndarray] = None  # the inputs of the plan applied last (a fallback's too)
         self.failures = 0
         if self.qp:
             self.backend.setup(self._P0, np.zeros(self.n_w), self._A0, self._lo_const, self._hi_const)
@@ -909,6 +911,9 @@ class MPC:
         if not (np.isfinite(x).all() and np.isfinite(ref).all()):
             return self._fallback(x, Status.FALLBACK_NAN_INPUT, "a non-finite state or reference",
                                   t_start, 0.0)
+        if self._late:  # no setup past the deadline: only the fallback's time goes beyond it
+            return self._fallback(x, Status.FALLBACK_DEADLINE, "the step's deadline passed before "
+                                  "the MPC step", t_start, 0.0)
         if self.settings.standstill_iterations and self._stands_still(x):
             return self._step_standstill(x, ref, t, obstacles, t_start)
         return self._solve(x, *self._theta(x, ref, t, obstacles), t_start)
@@ -951,7 +956,7 @@ class MPC:
         s, N = self.settings, self.N
         lo, hi = self.system.u_lower, self.system.u_upper
         ubar = np.tile((lo + hi) / 2 + s.standstill_probe * (hi - lo) / 2, N)
-        u_prev, w, y = self._u_prev.copy(), self._w, self._y
+        u_prev, w, y, applied = self._u_prev.copy(), self._w, self._y, self._applied
         plan: Any = getattr(self, "_plan", None)
         budget_end = self._budget_end
         if budget_end is not None:  # the probes' part of the budget (standstill_share)
@@ -972,7 +977,7 @@ class MPC:
         finally:
             self._probing = False
             self._budget_end = budget_end
-        self._u_prev, self._w, self._y, self._plan = u_prev, w, y, plan
+        self._u_prev, self._w, self._y, self._plan, self._applied = u_prev, w, y, plan, applied
         return self._solve(x, *self._theta(x, ref, t, obstacles), t_start)
 
     def _step_qp(self, x, theta, t_start) -> MPCStep:
@@ -1130,7 +1135,7 @@ class MPC:
         plan[1:] = positions.reshape(self.N, 2)
         self._plan = plan[1:].copy()
         u = self.system.clip_input(U[0])
-        self._u_prev = u
+        self._u_prev, self._applied = u, U
         t_end = time.perf_counter()
         marks = (t_start, self._t_parameters, self._t_data, t_setup, t_solve, t_end)
         parts = {k: 1e3 * (b - a) for k, a, b in zip(_PARTS, marks[:-1], marks[1:])}
@@ -1145,8 +1150,9 @@ class MPC:
     def _fallback(self, x, status, detail, t_start, solve_ms, t_setup=None,
                   iterations: int = 0) -> MPCStep:
         """The safe fallback (``kcpmpc.control.fallback``): the braking manoeuvre from the last
-        applied input, or the stop input, whichever keeps the tightened constraints over the
-        horizon, checked at the obstacles' predicted positions. The previous solution is kept,
+        applied input, the last applied plan shifted by one step, or the stop input, the first
+        that keeps the tightened constraints over the horizon, checked at the obstacles'
+        predicted positions. The previous solution is kept,
         shifted, as the next solve's warm start and linearisation."""
         if self._probing:  # a probe's failure: the ordinary step follows (_step_standstill)
             return MPCStep(u=self._u_prev, plan=np.full((self.N + 1, 2), np.nan),
@@ -1162,7 +1168,8 @@ class MPC:
             th = float(x[self.system.heading_index])
             self._direction = np.array([math.cos(th), math.sin(th)])
         if finite:
-            chosen, _ = self._braking.plan(x, self._u_prev, self.delta, self._clearance, self._lead)
+            chosen, _ = self._braking.plan(x, self._u_prev, self.delta, self._clearance, self._lead,
+                                           self._applied, late=status == Status.FALLBACK_DEADLINE)
             u, U, plan, kind = chosen.inputs[0], chosen.inputs, chosen.positions, chosen.kind
             safe = chosen.safe
         else:  # nothing to roll out from: the stop input
@@ -1172,25 +1179,29 @@ class MPC:
                     kind.value, "" if safe else " (it does not keep the tightened constraints)")
         if self._w is not None and finite:
             self._plan = plan[1:].copy()
-        self._u_prev = u
+        self._u_prev, self._applied = u, U
         t_setup = t_setup or time.perf_counter()
-        self._ms_fallback += 0.2 * (1e3 * (time.perf_counter() - t_fallback) - self._ms_fallback)
+        ms_fallback = 1e3 * (time.perf_counter() - t_fallback)
+        self._ms_fallback += 0.2 * (ms_fallback - self._ms_fallback)
         cause = None if status != Status.FALLBACK_DEADLINE else \
             "solve" if solve_ms > 0.0 else "reference" if self._late else "setup"
         return MPCStep(u=u, plan=plan, inputs=U, slack_shared=0.0, slacks=np.zeros(self.N),
                        status=status, iterations=iterations, setup_ms=1e3 * (t_setup - t_start),
                        solve_ms=solve_ms, total_ms=1e3 * (time.perf_counter() - t_start),
-                       fallback=kind, deadline_cause=cause)
+                       fallback=kind, deadline_cause=cause, parts_ms={"fallback": ms_fallback})
 
-    def _clearance(self, positions: np.ndarray, lead: np.ndarray) -> np.ndarray:
+    def _clearance(self, positions: np.ndarray, lead: np.ndarray,
+                   headings: Optional[np.ndarray] = None) -> np.ndarray:
         """Signed distance beyond the robot's radius of predicted positions (..., N, 2) at the
         plan's steps 1..N (``lead`` their times, the MPC's ``dt * (1..N)``) to the obstacles where
         the MPC's constraints put them then (``_predicted_moves``: a forecast's positions, else the
         measured velocity or the built motion model), each grown by its region radius R_jk as in
         the constraint h_j >= Delta_k + R_jk, and to the workspace: (..., N). A footprint's discs are
-        checked at the heading of the fallback's state (a braking manoeuvre hardly turns)."""
+        checked at the predicted ``headings`` (..., N) (None: the heading of the fallback's state)."""
         if self._offsets is not None:   # the fallback's check only: a few discs, not the hot path
-            centres = np.stack(disc_centres(positions, self._direction, self._offsets))
+            direction = self._direction if headings is None else \
+                np.stack([np.cos(headings), np.sin(headings)], axis=-1)
+            centres = np.stack(disc_centres(positions, direction, self._offsets))
             return self._disc_clearance(centres, lead).min(axis=0)   # every disc in one evaluation
         return self._disc_clearance(positions, lead)
 
@@ -1216,7 +1227,7 @@ class MPC:
 
     def _stop(self, x, status, t_start) -> MPCStep:
         u = self._braking.stop_input(x)
-        self._u_prev = u
+        self._u_prev, self._applied = u, None
         self._w = None
         ms = 1e3 * (time.perf_counter() - t_start)
         return MPCStep(u=u, plan=np.full((self.N + 1, 2), np.nan), inputs=np.tile(u, (self.N, 1)),
