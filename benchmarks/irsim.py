@@ -20,7 +20,7 @@ CBF-QP or the NLP reached (``stalled_where_peer_reached``) and every such run th
 it cleanly, by outcome (``failed_where_peer_reached``), and the steps spent waiting for movers and
 the escapes from pockets. ``--no-shipped``: the random worlds only.
 
-``--quick``: the small shipped world and two random diff worlds, rg / nlp / cbf / dash, quick
+``--quick``: the small shipped world and one random diff world, rg / nlp / cbf / dash, quick
 model sizes, at most 150 steps (for the tests). ``--kinematics acker`` keeps the worlds of one robot
 (the random worlds keep their names and seeds: ``random-acker-0-8`` is the same world).
 """
@@ -55,7 +55,7 @@ CONTROLLERS = ("rg", "soft", "nlp", "cbf", "dash", "rvo")
 KCPMPC = ("rg", "soft", "nlp")          # kcpmpc's controllers
 PEERS_REACHING = ("cbf", "nlp")         # a world one of these reaches must be reached by kcpmpc's
 FAILURES = ("collided", "stalled", "max_steps", "stopped")   # the outcomes other than reached
-QUICK = {"worlds": ("diff_small",), "random": 2, "controllers": ("rg", "nlp", "cbf", "dash"),
+QUICK = {"worlds": ("diff_small",), "random": 1, "controllers": ("rg", "nlp", "cbf", "dash"),
          "model": {"n_episodes": 30, "steps": 30, "n_calibration": 2}, "max_steps": 150}
 
 

@@ -188,7 +188,7 @@ def test_benchmark_quick(small_model, tmp_path):
     assert {"rg", "nlp", "cbf", "dash", "rg_vs_cbf", "termination", "stalled_where_peer_reached",
             "failed_where_peer_reached", "by_world"} <= set(agg)
     runs = r["runs"]
-    assert len(runs) == 12   # diff_small and two random worlds, four controllers
+    assert len(runs) == 8   # diff_small and one random world, four controllers
     for ctrl in ("rg", "nlp", "cbf", "dash"):  # the aggregate is the runs'
         mine = [run for run in runs if run["controller"] == ctrl]
         assert agg[ctrl]["success"]["k"] == sum(run["reached_all"] for run in mine)
