@@ -5,6 +5,7 @@ projection of a point).
 """
 from __future__ import annotations
 
+import array
 import functools
 import heapq
 import math
@@ -14,7 +15,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-__all__ = ["Grid", "Search", "astar", "grid_search", "arc_lengths", "point_at", "project", "path_segments", "project_segments"]
+__all__ = ["Grid", "Blockers", "Search", "astar", "grid_search", "arc_lengths", "point_at", "project", "path_segments", "project_segments"]
 
 _SQRT2 = math.sqrt(2.0)
 
@@ -28,6 +29,8 @@ class Grid:
     centres: np.ndarray      # (nx * ny, 2), flat index i * ny + j
     free: np.ndarray         # (nx, ny) bool
     clearance: Optional[np.ndarray] = None   # (nx, ny): field minus the inflation (>= 0: free)
+    #: what makes a cell blocked, as bounds (None: unknown): ``Blockers``
+    blockers: Optional["Blockers"] = None
     _padded: Optional[np.ndarray] = field(default=None, init=False, repr=False)
     _last: np.ndarray = field(default_factory=lambda: np.zeros(2, dtype=int), init=False, repr=False)
 
@@ -63,14 +66,56 @@ class Grid:
 
     def visible(self, a: np.ndarray, B: np.ndarray, length: Optional[float] = None) -> np.ndarray:
         """For each end point in ``B`` (J, 2), whether the segment from ``a`` only crosses free
-        cells (sampled every half cell of ``length``, by default the longest segment's)."""
+        cells (sampled every half cell of ``length``, by default the longest segment's). A
+        single segment that ``blockers`` shows clear (``Blockers.clear``) is not sampled: every
+        sample's cell is free, so the answer is the same."""
         if len(B) == 0:
             return np.zeros(0, dtype=bool)
+        if len(B) == 1 and self.blockers is not None and self.blockers.clear(a, B[0]):
+            return np.ones(1, dtype=bool)
         if length is None:
             length = float(np.max(np.linalg.norm(B - a, axis=1)))
         s = _fractions(max(2, int(math.ceil(length / (0.5 * self.resolution))) + 1))
         P = a[None, None, :] + s[None, :, None] * (B - a)[:, None, :]
         return np.asarray(self.free_at(P).all(axis=1))
+
+
+@dataclass(frozen=True)
+class Blockers:
+    """Bounds on what blocks a grid's cells, to show a segment clear without sampling it. Per
+    obstacle in ``reach``, (x, y, r, rows): a cell whose centre is at least r from (x, y), or
+    on the free side of one of the half-planes ``rows`` ((a, b, c): a x + b y + c >= 0), is out
+    of that obstacle's reach; a cell out of every obstacle's reach whose centre is inside the
+    box ``inside`` (x0, y0, x1, y1) is free. ``spread`` is the farthest a point is from the
+    centre of its cell (half a cell's diagonal)."""
+
+    reach: list
+    inside: Tuple[float, float, float, float]
+    spread: float
+
+    def clear(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """Whether every point of the segment a-b (2,) lies in a free cell: the segment keeps
+        ``spread`` from the box's sides and, for every obstacle, ``r + spread`` from its centre
+        or ``spread`` (times the row's norm) inside one of its half-planes at both ends (a row
+        is linear along the segment, so it is at least its smaller end value everywhere)."""
+        ax, ay, bx, by = float(a[0]), float(a[1]), float(b[0]), float(b[1])
+        x0, y0, x1, y1 = self.inside
+        e = self.spread
+        if not (x0 + e <= min(ax, bx) and max(ax, bx) <= x1 - e and y0 + e <= min(ay, by)
+                and max(ay, by) <= y1 - e):
+            return False
+        dx, dy = bx - ax, by - ay
+        den = dx * dx + dy * dy
+        divisor = den if den > 0 else 1.0
+        for cx, cy, r, rows in self.reach:
+            u = min(max(((cx - ax) * dx + (cy - ay) * dy) / divisor, 0.0), 1.0)
+            qx, qy = ax + u * dx - cx, ay + u * dy - cy
+            if qx * qx + qy * qy >= (r + e) * (r + e):
+                continue
+            if not any(min(na * ax + nb * ay, na * bx + nb * by) + c >= e * math.hypot(na, nb)
+                       for na, nb, c in rows):
+                return False
+        return True
 
 
 @functools.lru_cache(maxsize=512)
@@ -122,28 +167,26 @@ def grid_search(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int],
     padded[1:-1, 1:-1] = free
     fl = padded.tobytes()   # 1 free, 0 blocked (bytes: no per-cell Python objects to build)
     weight = None
-    if extra is not None:
+    if extra is not None:   # the move's factor 1 + extra per padded cell, read as Python floats
         wp = np.ones((nx + 2, w))
         wp[1:-1, 1:-1] += extra
-        weight = wp.ravel().tolist()
+        weight = array.array("d", wp.tobytes())
     gi, gj = goal[0] + 1, goal[1] + 1
     s, g = (start[0] + 1) * w + start[1] + 1, gi * w + gj
-    n = len(fl)
-    cost = [math.inf] * n
-    parent = [-1] * n
+    # the costs and parents of the cells reached so far only: a search costs what it expands,
+    # not the grid's size
+    cost = {s: 0.0}
+    parent = {s: -1}
     open_ = bytearray(fl)   # free and not closed yet (the start counts as free)
     open_[s] = 1
-    cost[s] = 0.0
     heap = [(0.0, 0.0, s)]
     straight = tuple((di * w + dj, di, dj) for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)))
     # diagonal moves with the two cells they pass between (both must be free)
     diagonal = tuple((di * w + dj, di, dj, dj, di * w) for di, dj in ((1, 1), (1, -1), (-1, 1), (-1, -1)))
     push, pop = heapq.heappush, heapq.heappop
+    inf = math.inf
     c_diag = _SQRT2 - 2.0
-    # octile heuristic dx + dy + (sqrt 2 - 2) min(dx, dy), from each row's and column's offset
-    row_dx = [abs(i - gi) for i in range(nx + 2)]
-    col_dy = [abs(j - gj) for j in range(w)]
-    expanded, best, best_h = 0, s, math.inf
+    expanded, best, best_h = 0, s, inf
     complete = False
     while heap:
         _, h_k, k = pop(heap)
@@ -162,22 +205,25 @@ def grid_search(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int],
         ck = cost[k]
         for step, di, dj in straight:
             nk = k + step
-            c = ck + (1.0 if weight is None else weight[nk])
-            if open_[nk] and c < cost[nk]:
-                cost[nk] = c
-                parent[nk] = k
-                dx, dy = row_dx[i + di], col_dy[j + dj]
-                h = dx + dy + c_diag * (dx if dx < dy else dy)
-                push(heap, (c + h, h, nk))
+            if open_[nk]:
+                c = ck + (1.0 if weight is None else weight[nk])
+                if c < cost.get(nk, inf):
+                    cost[nk] = c
+                    parent[nk] = k
+                    # octile heuristic dx + dy + (sqrt 2 - 2) min(dx, dy)
+                    dx, dy = abs(i + di - gi), abs(j + dj - gj)
+                    h = dx + dy + c_diag * (dx if dx < dy else dy)
+                    push(heap, (c + h, h, nk))
         for step, di, dj, side_a, side_b in diagonal:
             nk = k + step
-            c = ck + (_SQRT2 if weight is None else _SQRT2 * weight[nk])
-            if open_[nk] and fl[k + side_a] and fl[k + side_b] and c < cost[nk]:
-                cost[nk] = c
-                parent[nk] = k
-                dx, dy = row_dx[i + di], col_dy[j + dj]
-                h = dx + dy + c_diag * (dx if dx < dy else dy)
-                push(heap, (c + h, h, nk))
+            if open_[nk] and fl[k + side_a] and fl[k + side_b]:
+                c = ck + (_SQRT2 if weight is None else _SQRT2 * weight[nk])
+                if c < cost.get(nk, inf):
+                    cost[nk] = c
+                    parent[nk] = k
+                    dx, dy = abs(i + di - gi), abs(j + dj - gj)
+                    h = dx + dy + c_diag * (dx if dx < dy else dy)
+                    push(heap, (c + h, h, nk))
     complete = complete or g == s
     if not complete and not heap:   # exhausted: the goal is unreachable
         return Search([], False, math.inf, expanded)

@@ -89,7 +89,7 @@ from typing import Any, Optional, Sequence, Set, Tuple
 import numpy as np
 from scipy import ndimage
 
-from .grid import Grid, arc_lengths, grid_search, path_segments, point_at, project, project_segments
+from .grid import Blockers, Grid, arc_lengths, grid_search, path_segments, point_at, project, project_segments
 from ..world import Obstacle, is_registered, travel
 from ..core import ProgressMonitor, check_number
 
@@ -167,33 +167,66 @@ class _Extents:
 
     def __init__(self, obstacles: Sequence[Any], previous: Optional["_Extents"] = None):
         self.obstacles = obstacles
-        self.centre0: np.ndarray
-        self.extent: np.ndarray
         self._at: Any = None  # (t, displacements, centres) of the last query
         old = previous.obstacles if previous is not None else ()
-        centres, extents = [], []
+        old_rows = previous.rows if previous is not None else ()
+        # per obstacle, as floats: the bounding circle's centre at t = 0 and radius, the velocity,
+        # the period and whether the circle is exact (kept for the objects of ``previous``)
+        rows = []
         for i, o in enumerate(obstacles):
-            if previous is not None and i < len(old) and old[i] is o:
-                centres.append(previous.centre0[i])
-                extents.append(previous.extent[i])
+            if i < len(old) and old[i] is o:
+                rows.append(old_rows[i])
             else:
                 c, r = o.bounding
-                centres.append(c)
-                extents.append(r)
-        self.centre0 = np.array(centres, dtype=float).reshape(-1, 2)
-        self.extent = np.array(extents, dtype=float)
-        self.velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
-        self.period = np.array([o.period for o in obstacles], dtype=float)
-        self.is_circle = np.array([o.exact_bounding_circle for o in obstacles], dtype=bool)
-        self.static = (self.velocity == 0.0).all(axis=1)
-        self._periodic = not np.isinf(self.period).all()   # else s(t) = t for all
-        self.only_circles = bool(self.is_circle.all())
-        self.static_index = np.flatnonzero(self.static).tolist()
-        self.moving_index = np.flatnonzero(~self.static).tolist()
+                v = o.velocity
+                rows.append((float(c[0]), float(c[1]), float(r), float(v[0]), float(v[1]), float(o.period),
+                             bool(o.exact_bounding_circle)))
+        self.rows = rows
+        static = [r[3] == 0.0 and r[4] == 0.0 for r in rows]
+        self.static_index = [i for i, k in enumerate(static) if k]
+        self.moving_index = [i for i, k in enumerate(static) if not k]
+        self._periodic = any(r[5] != math.inf for r in rows)   # else s(t) = t for all
+        self.only_circles = all(r[6] for r in rows)
+        if previous is not None and len(previous.static_index) == len(self.static_index) and all(
+                old[i] is obstacles[j] for i, j in zip(previous.static_index, self.static_index)) \
+                and "static_fingerprint" in previous.__dict__:
+            # the same static objects: the same shapes (``static_fingerprint`` is by value)
+            self.__dict__["static_fingerprint"] = previous.static_fingerprint
+
+    @functools.cached_property
+    def _table(self) -> np.ndarray:
+        return np.array(self.rows, dtype=float).reshape(-1, 7)
+
+    @functools.cached_property
+    def centre0(self) -> np.ndarray:
+        return self._table[:, 0:2]
+
+    @functools.cached_property
+    def extent(self) -> np.ndarray:
+        return self._table[:, 2]
+
+    @functools.cached_property
+    def velocity(self) -> np.ndarray:
+        return self._table[:, 3:5]
+
+    @functools.cached_property
+    def period(self) -> np.ndarray:
+        return self._table[:, 5]
+
+    @functools.cached_property
+    def is_circle(self) -> np.ndarray:
+        return self._table[:, 6] != 0.0
+
+    @functools.cached_property
+    def static(self) -> np.ndarray:
+        mask = np.zeros(len(self.rows), dtype=bool)
+        mask[self.static_index] = True
+        return mask
 
     @functools.cached_property
     def static_fingerprint(self) -> np.ndarray:
-        """``fingerprint`` of the static obstacles, once per extents (per step for snapshots)."""
+        """``fingerprint`` of the static obstacles, once per extents (carried over to the next
+        extents while the static obstacles are the same objects)."""
         return self.fingerprint(self.static)
 
     def fingerprint(self, mask: np.ndarray) -> np.ndarray:
@@ -201,6 +234,18 @@ class _Extents:
         shapes = [np.concatenate([o.anchor, o.params]) for o, keep in zip(self.obstacles, mask) if keep]
         return np.concatenate(shapes + [self.velocity[mask].ravel(), self.period[mask],
                                         [len(sh) for sh in shapes]]) if shapes else np.zeros(0)
+
+    def moving_circles(self, t: float) -> list:
+        """(index, centre x, y at time t, radius) of each moving obstacle, as floats (the motion
+        model of ``obstacles.travel``, one obstacle at a time: a few of them per step)."""
+        out = []
+        for i in self.moving_index:
+            cx, cy, r, vx, vy, period, _ = self.rows[i]
+            s = t
+            if period != math.inf:   # the triangle wave of ``travel``
+                s = period - abs(t % (2.0 * period) - period)
+            out.append((i, cx + s * vx, cy + s * vy, r))
+        return out
 
     @functools.cached_property
     def speed(self) -> np.ndarray:
@@ -391,7 +436,8 @@ class ReferenceGenerator:
         key = tuple(map(id, obstacles))
         if self._extents is None or self._extents[0] != key:
             previous = self._extents[1] if self._extents is not None else None
-            ext = _Extents(obstacles, previous) if obstacles and _has_extent(obstacles) else None
+            kinds = {type(o): o for o in obstacles}.values()   # one of each class to check
+            ext = _Extents(obstacles, previous) if obstacles and _has_extent(list(kinds)) else None
             self._extents = (key, ext, obstacles)  # the objects keep their ids
         return self._extents[1]
 
@@ -544,7 +590,7 @@ class ReferenceGenerator:
             d_static = self._grid_field(obstacles, cells, t, cap, static=True).ravel()
             if self.static_map is not None:
                 d_static = np.minimum(d_static, self.static_map.distance(cells.centres))
-            self._static_cache = ((lower, upper), res, key, d_static, cap)
+            self._static_cache = ((lower, upper), res, key, d_static, cap, None)
         self._n_static = len(static)
         if moving:
             d = np.minimum(d_static, self._grid_field(obstacles, cells, t, need, static=False).ravel())
@@ -555,7 +601,43 @@ class ReferenceGenerator:
             clearance = np.minimum(clearance, walls - (radius + margin))
         shape = (cells.nx, cells.ny)
         return Grid(lower, res, cells.nx, cells.ny, cells.centres, (clearance >= 0).reshape(shape),
-                     clearance.reshape(shape))
+                     clearance.reshape(shape), self._blockers(obstacles, cells, t, need, radius + margin))
+
+    def _blockers(self, obstacles, cells: Grid, t: float, need: float, wall: float) -> Optional[Blockers]:
+        """The grid's ``Blockers`` (None without them: obstacles that are not kcpmpc shapes, or a
+        static map): each obstacle's bounding circle at t (grown by its sweep over
+        ``prediction_horizon``, and by half a cell for the sampled sweep's lowering) grown by
+        ``need``, and for the static ones the kind's ``lower_bound_lines`` less ``need``; the
+        box: the workspace less ``wall``, or the grid's cells."""
+        if self.static_map is not None:
+            return None
+        ext = self._extents_of(obstacles)
+        if ext is None and obstacles:
+            return None
+        c = self._static_cache
+        if c[5] is None:   # the static obstacles' circles and lines, with the cached field
+            rows = []
+            for i in ext.static_index if ext is not None else ():
+                cx, cy, r = ext.rows[i][:3]
+                lines, offsets = obstacles[i].lower_bound_lines()
+                rows.append((cx, cy, r, [(a, b, o) for (a, b), o in zip(lines.tolist(), offsets.tolist())]))
+            self._static_cache = c = c[:5] + (rows,)
+        slack = _SCREEN_SLACK
+        reach = [(cx, cy, r + need + slack, [(a, b, o - need - slack) for a, b, o in rows])
+                 for cx, cy, r, rows in c[5]]
+        if ext is not None and ext.moving_index:
+            h = self.prediction_horizon
+            grow = 0.0 if h == 0.0 else 0.5 * self.resolution
+            for i, cx, cy, r in ext.moving_circles(t):
+                speed = math.hypot(ext.rows[i][3], ext.rows[i][4])
+                reach.append((cx, cy, r + speed * h + grow + need + slack, []))
+        if self._bounds is not None:
+            (x0, y0), (x1, y1) = self._bounds[0].tolist(), self._bounds[1].tolist()
+            inside = (x0 + wall, y0 + wall, x1 - wall, y1 - wall)
+        else:
+            (x0, y0) = cells.lower.tolist()
+            inside = (x0, y0, x0 + cells.nx * cells.resolution, y0 + cells.ny * cells.resolution)
+        return Blockers(reach, inside, (0.5 + 1e-9) * math.sqrt(2.0) * cells.resolution)
 
     # -- planning ---------------------------------------------------------------------------
     def _exit_point(self, grid: Grid, p, obstacles, t, delta, radius) -> np.ndarray:
@@ -766,15 +848,13 @@ class ReferenceGenerator:
         for i, bound in zip(ext.static_index, bounds[j]):
             keep[i] = bound < threshold
         if self.prediction_horizon == 0.0 and ext.moving_index:
-            centres, extents = ext.circles(t, 0.0)[0].tolist(), ext.extent.tolist()
-            for i in ext.moving_index:
-                cx, cy = centres[i]
+            for i, cx, cy, extent in ext.moving_circles(t):
                 d2 = math.inf
                 for ax, ay, abx, aby, _, divisor, _ in segments[j:]:
                     u = min(max(((cx - ax) * abx + (cy - ay) * aby) / divisor, 0.0), 1.0)
                     dx, dy = ax + u * abx - cx, ay + u * aby - cy
                     d2 = min(d2, dx * dx + dy * dy)
-                keep[i] = math.sqrt(d2) - extents[i] - _SCREEN_SLACK < threshold
+                keep[i] = math.sqrt(d2) - extent - _SCREEN_SLACK < threshold
         if all(keep):
             return None
         return np.array(keep)
