@@ -173,9 +173,14 @@ class _Extents:
         # per obstacle, as floats: the bounding circle's centre at t = 0 and radius, the velocity,
         # the period and whether the circle is exact (kept for the objects of ``previous``)
         rows = []
+        #: whether every obstacle is of a registered kind (else the extents are not used)
+        self.registered = True
         for i, o in enumerate(obstacles):
             if i < len(old) and old[i] is o:
                 rows.append(old_rows[i])
+            elif not is_registered(o):
+                self.registered = False
+                return
             else:
                 c, r = o.bounding
                 v = o.velocity
@@ -396,6 +401,7 @@ class ReferenceGenerator:
         self._auto_pad = _AUTO_PAD
         self._static_cache: Any = None   # (box, resolution, static scene key, field, its cap)
         self._geometry: Any = None  # (resolution, lower, upper, the cells, their wall distance)
+        self._floats: Any = None    # (arc lengths of the path, them, its x and its y as lists)
         self._projection: Optional[tuple] = None  # (arc lengths of the path, position bytes, its
         #                                            projection, the path's segments)
         self._n_static = 0
@@ -436,8 +442,9 @@ class ReferenceGenerator:
         key = tuple(map(id, obstacles))
         if self._extents is None or self._extents[0] != key:
             previous = self._extents[1] if self._extents is not None else None
-            kinds = {type(o): o for o in obstacles}.values()   # one of each class to check
-            ext = _Extents(obstacles, previous) if obstacles and _has_extent(list(kinds)) else None
+            ext: Optional[_Extents] = _Extents(obstacles, previous) if obstacles else None
+            if ext is not None and not ext.registered:
+                ext = None
             self._extents = (key, ext, obstacles)  # the objects keep their ids
         return self._extents[1]
 
@@ -809,18 +816,18 @@ class ReferenceGenerator:
         if s0 >= self._arc[-1]:
             return False
         among = self._unscreened(obstacles, t, s0, delta + radius)
-        if among is not None and not among.any():
+        if among is not None and not any(among):
             return False
         n = int(math.ceil((self._arc[-1] - s0) / self.resolution)) + 1
         P = point_at(self.path_, self._arc, np.linspace(s0, self._arc[-1], n))
-        ok = self._field(obstacles, P, t, delta + radius, among) >= delta + radius
+        ok = self._field(obstacles, P, t, delta + radius, None if among is None else np.array(among)) >= delta + radius
         # a path leading out of a blocked region starts blocked: judge it from where it is clear
         first = int(ok.argmax())
         return bool(ok[first] and not ok[first:].all())
 
-    def _unscreened(self, obstacles, t: float, s0: float, threshold: float) -> Optional[np.ndarray]:
+    def _unscreened(self, obstacles, t: float, s0: float, threshold: float) -> Optional[list]:
         """Which obstacles ``_blocked`` has to evaluate on the path beyond arc length ``s0``
-        (a mask; None: all of them). Not a kcpmpc shape whose lower bound of the signed distance
+        (one bool per obstacle; None: all of them). Not a kcpmpc shape whose lower bound of the signed distance
         over every segment from the one holding ``s0`` on is at least ``threshold``: it is
         above ``threshold`` at every sample there, so it cannot change the check. The bounds,
         less ``_SCREEN_SLACK`` (the rounding of the samples and of the distances is far below
@@ -857,7 +864,7 @@ class ReferenceGenerator:
                 keep[i] = math.sqrt(d2) - extent - _SCREEN_SLACK < threshold
         if all(keep):
             return None
-        return np.array(keep)
+        return keep
 
     def _clearance_bounds(self, obstacles, ext: _Extents) -> np.ndarray:
         """(static obstacles, segments): a lower bound of each static obstacle's signed distance
@@ -1068,19 +1075,43 @@ class ReferenceGenerator:
         # (leading out to the exit point there stalls the robot at the edge of the band; a
         # moving obstacle that comes that close is still backed away from)
         s = self._progress(position)
-        fractions = LOOKAHEAD_FRACTIONS
-        candidates = point_at(path, arc, s + self.lookahead * fractions)
-        # the usual case checks one chord (sampled as finely as the longest one needs)
+        # the candidates as floats (``point_at``'s interpolation, the path being a few segments)
+        arcs, xs, ys = self._path_floats()
+        ends = [s + self.lookahead * f for f in _FRACTIONS]
+        candidates = [_interpolate(e, arcs, xs, ys) for e in ends]
         px, py = float(position[0]), float(position[1])
-        length = math.sqrt(max((x - px) * (x - px) + (y - py) * (y - py) for x, y in candidates.tolist()))
-        if grid.visible(position, candidates[:1], length)[0]:
-            k = 0
-        else:
-            vis = grid.visible(position, candidates[1:], length)
-            k = 1 + int(np.flatnonzero(vis)[0]) if vis.any() else len(fractions) - 1
-        if s + self.lookahead * fractions[k] >= arc[-1]:
+        if grid.blockers is not None and grid.blockers.clear(position, candidates[0]):
+            k = 0   # the usual case: the first chord, shown clear without sampling it
+        else:   # the chords sampled as finely as the longest one needs
+            length = math.sqrt(max((x - px) * (x - px) + (y - py) * (y - py) for x, y in candidates))
+            vis = grid.visible(position, np.array(candidates), length)
+            k = int(np.argmax(vis)) if vis.any() else len(ends) - 1
+        if ends[k] >= arcs[-1]:
             return path[-1].copy()
-        return candidates[k]
+        return np.array(candidates[k])
+
+    def _path_floats(self) -> Tuple[list, list, list]:
+        """The path's arc lengths and coordinates as lists, kept while the path is the same."""
+        c = self._floats
+        if c is None or c[0] is not self._arc:
+            c = self._floats = (self._arc, self._arc.tolist(), self.path_[:, 0].tolist(), self.path_[:, 1].tolist())
+        return c[1], c[2], c[3]
+
+
+_FRACTIONS = LOOKAHEAD_FRACTIONS.tolist()
+
+
+def _interpolate(s: float, arcs: list, xs: list, ys: list) -> Tuple[float, float]:
+    """``point_at`` of one arc length on a path given as lists: ``np.interp``'s arithmetic
+    (the segment holding s, its slope times the offset plus the start; the ends held)."""
+    if s <= arcs[0]:
+        return xs[0], ys[0]
+    j = bisect.bisect_right(arcs, s) - 1
+    if j >= len(arcs) - 1 or arcs[j] == s:
+        return xs[j], ys[j]
+    d = arcs[j + 1] - arcs[j]
+    u = s - arcs[j]
+    return (xs[j + 1] - xs[j]) / d * u + xs[j], (ys[j + 1] - ys[j]) / d * u + ys[j]
 
 
 class TargetOnlyReference:
