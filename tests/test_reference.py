@@ -413,5 +413,5 @@ def test_blocked_check_skipping_clear_obstacles_agrees_with_the_full_check():
                 assert blocked == full._blocked(position, obstacles, t, delta, 0.1)
                 outcomes.add(blocked)
                 among = ref._unscreened(obstacles, t, ref._progress(position) + ref.resolution, threshold)
-                skipped += among is not None and not among.all()
+                skipped += among is not None and not all(among)
     assert outcomes == {True, False} and skipped > 50

@@ -385,11 +385,17 @@ class ReferenceGenerator:
             if n > _MAX_CELLS:
                 raise ValueError(f"workspace / resolution gives {int(n)} grid cells, more than "
                                  f"{_MAX_CELLS}: use a coarser resolution")
+        # caches keyed by value, kept across episodes (``reset``)
+        self._static_cache: Any = None   # (box, resolution, static scene key, field, its cap,
+        #                                   the static obstacles' Blockers rows)
+        self._base: Any = None      # (static field, (need, wall inflation), the clearance without movers)
+        self._geometry: Any = None  # (resolution, lower, upper, the cells, their wall distance)
         self.reset()
 
     # -- state ------------------------------------------------------------------------------
     def reset(self) -> None:
-        """Forget the plan, the cached grid and the warnings (call between episodes)."""
+        """Forget the plan, its grid and the warnings (call between episodes). The caches keyed
+        by value (the cells of a box, the static obstacles' field) are kept."""
         self.path_ = np.zeros((0, 2))
         self.goal_ = None
         self.n_replans_ = 0
@@ -399,8 +405,6 @@ class ReferenceGenerator:
         self._grid: Optional[Grid] = None
         self._box: Any = None       # (lower, upper) of the current grid
         self._auto_pad = _AUTO_PAD
-        self._static_cache: Any = None   # (box, resolution, static scene key, field, its cap)
-        self._geometry: Any = None  # (resolution, lower, upper, the cells, their wall distance)
         self._floats: Any = None    # (arc lengths of the path, them, its x and its y as lists)
         self._projection: Optional[tuple] = None  # (arc lengths of the path, position bytes, its
         #                                            projection, the path's segments)
@@ -507,17 +511,21 @@ class ReferenceGenerator:
             np.minimum(d, _swept_distance(o, P, t, self.prediction_horizon, self.resolution), out=d)
         return d
 
-    def _grid_field(self, obstacles, grid: "Grid", t, cap, static: bool) -> np.ndarray:
+    def _grid_field(self, obstacles, grid: "Grid", t, cap, static: bool,
+                    into: Optional[np.ndarray] = None, less: float = 0.0) -> np.ndarray:
         """The field of the static (``static``) or of the moving ones among ``obstacles`` on the
         grid's cells (nx, ny), exact below ``cap``: each obstacle is evaluated only on the cells
         of its bounding square grown by ``cap`` (cost: the cells near each obstacle, not
-        obstacles x cells). The extents are those of all the obstacles (kept between calls)."""
+        obstacles x cells). The extents are those of all the obstacles (kept between calls).
+        ``into``: an (nx, ny) array lowered in place to the field less ``less`` (returned)."""
         lower, res, nx, ny = grid.lower, grid.resolution, grid.nx, grid.ny
-        d = np.full((nx, ny), np.inf)
+        d = np.full((nx, ny), np.inf) if into is None else into
         ext = self._extents_of(obstacles)
         if ext is None:
             chosen = [o for o in obstacles if _is_static(o, t) == static]
-            return self._field(chosen, grid.centres, t, cap).reshape(nx, ny) if chosen else d
+            if chosen:
+                np.minimum(d, self._field(chosen, grid.centres, t, cap).reshape(nx, ny) - less, out=d)
+            return d
         idx = ext.near(t, lower, lower + res * np.array([nx, ny]), cap, self.prediction_horizon)
         idx = idx[ext.static[idx] == static]
         centres, radii = ext.circles(t, self.prediction_horizon)
@@ -533,7 +541,7 @@ class ReferenceGenerator:
                 w = obstacles[k].static_distance(P - ext.displacement(t)[k])
             else:
                 w = _swept_distance(obstacles[k], P, t, self.prediction_horizon, self.resolution)
-            np.minimum(d[i0:i1, j0:j1], w.reshape(i1 - i0, j1 - j0), out=d[i0:i1, j0:j1])
+            np.minimum(d[i0:i1, j0:j1], w.reshape(i1 - i0, j1 - j0) - less, out=d[i0:i1, j0:j1])
         return d
 
     def _auto_box(self, position, target, obstacles) -> Tuple[np.ndarray, np.ndarray]:
@@ -599,16 +607,19 @@ class ReferenceGenerator:
                 d_static = np.minimum(d_static, self.static_map.distance(cells.centres))
             self._static_cache = ((lower, upper), res, key, d_static, cap, None)
         self._n_static = len(static)
-        if moving:
-            d = np.minimum(d_static, self._grid_field(obstacles, cells, t, need, static=False).ravel())
-        else:
-            d = d_static
-        clearance = d - need
-        if self._bounds is not None:
-            clearance = np.minimum(clearance, walls - (radius + margin))
         shape = (cells.nx, cells.ny)
-        return Grid(lower, res, cells.nx, cells.ny, cells.centres, (clearance >= 0).reshape(shape),
-                     clearance.reshape(shape), self._blockers(obstacles, cells, t, need, radius + margin))
+        b = self._base
+        if b is None or b[0] is not d_static or b[1] != (need, radius + margin):
+            # the static field and the walls less the inflation, kept while they are the same
+            base = d_static - need
+            if self._bounds is not None:
+                base = np.minimum(base, walls - (radius + margin))
+            b = self._base = (d_static, (need, radius + margin), base.reshape(shape))
+        clearance = b[2]
+        if moving:   # lowered where the moving obstacles are (min(a, b) - c = min(a - c, b - c))
+            clearance = self._grid_field(obstacles, cells, t, need, static=False, into=clearance.copy(), less=need)
+        return Grid(lower, res, cells.nx, cells.ny, cells.centres, clearance >= 0, clearance,
+                    self._blockers(obstacles, cells, t, need, radius + margin))
 
     def _blockers(self, obstacles, cells: Grid, t: float, need: float, wall: float) -> Optional[Blockers]:
         """The grid's ``Blockers`` (None without them: obstacles that are not kcpmpc shapes, or a
@@ -680,10 +691,19 @@ class ReferenceGenerator:
                                      "leading out first", logging.DEBUG)  # routine near an obstacle
             start_pt = self._exit_point(grid, position, obstacles, t, delta, radius)
         start = grid.cell(start_pt)
-        labels, _ = ndimage.label(grid.free)
-        comp = labels[start]
         tc = grid.cell(target)
-        if grid.free_at(target[None])[0] and labels[tc] == comp:
+        search = None
+        if self.goal_ is not None and np.array_equal(self.goal_, target) and grid.free_point(target):
+            # the last plan reached the target, so most likely this one can: the search tells
+            # (it exhausts the start's region when it cannot), and the regions are labelled only then
+            search = self._search(grid, start, tc)
+            if not (search.complete or search.cells):
+                search = None
+        labels = comp = None
+        if search is None:
+            labels, _ = ndimage.label(grid.free)
+            comp = labels[start]
+        if search is not None or (grid.free_point(target) and labels[tc] == comp):
             goal, goal_pt = tc, target
         else:
             if self._bounds is None and self._auto_pad < _AUTO_PAD_LARGE:
@@ -696,7 +716,7 @@ class ReferenceGenerator:
             idx = np.flatnonzero(labels.ravel() == comp)
             k = idx[int(np.argmin(np.sum((grid.centres[idx] - target) ** 2, axis=1)))]
             goal, goal_pt = divmod(int(k), grid.ny), grid.centres[k]
-        path = self._route(grid, position, start_pt, goal, goal_pt)
+        path = self._route(grid, position, start_pt, goal, goal_pt, search)
         if path is None:   # the budget ran out: keep the current path until the next replan
             return
         if (previous is not None and start_pt is position
@@ -704,14 +724,19 @@ class ReferenceGenerator:
             return
         self._set_path(path, goal_pt)
 
-    def _route(self, grid: Grid, position, start_pt, goal, goal_pt) -> Optional[np.ndarray]:
+    def _search(self, grid: Grid, start: Tuple[int, int], goal: Tuple[int, int]):
+        """``grid_search`` from cell ``start`` to ``goal`` with the pockets' extra cost, in what
+        is left of the budget."""
+        return grid_search(grid.free, start, goal, self._pocket_cost(grid), self._remaining())
+
+    def _route(self, grid: Grid, position, start_pt, goal, goal_pt, search=None) -> Optional[np.ndarray]:
         """The path from the position to ``goal_pt`` (in the goal cell ``goal``): A* from the
         cell of ``start_pt`` (the position, or the exit point leading out of the blocked
-        region) with the pockets' extra cost, smoothed, after the position when it is not
-        ``start_pt``. When the budget runs out: None if there is a current path to keep, else
-        the best partial path."""
-        search = grid_search(grid.free, grid.cell(start_pt), goal, self._pocket_cost(grid),
-                             self._remaining())
+        region) with the pockets' extra cost (``search``, if it was run already), smoothed,
+        after the position when it is not ``start_pt``. When the budget runs out: None if
+        there is a current path to keep, else the best partial path."""
+        if search is None:
+            search = self._search(grid, grid.cell(start_pt), goal)
         self.replan_complete_ = search.complete
         cells = search.cells   # never empty: same component
         if not search.complete:
@@ -1064,7 +1089,7 @@ class ReferenceGenerator:
             self._plan(position, target, obstacles, t, delta, radius)
 
     def _waypoint(self, position, obstacles, t, delta, radius) -> np.ndarray:
-        grid, path, arc = self._grid, self.path_, self._arc
+        grid, path = self._grid, self.path_
         if len(path) < 2 or grid is None:   # at the goal already, or stopped
             return position.copy() if self.goal_ is None else self.goal_.copy()
         if not grid.free_point(position) and not self._in_static_margin(position, obstacles, t, delta, radius):
