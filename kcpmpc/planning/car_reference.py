@@ -226,9 +226,10 @@ class CarReference(ReferenceGenerator):
         return float(np.hypot(*(point_at(self.path_, self._arc, s) - p))) > self.replan_distance
 
     # -- planning ---------------------------------------------------------------------------
-    def _route(self, grid: Grid, position, start_pt, goal, goal_pt) -> Optional[np.ndarray]:
-        """Hybrid A* from the pose; when it finds nothing, the point-robot path. When the
-        budget runs out first, None (keep the current path) if there is one."""
+    def _route(self, grid: Grid, position, start_pt, goal, goal_pt, search=None) -> Optional[np.ndarray]:
+        """Hybrid A* from the pose; when it finds nothing, the point-robot path (``search``:
+        its cell search, if it was run already). When the budget runs out first, None (keep the
+        current path) if there is one."""
         self._pending = None
         if self._heading is not None:
             found = self._search(grid, np.array([position[0], position[1], self._heading]),
@@ -241,7 +242,7 @@ class CarReference(ReferenceGenerator):
                 return None
             self._warn_once("car", "car reference: no drivable path found; following the "
                                    "point-robot path")
-        return super()._route(grid, position, start_pt, goal, goal_pt)
+        return super()._route(grid, position, start_pt, goal, goal_pt, search)
 
     def _set_path(self, path: np.ndarray, goal: Optional[np.ndarray]) -> None:
         pending, self._pending = self._pending, None

@@ -696,7 +696,7 @@ class ReferenceGenerator:
         if self.goal_ is not None and np.array_equal(self.goal_, target) and grid.free_point(target):
             # the last plan reached the target, so most likely this one can: the search tells
             # (it exhausts the start's region when it cannot), and the regions are labelled only then
-            search = self._search(grid, start, tc)
+            search = self._cell_search(grid, start, tc)
             if not (search.complete or search.cells):
                 search = None
         labels = comp = None
@@ -724,7 +724,7 @@ class ReferenceGenerator:
             return
         self._set_path(path, goal_pt)
 
-    def _search(self, grid: Grid, start: Tuple[int, int], goal: Tuple[int, int]):
+    def _cell_search(self, grid: Grid, start: Tuple[int, int], goal: Tuple[int, int]):
         """``grid_search`` from cell ``start`` to ``goal`` with the pockets' extra cost, in what
         is left of the budget."""
         return grid_search(grid.free, start, goal, self._pocket_cost(grid), self._remaining())
@@ -736,7 +736,7 @@ class ReferenceGenerator:
         after the position when it is not ``start_pt``. When the budget runs out: None if
         there is a current path to keep, else the best partial path."""
         if search is None:
-            search = self._search(grid, grid.cell(start_pt), goal)
+            search = self._cell_search(grid, grid.cell(start_pt), goal)
         self.replan_complete_ = search.complete
         cells = search.cells   # never empty: same component
         if not search.complete:
