@@ -198,8 +198,8 @@ def test_static_field_is_cached():
 
     obstacles = [Counting((0.0, 0.0), 0.3)]
     # hysteresis 0: the path round the circle is longer than the straight line, so no periodic
-    # replan is skipped as one that would keep the path
-    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), replan_every=1, hysteresis=0.0)
+    # replan is skipped as one that would keep the path; each replan searched within its call
+    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), replan_every=1, hysteresis=0.0, search_per_call=None)
     p = np.array([-1.0, 0.0])
     for k in range(5):
         ref(p, (1.0, 0.0), obstacles, 0.1 * k, 0.1 + 0.01 * k)
@@ -213,7 +213,8 @@ def test_a_periodic_replan_that_would_keep_the_path_is_skipped(hysteresis, repla
     line) would be kept by any replan (``_keeps``), so none runs; with hysteresis 0 each does,
     and finds the same path."""
     obstacles = [Circle((0.0, 0.0), 0.3), Circle((0.0, 2.5), 0.2, velocity=(0.1, 0.0))]
-    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), replan_every=1, hysteresis=hysteresis)
+    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), replan_every=1, hysteresis=hysteresis,
+                             search_per_call=None)   # each replan searched within its call
     p = np.array([-1.0, 0.0])
     waypoints = [ref(p, (1.0, 0.0), obstacles, 0.1 * k, 0.1) for k in range(5)]
     assert ref.n_replans_ == replans

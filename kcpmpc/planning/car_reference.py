@@ -174,6 +174,9 @@ class CarReference(ReferenceGenerator):
     max_expansions: int = 10_000
     replan_distance: float = 0.15
     footprint_offsets: Tuple[float, ...] = (0.0,)
+    search_per_call: Optional[int] = None   # the cell search is the connectivity check and fallback
+
+    _search_first: ClassVar[bool] = False   # the regions labelled: the cell search is not the plan
 
     uses_heading: ClassVar[bool] = True
     directions_: np.ndarray = field(init=False, repr=False)

@@ -15,7 +15,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-__all__ = ["Grid", "Blockers", "Search", "astar", "grid_search", "arc_lengths", "point_at", "project", "path_segments", "project_segments"]
+__all__ = ["Grid", "Blockers", "Search", "GridSearch", "astar", "grid_search", "arc_lengths", "point_at", "project", "path_segments", "project_segments"]
 
 _SQRT2 = math.sqrt(2.0)
 
@@ -150,90 +150,132 @@ _CHECK_EVERY = 64   # expansions between two looks at the clock of a budgeted se
 
 def grid_search(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int],
                 extra: Optional[np.ndarray] = None, budget_s: Optional[float] = None) -> Search:
-    """8-connected A* without corner cutting, octile heuristic, deterministic tie-breaking.
+    """8-connected A* without corner cutting, octile heuristic, deterministic tie-breaking
+    (``GridSearch`` run once).
 
     ``extra`` (nx, ny) >= 0: a move into a cell costs its length times 1 + the cell's extra cost
     (the octile heuristic stays admissible, so the path is still a cheapest one). ``budget_s``:
     the search stops after that many seconds of its own time (checked every ``_CHECK_EVERY``
     expansions, and never before the first ones) with the cheapest-looking partial path (to the
-    expanded cell nearest the goal by the heuristic), ``complete`` False: an anytime search.
+    expanded cell nearest the goal by the heuristic), ``complete`` False: an anytime search."""
+    search = GridSearch(free, start, goal, extra)
+    search.run(deadline=None if budget_s is None else time.perf_counter() + float(budget_s))
+    return search.result()
+
+
+class GridSearch:
+    """``grid_search`` as a search that can be run in parts: ``run`` expands cells until the
+    goal is reached, the open set is exhausted, ``expansions`` more cells are expanded or the
+    ``deadline`` passes; a later ``run`` goes on from there; ``result`` is the ``Search`` so
+    far. Run in any number of parts, it expands the same cells in the same order as in one.
 
     The search runs on the grid padded with a border of blocked cells (no bounds checks); its
-    flat indices keep the order of the grid's, so ties break by cell index as on the grid."""
-    deadline = None if budget_s is None else time.perf_counter() + float(budget_s)
-    nx, ny = free.shape
-    w = ny + 2   # row length of the padded grid
-    padded = np.zeros((nx + 2, w), dtype=bool)
-    padded[1:-1, 1:-1] = free
-    fl = padded.tobytes()   # 1 free, 0 blocked (bytes: no per-cell Python objects to build)
-    weight = None
-    if extra is not None:   # the move's factor 1 + extra per padded cell, read as Python floats
-        wp = np.ones((nx + 2, w))
-        wp[1:-1, 1:-1] += extra
-        weight = array.array("d", wp.tobytes())
-    gi, gj = goal[0] + 1, goal[1] + 1
-    s, g = (start[0] + 1) * w + start[1] + 1, gi * w + gj
-    # the costs and parents of the cells reached so far only: a search costs what it expands,
-    # not the grid's size
-    cost = {s: 0.0}
-    parent = {s: -1}
-    open_ = bytearray(fl)   # free and not closed yet (the start counts as free)
-    open_[s] = 1
-    heap = [(0.0, 0.0, s)]
-    straight = tuple((di * w + dj, di, dj) for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)))
-    # diagonal moves with the two cells they pass between (both must be free)
-    diagonal = tuple((di * w + dj, di, dj, dj, di * w) for di, dj in ((1, 1), (1, -1), (-1, 1), (-1, -1)))
-    push, pop = heapq.heappush, heapq.heappop
-    inf = math.inf
-    c_diag = _SQRT2 - 2.0
-    expanded, best, best_h = 0, s, inf
-    complete = False
-    while heap:
-        _, h_k, k = pop(heap)
-        if not open_[k]:
-            continue
-        if k == g:
-            complete = True
-            break
-        open_[k] = 0
-        expanded += 1
-        if k == s or h_k < best_h:
-            best, best_h = k, h_k
-        if deadline is not None and expanded % _CHECK_EVERY == 0 and time.perf_counter() > deadline:
-            break
-        i, j = divmod(k, w)
-        ck = cost[k]
-        for step, di, dj in straight:
-            nk = k + step
-            if open_[nk]:
-                c = ck + (1.0 if weight is None else weight[nk])
-                if c < cost.get(nk, inf):
-                    cost[nk] = c
-                    parent[nk] = k
-                    # octile heuristic dx + dy + (sqrt 2 - 2) min(dx, dy)
-                    dx, dy = abs(i + di - gi), abs(j + dj - gj)
-                    h = dx + dy + c_diag * (dx if dx < dy else dy)
-                    push(heap, (c + h, h, nk))
-        for step, di, dj, side_a, side_b in diagonal:
-            nk = k + step
-            if open_[nk] and fl[k + side_a] and fl[k + side_b]:
-                c = ck + (_SQRT2 if weight is None else _SQRT2 * weight[nk])
-                if c < cost.get(nk, inf):
-                    cost[nk] = c
-                    parent[nk] = k
-                    dx, dy = abs(i + di - gi), abs(j + dj - gj)
-                    h = dx + dy + c_diag * (dx if dx < dy else dy)
-                    push(heap, (c + h, h, nk))
-    complete = complete or g == s
-    if not complete and not heap:   # exhausted: the goal is unreachable
-        return Search([], False, math.inf, expanded)
-    end = g if complete else best
-    cells, k = [], end
-    while k >= 0:
-        i, j = divmod(k, w)
-        cells.append((i - 1, j - 1))
-        k = parent[k]
-    return Search(cells[::-1], complete, float(cost[end]), expanded)
+    flat indices keep the order of the grid's, so ties break by cell index as on the grid; only
+    the cells reached hold a cost (a search costs what it expands, not the grid's size)."""
+
+    def __init__(self, free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int],
+                 extra: Optional[np.ndarray] = None):
+        nx, ny = free.shape
+        self._w = w = ny + 2   # row length of the padded grid
+        padded = np.zeros((nx + 2, w), dtype=bool)
+        padded[1:-1, 1:-1] = free
+        self._free = fl = padded.tobytes()   # 1 free, 0 blocked (no per-cell Python objects)
+        self._weight = None
+        if extra is not None:   # the move's factor 1 + extra per padded cell, as Python floats
+            wp = np.ones((nx + 2, w))
+            wp[1:-1, 1:-1] += extra
+            self._weight = array.array("d", wp.tobytes())
+        self._goal_ij = (goal[0] + 1, goal[1] + 1)
+        s = (start[0] + 1) * w + start[1] + 1
+        self._start, self._goal = s, self._goal_ij[0] * w + self._goal_ij[1]
+        self._cost = {s: 0.0}
+        self._parent = {s: -1}
+        self._open = bytearray(fl)   # free and not closed yet (the start counts as free)
+        self._open[s] = 1
+        self._heap = [(0.0, 0.0, s)]
+        self.expanded = 0
+        self._best, self._best_h = s, math.inf
+        self.complete = s == self._goal
+        self.exhausted = False
+
+    @property
+    def done(self) -> bool:
+        """Whether the search has ended: the goal reached or the open set exhausted."""
+        return self.complete or self.exhausted
+
+    def run(self, expansions: Optional[int] = None, deadline: Optional[float] = None) -> bool:
+        """Expand at most ``expansions`` more cells (None: no limit) until ``deadline``
+        (``time.perf_counter``, checked every ``_CHECK_EVERY`` expansions); returns ``done``."""
+        if self.done:
+            return True
+        w, fl, weight = self._w, self._free, self._weight
+        gi, gj = self._goal_ij
+        g, s = self._goal, self._start
+        cost, parent, open_, heap = self._cost, self._parent, self._open, self._heap
+        expanded, best, best_h = self.expanded, self._best, self._best_h
+        stop = math.inf if expansions is None else expanded + expansions
+        push, pop = heapq.heappush, heapq.heappop
+        inf = math.inf
+        c_diag = _SQRT2 - 2.0
+        while heap and expanded < stop:
+            _, h_k, k = heap[0]
+            if not open_[k]:
+                pop(heap)
+                continue
+            if k == g:
+                self.complete = True
+                break
+            pop(heap)
+            open_[k] = 0
+            expanded += 1
+            if k == s or h_k < best_h:
+                best, best_h = k, h_k
+            i, j = divmod(k, w)
+            ck = cost[k]
+            for di, dj in _STRAIGHT:
+                nk = k + di * w + dj
+                if open_[nk]:
+                    c = ck + (1.0 if weight is None else weight[nk])
+                    if c < cost.get(nk, inf):
+                        cost[nk] = c
+                        parent[nk] = k
+                        # octile heuristic dx + dy + (sqrt 2 - 2) min(dx, dy)
+                        dx, dy = abs(i + di - gi), abs(j + dj - gj)
+                        h = dx + dy + c_diag * (dx if dx < dy else dy)
+                        push(heap, (c + h, h, nk))
+            for di, dj in _DIAGONAL:
+                nk = k + di * w + dj
+                # both cells the move passes between must be free
+                if open_[nk] and fl[k + dj] and fl[k + di * w]:
+                    c = ck + (_SQRT2 if weight is None else _SQRT2 * weight[nk])
+                    if c < cost.get(nk, inf):
+                        cost[nk] = c
+                        parent[nk] = k
+                        dx, dy = abs(i + di - gi), abs(j + dj - gj)
+                        h = dx + dy + c_diag * (dx if dx < dy else dy)
+                        push(heap, (c + h, h, nk))
+            if deadline is not None and expanded % _CHECK_EVERY == 0 and time.perf_counter() > deadline:
+                break
+        self.expanded, self._best, self._best_h = expanded, best, best_h
+        self.exhausted = not self.complete and not heap
+        return self.done
+
+    def result(self) -> Search:
+        """The ``Search`` so far: to the goal when complete, [] when exhausted, else the
+        partial path to the expanded cell nearest the goal by the heuristic."""
+        if self.exhausted:   # the goal is unreachable
+            return Search([], False, math.inf, self.expanded)
+        end = self._goal if self.complete else self._best
+        cells, k, w = [], end, self._w
+        while k >= 0:
+            i, j = divmod(k, w)
+            cells.append((i - 1, j - 1))
+            k = self._parent[k]
+        return Search(cells[::-1], self.complete, float(self._cost[end]), self.expanded)
+
+
+_STRAIGHT = ((1, 0), (-1, 0), (0, 1), (0, -1))
+_DIAGONAL = ((1, 1), (1, -1), (-1, 1), (-1, -1))
 
 
 def arc_lengths(path: np.ndarray) -> np.ndarray:

@@ -84,12 +84,12 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Optional, Sequence, Set, Tuple
+from typing import Any, ClassVar, Optional, Sequence, Set, Tuple
 
 import numpy as np
 from scipy import ndimage
 
-from .grid import Blockers, Grid, arc_lengths, grid_search, path_segments, point_at, project, project_segments
+from .grid import Blockers, Grid, GridSearch, arc_lengths, path_segments, point_at, project, project_segments
 from ..world import Obstacle, is_registered, travel
 from ..core import ProgressMonitor, check_number
 
@@ -286,6 +286,22 @@ def _has_extent(obstacles: Sequence[Any]) -> bool:
 
 
 @dataclass
+class _Job:
+    """A plan whose search is under way: the call it was started by, the path it may replace
+    (periodic replans: the hysteresis), the grid, the start point, the goal cell and point,
+    the search, and whether the goal is the target searched for before labelling."""
+
+    call: tuple
+    previous: Optional[tuple]
+    grid: Grid
+    start_pt: np.ndarray
+    goal: Tuple[int, int]
+    goal_pt: np.ndarray
+    search: GridSearch
+    optimistic: bool
+
+
+@dataclass
 class ReferenceGenerator:
     """Grid A* reference generator keeping the tightened clearance Delta (see module docstring).
 
@@ -322,6 +338,13 @@ class ReferenceGenerator:
             longer is preferred, and a pocket that is the only way stays passable).
         budget_ms: the time [ms] a replan's search may take (None: unbounded). A search that
             runs out keeps the current path (or, without one, follows the best partial path).
+        search_per_call: the cells a call may expand of a replan's search (100; the call that
+            starts the replan, and builds its grid, half of them; None: every plan is searched
+            to its end in the call that starts it). A search that needs more goes on at the
+            next calls on the grid it started on, the current path followed meanwhile:
+            replanning is anytime, and a call's cost bounded by a count, so the closed loop
+            stays deterministic. The first plan (no path to follow), escapes and ``replan``
+            search to the end.
 
     Stalls and escapes. A robot can stand still with a path ahead that the MPC cannot follow
     (a pocket between obstacles its tightened constraints do not let it through, or a heading
@@ -360,6 +383,10 @@ class ReferenceGenerator:
     pocket_radius: float = 0.4
     pocket_cost: float = 10.0
     budget_ms: Optional[float] = None
+    search_per_call: Optional[int] = 100
+
+    #: whether a plan for the target the last plan reached searches before labelling the regions
+    _search_first: ClassVar[bool] = True
 
     path_: np.ndarray = field(init=False, repr=False)
     goal_: Optional[np.ndarray] = field(init=False, repr=False)
@@ -378,6 +405,9 @@ class ReferenceGenerator:
         self.pocket_cost = check_number("pocket_cost", self.pocket_cost, at_least=0)
         if self.budget_ms is not None:
             self.budget_ms = check_number("budget_ms", self.budget_ms, at_least=0)
+        if self.search_per_call is not None:
+            self.search_per_call = int(check_number("search_per_call", self.search_per_call, integer=True,
+                                                    at_least=1))
         self._bounds = _workspace_bounds(self.workspace)
         self._map_ids = frozenset(map(id, getattr(self.static_map, "pieces", ())))
         if self._bounds is not None:
@@ -422,6 +452,7 @@ class ReferenceGenerator:
         self._monitor = ProgressMonitor(1.0, self.escape_after)
         self._escape_distance = math.inf   # distance to the target to beat to end an escape
         self._deadline: Optional[float] = None   # perf_counter time the current search must end by
+        self._job: Optional[_Job] = None   # the plan whose search is under way
         self._squeeze = False   # an escape found the target out of reach: plan without ``margin``
 
     def _warn_once(self, kind: str, message: str, level: int = logging.WARNING) -> None:
@@ -676,10 +707,15 @@ class ReferenceGenerator:
         i, j = grid.cell(p)
         return grid.centres[idx[0][i, j] * grid.ny + idx[1][i, j]].copy()
 
-    def _plan(self, position, target, obstacles, t, delta, radius, periodic: bool = False) -> None:
+    def _plan(self, position, target, obstacles, t, delta, radius, periodic: bool = False,
+              expansions: Optional[int] = None, search_first: bool = True) -> None:
+        """Start a plan (the grid, the start, the goal and the search) and run its search for
+        ``expansions`` cells (None: to the end): ``_advance``. ``search_first``: when the last
+        plan reached the target, search for it before labelling the free regions."""
         previous = (self.path_, self._arc, self.goal_) if periodic else None
         self.n_replans_ += 1
         self._calls_since_plan = 0
+        self._job = None
         grid = self._grid = self._build_grid(position, target, obstacles, t, delta, radius)
         if not grid.free.any():
             self._warn_once("blocked", "reference: no free cell in the tightened workspace; stopping")
@@ -692,42 +728,60 @@ class ReferenceGenerator:
             start_pt = self._exit_point(grid, position, obstacles, t, delta, radius)
         start = grid.cell(start_pt)
         tc = grid.cell(target)
-        search = None
-        if self.goal_ is not None and np.array_equal(self.goal_, target) and grid.free_point(target):
+        call = (position, target, obstacles, t, delta, radius)
+        if (search_first and self._search_first and self.goal_ is not None and np.array_equal(self.goal_, target)
+                and grid.free_point(target)):
             # the last plan reached the target, so most likely this one can: the search tells
             # (it exhausts the start's region when it cannot), and the regions are labelled only then
-            search = self._cell_search(grid, start, tc)
-            if not (search.complete or search.cells):
-                search = None
-        labels = comp = None
-        if search is None:
-            labels, _ = ndimage.label(grid.free)
-            comp = labels[start]
-        if search is not None or (grid.free_point(target) and labels[tc] == comp):
+            self._job = _Job(call, previous, grid, start_pt, tc, target, self._cell_search(grid, start, tc), True)
+            return self._advance(expansions)
+        labels, _ = ndimage.label(grid.free)
+        comp = labels[start]
+        if grid.free_point(target) and labels[tc] == comp:
             goal, goal_pt = tc, target
         else:
             if self._bounds is None and self._auto_pad < _AUTO_PAD_LARGE:
                 # maybe the way round is outside the automatic box: try once with a larger one
                 self._auto_pad, self._box = _AUTO_PAD_LARGE, None
                 self.n_replans_ -= 1
-                return self._plan(position, target, obstacles, t, delta, radius)
+                return self._plan(position, target, obstacles, t, delta, radius, periodic, expansions)
             self._warn_once("goal", f"reference: target {target.tolist()} is blocked or unreachable; "
                                     "heading for the nearest reachable free point")
             idx = np.flatnonzero(labels.ravel() == comp)
             k = idx[int(np.argmin(np.sum((grid.centres[idx] - target) ** 2, axis=1)))]
             goal, goal_pt = divmod(int(k), grid.ny), grid.centres[k]
-        path = self._route(grid, position, start_pt, goal, goal_pt, search)
-        if path is None:   # the budget ran out: keep the current path until the next replan
-            return
-        if (previous is not None and start_pt is position
-                and self._keeps(previous, path, goal_pt, position)):
-            return
-        self._set_path(path, goal_pt)
+        self._job = _Job(call, previous, grid, start_pt, goal, goal_pt, self._cell_search(grid, start, goal), False)
+        self._advance(expansions)
 
-    def _cell_search(self, grid: Grid, start: Tuple[int, int], goal: Tuple[int, int]):
-        """``grid_search`` from cell ``start`` to ``goal`` with the pockets' extra cost, in what
-        is left of the budget."""
-        return grid_search(grid.free, start, goal, self._pocket_cost(grid), self._remaining())
+    def _advance(self, expansions: Optional[int]) -> None:
+        """Run the pending plan's search for ``expansions`` more cells (None: to the end) within
+        the budget; once it has ended, the path (``_route``) replaces the current one unless the
+        hysteresis keeps that. A search that has not ended keeps the current path (or, without
+        one, the best partial path is followed meanwhile) and goes on at the next call. A
+        search for the target that exhausts the start's region is planned again with the
+        regions labelled (the target is out of reach)."""
+        job = self._job
+        if job is None:
+            return
+        done = job.search.run(expansions, self._deadline)
+        if job.search.exhausted and job.optimistic:
+            self.n_replans_ -= 1   # the same plan, labelled
+            self._plan(*job.call, periodic=job.previous is not None, expansions=expansions, search_first=False)
+            return
+        if done:
+            self._job = None
+        position = job.call[0]
+        path = self._route(job.grid, position, job.start_pt, job.goal, job.goal_pt, job.search.result())
+        if path is None:   # not ended (or the budget ran out): keep the current path meanwhile
+            return
+        if (job.previous is not None and job.start_pt is position
+                and self._keeps(job.previous, path, job.goal_pt, position)):
+            return
+        self._set_path(path, job.goal_pt)
+
+    def _cell_search(self, grid: Grid, start: Tuple[int, int], goal: Tuple[int, int]) -> GridSearch:
+        """The ``GridSearch`` from cell ``start`` to ``goal`` with the pockets' extra cost."""
+        return GridSearch(grid.free, start, goal, self._pocket_cost(grid))
 
     def _route(self, grid: Grid, position, start_pt, goal, goal_pt, search=None) -> Optional[np.ndarray]:
         """The path from the position to ``goal_pt`` (in the goal cell ``goal``): A* from the
@@ -736,7 +790,9 @@ class ReferenceGenerator:
         after the position when it is not ``start_pt``. When the budget runs out: None if
         there is a current path to keep, else the best partial path."""
         if search is None:
-            search = self._cell_search(grid, grid.cell(start_pt), goal)
+            found = self._cell_search(grid, grid.cell(start_pt), goal)
+            found.run(None, self._deadline)
+            search = found.result()
         self.replan_complete_ = search.complete
         cells = search.cells   # never empty: same component
         if not search.complete:
@@ -963,7 +1019,7 @@ class ReferenceGenerator:
             obstacles = [o for o in obstacles if id(o) not in self._map_ids]
         if math.isinf(delta):
             self._set_path(position[None], None)
-            self._grid = None   # plan afresh once Delta is finite again
+            self._grid = self._job = None   # plan afresh once Delta is finite again
             return position.copy()
 
         target_changed = (self._target is None or target[0] != self._target[0]
@@ -975,18 +1031,24 @@ class ReferenceGenerator:
             self._forget_pockets(position, target)
         self._calls_since_plan += 1
         self._deadline = None if self.budget_ms is None else time.perf_counter() + 1e-3 * self.budget_ms
+        # the call starting a plan searches half a call's cells (it builds the grid), and the
+        # first plan, with no path to keep meanwhile, to its end
+        first = None if self.search_per_call is None or len(self.path_) < 2 else max(1, self.search_per_call // 2)
         try:
             if not target_changed and self._stuck(position, target, obstacles, t, delta, radius):
                 self._escape(position, target, obstacles, t, delta, radius)
-            elif (target_changed or self._grid is None
-                    or self._blocked(position, obstacles, t, delta, radius)):
-                self._plan(position, target, obstacles, t, delta, radius)
+            elif target_changed or self._grid is None:
+                self._plan(position, target, obstacles, t, delta, radius, expansions=first)
+            elif self._job is not None:   # a plan under way goes on
+                self._advance(self.search_per_call)
+            elif self._blocked(position, obstacles, t, delta, radius):
+                self._plan(position, target, obstacles, t, delta, radius, expansions=first)
             elif self._calls_since_plan >= self.replan_every:
                 if self._unchanged(obstacles, t, delta, radius) or \
                         self._kept_anyway(position, target, obstacles, t, delta, radius):
                     self._calls_since_plan = 0
                 else:
-                    self._plan(position, target, obstacles, t, delta, radius, periodic=True)
+                    self._plan(position, target, obstacles, t, delta, radius, periodic=True, expansions=first)
         finally:
             self._deadline = None
         return self._waypoint(position, obstacles, t, delta, radius)
