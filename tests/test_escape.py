@@ -200,3 +200,51 @@ def test_an_escape_from_a_closed_pocket_plans_through_the_gaps_that_keep_delta_a
     np.testing.assert_array_equal(ref.goal_, target)  # through a gap
     P = np.vstack([np.linspace(a, b, 50) for a, b in zip(ref.path_[:-1], ref.path_[1:])])
     assert min(float(np.min(o.signed_distance(P, t=0.0))) for o in ring) > -0.02
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_a_search_run_in_parts_is_the_search_run_once_and_as_cheap_as_dijkstra(seed):
+    """``GridSearch`` run a few cells at a time (as the reference generator's anytime replans
+    do) expands the same cells and ends with the same path as one run, whose cost is scipy's
+    Dijkstra's on the same graph (the oracle)."""
+    from kcpmpc.planning.grid import GridSearch
+    rng = np.random.default_rng(100 + seed)
+    free = rng.random((16, 14)) > 0.3
+    extra = np.where(rng.random(free.shape) < 0.2, rng.uniform(0, 3, free.shape), 0.0)
+    start, goal = (0, 0), (15, 13)
+    free[start] = free[goal] = True
+    whole = grid_search(free, start, goal, extra)
+    parts = GridSearch(free, start, goal, extra)
+    runs = 1
+    while not parts.run(int(rng.integers(1, 9))):
+        runs += 1
+        assert not parts.result().complete
+    found = parts.result()
+    assert (found.cells, found.cost, found.expanded) == (whole.cells, whole.cost, whole.expanded)
+    best = dijkstra_cost(free, extra, start, goal)
+    if math.isinf(best):
+        assert parts.exhausted and found.cells == []
+    else:
+        assert runs > 1 and found.complete and found.cost == pytest.approx(best, abs=1e-9)
+
+
+def test_an_anytime_replan_keeps_the_path_until_its_search_ends_then_takes_the_full_plan():
+    """With a few cells per call, a replan forced by an obstacle that blocks the path goes on
+    over several calls, the old path followed meanwhile, and ends with the path a plan searched
+    within one call finds."""
+    target = np.array([2.0, 0.0])
+    wall = [Circle((0.0, 0.0), 0.6)]
+    paths = {}
+    for per_call in (None, 10):
+        ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None, search_per_call=per_call)
+        ref((-2.0, 0.0), target, [], 0.0, 0.05)
+        old = ref.path_.copy()
+        ref((-2.0, 0.0), target, wall, 0.0, 0.05)   # the straight path is blocked: a replan
+        calls = 1
+        while np.array_equal(ref.path_, old) and calls < 1000:   # the old path kept meanwhile
+            ref((-2.0, 0.0), target, wall, 0.0, 0.05)
+            calls += 1
+        paths[per_call] = (ref.path_.copy(), calls)
+    assert paths[None][1] == 1 and 1 < paths[10][1] < 1000   # kept for more than one call
+    np.testing.assert_array_equal(paths[10][0], paths[None][0])
+    assert paths[None][0].shape[0] > 2   # round the circle

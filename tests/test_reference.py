@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from kcpmpc.world.obstacles import Circle, ObstacleSet, Polygon, Workspace
-from kcpmpc.planning.grid import project
+from kcpmpc.planning.grid import arc_lengths, point_at, project
 from kcpmpc.planning.reference import ReferenceGenerator, TargetOnlyReference
 
 DT, STEP = 0.1, 0.05   # simulated single integrator: 0.5 m/s at most
@@ -416,3 +416,39 @@ def test_blocked_check_skipping_clear_obstacles_agrees_with_the_full_check():
                 among = ref._unscreened(obstacles, t, ref._progress(position) + ref.resolution, threshold)
                 skipped += among is not None and not all(among)
     assert outcomes == {True, False} and skipped > 50
+
+
+@pytest.mark.parametrize("horizon", [0.0, 1.0])
+def test_segments_the_blockers_show_clear_cross_only_free_cells(horizon):
+    """``Blockers.clear`` (bounding circles and edge lines grown by the inflation) never calls a
+    segment clear that crosses a blocked cell: checked by sampling it every twentieth of a cell
+    on the grid (the oracle), for static and moving circles and polygons."""
+    import dataclasses
+    rng = np.random.default_rng(3)
+    obstacles = [Circle((0.5, 0.4), 0.3), Polygon([[-1.0, -1.0], [-0.4, -1.1], [-0.6, -0.3]]),
+                 Circle((-1.2, 1.0), 0.25, velocity=(0.3, -0.2)),
+                 Polygon([[1.0, -1.5], [1.6, -1.5], [1.6, -0.9]], velocity=(-0.2, 0.1), reverse_every=2.0)]
+    ref = ReferenceGenerator(workspace=((-2, -2), (2, 2)), prediction_horizon=horizon)
+    grid = ref._build_grid(np.zeros(2), np.ones(2), obstacles, 0.7, 0.05, 0.1)
+    assert grid.blockers is not None
+    sampled = dataclasses.replace(grid, blockers=None)
+    shown = 0
+    for _ in range(400):
+        a, b = rng.uniform(-2.1, 2.1, size=(2, 2))
+        b = a + rng.uniform(0.05, 1.0) * (b - a) / np.linalg.norm(b - a)
+        if grid.blockers.clear(a, b):
+            shown += 1
+            s = np.linspace(0.0, 1.0, 400)[:, None]
+            assert sampled.free_at(a + s * (b - a)).all()
+            assert grid.visible(a, b[None])[0]
+    assert shown > 50
+
+
+def test_the_waypoint_interpolation_is_point_at():
+    from kcpmpc.planning.reference import _interpolate
+    rng = np.random.default_rng(0)
+    path = np.cumsum(rng.normal(size=(6, 2)), axis=0)
+    arc = arc_lengths(path)
+    for s in np.concatenate([rng.uniform(-1.0, arc[-1] + 1.0, 50), arc]):
+        assert _interpolate(float(s), arc.tolist(), path[:, 0].tolist(), path[:, 1].tolist()) == \
+            tuple(point_at(path, arc, float(s)).tolist())
