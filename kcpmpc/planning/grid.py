@@ -11,7 +11,7 @@ import heapq
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Optional, Tuple
+from typing import Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -93,7 +93,7 @@ class Blockers:
     inside: Tuple[float, float, float, float]
     spread: float
 
-    def clear(self, a: np.ndarray, b: np.ndarray) -> bool:
+    def clear(self, a: "np.ndarray | Sequence[float]", b: "np.ndarray | Sequence[float]") -> bool:
         """Whether every point of the segment a-b (2,) lies in a free cell: the segment keeps
         ``spread`` from the box's sides and, for every obstacle, ``r + spread`` from its centre
         or ``spread`` (times the row's norm) inside one of its half-planes at both ends (a row

@@ -165,6 +165,8 @@ class _Extents:
     snapshots (a snapshot carries its original's bounding circle moved). ``fingerprint``
     identifies the shapes and motions by value."""
 
+    rows: list
+
     def __init__(self, obstacles: Sequence[Any], previous: Optional["_Extents"] = None):
         self.obstacles = obstacles
         self._at: Any = None  # (t, displacements, centres) of the last query
@@ -666,8 +668,9 @@ class ReferenceGenerator:
         c = self._static_cache
         if c[5] is None:   # the static obstacles' circles and lines, with the cached field
             rows = []
-            for i in ext.static_index if ext is not None else ():
-                cx, cy, r = ext.rows[i][:3]
+            static, table = (ext.static_index, ext.rows) if ext is not None else ([], [])
+            for i in static:
+                cx, cy, r = table[i][:3]
                 lines, offsets = obstacles[i].lower_bound_lines()
                 rows.append((cx, cy, r, [(a, b, o) for (a, b), o in zip(lines.tolist(), offsets.tolist())]))
             self._static_cache = c = c[:5] + (rows,)
@@ -766,7 +769,9 @@ class ReferenceGenerator:
         done = job.search.run(expansions, self._deadline)
         if job.search.exhausted and job.optimistic:
             self.n_replans_ -= 1   # the same plan, labelled
-            self._plan(*job.call, periodic=job.previous is not None, expansions=expansions, search_first=False)
+            position, target, obstacles, t, delta, radius = job.call
+            self._plan(position, target, obstacles, t, delta, radius, periodic=job.previous is not None,
+                       expansions=expansions, search_first=False)
             return
         if done:
             self._job = None
