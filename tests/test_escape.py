@@ -248,3 +248,28 @@ def test_an_anytime_replan_keeps_the_path_until_its_search_ends_then_takes_the_f
     assert paths[None][1] == 1 and 1 < paths[10][1] < 1000   # kept for more than one call
     np.testing.assert_array_equal(paths[10][0], paths[None][0])
     assert paths[None][0].shape[0] > 2   # round the circle
+
+
+def test_an_anytime_replan_finds_a_target_shut_in_by_labelling_not_by_exhausting_the_grid():
+    """The target the last plan reached is shut in by walls: the anytime replan's search for it
+    does not end in its first call, the next call labels the free regions, and the plan heads
+    for the reachable point nearest the target, as a plan searched within one call does, after
+    a few calls (exhausting the start's region, some 14,000 cells, would take over 1000)."""
+    from kcpmpc.world.obstacles import Polygon
+    target = np.array([1.5, 1.5])
+
+    def box(x0, y0, x1, y1):
+        return Polygon([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    walls = [box(0.9, 0.9, 2.1, 1.0), box(0.9, 2.0, 2.1, 2.1), box(0.9, 0.9, 1.0, 2.1), box(2.0, 0.9, 2.1, 2.1)]
+    goals = {}
+    for per_call in (None, 10):
+        ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None, search_per_call=per_call)
+        ref((-2.0, -2.0), target, [], 0.0, 0.05)
+        assert np.array_equal(ref.goal_, target)
+        calls = 0
+        while np.array_equal(ref.goal_, target) and calls < 1000:
+            ref((-2.0, -2.0), target, walls, 0.0, 0.05)
+            calls += 1
+        goals[per_call] = (ref.goal_.copy(), calls)
+    assert goals[None][1] == 1 and 2 < goals[10][1] < 100
+    np.testing.assert_array_equal(goals[10][0], goals[None][0])

@@ -761,17 +761,23 @@ class ReferenceGenerator:
         the budget; once it has ended, the path (``_route``) replaces the current one unless the
         hysteresis keeps that. A search that has not ended keeps the current path (or, without
         one, the best partial path is followed meanwhile) and goes on at the next call. A
-        search for the target that exhausts the start's region is planned again with the
-        regions labelled (the target is out of reach)."""
+        search for the target (before labelling) that does not end in the call that started it
+        has the regions labelled at the next call, and one whose target is out of the start's
+        region is planned again for the reachable point nearest the target."""
         job = self._job
         if job is None:
             return
+        if job.optimistic and job.search.expanded and expansions is not None:
+            # a search for the target that did not end in the call that started it: the regions
+            # are labelled in this call, in place of its cells, to tell whether it can end
+            labels, _ = ndimage.label(job.grid.free)
+            job.optimistic = False
+            if labels[job.grid.cell(job.start_pt)] != labels[job.goal]:
+                self._plan_labelled(job, expansions)
+            return
         done = job.search.run(expansions, self._deadline)
         if job.search.exhausted and job.optimistic:
-            self.n_replans_ -= 1   # the same plan, labelled
-            position, target, obstacles, t, delta, radius = job.call
-            self._plan(position, target, obstacles, t, delta, radius, periodic=job.previous is not None,
-                       expansions=expansions, search_first=False)
+            self._plan_labelled(job, expansions)
             return
         if done:
             self._job = None
@@ -783,6 +789,14 @@ class ReferenceGenerator:
                 and self._keeps(job.previous, path, job.goal_pt, position)):
             return
         self._set_path(path, job.goal_pt)
+
+    def _plan_labelled(self, job: _Job, expansions: Optional[int]) -> None:
+        """The plan of ``job``, whose target is out of the start's region, made again with the
+        regions labelled (for the reachable point nearest the target)."""
+        self.n_replans_ -= 1   # the same plan
+        position, target, obstacles, t, delta, radius = job.call
+        self._plan(position, target, obstacles, t, delta, radius, periodic=job.previous is not None,
+                   expansions=expansions, search_first=False)
 
     def _cell_search(self, grid: Grid, start: Tuple[int, int], goal: Tuple[int, int]) -> GridSearch:
         """The ``GridSearch`` from cell ``start`` to ``goal`` with the pockets' extra cost."""
@@ -1081,7 +1095,7 @@ class ReferenceGenerator:
         self._deadline = None if budget_ms is None else time.perf_counter() + 1e-3 * budget_ms
         try:
             self.replan_complete_ = True
-            self._plan(position, target, obstacles, float(t), delta, float(radius))
+            self._plan(position, target, obstacles, float(t), delta, float(radius), search_first=False)
         finally:
             self._deadline = None
         return self.replan_complete_
@@ -1148,12 +1162,12 @@ class ReferenceGenerator:
         logger.info("reference: no progress for %d calls; replanning round the pocket at %s (escape %d)",
                     self.escape_after, np.round(position, 2).tolist(), self.n_escapes_)
         self._monitor.start(position, target)
-        self._plan(position, target, obstacles, t, delta, radius)
+        self._plan(position, target, obstacles, t, delta, radius, search_first=False)
         if not self._squeeze and self.margin > 0 and (self.goal_ is None or not np.array_equal(self.goal_, target)):
             # the target is out of reach of the robot's free region: plan through the gaps that
             # keep Delta + radius without the grid's extra margin, for the rest of this target
             self._squeeze = True
-            self._plan(position, target, obstacles, t, delta, radius)
+            self._plan(position, target, obstacles, t, delta, radius, search_first=False)
 
     def _waypoint(self, position, obstacles, t, delta, radius) -> np.ndarray:
         grid, path = self._grid, self.path_
