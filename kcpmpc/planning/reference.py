@@ -763,7 +763,9 @@ class ReferenceGenerator:
         one, the best partial path is followed meanwhile) and goes on at the next call. A
         search for the target (before labelling) that does not end in the call that started it
         has the regions labelled at the next call, and one whose target is out of the start's
-        region is planned again for the reachable point nearest the target."""
+        region is planned again for the reachable point nearest the target. A search that ends
+        in a later call than the one that started it is smoothed into the path at the call
+        after it (each such call does one of the three: search, label, smooth)."""
         job = self._job
         if job is None:
             return
@@ -775,11 +777,15 @@ class ReferenceGenerator:
             if labels[job.grid.cell(job.start_pt)] != labels[job.goal]:
                 self._plan_labelled(job, expansions)
             return
-        done = job.search.run(expansions, self._deadline)
-        if job.search.exhausted and job.optimistic:
-            self._plan_labelled(job, expansions)
-            return
-        if done:
+        if not job.search.done:
+            resumed = job.search.expanded > 0 and expansions is not None
+            job.search.run(expansions, self._deadline)
+            if job.search.exhausted and job.optimistic:
+                self._plan_labelled(job, expansions)
+                return
+            if job.search.done and resumed:
+                return   # after the first call, a call either searches or smooths: the next smooths
+        if job.search.done:
             self._job = None
         position = job.call[0]
         path = self._route(job.grid, position, job.start_pt, job.goal, job.goal_pt, job.search.result())
