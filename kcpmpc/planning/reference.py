@@ -36,10 +36,13 @@ Construction of a plan:
    velocity extrapolation of the *measured* velocity). The sweep is sampled with a spacing of at
    most one cell, computed in the same single vectorised call, and the sampled distance is lowered
    by half a sample spacing so the sampled union contains the continuous sweep.
-3. A* (pure Python, ``heapq``) from the start cell to the goal cell, no corner cutting. The goal
-   is the target's cell if that cell is free and connected to the start (checked beforehand with
-   ``scipy.ndimage.label``, so A* never exhausts the grid); otherwise the free cell of the start's
-   component nearest to the target (a warning is logged once per target).
+3. A* (pure Python, ``heapq``; ``grid.GridSearch``) from the start cell to the goal cell, no
+   corner cutting. The goal is the target's cell if that cell is free and connected to the start
+   (checked with ``scipy.ndimage.label``, so A* never exhausts the grid: beforehand, or, when the
+   last plan reached the target, once the search has not ended within its first call);
+   otherwise the free cell of the start's component nearest to the target (a warning is logged
+   once per target). A replan's search is anytime: at most ``search_per_call`` cells a call,
+   the current path followed meanwhile (see ``ReferenceGenerator``).
 4. The cell path is shortened by line-of-sight shortcutting against the blocked grid (segments
    sampled every half cell). With ``margin >= ~0.96 * resolution`` a segment through free cells
    keeps the true clearance ``Delta + radius`` (half a cell diagonal plus a quarter cell of
@@ -53,11 +56,12 @@ Construction of a plan:
    closed loop on the shipped examples (27 runs): 0.4 m made the robot crawl behind its own
    waypoint (1752 steps in all), 0.8 m took 1477 with no collision.
 
-Replanning happens every ``replan_every`` calls, when the target changes, and when the rest of the
-current path becomes blocked: its points, checked every call against the swept field at the
+Replanning starts every ``replan_every`` calls, when the target changes, and when the rest of the
+current path becomes blocked (unless a replan is under way): its points, checked every call against the swept field at the
 current time, come closer than ``Delta + radius`` (this also catches a Delta that grew).
 Between replans a call costs a projection on the path (shared by the blocked check and the
-waypoint), a chord check and one small ``signed_distance`` call per obstacle (kcpmpc circles that
+waypoint), a chord check (none when the grid's ``Blockers`` show the chord clear) and one small
+``signed_distance`` call per obstacle (kcpmpc circles that
 are not swept: one array operation for all of them), none for the kcpmpc obstacles whose lower
 bound of the distance along the rest of the path is above the threshold (kept per path for the
 static ones; for the moving ones, unswept, their bounding circle now): when no obstacle is that
