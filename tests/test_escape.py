@@ -229,34 +229,35 @@ def test_a_search_run_in_parts_is_the_search_run_once_and_as_cheap_as_dijkstra(s
 
 
 def test_an_anytime_replan_keeps_the_path_until_its_search_ends_then_takes_the_full_plan():
-    """With a few cells per call, a replan forced by an obstacle that blocks the path goes on
-    over several calls, the old path followed meanwhile, and ends with the path a plan searched
-    within one call finds."""
-    target = np.array([2.0, 0.0])
-    wall = [Circle((0.0, 0.0), 0.6)]
+    """With a few cells per call, the replan for a new target goes on over several calls, the
+    old path followed meanwhile, and ends with the path a plan searched within one call finds;
+    a path that becomes blocked is replanned at once."""
+    start, first, second = np.array([-2.0, 0.0]), np.array([2.0, 0.0]), np.array([0.0, 2.5])
     paths = {}
     for per_call in (None, 10):
         ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None, search_per_call=per_call)
-        ref((-2.0, 0.0), target, [], 0.0, 0.05)
+        ref(start, first, [], 0.0, 0.05)
         old = ref.path_.copy()
-        ref((-2.0, 0.0), target, wall, 0.0, 0.05)   # the straight path is blocked: a replan
+        ref(start, second, [], 0.0, 0.05)   # a new target: a replan
         calls = 1
         while np.array_equal(ref.path_, old) and calls < 1000:   # the old path kept meanwhile
-            ref((-2.0, 0.0), target, wall, 0.0, 0.05)
+            ref(start, second, [], 0.0, 0.05)
             calls += 1
         paths[per_call] = (ref.path_.copy(), calls)
+        blocked = ref.path_.copy()
+        ref(start, second, [Circle((-1.0, 1.25), 0.4)], 0.0, 0.05)   # across the path
+        assert not np.array_equal(ref.path_, blocked) and ref._job is None
     assert paths[None][1] == 1 and 1 < paths[10][1] < 1000   # kept for more than one call
     np.testing.assert_array_equal(paths[10][0], paths[None][0])
-    assert paths[None][0].shape[0] > 2   # round the circle
 
 
 def test_an_anytime_replan_finds_a_target_shut_in_by_labelling_not_by_exhausting_the_grid():
-    """The target the last plan reached is shut in by walls: the anytime replan's search for it
+    """The target the last plan reached is shut in by walls: an anytime replan's search for it
     does not end in its first call, the next call labels the free regions, and the plan heads
     for the reachable point nearest the target, as a plan searched within one call does, after
     a few calls (exhausting the start's region, some 14,000 cells, would take over 1000)."""
     from kcpmpc.world.obstacles import Polygon
-    target = np.array([1.5, 1.5])
+    start, target = np.array([-2.0, -2.0]), np.array([1.5, 1.5])
 
     def box(x0, y0, x1, y1):
         return Polygon([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
@@ -264,12 +265,16 @@ def test_an_anytime_replan_finds_a_target_shut_in_by_labelling_not_by_exhausting
     goals = {}
     for per_call in (None, 10):
         ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None, search_per_call=per_call)
-        ref((-2.0, -2.0), target, [], 0.0, 0.05)
+        ref(start, target, [], 0.0, 0.05)
         assert np.array_equal(ref.goal_, target)
-        calls = 0
-        while np.array_equal(ref.goal_, target) and calls < 1000:
-            ref((-2.0, -2.0), target, walls, 0.0, 0.05)
+        # a replan started as a periodic one is (with its first cells), then called on
+        ref._plan(start, target, walls, 0.0, 0.05, 0.0, periodic=True,
+                  expansions=None if per_call is None else per_call // 2)
+        calls = 1
+        while ref._job is not None and calls < 1000:
+            ref._advance(per_call)
             calls += 1
         goals[per_call] = (ref.goal_.copy(), calls)
     assert goals[None][1] == 1 and 2 < goals[10][1] < 100
+    assert not np.array_equal(goals[None][0], target)
     np.testing.assert_array_equal(goals[10][0], goals[None][0])

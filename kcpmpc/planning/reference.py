@@ -56,8 +56,8 @@ Construction of a plan:
    closed loop on the shipped examples (27 runs): 0.4 m made the robot crawl behind its own
    waypoint (1752 steps in all), 0.8 m took 1477 with no collision.
 
-Replanning starts every ``replan_every`` calls, when the target changes, and when the rest of the
-current path becomes blocked (unless a replan is under way): its points, checked every call against the swept field at the
+Replanning starts every ``replan_every`` calls (unless a replan is under way), when the target
+changes, and when the rest of the current path becomes blocked: its points, checked every call against the swept field at the
 current time, come closer than ``Delta + radius`` (this also catches a Delta that grew).
 Between replans a call costs a projection on the path (shared by the blocked check and the
 waypoint), a chord check (none when the grid's ``Blockers`` show the chord clear) and one small
@@ -344,13 +344,14 @@ class ReferenceGenerator:
             longer is preferred, and a pocket that is the only way stays passable).
         budget_ms: the time [ms] a replan's search may take (None: unbounded). A search that
             runs out keeps the current path (or, without one, follows the best partial path).
-        search_per_call: the cells a call may expand of a replan's search (100; the call that
-            starts the replan, and builds its grid, half of them; None: every plan is searched
-            to its end in the call that starts it). A search that needs more goes on at the
-            next calls on the grid it started on, the current path followed meanwhile:
-            replanning is anytime, and a call's cost bounded by a count, so the closed loop
-            stays deterministic. The first plan (no path to follow), escapes and ``replan``
-            search to the end.
+        search_per_call: the cells a call may expand of the search of a periodic replan or of
+            one for a new target (100; the call that starts it, and builds its grid, half of
+            them; None: every plan is searched to its end in the call that starts it). A search
+            that needs more goes on at the next calls on the grid it started on, the current
+            path followed meanwhile: replanning is anytime, and a call's cost bounded by a
+            count, so the closed loop stays deterministic. A path that becomes blocked is
+            replanned at once (a replan under way is dropped), and the first plan (no path to
+            follow), escapes and ``replan`` search to the end.
 
     Stalls and escapes. A robot can stand still with a path ahead that the MPC cannot follow
     (a pocket between obstacles its tightened constraints do not let it through, or a heading
@@ -1068,10 +1069,10 @@ class ReferenceGenerator:
                 self._escape(position, target, obstacles, t, delta, radius)
             elif target_changed or self._grid is None:
                 self._plan(position, target, obstacles, t, delta, radius, expansions=first)
+            elif self._blocked(position, obstacles, t, delta, radius):   # at once: a new path is needed now
+                self._plan(position, target, obstacles, t, delta, radius)
             elif self._job is not None:   # a plan under way goes on
                 self._advance(self.search_per_call)
-            elif self._blocked(position, obstacles, t, delta, radius):
-                self._plan(position, target, obstacles, t, delta, radius, expansions=first)
             elif self._calls_since_plan >= self.replan_every:
                 if self._unchanged(obstacles, t, delta, radius) or \
                         self._kept_anyway(position, target, obstacles, t, delta, radius):
