@@ -200,3 +200,81 @@ def test_an_escape_from_a_closed_pocket_plans_through_the_gaps_that_keep_delta_a
     np.testing.assert_array_equal(ref.goal_, target)  # through a gap
     P = np.vstack([np.linspace(a, b, 50) for a, b in zip(ref.path_[:-1], ref.path_[1:])])
     assert min(float(np.min(o.signed_distance(P, t=0.0))) for o in ring) > -0.02
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_a_search_run_in_parts_is_the_search_run_once_and_as_cheap_as_dijkstra(seed):
+    """``GridSearch`` run a few cells at a time (as the reference generator's anytime replans
+    do) expands the same cells and ends with the same path as one run, whose cost is scipy's
+    Dijkstra's on the same graph (the oracle)."""
+    from kcpmpc.planning.grid import GridSearch
+    rng = np.random.default_rng(100 + seed)
+    free = rng.random((16, 14)) > 0.3
+    extra = np.where(rng.random(free.shape) < 0.2, rng.uniform(0, 3, free.shape), 0.0)
+    start, goal = (0, 0), (15, 13)
+    free[start] = free[goal] = True
+    whole = grid_search(free, start, goal, extra)
+    parts = GridSearch(free, start, goal, extra)
+    runs = 1
+    while not parts.run(int(rng.integers(1, 9))):
+        runs += 1
+        assert not parts.result().complete
+    found = parts.result()
+    assert (found.cells, found.cost, found.expanded) == (whole.cells, whole.cost, whole.expanded)
+    best = dijkstra_cost(free, extra, start, goal)
+    if math.isinf(best):
+        assert parts.exhausted and found.cells == []
+    else:
+        assert runs > 1 and found.complete and found.cost == pytest.approx(best, abs=1e-9)
+
+
+def test_an_anytime_replan_keeps_the_path_until_its_search_ends_then_takes_the_full_plan():
+    """With a few cells per call, the replan for a new target goes on over several calls, the
+    old path followed meanwhile, and ends with the path a plan searched within one call finds;
+    a path that becomes blocked is replanned at once."""
+    start, first, second = np.array([-2.0, 0.0]), np.array([2.0, 0.0]), np.array([0.0, 2.5])
+    paths = {}
+    for per_call in (None, 10):
+        ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None, search_per_call=per_call)
+        ref(start, first, [], 0.0, 0.05)
+        old = ref.path_.copy()
+        ref(start, second, [], 0.0, 0.05)   # a new target: a replan
+        calls = 1
+        while np.array_equal(ref.path_, old) and calls < 1000:   # the old path kept meanwhile
+            ref(start, second, [], 0.0, 0.05)
+            calls += 1
+        paths[per_call] = (ref.path_.copy(), calls)
+        blocked = ref.path_.copy()
+        ref(start, second, [Circle((-1.0, 1.25), 0.4)], 0.0, 0.05)   # across the path
+        assert not np.array_equal(ref.path_, blocked) and ref._job is None
+    assert paths[None][1] == 1 and 1 < paths[10][1] < 1000   # kept for more than one call
+    np.testing.assert_array_equal(paths[10][0], paths[None][0])
+
+
+def test_an_anytime_replan_finds_a_target_shut_in_by_labelling_not_by_exhausting_the_grid():
+    """The target the last plan reached is shut in by walls: an anytime replan's search for it
+    does not end in its first call, the next call labels the free regions, and the plan heads
+    for the reachable point nearest the target, as a plan searched within one call does, after
+    a few calls (exhausting the start's region, some 14,000 cells, would take over 1000)."""
+    from kcpmpc.world.obstacles import Polygon
+    start, target = np.array([-2.0, -2.0]), np.array([1.5, 1.5])
+
+    def box(x0, y0, x1, y1):
+        return Polygon([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    walls = [box(0.9, 0.9, 2.1, 1.0), box(0.9, 2.0, 2.1, 2.1), box(0.9, 0.9, 1.0, 2.1), box(2.0, 0.9, 2.1, 2.1)]
+    goals = {}
+    for per_call in (None, 10):
+        ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None, search_per_call=per_call)
+        ref(start, target, [], 0.0, 0.05)
+        assert np.array_equal(ref.goal_, target)
+        # a replan started as a periodic one is (with its first cells), then called on
+        ref._plan(start, target, walls, 0.0, 0.05, 0.0, periodic=True,
+                  expansions=None if per_call is None else per_call // 2)
+        calls = 1
+        while ref._job is not None and calls < 1000:
+            ref._advance(per_call)
+            calls += 1
+        goals[per_call] = (ref.goal_.copy(), calls)
+    assert goals[None][1] == 1 and 2 < goals[10][1] < 100
+    assert not np.array_equal(goals[None][0], target)
+    np.testing.assert_array_equal(goals[10][0], goals[None][0])

@@ -36,10 +36,13 @@ Construction of a plan:
    velocity extrapolation of the *measured* velocity). The sweep is sampled with a spacing of at
    most one cell, computed in the same single vectorised call, and the sampled distance is lowered
    by half a sample spacing so the sampled union contains the continuous sweep.
-3. A* (pure Python, ``heapq``) from the start cell to the goal cell, no corner cutting. The goal
-   is the target's cell if that cell is free and connected to the start (checked beforehand with
-   ``scipy.ndimage.label``, so A* never exhausts the grid); otherwise the free cell of the start's
-   component nearest to the target (a warning is logged once per target).
+3. A* (pure Python, ``heapq``; ``grid.GridSearch``) from the start cell to the goal cell, no
+   corner cutting. The goal is the target's cell if that cell is free and connected to the start
+   (checked with ``scipy.ndimage.label``, so A* never exhausts the grid: beforehand, or, when the
+   last plan reached the target, once the search has not ended within its first call);
+   otherwise the free cell of the start's component nearest to the target (a warning is logged
+   once per target). A replan's search is anytime: at most ``search_per_call`` cells a call,
+   the current path followed meanwhile (see ``ReferenceGenerator``).
 4. The cell path is shortened by line-of-sight shortcutting against the blocked grid (segments
    sampled every half cell). With ``margin >= ~0.96 * resolution`` a segment through free cells
    keeps the true clearance ``Delta + radius`` (half a cell diagonal plus a quarter cell of
@@ -53,11 +56,12 @@ Construction of a plan:
    closed loop on the shipped examples (27 runs): 0.4 m made the robot crawl behind its own
    waypoint (1752 steps in all), 0.8 m took 1477 with no collision.
 
-Replanning happens every ``replan_every`` calls, when the target changes, and when the rest of the
-current path becomes blocked: its points, checked every call against the swept field at the
+Replanning starts every ``replan_every`` calls (unless a replan is under way), when the target
+changes, and when the rest of the current path becomes blocked: its points, checked every call against the swept field at the
 current time, come closer than ``Delta + radius`` (this also catches a Delta that grew).
 Between replans a call costs a projection on the path (shared by the blocked check and the
-waypoint), a chord check and one small ``signed_distance`` call per obstacle (kcpmpc circles that
+waypoint), a chord check (none when the grid's ``Blockers`` show the chord clear) and one small
+``signed_distance`` call per obstacle (kcpmpc circles that
 are not swept: one array operation for all of them), none for the kcpmpc obstacles whose lower
 bound of the distance along the rest of the path is above the threshold (kept per path for the
 static ones; for the moving ones, unswept, their bounding circle now): when no obstacle is that
@@ -84,12 +88,12 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Optional, Sequence, Set, Tuple
+from typing import Any, ClassVar, Optional, Sequence, Set, Tuple
 
 import numpy as np
 from scipy import ndimage
 
-from .grid import Grid, arc_lengths, grid_search, path_segments, point_at, project, project_segments
+from .grid import Blockers, Grid, GridSearch, arc_lengths, path_segments, point_at, project, project_segments
 from ..world import Obstacle, is_registered, travel
 from ..core import ProgressMonitor, check_number
 
@@ -165,35 +169,75 @@ class _Extents:
     snapshots (a snapshot carries its original's bounding circle moved). ``fingerprint``
     identifies the shapes and motions by value."""
 
+    rows: list
+
     def __init__(self, obstacles: Sequence[Any], previous: Optional["_Extents"] = None):
         self.obstacles = obstacles
-        self.centre0: np.ndarray
-        self.extent: np.ndarray
         self._at: Any = None  # (t, displacements, centres) of the last query
         old = previous.obstacles if previous is not None else ()
-        centres, extents = [], []
+        old_rows = previous.rows if previous is not None else ()
+        # per obstacle, as floats: the bounding circle's centre at t = 0 and radius, the velocity,
+        # the period and whether the circle is exact (kept for the objects of ``previous``)
+        rows = []
+        #: whether every obstacle is of a registered kind (else the extents are not used)
+        self.registered = True
         for i, o in enumerate(obstacles):
-            if previous is not None and i < len(old) and old[i] is o:
-                centres.append(previous.centre0[i])
-                extents.append(previous.extent[i])
+            if i < len(old) and old[i] is o:
+                rows.append(old_rows[i])
+            elif not is_registered(o):
+                self.registered = False
+                return
             else:
                 c, r = o.bounding
-                centres.append(c)
-                extents.append(r)
-        self.centre0 = np.array(centres, dtype=float).reshape(-1, 2)
-        self.extent = np.array(extents, dtype=float)
-        self.velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
-        self.period = np.array([o.period for o in obstacles], dtype=float)
-        self.is_circle = np.array([o.exact_bounding_circle for o in obstacles], dtype=bool)
-        self.static = (self.velocity == 0.0).all(axis=1)
-        self._periodic = not np.isinf(self.period).all()   # else s(t) = t for all
-        self.only_circles = bool(self.is_circle.all())
-        self.static_index = np.flatnonzero(self.static).tolist()
-        self.moving_index = np.flatnonzero(~self.static).tolist()
+                v = o.velocity
+                rows.append((float(c[0]), float(c[1]), float(r), float(v[0]), float(v[1]), float(o.period),
+                             bool(o.exact_bounding_circle)))
+        self.rows = rows
+        static = [r[3] == 0.0 and r[4] == 0.0 for r in rows]
+        self.static_index = [i for i, k in enumerate(static) if k]
+        self.moving_index = [i for i, k in enumerate(static) if not k]
+        self._periodic = any(r[5] != math.inf for r in rows)   # else s(t) = t for all
+        self.only_circles = all(r[6] for r in rows)
+        if previous is not None and len(previous.static_index) == len(self.static_index) and all(
+                old[i] is obstacles[j] for i, j in zip(previous.static_index, self.static_index)) \
+                and "static_fingerprint" in previous.__dict__:
+            # the same static objects: the same shapes (``static_fingerprint`` is by value)
+            self.__dict__["static_fingerprint"] = previous.static_fingerprint
+
+    @functools.cached_property
+    def _table(self) -> np.ndarray:
+        return np.array(self.rows, dtype=float).reshape(-1, 7)
+
+    @functools.cached_property
+    def centre0(self) -> np.ndarray:
+        return self._table[:, 0:2]
+
+    @functools.cached_property
+    def extent(self) -> np.ndarray:
+        return self._table[:, 2]
+
+    @functools.cached_property
+    def velocity(self) -> np.ndarray:
+        return self._table[:, 3:5]
+
+    @functools.cached_property
+    def period(self) -> np.ndarray:
+        return self._table[:, 5]
+
+    @functools.cached_property
+    def is_circle(self) -> np.ndarray:
+        return self._table[:, 6] != 0.0
+
+    @functools.cached_property
+    def static(self) -> np.ndarray:
+        mask = np.zeros(len(self.rows), dtype=bool)
+        mask[self.static_index] = True
+        return mask
 
     @functools.cached_property
     def static_fingerprint(self) -> np.ndarray:
-        """``fingerprint`` of the static obstacles, once per extents (per step for snapshots)."""
+        """``fingerprint`` of the static obstacles, once per extents (carried over to the next
+        extents while the static obstacles are the same objects)."""
         return self.fingerprint(self.static)
 
     def fingerprint(self, mask: np.ndarray) -> np.ndarray:
@@ -201,6 +245,18 @@ class _Extents:
         shapes = [np.concatenate([o.anchor, o.params]) for o, keep in zip(self.obstacles, mask) if keep]
         return np.concatenate(shapes + [self.velocity[mask].ravel(), self.period[mask],
                                         [len(sh) for sh in shapes]]) if shapes else np.zeros(0)
+
+    def moving_circles(self, t: float) -> list:
+        """(index, centre x, y at time t, radius) of each moving obstacle, as floats (the motion
+        model of ``obstacles.travel``, one obstacle at a time: a few of them per step)."""
+        out = []
+        for i in self.moving_index:
+            cx, cy, r, vx, vy, period, _ = self.rows[i]
+            s = t
+            if period != math.inf:   # the triangle wave of ``travel``
+                s = period - abs(t % (2.0 * period) - period)
+            out.append((i, cx + s * vx, cy + s * vy, r))
+        return out
 
     @functools.cached_property
     def speed(self) -> np.ndarray:
@@ -233,6 +289,22 @@ class _Extents:
 def _has_extent(obstacles: Sequence[Any]) -> bool:
     """Obstacles of registered kinds (their extents and motion are vectorised)."""
     return all(is_registered(o) for o in obstacles)
+
+
+@dataclass
+class _Job:
+    """A plan whose search is under way: the call it was started by, the path it may replace
+    (periodic replans: the hysteresis), the grid, the start point, the goal cell and point,
+    the search, and whether the goal is the target searched for before labelling."""
+
+    call: tuple
+    previous: Optional[tuple]
+    grid: Grid
+    start_pt: np.ndarray
+    goal: Tuple[int, int]
+    goal_pt: np.ndarray
+    search: GridSearch
+    optimistic: bool
 
 
 @dataclass
@@ -272,6 +344,14 @@ class ReferenceGenerator:
             longer is preferred, and a pocket that is the only way stays passable).
         budget_ms: the time [ms] a replan's search may take (None: unbounded). A search that
             runs out keeps the current path (or, without one, follows the best partial path).
+        search_per_call: the cells a call may expand of the search of a periodic replan or of
+            one for a new target (100; the call that starts it, and builds its grid, half of
+            them; None: every plan is searched to its end in the call that starts it). A search
+            that needs more goes on at the next calls on the grid it started on, the current
+            path followed meanwhile: replanning is anytime, and a call's cost bounded by a
+            count, so the closed loop stays deterministic. A path that becomes blocked is
+            replanned at once (a replan under way is dropped), and the first plan (no path to
+            follow), escapes and ``replan`` search to the end.
 
     Stalls and escapes. A robot can stand still with a path ahead that the MPC cannot follow
     (a pocket between obstacles its tightened constraints do not let it through, or a heading
@@ -310,6 +390,10 @@ class ReferenceGenerator:
     pocket_radius: float = 0.4
     pocket_cost: float = 10.0
     budget_ms: Optional[float] = None
+    search_per_call: Optional[int] = 100
+
+    #: whether a plan for the target the last plan reached searches before labelling the regions
+    _search_first: ClassVar[bool] = True
 
     path_: np.ndarray = field(init=False, repr=False)
     goal_: Optional[np.ndarray] = field(init=False, repr=False)
@@ -328,6 +412,9 @@ class ReferenceGenerator:
         self.pocket_cost = check_number("pocket_cost", self.pocket_cost, at_least=0)
         if self.budget_ms is not None:
             self.budget_ms = check_number("budget_ms", self.budget_ms, at_least=0)
+        if self.search_per_call is not None:
+            self.search_per_call = int(check_number("search_per_call", self.search_per_call, integer=True,
+                                                    at_least=1))
         self._bounds = _workspace_bounds(self.workspace)
         self._map_ids = frozenset(map(id, getattr(self.static_map, "pieces", ())))
         if self._bounds is not None:
@@ -335,11 +422,17 @@ class ReferenceGenerator:
             if n > _MAX_CELLS:
                 raise ValueError(f"workspace / resolution gives {int(n)} grid cells, more than "
                                  f"{_MAX_CELLS}: use a coarser resolution")
+        # caches keyed by value, kept across episodes (``reset``)
+        self._static_cache: Any = None   # (box, resolution, static scene key, field, its cap,
+        #                                   the static obstacles' Blockers rows)
+        self._base: Any = None      # (static field, (need, wall inflation), the clearance without movers)
+        self._geometry: Any = None  # (resolution, lower, upper, the cells, their wall distance)
         self.reset()
 
     # -- state ------------------------------------------------------------------------------
     def reset(self) -> None:
-        """Forget the plan, the cached grid and the warnings (call between episodes)."""
+        """Forget the plan, its grid and the warnings (call between episodes). The caches keyed
+        by value (the cells of a box, the static obstacles' field) are kept."""
         self.path_ = np.zeros((0, 2))
         self.goal_ = None
         self.n_replans_ = 0
@@ -349,8 +442,7 @@ class ReferenceGenerator:
         self._grid: Optional[Grid] = None
         self._box: Any = None       # (lower, upper) of the current grid
         self._auto_pad = _AUTO_PAD
-        self._static_cache: Any = None   # (box, resolution, static scene key, field, its cap)
-        self._geometry: Any = None  # (resolution, lower, upper, the cells, their wall distance)
+        self._floats: Any = None    # (arc lengths of the path, them, its x and its y as lists)
         self._projection: Optional[tuple] = None  # (arc lengths of the path, position bytes, its
         #                                            projection, the path's segments)
         self._n_static = 0
@@ -367,6 +459,7 @@ class ReferenceGenerator:
         self._monitor = ProgressMonitor(1.0, self.escape_after)
         self._escape_distance = math.inf   # distance to the target to beat to end an escape
         self._deadline: Optional[float] = None   # perf_counter time the current search must end by
+        self._job: Optional[_Job] = None   # the plan whose search is under way
         self._squeeze = False   # an escape found the target out of reach: plan without ``margin``
 
     def _warn_once(self, kind: str, message: str, level: int = logging.WARNING) -> None:
@@ -391,7 +484,9 @@ class ReferenceGenerator:
         key = tuple(map(id, obstacles))
         if self._extents is None or self._extents[0] != key:
             previous = self._extents[1] if self._extents is not None else None
-            ext = _Extents(obstacles, previous) if obstacles and _has_extent(obstacles) else None
+            ext: Optional[_Extents] = _Extents(obstacles, previous) if obstacles else None
+            if ext is not None and not ext.registered:
+                ext = None
             self._extents = (key, ext, obstacles)  # the objects keep their ids
         return self._extents[1]
 
@@ -454,17 +549,21 @@ class ReferenceGenerator:
             np.minimum(d, _swept_distance(o, P, t, self.prediction_horizon, self.resolution), out=d)
         return d
 
-    def _grid_field(self, obstacles, grid: "Grid", t, cap, static: bool) -> np.ndarray:
+    def _grid_field(self, obstacles, grid: "Grid", t, cap, static: bool,
+                    into: Optional[np.ndarray] = None, less: float = 0.0) -> np.ndarray:
         """The field of the static (``static``) or of the moving ones among ``obstacles`` on the
         grid's cells (nx, ny), exact below ``cap``: each obstacle is evaluated only on the cells
         of its bounding square grown by ``cap`` (cost: the cells near each obstacle, not
-        obstacles x cells). The extents are those of all the obstacles (kept between calls)."""
+        obstacles x cells). The extents are those of all the obstacles (kept between calls).
+        ``into``: an (nx, ny) array lowered in place to the field less ``less`` (returned)."""
         lower, res, nx, ny = grid.lower, grid.resolution, grid.nx, grid.ny
-        d = np.full((nx, ny), np.inf)
+        d = np.full((nx, ny), np.inf) if into is None else into
         ext = self._extents_of(obstacles)
         if ext is None:
             chosen = [o for o in obstacles if _is_static(o, t) == static]
-            return self._field(chosen, grid.centres, t, cap).reshape(nx, ny) if chosen else d
+            if chosen:
+                np.minimum(d, self._field(chosen, grid.centres, t, cap).reshape(nx, ny) - less, out=d)
+            return d
         idx = ext.near(t, lower, lower + res * np.array([nx, ny]), cap, self.prediction_horizon)
         idx = idx[ext.static[idx] == static]
         centres, radii = ext.circles(t, self.prediction_horizon)
@@ -480,7 +579,7 @@ class ReferenceGenerator:
                 w = obstacles[k].static_distance(P - ext.displacement(t)[k])
             else:
                 w = _swept_distance(obstacles[k], P, t, self.prediction_horizon, self.resolution)
-            np.minimum(d[i0:i1, j0:j1], w.reshape(i1 - i0, j1 - j0), out=d[i0:i1, j0:j1])
+            np.minimum(d[i0:i1, j0:j1], w.reshape(i1 - i0, j1 - j0) - less, out=d[i0:i1, j0:j1])
         return d
 
     def _auto_box(self, position, target, obstacles) -> Tuple[np.ndarray, np.ndarray]:
@@ -544,18 +643,58 @@ class ReferenceGenerator:
             d_static = self._grid_field(obstacles, cells, t, cap, static=True).ravel()
             if self.static_map is not None:
                 d_static = np.minimum(d_static, self.static_map.distance(cells.centres))
-            self._static_cache = ((lower, upper), res, key, d_static, cap)
+            self._static_cache = ((lower, upper), res, key, d_static, cap, None)
         self._n_static = len(static)
-        if moving:
-            d = np.minimum(d_static, self._grid_field(obstacles, cells, t, need, static=False).ravel())
-        else:
-            d = d_static
-        clearance = d - need
-        if self._bounds is not None:
-            clearance = np.minimum(clearance, walls - (radius + margin))
         shape = (cells.nx, cells.ny)
-        return Grid(lower, res, cells.nx, cells.ny, cells.centres, (clearance >= 0).reshape(shape),
-                     clearance.reshape(shape))
+        b = self._base
+        if b is None or b[0] is not d_static or b[1] != (need, radius + margin):
+            # the static field and the walls less the inflation, kept while they are the same
+            base = d_static - need
+            if self._bounds is not None:
+                base = np.minimum(base, walls - (radius + margin))
+            b = self._base = (d_static, (need, radius + margin), base.reshape(shape))
+        clearance = b[2]
+        if moving:   # lowered where the moving obstacles are (min(a, b) - c = min(a - c, b - c))
+            clearance = self._grid_field(obstacles, cells, t, need, static=False, into=clearance.copy(), less=need)
+        return Grid(lower, res, cells.nx, cells.ny, cells.centres, clearance >= 0, clearance,
+                    self._blockers(obstacles, cells, t, need, radius + margin))
+
+    def _blockers(self, obstacles, cells: Grid, t: float, need: float, wall: float) -> Optional[Blockers]:
+        """The grid's ``Blockers`` (None without them: obstacles that are not kcpmpc shapes, or a
+        static map): each obstacle's bounding circle at t (grown by its sweep over
+        ``prediction_horizon``, and by half a cell for the sampled sweep's lowering) grown by
+        ``need``, and for the static ones the kind's ``lower_bound_lines`` less ``need``; the
+        box: the workspace less ``wall``, or the grid's cells."""
+        if self.static_map is not None:
+            return None
+        ext = self._extents_of(obstacles)
+        if ext is None and obstacles:
+            return None
+        c = self._static_cache
+        if c[5] is None:   # the static obstacles' circles and lines, with the cached field
+            rows = []
+            static, table = (ext.static_index, ext.rows) if ext is not None else ([], [])
+            for i in static:
+                cx, cy, r = table[i][:3]
+                lines, offsets = obstacles[i].lower_bound_lines()
+                rows.append((cx, cy, r, [(a, b, o) for (a, b), o in zip(lines.tolist(), offsets.tolist())]))
+            self._static_cache = c = c[:5] + (rows,)
+        slack = _SCREEN_SLACK
+        reach = [(cx, cy, r + need + slack, [(a, b, o - need - slack) for a, b, o in rows])
+                 for cx, cy, r, rows in c[5]]
+        if ext is not None and ext.moving_index:
+            h = self.prediction_horizon
+            grow = 0.0 if h == 0.0 else 0.5 * self.resolution
+            for i, cx, cy, r in ext.moving_circles(t):
+                speed = math.hypot(ext.rows[i][3], ext.rows[i][4])
+                reach.append((cx, cy, r + speed * h + grow + need + slack, []))
+        if self._bounds is not None:
+            (x0, y0), (x1, y1) = self._bounds[0].tolist(), self._bounds[1].tolist()
+            inside = (x0 + wall, y0 + wall, x1 - wall, y1 - wall)
+        else:
+            (x0, y0) = cells.lower.tolist()
+            inside = (x0, y0, x0 + cells.nx * cells.resolution, y0 + cells.ny * cells.resolution)
+        return Blockers(reach, inside, (0.5 + 1e-9) * math.sqrt(2.0) * cells.resolution)
 
     # -- planning ---------------------------------------------------------------------------
     def _exit_point(self, grid: Grid, p, obstacles, t, delta, radius) -> np.ndarray:
@@ -576,10 +715,15 @@ class ReferenceGenerator:
         i, j = grid.cell(p)
         return grid.centres[idx[0][i, j] * grid.ny + idx[1][i, j]].copy()
 
-    def _plan(self, position, target, obstacles, t, delta, radius, periodic: bool = False) -> None:
+    def _plan(self, position, target, obstacles, t, delta, radius, periodic: bool = False,
+              expansions: Optional[int] = None, search_first: bool = True) -> None:
+        """Start a plan (the grid, the start, the goal and the search) and run its search for
+        ``expansions`` cells (None: to the end): ``_advance``. ``search_first``: when the last
+        plan reached the target, search for it before labelling the free regions."""
         previous = (self.path_, self._arc, self.goal_) if periodic else None
         self.n_replans_ += 1
         self._calls_since_plan = 0
+        self._job = None
         grid = self._grid = self._build_grid(position, target, obstacles, t, delta, radius)
         if not grid.free.any():
             self._warn_once("blocked", "reference: no free cell in the tightened workspace; stopping")
@@ -591,38 +735,94 @@ class ReferenceGenerator:
                                      "leading out first", logging.DEBUG)  # routine near an obstacle
             start_pt = self._exit_point(grid, position, obstacles, t, delta, radius)
         start = grid.cell(start_pt)
+        tc = grid.cell(target)
+        call = (position, target, obstacles, t, delta, radius)
+        if (search_first and self._search_first and self.goal_ is not None and np.array_equal(self.goal_, target)
+                and grid.free_point(target)):
+            # the last plan reached the target, so most likely this one can: the search tells
+            # (it exhausts the start's region when it cannot), and the regions are labelled only then
+            self._job = _Job(call, previous, grid, start_pt, tc, target, self._cell_search(grid, start, tc), True)
+            return self._advance(expansions)
         labels, _ = ndimage.label(grid.free)
         comp = labels[start]
-        tc = grid.cell(target)
-        if grid.free_at(target[None])[0] and labels[tc] == comp:
+        if grid.free_point(target) and labels[tc] == comp:
             goal, goal_pt = tc, target
         else:
             if self._bounds is None and self._auto_pad < _AUTO_PAD_LARGE:
                 # maybe the way round is outside the automatic box: try once with a larger one
                 self._auto_pad, self._box = _AUTO_PAD_LARGE, None
                 self.n_replans_ -= 1
-                return self._plan(position, target, obstacles, t, delta, radius)
+                return self._plan(position, target, obstacles, t, delta, radius, periodic, expansions)
             self._warn_once("goal", f"reference: target {target.tolist()} is blocked or unreachable; "
                                     "heading for the nearest reachable free point")
             idx = np.flatnonzero(labels.ravel() == comp)
             k = idx[int(np.argmin(np.sum((grid.centres[idx] - target) ** 2, axis=1)))]
             goal, goal_pt = divmod(int(k), grid.ny), grid.centres[k]
-        path = self._route(grid, position, start_pt, goal, goal_pt)
-        if path is None:   # the budget ran out: keep the current path until the next replan
-            return
-        if (previous is not None and start_pt is position
-                and self._keeps(previous, path, goal_pt, position)):
-            return
-        self._set_path(path, goal_pt)
+        self._job = _Job(call, previous, grid, start_pt, goal, goal_pt, self._cell_search(grid, start, goal), False)
+        self._advance(expansions)
 
-    def _route(self, grid: Grid, position, start_pt, goal, goal_pt) -> Optional[np.ndarray]:
+    def _advance(self, expansions: Optional[int]) -> None:
+        """Run the pending plan's search for ``expansions`` more cells (None: to the end) within
+        the budget; once it has ended, the path (``_route``) replaces the current one unless the
+        hysteresis keeps that. A search that has not ended keeps the current path (or, without
+        one, the best partial path is followed meanwhile) and goes on at the next call. A
+        search for the target (before labelling) that does not end in the call that started it
+        has the regions labelled at the next call, and one whose target is out of the start's
+        region is planned again for the reachable point nearest the target. A search that ends
+        in a later call than the one that started it is smoothed into the path at the call
+        after it (each such call does one of the three: search, label, smooth)."""
+        job = self._job
+        if job is None:
+            return
+        if job.optimistic and job.search.expanded and expansions is not None:
+            # a search for the target that did not end in the call that started it: the regions
+            # are labelled in this call, in place of its cells, to tell whether it can end
+            labels, _ = ndimage.label(job.grid.free)
+            job.optimistic = False
+            if labels[job.grid.cell(job.start_pt)] != labels[job.goal]:
+                self._plan_labelled(job, expansions)
+            return
+        if not job.search.done:
+            resumed = job.search.expanded > 0 and expansions is not None
+            job.search.run(expansions, self._deadline)
+            if job.search.exhausted and job.optimistic:
+                self._plan_labelled(job, expansions)
+                return
+            if job.search.done and resumed:
+                return   # after the first call, a call either searches or smooths: the next smooths
+        if job.search.done:
+            self._job = None
+        position = job.call[0]
+        path = self._route(job.grid, position, job.start_pt, job.goal, job.goal_pt, job.search.result())
+        if path is None:   # not ended (or the budget ran out): keep the current path meanwhile
+            return
+        if (job.previous is not None and job.start_pt is position
+                and self._keeps(job.previous, path, job.goal_pt, position)):
+            return
+        self._set_path(path, job.goal_pt)
+
+    def _plan_labelled(self, job: _Job, expansions: Optional[int]) -> None:
+        """The plan of ``job``, whose target is out of the start's region, made again with the
+        regions labelled (for the reachable point nearest the target)."""
+        self.n_replans_ -= 1   # the same plan
+        position, target, obstacles, t, delta, radius = job.call
+        self._plan(position, target, obstacles, t, delta, radius, periodic=job.previous is not None,
+                   expansions=expansions, search_first=False)
+
+    def _cell_search(self, grid: Grid, start: Tuple[int, int], goal: Tuple[int, int]) -> GridSearch:
+        """The ``GridSearch`` from cell ``start`` to ``goal`` with the pockets' extra cost."""
+        return GridSearch(grid.free, start, goal, self._pocket_cost(grid))
+
+    def _route(self, grid: Grid, position, start_pt, goal, goal_pt, search=None) -> Optional[np.ndarray]:
         """The path from the position to ``goal_pt`` (in the goal cell ``goal``): A* from the
         cell of ``start_pt`` (the position, or the exit point leading out of the blocked
-        region) with the pockets' extra cost, smoothed, after the position when it is not
-        ``start_pt``. When the budget runs out: None if there is a current path to keep, else
-        the best partial path."""
-        search = grid_search(grid.free, grid.cell(start_pt), goal, self._pocket_cost(grid),
-                             self._remaining())
+        region) with the pockets' extra cost (``search``, if it was run already), smoothed,
+        after the position when it is not ``start_pt``. When the budget runs out: None if
+        there is a current path to keep, else the best partial path."""
+        if search is None:
+            found = self._cell_search(grid, grid.cell(start_pt), goal)
+            found.run(None, self._deadline)
+            search = found.result()
         self.replan_complete_ = search.complete
         cells = search.cells   # never empty: same component
         if not search.complete:
@@ -727,18 +927,18 @@ class ReferenceGenerator:
         if s0 >= self._arc[-1]:
             return False
         among = self._unscreened(obstacles, t, s0, delta + radius)
-        if among is not None and not among.any():
+        if among is not None and not any(among):
             return False
         n = int(math.ceil((self._arc[-1] - s0) / self.resolution)) + 1
         P = point_at(self.path_, self._arc, np.linspace(s0, self._arc[-1], n))
-        ok = self._field(obstacles, P, t, delta + radius, among) >= delta + radius
+        ok = self._field(obstacles, P, t, delta + radius, None if among is None else np.array(among)) >= delta + radius
         # a path leading out of a blocked region starts blocked: judge it from where it is clear
         first = int(ok.argmax())
         return bool(ok[first] and not ok[first:].all())
 
-    def _unscreened(self, obstacles, t: float, s0: float, threshold: float) -> Optional[np.ndarray]:
+    def _unscreened(self, obstacles, t: float, s0: float, threshold: float) -> Optional[list]:
         """Which obstacles ``_blocked`` has to evaluate on the path beyond arc length ``s0``
-        (a mask; None: all of them). Not a kcpmpc shape whose lower bound of the signed distance
+        (one bool per obstacle; None: all of them). Not a kcpmpc shape whose lower bound of the signed distance
         over every segment from the one holding ``s0`` on is at least ``threshold``: it is
         above ``threshold`` at every sample there, so it cannot change the check. The bounds,
         less ``_SCREEN_SLACK`` (the rounding of the samples and of the distances is far below
@@ -766,18 +966,16 @@ class ReferenceGenerator:
         for i, bound in zip(ext.static_index, bounds[j]):
             keep[i] = bound < threshold
         if self.prediction_horizon == 0.0 and ext.moving_index:
-            centres, extents = ext.circles(t, 0.0)[0].tolist(), ext.extent.tolist()
-            for i in ext.moving_index:
-                cx, cy = centres[i]
+            for i, cx, cy, extent in ext.moving_circles(t):
                 d2 = math.inf
                 for ax, ay, abx, aby, _, divisor, _ in segments[j:]:
                     u = min(max(((cx - ax) * abx + (cy - ay) * aby) / divisor, 0.0), 1.0)
                     dx, dy = ax + u * abx - cx, ay + u * aby - cy
                     d2 = min(d2, dx * dx + dy * dy)
-                keep[i] = math.sqrt(d2) - extents[i] - _SCREEN_SLACK < threshold
+                keep[i] = math.sqrt(d2) - extent - _SCREEN_SLACK < threshold
         if all(keep):
             return None
-        return np.array(keep)
+        return keep
 
     def _clearance_bounds(self, obstacles, ext: _Extents) -> np.ndarray:
         """(static obstacles, segments): a lower bound of each static obstacle's signed distance
@@ -851,7 +1049,7 @@ class ReferenceGenerator:
             obstacles = [o for o in obstacles if id(o) not in self._map_ids]
         if math.isinf(delta):
             self._set_path(position[None], None)
-            self._grid = None   # plan afresh once Delta is finite again
+            self._grid = self._job = None   # plan afresh once Delta is finite again
             return position.copy()
 
         target_changed = (self._target is None or target[0] != self._target[0]
@@ -863,18 +1061,24 @@ class ReferenceGenerator:
             self._forget_pockets(position, target)
         self._calls_since_plan += 1
         self._deadline = None if self.budget_ms is None else time.perf_counter() + 1e-3 * self.budget_ms
+        # the call starting a plan searches half a call's cells (it builds the grid), and the
+        # first plan, with no path to keep meanwhile, to its end
+        first = None if self.search_per_call is None or len(self.path_) < 2 else max(1, self.search_per_call // 2)
         try:
             if not target_changed and self._stuck(position, target, obstacles, t, delta, radius):
                 self._escape(position, target, obstacles, t, delta, radius)
-            elif (target_changed or self._grid is None
-                    or self._blocked(position, obstacles, t, delta, radius)):
+            elif target_changed or self._grid is None:
+                self._plan(position, target, obstacles, t, delta, radius, expansions=first)
+            elif self._blocked(position, obstacles, t, delta, radius):   # at once: a new path is needed now
                 self._plan(position, target, obstacles, t, delta, radius)
+            elif self._job is not None:   # a plan under way goes on
+                self._advance(self.search_per_call)
             elif self._calls_since_plan >= self.replan_every:
                 if self._unchanged(obstacles, t, delta, radius) or \
                         self._kept_anyway(position, target, obstacles, t, delta, radius):
                     self._calls_since_plan = 0
                 else:
-                    self._plan(position, target, obstacles, t, delta, radius, periodic=True)
+                    self._plan(position, target, obstacles, t, delta, radius, periodic=True, expansions=first)
         finally:
             self._deadline = None
         return self._waypoint(position, obstacles, t, delta, radius)
@@ -902,7 +1106,7 @@ class ReferenceGenerator:
         self._deadline = None if budget_ms is None else time.perf_counter() + 1e-3 * budget_ms
         try:
             self.replan_complete_ = True
-            self._plan(position, target, obstacles, float(t), delta, float(radius))
+            self._plan(position, target, obstacles, float(t), delta, float(radius), search_first=False)
         finally:
             self._deadline = None
         return self.replan_complete_
@@ -969,15 +1173,15 @@ class ReferenceGenerator:
         logger.info("reference: no progress for %d calls; replanning round the pocket at %s (escape %d)",
                     self.escape_after, np.round(position, 2).tolist(), self.n_escapes_)
         self._monitor.start(position, target)
-        self._plan(position, target, obstacles, t, delta, radius)
+        self._plan(position, target, obstacles, t, delta, radius, search_first=False)
         if not self._squeeze and self.margin > 0 and (self.goal_ is None or not np.array_equal(self.goal_, target)):
             # the target is out of reach of the robot's free region: plan through the gaps that
             # keep Delta + radius without the grid's extra margin, for the rest of this target
             self._squeeze = True
-            self._plan(position, target, obstacles, t, delta, radius)
+            self._plan(position, target, obstacles, t, delta, radius, search_first=False)
 
     def _waypoint(self, position, obstacles, t, delta, radius) -> np.ndarray:
-        grid, path, arc = self._grid, self.path_, self._arc
+        grid, path = self._grid, self.path_
         if len(path) < 2 or grid is None:   # at the goal already, or stopped
             return position.copy() if self.goal_ is None else self.goal_.copy()
         if not grid.free_point(position) and not self._in_static_margin(position, obstacles, t, delta, radius):
@@ -988,19 +1192,43 @@ class ReferenceGenerator:
         # (leading out to the exit point there stalls the robot at the edge of the band; a
         # moving obstacle that comes that close is still backed away from)
         s = self._progress(position)
-        fractions = LOOKAHEAD_FRACTIONS
-        candidates = point_at(path, arc, s + self.lookahead * fractions)
-        # the usual case checks one chord (sampled as finely as the longest one needs)
+        # the candidates as floats (``point_at``'s interpolation, the path being a few segments)
+        arcs, xs, ys = self._path_floats()
+        ends = [s + self.lookahead * f for f in _FRACTIONS]
+        candidates = [_interpolate(e, arcs, xs, ys) for e in ends]
         px, py = float(position[0]), float(position[1])
-        length = math.sqrt(max((x - px) * (x - px) + (y - py) * (y - py) for x, y in candidates.tolist()))
-        if grid.visible(position, candidates[:1], length)[0]:
-            k = 0
-        else:
-            vis = grid.visible(position, candidates[1:], length)
-            k = 1 + int(np.flatnonzero(vis)[0]) if vis.any() else len(fractions) - 1
-        if s + self.lookahead * fractions[k] >= arc[-1]:
+        if grid.blockers is not None and grid.blockers.clear(position, candidates[0]):
+            k = 0   # the usual case: the first chord, shown clear without sampling it
+        else:   # the chords sampled as finely as the longest one needs
+            length = math.sqrt(max((x - px) * (x - px) + (y - py) * (y - py) for x, y in candidates))
+            vis = grid.visible(position, np.array(candidates), length)
+            k = int(np.argmax(vis)) if vis.any() else len(ends) - 1
+        if ends[k] >= arcs[-1]:
             return path[-1].copy()
-        return candidates[k]
+        return np.array(candidates[k])
+
+    def _path_floats(self) -> Tuple[list, list, list]:
+        """The path's arc lengths and coordinates as lists, kept while the path is the same."""
+        c = self._floats
+        if c is None or c[0] is not self._arc:
+            c = self._floats = (self._arc, self._arc.tolist(), self.path_[:, 0].tolist(), self.path_[:, 1].tolist())
+        return c[1], c[2], c[3]
+
+
+_FRACTIONS = LOOKAHEAD_FRACTIONS.tolist()
+
+
+def _interpolate(s: float, arcs: list, xs: list, ys: list) -> Tuple[float, float]:
+    """``point_at`` of one arc length on a path given as lists: ``np.interp``'s arithmetic
+    (the segment holding s, its slope times the offset plus the start; the ends held)."""
+    if s <= arcs[0]:
+        return xs[0], ys[0]
+    j = bisect.bisect_right(arcs, s) - 1
+    if j >= len(arcs) - 1 or arcs[j] == s:
+        return xs[j], ys[j]
+    d = arcs[j + 1] - arcs[j]
+    u = s - arcs[j]
+    return (xs[j + 1] - xs[j]) / d * u + xs[j], (ys[j + 1] - ys[j]) / d * u + ys[j]
 
 
 class TargetOnlyReference:
