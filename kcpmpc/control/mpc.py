@@ -288,12 +288,13 @@ class _NotBuilt(Exception):
 
 
 def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str], Any], fallback: Any,
-              wait: bool = True):
+              wait: bool = True, level: str = "-O1"):
     """``functions`` as C code (CasADi ``CodeGenerator``) compiled to a shared library, cached in
     ``$KCPMPC_CACHE/compiled`` under the hash of the generated code, and ``load(path)`` of it
     (``external`` of a function, ``nlpsol`` of an NLP's functions); ``fallback`` when no
-    compiler works or the code is larger than ``MAX_COMPILED_BYTES``. Built at -O1, which runs the
-    MPC's data function as fast as -O2 in about half the build time.
+    compiler works or the code is larger than ``MAX_COMPILED_BYTES``. Built at the optimisation
+    ``level``: the MPC builds the QP's data function, run at every step, at -O2, and the NLP's
+    functions, whose build takes a minute at -O1, at -O1; the level is part of the cache key.
 
     A cached library is loaded only when verified, so a library planted in the cache is never
     loaded: the directory (created 0700), the library and its sidecar ``<name>.sha256`` must
@@ -321,7 +322,7 @@ def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str],
                  name, len(code) / 1e6, MAX_COMPILED_BYTES / 1e6)
         return fallback
     root = cache_root() / "compiled"
-    stem = f"{name}_{hashlib.sha256(code.encode()).hexdigest()[:16]}"
+    stem = f"{name}_{hashlib.sha256((level + code).encode()).hexdigest()[:16]}"
     lib, sidecar = root / f"{stem}.so", root / f"{stem}.sha256"
 
     def private(path: Path) -> bool:
@@ -336,7 +337,7 @@ def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str],
         src = out.with_suffix(".c")
         try:
             src.write_text(code)
-            proc = subprocess.run([compiler, "-O1", "-shared", "-fPIC", "-o", str(out), str(src)],
+            proc = subprocess.run([compiler, level, "-shared", "-fPIC", "-o", str(out), str(src)],
                                   capture_output=True, text=True)
         finally:
             src.unlink(missing_ok=True)
@@ -539,6 +540,9 @@ class MPC:
         else:
             self._build_nlp()
             self._theta_buf = np.zeros(self.problem.n_theta)
+        # views of the parameters x, ubar, the reference (N, 2), u_prev and delta (``_theta``)
+        self._theta_views = [self._theta_buf[at] for at in self._theta_at[:5]]
+        self._theta_views[2] = self._theta_views[2].reshape(N, 2)
         self._slots_rewritten = False
         if self._fixed_slots:
             self._fixed_views()
@@ -605,7 +609,7 @@ class MPC:
         fn = data
         if _compiling(self.settings.compile, nlp=False):
             fn = _compiled(data.name(), [codegen], lambda path: ca.external(data.name(), path), data,
-                           wait=self.settings.compile is not None)
+                           wait=self.settings.compile is not None, level="-O2")
         self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = _buffered(fn)
         # the layout's outputs as CasADi's (column-major) matrices, views of the output buffers
         self._layout_views = None if layout is None else [
@@ -617,6 +621,11 @@ class MPC:
         self._A_now = self._A0.copy()
         if layout is None:
             self._A_now.data = self._qp_outs[1]
+        # the positions' affine map G w + g (``_result``) as a row-major view of its output
+        self._G_rows = self._qp_outs[-2].reshape(self.n_w, -1).T
+        if self._layout_views is not None:  # the answer check's [w; A_general w] and bounds
+            self._A_general = self._layout_views[2].T
+            self._checked_rows = np.empty(self.n_w + self._A_general.shape[0])
 
     def _build_nlp(self) -> None:
         _, self._lbg, self._ubg, self._lbw, self._ubw = self.problem.nlp()
@@ -662,9 +671,9 @@ class MPC:
         horizon. Both are views of one preallocated vector (the QP data function's input
         buffer), valid until the next call."""
         N, m = self.N, self.m
-        theta, (x_at, u_at, r_at, p_at, d_at, s_at) = self._theta_buf, self._theta_at
-        theta[x_at] = x
-        ub = theta[u_at]
+        theta, s_at = self._theta_buf, self._theta_at[5]
+        x_now, ub, r, u_prev, d = self._theta_views
+        x_now[:] = x
         if ubar is not None:
             ub[:] = ubar
         elif self._w is None:
@@ -672,9 +681,9 @@ class MPC:
         else:  # the previous inputs shifted one step, the last one repeated
             ub[:-m] = self._w[m:m * N]
             ub[-m:] = self._w[m * (N - 1):m * N]
-        theta[r_at].reshape(N, 2)[:] = ref
-        theta[p_at] = self._u_prev
-        theta[d_at] = self.delta
+        r[:] = ref
+        u_prev[:] = self._u_prev
+        d[:] = self.delta
         if self._fixed_slots and not self._varying(obstacles):
             if self._slots_rewritten:  # a varying list's step wrote the slots' parameters
                 self._fixed_views()
@@ -714,19 +723,23 @@ class MPC:
 
     def _fixed_views(self) -> None:
         """Fixed slots: the parameters and inert slots' numbers are written into the parameter
-        vector once; ``_move_fixed_slots`` then writes only the translations (N, n, 2) of the
-        slotted obstacles, through views of the vector."""
-        N = self.N
-        slots = self._theta_buf[self._theta_at[5]]
-        self._slot_moves, self._slot_radii = [], []
+        vector once; ``_move_fixed_slots`` then writes only the translations (N, n, 2) and region
+        radii (N, n) of the slotted obstacles, each where it goes in the vector (``_move_at``,
+        ``_radius_at``: one indexed write each)."""
+        N, at = self.N, self._theta_at[5]
+        slots, where = self._theta_buf[at], np.arange(len(self._theta_buf))[at]
+        # where in the parameter vector each obstacle's translation (N, M, 2) and radius (N, M) go
+        M = len(self.obstacles)
+        self._move_at, self._radius_at = np.zeros((N, M, 2), dtype=np.intp), np.zeros((N, M), dtype=np.intp)
         start = 0
         for s in self._slots:
-            n_params, K = s.group.count * s.group.kind.param_count(s.group.size), s.group.count
-            block = slots[start:start + n_params + 3 * N * K]
-            block[:] = s.padded(s.params, np.zeros((N, len(s.index), 2)), np.zeros((N, len(s.index))))
-            self._slot_moves.append(block[n_params:n_params + 2 * N * K].reshape(N, K, 2)[:, :len(s.index)])
-            self._slot_radii.append(block[n_params + 2 * N * K:].reshape(N, K)[:, :len(s.index)])
-            start += len(block)
+            n_params, K, k = s.group.count * s.group.kind.param_count(s.group.size), s.group.count, len(s.index)
+            end = start + n_params + 3 * N * K
+            slots[start:end] = s.padded(s.params, np.zeros((N, k, 2)), np.zeros((N, k)))
+            block = where[start:end]
+            self._move_at[:, s.index] = block[n_params:n_params + 2 * N * K].reshape(N, K, 2)[:, :k]
+            self._radius_at[:, s.index] = block[n_params + 2 * N * K:].reshape(N, K)[:, :k]
+            start = end
         # a slot's translation is the obstacle's displacement plus its anchor
         self._anchors = np.array([o.anchor for o in self.obstacles], dtype=float).reshape(-1, 2)
         self._moved = False  # static obstacles: written once, on the first step
@@ -739,10 +752,9 @@ class MPC:
                 a is b for a, b in zip(obstacles, self.obstacles))):
             return
         _, moves, radii = self._predicted_moves(t, obstacles)
-        moves = moves + self._anchors
-        for s, view, rview in zip(self._slots, self._slot_moves, self._slot_radii):
-            view[:] = moves[:, s.index]
-            rview[:] = radii[:, s.index]
+        theta = self._theta_buf
+        theta[self._move_at] = moves + self._anchors
+        theta[self._radius_at] = radii
         self._moved = self._forecast is None  # a forecast's numbers are rewritten next step
 
     def _predicted_moves(self, t, obstacles, varying: bool = False):
@@ -997,8 +1009,9 @@ class MPC:
         try:
             res = backend.solve()
             status = res.status if type(res.status) is Status else Status(res.status)
+            w = np.array(res.x, dtype=float)
         except Exception as exc:  # a user's back-end may raise anything: fall back, never raise
-            res, status = None, Status.FALLBACK_NUMERICAL
+            res, status, w = None, Status.FALLBACK_NUMERICAL, None
             detail = f"{type(exc).__name__}: {exc}"
         t_solve = time.perf_counter()
         if res is not None and res.iterations > 0:  # the moving average of an iteration's cost
@@ -1007,14 +1020,14 @@ class MPC:
         stopped = capped and status == Status.FALLBACK_MAX_ITER  # the deadline stopped the solve
         if stopped:  # its iterate is applied (solved_inaccurate) only if it keeps the rows (below)
             status, detail = Status.SOLVED_INACCURATE, "the capped solve ran out of the deadline"
-        if res is not None and status.ok and not np.isfinite(res.x).all():
+        if res is not None and status.ok and not np.isfinite(w).all():
             status = Status.FALLBACK_DEADLINE if stopped else Status.FALLBACK_NUMERICAL
         if res is not None and stopped and status.ok:  # an unfinished iterate may lean on the slacks
-            _, _, eps_s, eps = self._unpack(np.asarray(res.x, dtype=float))
+            _, _, eps_s, eps = self._unpack(w)
             if max(eps_s, 0.0) + float(np.maximum(eps, 0.0).max(initial=0.0)) > _SLACK_ACTIVE:
                 status, detail = Status.FALLBACK_DEADLINE, f"{detail}; its iterate relaxes the constraints"
         if res is not None and status.ok:
-            worst = self._answer_violation(np.asarray(res.x, dtype=float))
+            worst = self._answer_violation(w)
             if worst > 0.0:
                 status = Status.FALLBACK_DEADLINE if stopped else Status.FALLBACK_REJECTED
                 detail = (f"{detail}; its iterate violates its rows by {worst:.3g}" if stopped else
@@ -1024,7 +1037,7 @@ class MPC:
                 f"QP solver status {status.value}"
             return self._fallback(x, status, detail, t_start, 1e3 * (t_solve - t_setup), t_setup,
                                   0 if res is None else int(res.iterations))
-        self._w, self._y = np.array(res.x, dtype=float), np.array(res.y, dtype=float)
+        self._w, self._y = w, np.array(res.y, dtype=float)
         return self._result(x, theta, status, int(res.iterations), t_start, t_setup, t_solve)
 
     def _cap(self, backend, now: float) -> Optional[bool]:
@@ -1052,10 +1065,10 @@ class MPC:
         """How far the answer w violates this step's rows beyond their tolerances
         (``kcpmpc.control.answer``; 0: acceptable)."""
         if self._layout_views is not None:  # the back-end's own arrays: bounds, general rows
-            A_t, bupper, blower = self._layout_views[2], self._layout_views[3], self._layout_views[4]
-            n = len(w)
-            v = np.concatenate([row_violation(w, blower[:n], bupper[:n]),
-                                row_violation(A_t.T @ w, blower[n:], bupper[n:])])
+            rows, n = self._checked_rows, self.n_w   # [w; A_general w] against [blower; bupper]
+            rows[:n] = w
+            np.dot(self._A_general, w, out=rows[n:])
+            v = row_violation(rows, self._layout_views[4], self._layout_views[3])
             return float(max(v.max(initial=0.0) - SAFETY_TOLERANCE - self._abs_tol, 0.0))
         minus_g0 = self._qp_outs[2]
         lo, hi = self._lo_rows + minus_g0, self._hi_rows + minus_g0
@@ -1117,30 +1130,33 @@ class MPC:
         return np.concatenate(parts + [self._zero_slacks])
 
     def _result(self, x, theta, status, iterations, t_start, t_setup, t_solve) -> MPCStep:
-        U, _, eps_s, eps = self._unpack(self._w)
-        if self.qp:  # the positions' affine map came with the step's data
-            G, g = self._qp_outs[-2:]
-            positions = G.reshape(self.n_w, -1).T @ self._w + g
-        else:
-            (w_arg, theta_arg), (positions,), evaluate, _ = self._plan_fn
-            w_arg[:], theta_arg[:] = self._w, theta
-            evaluate()
-        plan = np.empty((self.N + 1, 2))
+        N, m, w = self.N, self.m, self._w
+        plan = np.empty((N + 1, 2))
         plan[0] = x[self._pos]
-        plan[1:] = positions.reshape(self.N, 2)
+        positions = plan.reshape(-1)[2:]
+        if self.qp:  # the positions' affine map came with the step's data
+            np.dot(self._G_rows, w, out=positions)
+            positions += self._qp_outs[-1]
+        else:
+            (w_arg, theta_arg), (planned,), evaluate, _ = self._plan_fn
+            w_arg[:], theta_arg[:] = w, theta
+            evaluate()
+            positions[:] = planned
         self._plan = plan[1:].copy()
+        U = w[:m * N].reshape(N, m)
+        eps_s, slacks = max(float(w[-(N + 1)]), 0.0), np.maximum(w[-N:], 0.0)
         u = self.system.clip_input(U[0])
         self._u_prev = u
+        if status == Status.SOLVED and eps_s + float(slacks.max()) > _SLACK_ACTIVE:  # slack_active
+            status = Status.SOLVED_RELAXED
         t_end = time.perf_counter()
-        marks = (t_start, self._t_parameters, self._t_data, t_setup, t_solve, t_end)
-        parts = {k: 1e3 * (b - a) for k, a, b in zip(_PARTS, marks[:-1], marks[1:])}
-        step = MPCStep(u=u, plan=plan, inputs=U.copy(), slack_shared=max(eps_s, 0.0),
-                       slacks=np.maximum(eps, 0.0), status=status, iterations=iterations,
-                       setup_ms=1e3 * (t_setup - t_start), solve_ms=1e3 * (t_solve - t_setup),
-                       total_ms=1e3 * (t_end - t_start), parts_ms=parts)
-        if step.slack_active and status == Status.SOLVED:
-            step.status = Status.SOLVED_RELAXED
-        return step
+        t_parameters, t_data = self._t_parameters, self._t_data
+        parts = dict(zip(_PARTS, (1e3 * (t_parameters - t_start), 1e3 * (t_data - t_parameters),
+                                  1e3 * (t_setup - t_data), 1e3 * (t_solve - t_setup), 1e3 * (t_end - t_solve))))
+        return MPCStep(u=u, plan=plan, inputs=U.copy(), slack_shared=eps_s, slacks=slacks, status=status,
+                       iterations=iterations, setup_ms=1e3 * (t_setup - t_start),
+                       solve_ms=1e3 * (t_solve - t_setup), total_ms=1e3 * (t_end - t_start),
+                       parts_ms=parts)
 
     def _fallback(self, x, status, detail, t_start, solve_ms, t_setup=None,
                   iterations: int = 0) -> MPCStep:
