@@ -522,7 +522,9 @@ class MPC:
         self.problem = shared_problem(model, system, [g.group for g in self._slots], workspace,
                                       self.radius, s, s.constraint, self.condensed, footprint)
         self.n_w = self.problem.n_w
-        self._pos = list(system.position_indices)
+        self._pos: Any = list(system.position_indices)
+        if self._pos == [self._pos[0], self._pos[0] + 1]:  # adjacent: a slice, no index copy
+            self._pos = slice(self._pos[0], self._pos[0] + 2)
         self._lead = self.dt * np.arange(1, N + 1)
         self._zero_slacks = np.zeros(1 + N)
         self._static = not any(ob.moving for ob in self.obstacles)
@@ -1020,15 +1022,13 @@ class MPC:
         stopped = capped and status == Status.FALLBACK_MAX_ITER  # the deadline stopped the solve
         if stopped:  # its iterate is applied (solved_inaccurate) only if it keeps the rows (below)
             status, detail = Status.SOLVED_INACCURATE, "the capped solve ran out of the deadline"
-        if res is not None and status.ok and not np.isfinite(w).all():
-            status = Status.FALLBACK_DEADLINE if stopped else Status.FALLBACK_NUMERICAL
-        if res is not None and stopped and status.ok:  # an unfinished iterate may lean on the slacks
-            _, _, eps_s, eps = self._unpack(w)
-            if max(eps_s, 0.0) + float(np.maximum(eps, 0.0).max(initial=0.0)) > _SLACK_ACTIVE:
-                status, detail = Status.FALLBACK_DEADLINE, f"{detail}; its iterate relaxes the constraints"
         if res is not None and status.ok:
-            worst = self._answer_violation(w)
-            if worst > 0.0:
+            worst = self._answer_violation(w)   # infinite where w is not finite
+            if worst > 0.0 and not np.isfinite(w).all():
+                status = Status.FALLBACK_DEADLINE if stopped else Status.FALLBACK_NUMERICAL
+            elif stopped and self._relaxes(w):  # an unfinished iterate may lean on the slacks
+                status, detail = Status.FALLBACK_DEADLINE, f"{detail}; its iterate relaxes the constraints"
+            elif worst > 0.0:
                 status = Status.FALLBACK_DEADLINE if stopped else Status.FALLBACK_REJECTED
                 detail = (f"{detail}; its iterate violates its rows by {worst:.3g}" if stopped else
                           f"the {res.status} answer violates its rows by {worst:.3g} beyond the tolerance")
@@ -1039,6 +1039,11 @@ class MPC:
                                   0 if res is None else int(res.iterations))
         self._w, self._y = w, np.array(res.y, dtype=float)
         return self._result(x, theta, status, int(res.iterations), t_start, t_setup, t_solve)
+
+    def _relaxes(self, w: np.ndarray) -> bool:
+        """Whether the solution w uses its slacks beyond ``_SLACK_ACTIVE`` (``MPCStep.slack_active``)."""
+        _, _, eps_s, eps = self._unpack(w)
+        return max(eps_s, 0.0) + float(np.maximum(eps, 0.0).max(initial=0.0)) > _SLACK_ACTIVE
 
     def _cap(self, backend, now: float) -> Optional[bool]:
         """With ``deadline_ms``: cap the solve at what is left of the budget (True), or None
