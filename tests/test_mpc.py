@@ -717,3 +717,70 @@ def test_the_default_does_not_wait_for_a_first_build(tmp_path, monkeypatch):
     assert not list(tmp_path.glob("compiled/.*.building")) and not loaded
     ext = _compiled("test_twice", [fn], load, "vm", wait=False)
     assert len(loaded) == 1 and np.allclose(np.asarray(ext(np.array([1.0, 3.0]))).ravel(), [2.0, 6.0])
+
+
+# -- DAQP's read-out and answer check on its own arrays, against independent evaluations ----------
+def _moving_scene_steps(model, system, solver, steps=6):
+    """A few steps of a DAQP MPC among moving snapshots (fixed slots): (state, the step's QP
+    taken before it, the step, the solution it applied or None)."""
+    from kcpmpc.world.plant import snapshot
+    obstacles = [Circle([0.6, 0.25], 0.2, velocity=[-0.2, 0.0]),
+                 Polygon([[0.9, -0.6], [1.3, -0.6], [1.1, -0.2]], velocity=[0.0, 0.15])]
+    mpc = MPC(model, system, obstacles, Workspace([-2, -2], [2, 2]), 0.05, 0.05,
+              MPCSettings(solver=solver, standstill_iterations=0))
+    x, out = np.array([-0.5, 0.0, 0.0]), []
+    for k in range(steps):
+        seen = [snapshot(o, 0.1 * k) for o in obstacles]
+        qp = mpc.qp_data(x, [1.5, 0.1], 0.1 * k, seen)
+        step = mpc.step(x, [1.5, 0.1], 0.1 * k, obstacles=seen)
+        out.append((x, qp, step, None if step.failed else mpc.solution))
+        x = system.step(x, out[-1][2].u)
+    return out
+
+
+def test_daqp_plan_is_the_linear_models_rollout_of_the_planned_inputs(models, system):
+    """The plan is read out of the solution by the condensed positions' affine map; for a
+    linear lift (the linearisation exact) it must equal the model's own numpy rollout of the
+    step's planned inputs from the measured state."""
+    model = models["edmd"]
+    for x, _, step, _ in _moving_scene_steps(model, system, "daqp"):
+        assert step.status.ok
+        np.testing.assert_allclose(step.plan, model.rollout(x, step.inputs)[:, :2], atol=1e-9, rtol=0)
+
+
+class _PushedDAQP:
+    """DAQP whose answers are moved by ``push`` along every variable (a wrong answer of a known
+    size); ``answers`` keeps each one handed to the MPC."""
+
+    push = 0.0
+    answers: list = []
+
+    def __init__(self, **options):
+        from kcpmpc.control.qp import DAQPBackend
+        self.inner = DAQPBackend(**options)
+        for name in ("formulation", "tolerance", "uses_warm_start", "setup", "update", "limit",
+                     "warm_start", "layout", "update_layout"):
+            setattr(self, name, getattr(self.inner, name))
+
+    def solve(self):
+        res = self.inner.solve()
+        self.answers.append(res.x + self.push)
+        return QPResult(res.status, res.iterations, self.answers[-1], res.y)
+
+
+@pytest.mark.parametrize("push", [1e-9, 1e-2])
+def test_daqp_answer_check_on_its_arrays_agrees_with_the_qps_rows(bilinear, system, push):
+    """The answer check runs on DAQP's own arrays (bounds and general rows, one evaluation);
+    a pushed answer is rejected exactly when ``qp_data``'s sparse rows, evaluated here, say it
+    violates them by more than 1e-6."""
+    from kcpmpc.control.answer import row_violation
+    _PushedDAQP.push, _PushedDAQP.answers = push, []
+    steps = _moving_scene_steps(bilinear, system, _PushedDAQP, steps=4)
+    assert len(_PushedDAQP.answers) == len(steps)  # one solve per step
+    rejected = []
+    for (_, qp, step, _), w in zip(steps, _PushedDAQP.answers):
+        assert step.status in (Status.SOLVED, Status.SOLVED_RELAXED, Status.FALLBACK_REJECTED)
+        worst = row_violation(qp.A @ w, qp.l, qp.u).max()
+        assert (step.status == Status.FALLBACK_REJECTED) == (worst > 1e-6), (step.status, worst)
+        rejected.append(step.status == Status.FALLBACK_REJECTED)
+    assert all(rejected) == any(rejected) == (push > 1e-6)
