@@ -1022,7 +1022,7 @@ class MPC:
         stopped = capped and status == Status.FALLBACK_MAX_ITER  # the deadline stopped the solve
         if stopped:  # its iterate is applied (solved_inaccurate) only if it keeps the rows (below)
             status, detail = Status.SOLVED_INACCURATE, "the capped solve ran out of the deadline"
-        if res is not None and status.ok:
+        if w is not None and status.ok:  # (w is None exactly when res is)
             worst = self._answer_violation(w)   # infinite where w is not finite
             if worst > 0.0 and not np.isfinite(w).all():
                 status = Status.FALLBACK_DEADLINE if stopped else Status.FALLBACK_NUMERICAL
