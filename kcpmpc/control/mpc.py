@@ -81,10 +81,10 @@ class MPCSettings:
     data function is four times cheaper to evaluate at N = 10; DAQP, a dense solver: condensed);
     the NLP: sparse.
     compile: generate C code for the QP's data function (the NLP: IPOPT's functions) and
-    compile it with the system's C compiler (``$CC`` or ``cc``), cached on disk by the code's
-    hash (``$KCPMPC_CACHE/compiled``, verified before it is loaded: see ``_compiled``): the first
-    build of a problem costs seconds (the condensed form with DAQP's layout, N = 10: 3 s), every
-    step is then faster (the same: the data 0.12 -> 0.05 ms in closed loop). ``True``: the QP's
+    compile it with the system's C compiler (``$CC`` or ``cc``; the QP's data at -O2, the NLP's
+    functions at -O1), cached on disk by the code's hash and the level (``$KCPMPC_CACHE/compiled``,
+    verified before it is loaded: see ``_compiled``): the first build of a problem costs seconds,
+    every step is then faster. ``True``: the QP's
     data or the NLP's functions, with a warning and CasADi's virtual machine when no compiler
     works. ``None`` (the default): the QP's data function compiled when a C compiler is found,
     else the virtual machine (logged once), without waiting for a first build (the virtual
