@@ -720,7 +720,7 @@ def test_the_default_does_not_wait_for_a_first_build(tmp_path, monkeypatch):
 
 
 # -- DAQP's read-out and answer check on its own arrays, against independent evaluations ----------
-def _moving_scene_steps(model, system, solver, steps=6):
+def _moving_scene_steps(model, system, solver, steps=4):
     """A few steps of a DAQP MPC among moving snapshots (fixed slots): (state, the step's QP
     taken before it, the step, the solution it applied or None)."""
     from kcpmpc.world.plant import snapshot
@@ -775,7 +775,7 @@ def test_daqp_answer_check_on_its_arrays_agrees_with_the_qps_rows(bilinear, syst
     violates them by more than 1e-6."""
     from kcpmpc.control.answer import row_violation
     _PushedDAQP.push, _PushedDAQP.answers = push, []
-    steps = _moving_scene_steps(bilinear, system, _PushedDAQP, steps=4)
+    steps = _moving_scene_steps(bilinear, system, _PushedDAQP)
     assert len(_PushedDAQP.answers) == len(steps)  # one solve per step
     rejected = []
     for (_, qp, step, _), w in zip(steps, _PushedDAQP.answers):
