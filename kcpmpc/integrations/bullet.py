@@ -54,13 +54,15 @@ from numpy.typing import ArrayLike
 from tqdm.auto import tqdm
 
 from ..core import LaserScan, check_number
-from ..models import RandomInputs, Trajectories, record_episode
+from ..models import (Custom, Dictionary, Inputs, Polynomial, Product, RandomInputs, Trajectories, record_episode,
+                      register_feature, register_input_dictionary)
 from ..world import (Obstacle, Scenario, System, Workspace, register_system, snapshot, steering_radius,
                      system_names, unregister_system)
 
 __all__ = ["BulletError", "require_pybullet", "ROBOTS", "PLANT_NAMES", "RobotSpec", "BulletSystem",
            "BulletHusky", "BulletRacecar", "bullet_system", "measured_turning_radius", "parse_plant", "BulletPlant",
-           "record_bullet_data", "registered_systems", "PHYSICS_HZ", "OBSTACLE_HEIGHT", "HUSKY_TORQUE"]
+           "record_bullet_data", "registered_systems", "PHYSICS_HZ", "OBSTACLE_HEIGHT", "HUSKY_TORQUE",
+           "GROUND_PERIOD", "skid_inputs"]
 
 MISSING = "PyBullet is not installed; install the extra: pip install 'kcpmpc[pybullet]'"
 #: PyBullet's default physics rate [Hz]
@@ -250,6 +252,38 @@ class BulletRacecar(BulletSystem):
 
 
 _SYSTEMS = {"husky": BulletHusky, "racecar": BulletRacecar}
+
+#: the period in the heading [rad] of the friction of PyBullet's ground: Bullet takes a contact's
+#: two friction directions from its normal alone (``btPlaneSpace1``), so on a level plane they are
+#: the world's x and y axes whatever the robot's heading, and a robot whose wheels slide sideways
+#: (the Husky's skid turn) feels a friction that repeats every quarter turn of its heading
+GROUND_PERIOD = math.pi / 2
+
+
+@register_feature("pybullet-ground")
+def _ground_harmonics(x, u, m) -> list:
+    """cos and sin of the heading's harmonic of ``GROUND_PERIOD`` (``Custom("pybullet-ground")``)."""
+    k = 2.0 * math.pi / GROUND_PERIOD
+    return [m.cos(k * x[BulletSystem.heading_index]), m.sin(k * x[BulletSystem.heading_index])]
+
+
+def skid_inputs() -> tuple:
+    """The skid-steered robot's lifted input (the ``bilinear`` and MLP lifts'): w = [the monomials
+    of the rim speeds up to degree 3, cos and sin of the heading's harmonic of ``GROUND_PERIOD``,
+    their products with the rim speeds], at degree 1.
+
+    In a skid turn the wheels slide sideways and the yaw rate is set by friction, not by the
+    wheels' speeds: under a constant command it swings with the heading's quarter turn (at
+    +-0.7 m/s between about -1.8 and -4.4 rad/s, the same at every start heading; the same at
+    480 to 2000 Hz of physics and with 300 solver iterations), the ground's friction directions
+    being the world's axes (``GROUND_PERIOD``). The heading is measured, so this is part of the
+    state's dynamics; its harmonic is evaluated at the predicted heading at every step of a
+    rollout. The squares and cubes carry the slip's nonlinear response to the rim speeds."""
+    ground = Custom("pybullet-ground")
+    return Dictionary([Polynomial(inputs=(0, 1), degree=3), ground, Product([ground, Inputs()])], inputs=True), 1
+
+
+register_input_dictionary(BulletHusky, skid_inputs)
 
 
 @contextlib.contextmanager
