@@ -120,33 +120,67 @@ def ratios(errors_: dict) -> dict:
 
 class VelocityForest(StepModel):
     """A reference, not a kcpmpc model: how predictable the robot's motion is from the measured
-    state, for a model free of a lift's linear structure. The next body velocities (forward, lateral, yaw rate; the racecar's
-    steering angle with them) regressed on the measured ones and the input by scikit-learn's ``ExtraTreesRegressor`` (a nonparametric
-    conditional mean, no lift, no linear structure), the pose integrated from them by the
-    trapezoidal rule (heading, then position along the mean heading): on PyBullet's recordings
-    the trapezoid's own one-step position error is about a millimetre, so the rollout's error is
-    that of the velocities: what the measured state and the input do not determine (the Husky's
-    skid-turn yaw rate oscillates under a constant command), plus the forest's own error."""
+    state, for a model free of a lift's linear structure. The next body velocities (forward,
+    lateral, yaw rate; the racecar's steering angle with them) regressed on the measured ones, the
+    input and cos/sin of the heading's harmonic of the ground's friction period
+    (``kcpmpc.integrations.bullet.GROUND_PERIOD``: the plane's friction directions are the world's
+    axes) by scikit-learn's ``ExtraTreesRegressor`` (a nonparametric conditional mean), the pose
+    integrated from them by the trapezoidal rule (heading, then position along the mean heading):
+    on PyBullet's recordings the trapezoid's own one-step position error is about a millimetre, so
+    the rollout's error is that of the velocities: what the measured state and the input do not
+    determine, plus the forest's own error."""
 
     def __init__(self, dt: float = 0.1, n_estimators: int = 100, seed: int = 0):
         self.dt, self.n_estimators, self.seed = dt, n_estimators, seed
+
+    @staticmethod
+    def _features(X, U) -> np.ndarray:
+        from kcpmpc.integrations.bullet import GROUND_PERIOD
+
+        k = 2 * np.pi / GROUND_PERIOD
+        return np.hstack([X[:, 3:], U, np.cos(k * X[:, 2:3]), np.sin(k * X[:, 2:3])])
 
     def fit(self, data) -> "VelocityForest":
         from sklearn.ensemble import ExtraTreesRegressor
 
         X, U, Xn = data.pairs()
         self.forest_ = ExtraTreesRegressor(self.n_estimators, min_samples_leaf=2, random_state=self.seed,
-                                           n_jobs=1).fit(np.hstack([X[:, 3:], U]), Xn[:, 3:])
+                                           n_jobs=1).fit(self._features(X, U), Xn[:, 3:])
         return self
 
     def predict(self, X, U) -> np.ndarray:
-        nu = self.forest_.predict(np.hstack([X[:, 3:], U]))
+        nu = self.forest_.predict(self._features(X, U))
         heading = X[:, 2] + self.dt * (X[:, 5] + nu[:, 2]) / 2
         mid = (X[:, 2] + heading) / 2
         v = (X[:, 3:5] + nu[:, :2]) / 2
         c, s = np.cos(mid), np.sin(mid)
         pos = X[:, :2] + self.dt * np.column_stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1]])
         return np.column_stack([pos, heading, nu])
+
+
+def ground_symmetry(system, steps: int = 15, heading: float = 0.3) -> dict:
+    """How the robot's turn depends on its heading on PyBullet's ground: the yaw rate under a
+    constant turning command (the rim speeds at +-0.7 of the top speed; the car at 0.7 of its top
+    speed and full lock) from start headings ``heading``, a quarter turn and an eighth of a turn
+    more; the largest differences [rad/s] from the first trace and the first trace's swing after
+    the first 5 steps."""
+    from kcpmpc.integrations.bullet import GROUND_PERIOD, BulletPlant
+
+    plant = BulletPlant(system)
+    top = float(system.u_upper[0])
+    u = np.array([0.7 * top, -0.7 * top] if system.n_x == 6 else [0.7 * top, float(system.u_upper[1])])
+    traces = []
+    try:
+        for offset in (0.0, GROUND_PERIOD, GROUND_PERIOD / 2):
+            x0 = np.zeros(system.n_x)
+            x0[2] = heading + offset
+            plant.reset(x0)
+            traces.append(np.array([plant.apply(u)[5] for _ in range(steps)]))
+    finally:
+        plant.close()
+    return {"quarter_turn_difference": float(np.abs(traces[1] - traces[0]).max()),
+            "eighth_turn_difference": float(np.abs(traces[2] - traces[0]).max()),
+            "swing": float(np.ptp(traces[0][5:])), "input": u.tolist()}
 
 
 def closed_loop_data(results):
@@ -204,6 +238,7 @@ def robot_rows(robot: str, sizes: dict, seed: int):
                "build_s": {"learned": learned_s, "textbook_calibration": text_s},
                "calibration_runs": {"textbook": int(cal_text.runs["n_scenarios"]),
                                     "learned": int(cal_learned.runs["n_scenarios"])}}
+    summary["ground_symmetry"] = ground_symmetry(system)
     summary["ratios"] = ratios(summary["errors"])
     summary["bound_ratios"] = ratios({"textbook": summary["errors"]["textbook"],
                                       "learned": summary["errors"]["bound"]})

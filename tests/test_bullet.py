@@ -13,9 +13,10 @@ shapely = pytest.importorskip("shapely")
 
 from kcpmpc.app.cli import main  # noqa: E402
 from kcpmpc.core import ScanningPlant  # noqa: E402
-from kcpmpc.integrations.bullet import (BulletError, BulletPlant, ROBOTS, bullet_system,  # noqa: E402
-                                        parse_plant, record_bullet_data, registered_systems)
+from kcpmpc.integrations.bullet import (GROUND_PERIOD, BulletError, BulletPlant, ROBOTS,  # noqa: E402
+                                        bullet_system, parse_plant, record_bullet_data, registered_systems)
 from kcpmpc.integrations.bullet_run import bullet_scenario, robot_radius  # noqa: E402
+from kcpmpc.models import lifted_input  # noqa: E402
 from kcpmpc.world import Circle, Polygon, Wall, example_path, load_scenario, system_names  # noqa: E402
 
 ROBOT_NAMES = sorted(ROBOTS)
@@ -181,6 +182,31 @@ def test_turning_radius_is_the_circle_the_car_drives():
             if b"rear_wheel" in p.getJointInfo(plant.robot, j, physicsClientId=plant.client)[1]]
     torque = [abs(p.getJointState(plant.robot, j, physicsClientId=plant.client)[3]) for j in front + rear]
     assert max(torque[:len(front)]) == 0.0 and min(torque[len(front):]) > 0.0
+
+
+def test_skid_turn_repeats_with_the_grounds_quarter_turn():
+    """Bullet's friction directions on the plane are the world's axes: the Husky's skid turn under
+    a constant command is the same from start headings a quarter turn apart and differs from one
+    an eighth apart (the yaw rate swings by more than 1 rad/s), so its dynamics depend on the
+    heading mod pi/2; the Husky's lifted input carries that harmonic and nothing else of the
+    heading."""
+    system = bullet_system("husky")
+    plant = BulletPlant(system)
+    u = [np.array([0.7, -0.7])] * 15
+
+    def yaw_rate(heading):
+        return _drive(plant, u, np.array([0.0, 0.0, heading, 0.0, 0.0, 0.0]))[1:, 5]
+
+    a, quarter, eighth = yaw_rate(0.3), yaw_rate(0.3 + math.pi / 2), yaw_rate(0.3 + math.pi / 4)
+    assert np.allclose(a, quarter, atol=1e-6)
+    assert np.abs(a - eighth).max() > 1.0 and np.ptp(a[5:]) > 1.0       # it swings, not settles
+    dictionary, _ = lifted_input(system)
+    X = np.zeros((3, 6))
+    X[:, 2] = [0.3, 0.3 + GROUND_PERIOD, 0.3 + GROUND_PERIOD / 2]
+    dictionary.fit(X, np.full((3, 2), 0.5), X)
+    w = dictionary.transform(X, np.full((3, 2), 0.5))
+    assert np.allclose(w[0], w[1]) and not np.allclose(w[0], w[2])
+    assert lifted_input(bullet_system("racecar"))[0] is None       # the racecar rolls: its own input
 
 
 def test_recording_is_regenerated_by_its_seed():
