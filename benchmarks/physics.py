@@ -25,7 +25,9 @@ reference and the MPC, not the physics). One calibration per robot and model ser
 scenario: the tasks of ``dynamic_sequence``'s box ([-3, 3]^2). Figure: each robot's paths on one
 scenario, one per controller.
 
-``--quick``: one scenario, smaller data and calibration (minutes).
+``--quick``: one scenario, smaller data and calibration (minutes). ``--ground``: the Husky's
+learned model on ``skid_inputs``, the lifted input with the ground's quarter-turn harmonic of the
+heading (``physics_ground.json``).
 """
 from __future__ import annotations
 
@@ -280,7 +282,21 @@ def figure(paths_by_robot: dict, path: str) -> None:
 
 def main(argv=None) -> int:
     p = C.parser("physics", __doc__)
+    p.add_argument("--ground", action="store_true",
+                   help="the Husky's model on kcpmpc.integrations.bullet.skid_inputs (the ground's "
+                        "quarter-turn harmonic); results to physics_ground.json by default")
+    if argv is None:
+        import sys
+
+        argv = sys.argv[1:]
+    if "--ground" in argv and not any(a.startswith("--json") for a in argv):
+        argv = [*argv, "--json", str(C.results_dir() / "physics_ground.json")]
     args = C.finish_args(p, argv)
+    if args.ground:
+        from kcpmpc.integrations.bullet import BulletHusky, skid_inputs
+        from kcpmpc.models import register_input_dictionary
+
+        register_input_dictionary(BulletHusky, skid_inputs)
     sizes = QUICK if args.quick else FULL
     summaries, rows, paths = [], [], {}
     for robot in ("husky", "racecar"):
@@ -291,7 +307,7 @@ def main(argv=None) -> int:
         print(summary)
     C.print_table(rows, ["robot", "scenario", "model", "delta", "reached", "collision_steps",
                          "min_clearance", "time_s", "ms_per_step"])
-    C.write_json(args.json, {"benchmark": "physics", "quick": args.quick, "seed": args.seed,
+    C.write_json(args.json, {"benchmark": "physics", "quick": args.quick, "seed": args.seed, "ground": args.ground,
                              "confidence": CONFIDENCE, "sizes": dict(sizes), "robots": summaries,
                              "rows": rows})
     figure(paths, args.figure)

@@ -14,7 +14,8 @@ shapely = pytest.importorskip("shapely")
 from kcpmpc.app.cli import main  # noqa: E402
 from kcpmpc.core import ScanningPlant  # noqa: E402
 from kcpmpc.integrations.bullet import (GROUND_PERIOD, BulletError, BulletPlant, ROBOTS,  # noqa: E402
-                                        bullet_system, parse_plant, record_bullet_data, registered_systems)
+                                        bullet_system, parse_plant, record_bullet_data, registered_systems,
+                                        skid_inputs)
 from kcpmpc.integrations.bullet_run import bullet_scenario, robot_radius  # noqa: E402
 from kcpmpc.models import lifted_input  # noqa: E402
 from kcpmpc.world import Circle, Polygon, Wall, example_path, load_scenario, system_names  # noqa: E402
@@ -188,8 +189,8 @@ def test_skid_turn_repeats_with_the_grounds_quarter_turn():
     """Bullet's friction directions on the plane are the world's axes: the Husky's skid turn under
     a constant command is the same from start headings a quarter turn apart and differs from one
     an eighth apart (the yaw rate swings by more than 1 rad/s), so its dynamics depend on the
-    heading mod pi/2; the Husky's lifted input carries that harmonic and nothing else of the
-    heading."""
+    heading mod pi/2; ``skid_inputs`` carries that harmonic and nothing else of the heading, and a
+    model that registers it is cached apart from the default one."""
     system = bullet_system("husky")
     plant = BulletPlant(system)
     u = [np.array([0.7, -0.7])] * 15
@@ -200,13 +201,13 @@ def test_skid_turn_repeats_with_the_grounds_quarter_turn():
     a, quarter, eighth = yaw_rate(0.3), yaw_rate(0.3 + math.pi / 2), yaw_rate(0.3 + math.pi / 4)
     assert np.allclose(a, quarter, atol=1e-6)
     assert np.abs(a - eighth).max() > 1.0 and np.ptp(a[5:]) > 1.0       # it swings, not settles
-    dictionary, _ = lifted_input(system)
+    dictionary, _ = skid_inputs()
     X = np.zeros((3, 6))
     X[:, 2] = [0.3, 0.3 + GROUND_PERIOD, 0.3 + GROUND_PERIOD / 2]
     dictionary.fit(X, np.full((3, 2), 0.5), X)
     w = dictionary.transform(X, np.full((3, 2), 0.5))
     assert np.allclose(w[0], w[1]) and not np.allclose(w[0], w[2])
-    assert lifted_input(bullet_system("racecar"))[0] is None       # the racecar rolls: its own input
+    assert lifted_input(system)[0] is None                     # the default: the raw rim speeds
 
 
 def test_recording_is_regenerated_by_its_seed():
@@ -333,3 +334,31 @@ def test_bullet_model_calibrates_with_the_stopping_rule(monkeypatch):
         kw = called.value.args[0]
         assert kw["confidence"] == 0.98 and kw["tolerance"] == expected and kw["n_scenarios"] == 18
         assert kw["compile"] is False   # a physics step costs far more than the compiled QP saves
+
+
+def test_a_registered_lifted_input_is_a_model_of_its_own(monkeypatch):
+    """The cache key of ``bullet_model`` names the robot's lifted input: registering
+    ``skid_inputs`` for the Husky never reuses the default model, nor the other way round."""
+    from kcpmpc.integrations import bullet_run
+    from kcpmpc.integrations.bullet import BulletHusky
+    from kcpmpc.models import INPUT_DICTIONARIES, register_input_dictionary
+
+    class Called(Exception):
+        pass
+
+    def fake(name, key, *args, **kw):
+        raise Called(key)
+
+    monkeypatch.setattr(bullet_run, "cached_model", fake)
+    monkeypatch.setattr(bullet_run, "require_pybullet", lambda: (__import__("pybullet"), None))
+    scenario = bullet_scenario(load_scenario(example_path("single_obstacle")), "husky")
+    keys = []
+    for register in (False, True):
+        if register:
+            monkeypatch.setitem(INPUT_DICTIONARIES, BulletHusky, skid_inputs)
+            register_input_dictionary(BulletHusky, skid_inputs)
+        with pytest.raises(Called) as called:
+            bullet_run.bullet_model(scenario, lift="bilinear", n_episodes=3, steps=12, progress=False)
+        keys.append(called.value.args[0])
+    assert keys[0]["task"]["inputs"] != keys[1]["task"]["inputs"]
+    assert "pybullet-ground" in keys[1]["task"]["inputs"] and {**keys[0], "task": None} == {**keys[1], "task": None}

@@ -55,7 +55,7 @@ from tqdm.auto import tqdm
 
 from ..core import LaserScan, check_number
 from ..models import (Custom, Dictionary, Inputs, Polynomial, Product, RandomInputs, Trajectories, record_episode,
-                      register_feature, register_input_dictionary)
+                      register_feature)
 from ..world import (Obstacle, Scenario, System, Workspace, register_system, snapshot, steering_radius,
                      system_names, unregister_system)
 
@@ -268,9 +268,10 @@ def _ground_harmonics(x, u, m) -> list:
 
 
 def skid_inputs() -> tuple:
-    """The skid-steered robot's lifted input (the ``bilinear`` and MLP lifts'): w = [the monomials
-    of the rim speeds up to degree 3, cos and sin of the heading's harmonic of ``GROUND_PERIOD``,
-    their products with the rim speeds], at degree 1.
+    """A lifted input for the skid-steered Husky (``register_input_dictionary(BulletHusky,
+    skid_inputs)`` makes it the ``bilinear`` and MLP lifts' input; by default the Husky has the raw
+    rim speeds): w = [the monomials of the rim speeds up to degree 3, cos and sin of the heading's
+    harmonic of ``GROUND_PERIOD``, their products with the rim speeds], at degree 1.
 
     In a skid turn the wheels slide sideways and the yaw rate is set by friction, not by the
     wheels' speeds: under a constant command it swings with the heading's quarter turn (at
@@ -278,12 +279,12 @@ def skid_inputs() -> tuple:
     480 to 2000 Hz of physics and with 300 solver iterations), the ground's friction directions
     being the world's axes (``GROUND_PERIOD``). The heading is measured, so this is part of the
     state's dynamics; its harmonic is evaluated at the predicted heading at every step of a
-    rollout. The squares and cubes carry the slip's nonlinear response to the rim speeds."""
+    rollout. The squares and cubes carry the slip's nonlinear response to the rim speeds. It
+    predicts random driving better than the raw input; in closed loop the MPC on it has left the
+    workspace (see the PyBullet results), so it is not the default."""
     ground = Custom("pybullet-ground")
     return Dictionary([Polynomial(inputs=(0, 1), degree=3), ground, Product([ground, Inputs()])], inputs=True), 1
 
-
-register_input_dictionary(BulletHusky, skid_inputs)
 
 
 @contextlib.contextmanager

@@ -21,7 +21,7 @@ import numpy as np
 from .. import __version__
 from ..control import MPCSettings, run_scenario
 from ..loop import RunResult
-from ..models.lifting import LIFT_NAMES, fit_model
+from ..models.lifting import LIFT_NAMES, fit_model, lifted_input
 from ..pipeline import (CALIBRATION_TOLERANCE, Calibration, cached_model, calibrate, calibrate_deployed,
                         calibration_task, model_key)
 from ..perception import LidarPlant, Perception
@@ -86,14 +86,15 @@ def bullet_model(like: Scenario, lift: str = "bilinear", dim: Optional[int] = No
     tasks); ``tolerance`` None runs all ``n_calibration``. The calibration's MPCs are not compiled
     (``calibrate``'s ``compile``): a physics step costs milliseconds, the compiled QP data saves
     a fraction of one, and a fresh problem's compilation costs seconds of the C compiler. Cached like ``default_model`` under the
-    calibration's task, the PyBullet API version, the lift, the sizes and the stopping rule."""
+    calibration's task, the PyBullet API version, the robot's lifted input (``lifted_input``: one
+    registered at run time changes it), the lift, the sizes and the stopping rule."""
     p, _ = require_pybullet()
     system = like.system
     if not isinstance(system, BulletSystem):
         raise ValueError(f"scenario {like.name!r}: its system {system.name!r} is not a PyBullet robot")
     dim = system.lift_dim if dim is None else dim
     task = {**calibration_task(like, n_calibration, seed + 1000), "pybullet": p.getAPIVersion(),
-            "version": __version__}
+            "version": __version__, "inputs": repr(lifted_input(system))}
     early = None if confidence is None or tolerance is None else [confidence, tolerance]
     key = model_key(task, lift, dim, seed, n_episodes, steps, early_stop=early)
 
