@@ -274,14 +274,14 @@ def skid_inputs() -> tuple:
     harmonic of ``GROUND_PERIOD``, their products with the rim speeds], at degree 1.
 
     In a skid turn the wheels slide sideways and the yaw rate is set by friction, not by the
-    wheels' speeds: under a constant command it swings with the heading's quarter turn (at
-    +-0.7 m/s between about -1.8 and -4.4 rad/s, the same at every start heading; the same at
-    480 to 2000 Hz of physics and with 300 solver iterations), the ground's friction directions
-    being the world's axes (``GROUND_PERIOD``). The heading is measured, so this is part of the
-    state's dynamics; its harmonic is evaluated at the predicted heading at every step of a
-    rollout. The squares and cubes carry the slip's nonlinear response to the rim speeds. It
-    predicts random driving better than the raw input; in closed loop the MPC on it has left the
-    workspace (see the PyBullet results), so it is not the default."""
+    wheels' speeds: under a constant command it swings with the heading's quarter turn (the same
+    from start headings a quarter turn apart; the swing stays at finer physics steps and with more
+    solver iterations), the ground's friction directions being the world's axes (``GROUND_PERIOD``). The heading is
+    measured, so this is part of the state's dynamics; its harmonic is evaluated at the predicted
+    heading at every step of a rollout. The squares and cubes carry the slip's nonlinear
+    response to the rim speeds. It predicts random driving better than the raw input; in closed
+    loop the MPC on it has left the workspace (see the PyBullet results), so it is not the
+    default."""
     ground = Custom("pybullet-ground")
     return Dictionary([Polynomial(inputs=(0, 1), degree=3), ground, Product([ground, Inputs()])], inputs=True), 1
 
