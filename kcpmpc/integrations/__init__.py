@@ -9,9 +9,10 @@ from .irsim_run import (ALL_CONTROLLERS, IRSimBehaviour, PEERS, calibrate_world,
                         model_from_file, peer_applies, result_dict, run_world, world_controller, world_model)
 from .irsim_tracks import (CROWD_BEHAVIOURS, crowd_world_spec, perceived_run, record_perceived_runs,
                            record_world_tracks)
-from .bullet import (BulletError, BulletHusky, BulletPlant, BulletRacecar, BulletSystem, HUSKY_TORQUE,
+from .bullet import (BulletError, BulletHusky, BulletPlant, BulletRacecar, BulletSystem, GROUND_PERIOD, HUSKY_TORQUE,
                      OBSTACLE_HEIGHT, PHYSICS_HZ, PLANT_NAMES, ROBOTS, RobotSpec, bullet_system,
-                     measured_turning_radius, parse_plant, record_bullet_data, registered_systems, require_pybullet)
+                     measured_turning_radius, parse_plant, record_bullet_data, registered_systems, require_pybullet,
+                     skid_inputs)
 from .bullet_run import (CALIBRATION_RUNS, bullet_model, bullet_result_dict, bullet_scenario, lidar_plant,
                          robot_radius, run_bullet)
 
@@ -23,6 +24,7 @@ __all__ = ['IRSimError', 'IRSimPlant', 'IRSimSystem', 'IRSimWorld', 'KINEMATICS'
            'perceived_run', 'record_perceived_runs', 'record_world_tracks', 'BulletError', 'BulletHusky',
            'BulletPlant', 'BulletRacecar', 'BulletSystem', 'HUSKY_TORQUE', 'OBSTACLE_HEIGHT', 'PHYSICS_HZ',
            'PLANT_NAMES', 'ROBOTS', 'RobotSpec', 'bullet_system', 'measured_turning_radius', 'parse_plant',
-           'record_bullet_data', 'registered_systems', 'require_pybullet', 'CALIBRATION_RUNS',
+           'record_bullet_data', 'registered_systems', 'require_pybullet', 'skid_inputs', 'GROUND_PERIOD',
+           'CALIBRATION_RUNS',
            'bullet_model', 'bullet_result_dict', 'bullet_scenario', 'lidar_plant', 'robot_radius',
            'run_bullet']
