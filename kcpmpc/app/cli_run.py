@@ -236,9 +236,10 @@ def _run_world(args, settings) -> int:
     forecaster = obstacle_forecaster(args, world, settings.horizon)
     model, delta = None, 0.0
     if controller_needs_model(args.controller):
-        model, calibration = (model_from_file(args.model, world, documents(args).get(args.model)) if args.model else
+        model, calibration = (model_from_file(args.model, world, documents(args).get(args.model),
+                                              n_calibration=args.calibration_runs) if args.model else
                               world_model(world, lift=args.lift, seed=args.seed,
-                                          cache=not args.no_cache))
+                                          n_calibration=args.calibration_runs, cache=not args.no_cache))
         set_guarantee(calibration, guarantee_params(args))
         delta = margin_for(calibration, args.confidence, horizon_wise=args.horizon_wise)
     res, plant = run_world(world, args.controller, model, delta=delta, confidence=args.confidence,

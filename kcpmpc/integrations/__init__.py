@@ -5,8 +5,9 @@ Modules: irsim, irsim_run, irsim_tracks, bullet, bullet_run.
 from .irsim import (IRSimError, IRSimPlant, IRSimSystem, IRSimWorld, KINEMATICS, irsim_system, is_world,
                     list_worlds, load_world, random_world_spec, record_data, replayed_obstacles, require_irsim,
                     world_from_dict, world_path)
-from .irsim_run import (ALL_CONTROLLERS, IRSimBehaviour, PEERS, calibrate_world, calibration_worlds,
-                        model_from_file, peer_applies, result_dict, run_world, world_controller, world_model)
+from .irsim_run import (ALL_CONTROLLERS, IRSimBehaviour, PEERS, SCAN_MAP_RESOLUTION, calibrate_world,
+                        calibration_worlds, model_from_file, peer_applies, result_dict, run_world, scan_map_for,
+                        scan_map_options, world_controller, world_model)
 from .irsim_tracks import (CROWD_BEHAVIOURS, crowd_world_spec, perceived_run, record_perceived_runs,
                            record_world_tracks)
 from .bullet import (BulletError, BulletHusky, BulletPlant, BulletRacecar, BulletSystem, HUSKY_TORQUE,
@@ -18,11 +19,11 @@ from .bullet_run import (CALIBRATION_RUNS, bullet_model, bullet_result_dict, bul
 __all__ = ['IRSimError', 'IRSimPlant', 'IRSimSystem', 'IRSimWorld', 'KINEMATICS', 'irsim_system', 'is_world',
            'list_worlds', 'load_world', 'random_world_spec', 'record_data', 'replayed_obstacles',
            'require_irsim', 'world_from_dict', 'world_path', 'ALL_CONTROLLERS', 'IRSimBehaviour', 'PEERS',
-           'calibrate_world', 'calibration_worlds', 'model_from_file', 'peer_applies', 'result_dict',
-           'run_world', 'world_controller', 'world_model', 'CROWD_BEHAVIOURS', 'crowd_world_spec',
-           'perceived_run', 'record_perceived_runs', 'record_world_tracks', 'BulletError', 'BulletHusky',
-           'BulletPlant', 'BulletRacecar', 'BulletSystem', 'HUSKY_TORQUE', 'OBSTACLE_HEIGHT', 'PHYSICS_HZ',
-           'PLANT_NAMES', 'ROBOTS', 'RobotSpec', 'bullet_system', 'measured_turning_radius', 'parse_plant',
-           'record_bullet_data', 'registered_systems', 'require_pybullet', 'CALIBRATION_RUNS',
-           'bullet_model', 'bullet_result_dict', 'bullet_scenario', 'lidar_plant', 'robot_radius',
-           'run_bullet']
+           'SCAN_MAP_RESOLUTION', 'calibrate_world', 'calibration_worlds', 'model_from_file', 'peer_applies',
+           'result_dict', 'run_world', 'scan_map_for', 'scan_map_options', 'world_controller', 'world_model',
+           'CROWD_BEHAVIOURS', 'crowd_world_spec', 'perceived_run', 'record_perceived_runs',
+           'record_world_tracks', 'BulletError', 'BulletHusky', 'BulletPlant', 'BulletRacecar',
+           'BulletSystem', 'HUSKY_TORQUE', 'OBSTACLE_HEIGHT', 'PHYSICS_HZ', 'PLANT_NAMES', 'ROBOTS',
+           'RobotSpec', 'bullet_system', 'measured_turning_radius', 'parse_plant', 'record_bullet_data',
+           'registered_systems', 'require_pybullet', 'CALIBRATION_RUNS', 'bullet_model',
+           'bullet_result_dict', 'bullet_scenario', 'lidar_plant', 'robot_radius', 'run_bullet']

@@ -38,11 +38,11 @@ from ..core import ControlStep, Controller, Model, Observation, check_model_fits
 from ..core.archive import ModelArchive
 from ..planning import ReferenceGenerator
 from ..world import MapPlant, Scenario, merge_slots
-from ..perception import LidarPlant, Perception
+from ..perception import LidarPlant, MappingPerception, Perception, ScanMap
 
 __all__ = ["PEERS", "ALL_CONTROLLERS", "IRSimBehaviour", "peer_applies", "world_controller",
            "world_model", "model_from_file", "calibrate_world", "calibration_worlds", "run_world",
-           "result_dict"]
+           "result_dict", "scan_map_for", "scan_map_options", "SCAN_MAP_RESOLUTION"]
 
 PEERS = ("cbf", "dash", "rvo")
 ALL_CONTROLLERS = MPC_CONTROLLERS + PEERS
@@ -51,6 +51,9 @@ _BEHAVIOURS = {"dash": ("diff", "omni", "acker"), "rvo": ("diff", "omni")}  # IR
 #: is for 1 m/s, an omni robot goes sqrt(2) m/s diagonally (one quick model on omni_moving:
 #: 12.7 s to the goal with 0.8 m, 8.2 s with 1.4 m; diff_static: 9.6 s with 0.8 m, 10.0 s with 1 m)
 LOOKAHEAD_S = 0.8
+#: the cell side [m] of the map ``--obstacles lidar`` builds on a world with an ``obstacle_map``
+#: (``scan_map_for``; coarser on a box of more than ``kcpmpc.perception.MAX_SCAN_MAP_CELLS`` cells)
+SCAN_MAP_RESOLUTION = 0.1
 #: IR-SIM's ``radius_extend``: the disc of an object in its RVO is its radius plus this [m]
 RVO_EXTEND = 0.1
 
@@ -257,10 +260,11 @@ def world_model(world: IRSimWorld, lift: str = "bilinear", dim: Optional[int] = 
     return cached_model(f"{world.system.name}-{lift}", key, build, Calibration.from_dict, cache)
 
 
-def model_from_file(path, world: IRSimWorld, archive: Optional[ModelArchive] = None):
+def model_from_file(path, world: IRSimWorld, archive: Optional[ModelArchive] = None,
+                    n_calibration: int = 30):
     """(model, calibration) from a model file for this world's robot: the file's calibration,
-    or one made now on random IR-SIM worlds like the task. ``archive``: the file's
-    ``kcpmpc.core.archive.read_model_archive``, if already read."""
+    or one made now on ``n_calibration`` random IR-SIM worlds like the task. ``archive``: the
+    file's ``kcpmpc.core.archive.read_model_archive``, if already read."""
     model, extra = load_model(path, archive)
     check_model_fits(model, world.system, str(path))
     if "calibration" in extra:
@@ -268,7 +272,7 @@ def model_from_file(path, world: IRSimWorld, archive: Optional[ModelArchive] = N
             return model, Calibration.from_dict(extra["calibration"])
         except ValueError as exc:
             raise ValueError(f"--model {path}: {exc}") from None
-    return model, calibrate_world(model, world)
+    return model, calibrate_world(model, world, n_calibration)
 
 
 # -- one run, any controller, judged by IR-SIM -------------------------------------------------------
@@ -316,15 +320,18 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
     plant = IRSimPlant(world)
     loop_plant: Any = plant
     judge = world
+    reference = None
     if obstacles == "lidar":
         world.check_lidar()
-        perception = perception or Perception()
+        if perception is None:   # a world of static structure: remember what the lidar has seen
+            perception = Perception() if world.occupancy is None else MappingPerception(scan_map_for(world))
         settings = settings or MPCSettings()
         settings = dataclasses.replace(settings, min_slots=merge_slots(settings.min_slots,
                                                                        perception.shapes.slots))
         loop_plant = LidarPlant(plant, world.system, None, perception)
         world = dataclasses.replace(world, obstacles=[], occupancy=None)
-    reference = None
+        if isinstance(perception, MappingPerception):
+            reference = scan_map_options(perception.map)
     if world.occupancy is not None:   # its convex pieces near the robot each step, planned on whole
         settings, reference, radius = map_options(world.scenario, settings)
         loop_plant = MapPlant(plant, world.system, world.occupancy, radius)
@@ -335,6 +342,25 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
               name=controller, confidence=confidence)
     res = _judged(res, plant, judge)
     return (res, loop_plant) if return_plant else res
+
+
+def scan_map_for(world: IRSimWorld, resolution: float = SCAN_MAP_RESOLUTION) -> ScanMap:
+    """The map ``--obstacles lidar`` builds on a world with an ``obstacle_map``: a ``ScanMap``
+    of the world's box at ``resolution`` (coarser on a large box, ``ScanMap.for_box``). Only
+    the box is taken from the world: the map starts unknown and holds what the scans show."""
+    ws = world.scenario.workspace
+    if ws is None:
+        raise ValueError(f"{world.path}: a map built from scans needs the world's box")
+    return ScanMap.for_box(ws.lower, ws.upper, resolution)
+
+
+def scan_map_options(scan_map: ScanMap) -> dict:
+    """The reference generator's options planning on a map built from scans: the map (its
+    unknown cells free, ``kcpmpc.perception.mapping``), its box, and its cell as the grid's
+    resolution and margin (as ``kcpmpc.control.map_options`` for a given map)."""
+    return {"static_map": scan_map, "workspace": (scan_map.lower, scan_map.lower + scan_map.resolution *
+                                                  np.array(scan_map.shape)),
+            "resolution": scan_map.resolution, "margin": scan_map.resolution}
 
 
 def result_dict(res: RunResult, world: IRSimWorld) -> dict:

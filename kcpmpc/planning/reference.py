@@ -260,7 +260,10 @@ class ReferenceGenerator:
             bound of the points' distance to it): its cells closer than Delta + radius + margin
             are blocked, so the route goes round the whole map, not only the obstacles given;
             the map's own ``pieces`` among the obstacles given (``MapPlant``'s) are left out,
-            so the scene the planner sees does not change as they come and go.
+            so the scene the planner sees does not change as they come and go. A map with a
+            ``version`` (a number that changes whenever its blocked cells do: a map built from
+            scans, ``kcpmpc.perception.ScanMap``) has its field rebuilt at the next plan after a
+            change, and a periodic replan is not skipped as unchanged.
 
         escape_after: calls without progress toward the target (``kcpmpc.core.ProgressMonitor``'s
             definition) after which the robot is taken to be stuck (25; None: never): unless a
@@ -349,7 +352,7 @@ class ReferenceGenerator:
         self._grid: Optional[Grid] = None
         self._box: Any = None       # (lower, upper) of the current grid
         self._auto_pad = _AUTO_PAD
-        self._static_cache: Any = None   # (box, resolution, static scene key, field, its cap)
+        self._static_cache: Any = None   # (box, resolution, static scene key, field, its cap, map version)
         self._geometry: Any = None  # (resolution, lower, upper, the cells, their wall distance)
         self._projection: Optional[tuple] = None  # (arc lengths of the path, position bytes, its
         #                                            projection, the path's segments)
@@ -537,14 +540,14 @@ class ReferenceGenerator:
         need = delta + radius + margin
         c = self._static_cache
         if (c is not None and np.array_equal(c[0][0], lower) and np.array_equal(c[0][1], upper)
-                and c[1] == res and c[4] >= need and self._same_key(c[2], key)):
+                and c[1] == res and c[4] >= need and self._same_key(c[2], key) and c[5] == self._map_version()):
             d_static = c[3]
         else:  # exact up to a little more than needed, so that a growing Delta can reuse it
             cap = need + 4 * res
             d_static = self._grid_field(obstacles, cells, t, cap, static=True).ravel()
             if self.static_map is not None:
                 d_static = np.minimum(d_static, self.static_map.distance(cells.centres))
-            self._static_cache = ((lower, upper), res, key, d_static, cap)
+            self._static_cache = ((lower, upper), res, key, d_static, cap, self._map_version())
         self._n_static = len(static)
         if moving:
             d = np.minimum(d_static, self._grid_field(obstacles, cells, t, need, static=False).ravel())
@@ -833,7 +836,11 @@ class ReferenceGenerator:
             self._scene = key
             return False
         static, moving, static_key = self._split(obstacles, t)
-        return not moving and self._same_key(c[2], static_key)
+        return not moving and self._same_key(c[2], static_key) and c[5] == self._map_version()
+
+    def _map_version(self) -> Any:
+        """The static map's ``version`` (None: a map that never changes, or none)."""
+        return getattr(self.static_map, "version", None)
 
     # -- call -------------------------------------------------------------------------------
     def __call__(self, position, target, obstacles, t, delta, radius=0.0) -> np.ndarray:
