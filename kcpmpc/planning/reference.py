@@ -263,7 +263,7 @@ class ReferenceGenerator:
             so the scene the planner sees does not change as they come and go. A map with a
             ``version`` (a number that changes whenever its blocked cells do: a map built from
             scans, ``kcpmpc.perception.ScanMap``) has its field rebuilt at the next plan after a
-            change, and a periodic replan is not skipped as unchanged.
+            change: a periodic replan is then neither skipped nor keeps the current path.
 
         escape_after: calls without progress toward the target (``kcpmpc.core.ProgressMonitor``'s
             definition) after which the robot is taken to be stuck (25; None: never): unless a
@@ -580,7 +580,7 @@ class ReferenceGenerator:
         return grid.centres[idx[0][i, j] * grid.ny + idx[1][i, j]].copy()
 
     def _plan(self, position, target, obstacles, t, delta, radius, periodic: bool = False) -> None:
-        previous = (self.path_, self._arc, self.goal_) if periodic else None
+        previous = (self.path_, self._arc, self.goal_) if periodic and not self._map_changed() else None
         self.n_replans_ += 1
         self._calls_since_plan = 0
         grid = self._grid = self._build_grid(position, target, obstacles, t, delta, radius)
@@ -814,7 +814,8 @@ class ReferenceGenerator:
         workspace's walls, so a replan would start there), and what is left of the path is at
         most ``1 + hysteresis`` times the straight line to the target, which no new path can
         beat. Whether the path is still clear is ``_blocked``'s check, at every call."""
-        if self.goal_ is None or len(self.path_) < 2 or not np.array_equal(self.goal_, target):
+        if self.goal_ is None or len(self.path_) < 2 or not np.array_equal(self.goal_, target) \
+                or self._map_changed():
             return False
         left = float(self._arc[-1]) - self._progress(position)
         if left > (1.0 + self.hysteresis) * math.hypot(*(target - position)):
@@ -841,6 +842,11 @@ class ReferenceGenerator:
     def _map_version(self) -> Any:
         """The static map's ``version`` (None: a map that never changes, or none)."""
         return getattr(self.static_map, "version", None)
+
+    def _map_changed(self) -> bool:
+        """Whether the static map changed since the last plan (which the current path may cross:
+        ``_blocked`` checks the obstacles only, so it is not kept as it is)."""
+        return self._static_cache is not None and self._static_cache[5] != self._map_version()
 
     # -- call -------------------------------------------------------------------------------
     def __call__(self, position, target, obstacles, t, delta, radius=0.0) -> np.ndarray:

@@ -1,0 +1,122 @@
+"""The map built from scans (kcpmpc.perception.mapping) against an independent oracle: scans of a
+known shapely polygon cast with shapely (not kcpmpc's lidar); the occupied cells lie within the
+sensor noise and one cell of the polygon's boundary, no free cell lies inside the polygon, and the
+reference generator planning on the map routes round a dead end seen once."""
+import math
+
+import numpy as np
+import pytest
+import shapely
+
+from kcpmpc.core import LaserScan
+from kcpmpc.perception import MappingPerception, ScanMap
+from kcpmpc.planning import ReferenceGenerator
+
+#: a non-convex L-shaped obstacle (its notch is a dead end seen from the lower left)
+L_SHAPE = shapely.Polygon([(2, 1), (4, 1), (4, 3), (3, 3), (3, 2), (2, 2)])
+
+
+def shapely_scan(polygon, pose, n=360, range_max=6.0, sigma=0.0, rng=None) -> LaserScan:
+    """A scan of ``polygon`` from ``pose`` by shapely's ray-boundary intersections; +inf where a
+    beam hits nothing within ``range_max``, Gaussian noise of ``sigma`` on the returns."""
+    pose = np.asarray(pose, dtype=float)
+    a = -math.pi + 2 * math.pi / n * np.arange(n)
+    ends = pose[:2] + range_max * np.column_stack([np.cos(a + pose[2]), np.sin(a + pose[2])])
+    rays = shapely.linestrings(np.stack([np.broadcast_to(pose[:2], ends.shape), ends], axis=1))
+    hits = shapely.intersection(rays, polygon.boundary)
+    r = np.where(shapely.is_empty(hits), np.inf, shapely.distance(shapely.Point(pose[:2]), hits))
+    if sigma:
+        r = r + sigma * rng.standard_normal(n)
+    return LaserScan(-math.pi, 2 * math.pi / n, r, 0.05, range_max, pose, noise_std=sigma)
+
+
+def cell_squares(m: ScanMap, ij: np.ndarray):
+    lo = m.lower + ij * m.resolution
+    return shapely.box(lo[:, 0], lo[:, 1], lo[:, 0] + m.resolution, lo[:, 1] + m.resolution)
+
+
+@pytest.mark.parametrize("sigma", [0.0, 0.02])
+def test_occupied_cells_lie_on_the_boundary_and_no_free_cell_inside(sigma):
+    rng = np.random.default_rng(3)
+    m = ScanMap((0, 0), (6, 5), 0.1)
+    for pose in [(0.5, 0.5, 0.3), (5.5, 4.5, -2.0), (1.0, 4.0, 0.0), (5.5, 0.5, 2.5)]:
+        m.update(shapely_scan(L_SHAPE, pose, sigma=sigma, rng=rng))
+    state = m.state
+    occupied, free = np.argwhere(state == 1), np.argwhere(state == 0)
+    assert len(occupied) > 60 and len(free) > 2000
+    centres = m.lower + (occupied + 0.5) * m.resolution
+    # within the noise (3 sigma) and one cell of the boundary
+    assert shapely.distance(shapely.points(centres), L_SHAPE.boundary).max() <= 3 * sigma + m.resolution
+    # no free cell inside: not even one cell square wholly within the polygon
+    assert not shapely.within(cell_squares(m, free), L_SHAPE).any()
+    # every side of the polygon was seen: its boundary is within one cell of an occupied cell
+    sides = shapely.segmentize(L_SHAPE.boundary, 0.05)
+    pts = shapely.points(np.asarray(sides.coords))
+    assert shapely.distance(pts, shapely.multipoints(centres)).max() <= math.sqrt(2) * m.resolution + 3 * sigma
+
+
+def test_no_return_beams_clear_to_range_max_and_failed_readings_change_nothing():
+    m = ScanMap((-5, -5), (5, 5), 0.1)
+    n = 8
+    pose = np.zeros(3)
+    m.update(LaserScan(0.0, 2 * math.pi / n, np.full(n, np.nan), 0.05, 4.0, pose))
+    assert m.version == 0 and not m.log_odds.any()            # NaN: a failed reading
+    m.update(LaserScan(0.0, 2 * math.pi / n, np.full(n, 0.01), 0.05, 4.0, pose))
+    assert not m.log_odds.any()                                # below range_min: failed too
+    m.update(LaserScan(0.0, 2 * math.pi / n, np.full(n, np.inf), 0.05, 4.0, pose))
+    free = m.state == 0
+    centres = m.lower + (np.argwhere(free) + 0.5) * m.resolution
+    assert free.any() and not (m.state == 1).any()
+    assert np.hypot(*centres.T).max() <= 4.0 + m.resolution   # cleared up to range_max, not beyond
+    assert m.distance(np.zeros((1, 2)))[0] == np.inf           # nothing occupied yet
+
+
+def test_version_changes_with_the_occupied_cells_only():
+    m = ScanMap((0, 0), (6, 5), 0.1)
+    scan = shapely_scan(L_SHAPE, (0.5, 0.5, 0.3))
+    m.update(scan)
+    v = m.version
+    assert v > 0 and m.occupancy.blocked.sum() == m.occupied.sum()
+    m.update(scan)                # the same cells occupied again: no change of the map's blocked set
+    assert m.version == v
+    m.reset()
+    assert not m.occupied.any() and m.version > v
+
+
+def test_mapping_perception_builds_the_map_and_forgets_it_on_reset():
+    p = MappingPerception(ScanMap((0, 0), (6, 5), 0.1))
+    p.update(shapely_scan(L_SHAPE, (0.5, 0.5, 0.3)))
+    assert p.map.occupied.any() and p.mapping_ms >= 0.0
+    p.reset()
+    assert not p.map.occupied.any()
+    with pytest.raises(ValueError, match="perception.map: must be a ScanMap"):
+        MappingPerception("map")
+
+
+def test_bad_map_settings_are_one_line():
+    for kw, match in [({"resolution": 0.0}, "map.resolution"), ({"miss": 0.2}, "map.miss"),
+                      ({"clamp": (1.0, 2.0)}, "map.clamp"), ({"resolution": 1e-4}, "map.resolution")]:
+        with pytest.raises(ValueError, match=match):
+            ScanMap((0, 0), (6, 5), **{"resolution": 0.1, **kw})
+    with pytest.raises(ValueError, match="map.upper"):
+        ScanMap((0, 0), (0, 5))
+    assert ScanMap.for_box((0, 0), (50, 50), 0.1).resolution == pytest.approx(0.2, rel=1e-2)
+
+
+def test_the_route_keeps_out_of_a_dead_end_seen_once():
+    """A U-shaped dead end between the robot and its target: once the map holds it, the route goes
+    round it, even when no obstacle is given at all (the walls have left the scan); its unseen far
+    sides are assumed free (the free-space assumption)."""
+    u = shapely.Polygon([(3, 1), (4, 1), (4, 4), (3, 4), (3, 3.8), (3.8, 3.8), (3.8, 1.2), (3, 1.2)])
+    m = ScanMap((0, 0), (7, 5), 0.1)
+    ref = ReferenceGenerator(workspace=((0, 0), (7, 5)), resolution=0.1, margin=0.1, static_map=m, replan_every=1)
+    position, target = np.array([1.0, 2.5]), np.array([6.0, 2.5])
+    ref(position, target, [], 0.0, 0.0, 0.2)
+    assert shapely.intersects(shapely.LineString(ref.path_), u)   # nothing seen: straight through
+    m.update(shapely_scan(u, (1.0, 2.5, 0.0)))
+    ref(position, target, [], 0.1, 0.0, 0.2)
+    path = shapely.LineString(ref.path_)
+    assert not shapely.intersects(path, u.convex_hull)            # not into the dead end, nor through it
+    seen = shapely.union_all(cell_squares(m, np.argwhere(m.state == 1)))
+    assert shapely.distance(path, seen) >= 0.2                    # clear of what was seen by the radius
+    assert np.allclose(ref.path_[-1], target, atol=0.1)
