@@ -86,9 +86,9 @@ def test_version_changes_with_the_occupied_cells_only():
 def test_mapping_perception_builds_the_map_and_forgets_it_on_reset():
     p = MappingPerception(ScanMap((0, 0), (6, 5), 0.1))
     p.update(shapely_scan(L_SHAPE, (0.5, 0.5, 0.3)))
-    assert p.map.occupied.any() and p.mapping_ms >= 0.0
+    assert p.map.occupied.any() and len(p.mapping_ms) == 1
     p.reset()
-    assert not p.map.occupied.any()
+    assert not p.map.occupied.any() and p.mapping_ms == []
     with pytest.raises(ValueError, match="perception.map: must be a ScanMap"):
         MappingPerception("map")
 

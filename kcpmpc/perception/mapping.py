@@ -28,13 +28,13 @@ lower bound of the distance to the occupied cells. A dead end seen once stays in
 the route does not lead back into it after the walls have left the scan.
 
 ``MappingPerception`` is a ``Perception`` that also updates a ``ScanMap`` with every scan
-(``mapping_ms`` the update's wall time, kept apart from the perception's ``elapsed_ms``).
+(``mapping_ms`` the updates' wall times, kept apart from the perception's ``elapsed_ms``).
 """
 from __future__ import annotations
 
 import math
 import time
-from typing import Any, Optional, Tuple
+from typing import Any, List, Optional, Tuple
 
 import numpy as np
 
@@ -167,8 +167,8 @@ class ScanMap:
 
 class MappingPerception(Perception):
     """A ``Perception`` that also builds ``map`` (a ``ScanMap``) from every scan: ``update``
-    returns the perceived obstacles as ``Perception.update`` does; ``mapping_ms`` is the map
-    update's wall time [ms] of the last scan; ``reset`` forgets the map too."""
+    returns the perceived obstacles as ``Perception.update`` does; ``mapping_ms`` holds the map
+    update's wall time [ms] of every scan since the last ``reset``, which forgets the map too."""
 
     def __init__(self, scan_map: ScanMap, shapes: Optional[ShapeSettings] = None,
                  tracking: Optional[TrackerSettings] = None):
@@ -176,15 +176,16 @@ class MappingPerception(Perception):
         if not isinstance(scan_map, ScanMap):
             raise ValueError(f"perception.map: must be a ScanMap, got {scan_map!r}")
         self.map = scan_map
-        self.mapping_ms = 0.0
+        self.mapping_ms: List[float] = []
 
     def reset(self) -> None:
         super().reset()
         self.map.reset()
+        self.mapping_ms = []
 
     def update(self, scan: LaserScan) -> list:
         out = super().update(scan)
         t0 = time.perf_counter()
         self.map.update(scan)
-        self.mapping_ms = 1e3 * (time.perf_counter() - t0)
+        self.mapping_ms.append(1e3 * (time.perf_counter() - t0))
         return out
