@@ -1,12 +1,13 @@
-# IR-SIM's usage/20path_planning world (a 0.3 m disc robot on its seeded Perlin map, 30 x 20 m)
-# in the one variant that can be run clean, with a lidar added:
-# - as written it cannot: its start (2, 2) touches the map (0.300 m from the occupied cells for a
-#   0.3 m radius) and no collision-free position lies within IR-SIM's goal threshold (0.1 m) of
-#   its goal (24, 18): the nearest is 0.111 m away (shapely, the disc against the occupied cells'
-#   squares; IR-SIM's own is_collision agrees);
-# - here the start and the goal are moved to the nearest positions clear of the map by 0.1 m
-#   (0.37 m and 0.51 m away), so every position within the goal threshold is clear;
-# - IR-SIM's 'dash' behaviour is removed (kcpmpc drives) and a 360-beam lidar2d is added.
+# IR-SIM's usage/20path_planning world (its seeded Perlin map, 30 x 20 m, 0.1 m cells; its start
+# and goal) with a robot that fits the map's passages, and a lidar added:
+# - as written (a 0.3 m disc) it cannot be run clean: the disc's free space splits into 350
+#   pieces and the start's and the goal's are different ones (no collision-free path exists;
+#   the largest disc whose start and goal are connected is 0.180 m, exact geometry: shapely);
+#   its start touches the map (0.300 m from the occupied cells) and no collision-free position
+#   lies within IR-SIM's goal threshold (0.1 m) of the goal: the nearest is 0.111 m away;
+# - here the robot is a 0.05 m disc (kcpmpc's planner keeps one map cell of margin and a distance
+#   bound up to a cell diagonal conservative: 0.1 m does not connect on its grid), IR-SIM's
+#   'dash' behaviour is removed (kcpmpc drives) and a 360-beam lidar2d of 5 m is added.
 # kcpmpc run this --obstacles truth|lidar
 world:
   height: 20
