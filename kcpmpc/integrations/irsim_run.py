@@ -312,7 +312,9 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
     (``kcpmpc.perception.LidarPlant`` on the IR-SIM plant, built without obstacles and with slots
     for the perceived kinds); IR-SIM still judges with its ground truth; the plant returned is
     then the ``LidarPlant`` (its ``plant`` the IR-SIM one, its ``record()`` the perception's);
-    ``perception`` the perception layer to run (default ``Perception()``)."""
+    ``perception`` the perception layer to run (default ``Perception()``; on a world with an
+    ``obstacle_map``, a ``MappingPerception`` that also builds a map from the scans,
+    ``scan_map_for``, which the reference plans on, ``scan_map_options``)."""
     if controller not in ALL_CONTROLLERS and controller not in controller_names():
         raise ValueError(f"unknown controller {controller!r}; known: {', '.join(ALL_CONTROLLERS)}")
     if obstacles not in ("truth", "lidar"):
