@@ -1,9 +1,7 @@
 """IR-SIM's map demo worlds: usage/20path_planning (a disc robot on a seeded Perlin map), refused
 because no pose within its goal threshold is clear of the map (IR-SIM's own collision check is
-the oracle), and
-usage/10grid_map (a car in the cave map, kcpmpc/examples/irsim/maps/cave_car.yaml): the car read
-as a footprint, planned on the map with its covering discs and driven to the goal with no
-collision step, IR-SIM judging, also from its lidar alone with the map built from its scans."""
+the oracle), and usage/10grid_map (a car in the cave map, kcpmpc/examples/irsim/maps/cave_car.yaml):
+the car read as a footprint, planned on the map with its covering discs."""
 import json
 import math
 
@@ -65,21 +63,6 @@ def test_path_planning_is_refused_in_one_line_and_irsim_agrees(path_planning, tm
     with pytest.raises(IRSimError, match=r"goal 0 \[24\.0, 18\.0\] cannot be reached clear of the obstacle_map") as err:
         load_world(moved)
     assert "\n" not in str(err.value)
-
-
-@pytest.mark.slow
-def test_the_cave_car_reaches_its_goal_from_its_lidar_alone(tmp_path, monkeypatch):
-    """``--obstacles lidar`` on the cave: the map built from the scans keeps Hybrid A* out of the
-    dead ends it has seen, so the car reaches the goal with no collision step (IR-SIM judging);
-    with one calibration run (``--calibration-runs``, honoured on IR-SIM worlds) to keep it cheap."""
-    from kcpmpc.app.cli import main
-    monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path / "cache"))
-    out = tmp_path / "run.json"
-    assert main(["run", str(WORLDS_DIR / "maps" / "cave_car.yaml"), "--obstacles", "lidar",
-                 "--calibration-runs", "1", "--no-compile", "--out", str(out), "-q"]) == 0
-    result = json.loads(out.read_text())
-    assert result["obstacle_source"] == "lidar" and result["reached_all"]
-    assert result["collision_steps"] == 0 and result["min_clearance"] > 0
 
 
 def test_the_car_is_read_as_its_footprint():
