@@ -1,8 +1,7 @@
 """IR-SIM's map demo worlds: usage/20path_planning (a disc robot on a seeded Perlin map), refused
 because no pose within its goal threshold is clear of the map (IR-SIM's own collision check is
 the oracle), and usage/10grid_map (a car in the cave map, kcpmpc/examples/irsim/maps/cave_car.yaml):
-the car read as a footprint, planned on the map with its covering discs and driven to the goal
-with no collision step, IR-SIM judging."""
+the car read as a footprint, planned on the map with its covering discs."""
 import json
 import math
 

@@ -332,7 +332,10 @@ class ReferenceGenerator:
             bound of the points' distance to it): its cells closer than Delta + radius + margin
             are blocked, so the route goes round the whole map, not only the obstacles given;
             the map's own ``pieces`` among the obstacles given (``MapPlant``'s) are left out,
-            so the scene the planner sees does not change as they come and go.
+            so the scene the planner sees does not change as they come and go. A map with a
+            ``version`` (a number that changes whenever its blocked cells do: a map built from
+            scans, ``kcpmpc.perception.ScanMap``) has its field rebuilt at the next plan after a
+            change: a periodic replan is then neither skipped nor keeps the current path.
 
         escape_after: calls without progress toward the target (``kcpmpc.core.ProgressMonitor``'s
             definition) after which the robot is taken to be stuck (25; None: never): unless a
@@ -424,7 +427,7 @@ class ReferenceGenerator:
                                  f"{_MAX_CELLS}: use a coarser resolution")
         # caches keyed by value, kept across episodes (``reset``)
         self._static_cache: Any = None   # (box, resolution, static scene key, field, its cap,
-        #                                   the static obstacles' Blockers rows)
+        #                                   the static map's version, the static obstacles' Blockers rows)
         self._base: Any = None      # (static field, (need, wall inflation), the clearance without movers)
         self._geometry: Any = None  # (resolution, lower, upper, the cells, their wall distance)
         self.reset()
@@ -636,14 +639,14 @@ class ReferenceGenerator:
         need = delta + radius + margin
         c = self._static_cache
         if (c is not None and np.array_equal(c[0][0], lower) and np.array_equal(c[0][1], upper)
-                and c[1] == res and c[4] >= need and self._same_key(c[2], key)):
+                and c[1] == res and c[4] >= need and self._same_key(c[2], key) and c[5] == self._map_version()):
             d_static = c[3]
         else:  # exact up to a little more than needed, so that a growing Delta can reuse it
             cap = need + 4 * res
             d_static = self._grid_field(obstacles, cells, t, cap, static=True).ravel()
             if self.static_map is not None:
                 d_static = np.minimum(d_static, self.static_map.distance(cells.centres))
-            self._static_cache = ((lower, upper), res, key, d_static, cap, None)
+            self._static_cache = ((lower, upper), res, key, d_static, cap, self._map_version(), None)
         self._n_static = len(static)
         shape = (cells.nx, cells.ny)
         b = self._base
@@ -671,17 +674,17 @@ class ReferenceGenerator:
         if ext is None and obstacles:
             return None
         c = self._static_cache
-        if c[5] is None:   # the static obstacles' circles and lines, with the cached field
+        if c[6] is None:   # the static obstacles' circles and lines, with the cached field
             rows = []
             static, table = (ext.static_index, ext.rows) if ext is not None else ([], [])
             for i in static:
                 cx, cy, r = table[i][:3]
                 lines, offsets = obstacles[i].lower_bound_lines()
                 rows.append((cx, cy, r, [(a, b, o) for (a, b), o in zip(lines.tolist(), offsets.tolist())]))
-            self._static_cache = c = c[:5] + (rows,)
+            self._static_cache = c = c[:6] + (rows,)
         slack = _SCREEN_SLACK
         reach = [(cx, cy, r + need + slack, [(a, b, o - need - slack) for a, b, o in rows])
-                 for cx, cy, r, rows in c[5]]
+                 for cx, cy, r, rows in c[6]]
         if ext is not None and ext.moving_index:
             h = self.prediction_horizon
             grow = 0.0 if h == 0.0 else 0.5 * self.resolution
@@ -719,8 +722,9 @@ class ReferenceGenerator:
               expansions: Optional[int] = None, search_first: bool = True) -> None:
         """Start a plan (the grid, the start, the goal and the search) and run its search for
         ``expansions`` cells (None: to the end): ``_advance``. ``search_first``: when the last
-        plan reached the target, search for it before labelling the free regions."""
-        previous = (self.path_, self._arc, self.goal_) if periodic else None
+        plan reached the target, search for it before labelling the free regions. A periodic
+        replan keeps the last path by hysteresis unless the static map has changed."""
+        previous = (self.path_, self._arc, self.goal_) if periodic and not self._map_changed() else None
         self.n_replans_ += 1
         self._calls_since_plan = 0
         self._job = None
@@ -936,6 +940,21 @@ class ReferenceGenerator:
         first = int(ok.argmax())
         return bool(ok[first] and not ok[first:].all())
 
+    def _map_blocks(self, position, delta, radius) -> bool:
+        """Whether a static map that changed since the last plan now comes closer than
+        ``delta + radius`` to the rest of the path (sampled as in ``_blocked``, judged from its
+        first clear point): cells seen since then may close it."""
+        if not self._map_changed() or len(self.path_) < 2:
+            return False
+        s0 = self._progress(position) + self.resolution
+        if s0 >= self._arc[-1]:
+            return False
+        n = int(math.ceil((self._arc[-1] - s0) / self.resolution)) + 1
+        P = point_at(self.path_, self._arc, np.linspace(s0, self._arc[-1], n))
+        ok = self.static_map.distance(P) >= delta + radius
+        first = int(ok.argmax())
+        return bool(ok[first] and not ok[first:].all())
+
     def _unscreened(self, obstacles, t: float, s0: float, threshold: float) -> Optional[list]:
         """Which obstacles ``_blocked`` has to evaluate on the path beyond arc length ``s0``
         (one bool per obstacle; None: all of them). Not a kcpmpc shape whose lower bound of the signed distance
@@ -1009,7 +1028,8 @@ class ReferenceGenerator:
         workspace's walls, so a replan would start there), and what is left of the path is at
         most ``1 + hysteresis`` times the straight line to the target, which no new path can
         beat. Whether the path is still clear is ``_blocked``'s check, at every call."""
-        if self.goal_ is None or len(self.path_) < 2 or not np.array_equal(self.goal_, target):
+        if self.goal_ is None or len(self.path_) < 2 or not np.array_equal(self.goal_, target) \
+                or self._map_changed():
             return False
         left = float(self._arc[-1]) - self._progress(position)
         if left > (1.0 + self.hysteresis) * math.hypot(*(target - position)):
@@ -1031,7 +1051,16 @@ class ReferenceGenerator:
             self._scene = key
             return False
         static, moving, static_key = self._split(obstacles, t)
-        return not moving and self._same_key(c[2], static_key)
+        return not moving and self._same_key(c[2], static_key) and c[5] == self._map_version()
+
+    def _map_version(self) -> Any:
+        """The static map's ``version`` (None: a map that never changes, or none)."""
+        return getattr(self.static_map, "version", None)
+
+    def _map_changed(self) -> bool:
+        """Whether the static map changed since the last plan (which the current path may cross:
+        ``_blocked`` checks the obstacles only, so it is not kept as it is)."""
+        return self._static_cache is not None and self._static_cache[5] != self._map_version()
 
     # -- call -------------------------------------------------------------------------------
     def __call__(self, position, target, obstacles, t, delta, radius=0.0) -> np.ndarray:
@@ -1069,7 +1098,8 @@ class ReferenceGenerator:
                 self._escape(position, target, obstacles, t, delta, radius)
             elif target_changed or self._grid is None:
                 self._plan(position, target, obstacles, t, delta, radius, expansions=first)
-            elif self._blocked(position, obstacles, t, delta, radius):   # at once: a new path is needed now
+            elif self._blocked(position, obstacles, t, delta, radius) or \
+                    self._map_blocks(position, delta, radius):   # at once: a new path is needed now
                 self._plan(position, target, obstacles, t, delta, radius)
             elif self._job is not None:   # a plan under way goes on
                 self._advance(self.search_per_call)
