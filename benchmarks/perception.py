@@ -66,7 +66,7 @@ def time_perception(seed: int, index: int) -> dict:
         perception.update(scan)
         cpu_ms.append(1e3 * (time.thread_time() - cpu))
         ms.append(perception.elapsed_ms)
-        tracks.append(len(perception.tracks))
+        tracks.append(perception.track_count)
     return {"world": index, "obstacles": len(s.obstacles), "perception_ms": ms, "cpu_ms": cpu_ms,
             "tracks": tracks}
 

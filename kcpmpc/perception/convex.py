@@ -9,24 +9,35 @@ Every cluster of ``segmentation.segment`` becomes:
   ``max_segments`` segments per wall (a longer run is cut into several walls), with half
   thickness ``2 inflation + wall_tolerance``, so every return grown by the inflation lies inside
   the capsules;
-* otherwise an **object**: the convex hull of its returns and of the same returns pushed
-  ``depth`` further along their beams (the unseen back of what the beams hit: occlusion is
-  honest, the shadow is not assumed free up to the object's assumed depth), grown by
-  ``inflation + tolerance`` (a mitred buffer: convex, containing the hull's Minkowski sum with
-  the disc) and simplified at ``tolerance`` (Douglas-Peucker keeps a subset of the convex
-  vertices, each removed vertex within ``tolerance`` of the new edge, so the result is convex and
-  still contains the hull grown by ``inflation``), as a ``Polygon`` of at most ``max_vertices``
-  vertices (else its minimum rotated rectangle, shapely's ``oriented_envelope``), or a
-  ``Circle`` (shapely's minimum bounding circle) when that circle's radius is below
-  ``circle_below``.
+* otherwise an **object**: a K-DOP (a discrete orientation polytope: the intersection of K
+  half-planes n_j'x <= h_j with fixed directions; Klosowski et al., "Efficient collision
+  detection using bounding volume hierarchies of k-DOPs", IEEE TVCG 4(1), 1998) of its returns
+  and of the same returns pushed ``depth`` further along their beams (the unseen back of what the
+  beams hit: occlusion is honest, the shadow is not assumed free up to the object's assumed
+  depth), with K = ``max_vertices`` directions n_j = (cos phi_j, sin phi_j), phi_j = theta +
+  pi/2 + 2 pi j / K, theta the principal axis of the cluster's points (the major eigenvector of
+  their covariance: one face lies along an elongated object's side), and h_j each direction's
+  support max_i n_j'p_i plus ``inflation + tolerance``. The support function of a Minkowski sum
+  is the sum of the support functions, so the K-DOP contains the points' convex hull grown by
+  the inflation (the disc of that radius); with ``tolerance`` > 0 every edge is at least
+  2 tolerance tan(pi / K) long. Its vertices, consecutive faces' intersections, are a fixed
+  linear map of the supports. A ``Circle`` replaces it (shapely's minimum bounding circle) when
+  that circle's radius is below ``circle_below``.
 
-``inflation`` is ``sigmas`` standard deviations of the scan's range noise (``noise_std``). All
-the geometry is shapely 2's vectorised operations over the scan's clusters at once.
+``inflation`` is ``sigmas`` standard deviations of the scan's range noise (``noise_std``). The
+objects are computed by numpy over all the scan's clusters at once (a fixed number of array
+operations per scan, whatever its clusters); the walls by shapely 2's vectorised operations.
+shapely's hull, mitred buffer and simplification (one GEOS pass per cluster and operation) are
+not used for the objects: they cost several times the K-DOP per cluster, and the K-DOP is as
+tight (its area over that of the hull grown by the inflation was smaller at the median on the
+perception benchmark's scans, where the simplified buffered hull often exceeded the vertex
+budget and fell back to its minimum rotated rectangle).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import List
+from functools import lru_cache
+from typing import List, Tuple
 
 import numpy as np
 import shapely
@@ -37,16 +48,20 @@ from .segmentation import Breakpoints, Segments, segment
 
 __all__ = ["ShapeSettings", "Perceived", "scan_obstacles"]
 
+#: the rotations of an object's K-DOP tried (its least-area one is taken): R, evenly over 2 pi / K
+ROTATIONS = 12
+
 
 @dataclass(frozen=True)
 class ShapeSettings:
     """How clusters become obstacles (see the module), and the MPC's slots for them (``slots``:
     ``polygon_slots``, ``wall_slots``). Lengths in metres: ``object_size`` (a
     cluster spanning more is a wall), ``depth`` (an object's assumed depth behind what is seen),
-    ``tolerance`` / ``wall_tolerance`` (outline simplification), ``circle_below`` (0: never a
-    circle); counts ``max_vertices`` (the MPC's polygon slot size), ``max_segments`` (its wall
-    slot size); ``sigmas`` the range noise standard deviations of the inflation;
-    ``segmentation`` the breakpoint detector's."""
+    ``tolerance`` (added to an object's inflation) / ``wall_tolerance`` (the wall polylines'
+    simplification), ``circle_below`` (0: never a circle); counts ``max_vertices`` (an object's
+    K: the vertices of its K-DOP, the MPC's polygon slot size), ``max_segments`` (its wall slot
+    size); ``sigmas`` the range noise standard deviations of the inflation; ``segmentation`` the
+    breakpoint detector's."""
 
     object_size: float = bounded(1.0, greater_than=0.0)
     depth: float = bounded(0.2, at_least=0.0)
@@ -93,37 +108,42 @@ class Perceived:
         return [*self.objects, *self.walls]
 
 
-def _objects(points: np.ndarray, labels: np.ndarray, counts: np.ndarray, sensor: np.ndarray, grow: float,
-             s: ShapeSettings) -> List[Obstacle]:
-    """The objects of the returns ``points`` (k, 2) with sorted cluster ``labels`` 0 .. C-1 and
-    ``counts`` (C,) (see the module): each step one shapely call for all the clusters."""
-    ray = points - sensor
-    back = points + ray * (s.depth / np.maximum(np.sqrt(ray[:, 0] ** 2 + ray[:, 1] ** 2), 1e-12))[:, None]
-    # one linestring per cluster through its returns then their backs (two or more points each):
-    # its hull is the hull of the cluster's returns and backs
-    first = counts.cumsum() - counts
-    front_at = np.arange(len(points)) + first[labels]
-    coords = np.empty((2 * len(points), 2))
-    coords[front_at] = points
-    coords[front_at + counts[labels]] = back
-    lines = shapely.linestrings(coords, indices=np.arange(len(counts)).repeat(2 * counts))
-    grown = shapely.simplify(shapely.buffer(shapely.convex_hull(lines), grow + s.tolerance, cap_style="square",
-                                            join_style="mitre", mitre_limit=10.0), s.tolerance)
-    ring, index = shapely.get_coordinates(grown, return_index=True)  # exteriors (no holes), closed
-    sizes = np.bincount(index) - 1
-    if sizes.max() > s.max_vertices:
-        many = sizes > s.max_vertices
-        grown[many] = shapely.oriented_envelope(grown[many])
-        ring, index = shapely.get_coordinates(grown, return_index=True)
-        sizes = np.bincount(index) - 1
-    keep = index[1:] == index[:-1]  # each ring without its closing vertex (the last one's cut below)
-    out: List[Obstacle] = list(Polygon.from_hulls(ring[:-1][keep], sizes.cumsum() - sizes))
-    if s.circle_below > 0:
-        radius = shapely.minimum_bounding_radius(grown)
-        for i in np.flatnonzero(radius < s.circle_below):
-            centre = shapely.get_coordinates(shapely.centroid(shapely.minimum_bounding_circle(grown[i])))[0]
-            out[i] = Circle(centre, float(radius[i]))
-    return out
+@lru_cache(maxsize=None)
+def _kdop(K: int, R: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The directions D (2, R K) of K-DOPs in R rotations, phi_rj = 2 pi (j + r / R) / K, and
+    their cosines and sines (R, K) with those of the next face, j + 1, over sin(2 pi / K)."""
+    phi = 2.0 * np.pi * (np.arange(K)[None, :] + np.arange(R)[:, None] / R) / K
+    c, s = np.cos(phi), np.sin(phi)
+    sa = np.sin(2.0 * np.pi / K)
+    return (np.array([c.ravel(), s.ravel()]), c / sa, s / sa, np.roll(c, -1, axis=1) / sa,
+            np.roll(s, -1, axis=1) / sa)
+
+
+def _objects(points: np.ndarray, ranges: np.ndarray, first: np.ndarray, sensor: np.ndarray, grow: float,
+             s: ShapeSettings) -> np.ndarray:
+    """The K-DOPs (C, K, 2) of the clusters of returns ``points`` (k, 2) at ``ranges`` (k,)
+    starting at rows ``first`` (C,) (see the module): numpy over all the clusters at once."""
+    K, R = s.max_vertices, ROTATIONS
+    D, c, sn, cn, sn1 = _kdop(K, R)
+    # the returns and their backs, interleaved: cluster c's rows from 2 first[c]
+    X = np.stack([points, points + (points - sensor) * (s.depth / ranges)[:, None]], axis=1).reshape(-1, 2)
+    h = (np.maximum.reduceat(X @ D, 2 * first) + (grow + s.tolerance)).reshape(len(first), R, K)
+    h1 = np.roll(h, -1, axis=2)
+    x, y = h * sn1 - h1 * sn, h1 * c - h * cn  # vertex j: faces j and j + 1 meet
+    area = (x * np.roll(y, -1, axis=2) - np.roll(x, -1, axis=2) * y).sum(axis=2)
+    best = area.argmin(axis=1)
+    at = np.arange(len(first))
+    return np.stack([x[at, best], y[at, best]], axis=2)
+
+
+def _circles(out: List[Obstacle], rings: np.ndarray, s: ShapeSettings) -> None:
+    """Each object of ``out`` (the polygons of ``rings``) whose minimum bounding circle
+    (shapely's) has a radius below ``circle_below`` replaced by that circle."""
+    grown = shapely.polygons(rings)
+    radius = shapely.minimum_bounding_radius(grown)
+    for i in np.flatnonzero(radius < s.circle_below):
+        centre = shapely.get_coordinates(shapely.centroid(shapely.minimum_bounding_circle(grown[i])))[0]
+        out[i] = Circle(centre, float(radius[i]))
 
 
 def _walls(points: np.ndarray, labels: np.ndarray, grow: float, s: ShapeSettings) -> List[Wall]:
@@ -134,37 +154,40 @@ def _walls(points: np.ndarray, labels: np.ndarray, grow: float, s: ShapeSettings
     step = coords[1:] - coords[:-1]
     keep = (index[1:] != index[:-1]) | (step[:, 0] != 0) | (step[:, 1] != 0)  # repeated vertices out
     coords, index = np.concatenate([coords[:1], coords[1:][keep]]), np.concatenate([index[:1], index[1:][keep]])
-    ends = np.bincount(index).cumsum().tolist()
-    walls, a = [], 0
-    for b in ends:  # each polyline cut into walls of max_segments segments
-        for c in range(a, max(b - 1, a + 1), s.max_segments):
-            if min(c + s.max_segments + 1, b) - c >= 2:
-                walls.append(Wall(coords[c:min(c + s.max_segments + 1, b)], 2.0 * (grow + tol)))
+    pieces, a, m = [], 0, s.max_segments
+    for b in np.bincount(index).cumsum().tolist():  # each polyline cut into walls of max_segments segments
+        pieces += [(c, min(c + m + 1, b)) for c in range(a, max(b - 1, a + 1), m) if min(c + m + 1, b) - c >= 2]
         a = b
-    return walls
+    return Wall.from_polylines(coords, pieces, 2.0 * (grow + tol))
 
 
 def scan_obstacles(scan: LaserScan, settings: ShapeSettings = ShapeSettings()) -> Perceived:
     """``scan``'s clusters as convex obstacles (see the module), static (velocity zero)."""
     seg = segment(scan, settings.segmentation)
-    grow = settings.inflation(scan)
     if seg.count == 0:
         return Perceived([], [], seg, np.zeros(0, dtype=int))
+    grow = settings.inflation(scan)
     labels = seg.labels  # labels run in order: 0, 0, 1, ...
     counts = np.bincount(labels)
     first = counts.cumsum() - counts
     span = np.maximum.reduceat(seg.points, first) - np.minimum.reduceat(seg.points, first)
     is_wall = span[:, 0] ** 2 + span[:, 1] ** 2 > settings.object_size ** 2
-    objects: List[Obstacle] = []
     walls: List[Wall] = []
-    if not is_wall.any():
-        return Perceived(_objects(seg.points, labels, counts, scan.pose[:2], grow, settings), walls, seg,
-                         np.arange(seg.count))
-    object_labels = (~is_wall).nonzero()[0]
-    on_wall = is_wall[labels]
+    if is_wall.any():
+        on_wall = is_wall[labels]
+        walls = _walls(seg.points[on_wall], is_wall.cumsum()[labels[on_wall]] - 1, grow, settings)
+        object_labels = np.flatnonzero(~is_wall)
+    else:
+        object_labels = np.arange(seg.count)
+    objects: List[Obstacle] = []
+    if len(object_labels) == seg.count:
+        rings = _objects(seg.points, seg.ranges, first, scan.pose[:2], grow, settings)
+    elif len(object_labels):
+        on = ~is_wall[labels]
+        n = counts[object_labels]
+        rings = _objects(seg.points[on], seg.ranges[on], n.cumsum() - n, scan.pose[:2], grow, settings)
     if len(object_labels):
-        keep = ~on_wall
-        objects = _objects(seg.points[keep], (~is_wall).cumsum()[labels[keep]] - 1, counts[object_labels],
-                           scan.pose[:2], grow, settings)
-    walls = _walls(seg.points[on_wall], is_wall.cumsum()[labels[on_wall]] - 1, grow, settings)
+        objects = list(Polygon.from_rings(rings))
+        if settings.circle_below > 0:
+            _circles(objects, rings, settings)
     return Perceived(objects, walls, seg, object_labels)

@@ -57,7 +57,7 @@ class LidarPlant:
     def _perceive(self) -> None:
         self._seen = self.perception.update(self.scan())
         self.perception_ms.append(self.perception.elapsed_ms)
-        self.track_counts.append(len(self.perception.tracks))
+        self.track_counts.append(self.perception.track_count)
 
     def reset(self, x0: Optional[np.ndarray] = None, seed: Any = None) -> np.ndarray:
         """Reset the inner plant and the tracks; the lidar's noise is drawn from a stream of its

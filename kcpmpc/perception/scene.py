@@ -35,10 +35,15 @@ class Perception:
     def tracks(self) -> List[Track]:
         return self.tracker.tracks
 
+    @property
+    def track_count(self) -> int:
+        return self.tracker.count
+
     def update(self, scan: LaserScan) -> List[Obstacle]:
         t0 = time.perf_counter()
         self.last = seen = scan_obstacles(scan, self.shapes)
         self.tracker.update(scan, seen.objects)
-        out = [*self.tracker.obstacles(), *seen.walls]
+        out = self.tracker.obstacles()
+        out += seen.walls
         self.elapsed_ms = 1e3 * (time.perf_counter() - t0)
         return out

@@ -44,24 +44,24 @@ class Breakpoints:
 
 @dataclass(frozen=True)
 class Segments:
-    """A scan's returns in the world frame (k, 2) in beam order, their beam indices (k,) and
-    cluster labels (k,) (0 .. count - 1, in beam order of each cluster's first return)."""
+    """A scan's returns in the world frame (k, 2) in beam order, their beam indices (k,),
+    cluster labels (k,) (0 .. count - 1, in beam order of each cluster's first return) and
+    ranges (k,)."""
 
     points: np.ndarray
     beams: np.ndarray
     labels: np.ndarray
     count: int
+    ranges: np.ndarray
 
 
 def segment(scan: LaserScan, settings: Breakpoints = Breakpoints()) -> Segments:
     """The clusters of ``scan``'s valid returns (see the module): vectorised over the beams, a
     fixed number of numpy operations per scan whatever its beam and cluster counts."""
     r = scan.ranges
-    with np.errstate(invalid="ignore"):
-        ok = np.isfinite(r) & (r >= scan.range_min) & (r < scan.range_max)  # LaserScan.valid
-    beams = np.flatnonzero(ok)
+    beams = np.flatnonzero((r >= scan.range_min) & (r < scan.range_max))  # LaserScan.valid (NaN, inf: False)
     if len(beams) == 0:
-        return Segments(np.zeros((0, 2)), beams, np.zeros(0, dtype=int), 0)
+        return Segments(np.zeros((0, 2)), beams, np.zeros(0, dtype=int), 0, np.zeros(0))
     inc = scan.angle_increment
     rv = r[beams]
     a = scan.angle_min + scan.pose[2] + inc * beams
@@ -84,5 +84,5 @@ def segment(scan: LaserScan, settings: Breakpoints = Breakpoints()) -> Segments:
         tail = int(np.searchsorted(labels, labels[-1]))
         order = np.concatenate([np.arange(tail, len(beams)), np.arange(tail)])
         labels[tail:] = 0
-        points, beams, labels = points[order], beams[order], labels[order]
-    return Segments(points, beams, labels, int(labels[-1]) + 1)  # labels run 0, 0, 1, ... in order
+        points, beams, labels, rv = points[order], beams[order], labels[order], rv[order]
+    return Segments(points, beams, labels, int(labels[-1]) + 1, rv)  # labels run 0, 0, 1, ... in order

@@ -45,7 +45,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import List, Sequence
+from functools import lru_cache
+from typing import List, Sequence, Tuple
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -79,12 +80,18 @@ class TrackerSettings:
         check_fields("tracking", self)
 
 
-def cv_predict(x: np.ndarray, P: np.ndarray, dt: float, q: float):
-    """The constant-velocity prediction of states x (T, 4) and covariances P (T, 4, 4)."""
+@lru_cache(maxsize=16)
+def _transition(dt: float, q: float) -> Tuple[np.ndarray, np.ndarray]:
+    """F and Q of the constant-velocity model (see the module) for step ``dt`` and noise ``q``."""
     F = np.eye(4)
     F[0, 2] = F[1, 3] = dt
     a, b, c = q * q * dt ** 4 / 4, q * q * dt ** 3 / 2, q * q * dt ** 2
-    Q = np.array([[a, 0, b, 0], [0, a, 0, b], [b, 0, c, 0], [0, b, 0, c]])
+    return F, np.array([[a, 0, b, 0], [0, a, 0, b], [b, 0, c, 0], [0, b, 0, c]])
+
+
+def cv_predict(x: np.ndarray, P: np.ndarray, dt: float, q: float):
+    """The constant-velocity prediction of states x (T, 4) and covariances P (T, 4, 4)."""
+    F, Q = _transition(float(dt), float(q))
     return x @ F.T, F @ P @ F.T + Q
 
 
@@ -107,12 +114,12 @@ def cv_update(x: np.ndarray, P: np.ndarray, z: np.ndarray, r: float):
 
 @dataclass
 class Track:
-    """One tracked object: its ``id``, the ``outline`` last measured (an obstacle snapshot),
-    filtered ``state`` (x, y, vx, vy) and ``covariance`` (4, 4), the time it was born and last
-    seen [s], its hits (scans it was seen in) and misses in a row, ``offset``, how far it has
-    been predicted to move since it was last seen, ``anchor`` its first measured position,
-    ``displaced`` whether it has since moved beyond what a change of view explains and
-    ``moving`` whether its velocity is reported (see the module)."""
+    """One tracked object, a snapshot of the tracker's arrays: its ``id``, the ``outline`` last
+    measured (an obstacle snapshot), filtered ``state`` (x, y, vx, vy) and ``covariance``
+    (4, 4), the time it was born and last seen [s], its hits (scans it was seen in) and misses in
+    a row, ``offset``, how far it has been predicted to move since it was last seen, ``anchor``
+    its first measured position, ``displaced`` whether it has since moved beyond what a change of
+    view explains and ``moving`` whether its velocity is reported (see the module)."""
 
     id: int
     outline: Obstacle
@@ -140,10 +147,20 @@ class Track:
         return t - self.born
 
 
+#: the tracker's per-track arrays besides the state and covariance: name, dtype, trailing shape
+_COLUMNS = (("ids", int, ()), ("born", float, ()), ("seen", float, ()), ("hits", int, ()),
+            ("misses", int, ()), ("offset", float, (2,)), ("anchor", float, (2,)),
+            ("reference", float, (2,)), ("radius", float, ()), ("displaced", bool, ()),
+            ("moving", bool, ()))
+
+
 class Tracker:
     """Tracks of the objects of successive scans (see the module): ``update(scan, objects)``
     once per scan, then ``obstacles()`` are the tracks as obstacle snapshots (the outline where it
-    was seen, moved with the track since, with the track's reported velocity)."""
+    was seen, moved with the track since, with the track's reported velocity). The tracks live
+    in stacked arrays (states (T, 4), covariances (T, 4, 4), one array per field of ``Track``),
+    each step a fixed number of array operations whatever the number of tracks; ``tracks``
+    builds ``Track`` snapshots of them."""
 
     def __init__(self, settings: TrackerSettings = TrackerSettings()):
         if not isinstance(settings, TrackerSettings):
@@ -152,21 +169,36 @@ class Tracker:
         self.reset()
 
     def reset(self) -> None:
-        self.tracks: List[Track] = []
         self.t = -math.inf
         self._next_id = 0
+        self._x, self._P = np.zeros((0, 4)), np.zeros((0, 4, 4))
+        self._col = {name: np.zeros((0, *shape), dtype=dtype) for name, dtype, shape in _COLUMNS}
+        self._outlines: List[Obstacle] = []
 
-    def update(self, scan: LaserScan, objects: Sequence[Obstacle]) -> List[Track]:
+    @property
+    def count(self) -> int:
+        """The number of tracks."""
+        return len(self._outlines)
+
+    @property
+    def tracks(self) -> List[Track]:
+        """The tracks as ``Track`` snapshots (copies of the arrays' rows)."""
+        c = self._col
+        return [Track(int(c["ids"][i]), ob, self._x[i].copy(), self._P[i].copy(), float(c["born"][i]),
+                      float(c["seen"][i]), int(c["hits"][i]), int(c["misses"][i]), c["offset"][i].copy(),
+                      c["anchor"][i].copy(), bool(c["displaced"][i]), bool(c["moving"][i]))
+                for i, ob in enumerate(self._outlines)]
+
+    def update(self, scan: LaserScan, objects: Sequence[Obstacle]) -> None:
         """Advance the tracks to ``scan.t`` and update them with ``objects`` (perceived in ``scan``)."""
         s, t = self.settings, float(scan.t)
         r = math.hypot(s.position_std, s.noise_sigmas * scan.noise_std)
-        dt = max(t - self.t, 0.0) if self.tracks else 0.0
         z = np.array([o.reference_point for o in objects], dtype=float).reshape(-1, 2)
-        T = len(self.tracks)
+        radii = np.array([o.bounding[1] for o in objects], dtype=float)
+        T, c = self.count, self._col
         rows = cols = np.zeros(0, dtype=int)
         if T:
-            x, P = cv_predict(np.array([k.state for k in self.tracks]),
-                              np.array([k.covariance for k in self.tracks]), dt, s.acceleration_std)
+            x, P = cv_predict(self._x, self._P, max(t - self.t, 0.0), s.acceleration_std)
             if len(z):
                 d = x[:, None, :2] - z[None]
                 cost = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
@@ -175,54 +207,69 @@ class Tracker:
                 rows, cols = rows[ok], cols[ok]
             if len(rows):
                 x[rows], P[rows] = cv_update(x[rows], P[rows], z[cols], r)
-            for i, k in enumerate(self.tracks):
-                k.state, k.covariance = x[i], P[i]
-            matched = np.zeros(T, dtype=bool)
-            matched[rows] = True
-            for i, j in zip(rows.tolist(), cols.tolist()):
-                k = self.tracks[i]
-                k.outline, k.seen, k.hits, k.misses = objects[j], t, k.hits + 1, 0
-                k.offset = np.zeros(2)
-            missed = (~matched).nonzero()[0]
-            if len(missed):
-                seen_free = self._seen_free(scan, x[missed, :2])
-                for i, free in zip(missed.tolist(), seen_free.tolist()):
-                    k = self.tracks[i]
-                    k.misses += free
-                    k.offset = k.position - k.outline.reference_point
-            self._gate(x, P, r)
-            self.tracks = [k for k in self.tracks if k.misses < s.max_misses and t - k.seen <= s.max_occluded]
-        taken = np.zeros(len(objects), dtype=bool)
-        taken[cols] = True
-        for j in (~taken).nonzero()[0].tolist():
-            P0 = np.zeros((4, 4))
-            P0[0, 0] = P0[1, 1] = r * r
-            P0[2, 2] = P0[3, 3] = s.velocity_std ** 2
-            self.tracks.append(Track(self._next_id, objects[j], np.array([z[j, 0], z[j, 1], 0.0, 0.0]),
-                                     P0, t, t, anchor=z[j].copy()))
-            self._next_id += 1
+                for i, j in zip(rows.tolist(), cols.tolist()):
+                    self._outlines[i] = objects[j]
+                c["seen"][rows], c["misses"][rows], c["offset"][rows] = t, 0, 0.0
+                c["hits"][rows] += 1
+                c["reference"][rows], c["radius"][rows] = z[cols], radii[cols]
+            self._x, self._P = x, P
+            if len(rows) < T:
+                missed = np.ones(T, dtype=bool)
+                missed[rows] = False
+                missed = np.flatnonzero(missed)
+                c["misses"][missed] += self._seen_free(scan, x[missed, :2])
+                c["offset"][missed] = x[missed, :2] - c["reference"][missed]
+            self._gate(r)
+            alive = (c["misses"] < s.max_misses) & (t - c["seen"] <= s.max_occluded)
+            if not alive.all():
+                self._keep(alive)
+        if len(cols) < len(objects):
+            taken = np.zeros(len(objects), dtype=bool)
+            taken[cols] = True
+            self._births(np.flatnonzero(~taken), objects, z, radii, t, r)
         self.t = t
-        return self.tracks
 
-    def _gate(self, x: np.ndarray, P: np.ndarray, r: float) -> None:
-        """Each track's ``displaced`` and ``moving`` (see the module) from the filtered states x
-        (T, 4) and covariances P (T, 4, 4) of ``self.tracks``."""
-        s = self.settings
+    def _births(self, new: np.ndarray, objects: Sequence[Obstacle], z: np.ndarray, radii: np.ndarray,
+                t: float, r: float) -> None:
+        """Tracks born of ``objects[new]``: at their reference points z, velocity zero with
+        variance ``velocity_std^2``."""
+        n = len(new)
+        x = np.zeros((n, 4))
+        x[:, :2] = z[new]
+        P = np.zeros((n, 4, 4))
+        P[:, [0, 1], [0, 1]] = r * r
+        P[:, [2, 3], [2, 3]] = self.settings.velocity_std ** 2
+        born = {"ids": np.arange(self._next_id, self._next_id + n), "born": np.full(n, t), "seen": np.full(n, t),
+                "hits": np.ones(n, dtype=int), "misses": np.zeros(n, dtype=int), "offset": np.zeros((n, 2)),
+                "anchor": z[new], "reference": z[new], "radius": radii[new],
+                "displaced": np.zeros(n, dtype=bool), "moving": np.zeros(n, dtype=bool)}
+        self._x, self._P = np.concatenate([self._x, x]), np.concatenate([self._P, P])
+        self._col = {name: np.concatenate([self._col[name], born[name]]) for name in self._col}
+        self._outlines += [objects[j] for j in new.tolist()]
+        self._next_id += n
+
+    def _keep(self, alive: np.ndarray) -> None:
+        """Only the tracks where ``alive``: the others die."""
+        self._x, self._P = self._x[alive], self._P[alive]
+        self._col = {name: a[alive] for name, a in self._col.items()}
+        self._outlines = [ob for ob, keep in zip(self._outlines, alive.tolist()) if keep]
+
+    def _gate(self, r: float) -> None:
+        """Each track's ``displaced`` and ``moving`` (see the module) from the filtered states and
+        covariances."""
+        s, c, x, P = self.settings, self._col, self._x, self._P
+        confirmed = c["hits"] >= s.confirm
         if s.motion_confidence == 0:
-            for k in self.tracks:
-                k.moving = k.hits >= s.confirm
+            c["moving"] = confirmed
             return
         chi2 = -2.0 * math.log1p(-s.motion_confidence)  # the chi-square quantile of 2 degrees of freedom
         vx, vy = x[:, 2], x[:, 3]
         a, b, d = P[:, 2, 2], P[:, 2, 3], P[:, 3, 3]
-        significant = (d * vx * vx - 2 * b * vx * vy + a * vy * vy > chi2 * (a * d - b * b)).tolist()
-        moved = x[:, :2] - np.array([k.anchor for k in self.tracks])
-        far = (moved[:, 0] ** 2 + moved[:, 1] ** 2).tolist()
-        noise = math.sqrt(chi2) * r
-        for k, fast, m2 in zip(self.tracks, significant, far):
-            if not k.displaced and m2 > noise * noise:  # beyond the noise: beyond the outline too?
-                k.displaced = m2 > (k.outline.bounding[1] + noise) ** 2
-            k.moving = k.hits >= s.confirm and (k.displaced or fast)
+        fast = d * vx * vx - 2 * b * vx * vy + a * vy * vy > chi2 * (a * d - b * b)
+        moved = x[:, :2] - c["anchor"]
+        # beyond the noise and the outline: a change of view cannot explain it (sticky)
+        c["displaced"] |= moved[:, 0] ** 2 + moved[:, 1] ** 2 > (c["radius"] + math.sqrt(chi2) * r) ** 2
+        c["moving"] = confirmed & (c["displaced"] | fast)
 
     def _seen_free(self, scan: LaserScan, p: np.ndarray) -> np.ndarray:
         """Whether the scan saw past each point p (T, 2): within its field of view and range, and
@@ -240,10 +287,13 @@ class Tracker:
     def obstacles(self) -> List[Obstacle]:
         """The tracks as obstacle snapshots: velocity the filtered one when the track is
         ``moving``, else zero; ``track_id`` the track's id."""
+        c = self._col
+        velocity = np.where(c["moving"][:, None], self._x[:, 2:], 0.0)
+        now = (c["seen"] == self.t).tolist()
         out = []
-        for k in self.tracks:
-            ob = k.outline if k.seen == self.t else k.outline.translated(k.offset)
-            ob.velocity = k.velocity.copy() if k.moving else np.zeros(2)
-            ob.track_id = k.id
+        for i, (ob, k, fresh) in enumerate(zip(self._outlines, c["ids"].tolist(), now)):
+            if not fresh:
+                ob = ob.translated(c["offset"][i])
+            ob.velocity, ob.track_id = velocity[i], k
             out.append(ob)
         return out

@@ -170,6 +170,37 @@ class Polygon(Obstacle):
             out.append(p)
         return out
 
+    @classmethod
+    def from_rings(cls, vertices: np.ndarray) -> List["Polygon"]:
+        """Static polygons from ``vertices`` (C, K, 2), K >= 3: C convex rings of K vertices
+        each, counter-clockwise (a construction that is convex by design, such as the k-DOPs of
+        ``kcpmpc.perception.convex``): only finiteness and each ring's orientation and area are
+        checked (``__init__`` checks each vertex and the convexity). The geometry of all the rings
+        is computed at once, and each polygon's ``bounding`` circle (about its centroid) with it."""
+        v = np.asarray(vertices, dtype=float)
+        if v.ndim != 3 or v.shape[1] < 3 or v.shape[2] != 2:
+            raise ValueError(f"vertices: must have shape (rings, 3 or more, 2), got {v.shape}")
+        if not np.isfinite(v).all():
+            raise ValueError("vertices: must be finite (it contains NaN or infinite values)")
+        w = np.roll(v, -1, axis=1)
+        cross = v[..., 0] * w[..., 1] - w[..., 0] * v[..., 1]
+        area = 0.5 * cross.sum(axis=1)
+        if len(v) and not (area > EPS * max(1.0, float(abs(v).max())) ** 2).all():
+            raise ValueError("vertices: every ring must be counter-clockwise with a nonzero area")
+        centroid = ((v + w) * cross[..., None]).sum(axis=1) / (6.0 * area[:, None])
+        d = v - centroid[:, None]
+        radius = np.sqrt((d * d).sum(axis=2).max(axis=1, initial=0.0)).tolist()
+        C, K = v.shape[:2]
+        features = _features(v.reshape(-1, 2), (w - v).reshape(-1, 2)).reshape(FEATURES, C, K).transpose(1, 0, 2).copy()
+        out = []
+        for r, (a, rad) in enumerate(zip(area.tolist(), radius)):
+            p = cls.__new__(cls)
+            p.vertices, p.features, p.area, p.centroid = v[r], features[r], a, centroid[r]
+            p.__dict__["bounding"] = (p.centroid, rad)
+            Obstacle.__init__(p)
+            out.append(p)
+        return out
+
     @property
     def reference_point(self) -> np.ndarray:
         return self.centroid

@@ -57,6 +57,32 @@ class Wall(Obstacle):
         self.features = np.array([v[:-1, 0], v[:-1, 1], e[:, 0], e[:, 1], len2])
         super().__init__(velocity, reverse_every)
 
+    @classmethod
+    def from_polylines(cls, vertices: np.ndarray, pieces: Sequence[Tuple[int, int]],
+                       thickness: float) -> List["Wall"]:
+        """Static walls of one ``thickness`` from the rows ``a:b`` (b - a >= 2) of ``vertices``
+        (V, 2) for each ``(a, b)`` of ``pieces`` (which may share rows): the array, the
+        thickness and each piece's segments are checked as ``__init__`` checks them, and the
+        segments' features of all the pieces are computed at once."""
+        v = check_points("vertices", vertices, min_count=2)
+        h = check_number("thickness", thickness, at_least=0)
+        e = v[1:] - v[:-1]
+        len2 = e[:, 0] ** 2 + e[:, 1] ** 2
+        small = (len2 <= (EPS * max(1.0, float(abs(v).max()))) ** 2).tolist()
+        features = np.array([v[:-1, 0], v[:-1, 1], e[:, 0], e[:, 1], len2])
+        out = []
+        for a, b in pieces:
+            if b - a < 2 or a < 0 or b > len(v):
+                raise ValueError(f"pieces: rows {a}:{b} of {len(v)} vertices are not a polyline")
+            if any(small[a:b - 1]):
+                raise ValueError(f"vertices: vertex {a + small[a:b - 1].index(True)} and the next one coincide")
+            w = cls.__new__(cls)
+            w.vertices, w.features, w.thickness = v[a:b], features[:, a:b - 1], h
+            w.mean = w.vertices.mean(axis=0)
+            Obstacle.__init__(w)
+            out.append(w)
+        return out
+
     @property
     def reference_point(self) -> np.ndarray:
         return self.mean
