@@ -35,6 +35,7 @@ budget and fell back to its minimum rotated rectangle).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import List, Tuple
@@ -109,31 +110,41 @@ class Perceived:
 
 
 @lru_cache(maxsize=None)
-def _kdop(K: int, R: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _kdop(K: int, R: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The directions D (2, R K) of K-DOPs in R rotations, phi_rj = 2 pi (j + r / R) / K, and
-    their cosines and sines (R, K) with those of the next face, j + 1, over sin(2 pi / K)."""
+    the maps (R, K, K) of supports h (K,) to the x and y of the vertices, vertex j the meeting of
+    faces j and j + 1: x_j = (h_j sin phi_j+1 - h_j+1 sin phi_j) / sin(2 pi / K),
+    y_j = (h_j+1 cos phi_j - h_j cos phi_j+1) / sin(2 pi / K)."""
     phi = 2.0 * np.pi * (np.arange(K)[None, :] + np.arange(R)[:, None] / R) / K
     c, s = np.cos(phi), np.sin(phi)
+    j, n = np.arange(K), (np.arange(K) + 1) % K
+    X, Y = np.zeros((R, K, K)), np.zeros((R, K, K))  # vertex = h @ X[r], h @ Y[r]
+    X[:, j, j], X[:, n, j] = s[:, n], -s[:, j]
+    Y[:, j, j], Y[:, n, j] = -c[:, n], c[:, j]
     sa = np.sin(2.0 * np.pi / K)
-    return (np.array([c.ravel(), s.ravel()]), c / sa, s / sa, np.roll(c, -1, axis=1) / sa,
-            np.roll(s, -1, axis=1) / sa)
+    return np.array([c.ravel(), s.ravel()]), X / sa, Y / sa
 
 
 def _objects(points: np.ndarray, ranges: np.ndarray, first: np.ndarray, sensor: np.ndarray, grow: float,
              s: ShapeSettings) -> np.ndarray:
     """The K-DOPs (C, K, 2) of the clusters of returns ``points`` (k, 2) at ``ranges`` (k,)
-    starting at rows ``first`` (C,) (see the module): numpy over all the clusters at once."""
+    starting at rows ``first`` (C,) (see the module): numpy over all the clusters at once. Of
+    the R rotations the one of least area is taken: with every face touching the grown set, face
+    j's length is (h_j-1 + h_j+1 - 2 h_j cos a) / sin a (a = 2 pi / K), so the area, half the sum
+    of h_j times it, is (sum_j h_j h_j+1 - cos a sum_j h_j^2) / sin a."""
     K, R = s.max_vertices, ROTATIONS
-    D, c, sn, cn, sn1 = _kdop(K, R)
+    D, X, Y = _kdop(K, R)
     # the returns and their backs, interleaved: cluster c's rows from 2 first[c]
-    X = np.stack([points, points + (points - sensor) * (s.depth / ranges)[:, None]], axis=1).reshape(-1, 2)
-    h = (np.maximum.reduceat(X @ D, 2 * first) + (grow + s.tolerance)).reshape(len(first), R, K)
-    h1 = np.roll(h, -1, axis=2)
-    x, y = h * sn1 - h1 * sn, h1 * c - h * cn  # vertex j: faces j and j + 1 meet
-    area = (x * np.roll(y, -1, axis=2) - np.roll(x, -1, axis=2) * y).sum(axis=2)
-    best = area.argmin(axis=1)
+    P = np.empty((len(points), 2, 2))
+    P[:, 0] = points
+    np.multiply(points - sensor, (s.depth / ranges)[:, None], out=P[:, 1])
+    P[:, 1] += points
+    h = (np.maximum.reduceat(P.reshape(-1, 2) @ D, 2 * first) + (grow + s.tolerance)).reshape(len(first), R, K)
+    best = ((h * np.concatenate([h[..., 1:], h[..., :1]], axis=2)).sum(axis=2)
+            - math.cos(2.0 * math.pi / K) * (h * h).sum(axis=2)).argmin(axis=1)
     at = np.arange(len(first))
-    return np.stack([x[at, best], y[at, best]], axis=2)
+    hb = h[at, best][:, None]  # (C, 1, K)
+    return np.concatenate([hb @ X[best], hb @ Y[best]], axis=1).transpose(0, 2, 1)
 
 
 def _circles(out: List[Obstacle], rings: np.ndarray, s: ShapeSettings) -> None:
@@ -146,14 +157,12 @@ def _circles(out: List[Obstacle], rings: np.ndarray, s: ShapeSettings) -> None:
         out[i] = Circle(centre, float(radius[i]))
 
 
-def _walls(points: np.ndarray, labels: np.ndarray, grow: float, s: ShapeSettings) -> List[Wall]:
-    """The walls of the returns ``points`` (k, 2) with sorted cluster ``labels`` 0 .. W-1."""
+def _walls(points: np.ndarray, spans: List[Tuple[int, int]], grow: float, s: ShapeSettings) -> List[Wall]:
+    """The walls of the clusters of returns ``points[a:b]`` (k, 2) for each ``(a, b)`` of ``spans``."""
     tol = s.wall_tolerance + grow
-    lines = shapely.simplify(shapely.linestrings(points, indices=labels), tol, preserve_topology=False)
+    lines = shapely.simplify([shapely.linestrings(points[a:b]) for a, b in spans], tol, preserve_topology=False)
+    # a subset of distinct returns in beam order: no vertex repeated
     coords, index = shapely.get_coordinates(lines, return_index=True)
-    step = coords[1:] - coords[:-1]
-    keep = (index[1:] != index[:-1]) | (step[:, 0] != 0) | (step[:, 1] != 0)  # repeated vertices out
-    coords, index = np.concatenate([coords[:1], coords[1:][keep]]), np.concatenate([index[:1], index[1:][keep]])
     pieces, a, m = [], 0, s.max_segments
     for b in np.bincount(index).cumsum().tolist():  # each polyline cut into walls of max_segments segments
         pieces += [(c, min(c + m + 1, b)) for c in range(a, max(b - 1, a + 1), m) if min(c + m + 1, b) - c >= 2]
@@ -174,9 +183,9 @@ def scan_obstacles(scan: LaserScan, settings: ShapeSettings = ShapeSettings()) -
     is_wall = span[:, 0] ** 2 + span[:, 1] ** 2 > settings.object_size ** 2
     walls: List[Wall] = []
     if is_wall.any():
-        on_wall = is_wall[labels]
-        walls = _walls(seg.points[on_wall], is_wall.cumsum()[labels[on_wall]] - 1, grow, settings)
-        object_labels = np.flatnonzero(~is_wall)
+        ends = first + counts
+        walls = _walls(seg.points, list(zip(first[is_wall].tolist(), ends[is_wall].tolist())), grow, settings)
+        object_labels = (~is_wall).nonzero()[0]
     else:
         object_labels = np.arange(seg.count)
     objects: List[Obstacle] = []

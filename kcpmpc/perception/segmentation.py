@@ -75,8 +75,7 @@ def segment(scan: LaserScan, settings: Breakpoints = Breakpoints()) -> Segments:
     gap2 = step[:, 0] * step[:, 0] + step[:, 1] * step[:, 1]
     limit = np.maximum(rv[:-1] * reach + slack, settings.min_gap)
     breaks = (beams[1:] - beams[:-1] > 1) | (gap2 > limit * limit)
-    labels = np.zeros(len(beams), dtype=int)
-    np.cumsum(breaks, out=labels[1:])
+    labels = np.concatenate([[0], breaks.astype(int).cumsum()])
     n = len(r)
     if (labels[-1] > 0 and n * inc >= 2 * math.pi - 1e-9 and beams[0] == 0 and beams[-1] == n - 1
             and math.dist(points[0], points[-1]) <= max(r[n - 1] * reach + slack, settings.min_gap)):

@@ -15,8 +15,9 @@ objects to the tracks' predicted positions by Euclidean distance, pairs farther 
 refused. An unassigned object is a **birth** (velocity zero with variance ``velocity_std^2``); a
 track without an object is **missed** only when the scan could have seen it (its predicted
 position within the field of view and range, the beam towards it passing beyond it or returning
-nothing): a track behind something else, or out of view, is kept as it is predicted (what is not
-seen is not assumed free) for at most ``max_occluded`` seconds; a track missed ``max_misses``
+nothing): a track behind something else, or out of view, is kept (what is not seen is not assumed
+free; a moving track where it is predicted, a static one where it was seen) for at most
+``max_occluded`` seconds; a track missed ``max_misses``
 times in a row is a **death**. The measurement std is r = sqrt(position_std^2 + (noise_sigmas
 sigma_r)^2) with sigma_r the scan's range noise (an outline's reference point moves with the noise
 up to the outline's inflation). A track's velocity is reported once it has ``confirm`` hits (zero
@@ -80,6 +81,9 @@ class TrackerSettings:
         check_fields("tracking", self)
 
 
+_EYE4 = np.eye(4)
+
+
 @lru_cache(maxsize=16)
 def _transition(dt: float, q: float) -> Tuple[np.ndarray, np.ndarray]:
     """F and Q of the constant-velocity model (see the module) for step ``dt`` and noise ``q``."""
@@ -105,9 +109,9 @@ def cv_update(x: np.ndarray, P: np.ndarray, z: np.ndarray, r: float):
     Sinv /= (sa * sd - sb * sb)[:, None, None]
     K = P[:, :, :2] @ Sinv  # P H' S^-1 (T, 4, 2)
     x = x + (K @ (z - x[:, :2])[:, :, None])[:, :, 0]
-    IKH = np.zeros(P.shape)
-    IKH[:, :, :2] = -K
-    IKH[:, [0, 1, 2, 3], [0, 1, 2, 3]] += 1.0
+    IKH = np.empty(P.shape)
+    IKH[:] = _EYE4
+    IKH[:, :, :2] -= K
     P = IKH @ P @ IKH.transpose(0, 2, 1) + r * r * K @ K.transpose(0, 2, 1)
     return x, P
 
@@ -200,8 +204,8 @@ class Tracker:
         if T:
             x, P = cv_predict(self._x, self._P, max(t - self.t, 0.0), s.acceleration_std)
             if len(z):
-                d = x[:, None, :2] - z[None]
-                cost = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
+                d = x[:, None, :2] - z
+                cost = np.hypot(d[..., 0], d[..., 1])
                 rows, cols = linear_sum_assignment(np.where(cost <= s.gate, cost, 1e9))
                 ok = cost[rows, cols] <= s.gate
                 rows, cols = rows[ok], cols[ok]
@@ -280,19 +284,23 @@ class Tracker:
         beam = np.round(np.mod(bearing, 2 * np.pi) / scan.angle_increment).astype(int)
         beam = np.where(beam == round(2 * np.pi / scan.angle_increment), 0, beam)
         inside = (beam < len(scan.ranges)) & (rho < scan.range_max)
-        b = np.minimum(beam, len(scan.ranges) - 1)
-        beyond = ~scan.valid[b] | (scan.ranges[b] > rho + self.settings.gate)
+        rb = scan.ranges[np.minimum(beam, len(scan.ranges) - 1)]
+        returned = (rb >= scan.range_min) & (rb < scan.range_max)  # LaserScan.valid of those beams
+        beyond = ~returned | (rb > rho + self.settings.gate)
         return inside & beyond
 
     def obstacles(self) -> List[Obstacle]:
         """The tracks as obstacle snapshots: velocity the filtered one when the track is
-        ``moving``, else zero; ``track_id`` the track's id."""
+        ``moving``, else zero; ``track_id`` the track's id. A moving track not seen in the last
+        scan is its outline moved by ``offset`` (where the filter predicts it); any other track
+        is its outline where it was last seen (a static object stays where it was seen)."""
         c = self._col
-        velocity = np.where(c["moving"][:, None], self._x[:, 2:], 0.0)
-        now = (c["seen"] == self.t).tolist()
+        moving = c["moving"]
+        velocity = np.where(moving[:, None], self._x[:, 2:], 0.0)
+        moved = (moving & (c["seen"] != self.t)).tolist()
         out = []
-        for i, (ob, k, fresh) in enumerate(zip(self._outlines, c["ids"].tolist(), now)):
-            if not fresh:
+        for i, (ob, k, move) in enumerate(zip(self._outlines, c["ids"].tolist(), moved)):
+            if move:
                 ob = ob.translated(c["offset"][i])
             ob.velocity, ob.track_id = velocity[i], k
             out.append(ob)

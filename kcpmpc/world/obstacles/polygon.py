@@ -172,8 +172,8 @@ class Polygon(Obstacle):
 
     @classmethod
     def from_rings(cls, vertices: np.ndarray) -> List["Polygon"]:
-        """Static polygons from ``vertices`` (C, K, 2), K >= 3: C convex rings of K vertices
-        each, counter-clockwise (a construction that is convex by design, such as the k-DOPs of
+        """Static polygons from ``vertices`` (C, K, 2), K >= 3: C convex rings of K distinct
+        consecutive vertices each, counter-clockwise (a construction that is convex by design, such as the k-DOPs of
         ``kcpmpc.perception.convex``): only finiteness and each ring's orientation and area are
         checked (``__init__`` checks each vertex and the convexity). The geometry of all the rings
         is computed at once, and each polygon's ``bounding`` circle (about its centroid) with it."""
@@ -182,7 +182,8 @@ class Polygon(Obstacle):
             raise ValueError(f"vertices: must have shape (rings, 3 or more, 2), got {v.shape}")
         if not np.isfinite(v).all():
             raise ValueError("vertices: must be finite (it contains NaN or infinite values)")
-        w = np.roll(v, -1, axis=1)
+        C, K = v.shape[:2]
+        w = np.concatenate([v[:, 1:], v[:, :1]], axis=1)
         cross = v[..., 0] * w[..., 1] - w[..., 0] * v[..., 1]
         area = 0.5 * cross.sum(axis=1)
         if len(v) and not (area > EPS * max(1.0, float(abs(v).max())) ** 2).all():
@@ -190,7 +191,6 @@ class Polygon(Obstacle):
         centroid = ((v + w) * cross[..., None]).sum(axis=1) / (6.0 * area[:, None])
         d = v - centroid[:, None]
         radius = np.sqrt((d * d).sum(axis=2).max(axis=1, initial=0.0)).tolist()
-        C, K = v.shape[:2]
         features = _features(v.reshape(-1, 2), (w - v).reshape(-1, 2)).reshape(FEATURES, C, K).transpose(1, 0, 2).copy()
         out = []
         for r, (a, rad) in enumerate(zip(area.tolist(), radius)):
@@ -223,6 +223,8 @@ class Polygon(Obstacle):
         if not features:
             return np.zeros((0, cls.param_count(size)))
         counts = np.array([f.shape[1] for f in features])
+        if (counts == size).all():  # nothing to repeat (a perceived scene's K-DOPs)
+            return np.stack(features).reshape(len(features), -1)
         starts = np.cumsum(counts) - counts
         cols = starts[:, None] + np.minimum(np.arange(size), counts[:, None] - 1)
         return np.concatenate(features, axis=1)[:, cols].transpose(1, 0, 2).reshape(len(features), -1)

@@ -78,7 +78,7 @@ class Wall(Obstacle):
                 raise ValueError(f"vertices: vertex {a + small[a:b - 1].index(True)} and the next one coincide")
             w = cls.__new__(cls)
             w.vertices, w.features, w.thickness = v[a:b], features[:, a:b - 1], h
-            w.mean = w.vertices.mean(axis=0)
+            w.mean = w.vertices.sum(axis=0) / (b - a)
             Obstacle.__init__(w)
             out.append(w)
         return out
