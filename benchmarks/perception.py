@@ -7,7 +7,9 @@ the target, and ``kcpmpc.perception.Perception`` turns each scan into tracked co
 the wall time of each ``update`` (segmentation, outlines, tracking), its median and p95 over all
 scans, on one process, and the CPU time of the calling thread (``time.thread_time``: what the
 update costs when the process is not waiting for a core; the machine's load average is recorded
-beside both).
+beside both). Each object's outline is compared with shapely's geometry of its cluster
+(``outline_tightness``): its area over that of the convex hull of the cluster's returns and backs
+grown by the inflation, and whether it contains that grown hull.
 
 Part 2, closed loop: on random tasks of the benchmark set (``kcpmpc.app.experiments``), the
 deployment controller (reference generator + QP, the default bilinear model, the margin at
@@ -56,7 +58,7 @@ def time_perception(seed: int, index: int) -> dict:
     s = perception_world(seed, index)
     lidar, perception = Lidar(), Perception()
     rng = np.random.default_rng([seed, index])
-    ms, cpu_ms, tracks = [], [], []
+    ms, cpu_ms, tracks, tight = [], [], [], []
     for k, a in enumerate(np.linspace(0.0, 1.0, SCANS)):
         p = (1 - a) * s.start_position + a * s.targets[-1]
         heading = float(np.arctan2(*(s.targets[-1] - s.start_position)[::-1]))
@@ -67,8 +69,26 @@ def time_perception(seed: int, index: int) -> dict:
         cpu_ms.append(1e3 * (time.thread_time() - cpu))
         ms.append(perception.elapsed_ms)
         tracks.append(perception.track_count)
+        tight += outline_tightness(perception.last, scan, perception.shapes)
     return {"world": index, "obstacles": len(s.obstacles), "perception_ms": ms, "cpu_ms": cpu_ms,
-            "tracks": tracks}
+            "tracks": tracks, "tightness": tight}
+
+
+def outline_tightness(seen, scan, shapes) -> list:
+    """Each perceived object's outline against shapely's geometry of its cluster: (its area over
+    that of the convex hull of the cluster's returns and backs grown by the inflation, whether it
+    contains that grown hull to 1e-6 m)."""
+    import shapely
+
+    seg, grow, out = seen.segments, shapes.inflation(scan), []
+    for ob, label in zip(seen.objects, seen.object_labels):
+        mine = seg.labels == label
+        p = seg.points[mine]
+        back = p + (p - scan.pose[:2]) * (shapes.depth / seg.ranges[mine])[:, None]
+        grown = shapely.MultiPoint(np.vstack([p, back])).convex_hull.buffer(grow, 64)
+        outline = shapely.Polygon(ob.vertices)
+        out.append([outline.area / grown.area, bool(outline.buffer(1e-6).contains(grown))])
+    return out
 
 
 def timed_perception():
@@ -215,15 +235,23 @@ def main(argv=None) -> int:
                        "step_ms_median": float(np.median([r["step_ms"] for r in rows]))}
     for key in ("perception_ms", "perception_cpu_ms", "control_cpu_ms", "whole_step_cpu_ms", "whole_step_ms"):
         table["lidar"][f"{key}_median"] = float(np.median([r["lidar"][key] for r in runs]))
+    tight = np.array([t for e in timing for t in e.pop("tightness")], dtype=float).reshape(-1, 2)
     out = {"benchmark": "perception", "quick": bool(args.quick), "seed": args.seed,
            "perception": {"scans": int(len(ms)), "beams": 360, "median_ms": float(np.median(ms)),
                           "p95_ms": float(np.percentile(ms, 95)), "cpu_median_ms": float(np.median(cpu)),
                           "cpu_p95_ms": float(np.percentile(cpu, 95)), "load_average": list(load),
                           "cores": os.cpu_count()},
+           "outlines": {"objects": int(len(tight)), "contain_grown_hull": int(tight[:, 1].sum()),
+                        "area_over_grown_hull": {"median": float(np.median(tight[:, 0])),
+                                                 "p90": float(np.percentile(tight[:, 0], 90)),
+                                                 "max": float(tight[:, 0].max())}},
            "closed_loop": table, "runs": runs, "episodes": timing}
     print(f"perception: {len(ms)} scans of 360 beams, median {np.median(ms):.3f} ms, p95 "
           f"{np.percentile(ms, 95):.3f} ms wall; its thread's CPU time median {np.median(cpu):.3f} ms "
           f"(load average {load[0]:.1f} on {os.cpu_count()} cores)")
+    o = out["outlines"]
+    print(f"outlines: {o['contain_grown_hull']}/{o['objects']} contain their cluster's grown hull; area over it "
+          f"median {o['area_over_grown_hull']['median']:.3f}, p90 {o['area_over_grown_hull']['p90']:.3f}")
     w = table["lidar"]
     print(f"the whole step from the lidar (perception, then the control step): median over the runs of each "
           f"run's median {w['whole_step_cpu_ms_median']:.3f} ms CPU (perception {w['perception_cpu_ms_median']:.3f}, "

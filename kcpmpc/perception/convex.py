@@ -137,11 +137,11 @@ def _objects(points: np.ndarray, ranges: np.ndarray, first: np.ndarray, sensor: 
     # the returns and their backs, interleaved: cluster c's rows from 2 first[c]
     P = np.empty((len(points), 2, 2))
     P[:, 0] = points
-    np.multiply(points - sensor, (s.depth / ranges)[:, None], out=P[:, 1])
+    np.multiply(points - sensor, (s.depth / np.maximum(ranges, 1e-12))[:, None], out=P[:, 1])  # a range 0: no back
     P[:, 1] += points
     h = (np.maximum.reduceat(P.reshape(-1, 2) @ D, 2 * first) + (grow + s.tolerance)).reshape(len(first), R, K)
-    best = ((h * np.concatenate([h[..., 1:], h[..., :1]], axis=2)).sum(axis=2)
-            - math.cos(2.0 * math.pi / K) * (h * h).sum(axis=2)).argmin(axis=1)
+    best = (np.add.reduce(h * np.concatenate([h[..., 1:], h[..., :1]], axis=2), axis=2)
+            - math.cos(2.0 * math.pi / K) * np.add.reduce(h * h, axis=2)).argmin(axis=1)
     at = np.arange(len(first))
     hb = h[at, best][:, None]  # (C, 1, K)
     return np.concatenate([hb @ X[best], hb @ Y[best]], axis=1).transpose(0, 2, 1)
@@ -180,7 +180,7 @@ def scan_obstacles(scan: LaserScan, settings: ShapeSettings = ShapeSettings()) -
     counts = np.bincount(labels)
     first = counts.cumsum() - counts
     span = np.maximum.reduceat(seg.points, first) - np.minimum.reduceat(seg.points, first)
-    is_wall = span[:, 0] ** 2 + span[:, 1] ** 2 > settings.object_size ** 2
+    is_wall = np.add.reduce(span * span, axis=1) > settings.object_size ** 2
     walls: List[Wall] = []
     if is_wall.any():
         ends = first + counts

@@ -59,12 +59,12 @@ def segment(scan: LaserScan, settings: Breakpoints = Breakpoints()) -> Segments:
     """The clusters of ``scan``'s valid returns (see the module): vectorised over the beams, a
     fixed number of numpy operations per scan whatever its beam and cluster counts."""
     r = scan.ranges
-    beams = np.flatnonzero((r >= scan.range_min) & (r < scan.range_max))  # LaserScan.valid (NaN, inf: False)
+    beams = ((r >= scan.range_min) & (r < scan.range_max)).nonzero()[0]  # LaserScan.valid (NaN, inf: False)
     if len(beams) == 0:
         return Segments(np.zeros((0, 2)), beams, np.zeros(0, dtype=int), 0, np.zeros(0))
     inc = scan.angle_increment
     rv = r[beams]
-    a = scan.angle_min + scan.pose[2] + inc * beams
+    a = beams * inc + (scan.angle_min + scan.pose[2])
     points = np.empty((len(beams), 2))
     np.multiply(rv, np.cos(a), out=points[:, 0])
     np.multiply(rv, np.sin(a), out=points[:, 1])
@@ -72,9 +72,8 @@ def segment(scan: LaserScan, settings: Breakpoints = Breakpoints()) -> Segments:
     reach = math.sin(inc) / math.sin(max(settings.incidence, 2 * inc) - inc)
     slack = settings.sigmas * scan.noise_std
     step = points[1:] - points[:-1]
-    gap2 = step[:, 0] * step[:, 0] + step[:, 1] * step[:, 1]
     limit = np.maximum(rv[:-1] * reach + slack, settings.min_gap)
-    breaks = (beams[1:] - beams[:-1] > 1) | (gap2 > limit * limit)
+    breaks = (beams[1:] - beams[:-1] > 1) | (step[:, 0] * step[:, 0] + step[:, 1] * step[:, 1] > limit * limit)
     labels = np.concatenate([[0], breaks.astype(int).cumsum()])
     n = len(r)
     if (labels[-1] > 0 and n * inc >= 2 * math.pi - 1e-9 and beams[0] == 0 and beams[-1] == n - 1

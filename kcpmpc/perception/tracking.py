@@ -7,8 +7,8 @@ acceleration Q = q^2 [[dt^4/4 I, dt^3/2 I], [dt^3/2 I, dt^2 I]] (Bar-Shalom, Li 
 "Estimation with Applications to Tracking and Navigation", 2001, sec. 6.3.2; filterpy's
 ``Q_discrete_white_noise``), and measured by the
 reference point of the object's outline in each scan, z = H x + v, H = [I 0], v ~ N(0, r^2 I). The
-filter is filterpy's ``KalmanFilter`` (predict; update in Joseph form) written once for the stack
-of tracks (see below).
+filter is filterpy's ``KalmanFilter`` (predict; update, whose Joseph form equals P - K S K' for
+the optimal gain) written once for the stack of tracks (see below).
 
 Association: the Hungarian assignment (``scipy.optimize.linear_sum_assignment``) of the scan's
 objects to the tracks' predicted positions by Euclidean distance, pairs farther than ``gate``
@@ -81,9 +81,6 @@ class TrackerSettings:
         check_fields("tracking", self)
 
 
-_EYE4 = np.eye(4)
-
-
 @lru_cache(maxsize=16)
 def _transition(dt: float, q: float) -> Tuple[np.ndarray, np.ndarray]:
     """F and Q of the constant-velocity model (see the module) for step ``dt`` and noise ``q``."""
@@ -101,19 +98,17 @@ def cv_predict(x: np.ndarray, P: np.ndarray, dt: float, q: float):
 
 def cv_update(x: np.ndarray, P: np.ndarray, z: np.ndarray, r: float):
     """The update of states x (T, 4), covariances P (T, 4, 4) by position measurements z (T, 2)
-    of variance r^2 each, in Joseph form (P = (I - K H) P (I - K H)' + K R K'); the innovation
-    covariance S = H P H' + R is 2 x 2, inverted in closed form."""
+    of variance r^2 each: the gain K = P H' S^-1 with the innovation covariance S = H P H' + R
+    (2 x 2, inverted in closed form), and P - K S K' = P - K H P, which equals the Joseph form
+    (I - K H) P (I - K H)' + K R K' for this (optimal) gain, symmetrised."""
     sa, sb, sd = P[:, 0, 0] + r * r, P[:, 0, 1], P[:, 1, 1] + r * r
     Sinv = np.empty((len(P), 2, 2))
     Sinv[:, 0, 0], Sinv[:, 0, 1], Sinv[:, 1, 0], Sinv[:, 1, 1] = sd, -sb, -sb, sa
     Sinv /= (sa * sd - sb * sb)[:, None, None]
     K = P[:, :, :2] @ Sinv  # P H' S^-1 (T, 4, 2)
     x = x + (K @ (z - x[:, :2])[:, :, None])[:, :, 0]
-    IKH = np.empty(P.shape)
-    IKH[:] = _EYE4
-    IKH[:, :, :2] -= K
-    P = IKH @ P @ IKH.transpose(0, 2, 1) + r * r * K @ K.transpose(0, 2, 1)
-    return x, P
+    P = P - K @ P[:, :2, :]
+    return x, 0.5 * (P + P.transpose(0, 2, 1))
 
 
 @dataclass
@@ -272,7 +267,7 @@ class Tracker:
         fast = d * vx * vx - 2 * b * vx * vy + a * vy * vy > chi2 * (a * d - b * b)
         moved = x[:, :2] - c["anchor"]
         # beyond the noise and the outline: a change of view cannot explain it (sticky)
-        c["displaced"] |= moved[:, 0] ** 2 + moved[:, 1] ** 2 > (c["radius"] + math.sqrt(chi2) * r) ** 2
+        c["displaced"] |= np.add.reduce(moved * moved, axis=1) > (c["radius"] + math.sqrt(chi2) * r) ** 2
         c["moving"] = confirmed & (c["displaced"] | fast)
 
     def _seen_free(self, scan: LaserScan, p: np.ndarray) -> np.ndarray:
@@ -281,8 +276,8 @@ class Tracker:
         d = p - scan.pose[:2]
         rho = np.hypot(d[:, 0], d[:, 1])
         bearing = np.arctan2(d[:, 1], d[:, 0]) - scan.pose[2] - scan.angle_min
-        beam = np.round(np.mod(bearing, 2 * np.pi) / scan.angle_increment).astype(int)
-        beam = np.where(beam == round(2 * np.pi / scan.angle_increment), 0, beam)
+        beam = np.round(np.mod(bearing, 2 * np.pi) / scan.angle_increment).astype(int) % round(
+            2 * np.pi / scan.angle_increment)  # a full turn is beam 0
         inside = (beam < len(scan.ranges)) & (rho < scan.range_max)
         rb = scan.ranges[np.minimum(beam, len(scan.ranges) - 1)]
         returned = (rb >= scan.range_min) & (rb < scan.range_max)  # LaserScan.valid of those beams

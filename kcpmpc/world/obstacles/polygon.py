@@ -183,15 +183,15 @@ class Polygon(Obstacle):
         if not np.isfinite(v).all():
             raise ValueError("vertices: must be finite (it contains NaN or infinite values)")
         C, K = v.shape[:2]
-        w = np.concatenate([v[:, 1:], v[:, :1]], axis=1)
-        cross = v[..., 0] * w[..., 1] - w[..., 0] * v[..., 1]
-        area = 0.5 * cross.sum(axis=1)
+        e = np.concatenate([v[:, 1:], v[:, :1]], axis=1) - v
+        cross = v[..., 0] * e[..., 1] - e[..., 0] * v[..., 1]  # v_i x v_i+1 = v_i x e_i
+        area = 0.5 * np.add.reduce(cross, axis=1)
         if len(v) and not (area > EPS * max(1.0, float(abs(v).max())) ** 2).all():
             raise ValueError("vertices: every ring must be counter-clockwise with a nonzero area")
-        centroid = ((v + w) * cross[..., None]).sum(axis=1) / (6.0 * area[:, None])
+        centroid = np.add.reduce((2.0 * v + e) * cross[..., None], axis=1) / (6.0 * area[:, None])
         d = v - centroid[:, None]
-        radius = np.sqrt((d * d).sum(axis=2).max(axis=1, initial=0.0)).tolist()
-        features = _features(v.reshape(-1, 2), (w - v).reshape(-1, 2)).reshape(FEATURES, C, K).transpose(1, 0, 2).copy()
+        radius = np.sqrt(np.maximum.reduce(np.add.reduce(d * d, axis=2), axis=1)).tolist()
+        features = _features(v.reshape(-1, 2), e.reshape(-1, 2)).reshape(FEATURES, C, K).transpose(1, 0, 2).copy()
         out = []
         for r, (a, rad) in enumerate(zip(area.tolist(), radius)):
             p = cls.__new__(cls)

@@ -67,14 +67,15 @@ class Wall(Obstacle):
         v = check_points("vertices", vertices, min_count=2)
         h = check_number("thickness", thickness, at_least=0)
         e = v[1:] - v[:-1]
-        len2 = e[:, 0] ** 2 + e[:, 1] ** 2
-        small = (len2 <= (EPS * max(1.0, float(abs(v).max()))) ** 2).tolist()
+        len2 = np.add.reduce(e * e, axis=1)
+        tiny = (EPS * max(1.0, float(abs(v).max()))) ** 2
+        small = (len2 <= tiny).tolist() if len2.min() <= tiny else None
         features = np.array([v[:-1, 0], v[:-1, 1], e[:, 0], e[:, 1], len2])
         out = []
         for a, b in pieces:
             if b - a < 2 or a < 0 or b > len(v):
                 raise ValueError(f"pieces: rows {a}:{b} of {len(v)} vertices are not a polyline")
-            if any(small[a:b - 1]):
+            if small is not None and any(small[a:b - 1]):
                 raise ValueError(f"vertices: vertex {a + small[a:b - 1].index(True)} and the next one coincide")
             w = cls.__new__(cls)
             w.vertices, w.features, w.thickness = v[a:b], features[:, a:b - 1], h
