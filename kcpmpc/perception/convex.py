@@ -14,24 +14,23 @@ Every cluster of ``segmentation.segment`` becomes:
   detection using bounding volume hierarchies of k-DOPs", IEEE TVCG 4(1), 1998) of its returns
   and of the same returns pushed ``depth`` further along their beams (the unseen back of what the
   beams hit: occlusion is honest, the shadow is not assumed free up to the object's assumed
-  depth), with K = ``max_vertices`` directions n_j = (cos phi_j, sin phi_j), phi_j = theta +
-  pi/2 + 2 pi j / K, theta the principal axis of the cluster's points (the major eigenvector of
-  their covariance: one face lies along an elongated object's side), and h_j each direction's
-  support max_i n_j'p_i plus ``inflation + tolerance``. The support function of a Minkowski sum
-  is the sum of the support functions, so the K-DOP contains the points' convex hull grown by
-  the inflation (the disc of that radius); with ``tolerance`` > 0 every edge is at least
-  2 tolerance tan(pi / K) long. Its vertices, consecutive faces' intersections, are a fixed
-  linear map of the supports. A ``Circle`` replaces it (shapely's minimum bounding circle) when
-  that circle's radius is below ``circle_below``.
+  depth), with K = ``max_vertices`` directions n_j = (cos phi_j, sin phi_j), phi_j =
+  2 pi (j + r / R) / K, and h_j each direction's support max_i n_j'p_i plus ``inflation +
+  tolerance``. The support function of a Minkowski sum is the sum of the support functions, so
+  the K-DOP contains the points' convex hull grown by the inflation (the disc of that radius);
+  with ``tolerance`` > 0 every edge is at least 2 tolerance tan(pi / K) long. Of the R =
+  ``ROTATIONS`` rotations r the one of least area is taken (``_objects``). Its vertices,
+  consecutive faces' intersections, are a fixed linear map of the supports. A ``Circle``
+  replaces it (shapely's minimum bounding circle) when that circle's radius is below
+  ``circle_below``.
 
 ``inflation`` is ``sigmas`` standard deviations of the scan's range noise (``noise_std``). The
 objects are computed by numpy over all the scan's clusters at once (a fixed number of array
 operations per scan, whatever its clusters); the walls by shapely 2's vectorised operations.
-shapely's hull, mitred buffer and simplification (one GEOS pass per cluster and operation) are
-not used for the objects: they cost several times the K-DOP per cluster, and the K-DOP is as
-tight (its area over that of the hull grown by the inflation was smaller at the median on the
-perception benchmark's scans, where the simplified buffered hull often exceeded the vertex
-budget and fell back to its minimum rotated rectangle).
+shapely's hull, mitred buffer and simplification are not used for the objects: they cost one
+GEOS pass per cluster and operation, several times the K-DOP's array operations, and the
+simplified buffered hull has to fall back to its minimum rotated rectangle whenever it keeps
+more vertices than the MPC's slot holds, which makes it the looser outline.
 """
 from __future__ import annotations
 
