@@ -258,6 +258,37 @@ def test_a_polygon_from_a_hull_equals_the_checked_constructor():
         Polygon.from_hull([[0.0, 0.0], [1.0, np.nan], [2.0, 0.0]])
 
 
+def test_the_batch_constructors_equal_the_checked_ones():
+    from kcpmpc.world import Polygon
+    rings = np.array([[[0.0, 0.0], [1.0, 0.0], [1.2, 1.0], [0.0, 1.0]], [[2.0, 0.0], [3.0, 0.5], [2.5, 1.5], [2.0, 1.0]]])
+    for a, ring in zip(Polygon.from_rings(rings), rings):
+        b = Polygon(ring)
+        assert np.array_equal(a.vertices, b.vertices) and np.allclose(a.features, b.features)
+        assert a.area == pytest.approx(b.area) and np.allclose(a.centroid, b.centroid)
+        assert a.bounding[1] == pytest.approx(b.bounding_circle()[1])
+    with pytest.raises(ValueError, match="counter-clockwise"):
+        Polygon.from_rings(rings[:, ::-1])
+    v = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [2.0, 1.0], [2.0, 3.0]])
+    walls = Wall.from_polylines(v, [(0, 3), (2, 5)], 0.1)
+    for w, (a, b) in zip(walls, [(0, 3), (2, 5)]):
+        ref = Wall(v[a:b], 0.1)
+        assert np.array_equal(w.features, ref.features) and np.allclose(w.reference_point, ref.reference_point)
+    with pytest.raises(ValueError, match="coincide"):
+        Wall.from_polylines(np.array([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0]]), [(0, 3)], 0.1)
+
+
+def test_each_object_contains_the_hull_of_its_returns_and_backs_grown_by_the_inflation(scene):
+    scan, _ = scene
+    s = ShapeSettings()
+    seen = scan_obstacles(scan, s)
+    seg, grow = seen.segments, s.inflation(scan)
+    for ob, label in zip(seen.objects, seen.object_labels):
+        p = seg.points[seg.labels == label]
+        back = p + (p - scan.pose[:2]) * (s.depth / np.hypot(*(p - scan.pose[:2]).T))[:, None]
+        grown = shapely.MultiPoint(np.vstack([p, back])).convex_hull.buffer(grow, 64)
+        assert as_shapely(ob).buffer(1e-9).contains(grown) and len(ob.vertices) == s.max_vertices
+
+
 def test_the_scan_figure_draws_the_scan_its_obstacles_and_the_mpcs_halfspaces():
     """benchmarks/perception.py's figure: one scatter of every return, one patch per true and per
     perceived obstacle, and one dashed line per half-space row, each a separating line: every
