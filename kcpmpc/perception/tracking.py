@@ -7,16 +7,17 @@ acceleration Q = q^2 [[dt^4/4 I, dt^3/2 I], [dt^3/2 I, dt^2 I]] (Bar-Shalom, Li 
 "Estimation with Applications to Tracking and Navigation", 2001, sec. 6.3.2; filterpy's
 ``Q_discrete_white_noise``), and measured by the
 reference point of the object's outline in each scan, z = H x + v, H = [I 0], v ~ N(0, r^2 I). The
-filter is filterpy's ``KalmanFilter`` (predict; update in Joseph form) written once for the stack
-of tracks (see below).
+filter is filterpy's ``KalmanFilter`` (predict; update, whose Joseph form equals P - K S K' for
+the optimal gain) written once for the stack of tracks (see below).
 
 Association: the Hungarian assignment (``scipy.optimize.linear_sum_assignment``) of the scan's
 objects to the tracks' predicted positions by Euclidean distance, pairs farther than ``gate``
 refused. An unassigned object is a **birth** (velocity zero with variance ``velocity_std^2``); a
 track without an object is **missed** only when the scan could have seen it (its predicted
 position within the field of view and range, the beam towards it passing beyond it or returning
-nothing): a track behind something else, or out of view, is kept as it is predicted (what is not
-seen is not assumed free) for at most ``max_occluded`` seconds; a track missed ``max_misses``
+nothing): a track behind something else, or out of view, is kept (what is not seen is not assumed
+free; a moving track where it is predicted, a static one where it was seen) for at most
+``max_occluded`` seconds; a track missed ``max_misses``
 times in a row is a **death**. The measurement std is r = sqrt(position_std^2 + (noise_sigmas
 sigma_r)^2) with sigma_r the scan's range noise (an outline's reference point moves with the noise
 up to the outline's inflation). A track's velocity is reported once it has ``confirm`` hits (zero
@@ -45,7 +46,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import List, Sequence
+from functools import lru_cache
+from typing import List, Sequence, Tuple
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -79,40 +81,44 @@ class TrackerSettings:
         check_fields("tracking", self)
 
 
-def cv_predict(x: np.ndarray, P: np.ndarray, dt: float, q: float):
-    """The constant-velocity prediction of states x (T, 4) and covariances P (T, 4, 4)."""
+@lru_cache(maxsize=16)
+def _transition(dt: float, q: float) -> Tuple[np.ndarray, np.ndarray]:
+    """F and Q of the constant-velocity model (see the module) for step ``dt`` and noise ``q``."""
     F = np.eye(4)
     F[0, 2] = F[1, 3] = dt
     a, b, c = q * q * dt ** 4 / 4, q * q * dt ** 3 / 2, q * q * dt ** 2
-    Q = np.array([[a, 0, b, 0], [0, a, 0, b], [b, 0, c, 0], [0, b, 0, c]])
+    return F, np.array([[a, 0, b, 0], [0, a, 0, b], [b, 0, c, 0], [0, b, 0, c]])
+
+
+def cv_predict(x: np.ndarray, P: np.ndarray, dt: float, q: float):
+    """The constant-velocity prediction of states x (T, 4) and covariances P (T, 4, 4)."""
+    F, Q = _transition(float(dt), float(q))
     return x @ F.T, F @ P @ F.T + Q
 
 
 def cv_update(x: np.ndarray, P: np.ndarray, z: np.ndarray, r: float):
     """The update of states x (T, 4), covariances P (T, 4, 4) by position measurements z (T, 2)
-    of variance r^2 each, in Joseph form (P = (I - K H) P (I - K H)' + K R K'); the innovation
-    covariance S = H P H' + R is 2 x 2, inverted in closed form."""
+    of variance r^2 each: the gain K = P H' S^-1 with the innovation covariance S = H P H' + R
+    (2 x 2, inverted in closed form), and P - K S K' = P - K H P, which equals the Joseph form
+    (I - K H) P (I - K H)' + K R K' for this (optimal) gain, symmetrised."""
     sa, sb, sd = P[:, 0, 0] + r * r, P[:, 0, 1], P[:, 1, 1] + r * r
     Sinv = np.empty((len(P), 2, 2))
     Sinv[:, 0, 0], Sinv[:, 0, 1], Sinv[:, 1, 0], Sinv[:, 1, 1] = sd, -sb, -sb, sa
     Sinv /= (sa * sd - sb * sb)[:, None, None]
     K = P[:, :, :2] @ Sinv  # P H' S^-1 (T, 4, 2)
     x = x + (K @ (z - x[:, :2])[:, :, None])[:, :, 0]
-    IKH = np.zeros(P.shape)
-    IKH[:, :, :2] = -K
-    IKH[:, [0, 1, 2, 3], [0, 1, 2, 3]] += 1.0
-    P = IKH @ P @ IKH.transpose(0, 2, 1) + r * r * K @ K.transpose(0, 2, 1)
-    return x, P
+    P = P - K @ P[:, :2, :]
+    return x, 0.5 * (P + P.transpose(0, 2, 1))
 
 
 @dataclass
 class Track:
-    """One tracked object: its ``id``, the ``outline`` last measured (an obstacle snapshot),
-    filtered ``state`` (x, y, vx, vy) and ``covariance`` (4, 4), the time it was born and last
-    seen [s], its hits (scans it was seen in) and misses in a row, ``offset``, how far it has
-    been predicted to move since it was last seen, ``anchor`` its first measured position,
-    ``displaced`` whether it has since moved beyond what a change of view explains and
-    ``moving`` whether its velocity is reported (see the module)."""
+    """One tracked object, a snapshot of the tracker's arrays: its ``id``, the ``outline`` last
+    measured (an obstacle snapshot), filtered ``state`` (x, y, vx, vy) and ``covariance``
+    (4, 4), the time it was born and last seen [s], its hits (scans it was seen in) and misses in
+    a row, ``offset``, how far it has been predicted to move since it was last seen, ``anchor``
+    its first measured position, ``displaced`` whether it has since moved beyond what a change of
+    view explains and ``moving`` whether its velocity is reported (see the module)."""
 
     id: int
     outline: Obstacle
@@ -140,10 +146,20 @@ class Track:
         return t - self.born
 
 
+#: the tracker's per-track arrays besides the state and covariance: name, dtype, trailing shape
+_COLUMNS = (("ids", int, ()), ("born", float, ()), ("seen", float, ()), ("hits", int, ()),
+            ("misses", int, ()), ("offset", float, (2,)), ("anchor", float, (2,)),
+            ("reference", float, (2,)), ("radius", float, ()), ("displaced", bool, ()),
+            ("moving", bool, ()))
+
+
 class Tracker:
     """Tracks of the objects of successive scans (see the module): ``update(scan, objects)``
     once per scan, then ``obstacles()`` are the tracks as obstacle snapshots (the outline where it
-    was seen, moved with the track since, with the track's reported velocity)."""
+    was seen, moved with the track since, with the track's reported velocity). The tracks live
+    in stacked arrays (states (T, 4), covariances (T, 4, 4), one array per field of ``Track``),
+    each step a fixed number of array operations whatever the number of tracks; ``tracks``
+    builds ``Track`` snapshots of them."""
 
     def __init__(self, settings: TrackerSettings = TrackerSettings()):
         if not isinstance(settings, TrackerSettings):
@@ -152,77 +168,107 @@ class Tracker:
         self.reset()
 
     def reset(self) -> None:
-        self.tracks: List[Track] = []
         self.t = -math.inf
         self._next_id = 0
+        self._x, self._P = np.zeros((0, 4)), np.zeros((0, 4, 4))
+        self._col = {name: np.zeros((0, *shape), dtype=dtype) for name, dtype, shape in _COLUMNS}
+        self._outlines: List[Obstacle] = []
 
-    def update(self, scan: LaserScan, objects: Sequence[Obstacle]) -> List[Track]:
+    @property
+    def count(self) -> int:
+        """The number of tracks."""
+        return len(self._outlines)
+
+    @property
+    def tracks(self) -> List[Track]:
+        """The tracks as ``Track`` snapshots (copies of the arrays' rows)."""
+        c = self._col
+        return [Track(int(c["ids"][i]), ob, self._x[i].copy(), self._P[i].copy(), float(c["born"][i]),
+                      float(c["seen"][i]), int(c["hits"][i]), int(c["misses"][i]), c["offset"][i].copy(),
+                      c["anchor"][i].copy(), bool(c["displaced"][i]), bool(c["moving"][i]))
+                for i, ob in enumerate(self._outlines)]
+
+    def update(self, scan: LaserScan, objects: Sequence[Obstacle]) -> None:
         """Advance the tracks to ``scan.t`` and update them with ``objects`` (perceived in ``scan``)."""
         s, t = self.settings, float(scan.t)
         r = math.hypot(s.position_std, s.noise_sigmas * scan.noise_std)
-        dt = max(t - self.t, 0.0) if self.tracks else 0.0
         z = np.array([o.reference_point for o in objects], dtype=float).reshape(-1, 2)
-        T = len(self.tracks)
+        radii = np.array([o.bounding[1] for o in objects], dtype=float)
+        T, c = self.count, self._col
         rows = cols = np.zeros(0, dtype=int)
         if T:
-            x, P = cv_predict(np.array([k.state for k in self.tracks]),
-                              np.array([k.covariance for k in self.tracks]), dt, s.acceleration_std)
+            x, P = cv_predict(self._x, self._P, max(t - self.t, 0.0), s.acceleration_std)
             if len(z):
-                d = x[:, None, :2] - z[None]
-                cost = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
+                d = x[:, None, :2] - z
+                cost = np.hypot(d[..., 0], d[..., 1])
                 rows, cols = linear_sum_assignment(np.where(cost <= s.gate, cost, 1e9))
                 ok = cost[rows, cols] <= s.gate
                 rows, cols = rows[ok], cols[ok]
             if len(rows):
                 x[rows], P[rows] = cv_update(x[rows], P[rows], z[cols], r)
-            for i, k in enumerate(self.tracks):
-                k.state, k.covariance = x[i], P[i]
-            matched = np.zeros(T, dtype=bool)
-            matched[rows] = True
-            for i, j in zip(rows.tolist(), cols.tolist()):
-                k = self.tracks[i]
-                k.outline, k.seen, k.hits, k.misses = objects[j], t, k.hits + 1, 0
-                k.offset = np.zeros(2)
-            missed = (~matched).nonzero()[0]
-            if len(missed):
-                seen_free = self._seen_free(scan, x[missed, :2])
-                for i, free in zip(missed.tolist(), seen_free.tolist()):
-                    k = self.tracks[i]
-                    k.misses += free
-                    k.offset = k.position - k.outline.reference_point
-            self._gate(x, P, r)
-            self.tracks = [k for k in self.tracks if k.misses < s.max_misses and t - k.seen <= s.max_occluded]
-        taken = np.zeros(len(objects), dtype=bool)
-        taken[cols] = True
-        for j in (~taken).nonzero()[0].tolist():
-            P0 = np.zeros((4, 4))
-            P0[0, 0] = P0[1, 1] = r * r
-            P0[2, 2] = P0[3, 3] = s.velocity_std ** 2
-            self.tracks.append(Track(self._next_id, objects[j], np.array([z[j, 0], z[j, 1], 0.0, 0.0]),
-                                     P0, t, t, anchor=z[j].copy()))
-            self._next_id += 1
+                for i, j in zip(rows.tolist(), cols.tolist()):
+                    self._outlines[i] = objects[j]
+                c["seen"][rows], c["misses"][rows], c["offset"][rows] = t, 0, 0.0
+                c["hits"][rows] += 1
+                c["reference"][rows], c["radius"][rows] = z[cols], radii[cols]
+            self._x, self._P = x, P
+            if len(rows) < T:
+                missed = np.ones(T, dtype=bool)
+                missed[rows] = False
+                missed = np.flatnonzero(missed)
+                c["misses"][missed] += self._seen_free(scan, x[missed, :2])
+                c["offset"][missed] = x[missed, :2] - c["reference"][missed]
+            self._gate(r)
+            alive = (c["misses"] < s.max_misses) & (t - c["seen"] <= s.max_occluded)
+            if not alive.all():
+                self._keep(alive)
+        if len(cols) < len(objects):
+            taken = np.zeros(len(objects), dtype=bool)
+            taken[cols] = True
+            self._births(np.flatnonzero(~taken), objects, z, radii, t, r)
         self.t = t
-        return self.tracks
 
-    def _gate(self, x: np.ndarray, P: np.ndarray, r: float) -> None:
-        """Each track's ``displaced`` and ``moving`` (see the module) from the filtered states x
-        (T, 4) and covariances P (T, 4, 4) of ``self.tracks``."""
-        s = self.settings
+    def _births(self, new: np.ndarray, objects: Sequence[Obstacle], z: np.ndarray, radii: np.ndarray,
+                t: float, r: float) -> None:
+        """Tracks born of ``objects[new]``: at their reference points z, velocity zero with
+        variance ``velocity_std^2``."""
+        n = len(new)
+        x = np.zeros((n, 4))
+        x[:, :2] = z[new]
+        P = np.zeros((n, 4, 4))
+        P[:, [0, 1], [0, 1]] = r * r
+        P[:, [2, 3], [2, 3]] = self.settings.velocity_std ** 2
+        born = {"ids": np.arange(self._next_id, self._next_id + n), "born": np.full(n, t), "seen": np.full(n, t),
+                "hits": np.ones(n, dtype=int), "misses": np.zeros(n, dtype=int), "offset": np.zeros((n, 2)),
+                "anchor": z[new], "reference": z[new], "radius": radii[new],
+                "displaced": np.zeros(n, dtype=bool), "moving": np.zeros(n, dtype=bool)}
+        self._x, self._P = np.concatenate([self._x, x]), np.concatenate([self._P, P])
+        self._col = {name: np.concatenate([self._col[name], born[name]]) for name in self._col}
+        self._outlines += [objects[j] for j in new.tolist()]
+        self._next_id += n
+
+    def _keep(self, alive: np.ndarray) -> None:
+        """Only the tracks where ``alive``: the others die."""
+        self._x, self._P = self._x[alive], self._P[alive]
+        self._col = {name: a[alive] for name, a in self._col.items()}
+        self._outlines = [ob for ob, keep in zip(self._outlines, alive.tolist()) if keep]
+
+    def _gate(self, r: float) -> None:
+        """Each track's ``displaced`` and ``moving`` (see the module) from the filtered states and
+        covariances."""
+        s, c, x, P = self.settings, self._col, self._x, self._P
+        confirmed = c["hits"] >= s.confirm
         if s.motion_confidence == 0:
-            for k in self.tracks:
-                k.moving = k.hits >= s.confirm
+            c["moving"] = confirmed
             return
         chi2 = -2.0 * math.log1p(-s.motion_confidence)  # the chi-square quantile of 2 degrees of freedom
         vx, vy = x[:, 2], x[:, 3]
         a, b, d = P[:, 2, 2], P[:, 2, 3], P[:, 3, 3]
-        significant = (d * vx * vx - 2 * b * vx * vy + a * vy * vy > chi2 * (a * d - b * b)).tolist()
-        moved = x[:, :2] - np.array([k.anchor for k in self.tracks])
-        far = (moved[:, 0] ** 2 + moved[:, 1] ** 2).tolist()
-        noise = math.sqrt(chi2) * r
-        for k, fast, m2 in zip(self.tracks, significant, far):
-            if not k.displaced and m2 > noise * noise:  # beyond the noise: beyond the outline too?
-                k.displaced = m2 > (k.outline.bounding[1] + noise) ** 2
-            k.moving = k.hits >= s.confirm and (k.displaced or fast)
+        fast = d * vx * vx - 2 * b * vx * vy + a * vy * vy > chi2 * (a * d - b * b)
+        moved = x[:, :2] - c["anchor"]
+        # beyond the noise and the outline: a change of view cannot explain it (sticky)
+        c["displaced"] |= np.add.reduce(moved * moved, axis=1) > (c["radius"] + math.sqrt(chi2) * r) ** 2
+        c["moving"] = confirmed & (c["displaced"] | fast)
 
     def _seen_free(self, scan: LaserScan, p: np.ndarray) -> np.ndarray:
         """Whether the scan saw past each point p (T, 2): within its field of view and range, and
@@ -230,20 +276,27 @@ class Tracker:
         d = p - scan.pose[:2]
         rho = np.hypot(d[:, 0], d[:, 1])
         bearing = np.arctan2(d[:, 1], d[:, 0]) - scan.pose[2] - scan.angle_min
-        beam = np.round(np.mod(bearing, 2 * np.pi) / scan.angle_increment).astype(int)
-        beam = np.where(beam == round(2 * np.pi / scan.angle_increment), 0, beam)
+        beam = np.round(np.mod(bearing, 2 * np.pi) / scan.angle_increment).astype(int) % round(
+            2 * np.pi / scan.angle_increment)  # a full turn is beam 0
         inside = (beam < len(scan.ranges)) & (rho < scan.range_max)
-        b = np.minimum(beam, len(scan.ranges) - 1)
-        beyond = ~scan.valid[b] | (scan.ranges[b] > rho + self.settings.gate)
+        rb = scan.ranges[np.minimum(beam, len(scan.ranges) - 1)]
+        returned = (rb >= scan.range_min) & (rb < scan.range_max)  # LaserScan.valid of those beams
+        beyond = ~returned | (rb > rho + self.settings.gate)
         return inside & beyond
 
     def obstacles(self) -> List[Obstacle]:
         """The tracks as obstacle snapshots: velocity the filtered one when the track is
-        ``moving``, else zero; ``track_id`` the track's id."""
+        ``moving``, else zero; ``track_id`` the track's id. A moving track not seen in the last
+        scan is its outline moved by ``offset`` (where the filter predicts it); any other track
+        is its outline where it was last seen (a static object stays where it was seen)."""
+        c = self._col
+        moving = c["moving"]
+        velocity = np.where(moving[:, None], self._x[:, 2:], 0.0)
+        moved = (moving & (c["seen"] != self.t)).tolist()
         out = []
-        for k in self.tracks:
-            ob = k.outline if k.seen == self.t else k.outline.translated(k.offset)
-            ob.velocity = k.velocity.copy() if k.moving else np.zeros(2)
-            ob.track_id = k.id
+        for i, (ob, k, move) in enumerate(zip(self._outlines, c["ids"].tolist(), moved)):
+            if move:
+                ob = ob.translated(c["offset"][i])
+            ob.velocity, ob.track_id = velocity[i], k
             out.append(ob)
         return out

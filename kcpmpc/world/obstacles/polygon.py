@@ -170,6 +170,37 @@ class Polygon(Obstacle):
             out.append(p)
         return out
 
+    @classmethod
+    def from_rings(cls, vertices: np.ndarray) -> List["Polygon"]:
+        """Static polygons from ``vertices`` (C, K, 2), K >= 3: C convex rings of K distinct
+        consecutive vertices each, counter-clockwise (a construction that is convex by design, such as the k-DOPs of
+        ``kcpmpc.perception.convex``): only finiteness and each ring's orientation and area are
+        checked (``__init__`` checks each vertex and the convexity). The geometry of all the rings
+        is computed at once, and each polygon's ``bounding`` circle (about its centroid) with it."""
+        v = np.asarray(vertices, dtype=float)
+        if v.ndim != 3 or v.shape[1] < 3 or v.shape[2] != 2:
+            raise ValueError(f"vertices: must have shape (rings, 3 or more, 2), got {v.shape}")
+        if not np.isfinite(v).all():
+            raise ValueError("vertices: must be finite (it contains NaN or infinite values)")
+        C, K = v.shape[:2]
+        e = np.concatenate([v[:, 1:], v[:, :1]], axis=1) - v
+        cross = v[..., 0] * e[..., 1] - e[..., 0] * v[..., 1]  # v_i x v_i+1 = v_i x e_i
+        area = 0.5 * np.add.reduce(cross, axis=1)
+        if len(v) and not (area > EPS * max(1.0, float(abs(v).max())) ** 2).all():
+            raise ValueError("vertices: every ring must be counter-clockwise with a nonzero area")
+        centroid = np.add.reduce((2.0 * v + e) * cross[..., None], axis=1) / (6.0 * area[:, None])
+        d = v - centroid[:, None]
+        radius = np.sqrt(np.maximum.reduce(np.add.reduce(d * d, axis=2), axis=1)).tolist()
+        features = _features(v.reshape(-1, 2), e.reshape(-1, 2)).reshape(FEATURES, C, K).transpose(1, 0, 2).copy()
+        out = []
+        for r, (a, rad) in enumerate(zip(area.tolist(), radius)):
+            p = cls.__new__(cls)
+            p.vertices, p.features, p.area, p.centroid = v[r], features[r], a, centroid[r]
+            p.__dict__["bounding"] = (p.centroid, rad)
+            Obstacle.__init__(p)
+            out.append(p)
+        return out
+
     @property
     def reference_point(self) -> np.ndarray:
         return self.centroid
@@ -192,6 +223,8 @@ class Polygon(Obstacle):
         if not features:
             return np.zeros((0, cls.param_count(size)))
         counts = np.array([f.shape[1] for f in features])
+        if (counts == size).all():  # nothing to repeat (a perceived scene's K-DOPs)
+            return np.stack(features).reshape(len(features), -1)
         starts = np.cumsum(counts) - counts
         cols = starts[:, None] + np.minimum(np.arange(size), counts[:, None] - 1)
         return np.concatenate(features, axis=1)[:, cols].transpose(1, 0, 2).reshape(len(features), -1)
