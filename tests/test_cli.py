@@ -52,7 +52,8 @@ def test_sweep_writes_table_and_figures(tmp_path):
         assert (tmp_path / f"{name}.png").stat().st_size > 1000
 
 
-@pytest.mark.parametrize("args, message", [
+#: bad arguments and the words their one line must hold
+BAD_ARGUMENTS = [
     (["run", "missing.json"], "missing.json"),
     (["run", "singel_obstacle"], "the examples are: "),
     (["run", "single_obstacle", "--jobs", "0"], "--jobs"),
@@ -65,12 +66,31 @@ def test_sweep_writes_table_and_figures(tmp_path):
     (["train", "--system", "segway", "--out", "x.kcp"], "--system"),
     (["evaluate", "nothing.kcp"], "no such file"),
     (["frobnicate"], "frobnicate"),
-])
-def test_bad_arguments_one_line_exit_2(args, message):
-    proc = subprocess.run(RUN + args, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and message in lines[0], proc.stderr
+]
+
+#: in one fresh process (the way a user meets them; the scientific stack imported at most once for
+#: all), each case's exit status and what it wrote to stderr
+CHILD = """
+import contextlib, io, json, sys
+from kcpmpc.app.cli import main
+out = []
+for argv in json.loads(sys.argv[1]):
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        status = main(argv)
+    out.append([status, err.getvalue()])
+print(json.dumps(out))
+"""
+
+
+def test_bad_arguments_one_line_exit_2(tmp_path):
+    argv = [args for args, _ in BAD_ARGUMENTS]
+    proc = subprocess.run([sys.executable, "-c", CHILD, json.dumps(argv)], capture_output=True, text=True,
+                          timeout=300, check=True, cwd=tmp_path)
+    for (args, message), (status, err) in zip(BAD_ARGUMENTS, json.loads(proc.stdout.strip().splitlines()[-1])):
+        lines = err.strip().splitlines()
+        assert status == 2, (args, err)
+        assert len(lines) == 1 and message in lines[0] and lines[0].startswith("kcpmpc: error: "), (args, err)
     assert "Traceback" not in proc.stderr
 
 

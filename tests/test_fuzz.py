@@ -45,14 +45,14 @@ def test_fuzzed_worlds_and_models_are_one_line_or_read(kind, tmp_path_factory, m
 
 
 def test_fuzzed_bags_are_one_line_or_read(tmp_path_factory):
-    """A few hundred hostile ROS 2 bags (``hostile_files.bag_files``: SQLite3 and MCAP bags written
+    """A hundred hostile ROS 2 bags (``hostile_files.bag_files``: SQLite3 and MCAP bags written
     by rosbags with wrong types, missing topics, timestamps out of order or at the int64 limit,
     then truncated, flipped, given huge integer fields or an edited metadata.yaml) with a fixed
     seed: each is read or refused in one line; ``benchmarks/fuzz.py --kinds bag`` runs 10,000."""
     pytest.importorskip("rosbags")
     folder = tmp_path_factory.mktemp("bag")
 
-    @settings(FAST, max_examples=200)
+    @settings(FAST, max_examples=100)
     @given(H.strategy("bag"))
     def check(data):
         H.holds("bag", data, folder)

@@ -98,7 +98,7 @@ def test_a_car_start_is_checked_by_its_discs():
             pose = np.array([*centres[k], heading])
             body = m.robot_clearance(pose[None], world.radius, fp)[0]
             path = variant(world, "start", robot={"state": [*pose.tolist(), 0.0]})
-            if body > 0.5 and refused < 3:
+            if body > 0.5 and accepted < 3:
                 load_world(path)   # clear by its body (and so by its discs, at 0.5 m): accepted
                 accepted += 1
             elif body < 0 and refused < 3:

@@ -17,6 +17,8 @@ import sys
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
+from ..core import names
+
 __all__: List[str] = []
 
 log = logging.getLogger("kcpmpc.app.cli")   # by name: `python -m kcpmpc.app.cli` runs it as __main__
@@ -134,6 +136,8 @@ def read_inputs(args) -> Dict[str, Any]:
     scenario = getattr(args, "scenario", None)
     if scenario is not None and os.path.lexists(scenario):
         check_file(scenario, sys.maxsize)
+    elif scenario is not None and not scenario.lower().endswith((".yaml", ".yml")):
+        check_scenario_name(scenario, worlds=True)
     documents: Dict[str, Any] = {}
     for name in ("model", "obstacle_model"):
         path = getattr(args, name, None)
@@ -184,20 +188,28 @@ def parse_columns(args) -> Dict[str, str]:
 def scenario_arg(args, name: Optional[str] = None):
     """The command's scenario (``name``, default ``args.scenario``): a scenario file (from its
     checked document), or a shipped example by name; neither lists the examples."""
-    from ..core import did_you_mean
-    from ..world import example_path, list_examples, load_scenario
+    from ..world import example_path, load_scenario
 
     name = args.scenario if name is None else name
     path = Path(name)
     if not path.exists():
-        if name in list_examples():
-            path = example_path(name)
-        else:
-            stem = name[:-5] if name.endswith(".json") else name
-            raise UsageError(f"{name}: no such scenario file or shipped example"
-                             f"{did_you_mean(stem, list_examples())}; the examples are: "
-                             f"{', '.join(list_examples())}")
+        check_scenario_name(name)
+        path = example_path(name)
     return load_scenario(path, documents(args).get(name))
+
+
+def check_scenario_name(name: str, worlds: bool = False) -> None:
+    """A scenario argument that is no file must name a shipped example (``worlds``: or a shipped
+    IR-SIM world); else one line listing the examples. Reads only the shipped folders' names, so
+    it runs before the heavy imports (``read_inputs``)."""
+    from ..core import did_you_mean
+
+    examples = names.shipped_names(names.EXAMPLES_DIR, ".json")
+    stem = name[:-5] if name.endswith(".json") else name
+    if stem in examples or (worlds and name in names.shipped_names(names.WORLDS_DIR, ".yaml")):
+        return
+    raise UsageError(f"{name}: no such scenario file or shipped example{did_you_mean(stem, examples)}; "
+                     f"the examples are: {', '.join(examples)}")
 
 
 def parse_params(pairs: List[str]) -> dict:

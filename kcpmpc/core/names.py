@@ -11,10 +11,21 @@ are these).
 """
 from __future__ import annotations
 
-from typing import Dict, Optional, Tuple
+from pathlib import Path
+from typing import Dict, List, Optional, Tuple
 
-__all__ = ["LIFT_NAMES", "DEFAULT_ACI_GAMMA", "SHIFT_ACTIONS", "MPC_CONTROLLERS", "SYSTEM_ENTRY_POINTS",
+__all__ = ["EXAMPLES_DIR", "WORLDS_DIR", "shipped_names", "LIFT_NAMES", "DEFAULT_ACI_GAMMA", "SHIFT_ACTIONS", "MPC_CONTROLLERS", "SYSTEM_ENTRY_POINTS",
            "CONTROLLER_ENTRY_POINTS", "REGISTRIES", "OPTIONAL_NAMES"]
+
+#: the folders of the shipped example scenarios (``NAME.json``) and IR-SIM worlds (``NAME.yaml``)
+EXAMPLES_DIR = Path(__file__).resolve().parents[1] / "examples"
+WORLDS_DIR = EXAMPLES_DIR / "irsim"
+
+
+def shipped_names(folder: Path, suffix: str) -> List[str]:
+    """The names (file stems) of a shipped folder's ``*suffix`` files, sorted."""
+    return sorted(p.stem for p in folder.glob(f"*{suffix}"))
+
 
 #: the built-in lifts' names (the command line's choices); ``auto`` chooses among the others
 LIFT_NAMES = ("edmd", "bilinear", "mlp", "mlp-bilinear", "mlp-input", "saturation", "auto")

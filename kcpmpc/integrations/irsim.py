@@ -44,6 +44,7 @@ from ..models import (RandomInputs, Trajectories, ackermann_inputs, rate_limited
 from ..world import (MAX_MAP_CELLS, Footprint, OccupancyMap, Circle, Obstacle, Polygon, Wall, Workspace, min_signed_distance, Scenario, System,
                      steering_radius)
 from ..core import InputFileError, LaserScan, check_number
+from ..core import names
 from ..core.formats import read_world_document
 
 __all__ = ["IRSimError", "require_irsim", "IRSimSystem", "irsim_system", "IRSimWorld", "load_world",
@@ -287,12 +288,12 @@ class IRSimWorld:
                 "irsim": self.irsim_version}
 
 
-WORLDS_DIR = Path(__file__).resolve().parents[1] / "examples" / "irsim"
+WORLDS_DIR = names.WORLDS_DIR
 
 
 def list_worlds() -> List[str]:
     """Names of the IR-SIM worlds shipped in kcpmpc/examples/irsim (without .yaml)."""
-    return sorted(p.stem for p in WORLDS_DIR.glob("*.yaml"))
+    return names.shipped_names(WORLDS_DIR, ".yaml")
 
 
 def is_world(name: str) -> bool:

@@ -24,6 +24,7 @@ from typing import Any, List, Sequence, Tuple
 
 import numpy as np
 
+from kcpmpc.core import names
 from kcpmpc.core.files import InputFileError
 from kcpmpc.core.formats import (MAX_OBSTACLES, MAX_SCENARIO_BYTES, MAX_SCENARIO_NESTING, MAX_TARGETS,  # noqa: F401
                                  MAX_VERTICES, check_scenario_limits, read_scenario_document)  # (the limits' names of docs/scenario-format.md)
@@ -39,7 +40,7 @@ __all__ = ["Scenario", "Disturbance", "ScenarioError", "parse_scenario", "load_s
            "example_path", "list_examples", "random_scenario", "dense_scenario", "DENSE_LAYOUTS",
            "noisy_car_scenario", "CAR_NOISE"]
 
-EXAMPLES_DIR = Path(__file__).resolve().parents[1] / "examples"
+EXAMPLES_DIR = names.EXAMPLES_DIR
 
 _TOP_KEYS = ("name", "system", "start", "targets", "tolerance", "max_steps", "agent_radius",
              "input_bounds", "workspace", "disturbance", "obstacles", "lidar", "mpc", "map")
@@ -414,7 +415,7 @@ def load_scenario(path: str | Path, document: Any = None) -> Scenario:
 
 def list_examples() -> List[str]:
     """Names of the example scenarios shipped in kcpmpc/examples (without .json)."""
-    return sorted(p.stem for p in EXAMPLES_DIR.glob("*.json"))
+    return names.shipped_names(EXAMPLES_DIR, ".json")
 
 
 def example_path(name: str) -> Path:
