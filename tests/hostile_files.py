@@ -472,17 +472,20 @@ def corpus(folder: Path) -> Dict[str, Tuple[list, Path]]:
         np.lib.format.write_array_header_1_0(h, {"descr": "<f8", "fortran_order": False, "shape": (10**6, 10**6)})
         zf.writestr("states.npy", h.getvalue())
     put("npz-declares-1e12", ".npz", npz.getvalue(), ["train", "--data", "{}", "--out", folder / "out.kcp"])
-    unused = io.BytesIO()
-    np.savez_compressed(unused, **_valid_npz(), padding=np.zeros(2**27))  # 1 GiB of zeros, ~1 MB
+    unused = io.BytesIO()   # np.savez_compressed's layout, deflated at level 1 (refused by its members)
+    with zipfile.ZipFile(unused, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        for key, value in {**_valid_npz(), "padding": np.zeros(2**27)}.items():   # 1 GiB of zeros, ~4 MB
+            with zf.open(f"{key}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
     put("npz-unused-member", ".npz", unused.getvalue(), ["train", "--data", "{}", "--out", folder / "out.kcp"])
     bomb = io.BytesIO()
-    with zipfile.ZipFile(bomb, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        zf.writestr("header.json", b"{}")
+    with zipfile.ZipFile(bomb, "w", compression=zipfile.ZIP_DEFLATED) as zf:   # (zlib's default level: the
+        zf.writestr("header.json", b"{}")                                     # ratio limit is under test)
         for i in range(4):
             zf.writestr(f"arrays/a{i}.npy", bytes(250 * 2**20))
     put("model-zip-bomb", ".kcp", bomb.getvalue(), ["evaluate", "{}"])
     big_header = io.BytesIO()
-    with zipfile.ZipFile(big_header, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+    with zipfile.ZipFile(big_header, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
         zf.writestr("header.json", b" " * (60 * 2**20) + b"{}")
     put("model-60MiB-header", ".kcp", big_header.getvalue(), ["evaluate", "{}"])
     return out

@@ -136,7 +136,8 @@ def read_inputs(args) -> Dict[str, Any]:
     scenario = getattr(args, "scenario", None)
     if scenario is not None and os.path.lexists(scenario):
         check_file(scenario, sys.maxsize)
-    elif scenario is not None and not scenario.lower().endswith((".yaml", ".yml")):
+    elif scenario is not None and getattr(args, "command", None) in EXAMPLE_COMMANDS \
+            and not scenario.lower().endswith((".yaml", ".yml")):
         check_scenario_name(scenario, worlds=True)
     documents: Dict[str, Any] = {}
     for name in ("model", "obstacle_model"):
@@ -196,6 +197,10 @@ def scenario_arg(args, name: Optional[str] = None):
         check_scenario_name(name)
         path = example_path(name)
     return load_scenario(path, documents(args).get(name))
+
+
+#: the commands whose scenario argument is a file or a shipped example's (or, for run, world's) name
+EXAMPLE_COMMANDS = ("run", "sweep", "record")
 
 
 def check_scenario_name(name: str, worlds: bool = False) -> None:

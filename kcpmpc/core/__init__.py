@@ -29,8 +29,8 @@ from .formats import (BAG_SUFFIXES, CsvTable, MAX_BAG_BYTES, MAX_BAG_MESSAGES, M
                       MAX_WORLD_NODES, NPZ_MEMBERS, bag_files, check_map_block, check_scenario_limits,
                       open_map_image, read_csv_table, read_map_yaml_document, read_npz_arrays,
                       read_scenario_document, read_world_document)
-from .names import (CONTROLLER_ENTRY_POINTS, DEFAULT_ACI_GAMMA, LIFT_NAMES, MPC_CONTROLLERS, OPTIONAL_NAMES,
-                    REGISTRIES, SHIFT_ACTIONS, SYSTEM_ENTRY_POINTS)
+from .names import (CONTROLLER_ENTRY_POINTS, DEFAULT_ACI_GAMMA, EXAMPLES_DIR, LIFT_NAMES, MPC_CONTROLLERS,
+                    OPTIONAL_NAMES, REGISTRIES, SHIFT_ACTIONS, SYSTEM_ENTRY_POINTS, WORLDS_DIR, shipped_names)
 
 __all__ = ['MPC_OPTIONS', 'NotFittedError', 'available_memory', 'bounded', 'check_array', 'check_choice',
            'check_fields', 'check_is_fitted', 'check_memory', 'check_model_fits', 'check_mpc_options',
@@ -55,5 +55,5 @@ __all__ = ['MPC_OPTIONS', 'NotFittedError', 'available_memory', 'bounded', 'chec
            'MAX_WORLD_NESTING', 'MAX_WORLD_NODES', 'NPZ_MEMBERS', 'bag_files', 'check_map_block',
            'check_scenario_limits', 'open_map_image', 'read_csv_table', 'read_map_yaml_document',
            'read_npz_arrays', 'read_scenario_document', 'read_world_document', 'CONTROLLER_ENTRY_POINTS',
-           'DEFAULT_ACI_GAMMA', 'LIFT_NAMES', 'MPC_CONTROLLERS', 'OPTIONAL_NAMES', 'REGISTRIES',
-           'SHIFT_ACTIONS', 'SYSTEM_ENTRY_POINTS']
+           'DEFAULT_ACI_GAMMA', 'EXAMPLES_DIR', 'LIFT_NAMES', 'MPC_CONTROLLERS', 'OPTIONAL_NAMES',
+           'REGISTRIES', 'SHIFT_ACTIONS', 'SYSTEM_ENTRY_POINTS', 'WORLDS_DIR', 'shipped_names']
