@@ -81,3 +81,20 @@ def test_a_hostile_file_is_refused_before_any_heavy_import(tmp_path):
     assert heavy == []
     lines = out.stderr.strip().splitlines()
     assert len(lines) == len(cases) and all(line.startswith("kcpmpc: error: ") for line in lines)
+
+
+def test_an_unknown_scenario_name_is_refused_before_any_heavy_import():
+    """``run``, ``sweep`` and ``record`` with a name that is no file, shipped example or world:
+    one line listing the examples, and none of the scientific stack imported."""
+    argv = [["run", "singel_obstacle"], ["sweep", "nope.json"], ["record", "nope", "--out", "x.csv"]]
+    code = ("import json, sys\nfrom kcpmpc.app.cli import main\n"
+            "status = [main(a) for a in json.loads(sys.argv[1])]\n"
+            f"print(json.dumps([status, sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r}))]))")
+    out = subprocess.run([sys.executable, "-c", code, json.dumps(argv)], capture_output=True, text=True,
+                         check=True)
+    status, heavy = json.loads(out.stdout.strip().splitlines()[-1])
+    assert status == [2, 2, 2] and heavy == []
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 3 and all("no such scenario file or shipped example" in line and
+                                   "the examples are: " in line for line in lines)
+    assert "did you mean 'single_obstacle'" in lines[0]
