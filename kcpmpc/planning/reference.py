@@ -921,37 +921,46 @@ class ReferenceGenerator:
         return True
 
     def _blocked(self, position, obstacles, t, delta, radius) -> bool:
-        """Whether the rest of the path (beyond the projection of the position and beyond its
-        first clear point) is now closer than ``delta + radius`` to the (swept) obstacles
-        (sampled every ``resolution``; obstacles ``_unscreened`` shows clear of it are not
-        evaluated, and with none left the path is not sampled)."""
-        if not len(obstacles) or len(self.path_) < 2:
-            return False
-        s0 = self._progress(position) + self.resolution
-        if s0 >= self._arc[-1]:
+        """Whether the rest of the path (``_rest_start``, judged from its first clear point:
+        ``_closed``) is now closer than ``delta + radius`` to the (swept) obstacles (sampled
+        every ``resolution``; obstacles ``_unscreened`` shows clear of it are not evaluated, and
+        with none left the path is not sampled)."""
+        s0 = self._rest_start(position) if len(obstacles) else None
+        if s0 is None:
             return False
         among = self._unscreened(obstacles, t, s0, delta + radius)
         if among is not None and not any(among):
             return False
-        n = int(math.ceil((self._arc[-1] - s0) / self.resolution)) + 1
-        P = point_at(self.path_, self._arc, np.linspace(s0, self._arc[-1], n))
-        ok = self._field(obstacles, P, t, delta + radius, None if among is None else np.array(among)) >= delta + radius
-        # a path leading out of a blocked region starts blocked: judge it from where it is clear
-        first = int(ok.argmax())
-        return bool(ok[first] and not ok[first:].all())
+        P = self._rest_samples(s0)
+        return self._closed(self._field(obstacles, P, t, delta + radius,
+                                        None if among is None else np.array(among)) >= delta + radius)
 
     def _map_blocks(self, position, delta, radius) -> bool:
         """Whether a static map that changed since the last plan now comes closer than
-        ``delta + radius`` to the rest of the path (sampled as in ``_blocked``, judged from its
-        first clear point): cells seen since then may close it."""
-        if not self._map_changed() or len(self.path_) < 2:
+        ``delta + radius`` to the rest of the path (sampled and judged as in ``_blocked``):
+        cells seen since then may close it."""
+        s0 = self._rest_start(position) if self._map_changed() else None
+        if s0 is None:
             return False
+        return self._closed(self.static_map.distance(self._rest_samples(s0)) >= delta + radius)
+
+    def _rest_start(self, position) -> Optional[float]:
+        """The arc length one cell past the position's projection on the path, where the
+        checks of the rest of the path start (None: no path, or nothing of it left)."""
+        if len(self.path_) < 2:
+            return None
         s0 = self._progress(position) + self.resolution
-        if s0 >= self._arc[-1]:
-            return False
+        return s0 if s0 < self._arc[-1] else None
+
+    def _rest_samples(self, s0: float) -> np.ndarray:
+        """Points of the path from arc length ``s0`` to its end, every ``resolution`` at most."""
         n = int(math.ceil((self._arc[-1] - s0) / self.resolution)) + 1
-        P = point_at(self.path_, self._arc, np.linspace(s0, self._arc[-1], n))
-        ok = self.static_map.distance(P) >= delta + radius
+        return point_at(self.path_, self._arc, np.linspace(s0, self._arc[-1], n))
+
+    @staticmethod
+    def _closed(ok: np.ndarray) -> bool:
+        """Whether samples that keep their clearance (``ok``) show the path closed: a path leading
+        out of a blocked region starts blocked, so it is judged from its first clear sample."""
         first = int(ok.argmax())
         return bool(ok[first] and not ok[first:].all())
 
