@@ -63,6 +63,18 @@ def test_a_name_registered_in_this_process_is_offered():
     assert "probe_ctrl" not in registry_names()["controller"]
 
 
+def _main_in_one_process(cases: dict, cwd=None):
+    """``main(argv)`` of every case in one fresh interpreter: {name: exit status}, the heavy
+    packages imported after all of them, and the lines written to stderr."""
+    code = ("import json, sys\nfrom kcpmpc.app.cli import main\n"
+            "status = {name: main(argv) for name, argv in json.loads(sys.argv[1]).items()}\n"
+            f"print(json.dumps([status, sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r}))]))")
+    out = subprocess.run([sys.executable, "-c", code, json.dumps(cases)], capture_output=True, text=True,
+                         check=True, cwd=cwd)
+    status, heavy = json.loads(out.stdout.strip().splitlines()[-1])
+    return status, heavy, out.stderr.strip().splitlines()
+
+
 def test_a_hostile_file_is_refused_before_any_heavy_import(tmp_path):
     """Every case of the hostile corpus (``tests/hostile_files.corpus``: scenarios, IR-SIM worlds,
     CSV and npz data, model files) is one line and exit status 2 from the light readers of
@@ -71,30 +83,19 @@ def test_a_hostile_file_is_refused_before_any_heavy_import(tmp_path):
     import hostile_files as H
 
     cases = {name: argv for name, (argv, _) in H.corpus(tmp_path).items()}
-    code = ("import json, sys\nfrom kcpmpc.app.cli import main\n"
-            "status = {name: main(argv) for name, argv in json.loads(sys.argv[1]).items()}\n"
-            f"print(json.dumps([status, sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r}))]))")
-    out = subprocess.run([sys.executable, "-c", code, json.dumps(cases)], capture_output=True, text=True,
-                         check=True)
-    status, heavy = json.loads(out.stdout.strip().splitlines()[-1])
+    status, heavy, lines = _main_in_one_process(cases)
     assert status == {name: 2 for name in cases}
     assert heavy == []
-    lines = out.stderr.strip().splitlines()
     assert len(lines) == len(cases) and all(line.startswith("kcpmpc: error: ") for line in lines)
 
 
-def test_an_unknown_scenario_name_is_refused_before_any_heavy_import():
+def test_an_unknown_scenario_name_is_refused_before_any_heavy_import(tmp_path):
     """``run``, ``sweep`` and ``record`` with a name that is no file, shipped example or world:
     one line listing the examples, and none of the scientific stack imported."""
-    argv = [["run", "singel_obstacle"], ["sweep", "nope.json"], ["record", "nope", "--out", "x.csv"]]
-    code = ("import json, sys\nfrom kcpmpc.app.cli import main\n"
-            "status = [main(a) for a in json.loads(sys.argv[1])]\n"
-            f"print(json.dumps([status, sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r}))]))")
-    out = subprocess.run([sys.executable, "-c", code, json.dumps(argv)], capture_output=True, text=True,
-                         check=True)
-    status, heavy = json.loads(out.stdout.strip().splitlines()[-1])
-    assert status == [2, 2, 2] and heavy == []
-    lines = out.stderr.strip().splitlines()
+    cases = {"run": ["run", "singel_obstacle"], "sweep": ["sweep", "nope.json"],
+             "record": ["record", "nope", "--out", "x.csv"]}
+    status, heavy, lines = _main_in_one_process(cases, cwd=tmp_path)
+    assert status == {"run": 2, "sweep": 2, "record": 2} and heavy == []
     assert len(lines) == 3 and all("no such scenario file or shipped example" in line and
                                    "the examples are: " in line for line in lines)
     assert "did you mean 'single_obstacle'" in lines[0]
