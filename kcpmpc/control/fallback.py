@@ -120,7 +120,7 @@ class BrakingFallback:
         speed) by at most ``rate`` a step; the shifted plan is ``previous[1:]`` up to the last
         step from which that braking reaches the stop input by the horizon's end, then braking
         (``_shift_length``)."""
-        N, n_u, lo, hi = self.N, self.system.n_u, self.system.u_lower, self.system.u_upper
+        N, n_u = self.N, self.system.n_u
         stop = self.stop_input(x)
         U = np.empty((2 if previous is None else 3, N, n_u))
         U[1] = stop
@@ -131,11 +131,9 @@ class BrakingFallback:
         u = np.asarray(u_prev, float)
         if self._constant_stop:  # the braking in closed form: an input moved toward the stop
             k = np.arange(1, N + 1)[:, None] * self.rate
-            U[0] = np.minimum(np.maximum(u + np.minimum(np.maximum(stop - u, -k), k), lo), hi)
+            U[0] = self._toward(u, stop, k)
             if previous is not None:
-                v = U[2, m - 1] if m else u
-                U[2, m:] = np.minimum(np.maximum(v + np.minimum(np.maximum(stop - v, -k[:N - m]),
-                                                                k[:N - m]), lo), hi)
+                U[2, m:] = self._toward(U[2, m - 1] if m else u, stop, k[:N - m])
         if self._step is None:  # a system with its own step, or a model's rollout
             if not self._constant_stop:  # step by step: each braking input at its predicted state
                 states = [[np.asarray(x, float)] for _ in U]
@@ -171,9 +169,11 @@ class BrakingFallback:
         fits = np.flatnonzero(np.arange(self.N) + need <= self.N)
         return int(fits[-1]) if len(fits) else 0
 
-    def _toward(self, u: np.ndarray, stop: np.ndarray) -> np.ndarray:
-        """One braking step: ``u`` moved toward ``stop`` by at most ``rate``, within the bounds."""
-        step = np.minimum(np.maximum(stop - u, -self.rate), self.rate)  # np.clip's wrapper costs more
+    def _toward(self, u: np.ndarray, stop: np.ndarray, most: Optional[np.ndarray] = None) -> np.ndarray:
+        """``u`` moved toward ``stop`` by at most ``most`` (default ``rate``: one braking step;
+        (K, n_u) rows: K steps at once), within the input bounds."""
+        most = self.rate if most is None else most
+        step = np.minimum(np.maximum(stop - u, -most), most)  # np.clip's wrapper costs more
         return np.minimum(np.maximum(u + step, self.system.u_lower), self.system.u_upper)
 
     def plan(self, x: np.ndarray, u_prev: np.ndarray, margin: np.ndarray,
