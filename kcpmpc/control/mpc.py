@@ -55,6 +55,11 @@ DEADLINE_CAUSES = ("reference", "setup", "solve")
 _SLACK_ACTIVE = 2e-3  # metres: a slack above this counts as "needed" (twice the QP tolerance)
 
 
+def _slack_active(shared: float, slacks: np.ndarray) -> bool:
+    """Whether the shared slack plus the largest per-step slack (both >= 0) exceed ``_SLACK_ACTIVE``."""
+    return shared + float(slacks.max(initial=0.0)) > _SLACK_ACTIVE
+
+
 @dataclass
 class MPCSettings:
     """Settings of the MPC with their defaults; checked when set (acados style).
@@ -224,7 +229,7 @@ class MPCStep:
 
     @property
     def slack_active(self) -> bool:
-        return self.slack_shared + float(self.slacks.max(initial=0.0)) > _SLACK_ACTIVE
+        return _slack_active(self.slack_shared, self.slacks)
 
     @property
     def failed(self) -> bool:
@@ -1048,7 +1053,7 @@ class MPC:
     def _relaxes(self, w: np.ndarray) -> bool:
         """Whether the solution w uses its slacks beyond ``_SLACK_ACTIVE`` (``MPCStep.slack_active``)."""
         _, _, eps_s, eps = self._unpack(w)
-        return max(eps_s, 0.0) + float(np.maximum(eps, 0.0).max(initial=0.0)) > _SLACK_ACTIVE
+        return _slack_active(max(eps_s, 0.0), np.maximum(eps, 0.0))
 
     def _cap(self, backend, now: float) -> Optional[bool]:
         """With ``deadline_ms``: cap the solve at what is left of the budget (True), or None
@@ -1157,7 +1162,7 @@ class MPC:
         eps_s, slacks = max(float(w[-(N + 1)]), 0.0), np.maximum(w[-N:], 0.0)
         u = self.system.clip_input(U[0])
         self._u_prev, self._applied = u, U.copy()   # U is a view of the solver's buffer
-        if status == Status.SOLVED and eps_s + float(slacks.max()) > _SLACK_ACTIVE:  # slack_active
+        if status == Status.SOLVED and _slack_active(eps_s, slacks):
             status = Status.SOLVED_RELAXED
         t_end = time.perf_counter()
         t_parameters, t_data = self._t_parameters, self._t_data
