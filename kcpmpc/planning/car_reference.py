@@ -56,11 +56,12 @@ instead of 15.0 s (README, "Dense and narrow worlds" and "IR-SIM worlds").
 """
 from __future__ import annotations
 
+import functools
 import heapq
 import math
 import time
 from dataclasses import dataclass, field
-from typing import ClassVar, Optional, Tuple
+from typing import Callable, ClassVar, Optional, Tuple
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -140,6 +141,269 @@ def _distance_to(free: np.ndarray, goal: Tuple[int, int]) -> np.ndarray:
     return np.asarray(dijkstra(graph, directed=False, indices=goal[0] * ny + goal[1])).reshape(nx, ny)
 
 
+class _PoseSearch:
+    """Hybrid A* from a pose to a point (steps 1 to 4 of the module docstring), run in parts as
+    ``grid.GridSearch`` is (the plan's search in ``ReferenceGenerator``'s anytime replanning):
+    ``run`` expands poses until the search has ended, ``expansions`` more poses are expanded
+    or the ``deadline`` passes; a later ``run`` goes on from there, expanding the same poses in
+    the same order as in one run. Run in parts (``expansions`` given), a search whose heuristic
+    is not cached yet spends its first ``run`` (the call that built the grid) on nothing and
+    its second on the heuristic (a grid-wide Dijkstra), so no call does two of these.
+
+    After the end, ``complete``: a way was found (``path``); ``exhausted``: none was, within
+    ``max_expansions`` poses or before the open set ran out."""
+
+    def __init__(self, grid: Grid, start: np.ndarray, goal_pt: np.ndarray, distances: Callable[[], np.ndarray],
+                 staged: bool, *, radius: float, forward_speed: float, reverse_speed: float,
+                 cusp_cost: float, offsets: Tuple[float, ...], pocket: Optional[np.ndarray],
+                 max_expansions: int, band: float = 0.0):
+        self.grid, self.start, self.goal_pt = grid, np.asarray(start, dtype=float), np.asarray(goal_pt, dtype=float)
+        self._distances, self._staged, self._runs = distances, staged, 0
+        self.r, self.forward_speed, self.reverse_speed = radius, forward_speed, reverse_speed
+        self.cusp_cost, self.max_expansions, self.band = cusp_cost, max_expansions, band
+        self.escaping = False   # searching again with the band allowed (see ``run``)
+        self._limit = max_expansions
+        self.offsets = np.asarray(offsets, dtype=float)
+        self.pocket = None if pocket is None else np.pad(pocket, 1)
+        self.expanded = 0
+        self.complete = self.exhausted = False
+        self._heap: Optional[list] = None   # set up with the heuristic
+
+    @property
+    def done(self) -> bool:
+        """Whether the search has ended (``complete`` or ``exhausted``)."""
+        return self.complete or self.exhausted
+
+    def result(self) -> "_PoseSearch":
+        """The search itself (``ReferenceGenerator._route``'s argument)."""
+        return self
+
+    # -- set-up --------------------------------------------------------------------------------
+    def _setup(self) -> None:
+        grid = self.grid
+        res = grid.resolution
+        self.h_cells = self._distances()
+        self.h_field = self.h_cells * res / self.forward_speed
+        # the heuristic of a cell: NaN where blocked or outside (the straight distance is used)
+        self.h_pad = np.pad(np.where(grid.free, self.h_field, np.nan), 1, constant_values=np.nan)
+        self.spacing = 0.5 * res
+        self._primitives(max(2.5 * res, 0.1), 2 * res)
+        clear = grid.clearance if grid.clearance is not None else np.where(grid.free, 0.0, -1.0)
+        self.pad = np.pad(clear, 1, constant_values=-np.inf)
+        self.last = np.array([grid.nx + 1, grid.ny + 1])
+        self._start_nodes()
+
+    def _primitives(self, step: float, key_size: float) -> None:
+        """The motion primitives, arcs of arc length ``step`` sampled every ``spacing``, and the
+        size [m] of the closed set's cells."""
+        m = max(2, int(math.ceil(step / self.spacing)))
+        self.key_size = key_size
+        curvatures = np.array([-1.0, -0.5, 0.0, 0.5, 1.0]) / self.r
+        directions = [1.0] + ([-1.0] if self.reverse_speed > 0 else [])
+        kap = np.repeat(curvatures[None, :], len(directions), axis=0).ravel()
+        self.dirs = dirs = np.repeat(np.array(directions), len(curvatures))
+        sigma = dirs[:, None] * step * np.arange(1, m + 1)[None, :] / m      # (P, m) signed arc
+        safe = np.where(kap == 0.0, 1.0, kap)[:, None]
+        self.lx = np.where(kap[:, None] == 0.0, sigma, np.sin(kap[:, None] * sigma) / safe)
+        self.ly = np.where(kap[:, None] == 0.0, 0.0, (1.0 - np.cos(kap[:, None] * sigma)) / safe)
+        self.turned = kap[:, None] * sigma          # (P, m) each sample's heading change
+        self.turn = kap * dirs * step
+        speed = np.where(dirs > 0, self.forward_speed, max(self.reverse_speed, 1e-9))
+        self.cost = step / speed * (1.0 + _CURVE_COST * (kap != 0.0))
+
+    def _start_nodes(self) -> None:
+        """The open set holding the start pose alone."""
+        start = self.start
+        self.node_clear = [float(self._depth(self._discs(start[:2], np.asarray(start[2])))[..., 0].min())]
+        self.node_pose = [start]
+        self.node_parent = [-1]
+        self.node_dir = [0.0]
+        self.node_pts = [start[:2][None]]
+        self.node_g = [0.0]
+        h0, _ = self._h_of(start[0], start[1])
+        self._heap = [(_WEIGHT * h0, 0.0, 0)]
+        self.closed: set = set()
+        # the best way to the goal found so far: (cost, node, shot points, shot direction)
+        self.end: Optional[Tuple[float, int, np.ndarray, float]] = None
+
+    def _depth(self, Q: np.ndarray) -> np.ndarray:
+        """The clearance (..., D) beyond the inflation of the disc centres ``Q`` (..., D, 2): the
+        clearance of their cells (>= 0: free); while ``escaping``, a lower bound of the true
+        clearance at the points themselves, max over the four nearest cell centres c of
+        clearance(c) - |Q - c| (the distance field is 1-Lipschitz)."""
+        if not self.escaping:
+            ij = self._cells(Q)
+            return self.pad[ij[..., 0], ij[..., 1]]
+        grid = self.grid
+        q = (Q - grid.lower) / grid.resolution - 0.5
+        base = np.floor(q).astype(int)
+        best = np.full(Q.shape[:-1], -np.inf)
+        for di in (0, 1):
+            for dj in (0, 1):
+                ij = base + (di, dj)
+                far = np.hypot(q[..., 0] - ij[..., 0], q[..., 1] - ij[..., 1]) * grid.resolution
+                ij += 1
+                np.minimum(np.maximum(ij, 0, out=ij), self.last, out=ij)
+                np.maximum(best, self.pad[ij[..., 0], ij[..., 1]] - far, out=best)
+        return best
+
+    def _cells(self, P: np.ndarray) -> np.ndarray:
+        """Indices into the padded arrays (the border holds what is outside)."""
+        ij = np.floor((P - self.grid.lower) / self.grid.resolution).astype(int) + 1
+        return np.minimum(np.maximum(ij, 0, out=ij), self.last, out=ij)
+
+    def _h_of(self, x: float, y: float) -> Tuple[float, float]:
+        """(heuristic time, grid distance): inf in a free cell the goal is not reachable from,
+        the straight distance in a blocked one (a start leading out)."""
+        grid, res = self.grid, self.grid.resolution
+        i, j = int((x - grid.lower[0]) // res), int((y - grid.lower[1]) // res)
+        if 0 <= i < grid.nx and 0 <= j < grid.ny and grid.free[i, j]:
+            return float(self.h_field[i, j]), float(self.h_cells[i, j]) * res
+        dist = math.hypot(self.goal_pt[0] - x, self.goal_pt[1] - y)
+        return dist / self.forward_speed, dist
+
+    def _discs(self, P: np.ndarray, heading) -> np.ndarray:
+        """(..., D, 2) the covering discs' centres at the poses."""
+        return P[..., None, :] + self.offsets[:, None] * np.stack([np.cos(heading), np.sin(heading)],
+                                                                  axis=-1)[..., None, :]
+
+    def _body(self, pts: np.ndarray, heading0: float, d: float) -> np.ndarray:
+        """A shot's discs: the heading along its points' chords."""
+        step_dir = np.diff(pts, axis=0)
+        motion = np.arctan2(step_dir[:, 1], step_dir[:, 0]) + (0.0 if d > 0 else math.pi)
+        return self._discs(pts, np.concatenate([[heading0], motion]))
+
+    def _shot(self, pose: np.ndarray, g: float, last_dir: float):
+        best = None
+        for d, v in ((1.0, self.forward_speed), (-1.0, self.reverse_speed)):
+            if v <= 0:
+                continue
+            p = pose if d > 0 else np.array([pose[0], pose[1], pose[2] + math.pi])
+            for length, pts in _cs_to_point(p, self.goal_pt, self.r, self.spacing):
+                cost = g + length / v * (1.0 + _CURVE_COST) + (
+                    self.cusp_cost if last_dir not in (0.0, d) else 0.0)
+                if best is not None and cost >= best[0]:
+                    continue
+                if np.all(self.grid.free_at(self._body(pts, pose[2], d))):
+                    best = (cost, pts, d)
+        return best
+
+    # -- the search ----------------------------------------------------------------------------
+    def run(self, expansions: Optional[int] = None, deadline: Optional[float] = None) -> bool:
+        """Expand at most ``expansions`` more poses (None: no limit) until ``deadline``
+        (``time.perf_counter``, checked every 16 expansions); returns ``done``."""
+        if self.done:
+            return True
+        self._runs += 1
+        if self._heap is None:
+            if expansions is not None and self._staged:
+                if self._runs == 1:
+                    return False   # the call that built the grid
+                self._setup()
+                return False       # the call that computed the heuristic
+            self._setup()
+        heap, closed, goal_pt = self._heap, self.closed, self.goal_pt
+        res = self.grid.resolution
+        bins, goal_tol = _HEADING_BINS, 2 * res
+        node_pose, node_parent, node_dir = self.node_pose, self.node_parent, self.node_dir
+        node_pts, node_g, node_clear = self.node_pts, self.node_g, self.node_clear
+        stop = math.inf if expansions is None else self.expanded + expansions
+        while True:
+            if not heap or self.expanded >= self._limit:
+                if self.end is not None:
+                    self.complete = True
+                    return True
+                if self.escaping or self.band <= 0:
+                    self.exhausted = True
+                    return True
+                # no way from the pose: search again from it, the samples allowed into the band
+                # (they keep the tightened clearance itself, by the Lipschitz bound)
+                self.escaping = True
+                self._limit = self.expanded + self.max_expansions
+                self._primitives(res, res)   # with arcs of one cell: room for a turn of short legs
+                self._start_nodes()
+                heap, closed = self._heap, self.closed
+                node_pose, node_parent, node_dir = self.node_pose, self.node_parent, self.node_dir
+                node_pts, node_g, node_clear = self.node_pts, self.node_g, self.node_clear
+                continue
+            key_size = self.key_size
+            lx, ly, turned, turn, dirs, h_pad = self.lx, self.ly, self.turned, self.turn, self.dirs, self.h_pad
+            if self.expanded >= stop:
+                return False
+            if deadline is not None and self.expanded % 16 == 15 and time.perf_counter() > deadline:
+                return False
+            f, _, k = heapq.heappop(heap)
+            if self.end is not None and f >= self.end[0]:
+                self.complete = True   # no pose left leads to a cheaper way (within the weight)
+                return True
+            x, y, th = node_pose[k]
+            key = (int(x // key_size), int(y // key_size), int(round(th / (2 * math.pi) * bins)) % bins)
+            if key in closed:
+                continue
+            closed.add(key)
+            self.expanded += 1
+            g = node_g[k]
+            if math.hypot(goal_pt[0] - x, goal_pt[1] - y) <= goal_tol:
+                self.end = (g, k, np.zeros((0, 2)), node_dir[k])
+                self.complete = True
+                return True
+            _, dist = self._h_of(x, y)
+            if dist <= _SHOT_NEAR or self.expanded % _SHOT_EVERY == 1:
+                found = self._shot(node_pose[k], g, node_dir[k])
+                if found is not None and (self.end is None or found[0] < self.end[0]):
+                    self.end = (found[0], k, found[1], found[2])
+                    if found[0] <= f:
+                        self.complete = True
+                        return True
+            c, s = math.cos(th), math.sin(th)
+            P = np.empty(lx.shape + (2,))
+            P[..., 0] = x + c * lx - s * ly
+            P[..., 1] = y + s * lx + c * ly
+            ij = self._cells(P)
+            depth = self._depth(self._discs(P, th + turned)).min(axis=-1)   # (P, m) the deepest disc's
+            floor = -self.band if self.escaping else 0.0
+            ok = np.all(depth >= min(floor, node_clear[k] - 1e-9), axis=1)
+            ends = ij[:, -1]
+            hs = h_pad[ends[:, 0], ends[:, 1]]
+            away = np.isnan(hs)
+            if away.any():
+                hs[away] = np.hypot(goal_pt[0] - P[away, -1, 0], goal_pt[1] - P[away, -1, 1]) / self.forward_speed
+            ok &= np.isfinite(hs)
+            step_cost = self.cost if self.pocket is None else self.cost * (1.0 + self.pocket[ends[:, 0], ends[:, 1]])
+            for p in np.flatnonzero(ok):
+                ex, ey = float(P[p, -1, 0]), float(P[p, -1, 1])
+                eth = th + float(turn[p])
+                if (int(ex // key_size), int(ey // key_size),
+                        int(round(eth / (2 * math.pi) * bins)) % bins) in closed:
+                    continue
+                d = float(dirs[p])
+                gn = g + float(step_cost[p]) + (self.cusp_cost if node_dir[k] not in (0.0, d) else 0.0)
+                hn = float(hs[p])
+                node_pose.append(np.array([ex, ey, eth]))
+                node_parent.append(k)
+                node_dir.append(d)
+                node_pts.append(P[p])
+                node_g.append(gn)
+                node_clear.append(float(depth[p, -1]))
+                heapq.heappush(heap, (gn + _WEIGHT * hn, hn, len(node_g) - 1))
+
+    def path(self) -> Tuple[np.ndarray, np.ndarray, float]:
+        """The way found: points (K, 2) from the start, their directions (K,) and its cost [s]."""
+        assert self.end is not None
+        total, k, tail, d_tail = self.end
+        chain = []
+        while k > 0:
+            chain.append(k)
+            k = self.node_parent[k]
+        chain.reverse()
+        pts = [self.start[:2][None]] + [self.node_pts[k] for k in chain] + ([tail] if len(tail) else [])
+        dirs_out = [np.array([self.node_dir[chain[0]] if chain else d_tail])]
+        dirs_out += [np.full(len(self.node_pts[k]), self.node_dir[k]) for k in chain]
+        if len(tail):
+            dirs_out.append(np.full(len(tail), d_tail))
+        return np.vstack(pts), np.concatenate(dirs_out), float(total)
+
+
 @dataclass
 class CarReference(ReferenceGenerator):
     """Hybrid A* reference for a robot with a minimum turning radius (see the module docstring).
@@ -174,7 +438,7 @@ class CarReference(ReferenceGenerator):
     max_expansions: int = 10_000
     replan_distance: float = 0.15
     footprint_offsets: Tuple[float, ...] = (0.0,)
-    search_per_call: Optional[int] = None   # the cell search is the connectivity check and fallback
+    search_per_call: Optional[int] = 8
 
     _search_first: ClassVar[bool] = False   # the regions labelled: the cell search is not the plan
 
@@ -205,7 +469,9 @@ class CarReference(ReferenceGenerator):
         self._times = np.zeros(0)  # (K,) cumulative driving time along the path [s]
         self._pending: Optional[Tuple[np.ndarray, np.ndarray, float]] = None
         self._h_cache: Optional[Tuple[Tuple[int, int], np.ndarray, np.ndarray]] = None
-        self.out_of_budget_ = False
+        self._position = np.zeros(2)   # the call's position (the pose search's start)
+        self.last_expansions_ = 0
+        self.escaped_ = False
 
     # -- call -------------------------------------------------------------------------------
     def __call__(self, position, target, obstacles, t, delta, radius=0.0,
@@ -215,6 +481,7 @@ class CarReference(ReferenceGenerator):
         if heading is not None:
             heading = check_number("heading", heading)
         self._heading = heading
+        self._position = as_point("position", position)
         # checked on the call on which the base class's periodic replan falls due (its count
         # is raised by that call, then reset by the replan)
         if (heading is not None and len(self.path_) > 1 and self._calls_since_plan + 1 >= self.replan_every
@@ -229,22 +496,42 @@ class CarReference(ReferenceGenerator):
         return float(np.hypot(*(point_at(self.path_, self._arc, s) - p))) > self.replan_distance
 
     # -- planning ---------------------------------------------------------------------------
+    def _cell_search(self, grid: Grid, start: Tuple[int, int], goal: Tuple[int, int]):
+        """The plan's search: Hybrid A* (``_PoseSearch``) from the call's pose to the target
+        (or, when the target is out of reach, to the centre of ``goal``, the reachable cell
+        nearest it); without a heading, the point robot's cell search."""
+        if self._heading is None:
+            return super()._cell_search(grid, start, goal)
+        target = self._target
+        goal_pt = target if target is not None and grid.cell(target) == goal else \
+            grid.centres[goal[0] * grid.ny + goal[1]]
+        return _PoseSearch(grid, np.array([self._position[0], self._position[1], self._heading]), goal_pt,
+                           functools.partial(self._distances, grid, goal),
+                           staged=not self._heuristic_cached(grid, goal),
+                           radius=self.radius_factor * self.turning_radius, forward_speed=self.forward_speed,
+                           reverse_speed=self.reverse_speed, cusp_cost=self.cusp_cost,
+                           offsets=self.footprint_offsets, pocket=self._pocket_cost(grid),
+                           max_expansions=self.max_expansions, band=0.0 if self._squeeze else self.margin)
+
     def _route(self, grid: Grid, position, start_pt, goal, goal_pt, search=None) -> Optional[np.ndarray]:
-        """Hybrid A* from the pose; when it finds nothing, the point-robot path (``search``:
-        its cell search, if it was run already). When the budget runs out first, None (keep the
-        current path) if there is one."""
+        """The way Hybrid A* found (``search``, a ``_PoseSearch``); while it has not ended,
+        None (keep the current path) if there is one; when it found nothing, the point-robot
+        path."""
         self._pending = None
-        if self._heading is not None:
-            found = self._search(grid, np.array([position[0], position[1], self._heading]),
-                                 goal, np.asarray(goal_pt, dtype=float))
-            if found is not None:
-                self._pending = found
-                return found[0]
-            if self.out_of_budget_ and len(self.path_) >= 2:
-                self.replan_complete_ = False
+        if isinstance(search, _PoseSearch):
+            self.replan_complete_ = search.done
+            self.last_expansions_ = search.expanded
+            self.escaped_ = search.escaping
+            if search.complete:
+                self._pending = search.path()
+                return self._pending[0]
+            if not search.done and len(self.path_) >= 2:
                 return None
             self._warn_once("car", "car reference: no drivable path found; following the "
                                    "point-robot path")
+            cells = super()._cell_search(grid, grid.cell(start_pt), goal)
+            cells.run(None, self._deadline)
+            search = cells.result()
         return super()._route(grid, position, start_pt, goal, goal_pt, search)
 
     def _set_path(self, path: np.ndarray, goal: Optional[np.ndarray]) -> None:
@@ -260,7 +547,7 @@ class CarReference(ReferenceGenerator):
             self.directions_ = np.ones(len(self.path_))
         steps = np.diff(self._arc)
         speed = np.where(self.directions_[1:] > 0, self.forward_speed, max(self.reverse_speed, 1e-9))
-        self.cusps_ = np.flatnonzero(np.diff(self.directions_) != 0) + 1
+        self.cusps_ = np.flatnonzero(np.diff(self.directions_) != 0)   # the last point before a reversal
         self._times = np.concatenate([[0.0], np.cumsum(steps / speed)])
         self._segment = 0
         self._bounds_of = self._segment_bounds(0)
@@ -289,172 +576,18 @@ class CarReference(ReferenceGenerator):
             return True
         return False
 
-    def _search(self, grid: Grid, start: np.ndarray, goal: Tuple[int, int], goal_pt: np.ndarray):
-        """Hybrid A* from the pose ``start`` to ``goal_pt``: (points (K, 2), directions (K,),
-        cost [s]) or None (see the module docstring)."""
-        res = grid.resolution
-        h_cells = self._distances(grid, goal)
-        h_field = h_cells * res / self.forward_speed
-        # the heuristic of a cell: NaN where blocked or outside (the straight distance is used)
-        h_pad = np.pad(np.where(grid.free, h_field, np.nan), 1, constant_values=np.nan)
-        r = self.radius_factor * self.turning_radius
-        step = max(2.5 * res, 0.1)
-        spacing = 0.5 * res
-        m = max(2, int(math.ceil(step / spacing)))
-        curvatures = np.array([-1.0, -0.5, 0.0, 0.5, 1.0]) / r
-        directions = [1.0] + ([-1.0] if self.reverse_speed > 0 else [])
-        kap = np.repeat(curvatures[None, :], len(directions), axis=0).ravel()
-        dirs = np.repeat(np.array(directions), len(curvatures))
-        sigma = dirs[:, None] * step * np.arange(1, m + 1)[None, :] / m      # (P, m) signed arc
-        safe = np.where(kap == 0.0, 1.0, kap)[:, None]
-        lx = np.where(kap[:, None] == 0.0, sigma, np.sin(kap[:, None] * sigma) / safe)
-        ly = np.where(kap[:, None] == 0.0, 0.0, (1.0 - np.cos(kap[:, None] * sigma)) / safe)
-        turned = kap[:, None] * sigma          # (P, m) each sample's heading change
-        offsets = np.asarray(self.footprint_offsets, dtype=float)
-        turn = kap * dirs * step
-        speed = np.where(dirs > 0, self.forward_speed, max(self.reverse_speed, 1e-9))
-        cost = step / speed * (1.0 + _CURVE_COST * (kap != 0.0))
-        clear = grid.clearance if grid.clearance is not None else np.where(grid.free, 0.0, -1.0)
-        pad = np.pad(clear, 1, constant_values=-np.inf)
-        lower, nx, ny = grid.lower, grid.nx, grid.ny
-        key_size, bins = 2 * res, _HEADING_BINS
-        pocket = self._pocket_cost(grid)   # a primitive ending in a pocket costs 1 + its extra
-        extra_pad = None if pocket is None else np.pad(pocket, 1)
-        remaining = self._remaining()
-        deadline = None if remaining is None else time.perf_counter() + remaining
-        self.out_of_budget_ = False
-        goal_tol = 2 * res
-
-        last = np.array([nx + 1, ny + 1])
-
-        def cells_of(P):   # indices into the padded arrays (the border holds what is outside)
-            ij = np.floor((P - lower) / res).astype(int) + 1
-            return np.minimum(np.maximum(ij, 0, out=ij), last, out=ij)
-
-        def h_of(x, y):
-            """(heuristic time, grid distance): inf in a free cell the goal is not reachable
-            from, the straight distance in a blocked one (a start leading out)."""
-            i, j = int((x - lower[0]) // res), int((y - lower[1]) // res)
-            if 0 <= i < nx and 0 <= j < ny and grid.free[i, j]:
-                return float(h_field[i, j]), float(h_cells[i, j]) * res
-            dist = math.hypot(goal_pt[0] - x, goal_pt[1] - y)
-            return dist / self.forward_speed, dist
-
-        def discs(P, heading):   # (..., D, 2) the covering discs' centres at the poses
-            return P[..., None, :] + offsets[:, None] * np.stack([np.cos(heading), np.sin(heading)],
-                                                                  axis=-1)[..., None, :]
-
-        def body(pts, heading0, d):   # a shot's discs: the heading along its points' chords
-            step_dir = np.diff(pts, axis=0)
-            motion = np.arctan2(step_dir[:, 1], step_dir[:, 0]) + (0.0 if d > 0 else math.pi)
-            return discs(pts, np.concatenate([[heading0], motion]))
-
-        def shot(pose, g, last_dir):
-            best = None
-            for d, v in ((1.0, self.forward_speed), (-1.0, self.reverse_speed)):
-                if v <= 0:
-                    continue
-                p = pose if d > 0 else np.array([pose[0], pose[1], pose[2] + math.pi])
-                for length, pts in _cs_to_point(p, goal_pt, r, spacing):
-                    time = g + length / v * (1.0 + _CURVE_COST) + (
-                        self.cusp_cost if last_dir not in (0.0, d) else 0.0)
-                    if best is not None and time >= best[0]:
-                        continue
-                    if np.all(grid.free_at(body(pts, pose[2], d))):
-                        best = (time, pts, d)
-            return best
-
-        start_ij = cells_of(discs(start[:2], np.asarray(start[2])))
-        node_clear = [float(pad[start_ij[..., 0], start_ij[..., 1]].min())]
-        node_pose = [start]
-        node_parent = [-1]
-        node_dir = [0.0]
-        node_pts = [start[:2][None]]
-        node_g = [0.0]
-        h0, _ = h_of(start[0], start[1])
-        heap = [(_WEIGHT * h0, 0.0, 0)]
-        closed = set()
-        expansions = 0
-        # the best way to the goal found so far: (cost, node, shot points, shot direction)
-        end: Optional[Tuple[float, int, np.ndarray, float]] = None
-        while heap and expansions < self.max_expansions:
-            if deadline is not None and expansions % 16 == 15 and time.perf_counter() > deadline:
-                self.out_of_budget_ = True
-                break
-            f, _, k = heapq.heappop(heap)
-            if end is not None and f >= end[0]:
-                break   # no pose left can lead to a cheaper way (within the heuristic's weight)
-            x, y, th = node_pose[k]
-            key = (int(x // key_size), int(y // key_size), int(round(th / (2 * math.pi) * bins)) % bins)
-            if key in closed:
-                continue
-            closed.add(key)
-            expansions += 1
-            g = node_g[k]
-            if math.hypot(goal_pt[0] - x, goal_pt[1] - y) <= goal_tol:
-                end = (g, k, np.zeros((0, 2)), node_dir[k])
-                break
-            _, dist = h_of(x, y)
-            if dist <= _SHOT_NEAR or expansions % _SHOT_EVERY == 1:
-                found = shot(node_pose[k], g, node_dir[k])
-                if found is not None and (end is None or found[0] < end[0]):
-                    end = (found[0], k, found[1], found[2])
-                    if found[0] <= f:
-                        break
-            c, s = math.cos(th), math.sin(th)
-            P = np.empty(lx.shape + (2,))
-            P[..., 0] = x + c * lx - s * ly
-            P[..., 1] = y + s * lx + c * ly
-            ij = cells_of(P)
-            dj = cells_of(discs(P, th + turned))
-            depth = pad[dj[..., 0], dj[..., 1]].min(axis=-1)   # (P, m) the deepest disc's
-            ok = np.all(depth >= min(0.0, node_clear[k] - 1e-9), axis=1)
-            ends = ij[:, -1]
-            hs = h_pad[ends[:, 0], ends[:, 1]]
-            away = np.isnan(hs)
-            if away.any():
-                hs[away] = np.hypot(goal_pt[0] - P[away, -1, 0], goal_pt[1] - P[away, -1, 1]) / self.forward_speed
-            ok &= np.isfinite(hs)
-            step_cost = cost if extra_pad is None else cost * (1.0 + extra_pad[ends[:, 0], ends[:, 1]])
-            for p in np.flatnonzero(ok):
-                ex, ey = float(P[p, -1, 0]), float(P[p, -1, 1])
-                eth = th + float(turn[p])
-                if (int(ex // key_size), int(ey // key_size),
-                        int(round(eth / (2 * math.pi) * bins)) % bins) in closed:
-                    continue
-                d = float(dirs[p])
-                gn = g + float(step_cost[p]) + (self.cusp_cost if node_dir[k] not in (0.0, d) else 0.0)
-                hn = float(hs[p])
-                node_pose.append(np.array([ex, ey, eth]))
-                node_parent.append(k)
-                node_dir.append(d)
-                node_pts.append(P[p])
-                node_g.append(gn)
-                node_clear.append(float(depth[p, -1]))
-                heapq.heappush(heap, (gn + _WEIGHT * hn, hn, len(node_g) - 1))
-        self.last_expansions_ = expansions
-        if end is None:
-            return None
-        total, k, tail, d_tail = end
-        chain = []
-        while k > 0:
-            chain.append(k)
-            k = node_parent[k]
-        chain.reverse()
-        pts = [start[:2][None]] + [node_pts[k] for k in chain] + ([tail] if len(tail) else [])
-        dirs_out = [np.array([node_dir[chain[0]] if chain else d_tail])]
-        dirs_out += [np.full(len(node_pts[k]), node_dir[k]) for k in chain]
-        if len(tail):
-            dirs_out.append(np.full(len(tail), d_tail))
-        return np.vstack(pts), np.concatenate(dirs_out), float(total)
+    def _heuristic_cached(self, grid: Grid, goal: Tuple[int, int]) -> bool:
+        """Whether ``_distances`` of the goal on this grid's free cells is kept already."""
+        c = self._h_cache
+        return c is not None and c[0] == goal and c[1].shape == grid.free.shape and np.array_equal(c[1], grid.free)
 
     def _distances(self, grid: Grid, goal: Tuple[int, int]) -> np.ndarray:
         """``_distance_to`` the goal cell, kept while the free cells and the goal are the same
         (a static scene's replans)."""
-        c = self._h_cache
-        if c is None or c[0] != goal or c[1].shape != grid.free.shape or not np.array_equal(c[1], grid.free):
-            c = self._h_cache = (goal, grid.free.copy(), _distance_to(grid.free, goal))
-        return c[2]
+        if not self._heuristic_cached(grid, goal):
+            self._h_cache = (goal, grid.free.copy(), _distance_to(grid.free, goal))
+        assert self._h_cache is not None
+        return self._h_cache[2]
 
     # -- the waypoint -----------------------------------------------------------------------
     def _progress(self, position) -> float:
