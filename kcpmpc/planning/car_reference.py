@@ -156,12 +156,14 @@ class _PoseSearch:
     def __init__(self, grid: Grid, start: np.ndarray, goal_pt: np.ndarray, distances: Callable[[], np.ndarray],
                  staged: bool, *, radius: float, forward_speed: float, reverse_speed: float,
                  cusp_cost: float, offsets: Tuple[float, ...], pocket: Optional[np.ndarray],
-                 max_expansions: int, band: float = 0.0):
+                 max_expansions: int, band: float = 0.0, per_run: Optional[int] = None):
         self.grid, self.start, self.goal_pt = grid, np.asarray(start, dtype=float), np.asarray(goal_pt, dtype=float)
         self._distances, self._staged, self._runs = distances, staged, 0
         self.r, self.forward_speed, self.reverse_speed = radius, forward_speed, reverse_speed
         self.cusp_cost, self.max_expansions, self.band = cusp_cost, max_expansions, band
         self.escaping = False   # searching again with the band allowed (see ``run``)
+        self.per_run = per_run  # the poses a run without a count expands at most
+        self.whole: Optional[bool] = None   # whether the first run was asked to go to the end
         self._limit = max_expansions
         self.offsets = np.asarray(offsets, dtype=float)
         self.pocket = None if pocket is None else np.pad(pocket, 1)
@@ -295,6 +297,10 @@ class _PoseSearch:
         if self.done:
             return True
         self._runs += 1
+        if self.whole is None:
+            self.whole = expansions is None
+        if expansions is None:
+            expansions = self.per_run
         if self._heap is None:
             if expansions is not None and self._staged:
                 if self._runs == 1:
@@ -472,6 +478,7 @@ class CarReference(ReferenceGenerator):
         self._position = np.zeros(2)   # the call's position (the pose search's start)
         self.last_expansions_ = 0
         self.escaped_ = False
+        self._whole = False        # ``replan``: its search goes to the end
 
     # -- call -------------------------------------------------------------------------------
     def __call__(self, position, target, obstacles, t, delta, radius=0.0,
@@ -488,6 +495,18 @@ class CarReference(ReferenceGenerator):
                 and self._off_path(np.asarray(position, dtype=float))):
             self._grid = None   # plan afresh from here: the manoeuvre has to start from this pose
         return super().__call__(position, target, obstacles, t, delta, radius)
+
+    def replan(self, position, target, obstacles, t, delta, radius=0.0,
+               budget_ms: Optional[float] = None, heading: Optional[float] = None) -> bool:
+        """``ReferenceGenerator.replan`` from the pose (``heading`` [rad]; None: the point-robot
+        path), its search run to the end within ``budget_ms``."""
+        self._heading = None if heading is None else check_number("heading", heading)
+        self._position = as_point("position", position)
+        self._whole = True
+        try:
+            return super().replan(position, target, obstacles, t, delta, radius, budget_ms)
+        finally:
+            self._whole = False
 
     def _off_path(self, position: np.ndarray) -> bool:
         """Whether the robot is farther than ``replan_distance`` from the current segment."""
@@ -511,7 +530,8 @@ class CarReference(ReferenceGenerator):
                            radius=self.radius_factor * self.turning_radius, forward_speed=self.forward_speed,
                            reverse_speed=self.reverse_speed, cusp_cost=self.cusp_cost,
                            offsets=self.footprint_offsets, pocket=self._pocket_cost(grid),
-                           max_expansions=self.max_expansions, band=0.0 if self._squeeze else self.margin)
+                           max_expansions=self.max_expansions, band=0.0 if self._squeeze else self.margin,
+                           per_run=None if self._whole or len(self.path_) < 2 else self.search_per_call)
 
     def _route(self, grid: Grid, position, start_pt, goal, goal_pt, search=None) -> Optional[np.ndarray]:
         """The way Hybrid A* found (``search``, a ``_PoseSearch``); while it has not ended,
@@ -525,8 +545,12 @@ class CarReference(ReferenceGenerator):
             if search.complete:
                 self._pending = search.path()
                 return self._pending[0]
-            if not search.done and len(self.path_) >= 2:
-                return None
+            if not search.done:
+                if len(self.path_) >= 2 and not search.whole:
+                    return None   # a periodic or new-target replan: the current path meanwhile
+                # no path to follow, or the current one is blocked: hold where it is meanwhile
+                self._pending = (position[None], np.ones(1), math.inf)
+                return self._pending[0]
             self._warn_once("car", "car reference: no drivable path found; following the "
                                    "point-robot path")
             cells = super()._cell_search(grid, grid.cell(start_pt), goal)
@@ -537,10 +561,11 @@ class CarReference(ReferenceGenerator):
     def _set_path(self, path: np.ndarray, goal: Optional[np.ndarray]) -> None:
         pending, self._pending = self._pending, None
         if pending is not None and pending[0] is path:
-            pts, dirs, _ = pending
+            pts, dirs, cost = pending
             keep = np.concatenate([[True], np.any(np.diff(pts, axis=0) != 0, axis=1)])
             self.path_, self.directions_ = pts[keep], dirs[keep]
-            self.goal_ = None if goal is None else np.asarray(goal, dtype=float).copy()
+            # a hold (the search under way, ``_route``) has no goal: its waypoint is the position
+            self.goal_ = None if goal is None or math.isinf(cost) else np.asarray(goal, dtype=float).copy()
             self._arc = arc_lengths(self.path_)
         else:
             super()._set_path(path, goal)
