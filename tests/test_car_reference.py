@@ -154,3 +154,90 @@ def test_a_car_off_its_path_is_replanned_from_its_pose():
         ref(on_path, target, obstacles, 0.0, 0.0, 0.1, heading=math.atan2(along[1], along[0]))
     np.testing.assert_allclose(ref.path_[0], pushed)
 
+
+
+def _walls(lower, upper, t=0.3):
+    (x0, y0), (x1, y1) = lower, upper
+    return [Polygon([(x0 - t, y0 - t), (x1 + t, y0 - t), (x1 + t, y0), (x0 - t, y0)]),
+            Polygon([(x0 - t, y1), (x1 + t, y1), (x1 + t, y1 + t), (x0 - t, y1 + t)]),
+            Polygon([(x0 - t, y0), (x0, y0), (x0, y1), (x0 - t, y1)]),
+            Polygon([(x1, y0), (x1 + t, y0), (x1 + t, y1), (x1, y1)])]
+
+
+def _drivable(ref, obstacles, pose, delta, radius):
+    """The oracles of a drivable plan: every segment between cusps turns no tighter than R,
+    the first motion is along the heading (either way), and the polyline keeps Delta + radius
+    from every obstacle (shapely's distances)."""
+    import shapely.geometry as sg
+    for seg in segments(ref):
+        if len(seg) > 2:
+            assert np.all(curvatures(seg) <= 1.0 / R + 1e-6)
+    d = (ref.path_[1] - ref.path_[0]) * ref.directions_[1]
+    assert np.dot(d / np.linalg.norm(d), [math.cos(pose[2]), math.sin(pose[2])]) > 0.99
+    line = sg.LineString(ref.path_)
+    clear = min(line.distance(sg.Polygon(o.vertices)) for o in obstacles) - radius
+    assert clear >= delta - 1e-3   # the polyline's chords of the sampled arcs: within a millimetre
+
+
+# a slot between a box and the right wall, 0.41 m wide: with Delta 0.02, a 0.1 m disc and the
+# planner's 0.05 m margin its free cells are a strip about one cell wide
+SLOT = [Polygon([(1.6, 0), (2.59, 0), (2.59, 1.0), (1.6, 1.0)])] + _walls((0, 0), (3, 3))
+
+
+@pytest.mark.parametrize("heading", [0.0, -0.8])
+def test_a_car_facing_the_wall_in_a_dead_end_gets_a_drivable_way_out(heading):
+    """Facing the wall at the bottom of the slot, no arc of the search stays in its free strip:
+    the search from the pose finds nothing, and the escape (arcs of one cell, allowed into the
+    margin band while keeping Delta + radius) turns the car out in short legs."""
+    pose = (2.795, 0.5, heading)
+    target = np.array([0.8, 2.5])
+    ref = CarReference(workspace=((-0.5, -0.5), (3.5, 3.5)), turning_radius=R, forward_speed=1.0)
+    ref(np.array(pose[:2]), target, SLOT, 0.0, 0.02, 0.1, heading=heading)
+    assert ref.escaped_
+    assert np.linalg.norm(ref.path_[-1] - target) < 0.1
+    _drivable(ref, SLOT, pose, 0.02, 0.1)
+
+
+@pytest.mark.parametrize("pose", [(2.55, 0.45, 0.0), (2.7, 0.6, 0.3), (2.5, 0.3, -math.pi / 2)])
+def test_a_car_in_a_corner_backs_out_on_a_drivable_path(pose):
+    box = [Polygon([(1.6, 0), (2.1, 0), (2.1, 1.0), (1.6, 1.0)])] + _walls((0, 0), (3, 3))
+    target = np.array([0.8, 2.5])
+    ref = CarReference(workspace=((-0.5, -0.5), (3.5, 3.5)), turning_radius=R, forward_speed=1.0)
+    ref(np.array(pose[:2]), target, box, 0.0, 0.02, 0.1, heading=pose[2])
+    assert np.linalg.norm(ref.path_[-1] - target) < 0.1
+    _drivable(ref, box, pose, 0.02, 0.1)
+    poses = drive(ref, pose, target, box, delta=0.02, radius=0.1, steps=600)
+    assert np.linalg.norm(poses[-1, :2] - target) < 0.15
+
+
+def test_a_replan_is_spread_over_calls_and_finds_the_path_of_a_whole_search():
+    """With ``search_per_call`` k no call expands more than k poses of a replan (the current
+    path followed meanwhile), and the path it ends with is the one the search finds in one go."""
+    from kcpmpc.planning import car_reference as cr
+    obstacles = [Circle((2.0, 0.0), 0.4), Circle((3.0, 1.0), 0.3), Circle((3.2, -0.9), 0.3)]
+    args = (np.array([4.5, 0.2]), obstacles, 0.0, 0.02, 0.1)
+    paths = []
+    for per_call in (None, 3):
+        ref = CarReference(workspace=((-1, -2), (5, 2)), turning_radius=R, forward_speed=1.0,
+                           replan_every=2, search_per_call=per_call)
+        ref(np.array([0.0, 0.0]), *args, heading=0.0)   # the first plan: to the end
+        runs = []
+        run = cr._PoseSearch.run
+
+        def counted(search, expansions=None, deadline=None):
+            before = search.expanded
+            done = run(search, expansions, deadline)
+            runs.append(search.expanded - before)
+            return done
+
+        cr._PoseSearch.run = counted
+        try:
+            pose = (np.array([0.0, 0.6]), math.pi / 2)   # off the path: replanned from the pose
+            for _ in range(40):
+                ref(pose[0], *args, heading=pose[1])
+        finally:
+            cr._PoseSearch.run = run
+        paths.append(ref.path_.copy())
+        if per_call is not None:
+            assert max(runs) <= per_call and sum(runs) > per_call
+    np.testing.assert_array_equal(paths[0], paths[1])

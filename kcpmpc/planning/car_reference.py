@@ -163,7 +163,6 @@ class _PoseSearch:
         self.cusp_cost, self.max_expansions, self.band = cusp_cost, max_expansions, band
         self.escaping = False   # searching again with the band allowed (see ``run``)
         self.per_run = per_run  # the poses a run without a count expands at most
-        self.whole: Optional[bool] = None   # whether the first run was asked to go to the end
         self._limit = max_expansions
         self.offsets = np.asarray(offsets, dtype=float)
         self.pocket = None if pocket is None else np.pad(pocket, 1)
@@ -297,8 +296,6 @@ class _PoseSearch:
         if self.done:
             return True
         self._runs += 1
-        if self.whole is None:
-            self.whole = expansions is None
         if expansions is None:
             expansions = self.per_run
         if self._heap is None:
@@ -492,7 +489,7 @@ class CarReference(ReferenceGenerator):
         # checked on the call on which the base class's periodic replan falls due (its count
         # is raised by that call, then reset by the replan)
         if (heading is not None and len(self.path_) > 1 and self._calls_since_plan + 1 >= self.replan_every
-                and self._off_path(np.asarray(position, dtype=float))):
+                and not self._replanning() and self._off_path(np.asarray(position, dtype=float))):
             self._grid = None   # plan afresh from here: the manoeuvre has to start from this pose
         return super().__call__(position, target, obstacles, t, delta, radius)
 
@@ -507,6 +504,21 @@ class CarReference(ReferenceGenerator):
             return super().replan(position, target, obstacles, t, delta, radius, budget_ms)
         finally:
             self._whole = False
+
+    def _replanning(self) -> bool:
+        """Whether a Hybrid A* search is under way, or has ended and its path is still to be
+        taken (at the next call)."""
+        job = self._job
+        return job is not None and isinstance(job.search, _PoseSearch)
+
+    def _blocked(self, position, obstacles, t, delta, radius) -> bool:
+        """``ReferenceGenerator._blocked``, not checked while a search is under way: the
+        current path is followed until it ends (a blocked path would restart it every call)."""
+        return not self._replanning() and super()._blocked(position, obstacles, t, delta, radius)
+
+    def _map_blocks(self, position, delta, radius) -> bool:
+        """``ReferenceGenerator._map_blocks``, not checked while a search is under way."""
+        return not self._replanning() and super()._map_blocks(position, delta, radius)
 
     def _off_path(self, position: np.ndarray) -> bool:
         """Whether the robot is farther than ``replan_distance`` from the current segment."""
@@ -546,9 +558,9 @@ class CarReference(ReferenceGenerator):
                 self._pending = search.path()
                 return self._pending[0]
             if not search.done:
-                if len(self.path_) >= 2 and not search.whole:
-                    return None   # a periodic or new-target replan: the current path meanwhile
-                # no path to follow, or the current one is blocked: hold where it is meanwhile
+                if len(self.path_) >= 2:
+                    return None   # the current path meanwhile
+                # no path to follow (the budget ran out): hold where it is meanwhile
                 self._pending = (position[None], np.ones(1), math.inf)
                 return self._pending[0]
             self._warn_once("car", "car reference: no drivable path found; following the "
