@@ -210,34 +210,32 @@ def test_a_car_in_a_corner_backs_out_on_a_drivable_path(pose):
     assert np.linalg.norm(poses[-1, :2] - target) < 0.15
 
 
-def test_a_replan_is_spread_over_calls_and_finds_the_path_of_a_whole_search():
+def test_a_replan_is_spread_over_calls_and_finds_the_path_of_a_whole_search(monkeypatch):
     """With ``search_per_call`` k no call expands more than k poses of a replan (the current
     path followed meanwhile), and the path it ends with is the one the search finds in one go."""
     from kcpmpc.planning import car_reference as cr
     obstacles = [Circle((2.0, 0.0), 0.4), Circle((3.0, 1.0), 0.3), Circle((3.2, -0.9), 0.3)]
     args = (np.array([4.5, 0.2]), obstacles, 0.0, 0.02, 0.1)
+    runs: list = []
+    run = cr._PoseSearch.run
+
+    def counted(search, expansions=None, deadline=None):
+        before = search.expanded
+        done = run(search, expansions, deadline)
+        runs.append(search.expanded - before)
+        return done
+
+    monkeypatch.setattr(cr._PoseSearch, "run", counted)
     paths = []
     for per_call in (None, 3):
         ref = CarReference(workspace=((-1, -2), (5, 2)), turning_radius=R, forward_speed=1.0,
                            replan_every=2, search_per_call=per_call)
         ref(np.array([0.0, 0.0]), *args, heading=0.0)   # the first plan: to the end
-        runs = []
-        run = cr._PoseSearch.run
-
-        def counted(search, expansions=None, deadline=None):
-            before = search.expanded
-            done = run(search, expansions, deadline)
-            runs.append(search.expanded - before)
-            return done
-
-        cr._PoseSearch.run = counted
-        try:
-            pose = (np.array([0.0, 0.6]), math.pi / 2)   # off the path: replanned from the pose
-            for _ in range(40):
-                ref(pose[0], *args, heading=pose[1])
-        finally:
-            cr._PoseSearch.run = run
+        runs.clear()
+        for _ in range(40):   # off the path, heading up: replanned from the pose
+            ref(np.array([0.0, 0.6]), *args, heading=math.pi / 2)
         paths.append(ref.path_.copy())
         if per_call is not None:
             assert max(runs) <= per_call and sum(runs) > per_call
+    np.testing.assert_allclose(paths[0][0], [0.0, 0.6])
     np.testing.assert_array_equal(paths[0], paths[1])

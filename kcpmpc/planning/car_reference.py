@@ -322,7 +322,7 @@ class _PoseSearch:
                 # no way from the pose: search again from it, the samples allowed into the band
                 # (they keep the tightened clearance itself, by the Lipschitz bound)
                 self.escaping = True
-                self._limit = self.expanded + self.max_expansions
+                self._limit = self.expanded + max(1, self.max_expansions // 4)
                 self._primitives(res, res)   # with arcs of one cell: room for a turn of short legs
                 self._start_nodes()
                 heap, closed = self._heap, self.closed
