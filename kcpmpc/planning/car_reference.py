@@ -31,16 +31,37 @@ by one over poses (x, y, heading), Hybrid A* (Dolgov, Thrun, Montemerlo and Dieb
    best way found; the search ends as soon as it costs no more than the expanded pose's
    weighted estimate, or when no pose left has a lower estimate than the best way. A pose
    within two cells of the goal also ends it.
-5. The path is the concatenation of the arcs' samples, each with its direction; it splits into
-   segments at the cusps. If the search finds nothing within ``max_expansions`` (the car cannot
-   get there on this grid, or not cheaply enough), the point-robot path of
-   ``ReferenceGenerator`` is used, with a warning.
+5. Escape: when the search from the pose ends with nothing (every arc from it leaves the free
+   cells: a car facing a wall in a dead end, or standing in a strip of free cells about a cell
+   wide at a heading across it, the PyBullet racecar between a box and a wall), it searches
+   again from the pose with arcs of one cell (and a closed set of one cell) that may enter the
+   planner's ``margin`` band: an arc is admissible when the distance field at its samples,
+   bounded below by max over the four nearest cell centres c of clearance(c) - |sample - c|
+   (the field is 1-Lipschitz), keeps ``Delta + radius`` (or, from a pose deeper than that, gets
+   no deeper). That is a turn of short legs (forward and backward, each at most the full lock)
+   out of the dead end, drivable at the turning radius, keeping the MPC's own tightened
+   clearance; ``escaped_`` says the last plan needed it. It expands at most a quarter of
+   ``max_expansions``.
+6. The path is the concatenation of the arcs' samples, each with its direction; it splits into
+   segments at the cusps. If neither search finds a way (the car cannot get there on this grid,
+   or not cheaply enough), the point-robot path of ``ReferenceGenerator`` is used, with a
+   warning.
+
+The search runs in parts (``_PoseSearch``, ``grid.GridSearch``'s interface), so replanning is
+anytime as ``ReferenceGenerator``'s: a periodic replan, one for a new target and one for a
+blocked path or a car off its path expand at most ``search_per_call`` poses a call (8), the
+current path followed meanwhile (its checks, blocked and off-path, wait until the search has
+ended and its path is taken); a heuristic that is not cached (the free cells changed) is
+computed in a call of its own, after the call that built the grid. The first plan (no path to
+follow) and ``replan()`` search to their end; a search stopped by ``budget_ms`` with no path to
+follow holds the robot where it is (waypoint: its position) until it ends. Run in any number of
+parts, the search expands the same poses in the same order as in one.
 
 Waypoint: the point ``lookahead`` ahead on the *current segment* (the projection of the position
 is taken on that segment only, since a path that reverses overlaps itself), never beyond its
 cusp, pulled back when its chord crosses a blocked cell; the next segment starts once the robot
-is within ``cusp_tolerance`` of the cusp. Between replans a call costs what
-``ReferenceGenerator``'s does. A periodic replan keeps the current path unless the new one is
+is within ``cusp_tolerance`` of the cusp (``cusps_`` holds the index of the last point before
+each reversal). Between replans a call costs what ``ReferenceGenerator``'s does. A periodic replan keeps the current path unless the new one is
 faster by more than ``hysteresis``; a robot more than ``replan_distance`` off its segment (the
 MPC tracks a point, not the path) is replanned from where it is when the periodic replan falls
 due, since the manoeuvre it needs starts from its pose.
@@ -265,6 +286,8 @@ class _PoseSearch:
 
     def _discs(self, P: np.ndarray, heading) -> np.ndarray:
         """(..., D, 2) the covering discs' centres at the poses."""
+        if not np.any(self.offsets):   # a disc about the position
+            return P[..., None, :]
         return P[..., None, :] + self.offsets[:, None] * np.stack([np.cos(heading), np.sin(heading)],
                                                                   axis=-1)[..., None, :]
 
@@ -362,11 +385,10 @@ class _PoseSearch:
             P = np.empty(lx.shape + (2,))
             P[..., 0] = x + c * lx - s * ly
             P[..., 1] = y + s * lx + c * ly
-            ij = self._cells(P)
+            ends = self._cells(P[:, -1])
             depth = self._depth(self._discs(P, th + turned)).min(axis=-1)   # (P, m) the deepest disc's
             floor = -self.band if self.escaping else 0.0
             ok = np.all(depth >= min(floor, node_clear[k] - 1e-9), axis=1)
-            ends = ij[:, -1]
             hs = h_pad[ends[:, 0], ends[:, 1]]
             away = np.isnan(hs)
             if away.any():
@@ -419,8 +441,10 @@ class CarReference(ReferenceGenerator):
             room for the MPC to track them).
         cusp_cost: seconds charged for each change of direction (1.0: stopping and starting).
         cusp_tolerance: distance [m] to a cusp at which the next segment starts (0.1).
-        max_expansions: poses the search expands before it gives up (10,000); ``budget_ms``
-            bounds its time as well.
+        max_expansions: poses the search expands before it gives up (10,000; the escape a
+            quarter of them); ``budget_ms`` bounds its time as well.
+        search_per_call: poses a call expands of a search that has a path to follow meanwhile
+            (8; None: every search to its end in the call that starts it).
         replan_distance: a robot farther than this [m] from the current segment (checked every
             ``replan_every`` calls) gets a new plan from where it is (0.15).
         footprint_offsets: a long robot's covering discs, their centres' offsets [m] along the
@@ -428,8 +452,10 @@ class CarReference(ReferenceGenerator):
             then the discs'): each arc sample's discs, at the sample's heading, must be free;
             (0,): the robot is a disc about its position.
 
-    ``directions_`` (K,) holds the direction (+1 forward, -1 backward) of each point of
-    ``path_`` (the point-robot fallback: all +1), ``cusps_`` the indices where it changes.
+    ``directions_`` (K,) holds the direction (+1 forward, -1 backward) of the motion arriving at
+    each point of ``path_`` (the point-robot fallback: all +1), ``cusps_`` the indices of the
+    last point before each change; ``escaped_`` whether the last plan came from the escape
+    search, ``last_expansions_`` the poses its search expanded.
     """
 
     turning_radius: float = 0.5
