@@ -22,8 +22,9 @@ by one over poses (x, y, heading), Hybrid A* (Dolgov, Thrun, Montemerlo and Dieb
    arcs (straighter paths among equals).
 3. Search: A* over continuous poses pruned by a closed set of cells (two grid cells, 5 degree
    heading bins), weighted heuristic ``2 h``, h the grid distance to the goal through the free
-   cells (Dijkstra on the same 8-connected grid as ``ReferenceGenerator``, obstacles included,
-   ``scipy.sparse.csgraph``) over the forward speed.
+   cells over the forward speed (Dijkstra, ``scipy.sparse.csgraph``, on the 8-connected grid
+   of ``ReferenceGenerator`` coarsened two by two, a coarse cell free when any of its cells is:
+   a quarter of the nodes; cells it cannot reach are unreachable on the grid).
 4. Analytic expansion: from each expanded pose near enough (every pose within 1 m of the goal
    by the grid distance, else every 8th), the shortest arc-then-straight path to the goal with
    the free final heading (a turn of radius ``radius_factor`` * R to the tangent, then the
@@ -160,6 +161,18 @@ def _distance_to(free: np.ndarray, goal: Tuple[int, int]) -> np.ndarray:
     graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))),
                        shape=(nx * ny, nx * ny)).tocsr()
     return np.asarray(dijkstra(graph, directed=False, indices=goal[0] * ny + goal[1])).reshape(nx, ny)
+
+
+def _coarse_distance_to(free: np.ndarray, goal: Tuple[int, int]) -> np.ndarray:
+    """``_distance_to`` on the grid coarsened two by two (a coarse cell is free when any of its
+    four cells is), in cells of the grid: a quarter of the Dijkstra's nodes. A coarse path
+    joins the blocks of every path of the grid, so the cells it finds unreachable (inf) are
+    unreachable on the grid; elsewhere it is the grid distance to within about a block."""
+    nx, ny = free.shape
+    padded = np.pad(free, ((0, nx % 2), (0, ny % 2)))
+    coarse = padded.reshape(padded.shape[0] // 2, 2, padded.shape[1] // 2, 2).any(axis=(1, 3))
+    d = _distance_to(coarse, (goal[0] // 2, goal[1] // 2))
+    return 2.0 * np.repeat(np.repeat(d, 2, axis=0), 2, axis=1)[:nx, :ny]
 
 
 class _PoseSearch:
@@ -648,7 +661,7 @@ class CarReference(ReferenceGenerator):
         """``_distance_to`` the goal cell, kept while the free cells and the goal are the same
         (a static scene's replans)."""
         if not self._heuristic_cached(grid, goal):
-            self._h_cache = (goal, grid.free.copy(), _distance_to(grid.free, goal))
+            self._h_cache = (goal, grid.free.copy(), _coarse_distance_to(grid.free, goal))
         assert self._h_cache is not None
         return self._h_cache[2]
 
