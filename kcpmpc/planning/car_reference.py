@@ -170,7 +170,7 @@ def _coarse_distance_to(free: np.ndarray, goal: Tuple[int, int]) -> np.ndarray:
     unreachable on the grid; elsewhere it is the grid distance to within about a block."""
     nx, ny = free.shape
     padded = np.pad(free, ((0, nx % 2), (0, ny % 2)))
-    coarse = padded.reshape(padded.shape[0] // 2, 2, padded.shape[1] // 2, 2).any(axis=(1, 3))
+    coarse = np.asarray(padded.reshape(padded.shape[0] // 2, 2, padded.shape[1] // 2, 2).any(axis=(1, 3)))
     d = _distance_to(coarse, (goal[0] // 2, goal[1] // 2))
     return 2.0 * np.repeat(np.repeat(d, 2, axis=0), 2, axis=1)[:nx, :ny]
 
