@@ -176,7 +176,7 @@ def _coarse_distance_to(free: np.ndarray, goal: Tuple[int, int]) -> np.ndarray:
 
 
 class _PoseSearch:
-    """Hybrid A* from a pose to a point (steps 1 to 4 of the module docstring), run in parts as
+    """Hybrid A* from a pose to a point (steps 1 to 5 of the module docstring), run in parts as
     ``grid.GridSearch`` is (the plan's search in ``ReferenceGenerator``'s anytime replanning):
     ``run`` expands poses until the search has ended, ``expansions`` more poses are expanded
     or the ``deadline`` passes; a later ``run`` goes on from there, expanding the same poses in
@@ -249,7 +249,7 @@ class _PoseSearch:
     def _start_nodes(self) -> None:
         """The open set holding the start pose alone."""
         start = self.start
-        self.node_clear = [float(self._depth(self._discs(start[:2], np.asarray(start[2])))[..., 0].min())]
+        self.node_clear = [float(self._depth(self._discs(start[:2], np.asarray(start[2]))).min())]   # every disc's
         self.node_pose = [start]
         self.node_parent = [-1]
         self.node_dir = [0.0]
