@@ -68,7 +68,7 @@ def test_no_return_beams_clear_to_range_max_and_failed_readings_change_nothing()
     centres = m.lower + (np.argwhere(free) + 0.5) * m.resolution
     assert free.any() and not (m.state == 1).any()
     assert np.hypot(*centres.T).max() <= 4.0 + m.resolution   # cleared up to range_max, not beyond
-    assert m.distance(np.zeros((1, 2)))[0] == np.inf           # nothing occupied yet
+    assert m.distance(np.zeros((1, 2)))[0] >= m.distance_cap - math.sqrt(2) * m.resolution - 1e-9   # nothing occupied: the cap
 
 
 def test_version_changes_with_the_occupied_cells_only():
@@ -120,3 +120,79 @@ def test_the_route_keeps_out_of_a_dead_end_seen_once():
     seen = shapely.union_all(cell_squares(m, np.argwhere(m.state == 1)))
     assert shapely.distance(path, seen) >= 0.2                    # clear of what was seen by the radius
     assert np.allclose(ref.path_[-1], target, atol=0.1)
+
+
+def scanned_map(resolution=0.1) -> ScanMap:
+    m = ScanMap((0, 0), (6, 5), resolution)
+    for pose in [(0.5, 0.5, 0.3), (5.5, 4.5, -2.0), (1.0, 4.0, 0.0)]:
+        m.update(shapely_scan(L_SHAPE, pose))
+    return m
+
+
+def test_distance_field_kept_by_tiles_is_the_capped_distance_between_cell_centres():
+    m = ScanMap((0, 0), (6, 5), 0.1, distance_cap=1.0)
+    rng = np.random.default_rng(1)
+    P = rng.uniform((0, 0), (6, 5), size=(400, 2))
+    for pose in [(0.5, 0.5, 0.3), (5.5, 4.5, -2.0), (1.0, 4.0, 0.0)]:
+        m.update(shapely_scan(L_SHAPE, pose))
+        near = P[np.hypot(*(P - pose[:2]).T) < 1.5]   # a few tiles refreshed at a time
+        m.distance(near)
+        got = m.distance(P)
+        # oracle: brute-force distances between the cells' centres, capped
+        cell = np.clip(np.floor((P - m.lower) / m.resolution).astype(int), 0, np.array(m.shape) - 1)
+        occ = np.argwhere(m.occupied)
+        exact = np.minimum(np.hypot(*(cell[:, None, :] - occ[None]).transpose(2, 0, 1)).min(axis=1) * m.resolution, 1.0)
+        gap = np.hypot(*(P - m.lower - (cell + 0.5) * m.resolution).T)
+        assert np.allclose(got, exact - m.resolution / math.sqrt(2) - gap)
+        # a lower bound of the exact distance to the occupied squares (shapely)
+        squares = shapely.union_all(cell_squares(m, occ))
+        assert np.all(got <= shapely.distance(shapely.points(P), squares) + 1e-9)
+
+
+def test_pieces_near_cover_the_occupied_and_shadowed_cells_and_are_kept_while_unchanged():
+    m = scanned_map()
+    blocked = m.blocked
+    state = m.state
+    assert (blocked & (state == 0)).sum() == 0 and (blocked & (state == -1)).any()   # shadows, never free cells
+    occ = np.argwhere(state == 1)
+    near_occ = np.hypot(*((np.argwhere(state == -1)[:, None] - occ[None]) * m.resolution).transpose(2, 0, 1)).min(axis=1)
+    assert np.array_equal(np.argwhere(blocked & (state == -1)), np.argwhere(state == -1)[near_occ <= m.shadow + 1e-9])
+    p = np.array([1.0, 1.0])
+    pieces = m.pieces_near(p, 2.5)
+    union = shapely.union_all([shapely.Polygon(q.vertices) for q in pieces]).buffer(1e-9)
+    squares = cell_squares(m, np.argwhere(blocked))
+    within = squares[shapely.distance(squares, shapely.Point(p)) <= 2.5]
+    assert len(within) > 20 and shapely.covers(union, within).all()
+    assert all(a is b for a, b in zip(pieces, m.pieces_near(p, 2.5)))   # unchanged: the same objects
+    m.update(shapely_scan(shapely.box(0.2, 0.2, 0.4, 2.0), (1.0, 1.0, 0.0)))   # a new wall near p
+    again = m.pieces_near(p, 2.5)
+    assert any(q not in pieces for q in again)
+    union = shapely.union_all([shapely.Polygon(q.vertices) for q in again]).buffer(1e-9)
+    squares = cell_squares(m, np.argwhere(m.blocked))
+    assert shapely.covers(union, squares[shapely.distance(squares, shapely.Point(p)) <= 2.5]).all()
+
+
+def test_depths_end_where_the_map_holds_free_cells():
+    wall = shapely.box(2.0, 0.5, 2.1, 4.5)   # a thin wall, 0.1 m thick
+    m = ScanMap((0, 0), (6, 5), 0.05)
+    left, right = (1.0, 2.5, 0.0), (3.5, 2.5, math.pi)
+    scan = shapely_scan(wall, left)
+    pts, sensor = scan.points(), np.array(left[:2])
+    assert np.allclose(m.depths(pts, sensor, 0.2), 0.2)      # an empty map: unknown, the whole depth
+    m.update(scan)
+    assert np.allclose(m.depths(pts, sensor, 0.2)[1:-1], 0.2)   # the wall's back not seen yet (beside its ends: free)
+    m.update(shapely_scan(wall, right))                      # now the far side's free cells are known
+    d = m.depths(pts, sensor, 0.2)
+    backs = pts + (pts - sensor) / np.hypot(*(pts - sensor).T)[:, None] * d[:, None]
+    assert (d < 0.2).mean() > 0.25 and shapely.distance(shapely.points(backs), wall).max() <= 0.1
+    free = m.state == 0
+    ij = np.floor((backs - m.lower) / m.resolution).astype(int)
+    assert not free[ij[:, 0], ij[:, 1]].any()                 # no back in a free cell
+
+
+def test_mapping_perception_gives_the_map_pieces_near_the_sensor():
+    p = MappingPerception(ScanMap((0, 0), (6, 5), 0.1), radius=2.0)
+    out = p.update(shapely_scan(L_SHAPE, (0.5, 0.5, 0.3)))
+    pieces = p.map.pieces_near(np.array([0.5, 0.5]), 2.0)
+    assert pieces and all(any(q is o for o in out) for q in pieces) and p.piece_counts == [len(pieces)]
+    assert p.slots["polygon"][0] == p.shapes.polygon_slots + p.map_slots

@@ -23,7 +23,7 @@ from ..world import MapPlant, Scenario, SystemPlant, merge_slots
 from .controllers import make_controller, run_scenario
 from .mpc import MPCSettings
 
-__all__ = ["run_mapped", "map_slots", "map_options"]
+__all__ = ["run_mapped", "map_slots", "map_options", "map_reach"]
 
 
 def map_slots(scenario: Scenario, count: int = 8) -> dict:
@@ -35,7 +35,9 @@ def map_slots(scenario: Scenario, count: int = 8) -> dict:
     return merge_slots(scenario.obstacle_set.slots(), {"polygon": (count, size)})
 
 
-def _reach(scenario: Scenario, settings: MPCSettings) -> float:
+def map_reach(scenario: Scenario, settings: MPCSettings) -> float:
+    """The default radius of the map's pieces given each step: the MPC's reach over its horizon
+    at the largest input speed, plus 1 m."""
     bounds = np.concatenate([scenario.system.u_upper, scenario.system.u_lower])
     speed = float(np.max(np.abs(bounds[np.isfinite(bounds)]), initial=1.0))
     return settings.horizon * scenario.dt * speed + 1.0
@@ -58,7 +60,7 @@ def map_options(scenario: Scenario, settings: Optional[MPCSettings] = None,
         box = (pts.min(axis=0), pts.max(axis=0))
     reference = {"static_map": occupancy, "workspace": box,
                  "resolution": occupancy.resolution, "margin": occupancy.resolution}
-    return settings, reference, _reach(scenario, settings) if radius is None else float(radius)
+    return settings, reference, map_reach(scenario, settings) if radius is None else float(radius)
 
 
 def run_mapped(scenario: Scenario, model: Any = None, controller: str = "rg",

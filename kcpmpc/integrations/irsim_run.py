@@ -30,7 +30,7 @@ from .. import __version__
 from ..pipeline import (cached_model, code_fingerprint, model_key, CALIBRATION_STEPS, Calibration,
                         calibrators, common_slots, horizon_errors, screen_episodes)
 from ..loop import RunResult, run
-from ..control import (map_options, MPC_CONTROLLERS, CBFController, controller_names, make_controller, register_controller,
+from ..control import (map_options, map_reach, MPC_CONTROLLERS, CBFController, controller_names, make_controller, register_controller,
                        CBFQP, MPCSettings)
 from .irsim import IRSimPlant, IRSimWorld, random_world_spec, record_data, world_from_dict
 from ..models.lifting import LIFT_NAMES, fit_model, load_model
@@ -325,11 +325,11 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
     reference = None
     if obstacles == "lidar":
         world.check_lidar()
-        if perception is None:   # a world of static structure: remember what the lidar has seen
-            perception = Perception() if world.occupancy is None else MappingPerception(scan_map_for(world))
         settings = settings or MPCSettings()
-        settings = dataclasses.replace(settings, min_slots=merge_slots(settings.min_slots,
-                                                                       perception.shapes.slots))
+        if perception is None:   # a world of static structure: remember what the lidar has seen
+            perception = (Perception() if world.occupancy is None else
+                          MappingPerception(scan_map_for(world), radius=map_reach(world.scenario, settings)))
+        settings = dataclasses.replace(settings, min_slots=merge_slots(settings.min_slots, perception.slots))
         loop_plant = LidarPlant(plant, world.system, None, perception)
         world = dataclasses.replace(world, obstacles=[], occupancy=None)
         if isinstance(perception, MappingPerception):

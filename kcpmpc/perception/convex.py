@@ -14,7 +14,8 @@ Every cluster of ``segmentation.segment`` becomes:
   detection using bounding volume hierarchies of k-DOPs", IEEE TVCG 4(1), 1998) of its returns
   and of the same returns pushed ``depth`` further along their beams (the unseen back of what the
   beams hit: occlusion is honest, the shadow is not assumed free up to the object's assumed
-  depth), with K = ``max_vertices`` directions n_j = (cos phi_j, sin phi_j), phi_j =
+  depth; with a map of the scans, each return's depth ends where the map's free cells begin,
+  ``kcpmpc.perception.ScanMap.depths``), with K = ``max_vertices`` directions n_j = (cos phi_j, sin phi_j), phi_j =
   2 pi (j + r / R) / K, and h_j each direction's support max_i n_j'p_i plus ``inflation +
   tolerance``. The support function of a Minkowski sum is the sum of the support functions, so
   the K-DOP contains the points' convex hull grown by the inflation (the disc of that radius);
@@ -37,7 +38,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import List, Tuple
+from typing import Callable, List, Optional, Tuple
 
 import numpy as np
 import shapely
@@ -47,6 +48,9 @@ from ..world import Circle, Obstacle, Polygon, Slots, Wall
 from .segmentation import Breakpoints, Segments, segment
 
 __all__ = ["ShapeSettings", "Perceived", "scan_obstacles"]
+
+#: each return's depth behind it from the returns (k, 2), the sensor (2,) and the assumed depth
+Depths = Callable[[np.ndarray, np.ndarray, float], np.ndarray]
 
 #: the rotations of an object's K-DOP tried (its least-area one is taken): R, evenly over 2 pi / K
 ROTATIONS = 12
@@ -125,7 +129,7 @@ def _kdop(K: int, R: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def _objects(points: np.ndarray, ranges: np.ndarray, first: np.ndarray, sensor: np.ndarray, grow: float,
-             s: ShapeSettings) -> np.ndarray:
+             s: ShapeSettings, depths: Optional[Depths] = None) -> np.ndarray:
     """The K-DOPs (C, K, 2) of the clusters of returns ``points`` (k, 2) at ``ranges`` (k,)
     starting at rows ``first`` (C,) (see the module): numpy over all the clusters at once. Of
     the R rotations the one of least area is taken: with every face touching the grown set, face
@@ -136,7 +140,8 @@ def _objects(points: np.ndarray, ranges: np.ndarray, first: np.ndarray, sensor: 
     # the returns and their backs, interleaved: cluster c's rows from 2 first[c]
     P = np.empty((len(points), 2, 2))
     P[:, 0] = points
-    np.multiply(points - sensor, (s.depth / np.maximum(ranges, 1e-12))[:, None], out=P[:, 1])  # a range 0: no back
+    depth = s.depth if depths is None else depths(points, sensor, s.depth)
+    np.multiply(points - sensor, (depth / np.maximum(ranges, 1e-12))[:, None], out=P[:, 1])  # a range 0: no back
     P[:, 1] += points
     h = (np.maximum.reduceat(P.reshape(-1, 2) @ D, 2 * first) + (grow + s.tolerance)).reshape(len(first), R, K)
     best = (np.add.reduce(h * np.concatenate([h[..., 1:], h[..., :1]], axis=2), axis=2)
@@ -169,8 +174,12 @@ def _walls(points: np.ndarray, spans: List[Tuple[int, int]], grow: float, s: Sha
     return Wall.from_polylines(coords, pieces, 2.0 * (grow + tol))
 
 
-def scan_obstacles(scan: LaserScan, settings: ShapeSettings = ShapeSettings()) -> Perceived:
-    """``scan``'s clusters as convex obstacles (see the module), static (velocity zero)."""
+def scan_obstacles(scan: LaserScan, settings: ShapeSettings = ShapeSettings(),
+                   depths: Optional[Depths] = None) -> Perceived:
+    """``scan``'s clusters as convex obstacles (see the module), static (velocity zero);
+    ``depths(points, sensor, depth)``, when given, is each object return's depth behind it (at
+    most ``depth``, ``settings.depth``) instead of ``depth`` for all (``ScanMap.depths``: bounded
+    by the cells a map holds free)."""
     seg = segment(scan, settings.segmentation)
     if seg.count == 0:
         return Perceived([], [], seg, np.zeros(0, dtype=int))
@@ -189,11 +198,11 @@ def scan_obstacles(scan: LaserScan, settings: ShapeSettings = ShapeSettings()) -
         object_labels = np.arange(seg.count)
     objects: List[Obstacle] = []
     if len(object_labels) == seg.count:
-        rings = _objects(seg.points, seg.ranges, first, scan.pose[:2], grow, settings)
+        rings = _objects(seg.points, seg.ranges, first, scan.pose[:2], grow, settings, depths)
     elif len(object_labels):
         on = ~is_wall[labels]
         n = counts[object_labels]
-        rings = _objects(seg.points[on], seg.ranges[on], n.cumsum() - n, scan.pose[:2], grow, settings)
+        rings = _objects(seg.points[on], seg.ranges[on], n.cumsum() - n, scan.pose[:2], grow, settings, depths)
     if len(object_labels):
         objects = list(Polygon.from_rings(rings))
         if settings.circle_below > 0:

@@ -34,12 +34,14 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any, List, Optional, Tuple
+from dataclasses import dataclass
+from typing import Any, Dict, List, Optional, Set, Tuple
 
 import numpy as np
+from scipy import ndimage
 
 from ..core import LaserScan, check_array, check_number
-from ..world import OccupancyMap
+from ..world import OccupancyMap, Polygon, Slots, merge_slots
 from .convex import ShapeSettings
 from .scene import Perception
 from .tracking import TrackerSettings
@@ -48,6 +50,18 @@ __all__ = ["ScanMap", "MappingPerception", "MAX_SCAN_MAP_CELLS"]
 
 #: the most cells ``ScanMap.for_box`` gives a map (its resolution grows to keep within it)
 MAX_SCAN_MAP_CELLS = 62_500
+#: the side, in cells, of the square tiles whose pieces and distance field are kept apart
+TILE = 16
+
+
+@dataclass(eq=False)
+class _Tile:
+    """One tile's blocked cells when its pieces were built, the pieces and their bounding circles."""
+
+    blocked: np.ndarray
+    pieces: List[Polygon]
+    centres: np.ndarray
+    radii: np.ndarray
 
 
 class ScanMap:
@@ -57,7 +71,8 @@ class ScanMap:
     log-odds (OctoMap's -2 and 3.5: p = 0.12 and 0.97)."""
 
     def __init__(self, lower: Any, upper: Any, resolution: float = 0.1, hit: float = 0.85,
-                 miss: float = -0.4, clamp: Tuple[float, float] = (-2.0, 3.5)):
+                 miss: float = -0.4, clamp: Tuple[float, float] = (-2.0, 3.5), shadow: float = 0.2,
+                 distance_cap: float = 3.0):
         self.lower = check_array("map.lower", lower, shape=(2,))
         upper = check_array("map.upper", upper, shape=(2,))
         if np.any(upper <= self.lower):
@@ -69,6 +84,8 @@ class ScanMap:
         if not low < 0.0 < high:
             raise ValueError(f"map.clamp: must be (low < 0, high > 0), got {tuple(clamp)}")
         self.clamp = (low, high)
+        self.shadow = check_number("map.shadow", shadow, at_least=0.0)
+        self.distance_cap = check_number("map.distance_cap", distance_cap, greater_than=0.0)
         shape = np.ceil((upper - self.lower) / self.resolution - 1e-9).astype(int)
         if int(np.prod(shape)) > 4 * MAX_SCAN_MAP_CELLS:
             raise ValueError(f"map.resolution: {self.resolution:g} m gives {int(np.prod(shape))} cells, "
@@ -76,6 +93,12 @@ class ScanMap:
         self.log_odds = np.zeros(tuple(int(n) for n in shape))
         self.version = 0
         self._occupancy: Optional[OccupancyMap] = None
+        self._reach = int(math.ceil(self.shadow / self.resolution - 1e-9))   # the shadow in cells
+        self._pad = int(math.ceil(self.distance_cap / self.resolution)) + 1   # the capped field's reach
+        self._tiles: Dict[Tuple[int, int], _Tile] = {}
+        self._dirty: Set[Tuple[int, int]] = set()   # tiles whose pieces may have changed
+        self._stale: Set[Tuple[int, int]] = set()   # tiles whose distance field must be recomputed
+        self._field = np.full(self.shape, self.distance_cap)   # the capped cell-centre distances
 
     @classmethod
     def for_box(cls, lower: Any, upper: Any, resolution: float = 0.1, **kw: Any) -> "ScanMap":
@@ -94,6 +117,10 @@ class ScanMap:
         self.log_odds[:] = 0.0
         self.version += 1
         self._occupancy = None
+        self._tiles.clear()
+        self._dirty.clear()
+        self._stale.clear()
+        self._field[:] = self.distance_cap
 
     @property
     def state(self) -> np.ndarray:
@@ -115,8 +142,133 @@ class ScanMap:
         return self._occupancy
 
     def distance(self, P: np.ndarray) -> np.ndarray:
-        """A lower bound of each point's distance to the occupied cells (``OccupancyMap.distance``)."""
-        return self.occupancy.distance(P)
+        """A lower bound of each point's (..., 2) distance to the occupied cells, at most
+        ``distance_cap``: the capped distance field between cell centres (see the module) less
+        half a cell diagonal and the point's distance to its (clipped) cell's centre, as
+        ``OccupancyMap.distance``."""
+        P = np.asarray(P, dtype=float)
+        ij = np.clip(np.floor((P - self.lower) / self.resolution).astype(int), 0, np.array(self.shape) - 1)
+        if self._stale:
+            self._refresh(np.unique(ij.reshape(-1, 2) // TILE, axis=0))
+        gap = np.linalg.norm(P - (self.lower + (ij + 0.5) * self.resolution), axis=-1)
+        return self._field[ij[..., 0], ij[..., 1]] - self.resolution / math.sqrt(2.0) - gap
+
+    def _window(self, tile: Tuple[int, int], pad: int) -> Tuple[slice, slice, slice, slice]:
+        """The cells of ``tile`` grown by ``pad`` cells (clipped to the grid), and the tile's own
+        cells within that window."""
+        nx, ny = self.shape
+        i0, j0 = tile[0] * TILE, tile[1] * TILE
+        i1, j1 = min(i0 + TILE, nx), min(j0 + TILE, ny)
+        a, b = max(i0 - pad, 0), max(j0 - pad, 0)
+        return (slice(a, min(i1 + pad, nx)), slice(b, min(j1 + pad, ny)),
+                slice(i0 - a, i1 - a), slice(j0 - b, j1 - b))
+
+    def _refresh(self, tiles: np.ndarray) -> None:
+        """The capped distance field recomputed on the stale ones of ``tiles`` (T, 2): each from
+        the EDT of its cells grown by the cap (exact up to the cap there), or from one EDT of the
+        whole grid when that is fewer cells."""
+        stale = [t for t in map(tuple, tiles.tolist()) if t in self._stale]
+        if not stale:
+            return
+        occupied = self.occupied
+        if len(stale) * (TILE + 2 * self._pad) ** 2 >= occupied.size:
+            self._field = self._capped(occupied)
+            self._stale.clear()
+            return
+        for t in stale:
+            wi, wj, ti, tj = self._window(t, self._pad)
+            self._field[wi, wj][ti, tj] = self._capped(occupied[wi, wj])[ti, tj]
+            self._stale.discard(t)
+
+    def _capped(self, occupied: np.ndarray) -> np.ndarray:
+        """The distances [m] between cell centres to the nearest of ``occupied``, at most the cap."""
+        if not occupied.any():
+            return np.full(occupied.shape, self.distance_cap)
+        return np.minimum(ndimage.distance_transform_edt(~occupied) * self.resolution, self.distance_cap)
+
+    def _mark(self, cells: np.ndarray, pad: int, into: Set[Tuple[int, int]]) -> None:
+        """Add to ``into`` every tile within ``pad`` cells of the flat ``cells``."""
+        if not len(cells):
+            return
+        nx, ny = self.shape
+        tiles = np.unique(np.c_[cells // ny, cells % ny] // TILE, axis=0)
+        k = -(-pad // TILE)
+        top = np.array([(nx - 1) // TILE, (ny - 1) // TILE])
+        for di in range(-k, k + 1):
+            for dj in range(-k, k + 1):
+                grown = tiles + (di, dj)
+                into.update(map(tuple, grown[np.all((grown >= 0) & (grown <= top), axis=1)].tolist()))
+
+    @property
+    def blocked(self) -> np.ndarray:
+        """(nx, ny) bool: the cells the MPC's pieces cover (see the module): the occupied cells
+        and the unknown cells within ``shadow`` of one."""
+        return self._blocked(self.log_odds)
+
+    def _blocked(self, L: np.ndarray) -> np.ndarray:
+        occupied = L > 0.0
+        if self._reach == 0 or not occupied.any():
+            return occupied
+        r = self._reach
+        d = np.hypot(*np.mgrid[-r:r + 1, -r:r + 1])
+        near = ndimage.binary_dilation(occupied, d <= self.shadow / self.resolution + 1e-9)
+        return occupied | (near & (L == 0.0))
+
+    def pieces_near(self, p: np.ndarray, radius: float) -> List[Polygon]:
+        """The convex pieces (``kcpmpc.world.Polygon``) of the ``blocked`` cells that can come
+        within ``radius`` of the point ``p`` (their bounding circles do), nearest first: per
+        tile of ``TILE`` x ``TILE`` cells ``OccupancyMap.pieces`` of its blocked cells, rebuilt
+        only when they changed (the same objects otherwise)."""
+        x, y = float(p[0]), float(p[1])
+        lo = np.floor((np.array([x, y]) - radius - self.lower) / (self.resolution * TILE)).astype(int)
+        hi = np.floor((np.array([x, y]) + radius - self.lower) / (self.resolution * TILE)).astype(int)
+        top = np.array([(self.shape[0] - 1) // TILE, (self.shape[1] - 1) // TILE])
+        lo, hi = np.maximum(lo, 0), np.minimum(hi, top)
+        tiles = [self._tile((i, j)) for i in range(lo[0], hi[0] + 1) for j in range(lo[1], hi[1] + 1)]
+        tiles = [t for t in tiles if t.pieces]
+        if not tiles:
+            return []
+        pieces = [q for t in tiles for q in t.pieces]
+        centres = np.concatenate([t.centres for t in tiles])
+        d = np.hypot(centres[:, 0] - x, centres[:, 1] - y) - np.concatenate([t.radii for t in tiles])
+        idx = np.flatnonzero(d <= radius)
+        return [pieces[i] for i in idx[np.argsort(d[idx], kind="stable")]]
+
+    def _tile(self, key: Tuple[int, int]) -> "_Tile":
+        """The tile's pieces, rebuilt when it is dirty and its blocked cells changed."""
+        tile = self._tiles.get(key)
+        if tile is not None and key not in self._dirty:
+            return tile
+        self._dirty.discard(key)
+        wi, wj, ti, tj = self._window(key, self._reach)
+        blocked = self._blocked(self.log_odds[wi, wj])[ti, tj]
+        if tile is not None and np.array_equal(tile.blocked, blocked):
+            return tile
+        pieces: List[Polygon] = []
+        if blocked.any():
+            origin = self.lower + self.resolution * np.array([wi.start + ti.start, wj.start + tj.start])
+            pieces = OccupancyMap(blocked.astype(np.int8), self.resolution, origin).pieces
+        circles = [q.bounding_circle() for q in pieces]
+        tile = self._tiles[key] = _Tile(blocked, pieces, np.array([c for c, _ in circles], dtype=float).reshape(-1, 2),
+                                        np.array([r for _, r in circles], dtype=float))
+        return tile
+
+    def depths(self, points: np.ndarray, sensor: np.ndarray, depth: float) -> np.ndarray:
+        """Each return's (k, 2) depth behind it along its beam from ``sensor`` (2,), at most
+        ``depth``: up to the last of its samples every half cell behind it before the first one in
+        a free cell (unknown and occupied cells are not free; ``scan_obstacles``'s ``depths``)."""
+        points = np.asarray(points, dtype=float).reshape(-1, 2)
+        step = 0.5 * self.resolution
+        n = int(math.ceil(depth / step - 1e-9))
+        if n == 0 or not len(points):
+            return np.full(len(points), float(depth))
+        ray = points - sensor
+        ray /= np.maximum(np.hypot(ray[:, 0], ray[:, 1]), 1e-12)[:, None]
+        t = step * np.arange(1, n + 1)
+        cells = self.cells((points[:, None, :] + ray[:, None, :] * t[None, :, None]).reshape(-1, 2)).reshape(-1, n)
+        free = (cells >= 0) & (self.log_odds.reshape(-1)[np.maximum(cells, 0)] < 0.0)
+        first = np.where(free.any(axis=1), free.argmax(axis=1), n)
+        return np.minimum(float(depth), step * first)
 
     def cells(self, P: np.ndarray) -> np.ndarray:
         """The flat cell index of each point (K, 2), -1 outside the grid."""
@@ -155,37 +307,66 @@ class ScanMap:
         hit = np.zeros(flat.size, dtype=bool)
         hit[hits[hits >= 0]] = True
         touched &= ~hit
-        changed = touched | hit
-        was = flat[changed] > 0.0
+        changed = np.flatnonzero(touched | hit)
+        was = np.sign(flat[changed])
         flat[touched] += self.miss
         flat[hit] += self.hit
         np.clip(flat, *self.clamp, out=flat)
-        if np.any(was != (flat[changed] > 0.0)):
+        now = np.sign(flat[changed])
+        self._mark(changed[was != now], self._reach, self._dirty)
+        flipped = changed[(was > 0) != (now > 0)]
+        if len(flipped):
             self.version += 1
             self._occupancy = None
+            self._mark(flipped, self._pad, self._stale)
 
 
 class MappingPerception(Perception):
-    """A ``Perception`` that also builds ``map`` (a ``ScanMap``) from every scan: ``update``
-    returns the perceived obstacles as ``Perception.update`` does; ``mapping_ms`` holds the map
-    update's wall time [ms] of every scan since the last ``reset``, which forgets the map too."""
+    """A ``Perception`` that also builds ``map`` (a ``ScanMap``) from every scan, before the
+    scan's obstacles are made, whose depths behind their returns the map bounds
+    (``ScanMap.depths``). ``update`` returns the perceived obstacles as ``Perception.update``
+    does and, with a ``radius``, the at most ``max_pieces`` nearest of the map's pieces within
+    ``radius`` of the sensor (``ScanMap.pieces_near``: the MPC keeps the nearest to its plan in
+    ``map_slots`` polygon slots more than the perception's, ``slots``). ``mapping_ms`` holds the
+    map's update and query wall time [ms] of every scan since the last ``reset``, which forgets
+    the map too; ``piece_counts`` the pieces given after each scan."""
 
     def __init__(self, scan_map: ScanMap, shapes: Optional[ShapeSettings] = None,
-                 tracking: Optional[TrackerSettings] = None):
+                 tracking: Optional[TrackerSettings] = None, radius: Optional[float] = None,
+                 max_pieces: int = 24, map_slots: int = 8):
         super().__init__(shapes, tracking)
         if not isinstance(scan_map, ScanMap):
             raise ValueError(f"perception.map: must be a ScanMap, got {scan_map!r}")
         self.map = scan_map
+        self.radius = None if radius is None else check_number("perception.radius", radius, greater_than=0.0)
+        self.max_pieces = check_number("perception.max_pieces", max_pieces, integer=True, at_least=1)
+        self.map_slots = check_number("perception.map_slots", map_slots, integer=True, at_least=1)
+        self.depths = scan_map.depths
         self.mapping_ms: List[float] = []
+        self.piece_counts: List[int] = []
+
+    @property
+    def slots(self) -> Slots:
+        s = self.shapes
+        if self.radius is None:
+            return s.slots
+        return merge_slots(s.slots, {"polygon": (s.polygon_slots + self.map_slots, max(s.max_vertices, 6))})
 
     def reset(self) -> None:
         super().reset()
         self.map.reset()
-        self.mapping_ms = []
+        self.mapping_ms, self.piece_counts = [], []
 
     def update(self, scan: LaserScan) -> list:
-        out = super().update(scan)
         t0 = time.perf_counter()
         self.map.update(scan)
-        self.mapping_ms.append(1e3 * (time.perf_counter() - t0))
+        ms = 1e3 * (time.perf_counter() - t0)
+        out = super().update(scan)
+        if self.radius is not None:
+            t0 = time.perf_counter()
+            pieces = self.map.pieces_near(scan.pose[:2], self.radius)[:self.max_pieces]
+            ms += 1e3 * (time.perf_counter() - t0)
+            self.piece_counts.append(len(pieces))
+            out += pieces
+        self.mapping_ms.append(ms)
         return out

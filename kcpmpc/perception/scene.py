@@ -7,8 +7,8 @@ import time
 from typing import List, Optional
 
 from ..core import LaserScan
-from ..world import Obstacle
-from .convex import Perceived, ShapeSettings, scan_obstacles
+from ..world import Obstacle, Slots
+from .convex import Depths, Perceived, ShapeSettings, scan_obstacles
 from .tracking import Track, Tracker, TrackerSettings
 
 __all__ = ["Perception"]
@@ -17,7 +17,8 @@ __all__ = ["Perception"]
 class Perception:
     """``update(scan)`` -> the obstacles perceived now: the tracks' snapshots (``Tracker.obstacles``)
     then the scan's walls. ``last`` is the last scan's ``Perceived``, ``tracks`` the tracks,
-    ``elapsed_ms`` the last update's wall time."""
+    ``elapsed_ms`` the last update's wall time; ``depths`` the objects' depths behind their
+    returns (``scan_obstacles``; None: ``shapes.depth``)."""
 
     def __init__(self, shapes: Optional[ShapeSettings] = None, tracking: Optional[TrackerSettings] = None):
         self.shapes = shapes or ShapeSettings()
@@ -26,6 +27,12 @@ class Perception:
         self.tracker = Tracker(tracking or TrackerSettings())
         self.last: Optional[Perceived] = None
         self.elapsed_ms = 0.0
+        self.depths: Optional[Depths] = None   # the objects' depths behind their returns (None: shapes.depth)
+
+    @property
+    def slots(self) -> Slots:
+        """The MPC's slots for what this perceives (``ShapeSettings.slots``)."""
+        return self.shapes.slots
 
     def reset(self) -> None:
         self.tracker.reset()
@@ -41,7 +48,7 @@ class Perception:
 
     def update(self, scan: LaserScan) -> List[Obstacle]:
         t0 = time.perf_counter()
-        self.last = seen = scan_obstacles(scan, self.shapes)
+        self.last = seen = scan_obstacles(scan, self.shapes, self.depths)
         self.tracker.update(scan, seen.objects)
         out = self.tracker.obstacles()
         out += seen.walls
