@@ -35,7 +35,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional, Set, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 from scipy import ndimage
@@ -96,8 +96,9 @@ class ScanMap:
         self._reach = int(math.ceil(self.shadow / self.resolution - 1e-9))   # the shadow in cells
         self._pad = int(math.ceil(self.distance_cap / self.resolution)) + 1   # the capped field's reach
         self._tiles: Dict[Tuple[int, int], _Tile] = {}
-        self._dirty: Set[Tuple[int, int]] = set()   # tiles whose pieces may have changed
-        self._stale: Set[Tuple[int, int]] = set()   # tiles whose distance field must be recomputed
+        tiles = (-(-self.log_odds.shape[0] // TILE), -(-self.log_odds.shape[1] // TILE))
+        self._dirty = np.zeros(tiles, dtype=bool)   # tiles whose pieces may have changed
+        self._stale = np.zeros(tiles, dtype=bool)   # tiles whose distance field must be recomputed
         self._field = np.full(self.shape, self.distance_cap)   # the capped cell-centre distances
 
     @classmethod
@@ -118,8 +119,8 @@ class ScanMap:
         self.version += 1
         self._occupancy = None
         self._tiles.clear()
-        self._dirty.clear()
-        self._stale.clear()
+        self._dirty[:] = False
+        self._stale[:] = False
         self._field[:] = self.distance_cap
 
     @property
@@ -148,8 +149,8 @@ class ScanMap:
         ``OccupancyMap.distance``."""
         P = np.asarray(P, dtype=float)
         ij = np.clip(np.floor((P - self.lower) / self.resolution).astype(int), 0, np.array(self.shape) - 1)
-        if self._stale:
-            self._refresh(np.unique(ij.reshape(-1, 2) // TILE, axis=0))
+        if self._stale.any():
+            self._refresh(ij.reshape(-1, 2) // TILE)
         gap = np.linalg.norm(P - (self.lower + (ij + 0.5) * self.resolution), axis=-1)
         return self._field[ij[..., 0], ij[..., 1]] - self.resolution / math.sqrt(2.0) - gap
 
@@ -167,18 +168,20 @@ class ScanMap:
         """The capped distance field recomputed on the stale ones of ``tiles`` (T, 2): each from
         the EDT of its cells grown by the cap (exact up to the cap there), or from one EDT of the
         whole grid when that is fewer cells."""
-        stale = [t for t in map(tuple, tiles.tolist()) if t in self._stale]
-        if not stale:
+        want = np.zeros_like(self._stale)
+        want[tiles[:, 0], tiles[:, 1]] = True
+        stale = np.argwhere(want & self._stale)
+        if not len(stale):
             return
         occupied = self.occupied
         if len(stale) * (TILE + 2 * self._pad) ** 2 >= occupied.size:
             self._field = self._capped(occupied)
-            self._stale.clear()
+            self._stale[:] = False
             return
-        for t in stale:
-            wi, wj, ti, tj = self._window(t, self._pad)
+        for t in stale.tolist():
+            wi, wj, ti, tj = self._window((t[0], t[1]), self._pad)
             self._field[wi, wj][ti, tj] = self._capped(occupied[wi, wj])[ti, tj]
-            self._stale.discard(t)
+            self._stale[t[0], t[1]] = False
 
     def _capped(self, occupied: np.ndarray) -> np.ndarray:
         """The distances [m] between cell centres to the nearest of ``occupied``, at most the cap."""
@@ -186,18 +189,15 @@ class ScanMap:
             return np.full(occupied.shape, self.distance_cap)
         return np.minimum(ndimage.distance_transform_edt(~occupied) * self.resolution, self.distance_cap)
 
-    def _mark(self, cells: np.ndarray, pad: int, into: Set[Tuple[int, int]]) -> None:
-        """Add to ``into`` every tile within ``pad`` cells of the flat ``cells``."""
+    def _mark(self, cells: np.ndarray, pad: int, into: np.ndarray) -> None:
+        """Set in ``into`` (the tiles' flags) every tile within ``pad`` cells of the flat ``cells``."""
         if not len(cells):
             return
-        nx, ny = self.shape
-        tiles = np.unique(np.c_[cells // ny, cells % ny] // TILE, axis=0)
+        ny = self.shape[1]
+        hit = np.zeros_like(into)
+        hit[cells // ny // TILE, cells % ny // TILE] = True
         k = -(-pad // TILE)
-        top = np.array([(nx - 1) // TILE, (ny - 1) // TILE])
-        for di in range(-k, k + 1):
-            for dj in range(-k, k + 1):
-                grown = tiles + (di, dj)
-                into.update(map(tuple, grown[np.all((grown >= 0) & (grown <= top), axis=1)].tolist()))
+        into |= ndimage.maximum_filter(hit, size=2 * k + 1, mode="constant") if k else hit
 
     @property
     def blocked(self) -> np.ndarray:
@@ -237,9 +237,9 @@ class ScanMap:
     def _tile(self, key: Tuple[int, int]) -> "_Tile":
         """The tile's pieces, rebuilt when it is dirty and its blocked cells changed."""
         tile = self._tiles.get(key)
-        if tile is not None and key not in self._dirty:
+        if tile is not None and not self._dirty[key]:
             return tile
-        self._dirty.discard(key)
+        self._dirty[key] = False
         wi, wj, ti, tj = self._window(key, self._reach)
         blocked = self._blocked(self.log_odds[wi, wj])[ti, tj]
         if tile is not None and np.array_equal(tile.blocked, blocked):
