@@ -19,16 +19,28 @@ sensor's pose included):
 A cell is occupied when ``L > 0``, free when ``L < 0``, unknown when ``L == 0`` (never seen, or
 seen both ways equally). ``version`` changes whenever the set of occupied cells does.
 
-The map for the reference generator (``ReferenceGenerator.static_map``) is ``occupancy``: an
-``kcpmpc.world.OccupancyMap`` of the current states whose unknown cells are *not* blocked (the
-free-space assumption of navigation in unknown terrain, Koenig and Likhachev 2002: the route
-goes through what has not been seen; the MPC still gets its convex obstacles from the current
-scan, so nothing unseen is assumed free by the safety constraints), and ``distance(P)`` its
-lower bound of the distance to the occupied cells. A dead end seen once stays in the map, so
-the route does not lead back into it after the walls have left the scan.
+The map for the reference generator (``ReferenceGenerator.static_map``) is the occupied cells,
+with the unknown ones *not* blocked (the free-space assumption of navigation in unknown terrain,
+Koenig and Likhachev 2002: the route goes through what has not been seen), and ``distance(P)``
+its lower bound of the distance to the occupied cells. A dead end seen once stays in the map, so
+the route does not lead back into it after the walls have left the scan. The distance field
+between cell centres is kept capped at ``distance_cap`` (``min(d, cap)`` is still a lower bound)
+and per tile of ``TILE`` x ``TILE`` cells: a scan that changes cells marks the tiles within the
+cap of them stale, and ``distance`` recomputes only the stale tiles it reads, each from the
+Euclidean distance transform (scipy) of its cells grown by the cap, which is exact up to the cap
+there (one transform of the whole grid when that is fewer cells).
+
+The MPC's safety constraints are not given unseen cells as free: its map pieces
+(``pieces_near``, ``OccupancyMap.pieces`` of each tile's ``blocked`` cells, rebuilt only when a
+tile's blocked cells changed) cover the occupied cells and the unknown cells within ``shadow`` of
+an occupied one (the unseen back of what the beams hit), beside the current scan's convex
+obstacles, whose depths behind their returns end where the map's free cells begin
+(``depths``).
 
 ``MappingPerception`` is a ``Perception`` that also updates a ``ScanMap`` with every scan
-(``mapping_ms`` the updates' wall times, kept apart from the perception's ``elapsed_ms``).
+(``mapping_ms`` the updates' and queries' wall times, kept apart from the perception's
+``elapsed_ms``) and, with a query radius, gives the map's pieces near the sensor with the
+perceived obstacles.
 """
 from __future__ import annotations
 
