@@ -196,3 +196,4 @@ def test_mapping_perception_gives_the_map_pieces_near_the_sensor():
     pieces = p.map.pieces_near(np.array([0.5, 0.5]), 2.0)
     assert pieces and all(any(q is o for o in out) for q in pieces) and p.piece_counts == [len(pieces)]
     assert p.slots["polygon"][0] == p.shapes.polygon_slots + p.map_slots
+    assert p.record()["scan_map_pieces_per_step"] == [len(pieces)]

@@ -369,6 +369,12 @@ class MappingPerception(Perception):
         self.map.reset()
         self.mapping_ms, self.piece_counts = [], []
 
+    def record(self) -> dict:
+        """The map's pieces given after each scan and the map's time per scan [ms] (median, p95)."""
+        ms = np.asarray(self.mapping_ms if self.mapping_ms else [0.0])
+        return {"scan_map_pieces_per_step": list(self.piece_counts),
+                "scan_map_ms": {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95))}}
+
     def update(self, scan: LaserScan) -> list:
         t0 = time.perf_counter()
         self.map.update(scan)

@@ -83,9 +83,11 @@ class LidarPlant:
 
     def record(self) -> dict:
         """The result file's perception fields: ``obstacle_source`` "lidar", the simulated
-        lidar's block (null for the plant's own), the tracks after every scan and the
-        perception time per scan [ms] (median, p95)."""
+        lidar's block (null for the plant's own), the tracks after every scan, the
+        perception time per scan [ms] (median, p95) and the perception's own fields
+        (``Perception.record``)."""
         ms = np.asarray(self.perception_ms if self.perception_ms else [0.0])
         return {"obstacle_source": "lidar", "lidar": None if self.lidar is None else self.lidar.to_dict(),
                 "tracks_per_step": list(self.track_counts),
-                "perception_ms": {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95))}}
+                "perception_ms": {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95))},
+                **self.perception.record()}

@@ -46,6 +46,10 @@ class Perception:
     def track_count(self) -> int:
         return self.tracker.count
 
+    def record(self) -> dict:
+        """The result file's fields of this perception beyond the plant's (none here)."""
+        return {}
+
     def update(self, scan: LaserScan) -> List[Obstacle]:
         t0 = time.perf_counter()
         self.last = seen = scan_obstacles(scan, self.shapes, self.depths)
