@@ -131,6 +131,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                    "misses by cause and its largest whole step (key deadline_examples)")
     p.add_argument("--example-backends", nargs="+", default=["daqp", "osqp"],
                    help="the back-ends of --examples (default daqp osqp)")
+    p.add_argument("--examples-json", default=str(RESULTS_DIR / "timing_examples.json"),
+                   help="output JSON of --examples (default benchmarks/results/timing_examples.json)")
+    p.add_argument("--examples-only", action="store_true",
+                   help="run only --examples (every shipped example without names), not the "
+                   "closed loops, accuracy pass and scaling sweep")
     p.add_argument("--lift", choices=LIFTS, default="bilinear",
                    help="the model's lift: bilinear (the condensed Hessian varies with the plan) or "
                    "edmd (linear: a constant Hessian, which DAQP factorises once)")
@@ -144,8 +149,13 @@ def parse_args(argv=None) -> argparse.Namespace:
             p.error("--cpu needs os.sched_setaffinity (Linux)")
         if args.cpu not in os.sched_getaffinity(0):
             p.error(f"--cpu {args.cpu}: not one of this process's CPUs {sorted(os.sched_getaffinity(0))}")
+    if args.examples_only and args.examples is None:
+        args.examples = []
     if args.examples is not None and args.deadline_ms is None:
         p.error("--examples needs --deadline-ms")
+    unknown = [b for b in args.example_backends if b not in qp_solver_names()]
+    if unknown:
+        p.error(f"--example-backends: unknown {unknown}; known: {', '.join(qp_solver_names())}")
     q = args.quick
     args.steps = args.steps or (40 if q else 200)
     args.repeats = args.repeats or (1 if q else 3)
@@ -192,16 +202,71 @@ def stats(values) -> dict:
             "max_ms": float(v.max())}
 
 
-def _busy() -> None:  # a competing CPU-bound process (--load)
+def _busy() -> None:  # a competing CPU-bound process (--load), free to run on every CPU
+    if hasattr(os, "sched_setaffinity"):  # not the benchmark's pinned one only (--cpu)
+        os.sched_setaffinity(0, range(os.cpu_count() or 1))
     x = 0
     while True:
         x = (x * 1103515245 + 12345) % 2147483648
 
 
-def late_parts(reference_ms, steps, deadline_ms) -> dict:
+def step_parts(reference_ms, steps) -> dict:
+    """Per whole control step (arrays over the steps): the reference generator's time, the MPC
+    step's setup (``setup_ms``: before the solver is entered, or before the fallback where no
+    solve ran), its solve (``solve_ms``) and what follows the solve or replaces it (``finish``:
+    the answer check and the plan's read-out, or the fallback: ``total_ms`` less the other two)."""
+    ref = np.asarray(reference_ms, dtype=float)
+    setup = np.array([s.setup_ms for s in steps], dtype=float)
+    solve = np.array([s.solve_ms for s in steps], dtype=float)
+    total = np.array([s.total_ms for s in steps], dtype=float)
+    return {"reference": ref, "setup": setup, "solve": solve,
+            "finish": np.maximum(total - setup - solve, 0.0), "whole": ref + total}
+
+
+def overshoot_bound(reference_ms, steps, deadline_ms, nlp: bool = False) -> dict:
+    """The documented overshoot bound (docs/guide/safety.md, "Overshoot bound") computed per
+    whole step and checked against the measured overshoot max(whole - D, 0). The bound is the sum
+    of
+
+    * the reference generator's own time beyond D, max(reference - D, 0);
+    * the part of the MPC's setup beyond D (a setup is not interrupted; the step checks the
+      budget before its setup and before the solve), min(max(reference + setup - D, 0), setup);
+    * what follows the solve or replaces it (``finish``): the plan's read-out, or the fallback's
+      own time (``MPCStep.parts_ms["fallback"]``);
+    * for the NLP only (``nlp``): IPOPT's wall-time limit is D from the start of its solve, so
+      its solve may end the time before it (reference + setup) beyond D, plus one iteration
+      (the step's mean, ``solve_ms / iterations``).
+
+    The solve itself has no term: a QP's cap is what is left of the budget less the fallback's
+    reserve (``MPCSettings.deadline_ms``), so the bound holds while a capped solve's overrun of
+    its cap stays within that reserve, and a step exceeds it exactly when its solve ended beyond
+    D. ``over_bound`` counts those steps (0: the bound holds); ``excess_max_ms`` is the largest
+    overshoot beyond the bound (<= 0 when it holds); the terms' largest values are the bound's
+    figures for the run."""
+    p, D = step_parts(reference_ms, steps), float(deadline_ms)
+    ref_late = np.maximum(p["reference"] - D, 0.0)
+    setup_late = np.minimum(np.maximum(p["reference"] + p["setup"] - D, 0.0), p["setup"])
+    bound = ref_late + setup_late + p["finish"]
+    if nlp:
+        per_iteration = np.array([s.solve_ms / s.iterations if s.iterations else 0.0 for s in steps])
+        bound = bound + np.where(p["solve"] > 0, p["reference"] + p["setup"] + per_iteration, 0.0)
+    overshoot = np.maximum(p["whole"] - D, 0.0)
+    excess = overshoot - bound
+    solve_late = np.maximum(p["reference"] + p["setup"] + p["solve"] - D, 0.0) * (p["solve"] > 0)
+    top = lambda v: float(v.max(initial=0.0))
+    return {"over_bound": int((excess > 1e-6).sum()), "overshoot_max_ms": top(overshoot),
+            "bound_max_ms": top(bound), "excess_max_ms": float(excess.max(initial=-math.inf))
+            if excess.size else math.nan,
+            "terms_max_ms": {"reference_late": top(ref_late), "setup_late": top(setup_late),
+                             "finish": top(p["finish"]), "setup": top(p["setup"])},
+            "solve_late_max_ms": top(solve_late), "solve_late_steps": int((solve_late > 1e-6).sum())}
+
+
+def late_parts(reference_ms, steps, deadline_ms, nlp: bool = False) -> dict:
     """The two sources of a whole step's overshoot beyond ``deadline_ms``: the reference
     generator's own time beyond it, and the MPC step's time beyond the later of the deadline and
-    the MPC step's start (largest of each); the fallback's own time; the fallbacks by kind."""
+    the MPC step's start (largest of each); the fallback's own time; the fallbacks by kind; the
+    documented bound checked per step (``bound``: ``overshoot_bound``)."""
     ref = np.asarray(reference_ms, dtype=float)
     mpc = np.array([s.total_ms for s in steps])
     fb = [s.parts_ms["fallback"] for s in steps if "fallback" in s.parts_ms]
@@ -212,7 +277,8 @@ def late_parts(reference_ms, steps, deadline_ms) -> dict:
     return {"reference_late_max_ms": float(np.maximum(ref - deadline_ms, 0.0).max(initial=0.0)),
             "mpc_late_max_ms": float(np.maximum(ref + mpc - np.maximum(ref, deadline_ms), 0.0)
                                      .max(initial=0.0)),
-            "fallback_ms": stats(fb) if fb else None, "fallbacks": dict(sorted(kinds.items()))}
+            "fallback_ms": stats(fb) if fb else None, "fallbacks": dict(sorted(kinds.items())),
+            "bound": overshoot_bound(ref, steps, deadline_ms, nlp)}
 
 
 def whole_steps(runs, keys, deadline_ms=None) -> dict:
@@ -240,7 +306,7 @@ def whole_steps(runs, keys, deadline_ms=None) -> dict:
                 "mpc_overshoot_max_ms": float(max(mpc.max() - deadline_ms, 0.0)),
                 "step_over_deadline": int((whole > deadline_ms).sum()),
                 "step_overshoot_max_ms": float(max(whole.max() - deadline_ms, 0.0)),
-                **late_parts(ref, steps, deadline_ms)})
+                **late_parts(ref, steps, deadline_ms, nlp=key == "nlp")})
     return out
 
 
@@ -271,6 +337,7 @@ def deadline_examples(args) -> dict:
             res = run_scenario(sc, model, "rg", args.delta, seed=args.seed,
                                controller_objects=(rec.mpc, rec))
             whole = np.array([r + st.total_ms for r, st in zip(rec.reference_ms, rec.steps)])
+            late = late_parts(rec.reference_ms, rec.steps, args.deadline_ms)
             rows.append({"example": name, "backend": b, "reached_all": bool(res.reached_all),
                          "termination": res.termination, "collision_steps": int(res.collision_steps),
                          "steps": int(res.steps), "deadline_misses": int(res.deadline_misses),
@@ -278,11 +345,19 @@ def deadline_examples(args) -> dict:
                          "step_median_ms": float(np.median(whole)) if whole.size else math.nan,
                          "step_max_ms": float(whole.max(initial=0.0)),
                          "step_over_deadline": int((whole > args.deadline_ms).sum()),
-                         **late_parts(rec.reference_ms, rec.steps, args.deadline_ms)})
+                         "step_over_bound": late["bound"]["over_bound"], **late})
+    per = {b: [r for r in rows if r["backend"] == b] for b in args.example_backends}
     return {"deadline_ms": args.deadline_ms, "backends": list(args.example_backends), "rows": rows,
-            "reached_all": {b: int(sum(r["reached_all"] for r in rows if r["backend"] == b))
-                            for b in args.example_backends},
-            "examples": len(names)}
+            "examples": len(names),
+            "summary": {b: {"reached_all": int(sum(r["reached_all"] for r in rs)),
+                            "collision_steps": int(sum(r["collision_steps"] for r in rs)),
+                            "deadline_misses": int(sum(r["deadline_misses"] for r in rs)),
+                            "step_over_deadline": int(sum(r["step_over_deadline"] for r in rs)),
+                            "step_over_bound": int(sum(r["step_over_bound"] for r in rs)),
+                            "step_max_ms": float(max(r["step_max_ms"] for r in rs)),
+                            "overshoot_max_ms": float(max(r["bound"]["overshoot_max_ms"] for r in rs)),
+                            "bound_max_ms": float(max(r["bound"]["bound_max_ms"] for r in rs))}
+                        for b, rs in per.items() if rs}}
 
 
 GOALS = {"mpc_step_median_ms": ("<=", 0.1), "nlp_over_mpc_step": (">=", 35.0),
@@ -606,28 +681,37 @@ def print_report(out):
                 "parts": f"{d.get('reference_late_max_ms', math.nan):.3g} / "
                          f"{d.get('mpc_late_max_ms', math.nan):.3g}",
                 "fallback": f"{(d.get('fallback_ms') or {}).get('max_ms', math.nan):.3g}",
+                "over bound": f"{d['bound']['over_bound']} (bound {d['bound']['bound_max_ms']:.3g})"
+                if "bound" in d else "",
                 "misses": f"{d['deadline_misses']} {d['deadline_causes'] or ''}",
                 "reached": f"{d['reached_all_runs']}/{d['runs']}", "collisions": d["collision_steps"]}
                for k, d in part.items()],
-              ["controller", "over", "overshoot", "parts", "fallback", "misses", "reached", "collisions"])
-    if "deadline_examples" in out:
-        print_examples(out["deadline_examples"])
+              ["controller", "over", "overshoot", "parts", "fallback", "over bound", "misses", "reached",
+               "collisions"])
 
 
 def print_examples(ex) -> None:
     print(f"\nevery example at the {ex['deadline_ms']} ms deadline (rg): reached, misses by cause, "
-          f"whole step median / max ms, whole steps over the deadline, overshoot parts "
-          f"(reference late / MPC late ms), fallbacks by kind")
+          f"whole step median / max ms, whole steps over the deadline / over it plus the "
+          f"documented bound, overshoot parts (reference late / MPC late ms), the largest bound "
+          f"and the fallback's largest own time (ms), fallbacks by kind")
     table([{"example": r["example"], "backend": r["backend"],
             "reached": "yes" if r["reached_all"] else f"no ({r['termination']})",
             "collisions": r["collision_steps"], "steps": r["steps"],
             "misses": f"{r['deadline_misses']} {r['deadline_causes'] or ''}",
             "step": f"{r['step_median_ms']:.3g} / {r['step_max_ms']:.3g}",
-            "over": r["step_over_deadline"],
+            "over": f"{r['step_over_deadline']} / {r['step_over_bound']}",
             "late": f"{r['reference_late_max_ms']:.3g} / {r['mpc_late_max_ms']:.3g}",
+            "bound": f"{r['bound']['bound_max_ms']:.3g}",
+            "fallback": f"{(r['fallback_ms'] or {}).get('max_ms', math.nan):.3g}",
             "fallbacks": r["fallbacks"] or ""} for r in ex["rows"]],
           ["example", "backend", "reached", "collisions", "steps", "misses", "step", "over", "late",
-           "fallbacks"])
+           "bound", "fallback", "fallbacks"])
+    for b, d in ex["summary"].items():
+        print(f"{b}: {d['reached_all']} of {ex['examples']} reached every target, "
+              f"{d['collision_steps']} collision steps, {d['deadline_misses']} misses, "
+              f"{d['step_over_deadline']} whole steps over the deadline, {d['step_over_bound']} over "
+              f"it plus the bound; largest whole step {d['step_max_ms']:.3g} ms")
 
 
 def figure(out, samples, path):
@@ -672,6 +756,12 @@ def main(argv=None) -> dict:
     if args.cpu is not None:
         os.sched_setaffinity(0, {args.cpu})
     logging.getLogger("kcpmpc").setLevel(logging.ERROR)  # per-step reference/fallback warnings
+    command = "python benchmarks/timing.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    examples = None
+    if args.examples is not None:  # every shipped example at the deadline: its own JSON
+        examples = run_examples(args, load_at_start, command)
+        if args.examples_only:
+            return examples
     setups, runs = closed_loop(args)
     out = summarize(args, setups, runs)
     keys = list(controllers(args))
@@ -685,8 +775,6 @@ def main(argv=None) -> dict:
         if args.load:
             out["deadline"]["competing_processes"] = args.load
             out["deadline"]["loaded"] = whole_steps(loaded(args, D), keys, D)
-    if args.examples is not None:
-        out["deadline_examples"] = deadline_examples(args)
     samples = out.pop("_samples")
     out["first_input_max_diff"] = accuracy(args, setups)
     for b, d in out["backends"].items():
@@ -700,10 +788,25 @@ def main(argv=None) -> dict:
                        "mpc": {k: v for k, v in MPCSettings(horizon=args.horizon).__dict__.items()},
                        "backends": list(args.backends), "compiled": bool(args.compile),
                        "load": args.load, "deadline_ms": args.deadline_ms,
-                       "command": "python benchmarks/timing.py " + " ".join(sys.argv[1:] if argv is None else argv)}
+                       "command": command}
     print_report(out)
+    if examples is not None:
+        print_examples(examples)
     figure(out, samples, args.figure)
     write_json(args.json, out)
+    return out
+
+
+def run_examples(args, load_at_start, command) -> dict:
+    """``deadline_examples`` with the machine's state and the settings, written to
+    ``--examples-json``."""
+    out = deadline_examples(args)
+    out["cpu"] = {**cpu_info(), "load_average_at_start": load_at_start}
+    out["settings"] = {"seed": args.seed, "delta": args.delta, "compiled": bool(args.compile),
+                       "lift": args.lift, "command": command}
+    if args.examples_only:
+        print_examples(out)
+    write_json(args.examples_json, out)
     return out
 
 

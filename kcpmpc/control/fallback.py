@@ -23,8 +23,11 @@ three candidate manoeuvres over the MPC's horizon:
 * ``stop``: the system's stop input at once (the hardest stop the bounds allow).
 
 All are rolled out together, as one batch, with the system's own equations (the model's lifted
-rollout for a system without them; a system written as ``System.dynamics`` is stepped on its
-components directly, without ``System.step``'s per-call checks) from the measured state, and
+rollout for a system without them; a system written as ``System.dynamics`` with a stop input that
+does not depend on the state is rolled out by one evaluation of its ``System.casadi_step``
+accumulated over the horizon and mapped over the candidates, ``BatchRollout``; with a
+state-dependent stop input it is stepped on its components directly, without ``System.step``'s
+per-call checks) from the measured state, and
 checked in one evaluation against the tightened constraints: the predicted positions of all,
 (B, N, 2), keep a signed distance of at least the margin Delta_k (plus the robot's radius) from
 every obstacle at its predicted position (per obstacle kind, the kind's ``stacked_distance`` over
@@ -41,7 +44,7 @@ so the robot brakes or stands; the step's ``fallback`` says which ran.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Optional, Tuple
+from typing import Callable, Dict, Optional, Tuple
 
 import numpy as np
 
@@ -96,11 +99,18 @@ class BrakingFallback:
         self.rate = np.minimum(np.where(np.isfinite(span), span, 1.0) * system.dt
                                / max(float(brake_time), system.dt), system.input_rate_bounds())
         self.rollout = rollout
-        self._pos = list(system.position_indices)
+        # 1 / rate (0 for an unbounded rate; a huge step count for none: an input that cannot move)
+        self._per_rate = np.where(self.rate > 0, 1.0 / np.maximum(self.rate, 1e-300), 1e300)
+        self._kept = np.arange(self.N)                            # inputs kept before braking
+        self._braking_steps = np.arange(1, self.N + 1)[:, None] * self.rate  # k rate, k = 1..N
+        i, j = system.position_indices   # a slice (a view, not a copy) where they are adjacent
+        self._pos = slice(i, i + 2) if j == i + 1 else [i, j]
         self._heading = system.heading_index
         self._step = system.batch_step()
         # the base class's stop input does not depend on the state: computed once per plan
         self._constant_stop = not system.state_dependent_stop
+        self._batch = BatchRollout.of(system, self.N) if self._step is not None and \
+            self._constant_stop else None
 
     def stop_input(self, x: np.ndarray) -> np.ndarray:
         """``System.stop_input``, or no motion clipped to the bounds when it is not finite."""
@@ -130,10 +140,12 @@ class BrakingFallback:
             U[2, :m] = previous[1:m + 1]
         u = np.asarray(u_prev, float)
         if self._constant_stop:  # the braking in closed form: an input moved toward the stop
-            k = np.arange(1, N + 1)[:, None] * self.rate
+            k = self._braking_steps
             U[0] = self._toward(u, stop, k)
             if previous is not None:
                 U[2, m:] = self._toward(U[2, m - 1] if m else u, stop, k[:N - m])
+        if self._batch is not None:  # the inputs are known: every candidate in one evaluation
+            return U, self._batch(x, U)
         if self._step is None:  # a system with its own step, or a model's rollout
             if not self._constant_stop:  # step by step: each braking input at its predicted state
                 states = [[np.asarray(x, float)] for _ in U]
@@ -162,12 +174,12 @@ class BrakingFallback:
         stop input (at the current state) within the N - m steps left, each input moving by at
         most ``rate`` a step. The candidate then ends at rest within the horizon, so its check
         covers its whole stopping distance, as the braking manoeuvre's does."""
-        starts = np.vstack([u_prev, previous[1:]])   # (N, n_u): the input braking starts from
-        with np.errstate(divide="ignore", invalid="ignore"):
-            steps = np.nan_to_num(np.abs(stop - starts) / self.rate, nan=0.0, posinf=np.inf)
-        need = np.ceil(steps.max(axis=1) - 1e-9)    # braking steps from each start
-        fits = np.flatnonzero(np.arange(self.N) + need <= self.N)
-        return int(fits[-1]) if len(fits) else 0
+        # (N, n_u): braking steps from each start, u_prev then previous[1:]
+        steps = np.abs(stop - previous) * self._per_rate
+        steps[0] = np.abs(stop - u_prev) * self._per_rate
+        need = np.ceil(steps.max(axis=1) - 1e-9)
+        fits = np.flatnonzero(self._kept + need <= self.N)
+        return int(fits[-1]) if fits.size else 0
 
     def _toward(self, u: np.ndarray, stop: np.ndarray, most: Optional[np.ndarray] = None) -> np.ndarray:
         """``u`` moved toward ``stop`` by at most ``most`` (default ``rate``: one braking step;
@@ -207,9 +219,62 @@ class BrakingFallback:
         return plans[rows.index(chosen)], plans
 
 
+class BatchRollout:
+    """``rollout(x (n_x,), U (B, N, n_u)) -> (B, N + 1, n_x)``: B input sequences from one state
+    by the system's ``casadi_step`` accumulated over N steps (``Function.mapaccum``) and mapped
+    over B (``Function.map``), evaluated into numpy buffers (``Function.buffer``: no conversion
+    per call). The same Euler steps as ``System.batch_step``'s; ``of`` checks that they agree."""
+
+    def __init__(self, system, horizon: int):
+        self.n_x, self.N = system.n_x, int(horizon)
+        self._accumulated = system.casadi_step().mapaccum(self.N)
+        self._maps: Dict[int, tuple] = {}
+
+    @classmethod
+    def of(cls, system, horizon: int) -> Optional["BatchRollout"]:
+        """The rollout of ``system``, or None when its dynamics do not build as CasADi
+        expressions or the built steps differ from ``System.batch_step``'s at a test point."""
+        try:
+            roll = cls(system, horizon)
+            rng = np.random.default_rng(0)
+            lo, hi = system.sample_lower, system.sample_upper
+            x = rng.uniform(np.where(np.isfinite(lo), lo, -1.0), np.where(np.isfinite(hi), hi, 1.0))
+            u_lo, u_hi = np.asarray(system.u_lower, float), np.asarray(system.u_upper, float)
+            U = rng.uniform(np.where(np.isfinite(u_lo), u_lo, -1.0), np.where(np.isfinite(u_hi), u_hi, 1.0),
+                            size=(2, roll.N, system.n_u))
+            got = roll(x, U)
+        except Exception:  # a dynamics written with numpy calls, not the math namespace
+            return None
+        want = np.empty_like(got)
+        want[:, 0] = x
+        step = system.batch_step()
+        for k in range(roll.N):
+            step(want[:, k], U[:, k], want[:, k + 1])
+        return roll if np.allclose(got, want, rtol=1e-9, atol=1e-9) else None
+
+    def __call__(self, x: np.ndarray, U: np.ndarray) -> np.ndarray:
+        B = len(U)
+        if B not in self._maps:
+            fn = self._accumulated.map(B)
+            buf, evaluate = fn.buffer()
+            arrays = [np.zeros(fn.nnz_in(0)), np.zeros(fn.nnz_in(1)), np.zeros(fn.nnz_out(0))]
+            buf.set_arg(0, memoryview(arrays[0]))  # type: ignore[call-arg, arg-type]  # stubs miss it
+            buf.set_arg(1, memoryview(arrays[1]))  # type: ignore[call-arg, arg-type]
+            buf.set_res(0, memoryview(arrays[2]))  # type: ignore[call-arg, arg-type]
+            self._maps[B] = (buf, evaluate, *arrays)
+        _, evaluate, x0, u, out = self._maps[B]
+        x0.reshape(B, self.n_x)[:] = x      # column-major (n_x, B): the state once per candidate
+        u[:] = U.ravel()                    # (n_u, B N) column-major: candidate, step, input
+        evaluate()
+        X = np.empty((B, self.N + 1, self.n_x))
+        X[:, 0] = x
+        X[:, 1:] = out.reshape(B, self.N, self.n_x)
+        return X
+
+
 _KINDS = (Fallback.BRAKE, Fallback.STOP, Fallback.SHIFT)  # the candidates' rows in _candidates
 
 
 def _same(a: np.ndarray, b: np.ndarray) -> bool:
     """np.allclose(a, b), cheaper."""
-    return bool(np.all(np.abs(a - b) <= 1e-8 + 1e-5 * np.abs(b)))
+    return bool((np.abs(a - b) <= 1e-8 + 1e-5 * np.abs(b)).all())

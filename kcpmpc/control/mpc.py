@@ -1206,7 +1206,7 @@ class MPC:
         if self._w is not None and finite:
             self._plan = plan[1:].copy()
         self._u_prev, self._applied = u, U
-        t_setup = t_setup or time.perf_counter()
+        t_setup = t_setup or t_fallback  # no setup ran: the time before the fallback
         ms_fallback = 1e3 * (time.perf_counter() - t_fallback)
         self._ms_fallback += 0.2 * (ms_fallback - self._ms_fallback)
         cause = None if status != Status.FALLBACK_DEADLINE else \
