@@ -425,3 +425,42 @@ def test_a_deadline_miss_follows_the_shifted_plan_and_a_failure_brakes(unicycle_
             np.testing.assert_allclose(missed.u, plan[1], atol=1e-12)  # the plan's next input
         else:
             assert missed.status == Status.FALLBACK_INFEASIBLE and missed.fallback == Fallback.BRAKE
+
+
+class _NumpyUnicycle:
+    """A unicycle whose dynamics convert to float arrays: numpy steps it, CasADi cannot."""
+
+    @staticmethod
+    def make():
+        from kcpmpc.world.systems import Unicycle
+
+        class NumpyUnicycle(Unicycle):
+            def dynamics(self, x, u, m):
+                px, py, th = x
+                v, w = (np.asarray(c, dtype=float) for c in u)
+                return [px + self.dt * v * m.cos(th), py + self.dt * v * m.sin(th), th + self.dt * w]
+        return NumpyUnicycle()
+
+
+@pytest.mark.parametrize("name", ["unicycle", "bicycle", "numpy_unicycle"])
+def test_every_candidates_positions_are_the_systems_own_steps_of_its_inputs(name):
+    """The candidates are rolled out in one batch (a unicycle: one CasADi evaluation; a car: step
+    by step at each predicted speed; dynamics CasADi cannot build: batched numpy steps); the oracle is
+    ``System.step`` applied to each candidate's own inputs, one step at a time."""
+    from kcpmpc.control.fallback import BrakingFallback, system_rollout
+    from kcpmpc.world.systems import make_system
+    system = _NumpyUnicycle.make() if name == "numpy_unicycle" else make_system(name)
+    rng = np.random.default_rng(3)
+    fb = BrakingFallback(system, 10, 1.0, system_rollout(system, None))
+    free = lambda P, lead, headings: np.full(P.shape[:-1], 1.0)  # noqa: E731  # nothing near
+    for _ in range(5):
+        x = rng.uniform(system.sample_lower, system.sample_upper)
+        u_prev = rng.uniform(system.u_lower, system.u_upper)
+        previous = rng.uniform(system.u_lower, system.u_upper, size=(10, system.n_u))
+        _, plans = fb.plan(x, u_prev, np.zeros(10), free, np.arange(1, 11) * system.dt, previous)
+        assert {p.kind for p in plans} <= {Fallback.BRAKE, Fallback.SHIFT, Fallback.STOP} and plans
+        for p in plans:
+            states = [x]
+            for u in p.inputs:
+                states.append(system.step(states[-1], u))
+            np.testing.assert_allclose(p.positions, np.array(states)[:, :2], rtol=0, atol=1e-12)

@@ -25,7 +25,7 @@ three candidate manoeuvres over the MPC's horizon:
 All are rolled out together, as one batch, with the system's own equations (the model's lifted
 rollout for a system without them; a system written as ``System.dynamics`` with a stop input that
 does not depend on the state is rolled out by one evaluation of its ``System.casadi_step``
-accumulated over the horizon and mapped over the candidates, ``BatchRollout``; with a
+accumulated over the horizon and mapped over the candidates, ``_BatchRollout``; with a
 state-dependent stop input it is stepped on its components directly, without ``System.step``'s
 per-call checks) from the measured state, and
 checked in one evaluation against the tightened constraints: the predicted positions of all,
@@ -109,7 +109,7 @@ class BrakingFallback:
         self._step = system.batch_step()
         # the base class's stop input does not depend on the state: computed once per plan
         self._constant_stop = not system.state_dependent_stop
-        self._batch = BatchRollout.of(system, self.N) if self._step is not None and \
+        self._batch = _BatchRollout.of(system, self.N) if self._step is not None and \
             self._constant_stop else None
 
     def stop_input(self, x: np.ndarray) -> np.ndarray:
@@ -219,7 +219,7 @@ class BrakingFallback:
         return plans[rows.index(chosen)], plans
 
 
-class BatchRollout:
+class _BatchRollout:
     """``rollout(x (n_x,), U (B, N, n_u)) -> (B, N + 1, n_x)``: B input sequences from one state
     by the system's ``casadi_step`` accumulated over N steps (``Function.mapaccum``) and mapped
     over B (``Function.map``), evaluated into numpy buffers (``Function.buffer``: no conversion
@@ -231,7 +231,7 @@ class BatchRollout:
         self._maps: Dict[int, tuple] = {}
 
     @classmethod
-    def of(cls, system, horizon: int) -> Optional["BatchRollout"]:
+    def of(cls, system, horizon: int) -> Optional["_BatchRollout"]:
         """The rollout of ``system``, or None when its dynamics do not build as CasADi
         expressions or the built steps differ from ``System.batch_step``'s at a test point."""
         try:
@@ -258,9 +258,9 @@ class BatchRollout:
             fn = self._accumulated.map(B)
             buf, evaluate = fn.buffer()
             arrays = [np.zeros(fn.nnz_in(0)), np.zeros(fn.nnz_in(1)), np.zeros(fn.nnz_out(0))]
-            buf.set_arg(0, memoryview(arrays[0]))  # type: ignore[call-arg, arg-type]  # stubs miss it
-            buf.set_arg(1, memoryview(arrays[1]))  # type: ignore[call-arg, arg-type]
-            buf.set_res(0, memoryview(arrays[2]))  # type: ignore[call-arg, arg-type]
+            buf.set_arg(0, memoryview(arrays[0]))  # type: ignore[arg-type]  # stubs miss it
+            buf.set_arg(1, memoryview(arrays[1]))  # type: ignore[arg-type]
+            buf.set_res(0, memoryview(arrays[2]))  # type: ignore[arg-type]
             self._maps[B] = (buf, evaluate, *arrays)
         _, evaluate, x0, u, out = self._maps[B]
         x0.reshape(B, self.n_x)[:] = x      # column-major (n_x, B): the state once per candidate
