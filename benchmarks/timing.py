@@ -34,8 +34,9 @@ CasADi's virtual machine in the same runs (key ``qp_vm``).
 are taken so, because a process that moves between cores finds its caches cold.
 
 ``--load K`` runs the closed loops a second time beside K CPU-bound competing processes (busy
-loops, started before and stopped after the runs) and reports, quiet and loaded side by side, the
-whole control step's median, p99, p99.9 and max per back-end and for the NLP (key ``load``).
+loops, started before and stopped after the runs, free to run on every CPU, not only the one
+``--cpu`` pins the benchmark to) and reports, quiet and loaded side by side, the whole control
+step's median, p99, p99.9 and max per back-end and for the NLP (key ``load``).
 
 ``--deadline-ms MS`` runs the closed loops once more with every controller given
 ``MPCSettings(deadline_ms=MS)`` (and, with ``--load``, once more beside the busy processes): the
@@ -44,11 +45,16 @@ largest overshoots, the deadline misses (``fallback_deadline`` steps) by cause a
 reached every target (key ``deadline``). These runs go on to each scenario's own step limit (its
 ``max_steps``; ``--quick``: ``--steps``), as a run of the example would: a run slowed by its
 fallbacks is judged by the example's limit, not the timing runs' length. The overshoot is split
-into its two sources (docs/guide/safety.md, "Overshoot bound"): the reference generator's time
-beyond the deadline (``reference_late_max_ms``) and the MPC step's time beyond the later of the
-deadline and its own start (``mpc_late_max_ms``), with the fallback's own time
-(``fallback_ms``, from ``MPCStep.parts_ms``) and the fallback manoeuvres applied by kind. ``--examples`` adds every shipped example at the deadline
-on ``--example-backends`` (key ``deadline_examples``). The main runs never have a deadline.
+into its two sources: the reference generator's time beyond the deadline
+(``reference_late_max_ms``) and the MPC step's time beyond the later of the deadline and its own
+start (``mpc_late_max_ms``), with the fallback's own time (``fallback_ms``, from
+``MPCStep.parts_ms``) and the fallback manoeuvres applied by kind. The documented overshoot bound
+(docs/guide/safety.md, "Overshoot bound"; ``overshoot_bound``) is computed for every whole step
+from its measured parts and checked against its overshoot (key ``bound``: the steps over it, 0
+when it holds). ``--examples`` runs every shipped example (or the named ones) at the deadline on
+``--example-backends`` and writes them to their own JSON (``--examples-json``, default
+``benchmarks/results/timing_examples.json``); ``--examples-only`` runs nothing else. The main
+runs never have a deadline.
 
 ``goals``: issue 25's quiet, pinned goals against the default back-end of the main runs (the MPC
 step's median, the NLP over it, the whole control step's median and p99), each with ``met``.
@@ -59,6 +65,8 @@ One run gives every key: ``python benchmarks/timing.py --compile --cpu 1 --load 
     python benchmarks/timing.py [--json OUT] [--figure PNG] [--steps 200] [--repeats 3]
                                 [--seed 0] [--quick] [--backends daqp osqp piqp] [--compile]
                                 [--cpu K] [--load K] [--deadline-ms MS] [--examples [NAME ...]]
+                                [--example-backends daqp osqp] [--examples-json OUT]
+                                [--examples-only]
 """
 from __future__ import annotations
 
