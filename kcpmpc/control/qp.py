@@ -211,23 +211,78 @@ def _nz_positions(M: sp.csc_matrix, rows, shape):
 # -- DAQP -----------------------------------------------------------------------------------------
 _DAQP_STATUS = {1: Status.SOLVED, 2: Status.SOLVED_INACCURATE, -1: Status.FALLBACK_INFEASIBLE,
                 -4: Status.FALLBACK_MAX_ITER}
+_DAQP_ACTIVE, _DAQP_LOWER = 1, 2   # DAQP's constraint states (its ``sense`` bits)
+_DAQP_PRIMAL_TOL = 1e-6   # DAQP's default primal tolerance
+
+
+class _Screen:
+    """Which general rows of A a step's box of simple bounds makes redundant (a presolve's
+    activity bounds: Brearley, Mitra and Williams 1975; Andersen and Andersen 1995, sec. 3).
+
+    Over the box xl <= x <= xu, row a'x takes values in [sum_j min(a_j xl_j, a_j xu_j),
+    sum_j max(a_j xl_j, a_j xu_j)]. A row whose range over the box widened by the solver's
+    primal tolerance tol (a solution may leave the box by that much) lies inside its bounds
+    tightened by tol holds at every point of the box: leaving it out changes neither the feasible
+    set nor, the cost being strictly convex, the solution. Infinite variable bounds are taken
+    as +-1e20 (a row that needs one is never redundant); a row's side whose bound is infinite
+    (known from the constant bounds at setup) is not computed. ``keep`` is written once for numpy
+    and CasADi (``fmin``, ``fmax`` and ``dot``, a constant sparse matrix times a vector)."""
+
+    BIG = 1e20
+
+    def __init__(self, A: sp.csc_matrix, general: np.ndarray, lower: np.ndarray, upper: np.ndarray):
+        G = sp.csr_matrix(sp.csc_matrix((np.arange(1, A.nnz + 1, dtype=float), A.indices, A.indptr),
+                                        A.shape)[general])
+        G.sort_indices()
+        #: per side (lower, upper): the nonzeros (A's storage order) of the rows with a finite
+        #: bound on it, their columns, the row sums (rows x nonzeros) and the rows' places
+        #: among the general rows (general rows x rows)
+        self.sides = []
+        for finite in (np.isfinite(lower), np.isfinite(upper)):
+            rows = np.flatnonzero(finite)
+            sub = G[rows]
+            at = np.repeat(np.arange(len(rows)), np.diff(sub.indptr))
+            total = sp.csr_matrix((np.ones(len(at)), (at, np.arange(len(at)))), shape=(len(rows), len(at)))
+            place = sp.csr_matrix((np.ones(len(rows)), (rows, np.arange(len(rows)))),
+                                  shape=(len(general), len(rows)))
+            self.sides.append((sub.data.astype(np.int64) - 1, sub.indices.astype(np.int64), total, place,
+                               rows))
+
+    def keep(self, a_lower, a_upper, xl, xu, lower, upper, tol: float, fmin=np.fmin, fmax=np.fmax,
+             dot=lambda M, v: M @ v):
+        """1 where a general row may be active (kept), 0 where it is redundant, from the entries
+        ``a_lower`` (``Ax[sides[0][0]]``) and ``a_upper`` of the rows with a finite lower and
+        upper bound, the variable bounds xl, xu, and those rows' bounds ``lower`` and ``upper``."""
+        xl, xu = fmax(xl - tol, -self.BIG), fmin(xu + tol, self.BIG)
+        (nz_l, cols_l, total_l, place_l, _), (nz_u, cols_u, total_u, place_u, _) = self.sides
+        low = dot(total_l, fmin(a_lower * xl[cols_l], a_lower * xu[cols_l]))
+        high = dot(total_u, fmax(a_upper * xl[cols_u], a_upper * xu[cols_u]))
+        return fmax(dot(place_l, 1.0 - (low >= lower + tol)), dot(place_u, 1.0 - (high <= upper - tol)))
 
 
 class DAQPBackend:
     """DAQP (``daqp.Model``) on dense data: the Hessian P + P' - diag(P), the rows of A with two
     or more nonzeros, single-nonzero rows as simple bounds, l == u rows as equalities. Each step
     it starts from the previous step's working set (``warm_start`` with duals sets it instead).
+
+    ``screen`` (default True): every step, the general rows that the simple bounds make
+    redundant (``_Screen``: an obstacle's or the workspace's half-space that no input sequence
+    within the bounds brings the plan near) are left out of the problem DAQP is given, so its
+    update (M = A R^-1, a product over every row) and its solve work on the others only; the
+    solution is the same. DAQP's problem dimensions are fixed at its setup, so one
+    ``daqp.Model`` is kept per number of rows given, and the working set is carried from one to
+    the next (by the rows' ``sense``: active at the lower or upper bound).
     ``options`` are DAQP settings (``primal_tol``, ``iter_limit``, ...)."""
 
     formulation = "condensed"
     tolerance = 0.0
     uses_warm_start = False  # it keeps its own working set (``warm_start``)
 
-    def __init__(self, **options):
+    def __init__(self, screen: bool = True, **options):
+        self.screen = bool(screen)
         self.options = dict(options)
 
     def setup(self, P: sp.csc_matrix, q, A: sp.csc_matrix, l, u) -> None:
-        import daqp
         P = sp.csc_matrix(P)
         n = P.shape[0]
         self._rows = rows = _Rows(A, l, u)
@@ -236,28 +291,32 @@ class DAQPBackend:
         self._p_upper = P.indices * n + pcols
         self._p_lower = pcols * n + P.indices
         self._a_sel, self._a_flat = _nz_positions(rows.A, general, (len(general), n))
+        self._screen = _Screen(rows.A, general, np.asarray(l, float)[general], np.asarray(u, float)[general])
+        self._tol = float(self.options.get("primal_tol", _DAQP_PRIMAL_TOL))
         self._H = np.zeros((n, n))
         self._Ad = np.zeros((len(general), n))
         self._bu = np.full(n + len(general), np.inf)
         self._bl = np.full(n + len(general), -np.inf)
-        self._sense = np.zeros(n + len(general), dtype=np.int32)
-        self._sense[n:n + len(rows.eq_rows)] = 5  # ACTIVE + IMMUTABLE: an equality
+        # the rows' states: equalities ACTIVE + IMMUTABLE for good, the rest from the last solve
+        self._sense_eq = np.zeros(n + len(general), dtype=np.intc)
+        self._sense_eq[n:n + len(rows.eq_rows)] = 5
         self._Ax = np.array(rows.A.data, dtype=float)
         self._l, self._u, self._q = np.array(l, float), np.array(u, float), np.array(q, float)
-        self._model = daqp.Model()
+        self._lam = np.zeros(n + len(general))   # the last solve's duals, every row (DAQP's order)
+        self._models: dict = {}   # number of general rows given -> [daqp.Model, its H version]
+        self._settings = dict(self.options)
+        self._h_version = 0
+        self._given: Optional[bytes] = None   # the rows given to the current model (a mask's bytes)
         self._set_H(P.data)
         self._fill(self._l, self._u)
         self._dual_scale = rows.dual_scale(self._Ax[rows.bound_nz], np.ones(rows.m))
-        exitflag, _ = self._model.setup(self._H, self._q, self._Ad, self._bu, self._bl, self._sense)
-        if exitflag < 0:
-            raise RuntimeError(f"DAQP setup failed (exit flag {exitflag})")
-        if self.options:
-            self._model.settings = {**self._model.settings, **self.options}
+        self._load(self._H, self._q, self._Ad, self._bu, self._bl, self._keep())
 
     def _set_H(self, Px):
         H = self._H.ravel()
         H[self._p_lower] = Px
         H[self._p_upper] = Px
+        self._h_version += 1
 
     def _fill(self, l, u):
         rows, n = self._rows, self._rows.n
@@ -267,6 +326,14 @@ class DAQPBackend:
         self._bl[n:] = l[self._general]
         self._bu[n:] = u[self._general]
 
+    def _keep(self) -> Optional[np.ndarray]:
+        """``_Screen.keep`` of the stored arrays (None without ``screen``)."""
+        if not self.screen:
+            return None
+        n, (low, high) = self._rows.n, self._screen.sides
+        return self._screen.keep(self._Ax[low[0]], self._Ax[high[0]], self._bl[:n], self._bu[:n],
+                                 self._bl[n:][low[4]], self._bu[n:][high[4]], self._tol)
+
     def update(self, q=None, l=None, u=None, Px=None, Ax=None) -> None:
         if Px is not None:
             self._set_H(Px)
@@ -275,14 +342,51 @@ class DAQPBackend:
             self._fill(self._l, self._u)
         if Ax is not None:
             self._dual_scale = self._rows.dual_scale(self._Ax[self._rows.bound_nz], np.ones(self._rows.m))
-        self._model.update(H=self._H if Px is not None else None, f=self._q,
-                           A=self._Ad if Ax is not None else None, bupper=self._bu,
-                           blower=self._bl)
+        self._load(self._H, self._q, self._Ad, self._bu, self._bl, self._keep())
+
+    def _load(self, H, f, A, bupper, blower, keep) -> None:
+        """Give DAQP the problem with the general rows ``keep`` marks (None: every row): the model
+        for that many rows, H when it has not seen the current one, the working set of the last
+        solve when the rows given differ from the last step's (DAQP keeps its own otherwise)."""
+        n = self._rows.n
+        if keep is None:
+            given, kept = None, None
+        else:
+            given = keep.tobytes()
+            kept = np.flatnonzero(keep)
+            at = np.concatenate([np.arange(n), n + kept]) if given != self._given else self._at
+            A, bupper, blower = A[kept], bupper[at], blower[at]
+        count = len(self._general) if kept is None else len(kept)
+        entry = self._models.get(count)
+        sense = None
+        if entry is None or given != self._given:   # the working set by row, as DAQP's sense
+            lam = self._lam if kept is None else self._lam[at]
+            sense = (self._sense_eq if kept is None else self._sense_eq[at]) | \
+                np.where(lam != 0.0, _DAQP_ACTIVE, 0).astype(np.intc) | \
+                np.where(lam < 0.0, _DAQP_LOWER, 0).astype(np.intc)
+        if entry is None:
+            import daqp
+            model = daqp.Model()
+            exitflag, _ = model.setup(H, f, A, bupper, blower, sense)
+            if exitflag < 0:
+                raise RuntimeError(f"DAQP setup failed (exit flag {exitflag})")
+            if self._settings:
+                model.settings = {**model.settings, **self._settings}
+            self._models[count] = entry = [model, self._h_version]
+        else:
+            entry[0].update(H=H if entry[1] != self._h_version else None, f=f, A=A, bupper=bupper,
+                            blower=blower, sense=sense)
+            entry[1] = self._h_version
+        self._model, self._given = entry[0], given
+        if kept is not None:
+            self._kept, self._at = kept, at
 
     def limit(self, iterations: int, seconds: float) -> None:
         """The next solves' cap (a step's deadline): DAQP's ``iter_limit`` (its ``time_limit``
         has no effect in daqp 0.11)."""
-        self._model.settings = {"iter_limit": int(iterations)}
+        self._settings["iter_limit"] = int(iterations)
+        for model, _ in self._models.values():
+            model.settings = {"iter_limit": int(iterations)}
 
     def warm_start(self, x=None, y=None) -> None:
         """Nothing: DAQP starts from the previous solve's working set, which measured best in
@@ -293,10 +397,12 @@ class DAQPBackend:
         """The step's data in DAQP's own arrays, as a CasADi function of the MPC's data (q, A,
         minus_g0 and P for the patterns ``P`` and ``A``, the rows' bounds l + minus_g0 and
         u + minus_g0): H dense, f, the general rows of A (n x rows: DAQP's row-major), the upper
-        and lower bounds, and the duals' scale (``_Rows.dual_scale``). The MPC composes it with
-        its data function (``kcpmpc.core.protocols.QPBackend``), so that ``update_layout`` hands DAQP
+        and lower bounds, the duals' scale (``_Rows.dual_scale``) and which general rows may be
+        active (``_Screen.keep``; ones without ``screen``). The MPC composes it with its data
+        function (``kcpmpc.core.protocols.QPBackend``), so that ``update_layout`` hands DAQP
         the function's output buffers with no copy or index in Python."""
-        rows = _Rows(_sparsity_pattern(A), l, u)
+        pattern = _sparsity_pattern(A)
+        rows = _Rows(pattern, l, u)
         n, general = P.size1(), rows.general_rows.tolist()
         q, Ax = ca.MX.sym("q", n), ca.MX.sym("A", A)
         minus_g0, Px = ca.MX.sym("minus_g0", A.size1()), ca.MX.sym("P", P)
@@ -306,22 +412,41 @@ class DAQPBackend:
         xl, xu = ca.MX(ca.DM.ones(n) * -np.inf), ca.MX(ca.DM.ones(n) * np.inf)
         rows.bounds(a, lrow, urow, xl, xu, where=ca.if_else)
         scale = rows.dual_scale(a, ca.MX(ca.DM.ones(A.size1())))
+        if self.screen:
+            screen = _Screen(rows.A, rows.general_rows, np.asarray(l, float)[general],
+                             np.asarray(u, float)[general])
+            (nz_l, *_, rows_l), (nz_u, *_, rows_u) = screen.sides
+            keep = screen.keep(Ax.nz[nz_l.tolist()], Ax.nz[nz_u.tolist()], xl, xu,
+                               lrow[general][rows_l.tolist()], urow[general][rows_u.tolist()],
+                               float(self.options.get("primal_tol", _DAQP_PRIMAL_TOL)),
+                               fmin=ca.fmin, fmax=ca.fmax, dot=lambda M, v: ca.mtimes(ca.DM(M), v))
+        else:
+            keep = ca.MX.ones(len(general))
         return ca.Function("daqp_layout", [q, Ax, minus_g0, Px],
                            [H, q, ca.densify(Ax.T[:, general]), ca.vertcat(xu, urow[general]),
-                            ca.vertcat(xl, lrow[general]), scale],
+                            ca.vertcat(xl, lrow[general]), scale, ca.densify(keep)],
                            ["q", "A", "minus_g0", "P"],
-                           ["H", "f", "A_t", "bupper", "blower", "dual_scale"])
+                           ["H", "f", "A_t", "bupper", "blower", "dual_scale", "keep"])
 
-    def update_layout(self, H, f, A_t, bupper, blower, dual_scale) -> None:
+    def update_layout(self, H, f, A_t, bupper, blower, dual_scale, keep) -> None:
         """``update`` from ``layout``'s outputs (CasADi's column-major matrices); H None: the
         Hessian is constant, and DAQP keeps its factorisation (daqp's ``update`` refactorises
         only when given H: the update mask without ``UPDATE_Rinv``)."""
         self._dual_scale = dual_scale
-        self._model.update(H=None if H is None else H.T, f=f, A=A_t.T, bupper=bupper, blower=blower)
+        if H is not None:
+            self._h_version += 1
+        self._load(self._H if H is None else H.T, f, A_t.T, bupper, blower,
+                   keep if self.screen else None)
 
     def solve(self) -> QPResult:
         x, _, exitflag, info = self._model.solve()
-        y = self._rows.row_duals(np.asarray(info["lam"], dtype=float), self._dual_scale)
+        lam = self._lam
+        if self._given is None:
+            lam[:] = info["lam"]
+        else:
+            lam[:] = 0.0
+            lam[self._at] = info["lam"]
+        y = self._rows.row_duals(lam, self._dual_scale)
         status = _DAQP_STATUS.get(int(exitflag), Status.FALLBACK_NUMERICAL)
         return _checked(status, info["iterations"], x, y)
 
