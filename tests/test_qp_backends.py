@@ -289,3 +289,74 @@ def test_backends_agree_with_osqp_in_closed_loop(model, system, solver):
         sa, sb = a.step(xa, REF, 0.1 * k), b.step(xb, REF, 0.1 * k)
         xa, xb = system.step(xa, sa.u), system.step(xb, sb.u)
     np.testing.assert_allclose(xa, xb, atol=1e-4)
+
+
+def boxed_qp(seed):
+    """A random QP with box bounds (and a slack-like variable in [0, inf)) as bound rows, and 24
+    general rows: half far outside the box's reach, half within it (all kept by a point x0 of the
+    box), some on the slack."""
+    import scipy.sparse as sp
+    rng = np.random.default_rng(seed)
+    n = 8
+    M = rng.normal(size=(n, n))
+    P = sp.csc_matrix(np.triu(M @ M.T + np.eye(n)))
+    G = rng.normal(size=(24, n))
+    G[:, -1] = np.where(rng.random(24) < 0.3, 1.0, 0.0)   # the slack enters some rows
+    reach = np.abs(G[:, :-1]).sum(axis=1)                  # the box [-1, 1]^(n-1) moves a row this far
+    far = np.arange(24) % 2 == 0
+    at_x0 = G @ np.concatenate([rng.uniform(-0.8, 0.8, n - 1), [0.0]])
+    lower = np.where(far, -reach - rng.uniform(1e-3, 1.0, 24), at_x0 - rng.uniform(0.0, 0.3, 24))
+    upper = np.where(np.arange(24) % 4 == 1, at_x0 + rng.uniform(0.0, 0.3, 24), np.inf)
+    A = sp.csc_matrix(np.vstack([G, np.eye(n)]))
+    l = np.concatenate([lower, -np.ones(n - 1), [0.0]])
+    u = np.concatenate([upper, np.ones(n - 1), [np.inf]])
+    q = 5.0 * rng.normal(size=n)
+    return P, q, A, l, u
+
+
+def test_screened_daqp_gives_the_unscreened_solution_and_leaves_out_only_redundant_rows():
+    """On random QPs, DAQP with the redundant rows left out (``screen``) returns the solution of
+    DAQP given every row and of IPOPT; every row it left out is redundant, checked by an LP
+    (scipy's HiGHS: the row's least and largest value over the box keep its bounds); and it leaves
+    rows out (the far ones) but not all of them."""
+    from scipy.optimize import linprog
+    left = kept = 0
+    for seed in range(12):
+        P, q, A, l, u = boxed_qp(seed)
+        screened, full = DAQPBackend(), DAQPBackend(screen=False)
+        for backend in (screened, full):
+            backend.setup(P, q, A, l, u)
+        a, b = screened.solve(), full.solve()
+        assert a.status == b.status == Status.SOLVED
+        np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.y, b.y, rtol=0, atol=1e-7)
+        if seed % 4 == 0:
+            np.testing.assert_allclose(a.x, oracle((P, q, A, l, u)), atol=1e-6)
+        out = screened.left_out
+        assert len(full.left_out) == 0
+        bounds = list(zip(l[24:], np.where(np.isfinite(u[24:]), u[24:], None)))
+        for r in out:
+            row = A[[r]].toarray().ravel()
+            low = linprog(row, bounds=bounds)
+            assert low.status == 0 and low.fun >= l[r]
+            if np.isfinite(u[r]):
+                high = linprog(-row, bounds=bounds)
+                assert high.status == 0 and -high.fun <= u[r]
+        left, kept = left + len(out), kept + 24 - len(out)
+    assert left > 0 and kept > 0
+
+
+def test_screened_daqp_gives_the_unscreened_steps_in_closed_loop(model, system):
+    """The MPC on DAQP with and without ``screen``: the same steps along closed loops (the rows
+    left out at each step computed in the data function), with rows left out at every step."""
+    screened, full = (make(model, system, DAQPBackend, solver_options=dict(screen=s)) for s in (True, False))
+    for x0 in STARTS[:2]:
+        screened.reset(), full.reset()
+        x = x0.copy()
+        for k in range(3):
+            a, b = screened.step(x, REF, 0.1 * k), full.step(x, REF, 0.1 * k)
+            assert a.status == b.status and a.status.ok
+            np.testing.assert_allclose(a.inputs, b.inputs, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(a.slacks, b.slacks, rtol=0, atol=1e-9)
+            assert len(screened.backend.left_out) > 0 and len(full.backend.left_out) == 0
+            x = system.step(x, a.u)

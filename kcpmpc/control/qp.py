@@ -381,6 +381,15 @@ class DAQPBackend:
         if kept is not None:
             self._kept, self._at = kept, at
 
+    @property
+    def left_out(self) -> np.ndarray:
+        """The rows of A (setup's numbering) that the last update left out as redundant."""
+        if self._given is None:
+            return np.zeros(0, dtype=np.int64)
+        out = np.ones(len(self._general), dtype=bool)
+        out[self._kept] = False
+        return self._general[out]
+
     def limit(self, iterations: int, seconds: float) -> None:
         """The next solves' cap (a step's deadline): DAQP's ``iter_limit`` (its ``time_limit``
         has no effect in daqp 0.11)."""
