@@ -323,7 +323,7 @@ def test_screened_daqp_gives_the_unscreened_solution_and_leaves_out_only_redunda
     left = kept = 0
     for seed in range(12):
         P, q, A, l, u = boxed_qp(seed)
-        screened, full = DAQPBackend(), DAQPBackend(screen=False)
+        screened, full = DAQPBackend(screen=True), DAQPBackend(screen=False)
         for backend in (screened, full):
             backend.setup(P, q, A, l, u)
         a, b = screened.solve(), full.solve()
@@ -344,6 +344,9 @@ def test_screened_daqp_gives_the_unscreened_solution_and_leaves_out_only_redunda
                 assert high.status == 0 and -high.fun <= u[r]
         left, kept = left + len(out), kept + 24 - len(out)
     assert left > 0 and kept > 0
+    # by default only a problem whose update (rows x n^2) is large enough is screened
+    assert not DAQPBackend().screens(31, 90) and DAQPBackend().screens(91, 270)
+    assert DAQPBackend(screen=True).screens(31, 90) and not DAQPBackend(screen=False).screens(91, 270)
 
 
 def test_screened_daqp_gives_the_unscreened_steps_in_closed_loop(model, system):

@@ -19,7 +19,7 @@ name with ``register_qp_solver`` (the name is what ``kcpmpc run --qp-solver`` ac
 """
 from __future__ import annotations
 
-from typing import Callable, Optional, Union
+from typing import Any, Callable, Optional, Union
 
 import casadi as ca
 import numpy as np
@@ -211,8 +211,15 @@ def _nz_positions(M: sp.csc_matrix, rows, shape):
 # -- DAQP -----------------------------------------------------------------------------------------
 _DAQP_STATUS = {1: Status.SOLVED, 2: Status.SOLVED_INACCURATE, -1: Status.FALLBACK_INFEASIBLE,
                 -4: Status.FALLBACK_MAX_ITER}
-_DAQP_ACTIVE, _DAQP_LOWER = 1, 2   # DAQP's constraint states (its ``sense`` bits)
+#: DAQP's constraint state (its ``sense``) of a row whose dual is < 0, 0, > 0: active at the
+#: lower bound (ACTIVE + LOWER), inactive, active at the upper bound (ACTIVE)
+_DAQP_SENSE = np.array([3, 0, 1], dtype=np.intc)
 _DAQP_PRIMAL_TOL = 1e-6   # DAQP's default primal tolerance
+#: DAQP's update work (general rows x variables^2, the product M = A R^-1) from which
+#: ``DAQPBackend`` screens by default: measured in closed loop on dynamic_sequence, the screen
+#: cost more than it saved at 90 rows x 31 variables (N = 10) and cut the update and the solve by
+#: a quarter at 270 x 91 (N = 30)
+SCREEN_WORK = 4e5
 
 
 class _Screen:
@@ -260,27 +267,69 @@ class _Screen:
         return fmax(dot(place_l, 1.0 - (low >= lower + tol)), dot(place_u, 1.0 - (high <= upper - tol)))
 
 
+class _DAQPModel:
+    """A ``daqp.Model`` for a fixed number of general rows and the version of the Hessian it holds."""
+
+    defaults: Optional[dict] = None   # DAQP's default settings, read from the first model
+
+    def __init__(self, settings: dict):
+        self.model: Any = None
+        self.settings = dict(settings)
+        self.h_version = -1
+
+    def configure(self, settings: dict) -> None:
+        """DAQP's defaults with ``settings`` over them (set when the model is set up)."""
+        self.settings = {**(type(self).defaults or {}), **settings}
+        if self.model is not None:
+            self.model.settings = self.settings
+
+    def load(self, H, f, A, bupper, blower, sense, h_version: int) -> None:
+        """Set the model up (the first time) or update it."""
+        if self.model is None:
+            import daqp
+            self.model = daqp.Model()
+            exitflag, _ = self.model.setup(H, f, A, bupper, blower, sense)
+            if exitflag < 0:
+                raise RuntimeError(f"DAQP setup failed (exit flag {exitflag})")
+            if type(self).defaults is None:
+                type(self).defaults = dict(self.model.settings)
+            self.configure(self.settings)
+        else:
+            self.model.update(H=H if self.h_version != h_version else None, f=f, A=A, bupper=bupper,
+                              blower=blower, sense=sense)
+        self.h_version = h_version
+
+
 class DAQPBackend:
     """DAQP (``daqp.Model``) on dense data: the Hessian P + P' - diag(P), the rows of A with two
     or more nonzeros, single-nonzero rows as simple bounds, l == u rows as equalities. Each step
     it starts from the previous step's working set (``warm_start`` with duals sets it instead).
 
-    ``screen`` (default True): every step, the general rows that the simple bounds make
+    ``screen``: every step, the general rows that the simple bounds make
     redundant (``_Screen``: an obstacle's or the workspace's half-space that no input sequence
     within the bounds brings the plan near) are left out of the problem DAQP is given, so its
     update (M = A R^-1, a product over every row) and its solve work on the others only; the
     solution is the same. DAQP's problem dimensions are fixed at its setup, so one
     ``daqp.Model`` is kept per number of rows given, and the working set is carried from one to
-    the next (by the rows' ``sense``: active at the lower or upper bound).
+    the next (by the rows' ``sense``: active at the lower or upper bound). The screen's own
+    work (the rows' ranges in the data function, the rows' copies in Python) pays off on large
+    problems only: ``screen`` None (the default) screens when rows * n^2 >= ``SCREEN_WORK``;
+    True or False always or never.
     ``options`` are DAQP settings (``primal_tol``, ``iter_limit``, ...)."""
 
     formulation = "condensed"
     tolerance = 0.0
     uses_warm_start = False  # it keeps its own working set (``warm_start``)
 
-    def __init__(self, screen: bool = True, **options):
-        self.screen = bool(screen)
+    def __init__(self, screen: Optional[bool] = None, **options):
+        self.screen = None if screen is None else bool(screen)
         self.options = dict(options)
+
+    def screens(self, n: int, rows: int) -> bool:
+        """Whether a problem of ``n`` variables and ``rows`` general rows is screened: as
+        ``screen`` says, or (None) when DAQP's update work rows * n^2 is at least
+        ``SCREEN_WORK``."""
+        return self.screen if self.screen is not None else rows * n * n >= SCREEN_WORK
 
     def setup(self, P: sp.csc_matrix, q, A: sp.csc_matrix, l, u) -> None:
         P = sp.csc_matrix(P)
@@ -303,10 +352,18 @@ class DAQPBackend:
         self._Ax = np.array(rows.A.data, dtype=float)
         self._l, self._u, self._q = np.array(l, float), np.array(u, float), np.array(q, float)
         self._lam = np.zeros(n + len(general))   # the last solve's duals, every row (DAQP's order)
-        self._models: dict = {}   # number of general rows given -> [daqp.Model, its H version]
+        self._at = np.arange(n + len(general))   # the rows given, DAQP's order (all without screen)
+        self._kept = np.arange(len(general))     # the general rows given
+        signature = (n, general.tobytes(), rows.eq_rows.tobytes())
+        if getattr(self, "_signature", None) != signature:   # the models of the last setup fit
+            self._models: dict = {}   # number of general rows given -> _DAQPModel
+            self._signature = signature
         self._settings = dict(self.options)
-        self._h_version = 0
-        self._given: Optional[bytes] = None   # the rows given to the current model (a mask's bytes)
+        for entry in self._models.values():
+            entry.configure(self._settings)
+        self._h_version = getattr(self, "_h_version", 0) + 1
+        self._entry: Optional[_DAQPModel] = None   # the model of the last update
+        self._given: Optional[bytes] = None   # the rows given to it (the keep mask's bytes)
         self._set_H(P.data)
         self._fill(self._l, self._u)
         self._dual_scale = rows.dual_scale(self._Ax[rows.bound_nz], np.ones(rows.m))
@@ -328,7 +385,7 @@ class DAQPBackend:
 
     def _keep(self) -> Optional[np.ndarray]:
         """``_Screen.keep`` of the stored arrays (None without ``screen``)."""
-        if not self.screen:
+        if not self.screens(self._rows.n, len(self._general)):
             return None
         n, (low, high) = self._rows.n, self._screen.sides
         return self._screen.keep(self._Ax[low[0]], self._Ax[high[0]], self._bl[:n], self._bu[:n],
@@ -345,47 +402,30 @@ class DAQPBackend:
         self._load(self._H, self._q, self._Ad, self._bu, self._bl, self._keep())
 
     def _load(self, H, f, A, bupper, blower, keep) -> None:
-        """Give DAQP the problem with the general rows ``keep`` marks (None: every row): the model
-        for that many rows, H when it has not seen the current one, the working set of the last
-        solve when the rows given differ from the last step's (DAQP keeps its own otherwise)."""
-        n = self._rows.n
+        """Give DAQP the problem with the general rows ``keep`` marks (None: every row): to the
+        model for that many rows, with H when it has not seen the current one, and with the
+        working set of the last solve whenever the rows it is given differ from the ones it
+        solved last (DAQP keeps its own otherwise)."""
         if keep is None:
-            given, kept = None, None
+            given, count = b"", len(self._general)
         else:
             given = keep.tobytes()
-            kept = np.flatnonzero(keep)
-            at = np.concatenate([np.arange(n), n + kept]) if given != self._given else self._at
-            A, bupper, blower = A[kept], bupper[at], blower[at]
-        count = len(self._general) if kept is None else len(kept)
-        entry = self._models.get(count)
+            if given != self._given:
+                self._kept = np.flatnonzero(keep)
+                self._at = np.concatenate((self._at[:self._rows.n], self._kept + self._rows.n))
+            A, bupper, blower = A[self._kept], bupper[self._at], blower[self._at]
+            count = len(self._kept)
+        entry: _DAQPModel = self._models.get(count) or self._models.setdefault(count, _DAQPModel(self._settings))
         sense = None
-        if entry is None or given != self._given:   # the working set by row, as DAQP's sense
-            lam = self._lam if kept is None else self._lam[at]
-            sense = (self._sense_eq if kept is None else self._sense_eq[at]) | \
-                np.where(lam != 0.0, _DAQP_ACTIVE, 0).astype(np.intc) | \
-                np.where(lam < 0.0, _DAQP_LOWER, 0).astype(np.intc)
-        if entry is None:
-            import daqp
-            model = daqp.Model()
-            exitflag, _ = model.setup(H, f, A, bupper, blower, sense)
-            if exitflag < 0:
-                raise RuntimeError(f"DAQP setup failed (exit flag {exitflag})")
-            if self._settings:
-                model.settings = {**model.settings, **self._settings}
-            self._models[count] = entry = [model, self._h_version]
-        else:
-            entry[0].update(H=H if entry[1] != self._h_version else None, f=f, A=A, bupper=bupper,
-                            blower=blower, sense=sense)
-            entry[1] = self._h_version
-        self._model, self._given = entry[0], given
-        if kept is not None:
-            self._kept, self._at = kept, at
+        if entry is not self._entry or given != self._given:   # the working set by row
+            lam = self._lam[self._at]
+            sense = self._sense_eq[self._at] | _DAQP_SENSE[np.sign(lam).astype(np.intp) + 1]
+        entry.load(H, f, A, bupper, blower, sense, self._h_version)
+        self._entry, self._given, self._model = entry, given, entry.model
 
     @property
     def left_out(self) -> np.ndarray:
         """The rows of A (setup's numbering) that the last update left out as redundant."""
-        if self._given is None:
-            return np.zeros(0, dtype=np.int64)
         out = np.ones(len(self._general), dtype=bool)
         out[self._kept] = False
         return self._general[out]
@@ -394,8 +434,8 @@ class DAQPBackend:
         """The next solves' cap (a step's deadline): DAQP's ``iter_limit`` (its ``time_limit``
         has no effect in daqp 0.11)."""
         self._settings["iter_limit"] = int(iterations)
-        for model, _ in self._models.values():
-            model.settings = {"iter_limit": int(iterations)}
+        for entry in self._models.values():
+            entry.configure({"iter_limit": int(iterations)})
 
     def warm_start(self, x=None, y=None) -> None:
         """Nothing: DAQP starts from the previous solve's working set, which measured best in
@@ -421,7 +461,7 @@ class DAQPBackend:
         xl, xu = ca.MX(ca.DM.ones(n) * -np.inf), ca.MX(ca.DM.ones(n) * np.inf)
         rows.bounds(a, lrow, urow, xl, xu, where=ca.if_else)
         scale = rows.dual_scale(a, ca.MX(ca.DM.ones(A.size1())))
-        if self.screen:
+        if self.screens(n, len(general)):
             screen = _Screen(rows.A, rows.general_rows, np.asarray(l, float)[general],
                              np.asarray(u, float)[general])
             (nz_l, *_, rows_l), (nz_u, *_, rows_u) = screen.sides
@@ -445,16 +485,16 @@ class DAQPBackend:
         if H is not None:
             self._h_version += 1
         self._load(self._H if H is None else H.T, f, A_t.T, bupper, blower,
-                   keep if self.screen else None)
+                   keep if self.screens(self._rows.n, len(self._general)) else None)
 
     def solve(self) -> QPResult:
         x, _, exitflag, info = self._model.solve()
         lam = self._lam
-        if self._given is None:
-            lam[:] = info["lam"]
-        else:
+        if self._given:   # some general rows left out: their duals are 0
             lam[:] = 0.0
             lam[self._at] = info["lam"]
+        else:
+            lam[:] = info["lam"]
         y = self._rows.row_duals(lam, self._dual_scale)
         status = _DAQP_STATUS.get(int(exitflag), Status.FALLBACK_NUMERICAL)
         return _checked(status, info["iterations"], x, y)
