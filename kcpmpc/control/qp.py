@@ -19,7 +19,7 @@ name with ``register_qp_solver`` (the name is what ``kcpmpc run --qp-solver`` ac
 """
 from __future__ import annotations
 
-from typing import Callable, Optional, Union
+from typing import Any, Callable, Optional, Union
 
 import casadi as ca
 import numpy as np
@@ -211,23 +211,127 @@ def _nz_positions(M: sp.csc_matrix, rows, shape):
 # -- DAQP -----------------------------------------------------------------------------------------
 _DAQP_STATUS = {1: Status.SOLVED, 2: Status.SOLVED_INACCURATE, -1: Status.FALLBACK_INFEASIBLE,
                 -4: Status.FALLBACK_MAX_ITER}
+#: DAQP's constraint state (its ``sense``) of a row whose dual is < 0, 0, > 0: active at the
+#: lower bound (ACTIVE + LOWER), inactive, active at the upper bound (ACTIVE)
+_DAQP_SENSE = np.array([3, 0, 1], dtype=np.intc)
+_DAQP_PRIMAL_TOL = 1e-6   # DAQP's default primal tolerance
+#: DAQP's update work (general rows x variables^2, the product M = A R^-1) from which
+#: ``DAQPBackend`` screens by default: measured in closed loop on dynamic_sequence, the screen
+#: cost more than it saved at 90 rows x 31 variables (N = 10) and cut the update and the solve by
+#: a quarter at 270 x 91 (N = 30)
+SCREEN_WORK = 4e5
+
+
+class _Screen:
+    """Which general rows of A a step's box of simple bounds makes redundant (a presolve's
+    activity bounds: Brearley, Mitra and Williams 1975; Andersen and Andersen 1995, sec. 3).
+
+    Over the box xl <= x <= xu, row a'x takes values in [sum_j min(a_j xl_j, a_j xu_j),
+    sum_j max(a_j xl_j, a_j xu_j)]. A row whose range over the box widened by the solver's
+    primal tolerance tol (a solution may leave the box by that much) lies inside its bounds
+    tightened by tol holds at every point of the box: leaving it out changes neither the feasible
+    set nor, the cost being strictly convex, the solution. Infinite variable bounds are taken
+    as +-1e20 (a row that needs one is never redundant); a row's side whose bound is infinite
+    (known from the constant bounds at setup) is not computed. ``keep`` is written once for numpy
+    and CasADi (``fmin``, ``fmax`` and ``dot``, a constant sparse matrix times a vector)."""
+
+    BIG = 1e20
+
+    def __init__(self, A: sp.csc_matrix, general: np.ndarray, lower: np.ndarray, upper: np.ndarray):
+        G = sp.csr_matrix(sp.csc_matrix((np.arange(1, A.nnz + 1, dtype=float), A.indices, A.indptr),
+                                        A.shape)[general])
+        G.sort_indices()
+        #: per side (lower, upper): the nonzeros (A's storage order) of the rows with a finite
+        #: bound on it, their columns, the row sums (rows x nonzeros) and the rows' places
+        #: among the general rows (general rows x rows)
+        self.sides = []
+        for finite in (np.isfinite(lower), np.isfinite(upper)):
+            rows = np.flatnonzero(finite)
+            sub = G[rows]
+            at = np.repeat(np.arange(len(rows)), np.diff(sub.indptr))
+            total = sp.csr_matrix((np.ones(len(at)), (at, np.arange(len(at)))), shape=(len(rows), len(at)))
+            place = sp.csr_matrix((np.ones(len(rows)), (rows, np.arange(len(rows)))),
+                                  shape=(len(general), len(rows)))
+            self.sides.append((sub.data.astype(np.int64) - 1, sub.indices.astype(np.int64), total, place,
+                               rows))
+
+    def keep(self, a_lower, a_upper, xl, xu, lower, upper, tol: float, fmin=np.fmin, fmax=np.fmax,
+             dot=lambda M, v: M @ v):
+        """1 where a general row may be active (kept), 0 where it is redundant, from the entries
+        ``a_lower`` (``Ax[sides[0][0]]``) and ``a_upper`` of the rows with a finite lower and
+        upper bound, the variable bounds xl, xu, and those rows' bounds ``lower`` and ``upper``."""
+        xl, xu = fmax(xl - tol, -self.BIG), fmin(xu + tol, self.BIG)
+        (nz_l, cols_l, total_l, place_l, _), (nz_u, cols_u, total_u, place_u, _) = self.sides
+        low = dot(total_l, fmin(a_lower * xl[cols_l], a_lower * xu[cols_l]))
+        high = dot(total_u, fmax(a_upper * xl[cols_u], a_upper * xu[cols_u]))
+        return fmax(dot(place_l, 1.0 - (low >= lower + tol)), dot(place_u, 1.0 - (high <= upper - tol)))
+
+
+class _DAQPModel:
+    """A ``daqp.Model`` for a fixed number of general rows and the version of the Hessian it holds."""
+
+    defaults: Optional[dict] = None   # DAQP's default settings, read from the first model
+
+    def __init__(self, settings: dict):
+        self.model: Any = None
+        self.settings = dict(settings)
+        self.h_version = -1
+
+    def configure(self, settings: dict) -> None:
+        """DAQP's defaults with ``settings`` over them (set when the model is set up)."""
+        self.settings = {**(type(self).defaults or {}), **settings}
+        if self.model is not None:
+            self.model.settings = self.settings
+
+    def load(self, H, f, A, bupper, blower, sense, h_version: int) -> None:
+        """Set the model up (the first time) or update it."""
+        if self.model is None:
+            import daqp
+            self.model = daqp.Model()
+            exitflag, _ = self.model.setup(H, f, A, bupper, blower, sense)
+            if exitflag < 0:
+                raise RuntimeError(f"DAQP setup failed (exit flag {exitflag})")
+            if type(self).defaults is None:
+                type(self).defaults = dict(self.model.settings)
+            self.configure(self.settings)
+        else:
+            self.model.update(H=H if self.h_version != h_version else None, f=f, A=A, bupper=bupper,
+                              blower=blower, sense=sense)
+        self.h_version = h_version
 
 
 class DAQPBackend:
     """DAQP (``daqp.Model``) on dense data: the Hessian P + P' - diag(P), the rows of A with two
     or more nonzeros, single-nonzero rows as simple bounds, l == u rows as equalities. Each step
     it starts from the previous step's working set (``warm_start`` with duals sets it instead).
+
+    ``screen``: every step, the general rows that the simple bounds make
+    redundant (``_Screen``: an obstacle's or the workspace's half-space that no input sequence
+    within the bounds brings the plan near) are left out of the problem DAQP is given, so its
+    update (M = A R^-1, a product over every row) and its solve work on the others only; the
+    solution is the same. DAQP's problem dimensions are fixed at its setup, so one
+    ``daqp.Model`` is kept per number of rows given, and the working set is carried from one to
+    the next (by the rows' ``sense``: active at the lower or upper bound). The screen's own
+    work (the rows' ranges in the data function, the rows' copies in Python) pays off on large
+    problems only: ``screen`` None (the default) screens when rows * n^2 >= ``SCREEN_WORK``;
+    True or False always or never.
     ``options`` are DAQP settings (``primal_tol``, ``iter_limit``, ...)."""
 
     formulation = "condensed"
     tolerance = 0.0
     uses_warm_start = False  # it keeps its own working set (``warm_start``)
 
-    def __init__(self, **options):
+    def __init__(self, screen: Optional[bool] = None, **options):
+        self.screen = None if screen is None else bool(screen)
         self.options = dict(options)
 
+    def screens(self, n: int, rows: int) -> bool:
+        """Whether a problem of ``n`` variables and ``rows`` general rows is screened: as
+        ``screen`` says, or (None) when DAQP's update work rows * n^2 is at least
+        ``SCREEN_WORK``."""
+        return self.screen if self.screen is not None else rows * n * n >= SCREEN_WORK
+
     def setup(self, P: sp.csc_matrix, q, A: sp.csc_matrix, l, u) -> None:
-        import daqp
         P = sp.csc_matrix(P)
         n = P.shape[0]
         self._rows = rows = _Rows(A, l, u)
@@ -236,28 +340,40 @@ class DAQPBackend:
         self._p_upper = P.indices * n + pcols
         self._p_lower = pcols * n + P.indices
         self._a_sel, self._a_flat = _nz_positions(rows.A, general, (len(general), n))
+        self._screen = _Screen(rows.A, general, np.asarray(l, float)[general], np.asarray(u, float)[general])
+        self._tol = float(self.options.get("primal_tol", _DAQP_PRIMAL_TOL))
         self._H = np.zeros((n, n))
         self._Ad = np.zeros((len(general), n))
         self._bu = np.full(n + len(general), np.inf)
         self._bl = np.full(n + len(general), -np.inf)
-        self._sense = np.zeros(n + len(general), dtype=np.int32)
-        self._sense[n:n + len(rows.eq_rows)] = 5  # ACTIVE + IMMUTABLE: an equality
+        # the rows' states: equalities ACTIVE + IMMUTABLE for good, the rest from the last solve
+        self._sense_eq = np.zeros(n + len(general), dtype=np.intc)
+        self._sense_eq[n:n + len(rows.eq_rows)] = 5
         self._Ax = np.array(rows.A.data, dtype=float)
         self._l, self._u, self._q = np.array(l, float), np.array(u, float), np.array(q, float)
-        self._model = daqp.Model()
+        self._lam = np.zeros(n + len(general))   # the last solve's duals, every row (DAQP's order)
+        self._at = np.arange(n + len(general))   # the rows given, DAQP's order (all without screen)
+        self._kept = np.arange(len(general))     # the general rows given
+        signature = (n, general.tobytes(), rows.eq_rows.tobytes())
+        if getattr(self, "_signature", None) != signature:   # the models of the last setup fit
+            self._models: dict = {}   # number of general rows given -> _DAQPModel
+            self._signature = signature
+        self._settings = dict(self.options)
+        for entry in self._models.values():
+            entry.configure(self._settings)
+        self._h_version = getattr(self, "_h_version", 0) + 1
+        self._entry: Optional[_DAQPModel] = None   # the model of the last update
+        self._given: Optional[bytes] = None   # the rows given to it (the keep mask's bytes)
         self._set_H(P.data)
         self._fill(self._l, self._u)
         self._dual_scale = rows.dual_scale(self._Ax[rows.bound_nz], np.ones(rows.m))
-        exitflag, _ = self._model.setup(self._H, self._q, self._Ad, self._bu, self._bl, self._sense)
-        if exitflag < 0:
-            raise RuntimeError(f"DAQP setup failed (exit flag {exitflag})")
-        if self.options:
-            self._model.settings = {**self._model.settings, **self.options}
+        self._load(self._H, self._q, self._Ad, self._bu, self._bl, self._keep())
 
     def _set_H(self, Px):
         H = self._H.ravel()
         H[self._p_lower] = Px
         H[self._p_upper] = Px
+        self._h_version += 1
 
     def _fill(self, l, u):
         rows, n = self._rows, self._rows.n
@@ -267,6 +383,14 @@ class DAQPBackend:
         self._bl[n:] = l[self._general]
         self._bu[n:] = u[self._general]
 
+    def _keep(self) -> Optional[np.ndarray]:
+        """``_Screen.keep`` of the stored arrays (None without ``screen``)."""
+        if not self.screens(self._rows.n, len(self._general)):
+            return None
+        n, (low, high) = self._rows.n, self._screen.sides
+        return self._screen.keep(self._Ax[low[0]], self._Ax[high[0]], self._bl[:n], self._bu[:n],
+                                 self._bl[n:][low[4]], self._bu[n:][high[4]], self._tol)
+
     def update(self, q=None, l=None, u=None, Px=None, Ax=None) -> None:
         if Px is not None:
             self._set_H(Px)
@@ -275,14 +399,43 @@ class DAQPBackend:
             self._fill(self._l, self._u)
         if Ax is not None:
             self._dual_scale = self._rows.dual_scale(self._Ax[self._rows.bound_nz], np.ones(self._rows.m))
-        self._model.update(H=self._H if Px is not None else None, f=self._q,
-                           A=self._Ad if Ax is not None else None, bupper=self._bu,
-                           blower=self._bl)
+        self._load(self._H, self._q, self._Ad, self._bu, self._bl, self._keep())
+
+    def _load(self, H, f, A, bupper, blower, keep) -> None:
+        """Give DAQP the problem with the general rows ``keep`` marks (None: every row): to the
+        model for that many rows, with H when it has not seen the current one, and with the
+        working set of the last solve whenever the rows it is given differ from the ones it
+        solved last (DAQP keeps its own otherwise)."""
+        if keep is None:
+            given, count = b"", len(self._general)
+        else:
+            given = keep.tobytes()
+            if given != self._given:
+                self._kept = np.flatnonzero(keep)
+                self._at = np.concatenate((self._at[:self._rows.n], self._kept + self._rows.n))
+            A, bupper, blower = A[self._kept], bupper[self._at], blower[self._at]
+            count = len(self._kept)
+        entry: _DAQPModel = self._models.get(count) or self._models.setdefault(count, _DAQPModel(self._settings))
+        sense = None
+        if entry is not self._entry or given != self._given:   # the working set by row
+            lam = self._lam[self._at]
+            sense = self._sense_eq[self._at] | _DAQP_SENSE[np.sign(lam).astype(np.intp) + 1]
+        entry.load(H, f, A, bupper, blower, sense, self._h_version)
+        self._entry, self._given, self._model = entry, given, entry.model
+
+    @property
+    def left_out(self) -> np.ndarray:
+        """The rows of A (setup's numbering) that the last update left out as redundant."""
+        out = np.ones(len(self._general), dtype=bool)
+        out[self._kept] = False
+        return self._general[out]
 
     def limit(self, iterations: int, seconds: float) -> None:
         """The next solves' cap (a step's deadline): DAQP's ``iter_limit`` (its ``time_limit``
         has no effect in daqp 0.11)."""
-        self._model.settings = {"iter_limit": int(iterations)}
+        self._settings["iter_limit"] = int(iterations)
+        for entry in self._models.values():
+            entry.configure({"iter_limit": int(iterations)})
 
     def warm_start(self, x=None, y=None) -> None:
         """Nothing: DAQP starts from the previous solve's working set, which measured best in
@@ -293,10 +446,12 @@ class DAQPBackend:
         """The step's data in DAQP's own arrays, as a CasADi function of the MPC's data (q, A,
         minus_g0 and P for the patterns ``P`` and ``A``, the rows' bounds l + minus_g0 and
         u + minus_g0): H dense, f, the general rows of A (n x rows: DAQP's row-major), the upper
-        and lower bounds, and the duals' scale (``_Rows.dual_scale``). The MPC composes it with
-        its data function (``kcpmpc.core.protocols.QPBackend``), so that ``update_layout`` hands DAQP
+        and lower bounds, the duals' scale (``_Rows.dual_scale``) and which general rows may be
+        active (``_Screen.keep``; ones without ``screen``). The MPC composes it with its data
+        function (``kcpmpc.core.protocols.QPBackend``), so that ``update_layout`` hands DAQP
         the function's output buffers with no copy or index in Python."""
-        rows = _Rows(_sparsity_pattern(A), l, u)
+        pattern = _sparsity_pattern(A)
+        rows = _Rows(pattern, l, u)
         n, general = P.size1(), rows.general_rows.tolist()
         q, Ax = ca.MX.sym("q", n), ca.MX.sym("A", A)
         minus_g0, Px = ca.MX.sym("minus_g0", A.size1()), ca.MX.sym("P", P)
@@ -306,22 +461,41 @@ class DAQPBackend:
         xl, xu = ca.MX(ca.DM.ones(n) * -np.inf), ca.MX(ca.DM.ones(n) * np.inf)
         rows.bounds(a, lrow, urow, xl, xu, where=ca.if_else)
         scale = rows.dual_scale(a, ca.MX(ca.DM.ones(A.size1())))
+        if self.screens(n, len(general)):
+            screen = _Screen(rows.A, rows.general_rows, np.asarray(l, float)[general],
+                             np.asarray(u, float)[general])
+            (nz_l, *_, rows_l), (nz_u, *_, rows_u) = screen.sides
+            keep = screen.keep(Ax.nz[nz_l.tolist()], Ax.nz[nz_u.tolist()], xl, xu,
+                               lrow[general][rows_l.tolist()], urow[general][rows_u.tolist()],
+                               float(self.options.get("primal_tol", _DAQP_PRIMAL_TOL)),
+                               fmin=ca.fmin, fmax=ca.fmax, dot=lambda M, v: ca.mtimes(ca.DM(M), v))
+        else:
+            keep = ca.MX.ones(len(general))
         return ca.Function("daqp_layout", [q, Ax, minus_g0, Px],
                            [H, q, ca.densify(Ax.T[:, general]), ca.vertcat(xu, urow[general]),
-                            ca.vertcat(xl, lrow[general]), scale],
+                            ca.vertcat(xl, lrow[general]), scale, ca.densify(keep)],
                            ["q", "A", "minus_g0", "P"],
-                           ["H", "f", "A_t", "bupper", "blower", "dual_scale"])
+                           ["H", "f", "A_t", "bupper", "blower", "dual_scale", "keep"])
 
-    def update_layout(self, H, f, A_t, bupper, blower, dual_scale) -> None:
+    def update_layout(self, H, f, A_t, bupper, blower, dual_scale, keep) -> None:
         """``update`` from ``layout``'s outputs (CasADi's column-major matrices); H None: the
         Hessian is constant, and DAQP keeps its factorisation (daqp's ``update`` refactorises
         only when given H: the update mask without ``UPDATE_Rinv``)."""
         self._dual_scale = dual_scale
-        self._model.update(H=None if H is None else H.T, f=f, A=A_t.T, bupper=bupper, blower=blower)
+        if H is not None:
+            self._h_version += 1
+        self._load(self._H if H is None else H.T, f, A_t.T, bupper, blower,
+                   keep if self.screens(self._rows.n, len(self._general)) else None)
 
     def solve(self) -> QPResult:
         x, _, exitflag, info = self._model.solve()
-        y = self._rows.row_duals(np.asarray(info["lam"], dtype=float), self._dual_scale)
+        lam = self._lam
+        if self._given:   # some general rows left out: their duals are 0
+            lam[:] = 0.0
+            lam[self._at] = info["lam"]
+        else:
+            lam[:] = info["lam"]
+        y = self._rows.row_duals(lam, self._dual_scale)
         status = _DAQP_STATUS.get(int(exitflag), Status.FALLBACK_NUMERICAL)
         return _checked(status, info["iterations"], x, y)
 
