@@ -270,8 +270,13 @@ def test_path_exposed_and_workspace_forms():
 
 def test_replans_every_few_steps_and_on_target_change():
     ref = ReferenceGenerator(replan_every=5, hysteresis=0.0)  # no replan could keep the path
-    obstacles = [Circle((0.0, 0.0), 0.3)]
+    still = [Circle((0.0, 0.0), 0.3)]
     p = np.array([-1.0, 0.0])
+    for _ in range(10):   # the scene of the plan: the periodic replans are skipped
+        ref(p, (1.0, 0.0), still, 0.0, 0.1)
+    assert ref.n_replans_ == 1
+    ref.reset()
+    obstacles = still + [Circle((0.0, -1.5), 0.1, velocity=(0.01, 0.0))]   # a mover: replanned
     for _ in range(10):
         ref(p, (1.0, 0.0), obstacles, 0.0, 0.1)
     assert ref.n_replans_ == 2
@@ -354,7 +359,8 @@ def test_hysteresis_keeps_a_clear_route_until_a_much_shorter_one_opens():
         ref = ReferenceGenerator(workspace=((-2, -2), (2, 2)), hysteresis=h, replan_every=1)
         ref(start, target, moving, 0.0, 0.05)
         first = ref.path_.copy()
-        ref(start, target, moving, 1.5, 0.05)  # the obstacle is 1.5 m away now: the line is free
+        for _ in range(3):   # the obstacle is 1.5 m away now: the line is free (the anytime
+            ref(start, target, moving, 1.5, 0.05)   # replan: its grid, its search, its smoothing)
         paths[h] = (first, ref.path_.copy())
     first, later = paths[5.0]
     assert np.array_equal(first, later)                     # kept the detour

@@ -303,7 +303,7 @@ class _Job:
     start_pt: np.ndarray
     goal: Tuple[int, int]
     goal_pt: np.ndarray
-    search: GridSearch
+    search: Optional[GridSearch]   # None: to be labelled first (``ReferenceGenerator._label``)
     optimistic: bool
 
 
@@ -348,9 +348,9 @@ class ReferenceGenerator:
         budget_ms: the time [ms] a replan's search may take (None: unbounded). A search that
             runs out keeps the current path (or, without one, follows the best partial path).
         search_per_call: the cells a call may expand of the search of a periodic replan or of
-            one for a new target (100; the call that starts it, and builds its grid, half of
-            them; None: every plan is searched to its end in the call that starts it). A search
-            that needs more goes on at the next calls on the grid it started on, the current
+            one for a new target (100; the call that starts it builds its grid and the search
+            starts at the next call; None: every plan is searched to its end in the call that
+            starts it). A search that needs more goes on at the next calls on the grid it started on, the current
             path followed meanwhile: replanning is anytime, and a call's cost bounded by a
             count, so the closed loop stays deterministic. A path that becomes blocked is
             replanned at once (a replan under way is dropped), and the first plan (no path to
@@ -450,7 +450,7 @@ class ReferenceGenerator:
         #                                            projection, the path's segments)
         self._n_static = 0
         self._extents: Any = None   # (ids of the obstacles, their _Extents, the obstacles)
-        self._scene: Any = None     # (delta, radius) of the last periodic check
+        self._scene: Any = None     # (delta, radius) of the last plan or periodic check
         self._screen: Any = None    # [arc lengths of the path, as a list, its segments, the static
         #                             obstacles, their bounds per segment, their fingerprint]: _unscreened
         self._warned: Set[str] = set()
@@ -720,13 +720,16 @@ class ReferenceGenerator:
 
     def _plan(self, position, target, obstacles, t, delta, radius, periodic: bool = False,
               expansions: Optional[int] = None, search_first: bool = True) -> None:
-        """Start a plan (the grid, the start, the goal and the search) and run its search for
-        ``expansions`` cells (None: to the end): ``_advance``. ``search_first``: when the last
-        plan reached the target, search for it before labelling the free regions. A periodic
-        replan keeps the last path by hysteresis unless the static map has changed."""
+        """Start a plan (the grid, the start, the goal and the search) and, with ``expansions``
+        None, run its search to the end (``_advance``); otherwise the rest is done at the next
+        calls (``_advance`` with ``expansions`` cells a call: the grid was this call's work).
+        ``search_first``: when the last plan reached the target, search for it before labelling
+        the free regions (``_label``). A periodic replan keeps the last path by hysteresis
+        unless the static map has changed."""
         previous = (self.path_, self._arc, self.goal_) if periodic and not self._map_changed() else None
         self.n_replans_ += 1
         self._calls_since_plan = 0
+        self._scene = (delta, radius)   # a periodic check on the same scene skips (``_unchanged``)
         self._job = None
         grid = self._grid = self._build_grid(position, target, obstacles, t, delta, radius)
         if not grid.free.any():
@@ -738,62 +741,82 @@ class ReferenceGenerator:
             self._warn_once("start", "reference: position inside the inflated obstacles; "
                                      "leading out first", logging.DEBUG)  # routine near an obstacle
             start_pt = self._exit_point(grid, position, obstacles, t, delta, radius)
-        start = grid.cell(start_pt)
         tc = grid.cell(target)
         call = (position, target, obstacles, t, delta, radius)
         if (search_first and self._search_first and self.goal_ is not None and np.array_equal(self.goal_, target)
                 and grid.free_point(target)):
             # the last plan reached the target, so most likely this one can: the search tells
             # (it exhausts the start's region when it cannot), and the regions are labelled only then
-            self._job = _Job(call, previous, grid, start_pt, tc, target, self._cell_search(grid, start, tc), True)
-            return self._advance(expansions)
-        labels, _ = ndimage.label(grid.free)
+            self._job = _Job(call, previous, grid, start_pt, tc, target,
+                             self._cell_search(grid, grid.cell(start_pt), tc), True)
+        else:   # the regions to be labelled (``_label``)
+            self._job = _Job(call, previous, grid, start_pt, tc, target, None, False)
+        if expansions is None:
+            self._advance(None)
+
+    def _label(self, job: _Job, expansions: Optional[int], labels: Optional[np.ndarray] = None) -> None:
+        """Label the free regions of the job's grid (or take ``labels``) and give the job its
+        goal and search: the target if its cell is free and in the start's region, else the
+        free cell of that region nearest the target (the automatic box first enlarged once:
+        maybe the way round is outside it, a new plan)."""
+        grid = job.grid
+        labels = ndimage.label(grid.free)[0] if labels is None else labels
+        start = grid.cell(job.start_pt)
+        position, target, obstacles, t, delta, radius = job.call
         comp = labels[start]
+        tc = grid.cell(target)
         if grid.free_point(target) and labels[tc] == comp:
-            goal, goal_pt = tc, target
+            job.goal, job.goal_pt = tc, target
         else:
             if self._bounds is None and self._auto_pad < _AUTO_PAD_LARGE:
-                # maybe the way round is outside the automatic box: try once with a larger one
                 self._auto_pad, self._box = _AUTO_PAD_LARGE, None
                 self.n_replans_ -= 1
-                return self._plan(position, target, obstacles, t, delta, radius, periodic, expansions)
+                return self._plan(position, target, obstacles, t, delta, radius, job.previous is not None, expansions)
             self._warn_once("goal", f"reference: target {target.tolist()} is blocked or unreachable; "
                                     "heading for the nearest reachable free point")
             idx = np.flatnonzero(labels.ravel() == comp)
             k = idx[int(np.argmin(np.sum((grid.centres[idx] - target) ** 2, axis=1)))]
-            goal, goal_pt = divmod(int(k), grid.ny), grid.centres[k]
-        self._job = _Job(call, previous, grid, start_pt, goal, goal_pt, self._cell_search(grid, start, goal), False)
-        self._advance(expansions)
+            job.goal, job.goal_pt = divmod(int(k), grid.ny), grid.centres[k]
+        job.optimistic = False
+        job.search = self._cell_search(grid, start, job.goal)
 
     def _advance(self, expansions: Optional[int]) -> None:
         """Run the pending plan's search for ``expansions`` more cells (None: to the end) within
         the budget; once it has ended, the path (``_route``) replaces the current one unless the
         hysteresis keeps that. A search that has not ended keeps the current path (or, without
-        one, the best partial path is followed meanwhile) and goes on at the next call. A
-        search for the target (before labelling) that does not end in the call that started it
-        has the regions labelled at the next call, and one whose target is out of the start's
-        region is planned again for the reachable point nearest the target. A search that ends
-        in a later call than the one that started it is smoothed into the path at the call
-        after it (each such call does one of the three: search, label, smooth)."""
+        one, the best partial path is followed meanwhile) and goes on at the next call. A plan
+        without a search yet has its regions labelled (``_label``). A search for the target
+        (before labelling) that does not end in its first call of cells has the regions
+        labelled at the next call; one whose target is out of the start's region gets the
+        reachable point nearest the target as its goal and a new search. In calls of
+        ``expansions`` cells, a search that ends is smoothed into the path at the next call
+        (each call after the one that built the grid does one of the three: search, label,
+        smooth)."""
         job = self._job
         if job is None:
             return
-        if job.optimistic and job.search.expanded and expansions is not None:
-            # a search for the target that did not end in the call that started it: the regions
-            # are labelled in this call, in place of its cells, to tell whether it can end
+        if job.search is None:
+            self._label(job, expansions)
+            if expansions is None and self._job is job:
+                self._advance(None)
+            return
+        if job.optimistic and job.search.expanded and not job.search.done and expansions is not None:
+            # a search for the target that did not end in its first call: the regions are
+            # labelled in this call, in place of its cells, to tell whether it can end
             labels, _ = ndimage.label(job.grid.free)
             job.optimistic = False
             if labels[job.grid.cell(job.start_pt)] != labels[job.goal]:
-                self._plan_labelled(job, expansions)
+                self._label(job, expansions, labels)
             return
         if not job.search.done:
-            resumed = job.search.expanded > 0 and expansions is not None
             job.search.run(expansions, self._deadline)
-            if job.search.exhausted and job.optimistic:
-                self._plan_labelled(job, expansions)
+            if job.search.exhausted and job.optimistic:   # the target is out of the start's region
+                job.search = None
+                if expansions is None:
+                    self._advance(None)
                 return
-            if job.search.done and resumed:
-                return   # after the first call, a call either searches or smooths: the next smooths
+            if job.search.done and expansions is not None:
+                return   # a call either searches or smooths: the next smooths
         if job.search.done:
             self._job = None
         position = job.call[0]
@@ -804,14 +827,6 @@ class ReferenceGenerator:
                 and self._keeps(job.previous, path, job.goal_pt, position)):
             return
         self._set_path(path, job.goal_pt)
-
-    def _plan_labelled(self, job: _Job, expansions: Optional[int]) -> None:
-        """The plan of ``job``, whose target is out of the start's region, made again with the
-        regions labelled (for the reachable point nearest the target)."""
-        self.n_replans_ -= 1   # the same plan
-        position, target, obstacles, t, delta, radius = job.call
-        self._plan(position, target, obstacles, t, delta, radius, periodic=job.previous is not None,
-                   expansions=expansions, search_first=False)
 
     def _cell_search(self, grid: Grid, start: Tuple[int, int], goal: Tuple[int, int]) -> GridSearch:
         """The ``GridSearch`` from cell ``start`` to ``goal`` with the pockets' extra cost."""
@@ -876,10 +891,16 @@ class ReferenceGenerator:
         cells ahead (a longer look costs cells^2 samples on large grids and smooths nothing the
         look-ahead would see). Each segment goes to the farthest visible cell: the cells are
         checked from the farthest in chunks of ``_SHORTCUT_CHUNK``, all sampled as the longest
-        segment needs, until one is visible (else the next cell)."""
+        segment needs, until one is visible (else the next cell). A farthest cell that the
+        grid's ``Blockers`` show visible is taken without sampling (sampled, it is visible)."""
         out, i = [pts[0]], 0
+        blockers = grid.blockers
         while i < len(pts) - 1:
             ahead = pts[i + 1:i + 1 + _SHORTCUT_CELLS]
+            if blockers is not None and blockers.clear(pts[i], ahead[-1]):
+                i += len(ahead)
+                out.append(pts[i])
+                continue
             length = float(np.max(np.linalg.norm(ahead - pts[i], axis=1)))
             k = 0
             for stop in range(len(ahead), 1, -_SHORTCUT_CHUNK):
@@ -1099,9 +1120,9 @@ class ReferenceGenerator:
             self._forget_pockets(position, target)
         self._calls_since_plan += 1
         self._deadline = None if self.budget_ms is None else time.perf_counter() + 1e-3 * self.budget_ms
-        # the call starting a plan searches half a call's cells (it builds the grid), and the
-        # first plan, with no path to keep meanwhile, to its end
-        first = None if self.search_per_call is None or len(self.path_) < 2 else max(1, self.search_per_call // 2)
+        # the call starting a plan builds its grid and searches at the next calls; the first
+        # plan, with no path to keep meanwhile, searches to its end
+        first = None if self.search_per_call is None or len(self.path_) < 2 else self.search_per_call
         try:
             if not target_changed and self._stuck(position, target, obstacles, t, delta, radius):
                 self._escape(position, target, obstacles, t, delta, radius)
