@@ -1041,13 +1041,18 @@ class ReferenceGenerator:
         q = ext.centre0[static, None, :] - a                   # (static, segments, 2)
         u = np.clip(np.sum(q * ab, axis=2) / np.where(den > 0, den, 1.0), 0.0, 1.0)
         gap = np.linalg.norm(q - u[..., None] * ab, axis=2) - ext.extent[static, None]
-        for r, i in enumerate(static):
-            lines, offsets = obstacles[i].lower_bound_lines()
-            if len(offsets):
-                nx, ny = lines[:, 0], lines[:, 1]
-                side_a = a[:, 0, None] * nx + a[:, 1, None] * ny + offsets   # (segments, lines)
-                side_b = b[:, 0, None] * nx + b[:, 1, None] * ny + offsets
-                gap[r] = np.maximum(gap[r], np.minimum(side_a, side_b).max(axis=1))
+        # every obstacle's lines at once: (segments, all lines), the best of each obstacle's
+        pieces = [obstacles[i].lower_bound_lines() for i in static]
+        rows = [r for r, (_, offsets) in enumerate(pieces) if len(offsets)]
+        if rows:
+            lines = np.concatenate([pieces[r][0] for r in rows])
+            offsets = np.concatenate([pieces[r][1] for r in rows])
+            starts = np.cumsum([0] + [len(pieces[r][1]) for r in rows[:-1]])
+            nx, ny = lines[:, 0], lines[:, 1]
+            side_a = a[:, 0, None] * nx + a[:, 1, None] * ny + offsets   # (segments, lines)
+            side_b = b[:, 0, None] * nx + b[:, 1, None] * ny + offsets
+            best = np.maximum.reduceat(np.minimum(side_a, side_b), starts, axis=1)   # (segments, rows)
+            gap[rows] = np.maximum(gap[rows], best.T)
         # from each segment to the path's end: a running minimum from the end
         return np.minimum.accumulate(gap[:, ::-1], axis=1)[:, ::-1] - _SCREEN_SLACK
 
