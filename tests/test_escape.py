@@ -83,11 +83,23 @@ def test_replan_with_no_budget_keeps_the_path_and_an_ample_one_finds_the_new():
     assert min(wall[0].signed_distance(ref.path_, t=0.0)) > 0.05
 
 
-def test_first_plan_out_of_budget_follows_a_partial_path_toward_the_target():
+def test_first_plan_out_of_budget_holds_the_position_until_its_search_ends():
+    """With no path to follow, a search that runs out of its budget holds the robot where it is
+    (a partial path can lead into a dead end) and goes on at the next calls, a budget's worth
+    each, to the path an unbudgeted plan finds."""
+    start, target, wall = np.array([-2.0, 0.0]), np.array([2.0, 0.0]), [Circle((0.0, 0.0), 0.8)]
     ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None, budget_ms=0.0)
-    w = ref((-2.0, 0.0), (2.0, 0.0), [Circle((0.0, 0.0), 0.8)], 0.0, 0.05)
-    assert not ref.replan_complete_ and np.all(np.isfinite(w))
-    assert ref.path_[0] == pytest.approx([-2.0, 0.0])
+    w = ref(start, target, wall, 0.0, 0.05)
+    assert not ref.replan_complete_ and np.array_equal(w, start)
+    calls = 1
+    while len(ref.path_) < 2 and calls < 1000:
+        w = ref(start, target, wall, 0.0, 0.05)
+        assert len(ref.path_) >= 2 or np.array_equal(w, start)
+        calls += 1
+    assert 1 < calls < 1000
+    full = ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None)
+    full(start, target, wall, 0.0, 0.05)
+    np.testing.assert_array_equal(ref.path_, full.path_)
 
 
 def stand(ref, position, target, obstacles, calls, t0=0.0, delta=0.05):

@@ -346,7 +346,8 @@ class ReferenceGenerator:
             through a pocket counts 11 times its length there, so a way round up to that much
             longer is preferred, and a pocket that is the only way stays passable).
         budget_ms: the time [ms] a replan's search may take (None: unbounded). A search that
-            runs out keeps the current path (or, without one, follows the best partial path).
+            runs out keeps the current path (or, without one, holds the position: the waypoint
+            is the position) and goes on at the next calls.
         search_per_call: the cells a call may expand of the search of a periodic replan or of
             one for a new target (100; the call that starts it builds its grid and the search
             starts at the next call; None: every plan is searched to its end in the call that
@@ -784,7 +785,7 @@ class ReferenceGenerator:
         """Run the pending plan's search for ``expansions`` more cells (None: to the end) within
         the budget; once it has ended, the path (``_route``) replaces the current one unless the
         hysteresis keeps that. A search that has not ended keeps the current path (or, without
-        one, the best partial path is followed meanwhile) and goes on at the next call. A plan
+        one, the robot holds its position meanwhile) and goes on at the next call. A plan
         without a search yet has its regions labelled (``_label``). A search for the target
         (before labelling) that does not end in its first call of cells has the regions
         labelled at the next call; one whose target is out of the start's region gets the
@@ -836,8 +837,9 @@ class ReferenceGenerator:
         """The path from the position to ``goal_pt`` (in the goal cell ``goal``): A* from the
         cell of ``start_pt`` (the position, or the exit point leading out of the blocked
         region) with the pockets' extra cost (``search``, if it was run already), smoothed,
-        after the position when it is not ``start_pt``. When the budget runs out: None if
-        there is a current path to keep, else the best partial path."""
+        after the position when it is not ``start_pt``. When the budget runs out: None (the
+        current path kept; without one the robot holds its position: a partial path, to the
+        expanded cell nearest the goal by the heuristic, can lead into a dead end)."""
         if search is None:
             found = self._cell_search(grid, grid.cell(start_pt), goal)
             found.run(None, self._deadline)
@@ -845,14 +847,10 @@ class ReferenceGenerator:
         self.replan_complete_ = search.complete
         cells = search.cells   # never empty: same component
         if not search.complete:
-            if len(self.path_) >= 2:
-                return None
-            end = grid.centres[cells[-1][0] * grid.ny + cells[-1][1]]
-            pts = grid.centres[[i * grid.ny + j for i, j in cells[1:]]].reshape(-1, 2)
-            goal_pt = end if len(pts) else start_pt
-            pts = pts[:-1]
-        else:
-            pts = grid.centres[[i * grid.ny + j for i, j in cells[1:-1]]].reshape(-1, 2)
+            if len(self.path_) < 2:
+                self._set_path(position[None], None)
+            return None
+        pts = grid.centres[[i * grid.ny + j for i, j in cells[1:-1]]].reshape(-1, 2)
         smooth = self._shortcut(grid, np.vstack([start_pt, pts, goal_pt]))
         return smooth if start_pt is position else np.vstack([position, smooth])
 
@@ -1136,8 +1134,8 @@ class ReferenceGenerator:
             elif self._blocked(position, obstacles, t, delta, radius) or \
                     self._map_blocks(position, delta, radius):   # at once: a new path is needed now
                 self._plan(position, target, obstacles, t, delta, radius)
-            elif self._job is not None:   # a plan under way goes on
-                self._advance(self.search_per_call)
+            elif self._job is not None:   # a plan under way goes on (with no path to follow, for the budget)
+                self._advance(self.search_per_call if len(self.path_) >= 2 else None)
             elif self._calls_since_plan >= self.replan_every:
                 if self._unchanged(obstacles, t, delta, radius) or \
                         self._kept_anyway(position, target, obstacles, t, delta, radius):
@@ -1152,8 +1150,8 @@ class ReferenceGenerator:
                budget_ms: Optional[float] = None) -> bool:
         """Plan now from ``position`` to ``target`` (the arguments of a call), the search given
         ``budget_ms`` milliseconds (None: unbounded): returns whether it completed. A search
-        that runs out keeps the current path (``path_``), or without one takes the best partial
-        path (to the expanded cell nearest the target by the heuristic). The grid is built
+        that runs out keeps the current path (``path_``), or without one holds the position
+        (``path_`` the position alone), and goes on at the next calls. The grid is built
         before the search, outside the budget."""
         position, target = as_point("position", position), as_point("target", target)
         delta = float(delta)
