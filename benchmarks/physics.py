@@ -25,9 +25,13 @@ reference and the MPC, not the physics). One calibration per robot and model ser
 scenario: the tasks of ``dynamic_sequence``'s box ([-3, 3]^2). Figure: each robot's paths on one
 scenario, one per controller.
 
-``--quick``: one scenario, smaller data and calibration (minutes). ``--ground``: the Husky's
-learned model on ``skid_inputs``, the lifted input with the ground's quarter-turn harmonic of the
-heading (``physics_ground.json``).
+Per robot also ``excitation``: the ``bilinear`` model on the robot's lifted input (the Husky's
+``skid_inputs``) and on the raw input, each fitted to a recording of uniform excitation and to
+the default recording (``record_bullet_data``: a share of the commands at the input bounds), their
+10-step errors on both kinds of held-out recording and on the closed-loop runs: what the
+recording's bounds and the lifted input each contribute.
+
+``--quick``: one scenario, smaller data and calibration (minutes).
 """
 from __future__ import annotations
 
@@ -229,19 +233,24 @@ def robot_rows(robot: str, sizes: dict, seed: int):
     cal_text = calibrated_textbook(textbook, like, sizes["n_calibration"], seed)
     text_s = time.perf_counter() - t0
     held_out = record_bullet_data(system, sizes["held_out"], 50, seed=seed + 99)
+    held_uniform = record_bullet_data(system, sizes["held_out"], 50, seed=seed + 99, at_bounds=0.0)
     # the bound's training data: the learned model's recording (the same seed and sizes)
-    bound = VelocityForest(system.dt, seed=seed).fit(record_bullet_data(system, sizes["n_episodes"], 50, seed=seed))
+    recording = record_bullet_data(system, sizes["n_episodes"], 50, seed=seed)
+    bound = VelocityForest(system.dt, seed=seed).fit(recording)
     models = {"textbook": (textbook, cal_text, "rg"), "learned": (learned, cal_learned, "rg"),
               "nlp": (learned, cal_learned, "nlp")}
     summary = {"robot": robot, "scale": system.scale, "agent_radius": like.agent_radius,
                "errors": {"textbook": errors(textbook, held_out), "learned": errors(learned, held_out),
                           "bound": errors(bound, held_out)},
+               "errors_uniform": {"textbook": errors(textbook, held_uniform),
+                                  "learned": errors(learned, held_uniform), "bound": errors(bound, held_uniform)},
                "delta": {k: float(margin_for(cal, CONFIDENCE)) for k, (_, cal, _) in models.items()},
                "build_s": {"learned": learned_s, "textbook_calibration": text_s},
                "calibration_runs": {"textbook": int(cal_text.runs["n_scenarios"]),
                                     "learned": int(cal_learned.runs["n_scenarios"])}}
     summary["ground_symmetry"] = ground_symmetry(system)
     summary["ratios"] = ratios(summary["errors"])
+    summary["ratios_uniform"] = ratios(summary["errors_uniform"])
     summary["bound_ratios"] = ratios({"textbook": summary["errors"]["textbook"],
                                       "learned": summary["errors"]["bound"]})
     rows, paths, results = [], {}, []
@@ -264,7 +273,32 @@ def robot_rows(robot: str, sizes: dict, seed: int):
     summary["closed_loop_errors"] = {"textbook": errors(textbook, runs), "learned": errors(learned, runs),
                                      "windows": int(sum(max(0, len(u) - HORIZON + 1) for u in runs.inputs))}
     summary["closed_loop_ratios"] = ratios(summary["closed_loop_errors"])
+    summary["excitation"] = excitation(system, recording, seed, {"held_out": held_out, "held_out_uniform": held_uniform,
+                                                                 "closed_loop": runs})
     return summary, rows, paths
+
+
+def excitation(system, recording, seed: int, tests: dict) -> dict:
+    """The ``bilinear`` model on the robot's lifted input and (a robot with a lifted input of its
+    own) on the raw input, fitted to the default ``recording`` and to uniform excitation of the
+    same seed and size, with its 10-step errors on each data set of ``tests``."""
+    from kcpmpc.integrations.bullet import record_bullet_data
+    from kcpmpc.models import INPUT_DICTIONARIES, fit_model, lifted_input
+
+    recordings = {"at_bounds": recording,
+                  "uniform": record_bullet_data(system, recording.n_episodes, 50, seed=seed, at_bounds=0.0)}
+    own = next((c for c in type(system).__mro__ if c in INPUT_DICTIONARIES), None)
+    out: dict = {"lifted_input": repr(lifted_input(system)[0])}
+    for inputs in ("lifted", "raw") if own is not None else ("lifted",):
+        factory = INPUT_DICTIONARIES.pop(own) if inputs == "raw" else None
+        try:
+            for name, data in recordings.items():
+                model, _ = fit_model("bilinear", system, data, system.lift_dim, seed=seed)
+                out[f"{inputs}/{name}"] = {test: errors(model, d) for test, d in tests.items()}
+        finally:
+            if factory is not None:
+                INPUT_DICTIONARIES[own] = factory
+    return out
 
 
 def figure(paths_by_robot: dict, path: str) -> None:
@@ -281,22 +315,7 @@ def figure(paths_by_robot: dict, path: str) -> None:
 
 
 def main(argv=None) -> int:
-    p = C.parser("physics", __doc__)
-    p.add_argument("--ground", action="store_true",
-                   help="the Husky's model on kcpmpc.integrations.bullet.skid_inputs (the ground's "
-                        "quarter-turn harmonic); results to physics_ground.json by default")
-    if argv is None:
-        import sys
-
-        argv = sys.argv[1:]
-    if "--ground" in argv and not any(a.startswith("--json") for a in argv):
-        argv = [*argv, "--json", str(C.results_dir() / "physics_ground.json")]
-    args = C.finish_args(p, argv)
-    if args.ground:
-        from kcpmpc.integrations.bullet import BulletHusky, skid_inputs
-        from kcpmpc.models import register_input_dictionary
-
-        register_input_dictionary(BulletHusky, skid_inputs)
+    args = C.finish_args(C.parser("physics", __doc__), argv)
     sizes = QUICK if args.quick else FULL
     summaries, rows, paths = [], [], {}
     for robot in ("husky", "racecar"):
@@ -307,7 +326,7 @@ def main(argv=None) -> int:
         print(summary)
     C.print_table(rows, ["robot", "scenario", "model", "delta", "reached", "collision_steps",
                          "min_clearance", "time_s", "ms_per_step"])
-    C.write_json(args.json, {"benchmark": "physics", "quick": args.quick, "seed": args.seed, "ground": args.ground,
+    C.write_json(args.json, {"benchmark": "physics", "quick": args.quick, "seed": args.seed,
                              "confidence": CONFIDENCE, "sizes": dict(sizes), "robots": summaries,
                              "rows": rows})
     figure(paths, args.figure)

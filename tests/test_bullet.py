@@ -13,8 +13,8 @@ shapely = pytest.importorskip("shapely")
 
 from kcpmpc.app.cli import main  # noqa: E402
 from kcpmpc.core import ScanningPlant  # noqa: E402
-from kcpmpc.integrations.bullet import (GROUND_PERIOD, BulletError, BulletPlant, ROBOTS,  # noqa: E402
-                                        bullet_system, parse_plant, record_bullet_data, registered_systems,
+from kcpmpc.integrations.bullet import (AT_BOUNDS, EXCITATION_HOLD, GROUND_PERIOD, ROBOTS,  # noqa: E402
+                                        BulletError, BulletPlant, bullet_system, parse_plant, record_bullet_data, registered_systems,
                                         skid_inputs)
 from kcpmpc.integrations.bullet_run import bullet_scenario, robot_radius  # noqa: E402
 from kcpmpc.models import lifted_input  # noqa: E402
@@ -189,8 +189,8 @@ def test_skid_turn_repeats_with_the_grounds_quarter_turn():
     """Bullet's friction directions on the plane are the world's axes: the Husky's skid turn under
     a constant command is the same from start headings a quarter turn apart and differs from one
     an eighth apart (the yaw rate swings by more than 1 rad/s), so its dynamics depend on the
-    heading mod pi/2; ``skid_inputs`` carries that harmonic and nothing else of the heading, and a
-    model that registers it is cached apart from the default one."""
+    heading mod pi/2; ``skid_inputs``, the Husky's lifted input, carries that harmonic and nothing
+    else of the heading."""
     system = bullet_system("husky")
     plant = BulletPlant(system)
     u = [np.array([0.7, -0.7])] * 15
@@ -207,7 +207,7 @@ def test_skid_turn_repeats_with_the_grounds_quarter_turn():
     dictionary.fit(X, np.full((3, 2), 0.5), X)
     w = dictionary.transform(X, np.full((3, 2), 0.5))
     assert np.allclose(w[0], w[1]) and not np.allclose(w[0], w[2])
-    assert lifted_input(system)[0] is None                     # the default: the raw rim speeds
+    assert repr(lifted_input(system)) == repr(skid_inputs())   # the Husky's default
 
 
 def test_recording_is_regenerated_by_its_seed():
@@ -220,6 +220,29 @@ def test_recording_is_regenerated_by_its_seed():
     U = np.vstack(a.inputs)
     assert np.all(U >= system.u_lower) and np.all(U <= system.u_upper)
     assert np.all(np.ptp(np.vstack(a.states)[:, 3:], axis=0) > 0.05)       # the velocities vary
+
+
+def test_excitation_puts_its_share_of_commands_at_the_bounds():
+    """``ExcitationInputs``: each component at a bound with probability ``at_bounds`` (either bound
+    equally), else uniform inside; held for ``hold`` steps; a binomial check over many draws."""
+    from kcpmpc.core import Observation
+    from kcpmpc.integrations.bullet import ExcitationInputs
+
+    system = bullet_system("husky")
+    lo, hi = np.asarray(system.u_lower), np.asarray(system.u_upper)
+    for share in (0.0, 0.3, 1.0):
+        controller = ExcitationInputs(system, np.random.default_rng(5), (1, 1), share)
+        U = np.array([controller.step(Observation(0.0, np.zeros(6), [], np.zeros(2))).u for _ in range(4000)])
+        assert np.all(U >= lo) and np.all(U <= hi)
+        at = (U == lo) | (U == hi)
+        assert abs(at.mean() - share) < 4 * math.sqrt(share * (1 - share) / U.size) + 1e-12
+        if 0 < share:
+            assert abs((U[at] == hi[np.nonzero(at)[1]]).mean() - 0.5) < 0.05
+    held = ExcitationInputs(system, np.random.default_rng(5), (3, 3))
+    U = np.array([held.step(Observation(0.0, np.zeros(6), [], np.zeros(2))).u for _ in range(9)])
+    assert np.array_equal(U[0], U[2]) and not np.array_equal(U[2], U[3])
+    with pytest.raises(ValueError, match="at_bounds"):
+        ExcitationInputs(system, np.random.default_rng(0), at_bounds=1.5)
 
 
 def test_bullet_scenario_and_the_registry():
@@ -337,8 +360,9 @@ def test_bullet_model_calibrates_with_the_stopping_rule(monkeypatch):
 
 
 def test_a_registered_lifted_input_is_a_model_of_its_own(monkeypatch):
-    """The cache key of ``bullet_model`` names the robot's lifted input: registering
-    ``skid_inputs`` for the Husky never reuses the default model, nor the other way round."""
+    """The cache key of ``bullet_model`` names the robot's lifted input: the raw input registered
+    for the Husky never reuses the default (``skid_inputs``) model, nor the other way round; the
+    key names the recording's excitation."""
     from kcpmpc.integrations import bullet_run
     from kcpmpc.integrations.bullet import BulletHusky
     from kcpmpc.models import INPUT_DICTIONARIES, register_input_dictionary
@@ -356,9 +380,10 @@ def test_a_registered_lifted_input_is_a_model_of_its_own(monkeypatch):
     for register in (False, True):
         if register:
             monkeypatch.setitem(INPUT_DICTIONARIES, BulletHusky, skid_inputs)
-            register_input_dictionary(BulletHusky, skid_inputs)
+            register_input_dictionary(BulletHusky, lambda: (None, 1))
         with pytest.raises(Called) as called:
             bullet_run.bullet_model(scenario, lift="bilinear", n_episodes=3, steps=12, progress=False)
         keys.append(called.value.args[0])
     assert keys[0]["task"]["inputs"] != keys[1]["task"]["inputs"]
-    assert "pybullet-ground" in keys[1]["task"]["inputs"] and {**keys[0], "task": None} == {**keys[1], "task": None}
+    assert "pybullet-ground" in keys[0]["task"]["inputs"] and {**keys[0], "task": None} == {**keys[1], "task": None}
+    assert keys[0]["task"]["excitation"] == [AT_BOUNDS, *EXCITATION_HOLD]

@@ -53,16 +53,17 @@ import numpy as np
 from numpy.typing import ArrayLike
 from tqdm.auto import tqdm
 
-from ..core import LaserScan, check_number
-from ..models import (Custom, Dictionary, Inputs, Polynomial, Product, RandomInputs, Trajectories, record_episode,
-                      register_feature)
+from ..core import ControlStep, LaserScan, Observation, check_number
+from ..models import (Custom, Dictionary, Inputs, Polynomial, Product, Trajectories, record_episode,
+                      register_feature, register_input_dictionary)
 from ..world import (Obstacle, Scenario, System, Workspace, register_system, snapshot, steering_radius,
                      system_names, unregister_system)
 
 __all__ = ["BulletError", "require_pybullet", "ROBOTS", "PLANT_NAMES", "RobotSpec", "BulletSystem",
            "BulletHusky", "BulletRacecar", "bullet_system", "measured_turning_radius", "parse_plant", "BulletPlant",
            "record_bullet_data", "registered_systems", "PHYSICS_HZ", "OBSTACLE_HEIGHT", "HUSKY_TORQUE",
-           "GROUND_PERIOD", "skid_inputs"]
+           "GROUND_PERIOD", "skid_inputs", "ExcitationInputs", "AT_BOUNDS",
+           "EXCITATION_HOLD"]
 
 MISSING = "PyBullet is not installed; install the extra: pip install 'kcpmpc[pybullet]'"
 #: PyBullet's default physics rate [Hz]
@@ -72,6 +73,10 @@ OBSTACLE_HEIGHT = 1.0
 #: the Husky's wheel torque limit at full size [N m] (its URDF gives none): enough to skid-turn
 #: the 46 kg robot on the plane's friction and to reach 1 m/s within about half a second
 HUSKY_TORQUE = 40.0
+#: the probability that a recorded input component is at one of its bounds (``ExcitationInputs``)
+AT_BOUNDS = 0.3
+#: the range of steps a recorded command is held for (``ExcitationInputs``)
+EXCITATION_HOLD = (1, 8)
 #: the lidar's height above the base link's origin, as a fraction of the robot's height
 _LIDAR_AT = 0.5
 #: collision filter group of the robot's links: the lidar's rays (mask ``_SEEN``) do not hit them
@@ -279,12 +284,14 @@ def skid_inputs() -> tuple:
     solver iterations), the ground's friction directions being the world's axes (``GROUND_PERIOD``). The heading is
     measured, so this is part of the state's dynamics; its harmonic is evaluated at the predicted
     heading at every step of a rollout. The squares and cubes carry the slip's nonlinear
-    response to the rim speeds. It predicts random driving better than the raw input; in closed
-    loop the MPC on it has left the workspace (see the PyBullet results), so it is not the
-    default."""
+    response to the rim speeds. The Husky's default (registered below); its model needs data
+    at the input bounds, where the MPC drives (``ExcitationInputs``): the cubic monomials
+    extrapolate badly to corners of the input box that uniform excitation rarely visits."""
     ground = Custom("pybullet-ground")
     return Dictionary([Polynomial(inputs=(0, 1), degree=3), ground, Product([ground, Inputs()])], inputs=True), 1
 
+
+register_input_dictionary(BulletHusky, skid_inputs)
 
 
 @contextlib.contextmanager
@@ -571,21 +578,54 @@ def measured_turning_radius(robot: str, scale: float, dt: float, u_lower: Tuple[
 
 
 # -- data recorded on PyBullet ---------------------------------------------------------------------
+class ExcitationInputs:
+    """Random excitation as a closed-loop ``Controller``: each command held for a random number of
+    steps in ``hold``, each of its components at one of its two bounds (either with probability
+    1/2) with probability ``at_bounds`` and otherwise uniform between them, drawn from ``rng``.
+    ``at_bounds`` 0 is uniform excitation (``kcpmpc.models.RandomInputs``). An MPC drives mostly at
+    its input bounds (a saturated turn, the top speed), where uniform commands rarely go, so a
+    model fitted to uniform excitation extrapolates there; ``AT_BOUNDS`` puts a share of the
+    data there."""
+
+    def __init__(self, system: System, rng: np.random.Generator, hold: Tuple[int, int] = (1, 5),
+                 at_bounds: float = AT_BOUNDS):
+        self.system, self.rng, self.hold = system, rng, hold
+        self.at_bounds = check_number("at_bounds", at_bounds, at_least=0, at_most=1)
+        self._u = np.zeros(system.n_u)
+        self._left = 0
+
+    def reset(self) -> None:
+        self._left = 0
+
+    def step(self, observation: Observation) -> ControlStep:
+        if self._left == 0:
+            lo, hi = np.asarray(self.system.u_lower, float), np.asarray(self.system.u_upper, float)
+            u = self.rng.uniform(lo, hi)
+            bound = self.rng.random(len(u)) < self.at_bounds
+            upper = self.rng.random(len(u)) < 0.5
+            self._u = np.where(bound, np.where(upper, hi, lo), u)
+            self._left = int(self.rng.integers(self.hold[0], self.hold[1] + 1))
+        self._left -= 1
+        return ControlStep(u=self._u.copy())
+
+
 def record_bullet_data(system: BulletSystem, n_episodes: int = 60, steps: int = 50, seed: int = 0,
-                       hold: Tuple[int, int] = (1, 5), progress: bool = False) -> Trajectories:
+                       hold: Tuple[int, int] = EXCITATION_HOLD, progress: bool = False,
+                       at_bounds: float = AT_BOUNDS) -> Trajectories:
     """Random excitation of the robot on an empty plane (Algorithm 1, line 1, without equations):
     each episode starts at rest at a position uniform in the default box with a uniform heading
-    (``system.sample_lower``/``sample_upper``) and is driven by commands uniform in the input
-    bounds, each held for a random number of steps in ``hold`` (``RandomInputs`` through the
-    closed loop). Recorded: the measured states (heading unwrapped) and the commanded inputs.
-    Deterministic in ``seed``: a recording is regenerated, not shipped."""
+    (``system.sample_lower``/``sample_upper``) and is driven by random commands, each held for a
+    random number of steps in ``hold``, each component at a bound with probability ``at_bounds``
+    and otherwise uniform in its bounds (``ExcitationInputs`` through the closed loop). Recorded:
+    the measured states (heading unwrapped) and the commanded inputs. Deterministic in ``seed``:
+    a recording is regenerated, not shipped."""
     check_number("n_episodes", n_episodes, integer=True, at_least=1)
     check_number("steps", steps, integer=True, at_least=1)
+    controller = ExcitationInputs(system, np.random.default_rng(seed), hold, at_bounds)
     plant = BulletPlant(system)
     try:
-        rng = np.random.default_rng(seed)
+        rng = controller.rng
         lo, hi = np.asarray(system.sample_lower), np.asarray(system.sample_upper)
-        controller = RandomInputs(system, rng, hold)
         data = Trajectories()
         for _ in tqdm(range(n_episodes), disable=None if progress else True, desc=f"recording on PyBullet ({system.robot})"):
             data.append(*record_episode(controller, plant, system, rng.uniform(lo, hi), steps, seed))

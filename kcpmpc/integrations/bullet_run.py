@@ -5,7 +5,8 @@ and the run judged by PyBullet (``kcpmpc run SCENARIO --plant pybullet:husky``).
 ``bullet_scenario`` keeps the scenario's start position and heading (the robot at rest), its
 targets, tolerance, step limit, workspace and obstacles, and gives it the robot's system and its
 bounding disc about the base link as the radius (at least the scenario's own). The model
-(``bullet_model``) is fitted to random excitation on the empty plane (``record_bullet_data``) and
+(``bullet_model``) is fitted to random excitation on the empty plane (``record_bullet_data``, a
+share of its commands at the input bounds, where an MPC drives) and
 calibrated on random training scenarios like the task (``kcpmpc.pipeline.calibration.calibrate``
 with the PyBullet plant of each), at the deployed margin when a confidence is given. A run's
 clearances, box clearances and collisions are PyBullet's (``BulletPlant.judged``).
@@ -26,7 +27,7 @@ from ..pipeline import (CALIBRATION_TOLERANCE, Calibration, cached_model, calibr
                         calibration_task, model_key)
 from ..perception import LidarPlant, Perception
 from ..world import Lidar, Scenario, merge_slots, parse_scenario
-from .bullet import (BulletPlant, BulletSystem, bullet_system, record_bullet_data, registered_systems,
+from .bullet import (AT_BOUNDS, EXCITATION_HOLD, BulletPlant, BulletSystem, bullet_system, record_bullet_data, registered_systems,
                      require_pybullet)
 
 __all__ = ["robot_radius", "bullet_scenario", "bullet_model", "run_bullet", "lidar_plant", "bullet_result_dict",
@@ -87,14 +88,15 @@ def bullet_model(like: Scenario, lift: str = "bilinear", dim: Optional[int] = No
     (``calibrate``'s ``compile``): a physics step costs milliseconds, the compiled QP data saves
     a fraction of one, and a fresh problem's compilation costs seconds of the C compiler. Cached like ``default_model`` under the
     calibration's task, the PyBullet API version, the robot's lifted input (``lifted_input``: one
-    registered at run time changes it), the lift, the sizes and the stopping rule."""
+    registered at run time changes it), the recording's share of commands at the input bounds
+    and the commands' hold (``AT_BOUNDS``, ``EXCITATION_HOLD``), the lift, the sizes and the stopping rule."""
     p, _ = require_pybullet()
     system = like.system
     if not isinstance(system, BulletSystem):
         raise ValueError(f"scenario {like.name!r}: its system {system.name!r} is not a PyBullet robot")
     dim = system.lift_dim if dim is None else dim
     task = {**calibration_task(like, n_calibration, seed + 1000), "pybullet": p.getAPIVersion(),
-            "version": __version__, "inputs": repr(lifted_input(system))}
+            "version": __version__, "inputs": repr(lifted_input(system)), "excitation": [AT_BOUNDS, *EXCITATION_HOLD]}
     early = None if confidence is None or tolerance is None else [confidence, tolerance]
     key = model_key(task, lift, dim, seed, n_episodes, steps, early_stop=early)
 
