@@ -274,18 +274,23 @@ def test_unknown_plant_and_missing_pybullet_are_one_line(capsys, monkeypatch):
 @pytest.mark.slow
 def test_run_on_pybullet_end_to_end(tmp_path, monkeypatch, capsys):
     """record on PyBullet, learn, calibrate in closed loop on PyBullet at the deployed margin,
-    run and judge: single_obstacle is reached without contact, the result names the plant."""
+    run and judge: single_obstacle is reached without contact, the result names the plant; the
+    same (cached) model from the robot's lidar (``--obstacles lidar``: rayTestBatch scans through
+    kcpmpc.perception) reaches it too, judged against PyBullet's true bodies."""
     import json
 
     monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path / "cache"))
-    out = tmp_path / "husky.json"
-    assert main(["run", "single_obstacle", "--plant", "pybullet:husky", "--calibration-runs", "4",
-                 "--out", str(out)]) == 0
-    res = json.loads(out.read_text())
-    assert res["plant"] == "pybullet:husky" and res["scenario"] == "single-obstacle@pybullet:husky"
-    assert res["reached_all"] and res["collision_steps"] == 0 and res["min_clearance"] > 0
-    assert 0 < res["delta"] < 0.5 and res["confidence"] == 0.98
-    assert res["agent_radius"] == pytest.approx(robot_radius(bullet_system("husky")))
+    for obstacles in ("truth", "lidar"):
+        out = tmp_path / f"husky-{obstacles}.json"
+        assert main(["run", "single_obstacle", "--plant", "pybullet:husky", "--calibration-runs", "4",
+                     "--obstacles", obstacles, "--out", str(out)]) == 0
+        res = json.loads(out.read_text())
+        assert res["plant"] == "pybullet:husky" and res["scenario"] == "single-obstacle@pybullet:husky"
+        assert res["reached_all"] and res["collision_steps"] == 0 and res["min_clearance"] > 0
+        assert 0 < res["delta"] < 0.5 and res["confidence"] == 0.98
+        assert res["agent_radius"] == pytest.approx(robot_radius(bullet_system("husky")))
+        assert res.get("obstacle_source", "truth") == obstacles
+    assert min(res["tracks_per_step"]) >= 1          # the obstacle is seen at every scan
     capsys.readouterr()
 
 
