@@ -146,6 +146,13 @@ def test_a_car_off_its_path_is_replanned_from_its_pose():
     for k in range(ref.replan_every):
         ref(pushed, target, obstacles, 0.0, 0.0, 0.1, heading=math.pi / 2)
     assert ref.n_replans_ == 2
+    # the replan is anytime: the call that starts it builds its grid, the search and the
+    # smoothing follow at the next calls
+    for k in range(ref.replan_every - 1):
+        if np.allclose(ref.path_[0], pushed):
+            break
+        ref(pushed, target, obstacles, 0.0, 0.0, 0.1, heading=math.pi / 2)
+    assert ref.n_replans_ == 2
     np.testing.assert_allclose(ref.path_[0], pushed)
     # on its path, the car keeps it (the periodic replan's hysteresis keeps the current path)
     on_path = ref.path_[3].copy()
