@@ -15,7 +15,8 @@ medians: kcpmpc's reference + MPC, the CBF's QP, IR-SIM's whole step for its beh
 against the CBF-QP on the worlds both reach, how often kcpmpc rg is at least as fast; how each
 controller's runs ended (``termination``) and their outcome (``outcome``: ``collided`` for a run
 with a collision step, else ``reached`` or the termination), the outcome of every controller on
-every world (``by_world``), the runs of kcpmpc's controllers that ended ``stalled`` on a world the
+every world (``by_world``) with its collision steps, first collision step, least clearance, time
+and steps (``per_world``), the runs of kcpmpc's controllers that ended ``stalled`` on a world the
 CBF-QP or the NLP reached (``stalled_where_peer_reached``) and every such run that did not reach
 it cleanly, by outcome (``failed_where_peer_reached``), and the steps spent waiting for movers and
 the escapes from pockets. ``--no-shipped``: the random worlds only.
@@ -55,6 +56,8 @@ CONTROLLERS = ("rg", "soft", "nlp", "cbf", "dash", "rvo")
 KCPMPC = ("rg", "soft", "nlp")          # kcpmpc's controllers
 PEERS_REACHING = ("cbf", "nlp")         # a world one of these reaches must be reached by kcpmpc's
 FAILURES = ("collided", "stalled", "max_steps", "stopped")   # the outcomes other than reached
+PER_WORLD = ("outcome", "termination", "collision_steps", "first_collision_step", "min_clearance", "time_s", "steps",
+             "waiting_steps", "escapes")                      # a run's figures kept per world
 QUICK = {"worlds": ("diff_small",), "random": 1, "controllers": ("rg", "nlp", "cbf", "dash"),
          "model": {"n_episodes": 30, "steps": 30, "n_calibration": 2}, "max_steps": 150}
 
@@ -100,10 +103,12 @@ def one_run(spec, controller: str, seed: int, sizes: dict, max_steps) -> dict:
     res = run_world(world, controller, model, delta=delta, confidence=CONFIDENCE, seed=seed,
                     max_steps=max_steps)
     d = res.to_dict()
+    hit = np.flatnonzero((np.asarray(res.clearance)[1:] < 0) | (np.asarray(res.workspace_clearance)[1:] < 0))
     return {"world": world.name, "kinematics": world.kinematics, "controller": controller,
             "seed": seed, "reached_all": d["reached_all"], "outcome": outcome(res), "steps": d["steps"],
             "time_s": d["time_s"], "collision_steps": d["collision_steps"],
-            "any_collision": d["collision_steps"] > 0, "min_clearance": d["min_clearance"],
+            "any_collision": d["collision_steps"] > 0,
+            "first_collision_step": int(hit[0]) + 1 if hit.size else None, "min_clearance": d["min_clearance"],
             "ms_median": d["step_ms"]["median"], "delta": d["delta"],
             "solver_failures": d["solver_failures"], "termination": d["termination"],
             "max_steps_without_progress": d["max_steps_without_progress"],
@@ -148,6 +153,9 @@ def aggregate(runs: list) -> dict:
                       for c in CONTROLLERS if any(r["controller"] == c for r in runs)}
     out["by_world"] = {w: {c: by[(w, c)]["outcome"] for c in CONTROLLERS if (w, c) in by}
                        for w in dict.fromkeys(r["world"] for r in runs)}
+    out["per_world"] = {w: {c: {k: by[(w, c)].get(k) for k in PER_WORLD}
+                            for c in CONTROLLERS if (w, c) in by}
+                        for w in dict.fromkeys(r["world"] for r in runs)}
     out["termination"] = {c: {t: sum(r["controller"] == c and r.get("termination") == t for r in runs)
                               for t in ("reached", "stalled", "stopped", "max_steps")}
                           for c in CONTROLLERS if any(r["controller"] == c for r in runs)}

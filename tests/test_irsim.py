@@ -202,6 +202,9 @@ def test_benchmark_quick(small_model, tmp_path):
     for run in runs:
         assert (run["outcome"] == "reached") == (run["reached_all"] and run["collision_steps"] == 0)
         assert agg["by_world"][run["world"]][run["controller"]] == run["outcome"]
+        row = agg["per_world"][run["world"]][run["controller"]]   # the run's figures per world
+        assert (row["collision_steps"], row["min_clearance"]) == (run["collision_steps"], run["min_clearance"])
+        assert row["first_collision_step"] is None or 1 <= row["first_collision_step"] <= run["steps"]
     peer_done = {w for (w, c), o in outcome.items() if c in ("cbf", "nlp") and o == "reached"}
     assert any(w.startswith("random-") and outcome[(w, "nlp")] == "reached" for w in peer_done)
     assert {w: outcome[(w, "rg")] for w in peer_done} == {w: "reached" for w in peer_done}
