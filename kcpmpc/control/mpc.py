@@ -206,7 +206,8 @@ def task_settings(system, options: Optional[dict] = None,
 class MPCStep:
     """What one control step returns. Times in milliseconds (``time.perf_counter``):
     ``setup_ms`` everything before the solver is entered (parameters, data evaluation, the
-    back-end's ``update`` and warm start), ``solve_ms`` the solver call alone, ``total_ms`` the
+    back-end's ``update`` and warm start; a fallback before any setup: the time before it),
+    ``solve_ms`` the solver call alone, ``total_ms`` the
     whole ``MPC.step`` (setup, solve and the plan read out of the solution). ``parts_ms`` splits a
     solved step's total into ``parameters`` (state checks, the parameter vector, the obstacle
     slots), ``data`` (the QP data function; 0 for the NLP), ``update`` (the back-end's update and
