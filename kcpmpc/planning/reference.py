@@ -351,9 +351,10 @@ class ReferenceGenerator:
         search_per_call: the cells a call may expand of the search of a periodic replan or of
             one for a new target (100; the call that starts it builds its grid and the search
             starts at the next call; None: every plan is searched to its end in the call that
-            starts it). A search that needs more goes on at the next calls on the grid it started on, the current
-            path followed meanwhile: replanning is anytime, and a call's cost bounded by a
-            count, so the closed loop stays deterministic. A path that becomes blocked is
+            starts it). A search that needs more goes on at the next calls on the grid it
+            started on, the current path followed meanwhile: replanning is anytime, and a
+            call's cost bounded by a count, so the closed loop stays deterministic. A path that
+            becomes blocked is
             replanned at once (a replan under way is dropped), and the first plan (no path to
             follow), escapes and ``replan`` search to the end.
 
@@ -770,6 +771,7 @@ class ReferenceGenerator:
             job.goal, job.goal_pt = tc, target
         else:
             if self._bounds is None and self._auto_pad < _AUTO_PAD_LARGE:
+                # maybe the way round is outside the automatic box: try once with a larger one
                 self._auto_pad, self._box = _AUTO_PAD_LARGE, None
                 self.n_replans_ -= 1
                 return self._plan(position, target, obstacles, t, delta, radius, job.previous is not None, expansions)
