@@ -354,9 +354,8 @@ class ReferenceGenerator:
             starts it). A search that needs more goes on at the next calls on the grid it
             started on, the current path followed meanwhile: replanning is anytime, and a
             call's cost bounded by a count, so the closed loop stays deterministic. A path that
-            becomes blocked is
-            replanned at once (a replan under way is dropped), and the first plan (no path to
-            follow), escapes and ``replan`` search to the end.
+            becomes blocked is replanned at once (a replan under way is dropped), and the first
+            plan (no path to follow), escapes and ``replan`` search to the end.
 
     Stalls and escapes. A robot can stand still with a path ahead that the MPC cannot follow
     (a pocket between obstacles its tightened constraints do not let it through, or a heading
