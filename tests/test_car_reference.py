@@ -239,3 +239,18 @@ def test_a_replan_is_spread_over_calls_and_finds_the_path_of_a_whole_search(monk
             assert max(runs) <= per_call and sum(runs) > per_call
     np.testing.assert_allclose(paths[0][0], [0.0, 0.6])
     np.testing.assert_array_equal(paths[0], paths[1])
+
+
+def test_a_car_at_the_end_of_its_path_beside_the_goal_is_replanned_from_its_pose():
+    """The car stopped at its path's end 0.13 m beside the goal (inside its turning circle,
+    within ``replan_distance`` of the path): tracking the point cannot reach it, so the periodic
+    check plans the manoeuvre from the pose, which ends within two cells of the goal."""
+    target = np.array([2.0, 0.0])
+    ref = CarReference(workspace=((-1, -2), (4, 2)), turning_radius=R, forward_speed=1.0, replan_every=5)
+    ref(np.array([0.0, 0.0]), target, [], 0.0, 0.0, 0.1, heading=0.0)
+    beside = np.array([2.0, 0.13])
+    for _ in range(3 * ref.replan_every):
+        ref(beside, target, [], 0.0, 0.0, 0.1, heading=0.0)
+    np.testing.assert_allclose(ref.path_[0], beside)
+    assert np.linalg.norm(ref.path_[-1] - target) <= 0.1 + 1e-9
+    assert len(ref.cusps_) >= 1 or np.ptp(ref.path_[:, 0]) > R   # a reversal or a loop round

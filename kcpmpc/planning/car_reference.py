@@ -64,7 +64,8 @@ cusp, pulled back when its chord crosses a blocked cell; the next segment starts
 is within ``cusp_tolerance`` of the cusp (``cusps_`` holds the index of the last point before
 each reversal). Between replans a call costs what ``ReferenceGenerator``'s does. A periodic replan keeps the current path unless the new one is
 faster by more than ``hysteresis``; a robot more than ``replan_distance`` off its segment (the
-MPC tracks a point, not the path) is replanned from where it is when the periodic replan falls
+MPC tracks a point, not the path), or at the end of its path short of its goal by more than
+``cusp_tolerance`` (a goal abeam), is replanned from where it is when the periodic replan falls
 due, since the manoeuvre it needs starts from its pose.
 
 The robot's heading comes with each call (``heading=``; ``uses_heading`` tells the closed loop
@@ -560,10 +561,17 @@ class CarReference(ReferenceGenerator):
         return not self._replanning() and super()._map_blocks(position, delta, radius)
 
     def _off_path(self, position: np.ndarray) -> bool:
-        """Whether the robot is farther than ``replan_distance`` from the current segment."""
+        """Whether the robot is farther than ``replan_distance`` from the current segment, or
+        has come to the end of its path (projected within ``cusp_tolerance`` of it) farther
+        than ``cusp_tolerance`` from its goal: a goal abeam of a car, inside its turning
+        circle, is reached by a manoeuvre from where the car is, not by tracking the point."""
         p = as_point("position", position)
         s = self._progress(p)
-        return float(np.hypot(*(point_at(self.path_, self._arc, s) - p))) > self.replan_distance
+        if float(np.hypot(*(point_at(self.path_, self._arc, s) - p))) > self.replan_distance:
+            return True
+        return (self.goal_ is not None and self._segment >= len(self.cusps_)
+                and float(self._arc[-1]) - s <= self.cusp_tolerance
+                and float(np.hypot(*(self.goal_ - p))) > self.cusp_tolerance)
 
     # -- planning ---------------------------------------------------------------------------
     def _cell_search(self, grid: Grid, start: Tuple[int, int], goal: Tuple[int, int]):
