@@ -49,8 +49,9 @@ by one over poses (x, y, heading), Hybrid A* (Dolgov, Thrun, Montemerlo and Dieb
    warning.
 
 The search runs in parts (``_PoseSearch``, ``grid.GridSearch``'s interface), so replanning is
-anytime as ``ReferenceGenerator``'s: a periodic replan, one for a new target and one for a
-blocked path or a car off its path expand at most ``search_per_call`` poses a call (8), the
+anytime as ``ReferenceGenerator``'s: with ``search_per_call`` k (None by default: every search
+to its end in one call), a periodic replan, one for a new target and one for a blocked path or
+a car off its path expand at most k poses a call, the
 current path followed meanwhile (its checks, blocked and off-path, wait until the search has
 ended and its path is taken); a heuristic that is not cached (the free cells changed) is
 computed in a call of its own, after the call that built the grid. The first plan (no path to
@@ -458,7 +459,8 @@ class CarReference(ReferenceGenerator):
         max_expansions: poses the search expands before it gives up (10,000; the escape a
             quarter of them); ``budget_ms`` bounds its time as well.
         search_per_call: poses a call expands of a search that has a path to follow meanwhile
-            (8; None: every search to its end in the call that starts it).
+            (None: every search to its end in the call that starts it; 8 bounds a call's search
+            to about the cost of a replan-starting call of ``ReferenceGenerator``).
         replan_distance: a robot farther than this [m] from the current segment (checked every
             ``replan_every`` calls) gets a new plan from where it is (0.15).
         footprint_offsets: a long robot's covering discs, their centres' offsets [m] along the
@@ -481,7 +483,7 @@ class CarReference(ReferenceGenerator):
     max_expansions: int = 10_000
     replan_distance: float = 0.15
     footprint_offsets: Tuple[float, ...] = (0.0,)
-    search_per_call: Optional[int] = 8
+    search_per_call: Optional[int] = None
 
     _search_first: ClassVar[bool] = False   # the regions labelled: the cell search is not the plan
 
