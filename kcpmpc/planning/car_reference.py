@@ -49,8 +49,9 @@ by one over poses (x, y, heading), Hybrid A* (Dolgov, Thrun, Montemerlo and Dieb
    warning.
 
 The search runs in parts (``_PoseSearch``, ``grid.GridSearch``'s interface), so replanning is
-anytime as ``ReferenceGenerator``'s: a periodic replan, one for a new target and one for a
-blocked path or a car off its path expand at most ``search_per_call`` poses a call (8), the
+anytime as ``ReferenceGenerator``'s: with ``search_per_call`` k (None by default: every search
+to its end in one call), a periodic replan, one for a new target and one for a blocked path or
+a car off its path expand at most k poses a call, the
 current path followed meanwhile (its checks, blocked and off-path, wait until the search has
 ended and its path is taken); a heuristic that is not cached (the free cells changed) is
 computed in a call of its own, after the call that built the grid. The first plan (no path to
@@ -64,7 +65,8 @@ cusp, pulled back when its chord crosses a blocked cell; the next segment starts
 is within ``cusp_tolerance`` of the cusp (``cusps_`` holds the index of the last point before
 each reversal). Between replans a call costs what ``ReferenceGenerator``'s does. A periodic replan keeps the current path unless the new one is
 faster by more than ``hysteresis``; a robot more than ``replan_distance`` off its segment (the
-MPC tracks a point, not the path) is replanned from where it is when the periodic replan falls
+MPC tracks a point, not the path), or at the end of its path short of its goal by more than
+``cusp_tolerance`` (a goal abeam), is replanned from where it is when the periodic replan falls
 due, since the manoeuvre it needs starts from its pose.
 
 The robot's heading comes with each call (``heading=``; ``uses_heading`` tells the closed loop
@@ -457,7 +459,8 @@ class CarReference(ReferenceGenerator):
         max_expansions: poses the search expands before it gives up (10,000; the escape a
             quarter of them); ``budget_ms`` bounds its time as well.
         search_per_call: poses a call expands of a search that has a path to follow meanwhile
-            (8; None: every search to its end in the call that starts it).
+            (None: every search to its end in the call that starts it; 8 bounds a call's search
+            to about the cost of a replan-starting call of ``ReferenceGenerator``).
         replan_distance: a robot farther than this [m] from the current segment (checked every
             ``replan_every`` calls) gets a new plan from where it is (0.15).
         footprint_offsets: a long robot's covering discs, their centres' offsets [m] along the
@@ -480,7 +483,7 @@ class CarReference(ReferenceGenerator):
     max_expansions: int = 10_000
     replan_distance: float = 0.15
     footprint_offsets: Tuple[float, ...] = (0.0,)
-    search_per_call: Optional[int] = 8
+    search_per_call: Optional[int] = None
 
     _search_first: ClassVar[bool] = False   # the regions labelled: the cell search is not the plan
 
@@ -560,10 +563,17 @@ class CarReference(ReferenceGenerator):
         return not self._replanning() and super()._map_blocks(position, delta, radius)
 
     def _off_path(self, position: np.ndarray) -> bool:
-        """Whether the robot is farther than ``replan_distance`` from the current segment."""
+        """Whether the robot is farther than ``replan_distance`` from the current segment, or
+        has come to the end of its path (projected within ``cusp_tolerance`` of it) farther
+        than ``cusp_tolerance`` from its goal: a goal abeam of a car, inside its turning
+        circle, is reached by a manoeuvre from where the car is, not by tracking the point."""
         p = as_point("position", position)
         s = self._progress(p)
-        return float(np.hypot(*(point_at(self.path_, self._arc, s) - p))) > self.replan_distance
+        if float(np.hypot(*(point_at(self.path_, self._arc, s) - p))) > self.replan_distance:
+            return True
+        return (self.goal_ is not None and self._segment >= len(self.cusps_)
+                and float(self._arc[-1]) - s <= self.cusp_tolerance
+                and float(np.hypot(*(self.goal_ - p))) > self.cusp_tolerance)
 
     # -- planning ---------------------------------------------------------------------------
     def _cell_search(self, grid: Grid, start: Tuple[int, int], goal: Tuple[int, int]):
