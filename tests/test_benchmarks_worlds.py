@@ -25,12 +25,21 @@ def test_physics(tmp_path, model_cache):
         assert r["delta"]["nlp"] == r["delta"]["learned"]          # one calibration of the learned model
         # learned on PyBullet: better over 10 steps than the textbook kinematics of the true dimensions
         assert r["errors"]["learned"]["median"] < r["errors"]["textbook"]["median"]
-        for part, errors in (("ratios", r["errors"]), ("closed_loop_ratios", r["closed_loop_errors"])):
+        for part, errors in (("ratios", r["errors"]), ("ratios_uniform", r["errors_uniform"]),
+                             ("closed_loop_ratios", r["closed_loop_errors"])):
             for q in ("median", "q98"):
                 assert r[part][q] == pytest.approx(errors["textbook"][q] / errors["learned"][q])
         b = r["errors"]["bound"]   # the nonparametric reference of the measured state
         assert _finite(b["median"]) and 0 <= b["median"] <= b["q98"]
         assert r["closed_loop_errors"]["windows"] > 0
+        # the ablation: the lifted input (the Husky's also the raw one) on both recordings
+        fits = {"lifted/at_bounds", "lifted/uniform"} | ({"raw/at_bounds", "raw/uniform"} if r["robot"] == "husky" else set())
+        assert set(r["excitation"]) == fits | {"lifted_input"}
+        assert ("pybullet-ground" in r["excitation"]["lifted_input"]) == (r["robot"] == "husky")
+        for fit in fits:
+            for test in ("held_out", "held_out_uniform", "closed_loop"):
+                e = r["excitation"][fit][test]
+                assert _finite(e["median"]) and 0 <= e["median"] <= e["q98"]
         assert 1 <= r["calibration_runs"]["learned"] <= data["sizes"]["n_calibration"]
     rows = data["rows"]
     assert [(r["robot"], r["model"]) for r in rows] == [(robot, m) for robot in ("husky", "racecar")
