@@ -290,13 +290,13 @@ def excitation(system, recording, seed: int, tests: dict) -> dict:
     own = next((c for c in type(system).__mro__ if c in INPUT_DICTIONARIES), None)
     out: dict = {"lifted_input": repr(lifted_input(system)[0])}
     for inputs in ("lifted", "raw") if own is not None else ("lifted",):
-        factory = INPUT_DICTIONARIES.pop(own) if inputs == "raw" else None
+        factory = INPUT_DICTIONARIES.pop(own) if inputs == "raw" and own is not None else None
         try:
             for name, data in recordings.items():
                 model, _ = fit_model("bilinear", system, data, system.lift_dim, seed=seed)
                 out[f"{inputs}/{name}"] = {test: errors(model, d) for test, d in tests.items()}
         finally:
-            if factory is not None:
+            if factory is not None and own is not None:
                 INPUT_DICTIONARIES[own] = factory
     return out
 
