@@ -9,7 +9,9 @@ sensor's pose included):
 - a beam with a return at range r (``LaserScan.valid``) passes through free space up to the
   return: the cells of its points sampled every half cell from the sensor up to
   ``r - max(resolution / 2, 3 noise_std)`` (the scan's documented noise; the return itself may
-  lie that far beyond the surface) gain ``miss``; the cell of the return gains ``hit``;
+  lie that far beyond the surface) gain ``miss``; the cell of the return (of the point
+  ``HIT_BEHIND`` of a cell behind it: a return on a cell's side belongs to the cell behind it)
+  gains ``hit``;
 - a beam that reads +inf or at least ``range_max`` saw nothing up to ``range_max``: its cells up
   to ``range_max`` gain ``miss`` (ROS's convention for "no return within range");
 - a NaN, -inf or a range below ``range_min`` is a failed reading and changes nothing;
@@ -62,6 +64,9 @@ __all__ = ["ScanMap", "MappingPerception", "MAX_SCAN_MAP_CELLS"]
 
 #: the most cells ``ScanMap.for_box`` gives a map (its resolution grows to keep within it)
 MAX_SCAN_MAP_CELLS = 62_500
+#: how far behind its return, in cells, the cell of a return is taken (a return on a cell's side,
+#: as on a map whose cells are the sensor map's, belongs to the cell behind it, where the surface is)
+HIT_BEHIND = 1e-3
 #: the side, in cells, of the square tiles whose pieces and distance field are kept apart
 TILE = 16
 
@@ -312,7 +317,9 @@ class ScanMap:
         u0, v0 = (scan.pose[:2] - self.lower) / res
         free = self._flat(u0 + np.outer(np.cos(angles) / res, along)[keep],
                           v0 + np.outer(np.sin(angles) / res, along)[keep])
-        hits = self.cells(scan.points())
+        a = scan.angles[valid] + scan.pose[2]
+        behind = r[valid] + HIT_BEHIND * self.resolution   # a return on a cell side: the cell behind it
+        hits = self.cells(scan.pose[:2] + behind[:, None] * np.column_stack([np.cos(a), np.sin(a)]))
         flat = self.log_odds.reshape(-1)
         touched = np.zeros(flat.size, dtype=bool)
         touched[free[free >= 0]] = True
