@@ -197,3 +197,11 @@ def test_mapping_perception_gives_the_map_pieces_near_the_sensor():
     assert pieces and all(any(q is o for o in out) for q in pieces) and p.piece_counts == [len(pieces)]
     assert p.slots["polygon"][0] == p.shapes.polygon_slots + p.map_slots
     assert p.record()["scan_map_pieces_per_step"] == [len(pieces)]
+
+
+def test_a_return_on_a_cell_side_marks_the_cell_behind_it():
+    box = shapely.box(0.2, 0.2, 1.0, 1.8)   # its right side on the grid line x = 1.0
+    m = ScanMap((0, 0), (2, 2), 0.1)
+    m.update(shapely_scan(box, (1.5, 1.0, math.pi), n=90, range_max=1.0))
+    occupied = np.argwhere(m.state == 1)
+    assert len(occupied) > 5 and set(occupied[:, 0].tolist()) == {9}   # the box's cells, not the free ones at x >= 1
