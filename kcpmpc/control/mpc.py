@@ -466,14 +466,24 @@ class _Slots:
         """The group's parameter vector from the slotted obstacles' parameters (k, n),
         translations (N, k, 2) and region radii (N, k), the slots beyond them filled with inert
         obstacles (radius 0)."""
-        K, k = self.group.count, len(params)
-        f = np.broadcast_to(self.inert_params, (K, len(self.inert_params))).copy()
+        K, N = self.group.count, moves.shape[0]
+        out = np.empty(K * (len(self.inert_params) + 3 * N))
+        self.write(out, params, moves, radii)
+        return out
+
+    def write(self, out: np.ndarray, params: np.ndarray, moves: np.ndarray, radii: np.ndarray) -> None:
+        """``padded`` written into ``out`` (the group's part of the parameter vector) in place."""
+        K, k, N = self.group.count, len(params), moves.shape[0]
+        n_f = K * len(self.inert_params)
+        f = out[:n_f].reshape(K, -1)
+        f[k:] = self.inert_params
         f[:k] = params
-        m = np.broadcast_to(self.inert_move, (moves.shape[0], K, 2)).copy()
+        m = out[n_f:n_f + 2 * N * K].reshape(N, K, 2)
+        m[:, k:] = self.inert_move
         m[:, :k] = moves
-        r = np.zeros((moves.shape[0], K))
+        r = out[n_f + 2 * N * K:].reshape(N, K)
+        r[:, k:] = 0.0
         r[:, :k] = radii
-        return np.concatenate([f.ravel(), m.ravel(), r.ravel()])
 
 
 class MPC:
@@ -558,6 +568,7 @@ class MPC:
         self._probing = False  # inside the standstill probe: its failures are not the step's
         self._now: Tuple[float, Optional[Sequence]] = (0.0, None)
         self._measured_set: Tuple[Optional[Sequence], ObstacleSet] = (None, ObstacleSet([]))
+        self._measured_list: Tuple[Optional[Sequence], Any] = (None, None)   # ``_measured``
         self._ms_per_iteration = 0.02  # the deadline's estimate of an iteration's cost, updated
         self._ms_per_solve = 0.0  # and of a solve's (``_solve``), for the probes' budget
         self._ms_fallback = 0.0  # and of the fallback's (``_fallback``), kept out of the solve's cap
@@ -698,7 +709,7 @@ class MPC:
                 self._fixed_views()
             self._move_fixed_slots(t, obstacles)
         else:
-            theta[s_at] = self._obstacle_params(x, t, obstacles)
+            self._obstacle_params(x, t, obstacles, theta[s_at])
             self._slots_rewritten = self._fixed_slots
         return ub, theta
 
@@ -774,9 +785,8 @@ class MPC:
         obstacles move with their velocity (constant, as measured) and the radii are 0. A varying
         list (``_varying``) is packed where it is measured: its displacement now is 0."""
         if varying:
-            velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
+            _, velocity, centres = self._measured(obstacles)
             now = np.zeros_like(velocity)
-            centres = np.array([o.reference_point for o in obstacles], dtype=float).reshape(-1, 2)
         else:
             now, velocity = self._motion(t, obstacles)
             centres = self._centres
@@ -852,15 +862,24 @@ class MPC:
                              f"has no slots (min_slots)")
         return contents
 
-    def _obstacle_params(self, x, t, obstacles) -> np.ndarray:
+    def _measured(self, obstacles):
+        """A varying list's slot contents (``_measured_slots``), velocities and reference points
+        (M, 2), computed once per step (the standstill probes' solves reuse them)."""
+        if self._measured_list[0] is not obstacles:
+            velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
+            centres = np.array([o.reference_point for o in obstacles], dtype=float).reshape(-1, 2)
+            self._measured_list = (obstacles, (self._measured_slots(obstacles), velocity, centres))
+        return self._measured_list[1]
+
+    def _obstacle_params(self, x, t, obstacles, out: np.ndarray) -> None:
         """More obstacles than slots, or a varying list (``_varying``): the slots' parameters,
         the nearest obstacles of each kind (smallest signed distance, the kind's
         ``stacked_distance``, less the region radius, to the measured position now or to the
         previous plan, at each plan step's predicted obstacle position), moved over the horizon
-        and with their region radii as ``_predicted_moves`` gives them, ravelled in the order of
-        ``MPCProblem``'s parameters."""
+        and with their region radii as ``_predicted_moves`` gives them, written into ``out`` in
+        the order of ``MPCProblem``'s parameters (``_Slots.write``)."""
         varying = self._varying(obstacles)
-        contents = (self._measured_slots(obstacles) if varying else
+        contents = (self._measured(obstacles)[0] if varying else
                     [(s.index, s.params, s.anchors) for s in self._slots])
         now, moves, radii = self._predicted_moves(t, obstacles, varying)
         # distance of each obstacle to the robot now and to the previous plan, step by step
@@ -870,17 +889,17 @@ class MPC:
         if self._w is not None:
             P = np.vstack([P, self._plan[1:], self._plan[-1:]])
             off, grow = np.concatenate([off, moves]), np.vstack([grow, radii])
-        parts = []
+        start = 0
         for s, (index, params, anchors) in zip(self._slots, contents):
-            sel = np.arange(len(index))
             if s.group.count < len(index):
                 rel = P[:, None] - (anchors + off[:, index])
                 d = (s.group.kind.stacked_distance(rel, params, s.group.size)
                      - grow[:, index]).min(axis=0)
                 sel = np.sort(np.argpartition(d, s.group.count - 1)[:s.group.count])
-            parts.append(s.padded(params[sel], anchors[sel] + moves[:, index[sel]],
-                                  radii[:, index[sel]]))
-        return np.concatenate(parts) if parts else np.zeros(0)
+                index, params, anchors = index[sel], params[sel], anchors[sel]
+            end = start + s.group.count * (len(s.inert_params) + 3 * self.N)
+            s.write(out[start:end], params, anchors + moves[:, index], radii[:, index])
+            start = end
 
     def qp_data(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
                 obstacles: Optional[Sequence] = None, predicted: Optional[np.ndarray] = None,
@@ -893,7 +912,7 @@ class MPC:
             raise ValueError("qp_data needs the halfspace (QP) form")
         x, ref = self._inputs(x, reference)
         self._set_forecast(predicted, radii, obstacles)
-        self._measured_set = (None, self._measured_set[1])
+        self._measured_set, self._measured_list = (None, self._measured_set[1]), (None, None)
         q, A, minus_g0, P = self._qp.data(self._theta(x, ref, t, obstacles)[1])[:4]
         minus_g0 = np.asarray(minus_g0).ravel()
         return QPData(_csc(P), np.asarray(q).ravel(), _csc(A), self._lo_const + minus_g0,
@@ -924,7 +943,8 @@ class MPC:
         x, ref = self._inputs(x, reference)
         self._set_forecast(predicted, radii, obstacles)
         self._now = (t, obstacles)  # where the fallback checks its manoeuvre
-        self._measured_set = (None, self._measured_set[1])  # a list may change between steps
+        # a list may change between steps (in place, too)
+        self._measured_set, self._measured_list = (None, self._measured_set[1]), (None, None)
         if not self._delta_finite:
             return self._stop(x, Status.STOP_INFINITE_MARGIN, t_start)
         if not (np.isfinite(x).all() and np.isfinite(ref).all()):
