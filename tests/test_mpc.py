@@ -694,11 +694,11 @@ def join_background_builds():
 
 def test_the_default_does_not_wait_for_a_first_build(tmp_path, monkeypatch):
     """``MPCSettings(compile=None)``: a library not in the cache yet is built by a background
-    thread while the virtual machine runs (``_compiled(..., wait=False)`` returns the fallback at
+    thread while the virtual machine runs (``compiled(..., wait=False)`` returns the fallback at
     once); the next use loads the built library; one build per library at a time."""
     import shutil
     import casadi as ca
-    from kcpmpc.control.mpc import _compiled
+    from kcpmpc.control.compiled import compiled
     if shutil.which("cc") is None and shutil.which("gcc") is None:
         pytest.skip("no C compiler")
     monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path))
@@ -710,12 +710,12 @@ def test_the_default_does_not_wait_for_a_first_build(tmp_path, monkeypatch):
         loaded.append(path)
         return ca.external("test_twice", path)
 
-    assert _compiled("test_twice", [fn], load, "vm", wait=False) == "vm"
-    assert _compiled("test_twice", [fn], load, "vm", wait=False) == "vm"   # no second build
+    assert compiled("test_twice", [fn], load, "vm", wait=False) == "vm"
+    assert compiled("test_twice", [fn], load, "vm", wait=False) == "vm"   # no second build
     assert len(list(tmp_path.glob("compiled/.*.building"))) == 1
     join_background_builds()
     assert not list(tmp_path.glob("compiled/.*.building")) and not loaded
-    ext = _compiled("test_twice", [fn], load, "vm", wait=False)
+    ext = compiled("test_twice", [fn], load, "vm", wait=False)
     assert len(loaded) == 1 and np.allclose(np.asarray(ext(np.array([1.0, 3.0]))).ravel(), [2.0, 6.0])
 
 

@@ -13,6 +13,7 @@ from .controllers import (CBFController, ControllerFactory, ENTRY_POINT_GROUP, M
                           run_scenario, unregister_controller)
 from .answer import (SAFETY_TOLERANCE, row_violation)
 from .fallback import (BrakingFallback, FallbackPlan, system_rollout)
+from .compiled import (MAX_COMPILED_BYTES, c_compiler, compiled, compiling)
 from .mapped import (map_options, map_slots, run_mapped)
 from .perceived import (run_perceived)
 
@@ -24,4 +25,5 @@ __all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'Slo
            'MPCController', 'MPC_CONTROLLERS', 'controller_names', 'controller_needs_model',
            'make_controller', 'register_controller', 'run_scenario', 'unregister_controller',
            'SAFETY_TOLERANCE', 'row_violation', 'BrakingFallback', 'FallbackPlan', 'system_rollout',
-           'map_options', 'map_slots', 'run_mapped', 'run_perceived']
+           'map_options', 'map_slots', 'run_mapped', 'run_perceived', 'MAX_COMPILED_BYTES', 'c_compiler',
+           'compiled', 'compiling']
