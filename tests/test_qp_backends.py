@@ -363,3 +363,17 @@ def test_screened_daqp_gives_the_unscreened_steps_in_closed_loop(model, system):
             np.testing.assert_allclose(a.slacks, b.slacks, rtol=0, atol=1e-9)
             assert len(screened.backend.left_out) > 0 and len(full.backend.left_out) == 0
             x = system.step(x, a.u)
+
+
+def test_largest_violation_is_the_largest_row_violation():
+    """``largest_violation`` (the answer check's five operations) equals the maximum of
+    ``row_violation`` (0 inside) on random rows with infinite bounds and non-finite values."""
+    from kcpmpc.control.answer import largest_violation, row_violation
+    rng = np.random.default_rng(3)
+    for _ in range(500):
+        Aw, l = rng.normal(size=6), rng.normal(size=6) - 1.0
+        u = l + rng.uniform(0.0, 3.0, 6)
+        l[rng.random(6) < 0.3], u[rng.random(6) < 0.3] = -np.inf, np.inf
+        if rng.random() < 0.2:
+            Aw[rng.integers(6)] = rng.choice([np.nan, np.inf, -np.inf])
+        assert largest_violation(Aw, l, u) == row_violation(Aw, l, u).max(initial=0.0)

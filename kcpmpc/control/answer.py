@@ -17,9 +17,11 @@ the condensed rows.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-__all__ = ["SAFETY_TOLERANCE", "row_violation"]
+__all__ = ["SAFETY_TOLERANCE", "row_violation", "largest_violation"]
 
 #: metres (row units): how far an applied solution may violate a tightened safety row
 SAFETY_TOLERANCE = 1e-6
@@ -31,3 +33,12 @@ def row_violation(Aw: np.ndarray, l: np.ndarray, u: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore"):
         v = np.maximum(np.maximum(l - Aw, Aw - u), 0.0)
     return np.where(np.isfinite(Aw), v, np.inf)
+
+
+def largest_violation(Aw: np.ndarray, l: np.ndarray, u: np.ndarray) -> float:
+    """``row_violation(Aw, l, u).max(initial=0)`` in five array operations: the largest of
+    l - Aw and Aw - u, at least 0; +inf where Aw is not finite (judged by its sum, which also
+    calls rows of finite values too large to add up, beyond 1e308, a violation)."""
+    if not math.isfinite(Aw.sum()):
+        return math.inf
+    return max(float(np.max(l - Aw, initial=0.0)), float(np.max(Aw - u, initial=0.0)))

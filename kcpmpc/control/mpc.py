@@ -32,7 +32,7 @@ import scipy.sparse as sp
 from ..world import (Footprint, ObstacleSet, Slots, Workspace, anchor_points, check_slots, disc_centres, kind_index,
                      obstacle_kind)
 from .problem import CONSTRAINT_FORMS, FORMULATIONS, SlotGroup, shared_problem
-from .answer import SAFETY_TOLERANCE, row_violation
+from .answer import SAFETY_TOLERANCE, largest_violation, row_violation
 from .compiled import compiled, compiling
 from .fallback import BrakingFallback, system_rollout
 from .qp import Status, make_qp_solver, qp_solver_names
@@ -607,7 +607,8 @@ class MPC:
         _, moves, radii = self._predicted_moves(t, obstacles)
         theta = self._theta_buf
         theta[self._move_at] = moves + self._anchors
-        theta[self._radius_at] = radii
+        if radii is not self._no_radii or not self._moved:   # the zeros stay written
+            theta[self._radius_at] = radii
         self._moved = self._forecast is None  # a forecast's numbers are rewritten next step
 
     def _predicted_moves(self, t, obstacles, varying: bool = False):
@@ -936,8 +937,8 @@ class MPC:
             rows, n = self._checked_rows, self.n_w   # [w; A_general w] against [blower; bupper]
             rows[:n] = w
             np.dot(self._A_general, w, out=rows[n:])
-            v = row_violation(rows, self._layout_views[4], self._layout_views[3])
-            return float(max(v.max(initial=0.0) - SAFETY_TOLERANCE - self._abs_tol, 0.0))
+            worst = largest_violation(rows, self._layout_views[4], self._layout_views[3])
+            return max(worst - SAFETY_TOLERANCE - self._abs_tol, 0.0)
         minus_g0 = self._qp_outs[2]
         lo, hi = self._lo_rows + minus_g0, self._hi_rows + minus_g0
         v = row_violation(self._A_now @ w, lo, hi)
