@@ -11,7 +11,7 @@ from .cbf import (CBFQP)
 from .controllers import (CBFController, ControllerFactory, ENTRY_POINT_GROUP, MPCController, MPC_CONTROLLERS,
                           controller_names, controller_needs_model, make_controller, register_controller,
                           run_scenario, unregister_controller)
-from .answer import (SAFETY_TOLERANCE, row_violation)
+from .answer import (SAFETY_TOLERANCE, largest_violation, row_violation)
 from .fallback import (BrakingFallback, FallbackPlan, system_rollout)
 from .compiled import (MAX_COMPILED_BYTES, c_compiler, compiled, compiling)
 from .mapped import (map_options, map_slots, run_mapped)
@@ -24,6 +24,6 @@ __all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'Slo
            'task_settings', 'CBFQP', 'CBFController', 'ControllerFactory', 'ENTRY_POINT_GROUP',
            'MPCController', 'MPC_CONTROLLERS', 'controller_names', 'controller_needs_model',
            'make_controller', 'register_controller', 'run_scenario', 'unregister_controller',
-           'SAFETY_TOLERANCE', 'row_violation', 'BrakingFallback', 'FallbackPlan', 'system_rollout',
+           'SAFETY_TOLERANCE', 'largest_violation', 'row_violation', 'BrakingFallback', 'FallbackPlan', 'system_rollout',
            'map_options', 'map_slots', 'run_mapped', 'run_perceived', 'MAX_COMPILED_BYTES', 'c_compiler',
            'compiled', 'compiling']
