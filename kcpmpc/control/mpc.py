@@ -19,18 +19,11 @@ reports ``solved_relaxed``.
 """
 from __future__ import annotations
 
-import hashlib
 import logging
 import math
-import os
-import shutil
-import subprocess
-import tempfile
-import threading
 import time
 from dataclasses import dataclass, field, replace
-from pathlib import Path
-from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Set, Tuple, Union
+from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
 
 import casadi as ca
 import numpy as np
@@ -39,7 +32,8 @@ import scipy.sparse as sp
 from ..world import (Footprint, ObstacleSet, Slots, Workspace, anchor_points, check_slots, disc_centres, kind_index,
                      obstacle_kind)
 from .problem import CONSTRAINT_FORMS, FORMULATIONS, SlotGroup, shared_problem
-from .answer import SAFETY_TOLERANCE, row_violation
+from .answer import SAFETY_TOLERANCE, largest_violation, row_violation
+from .compiled import compiled, compiling
 from .fallback import BrakingFallback, system_rollout
 from .qp import Status, make_qp_solver, qp_solver_names
 from ..core import MPC_OPTIONS, Fallback, QPBackend, check_is_fitted, check_mpc_options, check_number
@@ -88,12 +82,12 @@ class MPCSettings:
     compile: generate C code for the QP's data function (the NLP: IPOPT's functions) and
     compile it with the system's C compiler (``$CC`` or ``cc``; the QP's data at -O2, the NLP's
     functions at -O1), cached on disk by the code's hash and the level (``$KCPMPC_CACHE/compiled``,
-    verified before it is loaded: see ``_compiled``): the first build of a problem costs seconds,
+    verified before it is loaded: see ``kcpmpc.control.compiled``): the first build of a problem costs seconds,
     every step is then faster. ``True``: the QP's
     data or the NLP's functions, with a warning and CasADi's virtual machine when no compiler
     works. ``None`` (the default): the QP's data function compiled when a C compiler is found,
     else the virtual machine (logged once), without waiting for a first build (the virtual
-    machine runs until the library is in the cache: ``_compiled``); the NLP (whose functions take a minute to build)
+    machine runs until the library is in the cache: ``compiled``); the NLP (whose functions take a minute to build)
     stays on the virtual machine; the environment variable ``KCPMPC_COMPILE=0`` makes ``None``
     mean ``False`` (the test suite does). ``False``: the virtual machine.
     obstacle_slots: the obstacles of each kind (circles, convex polygons, walls, a user's) in the
@@ -260,167 +254,6 @@ def _buffered(fn: ca.Function):
     return args, outs, evaluate, buf
 
 
-def _c_compiler() -> Optional[str]:
-    """The C compiler the MPC builds with: ``$CC``, else ``cc`` or ``gcc`` on the path."""
-    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-
-
-_told_no_compiler = False
-
-
-#: generated C code beyond this size is not compiled (a long robot's many discs and slots: about
-#: 5 MB, many minutes at -O1); the MPC then runs CasADi's virtual machine
-MAX_COMPILED_BYTES = 2_000_000
-
-
-def _compiling(setting: Optional[bool], nlp: bool) -> bool:
-    """Whether an MPC compiles its functions (``MPCSettings.compile``): True and False as given;
-    None compiles the QP's data function when a C compiler is found and ``$KCPMPC_COMPILE`` is
-    not ``0``, never the NLP's; without a compiler it logs once that the virtual machine runs."""
-    global _told_no_compiler
-    if setting is not None:
-        return bool(setting)
-    if nlp or os.environ.get("KCPMPC_COMPILE", "").strip() == "0":
-        return False
-    if _c_compiler() is None:
-        if not _told_no_compiler:
-            log.info("no C compiler found; the MPC's data functions run on CasADi's virtual machine")
-            _told_no_compiler = True
-        return False
-    return True
-
-
-class _NotBuilt(Exception):
-    """The C compiler is missing or failed (already logged)."""
-
-
-def _compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str], Any], fallback: Any,
-              wait: bool = True, level: str = "-O1"):
-    """``functions`` as C code (CasADi ``CodeGenerator``) compiled to a shared library, cached in
-    ``$KCPMPC_CACHE/compiled`` under the hash of the generated code, and ``load(path)`` of it
-    (``external`` of a function, ``nlpsol`` of an NLP's functions); ``fallback`` when no
-    compiler works or the code is larger than ``MAX_COMPILED_BYTES``. Built at the optimisation
-    ``level``: the MPC builds the QP's data function, run at every step, at -O2, and the NLP's
-    functions, whose build takes a minute at -O1, at -O1; the level is part of the cache key.
-
-    A cached library is loaded only when verified, so a library planted in the cache is never
-    loaded: the directory (created 0700), the library and its sidecar ``<name>.sha256`` must
-    belong to this user and be writable by no one else, and the sidecar, written atomically after
-    a build by this code, must hold the library's SHA-256. Anything else is rebuilt. (Whoever can
-    write as this user can also run code as this user; nothing protects against that.) The build
-    happens in the cache directory itself, so the final rename never crosses file systems; a
-    cache that cannot be used is warned about and the library is built in a private temporary
-    directory and loaded from there.
-
-    ``wait`` False (``MPCSettings.compile`` None): a library not yet in the cache is not waited
-    for: ``fallback`` is returned at once and the library is built for the processes after this
-    one by a background thread (``_build_later``). A first build costs seconds of a core, which a
-    short run (a calibration episode, a task of a few hundred steps) never pays back;
-    the thread runs the compiler while this process goes on, and the process waits for it only
-    at its exit."""
-    from ..core import OutputError, atomic_path, atomic_write, cache_root
-
-    cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-    for fn in functions:
-        cg.add(fn)
-    code = cg.dump()
-    if len(code) > MAX_COMPILED_BYTES:   # minutes of the C compiler: the virtual machine instead
-        log.info("the generated code of %s is %.1f MB (over %.1f MB); using CasADi's virtual machine",
-                 name, len(code) / 1e6, MAX_COMPILED_BYTES / 1e6)
-        return fallback
-    root = cache_root() / "compiled"
-    stem = f"{name}_{hashlib.sha256((level + code).encode()).hexdigest()[:16]}"
-    lib, sidecar = root / f"{stem}.so", root / f"{stem}.sha256"
-
-    def private(path: Path) -> bool:
-        st = path.stat()
-        return st.st_uid == os.getuid() and not st.st_mode & 0o022
-
-    def build(out: Path) -> bool:
-        compiler = _c_compiler()
-        if compiler is None:
-            log.warning("no C compiler found; the MPC uses CasADi's virtual machine")
-            return False
-        src = out.with_suffix(".c")
-        try:
-            src.write_text(code)
-            proc = subprocess.run([compiler, level, "-shared", "-fPIC", "-o", str(out), str(src)],
-                                  capture_output=True, text=True)
-        finally:
-            src.unlink(missing_ok=True)
-        if proc.returncode != 0:
-            log.warning("compiling %s failed (%s); using CasADi's virtual machine", name,
-                        proc.stderr.strip().splitlines()[-1:] or proc.returncode)
-        return proc.returncode == 0
-
-    try:
-        root.mkdir(mode=0o700, parents=True, exist_ok=True)
-        if not private(root):
-            raise OutputError(f"{root} is not private to this user")
-        if lib.is_file() and sidecar.is_file() and private(lib) and private(sidecar) and \
-                sidecar.read_text().strip() == hashlib.sha256(lib.read_bytes()).hexdigest():
-            return load(str(lib))
-
-        def publish() -> bool:   # build into the cache: the library, then its sidecar
-            try:
-                with atomic_path(lib, 0o600) as tmp:
-                    if not build(tmp):
-                        raise _NotBuilt
-            except _NotBuilt:
-                return False
-            with atomic_write(sidecar, permissions=0o600) as f:
-                f.write(hashlib.sha256(lib.read_bytes()).hexdigest() + "\n")
-            return True
-
-        if not wait:
-            _build_later(root / f".{stem}.building", publish)
-            return fallback
-        return load(str(lib)) if publish() else fallback
-    except (OSError, OutputError) as exc:
-        log.warning("the compiled-function cache %s is not usable (%s); building privately", root, exc)
-    with tempfile.TemporaryDirectory() as private_dir:  # 0700; loaded before it is removed
-        out = Path(private_dir) / f"{stem}.so"
-        return load(str(out)) if build(out) else fallback
-
-
-#: seconds after which a build marker left by a process that stopped is taken over
-_STALE_BUILD_S = 600.0
-_building: Set[str] = set()   # the markers this process builds
-
-
-def _build_later(marker: Path, publish: Callable[[], bool]) -> None:
-    """Run ``publish`` (a library's build into the cache) in a non-daemon thread, unless a build
-    of it is already under way on this machine: one process holds ``marker`` (created
-    exclusively, removed when its build ends; one older than ``_STALE_BUILD_S`` is taken over)."""
-    if str(marker) in _building:
-        return
-    try:
-        fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600)
-    except FileExistsError:
-        try:
-            if time.time() - marker.stat().st_mtime < _STALE_BUILD_S:
-                return   # another process builds it
-            marker.unlink()
-            fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600)
-        except OSError:
-            return
-    except OSError:
-        return
-    os.close(fd)
-    _building.add(str(marker))
-
-    def run() -> None:
-        try:
-            publish()
-        except Exception as exc:   # a failed background build only leaves the library unbuilt
-            log.warning("building %s in the background failed (%s)", marker.name, exc)
-        finally:
-            marker.unlink(missing_ok=True)
-            _building.discard(str(marker))
-
-    threading.Thread(target=run, name=f"kcpmpc-build{marker.stem}", daemon=False).start()
-
-
 def _pattern(sparsity: ca.Sparsity, diagonal: bool = False) -> sp.csc_matrix:
     """A scipy CSC matrix with CasADi's sparsity and placeholder values (OSQP keeps every
     structural entry, so later ``update``s of the nonzeros line up; CasADi and scipy both store
@@ -467,14 +300,24 @@ class _Slots:
         """The group's parameter vector from the slotted obstacles' parameters (k, n),
         translations (N, k, 2) and region radii (N, k), the slots beyond them filled with inert
         obstacles (radius 0)."""
-        K, k = self.group.count, len(params)
-        f = np.broadcast_to(self.inert_params, (K, len(self.inert_params))).copy()
+        K, N = self.group.count, moves.shape[0]
+        out = np.empty(K * (len(self.inert_params) + 3 * N))
+        self.write(out, params, moves, radii)
+        return out
+
+    def write(self, out: np.ndarray, params: np.ndarray, moves: np.ndarray, radii: np.ndarray) -> None:
+        """``padded`` written into ``out`` (the group's part of the parameter vector) in place."""
+        K, k, N = self.group.count, len(params), moves.shape[0]
+        n_f = K * len(self.inert_params)
+        f = out[:n_f].reshape(K, -1)
+        f[k:] = self.inert_params
         f[:k] = params
-        m = np.broadcast_to(self.inert_move, (moves.shape[0], K, 2)).copy()
+        m = out[n_f:n_f + 2 * N * K].reshape(N, K, 2)
+        m[:, k:] = self.inert_move
         m[:, :k] = moves
-        r = np.zeros((moves.shape[0], K))
+        r = out[n_f + 2 * N * K:].reshape(N, K)
+        r[:, k:] = 0.0
         r[:, :k] = radii
-        return np.concatenate([f.ravel(), m.ravel(), r.ravel()])
 
 
 class MPC:
@@ -559,6 +402,7 @@ class MPC:
         self._probing = False  # inside the standstill probe: its failures are not the step's
         self._now: Tuple[float, Optional[Sequence]] = (0.0, None)
         self._measured_set: Tuple[Optional[Sequence], ObstacleSet] = (None, ObstacleSet([]))
+        self._measured_list: Tuple[Optional[Sequence], Any] = (None, None)   # ``_measured``
         self._ms_per_iteration = 0.02  # the deadline's estimate of an iteration's cost, updated
         self._ms_per_solve = 0.0  # and of a solve's (``_solve``), for the probes' budget
         self._ms_fallback = 0.0  # and of the fallback's (``_fallback``), kept out of the solve's cap
@@ -617,8 +461,8 @@ class MPC:
                     raise ValueError(f"a QP back-end's layout output {lay.name_out(i)!r} must be dense")
             data, codegen = qp.composed(lay)
         fn = data
-        if _compiling(self.settings.compile, nlp=False):
-            fn = _compiled(data.name(), [codegen], lambda path: ca.external(data.name(), path), data,
+        if compiling(self.settings.compile, nlp=False):
+            fn = compiled(data.name(), [codegen], lambda path: ca.external(data.name(), path), data,
                            wait=self.settings.compile is not None, level="-O2")
         self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = _buffered(fn)
         # the layout's outputs as CasADi's (column-major) matrices, views of the output buffers
@@ -650,11 +494,11 @@ class MPC:
             opts["ipopt.max_wall_time"] = 1e-3 * self.settings.deadline_ms
         opts.update({k if k.startswith("ipopt.") else f"ipopt.{k}": v for k, v in self.settings.ipopt.items()})
         self._nlp = self.problem.nlp_solver(opts)
-        if _compiling(self.settings.compile, nlp=True):  # compiled and cached like the QP's data
+        if compiling(self.settings.compile, nlp=True):  # compiled and cached like the QP's data
             # (dynamic_sequence, loaded machine: 10.8 -> 8.9 ms a step, the same solutions; the
             # rest is IPOPT itself)
             functions = [self._nlp.oracle()] + [self._nlp.get_function(f) for f in _NLP_FUNCTIONS]
-            self._nlp = _compiled("mpc_nlp", functions,
+            self._nlp = compiled("mpc_nlp", functions,
                                   lambda path: ca.nlpsol("mpc_nlp", "ipopt", path, opts), self._nlp)
 
     # -- one control step ------------------------------------------------------------------------
@@ -699,7 +543,7 @@ class MPC:
                 self._fixed_views()
             self._move_fixed_slots(t, obstacles)
         else:
-            theta[s_at] = self._obstacle_params(x, t, obstacles)
+            self._obstacle_params(x, t, obstacles, theta[s_at])
             self._slots_rewritten = self._fixed_slots
         return ub, theta
 
@@ -764,7 +608,8 @@ class MPC:
         _, moves, radii = self._predicted_moves(t, obstacles)
         theta = self._theta_buf
         theta[self._move_at] = moves + self._anchors
-        theta[self._radius_at] = radii
+        if radii is not self._no_radii or not self._moved:   # the zeros stay written
+            theta[self._radius_at] = radii
         self._moved = self._forecast is None  # a forecast's numbers are rewritten next step
 
     def _predicted_moves(self, t, obstacles, varying: bool = False):
@@ -775,9 +620,8 @@ class MPC:
         obstacles move with their velocity (constant, as measured) and the radii are 0. A varying
         list (``_varying``) is packed where it is measured: its displacement now is 0."""
         if varying:
-            velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
+            _, velocity, centres = self._measured(obstacles)
             now = np.zeros_like(velocity)
-            centres = np.array([o.reference_point for o in obstacles], dtype=float).reshape(-1, 2)
         else:
             now, velocity = self._motion(t, obstacles)
             centres = self._centres
@@ -853,15 +697,24 @@ class MPC:
                              f"has no slots (min_slots)")
         return contents
 
-    def _obstacle_params(self, x, t, obstacles) -> np.ndarray:
+    def _measured(self, obstacles):
+        """A varying list's slot contents (``_measured_slots``), velocities and reference points
+        (M, 2), computed once per step (the standstill probes' solves reuse them)."""
+        if self._measured_list[0] is not obstacles:
+            velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
+            centres = np.array([o.reference_point for o in obstacles], dtype=float).reshape(-1, 2)
+            self._measured_list = (obstacles, (self._measured_slots(obstacles), velocity, centres))
+        return self._measured_list[1]
+
+    def _obstacle_params(self, x, t, obstacles, out: np.ndarray) -> None:
         """More obstacles than slots, or a varying list (``_varying``): the slots' parameters,
         the nearest obstacles of each kind (smallest signed distance, the kind's
         ``stacked_distance``, less the region radius, to the measured position now or to the
         previous plan, at each plan step's predicted obstacle position), moved over the horizon
-        and with their region radii as ``_predicted_moves`` gives them, ravelled in the order of
-        ``MPCProblem``'s parameters."""
+        and with their region radii as ``_predicted_moves`` gives them, written into ``out`` in
+        the order of ``MPCProblem``'s parameters (``_Slots.write``)."""
         varying = self._varying(obstacles)
-        contents = (self._measured_slots(obstacles) if varying else
+        contents = (self._measured(obstacles)[0] if varying else
                     [(s.index, s.params, s.anchors) for s in self._slots])
         now, moves, radii = self._predicted_moves(t, obstacles, varying)
         # distance of each obstacle to the robot now and to the previous plan, step by step
@@ -871,17 +724,17 @@ class MPC:
         if self._w is not None:
             P = np.vstack([P, self._plan[1:], self._plan[-1:]])
             off, grow = np.concatenate([off, moves]), np.vstack([grow, radii])
-        parts = []
+        start = 0
         for s, (index, params, anchors) in zip(self._slots, contents):
-            sel = np.arange(len(index))
             if s.group.count < len(index):
                 rel = P[:, None] - (anchors + off[:, index])
                 d = (s.group.kind.stacked_distance(rel, params, s.group.size)
                      - grow[:, index]).min(axis=0)
                 sel = np.sort(np.argpartition(d, s.group.count - 1)[:s.group.count])
-            parts.append(s.padded(params[sel], anchors[sel] + moves[:, index[sel]],
-                                  radii[:, index[sel]]))
-        return np.concatenate(parts) if parts else np.zeros(0)
+                index, params, anchors = index[sel], params[sel], anchors[sel]
+            end = start + s.group.count * (len(s.inert_params) + 3 * self.N)
+            s.write(out[start:end], params, anchors + moves[:, index], radii[:, index])
+            start = end
 
     def qp_data(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
                 obstacles: Optional[Sequence] = None, predicted: Optional[np.ndarray] = None,
@@ -894,7 +747,7 @@ class MPC:
             raise ValueError("qp_data needs the halfspace (QP) form")
         x, ref = self._inputs(x, reference)
         self._set_forecast(predicted, radii, obstacles)
-        self._measured_set = (None, self._measured_set[1])
+        self._measured_set, self._measured_list = (None, self._measured_set[1]), (None, None)
         q, A, minus_g0, P = self._qp.data(self._theta(x, ref, t, obstacles)[1])[:4]
         minus_g0 = np.asarray(minus_g0).ravel()
         return QPData(_csc(P), np.asarray(q).ravel(), _csc(A), self._lo_const + minus_g0,
@@ -925,7 +778,8 @@ class MPC:
         x, ref = self._inputs(x, reference)
         self._set_forecast(predicted, radii, obstacles)
         self._now = (t, obstacles)  # where the fallback checks its manoeuvre
-        self._measured_set = (None, self._measured_set[1])  # a list may change between steps
+        # a list may change between steps (in place, too)
+        self._measured_set, self._measured_list = (None, self._measured_set[1]), (None, None)
         if not self._delta_finite:
             return self._stop(x, Status.STOP_INFINITE_MARGIN, t_start)
         if not (np.isfinite(x).all() and np.isfinite(ref).all()):
@@ -1084,8 +938,8 @@ class MPC:
             rows, n = self._checked_rows, self.n_w   # [w; A_general w] against [blower; bupper]
             rows[:n] = w
             np.dot(self._A_general, w, out=rows[n:])
-            v = row_violation(rows, self._layout_views[4], self._layout_views[3])
-            return float(max(v.max(initial=0.0) - SAFETY_TOLERANCE - self._abs_tol, 0.0))
+            worst = largest_violation(rows, self._layout_views[4], self._layout_views[3])
+            return max(worst - SAFETY_TOLERANCE - self._abs_tol, 0.0)
         minus_g0 = self._qp_outs[2]
         lo, hi = self._lo_rows + minus_g0, self._hi_rows + minus_g0
         v = row_violation(self._A_now @ w, lo, hi)
