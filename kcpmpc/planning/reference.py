@@ -395,6 +395,7 @@ class ReferenceGenerator:
     pocket_cost: float = 10.0
     budget_ms: Optional[float] = None
     search_per_call: Optional[int] = 100
+    evade_within: Optional[float] = 1.0
 
     #: whether a plan for the target the last plan reached searches before labelling the regions
     _search_first: ClassVar[bool] = True
@@ -416,6 +417,8 @@ class ReferenceGenerator:
         self.pocket_cost = check_number("pocket_cost", self.pocket_cost, at_least=0)
         if self.budget_ms is not None:
             self.budget_ms = check_number("budget_ms", self.budget_ms, at_least=0)
+        if self.evade_within is not None:
+            self.evade_within = check_number("evade_within", self.evade_within, at_least=0)
         if self.search_per_call is not None:
             self.search_per_call = int(check_number("search_per_call", self.search_per_call, integer=True,
                                                     at_least=1))
@@ -457,6 +460,7 @@ class ReferenceGenerator:
         self._warned: Set[str] = set()
         self.waiting_ = False
         self.escaping_ = False
+        self.evading_ = False
         self.n_escapes_ = 0
         self.replan_complete_ = True
         self.pockets_ = np.zeros((0, 3))
@@ -1145,7 +1149,7 @@ class ReferenceGenerator:
                     self._plan(position, target, obstacles, t, delta, radius, periodic=True, expansions=first)
         finally:
             self._deadline = None
-        return self._waypoint(position, obstacles, t, delta, radius)
+        return self._evasion(position, obstacles, t, delta, radius)
 
     def replan(self, position, target, obstacles, t, delta, radius=0.0,
                budget_ms: Optional[float] = None) -> bool:
@@ -1270,6 +1274,85 @@ class ReferenceGenerator:
         if ends[k] >= arcs[-1]:
             return path[-1].copy()
         return np.array(candidates[k])
+
+    def _threat(self, points: np.ndarray, obstacles, t: float,
+                need: float) -> Optional[Tuple[Any, np.ndarray, float, np.ndarray]]:
+        """The moving obstacle (a kcpmpc shape) whose straight course at its measured velocity
+        (its bounding circle grown by ``need``) covers one of the ``points`` (K, 2) soonest and
+        within ``evade_within`` seconds, with its unit velocity and the time [s] until that circle
+        has passed the farthest of them, and the circle's centre at t; None when there is none
+        (vectorised over the movers)."""
+        ext = self._extents_of(obstacles) if self.evade_within is not None and obstacles else None
+        if ext is None or not ext.moving_index:
+            return None
+        idx = np.array(ext.moving_index)
+        c = ext.circles(t, 0.0)[0][idx]
+        r = (ext.extent[idx] + need)[:, None]
+        v = np.array([obstacles[i].velocity_at(t) for i in idx], dtype=float).reshape(-1, 2)
+        speed = np.hypot(v[:, 0], v[:, 1])
+        moving = speed > 1e-9
+        if not moving.any():
+            return None
+        idx, c, r, v, speed = idx[moving], c[moving], r[moving], v[moving], speed[moving]
+        u = v / speed[:, None]
+        rel = points[None, :, :] - c[:, None, :]                          # (M, K, 2)
+        along = rel[..., 0] * u[:, None, 0] + rel[..., 1] * u[:, None, 1]
+        lateral = np.abs(rel[..., 0] * u[:, None, 1] - rel[..., 1] * u[:, None, 0])
+        contact = np.maximum(along - r, 0.0) / speed[:, None]
+        hit = (lateral < r) & (along > -r) & (contact <= self.evade_within)
+        if not hit.any():
+            return None
+        soonest = np.where(hit, contact, np.inf).min(axis=1)
+        k = int(np.argmin(soonest))
+        return obstacles[int(idx[k])], u[k], float((along[k].max() + r[k, 0]) / speed[k]), c[k]
+
+    def _evasion(self, position, obstacles, t, delta, radius) -> Optional[np.ndarray]:
+        """An evasive waypoint when a mover's straight course (``_threat``) is about to cover the
+        position or the path's waypoint: the position itself when it is outside that course
+        (hold: the way ahead is the mover's for now), else the point ``lookahead`` (or 3/4, 1/2,
+        1/4 of it) away that leaves it. "Outside" is the obstacle swept at its velocity until it
+        has passed, ``need`` = Delta + radius + margin from it; a candidate's straight chord keeps
+        ``need`` from the static obstacles and the static map, and the point lies inside the
+        workspace. Directions tried in order, ``n`` the normal of the mover's velocity ``u`` on
+        the robot's side: n, (n + u)/sqrt(2) (sideways and ahead of it), (n - u)/sqrt(2), then
+        the same on the other side. None: no mover threatens, or no candidate is free (the
+        path's waypoint is used)."""
+        need = delta + radius + self.margin
+        ahead = self._waypoint(position, obstacles, t, delta, radius)
+        threat = self._threat(np.vstack([position, ahead]), obstacles, t, need)
+        if threat is None:
+            self.evading_ = False
+            return ahead
+        mover, u, passing, centre = threat
+        here = float(_swept_distance(mover, position[None], t, passing, self.resolution)[0])
+        if here >= need:
+            self.evading_ = True
+            return position.copy()
+        n = np.array([-u[1], u[0]])
+        if float(n @ (position - centre)) < 0.0:
+            n = -n
+        s2 = math.sqrt(0.5)
+        dirs = np.array([n, s2 * (n + u), s2 * (n - u), -n, s2 * (u - n), -s2 * (n + u)])
+        lengths = self.lookahead * LOOKAHEAD_FRACTIONS
+        ends = (position[None, None, :] + lengths[None, :, None] * dirs[:, None, :]).reshape(-1, 2)
+        ok = _swept_distance(mover, ends, t, passing, self.resolution) >= need
+        box = self._bounds if self._bounds is not None else self._box
+        if box is not None:
+            lower, upper = np.asarray(box[0], dtype=float), np.asarray(box[1], dtype=float)
+            ok &= np.all((ends >= lower + radius + self.margin) & (ends <= upper - radius - self.margin), axis=1)
+        near = [o for o in self._near(obstacles, t, position - self.lookahead, position + self.lookahead, need)
+                if _is_static(o, t)] if ok.any() else []
+        f = np.linspace(0.0, 1.0, 1 + int(math.ceil(self.lookahead / self.resolution)))
+        for e in ends[ok]:
+            chord = position + f[:, None] * (e - position)
+            if any(float(np.min(_swept_distance(o, chord, t, 0.0, self.resolution))) < need for o in near):
+                continue
+            if self.static_map is not None and float(np.min(self.static_map.distance(chord))) < need:
+                continue
+            self.evading_ = True
+            return e.copy()
+        self.evading_ = False
+        return ahead
 
     def _path_floats(self) -> Tuple[list, list, list]:
         """The path's arc lengths and coordinates as lists, kept while the path is the same."""
