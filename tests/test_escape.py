@@ -290,3 +290,66 @@ def test_an_anytime_replan_finds_a_target_shut_in_by_labelling_not_by_exhausting
     assert goals[None][1] == 1 and 2 < goals[10][1] < 100
     assert not np.array_equal(goals[None][0], target)
     np.testing.assert_array_equal(goals[10][0], goals[None][0])
+
+
+# -- a mover coming at the robot: the evasive waypoint ------------------------------------------
+def mover_course(centre, radius, velocity, seconds):
+    """The region a circle covers on its straight course over ``seconds`` (shapely): an oracle."""
+    from shapely.geometry import LineString
+    c, v = np.asarray(centre, float), np.asarray(velocity, float)
+    return LineString([c, c + seconds * v]).buffer(radius, quad_segs=64)
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_a_robot_standing_in_a_movers_path_is_led_out_of_its_course(side):
+    """A circle comes at the robot from the south at 0.5 m/s (0.4 s to contact): the waypoint
+    leaves the circle's whole course (shapely's buffer of its straight path) by Delta + radius +
+    margin, sideways to the robot's side of the course; without evasion it lies in the course."""
+    from shapely.geometry import Point
+    position, target, delta, radius = np.array([0.05 * side, 0.0]), np.array([0.0, 2.0]), 0.05, 0.2
+    mover = Circle((0.0, -0.8), 0.3, velocity=(0.0, 0.5))
+    course = mover_course((0.0, -0.8), 0.3, (0.0, 0.5), 10.0)
+    need = delta + radius + 0.05
+    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), prediction_horizon=1.0)
+    wp = ref(position, target, [mover], 0.0, delta, radius)
+    assert ref.evading_ and course.distance(Point(wp)) >= need - 1e-3
+    assert np.sign(wp[0]) == side and wp[1] < 0.5   # sideways on its side, not ahead into the course
+    plain = ReferenceGenerator(workspace=((-3, -3), (3, 3)), prediction_horizon=1.0, evade_within=None)
+    assert course.distance(Point(plain(position, target, [mover], 0.0, delta, radius))) < need
+
+
+def test_a_robot_outside_a_movers_course_holds_rather_than_step_into_it():
+    """The path's waypoint lies in the course of a circle about to cross it: the robot holds where
+    it is (outside the course) until the circle has passed, then follows its path again."""
+    position, target = np.array([-0.9, 0.0]), np.array([2.0, 0.0])
+    mover = Circle((0.0, -0.8), 0.3, velocity=(0.0, 0.8))
+    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), prediction_horizon=1.0)
+    np.testing.assert_array_equal(ref(position, target, [mover], 0.0, 0.05, 0.2), position)
+    assert ref.evading_
+    later = ref(position, target, [mover], 3.0, 0.05, 0.2)   # the circle is 1.6 m north of the path by now
+    assert not ref.evading_ and later[0] > position[0] + 0.5
+
+
+def test_closed_loop_a_mover_cutting_across_the_robot_is_evaded_with_room_to_spare(unicycle_bilinear):
+    """kcpmpc's own simulator, the unicycle with IR-SIM's kind of rate limits (2 m/s^2): a circle
+    crosses the robot's line at it. With evasion the robot holds back or steps aside and keeps
+    more than the planner's margin; without it the route leads in front of the circle and only
+    the MPC's safety rows, at their bound Delta, keep it off."""
+    from kcpmpc.control import run_scenario
+    from kcpmpc.control.controllers import make_controller
+    from kcpmpc.world.scenario import parse_scenario
+
+    def run(evade_within):
+        scenario = parse_scenario({
+            "name": "cutting", "system": {"name": "unicycle", "dt": 0.1}, "start": [0.0, 0.0, 0.0],
+            "targets": [[4.0, 0.0]], "max_steps": 120,
+            "obstacles": [{"shape": "circle", "center": [1.8, -1.2], "radius": 0.3, "velocity": [-0.2, 0.4]}]})
+        scenario.system.input_rate_limits = {"v": 2.0, "omega": 3.0}
+        ctrl = make_controller("rg", scenario, unicycle_bilinear, 0.05,
+                               reference_options={"prediction_horizon": 1.0, "evade_within": evade_within})
+        return run_scenario(scenario, unicycle_bilinear, "rg", delta=0.05, seed=0, controller_objects=ctrl)
+
+    evaded, plain = run(1.0), run(None)
+    assert evaded.reached_all and evaded.collision_steps == 0
+    assert evaded.min_clearance > 0.05 + 0.05, f"min clearance {evaded.min_clearance:.3f} m"
+    assert plain.collision_steps == 0 and plain.min_clearance < 0.05 + 0.01

@@ -356,6 +356,16 @@ class ReferenceGenerator:
             call's cost bounded by a count, so the closed loop stays deterministic. A path that
             becomes blocked is replanned at once (a replan under way is dropped), and the first
             plan (no path to follow), escapes and ``replan`` search to the end.
+        evade_within: seconds [s] (1.0; None: never). When a moving obstacle's straight course at
+            its measured velocity (its bounding circle grown by Delta + radius + margin) covers
+            the position or the path's waypoint within this time, the waypoint evades
+            (``evading_``): the position itself when it is outside the whole course (obstacle
+            swept until it has passed: hold, the way ahead is the mover's for now), else a point
+            up to ``lookahead`` away leading out of the course sideways on the robot's side of
+            it (or ahead of the mover, then the other side), its chord clear of the static
+            obstacles. The sweep of ``prediction_horizon`` alone covers only the next second of
+            a mover's way, so a route planned round it can lead in front of the mover, and a
+            robot that has slowed inside its course is not led out of it.
 
     Stalls and escapes. A robot can stand still with a path ahead that the MPC cannot follow
     (a pocket between obstacles its tightened constraints do not let it through, or a heading
@@ -1306,8 +1316,8 @@ class ReferenceGenerator:
         k = int(np.argmin(soonest))
         return obstacles[int(idx[k])], u[k], float((along[k].max() + r[k, 0]) / speed[k]), c[k]
 
-    def _evasion(self, position, obstacles, t, delta, radius) -> Optional[np.ndarray]:
-        """An evasive waypoint when a mover's straight course (``_threat``) is about to cover the
+    def _evasion(self, position, obstacles, t, delta, radius) -> np.ndarray:
+        """The waypoint (``_waypoint``'s), or an evasive one when a mover's straight course (``_threat``) is about to cover the
         position or the path's waypoint: the position itself when it is outside that course
         (hold: the way ahead is the mover's for now), else the point ``lookahead`` (or 3/4, 1/2,
         1/4 of it) away that leaves it. "Outside" is the obstacle swept at its velocity until it
@@ -1315,8 +1325,8 @@ class ReferenceGenerator:
         ``need`` from the static obstacles and the static map, and the point lies inside the
         workspace. Directions tried in order, ``n`` the normal of the mover's velocity ``u`` on
         the robot's side: n, (n + u)/sqrt(2) (sideways and ahead of it), (n - u)/sqrt(2), then
-        the same on the other side. None: no mover threatens, or no candidate is free (the
-        path's waypoint is used)."""
+        the same on the other side; with no candidate free, the path's waypoint (``evading_``
+        False)."""
         need = delta + radius + self.margin
         ahead = self._waypoint(position, obstacles, t, delta, radius)
         threat = self._threat(np.vstack([position, ahead]), obstacles, t, need)
