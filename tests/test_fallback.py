@@ -55,8 +55,9 @@ def outage_solver():
     unregister_qp_solver("outage")
 
 
-def run_with_outage(scenario, model, delta):
-    ctrl = Outage(make_controller("rg", scenario, model, delta, MPCSettings(solver="outage")))
+def run_with_outage(scenario, model, delta, reference_options=None):
+    ctrl = Outage(make_controller("rg", scenario, model, delta, MPCSettings(solver="outage"),
+                                  reference_options=reference_options))
     result = run_scenario(scenario, model, "rg", delta=delta, seed=0, controller_objects=ctrl)
     return result, ctrl.log
 
@@ -107,11 +108,12 @@ def test_an_outage_with_a_mover_approaching_follows_the_shifted_plan(unicycle_bi
         return chosen, candidates
 
     monkeypatch.setattr(BrakingFallback, "plan", recorded)
-    result, log = run_with_outage(scenario, unicycle_bilinear, 0.05)
+    plain = {"evade_within": None}   # the reference's swerve, not its evasive hold (``ReferenceGenerator``)
+    result, log = run_with_outage(scenario, unicycle_bilinear, 0.05, plain)
     assert result.collision_steps == 0, f"min clearance {result.min_clearance:.3f} m"
     assert Fallback.SHIFT in kinds and all(Status(s).failed for s, _, _ in log[START:START + LENGTH])
     withheld["on"], kinds[:] = True, []
-    without, _ = run_with_outage(scenario, unicycle_bilinear, 0.05)
+    without, _ = run_with_outage(scenario, unicycle_bilinear, 0.05, plain)
     assert without.collision_steps > 0 and Fallback.SHIFT not in kinds
 
 
