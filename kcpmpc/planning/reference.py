@@ -1291,14 +1291,21 @@ class ReferenceGenerator:
         (its bounding circle grown by ``need``) covers one of the ``points`` (K, 2) soonest and
         within ``evade_within`` seconds, with its unit velocity and the time [s] until that circle
         has passed the farthest of them, and the circle's centre at t; None when there is none
-        (vectorised over the movers)."""
+        (vectorised over the movers; those whose circle grown by their travel over ``evade_within``
+        does not reach the points' box are left out first)."""
         ext = self._extents_of(obstacles) if self.evade_within is not None and obstacles else None
         if ext is None or not ext.moving_index:
             return None
-        idx = np.array(ext.moving_index)
+        # a covered point is within sqrt(R^2 + (R + speed * T)^2) <= 2 R + speed * T of the circle's
+        # centre (R = extent + need): the box test with that padding keeps every mover that can cover one
+        pad = 2.0 * need + float(ext.extent[ext.moving_index].max())
+        near = ext.near(t, points.min(axis=0), points.max(axis=0), pad, self.evade_within)
+        idx = near[~ext.static[near]]   # the movers that can get that close within the time
+        if not len(idx):
+            return None
         c = ext.circles(t, 0.0)[0][idx]
         r = (ext.extent[idx] + need)[:, None]
-        v = np.array([obstacles[i].velocity_at(t) for i in idx], dtype=float).reshape(-1, 2)
+        v = ext.velocity[idx] * travel(t, ext.period[idx])[1][:, None]   # each one's velocity_at(t)
         speed = np.hypot(v[:, 0], v[:, 1])
         moving = speed > 1e-9
         if not moving.any():
