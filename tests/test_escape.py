@@ -310,7 +310,7 @@ def test_a_robot_standing_in_a_movers_path_is_led_out_of_its_course(side):
     mover = Circle((0.0, -0.8), 0.3, velocity=(0.0, 0.5))
     course = mover_course((0.0, -0.8), 0.3, (0.0, 0.5), 10.0)
     need = delta + radius + 0.05
-    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), prediction_horizon=1.0)
+    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), prediction_horizon=1.0, evade_within=1.0)
     wp = ref(position, target, [mover], 0.0, delta, radius)
     assert ref.evading_ and course.distance(Point(wp)) >= need - 1e-3
     assert np.sign(wp[0]) == side and wp[1] < 0.5   # sideways on its side, not ahead into the course
@@ -323,7 +323,7 @@ def test_a_robot_outside_a_movers_course_holds_rather_than_step_into_it():
     it is (outside the course) until the circle has passed, then follows its path again."""
     position, target = np.array([-0.9, 0.0]), np.array([2.0, 0.0])
     mover = Circle((0.0, -0.8), 0.3, velocity=(0.0, 0.8))
-    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), prediction_horizon=1.0)
+    ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), prediction_horizon=1.0, evade_within=1.0)
     np.testing.assert_array_equal(ref(position, target, [mover], 0.0, 0.05, 0.2), position)
     assert ref.evading_
     later = ref(position, target, [mover], 3.0, 0.05, 0.2)   # the circle is 1.6 m north of the path by now

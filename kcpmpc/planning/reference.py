@@ -356,8 +356,8 @@ class ReferenceGenerator:
             call's cost bounded by a count, so the closed loop stays deterministic. A path that
             becomes blocked is replanned at once (a replan under way is dropped), and the first
             plan (no path to follow), escapes and ``replan`` search to the end.
-        evade_within: seconds [s] (1.0; None: never). When a moving obstacle's straight course at
-            its measured velocity (its bounding circle grown by Delta + radius + margin) covers
+        evade_within: seconds [s] (None, the default: never; for example 1.0). When a moving
+            obstacle's straight course at its measured velocity (its bounding circle grown by Delta + radius + margin) covers
             the position or the path's waypoint within this time, the waypoint evades
             (``evading_``): the position itself when it is outside the whole course (obstacle
             swept until it has passed: hold, the way ahead is the mover's for now), else a point
@@ -405,7 +405,7 @@ class ReferenceGenerator:
     pocket_cost: float = 10.0
     budget_ms: Optional[float] = None
     search_per_call: Optional[int] = 100
-    evade_within: Optional[float] = 1.0
+    evade_within: Optional[float] = None
 
     #: whether a plan for the target the last plan reached searches before labelling the regions
     _search_first: ClassVar[bool] = True
