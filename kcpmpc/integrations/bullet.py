@@ -53,9 +53,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 from tqdm.auto import tqdm
 
-from ..core import ControlStep, LaserScan, Observation, check_number
-from ..models import (Custom, Dictionary, Inputs, Polynomial, Product, Trajectories, record_episode,
-                      register_feature, register_input_dictionary)
+from ..core import LaserScan, check_number
+from ..models import (Custom, Dictionary, Inputs, Polynomial, Product, RandomInputs, Trajectories,
+                      record_episode, register_feature, register_input_dictionary)
 from ..world import (Obstacle, Scenario, System, Workspace, register_system, snapshot, steering_radius,
                      system_names, unregister_system)
 
@@ -578,7 +578,7 @@ def measured_turning_radius(robot: str, scale: float, dt: float, u_lower: Tuple[
 
 
 # -- data recorded on PyBullet ---------------------------------------------------------------------
-class ExcitationInputs:
+class ExcitationInputs(RandomInputs):
     """Random excitation as a closed-loop ``Controller``: each command held for a random number of
     steps in ``hold``, each of its components at one of its two bounds (either with probability
     1/2) with probability ``at_bounds`` and otherwise uniform between them, drawn from ``rng``.
@@ -589,24 +589,17 @@ class ExcitationInputs:
 
     def __init__(self, system: System, rng: np.random.Generator, hold: Tuple[int, int] = (1, 5),
                  at_bounds: float = AT_BOUNDS):
-        self.system, self.rng, self.hold = system, rng, hold
+        super().__init__(system, rng, hold)
         self.at_bounds = check_number("at_bounds", at_bounds, at_least=0, at_most=1)
-        self._u = np.zeros(system.n_u)
-        self._left = 0
 
-    def reset(self) -> None:
-        self._left = 0
-
-    def step(self, observation: Observation) -> ControlStep:
-        if self._left == 0:
-            lo, hi = np.asarray(self.system.u_lower, float), np.asarray(self.system.u_upper, float)
-            u = self.rng.uniform(lo, hi)
-            bound = self.rng.random(len(u)) < self.at_bounds
-            upper = self.rng.random(len(u)) < 0.5
-            self._u = np.where(bound, np.where(upper, hi, lo), u)
-            self._left = int(self.rng.integers(self.hold[0], self.hold[1] + 1))
-        self._left -= 1
-        return ControlStep(u=self._u.copy())
+    def draw(self) -> np.ndarray:
+        """The next command: each component at a bound with probability ``at_bounds``, else
+        uniform between its bounds."""
+        lo, hi = np.asarray(self.system.u_lower, float), np.asarray(self.system.u_upper, float)
+        u = self.rng.uniform(lo, hi)
+        bound = self.rng.random(len(u)) < self.at_bounds
+        upper = self.rng.random(len(u)) < 0.5
+        return np.where(bound, np.where(upper, hi, lo), u)
 
 
 def record_bullet_data(system: BulletSystem, n_episodes: int = 60, steps: int = 50, seed: int = 0,

@@ -374,9 +374,13 @@ class RandomInputs:
     def reset(self) -> None:
         self._left = 0
 
+    def draw(self) -> np.ndarray:
+        """The next command (before its hold is drawn): uniform in the system's bounds."""
+        return self.rng.uniform(self.system.u_lower, self.system.u_upper)
+
     def step(self, observation: Observation) -> ControlStep:
         if self._left == 0:
-            self._u = self.rng.uniform(self.system.u_lower, self.system.u_upper)
+            self._u = self.draw()
             self._left = int(self.rng.integers(self.hold[0], self.hold[1] + 1))
         self._left -= 1
         return ControlStep(u=self._u.copy())
