@@ -42,6 +42,18 @@ def oracle(data):
     return w
 
 
+def _paired_steps(first, second, system, starts, steps):
+    """Both MPCs stepped from each start along the first one's closed loop: yields the pairs of
+    steps (the caller compares them before the loop moves on)."""
+    for x0 in starts:
+        first.reset(), second.reset()
+        x = x0.copy()
+        for k in range(steps):
+            a, b = first.step(x, REF, 0.1 * k), second.step(x, REF, 0.1 * k)
+            yield a, b
+            x = system.step(x, a.u)
+
+
 @pytest.mark.parametrize("solver", BACKENDS)
 def test_first_input_equals_a_tight_reference_solution(model, system, solver):
     """Over a short closed loop from three starts (pressing on a circle, between obstacles,
@@ -103,17 +115,12 @@ def test_layout_gives_the_generic_updates_steps(model, system):
     plain = MPC(model, system, OBSTACLES, WORKSPACE, 0.05, 0.05,
                 MPCSettings(solver=DAQPWithoutLayout))
     assert callable(fast.backend.layout) and plain.backend.layout is None
-    for x0 in STARTS:
-        fast.reset(), plain.reset()
-        x = x0.copy()
-        for k in range(6):
-            a, b = fast.step(x, REF, 0.1 * k), plain.step(x, REF, 0.1 * k)
-            assert a.status == b.status and a.status.ok
-            np.testing.assert_allclose(a.inputs, b.inputs, rtol=0, atol=1e-10)
-            np.testing.assert_allclose(a.plan, b.plan, rtol=0, atol=1e-10)
-            np.testing.assert_allclose(a.slacks, b.slacks, rtol=0, atol=1e-10)
-            assert a.iterations == b.iterations
-            x = system.step(x, a.u)
+    for a, b in _paired_steps(fast, plain, system, STARTS, 6):
+        assert a.status == b.status and a.status.ok
+        np.testing.assert_allclose(a.inputs, b.inputs, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(a.plan, b.plan, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(a.slacks, b.slacks, rtol=0, atol=1e-10)
+        assert a.iterations == b.iterations
     fast_res, plain_res = fast.backend.solve(), plain.backend.solve()
     np.testing.assert_allclose(fast_res.y, plain_res.y, rtol=0, atol=1e-8)
 
@@ -353,16 +360,11 @@ def test_screened_daqp_gives_the_unscreened_steps_in_closed_loop(model, system):
     """The MPC on DAQP with and without ``screen``: the same steps along closed loops (the rows
     left out at each step computed in the data function), with rows left out at every step."""
     screened, full = (make(model, system, DAQPBackend, solver_options=dict(screen=s)) for s in (True, False))
-    for x0 in STARTS[:2]:
-        screened.reset(), full.reset()
-        x = x0.copy()
-        for k in range(3):
-            a, b = screened.step(x, REF, 0.1 * k), full.step(x, REF, 0.1 * k)
-            assert a.status == b.status and a.status.ok
-            np.testing.assert_allclose(a.inputs, b.inputs, rtol=0, atol=1e-9)
-            np.testing.assert_allclose(a.slacks, b.slacks, rtol=0, atol=1e-9)
-            assert len(screened.backend.left_out) > 0 and len(full.backend.left_out) == 0
-            x = system.step(x, a.u)
+    for a, b in _paired_steps(screened, full, system, STARTS[:2], 3):
+        assert a.status == b.status and a.status.ok
+        np.testing.assert_allclose(a.inputs, b.inputs, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.slacks, b.slacks, rtol=0, atol=1e-9)
+        assert len(screened.backend.left_out) > 0 and len(full.backend.left_out) == 0
 
 
 def test_largest_violation_is_the_largest_row_violation():
