@@ -1,6 +1,7 @@
 """Compiled CasADi functions for the MPC: C code generated, compiled with the system's C compiler,
 cached on disk by the code's hash and verified before it is loaded (``compiled``), or built in
-the background while CasADi's virtual machine runs (``compiling``: ``MPCSettings.compile``)."""
+the background while CasADi's virtual machine runs (``compiling``: ``MPCSettings.compile``);
+and any of them evaluated into numpy arrays without copies (``buffered``)."""
 from __future__ import annotations
 
 import hashlib
@@ -15,10 +16,25 @@ from pathlib import Path
 from typing import Any, Callable, Optional, Sequence, Set
 
 import casadi as ca
+import numpy as np
 
-__all__ = ["MAX_COMPILED_BYTES", "c_compiler", "compiling", "compiled"]
+__all__ = ["MAX_COMPILED_BYTES", "buffered", "c_compiler", "compiling", "compiled"]
 
 log = logging.getLogger(__name__)
+
+
+def buffered(fn: ca.Function) -> tuple:
+    """Zero-copy evaluation of a CasADi Function into numpy arrays (``Function.buffer``):
+    (inputs, outputs, evaluate, buffer), the arrays flat, of the inputs' and outputs' nonzeros;
+    ``evaluate()`` reads the inputs and writes the outputs in place."""
+    buf, evaluate = fn.buffer()
+    args = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+    outs = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+    for i, a in enumerate(args):
+        buf.set_arg(i, memoryview(a))  # type: ignore[call-arg, arg-type]  # the stubs miss this overload
+    for i, o in enumerate(outs):
+        buf.set_res(i, memoryview(o))  # type: ignore[call-arg, arg-type]
+    return args, outs, evaluate, buf
 
 
 def c_compiler() -> Optional[str]:

@@ -49,6 +49,7 @@ from typing import Callable, Dict, Optional, Tuple
 import numpy as np
 
 from ..core import Fallback
+from .compiled import buffered
 
 __all__ = ["BrakingFallback", "FallbackPlan", "system_rollout"]
 
@@ -255,13 +256,8 @@ class _BatchRollout:
     def __call__(self, x: np.ndarray, U: np.ndarray) -> np.ndarray:
         B = len(U)
         if B not in self._maps:
-            fn = self._accumulated.map(B)
-            buf, evaluate = fn.buffer()
-            arrays = [np.zeros(fn.nnz_in(0)), np.zeros(fn.nnz_in(1)), np.zeros(fn.nnz_out(0))]
-            buf.set_arg(0, memoryview(arrays[0]))  # type: ignore[arg-type]  # stubs miss it
-            buf.set_arg(1, memoryview(arrays[1]))  # type: ignore[arg-type]
-            buf.set_res(0, memoryview(arrays[2]))  # type: ignore[arg-type]
-            self._maps[B] = (buf, evaluate, *arrays)
+            (x0, u), (out,), evaluate, buf = buffered(self._accumulated.map(B))
+            self._maps[B] = (buf, evaluate, x0, u, out)
         _, evaluate, x0, u, out = self._maps[B]
         x0.reshape(B, self.n_x)[:] = x      # column-major (n_x, B): the state once per candidate
         u[:] = U.ravel()                    # (n_u, B N) column-major: candidate, step, input

@@ -33,7 +33,7 @@ from ..world import (Footprint, ObstacleSet, Slots, Workspace, anchor_points, ch
                      obstacle_kind)
 from .problem import CONSTRAINT_FORMS, FORMULATIONS, SlotGroup, shared_problem
 from .answer import SAFETY_TOLERANCE, largest_violation, row_violation
-from .compiled import compiled, compiling
+from .compiled import buffered, compiled, compiling
 from .fallback import BrakingFallback, system_rollout
 from .qp import Status, make_qp_solver, qp_solver_names
 from ..core import MPC_OPTIONS, Fallback, QPBackend, check_is_fitted, check_mpc_options, check_number
@@ -242,18 +242,6 @@ class QPData(NamedTuple):
     u: np.ndarray
 
 
-def _buffered(fn: ca.Function):
-    """Zero-copy evaluation of a CasADi Function into numpy arrays (``Function.buffer``)."""
-    buf, evaluate = fn.buffer()
-    args = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
-    outs = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
-    for i, a in enumerate(args):
-        buf.set_arg(i, memoryview(a))  # type: ignore[call-arg, arg-type]  # the stubs miss this overload
-    for i, o in enumerate(outs):
-        buf.set_res(i, memoryview(o))  # type: ignore[call-arg, arg-type]
-    return args, outs, evaluate, buf
-
-
 def _pattern(sparsity: ca.Sparsity, diagonal: bool = False) -> sp.csc_matrix:
     """A scipy CSC matrix with CasADi's sparsity and placeholder values (OSQP keeps every
     structural entry, so later ``update``s of the nonzeros line up; CasADi and scipy both store
@@ -381,7 +369,7 @@ class MPC:
         self._forecast: Optional[Tuple[np.ndarray, np.ndarray]] = None
         self._no_radii = np.zeros((N, len(self.obstacles)))
         self._centres = self.obstacle_set.reference_points
-        self._plan_fn: Any = None if self.qp else _buffered(self.problem.plan)
+        self._plan_fn: Any = None if self.qp else buffered(self.problem.plan)
         self._x_shape, self._ref_shapes = (model.n_x_,), ((2,), (N, 2))
         ends = np.cumsum([0, model.n_x_, N * m, 2 * N, m, N, self.problem.n_theta])
         self._theta_at = [slice(a, b) for a, b in zip(ends[:-1], ends[1:])]
@@ -464,7 +452,7 @@ class MPC:
         if compiling(self.settings.compile, nlp=False):
             fn = compiled(data.name(), [codegen], lambda path: ca.external(data.name(), path), data,
                            wait=self.settings.compile is not None, level="-O2")
-        self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = _buffered(fn)
+        self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = buffered(fn)
         # the layout's outputs as CasADi's (column-major) matrices, views of the output buffers
         self._layout_views = None if layout is None else [
             o.reshape(fn.size2_out(i), fn.size1_out(i)).T if fn.size2_out(i) > 1 else o
