@@ -1336,7 +1336,8 @@ class ReferenceGenerator:
         False)."""
         need = delta + radius + self.margin
         ahead = self._waypoint(position, obstacles, t, delta, radius)
-        threat = self._threat(np.vstack([position, ahead]), obstacles, t, need)
+        threat = None if self.evade_within is None else \
+            self._threat(np.vstack([position, ahead]), obstacles, t, need)
         if threat is None:
             self.evading_ = False
             return ahead
