@@ -39,6 +39,8 @@ def largest_violation(Aw: np.ndarray, l: np.ndarray, u: np.ndarray) -> float:
     """``row_violation(Aw, l, u).max(initial=0)`` in five array operations: the largest of
     l - Aw and Aw - u, at least 0; +inf where Aw is not finite (judged by its sum, which also
     calls rows of finite values too large to add up, beyond 1e308, a violation)."""
+    if Aw.size == 0:
+        return 0.0
     if not math.isfinite(Aw.sum()):
         return math.inf
-    return max(float(np.max(l - Aw, initial=0.0)), float(np.max(Aw - u, initial=0.0)))
+    return max(float((l - Aw).max()), float((Aw - u).max()), 0.0)

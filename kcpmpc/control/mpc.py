@@ -47,6 +47,7 @@ _PARTS = ("parameters", "data", "update", "solve", "plan")
 #: generator took it), before the solve (parameters, data, the standstill probes), in the solve
 DEADLINE_CAUSES = ("reference", "setup", "solve")
 _SLACK_ACTIVE = 2e-3  # metres: a slack above this counts as "needed" (twice the QP tolerance)
+_OK = frozenset(s for s in Status if s.ok)   # ``Status.ok``, looked up in a set
 
 
 def _slack_active(shared: float, slacks: np.ndarray) -> bool:
@@ -383,6 +384,7 @@ class MPC:
         # views of the parameters x, ubar, the reference (N, 2), u_prev and delta (``_theta``)
         self._theta_views = [self._theta_buf[at] for at in self._theta_at[:5]]
         self._theta_views[2] = self._theta_views[2].reshape(N, 2)
+        self._theta_views[4][:] = self.delta
         self._slots_rewritten = False
         if self._fixed_slots:
             self._fixed_views()
@@ -407,6 +409,9 @@ class MPC:
             raise ValueError(f"delta must be a number >= 0 or {self.N} of them, got {delta!r}")
         self.delta = d
         self._delta_finite = bool(np.isfinite(d).all())
+        views = getattr(self, "_theta_views", None)
+        if views is not None:   # the parameters' delta (``_theta``), written when it changes
+            views[4][:] = d
 
     def reset(self) -> None:
         """Forget the previous plan and the solver's adapted state (the QP back-end is set up
@@ -514,7 +519,7 @@ class MPC:
         buffer), valid until the next call."""
         N, m = self.N, self.m
         theta, s_at = self._theta_buf, self._theta_at[5]
-        x_now, ub, r, u_prev, d = self._theta_views
+        x_now, ub, r, u_prev, _ = self._theta_views
         x_now[:] = x
         if ubar is not None:
             ub[:] = ubar
@@ -525,7 +530,6 @@ class MPC:
             ub[-m:] = self._w[m * (N - 1):m * N]
         r[:] = ref
         u_prev[:] = self._u_prev
-        d[:] = self.delta
         if self._fixed_slots and not self._varying(obstacles):
             if self._slots_rewritten:  # a varying list's step wrote the slots' parameters
                 self._fixed_views()
@@ -584,6 +588,7 @@ class MPC:
             start = end
         # a slot's translation is the obstacle's displacement plus its anchor
         self._anchors = np.array([o.anchor for o in self.obstacles], dtype=float).reshape(-1, 2)
+        self._anchor_shift = self._anchors - self._centres
         self._moved = False  # static obstacles: written once, on the first step
         self._slots_rewritten = False
 
@@ -593,8 +598,20 @@ class MPC:
         if self._static and self._moved and self._forecast is None and (obstacles is None or all(
                 a is b for a, b in zip(obstacles, self.obstacles))):
             return
-        _, moves, radii = self._predicted_moves(t, obstacles)
         theta = self._theta_buf
+        if obstacles is not None and self._forecast is None and len(obstacles):
+            # measured, moving with their velocity (``_predicted_moves``), in four array operations:
+            # reference point now + lead_k * velocity + (anchor - reference point as built)
+            points = np.concatenate([v for o in obstacles for v in (o.reference_point, o.velocity)])
+            points = points.reshape(-1, 2, 2)
+            moves = self._lead[:, None, None] * points[:, 1]
+            moves += points[:, 0] + self._anchor_shift
+            theta[self._move_at] = moves
+            if not self._moved:   # the radii are 0, written once
+                theta[self._radius_at] = self._no_radii
+            self._moved = True
+            return
+        _, moves, radii = self._predicted_moves(t, obstacles)
         theta[self._move_at] = moves + self._anchors
         if radii is not self._no_radii or not self._moved:   # the zeros stay written
             theta[self._radius_at] = radii
@@ -770,7 +787,7 @@ class MPC:
         self._measured_set, self._measured_list = (None, self._measured_set[1]), (None, None)
         if not self._delta_finite:
             return self._stop(x, Status.STOP_INFINITE_MARGIN, t_start)
-        if not (np.isfinite(x).all() and np.isfinite(ref).all()):
+        if not math.isfinite(x.sum() + ref.sum()):  # a NaN or infinity (or values too large to add)
             return self._fallback(x, Status.FALLBACK_NAN_INPUT, "a non-finite state or reference",
                                   t_start, 0.0)
         if self._late:  # no setup past the deadline: only the fallback's time goes beyond it
@@ -791,8 +808,11 @@ class MPC:
         """No previous plan, or one that keeps every position within ``standstill`` of x."""
         if self._w is None:
             return True
-        d = self._plan - x[self._pos]
-        return bool(np.hypot(d[:, 0], d[:, 1]).max() < self.settings.standstill)
+        d = np.abs(self._plan - x[self._pos])
+        s = self.settings.standstill
+        if d.max() >= s:   # a coordinate this far: a position this far (the common case)
+            return False
+        return bool(np.hypot(d[:, 0], d[:, 1]).max() < s)
 
     def _step_standstill(self, x, ref, t, obstacles, t_start) -> MPCStep:
         """The step from a standing plan: a few sequential QPs from a probing linearisation.
@@ -875,7 +895,7 @@ class MPC:
         stopped = capped and status == Status.FALLBACK_MAX_ITER  # the deadline stopped the solve
         if stopped:  # its iterate is applied (solved_inaccurate) only if it keeps the rows (below)
             status, detail = Status.SOLVED_INACCURATE, "the capped solve ran out of the deadline"
-        if w is not None and status.ok:  # (w is None exactly when res is)
+        if w is not None and status in _OK:  # (w is None exactly when res is)
             worst = self._answer_violation(w)   # infinite where w is not finite
             if worst > 0.0 and not np.isfinite(w).all():
                 status = Status.FALLBACK_DEADLINE if stopped else Status.FALLBACK_NUMERICAL
@@ -885,7 +905,7 @@ class MPC:
                 status = Status.FALLBACK_DEADLINE if stopped else Status.FALLBACK_REJECTED
                 detail = (f"{detail}; its iterate violates its rows by {worst:.3g}" if stopped else
                           f"the {res.status} answer violates its rows by {worst:.3g} beyond the tolerance")
-        if not status.ok:
+        if status not in _OK:
             detail = detail if res is None or stopped or status == Status.FALLBACK_REJECTED else \
                 f"QP solver status {status.value}"
             return self._fallback(x, status, detail, t_start, 1e3 * (t_solve - t_setup), t_setup,
@@ -1001,17 +1021,17 @@ class MPC:
             evaluate()
             positions[:] = planned
         self._plan = plan[1:].copy()
-        U = w[:m * N].reshape(N, m)
+        U = w[:m * N].reshape(N, m).copy()   # the step's and the fallback's (``_applied``)
         eps_s, slacks = max(float(w[-(N + 1)]), 0.0), np.maximum(w[-N:], 0.0)
         u = self.system.clip_input(U[0])
-        self._u_prev, self._applied = u, U.copy()   # U is a view of the solver's buffer
-        if status == Status.SOLVED and _slack_active(eps_s, slacks):
+        self._u_prev, self._applied = u, U
+        if status is Status.SOLVED and eps_s + float(slacks.max()) > _SLACK_ACTIVE:   # _slack_active
             status = Status.SOLVED_RELAXED
         t_end = time.perf_counter()
         t_parameters, t_data = self._t_parameters, self._t_data
         parts = dict(zip(_PARTS, (1e3 * (t_parameters - t_start), 1e3 * (t_data - t_parameters),
                                   1e3 * (t_setup - t_data), 1e3 * (t_solve - t_setup), 1e3 * (t_end - t_solve))))
-        return MPCStep(u=u, plan=plan, inputs=U.copy(), slack_shared=eps_s, slacks=slacks, status=status,
+        return MPCStep(u=u, plan=plan, inputs=U, slack_shared=eps_s, slacks=slacks, status=status,
                        iterations=iterations, setup_ms=1e3 * (t_setup - t_start),
                        solve_ms=1e3 * (t_solve - t_setup), total_ms=1e3 * (t_end - t_start),
                        parts_ms=parts)

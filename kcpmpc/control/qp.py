@@ -33,10 +33,13 @@ __all__ = ["Status", "QPResult", "OSQPBackend", "DAQPBackend", "PIQPBackend",
 _INF = 1e30  # bounds beyond this are infinite for DAQP and PIQP
 
 
+_SOLVED = frozenset(s for s in Status if s.ok)
+
+
 def _checked(status: Status, iterations: int, x, y) -> QPResult:
     """A result whose solution is finite, else ``FALLBACK_NUMERICAL``."""
     x = np.asarray(x, dtype=float)
-    if status.ok and not np.isfinite(x).all():
+    if status in _SOLVED and not np.isfinite(x).all():
         status = Status.FALLBACK_NUMERICAL
     return QPResult(status, int(iterations), x, np.asarray(y, dtype=float))
 
@@ -489,15 +492,14 @@ class DAQPBackend:
 
     def solve(self) -> QPResult:
         x, _, exitflag, info = self._model.solve()
-        lam = self._lam
         if self._given:   # some general rows left out: their duals are 0
+            lam = self._lam
             lam[:] = 0.0
             lam[self._at] = info["lam"]
-        else:
-            lam[:] = info["lam"]
+        else:   # every row given: DAQP's duals (a fresh array) in its order
+            lam = self._lam = info["lam"]
         y = self._rows.row_duals(lam, self._dual_scale)
-        status = _DAQP_STATUS.get(int(exitflag), Status.FALLBACK_NUMERICAL)
-        return _checked(status, info["iterations"], x, y)
+        return _checked(_DAQP_STATUS.get(exitflag, Status.FALLBACK_NUMERICAL), info["iterations"], x, y)
 
 
 # -- PIQP -----------------------------------------------------------------------------------------
