@@ -706,8 +706,10 @@ class MPC:
         """A varying list's slot contents (``_measured_slots``), velocities and reference points
         (M, 2), computed once per step (the standstill probes' solves reuse them)."""
         if self._measured_list[0] is not obstacles:
-            velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
-            centres = np.array([o.reference_point for o in obstacles], dtype=float).reshape(-1, 2)
+            # (M, 2, 2): each obstacle's velocity and reference point, in one array
+            both = np.concatenate([np.zeros(0)] + [v for o in obstacles for v in (o.velocity, o.reference_point)])
+            both = both.reshape(-1, 2, 2)
+            velocity, centres = both[:, 0], both[:, 1]
             self._measured_list = (obstacles, (self._measured_slots(obstacles), velocity, centres))
         return self._measured_list[1]
 
@@ -722,16 +724,17 @@ class MPC:
         contents = (self._measured(obstacles)[0] if varying else
                     [(s.index, s.params, s.anchors) for s in self._slots])
         now, moves, radii = self._predicted_moves(t, obstacles, varying)
-        # distance of each obstacle to the robot now and to the previous plan, step by step
-        # (the shifted plan is where this step's half-spaces are taken)
-        P = x[self._pos][None]
-        off, grow = now[None], np.zeros((1, len(now)))
-        if self._w is not None:
-            P = np.vstack([P, self._plan[1:], self._plan[-1:]])
-            off, grow = np.concatenate([off, moves]), np.vstack([grow, radii])
+        near: Any = None   # (P, off, grow), computed when a kind has more obstacles than slots
         start = 0
         for s, (index, params, anchors) in zip(self._slots, contents):
             if s.group.count < len(index):
+                if near is None:   # each obstacle's distance to the robot now and to the previous
+                    # plan, step by step (the shifted plan is where this step's half-spaces are taken)
+                    near = (x[self._pos][None], now[None], np.zeros((1, len(now))))
+                    if self._w is not None:
+                        near = (np.vstack([near[0], self._plan[1:], self._plan[-1:]]),
+                                np.concatenate([near[1], moves]), np.vstack([near[2], radii]))
+                P, off, grow = near
                 rel = P[:, None] - (anchors + off[:, index])
                 d = (s.group.kind.stacked_distance(rel, params, s.group.size)
                      - grow[:, index]).min(axis=0)
