@@ -567,10 +567,11 @@ def test_compiled_data_function_gives_the_same_steps(bilinear, system, tmp_path,
     monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path))
     obstacles = [CIRCLE, Circle([0.5, 0.6], 0.2, velocity=[0.0, -0.1])]
     opts = {} if solver == "daqp" else dict(TIGHT_OSQP)
+    # a 5-step horizon: the same generated code, half of it to compile (the C build is the cost)
     vm = make_mpc(bilinear, system, obstacles, delta=0.05, solver=solver, solver_options=opts,
-                  compile=False)
+                  compile=False, horizon=5)
     cc = make_mpc(bilinear, system, obstacles, delta=0.05, solver=solver, solver_options=opts,
-                  compile=True)
+                  compile=True, horizon=5)
     assert vm.formulation == cc.formulation == formulation
     assert list(tmp_path.glob("compiled/qp_data_*.so"))
     x = X_PRESS.copy()
