@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import io
 import json
+import struct
 import zipfile
+import zlib
 from pathlib import Path
-from typing import Any, Callable, Dict, Tuple
+from typing import Any, Callable, Dict, List, Tuple
 
 import numpy as np
 from hypothesis import strategies as st
@@ -431,6 +433,28 @@ def holds(kind: str, data: bytes, folder: Path) -> None:
 
 
 # -- the hand-made corpus of issue 28 ---------------------------------------------------------------
+def _deflated_zip(members: List[Tuple[str, bytes]]) -> bytes:
+    """A zip archive of ``members`` (name, data) deflated at zlib's default level, as
+    ``zipfile.ZipFile(..., compression=ZIP_DEFLATED).writestr`` writes it, with the stream and
+    CRC of members holding the same bytes object computed once (APPNOTE 4.3: the local headers and
+    data, the central directory, its end record)."""
+    out, central, streams = io.BytesIO(), [], {}
+    for name, data in members:
+        if id(data) not in streams:
+            c = zlib.compressobj(zlib.Z_DEFAULT_COMPRESSION, zlib.DEFLATED, -15)
+            streams[id(data)] = (c.compress(data) + c.flush(), zlib.crc32(data))
+        stream, crc = streams[id(data)]
+        fields = (20, 0, zipfile.ZIP_DEFLATED, 0, 0x21, crc, len(stream), len(data), len(name.encode()))
+        central.append((fields, name.encode(), out.tell()))
+        out.write(struct.pack("<IHHHHHIIIHH", 0x04034B50, *fields, 0) + name.encode() + stream)
+    start = out.tell()
+    for fields, name, offset in central:
+        out.write(struct.pack("<IH", 0x02014B50, 20) + struct.pack("<HHHHHIIIHHHHHII", *fields, 0, 0, 0, 0, 0, offset)
+                  + name)
+    out.write(struct.pack("<IHHHHIIH", 0x06054B50, 0, 0, len(central), len(central), out.tell() - start, start, 0))
+    return out.getvalue()
+
+
 def corpus(folder: Path) -> Dict[str, Tuple[list, Path]]:
     """The reproduced cases as files in ``folder``: name -> (kcpmpc arguments, the file)."""
     import yaml
@@ -478,12 +502,10 @@ def corpus(folder: Path) -> Dict[str, Tuple[list, Path]]:
             with zf.open(f"{key}.npy", "w", force_zip64=True) as member:
                 np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
     put("npz-unused-member", ".npz", unused.getvalue(), ["train", "--data", "{}", "--out", folder / "out.kcp"])
-    bomb = io.BytesIO()
-    with zipfile.ZipFile(bomb, "w", compression=zipfile.ZIP_DEFLATED) as zf:   # (zlib's default level: the
-        zf.writestr("header.json", b"{}")                                     # ratio limit is under test)
-        for i in range(4):
-            zf.writestr(f"arrays/a{i}.npy", bytes(250 * 2**20))
-    put("model-zip-bomb", ".kcp", bomb.getvalue(), ["evaluate", "{}"])
+    # zlib's default level (the ratio limit is under test); the four equal members deflated once
+    zeros = bytes(250 * 2**20)
+    bomb = _deflated_zip([("header.json", b"{}")] + [(f"arrays/a{i}.npy", zeros) for i in range(4)])
+    put("model-zip-bomb", ".kcp", bomb, ["evaluate", "{}"])
     big_header = io.BytesIO()
     with zipfile.ZipFile(big_header, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
         zf.writestr("header.json", b" " * (60 * 2**20) + b"{}")
