@@ -164,10 +164,12 @@ def test_cli_warns_in_one_line_and_goes_on_with_an_unusable_cache(tmp_path, monk
     cache = tmp_path / "cache"
     cache.write_text("x")
     monkeypatch.setenv("KCPMPC_CACHE", str(cache))
+    from kcpmpc import pipeline
     from kcpmpc.pipeline import calibration
-    real = calibration.default_model  # at quick sizes
-    monkeypatch.setattr(calibration, "default_model", lambda s, **kw: real(
-        s, **{**kw, "n_episodes": 10, "steps": 20, "n_calibration": 1, "progress": False}))
+    real = calibration.default_model  # at quick sizes, where the command line looks it up (the layer's surface)
+    quick = lambda s, **kw: real(s, **{**kw, "n_episodes": 10, "steps": 20, "n_calibration": 1, "progress": False})  # noqa: E731
+    for where in (pipeline, calibration):
+        monkeypatch.setattr(where, "default_model", quick)
     out = tmp_path / "r.json"
     # --horizon-wise: the calibrated (cached) default model even at confidence 0, which alone
     # trains the model without a calibration and so without the cache

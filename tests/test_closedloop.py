@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from shapely.geometry import Point
 
+from kcpmpc import pipeline
 from kcpmpc.pipeline import calibration
 from kcpmpc.app.cli import main
 from kcpmpc.loop.closedloop import Task, run
@@ -127,7 +128,8 @@ def test_a_registered_controller_runs_from_the_cli_without_a_model(towards, tmp_
     def no_model(*args, **kwargs):
         raise AssertionError("a model was trained for a controller that needs none")
 
-    monkeypatch.setattr(calibration, "default_model", no_model)
+    for where in (pipeline, calibration):   # the command line looks it up on the layer's surface
+        monkeypatch.setattr(where, "default_model", no_model)
     assert not controller_needs_model(towards)
     out = tmp_path / "r.json"
     assert main(["run", "single_obstacle", "--controller", towards, "--out", str(out)]) == 0
@@ -175,7 +177,8 @@ def test_unknown_and_misfitting_controllers_are_one_line():
 
 @pytest.mark.parametrize("name", ["single_obstacle", "bicycle", "moving_polygon"])
 def test_the_cbf_runs_on_shipped_scenarios_from_the_cli(name, tmp_path, monkeypatch):
-    monkeypatch.setattr(calibration, "default_model", lambda *a, **k: pytest.fail("trained a model"))
+    for where in (pipeline, calibration):   # the command line looks it up on the layer's surface
+        monkeypatch.setattr(where, "default_model", lambda *a, **k: pytest.fail("trained a model"))
     out = tmp_path / "r.json"
     assert main(["run", name, "--controller", "cbf", "--out", str(out)]) == 0
     result = json.loads(out.read_text())
