@@ -26,8 +26,10 @@ All are rolled out together, as one batch, with the system's own equations (the 
 rollout for a system without them; a system written as ``System.dynamics`` with a stop input that
 does not depend on the state is rolled out by one evaluation of its ``System.casadi_step``
 accumulated over the horizon and mapped over the candidates, ``_BatchRollout``; with a
-state-dependent stop input it is stepped on its components directly, without ``System.step``'s
-per-call checks) from the measured state, and
+state-dependent stop input written in the math namespace, ``System.stop_law`` (a car's), each
+braking input is computed at its predicted state inside one such evaluation, ``_BrakingRollout``;
+with any other it is stepped on its components directly, without ``System.step``'s per-call
+checks) from the measured state, and
 checked in one evaluation against the tightened constraints: the predicted positions of all,
 (B, N, 2), keep a signed distance of at least the margin Delta_k (plus the robot's radius) from
 every obstacle at its predicted position (per obstacle kind, the kind's ``stacked_distance`` over
@@ -46,6 +48,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable, Dict, Optional, Tuple
 
+import casadi as ca
 import numpy as np
 
 from ..core import Fallback
@@ -112,6 +115,15 @@ class BrakingFallback:
         self._constant_stop = not system.state_dependent_stop
         self._batch = _BatchRollout.of(system, self.N) if self._step is not None and \
             self._constant_stop else None
+        # a state-dependent stop input written in the math namespace: the braking in one evaluation
+        self._closed_loop = None if self._step is None or self._constant_stop else \
+            _BrakingRollout.of(system, self.N, self.rate)
+
+    @property
+    def uses_one_evaluation(self) -> bool:
+        """Whether the candidates are rolled out by one CasADi evaluation (a state-independent
+        stop input, or a state-dependent one written as ``System.stop_law``), not stepped."""
+        return self._batch is not None or self._closed_loop is not None
 
     def stop_input(self, x: np.ndarray) -> np.ndarray:
         """``System.stop_input``, or no motion clipped to the bounds when it is not finite."""
@@ -147,6 +159,12 @@ class BrakingFallback:
                 U[2, m:] = self._toward(U[2, m - 1] if m else u, stop, k[:N - m])
         if self._batch is not None:  # the inputs are known: every candidate in one evaluation
             return U, self._batch(x, U)
+        if self._closed_loop is not None:  # each braking input at its predicted state, in one evaluation
+            brakes = np.zeros((len(U), N), dtype=bool)
+            brakes[0] = True
+            if previous is not None:
+                brakes[2, m:] = True
+            return self._closed_loop(x, u, U, brakes)
         if self._step is None:  # a system with its own step, or a model's rollout
             if not self._constant_stop:  # step by step: each braking input at its predicted state
                 states = [[np.asarray(x, float)] for _ in U]
@@ -266,6 +284,81 @@ class _BatchRollout:
         X[:, 0] = x
         X[:, 1:] = out.reshape(B, self.N, self.n_x)
         return X
+
+
+class _BrakingRollout:
+    """``rollout(x (n_x,), u_prev (n_u,), U (B, N, n_u), brakes (B, N)) -> (U, X (B, N + 1, n_x))``:
+    B candidates from one state, each step's input ``U[b, k]`` as given, or where ``brakes[b, k]``
+    the input before it (``u_prev`` at k = 0) moved toward the system's stop input at the step's
+    state (``System.casadi_stop``) by at most ``rate``, within the bounds (``BrakingFallback._toward``);
+    then the system's step. One CasADi function: the step accumulated over N steps
+    (``Function.mapaccum``, carrying the state and the last input) and mapped over B
+    (``Function.map``), evaluated into numpy buffers (``compiled.buffered``); ``U`` is filled
+    with the inputs applied. ``of`` checks it against the same law stepped in numpy."""
+
+    def __init__(self, system, horizon: int, rate: np.ndarray):
+        stop, step = system.casadi_stop(), system.casadi_step()
+        n_x, n_u = self.n_x, self.n_u = system.n_x, system.n_u
+        self.N = int(horizon)
+        carry, given, brake = ca.SX.sym("xu", n_x + n_u), ca.SX.sym("u", n_u), ca.SX.sym("brake")
+        x, last = carry[:n_x], carry[n_x:]
+        lo, hi, r = (ca.DM(np.asarray(v, float)) for v in (system.u_lower, system.u_upper, rate))
+        toward = ca.fmin(ca.fmax(last + ca.fmin(ca.fmax(stop(x) - last, -r), r), lo), hi)
+        u = ca.if_else(brake, toward, given)
+        one = ca.Function("brake_step", [carry, given, brake], [ca.vertcat(step(x, u), u)])
+        self._accumulated = one.mapaccum(self.N)
+        self._maps: Dict[int, tuple] = {}
+
+    @classmethod
+    def of(cls, system, horizon: int, rate: np.ndarray) -> Optional["_BrakingRollout"]:
+        """The rollout of ``system``, or None when it has no ``stop_law``, its dynamics do not
+        build as CasADi expressions, or the built law differs at a test point from the same law
+        stepped in numpy (``System.stop_input``, ``System.batch_step``)."""
+        try:
+            if system.casadi_stop() is None:
+                return None
+            roll = cls(system, horizon, rate)
+            rng = np.random.default_rng(0)
+            finite = lambda lo, hi, **kw: rng.uniform(np.where(np.isfinite(lo), lo, -1.0),  # noqa: E731
+                                                      np.where(np.isfinite(hi), hi, 1.0), **kw)
+            x = finite(system.sample_lower, system.sample_upper)
+            u_lo, u_hi = np.asarray(system.u_lower, float), np.asarray(system.u_upper, float)
+            u_prev = finite(u_lo, u_hi)
+            U = finite(u_lo, u_hi, size=(2, roll.N, system.n_u))
+            brakes = np.zeros((2, roll.N), dtype=bool)
+            brakes[0], brakes[1, roll.N // 2:] = True, True
+            got_u, got = roll(x, u_prev, U.copy(), brakes)
+        except Exception:  # a dynamics or stop law written with numpy calls, not the math namespace
+            return None
+        want, want_u = np.empty_like(got), U.copy()
+        want[:, 0] = x
+        step = system.batch_step()
+        for k in range(roll.N):
+            for b in np.flatnonzero(brakes[:, k]):
+                last = want_u[b, k - 1] if k else u_prev
+                move = np.clip(system.stop_input(want[b, k]) - last, -rate, rate)
+                want_u[b, k] = np.clip(last + move, u_lo, u_hi)
+            step(want[:, k], want_u[:, k], want[:, k + 1])
+        same = np.allclose(got, want, rtol=1e-9, atol=1e-9) and np.allclose(got_u, want_u, rtol=1e-9, atol=1e-9)
+        return roll if same else None
+
+    def __call__(self, x: np.ndarray, u_prev: np.ndarray, U: np.ndarray,
+                 brakes: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        B, n_x, n_u = len(U), self.n_x, self.n_u
+        if B not in self._maps:
+            self._maps[B] = buffered(self._accumulated.map(B))
+        (carry, given, brake), (out,), evaluate, _ = self._maps[B]
+        start = carry.reshape(B, n_x + n_u)   # column-major (n_x + n_u, B): one column a candidate
+        start[:, :n_x], start[:, n_x:] = x, u_prev
+        given[:] = U.ravel()                  # (n_u, B N) column-major: candidate, step, input
+        brake[:] = brakes.ravel()
+        evaluate()
+        steps = out.reshape(B, self.N, n_x + n_u)
+        X = np.empty((B, self.N + 1, n_x))
+        X[:, 0] = x
+        X[:, 1:] = steps[:, :, :n_x]
+        U[:] = steps[:, :, n_x:]
+        return U, X
 
 
 _KINDS = (Fallback.BRAKE, Fallback.STOP, Fallback.SHIFT)  # the candidates' rows in _candidates

@@ -159,6 +159,7 @@ class System:
             raise ValueError(f"input bounds need lower < upper, got {lower.tolist()} and {upper.tolist()}")
         self.u_lower, self.u_upper = lower, upper
         self._casadi_step: ca.Function | None = None
+        self._casadi_stop: ca.Function | None = None
 
     # -- sizes and description ---------------------------------------------------------------
     @property
@@ -313,6 +314,24 @@ class System:
         The default is zero clipped to the bounds (right for velocity inputs)."""
         return np.clip(np.zeros(self.n_u), self.u_lower, self.u_upper)
 
+    def stop_law(self, x: list, m: types.SimpleNamespace) -> Optional[list]:
+        """``stop_input`` on the list of state components against the math namespace ``m``
+        (numpy or CasADi, as ``dynamics``), for a system whose stop input depends on the state
+        (``state_dependent_stop``); None (the default) where it is not written so. It lets the
+        fallback roll its braking out in one CasADi evaluation (``casadi_stop``)."""
+        return None
+
+    def casadi_stop(self) -> Optional[ca.Function]:
+        """``stop_law`` as a CasADi ``Function`` ``stop(x) -> u`` (built once, cached), or None
+        when the system has no ``stop_law``."""
+        if self._casadi_stop is None:
+            x = ca.SX.sym("x", self.n_x)
+            law = self.stop_law([x[i] for i in range(self.n_x)], _CASADI_MATH)
+            if law is None:
+                return None
+            self._casadi_stop = ca.Function("stop", [x], [ca.vertcat(*law)], ["x"], ["u"])
+        return self._casadi_stop
+
 
 class Unicycle(System):
     """Unicycle, forward Euler as in the paper: x+ = x + dt [v cos th, v sin th, omega]."""
@@ -379,12 +398,17 @@ class KinematicBicycle(System):
     def speed_range(self) -> Tuple[float, float]:
         return -self.max_reverse, self.max_speed
 
+    def stop_law(self, x, m):
+        # brake toward zero speed without overshooting it in one step, the wheels straight
+        return [m.clip(-x[3] / self.dt, self.u_lower[0], self.u_upper[0]),
+                m.clip(0.0, self.u_lower[1], self.u_upper[1])]
+
     def stop_input(self, x):
-        # brake toward zero speed without overshooting it in one step
         # (an unknown, non-finite speed: no acceleration, the wheels straight)
-        speed = float(np.asarray(x)[3])
-        a = np.clip(-speed / self.dt, self.u_lower[0], self.u_upper[0]) if math.isfinite(speed) else 0.0
-        return np.clip(np.array([a, 0.0]), self.u_lower, self.u_upper)
+        x = np.asarray(x, dtype=float)
+        if not math.isfinite(float(x[3])):
+            return np.clip(np.zeros(2), self.u_lower, self.u_upper)
+        return np.array([float(c) for c in self.stop_law(list(x), _NUMPY_MATH)])
 
 
 
