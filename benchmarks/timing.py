@@ -77,6 +77,7 @@ import math
 import os
 import platform
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -200,6 +201,87 @@ def cpu_info() -> dict:
             "affinity": pinned}
 
 
+COMPILERS = {"cc", "gcc", "cc1", "clang", "as", "ld", "collect2"}
+
+
+def pending_work() -> dict:
+    """What else runs beside this process's main thread: its other live threads (a compiled
+    function's background build is a non-daemon thread, ``kcpmpc.control.compiled``; ``builds``:
+    the non-daemon ones), its child processes, and the C compiler processes on the machine
+    (``compilers``, from /proc; None where there is none)."""
+    main = threading.main_thread()
+    others = [t for t in threading.enumerate() if t is not main and t.is_alive()]
+    out: dict = {"threads": sorted(t.name for t in others),
+                 "builds": sum(not t.daemon for t in others), "children": None, "compilers": None}
+    proc = Path("/proc")
+    if proc.is_dir():
+        try:
+            out["children"] = sum(len(f.read_text().split()) for f in proc.glob("self/task/*/children"))
+        except OSError:
+            pass
+        n = 0
+        for comm in proc.glob("[0-9]*/comm"):
+            try:
+                n += comm.read_text().strip() in COMPILERS
+            except OSError:
+                continue
+        out["compilers"] = n
+    return out
+
+
+def wait_for_builds() -> float:
+    """Join this process's non-daemon threads other than the main one (the background builds of
+    compiled functions) so that no compiler runs beside a timed section; the seconds waited."""
+    t0 = time.perf_counter()
+    for t in threading.enumerate():
+        if t is not threading.main_thread() and not t.daemon and t.is_alive():
+            t.join()
+    return time.perf_counter() - t0
+
+
+def cpu_times(cpu) -> dict:
+    """The cumulative busy and steal seconds of CPU ``cpu`` (/proc/stat; {} where unknown)."""
+    if cpu is None:
+        return {}
+    try:
+        with open("/proc/stat") as f:
+            for line in f:
+                if line.startswith(f"cpu{cpu} "):
+                    v = [int(a) for a in line.split()[1:]]
+                    tick = os.sysconf("SC_CLK_TCK")
+                    # user nice system idle iowait irq softirq steal
+                    return {"busy": (v[0] + v[1] + v[2] + v[5] + v[6]) / tick, "steal": v[7] / tick}
+    except (OSError, ValueError, IndexError):
+        pass
+    return {}
+
+
+def section(record: dict, name: str, cpu, fn, *fn_args):
+    """``fn(*fn_args)`` as a section of the run, recorded in ``record[name]``: what was pending at
+    its start (``pending``: ``pending_work``; background builds are waited for first, ``waited_s``,
+    and what is left is in ``pending_after_wait``), the load averages at its start and end, its
+    wall and CPU seconds, and on the pinned CPU (``--cpu``) the busy seconds of every process
+    and the hypervisor's steal: ``other_on_cpu_s``, the pinned CPU's busy time less this
+    process's, is what competed with the section there (near 0 on a quiet machine)."""
+    pending = pending_work()
+    waited = wait_for_builds()
+    entry: dict = {"pending": pending, "waited_s": waited, "pending_after_wait": pending_work(),
+                   "load_average_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
+    c0, t0, p0 = cpu_times(cpu), time.perf_counter(), time.process_time()
+    result = fn(*fn_args)
+    c1, wall, own = cpu_times(cpu), time.perf_counter() - t0, time.process_time() - p0
+    entry.update({"wall_s": wall, "cpu_s": own,
+                  "load_average_at_end": list(os.getloadavg()) if hasattr(os, "getloadavg") else None})
+    if c0 and c1:
+        busy = c1["busy"] - c0["busy"]
+        entry.update({"pinned_cpu": cpu, "pinned_cpu_busy_s": busy, "other_on_cpu_s": busy - own,
+                      "steal_s": c1["steal"] - c0["steal"]})
+    record[name] = entry
+    print(f"section {name}: {wall:.0f} s wall, {own:.0f} s CPU; pending at its start {pending}"
+          + (f"; other processes on CPU {cpu}: {entry['other_on_cpu_s']:.1f} s" if "other_on_cpu_s" in entry else ""))
+    return result
+
+
 def stats(values) -> dict:
     v = np.asarray(values, dtype=float)
     if v.size == 0:
@@ -218,29 +300,34 @@ def _busy() -> None:  # a competing CPU-bound process (--load), free to run on e
         x = (x * 1103515245 + 12345) % 2147483648
 
 
-def step_parts(reference_ms, steps) -> dict:
-    """Per whole control step (arrays over the steps): the reference generator's time, the MPC
-    step's setup (``setup_ms``: before the solver is entered, or before the fallback where no
-    solve ran), its solve (``solve_ms``) and what follows the solve or replaces it (``finish``:
-    the answer check and the plan's read-out, or the fallback: ``total_ms`` less the other two)."""
-    ref = np.asarray(reference_ms, dtype=float)
+def step_parts(timings, steps) -> dict:
+    """Per whole control step (arrays over the steps), on the clock the deadline counts on
+    (``ControlStep.timing`` of ``MPCController.step``): ``reference``, the time before the MPC
+    step (``mpc_start``: the reference generator's call and the controller's own work before
+    it); the MPC step's setup (``setup_ms``: before the solver is entered, or before the fallback
+    where no solve ran) and solve (``solve_ms``); ``finish``, everything after the solve or
+    instead of it up to where the deadline is judged (the answer check and the plan's read-out,
+    or the fallback, and the controller's bookkeeping: the whole step less the other three); and
+    ``whole``, the whole step (``step``)."""
+    ref = np.array([t["mpc_start"] for t in timings], dtype=float)
+    whole = np.array([t["step"] for t in timings], dtype=float)
     setup = np.array([s.setup_ms for s in steps], dtype=float)
     solve = np.array([s.solve_ms for s in steps], dtype=float)
-    total = np.array([s.total_ms for s in steps], dtype=float)
     return {"reference": ref, "setup": setup, "solve": solve,
-            "finish": np.maximum(total - setup - solve, 0.0), "whole": ref + total}
+            "finish": np.maximum(whole - ref - setup - solve, 0.0), "whole": whole}
 
 
-def overshoot_bound(reference_ms, steps, deadline_ms, nlp: bool = False) -> dict:
+def overshoot_bound(timings, steps, deadline_ms, nlp: bool = False) -> dict:
     """The documented overshoot bound (docs/guide/safety.md, "Overshoot bound") computed per
     whole step and checked against the measured overshoot max(whole - D, 0). The bound is the sum
     of
 
-    * the reference generator's own time beyond D, max(reference - D, 0);
+    * the time before the MPC step beyond D, max(reference - D, 0) (``reference``:
+      ``step_parts``);
     * the part of the MPC's setup beyond D (a setup is not interrupted; the step checks the
       budget before its setup and before the solve), min(max(reference + setup - D, 0), setup);
     * what follows the solve or replaces it (``finish``): the plan's read-out, or the fallback's
-      own time (``MPCStep.parts_ms["fallback"]``);
+      own time (``MPCStep.parts_ms["fallback"]``), and the controller's bookkeeping after it;
     * for the NLP only (``nlp``): IPOPT's wall-time limit is D from the start of its solve, so
       its solve may end the time before it (reference + setup) beyond D, plus one iteration
       (the step's mean, ``solve_ms / iterations``).
@@ -251,7 +338,7 @@ def overshoot_bound(reference_ms, steps, deadline_ms, nlp: bool = False) -> dict
     D. ``over_bound`` counts those steps (0: the bound holds); ``excess_max_ms`` is the largest
     overshoot beyond the bound (<= 0 when it holds); the terms' largest values are the bound's
     figures for the run."""
-    p, D = step_parts(reference_ms, steps), float(deadline_ms)
+    p, D = step_parts(timings, steps), float(deadline_ms)
     ref_late = np.maximum(p["reference"] - D, 0.0)
     setup_late = np.minimum(np.maximum(p["reference"] + p["setup"] - D, 0.0), p["setup"])
     bound = ref_late + setup_late + p["finish"]
@@ -270,23 +357,40 @@ def overshoot_bound(reference_ms, steps, deadline_ms, nlp: bool = False) -> dict
             "solve_late_max_ms": top(solve_late), "solve_late_steps": int((solve_late > 1e-6).sum())}
 
 
-def late_parts(reference_ms, steps, deadline_ms, nlp: bool = False) -> dict:
-    """The two sources of a whole step's overshoot beyond ``deadline_ms``: the reference
-    generator's own time beyond it, and the MPC step's time beyond the later of the deadline and
-    the MPC step's start (largest of each); the fallback's own time; the fallbacks by kind; the
-    documented bound checked per step (``bound``: ``overshoot_bound``)."""
-    ref = np.asarray(reference_ms, dtype=float)
-    mpc = np.array([s.total_ms for s in steps])
+def late_parts(timings, causes_, steps, deadline_ms, nlp: bool = False) -> dict:
+    """The two sources of a whole step's overshoot beyond ``deadline_ms``: the time before the
+    MPC step beyond it (the reference generator's call and the controller's work before it), and
+    the rest of the step beyond the later of the deadline and the MPC step's start (largest of
+    each); the fallback's own time; the fallbacks by kind; the documented bound checked per step
+    (``bound``: ``overshoot_bound``); the steps beyond the deadline and whether each is a counted
+    miss (``late``: ``late_steps``, with ``causes_`` the steps' ``ControlStep.deadline_cause``)."""
+    p = step_parts(timings, steps)
+    ref, whole = p["reference"], p["whole"]
     fb = [s.parts_ms["fallback"] for s in steps if "fallback" in s.parts_ms]
     kinds: dict = {}
     for s in steps:
         if s.failed:
             kinds[str(s.fallback)] = kinds.get(str(s.fallback), 0) + 1
     return {"reference_late_max_ms": float(np.maximum(ref - deadline_ms, 0.0).max(initial=0.0)),
-            "mpc_late_max_ms": float(np.maximum(ref + mpc - np.maximum(ref, deadline_ms), 0.0)
+            "mpc_late_max_ms": float(np.maximum(whole - np.maximum(ref, deadline_ms), 0.0)
                                      .max(initial=0.0)),
             "fallback_ms": stats(fb) if fb else None, "fallbacks": dict(sorted(kinds.items())),
-            "bound": overshoot_bound(ref, steps, deadline_ms, nlp)}
+            "bound": overshoot_bound(timings, steps, deadline_ms, nlp),
+            "late": late_steps(whole, causes_, deadline_ms)}
+
+
+def late_steps(whole, causes_, deadline_ms) -> dict:
+    """The whole steps beyond the deadline (``steps``), those of them the closed loop counted as
+    deadline misses (a ``ControlStep.deadline_cause``), by cause, and those it did not
+    (``uncounted``: 0 when every step beyond the deadline is a counted miss)."""
+    over = np.asarray(whole, dtype=float) > deadline_ms
+    by: dict = {}
+    for o, c in zip(over, causes_):
+        if o and c is not None:
+            by[c] = by.get(c, 0) + 1
+    return {"steps": int(over.sum()), "counted": int(sum(by.values())),
+            "uncounted": int(sum(bool(o) and c is None for o, c in zip(over, causes_))),
+            "causes": dict(sorted(by.items()))}
 
 
 def whole_steps(runs, keys, deadline_ms=None) -> dict:
@@ -297,13 +401,14 @@ def whole_steps(runs, keys, deadline_ms=None) -> dict:
     out = {}
     for key in keys:
         steps = [s for (_, k), rs in runs.items() if k == key for run in rs for s in run["steps"]]
-        ref = [v for (_, k), rs in runs.items() if k == key for run in rs for v in run["reference_ms"]]
-        whole = np.array([r + s.total_ms for r, s in zip(ref, steps)])
+        timings = [t for (_, k), rs in runs.items() if k == key for run in rs for t in run["timing"]]
+        step_causes = [c for (_, k), rs in runs.items() if k == key for run in rs for c in run["causes"]]
+        whole = np.array([t["step"] for t in timings])
         mpc = np.array([s.total_ms for s in steps])
         results = [run["result"] for (_, k), rs in runs.items() if k == key for run in rs]
         out[key] = {**stats(whole), "n_steps": len(steps), "mpc": stats(mpc),
-                    "deadline_misses": int(sum(s.status == "fallback_deadline" for s in steps)),
-                    "deadline_causes": causes(steps),
+                    "deadline_misses": int(sum(int(r.deadline_misses) for r in results)),
+                    "deadline_causes": causes(step_causes),
                     "failures": int(sum(s.failed for s in steps)),
                     "reached_all_runs": int(sum(bool(r.reached_all) for r in results)),
                     "runs": len(results),
@@ -314,16 +419,17 @@ def whole_steps(runs, keys, deadline_ms=None) -> dict:
                 "mpc_overshoot_max_ms": float(max(mpc.max() - deadline_ms, 0.0)),
                 "step_over_deadline": int((whole > deadline_ms).sum()),
                 "step_overshoot_max_ms": float(max(whole.max() - deadline_ms, 0.0)),
-                **late_parts(ref, steps, deadline_ms, nlp=key == "nlp")})
+                **late_parts(timings, step_causes, steps, deadline_ms, nlp=key == "nlp")})
     return out
 
 
-def causes(steps) -> dict:
-    """The deadline misses by cause (``MPCStep.deadline_cause``: reference, setup, solve)."""
+def causes(step_causes) -> dict:
+    """The deadline misses by cause (``ControlStep.deadline_cause``: reference, setup, solve,
+    finish; None: no miss)."""
     out: dict = {}
-    for s in steps:
-        if s.status == "fallback_deadline":
-            out[s.deadline_cause] = out.get(s.deadline_cause, 0) + 1
+    for c in step_causes:
+        if c is not None:
+            out[c] = out.get(c, 0) + 1
     return dict(sorted(out.items()))
 
 
@@ -340,20 +446,20 @@ def deadline_examples(args) -> dict:
         model = train_model(sc, args.seed, args.lift)
         for b in args.example_backends:
             settings = MPCSettings(solver=b, compile=bool(args.compile), deadline_ms=args.deadline_ms)
-            made = make_controller("rg", sc, model, args.delta, settings)
-            rec = Recorder(made.mpc, made.reference)
+            rec = Recorder(make_controller("rg", sc, model, args.delta, settings))
             res = run_scenario(sc, model, "rg", args.delta, seed=args.seed,
-                               controller_objects=(rec.mpc, rec))
-            whole = np.array([r + st.total_ms for r, st in zip(rec.reference_ms, rec.steps)])
-            late = late_parts(rec.reference_ms, rec.steps, args.deadline_ms)
+                               controller_objects=rec.controller)
+            whole = np.array([t["step"] for t in rec.timing])
+            late = late_parts(rec.timing, rec.causes, rec.steps, args.deadline_ms)
             rows.append({"example": name, "backend": b, "reached_all": bool(res.reached_all),
                          "termination": res.termination, "collision_steps": int(res.collision_steps),
                          "steps": int(res.steps), "deadline_misses": int(res.deadline_misses),
-                         "deadline_causes": causes(rec.steps),
+                         "deadline_causes": causes(rec.causes),
                          "step_median_ms": float(np.median(whole)) if whole.size else math.nan,
                          "step_max_ms": float(whole.max(initial=0.0)),
                          "step_over_deadline": int((whole > args.deadline_ms).sum()),
-                         "step_over_bound": late["bound"]["over_bound"], **late})
+                         "step_over_bound": late["bound"]["over_bound"],
+                         "step_over_deadline_uncounted": late["late"]["uncounted"], **late})
     per = {b: [r for r in rows if r["backend"] == b] for b in args.example_backends}
     return {"deadline_ms": args.deadline_ms, "backends": list(args.example_backends), "rows": rows,
             "examples": len(names),
@@ -362,6 +468,8 @@ def deadline_examples(args) -> dict:
                             "deadline_misses": int(sum(r["deadline_misses"] for r in rs)),
                             "step_over_deadline": int(sum(r["step_over_deadline"] for r in rs)),
                             "step_over_bound": int(sum(r["step_over_bound"] for r in rs)),
+                            "step_over_deadline_uncounted": int(sum(r["step_over_deadline_uncounted"]
+                                                                    for r in rs)),
                             "step_max_ms": float(max(r["step_max_ms"] for r in rs)),
                             "overshoot_max_ms": float(max(r["bound"]["overshoot_max_ms"] for r in rs)),
                             "bound_max_ms": float(max(r["bound"]["bound_max_ms"] for r in rs))}
@@ -401,30 +509,39 @@ def loaded(args, deadline_ms=None) -> dict:
 
 
 class Recorder:
-    """Wraps ``mpc.step`` (instance attribute) and the reference and records every call."""
+    """Records every step of an ``MPCController`` (``controller``): its ``ControlStep``'s timing
+    and deadline cause (``step``, an instance attribute, wrapped), the MPC's step (``mpc.step``
+    wrapped) and the reference generator's calls (the controller's ``reference`` replaced by
+    this recorder, which calls it)."""
 
-    def __init__(self, mpc, reference):
-        self.mpc, self.reference = mpc, reference
-        self._step = mpc.step
-        mpc.step = self._record_step
+    def __init__(self, controller):
+        self.controller, self.mpc, self.reference = controller, controller.mpc, controller.reference
+        self._step, self._control = self.mpc.step, controller.step
+        self.mpc.step, controller.step, controller.reference = self._record_step, self._record_control, self
         self.clear()
 
     def clear(self):
-        self.steps, self.reference_ms, self.replans = [], [], []
+        self.steps, self.reference_ms, self.replans, self.timing, self.causes = [], [], [], [], []
 
     def _record_step(self, x, waypoint, t, obstacles=None, **kw):
         s = self._step(x, waypoint, t, obstacles=obstacles, **kw)
         self.steps.append(s)
         return s
 
+    def _record_control(self, observation):
+        c = self._control(observation)
+        self.timing.append(dict(c.timing))
+        self.causes.append(c.deadline_cause)
+        return c
+
     def reset(self):
         if hasattr(self.reference, "reset"):
             self.reference.reset()
 
-    def __call__(self, *args):
+    def __call__(self, *args, **kw):
         before = getattr(self.reference, "n_replans_", 0)
         t0 = time.perf_counter()
-        w = self.reference(*args)
+        w = self.reference(*args, **kw)
         self.reference_ms.append(1e3 * (time.perf_counter() - t0))
         self.replans.append(getattr(self.reference, "n_replans_", 0) > before)
         return w
@@ -455,15 +572,13 @@ def closed_loop(args, deadline_ms=None):
         model = train_model(sc, args.seed, args.lift)
         ctrls = {}
         for key, (ctrl, settings) in ctrl_specs.items():
-            made = make_controller(ctrl, sc, model, args.delta, settings)
-            mpc, ref = made.mpc, made.reference
-            ctrls[key] = Recorder(mpc, ref)
+            ctrls[key] = Recorder(make_controller(ctrl, sc, model, args.delta, settings))
         setups.append((name, sc, model, ctrls))
     # a short untimed warm-up of every controller (first calls allocate, load MUMPS, etc.)
     for name, sc, model, ctrls in setups:
         for key, rec in ctrls.items():
             run_scenario(sc, model, ctrl_specs[key][0], args.delta, seed=args.seed, max_steps=5,
-                         controller_objects=(rec.mpc, rec))
+                         controller_objects=rec.controller)
             rec.clear()
     keys = list(ctrl_specs)
     runs = {(name, key): [] for name, *_ in setups for key in keys}
@@ -476,9 +591,10 @@ def closed_loop(args, deadline_ms=None):
         rec = ctrls[key]
         rec.clear()
         res = run_scenario(sc, model, ctrl_specs[key][0], args.delta, seed=args.seed + r,
-                           max_steps=max_steps, controller_objects=(rec.mpc, rec))
+                           max_steps=max_steps, controller_objects=rec.controller)
         runs[(name, key)].append({"steps": list(rec.steps), "reference_ms": list(rec.reference_ms),
-                                  "replans": list(rec.replans), "result": res})
+                                  "replans": list(rec.replans), "timing": list(rec.timing),
+                                  "causes": list(rec.causes), "result": res})
     return setups, runs
 
 
@@ -512,7 +628,7 @@ def accuracy(args, setups) -> dict:
     return out
 
 
-def _summary(steps, reference_ms, replans, results=None) -> dict:
+def _summary(steps, reference_ms, replans, timings, results=None) -> dict:
     solved = [s for s in steps if not s.failed]
     ref_ms, replans = np.asarray(reference_ms, dtype=float), np.asarray(replans, dtype=bool)
     out = {**stats([s.setup_ms + s.solve_ms for s in steps]),
@@ -521,7 +637,7 @@ def _summary(steps, reference_ms, replans, results=None) -> dict:
            "solve": stats([s.solve_ms for s in steps]),
            "reference": {**stats(ref_ms), "replan_fraction": float(replans.mean()) if replans.size else math.nan,
                          "replans": stats(ref_ms[replans]), "between_replans": stats(ref_ms[~replans])},
-           "step": stats([r + s.total_ms for r, s in zip(reference_ms, steps)]),
+           "step": stats([t["step"] for t in timings]),  # the whole step, the controller's clock
            "parts_median_ms": {k: float(np.median([s.parts_ms[k] for s in solved])) if solved
                                else math.nan for k in PARTS},
            "iterations_median": float(np.median([s.iterations for s in solved])) if solved else math.nan,
@@ -538,17 +654,17 @@ def _summary(steps, reference_ms, replans, results=None) -> dict:
 def summarize(args, setups, runs) -> dict:
     keys = list(args.backends) + ["nlp"] + ([VM] if args.compile else [])
     out = {"per_scenario": {}}
-    pooled = {key: ([], [], []) for key in keys}
+    pooled = {key: ([], [], [], []) for key in keys}
     for name, *_ in setups:
         per = {}
         for key in keys:
             steps = [s for run in runs[(name, key)] for s in run["steps"]]
             ref_ms = [v for run in runs[(name, key)] for v in run["reference_ms"]]
             replans = [v for run in runs[(name, key)] for v in run["replans"]]
-            per[key] = _summary(steps, ref_ms, replans, [run["result"] for run in runs[(name, key)]])
-            pooled[key][0].extend(steps)
-            pooled[key][1].extend(ref_ms)
-            pooled[key][2].extend(replans)
+            timings = [t for run in runs[(name, key)] for t in run["timing"]]
+            per[key] = _summary(steps, ref_ms, replans, timings, [run["result"] for run in runs[(name, key)]])
+            for pool, part in zip(pooled[key], (steps, ref_ms, replans, timings)):
+                pool.extend(part)
         per["qp"] = per[args.default]
         per["speedup_median"] = per["nlp"]["median_ms"] / per["qp"]["median_ms"]
         out["per_scenario"][name] = per
@@ -692,10 +808,11 @@ def print_report(out):
                 "over bound": f"{d['bound']['over_bound']} (bound {d['bound']['bound_max_ms']:.3g})"
                 if "bound" in d else "",
                 "misses": f"{d['deadline_misses']} {d['deadline_causes'] or ''}",
+                "uncounted": (d.get("late") or {}).get("uncounted", ""),
                 "reached": f"{d['reached_all_runs']}/{d['runs']}", "collisions": d["collision_steps"]}
                for k, d in part.items()],
-              ["controller", "over", "overshoot", "parts", "fallback", "over bound", "misses", "reached",
-               "collisions"])
+              ["controller", "over", "overshoot", "parts", "fallback", "over bound", "misses",
+               "uncounted", "reached", "collisions"])
 
 
 def print_examples(ex) -> None:
@@ -718,8 +835,9 @@ def print_examples(ex) -> None:
     for b, d in ex["summary"].items():
         print(f"{b}: {d['reached_all']} of {ex['examples']} reached every target, "
               f"{d['collision_steps']} collision steps, {d['deadline_misses']} misses, "
-              f"{d['step_over_deadline']} whole steps over the deadline, {d['step_over_bound']} over "
-              f"it plus the bound; largest whole step {d['step_max_ms']:.3g} ms")
+              f"{d['step_over_deadline']} whole steps over the deadline "
+              f"({d['step_over_deadline_uncounted']} of them not counted as misses), "
+              f"{d['step_over_bound']} over it plus the bound; largest whole step {d['step_max_ms']:.3g} ms")
 
 
 def figure(out, samples, path):
@@ -765,50 +883,62 @@ def main(argv=None) -> dict:
         os.sched_setaffinity(0, {args.cpu})
     logging.getLogger("kcpmpc").setLevel(logging.ERROR)  # per-step reference/fallback warnings
     command = "python benchmarks/timing.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    examples = None
-    if args.examples is not None:  # every shipped example at the deadline: its own JSON
-        examples = run_examples(args, load_at_start, command)
-        if args.examples_only:
-            return examples
-    setups, runs = closed_loop(args)
-    out = summarize(args, setups, runs)
+    if args.examples_only:
+        return run_examples(args, load_at_start, command, {})
+    sections: dict = {}
+    out: dict = {"sections": sections, "complete": False}
+    settings = {"steps": args.steps, "repeats": args.repeats, "seed": args.seed,
+                "scenarios": list(SCENARIOS), "model": f"{args.lift}, dim {LIFT_DIM}, trained "
+                "on 100 x 50 random-excitation steps",
+                "mpc": {k: v for k, v in MPCSettings(horizon=args.horizon).__dict__.items()},
+                "backends": list(args.backends), "compiled": bool(args.compile),
+                "load": args.load, "deadline_ms": args.deadline_ms, "command": command}
+
+    def write(done: bool = False) -> None:  # every section's results as it finishes (atomic)
+        out.update(complete=done, settings=settings,
+                   cpu={**cpu_info(), "load_average_at_start": load_at_start})
+        write_json(args.json, {k: v for k, v in out.items() if not k.startswith("_")})
+
+    setups, runs = section(sections, "closed_loops", args.cpu, closed_loop, args)
+    out.update(summarize(args, setups, runs))
     keys = list(controllers(args))
     out["goals"] = goals(out, args)
+    write()
     if args.load:  # the same closed loops beside busy processes (no deadline)
         out["load"] = {"competing_processes": args.load, "deadline_ms": None,
-                       "quiet": whole_steps(runs, keys), "loaded": whole_steps(loaded(args), keys)}
+                       "quiet": whole_steps(runs, keys),
+                       "loaded": whole_steps(section(sections, "loaded", args.cpu, loaded, args), keys)}
+        write()
     if args.deadline_ms is not None:  # the closed loops again, every controller with the deadline
         D = args.deadline_ms
-        out["deadline"] = {"deadline_ms": D, "quiet": whole_steps(closed_loop(args, D)[1], keys, D)}
+        quiet = section(sections, "deadline_quiet", args.cpu, closed_loop, args, D)[1]
+        out["deadline"] = {"deadline_ms": D, "quiet": whole_steps(quiet, keys, D)}
+        write()
         if args.load:
             out["deadline"]["competing_processes"] = args.load
-            out["deadline"]["loaded"] = whole_steps(loaded(args, D), keys, D)
+            out["deadline"]["loaded"] = whole_steps(
+                section(sections, "deadline_loaded", args.cpu, loaded, args, D), keys, D)
+            write()
     samples = out.pop("_samples")
-    out["first_input_max_diff"] = accuracy(args, setups)
+    out["first_input_max_diff"] = section(sections, "accuracy", args.cpu, accuracy, args, setups)
     for b, d in out["backends"].items():
         d["first_input_max_diff"] = out["first_input_max_diff"][b]
     _, sc0, model0, _ = setups[0]
-    out["scaling"] = scaling(args, model0, sc0.system)
-    out["cpu"] = {**cpu_info(), "load_average_at_start": load_at_start}
-    out["settings"] = {"steps": args.steps, "repeats": args.repeats, "seed": args.seed,
-                       "scenarios": list(SCENARIOS), "model": f"{args.lift}, dim {LIFT_DIM}, trained "
-                       "on 100 x 50 random-excitation steps",
-                       "mpc": {k: v for k, v in MPCSettings(horizon=args.horizon).__dict__.items()},
-                       "backends": list(args.backends), "compiled": bool(args.compile),
-                       "load": args.load, "deadline_ms": args.deadline_ms,
-                       "command": command}
+    out["scaling"] = section(sections, "scaling", args.cpu, scaling, args, model0, sc0.system)
+    write()
     print_report(out)
-    if examples is not None:
-        print_examples(examples)
     figure(out, samples, args.figure)
-    write_json(args.json, out)
+    if args.examples is not None:  # every shipped example at the deadline, last: its own JSON
+        print_examples(run_examples(args, load_at_start, command, sections))
+    write(done=True)
     return out
 
 
-def run_examples(args, load_at_start, command) -> dict:
-    """``deadline_examples`` with the machine's state and the settings, written to
-    ``--examples-json``."""
-    out = deadline_examples(args)
+def run_examples(args, load_at_start, command, sections: dict) -> dict:
+    """``deadline_examples`` as the section ``examples`` of ``sections``, with the machine's
+    state, the section's record and the settings, written to ``--examples-json``."""
+    out = section(sections, "examples", args.cpu, deadline_examples, args)
+    out["section"] = sections["examples"]
     out["cpu"] = {**cpu_info(), "load_average_at_start": load_at_start}
     out["settings"] = {"seed": args.seed, "delta": args.delta, "compiled": bool(args.compile),
                        "lift": args.lift, "command": command}

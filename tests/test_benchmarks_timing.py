@@ -92,7 +92,7 @@ def test_timing_with_a_deadline_and_load_reports_overshoot_bound_and_misses(timi
     statistics, the steps beyond the deadline and the largest overshoot, the documented bound per
     step, the misses by cause and the runs that reached every target; --examples writes the named
     examples at the deadline to their own JSON."""
-    data, ex = timing_run.data, timing_run.ex
+    data, ex, pin = timing_run.data, timing_run.ex, timing_run.pin
     assert data["settings"]["deadline_ms"] == 2
     keys = {"osqp", "daqp", "piqp", "nlp"}
     load = data["load"]
@@ -110,9 +110,13 @@ def test_timing_with_a_deadline_and_load_reports_overshoot_bound_and_misses(timi
             assert d["n_steps"] > 0 and d["runs"] == 2
             assert 0 <= d["mpc_over_deadline"] <= d["step_over_deadline"] <= d["n_steps"]
             assert d["mpc_overshoot_max_ms"] >= 0 and d["mpc"]["median_ms"] <= d["median_ms"]
-            assert 0 <= d["deadline_misses"] <= d["failures"] <= d["n_steps"]
+            assert 0 <= d["deadline_misses"] <= d["n_steps"] and d["failures"] <= d["n_steps"]
             assert sum(d["deadline_causes"].values()) == d["deadline_misses"]
-            assert set(d["deadline_causes"]) <= {"reference", "setup", "solve"}
+            assert set(d["deadline_causes"]) <= {"reference", "setup", "solve", "finish"}
+            # every whole step beyond the deadline is a counted miss, on the clock it is judged on
+            late = d["late"]
+            assert late["steps"] == d["step_over_deadline"] and late["uncounted"] == 0
+            assert late["counted"] == late["steps"] <= d["deadline_misses"]
             # the overshoot is at most its two parts; every fallback is counted by its kind
             assert d["step_overshoot_max_ms"] <= d["reference_late_max_ms"] + d["mpc_late_max_ms"] + 1e-9
             assert sum(d["fallbacks"].values()) == d["failures"]
@@ -131,7 +135,18 @@ def test_timing_with_a_deadline_and_load_reports_overshoot_bound_and_misses(timi
     assert ex["examples"] == 1 and ex["deadline_ms"] == 2 and ex["settings"]["lift"] == "edmd"
     summary = ex["summary"]["daqp"]
     assert summary["reached_all"] == int(row["reached_all"]) and summary["step_max_ms"] == row["step_max_ms"]
+    assert row["step_over_deadline_uncounted"] == 0 and row["late"]["uncounted"] == 0
     assert "deadline_examples" not in data and len(ex["cpu"]["load_average_at_start"]) == 3
+    # every section's state at its start and its cost; the examples run last
+    sections = data["sections"]
+    assert list(sections) == ["closed_loops", "loaded", "deadline_quiet", "deadline_loaded", "accuracy",
+                              "scaling", "examples"] and data["complete"] is True
+    for entry in sections.values():
+        assert entry["pending_after_wait"]["builds"] == 0 and entry["wall_s"] > 0
+        assert len(entry["load_average_at_start"]) == 3 and len(entry["load_average_at_end"]) == 3
+        if pin:
+            assert entry["pinned_cpu"] == int(pin[1]) and entry["pinned_cpu_busy_s"] >= 0
+    assert ex["section"] == sections["examples"]
 
 
 def _timing_module():
@@ -146,6 +161,11 @@ def _step(setup, solve, finish, iterations=0):
                            iterations=iterations)
 
 
+def _timings(before, steps):
+    """The controller's clock of each step: the MPC step's start, and the whole step."""
+    return [{"mpc_start": b, "step": b + s.total_ms} for b, s in zip(before, steps)]
+
+
 def test_the_overshoot_bound_counts_exactly_the_steps_whose_solve_ends_past_the_deadline():
     """D = 2 ms. Within budget: no overshoot. A reference past D (no solve): its late part, the
     setup and the fallback. A setup across D: its part past D and the fallback. A solve that ends
@@ -154,7 +174,7 @@ def test_the_overshoot_bound_counts_exactly_the_steps_whose_solve_ends_past_the_
     T = _timing_module()
     ref = [0.5, 2.5, 1.5, 0.5]
     steps = [_step(0.3, 1.0, 0.05), _step(0.1, 0.0, 0.4), _step(0.8, 0.0, 0.4), _step(0.3, 1.5, 0.05, 3)]
-    b = T.overshoot_bound(ref, steps, 2.0)
+    b = T.overshoot_bound(_timings(ref, steps), steps, 2.0)
     # overshoots 0, 1.0, 0.7, 0.35; bounds 0.05, 0.5 + 0.1 + 0.4, 0.3 + 0.4, 0.05
     assert b["over_bound"] == 1 and b["solve_late_steps"] == 1
     assert b["overshoot_max_ms"] == pytest.approx(1.0)
@@ -163,5 +183,11 @@ def test_the_overshoot_bound_counts_exactly_the_steps_whose_solve_ends_past_the_
     assert b["solve_late_max_ms"] == pytest.approx(0.3)
     assert b["terms_max_ms"] == pytest.approx({"reference_late": 0.5, "setup_late": 0.3,
                                                "finish": 0.4, "setup": 0.8})
-    nlp = T.overshoot_bound(ref, steps, 2.0, nlp=True)  # + (0.5 + 0.3) + 1.5 / 3 on the solved ones
+    nlp = T.overshoot_bound(_timings(ref, steps), steps, 2.0, nlp=True)  # + (0.5 + 0.3) + 1.5 / 3 on the solved ones
     assert nlp["over_bound"] == 0 and nlp["excess_max_ms"] == pytest.approx(0.0)
+
+
+def test_the_late_steps_are_the_whole_steps_beyond_the_deadline_and_their_counted_causes():
+    T = _timing_module()
+    late = T.late_steps([1.0, 2.5, 2.0, 3.0, 2.1], [None, "solve", "setup", "finish", None], 2.0)
+    assert late == {"steps": 3, "counted": 2, "uncounted": 1, "causes": {"finish": 1, "solve": 1}}

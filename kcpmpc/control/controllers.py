@@ -98,6 +98,7 @@ class MPCController:
             now = np.array([o.reference_point for o in observation.obstacles], dtype=float)
             predicted, radii = self.forecaster.observe(now, track_ids(observation.obstacles))
             grow = float(radii[:, 0].max())
+        t_reference = time.perf_counter()
         if np.all(np.isfinite(x)):
             # snapshots are queried at time 0 (their present)
             waypoint = self.reference(x[self._pos], observation.target, observation.obstacles, 0.0,
@@ -106,16 +107,27 @@ class MPCController:
             waypoint = np.asarray(observation.target, dtype=float)
         before = self.mpc.failures
         forecast = {} if predicted is None else {"predicted": predicted, "radii": radii}
+        t_mpc = time.perf_counter()
         step = self.mpc.step(x, waypoint, observation.t, obstacles=observation.obstacles,
                              started=started, **forecast)
+        # the whole step on the clock the deadline counts on ("step"), and where it is judged
+        elapsed = 1e3 * (time.perf_counter() - started)
+        timing = {"setup": step.setup_ms, "solve": step.solve_ms, "total": step.total_ms,
+                  "reference": 1e3 * (t_mpc - t_reference), "mpc_start": 1e3 * (t_mpc - started),
+                  "step": elapsed}
+        cause = step.deadline_cause
+        deadline = self.mpc.settings.deadline_ms
+        if deadline is not None and cause is None and elapsed > deadline:
+            # an input applied after the deadline is a miss too: its solve ended late, or what
+            # followed it (the plan's read-out, the fallback, this bookkeeping)
+            solved_by = timing["mpc_start"] + step.setup_ms + step.solve_ms
+            cause = "solve" if step.solve_ms > 0.0 and solved_by > deadline else "finish"
         return ControlStep(u=step.u, status=step.status, plan=step.plan, waypoint=waypoint,
-                           slack_active=step.slack_active, delta=delta,
-                           timing={"setup": step.setup_ms, "solve": step.solve_ms,
-                                   "total": step.total_ms},
+                           slack_active=step.slack_active, delta=delta, timing=timing,
                            failures=self.mpc.failures - before,
                            waiting=bool(getattr(self.reference, "waiting_", False)),
                            escaping=bool(getattr(self.reference, "escaping_", False)),
-                           deadline_cause=step.deadline_cause)
+                           deadline_cause=cause)
 
 
 class CBFController:

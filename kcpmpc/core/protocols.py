@@ -182,7 +182,10 @@ class ControlStep:
     waiting for a moving obstacle to pass (the progress monitor does not count the step as one
     without progress); ``escaping``: it follows an escape from a pocket it was stuck in
     (``kcpmpc.planning.ReferenceGenerator``'s ``waiting_`` and ``escaping_``); ``deadline_cause``:
-    for a step whose deadline ran out, where (the MPC's: ``reference``, ``setup``, ``solve``)."""
+    for a step whose deadline ran out, where (the MPC's: ``reference``, ``setup``, ``solve``; a
+    step that applied its input after the deadline: ``solve``, its solve ended after it, or
+    ``finish``, what followed the solve or replaced it); the loop counts every such step as a
+    deadline miss."""
 
     u: np.ndarray
     status: Status = Status.SOLVED

@@ -73,7 +73,7 @@ class RunResult:
     steps_without_progress: int = 0      # at the end of the run (progress.ProgressMonitor)
     max_steps_without_progress: int = 0  # the longest such stretch of the run
     relaxed_steps: int = 0               # steps solved with a constraint relaxed (``solved_relaxed``)
-    deadline_misses: int = 0             # steps whose deadline ran out (``fallback_deadline``)
+    deadline_misses: int = 0             # steps whose deadline ran out (``ControlStep.deadline_cause``)
     deadline_causes: dict = field(default_factory=dict)  # those steps by cause (``ControlStep.deadline_cause``)
     waiting_steps: int = 0               # steps the controller waited for a moving obstacle
     escape_steps: int = 0                # steps it followed an escape from a pocket
@@ -244,7 +244,7 @@ def run(controller: Controller, plant: Plant, task: Union[Task, Scenario],
         margin_max = max(margin_max, float(delta.max(initial=0.0)))
         failures += Status(step.status).failed if step.failures is None else step.failures
         relaxed += step.status == Status.SOLVED_RELAXED
-        if step.status == Status.FALLBACK_DEADLINE:
+        if step.status == Status.FALLBACK_DEADLINE or step.deadline_cause is not None:
             misses += 1
             cause = step.deadline_cause or "unknown"
             causes[cause] = causes.get(cause, 0) + 1
