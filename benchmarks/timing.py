@@ -56,6 +56,18 @@ when it holds). ``--examples`` runs every shipped example (or the named ones) at
 ``benchmarks/results/timing_examples.json``); ``--examples-only`` runs nothing else. The main
 runs never have a deadline.
 
+The whole control step and its parts are taken on the clock the deadline counts on: from the
+start of ``MPCController.step`` to where it judges the deadline (``ControlStep.timing``); with
+a deadline, ``late`` counts the whole steps beyond it and checks that each is a counted miss
+(docs/guide/safety.md, "Deadline misses on the controller's clock").
+
+Sections, in this order: the closed loops, the same beside the busy processes, the deadline
+runs quiet and loaded, the accuracy pass, the scaling sweep, and the examples last. Before each,
+any background build of a compiled function is waited for; ``sections`` records what ran beside
+it at its start (``pending_work``), the load averages, its wall and CPU seconds and the other
+processes' busy time on the pinned CPU (``section``). ``--json`` is written after every section
+(``complete`` false until the last).
+
 ``goals``: issue 25's quiet, pinned goals against the default back-end of the main runs (the MPC
 step's median, the NLP over it, the whole control step's median and p99), each with ``met``.
 
