@@ -199,6 +199,30 @@ def test_mapping_perception_gives_the_map_pieces_near_the_sensor():
     assert p.record()["scan_map_pieces_per_step"] == [len(pieces)]
 
 
+def test_with_the_map_only_movers_into_seen_free_space_are_given_beside_its_pieces():
+    # a static L seen from a moving sensor: its hulls are not given, the map's pieces stand for
+    # it and cover every return; a box that drives into space the beams had seen through is given
+    import dataclasses
+
+    p = MappingPerception(ScanMap((0, 0), (6, 5), 0.1), radius=3.0)
+    assert "wall" not in p.slots
+    for k in range(12):
+        pose = (0.5 + 0.05 * k, 0.5 + 0.02 * k, 0.3)
+        scan = dataclasses.replace(shapely_scan(L_SHAPE, pose), t=0.1 * k)
+        out = p.update(scan)
+        pieces = p.map.pieces_near(np.array(pose[:2]), 3.0)[:p.max_pieces]
+        assert len(out) == len(pieces) and all(a is b for a, b in zip(out, pieces))
+    covered = shapely.union_all([shapely.Polygon(q.vertices) for q in out]).buffer(1e-9)
+    assert shapely.contains(covered, shapely.points(scan.points())).all()
+    given = []
+    for k in range(12):   # a 0.4 m box crossing at 1 m/s in front of the sensor, on seen-free cells
+        box = shapely.box(0.8 + 0.1 * k, 2.0, 1.2 + 0.1 * k, 2.4)
+        scan = dataclasses.replace(shapely_scan(shapely.union(L_SHAPE, box), (1.0, 0.7, 0.3)), t=1.2 + 0.1 * k)
+        given.append([o for o in p.update(scan) if o.track_id is not None])
+    assert given[-1] and all(np.hypot(*o.velocity) > 0.3 for o in given[-1])
+    assert all(shapely.Polygon(o.vertices).intersects(box) for o in given[-1])
+
+
 def test_a_return_on_a_cell_side_marks_the_cell_behind_it():
     box = shapely.box(0.2, 0.2, 1.0, 1.8)   # its right side on the grid line x = 1.0
     m = ScanMap((0, 0), (2, 2), 0.1)

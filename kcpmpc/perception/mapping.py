@@ -16,7 +16,10 @@ sensor's pose included):
   to ``range_max`` gain ``miss`` (ROS's convention for "no return within range");
 - a NaN, -inf or a range below ``range_min`` is a failed reading and changes nothing;
 - each cell changes at most once per scan (a return wins over a beam passing through it), and
-  ``L`` is clamped to ``clamp`` so that a cell can change its state again (a mover that left).
+  ``L`` is clamped to ``clamp`` so that a cell can change its state again (a mover that left);
+- the returns in cells the map held free before the scan are ``intruding``: something has moved
+  into space the beams had seen through (a static surface's returns fall in its occupied or
+  unknown cells, never in free ones: the misses stop short of every return).
 
 A cell is occupied when ``L > 0``, free when ``L < 0``, unknown when ``L == 0`` (never seen, or
 seen both ways equally). ``version`` changes whenever the set of occupied cells does.
@@ -35,9 +38,12 @@ there (one transform of the whole grid when that is fewer cells).
 The MPC's safety constraints are not given unseen cells as free: its map pieces
 (``pieces_near``, ``OccupancyMap.pieces`` of each tile's ``blocked`` cells, rebuilt only when a
 tile's blocked cells changed) cover the occupied cells and the unknown cells within ``shadow`` of
-an occupied one (the unseen back of what the beams hit), beside the current scan's convex
-obstacles, whose depths behind their returns end where the map's free cells begin
-(``depths``).
+an occupied one (the unseen back of what the beams hit). They stand for the static structure
+the scans have seen: beside them the MPC gets only the moving tracks, whose outlines' depths
+behind their returns end where the map's free cells begin (``depths``); the static tracks and
+the walls, hulls of returns whose cells the map holds already, are not given (a hull of a
+cluster covers free space between and behind its returns that the cells do not, and closes
+narrow passages).
 
 ``MappingPerception`` is a ``Perception`` that also updates a ``ScanMap`` with every scan
 (``mapping_ms`` the updates' and queries' wall times, kept apart from the perception's
@@ -56,7 +62,7 @@ from scipy import ndimage
 
 from ..core import LaserScan, check_array, check_number
 from ..world import OccupancyMap, Polygon, Slots, merge_slots
-from .convex import ShapeSettings
+from .convex import Perceived, ShapeSettings
 from .scene import Perception
 from .tracking import TrackerSettings
 
@@ -109,6 +115,7 @@ class ScanMap:
                              f"more than {4 * MAX_SCAN_MAP_CELLS}: use a coarser resolution")
         self.log_odds = np.zeros(tuple(int(n) for n in shape))
         self.version = 0
+        self.intruding = np.zeros((0, 2))   # the last scan's returns in cells the map held free
         self._occupancy: Optional[OccupancyMap] = None
         self._reach = int(math.ceil(self.shadow / self.resolution - 1e-9))   # the shadow in cells
         self._pad = int(math.ceil(self.distance_cap / self.resolution)) + 1   # the capped field's reach
@@ -134,6 +141,7 @@ class ScanMap:
         """Forget everything seen."""
         self.log_odds[:] = 0.0
         self.version += 1
+        self.intruding = np.zeros((0, 2))
         self._occupancy = None
         self._tiles.clear()
         self._dirty[:] = False
@@ -319,8 +327,10 @@ class ScanMap:
                           v0 + np.outer(np.sin(angles) / res, along)[keep])
         a = scan.angles[valid] + scan.pose[2]
         behind = r[valid] + HIT_BEHIND * self.resolution   # a return on a cell side: the cell behind it
+        returns = scan.pose[:2] + r[valid, None] * np.column_stack([np.cos(a), np.sin(a)])
         hits = self.cells(scan.pose[:2] + behind[:, None] * np.column_stack([np.cos(a), np.sin(a)]))
         flat = self.log_odds.reshape(-1)
+        self.intruding = returns[(hits >= 0) & (flat[np.maximum(hits, 0)] < 0.0)]
         touched = np.zeros(flat.size, dtype=bool)
         touched[free[free >= 0]] = True
         hit = np.zeros(flat.size, dtype=bool)
@@ -346,7 +356,8 @@ class MappingPerception(Perception):
     (``ScanMap.depths``). ``update`` returns the perceived obstacles as ``Perception.update``
     does and, with a ``radius``, the at most ``max_pieces`` nearest of the map's pieces within
     ``radius`` of the sensor (``ScanMap.pieces_near``: the MPC keeps the nearest to its plan in
-    ``map_slots`` polygon slots more than the perception's, ``slots``). ``mapping_ms`` holds the
+    ``map_slots`` polygon slots more than the perception's, ``slots``), and of the perceived
+    obstacles only the moving tracks (``given``). ``mapping_ms`` holds the
     map's update and query wall time [ms] of every scan since the last ``reset``, which forgets
     the map too; ``piece_counts`` the pieces given after each scan."""
 
@@ -369,7 +380,23 @@ class MappingPerception(Perception):
         s = self.shapes
         if self.radius is None:
             return s.slots
-        return merge_slots(s.slots, {"polygon": (s.polygon_slots + self.map_slots, max(s.max_vertices, 6))})
+        kinds = {kind: slot for kind, slot in s.slots.items() if kind != "wall"}   # walls are in the map
+        return merge_slots(kinds, {"polygon": (s.polygon_slots + self.map_slots, max(s.max_vertices, 6))})
+
+    def given(self, seen: Perceived) -> list:
+        """Without a ``radius`` the tracks and walls (``Perception.given``); with one only the
+        moving tracks whose outline holds a return of this scan that intrudes into the map's free
+        cells (``ScanMap.intruding``): everything else the scans see is the map's cells already
+        (its returns occupied and its unseen back shadowed as soon as it is seen), so the map's
+        pieces given beside the movers stand for it, exact to a cell instead of hulled. A static
+        outline's reference point drifts as the view changes (``kcpmpc.perception.tracking``),
+        which can pass the tracker's motion test; it never intrudes into seen free space."""
+        if self.radius is None:
+            return super().given(seen)
+        pts = self.map.intruding
+        if not len(pts):
+            return []
+        return [o for o in self.tracker.obstacles(moving_only=True) if float(np.min(o.signed_distance(pts))) <= 0.0]
 
     def reset(self) -> None:
         super().reset()

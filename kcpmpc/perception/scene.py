@@ -54,7 +54,11 @@ class Perception:
         t0 = time.perf_counter()
         self.last = seen = scan_obstacles(scan, self.shapes, self.depths)
         self.tracker.update(scan, seen.objects)
-        out = self.tracker.obstacles()
-        out += seen.walls
+        out = self.given(seen)
         self.elapsed_ms = 1e3 * (time.perf_counter() - t0)
         return out
+
+    def given(self, seen: Perceived) -> List[Obstacle]:
+        """The obstacles ``update`` gives for the scan perceived as ``seen`` (after the tracker's
+        update): the tracks' snapshots, then the scan's walls."""
+        return self.tracker.obstacles() + seen.walls

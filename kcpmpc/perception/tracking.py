@@ -284,17 +284,20 @@ class Tracker:
         beyond = ~returned | (rb > rho + self.settings.gate)
         return inside & beyond
 
-    def obstacles(self) -> List[Obstacle]:
+    def obstacles(self, moving_only: bool = False) -> List[Obstacle]:
         """The tracks as obstacle snapshots: velocity the filtered one when the track is
         ``moving``, else zero; ``track_id`` the track's id. A moving track not seen in the last
         scan is its outline moved by ``offset`` (where the filter predicts it); any other track
-        is its outline where it was last seen (a static object stays where it was seen)."""
+        is its outline where it was last seen (a static object stays where it was seen).
+        ``moving_only``: only the moving tracks (a map of the scans holds the static ones)."""
         c = self._col
         moving = c["moving"]
         velocity = np.where(moving[:, None], self._x[:, 2:], 0.0)
         moved = (moving & (c["seen"] != self.t)).tolist()
         out = []
         for i, (ob, k, move) in enumerate(zip(self._outlines, c["ids"].tolist(), moved)):
+            if moving_only and not moving[i]:
+                continue
             if move:
                 ob = ob.translated(c["offset"][i])
             ob.velocity, ob.track_id = velocity[i], k
