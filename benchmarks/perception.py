@@ -167,6 +167,8 @@ def closed_loop(spec: tuple, seed: int, max_steps) -> dict:
     out["lidar"]["perception_cpu_ms"] = float(np.median(perception.cpu_ms))
     out["lidar"]["control_cpu_ms"] = float(np.median(control_cpu))
     out["lidar"]["whole_step_cpu_ms"] = float(np.median(whole_cpu))
+    out["lidar"]["whole_step_cpu_p95_ms"] = float(np.percentile(whole_cpu, 95))
+    out["lidar"]["whole_step_cpu_all_ms"] = whole_cpu.tolist()
     out["lidar"]["whole_step_ms"] = float(np.median(np.asarray(perception.wall_ms[:steps]) + np.asarray(lidar.step_ms)))
     return out
 
@@ -235,6 +237,9 @@ def main(argv=None) -> int:
                        "step_ms_median": float(np.median([r["step_ms"] for r in rows]))}
     for key in ("perception_ms", "perception_cpu_ms", "control_cpu_ms", "whole_step_cpu_ms", "whole_step_ms"):
         table["lidar"][f"{key}_median"] = float(np.median([r["lidar"][key] for r in runs]))
+    pooled = np.concatenate([r["lidar"].pop("whole_step_cpu_all_ms") for r in runs])
+    table["lidar"]["whole_step_cpu_ms_pooled"] = {"steps": int(len(pooled)), "median": float(np.median(pooled)),
+                                                  "p95": float(np.percentile(pooled, 95))}
     tight = np.array([t for e in timing for t in e.pop("tightness")], dtype=float).reshape(-1, 2)
     out = {"benchmark": "perception", "quick": bool(args.quick), "seed": args.seed,
            "perception": {"scans": int(len(ms)), "beams": 360, "median_ms": float(np.median(ms)),
@@ -255,7 +260,9 @@ def main(argv=None) -> int:
     w = table["lidar"]
     print(f"the whole step from the lidar (perception, then the control step): median over the runs of each "
           f"run's median {w['whole_step_cpu_ms_median']:.3f} ms CPU (perception {w['perception_cpu_ms_median']:.3f}, "
-          f"control {w['control_cpu_ms_median']:.3f}), {w['whole_step_ms_median']:.3f} ms wall")
+          f"control {w['control_cpu_ms_median']:.3f}), {w['whole_step_ms_median']:.3f} ms wall; over all "
+          f"{w['whole_step_cpu_ms_pooled']['steps']} steps median {w['whole_step_cpu_ms_pooled']['median']:.3f}, "
+          f"p95 {w['whole_step_cpu_ms_pooled']['p95']:.3f} ms CPU")
     C.print_table([{"obstacles": k, "reached": f"{v['reached']['k']}/{v['reached']['n']}",
                     "collisions": v["collision_steps"], "min_clear": v["min_clearance"]["min"],
                     "step_ms": v["step_ms_median"]} for k, v in table.items()],
