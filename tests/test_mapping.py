@@ -163,6 +163,8 @@ def test_pieces_near_cover_the_occupied_and_shadowed_cells_and_are_kept_while_un
     squares = cell_squares(m, np.argwhere(blocked))
     within = squares[shapely.distance(squares, shapely.Point(p)) <= 2.5]
     assert len(within) > 20 and shapely.covers(union, within).all()
+    gaps = shapely.distance(np.array([shapely.Polygon(q.vertices) for q in pieces]), shapely.Point(p))
+    assert np.all(np.diff(gaps) >= -1e-9) and gaps.max() <= 2.5 + 1e-9   # nearest first, exactly (shapely)
     assert all(a is b for a, b in zip(pieces, m.pieces_near(p, 2.5)))   # unchanged: the same objects
     m.update(shapely_scan(shapely.box(0.2, 0.2, 0.4, 2.0), (1.0, 1.0, 0.0)))   # a new wall near p
     again = m.pieces_near(p, 2.5)

@@ -61,7 +61,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..core import LaserScan, check_array, check_number
-from ..world import OccupancyMap, Polygon, Slots, merge_slots
+from ..world import OccupancyMap, Polygon, Slots, anchor_points, merge_slots
 from .convex import Perceived, ShapeSettings
 from .scene import Perception
 from .tracking import TrackerSettings
@@ -75,16 +75,20 @@ MAX_SCAN_MAP_CELLS = 62_500
 HIT_BEHIND = 1e-3
 #: the side, in cells, of the square tiles whose pieces and distance field are kept apart
 TILE = 16
+#: the most vertices of a map piece (``OccupancyMap.max_vertices``'s default), the size its
+#: parameters are stacked at for the exact distances of ``pieces_near``
+PIECE_SIZE = OccupancyMap.max_vertices
 
 
 @dataclass(eq=False)
 class _Tile:
-    """One tile's blocked cells when its pieces were built, the pieces and their bounding circles."""
+    """One tile's blocked cells when its pieces were built, the pieces, and their slot
+    parameters stacked at ``PIECE_SIZE`` and anchors (the kind's ``stack``, ``anchor_points``)."""
 
     blocked: np.ndarray
     pieces: List[Polygon]
-    centres: np.ndarray
-    radii: np.ndarray
+    params: np.ndarray
+    anchors: np.ndarray
 
 
 class ScanMap:
@@ -240,10 +244,13 @@ class ScanMap:
         return occupied | (near & (L == 0.0))
 
     def pieces_near(self, p: np.ndarray, radius: float) -> List[Polygon]:
-        """The convex pieces (``kcpmpc.world.Polygon``) of the ``blocked`` cells that can come
-        within ``radius`` of the point ``p`` (their bounding circles do), nearest first: per
-        tile of ``TILE`` x ``TILE`` cells ``OccupancyMap.pieces`` of its blocked cells, rebuilt
-        only when they changed (the same objects otherwise)."""
+        """The convex pieces (``kcpmpc.world.Polygon``) of the ``blocked`` cells within
+        ``radius`` of the point ``p``, nearest first by their exact signed distance (the kind's
+        ``stacked_distance``, one call for all the tiles in reach: a bound such as the bounding
+        circle's ranks a small piece beside ``p`` behind large ones whose circles hold ``p``, and
+        a caller keeping the first few would drop it): per tile of ``TILE`` x ``TILE`` cells
+        ``OccupancyMap.pieces`` of its blocked cells, rebuilt only when they changed (the same
+        objects otherwise)."""
         x, y = float(p[0]), float(p[1])
         lo = np.floor((np.array([x, y]) - radius - self.lower) / (self.resolution * TILE)).astype(int)
         hi = np.floor((np.array([x, y]) + radius - self.lower) / (self.resolution * TILE)).astype(int)
@@ -254,8 +261,8 @@ class ScanMap:
         if not tiles:
             return []
         pieces = [q for t in tiles for q in t.pieces]
-        centres = np.concatenate([t.centres for t in tiles])
-        d = np.hypot(centres[:, 0] - x, centres[:, 1] - y) - np.concatenate([t.radii for t in tiles])
+        rel = np.array([x, y]) - np.concatenate([t.anchors for t in tiles])
+        d = type(pieces[0]).stacked_distance(rel[None], np.concatenate([t.params for t in tiles]), PIECE_SIZE)[0]
         idx = np.flatnonzero(d <= radius)
         return [pieces[i] for i in idx[np.argsort(d[idx], kind="stable")]]
 
@@ -273,9 +280,8 @@ class ScanMap:
         if blocked.any():
             origin = self.lower + self.resolution * np.array([wi.start + ti.start, wj.start + tj.start])
             pieces = OccupancyMap(blocked.astype(np.int8), self.resolution, origin).pieces
-        circles = [q.bounding_circle() for q in pieces]
-        tile = self._tiles[key] = _Tile(blocked, pieces, np.array([c for c, _ in circles], dtype=float).reshape(-1, 2),
-                                        np.array([r for _, r in circles], dtype=float))
+        params = type(pieces[0]).stack(pieces, PIECE_SIZE) if pieces else np.zeros((0, 0))
+        tile = self._tiles[key] = _Tile(blocked, pieces, params, anchor_points(pieces))
         return tile
 
     def depths(self, points: np.ndarray, sensor: np.ndarray, depth: float) -> np.ndarray:
