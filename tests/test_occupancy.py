@@ -54,9 +54,9 @@ def test_pieces_never_claim_a_blocked_cell_free(seed):
         within = shapely.distance(squares, shapely.Point(p)) <= radius
         assert within.any()
         assert shapely.covers(union, squares[within]).all()
-        # nearest first (by bounding circle), and nothing left out that is within the radius
-        gaps = [np.hypot(*(q.bounding_circle()[0] - p)) - q.bounding_circle()[1] for q in near]
-        assert np.all(np.diff(gaps) >= 0)
+        # nearest first (by the exact distance, shapely's), and nothing left out within the radius
+        gaps = shapely.distance(np.array([shapely.Polygon(q.vertices) for q in near]), shapely.Point(p))
+        assert np.all(np.diff(gaps) >= -1e-9) and gaps.max() <= radius + 1e-9
         rest = [q for q in m.pieces if all(q is not r for r in near)]
         assert all(q.signed_distance(p) > radius for q in rest)
     # the pieces are convex and do not swallow much free space: each is filled to ``fill``

@@ -48,7 +48,7 @@ from ..core.files import InputFileError
 from ..core.formats import MAX_MAP_BYTES, MAX_MAP_CELLS, MAX_MAP_YAML_BYTES, open_map_image, read_map_yaml_document
 from ..core.validation import check_array, check_number, show
 from .footprint import Footprint
-from .obstacles import Obstacle, Polygon
+from .obstacles import Obstacle, Polygon, anchor_points
 from .systems import System
 
 __all__ = ["OccupancyMap", "MapPlant", "read_map_yaml", "map_from_dict", "MAX_MAP_BYTES", "MAX_MAP_YAML_BYTES", "MAX_MAP_CELLS"]
@@ -246,12 +246,27 @@ class OccupancyMap:
         return np.concatenate([vertical, horizontal]).astype(float)
 
     def pieces_near(self, p: np.ndarray, radius: float) -> List[Polygon]:
-        """Every piece that can come within ``radius`` of the point ``p`` (its bounding circle
-        does), nearest first; the same objects at every call."""
+        """Every piece within ``radius`` of the point ``p``, nearest first by its exact signed
+        distance (the kind's ``stacked_distance`` on the pieces whose bounding circles come
+        within ``radius``: ranked by the circles, a small piece beside ``p`` would come after
+        large ones whose circles hold ``p``, and a caller keeping the first few would drop it);
+        the same objects at every call."""
         centres, radii = self._circles
         d = np.hypot(centres[:, 0] - float(p[0]), centres[:, 1] - float(p[1])) - radii
         idx = np.flatnonzero(d <= radius)
-        return [self.pieces[i] for i in idx[np.argsort(d[idx], kind="stable")]]
+        if not len(idx):
+            return []
+        params, anchors = self._stacked
+        rel = np.asarray(p, dtype=float)[:2] - anchors[idx]
+        d = type(self.pieces[0]).stacked_distance(rel[None], params[idx], self.max_vertices)[0]
+        keep = d <= radius
+        idx, d = idx[keep], d[keep]
+        return [self.pieces[i] for i in idx[np.argsort(d, kind="stable")]]
+
+    @cached_property
+    def _stacked(self) -> Tuple[np.ndarray, np.ndarray]:
+        """The pieces' slot parameters stacked at ``max_vertices`` and their anchors."""
+        return type(self.pieces[0]).stack(self.pieces, self.max_vertices), anchor_points(self.pieces)
 
     def to_dict(self) -> dict:
         """The scenario file's ``map`` block it was read from (else the grid's own numbers)."""
