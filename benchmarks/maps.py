@@ -80,7 +80,7 @@ def figure(path: str) -> None:
         ax.add_patch(q.patch(0.0, facecolor="tab:orange", alpha=0.5))
     ax.add_patch(plt.Circle(tuple(p), 1.0, fill=False, ls="--"))
     ax.plot(*p, "k^")
-    ax.set_title("blocked cells, convex pieces (red), pieces whose bounding circle comes within 1 m (orange)")
+    ax.set_title("blocked cells, convex pieces (red), pieces within 1 m (orange)")
     C.save_figure(fig, path)
 
 
