@@ -163,6 +163,8 @@ def test_pieces_near_cover_the_occupied_and_shadowed_cells_and_are_kept_while_un
     squares = cell_squares(m, np.argwhere(blocked))
     within = squares[shapely.distance(squares, shapely.Point(p)) <= 2.5]
     assert len(within) > 20 and shapely.covers(union, within).all()
+    gaps = shapely.distance(np.array([shapely.Polygon(q.vertices) for q in pieces]), shapely.Point(p))
+    assert np.all(np.diff(gaps) >= -1e-9) and gaps.max() <= 2.5 + 1e-9   # nearest first, exactly (shapely)
     assert all(a is b for a, b in zip(pieces, m.pieces_near(p, 2.5)))   # unchanged: the same objects
     m.update(shapely_scan(shapely.box(0.2, 0.2, 0.4, 2.0), (1.0, 1.0, 0.0)))   # a new wall near p
     again = m.pieces_near(p, 2.5)
@@ -197,6 +199,30 @@ def test_mapping_perception_gives_the_map_pieces_near_the_sensor():
     assert pieces and all(any(q is o for o in out) for q in pieces) and p.piece_counts == [len(pieces)]
     assert p.slots["polygon"][0] == p.shapes.polygon_slots + p.map_slots
     assert p.record()["scan_map_pieces_per_step"] == [len(pieces)]
+
+
+def test_with_the_map_only_movers_into_seen_free_space_are_given_beside_its_pieces():
+    # a static L seen from a moving sensor: its hulls are not given, the map's pieces stand for
+    # it and cover every return; a box that drives into space the beams had seen through is given
+    import dataclasses
+
+    p = MappingPerception(ScanMap((0, 0), (6, 5), 0.1), radius=3.0)
+    assert "wall" not in p.slots
+    for k in range(12):
+        pose = (0.5 + 0.05 * k, 0.5 + 0.02 * k, 0.3)
+        scan = dataclasses.replace(shapely_scan(L_SHAPE, pose), t=0.1 * k)
+        out = p.update(scan)
+        pieces = p.map.pieces_near(np.array(pose[:2]), 3.0)[:p.max_pieces]
+        assert len(out) == len(pieces) and all(a is b for a, b in zip(out, pieces))
+    covered = shapely.union_all([shapely.Polygon(q.vertices) for q in out]).buffer(1e-9)
+    assert shapely.contains(covered, shapely.points(scan.points())).all()
+    given = []
+    for k in range(12):   # a 0.4 m box crossing at 1 m/s in front of the sensor, on seen-free cells
+        box = shapely.box(0.8 + 0.1 * k, 2.0, 1.2 + 0.1 * k, 2.4)
+        scan = dataclasses.replace(shapely_scan(shapely.union(L_SHAPE, box), (1.0, 0.7, 0.3)), t=1.2 + 0.1 * k)
+        given.append([o for o in p.update(scan) if o.track_id is not None])
+    assert given[-1] and all(np.hypot(*o.velocity) > 0.3 for o in given[-1])
+    assert all(shapely.Polygon(o.vertices).intersects(box) for o in given[-1])
 
 
 def test_a_return_on_a_cell_side_marks_the_cell_behind_it():
