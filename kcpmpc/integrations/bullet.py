@@ -33,7 +33,8 @@ Scenario obstacles become bodies: every convex piece of an obstacle's ``outline`
 at every physics step. A step collides when PyBullet reports a contact between the robot and
 an obstacle at any physics step of the period; the clearance is PyBullet's closest distance
 (``getClosestPoints``) between the robot's collision geometry and the obstacles, the box
-clearance that of the robot's bounding disc to the workspace. ``scan()`` is a planar lidar
+clearance that of the robot's bounding disc to the workspace (a car's: that of its body's
+rectangle, ``BulletPlant.body_footprint``, at its pose). ``scan()`` is a planar lidar
 from ``rayTestBatch`` (the robot's own bodies are not hit) as a ``LaserScan``.
 
 The equations of the robots are never used: kcpmpc learns their models from data recorded by
@@ -56,7 +57,7 @@ from tqdm.auto import tqdm
 from ..core import LaserScan, check_number
 from ..models import (Custom, Dictionary, Inputs, Polynomial, Product, RandomInputs, Trajectories,
                       record_episode, register_feature, register_input_dictionary)
-from ..world import (Obstacle, Scenario, System, Workspace, register_system, snapshot, steering_radius,
+from ..world import (Footprint, Obstacle, Scenario, System, Workspace, register_system, snapshot, steering_radius,
                      system_names, unregister_system)
 
 __all__ = ["BulletError", "require_pybullet", "ROBOTS", "PLANT_NAMES", "RobotSpec", "BulletSystem",
@@ -321,8 +322,10 @@ def bullet_system(robot: str, dt: float = 0.1, scale: Optional[float] = None) ->
 class BulletPlant:
     """A PyBullet world with one robot as a ``kcpmpc.core.protocols.ScanningPlant``.
 
-    ``system`` is the robot (``bullet_system``); ``obstacles`` and ``workspace`` the scenario's
-    (``from_scenario``). ``reset`` rebuilds the world (so a run does not depend on what the
+    ``system`` is the robot (``bullet_system``); ``obstacles``, ``workspace`` and ``footprint`` the
+    scenario's (``from_scenario``): with a ``footprint`` (a car's, ``body_footprint``) the box
+    clearance is that of its rectangle at the robot's pose (the least over its corners), else that
+    of the bounding disc ``radius``. ``reset`` rebuilds the world (so a run does not depend on what the
     plant simulated before: PyBullet is deterministic for a given sequence of calls) and puts
     the robot at rest or at ``x0``'s velocities; ``apply(u)`` runs one control period (see the
     module docstring). ``judged`` holds (clearance, box clearance, contact flag) after the reset
@@ -332,13 +335,15 @@ class BulletPlant:
 
     def __init__(self, system: BulletSystem, obstacles: Sequence[Obstacle] = (),
                  workspace: Optional[Workspace] = None, start: Optional[ArrayLike] = None,
-                 n_beams: int = 360, range_max: float = 5.0, noise_std: float = 0.0):
+                 n_beams: int = 360, range_max: float = 5.0, noise_std: float = 0.0,
+                 footprint: Optional[Footprint] = None):
         self.p, self._data = require_pybullet()
         self.system = system
         self.dt = float(system.dt)
         self.substeps = max(1, int(round(self.dt * PHYSICS_HZ)))
         self._obstacles = list(obstacles)
         self.workspace = workspace
+        self.footprint = footprint
         self._start = None if start is None else np.asarray(start, dtype=float)
         self.n_beams = int(check_number("n_beams", n_beams, integer=True, at_least=1))
         self.range_max = check_number("range_max", range_max, greater_than=0)
@@ -358,7 +363,8 @@ class BulletPlant:
         if not isinstance(scenario.system, BulletSystem):
             raise BulletError(f"scenario {scenario.name!r}: its system {scenario.system.name!r} is "
                               f"not a PyBullet robot")
-        return cls(scenario.system, scenario.obstacles, scenario.workspace, scenario.start, **options)
+        return cls(scenario.system, scenario.obstacles, scenario.workspace, scenario.start,
+                   footprint=scenario.footprint, **options)
 
     # -- the world ----------------------------------------------------------------------------
     def _call(self, fn, *args, **kw):
@@ -384,6 +390,8 @@ class BulletPlant:
         self._rest_z = 1.0 - float(boxes[:, 2].min()) + 1e-4      # wheels on the plane
         corners = boxes[:, [0, 1, 3, 4]].reshape(-1, 2, 2)        # planar footprint of each link
         self.radius = float(np.max(np.linalg.norm(corners.reshape(-1, 2), axis=1)))
+        self._body_box = (float(boxes[:, 0].min()), float(boxes[:, 3].max()),
+                          float(np.abs(boxes[:, [1, 4]]).max()))
         self.height = float(boxes[:, 5].max() - boxes[:, 2].min())
         for j in links:  # the lidar's rays pass through the robot
             c(p.setCollisionFilterGroupMask, self.robot, j, _ROBOT_GROUP, 0xFFFF)
@@ -416,6 +424,15 @@ class BulletPlant:
     @property
     def t(self) -> float:
         return self._k * self.dt
+
+    @property
+    def body_footprint(self) -> Footprint:
+        """The rectangle of the robot's links at heading 0 (the union of their axis-aligned
+        bounding boxes at load, about the base's position), as a ``Footprint`` covered by its
+        default discs: a car's base is its rear axle, so its bounding disc ``radius`` reaches
+        about twice as far behind it as its body does."""
+        rear, front, half_width = self._body_box
+        return Footprint(front - rear, 2.0 * half_width, (front + rear) / 2.0)
 
     @property
     def client(self) -> int:
@@ -526,10 +543,13 @@ class BulletPlant:
             points = c(self.p.getClosestPoints, self.robot, body, within)
             if points:
                 d = min(d, min(pt[8] for pt in points))
-        pos = c(self.p.getBasePositionAndOrientation, self.robot)[0]
-        box = math.inf if self.workspace is None else float(
-            self.workspace.signed_distance(np.array(pos[:2]), self.radius))
-        return d, box
+        pos, orn = c(self.p.getBasePositionAndOrientation, self.robot)
+        if self.workspace is None:
+            return d, math.inf
+        if self.footprint is None:
+            return d, float(self.workspace.signed_distance(np.array(pos[:2]), self.radius))
+        corners = self.footprint.outline([pos[0], pos[1], self.p.getEulerFromQuaternion(orn)[2]])
+        return d, float(np.min(self.workspace.signed_distance(corners, 0.0)))
 
     def _judge(self) -> Tuple[float, float, bool]:
         return (*self.clearance(), self._contact)

@@ -4,7 +4,9 @@ and the run judged by PyBullet (``kcpmpc run SCENARIO --plant pybullet:husky``).
 
 ``bullet_scenario`` keeps the scenario's start position and heading (the robot at rest), its
 targets, tolerance, step limit, workspace and obstacles, and gives it the robot's system and its
-bounding disc about the base link as the radius (at least the scenario's own). The model
+bounding disc about the base link as the radius (at least the scenario's own), a car also its
+body's footprint (``robot_footprint``: the MPC and the reference keep its covering discs clear,
+the judge its rectangle inside the workspace). The model
 (``bullet_model``) is fitted to random excitation on the empty plane (``record_bullet_data``, a
 share of its commands at the input bounds, where an MPC drives) and
 calibrated on random training scenarios like the task (``kcpmpc.pipeline.calibration.calibrate``
@@ -26,11 +28,11 @@ from ..models.lifting import LIFT_NAMES, fit_model, lifted_input
 from ..pipeline import (CALIBRATION_TOLERANCE, Calibration, cached_model, calibrate, calibrate_deployed,
                         calibration_task, model_key)
 from ..perception import LidarPlant, Perception
-from ..world import Lidar, Scenario, merge_slots, parse_scenario
+from ..world import Footprint, Lidar, Scenario, merge_slots, parse_scenario
 from .bullet import (AT_BOUNDS, EXCITATION_HOLD, BulletPlant, BulletSystem, bullet_system, record_bullet_data, registered_systems,
                      require_pybullet)
 
-__all__ = ["robot_radius", "bullet_scenario", "bullet_model", "run_bullet", "lidar_plant", "bullet_result_dict",
+__all__ = ["robot_radius", "robot_footprint", "bullet_scenario", "bullet_model", "run_bullet", "lidar_plant", "bullet_result_dict",
            "CALIBRATION_RUNS"]
 
 #: closed-loop calibration runs of a PyBullet robot's model by default (each physics step is
@@ -39,22 +41,33 @@ CALIBRATION_RUNS = 20
 
 
 @functools.lru_cache(maxsize=None)
-def _radius(robot: str, scale: float) -> float:
+def _geometry(robot: str, scale: float) -> Tuple[float, Footprint]:
     plant = BulletPlant(bullet_system(robot, scale=scale))
     try:
-        return plant.radius
+        return plant.radius, plant.body_footprint
     finally:
         plant.close()
 
 
 def robot_radius(system: BulletSystem) -> float:
     """The radius of the robot's bounding disc about its base link (its links' footprint)."""
-    return _radius(system.robot, float(system.scale))
+    return _geometry(system.robot, float(system.scale))[0]
+
+
+def robot_footprint(system: BulletSystem) -> Optional[Footprint]:
+    """A steered robot's body rectangle (``BulletPlant.body_footprint``), None for one that turns
+    in place. A car's base is its rear axle: its bounding disc about it (``robot_radius``) is
+    about twice its body's half length, so a disc-robot MPC and reference would keep the car a
+    body length from every wall and obstacle and find no room to turn where the body has it
+    (the tightened gap between an obstacle and the workspace's wall a strip of a few cells). The
+    Husky's base is its centre, its disc its half diagonal: it stays a disc."""
+    return _geometry(system.robot, float(system.scale))[1] if system.spec.steering else None
 
 
 def bullet_scenario(scenario: Scenario, robot: str, scale: Optional[float] = None) -> Scenario:
-    """The scenario with its robot replaced by the PyBullet robot ``robot`` (see the module);
-    a start the robot's disc overlaps is refused as the scenario format refuses it."""
+    """The scenario with its robot replaced by the PyBullet robot ``robot`` (see the module), a
+    car with its body's footprint (``robot_footprint``); a start the robot's disc overlaps is
+    refused as the scenario format refuses it."""
     system = bullet_system(robot, dt=scenario.dt, scale=scale)
     heading_index = scenario.system.heading_index
     start = np.zeros(system.n_x)
@@ -67,7 +80,8 @@ def bullet_scenario(scenario: Scenario, robot: str, scale: Optional[float] = Non
     data.pop("input_bounds", None)
     data.pop("disturbance", None)
     with registered_systems():
-        return parse_scenario(data, scenario.source)
+        parsed = parse_scenario(data, scenario.source)
+    return dataclasses.replace(parsed, footprint=robot_footprint(system))
 
 
 def _plant(scenario: Scenario) -> BulletPlant:

@@ -49,7 +49,7 @@ def disturbance(scenario: Scenario) -> Disturbance:
 
 
 def training_scenarios(like: Scenario, n: int, seed: int) -> List[Scenario]:
-    """Random tasks with the same system, dt, disturbance, radius and workspace as ``like``,
+    """Random tasks with the same system, dt, disturbance, radius, footprint and workspace as ``like``,
     drivable by a car-like system (``random_scenario``'s ``turning_radius``: the system's)."""
     ws = like.workspace
     box = (ws.lower.tolist(), ws.upper.tolist()) if ws is not None else DEFAULT_BOX
@@ -62,6 +62,7 @@ def training_scenarios(like: Scenario, n: int, seed: int) -> List[Scenario]:
                             agent_radius=like.agent_radius, turning_radius=like.system.turning_radius)
         s.system = like.system  # same parameters and input bounds as the task
         s.mpc = dict(like.mpc)  # and the same MPC settings
+        s.footprint = like.footprint  # and the same body
         s.max_steps = CALIBRATION_STEPS
         out.append(s)
     return out
@@ -438,6 +439,7 @@ def calibration_task(like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
     workspace, the calibration's settings, the deployment controller's settings, the code."""
     return {"system": like.system.describe(), "disturbance": disturbance(like).to_dict(),
             "radius": like.agent_radius,
+            "footprint": like.footprint.to_dict() if like.footprint is not None else None,
             "workspace": like.workspace.to_dict() if like.workspace is not None else None,
             "n_scenarios": n_scenarios, "seed": seed, "controller": controller, "delta": delta,
             "max_steps": max_steps, "horizon": horizon,
