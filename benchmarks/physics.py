@@ -19,7 +19,7 @@ learned model's own training recording excluded) and their ratios; the same erro
 measured state at all; both models' errors on the benchmark's own closed-loop runs (every controller's, held
 out from every fit); the calibration runs each model's stopping rule used; the deployed margin
 Delta, and per scenario and controller: reached, collision steps
-(PyBullet's contacts or the disc leaving the workspace), minimum clearance (PyBullet's closest
+(PyBullet's contacts, or the Husky's disc or the racecar's body rectangle leaving the workspace), minimum clearance (PyBullet's closest
 distance of the robot's geometry), time to goal, milliseconds per control step (median; the
 reference and the MPC, not the physics). One calibration per robot and model serves every
 scenario: the tasks of ``dynamic_sequence``'s box ([-3, 3]^2). Figure: each robot's paths on one
@@ -240,6 +240,8 @@ def robot_rows(robot: str, sizes: dict, seed: int):
     models = {"textbook": (textbook, cal_text, "rg"), "learned": (learned, cal_learned, "rg"),
               "nlp": (learned, cal_learned, "nlp")}
     summary = {"robot": robot, "scale": system.scale, "agent_radius": like.agent_radius,
+               "footprint": None if like.footprint is None else {**like.footprint.to_dict(),
+                                                                 "disc_radius": like.footprint.disc_radius},
                "errors": {"textbook": errors(textbook, held_out), "learned": errors(learned, held_out),
                           "bound": errors(bound, held_out)},
                "errors_uniform": {"textbook": errors(textbook, held_uniform),
