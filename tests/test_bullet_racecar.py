@@ -83,6 +83,6 @@ def test_scenario_and_calibration_tasks_carry_the_cars_footprint():
     # the calibration's cache key names the body: a disc robot's calibration is not reused
     disc = dataclasses.replace(car, footprint=None)
     assert calibration_task(car)["footprint"] == car.footprint.to_dict()
-    assert calibration_task(disc)["footprint"] is None
+    assert "footprint" not in calibration_task(disc)
     assert BulletPlant.from_scenario(car).footprint == car.footprint
     assert math.isfinite(car.footprint.disc_radius)

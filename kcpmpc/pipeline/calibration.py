@@ -435,11 +435,11 @@ def state_error_calibrators(system: System, x_true: Sequence[np.ndarray],
 def calibration_task(like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
                      delta: float = 0.05, max_steps: int = 300, horizon: Optional[int] = 10) -> dict:
     """Everything a closed-loop calibration's numbers depend on (JSON): the task's system
-    (``System.describe``: parameters, layout, dynamics' fingerprint), disturbance, radius and
-    workspace, the calibration's settings, the deployment controller's settings, the code."""
+    (``System.describe``: parameters, layout, dynamics' fingerprint), disturbance, radius (and a
+    long robot's footprint) and workspace, the calibration's settings, the deployment controller's settings, the code."""
+    body = {} if like.footprint is None else {"footprint": like.footprint.to_dict()}   # a disc's key as before
     return {"system": like.system.describe(), "disturbance": disturbance(like).to_dict(),
-            "radius": like.agent_radius,
-            "footprint": like.footprint.to_dict() if like.footprint is not None else None,
+            "radius": like.agent_radius, **body,
             "workspace": like.workspace.to_dict() if like.workspace is not None else None,
             "n_scenarios": n_scenarios, "seed": seed, "controller": controller, "delta": delta,
             "max_steps": max_steps, "horizon": horizon,
