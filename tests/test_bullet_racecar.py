@@ -14,6 +14,7 @@ shapely = pytest.importorskip("shapely")
 from kcpmpc.integrations.bullet import BulletPlant, bullet_system, registered_systems  # noqa: E402
 from kcpmpc.integrations.bullet_run import bullet_scenario, robot_footprint, robot_radius  # noqa: E402
 from kcpmpc.pipeline import calibration_task  # noqa: E402
+from kcpmpc.pipeline import calibration  # noqa: E402
 from kcpmpc.pipeline.calibration import training_scenarios  # noqa: E402
 from kcpmpc.world import Workspace, example_path, load_scenario  # noqa: E402
 
@@ -71,7 +72,8 @@ def test_box_judge_of_a_car_is_its_rectangle_in_the_workspace(pose):
     disc.close()
 
 
-def test_scenario_and_calibration_tasks_carry_the_cars_footprint():
+def test_scenario_and_calibration_tasks_carry_the_cars_footprint(monkeypatch):
+    monkeypatch.setattr(calibration, "code_fingerprint", lambda: "code")   # the package's digest: not the point
     base = load_scenario(example_path("dynamic_sequence"))
     car, husky = bullet_scenario(base, "racecar"), bullet_scenario(base, "husky")
     assert husky.footprint is None and car.footprint == robot_footprint(car.system)
