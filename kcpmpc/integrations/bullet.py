@@ -31,7 +31,8 @@ Scenario obstacles become bodies: every convex piece of an obstacle's ``outline`
 96-gon, a polygon, each segment of a wall) is the convex hull of that ring extruded to
 ``OBSTACLE_HEIGHT``, static, or for a moving obstacle moved kinematically along its motion model
 at every physics step. A step collides when PyBullet reports a contact between the robot and
-an obstacle at any physics step of the period; the clearance is PyBullet's closest distance
+an obstacle at any physics step of the period (a point of its contact manifold at a distance of
+at most 0 or with a normal force; the manifold also holds near misses a few millimetres apart); the clearance is PyBullet's closest distance
 (``getClosestPoints``) between the robot's collision geometry and the obstacles, the box
 clearance that of the robot's bounding disc to the workspace (a car's: that of its body's
 rectangle, ``BulletPlant.body_footprint``, at its pose). ``scan()`` is a planar lidar
@@ -519,7 +520,8 @@ class BulletPlant:
             self._move_obstacles(t0 + k * self.dt / self.substeps)
             c(p.stepSimulation)
             if obstacle_bodies and not self._contact:
-                self._contact = any(pt[2] in obstacle_bodies for pt in c(p.getContactPoints, bodyA=self.robot))
+                self._contact = any(_touches(pt) for pt in c(p.getContactPoints, bodyA=self.robot)
+                                    if pt[2] in obstacle_bodies)
         self._k += 1
         self.judged.append(self._judge())
         return self.state()
@@ -573,6 +575,13 @@ class BulletPlant:
         return LaserScan(angle_min=-math.pi, angle_increment=increment, ranges=ranges, range_min=0.0,
                          range_max=self.range_max, pose=np.array([pos[0], pos[1], yaw]), t=self.t,
                          noise_std=self.noise_std)
+
+
+def _touches(point) -> bool:
+    """Whether a point of ``getContactPoints`` is a contact: its distance (index 8) at most 0 or
+    a normal force (index 9) on it. Bullet's contact manifold also keeps points of a pair a few
+    millimetres apart (within its contact processing threshold) with no force: a near miss."""
+    return point[8] <= 0.0 or point[9] > 0.0
 
 
 @functools.lru_cache(maxsize=None)
