@@ -409,6 +409,8 @@ class BulletPlant:
                          basePosition=[0.0, 0.0, 0.0])
                 c(p.setCollisionFilterGroupMask, body, -1, _SEEN, 0xFFFF)
                 self._bodies.append((body, i))
+        # the moving obstacles' bodies, moved at every physics step
+        self._movers = [(body, self._obstacles[i]) for body, i in self._bodies if self._obstacles[i].moving]
 
     def close(self) -> None:
         """Disconnect the physics client (the plant cannot run afterwards)."""
@@ -441,12 +443,10 @@ class BulletPlant:
         return self._client
 
     def _move_obstacles(self, t: float) -> None:
-        for body, i in self._bodies:
-            ob = self._obstacles[i]
-            if ob.moving:
-                d = ob.displacement(t)
-                self._call(self.p.resetBasePositionAndOrientation, body, [float(d[0]), float(d[1]), 0.0],
-                           [0.0, 0.0, 0.0, 1.0])
+        for body, ob in self._movers:
+            d = ob.displacement(t)
+            self._call(self.p.resetBasePositionAndOrientation, body, [float(d[0]), float(d[1]), 0.0],
+                       [0.0, 0.0, 0.0, 1.0])
 
     # -- Plant -----------------------------------------------------------------------------------
     def reset(self, x0: Optional[np.ndarray] = None, seed=None) -> np.ndarray:
