@@ -49,7 +49,7 @@ def disturbance(scenario: Scenario) -> Disturbance:
 
 
 def training_scenarios(like: Scenario, n: int, seed: int) -> List[Scenario]:
-    """Random tasks with the same system, dt, disturbance, radius and workspace as ``like``,
+    """Random tasks with the same system, dt, disturbance, radius, footprint and workspace as ``like``,
     drivable by a car-like system (``random_scenario``'s ``turning_radius``: the system's)."""
     ws = like.workspace
     box = (ws.lower.tolist(), ws.upper.tolist()) if ws is not None else DEFAULT_BOX
@@ -62,6 +62,7 @@ def training_scenarios(like: Scenario, n: int, seed: int) -> List[Scenario]:
                             agent_radius=like.agent_radius, turning_radius=like.system.turning_radius)
         s.system = like.system  # same parameters and input bounds as the task
         s.mpc = dict(like.mpc)  # and the same MPC settings
+        s.footprint = like.footprint  # and the same body
         s.max_steps = CALIBRATION_STEPS
         out.append(s)
     return out
@@ -434,10 +435,11 @@ def state_error_calibrators(system: System, x_true: Sequence[np.ndarray],
 def calibration_task(like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
                      delta: float = 0.05, max_steps: int = 300, horizon: Optional[int] = 10) -> dict:
     """Everything a closed-loop calibration's numbers depend on (JSON): the task's system
-    (``System.describe``: parameters, layout, dynamics' fingerprint), disturbance, radius and
-    workspace, the calibration's settings, the deployment controller's settings, the code."""
+    (``System.describe``: parameters, layout, dynamics' fingerprint), disturbance, radius (and a
+    long robot's footprint) and workspace, the calibration's settings, the deployment controller's settings, the code."""
+    body = {} if like.footprint is None else {"footprint": like.footprint.to_dict()}   # a disc's key as before
     return {"system": like.system.describe(), "disturbance": disturbance(like).to_dict(),
-            "radius": like.agent_radius,
+            "radius": like.agent_radius, **body,
             "workspace": like.workspace.to_dict() if like.workspace is not None else None,
             "n_scenarios": n_scenarios, "seed": seed, "controller": controller, "delta": delta,
             "max_steps": max_steps, "horizon": horizon,
