@@ -11,6 +11,8 @@ and p95 (p99) of every call, of the calls that replanned (``n_replans_`` grew), 
 search budget (``ReferenceGenerator.budget_ms``) and the replans out of budget are counted.
 ``--clock cpu`` times each call by the thread's CPU time (``time.thread_time``) instead of the
 wall clock: on a loaded machine the wall time counts the other processes' turns as well.
+``--measured`` passes the obstacles as the control loop does: their snapshots at each step
+(``kcpmpc.world.snapshot``: a moving obstacle a new object every step), queried at time 0.
 """
 from __future__ import annotations
 
@@ -22,8 +24,9 @@ import numpy as np
 from kcpmpc.app import experiments as C
 
 
-def drive(scenario, car: bool, delta: float, budget_ms, clock: str = "wall") -> dict:
+def drive(scenario, car: bool, delta: float, budget_ms, clock: str = "wall", measured: bool = False) -> dict:
     from kcpmpc.planning import CarReference, ReferenceGenerator, car_reference_options
+    from kcpmpc.world import snapshot
 
     options = car_reference_options(scenario.system) if car else None
     kw = {"workspace": scenario.workspace, "budget_ms": budget_ms}
@@ -44,8 +47,11 @@ def drive(scenario, car: bool, delta: float, budget_ms, clock: str = "wall") -> 
             break
         before = ref.n_replans_
         extra = {} if heading is None else {"heading": heading}
+        obstacles, t = scenario.obstacles, step * dt
+        if measured:
+            obstacles, t = [snapshot(o, t) for o in obstacles], 0.0
         t0 = now()
-        w = ref(p, targets[k], scenario.obstacles, step * dt, delta, scenario.agent_radius, **extra)
+        w = ref(p, targets[k], obstacles, t, delta, scenario.agent_radius, **extra)
         ms = 1e3 * (now() - t0)
         calls.append(ms)
         if ref.n_replans_ > before:
@@ -63,14 +69,14 @@ def drive(scenario, car: bool, delta: float, budget_ms, clock: str = "wall") -> 
             "incomplete": incomplete, "reached": k == len(targets)}
 
 
-def one(spec, delta, budget_ms, clock: str = "wall") -> list:
+def one(spec, delta, budget_ms, clock: str = "wall", measured: bool = False) -> list:
     C.quiet_logs()
     from kcpmpc.planning import car_reference_options
 
     scenario = C.build_scenario(spec)
-    out = [dict(drive(scenario, False, delta, budget_ms, clock), reference="rg")]
+    out = [dict(drive(scenario, False, delta, budget_ms, clock, measured), reference="rg")]
     if car_reference_options(scenario.system) is not None:
-        out.append(dict(drive(scenario, True, delta, budget_ms, clock), reference="car"))
+        out.append(dict(drive(scenario, True, delta, budget_ms, clock, measured), reference="car"))
     return out
 
 
@@ -89,12 +95,14 @@ def main(argv=None) -> int:
     p.add_argument("--budget-ms", type=float, default=None, help="the replans' search budget [ms]")
     p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                    help="time each call by the wall clock or by the thread's CPU time (default wall)")
+    p.add_argument("--measured", action="store_true",
+                   help="pass the obstacles' snapshots of every step, as the control loop does")
     args = C.finish_args(p, argv)
     C.quiet_logs()
     specs = C.scenario_specs(None, 2 if args.quick else args.random, args.seed)
     if args.quick:
         specs = specs[:3] + specs[-2:]
-    runs = [r for rs in C.parallel_map(one, [(s, args.delta, args.budget_ms, args.clock) for s in specs],
+    runs = [r for rs in C.parallel_map(one, [(s, args.delta, args.budget_ms, args.clock, args.measured) for s in specs],
                                        jobs=args.jobs, desc="references") for r in rs]
     agg = {}
     for name in ("rg", "car"):
@@ -111,7 +119,7 @@ def main(argv=None) -> int:
              "replan_max_ms": a["replans"]["max"], "out_of_budget": a["replans_out_of_budget"]}
             for k, a in agg.items()]
     C.print_table(rows, list(rows[0]))
-    C.write_json(args.json, {"delta": args.delta, "budget_ms": args.budget_ms, "clock": args.clock, "aggregate": agg,
+    C.write_json(args.json, {"delta": args.delta, "budget_ms": args.budget_ms, "clock": args.clock, "measured": args.measured, "aggregate": agg,
                              "runs": [{k: v for k, v in r.items() if not k.endswith("_ms")} for r in runs],
                              "quick": args.quick})
     return 0

@@ -49,7 +49,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Set, Tuple
 
 import numpy as np
 from scipy import ndimage
@@ -117,6 +117,9 @@ class ScanMap:
         self._dirty = np.zeros(tiles, dtype=bool)   # tiles whose pieces may have changed
         self._stale = np.zeros(tiles, dtype=bool)   # tiles whose distance field must be recomputed
         self._field = np.full(self.shape, self.distance_cap)   # the capped cell-centre distances
+        #: the ids of the tiles' pieces (every ``pieces_near`` answer is among them): what a
+        #: planner that plans on the map as a whole leaves out of the obstacles it is given
+        self.piece_ids: Set[int] = set()
 
     @classmethod
     def for_box(cls, lower: Any, upper: Any, resolution: float = 0.1, **kw: Any) -> "ScanMap":
@@ -136,6 +139,7 @@ class ScanMap:
         self.version += 1
         self._occupancy = None
         self._tiles.clear()
+        self.piece_ids.clear()
         self._dirty[:] = False
         self._stale[:] = False
         self._field[:] = self.distance_cap
@@ -261,10 +265,13 @@ class ScanMap:
         blocked = self._blocked(self.log_odds[wi, wj])[ti, tj]
         if tile is not None and np.array_equal(tile.blocked, blocked):
             return tile
+        if tile is not None:
+            self.piece_ids.difference_update(map(id, tile.pieces))
         pieces: List[Polygon] = []
         if blocked.any():
             origin = self.lower + self.resolution * np.array([wi.start + ti.start, wj.start + tj.start])
             pieces = OccupancyMap(blocked.astype(np.int8), self.resolution, origin).pieces
+        self.piece_ids.update(map(id, pieces))
         circles = [q.bounding_circle() for q in pieces]
         tile = self._tiles[key] = _Tile(blocked, pieces, np.array([c for c, _ in circles], dtype=float).reshape(-1, 2),
                                         np.array([r for _, r in circles], dtype=float))

@@ -331,8 +331,10 @@ class ReferenceGenerator:
             obstacles (``kcpmpc.world.OccupancyMap``: anything with ``distance(P)``, a lower
             bound of the points' distance to it): its cells closer than Delta + radius + margin
             are blocked, so the route goes round the whole map, not only the obstacles given;
-            the map's own ``pieces`` among the obstacles given (``MapPlant``'s) are left out,
-            so the scene the planner sees does not change as they come and go. A map with a
+            the map's own pieces among the obstacles given (``MapPlant``'s: the map's fixed
+            ``pieces``; a map whose pieces change, ``ScanMap``'s: the objects whose ids are in its
+            ``piece_ids``) are left out, so the scene the planner sees does not change as they
+            come and go. A map with a
             ``version`` (a number that changes whenever its blocked cells do: a map built from
             scans, ``kcpmpc.perception.ScanMap``) has its field rebuilt at the next plan after a
             change: a periodic replan is then neither skipped nor keeps the current path.
@@ -433,7 +435,11 @@ class ReferenceGenerator:
             self.search_per_call = int(check_number("search_per_call", self.search_per_call, integer=True,
                                                     at_least=1))
         self._bounds = _workspace_bounds(self.workspace)
-        self._map_ids = frozenset(map(id, getattr(self.static_map, "pieces", ())))
+        # the map's own pieces, left out of the obstacles (``_without_map``): a map built from
+        # scans keeps the ids of its current pieces (``piece_ids``), a given map has fixed pieces
+        self._map_ids: Any = getattr(self.static_map, "piece_ids", None)
+        if self._map_ids is None:
+            self._map_ids = frozenset(map(id, getattr(self.static_map, "pieces", ())))
         if self._bounds is not None:
             n = np.prod(np.ceil((self._bounds[1] - self._bounds[0]) / self.resolution))
             if n > _MAX_CELLS:
@@ -465,6 +471,8 @@ class ReferenceGenerator:
         self._n_static = 0
         self._extents: Any = None   # (ids of the obstacles, their _Extents, the obstacles)
         self._scene: Any = None     # (delta, radius) of the last plan or periodic check
+        self._samples: Any = None   # (arc lengths of the path, _path_samples, (cap, static
+        #                             fingerprint, _static_samples' field))
         self._screen: Any = None    # [arc lengths of the path, as a list, its segments, the static
         #                             obstacles, their bounds per segment, their fingerprint]: _unscreened
         self._warned: Set[str] = set()
@@ -958,16 +966,78 @@ class ReferenceGenerator:
         """Whether the rest of the path (``_rest_start``, judged from its first clear point:
         ``_closed``) is now closer than ``delta + radius`` to the (swept) obstacles (sampled
         every ``resolution``; obstacles ``_unscreened`` shows clear of it are not evaluated, and
-        with none left the path is not sampled)."""
+        with none left the path is not sampled). For kcpmpc shapes the samples are the path's
+        own (``_path_samples``, fixed per path) and the static obstacles' field on them is
+        computed once per path and static scene (``_static_samples``): a call evaluates the
+        moving obstacles only."""
         s0 = self._rest_start(position) if len(obstacles) else None
         if s0 is None:
             return False
-        among = self._unscreened(obstacles, t, s0, delta + radius)
+        threshold = delta + radius
+        among = self._unscreened(obstacles, t, s0, threshold)
         if among is not None and not any(among):
             return False
-        P = self._rest_samples(s0)
-        return self._closed(self._field(obstacles, P, t, delta + radius,
-                                        None if among is None else np.array(among)) >= delta + radius)
+        ext = self._extents_of(obstacles)
+        if ext is None:
+            P = self._rest_samples(s0)
+            return self._closed(self._field(obstacles, P, t, threshold) >= threshold)
+        # the samples: the point at s0 (where ``_closed`` judges from), then the path's beyond it
+        arcs, Q = self._path_samples()
+        j = bisect.bisect_right(arcs, s0)
+        cap, h = self._static_samples(obstacles, ext, t, threshold)
+        # the static field at s0 (capped, so 1-Lipschitz along the path) bracketed by its
+        # neighbouring samples, evaluated only when the bracket does not decide
+        lo, hi = h[j - 1] - (s0 - arcs[j - 1]), h[j - 1] + (s0 - arcs[j - 1])
+        if j < len(arcs):
+            lo, hi = max(lo, h[j] - (arcs[j] - s0)), min(hi, h[j] + (arcs[j] - s0))
+        first = self._point(s0)
+        if lo < threshold <= hi:
+            static = ext.static if among is None else ext.static & np.array(among)
+            lo = float(self._field(obstacles, first[None], t, cap, static)[0]) if static.any() else math.inf
+        d = np.concatenate([[lo], h[j:]])
+        moving = ~ext.static if among is None else ~ext.static & np.array(among)
+        if moving.any():
+            d = np.minimum(d, self._field(obstacles, np.vstack([first, Q[j:]]), t, threshold, moving))
+        return self._closed(d >= threshold)
+
+    def _point(self, s: float) -> np.ndarray:
+        """The path's point at arc length ``s`` (2,)."""
+        arcs, xs, ys = self._path_floats()
+        return np.array(_interpolate(s, arcs, xs, ys))
+
+    def _path_samples(self) -> Tuple[list, np.ndarray]:
+        """The path's points every ``resolution`` of arc length from its start, and its end
+        (their arc lengths as a list, the points), kept while the path is the same."""
+        c = self._samples
+        if c is None or c[0] is not self._arc:
+            end = float(self._arc[-1])
+            arcs = np.append(np.arange(0.0, end, self.resolution), end)
+            c = self._samples = (self._arc, arcs.tolist(), point_at(self.path_, self._arc, arcs), None)
+        return c[1], c[2]
+
+    def _static_samples(self, obstacles, ext: _Extents, t: float, threshold: float) -> Tuple[float, np.ndarray]:
+        """(cap, the static obstacles' field on ``_path_samples`` capped at ``cap``): the cap a
+        little above ``threshold``, the field of the static obstacles whose
+        ``_clearance_bounds`` over the whole path are below it (the others' is above it
+        everywhere), kept while the path, the static obstacles (by value,
+        ``_Extents.static_fingerprint``) and a threshold within the cap are the same."""
+        c = self._samples
+        key = ext.static_fingerprint
+        kept = c[3]
+        if kept is not None and kept[0] >= threshold and np.array_equal(kept[1], key):
+            return kept[0], kept[2]
+        cap = threshold + 4.0 * self.resolution
+        mask = np.zeros(len(obstacles), dtype=bool)
+        if len(ext.static_index):
+            screen = self._screen   # the bounds ``_unscreened`` keeps for this path, if current
+            whole = screen[4][0] if screen is not None and screen[0] is self._arc and screen[4] is not None \
+                and np.array_equal(screen[5], key) else self._clearance_bounds(obstacles, ext)[:, 0]
+            mask[np.asarray(ext.static_index)[np.asarray(whole) < cap]] = True
+        d = np.full(len(c[2]), cap)
+        if mask.any():
+            np.minimum(d, self._field(obstacles, c[2], t, cap, mask), out=d)
+        self._samples = c[:3] + ((cap, key, d),)
+        return cap, d
 
     def _map_blocks(self, position, delta, radius) -> bool:
         """Whether a static map that changed since the last plan now comes closer than
@@ -1123,7 +1193,8 @@ class ReferenceGenerator:
         # a list of obstacles, or an ObstacleSet (its .obstacles)
         obstacles = list(getattr(obstacles, "obstacles", obstacles) if obstacles is not None else [])
         if self._map_ids:   # the map's own pieces: planned on as the whole map already
-            obstacles = [o for o in obstacles if id(o) not in self._map_ids]
+            ids = self._map_ids
+            obstacles = [o for o in obstacles if id(o) not in ids]
         if math.isinf(delta):
             self._set_path(position[None], None)
             self._grid = self._job = None   # plan afresh once Delta is finite again
