@@ -458,3 +458,36 @@ def test_the_waypoint_interpolation_is_point_at():
     for s in np.concatenate([rng.uniform(-1.0, arc[-1] + 1.0, 50), arc]):
         assert _interpolate(float(s), arc.tolist(), path[:, 0].tolist(), path[:, 1].tolist()) == \
             tuple(point_at(path, arc, float(s)).tolist())
+
+
+def test_a_map_built_from_scans_is_planned_on_whole_and_its_pieces_given_are_left_out():
+    """``ScanMap.piece_ids`` holds the ids of the map's current pieces (a tile rebuilt: its old
+    pieces' ids gone); given among the obstacles (as ``MappingPerception`` gives them), they
+    change nothing of the plan: the route is the one planned with the map alone."""
+    import shapely
+    from kcpmpc.core import LaserScan
+    from kcpmpc.perception import ScanMap
+
+    def scan(polygon, pose, n=180):   # shapely's ray-boundary intersections
+        a = -math.pi + 2 * math.pi / n * np.arange(n)
+        ends = np.asarray(pose[:2]) + 6.0 * np.column_stack([np.cos(a), np.sin(a)])
+        rays = shapely.linestrings(np.stack([np.broadcast_to(pose[:2], ends.shape), ends], axis=1))
+        hits = shapely.intersection(rays, polygon.boundary)
+        r = np.where(shapely.is_empty(hits), np.inf, shapely.distance(shapely.Point(pose[:2]), hits))
+        return LaserScan(-math.pi, 2 * math.pi / n, r, 0.05, 6.0, np.asarray(pose, dtype=float))
+
+    m = ScanMap((0, 0), (7, 5), 0.1)
+    position, target = np.array([1.0, 2.5]), np.array([6.0, 2.5])
+    m.update(scan(shapely.box(3.0, 1.5, 3.6, 3.5), (1.0, 2.5, 0.0)))
+    pieces = m.pieces_near(position, 4.0)
+    assert pieces and {id(q) for q in pieces} <= m.piece_ids
+    m.update(scan(shapely.box(3.0, 1.5, 3.6, 4.2), (1.0, 2.5, 0.0)))   # more of the wall: tiles rebuilt
+    again = m.pieces_near(position, 4.0)
+    gone = [q for q in pieces if q not in again]
+    assert gone and not {id(q) for q in gone} & m.piece_ids and {id(q) for q in again} <= m.piece_ids
+    paths = []
+    for given in (again, []):
+        ref = ReferenceGenerator(workspace=((0, 0), (7, 5)), resolution=0.1, margin=0.1, static_map=m)
+        ref(position, target, given + [Circle((5.0, 1.0), 0.3)], 0.0, 0.05, 0.2)
+        paths.append(ref.path_)
+    assert np.array_equal(paths[0], paths[1])

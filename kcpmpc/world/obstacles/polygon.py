@@ -214,7 +214,10 @@ class Polygon(Obstacle):
         return FEATURES * size
 
     def pack(self, size: int) -> np.ndarray:
-        return np.pad(self.features, ((0, 0), (0, size - self.features.shape[1])), mode="edge").ravel()
+        extra = size - self.features.shape[1]
+        if extra == 0:   # its own slot size (``params``): the features as they are, copied
+            return self.features.flatten()
+        return np.pad(self.features, ((0, 0), (0, extra)), mode="edge").ravel()
 
     @classmethod
     def stack(cls, members: Sequence[Any], size: int) -> np.ndarray:
