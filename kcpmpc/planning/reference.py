@@ -1031,7 +1031,7 @@ class ReferenceGenerator:
         if len(ext.static_index):
             screen = self._screen   # the bounds ``_unscreened`` keeps for this path, if current
             whole = screen[4][0] if screen is not None and screen[0] is self._arc and screen[4] is not None \
-                and np.array_equal(screen[5], key) else self._clearance_bounds(obstacles, ext)[:, 0]
+                and np.array_equal(screen[5], key) else self._clearance_bounds(obstacles, ext, cap)[:, 0]
             mask[np.asarray(ext.static_index)[np.asarray(whole) < cap]] = True
         d = np.full(len(c[2]), cap)
         if mask.any():
@@ -1090,7 +1090,7 @@ class ReferenceGenerator:
         if c[3] is None or len(c[3]) != len(static) or any(a is not b for a, b in zip(c[3], static)):
             key = ext.static_fingerprint
             if c[5] is None or not np.array_equal(c[5], key):
-                c[4], c[5] = self._clearance_bounds(obstacles, ext).T.tolist(), key
+                c[4], c[5] = self._clearance_bounds(obstacles, ext, threshold + 4.0 * self.resolution).T.tolist(), key
             c[3] = static
         _, arc, segments, _, bounds, _ = c
         j = min(bisect.bisect_right(arc, s0), len(arc) - 1) - 1   # the segment holding s0
@@ -1109,13 +1109,15 @@ class ReferenceGenerator:
             return None
         return keep
 
-    def _clearance_bounds(self, obstacles, ext: _Extents) -> np.ndarray:
+    def _clearance_bounds(self, obstacles, ext: _Extents, enough: float) -> np.ndarray:
         """(static obstacles, segments): a lower bound of each static obstacle's signed distance
         over the path from each segment to its end, less ``_SCREEN_SLACK`` (the rounding of
         the samples and of the distances is far below it). Per segment: the distance to the
-        bounding circle, and the larger of that and the best of the kind's
-        ``lower_bound_lines`` (a polygon's signed distance is at least every edge's offset
-        n'x - n'v, which is linear along a segment: its smaller end value bounds it)."""
+        bounding circle, and, for the obstacles whose circle comes closer than ``enough`` to
+        the path, the larger of that and the best of the kind's ``lower_bound_lines`` (a
+        polygon's signed distance is at least every edge's offset n'x - n'v, which is linear
+        along a segment: its smaller end value bounds it). Every bound is a lower bound;
+        ``enough`` only sets where the lines are worth their cost."""
         static = ext.static_index
         a = self.path_[:-1]
         b = self.path_[1:]
@@ -1125,8 +1127,9 @@ class ReferenceGenerator:
         u = np.clip(np.sum(q * ab, axis=2) / np.where(den > 0, den, 1.0), 0.0, 1.0)
         gap = np.linalg.norm(q - u[..., None] * ab, axis=2) - ext.extent[static, None]
         # every obstacle's lines at once: (segments, all lines), the best of each obstacle's
-        pieces = [obstacles[i].lower_bound_lines() for i in static]
-        rows = [r for r, (_, offsets) in enumerate(pieces) if len(offsets)]
+        close = np.flatnonzero(gap.min(axis=1, initial=math.inf) < enough).tolist()
+        pieces = {r: obstacles[static[r]].lower_bound_lines() for r in close}
+        rows = [r for r in close if len(pieces[r][1])]
         if rows:
             lines = np.concatenate([pieces[r][0] for r in rows])
             offsets = np.concatenate([pieces[r][1] for r in rows])
