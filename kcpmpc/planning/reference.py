@@ -61,12 +61,13 @@ changes, and when the rest of the current path becomes blocked: its points, chec
 current time, come closer than ``Delta + radius`` (this also catches a Delta that grew).
 Between replans a call costs a projection on the path (shared by the blocked check and the
 waypoint), a chord check (none when the grid's ``Blockers`` show the chord clear) and one small
-``signed_distance`` call per obstacle (kcpmpc circles that
+``signed_distance`` call per moving obstacle (kcpmpc circles that
 are not swept: one array operation for all of them), none for the kcpmpc obstacles whose lower
 bound of the distance along the rest of the path is above the threshold (kept per path for the
 static ones; for the moving ones, unswept, their bounding circle now): when no obstacle is that
-close the points of the path are not even sampled. A replan reuses the cell centres and their
-distance to the workspace walls while the box is the same.
+close the points of the path are not even sampled. The static kcpmpc obstacles' field on the
+path's points is computed once per path and static scene, not per call. A replan reuses the
+cell centres and their distance to the workspace walls while the box is the same.
 
 Special cases, none of which raise in the control loop:
 
