@@ -22,8 +22,8 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
-from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Tuple
+from dataclasses import dataclass
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import casadi as ca
 import numpy as np
@@ -37,6 +37,7 @@ from .compiled import buffered, compiled, compiling
 from .fallback import BrakingFallback, system_rollout
 from .qp import Status, make_qp_solver
 from .settings import MPCSettings, task_settings
+from .steps import DEADLINE_CAUSES, SLACK_ACTIVE, MPCStep, QPData, slack_active
 from ..core import Fallback, check_is_fitted
 
 __all__ = ["MPCSettings", "task_settings", "MPCStep", "MPC", "QPData", "Status", "CONSTRAINT_FORMS",
@@ -44,62 +45,7 @@ __all__ = ["MPCSettings", "task_settings", "MPCStep", "MPC", "QPData", "Status",
 
 log = logging.getLogger(__name__)
 _PARTS = ("parameters", "data", "update", "solve", "plan")
-#: where a step's deadline ran out: the budget was spent when the MPC step began (its reference
-#: generator took it), before the solve (parameters, data, the standstill probes), in the solve
-DEADLINE_CAUSES = ("reference", "setup", "solve")
-_SLACK_ACTIVE = 2e-3  # metres: a slack above this counts as "needed" (twice the QP tolerance)
 _OK = frozenset(s for s in Status if s.ok)   # ``Status.ok``, looked up in a set
-
-
-def _slack_active(shared: float, slacks: np.ndarray) -> bool:
-    """Whether the shared slack plus the largest per-step slack (both >= 0) exceed ``_SLACK_ACTIVE``."""
-    return shared + float(slacks.max(initial=0.0)) > _SLACK_ACTIVE
-
-
-@dataclass
-class MPCStep:
-    """What one control step returns. Times in milliseconds (``time.perf_counter``):
-    ``setup_ms`` everything before the solver is entered (parameters, data evaluation, the
-    back-end's ``update`` and warm start; a fallback before any setup: the time before it),
-    ``solve_ms`` the solver call alone, ``total_ms`` the
-    whole ``MPC.step`` (setup, solve and the plan read out of the solution). ``parts_ms`` splits a
-    solved step's total into ``parameters`` (state checks, the parameter vector, the obstacle
-    slots), ``data`` (the QP data function; 0 for the NLP), ``update`` (the back-end's update and
-    warm start), ``solve`` and ``plan`` (inputs, plan and slacks read out); a fallback step's
-    holds ``fallback``, the fallback's own time (its candidates rolled out and checked)."""
-
-    u: np.ndarray
-    plan: np.ndarray            # predicted positions (N + 1, 2), the current one first
-    inputs: np.ndarray          # planned inputs (N, n_u)
-    slack_shared: float
-    slacks: np.ndarray          # eps_k, (N,)
-    status: Status
-    iterations: int
-    setup_ms: float
-    solve_ms: float
-    total_ms: float
-    parts_ms: dict = field(default_factory=dict)  # a solved step: see _PARTS; a fallback: "fallback"
-    fallback: Fallback = Fallback.NONE  # which fallback ran (``kcpmpc.control.fallback``)
-    deadline_cause: Optional[str] = None  # ``fallback_deadline``: one of DEADLINE_CAUSES
-
-    @property
-    def slack_active(self) -> bool:
-        return _slack_active(self.slack_shared, self.slacks)
-
-    @property
-    def failed(self) -> bool:
-        return Status(self.status).failed
-
-
-class QPData(NamedTuple):
-    """The QP of one step as the back-end gets it: min 1/2 w'Pw + q'w s.t. l <= Aw <= u, with P
-    the upper triangle (scipy CSC) and w = [vec(U), vec(Z), eps_s, eps]."""
-
-    P: sp.csc_matrix
-    q: np.ndarray
-    A: sp.csc_matrix
-    l: np.ndarray
-    u: np.ndarray
 
 
 def _pattern(sparsity: ca.Sparsity, diagonal: bool = False) -> sp.csc_matrix:
@@ -776,9 +722,9 @@ class MPC:
         return self._result(x, theta, status, int(res.iterations), t_start, t_setup, t_solve)
 
     def _relaxes(self, w: np.ndarray) -> bool:
-        """Whether the solution w uses its slacks beyond ``_SLACK_ACTIVE`` (``MPCStep.slack_active``)."""
+        """Whether the solution w uses its slacks beyond ``SLACK_ACTIVE`` (``MPCStep.slack_active``)."""
         _, _, eps_s, eps = self._unpack(w)
-        return _slack_active(max(eps_s, 0.0), np.maximum(eps, 0.0))
+        return slack_active(max(eps_s, 0.0), np.maximum(eps, 0.0))
 
     def _cap(self, backend, now: float) -> Optional[bool]:
         """With ``deadline_ms``: cap the solve at what is left of the budget (True), or None
@@ -887,7 +833,7 @@ class MPC:
         eps_s, slacks = max(float(w[-(N + 1)]), 0.0), np.maximum(w[-N:], 0.0)
         u = self.system.clip_input(U[0])
         self._u_prev, self._applied = u, U
-        if status is Status.SOLVED and eps_s + float(slacks.max()) > _SLACK_ACTIVE:   # _slack_active
+        if status is Status.SOLVED and eps_s + float(slacks.max()) > SLACK_ACTIVE:   # slack_active
             status = Status.SOLVED_RELAXED
         t_end = time.perf_counter()
         t_parameters, t_data = self._t_parameters, self._t_data
