@@ -1,6 +1,6 @@
 """The MPC problem, QP back-ends, the controllers and their registry.
 
-Modules: problem, qp, mpc, cbf, controllers, answer, compiled, fallback, mapped, perceived, settings, steps.
+Modules: problem, qp, mpc, cbf, controllers, answer, compiled, fallback, mapped, perceived, settings, slots, steps.
 """
 from .problem import (CONSTRAINT_FORMS, FORMULATIONS, MPCProblem, QPStructure, SlotGroup, limit_bounds,
                       shared_problem)
@@ -17,6 +17,7 @@ from .fallback import (BrakingFallback, FallbackPlan, system_rollout)
 from .mapped import (map_options, map_reach, map_slots, run_mapped)
 from .perceived import (run_perceived)
 from .settings import (MPCSettings, task_settings)
+from .slots import (ObstacleSlots)
 from .steps import (DEADLINE_CAUSES, MPCStep, QPData, SLACK_ACTIVE, slack_active)
 
 __all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'SlotGroup', 'limit_bounds',
@@ -28,4 +29,5 @@ __all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'Slo
            'SAFETY_TOLERANCE', 'largest_violation', 'row_violation', 'MAX_COMPILED_BYTES', 'buffered',
            'c_compiler', 'compiled', 'compiling', 'BrakingFallback', 'FallbackPlan', 'system_rollout',
            'map_options', 'map_reach', 'map_slots', 'run_mapped', 'run_perceived', 'MPCSettings',
-           'task_settings', 'DEADLINE_CAUSES', 'MPCStep', 'QPData', 'SLACK_ACTIVE', 'slack_active']
+           'task_settings', 'ObstacleSlots', 'DEADLINE_CAUSES', 'MPCStep', 'QPData', 'SLACK_ACTIVE',
+           'slack_active']
