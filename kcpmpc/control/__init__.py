@@ -1,6 +1,6 @@
 """The MPC problem, QP back-ends, the controllers and their registry.
 
-Modules: problem, qp, mpc, cbf, controllers, answer, compiled, fallback, mapped, perceived, settings, slots, steps.
+Modules: problem, qp, mpc, cbf, controllers, answer, compiled, fallback, mapped, perceived, qpdata, settings, slots, steps.
 """
 from .problem import (CONSTRAINT_FORMS, FORMULATIONS, MPCProblem, QPStructure, SlotGroup, limit_bounds,
                       shared_problem)
@@ -16,6 +16,7 @@ from .compiled import (MAX_COMPILED_BYTES, buffered, c_compiler, compiled, compi
 from .fallback import (BrakingFallback, FallbackPlan, system_rollout)
 from .mapped import (map_options, map_reach, map_slots, run_mapped)
 from .perceived import (run_perceived)
+from .qpdata import (QPEvaluator)
 from .settings import (MPCSettings, task_settings)
 from .slots import (ObstacleSlots)
 from .steps import (DEADLINE_CAUSES, MPCStep, QPData, SLACK_ACTIVE, slack_active)
@@ -28,6 +29,6 @@ __all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'Slo
            'make_controller', 'register_controller', 'run_scenario', 'unregister_controller',
            'SAFETY_TOLERANCE', 'largest_violation', 'row_violation', 'MAX_COMPILED_BYTES', 'buffered',
            'c_compiler', 'compiled', 'compiling', 'BrakingFallback', 'FallbackPlan', 'system_rollout',
-           'map_options', 'map_reach', 'map_slots', 'run_mapped', 'run_perceived', 'MPCSettings',
-           'task_settings', 'ObstacleSlots', 'DEADLINE_CAUSES', 'MPCStep', 'QPData', 'SLACK_ACTIVE',
-           'slack_active']
+           'map_options', 'map_reach', 'map_slots', 'run_mapped', 'run_perceived', 'QPEvaluator',
+           'MPCSettings', 'task_settings', 'ObstacleSlots', 'DEADLINE_CAUSES', 'MPCStep', 'QPData',
+           'SLACK_ACTIVE', 'slack_active']

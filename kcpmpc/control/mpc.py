@@ -16,6 +16,9 @@ A failed step never raises: it applies a braking manoeuvre checked against the t
 constraints (``kcpmpc.control.fallback``), is counted and logged once, and carries a ``Status``
 naming why and a ``Fallback`` naming which manoeuvre ran. A solved step whose slack is active
 reports ``solved_relaxed``.
+
+The settings are ``kcpmpc.control.settings``', what a step returns ``kcpmpc.control.steps``', the
+obstacle part of the parameters ``kcpmpc.control.slots``' and the QP's data ``kcpmpc.control.qpdata``'s.
 """
 from __future__ import annotations
 
@@ -26,15 +29,14 @@ from typing import Any, Dict, Optional, Sequence, Tuple
 
 import casadi as ca
 import numpy as np
-import scipy.sparse as sp
 
 from ..world import Footprint, ObstacleSet, Workspace, disc_centres
 from .problem import CONSTRAINT_FORMS, FORMULATIONS, shared_problem
-from .answer import SAFETY_TOLERANCE, largest_violation, row_violation
 from .compiled import buffered, compiled, compiling
 from .fallback import BrakingFallback, system_rollout
 from .qp import Status, make_qp_solver
 from .settings import MPCSettings, task_settings
+from .qpdata import QPEvaluator
 from .slots import ObstacleSlots
 from .steps import DEADLINE_CAUSES, SLACK_ACTIVE, MPCStep, QPData, slack_active
 from ..core import Fallback, check_is_fitted
@@ -45,26 +47,6 @@ __all__ = ["MPCSettings", "task_settings", "MPCStep", "MPC", "QPData", "Status",
 log = logging.getLogger(__name__)
 _PARTS = ("parameters", "data", "update", "solve", "plan")
 _OK = frozenset(s for s in Status if s.ok)   # ``Status.ok``, looked up in a set
-
-
-def _pattern(sparsity: ca.Sparsity, diagonal: bool = False) -> sp.csc_matrix:
-    """A scipy CSC matrix with CasADi's sparsity and placeholder values (OSQP keeps every
-    structural entry, so later ``update``s of the nonzeros line up; CasADi and scipy both store
-    column-compressed with sorted rows, hence the same nonzero order)."""
-    rows, cols = sparsity.get_triplet()
-    values = np.where(np.array(rows) == np.array(cols), 1.0, 1e-3) if diagonal else np.ones(len(rows))
-    M = sp.csc_matrix((values, (rows, cols)), shape=sparsity.shape)
-    if not (np.array_equal(M.indices, sparsity.row()) and np.array_equal(M.indptr, sparsity.colind())):
-        raise RuntimeError("sparsity order of CasADi and scipy differ")
-    return M
-
-
-def _csc(M) -> sp.csc_matrix:
-    """A CasADi DM as a scipy CSC matrix with the same sparsity (structural zeros kept)."""
-    M = ca.DM(M)
-    s = M.sparsity()
-    return sp.csc_matrix((np.asarray(M.nonzeros(), float), np.array(s.row()), np.array(s.colind())),
-                         shape=M.shape)
 
 
 _NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")  # IPOPT's
@@ -140,8 +122,8 @@ class MPC:
         self._theta_at = [slice(a, b) for a, b in zip(ends[:-1], ends[1:])]
         self.set_delta(delta)
         if self.qp:
-            self._build_qp()
-            self._theta_buf = self._qp_args[0]  # the parameters are written where CasADi reads
+            self._qp_form = QPEvaluator(self.problem, self.backend, s.compile)
+            self._theta_buf = self._qp_form.theta  # the parameters are written where CasADi reads
         else:
             self._build_nlp()
             self._theta_buf = np.zeros(self.problem.n_theta)
@@ -183,57 +165,9 @@ class MPC:
         self._applied: Optional[np.ndarray] = None  # the inputs of the plan applied last (a fallback's too)
         self.failures = 0
         if self.qp:
-            self.backend.setup(self._P0, np.zeros(self.n_w), self._A0, self._lo_const, self._hi_const)
+            self._qp_form.setup(self.backend)
 
     # -- the two forms ----------------------------------------------------------------------------
-    def _build_qp(self) -> None:
-        qp = self.problem.qp_data()
-        self._qp = qp
-        self._lo_const, self._hi_const = qp.lo.copy(), qp.hi.copy()
-        # a back-end that holds the safety rows only to a tolerance (OSQP's eps_abs) gets them
-        # tightened by it, so that a plan at the tolerance still keeps Delta
-        tol = float(getattr(self.backend, "tolerance", 0.0))
-        self._safe = slice(qp.n_dyn, qp.n_dyn + qp.n_safe)
-        self._lo_const[self._safe] += tol
-        # the answer check (``kcpmpc.control.answer``): the rows before the back-end's tightening,
-        # the back-end's bound on its other rows, and its relative tolerance (OSQP's eps_rel)
-        self._lo_rows, self._hi_rows = qp.lo.copy(), qp.hi.copy()
-        self._abs_tol = tol
-        self._rel_tol = float(getattr(self.backend, "relative_tolerance", 0.0))
-        self._A0 = _pattern(qp.data.sparsity_out("A"))
-        self._P0 = _pattern(qp.data.sparsity_out("P"), diagonal=True)
-        if not qp.p_varies:  # the constant Hessian's numbers, once
-            self._P0.data[:] = np.asarray(qp.data(np.zeros(self.problem.n_theta))[3].nonzeros(), float)
-        data, codegen = qp.data, qp.codegen
-        layout = getattr(self.backend, "layout", None)
-        if layout is not None:  # the back-end's own arrays computed with the data
-            lay = layout(qp.data.sparsity_out("P"), qp.data.sparsity_out("A"),
-                         self._lo_const.copy(), self._hi_const.copy())
-            for i in range(lay.n_out()):
-                if not lay.sparsity_out(i).is_dense():
-                    raise ValueError(f"a QP back-end's layout output {lay.name_out(i)!r} must be dense")
-            data, codegen = qp.composed(lay)
-        fn = data
-        if compiling(self.settings.compile, nlp=False):
-            fn = compiled(data.name(), [codegen], lambda path: ca.external(data.name(), path), data,
-                           wait=self.settings.compile is not None, level="-O2")
-        self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = buffered(fn)
-        # the layout's outputs as CasADi's (column-major) matrices, views of the output buffers
-        self._layout_views = None if layout is None else [
-            o.reshape(fn.size2_out(i), fn.size1_out(i)).T if fn.size2_out(i) > 1 else o
-            for i, o in enumerate(self._qp_outs[:-2])]
-        if self._layout_views is not None and not qp.p_varies:
-            self._layout_views[0] = None  # a constant Hessian: the back-end keeps setup's
-        # A with the data function's output buffer as its numbers (no copy per step)
-        self._A_now = self._A0.copy()
-        if layout is None:
-            self._A_now.data = self._qp_outs[1]
-        # the positions' affine map G w + g (``_result``) as a row-major view of its output
-        self._G_rows = self._qp_outs[-2].reshape(self.n_w, -1).T
-        if self._layout_views is not None:  # the answer check's [w; A_general w] and bounds
-            self._A_general = self._layout_views[2].T
-            self._checked_rows = np.empty(self.n_w + self._A_general.shape[0])
-
     def _build_nlp(self) -> None:
         _, self._lbg, self._ubg, self._lbw, self._ubw = self.problem.nlp()
         # tuned for the warm-started MPC (measured on dynamic_sequence: mu_init 1e-5 took 3.8 ms
@@ -305,10 +239,7 @@ class MPC:
         x, ref = self._inputs(x, reference)
         self._slots.set_forecast(predicted, radii, obstacles)
         self._slots.new_step()
-        q, A, minus_g0, P = self._qp.data(self._theta(x, ref, t, obstacles)[1])[:4]
-        minus_g0 = np.asarray(minus_g0).ravel()
-        return QPData(_csc(P), np.asarray(q).ravel(), _csc(A), self._lo_const + minus_g0,
-                      self._hi_const + minus_g0)
+        return self._qp_form.read_out(self._theta(x, ref, t, obstacles)[1])
 
     def step(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
              obstacles: Optional[Sequence] = None, predicted: Optional[np.ndarray] = None,
@@ -414,17 +345,11 @@ class MPC:
         return self._solve(x, *self._theta(x, ref, t, obstacles), t_start)
 
     def _step_qp(self, x, theta, t_start) -> MPCStep:
-        self._qp_eval()  # theta is the function's input buffer (``_theta``)
+        qp = self._qp_form
+        qp.evaluate()  # theta is the function's input buffer (``_theta``)
         self._t_data = time.perf_counter()
         backend = self.backend
-        if self._layout_views is not None:
-            backend.update_layout(*self._layout_views)
-        else:
-            q, Ax, minus_g0, Px = self._qp_outs[:4]
-            lo, hi = self._lo_const + minus_g0, self._hi_const + minus_g0
-            if self._rel_tol:  # the stopping bound's relative part on the safety rows
-                lo[self._safe] += self._rel_tol * self._row_scale(lo, hi)
-            backend.update(q=q, l=lo, u=hi, Px=Px if self._qp.p_varies else None, Ax=Ax)
+        qp.update(backend)
         if self._w is not None and self._warm_start:
             backend.warm_start(self._shift_w(self._w), self._y)
         t_setup = time.perf_counter()
@@ -447,7 +372,7 @@ class MPC:
         if stopped:  # its iterate is applied (solved_inaccurate) only if it keeps the rows (below)
             status, detail = Status.SOLVED_INACCURATE, "the capped solve ran out of the deadline"
         if w is not None and status in _OK:  # (w is None exactly when res is)
-            worst = self._answer_violation(w)   # infinite where w is not finite
+            worst = qp.violation(w)   # infinite where w is not finite
             if worst > 0.0 and not np.isfinite(w).all():
                 status = Status.FALLBACK_DEADLINE if stopped else Status.FALLBACK_NUMERICAL
             elif stopped and self._relaxes(w):  # an unfinished iterate may lean on the slacks
@@ -483,31 +408,6 @@ class MPC:
         limit(max(1, int(left / self._ms_per_iteration)), 1e-3 * left)
         return True
 
-    def _row_scale(self, lo, hi) -> float:
-        """The largest finite row bound: the scale of OSQP's relative tolerance (at a solution
-        the active rows' Ax equal their bounds)."""
-        b = np.concatenate([lo, hi])
-        b = np.abs(b[np.isfinite(b)])
-        return float(b.max(initial=1.0))
-
-    def _answer_violation(self, w: np.ndarray) -> float:
-        """How far the answer w violates this step's rows beyond their tolerances
-        (``kcpmpc.control.answer``; 0: acceptable)."""
-        if self._layout_views is not None:  # the back-end's own arrays: bounds, general rows
-            rows, n = self._checked_rows, self.n_w   # [w; A_general w] against [blower; bupper]
-            rows[:n] = w
-            np.dot(self._A_general, w, out=rows[n:])
-            worst = largest_violation(rows, self._layout_views[4], self._layout_views[3])
-            return max(worst - SAFETY_TOLERANCE - self._abs_tol, 0.0)
-        minus_g0 = self._qp_outs[2]
-        lo, hi = self._lo_rows + minus_g0, self._hi_rows + minus_g0
-        v = row_violation(self._A_now @ w, lo, hi)
-        safe = v[self._safe].max(initial=0.0) - SAFETY_TOLERANCE
-        bound = self._abs_tol + self._rel_tol * self._row_scale(lo, hi)
-        v[self._safe] = 0.0
-        return float(max(safe, v.max(initial=0.0) - SAFETY_TOLERANCE - bound, 0.0))
-
-    @property
     def solution(self) -> Optional[np.ndarray]:
         """The last solution w (a copy, shifted one step by each fallback since; None before
         the first solved step)."""
@@ -516,7 +416,7 @@ class MPC:
     @property
     def safety_rows(self) -> slice:
         """The QP's safety rows (``qp_data``'s row order)."""
-        return self._safe
+        return self._qp_form.safety_rows
 
     def _step_nlp(self, x, ubar, theta, t_start) -> MPCStep:
         args = dict(p=theta, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
@@ -564,8 +464,7 @@ class MPC:
         plan[0] = x[self._pos]
         positions = plan.reshape(-1)[2:]
         if self.qp:  # the positions' affine map came with the step's data
-            np.dot(self._G_rows, w, out=positions)
-            positions += self._qp_outs[-1]
+            self._qp_form.positions(w, positions)
         else:
             (w_arg, theta_arg), (planned,), evaluate, _ = self._plan_fn
             w_arg[:], theta_arg[:] = w, theta
