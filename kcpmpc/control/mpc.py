@@ -408,6 +408,7 @@ class MPC:
         limit(max(1, int(left / self._ms_per_iteration)), 1e-3 * left)
         return True
 
+    @property
     def solution(self) -> Optional[np.ndarray]:
         """The last solution w (a copy, shifted one step by each fallback since; None before
         the first solved step)."""
