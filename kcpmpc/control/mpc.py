@@ -16,251 +16,37 @@ A failed step never raises: it applies a braking manoeuvre checked against the t
 constraints (``kcpmpc.control.fallback``), is counted and logged once, and carries a ``Status``
 naming why and a ``Fallback`` naming which manoeuvre ran. A solved step whose slack is active
 reports ``solved_relaxed``.
+
+The settings are ``kcpmpc.control.settings``', what a step returns ``kcpmpc.control.steps``', the
+obstacle part of the parameters ``kcpmpc.control.slots``' and the QP's data ``kcpmpc.control.qpdata``'s.
 """
 from __future__ import annotations
 
 import logging
 import math
 import time
-from dataclasses import dataclass, field, replace
-from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, Optional, Sequence, Tuple
 
 import casadi as ca
 import numpy as np
-import scipy.sparse as sp
 
-from ..world import (Footprint, ObstacleSet, Slots, Workspace, anchor_points, check_slots, disc_centres, kind_index,
-                     obstacle_kind)
-from .problem import CONSTRAINT_FORMS, FORMULATIONS, SlotGroup, shared_problem
-from .answer import SAFETY_TOLERANCE, largest_violation, row_violation
+from ..world import Footprint, ObstacleSet, Workspace, disc_centres
+from .problem import CONSTRAINT_FORMS, FORMULATIONS, shared_problem
 from .compiled import buffered, compiled, compiling
 from .fallback import BrakingFallback, system_rollout
-from .qp import Status, make_qp_solver, qp_solver_names
-from ..core import MPC_OPTIONS, Fallback, QPBackend, check_is_fitted, check_mpc_options, check_number
+from .qp import Status, make_qp_solver
+from .settings import MPCSettings, task_settings
+from .qpdata import QPEvaluator
+from .slots import ObstacleSlots
+from .steps import DEADLINE_CAUSES, SLACK_ACTIVE, MPCStep, QPData, slack_active
+from ..core import Fallback, check_is_fitted
 
 __all__ = ["MPCSettings", "task_settings", "MPCStep", "MPC", "QPData", "Status", "CONSTRAINT_FORMS",
            "DEADLINE_CAUSES"]
 
 log = logging.getLogger(__name__)
 _PARTS = ("parameters", "data", "update", "solve", "plan")
-#: where a step's deadline ran out: the budget was spent when the MPC step began (its reference
-#: generator took it), before the solve (parameters, data, the standstill probes), in the solve
-DEADLINE_CAUSES = ("reference", "setup", "solve")
-_SLACK_ACTIVE = 2e-3  # metres: a slack above this counts as "needed" (twice the QP tolerance)
 _OK = frozenset(s for s in Status if s.ok)   # ``Status.ok``, looked up in a set
-
-
-def _slack_active(shared: float, slacks: np.ndarray) -> bool:
-    """Whether the shared slack plus the largest per-step slack (both >= 0) exceed ``_SLACK_ACTIVE``."""
-    return shared + float(slacks.max(initial=0.0)) > _SLACK_ACTIVE
-
-
-@dataclass
-class MPCSettings:
-    """Settings of the MPC with their defaults; checked when set (acados style).
-
-    horizon: N steps. The cost is written on normalised quantities (the scaling of acados and
-    do-mpc), so the same weights suit a robot driven by body speeds, wheel speeds,
-    accelerations or a steering angle: positions in units of ``length_scale`` [m] and each input
-    in units of its half range h_i = (u_upper_i - u_lower_i) / 2 (the system's input bounds).
-    position_weight / terminal_weight: w_k on ||(p_k - r_k) / length_scale||^2 (k < N, k = N).
-    input_weight: diagonal R on (u_k / h)^2 (one per input, or one number for all). rate_weight:
-    Rd on ((u_k - u_{k-1}) / h)^2 (the same). These, the horizon and ``length_scale`` are the
-    settings of ``kcpmpc.core.validation.MPC_OPTIONS`` that a scenario file (``"mpc"``), the
-    command line (``--mpc``) and a system (``System.mpc_defaults``) set (``task_settings``).
-    slack_quadratic S, slack_linear rho (an exact penalty above the constraint
-    multipliers, so slacks stay zero whenever the tightened problem is feasible), slack_max eps_max.
-    constraint: ``halfspace`` (QP) or ``nonlinear`` (NLP, IPOPT).
-    solver: the QP back-end: a registered name (``kcpmpc.control.qp.qp_solver_names()``: ``osqp``,
-    ``daqp``, ``piqp``), a class or factory called with ``solver_options``, or an object with
-    the ``kcpmpc.core.protocols.QPBackend`` calls (each MPC gets its own copy).
-    solver_options: the back-end's own settings (e.g. OSQP's ``eps_abs``).
-    formulation: ``condensed`` (the lifted states eliminated: few variables, dense small blocks)
-    or ``sparse`` (states kept as variables with the dynamics as equalities: better for long
-    horizons). ``None`` takes the back-end's ``formulation`` (OSQP and PIQP: sparse, whose CasADi
-    data function is four times cheaper to evaluate at N = 10; DAQP, a dense solver: condensed);
-    the NLP: sparse.
-    compile: generate C code for the QP's data function (the NLP: IPOPT's functions) and
-    compile it with the system's C compiler (``$CC`` or ``cc``; the QP's data at -O2, the NLP's
-    functions at -O1), cached on disk by the code's hash and the level (``$KCPMPC_CACHE/compiled``,
-    verified before it is loaded: see ``kcpmpc.control.compiled``): the first build of a problem costs seconds,
-    every step is then faster. ``True``: the QP's
-    data or the NLP's functions, with a warning and CasADi's virtual machine when no compiler
-    works. ``None`` (the default): the QP's data function compiled when a C compiler is found,
-    else the virtual machine (logged once), without waiting for a first build (the virtual
-    machine runs until the library is in the cache: ``compiled``); the NLP (whose functions take a minute to build)
-    stays on the virtual machine; the environment variable ``KCPMPC_COMPILE=0`` makes ``None``
-    mean ``False`` (the test suite does). ``False``: the virtual machine.
-    obstacle_slots: the obstacles of each kind (circles, convex polygons, walls, a user's) in the
-    problem: with more, every step takes the nearest ones (to the robot and its previous plan),
-    so a scene of 1,000 obstacles costs what one of 16 does. An obstacle outside the slots is not
-    constrained: keep the slots more than the obstacles within reach of one horizon.
-    min_slots: ``kcpmpc.world.obstacles.Slots``, per kind name at least (count, size) slots (the slots
-    beyond the obstacles hold inert ones): tasks padded alike share one symbolic problem
-    (``kcpmpc.pipeline.calibration.common_slots``); an MPC built without obstacles takes a
-    varying list of measured ones at every step into these slots (``MPC.step``).
-    standstill, standstill_probe, standstill_iterations: when the previous plan keeps every
-    position within ``standstill`` metres of the robot, the model is linearised along a probing
-    plan instead (every input at ``standstill_probe`` of its half range from the middle of its
-    bounds) and re-linearised along each solution, ``standstill_iterations`` solves in all (a
-    sequential QP; see ``MPC._step_standstill``); ``standstill_iterations`` 0 turns it off.
-    standstill_share: with ``deadline_ms``, the part of the budget the probing solves may use
-    (0.5): a probe starts only while the moving average of a solve's time fits in what is left
-    of that part, and is capped at it; the ordinary solve keeps the rest of the budget.
-    ipopt: extra IPOPT options.
-    brake_time: seconds the fallback's braking takes to move an input across its whole range
-    (``kcpmpc.control.fallback``: the rate limit of the braking manoeuvre).
-    deadline_ms: a budget of the control step (None: none), counted from ``MPC.step``'s
-    ``started`` (the controller's clock before its reference generator ran; by default the MPC
-    step's entry). The QP: what is left of it when the solver is entered, less a reserve for the
-    fallback (the moving average of its time, at most a quarter of the budget), caps the solve
-    (the back-end's ``limit``: an iteration cap from the measured cost of an iteration, a moving
-    average over the run's solves, and OSQP's time limit). The NLP: IPOPT's ``max_wall_time`` is
-    the budget (IPOPT's options are fixed when its solver is built, so the time before the solve
-    is not taken off). A step whose budget is spent before the solve, or whose capped solve stops
-    with an iterate that fails the answer check (``kcpmpc.control.answer``; the NLP: any
-    unfinished solve), falls back with ``fallback_deadline`` and its ``deadline_cause``
-    (``DEADLINE_CAUSES``); a capped QP solve's iterate that passes the check with no slack
-    active is applied as ``solved_inaccurate``. The overshoot bound is in docs/guide/safety.md.
-    state_margins: {state name: margin >= 0}, how much the declared state limits
-    (``System.state_limits``) are tightened on each side, in the state's units: the calibrated
-    one-step error of that state (``kcpmpc.pipeline.Calibration.state_margins``), as Delta is
-    the position's (``kcpmpc.control.problem.limit_bounds``).
-    """
-
-    horizon: int = 10
-    position_weight: float = 10.0
-    terminal_weight: float = 50.0
-    input_weight: object = 0.05
-    rate_weight: object = 0.5
-    length_scale: float = 1.0
-    slack_quadratic: float = 1e4
-    slack_linear: float = 1e3
-    slack_max: float = 0.5
-    constraint: str = "halfspace"
-    solver: Union[str, Callable[..., QPBackend], QPBackend] = "daqp"
-    solver_options: dict = field(default_factory=dict)
-    formulation: Optional[str] = None
-    compile: Optional[bool] = None
-    obstacle_slots: int = 16
-    min_slots: Slots = field(default_factory=dict)
-    standstill: float = 0.02
-    standstill_probe: float = 0.1
-    standstill_iterations: int = 3
-    standstill_share: float = 0.5
-    ipopt: dict = field(default_factory=dict)
-    brake_time: float = 0.5
-    deadline_ms: Optional[float] = None
-    state_margins: dict = field(default_factory=dict)
-
-    def __post_init__(self):
-        check_mpc_options("", {k: getattr(self, k) for k in MPC_OPTIONS})
-        for f in ("slack_quadratic", "slack_linear", "slack_max", "standstill", "standstill_probe"):
-            check_number(f, getattr(self, f), at_least=0)
-        check_number("standstill_share", self.standstill_share, at_least=0, at_most=1)
-        check_number("brake_time", self.brake_time, greater_than=0)
-        if self.compile is not None and not isinstance(self.compile, (bool, np.bool_)):
-            raise ValueError(f"compile must be True, False or None (compile where a C compiler "
-                             f"is found), got {self.compile!r}")
-        if self.deadline_ms is not None:
-            check_number("deadline_ms", self.deadline_ms, greater_than=0)
-        n = self.standstill_iterations
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
-            raise ValueError(f"standstill_iterations must be an integer >= 0, got {n!r}")
-        if self.constraint not in CONSTRAINT_FORMS:
-            raise ValueError(f"constraint must be one of {CONSTRAINT_FORMS}, got {self.constraint!r}")
-        if isinstance(self.solver, str) and self.solver not in qp_solver_names():
-            raise ValueError(f"solver {self.solver!r} is unknown; known: {', '.join(qp_solver_names())}")
-        check_number("obstacle_slots", self.obstacle_slots, integer=True, at_least=1)
-        self.min_slots = check_slots("min_slots", self.min_slots)
-        for kind in self.min_slots:
-            obstacle_kind(kind)  # an unknown kind: one line naming the known ones
-        if not isinstance(self.solver_options, dict):
-            raise ValueError(f"solver_options must be a dict, got {self.solver_options!r}")
-        if not isinstance(self.state_margins, dict):
-            raise ValueError(f"state_margins must be a dict of state name: margin, got {self.state_margins!r}")
-        for name, m in self.state_margins.items():
-            check_number(f"state_margins.{name}", m, at_least=0)
-        if self.formulation is not None and self.formulation not in FORMULATIONS:
-            raise ValueError(f"formulation must be one of {FORMULATIONS}, got {self.formulation!r}")
-
-
-def task_settings(system, options: Optional[dict] = None,
-                  base: Optional[MPCSettings] = None) -> MPCSettings:
-    """The MPC settings of a task: ``base`` (default ``MPCSettings()``) with the system's
-    declared defaults (``System.mpc_defaults``) and then ``options`` (a scenario's ``"mpc"``
-    object, with the command line's ``--mpc`` merged in) applied on top, each checked by
-    ``check_mpc_options``."""
-    chosen = {**check_mpc_options(f"system {system.name!r} mpc_defaults",
-                                  dict(getattr(system, "mpc_defaults", {}))),
-              **check_mpc_options("mpc", dict(options or {}))}
-    return replace(base or MPCSettings(), **chosen)
-
-
-@dataclass
-class MPCStep:
-    """What one control step returns. Times in milliseconds (``time.perf_counter``):
-    ``setup_ms`` everything before the solver is entered (parameters, data evaluation, the
-    back-end's ``update`` and warm start; a fallback before any setup: the time before it),
-    ``solve_ms`` the solver call alone, ``total_ms`` the
-    whole ``MPC.step`` (setup, solve and the plan read out of the solution). ``parts_ms`` splits a
-    solved step's total into ``parameters`` (state checks, the parameter vector, the obstacle
-    slots), ``data`` (the QP data function; 0 for the NLP), ``update`` (the back-end's update and
-    warm start), ``solve`` and ``plan`` (inputs, plan and slacks read out); a fallback step's
-    holds ``fallback``, the fallback's own time (its candidates rolled out and checked)."""
-
-    u: np.ndarray
-    plan: np.ndarray            # predicted positions (N + 1, 2), the current one first
-    inputs: np.ndarray          # planned inputs (N, n_u)
-    slack_shared: float
-    slacks: np.ndarray          # eps_k, (N,)
-    status: Status
-    iterations: int
-    setup_ms: float
-    solve_ms: float
-    total_ms: float
-    parts_ms: dict = field(default_factory=dict)  # a solved step: see _PARTS; a fallback: "fallback"
-    fallback: Fallback = Fallback.NONE  # which fallback ran (``kcpmpc.control.fallback``)
-    deadline_cause: Optional[str] = None  # ``fallback_deadline``: one of DEADLINE_CAUSES
-
-    @property
-    def slack_active(self) -> bool:
-        return _slack_active(self.slack_shared, self.slacks)
-
-    @property
-    def failed(self) -> bool:
-        return Status(self.status).failed
-
-
-class QPData(NamedTuple):
-    """The QP of one step as the back-end gets it: min 1/2 w'Pw + q'w s.t. l <= Aw <= u, with P
-    the upper triangle (scipy CSC) and w = [vec(U), vec(Z), eps_s, eps]."""
-
-    P: sp.csc_matrix
-    q: np.ndarray
-    A: sp.csc_matrix
-    l: np.ndarray
-    u: np.ndarray
-
-
-def _pattern(sparsity: ca.Sparsity, diagonal: bool = False) -> sp.csc_matrix:
-    """A scipy CSC matrix with CasADi's sparsity and placeholder values (OSQP keeps every
-    structural entry, so later ``update``s of the nonzeros line up; CasADi and scipy both store
-    column-compressed with sorted rows, hence the same nonzero order)."""
-    rows, cols = sparsity.get_triplet()
-    values = np.where(np.array(rows) == np.array(cols), 1.0, 1e-3) if diagonal else np.ones(len(rows))
-    M = sp.csc_matrix((values, (rows, cols)), shape=sparsity.shape)
-    if not (np.array_equal(M.indices, sparsity.row()) and np.array_equal(M.indptr, sparsity.colind())):
-        raise RuntimeError("sparsity order of CasADi and scipy differ")
-    return M
-
-
-def _csc(M) -> sp.csc_matrix:
-    """A CasADi DM as a scipy CSC matrix with the same sparsity (structural zeros kept)."""
-    M = ca.DM(M)
-    s = M.sparsity()
-    return sp.csc_matrix((np.asarray(M.nonzeros(), float), np.array(s.row()), np.array(s.colind())),
-                         shape=M.shape)
 
 
 _NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")  # IPOPT's
@@ -270,43 +56,6 @@ _IPOPT_STATUS = {"Solve_Succeeded": Status.SOLVED, "Solved_To_Acceptable_Level":
                  # IPOPT's max_wall_time / max_cpu_time: the step's deadline (``_build_nlp``)
                  "Maximum_WallTime_Exceeded": Status.FALLBACK_DEADLINE,
                  "Maximum_CpuTime_Exceeded": Status.FALLBACK_DEADLINE}
-
-
-@dataclass(frozen=True)
-class _Slots:
-    """The MPC's slots of one kind: the problem's ``group``, the obstacles' positions in the MPC's
-    list (``index``), their parameters (M, n) for the group's size and anchors (M, 2), and an
-    empty slot's parameters and translation."""
-
-    group: SlotGroup
-    index: np.ndarray
-    params: np.ndarray
-    anchors: np.ndarray
-    inert_params: np.ndarray
-    inert_move: np.ndarray
-
-    def padded(self, params: np.ndarray, moves: np.ndarray, radii: np.ndarray) -> np.ndarray:
-        """The group's parameter vector from the slotted obstacles' parameters (k, n),
-        translations (N, k, 2) and region radii (N, k), the slots beyond them filled with inert
-        obstacles (radius 0)."""
-        K, N = self.group.count, moves.shape[0]
-        out = np.empty(K * (len(self.inert_params) + 3 * N))
-        self.write(out, params, moves, radii)
-        return out
-
-    def write(self, out: np.ndarray, params: np.ndarray, moves: np.ndarray, radii: np.ndarray) -> None:
-        """``padded`` written into ``out`` (the group's part of the parameter vector) in place."""
-        K, k, N = self.group.count, len(params), moves.shape[0]
-        n_f = K * len(self.inert_params)
-        f = out[:n_f].reshape(K, -1)
-        f[k:] = self.inert_params
-        f[:k] = params
-        m = out[n_f:n_f + 2 * N * K].reshape(N, K, 2)
-        m[:, k:] = self.inert_move
-        m[:, :k] = moves
-        r = out[n_f + 2 * N * K:].reshape(N, K)
-        r[:, k:] = 0.0
-        r[:, :k] = radii
 
 
 class MPC:
@@ -357,27 +106,24 @@ class MPC:
             raise ValueError(f"the QP solver's formulation must be one of {FORMULATIONS}, "
                              f"got {self.formulation!r}")
         self.condensed = self.formulation == "condensed"
-        self._slots_setup()
-        self.problem = shared_problem(model, system, [g.group for g in self._slots], workspace,
-                                      self.radius, s, s.constraint, self.condensed, footprint)
-        self.n_w = self.problem.n_w
         self._pos: Any = list(system.position_indices)
         if self._pos == [self._pos[0], self._pos[0] + 1]:  # adjacent: a slice, no index copy
             self._pos = slice(self._pos[0], self._pos[0] + 2)
         self._lead = self.dt * np.arange(1, N + 1)
+        self._slots = ObstacleSlots(self.obstacles, self.obstacle_set, s.obstacle_slots, s.min_slots, N,
+                                    self._lead, self._pos)
+        self.problem = shared_problem(model, system, self._slots.groups, workspace,
+                                      self.radius, s, s.constraint, self.condensed, footprint)
+        self.n_w = self.problem.n_w
         self._zero_slacks = np.zeros(1 + N)
-        self._static = not any(ob.moving for ob in self.obstacles)
-        self._forecast: Optional[Tuple[np.ndarray, np.ndarray]] = None
-        self._no_radii = np.zeros((N, len(self.obstacles)))
-        self._centres = self.obstacle_set.reference_points
         self._plan_fn: Any = None if self.qp else buffered(self.problem.plan)
         self._x_shape, self._ref_shapes = (model.n_x_,), ((2,), (N, 2))
         ends = np.cumsum([0, model.n_x_, N * m, 2 * N, m, N, self.problem.n_theta])
         self._theta_at = [slice(a, b) for a, b in zip(ends[:-1], ends[1:])]
         self.set_delta(delta)
         if self.qp:
-            self._build_qp()
-            self._theta_buf = self._qp_args[0]  # the parameters are written where CasADi reads
+            self._qp_form = QPEvaluator(self.problem, self.backend, s.compile)
+            self._theta_buf = self._qp_form.theta  # the parameters are written where CasADi reads
         else:
             self._build_nlp()
             self._theta_buf = np.zeros(self.problem.n_theta)
@@ -385,14 +131,10 @@ class MPC:
         self._theta_views = [self._theta_buf[at] for at in self._theta_at[:5]]
         self._theta_views[2] = self._theta_views[2].reshape(N, 2)
         self._theta_views[4][:] = self.delta
-        self._slots_rewritten = False
-        if self._fixed_slots:
-            self._fixed_views()
+        self._slots.attach(self._theta_buf, self._theta_at[5])
         self._braking = BrakingFallback(system, N, s.brake_time, system_rollout(system, model))
         self._probing = False  # inside the standstill probe: its failures are not the step's
         self._now: Tuple[float, Optional[Sequence]] = (0.0, None)
-        self._measured_set: Tuple[Optional[Sequence], ObstacleSet] = (None, ObstacleSet([]))
-        self._measured_list: Tuple[Optional[Sequence], Any] = (None, None)   # ``_measured``
         self._ms_per_iteration = 0.02  # the deadline's estimate of an iteration's cost, updated
         self._ms_per_solve = 0.0  # and of a solve's (``_solve``), for the probes' budget
         self._ms_fallback = 0.0  # and of the fallback's (``_fallback``), kept out of the solve's cap
@@ -423,57 +165,9 @@ class MPC:
         self._applied: Optional[np.ndarray] = None  # the inputs of the plan applied last (a fallback's too)
         self.failures = 0
         if self.qp:
-            self.backend.setup(self._P0, np.zeros(self.n_w), self._A0, self._lo_const, self._hi_const)
+            self._qp_form.setup(self.backend)
 
     # -- the two forms ----------------------------------------------------------------------------
-    def _build_qp(self) -> None:
-        qp = self.problem.qp_data()
-        self._qp = qp
-        self._lo_const, self._hi_const = qp.lo.copy(), qp.hi.copy()
-        # a back-end that holds the safety rows only to a tolerance (OSQP's eps_abs) gets them
-        # tightened by it, so that a plan at the tolerance still keeps Delta
-        tol = float(getattr(self.backend, "tolerance", 0.0))
-        self._safe = slice(qp.n_dyn, qp.n_dyn + qp.n_safe)
-        self._lo_const[self._safe] += tol
-        # the answer check (``kcpmpc.control.answer``): the rows before the back-end's tightening,
-        # the back-end's bound on its other rows, and its relative tolerance (OSQP's eps_rel)
-        self._lo_rows, self._hi_rows = qp.lo.copy(), qp.hi.copy()
-        self._abs_tol = tol
-        self._rel_tol = float(getattr(self.backend, "relative_tolerance", 0.0))
-        self._A0 = _pattern(qp.data.sparsity_out("A"))
-        self._P0 = _pattern(qp.data.sparsity_out("P"), diagonal=True)
-        if not qp.p_varies:  # the constant Hessian's numbers, once
-            self._P0.data[:] = np.asarray(qp.data(np.zeros(self.problem.n_theta))[3].nonzeros(), float)
-        data, codegen = qp.data, qp.codegen
-        layout = getattr(self.backend, "layout", None)
-        if layout is not None:  # the back-end's own arrays computed with the data
-            lay = layout(qp.data.sparsity_out("P"), qp.data.sparsity_out("A"),
-                         self._lo_const.copy(), self._hi_const.copy())
-            for i in range(lay.n_out()):
-                if not lay.sparsity_out(i).is_dense():
-                    raise ValueError(f"a QP back-end's layout output {lay.name_out(i)!r} must be dense")
-            data, codegen = qp.composed(lay)
-        fn = data
-        if compiling(self.settings.compile, nlp=False):
-            fn = compiled(data.name(), [codegen], lambda path: ca.external(data.name(), path), data,
-                           wait=self.settings.compile is not None, level="-O2")
-        self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = buffered(fn)
-        # the layout's outputs as CasADi's (column-major) matrices, views of the output buffers
-        self._layout_views = None if layout is None else [
-            o.reshape(fn.size2_out(i), fn.size1_out(i)).T if fn.size2_out(i) > 1 else o
-            for i, o in enumerate(self._qp_outs[:-2])]
-        if self._layout_views is not None and not qp.p_varies:
-            self._layout_views[0] = None  # a constant Hessian: the back-end keeps setup's
-        # A with the data function's output buffer as its numbers (no copy per step)
-        self._A_now = self._A0.copy()
-        if layout is None:
-            self._A_now.data = self._qp_outs[1]
-        # the positions' affine map G w + g (``_result``) as a row-major view of its output
-        self._G_rows = self._qp_outs[-2].reshape(self.n_w, -1).T
-        if self._layout_views is not None:  # the answer check's [w; A_general w] and bounds
-            self._A_general = self._layout_views[2].T
-            self._checked_rows = np.empty(self.n_w + self._A_general.shape[0])
-
     def _build_nlp(self) -> None:
         _, self._lbg, self._ubg, self._lbw, self._ubw = self.problem.nlp()
         # tuned for the warm-started MPC (measured on dynamic_sequence: mu_init 1e-5 took 3.8 ms
@@ -518,7 +212,7 @@ class MPC:
         horizon. Both are views of one preallocated vector (the QP data function's input
         buffer), valid until the next call."""
         N, m = self.N, self.m
-        theta, s_at = self._theta_buf, self._theta_at[5]
+        theta = self._theta_buf
         x_now, ub, r, u_prev, _ = self._theta_views
         x_now[:] = x
         if ubar is not None:
@@ -530,219 +224,8 @@ class MPC:
             ub[-m:] = self._w[m * (N - 1):m * N]
         r[:] = ref
         u_prev[:] = self._u_prev
-        if self._fixed_slots and not self._varying(obstacles):
-            if self._slots_rewritten:  # a varying list's step wrote the slots' parameters
-                self._fixed_views()
-            self._move_fixed_slots(t, obstacles)
-        else:
-            self._obstacle_params(x, t, obstacles, theta[s_at])
-            self._slots_rewritten = self._fixed_slots
+        self._slots.write(x, t, obstacles, None if self._w is None else self._plan)
         return ub, theta
-
-    # -- the obstacle slots -------------------------------------------------------------------
-    def _slots_setup(self) -> None:
-        """``obstacle_slots`` slots per kind, or fewer when there are fewer obstacles, but at
-        least ``min_slots``: the slots beyond the obstacles hold inert ones. When every obstacle
-        has a slot of its own, the slots are fixed for good."""
-        ob, most, least = self.obstacle_set, self.settings.obstacle_slots, self.settings.min_slots
-        if ob.others:
-            other = type(self.obstacles[ob.others[0]]).__name__
-            raise ValueError(f"the MPC needs obstacles of registered kinds, got {other}")
-        groups = {g.kind.shape: g for g in ob.groups}
-        self._slots: List[_Slots] = []
-        for shape in sorted(set(groups) | set(least)):
-            g = groups.get(shape)
-            kind = g.kind if g is not None else obstacle_kind(shape)
-            n = 0 if g is None else len(g.index)
-            count = max(min(n, most), least.get(shape, (0, 0))[0])
-            if count == 0:
-                continue
-            size = max(0 if g is None else g.size, least.get(shape, (0, 0))[1], kind.min_slot_size)
-            members = [] if g is None else [self.obstacles[i] for i in g.index]
-            params = (g.params if g is not None and size == g.size else
-                      np.array([o.pack(size) for o in members], dtype=float).reshape(n, kind.param_count(size)))
-            index = np.zeros(0, dtype=int) if g is None else g.index
-            anchors = np.zeros((0, 2)) if g is None else g.anchors
-            self._slots.append(_Slots(SlotGroup(kind, count, size), index, params, anchors,
-                                      *kind.inert(size)))
-        self._fixed_slots = all(s.group.count >= len(s.index) for s in self._slots)
-
-    def _fixed_views(self) -> None:
-        """Fixed slots: the parameters and inert slots' numbers are written into the parameter
-        vector once; ``_move_fixed_slots`` then writes only the translations (N, n, 2) and region
-        radii (N, n) of the slotted obstacles, each where it goes in the vector (``_move_at``,
-        ``_radius_at``: one indexed write each)."""
-        N, at = self.N, self._theta_at[5]
-        slots, where = self._theta_buf[at], np.arange(len(self._theta_buf))[at]
-        # where in the parameter vector each obstacle's translation (N, M, 2) and radius (N, M) go
-        M = len(self.obstacles)
-        self._move_at, self._radius_at = np.zeros((N, M, 2), dtype=np.intp), np.zeros((N, M), dtype=np.intp)
-        start = 0
-        for s in self._slots:
-            n_params, K, k = s.group.count * s.group.kind.param_count(s.group.size), s.group.count, len(s.index)
-            end = start + n_params + 3 * N * K
-            slots[start:end] = s.padded(s.params, np.zeros((N, k, 2)), np.zeros((N, k)))
-            block = where[start:end]
-            self._move_at[:, s.index] = block[n_params:n_params + 2 * N * K].reshape(N, K, 2)[:, :k]
-            self._radius_at[:, s.index] = block[n_params + 2 * N * K:].reshape(N, K)[:, :k]
-            start = end
-        # a slot's translation is the obstacle's displacement plus its anchor
-        self._anchors = np.array([o.anchor for o in self.obstacles], dtype=float).reshape(-1, 2)
-        self._anchor_shift = self._anchors - self._centres
-        self._moved = False  # static obstacles: written once, on the first step
-        self._slots_rewritten = False
-
-    def _move_fixed_slots(self, t, obstacles) -> None:
-        """Every obstacle in a slot of its own: its translation and region radius at each plan
-        step (``_predicted_moves``)."""
-        if self._static and self._moved and self._forecast is None and (obstacles is None or all(
-                a is b for a, b in zip(obstacles, self.obstacles))):
-            return
-        theta = self._theta_buf
-        if obstacles is not None and self._forecast is None and len(obstacles):
-            # measured, moving with their velocity (``_predicted_moves``), in four array operations:
-            # reference point now + lead_k * velocity + (anchor - reference point as built)
-            points = np.concatenate([v for o in obstacles for v in (o.reference_point, o.velocity)])
-            points = points.reshape(-1, 2, 2)
-            moves = self._lead[:, None, None] * points[:, 1]
-            moves += points[:, 0] + self._anchor_shift
-            theta[self._move_at] = moves
-            if not self._moved:   # the radii are 0, written once
-                theta[self._radius_at] = self._no_radii
-            self._moved = True
-            return
-        _, moves, radii = self._predicted_moves(t, obstacles)
-        theta[self._move_at] = moves + self._anchors
-        if radii is not self._no_radii or not self._moved:   # the zeros stay written
-            theta[self._radius_at] = radii
-        self._moved = self._forecast is None  # a forecast's numbers are rewritten next step
-
-    def _predicted_moves(self, t, obstacles, varying: bool = False):
-        """The one place the obstacles' motion over the horizon is computed: each obstacle's
-        displacement from its packed shape now (M, 2), at each plan step (N, M, 2) and its region
-        radius there (N, M). With a forecast (``step``'s ``predicted`` and ``radii``) the
-        displacements are the predicted positions' and the radii the regions'; without one the
-        obstacles move with their velocity (constant, as measured) and the radii are 0. A varying
-        list (``_varying``) is packed where it is measured: its displacement now is 0."""
-        if varying:
-            _, velocity, centres = self._measured(obstacles)
-            now = np.zeros_like(velocity)
-        else:
-            now, velocity = self._motion(t, obstacles)
-            centres = self._centres
-        if self._forecast is None:
-            moves = now[None] + self._lead[:, None, None] * velocity[None]
-            return now, moves, np.zeros((self.N, len(now))) if varying else self._no_radii
-        predicted, radii = self._forecast
-        return now, predicted.transpose(1, 0, 2) - centres, radii.T
-
-    def _set_forecast(self, predicted, radii, obstacles=None) -> None:
-        """Check and keep a step's forecast: positions (M, N, 2) and radii (M, N), or neither;
-        M the measured obstacles' count (the built ones' without a measured list)."""
-        if predicted is None and radii is None:
-            self._forecast = None
-            return
-        M, N = len(self.obstacles if obstacles is None else obstacles), self.N
-        P = np.asarray(predicted, dtype=float)
-        R = np.zeros((M, N)) if radii is None else np.asarray(radii, dtype=float)
-        if P.shape != (M, N, 2) or R.shape != (M, N):
-            raise ValueError(f"step: predicted positions must have shape ({M}, {N}, 2) and radii "
-                             f"({M}, {N}), got {P.shape} and {R.shape}")
-        if not (np.isfinite(P).all() and np.isfinite(R).all() and (R >= 0).all()):
-            raise ValueError("step: predicted positions and radii must be finite, radii >= 0")
-        self._forecast = (P, R)
-
-    def _motion(self, t, obstacles):
-        """Each obstacle's displacement from its built shape now and its velocity (M, 2): from
-        the measured obstacles (in the built order and shapes), else the motion model at t."""
-        if obstacles is None:
-            off = self.obstacle_set.predicted_offsets(t, np.array([0.0, 1.0]))
-            return off[0], off[1] - off[0]
-        # a snapshot's present: its reference point, and its velocity (velocity_at(0))
-        now = np.array([o.reference_point for o in obstacles], dtype=float).reshape(-1, 2)
-        velocity = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 2)
-        return now - self._centres, velocity
-
-    def _varying(self, obstacles) -> bool:
-        """Whether ``obstacles`` is a varying list (what a sensor perceives now: any number and
-        outlines) rather than the built obstacles as measured: any list given to an MPC built
-        without obstacles, or a list of another length than the built one."""
-        return obstacles is not None and (not self.obstacles or len(obstacles) != len(self.obstacles))
-
-    def _measured_obstacles(self, obstacles) -> ObstacleSet:
-        """The ``ObstacleSet`` of a varying list for the fallback's clearance check, built at most
-        once per step (the slots stack the kinds' parameters directly, ``_measured_slots``)."""
-        if self._measured_set[0] is not obstacles:
-            self._measured_set = (obstacles, ObstacleSet(list(obstacles)))
-        return self._measured_set[1]
-
-    def _measured_slots(self, obstacles):
-        """A varying list's obstacles stacked per slot kind, as the built ones are in
-        ``_Slots``: (their positions in the list, parameters packed at the slots' size, anchors)
-        per slot.
-        An obstacle of a kind without slots, or larger than its kind's slots, is refused.
-        Each kind's parameters are stacked at the slots' size at once (the kind's ``stack``)."""
-        by_kind, others = kind_index(obstacles)
-        groups = {kind.shape: index for kind, index in by_kind.items()}
-        contents = []
-        for s in self._slots:
-            index = groups.pop(s.group.kind.shape, None)
-            if index is None:
-                contents.append((np.zeros(0, dtype=int), s.params[:0], np.zeros((0, 2))))
-                continue
-            members = [obstacles[i] for i in index]
-            size = max(o.slot_size for o in members)
-            if size > s.group.size:
-                raise ValueError(f"step: a measured {s.group.kind.shape} of size {size}, the MPC's "
-                                 f"slots hold size {s.group.size} (min_slots)")
-            contents.append((index, s.group.kind.stack(members, s.group.size), anchor_points(members)))
-        if groups or others:
-            kinds = sorted(groups) or ["an unregistered kind"]
-            raise ValueError(f"step: measured obstacles of {', '.join(kinds)}, for which the MPC "
-                             f"has no slots (min_slots)")
-        return contents
-
-    def _measured(self, obstacles):
-        """A varying list's slot contents (``_measured_slots``), velocities and reference points
-        (M, 2), computed once per step (the standstill probes' solves reuse them)."""
-        if self._measured_list[0] is not obstacles:
-            # (M, 2, 2): each obstacle's velocity and reference point, in one array
-            both = np.concatenate([np.zeros(0)] + [v for o in obstacles for v in (o.velocity, o.reference_point)])
-            both = both.reshape(-1, 2, 2)
-            velocity, centres = both[:, 0], both[:, 1]
-            self._measured_list = (obstacles, (self._measured_slots(obstacles), velocity, centres))
-        return self._measured_list[1]
-
-    def _obstacle_params(self, x, t, obstacles, out: np.ndarray) -> None:
-        """More obstacles than slots, or a varying list (``_varying``): the slots' parameters,
-        the nearest obstacles of each kind (smallest signed distance, the kind's
-        ``stacked_distance``, less the region radius, to the measured position now or to the
-        previous plan, at each plan step's predicted obstacle position), moved over the horizon
-        and with their region radii as ``_predicted_moves`` gives them, written into ``out`` in
-        the order of ``MPCProblem``'s parameters (``_Slots.write``)."""
-        varying = self._varying(obstacles)
-        contents = (self._measured(obstacles)[0] if varying else
-                    [(s.index, s.params, s.anchors) for s in self._slots])
-        now, moves, radii = self._predicted_moves(t, obstacles, varying)
-        near: Any = None   # (P, off, grow), computed when a kind has more obstacles than slots
-        start = 0
-        for s, (index, params, anchors) in zip(self._slots, contents):
-            if s.group.count < len(index):
-                if near is None:   # each obstacle's distance to the robot now and to the previous
-                    # plan, step by step (the shifted plan is where this step's half-spaces are taken)
-                    near = (x[self._pos][None], now[None], np.zeros((1, len(now))))
-                    if self._w is not None:
-                        near = (np.vstack([near[0], self._plan[1:], self._plan[-1:]]),
-                                np.concatenate([near[1], moves]), np.vstack([near[2], radii]))
-                P, off, grow = near
-                rel = P[:, None] - (anchors + off[:, index])
-                d = (s.group.kind.stacked_distance(rel, params, s.group.size)
-                     - grow[:, index]).min(axis=0)
-                sel = np.sort(np.argpartition(d, s.group.count - 1)[:s.group.count])
-                index, params, anchors = index[sel], params[sel], anchors[sel]
-            end = start + s.group.count * (len(s.inert_params) + 3 * self.N)
-            s.write(out[start:end], params, anchors + moves[:, index], radii[:, index])
-            start = end
 
     def qp_data(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
                 obstacles: Optional[Sequence] = None, predicted: Optional[np.ndarray] = None,
@@ -754,12 +237,9 @@ class MPC:
         if not self.qp:
             raise ValueError("qp_data needs the halfspace (QP) form")
         x, ref = self._inputs(x, reference)
-        self._set_forecast(predicted, radii, obstacles)
-        self._measured_set, self._measured_list = (None, self._measured_set[1]), (None, None)
-        q, A, minus_g0, P = self._qp.data(self._theta(x, ref, t, obstacles)[1])[:4]
-        minus_g0 = np.asarray(minus_g0).ravel()
-        return QPData(_csc(P), np.asarray(q).ravel(), _csc(A), self._lo_const + minus_g0,
-                      self._hi_const + minus_g0)
+        self._slots.set_forecast(predicted, radii, obstacles)
+        self._slots.new_step()
+        return self._qp_form.read_out(self._theta(x, ref, t, obstacles)[1])
 
     def step(self, x: np.ndarray, reference: np.ndarray, t: float = 0.0,
              obstacles: Optional[Sequence] = None, predicted: Optional[np.ndarray] = None,
@@ -784,10 +264,9 @@ class MPC:
             (t_start if started is None else min(float(started), t_start)) + 1e-3 * deadline)
         self._late = self._budget_end is not None and t_start >= self._budget_end  # reference's fault
         x, ref = self._inputs(x, reference)
-        self._set_forecast(predicted, radii, obstacles)
+        self._slots.set_forecast(predicted, radii, obstacles)
         self._now = (t, obstacles)  # where the fallback checks its manoeuvre
-        # a list may change between steps (in place, too)
-        self._measured_set, self._measured_list = (None, self._measured_set[1]), (None, None)
+        self._slots.new_step()  # a list may change between steps (in place, too)
         if not self._delta_finite:
             return self._stop(x, Status.STOP_INFINITE_MARGIN, t_start)
         if not math.isfinite(x.sum() + ref.sum()):  # a NaN or infinity (or values too large to add)
@@ -866,17 +345,11 @@ class MPC:
         return self._solve(x, *self._theta(x, ref, t, obstacles), t_start)
 
     def _step_qp(self, x, theta, t_start) -> MPCStep:
-        self._qp_eval()  # theta is the function's input buffer (``_theta``)
+        qp = self._qp_form
+        qp.evaluate()  # theta is the function's input buffer (``_theta``)
         self._t_data = time.perf_counter()
         backend = self.backend
-        if self._layout_views is not None:
-            backend.update_layout(*self._layout_views)
-        else:
-            q, Ax, minus_g0, Px = self._qp_outs[:4]
-            lo, hi = self._lo_const + minus_g0, self._hi_const + minus_g0
-            if self._rel_tol:  # the stopping bound's relative part on the safety rows
-                lo[self._safe] += self._rel_tol * self._row_scale(lo, hi)
-            backend.update(q=q, l=lo, u=hi, Px=Px if self._qp.p_varies else None, Ax=Ax)
+        qp.update(backend)
         if self._w is not None and self._warm_start:
             backend.warm_start(self._shift_w(self._w), self._y)
         t_setup = time.perf_counter()
@@ -899,7 +372,7 @@ class MPC:
         if stopped:  # its iterate is applied (solved_inaccurate) only if it keeps the rows (below)
             status, detail = Status.SOLVED_INACCURATE, "the capped solve ran out of the deadline"
         if w is not None and status in _OK:  # (w is None exactly when res is)
-            worst = self._answer_violation(w)   # infinite where w is not finite
+            worst = qp.violation(w)   # infinite where w is not finite
             if worst > 0.0 and not np.isfinite(w).all():
                 status = Status.FALLBACK_DEADLINE if stopped else Status.FALLBACK_NUMERICAL
             elif stopped and self._relaxes(w):  # an unfinished iterate may lean on the slacks
@@ -917,9 +390,9 @@ class MPC:
         return self._result(x, theta, status, int(res.iterations), t_start, t_setup, t_solve)
 
     def _relaxes(self, w: np.ndarray) -> bool:
-        """Whether the solution w uses its slacks beyond ``_SLACK_ACTIVE`` (``MPCStep.slack_active``)."""
+        """Whether the solution w uses its slacks beyond ``SLACK_ACTIVE`` (``MPCStep.slack_active``)."""
         _, _, eps_s, eps = self._unpack(w)
-        return _slack_active(max(eps_s, 0.0), np.maximum(eps, 0.0))
+        return slack_active(max(eps_s, 0.0), np.maximum(eps, 0.0))
 
     def _cap(self, backend, now: float) -> Optional[bool]:
         """With ``deadline_ms``: cap the solve at what is left of the budget (True), or None
@@ -935,30 +408,6 @@ class MPC:
         limit(max(1, int(left / self._ms_per_iteration)), 1e-3 * left)
         return True
 
-    def _row_scale(self, lo, hi) -> float:
-        """The largest finite row bound: the scale of OSQP's relative tolerance (at a solution
-        the active rows' Ax equal their bounds)."""
-        b = np.concatenate([lo, hi])
-        b = np.abs(b[np.isfinite(b)])
-        return float(b.max(initial=1.0))
-
-    def _answer_violation(self, w: np.ndarray) -> float:
-        """How far the answer w violates this step's rows beyond their tolerances
-        (``kcpmpc.control.answer``; 0: acceptable)."""
-        if self._layout_views is not None:  # the back-end's own arrays: bounds, general rows
-            rows, n = self._checked_rows, self.n_w   # [w; A_general w] against [blower; bupper]
-            rows[:n] = w
-            np.dot(self._A_general, w, out=rows[n:])
-            worst = largest_violation(rows, self._layout_views[4], self._layout_views[3])
-            return max(worst - SAFETY_TOLERANCE - self._abs_tol, 0.0)
-        minus_g0 = self._qp_outs[2]
-        lo, hi = self._lo_rows + minus_g0, self._hi_rows + minus_g0
-        v = row_violation(self._A_now @ w, lo, hi)
-        safe = v[self._safe].max(initial=0.0) - SAFETY_TOLERANCE
-        bound = self._abs_tol + self._rel_tol * self._row_scale(lo, hi)
-        v[self._safe] = 0.0
-        return float(max(safe, v.max(initial=0.0) - SAFETY_TOLERANCE - bound, 0.0))
-
     @property
     def solution(self) -> Optional[np.ndarray]:
         """The last solution w (a copy, shifted one step by each fallback since; None before
@@ -968,7 +417,7 @@ class MPC:
     @property
     def safety_rows(self) -> slice:
         """The QP's safety rows (``qp_data``'s row order)."""
-        return self._safe
+        return self._qp_form.safety_rows
 
     def _step_nlp(self, x, ubar, theta, t_start) -> MPCStep:
         args = dict(p=theta, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
@@ -1016,8 +465,7 @@ class MPC:
         plan[0] = x[self._pos]
         positions = plan.reshape(-1)[2:]
         if self.qp:  # the positions' affine map came with the step's data
-            np.dot(self._G_rows, w, out=positions)
-            positions += self._qp_outs[-1]
+            self._qp_form.positions(w, positions)
         else:
             (w_arg, theta_arg), (planned,), evaluate, _ = self._plan_fn
             w_arg[:], theta_arg[:] = w, theta
@@ -1028,7 +476,7 @@ class MPC:
         eps_s, slacks = max(float(w[-(N + 1)]), 0.0), np.maximum(w[-N:], 0.0)
         u = self.system.clip_input(U[0])
         self._u_prev, self._applied = u, U
-        if status is Status.SOLVED and eps_s + float(slacks.max()) > _SLACK_ACTIVE:   # _slack_active
+        if status is Status.SOLVED and eps_s + float(slacks.max()) > SLACK_ACTIVE:   # slack_active
             status = Status.SOLVED_RELAXED
         t_end = time.perf_counter()
         t_parameters, t_data = self._t_parameters, self._t_data
@@ -1086,7 +534,7 @@ class MPC:
                    headings: Optional[np.ndarray] = None) -> np.ndarray:
         """Signed distance beyond the robot's radius of predicted positions (..., N, 2) at the
         plan's steps 1..N (``lead`` their times, the MPC's ``dt * (1..N)``) to the obstacles where
-        the MPC's constraints put them then (``_predicted_moves``: a forecast's positions, else the
+        the MPC's constraints put them then (``ObstacleSlots.distance``: a forecast's positions, else the
         measured velocity or the built motion model), each grown by its region radius R_jk as in
         the constraint h_j >= Delta_k + R_jk, and to the workspace: (..., N). A footprint's discs are
         checked at the predicted ``headings`` (..., N) (None: the heading of the fallback's state)."""
@@ -1101,18 +549,7 @@ class MPC:
         """``_clearance`` of a disc of the robot's radius at each of ``positions`` (..., N, 2):
         every candidate, step and obstacle of a kind in one evaluation of the kind's
         ``stacked_distance``."""
-        t, obstacles = self._now
-        varying = self._varying(obstacles)
-        _, moves, radii = self._predicted_moves(t, obstacles, varying)
-        # a varying list is packed where measured (its displacement now is 0)
-        groups = self._measured_obstacles(obstacles).groups if varying else self.obstacle_set.groups
-        n = positions.shape[-2]
-        d = np.full(positions.shape[:-1], np.inf)
-        for g in groups:  # vectorised per kind, as ObstacleSet.min_signed_distance
-            rel = positions[..., None, :] - (g.anchors + moves[:n, g.index])
-            h = g.kind.stacked_distance(rel, g.params, g.size) - radii[:n, g.index]
-            d = np.minimum(d, h.min(axis=-1, initial=np.inf))
-        d = d - self.radius
+        d = self._slots.distance(positions, *self._now) - self.radius
         if self.workspace is not None:
             d = np.minimum(d, self.workspace.signed_distance(positions, self.radius))
         return np.asarray(d, dtype=float)
