@@ -15,7 +15,7 @@ from .bullet import (AT_BOUNDS, BulletError, BulletHusky, BulletPlant, BulletRac
                      PLANT_NAMES, ROBOTS, RobotSpec, bullet_system, measured_turning_radius, parse_plant,
                      record_bullet_data, registered_systems, require_pybullet, skid_inputs)
 from .bullet_run import (CALIBRATION_RUNS, bullet_model, bullet_result_dict, bullet_scenario, lidar_plant,
-                         robot_radius, run_bullet)
+                         robot_footprint, robot_radius, run_bullet)
 
 __all__ = ['IRSimError', 'IRSimPlant', 'IRSimSystem', 'IRSimWorld', 'KINEMATICS', 'irsim_system', 'is_world',
            'list_worlds', 'load_world', 'random_world_spec', 'record_data', 'replayed_obstacles',
@@ -28,4 +28,4 @@ __all__ = ['IRSimError', 'IRSimPlant', 'IRSimSystem', 'IRSimWorld', 'KINEMATICS'
            'OBSTACLE_HEIGHT', 'PHYSICS_HZ', 'PLANT_NAMES', 'ROBOTS', 'RobotSpec', 'bullet_system',
            'measured_turning_radius', 'parse_plant', 'record_bullet_data', 'registered_systems',
            'require_pybullet', 'skid_inputs', 'CALIBRATION_RUNS', 'bullet_model', 'bullet_result_dict',
-           'bullet_scenario', 'lidar_plant', 'robot_radius', 'run_bullet']
+           'bullet_scenario', 'lidar_plant', 'robot_footprint', 'robot_radius', 'run_bullet']
