@@ -466,3 +466,43 @@ def test_every_candidates_positions_are_the_systems_own_steps_of_its_inputs(name
             for u in p.inputs:
                 states.append(system.step(states[-1], u))
             np.testing.assert_allclose(p.positions, np.array(states)[:, :2], rtol=0, atol=1e-12)
+
+
+class _TickClock:
+    """A clock that advances 1 ms at every reading (``time.perf_counter`` in kcpmpc.control.mpc)."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def perf_counter(self):
+        self.now += 1e-3
+        return self.now
+
+
+def test_the_solves_cap_keeps_back_room_for_the_read_out_that_follows_it(unicycle_bilinear, monkeypatch):
+    """On a clock where every reading costs 1 ms, what follows a solve (answer check and
+    read-out) takes time, so from the second step on the cap given to the back-end (its
+    ``limit`` seconds) is less than what is left of the budget when the solve starts, by at most
+    D / 4; before any solve or fallback has run there is nothing to keep back."""
+    import kcpmpc.control.mpc as mpc_module
+
+    clock = _TickClock()
+    scenario = load_scenario(example_path("single_obstacle"))
+    made = make_controller("rg", scenario, unicycle_bilinear, 0.05,
+                           MPCSettings(solver="daqp", deadline_ms=1e4, standstill_iterations=0))
+    backend, kept = made.mpc.backend, []
+    limit = backend.limit
+
+    def recording(iterations, seconds, started):
+        kept.append(1e3 * (started + 10.0 - clock.now - seconds))   # ms left at the cap, less the cap
+        limit(iterations, seconds)
+
+    x, target = np.asarray(scenario.start, float), np.asarray(scenario.targets[0], float)
+    monkeypatch.setattr(mpc_module, "time", clock)
+    for _ in range(3):
+        started = clock.perf_counter()
+        backend.limit = lambda i, s, started=started: recording(i, s, started)
+        step = made.mpc.step(x, target, started=started)
+        assert step.status.ok
+    assert kept[0] == pytest.approx(0.0, abs=1e-6)
+    assert 0.0 < kept[1] < kept[2] <= 0.25 * 1e4

@@ -138,6 +138,7 @@ class MPC:
         self._ms_per_iteration = 0.02  # the deadline's estimate of an iteration's cost, updated
         self._ms_per_solve = 0.0  # and of a solve's (``_solve``), for the probes' budget
         self._ms_fallback = 0.0  # and of the fallback's (``_fallback``), kept out of the solve's cap
+        self._ms_finish = 0.0  # and of the answer check and read-out after a solve (``_result``), likewise
         self._budget_end: Optional[float] = None  # perf_counter time the step's budget ends
         self._late = False  # the budget was spent when the step began
         self.reset()
@@ -400,8 +401,9 @@ class MPC:
         limit = getattr(backend, "limit", None)
         if self._budget_end is None or limit is None:
             return False
-        # room for the fallback kept back: its moving average, at most a quarter of the budget
-        reserve = min(self._ms_fallback, 0.25 * float(self.settings.deadline_ms or 0.0))
+        # room kept back for what follows the solve: the larger of the fallback's and the answer
+        # check + read-out's moving averages, at most a quarter of the budget
+        reserve = min(max(self._ms_fallback, self._ms_finish), 0.25 * float(self.settings.deadline_ms or 0.0))
         left = 1e3 * (self._budget_end - now) - reserve
         if left <= 0.0:
             return None
@@ -479,6 +481,7 @@ class MPC:
         if status is Status.SOLVED and eps_s + float(slacks.max()) > SLACK_ACTIVE:   # slack_active
             status = Status.SOLVED_RELAXED
         t_end = time.perf_counter()
+        self._ms_finish += 0.2 * (1e3 * (t_end - t_solve) - self._ms_finish)
         t_parameters, t_data = self._t_parameters, self._t_data
         parts = dict(zip(_PARTS, (1e3 * (t_parameters - t_start), 1e3 * (t_data - t_parameters),
                                   1e3 * (t_setup - t_data), 1e3 * (t_solve - t_setup), 1e3 * (t_end - t_solve))))
