@@ -19,6 +19,7 @@ from kcpmpc.integrations.bullet import (AT_BOUNDS, EXCITATION_HOLD, GROUND_PERIO
 from kcpmpc.integrations.bullet_run import bullet_scenario, robot_radius  # noqa: E402
 from kcpmpc.models import lifted_input  # noqa: E402
 from kcpmpc.world import Circle, Polygon, Wall, example_path, load_scenario, system_names  # noqa: E402
+from bullet_links import link_boxes  # noqa: E402
 
 ROBOT_NAMES = sorted(ROBOTS)
 
@@ -74,15 +75,6 @@ def test_state_velocities_are_the_pose_differences(robot):
     assert (x_next[2] - x[2]) / system.dt == pytest.approx(0.5 * (x[5] + x_next[5]), abs=0.1)
 
 
-def _footprint(plant):
-    """The robot's links' planar bounding boxes (PyBullet's AABBs) as one shapely geometry."""
-    p = plant.p
-    boxes = [p.getAABB(plant.robot, j, physicsClientId=plant.client)
-             for j in range(-1, p.getNumJoints(plant.robot, physicsClientId=plant.client))]
-    return shapely.union_all([shapely.box(lo[0], lo[1], hi[0], hi[1]) for lo, hi in boxes
-                              if hi[0] - lo[0] > 1e-6])
-
-
 @pytest.mark.parametrize("robot", ROBOT_NAMES)
 def test_clearance_matches_shapely_and_contacts_are_collisions(robot):
     system = bullet_system(robot)
@@ -90,7 +82,7 @@ def test_clearance_matches_shapely_and_contacts_are_collisions(robot):
     obstacles = [Polygon(box), Circle([0.0, -0.9], 0.2), Wall([[-1.5, 1.2], [1.5, 1.2]], 0.1)]
     plant = BulletPlant(system, obstacles)
     plant.reset(np.zeros(system.n_x))
-    foot = _footprint(plant)
+    foot = link_boxes(plant)
     exact = [shapely.Polygon(box), shapely.Point(0.0, -0.9).buffer(0.2, 256),
              shapely.LineString([[-1.5, 1.2], [1.5, 1.2]]).buffer(0.1, 256)]
     expected = min(foot.distance(g) for g in exact)

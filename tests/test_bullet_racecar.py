@@ -17,15 +17,7 @@ from kcpmpc.pipeline import calibration_task  # noqa: E402
 from kcpmpc.pipeline import calibration  # noqa: E402
 from kcpmpc.pipeline.calibration import training_scenarios  # noqa: E402
 from kcpmpc.world import Workspace, example_path, load_scenario  # noqa: E402
-
-
-def _links(plant):
-    """The robot's links' planar bounding boxes (PyBullet's AABBs) as one shapely geometry."""
-    p = plant.p
-    boxes = [p.getAABB(plant.robot, j, physicsClientId=plant.client)
-             for j in range(-1, p.getNumJoints(plant.robot, physicsClientId=plant.client))]
-    return shapely.union_all([shapely.box(lo[0], lo[1], hi[0], hi[1]) for lo, hi in boxes
-                              if hi[0] - lo[0] > 1e-6])
+from bullet_links import link_boxes  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +30,7 @@ def car():
 
 def test_body_footprint_is_the_links_rectangle_and_its_discs_cover_it(car):
     foot = car.body_footprint
-    links = _links(car)
+    links = link_boxes(car)
     rect = shapely.Polygon(foot.outline([0.0, 0.0, 0.0]))
     # the smallest such rectangle about the heading's axis: it contains the links and touches them
     assert rect.buffer(1e-9).contains(links)
