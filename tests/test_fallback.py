@@ -92,7 +92,8 @@ def test_an_outage_with_a_mover_approaching_follows_the_shifted_plan(unicycle_bi
     last good plan is swerving round it. Braking or stopping there leaves the robot in the
     circle's way (collision steps, checked by running the same outage with the shifted-plan
     candidate withheld); the shifted plan, checked against the tightened rows and applied when
-    braking is not safe, carries the swerve on: no collision step."""
+    braking is not safe, carries the swerve on: no collision step (the same run with neither
+    the shifted plan nor the escapes has collision steps)."""
     from kcpmpc.control.fallback import BrakingFallback
     from kcpmpc.world.scenario import parse_scenario
     scenario = parse_scenario({
@@ -102,8 +103,14 @@ def test_an_outage_with_a_mover_approaching_follows_the_shifted_plan(unicycle_bi
     plan, kinds, withheld = BrakingFallback.plan, [], {"on": False}
 
     def recorded(self, x, u_prev, margin, clearance, lead, previous=None, **kw):
-        chosen, candidates = plan(self, x, u_prev, margin, clearance, lead,
-                                  None if withheld["on"] else previous, **kw)
+        escapes = self.escape_inputs
+        if withheld["on"]:   # braking and stopping only: no shifted plan, no escapes
+            self.escape_inputs = escapes[:0]
+        try:
+            chosen, candidates = plan(self, x, u_prev, margin, clearance, lead,
+                                      None if withheld["on"] else previous, **kw)
+        finally:
+            self.escape_inputs = escapes
         kinds.append(chosen.kind)
         return chosen, candidates
 

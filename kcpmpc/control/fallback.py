@@ -118,6 +118,26 @@ class BrakingFallback:
         # a state-dependent stop input written in the math namespace: the braking in one evaluation
         self._closed_loop = None if self._step is None or self._constant_stop else \
             _BrakingRollout.of(system, self.N, self.rate)
+        self.escape_inputs, self.escape_hold = self._escapes(span)
+
+    def _escapes(self, span: np.ndarray) -> Tuple[np.ndarray, int]:
+        """The escape inputs (E, n_u): every combination of each input's lower bound, no motion
+        (0, within the bounds) and upper bound (the finite ones), less no motion itself; and how
+        many steps an escape holds its input before braking: the horizon less the braking
+        steps that reach the stop input from anywhere within the bounds (none when that leaves
+        no step: then there are no escapes)."""
+        system, n_u = self.system, self.system.n_u
+        lo, hi = np.asarray(system.u_lower, float), np.asarray(system.u_upper, float)
+        rest = system.clip_input(np.zeros(n_u))
+        levels = [np.unique([v for v in (lo[i], rest[i], hi[i]) if np.isfinite(v)]) for i in range(n_u)]
+        grid = np.stack(np.meshgrid(*levels, indexing="ij"), axis=-1).reshape(-1, n_u)
+        grid = grid[np.abs(grid - rest).max(axis=1) > 0]
+        finite = np.isfinite(span)
+        need = int(np.ceil(np.max(span[finite] * self._per_rate[finite], initial=0.0) - 1e-9))
+        hold = self.N - need
+        if hold < 1 or not len(grid):
+            return np.zeros((0, n_u)), 0
+        return grid, hold
 
     @property
     def uses_one_evaluation(self) -> bool:
@@ -147,44 +167,64 @@ class BrakingFallback:
         stop = self.stop_input(x)
         U = np.empty((2 if previous is None else 3, N, n_u))
         U[1] = stop
+        brakes = np.zeros((len(U), N), dtype=bool)   # the inputs braking at their predicted state
+        brakes[0] = True
         m = 0
         if previous is not None:
             m = self._shift_length(u_prev, previous, stop)
             U[2, :m] = previous[1:m + 1]
+            brakes[2, m:] = True
         u = np.asarray(u_prev, float)
         if self._constant_stop:  # the braking in closed form: an input moved toward the stop
             k = self._braking_steps
             U[0] = self._toward(u, stop, k)
             if previous is not None:
                 U[2, m:] = self._toward(U[2, m - 1] if m else u, stop, k[:N - m])
+        return self._roll(x, u, U, brakes)
+
+    def _escape_candidates(self, x: np.ndarray, u_prev: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """The inputs (E, N, n_u) and states (E, N + 1, n_x) of the escape manoeuvres: from
+        ``u_prev`` toward each escape input (``escape_inputs``) by at most ``rate`` a step for
+        ``escape_hold`` steps, then braking toward the stop input as the braking manoeuvre does,
+        rolled out together. The hold leaves the braking the steps it needs from anywhere
+        within the input bounds, so each ends at rest within the horizon (a constant stop input)."""
+        E, N, h = len(self.escape_inputs), self.N, self.escape_hold
+        u = np.asarray(u_prev, float)
+        k = self._braking_steps
+        U = np.zeros((E, N, self.system.n_u))
+        U[:, :h] = self._toward(u, self.escape_inputs[:, None], k[:h])
+        brakes = np.zeros((E, N), dtype=bool)
+        brakes[:, h:] = True
+        if self._constant_stop:
+            U[:, h:] = self._toward(U[:, h - 1:h], self.stop_input(x), k[:N - h])
+        return self._roll(x, u, U, brakes)
+
+    def _roll(self, x: np.ndarray, u_prev: np.ndarray, U: np.ndarray,
+              brakes: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """Candidates' inputs U (B, N, n_u) and states (B, N + 1, n_x) from ``x``: where
+        ``brakes`` (B, N) and the stop input depends on the state, the input is the one before
+        it (``u_prev`` first) moved toward the stop input at the predicted state (filled into
+        U); the other inputs are U's. One CasADi evaluation where the system allows it
+        (``uses_one_evaluation``), else stepped (the system's batch step, or ``rollout``)."""
         if self._batch is not None:  # the inputs are known: every candidate in one evaluation
             return U, self._batch(x, U)
         if self._closed_loop is not None:  # each braking input at its predicted state, in one evaluation
-            brakes = np.zeros((len(U), N), dtype=bool)
-            brakes[0] = True
-            if previous is not None:
-                brakes[2, m:] = True
-            return self._closed_loop(x, u, U, brakes)
-        if self._step is None:  # a system with its own step, or a model's rollout
-            if not self._constant_stop:  # step by step: each braking input at its predicted state
-                states = [[np.asarray(x, float)] for _ in U]
-                for k in range(N):
-                    U[0, k] = u = self._toward(u, self.stop_input(states[0][-1]))
-                    if previous is not None and k >= m:
-                        U[2, k] = self._toward(U[2, k - 1] if k else u_prev, self.stop_input(states[2][-1]))
-                    for r in (0, 2)[:len(U) - 1]:
-                        states[r].append(self.rollout(states[r][-1], U[r, k][None])[-1])
-                states[1] = list(self.rollout(x, U[1]))
-                return U, np.array(states)
+            return self._closed_loop(x, u_prev, U, brakes)
+        B, N = len(U), self.N
+        braking = not self._constant_stop
+        if self._step is None and not braking:  # a system with its own step, or a model's rollout
             return U, np.array([self.rollout(x, Ub) for Ub in U])
-        X = np.empty((len(U), N + 1, len(x)))
+        X = np.empty((B, N + 1, len(x)))
         X[:, 0] = x
         for k in range(N):
-            if not self._constant_stop:
-                u = U[0, k] = self._toward(u, self.stop_input(X[0, k]))
-                if previous is not None and k >= m:
-                    U[2, k] = self._toward(U[2, k - 1] if k else u_prev, self.stop_input(X[2, k]))
-            self._step(X[:, k], U[:, k], X[:, k + 1])
+            if braking:  # each braking input at its predicted state
+                for b in np.flatnonzero(brakes[:, k]):
+                    U[b, k] = self._toward(U[b, k - 1] if k else u_prev, self.stop_input(X[b, k]))
+            if self._step is None:
+                for b in range(B):
+                    X[b, k + 1] = self.rollout(X[b, k], U[b, k][None])[-1]
+            else:
+                self._step(X[:, k], U[:, k], X[:, k + 1])
         return U, X
 
     def _shift_length(self, u_prev: np.ndarray, previous: np.ndarray, stop: np.ndarray) -> int:
@@ -214,28 +254,43 @@ class BrakingFallback:
         """The manoeuvre to apply and every candidate, in the order of preference: brake, the
         shifted ``previous`` plan (the inputs (N, n_u) of the plan applied last, a solution's or a
         fallback's; None: no such candidate), stop; with ``late`` (the step missed its deadline)
-        the shifted plan first. The first that keeps the tightened constraints is applied, else
-        the one with the largest smallest clearance (the earlier on a tie). ``clearance(positions (B, N, 2), lead, headings (B, N) or None) -> (B, N)``
-        checks them all at once (a long robot's discs at the predicted headings)."""
+        the shifted plan first. The first that keeps the tightened constraints is applied; if
+        none does, the escapes (``_escape_candidates``) are rolled out and checked too, and the
+        candidate with the largest smallest clearance of all is applied (the earlier on a tie):
+        an escape that keeps the constraints, or the least unsafe. ``clearance(positions (B, N,
+        2), lead, headings (B, N) or None) -> (B, N)`` checks a batch at once (a long robot's
+        discs at the predicted headings)."""
         if previous is not None:
             previous = np.asarray(previous, float)
             if previous.shape != (self.N, self.system.n_u) or not np.isfinite(previous).all():
                 previous = None
         U, X = self._candidates(x, u_prev, previous)
-        P = X[:, :, self._pos]
-        headings = None if self._heading is None else X[:, 1:, self._heading]
-        c = np.asarray(clearance(P[:, 1:], lead, headings), float) - margin
-        finite = np.isfinite(P).all(axis=(1, 2))
-        worst = np.where(finite, c.min(axis=1), -np.inf)
+        P, worst = self._judged(X, margin, clearance, lead)
         # braking that is the stop input at once (already at it: no plan yet, a standing robot)
         # is the stop; a shifted plan that is the braking or the stop is that one
         brake = [] if _same(U[0], U[1]) else [0]
         shift = [2 for _ in U[2:] if not (_same(U[2], U[0]) or _same(U[2], U[1]))]
         rows = (shift + brake if late else brake + shift) + [1]
-        safe = [i for i in rows if worst[i] >= 0.0]
-        chosen = safe[0] if safe else max(rows, key=lambda i: worst[i])  # max: the first on a tie
-        plans = tuple(FallbackPlan(_KINDS[i], U[i], P[i], float(worst[i])) for i in rows)
-        return plans[rows.index(chosen)], plans
+        plans = [FallbackPlan(_KINDS[i], U[i], P[i], float(worst[i])) for i in rows]
+        safe = [j for j, i in enumerate(rows) if worst[i] >= 0.0]
+        if safe:
+            return plans[safe[0]], tuple(plans)
+        if len(self.escape_inputs):  # none keeps the rows: the escapes too, the best of all applied
+            Ue, Xe = self._escape_candidates(x, u_prev)
+            Pe, we = self._judged(Xe, margin, clearance, lead)
+            plans += [FallbackPlan(Fallback.ESCAPE, Ue[i], Pe[i], float(we[i])) for i in range(len(Ue))]
+        best = max(range(len(plans)), key=lambda j: plans[j].clearance)  # max: the first on a tie
+        return plans[best], tuple(plans)
+
+    def _judged(self, X: np.ndarray, margin: np.ndarray, clearance: Callable, lead: np.ndarray
+                ) -> Tuple[np.ndarray, np.ndarray]:
+        """Candidates' positions (B, N + 1, 2) from their states X and each one's smallest
+        clearance beyond the margin over steps 1..N (-inf for a non-finite rollout): (B,)."""
+        P = X[:, :, self._pos]
+        headings = None if self._heading is None else X[:, 1:, self._heading]
+        c = np.asarray(clearance(P[:, 1:], lead, headings), float) - margin
+        finite = np.isfinite(P).all(axis=(1, 2))
+        return P, np.where(finite, c.min(axis=1), -np.inf)
 
 
 class _BatchRollout:

@@ -53,13 +53,16 @@ class Status(str, enum.Enum):
 class Fallback(str, enum.Enum):
     """Which fallback a control step ran (``kcpmpc.control.fallback``): ``NONE`` (the solution
     was applied), ``BRAKE`` (the rate-limited braking manoeuvre toward the stop input),
-    ``SHIFT`` (the last applied plan shifted by one step, its tail braking) or ``STOP`` (the
-    stop input at once). The step's ``Status`` says why it fell back."""
+    ``SHIFT`` (the last applied plan shifted by one step, its tail braking), ``STOP`` (the
+    stop input at once) or ``ESCAPE`` (none of those keeps the tightened constraints: the
+    precomputed escape input that keeps them best, held, then braking). The step's ``Status``
+    says why it fell back."""
 
     NONE = "none"
     BRAKE = "brake"
     STOP = "stop"
     SHIFT = "shift"
+    ESCAPE = "escape"
 
     def __str__(self) -> str:
         return self.value
