@@ -513,3 +513,130 @@ def test_the_solves_cap_keeps_back_room_for_the_read_out_that_follows_it(unicycl
         assert step.status.ok
     assert kept[0] == pytest.approx(0.0, abs=1e-6)
     assert 0.0 < kept[1] < kept[2] <= 0.25 * 1e4
+
+
+# -- the fallback's check against the present step's constraints, escapes, the solve's cap -------
+def _shapely_clearance(P, lead, mover, delta, workspace):
+    """Independent oracle: each step k's smallest clearance beyond Delta_k of the positions
+    P (N, 2) (a point robot) from ``mover`` (a Circle moving with its velocity, at its time
+    lead_k) and from the workspace boundary, by shapely."""
+    from shapely.geometry import Point, box
+    inside = box(*workspace.lower, *workspace.upper)
+    out = []
+    for p, t, d in zip(P, lead, delta):
+        disc = Point(mover.center + t * mover.velocity).buffer(mover.radius, 1024)
+        wall = inside.exterior.distance(Point(p)) * (1.0 if inside.contains(Point(p)) else -1.0)
+        out.append(min(Point(p).distance(disc) if not disc.contains(Point(p)) else -disc.exterior.distance(Point(p)),
+                       wall) - d)
+    return min(out)
+
+
+def _checked_mpc(model, recorded, monkeypatch):
+    """An MPC of the unicycle (point robot) with one circle and a workspace; every
+    ``BrakingFallback.plan`` call's candidates go into ``recorded``."""
+    from kcpmpc.control.fallback import BrakingFallback
+    from kcpmpc.control.mpc import MPC
+    from kcpmpc.world.obstacles import Circle, Workspace
+    from kcpmpc.world.systems import Unicycle
+    plan = BrakingFallback.plan
+
+    def recording(self, *args, **kw):
+        chosen, candidates = plan(self, *args, **kw)
+        recorded.append((chosen, candidates))
+        return chosen, candidates
+
+    monkeypatch.setattr(BrakingFallback, "plan", recording)
+    ws = Workspace([-3.0, -3.0], [3.0, 3.0])
+    mpc = MPC(model, Unicycle(), [Circle([2.5, 2.5], 0.2)], ws, 0.0, 0.05,
+              MPCSettings(solver="daqp", standstill_iterations=0))
+    return mpc, ws
+
+
+def test_a_mover_onto_the_shifted_plan_after_its_solve_is_not_driven_into(unicycle_bilinear, monkeypatch):
+    """The robot drives along its solved plan; before the next step a circle comes onto that
+    plan (4 steps ahead, moving at the robot), and the step misses its deadline before any data
+    is built. The shifted plan (good for the rows it was solved with) would drive into the
+    circle; the fallback checks every candidate against the present step's constraints (the
+    circle where it is measured now, moving with its velocity), so it does not apply it, and the
+    applied manoeuvre, stepped by the system, keeps clear of the circle at every step (shapely).
+    Each candidate's reported clearance equals shapely's evaluation of the same constraints."""
+    from kcpmpc.world.obstacles import Circle
+    recorded: list = []
+    mpc, ws = _checked_mpc(unicycle_bilinear, recorded, monkeypatch)
+    system, far = mpc.system, [Circle([2.5, 2.5], 0.2)]
+    x, ref = np.array([-1.5, 0.0, 0.0]), np.array([2.0, 0.0])
+    for k in range(6):
+        step = mpc.step(x, ref, 0.1 * k, obstacles=far)
+        assert step.status.ok
+        x = system.step(x, step.u)
+    mover = Circle(step.plan[5], 0.2, velocity=[-0.5, 0.0])   # on the plan, 4 steps from here
+    lead, delta = mpc.dt * np.arange(1, mpc.N + 1), mpc.delta
+    shifted = step.plan[2:]   # the shifted plan's positions, as solved
+    assert _shapely_clearance(shifted, lead[:len(shifted)], mover, delta, ws) < -0.1   # it drives in
+    mpc.settings.deadline_ms = 1e-9   # the budget is spent before the MPC step: no data built
+    miss = mpc.step(x, ref, 0.6, obstacles=[mover])
+    assert miss.status == Status.FALLBACK_DEADLINE and miss.deadline_cause == "reference"
+    chosen, candidates = recorded[-1]
+    assert miss.fallback == chosen.kind != Fallback.SHIFT
+    assert Fallback.SHIFT in [c.kind for c in candidates]
+    for c in candidates:   # the check is the constraints' independent evaluation
+        assert c.clearance == pytest.approx(_shapely_clearance(c.positions[1:], lead, mover, delta, ws), abs=1e-5)
+    X = [x]
+    for u in miss.inputs:   # the applied manoeuvre by the system's own steps
+        X.append(system.step(X[-1], u))
+    assert chosen.safe and _shapely_clearance(np.array(X)[1:, :2], lead, mover, delta, ws) >= -1e-9
+
+
+def test_a_standing_robot_escapes_a_mover_before_any_plan(unicycle_bilinear, monkeypatch):
+    """No plan yet and no data (every step misses its deadline at once): braking and stopping
+    are one candidate, the stop, and a circle comes at the standing robot at 0.8 m/s, so the
+    stop fails the check; the escapes are checked too and the safest is applied. Over 25 such
+    steps the robot keeps clear of the circle (shapely, true positions), where applying the
+    stop (the escapes withheld) is hit; every escape's clearance is shapely's."""
+    from shapely.geometry import Point
+    from kcpmpc.world.obstacles import Circle
+
+    def run(escapes: bool):
+        recorded: list = []
+        mpc, ws = _checked_mpc(unicycle_bilinear, recorded, monkeypatch)
+        if not escapes:
+            mpc._braking.escape_inputs = mpc._braking.escape_inputs[:0]
+        mpc.settings.deadline_ms = 1e-9
+        mover = Circle([0.6, 0.0], 0.2, velocity=[-0.8, 0.0])
+        x, least = np.array([0.0, 0.0, 0.0]), np.inf
+        for k in range(25):
+            now = Circle(mover.center + 0.1 * k * mover.velocity, 0.2, velocity=mover.velocity)
+            step = mpc.step(x, np.array([2.0, 0.0]), 0.1 * k, obstacles=[now])
+            x = mpc.system.step(x, step.u)
+            least = min(least, Point(x[:2]).distance(Point(now.center + 0.1 * now.velocity)) - 0.2)
+            if k == 0:
+                first = (step, recorded[-1], now, ws, mpc)
+        return least, first
+
+    least, (step, (chosen, candidates), now, ws, mpc) = run(True)
+    assert step.fallback == Fallback.ESCAPE == chosen.kind and chosen.safe
+    assert [c.kind for c in candidates][0] == Fallback.STOP and not candidates[0].safe
+    lead = mpc.dt * np.arange(1, mpc.N + 1)
+    for c in candidates:
+        assert c.clearance == pytest.approx(_shapely_clearance(c.positions[1:], lead, now, mpc.delta, ws), abs=1e-5)
+    assert least > 0.0
+    assert run(False)[0] < 0.0
+
+
+def test_the_solves_cap_fits_a_solve_of_any_fixed_and_per_iteration_cost():
+    """``SolveCost``: solves of c0 + c1 n ms (the split between the fixed cost and the
+    iterations unknown to it, n varying about its mean) teach it the averages; every cap it
+    gives for a budget then ends within that budget at that cost, or it gives none; a budget
+    of several usual solves gets a cap."""
+    from kcpmpc.control.fallback import SolveCost
+    rng = np.random.default_rng(0)
+    for c0, c1, n_mean in [(0.05, 0.01, 2), (0.0, 0.02, 3), (0.3, 0.001, 20), (0.01, 0.05, 1)]:
+        cost = SolveCost()
+        for _ in range(200):
+            n = int(rng.integers(max(1, n_mean - 1), n_mean + 2))
+            cost.update(c0 + c1 * n, n)
+        usual = c0 + c1 * n_mean
+        for budget in np.linspace(0.0, 10 * usual, 60):
+            n_cap = cost.iterations_within(budget)
+            assert n_cap is None or c0 + c1 * n_cap <= budget + 1e-12, (c0, c1, budget, n_cap)
+        assert cost.iterations_within(5 * usual) is not None

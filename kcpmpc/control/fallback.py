@@ -42,6 +42,17 @@ A shifted plan equal to the braking or the stop is that one. The policy for "no 
 yet" (the first step failed, or every step so far) is the braking and the stop from the input
 the MPC starts with (zero: no motion for a velocity-controlled robot, no acceleration for a car),
 so the robot brakes or stands; the step's ``fallback`` says which ran.
+
+Escapes: when none of the three keeps the tightened constraints (a mover coming at a robot that
+stands, or one left within the margin), a few precomputed escape inputs (every combination of
+each input's bounds and no motion, ``BrakingFallback.escape_inputs``), each approached at the
+braking rate, held and then braked from, are rolled out and checked in one more batch, and the
+candidate with the largest smallest clearance of all is applied (``Fallback.ESCAPE`` when it is
+an escape). A robot at rest beside an obstacle coming at it moves out of its way instead of
+waiting to be hit.
+
+``SolveCost`` is the deadline's model of a capped solve's time: the iteration cap the MPC gives
+a back-end so that its solve ends within what is left of the budget (``MPC``'s ``_cap``).
 """
 from __future__ import annotations
 
@@ -54,7 +65,7 @@ import numpy as np
 from ..core import Fallback
 from .compiled import buffered
 
-__all__ = ["BrakingFallback", "FallbackPlan", "system_rollout"]
+__all__ = ["BrakingFallback", "FallbackPlan", "SolveCost", "system_rollout"]
 
 
 @dataclass(frozen=True)
@@ -291,6 +302,42 @@ class BrakingFallback:
         c = np.asarray(clearance(P[:, 1:], lead, headings), float) - margin
         finite = np.isfinite(P).all(axis=(1, 2))
         return P, np.where(finite, c.min(axis=1), -np.inf)
+
+
+class SolveCost:
+    """The deadline's model of a capped solve's time, from the run's solves (``update``: each
+    solve's time and iterations). A solve of n iterations takes c0 + c1 n (a fixed cost and one
+    per iteration, both >= 0, unknown); with T and n_mean the moving averages of the time and
+    the iterations, c0 + c1 n <= T for n <= n_mean and <= n T / n_mean beyond, whatever the
+    split. So ``iterations_within(ms)`` caps at the most iterations n with
+    max(T, n T / n_mean) + 2 dev <= ms, dev the moving average of |time - T| (the variation
+    term of Jacobson's retransmission timer, "Congestion avoidance and control", SIGCOMM 1988),
+    and at none when a solve of the usual length does not fit: an iteration count from the
+    moving average of the time per iteration alone leaves out the fixed cost, so a solve capped
+    at a few iterations overran its cap."""
+
+    def __init__(self, ms: float = 0.02, iterations: float = 1.0, gain: float = 0.1):
+        self.ms, self.iterations, self.dev, self.gain = float(ms), float(iterations), 0.0, float(gain)
+        self._seen = False
+
+    def update(self, ms: float, iterations: int) -> None:
+        """One solve's time (ms) and iterations (> 0); the first sets the averages."""
+        if not self._seen:
+            self.ms, self.iterations, self._seen = float(ms), float(iterations), True
+            return
+        g = self.gain
+        self.dev += g * (abs(ms - self.ms) - self.dev)
+        self.ms += g * (ms - self.ms)
+        self.iterations += g * (iterations - self.iterations)
+
+    def iterations_within(self, ms: float) -> Optional[int]:
+        """The iteration cap of a solve that is to end within ``ms``, or None when not even a
+        solve of the usual length fits."""
+        room = ms - 2.0 * self.dev
+        if room < self.ms:
+            return None
+        per = self.ms / max(self.iterations, 1e-12)
+        return max(1, int(room / per))
 
 
 class _BatchRollout:

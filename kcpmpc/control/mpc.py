@@ -33,7 +33,7 @@ import numpy as np
 from ..world import Footprint, ObstacleSet, Workspace, disc_centres
 from .problem import CONSTRAINT_FORMS, FORMULATIONS, shared_problem
 from .compiled import buffered, compiled, compiling
-from .fallback import BrakingFallback, system_rollout
+from .fallback import BrakingFallback, SolveCost, system_rollout
 from .qp import Status, make_qp_solver
 from .settings import MPCSettings, task_settings
 from .qpdata import QPEvaluator
@@ -135,7 +135,7 @@ class MPC:
         self._braking = BrakingFallback(system, N, s.brake_time, system_rollout(system, model))
         self._probing = False  # inside the standstill probe: its failures are not the step's
         self._now: Tuple[float, Optional[Sequence]] = (0.0, None)
-        self._ms_per_iteration = 0.02  # the deadline's estimate of an iteration's cost, updated
+        self._solves = SolveCost()  # the deadline's model of a solve's time (``_cap``), updated
         self._ms_per_solve = 0.0  # and of a solve's (``_solve``), for the probes' budget
         self._ms_fallback = 0.0  # and of the fallback's (``_fallback``), kept out of the solve's cap
         self._ms_finish = 0.0  # and of the answer check and read-out after a solve (``_result``), likewise
@@ -356,8 +356,8 @@ class MPC:
         t_setup = time.perf_counter()
         capped = self._cap(backend, t_setup)
         if capped is None:
-            return self._fallback(x, Status.FALLBACK_DEADLINE, "the step's deadline passed before "
-                                  "the solve", t_start, 0.0, t_setup)
+            return self._fallback(x, Status.FALLBACK_DEADLINE, "what is left of the step's deadline "
+                                  "does not fit a solve", t_start, 0.0, t_setup)
         try:
             res = backend.solve()
             status = res.status if type(res.status) is Status else Status(res.status)
@@ -366,9 +366,8 @@ class MPC:
             res, status, w = None, Status.FALLBACK_NUMERICAL, None
             detail = f"{type(exc).__name__}: {exc}"
         t_solve = time.perf_counter()
-        if res is not None and res.iterations > 0:  # the moving average of an iteration's cost
-            per = 1e3 * (t_solve - t_setup) / res.iterations
-            self._ms_per_iteration += 0.1 * (per - self._ms_per_iteration)
+        if res is not None and res.iterations > 0:  # the solve's time and iterations, for the cap
+            self._solves.update(1e3 * (t_solve - t_setup), res.iterations)
         stopped = capped and status == Status.FALLBACK_MAX_ITER  # the deadline stopped the solve
         if stopped:  # its iterate is applied (solved_inaccurate) only if it keeps the rows (below)
             status, detail = Status.SOLVED_INACCURATE, "the capped solve ran out of the deadline"
@@ -405,9 +404,10 @@ class MPC:
         # check + read-out's moving averages, at most a quarter of the budget
         reserve = min(max(self._ms_fallback, self._ms_finish), 0.25 * float(self.settings.deadline_ms or 0.0))
         left = 1e3 * (self._budget_end - now) - reserve
-        if left <= 0.0:
+        iterations = self._solves.iterations_within(left)
+        if iterations is None:  # not even a solve of the usual length fits: no solve
             return None
-        limit(max(1, int(left / self._ms_per_iteration)), 1e-3 * left)
+        limit(iterations, 1e-3 * left)
         return True
 
     @property
