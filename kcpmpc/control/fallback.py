@@ -229,11 +229,11 @@ class BrakingFallback:
         X[:, 0] = x
         for k in range(N):
             if braking:  # each braking input at its predicted state
-                for b in np.flatnonzero(brakes[:, k]):
-                    U[b, k] = self._toward(U[b, k - 1] if k else u_prev, self.stop_input(X[b, k]))
+                for i in np.flatnonzero(brakes[:, k]):
+                    U[i, k] = self._toward(U[i, k - 1] if k else u_prev, self.stop_input(X[i, k]))
             if self._step is None:
-                for b in range(B):
-                    X[b, k + 1] = self.rollout(X[b, k], U[b, k][None])[-1]
+                for i in range(B):
+                    X[i, k + 1] = self.rollout(X[i, k], U[i, k][None])[-1]
             else:
                 self._step(X[:, k], U[:, k], X[:, k + 1])
         return U, X
