@@ -232,8 +232,8 @@ class BrakingFallback:
                 for i in np.flatnonzero(brakes[:, k]):
                     U[i, k] = self._toward(U[i, k - 1] if k else u_prev, self.stop_input(X[i, k]))
             if self._step is None:
-                for i in range(B):
-                    X[i, k + 1] = self.rollout(X[i, k], U[i, k][None])[-1]
+                for j in range(B):
+                    X[j, k + 1] = self.rollout(X[j, k], U[j, k][None])[-1]
             else:
                 self._step(X[:, k], U[:, k], X[:, k + 1])
         return U, X
