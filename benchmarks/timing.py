@@ -53,8 +53,8 @@ start (``mpc_late_max_ms``), with the fallback's own time (``fallback_ms``, from
 from its measured parts and checked against its overshoot (key ``bound``: the steps over it, 0
 when it holds). ``--examples`` runs every shipped example (or the named ones) at the deadline on
 ``--example-backends`` and writes them to their own JSON (``--examples-json``, default
-``benchmarks/results/timing_examples.json``); ``--examples-only`` runs nothing else. The main
-runs never have a deadline.
+``benchmarks/results/timing_examples.json``); ``--examples-only`` runs nothing else; ``--deadline-only`` (with ``--json``) runs only the
+deadline section, quiet and with ``--load`` loaded. The main runs never have a deadline.
 
 The whole control step and its parts are taken on the clock the deadline counts on: from the
 start of ``MPCController.step`` to where it judges the deadline (``ControlStep.timing``); with
@@ -78,7 +78,7 @@ One run gives every key: ``python benchmarks/timing.py --compile --cpu 1 --load 
                                 [--seed 0] [--quick] [--backends daqp osqp piqp] [--compile]
                                 [--cpu K] [--load K] [--deadline-ms MS] [--examples [NAME ...]]
                                 [--example-backends daqp osqp] [--examples-json OUT]
-                                [--examples-only]
+                                [--examples-only] [--deadline-only]
 """
 from __future__ import annotations
 
@@ -115,7 +115,7 @@ VM = "qp_vm"  # with --compile: the default back-end on CasADi's virtual machine
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="benchmarks/timing.py", description=__doc__.splitlines()[0])
-    p.add_argument("--json", default=str(RESULTS_DIR / "timing.json"), help="output JSON")
+    p.add_argument("--json", default=None, help="output JSON (default benchmarks/results/timing.json)")
     p.add_argument("--figure", default=None, help="output PNG (default: the JSON path with .png)")
     p.add_argument("--steps", type=int, default=None,
                    help="max closed-loop steps per run (default 200, --quick 40)")
@@ -157,6 +157,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--examples-only", action="store_true",
                    help="run only --examples (every shipped example without names), not the "
                    "closed loops, accuracy pass and scaling sweep")
+    p.add_argument("--deadline-only", action="store_true",
+                   help="with --deadline-ms and --json: run only the deadline section (quiet, and "
+                   "loaded with --load), not the closed loops without a deadline, the accuracy pass, "
+                   "the scaling sweep or the examples")
     p.add_argument("--lift", choices=LIFTS, default="bilinear",
                    help="the model's lift: bilinear (the condensed Hessian varies with the plan) or "
                    "edmd (linear: a constant Hessian, which DAQP factorises once)")
@@ -174,6 +178,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         args.examples = []
     if args.examples is not None and args.deadline_ms is None:
         p.error("--examples needs --deadline-ms")
+    if args.deadline_only and (args.deadline_ms is None or args.json is None):
+        p.error("--deadline-only needs --deadline-ms and --json (it writes only the deadline section)")
+    args.json = args.json or str(RESULTS_DIR / "timing.json")
+    if args.deadline_only and args.examples is not None:
+        p.error("--deadline-only: the examples are run by --examples-only")
     unknown = [b for b in args.example_backends if b not in qp_solver_names()]
     if unknown:
         p.error(f"--example-backends: unknown {unknown}; known: {', '.join(qp_solver_names())}")
@@ -803,6 +812,10 @@ def print_report(out):
     print("\ngoals (quiet, pinned): " + ", ".join(
         f"{k} {g['value']:.3g} {g['sense']} {g['goal']:g}: {'met' if g['met'] else 'not met'}"
         for k, g in out["goals"].items()))
+    print_deadline(out)
+
+
+def print_deadline(out) -> None:
     dl = out.get("deadline", {})
     for label in ("quiet", "loaded"):
         if label not in dl:
@@ -911,6 +924,8 @@ def main(argv=None) -> dict:
                    cpu={**cpu_info(), "load_average_at_start": load_at_start})
         write_json(args.json, {k: v for k, v in out.items() if not k.startswith("_")})
 
+    if args.deadline_only:  # the deadline section alone (quiet, and loaded with --load)
+        return deadline_only(args, out, settings, load_at_start)
     setups, runs = section(sections, "closed_loops", args.cpu, closed_loop, args)
     out.update(summarize(args, setups, runs))
     keys = list(controllers(args))
@@ -943,6 +958,23 @@ def main(argv=None) -> dict:
     if args.examples is not None:  # every shipped example at the deadline, last: its own JSON
         print_examples(run_examples(args, load_at_start, command, sections))
     write(done=True)
+    return out
+
+
+def deadline_only(args, out: dict, settings: dict, load_at_start) -> dict:
+    """``--deadline-only``: the closed loops at ``--deadline-ms`` quiet (and beside the busy
+    processes with ``--load``) as the full run's deadline section, written to ``--json`` with
+    the sections' records, the settings and the machine's state."""
+    keys, D = list(controllers(args)), args.deadline_ms
+    quiet = section(out["sections"], "deadline_quiet", args.cpu, closed_loop, args, D)[1]
+    out["deadline"] = {"deadline_ms": D, "quiet": whole_steps(quiet, keys, D)}
+    if args.load:
+        out["deadline"]["competing_processes"] = args.load
+        out["deadline"]["loaded"] = whole_steps(
+            section(out["sections"], "deadline_loaded", args.cpu, loaded, args, D), keys, D)
+    out.update(complete=True, settings=settings, cpu={**cpu_info(), "load_average_at_start": load_at_start})
+    write_json(args.json, out)
+    print_deadline({**out, "settings": settings})
     return out
 
 

@@ -191,3 +191,17 @@ def test_the_late_steps_are_the_whole_steps_beyond_the_deadline_and_their_counte
     T = _timing_module()
     late = T.late_steps([1.0, 2.5, 2.0, 3.0, 2.1], [None, "solve", "setup", "finish", None], 2.0)
     assert late == {"steps": 3, "counted": 2, "uncounted": 1, "causes": {"finish": 1, "solve": 1}}
+
+
+def test_the_deadline_section_alone_needs_a_deadline_and_its_own_json(capsys):
+    """``--deadline-only`` never writes the committed timing.json by default: it needs --json
+    (and --deadline-ms), and is not combined with the examples."""
+    T = _timing_module()
+    for argv in (["--deadline-only", "--deadline-ms", "2"], ["--deadline-only", "--json", "x.json"],
+                 ["--deadline-only", "--deadline-ms", "2", "--json", "x.json", "--examples"]):
+        with pytest.raises(SystemExit):
+            T.parse_args(argv)
+        assert "--deadline-only" in capsys.readouterr().err
+    args = T.parse_args(["--deadline-only", "--deadline-ms", "2", "--json", "x.json"])
+    assert args.deadline_only and args.json == "x.json" and args.deadline_ms == 2.0
+    assert T.parse_args([]).json.endswith("timing.json")

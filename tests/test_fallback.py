@@ -627,7 +627,7 @@ def test_the_solves_cap_fits_a_solve_of_any_fixed_and_per_iteration_cost():
     """``SolveCost``: solves of c0 + c1 n ms (the split between the fixed cost and the
     iterations unknown to it, n varying about its mean) teach it the averages; every cap it
     gives for a budget then ends within that budget at that cost, or it gives none; a budget
-    of several usual solves gets a cap."""
+    of several usual solves gets a cap, also after a solve that was preempted."""
     from kcpmpc.control.fallback import SolveCost
     rng = np.random.default_rng(0)
     for c0, c1, n_mean in [(0.05, 0.01, 2), (0.0, 0.02, 3), (0.3, 0.001, 20), (0.01, 0.05, 1)]:
@@ -639,4 +639,6 @@ def test_the_solves_cap_fits_a_solve_of_any_fixed_and_per_iteration_cost():
         for budget in np.linspace(0.0, 10 * usual, 60):
             n_cap = cost.iterations_within(budget)
             assert n_cap is None or c0 + c1 * n_cap <= budget + 1e-12, (c0, c1, budget, n_cap)
+        assert cost.iterations_within(5 * usual) is not None
+        cost.update(100 * usual, n_mean)   # one solve preempted: the next ones still get caps
         assert cost.iterations_within(5 * usual) is not None

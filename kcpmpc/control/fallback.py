@@ -310,14 +310,15 @@ class SolveCost:
     per iteration, both >= 0, unknown); with T and n_mean the moving averages of the time and
     the iterations, c0 + c1 n <= T for n <= n_mean and <= n T / n_mean beyond, whatever the
     split. So ``iterations_within(ms)`` caps at the most iterations n with
-    max(T, n T / n_mean) + 2 dev <= ms, dev the moving average of |time - T| (the variation
-    term of Jacobson's retransmission timer, "Congestion avoidance and control", SIGCOMM 1988),
-    and at none when a solve of the usual length does not fit: an iteration count from the
-    moving average of the time per iteration alone leaves out the fixed cost, so a solve capped
-    at a few iterations overran its cap."""
+    max(T, n T / n_mean) <= ms, and at none when a solve of the usual length does not fit: an
+    iteration count from the moving average of the time per iteration alone leaves out the
+    fixed cost, so a solve capped at a few iterations overran its cap. A time more than twice
+    the average (the process preempted during the solve) enters the average as twice it, so a
+    preemption does not make the next solves look dear, while a lasting change of the cost is
+    followed within a few solves."""
 
     def __init__(self, ms: float = 0.02, iterations: float = 1.0, gain: float = 0.1):
-        self.ms, self.iterations, self.dev, self.gain = float(ms), float(iterations), 0.0, float(gain)
+        self.ms, self.iterations, self.gain = float(ms), float(iterations), float(gain)
         self._seen = False
 
     def update(self, ms: float, iterations: int) -> None:
@@ -326,18 +327,15 @@ class SolveCost:
             self.ms, self.iterations, self._seen = float(ms), float(iterations), True
             return
         g = self.gain
-        self.dev += g * (abs(ms - self.ms) - self.dev)
-        self.ms += g * (ms - self.ms)
+        self.ms += g * (min(ms, 2.0 * self.ms) - self.ms)
         self.iterations += g * (iterations - self.iterations)
 
     def iterations_within(self, ms: float) -> Optional[int]:
         """The iteration cap of a solve that is to end within ``ms``, or None when not even a
         solve of the usual length fits."""
-        room = ms - 2.0 * self.dev
-        if room < self.ms:
+        if ms < self.ms:
             return None
-        per = self.ms / max(self.iterations, 1e-12)
-        return max(1, int(room / per))
+        return max(1, int(ms * self.iterations / self.ms))
 
 
 class _BatchRollout:
