@@ -13,7 +13,7 @@ from .controllers import (CBFController, ControllerFactory, ENTRY_POINT_GROUP, M
                           run_scenario, unregister_controller)
 from .answer import (SAFETY_TOLERANCE, largest_violation, row_violation)
 from .compiled import (MAX_COMPILED_BYTES, buffered, c_compiler, compiled, compiling)
-from .fallback import (BrakingFallback, FallbackPlan, system_rollout)
+from .fallback import (BrakingFallback, FallbackPlan, SolveCost, system_rollout)
 from .mapped import (map_options, map_reach, map_slots, run_mapped)
 from .perceived import (run_perceived)
 from .qpdata import (QPEvaluator)
@@ -28,7 +28,7 @@ __all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'Slo
            'MPCController', 'MPC_CONTROLLERS', 'controller_names', 'controller_needs_model',
            'make_controller', 'register_controller', 'run_scenario', 'unregister_controller',
            'SAFETY_TOLERANCE', 'largest_violation', 'row_violation', 'MAX_COMPILED_BYTES', 'buffered',
-           'c_compiler', 'compiled', 'compiling', 'BrakingFallback', 'FallbackPlan', 'system_rollout',
-           'map_options', 'map_reach', 'map_slots', 'run_mapped', 'run_perceived', 'QPEvaluator',
-           'MPCSettings', 'task_settings', 'ObstacleSlots', 'DEADLINE_CAUSES', 'MPCStep', 'QPData',
-           'SLACK_ACTIVE', 'slack_active']
+           'c_compiler', 'compiled', 'compiling', 'BrakingFallback', 'FallbackPlan', 'SolveCost',
+           'system_rollout', 'map_options', 'map_reach', 'map_slots', 'run_mapped', 'run_perceived',
+           'QPEvaluator', 'MPCSettings', 'task_settings', 'ObstacleSlots', 'DEADLINE_CAUSES', 'MPCStep',
+           'QPData', 'SLACK_ACTIVE', 'slack_active']
