@@ -627,7 +627,8 @@ def test_the_solves_cap_fits_a_solve_of_any_fixed_and_per_iteration_cost():
     """``SolveCost``: solves of c0 + c1 n ms (the split between the fixed cost and the
     iterations unknown to it, n varying about its mean) teach it the averages; every cap it
     gives for a budget then ends within that budget at that cost, or it gives none; a budget
-    of several usual solves gets a cap, also after a solve that was preempted."""
+    of several usual solves gets a cap, also after a solve that was preempted, and after a
+    cold first solve 100 times the budget within log2(100) refusals."""
     from kcpmpc.control.fallback import SolveCost
     rng = np.random.default_rng(0)
     for c0, c1, n_mean in [(0.05, 0.01, 2), (0.0, 0.02, 3), (0.3, 0.001, 20), (0.01, 0.05, 1)]:
@@ -642,3 +643,9 @@ def test_the_solves_cap_fits_a_solve_of_any_fixed_and_per_iteration_cost():
         assert cost.iterations_within(5 * usual) is not None
         cost.update(100 * usual, n_mean)   # one solve preempted: the next ones still get caps
         assert cost.iterations_within(5 * usual) is not None
+    cold = SolveCost()
+    cold.update(100.0, 2)   # a cold first solve: a few refusals, then caps again
+    refused = 0
+    while cold.iterations_within(1.0) is None:
+        refused += 1
+        assert refused <= 7

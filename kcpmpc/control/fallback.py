@@ -315,7 +315,10 @@ class SolveCost:
     fixed cost, so a solve capped at a few iterations overran its cap. A time more than twice
     the average (the process preempted during the solve) enters the average as twice it, so a
     preemption does not make the next solves look dear, while a lasting change of the cost is
-    followed within a few solves."""
+    followed within a few solves. A refusal halves T (and with it the time per iteration):
+    the average moves only with the solves that run, so an average made too high (by a cold or
+    preempted first solve) would otherwise refuse every solve from then on; so it costs at most
+    log2(T / ms) refused solves."""
 
     def __init__(self, ms: float = 0.02, iterations: float = 1.0, gain: float = 0.1):
         self.ms, self.iterations, self.gain = float(ms), float(iterations), float(gain)
@@ -332,8 +335,9 @@ class SolveCost:
 
     def iterations_within(self, ms: float) -> Optional[int]:
         """The iteration cap of a solve that is to end within ``ms``, or None when not even a
-        solve of the usual length fits."""
+        solve of the usual length fits (T then halves)."""
         if ms < self.ms:
+            self.ms *= 0.5
             return None
         return max(1, int(ms * self.iterations / self.ms))
 
