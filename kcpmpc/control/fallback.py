@@ -310,34 +310,31 @@ class SolveCost:
     per iteration, both >= 0, unknown); with T and n_mean the moving averages of the time and
     the iterations, c0 + c1 n <= T for n <= n_mean and <= n T / n_mean beyond, whatever the
     split. So ``iterations_within(ms)`` caps at the most iterations n with
-    max(T, n T / n_mean) <= ms, and at none when a solve of the usual length does not fit: an
+    max(T, n T / n_mean) <= ms, and refuses when a solve of the usual length does not fit: an
     iteration count from the moving average of the time per iteration alone leaves out the
-    fixed cost, so a solve capped at a few iterations overran its cap. A time more than twice
-    the average (the process preempted during the solve) enters the average as twice it, so a
-    preemption does not make the next solves look dear, while a lasting change of the cost is
-    followed within a few solves. A refusal halves T (and with it the time per iteration):
-    the average moves only with the solves that run, so an average made too high (by a cold or
-    preempted first solve) would otherwise refuse every solve from then on; so it costs at most
-    log2(T / ms) refused solves."""
+    fixed cost, so a solve capped at a few iterations overran its cap.
+
+    The averages start at ``ms`` and ``iterations``. A time more than twice T (the process
+    preempted during the solve) enters the average as twice T, so one preemption does not make
+    the next solves look dear, while a lasting change of the cost is followed within a few
+    solves. The average moves only with the solves that run, so each refusal takes ``gain`` off
+    T: a solve whose usual length just misses the room is tried again after a few refusals
+    (and its time then enters the average), rather than refused for good."""
 
     def __init__(self, ms: float = 0.02, iterations: float = 1.0, gain: float = 0.1):
         self.ms, self.iterations, self.gain = float(ms), float(iterations), float(gain)
-        self._seen = False
 
     def update(self, ms: float, iterations: int) -> None:
-        """One solve's time (ms) and iterations (> 0); the first sets the averages."""
-        if not self._seen:
-            self.ms, self.iterations, self._seen = float(ms), float(iterations), True
-            return
+        """One solve's time (ms) and iterations (> 0)."""
         g = self.gain
         self.ms += g * (min(ms, 2.0 * self.ms) - self.ms)
         self.iterations += g * (iterations - self.iterations)
 
     def iterations_within(self, ms: float) -> Optional[int]:
         """The iteration cap of a solve that is to end within ``ms``, or None when not even a
-        solve of the usual length fits (T then halves)."""
+        solve of the usual length fits (T then shrinks by ``gain``)."""
         if ms < self.ms:
-            self.ms *= 0.5
+            self.ms *= 1.0 - self.gain
             return None
         return max(1, int(ms * self.iterations / self.ms))
 
