@@ -120,7 +120,7 @@ def test_timing_with_a_deadline_and_load_reports_overshoot_bound_and_misses(timi
             # the overshoot is at most its two parts; every fallback is counted by its kind
             assert d["step_overshoot_max_ms"] <= d["reference_late_max_ms"] + d["mpc_late_max_ms"] + 1e-9
             assert sum(d["fallbacks"].values()) == d["failures"]
-            assert set(d["fallbacks"]) <= {"brake", "shift", "stop"}
+            assert set(d["fallbacks"]) <= {"brake", "shift", "stop", "escape"}
             assert (d["fallback_ms"] is None) == (d["failures"] == 0)
             b = d["bound"]  # the bound per step: counted, its largest overshoot the whole step's
             assert 0 <= b["over_bound"] <= d["step_over_deadline"]
