@@ -351,3 +351,21 @@ def test_each_kinds_stack_equals_its_members_packs_at_any_slot_size():
             expected = np.array([o.pack(size) for o in members])
             np.testing.assert_array_equal(kind.stack(members, size), expected)
         assert kind.stack([], 6).shape == (0, kind.param_count(6))
+    # the anchors per kind and of a mixed list, and the positions per kind, as the obstacles give them
+    from kcpmpc.world.obstacles import anchor_points, kind_index
+    mixed = [circles[0], polygons[0], walls[0], polygons[1], circles[1], walls[1]]
+    for members in (polygons, walls, circles, mixed):
+        np.testing.assert_array_equal(anchor_points(members), np.array([o.anchor for o in members]))
+    by_kind, others = kind_index(mixed)
+    assert {k: v.tolist() for k, v in by_kind.items()} == {Circle: [0, 4], Polygon: [1, 3], Wall: [2, 5]}
+    assert others == []
+    # built in one pass: each ring's parameters and each polyline's mean as the constructors give them
+    rings = np.stack([Polygon(np.c_[np.cos(a), np.sin(a)] + c).vertices
+                      for a, c in ((np.linspace(0, 2 * np.pi, 6, endpoint=False), (1.0, 2.0)),
+                                   (np.linspace(0.3, 2 * np.pi + 0.3, 6, endpoint=False), (-1.0, 0.5)))])
+    for built in Polygon.from_rings(rings):
+        np.testing.assert_allclose(built.params, Polygon(built.vertices).pack(6), atol=1e-12)
+    v = rng.normal(size=(6, 2))
+    for built, (a, b) in zip(Wall.from_polylines(v, [(0, 3), (2, 6)], 0.2), [(0, 3), (2, 6)]):
+        np.testing.assert_allclose(built.reference_point, Wall(v[a:b], 0.2).reference_point, atol=1e-12)
+        np.testing.assert_allclose(built.pack(3), Wall(v[a:b], 0.2).pack(3), atol=1e-12)

@@ -203,8 +203,17 @@ class Tracker:
                 cost = np.hypot(d[..., 0], d[..., 1])
                 rows, cols = linear_sum_assignment(np.where(cost <= s.gate, cost, 1e9))
                 ok = cost[rows, cols] <= s.gate
-                rows, cols = rows[ok], cols[ok]
-            if len(rows):
+                if not ok.all():
+                    rows, cols = rows[ok], cols[ok]
+            if len(rows) == T:   # every track matched (the rows are 0 .. T - 1 in order)
+                x, P = cv_update(x, P, z[cols], r)
+                self._outlines = [objects[j] for j in cols.tolist()]
+                c["seen"].fill(t)
+                c["misses"].fill(0)
+                c["offset"].fill(0.0)
+                c["hits"] += 1
+                c["reference"], c["radius"] = z[cols], radii[cols]
+            elif len(rows):
                 x[rows], P[rows] = cv_update(x[rows], P[rows], z[cols], r)
                 for i, j in zip(rows.tolist(), cols.tolist()):
                     self._outlines[i] = objects[j]
@@ -219,9 +228,10 @@ class Tracker:
                 c["misses"][missed] += self._seen_free(scan, x[missed, :2])
                 c["offset"][missed] = x[missed, :2] - c["reference"][missed]
             self._gate(r)
-            alive = (c["misses"] < s.max_misses) & (t - c["seen"] <= s.max_occluded)
-            if not alive.all():
-                self._keep(alive)
+            if len(rows) < T:   # a track not seen now may die (a seen one has no misses)
+                alive = (c["misses"] < s.max_misses) & (t - c["seen"] <= s.max_occluded)
+                if not alive.all():
+                    self._keep(alive)
         if len(cols) < len(objects):
             taken = np.zeros(len(objects), dtype=bool)
             taken[cols] = True

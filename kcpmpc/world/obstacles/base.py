@@ -11,7 +11,7 @@ has one per piece.
 
 A kind (a subclass of ``Obstacle``, registered by its ``shape`` name, see ``registry``) supplies:
 
-* ``pack(size)`` / ``stack(members, size)`` / ``param_count(size)`` / ``inert(size)``: the shape as a fixed-size float vector
+* ``pack(size)`` / ``stack(members, size)`` / ``anchors(members)`` / ``param_count(size)`` / ``inert(size)``: the shape as a fixed-size float vector
   for the MPC's slots (``size`` the kind's ``slot_size``, e.g. a polygon's edge count; the slot's
   per-step translation carries ``anchor`` plus the displacement), and an empty slot's vector and
   translation far away (``INERT_AT``), where it never binds;
@@ -48,6 +48,10 @@ EPS = 1e-12
 #: metres (x and y) at which an inert slot's obstacle stands: far beyond any workspace, so its
 #: half-space never binds, and near enough for exact double-precision distances
 INERT_AT = 1e6
+
+#: the origin (read-only): the base class's ``anchor``
+ORIGIN = np.zeros(2)
+ORIGIN.setflags(write=False)
 
 #: the default velocity of an obstacle: standing still
 STILL = (0.0, 0.0)
@@ -235,8 +239,17 @@ class Obstacle:
 
     @property
     def anchor(self) -> np.ndarray:
-        """The point the slot's translation carries: ``pack`` describes the shape relative to it."""
-        return np.zeros(2)
+        """The point the slot's translation carries: ``pack`` describes the shape relative to it
+        (the origin, read-only, unless the kind says otherwise)."""
+        return ORIGIN
+
+    @classmethod
+    def anchors(cls, members: Sequence["Obstacle"]) -> np.ndarray:
+        """The ``anchor`` of each of ``members`` (obstacles of this kind) stacked (M, 2): zeros
+        for a kind that keeps the base class's ``anchor`` (the origin)."""
+        if cls.anchor is Obstacle.anchor:
+            return np.zeros((len(members), 2))
+        return np.array([o.anchor for o in members], dtype=float).reshape(len(members), 2)
 
     @property
     def slot_size(self) -> int:

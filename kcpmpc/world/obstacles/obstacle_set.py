@@ -46,20 +46,27 @@ def merge_slots(*slots: Mapping[str, Tuple[int, int]]) -> Slots:
 def kind_index(obstacles: Sequence[Obstacle]) -> Tuple[Dict[Type[Obstacle], np.ndarray], List[int]]:
     """The positions of ``obstacles`` per registered kind (in list order), and the positions of
     the others (subclasses that are not registered kinds); anything not an ``Obstacle`` is refused."""
-    by_kind: Dict[Type[Obstacle], List[int]] = {}
+    by_type: Dict[type, List[int]] = {}
+    for i, ob in enumerate(obstacles):   # grouped by class, then each class checked once
+        by_type.setdefault(type(ob), []).append(i)
+    by_kind: Dict[Type[Obstacle], np.ndarray] = {}
     others: List[int] = []
-    for i, ob in enumerate(obstacles):
-        if not isinstance(ob, Obstacle):
-            raise ValueError(f"obstacles[{i}]: must be an Obstacle, got {type(ob).__name__}")
-        if is_registered(ob):
-            by_kind.setdefault(type(ob), []).append(i)
+    for cls, index in by_type.items():
+        if not issubclass(cls, Obstacle):
+            raise ValueError(f"obstacles[{index[0]}]: must be an Obstacle, got {cls.__name__}")
+        if is_registered(obstacles[index[0]]):   # a property of the class
+            by_kind[cls] = np.array(index, dtype=int)
         else:
-            others.append(i)
-    return {k: np.array(v, dtype=int) for k, v in by_kind.items()}, others
+            others += index
+    return by_kind, sorted(others)
 
 
 def anchor_points(obstacles: Sequence[Obstacle]) -> np.ndarray:
-    """The obstacles' ``anchor`` points stacked (M, 2)."""
+    """The obstacles' ``anchor`` points stacked (M, 2) (the kind's ``anchors`` when they are all
+    of one kind)."""
+    kinds = {type(o) for o in obstacles}
+    if len(kinds) == 1:
+        return kinds.pop().anchors(obstacles)
     return np.array([o.anchor for o in obstacles], dtype=float).reshape(-1, 2)
 
 

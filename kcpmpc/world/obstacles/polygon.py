@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from typing import Any, List, Optional, Sequence, Tuple
 
 import casadi as ca
@@ -105,6 +106,16 @@ def _geometry(v: np.ndarray) -> Tuple[np.ndarray, np.ndarray, float, np.ndarray]
     return v, edge_features(v), area, centroid
 
 
+@lru_cache(maxsize=256)
+def _repeat_last(counts: Tuple[int, ...], size: int) -> np.ndarray:
+    """The columns (M, size) of polygons of ``counts`` edges, their edges side by side, that
+    pad each to ``size`` edges by repeating its last one (``Polygon.stack``)."""
+    c = np.array(counts)
+    cols = (np.cumsum(c) - c)[:, None] + np.minimum(np.arange(size), c[:, None] - 1)
+    cols.setflags(write=False)
+    return cols
+
+
 class Polygon(Obstacle):
     """A convex polygon: three or more ``vertices`` in order (either orientation; stored CCW).
 
@@ -197,6 +208,7 @@ class Polygon(Obstacle):
             p = cls.__new__(cls)
             p.vertices, p.features, p.area, p.centroid = v[r], features[r], a, centroid[r]
             p.__dict__["bounding"] = (p.centroid, rad)
+            p.__dict__["params"] = p.features.reshape(-1)   # ``pack(slot_size)``: a view of the features
             Obstacle.__init__(p)
             out.append(p)
         return out
@@ -225,11 +237,10 @@ class Polygon(Obstacle):
         features = [o.features for o in members]
         if not features:
             return np.zeros((0, cls.param_count(size)))
-        counts = np.array([f.shape[1] for f in features])
-        if (counts == size).all():  # nothing to repeat (a perceived scene's K-DOPs)
-            return np.stack(features).reshape(len(features), -1)
-        starts = np.cumsum(counts) - counts
-        cols = starts[:, None] + np.minimum(np.arange(size), counts[:, None] - 1)
+        counts = tuple(f.shape[1] for f in features)
+        if counts.count(size) == len(counts):  # nothing to repeat (a perceived scene's K-DOPs)
+            return np.concatenate(features).reshape(len(features), -1)   # (8 M, size) rows by member
+        cols = _repeat_last(counts, size)
         return np.concatenate(features, axis=1)[:, cols].transpose(1, 0, 2).reshape(len(features), -1)
 
     @classmethod

@@ -17,6 +17,7 @@ thickness of 0 is the polyline itself (IR-SIM's collision geometry).
 """
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Any, List, Optional, Sequence, Tuple
 
 import casadi as ca
@@ -30,6 +31,22 @@ __all__ = ["Wall"]
 
 #: per segment: start x, y, edge x, y, |edge|^2
 FEATURES = 5
+
+
+#: the features (5, 1) of ``Wall._padding``'s segment
+_PAD = np.array([[INERT_AT], [INERT_AT], [1.0], [0.0], [1.0]])
+
+
+@lru_cache(maxsize=256)
+def _padded_columns(counts: Tuple[int, ...], size: int) -> np.ndarray:
+    """The columns (M, size) of walls of ``counts`` segments, their segments side by side and
+    one padding segment after them all, that fill each wall's room beyond its segments with
+    the padding (``Wall.stack``)."""
+    c = np.array(counts)
+    j = np.arange(size)
+    cols = np.where(j < c[:, None], (np.cumsum(c) - c)[:, None] + j, c.sum())
+    cols.setflags(write=False)
+    return cols
 
 
 class Wall(Obstacle):
@@ -66,20 +83,23 @@ class Wall(Obstacle):
         segments' features of all the pieces are computed at once."""
         v = check_points("vertices", vertices, min_count=2)
         h = check_number("thickness", thickness, at_least=0)
-        e = v[1:] - v[:-1]
-        len2 = np.add.reduce(e * e, axis=1)
+        features = np.empty((FEATURES, len(v) - 1))
+        features[:2] = v[:-1].T
+        np.subtract(v[1:].T, v[:-1].T, out=features[2:4])
+        np.add.reduce(features[2:4] * features[2:4], axis=0, out=features[4])
         tiny = (EPS * max(1.0, float(abs(v).max()))) ** 2
-        small = (len2 <= tiny).tolist() if len2.min() <= tiny else None
-        features = np.array([v[:-1, 0], v[:-1, 1], e[:, 0], e[:, 1], len2])
+        small = (features[4] <= tiny).tolist() if features[4].min() <= tiny else None
+        total = np.concatenate([np.zeros((1, 2)), v.cumsum(axis=0)])   # sums of rows a:b, all at once
+        ab = np.array(pieces, dtype=int).reshape(-1, 2)
+        means = ((total[ab[:, 1]] - total[ab[:, 0]]) / (ab[:, 1:] - ab[:, :1])).tolist() if len(ab) else []
         out = []
-        for a, b in pieces:
+        for (a, b), mean in zip(pieces, means):
             if b - a < 2 or a < 0 or b > len(v):
                 raise ValueError(f"pieces: rows {a}:{b} of {len(v)} vertices are not a polyline")
             if small is not None and any(small[a:b - 1]):
                 raise ValueError(f"vertices: vertex {a + small[a:b - 1].index(True)} and the next one coincide")
             w = cls.__new__(cls)
-            w.vertices, w.features, w.thickness = v[a:b], features[:, a:b - 1], h
-            w.mean = w.vertices.sum(axis=0) / (b - a)
+            w.vertices, w.features, w.thickness, w.mean = v[a:b], features[:, a:b - 1], h, np.array(mean)
             Obstacle.__init__(w)
             out.append(w)
         return out
@@ -99,7 +119,7 @@ class Wall(Obstacle):
     @staticmethod
     def _padding(count: int) -> np.ndarray:
         """``count`` degenerate unit segments INERT_AT out (features (5, count))."""
-        return np.tile(np.array([[INERT_AT], [INERT_AT], [1.0], [0.0], [1.0]]), (1, count))
+        return np.tile(_PAD, (1, count))
 
     def pack(self, size: int) -> np.ndarray:
         f = np.hstack([self.features, self._padding(size - self.features.shape[1])])
@@ -112,13 +132,13 @@ class Wall(Obstacle):
         features = [o.features for o in members]
         if not features:
             return np.zeros((0, cls.param_count(size)))
-        counts = np.array([f.shape[1] for f in features])
-        starts = np.cumsum(counts) - counts
-        j = np.arange(size)
-        cols = np.where(j < counts[:, None], starts[:, None] + j, counts.sum())
-        f = np.concatenate(features + [cls._padding(1)], axis=1)[:, cols].transpose(1, 0, 2)
-        half = 0.5 * np.array([o.thickness for o in members], dtype=float)
-        return np.hstack([half[:, None], f.reshape(len(features), -1)])
+        out = np.empty((len(features), cls.param_count(size)))
+        out[:, 0] = [o.thickness for o in members]
+        out[:, 0] *= 0.5
+        cols = _padded_columns(tuple(f.shape[1] for f in features), size)
+        out[:, 1:].reshape(len(features), FEATURES, size)[:] = (
+            np.concatenate(features + [_PAD], axis=1)[:, cols].transpose(1, 0, 2))
+        return out
 
     @classmethod
     def inert(cls, size: int) -> Tuple[np.ndarray, np.ndarray]:
