@@ -164,9 +164,7 @@ def _circles(out: List[Obstacle], rings: np.ndarray, s: ShapeSettings) -> None:
 def _walls(points: np.ndarray, spans: List[Tuple[int, int]], grow: float, s: ShapeSettings) -> List[Wall]:
     """The walls of the clusters of returns ``points[a:b]`` (k, 2) for each ``(a, b)`` of ``spans``."""
     tol = s.wall_tolerance + grow
-    rows = np.concatenate([np.arange(a, b) for a, b in spans])
-    which = np.repeat(np.arange(len(spans)), [b - a for a, b in spans])
-    lines = shapely.simplify(shapely.linestrings(points[rows], indices=which), tol, preserve_topology=False)
+    lines = shapely.simplify([shapely.linestrings(points[a:b]) for a, b in spans], tol, preserve_topology=False)
     # a subset of distinct returns in beam order: no vertex repeated
     coords, index = shapely.get_coordinates(lines, return_index=True)
     pieces, a, m = [], 0, s.max_segments

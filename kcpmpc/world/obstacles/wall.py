@@ -83,23 +83,20 @@ class Wall(Obstacle):
         segments' features of all the pieces are computed at once."""
         v = check_points("vertices", vertices, min_count=2)
         h = check_number("thickness", thickness, at_least=0)
-        features = np.empty((FEATURES, len(v) - 1))
-        features[:2] = v[:-1].T
-        np.subtract(v[1:].T, v[:-1].T, out=features[2:4])
-        np.add.reduce(features[2:4] * features[2:4], axis=0, out=features[4])
+        e = v[1:] - v[:-1]
+        len2 = np.add.reduce(e * e, axis=1)
         tiny = (EPS * max(1.0, float(abs(v).max()))) ** 2
-        small = (features[4] <= tiny).tolist() if features[4].min() <= tiny else None
-        total = np.concatenate([np.zeros((1, 2)), v.cumsum(axis=0)])   # sums of rows a:b, all at once
-        ab = np.array(pieces, dtype=int).reshape(-1, 2)
-        means = ((total[ab[:, 1]] - total[ab[:, 0]]) / (ab[:, 1:] - ab[:, :1])).tolist() if len(ab) else []
+        small = (len2 <= tiny).tolist() if len2.min() <= tiny else None
+        features = np.array([v[:-1, 0], v[:-1, 1], e[:, 0], e[:, 1], len2])
         out = []
-        for (a, b), mean in zip(pieces, means):
+        for a, b in pieces:
             if b - a < 2 or a < 0 or b > len(v):
                 raise ValueError(f"pieces: rows {a}:{b} of {len(v)} vertices are not a polyline")
             if small is not None and any(small[a:b - 1]):
                 raise ValueError(f"vertices: vertex {a + small[a:b - 1].index(True)} and the next one coincide")
             w = cls.__new__(cls)
-            w.vertices, w.features, w.thickness, w.mean = v[a:b], features[:, a:b - 1], h, np.array(mean)
+            w.vertices, w.features, w.thickness = v[a:b], features[:, a:b - 1], h
+            w.mean = w.vertices.sum(axis=0) / (b - a)
             Obstacle.__init__(w)
             out.append(w)
         return out
@@ -136,8 +133,8 @@ class Wall(Obstacle):
         out[:, 0] = [o.thickness for o in members]
         out[:, 0] *= 0.5
         cols = _padded_columns(tuple(f.shape[1] for f in features), size)
-        out[:, 1:].reshape(len(features), FEATURES, size)[:] = (
-            np.concatenate(features + [_PAD], axis=1)[:, cols].transpose(1, 0, 2))
+        f = np.concatenate(features + [_PAD], axis=1)[:, cols]   # (5, M, size)
+        out[:, 1:] = f.transpose(1, 0, 2).reshape(len(features), -1)
         return out
 
     @classmethod
