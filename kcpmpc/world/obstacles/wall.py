@@ -17,6 +17,7 @@ thickness of 0 is the polyline itself (IR-SIM's collision geometry).
 """
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Any, List, Optional, Sequence, Tuple
 
 import casadi as ca
@@ -30,6 +31,22 @@ __all__ = ["Wall"]
 
 #: per segment: start x, y, edge x, y, |edge|^2
 FEATURES = 5
+
+
+#: the features (5, 1) of ``Wall._padding``'s segment
+_PAD = np.array([[INERT_AT], [INERT_AT], [1.0], [0.0], [1.0]])
+
+
+@lru_cache(maxsize=256)
+def _padded_columns(counts: Tuple[int, ...], size: int) -> np.ndarray:
+    """The columns (M, size) of walls of ``counts`` segments, their segments side by side and
+    one padding segment after them all, that fill each wall's room beyond its segments with
+    the padding (``Wall.stack``)."""
+    c = np.array(counts)
+    j = np.arange(size)
+    cols = np.where(j < c[:, None], (np.cumsum(c) - c)[:, None] + j, c.sum())
+    cols.setflags(write=False)
+    return cols
 
 
 class Wall(Obstacle):
@@ -99,7 +116,7 @@ class Wall(Obstacle):
     @staticmethod
     def _padding(count: int) -> np.ndarray:
         """``count`` degenerate unit segments INERT_AT out (features (5, count))."""
-        return np.tile(np.array([[INERT_AT], [INERT_AT], [1.0], [0.0], [1.0]]), (1, count))
+        return np.tile(_PAD, (1, count))
 
     def pack(self, size: int) -> np.ndarray:
         f = np.hstack([self.features, self._padding(size - self.features.shape[1])])
@@ -112,13 +129,13 @@ class Wall(Obstacle):
         features = [o.features for o in members]
         if not features:
             return np.zeros((0, cls.param_count(size)))
-        counts = np.array([f.shape[1] for f in features])
-        starts = np.cumsum(counts) - counts
-        j = np.arange(size)
-        cols = np.where(j < counts[:, None], starts[:, None] + j, counts.sum())
-        f = np.concatenate(features + [cls._padding(1)], axis=1)[:, cols].transpose(1, 0, 2)
-        half = 0.5 * np.array([o.thickness for o in members], dtype=float)
-        return np.hstack([half[:, None], f.reshape(len(features), -1)])
+        out = np.empty((len(features), cls.param_count(size)))
+        out[:, 0] = [o.thickness for o in members]
+        out[:, 0] *= 0.5
+        cols = _padded_columns(tuple(f.shape[1] for f in features), size)
+        f = np.concatenate(features + [_PAD], axis=1)[:, cols]   # (5, M, size)
+        out[:, 1:] = f.transpose(1, 0, 2).reshape(len(features), -1)
+        return out
 
     @classmethod
     def inert(cls, size: int) -> Tuple[np.ndarray, np.ndarray]:
