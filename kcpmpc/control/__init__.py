@@ -5,7 +5,7 @@ Modules: problem, qp, mpc, cbf, controllers, answer, compiled, fallback, mapped,
 from .problem import (CONSTRAINT_FORMS, FORMULATIONS, MPCProblem, QPStructure, SlotGroup, limit_bounds,
                       shared_problem)
 from .qp import (DAQPBackend, OSQPBackend, PIQPBackend, QPResult, Status, make_qp_solver, qp_solver_names,
-                 reference_solution, register_qp_solver, unregister_qp_solver)
+                 reference_solution, register_qp_solver, sparsity_matrix, unregister_qp_solver)
 from .mpc import (MPC)
 from .cbf import (CBFQP)
 from .controllers import (CBFController, ControllerFactory, ENTRY_POINT_GROUP, MPCController, MPC_CONTROLLERS,
@@ -24,11 +24,11 @@ from .steps import (DEADLINE_CAUSES, MPCStep, QPData, SLACK_ACTIVE, slack_active
 __all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'SlotGroup', 'limit_bounds',
            'shared_problem', 'DAQPBackend', 'OSQPBackend', 'PIQPBackend', 'QPResult', 'Status',
            'make_qp_solver', 'qp_solver_names', 'reference_solution', 'register_qp_solver',
-           'unregister_qp_solver', 'MPC', 'CBFQP', 'CBFController', 'ControllerFactory', 'ENTRY_POINT_GROUP',
-           'MPCController', 'MPC_CONTROLLERS', 'controller_names', 'controller_needs_model',
-           'make_controller', 'register_controller', 'run_scenario', 'unregister_controller',
-           'SAFETY_TOLERANCE', 'largest_violation', 'row_violation', 'MAX_COMPILED_BYTES', 'buffered',
-           'c_compiler', 'compiled', 'compiling', 'BrakingFallback', 'FallbackPlan', 'system_rollout',
-           'map_options', 'map_reach', 'map_slots', 'run_mapped', 'run_perceived', 'QPEvaluator',
-           'MPCSettings', 'task_settings', 'ObstacleSlots', 'DEADLINE_CAUSES', 'MPCStep', 'QPData',
-           'SLACK_ACTIVE', 'slack_active']
+           'sparsity_matrix', 'unregister_qp_solver', 'MPC', 'CBFQP', 'CBFController', 'ControllerFactory',
+           'ENTRY_POINT_GROUP', 'MPCController', 'MPC_CONTROLLERS', 'controller_names',
+           'controller_needs_model', 'make_controller', 'register_controller', 'run_scenario',
+           'unregister_controller', 'SAFETY_TOLERANCE', 'largest_violation', 'row_violation',
+           'MAX_COMPILED_BYTES', 'buffered', 'c_compiler', 'compiled', 'compiling', 'BrakingFallback',
+           'FallbackPlan', 'system_rollout', 'map_options', 'map_reach', 'map_slots', 'run_mapped',
+           'run_perceived', 'QPEvaluator', 'MPCSettings', 'task_settings', 'ObstacleSlots',
+           'DEADLINE_CAUSES', 'MPCStep', 'QPData', 'SLACK_ACTIVE', 'slack_active']

@@ -28,7 +28,8 @@ import scipy.sparse as sp
 from ..core import QPBackend, QPResult, Registry, Status, callable_factory
 
 __all__ = ["Status", "QPResult", "OSQPBackend", "DAQPBackend", "PIQPBackend",
-           "register_qp_solver", "unregister_qp_solver", "qp_solver_names", "make_qp_solver", "reference_solution"]
+           "register_qp_solver", "unregister_qp_solver", "qp_solver_names", "make_qp_solver", "reference_solution",
+           "sparsity_matrix"]
 
 _INF = 1e30  # bounds beyond this are infinite for DAQP and PIQP
 
@@ -188,9 +189,18 @@ class _Rows:
         return lam[self.dual_at] * scale
 
 
-def _sparsity_pattern(s: ca.Sparsity) -> sp.csc_matrix:
-    """A scipy CSC matrix of ones with a CasADi sparsity (the same nonzero order)."""
-    return sp.csc_matrix((np.ones(s.nnz()), np.array(s.row()), np.array(s.colind())), shape=s.shape)
+def sparsity_matrix(sparsity: ca.Sparsity, diagonal: bool = False) -> sp.csc_matrix:
+    """A scipy CSC matrix with a CasADi sparsity and placeholder values: ones, or with
+    ``diagonal`` 1 on the diagonal and 1e-3 elsewhere (a positive definite stand-in for a
+    Hessian's pattern). Its nonzeros are in CasADi's order (both store column-compressed with
+    sorted rows; checked), so ``update``s of the nonzeros line up; OSQP keeps every structural
+    entry."""
+    rows, cols = sparsity.get_triplet()
+    values = np.where(np.array(rows) == np.array(cols), 1.0, 1e-3) if diagonal else np.ones(len(rows))
+    M = sp.csc_matrix((values, (rows, cols)), shape=sparsity.shape)
+    if not (np.array_equal(M.indices, sparsity.row()) and np.array_equal(M.indptr, sparsity.colind())):
+        raise RuntimeError("sparsity order of CasADi and scipy differ")
+    return M
 
 
 def _keep(backend, **arrays) -> None:
@@ -453,7 +463,7 @@ class DAQPBackend:
         active (``_Screen.keep``; ones without ``screen``). The MPC composes it with its data
         function (``kcpmpc.core.protocols.QPBackend``), so that ``update_layout`` hands DAQP
         the function's output buffers with no copy or index in Python."""
-        pattern = _sparsity_pattern(A)
+        pattern = sparsity_matrix(A)
         rows = _Rows(pattern, l, u)
         n, general = P.size1(), rows.general_rows.tolist()
         q, Ax = ca.MX.sym("q", n), ca.MX.sym("A", A)

@@ -10,21 +10,10 @@ import scipy.sparse as sp
 
 from .answer import SAFETY_TOLERANCE, largest_violation, row_violation
 from .compiled import buffered, compiled, compiling
+from .qp import sparsity_matrix
 from .steps import QPData
 
 __all__ = ["QPEvaluator"]
-
-
-def _pattern(sparsity: ca.Sparsity, diagonal: bool = False) -> sp.csc_matrix:
-    """A scipy CSC matrix with CasADi's sparsity and placeholder values (OSQP keeps every
-    structural entry, so later ``update``s of the nonzeros line up; CasADi and scipy both store
-    column-compressed with sorted rows, hence the same nonzero order)."""
-    rows, cols = sparsity.get_triplet()
-    values = np.where(np.array(rows) == np.array(cols), 1.0, 1e-3) if diagonal else np.ones(len(rows))
-    M = sp.csc_matrix((values, (rows, cols)), shape=sparsity.shape)
-    if not (np.array_equal(M.indices, sparsity.row()) and np.array_equal(M.indptr, sparsity.colind())):
-        raise RuntimeError("sparsity order of CasADi and scipy differ")
-    return M
 
 
 def _csc(M) -> sp.csc_matrix:
@@ -56,8 +45,8 @@ class QPEvaluator:
         self._lo_rows, self._hi_rows = qp.lo.copy(), qp.hi.copy()
         self._abs_tol = tol
         self._rel_tol = float(getattr(backend, "relative_tolerance", 0.0))
-        self._A0 = _pattern(qp.data.sparsity_out("A"))
-        self._P0 = _pattern(qp.data.sparsity_out("P"), diagonal=True)
+        self._A0 = sparsity_matrix(qp.data.sparsity_out("A"))
+        self._P0 = sparsity_matrix(qp.data.sparsity_out("P"), diagonal=True)
         if not qp.p_varies:  # the constant Hessian's numbers, once
             self._P0.data[:] = np.asarray(qp.data(np.zeros(problem.n_theta))[3].nonzeros(), float)
         data, codegen = qp.data, qp.codegen
