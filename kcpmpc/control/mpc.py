@@ -107,6 +107,7 @@ class MPC:
                              f"got {self.formulation!r}")
         self.condensed = self.formulation == "condensed"
         self._pos: Any = list(system.position_indices)
+        self._xy = (self._pos[0], self._pos[1])   # the position's two indices into the state
         if self._pos == [self._pos[0], self._pos[0] + 1]:  # adjacent: a slice, no index copy
             self._pos = slice(self._pos[0], self._pos[0] + 2)
         self._lead = self.dt * np.arange(1, N + 1)
@@ -291,9 +292,12 @@ class MPC:
         """No previous plan, or one that keeps every position within ``standstill`` of x."""
         if self._w is None:
             return True
-        d = np.abs(self._plan - x[self._pos])
-        s = self.settings.standstill
-        if d.max() >= s:   # a coordinate this far: a position this far (the common case)
+        s, (i, j), plan = self.settings.standstill, self._xy, self._plan
+        # a coordinate of the plan's last position this far: a position this far (the common case)
+        if abs(plan.item(-1, 0) - x.item(i)) >= s or abs(plan.item(-1, 1) - x.item(j)) >= s:
+            return False
+        d = np.abs(plan - x[self._pos])
+        if d.max() >= s:
             return False
         return bool(np.hypot(d[:, 0], d[:, 1]).max() < s)
 

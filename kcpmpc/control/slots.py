@@ -172,6 +172,7 @@ class ObstacleSlots:
         # a slot's translation is the obstacle's displacement plus its anchor
         self._anchors = np.array([o.anchor for o in self.obstacles], dtype=float).reshape(-1, 2)
         self._anchor_shift = self._anchors - self._centres
+        self._moves, self._lead_column = np.empty((N, M, 2)), self._lead[:, None, None]   # (N, 1, 1)
         self._moved = False  # static obstacles: written once, on the first step
         self._slots_rewritten = False
 
@@ -187,7 +188,8 @@ class ObstacleSlots:
             # reference point now + lead_k * velocity + (anchor - reference point as built)
             points = np.concatenate([v for o in obstacles for v in (o.reference_point, o.velocity)])
             points = points.reshape(-1, 2, 2)
-            moves = self._lead[:, None, None] * points[:, 1]
+            moves = self._moves   # (N, M, 2), preallocated
+            np.multiply(self._lead_column, points[:, 1], out=moves)
             moves += points[:, 0] + self._anchor_shift
             theta[self._move_at] = moves
             if not self._moved:   # the radii are 0, written once
