@@ -230,10 +230,10 @@ _DAQP_STATUS = {1: Status.SOLVED, 2: Status.SOLVED_INACCURATE, -1: Status.FALLBA
 #: lower bound (ACTIVE + LOWER), inactive, active at the upper bound (ACTIVE)
 _DAQP_SENSE = np.array([3, 0, 1], dtype=np.intc)
 _DAQP_PRIMAL_TOL = 1e-6   # DAQP's default primal tolerance
-#: the update work (general rows x variables^2, the product M = A R^-1) from which
-#: ``DAQPBackend`` screens by default: measured in closed loop on dynamic_sequence (with the
-#: product in DAQP's own update), the screen cost more than it saved at 90 rows x 31 variables
-#: (N = 10) and cut the update and the solve by a quarter at 270 x 91 (N = 30)
+#: DAQP's update work (general rows x variables^2, the product M = A R^-1) from which
+#: ``DAQPBackend`` screens by default: measured in closed loop on dynamic_sequence, the screen
+#: cost more than it saved at 90 rows x 31 variables (N = 10) and cut the update and the solve by
+#: a quarter at 270 x 91 (N = 30)
 SCREEN_WORK = 4e5
 
 
