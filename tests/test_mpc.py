@@ -532,28 +532,20 @@ def test_the_condensed_hessian_varies_only_with_a_time_varying_model(models, sys
 
 @pytest.mark.parametrize("kind", ["edmd", "bilinear"])
 def test_daqp_is_given_the_hessian_only_when_it_varies(models, system, kind, monkeypatch):
-    """DAQP solves the least-distance form (H = I, given once at its setup; its updates never
-    carry H): a linear model's constant Hessian is factorised once (at setup), a bilinear
-    model's at every step. Either way every step's answer is the exact solution of that step's
-    QP (``qp_data``, solved by IPOPT)."""
+    """A linear model's constant Hessian reaches DAQP once (setup): its updates carry H=None, so
+    DAQP keeps its factorisation; a bilinear model's is updated every step. Either way every
+    step's answer is the exact solution of that step's QP (``qp_data``, solved by IPOPT)."""
     import daqp
-    from kcpmpc.control import qp as qp_module
-    calls, factorised = [], []
-    update, dpotrf = daqp.Model.update, qp_module.lapack.dpotrf
+    calls = []
+    update = daqp.Model.update
 
     class Spy(daqp.Model):
         def update(self, *args, **kwargs):
             calls.append(kwargs.get("H") is not None)
             return update(self, *args, **kwargs)
 
-    def counted(*args, **kwargs):
-        factorised.append(1)
-        return dpotrf(*args, **kwargs)
-
     monkeypatch.setattr(daqp, "Model", Spy)
-    monkeypatch.setattr(qp_module.lapack, "dpotrf", counted)
     mpc = make_mpc(models[kind], system, [CIRCLE], delta=0.05, solver="daqp", solver_options={})
-    assert len(factorised) == 1   # the setup's
     x = X_PRESS.copy()
     for k in range(6):
         qp = mpc.qp_data(x, REF_BEHIND, t=k * system.dt)
@@ -562,8 +554,7 @@ def test_daqp_is_given_the_hessian_only_when_it_varies(models, system, kind, mon
         assert step.status.ok
         np.testing.assert_allclose(mpc.solution[:2 * mpc.N], want[:2 * mpc.N], atol=1e-5)
         x = system.step(x, step.u)
-    assert len(calls) == 6 and not any(calls)
-    assert len(factorised) == 1 + (6 if kind == "bilinear" else 0)
+    assert len(calls) == 6 and all(calls) is (kind == "bilinear") and any(calls) is (kind == "bilinear")
 
 
 @pytest.mark.slow
