@@ -379,19 +379,3 @@ def test_largest_violation_is_the_largest_row_violation():
         if rng.random() < 0.2:
             Aw[rng.integers(6)] = rng.choice([np.nan, np.inf, -np.inf])
         assert largest_violation(Aw, l, u) == row_violation(Aw, l, u).max(initial=0.0)
-
-
-def test_daqp_answers_a_hessian_that_is_not_positive_definite_with_a_numerical_fallback():
-    """DAQP's least-distance form needs H = R'R (a Cholesky factor): an indefinite H (eigenvalues
-    3 and -1) is not solved but reported ``fallback_numerical`` (the MPC's fallback then runs);
-    the same problem with a positive definite H is solved at the unconstrained optimum."""
-    import scipy.sparse as sp
-    A, l, u = sp.csc_matrix(np.eye(2)), np.full(2, -10.0), np.full(2, 10.0)
-    backend = DAQPBackend()
-    backend.setup(sp.csc_matrix(np.triu([[1.0, 2.0], [2.0, 1.0]])), np.array([1.0, 0.0]), A, l, u)
-    res = backend.solve()
-    assert res.status == Status.FALLBACK_NUMERICAL and not np.isfinite(res.x).any()
-    backend.setup(sp.csc_matrix(np.triu([[2.0, 1.0], [1.0, 2.0]])), np.array([1.0, 0.0]), A, l, u)
-    res = backend.solve()
-    assert res.status == Status.SOLVED
-    np.testing.assert_allclose(res.x, np.linalg.solve([[2.0, 1.0], [1.0, 2.0]], [-1.0, 0.0]), atol=1e-12)

@@ -12,9 +12,8 @@ name with ``register_qp_solver`` (the name is what ``kcpmpc run --qp-solver`` ac
   ``relative_tolerance``). Its time limit status maps to ``fallback_max_iter``.
 * ``daqp``: the dual active-set solver of Arnstrom et al. 2022 on the dense condensed problem:
   an exact solution (to 1e-6 in the constraints, well below the 1 mm of Delta's eps), so no
-  tightening. Rows with a single nonzero are bounds on their variable. Its ``layout`` lets the
-  MPC compute DAQP's dense arrays inside the (compiled) data function; the least-distance form
-  DAQP solves (M = A R^-1, H = R'R) is formed with LAPACK and BLAS, not DAQP's own loops.
+  tightening. Rows with a single nonzero are passed as simple bounds. Its ``layout`` lets the
+  MPC compute DAQP's dense arrays inside the (compiled) data function.
 * ``piqp``: the proximal interior-point solver of Schwan et al. 2023 (sparse): structure
   exploiting, its iteration count does not depend on the active set.
 """
@@ -25,7 +24,6 @@ from typing import Any, Callable, Optional, Union
 import casadi as ca
 import numpy as np
 import scipy.sparse as sp
-from scipy.linalg import lapack
 
 from ..core import QPBackend, QPResult, Registry, Status, callable_factory
 
@@ -283,13 +281,14 @@ class _Screen:
 
 
 class _DAQPModel:
-    """A ``daqp.Model`` for a fixed number of general rows (of the least-distance form: H = I)."""
+    """A ``daqp.Model`` for a fixed number of general rows and the version of the Hessian it holds."""
 
     defaults: Optional[dict] = None   # DAQP's default settings, read from the first model
 
     def __init__(self, settings: dict):
         self.model: Any = None
         self.settings = dict(settings)
+        self.h_version = -1
 
     def configure(self, settings: dict) -> None:
         """DAQP's defaults with ``settings`` over them (set when the model is set up)."""
@@ -297,8 +296,8 @@ class _DAQPModel:
         if self.model is not None:
             self.model.settings = self.settings
 
-    def load(self, H, f, A, bupper, blower, sense) -> None:
-        """Set the model up with H (the first time) or update it (H stays)."""
+    def load(self, H, f, A, bupper, blower, sense, h_version: int) -> None:
+        """Set the model up (the first time) or update it."""
         if self.model is None:
             import daqp
             self.model = daqp.Model()
@@ -309,7 +308,9 @@ class _DAQPModel:
                 type(self).defaults = dict(self.model.settings)
             self.configure(self.settings)
         else:
-            self.model.update(f=f, A=A, bupper=bupper, blower=blower, sense=sense)
+            self.model.update(H=H if self.h_version != h_version else None, f=f, A=A, bupper=bupper,
+                              blower=blower, sense=sense)
+        self.h_version = h_version
 
 
 class DAQPBackend:
@@ -320,8 +321,7 @@ class DAQPBackend:
     ``screen``: every step, the general rows that the simple bounds make
     redundant (``_Screen``: an obstacle's or the workspace's half-space that no input sequence
     within the bounds brings the plan near) are left out of the problem DAQP is given, so its
-    update (copying and scaling the rows of M = A R^-1, ``_load``) and its solve work on the
-    others only; the
+    update (M = A R^-1, a product over every row) and its solve work on the others only; the
     solution is the same. DAQP's problem dimensions are fixed at its setup, so one
     ``daqp.Model`` is kept per number of rows given, and the working set is carried from one to
     the next (by the rows' ``sense``: active at the lower or upper bound). The screen's own
@@ -364,10 +364,6 @@ class DAQPBackend:
         self._sense_eq[n:n + len(rows.eq_rows)] = 5
         self._Ax = np.array(rows.A.data, dtype=float)
         self._l, self._u, self._q = np.array(l, float), np.array(u, float), np.array(q, float)
-        # DAQP's least-distance form (``_load``): M = [R^-1; A_g R^-1] and v = R^-T f, H = R'R
-        self._M = np.zeros((n + len(general), n))
-        self._v, self._eye = np.zeros(n), np.eye(n)
-        self._factored = -1   # the Hessian version R^-1 was computed for (``_h_version``)
         self._lam = np.zeros(n + len(general))   # the last solve's duals, every row (DAQP's order)
         self._at = np.arange(n + len(general))   # the rows given, DAQP's order (all without screen)
         self._kept = np.arange(len(general))     # the general rows given
@@ -419,45 +415,25 @@ class DAQPBackend:
         self._load(self._H, self._q, self._Ad, self._bu, self._bl, self._keep())
 
     def _load(self, H, f, A, bupper, blower, keep) -> None:
-        """Give DAQP the problem (Hessian H, linear term f, general rows A, the bounds of
-        [x; A x]) in its least-distance form, with the general rows ``keep`` marks (None: every
-        row): to the model for that many rows, with the working set of the last solve whenever
-        the rows it is given differ from the ones it solved last (DAQP keeps its own otherwise).
-
-        DAQP solves min 1/2 x'Hx + f'x s.t. blower <= [x; A x] <= bupper as the least-distance
-        problem of y = R x + R^-T f (H = R'R, R upper triangular; Arnstrom et al. 2022,
-        sec. 2): its own update computes R, R^-1 and M = A R^-1 in plain loops whenever H or A
-        changes. Here R^-1 comes from LAPACK (``potrf``, ``trtri``; once per Hessian: a constant
-        one is factorised once) and M and v = R^-T f from BLAS, and DAQP is given the problem
-        min 1/2 y'y + v'y s.t. blower <= [R^-1; A R^-1] y <= bupper (H = I, for which its
-        update only copies and scales the rows); ``solve`` maps its solution back, x = R^-1 y.
-        The rows, their order and their duals are the same (only the variable changed)."""
-        n = self._rows.n
-        if self._factored != self._h_version:   # R^-1 of the current Hessian
-            R, info = lapack.dpotrf(H.T, lower=0, clean=1)   # (H symmetric: H.T is H, column-major)
-            R_inv, info_inv = lapack.dtrtri(R, lower=0) if info == 0 else (R, info)
-            self._singular = bool(info or info_inv)   # not positive definite: ``solve`` fails
-            self._M[:n] = R_inv
-            self._factored = self._h_version
-        R_inv = self._M[:n]
-        np.matmul(A, R_inv, out=self._M[n:])
-        np.dot(f, R_inv, out=self._v)
-        M = self._M
+        """Give DAQP the problem with the general rows ``keep`` marks (None: every row): to the
+        model for that many rows, with H when it has not seen the current one, and with the
+        working set of the last solve whenever the rows it is given differ from the ones it
+        solved last (DAQP keeps its own otherwise)."""
         if keep is None:
             given, count = b"", len(self._general)
         else:
             given = keep.tobytes()
             if given != self._given:
                 self._kept = np.flatnonzero(keep)
-                self._at = np.concatenate((self._at[:n], self._kept + n))
-            M, bupper, blower = M[self._at], bupper[self._at], blower[self._at]
+                self._at = np.concatenate((self._at[:self._rows.n], self._kept + self._rows.n))
+            A, bupper, blower = A[self._kept], bupper[self._at], blower[self._at]
             count = len(self._kept)
         entry: _DAQPModel = self._models.get(count) or self._models.setdefault(count, _DAQPModel(self._settings))
         sense = None
         if entry is not self._entry or given != self._given:   # the working set by row
             lam = self._lam[self._at]
             sense = self._sense_eq[self._at] | _DAQP_SENSE[np.sign(lam).astype(np.intp) + 1]
-        entry.load(self._eye, self._v, M, bupper, blower, sense)
+        entry.load(H, f, A, bupper, blower, sense, self._h_version)
         self._entry, self._given, self._model = entry, given, entry.model
 
     @property
@@ -516,7 +492,8 @@ class DAQPBackend:
 
     def update_layout(self, H, f, A_t, bupper, blower, dual_scale, keep) -> None:
         """``update`` from ``layout``'s outputs (CasADi's column-major matrices); H None: the
-        Hessian is constant, and its factor R^-1 is kept (``_load``)."""
+        Hessian is constant, and DAQP keeps its factorisation (daqp's ``update`` refactorises
+        only when given H: the update mask without ``UPDATE_Rinv``)."""
         self._dual_scale = dual_scale
         if H is not None:
             self._h_version += 1
@@ -524,10 +501,7 @@ class DAQPBackend:
                    keep if self.screens(self._rows.n, len(self._general)) else None)
 
     def solve(self) -> QPResult:
-        if self._singular:   # a Hessian that is not positive definite (``_load``)
-            return QPResult(Status.FALLBACK_NUMERICAL, 0, np.full(self._rows.n, np.nan), np.zeros(self._rows.m))
-        y, _, exitflag, info = self._model.solve()
-        x = self._M[:self._rows.n] @ y   # x = R^-1 y (``_load``)
+        x, _, exitflag, info = self._model.solve()
         if self._given:   # some general rows left out: their duals are 0
             lam = self._lam
             lam[:] = 0.0
