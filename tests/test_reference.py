@@ -451,12 +451,12 @@ def test_segments_the_blockers_show_clear_cross_only_free_cells(horizon):
 
 
 def test_the_waypoint_interpolation_is_point_at():
-    from kcpmpc.planning.reference import _interpolate
+    from kcpmpc.planning.route import interpolate
     rng = np.random.default_rng(0)
     path = np.cumsum(rng.normal(size=(6, 2)), axis=0)
     arc = arc_lengths(path)
     for s in np.concatenate([rng.uniform(-1.0, arc[-1] + 1.0, 50), arc]):
-        assert _interpolate(float(s), arc.tolist(), path[:, 0].tolist(), path[:, 1].tolist()) == \
+        assert interpolate(float(s), arc.tolist(), path[:, 0].tolist(), path[:, 1].tolist()) == \
             tuple(point_at(path, arc, float(s)).tolist())
 
 

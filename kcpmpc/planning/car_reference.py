@@ -92,7 +92,9 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from .grid import Grid, arc_lengths, point_at, project
-from .reference import LOOKAHEAD_FRACTIONS, ReferenceGenerator, as_point
+from .extents import as_point
+from .reference import ReferenceGenerator
+from .waypoint import LOOKAHEAD_FRACTIONS
 from ..core import check_array, check_number
 
 __all__ = ["CarReference", "car_reference_options"]
