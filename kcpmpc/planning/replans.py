@@ -7,8 +7,9 @@ smoothing. The goal is the target's cell if that cell is free and connected to t
 with ``scipy.ndimage.label``, so A* never exhausts the grid: beforehand, or, when the last plan
 reached the target, once the search has not ended within its first call); otherwise the free cell
 of the start's component nearest to the target (a warning is logged once per target). The search
-is ``grid.GridSearch`` (8-connected A*, octile heuristic, no corner cutting, ties broken by cell
-index, so the symmetric deadlock is broken the same way every time) with the pockets' extra cost.
+is ``grid.GridSearch`` (compiled: ``csearch``; 8-connected A*, octile heuristic, no corner
+cutting, ties broken by cell index, so the symmetric deadlock is broken the same way every time)
+with the pockets' extra cost.
 A replan's search is anytime: at most ``search_per_call`` cells a call, the current path followed
 meanwhile, and within ``budget_ms``.
 
@@ -34,6 +35,7 @@ from scipy import ndimage
 
 from .extents import is_static, swept_distance
 from .field import AUTO_PAD_LARGE
+from .csearch import CompiledGridSearch, grid_search_for
 from .grid import Grid, GridSearch, arc_lengths, point_at, project
 from .route import PathChecks
 from ..core import ProgressMonitor
@@ -58,7 +60,7 @@ class PlanJob:
     start_pt: np.ndarray
     goal: Tuple[int, int]
     goal_pt: np.ndarray
-    search: Optional[GridSearch]   # None: to be labelled first (``Replanning._label``)
+    search: Optional[CompiledGridSearch | GridSearch]   # None: to be labelled first (``Replanning._label``)
     optimistic: bool
 
 
@@ -197,9 +199,11 @@ class Replanning(PathChecks):
             return
         self._set_path(path, job.goal_pt)
 
-    def _cell_search(self, grid: Grid, start: Tuple[int, int], goal: Tuple[int, int]) -> GridSearch:
-        """The ``GridSearch`` from cell ``start`` to ``goal`` with the pockets' extra cost."""
-        return GridSearch(grid.free, start, goal, self._pocket_cost(grid))
+    def _cell_search(self, grid: Grid, start: Tuple[int, int],
+                     goal: Tuple[int, int]) -> CompiledGridSearch | GridSearch:
+        """The search (``GridSearch``, compiled where it can be: ``csearch.grid_search_for``) from
+        cell ``start`` to ``goal`` with the pockets' extra cost."""
+        return grid_search_for(grid.free, start, goal, self._pocket_cost(grid))
 
     def _route(self, grid: Grid, position, start_pt, goal, goal_pt, search=None) -> Optional[np.ndarray]:
         """The path from the position to ``goal_pt`` (in the goal cell ``goal``): A* from the

@@ -1,0 +1,50 @@
+"""The compiled grid search is ``GridSearch``: the same cells expanded, the same result, whole or
+in parts, with and without extra costs (random grids as the oracle's inputs)."""
+import numpy as np
+import pytest
+
+from kcpmpc.planning.csearch import CompiledGridSearch, compiled_search_library, grid_search_for
+from kcpmpc.planning.grid import GridSearch
+
+needs_compiler = pytest.mark.skipif(compiled_search_library() is None, reason="no C compiler")
+
+
+@needs_compiler
+def test_the_compiled_search_expands_what_grid_search_expands_whole_and_in_parts():
+    rng = np.random.default_rng(3)
+    for trial in range(60):
+        nx, ny = (int(n) for n in rng.integers(3, 40, 2))
+        free = rng.random((nx, ny)) > rng.uniform(0.0, 0.45)
+        start = tuple(int(v) for v in rng.integers(0, [nx, ny]))
+        goal = tuple(int(v) for v in rng.integers(0, [nx, ny]))
+        free[start] = True
+        extra = rng.uniform(0, 10, (nx, ny)) * (rng.random((nx, ny)) < 0.3) if trial % 3 == 0 else None
+        parts = [int(rng.integers(1, 30)) for _ in range(100)] if trial % 2 else [None]
+        python, compiled = GridSearch(free, start, goal, extra), CompiledGridSearch(free, start, goal, extra)
+        for expansions in parts:
+            done = python.run(expansions)
+            assert compiled.run(expansions) == done
+            assert (compiled.expanded, compiled.complete, compiled.exhausted) == \
+                (python.expanded, python.complete, python.exhausted)
+            assert compiled.result() == python.result()
+            if done:
+                break
+
+
+@needs_compiler
+def test_a_deadline_in_the_past_stops_the_compiled_search_after_its_first_cells():
+    free = np.ones((60, 60), dtype=bool)
+    free[5:60, 30] = False   # a wall to go round: hundreds of cells
+    search = grid_search_for(free, (0, 0), (59, 59))
+    assert isinstance(search, CompiledGridSearch)
+    assert not search.run(deadline=0.0)   # perf_counter's clock is far past 0
+    partial = search.result()
+    assert not partial.complete and search.expanded == 64   # the clock is read every 64 cells
+    assert search.run()                  # goes on to the goal
+    assert search.result().cells[-1] == (59, 59)
+
+
+def test_without_the_library_the_python_search_runs(monkeypatch):
+    from kcpmpc.planning import csearch
+    monkeypatch.setattr(csearch, "compiled_search_library", lambda: None)
+    assert isinstance(csearch.grid_search_for(np.ones((3, 3), dtype=bool), (0, 0), (2, 2)), GridSearch)
