@@ -30,6 +30,8 @@ from .grid import arc_lengths, path_segments, point_at, project_segments
 
 __all__ = ["PathChecks", "interpolate"]
 
+_LOOP_PAIRS = 24   # (mover, segment) pairs screened in Python floats; more: in one array operation
+
 
 class PathChecks(ObstacleField):
     """The current path (``path_``, leading to ``goal_``), its caches and its checks: the second
@@ -211,13 +213,23 @@ class PathChecks(ObstacleField):
         for i, bound in zip(ext.static_index, bounds[j]):
             keep[i] = bound < threshold
         if self.prediction_horizon == 0.0 and ext.moving_index:
-            for i, cx, cy, extent in ext.moving_circles(t):
-                d2 = math.inf
-                for ax, ay, abx, aby, _, divisor, _ in segments[j:]:
-                    u = min(max(((cx - ax) * abx + (cy - ay) * aby) / divisor, 0.0), 1.0)
-                    dx, dy = ax + u * abx - cx, ay + u * aby - cy
-                    d2 = min(d2, dx * dx + dy * dy)
-                keep[i] = math.sqrt(d2) - extent - SCREEN_SLACK < threshold
+            if len(ext.moving_index) * (len(segments) - j) <= _LOOP_PAIRS:
+                for i, cx, cy, extent in ext.moving_circles(t):
+                    d2 = math.inf
+                    for ax, ay, abx, aby, _, divisor, _ in segments[j:]:
+                        u = min(max(((cx - ax) * abx + (cy - ay) * aby) / divisor, 0.0), 1.0)
+                        dx, dy = ax + u * abx - cx, ay + u * aby - cy
+                        d2 = min(d2, dx * dx + dy * dy)
+                    keep[i] = math.sqrt(d2) - extent - SCREEN_SLACK < threshold
+            else:   # many movers (a perceived scene): every (mover, segment) pair at once
+                moving = np.asarray(ext.moving_index)
+                centres = ext.circles(t, 0.0)[0][moving]
+                seg = np.asarray(segments[j:])   # start x, y, vector x, y, squared length, divisor
+                q = centres[:, None, :] - seg[None, :, 0:2]
+                u = np.clip((q[..., 0] * seg[:, 2] + q[..., 1] * seg[:, 3]) / seg[:, 5], 0.0, 1.0)
+                gap = np.hypot(q[..., 0] - u * seg[:, 2], q[..., 1] - u * seg[:, 3]).min(axis=1)
+                for i, near in zip(ext.moving_index, (gap - ext.extent[moving] - SCREEN_SLACK < threshold).tolist()):
+                    keep[i] = near
         if all(keep):
             return None
         return keep
