@@ -213,18 +213,24 @@ class CompiledGridSearch:
         complete = s == self._goal
         self._state = np.array([1, 0, s, int(complete), 0], dtype=np.int64)
         self._best_h = np.array([math.inf])
+        # the arguments of every run but the last three (the arrays never move)
+        hf, hh, hk = self._heap
+        weight = None if self._weight is None else self._weight.ctypes.data
+        self._args = (w, self._free.ctypes.data, weight, self._goal_ij[0], self._goal_ij[1], self._goal, s,
+                      self._cost.ctypes.data, self._parent.ctypes.data, self._open.ctypes.data, hf.ctypes.data,
+                      hh.ctypes.data, hk.ctypes.data, self._state.ctypes.data, self._best_h.ctypes.data)
 
     @property
     def expanded(self) -> int:
-        return int(self._state[1])
+        return self._state.item(1)
 
     @property
     def complete(self) -> bool:
-        return bool(self._state[3])
+        return bool(self._state.item(3))
 
     @property
     def exhausted(self) -> bool:
-        return bool(self._state[4])
+        return bool(self._state.item(4))
 
     @property
     def done(self) -> bool:
@@ -238,13 +244,7 @@ class CompiledGridSearch:
         fn = compiled_search_library()
         assert fn is not None   # built by ``grid_search_for`` before this search was made
         stop = -1 if expansions is None else self.expanded + int(expansions)
-        gi, gj = self._goal_ij
-        hf, hh, hk = self._heap
-        weight = None if self._weight is None else self._weight.ctypes.data
-        fn(self._w, self._free.ctypes.data, weight, gi, gj, self._goal, self._start, self._cost.ctypes.data,
-           self._parent.ctypes.data, self._open.ctypes.data, hf.ctypes.data, hh.ctypes.data, hk.ctypes.data,
-           self._state.ctypes.data, self._best_h.ctypes.data, stop, -1.0 if deadline is None else float(deadline),
-           _CHECK_EVERY)
+        fn(*self._args, stop, -1.0 if deadline is None else float(deadline), _CHECK_EVERY)
         return self.done
 
     def result(self) -> Search:
@@ -257,7 +257,7 @@ class CompiledGridSearch:
         while k >= 0:
             i, j = divmod(k, w)
             cells.append((i - 1, j - 1))
-            k = int(parent[k])
+            k = int(parent.item(k))
         return Search(cells[::-1], self.complete, float(self._cost[end]), self.expanded)
 
 
