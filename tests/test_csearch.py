@@ -3,10 +3,10 @@ in parts, with and without extra costs (random grids as the oracle's inputs)."""
 import numpy as np
 import pytest
 
-from kcpmpc.planning.csearch import CompiledGridSearch, compiled_search_library, grid_search_for
+from kcpmpc.planning.csearch import CompiledGridSearch, grid_search_for, search_compiler
 from kcpmpc.planning.grid import GridSearch
 
-needs_compiler = pytest.mark.skipif(compiled_search_library() is None, reason="no C compiler")
+needs_compiler = pytest.mark.skipif(search_compiler() is None, reason="no C compiler")
 
 
 @needs_compiler

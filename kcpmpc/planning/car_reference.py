@@ -213,8 +213,9 @@ class _PoseSearch:
         """Whether the search has ended (``complete`` or ``exhausted``)."""
         return self.complete or self.exhausted
 
-    def result(self) -> "_PoseSearch":
-        """The search itself (``ReferenceGenerator._route``'s argument)."""
+    def result(self, partial: bool = True) -> "_PoseSearch":
+        """The search itself (``ReferenceGenerator._route``'s argument; ``partial`` as
+        ``GridSearch.result``'s, unused: the search holds its way)."""
         return self
 
     # -- set-up --------------------------------------------------------------------------------

@@ -11,7 +11,7 @@ cell index, the same way), the costs and the heuristic in the same floating-poin
 read on ``time.perf_counter``'s clock (``CLOCK_MONOTONIC``). Its state lives in numpy arrays held
 by ``CompiledGridSearch``, so a search runs in parts like ``GridSearch``.
 
-The library is built once with the system's C compiler (``$CC``, else ``cc`` or ``gcc``) into
+The library is built once with the system's C compiler (``search_compiler``) into
 ``kcpmpc.core.cache_root()/compiled`` (written atomically, keyed by the source and the compiler)
 and loaded with ``ctypes``; without a compiler, or when the build fails (logged once),
 ``grid_search_for`` gives the Python ``GridSearch``.
@@ -33,7 +33,7 @@ import numpy as np
 from .grid import GridSearch, Search
 from ..core import atomic_path, cache_root
 
-__all__ = ["CompiledGridSearch", "compiled_search_library", "grid_search_for"]
+__all__ = ["CompiledGridSearch", "compiled_search_library", "grid_search_for", "search_compiler"]
 
 logger = logging.getLogger(__name__)
 
@@ -145,13 +145,16 @@ _FLAGS = ["-O2", "-shared", "-fPIC", "-ffp-contract=off"]
 _CHECK_EVERY = 64   # expansions between two looks at the clock (``grid._CHECK_EVERY``'s value)
 
 
+def search_compiler() -> Optional[str]:
+    """The C compiler the search is built with: ``$CC``, else ``cc`` or ``gcc`` on the path."""
+    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+
+
 @functools.lru_cache(maxsize=1)
 def compiled_search_library() -> Optional[Any]:
     """The compiled search (a ``ctypes`` function), built on first use and cached on disk; None
-    without a C compiler or when the build fails (logged once; ``$KCPMPC_COMPILE=0``: not built)."""
-    if os.environ.get("KCPMPC_COMPILE") == "0":
-        return None
-    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    without a C compiler or when the build fails (logged once)."""
+    compiler = search_compiler()
     if compiler is None:
         logger.info("no C compiler found; the reference generator's grid search runs in Python")
         return None
@@ -247,10 +250,10 @@ class CompiledGridSearch:
         fn(*self._args, stop, -1.0 if deadline is None else float(deadline), _CHECK_EVERY)
         return self.done
 
-    def result(self) -> Search:
+    def result(self, partial: bool = True) -> Search:
         """``GridSearch.result``: to the goal when complete, [] when exhausted, else the partial
-        path to the expanded cell nearest the goal by the heuristic."""
-        if self.exhausted:
+        path to the expanded cell nearest the goal by the heuristic (``partial`` False: [])."""
+        if self.exhausted or not (partial or self.complete):
             return Search([], False, math.inf, self.expanded)
         end = self._goal if self.complete else int(self._state[2])
         cells, k, w, parent = [], end, self._w, self._parent

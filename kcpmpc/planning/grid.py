@@ -260,10 +260,11 @@ class GridSearch:
         self.exhausted = not self.complete and not heap
         return self.done
 
-    def result(self) -> Search:
+    def result(self, partial: bool = True) -> Search:
         """The ``Search`` so far: to the goal when complete, [] when exhausted, else the
-        partial path to the expanded cell nearest the goal by the heuristic."""
-        if self.exhausted:   # the goal is unreachable
+        partial path to the expanded cell nearest the goal by the heuristic (``partial`` False:
+        [], not traced)."""
+        if self.exhausted or not (partial or self.complete):   # the goal unreachable, or not traced
             return Search([], False, math.inf, self.expanded)
         end = self._goal if self.complete else self._best
         cells, k, w = [], end, self._w

@@ -63,6 +63,7 @@ from typing import Any, Optional
 
 import numpy as np
 
+from .csearch import compiled_search_library
 from .extents import as_point, workspace_bounds
 from .field import AUTO_PAD, MAX_CELLS
 from .waypoint import Waypoints
@@ -210,6 +211,7 @@ class ReferenceGenerator(Waypoints):
         self._static_cache = None
         self._base = None
         self._geometry = None
+        compiled_search_library()   # the compiled search built (once) now, not in a control step
         self.reset()
 
     def reset(self) -> None:

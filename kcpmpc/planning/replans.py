@@ -191,7 +191,8 @@ class Replanning(PathChecks):
         if job.search.done:
             self._job = None
         position = job.call[0]
-        path = self._route(job.grid, position, job.start_pt, job.goal, job.goal_pt, job.search.result())
+        # an unfinished search's partial path is not used (``_route`` keeps the current path)
+        path = self._route(job.grid, position, job.start_pt, job.goal, job.goal_pt, job.search.result(partial=False))
         if path is None:   # not ended (or the budget ran out): keep the current path meanwhile
             return
         if (job.previous is not None and job.start_pt is position
@@ -215,14 +216,13 @@ class Replanning(PathChecks):
         if search is None:
             found = self._cell_search(grid, grid.cell(start_pt), goal)
             found.run(None, self._deadline)
-            search = found.result()
+            search = found.result(partial=False)
         self.replan_complete_ = search.complete
-        cells = search.cells   # never empty: same component
         if not search.complete:
             if len(self.path_) < 2:
                 self._set_path(position[None], None)
             return None
-        pts = grid.centres[[i * grid.ny + j for i, j in cells[1:-1]]].reshape(-1, 2)
+        pts = grid.centres[[i * grid.ny + j for i, j in search.cells[1:-1]]].reshape(-1, 2)
         smooth = self._shortcut(grid, np.vstack([start_pt, pts, goal_pt]))
         return smooth if start_pt is position else np.vstack([position, smooth])
 
