@@ -139,6 +139,14 @@ int grid_search_run(int64_t w, const uint8_t *fl, const double *weight, int64_t 
     *best_h_out = best_h;
     return complete || state[4];
 }
+
+/* the cells from the start to cell end, following parent (-1 ends): written to out backwards
+   from the end; returns their number */
+int64_t grid_search_trace(const int64_t *parent, int64_t end, int64_t *out, int64_t capacity) {
+    int64_t n = 0;
+    for (int64_t k = end; k >= 0 && n < capacity; k = parent[k]) out[n++] = k;
+    return n;
+}
 """
 
 _FLAGS = ["-O2", "-shared", "-fPIC", "-ffp-contract=off"]
@@ -152,8 +160,8 @@ def search_compiler() -> Optional[str]:
 
 @functools.lru_cache(maxsize=1)
 def compiled_search_library() -> Optional[Any]:
-    """The compiled search (a ``ctypes`` function), built on first use and cached on disk; None
-    without a C compiler or when the build fails (logged once)."""
+    """The compiled search (``ctypes`` functions: the search, the tracing of its path), built on
+    first use and cached on disk; None without a C compiler or when the build fails (logged once)."""
     compiler = search_compiler()
     if compiler is None:
         logger.info("no C compiler found; the reference generator's grid search runs in Python")
@@ -172,15 +180,18 @@ def compiled_search_library() -> Optional[Any]:
                                    capture_output=True, timeout=120)
             finally:
                 src.unlink(missing_ok=True)
-        fn = ctypes.CDLL(str(lib)).grid_search_run
-    except (OSError, subprocess.SubprocessError) as exc:
+        loaded = ctypes.CDLL(str(lib))
+        fn, trace = loaded.grid_search_run, loaded.grid_search_trace
+    except (OSError, subprocess.SubprocessError, AttributeError) as exc:
         logger.warning("the grid search could not be compiled (%s); it runs in Python",
                        str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
         return None
     fn.restype = ctypes.c_int
     p, i64, f64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
     fn.argtypes = [i64, p, p, i64, i64, i64, i64, p, p, p, p, p, p, p, p, i64, f64, i64]
-    return fn
+    trace.restype = i64
+    trace.argtypes = [p, i64, p, i64]
+    return fn, trace
 
 
 class CompiledGridSearch:
@@ -244,10 +255,10 @@ class CompiledGridSearch:
         """``GridSearch.run``: at most ``expansions`` more cells, until ``deadline``."""
         if self.done:
             return True
-        fn = compiled_search_library()
-        assert fn is not None   # built by ``grid_search_for`` before this search was made
+        library = compiled_search_library()
+        assert library is not None   # built by ``grid_search_for`` before this search was made
         stop = -1 if expansions is None else self.expanded + int(expansions)
-        fn(*self._args, stop, -1.0 if deadline is None else float(deadline), _CHECK_EVERY)
+        library[0](*self._args, stop, -1.0 if deadline is None else float(deadline), _CHECK_EVERY)
         return self.done
 
     def result(self, partial: bool = True) -> Search:
@@ -255,13 +266,14 @@ class CompiledGridSearch:
         path to the expanded cell nearest the goal by the heuristic (``partial`` False: [])."""
         if self.exhausted or not (partial or self.complete):
             return Search([], False, math.inf, self.expanded)
-        end = self._goal if self.complete else int(self._state[2])
-        cells, k, w, parent = [], end, self._w, self._parent
-        while k >= 0:
-            i, j = divmod(k, w)
-            cells.append((i - 1, j - 1))
-            k = int(parent.item(k))
-        return Search(cells[::-1], self.complete, float(self._cost[end]), self.expanded)
+        end = self._goal if self.complete else self._state.item(2)
+        library = compiled_search_library()
+        assert library is not None
+        out = np.empty(self.expanded + 1, dtype=np.int64)   # a path holds expanded cells and its end
+        n = library[1](self._parent.ctypes.data, end, out.ctypes.data, len(out))
+        i, j = np.divmod(out[n - 1::-1], self._w)
+        cells = list(zip((i - 1).tolist(), (j - 1).tolist()))
+        return Search(cells, self.complete, float(self._cost[end]), self.expanded)
 
 
 def grid_search_for(free: np.ndarray, start: Tuple[int, int], goal: Tuple[int, int],
