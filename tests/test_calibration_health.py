@@ -39,7 +39,7 @@ def test_exchangeable_scores_rarely_report_a_shift_and_a_tenfold_one_at_once():
     rng = np.random.default_rng(0)
     _, q = _quantile(rng)
     false, detected = 0, []
-    for _ in range(300):
+    for run in range(300):
         h = CalibrationHealth(q, ALPHA)
         for s in np.abs(rng.normal(0, 1.0, 100)):
             h.update(s)
@@ -47,6 +47,8 @@ def test_exchangeable_scores_rarely_report_a_shift_and_a_tenfold_one_at_once():
         shifted = CalibrationHealth(q, ALPHA)
         for s in np.abs(rng.normal(0, 10.0, 100)):
             shifted.update(s)
+            if shifted.shift_detected and run < 299:   # detected_at is final once set; the last run's report is read
+                break
         detected.append(shifted.detected_at)
     assert false / 300 <= 100 * h.level
     assert all(d is not None and d <= 10 for d in detected) and np.median(detected) <= 3

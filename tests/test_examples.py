@@ -27,10 +27,11 @@ def test_example_reaches_all_targets_without_collision(name):
 @pytest.mark.parametrize("name", ["dynamic_sequence", "u_trap", "bicycle"])
 def test_other_qp_backends_reach_the_targets_too(name, solver):
     """The other QP back-ends on a few examples (the model and margin calibrated with the
-    default back-end, as a user switching ``--qp-solver`` gets them)."""
+    default back-end at the deployed margin for 0.98, as a user switching ``--qp-solver`` gets
+    them from ``kcpmpc run``: the cached model of ``test_example_reaches_all_targets_without_collision``)."""
     from kcpmpc.control.mpc import MPCSettings
     scenario = load_scenario(example_path(name))
-    model, calibration = default_model(scenario, progress=False)
+    model, calibration = default_model(scenario, progress=False, confidence=0.98)
     result = run_scenario(scenario, model, "rg", delta=margin_for(calibration, 0.98),
                           confidence=0.98, seed=0, settings=MPCSettings(solver=solver))
     assert result.reached_all, f"{name}/{solver}: reached {result.targets_reached}"
