@@ -95,14 +95,18 @@ def independent_qp_solution(model, system, x, reference, obstacles, delta, setti
         J += w * ca.sumsqr((p - reference) / L) + ca.sumsqr(np.sqrt(R) / h * U[:, k])
         J += ca.sumsqr(np.sqrt(Rd) / h * (U[:, k] - u_prev))
         u_prev = U[:, k]
+        # the first step's rows: their own slack alone; the later ones the shared slack too
+        e_k = eps[0] if k == 0 else eps_s + eps[k]
         for j in range(len(obstacles)):
-            opti.subject_to(ca.dot(ca.DM(Ah[k, j]), p) + ch[k, j] + eps_s + eps[k] >= delta)
+            opti.subject_to(ca.dot(ca.DM(Ah[k, j]), p) + ch[k, j] + e_k >= delta)
+        opti.subject_to(e_k <= settings.slack_max)
     J += settings.slack_quadratic * (eps_s ** 2 + ca.sumsqr(eps)) + settings.slack_linear * (eps_s + ca.sum1(eps))
     opti.minimize(J)
     opti.subject_to(opti.bounded(np.tile(system.u_lower, (N, 1)).T, U, np.tile(system.u_upper, (N, 1)).T))
+    if settings.terminal:  # the plan ends at rest: the unicycle's stop input, zero
+        opti.subject_to(U[:, N - 1] == 0)
     opti.subject_to(eps_s >= 0)
     opti.subject_to(eps >= 0)
-    opti.subject_to(eps_s + eps <= settings.slack_max)
     opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes", "tol": 1e-12,
                                                   "max_iter": 1000})
     sol = opti.solve()

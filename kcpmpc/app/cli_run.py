@@ -39,7 +39,8 @@ def _robot_run_args(q, system_names: List[str]) -> None:
                    help="MPC settings over the scenario's \"mpc\" and the system's defaults: "
                    "horizon, position_weight, terminal_weight, input_weight, rate_weight "
                    "(weights on inputs in units of their half range; a number or [one, per, "
-                   "input]), length_scale [m], e.g. horizon=15,input_weight=0.1")
+                   "input]), length_scale [m], terminal (true: the plan ends at rest; false), "
+                   "e.g. horizon=15,input_weight=0.1")
 
 
 def _run_args(q, scenario_help: str, system_names: List[str]) -> None:

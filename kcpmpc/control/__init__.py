@@ -3,7 +3,7 @@
 Modules: problem, qp, mpc, cbf, controllers, answer, compiled, fallback, mapped, perceived, qpdata, settings, slots, steps.
 """
 from .problem import (CONSTRAINT_FORMS, FORMULATIONS, MPCProblem, QPStructure, SlotGroup, limit_bounds,
-                      shared_problem)
+                      shared_problem, terminal_input)
 from .qp import (DAQPBackend, OSQPBackend, PIQPBackend, QPResult, Status, make_qp_solver, qp_solver_names,
                  reference_solution, register_qp_solver, unregister_qp_solver)
 from .mpc import (MPC)
@@ -21,8 +21,8 @@ from .settings import (MPCSettings, task_settings)
 from .slots import (ObstacleSlots)
 from .steps import (DEADLINE_CAUSES, MPCStep, QPData, SLACK_ACTIVE, slack_active)
 
-__all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'SlotGroup', 'limit_bounds',
-           'shared_problem', 'DAQPBackend', 'OSQPBackend', 'PIQPBackend', 'QPResult', 'Status',
+__all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'SlotGroup',
+           'limit_bounds', 'shared_problem', 'terminal_input', 'DAQPBackend', 'OSQPBackend', 'PIQPBackend', 'QPResult', 'Status',
            'make_qp_solver', 'qp_solver_names', 'reference_solution', 'register_qp_solver',
            'unregister_qp_solver', 'MPC', 'CBFQP', 'CBFController', 'ControllerFactory', 'ENTRY_POINT_GROUP',
            'MPCController', 'MPC_CONTROLLERS', 'controller_names', 'controller_needs_model',

@@ -4,13 +4,15 @@
          + S (eps_s^2 + sum_k eps_k^2) + rho (eps_s + sum_k eps_k)
     s.t. z_{k+1} = A_k z_k + B_k u_k + d_k          (the lifted model, linearised along the
                                                      previous plan: exact for a linear lift)
-         h_j(C_p z_k) + eps_s + eps_k >= Delta_k + R_jk   (every obstacle j, R_jk its region
+         h_j(C_p z_k) + e_k >= Delta_k + R_jk        (every obstacle j, R_jk its region
                                                      radius at step k; the workspace with R = 0)
-         x_min - eps_s - eps_k <= C_x z_k <= x_max + eps_s + eps_k   (declared state limits,
+         x_min - e_k <= C_x z_k <= x_max + e_k       (declared state limits,
                                                      tightened by the calibrated state errors)
          -dt r <= u_k - u_{k-1} <= dt r                  (declared input rates r, from the
                                                      input applied last u_{-1}; hard)
-         u_min <= u_k <= u_max,  eps >= 0,  eps_s + eps_k <= eps_max
+         u_min <= u_k <= u_max,  u_{N-1} = u_stop    (the terminal condition: the plan ends at
+                                                     rest, ``terminal_input``; hard)
+         eps >= 0,  e_k <= eps_max,  e_0 = eps_0, e_k = eps_s + eps_k (k >= 1)
 
 on normalised quantities: positions in units of the length scale L (``MPCSettings.length_scale``),
 each input in units of its half range h = (u_max - u_min) / 2 (the scaling of acados and do-mpc),
@@ -28,7 +30,10 @@ The QP and the NLP are this one problem; they differ only in the safety function
 The bilinear model z+ = A z + B u + sum_i u_i H_i z is linearised (by CasADi's Jacobians of the
 model's step function) along the previous plan shifted by one step, rolled out from the measured
 state: a time-varying linear model, still one QP per step. The slack structure (one shared slack
-eps_s, one per step eps_k, quadratic plus L1 penalty, bounded) follows Zeilinger et al. 2014.
+eps_s, one per step eps_k, quadratic plus L1 penalty, bounded) follows Zeilinger et al. 2014,
+except that the first step's rows (the position p_1 the applied input reaches) have their own
+slack alone (``_step_slacks``): an infeasible tail does not relax the applied step. With the terminal condition the MPC is
+recursively feasible for static obstacles and an exact model (``terminal_input``).
 
 ``MPCProblem`` holds the expressions (the cost and the safety rows written once in the plan's
 positions, ``_positions_cost_safety``); ``qp_data`` derives the QP's sparse data (P, q, A, l, u)
@@ -41,7 +46,7 @@ its count and its slot size), each slot the kind's parameters (``Obstacle.pack``
 per step (the predicted motion) and its region radius per step R_jk (the conformal region of its
 predicted position, ``kcpmpc.prediction``; 0 without one), that the MPC fills every step; the
 safety function of a slot is the kind's ``casadi_distance`` (one row per convex piece), and its
-row at step k reads h_j + eps_s + eps_k >= Delta_k + R_jk. A long robot's rows are written per
+row at step k reads h_j + e_k >= Delta_k + R_jk. A long robot's rows are written per
 covering disc of its footprint (``kcpmpc.world.footprint``), at the disc's centre, a function of
 the plan's pose.
 """
@@ -55,16 +60,17 @@ from typing import Optional, Sequence, Tuple, Type
 import casadi as ca
 import numpy as np
 
+from ..core import check_terminal
 from ..world import Footprint, Obstacle, Workspace, disc_centres, named_limits
 
-__all__ = ["MPCProblem", "QPStructure", "SlotGroup", "shared_problem", "limit_bounds", "CONSTRAINT_FORMS",
-           "FORMULATIONS"]
+__all__ = ["MPCProblem", "QPStructure", "SlotGroup", "shared_problem", "limit_bounds", "terminal_input",
+           "CONSTRAINT_FORMS", "FORMULATIONS"]
 
 CONSTRAINT_FORMS = ("halfspace", "nonlinear")
 FORMULATIONS = ("condensed", "sparse")
 #: the settings that enter the problem's expressions (the rest choose back-ends and behaviour)
 PROBLEM_SETTINGS = ("horizon", "position_weight", "terminal_weight", "input_weight", "rate_weight",
-                    "length_scale", "slack_quadratic", "slack_linear", "slack_max")
+                    "length_scale", "slack_quadratic", "slack_linear", "slack_max", "terminal")
 #: problems kept by ``shared_problem`` per process (least recently used dropped first)
 SHARED_PROBLEMS = 16
 _SHARED: "OrderedDict[str, MPCProblem]" = OrderedDict()
@@ -232,7 +238,7 @@ class MPCProblem:
         self.linear = ca.vertcat(ca.DM.zeros(m * N + Z.numel()), ca.DM.ones(1 + N) * s.slack_linear)
         J = ca.sumsqr(self.residuals) + ca.dot(self.linear, w)
         self.g_dyn = ca.vertcat(*dyn) if dyn else ca.SX(0, 1)
-        self.g_slack = eps_s + eps  # <= eps_max
+        self.g_slack = self._step_slacks(eps_s, eps)  # <= eps_max
         self.w, self.J = w, J
         self.theta = ca.vertcat(*[ca.vec(q) for q in params])
         self.n_w = int(w.numel())
@@ -241,8 +247,12 @@ class MPCProblem:
         self.positions = ca.vec(positions[:2, :])  # [p_1; ...; p_N]
         self.plan = ca.Function("plan", [w, self.theta], [self.positions])
         nz = Z.numel()
-        self.lbw = np.concatenate([np.tile(system.u_lower, N), np.full(nz, -np.inf), np.zeros(1 + N)])
-        self.ubw = np.concatenate([np.tile(system.u_upper, N), np.full(nz, np.inf), np.full(1 + N, np.inf)])
+        lo_u, hi_u = np.tile(system.u_lower, N), np.tile(system.u_upper, N)
+        self.terminal_input = terminal_input(system, settings)
+        if self.terminal_input is not None:  # the plan ends at rest: its last input is the stop input
+            lo_u[-m:] = hi_u[-m:] = self.terminal_input
+        self.lbw = np.concatenate([lo_u, np.full(nz, -np.inf), np.zeros(1 + N)])
+        self.ubw = np.concatenate([hi_u, np.full(nz, np.inf), np.full(1 + N, np.inf)])
         self._qp: Optional[QPStructure] = None
         self._solvers: dict = {}
 
@@ -250,7 +260,7 @@ class MPCProblem:
     def _positions_cost_safety(P, Pbar, U, eps_s, eps, ref, u_prev, delta, groups, workspace,
                                radius, settings, constraint, offsets=None):
         """The weighted residuals of the cost (J = ||res||^2 + lin'w) and the safety rows
-        h + eps_s + eps_k - Delta_k - R_jk (>= 0), in the positions P = [p_1 .. p_N] and the
+        h + e_k - Delta_k - R_jk (>= 0), e_k the step's slack (``_step_slacks``), in the positions P = [p_1 .. p_N] and the
         shifted plan's Pbar (the half-spaces' expansion points); ``U`` and ``u_prev`` are the
         inputs in units of their half ranges, the positions are divided by the length scale here;
         ``groups``: (slot group, its parameters (n, count), its translations (2 count, N), its
@@ -290,7 +300,7 @@ class MPCProblem:
             Aw, cw = workspace.halfspaces(radius)
             hw = ca.vertcat(*[ca.mtimes(ca.DM(Aw), c) + ca.DM(cw) for c in centres])
             box = ca.Function("h_box", [ps], [hw, ca.jacobian(hw, ps)])
-        safety = []
+        safety, slack = [], MPCProblem._step_slacks(eps_s, eps)
         for k in range(N):
             pk, pbar = P[:, k], Pbar[:, k]
             hk = []
@@ -308,23 +318,35 @@ class MPCProblem:
             elif workspace is not None:  # a box: exact and linear in both forms
                 Aw, cw = workspace.halfspaces(radius)
                 hk.append(ca.mtimes(ca.DM(Aw), pk) + ca.DM(cw))
-            safety.append((ca.vertcat(*hk) if hk else ca.SX(0, 1)) + eps_s + eps[k] - delta[k])
+            safety.append((ca.vertcat(*hk) if hk else ca.SX(0, 1)) + slack[k] - delta[k])
         return ca.vertcat(*res), ca.vertcat(*safety)
+
+    @staticmethod
+    def _step_slacks(eps_s, eps):
+        """The slack of each step's rows (safety and state limits): the first step's (the
+        position p_1 that the applied input u_0 reaches) its own eps_0 alone, every later step's
+        eps_s + eps_k. A shared slack relaxes every row it enters, so one that entered the first
+        step's would let a tail that cannot be kept (a plan whose end cannot stay clear) pull the
+        applied input into an obstacle at no cost. With a slack of its own under the exact L1
+        penalty rho, the first step is relaxed only where keeping its rows would cost the rest
+        of the problem more than rho per unit (Fletcher 1987, sec. 14.3), which the tracking
+        cost does not reach, so in effect only as its own rows need."""
+        return ca.vertcat(eps[0], eps[1:] + eps_s)
 
     @staticmethod
     def _state_limit_rows(X, eps_s, eps, lower, upper):
         """The soft state limits on the predicted states X = [x_1 .. x_N] (the limited
         components, C z_k, linear in the lifted states: the same rows in the QP and the NLP):
-        upper_i - x_ik + eps_s + eps_k >= 0 and x_ik - lower_i + eps_s + eps_k >= 0 for each
+        upper_i - x_ik + e_k >= 0 and x_ik - lower_i + e_k >= 0 (``_step_slacks``) for each
         finite bound, softened by the obstacles' slacks (their exact L1 penalty keeps them zero
         whenever the limits can be kept; a slack is then in the state's units)."""
-        rows = []
+        rows, slack = [], MPCProblem._step_slacks(eps_s, eps)
         for k in range(X.shape[1]):
             for i in range(X.shape[0]):
                 if np.isfinite(upper[i]):
-                    rows.append(upper[i] - X[i, k] + eps_s + eps[k])
+                    rows.append(upper[i] - X[i, k] + slack[k])
                 if np.isfinite(lower[i]):
-                    rows.append(X[i, k] - lower[i] + eps_s + eps[k])
+                    rows.append(X[i, k] - lower[i] + slack[k])
         return ca.vertcat(*rows) if rows else ca.SX(0, 1)
 
     @staticmethod
@@ -459,6 +481,25 @@ class MPCProblem:
         if key not in self._solvers:
             self._solvers[key] = ca.nlpsol("mpc_nlp", "ipopt", self.nlp()[0], opts)
         return self._solvers[key]
+
+
+def terminal_input(system, settings) -> Optional[np.ndarray]:
+    """The plan's last input under ``MPCSettings.terminal`` (None: no terminal condition): the
+    system's stop input (``System.stop_input``) where it does not depend on the state (velocity
+    inputs: body, wheel or rim speeds, a steering angle), so every plan ends at rest and the
+    previous plan shifted by one step, its stop input repeated, stays at rest at its last
+    position: for static obstacles and an exact model that shifted plan keeps every row the
+    previous plan kept (Mayne et al. 2000, the terminal set of equilibria; the half-spaces taken
+    at it are tight, so they hold too), and the problem stays feasible from step to step. A
+    system whose stop input depends on its state (an acceleration input: ``KinematicBicycle``)
+    gets none (its braking is the fallback's). The stop input must be reachable within the
+    input and rate limits over the horizon (``kcpmpc.core.validation.check_terminal``)."""
+    if not settings.terminal or system.state_dependent_stop:
+        return None
+    stop = np.asarray(system.stop_input(np.zeros(system.n_x)), dtype=float)
+    check_terminal("terminal", stop, system.u_lower, system.u_upper, system.input_rate_bounds(),
+                   settings.horizon, list(system.input_names))
+    return stop
 
 
 def _turning_offsets(system, footprint: Optional[Footprint]) -> Optional[np.ndarray]:

@@ -30,6 +30,14 @@ class MPCSettings:
     command line (``--mpc``) and a system (``System.mpc_defaults``) set (``task_settings``).
     slack_quadratic S, slack_linear rho (an exact penalty above the constraint
     multipliers, so slacks stay zero whenever the tightened problem is feasible), slack_max eps_max.
+    The first step's rows (those of the position the applied input reaches) have a slack of their
+    own, not the shared one: a tail that cannot be kept is relaxed without relaxing the step
+    that is applied.
+    terminal: the plan ends at rest (True, the default): its last input is the system's stop
+    input (``kcpmpc.control.problem.terminal_input``), which makes the MPC recursively feasible
+    for static obstacles; it must be reachable within the input and rate limits over the horizon
+    (checked, one line). A system whose stop input depends on its state (an acceleration input)
+    has no terminal condition. Also a setting of a scenario's ``"mpc"`` and ``--mpc``.
     constraint: ``halfspace`` (QP) or ``nonlinear`` (NLP, IPOPT).
     solver: the QP back-end: a registered name (``kcpmpc.control.qp.qp_solver_names()``: ``osqp``,
     ``daqp``, ``piqp``), a class or factory called with ``solver_options``, or an object with
@@ -94,6 +102,7 @@ class MPCSettings:
     input_weight: object = 0.05
     rate_weight: object = 0.5
     length_scale: float = 1.0
+    terminal: bool = True
     slack_quadratic: float = 1e4
     slack_linear: float = 1e3
     slack_max: float = 0.5

@@ -4,7 +4,7 @@ Modules: validation, atomic, jsonsafe, parallel, progress, protocols, status, pl
 """
 from .validation import (MPC_OPTIONS, NotFittedError, available_memory, bounded, check_array, check_choice,
                          check_fields, check_is_fitted, check_memory, check_model_fits, check_mpc_options,
-                         check_number, check_point, check_points, check_vector, did_you_mean, format_number,
+                         check_number, check_terminal, check_point, check_points, check_vector, did_you_mean, format_number,
                          is_number, one_line, show)
 from .atomic import (OutputError, atomic_path, atomic_write, cache_root, check_writable, clean_stale, code_digest,
                      exclusive, package_digest)
@@ -34,7 +34,7 @@ from .names import (CONTROLLER_ENTRY_POINTS, DEFAULT_ACI_GAMMA, EXAMPLES_DIR, LI
 
 __all__ = ['MPC_OPTIONS', 'NotFittedError', 'available_memory', 'bounded', 'check_array', 'check_choice',
            'check_fields', 'check_is_fitted', 'check_memory', 'check_model_fits', 'check_mpc_options',
-           'check_number', 'check_point', 'check_points', 'check_vector', 'did_you_mean', 'format_number',
+           'check_number', 'check_terminal', 'check_point', 'check_points', 'check_vector', 'did_you_mean', 'format_number',
            'is_number', 'one_line', 'show', 'OutputError', 'atomic_path', 'atomic_write', 'cache_root',
            'check_writable', 'clean_stale', 'code_digest', 'exclusive', 'package_digest', 'RESULT_DIGITS',
            'dumps', 'loads', 'nesting_depth', 'rounded', 'value_depth', 'TaskError',

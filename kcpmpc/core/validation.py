@@ -20,7 +20,7 @@ import numpy as np
 __all__ = ["show", "did_you_mean", "one_line", "format_number", "is_number", "check_number",
            "check_choice", "check_array", "check_vector", "check_point", "check_points",
            "check_is_fitted", "check_model_fits", "NotFittedError", "available_memory", "check_memory",
-           "MPC_OPTIONS", "check_mpc_options", "bounded", "check_fields"]
+           "MPC_OPTIONS", "check_mpc_options", "check_terminal", "bounded", "check_fields"]
 
 _SHOW_CHARS = 60
 
@@ -289,11 +289,15 @@ def check_memory(name: str, needed: float, what: str) -> None:
 #: ``length_scale`` (metres) a number > 0, the weights numbers >= 0 (``input_weight`` and
 #: ``rate_weight`` also one per input)
 MPC_OPTIONS = ("horizon", "position_weight", "terminal_weight", "input_weight", "rate_weight",
-               "length_scale")
+               "length_scale", "terminal")
 _PER_INPUT = ("input_weight", "rate_weight")
 
 
 def _mpc_option(name: str, key: str, value: Any) -> Any:
+    if key == "terminal":
+        if not isinstance(value, (bool, np.bool_)):
+            raise ValueError(f"{name}: must be true or false, got {show(value)}")
+        return bool(value)
     if key == "horizon":
         return check_number(name, value, integer=True, at_least=1)
     if key == "length_scale":
@@ -304,6 +308,29 @@ def _mpc_option(name: str, key: str, value: Any) -> Any:
             raise ValueError(f"{name}: must be a number >= 0 or one per input, got {show(value)}")
         return [check_number(f"{name}[{i}]", v, at_least=0) for i, v in enumerate(values)]
     return check_number(name, value, at_least=0)
+
+
+def check_terminal(name: str, stop: np.ndarray, lower: np.ndarray, upper: np.ndarray, step: np.ndarray,
+                   horizon: int, inputs: Sequence[str]) -> np.ndarray:
+    """The MPC's terminal input ``stop`` (the plan's last input, ``MPCSettings.terminal``) checked
+    against the input bounds [``lower``, ``upper``] and the largest change of each input per
+    step ``step`` (inf: none): within the bounds, and reachable from every input within them in
+    ``horizon`` steps (horizon * step_i >= the larger of upper_i - stop_i, stop_i - lower_i), so
+    the rate limits never make a plan that ends at it infeasible; else ``ValueError`` naming the
+    input (``inputs`` its names) and the horizon it needs."""
+    stop = np.asarray(stop, dtype=float)
+    lower, upper, step = (np.asarray(a, dtype=float) for a in (lower, upper, step))
+    for i, label in enumerate(inputs):
+        if not lower[i] <= stop[i] <= upper[i]:
+            raise ValueError(f"{name}: the stop input {label} = {stop[i]:g} is outside its bounds "
+                             f"[{lower[i]:g}, {upper[i]:g}]")
+        far = max(upper[i] - stop[i], stop[i] - lower[i])
+        if horizon * step[i] < far:
+            raise ValueError(f"{name}: the stop input {label} = {stop[i]:g} is not reachable within the "
+                             f"horizon of {horizon} steps at its rate limit ({step[i]:g} per step; "
+                             f"needs a horizon of {math.ceil(far / step[i])}); set terminal false "
+                             f"or a longer horizon")
+    return stop
 
 
 def check_mpc_options(name: str, options: Any) -> dict:
