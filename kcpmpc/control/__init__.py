@@ -3,7 +3,7 @@
 Modules: problem, qp, mpc, cbf, controllers, answer, compiled, fallback, mapped, perceived, qpdata, settings, slots, steps.
 """
 from .problem import (CONSTRAINT_FORMS, FORMULATIONS, MPCProblem, QPStructure, SlotGroup, limit_bounds,
-                      shared_problem)
+                      shared_problem, terminal_input)
 from .qp import (DAQPBackend, OSQPBackend, PIQPBackend, QPResult, Status, make_qp_solver, qp_solver_names,
                  reference_solution, register_qp_solver, sparsity_matrix, unregister_qp_solver)
 from .mpc import (MPC)
@@ -22,8 +22,8 @@ from .slots import (ObstacleSlots)
 from .steps import (DEADLINE_CAUSES, MPCStep, QPData, SLACK_ACTIVE, slack_active)
 
 __all__ = ['CONSTRAINT_FORMS', 'FORMULATIONS', 'MPCProblem', 'QPStructure', 'SlotGroup', 'limit_bounds',
-           'shared_problem', 'DAQPBackend', 'OSQPBackend', 'PIQPBackend', 'QPResult', 'Status',
-           'make_qp_solver', 'qp_solver_names', 'reference_solution', 'register_qp_solver',
+           'shared_problem', 'terminal_input', 'DAQPBackend', 'OSQPBackend', 'PIQPBackend', 'QPResult',
+           'Status', 'make_qp_solver', 'qp_solver_names', 'reference_solution', 'register_qp_solver',
            'sparsity_matrix', 'unregister_qp_solver', 'MPC', 'CBFQP', 'CBFController', 'ControllerFactory',
            'ENTRY_POINT_GROUP', 'MPCController', 'MPC_CONTROLLERS', 'controller_names',
            'controller_needs_model', 'make_controller', 'register_controller', 'run_scenario',

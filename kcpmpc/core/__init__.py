@@ -4,8 +4,8 @@ Modules: validation, atomic, jsonsafe, parallel, progress, protocols, status, pl
 """
 from .validation import (MPC_OPTIONS, NotFittedError, available_memory, bounded, check_array, check_choice,
                          check_fields, check_is_fitted, check_memory, check_model_fits, check_mpc_options,
-                         check_number, check_point, check_points, check_vector, did_you_mean, format_number,
-                         is_number, one_line, show)
+                         check_number, check_point, check_points, check_terminal, check_vector, did_you_mean,
+                         format_number, is_number, one_line, show)
 from .atomic import (OutputError, atomic_path, atomic_write, cache_root, check_writable, clean_stale, code_digest,
                      exclusive, package_digest)
 from .jsonsafe import (RESULT_DIGITS, dumps, loads, nesting_depth, rounded, value_depth)
@@ -34,10 +34,10 @@ from .names import (CONTROLLER_ENTRY_POINTS, DEFAULT_ACI_GAMMA, EXAMPLES_DIR, LI
 
 __all__ = ['MPC_OPTIONS', 'NotFittedError', 'available_memory', 'bounded', 'check_array', 'check_choice',
            'check_fields', 'check_is_fitted', 'check_memory', 'check_model_fits', 'check_mpc_options',
-           'check_number', 'check_point', 'check_points', 'check_vector', 'did_you_mean', 'format_number',
-           'is_number', 'one_line', 'show', 'OutputError', 'atomic_path', 'atomic_write', 'cache_root',
-           'check_writable', 'clean_stale', 'code_digest', 'exclusive', 'package_digest', 'RESULT_DIGITS',
-           'dumps', 'loads', 'nesting_depth', 'rounded', 'value_depth', 'TaskError',
+           'check_number', 'check_point', 'check_points', 'check_terminal', 'check_vector', 'did_you_mean',
+           'format_number', 'is_number', 'one_line', 'show', 'OutputError', 'atomic_path', 'atomic_write',
+           'cache_root', 'check_writable', 'clean_stale', 'code_digest', 'exclusive', 'package_digest',
+           'RESULT_DIGITS', 'dumps', 'loads', 'nesting_depth', 'rounded', 'value_depth', 'TaskError',
            'add_parallel_arguments', 'check_jobs', 'dask_cluster', 'default_jobs', 'installed_kcpmpc',
            'one_thread', 'parallel_map', 'ProgressMonitor', 'TERMINATIONS', 'ControlStep', 'Controller',
            'LaserScan', 'Lift', 'MarginController', 'Model', 'Observation', 'Plant', 'Predictor',
