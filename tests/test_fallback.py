@@ -116,13 +116,16 @@ def check_outage(scenario, result, log, plans=None):
     assert not any(Status(s).failed for s, _, _ in log[START + LENGTH:])  # solves resumed
 
 
-def test_outage_on_an_example_brakes_to_a_stop_and_resumes(unicycle_bilinear, outage_solver):
+def test_outage_on_an_example_brakes_to_a_stop_and_resumes(unicycle_bilinear, outage_solver, planned):
     scenario = load_scenario(example_path("dynamic_sequence"))
-    result, log = run_with_outage(scenario, unicycle_bilinear, 0.05)
-    check_outage(scenario, result, log)
+    plans: list = []
+    result, log = run_with_outage(scenario, unicycle_bilinear, 0.05, plans=plans)
+    check_outage(scenario, result, log, plans)
     # once the last good plan's own inputs are used up (a horizon into the outage), every
-    # candidate brakes: never speeding up
-    speeds = [abs(u[0]) for _, u, _ in log[START + 10:START + LENGTH]]
+    # candidate brakes: never speeding up, until an escape (checked by check_outage) starts
+    kinds = [None if made is None else made[0].kind for made in plans[START:START + LENGTH]]
+    end = next((k for k, kind in enumerate(kinds) if kind == Fallback.ESCAPE), LENGTH)
+    speeds = [abs(u[0]) for _, u, _ in log[START + 10:START + end]]
     assert all(b <= a + 1e-12 for a, b in zip(speeds, speeds[1:]))
 
 
