@@ -151,5 +151,7 @@ def test_an_unreachable_stop_input_is_one_line():
         check_terminal("terminal", [0.0], [-1.0], [1.0], [0.05], 10, ["v"])
     with pytest.raises(ValueError, match="^terminal: the stop input v = 0 is outside its bounds"):
         check_terminal("terminal", [0.0], [0.2], [1.0], [np.inf], 10, ["v"])
+    with pytest.raises(ValueError, match="^terminal: a horizon of 1 step would hold the robot at rest"):
+        check_terminal("terminal", [0.0], [-1.0], [1.0], [np.inf], 1, ["v"])
     with pytest.raises(ValueError, match="^terminal: must be true or false"):
         MPCSettings(terminal="yes")

@@ -56,7 +56,7 @@ def test_a_deadlock_ends_the_run_as_stalled(trained):
     sc = parse_scenario({"system": {"name": "unicycle", "dt": 0.1}, "start": [-1.0, 0.0, 0.0],
                          "targets": [[0.5, 0.0]], "max_steps": 400,
                          "obstacles": [{"shape": "circle", "center": [-0.25, 0.0], "radius": 0.2}]})
-    res = run_scenario(sc, model, "rg", delta=0.01, settings=MPCSettings(horizon=1), stall_time=3.0)
+    res = run_scenario(sc, model, "rg", delta=0.01, settings=MPCSettings(horizon=1, terminal=False), stall_time=3.0)
     assert res.termination == "stalled" and not res.reached_all
     assert res.steps < 400 and res.steps_without_progress == 30
     assert res.collision_steps == 0

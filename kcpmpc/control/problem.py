@@ -151,6 +151,18 @@ class QPStructure:
         return codegen.expand(), codegen
 
 
+def _step_slacks(eps_s, eps):
+    """The slack of each step's rows (safety and state limits): the first step's (the
+    position p_1 that the applied input u_0 reaches) its own eps_0 alone, every later step's
+    eps_s + eps_k. A shared slack relaxes every row it enters, so one that entered the first
+    step's would let a tail that cannot be kept (a plan whose end cannot stay clear) pull the
+    applied input into an obstacle at no cost. With a slack of its own under the exact L1
+    penalty rho, the first step is relaxed only where keeping its rows would cost the rest
+    of the problem more than rho per unit (Fletcher 1987, sec. 14.3), which the tracking
+    cost does not reach, so in effect only as its own rows need."""
+    return ca.vertcat(eps[0], *[eps[k] + eps_s for k in range(1, eps.numel())])
+
+
 class MPCProblem:
     """The symbolic problem for a model, its system, obstacles, workspace and robot radius.
 
@@ -238,7 +250,7 @@ class MPCProblem:
         self.linear = ca.vertcat(ca.DM.zeros(m * N + Z.numel()), ca.DM.ones(1 + N) * s.slack_linear)
         J = ca.sumsqr(self.residuals) + ca.dot(self.linear, w)
         self.g_dyn = ca.vertcat(*dyn) if dyn else ca.SX(0, 1)
-        self.g_slack = self._step_slacks(eps_s, eps)  # <= eps_max
+        self.g_slack = _step_slacks(eps_s, eps)  # <= eps_max
         self.w, self.J = w, J
         self.theta = ca.vertcat(*[ca.vec(q) for q in params])
         self.n_w = int(w.numel())
@@ -300,7 +312,7 @@ class MPCProblem:
             Aw, cw = workspace.halfspaces(radius)
             hw = ca.vertcat(*[ca.mtimes(ca.DM(Aw), c) + ca.DM(cw) for c in centres])
             box = ca.Function("h_box", [ps], [hw, ca.jacobian(hw, ps)])
-        safety, slack = [], MPCProblem._step_slacks(eps_s, eps)
+        safety, slack = [], _step_slacks(eps_s, eps)
         for k in range(N):
             pk, pbar = P[:, k], Pbar[:, k]
             hk = []
@@ -322,25 +334,13 @@ class MPCProblem:
         return ca.vertcat(*res), ca.vertcat(*safety)
 
     @staticmethod
-    def _step_slacks(eps_s, eps):
-        """The slack of each step's rows (safety and state limits): the first step's (the
-        position p_1 that the applied input u_0 reaches) its own eps_0 alone, every later step's
-        eps_s + eps_k. A shared slack relaxes every row it enters, so one that entered the first
-        step's would let a tail that cannot be kept (a plan whose end cannot stay clear) pull the
-        applied input into an obstacle at no cost. With a slack of its own under the exact L1
-        penalty rho, the first step is relaxed only where keeping its rows would cost the rest
-        of the problem more than rho per unit (Fletcher 1987, sec. 14.3), which the tracking
-        cost does not reach, so in effect only as its own rows need."""
-        return ca.vertcat(eps[0], eps[1:] + eps_s)
-
-    @staticmethod
     def _state_limit_rows(X, eps_s, eps, lower, upper):
         """The soft state limits on the predicted states X = [x_1 .. x_N] (the limited
         components, C z_k, linear in the lifted states: the same rows in the QP and the NLP):
         upper_i - x_ik + e_k >= 0 and x_ik - lower_i + e_k >= 0 (``_step_slacks``) for each
         finite bound, softened by the obstacles' slacks (their exact L1 penalty keeps them zero
         whenever the limits can be kept; a slack is then in the state's units)."""
-        rows, slack = [], MPCProblem._step_slacks(eps_s, eps)
+        rows, slack = [], _step_slacks(eps_s, eps)
         for k in range(X.shape[1]):
             for i in range(X.shape[0]):
                 if np.isfinite(upper[i]):

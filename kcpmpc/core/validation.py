@@ -315,9 +315,12 @@ def check_terminal(name: str, stop: np.ndarray, lower: np.ndarray, upper: np.nda
     """The MPC's terminal input ``stop`` (the plan's last input, ``MPCSettings.terminal``) checked
     against the input bounds [``lower``, ``upper``] and the largest change of each input per
     step ``step`` (inf: none): within the bounds, and reachable from every input within them in
-    ``horizon`` steps (horizon * step_i >= the larger of upper_i - stop_i, stop_i - lower_i), so
+    ``horizon`` (at least 2) steps (horizon * step_i >= the larger of upper_i - stop_i, stop_i - lower_i), so
     the rate limits never make a plan that ends at it infeasible; else ``ValueError`` naming the
     input (``inputs`` its names) and the horizon it needs."""
+    if horizon < 2:
+        raise ValueError(f"{name}: a horizon of {horizon} step would hold the robot at rest (its only "
+                         f"planned input is the stop input); set terminal false or a longer horizon")
     stop = np.asarray(stop, dtype=float)
     lower, upper, step = (np.asarray(a, dtype=float) for a in (lower, upper, step))
     for i, label in enumerate(inputs):
