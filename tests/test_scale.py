@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from kcpmpc.control.mpc import MPC, MPCSettings, Status
+from kcpmpc.control.mpc import MPC, MPCSettings
 from kcpmpc.world.obstacles import Circle, Polygon
 from kcpmpc.world.scenario import MAX_OBSTACLES, parse_scenario
 from kcpmpc.control.controllers import run_scenario
