@@ -75,6 +75,13 @@ static void pop(double *hf, double *hh, int64_t *hk, int64_t *n) {
     hf[i] = f; hh[i] = h; hk[i] = k;
 }
 
+/* the octile distance of a cell offset (dx, dy) from the goal: the heuristic */
+static double octile(int64_t dx, int64_t dy, double c_diag) {
+    if (dx < 0) dx = -dx;
+    if (dy < 0) dy = -dy;
+    return (double)(dx + dy) + c_diag * (double)(dx < dy ? dx : dy);
+}
+
 static double now(void) {
     struct timespec ts;
     clock_gettime(CLOCK_MONOTONIC, &ts);
@@ -110,10 +117,7 @@ int grid_search_run(int64_t w, const uint8_t *fl, const double *weight, int64_t 
                 double c = ck + (weight == 0 ? 1.0 : weight[nk]);
                 if (c < cost[nk]) {
                     cost[nk] = c; parent[nk] = k;
-                    int64_t dx = i + di - gi, dy = j + dj - gj;
-                    if (dx < 0) dx = -dx;
-                    if (dy < 0) dy = -dy;
-                    double h = (double)(dx + dy) + c_diag * (double)(dx < dy ? dx : dy);
+                    double h = octile(i + di - gi, j + dj - gj, c_diag);
                     push(hf, hh, hk, &n, c + h, h, nk);
                 }
             }
@@ -124,10 +128,7 @@ int grid_search_run(int64_t w, const uint8_t *fl, const double *weight, int64_t 
                 double c = ck + (weight == 0 ? sqrt2 : sqrt2 * weight[nk]);
                 if (c < cost[nk]) {
                     cost[nk] = c; parent[nk] = k;
-                    int64_t dx = i + di - gi, dy = j + dj - gj;
-                    if (dx < 0) dx = -dx;
-                    if (dy < 0) dy = -dy;
-                    double h = (double)(dx + dy) + c_diag * (double)(dx < dy ? dx : dy);
+                    double h = octile(i + di - gi, j + dj - gj, c_diag);
                     push(hf, hh, hk, &n, c + h, h, nk);
                 }
             }
