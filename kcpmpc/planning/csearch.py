@@ -38,6 +38,7 @@ __all__ = ["CompiledGridSearch", "compiled_search_library", "grid_search_for", "
 logger = logging.getLogger(__name__)
 
 _SOURCE = r"""
+#include <math.h>
 #include <stdint.h>
 #include <time.h>
 
@@ -148,6 +149,60 @@ int64_t grid_search_trace(const int64_t *parent, int64_t end, int64_t *out, int6
     for (int64_t k = end; k >= 0 && n < capacity; k = parent[k]) out[n++] = k;
     return n;
 }
+
+/* Grid.visible's samples of the segment a-b: the m fractions of numpy's linspace(0, 1, m), the
+   points a + s (b - a), each one's cell of the padded grid (floor((p - lower) / res) + 1, held to
+   the border) free. grid: [lower x, lower y, resolution]; padded: (lx + 1, ly + 1) inclusive. */
+static int segment_free(const uint8_t *padded, int64_t w, int64_t lx, int64_t ly, const double *grid,
+                        double ax, double ay, double bx, double by, int64_t m) {
+    double step = 1.0 / (double)(m - 1), dx = bx - ax, dy = by - ay;
+    for (int64_t k = 0; k < m; k++) {
+        double s = k == m - 1 ? 1.0 : (double)k * step;
+        int64_t i = (int64_t)floor((ax + s * dx - grid[0]) / grid[2]) + 1;
+        int64_t j = (int64_t)floor((ay + s * dy - grid[1]) / grid[2]) + 1;
+        i = i < 0 ? 0 : (i > lx ? lx : i);
+        j = j < 0 ? 0 : (j > ly ? ly : j);
+        if (!padded[i * w + j]) return 0;
+    }
+    return 1;
+}
+
+/* Grid.visible: out[q] whether the segment from a to B[q] (n, 2) is free at m samples */
+void grid_visible(const uint8_t *padded, int64_t w, int64_t lx, int64_t ly, const double *grid,
+                  double ax, double ay, const double *B, int64_t n, int64_t m, uint8_t *out) {
+    for (int64_t q = 0; q < n; q++) out[q] = (uint8_t)segment_free(padded, w, lx, ly, grid, ax, ay,
+                                                                   B[2 * q], B[2 * q + 1], m);
+}
+
+/* Replanning._shortcut on the points pts (n, 2): the indices of the points kept, written to out;
+   returns their number. Each segment looks at most `cells` points ahead, from the farthest in
+   chunks of `chunk`, every chunk sampled as the longest segment needs. */
+int64_t grid_shortcut(const uint8_t *padded, int64_t w, int64_t lx, int64_t ly, const double *grid,
+                      const double *pts, int64_t n, int64_t cells, int64_t chunk, int64_t *out) {
+    int64_t count = 0, i = 0;
+    out[count++] = 0;
+    while (i < n - 1) {
+        int64_t ahead = n - 1 - i < cells ? n - 1 - i : cells, k = 0;
+        double ax = pts[2 * i], ay = pts[2 * i + 1], length = 0.0;
+        for (int64_t q = 1; q <= ahead; q++) {
+            double dx = pts[2 * (i + q)] - ax, dy = pts[2 * (i + q) + 1] - ay;
+            double d = sqrt(dx * dx + dy * dy);
+            if (q == 1 || d > length) length = d;
+        }
+        int64_t m = (int64_t)ceil(length / (0.5 * grid[2])) + 1;
+        if (m < 2) m = 2;
+        for (int64_t stop = ahead; stop > 1 && k == 0; stop -= chunk) {
+            int64_t first = stop - chunk > 1 ? stop - chunk : 1;
+            for (int64_t q = stop - 1; q >= first; q--) {   /* the farthest visible of the chunk */
+                const double *b = pts + 2 * (i + 1 + q);
+                if (segment_free(padded, w, lx, ly, grid, ax, ay, b[0], b[1], m)) { k = q; break; }
+            }
+        }
+        i = i + 1 + k;
+        out[count++] = i;
+    }
+    return count;
+}
 """
 
 _FLAGS = ["-O2", "-shared", "-fPIC", "-ffp-contract=off"]
@@ -161,8 +216,9 @@ def search_compiler() -> Optional[str]:
 
 @functools.lru_cache(maxsize=1)
 def compiled_search_library() -> Optional[Any]:
-    """The compiled search (``ctypes`` functions: the search, the tracing of its path), built on
-    first use and cached on disk; None without a C compiler or when the build fails (logged once)."""
+    """The compiled search (``ctypes`` functions: the search, the tracing of its path, and the
+    grid's segment checks ``Grid.visible`` and ``Grid.shortcut`` use), built on first use and
+    cached on disk; None without a C compiler or when the build fails (logged once)."""
     compiler = search_compiler()
     if compiler is None:
         logger.info("no C compiler found; the reference generator's grid search runs in Python")
@@ -183,6 +239,7 @@ def compiled_search_library() -> Optional[Any]:
                 src.unlink(missing_ok=True)
         loaded = ctypes.CDLL(str(lib))
         fn, trace = loaded.grid_search_run, loaded.grid_search_trace
+        visible, shortcut = loaded.grid_visible, loaded.grid_shortcut
     except (OSError, subprocess.SubprocessError, AttributeError) as exc:
         logger.warning("the grid search could not be compiled (%s); it runs in Python",
                        str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
@@ -192,7 +249,11 @@ def compiled_search_library() -> Optional[Any]:
     fn.argtypes = [i64, p, p, i64, i64, i64, i64, p, p, p, p, p, p, p, p, i64, f64, i64]
     trace.restype = i64
     trace.argtypes = [p, i64, p, i64]
-    return fn, trace
+    visible.restype = None
+    visible.argtypes = [p, i64, i64, i64, p, f64, f64, p, i64, i64, p]
+    shortcut.restype = i64
+    shortcut.argtypes = [p, i64, i64, i64, p, p, i64, i64, i64, p]
+    return fn, trace, visible, shortcut
 
 
 class CompiledGridSearch:

@@ -33,6 +33,7 @@ class Grid:
     blockers: Optional["Blockers"] = None
     _padded: Optional[np.ndarray] = field(default=None, init=False, repr=False)
     _last: np.ndarray = field(default_factory=lambda: np.zeros(2, dtype=int), init=False, repr=False)
+    _native: Optional[tuple] = field(default=None, init=False, repr=False)
 
     def _index(self, p: np.ndarray) -> Tuple[int, int]:
         """The cell indices (not clipped to the grid) of one finite point (2,), without array
@@ -53,16 +54,40 @@ class Grid:
     def free_at(self, P: np.ndarray) -> np.ndarray:
         """Whether the cells holding the points ``P`` (..., 2) are free (outside the box: blocked,
         read from a border of blocked cells around the grid)."""
-        if self._padded is None:   # np.pad(self.free, 1), without np.pad's overhead
-            self._padded = np.zeros((self.nx + 2, self.ny + 2), dtype=bool)
-            self._padded[1:-1, 1:-1] = self.free
-            self._last = np.array([self.nx + 1, self.ny + 1])
+        padded = self._padded if self._padded is not None else self._pad()
         q = P - self.lower
         q /= self.resolution
         ij = np.floor(q, out=q).astype(int)
         ij += 1
         np.minimum(np.maximum(ij, 0, out=ij), self._last, out=ij)
-        return self._padded[ij[..., 0], ij[..., 1]]
+        return padded[ij[..., 0], ij[..., 1]]
+
+    def _pad(self) -> np.ndarray:
+        """``free`` with a border of blocked cells (``np.pad(self.free, 1)``, without its overhead)."""
+        self._padded = np.zeros((self.nx + 2, self.ny + 2), dtype=bool)
+        self._padded[1:-1, 1:-1] = self.free
+        self._last = np.array([self.nx + 1, self.ny + 1])
+        return self._padded
+
+    def _compiled(self) -> Optional[tuple]:
+        """The compiled segment checks (``csearch.compiled_search_library``'s ``grid_visible``
+        and ``grid_shortcut``) and their leading arguments for this grid (the padded cells, the
+        row length, the last indices, lower corner and resolution); None without the library."""
+        if self._native is None:
+            library = _segment_library()
+            if library is None:
+                self._native = ()
+            else:
+                padded = self._padded if self._padded is not None else self._pad()
+                frame = np.array([self.lower[0], self.lower[1], self.resolution], dtype=float)
+                self._native = (library, (padded.ctypes.data, self.ny + 2, self.nx + 1, self.ny + 1,
+                                          frame.ctypes.data), frame)
+        return self._native or None
+
+    def samples(self, length: float) -> int:
+        """The samples of a segment ``visible`` checks for a longest segment of ``length``: every
+        half cell."""
+        return max(2, int(math.ceil(length / (0.5 * self.resolution))) + 1)
 
     def visible(self, a: np.ndarray, B: np.ndarray, length: Optional[float] = None) -> np.ndarray:
         """For each end point in ``B`` (J, 2), whether the segment from ``a`` only crosses free
@@ -75,9 +100,30 @@ class Grid:
             return np.ones(1, dtype=bool)
         if length is None:
             length = float(np.max(np.linalg.norm(B - a, axis=1)))
-        s = _fractions(max(2, int(math.ceil(length / (0.5 * self.resolution))) + 1))
+        m = self.samples(length)
+        native = self._compiled()
+        if native is not None:   # the same samples and cells, in C
+            B = np.ascontiguousarray(B, dtype=float)
+            out = np.empty(len(B), dtype=np.uint8)
+            native[0][0](*native[1], float(a[0]), float(a[1]), B.ctypes.data, len(B), m, out.ctypes.data)
+            return out.view(bool)
+        s = _fractions(m)
         P = a[None, None, :] + s[None, :, None] * (B - a)[:, None, :]
         return np.asarray(self.free_at(P).all(axis=1))
+
+    def shortcut(self, pts: np.ndarray, cells: int, chunk: int) -> Optional[np.ndarray]:
+        """The indices of the points of ``pts`` (K, 2) that line-of-sight shortcutting keeps
+        (``replans.Replanning._shortcut``'s rule: each segment to the farthest point of the next
+        ``cells`` whose segment is ``visible``, looked for from the farthest in chunks of
+        ``chunk``, every chunk sampled as the longest segment needs), computed in C; None
+        without the compiled library."""
+        native = self._compiled()
+        if native is None:
+            return None
+        pts = np.ascontiguousarray(pts, dtype=float)
+        out = np.empty(len(pts), dtype=np.int64)
+        n = native[0][1](*native[1], pts.ctypes.data, len(pts), int(cells), int(chunk), out.ctypes.data)
+        return out[:n]
 
 
 @dataclass(frozen=True)
@@ -116,6 +162,14 @@ class Blockers:
                        for na, nb, c in rows):
                 return False
         return True
+
+
+@functools.lru_cache(maxsize=1)
+def _segment_library() -> Optional[tuple]:
+    """The compiled ``grid_visible`` and ``grid_shortcut`` (None without a C compiler)."""
+    from .csearch import compiled_search_library   # csearch builds on this module's search
+    library = compiled_search_library()
+    return None if library is None else (library[2], library[3])
 
 
 @functools.lru_cache(maxsize=512)

@@ -262,7 +262,12 @@ class Replanning(PathChecks):
         look-ahead would see). Each segment goes to the farthest visible cell: the cells are
         checked from the farthest in chunks of ``SHORTCUT_CHUNK``, all sampled as the longest
         segment needs, until one is visible (else the next cell). A farthest cell that the
-        grid's ``Blockers`` show visible is taken without sampling (sampled, it is visible)."""
+        grid's ``Blockers`` show visible is taken without sampling (sampled, it is visible).
+        The same rule runs in C where the grid search is compiled (``Grid.shortcut``: every
+        chunk sampled, so the same points are kept)."""
+        kept = grid.shortcut(pts, SHORTCUT_CELLS, SHORTCUT_CHUNK)
+        if kept is not None:
+            return pts[kept]
         out, i = [pts[0]], 0
         blockers = grid.blockers
         while i < len(pts) - 1:
