@@ -174,6 +174,23 @@ void grid_visible(const uint8_t *padded, int64_t w, int64_t lx, int64_t ly, cons
                                                                    B[2 * q], B[2 * q + 1], m);
 }
 
+/* the 4-connected region of free cells holding cell s of the padded grid (row length w):
+   mark[k] = 1 for its cells (mark zeroed before); returns their number */
+int64_t grid_region(const uint8_t *padded, int64_t w, int64_t s, uint8_t *mark, int64_t *queue) {
+    int64_t head = 0, tail = 0;
+    if (!padded[s]) return 0;
+    mark[s] = 1;
+    queue[tail++] = s;
+    while (head < tail) {
+        int64_t k = queue[head++], next[4] = {k + w, k - w, k + 1, k - 1};
+        for (int q = 0; q < 4; q++) {
+            int64_t n = next[q];
+            if (padded[n] && !mark[n]) { mark[n] = 1; queue[tail++] = n; }
+        }
+    }
+    return tail;
+}
+
 /* Replanning._shortcut on the points pts (n, 2): the indices of the points kept, written to out;
    returns their number. Each segment looks at most `cells` points ahead, from the farthest in
    chunks of `chunk`, every chunk sampled as the longest segment needs. */
@@ -217,7 +234,7 @@ def search_compiler() -> Optional[str]:
 @functools.lru_cache(maxsize=1)
 def compiled_search_library() -> Optional[Any]:
     """The compiled search (``ctypes`` functions: the search, the tracing of its path, and the
-    grid's segment checks ``Grid.visible`` and ``Grid.shortcut`` use), built on first use and
+    grid's checks ``Grid.visible``, ``Grid.shortcut`` and ``Grid.region`` use), built on first use and
     cached on disk; None without a C compiler or when the build fails (logged once)."""
     compiler = search_compiler()
     if compiler is None:
@@ -239,7 +256,7 @@ def compiled_search_library() -> Optional[Any]:
                 src.unlink(missing_ok=True)
         loaded = ctypes.CDLL(str(lib))
         fn, trace = loaded.grid_search_run, loaded.grid_search_trace
-        visible, shortcut = loaded.grid_visible, loaded.grid_shortcut
+        visible, shortcut, region = loaded.grid_visible, loaded.grid_shortcut, loaded.grid_region
     except (OSError, subprocess.SubprocessError, AttributeError) as exc:
         logger.warning("the grid search could not be compiled (%s); it runs in Python",
                        str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
@@ -253,7 +270,9 @@ def compiled_search_library() -> Optional[Any]:
     visible.argtypes = [p, i64, i64, i64, p, f64, f64, p, i64, i64, p]
     shortcut.restype = i64
     shortcut.argtypes = [p, i64, i64, i64, p, p, i64, i64, i64, p]
-    return fn, trace, visible, shortcut
+    region.restype = i64
+    region.argtypes = [p, i64, i64, p, p]
+    return fn, trace, visible, shortcut, region
 
 
 class CompiledGridSearch:

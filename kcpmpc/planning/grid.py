@@ -14,10 +14,12 @@ from dataclasses import dataclass, field
 from typing import Optional, Sequence, Tuple
 
 import numpy as np
+from scipy import ndimage
 
 __all__ = ["Grid", "Blockers", "Search", "GridSearch", "astar", "grid_search", "arc_lengths", "point_at", "project", "path_segments", "project_segments"]
 
 _SQRT2 = math.sqrt(2.0)
+_ENDS = 16   # segments' end points ``Grid.visible`` checks in C without allocating
 
 
 @dataclass
@@ -80,8 +82,11 @@ class Grid:
             else:
                 padded = self._padded if self._padded is not None else self._pad()
                 frame = np.array([self.lower[0], self.lower[1], self.resolution], dtype=float)
+                # room for the end points of a few segments and their answers (``visible``)
+                ends, answers = np.empty((_ENDS, 2)), np.empty(_ENDS, dtype=np.uint8)
                 self._native = (library, (padded.ctypes.data, self.ny + 2, self.nx + 1, self.ny + 1,
-                                          frame.ctypes.data), frame)
+                                          frame.ctypes.data), frame, ends, ends.ctypes.data, answers,
+                                answers.ctypes.data)
         return self._native or None
 
     def samples(self, length: float) -> int:
@@ -103,13 +108,35 @@ class Grid:
         m = self.samples(length)
         native = self._compiled()
         if native is not None:   # the same samples and cells, in C
+            n = len(B)
+            if n <= _ENDS:
+                ends, answers = native[3], native[5]
+                ends[:n] = B
+                native[0][0](*native[1], float(a[0]), float(a[1]), native[4], n, m, native[6])
+                return answers[:n].view(bool).copy()
             B = np.ascontiguousarray(B, dtype=float)
-            out = np.empty(len(B), dtype=np.uint8)
-            native[0][0](*native[1], float(a[0]), float(a[1]), B.ctypes.data, len(B), m, out.ctypes.data)
+            out = np.empty(n, dtype=np.uint8)
+            native[0][0](*native[1], float(a[0]), float(a[1]), B.ctypes.data, n, m, out.ctypes.data)
             return out.view(bool)
         s = _fractions(m)
         P = a[None, None, :] + s[None, :, None] * (B - a)[:, None, :]
         return np.asarray(self.free_at(P).all(axis=1))
+
+    def region(self, cell: Tuple[int, int]) -> np.ndarray:
+        """The cells (nx, ny) bool of the region of ``cell``: the 4-connected free cells holding
+        it (a path of moves without corner cutting stays in one), as ``scipy.ndimage.label``'s
+        default structure labels them (``labels == labels[cell]``, so for a blocked cell the
+        blocked cells); a flood fill in C where the library is compiled."""
+        native = self._compiled()
+        i, j = cell
+        if native is None or not self.free[i, j]:
+            labels = ndimage.label(self.free)[0]
+            return labels == labels[i, j]
+        w = self.ny + 2
+        mark = np.zeros((self.nx + 2, w), dtype=np.uint8)
+        queue = np.empty(self.nx * self.ny, dtype=np.int64)
+        native[0][2](native[1][0], w, (i + 1) * w + j + 1, mark.ctypes.data, queue.ctypes.data)
+        return mark[1:-1, 1:-1].view(bool)
 
     def shortcut(self, pts: np.ndarray, cells: int, chunk: int) -> Optional[np.ndarray]:
         """The indices of the points of ``pts`` (K, 2) that line-of-sight shortcutting keeps
@@ -166,10 +193,11 @@ class Blockers:
 
 @functools.lru_cache(maxsize=1)
 def _segment_library() -> Optional[tuple]:
-    """The compiled ``grid_visible`` and ``grid_shortcut`` (None without a C compiler)."""
+    """The compiled ``grid_visible``, ``grid_shortcut`` and ``grid_region`` (None without a C
+    compiler)."""
     from .csearch import compiled_search_library   # csearch builds on this module's search
     library = compiled_search_library()
-    return None if library is None else (library[2], library[3])
+    return None if library is None else (library[2], library[3], library[4])
 
 
 @functools.lru_cache(maxsize=512)

@@ -4,7 +4,7 @@
 
 A plan is a job (``PlanJob``) done in steps: the grid (``field``), the goal, the search, the
 smoothing. The goal is the target's cell if that cell is free and connected to the start (checked
-with ``scipy.ndimage.label``, so A* never exhausts the grid: beforehand, or, when the last plan
+with the start's region (``Grid.region``: a flood fill, or ``scipy.ndimage.label``), so A* never exhausts the grid: beforehand, or, when the last plan
 reached the target, once the search has not ended within its first call); otherwise the free cell
 of the start's component nearest to the target (a warning is logged once per target). The search
 is ``grid.GridSearch`` (compiled: ``csearch``; 8-connected A*, octile heuristic, no corner
@@ -31,7 +31,6 @@ from dataclasses import dataclass
 from typing import ClassVar, Optional, Tuple
 
 import numpy as np
-from scipy import ndimage
 
 from .extents import is_static, swept_distance
 from .field import AUTO_PAD_LARGE
@@ -124,18 +123,17 @@ class Replanning(PathChecks):
         if expansions is None:
             self._advance(None)
 
-    def _label(self, job: PlanJob, expansions: Optional[int], labels: Optional[np.ndarray] = None) -> None:
-        """Label the free regions of the job's grid (or take ``labels``) and give the job its
-        goal and search: the target if its cell is free and in the start's region, else the
-        free cell of that region nearest the target (the automatic box first enlarged once:
-        maybe the way round is outside it, a new plan)."""
+    def _label(self, job: PlanJob, expansions: Optional[int], region: Optional[np.ndarray] = None) -> None:
+        """Find the start's free region of the job's grid (``Grid.region``, or take ``region``)
+        and give the job its goal and search: the target if its cell is free and in the start's
+        region, else the free cell of that region nearest the target (the automatic box first
+        enlarged once: maybe the way round is outside it, a new plan)."""
         grid = job.grid
-        labels = ndimage.label(grid.free)[0] if labels is None else labels
         start = grid.cell(job.start_pt)
+        region = grid.region(start) if region is None else region
         position, target, obstacles, t, delta, radius = job.call
-        comp = labels[start]
         tc = grid.cell(target)
-        if grid.free_point(target) and labels[tc] == comp:
+        if grid.free_point(target) and region[tc]:
             job.goal, job.goal_pt = tc, target
         else:
             if self._bounds is None and self._auto_pad < AUTO_PAD_LARGE:
@@ -145,7 +143,7 @@ class Replanning(PathChecks):
                 return self._plan(position, target, obstacles, t, delta, radius, job.previous is not None, expansions)
             self._warn_once("goal", f"reference: target {target.tolist()} is blocked or unreachable; "
                                     "heading for the nearest reachable free point")
-            idx = np.flatnonzero(labels.ravel() == comp)
+            idx = np.flatnonzero(region.ravel())
             k = idx[int(np.argmin(np.sum((grid.centres[idx] - target) ** 2, axis=1)))]
             job.goal, job.goal_pt = divmod(int(k), grid.ny), grid.centres[k]
         job.optimistic = False
@@ -174,10 +172,10 @@ class Replanning(PathChecks):
         if job.optimistic and job.search.expanded and not job.search.done and expansions is not None:
             # a search for the target that did not end in its first call: the regions are
             # labelled in this call, in place of its cells, to tell whether it can end
-            labels, _ = ndimage.label(job.grid.free)
+            region = job.grid.region(job.grid.cell(job.start_pt))
             job.optimistic = False
-            if labels[job.grid.cell(job.start_pt)] != labels[job.goal]:
-                self._label(job, expansions, labels)
+            if not region[job.goal]:
+                self._label(job, expansions, region)
             return
         if not job.search.done:
             job.search.run(expansions, self._deadline)
