@@ -65,8 +65,12 @@ def swept_distance(obstacle: Any, P: np.ndarray, t: float, horizon: float,
                     spacing: float) -> np.ndarray:
     """Signed distance (radius 0) from the points ``P`` (K, 2) to the obstacle swept over
     ``[t, t + horizon]`` at its measured velocity, sampled every ``spacing`` metres at most
-    (``horizon`` 0: the obstacle where it is, its velocity not read)."""
+    (``horizon`` 0: the obstacle where it is, its velocity not read; at t = 0 a kcpmpc shape is
+    where it starts, so its ``static_distance``: ``signed_distance``'s arithmetic less a zero
+    displacement)."""
     if horizon == 0.0:
+        if t == 0.0 and is_registered(obstacle):
+            return obstacle.static_distance(P)
         return np.asarray(obstacle.signed_distance(P, t=t), dtype=float).reshape(len(P))
     v = np.asarray(obstacle.velocity_at(t), dtype=float).reshape(2)
     travel = float(np.hypot(v[0], v[1])) * horizon
@@ -114,9 +118,9 @@ class Extents:
                 return
             else:
                 c, r = o.bounding
-                v = o.velocity
-                rows.append((float(c[0]), float(c[1]), float(r), float(v[0]), float(v[1]), float(o.period),
-                             bool(o.exact_bounding_circle)))
+                cx, cy = c.tolist()
+                vx, vy = o.velocity.tolist()
+                rows.append((cx, cy, float(r), vx, vy, float(o.period), bool(o.exact_bounding_circle)))
         self.rows = rows
         static = [r[3] == 0.0 and r[4] == 0.0 for r in rows]
         self.static_index = [i for i, k in enumerate(static) if k]
