@@ -99,7 +99,7 @@ class MPCController:
             predicted, radii = self.forecaster.observe(now, track_ids(observation.obstacles))
             grow = float(radii[:, 0].max())
         t_reference = time.perf_counter()
-        if np.all(np.isfinite(x)):
+        if all(map(math.isfinite, x.tolist())):   # np.isfinite's answer at a tenth of its cost
             # snapshots are queried at time 0 (their present)
             waypoint = self.reference(x[self._pos], observation.target, observation.obstacles, 0.0,
                                       float(delta[0]) + grow, self.radius, **extra)

@@ -129,7 +129,7 @@ class ObstacleField:
             # prediction horizon): one array operation
             swept: Any
             if self.prediction_horizon == 0.0 and ext.only_circles:
-                plain, swept = idx, ()
+                plain, swept = idx, idx[:0]
             else:
                 mask = ext.is_circle[idx] & ((self.prediction_horizon == 0.0) | ext.static[idx])
                 plain, swept = idx[mask], idx[~mask]
@@ -142,9 +142,9 @@ class ObstacleField:
             if self.prediction_horizon == 0.0:
                 # the other kinds where they are: Obstacle.signed_distance's arithmetic, without
                 # its per-call motion model (the displacements are the extents' own)
-                offset = ext.displacement(t)
-                for i in swept:
-                    np.minimum(d, obstacles[i].static_distance(P - offset[i]), out=d)
+                offset = ext.displacement(t) if t != 0.0 else None   # at t = 0 every one is where it starts
+                for i in swept.tolist():
+                    np.minimum(d, obstacles[i].static_distance(P if offset is None else P - offset[i]), out=d)
                 return d
             rest = [obstacles[i] for i in swept]
         for o in rest:
@@ -173,15 +173,18 @@ class ObstacleField:
         lo = np.clip(np.floor((centres - (radii + cap)[:, None] - lower) / res).astype(int), 0, [nx, ny])
         hi = np.clip(np.ceil((centres + (radii + cap)[:, None] - lower) / res).astype(int), 0, [nx, ny])
         cells = grid.centres.reshape(nx, ny, 2)
-        for k, (i0, j0), (i1, j1) in zip(idx, lo, hi):
+        # as in _field: Obstacle.signed_distance's arithmetic (at t = 0 without the zero displacement)
+        offset = ext.displacement(t) if self.prediction_horizon == 0.0 and t != 0.0 else None
+        for k, (i0, j0), (i1, j1) in zip(idx.tolist(), lo.tolist(), hi.tolist()):
             if i1 <= i0 or j1 <= j0:
                 continue
             P = cells[i0:i1, j0:j1].reshape(-1, 2)
-            if self.prediction_horizon == 0.0:   # as in _field: Obstacle.signed_distance's arithmetic
-                w = obstacles[k].static_distance(P - ext.displacement(t)[k])
-            else:
+            if self.prediction_horizon != 0.0:
                 w = swept_distance(obstacles[k], P, t, self.prediction_horizon, self.resolution)
-            np.minimum(d[i0:i1, j0:j1], w.reshape(i1 - i0, j1 - j0) - less, out=d[i0:i1, j0:j1])
+            else:
+                w = obstacles[k].static_distance(P if offset is None else P - offset[k])
+            block = d[i0:i1, j0:j1]
+            np.minimum(block, w.reshape(i1 - i0, j1 - j0) - less, out=block)
         return d
 
     def _auto_box(self, position, target, obstacles) -> Tuple[np.ndarray, np.ndarray]:
