@@ -48,3 +48,42 @@ def test_without_the_library_the_python_search_runs(monkeypatch):
     from kcpmpc.planning import csearch
     monkeypatch.setattr(csearch, "compiled_search_library", lambda: None)
     assert isinstance(csearch.grid_search_for(np.ones((3, 3), dtype=bool), (0, 0), (2, 2)), GridSearch)
+
+
+def _random_grid(rng):
+    from kcpmpc.planning.grid import Grid
+    nx, ny = (int(n) for n in rng.integers(4, 50, 2))
+    res = float(rng.choice([0.05, 0.1, 0.037]))
+    lower = rng.normal(size=2)
+    free = rng.random((nx, ny)) > rng.uniform(0.0, 0.45)
+    xs, ys = lower[0] + (np.arange(nx) + 0.5) * res, lower[1] + (np.arange(ny) + 0.5) * res
+    centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+    return lambda: Grid(lower, res, nx, ny, centres, free)
+
+
+@needs_compiler
+def test_the_compiled_segment_checks_answer_as_the_python_ones(monkeypatch):
+    """``Grid.visible``, the path's shortcutting and ``Grid.region`` in C against the numpy
+    samples, the Python shortcut loop and scipy's labelling (the same grid built twice, the
+    second without the library)."""
+    from scipy import ndimage
+    from kcpmpc.planning import csearch
+    from kcpmpc.planning.replans import Replanning
+    rng = np.random.default_rng(5)
+    library = csearch.compiled_search_library()
+    for trial in range(80):
+        make = _random_grid(rng)
+        monkeypatch.setattr(csearch, "compiled_search_library", lambda: library)
+        compiled = make()
+        monkeypatch.setattr(csearch, "compiled_search_library", lambda: None)
+        python = make()
+        size = np.array([compiled.nx, compiled.ny]) * compiled.resolution
+        a = compiled.lower + rng.uniform(-0.2, 1.2, 2) * size   # from outside the box too
+        B = compiled.lower + rng.uniform(-0.2, 1.2, (int(rng.integers(1, 40)), 2)) * size
+        assert np.array_equal(compiled.visible(a, B), python.visible(a, B))
+        walk = rng.integers(-1, 2, (int(rng.integers(2, 150)), 2)) * compiled.resolution
+        pts = np.vstack([a, compiled.centres[rng.integers(len(compiled.centres))] + np.cumsum(walk, axis=0)])
+        assert np.array_equal(Replanning._shortcut(compiled, pts), Replanning._shortcut(python, pts))
+        cell = tuple(int(v) for v in rng.integers(0, [compiled.nx, compiled.ny]))
+        labels = ndimage.label(compiled.free)[0]
+        assert np.array_equal(compiled.region(cell), labels == labels[cell])

@@ -191,10 +191,9 @@ class Blockers:
         return True
 
 
-@functools.lru_cache(maxsize=1)
 def _segment_library() -> Optional[tuple]:
     """The compiled ``grid_visible``, ``grid_shortcut`` and ``grid_region`` (None without a C
-    compiler)."""
+    compiler); looked up once per grid (``Grid._compiled``)."""
     from .csearch import compiled_search_library   # csearch builds on this module's search
     library = compiled_search_library()
     return None if library is None else (library[2], library[3], library[4])
