@@ -3,7 +3,8 @@ in parts, with and without extra costs (random grids as the oracle's inputs)."""
 import numpy as np
 import pytest
 
-from kcpmpc.planning.csearch import CompiledGridSearch, grid_search_for, search_compiler
+from kcpmpc.planning.csearch import CompiledGridSearch, grid_search_for
+from kcpmpc.planning.native import search_compiler
 from kcpmpc.planning.grid import GridSearch
 
 needs_compiler = pytest.mark.skipif(search_compiler() is None, reason="no C compiler")
@@ -67,15 +68,15 @@ def test_the_compiled_segment_checks_answer_as_the_python_ones(monkeypatch):
     samples, the Python shortcut loop and scipy's labelling (the same grid built twice, the
     second without the library)."""
     from scipy import ndimage
-    from kcpmpc.planning import csearch
+    from kcpmpc.planning import grid
     from kcpmpc.planning.replans import Replanning
     rng = np.random.default_rng(5)
-    library = csearch.compiled_search_library()
+    library = grid.compiled_search_library()
     for trial in range(80):
         make = _random_grid(rng)
-        monkeypatch.setattr(csearch, "compiled_search_library", lambda: library)
+        monkeypatch.setattr(grid, "compiled_search_library", lambda: library)
         compiled = make()
-        monkeypatch.setattr(csearch, "compiled_search_library", lambda: None)
+        monkeypatch.setattr(grid, "compiled_search_library", lambda: None)
         python = make()
         size = np.array([compiled.nx, compiled.ny]) * compiled.resolution
         a = compiled.lower + rng.uniform(-0.2, 1.2, 2) * size   # from outside the box too

@@ -16,6 +16,8 @@ from typing import Optional, Sequence, Tuple
 import numpy as np
 from scipy import ndimage
 
+from .native import compiled_search_library
+
 __all__ = ["Grid", "Blockers", "Search", "GridSearch", "astar", "grid_search", "arc_lengths", "point_at", "project", "path_segments", "project_segments"]
 
 _SQRT2 = math.sqrt(2.0)
@@ -194,7 +196,6 @@ class Blockers:
 def _segment_library() -> Optional[tuple]:
     """The compiled ``grid_visible``, ``grid_shortcut`` and ``grid_region`` (None without a C
     compiler); looked up once per grid (``Grid._compiled``)."""
-    from .csearch import compiled_search_library   # csearch builds on this module's search
     library = compiled_search_library()
     return None if library is None else (library[2], library[3], library[4])
 

@@ -63,7 +63,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from .csearch import compiled_search_library
+from .native import compiled_search_library
 from .extents import as_point, workspace_bounds
 from .field import AUTO_PAD, MAX_CELLS
 from .waypoint import Waypoints
