@@ -170,8 +170,9 @@ class ObstacleField:
         idx = idx[ext.static[idx] == static]
         centres, radii = ext.circles(t, self.prediction_horizon)
         centres, radii = centres[idx], radii[idx]
-        lo = np.clip(np.floor((centres - (radii + cap)[:, None] - lower) / res).astype(int), 0, [nx, ny])
-        hi = np.clip(np.ceil((centres + (radii + cap)[:, None] - lower) / res).astype(int), 0, [nx, ny])
+        top = np.array([nx, ny])   # np.clip(., 0, top) without its wrapper
+        lo = np.minimum(np.maximum(np.floor((centres - (radii + cap)[:, None] - lower) / res).astype(int), 0), top)
+        hi = np.minimum(np.maximum(np.ceil((centres + (radii + cap)[:, None] - lower) / res).astype(int), 0), top)
         cells = grid.centres.reshape(nx, ny, 2)
         # as in _field: Obstacle.signed_distance's arithmetic (at t = 0 without the zero displacement)
         offset = ext.displacement(t) if self.prediction_horizon == 0.0 and t != 0.0 else None

@@ -249,7 +249,7 @@ class PathChecks(ObstacleField):
         ab = b - a
         den = np.sum(ab * ab, axis=1)
         q = ext.centre0[static, None, :] - a                   # (static, segments, 2)
-        u = np.clip(np.sum(q * ab, axis=2) / np.where(den > 0, den, 1.0), 0.0, 1.0)
+        u = np.minimum(np.maximum(np.sum(q * ab, axis=2) / np.where(den > 0, den, 1.0), 0.0), 1.0)   # np.clip
         gap = np.linalg.norm(q - u[..., None] * ab, axis=2) - ext.extent[static, None]
         # every obstacle's lines at once: (segments, all lines), the best of each obstacle's
         close = np.flatnonzero(gap.min(axis=1, initial=math.inf) < enough).tolist()
