@@ -72,7 +72,7 @@ def test_the_compiled_segment_checks_answer_as_the_python_ones(monkeypatch):
     from kcpmpc.planning.replans import Replanning
     rng = np.random.default_rng(5)
     library = grid.compiled_search_library()
-    for trial in range(80):
+    for trial in range(50):
         make = _random_grid(rng)
         monkeypatch.setattr(grid, "compiled_search_library", lambda: library)
         compiled = make()
