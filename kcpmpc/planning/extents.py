@@ -17,9 +17,8 @@ reuse what was computed for it.
 """
 from __future__ import annotations
 
-import functools
 import math
-from typing import Any, Optional, Sequence, Tuple
+from typing import Any, Callable, Generic, Optional, Sequence, Tuple, TypeVar, overload
 
 import numpy as np
 
@@ -59,6 +58,36 @@ def workspace_bounds(workspace: Any) -> Optional[Tuple[np.ndarray, np.ndarray]]:
     if np.any(lower >= upper):
         raise ValueError(f"workspace needs lower < upper, got {lower.tolist()} and {upper.tolist()}")
     return lower, upper
+
+
+_T = TypeVar("_T")
+
+
+class _once(Generic[_T]):
+    """``functools.cached_property`` without its lock (Python 3.11's takes one on every first
+    read, and ``Extents`` are made anew for every set of measured snapshots): the value is
+    computed at the first read and kept in the instance's ``__dict__``, which later reads find
+    first."""
+
+    def __init__(self, compute: Callable[[Any], _T]):
+        self.compute = compute
+        self.name = compute.__name__
+        self.__doc__ = compute.__doc__
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    @overload
+    def __get__(self, obj: None, owner: Optional[type] = None) -> "_once[_T]": ...
+
+    @overload
+    def __get__(self, obj: object, owner: Optional[type] = None) -> _T: ...
+
+    def __get__(self, obj: Any, owner: Optional[type] = None) -> Any:
+        if obj is None:
+            return self
+        value = obj.__dict__[self.name] = self.compute(obj)
+        return value
 
 
 def swept_distance(obstacle: Any, P: np.ndarray, t: float, horizon: float,
@@ -133,37 +162,37 @@ class Extents:
             # the same static objects: the same shapes (``static_fingerprint`` is by value)
             self.__dict__["static_fingerprint"] = previous.static_fingerprint
 
-    @functools.cached_property
+    @_once
     def _table(self) -> np.ndarray:
         return np.array(self.rows, dtype=float).reshape(-1, 7)
 
-    @functools.cached_property
+    @_once
     def centre0(self) -> np.ndarray:
         return self._table[:, 0:2]
 
-    @functools.cached_property
+    @_once
     def extent(self) -> np.ndarray:
         return self._table[:, 2]
 
-    @functools.cached_property
+    @_once
     def velocity(self) -> np.ndarray:
         return self._table[:, 3:5]
 
-    @functools.cached_property
+    @_once
     def period(self) -> np.ndarray:
         return self._table[:, 5]
 
-    @functools.cached_property
+    @_once
     def is_circle(self) -> np.ndarray:
         return self._table[:, 6] != 0.0
 
-    @functools.cached_property
+    @_once
     def static(self) -> np.ndarray:
         mask = np.zeros(len(self.rows), dtype=bool)
         mask[self.static_index] = True
         return mask
 
-    @functools.cached_property
+    @_once
     def static_fingerprint(self) -> np.ndarray:
         """``fingerprint`` of the static obstacles, once per extents (carried over to the next
         extents while the static obstacles are the same objects)."""
@@ -187,7 +216,7 @@ class Extents:
             out.append((i, cx + s * vx, cy + s * vy, r))
         return out
 
-    @functools.cached_property
+    @_once
     def speed(self) -> np.ndarray:
         return np.hypot(self.velocity[:, 0], self.velocity[:, 1])
 
