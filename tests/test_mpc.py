@@ -78,7 +78,7 @@ def independent_qp_solution(model, system, x, reference, obstacles, delta, setti
 
     opti = ca.Opti()
     U = opti.variable(m, N)
-    eps_s, eps = opti.variable(), opti.variable(N)
+    eps_s, eps_0 = opti.variable(), opti.variable()
     R = np.broadcast_to(np.asarray(settings.input_weight, float), (m,))
     Rd = np.broadcast_to(np.asarray(settings.rate_weight, float), (m,))
     h = (system.u_upper - system.u_lower) / 2   # the cost's units: each input by its half range
@@ -95,18 +95,17 @@ def independent_qp_solution(model, system, x, reference, obstacles, delta, setti
         J += w * ca.sumsqr((p - reference) / L) + ca.sumsqr(np.sqrt(R) / h * U[:, k])
         J += ca.sumsqr(np.sqrt(Rd) / h * (U[:, k] - u_prev))
         u_prev = U[:, k]
-        # the first step's rows: their own slack alone; the later ones the shared slack too
-        e_k = eps[0] if k == 0 else eps_s + eps[k]
+        # the first step's rows: their own slack; the later ones the shared slack
+        e_k = eps_0 if k == 0 else eps_s
         for j in range(len(obstacles)):
             opti.subject_to(ca.dot(ca.DM(Ah[k, j]), p) + ch[k, j] + e_k >= delta)
-        opti.subject_to(e_k <= settings.slack_max)
-    J += settings.slack_quadratic * (eps_s ** 2 + ca.sumsqr(eps)) + settings.slack_linear * (eps_s + ca.sum1(eps))
+    J += settings.slack_quadratic * (eps_s ** 2 + eps_0 ** 2) + settings.slack_linear * (eps_s + eps_0)
     opti.minimize(J)
     opti.subject_to(opti.bounded(np.tile(system.u_lower, (N, 1)).T, U, np.tile(system.u_upper, (N, 1)).T))
     if settings.terminal:  # the plan ends at rest: the unicycle's stop input, zero
         opti.subject_to(U[:, N - 1] == 0)
-    opti.subject_to(eps_s >= 0)
-    opti.subject_to(eps >= 0)
+    opti.subject_to(opti.bounded(0, eps_s, settings.slack_max))
+    opti.subject_to(opti.bounded(0, eps_0, settings.slack_max))
     opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes", "tol": 1e-12,
                                                   "max_iter": 1000})
     sol = opti.solve()
@@ -246,9 +245,10 @@ def test_slacks_positive_when_tightened_set_unreachable(bilinear, system, constr
     assert step.u.shape == (2,) and np.all(np.isfinite(step.u))
     assert step.slack_active
     # the softening needed at step 1 is at least Delta minus the best reachable distance
-    assert step.slack_shared + step.slacks[0] >= 0.1 - CIRCLE.signed_distance(step.plan[1]) - 1e-3
-    assert step.slack_shared + step.slacks[0] > 0.05
-    assert step.slack_shared + step.slacks.max() <= mpc.settings.slack_max + 1e-6
+    # (the first step's own slack: the shared one relaxes steps 2..N)
+    assert step.slacks[0] >= 0.1 - CIRCLE.signed_distance(step.plan[1]) - 1e-3
+    assert step.slacks[0] > 0.05
+    assert max(step.slack_shared, step.slacks.max()) <= mpc.settings.slack_max + 1e-6
 
 
 def test_a_standstill_step_that_needs_the_slack_is_the_ordinary_step(bilinear, system):
@@ -504,7 +504,7 @@ def test_condensed_data_is_the_jacobians_of_the_rolled_out_problem(bilinear, sys
     pr = mpc.problem
     assert pr.condensed
     w, bounded = pr.w, np.flatnonzero(np.isfinite(pr.lbw) | np.isfinite(pr.ubw))
-    g = ca.vertcat(pr.g_safe, pr.g_slack, w[bounded.tolist()])
+    g = ca.vertcat(pr.g_safe, w[bounded.tolist()])
     zero = ca.DM.zeros(pr.n_w)
     oracle = ca.Function("oracle", [pr.theta], [
         ca.substitute(ca.gradient(pr.J, w), w, zero), ca.jacobian(g, w), -ca.substitute(g, w, zero),

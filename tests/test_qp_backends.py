@@ -81,7 +81,7 @@ def test_safety_rows_hold_to_the_backends_tolerance(model, system, solver):
     x = STARTS[0]
     data = mpc.qp_data(x, REF, 0.0)
     step = mpc.step(x, REF, 0.0)
-    w = np.concatenate([step.inputs.ravel(), [step.slack_shared], step.slacks])
+    w = np.concatenate([step.inputs.ravel(), [step.slack_shared, step.slacks[0]]])
     rows = data.A @ w
     tol = getattr(mpc.backend, "tolerance", 0.0)
     assert np.all(rows >= data.l - tol - 1e-6)

@@ -55,9 +55,9 @@ def test_nearest_slots_give_the_full_problems_steps(model, system, solver):
     x = np.r_[start, 0.0]
     for k in range(25):
         a, b = full.step(x, goal, 0.1 * k), slots.step(x, goal, 0.1 * k)
-        # the same status (driven straight at the goal, the plan that ends at rest may relax
-        # its tail between the obstacles: ``solved_relaxed``, in both problems alike)
-        assert a.status == b.status and a.status.ok
+        # solved, no row relaxed (the exact penalty is above the multipliers of a goal 4 m away:
+        # ``MPCSettings.slack_linear``)
+        assert a.status == b.status == "solved"
         # DAQP's answers are exact; OSQP's rows are tightened by its stopping bound (eps_abs +
         # eps_rel times the largest row bound, which differs between the two problems): the
         # applied input agrees closely, the plan's tail to that bound

@@ -116,7 +116,8 @@ class MPC:
         self.problem = shared_problem(model, system, self._slots.groups, workspace,
                                       self.radius, s, s.constraint, self.condensed, footprint)
         self.n_w = self.problem.n_w
-        self._zero_slacks = np.zeros(1 + N)
+        self._zero_slacks = np.zeros(2)
+        self._slacks = np.zeros(N)   # a step's own slacks: the first step's, none in the tail
         self._plan_fn: Any = None if self.qp else buffered(self.problem.plan)
         self._x_shape, self._ref_shapes = (model.n_x_,), ((2,), (N, 2))
         ends = np.cumsum([0, model.n_x_, N * m, 2 * N, m, N, self.problem.n_theta])
@@ -192,11 +193,12 @@ class MPC:
 
     # -- one control step ------------------------------------------------------------------------
     def _unpack(self, w):
-        """Inputs (N, m), lifted states (N, p) or (0, p) when condensed, eps_s, eps (N,)."""
+        """Inputs (N, m), lifted states (N, p) or (0, p) when condensed, eps_s (the tail's
+        slack), eps_0 (the first step's)."""
         N, m = self.N, self.m
         U = w[:m * N].reshape(N, m)
-        Z = w[m * N:-(N + 1)].reshape(-1, self.p)
-        return U, Z, float(w[-(N + 1)]), w[-N:]
+        Z = w[m * N:-2].reshape(-1, self.p)
+        return U, Z, float(w[-2]), float(w[-1])
 
     def _inputs(self, x, reference):
         """Checked state and reference ((2,) or (N, 2), as given); raises on wrong shapes."""
@@ -395,8 +397,8 @@ class MPC:
 
     def _relaxes(self, w: np.ndarray) -> bool:
         """Whether the solution w uses its slacks beyond ``SLACK_ACTIVE`` (``MPCStep.slack_active``)."""
-        _, _, eps_s, eps = self._unpack(w)
-        return slack_active(max(eps_s, 0.0), np.maximum(eps, 0.0))
+        _, _, eps_s, eps_0 = self._unpack(w)
+        return slack_active(max(eps_s, 0.0), np.array([max(eps_0, 0.0)]))
 
     def _cap(self, backend, now: float) -> Optional[bool]:
         """With ``deadline_ms``: cap the solve at what is left of the budget (True), or None
@@ -430,7 +432,7 @@ class MPC:
         if self._w is None:  # first step: start from the rolled-out plan
             zbar = np.asarray(self.problem.rollout(x, ubar.reshape(self.N, self.m).T))
             zb = np.zeros(0) if self.condensed else zbar[:, 1:].T.ravel()
-            args["x0"] = np.concatenate([ubar, zb, np.zeros(1 + self.N)])
+            args["x0"] = np.concatenate([ubar, zb, self._zero_slacks])
         else:
             args.update(x0=self._shift_w(self._w), lam_g0=self._y, lam_x0=self._lam_x)
         t_setup = time.perf_counter()
@@ -479,7 +481,8 @@ class MPC:
             positions[:] = planned
         self._plan = plan[1:].copy()
         U = w[:m * N].reshape(N, m).copy()   # the step's and the fallback's (``_applied``)
-        eps_s, slacks = max(float(w[-(N + 1)]), 0.0), np.maximum(w[-N:], 0.0)
+        eps_s, slacks = max(float(w[-2]), 0.0), self._slacks.copy()
+        slacks[0] = max(float(w[-1]), 0.0)
         u = self.system.clip_input(U[0])
         self._u_prev, self._applied = u, U
         if status is Status.SOLVED and eps_s + float(slacks.max()) > SLACK_ACTIVE:   # slack_active

@@ -1,7 +1,7 @@
 """The MPC problem of the paper (eq. 6 with the softened constraints 7-8), written once in CasADi.
 
     min  sum_k w_k ||(C_p z_k - r_k) / L||^2 + ||u_k / h||_R^2 + ||(u_k - u_{k-1}) / h||_Rd^2
-         + S (eps_s^2 + sum_k eps_k^2) + rho (eps_s + sum_k eps_k)
+         + S (eps_0^2 + eps_s^2) + rho (eps_0 + eps_s)
     s.t. z_{k+1} = A_k z_k + B_k u_k + d_k          (the lifted model, linearised along the
                                                      previous plan: exact for a linear lift)
          h_j(C_p z_k) + e_k >= Delta_k + R_jk        (every obstacle j, R_jk its region
@@ -12,7 +12,7 @@
                                                      input applied last u_{-1}; hard)
          u_min <= u_k <= u_max,  u_{N-1} = u_stop    (the terminal condition: the plan ends at
                                                      rest, ``terminal_input``; hard)
-         eps >= 0,  e_k <= eps_max,  e_0 = eps_0, e_k = eps_s + eps_k (k >= 1)
+         0 <= eps_0, eps_s <= eps_max,  e_0 = eps_0, e_k = eps_s (k >= 1)
 
 on normalised quantities: positions in units of the length scale L (``MPCSettings.length_scale``),
 each input in units of its half range h = (u_max - u_min) / 2 (the scaling of acados and do-mpc),
@@ -29,17 +29,20 @@ The QP and the NLP are this one problem; they differ only in the safety function
 
 The bilinear model z+ = A z + B u + sum_i u_i H_i z is linearised (by CasADi's Jacobians of the
 model's step function) along the previous plan shifted by one step, rolled out from the measured
-state: a time-varying linear model, still one QP per step. The slack structure (one shared slack
-eps_s, one per step eps_k, quadratic plus L1 penalty, bounded) follows Zeilinger et al. 2014,
-except that the first step's rows (the position p_1 the applied input reaches) have their own
-slack alone (``_step_slacks``): an infeasible tail does not relax the applied step. With the terminal condition the MPC is
-recursively feasible for static obstacles and an exact model (``terminal_input``).
+state: a time-varying linear model, still one QP per step. Two slacks soften the rows, each with
+a quadratic plus an exact L1 penalty and bounded (``_step_slacks``): the first step's rows (the
+position p_1 the applied input reaches) have their own eps_0, so an infeasible tail does not
+relax the applied step, and the later steps' rows share eps_s (the shared slack of Zeilinger et
+al. 2014, without their per-step ones: a slack per step adds N - 1 variables to a QP whose
+update and factorisation grow with the square and the cube of its size, and under an exact
+penalty every slack is zero wherever its rows can be kept). With the terminal condition the MPC
+is recursively feasible for static obstacles and an exact model (``terminal_input``).
 
 ``MPCProblem`` holds the expressions (the cost and the safety rows written once in the plan's
 positions, ``_positions_cost_safety``); ``qp_data`` derives the QP's sparse data (P, q, A, l, u)
 as one CasADi function of the parameters (for the condensed form from the condensing's structure),
 ``nlp`` the NLP for ``nlpsol``. Decision variables
-w = [vec(U), vec(Z), eps_s, eps] (Z empty when condensed); parameters
+w = [vec(U), vec(Z), eps_s, eps_0] (Z empty when condensed); parameters
 theta = [x, vec(ubar), vec(ref), u_prev, delta, then per slot group vec(params), vec(translations),
 vec(radii)]: the obstacles enter through a fixed number of slots per kind (``SlotGroup``: the kind,
 its count and its slot size), each slot the kind's parameters (``Obstacle.pack``), its translation
@@ -98,8 +101,8 @@ class QPStructure:
     [p_1; ...; p_N] = G w + g, G dense column-major), as a straight-line SX function for CasADi's
     virtual machine; ``codegen`` is the same function to generate C code from
     (``MPCSettings(compile=True)``); the rows' bounds are l = lo + minus_g0, u = hi + minus_g0.
-    Rows: dynamics (``n_dyn``, equalities), safety (``n_safe``, from row ``n_dyn``), slack sums
-    (N), variable bounds as identity rows.
+    Rows: dynamics (``n_dyn``, equalities), safety (``n_safe``, from row ``n_dyn``), variable bounds
+    (the slacks' among them) as identity rows.
 
     Both are ``assemble(theta, *condense(theta))``: ``condense`` (the condensed form; None for
     the sparse one) is an MX graph of loops and calls, ``assemble`` a straight-line SX function
@@ -151,16 +154,17 @@ class QPStructure:
         return codegen.expand(), codegen
 
 
-def _step_slacks(eps_s, eps):
-    """The slack of each step's rows (safety and state limits): the first step's (the
-    position p_1 that the applied input u_0 reaches) its own eps_0 alone, every later step's
-    eps_s + eps_k. A shared slack relaxes every row it enters, so one that entered the first
+def _step_slacks(eps_s, eps_0, N: int):
+    """The slack of each of the N steps' rows (safety and state limits): the first step's (the
+    position p_1 that the applied input u_0 reaches) its own eps_0, every later step's the
+    shared eps_s. A shared slack relaxes every row it enters, so one that entered the first
     step's would let a tail that cannot be kept (a plan whose end cannot stay clear) pull the
     applied input into an obstacle at no cost. With a slack of its own under the exact L1
     penalty rho, the first step is relaxed only where keeping its rows would cost the rest
     of the problem more than rho per unit (Fletcher 1987, sec. 14.3), which the tracking
-    cost does not reach, so in effect only as its own rows need."""
-    return ca.vertcat(eps[0], *[eps[k] + eps_s for k in range(1, eps.numel())])
+    cost does not reach, so in effect only as its own rows need. The tail's rows are relaxed
+    by their largest shortfall together (an L-infinity penalty of the tail's violations)."""
+    return ca.vertcat(eps_0, *([eps_s] * (N - 1)))
 
 
 class MPCProblem:
@@ -189,8 +193,8 @@ class MPCProblem:
 
         U = ca.SX.sym("U", m, N)
         Z = ca.SX.sym("Z", p, 0 if condensed else N)
-        eps_s = ca.SX.sym("eps_s")
-        eps = ca.SX.sym("eps", N)
+        eps_s = ca.SX.sym("eps_s")   # the tail's slack (steps 2..N)
+        eps = ca.SX.sym("eps_0")     # the first step's own
         w = ca.vertcat(ca.vec(U), ca.vec(Z), eps_s, eps)
 
         x_meas = ca.SX.sym("x", model.n_x_)  # the measured state
@@ -247,15 +251,13 @@ class MPCProblem:
         positions = ca.horzcat(*pos)
         self.residuals, self.g_safe = ca.substitute([res, safe], [P, Pbar],
                                                      [positions, ca.mtimes(Cp, zbar[:, 1:])])
-        self.linear = ca.vertcat(ca.DM.zeros(m * N + Z.numel()), ca.DM.ones(1 + N) * s.slack_linear)
+        self.linear = ca.vertcat(ca.DM.zeros(m * N + Z.numel()), ca.DM.ones(2) * s.slack_linear)
         J = ca.sumsqr(self.residuals) + ca.dot(self.linear, w)
         self.g_dyn = ca.vertcat(*dyn) if dyn else ca.SX(0, 1)
-        self.g_slack = _step_slacks(eps_s, eps)  # <= eps_max
         self.w, self.J = w, J
         self.theta = ca.vertcat(*[ca.vec(q) for q in params])
         self.n_w = int(w.numel())
         self.n_theta = int(self.theta.numel())
-        self.slack_max = s.slack_max
         self.positions = ca.vec(positions[:2, :])  # [p_1; ...; p_N]
         self.plan = ca.Function("plan", [w, self.theta], [self.positions])
         nz = Z.numel()
@@ -263,8 +265,9 @@ class MPCProblem:
         self.terminal_input = terminal_input(system, settings)
         if self.terminal_input is not None:  # the plan ends at rest: its last input is the stop input
             lo_u[-m:] = hi_u[-m:] = self.terminal_input
-        self.lbw = np.concatenate([lo_u, np.full(nz, -np.inf), np.zeros(1 + N)])
-        self.ubw = np.concatenate([hi_u, np.full(nz, np.inf), np.full(1 + N, np.inf)])
+        # the slacks' bounds 0 <= eps <= eps_max
+        self.lbw = np.concatenate([lo_u, np.full(nz, -np.inf), np.zeros(2)])
+        self.ubw = np.concatenate([hi_u, np.full(nz, np.inf), np.full(2, s.slack_max)])
         self._qp: Optional[QPStructure] = None
         self._solvers: dict = {}
 
@@ -312,7 +315,7 @@ class MPCProblem:
             Aw, cw = workspace.halfspaces(radius)
             hw = ca.vertcat(*[ca.mtimes(ca.DM(Aw), c) + ca.DM(cw) for c in centres])
             box = ca.Function("h_box", [ps], [hw, ca.jacobian(hw, ps)])
-        safety, slack = [], _step_slacks(eps_s, eps)
+        safety, slack = [], _step_slacks(eps_s, eps, N)
         for k in range(N):
             pk, pbar = P[:, k], Pbar[:, k]
             hk = []
@@ -340,7 +343,7 @@ class MPCProblem:
         upper_i - x_ik + e_k >= 0 and x_ik - lower_i + e_k >= 0 (``_step_slacks``) for each
         finite bound, softened by the obstacles' slacks (their exact L1 penalty keeps them zero
         whenever the limits can be kept; a slack is then in the state's units)."""
-        rows, slack = [], _step_slacks(eps_s, eps)
+        rows, slack = [], _step_slacks(eps_s, eps, X.shape[1])
         for k in range(X.shape[1]):
             for i in range(X.shape[0]):
                 if np.isfinite(upper[i]):
@@ -379,7 +382,7 @@ class MPCProblem:
         if self.condensed:
             condense, assemble, P_varies = self._condensed_data(bounded)
         else:
-            g = ca.vertcat(self.g_dyn, self.g_safe, self.g_slack, w[bounded.tolist()])
+            g = ca.vertcat(self.g_dyn, self.g_safe, w[bounded.tolist()])
             Ajac = ca.jacobian(g, w)
             # J = ||r||^2 + lin'w with r = Jr w + r0: P = 2 Jr'Jr, q = 2 Jr'r0 + lin; cheaper
             # than CasADi's Hessian
@@ -395,9 +398,9 @@ class MPCProblem:
             condense, assemble = None, ca.Function("qp_data", [self.theta], [q, Ajac, -g0, P, G, g_plan],
                                                    ["theta"], ["q", "A", "minus_g0", "P", "G", "g"])
             P_varies = ca.depends_on(P, self.theta)
-        nd, ns, N = int(self.g_dyn.numel()), int(self.g_safe.numel()), self.N
-        lo = np.concatenate([np.zeros(nd), np.zeros(ns), np.full(N, -np.inf), lbw[bounded]])
-        hi = np.concatenate([np.zeros(nd), np.full(ns, np.inf), np.full(N, self.slack_max), ubw[bounded]])
+        nd, ns = int(self.g_dyn.numel()), int(self.g_safe.numel())
+        lo = np.concatenate([np.zeros(nd), np.zeros(ns), lbw[bounded]])
+        hi = np.concatenate([np.zeros(nd), np.full(ns, np.inf), ubw[bounded]])
         lo.flags.writeable = hi.flags.writeable = False
         return QPStructure(condense, assemble, lo, hi, nd, ns, bool(P_varies))
 
@@ -454,7 +457,7 @@ class MPCProblem:
         Jr = ca.mtimes(Jr_P, G) + Jr_w
         P = ca.triu(2 * ca.mtimes(Jr.T, Jr))
         q = 2 * ca.mtimes(Jr.T, ca.mtimes(Jr_P, g) + r0) + self.linear
-        rest = ca.evalf(ca.jacobian(ca.vertcat(self.g_slack, w[bounded.tolist()]), w))
+        rest = ca.evalf(ca.jacobian(w[bounded.tolist()], w))
         A = ca.vertcat(ca.mtimes(Js_P, G) + Js_w, rest)
         minus_g0 = ca.vertcat(-(ca.mtimes(Js_P, g) + s0), ca.DM.zeros(rest.shape[0]))
         plan = [k * nr + j for k in range(N) for j in (0, 1)]  # the positions among the readout
@@ -468,10 +471,10 @@ class MPCProblem:
 
     def nlp(self):
         """(problem dict for ``nlpsol``, lbg, ubg, lbw, ubw)."""
-        g = ca.vertcat(self.g_dyn, self.g_safe, self.g_slack)
-        nd, ns, N = int(self.g_dyn.numel()), int(self.g_safe.numel()), self.N
-        lbg = np.concatenate([np.zeros(nd), np.zeros(ns), np.full(N, -np.inf)])
-        ubg = np.concatenate([np.zeros(nd), np.full(ns, np.inf), np.full(N, self.slack_max)])
+        g = ca.vertcat(self.g_dyn, self.g_safe)
+        nd, ns = int(self.g_dyn.numel()), int(self.g_safe.numel())
+        lbg = np.concatenate([np.zeros(nd), np.zeros(ns)])
+        ubg = np.concatenate([np.zeros(nd), np.full(ns, np.inf)])
         return {"x": self.w, "p": self.theta, "f": self.J, "g": g}, lbg, ubg, self.lbw, self.ubw
 
     def nlp_solver(self, opts: dict) -> ca.Function:

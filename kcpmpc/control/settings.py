@@ -28,11 +28,14 @@ class MPCSettings:
     Rd on ((u_k - u_{k-1}) / h)^2 (the same). These, the horizon and ``length_scale`` are the
     settings of ``kcpmpc.core.validation.MPC_OPTIONS`` that a scenario file (``"mpc"``), the
     command line (``--mpc``) and a system (``System.mpc_defaults``) set (``task_settings``).
-    slack_quadratic S, slack_linear rho (an exact penalty above the constraint
-    multipliers, so slacks stay zero whenever the tightened problem is feasible), slack_max eps_max.
+    slack_quadratic S, slack_linear rho (an exact penalty: above the constraint multipliers,
+    slacks stay zero whenever the tightened problem is feasible; a multiplier is at most about
+    the tracking cost's gradient 2 sum_k w_k ||p_k - r_k|| / length_scale^2, 280 per metre of
+    reference distance with the default weights, so the default 3e3 holds for references up to
+    about 10 length scales away), slack_max eps_max (each slack's bound).
     The first step's rows (those of the position the applied input reaches) have a slack of their
-    own, not the shared one: a tail that cannot be kept is relaxed without relaxing the step
-    that is applied.
+    own, the later steps' one shared slack: a tail that cannot be kept is relaxed without
+    relaxing the step that is applied.
     terminal: the plan ends at rest (True, the default): its last input is the system's stop
     input (``kcpmpc.control.problem.terminal_input``), which makes the MPC recursively feasible
     for static obstacles; it must be reachable within the input and rate limits over the horizon
@@ -104,7 +107,7 @@ class MPCSettings:
     length_scale: float = 1.0
     terminal: bool = True
     slack_quadratic: float = 1e4
-    slack_linear: float = 1e3
+    slack_linear: float = 3e3
     slack_max: float = 0.5
     constraint: str = "halfspace"
     solver: Union[str, Callable[..., QPBackend], QPBackend] = "daqp"

@@ -19,7 +19,8 @@ SLACK_ACTIVE = 2e-3  # metres: a slack above this counts as "needed" (twice the 
 
 
 def slack_active(shared: float, slacks: np.ndarray) -> bool:
-    """Whether the shared slack plus the largest per-step slack (both >= 0) exceed ``SLACK_ACTIVE``."""
+    """Whether the shared slack plus the largest of the steps' own slacks (all >= 0) exceed
+    ``SLACK_ACTIVE``."""
     return shared + float(slacks.max(initial=0.0)) > SLACK_ACTIVE
 
 
@@ -38,8 +39,8 @@ class MPCStep:
     u: np.ndarray
     plan: np.ndarray            # predicted positions (N + 1, 2), the current one first
     inputs: np.ndarray          # planned inputs (N, n_u)
-    slack_shared: float
-    slacks: np.ndarray          # eps_k, (N,)
+    slack_shared: float         # eps_s, the slack of steps 2..N's rows
+    slacks: np.ndarray          # each step's own slack (N,): the first step's eps_0, then zeros
     status: Status
     iterations: int
     setup_ms: float
@@ -60,7 +61,7 @@ class MPCStep:
 
 class QPData(NamedTuple):
     """The QP of one step as the back-end gets it: min 1/2 w'Pw + q'w s.t. l <= Aw <= u, with P
-    the upper triangle (scipy CSC) and w = [vec(U), vec(Z), eps_s, eps]."""
+    the upper triangle (scipy CSC) and w = [vec(U), vec(Z), eps_s, eps_0]."""
 
     P: sp.csc_matrix
     q: np.ndarray
