@@ -367,6 +367,23 @@ def test_screened_daqp_gives_the_unscreened_steps_in_closed_loop(model, system):
         assert len(screened.backend.left_out) > 0 and len(full.backend.left_out) == 0
 
 
+def test_screened_daqp_solves_when_every_general_row_is_left_out(model, system):
+    """In open space (no obstacle, a workspace far away) the screen leaves out every general
+    row (the slacks are simple bounds): DAQP is given no rows at all, step after step, and
+    solves as DAQP given every row does."""
+    far = Workspace([-50.0, -50.0], [50.0, 50.0])
+    screened, full = (MPC(model, system, [], far, 0.05, 0.05,
+                          MPCSettings(solver=DAQPBackend, solver_options=dict(screen=s), standstill_iterations=0))
+                      for s in (True, False))
+    x = STARTS[0]
+    for _ in range(3):
+        a, b = screened.step(x, REF, 0.0), full.step(x, REF, 0.0)
+        assert a.status == b.status == Status.SOLVED
+        np.testing.assert_allclose(a.inputs, b.inputs, rtol=0, atol=1e-9)
+        assert len(screened.backend.left_out) == 4 * screened.N   # the box's rows, every step's
+        x = system.step(x, a.u)
+
+
 def test_largest_violation_is_the_largest_row_violation():
     """``largest_violation`` (the answer check's five operations) equals the maximum of
     ``row_violation`` (0 inside) on random rows with infinite bounds and non-finite values."""

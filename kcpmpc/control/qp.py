@@ -307,9 +307,9 @@ class _DAQPModel:
             if type(self).defaults is None:
                 type(self).defaults = dict(self.model.settings)
             self.configure(self.settings)
-        else:
-            self.model.update(H=H if self.h_version != h_version else None, f=f, A=A, bupper=bupper,
-                              blower=blower, sense=sense)
+        else:   # (no general rows: no A to give, daqp 0.11's update reads past an empty one)
+            self.model.update(H=H if self.h_version != h_version else None, f=f,
+                              A=A if A.shape[0] else None, bupper=bupper, blower=blower, sense=sense)
         self.h_version = h_version
 
 
