@@ -230,8 +230,9 @@ _DAQP_SENSE = np.array([3, 0, 1], dtype=np.intc)
 _DAQP_PRIMAL_TOL = 1e-6   # DAQP's default primal tolerance
 #: DAQP's update work (general rows x variables^2, the product M = A R^-1) from which
 #: ``DAQPBackend`` screens by default: measured in closed loop on dynamic_sequence, the screen
-#: cost more than it saved at 90 rows x 31 variables (N = 10) and cut the update and the solve by
-#: a quarter at 270 x 91 (N = 30)
+#: cost more than it saved at 90 rows x 31 variables (N = 10, one slack per step) and cut the
+#: update and the solve by a quarter at 270 x 91 (N = 30); at 80 x 22 (N = 10, two slacks) it cut
+#: a step's instructions by 9% but its update part measured slower in wall time
 SCREEN_WORK = 4e5
 
 
