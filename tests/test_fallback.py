@@ -431,7 +431,7 @@ def test_a_capped_solves_iterate_is_applied_only_if_it_keeps_the_rows(unicycle_b
         x, target = np.asarray(scenario.start, float), np.asarray(scenario.targets[0], float)
         made = make_controller("rg", scenario, unicycle_bilinear, 0.05,
                                MPCSettings(solver="stopped", deadline_ms=1e4, standstill_iterations=0))
-        StoppedBackend._n_slacks = made.mpc.N
+        StoppedBackend._n_slacks = 1   # w = [inputs, eps_s, eps_0]: one slack after the shared one
         step = made.mpc.step(x, target)
         if iterate == "exact":
             assert step.status == Status.SOLVED_INACCURATE and step.fallback == Fallback.NONE

@@ -63,9 +63,11 @@ class QPEvaluator:
             fn = compiled(data.name(), [codegen], lambda path: ca.external(data.name(), path), data,
                            wait=compile is not None, level="-O2")
         self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = buffered(fn)
-        # the layout's outputs as CasADi's (column-major) matrices, views of the output buffers
+        # the layout's outputs as CasADi's (column-major) matrices, views of the output buffers;
+        # the general rows (output 2, read by the answer check) a matrix of any number of columns
+        # (none: every row a simple bound; one), the other outputs of one column vectors
         self._layout_views = None if layout is None else [
-            o.reshape(fn.size2_out(i), fn.size1_out(i)).T if fn.size2_out(i) > 1 else o
+            o.reshape(fn.size2_out(i), fn.size1_out(i)).T if fn.size2_out(i) != 1 or i == 2 else o
             for i, o in enumerate(self._qp_outs[:-2])]
         if self._layout_views is not None and not qp.p_varies:
             self._layout_views[0] = None  # a constant Hessian: the back-end keeps setup's
