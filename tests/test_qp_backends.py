@@ -81,7 +81,7 @@ def test_safety_rows_hold_to_the_backends_tolerance(model, system, solver):
     x = STARTS[0]
     data = mpc.qp_data(x, REF, 0.0)
     step = mpc.step(x, REF, 0.0)
-    w = np.concatenate([step.inputs.ravel(), [step.slack_shared], step.slacks])
+    w = np.concatenate([step.inputs.ravel(), [step.slack_shared, step.slacks[0]]])
     rows = data.A @ w
     tol = getattr(mpc.backend, "tolerance", 0.0)
     assert np.all(rows >= data.l - tol - 1e-6)
@@ -365,6 +365,23 @@ def test_screened_daqp_gives_the_unscreened_steps_in_closed_loop(model, system):
         np.testing.assert_allclose(a.inputs, b.inputs, rtol=0, atol=1e-9)
         np.testing.assert_allclose(a.slacks, b.slacks, rtol=0, atol=1e-9)
         assert len(screened.backend.left_out) > 0 and len(full.backend.left_out) == 0
+
+
+def test_screened_daqp_solves_when_every_general_row_is_left_out(model, system):
+    """In open space (no obstacle, a workspace far away) the screen leaves out every general
+    row (the slacks are simple bounds): DAQP is given no rows at all, step after step, and
+    solves as DAQP given every row does."""
+    far = Workspace([-50.0, -50.0], [50.0, 50.0])
+    screened, full = (MPC(model, system, [], far, 0.05, 0.05,
+                          MPCSettings(solver=DAQPBackend, solver_options=dict(screen=s), standstill_iterations=0))
+                      for s in (True, False))
+    x = STARTS[0]
+    for _ in range(3):
+        a, b = screened.step(x, REF, 0.0), full.step(x, REF, 0.0)
+        assert a.status == b.status == Status.SOLVED
+        np.testing.assert_allclose(a.inputs, b.inputs, rtol=0, atol=1e-9)
+        assert len(screened.backend.left_out) == 4 * screened.N   # the box's rows, every step's
+        x = system.step(x, a.u)
 
 
 def test_largest_violation_is_the_largest_row_violation():

@@ -230,8 +230,9 @@ _DAQP_SENSE = np.array([3, 0, 1], dtype=np.intc)
 _DAQP_PRIMAL_TOL = 1e-6   # DAQP's default primal tolerance
 #: DAQP's update work (general rows x variables^2, the product M = A R^-1) from which
 #: ``DAQPBackend`` screens by default: measured in closed loop on dynamic_sequence, the screen
-#: cost more than it saved at 90 rows x 31 variables (N = 10) and cut the update and the solve by
-#: a quarter at 270 x 91 (N = 30)
+#: cost more than it saved at 90 rows x 31 variables (N = 10, one slack per step) and cut the
+#: update and the solve by a quarter at 270 x 91 (N = 30); at 80 x 22 (N = 10, two slacks) it cut
+#: a step's instructions by 9% but its update part measured slower in wall time
 SCREEN_WORK = 4e5
 
 
@@ -307,9 +308,9 @@ class _DAQPModel:
             if type(self).defaults is None:
                 type(self).defaults = dict(self.model.settings)
             self.configure(self.settings)
-        else:
-            self.model.update(H=H if self.h_version != h_version else None, f=f, A=A, bupper=bupper,
-                              blower=blower, sense=sense)
+        else:   # (no general rows: no A to give, daqp 0.11's update reads past an empty one)
+            self.model.update(H=H if self.h_version != h_version else None, f=f,
+                              A=A if A.shape[0] else None, bupper=bupper, blower=blower, sense=sense)
         self.h_version = h_version
 
 
