@@ -334,6 +334,41 @@ def test_osqp_time_limit_is_its_own_max_iter_status():
     assert backend.solve().status == Status.FALLBACK_MAX_ITER
 
 
+def test_piqp_cap_is_the_iterations_its_own_solves_fit_in_the_time_left():
+    """PIQP has no time limit: ``limit`` caps ``max_iter`` at the iterations its measured time
+    per factorisation fits in the seconds given. A ticking clock (each read 1 ms later) makes
+    every solve take 1 ms, n iterations 1 ms / (n + 1) each: the cap follows the seconds given,
+    the iteration cap given still binds, and with less than one iteration's time PIQP is not
+    started (the clock is not read) until the next ``limit``."""
+    from itertools import count
+    from kcpmpc.control.qp import PIQPBackend
+    import scipy.sparse as sp
+    n = 40
+    rng = np.random.default_rng(0)
+    M = rng.normal(size=(n, n))
+    P = sp.csc_matrix(np.triu(M @ M.T + np.eye(n)))
+    A = sp.csc_matrix(rng.normal(size=(2 * n, n)))
+    ticks = count()
+    backend = PIQPBackend(clock=lambda: 1e-3 * next(ticks))
+    backend.setup(P, rng.normal(size=n), A, -np.ones(2 * n), np.ones(2 * n))
+    first = backend.solve()
+    assert first.status == Status.SOLVED and first.iterations > 4
+    per = 1e-3 / (first.iterations + 1)  # the model's time per factorisation
+    backend.limit(10**6, 4.5 * per)       # (3 + 1) factorisations fit
+    capped = backend.solve()
+    assert (capped.status, capped.iterations) == (Status.FALLBACK_MAX_ITER, 3)
+    backend.limit(2, 1.0)                 # the iteration cap given binds
+    assert backend.solve().iterations == 2
+    backend.limit(10**6, 1e-6)            # not one iteration fits: no solve, no clock read
+    before = next(ticks)
+    refused = backend.solve()
+    assert next(ticks) == before + 1
+    assert (refused.status, refused.iterations) == (Status.FALLBACK_MAX_ITER, 0)
+    assert not np.isfinite(refused.x).any()
+    backend.limit(10**6, 1.0)
+    assert backend.solve().status == Status.SOLVED
+
+
 @pytest.mark.parametrize("solver", ["daqp", "osqp", "piqp"])
 def test_no_applied_answer_violates_the_tightened_rows_in_captured_closed_loops(
         unicycle_bilinear, solver):
