@@ -140,3 +140,24 @@ def test_mlp_model_file_loads_in_a_fresh_process(tmp_path):
                           text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert json.loads(out.read_text())["lift"] == "mlp"
+
+
+@pytest.mark.parametrize("task", ["single_obstacle", "diff_small"])
+def test_a_bad_terminal_condition_is_refused_before_any_training(task, monkeypatch, capsys):
+    """``kcpmpc run`` with the terminal condition on (the default) and a one-step horizon, on a
+    scenario and on an IR-SIM world: exit 2 and one line naming the terminal condition, before
+    any model is trained or calibrated (the CLI's model builders fail the test if called)."""
+    if task == "diff_small":
+        pytest.importorskip("irsim")
+    import kcpmpc.app.cli_run as cli_run
+    import kcpmpc.integrations as integrations
+
+    def trained(*args, **kwargs):
+        raise AssertionError("a model was built before the settings were checked")
+    for module, name in ((cli_run, "calibrated_model"), (cli_run, "uncalibrated_model"),
+                         (integrations, "world_model")):
+        monkeypatch.setattr(module, name, trained)
+    assert main(["run", task, "--mpc", "horizon=1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("kcpmpc: error: terminal: a horizon of 1 step")
+    assert main(["run", task, "--confidence", "0", "--mpc", "horizon=1"]) == 2

@@ -225,7 +225,7 @@ def _run_world(args, settings) -> int:
     """``kcpmpc run WORLD.yaml``: an IR-SIM world, its robot's model learned in IR-SIM (or
     ``--model``), the run judged by IR-SIM; the result file names the world."""
     from ..integrations import load_world, replayed_obstacles, world_path
-    from ..pipeline import margin_for
+    from ..pipeline import check_task, margin_for
     from ..control import controller_needs_model
     from ..integrations import model_from_file, result_dict, run_world, world_model
 
@@ -234,6 +234,7 @@ def _run_world(args, settings) -> int:
     world = load_world(world_path(args.scenario), documents(args).get(args.scenario))
     if args.obstacles == "lidar":  # checked before any work
         world.check_lidar()
+    check_task(world.scenario, settings, args.controller)  # the terminal condition, before any work
     forecaster = obstacle_forecaster(args, world, settings.horizon)
     model, delta = None, 0.0
     if controller_needs_model(args.controller):
@@ -274,7 +275,7 @@ def _run_bullet(args, settings) -> int:
     from ..integrations.bullet import parse_plant, require_pybullet
     from ..integrations.bullet_run import bullet_model, bullet_result_dict, bullet_scenario, run_bullet
     from ..integrations import is_world
-    from ..pipeline import margin_for
+    from ..pipeline import check_task, margin_for
 
     robot = parse_plant(args.plant)   # checked before any work
     require_pybullet()
@@ -286,6 +287,7 @@ def _run_bullet(args, settings) -> int:
         raise UsageError("--predictor, --system and --param are not available with --plant "
                          "(the plant's robot is the system; its agents are not forecast yet)")
     scenario = bullet_scenario(scenario_arg(args), robot)
+    check_task(scenario, settings, args.controller)  # the terminal condition, before any work
     model, delta = None, 0.0
     if controller_needs_model(args.controller):
         model, calibration = bullet_model(scenario, lift=args.lift, seed=args.seed,
@@ -307,6 +309,7 @@ def cmd_run(args) -> int:
     from ..integrations import is_world
     from ..control import MPCSettings
     from ..control import qp_solver_names
+    from ..pipeline import check_task
 
     solver = {}
     if args.qp_solver is not None:  # checked before any work
@@ -337,6 +340,7 @@ def cmd_run(args) -> int:
     if args.aci is not None and args.guarantee != "marginal":  # checked before any work
         raise UsageError("--aci adapts the margin online; it does not combine with --guarantee pac")
     settings = MPCSettings(compile=args.compile, **solver)
+    check_task(scenario, settings, args.controller)  # the terminal condition, before any work
     horizon = task_settings(scenario.system, scenario.mpc, settings).horizon  # the MPC's own
     forecaster = obstacle_forecaster(args, None, horizon)
     if not controller_needs_model(args.controller):  # a model-free controller: no model to train

@@ -21,7 +21,7 @@ from .. import __version__
 from .cache import cached_model, code_fingerprint, model_key, system_fingerprint
 from .screening import screen_episodes
 from ..safety.conformal import PAC_DELTA, ConformalCalibrator, HorizonCalibrator, quantile_interval
-from ..control import run_scenario, MPCSettings, task_settings
+from ..control import run_scenario, MPCSettings, controller_needs_model, task_settings, terminal_input
 from ..models import Trajectories, collect_random, LIFT_NAMES, fit_model
 from ..world import ObstacleSet, Slots, merge_slots, System
 from ..core import (check_number, check_numbers, check_vector, format_number, one_line, parallel_map, Plant,
@@ -32,7 +32,7 @@ from ..world.scenario import DEFAULT_BOX, Disturbance, Scenario, random_scenario
 __all__ = ["CALIBRATION_STEPS", "CALIBRATION_TOLERANCE", "EARLY_STOP_BATCH", "EARLY_STOP_MIN_EPISODES",
            "MARGIN_TOLERANCE", "Calibration", "DeployedCalibration",
            "calibration_conditions", "scenario_conditions", "check_conditions", "condition_differences",
-           "calibrate", "calibrate_deployed", "calibrate_from_data", "calibration_episode",
+           "calibrate", "calibrate_deployed", "calibrate_from_data", "calibration_episode", "check_task",
            "calibration_task", "calibrators", "horizon_errors", "training_scenarios",
            "default_model", "default_training", "margin_for", "common_slots", "episode_groups",
            "state_error_calibrators"]
@@ -447,6 +447,17 @@ def calibration_task(like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
             "version": __version__, "code": code_fingerprint()}
 
 
+def check_task(like: Scenario, settings: Optional[MPCSettings] = None, controller: str = "rg") -> None:
+    """The MPC settings of ``like``'s task (``task_settings``: the system's ``mpc_defaults`` and
+    the scenario's ``mpc`` over ``settings``) checked before any training or calibration: with
+    the terminal condition (``MPCSettings.terminal``) a horizon of at least 2 and the system's
+    stop input within its bounds and reachable within the rate limits over the horizon
+    (``kcpmpc.control.terminal_input``), else ``ValueError`` in one line. A controller that
+    needs no model (``controller_needs_model``) builds no MPC and is not checked."""
+    if controller_needs_model(controller):
+        terminal_input(like.system, task_settings(like.system, like.mpc, settings))
+
+
 def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, controller: str = "rg",
               delta: float = 0.05, max_steps: int = CALIBRATION_STEPS, horizon: Optional[int] = 10,
               progress: bool = True,
@@ -489,6 +500,7 @@ def calibrate(model, like: Scenario, n_scenarios: int = 30, seed: int = 1000, co
     ``compile``: the runs' ``MPCSettings.compile`` (None: the default, compiled where a C compiler
     is found); False keeps a calibration whose plant costs far more per step than the MPC (a
     physics engine) from compiling a problem it runs only a few thousand steps."""
+    check_task(like, controller=controller)
     if jobs is None:
         jobs = 1 if plant_factory is not None else -1
     pos = list(like.system.position_indices)
