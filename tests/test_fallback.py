@@ -339,7 +339,8 @@ def test_piqp_cap_is_the_iterations_its_own_solves_fit_in_the_time_left():
     per factorisation fits in the seconds given. A ticking clock (each read 1 ms later) makes
     every solve take 1 ms, n iterations 1 ms / (n + 1) each: the cap follows the seconds given,
     the iteration cap given still binds, and with less than one iteration's time PIQP is not
-    started (the clock is not read) until the next ``limit``."""
+    started (the clock is not read) until the next ``limit``; each refusal takes a tenth off the
+    time per factorisation, so the same room is tried again after a few refusals."""
     from itertools import count
     from kcpmpc.control.qp import PIQPBackend
     import scipy.sparse as sp
@@ -367,6 +368,15 @@ def test_piqp_cap_is_the_iterations_its_own_solves_fit_in_the_time_left():
     assert not np.isfinite(refused.x).any()
     backend.limit(10**6, 1.0)
     assert backend.solve().status == Status.SOLVED
+    # each refusal makes the next solves look cheaper: the same room is tried again, not refused for good
+    tries = 0
+    while True:
+        tries += 1
+        backend.limit(10**6, 1e-4)
+        if backend.solve().iterations > 0:
+            break
+        assert tries < 200
+    assert tries > 1
 
 
 @pytest.mark.parametrize("solver", ["daqp", "osqp", "piqp"])

@@ -587,10 +587,14 @@ class PIQPBackend:
         (n + 1) t, t the moving average of past solves' time / (iterations + 1) on ``clock``
         (a time over twice t, the process preempted, enters as twice t). When not one
         iteration fits, ``solve`` does not start PIQP and returns
-        ``fallback_max_iter`` at 0 iterations (the MPC's deadline fallback)."""
+        ``fallback_max_iter`` at 0 iterations (the MPC's deadline fallback), and t shrinks by a
+        tenth: t moves only with the solves that run, so a cost that looked dear (a preempted
+        solve) is tried again after a few refusals rather than refused for good."""
         n = int(iterations)
         if self._per_iteration is not None:
             n = min(n, int(seconds / self._per_iteration) - 1)
+            if n < 1:
+                self._per_iteration *= 0.9
         self._max_iter = n
         self._solver.settings.max_iter = max(n, 1)
 
