@@ -33,6 +33,7 @@ read.
 """
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
@@ -124,17 +125,47 @@ def read_bag(path: str | Path, system: System, state_topic: Optional[str], input
         raise DataFileError(str(exc)) from None
 
 
+#: the message definitions of a bag (``repr`` of its typestore's ``fielddefs``) -> a typestore of
+#: them, built once per process: its generated deserialisers are kept from one read to the next
+#: (``AnyReader`` builds a fresh typestore, and generates them again, every time it opens a bag)
+_STORES: Dict[str, Any] = {}
+_MAX_STORES = 8
+
+
+def _typestore(fielddefs: Dict[str, Any]) -> Any:
+    """The process's typestore of a bag's message definitions ``fielddefs`` (``_STORES``; the
+    oldest of more than ``_MAX_STORES`` sets of definitions is dropped)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    key = repr(sorted(fielddefs.items()))
+    store = _STORES.pop(key, None)
+    if store is None:
+        store = get_typestore(Stores.EMPTY)
+        store.register(fielddefs)
+    _STORES[key] = store                   # the most recently used last
+    while len(_STORES) > _MAX_STORES:
+        del _STORES[next(iter(_STORES))]
+    return store
+
+
+@functools.lru_cache(maxsize=1)
+def _default_typestore() -> Any:
+    """ROS 2 Humble's message types, for a bag without definitions of its own (built once)."""
+    from rosbags.typesys import Stores, get_typestore
+    return get_typestore(Stores.ROS2_HUMBLE)
+
+
 def _read_topics(path: Path, opened: Path, state_topic: str, input_topic: str):
     """(odometry times [ns], odometry fields, command times [ns], command fields) of the two
-    topics; every failure an ``InputFileError``."""
+    topics; every failure an ``InputFileError``. The messages are deserialised by the process's
+    typestore of the bag's definitions (``_typestore``)."""
     try:
         from rosbags.highlevel import AnyReader
-        from rosbags.typesys import Stores, get_typestore
     except ImportError:
         raise InputFileError(path, "reading ROS bags needs the rosbags library: pip install "
                              "'kcpmpc[bags]'") from None
     try:
-        with AnyReader([opened], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+        with AnyReader([opened], default_typestore=_default_typestore()) as reader:
             by_topic: Dict[str, list] = {}
             for c in reader.connections:
                 by_topic.setdefault(c.topic, []).append(c)
@@ -157,8 +188,10 @@ def _read_topics(path: Path, opened: Path, state_topic: str, input_topic: str):
             cmd_t: List[int] = []
             quats: List[tuple] = []
             conns = by_topic[state_topic] + by_topic[input_topic]
+            store = _typestore(reader.typestore.fielddefs)
+            deserialize = store.deserialize_cdr if reader.is2 else store.deserialize_ros1
             for connection, stamp, raw in reader.messages(connections=conns):
-                msg: Any = reader.deserialize(raw, connection.msgtype)
+                msg: Any = deserialize(raw, connection.msgtype)
                 if connection.topic == state_topic:
                     p, q = msg.pose.pose.position, msg.pose.pose.orientation
                     v, w = msg.twist.twist.linear, msg.twist.twist.angular
