@@ -226,16 +226,17 @@ def robot_rows(robot: str, sizes: dict, seed: int):
     textbook = textbook_model(system, plant)
     plant.close()
     t0 = time.perf_counter()
+    # the learned model's recording (the same seed and sizes): its training data and the bound's
+    recording = record_bullet_data(system, sizes["n_episodes"], 50, seed=seed)
     learned, cal_learned = bullet_model(like, lift="auto", seed=seed, n_episodes=sizes["n_episodes"],
-                                        n_calibration=sizes["n_calibration"], confidence=CONFIDENCE)
+                                        n_calibration=sizes["n_calibration"], confidence=CONFIDENCE,
+                                        recording=recording)
     learned_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     cal_text = calibrated_textbook(textbook, like, sizes["n_calibration"], seed)
     text_s = time.perf_counter() - t0
     held_out = record_bullet_data(system, sizes["held_out"], 50, seed=seed + 99)
     held_uniform = record_bullet_data(system, sizes["held_out"], 50, seed=seed + 99, at_bounds=0.0)
-    # the bound's training data: the learned model's recording (the same seed and sizes)
-    recording = record_bullet_data(system, sizes["n_episodes"], 50, seed=seed)
     bound = VelocityForest(system.dt, seed=seed).fit(recording)
     models = {"textbook": (textbook, cal_text, "rg"), "learned": (learned, cal_learned, "rg"),
               "nlp": (learned, cal_learned, "nlp")}

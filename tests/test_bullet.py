@@ -356,6 +356,35 @@ def test_bullet_model_calibrates_with_the_stopping_rule(monkeypatch):
         assert kw["compile"] is False   # a physics step costs far more than the compiled QP saves
 
 
+def test_bullet_model_fits_a_recording_it_is_given(monkeypatch):
+    """``bullet_model(recording=...)`` fits the caller's recording and records none itself; a
+    recording of another number of episodes than the key names is refused before any work."""
+    from kcpmpc.integrations import bullet_run
+    from kcpmpc.models import Trajectories
+
+    class Called(Exception):
+        pass
+
+    def fit(lift, system, data, dim, **kw):
+        raise Called(data)
+
+    def record(*args, **kw):
+        raise AssertionError("recorded again")
+
+    monkeypatch.setattr(bullet_run, "fit_model", fit)
+    monkeypatch.setattr(bullet_run, "record_bullet_data", record)
+    scenario = bullet_scenario(load_scenario(example_path("single_obstacle")), "husky")
+    system = scenario.system
+    recording = Trajectories()
+    for _ in range(3):
+        recording.append(np.zeros((13, system.n_x)), np.zeros((12, system.n_u)))
+    with pytest.raises(Called) as called:
+        bullet_run.bullet_model(scenario, n_episodes=3, steps=12, recording=recording, cache=False, progress=False)
+    assert called.value.args[0] is recording
+    with pytest.raises(ValueError, match="recording: 3 episodes, the model's key names n_episodes=4"):
+        bullet_run.bullet_model(scenario, n_episodes=4, steps=12, recording=recording, cache=False, progress=False)
+
+
 def test_a_registered_lifted_input_is_a_model_of_its_own(monkeypatch):
     """The cache key of ``bullet_model`` names the robot's lifted input: the raw input registered
     for the Husky never reuses the default (``skid_inputs``) model, nor the other way round; the

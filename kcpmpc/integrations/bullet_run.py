@@ -24,6 +24,7 @@ import numpy as np
 from .. import __version__
 from ..control import MPCSettings, run_scenario
 from ..loop import RunResult
+from ..models.data import Trajectories
 from ..models.lifting import LIFT_NAMES, fit_model, lifted_input
 from ..pipeline import (CALIBRATION_TOLERANCE, Calibration, cached_model, calibrate, calibrate_deployed,
                         calibration_task, model_key)
@@ -91,7 +92,7 @@ def _plant(scenario: Scenario) -> BulletPlant:
 def bullet_model(like: Scenario, lift: str = "bilinear", dim: Optional[int] = None, seed: int = 0,
                  n_episodes: int = 60, steps: int = 50, n_calibration: int = CALIBRATION_RUNS,
                  confidence: Optional[float] = None, cache: bool = True, progress: bool = True,
-                 tolerance: Optional[float] = CALIBRATION_TOLERANCE):
+                 tolerance: Optional[float] = CALIBRATION_TOLERANCE, recording: Optional[Trajectories] = None):
     """(model, calibration) of the PyBullet robot of ``like`` (a ``bullet_scenario``): fitted to
     ``n_episodes`` random episodes on PyBullet (``record_bullet_data``), calibrated in closed loop on
     up to ``n_calibration`` random training scenarios on PyBullet, and with ``confidence`` at the
@@ -103,11 +104,16 @@ def bullet_model(like: Scenario, lift: str = "bilinear", dim: Optional[int] = No
     a fraction of one, and a fresh problem's compilation costs seconds of the C compiler. Cached like ``default_model`` under the
     calibration's task, the PyBullet API version, the robot's lifted input (``lifted_input``: one
     registered at run time changes it), the recording's share of commands at the input bounds
-    and the commands' hold (``AT_BOUNDS``, ``EXCITATION_HOLD``), the lift, the sizes and the stopping rule."""
+    and the commands' hold (``AT_BOUNDS``, ``EXCITATION_HOLD``), the lift, the sizes and the stopping rule.
+    ``recording``: the training recording when the caller has made it already, which must be
+    ``record_bullet_data(system, n_episodes, steps, seed=seed)``'s (the key names those; its number
+    of episodes is checked); recorded here otherwise, when the model is not cached."""
     p, _ = require_pybullet()
     system = like.system
     if not isinstance(system, BulletSystem):
         raise ValueError(f"scenario {like.name!r}: its system {system.name!r} is not a PyBullet robot")
+    if recording is not None and recording.n_episodes != n_episodes:
+        raise ValueError(f"recording: {recording.n_episodes} episodes, the model's key names n_episodes={n_episodes}")
     dim = system.lift_dim if dim is None else dim
     task = {**calibration_task(like, n_calibration, seed + 1000), "pybullet": p.getAPIVersion(),
             "version": __version__, "inputs": repr(lifted_input(system)), "excitation": [AT_BOUNDS, *EXCITATION_HOLD]}
@@ -115,7 +121,8 @@ def bullet_model(like: Scenario, lift: str = "bilinear", dim: Optional[int] = No
     key = model_key(task, lift, dim, seed, n_episodes, steps, early_stop=early)
 
     def build():
-        data = record_bullet_data(system, n_episodes, steps, seed=seed, progress=progress)
+        data = recording if recording is not None else record_bullet_data(system, n_episodes, steps, seed=seed,
+                                                                            progress=progress)
         options = {name: {"progress": progress} if name.startswith("mlp") else {} for name in LIFT_NAMES}
         model, report = fit_model(lift, system, data, dim, seed=seed, options=options)
         calibration = calibrate(model, like, n_scenarios=n_calibration, seed=seed + 1000,
