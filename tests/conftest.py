@@ -41,3 +41,27 @@ def unicycle_bilinear(unicycle):
     from kcpmpc.models.data import collect_random
     from kcpmpc.models.lifting import make_model
     return make_model("bilinear", unicycle, 11).fit_trajectories(collect_random(unicycle, 60, 40))
+
+
+#: the test files of the most CPU per tier (measured: CPU seconds per test, the slow tier's files
+#: first), largest first. pytest-xdist's ``--dist loadfile`` (setup.cfg, with
+#: ``--no-loadscope-reorder``) hands the files to the workers one at a time in collection order,
+#: so these start first and no long file starts last, alone on one worker, to make the tier's
+#: wall time. A scheduling hint only: a file missing here runs after them, in its usual order.
+LONGEST_FIRST = (
+    # slow tier
+    "test_benchmarks.py", "test_benchmarks_worlds.py", "test_notebooks.py", "test_examples.py",
+    "test_cluster.py", "test_benchmarks_timing.py", "test_typing.py", "test_plugin.py",
+    "test_cache_key.py", "test_bullet.py",
+    # fast tier
+    "test_mpc.py", "test_irsim_maps.py", "test_irsim.py", "test_fallback.py", "test_atomic.py",
+    "test_irsim_lidar.py", "test_plant.py", "test_cli.py", "test_simulation.py", "test_robot_control.py",
+    "test_cli_imports.py", "test_plotting.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Run the files of ``LONGEST_FIRST`` first, in its order (a stable sort: the tests within a
+    file, and the other files, keep their order)."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
