@@ -49,14 +49,17 @@ def unicycle_bilinear(unicycle):
 #: so these start first and no long file starts last, alone on one worker, to make the tier's
 #: wall time. A scheduling hint only: a file missing here runs after them, in its usual order.
 LONGEST_FIRST = (
-    # slow tier
+    # slow tier (CPU s per file, loaded run: 285, 149, 119, 99, 50, 45, 39, 35, 23, 21, 21, 21, 19, 17,
+    # 14, 14, 12, 10, 10)
     "test_benchmarks.py", "test_benchmarks_worlds.py", "test_notebooks.py", "test_examples.py",
-    "test_cluster.py", "test_benchmarks_timing.py", "test_typing.py", "test_plugin.py",
-    "test_cache_key.py", "test_bullet.py",
-    # fast tier
-    "test_mpc.py", "test_irsim_maps.py", "test_irsim.py", "test_fallback.py", "test_atomic.py",
-    "test_irsim_lidar.py", "test_plant.py", "test_cli.py", "test_simulation.py", "test_robot_control.py",
-    "test_cli_imports.py", "test_plotting.py",
+    "test_cluster.py", "test_irsim.py", "test_bullet.py", "test_cache_key.py", "test_fallback.py",
+    "test_cli.py", "test_benchmarks_timing.py", "test_calibration_robust.py", "test_plugin.py",
+    "test_parallel.py", "test_closedloop.py", "test_scenario.py", "test_typing.py", "test_modelfile.py",
+    "test_scale.py",
+    # fast tier (15, 14.5, 10.4, 9.5, 9.3, 8.4, 8.3, 8.3, 7.3, 6.9, 6.8)
+    "test_mpc.py", "test_irsim_maps.py", "test_atomic.py", "test_irsim_lidar.py", "test_plant.py",
+    "test_simulation.py", "test_robot_control.py", "test_cli_imports.py", "test_plotting.py",
+    "test_conformal.py", "test_fuzz.py",
 )
 
 
