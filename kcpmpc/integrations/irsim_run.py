@@ -358,11 +358,21 @@ def scan_map_for(world: IRSimWorld, resolution: float = SCAN_MAP_RESOLUTION) -> 
 
 def scan_map_options(scan_map: ScanMap) -> dict:
     """The reference generator's options planning on a map built from scans: the map (its
-    unknown cells free, ``kcpmpc.perception.mapping``), its box, and its cell as the grid's
-    resolution and margin (as ``kcpmpc.control.map_options`` for a given map)."""
+    unknown cells free, ``kcpmpc.perception.mapping``), its box, its cell as the grid's
+    resolution and half its cell as the grid's margin.
+
+    Half a cell, not the whole cell of a given map (``kcpmpc.control.map_options``): a route
+    through unknown cells cannot tell that the margin closes the passages out of the robot's
+    region until the scans have shown every cell round it, so the planner's fallback for a
+    target out of reach of the free region (planning without the margin after an escape,
+    ``ReferenceGenerator``) comes only after the whole region has been explored. With half a
+    cell the grid's free cells still keep ``Delta + radius`` plus half a cell from the occupied
+    cells (the map's distance is a lower bound), and the shortcut segments between them can come
+    up to about half a cell closer (``kcpmpc.planning.replans``: a whole cell keeps them exact);
+    the MPC's constraints on the map's pieces keep the clearance itself."""
     return {"static_map": scan_map, "workspace": (scan_map.lower, scan_map.lower + scan_map.resolution *
                                                   np.array(scan_map.shape)),
-            "resolution": scan_map.resolution, "margin": scan_map.resolution}
+            "resolution": scan_map.resolution, "margin": 0.5 * scan_map.resolution}
 
 
 def result_dict(res: RunResult, world: IRSimWorld) -> dict:
