@@ -246,6 +246,7 @@ def main(argv=None) -> int:
                           "p95_ms": float(np.percentile(ms, 95)), "cpu_median_ms": float(np.median(cpu)),
                           "cpu_p95_ms": float(np.percentile(cpu, 95)), "load_average": list(load),
                           "cores": os.cpu_count()},
+           "closed_loop_load_average": list(os.getloadavg()),
            "outlines": {"objects": int(len(tight)), "contain_grown_hull": int(tight[:, 1].sum()),
                         "area_over_grown_hull": {"median": float(np.median(tight[:, 0])),
                                                  "p90": float(np.percentile(tight[:, 0], 90)),

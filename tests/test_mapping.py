@@ -231,3 +231,26 @@ def test_a_return_on_a_cell_side_marks_the_cell_behind_it():
     m.update(shapely_scan(box, (1.5, 1.0, math.pi), n=90, range_max=1.0))
     occupied = np.argwhere(m.state == 1)
     assert len(occupied) > 5 and set(occupied[:, 0].tolist()) == {9}   # the box's cells, not the free ones at x >= 1
+
+
+def test_a_route_through_unknown_space_keeps_the_passages_the_robot_fits():
+    """A wall across the box with a 0.4 m gap, seen from one side: on the map of the scans with
+    the options ``--obstacles lidar`` plans with (``scan_map_options``: half a cell of margin)
+    the route leads through the gap to the target, clear of the wall by the radius; with a
+    whole cell of margin (a given map's) the gap is closed and the target out of reach, which
+    an optimistic route could only learn by exploring the whole region first."""
+    from kcpmpc.integrations import scan_map_options
+
+    wall = shapely.union(shapely.box(3.0, 0.0, 3.5, 2.3), shapely.box(3.0, 2.7, 3.5, 5.0))
+    m = ScanMap((0, 0), (6, 5), 0.1)
+    m.update(shapely_scan(wall, (1.5, 2.5, 0.0)))
+    position, target, radius = np.array([1.5, 2.5]), np.array([5.0, 1.0]), 0.05
+    ref = ReferenceGenerator(**scan_map_options(m))
+    ref(position, target, [], 0.0, 0.0, radius)
+    path = shapely.LineString(ref.path_)
+    assert np.allclose(ref.path_[-1], target)
+    assert shapely.intersects(path, shapely.box(3.0, 2.3, 3.5, 2.7))   # through the gap
+    assert shapely.distance(path, wall) >= radius
+    whole = ReferenceGenerator(**{**scan_map_options(m), "margin": m.resolution})
+    whole(position, target, [], 0.0, 0.0, radius)
+    assert not np.allclose(whole.path_[-1], target, atol=0.5)
