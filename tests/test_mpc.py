@@ -449,7 +449,8 @@ def test_moving_obstacle_halfspaces_move_with_the_measured_velocity(bilinear, sy
     ("position_weight", -1.0), ("terminal_weight", np.inf), ("rate_weight", -0.1),
     ("slack_quadratic", -1.0), ("slack_linear", float("nan")), ("slack_max", -0.5),
     ("input_weight", -0.05), ("input_weight", [0.1, -1.0]), ("rate_weight", [0.1, "a"]),
-    ("length_scale", 0.0), ("input_weight", []),
+    ("length_scale", 0.0), ("input_weight", []), ("proximal_weight", -1.0),
+    ("proximal_weight", [[1.0]]),
 ])
 def test_settings_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):
@@ -532,6 +533,28 @@ def test_the_condensed_hessian_varies_only_with_a_time_varying_model(models, sys
     rng = np.random.default_rng(0)
     P = [np.asarray(ca.densify(qp.data(rng.normal(size=mpc.problem.n_theta))[3]).full()) for _ in range(2)]
     assert bool(np.abs(P[0] - P[1]).max() > 1e-9) is varies
+
+
+def test_the_proximal_term_is_a_constant_hessian_and_a_pull_to_the_linearisation_plan(models, system):
+    """The proximal term w_p ||(U - Ubar) / h||^2 adds 2 w_p / h_i^2 to the inputs' diagonal of
+    P (a constant: the Hessian of a linear model stays constant) and -2 w_p ubar_ik / h_i^2 to
+    their q, at random parameters; nothing else of the QP changes."""
+    wp = 1.5
+    pair = [make_mpc(models["edmd"], system, [CIRCLE], solver="daqp", solver_options={},
+                     proximal_weight=v) for v in (0.0, wp)]
+    assert not pair[1].problem.qp_data().p_varies
+    m, N, nx = pair[0].m, pair[0].N, system.n_x
+    h2 = np.tile(((np.asarray(system.u_upper) - np.asarray(system.u_lower)) / 2) ** 2, N)
+    rng = np.random.default_rng(4)
+    theta = rng.normal(size=pair[0].problem.n_theta)
+    (q0, A0, _, P0, _, _), (q1, A1, _, P1, _, _) = (
+        [np.asarray(ca.densify(v).full()) for v in mpc.problem.qp_data().data(theta)] for mpc in pair)
+    dP, dq = P1 - P0, (q1 - q0).ravel()
+    np.testing.assert_allclose(np.diag(dP)[:m * N], 2 * wp / h2, rtol=1e-12)
+    np.testing.assert_allclose(dP - np.diag(np.diag(dP)), 0.0, atol=1e-12)
+    np.testing.assert_allclose(dq[:m * N], -2 * wp * theta[nx:nx + m * N] / h2, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(dq[m * N:], 0.0, atol=1e-12)
+    np.testing.assert_array_equal(A0, A1)
 
 
 @pytest.mark.parametrize("kind", ["edmd", "bilinear"])

@@ -73,7 +73,7 @@ CONSTRAINT_FORMS = ("halfspace", "nonlinear")
 FORMULATIONS = ("condensed", "sparse")
 #: the settings that enter the problem's expressions (the rest choose back-ends and behaviour)
 PROBLEM_SETTINGS = ("horizon", "position_weight", "terminal_weight", "input_weight", "rate_weight",
-                    "length_scale", "slack_quadratic", "slack_linear", "slack_max", "terminal")
+                    "length_scale", "slack_quadratic", "slack_linear", "slack_max", "terminal", "proximal_weight")
 #: problems kept by ``shared_problem`` per process (least recently used dropped first)
 SHARED_PROBLEMS = 16
 _SHARED: "OrderedDict[str, MPCProblem]" = OrderedDict()
@@ -230,6 +230,7 @@ class MPCProblem:
         unit = ca.DM(2.0 / (np.asarray(system.u_upper, float) - np.asarray(system.u_lower, float)))
         pose = [0, 1] if offsets is None else [0, 1, nr - 1]   # the safety rows' arguments
         res, safe = self._positions_cost_safety(P[pose, :], Pbar[pose, :], ca.mtimes(ca.diag(unit), U),
+                                                 ca.mtimes(ca.diag(unit), ubar),
                                                  eps_s, eps, ref, unit * u_prev, delta, groups,
                                                  workspace, radius, settings, constraint, offsets)
         safe = ca.vertcat(safe, self._state_limit_rows(P[2:2 + len(limited), :], eps_s, eps, lo_x[limited],
@@ -272,12 +273,12 @@ class MPCProblem:
         self._solvers: dict = {}
 
     @staticmethod
-    def _positions_cost_safety(P, Pbar, U, eps_s, eps, ref, u_prev, delta, groups, workspace,
+    def _positions_cost_safety(P, Pbar, U, Ubar, eps_s, eps, ref, u_prev, delta, groups, workspace,
                                radius, settings, constraint, offsets=None):
         """The weighted residuals of the cost (J = ||res||^2 + lin'w) and the safety rows
         h + e_k - Delta_k - R_jk (>= 0), e_k the step's slack (``_step_slacks``), in the positions P = [p_1 .. p_N] and the
-        shifted plan's Pbar (the half-spaces' expansion points); ``U`` and ``u_prev`` are the
-        inputs in units of their half ranges, the positions are divided by the length scale here;
+        shifted plan's Pbar (the half-spaces' expansion points); ``U``, ``Ubar`` (the inputs
+        linearised along: the proximal term) and ``u_prev`` are the inputs in units of their half ranges, the positions are divided by the length scale here;
         ``groups``: (slot group, its parameters (n, count), its translations (2 count, N), its
         region radii (count, N)) symbols.
 
@@ -290,11 +291,14 @@ class MPCProblem:
         s, N, m = settings, P.shape[1], U.shape[0]
         R = np.broadcast_to(np.asarray(s.input_weight, dtype=float), (m,))
         Rd = np.broadcast_to(np.asarray(s.rate_weight, dtype=float), (m,))
+        Rp = np.broadcast_to(np.asarray(s.proximal_weight, dtype=float), (m,))
         res = []
         for k in range(N):
             wk = s.terminal_weight if k == N - 1 else s.position_weight
             res += [np.sqrt(wk) / s.length_scale * (P[:2, k] - ref[:, k]), np.sqrt(R) * U[:, k],
                     np.sqrt(Rd) * (U[:, k] - (u_prev if k == 0 else U[:, k - 1]))]
+            if np.any(Rp > 0):  # the proximal term on the step from the plan linearised along
+                res.append(np.sqrt(Rp) * (U[:, k] - Ubar[:, k]))
         res.append(np.sqrt(s.slack_quadratic) * ca.vertcat(eps_s, eps))
 
         # the safety function: exact (nonlinear) or its expansion at the shifted plan (half-space);
