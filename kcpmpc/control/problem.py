@@ -1,7 +1,7 @@
 """The MPC problem of the paper (eq. 6 with the softened constraints 7-8), written once in CasADi.
 
     min  sum_k w_k ||(C_p z_k - r_k) / L||^2 + ||u_k / h||_R^2 + ||(u_k - u_{k-1}) / h||_Rd^2
-         + S (eps_0^2 + eps_s^2) + rho (eps_0 + eps_s)
+         + ||(u_k - ubar_k) / h||_Rp^2 + S (eps_0^2 + eps_s^2) + rho (eps_0 + eps_s)
     s.t. z_{k+1} = A_k z_k + B_k u_k + d_k          (the lifted model, linearised along the
                                                      previous plan: exact for a linear lift)
          h_j(C_p z_k) + e_k >= Delta_k + R_jk        (every obstacle j, R_jk its region
@@ -29,7 +29,9 @@ The QP and the NLP are this one problem; they differ only in the safety function
 
 The bilinear model z+ = A z + B u + sum_i u_i H_i z is linearised (by CasADi's Jacobians of the
 model's step function) along the previous plan shifted by one step, rolled out from the measured
-state: a time-varying linear model, still one QP per step. Two slacks soften the rows, each with
+state: a time-varying linear model, still one QP per step. The proximal term Rp on the inputs'
+step from that plan ubar (``MPCSettings.proximal_weight``) is the damping of sequential convex
+programming: it keeps successive linearisations from answering each other in a cycle. Two slacks soften the rows, each with
 a quadratic plus an exact L1 penalty and bounded (``_step_slacks``): the first step's rows (the
 position p_1 the applied input reaches) have their own eps_0, so an infeasible tail does not
 relax the applied step, and the later steps' rows share eps_s (the shared slack of Zeilinger et

@@ -25,7 +25,15 @@ class MPCSettings:
     in units of its half range h_i = (u_upper_i - u_lower_i) / 2 (the system's input bounds).
     position_weight / terminal_weight: w_k on ||(p_k - r_k) / length_scale||^2 (k < N, k = N).
     input_weight: diagonal R on (u_k / h)^2 (one per input, or one number for all). rate_weight:
-    Rd on ((u_k - u_{k-1}) / h)^2 (the same). These, the horizon and ``length_scale`` are the
+    Rd on ((u_k - u_{k-1}) / h)^2 (the same). proximal_weight: Rp on ((u_k - ubar_k) / h)^2 (one
+    per input, or one number for all), ubar the inputs the model is linearised along (the previous
+    plan shifted by one step): the proximal term of sequential convex programming (the damping
+    of Liu et al.'s convex feasible set algorithm, 2018), which keeps each QP's answer near the
+    plan it was linearised along, so that successive plans cannot answer each other in a cycle
+    (a right turn linearised along a left one and back, the applied input alternating); a
+    constant weight keeps the QP's Hessian constant. The NLP has the same term in its cost (a
+    penalty on revising the previous plan), so the two forms still differ only in the safety
+    function. These, the horizon and ``length_scale`` are the
     settings of ``kcpmpc.core.validation.MPC_OPTIONS`` that a scenario file (``"mpc"``), the
     command line (``--mpc``) and a system (``System.mpc_defaults``) set (``task_settings``).
     slack_quadratic S, slack_linear rho (an exact penalty: above the constraint multipliers,
