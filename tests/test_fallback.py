@@ -658,7 +658,7 @@ def test_a_mover_onto_the_shifted_plan_after_its_solve_is_not_driven_into(unicyc
         step = mpc.step(x, ref, 0.1 * k, obstacles=far)
         assert step.status.ok
         x = system.step(x, step.u)
-    mover = Circle(step.plan[5], 0.2, velocity=[-0.5, 0.0])   # on the plan, 4 steps from here
+    mover = Circle(step.plan[5], 0.2, velocity=[-0.2, 0.0])   # on the plan, 4 steps from here
     lead, delta = mpc.dt * np.arange(1, mpc.N + 1), mpc.delta
     shifted = step.plan[2:]   # the shifted plan's positions, as solved
     assert _shapely_clearance(shifted, lead[:len(shifted)], mover, delta, ws) < -0.1   # it drives in

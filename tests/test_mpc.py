@@ -57,7 +57,8 @@ REF_BEHIND = np.array([1.0, 0.0])
 def independent_qp_solution(model, system, x, reference, obstacles, delta, settings):
     """The first step's half-space problem written anew from the module docstring, solved by IPOPT.
 
-    First step: the previous plan is zero inputs, u_{-1} = 0, so the linearisation of
+    First step: the previous plan is zero inputs, u_{-1} = 0 (and the proximal term's ubar = 0),
+    so the linearisation of
     z+ = A z + B u + sum_i u_i H_i z along the zero-input rollout zbar_k is
     z+ = A z + (B + [H_1 zbar_k, H_2 zbar_k]) u; the half-spaces are taken at the positions of
     that rollout (exact for a linear model, where H = 0). With monomials of u of degree 2 in the
@@ -81,6 +82,7 @@ def independent_qp_solution(model, system, x, reference, obstacles, delta, setti
     eps_s, eps_0 = opti.variable(), opti.variable()
     R = np.broadcast_to(np.asarray(settings.input_weight, float), (m,))
     Rd = np.broadcast_to(np.asarray(settings.rate_weight, float), (m,))
+    Rp = np.broadcast_to(np.asarray(settings.proximal_weight, float), (m,))
     h = (system.u_upper - system.u_lower) / 2   # the cost's units: each input by its half range
     L = settings.length_scale
     z, J = ca.DM(zbar[0]), 0
@@ -94,6 +96,7 @@ def independent_qp_solution(model, system, x, reference, obstacles, delta, setti
         w = settings.terminal_weight if k == N - 1 else settings.position_weight
         J += w * ca.sumsqr((p - reference) / L) + ca.sumsqr(np.sqrt(R) / h * U[:, k])
         J += ca.sumsqr(np.sqrt(Rd) / h * (U[:, k] - u_prev))
+        J += ca.sumsqr(np.sqrt(Rp) / h * U[:, k])   # the proximal term, ubar = 0 on a first step
         u_prev = U[:, k]
         # the first step's rows: their own slack; the later ones the shared slack
         e_k = eps_0 if k == 0 else eps_s
@@ -138,10 +141,10 @@ def test_qp_matches_ipopt_on_the_same_halfspace_problem(models, system, kind):
 
 def test_scaled_cost_with_per_input_weights_matches_ipopt(bilinear):
     """The cost is on normalised quantities: positions over ``length_scale``, each input over its
-    half range (asymmetric bounds here), per-input R and Rd; the independent solve writes it out."""
+    half range (asymmetric bounds here), per-input R, Rd and Rp; the independent solve writes it out."""
     system = Unicycle(u_lower=[-0.5, -3.0], u_upper=[1.0, 1.0])
     mpc = make_mpc(bilinear, system, [CIRCLE], delta=0.05, length_scale=2.0,
-                   input_weight=[0.2, 0.01], rate_weight=[0.1, 2.0])
+                   input_weight=[0.2, 0.01], rate_weight=[0.1, 2.0], proximal_weight=[3.0, 0.5])
     step = mpc.step(X_PRESS, REF_BEHIND, 0.0)
     inputs, plan, *_ = independent_qp_solution(bilinear, system, X_PRESS, REF_BEHIND, [CIRCLE],
                                                0.05, mpc.settings)
@@ -152,6 +155,8 @@ def test_scaled_cost_with_per_input_weights_matches_ipopt(bilinear):
 def test_per_input_weights_must_match_the_inputs(bilinear, system):
     with pytest.raises(ValueError, match="rate_weight: needs one number or one per input"):
         make_mpc(bilinear, system, [CIRCLE], rate_weight=[0.1, 0.2, 0.3])
+    with pytest.raises(ValueError, match="proximal_weight: needs one number or one per input"):
+        make_mpc(bilinear, system, [CIRCLE], proximal_weight=[0.1, 0.2, 0.3])
 
 
 def test_qp_data_solved_by_ipopt_gives_osqps_solution(bilinear, system):

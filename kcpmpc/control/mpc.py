@@ -81,7 +81,7 @@ class MPC:
             raise ValueError(f"radius must be a finite number >= 0, got {radius!r}")
         self.model, self.system = model, system
         self.settings = s = settings or MPCSettings()
-        for key in ("input_weight", "rate_weight"):
+        for key in ("input_weight", "rate_weight", "proximal_weight"):
             n = np.size(getattr(s, key))
             if n not in (1, model.n_u_):
                 raise ValueError(f"{key}: needs one number or one per input ({model.n_u_} for "
