@@ -160,7 +160,8 @@ def raw_unit_settings(system: System) -> MPCSettings:
     half = (system.u_upper - system.u_lower) / 2
     d = MPCSettings()
     return MPCSettings(input_weight=(d.input_weight * half ** 2).tolist(),
-                       rate_weight=(d.rate_weight * half ** 2).tolist())
+                       rate_weight=(d.rate_weight * half ** 2).tolist(),
+                       proximal_weight=(d.proximal_weight * half ** 2).tolist())
 
 
 def test_a_wheel_speed_robot_reaches_the_goal_on_the_default_weights():
