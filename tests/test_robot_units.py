@@ -98,6 +98,7 @@ def test_a_system_with_bad_mpc_defaults_is_refused_at_registration():
     ("horizon=0", "argument --mpc: horizon: must be a positive integer, got 0"),
     ("horizn=3", "argument --mpc: horizn: unknown MPC setting (did you mean 'horizon'?)"),
     ("input_weight=[0.1,x]", "argument --mpc: input_weight: must be a number or a list of numbers"),
+    ("proximal_weight=-1", "argument --mpc: proximal_weight: must be >= 0, got -1"),
     ("weights", "argument --mpc: expected KEY=VALUE[,KEY=VALUE...], got 'weights'"),
 ])
 def test_cli_mpc_errors_are_one_line_before_any_work(capsys, text, message):

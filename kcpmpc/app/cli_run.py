@@ -37,7 +37,7 @@ def _robot_run_args(q, system_names: List[str]) -> None:
                    help="a parameter of --system's constructor (repeatable)")
     q.add_argument("--mpc", type=mpc_options, default={}, metavar="KEY=VALUE,...",
                    help="MPC settings over the scenario's \"mpc\" and the system's defaults: "
-                   "horizon, position_weight, terminal_weight, input_weight, rate_weight "
+                   "horizon, position_weight, terminal_weight, input_weight, rate_weight, proximal_weight "
                    "(weights on inputs in units of their half range; a number or [one, per, "
                    "input]), length_scale [m], terminal (true: the plan ends at rest; false), "
                    "e.g. horizon=15,input_weight=0.1")

@@ -136,9 +136,6 @@ class MPCSettings:
 
     def __post_init__(self):
         check_mpc_options("", {k: getattr(self, k) for k in MPC_OPTIONS})
-        w = np.asarray(self.proximal_weight, dtype=float)
-        if w.ndim > 1 or not np.all(np.isfinite(w)) or np.any(w < 0):
-            raise ValueError(f"proximal_weight must be a number >= 0 or one per input, got {self.proximal_weight!r}")
         for f in ("slack_quadratic", "slack_linear", "slack_max", "standstill", "standstill_probe"):
             check_number(f, getattr(self, f), at_least=0)
         check_number("standstill_share", self.standstill_share, at_least=0, at_most=1)

@@ -286,11 +286,11 @@ def check_memory(name: str, needed: float, what: str) -> None:
 
 #: the MPC settings a scenario file (``"mpc"``), the command line (``--mpc``) and a system
 #: (``System.mpc_defaults``) may set, with what each must be: the horizon an integer >= 1,
-#: ``length_scale`` (metres) a number > 0, the weights numbers >= 0 (``input_weight`` and
-#: ``rate_weight`` also one per input)
+#: ``length_scale`` (metres) a number > 0, the weights numbers >= 0 (``input_weight``,
+#: ``rate_weight`` and ``proximal_weight`` also one per input)
 MPC_OPTIONS = ("horizon", "position_weight", "terminal_weight", "input_weight", "rate_weight",
-               "length_scale", "terminal")
-_PER_INPUT = ("input_weight", "rate_weight")
+               "proximal_weight", "length_scale", "terminal")
+_PER_INPUT = ("input_weight", "rate_weight", "proximal_weight")
 
 
 def _mpc_option(name: str, key: str, value: Any) -> Any:
