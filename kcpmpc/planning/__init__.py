@@ -10,7 +10,7 @@ from .csearch import (CompiledGridSearch, grid_search_for)
 from .extents import (Extents, MAX_SWEEP_SAMPLES, SCREEN_SLACK, as_point, has_extent, is_static, swept_distance,
                       workspace_bounds)
 from .field import (AUTO_PAD, AUTO_PAD_LARGE, MAX_CELLS, ObstacleField)
-from .native import (compiled_search_library, search_compiler)
+from .native import (SearchLibrary, compiled_search_library, search_compiler)
 from .replans import (PlanJob, Replanning, SHORTCUT_CELLS, SHORTCUT_CHUNK)
 from .route import (PathChecks, interpolate)
 from .waypoint import (LOOKAHEAD_FRACTIONS, Waypoints)
@@ -20,6 +20,6 @@ __all__ = ['Blockers', 'Grid', 'GridSearch', 'Search', 'arc_lengths', 'astar', '
            'TargetOnlyReference', 'CarReference', 'car_reference_options', 'CompiledGridSearch',
            'grid_search_for', 'Extents', 'MAX_SWEEP_SAMPLES', 'SCREEN_SLACK', 'as_point', 'has_extent',
            'is_static', 'swept_distance', 'workspace_bounds', 'AUTO_PAD', 'AUTO_PAD_LARGE', 'MAX_CELLS',
-           'ObstacleField', 'compiled_search_library', 'search_compiler', 'PlanJob', 'Replanning',
-           'SHORTCUT_CELLS', 'SHORTCUT_CHUNK', 'PathChecks', 'interpolate', 'LOOKAHEAD_FRACTIONS',
-           'Waypoints']
+           'ObstacleField', 'SearchLibrary', 'compiled_search_library', 'search_compiler', 'PlanJob',
+           'Replanning', 'SHORTCUT_CELLS', 'SHORTCUT_CHUNK', 'PathChecks', 'interpolate',
+           'LOOKAHEAD_FRACTIONS', 'Waypoints']

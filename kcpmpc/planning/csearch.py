@@ -94,7 +94,7 @@ class CompiledGridSearch:
         library = compiled_search_library()
         assert library is not None   # built by ``grid_search_for`` before this search was made
         stop = -1 if expansions is None else self.expanded + int(expansions)
-        library[0](*self._args, stop, -1.0 if deadline is None else float(deadline), _CHECK_EVERY)
+        library.search(*self._args, stop, -1.0 if deadline is None else float(deadline), _CHECK_EVERY)
         return self.done
 
     def result(self, partial: bool = True) -> Search:
@@ -106,7 +106,7 @@ class CompiledGridSearch:
         library = compiled_search_library()
         assert library is not None
         out = np.empty(self.expanded + 1, dtype=np.int64)   # a path holds expanded cells and its end
-        n = library[1](self._parent.ctypes.data, end, out.ctypes.data, len(out))
+        n = library.trace(self._parent.ctypes.data, end, out.ctypes.data, len(out))
         i, j = np.divmod(out[n - 1::-1], self._w)
         cells = list(zip((i - 1).tolist(), (j - 1).tolist()))
         return Search(cells, self.complete, float(self._cost[end]), self.expanded)

@@ -11,12 +11,12 @@ import heapq
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Optional, Sequence, Tuple
+from typing import NamedTuple, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from scipy import ndimage
 
-from .native import compiled_search_library
+from .native import SearchLibrary, compiled_search_library
 
 __all__ = ["Grid", "Blockers", "Search", "GridSearch", "astar", "grid_search", "arc_lengths", "point_at", "project", "path_segments", "project_segments"]
 
@@ -37,7 +37,7 @@ class Grid:
     blockers: Optional["Blockers"] = None
     _padded: Optional[np.ndarray] = field(default=None, init=False, repr=False)
     _last: np.ndarray = field(default_factory=lambda: np.zeros(2, dtype=int), init=False, repr=False)
-    _native: Optional[tuple] = field(default=None, init=False, repr=False)
+    _native: Union[None, "_Checks", Tuple[()]] = field(default=None, init=False, repr=False)
 
     def _index(self, p: np.ndarray) -> Tuple[int, int]:
         """The cell indices (not clipped to the grid) of one finite point (2,), without array
@@ -73,12 +73,12 @@ class Grid:
         self._last = np.array([self.nx + 1, self.ny + 1])
         return self._padded
 
-    def _compiled(self) -> Optional[tuple]:
-        """The compiled segment checks (``csearch.compiled_search_library``'s ``grid_visible``
-        and ``grid_shortcut``) and their leading arguments for this grid (the padded cells, the
-        row length, the last indices, lower corner and resolution); None without the library."""
+    def _compiled(self) -> Optional["_Checks"]:
+        """The compiled segment checks (``native.compiled_search_library``'s ``visible``,
+        ``shortcut`` and ``region``) with their leading arguments for this grid (``_Checks``);
+        None without the library (looked up once per grid)."""
         if self._native is None:
-            library = _segment_library()
+            library = compiled_search_library()
             if library is None:
                 self._native = ()
             else:
@@ -86,9 +86,9 @@ class Grid:
                 frame = np.array([self.lower[0], self.lower[1], self.resolution], dtype=float)
                 # room for the end points of a few segments and their answers (``visible``)
                 ends, answers = np.empty((_ENDS, 2)), np.empty(_ENDS, dtype=np.uint8)
-                self._native = (library, (padded.ctypes.data, self.ny + 2, self.nx + 1, self.ny + 1,
-                                          frame.ctypes.data), frame, ends, ends.ctypes.data, answers,
-                                answers.ctypes.data)
+                self._native = _Checks(library, (padded.ctypes.data, self.ny + 2, self.nx + 1, self.ny + 1,
+                                                 frame.ctypes.data), frame, ends, ends.ctypes.data,
+                                       answers, answers.ctypes.data)
         return self._native or None
 
     def samples(self, length: float) -> int:
@@ -112,13 +112,13 @@ class Grid:
         if native is not None:   # the same samples and cells, in C
             n = len(B)
             if n <= _ENDS:
-                ends, answers = native[3], native[5]
-                ends[:n] = B
-                native[0][0](*native[1], float(a[0]), float(a[1]), native[4], n, m, native[6])
-                return answers[:n].view(bool).copy()
+                native.ends[:n] = B
+                native.library.visible(*native.args, float(a[0]), float(a[1]), native.ends_ptr, n, m,
+                                       native.answers_ptr)
+                return native.answers[:n].view(bool).copy()
             B = np.ascontiguousarray(B, dtype=float)
             out = np.empty(n, dtype=np.uint8)
-            native[0][0](*native[1], float(a[0]), float(a[1]), B.ctypes.data, n, m, out.ctypes.data)
+            native.library.visible(*native.args, float(a[0]), float(a[1]), B.ctypes.data, n, m, out.ctypes.data)
             return out.view(bool)
         s = _fractions(m)
         P = a[None, None, :] + s[None, :, None] * (B - a)[:, None, :]
@@ -137,7 +137,7 @@ class Grid:
         w = self.ny + 2
         mark = np.zeros((self.nx + 2, w), dtype=np.uint8)
         queue = np.empty(self.nx * self.ny, dtype=np.int64)
-        native[0][2](native[1][0], w, (i + 1) * w + j + 1, mark.ctypes.data, queue.ctypes.data)
+        native.library.region(native.args[0], w, (i + 1) * w + j + 1, mark.ctypes.data, queue.ctypes.data)
         return mark[1:-1, 1:-1].view(bool)
 
     def shortcut(self, pts: np.ndarray, cells: int, chunk: int) -> Optional[np.ndarray]:
@@ -151,7 +151,7 @@ class Grid:
             return None
         pts = np.ascontiguousarray(pts, dtype=float)
         out = np.empty(len(pts), dtype=np.int64)
-        n = native[0][1](*native[1], pts.ctypes.data, len(pts), int(cells), int(chunk), out.ctypes.data)
+        n = native.library.shortcut(*native.args, pts.ctypes.data, len(pts), int(cells), int(chunk), out.ctypes.data)
         return out[:n]
 
 
@@ -193,11 +193,18 @@ class Blockers:
         return True
 
 
-def _segment_library() -> Optional[tuple]:
-    """The compiled ``grid_visible``, ``grid_shortcut`` and ``grid_region`` (None without a C
-    compiler); looked up once per grid (``Grid._compiled``)."""
-    library = compiled_search_library()
-    return None if library is None else (library[2], library[3], library[4])
+class _Checks(NamedTuple):
+    """A grid's compiled segment checks (``Grid._compiled``): the library, the checks' leading
+    arguments (the padded cells' address, the row length, the last indices, the frame's
+    address), the frame (lower corner and resolution, kept alive for its address), and the
+    buffers of ``Grid.visible``'s end points and answers with their addresses."""
+    library: SearchLibrary
+    args: tuple
+    frame: np.ndarray
+    ends: np.ndarray
+    ends_ptr: int
+    answers: np.ndarray
+    answers_ptr: int
 
 
 @functools.lru_cache(maxsize=512)

@@ -18,11 +18,11 @@ import logging
 import os
 import shutil
 import subprocess
-from typing import Any, Optional
+from typing import Any, NamedTuple, Optional
 
 from ..core import atomic_path, cache_root
 
-__all__ = ["compiled_search_library", "search_compiler"]
+__all__ = ["SearchLibrary", "compiled_search_library", "search_compiler"]
 
 logger = logging.getLogger(__name__)
 
@@ -219,9 +219,20 @@ def search_compiler() -> Optional[str]:
     return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
 
 
+class SearchLibrary(NamedTuple):
+    """The compiled library's ``ctypes`` functions: the search and the tracing of its path
+    (``CompiledGridSearch``), the grid's checks (``Grid.visible``, ``Grid.shortcut``,
+    ``Grid.region``)."""
+    search: Any
+    trace: Any
+    visible: Any
+    shortcut: Any
+    region: Any
+
+
 @functools.lru_cache(maxsize=1)
-def compiled_search_library() -> Optional[Any]:
-    """The compiled search (``ctypes`` functions: the search, the tracing of its path, and the
+def compiled_search_library() -> Optional[SearchLibrary]:
+    """The compiled search (``SearchLibrary``: the search, the tracing of its path, and the
     grid's checks ``Grid.visible``, ``Grid.shortcut`` and ``Grid.region`` use), built on first use and
     cached on disk; None without a C compiler or when the build fails (logged once)."""
     compiler = search_compiler()
@@ -260,4 +271,4 @@ def compiled_search_library() -> Optional[Any]:
     shortcut.argtypes = [p, i64, i64, i64, p, p, i64, i64, i64, p]
     region.restype = i64
     region.argtypes = [p, i64, i64, p, p]
-    return fn, trace, visible, shortcut, region
+    return SearchLibrary(fn, trace, visible, shortcut, region)
