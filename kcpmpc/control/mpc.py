@@ -25,6 +25,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from dataclasses import replace
 from typing import Any, Dict, Optional, Sequence, Tuple
 
 import casadi as ca
@@ -129,6 +130,7 @@ class MPC:
         else:
             self._build_nlp()
             self._theta_buf = np.zeros(self.problem.n_theta)
+        self._build_undamped(model, system, workspace, footprint)
         # views of the parameters x, ubar, the reference (N, 2), u_prev and delta (``_theta``)
         self._theta_views = [self._theta_buf[at] for at in self._theta_at[:5]]
         self._theta_views[2] = self._theta_views[2].reshape(N, 2)
@@ -169,6 +171,8 @@ class MPC:
         self.failures = 0
         if self.qp:
             self._qp_form.setup(self.backend)
+            if self._undamped is not None:
+                self._undamped[0].setup(self._undamped[1])
 
     # -- the two forms ----------------------------------------------------------------------------
     def _build_nlp(self) -> None:
@@ -183,6 +187,7 @@ class MPC:
         if self.settings.deadline_ms is not None:  # IPOPT stops at its wall-clock limit
             opts["ipopt.max_wall_time"] = 1e-3 * self.settings.deadline_ms
         opts.update({k if k.startswith("ipopt.") else f"ipopt.{k}": v for k, v in self.settings.ipopt.items()})
+        self._nlp_opts = opts
         self._nlp = self.problem.nlp_solver(opts)
         if compiling(self.settings.compile, nlp=True):  # compiled and cached like the QP's data
             # (dynamic_sequence, loaded machine: 10.8 -> 8.9 ms a step, the same solutions; the
@@ -190,6 +195,23 @@ class MPC:
             functions = [self._nlp.oracle()] + [self._nlp.get_function(f) for f in _NLP_FUNCTIONS]
             self._nlp = compiled("mpc_nlp", functions,
                                   lambda path: ca.nlpsol("mpc_nlp", "ipopt", path, opts), self._nlp)
+
+    def _build_undamped(self, model, system, workspace, footprint) -> None:
+        """The probes' problem (``_step_standstill``): this one without the proximal term, whose
+        centre there, the probe, is no plan to stay near; with its own QP back-end (each problem
+        keeps its constant Hessian) or IPOPT solver. None when the term is off."""
+        s = self.settings
+        self._undamped: Optional[Tuple[Any, Any]] = None
+        self._active: Tuple[Any, Any] = (self._qp_form, self.backend) if self.qp else (self._nlp, None)
+        if not np.any(np.asarray(s.proximal_weight, dtype=float) > 0):
+            return
+        problem = shared_problem(model, system, self._slots.groups, workspace, self.radius,
+                                 replace(s, proximal_weight=0.0), s.constraint, self.condensed, footprint)
+        if self.qp:
+            backend = make_qp_solver(s.solver, s.solver_options)
+            self._undamped = (QPEvaluator(problem, backend, s.compile), backend)
+        else:
+            self._undamped = (problem.nlp_solver(self._nlp_opts), None)
 
     # -- one control step ------------------------------------------------------------------------
     def _unpack(self, w):
@@ -281,13 +303,36 @@ class MPC:
                                   "the MPC step", t_start, 0.0)
         if self.settings.standstill_iterations and self._stands_still(x):
             return self._step_standstill(x, ref, t, obstacles, t_start)
-        return self._solve(x, *self._theta(x, ref, t, obstacles), t_start)
+        return self._solve_damped(x, *self._theta(x, ref, t, obstacles), t_start)
 
     def _solve(self, x, ubar, theta, t_start=0.0) -> MPCStep:
         t0 = self._t_parameters = self._t_data = time.perf_counter()
         step = self._step_qp(x, theta, t_start) if self.qp else self._step_nlp(x, ubar, theta, t_start)
         # the moving average of a solve's time, failed ones included (the probes' budget)
         self._ms_per_solve += 0.1 * (1e3 * (time.perf_counter() - t0) - self._ms_per_solve)
+        return step
+
+    def _solve_damped(self, x, ubar, theta, t_start) -> MPCStep:
+        """The step linearised along the shifted previous plan, damped by the proximal term; when
+        that answer relaxes the constraints, the plan it is damped toward is no longer one to stay
+        near (the trust region of sequential convex programming is then widened): the same QP
+        without the term (``_build_undamped``) is solved too, and the answer with the smaller
+        slack (the first step's, then the tail's) is the step."""
+        before = (self._w, self._y, self._lam_x, self._u_prev, getattr(self, "_plan", None), self._applied)
+        step = self._solve(x, ubar, theta, t_start)
+        if self._undamped is None or step.status is not Status.SOLVED_RELAXED:
+            return step
+        damped = (self._w, self._y, self._lam_x, self._u_prev, self._plan, self._applied)
+        self._w, self._y, self._lam_x, self._u_prev, self._plan, self._applied = before
+        kept, self._active = self._active, self._undamped
+        self._probing = True  # its failure is not the step's: the damped answer stands
+        try:
+            wide = self._solve(x, ubar, theta, t_start)
+        finally:
+            self._active, self._probing = kept, False
+        if not wide.failed and (wide.slacks[0], wide.slack_shared) < (step.slacks[0], step.slack_shared):
+            return wide
+        self._w, self._y, self._lam_x, self._u_prev, self._plan, self._applied = damped
         return step
 
     def _stands_still(self, x) -> bool:
@@ -333,6 +378,8 @@ class MPC:
         if budget_end is not None:  # the probes' part of the budget (standstill_share)
             self._budget_end = budget_end - (1.0 - s.standstill_share) * 1e-3 * float(s.deadline_ms or 0.0)
         self._probing = True  # a failed probe is not applied, counted or logged
+        damped = self._active
+        self._active = self._undamped or damped  # the probe is no plan to damp the step from
         try:
             for _ in range(s.standstill_iterations):
                 if self._budget_end is not None and \
@@ -340,22 +387,25 @@ class MPC:
                     break  # the next probe would not fit in the probes' part
                 self._u_prev = u_prev  # each solve's rate penalty is against the applied input
                 step = self._solve(x, *self._theta(x, ref, t, obstacles, ubar), t_start)
-                if step.failed or step.slack_active:
+                if step.failed:
                     break
                 ubar = step.inputs.ravel()
             else:
-                return step
+                if not step.slack_active:
+                    return step
         finally:
             self._probing = False
+            self._active = damped
             self._budget_end = budget_end
         self._u_prev, self._w, self._y, self._plan, self._applied = u_prev, w, y, plan, applied
-        return self._solve(x, *self._theta(x, ref, t, obstacles), t_start)
+        return self._solve_damped(x, *self._theta(x, ref, t, obstacles), t_start)
 
     def _step_qp(self, x, theta, t_start) -> MPCStep:
-        qp = self._qp_form
+        qp, backend = self._active
+        if qp.theta is not theta:  # the probes' problem (``_build_undamped``) reads its own buffer
+            qp.theta[:] = theta
         qp.evaluate()  # theta is the function's input buffer (``_theta``)
         self._t_data = time.perf_counter()
-        backend = self.backend
         qp.update(backend)
         if self._w is not None and self._warm_start:
             backend.warm_start(self._shift_w(self._w), self._y)
@@ -440,8 +490,9 @@ class MPC:
             return self._fallback(x, Status.FALLBACK_DEADLINE, "the step's deadline passed before "
                                   "the solve", t_start, 0.0, t_setup)
         try:
-            sol = self._nlp(**args)
-            stats = self._nlp.stats()
+            nlp = self._active[0]
+            sol = nlp(**args)
+            stats = nlp.stats()
             status = _IPOPT_STATUS.get(str(stats.get("return_status")), Status.FALLBACK_NUMERICAL)
             detail = f"IPOPT {stats.get('return_status')}"
             w: Any = np.asarray(sol["x"]).ravel()
@@ -473,7 +524,7 @@ class MPC:
         plan[0] = x[self._pos]
         positions = plan.reshape(-1)[2:]
         if self.qp:  # the positions' affine map came with the step's data
-            self._qp_form.positions(w, positions)
+            self._active[0].positions(w, positions)
         else:
             (w_arg, theta_arg), (planned,), evaluate, _ = self._plan_fn
             w_arg[:], theta_arg[:] = w, theta
