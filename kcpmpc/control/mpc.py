@@ -168,6 +168,7 @@ class MPC:
         self._lam_x: Any = None   # the NLP's bound multipliers
         self._u_prev = np.zeros(self.m)
         self._applied: Optional[np.ndarray] = None  # the inputs of the plan applied last (a fallback's too)
+        self._plan: Any = None    # the positions (N, 2) of the plan applied last
         self.failures = 0
         if self.qp:
             self._qp_form.setup(self.backend)
@@ -318,7 +319,7 @@ class MPC:
         near (the trust region of sequential convex programming is then widened): the same QP
         without the term (``_build_undamped``) is solved too, and the answer with the smaller
         slack (the first step's, then the tail's) is the step."""
-        before = (self._w, self._y, self._lam_x, self._u_prev, getattr(self, "_plan", None), self._applied)
+        before = (self._w, self._y, self._lam_x, self._u_prev, self._plan, self._applied)
         step = self._solve(x, ubar, theta, t_start)
         if self._undamped is None or step.status is not Status.SOLVED_RELAXED:
             return step
@@ -380,6 +381,7 @@ class MPC:
         self._probing = True  # a failed probe is not applied, counted or logged
         damped = self._active
         self._active = self._undamped or damped  # the probe is no plan to damp the step from
+        kept: Optional[tuple] = None
         try:
             for _ in range(s.standstill_iterations):
                 if self._budget_end is not None and \
@@ -387,18 +389,31 @@ class MPC:
                     break  # the next probe would not fit in the probes' part
                 self._u_prev = u_prev  # each solve's rate penalty is against the applied input
                 step = self._solve(x, *self._theta(x, ref, t, obstacles, ubar), t_start)
+                self._active = damped  # the later probes are damped toward the answer before
                 if step.failed:
                     break
                 ubar = step.inputs.ravel()
-            else:
-                if not step.slack_active:
-                    return step
+                if not step.slack_active and self._rollout_keeps(x, step.inputs):
+                    kept = (step, self._u_prev, self._w, self._y, self._lam_x, self._plan, self._applied)
+            if kept is not None:  # the last probe answer that keeps the constraints is the step
+                step, self._u_prev, self._w, self._y, self._lam_x, self._plan, self._applied = kept
+                return step
         finally:
             self._probing = False
             self._active = damped
             self._budget_end = budget_end
         self._u_prev, self._w, self._y, self._plan, self._applied = u_prev, w, y, plan, applied
         return self._solve_damped(x, *self._theta(x, ref, t, obstacles), t_start)
+
+    def _rollout_keeps(self, x, U) -> bool:
+        """Whether the predicted states under the inputs U (``BrakingFallback.rollout``, the
+        fallback's prediction) keep every step's tightened constraint within ``SLACK_ACTIVE``,
+        checked as the fallback checks its manoeuvres (``_clearance``): a probe's answer is
+        solved along the probe and may not be where its own inputs lead."""
+        X = self._braking.rollout(x, U)[1:]
+        headings = None if self._offsets is None else X[None, :, self.system.heading_index]
+        clearance = self._clearance(X[None, :, self._pos], self._lead, headings)[0]
+        return bool(np.all(clearance >= self.delta - SLACK_ACTIVE))
 
     def _step_qp(self, x, theta, t_start) -> MPCStep:
         qp, backend = self._active
