@@ -577,7 +577,10 @@ def test_daqp_is_given_the_hessian_only_when_it_varies(models, system, kind, mon
             return update(self, *args, **kwargs)
 
     monkeypatch.setattr(daqp, "Model", Spy)
-    mpc = make_mpc(models[kind], system, [CIRCLE], delta=0.05, solver="daqp", solver_options={})
+    # without the proximal term: a relaxed damped step is solved again without it
+    # (``MPC._solve_damped``), and each step here is to solve exactly qp_data's QP
+    mpc = make_mpc(models[kind], system, [CIRCLE], delta=0.05, solver="daqp", solver_options={},
+                   proximal_weight=0.0)
     x = X_PRESS.copy()
     for k in range(6):
         qp = mpc.qp_data(x, REF_BEHIND, t=k * system.dt)

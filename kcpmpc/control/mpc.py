@@ -368,8 +368,13 @@ class MPC:
         then buy their way through with the slacks (measured on random dense grids, bicycle,
         ``benchmarks/dense.py``: 3 of 8 static grids brushed a circle by 2-4 cm with the slack
         active, none with the standstill iterations off). So a result that uses the slack (or a
-        failed solve) is not applied: the step is then the ordinary one, linearised along the
-        shifted previous plan."""
+        failed solve) is not applied; a relaxed answer is still linearised along by the next
+        probe. The first probe solves the problem without the proximal term (the probe is no
+        plan to stay near, ``_build_undamped``), the later ones are damped toward the answer
+        before them. The step is the last answer that relaxes nothing and whose inputs' rollout
+        keeps the tightened constraints (``_rollout_keeps``: a probe's plan is the model
+        linearised along another plan); without one it is the ordinary step, linearised along
+        the shifted previous plan."""
         s, N = self.settings, self.N
         lo, hi = self.system.u_lower, self.system.u_upper
         ubar = np.tile((lo + hi) / 2 + s.standstill_probe * (hi - lo) / 2, N)
@@ -381,7 +386,7 @@ class MPC:
         self._probing = True  # a failed probe is not applied, counted or logged
         damped = self._active
         self._active = self._undamped or damped  # the probe is no plan to damp the step from
-        kept: Optional[tuple] = None
+        kept: list = []   # the answers that relax nothing, with the MPC's state after each
         try:
             for _ in range(s.standstill_iterations):
                 if self._budget_end is not None and \
@@ -393,11 +398,12 @@ class MPC:
                 if step.failed:
                     break
                 ubar = step.inputs.ravel()
-                if not step.slack_active and self._rollout_keeps(x, step.inputs):
-                    kept = (step, self._u_prev, self._w, self._y, self._lam_x, self._plan, self._applied)
-            if kept is not None:  # the last probe answer that keeps the constraints is the step
-                step, self._u_prev, self._w, self._y, self._lam_x, self._plan, self._applied = kept
-                return step
+                if not step.slack_active:
+                    kept.append((step, self._u_prev, self._w, self._y, self._lam_x, self._plan, self._applied))
+            for answer in reversed(kept):  # the last probe answer that keeps the constraints is the step
+                if self._rollout_keeps(x, answer[0].inputs):
+                    step, self._u_prev, self._w, self._y, self._lam_x, self._plan, self._applied = answer
+                    return step
         finally:
             self._probing = False
             self._active = damped

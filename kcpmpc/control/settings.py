@@ -31,7 +31,9 @@ class MPCSettings:
     of Liu et al.'s convex feasible set algorithm, 2018), which keeps each QP's answer near the
     plan it was linearised along, so that successive plans cannot answer each other in a cycle
     (a right turn linearised along a left one and back, the applied input alternating); a
-    constant weight keeps the QP's Hessian constant. The NLP has the same term in its cost (a
+    constant weight keeps the QP's Hessian constant. The first standstill probe solves the
+    problem without it, and a damped answer that relaxes the constraints is solved again without
+    it (``MPC._step_standstill``, ``MPC._solve_damped``). The NLP has the same term in its cost (a
     penalty on revising the previous plan), so the two forms still differ only in the safety
     function. These, the horizon and ``length_scale`` are the
     settings of ``kcpmpc.core.validation.MPC_OPTIONS`` that a scenario file (``"mpc"``), the
