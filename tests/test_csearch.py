@@ -88,3 +88,30 @@ def test_the_compiled_segment_checks_answer_as_the_python_ones(monkeypatch):
         cell = tuple(int(v) for v in rng.integers(0, [compiled.nx, compiled.ny]))
         labels = ndimage.label(compiled.free)[0]
         assert np.array_equal(compiled.region(cell), labels == labels[cell])
+
+
+@needs_compiler
+@pytest.mark.parametrize("t", [0.0, 1.7])
+def test_the_compiled_discs_field_is_the_numpy_one(monkeypatch, t):
+    """The grid's field of circles (static and moving, at rest and at a time t) and a polygon,
+    in C (``native``'s grid_discs) and without the library (each circle's ``static_distance``):
+    the same numbers, bit for bit, and the same free cells."""
+    from kcpmpc.planning import field
+    from kcpmpc.planning.reference import ReferenceGenerator
+    from kcpmpc.world.obstacles import Circle, Polygon
+    rng = np.random.default_rng(11)
+    library = field.compiled_search_library()
+    for trial in range(20):
+        obstacles = [Circle(rng.uniform(-2, 2, 2), float(rng.uniform(0.05, 0.6)),
+                            velocity=rng.uniform(-0.3, 0.3, 2) if k % 2 else (0.0, 0.0),
+                            reverse_every=2.5 if k % 3 == 0 else None) for k in range(int(rng.integers(1, 7)))]
+        obstacles.append(Polygon([[1.0, -0.5], [1.6, -0.5], [1.6, 0.1], [1.0, 0.1]]))
+        delta, radius = float(rng.uniform(0, 0.2)), float(rng.uniform(0, 0.3))
+        grids = []
+        for lib in (library, None):
+            monkeypatch.setattr(field, "compiled_search_library", lambda lib=lib: lib)
+            rg = ReferenceGenerator(workspace=([-3.0, -3.0], [3.0, 3.0]), resolution=0.07)
+            grids.append(rg._build_grid(np.array([-2.5, -2.5]), np.array([2.5, 2.5]), obstacles, t, delta, radius))
+        assert np.array_equal(grids[0].clearance, grids[1].clearance)
+        assert np.array_equal(grids[0].free, grids[1].free)
+        assert (~grids[0].free).any()

@@ -28,6 +28,7 @@ from scipy import ndimage
 
 from .extents import SCREEN_SLACK, Extents, is_static, swept_distance
 from .grid import Blockers, Grid
+from .native import compiled_search_library
 from ..world import Obstacle
 
 __all__ = ["AUTO_PAD", "AUTO_PAD_LARGE", "MAX_CELLS", "ObstacleField"]
@@ -156,7 +157,9 @@ class ObstacleField:
         """The field of the static (``static``) or of the moving ones among ``obstacles`` on the
         grid's cells (nx, ny), exact below ``cap``: each obstacle is evaluated only on the cells
         of its bounding square grown by ``cap`` (cost: the cells near each obstacle, not
-        obstacles x cells). The extents are those of all the obstacles (kept between calls).
+        obstacles x cells; the discs, the obstacles whose distance is their bounding circle's,
+        in C where the library is compiled, without ``prediction_horizon``). The extents are
+        those of all the obstacles (kept between calls).
         ``into``: an (nx, ny) array lowered in place to the field less ``less`` (returned)."""
         lower, res, nx, ny = grid.lower, grid.resolution, grid.nx, grid.ny
         d = np.full((nx, ny), np.inf) if into is None else into
@@ -176,6 +179,19 @@ class ObstacleField:
         cells = grid.centres.reshape(nx, ny, 2)
         # as in _field: Obstacle.signed_distance's arithmetic (at t = 0 without the zero displacement)
         offset = ext.displacement(t) if self.prediction_horizon == 0.0 and t != 0.0 else None
+        library = compiled_search_library() if self.prediction_horizon == 0.0 else None
+        if library is not None and d.flags.c_contiguous and d.dtype == np.float64 \
+                and grid.centres.flags.c_contiguous and ext.is_circle[idx].any():
+            # the discs in C (``native``'s grid_discs: the same operations as static_distance's)
+            discs = ext.is_circle[idx]
+            windows = np.ascontiguousarray(np.concatenate([lo[discs], hi[discs]], axis=1), dtype=np.int64)
+            rows = np.empty((int(discs.sum()), 5))
+            rows[:, 0:2] = 0.0 if offset is None else offset[idx[discs]]
+            rows[:, 2:4] = ext.centre0[idx[discs]]
+            rows[:, 4] = ext.extent[idx[discs]]
+            library.discs(d.ctypes.data, ny, grid.centres.ctypes.data, windows.ctypes.data, rows.ctypes.data,
+                          len(rows), float(less))
+            idx, lo, hi = idx[~discs], lo[~discs], hi[~discs]
         for k, (i0, j0), (i1, j1) in zip(idx.tolist(), lo.tolist(), hi.tolist()):
             if i1 <= i0 or j1 <= j0:
                 continue

@@ -4,6 +4,9 @@
 replaces (compiled with ``-ffp-contract=off``, so no fused multiply-add changes a rounding), so
 the same answers.
 
+It also lowers a grid's distance field by discs (``grid_discs``: ``field.ObstacleField``'s field
+of the obstacles whose distance is their bounding circle's), in the same operations as numpy.
+
 The library is built once with the system's C compiler (``search_compiler``) into
 ``kcpmpc.core.cache_root()/compiled`` (written atomically, keyed by the source and the compiler)
 and loaded with ``ctypes``; without a compiler, or when the build fails (logged once),
@@ -209,6 +212,27 @@ int64_t grid_shortcut(const uint8_t *padded, int64_t w, int64_t lx, int64_t ly, 
     }
     return count;
 }
+
+/* ObstacleField's field of discs on a grid's cells: for each disc q (discs[5 q ..]: displacement
+   ox, oy, centre at rest cx, cy, radius r) over its window of cells (windows[4 q ..]: i0, j0, i1,
+   j1), d[i ny + j] lowered to hypot((x - ox) - cx, (y - oy) - cy) - r - less at the cell's centre
+   (x, y) = centres[2 (i ny + j) ..], as np.minimum lowers it (a NaN kept) */
+void grid_discs(double *d, int64_t ny, const double *centres, const int64_t *windows,
+                const double *discs, int64_t n, double less) {
+    for (int64_t q = 0; q < n; q++) {
+        const int64_t *win = windows + 4 * q;
+        const double *disc = discs + 5 * q;
+        double ox = disc[0], oy = disc[1], cx = disc[2], cy = disc[3], r = disc[4];
+        for (int64_t i = win[0]; i < win[2]; i++) {
+            for (int64_t j = win[1]; j < win[3]; j++) {
+                int64_t k = i * ny + j;
+                double w = hypot((centres[2 * k] - ox) - cx, (centres[2 * k + 1] - oy) - cy) - r;
+                w = w - less;
+                if (w < d[k] || w != w) d[k] = w;
+            }
+        }
+    }
+}
 """
 
 _FLAGS = ["-O2", "-shared", "-fPIC", "-ffp-contract=off"]
@@ -222,19 +246,20 @@ def search_compiler() -> Optional[str]:
 class SearchLibrary(NamedTuple):
     """The compiled library's ``ctypes`` functions: the search and the tracing of its path
     (``CompiledGridSearch``), the grid's checks (``Grid.visible``, ``Grid.shortcut``,
-    ``Grid.region``)."""
+    ``Grid.region``), and the field of discs on a grid's cells (``ObstacleField``)."""
     search: Any
     trace: Any
     visible: Any
     shortcut: Any
     region: Any
+    discs: Any
 
 
 @functools.lru_cache(maxsize=1)
 def compiled_search_library() -> Optional[SearchLibrary]:
-    """The compiled search (``SearchLibrary``: the search, the tracing of its path, and the
-    grid's checks ``Grid.visible``, ``Grid.shortcut`` and ``Grid.region`` use), built on first use and
-    cached on disk; None without a C compiler or when the build fails (logged once)."""
+    """The compiled search (``SearchLibrary``: the search, the tracing of its path, the grid's
+    checks ``Grid.visible``, ``Grid.shortcut`` and ``Grid.region`` use, and the field of discs),
+    built on first use and cached on disk; None without a C compiler or when the build fails (logged once)."""
     compiler = search_compiler()
     if compiler is None:
         logger.info("no C compiler found; the reference generator's grid search runs in Python")
@@ -256,6 +281,7 @@ def compiled_search_library() -> Optional[SearchLibrary]:
         loaded = ctypes.CDLL(str(lib))
         fn, trace = loaded.grid_search_run, loaded.grid_search_trace
         visible, shortcut, region = loaded.grid_visible, loaded.grid_shortcut, loaded.grid_region
+        discs = loaded.grid_discs
     except (OSError, subprocess.SubprocessError, AttributeError) as exc:
         logger.warning("the grid search could not be compiled (%s); it runs in Python",
                        str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
@@ -271,4 +297,6 @@ def compiled_search_library() -> Optional[SearchLibrary]:
     shortcut.argtypes = [p, i64, i64, i64, p, p, i64, i64, i64, p]
     region.restype = i64
     region.argtypes = [p, i64, i64, p, p]
-    return SearchLibrary(fn, trace, visible, shortcut, region)
+    discs.restype = None
+    discs.argtypes = [p, i64, p, p, p, i64, f64]
+    return SearchLibrary(fn, trace, visible, shortcut, region, discs)
