@@ -649,6 +649,26 @@ def accuracy(args, setups) -> dict:
     return out
 
 
+def whole_step_parts(timings, replans) -> dict:
+    """The whole control step split on the controller's clock (``ControlStep.timing``), each
+    part's statistics: ``reference`` (the reference generator's call), ``before_reference`` (the
+    controller's work before it: the forecaster), ``mpc`` (the MPC step's own ``total_ms``: its
+    setup, solve and plan read-out) and ``bookkeeping`` (the rest: the MPC step's work outside
+    its own clock and the controller's after it); and the whole step on the steps whose
+    reference call replanned and on the others (``step_replans``, ``step_between_replans``;
+    when every step called the reference once)."""
+    if not len(timings):
+        return {}
+    t = {k: np.array([x[k] for x in timings], dtype=float) for k in ("reference", "mpc_start", "total", "step")}
+    out = {"reference": stats(t["reference"]), "before_reference": stats(t["mpc_start"] - t["reference"]),
+           "mpc": stats(t["total"]), "bookkeeping": stats(t["step"] - t["mpc_start"] - t["total"])}
+    replans = np.asarray(replans, dtype=bool)
+    if len(replans) == len(timings):
+        out["step_replans"] = stats(t["step"][replans])
+        out["step_between_replans"] = stats(t["step"][~replans])
+    return out
+
+
 def _summary(steps, reference_ms, replans, timings, results=None) -> dict:
     solved = [s for s in steps if not s.failed]
     ref_ms, replans = np.asarray(reference_ms, dtype=float), np.asarray(replans, dtype=bool)
@@ -659,6 +679,7 @@ def _summary(steps, reference_ms, replans, timings, results=None) -> dict:
            "reference": {**stats(ref_ms), "replan_fraction": float(replans.mean()) if replans.size else math.nan,
                          "replans": stats(ref_ms[replans]), "between_replans": stats(ref_ms[~replans])},
            "step": stats([t["step"] for t in timings]),  # the whole step, the controller's clock
+           "whole_step_parts": whole_step_parts(timings, replans),
            "parts_median_ms": {k: float(np.median([s.parts_ms[k] for s in solved])) if solved
                                else math.nan for k in PARTS},
            "iterations_median": float(np.median([s.iterations for s in solved])) if solved else math.nan,
@@ -793,6 +814,15 @@ def print_report(out):
           f"({100 * out['qp']['reference']['replan_fraction']:.0f} % of the calls) median "
           f"{out['qp']['reference']['replans']['median_ms']:.3g} p95 "
           f"{out['qp']['reference']['replans']['p95_ms']:.3g})")
+    parts = out["qp"]["whole_step_parts"]
+    if parts:
+        print("whole control step's parts (median / p99 ms): " +
+              ", ".join(f"{k} {parts[k]['median_ms']:.3g} / {parts[k]['p99_ms']:.3g}"
+                        for k in ("before_reference", "reference", "mpc", "bookkeeping")) +
+              ("; the whole step on replan steps " + f"{parts['step_replans']['median_ms']:.3g} / "
+               f"{parts['step_replans']['p99_ms']:.3g}, on the others "
+               f"{parts['step_between_replans']['median_ms']:.3g} / {parts['step_between_replans']['p99_ms']:.3g}"
+               if "step_replans" in parts else ""))
     print(f"functions {'compiled to C' if out['settings']['compiled'] else 'on CasADi VM'}")
     print("\nQP scaling (CasADi VM): step ms (setup + solve), median / p99")
     sc = out["scaling"]

@@ -59,6 +59,10 @@ def test_timing_quick_writes_the_json_and_figure(timing_run):
     step = data["step"]
     assert step["median_ms"] <= step["p95_ms"] <= step["p99_ms"]
     assert step["median_ms"] >= data["qp"]["median_ms"]  # the reference generator on top
+    parts = data["qp"]["whole_step_parts"]   # the whole step split on the controller's clock
+    assert set(parts) >= {"reference", "before_reference", "mpc", "bookkeeping"}
+    assert all(parts[k]["median_ms"] >= 0 for k in ("reference", "before_reference", "mpc", "bookkeeping"))
+    assert parts["mpc"]["median_ms"] == pytest.approx(data["qp"]["total"]["median_ms"])
     for key in ("speedup_median", "n_steps", "horizon", "lift_dim", "ipopt_iterations_median",
                 "osqp_iterations_median", "qp_iterations_median"):
         assert positive(data[key]), key

@@ -43,32 +43,46 @@ class CompiledGridSearch:
         padded[1:-1, 1:-1] = free
         size = padded.size
         self._free = padded.ravel()
-        self._weight: Optional[np.ndarray] = None
-        if extra is not None:
-            wp = np.ones((nx + 2, w))
-            wp[1:-1, 1:-1] += extra
-            self._weight = wp.ravel()
         self._goal_ij = (goal[0] + 1, goal[1] + 1)
         s = (start[0] + 1) * w + start[1] + 1
         self._start, self._goal = s, self._goal_ij[0] * w + self._goal_ij[1]
-        self._cost = np.full(size, math.inf)
-        self._cost[s] = 0.0
-        self._parent = np.full(size, -1, dtype=np.int64)
-        self._open = self._free.copy()
-        self._open[s] = 1
         capacity = 8 * size + 1   # a push per improved neighbour: at most 8 per expanded cell
-        self._heap = (np.empty(capacity), np.empty(capacity), np.empty(capacity, dtype=np.int64))
+        # the search's arrays in one block of 8-byte words (one allocation, one address): the
+        # cost, the parent, the heap's f, h and cell, the state, the best h, the open flags
+        # (size bytes), then the weights
+        words = 2 * size + 3 * capacity + 6 + (size + 7) // 8
+        block = np.empty(words + (size if extra is not None else 0))
+        base = block.ctypes.data
+        at = np.cumsum([0, size, size, capacity, capacity, capacity, 5, 1]).tolist()
+        self._cost = block[at[0]:at[1]]
+        self._cost.fill(math.inf)
+        self._cost[s] = 0.0
+        self._parent = block[at[1]:at[2]].view(np.int64)   # read only along the cells reached
+        self._parent[s] = -1
+        self._heap = (block[at[2]:at[3]], block[at[3]:at[4]], block[at[4]:at[5]].view(np.int64))
         self._heap[0][0] = self._heap[1][0] = 0.0
         self._heap[2][0] = s
         complete = s == self._goal
-        self._state = np.array([1, 0, s, int(complete), 0], dtype=np.int64)
-        self._best_h = np.array([math.inf])
+        self._state = block[at[5]:at[6]].view(np.int64)
+        self._state[:] = (1, 0, s, int(complete), 0)
+        self._best_h = block[at[6]:at[7]]
+        self._best_h[0] = math.inf
+        self._open = block[at[7]:words].view(np.uint8)[:size]
+        self._open[:] = self._free
+        self._open[s] = 1
+        self._weight: Optional[np.ndarray] = None
+        if extra is not None:
+            self._weight = block[words:].reshape(nx + 2, w)
+            self._weight.fill(1.0)
+            self._weight[1:-1, 1:-1] += extra
+            self._weight = self._weight.ravel()
+        self._block = block   # the arrays' memory, kept with them
         # the arguments of every run but the last three (the arrays never move)
-        hf, hh, hk = self._heap
-        weight = None if self._weight is None else self._weight.ctypes.data
-        self._args = (w, self._free.ctypes.data, weight, self._goal_ij[0], self._goal_ij[1], self._goal, s,
-                      self._cost.ctypes.data, self._parent.ctypes.data, self._open.ctypes.data, hf.ctypes.data,
-                      hh.ctypes.data, hk.ctypes.data, self._state.ctypes.data, self._best_h.ctypes.data)
+        address = [base + 8 * a for a in at]
+        self._args = (w, self._free.ctypes.data, None if extra is None else base + 8 * words, self._goal_ij[0],
+                      self._goal_ij[1], self._goal, s, address[0], address[1], address[7], address[2], address[3],
+                      address[4], address[5], address[6])
+        self._parent_address = address[1]
 
     @property
     def expanded(self) -> int:
@@ -106,7 +120,7 @@ class CompiledGridSearch:
         library = compiled_search_library()
         assert library is not None
         out = np.empty(self.expanded + 1, dtype=np.int64)   # a path holds expanded cells and its end
-        n = library.trace(self._parent.ctypes.data, end, out.ctypes.data, len(out))
+        n = library.trace(self._parent_address, end, out.ctypes.data, len(out))
         i, j = np.divmod(out[n - 1::-1], self._w)
         cells = list(zip((i - 1).tolist(), (j - 1).tolist()))
         return Search(cells, self.complete, float(self._cost[end]), self.expanded)

@@ -64,6 +64,7 @@ class ObstacleField:
     _extents: Any    # (ids of the obstacles, their Extents, the obstacles)
     _scene: Any      # (delta, radius) of the last plan or periodic check
     _squeeze: bool   # an escape found the target out of reach: plan without ``margin``
+    _exits: dict     # this call's exit points (``_exit_point``)
     _warned: Set[str]
 
     def _warn_once(self, kind: str, message: str, level: int = logging.WARNING) -> None:
@@ -172,27 +173,31 @@ class ObstacleField:
         idx = ext.near(t, lower, lower + res * np.array([nx, ny]), cap, self.prediction_horizon)
         idx = idx[ext.static[idx] == static]
         centres, radii = ext.circles(t, self.prediction_horizon)
-        centres, radii = centres[idx], radii[idx]
-        top = np.array([nx, ny])   # np.clip(., 0, top) without its wrapper
-        lo = np.minimum(np.maximum(np.floor((centres - (radii + cap)[:, None] - lower) / res).astype(int), 0), top)
-        hi = np.minimum(np.maximum(np.ceil((centres + (radii + cap)[:, None] - lower) / res).astype(int), 0), top)
+        # each one's window of cells (np.floor / np.ceil of the bounding square's corners, held to
+        # the grid), in floats: a few obstacles
+        (lx, ly), rc = lower.tolist(), radii.tolist()
+        windows = []
+        for k, (cx, cy) in zip(idx.tolist(), centres[idx].tolist()):
+            grow = rc[k] + cap
+            windows.append((k, min(max(math.floor(((cx - grow) - lx) / res), 0), nx),
+                            min(max(math.floor(((cy - grow) - ly) / res), 0), ny),
+                            min(max(math.ceil(((cx + grow) - lx) / res), 0), nx),
+                            min(max(math.ceil(((cy + grow) - ly) / res), 0), ny)))
         cells = grid.centres.reshape(nx, ny, 2)
         # as in _field: Obstacle.signed_distance's arithmetic (at t = 0 without the zero displacement)
         offset = ext.displacement(t) if self.prediction_horizon == 0.0 and t != 0.0 else None
         library = compiled_search_library() if self.prediction_horizon == 0.0 else None
-        if library is not None and d.flags.c_contiguous and d.dtype == np.float64 \
-                and grid.centres.flags.c_contiguous and ext.is_circle[idx].any():
-            # the discs in C (``native``'s grid_discs: the same operations as static_distance's)
-            discs = ext.is_circle[idx]
-            windows = np.ascontiguousarray(np.concatenate([lo[discs], hi[discs]], axis=1), dtype=np.int64)
-            rows = np.empty((int(discs.sum()), 5))
-            rows[:, 0:2] = 0.0 if offset is None else offset[idx[discs]]
-            rows[:, 2:4] = ext.centre0[idx[discs]]
-            rows[:, 4] = ext.extent[idx[discs]]
-            library.discs(d.ctypes.data, ny, grid.centres.ctypes.data, windows.ctypes.data, rows.ctypes.data,
-                          len(rows), float(less))
-            idx, lo, hi = idx[~discs], lo[~discs], hi[~discs]
-        for k, (i0, j0), (i1, j1) in zip(idx.tolist(), lo.tolist(), hi.tolist()):
+        if library is not None and d.flags.c_contiguous and d.dtype == np.float64 and grid.centres.flags.c_contiguous:
+            # the discs in C (``native``'s grid_discs: the same operations as static_distance's):
+            # per disc its window, displacement, centre at rest and radius
+            shift = offset.tolist() if offset is not None else None
+            discs = [(i0, j0, i1, j1, *(shift[k] if shift is not None else (0.0, 0.0)), *ext.rows[k][:3])
+                     for k, i0, j0, i1, j1 in windows if ext.rows[k][6]]
+            if discs:
+                rows = np.array(discs, dtype=float)
+                library.discs(d.ctypes.data, ny, grid.centres.ctypes.data, rows.ctypes.data, len(rows), float(less))
+                windows = [w for w in windows if not ext.rows[w[0]][6]]
+        for k, i0, j0, i1, j1 in windows:
             if i1 <= i0 or j1 <= j0:
                 continue
             P = cells[i0:i1, j0:j1].reshape(-1, 2)
@@ -320,7 +325,18 @@ class ObstacleField:
 
     def _exit_point(self, grid: Grid, p, obstacles, t, delta, radius) -> np.ndarray:
         """A free point leading out of the blocked region: along the gradient of the distance
-        field, or else the nearest free cell."""
+        field, or else the nearest free cell. Kept for the rest of the call (``_exits``, emptied
+        at every call: a plan's start and the call's waypoint are the same point)."""
+        key = (id(grid), p.tobytes(), delta, radius)
+        kept = self._exits.get(key)
+        if kept is not None:
+            return kept[1].copy()
+        e = self._exit_from(grid, p, obstacles, t, delta, radius)
+        self._exits[key] = (grid, e.copy())   # the grid kept alive with its id
+        return e
+
+    def _exit_from(self, grid: Grid, p, obstacles, t, delta, radius) -> np.ndarray:
+        """``_exit_point`` computed."""
         h = 0.5 * grid.resolution
         P = p + np.array([[0.0, 0.0], [h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h]])
         d = self._field(obstacles, P, t, delta + radius + self.margin + grid.resolution)
@@ -335,7 +351,6 @@ class ObstacleField:
         _, idx = ndimage.distance_transform_edt(~grid.free, return_indices=True)
         i, j = grid.cell(p)
         return grid.centres[idx[0][i, j] * grid.ny + idx[1][i, j]].copy()
-
 
     def _unchanged(self, obstacles, t, delta, radius) -> bool:
         """Whether the scene is the one of the last plan: every obstacle static (the same

@@ -213,18 +213,17 @@ int64_t grid_shortcut(const uint8_t *padded, int64_t w, int64_t lx, int64_t ly, 
     return count;
 }
 
-/* ObstacleField's field of discs on a grid's cells: for each disc q (discs[5 q ..]: displacement
-   ox, oy, centre at rest cx, cy, radius r) over its window of cells (windows[4 q ..]: i0, j0, i1,
-   j1), d[i ny + j] lowered to hypot((x - ox) - cx, (y - oy) - cy) - r - less at the cell's centre
-   (x, y) = centres[2 (i ny + j) ..], as np.minimum lowers it (a NaN kept) */
-void grid_discs(double *d, int64_t ny, const double *centres, const int64_t *windows,
-                const double *discs, int64_t n, double less) {
+/* ObstacleField's field of discs on a grid's cells: for each disc q (discs[9 q ..]: its window of
+   cells i0, j0, i1, j1, its displacement ox, oy, its centre at rest cx, cy and its radius r),
+   d[i ny + j] over the window lowered to hypot((x - ox) - cx, (y - oy) - cy) - r - less at the
+   cell's centre (x, y) = centres[2 (i ny + j) ..], as np.minimum lowers it (a NaN kept) */
+void grid_discs(double *d, int64_t ny, const double *centres, const double *discs, int64_t n, double less) {
     for (int64_t q = 0; q < n; q++) {
-        const int64_t *win = windows + 4 * q;
-        const double *disc = discs + 5 * q;
-        double ox = disc[0], oy = disc[1], cx = disc[2], cy = disc[3], r = disc[4];
-        for (int64_t i = win[0]; i < win[2]; i++) {
-            for (int64_t j = win[1]; j < win[3]; j++) {
+        const double *disc = discs + 9 * q;
+        int64_t i0 = (int64_t)disc[0], j0 = (int64_t)disc[1], i1 = (int64_t)disc[2], j1 = (int64_t)disc[3];
+        double ox = disc[4], oy = disc[5], cx = disc[6], cy = disc[7], r = disc[8];
+        for (int64_t i = i0; i < i1; i++) {
+            for (int64_t j = j0; j < j1; j++) {
                 int64_t k = i * ny + j;
                 double w = hypot((centres[2 * k] - ox) - cx, (centres[2 * k + 1] - oy) - cy) - r;
                 w = w - less;
@@ -298,5 +297,5 @@ def compiled_search_library() -> Optional[SearchLibrary]:
     region.restype = i64
     region.argtypes = [p, i64, i64, p, p]
     discs.restype = None
-    discs.argtypes = [p, i64, p, p, p, i64, f64]
+    discs.argtypes = [p, i64, p, p, i64, f64]
     return SearchLibrary(fn, trace, visible, shortcut, region, discs)

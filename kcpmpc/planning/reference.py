@@ -247,6 +247,7 @@ class ReferenceGenerator(Waypoints):
         self._deadline = None
         self._job = None
         self._squeeze = False
+        self._exits = {}
 
     # -- call -------------------------------------------------------------------------------
     def __call__(self, position, target, obstacles, t, delta, radius=0.0) -> np.ndarray:
@@ -276,6 +277,7 @@ class ReferenceGenerator(Waypoints):
             self._warned.discard("goal")
             self._forget_pockets(position, target)
         self._calls_since_plan += 1
+        self._exits = {}
         self._deadline = None if self.budget_ms is None else time.perf_counter() + 1e-3 * self.budget_ms
         # the call starting a plan builds its grid and searches at the next calls; the first
         # plan, with no path to keep meanwhile, searches to its end
@@ -321,6 +323,7 @@ class ReferenceGenerator(Waypoints):
             self._target = target.copy()
             self._forget_pockets(position, target)
         self._deadline = None if budget_ms is None else time.perf_counter() + 1e-3 * budget_ms
+        self._exits = {}
         try:
             self.replan_complete_ = True
             self._plan(position, target, obstacles, float(t), delta, float(radius), search_first=False)
