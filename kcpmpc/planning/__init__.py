@@ -7,8 +7,8 @@ from .grid import (Blockers, Grid, GridSearch, Search, arc_lengths, astar, grid_
 from .reference import (ReferenceGenerator, TargetOnlyReference)
 from .car_reference import (CarReference, car_reference_options)
 from .csearch import (CompiledGridSearch, grid_search_for)
-from .extents import (Extents, MAX_SWEEP_SAMPLES, SCREEN_SLACK, as_point, has_extent, is_static, swept_distance,
-                      workspace_bounds)
+from .extents import (Extents, MAX_SWEEP_SAMPLES, SCREEN_SLACK, as_point, has_extent, is_static, same_values,
+                      swept_distance, workspace_bounds)
 from .field import (AUTO_PAD, AUTO_PAD_LARGE, MAX_CELLS, ObstacleField)
 from .native import (SearchLibrary, compiled_search_library, search_compiler)
 from .replans import (PlanJob, Replanning, SHORTCUT_CELLS, SHORTCUT_CHUNK)
@@ -19,7 +19,7 @@ __all__ = ['Blockers', 'Grid', 'GridSearch', 'Search', 'arc_lengths', 'astar', '
            'path_segments', 'point_at', 'project', 'project_segments', 'ReferenceGenerator',
            'TargetOnlyReference', 'CarReference', 'car_reference_options', 'CompiledGridSearch',
            'grid_search_for', 'Extents', 'MAX_SWEEP_SAMPLES', 'SCREEN_SLACK', 'as_point', 'has_extent',
-           'is_static', 'swept_distance', 'workspace_bounds', 'AUTO_PAD', 'AUTO_PAD_LARGE', 'MAX_CELLS',
+           'is_static', 'same_values', 'swept_distance', 'workspace_bounds', 'AUTO_PAD', 'AUTO_PAD_LARGE', 'MAX_CELLS',
            'ObstacleField', 'SearchLibrary', 'compiled_search_library', 'search_compiler', 'PlanJob',
            'Replanning', 'SHORTCUT_CELLS', 'SHORTCUT_CHUNK', 'PathChecks', 'interpolate',
            'LOOKAHEAD_FRACTIONS', 'Waypoints']

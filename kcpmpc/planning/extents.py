@@ -24,7 +24,7 @@ import numpy as np
 
 from ..world import is_registered, travel
 
-__all__ = ["Extents", "MAX_SWEEP_SAMPLES", "SCREEN_SLACK", "as_point", "has_extent", "is_static",
+__all__ = ["Extents", "MAX_SWEEP_SAMPLES", "SCREEN_SLACK", "as_point", "has_extent", "is_static", "same_values",
            "swept_distance", "workspace_bounds"]
 
 MAX_SWEEP_SAMPLES = 41   # samples of a sweep at most
@@ -39,6 +39,12 @@ def as_point(name: str, value: Any) -> np.ndarray:
     if not (math.isfinite(p[0]) and math.isfinite(p[1])):   # a tenth of np.isfinite's cost
         raise ValueError(f"{name} must be finite, got {p.tolist()}")
     return p
+
+
+def same_values(a: np.ndarray, b: np.ndarray) -> bool:
+    """``np.array_equal(a, b)``, the same object taken as equal without comparing (the caches'
+    keys are kept objects: the box, the static obstacles' fingerprint)."""
+    return a is b or np.array_equal(a, b)
 
 
 def workspace_bounds(workspace: Any) -> Optional[Tuple[np.ndarray, np.ndarray]]:

@@ -26,7 +26,7 @@ from typing import Any, Optional, Sequence, Set, Tuple
 import numpy as np
 from scipy import ndimage
 
-from .extents import SCREEN_SLACK, Extents, is_static, swept_distance
+from .extents import SCREEN_SLACK, Extents, is_static, same_values, swept_distance
 from .grid import Blockers, Grid
 from .native import compiled_search_library
 from ..world import Obstacle
@@ -113,7 +113,7 @@ class ObstacleField:
     def _same_key(a, b) -> bool:
         if a is None or b is None or a[0] != b[0]:
             return False
-        return np.array_equal(a[1], b[1]) if a[0] == "value" else a[1] == b[1]
+        return same_values(a[1], b[1]) if a[0] == "value" else a[1] == b[1]
 
     def _field(self, obstacles: Sequence[Any], P: np.ndarray, t: float, cap: float,
                among: Optional[np.ndarray] = None) -> np.ndarray:
@@ -247,7 +247,7 @@ class ObstacleField:
             res = float(math.sqrt(np.prod(upper - lower) / MAX_CELLS)) * 1.01
             self._warn_once("coarse", f"automatic workspace too large: resolution {res:.3f} m")
         g = self._geometry
-        if g is None or g[0] != res or not (np.array_equal(g[1], lower) and np.array_equal(g[2], upper)):
+        if g is None or g[0] != res or not (same_values(g[1], lower) and same_values(g[2], upper)):
             # cell centres and their distance to the box's walls: once per box
             nx, ny = (int(n) for n in np.maximum(2, np.ceil((upper - lower) / res)))
             xs, ys = lower[0] + (np.arange(nx) + 0.5) * res, lower[1] + (np.arange(ny) + 0.5) * res
@@ -262,7 +262,7 @@ class ObstacleField:
         margin = 0.0 if self._squeeze else self.margin
         need = delta + radius + margin
         c = self._static_cache
-        if (c is not None and np.array_equal(c[0][0], lower) and np.array_equal(c[0][1], upper)
+        if (c is not None and same_values(c[0][0], lower) and same_values(c[0][1], upper)
                 and c[1] == res and c[4] >= need and self._same_key(c[2], key) and c[5] == self._map_version()):
             d_static = c[3]
         else:  # exact up to a little more than needed, so that a growing Delta can reuse it

@@ -24,7 +24,7 @@ from typing import Any, Optional, Tuple
 
 import numpy as np
 
-from .extents import SCREEN_SLACK, Extents, is_static, swept_distance
+from .extents import SCREEN_SLACK, Extents, is_static, same_values, swept_distance
 from .field import ObstacleField
 from .grid import arc_lengths, path_segments, point_at, project_segments
 
@@ -139,14 +139,14 @@ class PathChecks(ObstacleField):
         c = self._samples
         key = ext.static_fingerprint
         kept = c[3]
-        if kept is not None and kept[0] >= threshold and np.array_equal(kept[1], key):
+        if kept is not None and kept[0] >= threshold and same_values(kept[1], key):
             return kept[0], kept[2]
         cap = threshold + 4.0 * self.resolution
         mask = np.zeros(len(obstacles), dtype=bool)
         if len(ext.static_index):
             screen = self._screen   # the bounds ``_unscreened`` keeps for this path, if current
             whole = screen[4][0] if screen is not None and screen[0] is self._arc and screen[4] is not None \
-                and np.array_equal(screen[5], key) else self._clearance_bounds(obstacles, ext, cap)[:, 0]
+                and same_values(screen[5], key) else self._clearance_bounds(obstacles, ext, cap)[:, 0]
             mask[np.asarray(ext.static_index)[np.asarray(whole) < cap]] = True
         d = np.full(len(c[2]), cap)
         if mask.any():
@@ -204,7 +204,7 @@ class PathChecks(ObstacleField):
         static = [obstacles[i] for i in ext.static_index]
         if c[3] is None or len(c[3]) != len(static) or any(a is not b for a, b in zip(c[3], static)):
             key = ext.static_fingerprint
-            if c[5] is None or not np.array_equal(c[5], key):
+            if c[5] is None or not same_values(c[5], key):
                 c[4], c[5] = self._clearance_bounds(obstacles, ext, threshold + 4.0 * self.resolution).T.tolist(), key
             c[3] = static
         _, arc, segments, _, bounds, _ = c
