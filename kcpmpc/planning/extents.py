@@ -246,8 +246,9 @@ class Extents:
 
     def near(self, t, lower, upper, pad, horizon) -> np.ndarray:
         c, r = self.circles(t, horizon)
-        gap = np.maximum(np.maximum(lower - c, c - upper), 0.0)     # distance to the box
-        return np.flatnonzero(np.hypot(gap[:, 0], gap[:, 1]) <= r + pad)
+        gap = np.maximum(lower - c, c - upper)     # distance to the box
+        np.maximum(gap, 0.0, out=gap)
+        return (np.hypot(gap[:, 0], gap[:, 1]) <= r + pad).nonzero()[0]
 
 
 def has_extent(obstacles: Sequence[Any]) -> bool:
