@@ -146,6 +146,23 @@ def test_start_inside_inflated_region_leads_out(position, caplog):
     assert reached(P, (1.5, 1.0))
 
 
+def test_an_exit_point_is_kept_within_its_call_only():
+    """Inside the inflation of a moving obstacle, standing still: each call's waypoint leads out
+    of the obstacle where it is at that call (the exit point kept for the plan's start is not
+    reused at the next call), the same point as computed afresh on the call's grid."""
+    ref = ReferenceGenerator(workspace=([-2.0, -2.0], [2.0, 2.0]))
+    p, target = np.array([0.4, 0.05]), np.array([1.5, 1.0])
+    waypoints = []
+    for k in range(4):   # snapshots of a disc moving along y, as a plant measures them
+        mover = Circle((0.0, -0.05 + 0.04 * k), 0.3, velocity=(0.0, 0.4))
+        w = ref(p, target, [mover], 0.0, 0.2)
+        fresh = ref._exit_from(ref._grid, p, [mover], 0.0, 0.2, 0.0)
+        assert np.array_equal(w, fresh)
+        waypoints.append(w)
+    # the disc moved up: its exit leads less up and more down each call
+    assert waypoints[-1][1] < waypoints[0][1]
+
+
 def test_unreachable_target_heads_for_nearest_reachable_point(caplog):
     angles = np.linspace(0, 2 * np.pi, 16, endpoint=False)
     ring = [Circle((0.8 * math.cos(a), 0.8 * math.sin(a)), 0.2) for a in angles]
