@@ -2,6 +2,8 @@
 
 The outage is a test back-end registered through ``register_qp_solver``: DAQP whose solves fail
 while a switch is on; a wrapper controller turns it on for 20 control steps mid-run."""
+import time
+
 import numpy as np
 import pytest
 
@@ -662,8 +664,8 @@ def test_a_mover_onto_the_shifted_plan_after_its_solve_is_not_driven_into(unicyc
     lead, delta = mpc.dt * np.arange(1, mpc.N + 1), mpc.delta
     shifted = step.plan[2:]   # the shifted plan's positions, as solved
     assert _shapely_clearance(shifted, lead[:len(shifted)], mover, delta, ws) < -0.1   # it drives in
-    mpc.settings.deadline_ms = 1e-9   # the budget is spent before the MPC step: no data built
-    miss = mpc.step(x, ref, 0.6, obstacles=[mover])
+    mpc.settings.deadline_ms = 1.0   # the step began a second ago: its budget is spent before
+    miss = mpc.step(x, ref, 0.6, obstacles=[mover], started=time.perf_counter() - 1.0)   # the MPC step
     assert miss.status == Status.FALLBACK_DEADLINE and miss.deadline_cause == "reference"
     chosen, candidates = recorded[-1]
     assert miss.fallback == chosen.kind != Fallback.SHIFT
