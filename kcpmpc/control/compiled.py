@@ -77,7 +77,7 @@ def compiled(name: str, functions: Sequence[ca.Function], load: Callable[[str], 
     ``$KCPMPC_CACHE/compiled`` under the hash of the generated code, and ``load(path)`` of it
     (``external`` of a function, ``nlpsol`` of an NLP's functions); ``fallback`` when no
     compiler works or the code is larger than ``MAX_COMPILED_BYTES``. Built at the optimisation
-    ``level``: the MPC builds the QP's data function, run at every step, at -O2, and the NLP's
+    ``level``: the MPC builds the QP's data function, run at every step, at -O3, and the NLP's
     functions, whose build takes a minute at -O1, at -O1; the level is part of the cache key.
 
     A cached library is loaded only when verified, so a library planted in the cache is never

@@ -47,6 +47,7 @@ __all__ = ["MPCSettings", "task_settings", "MPCStep", "MPC", "QPData", "Status",
 log = logging.getLogger(__name__)
 _PARTS = ("parameters", "data", "update", "solve", "plan")
 _OK = frozenset(s for s in Status if s.ok)   # ``Status.ok``, looked up in a set
+_SUM = np.add.reduce   # ``ndarray.sum`` without its Python wrapper (the same sum)
 
 
 _NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")  # IPOPT's
@@ -273,7 +274,7 @@ class MPC:
         self._slots.new_step()  # a list may change between steps (in place, too)
         if not self._delta_finite:
             return self._stop(x, Status.STOP_INFINITE_MARGIN, t_start)
-        if not math.isfinite(x.sum() + ref.sum()):  # a NaN or infinity (or values too large to add)
+        if not math.isfinite(_SUM(x) + _SUM(ref, None)):  # a NaN or infinity (or values too large to add)
             return self._fallback(x, Status.FALLBACK_NAN_INPUT, "a non-finite state or reference",
                                   t_start, 0.0)
         if self._late:  # no setup past the deadline: only the fallback's time goes beyond it
@@ -481,11 +482,11 @@ class MPC:
             positions[:] = planned
         self._plan = plan[1:].copy()
         U = w[:m * N].reshape(N, m).copy()   # the step's and the fallback's (``_applied``)
-        eps_s, slacks = max(float(w[-2]), 0.0), self._slacks.copy()
-        slacks[0] = max(float(w[-1]), 0.0)
+        eps_s, eps_0, slacks = max(w.item(-2), 0.0), max(w.item(-1), 0.0), self._slacks.copy()
+        slacks[0] = eps_0   # the largest of the steps' own slacks: the tail's are 0
         u = self.system.clip_input(U[0])
         self._u_prev, self._applied = u, U
-        if status is Status.SOLVED and eps_s + float(slacks.max()) > SLACK_ACTIVE:   # slack_active
+        if status is Status.SOLVED and eps_s + eps_0 > SLACK_ACTIVE:   # slack_active
             status = Status.SOLVED_RELAXED
         t_end = time.perf_counter()
         self._ms_finish += 0.2 * (1e3 * (t_end - t_solve) - self._ms_finish)

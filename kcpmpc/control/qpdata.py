@@ -61,7 +61,7 @@ class QPEvaluator:
         fn = data
         if compiling(compile, nlp=False):
             fn = compiled(data.name(), [codegen], lambda path: ca.external(data.name(), path), data,
-                           wait=compile is not None, level="-O2")
+                           wait=compile is not None, level="-O3")
         self._qp_args, self._qp_outs, self._qp_eval, self._qp_buf = buffered(fn)
         # the layout's outputs as CasADi's (column-major) matrices, views of the output buffers;
         # the general rows (output 2, read by the answer check) a matrix of any number of columns

@@ -60,7 +60,7 @@ class MPCSettings:
     data function is four times cheaper to evaluate at N = 10; DAQP, a dense solver: condensed);
     the NLP: sparse.
     compile: generate C code for the QP's data function (the NLP: IPOPT's functions) and
-    compile it with the system's C compiler (``$CC`` or ``cc``; the QP's data at -O2, the NLP's
+    compile it with the system's C compiler (``$CC`` or ``cc``; the QP's data at -O3, the NLP's
     functions at -O1), cached on disk by the code's hash and the level (``$KCPMPC_CACHE/compiled``,
     verified before it is loaded: see ``kcpmpc.control.compiled``): the first build of a problem costs seconds,
     every step is then faster. ``True``: the QP's

@@ -172,7 +172,14 @@ class ObstacleSlots:
         # a slot's translation is the obstacle's displacement plus its anchor
         self._anchors = np.array([o.anchor for o in self.obstacles], dtype=float).reshape(-1, 2)
         self._anchor_shift = self._anchors - self._centres
-        self._moves, self._lead_column = np.empty((N, M, 2)), self._lead[:, None, None]   # (N, 1, 1)
+        # the measured obstacles' translations (``_move_fixed_slots``) in flat arrays of (N, M, 2)
+        # order: where each element's velocity and reference point are in the measured points
+        # [point_j, velocity_j] (M, 2, 2), its lead time and its anchor shift
+        j, c = np.divmod(np.arange(2 * M), 2)
+        self._take_velocity, self._take_point = np.tile(4 * j + 2 + c, N), np.tile(4 * j + c, N)
+        self._lead_flat, self._shift_flat = np.repeat(self._lead, 2 * M), np.tile(self._anchor_shift.ravel(), N)
+        self._move_flat = self._move_at.ravel()
+        self._moves, self._shifted = np.empty(2 * N * M), np.empty(2 * N * M)
         self._moved = False  # static obstacles: written once, on the first step
         self._slots_rewritten = False
 
@@ -184,14 +191,17 @@ class ObstacleSlots:
             return
         theta = self._theta_buf
         if obstacles is not None and self._forecast is None and len(obstacles):
-            # measured, moving with their velocity (``_predicted_moves``), in four array operations:
-            # reference point now + lead_k * velocity + (anchor - reference point as built)
+            # measured, moving with their velocity (``_predicted_moves``), in flat array operations
+            # without broadcasting, into preallocated arrays of (N, M, 2) order:
+            # lead_k * velocity + (reference point now + (anchor - reference point as built))
             points = np.concatenate([v for o in obstacles for v in (o.reference_point, o.velocity)])
-            points = points.reshape(-1, 2, 2)
-            moves = self._moves   # (N, M, 2), preallocated
-            np.multiply(self._lead_column, points[:, 1], out=moves)
-            moves += points[:, 0] + self._anchor_shift
-            theta[self._move_at] = moves
+            moves, shifted = self._moves, self._shifted
+            np.take(points, self._take_velocity, out=moves)
+            np.multiply(self._lead_flat, moves, out=moves)
+            np.take(points, self._take_point, out=shifted)
+            np.add(shifted, self._shift_flat, out=shifted)
+            np.add(moves, shifted, out=moves)
+            theta[self._move_flat] = moves
             if not self._moved:   # the radii are 0, written once
                 theta[self._radius_at] = self._no_radii
             self._moved = True
