@@ -41,6 +41,6 @@ def largest_violation(Aw: np.ndarray, l: np.ndarray, u: np.ndarray) -> float:
     calls rows of finite values too large to add up, beyond 1e308, a violation)."""
     if Aw.size == 0:
         return 0.0
-    if not math.isfinite(np.add.reduce(Aw)):   # ``Aw.sum()``, ``max()`` below, without their wrappers
+    if not math.isfinite(np.add.reduce(Aw)):   # ``Aw.sum()`` without its Python wrapper
         return math.inf
-    return max(float(np.maximum.reduce(l - Aw)), float(np.maximum.reduce(Aw - u)), 0.0)
+    return max(float(np.maximum.reduce(np.maximum(l - Aw, Aw - u))), 0.0)

@@ -112,6 +112,8 @@ class MPC:
         if self._pos == [self._pos[0], self._pos[0] + 1]:  # adjacent: a slice, no index copy
             self._pos = slice(self._pos[0], self._pos[0] + 2)
         self._lead = self.dt * np.arange(1, N + 1)
+        # where in w the shifted previous inputs are: steps 2..N, the last one repeated (``_theta``)
+        self._shifted_inputs = np.concatenate([np.arange(m, m * N), np.arange(m * (N - 1), m * N)])
         self._slots = ObstacleSlots(self.obstacles, self.obstacle_set, s.obstacle_slots, s.min_slots, N,
                                     self._lead, self._pos)
         self.problem = shared_problem(model, system, self._slots.groups, workspace,
@@ -216,7 +218,6 @@ class MPC:
         equals vec of its (n, N) transpose. Obstacles move with their measured velocity over the
         horizon. Both are views of one preallocated vector (the QP data function's input
         buffer), valid until the next call."""
-        N, m = self.N, self.m
         theta = self._theta_buf
         x_now, ub, r, u_prev, _ = self._theta_views
         x_now[:] = x
@@ -225,8 +226,7 @@ class MPC:
         elif self._w is None:
             ub[:] = 0.0
         else:  # the previous inputs shifted one step, the last one repeated
-            ub[:-m] = self._w[m:m * N]
-            ub[-m:] = self._w[m * (N - 1):m * N]
+            np.take(self._w, self._shifted_inputs, out=ub)
         r[:] = ref
         u_prev[:] = self._u_prev
         self._slots.write(x, t, obstacles, None if self._w is None else self._plan)
