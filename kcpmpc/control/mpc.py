@@ -226,7 +226,7 @@ class MPC:
         elif self._w is None:
             ub[:] = 0.0
         else:  # the previous inputs shifted one step, the last one repeated
-            np.take(self._w, self._shifted_inputs, out=ub)
+            self._w.take(self._shifted_inputs, out=ub)
         r[:] = ref
         u_prev[:] = self._u_prev
         self._slots.write(x, t, obstacles, None if self._w is None else self._plan)

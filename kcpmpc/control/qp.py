@@ -40,7 +40,7 @@ _SOLVED = frozenset(s for s in Status if s.ok)
 def _checked(status: Status, iterations: int, x, y) -> QPResult:
     """A result whose solution is finite, else ``FALLBACK_NUMERICAL``."""
     x = np.asarray(x, dtype=float)
-    if status in _SOLVED and not np.isfinite(x).all():
+    if status in _SOLVED and not np.logical_and.reduce(np.isfinite(x)):   # ``all()`` without its wrapper
         status = Status.FALLBACK_NUMERICAL
     return QPResult(status, int(iterations), x, np.asarray(y, dtype=float))
 

@@ -196,9 +196,9 @@ class ObstacleSlots:
             # lead_k * velocity + (reference point now + (anchor - reference point as built))
             points = np.concatenate([v for o in obstacles for v in (o.reference_point, o.velocity)])
             moves, shifted = self._moves, self._shifted
-            np.take(points, self._take_velocity, out=moves)
+            points.take(self._take_velocity, out=moves)
             np.multiply(self._lead_flat, moves, out=moves)
-            np.take(points, self._take_point, out=shifted)
+            points.take(self._take_point, out=shifted)
             np.add(shifted, self._shift_flat, out=shifted)
             np.add(moves, shifted, out=moves)
             theta[self._move_flat] = moves
