@@ -47,6 +47,7 @@ __all__ = ["MPCSettings", "task_settings", "MPCStep", "MPC", "QPData", "Status",
 log = logging.getLogger(__name__)
 _PARTS = ("parameters", "data", "update", "solve", "plan")
 _OK = frozenset(s for s in Status if s.ok)   # ``Status.ok``, looked up in a set
+_SUM = np.add.reduce   # ``ndarray.sum`` without its Python wrapper (the same sum)
 
 
 _NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")  # IPOPT's
@@ -111,6 +112,8 @@ class MPC:
         if self._pos == [self._pos[0], self._pos[0] + 1]:  # adjacent: a slice, no index copy
             self._pos = slice(self._pos[0], self._pos[0] + 2)
         self._lead = self.dt * np.arange(1, N + 1)
+        # where in w the shifted previous inputs are: steps 2..N, the last one repeated (``_theta``)
+        self._shifted_inputs = np.concatenate([np.arange(m, m * N), np.arange(m * (N - 1), m * N)])
         self._slots = ObstacleSlots(self.obstacles, self.obstacle_set, s.obstacle_slots, s.min_slots, N,
                                     self._lead, self._pos)
         self.problem = shared_problem(model, system, self._slots.groups, workspace,
@@ -215,7 +218,6 @@ class MPC:
         equals vec of its (n, N) transpose. Obstacles move with their measured velocity over the
         horizon. Both are views of one preallocated vector (the QP data function's input
         buffer), valid until the next call."""
-        N, m = self.N, self.m
         theta = self._theta_buf
         x_now, ub, r, u_prev, _ = self._theta_views
         x_now[:] = x
@@ -224,8 +226,7 @@ class MPC:
         elif self._w is None:
             ub[:] = 0.0
         else:  # the previous inputs shifted one step, the last one repeated
-            ub[:-m] = self._w[m:m * N]
-            ub[-m:] = self._w[m * (N - 1):m * N]
+            self._w.take(self._shifted_inputs, out=ub)
         r[:] = ref
         u_prev[:] = self._u_prev
         self._slots.write(x, t, obstacles, None if self._w is None else self._plan)
@@ -273,7 +274,7 @@ class MPC:
         self._slots.new_step()  # a list may change between steps (in place, too)
         if not self._delta_finite:
             return self._stop(x, Status.STOP_INFINITE_MARGIN, t_start)
-        if not math.isfinite(x.sum() + ref.sum()):  # a NaN or infinity (or values too large to add)
+        if not math.isfinite(_SUM(x) + _SUM(ref, None)):  # a NaN or infinity (or values too large to add)
             return self._fallback(x, Status.FALLBACK_NAN_INPUT, "a non-finite state or reference",
                                   t_start, 0.0)
         if self._late:  # no setup past the deadline: only the fallback's time goes beyond it
@@ -481,11 +482,11 @@ class MPC:
             positions[:] = planned
         self._plan = plan[1:].copy()
         U = w[:m * N].reshape(N, m).copy()   # the step's and the fallback's (``_applied``)
-        eps_s, slacks = max(float(w[-2]), 0.0), self._slacks.copy()
-        slacks[0] = max(float(w[-1]), 0.0)
+        eps_s, eps_0, slacks = max(w.item(-2), 0.0), max(w.item(-1), 0.0), self._slacks.copy()
+        slacks[0] = eps_0   # the largest of the steps' own slacks: the tail's are 0
         u = self.system.clip_input(U[0])
         self._u_prev, self._applied = u, U
-        if status is Status.SOLVED and eps_s + float(slacks.max()) > SLACK_ACTIVE:   # slack_active
+        if status is Status.SOLVED and eps_s + eps_0 > SLACK_ACTIVE:   # slack_active
             status = Status.SOLVED_RELAXED
         t_end = time.perf_counter()
         self._ms_finish += 0.2 * (1e3 * (t_end - t_solve) - self._ms_finish)
