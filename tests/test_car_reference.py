@@ -261,3 +261,20 @@ def test_a_car_at_the_end_of_its_path_beside_the_goal_is_replanned_from_its_pose
     np.testing.assert_allclose(ref.path_[0], beside)
     assert np.linalg.norm(ref.path_[-1] - target) <= 0.1 + 1e-9
     assert len(ref.cusps_) >= 1 or np.ptp(ref.path_[:, 0]) > R   # a reversal or a loop round
+
+
+def test_a_car_stuck_driving_one_way_escapes_the_other_way_first():
+    """A car that makes no progress along its path (the MPC cannot follow it: nosed up to an
+    obstacle its footprint does not clear) escapes by a plan whose first leg leaves the way it
+    was stuck driving: backward from a forward leg, then forward from the backward one."""
+    ref = CarReference(workspace=((0, 0), (6, 4)), turning_radius=R, forward_speed=1.0, reverse_speed=0.5,
+                       escape_after=3)
+    obstacles = [Circle((2.2, 2.0), 0.3)]
+    position, heading, target = np.array([0.8, 2.0]), 0.0, np.array([5.0, 2.0])
+    first = []   # (escapes so far, the direction of the path's first leg) at every call
+    for _ in range(8):   # the car stands where it is
+        ref(position, target, obstacles, 0.0, 0.05, 0.2, heading=heading)
+        first.append((ref.n_escapes_, float(ref.directions_[1])))
+    assert first[0] == (0, 1.0)                  # the plan drives forward round the circle
+    escapes = dict(first)
+    assert escapes[1] == -1.0 and escapes[2] == 1.0   # escape 1 backward, escape 2 forward again

@@ -48,6 +48,15 @@ by one over poses (x, y, heading), Hybrid A* (Dolgov, Thrun, Montemerlo and Dieb
    or not cheaply enough), the point-robot path of ``ReferenceGenerator`` is used, with a
    warning.
 
+An escape from a stall (``ReferenceGenerator``'s, after ``escape_after`` calls without progress)
+searches from the pose with its first leg the other way from the segment the car was stuck on:
+backward from a forward one, forward from a backward one (either way when that finds nothing).
+A car nosed up to an obstacle that the grid's cells pass but the MPC's exact footprint does not
+is otherwise planned forward again at every escape: measured on ``random-acker-53-98``
+(``benchmarks/irsim.py``), a car stopped 3 cm in front of a polygon escaped three times with a
+first leg of 0.1 m forward, stood until the run ended, and with this rule backs out at the
+first escape and reaches the goal.
+
 The search runs in parts (``_PoseSearch``, ``grid.GridSearch``'s interface), so replanning is
 anytime as ``ReferenceGenerator``'s: with ``search_per_call`` k (None by default: every search
 to its end in one call), a periodic replan, one for a new target and one for a blocked path or
@@ -187,6 +196,8 @@ class _PoseSearch:
     the same order as in one run. Run in parts (``expansions`` given), a search whose heuristic
     is not cached yet spends its first ``run`` (the call that built the grid) on nothing and
     its second on the heuristic (a grid-wide Dijkstra), so no call does two of these.
+    ``first_direction`` (1 forward, -1 backward; an escape's): the start's arcs and shot drive
+    only that way; when that finds nothing, the search starts again with both.
 
     After the end, ``complete``: a way was found (``path``); ``exhausted``: none was, within
     ``max_expansions`` poses or before the open set ran out."""
@@ -194,11 +205,13 @@ class _PoseSearch:
     def __init__(self, grid: Grid, start: np.ndarray, goal_pt: np.ndarray, distances: Callable[[], np.ndarray],
                  staged: bool, *, radius: float, forward_speed: float, reverse_speed: float,
                  cusp_cost: float, offsets: Tuple[float, ...], pocket: Optional[np.ndarray],
-                 max_expansions: int, band: float = 0.0, per_run: Optional[int] = None):
+                 max_expansions: int, band: float = 0.0, per_run: Optional[int] = None,
+                 first_direction: float = 0.0):
         self.grid, self.start, self.goal_pt = grid, np.asarray(start, dtype=float), np.asarray(goal_pt, dtype=float)
         self._distances, self._staged, self._runs = distances, staged, 0
         self.r, self.forward_speed, self.reverse_speed = radius, forward_speed, reverse_speed
         self.cusp_cost, self.max_expansions, self.band = cusp_cost, max_expansions, band
+        self.first_direction = first_direction   # the start's arcs and shot only this way (0: both)
         self.escaping = False   # searching again with the band allowed (see ``run``)
         self.per_run = per_run  # the poses a run without a count expands at most
         self._limit = max_expansions
@@ -315,10 +328,10 @@ class _PoseSearch:
         motion = np.arctan2(step_dir[:, 1], step_dir[:, 0]) + (0.0 if d > 0 else math.pi)
         return self._discs(pts, np.concatenate([[heading0], motion]))
 
-    def _shot(self, pose: np.ndarray, g: float, last_dir: float):
+    def _shot(self, pose: np.ndarray, g: float, last_dir: float, only: float = 0.0):
         best = None
         for d, v in ((1.0, self.forward_speed), (-1.0, self.reverse_speed)):
-            if v <= 0:
+            if v <= 0 or only not in (0.0, d):
                 continue
             p = pose if d > 0 else np.array([pose[0], pose[1], pose[2] + math.pi])
             for length, pts in _cs_to_point(p, self.goal_pt, self.r, self.spacing):
@@ -357,14 +370,18 @@ class _PoseSearch:
                 if self.end is not None:
                     self.complete = True
                     return True
-                if self.escaping or self.band <= 0:
+                if self.first_direction:   # no way starting that way: search again, either way
+                    self.first_direction = 0.0
+                    self._limit = self.expanded + self.max_expansions
+                elif self.escaping or self.band <= 0:
                     self.exhausted = True
                     return True
-                # no way from the pose: search again from it, the samples allowed into the band
-                # (they keep the tightened clearance itself, by the Lipschitz bound)
-                self.escaping = True
-                self._limit = self.expanded + max(1, self.max_expansions // 4)
-                self._primitives(res, res)   # with arcs of one cell: room for a turn of short legs
+                else:
+                    # no way from the pose: search again from it, the samples allowed into the band
+                    # (they keep the tightened clearance itself, by the Lipschitz bound)
+                    self.escaping = True
+                    self._limit = self.expanded + max(1, self.max_expansions // 4)
+                    self._primitives(res, res)   # with arcs of one cell: room for a turn of short legs
                 self._start_nodes()
                 heap, closed = self._heap, self.closed
                 node_pose, node_parent, node_dir = self.node_pose, self.node_parent, self.node_dir
@@ -393,7 +410,7 @@ class _PoseSearch:
                 return True
             _, dist = self._h_of(x, y)
             if dist <= _SHOT_NEAR or self.expanded % _SHOT_EVERY == 1:
-                found = self._shot(node_pose[k], g, node_dir[k])
+                found = self._shot(node_pose[k], g, node_dir[k], self.first_direction if k == 0 else 0.0)
                 if found is not None and (self.end is None or found[0] < self.end[0]):
                     self.end = (found[0], k, found[1], found[2])
                     if found[0] <= f:
@@ -407,6 +424,8 @@ class _PoseSearch:
             depth = self._depth(self._discs(P, th + turned)).min(axis=-1)   # (P, m) the deepest disc's
             floor = -self.band if self.escaping else 0.0
             ok = np.all(depth >= min(floor, node_clear[k] - 1e-9), axis=1)
+            if k == 0 and self.first_direction:
+                ok &= dirs == self.first_direction
             hs = h_pad[ends[:, 0], ends[:, 1]]
             away = np.isnan(hs)
             if away.any():
@@ -521,6 +540,7 @@ class CarReference(ReferenceGenerator):
         self.last_expansions_ = 0
         self.escaped_ = False
         self._whole = False        # ``replan``: its search goes to the end
+        self._escape_direction = 0.0   # an escape's search: the way its first leg drives (0: either)
 
     # -- call -------------------------------------------------------------------------------
     def __call__(self, position, target, obstacles, t, delta, radius=0.0,
@@ -549,6 +569,18 @@ class CarReference(ReferenceGenerator):
             return super().replan(position, target, obstacles, t, delta, radius, budget_ms)
         finally:
             self._whole = False
+
+    def _escape(self, position, target, obstacles, t, delta, radius) -> None:
+        """``ReferenceGenerator._escape``, its search from the pose leaving the way the car was
+        stuck driving: its first leg backward when the current segment drives forward, forward
+        when it reverses (either way when no such way exists)."""
+        i0, i1 = self._bounds_of
+        if len(self.path_) >= 2 and len(self.directions_) > i0:
+            self._escape_direction = -float(self.directions_[min(i0 + 1, i1)])
+        try:
+            super()._escape(position, target, obstacles, t, delta, radius)
+        finally:
+            self._escape_direction = 0.0
 
     def _replanning(self) -> bool:
         """Whether a Hybrid A* search is under way, or has ended and its path is still to be
@@ -595,7 +627,8 @@ class CarReference(ReferenceGenerator):
                            reverse_speed=self.reverse_speed, cusp_cost=self.cusp_cost,
                            offsets=self.footprint_offsets, pocket=self._pocket_cost(grid),
                            max_expansions=self.max_expansions, band=0.0 if self._squeeze else self.margin,
-                           per_run=None if self._whole or len(self.path_) < 2 else self.search_per_call)
+                           per_run=None if self._whole or len(self.path_) < 2 else self.search_per_call,
+                           first_direction=self._escape_direction)
 
     def _route(self, grid: Grid, position, start_pt, goal, goal_pt, search=None) -> Optional[np.ndarray]:
         """The way Hybrid A* found (``search``, a ``_PoseSearch``); while it has not ended,
