@@ -26,8 +26,9 @@ from typing import Any, Optional, Sequence, Set, Tuple
 import numpy as np
 from scipy import ndimage
 
-from .extents import SCREEN_SLACK, Extents, is_static, swept_distance
+from .extents import SCREEN_SLACK, Extents, is_static, same_values, swept_distance
 from .grid import Blockers, Grid
+from .native import compiled_search_library
 from ..world import Obstacle
 
 __all__ = ["AUTO_PAD", "AUTO_PAD_LARGE", "MAX_CELLS", "ObstacleField"]
@@ -63,6 +64,7 @@ class ObstacleField:
     _extents: Any    # (ids of the obstacles, their Extents, the obstacles)
     _scene: Any      # (delta, radius) of the last plan or periodic check
     _squeeze: bool   # an escape found the target out of reach: plan without ``margin``
+    _exits: dict     # this call's exit points (``_exit_point``)
     _warned: Set[str]
 
     def _warn_once(self, kind: str, message: str, level: int = logging.WARNING) -> None:
@@ -111,7 +113,7 @@ class ObstacleField:
     def _same_key(a, b) -> bool:
         if a is None or b is None or a[0] != b[0]:
             return False
-        return np.array_equal(a[1], b[1]) if a[0] == "value" else a[1] == b[1]
+        return same_values(a[1], b[1]) if a[0] == "value" else a[1] == b[1]
 
     def _field(self, obstacles: Sequence[Any], P: np.ndarray, t: float, cap: float,
                among: Optional[np.ndarray] = None) -> np.ndarray:
@@ -156,7 +158,9 @@ class ObstacleField:
         """The field of the static (``static``) or of the moving ones among ``obstacles`` on the
         grid's cells (nx, ny), exact below ``cap``: each obstacle is evaluated only on the cells
         of its bounding square grown by ``cap`` (cost: the cells near each obstacle, not
-        obstacles x cells). The extents are those of all the obstacles (kept between calls).
+        obstacles x cells; the discs, the obstacles whose distance is their bounding circle's,
+        in C where the library is compiled, without ``prediction_horizon``). The extents are
+        those of all the obstacles (kept between calls).
         ``into``: an (nx, ny) array lowered in place to the field less ``less`` (returned)."""
         lower, res, nx, ny = grid.lower, grid.resolution, grid.nx, grid.ny
         d = np.full((nx, ny), np.inf) if into is None else into
@@ -169,14 +173,31 @@ class ObstacleField:
         idx = ext.near(t, lower, lower + res * np.array([nx, ny]), cap, self.prediction_horizon)
         idx = idx[ext.static[idx] == static]
         centres, radii = ext.circles(t, self.prediction_horizon)
-        centres, radii = centres[idx], radii[idx]
-        top = np.array([nx, ny])   # np.clip(., 0, top) without its wrapper
-        lo = np.minimum(np.maximum(np.floor((centres - (radii + cap)[:, None] - lower) / res).astype(int), 0), top)
-        hi = np.minimum(np.maximum(np.ceil((centres + (radii + cap)[:, None] - lower) / res).astype(int), 0), top)
+        # each one's window of cells (np.floor / np.ceil of the bounding square's corners, held to
+        # the grid), in floats: a few obstacles
+        (lx, ly), rc = lower.tolist(), radii.tolist()
+        windows = []
+        for k, (cx, cy) in zip(idx.tolist(), centres[idx].tolist()):
+            grow = rc[k] + cap
+            windows.append((k, min(max(math.floor(((cx - grow) - lx) / res), 0), nx),
+                            min(max(math.floor(((cy - grow) - ly) / res), 0), ny),
+                            min(max(math.ceil(((cx + grow) - lx) / res), 0), nx),
+                            min(max(math.ceil(((cy + grow) - ly) / res), 0), ny)))
         cells = grid.centres.reshape(nx, ny, 2)
         # as in _field: Obstacle.signed_distance's arithmetic (at t = 0 without the zero displacement)
         offset = ext.displacement(t) if self.prediction_horizon == 0.0 and t != 0.0 else None
-        for k, (i0, j0), (i1, j1) in zip(idx.tolist(), lo.tolist(), hi.tolist()):
+        library = compiled_search_library() if self.prediction_horizon == 0.0 else None
+        if library is not None and d.flags.c_contiguous and d.dtype == np.float64 and grid.centres.flags.c_contiguous:
+            # the discs in C (``native``'s grid_discs: the same operations as static_distance's):
+            # per disc its window, displacement, centre at rest and radius
+            shift = offset.tolist() if offset is not None else None
+            discs = [(i0, j0, i1, j1, *(shift[k] if shift is not None else (0.0, 0.0)), *ext.rows[k][:3])
+                     for k, i0, j0, i1, j1 in windows if ext.rows[k][6]]
+            if discs:
+                rows = np.array(discs, dtype=float)
+                library.discs(d.ctypes.data, ny, grid.centres.ctypes.data, rows.ctypes.data, len(rows), float(less))
+                windows = [w for w in windows if not ext.rows[w[0]][6]]
+        for k, i0, j0, i1, j1 in windows:
             if i1 <= i0 or j1 <= j0:
                 continue
             P = cells[i0:i1, j0:j1].reshape(-1, 2)
@@ -226,7 +247,7 @@ class ObstacleField:
             res = float(math.sqrt(np.prod(upper - lower) / MAX_CELLS)) * 1.01
             self._warn_once("coarse", f"automatic workspace too large: resolution {res:.3f} m")
         g = self._geometry
-        if g is None or g[0] != res or not (np.array_equal(g[1], lower) and np.array_equal(g[2], upper)):
+        if g is None or g[0] != res or not (same_values(g[1], lower) and same_values(g[2], upper)):
             # cell centres and their distance to the box's walls: once per box
             nx, ny = (int(n) for n in np.maximum(2, np.ceil((upper - lower) / res)))
             xs, ys = lower[0] + (np.arange(nx) + 0.5) * res, lower[1] + (np.arange(ny) + 0.5) * res
@@ -241,7 +262,7 @@ class ObstacleField:
         margin = 0.0 if self._squeeze else self.margin
         need = delta + radius + margin
         c = self._static_cache
-        if (c is not None and np.array_equal(c[0][0], lower) and np.array_equal(c[0][1], upper)
+        if (c is not None and same_values(c[0][0], lower) and same_values(c[0][1], upper)
                 and c[1] == res and c[4] >= need and self._same_key(c[2], key) and c[5] == self._map_version()):
             d_static = c[3]
         else:  # exact up to a little more than needed, so that a growing Delta can reuse it
@@ -304,7 +325,18 @@ class ObstacleField:
 
     def _exit_point(self, grid: Grid, p, obstacles, t, delta, radius) -> np.ndarray:
         """A free point leading out of the blocked region: along the gradient of the distance
-        field, or else the nearest free cell."""
+        field, or else the nearest free cell. Kept for the rest of the call (``_exits``, emptied
+        at every call: a plan's start and the call's waypoint are the same point)."""
+        key = (id(grid), p.tobytes(), delta, radius)
+        kept = self._exits.get(key)
+        if kept is not None:
+            return kept[1].copy()
+        e = self._exit_from(grid, p, obstacles, t, delta, radius)
+        self._exits[key] = (grid, e.copy())   # the grid kept alive with its id
+        return e
+
+    def _exit_from(self, grid: Grid, p, obstacles, t, delta, radius) -> np.ndarray:
+        """``_exit_point`` computed."""
         h = 0.5 * grid.resolution
         P = p + np.array([[0.0, 0.0], [h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h]])
         d = self._field(obstacles, P, t, delta + radius + self.margin + grid.resolution)
@@ -319,7 +351,6 @@ class ObstacleField:
         _, idx = ndimage.distance_transform_edt(~grid.free, return_indices=True)
         i, j = grid.cell(p)
         return grid.centres[idx[0][i, j] * grid.ny + idx[1][i, j]].copy()
-
 
     def _unchanged(self, obstacles, t, delta, radius) -> bool:
         """Whether the scene is the one of the last plan: every obstacle static (the same
