@@ -211,9 +211,10 @@ def test_planted_compiled_library_is_never_loaded(tmp_path, monkeypatch):
 
     reference = steps(False)
     np.testing.assert_allclose(steps(True), reference, atol=1e-9)
-    (lib,) = (tmp_path / "cache" / "compiled").glob("qp_data_*.so")
-    sidecar = lib.with_suffix(".sha256")
-    assert sidecar.is_file()
+    # the MPC's problem and its standstill probes' undamped one (``proximal_weight`` > 0)
+    libs = sorted((tmp_path / "cache" / "compiled").glob("qp_data_*.so"))
+    assert len(libs) == 2
+    assert all(lib.with_suffix(".sha256").is_file() for lib in libs)
     assert (tmp_path / "cache" / "compiled").stat().st_mode & 0o077 == 0
 
     evil = tmp_path / "evil.c"
@@ -225,15 +226,16 @@ def test_planted_compiled_library_is_never_loaded(tmp_path, monkeypatch):
     # planted over the cached library (the sidecar no longer matches), then with a matching
     # sidecar but writable by others: both rebuilt, never loaded
     for mode in (None, 0o666):
-        shutil.copy(tmp_path / "evil.so", lib)
-        if mode is not None:
-            import hashlib
+        for lib in libs:
+            shutil.copy(tmp_path / "evil.so", lib)
+            if mode is not None:
+                import hashlib
 
-            sidecar.write_text(hashlib.sha256(lib.read_bytes()).hexdigest())
-            lib.chmod(mode)
+                lib.with_suffix(".sha256").write_text(hashlib.sha256(lib.read_bytes()).hexdigest())
+                lib.chmod(mode)
         np.testing.assert_allclose(steps(True), reference, atol=1e-9)
         assert not marker.exists()
-        assert lib.read_bytes() != (tmp_path / "evil.so").read_bytes()
+        assert all(lib.read_bytes() != (tmp_path / "evil.so").read_bytes() for lib in libs)
 
 
 def _build_once(cache: str, folder: str) -> float:
