@@ -616,6 +616,26 @@ def test_compiled_data_function_gives_the_same_steps(bilinear, system, tmp_path,
         x = system.step(x, a.u)
 
 
+@pytest.mark.slow
+def test_compiled_nlp_and_its_probes_give_the_same_steps(bilinear, system, tmp_path, monkeypatch):
+    """The NLP with compile=True (its IPOPT functions and its standstill probes' undamped
+    problem's, compiled and cached) steps as the virtual machine's from rest, probes included."""
+    import shutil
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path))
+    settings = dict(constraint="nonlinear", horizon=3, standstill_iterations=2)
+    vm = make_mpc(bilinear, system, [CIRCLE], delta=0.05, compile=False, **settings)
+    cc = make_mpc(bilinear, system, [CIRCLE], delta=0.05, compile=True, **settings)
+    assert len(list(tmp_path.glob("compiled/mpc_nlp_*.so"))) == 2   # the problem and the probes'
+    x = np.array([-1.0, 0.1, 0.0])
+    for k in range(4):
+        a, b = vm.step(x, REF_BEHIND, 0.1 * k), cc.step(x, REF_BEHIND, 0.1 * k)
+        assert a.status == b.status
+        np.testing.assert_allclose(a.inputs, b.inputs, atol=1e-6)
+        x = system.step(x, a.u)
+
+
 @pytest.mark.parametrize("environment, compiler, attempted", [
     ({}, True, True), ({}, False, False), ({"KCPMPC_COMPILE": "0"}, True, False)])
 def test_compile_by_default_where_a_compiler_exists(bilinear, system, tmp_path, monkeypatch, caplog,

@@ -192,13 +192,17 @@ class MPC:
             opts["ipopt.max_wall_time"] = 1e-3 * self.settings.deadline_ms
         opts.update({k if k.startswith("ipopt.") else f"ipopt.{k}": v for k, v in self.settings.ipopt.items()})
         self._nlp_opts = opts
-        self._nlp = self.problem.nlp_solver(opts)
-        if compiling(self.settings.compile, nlp=True):  # compiled and cached like the QP's data
-            # (dynamic_sequence, loaded machine: 10.8 -> 8.9 ms a step, the same solutions; the
-            # rest is IPOPT itself)
-            functions = [self._nlp.oracle()] + [self._nlp.get_function(f) for f in _NLP_FUNCTIONS]
-            self._nlp = compiled("mpc_nlp", functions,
-                                  lambda path: ca.nlpsol("mpc_nlp", "ipopt", path, opts), self._nlp)
+        self._nlp = self._nlp_solver(self.problem)
+
+    def _nlp_solver(self, problem) -> Any:
+        """``problem``'s IPOPT solver with this MPC's options; its functions compiled and cached
+        like the QP's data when ``compile`` says so (the same solutions, IPOPT's own work left)."""
+        opts = self._nlp_opts
+        nlp = problem.nlp_solver(opts)
+        if compiling(self.settings.compile, nlp=True):
+            functions = [nlp.oracle()] + [nlp.get_function(f) for f in _NLP_FUNCTIONS]
+            nlp = compiled("mpc_nlp", functions, lambda path: ca.nlpsol("mpc_nlp", "ipopt", path, opts), nlp)
+        return nlp
 
     def _build_undamped(self, model, system, workspace, footprint) -> None:
         """The probes' problem (``_step_standstill``): this one without the proximal term, whose
@@ -215,7 +219,7 @@ class MPC:
             backend = make_qp_solver(s.solver, s.solver_options)
             self._undamped = (QPEvaluator(problem, backend, s.compile), backend)
         else:
-            self._undamped = (problem.nlp_solver(self._nlp_opts), None)
+            self._undamped = (self._nlp_solver(problem), None)
 
     # -- one control step ------------------------------------------------------------------------
     def _unpack(self, w):
