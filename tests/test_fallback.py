@@ -336,14 +336,10 @@ def test_osqp_time_limit_is_its_own_max_iter_status():
     assert backend.solve().status == Status.FALLBACK_MAX_ITER
 
 
-def test_piqp_cap_is_the_iterations_its_own_solves_fit_in_the_time_left():
-    """PIQP has no time limit: ``limit`` caps ``max_iter`` at the iterations its measured time
-    per factorisation fits in the seconds given. A ticking clock (each read 1 ms later) makes
-    every solve take 1 ms, n iterations 1 ms / (n + 1) each: the cap follows the seconds given,
-    the iteration cap given still binds, and with less than one iteration's time PIQP is not
-    started (the clock is not read) until the next ``limit``; each refusal takes a tenth off the
-    time per factorisation, so the same room is tried again after a few refusals."""
-    from itertools import count
+def test_piqp_cap_is_the_iteration_cap_given():
+    """PIQP has no time limit: ``limit`` sets its ``max_iter`` to the MPC's iteration cap (the
+    time model is ``SolveCost``'s). A solve capped below the iterations it needs stops there as
+    ``fallback_max_iter``; the next ``limit`` lifts the cap and the same problem is solved."""
     from kcpmpc.control.qp import PIQPBackend
     import scipy.sparse as sp
     n = 40
@@ -351,34 +347,17 @@ def test_piqp_cap_is_the_iterations_its_own_solves_fit_in_the_time_left():
     M = rng.normal(size=(n, n))
     P = sp.csc_matrix(np.triu(M @ M.T + np.eye(n)))
     A = sp.csc_matrix(rng.normal(size=(2 * n, n)))
-    ticks = count()
-    backend = PIQPBackend(clock=lambda: 1e-3 * next(ticks))
+    backend = PIQPBackend()
     backend.setup(P, rng.normal(size=n), A, -np.ones(2 * n), np.ones(2 * n))
     first = backend.solve()
     assert first.status == Status.SOLVED and first.iterations > 4
-    per = 1e-3 / (first.iterations + 1)  # the model's time per factorisation
-    backend.limit(10**6, 4.5 * per)       # (3 + 1) factorisations fit
+    backend.limit(3, 1e-9)     # the seconds do not refuse the solve: the cap is the iterations
     capped = backend.solve()
     assert (capped.status, capped.iterations) == (Status.FALLBACK_MAX_ITER, 3)
-    backend.limit(2, 1.0)                 # the iteration cap given binds
-    assert backend.solve().iterations == 2
-    backend.limit(10**6, 1e-6)            # not one iteration fits: no solve, no clock read
-    before = next(ticks)
-    refused = backend.solve()
-    assert next(ticks) == before + 1
-    assert (refused.status, refused.iterations) == (Status.FALLBACK_MAX_ITER, 0)
-    assert not np.isfinite(refused.x).any()
-    backend.limit(10**6, 1.0)
-    assert backend.solve().status == Status.SOLVED
-    # each refusal makes the next solves look cheaper: the same room is tried again, not refused for good
-    tries = 0
-    while True:
-        tries += 1
-        backend.limit(10**6, 1e-4)
-        if backend.solve().iterations > 0:
-            break
-        assert tries < 200
-    assert tries > 1
+    backend.limit(10**6, 1e-9)
+    again = backend.solve()
+    assert (again.status, again.iterations) == (Status.SOLVED, first.iterations)
+    np.testing.assert_allclose(again.x, first.x, atol=1e-9)
 
 
 @pytest.mark.parametrize("solver", ["daqp", "osqp", "piqp"])
@@ -718,8 +697,8 @@ def test_the_solves_cap_fits_a_solve_of_any_fixed_and_per_iteration_cost():
     """``SolveCost``: solves of c0 + c1 n ms (the split between the fixed cost and the
     iterations unknown to it, n varying about its mean) teach it the averages; every cap it
     then gives for a budget ends within that budget at that cost, or it refuses; a budget of
-    several usual solves gets a cap, also after a solve that was preempted; a refused solve is
-    tried again after a few refusals."""
+    several usual solves gets a cap, also after a solve that was preempted; a solve refused in a
+    room just short of its average time is tried again after a few refusals."""
     import copy
     from kcpmpc.control.fallback import SolveCost
     rng = np.random.default_rng(0)
@@ -735,7 +714,56 @@ def test_the_solves_cap_fits_a_solve_of_any_fixed_and_per_iteration_cost():
         assert cost.iterations_within(5 * usual) is not None
         cost.update(100 * usual, n_mean)   # one solve preempted: the next ones still get caps
         assert cost.iterations_within(5 * usual) is not None
-        refused, most = 0, np.ceil(np.log(cost.ms / (0.8 * usual)) / -np.log(1.0 - cost.gain))
-        while cost.iterations_within(0.8 * usual) is None:   # just short of a usual solve
+        room = 0.8 * cost.ms     # just short of the (preempted) average solve
+        refused, most = 0, np.ceil(np.log(1.0 / 0.8) / -np.log(1.0 - cost.gain))
+        while cost.iterations_within(room) is None:
             refused += 1
-            assert refused <= most <= 10
+            assert refused <= most
+        assert refused > 0
+
+
+def test_a_run_of_refusals_does_not_shrink_the_solves_cost():
+    """Steps whose room is short refuse many solves in a row. Each refusal discounts the time the
+    next fit is judged by, not the average itself, and never below half of it: a room under half
+    a usual solve is refused however long the run of refusals, one just over half is tried.
+    Once that solve has run at its usual cost, every cap fits its budget at that cost. (With the
+    average itself shrunk, 100 refusals left it a ten-thousandth of a solve's time, the solve's
+    time entered it as twice that, and the caps then overran their budgets.)"""
+    import copy
+    from kcpmpc.control.fallback import SolveCost
+    c0, c1, n_usual = 0.3, 0.05, 10
+    usual = c0 + c1 * n_usual
+    cost = SolveCost()
+    for _ in range(200):
+        cost.update(usual, n_usual)
+    for _ in range(100):            # never tried in a room under half its usual time
+        assert cost.iterations_within(0.45 * usual) is None
+    refused = 0
+    while cost.iterations_within(0.55 * usual) is None:   # refused until a solve is tried again
+        refused += 1
+    assert refused == 0             # the discount is already at its floor
+    cost.update(usual, n_usual)     # that solve ran at its usual cost
+    for budget in np.linspace(0.0, 4 * usual, 41):
+        n_cap = copy.copy(cost).iterations_within(budget)
+        assert n_cap is None or c0 + c1 * n_cap <= budget + 1e-12, (budget, n_cap)
+    assert cost.iterations_within(2 * usual) is not None
+
+
+def test_the_solves_cost_is_learnt_from_the_first_solves_not_grown_from_its_prior():
+    """The prior (0.02 ms) holds only before the first solve: the first 1 / gain solves set the
+    average as their plain mean, so a back-end whose solves take 0.7 ms is capped by its own
+    time from the first solve on (grown from the prior by the twice-T rule, T took about 36
+    solves to get there, and every cap on the way overran its budget)."""
+    from kcpmpc.control.fallback import SolveCost
+    cost = SolveCost()
+    cost.update(0.9, 10)            # a cold first solve
+    assert cost.ms == pytest.approx(0.9)
+    for _ in range(9):
+        cost.update(0.7, 10)
+    assert cost.ms == pytest.approx(0.72)   # the mean of the ten
+    assert cost.iterations_within(0.5) is None
+    for _ in range(40):
+        cost.update(0.7, 10)
+    assert cost.ms == pytest.approx(0.7, abs=1e-3)
+    cost.update(70.0, 10)           # a preempted solve, past the first ten: enters as twice T
+    assert cost.ms == pytest.approx(0.77, abs=2e-3)

@@ -314,29 +314,49 @@ class SolveCost:
     iteration count from the moving average of the time per iteration alone leaves out the
     fixed cost, so a solve capped at a few iterations overran its cap.
 
-    The averages start at ``ms`` and ``iterations``. A time more than twice T (the process
-    preempted during the solve) enters the average as twice T, so one preemption does not make
-    the next solves look dear, while a lasting change of the cost is followed within a few
-    solves. The average moves only with the solves that run, so each refusal takes ``gain`` off
-    T: a solve whose usual length just misses the room is tried again after a few refusals
-    (and its time then enters the average), rather than refused for good."""
+    The averages start at ``ms`` and ``iterations`` (a prior for the caps before any solve).
+    The first 1 / ``gain`` solves set them as their plain mean, so the prior is gone after the
+    first solve and the first, cold, solve's weight falls as the others come in; after them, a
+    time more than twice T (the process preempted during the solve) enters the average as twice
+    T, so one preemption does not make the next solves look dear, while a lasting change of the
+    cost is followed within a few solves. (With that rule from the start, T grew from the prior
+    by a tenth per solve: about 36 solves to reach a 0.7 ms solve from 0.02 ms, while the caps
+    overran.) The average moves only with the solves that run, so each refusal takes ``gain`` off
+    the time the next fit is judged by (``discount``, T's factor): a solve whose usual length just
+    misses the room is tried again after a few refusals, rather than refused for good. The
+    discount stops at ``floor``: a solve is tried in a room of at least half its usual time,
+    which undoes the inflation of up to seven preempted solves (each raises T by at most
+    ``gain``: 1.1^7 < 2), never in a room far shorter than any solve takes. The discount is not T
+    itself and ends with the next solve: when T itself shrank, a run of refusals (steps whose
+    room was short) left T a small fraction of a solve's time, which the twice-T rule then let
+    grow by a tenth per solve, and the caps it gave overran their room."""
+
+    floor = 0.5
 
     def __init__(self, ms: float = 0.02, iterations: float = 1.0, gain: float = 0.1):
         self.ms, self.iterations, self.gain = float(ms), float(iterations), float(gain)
+        self.discount = 1.0
+        self.solves = 0
 
     def update(self, ms: float, iterations: int) -> None:
-        """One solve's time (ms) and iterations (> 0)."""
-        g = self.gain
-        self.ms += g * (min(ms, 2.0 * self.ms) - self.ms)
+        """One solve's time (ms) and iterations (> 0); the refusals' discount ends."""
+        self.solves += 1
+        g = max(self.gain, 1.0 / self.solves)
+        if g == self.gain:  # past the plain mean of the first solves
+            ms = min(ms, 2.0 * self.ms)
+        self.ms += g * (ms - self.ms)
         self.iterations += g * (iterations - self.iterations)
+        self.discount = 1.0
 
     def iterations_within(self, ms: float) -> Optional[int]:
         """The iteration cap of a solve that is to end within ``ms``, or None when not even a
-        solve of the usual length fits (T then shrinks by ``gain``)."""
-        if ms < self.ms:
-            self.ms *= 1.0 - self.gain
+        solve of the usual length, T times ``discount``, fits (``discount`` then shrinks by
+        ``gain``)."""
+        usual = self.ms * self.discount
+        if ms < usual:
+            self.discount = max(self.discount * (1.0 - self.gain), self.floor)
             return None
-        return max(1, int(ms * self.iterations / self.ms))
+        return max(1, int(ms * self.iterations / usual))
 
 
 class _BatchRollout:

@@ -517,19 +517,14 @@ class DAQPBackend:
 class PIQPBackend:
     """PIQP's sparse solver: l == u rows as equalities, single-nonzero rows as variable bounds,
     the rest as two-sided inequalities. ``options`` are PIQP settings (``eps_abs``, ...); the
-    default tolerance 1e-6 is reported as ``tolerance`` (the MPC tightens by it). ``clock``
-    (seconds; default ``time.perf_counter``) times the solves for ``limit``."""
+    default tolerance 1e-6 is reported as ``tolerance`` (the MPC tightens by it)."""
 
     formulation = "sparse"
 
-    def __init__(self, clock: Optional[Callable[[], float]] = None, **options):
-        from time import perf_counter
+    def __init__(self, **options):
         self.options = dict(eps_abs=1e-6, eps_rel=1e-7)
         self.options.update(options)
         self.tolerance = float(self.options["eps_abs"])
-        self.clock = perf_counter if clock is None else clock  # seconds, for ``limit``'s model
-        self._per_iteration: Optional[float] = None  # s per factorisation (``limit``)
-        self._max_iter: Optional[int] = None           # the solves' cap (``limit``)
 
     def setup(self, P: sp.csc_matrix, q, A: sp.csc_matrix, l, u) -> None:
         import piqp
@@ -581,40 +576,18 @@ class PIQPBackend:
                             G=G if Ax is not None else None, h_l=hl, h_u=hu, x_l=xl, x_u=xu)
 
     def limit(self, iterations: int, seconds: float) -> None:
-        """The next solves' cap (a step's deadline) as PIQP's ``max_iter``, PIQP having no time
-        limit: the smaller of ``iterations`` and the iterations that fit in ``seconds`` by this
-        back-end's own solves. An interior-point solve is its initial point (one factorisation
-        and solve of the KKT system) and one per iteration, so a solve of n iterations takes
-        (n + 1) t, t the moving average of past solves' time / (iterations + 1) on ``clock``
-        (a time over twice t, the process preempted, enters as twice t). When not one
-        iteration fits, ``solve`` does not start PIQP and returns
-        ``fallback_max_iter`` at 0 iterations (the MPC's deadline fallback), and t shrinks by a
-        tenth: t moves only with the solves that run, so a cost that looked dear (a preempted
-        solve) is tried again after a few refusals rather than refused for good."""
-        n = int(iterations)
-        if self._per_iteration is not None:
-            n = min(n, int(seconds / self._per_iteration) - 1)
-            if n < 1:
-                self._per_iteration *= 0.9
-        self._max_iter = n
-        self._solver.settings.max_iter = max(n, 1)
+        """The next solves' cap (a step's deadline): PIQP's ``max_iter``. PIQP has no time
+        limit, so ``seconds`` is not used: the MPC's iteration cap is its model of the time
+        (``SolveCost``: the run's solves, this back-end's whole ``solve`` call timed)."""
+        self._solver.settings.max_iter = max(int(iterations), 1)
 
     def warm_start(self, x=None, y=None) -> None:
         """Interior-point: no warm start (PIQP starts from its own central point)."""
 
     def solve(self) -> QPResult:
         piqp = self._piqp
-        if self._max_iter is not None and self._max_iter < 1:  # ``limit``: not one iteration fits
-            nan = np.full(self._rows.n, np.nan)
-            return QPResult(Status.FALLBACK_MAX_ITER, 0, nan, np.full(self._rows.m, np.nan))
-        started = self.clock()
         status = self._solver.solve()
-        elapsed = self.clock() - started
         res = self._solver.result
-        if res.info.iter > 0:
-            t = elapsed / (res.info.iter + 1)
-            last = self._per_iteration
-            self._per_iteration = t if last is None else last + 0.1 * (min(t, 2.0 * last) - last)
         mapping = {piqp.PIQP_SOLVED: Status.SOLVED, piqp.PIQP_MAX_ITER_REACHED: Status.FALLBACK_MAX_ITER,
                    piqp.PIQP_PRIMAL_INFEASIBLE: Status.FALLBACK_INFEASIBLE,
                    piqp.PIQP_DUAL_INFEASIBLE: Status.FALLBACK_INFEASIBLE}
