@@ -1,6 +1,7 @@
 """Tests of kcpmpc.control.mpc: the half-space QP against an independent IPOPT solve of the same problem,
 the QP against the exact-distance NLP, the tightening margin, the slacks, the fallbacks, the
 models, the workspace, moving obstacles, settings validation and both formulations."""
+import dataclasses
 import logging
 
 import casadi as ca
@@ -269,6 +270,27 @@ def test_a_standstill_step_that_needs_the_slack_is_the_ordinary_step(bilinear, s
     assert abs(step.u[0]) < 0.01
     np.testing.assert_allclose(step.u, oracle.u, atol=1e-2)
     np.testing.assert_allclose(step.plan, oracle.plan, atol=1e-2)
+
+
+def test_a_standstill_step_whose_probes_are_all_rejected_starts_from_the_state_before_them(bilinear, system):
+    # every probe answer rejected (its rollout said to leave the constraints): the ordinary step
+    # that follows starts from the solve state before the probes, the NLP's bound multipliers
+    # too (its warm start: v at its bound, whose multiplier depends on the plan), so it is the
+    # step the MPC takes with the probes off
+    x, ref = np.array([0.0, 0.0, 0.0]), np.array([3.0, 0.5])
+    settings = MPCSettings(constraint="nonlinear", horizon=5, standstill_iterations=2)
+    probed, plain = (MPC(bilinear, system, [Circle([0.6, 0.6], 0.2)], None, 0.0, 0.05, settings)
+                     for _ in range(2))
+    for mpc in (probed, plain):
+        mpc.step(x, ref, 0.0)
+    plain.settings = dataclasses.replace(settings, standstill_iterations=0)
+    probed._stands_still = lambda x: True
+    probed._rollout_keeps = lambda x, U: False
+    x1 = np.array([0.02, 0.0, 0.1])
+    step, oracle = probed.step(x1, ref, 0.1), plain.step(x1, ref, 0.1)
+    assert not step.failed
+    np.testing.assert_array_equal(step.inputs, oracle.inputs)
+    np.testing.assert_array_equal(probed.solution, plain.solution)
 
 
 @pytest.mark.parametrize("constraint", ["halfspace", "nonlinear"])

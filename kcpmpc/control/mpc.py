@@ -26,7 +26,7 @@ import logging
 import math
 import time
 from dataclasses import replace
-from typing import Any, Dict, Optional, Sequence, Tuple
+from typing import Any, Dict, NamedTuple, Optional, Sequence, Tuple
 
 import casadi as ca
 import numpy as np
@@ -58,6 +58,20 @@ _IPOPT_STATUS = {"Solve_Succeeded": Status.SOLVED, "Solved_To_Acceptable_Level":
                  # IPOPT's max_wall_time / max_cpu_time: the step's deadline (``_build_nlp``)
                  "Maximum_WallTime_Exceeded": Status.FALLBACK_DEADLINE,
                  "Maximum_CpuTime_Exceeded": Status.FALLBACK_DEADLINE}
+
+
+class _SolveState(NamedTuple):
+    """What a solve changes and the next step starts from: the solution w, its duals y, the NLP's
+    bound multipliers, the input applied (the rate penalty's), the plan's positions and inputs
+    applied (the fallback's). Its arrays are replaced by each solve, never written in place (a
+    tuple, quicker to make than a dataclass: one is taken at every step)."""
+
+    w: Any
+    y: Any
+    lam_x: Any
+    u_prev: np.ndarray
+    plan: Any
+    applied: Optional[np.ndarray]
 
 
 class MPC:
@@ -311,6 +325,15 @@ class MPC:
             return self._step_standstill(x, ref, t, obstacles, t_start)
         return self._solve_damped(x, *self._theta(x, ref, t, obstacles), t_start)
 
+    def _snapshot(self) -> _SolveState:
+        """The solve state (``_SolveState``) as it is now."""
+        return _SolveState(self._w, self._y, self._lam_x, self._u_prev, self._plan, self._applied)
+
+    def _restore(self, state: _SolveState) -> None:
+        """The solve state set back to a ``_snapshot``."""
+        self._w, self._y, self._lam_x = state.w, state.y, state.lam_x
+        self._u_prev, self._plan, self._applied = state.u_prev, state.plan, state.applied
+
     def _solve(self, x, ubar, theta, t_start=0.0) -> MPCStep:
         t0 = self._t_parameters = self._t_data = time.perf_counter()
         step = self._step_qp(x, theta, t_start) if self.qp else self._step_nlp(x, ubar, theta, t_start)
@@ -324,12 +347,12 @@ class MPC:
         near (the trust region of sequential convex programming is then widened): the same QP
         without the term (``_build_undamped``) is solved too, and the answer with the smaller
         slack (the first step's, then the tail's) is the step."""
-        before = (self._w, self._y, self._lam_x, self._u_prev, self._plan, self._applied)
+        before = self._snapshot()
         step = self._solve(x, ubar, theta, t_start)
         if self._undamped is None or step.status is not Status.SOLVED_RELAXED:
             return step
-        damped = (self._w, self._y, self._lam_x, self._u_prev, self._plan, self._applied)
-        self._w, self._y, self._lam_x, self._u_prev, self._plan, self._applied = before
+        damped = self._snapshot()
+        self._restore(before)
         kept, self._active = self._active, self._undamped
         self._probing = True  # its failure is not the step's: the damped answer stands
         try:
@@ -338,7 +361,7 @@ class MPC:
             self._active, self._probing = kept, False
         if not wide.failed and (wide.slacks[0], wide.slack_shared) < (step.slacks[0], step.slack_shared):
             return wide
-        self._w, self._y, self._lam_x, self._u_prev, self._plan, self._applied = damped
+        self._restore(damped)
         return step
 
     def _stands_still(self, x) -> bool:
@@ -383,8 +406,7 @@ class MPC:
         s, N = self.settings, self.N
         lo, hi = self.system.u_lower, self.system.u_upper
         ubar = np.tile((lo + hi) / 2 + s.standstill_probe * (hi - lo) / 2, N)
-        u_prev, w, y, applied = self._u_prev.copy(), self._w, self._y, self._applied
-        plan: Any = getattr(self, "_plan", None)
+        before = self._snapshot()
         budget_end = self._budget_end
         if budget_end is not None:  # the probes' part of the budget (standstill_share)
             self._budget_end = budget_end - (1.0 - s.standstill_share) * 1e-3 * float(s.deadline_ms or 0.0)
@@ -397,23 +419,23 @@ class MPC:
                 if self._budget_end is not None and \
                         time.perf_counter() + 1e-3 * self._ms_per_solve > self._budget_end:
                     break  # the next probe would not fit in the probes' part
-                self._u_prev = u_prev  # each solve's rate penalty is against the applied input
+                self._u_prev = before.u_prev  # each solve's rate penalty is against the applied input
                 step = self._solve(x, *self._theta(x, ref, t, obstacles, ubar), t_start)
                 self._active = damped  # the later probes are damped toward the answer before
                 if step.failed:
                     break
                 ubar = step.inputs.ravel()
                 if not step.slack_active:
-                    kept.append((step, self._u_prev, self._w, self._y, self._lam_x, self._plan, self._applied))
-            for answer in reversed(kept):  # the last probe answer that keeps the constraints is the step
-                if self._rollout_keeps(x, answer[0].inputs):
-                    step, self._u_prev, self._w, self._y, self._lam_x, self._plan, self._applied = answer
+                    kept.append((step, self._snapshot()))
+            for step, state in reversed(kept):  # the last probe answer that keeps the constraints is the step
+                if self._rollout_keeps(x, step.inputs):
+                    self._restore(state)
                     return step
         finally:
             self._probing = False
             self._active = damped
             self._budget_end = budget_end
-        self._u_prev, self._w, self._y, self._plan, self._applied = u_prev, w, y, plan, applied
+        self._restore(before)
         return self._solve_damped(x, *self._theta(x, ref, t, obstacles), t_start)
 
     def _rollout_keeps(self, x, U) -> bool:
