@@ -152,7 +152,7 @@ def test_unusable_model_cache_is_warned_about_once_and_bypassed(kind, tmp_path, 
         cache = readonly_dir / "kcpmpc-cache"
     monkeypatch.setenv("KCPMPC_CACHE", str(cache))
     scenario = load_scenario(example_path("single_obstacle"))
-    quick = dict(n_episodes=10, steps=20, n_calibration=1, progress=False)
+    quick = dict(n_episodes=10, steps=20, n_calibration=1, jobs=1, progress=False)
     with pytest.warns(RuntimeWarning, match="model cache bypassed") as record:
         model, cal = default_model(scenario, **quick)
         default_model(scenario, **quick)
@@ -167,7 +167,8 @@ def test_cli_warns_in_one_line_and_goes_on_with_an_unusable_cache(tmp_path, monk
     from kcpmpc import pipeline
     from kcpmpc.pipeline import calibration
     real = calibration.default_model  # at quick sizes, where the command line looks it up (the layer's surface)
-    quick = lambda s, **kw: real(s, **{**kw, "n_episodes": 10, "steps": 20, "n_calibration": 1, "progress": False})  # noqa: E731
+    quick = lambda s, **kw: real(s, **{**kw, "n_episodes": 10, "steps": 20, "n_calibration": 1, "jobs": 1,
+                                   "progress": False})  # noqa: E731
     for where in (pipeline, calibration):
         monkeypatch.setattr(where, "default_model", quick)
     out = tmp_path / "r.json"

@@ -690,13 +690,14 @@ def test_equal_problems_are_built_once_and_keep_no_run_state(system, models):
     first's inputs after the first has run on; another radius, model or form is another problem."""
     bilinear = models["bilinear"]
     obstacles = [Circle([0.0, 0.0], 0.3)]
-    first = make_mpc(bilinear, system, obstacles, delta=0.05)
+    short = dict(horizon=5)  # six problems are built: short ones (sharing does not depend on N)
+    first = make_mpc(bilinear, system, obstacles, delta=0.05, **short)
     x0, x, inputs = np.array([-1.0, 0.1, 0.0]), np.array([-1.0, 0.1, 0.0]), []
     for _ in range(4):
         step = first.step(x, [1.0, 0.0])
         inputs.append(step.u)
         x = system.step(x, step.u)
-    second = make_mpc(bilinear, system, obstacles, delta=0.05)
+    second = make_mpc(bilinear, system, obstacles, delta=0.05, **short)
     assert second.problem is first.problem
     x = x0
     for u in inputs:
@@ -704,9 +705,9 @@ def test_equal_problems_are_built_once_and_keep_no_run_state(system, models):
         np.testing.assert_allclose(step.u, u, atol=1e-12)
         x = system.step(x, step.u)
     refit = make_model("bilinear", system, 11).fit_trajectories(collect_random(system, 20, 30, seed=5))
-    others = [make_mpc(bilinear, system, obstacles, radius=0.1), make_mpc(refit, system, obstacles),
-              make_mpc(models["edmd"], system, obstacles), make_mpc(bilinear, system, obstacles, horizon=5),
-              make_mpc(bilinear, system, obstacles, constraint="nonlinear")]
+    others = [make_mpc(bilinear, system, obstacles, radius=0.1, **short), make_mpc(refit, system, obstacles, **short),
+              make_mpc(models["edmd"], system, obstacles, **short), make_mpc(bilinear, system, obstacles, horizon=4),
+              make_mpc(bilinear, system, obstacles, constraint="nonlinear", **short)]
     assert len({id(m.problem) for m in others} | {id(first.problem)}) == 6
 
 

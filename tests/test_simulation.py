@@ -28,8 +28,10 @@ def small_scenario(**changes):
 
 @pytest.fixture(scope="module")
 def trained():
+    """The default model of the single-obstacle example; its calibration (used here only for a
+    margin) on 6 episodes in this process rather than 30 on every core."""
     sc = load_scenario(example_path("single_obstacle"))
-    return default_model(sc, progress=False)
+    return default_model(sc, progress=False, n_calibration=6, jobs=1)
 
 
 def test_result_contract_and_end_to_end(trained):
@@ -136,8 +138,8 @@ def test_calibration_at_the_deployed_margin_is_a_fixed_point(trained):
     from kcpmpc.pipeline.calibration import calibrate_deployed, Calibration, MARGIN_TOLERANCE
     model, _ = trained
     like = load_scenario(example_path("noisy_crossing"))
-    cal = calibrate(model, like, n_scenarios=3, seed=7, max_steps=40, horizon=None, progress=False)
-    entry = calibrate_deployed(model, like, cal, 0.9, progress=False)
+    cal = calibrate(model, like, n_scenarios=3, seed=7, max_steps=40, horizon=None, progress=False, jobs=1)
+    entry = calibrate_deployed(model, like, cal, 0.9, progress=False, jobs=1)
     # the first pass runs at the nominal calibration's margin; each later one at the last margin
     assert entry.iterations[0][0] == pytest.approx(cal.one_step.margin(0.9))
     for (d0, m0), (d1, _) in zip(entry.iterations, entry.iterations[1:]):
@@ -148,7 +150,7 @@ def test_calibration_at_the_deployed_margin_is_a_fixed_point(trained):
     # oracle: the deployed scores are exactly those of the same tasks and seeds run at the last
     # pass's margin
     again = calibrate(model, like, n_scenarios=3, seed=7, max_steps=40, delta=d,
-                      horizon=None, progress=False)
+                      horizon=None, progress=False, jobs=1)
     np.testing.assert_array_equal(entry.calibrator.scores_, again.one_step.scores_)
     assert margin_for(cal, 0.9) == entry.delta and cal.at(0.8) is None
     back = Calibration.from_dict(json.loads(json.dumps(cal.to_dict())))
@@ -162,7 +164,9 @@ def test_default_model_is_cached_and_keyed(tmp_path, monkeypatch):
     monkeypatch.setenv("KCPMPC_CACHE", str(tmp_path))
     model_cache = tmp_path
     sc = small_scenario(system={"name": "unicycle", "dt": 0.2})
-    m1, c1 = default_model(sc, progress=False, n_calibration=2)
+    # small sizes: the keying does not depend on them (jobs is not part of the key)
+    quick = dict(n_episodes=20, steps=30, n_calibration=2, jobs=1, progress=False)
+    m1, c1 = default_model(sc, **quick)
     files = set(model_cache.glob("*.kcp"))
 
     def must_not_run(*args, **kwargs):
@@ -171,13 +175,13 @@ def test_default_model_is_cached_and_keyed(tmp_path, monkeypatch):
     with monkeypatch.context() as patch:   # a reused entry neither fits nor calibrates
         patch.setattr(calibration, "fit_model", must_not_run)
         patch.setattr(calibration, "calibrate", must_not_run)
-        m2, c2 = default_model(sc, progress=False, n_calibration=2)
+        m2, c2 = default_model(sc, **quick)
     assert set(model_cache.glob("*.kcp")) == files  # reused, nothing new written
     X = np.random.default_rng(0).normal(size=(5, 3))
     U = np.random.default_rng(1).normal(size=(5, 2))
     assert np.array_equal(m1.predict(X, U), m2.predict(X, U))
     assert c1.one_step.quantile(0.9) == c2.one_step.quantile(0.9)
-    default_model(sc, progress=False, n_calibration=2, seed=1)  # a changed setting: a new entry
+    default_model(sc, **quick, seed=1)  # a changed setting: a new entry
     assert len(set(model_cache.glob("*.kcp"))) == len(files) + 1
 
 
