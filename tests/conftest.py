@@ -43,6 +43,17 @@ def unicycle_bilinear(unicycle):
     return make_model("bilinear", unicycle, 11).fit_trajectories(collect_random(unicycle, 60, 40))
 
 
+@pytest.fixture(scope="session")
+def single_obstacle_model():
+    """``default_model`` of the single-obstacle example: (model, calibration). The tests use the
+    model and the calibration only for a margin, so it is calibrated on 6 episodes in this
+    process rather than 30 on every core; cached for the run (one worker trains it)."""
+    from kcpmpc.pipeline.calibration import default_model
+    from kcpmpc.world.scenario import example_path, load_scenario
+    return default_model(load_scenario(example_path("single_obstacle")), progress=False,
+                         n_calibration=6, jobs=1)
+
+
 #: the test files of the most CPU per tier (measured: CPU seconds per test, the slow tier's files
 #: first), largest first. pytest-xdist's ``--dist loadfile`` (setup.cfg, with
 #: ``--no-loadscope-reorder``) hands the files to the workers one at a time in collection order,
@@ -56,10 +67,13 @@ LONGEST_FIRST = (
     "test_cli.py", "test_benchmarks_timing.py", "test_calibration_robust.py", "test_plugin.py",
     "test_parallel.py", "test_closedloop.py", "test_scenario.py", "test_typing.py", "test_modelfile.py",
     "test_scale.py",
-    # fast tier (15, 14.5, 10.4, 9.5, 9.3, 8.4, 8.3, 8.3, 7.3, 6.9, 6.8)
-    "test_mpc.py", "test_irsim_maps.py", "test_atomic.py", "test_irsim_lidar.py", "test_plant.py",
-    "test_simulation.py", "test_robot_control.py", "test_cli_imports.py", "test_plotting.py",
-    "test_conformal.py", "test_fuzz.py",
+    # fast tier (its tests' CPU s per file, a -n 2 run at load 14-17: 22, 9, 9, 8.5, 6.8, 5.6, 5.1,
+    # 5.0, 4.7, 4.5, 4.3, 4.2, 3.8, 3.7, 3.1, 2.7, 2.4, 2.4, 2.3)
+    "test_mpc.py", "test_simulation.py", "test_atomic.py", "test_robot_control.py", "test_plant.py",
+    "test_cli_imports.py", "test_irsim_maps.py", "test_qp_backends.py", "test_occupancy.py",
+    "test_plotting.py", "test_conformal.py", "test_fuzz.py", "test_robot_units.py", "test_hostile.py",
+    "test_faults.py", "test_dictionary.py", "test_irsim_lidar.py", "test_prediction.py",
+    "test_obstacle_kinds.py",
 )
 
 

@@ -5,13 +5,12 @@ import pytest
 from kcpmpc.control.mpc import MPCSettings
 from kcpmpc.core.progress import TERMINATIONS, ProgressMonitor
 from kcpmpc.world.scenario import example_path, load_scenario, parse_scenario
-from kcpmpc.pipeline.calibration import default_model
 from kcpmpc.control.controllers import run_scenario
 
 
 @pytest.fixture(scope="module")
-def trained():
-    return default_model(load_scenario(example_path("single_obstacle")), progress=False)
+def trained(single_obstacle_model):
+    return single_obstacle_model
 
 
 def test_monitor_counts_steps_without_progress_by_its_definition():

@@ -27,11 +27,8 @@ def small_scenario(**changes):
 
 
 @pytest.fixture(scope="module")
-def trained():
-    """The default model of the single-obstacle example; its calibration (used here only for a
-    margin) on 6 episodes in this process rather than 30 on every core."""
-    sc = load_scenario(example_path("single_obstacle"))
-    return default_model(sc, progress=False, n_calibration=6, jobs=1)
+def trained(single_obstacle_model):
+    return single_obstacle_model
 
 
 def test_result_contract_and_end_to_end(trained):
