@@ -273,3 +273,24 @@ def test_rg_commands_what_irsim_applies_past_a_dasher():
     assert res.reached_all and res.collision_steps == 0 and res.min_clearance > 0
     applied = res.trajectory[1:, 3:5]
     np.testing.assert_allclose(applied, res.inputs, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_rg_is_led_out_of_a_dashers_course(monkeypatch):
+    """``random-diff-71-108`` (benchmarks/irsim.py's world, seed 71): the diff robot slows beside
+    a dashing rectangle turning toward a waypoint behind it. Without the reference's evasion
+    (``EVADE_S`` None) every plan ends at rest Delta from where the rectangle will be and the run
+    keeps only Delta from it (the benchmark's model: hit from step 51); with the harness's
+    evasion rg holds or steps out of the course and reaches the goal well clear of it."""
+    import kcpmpc.integrations.irsim_run as irsim_run
+
+    robot = load_world(world_path("diff_static")).robot_spec
+    world = world_from_dict(random_world_spec(np.random.default_rng([71, 500, 108]), robot), "random-diff-71-108")
+    model, calibration = world_model(world, n_episodes=30, steps=30, n_calibration=2, progress=False)
+    delta = margin_for(calibration, 0.98)
+    evading = run_world(world, "rg", model, delta=delta, seed=71)
+    assert evading.reached_all and evading.collision_steps == 0
+    assert evading.min_clearance > delta + 0.1, f"min clearance {evading.min_clearance:.3f} m"
+    monkeypatch.setattr(irsim_run, "EVADE_S", None)
+    plain = run_world(world, "rg", model, delta=delta, seed=71)
+    assert plain.min_clearance < delta + 0.01, f"min clearance {plain.min_clearance:.3f} m"
