@@ -36,7 +36,7 @@ from .irsim import IRSimPlant, IRSimWorld, random_world_spec, record_data, world
 from ..models.lifting import LIFT_NAMES, fit_model, load_model
 from ..core import ControlStep, Controller, Model, Observation, check_model_fits
 from ..core.archive import ModelArchive
-from ..planning import ReferenceGenerator
+from ..planning import ReferenceGenerator, car_reference_options
 from ..world import MapPlant, Scenario, merge_slots
 from ..perception import LidarPlant, MappingPerception, Perception, ScanMap
 
@@ -52,8 +52,9 @@ _BEHAVIOURS = {"dash": ("diff", "omni", "acker"), "rvo": ("diff", "omni")}  # IR
 #: 12.7 s to the goal with 0.8 m, 8.2 s with 1.4 m; diff_static: 9.6 s with 0.8 m, 10.0 s with 1 m)
 LOOKAHEAD_S = 0.8
 #: the reference's evasion of a mover whose straight course covers the robot or its waypoint
-#: within this many seconds (``ReferenceGenerator.evade_within``): IR-SIM's dashers keep their
-#: course whatever the robot does, and the harness runs without a deadline (see ``run_world``)
+#: within this many seconds (``ReferenceGenerator.evade_within``) for a robot that can turn in
+#: place: IR-SIM's dashers keep their course whatever the robot does, and the harness runs
+#: without a deadline (see ``run_world``)
 EVADE_S = 1.0
 #: the cell side [m] of the map ``--obstacles lidar`` builds on a world with an ``obstacle_map``
 #: (``scan_map_for``; coarser on a box of more than ``kcpmpc.perception.MAX_SCAN_MAP_CELLS`` cells)
@@ -179,8 +180,8 @@ def world_controller(world: IRSimWorld, controller: str, model: Optional[Model] 
                      reference_options: Optional[dict] = None) -> Controller:
     """The controller ``controller`` for the world's robot: the CBF-QP with the robot's limits,
     acceleration window and wheelbase, IR-SIM's behaviour, kcpmpc's MPC controllers with a
-    reference looking ``LOOKAHEAD_S`` seconds of the top speed ahead and evading movers
-    ``EVADE_S`` seconds off (see ``run_world``), or a
+    reference looking ``LOOKAHEAD_S`` seconds of the top speed ahead and, for a robot that can
+    turn in place, evading movers ``EVADE_S`` seconds off (see ``run_world``), or a
     registered controller of the world's scenario. kcpmpc's MPC controllers plan in the world's
     box shrunk by the robot's braking distance (``IRSimWorld.braking_workspace``). ``forecaster`` (an MPC controller's): the
     other agents' predictions and regions (``kcpmpc.prediction.AgentForecaster``);
@@ -199,8 +200,10 @@ def world_controller(world: IRSimWorld, controller: str, model: Optional[Model] 
     options = {}
     if controller in MPC_CONTROLLERS:
         horizon = (settings or MPCSettings()).horizon * world.dt
+        # the evasion holds or steps sideways: not for a robot that cannot turn in place (a car)
+        evade = None if car_reference_options(world.system) is not None else EVADE_S
         options["reference_options"] = {"lookahead": LOOKAHEAD_S * world.max_speed,
-                                        "prediction_horizon": horizon, "evade_within": EVADE_S,
+                                        "prediction_horizon": horizon, "evade_within": evade,
                                         **(reference_options or {})}
         if forecaster is not None:
             options["forecaster"] = forecaster
@@ -314,10 +317,12 @@ def run_world(world: IRSimWorld, controller: str = "rg", model=None, delta=0.0,
     unchanged within 1.6 s). That sweep covers only the horizon, and every plan of the MPC ends at
     rest there: a route round it can lead in front of a dasher, and a robot that has slowed inside
     a dasher's course (turning toward a waypoint behind it) is left standing at the sweep's edge,
-    each plan ending Delta from where the dasher will be, until it is hit. So the reference also
-    evades a mover whose straight course covers the robot or its waypoint within ``EVADE_S``
-    seconds (``ReferenceGenerator.evade_within``: it holds outside the course, or leads out of
-    it); a caller's ``evade_within`` in ``reference_options`` overrides it. With ``return_plant`` returns (result, plant). ``forecaster``: the
+    each plan ending Delta from where the dasher will be, until it is hit. So the reference of a
+    robot that can turn in place (not a car: ``CarReference``) also evades a mover whose straight
+    course covers the robot or its waypoint within ``EVADE_S`` seconds
+    (``ReferenceGenerator.evade_within``: it holds outside the course, or leads out of it
+    sideways, which a car cannot follow: its Hybrid A* manoeuvre is broken off); a caller's
+    ``evade_within`` in ``reference_options`` overrides it. With ``return_plant`` returns (result, plant). ``forecaster``: the
     other agents' predictions and regions for an MPC controller (``world_controller``).
 
     ``obstacles="lidar"``: the controller is given only what the robot's lidar2d perceives
