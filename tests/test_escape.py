@@ -8,7 +8,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from kcpmpc.core import ProgressMonitor
 from kcpmpc.planning.grid import astar, grid_search
-from kcpmpc.planning.reference import ReferenceGenerator
+from kcpmpc.planning.reference import BLOCKED_REPLANS, ReferenceGenerator
 from kcpmpc.world.obstacles import Circle
 
 
@@ -243,9 +243,10 @@ def test_a_search_run_in_parts_is_the_search_run_once_and_as_cheap_as_dijkstra(s
 def test_an_anytime_replan_keeps_the_path_until_its_search_ends_then_takes_the_full_plan():
     """With a few cells per call, the replan for a new target goes on over several calls, the
     old path followed meanwhile, and ends with the path a plan searched within one call finds;
-    a path that becomes blocked is replanned at once."""
+    a path that becomes blocked is replanned at once: within its call without cells per call,
+    by the next call with them (``blocked_replan``), to the same path."""
     start, first, second = np.array([-2.0, 0.0]), np.array([2.0, 0.0]), np.array([0.0, 2.5])
-    paths = {}
+    paths, replanned = {}, {}
     for per_call in (None, 10):
         ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None, search_per_call=per_call)
         ref(start, first, [], 0.0, 0.05)
@@ -257,10 +258,46 @@ def test_an_anytime_replan_keeps_the_path_until_its_search_ends_then_takes_the_f
             calls += 1
         paths[per_call] = (ref.path_.copy(), calls)
         blocked = ref.path_.copy()
-        ref(start, second, [Circle((-1.0, 1.25), 0.4)], 0.0, 0.05)   # across the path
+        across = [Circle((-1.0, 1.25), 0.4)]
+        ref(start, second, across, 0.0, 0.05)   # across the path
+        if per_call is not None:   # the blocked path's waypoint once more, the new path next call
+            np.testing.assert_array_equal(ref.path_, blocked)
+            ref(start, second, across, 0.0, 0.05)
         assert not np.array_equal(ref.path_, blocked) and ref._job is None
+        replanned[per_call] = ref.path_.copy()
     assert paths[None][1] == 1 and 1 < paths[10][1] < 1000   # kept for more than one call
     np.testing.assert_array_equal(paths[10][0], paths[None][0])
+    np.testing.assert_array_equal(replanned[10], replanned[None])
+
+
+def test_a_blocked_path_is_replanned_by_the_next_call_to_the_path_a_replan_within_the_call_finds():
+    """A circle comes down onto the straight path. ``blocked_replan="now"`` replans in the call
+    that finds the path blocked; ``"next_call"`` gives the blocked path's waypoint in that call
+    (the path kept, its replan under way) and takes, at the next call, the very path the other
+    found; the calls before and after agree."""
+    start, target = np.array([-2.0, 0.0]), np.array([2.0, 0.0])
+    refs = {k: ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None, blocked_replan=k)
+            for k in BLOCKED_REPLANS}
+    seen = {k: [] for k in refs}
+    for step in range(40):
+        t = 0.1 * step
+        mover = [Circle((0.0, 1.0 - 0.5 * t), 0.3)]   # the circle where it is now (a snapshot)
+        for k, ref in refs.items():
+            n = ref.n_replans_
+            seen[k].append((ref(start, target, mover, 0.0, 0.05, 0.1), ref.path_.copy(), ref.n_replans_ > n))
+    now, later = seen["now"], seen["next_call"]
+    blocked = [i for i in range(1, 40) if now[i][2]]
+    assert blocked, "the circle never blocked the path"
+    k = blocked[0]
+    assert all(np.array_equal(a[0], b[0]) for a, b in zip(now[:k], later[:k]))
+    assert later[k][2]   # the replan started, the blocked path kept for this call
+    np.testing.assert_array_equal(later[k][1], later[k - 1][1])
+    np.testing.assert_array_equal(later[k][0], later[k - 1][0])
+    assert not np.array_equal(now[k][1], now[k - 1][1])
+    np.testing.assert_array_equal(later[k + 1][1], now[k][1])   # the path of the replan within the call
+    assert refs["next_call"]._job is None
+    with pytest.raises(ValueError, match="blocked_replan"):
+        ReferenceGenerator(blocked_replan="later")
 
 
 def test_an_anytime_replan_finds_a_target_shut_in_by_labelling_not_by_exhausting_the_grid():
@@ -334,7 +371,9 @@ def test_closed_loop_a_mover_cutting_across_the_robot_is_evaded_with_room_to_spa
     """kcpmpc's own simulator, the unicycle with IR-SIM's kind of rate limits (2 m/s^2): a circle
     crosses the robot's line at it. With evasion the robot holds back or steps aside and keeps
     more than the planner's margin; without it the route leads in front of the circle and only
-    the MPC's safety rows, at their bound Delta, keep it off."""
+    the MPC's safety rows, at their bound Delta, keep it off (a blocked path replanned within its
+    call: with the replan at the next call, ``blocked_replan``'s default, the plain run happens to
+    keep more clearance here)."""
     from kcpmpc.control import run_scenario
     from kcpmpc.control.controllers import make_controller
     from kcpmpc.world.scenario import parse_scenario
@@ -346,7 +385,8 @@ def test_closed_loop_a_mover_cutting_across_the_robot_is_evaded_with_room_to_spa
             "obstacles": [{"shape": "circle", "center": [1.8, -1.2], "radius": 0.3, "velocity": [-0.2, 0.4]}]})
         scenario.system.input_rate_limits = {"v": 2.0, "omega": 3.0}
         ctrl = make_controller("rg", scenario, unicycle_bilinear, 0.05,
-                               reference_options={"prediction_horizon": 1.0, "evade_within": evade_within})
+                               reference_options={"prediction_horizon": 1.0, "evade_within": evade_within,
+                                                  "blocked_replan": "now"})
         return run_scenario(scenario, unicycle_bilinear, "rg", delta=0.05, seed=0, controller_objects=ctrl)
 
     evaded, plain = run(1.0), run(None)

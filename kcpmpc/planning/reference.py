@@ -67,9 +67,12 @@ from .native import compiled_search_library
 from .extents import as_point, workspace_bounds
 from .field import AUTO_PAD, MAX_CELLS
 from .waypoint import Waypoints
-from ..core import ProgressMonitor, check_number
+from ..core import ProgressMonitor, check_choice, check_number
 
-__all__ = ["ReferenceGenerator", "TargetOnlyReference"]
+__all__ = ["BLOCKED_REPLANS", "ReferenceGenerator", "TargetOnlyReference"]
+
+#: the ways a blocked path is replanned (``ReferenceGenerator.blocked_replan``)
+BLOCKED_REPLANS = ("next_call", "now")
 
 
 @dataclass
@@ -121,8 +124,16 @@ class ReferenceGenerator(Waypoints):
             starts it). A search that needs more goes on at the next calls on the grid it
             started on, the current path followed meanwhile: replanning is anytime, and a
             call's cost bounded by a count, so the closed loop stays deterministic. A path that
-            becomes blocked is replanned at once (a replan under way is dropped), and the first
-            plan (no path to follow), escapes and ``replan`` search to the end.
+            becomes blocked is replanned at once (a replan under way is dropped) as
+            ``blocked_replan`` says; the first plan (no path to follow), escapes and ``replan``
+            search to the end in the call.
+        blocked_replan: with ``search_per_call`` set and a path to follow, how a path that has
+            become blocked is replanned. ``"next_call"`` (the default): the call that finds it
+            blocked builds the grid, the next call searches it to its end and smooths the new
+            path; meanwhile that call's waypoint is the blocked path's (the MPC's own
+            constraints keep the clearance, the waypoint only guides), so the replan's work is
+            split over two calls and no call does all of it. ``"now"``: all of it in the call
+            that finds the path blocked.
         evade_within: seconds [s] (None, the default: never; for example 1.0). When a moving
             obstacle's straight course at its measured velocity (its bounding circle grown by Delta + radius + margin) covers
             the position or the path's waypoint within this time, the waypoint evades
@@ -172,6 +183,7 @@ class ReferenceGenerator(Waypoints):
     pocket_cost: float = 10.0
     budget_ms: Optional[float] = None
     search_per_call: Optional[int] = 100
+    blocked_replan: str = "next_call"
     evade_within: Optional[float] = None
 
     path_: np.ndarray = field(init=False, repr=False)
@@ -196,6 +208,7 @@ class ReferenceGenerator(Waypoints):
         if self.search_per_call is not None:
             self.search_per_call = int(check_number("search_per_call", self.search_per_call, integer=True,
                                                     at_least=1))
+        check_choice("blocked_replan", self.blocked_replan, BLOCKED_REPLANS)
         self._bounds = workspace_bounds(self.workspace)
         # the map's own pieces, left out of the obstacles (``_without_map``): a map built from
         # scans keeps the ids of its current pieces (``piece_ids``), a given map has fixed pieces
@@ -280,16 +293,21 @@ class ReferenceGenerator(Waypoints):
         self._exits = {}
         self._deadline = None if self.budget_ms is None else time.perf_counter() + 1e-3 * self.budget_ms
         # the call starting a plan builds its grid and searches at the next calls; the first
-        # plan, with no path to keep meanwhile, searches to its end
+        # plan, with no path to keep meanwhile, searches to its end; the replan of a blocked
+        # path ends at the next call (``blocked_replan``)
         first = None if self.search_per_call is None or len(self.path_) < 2 else self.search_per_call
+        later = first is not None and self.blocked_replan == "next_call"
         try:
             if not target_changed and self._stuck(position, target, obstacles, t, delta, radius):
                 self._escape(position, target, obstacles, t, delta, radius)
             elif target_changed or self._grid is None:
                 self._plan(position, target, obstacles, t, delta, radius, expansions=first)
+            elif self._job is not None and self._job.urgent:   # a blocked path's replan: ended now
+                self._advance(None)
             elif self._blocked(position, obstacles, t, delta, radius) or \
-                    self._map_blocks(position, delta, radius):   # at once: a new path is needed now
-                self._plan(position, target, obstacles, t, delta, radius)
+                    self._map_blocks(position, delta, radius):   # a new path is needed now
+                self._plan(position, target, obstacles, t, delta, radius, expansions=0 if later else None,
+                           urgent=later)
             elif self._job is not None:   # a plan under way goes on (with no path to follow, for the budget)
                 self._advance(self.search_per_call if len(self.path_) >= 2 else None)
             elif self._calls_since_plan >= self.replan_every:

@@ -51,7 +51,8 @@ SHORTCUT_CHUNK = 16     # of them checked at once, from the farthest
 class PlanJob:
     """A plan whose search is under way: the call it was started by, the path it may replace
     (periodic replans: the hysteresis), the grid, the start point, the goal cell and point,
-    the search, and whether the goal is the target searched for before labelling."""
+    the search, whether the goal is the target searched for before labelling, and whether it
+    replaces a blocked path (``urgent``: searched to its end and smoothed at the next call)."""
 
     call: tuple
     previous: Optional[tuple]
@@ -61,6 +62,7 @@ class PlanJob:
     goal_pt: np.ndarray
     search: Optional[CompiledGridSearch | GridSearch]   # None: to be labelled first (``Replanning._label``)
     optimistic: bool
+    urgent: bool = False
 
 
 class Replanning(PathChecks):
@@ -88,10 +90,11 @@ class Replanning(PathChecks):
     _job: Optional[PlanJob]          # the plan whose search is under way
 
     def _plan(self, position, target, obstacles, t, delta, radius, periodic: bool = False,
-              expansions: Optional[int] = None, search_first: bool = True) -> None:
+              expansions: Optional[int] = None, search_first: bool = True, urgent: bool = False) -> None:
         """Start a plan (the grid, the start, the goal and the search) and, with ``expansions``
         None, run its search to the end (``_advance``); otherwise the rest is done at the next
-        calls (``_advance`` with ``expansions`` cells a call: the grid was this call's work).
+        calls (``_advance`` with ``expansions`` cells a call: the grid was this call's work; an
+        ``urgent`` plan, one replacing a blocked path, all of it at the next call).
         ``search_first``: when the last plan reached the target, search for it before labelling
         the free regions (``_label``). A periodic replan keeps the last path by hysteresis
         unless the static map has changed."""
@@ -117,9 +120,9 @@ class Replanning(PathChecks):
             # the last plan reached the target, so most likely this one can: the search tells
             # (it exhausts the start's region when it cannot), and the regions are labelled only then
             self._job = PlanJob(call, previous, grid, start_pt, tc, target,
-                             self._cell_search(grid, grid.cell(start_pt), tc), True)
+                                self._cell_search(grid, grid.cell(start_pt), tc), True, urgent)
         else:   # the regions to be labelled (``_label``)
-            self._job = PlanJob(call, previous, grid, start_pt, tc, target, None, False)
+            self._job = PlanJob(call, previous, grid, start_pt, tc, target, None, False, urgent)
         if expansions is None:
             self._advance(None)
 
@@ -140,7 +143,8 @@ class Replanning(PathChecks):
                 # maybe the way round is outside the automatic box: try once with a larger one
                 self._auto_pad, self._box = AUTO_PAD_LARGE, None
                 self.n_replans_ -= 1
-                return self._plan(position, target, obstacles, t, delta, radius, job.previous is not None, expansions)
+                return self._plan(position, target, obstacles, t, delta, radius, job.previous is not None, expansions,
+                                  urgent=job.urgent)
             self._warn_once("goal", f"reference: target {target.tolist()} is blocked or unreachable; "
                                     "heading for the nearest reachable free point")
             idx = np.flatnonzero(region.ravel())

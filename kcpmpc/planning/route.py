@@ -83,16 +83,22 @@ class PathChecks(ObstacleField):
         every ``resolution``; obstacles ``_unscreened`` shows clear of it are not evaluated, and
         with none left the path is not sampled). For kcpmpc shapes the samples are the path's
         own (``_path_samples``, fixed per path) and the static obstacles' field on them is
-        computed once per path and static scene (``_static_samples``): a call evaluates the
-        moving obstacles only."""
+        computed once per path and static scene (``_static_samples``; made at the first call
+        that screens every obstacle out while movers are about): a call evaluates the moving
+        obstacles only."""
         s0 = self._rest_start(position) if len(obstacles) else None
         if s0 is None:
             return False
         threshold = delta + radius
         among = self._unscreened(obstacles, t, s0, threshold)
-        if among is not None and not any(among):
-            return False
         ext = self._extents_of(obstacles)
+        if among is not None and not any(among):
+            if ext is not None and ext.moving_index:
+                # a mover may close the path later: its samples and their static field made in
+                # this call, which evaluates no obstacle, not in the one that finds it blocked
+                self._path_samples()
+                self._static_samples(obstacles, ext, t, threshold)
+            return False
         if ext is None:
             P = self._rest_samples(s0)
             return self._closed(self._field(obstacles, P, t, threshold) >= threshold)
