@@ -8,7 +8,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from kcpmpc.core import ProgressMonitor
 from kcpmpc.planning.grid import astar, grid_search
-from kcpmpc.planning.reference import BLOCKED_REPLANS, ReferenceGenerator
+from kcpmpc.planning.reference import ReferenceGenerator
 from kcpmpc.world.obstacles import Circle
 
 
@@ -244,11 +244,12 @@ def test_an_anytime_replan_keeps_the_path_until_its_search_ends_then_takes_the_f
     """With a few cells per call, the replan for a new target goes on over several calls, the
     old path followed meanwhile, and ends with the path a plan searched within one call finds;
     a path that becomes blocked is replanned at once: within its call without cells per call,
-    by the next call with them (``blocked_replan``), to the same path."""
+    by the next call with them (``split_blocked_beyond`` 0), to the same path."""
     start, first, second = np.array([-2.0, 0.0]), np.array([2.0, 0.0]), np.array([0.0, 2.5])
     paths, replanned = {}, {}
     for per_call in (None, 10):
-        ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None, search_per_call=per_call)
+        ref = ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None, search_per_call=per_call,
+                                 split_blocked_beyond=0.0)
         ref(start, first, [], 0.0, 0.05)
         old = ref.path_.copy()
         ref(start, second, [], 0.0, 0.05)   # a new target: a replan
@@ -271,13 +272,13 @@ def test_an_anytime_replan_keeps_the_path_until_its_search_ends_then_takes_the_f
 
 
 def test_a_blocked_path_is_replanned_by_the_next_call_to_the_path_a_replan_within_the_call_finds():
-    """A circle comes down onto the straight path. ``blocked_replan="now"`` replans in the call
-    that finds the path blocked; ``"next_call"`` gives the blocked path's waypoint in that call
+    """A circle comes down onto the straight path. ``split_blocked_beyond=None`` replans in the
+    call that finds the path blocked; 0 gives the blocked path's waypoint in that call
     (the path kept, its replan under way) and takes, at the next call, the very path the other
     found; the calls before and after agree."""
     start, target = np.array([-2.0, 0.0]), np.array([2.0, 0.0])
-    refs = {k: ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None, blocked_replan=k)
-            for k in BLOCKED_REPLANS}
+    refs = {k: ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None, split_blocked_beyond=beyond)
+            for k, beyond in (("now", None), ("next_call", 0.0))}
     seen = {k: [] for k in refs}
     for step in range(40):
         t = 0.1 * step
@@ -296,8 +297,44 @@ def test_a_blocked_path_is_replanned_by_the_next_call_to_the_path_a_replan_withi
     assert not np.array_equal(now[k][1], now[k - 1][1])
     np.testing.assert_array_equal(later[k + 1][1], now[k][1])   # the path of the replan within the call
     assert refs["next_call"]._job is None
-    with pytest.raises(ValueError, match="blocked_replan"):
-        ReferenceGenerator(blocked_replan="later")
+    far = ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None, split_blocked_beyond=100.0)
+    for step in range(k + 1):   # a block nearer than the distance given: replanned within the call
+        far(start, target, [Circle((0.0, 1.0 - 0.05 * step), 0.3)], 0.0, 0.05, 0.1)
+    np.testing.assert_array_equal(far.path_, now[k][1])
+    with pytest.raises(ValueError, match="split_blocked_beyond"):
+        ReferenceGenerator(split_blocked_beyond=-1.0)
+
+
+@pytest.mark.parametrize("case", ["open", "detour", "shut_in", "random"])
+def test_a_plan_within_its_call_searching_before_labelling_finds_the_plan_labelling_first_finds(case):
+    """A plan searched to its end within its call searches for the target before labelling the
+    free regions (``SEARCH_FIRST_CELLS``): the same path and goal as ``replan`` (which labels
+    first), whether the target is near, behind a long detour (the search outruns its first
+    cells), shut in by walls (out of the start's region) or among random boxes."""
+    from kcpmpc.planning.replans import SEARCH_FIRST_CELLS
+    from kcpmpc.world.obstacles import Polygon
+
+    def box(x0, y0, x1, y1):
+        return Polygon([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    start, target = np.array([-2.0, -2.0]), np.array([1.5, 1.5])
+    obstacles = {"open": [],
+                 "detour": [box(-3.5, -1.0, 2.0, -0.9)],
+                 "shut_in": [box(0.9, 0.9, 2.1, 1.0), box(0.9, 2.0, 2.1, 2.1), box(0.9, 0.9, 1.0, 2.1),
+                             box(2.0, 0.9, 2.1, 2.1)]}
+    rng = np.random.default_rng(3)
+    corners = rng.uniform(-2.5, 2.0, size=(12, 2))
+    obstacles["random"] = [box(x, y, x + 0.4, y + 0.3) for x, y in corners
+                           if np.hypot(*(np.array([x, y]) - start)) > 0.8 and np.hypot(*(np.array([x, y]) - target)) > 0.8]
+    searched, labelled = (ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None) for _ in range(2))
+    searched(start, target, obstacles[case], 0.0, 0.05)
+    labelled.replan(start, target, obstacles[case], 0.0, 0.05)
+    np.testing.assert_array_equal(searched.path_, labelled.path_)
+    np.testing.assert_array_equal(searched.goal_, labelled.goal_)
+    assert np.array_equal(searched.goal_, target) == (case != "shut_in")
+    if case == "detour":   # the search went on past its first cells, the regions labelled
+        grid = searched._grid
+        found = grid_search(grid.free, grid.cell(start), grid.cell(target))
+        assert found.expanded > SEARCH_FIRST_CELLS
 
 
 def test_an_anytime_replan_finds_a_target_shut_in_by_labelling_not_by_exhausting_the_grid():
@@ -372,8 +409,7 @@ def test_closed_loop_a_mover_cutting_across_the_robot_is_evaded_with_room_to_spa
     crosses the robot's line at it. With evasion the robot holds back or steps aside and keeps
     more than the planner's margin; without it the route leads in front of the circle and only
     the MPC's safety rows, at their bound Delta, keep it off (a blocked path replanned within its
-    call: with the replan at the next call, ``blocked_replan``'s default, the plain run happens to
-    keep more clearance here)."""
+    call: ``split_blocked_beyond`` None)."""
     from kcpmpc.control import run_scenario
     from kcpmpc.control.controllers import make_controller
     from kcpmpc.world.scenario import parse_scenario
@@ -386,7 +422,7 @@ def test_closed_loop_a_mover_cutting_across_the_robot_is_evaded_with_room_to_spa
         scenario.system.input_rate_limits = {"v": 2.0, "omega": 3.0}
         ctrl = make_controller("rg", scenario, unicycle_bilinear, 0.05,
                                reference_options={"prediction_horizon": 1.0, "evade_within": evade_within,
-                                                  "blocked_replan": "now"})
+                                                  "split_blocked_beyond": None})
         return run_scenario(scenario, unicycle_bilinear, "rg", delta=0.05, seed=0, controller_objects=ctrl)
 
     evaded, plain = run(1.0), run(None)

@@ -67,12 +67,9 @@ from .native import compiled_search_library
 from .extents import as_point, workspace_bounds
 from .field import AUTO_PAD, MAX_CELLS
 from .waypoint import Waypoints
-from ..core import ProgressMonitor, check_choice, check_number
+from ..core import ProgressMonitor, check_number
 
-__all__ = ["BLOCKED_REPLANS", "ReferenceGenerator", "TargetOnlyReference"]
-
-#: the ways a blocked path is replanned (``ReferenceGenerator.blocked_replan``)
-BLOCKED_REPLANS = ("next_call", "now")
+__all__ = ["ReferenceGenerator", "TargetOnlyReference"]
 
 
 @dataclass
@@ -124,16 +121,18 @@ class ReferenceGenerator(Waypoints):
             starts it). A search that needs more goes on at the next calls on the grid it
             started on, the current path followed meanwhile: replanning is anytime, and a
             call's cost bounded by a count, so the closed loop stays deterministic. A path that
-            becomes blocked is replanned at once (a replan under way is dropped) as
-            ``blocked_replan`` says; the first plan (no path to follow), escapes and ``replan``
-            search to the end in the call.
-        blocked_replan: with ``search_per_call`` set and a path to follow, how a path that has
-            become blocked is replanned. ``"next_call"`` (the default): the call that finds it
-            blocked builds the grid, the next call searches it to its end and smooths the new
-            path; meanwhile that call's waypoint is the blocked path's (the MPC's own
-            constraints keep the clearance, the waypoint only guides), so the replan's work is
-            split over two calls and no call does all of it. ``"now"``: all of it in the call
-            that finds the path blocked.
+            becomes blocked is replanned at once (a replan under way is dropped; over two calls
+            as ``split_blocked_beyond`` says), and the first plan (no path to follow), escapes
+            and ``replan`` search to the end in the call.
+        split_blocked_beyond: with ``search_per_call`` set and a path to follow, a path that has
+            become blocked farther than this arc length [m] ahead of the position's projection
+            is replanned over two calls (None, the default: never): the call that finds it blocked
+            builds the grid and gives the blocked path's waypoint once more (the waypoint only
+            guides, and the MPC's own constraints keep the clearance), the next call searches
+            that grid to its end and smooths the new path, the path a replan within the call
+            finds. No call then does a whole replan. A nearer block is replanned within the
+            call; the default replans every block within its call (following a path blocked
+            within the look-ahead for one more call can cost the robot steps).
         evade_within: seconds [s] (None, the default: never; for example 1.0). When a moving
             obstacle's straight course at its measured velocity (its bounding circle grown by Delta + radius + margin) covers
             the position or the path's waypoint within this time, the waypoint evades
@@ -183,7 +182,7 @@ class ReferenceGenerator(Waypoints):
     pocket_cost: float = 10.0
     budget_ms: Optional[float] = None
     search_per_call: Optional[int] = 100
-    blocked_replan: str = "next_call"
+    split_blocked_beyond: Optional[float] = None
     evade_within: Optional[float] = None
 
     path_: np.ndarray = field(init=False, repr=False)
@@ -208,7 +207,8 @@ class ReferenceGenerator(Waypoints):
         if self.search_per_call is not None:
             self.search_per_call = int(check_number("search_per_call", self.search_per_call, integer=True,
                                                     at_least=1))
-        check_choice("blocked_replan", self.blocked_replan, BLOCKED_REPLANS)
+        if self.split_blocked_beyond is not None:
+            self.split_blocked_beyond = check_number("split_blocked_beyond", self.split_blocked_beyond, at_least=0)
         self._bounds = workspace_bounds(self.workspace)
         # the map's own pieces, left out of the obstacles (``_without_map``): a map built from
         # scans keeps the ids of its current pieces (``piece_ids``), a given map has fixed pieces
@@ -259,6 +259,7 @@ class ReferenceGenerator(Waypoints):
         self._escape_distance = math.inf
         self._deadline = None
         self._job = None
+        self._closed_at = math.inf
         self._squeeze = False
         self._exits = {}
 
@@ -293,10 +294,9 @@ class ReferenceGenerator(Waypoints):
         self._exits = {}
         self._deadline = None if self.budget_ms is None else time.perf_counter() + 1e-3 * self.budget_ms
         # the call starting a plan builds its grid and searches at the next calls; the first
-        # plan, with no path to keep meanwhile, searches to its end; the replan of a blocked
-        # path ends at the next call (``blocked_replan``)
+        # plan, with no path to keep meanwhile, searches to its end; the replan of a path
+        # blocked far enough ahead ends at the next call (``split_blocked_beyond``)
         first = None if self.search_per_call is None or len(self.path_) < 2 else self.search_per_call
-        later = first is not None and self.blocked_replan == "next_call"
         try:
             if not target_changed and self._stuck(position, target, obstacles, t, delta, radius):
                 self._escape(position, target, obstacles, t, delta, radius)
@@ -304,8 +304,10 @@ class ReferenceGenerator(Waypoints):
                 self._plan(position, target, obstacles, t, delta, radius, expansions=first)
             elif self._job is not None and self._job.urgent:   # a blocked path's replan: ended now
                 self._advance(None)
-            elif self._blocked(position, obstacles, t, delta, radius) or \
+            elif (blocked := self._blocked(position, obstacles, t, delta, radius)) or \
                     self._map_blocks(position, delta, radius):   # a new path is needed now
+                later = (blocked and first is not None and self.split_blocked_beyond is not None
+                         and self._closed_at - self._progress(position) > self.split_blocked_beyond)
                 self._plan(position, target, obstacles, t, delta, radius, expansions=0 if later else None,
                            urgent=later)
             elif self._job is not None:   # a plan under way goes on (with no path to follow, for the budget)

@@ -5,7 +5,8 @@
 A plan is a job (``PlanJob``) done in steps: the grid (``field``), the goal, the search, the
 smoothing. The goal is the target's cell if that cell is free and connected to the start (checked
 with the start's region (``Grid.region``: a flood fill, or ``scipy.ndimage.label``), so A* never exhausts the grid: beforehand, or, when the last plan
-reached the target, once the search has not ended within its first call); otherwise the free cell
+reached the target, once the search has not ended within its first call, and in a plan searched
+to its end within one call, once it has not ended within ``SEARCH_FIRST_CELLS`` cells); otherwise the free cell
 of the start's component nearest to the target (a warning is logged once per target). The search
 is ``grid.GridSearch`` (compiled: ``csearch``; 8-connected A*, octile heuristic, no corner
 cutting, ties broken by cell index, so the symmetric deadlock is broken the same way every time)
@@ -39,12 +40,16 @@ from .grid import Grid, GridSearch, arc_lengths, point_at, project
 from .route import PathChecks
 from ..core import ProgressMonitor
 
-__all__ = ["PlanJob", "Replanning", "SHORTCUT_CELLS", "SHORTCUT_CHUNK"]
+__all__ = ["PlanJob", "Replanning", "SEARCH_FIRST_CELLS", "SHORTCUT_CELLS", "SHORTCUT_CHUNK"]
 
 logger = logging.getLogger("kcpmpc.planning.reference")
 
 SHORTCUT_CELLS = 80     # path cells a shortcut segment looks ahead (4 m at the default 0.05 m)
 SHORTCUT_CHUNK = 16     # of them checked at once, from the farthest
+#: the cells a plan searched to its end within one call expands toward the target before the
+#: free regions are labelled to tell whether it can reach it (labelling a 120 x 120 grid costs
+#: about what a thousand expansions do)
+SEARCH_FIRST_CELLS = 1000
 
 
 @dataclass
@@ -115,10 +120,11 @@ class Replanning(PathChecks):
             start_pt = self._exit_point(grid, position, obstacles, t, delta, radius)
         tc = grid.cell(target)
         call = (position, target, obstacles, t, delta, radius)
-        if (search_first and self._search_first and self.goal_ is not None and np.array_equal(self.goal_, target)
-                and grid.free_point(target)):
-            # the last plan reached the target, so most likely this one can: the search tells
-            # (it exhausts the start's region when it cannot), and the regions are labelled only then
+        if (search_first and self._search_first and grid.free_point(target)
+                and (expansions is None or self.goal_ is not None and np.array_equal(self.goal_, target))):
+            # searched to its end in this call, or the last plan reached the target (so most likely
+            # this one can): the search tells, and the regions are labelled only when it does not
+            # end within its first cells (``_advance``)
             self._job = PlanJob(call, previous, grid, start_pt, tc, target,
                                 self._cell_search(grid, grid.cell(start_pt), tc), True, urgent)
         else:   # the regions to be labelled (``_label``)
@@ -173,6 +179,19 @@ class Replanning(PathChecks):
             if expansions is None and self._job is job:
                 self._advance(None)
             return
+        if job.optimistic and expansions is None and not job.search.done:
+            # within this call: the regions are labelled only if the search for the target has
+            # not ended within its first ``SEARCH_FIRST_CELLS`` cells (the same plan either way)
+            if job.search.expanded < SEARCH_FIRST_CELLS:
+                job.search.run(SEARCH_FIRST_CELLS - job.search.expanded, self._deadline)
+            if not job.search.done and self._remaining() != 0.0:
+                region = job.grid.region(job.grid.cell(job.start_pt))
+                job.optimistic = False
+                if not region[job.goal]:
+                    self._label(job, None, region)
+                    if self._job is job:
+                        self._advance(None)
+                    return
         if job.optimistic and job.search.expanded and not job.search.done and expansions is not None:
             # a search for the target that did not end in its first call: the regions are
             # labelled in this call, in place of its cells, to tell whether it can end

@@ -46,6 +46,7 @@ class PathChecks(ObstacleField):
     #                                path's segments)
     _samples: Any            # (arc lengths of the path, _path_samples, (cap, static fingerprint,
     #                          _static_samples' field))
+    _closed_at: float        # the arc length where ``_blocked`` last found the path closed
     _screen: Any             # [arc lengths of the path, as a list, its segments, the static
     #                          obstacles, their bounds per segment, their fingerprint]: _unscreened
 
@@ -101,7 +102,8 @@ class PathChecks(ObstacleField):
             return False
         if ext is None:
             P = self._rest_samples(s0)
-            return self._closed(self._field(obstacles, P, t, threshold) >= threshold)
+            return self._closes(self._field(obstacles, P, t, threshold) >= threshold,
+                                np.linspace(s0, self._arc[-1], len(P)))
         # the samples: the point at s0 (where ``_closed`` judges from), then the path's beyond it
         arcs, Q = self._path_samples()
         j = bisect.bisect_right(arcs, s0)
@@ -119,7 +121,16 @@ class PathChecks(ObstacleField):
         moving = ~ext.static if among is None else ~ext.static & np.array(among)
         if moving.any():
             d = np.minimum(d, self._field(obstacles, np.vstack([first, Q[j:]]), t, threshold, moving))
-        return self._closed(d >= threshold)
+        return self._closes(d >= threshold, [s0] + arcs[j:])
+
+    def _closes(self, ok: np.ndarray, arcs) -> bool:
+        """``_closed`` of the samples at arc lengths ``arcs``; when closed, the arc length of the
+        first sample beyond the first clear one that is not clear is kept (``_closed_at``)."""
+        if not self._closed(ok):
+            return False
+        first = int(ok.argmax())
+        self._closed_at = float(arcs[first + int((~ok[first:]).argmax())])
+        return True
 
     def _point(self, s: float) -> np.ndarray:
         """The path's point at arc length ``s`` (2,)."""
