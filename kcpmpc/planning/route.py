@@ -92,14 +92,17 @@ class PathChecks(ObstacleField):
             return False
         threshold = delta + radius
         among = self._unscreened(obstacles, t, s0, threshold)
-        ext = self._extents_of(obstacles)
         if among is not None and not any(among):
-            if ext is not None and ext.moving_index:
-                # a mover may close the path later: its samples and their static field made in
-                # this call, which evaluates no obstacle, not in the one that finds it blocked
-                self._path_samples()
-                self._static_samples(obstacles, ext, t, threshold)
+            c = self._samples
+            if c is None or c[0] is not self._arc or c[3] is None:
+                ext = self._extents_of(obstacles)
+                if ext is not None and ext.moving_index:
+                    # a mover may close the path later: its samples and their static field made
+                    # in this call, which evaluates no obstacle, not in the one that finds it blocked
+                    self._path_samples()
+                    self._static_samples(obstacles, ext, t, threshold)
             return False
+        ext = self._extents_of(obstacles)
         if ext is None:
             P = self._rest_samples(s0)
             return self._closes(self._field(obstacles, P, t, threshold) >= threshold,
