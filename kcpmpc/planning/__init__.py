@@ -11,7 +11,7 @@ from .extents import (Extents, MAX_SWEEP_SAMPLES, SCREEN_SLACK, as_point, has_ex
                       swept_distance, workspace_bounds)
 from .field import (AUTO_PAD, AUTO_PAD_LARGE, MAX_CELLS, ObstacleField)
 from .native import (SearchLibrary, compiled_search_library, search_compiler)
-from .replans import (PlanJob, Replanning, SHORTCUT_CELLS, SHORTCUT_CHUNK)
+from .replans import (PlanJob, Replanning, SEARCH_FIRST_CELLS, SHORTCUT_CELLS, SHORTCUT_CHUNK)
 from .route import (PathChecks, interpolate)
 from .waypoint import (LOOKAHEAD_FRACTIONS, Waypoints)
 
@@ -21,5 +21,5 @@ __all__ = ['Blockers', 'Grid', 'GridSearch', 'Search', 'arc_lengths', 'astar', '
            'grid_search_for', 'Extents', 'MAX_SWEEP_SAMPLES', 'SCREEN_SLACK', 'as_point', 'has_extent',
            'is_static', 'same_values', 'swept_distance', 'workspace_bounds', 'AUTO_PAD', 'AUTO_PAD_LARGE', 'MAX_CELLS',
            'ObstacleField', 'SearchLibrary', 'compiled_search_library', 'search_compiler', 'PlanJob',
-           'Replanning', 'SHORTCUT_CELLS', 'SHORTCUT_CHUNK', 'PathChecks', 'interpolate',
+           'Replanning', 'SEARCH_FIRST_CELLS', 'SHORTCUT_CELLS', 'SHORTCUT_CHUNK', 'PathChecks', 'interpolate',
            'LOOKAHEAD_FRACTIONS', 'Waypoints']
