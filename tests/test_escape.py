@@ -263,6 +263,38 @@ def test_an_anytime_replan_keeps_the_path_until_its_search_ends_then_takes_the_f
     np.testing.assert_array_equal(paths[10][0], paths[None][0])
 
 
+@pytest.mark.parametrize("case", ["open", "detour", "shut_in", "random"])
+def test_a_plan_within_its_call_searching_before_labelling_finds_the_plan_labelling_first_finds(case):
+    """A plan searched to its end within its call searches for the target before labelling the
+    free regions (``SEARCH_FIRST_CELLS``): the same path and goal as ``replan`` (which labels
+    first), whether the target is near, behind a long detour (the search outruns its first
+    cells), shut in by walls (out of the start's region) or among random boxes."""
+    from kcpmpc.planning.replans import SEARCH_FIRST_CELLS
+    from kcpmpc.world.obstacles import Polygon
+
+    def box(x0, y0, x1, y1):
+        return Polygon([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    start, target = np.array([-2.0, -2.0]), np.array([1.5, 1.5])
+    obstacles = {"open": [],
+                 "detour": [box(-3.5, -1.0, 2.0, -0.9)],
+                 "shut_in": [box(0.9, 0.9, 2.1, 1.0), box(0.9, 2.0, 2.1, 2.1), box(0.9, 0.9, 1.0, 2.1),
+                             box(2.0, 0.9, 2.1, 2.1)]}
+    rng = np.random.default_rng(3)
+    corners = rng.uniform(-2.5, 2.0, size=(12, 2))
+    obstacles["random"] = [box(x, y, x + 0.4, y + 0.3) for x, y in corners
+                           if np.hypot(*(np.array([x, y]) - start)) > 0.8 and np.hypot(*(np.array([x, y]) - target)) > 0.8]
+    searched, labelled = (ReferenceGenerator(workspace=((-3, -3), (3, 3)), escape_after=None) for _ in range(2))
+    searched(start, target, obstacles[case], 0.0, 0.05)
+    labelled.replan(start, target, obstacles[case], 0.0, 0.05)
+    np.testing.assert_array_equal(searched.path_, labelled.path_)
+    np.testing.assert_array_equal(searched.goal_, labelled.goal_)
+    assert np.array_equal(searched.goal_, target) == (case != "shut_in")
+    if case == "detour":   # the search went on past its first cells, the regions labelled
+        grid = searched._grid
+        found = grid_search(grid.free, grid.cell(start), grid.cell(target))
+        assert found.expanded > SEARCH_FIRST_CELLS
+
+
 def test_an_anytime_replan_finds_a_target_shut_in_by_labelling_not_by_exhausting_the_grid():
     """The target the last plan reached is shut in by walls: an anytime replan's search for it
     does not end in its first call, the next call labels the free regions, and the plan heads
