@@ -767,3 +767,37 @@ def test_the_solves_cost_is_learnt_from_the_first_solves_not_grown_from_its_prio
     assert cost.ms == pytest.approx(0.7, abs=1e-3)
     cost.update(70.0, 10)           # a preempted solve, past the first ten: enters as twice T
     assert cost.ms == pytest.approx(0.77, abs=2e-3)
+
+
+class WaitingBackend(DAQPBackend):
+    """DAQP whose every solve also waits 4 ms without using the CPU, as a solve does while other
+    processes hold the CPU."""
+
+    def solve(self):
+        time.sleep(0.004)
+        return super().solve()
+
+
+def test_a_solve_kept_from_the_cpu_is_not_judged_to_cost_that_time(unicycle_bilinear):
+    """``SolveCost`` learns a solve's CPU time, not its wall time: a back-end whose solves wait
+    4 ms off the CPU (longer than the 2 ms deadline) keeps getting its solves, capped by their
+    own cost, instead of being refused at every step once the wait has entered the average (the
+    wall clock's model: every step's room under half a usual solve, cause ``setup``)."""
+    from kcpmpc.control.mpc import MPC
+    from kcpmpc.world.obstacles import Circle
+    from kcpmpc.world.systems import Unicycle
+    register_qp_solver("waiting", WaitingBackend)
+    try:
+        system = Unicycle()
+        mpc = MPC(unicycle_bilinear, system, [Circle([3.0, 3.0], 0.2)], None, 0.0, 0.05,
+                  MPCSettings(solver="waiting", standstill_iterations=0, deadline_ms=2.0))
+        x, ref = np.array([-1.0, 0.0, 0.0]), np.array([2.0, 0.0])
+        causes = []
+        for k in range(30):
+            step = mpc.step(x, ref, 0.1 * k)
+            causes.append(step.deadline_cause)
+            x = system.step(x, step.u)
+        assert "setup" not in causes[10:], causes
+        assert all(c in (None, "solve", "finish") for c in causes), causes
+    finally:
+        unregister_qp_solver("waiting")

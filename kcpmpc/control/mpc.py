@@ -462,6 +462,7 @@ class MPC:
         if capped is None:
             return self._fallback(x, Status.FALLBACK_DEADLINE, "what is left of the step's deadline "
                                   "does not fit a solve", t_start, 0.0, t_setup)
+        cpu_started = time.process_time() if capped else 0.0
         try:
             res = backend.solve()
             status = res.status if type(res.status) is Status else Status(res.status)
@@ -470,8 +471,8 @@ class MPC:
             res, status, w = None, Status.FALLBACK_NUMERICAL, None
             detail = f"{type(exc).__name__}: {exc}"
         t_solve = time.perf_counter()
-        if res is not None and res.iterations > 0:  # the solve's time and iterations, for the cap
-            self._solves.update(1e3 * (t_solve - t_setup), res.iterations)
+        if capped and res is not None and res.iterations > 0:  # the solve's CPU time, for the cap
+            self._solves.update(1e3 * (time.process_time() - cpu_started), res.iterations)
         stopped = capped and status == Status.FALLBACK_MAX_ITER  # the deadline stopped the solve
         if stopped:  # its iterate is applied (solved_inaccurate) only if it keeps the rows (below)
             status, detail = Status.SOLVED_INACCURATE, "the capped solve ran out of the deadline"
