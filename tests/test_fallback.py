@@ -546,7 +546,8 @@ def test_every_candidates_positions_are_the_systems_own_steps_of_its_inputs(name
 
 
 class _TickClock:
-    """A clock that advances 1 ms at every reading (``time.perf_counter`` in kcpmpc.control.mpc)."""
+    """A clock that advances 1 ms at every reading (``time.perf_counter`` and, for the solves'
+    cost, ``time.process_time`` in kcpmpc.control.mpc)."""
 
     def __init__(self):
         self.now = 0.0
@@ -554,6 +555,8 @@ class _TickClock:
     def perf_counter(self):
         self.now += 1e-3
         return self.now
+
+    process_time = perf_counter
 
 
 def test_the_solves_cap_keeps_back_room_for_the_read_out_that_follows_it(unicycle_bilinear, monkeypatch):
