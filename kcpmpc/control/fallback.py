@@ -306,31 +306,29 @@ class BrakingFallback:
 
 class SolveCost:
     """The deadline's model of a capped solve's time, from the run's solves (``update``: each
-    solve's time and iterations; the MPC gives the process's CPU time of the solve, so that the
-    time other processes took the CPU from it, which is not the solve's cost, does not enter). A solve of n iterations takes c0 + c1 n (a fixed cost and one
-    per iteration, both >= 0, unknown); with T and n_mean the moving averages of the time and
-    the iterations, c0 + c1 n <= T for n <= n_mean and <= n T / n_mean beyond, whatever the
-    split. So ``iterations_within(ms)`` caps at the most iterations n with
-    max(T, n T / n_mean) <= ms, and refuses when a solve of the usual length does not fit: an
-    iteration count from the moving average of the time per iteration alone leaves out the
-    fixed cost, so a solve capped at a few iterations overran its cap.
+    solve's time and iterations; the MPC gives the process's CPU time of the solve, so the time
+    other processes hold the CPU, which is not the solve's cost, does not enter). A solve of n
+    iterations takes c0 + c1 n (a fixed cost and one per iteration, both >= 0, unknown); with T
+    and n_mean the moving averages of the time and the iterations, c0 + c1 n <= T for
+    n <= n_mean and <= n T / n_mean beyond, whatever the split. So ``iterations_within(ms)``
+    caps at the most iterations n with max(T, n T / n_mean) <= ms, and refuses when a solve of
+    the usual length does not fit: an iteration count from the moving average of the time per
+    iteration alone leaves out the fixed cost, so a solve capped at a few iterations overran its
+    cap.
 
     The averages start at ``ms`` and ``iterations`` (a prior for the caps before any solve).
     The first 1 / ``gain`` solves set them as their plain mean, so the prior is gone after the
-    first solve and the first, cold, solve's weight falls as the others come in; after them, a
-    time more than twice T (a solve timed on the wall clock and preempted, or one slowed by cold
-    caches) enters the average as twice T, so one outlier does not make the next solves look
-    dear, while a lasting change of the cost is followed within a few solves. (With that rule from the start, T grew from the prior
-    by a tenth per solve: about 36 solves to reach a 0.7 ms solve from 0.02 ms, while the caps
-    overran.) The average moves only with the solves that run, so each refusal takes ``gain`` off
-    the time the next fit is judged by (``discount``, T's factor): a solve whose usual length just
-    misses the room is tried again after a few refusals, rather than refused for good. The
-    discount stops at ``floor``: a solve is tried in a room of at least half its usual time,
-    which undoes the inflation of up to seven preempted solves (each raises T by at most
-    ``gain``: 1.1^7 < 2), never in a room far shorter than any solve takes. The discount is not T
-    itself and ends with the next solve: when T itself shrank, a run of refusals (steps whose
-    room was short) left T a small fraction of a solve's time, which the twice-T rule then let
-    grow by a tenth per solve, and the caps it gave overran their room."""
+    first solve and the first, cold, solve's weight falls as the others come in. After them, a
+    time more than twice T (a solve slowed by cold caches) enters the average as twice T, so one
+    outlier does not make the next solves look dear, while a lasting change of the cost is
+    followed within a few solves.
+
+    The average moves only with the solves that run, so each refusal takes ``gain`` off the time
+    the next fit is judged by (``discount``, T's factor, not T itself; it ends with the next
+    solve): a solve whose usual length just misses the room is tried again after a few refusals,
+    rather than refused for good. The discount stops at ``floor``: a solve is tried in a room of
+    at least half its usual time (which undoes up to seven outliers, each raising T by at most
+    ``gain``: 1.1^7 < 2), never in a room far shorter than any solve takes."""
 
     floor = 0.5
 
