@@ -275,7 +275,6 @@ def test_rg_commands_what_irsim_applies_past_a_dasher():
     np.testing.assert_allclose(applied, res.inputs, atol=1e-6)
 
 
-
 @pytest.mark.parametrize("name, evades", [("diff_static", True), ("omni_moving", True), ("acker_mixed", False)])
 def test_the_harness_evades_dashers_only_with_a_robot_that_turns_in_place(name, evades):
     """The MPC controllers' reference on IR-SIM worlds evades a dasher ``EVADE_S`` seconds off
@@ -287,6 +286,7 @@ def test_the_harness_evades_dashers_only_with_a_robot_that_turns_in_place(name, 
     model = make_model("bilinear", world.system, 20).fit_trajectories(record_data(world, 4, 20))
     reference = world_controller(world, "rg", model, 0.05).reference
     assert EVADE_S is not None and reference.evade_within == (EVADE_S if evades else None)
+
 
 @pytest.mark.slow
 def test_rg_is_led_out_of_a_dashers_course(monkeypatch):
