@@ -588,6 +588,31 @@ def test_the_solves_cap_keeps_back_room_for_the_read_out_that_follows_it(unicycl
     assert 0.0 < kept[1] < kept[2] <= 0.25 * 1e4
 
 
+def test_a_step_that_solved_more_than_once_reports_its_whole_time(unicycle_bilinear, monkeypatch):
+    """``MPCStep.total_ms`` is the whole ``MPC.step``, also when the answer returned is not the
+    last solve: a standstill step whose earlier probe answer is the step (the later probe's
+    rollout refused) counts the later probes too. On a clock where every reading costs 1 ms,
+    total_ms is every reading from the step's first to its last."""
+    import kcpmpc.control.mpc as mpc_module
+
+    clock = _TickClock()
+    scenario = load_scenario(example_path("single_obstacle"))
+    made = make_controller("rg", scenario, unicycle_bilinear, 0.05,
+                           MPCSettings(solver="daqp", standstill_iterations=3))
+    mpc, checks = made.mpc, []
+
+    def keeps(x, U):   # the last probe's answer refused, the one before it kept
+        checks.append(U)
+        return len(checks) == 2
+    mpc._rollout_keeps = keeps
+    x, target = np.asarray(scenario.start, float), np.asarray(scenario.targets[0], float)
+    monkeypatch.setattr(mpc_module, "time", clock)
+    before = clock.now
+    step = mpc.step(x, target)
+    assert step.status.ok and len(checks) == 2
+    assert step.total_ms == pytest.approx(1e3 * (clock.now - before) - 1.0)
+
+
 # -- the fallback's check against the present step's constraints, escapes, the solve's cap -------
 def _shapely_clearance(P, lead, mover, delta, workspace):
     """Independent oracle: each step k's smallest clearance beyond Delta_k of the positions

@@ -322,8 +322,13 @@ class MPC:
             return self._fallback(x, Status.FALLBACK_DEADLINE, "the step's deadline passed before "
                                   "the MPC step", t_start, 0.0)
         if self.settings.standstill_iterations and self._stands_still(x):
-            return self._step_standstill(x, ref, t, obstacles, t_start)
-        return self._solve_damped(x, *self._theta(x, ref, t, obstacles), t_start)
+            step = self._step_standstill(x, ref, t, obstacles, t_start)
+        else:
+            step = self._solve_damped(x, *self._theta(x, ref, t, obstacles), t_start)
+        # the whole step: the answer returned may be one of several solves (a probe, the damped
+        # answer of a step solved again undamped), timed when it was solved
+        step.total_ms = 1e3 * (time.perf_counter() - t_start)
+        return step
 
     def _snapshot(self) -> _SolveState:
         """The solve state (``_SolveState``) as it is now."""
