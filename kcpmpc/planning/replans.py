@@ -180,21 +180,14 @@ class Replanning(PathChecks):
             # not ended within its first ``SEARCH_FIRST_CELLS`` cells (the same plan either way)
             if job.search.expanded < SEARCH_FIRST_CELLS:
                 job.search.run(SEARCH_FIRST_CELLS - job.search.expanded, self._deadline)
-            if not job.search.done and self._remaining() != 0.0:
-                region = job.grid.region(job.grid.cell(job.start_pt))
-                job.optimistic = False
-                if not region[job.goal]:
-                    self._label(job, None, region)
-                    if self._job is job:
-                        self._advance(None)
-                    return
+            if not job.search.done and self._remaining() != 0.0 and self._cut_off(job, None):
+                if self._job is job:
+                    self._advance(None)
+                return
         if job.optimistic and job.search.expanded and not job.search.done and expansions is not None:
             # a search for the target that did not end in its first call: the regions are
             # labelled in this call, in place of its cells, to tell whether it can end
-            region = job.grid.region(job.grid.cell(job.start_pt))
-            job.optimistic = False
-            if not region[job.goal]:
-                self._label(job, expansions, region)
+            self._cut_off(job, expansions)
             return
         if not job.search.done:
             job.search.run(expansions, self._deadline)
@@ -216,6 +209,16 @@ class Replanning(PathChecks):
                 and self._keeps(job.previous, path, job.goal_pt, position)):
             return
         self._set_path(path, job.goal_pt)
+
+    def _cut_off(self, job: PlanJob, expansions: Optional[int]) -> bool:
+        """Whether the target of a search for it (``job.optimistic``, which this ends) is out of
+        the start's region; if so the regions are labelled (``_label`` with ``expansions``)."""
+        region = job.grid.region(job.grid.cell(job.start_pt))
+        job.optimistic = False
+        if region[job.goal]:
+            return False
+        self._label(job, expansions, region)
+        return True
 
     def _cell_search(self, grid: Grid, start: Tuple[int, int],
                      goal: Tuple[int, int]) -> CompiledGridSearch | GridSearch:
